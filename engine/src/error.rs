@@ -1,0 +1,175 @@
+//! Typed failures of untrusted reward code, each precise enough for the Repair stage.
+
+use serde::Serialize;
+
+/// One compiler diagnostic, mapped back to the snippet's own lines.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Diagnostic {
+    /// `error` or `warning`.
+    pub level: String,
+    /// Compiler code such as `E0425` or `TS2304`, when given.
+    pub code: Option<String>,
+    /// The compiler's message.
+    pub message: String,
+    /// 1-based line in the snippet; `None` when the compiler pointed into generated code.
+    pub line: Option<u32>,
+    /// 1-based column in the snippet, when known.
+    pub column: Option<u32>,
+}
+
+impl std::fmt::Display for Diagnostic {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.line {
+            Some(l) => write!(f, "line {l}: ")?,
+            None => write!(f, "(generated code): ")?,
+        }
+        write!(f, "{}", self.level)?;
+        if let Some(c) = &self.code {
+            write!(f, "[{c}]")?;
+        }
+        write!(f, ": {}", self.message)
+    }
+}
+
+/// Why a module trapped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrapKind {
+    /// The fuel budget (instructions) for the batch ran out.
+    Fuel,
+    /// The wall-clock deadline passed (epoch interruption).
+    Deadline,
+    /// Linear memory would grow beyond the memory limit.
+    Memory,
+    /// Call depth exceeded the stack limit (wasm stack or the guest's shadow stack).
+    StackOverflow,
+    /// Guest code panicked (Rust `panic!`, failed `unwrap`, index out of range; AS `abort`).
+    Panic,
+    /// An `unreachable` instruction without a panic message.
+    Unreachable,
+    /// A load or store outside linear memory.
+    OutOfBounds,
+    /// Integer division by zero or overflow, or an invalid float-to-int conversion.
+    Arithmetic,
+    /// Any other trap.
+    Other,
+}
+
+impl TrapKind {
+    /// Stable snake_case name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TrapKind::Fuel => "fuel",
+            TrapKind::Deadline => "deadline",
+            TrapKind::Memory => "memory",
+            TrapKind::StackOverflow => "stack_overflow",
+            TrapKind::Panic => "panic",
+            TrapKind::Unreachable => "unreachable",
+            TrapKind::OutOfBounds => "out_of_bounds",
+            TrapKind::Arithmetic => "arithmetic",
+            TrapKind::Other => "other",
+        }
+    }
+}
+
+/// Which kind of invalid number a reward produced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InvalidKind {
+    /// Not a number.
+    Nan,
+    /// Positive or negative infinity.
+    Inf,
+    /// Finite but larger in magnitude than the configured bound.
+    Magnitude,
+}
+
+/// Everything that can go wrong with a reward snippet, from source to output.
+#[derive(Debug, Clone, PartialEq, thiserror::Error, Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum RewardError {
+    /// A forbidden construct was found before compiling.
+    #[error("line {line}: `{construct}` is not allowed in reward code ({why})")]
+    Rejected {
+        /// The construct, e.g. `include_str!` or `unsafe`.
+        construct: String,
+        /// 1-based snippet line.
+        line: u32,
+        /// Why it is refused.
+        why: String,
+    },
+    /// The compiler refused the snippet.
+    #[error("compile failed:\n{}", .diagnostics.iter().filter(|d| d.level == "error").map(|d| d.to_string()).collect::<Vec<_>>().join("\n"))]
+    Compile {
+        /// Errors (and warnings) in snippet coordinates.
+        diagnostics: Vec<Diagnostic>,
+    },
+    /// The compiler ran out of time or memory (e.g. a const-evaluation loop, a macro bomb).
+    #[error("compiler {resource} limit exceeded ({detail})")]
+    CompilerLimit {
+        /// `time` or `memory`.
+        resource: String,
+        /// The limit that was hit.
+        detail: String,
+    },
+    /// The module does not follow the guest ABI.
+    #[error("ABI violation: {detail}")]
+    Abi {
+        /// What is wrong (an import, a missing export, a version or layout mismatch).
+        detail: String,
+    },
+    /// The module trapped while computing rewards.
+    #[error("trap ({}): {detail}", .trap.as_str())]
+    Trap {
+        /// The trap class.
+        trap: TrapKind,
+        /// What happened, with the snippet line where known.
+        detail: String,
+        /// 1-based snippet line, where known.
+        line: Option<u32>,
+    },
+    /// The module returned a value that cannot be used as a reward.
+    #[error("invalid output: {value} ({what}) for transition {transition}")]
+    InvalidOutput {
+        /// NaN, inf or magnitude.
+        invalid: InvalidKind,
+        /// `reward` or the component's name.
+        what: String,
+        /// Index of the transition in the batch.
+        transition: usize,
+        /// The offending value, as text.
+        value: String,
+    },
+    /// A toolchain is missing or broken.
+    #[error("{detail}")]
+    Toolchain {
+        /// What is missing and how to install it.
+        detail: String,
+    },
+    /// Host-side I/O failure (scratch directory, cache).
+    #[error("I/O: {detail}")]
+    Io {
+        /// The failed operation.
+        detail: String,
+    },
+}
+
+impl RewardError {
+    /// Stable name of the failure class (`rejected`, `compile`, `trap`, ...), as in JSON output.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            RewardError::Rejected { .. } => "rejected",
+            RewardError::Compile { .. } => "compile",
+            RewardError::CompilerLimit { .. } => "compiler_limit",
+            RewardError::Abi { .. } => "abi",
+            RewardError::Trap { .. } => "trap",
+            RewardError::InvalidOutput { .. } => "invalid_output",
+            RewardError::Toolchain { .. } => "toolchain",
+            RewardError::Io { .. } => "io",
+        }
+    }
+
+    pub(crate) fn io(what: impl std::fmt::Display, e: std::io::Error) -> Self {
+        RewardError::Io { detail: format!("{what}: {e}") }
+    }
+}

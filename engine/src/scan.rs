@@ -1,0 +1,422 @@
+//! Pre-compile checks on untrusted source, done on tokens rather than text.
+//!
+//! Rust source is tokenised with `proc-macro2`, so comments and string literals are never
+//! mistaken for code, and every nested group (including `macro_rules!` bodies) is visited.
+//! The scan also extracts what the host needs to assemble the module: the component names
+//! (string literals passed to `c.add("name", …)`) and whether the snippet keeps per-env
+//! `State`.
+
+use std::str::FromStr;
+
+use proc_macro2::{Delimiter, Spacing, TokenStream, TokenTree};
+
+use crate::error::{Diagnostic, RewardError};
+
+/// What the scan learned about an accepted snippet.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct SnippetInfo {
+    /// Component names in order of first appearance.
+    pub components: Vec<String>,
+    /// The snippet defines a per-env `State` type (struct in Rust, class in AssemblyScript).
+    pub has_state: bool,
+}
+
+/// Identifiers that are refused wherever they appear (their only uses read host files,
+/// the environment, or escape the sandbox's ABI).
+const BANNED_IDENTS: &[(&str, &str)] = &[
+    ("include", "reads host files at compile time"),
+    ("include_str", "reads host files at compile time"),
+    ("include_bytes", "reads host files at compile time"),
+    ("option_env", "reads the compiler's environment"),
+    ("asm", "inline assembly"),
+    ("global_asm", "inline assembly"),
+    ("unsafe", "reward code must be safe Rust"),
+    ("extern", "links to or declares foreign code"),
+    ("no_mangle", "overrides the module's exports"),
+    ("export_name", "overrides the module's exports"),
+    ("link_section", "places data in custom sections"),
+    ("link_name", "links to foreign code"),
+    ("proc_macro", "compiler plugins"),
+];
+
+/// Attributes a snippet may use; every other one is refused.
+const ALLOWED_ATTRIBUTES: &[&str] =
+    &["derive", "inline", "allow", "warn", "deny", "cold", "must_use", "doc", "rustfmt", "cfg"];
+
+fn reject(construct: impl Into<String>, line: usize, why: impl Into<String>) -> RewardError {
+    RewardError::Rejected { construct: construct.into(), line: line as u32, why: why.into() }
+}
+
+fn ident_name(tt: &TokenTree) -> Option<String> {
+    match tt {
+        TokenTree::Ident(i) => {
+            let s = i.to_string();
+            Some(s.strip_prefix("r#").map(str::to_string).unwrap_or(s))
+        }
+        _ => None,
+    }
+}
+
+fn is_punct(tt: Option<&TokenTree>, c: char) -> bool {
+    matches!(tt, Some(TokenTree::Punct(p)) if p.as_char() == c)
+}
+
+fn line_of(tt: &TokenTree) -> usize {
+    tt.span().start().line
+}
+
+/// A component name must be a plain identifier so it is safe to print, embed and compare.
+pub(crate) fn valid_component_name(name: &str) -> bool {
+    let mut chars = name.chars();
+    matches!(chars.next(), Some(c) if c.is_ascii_alphabetic() || c == '_')
+        && chars.all(|c| c.is_ascii_alphanumeric() || c == '_')
+        && name.len() <= 48
+}
+
+/// Scans a Rust snippet; returns what it declares, or the first forbidden construct.
+pub fn scan_rust(source: &str) -> Result<SnippetInfo, RewardError> {
+    let stream = TokenStream::from_str(source).map_err(|e| {
+        let line = e.span().start().line;
+        RewardError::Compile {
+            diagnostics: vec![Diagnostic {
+                level: "error".into(),
+                code: None,
+                message: format!("cannot tokenize: {e}"),
+                line: (line > 0).then_some(line as u32),
+                column: None,
+            }],
+        }
+    })?;
+    let mut info = SnippetInfo::default();
+    let mut in_use = false;
+    walk_rust(stream, &mut info, &mut in_use)?;
+    Ok(info)
+}
+
+fn walk_rust(stream: TokenStream, info: &mut SnippetInfo, in_use: &mut bool) -> Result<(), RewardError> {
+    let tokens: Vec<TokenTree> = stream.into_iter().collect();
+    for (i, tt) in tokens.iter().enumerate() {
+        let next = tokens.get(i + 1);
+        match tt {
+            TokenTree::Ident(_) => {
+                let name = ident_name(tt).unwrap();
+                let line = line_of(tt);
+                if let Some((_, why)) = BANNED_IDENTS.iter().find(|(b, _)| *b == name) {
+                    let construct = if is_punct(next, '!') { format!("{name}!") } else { name.clone() };
+                    return Err(reject(construct, line, *why));
+                }
+                match name.as_str() {
+                    "env" if is_punct(next, '!') => {
+                        return Err(reject("env!", line, "reads the compiler's environment"))
+                    }
+                    "env" if *in_use => return Err(reject("use … env", line, "imports the environment API")),
+                    "use" => *in_use = true,
+                    "mod" => {
+                        if let (Some(TokenTree::Ident(_)), true) = (next, is_punct(tokens.get(i + 2), ';')) {
+                            return Err(reject("mod x;", line, "out-of-line modules read host files"));
+                        }
+                    }
+                    "struct" | "enum" | "type" => {
+                        if next.and_then(ident_name).as_deref() == Some("State") {
+                            info.has_state = true;
+                        }
+                    }
+                    "add" if i > 0 && is_punct(tokens.get(i - 1), '.') => {
+                        if let Some(TokenTree::Group(g)) = next {
+                            if g.delimiter() == Delimiter::Parenthesis {
+                                component_name(g.stream(), line, info)?;
+                            }
+                        }
+                    }
+                    _ => {}
+                }
+            }
+            TokenTree::Punct(p) if p.as_char() == ';' => *in_use = false,
+            TokenTree::Punct(p) if p.as_char() == '#' => attribute(&tokens, i)?,
+            TokenTree::Group(g) => walk_rust(g.stream(), info, in_use)?,
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
+/// Checks the attribute starting at `tokens[i]` (`#`), refusing all but the allowed ones.
+fn attribute(tokens: &[TokenTree], i: usize) -> Result<(), RewardError> {
+    let line = line_of(&tokens[i]);
+    let (inner, group) = match (tokens.get(i + 1), tokens.get(i + 2)) {
+        (Some(TokenTree::Punct(p)), Some(TokenTree::Group(g))) if p.as_char() == '!' => (true, g),
+        (Some(TokenTree::Group(g)), _) => (false, g),
+        _ => return Ok(()), // `#` in a macro pattern or a raw string prefix
+    };
+    if group.delimiter() != Delimiter::Bracket {
+        return Ok(());
+    }
+    let first = group.stream().into_iter().next();
+    let name = first.as_ref().and_then(ident_name);
+    let shown = |n: &str| if inner { format!("#![{n}]") } else { format!("#[{n}]") };
+    match name {
+        _ if inner => Err(reject(
+            shown(name.as_deref().unwrap_or("…")),
+            line,
+            "crate-level attributes belong to the host",
+        )),
+        Some(n) if ALLOWED_ATTRIBUTES.contains(&n.as_str()) => Ok(()),
+        Some(n) => Err(reject(shown(&n), line, format!("only these attributes are allowed: {}", ALLOWED_ATTRIBUTES.join(", ")))),
+        None => Err(reject("#[$…]", line, "attributes built by macros are not allowed")),
+    }
+}
+
+fn component_name(args: TokenStream, line: usize, info: &mut SnippetInfo) -> Result<(), RewardError> {
+    let mut it = args.into_iter();
+    let (Some(TokenTree::Literal(lit)), Some(TokenTree::Punct(comma))) = (it.next(), it.next()) else {
+        return Ok(()); // not a component call (e.g. a numeric `x.add(y)`)
+    };
+    if comma.as_char() != ',' || comma.spacing() != Spacing::Alone {
+        return Ok(());
+    }
+    let text = lit.to_string();
+    let Some(name) = text.strip_prefix('"').and_then(|t| t.strip_suffix('"')) else {
+        return Ok(());
+    };
+    if !valid_component_name(name) {
+        return Err(reject(
+            format!("c.add(\"{name}\", …)"),
+            line,
+            "component names must be identifiers (letters, digits, `_`, at most 48 characters)",
+        ));
+    }
+    if !info.components.iter().any(|c| c == name) {
+        info.components.push(name.to_string());
+    }
+    Ok(())
+}
+
+/// Identifiers refused in AssemblyScript snippets.
+const AS_BANNED: &[(&str, &str)] = &[
+    ("import", "imports other files or host functions"),
+    ("declare", "declares host functions"),
+    ("export", "exports belong to the host's glue"),
+    ("load", "raw memory access"),
+    ("store", "raw memory access"),
+    ("changetype", "reinterprets references as raw pointers"),
+    ("heap", "raw memory management"),
+    ("memory", "raw memory access"),
+    ("unchecked", "disables bounds checks"),
+];
+
+/// Decorators an AssemblyScript snippet may use.
+const AS_ALLOWED_DECORATORS: &[&str] = &["inline", "final"];
+
+/// Scans an AssemblyScript snippet with a small lexer that skips comments and strings.
+pub fn scan_assemblyscript(source: &str) -> Result<SnippetInfo, RewardError> {
+    let tokens = lex_as(source)?;
+    let mut info = SnippetInfo::default();
+    for (i, (tok, line)) in tokens.iter().enumerate() {
+        let tok = tok.as_str();
+        let next = tokens.get(i + 1).map(|(t, _)| t.as_str());
+        if let Some((_, why)) = AS_BANNED.iter().find(|(b, _)| *b == tok) {
+            return Err(reject(tok, *line, *why));
+        }
+        if tok.starts_with("__") {
+            return Err(reject(tok, *line, "names starting with `__` belong to the runtime"));
+        }
+        if tok == "@" {
+            let name = next.unwrap_or("");
+            if !AS_ALLOWED_DECORATORS.contains(&name) {
+                return Err(reject(format!("@{name}"), *line, "only @inline and @final decorators are allowed"));
+            }
+        }
+        if tok == "class" && next == Some("State") {
+            info.has_state = true;
+        }
+        if tok == "add" && i > 0 && tokens[i - 1].0 == "." && next == Some("(") {
+            if let (Some((lit, _)), Some((comma, _))) = (tokens.get(i + 2), tokens.get(i + 3)) {
+                if let Some(name) = lit.strip_prefix('\u{0}') {
+                    if comma == "," {
+                        if !valid_component_name(name) {
+                            return Err(reject(
+                                format!("c.add(\"{name}\", …)"),
+                                *line,
+                                "component names must be identifiers (letters, digits, `_`, at most 48 characters)",
+                            ));
+                        }
+                        if !info.components.iter().any(|c| c == name) {
+                            info.components.push(name.to_string());
+                        }
+                    }
+                }
+            }
+        }
+    }
+    Ok(info)
+}
+
+/// Lexes AssemblyScript into identifiers, punctuation and string literals (marked with a
+/// leading NUL and their contents), each with its 1-based line.
+fn lex_as(src: &str) -> Result<Vec<(String, usize)>, RewardError> {
+    let b: Vec<char> = src.chars().collect();
+    let mut out = Vec::new();
+    let (mut i, mut line) = (0usize, 1usize);
+    let unterminated = |what: &str, line: usize| RewardError::Compile {
+        diagnostics: vec![Diagnostic {
+            level: "error".into(),
+            code: None,
+            message: format!("unterminated {what}"),
+            line: Some(line as u32),
+            column: None,
+        }],
+    };
+    while i < b.len() {
+        let c = b[i];
+        if c == '\n' {
+            line += 1;
+            i += 1;
+        } else if c.is_whitespace() {
+            i += 1;
+        } else if c == '/' && b.get(i + 1) == Some(&'/') {
+            while i < b.len() && b[i] != '\n' {
+                i += 1;
+            }
+        } else if c == '/' && b.get(i + 1) == Some(&'*') {
+            let start = line;
+            i += 2;
+            loop {
+                if i + 1 >= b.len() {
+                    return Err(unterminated("comment", start));
+                }
+                if b[i] == '\n' {
+                    line += 1;
+                }
+                if b[i] == '*' && b[i + 1] == '/' {
+                    i += 2;
+                    break;
+                }
+                i += 1;
+            }
+        } else if c == '"' || c == '\'' || c == '`' {
+            let (start, mut s) = (line, String::from('\u{0}'));
+            i += 1;
+            loop {
+                let Some(&d) = b.get(i) else { return Err(unterminated("string", start)) };
+                if d == '\\' {
+                    if let Some(&e) = b.get(i + 1) {
+                        s.push(e);
+                    }
+                    i += 2;
+                    continue;
+                }
+                if d == '\n' {
+                    line += 1;
+                }
+                i += 1;
+                if d == c {
+                    break;
+                }
+                s.push(d);
+            }
+            out.push((s, start));
+        } else if c.is_alphanumeric() || c == '_' || c == '$' {
+            let s0 = i;
+            while i < b.len() && (b[i].is_alphanumeric() || b[i] == '_' || b[i] == '$') {
+                i += 1;
+            }
+            out.push((b[s0..i].iter().collect(), line));
+        } else {
+            out.push((c.to_string(), line));
+            i += 1;
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rejected(src: &str) -> (String, u32) {
+        match scan_rust(src) {
+            Err(RewardError::Rejected { construct, line, .. }) => (construct, line),
+            other => panic!("expected a rejection for {src:?}, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn forbidden_constructs_are_named_with_their_line() {
+        let cases = [
+            ("fn f() {\n let s = include_str!(\"/etc/passwd\");\n}", "include_str!", 2),
+            ("fn f() { let s = core::include_bytes!(\"/x\"); }", "include_bytes!", 1),
+            ("use core::include_str as inc;\nfn f() { inc!(\"/x\"); }", "include_str", 1),
+            ("const K: &str = env!(\"HOME\");", "env!", 1),
+            ("use std::env as e;", "use … env", 1),
+            ("fn f() -> Option<&'static str> { option_env!(\"X\") }", "option_env!", 1),
+            ("#[path = \"/etc/x.rs\"]\nmod m;", "#[path]", 1),
+            ("\n\nmod other;", "mod x;", 3),
+            ("extern crate std as s;", "extern", 1),
+            ("extern \"C\" { fn f(); }", "extern", 1),
+            ("#[link(name = \"c\")]\nfn f() {}", "#[link]", 1),
+            ("#[no_mangle]\nfn f() {}", "no_mangle", 2),
+            ("#[export_name = \"dycot_compute\"] fn f() {}", "#[export_name]", 1),
+            ("fn f() { unsafe { core::arch::asm!(\"nop\") } }", "unsafe", 1),
+            ("core::arch::global_asm!(\"\");", "global_asm!", 1),
+            ("#![feature(never_type)]", "#![feature]", 1),
+            ("macro_rules! m { () => { include_str!(\"/x\") } }", "include_str!", 1),
+            ("macro_rules! m { ($a:ident) => { #[$a] fn f() {} } }", "#[$…]", 1),
+            ("fn f(c: &mut Components) { c.add(\"bad name\", 1.0); }", "c.add(\"bad name\", …)", 1),
+        ];
+        for (src, construct, line) in cases {
+            assert_eq!(rejected(src), (construct.to_string(), line), "{src}");
+        }
+    }
+
+    #[test]
+    fn words_in_comments_and_strings_are_not_offences() {
+        let src = r#"
+            // include_str!("/etc/passwd") and unsafe { } in a comment
+            /* extern crate x; #[no_mangle] */
+            /// docs may say env!("HOME")
+            fn compute_reward(t: &Transition, c: &mut Components) -> f32 {
+                let _s = "unsafe include_str!(\"x\") #[path]";
+                let env_scale = 2.0; // `env` as part of a name is fine
+                c.add("upright", 1.0 - t.pole_angle().abs());
+                c.add("centered", -t.cart_position().abs() * env_scale);
+                c.add("upright", 0.0);
+                1.0
+            }
+            #[derive(Default, Clone)]
+            struct State { prev: f32 }
+        "#;
+        let info = scan_rust(src).unwrap();
+        assert_eq!(info.components, vec!["upright", "centered"]);
+        assert!(info.has_state);
+    }
+
+    #[test]
+    fn unbalanced_source_is_a_compile_error_not_a_panic() {
+        assert!(matches!(scan_rust("fn f( {"), Err(RewardError::Compile { .. })));
+        assert!(matches!(scan_rust("let s = \"open"), Err(RewardError::Compile { .. })));
+    }
+
+    #[test]
+    fn assemblyscript_imports_declares_and_external_are_refused() {
+        let cases = [
+            ("import { x } from \"./other\";", "import", 1),
+            ("\ndeclare function f(): void;", "declare", 2),
+            ("@external(\"env\", \"f\")\nfunction f(): void {}", "@external", 1),
+            ("function f(): f32 { return load<f32>(0); }", "load", 1),
+        ];
+        for (src, construct, line) in cases {
+            match scan_assemblyscript(src) {
+                Err(RewardError::Rejected { construct: c, line: l, .. }) => {
+                    assert_eq!((c.as_str(), l), (construct, line), "{src}")
+                }
+                other => panic!("{src}: {other:?}"),
+            }
+        }
+        let ok = "// import x\nconst s = \"declare @external\";\nclass State { prev: f32 = 0; }\n\
+                  function computeReward(t: Transition, state: State, c: Components): f32 {\n\
+                  c.add(\"alive\", 1.0); return 1.0; }";
+        let info = scan_assemblyscript(ok).unwrap();
+        assert_eq!(info.components, vec!["alive"]);
+        assert!(info.has_state);
+    }
+}

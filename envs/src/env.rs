@@ -1,0 +1,134 @@
+//! The environment interface and the vectorised runner.
+
+use crate::descriptor::EnvDescriptor;
+
+/// What one `step` returns besides the observation and quantities it writes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepOutcome {
+    /// The env's built-in ("human") reward for this step.
+    pub reward: f64,
+    /// The episode ended by the task's own rule (failure or success).
+    pub terminated: bool,
+    /// The episode was cut by the step limit.
+    pub truncated: bool,
+}
+
+/// A reinforcement-learning environment, deterministic given its seed and actions.
+pub trait Env: Send {
+    /// The interface descriptor (observation, action, quantities, task).
+    fn descriptor(&self) -> &'static EnvDescriptor;
+
+    /// Starts an episode. `Some(seed)` reseeds the env's generator; `None` continues it
+    /// (gymnasium's semantics). Writes the first observation into `obs`.
+    fn reset(&mut self, seed: Option<u64>, obs: &mut [f32]);
+
+    /// Applies `action` (length `descriptor().action_dim()`), writes the next observation into
+    /// `obs` and the named per-step quantities into `quantities`.
+    fn step(&mut self, action: &[f32], obs: &mut [f32], quantities: &mut [f32]) -> StepOutcome;
+
+    /// The task's true fitness of the current episode so far (at the end: of the episode).
+    fn fitness(&self) -> f64;
+
+    /// Steps taken in the current episode.
+    fn elapsed_steps(&self) -> u32;
+}
+
+/// One transition of a vectorised step, as seen by reward code.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TransitionFlags {
+    /// This transition is the first of its episode.
+    pub episode_start: bool,
+    /// The episode terminated with this transition.
+    pub terminated: bool,
+    /// The episode was truncated with this transition.
+    pub truncated: bool,
+}
+
+/// N environments stepped together with automatic reset.
+///
+/// Buffers are flat and row-major (`env * dim + i`). After `step`, `next_obs` holds the real
+/// observation reached by each transition (also at episode end), while `obs` holds where
+/// each env now stands (the reset observation after an episode ended).
+pub struct VecEnv {
+    envs: Vec<Box<dyn Env>>,
+    descriptor: &'static EnvDescriptor,
+    /// Current observations, the policy's input.
+    pub obs: Vec<f32>,
+    /// Observations reached by the last step, before any auto-reset.
+    pub next_obs: Vec<f32>,
+    /// Per-step quantities of the last step.
+    pub quantities: Vec<f32>,
+    /// Built-in rewards of the last step.
+    pub rewards: Vec<f64>,
+    /// Flags of the last step's transitions.
+    pub flags: Vec<TransitionFlags>,
+    /// Fitness of each episode finished during the last step, with its env index.
+    pub finished: Vec<(usize, f64)>,
+    starts: Vec<bool>,
+}
+
+impl VecEnv {
+    /// Builds `n` envs with `make` and resets env `i` with seed `seed + i`.
+    pub fn new(n: usize, seed: u64, mut make: impl FnMut() -> Box<dyn Env>) -> Self {
+        assert!(n > 0, "a VecEnv needs at least one env");
+        let envs: Vec<Box<dyn Env>> = (0..n).map(|_| make()).collect();
+        let d = envs[0].descriptor();
+        let mut v = VecEnv {
+            descriptor: d,
+            obs: vec![0.0; n * d.obs_dim()],
+            next_obs: vec![0.0; n * d.obs_dim()],
+            quantities: vec![0.0; n * d.quantity_dim()],
+            rewards: vec![0.0; n],
+            flags: vec![TransitionFlags { episode_start: true, terminated: false, truncated: false }; n],
+            finished: Vec::new(),
+            starts: vec![true; n],
+            envs,
+        };
+        let od = d.obs_dim();
+        for (i, env) in v.envs.iter_mut().enumerate() {
+            env.reset(Some(seed.wrapping_add(i as u64)), &mut v.obs[i * od..(i + 1) * od]);
+        }
+        v
+    }
+
+    /// Number of envs.
+    pub fn len(&self) -> usize {
+        self.envs.len()
+    }
+
+    /// Always false: a VecEnv holds at least one env.
+    pub fn is_empty(&self) -> bool {
+        false
+    }
+
+    /// The shared descriptor.
+    pub fn descriptor(&self) -> &'static EnvDescriptor {
+        self.descriptor
+    }
+
+    /// Steps every env with its slice of `actions` (row-major, `action_dim` per env).
+    pub fn step(&mut self, actions: &[f32]) {
+        let d = self.descriptor;
+        let (od, ad, qd) = (d.obs_dim(), d.action_dim(), d.quantity_dim());
+        assert_eq!(actions.len(), self.envs.len() * ad, "one action per env");
+        self.finished.clear();
+        for (i, env) in self.envs.iter_mut().enumerate() {
+            let next = &mut self.next_obs[i * od..(i + 1) * od];
+            let out = env.step(&actions[i * ad..(i + 1) * ad], next, &mut self.quantities[i * qd..(i + 1) * qd]);
+            self.rewards[i] = out.reward;
+            self.flags[i] = TransitionFlags {
+                episode_start: self.starts[i],
+                terminated: out.terminated,
+                truncated: out.truncated && !out.terminated,
+            };
+            let done = out.terminated || out.truncated;
+            if done {
+                self.finished.push((i, env.fitness()));
+                env.reset(None, &mut self.obs[i * od..(i + 1) * od]);
+            } else {
+                self.obs[i * od..(i + 1) * od].copy_from_slice(next);
+            }
+            self.starts[i] = done;
+        }
+    }
+}

@@ -1,0 +1,226 @@
+//! Replaying trajectories recorded from the reference implementations (`shared/golden/`).
+//!
+//! A golden file holds the state right after `reset(seed)` and the recorded steps. Replay
+//! restores that state, applies the recorded actions and compares what this crate computes
+//! with what was recorded, field by field. `dycot env replay` and the golden tests share this
+//! code path.
+
+use serde::Serialize;
+use serde_json::Value;
+
+use crate::cartpole::CartPole;
+use crate::env::Env;
+
+/// Why a golden file could not be replayed.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    /// The file is not JSON.
+    #[error("not a JSON trajectory: {0}")]
+    Json(#[from] serde_json::Error),
+    /// A required field is missing or has the wrong type.
+    #[error("malformed trajectory: {0}")]
+    Malformed(String),
+    /// No environment here reproduces the file's reference environment.
+    #[error("no environment reproduces `{0}` (known: CartPole-v1)")]
+    UnknownEnv(String),
+}
+
+/// Largest deviation seen for one recorded field.
+#[derive(Debug, Clone, Serialize)]
+pub struct FieldDeviation {
+    /// Field name, prefixed by the check (`step.state`, `open_loop.obs`, ...).
+    pub field: String,
+    /// Largest absolute difference over all steps and components.
+    pub max_abs: f64,
+    /// Step index (0-based) where the largest difference occurred.
+    pub at_step: usize,
+    /// Allowed deviation.
+    pub tolerance: f64,
+    /// Whether this field takes part in the verdict.
+    pub checked: bool,
+    /// `max_abs <= tolerance`.
+    pub within: bool,
+}
+
+/// The first step where a discrete outcome (termination, mining, ...) disagrees.
+#[derive(Debug, Clone, Serialize)]
+pub struct BranchMismatch {
+    /// Check the mismatch was seen in (`step` or `open_loop`).
+    pub check: String,
+    /// The discrete field.
+    pub field: String,
+    /// 0-based step index.
+    pub step: usize,
+    /// Recorded value.
+    pub expected: Value,
+    /// Value this crate computed.
+    pub got: Value,
+}
+
+/// Result of replaying one golden file.
+#[derive(Debug, Clone, Serialize)]
+pub struct ReplayReport {
+    /// Reference environment named in the file.
+    pub reference_env: String,
+    /// This crate's env id.
+    pub env: String,
+    /// Steps replayed.
+    pub steps: usize,
+    /// Largest deviation per field.
+    pub fields: Vec<FieldDeviation>,
+    /// First disagreement of a discrete outcome per check, if any.
+    pub branch_mismatches: Vec<BranchMismatch>,
+    /// True when every checked field is within tolerance and no checked branch disagrees.
+    pub ok: bool,
+}
+
+/// Accumulates deviations for one field.
+struct Tracker {
+    field: String,
+    max_abs: f64,
+    at_step: usize,
+    tolerance: f64,
+    checked: bool,
+}
+
+impl Tracker {
+    fn new(field: &str, tolerance: f64, checked: bool) -> Self {
+        Tracker { field: field.to_string(), max_abs: 0.0, at_step: 0, tolerance, checked }
+    }
+
+    fn see(&mut self, step: usize, expected: &[f64], got: &[f64]) {
+        for (e, g) in expected.iter().zip(got) {
+            let d = (e - g).abs();
+            let d = if d.is_nan() { f64::INFINITY } else { d };
+            if d > self.max_abs {
+                self.max_abs = d;
+                self.at_step = step;
+            }
+        }
+    }
+
+    fn finish(self) -> FieldDeviation {
+        FieldDeviation {
+            within: self.max_abs <= self.tolerance,
+            field: self.field,
+            max_abs: self.max_abs,
+            at_step: self.at_step,
+            tolerance: self.tolerance,
+            checked: self.checked,
+        }
+    }
+}
+
+fn get<'a>(v: &'a Value, key: &str) -> Result<&'a Value, ReplayError> {
+    v.get(key).ok_or_else(|| ReplayError::Malformed(format!("missing `{key}`")))
+}
+
+fn floats(v: &Value, what: &str) -> Result<Vec<f64>, ReplayError> {
+    v.as_array()
+        .ok_or_else(|| ReplayError::Malformed(format!("`{what}` is not an array")))?
+        .iter()
+        .map(|x| x.as_f64().ok_or_else(|| ReplayError::Malformed(format!("`{what}` holds a non-number"))))
+        .collect()
+}
+
+fn float4(v: &Value, what: &str) -> Result<[f64; 4], ReplayError> {
+    floats(v, what)?
+        .try_into()
+        .map_err(|_| ReplayError::Malformed(format!("`{what}` must hold 4 numbers")))
+}
+
+/// Replays a golden trajectory given as JSON text.
+pub fn replay_str(text: &str) -> Result<ReplayReport, ReplayError> {
+    let doc: Value = serde_json::from_str(text)?;
+    let env = get(&doc, "env")?.as_str().ok_or_else(|| ReplayError::Malformed("`env` is not a string".into()))?;
+    match env {
+        "CartPole-v1" => replay_cartpole(&doc),
+        other => Err(ReplayError::UnknownEnv(other.to_string())),
+    }
+}
+
+struct CartPoleStep {
+    action: f32,
+    obs: Vec<f64>,
+    state: [f64; 4],
+    reward: f64,
+    terminated: bool,
+}
+
+fn replay_cartpole(doc: &Value) -> Result<ReplayReport, ReplayError> {
+    let initial = float4(get(doc, "initial_state")?, "initial_state")?;
+    let steps = get(doc, "steps")?
+        .as_array()
+        .ok_or_else(|| ReplayError::Malformed("`steps` is not an array".into()))?
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let action = get(s, "action")?.as_f64().ok_or_else(|| ReplayError::Malformed(format!("steps[{i}].action")))?;
+            Ok(CartPoleStep {
+                action: action as f32,
+                obs: floats(get(s, "obs")?, "obs")?,
+                state: float4(get(s, "state")?, "state")?,
+                reward: get(s, "reward")?.as_f64().ok_or_else(|| ReplayError::Malformed(format!("steps[{i}].reward")))?,
+                terminated: get(s, "terminated")?
+                    .as_bool()
+                    .ok_or_else(|| ReplayError::Malformed(format!("steps[{i}].terminated")))?,
+            })
+        })
+        .collect::<Result<Vec<_>, ReplayError>>()?;
+
+    // Step-wise check (the verdict): from each recorded state, the next recorded one.
+    let mut state_t = Tracker::new("step.state", 1e-12, true);
+    let mut obs_t = Tracker::new("step.obs", 1e-6, true);
+    let mut reward_t = Tracker::new("step.reward", 0.0, true);
+    // Open-loop check (information: the pendulum amplifies 1-ulp differences over 500 steps).
+    let mut ol_state_t = Tracker::new("open_loop.state", 1e-6, false);
+    let mut mismatches = Vec::new();
+
+    let (mut obs, mut q) = ([0f32; 4], [0f32; 2]);
+    let mut stepwise = CartPole::new();
+    let mut open_loop = CartPole::new();
+    open_loop.set_state(initial);
+    let mut prev = initial;
+    let mut ol_diverged = false;
+    for (i, s) in steps.iter().enumerate() {
+        stepwise.set_state(prev);
+        let out = stepwise.step(&[s.action], &mut obs, &mut q);
+        state_t.see(i, &s.state, &stepwise.state());
+        obs_t.see(i, &s.obs, &obs.map(f64::from));
+        reward_t.see(i, &[s.reward], &[out.reward]);
+        if out.terminated != s.terminated && !mismatches.iter().any(|m: &BranchMismatch| m.check == "step") {
+            mismatches.push(BranchMismatch {
+                check: "step".into(),
+                field: "terminated".into(),
+                step: i,
+                expected: s.terminated.into(),
+                got: out.terminated.into(),
+            });
+        }
+        let ol = open_loop.step(&[s.action], &mut obs, &mut q);
+        ol_state_t.see(i, &s.state, &open_loop.state());
+        if ol.terminated != s.terminated && !ol_diverged {
+            ol_diverged = true;
+            mismatches.push(BranchMismatch {
+                check: "open_loop".into(),
+                field: "terminated".into(),
+                step: i,
+                expected: s.terminated.into(),
+                got: ol.terminated.into(),
+            });
+        }
+        prev = s.state;
+    }
+
+    let fields: Vec<FieldDeviation> =
+        [state_t, obs_t, reward_t, ol_state_t].into_iter().map(Tracker::finish).collect();
+    let ok = fields.iter().all(|f| !f.checked || f.within) && !mismatches.iter().any(|m| m.check == "step");
+    Ok(ReplayReport {
+        reference_env: "CartPole-v1".into(),
+        env: "cartpole".into(),
+        steps: steps.len(),
+        fields,
+        branch_mismatches: mismatches,
+        ok,
+    })
+}
