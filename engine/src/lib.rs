@@ -1,1 +1,21 @@
-//! placeholder
+//! `dycot-engine`: the sandbox for untrusted, LLM-written reward code.
+//!
+//! This crate owns everything between a snippet's source text and the numbers it produces:
+//! token-level rejection of dangerous constructs ([`scan`]), assembly of the snippet with a
+//! prelude generated from the env's descriptor ([`snippet`]), the caged compiler run and the
+//! module cache ([`compile`]), toolchain discovery ([`toolchain`]), the guest ABI ([`abi`]),
+//! and execution under fuel, memory, stack and deadline limits ([`runtime`]). Every failure
+//! is a [`RewardError`]. It does not know about PPO, LLMs or the search loop.
+
+pub mod abi;
+pub mod compile;
+pub mod error;
+pub mod runtime;
+pub mod scan;
+pub mod snippet;
+pub mod toolchain;
+
+pub use compile::{CompileLimits, CompiledReward, Compiler};
+pub use error::{Diagnostic, InvalidKind, RewardError, TrapKind};
+pub use runtime::{Limits, Outputs, RewardInstance, RewardModule, Sandbox, TransitionBatch};
+pub use snippet::{Lang, Snippet};

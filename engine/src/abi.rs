@@ -1,0 +1,82 @@
+//! Guest ABI v1: the memory layout shared by the host and every reward module.
+//! `guest-sdk/ABI.md` is the prose version of this file.
+
+use dycot_envs::EnvDescriptor;
+
+/// The ABI version this host speaks; modules export it from `dycot_abi_version`.
+pub const ABI_VERSION: i32 = 1;
+
+/// Words before the observation in each transition record:
+/// `env_index`, `episode_start`, `terminated`, `truncated` (all as `f32` numbers).
+pub const HEADER_WORDS: usize = 4;
+
+/// Names of the functions a module must export, besides `memory`.
+pub const REQUIRED_EXPORTS: &[&str] = &[
+    "dycot_abi_version",
+    "dycot_layout_hash",
+    "dycot_component_count",
+    "dycot_component_names",
+    "dycot_component_names_len",
+    "dycot_reserve",
+    "dycot_output",
+    "dycot_compute",
+    "dycot_message",
+    "dycot_message_len",
+];
+
+/// Size in bytes of the guest's message buffer (panic / abort text).
+pub const MESSAGE_CAPACITY: usize = 1024;
+
+/// Where each part of a transition record sits, in `f32` words.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Layout {
+    /// Observation length.
+    pub obs_dim: usize,
+    /// Action length.
+    pub action_dim: usize,
+    /// Number of per-step quantities.
+    pub quantity_dim: usize,
+    /// FNV-1a hash of the descriptor's layout signature.
+    pub hash: i64,
+}
+
+impl Layout {
+    /// The layout of env `d`.
+    pub fn of(d: &EnvDescriptor) -> Self {
+        Layout {
+            obs_dim: d.obs_dim(),
+            action_dim: d.action_dim(),
+            quantity_dim: d.quantity_dim(),
+            hash: fnv1a(d.layout_signature().as_bytes()) as i64,
+        }
+    }
+
+    /// Offset of the observation before the step.
+    pub fn obs_offset(&self) -> usize {
+        HEADER_WORDS
+    }
+
+    /// Offset of the action.
+    pub fn action_offset(&self) -> usize {
+        HEADER_WORDS + self.obs_dim
+    }
+
+    /// Offset of the observation after the step.
+    pub fn next_obs_offset(&self) -> usize {
+        self.action_offset() + self.action_dim
+    }
+
+    /// Offset of the per-step quantities.
+    pub fn quantity_offset(&self) -> usize {
+        self.next_obs_offset() + self.obs_dim
+    }
+
+    /// Words per transition record.
+    pub fn stride(&self) -> usize {
+        self.quantity_offset() + self.quantity_dim
+    }
+}
+
+fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf29ce484222325u64, |h, b| (h ^ u64::from(*b)).wrapping_mul(0x100000001b3))
+}

@@ -1,0 +1,435 @@
+//! Snippets and their assembly into complete guest programs.
+//!
+//! A snippet is only the reward function (plus helpers and an optional per-env `State`).
+//! The host wraps it in a prelude generated from the env's descriptor (the typed accessors)
+//! and glue that implements the ABI exports, and remembers where the snippet starts so that
+//! compiler diagnostics and panic locations map back to the snippet's own lines.
+
+use dycot_envs::{ActionSpace, EnvDescriptor, Field};
+
+use crate::abi::{Layout, ABI_VERSION, HEADER_WORDS, MESSAGE_CAPACITY};
+use crate::scan::SnippetInfo;
+
+/// The language a snippet is written in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Lang {
+    /// Rust, compiled by rustc for `wasm32-unknown-unknown`.
+    Rust,
+    /// AssemblyScript, compiled by `asc`.
+    AssemblyScript,
+}
+
+impl Lang {
+    /// Picks the language from a file extension (`rs`, `ts`, `as`).
+    pub fn from_extension(ext: &str) -> Option<Lang> {
+        match ext {
+            "rs" => Some(Lang::Rust),
+            "ts" | "as" => Some(Lang::AssemblyScript),
+            _ => None,
+        }
+    }
+
+    /// Parses `rust` / `as` / `assemblyscript`.
+    pub fn parse(s: &str) -> Option<Lang> {
+        match s {
+            "rust" | "rs" => Some(Lang::Rust),
+            "as" | "assemblyscript" | "ts" => Some(Lang::AssemblyScript),
+            _ => None,
+        }
+    }
+
+    /// Stable lower-case name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Lang::Rust => "rust",
+            Lang::AssemblyScript => "assemblyscript",
+        }
+    }
+}
+
+/// Untrusted reward source in one language.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct Snippet {
+    /// Language of `source`.
+    pub lang: Lang,
+    /// The code as the LLM wrote it.
+    pub source: String,
+}
+
+impl Snippet {
+    /// A Rust snippet.
+    pub fn rust(source: impl Into<String>) -> Self {
+        Snippet { lang: Lang::Rust, source: source.into() }
+    }
+
+    /// An AssemblyScript snippet.
+    pub fn assemblyscript(source: impl Into<String>) -> Self {
+        Snippet { lang: Lang::AssemblyScript, source: source.into() }
+    }
+}
+
+/// Maps lines of an assembled program back to the snippet.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct LineMap {
+    /// 1-based line of the assembled file where the snippet's line 1 sits.
+    pub first_line: u32,
+    /// Number of lines in the snippet.
+    pub lines: u32,
+}
+
+impl LineMap {
+    /// The snippet line for an assembled-file line, or `None` when it is generated code.
+    pub fn to_snippet(&self, assembled_line: u32) -> Option<u32> {
+        (assembled_line >= self.first_line && assembled_line < self.first_line + self.lines)
+            .then(|| assembled_line - self.first_line + 1)
+    }
+}
+
+/// A complete guest program ready for the compiler.
+#[derive(Debug, Clone)]
+pub struct Assembled {
+    /// Full source text.
+    pub source: String,
+    /// Where the snippet sits in it.
+    pub line_map: LineMap,
+}
+
+fn doc(f: &Field) -> String {
+    let range = match f.range {
+        Some((lo, hi)) => format!(", range [{lo}, {hi}]"),
+        None => String::new(),
+    };
+    format!("{} ({}{range})", f.meaning.replace('\n', " "), f.unit)
+}
+
+fn place(prelude: String, snippet: &str, glue: String) -> Assembled {
+    let first_line = prelude.lines().count() as u32 + 1;
+    let lines = snippet.lines().count().max(1) as u32;
+    let mut source = prelude;
+    source.push_str(snippet);
+    if !snippet.ends_with('\n') {
+        source.push('\n');
+    }
+    source.push_str(&glue);
+    Assembled { source, line_map: LineMap { first_line, lines } }
+}
+
+/// Assembles a Rust snippet for env `d`.
+pub fn assemble_rust(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> Assembled {
+    let l = Layout::of(d);
+    let n = info.components.len();
+    let mut p = String::new();
+    let w = |p: &mut String, s: &str| {
+        p.push_str(s);
+        p.push('\n');
+    };
+    w(&mut p, "#![allow(dead_code, unused_variables, unused_mut, unused_imports, unused_parens, non_snake_case, non_upper_case_globals)]");
+    w(&mut p, &format!("// DyCoT guest prelude, ABI v{ABI_VERSION}, env `{}`. Generated from the env descriptor.", d.id));
+    w(&mut p, &format!("pub const OBS_DIM: usize = {};", l.obs_dim));
+    w(&mut p, &format!("pub const ACTION_DIM: usize = {};", l.action_dim));
+    w(&mut p, &format!("pub const QUANTITY_DIM: usize = {};", l.quantity_dim));
+    w(&mut p, &format!("const STRIDE: usize = {};", l.stride()));
+    w(&mut p, &format!("const OUT_STRIDE: usize = {};", n + 1));
+    w(&mut p, &format!("const OFF_OBS: usize = {}; const OFF_ACT: usize = {}; const OFF_NEXT: usize = {}; const OFF_Q: usize = {};",
+        l.obs_offset(), l.action_offset(), l.next_obs_offset(), l.quantity_offset()));
+    let names: Vec<String> = info.components.iter().map(|c| format!("{c:?}")).collect();
+    w(&mut p, &format!("pub const COMPONENT_NAMES: [&str; {n}] = [{}];", names.join(", ")));
+    w(&mut p, &format!("const COMPONENT_NAMES_JOINED: &str = {:?};", info.components.join("\n")));
+    w(&mut p, "pub use core::f32::consts::{PI, E, TAU};");
+    w(&mut p, "/// An observation of the environment.");
+    w(&mut p, "#[derive(Clone, Copy)] pub struct Obs<'a> { v: &'a [f32; OBS_DIM] }");
+    w(&mut p, "impl<'a> Obs<'a> {");
+    w(&mut p, "    /// Observation value `i` (panics when out of range).");
+    w(&mut p, "    #[inline(always)] pub fn get(&self, i: usize) -> f32 { self.v[i] }");
+    w(&mut p, "    /// All observation values.");
+    w(&mut p, "    #[inline(always)] pub fn values(&self) -> &'a [f32] { self.v }");
+    for (i, f) in d.observation.iter().enumerate() {
+        w(&mut p, &format!("    /// {}", doc(f)));
+        w(&mut p, &format!("    #[inline(always)] pub fn {}(&self) -> f32 {{ self.v[{i}] }}", f.name));
+    }
+    w(&mut p, "}");
+    w(&mut p, "/// The action taken in the transition.");
+    w(&mut p, "#[derive(Clone, Copy)] pub struct Action<'a> { v: &'a [f32; ACTION_DIM] }");
+    w(&mut p, "impl<'a> Action<'a> {");
+    w(&mut p, "    /// Action value `i` (panics when out of range).");
+    w(&mut p, "    #[inline(always)] pub fn get(&self, i: usize) -> f32 { self.v[i] }");
+    w(&mut p, "    /// All action values.");
+    w(&mut p, "    #[inline(always)] pub fn values(&self) -> &'a [f32] { self.v }");
+    match d.action {
+        ActionSpace::Discrete { meanings, .. } => {
+            let m: Vec<String> = meanings.iter().enumerate().map(|(i, s)| format!("{i} = {s}")).collect();
+            w(&mut p, &format!("    /// The discrete action index: {}.", m.join(", ")));
+            w(&mut p, "    #[inline(always)] pub fn index(&self) -> usize { self.v[0] as usize }");
+        }
+        ActionSpace::Continuous { dims } => {
+            for (i, f) in dims.iter().enumerate() {
+                w(&mut p, &format!("    /// {}", doc(f)));
+                w(&mut p, &format!("    #[inline(always)] pub fn {}(&self) -> f32 {{ self.v[{i}] }}", f.name));
+            }
+        }
+    }
+    w(&mut p, "}");
+    w(&mut p, "/// One environment step: the observation before it, the action, the observation after it, the env's per-step quantities and flags.");
+    w(&mut p, "pub struct Transition<'a> { rec: &'a [f32; STRIDE], /// Observation before the step.\n pub obs: Obs<'a>, /// Observation after the step.\n pub next: Obs<'a>, /// The action.\n pub action: Action<'a> }");
+    w(&mut p, "fn sub<const N: usize>(s: &[f32]) -> &[f32; N] { s.try_into().unwrap() }");
+    w(&mut p, "impl<'a> Transition<'a> {");
+    w(&mut p, "    #[inline(always)] fn new(rec: &'a [f32; STRIDE]) -> Self { Transition { rec, obs: Obs { v: sub(&rec[OFF_OBS..OFF_OBS + OBS_DIM]) }, next: Obs { v: sub(&rec[OFF_NEXT..OFF_NEXT + OBS_DIM]) }, action: Action { v: sub(&rec[OFF_ACT..OFF_ACT + ACTION_DIM]) } } }");
+    w(&mut p, "    /// Which of the vectorised envs produced this transition.");
+    w(&mut p, "    #[inline(always)] pub fn env_index(&self) -> usize { self.rec[0] as usize }");
+    w(&mut p, "    /// This is the first transition of an episode.");
+    w(&mut p, "    #[inline(always)] pub fn episode_start(&self) -> bool { self.rec[1] != 0.0 }");
+    w(&mut p, "    /// The episode ended with this transition by the task's own rule.");
+    w(&mut p, "    #[inline(always)] pub fn terminated(&self) -> bool { self.rec[2] != 0.0 }");
+    w(&mut p, "    /// The episode was cut by the step limit with this transition.");
+    w(&mut p, "    #[inline(always)] pub fn truncated(&self) -> bool { self.rec[3] != 0.0 }");
+    w(&mut p, "    /// The episode ended (terminated or truncated).");
+    w(&mut p, "    #[inline(always)] pub fn done(&self) -> bool { self.terminated() || self.truncated() }");
+    w(&mut p, "    /// All per-step quantities in descriptor order.");
+    w(&mut p, "    #[inline(always)] pub fn quantities(&self) -> &'a [f32] { &self.rec[OFF_Q..OFF_Q + QUANTITY_DIM] }");
+    for (i, f) in d.quantities.iter().enumerate() {
+        w(&mut p, &format!("    /// {}", doc(f)));
+        w(&mut p, &format!("    #[inline(always)] pub fn {}(&self) -> f32 {{ self.rec[OFF_Q + {i}] }}", f.name));
+    }
+    for f in d.observation {
+        w(&mut p, &format!("    /// After the step: {}", doc(f)));
+        w(&mut p, &format!("    #[inline(always)] pub fn {0}(&self) -> f32 {{ self.next.{0}() }}", f.name));
+    }
+    w(&mut p, "}");
+    w(&mut p, "/// Named reward components, reported by the host (the reward itself is the return value).");
+    w(&mut p, "pub struct Components { values: [f32; COMPONENT_NAMES.len()] }");
+    w(&mut p, "impl Components {");
+    w(&mut p, "    /// Adds `value` to component `name` (a string literal).");
+    w(&mut p, "    #[inline(always)] pub fn add(&mut self, name: &str, value: f32) { match COMPONENT_NAMES.iter().position(|n| *n == name) { Some(i) => self.values[i] += value, None => panic!(\"unknown component {}\", name) } }");
+    w(&mut p, "    /// The current value of component `name` (0 if not added yet).");
+    w(&mut p, "    #[inline(always)] pub fn get(&self, name: &str) -> f32 { COMPONENT_NAMES.iter().position(|n| *n == name).map(|i| self.values[i]).unwrap_or(0.0) }");
+    w(&mut p, "}");
+    w(&mut p, "// ---- reward snippet ----");
+
+    let state_decl = if info.has_state { "" } else { "#[derive(Default)] struct State;\n" };
+    let call = if info.has_state {
+        "compute_reward(&t, &mut g.states[env], &mut c)"
+    } else {
+        "{ let _ = &mut g.states; compute_reward(&t, &mut c) }"
+    };
+    let glue = format!(
+        r#"// ---- generated glue (ABI v{ABI_VERSION}) ----
+{state_decl}struct Guest {{ input: Vec<f32>, output: Vec<f32>, states: Vec<State> }}
+static mut GUEST: Option<Guest> = None;
+static mut MESSAGE: [u8; {MESSAGE_CAPACITY}] = [0; {MESSAGE_CAPACITY}];
+static mut MESSAGE_LEN: usize = 0;
+fn dycot_record_message(text: &str) {{
+    let bytes = text.as_bytes();
+    let n = bytes.len().min({MESSAGE_CAPACITY});
+    unsafe {{ MESSAGE[..n].copy_from_slice(&bytes[..n]); MESSAGE_LEN = n; }}
+}}
+fn guest() -> &'static mut Guest {{
+    unsafe {{ GUEST.get_or_insert_with(|| Guest {{ input: Vec::new(), output: Vec::new(), states: Vec::new() }}) }}
+}}
+#[no_mangle] pub extern "C" fn dycot_abi_version() -> i32 {{ {ABI_VERSION} }}
+#[no_mangle] pub extern "C" fn dycot_layout_hash() -> i64 {{ {hash} }}
+#[no_mangle] pub extern "C" fn dycot_component_count() -> i32 {{ COMPONENT_NAMES.len() as i32 }}
+#[no_mangle] pub extern "C" fn dycot_component_names() -> i32 {{ COMPONENT_NAMES_JOINED.as_ptr() as i32 }}
+#[no_mangle] pub extern "C" fn dycot_component_names_len() -> i32 {{ COMPONENT_NAMES_JOINED.len() as i32 }}
+#[no_mangle] pub extern "C" fn dycot_message() -> i32 {{ unsafe {{ MESSAGE.as_ptr() as i32 }} }}
+#[no_mangle] pub extern "C" fn dycot_message_len() -> i32 {{ unsafe {{ MESSAGE_LEN as i32 }} }}
+#[no_mangle] pub extern "C" fn dycot_reserve(capacity: i32) -> i32 {{
+    static mut HOOKED: bool = false;
+    unsafe {{
+        if !HOOKED {{
+            HOOKED = true;
+            std::panic::set_hook(Box::new(|info| {{
+                let line = info.location().map(|l| l.line()).unwrap_or(0);
+                let msg = if let Some(s) = info.payload().downcast_ref::<&str>() {{ s.to_string() }}
+                    else if let Some(s) = info.payload().downcast_ref::<String>() {{ s.clone() }}
+                    else {{ info.to_string() }};
+                dycot_record_message(&format!("{{}}\t{{}}", line, msg));
+            }}));
+        }}
+    }}
+    let g = guest();
+    let cap = capacity.max(0) as usize;
+    g.input.resize(cap * STRIDE, 0.0);
+    g.output.resize(cap * OUT_STRIDE, 0.0);
+    g.input.as_ptr() as i32
+}}
+#[no_mangle] pub extern "C" fn dycot_output() -> i32 {{ guest().output.as_ptr() as i32 }}
+#[no_mangle] pub extern "C" fn dycot_compute(n: i32) -> i32 {{
+    let g = guest();
+    let n = n.max(0) as usize;
+    if n * STRIDE > g.input.len() {{ return -1; }}
+    unsafe {{ MESSAGE_LEN = 0; }}
+    for (rec, out) in g.input[..n * STRIDE].chunks_exact(STRIDE).zip(g.output.chunks_exact_mut(OUT_STRIDE)) {{
+        let t = Transition::new(sub(rec));
+        let env = t.env_index();
+        if env >= g.states.len() {{ g.states.resize_with(env + 1, State::default); }}
+        if t.episode_start() {{ g.states[env] = State::default(); }}
+        let mut c = Components {{ values: [0.0; COMPONENT_NAMES.len()] }};
+        let r: f32 = {call};
+        out[0] = r;
+        out[1..].copy_from_slice(&c.values);
+    }}
+    0
+}}
+"#,
+        hash = l.hash,
+    );
+    place(p, snippet, glue)
+}
+
+/// Assembles an AssemblyScript snippet for env `d`. The file must be compiled as `reward.ts`
+/// with `--use abort=reward/__dycot_abort`.
+pub fn assemble_assemblyscript(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> Assembled {
+    let l = Layout::of(d);
+    let n = info.components.len();
+    let mut p = String::new();
+    let w = |p: &mut String, s: &str| {
+        p.push_str(s);
+        p.push('\n');
+    };
+    w(&mut p, &format!("// DyCoT guest prelude, ABI v{ABI_VERSION}, env `{}`. Generated from the env descriptor.", d.id));
+    w(&mut p, &format!("const OBS_DIM: i32 = {}; const ACTION_DIM: i32 = {}; const QUANTITY_DIM: i32 = {};", l.obs_dim, l.action_dim, l.quantity_dim));
+    w(&mut p, &format!("const STRIDE: i32 = {}; const OUT_STRIDE: i32 = {};", l.stride(), n + 1));
+    w(&mut p, &format!("const OFF_OBS: i32 = {}; const OFF_ACT: i32 = {}; const OFF_NEXT: i32 = {}; const OFF_Q: i32 = {};",
+        l.obs_offset(), l.action_offset(), l.next_obs_offset(), l.quantity_offset()));
+    w(&mut p, "@inline function __word(base: usize, i: i32): f32 { return load<f32>(base + (<usize>i << 2)); }");
+    w(&mut p, "/** An observation of the environment. */");
+    w(&mut p, "@final class Obs {");
+    w(&mut p, "  base: usize = 0;");
+    w(&mut p, "  /** Observation value `i` (aborts when out of range). */");
+    w(&mut p, "  get(i: i32): f32 { if (i < 0 || i >= OBS_DIM) abort(\"observation index out of range\"); return __word(this.base, i); }");
+    for (i, f) in d.observation.iter().enumerate() {
+        w(&mut p, &format!("  /** {} */", doc(f)));
+        w(&mut p, &format!("  @inline {}(): f32 {{ return __word(this.base, {i}); }}", f.name));
+    }
+    w(&mut p, "}");
+    w(&mut p, "/** The action taken in the transition. */");
+    w(&mut p, "@final class Action {");
+    w(&mut p, "  base: usize = 0;");
+    w(&mut p, "  /** Action value `i` (aborts when out of range). */");
+    w(&mut p, "  get(i: i32): f32 { if (i < 0 || i >= ACTION_DIM) abort(\"action index out of range\"); return __word(this.base, i); }");
+    match d.action {
+        ActionSpace::Discrete { meanings, .. } => {
+            let m: Vec<String> = meanings.iter().enumerate().map(|(i, s)| format!("{i} = {s}")).collect();
+            w(&mut p, &format!("  /** The discrete action index: {}. */", m.join(", ")));
+            w(&mut p, "  @inline index(): i32 { return <i32>__word(this.base, 0); }");
+        }
+        ActionSpace::Continuous { dims } => {
+            for (i, f) in dims.iter().enumerate() {
+                w(&mut p, &format!("  /** {} */", doc(f)));
+                w(&mut p, &format!("  @inline {}(): f32 {{ return __word(this.base, {i}); }}", f.name));
+            }
+        }
+    }
+    w(&mut p, "}");
+    w(&mut p, "/** One environment step: observation before, action, observation after, per-step quantities, flags. */");
+    w(&mut p, "@final class Transition {");
+    w(&mut p, "  base: usize = 0;");
+    w(&mut p, "  /** Observation before the step. */ obs: Obs = new Obs();");
+    w(&mut p, "  /** Observation after the step. */ next: Obs = new Obs();");
+    w(&mut p, "  /** The action. */ action: Action = new Action();");
+    w(&mut p, "  @inline __set(base: usize): void { this.base = base; this.obs.base = base + (<usize>OFF_OBS << 2); this.next.base = base + (<usize>OFF_NEXT << 2); this.action.base = base + (<usize>OFF_ACT << 2); }");
+    w(&mut p, "  /** Which of the vectorised envs produced this transition. */");
+    w(&mut p, "  @inline env_index(): i32 { return <i32>__word(this.base, 0); }");
+    w(&mut p, "  /** This is the first transition of an episode. */");
+    w(&mut p, "  @inline episode_start(): bool { return __word(this.base, 1) != 0; }");
+    w(&mut p, "  /** The episode ended with this transition by the task's own rule. */");
+    w(&mut p, "  @inline terminated(): bool { return __word(this.base, 2) != 0; }");
+    w(&mut p, "  /** The episode was cut by the step limit with this transition. */");
+    w(&mut p, "  @inline truncated(): bool { return __word(this.base, 3) != 0; }");
+    w(&mut p, "  /** The episode ended (terminated or truncated). */");
+    w(&mut p, "  @inline done(): bool { return this.terminated() || this.truncated(); }");
+    for (i, f) in d.quantities.iter().enumerate() {
+        w(&mut p, &format!("  /** {} */", doc(f)));
+        w(&mut p, &format!("  @inline {}(): f32 {{ return __word(this.base, OFF_Q + {i}); }}", f.name));
+    }
+    for f in d.observation {
+        w(&mut p, &format!("  /** After the step: {} */", doc(f)));
+        w(&mut p, &format!("  @inline {0}(): f32 {{ return this.next.{0}(); }}", f.name));
+    }
+    w(&mut p, "}");
+    w(&mut p, "/** Named reward components, reported by the host (the reward itself is the return value). */");
+    w(&mut p, "@final class Components {");
+    w(&mut p, "  base: usize = 0;");
+    w(&mut p, "  /** Adds `value` to component `name` (a string literal). */");
+    w(&mut p, "  add(name: string, value: f32): void { const i = __component_index(name); if (i < 0) abort(\"unknown component \" + name); const a = this.base + (<usize>(i + 1) << 2); store<f32>(a, load<f32>(a) + value); }");
+    w(&mut p, "  /** The current value of component `name` (0 if not added yet). */");
+    w(&mut p, "  get(name: string): f32 { const i = __component_index(name); return i < 0 ? 0 : load<f32>(this.base + (<usize>(i + 1) << 2)); }");
+    w(&mut p, "}");
+    let mut idx = String::from("function __component_index(name: string): i32 {\n");
+    for (i, c) in info.components.iter().enumerate() {
+        idx.push_str(&format!("  if (name == {c:?}) return {i};\n"));
+    }
+    idx.push_str("  return -1;\n}");
+    w(&mut p, &idx);
+    w(&mut p, "// ---- reward snippet ----");
+
+    let joined = info.components.join("\n");
+    let bytes: Vec<String> = joined.bytes().map(|b| b.to_string()).collect();
+    let names_ptr = if bytes.is_empty() { "0".to_string() } else { format!("memory.data<u8>([{}])", bytes.join(", ")) };
+    let (state_decl, call, env_prep) = if info.has_state {
+        (
+            "const __states = new Array<State>();",
+            "compute_reward(__t, __states[env], __c)",
+            "const env = __t.env_index(); while (__states.length <= env) __states.push(new State()); if (__t.episode_start()) __states[env] = new State();",
+        )
+    } else {
+        ("", "compute_reward(__t, __c)", "")
+    };
+    let glue = format!(
+        r#"// ---- generated glue (ABI v{ABI_VERSION}) ----
+{state_decl}
+const __t = new Transition();
+const __c = new Components();
+let __input: usize = 0;
+let __output: usize = 0;
+let __capacity: i32 = 0;
+const __NAMES: usize = {names_ptr};
+const __MESSAGE: usize = memory.data({MESSAGE_CAPACITY});
+let __message_len: i32 = 0;
+export function dycot_abi_version(): i32 {{ return {ABI_VERSION}; }}
+export function dycot_layout_hash(): i64 {{ return {hash}; }}
+export function dycot_component_count(): i32 {{ return {n}; }}
+export function dycot_component_names(): usize {{ return __NAMES; }}
+export function dycot_component_names_len(): i32 {{ return {names_len}; }}
+export function dycot_message(): usize {{ return __MESSAGE; }}
+export function dycot_message_len(): i32 {{ return __message_len; }}
+export function dycot_reserve(capacity: i32): usize {{
+  if (capacity > __capacity) {{
+    if (__input != 0) {{ heap.free(__input); heap.free(__output); }}
+    __input = heap.alloc(<usize>capacity * <usize>STRIDE * 4);
+    __output = heap.alloc(<usize>capacity * <usize>OUT_STRIDE * 4);
+    __capacity = capacity;
+  }}
+  return __input;
+}}
+export function dycot_output(): usize {{ return __output; }}
+export function dycot_compute(n: i32): i32 {{
+  if (n > __capacity) return -1;
+  __message_len = 0;
+  for (let i = 0; i < n; i++) {{
+    __t.__set(__input + <usize>i * <usize>STRIDE * 4);
+    const out = __output + <usize>i * <usize>OUT_STRIDE * 4;
+    memory.fill(out, 0, <usize>OUT_STRIDE * 4);
+    __c.base = out;
+    {env_prep}
+    const r: f32 = {call};
+    store<f32>(out, r);
+  }}
+  return 0;
+}}
+function __dycot_abort(message: string | null, fileName: string | null, line: u32, column: u32): void {{
+  const text = line.toString() + "\t" + (message == null ? "abort" : message!);
+  const buf = String.UTF8.encode(text);
+  const len = min(buf.byteLength, {MESSAGE_CAPACITY});
+  memory.copy(__MESSAGE, changetype<usize>(buf), <usize>len);
+  __message_len = len;
+  unreachable();
+}}
+"#,
+        hash = l.hash,
+        names_len = joined.len(),
+    );
+    let _ = HEADER_WORDS;
+    place(p, snippet, glue)
+}

@@ -1,0 +1,245 @@
+//! Finding the compilers that turn snippets into WebAssembly.
+//!
+//! Rust: a `rustc` whose sysroot has the `wasm32-unknown-unknown` standard library, probed in
+//! order: `$DYCOT_WASM_RUSTC`, rustup's `rustc`, every `rustc` on `PATH`, Debian's. A
+//! candidate counts only if it really compiles a tiny cdylib to wasm.
+//! AssemblyScript: `$DYCOT_ASC`, the project-local `asc` under
+//! `guest-sdk/assemblyscript/node_modules`, then `asc` on `PATH`; it needs `node`.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use serde::Serialize;
+
+/// The apt command that installs a wasm-capable Rust compiler on Debian.
+pub const RUST_INSTALL_HINT: &str = "apt-get install -y rustc libstd-rust-dev-wasm32";
+/// The command that installs the project-local AssemblyScript compiler.
+pub const ASC_INSTALL_HINT: &str = "npm ci --prefix guest-sdk/assemblyscript";
+
+/// One probed compiler.
+#[derive(Debug, Clone, Serialize)]
+pub struct Probe {
+    /// Where the candidate came from (`$DYCOT_WASM_RUSTC`, `rustup`, `PATH`, `debian`, ...).
+    pub source: String,
+    /// Path of the executable (or script).
+    pub path: PathBuf,
+    /// Version string, when it ran.
+    pub version: Option<String>,
+    /// Targets it can build for that matter here.
+    pub targets: Vec<String>,
+    /// Whether it compiled a wasm test module.
+    pub usable: bool,
+    /// Why it is not usable.
+    pub problem: Option<String>,
+}
+
+/// A Rust compiler that can build `wasm32-unknown-unknown` cdylibs.
+#[derive(Debug, Clone, Serialize)]
+pub struct RustToolchain {
+    /// The `rustc` executable.
+    pub rustc: PathBuf,
+    /// `rustc --version` output.
+    pub version: String,
+}
+
+/// The AssemblyScript compiler.
+#[derive(Debug, Clone, Serialize)]
+pub struct AscToolchain {
+    /// `node` executable.
+    pub node: PathBuf,
+    /// `asc.js` entry script.
+    pub asc_js: PathBuf,
+    /// `asc --version` output.
+    pub version: String,
+}
+
+fn run(cmd: &mut Command) -> Option<String> {
+    let out = cmd.output().ok()?;
+    out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
+}
+
+fn which_all(name: &str) -> Vec<PathBuf> {
+    let Some(path) = std::env::var_os("PATH") else { return Vec::new() };
+    std::env::split_paths(&path).map(|d| d.join(name)).filter(|p| p.is_file()).collect()
+}
+
+/// Candidate `rustc` executables in probe order, without duplicates.
+fn rustc_candidates() -> Vec<(String, PathBuf)> {
+    let mut c = Vec::new();
+    if let Some(p) = std::env::var_os("DYCOT_WASM_RUSTC") {
+        c.push(("$DYCOT_WASM_RUSTC".to_string(), PathBuf::from(p)));
+    }
+    if let Some(p) = run(Command::new("rustup").args(["which", "rustc"])) {
+        c.push(("rustup".into(), PathBuf::from(p)));
+    }
+    for p in which_all("rustc") {
+        c.push(("PATH".into(), p));
+    }
+    // Debian's package installs here; it is probed like any other candidate.
+    c.push(("debian".into(), PathBuf::from("/usr/bin/rustc")));
+    let mut seen = Vec::<PathBuf>::new();
+    c.retain(|(_, p)| {
+        let key = std::fs::canonicalize(p).unwrap_or_else(|_| p.clone());
+        let fresh = !seen.contains(&key) && p.exists();
+        seen.push(key);
+        fresh
+    });
+    c
+}
+
+fn probe_rustc(source: String, rustc: PathBuf) -> Probe {
+    let version = run(Command::new(&rustc).arg("--version"));
+    let mut probe = Probe { source, path: rustc.clone(), version: version.clone(), targets: vec![], usable: false, problem: None };
+    if version.is_none() {
+        probe.problem = Some("does not run".into());
+        return probe;
+    }
+    let sysroot = run(Command::new(&rustc).args(["--print", "sysroot"])).unwrap_or_default();
+    let rustlib = Path::new(&sysroot).join("lib/rustlib");
+    probe.targets = std::fs::read_dir(&rustlib)
+        .map(|rd| {
+            let mut t: Vec<String> = rd
+                .filter_map(|e| e.ok())
+                .filter(|e| e.path().join("lib").is_dir())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .collect();
+            t.sort();
+            t
+        })
+        .unwrap_or_default();
+    if !probe.targets.iter().any(|t| t == "wasm32-unknown-unknown") {
+        probe.problem = Some("no wasm32-unknown-unknown standard library in its sysroot".into());
+        return probe;
+    }
+    match compile_test_module(&rustc) {
+        Ok(()) => probe.usable = true,
+        Err(e) => probe.problem = Some(e),
+    }
+    probe
+}
+
+fn compile_test_module(rustc: &Path) -> Result<(), String> {
+    let dir = tempfile_dir().map_err(|e| format!("scratch dir: {e}"))?;
+    let src = dir.join("probe.rs");
+    std::fs::write(&src, "#[no_mangle] pub extern \"C\" fn f(x: f32) -> f32 { x.exp() }\n").map_err(|e| e.to_string())?;
+    let out = Command::new(rustc)
+        .args(["--target", "wasm32-unknown-unknown", "--crate-type", "cdylib", "-C", "opt-level=1", "-o"])
+        .arg(dir.join("probe.wasm"))
+        .arg(&src)
+        .output()
+        .map_err(|e| e.to_string());
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = out?;
+    if out.status.success() {
+        Ok(())
+    } else {
+        Err(format!("test compile failed: {}", String::from_utf8_lossy(&out.stderr).lines().next().unwrap_or("")))
+    }
+}
+
+pub(crate) fn tempfile_dir() -> std::io::Result<PathBuf> {
+    static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let dir = std::env::temp_dir().join(format!("dycot-{}-{}-{n}", std::process::id(), nanos()));
+    std::fs::create_dir_all(&dir)?;
+    Ok(dir)
+}
+
+fn nanos() -> u128 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0)
+}
+
+/// Probes every Rust candidate (for `dycot doctor`).
+pub fn probe_rust_all() -> Vec<Probe> {
+    rustc_candidates().into_iter().map(|(s, p)| probe_rustc(s, p)).collect()
+}
+
+/// The first usable Rust toolchain, probed once per process.
+pub fn rust() -> Result<RustToolchain, String> {
+    static FOUND: OnceLock<Result<RustToolchain, String>> = OnceLock::new();
+    FOUND
+        .get_or_init(|| {
+            let mut tried = Vec::new();
+            for (source, path) in rustc_candidates() {
+                let p = probe_rustc(source, path);
+                if p.usable {
+                    return Ok(RustToolchain { rustc: p.path, version: p.version.unwrap_or_default() });
+                }
+                tried.push(format!("{} ({}): {}", p.path.display(), p.source, p.problem.unwrap_or_default()));
+            }
+            Err(format!(
+                "no Rust compiler with the wasm32-unknown-unknown standard library was found (tried: {}); install one with `{RUST_INSTALL_HINT}` or set DYCOT_WASM_RUSTC",
+                if tried.is_empty() { "none".to_string() } else { tried.join("; ") }
+            ))
+        })
+        .clone()
+}
+
+/// The guest SDK directory: `$DYCOT_GUEST_SDK`, else the one in this source tree.
+pub fn guest_sdk_dir() -> PathBuf {
+    std::env::var_os("DYCOT_GUEST_SDK")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../guest-sdk"))
+}
+
+fn asc_candidates() -> Vec<(String, PathBuf)> {
+    let mut c = Vec::new();
+    if let Some(p) = std::env::var_os("DYCOT_ASC") {
+        c.push(("$DYCOT_ASC".to_string(), PathBuf::from(p)));
+    }
+    c.push((
+        "project-local".into(),
+        guest_sdk_dir().join("assemblyscript/node_modules/assemblyscript/bin/asc.js"),
+    ));
+    for p in which_all("asc") {
+        c.push(("PATH".into(), p));
+    }
+    c
+}
+
+fn probe_asc(source: String, asc: PathBuf) -> Probe {
+    let mut probe = Probe { source, path: asc.clone(), version: None, targets: vec![], usable: false, problem: None };
+    if !asc.exists() {
+        probe.problem = Some("not installed".into());
+        return probe;
+    }
+    let Some(node) = which_all("node").into_iter().next() else {
+        probe.problem = Some("`node` is not on PATH (apt-get install -y nodejs)".into());
+        return probe;
+    };
+    // `asc` on PATH is a shell shim; resolve it to the script node runs.
+    let script = std::fs::canonicalize(&asc).unwrap_or(asc);
+    match run(Command::new(&node).arg(&script).arg("--version")) {
+        Some(v) => {
+            probe.version = Some(v);
+            probe.targets = vec!["wasm32".into()];
+            probe.usable = true;
+            probe.path = script;
+        }
+        None => probe.problem = Some("does not run under node".into()),
+    }
+    probe
+}
+
+/// Probes every AssemblyScript candidate (for `dycot doctor`).
+pub fn probe_asc_all() -> Vec<Probe> {
+    asc_candidates().into_iter().map(|(s, p)| probe_asc(s, p)).collect()
+}
+
+/// The first usable AssemblyScript compiler, probed once per process.
+pub fn asc() -> Result<AscToolchain, String> {
+    static FOUND: OnceLock<Result<AscToolchain, String>> = OnceLock::new();
+    FOUND
+        .get_or_init(|| {
+            for (source, path) in asc_candidates() {
+                let p = probe_asc(source, path);
+                if p.usable {
+                    let node = which_all("node").into_iter().next().expect("probed");
+                    return Ok(AscToolchain { node, asc_js: p.path, version: p.version.unwrap_or_default() });
+                }
+            }
+            Err(format!("the AssemblyScript compiler is not installed; run `{ASC_INSTALL_HINT}` (or set DYCOT_ASC)"))
+        })
+        .clone()
+}
