@@ -358,7 +358,14 @@ fn parse_rustc_json(stderr: &str, map: &LineMap) -> Vec<Diagnostic> {
         }
         let code = v["code"]["code"].as_str().map(str::to_string);
         let spans = v["spans"].as_array().cloned().unwrap_or_default();
-        let primary = spans.iter().find(|s| s["is_primary"].as_bool() == Some(true)).or(spans.first());
+        // Prefer a span in the assembled file over one inside the standard library.
+        let ours: Vec<&serde_json::Value> = spans.iter().filter(|s| s["file_name"].as_str() == Some("reward.rs")).collect();
+        let primary = ours
+            .iter()
+            .find(|s| s["is_primary"].as_bool() == Some(true))
+            .or(ours.first())
+            .copied()
+            .or_else(|| spans.iter().find(|s| s["is_primary"].as_bool() == Some(true)));
         let (mut sline, mut scol, mut label) = (None, None, None);
         if let Some(s) = primary {
             let l = s["line_start"].as_u64().unwrap_or(0) as u32;
@@ -379,6 +386,7 @@ fn parse_rustc_json(stderr: &str, map: &LineMap) -> Vec<Diagnostic> {
             }
         }
         let message = if extra.is_empty() { message } else { format!("{message} ({})", extra.join("; ")) };
+        let message = relocate_mentions(&message, "reward.rs:", map);
         out.push(Diagnostic { level: level.to_string(), code, message, line: sline, column: scol });
     }
     out
@@ -414,5 +422,29 @@ fn parse_asc(stderr: &str, map: &LineMap) -> Vec<Diagnostic> {
             }
         }
     }
+    out
+}
+
+/// Rewrites `reward.rs:LINE:COL` mentions in compiler text into snippet lines.
+fn relocate_mentions(text: &str, file: &str, map: &LineMap) -> String {
+    let mut out = String::with_capacity(text.len());
+    let mut rest = text;
+    while let Some(pos) = rest.find(file) {
+        out.push_str(&rest[..pos]);
+        let after = &rest[pos + file.len()..];
+        let digits = after.chars().take_while(|c| c.is_ascii_digit()).count();
+        let line: Option<u32> = after[..digits].parse().ok();
+        let mut tail = &after[digits..];
+        if let Some(t) = tail.strip_prefix(':') {
+            let d = t.chars().take_while(|c| c.is_ascii_digit()).count();
+            tail = &t[d..];
+        }
+        match line.and_then(|l| map.to_snippet(l)) {
+            Some(l) => out.push_str(&format!("line {l}")),
+            None => out.push_str("generated code"),
+        }
+        rest = tail;
+    }
+    out.push_str(rest);
     out
 }

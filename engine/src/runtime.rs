@@ -605,7 +605,7 @@ fn classify(e: wasmtime::Error, message: Option<(u32, String)>, shared: &Shared,
     let map_line = |l: u32| shared.line_map.and_then(|m| m.to_snippet(l));
     let depth = e.downcast_ref::<WasmBacktrace>().map(|b| b.frames().len()).unwrap_or(0);
     let func = e.downcast_ref::<WasmBacktrace>().and_then(|b| {
-        b.frames().iter().find_map(|f| f.func_name().map(str::to_string)).filter(|n| !n.starts_with("dycot_"))
+        b.frames().iter().find_map(|f| f.func_name().map(pretty_name)).filter(|n| !n.starts_with("dycot_"))
     });
     let in_func = func.map(|f| format!(" (in `{f}`)")).unwrap_or_default();
     let trap = |kind: TrapKind, detail: String, line: Option<u32>| RewardError::Trap { trap: kind, detail, line };
@@ -659,4 +659,11 @@ pub fn time<R>(f: impl FnOnce() -> R) -> (R, Duration) {
     let t = Instant::now();
     let r = f();
     (r, t.elapsed())
+}
+
+/// A guest function name as a reader would write it (`down`, `compiler_builtins::mem::memset`).
+fn pretty_name(raw: &str) -> String {
+    let d = format!("{:#}", rustc_demangle::demangle(raw));
+    let d = d.strip_prefix("reward::").unwrap_or(&d);
+    d.strip_prefix("reward/").unwrap_or(d).to_string()
 }

@@ -211,9 +211,9 @@ const AS_ALLOWED_DECORATORS: &[&str] = &["inline", "final"];
 pub fn scan_assemblyscript(source: &str) -> Result<SnippetInfo, RewardError> {
     let tokens = lex_as(source)?;
     let mut info = SnippetInfo::default();
-    for (i, (tok, line)) in tokens.iter().enumerate() {
+    for (i, (tok, line, _)) in tokens.iter().enumerate() {
         let tok = tok.as_str();
-        let next = tokens.get(i + 1).map(|(t, _)| t.as_str());
+        let next = tokens.get(i + 1).map(|(t, _, _)| t.as_str());
         if let Some((_, why)) = AS_BANNED.iter().find(|(b, _)| *b == tok) {
             return Err(reject(tok, *line, *why));
         }
@@ -230,7 +230,7 @@ pub fn scan_assemblyscript(source: &str) -> Result<SnippetInfo, RewardError> {
             info.has_state = true;
         }
         if tok == "add" && i > 0 && tokens[i - 1].0 == "." && next == Some("(") {
-            if let (Some((lit, _)), Some((comma, _))) = (tokens.get(i + 2), tokens.get(i + 3)) {
+            if let (Some((lit, _, _)), Some((comma, _, _))) = (tokens.get(i + 2), tokens.get(i + 3)) {
                 if let Some(name) = lit.strip_prefix('\u{0}') {
                     if comma == "," {
                         if !valid_component_name(name) {
@@ -251,9 +251,32 @@ pub fn scan_assemblyscript(source: &str) -> Result<SnippetInfo, RewardError> {
     Ok(info)
 }
 
+/// Rewrites every call `abort(` in AssemblyScript code (not in strings or comments) to
+/// `__dycot_abort_at(LINE + offset, ` so that explicit aborts report their line.
+pub(crate) fn as_locate_aborts(source: &str, line_offset: u32) -> String {
+    let Ok(tokens) = lex_as(source) else { return source.to_string() };
+    let chars: Vec<char> = source.chars().collect();
+    let mut out = String::with_capacity(source.len() + 64);
+    let mut copied = 0usize;
+    for (i, (tok, line, start)) in tokens.iter().enumerate() {
+        let called = tokens.get(i + 1).is_some_and(|t| t.0 == "(");
+        let member = i > 0 && tokens[i - 1].0 == ".";
+        if tok == "abort" && called && !member {
+            let paren = tokens[i + 1].2;
+            let empty = tokens.get(i + 2).is_some_and(|t| t.0 == ")");
+            out.extend(&chars[copied..*start]);
+            let l = *line as u32 + line_offset;
+            out.push_str(&if empty { format!("__dycot_abort_at({l}") } else { format!("__dycot_abort_at({l}, ") });
+            copied = paren + 1;
+        }
+    }
+    out.extend(&chars[copied..]);
+    out
+}
+
 /// Lexes AssemblyScript into identifiers, punctuation and string literals (marked with a
 /// leading NUL and their contents), each with its 1-based line.
-fn lex_as(src: &str) -> Result<Vec<(String, usize)>, RewardError> {
+fn lex_as(src: &str) -> Result<Vec<(String, usize, usize)>, RewardError> {
     let b: Vec<char> = src.chars().collect();
     let mut out = Vec::new();
     let (mut i, mut line) = (0usize, 1usize);
@@ -294,7 +317,7 @@ fn lex_as(src: &str) -> Result<Vec<(String, usize)>, RewardError> {
                 i += 1;
             }
         } else if c == '"' || c == '\'' || c == '`' {
-            let (start, mut s) = (line, String::from('\u{0}'));
+            let (start, s0, mut s) = (line, i, String::from('\u{0}'));
             i += 1;
             loop {
                 let Some(&d) = b.get(i) else { return Err(unterminated("string", start)) };
@@ -314,15 +337,15 @@ fn lex_as(src: &str) -> Result<Vec<(String, usize)>, RewardError> {
                 }
                 s.push(d);
             }
-            out.push((s, start));
+            out.push((s, start, s0));
         } else if c.is_alphanumeric() || c == '_' || c == '$' {
             let s0 = i;
             while i < b.len() && (b[i].is_alphanumeric() || b[i] == '_' || b[i] == '$') {
                 i += 1;
             }
-            out.push((b[s0..i].iter().collect(), line));
+            out.push((b[s0..i].iter().collect(), line, s0));
         } else {
-            out.push((c.to_string(), line));
+            out.push((c.to_string(), line, i));
             i += 1;
         }
     }
@@ -354,7 +377,7 @@ mod tests {
             ("extern crate std as s;", "extern", 1),
             ("extern \"C\" { fn f(); }", "extern", 1),
             ("#[link(name = \"c\")]\nfn f() {}", "#[link]", 1),
-            ("#[no_mangle]\nfn f() {}", "no_mangle", 2),
+            ("#[no_mangle]\nfn f() {}", "#[no_mangle]", 1),
             ("#[export_name = \"dycot_compute\"] fn f() {}", "#[export_name]", 1),
             ("fn f() { unsafe { core::arch::asm!(\"nop\") } }", "unsafe", 1),
             ("core::arch::global_asm!(\"\");", "global_asm!", 1),

@@ -292,6 +292,9 @@ pub fn assemble_assemblyscript(d: &EnvDescriptor, info: &SnippetInfo, snippet: &
     w(&mut p, &format!("const STRIDE: i32 = {}; const OUT_STRIDE: i32 = {};", l.stride(), n + 1));
     w(&mut p, &format!("const OFF_OBS: i32 = {}; const OFF_ACT: i32 = {}; const OFF_NEXT: i32 = {}; const OFF_Q: i32 = {};",
         l.obs_offset(), l.action_offset(), l.next_obs_offset(), l.quantity_offset()));
+    w(&mut p, &format!("const __MESSAGE: usize = memory.data({MESSAGE_CAPACITY}); let __message_len: i32 = 0;"));
+    w(&mut p, &format!("function __dycot_abort(message: string | null = null, fileName: string | null = null, line: u32 = 0, column: u32 = 0): void {{ const text = line.toString() + \"\\t\" + (message == null ? \"abort\" : message!); const buf = String.UTF8.encode(text); const len = min(buf.byteLength, {MESSAGE_CAPACITY}); memory.copy(__MESSAGE, changetype<usize>(buf), <usize>len); __message_len = len; unreachable(); }}"));
+    w(&mut p, "function __dycot_abort_at(line: u32, message: string | null = null): void { __dycot_abort(message, null, line, 0); }");
     w(&mut p, "@inline function __word(base: usize, i: i32): f32 { return load<f32>(base + (<usize>i << 2)); }");
     w(&mut p, "/** An observation of the environment. */");
     w(&mut p, "@final class Obs {");
@@ -385,8 +388,6 @@ let __input: usize = 0;
 let __output: usize = 0;
 let __capacity: i32 = 0;
 const __NAMES: usize = {names_ptr};
-const __MESSAGE: usize = memory.data({MESSAGE_CAPACITY});
-let __message_len: i32 = 0;
 export function dycot_abi_version(): i32 {{ return {ABI_VERSION}; }}
 export function dycot_layout_hash(): i64 {{ return {hash}; }}
 export function dycot_component_count(): i32 {{ return {n}; }}
@@ -418,18 +419,11 @@ export function dycot_compute(n: i32): i32 {{
   }}
   return 0;
 }}
-function __dycot_abort(message: string | null, fileName: string | null, line: u32, column: u32): void {{
-  const text = line.toString() + "\t" + (message == null ? "abort" : message!);
-  const buf = String.UTF8.encode(text);
-  const len = min(buf.byteLength, {MESSAGE_CAPACITY});
-  memory.copy(__MESSAGE, changetype<usize>(buf), <usize>len);
-  __message_len = len;
-  unreachable();
-}}
 "#,
         hash = l.hash,
         names_len = joined.len(),
     );
     let _ = HEADER_WORDS;
-    place(p, snippet, glue)
+    let offset = p.lines().count() as u32;
+    place(p, &crate::scan::as_locate_aborts(snippet, offset), glue)
 }

@@ -1,0 +1,363 @@
+//! Every failure class of untrusted reward code, each followed by a good reward evaluated
+//! correctly in the same process and sandbox.
+
+use std::sync::OnceLock;
+
+use dycot_engine::*;
+use dycot_envs::{cartpole, TransitionFlags, VecEnv};
+
+const GOOD: &str = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {
+    c.add(\"upright\", 1.0 - t.pole_angle().abs());
+    c.add(\"centered\", -t.cart_position().abs());
+    c.get(\"upright\") + 0.1 * c.get(\"centered\")
+}
+";
+
+fn compiler() -> &'static Compiler {
+    static C: OnceLock<(Compiler, tempfile::TempDir)> = OnceLock::new();
+    &C.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        (Compiler::new(Some(dir.path().to_path_buf()), CompileLimits::default()), dir)
+    })
+    .0
+}
+
+fn sandbox() -> &'static Sandbox {
+    static S: OnceLock<Sandbox> = OnceLock::new();
+    S.get_or_init(|| Sandbox::new(Limits::default()).unwrap())
+}
+
+fn flags(start: bool) -> TransitionFlags {
+    TransitionFlags { episode_start: start, terminated: false, truncated: false }
+}
+
+fn one_batch(m: &RewardModule) -> TransitionBatch {
+    let mut b = TransitionBatch::new(m.layout());
+    b.push(0, flags(false), &[0.0, 0.0, 0.1, 0.0], &[1.0], &[0.5, 0.0, 0.2, 0.0], &[10.0, 1.0]);
+    b
+}
+
+/// Compiles, loads and evaluates one batch; returns the first error.
+fn run(snippet: Snippet) -> Result<Vec<f32>, RewardError> {
+    let compiled = compiler().compile(&snippet, &cartpole::DESCRIPTOR)?;
+    let m = sandbox().load(&compiled, &cartpole::DESCRIPTOR)?;
+    let mut inst = m.instantiate()?;
+    let b = one_batch(&m);
+    let out = inst.evaluate(&b)?;
+    Ok(out.rewards().collect())
+}
+
+/// After a failure, the same process still evaluates a good reward exactly.
+fn still_healthy() {
+    let r = run(Snippet::rust(GOOD)).expect("good reward after a failure");
+    assert!((r[0] - 0.75).abs() < 1e-6, "{r:?}");
+}
+
+fn expect_trap(src: Snippet, kind: TrapKind) -> (String, Option<u32>) {
+    match run(src) {
+        Err(RewardError::Trap { trap, detail, line }) if trap == kind => {
+            still_healthy();
+            (detail, line)
+        }
+        other => panic!("expected a {kind:?} trap, got {other:?}"),
+    }
+}
+
+fn rust_reward(body: &str) -> Snippet {
+    Snippet::rust(format!("fn compute_reward(t: &Transition, c: &mut Components) -> f32 {{\n{body}\n}}\n"))
+}
+
+#[test]
+fn infinite_loop_runs_out_of_fuel() {
+    let (detail, _) = expect_trap(rust_reward("    let mut x = t.pole_angle();\n    loop { x = x * 1.0001 + 1.0; if x.is_nan() { return x; } }"), TrapKind::Fuel);
+    assert!(detail.contains("fuel"), "{detail}");
+}
+
+#[test]
+fn memory_bomb_hits_the_memory_limit() {
+    let (detail, _) = expect_trap(rust_reward("    let v = vec![t.pole_angle(); 1 << 28];\n    v[v.len() - 1]"), TrapKind::Memory);
+    assert!(detail.contains("limit"), "{detail}");
+}
+
+#[test]
+fn growing_allocation_loop_hits_the_memory_limit() {
+    let src = "    let mut v: Vec<Vec<f32>> = Vec::new();\n    for i in 0..100000 { let mut chunk = Vec::with_capacity(1 << 20); chunk.push(i as f32); v.push(chunk); }\n    v.len() as f32 * t.pole_angle()";
+    expect_trap(rust_reward(src), TrapKind::Memory);
+}
+
+#[test]
+fn deep_recursion_is_a_stack_overflow() {
+    let src = "fn down(x: f32) -> f32 { if x > 1e30 { x } else { down(x + 1.0).sin() + 1.0 } }
+fn compute_reward(t: &Transition, c: &mut Components) -> f32 { down(t.pole_angle()) }
+";
+    expect_trap(Snippet::rust(src), TrapKind::StackOverflow);
+}
+
+#[test]
+fn deep_recursion_with_large_locals_is_a_stack_overflow_too() {
+    let src = "fn down(x: f32, n: usize) -> f32 { let mut buf = [x; 256]; buf[n % 256] += 1.0; if x > 1e30 { buf[3] } else { down(buf[n % 7], n + 1) * 0.5 + buf[(n * 3) % 256] } }
+fn compute_reward(t: &Transition, c: &mut Components) -> f32 { down(t.pole_angle(), t.env_index()) }
+";
+    // Filling the buffers costs fuel; give enough that the stack, not the fuel, runs out.
+    let sb = Sandbox::new(Limits { fuel_per_transition: Some(200_000_000), ..Limits::default() }).unwrap();
+    let compiled = compiler().compile(&Snippet::rust(src), &cartpole::DESCRIPTOR).unwrap();
+    let m = sb.load(&compiled, &cartpole::DESCRIPTOR).unwrap();
+    match m.instantiate().unwrap().evaluate(&one_batch(&m)) {
+        Err(RewardError::Trap { trap: TrapKind::StackOverflow, .. }) => {}
+        other => panic!("{other:?}"),
+    }
+    still_healthy();
+}
+
+#[test]
+fn panic_reports_message_and_snippet_line() {
+    let src = rust_reward("    let xs = [1.0f32, 2.0];\n    let i = t.env_index() + 5;\n    xs[i]");
+    let (detail, line) = expect_trap(src, TrapKind::Panic);
+    assert_eq!(line, Some(4), "{detail}");
+    assert!(detail.contains("index out of bounds"), "{detail}");
+    let (detail, line) = expect_trap(rust_reward("    if t.pole_angle() > 0.0 {\n        panic!(\"leaning right\");\n    }\n    0.0"), TrapKind::Panic);
+    assert_eq!(line, Some(3));
+    assert!(detail.contains("leaning right"), "{detail}");
+}
+
+#[test]
+fn nan_inf_and_huge_outputs_are_invalid() {
+    for (body, kind, what) in [
+        ("    (t.pole_angle() - 1.0).sqrt()", InvalidKind::Nan, "reward"),
+        ("    1.0 / (t.pole_angle() - t.pole_angle())", InvalidKind::Inf, "reward"),
+        ("    1e30 * t.pole_angle()", InvalidKind::Magnitude, "reward"),
+        ("    c.add(\"bad\", f32::NAN);\n    1.0", InvalidKind::Nan, "bad"),
+    ] {
+        match run(rust_reward(body)) {
+            Err(RewardError::InvalidOutput { invalid, what: w, transition, .. }) => {
+                assert_eq!((invalid, w.as_str(), transition), (kind, what, 0), "{body}")
+            }
+            other => panic!("{body}: {other:?}"),
+        }
+        still_healthy();
+    }
+}
+
+fn abi_module(import: bool, version: i32, hash: i64) -> Vec<u8> {
+    let imp = if import { r#"(import "env" "read_file" (func $rf (param i32) (result i32)))"# } else { "" };
+    wat::parse_str(format!(
+        r#"(module {imp}
+          (memory (export "memory") 2)
+          (func (export "dycot_abi_version") (result i32) i32.const {version})
+          (func (export "dycot_layout_hash") (result i64) i64.const {hash})
+          (func (export "dycot_component_count") (result i32) i32.const 0)
+          (func (export "dycot_component_names") (result i32) i32.const 0)
+          (func (export "dycot_component_names_len") (result i32) i32.const 0)
+          (func (export "dycot_reserve") (param i32) (result i32) i32.const 1024)
+          (func (export "dycot_output") (result i32) i32.const 65536)
+          (func (export "dycot_message") (result i32) i32.const 0)
+          (func (export "dycot_message_len") (result i32) i32.const 0)
+          (func (export "dycot_compute") (param i32) (result i32) i32.const 0))"#
+    ))
+    .unwrap()
+}
+
+fn expect_abi(wasm: &[u8], needle: &str) {
+    match sandbox().load_wasm(wasm, &cartpole::DESCRIPTOR, None) {
+        Err(RewardError::Abi { detail }) => assert!(detail.contains(needle), "{detail}"),
+        other => panic!("expected an ABI error with `{needle}`, got {other:?}"),
+    }
+    still_healthy();
+}
+
+#[test]
+fn modules_with_imports_wrong_version_or_layout_are_refused_at_load() {
+    let hash = dycot_engine::abi::Layout::of(&cartpole::DESCRIPTOR).hash;
+    // The hand-written module itself is fine...
+    let m = sandbox().load_wasm(&abi_module(false, 1, hash), &cartpole::DESCRIPTOR, None).unwrap();
+    assert!(m.components().is_empty());
+    // ...but not with an import, another ABI version or another env's layout.
+    expect_abi(&abi_module(true, 1, hash), "imports function `env.read_file`");
+    expect_abi(&abi_module(false, 2, hash), "ABI v2");
+    expect_abi(&abi_module(false, 1, hash ^ 1), "another env layout");
+    expect_abi(b"\0asm\x01\0\0\0garbage", "not a valid wasm module");
+    expect_abi(&wat::parse_str("(module (memory (export \"memory\") 1))").unwrap(), "dycot_abi_version");
+}
+
+#[test]
+fn include_str_of_a_host_file_is_rejected_before_compiling() {
+    let src = rust_reward("    let secret = include_str!(\"/etc/passwd\");\n    secret.len() as f32");
+    match run(src) {
+        Err(RewardError::Rejected { construct, line, .. }) => assert_eq!((construct.as_str(), line), ("include_str!", 2)),
+        other => panic!("{other:?}"),
+    }
+    still_healthy();
+}
+
+#[test]
+fn compile_errors_point_at_snippet_lines() {
+    match run(rust_reward("    let a = t.pole_angle();\n    a + undefined_name")) {
+        Err(RewardError::Compile { diagnostics }) => {
+            let d = diagnostics.iter().find(|d| d.level == "error").unwrap();
+            assert_eq!(d.line, Some(3), "{diagnostics:?}");
+            assert_eq!(d.code.as_deref(), Some("E0425"));
+        }
+        other => panic!("{other:?}"),
+    }
+    still_healthy();
+}
+
+#[test]
+fn compile_time_infinite_const_loop_is_stopped() {
+    let src = "const fn spin() -> u64 { let mut i = 0u64; loop { i = i.wrapping_add(1); if i == 0 { break; } } i }
+const X: u64 = spin();
+fn compute_reward(t: &Transition, c: &mut Components) -> f32 { X as f32 }
+";
+    match run(Snippet::rust(src)) {
+        // rustc's const evaluator gives up with an error after its step limit.
+        Err(RewardError::Compile { diagnostics }) => assert!(diagnostics.iter().any(|d| d.line == Some(2)), "{diagnostics:?}"),
+        other => panic!("{other:?}"),
+    }
+    still_healthy();
+}
+
+#[test]
+fn macro_expansion_bomb_hits_a_compiler_limit() {
+    let src = "macro_rules! b { () => {1.0}; ($x:tt $($r:tt)*) => { b!($($r)*) + b!($($r)*) }; }
+fn compute_reward(t: &Transition, c: &mut Components) -> f32 { b!(a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a) }
+";
+    let limited = Compiler::new(None, CompileLimits { timeout: std::time::Duration::from_secs(20), memory_bytes: 768 << 20 });
+    match limited.compile(&Snippet::rust(src), &cartpole::DESCRIPTOR) {
+        Err(RewardError::CompilerLimit { resource, .. }) => assert!(resource == "memory" || resource == "time"),
+        other => panic!("{other:?}"),
+    }
+    still_healthy();
+}
+
+#[test]
+fn wall_clock_deadline_stops_code_when_fuel_is_off() {
+    let sb = Sandbox::new(Limits { fuel_per_transition: None, deadline: Some(std::time::Duration::from_millis(100)), ..Limits::default() }).unwrap();
+    let compiled = compiler().compile(&rust_reward("    let mut x = t.pole_angle();\n    loop { x = x * 1.0001 + 1.0; if x.is_nan() { return x; } }"), &cartpole::DESCRIPTOR).unwrap();
+    let m = sb.load(&compiled, &cartpole::DESCRIPTOR).unwrap();
+    let mut inst = m.instantiate().unwrap();
+    let t0 = std::time::Instant::now();
+    match inst.evaluate(&one_batch(&m)) {
+        Err(RewardError::Trap { trap: TrapKind::Deadline, .. }) => {}
+        other => panic!("{other:?}"),
+    }
+    assert!(t0.elapsed() < std::time::Duration::from_secs(5));
+    // The trapped instance refuses more work; a new one from the same module works.
+    assert!(matches!(inst.evaluate(&one_batch(&m)), Err(RewardError::Abi { .. })));
+    still_healthy();
+}
+
+#[test]
+fn second_compile_is_a_cache_hit() {
+    let s = rust_reward("    c.add(\"cache_probe\", 2.0);\n    t.cart_velocity()");
+    let a = compiler().compile(&s, &cartpole::DESCRIPTOR).unwrap();
+    let b = compiler().compile(&s, &cartpole::DESCRIPTOR).unwrap();
+    assert!(!a.cache_hit && b.cache_hit, "{} {}", a.cache_hit, b.cache_hit);
+    assert_eq!(a.hash, b.hash);
+    assert_eq!(a.wasm, b.wasm);
+    assert_eq!(b.compile_seconds, 0.0);
+}
+
+#[test]
+fn abi_round_trip_every_field_reaches_the_guest() {
+    // Each accessor is weighted by a distinct power of two so the sum identifies every field.
+    let src = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {
+    c.add(\"obs\", t.obs.cart_position() + 2.0 * t.obs.cart_velocity() + 4.0 * t.obs.pole_angle() + 8.0 * t.obs.pole_angular_velocity());
+    c.add(\"next\", t.next.cart_position() + 2.0 * t.next.cart_velocity() + 4.0 * t.next.pole_angle() + 8.0 * t.pole_angular_velocity());
+    c.add(\"action\", t.action.index() as f32);
+    c.add(\"quantities\", t.applied_force() + 100.0 * t.step_index());
+    c.add(\"flags\", t.env_index() as f32 * 8.0 + t.episode_start() as u8 as f32 + 2.0 * t.terminated() as u8 as f32 + 4.0 * t.truncated() as u8 as f32);
+    0.0
+}
+";
+    let compiled = compiler().compile(&Snippet::rust(src), &cartpole::DESCRIPTOR).unwrap();
+    assert_eq!(compiled.components, ["obs", "next", "action", "quantities", "flags"]);
+    let m = sandbox().load(&compiled, &cartpole::DESCRIPTOR).unwrap();
+    assert_eq!(m.components(), compiled.components.as_slice());
+    let mut inst = m.instantiate().unwrap();
+    let mut b = TransitionBatch::new(m.layout());
+    b.push(3, TransitionFlags { episode_start: true, terminated: false, truncated: true }, &[1.0, 2.0, 3.0, 4.0], &[1.0], &[0.5, 0.25, 0.125, 1.0], &[-10.0, 7.0]);
+    b.push(0, TransitionFlags { episode_start: false, terminated: true, truncated: false }, &[0.0; 4], &[0.0], &[0.0; 4], &[10.0, 2.0]);
+    let out = inst.evaluate(&b).unwrap();
+    assert_eq!(out.components(0), &[1.0 + 4.0 + 12.0 + 32.0, 0.5 + 0.5 + 0.5 + 8.0, 1.0, 690.0, 24.0 + 1.0 + 4.0]);
+    assert_eq!(out.components(1), &[0.0, 0.0, 0.0, 210.0, 2.0]);
+}
+
+#[test]
+fn per_env_state_persists_and_resets_at_episode_start() {
+    let src = "#[derive(Default)]
+struct State { steps: f32 }
+fn compute_reward(t: &Transition, state: &mut State, c: &mut Components) -> f32 {
+    state.steps += 1.0;
+    state.steps
+}
+";
+    let compiled = compiler().compile(&Snippet::rust(src), &cartpole::DESCRIPTOR).unwrap();
+    assert!(compiled.has_state);
+    let m = sandbox().load(&compiled, &cartpole::DESCRIPTOR).unwrap();
+    let mut inst = m.instantiate().unwrap();
+    let mut b = TransitionBatch::new(m.layout());
+    let z = [0.0f32; 4];
+    for (env, start) in [(0, true), (1, true), (0, false), (0, false), (1, false), (0, true)] {
+        b.push(env, flags(start), &z, &[0.0], &z, &[0.0, 0.0]);
+    }
+    let r: Vec<f32> = inst.evaluate(&b).unwrap().rewards().collect();
+    assert_eq!(r, [1.0, 1.0, 2.0, 3.0, 2.0, 1.0]);
+    // State carries across batches too.
+    b.clear();
+    b.push(1, flags(false), &z, &[0.0], &z, &[0.0, 0.0]);
+    assert_eq!(inst.evaluate(&b).unwrap().reward(0), 3.0);
+}
+
+const AS_GOOD: &str = "function compute_reward(t: Transition, c: Components): f32 {
+  c.add(\"upright\", 1.0 - Mathf.abs(t.pole_angle()));
+  c.add(\"centered\", -Mathf.abs(t.cart_position()));
+  return c.get(\"upright\") + 0.1 * c.get(\"centered\");
+}
+";
+
+#[test]
+fn rust_and_assemblyscript_agree_on_real_transitions() {
+    let rust = compiler().compile(&Snippet::rust(GOOD), &cartpole::DESCRIPTOR).unwrap();
+    let asc = compiler().compile(&Snippet::assemblyscript(AS_GOOD), &cartpole::DESCRIPTOR).unwrap();
+    assert_eq!(rust.components, asc.components);
+    let (mr, ma) = (sandbox().load(&rust, &cartpole::DESCRIPTOR).unwrap(), sandbox().load(&asc, &cartpole::DESCRIPTOR).unwrap());
+    let (mut ir, mut ia) = (mr.instantiate().unwrap(), ma.instantiate().unwrap());
+    let mut venv = VecEnv::new(8, 42, || Box::new(cartpole::CartPole::new()));
+    let mut batch = TransitionBatch::new(mr.layout());
+    let mut rng = 12345u64;
+    for _ in 0..200 {
+        let actions: Vec<f32> = (0..8).map(|_| { rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1); (rng >> 63) as f32 }).collect();
+        let obs = venv.obs.clone();
+        venv.step(&actions);
+        for i in 0..8 {
+            batch.push(i, venv.flags[i], &obs[i * 4..i * 4 + 4], &actions[i..i + 1], &venv.next_obs[i * 4..i * 4 + 4], &venv.quantities[i * 2..i * 2 + 2]);
+        }
+    }
+    let a: Vec<Vec<f32>> = { let o = ir.evaluate(&batch).unwrap(); (0..o.len()).map(|i| [&[o.reward(i)][..], o.components(i)].concat()).collect() };
+    let b: Vec<Vec<f32>> = { let o = ia.evaluate(&batch).unwrap(); (0..o.len()).map(|i| [&[o.reward(i)][..], o.components(i)].concat()).collect() };
+    assert_eq!(a.len(), 1600);
+    for (x, y) in a.iter().zip(&b) {
+        for (p, q) in x.iter().zip(y) {
+            assert!((p - q).abs() <= 1e-6, "{x:?} vs {y:?}");
+        }
+    }
+}
+
+#[test]
+fn assemblyscript_failures_are_typed_too() {
+    let abort = "function compute_reward(t: Transition, c: Components): f32 {\n  if (t.pole_angle() > 0) {\n    abort(\"leaning right\");\n  }\n  return 0;\n}\n";
+    let (detail, line) = expect_trap(Snippet::assemblyscript(abort), TrapKind::Panic);
+    assert_eq!(line, Some(3), "{detail}");
+    assert!(detail.contains("leaning right"));
+    let spin = "function compute_reward(t: Transition, c: Components): f32 {\n  let x: f32 = 0;\n  while (x >= 0) { x = x + 1; }\n  return x;\n}\n";
+    expect_trap(Snippet::assemblyscript(spin), TrapKind::Fuel);
+    match run(Snippet::assemblyscript("function compute_reward(t: Transition, c: Components): f32 {\n  return t.no_such_field();\n}\n")) {
+        Err(RewardError::Compile { diagnostics }) => assert!(diagnostics.iter().any(|d| d.line == Some(2)), "{diagnostics:?}"),
+        other => panic!("{other:?}"),
+    }
+    match run(Snippet::assemblyscript("import { f } from \"./host\";\nfunction compute_reward(t: Transition, c: Components): f32 { return 0; }\n")) {
+        Err(RewardError::Rejected { construct, line, .. }) => assert_eq!((construct.as_str(), line), ("import", 1)),
+        other => panic!("{other:?}"),
+    }
+    still_healthy();
+}
