@@ -1,1 +1,8 @@
+//! `dycot`: the host of DyCoT-RE.
+//!
+//! The host owns what runs around the sandbox: checking reward snippets ([`check`]), probing
+//! the toolchains ([`doctor`]) and the command line (`src/main.rs`, thin glue over these
+//! modules and the `dycot-engine` / `dycot-envs` crates).
 
+pub mod check;
+pub mod doctor;

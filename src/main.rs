@@ -1,1 +1,162 @@
-fn main(){}
+//! The `dycot` command line: thin glue over the library.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use dycot::{check, doctor};
+use dycot_engine::{Compiler, Lang, Snippet};
+
+#[derive(Parser)]
+#[command(name = "dycot", version, about = "DyCoT-RE: LLM-written reward functions, sandboxed in WebAssembly")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Show each toolchain found (path, version, targets) or how to install what is missing.
+    Doctor {
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Environments: list, describe, replay reference trajectories.
+    Env {
+        #[command(subcommand)]
+        command: EnvCommand,
+    },
+    /// Reward snippets.
+    Reward {
+        #[command(subcommand)]
+        command: RewardCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum EnvCommand {
+    /// List the environments.
+    List,
+    /// Print an environment's interface descriptor as JSON.
+    Describe {
+        /// Env id (see `dycot env list`).
+        env: String,
+    },
+    /// Replay a recorded reference trajectory and compare step by step.
+    Replay {
+        /// A golden trajectory file (shared/golden/*.json).
+        file: PathBuf,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum RewardCommand {
+    /// Compile a snippet, run it on random-policy and adversarial transitions, report.
+    Check {
+        /// The snippet file (.rs for Rust, .ts/.as for AssemblyScript).
+        file: PathBuf,
+        /// Env id.
+        #[arg(long)]
+        env: String,
+        /// Snippet language (default: from the file extension).
+        #[arg(long, value_parser = ["rust", "as"])]
+        lang: Option<String>,
+        /// Random-policy transitions to evaluate.
+        #[arg(long, default_value_t = 4096)]
+        transitions: usize,
+        /// Seed of the envs and the random policy.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print one JSON object (`ok`, `error.kind`, statistics).
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn env_descriptor(id: &str) -> Result<&'static dycot_envs::EnvDescriptor> {
+    match dycot_envs::descriptor(id) {
+        Some(d) => Ok(d),
+        None => bail!("unknown env `{id}`; known: {}", dycot_envs::ids().join(", ")),
+    }
+}
+
+fn run(cli: Cli) -> Result<ExitCode> {
+    match cli.command {
+        Command::Doctor { json } => {
+            let r = doctor::diagnose();
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                print!("{}", doctor::render(&r));
+            }
+            Ok(if r.ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+        }
+        Command::Env { command: EnvCommand::List } => {
+            for d in dycot_envs::all() {
+                println!("{:<14} {}", d.id, d.reference);
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Env { command: EnvCommand::Describe { env } } => {
+            println!("{}", env_descriptor(&env)?.to_json());
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Env { command: EnvCommand::Replay { file, json } } => {
+            let text = std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
+            let r = dycot_envs::golden::replay_str(&text).with_context(|| format!("replaying {}", file.display()))?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!("{} ({} as `{}`), {} steps", file.display(), r.reference_env, r.env, r.steps);
+                for f in &r.fields {
+                    let verdict = if !f.checked { "info" } else if f.within { "ok" } else { "FAILED" };
+                    println!("  {:<18} max |dev| {:>10.3e} at step {:<4} (tolerance {:.0e})  {verdict}", f.field, f.max_abs, f.at_step, f.tolerance);
+                }
+                for m in &r.branch_mismatches {
+                    println!("  {} branch `{}` first disagrees at step {}: recorded {}, got {}", m.check, m.field, m.step, m.expected, m.got);
+                }
+                println!("{}", if r.ok { "agreement within tolerance" } else { "DISAGREEMENT" });
+            }
+            Ok(if r.ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+        }
+        Command::Reward { command: RewardCommand::Check { file, env, lang, transitions, seed, json } } => {
+            let d = env_descriptor(&env)?;
+            let lang = match lang.as_deref() {
+                Some(l) => Lang::parse(l).expect("clap validated"),
+                None => {
+                    let ext = file.extension().and_then(|e| e.to_str()).unwrap_or("");
+                    Lang::from_extension(ext).with_context(|| format!("cannot tell the language of {} from its extension; pass --lang rust|as", file.display()))?
+                }
+            };
+            let source = std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
+            let sandbox = check::default_sandbox()?;
+            let opts = check::CheckOptions { transitions, seed, ..Default::default() };
+            let r = check::check(&Compiler::default(), &sandbox, &Snippet { lang, source }, d, opts);
+            if json {
+                let mut v = serde_json::to_value(&r)?;
+                if let Some(e) = &r.error {
+                    v["error"]["message"] = e.to_string().into();
+                }
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            } else {
+                print!("{}", check::render(&r));
+            }
+            Ok(if r.ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}

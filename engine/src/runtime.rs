@@ -342,6 +342,12 @@ impl TransitionBatch {
         &self.words
     }
 
+    /// Appends one record already in the ABI layout (`stride` words).
+    pub fn push_record(&mut self, record: &[f32]) {
+        assert_eq!(record.len(), self.layout.stride(), "record does not match the layout");
+        self.words.extend_from_slice(record);
+    }
+
     /// Appends one transition.
     pub fn push(&mut self, env_index: usize, flags: TransitionFlags, obs: &[f32], action: &[f32], next_obs: &[f32], quantities: &[f32]) {
         let l = self.layout;

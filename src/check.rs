@@ -1,0 +1,317 @@
+//! `dycot reward check`: is a snippet usable as a reward?
+//!
+//! Compiles and loads the snippet, runs it on transitions from a random policy in the real
+//! env (batched as training would), then on adversarial inputs generated from the env's
+//! descriptor (zeros, range bounds, huge values, NaN observations), and reports each
+//! component's statistics, fuel per transition and the first failure.
+
+use dycot_engine::{Compiler, Limits, RewardError, RewardInstance, RewardModule, Sandbox, Snippet, TransitionBatch};
+use dycot_envs::{ActionSpace, EnvDescriptor, Field, TransitionFlags, VecEnv};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+/// How much to exercise a snippet.
+#[derive(Debug, Clone, Copy)]
+pub struct CheckOptions {
+    /// Transitions from the random policy.
+    pub transitions: usize,
+    /// Vectorised envs (= batch size per call).
+    pub num_envs: usize,
+    /// Seed of envs and policy.
+    pub seed: u64,
+}
+
+impl Default for CheckOptions {
+    fn default() -> Self {
+        CheckOptions { transitions: 4096, num_envs: 16, seed: 0 }
+    }
+}
+
+/// Running min / mean / max of one output.
+#[derive(Debug, Clone, Serialize)]
+pub struct Stats {
+    /// Output name (`reward` or a component).
+    pub name: String,
+    /// Smallest value.
+    pub min: f64,
+    /// Mean value.
+    pub mean: f64,
+    /// Largest value.
+    pub max: f64,
+    #[serde(skip)]
+    sum: f64,
+    #[serde(skip)]
+    n: u64,
+}
+
+impl Stats {
+    fn new(name: &str) -> Self {
+        Stats { name: name.to_string(), min: f64::INFINITY, max: f64::NEG_INFINITY, mean: 0.0, sum: 0.0, n: 0 }
+    }
+
+    fn see(&mut self, v: f32) {
+        let v = f64::from(v);
+        self.min = self.min.min(v);
+        self.max = self.max.max(v);
+        self.sum += v;
+        self.n += 1;
+        self.mean = self.sum / self.n as f64;
+    }
+}
+
+/// Outcome of one probe set.
+#[derive(Debug, Clone, Serialize)]
+pub struct ProbeResult {
+    /// `random_policy`, `zeros`, `range_bounds`, `huge_values`, `nan_observations`.
+    pub name: &'static str,
+    /// Transitions evaluated.
+    pub transitions: usize,
+    /// Whether a failure here makes the reward unusable.
+    pub required: bool,
+    /// The failure, if any.
+    pub error: Option<RewardError>,
+    /// A robustness finding on an optional probe.
+    pub warning: Option<String>,
+}
+
+/// Everything `dycot reward check` reports.
+#[derive(Debug, Clone, Serialize)]
+pub struct CheckReport {
+    /// The reward is usable: it compiled, loaded and every required probe passed.
+    pub ok: bool,
+    /// Env id.
+    pub env: String,
+    /// Snippet language.
+    pub lang: &'static str,
+    /// Module hash (cache key), once compiled.
+    pub wasm_hash: Option<String>,
+    /// The module came from the cache.
+    pub cache_hit: bool,
+    /// Compile time in seconds (0 on a cache hit).
+    pub compile_seconds: f64,
+    /// Statistics over the random-policy transitions: the reward, then each component.
+    pub outputs: Vec<Stats>,
+    /// Mean fuel per transition over the random-policy batches.
+    pub fuel_per_transition: Option<f64>,
+    /// Each probe's outcome.
+    pub probes: Vec<ProbeResult>,
+    /// The failure that makes the reward unusable, if any.
+    pub error: Option<RewardError>,
+    /// Robustness findings that do not make it unusable.
+    pub warnings: Vec<String>,
+}
+
+/// Checks `snippet` against env `env`.
+pub fn check(compiler: &Compiler, sandbox: &Sandbox, snippet: &Snippet, env: &'static EnvDescriptor, opts: CheckOptions) -> CheckReport {
+    let mut report = CheckReport {
+        ok: false,
+        env: env.id.to_string(),
+        lang: snippet.lang.as_str(),
+        wasm_hash: None,
+        cache_hit: false,
+        compile_seconds: 0.0,
+        outputs: Vec::new(),
+        fuel_per_transition: None,
+        probes: Vec::new(),
+        error: None,
+        warnings: Vec::new(),
+    };
+    let compiled = match compiler.compile(snippet, env) {
+        Ok(c) => c,
+        Err(e) => {
+            report.error = Some(e);
+            return report;
+        }
+    };
+    report.wasm_hash = Some(compiled.hash.clone());
+    report.cache_hit = compiled.cache_hit;
+    report.compile_seconds = compiled.compile_seconds;
+    let module = match sandbox.load(&compiled, env) {
+        Ok(m) => m,
+        Err(e) => {
+            report.error = Some(e);
+            return report;
+        }
+    };
+    report.outputs = std::iter::once("reward").chain(module.components().iter().map(String::as_str)).map(Stats::new).collect();
+    let random = random_policy(&module, env, opts, &mut report);
+    report.probes.push(random);
+    for (name, required, batch) in adversarial(&module, env) {
+        report.probes.push(probe(&module, name, required, &batch, &mut report.warnings));
+    }
+    report.error = report.probes.iter().find(|p| p.required && p.error.is_some()).and_then(|p| p.error.clone());
+    report.ok = report.error.is_none();
+    report
+}
+
+fn random_action(space: &ActionSpace, rng: &mut ChaCha8Rng, out: &mut Vec<f32>) {
+    match space {
+        ActionSpace::Discrete { n, .. } => out.push(rng.random_range(0..*n) as f32),
+        ActionSpace::Continuous { dims } => {
+            for d in *dims {
+                let (lo, hi) = d.range.unwrap_or((-1.0, 1.0));
+                out.push(rng.random_range(lo..=hi) as f32);
+            }
+        }
+    }
+}
+
+fn random_policy(module: &RewardModule, env: &'static EnvDescriptor, opts: CheckOptions, report: &mut CheckReport) -> ProbeResult {
+    let n = opts.num_envs.max(1);
+    let mut result = ProbeResult { name: "random_policy", transitions: 0, required: true, error: None, warning: None };
+    let mut inst = match module.instantiate() {
+        Ok(i) => i,
+        Err(e) => {
+            result.error = Some(e);
+            return result;
+        }
+    };
+    let mut venv = VecEnv::new(n, opts.seed, || dycot_envs::make(env.id).expect("env exists"));
+    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5eed);
+    let (od, ad, qd) = (env.obs_dim(), env.action_dim(), env.quantity_dim());
+    let mut batch = TransitionBatch::new(module.layout());
+    let mut actions = Vec::with_capacity(n * ad);
+    let (mut fuel, mut fuel_n) = (0u64, 0usize);
+    while result.transitions < opts.transitions {
+        actions.clear();
+        for _ in 0..n {
+            random_action(&env.action, &mut rng, &mut actions);
+        }
+        let obs = venv.obs.clone();
+        venv.step(&actions);
+        batch.clear();
+        for i in 0..n {
+            batch.push(i, venv.flags[i], &obs[i * od..(i + 1) * od], &actions[i * ad..(i + 1) * ad], &venv.next_obs[i * od..(i + 1) * od], &venv.quantities[i * qd..(i + 1) * qd]);
+        }
+        match inst.evaluate(&batch) {
+            Ok(out) => {
+                for i in 0..out.len() {
+                    report.outputs[0].see(out.reward(i));
+                    for (s, v) in report.outputs[1..].iter_mut().zip(out.components(i)) {
+                        s.see(*v);
+                    }
+                }
+            }
+            Err(e) => {
+                result.error = Some(e);
+                break;
+            }
+        }
+        if let Some(f) = inst.last_fuel() {
+            fuel += f;
+            fuel_n += n;
+        }
+        result.transitions += n;
+    }
+    report.fuel_per_transition = (fuel_n > 0).then(|| fuel as f64 / fuel_n as f64);
+    result
+}
+
+/// Probe sets generated from the descriptor: name, whether required, batch.
+fn adversarial(module: &RewardModule, env: &EnvDescriptor) -> Vec<(&'static str, bool, TransitionBatch)> {
+    let all_flags = [
+        TransitionFlags { episode_start: true, terminated: false, truncated: false },
+        TransitionFlags { episode_start: false, terminated: false, truncated: false },
+        TransitionFlags { episode_start: false, terminated: true, truncated: false },
+        TransitionFlags { episode_start: false, terminated: false, truncated: true },
+    ];
+    let actions: Vec<Vec<f32>> = match env.action {
+        ActionSpace::Discrete { n, .. } => (0..n).map(|a| vec![a as f32]).collect(),
+        ActionSpace::Continuous { dims } => {
+            let at = |pick: fn((f64, f64)) -> f64| dims.iter().map(|d| pick(d.range.unwrap_or((-1.0, 1.0))) as f32).collect();
+            vec![at(|_| 0.0), at(|r| r.0), at(|r| r.1)]
+        }
+    };
+    let fill = |fields: &[Field], value: &dyn Fn(&Field, usize) -> f32| -> Vec<f32> {
+        fields.iter().enumerate().map(|(i, f)| value(f, i)).collect()
+    };
+    let make = |obs_value: &dyn Fn(&Field, usize) -> f32, q_value: &dyn Fn(&Field, usize) -> f32| {
+        let mut b = TransitionBatch::new(module.layout());
+        let (obs, q) = (fill(env.observation, obs_value), fill(env.quantities, q_value));
+        for (k, flags) in all_flags.iter().enumerate() {
+            for a in &actions {
+                b.push(k % 3, *flags, &obs, a, &obs, &q);
+            }
+        }
+        b
+    };
+    let low = |f: &Field, _: usize| f.range.map(|r| r.0 as f32).unwrap_or(-10.0);
+    let high = |f: &Field, _: usize| f.range.map(|r| r.1 as f32).unwrap_or(10.0);
+    let alternate = |f: &Field, i: usize| if i % 2 == 0 { low(f, i) } else { high(f, i) };
+    let mut bounds = make(&low, &low);
+    for w in [make(&high, &high), make(&alternate, &alternate)] {
+        extend(&mut bounds, &w);
+    }
+    vec![
+        ("zeros", true, make(&|_, _| 0.0, &|_, _| 0.0)),
+        ("range_bounds", true, bounds),
+        ("huge_values", false, make(&|_, i| if i % 2 == 0 { 1e6 } else { -1e6 }, &|_, _| 1e6)),
+        ("nan_observations", false, make(&|_, _| f32::NAN, &|_, _| 0.0)),
+    ]
+}
+
+fn extend(into: &mut TransitionBatch, from: &TransitionBatch) {
+    let stride = from.words().len() / from.len().max(1);
+    for rec in from.words().chunks_exact(stride) {
+        into.push_record(rec);
+    }
+}
+
+/// Runs one probe batch on a fresh instance. Traps fail the probe; invalid outputs fail a
+/// required probe and are warnings for an optional one.
+fn probe(module: &RewardModule, name: &'static str, required: bool, batch: &TransitionBatch, warnings: &mut Vec<String>) -> ProbeResult {
+    let mut result = ProbeResult { name, transitions: batch.len(), required, error: None, warning: None };
+    let run = |inst: &mut RewardInstance| inst.evaluate(batch).map(|_| ());
+    match module.instantiate().and_then(|mut i| run(&mut i)) {
+        Ok(()) => {}
+        Err(e @ RewardError::InvalidOutput { .. }) if !required => {
+            warnings.push(format!("{name}: {e}"));
+            result.warning = Some(e.to_string());
+        }
+        Err(e) => {
+            result.required = true;
+            result.error = Some(e);
+        }
+    }
+    result
+}
+
+/// A sandbox with the default limits, for the CLI.
+pub fn default_sandbox() -> Result<Sandbox, RewardError> {
+    Sandbox::new(Limits::default())
+}
+
+/// Prints the report for a person.
+pub fn render(report: &CheckReport) -> String {
+    let mut s = String::new();
+    let status = if report.ok { "OK: the reward is usable" } else { "FAILED: the reward is not usable" };
+    s.push_str(&format!("{status} (env {}, {})\n", report.env, report.lang));
+    if let Some(h) = &report.wasm_hash {
+        let how = if report.cache_hit { "cache hit".to_string() } else { format!("compiled in {:.2} s", report.compile_seconds) };
+        s.push_str(&format!("module {} ({how})\n", &h[..16]));
+    }
+    if !report.outputs.is_empty() && report.outputs[0].n > 0 {
+        s.push_str(&format!("{:<24} {:>12} {:>12} {:>12}\n", "output", "min", "mean", "max"));
+        for o in &report.outputs {
+            s.push_str(&format!("{:<24} {:>12.5} {:>12.5} {:>12.5}\n", o.name, o.min, o.mean, o.max));
+        }
+    }
+    if let Some(f) = report.fuel_per_transition {
+        s.push_str(&format!("fuel per transition: {f:.0}\n"));
+    }
+    for p in &report.probes {
+        let verdict = match (&p.error, &p.warning) {
+            (Some(e), _) => format!("FAILED: {e}"),
+            (None, Some(w)) => format!("warning: {w}"),
+            (None, None) => "ok".to_string(),
+        };
+        s.push_str(&format!("probe {:<18} {:>6} transitions  {verdict}\n", p.name, p.transitions));
+    }
+    if let Some(e) = &report.error {
+        if report.probes.iter().all(|p| p.error.is_none()) {
+            s.push_str(&format!("error ({}): {e}\n", e.kind()));
+        }
+    }
+    s
+}

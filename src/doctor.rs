@@ -1,0 +1,68 @@
+//! `dycot doctor`: which toolchains this machine has, and how to install what is missing.
+
+use dycot_engine::toolchain::{self, Probe, ASC_INSTALL_HINT, RUST_INSTALL_HINT};
+use serde::Serialize;
+
+/// One required piece of the toolchain, with every candidate probed.
+#[derive(Debug, Clone, Serialize)]
+pub struct Requirement {
+    /// What it is for.
+    pub name: &'static str,
+    /// The candidates, in probe order.
+    pub candidates: Vec<Probe>,
+    /// The candidate that will be used.
+    pub selected: Option<String>,
+    /// The command that installs it, shown when none is usable.
+    pub install: &'static str,
+}
+
+/// The whole report.
+#[derive(Debug, Clone, Serialize)]
+pub struct DoctorReport {
+    /// Every requirement is met.
+    pub ok: bool,
+    /// Each requirement.
+    pub requirements: Vec<Requirement>,
+}
+
+/// Probes everything.
+pub fn diagnose() -> DoctorReport {
+    let req = |name, candidates: Vec<Probe>, install| {
+        let selected = candidates.iter().find(|p| p.usable).map(|p| p.path.display().to_string());
+        Requirement { name, candidates, selected, install }
+    };
+    let requirements = vec![
+        req("Rust compiler for wasm32-unknown-unknown (Rust reward snippets)", toolchain::probe_rust_all(), RUST_INSTALL_HINT),
+        req("AssemblyScript compiler (AssemblyScript reward snippets)", toolchain::probe_asc_all(), ASC_INSTALL_HINT),
+    ];
+    DoctorReport { ok: requirements.iter().all(|r| r.selected.is_some()), requirements }
+}
+
+/// Renders the report for a person.
+pub fn render(r: &DoctorReport) -> String {
+    let mut s = String::new();
+    for req in &r.requirements {
+        let mark = if req.selected.is_some() { "ok     " } else { "MISSING" };
+        s.push_str(&format!("[{mark}] {}\n", req.name));
+        for c in &req.candidates {
+            let used = req.selected.as_deref() == Some(&c.path.display().to_string()) && c.usable;
+            let state = if c.usable { if used { "used" } else { "usable" } } else { "no" };
+            s.push_str(&format!("    {:<7} {:<18} {}", state, c.source, c.path.display()));
+            if let Some(v) = &c.version {
+                s.push_str(&format!("  ({v})"));
+            }
+            if !c.targets.is_empty() {
+                s.push_str(&format!("  targets: {}", c.targets.join(", ")));
+            }
+            if let Some(p) = &c.problem {
+                s.push_str(&format!("  -- {p}"));
+            }
+            s.push('\n');
+        }
+        if req.selected.is_none() {
+            s.push_str(&format!("    install with: {}\n", req.install));
+        }
+    }
+    s.push_str(if r.ok { "all toolchains present\n" } else { "some toolchains are missing (see above); `bash scripts/bootstrap.sh` installs them\n" });
+    s
+}
