@@ -84,6 +84,7 @@ const RUST_FLAGS: &[&str] = &[
     "-Cdebuginfo=0",
     "-Cstrip=debuginfo",
     "-Ccodegen-units=1",
+    "-Ctarget-feature=+bulk-memory,+nontrapping-fptoint,+sign-ext,+mutable-globals,+simd128",
     "-Clink-arg=-zstack-size=262144",
     "-Awarnings",
     "--error-format=json",

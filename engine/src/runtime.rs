@@ -88,6 +88,12 @@ const POOL_INSTANCES: u32 = 256;
 impl Sandbox {
     /// A sandbox with `limits`; uses the pooling allocator where the host allows it.
     pub fn new(limits: Limits) -> Result<Self, RewardError> {
+        Self::with_pooling(limits, true)
+    }
+
+    /// A sandbox with `limits`, with (where the host allows it) or without the pooling
+    /// instance allocator.
+    pub fn with_pooling(limits: Limits, want_pooling: bool) -> Result<Self, RewardError> {
         let build = |pooling: bool| {
             let mut c = Config::new();
             c.consume_fuel(limits.fuel_per_transition.is_some())
@@ -105,8 +111,8 @@ impl Sandbox {
             }
             Engine::new(&c)
         };
-        let (engine, pooling) = match build(true) {
-            Ok(e) => (e, true),
+        let (engine, pooling) = match build(want_pooling) {
+            Ok(e) => (e, want_pooling),
             Err(_) => (build(false).map_err(|e| RewardError::Abi { detail: format!("cannot configure wasmtime: {e}") })?, false),
         };
         let ticker = limits.deadline.map(|_| {
@@ -534,10 +540,8 @@ impl RewardInstance {
             if !fits(self.input_ptr, in_bytes) || !fits(self.output_ptr, out_bytes) {
                 return Err(RewardError::Abi { detail: "guest buffers lie outside its memory".into() });
             }
-            let dst = &mut mem[self.input_ptr..self.input_ptr + in_bytes];
-            for (d, w) in dst.chunks_exact_mut(4).zip(batch.words()) {
-                d.copy_from_slice(&w.to_le_bytes());
-            }
+            // wasm memory is little-endian, like every host wasmtime runs on with Cranelift here.
+            mem[self.input_ptr..self.input_ptr + in_bytes].copy_from_slice(bytemuck::cast_slice(batch.words()));
         }
         let budget = limits.fuel_per_transition.map(|f| f.saturating_mul(n as u64).saturating_add(10_000));
         self.arm(budget.unwrap_or(0));
@@ -550,10 +554,9 @@ impl RewardInstance {
             return Err(RewardError::Abi { detail: format!("dycot_compute returned {rc}") });
         }
         let mem = self.memory.data(&self.store);
-        self.outputs.clear();
-        self.outputs.extend(
-            mem[self.output_ptr..self.output_ptr + out_bytes].chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
-        );
+        let bytes = &mem[self.output_ptr..self.output_ptr + out_bytes];
+        self.outputs.resize(n * stride_out, 0.0);
+        bytemuck::cast_slice_mut::<f32, u8>(&mut self.outputs).copy_from_slice(bytes);
         Ok(Outputs { data: &self.outputs, stride: stride_out })
     }
 
@@ -585,6 +588,10 @@ fn ticks(d: Duration) -> u64 {
 
 /// Checks each reward and component is finite and within `max_abs`.
 fn validate(out: &Outputs<'_>, components: &[String], max_abs: f32) -> Result<(), RewardError> {
+    // Fast path: one pass over all values (NaN fails `<=`).
+    if out.data.iter().all(|v| v.abs() <= max_abs) {
+        return Ok(());
+    }
     for i in 0..out.len() {
         let check = |v: f32, what: &str| -> Result<(), RewardError> {
             let invalid = if v.is_nan() {

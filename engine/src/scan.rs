@@ -191,6 +191,68 @@ fn component_name(args: TokenStream, line: usize, info: &mut SnippetInfo) -> Res
     Ok(())
 }
 
+/// Rewrites method calls `.min(arg)` / `.max(arg)` (with an argument; iterator `min()` is
+/// left alone) to the prelude's `guest_min_` / `guest_max_`, keeping every other byte, so
+/// lines and columns are unchanged apart from those names. Works on tokens: comments and
+/// strings are untouched.
+///
+/// Calls `.add("name", …)` and `.get("name")` naming a declared component become
+/// `.add_at(INDEX, …)` / `.get_at(INDEX)`, so no string comparison runs per transition.
+pub(crate) fn rust_route_calls(source: &str, components: &[String]) -> String {
+    let Ok(stream) = TokenStream::from_str(source) else { return source.to_string() };
+    let mut spots: Vec<(usize, usize, usize, String)> = Vec::new(); // (line, column, len, replacement)
+    collect_calls(stream, components, &mut spots);
+    if spots.is_empty() {
+        return source.to_string();
+    }
+    let mut lines: Vec<String> = source.split('\n').map(str::to_string).collect();
+    spots.sort();
+    for (line, col, len, repl) in spots.into_iter().rev() {
+        let Some(text) = lines.get_mut(line - 1) else { continue };
+        // proc-macro2 columns count chars; convert to byte offsets.
+        let mut idx = text.char_indices().map(|(b, _)| b).chain(std::iter::once(text.len()));
+        let (Some(at), Some(end)) = (idx.nth(col), text.char_indices().map(|(b, _)| b).chain(std::iter::once(text.len())).nth(col + len)) else {
+            continue;
+        };
+        text.replace_range(at..end, &repl);
+    }
+    lines.join("\n")
+}
+
+fn collect_calls(stream: TokenStream, components: &[String], spots: &mut Vec<(usize, usize, usize, String)>) {
+    let tokens: Vec<TokenTree> = stream.into_iter().collect();
+    for (i, tt) in tokens.iter().enumerate() {
+        if let TokenTree::Group(g) = tt {
+            collect_calls(g.stream(), components, spots);
+            continue;
+        }
+        let Some(name) = ident_name(tt) else { continue };
+        let dotted = i > 0 && is_punct(tokens.get(i - 1), '.');
+        let Some(TokenTree::Group(args)) = tokens.get(i + 1) else { continue };
+        if !dotted || args.delimiter() != Delimiter::Parenthesis || args.stream().is_empty() {
+            continue;
+        }
+        let start = tt.span().start();
+        match name.as_str() {
+            "min" | "max" => spots.push((start.line, start.column, 3, format!("guest_{name}_"))),
+            "add" | "get" => {
+                // `.add("name"` -> `.add_at(3`: replace from the method name to the end of the literal.
+                let Some(TokenTree::Literal(lit)) = args.stream().into_iter().next() else { continue };
+                let text = lit.to_string();
+                let Some(component) = text.strip_prefix('"').and_then(|t| t.strip_suffix('"')) else { continue };
+                let Some(index) = components.iter().position(|c| c == component) else { continue };
+                let (end, lit_start) = (lit.span().end(), lit.span().start());
+                if lit_start.line != start.line || end.line != start.line {
+                    continue;
+                }
+                let len = end.column - start.column;
+                spots.push((start.line, start.column, len, format!("{name}_at({index}")));
+            }
+            _ => {}
+        }
+    }
+}
+
 /// Identifiers refused in AssemblyScript snippets.
 const AS_BANNED: &[(&str, &str)] = &[
     ("import", "imports other files or host functions"),
@@ -251,9 +313,11 @@ pub fn scan_assemblyscript(source: &str) -> Result<SnippetInfo, RewardError> {
     Ok(info)
 }
 
-/// Rewrites every call `abort(` in AssemblyScript code (not in strings or comments) to
-/// `__dycot_abort_at(LINE + offset, ` so that explicit aborts report their line.
-pub(crate) fn as_locate_aborts(source: &str, line_offset: u32) -> String {
+/// Rewrites AssemblyScript calls on tokens (strings and comments are untouched):
+/// `abort(` becomes `__dycot_abort_at(LINE + offset, ` so explicit aborts report their line,
+/// and `.add("name"` / `.get("name"` of a declared component become `.add_at(INDEX` /
+/// `.get_at(INDEX`, so no string comparison runs per transition.
+pub(crate) fn as_rewrite_calls(source: &str, line_offset: u32, components: &[String]) -> String {
     let Ok(tokens) = lex_as(source) else { return source.to_string() };
     let chars: Vec<char> = source.chars().collect();
     let mut out = String::with_capacity(source.len() + 64);
@@ -268,6 +332,19 @@ pub(crate) fn as_locate_aborts(source: &str, line_offset: u32) -> String {
             let l = *line as u32 + line_offset;
             out.push_str(&if empty { format!("__dycot_abort_at({l}") } else { format!("__dycot_abort_at({l}, ") });
             copied = paren + 1;
+        }
+        if (tok == "add" || tok == "get") && called && member {
+            let lit = tokens.get(i + 2).and_then(|t| t.0.strip_prefix('\u{0}').map(|name| (name, t)));
+            let after = tokens.get(i + 3);
+            if let (Some((name, _)), Some(next)) = (lit, after) {
+                if let Some(index) = components.iter().position(|c| c == name) {
+                    if next.0 == "," || next.0 == ")" {
+                        out.extend(&chars[copied..*start]);
+                        out.push_str(&format!("{tok}_at({index}"));
+                        copied = next.2;
+                    }
+                }
+            }
         }
     }
     out.extend(&chars[copied..]);
@@ -411,6 +488,22 @@ mod tests {
         let info = scan_rust(src).unwrap();
         assert_eq!(info.components, vec!["upright", "centered"]);
         assert!(info.has_state);
+    }
+
+    #[test]
+    fn min_max_calls_are_routed_on_tokens_only() {
+        let src = "let a = x.min(y); // x.min(z) in a comment\nlet s = \"b.max(c)\"; let m = it.min(); let n = (p).max(q.min(r));";
+        let out = rust_route_calls(src, &[]);
+        assert_eq!(
+            out,
+            "let a = x.guest_min_(y); // x.min(z) in a comment\nlet s = \"b.max(c)\"; let m = it.min(); let n = (p).guest_max_(q.guest_min_(r));"
+        );
+        let comps = ["up".to_string(), "é".to_string()];
+        let src = "c.add(\"up\", 1.0); c.add( \"é\" , 2.0); let v = c.get(\"up\") + c.get(\"other\") + t.obs.get(2);";
+        assert_eq!(
+            rust_route_calls(src, &comps),
+            "c.add_at(0, 1.0); c.add_at(1 , 2.0); let v = c.get_at(0) + c.get(\"other\") + t.obs.get(2);"
+        );
     }
 
     #[test]

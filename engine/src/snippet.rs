@@ -200,11 +200,25 @@ pub fn assemble_rust(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> As
     w(&mut p, "pub struct Components { values: [f32; COMPONENT_NAMES.len()] }");
     w(&mut p, "impl Components {");
     w(&mut p, "    /// Adds `value` to component `name` (a string literal).");
-    w(&mut p, "    #[inline(always)] pub fn add(&mut self, name: &str, value: f32) { match COMPONENT_NAMES.iter().position(|n| *n == name) { Some(i) => self.values[i] += value, None => panic!(\"unknown component {}\", name) } }");
+    w(&mut p, "    #[inline(always)] pub fn add(&mut self, name: &str, value: f32) { match component_index(name) { Some(i) => self.values[i] += value, None => panic!(\"unknown component {}\", name) } }");
     w(&mut p, "    /// The current value of component `name` (0 if not added yet).");
-    w(&mut p, "    #[inline(always)] pub fn get(&self, name: &str) -> f32 { COMPONENT_NAMES.iter().position(|n| *n == name).map(|i| self.values[i]).unwrap_or(0.0) }");
+    w(&mut p, "    #[inline(always)] pub fn get(&self, name: &str) -> f32 { match component_index(name) { Some(i) => self.values[i], None => 0.0 } }");
+    w(&mut p, "    #[doc(hidden)] #[inline(always)] pub fn add_at(&mut self, i: usize, value: f32) { self.values[i] += value }");
+    w(&mut p, "    #[doc(hidden)] #[inline(always)] pub fn get_at(&self, i: usize) -> f32 { self.values[i] }");
     w(&mut p, "}");
+    // A `match` on string literals folds to a constant index once `add` is inlined.
+    let arms: String = info.components.iter().enumerate().map(|(i, c)| format!("{c:?} => Some({i}), ")).collect();
+    w(&mut p, &format!("#[inline(always)] fn component_index(name: &str) -> Option<usize> {{ match name {{ {arms}_ => None }} }}"));
+    w(&mut p, "/// `min`/`max` with Rust's semantics (a NaN argument yields the other one), written so that");
+    w(&mut p, "/// they compile to inline selects instead of libm calls on wasm. The host routes");
+    w(&mut p, "/// `x.min(y)` / `x.max(y)` in snippets here.");
+    w(&mut p, "pub trait GuestMinMax: Sized { fn guest_min_(self, o: Self) -> Self; fn guest_max_(self, o: Self) -> Self; }");
+    w(&mut p, "impl GuestMinMax for f32 { #[inline(always)] fn guest_min_(self, o: f32) -> f32 { if self.is_nan() { o } else if o.is_nan() || self < o { self } else { o } } #[inline(always)] fn guest_max_(self, o: f32) -> f32 { if self.is_nan() { o } else if o.is_nan() || self > o { self } else { o } } }");
+    w(&mut p, "impl GuestMinMax for f64 { #[inline(always)] fn guest_min_(self, o: f64) -> f64 { if self.is_nan() { o } else if o.is_nan() || self < o { self } else { o } } #[inline(always)] fn guest_max_(self, o: f64) -> f64 { if self.is_nan() { o } else if o.is_nan() || self > o { self } else { o } } }");
+    w(&mut p, "macro_rules! guest_ord_minmax { ($($t:ty)*) => { $(impl GuestMinMax for $t { #[inline(always)] fn guest_min_(self, o: $t) -> $t { core::cmp::min(self, o) } #[inline(always)] fn guest_max_(self, o: $t) -> $t { core::cmp::max(self, o) } })* } }");
+    w(&mut p, "guest_ord_minmax!(i8 i16 i32 i64 i128 isize u8 u16 u32 u64 u128 usize);");
     w(&mut p, "// ---- reward snippet ----");
+    let snippet = &crate::scan::rust_route_calls(snippet, &info.components);
 
     let state_decl = if info.has_state { "" } else { "#[derive(Default)] struct State;\n" };
     let call = if info.has_state {
@@ -358,6 +372,8 @@ pub fn assemble_assemblyscript(d: &EnvDescriptor, info: &SnippetInfo, snippet: &
     w(&mut p, "  add(name: string, value: f32): void { const i = __component_index(name); if (i < 0) abort(\"unknown component \" + name); const a = this.base + (<usize>(i + 1) << 2); store<f32>(a, load<f32>(a) + value); }");
     w(&mut p, "  /** The current value of component `name` (0 if not added yet). */");
     w(&mut p, "  get(name: string): f32 { const i = __component_index(name); return i < 0 ? 0 : load<f32>(this.base + (<usize>(i + 1) << 2)); }");
+    w(&mut p, "  @inline add_at(i: i32, value: f32): void { const a = this.base + (<usize>(i + 1) << 2); store<f32>(a, load<f32>(a) + value); }");
+    w(&mut p, "  @inline get_at(i: i32): f32 { return load<f32>(this.base + (<usize>(i + 1) << 2)); }");
     w(&mut p, "}");
     let mut idx = String::from("function __component_index(name: string): i32 {\n");
     for (i, c) in info.components.iter().enumerate() {
@@ -425,5 +441,5 @@ export function dycot_compute(n: i32): i32 {{
     );
     let _ = HEADER_WORDS;
     let offset = p.lines().count() as u32;
-    place(p, &crate::scan::as_locate_aborts(snippet, offset), glue)
+    place(p, &crate::scan::as_rewrite_calls(snippet, offset, &info.components), glue)
 }

@@ -1,0 +1,229 @@
+//! Sandbox speed: ns per transition of a typical shaping reward (24-float observation,
+//! exp/tanh/sqrt terms) natively and in wasm under each limit configuration, snippet compile
+//! time, and instance creation time. Prints one JSON object.
+//!
+//! `cargo run --release --example bench_sandbox`
+
+use std::time::{Duration, Instant};
+
+use dycot_engine::{CompileLimits, Compiler, Limits, RewardModule, Sandbox, Snippet, TransitionBatch};
+use dycot_envs::{ActionSpace, EnvDescriptor, Field, SuccessCriterion, TransitionFlags};
+use rand::{Rng, SeedableRng};
+
+const fn f(name: &'static str) -> Field {
+    Field::unbounded(name, "benchmark field", "-")
+}
+
+/// BipedalWalker's observation layout (24 values), as a benchmark env.
+static BENCH_ENV: EnvDescriptor = EnvDescriptor {
+    id: "bench24",
+    reference: "benchmark layout shaped like BipedalWalker-v3",
+    task: "benchmark",
+    observation: &[
+        f("hull_angle"), f("hull_angular_velocity"), f("vel_x"), f("vel_y"),
+        f("hip1_angle"), f("hip1_speed"), f("knee1_angle"), f("knee1_speed"), f("leg1_contact"),
+        f("hip2_angle"), f("hip2_speed"), f("knee2_angle"), f("knee2_speed"), f("leg2_contact"),
+        f("lidar0"), f("lidar1"), f("lidar2"), f("lidar3"), f("lidar4"),
+        f("lidar5"), f("lidar6"), f("lidar7"), f("lidar8"), f("lidar9"),
+    ],
+    action: ActionSpace::Continuous { dims: &[f("hip1"), f("knee1"), f("hip2"), f("knee2")] },
+    quantities: &[f("progress"), f("fell")],
+    max_episode_steps: 1600,
+    fitness: "benchmark",
+    success: SuccessCriterion { description: "benchmark", fitness_threshold: 0.0 },
+    builtin_reward: "benchmark",
+};
+
+const SNIPPET: &str = r#"fn compute_reward(t: &Transition, c: &mut Components) -> f32 {
+    c.add("forward", 2.0 * t.vel_x().tanh());
+    c.add("upright", (-4.0 * t.hull_angle() * t.hull_angle()).exp());
+    let a = t.action.values();
+    let torque = a[0] * a[0] + a[1] * a[1] + a[2] * a[2] + a[3] * a[3];
+    c.add("energy", -0.05 * torque.sqrt());
+    let mut lidar_min = 1.0f32;
+    for i in 14..24 {
+        lidar_min = lidar_min.min(t.next.get(i));
+    }
+    c.add("clearance", 0.1 * (lidar_min - 0.2).tanh());
+    c.add("gait", 0.05 * (t.leg1_contact() - t.leg2_contact()).abs());
+    c.add("progress", t.progress() - 0.5 * (t.next.hull_angular_velocity() - t.obs.hull_angular_velocity()).abs());
+    c.get("forward") + c.get("upright") + c.get("energy") + c.get("clearance") + c.get("gait") + c.get("progress")
+}
+"#;
+
+/// The same reward, native. Writes reward + 6 components per transition like the guest.
+#[inline(never)]
+fn native_batch(words: &[f32], stride: usize, out: &mut [f32]) {
+    for (rec, o) in words.chunks_exact(stride).zip(out.chunks_exact_mut(7)) {
+        let obs = &rec[4..28];
+        let a = &rec[28..32];
+        let next = &rec[32..56];
+        let q = &rec[56..58];
+        let forward = 2.0 * next[2].tanh();
+        let upright = (-4.0 * next[0] * next[0]).exp();
+        let torque = a[0] * a[0] + a[1] * a[1] + a[2] * a[2] + a[3] * a[3];
+        let energy = -0.05 * torque.sqrt();
+        let mut lidar_min = 1.0f32;
+        for v in &next[14..24] {
+            lidar_min = lidar_min.min(*v);
+        }
+        let clearance = 0.1 * (lidar_min - 0.2).tanh();
+        let gait = 0.05 * (next[8] - next[13]).abs();
+        let progress = q[0] - 0.5 * (next[1] - obs[1]).abs();
+        o[1..].copy_from_slice(&[forward, upright, energy, clearance, gait, progress]);
+        o[0] = forward + upright + energy + clearance + gait + progress;
+    }
+}
+
+fn batch(module: &RewardModule, n: usize, seed: u64) -> TransitionBatch {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut b = TransitionBatch::new(module.layout());
+    let mut v = |k: usize| (0..k).map(|_| rng.random_range(-1.0f32..1.0)).collect::<Vec<_>>();
+    for i in 0..n {
+        let flags = TransitionFlags { episode_start: i % 500 == 0, terminated: false, truncated: false };
+        b.push(i % 16, flags, &v(24), &v(4), &v(24), &v(2));
+    }
+    b
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+/// Median over 7 runs of ns per transition, evaluating `total` transitions in batches of `n`.
+fn wasm_ns(module: &RewardModule, n: usize, total: usize) -> f64 {
+    let mut inst = module.instantiate().unwrap();
+    let b = batch(module, n, 1);
+    let calls = (total / n).max(1);
+    inst.evaluate(&b).unwrap();
+    median(
+        (0..7)
+            .map(|_| {
+                let t = Instant::now();
+                for _ in 0..calls {
+                    std::hint::black_box(inst.evaluate(&b).unwrap().reward(0));
+                }
+                t.elapsed().as_nanos() as f64 / (calls * n) as f64
+            })
+            .collect(),
+    )
+}
+
+fn main() {
+    let total = 1 << 20;
+    let compiler = Compiler::new(None, CompileLimits::default());
+    let env: &'static EnvDescriptor = &BENCH_ENV;
+    let compiled = compiler.compile(&Snippet::rust(SNIPPET), env).expect("benchmark snippet compiles");
+    if let Some(path) = std::env::var_os("DYCOT_BENCH_DUMP") {
+        std::fs::write(path, compiled.wasm.as_slice()).unwrap();
+        return;
+    }
+
+    let configs = [
+        ("fuel_and_epoch", Limits::default()),
+        ("epoch_only", Limits { fuel_per_transition: None, ..Limits::default() }),
+        ("fuel_only", Limits { deadline: None, ..Limits::default() }),
+        ("no_cpu_limit", Limits { fuel_per_transition: None, deadline: None, ..Limits::default() }),
+    ];
+    let mut wasm = serde_json::Map::new();
+    let mut check_module = None;
+    for (name, limits) in configs {
+        let sb = Sandbox::new(limits).unwrap();
+        let m = sb.load(&compiled, env).unwrap();
+        let row = serde_json::json!({
+            "per_call_1": wasm_ns(&m, 1, total / 16),
+            "batched_64": wasm_ns(&m, 64, total),
+            "batched_1024": wasm_ns(&m, 1024, total),
+        });
+        wasm.insert(name.to_string(), row);
+        check_module.get_or_insert((sb, m));
+    }
+
+    // Host-side cost of one call (copy in, call, copy out, validate) with a trivial reward.
+    let trivial = compiler.compile(&Snippet::rust("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { t.vel_x() }\n"), env).unwrap();
+    let host_overhead = {
+        let sb = Sandbox::new(Limits::default()).unwrap();
+        wasm_ns(&sb.load(&trivial, env).unwrap(), 1024, total)
+    };
+
+    // Native, on the same records, and a cross-check that both compute the same numbers.
+    let (_sb, m) = check_module.unwrap();
+    let b = batch(&m, 1024, 1);
+    let stride = m.layout().stride();
+    let mut out = vec![0f32; 1024 * 7];
+    let native = median(
+        (0..7)
+            .map(|_| {
+                let t = Instant::now();
+                for _ in 0..total / 1024 {
+                    native_batch(std::hint::black_box(b.words()), stride, &mut out);
+                    std::hint::black_box(&out);
+                }
+                t.elapsed().as_nanos() as f64 / total as f64
+            })
+            .collect(),
+    );
+    let mut inst = m.instantiate().unwrap();
+    let o = inst.evaluate(&b).unwrap();
+    let max_diff = (0..1024).map(|i| (o.reward(i) - out[i * 7]).abs()).fold(0f32, f32::max);
+
+    // Compile time: distinct snippets (a comment changes the hash), then a cache hit.
+    let dir = std::env::temp_dir().join(format!("dycot-bench-cache-{}", std::process::id()));
+    let cached = Compiler::new(Some(dir.clone()), CompileLimits::default());
+    let compile_s: Vec<f64> = (0..9)
+        .map(|i| {
+            let s = Snippet::rust(format!("// variant {i} {}\n{SNIPPET}", std::process::id()));
+            let t = Instant::now();
+            let c = cached.compile(&s, env).unwrap();
+            assert!(!c.cache_hit);
+            t.elapsed().as_secs_f64()
+        })
+        .collect();
+    let hit = {
+        let s = Snippet::rust(format!("// variant 0 {}\n{SNIPPET}", std::process::id()));
+        let t = Instant::now();
+        let c = cached.compile(&s, env).unwrap();
+        assert!(c.cache_hit);
+        t.elapsed().as_secs_f64()
+    };
+    let _ = std::fs::remove_dir_all(&dir);
+
+    let instantiate_us = |pooling: bool| {
+        let sb = Sandbox::with_pooling(Limits::default(), pooling).unwrap();
+        let m = sb.load(&compiled, env).unwrap();
+        for _ in 0..100 {
+            drop(m.instantiate().unwrap());
+        }
+        let n = 2000;
+        let t = Instant::now();
+        for _ in 0..n {
+            drop(std::hint::black_box(m.instantiate().unwrap()));
+        }
+        (t.elapsed() / n, sb.pooling())
+    };
+    let (pool_t, pooled) = instantiate_us(true);
+    let (demand_t, _) = instantiate_us(false);
+    let us = |d: Duration| d.as_secs_f64() * 1e6;
+
+    let default_1024 = wasm["fuel_and_epoch"]["batched_1024"].as_f64().unwrap();
+    let epoch_1024 = wasm["epoch_only"]["batched_1024"].as_f64().unwrap();
+    let report = serde_json::json!({
+        "benchmark": "sandbox",
+        "reward": "24-float obs shaping reward: tanh, exp, sqrt, min over 10 lidar values, 6 components",
+        "transitions_per_measurement": total,
+        "native_ns_per_transition": native,
+        "wasm_ns_per_transition": wasm,
+        "ratio_wasm_batched_1024_to_native": {
+            "fuel_and_epoch": default_1024 / native,
+            "epoch_only": epoch_1024 / native,
+        },
+        "max_abs_diff_wasm_vs_native": max_diff,
+        "trivial_reward_batched_1024_ns": host_overhead,
+        "fuel_per_transition": inst.last_fuel().map(|f| f as f64 / 1024.0),
+        "compile_seconds": { "median": median(compile_s.clone()), "min": compile_s.iter().cloned().fold(f64::MAX, f64::min), "max": compile_s.iter().cloned().fold(0.0, f64::max), "cache_hit": hit },
+        "instantiate_us": { "pooling": us(pool_t), "pooling_active": pooled, "on_demand": us(demand_t) },
+        "wasm_module_bytes": compiled.wasm.len(),
+    });
+    println!("{}", serde_json::to_string_pretty(&report).unwrap());
+}
