@@ -51,6 +51,23 @@ const SNIPPET: &str = r#"fn compute_reward(t: &Transition, c: &mut Components) -
 }
 "#;
 
+const SNIPPET_AS: &str = r#"function compute_reward(t: Transition, c: Components): f32 {
+  c.add("forward", 2.0 * Mathf.tanh(t.vel_x()));
+  c.add("upright", Mathf.exp(-4.0 * t.hull_angle() * t.hull_angle()));
+  const a = t.action;
+  const torque = a.get(0) * a.get(0) + a.get(1) * a.get(1) + a.get(2) * a.get(2) + a.get(3) * a.get(3);
+  c.add("energy", -0.05 * Mathf.sqrt(torque));
+  let lidar_min: f32 = 1.0;
+  for (let i = 14; i < 24; i++) {
+    lidar_min = Mathf.min(lidar_min, t.next.get(i));
+  }
+  c.add("clearance", 0.1 * Mathf.tanh(lidar_min - 0.2));
+  c.add("gait", 0.05 * Mathf.abs(t.leg1_contact() - t.leg2_contact()));
+  c.add("progress", t.progress() - 0.5 * Mathf.abs(t.next.hull_angular_velocity() - t.obs.hull_angular_velocity()));
+  return c.get("forward") + c.get("upright") + c.get("energy") + c.get("clearance") + c.get("gait") + c.get("progress");
+}
+"#;
+
 /// The same reward, native. Writes reward + 6 components per transition like the guest.
 #[inline(never)]
 fn native_batch(words: &[f32], stride: usize, out: &mut [f32]) {
@@ -140,6 +157,15 @@ fn main() {
         check_module.get_or_insert((sb, m));
     }
 
+    // The same reward in AssemblyScript, default limits.
+    let t = Instant::now();
+    let compiled_as = compiler.compile(&Snippet::assemblyscript(SNIPPET_AS), env).expect("AS benchmark snippet compiles");
+    let as_compile_s = t.elapsed().as_secs_f64();
+    let as_ns = {
+        let sb = Sandbox::new(Limits::default()).unwrap();
+        wasm_ns(&sb.load(&compiled_as, env).unwrap(), 1024, total)
+    };
+
     // Host-side cost of one call (copy in, call, copy out, validate) with a trivial reward.
     let trivial = compiler.compile(&Snippet::rust("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { t.vel_x() }\n"), env).unwrap();
     let host_overhead = {
@@ -220,6 +246,7 @@ fn main() {
         },
         "max_abs_diff_wasm_vs_native": max_diff,
         "trivial_reward_batched_1024_ns": host_overhead,
+        "assemblyscript": { "batched_1024_fuel_and_epoch_ns": as_ns, "ratio_to_native": as_ns / native, "compile_seconds": as_compile_s },
         "fuel_per_transition": inst.last_fuel().map(|f| f as f64 / 1024.0),
         "compile_seconds": { "median": median(compile_s.clone()), "min": compile_s.iter().cloned().fold(f64::MAX, f64::min), "max": compile_s.iter().cloned().fold(0.0, f64::max), "cache_hit": hit },
         "instantiate_us": { "pooling": us(pool_t), "pooling_active": pooled, "on_demand": us(demand_t) },
