@@ -238,7 +238,7 @@ fn adversarial(module: &RewardModule, env: &EnvDescriptor) -> Vec<(&'static str,
     };
     let low = |f: &Field, _: usize| f.range.map(|r| r.0 as f32).unwrap_or(-10.0);
     let high = |f: &Field, _: usize| f.range.map(|r| r.1 as f32).unwrap_or(10.0);
-    let alternate = |f: &Field, i: usize| if i % 2 == 0 { low(f, i) } else { high(f, i) };
+    let alternate = |f: &Field, i: usize| if i.is_multiple_of(2) { low(f, i) } else { high(f, i) };
     let mut bounds = make(&low, &low);
     for w in [make(&high, &high), make(&alternate, &alternate)] {
         extend(&mut bounds, &w);

@@ -4,5 +4,8 @@
 //! the toolchains ([`doctor`]) and the command line (`src/main.rs`, thin glue over these
 //! modules and the `dycot-engine` / `dycot-envs` crates).
 
+#![warn(missing_docs)]
+
 pub mod check;
 pub mod doctor;
+pub mod ppo;

@@ -7,6 +7,8 @@
 //! and execution under fuel, memory, stack and deadline limits ([`runtime`]). Every failure
 //! is a [`RewardError`]. It does not know about PPO, LLMs or the search loop.
 
+#![warn(missing_docs)]
+
 pub mod abi;
 pub mod compile;
 pub mod error;

@@ -116,10 +116,8 @@ fn walk_rust(stream: TokenStream, info: &mut SnippetInfo, in_use: &mut bool) -> 
                             return Err(reject("mod x;", line, "out-of-line modules read host files"));
                         }
                     }
-                    "struct" | "enum" | "type" => {
-                        if next.and_then(ident_name).as_deref() == Some("State") {
-                            info.has_state = true;
-                        }
+                    "struct" | "enum" | "type" if next.and_then(ident_name).as_deref() == Some("State") => {
+                        info.has_state = true;
                     }
                     "add" if i > 0 && is_punct(tokens.get(i - 1), '.') => {
                         if let Some(TokenTree::Group(g)) = next {

@@ -5,6 +5,8 @@
 //! and tools are generated from) and replay of reference trajectories ([`golden`]). It knows
 //! nothing about WebAssembly, PPO or LLMs.
 
+#![warn(missing_docs)]
+
 pub mod cartpole;
 pub mod descriptor;
 pub mod env;

@@ -1,0 +1,575 @@
+//! PPO as Stable-Baselines3 implements it, with rewards from the env or from a sandboxed wasm
+//! module, judged by the env's true fitness.
+//!
+//! [`train`] reads top to bottom like CleanRL's single-file PPO: storage, rollout ("action
+//! logic", reward source, truncation bootstrap), GAE, then the clipped-loss epochs, then
+//! evaluation at fixed checkpoints. [`nn`] holds the networks and Adam, [`policy`] the
+//! actor-critic and the loss, [`checkpoint`] the safetensors format.
+
+pub mod checkpoint;
+pub mod nn;
+pub mod policy;
+
+use std::time::Instant;
+
+use dycot_engine::{RewardError, RewardInstance, RewardModule, TransitionBatch};
+use dycot_envs::{ActionSpace, Env, EnvDescriptor, VecEnv};
+use nalgebra::DMatrix;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use nn::{flatten, unflatten, Adam};
+use policy::{ActionHead, ActorCritic, LossCoefs, LossStats, MiniBatch};
+
+/// PPO settings. Defaults are the paper's (appendix Table 3) on SB3's PPO defaults.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PpoConfig {
+    /// Total environment steps to train for (summed over all envs).
+    pub total_timesteps: u64,
+    /// Number of parallel envs in the rollout.
+    pub n_envs: usize,
+    /// Steps per env per rollout (SB3 `n_steps`).
+    pub n_steps: usize,
+    /// Minibatch size.
+    pub batch_size: usize,
+    /// Optimisation epochs over each rollout.
+    pub n_epochs: usize,
+    /// Initial learning rate of Adam.
+    pub learning_rate: f32,
+    /// Decay the learning rate linearly to 0 over training (SB3's linear schedule).
+    pub linear_lr_decay: bool,
+    /// Discount factor γ.
+    pub gamma: f32,
+    /// λ of generalised advantage estimation.
+    pub gae_lambda: f32,
+    /// ε of the clipped surrogate.
+    pub clip_range: f32,
+    /// Clip of the value prediction around the old value; `None` leaves it unclipped.
+    pub clip_range_vf: Option<f32>,
+    /// Normalise advantages within each minibatch.
+    pub normalize_advantage: bool,
+    /// Entropy bonus coefficient.
+    pub ent_coef: f32,
+    /// Value loss coefficient.
+    pub vf_coef: f32,
+    /// Clip gradients to this global L2 norm.
+    pub max_grad_norm: f32,
+    /// Hidden layer widths of both the policy and the value network.
+    pub hidden: Vec<usize>,
+    /// Normalise observations with running statistics (as SB3's VecNormalize).
+    pub normalize_obs: bool,
+    /// Scale rewards by the running std of the discounted return (as VecNormalize).
+    pub normalize_reward: bool,
+    /// Evaluate every this many environment steps.
+    pub eval_freq: u64,
+    /// Deterministic evaluation episodes per checkpoint.
+    pub eval_episodes: usize,
+    /// Seed of the first evaluation episode (episode k uses `eval_seed + k`).
+    pub eval_seed: u64,
+    /// Seed of networks, sampling and training envs.
+    pub seed: u64,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        PpoConfig {
+            total_timesteps: 100_000,
+            n_envs: 1,
+            n_steps: 2048,
+            batch_size: 64,
+            n_epochs: 10,
+            learning_rate: 3e-4,
+            linear_lr_decay: true,
+            gamma: 0.999,
+            gae_lambda: 0.95,
+            clip_range: 0.2,
+            clip_range_vf: None,
+            normalize_advantage: true,
+            ent_coef: 0.01,
+            vf_coef: 0.5,
+            max_grad_norm: 0.5,
+            hidden: vec![64, 64],
+            normalize_obs: false,
+            normalize_reward: false,
+            eval_freq: 10_000,
+            eval_episodes: 10,
+            eval_seed: 1_000_000,
+            seed: 0,
+        }
+    }
+}
+
+impl PpoConfig {
+    /// Checks the settings make sense; returns what is wrong.
+    pub fn validate(&self) -> Result<(), String> {
+        let mut bad = Vec::new();
+        if self.n_envs == 0 || self.n_steps == 0 || self.batch_size == 0 || self.n_epochs == 0 {
+            bad.push("n_envs, n_steps, batch_size and n_epochs must be at least 1".to_string());
+        }
+        if self.hidden.is_empty() || self.hidden.contains(&0) {
+            bad.push("hidden must list at least one non-zero width".into());
+        }
+        if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.gae_lambda) {
+            bad.push("gamma and gae_lambda must lie in [0, 1]".into());
+        }
+        if !(self.learning_rate > 0.0) || !(self.clip_range > 0.0) || !(self.max_grad_norm > 0.0) {
+            bad.push("learning_rate, clip_range and max_grad_norm must be positive".into());
+        }
+        if self.eval_freq == 0 || self.eval_episodes == 0 {
+            bad.push("eval_freq and eval_episodes must be at least 1".into());
+        }
+        if bad.is_empty() {
+            Ok(())
+        } else {
+            Err(bad.join("; "))
+        }
+    }
+}
+
+/// Where training rewards come from.
+#[derive(Clone)]
+pub enum RewardSource {
+    /// The env's built-in reward (the paper's "Human" baseline).
+    Builtin,
+    /// A sandboxed reward module, evaluated once per step over all envs.
+    Module(RewardModule),
+}
+
+/// Running mean and variance (Chan et al. parallel update), as SB3's `RunningMeanStd`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunningMeanStd {
+    /// Mean per dimension.
+    pub mean: Vec<f64>,
+    /// Variance per dimension.
+    pub var: Vec<f64>,
+    /// Number of samples seen (starts at 1e-4 like SB3).
+    pub count: f64,
+}
+
+impl RunningMeanStd {
+    /// Statistics for `dim` values.
+    pub fn new(dim: usize) -> Self {
+        RunningMeanStd { mean: vec![0.0; dim], var: vec![1.0; dim], count: 1e-4 }
+    }
+
+    /// Adds a batch of rows (`n × dim`, row-major).
+    pub fn update(&mut self, rows: &[f32]) {
+        let dim = self.mean.len();
+        let n = (rows.len() / dim) as f64;
+        if n == 0.0 {
+            return;
+        }
+        for d in 0..dim {
+            let col = rows.iter().skip(d).step_by(dim).map(|v| f64::from(*v));
+            let bmean = col.clone().sum::<f64>() / n;
+            let bvar = col.map(|v| (v - bmean) * (v - bmean)).sum::<f64>() / n;
+            let delta = bmean - self.mean[d];
+            let total = self.count + n;
+            self.mean[d] += delta * n / total;
+            let m2 = self.var[d] * self.count + bvar * n + delta * delta * self.count * n / total;
+            self.var[d] = m2 / total;
+        }
+        self.count += n;
+    }
+}
+
+/// Observation and reward normalisation state, saved with the policy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Normalizer {
+    /// Observation statistics, when observations are normalised.
+    pub obs: Option<RunningMeanStd>,
+    /// Discounted-return statistics, when rewards are normalised.
+    pub ret: Option<RunningMeanStd>,
+}
+
+const NORM_EPS: f64 = 1e-8;
+const NORM_CLIP: f64 = 10.0;
+
+impl Normalizer {
+    /// Normalises observation rows in place (no-op when off).
+    pub fn obs(&self, rows: &mut [f32]) {
+        if let Some(s) = &self.obs {
+            let dim = s.mean.len();
+            for (i, v) in rows.iter_mut().enumerate() {
+                let d = i % dim;
+                *v = ((f64::from(*v) - s.mean[d]) / (s.var[d] + NORM_EPS).sqrt()).clamp(-NORM_CLIP, NORM_CLIP) as f32;
+            }
+        }
+    }
+
+    fn reward(&self, r: f32) -> f32 {
+        match &self.ret {
+            Some(s) => (f64::from(r) / (s.var[0] + NORM_EPS).sqrt()).clamp(-NORM_CLIP, NORM_CLIP) as f32,
+            None => r,
+        }
+    }
+}
+
+/// One evaluation checkpoint of a training run.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EvalPoint {
+    /// Environment steps trained so far.
+    pub steps: u64,
+    /// Mean true fitness over the evaluation episodes (deterministic policy, fixed seeds).
+    pub fitness_mean: f64,
+    /// Std of that fitness.
+    pub fitness_std: f64,
+    /// Share of evaluation episodes meeting the descriptor's success criterion.
+    pub success_rate: f64,
+    /// Mean return of the training episodes finished since the last checkpoint, under the
+    /// reward being trained on (`None` when no episode finished).
+    pub shaped_return: Option<f64>,
+    /// Mean per-step value of each reward component since the last checkpoint.
+    pub components: Vec<(String, f64)>,
+    /// Seconds since training started.
+    pub wall_seconds: f64,
+}
+
+/// The result of one training run.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainReport {
+    /// Env id.
+    pub env: String,
+    /// `builtin` or the module's component list.
+    pub reward: String,
+    /// Evaluation checkpoints, in order.
+    pub curve: Vec<EvalPoint>,
+    /// Environment steps taken.
+    pub steps: u64,
+    /// Wall-clock seconds of the run.
+    pub wall_seconds: f64,
+    /// Environment steps per second, updates and evaluation included.
+    pub steps_per_second: f64,
+    /// First step whose 10-episode evaluation met the success criterion for all episodes'
+    /// mean fitness (sample efficiency), if any.
+    pub steps_to_threshold: Option<u64>,
+    /// The reward module failure that stopped training, with the step it happened at.
+    pub error: Option<(u64, RewardError)>,
+    /// Last loss statistics.
+    #[serde(skip)]
+    pub last_loss: LossStats,
+}
+
+impl TrainReport {
+    /// The last checkpoint's fitness, if any.
+    pub fn final_fitness(&self) -> Option<f64> {
+        self.curve.last().map(|p| p.fitness_mean)
+    }
+}
+
+/// A trained policy with its normalisation, ready to act or to save.
+#[derive(Debug, Clone)]
+pub struct TrainedPolicy {
+    /// The networks.
+    pub model: ActorCritic,
+    /// Frozen normalisation statistics.
+    pub norm: Normalizer,
+    /// The config it was trained with.
+    pub config: PpoConfig,
+    /// Env id.
+    pub env: String,
+}
+
+/// Called at each evaluation checkpoint (for progress display and early stopping).
+pub type Progress<'a> = &'a mut dyn FnMut(&EvalPoint, u64);
+
+/// The action head for an env.
+pub fn head_for(d: &EnvDescriptor) -> ActionHead {
+    match d.action {
+        ActionSpace::Discrete { n, .. } => ActionHead::Categorical { n },
+        ActionSpace::Continuous { dims } => ActionHead::Gaussian {
+            low: dims.iter().map(|f| f.range.map_or(-1.0, |r| r.0 as f32)).collect(),
+            high: dims.iter().map(|f| f.range.map_or(1.0, |r| r.1 as f32)).collect(),
+        },
+    }
+}
+
+/// Trains PPO on env `env` with `reward`, returning the report and the final policy.
+pub fn train(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &PpoConfig, progress: Progress<'_>) -> Result<(TrainReport, TrainedPolicy), String> {
+    cfg.validate()?;
+    let make = || dycot_envs::make(env.id).expect("descriptor belongs to an env");
+    let start = Instant::now();
+    let (n, t_max) = (cfg.n_envs, cfg.n_steps);
+    let (od, ad, qd) = (env.obs_dim(), env.action_dim(), env.quantity_dim());
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    let mut model = ActorCritic::new(od, head_for(env), &cfg.hidden, &mut rng);
+    let mut params = flatten(&model);
+    let mut adam = Adam::new(params.len(), 1e-5);
+    let mut norm = Normalizer {
+        obs: cfg.normalize_obs.then(|| RunningMeanStd::new(od)),
+        ret: cfg.normalize_reward.then(|| RunningMeanStd::new(1)),
+    };
+    let coefs = LossCoefs {
+        clip_range: cfg.clip_range,
+        clip_range_vf: cfg.clip_range_vf,
+        ent_coef: cfg.ent_coef,
+        vf_coef: cfg.vf_coef,
+        normalize_advantage: cfg.normalize_advantage,
+    };
+    let mut sandbox: Option<(RewardInstance, TransitionBatch)> = match reward {
+        RewardSource::Builtin => None,
+        RewardSource::Module(m) => Some((m.instantiate().map_err(|e| format!("reward module: {e}"))?, TransitionBatch::new(m.layout()))),
+    };
+    let component_names: Vec<String> = match reward {
+        RewardSource::Builtin => Vec::new(),
+        RewardSource::Module(m) => m.components().to_vec(),
+    };
+
+    // ---- storage (step-major: index = t * n + env) ----
+    let mut obs_buf = vec![0f32; t_max * n * od];
+    let mut act_buf = vec![0f32; t_max * n * ad];
+    let mut logp_buf = vec![0f32; t_max * n];
+    let mut val_buf = vec![0f32; t_max * n];
+    let mut rew_buf = vec![0f32; t_max * n];
+    let mut start_buf = vec![0f32; t_max * n];
+    let mut adv_buf = vec![0f32; t_max * n];
+    let mut ret_buf = vec![0f32; t_max * n];
+
+    let mut venv = VecEnv::new(n, cfg.seed.wrapping_mul(7919).wrapping_add(1), make);
+    let mut episode_starts = vec![1f32; n];
+    let mut shaped_ep_return = vec![0f64; n];
+    let mut discounted_ret = vec![0f64; n];
+    let mut env_actions = vec![0f32; n * ad];
+    let mut rewards = vec![0f32; n];
+
+    let mut report = TrainReport {
+        env: env.id.to_string(),
+        reward: if component_names.is_empty() && sandbox.is_none() { "builtin".into() } else { component_names.join("+") },
+        curve: Vec::new(),
+        steps: 0,
+        wall_seconds: 0.0,
+        steps_per_second: 0.0,
+        steps_to_threshold: None,
+        error: None,
+        last_loss: LossStats::default(),
+    };
+    let (mut finished_returns, mut comp_sums, mut comp_count) = (Vec::<f64>::new(), vec![0f64; component_names.len()], 0u64);
+    let mut next_eval = cfg.eval_freq;
+    let mut global_step = 0u64;
+
+    'training: while global_step < cfg.total_timesteps {
+        // Learning rate: SB3's linear schedule on the remaining progress.
+        let progress_remaining = 1.0 - global_step as f32 / cfg.total_timesteps as f32;
+        let lr = if cfg.linear_lr_decay { cfg.learning_rate * progress_remaining } else { cfg.learning_rate };
+
+        // ---- rollout ----
+        for t in 0..t_max {
+            let mut obs = venv.obs.clone();
+            if let Some(s) = norm.obs.as_mut() {
+                s.update(&obs);
+            }
+            norm.obs(&mut obs);
+            obs_buf[t * n * od..(t + 1) * n * od].copy_from_slice(&obs);
+            start_buf[t * n..(t + 1) * n].copy_from_slice(&episode_starts);
+
+            // ALGO LOGIC: action logic
+            let acted = model.act(&DMatrix::from_column_slice(od, n, &obs), false, &mut rng);
+            for i in 0..n {
+                let raw = &acted.actions.as_slice()[i * ad..(i + 1) * ad];
+                act_buf[(t * n + i) * ad..(t * n + i + 1) * ad].copy_from_slice(raw);
+                model.env_action(raw, &mut env_actions[i * ad..(i + 1) * ad]);
+            }
+            logp_buf[t * n..(t + 1) * n].copy_from_slice(&acted.log_prob);
+            val_buf[t * n..(t + 1) * n].copy_from_slice(&acted.values);
+
+            let prev_obs = venv.obs.clone();
+            venv.step(&env_actions);
+            global_step += n as u64;
+
+            // Reward: the env's own, or the sandboxed module's, one call over all envs.
+            match sandbox.as_mut() {
+                None => {
+                    for i in 0..n {
+                        rewards[i] = venv.rewards[i] as f32;
+                    }
+                }
+                Some((inst, batch)) => {
+                    batch.clear();
+                    for i in 0..n {
+                        batch.push(i, venv.flags[i], &prev_obs[i * od..(i + 1) * od], &env_actions[i * ad..(i + 1) * ad], &venv.next_obs[i * od..(i + 1) * od], &venv.quantities[i * qd..(i + 1) * qd]);
+                    }
+                    match inst.evaluate(batch) {
+                        Ok(out) => {
+                            for i in 0..n {
+                                rewards[i] = out.reward(i);
+                                for (s, v) in comp_sums.iter_mut().zip(out.components(i)) {
+                                    *s += f64::from(*v);
+                                }
+                            }
+                            comp_count += n as u64;
+                        }
+                        Err(e) => {
+                            report.error = Some((global_step, e));
+                            break 'training;
+                        }
+                    }
+                }
+            }
+
+            for i in 0..n {
+                let flags = venv.flags[i];
+                shaped_ep_return[i] += f64::from(rewards[i]);
+                let mut r = rewards[i];
+                if let Some(s) = norm.ret.as_mut() {
+                    discounted_ret[i] = discounted_ret[i] * f64::from(cfg.gamma) + f64::from(r);
+                    s.update(&[discounted_ret[i] as f32]);
+                }
+                r = norm.reward(r);
+                // Bootstrap truncated episodes from the value of their real final observation.
+                if flags.truncated && !flags.terminated {
+                    let mut last = venv.next_obs[i * od..(i + 1) * od].to_vec();
+                    norm.obs(&mut last);
+                    r += cfg.gamma * model.values(&DMatrix::from_column_slice(od, 1, &last))[0];
+                }
+                rew_buf[t * n + i] = r;
+                let done = flags.terminated || flags.truncated;
+                episode_starts[i] = if done { 1.0 } else { 0.0 };
+                if done {
+                    finished_returns.push(shaped_ep_return[i]);
+                    shaped_ep_return[i] = 0.0;
+                    discounted_ret[i] = 0.0;
+                }
+            }
+
+            if global_step >= next_eval || global_step >= cfg.total_timesteps {
+                let point = evaluate_point(env, &model, &norm, cfg, global_step, start, &mut finished_returns, &component_names, &mut comp_sums, &mut comp_count);
+                if report.steps_to_threshold.is_none() && point.fitness_mean >= env.success.fitness_threshold {
+                    report.steps_to_threshold = Some(global_step);
+                }
+                progress(&point, global_step);
+                report.curve.push(point);
+                while next_eval <= global_step {
+                    next_eval += cfg.eval_freq;
+                }
+            }
+            if global_step >= cfg.total_timesteps && t + 1 < t_max {
+                // The budget ends mid-rollout: train on what was collected.
+                truncate_rollout(t + 1, n, od, ad, &mut [&mut obs_buf], &mut act_buf, &mut [&mut logp_buf, &mut val_buf, &mut rew_buf, &mut start_buf, &mut adv_buf, &mut ret_buf]);
+                break;
+            }
+        }
+        let t_len = rew_buf.len() / n;
+
+        // ---- bootstrap value if not done; GAE(λ) ----
+        let mut last_obs = venv.obs.clone();
+        norm.obs(&mut last_obs);
+        let last_values = model.values(&DMatrix::from_column_slice(od, n, &last_obs));
+        for i in 0..n {
+            let mut last_gae = 0f32;
+            for t in (0..t_len).rev() {
+                let (next_non_terminal, next_value) = if t == t_len - 1 {
+                    (1.0 - episode_starts[i], last_values[i])
+                } else {
+                    (1.0 - start_buf[(t + 1) * n + i], val_buf[(t + 1) * n + i])
+                };
+                let delta = rew_buf[t * n + i] + cfg.gamma * next_value * next_non_terminal - val_buf[t * n + i];
+                last_gae = delta + cfg.gamma * cfg.gae_lambda * next_non_terminal * last_gae;
+                adv_buf[t * n + i] = last_gae;
+                ret_buf[t * n + i] = last_gae + val_buf[t * n + i];
+            }
+        }
+
+        // ---- optimise the policy and value networks ----
+        let total = t_len * n;
+        let mut order: Vec<usize> = (0..total).collect();
+        for _epoch in 0..cfg.n_epochs {
+            order.shuffle(&mut rng);
+            for chunk in order.chunks(cfg.batch_size) {
+                let mb = minibatch(chunk, od, ad, &obs_buf, &act_buf, &logp_buf, &val_buf, &adv_buf, &ret_buf);
+                let (stats, grad) = model.loss_and_grad(&mb, &coefs);
+                let mut g = flatten(&grad);
+                let norm2 = g.iter().map(|x| x * x).sum::<f32>().sqrt();
+                if norm2 > cfg.max_grad_norm {
+                    let scale = cfg.max_grad_norm / (norm2 + 1e-6);
+                    g.iter_mut().for_each(|x| *x *= scale);
+                }
+                adam.step(&mut params, &g, lr);
+                unflatten(&mut model, &params);
+                report.last_loss = stats;
+            }
+        }
+        if t_len < t_max {
+            break;
+        }
+    }
+
+    report.steps = global_step;
+    report.wall_seconds = start.elapsed().as_secs_f64();
+    report.steps_per_second = global_step as f64 / report.wall_seconds.max(1e-9);
+    let policy = TrainedPolicy { model, norm, config: cfg.clone(), env: env.id.to_string() };
+    Ok((report, policy))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn minibatch(idx: &[usize], od: usize, ad: usize, obs: &[f32], act: &[f32], logp: &[f32], val: &[f32], adv: &[f32], ret: &[f32]) -> MiniBatch {
+    let b = idx.len();
+    let mut o = DMatrix::zeros(od, b);
+    let mut a = DMatrix::zeros(ad, b);
+    for (c, &k) in idx.iter().enumerate() {
+        o.column_mut(c).copy_from_slice(&obs[k * od..(k + 1) * od]);
+        a.column_mut(c).copy_from_slice(&act[k * ad..(k + 1) * ad]);
+    }
+    let pick = |v: &[f32]| idx.iter().map(|&k| v[k]).collect::<Vec<_>>();
+    MiniBatch { obs: o, actions: a, old_log_prob: pick(logp), old_values: pick(val), advantages: pick(adv), returns: pick(ret) }
+}
+
+fn truncate_rollout(len: usize, n: usize, od: usize, ad: usize, obs: &mut [&mut Vec<f32>], act: &mut Vec<f32>, per_step: &mut [&mut Vec<f32>]) {
+    for o in obs.iter_mut() {
+        o.truncate(len * n * od);
+    }
+    act.truncate(len * n * ad);
+    for v in per_step.iter_mut() {
+        v.truncate(len * n);
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn evaluate_point(
+    env: &'static EnvDescriptor,
+    model: &ActorCritic,
+    norm: &Normalizer,
+    cfg: &PpoConfig,
+    steps: u64,
+    start: Instant,
+    finished: &mut Vec<f64>,
+    names: &[String],
+    comp_sums: &mut [f64],
+    comp_count: &mut u64,
+) -> EvalPoint {
+    let fit = evaluate(env, model, norm, cfg.eval_episodes, cfg.eval_seed);
+    let mean = fit.iter().sum::<f64>() / fit.len() as f64;
+    let std = (fit.iter().map(|f| (f - mean) * (f - mean)).sum::<f64>() / fit.len() as f64).sqrt();
+    let success = fit.iter().filter(|f| **f >= env.success.fitness_threshold).count() as f64 / fit.len() as f64;
+    let shaped = (!finished.is_empty()).then(|| finished.iter().sum::<f64>() / finished.len() as f64);
+    finished.clear();
+    let components = names.iter().zip(comp_sums.iter()).map(|(n, s)| (n.clone(), s / (*comp_count).max(1) as f64)).collect();
+    comp_sums.iter_mut().for_each(|s| *s = 0.0);
+    *comp_count = 0;
+    EvalPoint { steps, fitness_mean: mean, fitness_std: std, success_rate: success, shaped_return: shaped, components, wall_seconds: start.elapsed().as_secs_f64() }
+}
+
+/// True fitness of `episodes` deterministic episodes with seeds `seed`, `seed + 1`, ….
+pub fn evaluate(env: &'static EnvDescriptor, model: &ActorCritic, norm: &Normalizer, episodes: usize, seed: u64) -> Vec<f64> {
+    let (od, ad, qd) = (env.obs_dim(), env.action_dim(), env.quantity_dim());
+    let mut e: Box<dyn Env> = dycot_envs::make(env.id).expect("descriptor belongs to an env");
+    let (mut obs, mut q, mut act) = (vec![0f32; od], vec![0f32; qd], vec![0f32; ad]);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..episodes)
+        .map(|k| {
+            e.reset(Some(seed + k as u64), &mut obs);
+            loop {
+                let mut x = obs.clone();
+                norm.obs(&mut x);
+                let acted = model.act(&DMatrix::from_column_slice(od, 1, &x), true, &mut rng);
+                model.env_action(acted.actions.as_slice(), &mut act);
+                let out = e.step(&act, &mut obs, &mut q);
+                if out.terminated || out.truncated {
+                    return e.fitness();
+                }
+            }
+        })
+        .collect()
+}

@@ -1,0 +1,241 @@
+//! Small dense networks with hand-written backward passes, and Adam.
+//!
+//! The networks are tiny (SB3's MlpPolicy: two hidden layers of 64 tanh units), so gradients
+//! are written out by hand over nalgebra matrices; `tests/ppo_gradients.rs` checks every one
+//! against finite differences. Batches are columns: an input batch is `in_dim × B`.
+
+use nalgebra::{DMatrix, DVector};
+use rand::Rng;
+use rand_distr::StandardNormal;
+
+/// A fully connected layer `y = W x + b`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Linear {
+    /// Weights, `out × in`.
+    pub w: DMatrix<f32>,
+    /// Bias, `out`.
+    pub b: DVector<f32>,
+}
+
+impl Linear {
+    /// Orthogonal weights scaled by `gain`, zero bias (SB3's `init_weights`).
+    pub fn orthogonal(input: usize, output: usize, gain: f32, rng: &mut impl Rng) -> Self {
+        let (rows, cols) = if output >= input { (output, input) } else { (input, output) };
+        let a = DMatrix::<f64>::from_fn(rows, cols, |_, _| rng.sample::<f64, _>(StandardNormal));
+        let qr = a.qr();
+        let (mut q, r) = (qr.q(), qr.r());
+        // Make the decomposition unique (as torch does): scale columns by the sign of diag(R).
+        for j in 0..cols {
+            if r[(j, j)] < 0.0 {
+                q.column_mut(j).neg_mut();
+            }
+        }
+        let q = if output >= input { q } else { q.transpose() };
+        Linear { w: q.map(|v| v as f32 * gain), b: DVector::zeros(output) }
+    }
+
+    /// Input width.
+    pub fn input(&self) -> usize {
+        self.w.ncols()
+    }
+
+    /// Output width.
+    pub fn output(&self) -> usize {
+        self.w.nrows()
+    }
+
+    fn forward(&self, x: &DMatrix<f32>) -> DMatrix<f32> {
+        let mut y = &self.w * x;
+        for mut col in y.column_iter_mut() {
+            col += &self.b;
+        }
+        y
+    }
+}
+
+/// A tanh MLP with a linear output layer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mlp {
+    /// Layers in order; all but the last are followed by tanh.
+    pub layers: Vec<Linear>,
+}
+
+/// What the backward pass needs from a forward pass: each layer's input.
+#[derive(Debug, Clone)]
+pub struct MlpTape {
+    inputs: Vec<DMatrix<f32>>,
+}
+
+/// Gradients of an [`Mlp`]'s parameters, same shapes as the layers.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MlpGrad {
+    /// Per layer, `dW` and `db`.
+    pub layers: Vec<Linear>,
+}
+
+impl Mlp {
+    /// SB3's MlpPolicy body plus head: hidden layers with gain √2, the head with `head_gain`.
+    pub fn new(input: usize, hidden: &[usize], output: usize, head_gain: f32, rng: &mut impl Rng) -> Self {
+        let mut layers = Vec::new();
+        let mut width = input;
+        for &h in hidden {
+            layers.push(Linear::orthogonal(width, h, std::f32::consts::SQRT_2, rng));
+            width = h;
+        }
+        layers.push(Linear::orthogonal(width, output, head_gain, rng));
+        Mlp { layers }
+    }
+
+    /// Input width.
+    pub fn input(&self) -> usize {
+        self.layers[0].input()
+    }
+
+    /// Output width.
+    pub fn output(&self) -> usize {
+        self.layers.last().expect("an MLP has layers").output()
+    }
+
+    /// Forward pass over a batch (`input × B`), keeping what backward needs.
+    pub fn forward(&self, x: &DMatrix<f32>) -> (DMatrix<f32>, MlpTape) {
+        let mut inputs = Vec::with_capacity(self.layers.len());
+        let mut h = x.clone();
+        for (i, layer) in self.layers.iter().enumerate() {
+            let y = layer.forward(&h);
+            inputs.push(h);
+            h = if i + 1 < self.layers.len() { y.map(f32::tanh) } else { y };
+        }
+        (h, MlpTape { inputs })
+    }
+
+    /// Forward pass without a tape.
+    pub fn predict(&self, x: &DMatrix<f32>) -> DMatrix<f32> {
+        let mut h = self.layers[0].forward(x);
+        for layer in &self.layers[1..] {
+            h.apply(|v| *v = v.tanh());
+            h = layer.forward(&h);
+        }
+        h
+    }
+
+    /// Gradients of the parameters given `dout` = dLoss/dOutput (`output × B`).
+    pub fn backward(&self, tape: &MlpTape, dout: DMatrix<f32>) -> MlpGrad {
+        let n = self.layers.len();
+        let mut grads: Vec<Linear> = Vec::with_capacity(n);
+        let mut delta = dout;
+        for i in (0..n).rev() {
+            let x = &tape.inputs[i];
+            let dw = &delta * x.transpose();
+            let db = delta.column_sum();
+            if i > 0 {
+                // x = tanh(z) of the previous layer, so dz = (W^T delta) * (1 - x^2).
+                let mut dx = self.layers[i].w.transpose() * &delta;
+                dx.zip_apply(x, |d, a| *d *= 1.0 - a * a);
+                delta = dx;
+            }
+            grads.push(Linear { w: dw, b: db });
+        }
+        grads.reverse();
+        MlpGrad { layers: grads }
+    }
+}
+
+/// A flat view over parameter tensors, so optimisers and clipping treat every tensor alike.
+pub trait Params {
+    /// Visits every parameter slice in a fixed order.
+    fn visit(&self, f: &mut dyn FnMut(&[f32]));
+    /// Visits every parameter slice mutably, in the same order.
+    fn visit_mut(&mut self, f: &mut dyn FnMut(&mut [f32]));
+}
+
+impl Params for Mlp {
+    fn visit(&self, f: &mut dyn FnMut(&[f32])) {
+        for l in &self.layers {
+            f(l.w.as_slice());
+            f(l.b.as_slice());
+        }
+    }
+    fn visit_mut(&mut self, f: &mut dyn FnMut(&mut [f32])) {
+        for l in &mut self.layers {
+            f(l.w.as_mut_slice());
+            f(l.b.as_mut_slice());
+        }
+    }
+}
+
+impl Params for MlpGrad {
+    fn visit(&self, f: &mut dyn FnMut(&[f32])) {
+        for l in &self.layers {
+            f(l.w.as_slice());
+            f(l.b.as_slice());
+        }
+    }
+    fn visit_mut(&mut self, f: &mut dyn FnMut(&mut [f32])) {
+        for l in &mut self.layers {
+            f(l.w.as_mut_slice());
+            f(l.b.as_mut_slice());
+        }
+    }
+}
+
+/// Flattens any [`Params`] into one vector (for optimisers, clipping, tests).
+pub fn flatten(p: &dyn Params) -> Vec<f32> {
+    let mut v = Vec::new();
+    p.visit(&mut |s| v.extend_from_slice(s));
+    v
+}
+
+/// Writes a flat vector back into `p` (inverse of [`flatten`]).
+pub fn unflatten(p: &mut dyn Params, flat: &[f32]) {
+    let mut at = 0;
+    p.visit_mut(&mut |s| {
+        s.copy_from_slice(&flat[at..at + s.len()]);
+        at += s.len();
+    });
+    assert_eq!(at, flat.len(), "flat vector does not match the parameters");
+}
+
+/// Adam (as torch.optim.Adam), over a flat parameter vector.
+#[derive(Debug, Clone)]
+pub struct Adam {
+    /// First-moment decay.
+    pub beta1: f32,
+    /// Second-moment decay.
+    pub beta2: f32,
+    /// Denominator epsilon (SB3 uses 1e-5 for PPO).
+    pub eps: f32,
+    m: Vec<f32>,
+    v: Vec<f32>,
+    t: i32,
+}
+
+impl Adam {
+    /// Adam for `n` parameters.
+    pub fn new(n: usize, eps: f32) -> Self {
+        Adam { beta1: 0.9, beta2: 0.999, eps, m: vec![0.0; n], v: vec![0.0; n], t: 0 }
+    }
+
+    /// One step: `params -= lr * m̂ / (√v̂ + eps)`.
+    pub fn step(&mut self, params: &mut [f32], grads: &[f32], lr: f32) {
+        self.t += 1;
+        let bc1 = 1.0 - self.beta1.powi(self.t);
+        let bc2 = 1.0 - self.beta2.powi(self.t);
+        let step = lr / bc1;
+        let bc2_sqrt = bc2.sqrt();
+        for (((p, g), m), v) in params.iter_mut().zip(grads).zip(&mut self.m).zip(&mut self.v) {
+            *m = self.beta1 * *m + (1.0 - self.beta1) * g;
+            *v = self.beta2 * *v + (1.0 - self.beta2) * g * g;
+            *p -= step * *m / ((*v).sqrt() / bc2_sqrt + self.eps);
+        }
+    }
+
+    /// Number of steps taken.
+    pub fn steps(&self) -> i32 {
+        self.t
+    }
+
+    /// The optimiser state as flat vectors (for checkpoints).
+    pub fn state(&self) -> (&[f32], &[f32], i32) {
+        (&self.m, &self.v, self.t)
+    }
+}

@@ -1,0 +1,125 @@
+//! PPO: gradients against finite differences, a real CartPole training, save/load, determinism.
+
+use dycot::ppo::nn::{flatten, unflatten};
+use dycot::ppo::policy::{ActionHead, ActorCritic, LossCoefs, MiniBatch};
+use dycot::ppo::{checkpoint, evaluate, train, PpoConfig, RewardSource};
+use nalgebra::DMatrix;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// A random offset whose magnitude is either below 0.1 or in [far, far + 0.2]: finite
+/// differences must not straddle the clip kinks (log-ratio ±0.18/0.22, value ±0.2).
+fn offset(rng: &mut ChaCha8Rng, far: f32) -> f32 {
+    let sign = if rng.random::<bool>() { 1.0 } else { -1.0 };
+    if far > 0.0 && rng.random::<bool>() { sign * rng.random_range(far..far + 0.2) } else { sign * rng.random_range(0.0..0.1) }
+}
+
+fn batch(model: &ActorCritic, b: usize, rng: &mut ChaCha8Rng, far: f32) -> MiniBatch {
+    let od = model.pi.input();
+    let obs = DMatrix::from_fn(od, b, |_, _| rng.random_range(-1.5..1.5));
+    let acted = model.act(&obs, false, rng);
+    MiniBatch {
+        old_log_prob: acted.log_prob.iter().map(|l| l + offset(rng, far)).collect(),
+        old_values: acted.values.iter().map(|v| v + offset(rng, far)).collect(),
+        advantages: (0..b).map(|_| rng.random_range(-2.0..2.0)).collect(),
+        returns: (0..b).map(|_| rng.random_range(-1.0..1.0)).collect(),
+        actions: acted.actions,
+        obs,
+    }
+}
+
+/// Central differences of the loss against the analytic gradient, for every parameter.
+fn check_gradients(head: ActionHead, coefs: LossCoefs, far: f32) {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut model = ActorCritic::new(3, head, &[5, 4], &mut rng);
+    // Larger weights than the init so every term (entropy, log_std, value) matters.
+    let mut p = flatten(&model);
+    p.iter_mut().for_each(|v| *v += rng.random_range(-0.5..0.5));
+    unflatten(&mut model, &p);
+    let mb = batch(&model, 16, &mut rng, far);
+    let (_, grad) = model.loss_and_grad(&mb, &coefs);
+    let analytic = flatten(&grad);
+    assert_eq!(analytic.len(), p.len());
+    let loss_at = |q: &[f32]| {
+        let mut m = model.clone();
+        unflatten(&mut m, q);
+        f64::from(m.loss_and_grad(&mb, &coefs).0.loss)
+    };
+    let eps = 1e-2f32;
+    let mut worst = 0f64;
+    for i in 0..p.len() {
+        let (mut hi, mut lo) = (p.clone(), p.clone());
+        hi[i] += eps;
+        lo[i] -= eps;
+        let numeric = (loss_at(&hi) - loss_at(&lo)) / (2.0 * f64::from(eps));
+        let err = (numeric - f64::from(analytic[i])).abs();
+        let tol = 2e-3 + 3e-2 * numeric.abs();
+        assert!(err <= tol, "parameter {i}: numeric {numeric}, analytic {}", analytic[i]);
+        worst = worst.max(err);
+    }
+    eprintln!("worst gradient error {worst:.2e} over {} parameters", p.len());
+}
+
+const COEFS: LossCoefs = LossCoefs { clip_range: 0.2, clip_range_vf: None, ent_coef: 0.05, vf_coef: 0.5, normalize_advantage: true };
+
+#[test]
+fn categorical_gradients_match_finite_differences() {
+    check_gradients(ActionHead::Categorical { n: 3 }, COEFS, 0.0);
+}
+
+#[test]
+fn gaussian_gradients_match_finite_differences() {
+    check_gradients(ActionHead::Gaussian { low: vec![-1.0, -2.0], high: vec![1.0, 2.0] }, COEFS, 0.0);
+}
+
+#[test]
+fn gradients_with_clipped_ratios_and_clipped_values_match_too() {
+    // Ratios far from 1 exercise the clipped branch (zero gradient), away from the kinks.
+    let coefs = LossCoefs { clip_range_vf: Some(0.2), normalize_advantage: false, ..COEFS };
+    check_gradients(ActionHead::Categorical { n: 2 }, coefs, 0.4);
+    check_gradients(ActionHead::Gaussian { low: vec![-1.0], high: vec![1.0] }, coefs, 0.4);
+}
+
+fn quick_config(seed: u64) -> PpoConfig {
+    PpoConfig { total_timesteps: 30_000, n_steps: 1024, eval_freq: 10_000, seed, ..PpoConfig::default() }
+}
+
+#[test]
+fn short_cartpole_training_learns_and_is_deterministic() {
+    let env = dycot_envs::descriptor("cartpole").unwrap();
+    let mut seen = Vec::new();
+    let (report, policy) = train(env, &RewardSource::Builtin, &quick_config(1), &mut |p, _| seen.push(p.fitness_mean)).unwrap();
+    eprintln!("curve {:?}, {:.0} steps/s", seen, report.steps_per_second);
+    // Training stops at the budget, mid-rollout if need be.
+    assert_eq!(report.steps, 30_000);
+    assert_eq!(report.curve.len(), 3);
+    let untrained = report.curve[0].fitness_mean.min(60.0);
+    let best = seen.iter().copied().fold(0.0, f64::max);
+    assert!(best >= 200.0, "no clear learning: {seen:?}");
+    assert!(best > 3.0 * untrained);
+
+    // Same seed, same curve.
+    let (again, _) = train(env, &RewardSource::Builtin, &quick_config(1), &mut |_, _| {}).unwrap();
+    let fit = |r: &dycot::ppo::TrainReport| r.curve.iter().map(|p| p.fitness_mean).collect::<Vec<_>>();
+    assert_eq!(fit(&report), fit(&again));
+
+    // Save / load round trip gives identical actions.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("policy.safetensors");
+    checkpoint::save(&policy, &path).unwrap();
+    let loaded = checkpoint::load(&path).unwrap();
+    assert_eq!(loaded.model, policy.model);
+    assert_eq!(loaded.config, policy.config);
+    let a = evaluate(env, &policy.model, &policy.norm, 3, 77);
+    let b = evaluate(env, &loaded.model, &loaded.norm, 3, 77);
+    assert_eq!(a, b);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let obs = DMatrix::from_fn(4, 32, |_, _| rng.random_range(-0.2..0.2));
+    assert_eq!(policy.model.act(&obs, true, &mut rng).actions, loaded.model.act(&obs, true, &mut rng).actions);
+
+    // A corrupt checkpoint is a typed error, not a crash.
+    let mut bytes = std::fs::read(&path).unwrap();
+    bytes.truncate(bytes.len() / 2);
+    assert!(checkpoint::from_bytes(&bytes).is_err());
+    assert!(matches!(checkpoint::from_bytes(b"\x10\0\0\0\0\0\0\0{\"a\":1}        "), Err(checkpoint::CheckpointError::Format(_))));
+}
