@@ -1,7 +1,8 @@
 //! `dycot`: the host of DyCoT-RE.
 //!
 //! The host owns what runs around the sandbox: checking reward snippets ([`check`]), probing
-//! the toolchains ([`doctor`]) and the command line (`src/main.rs`, thin glue over these
+//! the toolchains ([`doctor`]), PPO training judged by the env's true fitness ([`ppo`],
+//! [`train_cli`]) and the command line (`src/main.rs`, thin glue over these
 //! modules and the `dycot-engine` / `dycot-envs` crates).
 
 #![warn(missing_docs)]
@@ -9,3 +10,4 @@
 pub mod check;
 pub mod doctor;
 pub mod ppo;
+pub mod train_cli;

@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
-use dycot::{check, doctor};
+use dycot::{check, doctor, train_cli};
 use dycot_engine::{Compiler, Lang, Snippet};
 
 #[derive(Parser)]
@@ -32,6 +32,51 @@ enum Command {
     Reward {
         #[command(subcommand)]
         command: RewardCommand,
+    },
+    /// Train PPO on an env's built-in reward or a sandboxed reward snippet.
+    Train {
+        /// Env id.
+        #[arg(long)]
+        env: String,
+        /// A reward snippet (.rs or .ts) to train on.
+        #[arg(long, conflicts_with = "builtin")]
+        reward: Option<PathBuf>,
+        /// Train on the env's built-in reward (the default).
+        #[arg(long)]
+        builtin: bool,
+        /// Total environment steps (overrides the config).
+        #[arg(long)]
+        steps: Option<u64>,
+        /// Seed (overrides the config).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// PPO settings as TOML (keys as in `config.toml` of a run).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Output directory (default runs/train-<env>-<seed>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Print the summary as one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Evaluate a trained policy with the deterministic policy on fixed seeds.
+    Eval {
+        /// Env id (checked against the checkpoint).
+        #[arg(long)]
+        env: Option<String>,
+        /// A policy.safetensors written by `dycot train`.
+        #[arg(long)]
+        policy: PathBuf,
+        /// Episodes.
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        /// Seed of the first episode.
+        #[arg(long, default_value_t = 1_000_000)]
+        seed: u64,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -123,6 +168,26 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 println!("{}", if r.ok { "agreement within tolerance" } else { "DISAGREEMENT" });
             }
             Ok(if r.ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+        }
+        Command::Train { env, reward, builtin: _, steps, seed, config, out, json } => {
+            let d = env_descriptor(&env)?;
+            let mut cfg = match &config {
+                Some(p) => train_cli::load_config(p)?,
+                None => dycot::ppo::PpoConfig::default(),
+            };
+            if let Some(s) = steps {
+                cfg.total_timesteps = s;
+            }
+            if let Some(s) = seed {
+                cfg.seed = s;
+            }
+            let out = out.unwrap_or_else(|| train_cli::default_out(&env, cfg.seed));
+            let ok = train_cli::train(d, reward.as_deref(), cfg, &out, json)?;
+            Ok(if ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+        }
+        Command::Eval { env, policy, episodes, seed, json } => {
+            train_cli::eval(env.as_deref(), &policy, episodes, seed, json)?;
+            Ok(ExitCode::SUCCESS)
         }
         Command::Reward { command: RewardCommand::Check { file, env, lang, transitions, seed, json } } => {
             let d = env_descriptor(&env)?;

@@ -100,3 +100,70 @@ fn doctor_finds_both_toolchains() {
         assert!(r["selected"].is_string(), "{r}");
     }
 }
+
+#[test]
+fn train_writes_curve_checkpoint_and_summary_and_eval_reads_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let cfg = dir.path().join("ppo.toml");
+    std::fs::write(&cfg, "n_steps = 256\neval_freq = 2000\neval_episodes = 3\n").unwrap();
+    let (code, stdout, err) = dycot(&[
+        "train", "--env", "cartpole", "--reward", "examples/rewards/cartpole_upright.rs", "--steps", "4000",
+        "--config", cfg.to_str().unwrap(), "--out", out.to_str().unwrap(), "--json",
+    ]);
+    assert_eq!(code, 0, "{stdout}{err}");
+    let summary = json(&stdout);
+    assert_eq!(summary["steps"], 4000);
+    assert!(summary["final_fitness"].as_f64().unwrap() > 0.0);
+    assert!(summary["error"].is_null());
+    let curve = std::fs::read_to_string(out.join("curve.jsonl")).unwrap();
+    assert_eq!(curve.lines().count(), 2);
+    let point: serde_json::Value = serde_json::from_str(curve.lines().next().unwrap()).unwrap();
+    assert_eq!(point["components"][0][0], "upright");
+    assert_eq!(std::fs::read_to_string(out.join("curve.csv")).unwrap().lines().count(), 3);
+    assert!(std::fs::read_to_string(out.join("config.toml")).unwrap().contains("n_steps = 256"));
+    let (code, stdout, err) = dycot(&["eval", "--policy", out.join("policy.safetensors").to_str().unwrap(), "--episodes", "2", "--json"]);
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(json(&stdout)["episodes"], 2);
+    let (code, _, err) = dycot(&["eval", "--env", "other", "--policy", out.join("policy.safetensors").to_str().unwrap()]);
+    assert_eq!(code, 2);
+    assert!(err.contains("trained on `cartpole`"), "{err}");
+}
+
+#[test]
+fn a_trap_mid_training_stops_that_run_with_the_error_and_its_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let (code, stdout, err) = dycot(&[
+        "train", "--env", "cartpole", "--reward", "tests/fixtures/late_panic.rs", "--steps", "20000", "--out", out.to_str().unwrap(), "--json",
+    ]);
+    assert_eq!(code, 1, "{stdout}{err}");
+    let s = json(&stdout);
+    assert_eq!(s["error"]["kind"], "trap");
+    assert_eq!(s["error"]["trap"], "panic");
+    assert_eq!(s["error"]["line"], 5);
+    let step = s["error"]["step"].as_u64().unwrap();
+    assert!(step > 30 && step < 20000, "{step}");
+    assert_eq!(s["steps"], step);
+    // The checkpoint of what was trained so far is still written.
+    assert!(out.join("policy.safetensors").exists());
+}
+
+#[test]
+fn bad_configs_and_inputs_are_explained() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("bad.toml");
+    std::fs::write(&cfg, "n_stepz = 5\n").unwrap();
+    let (code, _, err) = dycot(&["train", "--env", "cartpole", "--config", cfg.to_str().unwrap(), "--out", dir.path().join("o").to_str().unwrap()]);
+    assert_eq!(code, 2);
+    assert!(err.contains("n_stepz"), "{err}");
+    std::fs::write(&cfg, "gamma = 3.0\n").unwrap();
+    let (code, _, err) = dycot(&["train", "--env", "cartpole", "--config", cfg.to_str().unwrap(), "--out", dir.path().join("o").to_str().unwrap()]);
+    assert_eq!(code, 2);
+    assert!(err.contains("gamma"), "{err}");
+    let bogus = dir.path().join("bogus.safetensors");
+    std::fs::write(&bogus, b"not a checkpoint at all").unwrap();
+    let (code, _, err) = dycot(&["eval", "--policy", bogus.to_str().unwrap()]);
+    assert_eq!(code, 2);
+    assert!(err.contains("not a dycot PPO checkpoint"), "{err}");
+}

@@ -123,3 +123,18 @@ fn short_cartpole_training_learns_and_is_deterministic() {
     assert!(checkpoint::from_bytes(&bytes).is_err());
     assert!(matches!(checkpoint::from_bytes(b"\x10\0\0\0\0\0\0\0{\"a\":1}        "), Err(checkpoint::CheckpointError::Format(_))));
 }
+
+#[test]
+fn concurrent_trainings_match_sequential_ones() {
+    use dycot::ppo::{train_many, TrainJob};
+    let env = dycot_envs::descriptor("cartpole").unwrap();
+    let cfg = |seed| PpoConfig { total_timesteps: 3_000, n_steps: 512, eval_freq: 1_000, eval_episodes: 2, seed, ..PpoConfig::default() };
+    let jobs: Vec<TrainJob> = (0..3).map(|s| TrainJob { env, reward: RewardSource::Builtin, config: cfg(s) }).collect();
+    let parallel = train_many(jobs, Some(2));
+    for (seed, r) in parallel.into_iter().enumerate() {
+        let (report, _) = r.unwrap();
+        let (alone, _) = train(env, &RewardSource::Builtin, &cfg(seed as u64), &mut |_, _| {}).unwrap();
+        let fit = |r: &dycot::ppo::TrainReport| r.curve.iter().map(|p| p.fitness_mean).collect::<Vec<_>>();
+        assert_eq!(fit(&report), fit(&alone), "seed {seed}");
+    }
+}

@@ -573,3 +573,37 @@ pub fn evaluate(env: &'static EnvDescriptor, model: &ActorCritic, norm: &Normali
         })
         .collect()
 }
+
+/// One training job for [`train_many`].
+#[derive(Clone)]
+pub struct TrainJob {
+    /// The env.
+    pub env: &'static EnvDescriptor,
+    /// The reward to train on.
+    pub reward: RewardSource,
+    /// Settings, including the budget (`total_timesteps`) and the seed.
+    pub config: PpoConfig,
+}
+
+/// Runs `jobs` concurrently on `threads` worker threads (default: the machine's parallelism),
+/// returning their results in job order. Each job is independent; one failing job does not
+/// affect the others.
+pub fn train_many(jobs: Vec<TrainJob>, threads: Option<usize>) -> Vec<Result<(TrainReport, TrainedPolicy), String>> {
+    let workers = threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
+        .clamp(1, jobs.len().max(1));
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results: Vec<std::sync::Mutex<Option<Result<(TrainReport, TrainedPolicy), String>>>> = jobs.iter().map(|_| std::sync::Mutex::new(None)).collect();
+    std::thread::scope(|s| {
+        for _ in 0..workers {
+            s.spawn(|| loop {
+                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                let Some(job) = jobs.get(i) else { break };
+                let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| train(job.env, &job.reward, &job.config, &mut |_, _| {})))
+                    .unwrap_or_else(|_| Err("training panicked".to_string()));
+                *results[i].lock().expect("result slot") = Some(r);
+            });
+        }
+    });
+    results.into_iter().map(|m| m.into_inner().expect("result slot").expect("every job ran")).collect()
+}

@@ -1,0 +1,162 @@
+//! `dycot train` and `dycot eval`: train a policy on an env's built-in reward or a sandboxed
+//! snippet, write the learning curve, checkpoint and summary; evaluate a checkpoint.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use dycot_engine::{Compiler, Lang, Snippet};
+use dycot_envs::EnvDescriptor;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+
+use crate::ppo::{self, checkpoint, PpoConfig, RewardSource};
+
+/// Reads a PPO config from TOML; unknown keys are errors that name the key.
+pub fn load_config(path: &Path) -> Result<PpoConfig> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let cfg: PpoConfig = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    cfg.validate().map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    Ok(cfg)
+}
+
+/// Compiles and loads a snippet file as a reward source for `env`.
+pub fn reward_from_file(file: &Path, env: &'static EnvDescriptor) -> Result<RewardSource> {
+    let ext = file.extension().and_then(|e| e.to_str()).unwrap_or("");
+    let lang = Lang::from_extension(ext).with_context(|| format!("cannot tell the language of {} (use .rs or .ts)", file.display()))?;
+    let source = std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
+    let compiled = Compiler::default().compile(&Snippet { lang, source }, env).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+    let module = crate::check::default_sandbox()?.load(&compiled, env).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+    Ok(RewardSource::Module(module))
+}
+
+/// What `dycot train --json` prints and `summary.json` holds.
+#[derive(Debug, Serialize)]
+pub struct Summary {
+    /// Env id.
+    pub env: String,
+    /// `builtin` or the snippet path.
+    pub reward: String,
+    /// Mean fitness of the last evaluation.
+    pub final_fitness: Option<f64>,
+    /// Success rate of the last evaluation.
+    pub success_rate: Option<f64>,
+    /// Best evaluation fitness.
+    pub best_fitness: Option<f64>,
+    /// First evaluated step whose mean fitness met the success threshold.
+    pub steps_to_threshold: Option<u64>,
+    /// Environment steps trained.
+    pub steps: u64,
+    /// Wall-clock seconds.
+    pub wall_seconds: f64,
+    /// Environment steps per second.
+    pub steps_per_second: f64,
+    /// The reward failure that stopped training early, if any.
+    pub error: Option<serde_json::Value>,
+    /// Output directory.
+    pub out: String,
+}
+
+/// Runs `dycot train`; returns whether training completed without a reward failure.
+pub fn train(env: &'static EnvDescriptor, reward_file: Option<&Path>, cfg: PpoConfig, out: &Path, json: bool) -> Result<bool> {
+    let reward = match reward_file {
+        Some(f) => reward_from_file(f, env)?,
+        None => RewardSource::Builtin,
+    };
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    std::fs::write(out.join("config.toml"), toml::to_string(&cfg)?)?;
+    let mut jsonl = std::fs::File::create(out.join("curve.jsonl"))?;
+    let mut csv = std::fs::File::create(out.join("curve.csv"))?;
+    writeln!(csv, "steps,fitness_mean,fitness_std,success_rate,shaped_return,wall_seconds")?;
+
+    let bar = if json { ProgressBar::hidden() } else { ProgressBar::new(cfg.total_timesteps) };
+    bar.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} steps  {per_sec}  ETA {eta}  {msg}").expect("template"));
+    let mut io_error = None;
+    let mut on_eval = |p: &ppo::EvalPoint, steps: u64| {
+        bar.set_position(steps);
+        bar.set_message(format!("fitness {:.1} ± {:.1}, success {:.0}%", p.fitness_mean, p.fitness_std, 100.0 * p.success_rate));
+        // Written as they happen, so a killed run keeps its curve.
+        let line = serde_json::to_string(p).expect("point serialises");
+        let row = format!(
+            "{},{},{},{},{},{}",
+            p.steps,
+            p.fitness_mean,
+            p.fitness_std,
+            p.success_rate,
+            p.shaped_return.map(|r| r.to_string()).unwrap_or_default(),
+            p.wall_seconds
+        );
+        if let Err(e) = writeln!(jsonl, "{line}").and_then(|_| writeln!(csv, "{row}")).and_then(|_| jsonl.flush()) {
+            io_error.get_or_insert(e);
+        }
+    };
+    let (report, policy) = ppo::train(env, &reward, &cfg, &mut on_eval).map_err(|e| anyhow::anyhow!("config: {e}"))?;
+    bar.finish_and_clear();
+    if let Some(e) = io_error {
+        bail!("writing the learning curve: {e}");
+    }
+    checkpoint::save(&policy, &out.join("policy.safetensors"))?;
+    let best = report.curve.iter().map(|p| p.fitness_mean).fold(None, |b: Option<f64>, f| Some(b.map_or(f, |b| b.max(f))));
+    let summary = Summary {
+        env: env.id.to_string(),
+        reward: reward_file.map(|f| f.display().to_string()).unwrap_or_else(|| "builtin".into()),
+        final_fitness: report.final_fitness(),
+        success_rate: report.curve.last().map(|p| p.success_rate),
+        best_fitness: best,
+        steps_to_threshold: report.steps_to_threshold,
+        steps: report.steps,
+        wall_seconds: report.wall_seconds,
+        steps_per_second: report.steps_per_second,
+        error: report.error.as_ref().map(|(step, e)| {
+            let mut v = serde_json::to_value(e).expect("error serialises");
+            v["message"] = e.to_string().into();
+            v["step"] = (*step).into();
+            v
+        }),
+        out: out.display().to_string(),
+    };
+    std::fs::write(out.join("summary.json"), serde_json::to_string_pretty(&summary)?)?;
+    if json {
+        println!("{}", serde_json::to_string(&summary)?);
+    } else {
+        println!(
+            "{} steps in {:.1} s ({:.0} steps/s); final fitness {}; success {}",
+            summary.steps,
+            summary.wall_seconds,
+            summary.steps_per_second,
+            summary.final_fitness.map(|f| format!("{f:.1}")).unwrap_or("-".into()),
+            summary.success_rate.map(|s| format!("{:.0}%", 100.0 * s)).unwrap_or("-".into()),
+        );
+        if let Some((step, e)) = &report.error {
+            println!("stopped at step {step}: {e}");
+        }
+        println!("wrote {}", out.display());
+    }
+    Ok(report.error.is_none())
+}
+
+/// Runs `dycot eval`.
+pub fn eval(env_id: Option<&str>, policy_path: &Path, episodes: usize, seed: u64, json: bool) -> Result<()> {
+    let policy = checkpoint::load(policy_path)?;
+    if let Some(id) = env_id {
+        if id != policy.env {
+            bail!("{} was trained on `{}`, not `{id}`", policy_path.display(), policy.env);
+        }
+    }
+    let env = dycot_envs::descriptor(&policy.env).expect("checked at load");
+    let fit = ppo::evaluate(env, &policy.model, &policy.norm, episodes.max(1), seed);
+    let mean = fit.iter().sum::<f64>() / fit.len() as f64;
+    let std = (fit.iter().map(|f| (f - mean) * (f - mean)).sum::<f64>() / fit.len() as f64).sqrt();
+    let success = fit.iter().filter(|f| **f >= env.success.fitness_threshold).count() as f64 / fit.len() as f64;
+    if json {
+        println!("{}", serde_json::json!({ "env": env.id, "episodes": fit.len(), "fitness_mean": mean, "fitness_std": std, "success_rate": success, "fitness": fit }));
+    } else {
+        println!("{}: {} episodes, fitness {mean:.1} ± {std:.1}, success {:.0}%", env.id, fit.len(), 100.0 * success);
+    }
+    Ok(())
+}
+
+/// The default output directory: `runs/train-<env>-<seed>`.
+pub fn default_out(env: &str, seed: u64) -> PathBuf {
+    PathBuf::from(format!("runs/train-{env}-{seed}"))
+}
