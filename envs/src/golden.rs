@@ -10,6 +10,7 @@ use serde_json::Value;
 
 use crate::cartpole::CartPole;
 use crate::env::Env;
+use crate::spacemining::{self, SpaceMining};
 
 /// Why a golden file could not be replayed.
 #[derive(Debug, thiserror::Error)]
@@ -21,7 +22,7 @@ pub enum ReplayError {
     #[error("malformed trajectory: {0}")]
     Malformed(String),
     /// No environment here reproduces the file's reference environment.
-    #[error("no environment reproduces `{0}` (known: CartPole-v1)")]
+    #[error("no environment reproduces `{0}` (known: CartPole-v1, SpaceMining)")]
     UnknownEnv(String),
 }
 
@@ -135,6 +136,7 @@ pub fn replay_str(text: &str) -> Result<ReplayReport, ReplayError> {
     let env = get(&doc, "env")?.as_str().ok_or_else(|| ReplayError::Malformed("`env` is not a string".into()))?;
     match env {
         "CartPole-v1" => replay_cartpole(&doc),
+        "SpaceMining" => replay_spacemining(&doc),
         other => Err(ReplayError::UnknownEnv(other.to_string())),
     }
 }
@@ -223,4 +225,98 @@ fn replay_cartpole(doc: &Value) -> Result<ReplayReport, ReplayError> {
         branch_mismatches: mismatches,
         ok,
     })
+}
+
+fn points(v: &Value, what: &str) -> Result<Vec<[f64; 2]>, ReplayError> {
+    v.as_array()
+        .ok_or_else(|| ReplayError::Malformed(format!("`{what}` is not an array")))?
+        .iter()
+        .map(|p| floats(p, what)?.try_into().map_err(|_| ReplayError::Malformed(format!("`{what}` holds a non-pair"))))
+        .collect()
+}
+
+fn number(v: &Value, key: &str, i: usize) -> Result<f64, ReplayError> {
+    get(v, key)?.as_f64().ok_or_else(|| ReplayError::Malformed(format!("steps[{i}].{key} is not a number")))
+}
+
+fn flag(v: &Value, key: &str, i: usize) -> Result<bool, ReplayError> {
+    get(v, key)?.as_bool().ok_or_else(|| ReplayError::Malformed(format!("steps[{i}].{key} is not a boolean")))
+}
+
+/// Restores the recorded post-reset state of a SpaceMining file.
+pub fn spacemining_state(initial: &Value) -> Result<spacemining::State, ReplayError> {
+    let pair = |key: &str| -> Result<[f64; 2], ReplayError> {
+        floats(get(initial, key)?, key)?.try_into().map_err(|_| ReplayError::Malformed(format!("`{key}` must hold 2 numbers")))
+    };
+    let vel = pair("agent_velocity")?;
+    let state = spacemining::State {
+        position: pair("agent_position")?,
+        velocity: [vel[0] as f32, vel[1] as f32],
+        energy: get(initial, "agent_energy")?.as_f64().ok_or_else(|| ReplayError::Malformed("agent_energy".into()))?,
+        inventory: get(initial, "agent_inventory")?.as_f64().ok_or_else(|| ReplayError::Malformed("agent_inventory".into()))?,
+        asteroids: points(get(initial, "asteroid_positions")?, "asteroid_positions")?,
+        resources: floats(get(initial, "asteroid_resources")?, "asteroid_resources")?,
+        obstacles: points(get(initial, "obstacle_positions")?, "obstacle_positions")?,
+        obstacle_velocities: points(get(initial, "obstacle_velocities")?, "obstacle_velocities")?,
+    };
+    if state.asteroids.len() != state.resources.len() || state.obstacles.len() != state.obstacle_velocities.len() {
+        return Err(ReplayError::Malformed("asteroid or obstacle arrays differ in length".into()));
+    }
+    Ok(state)
+}
+
+fn replay_spacemining(doc: &Value) -> Result<ReplayReport, ReplayError> {
+    let mut env = SpaceMining::new();
+    env.set_state(spacemining_state(get(doc, "initial_state")?)?);
+    let (mut obs, mut q) = (vec![0f32; 53], vec![0f32; spacemining::DESCRIPTOR.quantity_dim()]);
+    env.observe(&mut obs);
+    let mut initial_t = Tracker::new("initial_obs", 1e-4, true);
+    initial_t.see(0, &floats(get(doc, "initial_obs")?, "initial_obs")?, &obs.iter().map(|v| f64::from(*v)).collect::<Vec<_>>());
+    // Whole episodes, open loop. With numpy's f32 rules followed (see `spacemining`), the
+    // observations and energy match exactly; reward and fitness differ only by the f32
+    // rounding of their final sums in the reference (~3e-6 and ~3e-5).
+    let mut trackers = [
+        Tracker::new("obs", 1e-5, true),
+        Tracker::new("reward", 1e-5, true),
+        Tracker::new("fitness_score", 1e-4, true),
+        Tracker::new("agent_energy", 1e-5, true),
+        Tracker::new("agent_inventory", 1e-9, true),
+        Tracker::new("cumulative_mining_amount", 1e-9, true),
+    ];
+    let mut mismatches = Vec::new();
+    let steps = get(doc, "steps")?.as_array().ok_or_else(|| ReplayError::Malformed("`steps` is not an array".into()))?;
+    for (i, st) in steps.iter().enumerate() {
+        let action = floats(get(st, "action")?, "action")?;
+        if action.len() != 3 {
+            return Err(ReplayError::Malformed(format!("steps[{i}].action must hold 3 numbers")));
+        }
+        let a: Vec<f32> = action.iter().map(|v| *v as f32).collect();
+        let out = env.step(&a, &mut obs, &mut q);
+        let info = *env.last_info();
+        let got = |v: f64| [v];
+        trackers[0].see(i, &floats(get(st, "obs")?, "obs")?, &obs.iter().map(|v| f64::from(*v)).collect::<Vec<_>>());
+        trackers[1].see(i, &[number(st, "reward", i)?], &got(out.reward));
+        trackers[2].see(i, &[number(st, "fitness_score", i)?], &got(info.fitness_score));
+        trackers[3].see(i, &[number(st, "agent_energy", i)?], &got(env.state().energy));
+        trackers[4].see(i, &[number(st, "agent_inventory", i)?], &got(env.state().inventory));
+        trackers[5].see(i, &[number(st, "cumulative_mining_amount", i)?], &got(env.cumulative_mined()));
+        let branches: [(&str, Value, Value); 4] = [
+            ("terminated", flag(st, "terminated", i)?.into(), out.terminated.into()),
+            ("truncated", flag(st, "truncated", i)?.into(), out.truncated.into()),
+            ("obstacle_collisions", get(st, "obstacle_collisions")?.clone(), info.obstacle_collisions.into()),
+            ("collision_count", get(st, "collision_count")?.clone(), env.collision_count().into()),
+        ];
+        for (field, expected, got) in branches {
+            let same = match (expected.as_f64(), got.as_f64()) {
+                (Some(e), Some(g)) => e == g,
+                _ => expected == got,
+            };
+            if !same && !mismatches.iter().any(|m: &BranchMismatch| m.field == field) {
+                mismatches.push(BranchMismatch { check: "open_loop".into(), field: field.into(), step: i, expected, got });
+            }
+        }
+    }
+    let fields: Vec<FieldDeviation> = std::iter::once(initial_t).chain(trackers).map(Tracker::finish).collect();
+    let ok = fields.iter().all(|f| !f.checked || f.within) && mismatches.is_empty();
+    Ok(ReplayReport { reference_env: "SpaceMining".into(), env: "spacemining".into(), steps: steps.len(), fields, branch_mismatches: mismatches, ok })
 }

@@ -11,13 +11,14 @@ pub mod cartpole;
 pub mod descriptor;
 pub mod env;
 pub mod golden;
+pub mod spacemining;
 
 pub use descriptor::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
 pub use env::{Env, StepOutcome, TransitionFlags, VecEnv};
 
 /// Descriptors of every environment, in a stable order.
 pub fn all() -> &'static [&'static EnvDescriptor] {
-    static ALL: [&EnvDescriptor; 1] = [&cartpole::DESCRIPTOR];
+    static ALL: [&EnvDescriptor; 2] = [&cartpole::DESCRIPTOR, &spacemining::DESCRIPTOR];
     &ALL
 }
 
@@ -30,6 +31,7 @@ pub fn descriptor(id: &str) -> Option<&'static EnvDescriptor> {
 pub fn make(id: &str) -> Option<Box<dyn Env>> {
     match id {
         "cartpole" => Some(Box::new(cartpole::CartPole::new())),
+        "spacemining" => Some(Box::new(spacemining::SpaceMining::new())),
         _ => None,
     }
 }
