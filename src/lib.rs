@@ -2,12 +2,13 @@
 //!
 //! The host owns what runs around the sandbox: checking reward snippets ([`check`]), probing
 //! the toolchains ([`doctor`]), PPO training judged by the env's true fitness ([`ppo`],
-//! [`train_cli`]) and the command line (`src/main.rs`, thin glue over these
+//! [`train_cli`]), the LLM backends with transcripts ([`llm`]) and the command line (`src/main.rs`, thin glue over these
 //! modules and the `dycot-engine` / `dycot-envs` crates).
 
 #![warn(missing_docs)]
 
 pub mod check;
 pub mod doctor;
+pub mod llm;
 pub mod ppo;
 pub mod train_cli;

@@ -607,3 +607,34 @@ pub fn train_many(jobs: Vec<TrainJob>, threads: Option<usize>) -> Vec<Result<(Tr
     });
     results.into_iter().map(|m| m.into_inner().expect("result slot").expect("every job ran")).collect()
 }
+
+/// True fitness of `episodes` episodes of a uniformly random policy with seeds `seed`, `seed + 1`, …
+/// (the baseline a trained policy must beat).
+pub fn evaluate_random(env: &'static EnvDescriptor, episodes: usize, seed: u64) -> Vec<f64> {
+    use rand::Rng;
+    let (od, qd) = (env.obs_dim(), env.quantity_dim());
+    let mut e: Box<dyn Env> = dycot_envs::make(env.id).expect("descriptor belongs to an env");
+    let (mut obs, mut q) = (vec![0f32; od], vec![0f32; qd]);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xa11ce);
+    (0..episodes)
+        .map(|k| {
+            e.reset(Some(seed + k as u64), &mut obs);
+            loop {
+                let act: Vec<f32> = match env.action {
+                    ActionSpace::Discrete { n, .. } => vec![rng.random_range(0..n) as f32],
+                    ActionSpace::Continuous { dims } => dims
+                        .iter()
+                        .map(|d| {
+                            let (lo, hi) = d.range.unwrap_or((-1.0, 1.0));
+                            rng.random_range(lo as f32..=hi as f32)
+                        })
+                        .collect(),
+                };
+                let out = e.step(&act, &mut obs, &mut q);
+                if out.terminated || out.truncated {
+                    return e.fitness();
+                }
+            }
+        })
+        .collect()
+}

@@ -1,0 +1,366 @@
+//! LLM backends for the four roles (Think, Code, Repair, Analysis) behind one async interface.
+//!
+//! A [`Request`] carries the role, model, messages, sampling settings and optional
+//! structured-output constraints; a [`Response`] the text, token counts, latency and who
+//! produced it. [`Client`] bounds concurrency per backend, retries with backoff only where a
+//! retry can help (refused connections, timeouts, 429/5xx), and appends every call to the
+//! run's [`Transcript`]. Backends: [`ollama`], [`openai`] (any OpenAI-compatible server) and
+//! [`replay`] (answers from a recorded transcript).
+
+pub mod ollama;
+pub mod openai;
+pub mod replay;
+pub mod transcript;
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+use tokio::sync::Semaphore;
+
+pub use transcript::Transcript;
+
+/// The stage a request serves.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    /// Decomposes the task into sub-goals.
+    Think,
+    /// Writes reward code.
+    Code,
+    /// Fixes code that failed.
+    Repair,
+    /// Reads training results and revises the reward.
+    Analysis,
+    /// A connectivity check (`dycot llm ping`).
+    Ping,
+}
+
+/// One chat message.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Message {
+    /// `system`, `user` or `assistant`.
+    pub role: String,
+    /// The text.
+    pub content: String,
+}
+
+impl Message {
+    /// A system message.
+    pub fn system(content: impl Into<String>) -> Self {
+        Message { role: "system".into(), content: content.into() }
+    }
+
+    /// A user message.
+    pub fn user(content: impl Into<String>) -> Self {
+        Message { role: "user".into(), content: content.into() }
+    }
+}
+
+/// Where in a search a request was made (for transcripts and replay).
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Tag {
+    /// Stage name, e.g. `think`, `code`, `repair`.
+    pub stage: String,
+    /// Search iteration.
+    pub iteration: Option<u32>,
+    /// Candidate index within the iteration.
+    pub candidate: Option<u32>,
+}
+
+/// A completion request.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Request {
+    /// The role asking.
+    pub role: Role,
+    /// Model name as the backend knows it (e.g. `qwen2.5-coder:7b`).
+    pub model: String,
+    /// The conversation.
+    pub messages: Vec<Message>,
+    /// Sampling temperature.
+    pub temperature: f32,
+    /// Sampling seed, where the backend supports one.
+    pub seed: Option<u64>,
+    /// Most tokens to generate.
+    pub max_tokens: u32,
+    /// Stop sequences.
+    pub stop: Vec<String>,
+    /// Constrain the output to JSON matching this schema.
+    pub json_schema: Option<serde_json::Value>,
+    /// Constrain the output with a GBNF grammar (llama.cpp servers, the embedded backend).
+    pub grammar: Option<String>,
+    /// Where in the search this request belongs.
+    pub tag: Tag,
+}
+
+impl Request {
+    /// A request with default sampling settings (temperature 0.7, 512 tokens).
+    pub fn new(role: Role, model: impl Into<String>, messages: Vec<Message>) -> Self {
+        Request {
+            role,
+            model: model.into(),
+            messages,
+            temperature: 0.7,
+            seed: None,
+            max_tokens: 512,
+            stop: Vec::new(),
+            json_schema: None,
+            grammar: None,
+            tag: Tag::default(),
+        }
+    }
+}
+
+/// A completion.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Response {
+    /// Generated text.
+    pub text: String,
+    /// Prompt tokens, as the backend counted them.
+    pub prompt_tokens: u32,
+    /// Generated tokens.
+    pub completion_tokens: u32,
+    /// Wall-clock latency of the successful attempt.
+    pub latency_ms: f64,
+    /// Backend name (`ollama`, `openai`, `replay`, `embedded`).
+    pub backend: String,
+    /// Model that answered.
+    pub model: String,
+}
+
+/// What went wrong talking to a model; every message names the backend and model, and says
+/// what to do.
+#[derive(Debug, Clone, PartialEq, thiserror::Error, Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum LlmError {
+    /// Nothing listens at the URL.
+    #[error("{backend}: cannot connect to {url} ({detail}); is the server running?{hint}")]
+    Connect {
+        /// Backend name.
+        backend: String,
+        /// Base URL.
+        url: String,
+        /// The underlying error.
+        detail: String,
+        /// What to do.
+        hint: String,
+    },
+    /// The server did not answer in time.
+    #[error("{backend}: {model} did not answer within {seconds:.0} s at {url}")]
+    Timeout {
+        /// Backend name.
+        backend: String,
+        /// Model.
+        model: String,
+        /// Base URL.
+        url: String,
+        /// The timeout.
+        seconds: f64,
+    },
+    /// The model does not exist on the server.
+    #[error("{backend}: model {model} not found on {url} — {hint}")]
+    ModelNotFound {
+        /// Backend name.
+        backend: String,
+        /// Model.
+        model: String,
+        /// Base URL.
+        url: String,
+        /// How to get it.
+        hint: String,
+    },
+    /// The server answered with an HTTP error.
+    #[error("{backend}: HTTP {status} from {url} for {model}: {body}")]
+    Http {
+        /// Backend name.
+        backend: String,
+        /// Model.
+        model: String,
+        /// Base URL.
+        url: String,
+        /// Status code.
+        status: u16,
+        /// Start of the body.
+        body: String,
+    },
+    /// The answer could not be read, was empty, or was cut off.
+    #[error("{backend}: {model} gave an unusable answer: {detail}")]
+    BadOutput {
+        /// Backend name.
+        backend: String,
+        /// Model.
+        model: String,
+        /// What was wrong (empty, truncated, not JSON, malformed body).
+        detail: String,
+    },
+    /// The replay transcript has no answer for this request.
+    #[error("replay: {detail}")]
+    Replay {
+        /// Which request found nothing.
+        detail: String,
+    },
+    /// The client is misconfigured.
+    #[error("configuration: {detail}")]
+    Config {
+        /// What is wrong.
+        detail: String,
+    },
+}
+
+impl LlmError {
+    /// Whether another attempt may succeed.
+    pub fn retryable(&self) -> bool {
+        match self {
+            LlmError::Connect { .. } | LlmError::Timeout { .. } => true,
+            LlmError::Http { status, .. } => *status == 429 || *status >= 500,
+            _ => false,
+        }
+    }
+
+    /// Stable name of the error class.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            LlmError::Connect { .. } => "connect",
+            LlmError::Timeout { .. } => "timeout",
+            LlmError::ModelNotFound { .. } => "model_not_found",
+            LlmError::Http { .. } => "http",
+            LlmError::BadOutput { .. } => "bad_output",
+            LlmError::Replay { .. } => "replay",
+            LlmError::Config { .. } => "config",
+        }
+    }
+}
+
+/// A backend.
+#[derive(Debug)]
+pub enum Backend {
+    /// Ollama's native API.
+    Ollama(ollama::Ollama),
+    /// An OpenAI-compatible server.
+    OpenAi(openai::OpenAi),
+    /// Recorded answers.
+    Replay(replay::Replay),
+}
+
+impl Backend {
+    /// Backend name.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Backend::Ollama(_) => "ollama",
+            Backend::OpenAi(_) => "openai",
+            Backend::Replay(_) => "replay",
+        }
+    }
+
+    async fn complete_once(&self, req: &Request) -> Result<Response, LlmError> {
+        match self {
+            Backend::Ollama(b) => b.complete(req).await,
+            Backend::OpenAi(b) => b.complete(req).await,
+            Backend::Replay(b) => b.complete(req),
+        }
+    }
+
+    /// Models the backend offers.
+    pub async fn list_models(&self) -> Result<Vec<String>, LlmError> {
+        match self {
+            Backend::Ollama(b) => b.list_models().await,
+            Backend::OpenAi(b) => b.list_models().await,
+            Backend::Replay(b) => Ok(b.models()),
+        }
+    }
+}
+
+/// Retry settings.
+#[derive(Debug, Clone, Copy)]
+pub struct RetryPolicy {
+    /// Attempts in all (1 = no retry).
+    pub attempts: u32,
+    /// Delay before the first retry; doubled each time.
+    pub backoff: Duration,
+}
+
+impl Default for RetryPolicy {
+    fn default() -> Self {
+        RetryPolicy { attempts: 3, backoff: Duration::from_millis(500) }
+    }
+}
+
+/// A backend with bounded concurrency, retries and a transcript.
+#[derive(Debug, Clone)]
+pub struct Client {
+    backend: Arc<Backend>,
+    permits: Arc<Semaphore>,
+    retry: RetryPolicy,
+    transcript: Option<Arc<Transcript>>,
+}
+
+impl Client {
+    /// A client allowing `max_in_flight` concurrent requests.
+    pub fn new(backend: Backend, max_in_flight: usize, retry: RetryPolicy, transcript: Option<Arc<Transcript>>) -> Self {
+        Client { backend: Arc::new(backend), permits: Arc::new(Semaphore::new(max_in_flight.max(1))), retry, transcript }
+    }
+
+    /// The backend.
+    pub fn backend(&self) -> &Backend {
+        &self.backend
+    }
+
+    /// Completes `req`: waits for a permit, retries what may succeed on another attempt,
+    /// checks the output, and records the call (success or failure) in the transcript.
+    pub async fn complete(&self, req: &Request) -> Result<Response, LlmError> {
+        let _permit = self.permits.acquire().await.map_err(|_| LlmError::Config { detail: "client closed".into() })?;
+        let started = Instant::now();
+        let mut delay = self.retry.backoff;
+        let mut attempt = 1;
+        let result = loop {
+            let r = self.backend.complete_once(req).await.and_then(|resp| check_output(req, resp));
+            match r {
+                Err(e) if e.retryable() && attempt < self.retry.attempts => {
+                    tokio::time::sleep(delay).await;
+                    delay *= 2;
+                    attempt += 1;
+                }
+                other => break other,
+            }
+        };
+        if let Some(t) = &self.transcript {
+            t.record(req, self.backend.name(), &result, started.elapsed());
+        }
+        result
+    }
+}
+
+/// Refuses empty answers, and answers that are not JSON when JSON was asked for.
+fn check_output(req: &Request, resp: Response) -> Result<Response, LlmError> {
+    let bad = |detail: String| LlmError::BadOutput { backend: resp.backend.clone(), model: resp.model.clone(), detail };
+    if resp.text.trim().is_empty() {
+        return Err(bad("empty output".into()));
+    }
+    if req.json_schema.is_some() {
+        if let Err(e) = serde_json::from_str::<serde_json::Value>(&resp.text) {
+            return Err(bad(format!("asked for JSON, got text that does not parse ({e})")));
+        }
+    }
+    Ok(resp)
+}
+
+/// Maps a reqwest failure to a typed error.
+pub(crate) fn transport_error(backend: &str, url: &str, model: &str, timeout: Duration, e: reqwest::Error, hint: &str) -> LlmError {
+    if e.is_timeout() {
+        LlmError::Timeout { backend: backend.into(), model: model.into(), url: url.into(), seconds: timeout.as_secs_f64() }
+    } else if e.is_connect() {
+        LlmError::Connect { backend: backend.into(), url: url.into(), detail: root_cause(&e), hint: hint.into() }
+    } else if e.is_decode() || e.is_body() {
+        LlmError::BadOutput { backend: backend.into(), model: model.into(), detail: format!("could not read the response body: {}", root_cause(&e)) }
+    } else {
+        LlmError::Connect { backend: backend.into(), url: url.into(), detail: root_cause(&e), hint: hint.into() }
+    }
+}
+
+fn root_cause(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut cur = e;
+    while let Some(next) = cur.source() {
+        cur = next;
+    }
+    cur.to_string()
+}

@@ -1,0 +1,101 @@
+//! The run's transcript: one JSON line per LLM call, appended and flushed as it happens, so a
+//! killed run keeps every finished call. It is the input of the replay backend and of reports.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use serde::{Deserialize, Serialize};
+
+use super::{LlmError, Message, Request, Response, Role, Tag};
+
+/// One recorded call.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Entry {
+    /// Seconds since the Unix epoch when the call finished.
+    pub time: f64,
+    /// The role.
+    pub role: Role,
+    /// Stage, iteration and candidate.
+    #[serde(flatten)]
+    pub tag: Tag,
+    /// Backend name.
+    pub backend: String,
+    /// Model asked for.
+    pub model: String,
+    /// Temperature.
+    pub temperature: f32,
+    /// Seed.
+    pub seed: Option<u64>,
+    /// The messages sent.
+    pub messages: Vec<Message>,
+    /// The answer's text (absent on error).
+    pub response: Option<String>,
+    /// Prompt tokens.
+    pub prompt_tokens: u32,
+    /// Generated tokens.
+    pub completion_tokens: u32,
+    /// Latency of the whole call, retries included.
+    pub latency_ms: f64,
+    /// The error, if the call failed.
+    pub error: Option<String>,
+}
+
+/// An append-only JSONL transcript.
+#[derive(Debug)]
+pub struct Transcript {
+    path: PathBuf,
+    file: Mutex<std::fs::File>,
+}
+
+impl Transcript {
+    /// Opens (creating or appending to) the transcript at `path`.
+    pub fn open(path: &Path) -> std::io::Result<Self> {
+        let file = std::fs::OpenOptions::new().create(true).append(true).open(path)?;
+        Ok(Transcript { path: path.to_path_buf(), file: Mutex::new(file) })
+    }
+
+    /// The file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Appends one call. A write failure is reported on stderr and does not fail the call.
+    pub fn record(&self, req: &Request, backend: &str, result: &Result<Response, LlmError>, elapsed: Duration) {
+        let (response, prompt_tokens, completion_tokens, error) = match result {
+            Ok(r) => (Some(r.text.clone()), r.prompt_tokens, r.completion_tokens, None),
+            Err(e) => (None, 0, 0, Some(e.to_string())),
+        };
+        let entry = Entry {
+            time: SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0),
+            role: req.role,
+            tag: req.tag.clone(),
+            backend: backend.to_string(),
+            model: req.model.clone(),
+            temperature: req.temperature,
+            seed: req.seed,
+            messages: req.messages.clone(),
+            response,
+            prompt_tokens,
+            completion_tokens,
+            latency_ms: elapsed.as_secs_f64() * 1e3,
+            error,
+        };
+        let line = serde_json::to_string(&entry).expect("entry serialises");
+        let mut f = self.file.lock().unwrap_or_else(|p| p.into_inner());
+        if let Err(e) = writeln!(f, "{line}").and_then(|_| f.flush()) {
+            eprintln!("warning: cannot append to transcript {}: {e}", self.path.display());
+        }
+    }
+
+    /// Reads every entry of a transcript file; a malformed line is an error naming its number.
+    pub fn read(path: &Path) -> Result<Vec<Entry>, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        text.lines()
+            .enumerate()
+            .filter(|(_, l)| !l.trim().is_empty())
+            .map(|(i, l)| serde_json::from_str(l).map_err(|e| format!("{} line {}: {e}", path.display(), i + 1)))
+            .collect()
+    }
+}
