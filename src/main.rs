@@ -60,6 +60,11 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// LLM backends.
+    Llm {
+        #[command(subcommand)]
+        command: LlmCommand,
+    },
     /// Evaluate a trained policy with the deterministic policy on fixed seeds.
     Eval {
         /// Env id (checked against the checkpoint).
@@ -96,6 +101,28 @@ enum EnvCommand {
         /// Print the report as JSON.
         #[arg(long)]
         json: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum LlmCommand {
+    /// Send one short prompt and print the answer, tokens/s and latency.
+    Ping {
+        /// Backend: ollama, openai or replay.
+        #[arg(long, default_value = "ollama")]
+        backend: String,
+        /// Base URL of the server.
+        #[arg(long)]
+        url: Option<String>,
+        /// Model (default: the first of the code pool).
+        #[arg(long)]
+        model: Option<String>,
+        /// Transcript for the replay backend.
+        #[arg(long)]
+        replay: Option<PathBuf>,
+        /// Per-request timeout in seconds.
+        #[arg(long, default_value_t = 120.0)]
+        timeout: f64,
     },
 }
 
@@ -184,6 +211,21 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let out = out.unwrap_or_else(|| train_cli::default_out(&env, cfg.seed));
             let ok = train_cli::train(d, reward.as_deref(), cfg, &out, json)?;
             Ok(if ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+        }
+        Command::Llm { command: LlmCommand::Ping { backend, url, model, replay, timeout } } => {
+            use dycot::llm::{config::{BackendKind, LlmConfig}, Message, Request, Role};
+            let cfg = LlmConfig { backend: BackendKind::parse(&backend)?, url, replay, timeout_s: timeout, attempts: 1, ..LlmConfig::default() };
+            let client = cfg.client(None)?;
+            let model = model.unwrap_or_else(|| cfg.pools.code[0].clone());
+            let mut req = Request::new(Role::Ping, &model, vec![Message::user("Reply with one short sentence: what is a reward function?")]);
+            req.max_tokens = 48;
+            req.tag.stage = "ping".into();
+            let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+            let r = rt.block_on(client.complete(&req))?;
+            println!("{} / {}: {}", r.backend, r.model, r.text.trim());
+            let tps = if r.latency_ms > 0.0 { r.completion_tokens as f64 / (r.latency_ms / 1e3) } else { 0.0 };
+            println!("latency {:.0} ms, {} prompt + {} generated tokens, {tps:.1} tokens/s", r.latency_ms, r.prompt_tokens, r.completion_tokens);
+            Ok(ExitCode::SUCCESS)
         }
         Command::Eval { env, policy, episodes, seed, json } => {
             train_cli::eval(env.as_deref(), &policy, episodes, seed, json)?;

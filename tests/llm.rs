@@ -250,3 +250,17 @@ async fn transcripts_record_every_call_and_replay_reproduces_them() {
         other => panic!("{other:?}"),
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn llm_ping_prints_answer_and_speed() {
+    let (url, _fake) = serve().await;
+    let out = tokio::task::spawn_blocking(move || {
+        std::process::Command::new(env!("CARGO_BIN_EXE_dycot")).args(["llm", "ping", "--url", &url, "--model", "qwen2.5-coder:7b"]).output().unwrap()
+    })
+    .await
+    .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("ollama / qwen2.5-coder:7b: echo: Reply with one short sentence"), "{stdout}");
+    assert!(stdout.contains("tokens/s"), "{stdout}");
+}

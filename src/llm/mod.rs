@@ -7,6 +7,7 @@
 //! run's [`Transcript`]. Backends: [`ollama`], [`openai`] (any OpenAI-compatible server) and
 //! [`replay`] (answers from a recorded transcript).
 
+pub mod config;
 pub mod ollama;
 pub mod openai;
 pub mod replay;
