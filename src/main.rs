@@ -108,8 +108,8 @@ enum EnvCommand {
 enum LlmCommand {
     /// Send one short prompt and print the answer, tokens/s and latency.
     Ping {
-        /// Backend: ollama, openai or replay.
-        #[arg(long, default_value = "ollama")]
+        /// Backend: embedded (in-process GGUF), ollama, openai or replay.
+        #[arg(long, default_value = "embedded")]
         backend: String,
         /// Base URL of the server.
         #[arg(long)]
@@ -216,7 +216,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
             use dycot::llm::{config::{BackendKind, LlmConfig}, Message, Request, Role};
             let cfg = LlmConfig { backend: BackendKind::parse(&backend)?, url, replay, timeout_s: timeout, attempts: 1, ..LlmConfig::default() };
             let client = cfg.client(None)?;
-            let model = model.unwrap_or_else(|| cfg.pools.code[0].clone());
+            let model = match (model, client.backend()) {
+                (Some(m), _) => m,
+                (None, dycot::llm::Backend::Embedded(e)) => e.name().to_string(),
+                (None, _) => cfg.pools.code[0].clone(),
+            };
             let mut req = Request::new(Role::Ping, &model, vec![Message::user("Reply with one short sentence: what is a reward function?")]);
             req.max_tokens = 48;
             req.tag.stage = "ping".into();

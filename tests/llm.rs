@@ -255,7 +255,7 @@ async fn transcripts_record_every_call_and_replay_reproduces_them() {
 async fn llm_ping_prints_answer_and_speed() {
     let (url, _fake) = serve().await;
     let out = tokio::task::spawn_blocking(move || {
-        std::process::Command::new(env!("CARGO_BIN_EXE_dycot")).args(["llm", "ping", "--url", &url, "--model", "qwen2.5-coder:7b"]).output().unwrap()
+        std::process::Command::new(env!("CARGO_BIN_EXE_dycot")).args(["llm", "ping", "--backend", "ollama", "--url", &url, "--model", "qwen2.5-coder:7b"]).output().unwrap()
     })
     .await
     .unwrap();

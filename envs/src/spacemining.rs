@@ -315,17 +315,17 @@ impl SpaceMining {
         obs[52] = home[1] as f32;
     }
 
+    /// Distances from the agent to every asteroid that still carries ore.
+    fn ore_distances(&self) -> impl Iterator<Item = f64> + '_ {
+        let s = &self.s;
+        s.asteroids.iter().zip(&s.resources).filter(|(_, r)| **r >= DEPLETED).map(|(a, _)| norm(sub(*a, s.position)))
+    }
+
     /// The reference fitness score of the current state.
     pub fn fitness_score(&self) -> f64 {
         let s = &self.s;
         let depletion = 1.0 - s.resources.iter().sum::<f64>() / (MAX_RESOURCE_FOR_SCORE * MAX_ASTEROIDS_FOR_SCORE);
-        let d_min = s
-            .asteroids
-            .iter()
-            .zip(&s.resources)
-            .filter(|(_, r)| **r >= DEPLETED)
-            .map(|(a, _)| norm(sub(*a, s.position)))
-            .fold(f64::INFINITY, f64::min);
+        let d_min = self.ore_distances().fold(f64::INFINITY, f64::min);
         let nearest = if d_min.is_finite() { 1.0 - (d_min / GRID).min(1.0) } else { 0.0 };
         let home = 1.0 - (norm(sub(s.position, MOTHERSHIP)) / GRID).min(1.0);
         let carrying = if s.inventory > 0.0 { 1.0 } else { 0.0 };
@@ -342,14 +342,7 @@ impl SpaceMining {
         let s = &self.s;
         let l = &self.last;
         let b = |v: bool| if v { 1.0 } else { 0.0 };
-        let nearest_visible = s
-            .asteroids
-            .iter()
-            .zip(&s.resources)
-            .filter(|(_, r)| **r >= DEPLETED)
-            .map(|(a, _)| norm(sub(*a, s.position)))
-            .filter(|d| *d <= OBSERVATION_RADIUS)
-            .fold(OBSERVATION_RADIUS, f64::min);
+        let nearest_visible = self.ore_distances().filter(|d| *d <= OBSERVATION_RADIUS).fold(OBSERVATION_RADIUS, f64::min);
         let mut v = [0f32; q::COUNT];
         v[q::MINING_SUCCESS] = b(l.mining_success);
         v[q::MINING_AMOUNT] = l.mining_amount as f32;

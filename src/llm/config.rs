@@ -12,6 +12,8 @@ use super::{ollama, openai, replay, Backend, Client, LlmError, RetryPolicy, Role
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum BackendKind {
+    /// A GGUF model in-process (the default: needs no server).
+    Embedded,
     /// Ollama's native API.
     Ollama,
     /// An OpenAI-compatible server.
@@ -21,14 +23,14 @@ pub enum BackendKind {
 }
 
 impl BackendKind {
-    /// Parses `ollama`, `openai`, `replay`.
+    /// Parses `embedded`, `ollama`, `openai`, `replay`.
     pub fn parse(s: &str) -> Result<Self, LlmError> {
         match s {
             "ollama" => Ok(BackendKind::Ollama),
             "openai" => Ok(BackendKind::Openai),
             "replay" => Ok(BackendKind::Replay),
-            "embedded" => Err(LlmError::Config { detail: "the embedded llama.cpp backend is not built yet; use ollama, openai or replay".into() }),
-            other => Err(LlmError::Config { detail: format!("unknown backend `{other}` (ollama, openai, replay)") }),
+            "embedded" => Ok(BackendKind::Embedded),
+            other => Err(LlmError::Config { detail: format!("unknown backend `{other}` (embedded, ollama, openai, replay)") }),
         }
     }
 }
@@ -60,6 +62,12 @@ impl Default for Pools {
 }
 
 impl Pools {
+    /// Every pool holding just `model` (the embedded backend's pools).
+    pub fn single(model: &str) -> Self {
+        let v = vec![model.to_string()];
+        Pools { think: v.clone(), code: v.clone(), repair: v.clone(), analysis: v }
+    }
+
     /// The pool of `role` (ping uses the code pool).
     pub fn of(&self, role: Role) -> &[String] {
         match role {
@@ -84,23 +92,29 @@ pub struct LlmConfig {
     pub api_key: Option<String>,
     /// Transcript to replay, for the replay backend.
     pub replay: Option<PathBuf>,
+    /// GGUF file for the embedded backend (default: the bootstrapped SmolLM2-135M).
+    pub model_path: Option<PathBuf>,
+    /// CPU threads per embedded generation.
+    pub threads: i32,
     /// Per-request timeout, seconds.
     pub timeout_s: f64,
     /// Requests in flight at once.
     pub max_in_flight: usize,
     /// Attempts per request (retryable failures only).
     pub attempts: u32,
-    /// Model pools per role.
+    /// Model pools per role (for the embedded backend every pool holds the loaded model).
     pub pools: Pools,
 }
 
 impl Default for LlmConfig {
     fn default() -> Self {
         LlmConfig {
-            backend: BackendKind::Ollama,
+            backend: BackendKind::Embedded,
             url: None,
             api_key: None,
             replay: None,
+            model_path: None,
+            threads: 1,
             timeout_s: 300.0,
             max_in_flight: 4,
             attempts: 3,
@@ -117,6 +131,10 @@ impl LlmConfig {
         }
         let timeout = Duration::from_secs_f64(self.timeout_s);
         let backend = match self.backend {
+            BackendKind::Embedded => {
+                let path = self.model_path.clone().unwrap_or_else(super::embedded::default_model_path);
+                Backend::Embedded(super::embedded::Embedded::load(&path, self.threads)?)
+            }
             BackendKind::Ollama => Backend::Ollama(ollama::Ollama::new(self.url.as_deref().unwrap_or(ollama::DEFAULT_URL), timeout)?),
             BackendKind::Openai => Backend::OpenAi(openai::OpenAi::new(self.url.as_deref().unwrap_or("http://127.0.0.1:8080"), self.api_key.clone(), timeout)?),
             BackendKind::Replay => {

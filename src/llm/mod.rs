@@ -5,9 +5,11 @@
 //! produced it. [`Client`] bounds concurrency per backend, retries with backoff only where a
 //! retry can help (refused connections, timeouts, 429/5xx), and appends every call to the
 //! run's [`Transcript`]. Backends: [`ollama`], [`openai`] (any OpenAI-compatible server) and
-//! [`replay`] (answers from a recorded transcript).
+//! [`replay`] (answers from a recorded transcript) and [`embedded`] (a GGUF model run
+//! in-process by llama.cpp, the default when no server is configured).
 
 pub mod config;
+pub mod embedded;
 pub mod ollama;
 pub mod openai;
 pub mod replay;
@@ -241,6 +243,8 @@ pub enum Backend {
     OpenAi(openai::OpenAi),
     /// Recorded answers.
     Replay(replay::Replay),
+    /// A GGUF model in-process (llama.cpp).
+    Embedded(embedded::Embedded),
 }
 
 impl Backend {
@@ -250,6 +254,7 @@ impl Backend {
             Backend::Ollama(_) => "ollama",
             Backend::OpenAi(_) => "openai",
             Backend::Replay(_) => "replay",
+            Backend::Embedded(_) => "embedded",
         }
     }
 
@@ -258,6 +263,7 @@ impl Backend {
             Backend::Ollama(b) => b.complete(req).await,
             Backend::OpenAi(b) => b.complete(req).await,
             Backend::Replay(b) => b.complete(req),
+            Backend::Embedded(b) => b.complete(req).await,
         }
     }
 
@@ -267,6 +273,7 @@ impl Backend {
             Backend::Ollama(b) => b.list_models().await,
             Backend::OpenAi(b) => b.list_models().await,
             Backend::Replay(b) => Ok(b.models()),
+            Backend::Embedded(b) => Ok(vec![b.name().to_string()]),
         }
     }
 }

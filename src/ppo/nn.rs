@@ -148,35 +148,26 @@ pub trait Params {
     fn visit_mut(&mut self, f: &mut dyn FnMut(&mut [f32]));
 }
 
-impl Params for Mlp {
-    fn visit(&self, f: &mut dyn FnMut(&[f32])) {
-        for l in &self.layers {
-            f(l.w.as_slice());
-            f(l.b.as_slice());
+macro_rules! layered_params {
+    ($t:ty) => {
+        impl Params for $t {
+            fn visit(&self, f: &mut dyn FnMut(&[f32])) {
+                for l in &self.layers {
+                    f(l.w.as_slice());
+                    f(l.b.as_slice());
+                }
+            }
+            fn visit_mut(&mut self, f: &mut dyn FnMut(&mut [f32])) {
+                for l in &mut self.layers {
+                    f(l.w.as_mut_slice());
+                    f(l.b.as_mut_slice());
+                }
+            }
         }
-    }
-    fn visit_mut(&mut self, f: &mut dyn FnMut(&mut [f32])) {
-        for l in &mut self.layers {
-            f(l.w.as_mut_slice());
-            f(l.b.as_mut_slice());
-        }
-    }
+    };
 }
-
-impl Params for MlpGrad {
-    fn visit(&self, f: &mut dyn FnMut(&[f32])) {
-        for l in &self.layers {
-            f(l.w.as_slice());
-            f(l.b.as_slice());
-        }
-    }
-    fn visit_mut(&mut self, f: &mut dyn FnMut(&mut [f32])) {
-        for l in &mut self.layers {
-            f(l.w.as_mut_slice());
-            f(l.b.as_mut_slice());
-        }
-    }
-}
+layered_params!(Mlp);
+layered_params!(MlpGrad);
 
 /// Flattens any [`Params`] into one vector (for optimisers, clipping, tests).
 pub fn flatten(p: &dyn Params) -> Vec<f32> {

@@ -1,0 +1,68 @@
+//! The embedded backend on the real default model (SmolLM2-135M-Instruct, fetched by
+//! `scripts/bootstrap.sh`): it generates, honours seeds, and follows a grammar.
+
+use dycot::llm::embedded::{default_model_path, Embedded};
+use dycot::llm::{Backend, Client, Message, Request, RetryPolicy, Role};
+
+fn client() -> Client {
+    let path = default_model_path();
+    assert!(path.is_file(), "{} is missing: run `bash scripts/bootstrap.sh`", path.display());
+    Client::new(Backend::Embedded(Embedded::load(&path, 1).unwrap()), 1, RetryPolicy { attempts: 1, ..RetryPolicy::default() }, None)
+}
+
+fn req(text: &str, temperature: f32, seed: u64, max_tokens: u32) -> Request {
+    let mut r = Request::new(Role::Code, "SmolLM2-135M-Instruct.Q4_1", vec![Message::system("You are a helpful assistant."), Message::user(text)]);
+    r.temperature = temperature;
+    r.seed = Some(seed);
+    r.max_tokens = max_tokens;
+    r
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn generates_deterministically_per_seed_and_follows_grammars() {
+    let c = client();
+    let a = c.complete(&req("Name one colour.", 0.8, 7, 12)).await.unwrap();
+    assert!(!a.text.trim().is_empty());
+    assert!(a.completion_tokens > 0 && a.completion_tokens <= 12 && a.prompt_tokens > 5, "{a:?}");
+    assert_eq!(a.backend, "embedded");
+    let b = c.complete(&req("Name one colour.", 0.8, 7, 12)).await.unwrap();
+    assert_eq!(a.text, b.text, "same seed, same text");
+    let texts: std::collections::HashSet<String> = (0..4).map(|s| s + 100).map(|s| futures_text(&c, s)).collect();
+    assert!(texts.len() > 1, "different seeds should differ at temperature 1.2: {texts:?}");
+
+    // A grammar of reward expressions over named observables: every sample is in the language.
+    // At most two terms, so every sentence fits the token budget (forced text costs ~1 token
+    // per character or two).
+    let mut g = req("Write a reward expression for keeping a pole upright.", 1.0, 3, 120);
+    g.grammar = Some(r#"root ::= term (" + " term)?
+term ::= num " * " obs
+obs ::= "t.pole_angle().abs()" | "t.cart_position().abs()" | "t.cart_velocity()"
+num ::= "-"? [0-9] "." [0-9]"#.to_string());
+    for seed in 0..3 {
+        g.seed = Some(seed);
+        let out = c.complete(&g).await.unwrap();
+        assert!(out.completion_tokens < 120, "the grammar's sentence must end on its own: {:?}", out.text);
+        for term in out.text.split(" + ") {
+            let (num, obs) = term.split_once(" * ").unwrap_or_else(|| panic!("not in the grammar: {:?}", out.text));
+            num.parse::<f32>().unwrap();
+            assert!(["t.pole_angle().abs()", "t.cart_position().abs()", "t.cart_velocity()"].contains(&obs), "{:?}", out.text);
+        }
+    }
+    // A JSON schema constrains the output to JSON.
+    let mut j = req("Give a reward component.", 0.7, 1, 60);
+    j.json_schema = Some(serde_json::json!({"type": "object", "properties": {"name": {"type": "string", "maxLength": 12}, "weight": {"type": "number"}}, "required": ["name", "weight"]}));
+    let out = c.complete(&j).await.unwrap();
+    let v: serde_json::Value = serde_json::from_str(&out.text).unwrap();
+    assert!(v["name"].is_string() && v["weight"].is_number(), "{v}");
+}
+
+fn futures_text(c: &Client, seed: u64) -> String {
+    let rt = tokio::runtime::Handle::current();
+    tokio::task::block_in_place(|| rt.block_on(c.complete(&req("Name one colour.", 1.2, seed, 8)))).unwrap().text
+}
+
+#[test]
+fn a_missing_model_file_says_how_to_get_it() {
+    let e = Embedded::load(std::path::Path::new("/nonexistent/model.gguf"), 1).unwrap_err();
+    assert!(e.to_string().contains("bootstrap"), "{e}");
+}
