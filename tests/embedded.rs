@@ -66,3 +66,15 @@ fn a_missing_model_file_says_how_to_get_it() {
     let e = Embedded::load(std::path::Path::new("/nonexistent/model.gguf"), 1).unwrap_err();
     assert!(e.to_string().contains("bootstrap"), "{e}");
 }
+
+#[test]
+fn with_the_embedded_backend_every_pool_holds_the_loaded_model() {
+    use dycot::llm::config::LlmConfig;
+    use dycot::llm::Role;
+    let cfg = LlmConfig::default();
+    let client = cfg.client(None).expect("the default config loads the bootstrapped model");
+    let pools = cfg.pools_for(client.backend());
+    for role in [Role::Think, Role::Code, Role::Repair, Role::Analysis] {
+        assert_eq!(pools.of(role), ["SmolLM2-135M-Instruct.Q4_1"]);
+    }
+}

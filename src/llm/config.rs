@@ -124,6 +124,20 @@ impl Default for LlmConfig {
 }
 
 impl LlmConfig {
+    /// Reads the config from TOML text; unknown keys are errors that name the key.
+    pub fn from_toml(text: &str) -> Result<Self, LlmError> {
+        toml::from_str(text).map_err(|e| LlmError::Config { detail: e.to_string() })
+    }
+
+    /// The pools in force with `backend`: the embedded backend has one model, so every role's
+    /// pool holds it; other backends use the configured pools.
+    pub fn pools_for(&self, backend: &Backend) -> Pools {
+        match backend {
+            Backend::Embedded(e) => Pools::single(e.name()),
+            _ => self.pools.clone(),
+        }
+    }
+
     /// Builds the client this config describes.
     pub fn client(&self, transcript: Option<Arc<Transcript>>) -> Result<Client, LlmError> {
         if !(self.timeout_s > 0.0) || self.max_in_flight == 0 || self.attempts == 0 {
@@ -143,5 +157,41 @@ impl LlmConfig {
             }
         };
         Ok(Client::new(backend, self.max_in_flight, RetryPolicy { attempts: self.attempts, ..RetryPolicy::default() }, transcript))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn toml_config_overrides_defaults_and_refuses_unknown_keys() {
+        let c = LlmConfig::from_toml("backend = \"ollama\"\nurl = \"http://10.0.0.5:11434\"\n[pools]\ncode = [\"qwen2.5-coder:14b\"]\n").unwrap();
+        assert_eq!(c.backend, BackendKind::Ollama);
+        assert_eq!(c.pools.code, ["qwen2.5-coder:14b"]);
+        assert_eq!(c.pools.think, Pools::default().think, "unset pools keep the Table 1 defaults");
+        assert_eq!(LlmConfig::default().backend, BackendKind::Embedded);
+        match LlmConfig::from_toml("bakend = \"ollama\"") {
+            Err(LlmError::Config { detail }) => assert!(detail.contains("bakend"), "{detail}"),
+            other => panic!("{other:?}"),
+        }
+        // The key is read but never written back out.
+        let with_key = LlmConfig::from_toml("api_key = \"sk-secret\"").unwrap();
+        assert!(!toml::to_string(&with_key).unwrap().contains("sk-secret"));
+        let replay = LlmConfig { backend: BackendKind::Replay, ..LlmConfig::default() };
+        assert!(matches!(replay.client(None), Err(LlmError::Config { .. })));
+    }
+
+    #[test]
+    fn replay_pools_come_from_the_config() {
+        let dir = std::env::temp_dir().join(format!("dycot-pools-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("t.jsonl");
+        std::fs::write(&path, "").unwrap();
+        let cfg = LlmConfig { backend: BackendKind::Replay, replay: Some(path), ..LlmConfig::default() };
+        let client = cfg.client(None).unwrap();
+        assert_eq!(cfg.pools_for(client.backend()), cfg.pools);
+        assert_eq!(Pools::single("m").of(Role::Repair), ["m"]);
+        std::fs::remove_dir_all(dir).unwrap();
     }
 }
