@@ -138,3 +138,34 @@ fn concurrent_trainings_match_sequential_ones() {
         assert_eq!(fit(&report), fit(&alone), "seed {seed}");
     }
 }
+
+#[test]
+fn running_statistics_match_a_direct_computation() {
+    use dycot::ppo::RunningMeanStd;
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let rows: Vec<f32> = (0..3000).map(|i| if i % 2 == 0 { rng.random_range(-1.0..3.0) } else { rng.random_range(10.0..20.0) }).collect();
+    let mut s = RunningMeanStd::new(2);
+    for chunk in rows.chunks(2 * 37) {
+        s.update(chunk);
+    }
+    for d in 0..2 {
+        let col: Vec<f64> = rows.iter().skip(d).step_by(2).map(|v| f64::from(*v)).collect();
+        let mean = col.iter().sum::<f64>() / col.len() as f64;
+        let var = col.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / col.len() as f64;
+        assert!((s.mean[d] - mean).abs() < 1e-3 && (s.var[d] - var).abs() / var < 1e-3, "dim {d}: {} {} vs {mean} {var}", s.mean[d], s.var[d]);
+    }
+}
+
+#[test]
+fn normalised_training_saves_its_statistics_with_the_policy() {
+    let env = dycot_envs::descriptor("cartpole").unwrap();
+    let cfg = PpoConfig { total_timesteps: 4_096, n_steps: 512, eval_freq: 4_096, eval_episodes: 2, normalize_obs: true, normalize_reward: true, ..PpoConfig::default() };
+    let (_, policy) = train(env, &RewardSource::Builtin, &cfg, &mut |_, _| {}).unwrap();
+    let obs = policy.norm.obs.as_ref().expect("observation statistics");
+    assert!(obs.count > 4_000.0 && obs.var.iter().all(|v| *v > 0.0 && *v != 1.0));
+    assert!(policy.norm.ret.as_ref().unwrap().count > 4_000.0);
+    let bytes = checkpoint::to_bytes(&policy).unwrap();
+    let loaded = checkpoint::from_bytes(&bytes).unwrap();
+    assert_eq!(loaded.norm, policy.norm);
+    assert_eq!(evaluate(env, &policy.model, &policy.norm, 2, 5), evaluate(env, &loaded.model, &loaded.norm, 2, 5));
+}
