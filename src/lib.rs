@@ -2,7 +2,8 @@
 //!
 //! The host owns what runs around the sandbox: checking reward snippets ([`check`]), probing
 //! the toolchains ([`doctor`]), PPO training judged by the env's true fitness ([`ppo`],
-//! [`train_cli`]), the LLM backends with transcripts ([`llm`]) and the command line (`src/main.rs`, thin glue over these
+//! [`train_cli`]), the LLM backends with transcripts ([`llm`]), prompt templates
+//! filled from the env descriptors ([`prompts`]) and the command line (`src/main.rs`, thin glue over these
 //! modules and the `dycot-engine` / `dycot-envs` crates).
 
 #![warn(missing_docs)]
@@ -11,4 +12,5 @@ pub mod check;
 pub mod doctor;
 pub mod llm;
 pub mod ppo;
+pub mod prompts;
 pub mod train_cli;

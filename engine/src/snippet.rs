@@ -115,6 +115,35 @@ fn place(prelude: String, snippet: &str, glue: String) -> Assembled {
     Assembled { source, line_map: LineMap { first_line, lines } }
 }
 
+/// The accessors a snippet for env `d` may use, one per line with meaning and units, as
+/// prompts show them to the Code, Repair and Analysis models. Generated from the same
+/// descriptor data as the preludes, so prompts and accessors cannot drift apart.
+pub fn interface_summary(d: &EnvDescriptor) -> String {
+    let mut s = String::new();
+    s.push_str("Observation (t.obs.NAME() before the step, t.next.NAME() after it; t.NAME() is the value after the step):\n");
+    for f in d.observation {
+        s.push_str(&format!("- {}(): {}\n", f.name, doc(f)));
+    }
+    match d.action {
+        ActionSpace::Discrete { meanings, .. } => {
+            let m: Vec<String> = meanings.iter().enumerate().map(|(i, s)| format!("{i} = {s}")).collect();
+            s.push_str(&format!("Action: t.action.index() -> usize: {}\n", m.join(", ")));
+        }
+        ActionSpace::Continuous { dims } => {
+            s.push_str("Action (t.action.NAME()):\n");
+            for f in dims {
+                s.push_str(&format!("- {}(): {}\n", f.name, doc(f)));
+            }
+        }
+    }
+    s.push_str("Per-step quantities computed by the environment (t.NAME()):\n");
+    for f in d.quantities {
+        s.push_str(&format!("- {}(): {}\n", f.name, doc(f)));
+    }
+    s.push_str("Flags: t.episode_start(), t.terminated(), t.truncated(), t.done() -> bool; t.env_index() -> usize\n");
+    s
+}
+
 /// Assembles a Rust snippet for env `d`.
 pub fn assemble_rust(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> Assembled {
     let l = Layout::of(d);

@@ -1,0 +1,53 @@
+//! Every template in `prompts/` renders for every env, with the descriptor's accessors in it.
+
+use std::collections::BTreeMap;
+
+use dycot::prompts::{default_dir, env_values, PromptError, Template};
+
+const TEMPLATES: &[(&str, &str)] = &[
+    ("dycot", "think"),
+    ("dycot", "code"),
+    ("dycot", "analysis"),
+    ("dycot", "repair"),
+    ("eureka", "code"),
+    ("zero_shot", "code"),
+];
+
+/// Values the loop supplies besides the env's own.
+fn loop_values() -> BTreeMap<&'static str, String> {
+    ["ANALYSIS_CONTENT", "TRAINING_METRICS", "BEHAVIOR_NOTES", "CURRENT_CODE", "ERROR_TYPE", "ERROR_MSG", "ERROR_CONTEXT", "FAULTY_CODE", "REFLECTION"]
+        .into_iter()
+        .map(|k| (k, format!("<{k}>")))
+        .collect()
+}
+
+#[test]
+fn every_template_renders_for_every_env_with_its_accessors() {
+    for d in dycot_envs::all() {
+        let mut values = env_values(d);
+        values.extend(loop_values());
+        for (method, role) in TEMPLATES {
+            let t = Template::load(&default_dir(), method, role).unwrap();
+            let text = t.render(&values).unwrap();
+            assert!(!text.contains("{{"), "{method}_{role} left a placeholder for {}", d.id);
+            if text.contains("accessors") {
+                // The accessor list is the descriptor's, field by field.
+                for f in d.observation.iter().chain(d.quantities) {
+                    assert!(text.contains(&format!("- {}(): ", f.name)), "{method}_{role} lacks {} for {}", f.name, d.id);
+                }
+            }
+        }
+    }
+    let think = Template::load(&default_dir(), "dycot", "think").unwrap();
+    assert_eq!(think.placeholders(), ["TASK_DESC", "SUCCESS", "OBSERVABLES"]);
+}
+
+#[test]
+fn a_missing_value_or_template_is_named() {
+    let t = Template::load(&default_dir(), "dycot", "repair").unwrap();
+    match t.render(&BTreeMap::new()) {
+        Err(PromptError::Missing { name, .. }) => assert_eq!(name, "ERROR_TYPE"),
+        other => panic!("{other:?}"),
+    }
+    assert!(matches!(Template::load(&default_dir(), "dycot", "dance"), Err(PromptError::Read { .. })));
+}
