@@ -128,6 +128,15 @@ enum LlmCommand {
 
 #[derive(Subcommand)]
 enum RewardCommand {
+    /// Print the generated prelude (typed accessors) that snippets for an env compile against.
+    Prelude {
+        /// Env id.
+        #[arg(long)]
+        env: String,
+        /// Language.
+        #[arg(long, value_parser = ["rust", "as"], default_value = "rust")]
+        lang: String,
+    },
     /// Compile a snippet, run it on random-policy and adversarial transitions, report.
     Check {
         /// The snippet file (.rs for Rust, .ts/.as for AssemblyScript).
@@ -233,6 +242,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
         Command::Eval { env, policy, episodes, seed, json } => {
             train_cli::eval(env.as_deref(), &policy, episodes, seed, json)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Reward { command: RewardCommand::Prelude { env, lang } } => {
+            let lang = Lang::parse(&lang).expect("clap validated");
+            print!("{}", dycot_engine::snippet::prelude(env_descriptor(&env)?, lang, &[]));
             Ok(ExitCode::SUCCESS)
         }
         Command::Reward { command: RewardCommand::Check { file, env, lang, transitions, seed, json } } => {

@@ -167,3 +167,13 @@ fn bad_configs_and_inputs_are_explained() {
     assert_eq!(code, 2);
     assert!(err.contains("not a dycot PPO checkpoint"), "{err}");
 }
+
+#[test]
+fn reward_prelude_shows_the_generated_accessors() {
+    let (code, out, _) = dycot(&["reward", "prelude", "--env", "spacemining"]);
+    assert_eq!(code, 0);
+    assert!(out.contains("pub fn mining_amount(&self) -> f32") && out.contains("pub fn asteroid_14_resources(&self) -> f32"), "{out}");
+    let (code, out, _) = dycot(&["reward", "prelude", "--env", "cartpole", "--lang", "as"]);
+    assert_eq!(code, 0);
+    assert!(out.contains("pole_angle(): f32"), "{out}");
+}

@@ -115,6 +115,17 @@ fn place(prelude: String, snippet: &str, glue: String) -> Assembled {
     Assembled { source, line_map: LineMap { first_line, lines } }
 }
 
+/// The prelude a snippet for env `d` is compiled against (everything before the snippet), for
+/// people and tools to read. `components` are the names the snippet would declare.
+pub fn prelude(d: &EnvDescriptor, lang: Lang, components: &[String]) -> String {
+    let info = SnippetInfo { components: components.to_vec(), has_state: false };
+    let a = match lang {
+        Lang::Rust => assemble_rust(d, &info, ""),
+        Lang::AssemblyScript => assemble_assemblyscript(d, &info, ""),
+    };
+    a.source.lines().take(a.line_map.first_line as usize - 1).collect::<Vec<_>>().join("\n") + "\n"
+}
+
 /// The accessors a snippet for env `d` may use, one per line with meaning and units, as
 /// prompts show them to the Code, Repair and Analysis models. Generated from the same
 /// descriptor data as the preludes, so prompts and accessors cannot drift apart.
