@@ -1,7 +1,7 @@
 //! `dycot`: the host of DyCoT-RE.
 //!
 //! The host owns what runs around the sandbox: checking reward snippets ([`check`]), probing
-//! the toolchains ([`doctor`]), PPO training judged by the env's true fitness ([`ppo`],
+//! the toolchains ([`doctor`]), the two dynamic controllers of the search ([`controllers`]), PPO training judged by the env's true fitness ([`ppo`],
 //! [`train_cli`]), the LLM backends with transcripts ([`llm`]), prompt templates
 //! filled from the env descriptors ([`prompts`]) and the command line (`src/main.rs`, thin glue over these
 //! modules and the `dycot-engine` / `dycot-envs` crates).
@@ -9,6 +9,7 @@
 #![warn(missing_docs)]
 
 pub mod check;
+pub mod controllers;
 pub mod doctor;
 pub mod llm;
 pub mod ppo;

@@ -1,0 +1,478 @@
+//! The two dynamic controllers of DyCoT-RE (appendix B): the sampling temperature follows the
+//! entropy, confidence and performance of each iteration's candidates (Algorithm 2), and each
+//! stage's model is chosen from its pool by performance with exploration (Algorithm 1).
+//!
+//! Both are pure state machines over the numbers the search feeds them, so they can be checked
+//! against hand-computed traces. Values passed in should be normalised per environment
+//! (returns differ by orders of magnitude across envs). Where the appendix leaves a detail
+//! open, the choice is stated on the item.
+
+use std::collections::HashMap;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// Points of the grid on which the KDE is evaluated for the entropy.
+const KDE_GRID: usize = 64;
+
+/// Normalised entropy in [0, 1] of `values` by Gaussian kernel density estimation.
+///
+/// Values are expected normalised to [0, 1]. Bandwidth by Scott's rule (σ·n^(-1/5)); the
+/// density is evaluated on 64 points spanning [0, 1] (extended to cover any value outside it)
+/// and the discrete entropy of those weights is divided by ln 64, so rewards concentrated in a
+/// narrow band score low and rewards spread over the range score high. Fewer than two values,
+/// or no spread, give 0 (a fully concentrated distribution).
+pub fn kde_entropy(values: &[f64]) -> f64 {
+    let n = values.len();
+    if n < 2 {
+        return 0.0;
+    }
+    let mean = values.iter().sum::<f64>() / n as f64;
+    let std = (values.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / (n as f64 - 1.0)).sqrt();
+    if !(std > 1e-12) {
+        return 0.0;
+    }
+    let h = std * (n as f64).powf(-0.2);
+    let lo = values.iter().copied().fold(0.0, f64::min);
+    let hi = values.iter().copied().fold(1.0, f64::max);
+    let density: Vec<f64> = (0..KDE_GRID)
+        .map(|i| {
+            let x = lo + (hi - lo) * i as f64 / (KDE_GRID - 1) as f64;
+            values.iter().map(|v| (-0.5 * ((x - v) / h).powi(2)).exp()).sum::<f64>()
+        })
+        .collect();
+    let total: f64 = density.iter().sum();
+    let entropy: f64 = density.iter().map(|d| d / total).filter(|p| *p > 0.0).map(|p| -p * p.ln()).sum();
+    (entropy / (KDE_GRID as f64).ln()).clamp(0.0, 1.0)
+}
+
+/// Confidence = 1 / coefficient of variation = |mean| / std (population std). No spread gives
+/// infinity; a zero mean gives 0.
+pub fn confidence(values: &[f64]) -> f64 {
+    if values.is_empty() {
+        return 0.0;
+    }
+    let n = values.len() as f64;
+    let mean = values.iter().sum::<f64>() / n;
+    let std = (values.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / n).sqrt();
+    if std == 0.0 {
+        f64::INFINITY
+    } else {
+        mean.abs() / std
+    }
+}
+
+/// Thresholds, factors and bounds of Algorithm 2 (the appendix's values by default).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TemperatureConfig {
+    /// Entropy below this raises the temperature by `entropy_up`.
+    pub entropy_low: f64,
+    /// Entropy above this lowers it by `entropy_down`.
+    pub entropy_high: f64,
+    /// Factor for low entropy.
+    pub entropy_up: f64,
+    /// Factor for high entropy.
+    pub entropy_down: f64,
+    /// Confidence above this lowers the temperature by `confidence_down`.
+    pub confidence_high: f64,
+    /// Confidence below this raises it by `confidence_up`.
+    pub confidence_low: f64,
+    /// Factor for high confidence.
+    pub confidence_down: f64,
+    /// Factor for low confidence.
+    pub confidence_up: f64,
+    /// The current best below `drop_ratio` × the historical best is a performance drop.
+    pub drop_ratio: f64,
+    /// Factor on a performance drop.
+    pub drop_factor: f64,
+    /// Factor when the current best reaches the historical best.
+    pub improve_factor: f64,
+    /// Share of the previous temperature kept (momentum).
+    pub momentum: f64,
+    /// Lower bound.
+    pub min: f64,
+    /// Upper bound.
+    pub max: f64,
+    /// Temperature of the first iteration.
+    pub initial: f64,
+}
+
+impl Default for TemperatureConfig {
+    fn default() -> Self {
+        TemperatureConfig {
+            entropy_low: 0.3,
+            entropy_high: 0.5,
+            entropy_up: 1.1,
+            entropy_down: 0.9,
+            confidence_high: 0.8,
+            confidence_low: 0.4,
+            confidence_down: 0.95,
+            confidence_up: 1.05,
+            drop_ratio: 0.8,
+            drop_factor: 2.0,
+            improve_factor: 0.5,
+            momentum: 0.9,
+            min: 0.1,
+            max: 1.0,
+            initial: 0.7,
+        }
+    }
+}
+
+/// One update of the temperature: (H_k, C_k, R_k, T_k) and the factors behind it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TemperatureStep {
+    /// KDE entropy of this iteration's rewards.
+    pub entropy: f64,
+    /// Confidence (1/CV), capped at 1e6 for the record.
+    pub confidence: f64,
+    /// Best reward of this iteration.
+    pub current_best: f64,
+    /// Best reward before this iteration (`None` at the first).
+    pub historical_best: Option<f64>,
+    /// Product of the factors applied.
+    pub factor: f64,
+    /// The temperature before the update.
+    pub previous: f64,
+    /// The temperature after momentum and clipping (used by the next iteration).
+    pub temperature: f64,
+}
+
+/// Algorithm 2: entropy-driven temperature adjustment.
+#[derive(Debug, Clone)]
+pub struct TemperatureController {
+    cfg: TemperatureConfig,
+    t: f64,
+    history: Vec<f64>,
+    trace: Vec<TemperatureStep>,
+}
+
+impl TemperatureController {
+    /// A controller at `cfg.initial`.
+    pub fn new(cfg: TemperatureConfig) -> Self {
+        let t = cfg.initial.clamp(cfg.min, cfg.max);
+        TemperatureController { cfg, t, history: Vec::new(), trace: Vec::new() }
+    }
+
+    /// The temperature for the next iteration.
+    pub fn temperature(&self) -> f64 {
+        self.t
+    }
+
+    /// Every update so far.
+    pub fn trace(&self) -> &[TemperatureStep] {
+        &self.trace
+    }
+
+    /// Updates from this iteration's candidate rewards `r` (empty: no change is recorded).
+    pub fn update(&mut self, r: &[f64]) -> Option<&TemperatureStep> {
+        let r: Vec<f64> = r.iter().copied().filter(|v| v.is_finite()).collect();
+        if r.is_empty() {
+            return None;
+        }
+        let c = &self.cfg;
+        let entropy = kde_entropy(&r);
+        let conf = confidence(&r);
+        let mut factor = 1.0;
+        if entropy < c.entropy_low {
+            factor *= c.entropy_up;
+        } else if entropy > c.entropy_high {
+            factor *= c.entropy_down;
+        }
+        if conf > c.confidence_high {
+            factor *= c.confidence_down;
+        } else if conf < c.confidence_low {
+            factor *= c.confidence_up;
+        }
+        let current_best = r.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        // With no history there is nothing to compare against (the appendix is silent).
+        let historical_best = (!self.history.is_empty()).then(|| self.history.iter().copied().fold(f64::NEG_INFINITY, f64::max));
+        if let Some(hb) = historical_best {
+            if current_best < c.drop_ratio * hb {
+                factor *= c.drop_factor;
+            } else if current_best >= hb {
+                factor *= c.improve_factor;
+            }
+        }
+        let previous = self.t;
+        let target = previous * factor;
+        self.t = (c.momentum * previous + (1.0 - c.momentum) * target).clamp(c.min, c.max);
+        self.history.extend(&r);
+        self.trace.push(TemperatureStep { entropy, confidence: conf.min(1e6), current_best, historical_best, factor, previous, temperature: self.t });
+        self.trace.last()
+    }
+}
+
+/// How a stage's model is chosen (Algorithm 1).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Strategy {
+    /// `models[i mod |models|]`.
+    RoundRobin,
+    /// 40% a random model, 60% `preferred[i mod |preferred|]` (the pool itself when empty).
+    StageBased {
+        /// Preferred models, in order.
+        preferred: Vec<String>,
+    },
+    /// FinalScore with ε-exploration and a forced switch (the default).
+    Performance,
+}
+
+/// Parameters of the performance-oriented strategy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SelectorConfig {
+    /// γ: weight of the historical score in FinalScore.
+    pub gamma: f64,
+    /// Exploration probability with a fresh model.
+    pub epsilon_start: f64,
+    /// Exploration probability cap.
+    pub epsilon_max: f64,
+    /// Added to ε for each further consecutive use of the same model.
+    pub epsilon_step: f64,
+    /// After this many consecutive iterations on one model, another is forced.
+    pub force_switch_after: u32,
+    /// Probability of a random pick in the stage-based strategy.
+    pub stage_random: f64,
+}
+
+impl Default for SelectorConfig {
+    fn default() -> Self {
+        SelectorConfig { gamma: 0.5, epsilon_start: 0.2, epsilon_max: 0.5, epsilon_step: 0.15, force_switch_after: 2, stage_random: 0.4 }
+    }
+}
+
+/// Per-model record for one stage.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ModelRecord {
+    /// CurrentScores of past iterations (their mean is the HistoricalScore).
+    pub scores: Vec<f64>,
+    /// The last FinalScore.
+    pub final_score: Option<f64>,
+    /// Times chosen.
+    pub uses: u32,
+}
+
+/// CurrentScore = (0.7·max + 0.3·mean) · (0.8 + 0.2·e^(−std)) of one iteration's (normalised)
+/// rewards; population std.
+pub fn current_score(rewards: &[f64]) -> f64 {
+    let n = rewards.len() as f64;
+    let max = rewards.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let mean = rewards.iter().sum::<f64>() / n;
+    let std = (rewards.iter().map(|r| (r - mean) * (r - mean)).sum::<f64>() / n).sqrt();
+    (0.7 * max + 0.3 * mean) * (0.8 + 0.2 * (-std).exp())
+}
+
+/// FinalScore = (1 − γ)·CurrentScore + γ·HistoricalScore, with HistoricalScore the mean of the
+/// model's earlier CurrentScores (0 before any).
+pub fn final_score(rewards: &[f64], earlier_scores: &[f64], gamma: f64) -> f64 {
+    let hist = if earlier_scores.is_empty() { 0.0 } else { earlier_scores.iter().sum::<f64>() / earlier_scores.len() as f64 };
+    (1.0 - gamma) * current_score(rewards) + gamma * hist
+}
+
+/// Why a model was chosen.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Choice {
+    /// Stage name.
+    pub stage: String,
+    /// Iteration.
+    pub iteration: u32,
+    /// The model.
+    pub model: String,
+    /// `round_robin`, `stage_random`, `stage_preferred`, `untried`, `best`, `explore`, `forced_switch`.
+    pub reason: String,
+    /// ε in force (performance strategy).
+    pub epsilon: Option<f64>,
+}
+
+/// Algorithm 1: per-stage model selection.
+#[derive(Debug, Clone)]
+pub struct ModelSelector {
+    pools: HashMap<String, Vec<String>>,
+    strategy: Strategy,
+    cfg: SelectorConfig,
+    records: HashMap<(String, String), ModelRecord>,
+    streak: HashMap<String, (String, u32)>,
+    rng: ChaCha8Rng,
+    trace: Vec<Choice>,
+}
+
+impl ModelSelector {
+    /// A selector over `pools` (stage → models) with `strategy`, seeded for reproducibility.
+    pub fn new(pools: HashMap<String, Vec<String>>, strategy: Strategy, cfg: SelectorConfig, seed: u64) -> Self {
+        ModelSelector { pools, strategy, cfg, records: HashMap::new(), streak: HashMap::new(), rng: ChaCha8Rng::seed_from_u64(seed), trace: Vec::new() }
+    }
+
+    /// Every choice so far.
+    pub fn trace(&self) -> &[Choice] {
+        &self.trace
+    }
+
+    /// The record of `model` in `stage`.
+    pub fn record(&self, stage: &str, model: &str) -> Option<&ModelRecord> {
+        self.records.get(&(stage.to_string(), model.to_string()))
+    }
+
+    /// ε for a model used `k` consecutive times.
+    pub fn epsilon(&self, k: u32) -> f64 {
+        (self.cfg.epsilon_start + self.cfg.epsilon_step * f64::from(k.saturating_sub(1))).min(self.cfg.epsilon_max)
+    }
+
+    /// Picks the model for `stage` at `iteration`.
+    pub fn select(&mut self, stage: &str, iteration: u32) -> Result<String, String> {
+        let pool = self.pools.get(stage).filter(|p| !p.is_empty()).ok_or_else(|| format!("no models configured for stage `{stage}`"))?.clone();
+        let (model, reason, epsilon) = match &self.strategy {
+            Strategy::RoundRobin => (pool[iteration as usize % pool.len()].clone(), "round_robin", None),
+            Strategy::StageBased { preferred } => {
+                if self.rng.random::<f64>() < self.cfg.stage_random {
+                    (pool[self.rng.random_range(0..pool.len())].clone(), "stage_random", None)
+                } else {
+                    let list = if preferred.is_empty() { &pool } else { preferred };
+                    (list[iteration as usize % list.len()].clone(), "stage_preferred", None)
+                }
+            }
+            Strategy::Performance => self.performance_pick(stage, &pool),
+        };
+        let streak = self.streak.entry(stage.to_string()).or_insert((model.clone(), 0));
+        if streak.0 == model {
+            streak.1 += 1;
+        } else {
+            *streak = (model.clone(), 1);
+        }
+        self.records.entry((stage.to_string(), model.clone())).or_default().uses += 1;
+        self.trace.push(Choice { stage: stage.into(), iteration, model: model.clone(), reason: reason.into(), epsilon });
+        Ok(model)
+    }
+
+    fn performance_pick(&mut self, stage: &str, pool: &[String]) -> (String, &'static str, Option<f64>) {
+        let score = |m: &String| self.records.get(&(stage.to_string(), m.clone())).and_then(|r| r.final_score);
+        // Every model is tried once before scores decide.
+        if let Some(m) = pool.iter().find(|m| score(m).is_none()) {
+            return (m.clone(), "untried", None);
+        }
+        let mut ranked: Vec<&String> = pool.iter().collect();
+        ranked.sort_by(|a, b| score(b).partial_cmp(&score(a)).unwrap_or(std::cmp::Ordering::Equal));
+        let (last, k) = self.streak.get(stage).cloned().unwrap_or_default();
+        let eps = self.epsilon(if ranked[0] == &last { k + 1 } else { 1 });
+        if pool.len() > 1 && ranked[0] == &last && k >= self.cfg.force_switch_after {
+            return (ranked[1].clone(), "forced_switch", Some(eps));
+        }
+        if pool.len() > 1 && self.rng.random::<f64>() < eps {
+            let others: Vec<&&String> = ranked.iter().skip(1).collect();
+            return ((*others[self.rng.random_range(0..others.len())]).clone(), "explore", Some(eps));
+        }
+        (ranked[0].clone(), "best", Some(eps))
+    }
+
+    /// Records the (normalised) rewards that `model` produced in `stage` this iteration.
+    pub fn report(&mut self, stage: &str, model: &str, rewards: &[f64]) {
+        let rewards: Vec<f64> = rewards.iter().copied().filter(|r| r.is_finite()).collect();
+        if rewards.is_empty() {
+            return;
+        }
+        let gamma = self.cfg.gamma;
+        let rec = self.records.entry((stage.to_string(), model.to_string())).or_default();
+        rec.final_score = Some(final_score(&rewards, &rec.scores, gamma));
+        rec.scores.push(current_score(&rewards));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn close(a: f64, b: f64) -> bool {
+        (a - b).abs() < 1e-9
+    }
+
+    #[test]
+    fn entropy_is_zero_when_concentrated_and_high_when_spread() {
+        assert_eq!(kde_entropy(&[1.0, 1.0, 1.0]), 0.0);
+        assert_eq!(kde_entropy(&[2.0]), 0.0);
+        let spread = kde_entropy(&[0.0, 0.14, 0.29, 0.43, 0.57, 0.71, 0.86, 1.0]);
+        let narrow = kde_entropy(&[0.49, 0.5, 0.51, 0.5]);
+        assert!(spread > 0.5 && spread <= 1.0, "{spread}");
+        assert!(narrow < 0.3, "{narrow}");
+        assert!(confidence(&[1.0, 1.0]).is_infinite());
+        assert!(close(confidence(&[1.0, 3.0]), 2.0));
+    }
+
+    #[test]
+    fn temperature_follows_algorithm_2_by_hand() {
+        let mut t = TemperatureController::new(TemperatureConfig::default());
+        // Iteration 1: identical rewards -> entropy 0 (x1.1), infinite confidence (x0.95), no history.
+        let s = t.update(&[1.0, 1.0, 1.0, 1.0]).unwrap().clone();
+        assert!(close(s.factor, 1.1 * 0.95));
+        assert!(close(s.temperature, 0.9 * 0.7 + 0.1 * 0.7 * 1.045), "{}", s.temperature);
+        // Iteration 2: best 0.5 < 0.8 x 1.0 -> x2; spread values, mean 0.35 std ~0.15 -> confidence > 0.8 (x0.95).
+        let before = t.temperature();
+        let s = t.update(&[0.2, 0.5, 0.35]).unwrap().clone();
+        assert_eq!(s.historical_best, Some(1.0));
+        let entropy_factor = if s.entropy < 0.3 { 1.1 } else if s.entropy > 0.5 { 0.9 } else { 1.0 };
+        assert!(close(s.factor, entropy_factor * 0.95 * 2.0), "{s:?}");
+        assert!(close(s.temperature, (0.9 * before + 0.1 * before * s.factor).clamp(0.1, 1.0)));
+        // Iteration 3: a new best (>= historical) -> x0.5.
+        let s = t.update(&[1.2, 1.2]).unwrap().clone();
+        assert!(close(s.factor, 1.1 * 0.95 * 0.5));
+        // Bounds: pushing up from 1.0 stays at 1.0, down from 0.1 stays at 0.1.
+        let mut hot = TemperatureController::new(TemperatureConfig { initial: 1.0, ..TemperatureConfig::default() });
+        hot.update(&[1.0]);
+        hot.update(&[0.1, 0.1, 0.1]);
+        assert!(hot.temperature() <= 1.0);
+        let mut cold = TemperatureController::new(TemperatureConfig { initial: 0.1, ..TemperatureConfig::default() });
+        cold.update(&[1.0, 2.0]);
+        cold.update(&[5.0, 5.0]);
+        assert!(cold.temperature() >= 0.1);
+        assert_eq!(t.trace().len(), 3);
+        assert!(t.update(&[f64::NAN]).is_none());
+    }
+
+    #[test]
+    fn final_score_matches_the_formula_by_hand() {
+        // max 1, mean 0.75, std 0.25: (0.7 + 0.225) * (0.8 + 0.2 e^-0.25) = 0.884086...
+        let cs = current_score(&[0.5, 1.0]);
+        assert!((cs - 0.925 * (0.8 + 0.2 * (-0.25f64).exp())).abs() < 1e-12);
+        assert!((final_score(&[0.5, 1.0], &[], 0.5) - 0.5 * cs).abs() < 1e-12);
+        assert!((final_score(&[0.5, 1.0], &[0.2, 0.4], 0.5) - (0.5 * cs + 0.5 * 0.3)).abs() < 1e-12);
+    }
+
+    fn pools() -> HashMap<String, Vec<String>> {
+        HashMap::from([("code".to_string(), vec!["a".to_string(), "b".to_string(), "c".to_string()])])
+    }
+
+    #[test]
+    fn round_robin_and_stage_based_follow_their_rules() {
+        let mut rr = ModelSelector::new(pools(), Strategy::RoundRobin, SelectorConfig::default(), 0);
+        let picks: Vec<String> = (0..5).map(|i| rr.select("code", i).unwrap()).collect();
+        assert_eq!(picks, ["a", "b", "c", "a", "b"]);
+        assert!(rr.select("think", 0).is_err());
+        let mut sb = ModelSelector::new(pools(), Strategy::StageBased { preferred: vec!["c".into()] }, SelectorConfig::default(), 1);
+        let picks: Vec<String> = (0..400).map(|i| sb.select("code", i).unwrap()).collect();
+        let random_share = sb.trace().iter().filter(|c| c.reason == "stage_random").count() as f64 / 400.0;
+        assert!((random_share - 0.4).abs() < 0.07, "{random_share}");
+        assert!(sb.trace().iter().filter(|c| c.reason == "stage_preferred").all(|c| c.model == "c"));
+        assert!(picks.iter().any(|m| m == "a"));
+    }
+
+    #[test]
+    fn performance_strategy_tries_all_then_exploits_explores_and_switches() {
+        let cfg = SelectorConfig { epsilon_start: 0.0, epsilon_step: 0.0, epsilon_max: 0.0, ..SelectorConfig::default() };
+        let mut s = ModelSelector::new(pools(), Strategy::Performance, cfg, 0);
+        let quality = HashMap::from([("a", 0.2), ("b", 0.9), ("c", 0.5)]);
+        let mut picks = Vec::new();
+        for i in 0..7 {
+            let m = s.select("code", i).unwrap();
+            s.report("code", &m, &[quality[m.as_str()], quality[m.as_str()] - 0.1]);
+            picks.push(m);
+        }
+        assert_eq!(picks, ["a", "b", "c", "b", "b", "c", "b"]);
+        let reasons: Vec<&str> = s.trace().iter().map(|c| c.reason.as_str()).collect();
+        // b is best; after two consecutive iterations on it, the runner-up c is forced once.
+        assert_eq!(reasons, ["untried", "untried", "untried", "best", "best", "forced_switch", "best"]);
+        // ε rises with repeated use and is capped.
+        let s = ModelSelector::new(pools(), Strategy::Performance, SelectorConfig::default(), 0);
+        assert_eq!([s.epsilon(1), s.epsilon(2), s.epsilon(3), s.epsilon(9)], [0.2, 0.35, 0.5, 0.5]);
+    }
+}
