@@ -103,6 +103,83 @@ fn doc(f: &Field) -> String {
     format!("{} ({}{range})", f.meaning.replace('\n', " "), f.unit)
 }
 
+/// The type a generated accessor belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Owner {
+    Obs,
+    Action,
+    Transition,
+}
+
+/// What a generated accessor returns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Read {
+    /// Word `i` of the owner's values (observation or action).
+    Value(usize),
+    /// Per-step quantity `i` of the transition.
+    Quantity(usize),
+    /// The discrete action's index.
+    ActionIndex,
+    /// Shorthand on the transition for the next observation's accessor of the same name.
+    Next,
+}
+
+/// One accessor the preludes generate, independent of the guest language.
+struct Accessor {
+    owner: Owner,
+    name: &'static str,
+    read: Read,
+    doc: String,
+}
+
+/// Every descriptor-named accessor, in the order the preludes define them. Both language
+/// emitters and [`interface_summary`] are written from this one list.
+fn accessors(d: &EnvDescriptor) -> Vec<Accessor> {
+    let mut v: Vec<Accessor> = d.observation.iter().enumerate().map(|(i, f)| Accessor { owner: Owner::Obs, name: f.name, read: Read::Value(i), doc: doc(f) }).collect();
+    match d.action {
+        ActionSpace::Discrete { meanings, .. } => {
+            let m: Vec<String> = meanings.iter().enumerate().map(|(i, s)| format!("{i} = {s}")).collect();
+            v.push(Accessor { owner: Owner::Action, name: "index", read: Read::ActionIndex, doc: format!("The discrete action index: {}.", m.join(", ")) });
+        }
+        ActionSpace::Continuous { dims } => {
+            v.extend(dims.iter().enumerate().map(|(i, f)| Accessor { owner: Owner::Action, name: f.name, read: Read::Value(i), doc: doc(f) }));
+        }
+    }
+    v.extend(d.quantities.iter().enumerate().map(|(i, f)| Accessor { owner: Owner::Transition, name: f.name, read: Read::Quantity(i), doc: doc(f) }));
+    v.extend(d.observation.iter().map(|f| Accessor { owner: Owner::Transition, name: f.name, read: Read::Next, doc: format!("After the step: {}", doc(f)) }));
+    v
+}
+
+/// The Rust method for one accessor.
+fn rust_accessor(a: &Accessor) -> String {
+    let body = match a.read {
+        Read::Value(i) => format!("f32 {{ self.v[{i}] }}"),
+        Read::Quantity(i) => format!("f32 {{ self.rec[OFF_Q + {i}] }}"),
+        Read::ActionIndex => "usize { self.v[0] as usize }".to_string(),
+        Read::Next => format!("f32 {{ self.next.{}() }}", a.name),
+    };
+    format!("    /// {}\n    #[inline(always)] pub fn {}(&self) -> {body}", a.doc, a.name)
+}
+
+/// The AssemblyScript method for one accessor.
+fn as_accessor(a: &Accessor) -> String {
+    let body = match a.read {
+        Read::Value(i) => format!("f32 {{ return __word(this.base, {i}); }}"),
+        Read::Quantity(i) => format!("f32 {{ return __word(this.base, OFF_Q + {i}); }}"),
+        Read::ActionIndex => "i32 { return <i32>__word(this.base, 0); }".to_string(),
+        Read::Next => format!("f32 {{ return this.next.{}(); }}", a.name),
+    };
+    format!("  /** {} */\n  @inline {}(): {body}", a.doc, a.name)
+}
+
+/// The accessors of `owner`, rendered with `emit`, one per line pair.
+fn emit_accessors(list: &[Accessor], owner: Owner, emit: fn(&Accessor) -> String, p: &mut String) {
+    for a in list.iter().filter(|a| a.owner == owner) {
+        p.push_str(&emit(a));
+        p.push('\n');
+    }
+}
+
 fn place(prelude: String, snippet: &str, glue: String) -> Assembled {
     let first_line = prelude.lines().count() as u32 + 1;
     let lines = snippet.lines().count().max(1) as u32;
@@ -130,27 +207,17 @@ pub fn prelude(d: &EnvDescriptor, lang: Lang, components: &[String]) -> String {
 /// prompts show them to the Code, Repair and Analysis models. Generated from the same
 /// descriptor data as the preludes, so prompts and accessors cannot drift apart.
 pub fn interface_summary(d: &EnvDescriptor) -> String {
-    let mut s = String::new();
-    s.push_str("Observation (t.obs.NAME() before the step, t.next.NAME() after it; t.NAME() is the value after the step):\n");
-    for f in d.observation {
-        s.push_str(&format!("- {}(): {}\n", f.name, doc(f)));
-    }
-    match d.action {
-        ActionSpace::Discrete { meanings, .. } => {
-            let m: Vec<String> = meanings.iter().enumerate().map(|(i, s)| format!("{i} = {s}")).collect();
-            s.push_str(&format!("Action: t.action.index() -> usize: {}\n", m.join(", ")));
+    let list = accessors(d);
+    let section = |owner: Owner, head: &str| -> String {
+        let mut s = format!("{head}\n");
+        for a in list.iter().filter(|a| a.owner == owner && a.read != Read::Next) {
+            s.push_str(&format!("- {}(): {}\n", a.name, a.doc));
         }
-        ActionSpace::Continuous { dims } => {
-            s.push_str("Action (t.action.NAME()):\n");
-            for f in dims {
-                s.push_str(&format!("- {}(): {}\n", f.name, doc(f)));
-            }
-        }
-    }
-    s.push_str("Per-step quantities computed by the environment (t.NAME()):\n");
-    for f in d.quantities {
-        s.push_str(&format!("- {}(): {}\n", f.name, doc(f)));
-    }
+        s
+    };
+    let mut s = section(Owner::Obs, "Observation (t.obs.NAME() before the step, t.next.NAME() after it; t.NAME() is the value after the step):");
+    s.push_str(&section(Owner::Action, "Action (t.action.NAME()):"));
+    s.push_str(&section(Owner::Transition, "Per-step quantities computed by the environment (t.NAME()):"));
     s.push_str("Flags: t.episode_start(), t.terminated(), t.truncated(), t.done() -> bool; t.env_index() -> usize\n");
     s
 }
@@ -184,10 +251,8 @@ pub fn assemble_rust(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> As
     w(&mut p, "    #[inline(always)] pub fn get(&self, i: usize) -> f32 { self.v[i] }");
     w(&mut p, "    /// All observation values.");
     w(&mut p, "    #[inline(always)] pub fn values(&self) -> &'a [f32] { self.v }");
-    for (i, f) in d.observation.iter().enumerate() {
-        w(&mut p, &format!("    /// {}", doc(f)));
-        w(&mut p, &format!("    #[inline(always)] pub fn {}(&self) -> f32 {{ self.v[{i}] }}", f.name));
-    }
+    let list = accessors(d);
+    emit_accessors(&list, Owner::Obs, rust_accessor, &mut p);
     w(&mut p, "}");
     w(&mut p, "/// The action taken in the transition.");
     w(&mut p, "#[derive(Clone, Copy)] pub struct Action<'a> { v: &'a [f32; ACTION_DIM] }");
@@ -196,19 +261,7 @@ pub fn assemble_rust(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> As
     w(&mut p, "    #[inline(always)] pub fn get(&self, i: usize) -> f32 { self.v[i] }");
     w(&mut p, "    /// All action values.");
     w(&mut p, "    #[inline(always)] pub fn values(&self) -> &'a [f32] { self.v }");
-    match d.action {
-        ActionSpace::Discrete { meanings, .. } => {
-            let m: Vec<String> = meanings.iter().enumerate().map(|(i, s)| format!("{i} = {s}")).collect();
-            w(&mut p, &format!("    /// The discrete action index: {}.", m.join(", ")));
-            w(&mut p, "    #[inline(always)] pub fn index(&self) -> usize { self.v[0] as usize }");
-        }
-        ActionSpace::Continuous { dims } => {
-            for (i, f) in dims.iter().enumerate() {
-                w(&mut p, &format!("    /// {}", doc(f)));
-                w(&mut p, &format!("    #[inline(always)] pub fn {}(&self) -> f32 {{ self.v[{i}] }}", f.name));
-            }
-        }
-    }
+    emit_accessors(&list, Owner::Action, rust_accessor, &mut p);
     w(&mut p, "}");
     w(&mut p, "/// One environment step: the observation before it, the action, the observation after it, the env's per-step quantities and flags.");
     w(&mut p, "pub struct Transition<'a> { rec: &'a [f32; STRIDE], /// Observation before the step.\n pub obs: Obs<'a>, /// Observation after the step.\n pub next: Obs<'a>, /// The action.\n pub action: Action<'a> }");
@@ -227,14 +280,7 @@ pub fn assemble_rust(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> As
     w(&mut p, "    #[inline(always)] pub fn done(&self) -> bool { self.terminated() || self.truncated() }");
     w(&mut p, "    /// All per-step quantities in descriptor order.");
     w(&mut p, "    #[inline(always)] pub fn quantities(&self) -> &'a [f32] { &self.rec[OFF_Q..OFF_Q + QUANTITY_DIM] }");
-    for (i, f) in d.quantities.iter().enumerate() {
-        w(&mut p, &format!("    /// {}", doc(f)));
-        w(&mut p, &format!("    #[inline(always)] pub fn {}(&self) -> f32 {{ self.rec[OFF_Q + {i}] }}", f.name));
-    }
-    for f in d.observation {
-        w(&mut p, &format!("    /// After the step: {}", doc(f)));
-        w(&mut p, &format!("    #[inline(always)] pub fn {0}(&self) -> f32 {{ self.next.{0}() }}", f.name));
-    }
+    emit_accessors(&list, Owner::Transition, rust_accessor, &mut p);
     w(&mut p, "}");
     w(&mut p, "/// Named reward components, reported by the host (the reward itself is the return value).");
     w(&mut p, "pub struct Components { values: [f32; COMPONENT_NAMES.len()] }");
@@ -355,29 +401,15 @@ pub fn assemble_assemblyscript(d: &EnvDescriptor, info: &SnippetInfo, snippet: &
     w(&mut p, "  base: usize = 0;");
     w(&mut p, "  /** Observation value `i` (aborts when out of range). */");
     w(&mut p, "  get(i: i32): f32 { if (i < 0 || i >= OBS_DIM) abort(\"observation index out of range\"); return __word(this.base, i); }");
-    for (i, f) in d.observation.iter().enumerate() {
-        w(&mut p, &format!("  /** {} */", doc(f)));
-        w(&mut p, &format!("  @inline {}(): f32 {{ return __word(this.base, {i}); }}", f.name));
-    }
+    let list = accessors(d);
+    emit_accessors(&list, Owner::Obs, as_accessor, &mut p);
     w(&mut p, "}");
     w(&mut p, "/** The action taken in the transition. */");
     w(&mut p, "@final class Action {");
     w(&mut p, "  base: usize = 0;");
     w(&mut p, "  /** Action value `i` (aborts when out of range). */");
     w(&mut p, "  get(i: i32): f32 { if (i < 0 || i >= ACTION_DIM) abort(\"action index out of range\"); return __word(this.base, i); }");
-    match d.action {
-        ActionSpace::Discrete { meanings, .. } => {
-            let m: Vec<String> = meanings.iter().enumerate().map(|(i, s)| format!("{i} = {s}")).collect();
-            w(&mut p, &format!("  /** The discrete action index: {}. */", m.join(", ")));
-            w(&mut p, "  @inline index(): i32 { return <i32>__word(this.base, 0); }");
-        }
-        ActionSpace::Continuous { dims } => {
-            for (i, f) in dims.iter().enumerate() {
-                w(&mut p, &format!("  /** {} */", doc(f)));
-                w(&mut p, &format!("  @inline {}(): f32 {{ return __word(this.base, {i}); }}", f.name));
-            }
-        }
-    }
+    emit_accessors(&list, Owner::Action, as_accessor, &mut p);
     w(&mut p, "}");
     w(&mut p, "/** One environment step: observation before, action, observation after, per-step quantities, flags. */");
     w(&mut p, "@final class Transition {");
@@ -396,14 +428,7 @@ pub fn assemble_assemblyscript(d: &EnvDescriptor, info: &SnippetInfo, snippet: &
     w(&mut p, "  @inline truncated(): bool { return __word(this.base, 3) != 0; }");
     w(&mut p, "  /** The episode ended (terminated or truncated). */");
     w(&mut p, "  @inline done(): bool { return this.terminated() || this.truncated(); }");
-    for (i, f) in d.quantities.iter().enumerate() {
-        w(&mut p, &format!("  /** {} */", doc(f)));
-        w(&mut p, &format!("  @inline {}(): f32 {{ return __word(this.base, OFF_Q + {i}); }}", f.name));
-    }
-    for f in d.observation {
-        w(&mut p, &format!("  /** After the step: {} */", doc(f)));
-        w(&mut p, &format!("  @inline {0}(): f32 {{ return this.next.{0}(); }}", f.name));
-    }
+    emit_accessors(&list, Owner::Transition, as_accessor, &mut p);
     w(&mut p, "}");
     w(&mut p, "/** Named reward components, reported by the host (the reward itself is the return value). */");
     w(&mut p, "@final class Components {");
