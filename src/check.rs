@@ -277,6 +277,22 @@ fn probe(module: &RewardModule, name: &'static str, required: bool, batch: &Tran
     result
 }
 
+/// Reads a snippet file; the language is `lang`, else taken from the extension (`.rs`,
+/// `.ts`/`.as`).
+pub fn read_snippet(file: &std::path::Path, lang: Option<dycot_engine::Lang>) -> anyhow::Result<Snippet> {
+    use anyhow::Context;
+    let lang = match lang {
+        Some(l) => l,
+        None => {
+            let ext = file.extension().and_then(|e| e.to_str()).unwrap_or("");
+            dycot_engine::Lang::from_extension(ext)
+                .with_context(|| format!("cannot tell the language of {} from its extension; pass --lang rust|as", file.display()))?
+        }
+    };
+    let source = std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
+    Ok(Snippet { lang, source })
+}
+
 /// A sandbox with the default limits, for the CLI.
 pub fn default_sandbox() -> Result<Sandbox, RewardError> {
     Sandbox::new(Limits::default())

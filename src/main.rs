@@ -6,7 +6,7 @@ use std::process::ExitCode;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use dycot::{check, doctor, train_cli};
-use dycot_engine::{Compiler, Lang, Snippet};
+use dycot_engine::{Compiler, Lang};
 
 #[derive(Parser)]
 #[command(name = "dycot", version, about = "DyCoT-RE: LLM-written reward functions, sandboxed in WebAssembly")]
@@ -251,17 +251,10 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
         Command::Reward { command: RewardCommand::Check { file, env, lang, transitions, seed, json } } => {
             let d = env_descriptor(&env)?;
-            let lang = match lang.as_deref() {
-                Some(l) => Lang::parse(l).expect("clap validated"),
-                None => {
-                    let ext = file.extension().and_then(|e| e.to_str()).unwrap_or("");
-                    Lang::from_extension(ext).with_context(|| format!("cannot tell the language of {} from its extension; pass --lang rust|as", file.display()))?
-                }
-            };
-            let source = std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
+            let snippet = check::read_snippet(&file, lang.as_deref().map(|l| Lang::parse(l).expect("clap validated")))?;
             let sandbox = check::default_sandbox()?;
             let opts = check::CheckOptions { transitions, seed, ..Default::default() };
-            let r = check::check(&Compiler::default(), &sandbox, &Snippet { lang, source }, d, opts);
+            let r = check::check(&Compiler::default(), &sandbox, &snippet, d, opts);
             if json {
                 let mut v = serde_json::to_value(&r)?;
                 if let Some(e) = &r.error {

@@ -5,7 +5,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use dycot_engine::{Compiler, Lang, Snippet};
+use dycot_engine::Compiler;
 use dycot_envs::EnvDescriptor;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
@@ -22,10 +22,8 @@ pub fn load_config(path: &Path) -> Result<PpoConfig> {
 
 /// Compiles and loads a snippet file as a reward source for `env`.
 pub fn reward_from_file(file: &Path, env: &'static EnvDescriptor) -> Result<RewardSource> {
-    let ext = file.extension().and_then(|e| e.to_str()).unwrap_or("");
-    let lang = Lang::from_extension(ext).with_context(|| format!("cannot tell the language of {} (use .rs or .ts)", file.display()))?;
-    let source = std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
-    let compiled = Compiler::default().compile(&Snippet { lang, source }, env).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+    let snippet = crate::check::read_snippet(file, None)?;
+    let compiled = Compiler::default().compile(&snippet, env).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
     let module = crate::check::default_sandbox()?.load(&compiled, env).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
     Ok(RewardSource::Module(module))
 }

@@ -109,6 +109,9 @@ fn backend() -> Result<&'static LlamaBackend, EmbeddedError> {
 /// A loaded GGUF model.
 pub struct EmbeddedModel {
     model: LlamaModel,
+    /// llama.cpp may adjust the model while a context is created, so contexts are created one
+    /// at a time; generations then run in parallel.
+    new_context: std::sync::Mutex<()>,
     template: Option<LlamaChatTemplate>,
     path: PathBuf,
 }
@@ -129,7 +132,7 @@ impl EmbeddedModel {
         let model = LlamaModel::load_from_file(backend, path, &LlamaModelParams::default())
             .map_err(|e| EmbeddedError::Load { path: path.to_path_buf(), detail: e.to_string() })?;
         let template = model.chat_template(None).ok();
-        Ok(EmbeddedModel { model, template, path: path.to_path_buf() })
+        Ok(EmbeddedModel { model, new_context: std::sync::Mutex::new(()), template, path: path.to_path_buf() })
     }
 
     /// The file it was loaded from.
@@ -169,7 +172,10 @@ impl EmbeddedModel {
             .with_n_batch(s.n_ctx.max(64))
             .with_n_threads(threads)
             .with_n_threads_batch(threads);
-        let mut ctx = self.model.new_context(backend, params).map_err(|e| EmbeddedError::Generate(e.to_string()))?;
+        let mut ctx = {
+            let _one_at_a_time = self.new_context.lock().unwrap_or_else(|p| p.into_inner());
+            self.model.new_context(backend, params).map_err(|e| EmbeddedError::Generate(e.to_string()))?
+        };
         let vocab = self.model.vocab();
         let tokens = vocab.tokenize(prompt.as_bytes(), true, true);
         let ctx_size = ctx.n_ctx();
