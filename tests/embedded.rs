@@ -83,7 +83,8 @@ fn with_the_embedded_backend_every_pool_holds_the_loaded_model() {
 async fn concurrent_generations_on_one_model_both_succeed() {
     let path = default_model_path();
     let c = Client::new(Backend::Embedded(Embedded::load(&path, 1).unwrap()), 2, RetryPolicy { attempts: 1, ..RetryPolicy::default() }, None);
-    let (a, b) = tokio::join!(c.complete(&req("Name one colour.", 0.0, 1, 6)), c.complete(&req("Name one colour.", 0.0, 1, 6)));
+    let (r1, r2) = (req("Name one colour.", 0.0, 1, 6), req("Name one colour.", 0.0, 1, 6));
+    let (a, b) = tokio::join!(c.complete(&r1), c.complete(&r2));
     let (a, b) = (a.unwrap(), b.unwrap());
     // Greedy sampling: the same prompt gives the same text, whatever runs alongside.
     assert_eq!(a.text, b.text);
