@@ -7,7 +7,7 @@
 //! (returns differ by orders of magnitude across envs). Where the appendix leaves a detail
 //! open, the choice is stated on the item.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -140,8 +140,9 @@ pub struct TemperatureStep {
     pub temperature: f64,
 }
 
-/// Algorithm 2: entropy-driven temperature adjustment.
-#[derive(Debug, Clone)]
+/// Algorithm 2: entropy-driven temperature adjustment. Serialisable, so a resumed search
+/// continues with the same state.
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TemperatureController {
     cfg: TemperatureConfig,
     t: f64,
@@ -287,22 +288,24 @@ pub struct Choice {
     pub epsilon: Option<f64>,
 }
 
-/// Algorithm 1: per-stage model selection.
-#[derive(Debug, Clone)]
+/// Algorithm 1: per-stage model selection. Serialisable: its random draws come from the seed
+/// and the number of choices made so far, so a resumed search draws what a straight one would.
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ModelSelector {
     pools: HashMap<String, Vec<String>>,
     strategy: Strategy,
     cfg: SelectorConfig,
-    records: HashMap<(String, String), ModelRecord>,
-    streak: HashMap<String, (String, u32)>,
-    rng: ChaCha8Rng,
+    /// stage -> model -> record.
+    records: BTreeMap<String, BTreeMap<String, ModelRecord>>,
+    streak: BTreeMap<String, (String, u32)>,
+    seed: u64,
     trace: Vec<Choice>,
 }
 
 impl ModelSelector {
     /// A selector over `pools` (stage → models) with `strategy`, seeded for reproducibility.
     pub fn new(pools: HashMap<String, Vec<String>>, strategy: Strategy, cfg: SelectorConfig, seed: u64) -> Self {
-        ModelSelector { pools, strategy, cfg, records: HashMap::new(), streak: HashMap::new(), rng: ChaCha8Rng::seed_from_u64(seed), trace: Vec::new() }
+        ModelSelector { pools, strategy, cfg, records: BTreeMap::new(), streak: BTreeMap::new(), seed, trace: Vec::new() }
     }
 
     /// Every choice so far.
@@ -312,7 +315,7 @@ impl ModelSelector {
 
     /// The record of `model` in `stage`.
     pub fn record(&self, stage: &str, model: &str) -> Option<&ModelRecord> {
-        self.records.get(&(stage.to_string(), model.to_string()))
+        self.records.get(stage).and_then(|m| m.get(model))
     }
 
     /// ε for a model used `k` consecutive times.
@@ -323,17 +326,18 @@ impl ModelSelector {
     /// Picks the model for `stage` at `iteration`.
     pub fn select(&mut self, stage: &str, iteration: u32) -> Result<String, String> {
         let pool = self.pools.get(stage).filter(|p| !p.is_empty()).ok_or_else(|| format!("no models configured for stage `{stage}`"))?.clone();
+        let mut rng = ChaCha8Rng::seed_from_u64(self.seed ^ (self.trace.len() as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15));
         let (model, reason, epsilon) = match &self.strategy {
             Strategy::RoundRobin => (pool[iteration as usize % pool.len()].clone(), "round_robin", None),
             Strategy::StageBased { preferred } => {
-                if self.rng.random::<f64>() < self.cfg.stage_random {
-                    (pool[self.rng.random_range(0..pool.len())].clone(), "stage_random", None)
+                if rng.random::<f64>() < self.cfg.stage_random {
+                    (pool[rng.random_range(0..pool.len())].clone(), "stage_random", None)
                 } else {
                     let list = if preferred.is_empty() { &pool } else { preferred };
                     (list[iteration as usize % list.len()].clone(), "stage_preferred", None)
                 }
             }
-            Strategy::Performance => self.performance_pick(stage, &pool),
+            Strategy::Performance => self.performance_pick(stage, &pool, &mut rng),
         };
         let streak = self.streak.entry(stage.to_string()).or_insert((model.clone(), 0));
         if streak.0 == model {
@@ -341,13 +345,13 @@ impl ModelSelector {
         } else {
             *streak = (model.clone(), 1);
         }
-        self.records.entry((stage.to_string(), model.clone())).or_default().uses += 1;
+        self.records.entry(stage.to_string()).or_default().entry(model.clone()).or_default().uses += 1;
         self.trace.push(Choice { stage: stage.into(), iteration, model: model.clone(), reason: reason.into(), epsilon });
         Ok(model)
     }
 
-    fn performance_pick(&mut self, stage: &str, pool: &[String]) -> (String, &'static str, Option<f64>) {
-        let score = |m: &String| self.records.get(&(stage.to_string(), m.clone())).and_then(|r| r.final_score);
+    fn performance_pick(&self, stage: &str, pool: &[String], rng: &mut ChaCha8Rng) -> (String, &'static str, Option<f64>) {
+        let score = |m: &String| self.record(stage, m).and_then(|r| r.final_score);
         // Every model is tried once before scores decide.
         if let Some(m) = pool.iter().find(|m| score(m).is_none()) {
             return (m.clone(), "untried", None);
@@ -359,9 +363,9 @@ impl ModelSelector {
         if pool.len() > 1 && ranked[0] == &last && k >= self.cfg.force_switch_after {
             return (ranked[1].clone(), "forced_switch", Some(eps));
         }
-        if pool.len() > 1 && self.rng.random::<f64>() < eps {
+        if pool.len() > 1 && rng.random::<f64>() < eps {
             let others: Vec<&&String> = ranked.iter().skip(1).collect();
-            return ((*others[self.rng.random_range(0..others.len())]).clone(), "explore", Some(eps));
+            return ((*others[rng.random_range(0..others.len())]).clone(), "explore", Some(eps));
         }
         (ranked[0].clone(), "best", Some(eps))
     }
@@ -373,7 +377,7 @@ impl ModelSelector {
             return;
         }
         let gamma = self.cfg.gamma;
-        let rec = self.records.entry((stage.to_string(), model.to_string())).or_default();
+        let rec = self.records.entry(stage.to_string()).or_default().entry(model.to_string()).or_default();
         rec.final_score = Some(final_score(&rewards, &rec.scores, gamma));
         rec.scores.push(current_score(&rewards));
     }

@@ -3,7 +3,8 @@
 //! The host owns what runs around the sandbox: checking reward snippets ([`check`]), probing
 //! the toolchains ([`doctor`]), the two dynamic controllers of the search ([`controllers`]), PPO training judged by the env's true fitness ([`ppo`],
 //! [`train_cli`]), the LLM backends with transcripts ([`llm`]), prompt templates
-//! filled from the env descriptors ([`prompts`]) and the command line (`src/main.rs`, thin glue over these
+//! filled from the env descriptors ([`prompts`]), the DyCoT-RE search with its baselines and
+//! run directories ([`search`]), HTML reports and run comparisons ([`report`]) and the command line (`src/main.rs`, thin glue over these
 //! modules and the `dycot-engine` / `dycot-envs` crates).
 
 #![warn(missing_docs)]
@@ -14,4 +15,6 @@ pub mod doctor;
 pub mod llm;
 pub mod ppo;
 pub mod prompts;
+pub mod report;
+pub mod search;
 pub mod train_cli;

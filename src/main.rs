@@ -60,6 +60,74 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Search for a reward function with LLMs (DyCoT-RE or a baseline) and write a run directory.
+    Run {
+        /// Env id.
+        #[arg(long, required_unless_present = "resume")]
+        env: Option<String>,
+        /// dycot (default), eureka, zero-shot or human.
+        #[arg(long)]
+        method: Option<String>,
+        /// LLM backend: embedded (default), ollama, openai or replay.
+        #[arg(long)]
+        llm: Option<String>,
+        /// Base URL of the LLM server.
+        #[arg(long)]
+        url: Option<String>,
+        /// Transcript to answer from, for --llm replay.
+        #[arg(long)]
+        replay: Option<PathBuf>,
+        /// Iterations of the loop.
+        #[arg(long)]
+        iterations: Option<u32>,
+        /// Candidates per iteration (K).
+        #[arg(long)]
+        candidates: Option<u32>,
+        /// PPO environment steps per candidate.
+        #[arg(long)]
+        train_steps: Option<u64>,
+        /// Seed.
+        #[arg(long)]
+        seed: Option<u64>,
+        /// structured, free-form or auto (structured on the embedded backend).
+        #[arg(long)]
+        mode: Option<String>,
+        /// Ablation: no temperature controller, this temperature throughout.
+        #[arg(long)]
+        fixed_temperature: Option<f64>,
+        /// Ablation: no model selection, this model for every stage.
+        #[arg(long)]
+        fixed_model: Option<String>,
+        /// Run config as TOML (tables [search], [ppo], [llm]); flags override it.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Run directory (default runs/<env>-<method>-<seed>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Continue the run in this directory where it stopped.
+        #[arg(long, conflicts_with_all = ["env", "config", "out"])]
+        resume: Option<PathBuf>,
+        /// Print only the final summary.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Write the HTML report (SVG charts) of a run directory.
+    Report {
+        /// The run directory.
+        dir: PathBuf,
+        /// Output file (default <dir>/report.html).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Compare runs: the paper's Table 1 metrics and Table 2/3 statistics side by side.
+    Compare {
+        /// Run directories.
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// LLM backends.
     Llm {
         #[command(subcommand)]
@@ -220,6 +288,97 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let out = out.unwrap_or_else(|| train_cli::default_out(&env, cfg.seed));
             let ok = train_cli::train(d, reward.as_deref(), cfg, &out, json)?;
             Ok(if ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+        }
+        Command::Run { env, method, llm, url, replay, iterations, candidates, train_steps, seed, mode, fixed_temperature, fixed_model, config, out, resume, quiet } => {
+            use dycot::search::{self, Method, ModeChoice, RunConfig, RunOptions};
+            let (cfg, dir, resume) = match resume {
+                Some(dir) => (RunConfig::default(), dir, true),
+                None => {
+                    let mut cfg = match &config {
+                        Some(p) => RunConfig::from_toml(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| p.display().to_string())?,
+                        None => RunConfig::default(),
+                    };
+                    if let Some(e) = env {
+                        env_descriptor(&e)?;
+                        cfg.env = e;
+                    }
+                    if let Some(m) = method {
+                        cfg.search.method = Method::parse(&m)?;
+                    }
+                    if let Some(b) = llm {
+                        cfg.llm.backend = dycot::llm::config::BackendKind::parse(&b)?;
+                    }
+                    if url.is_some() {
+                        cfg.llm.url = url;
+                    }
+                    if replay.is_some() {
+                        cfg.llm.replay = replay;
+                    }
+                    if let Some(v) = iterations {
+                        cfg.search.iterations = v;
+                    }
+                    if let Some(v) = candidates {
+                        cfg.search.candidates = v;
+                    }
+                    if let Some(v) = train_steps {
+                        cfg.search.train_steps = v;
+                    }
+                    if let Some(v) = seed {
+                        cfg.search.seed = v;
+                    }
+                    if let Some(m) = mode {
+                        cfg.search.mode = match m.as_str() {
+                            "structured" => ModeChoice::Structured,
+                            "free-form" | "free_form" => ModeChoice::FreeForm,
+                            "auto" => ModeChoice::Auto,
+                            other => bail!("unknown mode `{other}` (structured, free-form, auto)"),
+                        };
+                    }
+                    if fixed_temperature.is_some() {
+                        cfg.search.fixed_temperature = fixed_temperature;
+                    }
+                    if fixed_model.is_some() {
+                        cfg.search.fixed_model = fixed_model;
+                    }
+                    let dir = out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}-{}", cfg.env, cfg.search.method.as_str(), cfg.search.seed)));
+                    (cfg, dir, false)
+                }
+            };
+            let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2).max(2);
+            let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(threads).enable_all().build()?;
+            let state = rt.block_on(search::run(cfg, RunOptions { dir: dir.clone(), resume, verbose: !quiet }))?;
+            let o = dycot::report::Outcomes::of(&state);
+            match state.best() {
+                Some(b) => println!(
+                    "best reward: iteration {}, candidate {}, fitness {:.2} ({} of {} candidates usable, {} after repair); {}/best/reward.rs, report {}/report.html",
+                    b.iteration + 1,
+                    b.index,
+                    b.fitness().unwrap_or(f64::NAN),
+                    o.usable,
+                    o.generated,
+                    o.repaired,
+                    dir.display(),
+                    dir.display()
+                ),
+                None => println!("no candidate trained successfully ({} generated); see {}/report.html", o.generated, dir.display()),
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Report { dir, out } => {
+            let (cfg, state) = dycot::report::load(&dir)?;
+            let out = out.unwrap_or_else(|| dir.join("report.html"));
+            std::fs::write(&out, dycot::report::html(&state, &cfg)).with_context(|| format!("writing {}", out.display()))?;
+            println!("{}", out.display());
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Compare { dirs, json } => {
+            let rows = dirs.iter().map(|d| dycot::report::compare_row(d)).collect::<Result<Vec<_>>>()?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&rows)?);
+            } else {
+                print!("{}", dycot::report::compare_table(&rows));
+            }
+            Ok(ExitCode::SUCCESS)
         }
         Command::Llm { command: LlmCommand::Ping { backend, url, model, replay, timeout } } => {
             use dycot::llm::{config::{BackendKind, LlmConfig}, Message, Request, Role};

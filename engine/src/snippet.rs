@@ -222,6 +222,41 @@ pub fn interface_summary(d: &EnvDescriptor) -> String {
     s
 }
 
+/// One `f32`-valued term a Rust reward expression may read, with its meaning.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Term {
+    /// How reward code writes it, e.g. `t.obs.pole_angle()` or `t.applied_force()`.
+    pub name: String,
+    /// The `f32` Rust expression it stands for (differs from `name` only for a discrete
+    /// action index, which is converted).
+    pub code: String,
+    /// What it means, with unit and range.
+    pub doc: String,
+}
+
+/// Every `f32` term over the descriptor's accessors (observation before and after the step,
+/// action, per-step quantities), in prelude order: the terminals of structured reward
+/// expressions. Generated from the same accessor list as the preludes.
+pub fn rust_terms(d: &EnvDescriptor) -> Vec<Term> {
+    let same = |name: String, doc: String| Term { code: name.clone(), name, doc };
+    let mut out = Vec::new();
+    for a in &accessors(d) {
+        match (a.owner, a.read) {
+            (Owner::Obs, _) => {
+                out.push(same(format!("t.obs.{}()", a.name), format!("before the step: {}", a.doc)));
+                out.push(same(format!("t.{}()", a.name), format!("after the step: {}", a.doc)));
+            }
+            (Owner::Action, Read::ActionIndex) => {
+                out.push(Term { name: "t.action.index()".into(), code: "(t.action.index() as f32)".into(), doc: a.doc.clone() })
+            }
+            (Owner::Action, _) => out.push(same(format!("t.action.{}()", a.name), a.doc.clone())),
+            (Owner::Transition, Read::Quantity(_)) => out.push(same(format!("t.{}()", a.name), a.doc.clone())),
+            (Owner::Transition, _) => {}
+        }
+    }
+    out
+}
+
 /// Assembles a Rust snippet for env `d`.
 pub fn assemble_rust(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> Assembled {
     let l = Layout::of(d);

@@ -1,6 +1,6 @@
 //! Answers from a recorded transcript, for deterministic re-runs of a whole search and for
-//! tests. Requests are matched by role and stage, in recorded order; failed calls in the
-//! transcript are skipped.
+//! tests. Requests are matched by role and stage, preferring the entry recorded for the same
+//! iteration and candidate, else in recorded order; failed calls in the transcript are skipped.
 
 use std::collections::{HashMap, VecDeque};
 use std::path::Path;
@@ -45,7 +45,18 @@ impl Replay {
     pub fn complete(&self, req: &Request) -> Result<Response, LlmError> {
         let mut q = self.queues.lock().unwrap_or_else(|p| p.into_inner());
         let key = (req.role, req.tag.stage.clone());
-        let e = q.get_mut(&key).and_then(VecDeque::pop_front).ok_or_else(|| LlmError::Replay {
+        // Concurrent requests arrive in any order: prefer the answer recorded for this exact
+        // iteration and candidate, else the next one of the stage.
+        let e = q
+            .get_mut(&key)
+            .and_then(|queue| {
+                let exact = queue.iter().position(|e| e.tag.iteration == req.tag.iteration && e.tag.candidate == req.tag.candidate);
+                match exact {
+                    Some(i) => queue.remove(i),
+                    None => queue.pop_front(),
+                }
+            })
+            .ok_or_else(|| LlmError::Replay {
             detail: format!("no recorded answer left for role {:?}, stage `{}` (iteration {:?}, candidate {:?})", req.role, req.tag.stage, req.tag.iteration, req.tag.candidate),
         })?;
         Ok(Response {

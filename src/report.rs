@@ -1,0 +1,342 @@
+//! Reports over run directories: `dycot report` (one self-contained HTML page with inline SVG
+//! charts) and `dycot compare` (the paper's Table 1 and Table 2/3 statistics side by side).
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use serde::Serialize;
+
+use crate::search::{structured::Plan, Candidate, Iteration, RunConfig, State};
+
+/// Loads a run directory's config and state.
+pub fn load(dir: &Path) -> Result<(RunConfig, State)> {
+    let cfg_text = std::fs::read_to_string(dir.join("config.toml")).with_context(|| format!("{} is not a run directory (no config.toml)", dir.display()))?;
+    let cfg: RunConfig = toml::from_str(&cfg_text).with_context(|| format!("{}/config.toml", dir.display()))?;
+    let state = crate::search::rundir::read_json::<State>(&dir.join("state.json"))?.with_context(|| format!("{} has no finished iteration yet (no state.json)", dir.display()))?;
+    Ok((cfg, state))
+}
+
+fn esc(s: &str) -> String {
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
+}
+
+/// One named series of (x, y) points.
+struct Series<'a> {
+    name: &'a str,
+    color: &'a str,
+    points: Vec<(f64, f64)>,
+}
+
+/// A line chart as inline SVG.
+fn line_chart(title: &str, x_label: &str, series: &[Series<'_>]) -> String {
+    let (w, h, ml, mr, mt, mb) = (560.0, 260.0, 56.0, 120.0, 28.0, 36.0);
+    let pts: Vec<(f64, f64)> = series.iter().flat_map(|s| s.points.iter().copied()).filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
+    let mut svg = format!("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"11\">");
+    let _ = write!(svg, "<text x=\"{ml}\" y=\"16\" font-size=\"13\" font-weight=\"bold\">{}</text>", esc(title));
+    if pts.is_empty() {
+        svg.push_str("<text x=\"60\" y=\"120\">no data</text></svg>");
+        return svg;
+    }
+    let (mut x0, mut x1) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.0), b.max(p.0)));
+    let (mut y0, mut y1) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1), b.max(p.1)));
+    if x1 - x0 < 1e-12 {
+        x0 -= 0.5;
+        x1 += 0.5;
+    }
+    if y1 - y0 < 1e-12 {
+        y0 -= 0.5;
+        y1 += 0.5;
+    }
+    let (pw, ph) = (w - ml - mr, h - mt - mb);
+    let sx = |x: f64| ml + (x - x0) / (x1 - x0) * pw;
+    let sy = |y: f64| mt + ph - (y - y0) / (y1 - y0) * ph;
+    let _ = write!(svg, "<rect x=\"{ml}\" y=\"{mt}\" width=\"{pw}\" height=\"{ph}\" fill=\"none\" stroke=\"#999\"/>");
+    for i in 0..=4 {
+        let y = y0 + (y1 - y0) * f64::from(i) / 4.0;
+        let _ = write!(svg, "<text x=\"{}\" y=\"{}\" text-anchor=\"end\">{}</text>", ml - 4.0, sy(y) + 4.0, short(y));
+        let x = x0 + (x1 - x0) * f64::from(i) / 4.0;
+        let _ = write!(svg, "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">{}</text>", sx(x), h - mb + 14.0, short(x));
+    }
+    let _ = write!(svg, "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">{}</text>", ml + pw / 2.0, h - 4.0, esc(x_label));
+    for (i, s) in series.iter().enumerate() {
+        let p: Vec<String> = s.points.iter().filter(|(x, y)| x.is_finite() && y.is_finite()).map(|(x, y)| format!("{:.1},{:.1}", sx(*x), sy(*y))).collect();
+        let _ = write!(svg, "<polyline fill=\"none\" stroke=\"{}\" stroke-width=\"2\" points=\"{}\"/>", s.color, p.join(" "));
+        for q in &p {
+            let (cx, cy) = q.split_once(',').unwrap_or(("0", "0"));
+            let _ = write!(svg, "<circle cx=\"{cx}\" cy=\"{cy}\" r=\"3\" fill=\"{}\"/>", s.color);
+        }
+        let ly = mt + 12.0 + 16.0 * i as f64;
+        let _ = write!(svg, "<rect x=\"{}\" y=\"{}\" width=\"10\" height=\"10\" fill=\"{}\"/><text x=\"{}\" y=\"{}\">{}</text>", w - mr + 8.0, ly - 9.0, s.color, w - mr + 22.0, ly, esc(s.name));
+    }
+    svg.push_str("</svg>");
+    svg
+}
+
+fn short(v: f64) -> String {
+    if v.abs() >= 1000.0 {
+        format!("{:.0}", v)
+    } else if v.abs() >= 10.0 {
+        format!("{:.1}", v)
+    } else {
+        format!("{:.3}", v)
+    }
+}
+
+fn opt(v: Option<f64>) -> String {
+    v.filter(|x| x.is_finite()).map_or("–".into(), |x| format!("{x:.2}"))
+}
+
+/// Each component of a candidate with its weight and its contribution (weight × mean value at
+/// the last checkpoint, signed by intent), as in the paper's Table 4.
+pub fn contributions(c: &Candidate, plan: Option<&Plan>) -> Vec<(String, Option<f64>, Option<f64>)> {
+    let last = c.train.as_ref().and_then(|t| t.curve.last());
+    c.components
+        .iter()
+        .map(|name| {
+            let mean = last.and_then(|p| p.components.iter().find(|(n, _)| n == name)).map(|(_, v)| *v);
+            let w = plan.and_then(|p| p.components.iter().find(|pc| &pc.name == name)).map(|pc| if pc.intent == crate::search::structured::Intent::Discourage { -pc.weight } else { pc.weight });
+            let contrib = match (w, mean) {
+                (Some(w), Some(m)) => Some(w * m),
+                (None, m) => m,
+                _ => None,
+            };
+            (name.clone(), w, contrib)
+        })
+        .collect()
+}
+
+/// The HTML report of a run.
+pub fn html(state: &State, cfg: &RunConfig) -> String {
+    let its = &state.iterations;
+    let x = |it: &Iteration| f64::from(it.k + 1);
+    let best: Vec<(f64, f64)> = its.iter().filter_map(|it| it.best_candidate().and_then(|c| c.fitness()).map(|f| (x(it), f))).collect();
+    let mean: Vec<(f64, f64)> = its
+        .iter()
+        .filter_map(|it| {
+            let f: Vec<f64> = it.candidates.iter().filter_map(|c| c.fitness()).filter(|f| f.is_finite()).collect();
+            (!f.is_empty()).then(|| (x(it), f.iter().sum::<f64>() / f.len() as f64))
+        })
+        .collect();
+    let mut s = String::new();
+    let _ = write!(
+        s,
+        "<!doctype html><html><head><meta charset=\"utf-8\"><title>dycot run: {env} / {m}</title><style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}}table{{border-collapse:collapse;margin:1em 0}}td,th{{border:1px solid #ccc;padding:3px 8px;font-size:13px}}th{{background:#f3f3f3}}pre{{background:#f7f7f7;padding:1em;overflow:auto;font-size:12px}}.ok{{color:#070}}.bad{{color:#a00}}</style></head><body>",
+        env = esc(&state.env),
+        m = state.method.as_str()
+    );
+    let _ = write!(
+        s,
+        "<h1>DyCoT-RE run: {} — method {}</h1><p>backend {}, {} iterations × {} candidates, {} PPO steps per candidate, seed {}; random-policy fitness {:.2}; {}</p>",
+        esc(&state.env),
+        state.method.as_str(),
+        esc(&state.backend),
+        its.len(),
+        cfg.search.candidates,
+        cfg.search.train_steps,
+        cfg.search.seed,
+        state.random_fitness,
+        if state.finished { "finished" } else { "unfinished (resume with dycot run --resume)" }
+    );
+    s.push_str(&line_chart("Fitness per iteration", "iteration", &[Series { name: "best", color: "#1f77b4", points: best }, Series { name: "mean", color: "#2ca02c", points: mean }]));
+    let temp: Vec<(f64, f64)> = its.iter().map(|it| (x(it), it.temperature)).collect();
+    let ent: Vec<(f64, f64)> = its.iter().map(|it| (x(it), it.entropy)).collect();
+    let conf: Vec<(f64, f64)> = its.iter().map(|it| (x(it), it.confidence.min(5.0))).collect();
+    s.push_str(&line_chart(
+        "Controller trace: T_k, H_k, C_k (capped at 5)",
+        "iteration",
+        &[Series { name: "temperature", color: "#d62728", points: temp }, Series { name: "entropy", color: "#9467bd", points: ent }, Series { name: "confidence", color: "#ff7f0e", points: conf }],
+    ));
+    // Models per stage and iteration, with the controller numbers (Table 5).
+    s.push_str("<h2>Iterations (models, controllers)</h2><table><tr><th>k</th><th>think</th><th>code</th><th>repair</th><th>analysis</th><th>T_k</th><th>H_k</th><th>C_k</th><th>best fitness</th><th>seconds</th></tr>");
+    for it in its {
+        let m = |st: &str| esc(it.models.get(st).map_or("–", String::as_str));
+        let _ = write!(
+            s,
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.3}</td><td>{:.3}</td><td>{:.2}</td><td>{}</td><td>{:.0}</td></tr>",
+            it.k + 1,
+            m("think"),
+            m("code"),
+            m("repair"),
+            m("analysis"),
+            it.temperature,
+            it.entropy,
+            it.confidence.min(1e6),
+            opt(it.best_candidate().and_then(|c| c.fitness())),
+            it.seconds
+        );
+    }
+    s.push_str("</table>");
+    s.push_str("<h2>Candidates</h2><table><tr><th>k</th><th>#</th><th>origin</th><th>mode</th><th>model</th><th>attempts</th><th>repaired</th><th>status</th><th>fitness</th><th>success</th><th>last error</th></tr>");
+    for c in its.iter().flat_map(|it| it.candidates.iter()) {
+        let status = c.status();
+        let class = if status == "trained" { "ok" } else { "bad" };
+        let err = c.attempts.iter().rev().find_map(|a| a.error.clone()).unwrap_or_default();
+        let _ = write!(
+            s,
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{:?}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"{class}\">{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+            c.iteration + 1,
+            c.index,
+            esc(&c.origin),
+            c.mode,
+            esc(&c.model),
+            c.attempts.len(),
+            if c.repaired() { "yes" } else { "" },
+            esc(&status),
+            opt(c.fitness()),
+            opt(c.train.as_ref().map(|t| t.success_rate)),
+            esc(&err.chars().take(140).collect::<String>())
+        );
+    }
+    s.push_str("</table>");
+    let outcomes = Outcomes::of(state);
+    let _ = write!(
+        s,
+        "<p>{} candidates: {} usable ({} of them after repair), {} trained without error, {} failed the checks.</p>",
+        outcomes.generated, outcomes.usable, outcomes.repaired, outcomes.trained, outcomes.failed
+    );
+    if let Some(b) = state.best() {
+        let plan = its.get(b.iteration as usize).and_then(|it| it.plan.as_ref());
+        let _ = write!(s, "<h2>Best reward (iteration {}, candidate {}, fitness {})</h2><table><tr><th>component</th><th>weight</th><th>contribution</th></tr>", b.iteration + 1, b.index, opt(b.fitness()));
+        for (n, w, c) in contributions(b, plan) {
+            let _ = write!(s, "<tr><td>{}</td><td>{}</td><td>{}</td></tr>", esc(&n), opt(w), opt(c));
+        }
+        let _ = write!(s, "</table><pre>{}</pre>", esc(b.snippet.as_deref().unwrap_or("")));
+        if let Some(t) = &b.train {
+            let f: Vec<(f64, f64)> = t.curve.iter().map(|p| (p.steps as f64, p.fitness_mean)).collect();
+            s.push_str(&line_chart("Training curve of the best candidate (fitness)", "environment steps", &[Series { name: "fitness", color: "#1f77b4", points: f }]));
+        }
+    }
+    s.push_str("</body></html>\n");
+    s
+}
+
+/// Candidate outcome counts of a run.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Outcomes {
+    /// Candidates generated.
+    pub generated: usize,
+    /// That passed the sandbox checks.
+    pub usable: usize,
+    /// Usable only after repair.
+    pub repaired: usize,
+    /// Trained without a reward failure.
+    pub trained: usize,
+    /// Never usable.
+    pub failed: usize,
+}
+
+impl Outcomes {
+    /// Counts over every candidate of `state`.
+    pub fn of(state: &State) -> Self {
+        let mut o = Outcomes::default();
+        for c in state.iterations.iter().flat_map(|it| it.candidates.iter()).filter(|c| c.origin != "builtin") {
+            o.generated += 1;
+            o.usable += usize::from(c.usable());
+            o.repaired += usize::from(c.usable() && c.repaired());
+            o.failed += usize::from(!c.usable());
+            o.trained += usize::from(c.status() == "trained");
+        }
+        o
+    }
+}
+
+/// One row of `dycot compare`.
+#[derive(Debug, Clone, Serialize)]
+pub struct CompareRow {
+    /// The run directory.
+    pub run: String,
+    /// Env id.
+    pub env: String,
+    /// Method.
+    pub method: String,
+    /// Table 1: final fitness of the best reward.
+    pub final_fitness: Option<f64>,
+    /// Table 1: first step whose evaluation met the success threshold (best reward's training).
+    pub steps_to_threshold: Option<u64>,
+    /// Table 1: success rate at the last checkpoint of the best reward.
+    pub success_rate: Option<f64>,
+    /// Table 1: early success rate (mean over the first half of the checkpoints).
+    pub early_success_rate: Option<f64>,
+    /// Table 1: late-stage gain, final fitness minus fitness at the middle checkpoint.
+    pub late_stage_gain: Option<f64>,
+    /// Table 2/3 over every trained candidate: average fitness.
+    pub avg_fitness: Option<f64>,
+    /// Maximum.
+    pub max_fitness: Option<f64>,
+    /// Minimum.
+    pub min_fitness: Option<f64>,
+    /// Population standard deviation.
+    pub std_fitness: Option<f64>,
+    /// Reward efficiency ratio: average / std.
+    pub efficiency_ratio: Option<f64>,
+    /// Candidates trained (N).
+    pub n: usize,
+    /// Candidate outcomes.
+    pub outcomes: Outcomes,
+}
+
+/// The comparison row of one run.
+pub fn compare_row(dir: &Path) -> Result<CompareRow> {
+    let (_cfg, state) = load(dir)?;
+    let fits: Vec<f64> = state.iterations.iter().flat_map(|it| it.candidates.iter()).filter(|c| c.status() == "trained").filter_map(|c| c.fitness()).filter(|f| f.is_finite()).collect();
+    let n = fits.len();
+    let avg = (n > 0).then(|| fits.iter().sum::<f64>() / n as f64);
+    let std = avg.map(|m| (fits.iter().map(|f| (f - m) * (f - m)).sum::<f64>() / n as f64).sqrt());
+    let best = state.best();
+    let curve = best.and_then(|b| b.train.as_ref()).map(|t| t.curve.clone()).unwrap_or_default();
+    let half = curve.len() / 2;
+    let early = (half > 0).then(|| curve[..half].iter().map(|p| p.success_rate).sum::<f64>() / half as f64);
+    let late = (curve.len() >= 2).then(|| curve[curve.len() - 1].fitness_mean - curve[half.min(curve.len() - 1)].fitness_mean);
+    Ok(CompareRow {
+        run: dir.display().to_string(),
+        env: state.env.clone(),
+        method: state.method.as_str().into(),
+        final_fitness: best.and_then(|b| b.fitness()),
+        steps_to_threshold: best.and_then(|b| b.train.as_ref()).and_then(|t| t.steps_to_threshold),
+        success_rate: best.and_then(|b| b.train.as_ref()).map(|t| t.success_rate),
+        early_success_rate: early,
+        late_stage_gain: late,
+        avg_fitness: avg,
+        max_fitness: fits.iter().copied().reduce(f64::max),
+        min_fitness: fits.iter().copied().reduce(f64::min),
+        std_fitness: std,
+        efficiency_ratio: match (avg, std) {
+            (Some(a), Some(s)) if s > 0.0 => Some(a / s),
+            _ => None,
+        },
+        n,
+        outcomes: Outcomes::of(&state),
+    })
+}
+
+/// The rows as a text table.
+pub fn compare_table(rows: &[CompareRow]) -> String {
+    let mut s = format!(
+        "{:<28} {:<12} {:<9} {:>9} {:>9} {:>8} {:>8} {:>9} | {:>9} {:>9} {:>9} {:>8} {:>7} {:>4}\n",
+        "run", "env", "method", "final", "steps>=th", "success", "early", "late gain", "avg", "max", "min", "std", "eff", "N"
+    );
+    let o = |v: Option<f64>| v.filter(|x| x.is_finite()).map_or("–".to_string(), |x| format!("{x:.2}"));
+    for r in rows {
+        let name: String = r.run.chars().rev().take(28).collect::<Vec<_>>().into_iter().rev().collect();
+        let _ = writeln!(
+            s,
+            "{:<28} {:<12} {:<9} {:>9} {:>9} {:>8} {:>8} {:>9} | {:>9} {:>9} {:>9} {:>8} {:>7} {:>4}",
+            name,
+            r.env,
+            r.method,
+            o(r.final_fitness),
+            r.steps_to_threshold.map_or("–".into(), |v| v.to_string()),
+            o(r.success_rate),
+            o(r.early_success_rate),
+            o(r.late_stage_gain),
+            o(r.avg_fitness),
+            o(r.max_fitness),
+            o(r.min_fitness),
+            o(r.std_fitness),
+            o(r.efficiency_ratio),
+            r.n
+        );
+    }
+    s
+}

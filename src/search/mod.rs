@@ -1,0 +1,1438 @@
+//! The DyCoT-RE search (paper section 3, appendix A and B) and its baselines.
+//!
+//! One iteration k, top to bottom in [`Search::iteration`]:
+//! 1. the model selector picks each stage's model, the temperature controller gives `T_k`;
+//! 2. Think decomposes the task into components (iteration 0; later iterations start from the
+//!    previous Analysis);
+//! 3. Code samples K candidates in parallel at `T_k`;
+//! 4. each candidate is compiled and smoke-checked in the sandbox; failures go to Repair with
+//!    the typed diagnostics, up to `repair_attempts` times;
+//! 5. PPO trains on every usable candidate concurrently and measures the env's true fitness;
+//! 6. Analysis reads the best candidate's metrics and returns an improved reward, which seeds
+//!    the next iteration;
+//! 7. the controllers update and the iteration is persisted ([`rundir`]).
+//!
+//! Methods: `dycot` (all of it), `eureka` (K samples at a fixed temperature from one model,
+//! reward reflection, no Think, no controllers, no repair), `zero-shot` (one direct prompt, one
+//! iteration, repair only) and `human` (the env's built-in reward). Each stage has a
+//! structured mode ([`structured`]) for small models and the paper's free-form mode.
+
+pub mod rundir;
+pub mod structured;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use dycot_engine::{Compiler, Lang, RewardError, Sandbox, Snippet};
+use dycot_envs::EnvDescriptor;
+use serde::{Deserialize, Serialize};
+
+use crate::check::{self, CheckOptions};
+use crate::controllers::{confidence, kde_entropy, ModelSelector, SelectorConfig, Strategy, TemperatureConfig, TemperatureController};
+use crate::llm::config::LlmConfig;
+use crate::llm::{Backend, Client, Message, Request, Role, Tag, Transcript};
+use crate::ppo::{self, EvalPoint, PpoConfig, RewardSource, TrainJob};
+use crate::prompts::{self, Template};
+use rundir::{read_json, RunDir};
+use structured::{Line, Plan};
+
+/// Which search to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// The full DyCoT-RE loop.
+    Dycot,
+    /// Eureka's loop: sampling with reward reflection, no CoT, no controllers.
+    Eureka,
+    /// One direct prompt, repair only.
+    ZeroShot,
+    /// The env's built-in reward (the paper's human baseline).
+    Human,
+}
+
+impl Method {
+    /// Parses `dycot`, `eureka`, `zero-shot`, `human`.
+    pub fn parse(s: &str) -> Result<Self> {
+        Ok(match s {
+            "dycot" => Method::Dycot,
+            "eureka" => Method::Eureka,
+            "zero-shot" | "zero_shot" => Method::ZeroShot,
+            "human" => Method::Human,
+            other => bail!("unknown method `{other}` (dycot, eureka, zero-shot, human)"),
+        })
+    }
+
+    /// The name used in prompts' file names and reports.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Method::Dycot => "dycot",
+            Method::Eureka => "eureka",
+            Method::ZeroShot => "zero_shot",
+            Method::Human => "human",
+        }
+    }
+}
+
+/// How a stage asks for its output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    /// JSON plans and grammar-constrained expressions; the host writes the code.
+    Structured,
+    /// The paper's prompts: prose analysis, Rust code blocks.
+    FreeForm,
+}
+
+/// The configured mode: `auto` is structured on the embedded backend, free-form elsewhere.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ModeChoice {
+    /// Structured for the embedded backend, free-form for servers.
+    Auto,
+    /// Always structured.
+    Structured,
+    /// Always free-form.
+    FreeForm,
+}
+
+/// Search settings (the `[search]` table of a run config).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SearchConfig {
+    /// The method.
+    pub method: Method,
+    /// Iterations of the loop.
+    pub iterations: u32,
+    /// Candidates sampled per iteration (K).
+    pub candidates: u32,
+    /// PPO environment steps per candidate.
+    pub train_steps: u64,
+    /// Seed of sampling, selection and training.
+    pub seed: u64,
+    /// Repair attempts per failing candidate.
+    pub repair_attempts: u32,
+    /// Structured or free-form stages.
+    pub mode: ModeChoice,
+    /// A free-form candidate that still fails after its repairs is regenerated in structured mode.
+    pub fallback_structured: bool,
+    /// Switches the temperature controller off (ablation).
+    pub fixed_temperature: Option<f64>,
+    /// Switches model selection off: every stage uses this model (ablation).
+    pub fixed_model: Option<String>,
+    /// Eureka's sampling temperature.
+    pub eureka_temperature: f64,
+    /// Transitions of the random-policy smoke check.
+    pub smoke_transitions: usize,
+    /// Token budgets of the stages.
+    pub think_tokens: u32,
+    /// Token budget of one Code or Repair answer.
+    pub code_tokens: u32,
+    /// Token budget of an Analysis answer.
+    pub analysis_tokens: u32,
+    /// Concurrent trainings (default: the machine's parallelism).
+    pub train_threads: Option<usize>,
+    /// Model selection strategy.
+    pub strategy: Strategy,
+    /// Algorithm 2 settings.
+    pub temperature: TemperatureConfig,
+    /// Algorithm 1 settings.
+    pub selector: SelectorConfig,
+    /// Prompt template directory (default `prompts/`).
+    pub prompts: Option<PathBuf>,
+}
+
+impl Default for SearchConfig {
+    fn default() -> Self {
+        SearchConfig {
+            method: Method::Dycot,
+            iterations: 3,
+            candidates: 4,
+            train_steps: 20_000,
+            seed: 0,
+            repair_attempts: 2,
+            mode: ModeChoice::Auto,
+            fallback_structured: true,
+            fixed_temperature: None,
+            fixed_model: None,
+            eureka_temperature: 1.0,
+            smoke_transitions: 512,
+            think_tokens: 400,
+            code_tokens: 200,
+            analysis_tokens: 450,
+            train_threads: None,
+            strategy: Strategy::Performance,
+            temperature: TemperatureConfig::default(),
+            selector: SelectorConfig::default(),
+            prompts: None,
+        }
+    }
+}
+
+/// A whole run's configuration, as written to `config.toml`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
+    /// Env id.
+    pub env: String,
+    /// The search.
+    pub search: SearchConfig,
+    /// PPO settings of every candidate's training (`total_timesteps` comes from `search.train_steps`).
+    pub ppo: PpoConfig,
+    /// LLM backend and pools.
+    pub llm: LlmConfig,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        RunConfig { env: "cartpole".into(), search: SearchConfig::default(), ppo: PpoConfig { eval_freq: 5_000, ..PpoConfig::default() }, llm: LlmConfig::default() }
+    }
+}
+
+impl RunConfig {
+    /// Reads a config from TOML; unknown keys are errors naming the key.
+    pub fn from_toml(text: &str) -> Result<Self> {
+        let c: RunConfig = toml::from_str(text).context("run config")?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// Checks the values make sense.
+    pub fn validate(&self) -> Result<()> {
+        dycot_envs::descriptor(&self.env).with_context(|| format!("unknown env `{}` (known: {})", self.env, dycot_envs::ids().join(", ")))?;
+        let s = &self.search;
+        if s.iterations == 0 || s.candidates == 0 || s.train_steps == 0 {
+            bail!("search.iterations, search.candidates and search.train_steps must be at least 1");
+        }
+        if let Some(t) = s.fixed_temperature {
+            if !(t > 0.0 && t <= 2.0) {
+                bail!("search.fixed_temperature must lie in (0, 2], got {t}");
+            }
+        }
+        self.ppo.validate().map_err(|e| anyhow::anyhow!("ppo: {e}"))?;
+        Ok(())
+    }
+}
+
+/// One try at a candidate's code.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Attempt {
+    /// `code`, `analysis` or `repair`, with the model.
+    pub by: String,
+    /// The model's raw answer.
+    pub answer: String,
+    /// The snippet it gave (empty when none could be read).
+    pub source: String,
+    /// The failure class (`rejected`, `compile`, `trap`, `invalid_output`, `no_code`, `grammar`, `llm`…).
+    pub error_kind: Option<String>,
+    /// The failure, as the Repair stage saw it.
+    pub error: Option<String>,
+}
+
+/// Training results of one candidate.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainOutcome {
+    /// Final mean fitness (deterministic evaluation at the last checkpoint).
+    pub fitness: f64,
+    /// Its std.
+    pub fitness_std: f64,
+    /// Success rate at the last checkpoint.
+    pub success_rate: f64,
+    /// Best checkpoint fitness.
+    pub best_fitness: f64,
+    /// First step whose evaluation met the success threshold.
+    pub steps_to_threshold: Option<u64>,
+    /// Steps trained.
+    pub steps: u64,
+    /// Wall seconds.
+    pub wall_seconds: f64,
+    /// The learning curve.
+    pub curve: Vec<EvalPoint>,
+    /// A reward failure that stopped training: (step, kind, message).
+    pub error: Option<(u64, String, String)>,
+    /// Fitness normalised per env: 0 = random policy, 1 = the success threshold.
+    pub score: f64,
+}
+
+/// One candidate reward of an iteration.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Candidate {
+    /// Iteration.
+    pub iteration: u32,
+    /// Index within the iteration.
+    pub index: u32,
+    /// `code`, `analysis` (the Analysis stage's improved reward), `fallback`, `builtin`.
+    pub origin: String,
+    /// How it was generated.
+    pub mode: Mode,
+    /// The model that wrote it.
+    pub model: String,
+    /// Sampling temperature.
+    pub temperature: f64,
+    /// Structured mode: the component expressions of the final attempt.
+    pub lines: Option<Vec<Line>>,
+    /// Every attempt, in order (the last one is final).
+    pub attempts: Vec<Attempt>,
+    /// The usable snippet, if any attempt passed the checks.
+    pub snippet: Option<String>,
+    /// Module hash of the usable snippet.
+    pub wasm_hash: Option<String>,
+    /// Its component names.
+    pub components: Vec<String>,
+    /// Training results, when it was trained.
+    pub train: Option<TrainOutcome>,
+}
+
+impl Candidate {
+    /// Passed the sandbox checks (possibly after repair).
+    pub fn usable(&self) -> bool {
+        self.snippet.is_some()
+    }
+
+    /// Needed at least one repair.
+    pub fn repaired(&self) -> bool {
+        self.attempts.iter().any(|a| a.by.starts_with("repair"))
+    }
+
+    /// `trained`, `trap_in_training`, `failed:<kind>` or `untrained`.
+    pub fn status(&self) -> String {
+        match (&self.train, self.usable()) {
+            (Some(t), _) if t.error.is_some() => "trap_in_training".into(),
+            (Some(_), _) => "trained".into(),
+            (None, true) => "untrained".into(),
+            (None, false) => format!("failed:{}", self.attempts.last().and_then(|a| a.error_kind.clone()).unwrap_or_else(|| "unknown".into())),
+        }
+    }
+
+    /// The trained fitness, if any.
+    pub fn fitness(&self) -> Option<f64> {
+        self.train.as_ref().map(|t| t.fitness)
+    }
+}
+
+/// What the Analysis stage returned.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct AnalysisOut {
+    /// The model.
+    pub model: String,
+    /// Its answer (reasoning and code, or JSON).
+    pub text: String,
+    /// Structured mode: the revised plan.
+    pub plan: Option<Plan>,
+    /// The improved reward's snippet (free-form: its code block; structured: the best
+    /// candidate's kept formulas under the revised plan).
+    pub improved: Option<String>,
+    /// Structured mode: the improved reward's formulas.
+    pub improved_lines: Option<Vec<Line>>,
+    /// Why no usable answer came back.
+    pub error: Option<String>,
+}
+
+/// One finished iteration.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Iteration {
+    /// k.
+    pub k: u32,
+    /// The mode of the Code stage.
+    pub mode: Mode,
+    /// `T_k`.
+    pub temperature: f64,
+    /// Model chosen per stage.
+    pub models: BTreeMap<String, String>,
+    /// The plan the Code stage worked from (structured).
+    pub plan: Option<Plan>,
+    /// The analysis text the Code stage worked from (Think answer or previous Analysis).
+    pub analysis_content: Option<String>,
+    /// Candidates.
+    pub candidates: Vec<Candidate>,
+    /// KDE entropy of the candidates' normalised fitness (H_k).
+    pub entropy: f64,
+    /// Confidence 1/CV of the same values (C_k).
+    pub confidence: f64,
+    /// Best normalised fitness (R_k).
+    pub best_score: Option<f64>,
+    /// Index of the best candidate.
+    pub best: Option<u32>,
+    /// The Analysis stage's answer (absent on the last iteration and for other methods).
+    pub analysis: Option<AnalysisOut>,
+    /// Seconds the iteration took.
+    pub seconds: f64,
+}
+
+impl Iteration {
+    /// The best candidate.
+    pub fn best_candidate(&self) -> Option<&Candidate> {
+        self.best.and_then(|b| self.candidates.get(b as usize))
+    }
+}
+
+/// Everything the search knows, persisted after each iteration (`state.json`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct State {
+    /// Env id.
+    pub env: String,
+    /// The method.
+    pub method: Method,
+    /// Backend name.
+    pub backend: String,
+    /// Mean fitness of a random policy on the evaluation seeds (the normalisation's 0).
+    pub random_fitness: f64,
+    /// Finished iterations.
+    pub iterations: Vec<Iteration>,
+    /// Algorithm 2 state.
+    pub temperature: TemperatureController,
+    /// Algorithm 1 state.
+    pub selector: ModelSelector,
+    /// All iterations done.
+    pub finished: bool,
+}
+
+impl State {
+    /// The best candidate of the whole run.
+    pub fn best(&self) -> Option<&Candidate> {
+        self.iterations
+            .iter()
+            .flat_map(|it| it.candidates.iter())
+            .filter(|c| c.train.as_ref().is_some_and(|t| t.error.is_none()))
+            .max_by(|a, b| a.fitness().partial_cmp(&b.fitness()).unwrap_or(std::cmp::Ordering::Equal))
+    }
+}
+
+/// Options of one `dycot run`.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// Run directory.
+    pub dir: PathBuf,
+    /// Continue the run in `dir` (its `config.toml` wins).
+    pub resume: bool,
+    /// Print progress to stderr.
+    pub verbose: bool,
+}
+
+/// Fitness normalised per env: (f − random) / (threshold − random), clamped to [0, 1].
+pub fn normalise(d: &EnvDescriptor, random_fitness: f64, f: f64) -> f64 {
+    let span = d.success.fitness_threshold - random_fitness;
+    let span = if span.abs() < 1e-9 { d.success.fitness_threshold.abs().max(1.0) } else { span };
+    ((f - random_fitness) / span).clamp(0.0, 1.0)
+}
+
+/// Runs (or resumes) a search; returns the final state.
+pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
+    let config = if opts.resume {
+        let text = std::fs::read_to_string(opts.dir.join("config.toml")).with_context(|| format!("{} has no config.toml to resume from", opts.dir.display()))?;
+        RunConfig::from_toml(&text)?
+    } else {
+        config.validate()?;
+        if opts.dir.join("state.json").exists() || opts.dir.join("events.jsonl").exists() {
+            bail!("{} already holds a run; pass --resume to continue it or choose another --out", opts.dir.display());
+        }
+        config
+    };
+    let dir = RunDir::open(&opts.dir)?;
+    if !opts.resume {
+        dir.write_text(&dir.root().join("config.toml"), &toml::to_string(&config).context("serialising the config")?)?;
+    }
+    let env = dycot_envs::descriptor(&config.env).expect("validated");
+    let client = if config.search.method == Method::Human {
+        None
+    } else {
+        let transcript = Arc::new(Transcript::open(&dir.root().join("transcript.jsonl")).context("opening the transcript")?);
+        Some(config.llm.client(Some(transcript))?)
+    };
+    let mut search = Search::new(config, env, client, dir, opts.verbose)?;
+    search.run().await?;
+    Ok(search.state)
+}
+
+/// The running search.
+struct Search {
+    cfg: RunConfig,
+    env: &'static EnvDescriptor,
+    ctx: Arc<Ctx>,
+    state: State,
+    dir: Arc<RunDir>,
+}
+
+/// What candidate tasks share.
+struct Ctx {
+    env: &'static EnvDescriptor,
+    client: Option<Client>,
+    compiler: Compiler,
+    sandbox: Sandbox,
+    prompts: PathBuf,
+    search: SearchConfig,
+    verbose: bool,
+    dir: Arc<RunDir>,
+    selector: Mutex<ModelSelector>,
+    repair_model: Mutex<Option<String>>,
+}
+
+/// Which stage's model goes in which pool.
+const STAGES: [(&str, Role); 4] = [("think", Role::Think), ("code", Role::Code), ("repair", Role::Repair), ("analysis", Role::Analysis)];
+
+impl Search {
+    fn new(cfg: RunConfig, env: &'static EnvDescriptor, client: Option<Client>, dir: RunDir, verbose: bool) -> Result<Self> {
+        let dir = Arc::new(dir);
+        let pools = match &client {
+            Some(c) => cfg.llm.pools_for(c.backend()),
+            None => crate::llm::config::Pools::single("builtin"),
+        };
+        let pools: std::collections::HashMap<String, Vec<String>> = STAGES
+            .iter()
+            .map(|(stage, role)| {
+                let pool = match &cfg.search.fixed_model {
+                    Some(m) => vec![m.clone()],
+                    None if cfg.search.method == Method::Eureka => pools.of(Role::Code).iter().take(1).cloned().collect(),
+                    None => pools.of(*role).to_vec(),
+                };
+                (stage.to_string(), pool)
+            })
+            .collect();
+        let state_path = dir.root().join("state.json");
+        let state = match read_json::<State>(&state_path)? {
+            Some(s) => s,
+            None => {
+                let random = ppo::evaluate_random(env, cfg.ppo.eval_episodes, cfg.ppo.eval_seed);
+                State {
+                    env: env.id.into(),
+                    method: cfg.search.method,
+                    backend: client.as_ref().map_or("none", |c| c.backend().name()).into(),
+                    random_fitness: random.iter().sum::<f64>() / random.len().max(1) as f64,
+                    iterations: Vec::new(),
+                    temperature: TemperatureController::new(cfg.search.temperature.clone()),
+                    selector: ModelSelector::new(pools, cfg.search.strategy.clone(), cfg.search.selector.clone(), cfg.search.seed),
+                    finished: false,
+                }
+            }
+        };
+        let prompts = cfg.search.prompts.clone().unwrap_or_else(prompts::default_dir);
+        let sandbox = check::default_sandbox().map_err(|e| anyhow::anyhow!("sandbox: {e}"))?;
+        let ctx = Arc::new(Ctx {
+            env,
+            client,
+            compiler: Compiler::default(),
+            sandbox,
+            prompts,
+            search: cfg.search.clone(),
+            verbose,
+            dir: dir.clone(),
+            selector: Mutex::new(state.selector.clone()),
+            repair_model: Mutex::new(None),
+        });
+        Ok(Search { cfg, env, ctx, state, dir })
+    }
+
+    fn say(&self, msg: impl AsRef<str>) {
+        if self.ctx.verbose {
+            eprintln!("{}", msg.as_ref());
+        }
+    }
+
+    fn mode(&self) -> Mode {
+        match self.cfg.search.mode {
+            ModeChoice::Structured => Mode::Structured,
+            ModeChoice::FreeForm => Mode::FreeForm,
+            ModeChoice::Auto => match self.ctx.client.as_ref().map(|c| c.backend()) {
+                Some(Backend::Embedded(_)) => Mode::Structured,
+                _ => Mode::FreeForm,
+            },
+        }
+    }
+
+    fn iterations(&self) -> u32 {
+        match self.cfg.search.method {
+            Method::ZeroShot | Method::Human => 1,
+            _ => self.cfg.search.iterations,
+        }
+    }
+
+    async fn run(&mut self) -> Result<()> {
+        if self.state.finished {
+            self.say(format!("run in {} is already finished", self.dir.root().display()));
+            return Ok(());
+        }
+        let start_k = self.state.iterations.len() as u32;
+        self.dir.event("run_start", serde_json::json!({"env": self.env.id, "method": self.cfg.search.method, "resume_from": start_k, "random_fitness": self.state.random_fitness}));
+        self.say(format!(
+            "dycot run: env {}, method {}, {} iterations x {} candidates, {} PPO steps each; random-policy fitness {:.1}",
+            self.env.id,
+            self.cfg.search.method.as_str(),
+            self.iterations(),
+            self.cfg.search.candidates,
+            self.cfg.search.train_steps,
+            self.state.random_fitness
+        ));
+        for k in start_k..self.iterations() {
+            let started = Instant::now();
+            let mut it = self.iteration(k).await?;
+            it.seconds = started.elapsed().as_secs_f64();
+            self.finish_iteration(it)?;
+        }
+        self.state.finished = true;
+        self.persist()?;
+        self.dir.event("run_end", serde_json::json!({"best_fitness": self.state.best().and_then(|c| c.fitness())}));
+        let html = crate::report::html(&self.state, &self.cfg);
+        self.dir.write_text(&self.dir.root().join("report.html"), &html)?;
+        self.say(format!("report: {}", self.dir.root().join("report.html").display()));
+        Ok(())
+    }
+
+    fn persist(&mut self) -> Result<()> {
+        self.state.selector = self.ctx.selector.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        self.dir.write_json(&self.dir.root().join("state.json"), &self.state)
+    }
+
+    fn select(&self, stage: &str, k: u32) -> Result<String> {
+        self.ctx.selector.lock().unwrap_or_else(|p| p.into_inner()).select(stage, k).map_err(|e| anyhow::anyhow!(e))
+    }
+
+    /// Steps 1–6 of iteration k.
+    async fn iteration(&mut self, k: u32) -> Result<Iteration> {
+        let n = self.iterations();
+        let idir = self.dir.iter_dir(k)?;
+        let method = self.cfg.search.method;
+        let temperature = match method {
+            Method::Eureka => self.cfg.search.eureka_temperature,
+            Method::ZeroShot => self.cfg.search.fixed_temperature.unwrap_or(self.cfg.search.temperature.initial),
+            _ => self.cfg.search.fixed_temperature.unwrap_or_else(|| self.state.temperature.temperature()),
+        };
+        *self.ctx.repair_model.lock().unwrap_or_else(|p| p.into_inner()) = None;
+        let mode = self.mode();
+        let mut models = BTreeMap::new();
+        let mut it = Iteration {
+            k,
+            mode,
+            temperature,
+            models: BTreeMap::new(),
+            plan: None,
+            analysis_content: None,
+            candidates: Vec::new(),
+            entropy: 0.0,
+            confidence: 0.0,
+            best_score: None,
+            best: None,
+            analysis: None,
+            seconds: 0.0,
+        };
+        self.say(format!("[iteration {}/{n}] T_k = {temperature:.3}, mode {mode:?}", k + 1));
+        self.dir.event("iteration_start", serde_json::json!({"k": k, "temperature": temperature, "mode": mode}));
+
+        // Candidates: from the stage checkpoint if this iteration was interrupted after Code.
+        let cand_path = idir.join("candidates.json");
+        let mut candidates: Vec<Candidate> = if let Some(c) = read_json(&cand_path)? {
+            self.say("  candidates: reusing the checkpoint of the interrupted run");
+            let saved: (BTreeMap<String, String>, Option<Plan>, Option<String>, Vec<Candidate>) = c;
+            models = saved.0;
+            it.plan = saved.1;
+            it.analysis_content = saved.2;
+            saved.3
+        } else {
+            let cands = match method {
+                Method::Human => (0..self.cfg.search.candidates)
+                    .map(|j| Candidate {
+                        iteration: k,
+                        index: j,
+                        origin: "builtin".into(),
+                        mode,
+                        model: "builtin".into(),
+                        temperature: 0.0,
+                        lines: None,
+                        attempts: Vec::new(),
+                        snippet: None,
+                        wasm_hash: None,
+                        components: Vec::new(),
+                        train: None,
+                    })
+                    .collect(),
+                _ => self.generate(k, temperature, mode, &mut models, &mut it).await?,
+            };
+            self.dir.write_json(&cand_path, &(&models, &it.plan, &it.analysis_content, &cands))?;
+            cands
+        };
+
+        // Step 5: train every usable candidate (trainings already on disk are reused).
+        self.train(k, &idir, &mut candidates).await?;
+        let scores: Vec<f64> = candidates.iter().filter_map(|c| c.train.as_ref().filter(|t| t.error.is_none()).map(|t| t.score)).collect();
+        it.entropy = kde_entropy(&scores);
+        it.confidence = confidence(&scores).min(1e6);
+        it.best = candidates
+            .iter()
+            .filter(|c| c.train.as_ref().is_some_and(|t| t.error.is_none()))
+            .max_by(|a, b| a.fitness().partial_cmp(&b.fitness()).unwrap_or(std::cmp::Ordering::Equal))
+            .map(|c| c.index);
+        it.best_score = it.best.and_then(|b| candidates[b as usize].train.as_ref()).map(|t| t.score);
+        it.candidates = candidates;
+        it.models = models;
+
+        // Step 6: analysis of the best candidate seeds the next iteration.
+        if method == Method::Dycot && k + 1 < n {
+            if let Some(best) = it.best_candidate().cloned() {
+                let model = self.select("analysis", k)?;
+                it.models.insert("analysis".into(), model.clone());
+                it.analysis = Some(self.analyse(k, &best, &it, model, mode).await);
+            }
+        }
+        Ok(it)
+    }
+
+    /// Step 7: controllers and persistence.
+    fn finish_iteration(&mut self, it: Iteration) -> Result<()> {
+        let scores: Vec<f64> = it.candidates.iter().filter_map(|c| c.train.as_ref().filter(|t| t.error.is_none()).map(|t| t.score)).collect();
+        // Models that produced broken code score 0 for those candidates.
+        let with_failures: Vec<f64> = it.candidates.iter().map(|c| c.train.as_ref().filter(|t| t.error.is_none()).map_or(0.0, |t| t.score)).collect();
+        if self.cfg.search.method == Method::Dycot {
+            if self.cfg.search.fixed_temperature.is_none() {
+                if let Some(step) = self.state.temperature.update(&scores) {
+                    self.dir.event("temperature", serde_json::to_value(step)?);
+                }
+            }
+            let mut sel = self.ctx.selector.lock().unwrap_or_else(|p| p.into_inner());
+            for (stage, model) in &it.models {
+                if stage == "analysis" {
+                    continue; // scored by the next iteration's candidates
+                }
+                let repaired: Vec<f64> = it.candidates.iter().filter(|c| c.repaired()).map(|c| c.train.as_ref().filter(|t| t.error.is_none()).map_or(0.0, |t| t.score)).collect();
+                match stage.as_str() {
+                    "repair" if !repaired.is_empty() => sel.report(stage, model, &repaired),
+                    "repair" => {}
+                    _ => sel.report(stage, model, &with_failures),
+                }
+            }
+            if let Some(prev) = self.state.iterations.last() {
+                if let Some(a) = &prev.analysis {
+                    sel.report("analysis", &a.model, &with_failures);
+                }
+            }
+        }
+        let best = it.best_candidate().map(|c| (c.index, c.fitness()));
+        self.say(format!(
+            "  iteration {} done in {:.0} s: best fitness {}, H_k {:.3}, C_k {:.2}",
+            it.k + 1,
+            it.seconds,
+            best.and_then(|b| b.1).map_or("-".into(), |f| format!("{f:.1}")),
+            it.entropy,
+            it.confidence
+        ));
+        self.dir.event(
+            "iteration_end",
+            serde_json::json!({"k": it.k, "best": best.map(|b| b.0), "best_fitness": best.and_then(|b| b.1), "entropy": it.entropy, "confidence": it.confidence, "seconds": it.seconds}),
+        );
+        self.state.iterations.push(it);
+        self.persist()?;
+        if let Some(b) = self.state.best().cloned() {
+            let bdir = self.dir.root().join("best");
+            std::fs::create_dir_all(&bdir)?;
+            if let Some(src) = &b.snippet {
+                self.dir.write_text(&bdir.join("reward.rs"), src)?;
+            }
+            self.dir.write_json(&bdir.join("summary.json"), &serde_json::json!({"iteration": b.iteration, "candidate": b.index, "fitness": b.fitness(), "model": b.model, "components": b.components}))?;
+        }
+        Ok(())
+    }
+
+    /// Steps 1–4: plan, sample K candidates, check and repair them.
+    async fn generate(&mut self, k: u32, temperature: f64, mode: Mode, models: &mut BTreeMap<String, String>, it: &mut Iteration) -> Result<Vec<Candidate>> {
+        let method = self.cfg.search.method;
+        let env_values = prompts::env_values(self.env);
+        let prev = self.state.iterations.last().cloned();
+        let code_model = self.select("code", k)?;
+        models.insert("code".into(), code_model.clone());
+        let mut seeds: Vec<Candidate> = Vec::new();
+        let mut reflection = String::new();
+
+        // Step 2: the plan — Think on the first iteration, the previous Analysis afterwards.
+        if method == Method::Dycot {
+            match prev.as_ref().and_then(|p| p.analysis.clone()).filter(|a| a.error.is_none()) {
+                Some(a) => {
+                    it.plan = a.plan.clone().or_else(|| prev.as_ref().and_then(|p| p.plan.clone()));
+                    it.analysis_content = Some(a.text.clone());
+                    if let Some(src) = a.improved.clone() {
+                        seeds.push(self.seed_candidate(k, &a, src, temperature, mode));
+                    }
+                }
+                None if k > 0 && prev.as_ref().is_some_and(|p| p.plan.is_some() || p.analysis_content.is_some()) => {
+                    let p = prev.as_ref().expect("checked");
+                    it.plan = p.plan.clone();
+                    it.analysis_content = p.analysis_content.clone();
+                }
+                None => {
+                    let model = self.select("think", k)?;
+                    models.insert("think".into(), model.clone());
+                    let (plan, text) = self.think(k, &model, temperature, mode, &env_values).await;
+                    it.plan = plan;
+                    it.analysis_content = text;
+                }
+            }
+        }
+        if method == Method::Eureka {
+            if let Some(best) = prev.as_ref().and_then(|p| p.best_candidate()) {
+                reflection = reward_reflection(best, mode, self.env);
+            } else if let Some(p) = &prev {
+                reflection = format!("All {} rewards of the previous iteration failed; the last error was: {}", p.candidates.len(), p.candidates.last().and_then(|c| c.attempts.last()).and_then(|a| a.error.clone()).unwrap_or_default());
+            }
+        }
+
+        // Step 3: K candidates in parallel.
+        let k_total = self.cfg.search.candidates;
+        let first = seeds.len() as u32;
+        self.say(format!("  code: {} candidates from {code_model} ({mode:?}){}", k_total - first, if first > 0 { ", plus the analysis's improved reward" } else { "" }));
+        let mut tasks = tokio::task::JoinSet::new();
+        for j in 0..k_total {
+            let ctx = self.ctx.clone();
+            let seed = seeds.get(j as usize).cloned();
+            let job = CodeJob {
+                k,
+                j,
+                model: code_model.clone(),
+                temperature,
+                mode,
+                method,
+                plan: it.plan.clone(),
+                analysis_content: it.analysis_content.clone().unwrap_or_default(),
+                previous: prev.as_ref().and_then(|p| p.best_candidate()).and_then(|c| c.lines.clone()),
+                reflection: reflection.clone(),
+            };
+            tasks.spawn(async move {
+                match seed {
+                    Some(c) => ctx.check_and_repair(c, &job).await,
+                    None => ctx.candidate(job).await,
+                }
+            });
+        }
+        let mut out: Vec<Candidate> = Vec::new();
+        while let Some(r) = tasks.join_next().await {
+            out.push(r.context("a candidate task failed")?);
+        }
+        out.sort_by_key(|c| c.index);
+        if let Some(m) = self.ctx.repair_model.lock().unwrap_or_else(|p| p.into_inner()).clone() {
+            models.insert("repair".into(), m);
+        }
+        Ok(out)
+    }
+
+    fn seed_candidate(&self, k: u32, a: &AnalysisOut, src: String, temperature: f64, mode: Mode) -> Candidate {
+        Candidate {
+            iteration: k,
+            index: 0,
+            origin: "analysis".into(),
+            mode,
+            model: a.model.clone(),
+            temperature,
+            lines: a.improved_lines.clone(),
+            attempts: vec![Attempt { by: format!("analysis:{}", a.model), answer: a.text.clone(), source: src, error_kind: None, error: None }],
+            snippet: None,
+            wasm_hash: None,
+            components: Vec::new(),
+            train: None,
+        }
+    }
+
+    async fn think(&self, k: u32, model: &str, temperature: f64, mode: Mode, env_values: &BTreeMap<&'static str, String>) -> (Option<Plan>, Option<String>) {
+        let client = self.ctx.client.as_ref().expect("LLM methods have a client");
+        let role = if mode == Mode::Structured { "think_structured" } else { "think" };
+        let prompt = match Template::load(&self.ctx.prompts, "dycot", role).and_then(|t| t.render(env_values)) {
+            Ok(p) => p,
+            Err(e) => {
+                self.dir.event("think_failed", serde_json::json!({"k": k, "error": e.to_string()}));
+                return (None, None);
+            }
+        };
+        self.say(format!("  think: {model}"));
+        let mut req = Request::new(Role::Think, model, vec![Message::user(prompt)]);
+        req.temperature = temperature as f32;
+        req.seed = Some(self.cfg.search.seed.wrapping_add(u64::from(k) * 1000));
+        req.max_tokens = self.cfg.search.think_tokens;
+        req.tag = Tag { stage: "think".into(), iteration: Some(k), candidate: None };
+        if mode == Mode::Structured {
+            req.json_schema = Some(structured::think_schema(self.env, false));
+        }
+        match client.complete(&req).await {
+            Ok(r) if mode == Mode::Structured => match structured::parse_plan(&r.text, self.env) {
+                Ok(plan) => {
+                    self.dir.event("think", serde_json::json!({"k": k, "model": model, "components": plan.components.iter().map(|c| &c.name).collect::<Vec<_>>()}));
+                    (Some(plan), Some(r.text))
+                }
+                Err(e) => {
+                    self.say(format!("  think: unusable plan ({e}); the Code stage chooses its own components"));
+                    self.dir.event("think_failed", serde_json::json!({"k": k, "model": model, "error": e.to_string()}));
+                    (None, Some(r.text))
+                }
+            },
+            Ok(r) => {
+                self.dir.event("think", serde_json::json!({"k": k, "model": model, "chars": r.text.len()}));
+                (None, Some(r.text))
+            }
+            Err(e) => {
+                self.say(format!("  think failed: {e}"));
+                self.dir.event("think_failed", serde_json::json!({"k": k, "model": model, "error": e.to_string()}));
+                (None, None)
+            }
+        }
+    }
+
+    /// Step 5: trains the usable candidates concurrently; each result is written as it lands.
+    async fn train(&self, k: u32, idir: &Path, cands: &mut [Candidate]) -> Result<()> {
+        let mut jobs = Vec::new();
+        let mut slots = Vec::new();
+        for c in cands.iter_mut() {
+            let path = idir.join(format!("train-{:02}.json", c.index));
+            if let Some(t) = read_json::<TrainOutcome>(&path)? {
+                c.train = Some(t);
+                continue;
+            }
+            let reward = if c.origin == "builtin" {
+                RewardSource::Builtin
+            } else {
+                let Some(src) = &c.snippet else { continue };
+                let snippet = Snippet { lang: Lang::Rust, source: src.clone() };
+                let compiled = self.ctx.compiler.compile(&snippet, self.env).map_err(|e| anyhow::anyhow!("recompiling a checked candidate: {e}"))?;
+                RewardSource::Module(self.ctx.sandbox.load(&compiled, self.env).map_err(|e| anyhow::anyhow!("loading a checked candidate: {e}"))?)
+            };
+            let seed = if c.origin == "builtin" { self.cfg.search.seed + u64::from(c.index) } else { self.cfg.search.seed };
+            let config = PpoConfig { total_timesteps: self.cfg.search.train_steps, seed, ..self.cfg.ppo.clone() };
+            jobs.push(TrainJob { env: self.env, reward, config });
+            slots.push((c.index as usize, path));
+        }
+        if jobs.is_empty() {
+            return Ok(());
+        }
+        self.say(format!("  train: {} candidates x {} steps", jobs.len(), self.cfg.search.train_steps));
+        let threads = self.cfg.search.train_threads;
+        let started = Instant::now();
+        let results = tokio::task::spawn_blocking(move || ppo::train_many(jobs, threads)).await.context("training pool")?;
+        for ((i, path), r) in slots.into_iter().zip(results) {
+            let c = &mut cands[i];
+            let outcome = match r {
+                Ok((report, _policy)) => {
+                    let last = report.curve.last();
+                    let fitness = last.map_or(self.state.random_fitness, |p| p.fitness_mean);
+                    TrainOutcome {
+                        fitness,
+                        fitness_std: last.map_or(0.0, |p| p.fitness_std),
+                        success_rate: last.map_or(0.0, |p| p.success_rate),
+                        best_fitness: report.curve.iter().map(|p| p.fitness_mean).fold(f64::NEG_INFINITY, f64::max),
+                        steps_to_threshold: report.steps_to_threshold,
+                        steps: report.steps,
+                        wall_seconds: report.wall_seconds,
+                        curve: report.curve.clone(),
+                        error: report.error.as_ref().map(|(s, e)| (*s, e.kind().to_string(), e.to_string())),
+                        score: normalise(self.env, self.state.random_fitness, fitness),
+                    }
+                }
+                Err(e) => TrainOutcome {
+                    fitness: f64::NAN,
+                    fitness_std: 0.0,
+                    success_rate: 0.0,
+                    best_fitness: f64::NAN,
+                    steps_to_threshold: None,
+                    steps: 0,
+                    wall_seconds: 0.0,
+                    curve: Vec::new(),
+                    error: Some((0, "training".into(), e)),
+                    score: 0.0,
+                },
+            };
+            match &outcome.error {
+                Some((step, kind, msg)) => self.say(format!("    candidate {}: stopped at step {step} ({kind}): {msg}", c.index)),
+                None => self.say(format!("    candidate {}: fitness {:.1} (success {:.0}%)", c.index, outcome.fitness, outcome.success_rate * 100.0)),
+            }
+            self.dir.event("trained", serde_json::json!({"k": k, "candidate": c.index, "fitness": outcome.fitness, "success_rate": outcome.success_rate, "error": outcome.error}));
+            self.dir.write_json(&path, &outcome)?;
+            c.train = Some(outcome);
+        }
+        self.say(format!("  train: done in {:.1} s", started.elapsed().as_secs_f64()));
+        Ok(())
+    }
+
+    /// Step 6: the Analysis stage.
+    async fn analyse(&self, k: u32, best: &Candidate, it: &Iteration, model: String, mode: Mode) -> AnalysisOut {
+        let client = self.ctx.client.as_ref().expect("dycot has a client");
+        let mut values = prompts::env_values(self.env);
+        let t = best.train.as_ref().expect("best is trained");
+        values.insert("TRAINING_METRICS", training_metrics(t, it));
+        values.insert("BEHAVIOR_NOTES", behaviour_notes(t, self.env, self.state.random_fitness));
+        let current = match (&best.lines, mode) {
+            (Some(lines), Mode::Structured) => describe_lines(lines, it.plan.as_ref()),
+            _ => best.snippet.clone().unwrap_or_default(),
+        };
+        values.insert("CURRENT_CODE", current);
+        let role = if mode == Mode::Structured { "analysis_structured" } else { "analysis" };
+        let mut out = AnalysisOut { model: model.clone(), text: String::new(), plan: None, improved: None, improved_lines: None, error: None };
+        let prompt = match Template::load(&self.ctx.prompts, "dycot", role).and_then(|t| t.render(&values)) {
+            Ok(p) => p,
+            Err(e) => {
+                out.error = Some(e.to_string());
+                return out;
+            }
+        };
+        self.say(format!("  analysis: {model} on candidate {} (fitness {:.1})", best.index, t.fitness));
+        let mut req = Request::new(Role::Analysis, &model, vec![Message::user(prompt)]);
+        req.temperature = it.temperature as f32;
+        req.seed = Some(self.cfg.search.seed.wrapping_add(u64::from(k) * 1000 + 999));
+        req.max_tokens = self.cfg.search.analysis_tokens;
+        req.tag = Tag { stage: "analysis".into(), iteration: Some(k), candidate: None };
+        if mode == Mode::Structured {
+            req.json_schema = Some(structured::think_schema(self.env, true));
+        }
+        match client.complete(&req).await {
+            Err(e) => out.error = Some(e.to_string()),
+            Ok(r) => {
+                out.text = r.text.clone();
+                if mode == Mode::Structured {
+                    match structured::parse_plan(&r.text, self.env) {
+                        Ok(plan) => {
+                            // The improved reward: the best candidate's formulas for the components the plan keeps.
+                            let kept: Vec<Line> = best.lines.iter().flatten().filter(|l| plan.components.iter().any(|c| c.name == l.name)).cloned().collect();
+                            if !kept.is_empty() {
+                                let p = Plan { objective: plan.objective.clone(), components: plan.components.iter().filter(|c| kept.iter().any(|l| l.name == c.name)).cloned().collect() };
+                                out.improved = Some(structured::assemble(&kept, Some(&p)));
+                                out.improved_lines = Some(kept);
+                            }
+                            out.plan = Some(plan);
+                        }
+                        Err(e) => out.error = Some(e.to_string()),
+                    }
+                } else {
+                    out.improved = extract_code(&r.text);
+                }
+            }
+        }
+        self.dir.event("analysis", serde_json::json!({"k": k, "model": model, "error": out.error, "improved": out.improved.is_some()}));
+        out
+    }
+}
+
+/// What one Code task needs.
+#[derive(Debug, Clone)]
+struct CodeJob {
+    k: u32,
+    j: u32,
+    model: String,
+    temperature: f64,
+    mode: Mode,
+    method: Method,
+    plan: Option<Plan>,
+    analysis_content: String,
+    previous: Option<Vec<Line>>,
+    reflection: String,
+}
+
+/// Why an answer is not a usable reward.
+struct Failure {
+    kind: String,
+    message: String,
+    context: String,
+}
+
+impl Ctx {
+    fn client(&self) -> &Client {
+        self.client.as_ref().expect("LLM methods have a client")
+    }
+
+    fn say(&self, msg: impl AsRef<str>) {
+        if self.verbose {
+            eprintln!("{}", msg.as_ref());
+        }
+    }
+
+    /// Code prompt, request and grammar of candidate `job.j`.
+    fn code_request(&self, job: &CodeJob, mode: Mode) -> Result<Request, String> {
+        let mut values = prompts::env_values(self.env);
+        values.insert("TERMS", structured::describe_terms(self.env));
+        values.insert("EXAMPLE", structured::example_line(self.env));
+        let names: Option<Vec<String>> = job.plan.as_ref().filter(|_| job.method == Method::Dycot).map(|p| p.components.iter().map(|c| c.name.clone()).collect());
+        let (method, role) = match (job.method, mode) {
+            (Method::Dycot, Mode::Structured) if names.is_some() => ("dycot", "code_structured"),
+            (Method::Dycot, Mode::FreeForm) => ("dycot", "code"),
+            (Method::Eureka, Mode::Structured) => ("eureka", "code_structured"),
+            (Method::Eureka, Mode::FreeForm) => ("eureka", "code"),
+            (_, Mode::Structured) => ("zero_shot", "code_structured"),
+            (_, Mode::FreeForm) => ("zero_shot", "code"),
+        };
+        if let Some(plan) = &job.plan {
+            values.insert("COMPONENTS", structured::describe_plan(plan));
+            if let Some(ns) = &names {
+                let first = ns.first().cloned().unwrap_or_default();
+                values.insert("EXAMPLE", format!("{first} = ...\n(then one line for each further component: {})", ns.join(", ")));
+            }
+        }
+        let previous = match &job.previous {
+            Some(lines) if !lines.is_empty() => format!("\nFormulas of the best reward so far (improve on them):\n{}", structured::lines_text(lines)),
+            _ => String::new(),
+        };
+        values.insert("PREVIOUS", previous);
+        values.insert("ANALYSIS_CONTENT", job.analysis_content.clone());
+        values.insert("REFLECTION", job.reflection.clone());
+        let text = Template::load(&self.prompts, method, role).and_then(|t| t.render(&values)).map_err(|e| e.to_string())?;
+        let mut req = Request::new(Role::Code, &job.model, vec![Message::user(text)]);
+        req.temperature = job.temperature as f32;
+        req.seed = Some(self.search.seed.wrapping_add(u64::from(job.k) * 1000 + u64::from(job.j)));
+        req.max_tokens = self.search.code_tokens;
+        req.tag = Tag { stage: "code".into(), iteration: Some(job.k), candidate: Some(job.j) };
+        if mode == Mode::Structured {
+            req.grammar = Some(structured::code_grammar(self.env, names.as_deref().filter(|_| role == "code_structured" && method == "dycot")));
+        }
+        Ok(req)
+    }
+
+    /// Reads an answer into a snippet (structured: parsed lines assembled by the host).
+    fn read_answer(&self, text: &str, mode: Mode, plan: Option<&Plan>, method: Method) -> Result<(String, Option<Vec<Line>>), Failure> {
+        match mode {
+            Mode::Structured => {
+                let names: Option<Vec<String>> = plan.filter(|_| method == Method::Dycot).map(|p| p.components.iter().map(|c| c.name.clone()).collect());
+                let lines = structured::parse_lines(text, self.env, names.as_deref())
+                    .map_err(|e| Failure { kind: "grammar".into(), message: e.to_string(), context: text.lines().take(6).collect::<Vec<_>>().join("\n") })?;
+                Ok((structured::assemble(&lines, plan.filter(|_| method == Method::Dycot)), Some(lines)))
+            }
+            Mode::FreeForm => extract_code(text)
+                .map(|c| (c, None))
+                .ok_or_else(|| Failure { kind: "no_code".into(), message: "the answer has no ```rust code block with fn compute_reward".into(), context: text.chars().take(300).collect() }),
+        }
+    }
+
+    /// Compiles and smoke-checks `source` in the sandbox.
+    async fn sandbox_check(self: &Arc<Self>, source: String) -> Result<(String, Vec<String>), Failure> {
+        let ctx = self.clone();
+        let src = source.clone();
+        let report = tokio::task::spawn_blocking(move || {
+            let snippet = Snippet { lang: Lang::Rust, source: src };
+            check::check(&ctx.compiler, &ctx.sandbox, &snippet, ctx.env, CheckOptions { transitions: ctx.search.smoke_transitions, num_envs: 8, seed: ctx.search.seed })
+        })
+        .await
+        .map_err(|e| Failure { kind: "host".into(), message: e.to_string(), context: String::new() })?;
+        match (report.ok, report.error) {
+            (true, _) => Ok((report.wasm_hash.unwrap_or_default(), report.outputs.iter().skip(1).map(|o| o.name.clone()).collect())),
+            (false, Some(e)) => Err(failure_of(&e, &source)),
+            (false, None) => Err(Failure { kind: "check".into(), message: "the sandbox check failed".into(), context: String::new() }),
+        }
+    }
+
+    /// One fresh candidate: Code, then checks and repairs.
+    async fn candidate(self: Arc<Self>, job: CodeJob) -> Candidate {
+        let mut c = Candidate {
+            iteration: job.k,
+            index: job.j,
+            origin: "code".into(),
+            mode: job.mode,
+            model: job.model.clone(),
+            temperature: job.temperature,
+            lines: None,
+            attempts: Vec::new(),
+            snippet: None,
+            wasm_hash: None,
+            components: Vec::new(),
+            train: None,
+        };
+        let answer = match self.code_request(&job, job.mode) {
+            Ok(req) => self.client().complete(&req).await.map(|r| r.text).map_err(|e| e.to_string()),
+            Err(e) => Err(e),
+        };
+        match answer {
+            Ok(text) => {
+                let (source, lines) = match self.read_answer(&text, job.mode, job.plan.as_ref(), job.method) {
+                    Ok((s, l)) => (s, l),
+                    Err(f) => {
+                        c.attempts.push(Attempt { by: format!("code:{}", job.model), answer: text, source: String::new(), error_kind: Some(f.kind), error: Some(f.message) });
+                        return self.repair_loop(c, &job).await;
+                    }
+                };
+                c.lines = lines;
+                c.attempts.push(Attempt { by: format!("code:{}", job.model), answer: text, source, error_kind: None, error: None });
+                self.check_and_repair(c, &job).await
+            }
+            Err(e) => {
+                c.attempts.push(Attempt { by: format!("code:{}", job.model), answer: String::new(), source: String::new(), error_kind: Some("llm".into()), error: Some(e) });
+                self.finish(c)
+            }
+        }
+    }
+
+    /// Checks the last attempt; on failure, repairs.
+    async fn check_and_repair(self: Arc<Self>, mut c: Candidate, job: &CodeJob) -> Candidate {
+        let source = c.attempts.last().map(|a| a.source.clone()).unwrap_or_default();
+        match self.sandbox_check(source.clone()).await {
+            Ok((hash, comps)) => {
+                c.snippet = Some(source);
+                c.wasm_hash = Some(hash);
+                c.components = comps;
+                self.finish(c)
+            }
+            Err(f) => {
+                let a = c.attempts.last_mut().expect("an attempt");
+                a.error_kind = Some(f.kind);
+                a.error = Some(format!("{}\n{}", f.message, f.context).trim().to_string());
+                self.repair_loop(c, job).await
+            }
+        }
+    }
+
+    /// Up to `repair_attempts` Repair calls on the last failed attempt; then, for free-form
+    /// answers, one structured regeneration when allowed.
+    async fn repair_loop(self: Arc<Self>, mut c: Candidate, job: &CodeJob) -> Candidate {
+        let attempts = if job.method == Method::Eureka { 0 } else { self.search.repair_attempts };
+        for n in 0..attempts {
+            let last = c.attempts.last().expect("a failed attempt").clone();
+            let model = {
+                let mut slot = self.repair_model.lock().unwrap_or_else(|p| p.into_inner());
+                match slot.clone() {
+                    Some(m) => m,
+                    None => {
+                        let m = self.selector.lock().unwrap_or_else(|p| p.into_inner()).select("repair", job.k).unwrap_or_else(|_| job.model.clone());
+                        *slot = Some(m.clone());
+                        m
+                    }
+                }
+            };
+            self.say(format!("    candidate {}: {} -> repair {} with {model}", c.index, last.error_kind.clone().unwrap_or_default(), n + 1));
+            self.dir.event("repair", serde_json::json!({"k": job.k, "candidate": c.index, "attempt": n + 1, "model": model, "error_kind": last.error_kind, "error": last.error}));
+            let mode = c.mode;
+            let mut values = prompts::env_values(self.env);
+            values.insert("TERMS", structured::describe_terms(self.env));
+            values.insert("ERROR_TYPE", last.error_kind.clone().unwrap_or_default());
+            let (msg, ctxt) = last.error.clone().unwrap_or_default().split_once('\n').map_or_else(|| (last.error.clone().unwrap_or_default(), String::new()), |(a, b)| (a.to_string(), b.to_string()));
+            values.insert("ERROR_MSG", msg);
+            values.insert("ERROR_CONTEXT", if ctxt.is_empty() { "(none)".into() } else { ctxt });
+            let faulty = match (&c.lines, mode) {
+                (Some(lines), Mode::Structured) if last.error_kind.as_deref() != Some("grammar") => structured::lines_text(lines),
+                _ if last.source.is_empty() => last.answer.clone(),
+                _ => last.source.clone(),
+            };
+            values.insert("FAULTY_CODE", faulty);
+            let role = if mode == Mode::Structured { "repair_structured" } else { "repair" };
+            let prompt = match Template::load(&self.prompts, "dycot", role).and_then(|t| t.render(&values)) {
+                Ok(p) => p,
+                Err(e) => {
+                    c.attempts.push(Attempt { by: format!("repair:{model}"), answer: String::new(), source: String::new(), error_kind: Some("prompt".into()), error: Some(e.to_string()) });
+                    break;
+                }
+            };
+            let mut req = Request::new(Role::Repair, &model, vec![Message::user(prompt)]);
+            req.temperature = job.temperature as f32;
+            req.seed = Some(self.search.seed.wrapping_add(u64::from(job.k) * 1000 + u64::from(c.index) + 100 * u64::from(n + 1)));
+            req.max_tokens = self.search.code_tokens * 2;
+            req.tag = Tag { stage: "repair".into(), iteration: Some(job.k), candidate: Some(c.index) };
+            let plan = job.plan.as_ref().filter(|_| job.method == Method::Dycot);
+            if mode == Mode::Structured {
+                let names: Option<Vec<String>> = plan.map(|p| p.components.iter().map(|c| c.name.clone()).collect());
+                req.grammar = Some(structured::code_grammar(self.env, names.as_deref()));
+            }
+            let text = match self.client().complete(&req).await {
+                Ok(r) => r.text,
+                Err(e) => {
+                    c.attempts.push(Attempt { by: format!("repair:{model}"), answer: String::new(), source: String::new(), error_kind: Some("llm".into()), error: Some(e.to_string()) });
+                    continue;
+                }
+            };
+            match self.read_answer(&text, mode, job.plan.as_ref(), job.method) {
+                Err(f) => c.attempts.push(Attempt { by: format!("repair:{model}"), answer: text, source: String::new(), error_kind: Some(f.kind), error: Some(f.message) }),
+                Ok((source, lines)) => {
+                    if lines.is_some() {
+                        c.lines = lines;
+                    }
+                    c.attempts.push(Attempt { by: format!("repair:{model}"), answer: text, source: source.clone(), error_kind: None, error: None });
+                    match self.sandbox_check(source.clone()).await {
+                        Ok((hash, comps)) => {
+                            c.snippet = Some(source);
+                            c.wasm_hash = Some(hash);
+                            c.components = comps;
+                            return self.finish(c);
+                        }
+                        Err(f) => {
+                            let a = c.attempts.last_mut().expect("just pushed");
+                            a.error_kind = Some(f.kind);
+                            a.error = Some(format!("{}\n{}", f.message, f.context).trim().to_string());
+                        }
+                    }
+                }
+            }
+        }
+        if c.mode == Mode::FreeForm && self.search.fallback_structured && job.method != Method::Eureka && c.origin == "code" {
+            self.say(format!("    candidate {}: still failing after {attempts} repairs, regenerating in structured mode", c.index));
+            self.dir.event("fallback_structured", serde_json::json!({"k": job.k, "candidate": c.index}));
+            c.mode = Mode::Structured;
+            c.origin = "fallback".into();
+            let fallback = CodeJob { plan: None, method: Method::ZeroShot, ..job.clone() };
+            if let Ok(req) = self.code_request(&fallback, Mode::Structured) {
+                match self.client().complete(&req).await {
+                    Ok(r) => match self.read_answer(&r.text, Mode::Structured, None, Method::ZeroShot) {
+                        Ok((source, lines)) => {
+                            c.lines = lines;
+                            c.attempts.push(Attempt { by: format!("code:{}", job.model), answer: r.text, source: source.clone(), error_kind: None, error: None });
+                            match self.sandbox_check(source.clone()).await {
+                                Ok((hash, comps)) => {
+                                    c.snippet = Some(source);
+                                    c.wasm_hash = Some(hash);
+                                    c.components = comps;
+                                }
+                                Err(f) => {
+                                    let a = c.attempts.last_mut().expect("just pushed");
+                                    a.error_kind = Some(f.kind);
+                                    a.error = Some(f.message);
+                                }
+                            }
+                        }
+                        Err(f) => c.attempts.push(Attempt { by: format!("code:{}", job.model), answer: r.text, source: String::new(), error_kind: Some(f.kind), error: Some(f.message) }),
+                    },
+                    Err(e) => c.attempts.push(Attempt { by: format!("code:{}", job.model), answer: String::new(), source: String::new(), error_kind: Some("llm".into()), error: Some(e.to_string()) }),
+                }
+            }
+        }
+        self.finish(c)
+    }
+
+    /// Writes the candidate's files and reports it.
+    fn finish(&self, c: Candidate) -> Candidate {
+        if let Ok(d) = self.dir.iter_dir(c.iteration) {
+            let src = c.snippet.clone().or_else(|| c.attempts.last().map(|a| a.source.clone())).unwrap_or_default();
+            let _ = self.dir.write_text(&d.join(format!("cand-{:02}.rs", c.index)), &src);
+            let _ = self.dir.write_json(&d.join(format!("cand-{:02}.json", c.index)), &c);
+        }
+        let verdict = if c.usable() {
+            format!("usable{} ({} components)", if c.repaired() { " after repair" } else { "" }, c.components.len())
+        } else {
+            format!("unusable: {}", c.attempts.last().and_then(|a| a.error.clone()).unwrap_or_default().lines().next().unwrap_or(""))
+        };
+        self.say(format!("    candidate {}: {verdict}", c.index));
+        self.dir.event("candidate", serde_json::json!({"k": c.iteration, "candidate": c.index, "usable": c.usable(), "repaired": c.repaired(), "attempts": c.attempts.len(), "wasm_hash": c.wasm_hash, "status": c.status()}));
+        c
+    }
+}
+
+/// The failure the Repair stage sees: class, message, the snippet line it points at.
+fn failure_of(e: &RewardError, source: &str) -> Failure {
+    let line_of = |l: u32| source.lines().nth(l.saturating_sub(1) as usize).map(|s| format!("line {l}: {}", s.trim())).unwrap_or_default();
+    let context = match e {
+        RewardError::Rejected { line, .. } => line_of(*line),
+        RewardError::Trap { line: Some(l), .. } => line_of(*l),
+        RewardError::Compile { diagnostics } => diagnostics.iter().filter(|d| d.level == "error").filter_map(|d| d.line).map(line_of).collect::<Vec<_>>().join("\n"),
+        _ => String::new(),
+    };
+    Failure { kind: e.kind().into(), message: e.to_string(), context }
+}
+
+/// The Rust code block of a free-form answer (```rust, then any fenced block, then a bare
+/// answer that defines `compute_reward`).
+pub fn extract_code(text: &str) -> Option<String> {
+    let mut blocks = Vec::new();
+    let mut rest = text;
+    while let Some(start) = rest.find("```") {
+        let after = &rest[start + 3..];
+        let (lang, body) = after.split_once('\n').unwrap_or(("", after));
+        let Some(end) = body.find("```") else {
+            blocks.push((lang.trim().to_string(), body.to_string()));
+            break;
+        };
+        blocks.push((lang.trim().to_string(), body[..end].to_string()));
+        rest = &body[end + 3..];
+    }
+    let has_fn = |s: &str| s.contains("fn compute_reward");
+    blocks
+        .iter()
+        .find(|(l, b)| l == "rust" && has_fn(b))
+        .or_else(|| blocks.iter().find(|(_, b)| has_fn(b)))
+        .map(|(_, b)| b.trim().to_string() + "\n")
+        .or_else(|| has_fn(text).then(|| text.trim().to_string() + "\n"))
+}
+
+/// Structured formulas with their plan's weights, for Analysis prompts.
+fn describe_lines(lines: &[Line], plan: Option<&Plan>) -> String {
+    lines
+        .iter()
+        .map(|l| {
+            let c = plan.and_then(|p| p.components.iter().find(|c| c.name == l.name));
+            match c {
+                Some(c) => format!("{} = {}   (intent {:?}, normalization {:?}, weight {:.2})\n", l.name, l.expr, c.intent, c.normalization, c.weight).to_lowercase(),
+                None => format!("{} = {}\n", l.name, l.expr),
+            }
+        })
+        .collect()
+}
+
+/// Checkpoint-wise fitness, success and component means, as text for Analysis.
+fn training_metrics(t: &TrainOutcome, it: &Iteration) -> String {
+    let mut s = String::new();
+    for p in &t.curve {
+        let comps: Vec<String> = p.components.iter().map(|(n, v)| format!("{n}={v:.3}")).collect();
+        s.push_str(&format!(
+            "\nstep {}: fitness {:.1} ± {:.1}, success {:.0}%, shaped return {}, component means [{}]",
+            p.steps,
+            p.fitness_mean,
+            p.fitness_std,
+            p.success_rate * 100.0,
+            p.shaped_return.map_or("-".into(), |r| format!("{r:.2}")),
+            comps.join(", ")
+        ));
+    }
+    let others: Vec<String> = it.candidates.iter().filter_map(|c| c.fitness().map(|f| format!("{f:.1}"))).collect();
+    s.push_str(&format!("\nfitness of all candidates this iteration: [{}]", others.join(", ")));
+    s
+}
+
+/// Plain-language observations about the trained behaviour.
+fn behaviour_notes(t: &TrainOutcome, d: &EnvDescriptor, random: f64) -> String {
+    let first = t.curve.first().map_or(t.fitness, |p| p.fitness_mean);
+    let trend = if t.fitness > first * 1.05 + 1e-9 { "improved" } else if t.fitness < first * 0.95 { "got worse" } else { "stayed flat" };
+    let vs = if t.fitness > random { "better" } else { "no better" };
+    format!(
+        "fitness {trend} over training ({first:.1} -> {:.1}); the policy is {vs} than random ({random:.1}); success threshold {} reached by {:.0}% of evaluation episodes",
+        t.fitness,
+        d.success.fitness_threshold,
+        t.success_rate * 100.0
+    )
+}
+
+/// Eureka's reward reflection: the best reward, its component values at checkpoints, fitness.
+fn reward_reflection(best: &Candidate, mode: Mode, d: &EnvDescriptor) -> String {
+    let code = match (&best.lines, mode) {
+        (Some(lines), Mode::Structured) => structured::lines_text(lines),
+        _ => best.snippet.clone().unwrap_or_default(),
+    };
+    let t = best.train.as_ref();
+    let mut s = format!("We trained a policy on this reward:\n{code}\nand tracked the values of its components and the task fitness ({}) at checkpoints:\n", d.fitness);
+    if let Some(t) = t {
+        for name in &best.components {
+            let vals: Vec<String> = t.curve.iter().map(|p| p.components.iter().find(|(n, _)| n == name).map_or("-".into(), |(_, v)| format!("{v:.3}"))).collect();
+            s.push_str(&format!("{name}: [{}]\n", vals.join(", ")));
+        }
+        let f: Vec<String> = t.curve.iter().map(|p| format!("{:.1}", p.fitness_mean)).collect();
+        s.push_str(&format!("fitness: [{}]\nsuccess rate: {:.0}%\n", f.join(", "), t.success_rate * 100.0));
+    }
+    s.push_str("Analyse this feedback and write an improved reward.");
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn code_is_extracted_from_fenced_or_bare_answers() {
+        let a = "Here:\n```python\nprint(1)\n```\n```rust\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 { 1.0 }\n```\n";
+        assert!(extract_code(a).unwrap().starts_with("fn compute_reward"));
+        assert!(extract_code("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { 0.0 }").is_some());
+        assert!(extract_code("```rust\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 { 0.0 }").is_some(), "unterminated fence");
+        assert_eq!(extract_code("I cannot help with that."), None);
+    }
+
+    #[test]
+    fn fitness_is_normalised_between_random_and_the_threshold() {
+        let d = dycot_envs::descriptor("cartpole").unwrap();
+        assert_eq!(normalise(d, 25.0, 25.0), 0.0);
+        assert_eq!(normalise(d, 25.0, 500.0), 1.0);
+        assert!((normalise(d, 25.0, 250.0) - 225.0 / 450.0).abs() < 1e-12);
+        assert_eq!(normalise(d, 25.0, 3.0), 0.0);
+    }
+
+    #[test]
+    fn run_configs_refuse_unknown_keys_and_bad_values() {
+        let c = RunConfig::from_toml("env = \"cartpole\"\n[search]\niterations = 2\nmethod = \"zero-shot\"\n").unwrap();
+        assert_eq!((c.search.iterations, c.search.method), (2, Method::ZeroShot));
+        assert!(RunConfig::from_toml("[search]\niteratons = 2\n").unwrap_err().to_string().contains("run config"));
+        assert!(RunConfig::from_toml("env = \"pong\"\n").is_err());
+        assert!(RunConfig::from_toml("[search]\ncandidates = 0\n").is_err());
+        let round = RunConfig::from_toml(&toml::to_string(&RunConfig::default()).unwrap()).unwrap();
+        assert_eq!(round, RunConfig::default());
+    }
+}

@@ -1,0 +1,646 @@
+//! Structured generation: small models fill in data, the host writes the code.
+//!
+//! Free-form, tiny models rarely write Rust that compiles. In structured mode the Think stage
+//! returns its reward components as data under a JSON schema ([`think_schema`] → [`Plan`]),
+//! and the Code stage writes one expression per component under a GBNF grammar
+//! ([`code_grammar`]) whose terminals are exactly the env's accessors (from
+//! [`dycot_engine::snippet::rust_terms`], the list the guest prelude is generated from),
+//! numeric literals, arithmetic and a whitelist of math methods. The host re-parses every
+//! expression ([`parse_lines`]) — backends that ignore grammars cannot smuggle code in — and
+//! assembles the snippet R = Σ wᵢ·rᵢ ([`assemble`]), so every accepted sample compiles.
+
+use std::collections::BTreeSet;
+use std::fmt::Write as _;
+
+use dycot_engine::snippet::{rust_terms, Term};
+use dycot_envs::EnvDescriptor;
+use serde::{Deserialize, Serialize};
+
+/// Most components a plan may have.
+pub const MAX_COMPONENTS: usize = 4;
+/// Longest expression accepted, in characters.
+const MAX_EXPR_CHARS: usize = 400;
+/// Deepest nesting accepted.
+const MAX_DEPTH: usize = 12;
+/// Methods taking no argument.
+const UNARY_METHODS: [&str; 4] = ["abs", "exp", "tanh", "sqrt"];
+
+/// Whether a component rewards or penalises its value.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Intent {
+    /// Added with weight +w.
+    Encourage,
+    /// Added with weight −w.
+    Discourage,
+}
+
+/// How the host maps a component's expression value `e` before weighting.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Normalization {
+    /// `e` as is.
+    None,
+    /// `tanh(e)`.
+    Tanh,
+    /// `1 − e^(−|e|)`: a saturating magnitude in [0, 1).
+    Exp,
+    /// `clamp(e, −1, 1)`.
+    Clamp,
+}
+
+impl Normalization {
+    fn apply(self, e: &str) -> String {
+        match self {
+            Normalization::None => e.to_string(),
+            Normalization::Tanh => format!("({e}).tanh()"),
+            Normalization::Exp => format!("(1.0_f32 - (-(({e}).abs())).exp())"),
+            Normalization::Clamp => format!("({e}).clamp(-1.0, 1.0)"),
+        }
+    }
+}
+
+/// One planned reward component.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ComponentPlan {
+    /// Identifier-safe name (lowercase, digits, `_`).
+    pub name: String,
+    /// Accessor names it should use.
+    pub observables: Vec<String>,
+    /// Reward or penalty.
+    pub intent: Intent,
+    /// Mapping applied by the host.
+    pub normalization: Normalization,
+    /// Weight wᵢ ≥ 0 (the sign comes from the intent).
+    pub weight: f64,
+    /// What the component is for, in the model's words.
+    #[serde(default)]
+    pub why: String,
+}
+
+/// The structured output of Think (or Analysis): the objective and the components.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Plan {
+    /// The objective, in the model's words (Analysis: its reasoning).
+    pub objective: String,
+    /// 1 to [`MAX_COMPONENTS`] components with distinct names.
+    pub components: Vec<ComponentPlan>,
+}
+
+/// Why a structured answer was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum StructuredError {
+    /// The answer is not the JSON object asked for.
+    #[error("the answer is not the JSON object asked for: {0}")]
+    Json(String),
+    /// The plan names no usable component.
+    #[error("the plan has no usable component")]
+    NoComponents,
+    /// A line is not `name = expression`, or names an unknown component.
+    #[error("line {line}: {detail}")]
+    Line {
+        /// 1-based line of the answer.
+        line: usize,
+        /// What is wrong.
+        detail: String,
+    },
+    /// An expression does not follow the grammar.
+    #[error("component `{component}`: {detail} in `{expr}`")]
+    Expr {
+        /// The component.
+        component: String,
+        /// The expression as written.
+        expr: String,
+        /// What is wrong.
+        detail: String,
+    },
+    /// A planned component has no expression.
+    #[error("no expression for component `{0}`")]
+    Missing(String),
+}
+
+/// The JSON schema of a structured plan for env `d` (Think; Analysis adds `reasoning`).
+pub fn think_schema(d: &EnvDescriptor, with_reasoning: bool) -> serde_json::Value {
+    let observables: Vec<&str> = d.accessor_names();
+    let component = serde_json::json!({
+        "type": "object",
+        "properties": {
+            "name": {"type": "string", "maxLength": 24},
+            "why": {"type": "string", "maxLength": 160},
+            "observables": {"type": "array", "items": {"enum": observables}, "minItems": 1, "maxItems": 3},
+            "intent": {"enum": ["encourage", "discourage"]},
+            "normalization": {"enum": ["none", "tanh", "exp", "clamp"]},
+            "weight": {"type": "number"}
+        },
+        "required": ["name", "why", "observables", "intent", "normalization", "weight"]
+    });
+    let (first, first_len) = if with_reasoning { ("reasoning", 600) } else { ("objective", 240) };
+    serde_json::json!({
+        "type": "object",
+        "properties": {
+            first: {"type": "string", "maxLength": first_len},
+            "components": {"type": "array", "items": component, "minItems": 1, "maxItems": MAX_COMPONENTS}
+        },
+        "required": [first, "components"]
+    })
+}
+
+/// A safe, distinct identifier from a model-chosen name.
+fn sanitize_name(raw: &str, taken: &BTreeSet<String>) -> String {
+    let mut s: String = raw.trim().to_ascii_lowercase().chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '_' }).collect();
+    s = s.trim_matches('_').chars().take(24).collect();
+    if s.is_empty() || !s.starts_with(|c: char| c.is_ascii_lowercase()) {
+        s = format!("c_{s}");
+    }
+    let base = s.clone();
+    let mut k = 2;
+    while taken.contains(&s) {
+        s = format!("{base}_{k}");
+        k += 1;
+    }
+    s
+}
+
+/// Reads a plan from a model's JSON answer, leniently: unknown observables are dropped, names
+/// made identifier-safe and distinct, weights clamped to [0, 10] (non-numbers become 1), and
+/// unknown intents/normalisations take the defaults (encourage, none).
+pub fn parse_plan(text: &str, d: &EnvDescriptor) -> Result<Plan, StructuredError> {
+    let v: serde_json::Value = serde_json::from_str(text.trim()).map_err(|e| StructuredError::Json(e.to_string()))?;
+    let obj = v.as_object().ok_or_else(|| StructuredError::Json("not an object".into()))?;
+    let objective = ["objective", "reasoning"].iter().find_map(|k| obj.get(*k).and_then(|s| s.as_str())).unwrap_or("").to_string();
+    let known: BTreeSet<&str> = d.accessor_names().into_iter().collect();
+    let mut taken = BTreeSet::new();
+    let mut components = Vec::new();
+    for c in obj.get("components").and_then(|c| c.as_array()).map(Vec::as_slice).unwrap_or(&[]).iter().take(MAX_COMPONENTS) {
+        let Some(c) = c.as_object() else { continue };
+        let name = sanitize_name(c.get("name").and_then(|n| n.as_str()).unwrap_or("component"), &taken);
+        taken.insert(name.clone());
+        let observables = c
+            .get("observables")
+            .and_then(|o| o.as_array())
+            .map(|a| a.iter().filter_map(|x| x.as_str()).filter(|x| known.contains(x)).map(String::from).collect())
+            .unwrap_or_default();
+        let intent = match c.get("intent").and_then(|s| s.as_str()) {
+            Some("discourage") => Intent::Discourage,
+            _ => Intent::Encourage,
+        };
+        let normalization = match c.get("normalization").and_then(|s| s.as_str()) {
+            Some("tanh") => Normalization::Tanh,
+            Some("exp") => Normalization::Exp,
+            Some("clamp") => Normalization::Clamp,
+            _ => Normalization::None,
+        };
+        let weight = c.get("weight").and_then(|w| w.as_f64()).filter(|w| w.is_finite()).map_or(1.0, |w| w.abs().min(10.0));
+        let why = c.get("why").and_then(|s| s.as_str()).unwrap_or("").chars().take(200).collect();
+        components.push(ComponentPlan { name, observables, intent, normalization, weight, why });
+    }
+    if components.is_empty() {
+        return Err(StructuredError::NoComponents);
+    }
+    Ok(Plan { objective, components })
+}
+
+/// The plan as prompt text, one component per line.
+pub fn describe_plan(plan: &Plan) -> String {
+    let mut s = String::new();
+    for c in &plan.components {
+        let uses = if c.observables.is_empty() { "any value".to_string() } else { c.observables.join(", ") };
+        let _ = writeln!(s, "- {} ({:?}, weight {:.2}, uses {uses}): {}", c.name, c.intent, c.weight, c.why);
+    }
+    s.to_lowercase()
+}
+
+/// The expression terms as prompt text.
+pub fn describe_terms(d: &EnvDescriptor) -> String {
+    rust_terms(d).iter().map(|t| format!("- {}: {}\n", t.name, t.doc)).collect()
+}
+
+/// A one-line example answer built from the env's first observation.
+pub fn example_line(d: &EnvDescriptor) -> String {
+    let name = d.observation.first().map_or("x", |f| f.name);
+    format!("small_{name} = 1.0 - t.{name}().abs().min(1.0)")
+}
+
+fn gbnf_literal(s: &str) -> String {
+    format!("\"{}\"", s.replace('\\', "\\\\").replace('"', "\\\""))
+}
+
+/// The GBNF grammar of a Code answer: one `name = expression` line per component. With
+/// `names`, exactly those lines in that order; without, 1 to [`MAX_COMPONENTS`] lines with
+/// names of the model's choosing.
+pub fn code_grammar(d: &EnvDescriptor, names: Option<&[String]>) -> String {
+    let mut g = String::new();
+    match names {
+        Some(ns) => {
+            let lines: Vec<String> = ns.iter().map(|n| format!("{} expr \"\\n\"", gbnf_literal(&format!("{n} = ")))).collect();
+            let _ = writeln!(g, "root ::= {}", lines.join(" "));
+        }
+        None => {
+            let _ = writeln!(g, "root ::= line{}", " line?".repeat(MAX_COMPONENTS - 1));
+            let _ = writeln!(g, "line ::= [a-z] [a-z_]{{1,20}} \" = \" expr \"\\n\"");
+        }
+    }
+    let terms: Vec<String> = rust_terms(d).iter().map(|t| gbnf_literal(&t.name)).collect();
+    let unary: Vec<String> = UNARY_METHODS.iter().map(|m| gbnf_literal(&format!(".{m}()"))).collect();
+    g.push_str(&format!(
+        "expr ::= term (\" \" [-+] \" \" term){{0,4}}\n\
+         term ::= factor (\" \" [*/] \" \" factor){{0,3}}\n\
+         factor ::= \"-\"? primary\n\
+         primary ::= number | value method{{0,3}} | \"(\" expr \")\" method{{0,2}}\n\
+         value ::= {}\n\
+         method ::= {} | \".powi(\" [1-4] \")\" | \".min(\" number \")\" | \".max(\" number \")\" | \".clamp(\" number \", \" number \")\"\n\
+         number ::= \"-\"? [0-9] [0-9]? \".\" [0-9] [0-9]?\n",
+        terms.join(" | "),
+        unary.join(" | ")
+    ));
+    g
+}
+
+/// One component's expression, parsed and rendered as Rust.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Line {
+    /// Component name.
+    pub name: String,
+    /// The expression as the model wrote it (whitespace normalised).
+    pub expr: String,
+    /// The checked Rust expression (literals typed `f32`, accessors as the prelude defines them).
+    pub rust: String,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+enum Tok {
+    Num(String),
+    Ident(String),
+    Sym(char),
+}
+
+fn tokenize(s: &str) -> Result<Vec<Tok>, String> {
+    let cs: Vec<char> = s.chars().collect();
+    let mut i = 0;
+    let mut out = Vec::new();
+    while i < cs.len() {
+        let c = cs[i];
+        if c.is_whitespace() {
+            i += 1;
+        } else if c.is_ascii_digit() {
+            let st = i;
+            while i < cs.len() && cs[i].is_ascii_digit() {
+                i += 1;
+            }
+            if i + 1 < cs.len() && cs[i] == '.' && cs[i + 1].is_ascii_digit() {
+                i += 1;
+                while i < cs.len() && cs[i].is_ascii_digit() {
+                    i += 1;
+                }
+            }
+            out.push(Tok::Num(cs[st..i].iter().collect()));
+        } else if c.is_ascii_alphabetic() || c == '_' {
+            let st = i;
+            while i < cs.len() && (cs[i].is_ascii_alphanumeric() || cs[i] == '_') {
+                i += 1;
+            }
+            out.push(Tok::Ident(cs[st..i].iter().collect()));
+        } else if "+-*/().,".contains(c) {
+            out.push(Tok::Sym(c));
+            i += 1;
+        } else {
+            return Err(format!("unexpected character `{c}`"));
+        }
+    }
+    Ok(out)
+}
+
+struct Parser<'a> {
+    toks: Vec<Tok>,
+    pos: usize,
+    terms: &'a [Term],
+    depth: usize,
+}
+
+impl Parser<'_> {
+    fn peek(&self) -> Option<&Tok> {
+        self.toks.get(self.pos)
+    }
+
+    fn eat_sym(&mut self, c: char) -> bool {
+        if self.peek() == Some(&Tok::Sym(c)) {
+            self.pos += 1;
+            true
+        } else {
+            false
+        }
+    }
+
+    fn expect_sym(&mut self, c: char) -> Result<(), String> {
+        if self.eat_sym(c) {
+            Ok(())
+        } else {
+            Err(format!("expected `{c}`"))
+        }
+    }
+
+    fn ident(&mut self) -> Result<String, String> {
+        match self.toks.get(self.pos).cloned() {
+            Some(Tok::Ident(s)) => {
+                self.pos += 1;
+                Ok(s)
+            }
+            _ => Err("expected a name".into()),
+        }
+    }
+
+    fn expr(&mut self) -> Result<String, String> {
+        self.depth += 1;
+        if self.depth > MAX_DEPTH {
+            return Err("nested too deeply".into());
+        }
+        let mut s = self.term()?;
+        while let Some(Tok::Sym(c @ ('+' | '-'))) = self.peek().cloned() {
+            self.pos += 1;
+            s = format!("{s} {c} {}", self.term()?);
+        }
+        self.depth -= 1;
+        Ok(s)
+    }
+
+    fn term(&mut self) -> Result<String, String> {
+        let mut s = self.factor()?;
+        while let Some(Tok::Sym(c @ ('*' | '/'))) = self.peek().cloned() {
+            self.pos += 1;
+            s = format!("{s} {c} {}", self.factor()?);
+        }
+        Ok(s)
+    }
+
+    fn factor(&mut self) -> Result<String, String> {
+        if self.eat_sym('-') {
+            self.depth += 1;
+            if self.depth > MAX_DEPTH {
+                return Err("nested too deeply".into());
+            }
+            let f = self.factor()?;
+            self.depth -= 1;
+            return Ok(format!("-{f}"));
+        }
+        self.primary()
+    }
+
+    fn number(&mut self) -> Option<String> {
+        if let Some(Tok::Num(n)) = self.peek().cloned() {
+            self.pos += 1;
+            let n = if n.contains('.') { n } else { format!("{n}.0") };
+            return Some(format!("{n}_f32"));
+        }
+        None
+    }
+
+    fn primary(&mut self) -> Result<String, String> {
+        if let Some(n) = self.number() {
+            return Ok(n);
+        }
+        let base = if self.eat_sym('(') {
+            let e = self.expr()?;
+            self.expect_sym(')')?;
+            format!("({e})")
+        } else {
+            self.value()?
+        };
+        self.methods(base)
+    }
+
+    /// `t.NAME()`, `t.obs.NAME()`, `t.next.NAME()` or `t.action.NAME()`, checked against the terms.
+    fn value(&mut self) -> Result<String, String> {
+        let t = self.ident()?;
+        if t != "t" {
+            return Err(format!("unknown name `{t}` (values are read as t.NAME())"));
+        }
+        let mut path = vec![t];
+        loop {
+            self.expect_sym('.')?;
+            let id = self.ident()?;
+            if self.eat_sym('(') {
+                self.expect_sym(')')?;
+                let mut written = format!("{}.{id}()", path.join("."));
+                if path.len() == 2 && path[1] == "next" {
+                    written = format!("t.{id}()");
+                }
+                return self
+                    .terms
+                    .iter()
+                    .find(|term| term.name == written)
+                    .map(|term| term.code.clone())
+                    .ok_or_else(|| format!("`{written}` is not one of the env's values"));
+            }
+            path.push(id);
+            if path.len() > 2 {
+                return Err("unknown accessor path".into());
+            }
+        }
+    }
+
+    fn methods(&mut self, mut base: String) -> Result<String, String> {
+        let mut n = 0;
+        while self.peek() == Some(&Tok::Sym('.')) {
+            n += 1;
+            if n > 4 {
+                return Err("too many chained methods".into());
+            }
+            self.pos += 1;
+            let m = self.ident()?;
+            self.expect_sym('(')?;
+            base = match m.as_str() {
+                _ if UNARY_METHODS.contains(&m.as_str()) => format!("{base}.{m}()"),
+                "powi" => match self.peek().cloned() {
+                    Some(Tok::Num(k)) if !k.contains('.') && k.len() == 1 && ("1".."5").contains(&k.as_str()) => {
+                        self.pos += 1;
+                        format!("{base}.powi({k})")
+                    }
+                    _ => return Err("powi takes an integer 1 to 4".into()),
+                },
+                "min" | "max" => {
+                    let a = self.expr()?;
+                    format!("{base}.{m}({a})")
+                }
+                "clamp" => {
+                    let lo = self.expr()?;
+                    self.expect_sym(',')?;
+                    let hi = self.expr()?;
+                    // f32::clamp panics when lo > hi (or either is NaN); guard it.
+                    format!("{base}.max(({lo}).min({hi})).min(({lo}).max({hi}))")
+                }
+                other => return Err(format!("method `{other}` is not allowed (abs, exp, tanh, sqrt, powi, min, max, clamp)")),
+            };
+            self.expect_sym(')')?;
+        }
+        Ok(base)
+    }
+}
+
+/// Parses one expression against env `d`'s terms, returning the Rust it stands for.
+pub fn parse_expr(expr: &str, d: &EnvDescriptor) -> Result<String, String> {
+    if expr.len() > MAX_EXPR_CHARS {
+        return Err(format!("longer than {MAX_EXPR_CHARS} characters"));
+    }
+    let terms = rust_terms(d);
+    let mut p = Parser { toks: tokenize(expr)?, pos: 0, terms: &terms, depth: 0 };
+    if p.toks.is_empty() {
+        return Err("empty expression".into());
+    }
+    let out = p.expr()?;
+    if p.pos != p.toks.len() {
+        return Err(format!("unexpected `{}` after the expression", match &p.toks[p.pos] {
+            Tok::Num(n) | Tok::Ident(n) => n.clone(),
+            Tok::Sym(c) => c.to_string(),
+        }));
+    }
+    Ok(out)
+}
+
+/// Parses a Code answer of `name = expression` lines. With `names`, each must appear once
+/// (extra lines are errors); without, names are sanitised and at most [`MAX_COMPONENTS`]
+/// lines are taken. Lines that are blank or fenced (```) are skipped.
+pub fn parse_lines(text: &str, d: &EnvDescriptor, names: Option<&[String]>) -> Result<Vec<Line>, StructuredError> {
+    let mut out: Vec<Line> = Vec::new();
+    let mut taken = BTreeSet::new();
+    for (i, raw) in text.lines().enumerate() {
+        let line = raw.trim().trim_end_matches(';');
+        if line.is_empty() || line.starts_with("```") || line.starts_with("//") {
+            continue;
+        }
+        let Some((lhs, rhs)) = line.split_once('=') else {
+            return Err(StructuredError::Line { line: i + 1, detail: format!("expected `name = expression`, got `{line}`") });
+        };
+        let lhs = lhs.trim().trim_start_matches("let ").trim();
+        let name = match names {
+            Some(ns) => match ns.iter().find(|n| n.as_str() == lhs) {
+                Some(n) if !taken.contains(n) => n.clone(),
+                Some(n) => return Err(StructuredError::Line { line: i + 1, detail: format!("component `{n}` given twice") }),
+                None => return Err(StructuredError::Line { line: i + 1, detail: format!("`{lhs}` is not a planned component ({})", ns.join(", ")) }),
+            },
+            None => {
+                if out.len() == MAX_COMPONENTS {
+                    break;
+                }
+                sanitize_name(lhs, &taken)
+            }
+        };
+        let expr = rhs.split_whitespace().collect::<Vec<_>>().join(" ");
+        let rust = parse_expr(&expr, d).map_err(|detail| StructuredError::Expr { component: name.clone(), expr: expr.clone(), detail })?;
+        taken.insert(name.clone());
+        out.push(Line { name, expr, rust });
+    }
+    if let Some(ns) = names {
+        if let Some(m) = ns.iter().find(|n| !taken.contains(*n)) {
+            return Err(StructuredError::Missing(m.clone()));
+        }
+        // Keep the plan's order.
+        out.sort_by_key(|l| ns.iter().position(|n| *n == l.name));
+    }
+    if out.is_empty() {
+        return Err(StructuredError::NoComponents);
+    }
+    Ok(out)
+}
+
+/// Assembles the Rust snippet R = Σ wᵢ·rᵢ. With a plan, each line's component takes the
+/// plan's intent, normalisation and weight; without (free-names mode), weight +1 and no
+/// normalisation. Every component is bounded to [−5, 5] (NaN stays NaN, for the checks).
+pub fn assemble(lines: &[Line], plan: Option<&Plan>) -> String {
+    let mut consts = String::new();
+    let mut body = String::new();
+    let mut total = Vec::new();
+    for l in lines {
+        let c = plan.and_then(|p| p.components.iter().find(|c| c.name == l.name));
+        let (w, norm, intent) = c.map_or((1.0, Normalization::None, Intent::Encourage), |c| (c.weight, c.normalization, c.intent));
+        let upper = l.name.to_ascii_uppercase();
+        let _ = writeln!(consts, "const W_{upper}: f32 = {w:?};");
+        let _ = writeln!(body, "    // {} = {}", l.name, l.expr);
+        let _ = writeln!(body, "    let r_{}: f32 = ({}).max(-5.0).min(5.0);", l.name, norm.apply(&l.rust));
+        let _ = writeln!(body, "    c.add(\"{}\", r_{});", l.name, l.name);
+        let sign = if intent == Intent::Discourage { "-" } else { "" };
+        total.push(format!("{sign}W_{upper} * r_{}", l.name));
+    }
+    format!(
+        "// Assembled by the host from a structured answer: R = sum of w_i * r_i.\n{consts}\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 {{\n{body}    {}\n}}\n",
+        total.join(" + ").replace("+ -", "- ")
+    )
+}
+
+/// The lines as the model-facing text they came from (`name = expression`).
+pub fn lines_text(lines: &[Line]) -> String {
+    lines.iter().map(|l| format!("{} = {}\n", l.name, l.expr)).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cp() -> &'static EnvDescriptor {
+        dycot_envs::descriptor("cartpole").unwrap()
+    }
+
+    #[test]
+    fn expressions_are_checked_and_rendered_as_typed_rust() {
+        let d = cp();
+        assert_eq!(parse_expr("1.0 - t.pole_angle().abs()", d).unwrap(), "1.0_f32 - t.pole_angle().abs()");
+        assert_eq!(parse_expr("-(t.obs.cart_position() * 2).powi(2)", d).unwrap(), "-(t.obs.cart_position() * 2.0_f32).powi(2)");
+        assert_eq!(parse_expr("t.next.cart_velocity()", d).unwrap(), "t.cart_velocity()");
+        assert_eq!(parse_expr("t.action.index() * 0.5", d).unwrap(), "(t.action.index() as f32) * 0.5_f32");
+        for bad in ["std::process::exit(1)", "t.secret()", "t.pole_angle().ln()", "1.0; loop {}", "t.obs.get(9)", "x", "(1.0", "t.pole_angle().powi(100)", ""] {
+            assert!(parse_expr(bad, d).is_err(), "{bad} must be refused");
+        }
+        let deep = format!("{}1.0{}", "(".repeat(40), ")".repeat(40));
+        assert!(parse_expr(&deep, d).unwrap_err().contains("deep"));
+    }
+
+    #[test]
+    fn plans_are_read_leniently_and_sanitised() {
+        let d = cp();
+        let text = r#"{"objective":"balance","components":[
+            {"name":"Upright Pole!","why":"keep it up","observables":["pole_angle","nonsense"],"intent":"encourage","normalization":"exp","weight":25},
+            {"name":"upright pole","observables":[],"intent":"discourage","normalization":"weird","weight":"x"}]}"#;
+        let p = parse_plan(text, d).unwrap();
+        assert_eq!(p.components[0].name, "upright_pole");
+        assert_eq!(p.components[0].observables, ["pole_angle"]);
+        assert_eq!(p.components[0].weight, 10.0);
+        assert_eq!(p.components[1].name, "upright_pole_2");
+        assert_eq!((p.components[1].intent, p.components[1].normalization, p.components[1].weight), (Intent::Discourage, Normalization::None, 1.0));
+        assert!(matches!(parse_plan("not json", d), Err(StructuredError::Json(_))));
+        assert_eq!(parse_plan(r#"{"components":[]}"#, d), Err(StructuredError::NoComponents));
+    }
+
+    #[test]
+    fn lines_follow_the_plan_and_assemble_into_a_reward() {
+        let d = cp();
+        let names = vec!["upright".to_string(), "centered".to_string()];
+        let lines = parse_lines("centered = t.cart_position().abs()\nupright = 1.0 - t.pole_angle().abs() * 5.0\n", d, Some(&names)).unwrap();
+        assert_eq!(lines[0].name, "upright", "plan order");
+        assert!(matches!(parse_lines("upright = 1.0\n", d, Some(&names)), Err(StructuredError::Missing(m)) if m == "centered"));
+        assert!(matches!(parse_lines("upright = 1.0\nspeed = 2.0\n", d, Some(&names)), Err(StructuredError::Line { line: 2, .. })));
+        let plan = Plan {
+            objective: String::new(),
+            components: vec![
+                ComponentPlan { name: "upright".into(), observables: vec![], intent: Intent::Encourage, normalization: Normalization::Tanh, weight: 2.0, why: String::new() },
+                ComponentPlan { name: "centered".into(), observables: vec![], intent: Intent::Discourage, normalization: Normalization::None, weight: 0.5, why: String::new() },
+            ],
+        };
+        let src = assemble(&lines, Some(&plan));
+        assert!(src.contains("W_UPRIGHT * r_upright - W_CENTERED * r_centered"), "{src}");
+        let free = parse_lines("Alive Bonus = 1.0\n", d, None).unwrap();
+        assert_eq!(free[0].name, "alive_bonus");
+    }
+
+    #[test]
+    fn the_grammar_names_every_term_and_the_fixed_components() {
+        let d = cp();
+        let g = code_grammar(d, Some(&["upright".to_string()]));
+        assert!(g.starts_with("root ::= \"upright = \" expr"), "{g}");
+        for t in rust_terms(d) {
+            assert!(g.contains(&format!("\"{}\"", t.name)), "{}", t.name);
+        }
+        assert!(code_grammar(d, None).contains("line ::="));
+        // The example the prompt shows is itself valid.
+        let ex = example_line(d);
+        parse_lines(&ex, d, None).unwrap();
+    }
+}
