@@ -1072,7 +1072,8 @@ impl Ctx {
         req.max_tokens = self.search.code_tokens;
         req.tag = Tag { stage: "code".into(), iteration: Some(job.k), candidate: Some(job.j) };
         if mode == Mode::Structured {
-            req.grammar = Some(structured::code_grammar(self.env, names.as_deref().filter(|_| role == "code_structured" && method == "dycot")));
+            let plan = job.plan.as_ref().filter(|_| names.is_some() && method == "dycot");
+            req.grammar = Some(structured::code_grammar(self.env, plan));
         }
         Ok(req)
     }
@@ -1215,8 +1216,7 @@ impl Ctx {
             req.tag = Tag { stage: "repair".into(), iteration: Some(job.k), candidate: Some(c.index) };
             let plan = job.plan.as_ref().filter(|_| job.method == Method::Dycot);
             if mode == Mode::Structured {
-                let names: Option<Vec<String>> = plan.map(|p| p.components.iter().map(|c| c.name.clone()).collect());
-                req.grammar = Some(structured::code_grammar(self.env, names.as_deref()));
+                req.grammar = Some(structured::code_grammar(self.env, plan));
             }
             let text = match self.client().complete(&req).await {
                 Ok(r) => r.text,

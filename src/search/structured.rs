@@ -225,32 +225,60 @@ fn gbnf_literal(s: &str) -> String {
     format!("\"{}\"", s.replace('\\', "\\\\").replace('"', "\\\""))
 }
 
-/// The GBNF grammar of a Code answer: one `name = expression` line per component. With
-/// `names`, exactly those lines in that order; without, 1 to [`MAX_COMPONENTS`] lines with
-/// names of the model's choosing.
-pub fn code_grammar(d: &EnvDescriptor, names: Option<&[String]>) -> String {
+/// The terms component `c` may read: those of its planned observables (before and after the
+/// step), or every term when it names none.
+fn terms_for(all: &[Term], c: Option<&ComponentPlan>) -> Vec<String> {
+    let pick: Vec<String> = match c {
+        Some(c) => all.iter().filter(|t| c.observables.iter().any(|o| t.name.ends_with(&format!(".{o}()")))).map(|t| gbnf_literal(&t.name)).collect(),
+        None => Vec::new(),
+    };
+    if pick.is_empty() {
+        all.iter().map(|t| gbnf_literal(&t.name)).collect()
+    } else {
+        pick
+    }
+}
+
+/// The GBNF grammar of a Code answer: one `name = expression` line per component, every
+/// expression reading at least one of the env's values. With a plan, exactly its components
+/// in order, each restricted to the values of its planned observables; without, 1 to
+/// [`MAX_COMPONENTS`] lines with names of the model's choosing over all values.
+pub fn code_grammar(d: &EnvDescriptor, plan: Option<&Plan>) -> String {
+    let all = rust_terms(d);
     let mut g = String::new();
-    match names {
-        Some(ns) => {
-            let lines: Vec<String> = ns.iter().map(|n| format!("{} expr \"\\n\"", gbnf_literal(&format!("{n} = ")))).collect();
+    let mut value_rules = Vec::new();
+    match plan {
+        Some(p) => {
+            let mut lines = Vec::new();
+            for (i, c) in p.components.iter().enumerate() {
+                lines.push(format!("{} vexpr{i} \"\\n\"", gbnf_literal(&format!("{} = ", c.name))));
+                value_rules.push((i.to_string(), terms_for(&all, Some(c))));
+            }
             let _ = writeln!(g, "root ::= {}", lines.join(" "));
         }
         None => {
             let _ = writeln!(g, "root ::= line{}", " line?".repeat(MAX_COMPONENTS - 1));
-            let _ = writeln!(g, "line ::= [a-z] [a-z_]{{1,20}} \" = \" expr \"\\n\"");
+            let _ = writeln!(g, "line ::= [a-z] [a-z_]{{1,20}} \" = \" vexpr0 \"\\n\"");
+            value_rules.push(("0".to_string(), terms_for(&all, None)));
         }
     }
-    let terms: Vec<String> = rust_terms(d).iter().map(|t| gbnf_literal(&t.name)).collect();
+    for (i, values) in &value_rules {
+        // A bounded expression that starts from one of the component's values: small models
+        // otherwise wander into long constant arithmetic.
+        let _ = writeln!(g, "vexpr{i} ::= vfactor{i} (\" \" op \" \" operand){{0,3}}");
+        let _ = writeln!(g, "vfactor{i} ::= \"-\"? (vatom{i} | \"(\" vinner{i} \")\" method{{0,2}})");
+        let _ = writeln!(g, "vinner{i} ::= (operand \" \" op \" \")? vatom{i} (\" \" op \" \" operand){{0,2}}");
+        let _ = writeln!(g, "vatom{i} ::= value{i} method{{0,3}}");
+        let _ = writeln!(g, "value{i} ::= {}", values.join(" | "));
+    }
     let unary: Vec<String> = UNARY_METHODS.iter().map(|m| gbnf_literal(&format!(".{m}()"))).collect();
     g.push_str(&format!(
-        "expr ::= term (\" \" [-+] \" \" term){{0,4}}\n\
-         term ::= factor (\" \" [*/] \" \" factor){{0,3}}\n\
-         factor ::= \"-\"? primary\n\
-         primary ::= number | value method{{0,3}} | \"(\" expr \")\" method{{0,2}}\n\
-         value ::= {}\n\
+        "op ::= [-+*/]\n\
+         operand ::= number | anyvalue method{{0,2}}\n\
+         anyvalue ::= {}\n\
          method ::= {} | \".powi(\" [1-4] \")\" | \".min(\" number \")\" | \".max(\" number \")\" | \".clamp(\" number \", \" number \")\"\n\
-         number ::= \"-\"? [0-9] [0-9]? \".\" [0-9] [0-9]?\n",
-        terms.join(" | "),
+         number ::= [0-9] [0-9]? \".\" [0-9] [0-9]?\n",
+        terms_for(&all, None).join(" | "),
         unary.join(" | ")
     ));
     g
@@ -555,7 +583,8 @@ pub fn assemble(lines: &[Line], plan: Option<&Plan>) -> String {
         let upper = l.name.to_ascii_uppercase();
         let _ = writeln!(consts, "const W_{upper}: f32 = {w:?};");
         let _ = writeln!(body, "    // {} = {}", l.name, l.expr);
-        let _ = writeln!(body, "    let r_{}: f32 = ({}).max(-5.0).min(5.0);", l.name, norm.apply(&l.rust));
+        // f32::clamp keeps NaN (max/min would hide it from the sandbox checks).
+        let _ = writeln!(body, "    let r_{}: f32 = ({}).clamp(-5.0, 5.0);", l.name, norm.apply(&l.rust));
         let _ = writeln!(body, "    c.add(\"{}\", r_{});", l.name, l.name);
         let sign = if intent == Intent::Discourage { "-" } else { "" };
         total.push(format!("{sign}W_{upper} * r_{}", l.name));
@@ -633,8 +662,14 @@ mod tests {
     #[test]
     fn the_grammar_names_every_term_and_the_fixed_components() {
         let d = cp();
-        let g = code_grammar(d, Some(&["upright".to_string()]));
-        assert!(g.starts_with("root ::= \"upright = \" expr"), "{g}");
+        let plan = Plan {
+            objective: String::new(),
+            components: vec![ComponentPlan { name: "upright".into(), observables: vec!["pole_angle".into()], intent: Intent::Encourage, normalization: Normalization::None, weight: 1.0, why: String::new() }],
+        };
+        let g = code_grammar(d, Some(&plan));
+        assert!(g.starts_with("root ::= \"upright = \" vexpr0"), "{g}");
+        let value0 = g.lines().find(|l| l.starts_with("value0 ::=")).unwrap();
+        assert_eq!(value0, "value0 ::= \"t.obs.pole_angle()\" | \"t.pole_angle()\"", "restricted to the planned observable");
         for t in rust_terms(d) {
             assert!(g.contains(&format!("\"{}\"", t.name)), "{}", t.name);
         }

@@ -1,0 +1,272 @@
+//! Whole searches, end to end: real wasm compiles, real PPO trainings (small), LLM answers
+//! scripted through the replay backend and through a fake Ollama server on loopback.
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+use axum::extract::State as AxState;
+use axum::routing::post;
+use axum::{Json, Router};
+use dycot::llm::config::BackendKind;
+use dycot::search::{self, Method, ModeChoice, RunConfig, RunOptions, State};
+use serde_json::{json, Value};
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("dycot-search-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// A run config sized for tests: small PPO budgets, few evaluation episodes.
+fn small(iterations: u32, candidates: u32) -> RunConfig {
+    let mut c = RunConfig::default();
+    c.search.iterations = iterations;
+    c.search.candidates = candidates;
+    c.search.train_steps = 10_240;
+    c.search.smoke_transitions = 256;
+    c.search.train_threads = Some(2);
+    c.ppo.n_steps = 512;
+    c.ppo.eval_freq = 5_120;
+    c.ppo.eval_episodes = 3;
+    c
+}
+
+fn run(cfg: RunConfig, dir: &Path, resume: bool) -> State {
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    rt.block_on(search::run(cfg, RunOptions { dir: dir.to_path_buf(), resume, verbose: true })).unwrap()
+}
+
+fn entry(role: &str, stage: &str, k: u32, j: Option<u32>, text: &str) -> Value {
+    json!({"time": 0.0, "role": role, "stage": stage, "iteration": k, "candidate": j, "backend": "scripted", "model": "scripted",
+           "temperature": 0.7, "seed": null, "messages": [], "response": text, "prompt_tokens": 1, "completion_tokens": 1, "latency_ms": 0.0, "error": null})
+}
+
+const PLAN: &str = r#"{"objective":"keep the pole up","components":[
+  {"name":"upright","why":"the pole must stay vertical","observables":["pole_angle"],"intent":"encourage","normalization":"none","weight":1.0},
+  {"name":"centered","why":"stay near the middle","observables":["cart_position"],"intent":"discourage","normalization":"tanh","weight":0.2}]}"#;
+const GOOD: &str = "upright = 1.0 - t.pole_angle().abs() * 4.0\ncentered = t.cart_position().abs()\n";
+
+#[test]
+fn a_scripted_structured_search_repairs_records_and_resumes() {
+    let dir = tmp("replay");
+    let transcript = dir.join("script.jsonl");
+    let analysis = r#"{"reasoning":"upright works; centering matters less","components":[
+      {"name":"upright","why":"keep","observables":["pole_angle"],"intent":"encourage","normalization":"none","weight":2.0},
+      {"name":"centered","why":"keep, smaller","observables":["cart_position"],"intent":"discourage","normalization":"tanh","weight":0.1}]}"#;
+    let script = [
+        entry("think", "think", 0, None, PLAN),
+        entry("code", "code", 0, Some(0), GOOD),
+        // 0/0 is NaN: the sandbox check refuses it, Repair fixes it.
+        entry("code", "code", 0, Some(1), "upright = (t.pole_angle() - t.pole_angle()) / (t.pole_angle() - t.pole_angle())\ncentered = t.cart_position().abs()\n"),
+        entry("repair", "repair", 0, Some(1), "upright = 1.0 - t.pole_angle().abs() * 2.0\ncentered = t.cart_position().abs() * 0.5\n"),
+        // Outside the grammar, and the repairs stay outside it: never usable.
+        entry("code", "code", 0, Some(2), "upright = t.pole_angle().ln()\ncentered = 1.0\n"),
+        entry("repair", "repair", 0, Some(2), "upright = import os\ncentered = 1.0\n"),
+        entry("repair", "repair", 0, Some(2), "upright = std::process::exit(1)\ncentered = 1.0\n"),
+        entry("analysis", "analysis", 0, None, analysis),
+        entry("code", "code", 1, Some(1), "upright = 1.0 - t.pole_angle().abs() * 10.0\ncentered = t.cart_position().abs()\n"),
+        entry("code", "code", 1, Some(2), GOOD),
+    ];
+    let text: String = script.iter().map(|e| format!("{e}\n")).collect();
+    std::fs::write(&transcript, text).unwrap();
+    let mut cfg = small(2, 3);
+    cfg.llm.backend = BackendKind::Replay;
+    cfg.llm.replay = Some(transcript.clone());
+    cfg.search.mode = ModeChoice::Structured;
+    let out = dir.join("run");
+    let s = run(cfg.clone(), &out, false);
+
+    assert!(s.finished);
+    let it0 = &s.iterations[0];
+    let status: Vec<String> = it0.candidates.iter().map(|c| c.status()).collect();
+    assert_eq!(status, ["trained", "trained", "failed:grammar"], "{status:?}");
+    assert!(!it0.candidates[0].repaired() && it0.candidates[1].repaired());
+    assert_eq!(it0.candidates[1].attempts[0].error_kind.as_deref(), Some("invalid_output"), "{:?}", it0.candidates[1].attempts[0]);
+    assert_eq!(it0.candidates[2].attempts.len(), 3, "one code attempt and two repairs");
+    assert_eq!(it0.candidates[0].components, ["upright", "centered"]);
+    // The Analysis stage's improved reward is candidate 0 of the next iteration, with its weights.
+    let seed = &s.iterations[1].candidates[0];
+    assert_eq!(seed.origin, "analysis");
+    assert!(seed.snippet.as_deref().unwrap().contains("const W_UPRIGHT: f32 = 2.0;"), "{:?}", seed.snippet);
+    assert_eq!(s.iterations[1].candidates.iter().filter(|c| c.status() == "trained").count(), 3);
+    // Algorithm 1 over the Table 1 pools: each code model is tried once before scores decide.
+    let code_models: Vec<&str> = s.iterations.iter().map(|it| it.models["code"].as_str()).collect();
+    assert_eq!(code_models, ["qwen2.5-coder:7b", "codegemma:7b"]);
+    assert_eq!(it0.models.get("repair").map(String::as_str), Some("deepseek-coder:6.7b"));
+    // Algorithm 2: one update per iteration; the second iteration ran at the first update's T.
+    assert_eq!(s.temperature.trace().len(), 2);
+    assert_eq!(s.iterations[0].temperature, 0.7);
+    assert_eq!(s.iterations[1].temperature, s.temperature.trace()[0].temperature);
+    // The trained fitness is the env's true fitness: an upright reward learns to balance.
+    let best = s.best().unwrap();
+    assert!(best.fitness().unwrap() > 50.0, "{:?}", best.fitness());
+    // Everything is on record.
+    let events = std::fs::read_to_string(out.join("events.jsonl")).unwrap();
+    for e in ["run_start", "think", "candidate", "repair", "trained", "analysis", "temperature", "iteration_end", "run_end"] {
+        assert!(events.contains(&format!("\"event\":\"{e}\"")), "no {e} event");
+    }
+    assert!(std::fs::read_to_string(out.join("best/reward.rs")).unwrap().contains("fn compute_reward"));
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(html.contains("<svg") && html.contains("Best reward") && html.contains("failed:grammar"));
+    let transcript_lines = std::fs::read_to_string(out.join("transcript.jsonl")).unwrap().lines().count();
+    assert_eq!(transcript_lines, script.len());
+
+    // A finished run resumes to itself.
+    let again = run(RunConfig::default(), &out, true);
+    assert_eq!(again.iterations.len(), 2);
+
+    // Kill simulation: the run stopped after generating iteration 1's candidates and before
+    // their training and the state update. Resuming reuses every finished stage: no Code or
+    // Repair call is made again, and the trainings reproduce the same fitness.
+    let cut = dir.join("cut");
+    copy_dir(&out, &cut);
+    let mut st: Value = serde_json::from_str(&std::fs::read_to_string(cut.join("state.json")).unwrap()).unwrap();
+    st["iterations"].as_array_mut().unwrap().truncate(1);
+    st["finished"] = json!(false);
+    std::fs::write(cut.join("state.json"), st.to_string()).unwrap();
+    for f in std::fs::read_dir(cut.join("iter-01")).unwrap() {
+        let p = f.unwrap().path();
+        if p.file_name().unwrap().to_string_lossy().starts_with("train-") {
+            std::fs::remove_file(p).unwrap();
+        }
+    }
+    let resumed = run(RunConfig::default(), &cut, true);
+    assert!(resumed.finished);
+    let f = |s: &State| s.iterations[1].candidates.iter().map(|c| c.fitness()).collect::<Vec<_>>();
+    assert_eq!(f(&resumed), f(&s), "same seeds, same trainings");
+    let new_calls = std::fs::read_to_string(cut.join("transcript.jsonl")).unwrap().lines().count() - transcript_lines;
+    assert_eq!(new_calls, 0, "nothing finished was asked again");
+    // A directory that holds a run is not overwritten.
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let err = rt.block_on(search::run(cfg, RunOptions { dir: out.clone(), resume: false, verbose: false })).unwrap_err();
+    assert!(err.to_string().contains("--resume"), "{err}");
+    // compare reads both runs.
+    let rows = [dycot::report::compare_row(&out).unwrap(), dycot::report::compare_row(&cut).unwrap()];
+    assert_eq!(rows[0].n, 5);
+    assert_eq!(rows[0].final_fitness, rows[1].final_fitness);
+    assert!(dycot::report::compare_table(&rows).contains("dycot"));
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let dest = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &dest);
+        } else {
+            std::fs::copy(e.path(), dest).unwrap();
+        }
+    }
+}
+
+const RUST_GOOD: &str = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    let upright = 1.0 - (t.pole_angle().abs() / 0.21).min(1.0);\n    c.add(\"upright\", upright);\n    upright\n}\n";
+const RUST_TYPO: &str = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    let upright = 1.0 - t.pole_angel().abs();\n    c.add(\"upright\", upright);\n    upright\n}\n";
+// Passes the smoke checks (random episodes are short) but panics once training balances the pole.
+const RUST_LATE_TRAP: &str = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    c.add(\"alive\", 1.0);\n    if t.step_index() > 60.0 && t.step_index() < 400.0 {\n        panic!(\"the pole stayed up too long\");\n    }\n    1.0\n}\n";
+const RUST_NEVER: &str = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    let x: i32 = \"no\";\n    c.add(\"x\", 1.0);\n    1.0\n}\n";
+
+fn block(code: &str) -> String {
+    format!("Here is the reward:\n```rust\n{code}```\n")
+}
+
+/// The fake model: answers by what the prompt asks, and for Code by the candidate's seed.
+fn scripted(prompt: &str, seed: u64) -> String {
+    if prompt.contains("DO NOT WRITE ANY CODE") {
+        return "1. The goal is to keep the pole upright.\n2. Primary: pole angle near zero.\n3. Use pole_angle, normalise by 0.21.\n4. Edge case: the cart leaving the track.".into();
+    }
+    if prompt.contains("code debugging specialist") {
+        return if prompt.contains("pole_angel") { block(RUST_GOOD) } else { block(RUST_NEVER) };
+    }
+    if prompt.contains("performance analysis specialist") {
+        return format!("Part 1: the upright component correlates with fitness.\nPart 2:\n{}", block(RUST_GOOD));
+    }
+    if prompt.contains("name = formula") {
+        return "alive = 1.0 - t.pole_angle().abs()\n".into();
+    }
+    match seed % 1000 {
+        _ if seed >= 1000 => block(RUST_GOOD),
+        0 => block(RUST_GOOD),
+        1 => block(RUST_TYPO),
+        2 => block(RUST_LATE_TRAP),
+        _ => block(RUST_NEVER),
+    }
+}
+
+#[test]
+fn a_free_form_search_against_a_fake_ollama_server() {
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let seen: Arc<Mutex<Vec<Value>>> = Arc::default();
+    let url = rt.block_on(async {
+        let app = Router::new()
+            .route(
+                "/api/chat",
+                post(|AxState(seen): AxState<Arc<Mutex<Vec<Value>>>>, Json(body): Json<Value>| async move {
+                    seen.lock().unwrap().push(body.clone());
+                    let prompt = body["messages"][0]["content"].as_str().unwrap_or("").to_string();
+                    let seed = body["options"]["seed"].as_u64().unwrap_or(0);
+                    let model = body["model"].clone();
+                    Json(json!({"model": model, "message": {"role": "assistant", "content": scripted(&prompt, seed)}, "done": true, "prompt_eval_count": 10, "eval_count": 10}))
+                }),
+            )
+            .with_state(seen.clone());
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        tokio::spawn(async move { axum::serve(listener, app).await.unwrap() });
+        format!("http://{addr}")
+    });
+    let dir = tmp("ollama");
+    let mut cfg = small(2, 4);
+    cfg.llm.backend = BackendKind::Ollama;
+    cfg.llm.url = Some(url);
+    cfg.search.method = Method::Dycot;
+    let out = dir.join("run");
+    let s = rt.block_on(search::run(cfg, RunOptions { dir: out.clone(), resume: false, verbose: true })).unwrap();
+
+    let it0 = &s.iterations[0];
+    assert_eq!(it0.mode, search::Mode::FreeForm, "auto mode is free-form on Ollama");
+    let c = &it0.candidates;
+    // Good code trains.
+    assert_eq!(c[0].status(), "trained");
+    assert!(!c[0].repaired());
+    // Broken code: the compile error names the snippet line, Repair fixes it.
+    assert!(c[1].repaired() && c[1].usable(), "{:?}", c[1].attempts);
+    assert_eq!(c[1].attempts[0].error_kind.as_deref(), Some("compile"));
+    assert!(c[1].attempts[0].error.as_deref().unwrap().contains("line 2"), "{:?}", c[1].attempts[0].error);
+    // Code that traps once the policy learns: training stops cleanly with the step.
+    assert_eq!(c[2].status(), "trap_in_training", "{:?}", c[2].train.as_ref().map(|t| &t.error));
+    let (step, kind, msg) = c[2].train.as_ref().unwrap().error.clone().unwrap();
+    assert!(step > 0 && kind == "trap" && msg.contains("stayed up"), "{step} {kind} {msg}");
+    // Code that never compiles: two repairs fail, then the structured fallback gives a reward.
+    let kinds: Vec<Option<&str>> = c[3].attempts.iter().map(|a| a.error_kind.as_deref()).collect();
+    assert_eq!(kinds, [Some("compile"), Some("compile"), Some("compile"), None], "{:?}", c[3].attempts);
+    assert_eq!((c[3].origin.as_str(), c[3].mode), ("fallback", search::Mode::Structured));
+    assert_eq!(c[3].status(), "trained");
+    // The free-form Analysis answer's code block is the next iteration's first candidate.
+    assert_eq!(s.iterations[1].candidates[0].origin, "analysis");
+    assert_eq!(s.iterations[1].candidates[0].status(), "trained");
+    // Requests carried the stage's model from the Table 1 pools and the controller's temperature.
+    let bodies = seen.lock().unwrap();
+    let think = bodies.iter().find(|b| b["messages"][0]["content"].as_str().unwrap().contains("DO NOT WRITE ANY CODE")).unwrap();
+    assert_eq!(think["model"], "deepseek-r1:8b");
+    let t1 = s.iterations[1].temperature;
+    assert!(bodies.iter().any(|b| (b["options"]["temperature"].as_f64().unwrap() - t1).abs() < 1e-6 && b["options"]["seed"].as_u64().unwrap() >= 1000));
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn the_human_baseline_trains_the_builtin_reward_without_an_llm() {
+    let dir = tmp("human");
+    let mut cfg = small(3, 2);
+    cfg.search.method = Method::Human;
+    // No model is needed: a missing GGUF must not matter.
+    cfg.llm.model_path = Some(dir.join("missing.gguf"));
+    let s = run(cfg, &dir.join("run"), false);
+    assert_eq!(s.iterations.len(), 1);
+    assert!(s.iterations[0].candidates.iter().all(|c| c.origin == "builtin" && c.status() == "trained"));
+    let curve = |j: usize| s.iterations[0].candidates[j].train.as_ref().unwrap().curve.iter().map(|p| p.fitness_mean).collect::<Vec<_>>();
+    assert_ne!(curve(0), curve(1), "the seeds differ per candidate");
+    std::fs::remove_dir_all(dir).unwrap();
+}
