@@ -1,14 +1,19 @@
 #!/usr/bin/env bash
-# The main job: bootstrap, build, then run what exists of the pipeline end to end on CartPole:
-# check the example reward in the sandbox, train PPO on it (judged by the env's true fitness),
-# and ask the embedded model one question. Once the DyCoT-RE search loop lands this becomes
-# `dycot run --env cartpole`.
+# The main job: bootstrap, build, then search for a CartPole reward with DyCoT-RE on the
+# embedded local model (Think -> Code -> sandbox checks -> Repair -> PPO -> Analysis, both
+# controllers on), writing runs/main-cartpole/ with its report.html. Extra arguments go to
+# `dycot run` (e.g. --llm ollama, --iterations 5). An interrupted run is resumed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/bootstrap.sh
 cargo build --release --locked --bin dycot
 dycot="${CARGO_TARGET_DIR:-target}/release/dycot"
 "$dycot" doctor
-"$dycot" reward check examples/rewards/cartpole_upright.rs --env cartpole
-"$dycot" train --env cartpole --reward examples/rewards/cartpole_upright.rs --steps 40000 --out runs/main-cartpole
-"$dycot" llm ping
+out=runs/main-cartpole
+if [ -f "$out/config.toml" ] && [ $# -eq 0 ]; then
+    "$dycot" run --resume "$out"
+else
+    rm -rf "$out"
+    "$dycot" run --env cartpole --out "$out" "$@"
+fi
+"$dycot" compare "$out"

@@ -479,4 +479,25 @@ mod tests {
         let s = ModelSelector::new(pools(), Strategy::Performance, SelectorConfig::default(), 0);
         assert_eq!([s.epsilon(1), s.epsilon(2), s.epsilon(3), s.epsilon(9)], [0.2, 0.35, 0.5, 0.5]);
     }
+
+    #[test]
+    fn a_restored_selector_and_controller_continue_exactly() {
+        let mut a = ModelSelector::new(pools(), Strategy::Performance, SelectorConfig::default(), 9);
+        let mut t = TemperatureController::new(TemperatureConfig::default());
+        for i in 0..4 {
+            let m = a.select("code", i).unwrap();
+            a.report("code", &m, &[0.1 * f64::from(i), 0.3]);
+            t.update(&[0.1 * f64::from(i), 0.3]);
+        }
+        let mut b: ModelSelector = serde_json::from_str(&serde_json::to_string(&a).unwrap()).unwrap();
+        let mut u: TemperatureController = serde_json::from_str(&serde_json::to_string(&t).unwrap()).unwrap();
+        for i in 4..30 {
+            let (ma, mb) = (a.select("code", i).unwrap(), b.select("code", i).unwrap());
+            assert_eq!(ma, mb, "iteration {i}");
+            a.report("code", &ma, &[0.5]);
+            b.report("code", &mb, &[0.5]);
+            assert_eq!(t.update(&[0.4, 0.6]).cloned(), u.update(&[0.4, 0.6]).cloned());
+        }
+        assert!(a.trace().iter().any(|c| c.reason == "explore"), "exploration happens with the default epsilon");
+    }
 }

@@ -90,3 +90,35 @@ async fn concurrent_generations_on_one_model_both_succeed() {
     assert_eq!(a.text, b.text);
     assert!(!a.text.trim().is_empty());
 }
+
+/// The structured Code stage on the real model: the grammar generated from the CartPole
+/// descriptor yields lines the host parses, and the assembled reward compiles in the sandbox.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn structured_code_answers_parse_and_compile() {
+    use dycot::search::structured::{assemble, code_grammar, parse_lines, parse_plan};
+    let d = dycot_envs::descriptor("cartpole").unwrap();
+    let plan = parse_plan(
+        r#"{"objective":"balance","components":[
+        {"name":"upright","why":"","observables":["pole_angle"],"intent":"encourage","normalization":"none","weight":1.0},
+        {"name":"centered","why":"","observables":["cart_position"],"intent":"discourage","normalization":"tanh","weight":0.3}]}"#,
+        d,
+    )
+    .unwrap();
+    let names: Vec<String> = plan.components.iter().map(|c| c.name.clone()).collect();
+    let c = client();
+    let compiler = dycot_engine::Compiler::default();
+    let mut complete = 0;
+    for seed in 0..3 {
+        let mut r = req("Write one reward formula per line for: upright (pole_angle), centered (cart_position).", 0.8, seed, 160);
+        r.grammar = Some(code_grammar(d, Some(&plan)));
+        let out = c.complete(&r).await.unwrap();
+        if out.completion_tokens >= 160 {
+            continue; // cut by the token budget; the search sends such answers to Repair
+        }
+        complete += 1;
+        let lines = parse_lines(&out.text, d, Some(&names)).unwrap_or_else(|e| panic!("{e}: {:?}", out.text));
+        let src = assemble(&lines, Some(&plan));
+        compiler.compile(&dycot_engine::Snippet::rust(src.clone()), d).unwrap_or_else(|e| panic!("{e}\n{src}"));
+    }
+    assert!(complete >= 1, "no answer finished within the budget");
+}

@@ -160,7 +160,7 @@ impl Default for SearchConfig {
             eureka_temperature: 1.0,
             smoke_transitions: 512,
             think_tokens: 400,
-            code_tokens: 200,
+            code_tokens: 256,
             analysis_tokens: 450,
             train_threads: None,
             strategy: Strategy::Performance,
