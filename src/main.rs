@@ -63,7 +63,7 @@ enum Command {
     /// Search for a reward function with LLMs (DyCoT-RE or a baseline) and write a run directory.
     Run {
         /// Env id.
-        #[arg(long, required_unless_present = "resume")]
+        #[arg(long, required_unless_present_any = ["resume", "config"])]
         env: Option<String>,
         /// dycot (default), eureka, zero-shot or human.
         #[arg(long)]
@@ -111,6 +111,24 @@ enum Command {
         #[arg(long)]
         quiet: bool,
     },
+    /// Render an episode as an animated GIF (and PNG frames), with a trained policy or random actions.
+    Render {
+        /// Env id (default: the policy's).
+        #[arg(long)]
+        env: Option<String>,
+        /// A policy.safetensors written by `dycot train`; without it, random actions.
+        #[arg(long)]
+        policy: Option<PathBuf>,
+        /// Episode seed.
+        #[arg(long, default_value_t = 1_000_000)]
+        seed: u64,
+        /// The GIF to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Also write every frame as PNG into this directory.
+        #[arg(long)]
+        frames: Option<PathBuf>,
+    },
     /// Write the HTML report (SVG charts) of a run directory.
     Report {
         /// The run directory.
@@ -150,6 +168,9 @@ enum Command {
         /// Print one JSON object.
         #[arg(long)]
         json: bool,
+        /// Also render the first episode as an animated GIF.
+        #[arg(long)]
+        render: Option<PathBuf>,
     },
 }
 
@@ -364,6 +385,10 @@ fn run(cli: Cli) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
+        Command::Render { env, policy, seed, out, frames } => {
+            train_cli::render(env.as_deref(), policy.as_deref(), seed, &out, frames.as_deref())?;
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Report { dir, out } => {
             let (cfg, state) = dycot::report::load(&dir)?;
             let out = out.unwrap_or_else(|| dir.join("report.html"));
@@ -399,8 +424,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
             println!("latency {:.0} ms, {} prompt + {} generated tokens, {tps:.1} tokens/s", r.latency_ms, r.prompt_tokens, r.completion_tokens);
             Ok(ExitCode::SUCCESS)
         }
-        Command::Eval { env, policy, episodes, seed, json } => {
+        Command::Eval { env, policy, episodes, seed, json, render } => {
             train_cli::eval(env.as_deref(), &policy, episodes, seed, json)?;
+            if let Some(gif) = render {
+                train_cli::render(env.as_deref(), Some(&policy), seed, &gif, None)?;
+            }
             Ok(ExitCode::SUCCESS)
         }
         Command::Reward { command: RewardCommand::Prelude { env, lang } } => {

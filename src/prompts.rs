@@ -28,10 +28,32 @@ pub enum PromptError {
     },
 }
 
-/// The template directory: `$DYCOT_PROMPTS`, else `prompts/` in this source tree.
+/// The template directory: `$DYCOT_PROMPTS`, else `prompts/` in the current directory or one
+/// of its parents (a checkout), else the source tree the binary was built from. Templates
+/// missing from the directory fall back to the copies built into the binary.
 pub fn default_dir() -> PathBuf {
-    std::env::var_os("DYCOT_PROMPTS").map(PathBuf::from).unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("prompts"))
+    if let Some(p) = std::env::var_os("DYCOT_PROMPTS") {
+        return PathBuf::from(p);
+    }
+    let from_cwd = std::env::current_dir().ok().and_then(|d| d.ancestors().map(|a| a.join("prompts")).find(|p| p.join("dycot_think.txt").is_file()));
+    from_cwd.unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("prompts"))
 }
+
+/// The templates shipped in `prompts/`, built into the binary as the fallback.
+const BUILT_IN: &[(&str, &str)] = &[
+    ("dycot_think", include_str!("../prompts/dycot_think.txt")),
+    ("dycot_code", include_str!("../prompts/dycot_code.txt")),
+    ("dycot_repair", include_str!("../prompts/dycot_repair.txt")),
+    ("dycot_analysis", include_str!("../prompts/dycot_analysis.txt")),
+    ("dycot_think_structured", include_str!("../prompts/dycot_think_structured.txt")),
+    ("dycot_code_structured", include_str!("../prompts/dycot_code_structured.txt")),
+    ("dycot_repair_structured", include_str!("../prompts/dycot_repair_structured.txt")),
+    ("dycot_analysis_structured", include_str!("../prompts/dycot_analysis_structured.txt")),
+    ("eureka_code", include_str!("../prompts/eureka_code.txt")),
+    ("eureka_code_structured", include_str!("../prompts/eureka_code_structured.txt")),
+    ("zero_shot_code", include_str!("../prompts/zero_shot_code.txt")),
+    ("zero_shot_code_structured", include_str!("../prompts/zero_shot_code_structured.txt")),
+];
 
 /// A loaded template.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -43,11 +65,19 @@ pub struct Template {
 }
 
 impl Template {
-    /// Loads `<dir>/<method>_<role>.txt`.
+    /// Loads `<dir>/<method>_<role>.txt`; a file that does not exist falls back to the
+    /// built-in copy of that template, if there is one.
     pub fn load(dir: &Path, method: &str, role: &str) -> Result<Self, PromptError> {
         let name = format!("{method}_{role}");
         let path = dir.join(format!("{name}.txt"));
-        let text = std::fs::read_to_string(&path).map_err(|e| PromptError::Read { path: path.display().to_string(), detail: e.to_string() })?;
+        let text = match std::fs::read_to_string(&path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => match BUILT_IN.iter().find(|(n, _)| *n == name) {
+                Some((_, t)) => t.to_string(),
+                None => return Err(PromptError::Read { path: path.display().to_string(), detail: e.to_string() }),
+            },
+            Err(e) => return Err(PromptError::Read { path: path.display().to_string(), detail: e.to_string() }),
+        };
         Ok(Template { name, text })
     }
 

@@ -158,3 +158,74 @@ pub fn eval(env_id: Option<&str>, policy_path: &Path, episodes: usize, seed: u64
 pub fn default_out(env: &str, seed: u64) -> PathBuf {
     PathBuf::from(format!("runs/train-{env}-{seed}"))
 }
+
+/// Frames of one episode of env `env` (seed `seed`) under `policy` (deterministic) or, without
+/// one, uniformly random actions; at most `max_frames` frames, evenly spaced. Returns the
+/// frames and the episode's fitness.
+pub fn render_episode(env: &'static EnvDescriptor, policy: Option<&ppo::TrainedPolicy>, seed: u64, max_frames: usize, size: (u32, u32)) -> (Vec<dycot_envs::render::Frame>, f64) {
+    use rand::{Rng, SeedableRng};
+    let (od, ad, qd) = (env.obs_dim(), env.action_dim(), env.quantity_dim());
+    let mut e = dycot_envs::make(env.id).expect("descriptor belongs to an env");
+    let (mut obs, mut q, mut act) = (vec![0f32; od], vec![0f32; qd], vec![0f32; ad]);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7e4d);
+    let every = (env.max_episode_steps as usize).div_ceil(max_frames.max(1)).max(1);
+    let draw = |e: &dyn dycot_envs::Env| {
+        let mut f = dycot_envs::render::Frame::new(size.0, size.1);
+        e.render(&mut f);
+        f
+    };
+    e.reset(Some(seed), &mut obs);
+    let mut frames = vec![draw(e.as_ref())];
+    for step in 1.. {
+        match policy {
+            Some(p) => {
+                let mut x = obs.clone();
+                p.norm.obs(&mut x);
+                let acted = p.model.act(&nalgebra::DMatrix::from_column_slice(od, 1, &x), true, &mut rng);
+                p.model.env_action(acted.actions.as_slice(), &mut act);
+            }
+            None => match env.action {
+                dycot_envs::ActionSpace::Discrete { n, .. } => act[0] = rng.random_range(0..n) as f32,
+                dycot_envs::ActionSpace::Continuous { dims } => {
+                    for (a, d) in act.iter_mut().zip(dims) {
+                        let (lo, hi) = d.range.unwrap_or((-1.0, 1.0));
+                        *a = rng.random_range(lo as f32..=hi as f32);
+                    }
+                }
+            },
+        }
+        let out = e.step(&act, &mut obs, &mut q);
+        let done = out.terminated || out.truncated;
+        if step % every == 0 || done {
+            frames.push(draw(e.as_ref()));
+        }
+        if done {
+            break;
+        }
+    }
+    (frames, e.fitness())
+}
+
+/// Runs `dycot render` (and `eval --render`): writes the GIF and, with `frames_dir`, every
+/// frame as PNG.
+pub fn render(env_id: Option<&str>, policy_path: Option<&Path>, seed: u64, out: &Path, frames_dir: Option<&Path>) -> Result<()> {
+    let policy = policy_path.map(checkpoint::load).transpose()?;
+    let id = match (&policy, env_id) {
+        (Some(p), Some(id)) if p.env != id => bail!("{} was trained on `{}`, not `{id}`", policy_path.expect("some").display(), p.env),
+        (Some(p), _) => p.env.clone(),
+        (None, Some(id)) => id.to_string(),
+        (None, None) => bail!("pass --env or --policy"),
+    };
+    let env = dycot_envs::descriptor(&id).with_context(|| format!("unknown env `{id}` (known: {})", dycot_envs::ids().join(", ")))?;
+    let size = if env.id == "cartpole" { (480, 240) } else { (360, 360) };
+    let (frames, fitness) = render_episode(env, policy.as_ref(), seed, 200, size);
+    if let Some(dir) = frames_dir {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        for (i, f) in frames.iter().enumerate() {
+            f.save_png(&dir.join(format!("frame-{i:04}.png")))?;
+        }
+    }
+    dycot_envs::render::save_gif(&frames, 4, out)?;
+    println!("{}: {} frames, episode fitness {fitness:.1} ({})", out.display(), frames.len(), if policy.is_some() { "policy" } else { "random actions" });
+    Ok(())
+}

@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 fn dycot(args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_dycot")).args(args).current_dir(env!("CARGO_MANIFEST_DIR")).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_dycot")).args(args).current_dir(std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets it")).output().unwrap();
     (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
 }
 
@@ -13,7 +13,7 @@ fn json(stdout: &str) -> serde_json::Value {
 }
 
 fn golden(name: &str) -> PathBuf {
-    let shared = std::env::var_os("DYCOT_SHARED").map(PathBuf::from).unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared"));
+    let shared = std::env::var_os("DYCOT_SHARED").map(PathBuf::from).unwrap_or_else(|| Path::new(&std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets it")).join("../shared"));
     shared.join("golden").join(name)
 }
 
@@ -176,4 +176,33 @@ fn reward_prelude_shows_the_generated_accessors() {
     let (code, out, _) = dycot(&["reward", "prelude", "--env", "cartpole", "--lang", "as"]);
     assert_eq!(code, 0);
     assert!(out.contains("pole_angle(): f32"), "{out}");
+}
+
+#[test]
+fn render_writes_a_gif_and_png_frames_and_eval_renders_a_trained_policy() {
+    let dir = std::env::temp_dir().join(format!("dycot-cli-render-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let gif = dir.join("random.gif");
+    let frames = dir.join("frames");
+    std::fs::create_dir_all(&dir).unwrap();
+    let (code, out, err) = dycot(&["render", "--env", "spacemining", "--seed", "3", "--out", gif.to_str().unwrap(), "--frames", frames.to_str().unwrap()]);
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("random actions"), "{out}");
+    assert_eq!(&std::fs::read(&gif).unwrap()[..6], b"GIF89a");
+    let pngs = std::fs::read_dir(&frames).unwrap().count();
+    assert!(pngs > 2, "{pngs}");
+    // A short training, then eval --render with its policy.
+    let run = dir.join("train");
+    let (code, _, err) = dycot(&["train", "--env", "cartpole", "--steps", "4096", "--out", run.to_str().unwrap()]);
+    assert_eq!(code, 0, "{err}");
+    let policy = run.join("policy.safetensors");
+    let trained = dir.join("trained.gif");
+    let (code, out, err) = dycot(&["eval", "--policy", policy.to_str().unwrap(), "--episodes", "2", "--render", trained.to_str().unwrap()]);
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("(policy)"), "{out}");
+    assert!(trained.is_file());
+    let (code, _, err) = dycot(&["render", "--env", "spacemining", "--policy", policy.to_str().unwrap(), "--out", trained.to_str().unwrap()]);
+    assert_eq!(code, 2);
+    assert!(err.contains("trained on `cartpole`"), "{err}");
+    std::fs::remove_dir_all(dir).unwrap();
 }

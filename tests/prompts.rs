@@ -51,3 +51,24 @@ fn a_missing_value_or_template_is_named() {
     }
     assert!(matches!(Template::load(&default_dir(), "dycot", "dance"), Err(PromptError::Read { .. })));
 }
+
+#[test]
+fn every_template_file_is_also_built_into_the_binary() {
+    let empty = std::env::temp_dir().join(format!("dycot-no-prompts-{}", std::process::id()));
+    std::fs::create_dir_all(&empty).unwrap();
+    let dir = default_dir();
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().and_then(|x| x.to_str()) != Some("txt") {
+            continue;
+        }
+        let stem = p.file_stem().unwrap().to_str().unwrap().to_string();
+        let (method, role) = if let Some(r) = stem.strip_prefix("zero_shot_") { ("zero_shot", r) } else { stem.split_once('_').unwrap() };
+        let built_in = Template::load(&empty, method, role).unwrap_or_else(|e| panic!("{stem} is not built in: {e}"));
+        assert_eq!(built_in.text, std::fs::read_to_string(&p).unwrap());
+        n += 1;
+    }
+    assert!(n >= 12, "{n}");
+    std::fs::remove_dir_all(empty).unwrap();
+}

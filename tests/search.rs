@@ -270,3 +270,41 @@ fn the_human_baseline_trains_the_builtin_reward_without_an_llm() {
     assert_ne!(curve(0), curve(1), "the seeds differ per candidate");
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+#[test]
+fn eureka_reflects_on_the_best_reward_and_zero_shot_stops_after_one_iteration() {
+    let dir = tmp("baselines");
+    let transcript = dir.join("script.jsonl");
+    let script = [
+        entry("code", "code", 0, Some(0), "alive = 1.0 - t.pole_angle().abs()\n"),
+        entry("code", "code", 0, Some(1), "lean = t.pole_angle()\n"),
+        entry("code", "code", 1, Some(0), "alive = 1.0 - t.pole_angle().abs() * 2.0\n"),
+        entry("code", "code", 1, Some(1), "alive = 0.5\n"),
+    ];
+    std::fs::write(&transcript, script.iter().map(|e| format!("{e}\n")).collect::<String>()).unwrap();
+    let mut cfg = small(2, 2);
+    cfg.llm.backend = BackendKind::Replay;
+    cfg.llm.replay = Some(transcript.clone());
+    cfg.search.mode = ModeChoice::Structured;
+    cfg.search.method = Method::Eureka;
+    let out = dir.join("eureka");
+    let s = run(cfg.clone(), &out, false);
+    assert_eq!(s.iterations.len(), 2);
+    assert!(s.iterations.iter().all(|it| it.temperature == 1.0 && !it.models.contains_key("think")), "fixed temperature, no Think");
+    assert!(s.temperature.trace().is_empty(), "no temperature controller");
+    let calls: Vec<Value> = std::fs::read_to_string(out.join("transcript.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let second = calls.iter().find(|c| c["iteration"] == 1).unwrap();
+    let prompt = second["messages"][0]["content"].as_str().unwrap();
+    assert!(prompt.contains("We trained a policy on this reward") && prompt.contains("fitness: ["), "{prompt}");
+    assert!(calls.iter().all(|c| c["model"] == "qwen2.5-coder:7b"), "one model");
+
+    let mut zs = cfg;
+    zs.search.method = Method::ZeroShot;
+    zs.search.iterations = 5;
+    zs.search.fixed_temperature = Some(0.3);
+    let s = run(zs, &dir.join("zero-shot"), false);
+    assert_eq!(s.iterations.len(), 1, "zero-shot does not iterate");
+    assert_eq!(s.iterations[0].temperature, 0.3);
+    assert!(s.iterations[0].analysis.is_none());
+    std::fs::remove_dir_all(dir).unwrap();
+}

@@ -176,11 +176,14 @@ pub fn rust() -> Result<RustToolchain, String> {
         .clone()
 }
 
-/// The guest SDK directory: `$DYCOT_GUEST_SDK`, else the one in this source tree.
+/// The guest SDK directory: `$DYCOT_GUEST_SDK`, else `guest-sdk/` in the current directory or
+/// one of its parents (a checkout), else the source tree this crate was built from.
 pub fn guest_sdk_dir() -> PathBuf {
-    std::env::var_os("DYCOT_GUEST_SDK")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../guest-sdk"))
+    if let Some(p) = std::env::var_os("DYCOT_GUEST_SDK") {
+        return PathBuf::from(p);
+    }
+    let from_cwd = std::env::current_dir().ok().and_then(|d| d.ancestors().map(|a| a.join("guest-sdk")).find(|g| g.join("ABI.md").is_file()));
+    from_cwd.unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../guest-sdk"))
 }
 
 fn asc_candidates() -> Vec<(String, PathBuf)> {

@@ -8,6 +8,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::descriptor::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
+use crate::render::Frame;
 use crate::env::{Env, StepOutcome};
 
 const GRAVITY: f64 = 9.8;
@@ -144,5 +145,23 @@ impl Env for CartPole {
 
     fn elapsed_steps(&self) -> u32 {
         self.steps
+    }
+
+    fn render(&self, f: &mut Frame) {
+        let [x, _, theta, _] = self.state;
+        let (x, theta) = (x as f32, theta as f32);
+        f.clear([255, 255, 255]);
+        f.view(-3.0, 3.0, -0.6, 1.8);
+        let track = X_THRESHOLD as f32;
+        f.line((-track - 0.3, 0.0), (track + 0.3, 0.0), 0.02, [0, 0, 0]);
+        for edge in [-track, track] {
+            f.line((edge, -0.1), (edge, 0.1), 0.02, [200, 60, 60]);
+        }
+        f.rect(x, 0.0, 0.5, 0.3, 0.0, [40, 40, 40]);
+        // The pole: length 2 * LENGTH, leaning right for positive theta.
+        let len = 2.0 * LENGTH as f32;
+        let (tip_x, tip_y) = (x + len * theta.sin(), 0.15 + len * theta.cos());
+        f.line((x, 0.15), (tip_x, tip_y), 0.1, [202, 152, 101]);
+        f.circle(x, 0.15, 0.05, [129, 132, 203]);
     }
 }

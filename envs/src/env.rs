@@ -1,6 +1,7 @@
 //! The environment interface and the vectorised runner.
 
 use crate::descriptor::EnvDescriptor;
+use crate::render::Frame;
 
 /// What one `step` returns besides the observation and quantities it writes.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -31,6 +32,9 @@ pub trait Env: Send {
 
     /// Steps taken in the current episode.
     fn elapsed_steps(&self) -> u32;
+
+    /// Draws the current state into `frame` (sets its view; any size works).
+    fn render(&self, frame: &mut Frame);
 }
 
 /// One transition of a vectorised step, as seen by reward code.
@@ -65,6 +69,7 @@ pub struct VecEnv {
     /// Fitness of each episode finished during the last step, with its env index.
     pub finished: Vec<(usize, f64)>,
     starts: Vec<bool>,
+    pool: Option<rayon::ThreadPool>,
 }
 
 impl VecEnv {
@@ -82,6 +87,7 @@ impl VecEnv {
             flags: vec![TransitionFlags { episode_start: true, terminated: false, truncated: false }; n],
             finished: Vec::new(),
             starts: vec![true; n],
+            pool: None,
             envs,
         };
         let od = d.obs_dim();
@@ -106,29 +112,67 @@ impl VecEnv {
         self.descriptor
     }
 
+    /// Steps the envs on `threads` worker threads (1 = on the caller's thread, the default).
+    /// Results are identical to sequential stepping; it pays when a step costs microseconds
+    /// (physics envs) or there are many envs.
+    pub fn with_threads(mut self, threads: usize) -> Self {
+        self.pool = (threads > 1).then(|| rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("a thread pool"));
+        self
+    }
+
     /// Steps every env with its slice of `actions` (row-major, `action_dim` per env).
     pub fn step(&mut self, actions: &[f32]) {
         let d = self.descriptor;
         let (od, ad, qd) = (d.obs_dim(), d.action_dim(), d.quantity_dim());
         assert_eq!(actions.len(), self.envs.len() * ad, "one action per env");
         self.finished.clear();
-        for (i, env) in self.envs.iter_mut().enumerate() {
-            let next = &mut self.next_obs[i * od..(i + 1) * od];
-            let out = env.step(&actions[i * ad..(i + 1) * ad], next, &mut self.quantities[i * qd..(i + 1) * qd]);
-            self.rewards[i] = out.reward;
-            self.flags[i] = TransitionFlags {
-                episode_start: self.starts[i],
-                terminated: out.terminated,
-                truncated: out.truncated && !out.terminated,
-            };
+        let one = |(((((env, start), act), next), q), obs): (((((&mut Box<dyn Env>, &mut bool), &[f32]), &mut [f32]), &mut [f32]), &mut [f32])| {
+            let out = env.step(act, next, q);
+            let flags = TransitionFlags { episode_start: *start, terminated: out.terminated, truncated: out.truncated && !out.terminated };
             let done = out.terminated || out.truncated;
+            let fitness = done.then(|| env.fitness());
             if done {
-                self.finished.push((i, env.fitness()));
-                env.reset(None, &mut self.obs[i * od..(i + 1) * od]);
+                env.reset(None, obs);
             } else {
-                self.obs[i * od..(i + 1) * od].copy_from_slice(next);
+                obs.copy_from_slice(next);
             }
-            self.starts[i] = done;
+            *start = done;
+            (out.reward, flags, fitness)
+        };
+        let results: Vec<(f64, TransitionFlags, Option<f64>)> = match &self.pool {
+            None => self
+                .envs
+                .iter_mut()
+                .zip(self.starts.iter_mut())
+                .zip(actions.chunks(ad))
+                .zip(self.next_obs.chunks_mut(od))
+                .zip(self.quantities.chunks_mut(qd.max(1)).chain(std::iter::repeat_with(|| &mut [][..])))
+                .zip(self.obs.chunks_mut(od))
+                .map(one)
+                .collect(),
+            Some(pool) => {
+                use rayon::prelude::*;
+                let (envs, starts, next_obs, quantities, obs) = (&mut self.envs, &mut self.starts, &mut self.next_obs, &mut self.quantities, &mut self.obs);
+                let n = envs.len();
+                let mut qs: Vec<&mut [f32]> = if qd == 0 { (0..n).map(|_| &mut [][..]).collect() } else { quantities.chunks_mut(qd).collect() };
+                pool.install(|| {
+                    envs.par_iter_mut()
+                        .zip(starts.par_iter_mut())
+                        .zip(actions.par_chunks(ad))
+                        .zip(next_obs.par_chunks_mut(od))
+                        .zip(qs.par_iter_mut().map(|q| &mut **q))
+                        .zip(obs.par_chunks_mut(od))
+                        .map(one)
+                        .collect()
+                })
+            }
+        };
+        for (i, (reward, flags, fitness)) in results.into_iter().enumerate() {
+            self.rewards[i] = reward;
+            self.flags[i] = flags;
+            if let Some(f) = fitness {
+                self.finished.push((i, f));
+            }
         }
     }
 }

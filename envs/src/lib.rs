@@ -2,7 +2,8 @@
 //!
 //! This crate owns the [`Env`] trait, the vectorised runner [`VecEnv`], each environment's
 //! dynamics, its [`EnvDescriptor`] (the single source of truth that reward accessors, prompts
-//! and tools are generated from) and replay of reference trajectories ([`golden`]). It knows
+//! and tools are generated from), replay of reference trajectories ([`golden`]) and rendering
+//! to PNG frames and GIF animations ([`render`]). It knows
 //! nothing about WebAssembly, PPO or LLMs.
 
 #![warn(missing_docs)]
@@ -11,6 +12,7 @@ pub mod cartpole;
 pub mod descriptor;
 pub mod env;
 pub mod golden;
+pub mod render;
 pub mod spacemining;
 
 pub use descriptor::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};

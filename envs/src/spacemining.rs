@@ -14,6 +14,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::descriptor::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
+use crate::render::Frame;
 use crate::env::{Env, StepOutcome};
 
 const MAX_STEPS: u32 = 2000;
@@ -525,5 +526,36 @@ impl Env for SpaceMining {
 
     fn elapsed_steps(&self) -> u32 {
         self.steps
+    }
+
+    fn render(&self, f: &mut Frame) {
+        let s = &self.s;
+        let g = GRID as f32;
+        f.clear([8, 10, 28]);
+        f.view(-2.0, g + 2.0, -2.0, g + 2.0);
+        f.polygon(&[(0.0, 0.0), (g, 0.0), (g, g), (0.0, g)], [16, 20, 48]);
+        let p = |v: [f64; 2]| (v[0] as f32, v[1] as f32);
+        let home = p(MOTHERSHIP);
+        f.ring(home.0, home.1, DELIVERY_RANGE as f32, 0.2, [60, 90, 160]);
+        f.circle(home.0, home.1, 3.0, [90, 140, 255]);
+        for (a, r) in s.asteroids.iter().zip(&s.resources) {
+            let (x, y) = p(*a);
+            let share = (*r / MAX_RESOURCE_FOR_SCORE).clamp(0.0, 1.0) as f32;
+            let shade = if *r < DEPLETED { [90, 90, 90] } else { [200, (120.0 + 100.0 * share) as u8, 40] };
+            f.circle(x, y, 0.8 + 1.2 * share, shade);
+        }
+        for o in &s.obstacles {
+            let (x, y) = p(*o);
+            f.circle(x, y, COLLISION_RANGE as f32, [220, 50, 50]);
+        }
+        let (ax, ay) = p(s.position);
+        f.ring(ax, ay, OBSERVATION_RADIUS as f32, 0.15, [60, 60, 90]);
+        f.ring(ax, ay, MINING_RANGE as f32, 0.15, [70, 120, 70]);
+        f.circle(ax, ay, 1.2, [240, 240, 240]);
+        // Energy (green) and inventory (yellow) bars along the top edge.
+        let e = (s.energy / FULL_ENERGY).clamp(0.0, 1.0) as f32;
+        let inv = (s.inventory / MAX_INVENTORY).clamp(0.0, 1.0) as f32;
+        f.rect(e * g / 2.0, g + 1.2, e * g, 0.8, 0.0, [60, 200, 90]);
+        f.rect(g - inv * g / 2.0, g + 1.2, inv * g, 0.8, 0.0, [230, 200, 50]);
     }
 }

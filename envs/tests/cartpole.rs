@@ -6,7 +6,7 @@ use dycot_envs::{golden, Env, VecEnv};
 fn golden_dir() -> PathBuf {
     match std::env::var_os("DYCOT_SHARED") {
         Some(p) => PathBuf::from(p).join("golden"),
-        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/golden"),
+        None => PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets it")).join("../../shared/golden"),
     }
 }
 

@@ -4,7 +4,7 @@ use dycot_envs::spacemining::SpaceMining;
 use dycot_envs::{golden, Env};
 
 fn golden_file(name: &str) -> String {
-    let dir = std::env::var_os("DYCOT_SHARED").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
+    let dir = std::env::var_os("DYCOT_SHARED").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets it")).join("../../shared"));
     std::fs::read_to_string(dir.join("golden").join(name)).unwrap()
 }
 
