@@ -258,7 +258,8 @@ pub struct CompareRow {
     pub success_rate: Option<f64>,
     /// Table 1: early success rate (mean over the first half of the checkpoints).
     pub early_success_rate: Option<f64>,
-    /// Table 1: late-stage gain, final fitness minus fitness at the middle checkpoint.
+    /// Table 1: late-stage gain, final fitness minus fitness at the middle checkpoint
+    /// (index (n − 1) / 2 of n).
     pub late_stage_gain: Option<f64>,
     /// Table 2/3 over every trained candidate: average fitness.
     pub avg_fitness: Option<f64>,
@@ -287,7 +288,7 @@ pub fn compare_row(dir: &Path) -> Result<CompareRow> {
     let curve = best.and_then(|b| b.train.as_ref()).map(|t| t.curve.clone()).unwrap_or_default();
     let half = curve.len() / 2;
     let early = (half > 0).then(|| curve[..half].iter().map(|p| p.success_rate).sum::<f64>() / half as f64);
-    let late = (curve.len() >= 2).then(|| curve[curve.len() - 1].fitness_mean - curve[half.min(curve.len() - 1)].fitness_mean);
+    let late = (curve.len() >= 2).then(|| curve[curve.len() - 1].fitness_mean - curve[(curve.len() - 1) / 2].fitness_mean);
     Ok(CompareRow {
         run: dir.display().to_string(),
         env: state.env.clone(),
