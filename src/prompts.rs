@@ -39,20 +39,15 @@ pub fn default_dir() -> PathBuf {
     from_cwd.unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("prompts"))
 }
 
+macro_rules! built_in {
+    ($($name:literal),* $(,)?) => { &[$(($name, include_str!(concat!("../prompts/", $name, ".txt")))),*] };
+}
+
 /// The templates shipped in `prompts/`, built into the binary as the fallback.
-const BUILT_IN: &[(&str, &str)] = &[
-    ("dycot_think", include_str!("../prompts/dycot_think.txt")),
-    ("dycot_code", include_str!("../prompts/dycot_code.txt")),
-    ("dycot_repair", include_str!("../prompts/dycot_repair.txt")),
-    ("dycot_analysis", include_str!("../prompts/dycot_analysis.txt")),
-    ("dycot_think_structured", include_str!("../prompts/dycot_think_structured.txt")),
-    ("dycot_code_structured", include_str!("../prompts/dycot_code_structured.txt")),
-    ("dycot_repair_structured", include_str!("../prompts/dycot_repair_structured.txt")),
-    ("dycot_analysis_structured", include_str!("../prompts/dycot_analysis_structured.txt")),
-    ("eureka_code", include_str!("../prompts/eureka_code.txt")),
-    ("eureka_code_structured", include_str!("../prompts/eureka_code_structured.txt")),
-    ("zero_shot_code", include_str!("../prompts/zero_shot_code.txt")),
-    ("zero_shot_code_structured", include_str!("../prompts/zero_shot_code_structured.txt")),
+const BUILT_IN: &[(&str, &str)] = built_in![
+    "dycot_think", "dycot_code", "dycot_repair", "dycot_analysis",
+    "dycot_think_structured", "dycot_code_structured", "dycot_repair_structured", "dycot_analysis_structured",
+    "eureka_code", "eureka_code_structured", "zero_shot_code", "zero_shot_code_structured",
 ];
 
 /// A loaded template.

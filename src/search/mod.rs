@@ -286,6 +286,31 @@ pub struct Candidate {
 }
 
 impl Candidate {
+    /// A candidate with no attempt yet.
+    pub fn new(iteration: u32, index: u32, origin: &str, mode: Mode, model: &str, temperature: f64) -> Self {
+        Candidate {
+            iteration,
+            index,
+            origin: origin.into(),
+            mode,
+            model: model.into(),
+            temperature,
+            lines: None,
+            attempts: Vec::new(),
+            snippet: None,
+            wasm_hash: None,
+            components: Vec::new(),
+            train: None,
+        }
+    }
+
+    /// Records that `source` passed the sandbox checks as module `hash` with `components`.
+    fn accept(&mut self, source: String, (hash, components): (String, Vec<String>)) {
+        self.snippet = Some(source);
+        self.wasm_hash = Some(hash);
+        self.components = components;
+    }
+
     /// Passed the sandbox checks (possibly after repair).
     pub fn usable(&self) -> bool {
         self.snippet.is_some()
@@ -630,22 +655,7 @@ impl Search {
             saved.3
         } else {
             let cands = match method {
-                Method::Human => (0..self.cfg.search.candidates)
-                    .map(|j| Candidate {
-                        iteration: k,
-                        index: j,
-                        origin: "builtin".into(),
-                        mode,
-                        model: "builtin".into(),
-                        temperature: 0.0,
-                        lines: None,
-                        attempts: Vec::new(),
-                        snippet: None,
-                        wasm_hash: None,
-                        components: Vec::new(),
-                        train: None,
-                    })
-                    .collect(),
+                Method::Human => (0..self.cfg.search.candidates).map(|j| Candidate::new(k, j, "builtin", mode, "builtin", 0.0)).collect(),
                 _ => self.generate(k, temperature, mode, &mut models, &mut it).await?,
             };
             self.dir.write_json(&cand_path, &(&models, &it.plan, &it.analysis_content, &cands))?;
@@ -813,20 +823,10 @@ impl Search {
     }
 
     fn seed_candidate(&self, k: u32, a: &AnalysisOut, src: String, temperature: f64, mode: Mode) -> Candidate {
-        Candidate {
-            iteration: k,
-            index: 0,
-            origin: "analysis".into(),
-            mode,
-            model: a.model.clone(),
-            temperature,
-            lines: a.improved_lines.clone(),
-            attempts: vec![Attempt { by: format!("analysis:{}", a.model), answer: a.text.clone(), source: src, error_kind: None, error: None }],
-            snippet: None,
-            wasm_hash: None,
-            components: Vec::new(),
-            train: None,
-        }
+        let mut c = Candidate::new(k, 0, "analysis", mode, &a.model, temperature);
+        c.lines = a.improved_lines.clone();
+        c.attempts.push(Attempt { by: format!("analysis:{}", a.model), answer: a.text.clone(), source: src, error_kind: None, error: None });
+        c
     }
 
     async fn think(&self, k: u32, model: &str, temperature: f64, mode: Mode, env_values: &BTreeMap<&'static str, String>) -> (Option<Plan>, Option<String>) {
@@ -1112,20 +1112,7 @@ impl Ctx {
 
     /// One fresh candidate: Code, then checks and repairs.
     async fn candidate(self: Arc<Self>, job: CodeJob) -> Candidate {
-        let mut c = Candidate {
-            iteration: job.k,
-            index: job.j,
-            origin: "code".into(),
-            mode: job.mode,
-            model: job.model.clone(),
-            temperature: job.temperature,
-            lines: None,
-            attempts: Vec::new(),
-            snippet: None,
-            wasm_hash: None,
-            components: Vec::new(),
-            train: None,
-        };
+        let mut c = Candidate::new(job.k, job.j, "code", job.mode, &job.model, job.temperature);
         let answer = match self.code_request(&job, job.mode) {
             Ok(req) => self.client().complete(&req).await.map(|r| r.text).map_err(|e| e.to_string()),
             Err(e) => Err(e),
@@ -1154,10 +1141,8 @@ impl Ctx {
     async fn check_and_repair(self: Arc<Self>, mut c: Candidate, job: &CodeJob) -> Candidate {
         let source = c.attempts.last().map(|a| a.source.clone()).unwrap_or_default();
         match self.sandbox_check(source.clone()).await {
-            Ok((hash, comps)) => {
-                c.snippet = Some(source);
-                c.wasm_hash = Some(hash);
-                c.components = comps;
+            Ok(module) => {
+                c.accept(source, module);
                 self.finish(c)
             }
             Err(f) => {
@@ -1233,10 +1218,8 @@ impl Ctx {
                     }
                     c.attempts.push(Attempt { by: format!("repair:{model}"), answer: text, source: source.clone(), error_kind: None, error: None });
                     match self.sandbox_check(source.clone()).await {
-                        Ok((hash, comps)) => {
-                            c.snippet = Some(source);
-                            c.wasm_hash = Some(hash);
-                            c.components = comps;
+                        Ok(module) => {
+                            c.accept(source, module);
                             return self.finish(c);
                         }
                         Err(f) => {
@@ -1261,11 +1244,7 @@ impl Ctx {
                             c.lines = lines;
                             c.attempts.push(Attempt { by: format!("code:{}", job.model), answer: r.text, source: source.clone(), error_kind: None, error: None });
                             match self.sandbox_check(source.clone()).await {
-                                Ok((hash, comps)) => {
-                                    c.snippet = Some(source);
-                                    c.wasm_hash = Some(hash);
-                                    c.components = comps;
-                                }
+                                Ok(module) => c.accept(source, module),
                                 Err(f) => {
                                     let a = c.attempts.last_mut().expect("just pushed");
                                     a.error_kind = Some(f.kind);
