@@ -217,7 +217,11 @@ pub fn render(env_id: Option<&str>, policy_path: Option<&Path>, seed: u64, out: 
         (None, None) => bail!("pass --env or --policy"),
     };
     let env = dycot_envs::descriptor(&id).with_context(|| format!("unknown env `{id}` (known: {})", dycot_envs::ids().join(", ")))?;
-    let size = if env.id == "cartpole" { (480, 240) } else { (360, 360) };
+    let size = match env.id {
+        "cartpole" => (480, 240),
+        "bipedal_walker" => (480, 320),
+        _ => (360, 360),
+    };
     let (frames, fitness) = render_episode(env, policy.as_ref(), seed, 200, size);
     if let Some(dir) = frames_dir {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;

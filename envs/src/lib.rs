@@ -8,6 +8,7 @@
 
 #![warn(missing_docs)]
 
+pub mod bipedal;
 pub mod cartpole;
 pub mod descriptor;
 pub mod env;
@@ -20,7 +21,7 @@ pub use env::{Env, StepOutcome, TransitionFlags, VecEnv};
 
 /// Descriptors of every environment, in a stable order.
 pub fn all() -> &'static [&'static EnvDescriptor] {
-    static ALL: [&EnvDescriptor; 2] = [&cartpole::DESCRIPTOR, &spacemining::DESCRIPTOR];
+    static ALL: [&EnvDescriptor; 3] = [&cartpole::DESCRIPTOR, &spacemining::DESCRIPTOR, &bipedal::DESCRIPTOR];
     &ALL
 }
 
@@ -34,6 +35,7 @@ pub fn make(id: &str) -> Option<Box<dyn Env>> {
     match id {
         "cartpole" => Some(Box::new(cartpole::CartPole::new())),
         "spacemining" => Some(Box::new(spacemining::SpaceMining::new())),
+        "bipedal_walker" => Some(Box::new(bipedal::BipedalWalker::new())),
         _ => None,
     }
 }
