@@ -8,6 +8,7 @@
 
 #![warn(missing_docs)]
 
+pub mod ant;
 pub mod bipedal;
 pub mod cartpole;
 pub mod descriptor;
@@ -21,7 +22,7 @@ pub use env::{Env, StepOutcome, TransitionFlags, VecEnv};
 
 /// Descriptors of every environment, in a stable order.
 pub fn all() -> &'static [&'static EnvDescriptor] {
-    static ALL: [&EnvDescriptor; 3] = [&cartpole::DESCRIPTOR, &spacemining::DESCRIPTOR, &bipedal::DESCRIPTOR];
+    static ALL: [&EnvDescriptor; 4] = [&cartpole::DESCRIPTOR, &spacemining::DESCRIPTOR, &bipedal::DESCRIPTOR, &ant::DESCRIPTOR];
     &ALL
 }
 
@@ -36,6 +37,7 @@ pub fn make(id: &str) -> Option<Box<dyn Env>> {
         "cartpole" => Some(Box::new(cartpole::CartPole::new())),
         "spacemining" => Some(Box::new(spacemining::SpaceMining::new())),
         "bipedal_walker" => Some(Box::new(bipedal::BipedalWalker::new())),
+        "ant" => Some(Box::new(ant::Ant::new())),
         _ => None,
     }
 }
