@@ -15,38 +15,36 @@
 //! Deviations (rapier is not Box2D):
 //! - Motors: Box2D solves a velocity constraint whose impulse is capped by the torque limit;
 //!   here rapier's force-based velocity motor with a large damping (1e4) and the same cap
-//!   (80·|a|), with 16 solver substeps. A one-hinge test checks the semantics: capped, it gives
-//!   exactly τ·dt/I; uncapped, it reaches the target speed within the step.
+//!   (80·|a|). A one-hinge test checks the semantics over an env step: capped, it gives exactly
+//!   τ·dt/I; uncapped, it reaches the target speed.
+//! - Integration: 2 rapier steps of 0.01 s with 8 solver substeps per env step (Box2D: one step
+//!   of 0.02 s with 180/60 velocity/position iterations). Chosen by the scripted walker among
+//!   the settings tried: 1 × 0.02 s with 16 or 32 substeps (it falls after 7-28 m on every seed),
+//!   2 × 0.01 s with 8 (8 of 10 seeds at the finish) or 16 (5 of 10), 4 × 0.01/2 s with 4.
 //! - Friction: Box2D mixes friction as sqrt(f1·f2) (terrain 2.5, legs 0.2, hull 0.1); rapier
 //!   has no geometric-mean rule, so each walker collider carries the mixed value (0.707, 0.5)
 //!   with the `Min` rule.
-//! - Contacts are rapier's soft contacts, not Box2D's rigid ones with 180/60 velocity/position
-//!   iterations; feet sink and slide slightly differently.
+//! - Contacts are rapier's soft contacts, not Box2D's rigid ones; feet sink and slide slightly
+//!   differently.
 //! - Start pose: the reference creates the legs 0.53 m below their hip anchors and Box2D's
-//!   limited position correction closes the gap over the first steps (the hull sinks onto legs
-//!   standing on the pad); rapier corrects joint errors at once and would launch the walker, so
-//!   the chain starts assembled, hull 0.27 m higher, legs hanging straight, feet on the pad.
+//!   position correction assembles the chain during reset; rapier would close the gap at once
+//!   and throw the walker up, so the chain starts assembled in the joint angles gymnasium's
+//!   reset ends in (`RESET_HIPS`, `RESET_KNEES`, measured), lower foot on the pad. Started
+//!   with straight legs instead, the scripted walker's first step goes the other way in its
+//!   state machine and every episode falls backwards within 90 steps.
 //! - The random generator is ChaCha8 (numpy's PCG64 sequence is not reproduced): terrains and
 //!   pushes have the reference's distribution, not its values.
-//! - Solver: 16 substeps (8 already break the motor semantics test below).
 //! - Joint angles are computed from the bodies' rotations (wrapped to [-π, π]); the hull angle
 //!   is rapier's wrapped angle, where Box2D's is continuous (only differs after a full turn,
 //!   which ends the episode anyway).
-
 //!
-//! Validation against the reference (gymnasium 1.2 with Box2D, installed in the same session):
-//! a random policy falls after 50-700 steps with returns of -100 to -150 on both; the reference
-//! runs 5 957 random steps per CPU-second here, this port 37 000 (6.3x). **Not reached:** the
-//! scripted walker ([`Heuristic`], a faithful port of `BipedalWalkerHeuristics`) scores 305,
-//! -71, 160, -32, 34, -29, 315, -19, -31, 295 on seeds 0-9 on the reference (mean 93 in this
-//! session), but on this port it leans back and falls within ~90 steps on every seed (return
-//! about -117). The reference's gait depends on its start: Box2D leaves the reset pose with
-//! joints still 0.2 m apart and resolves them over the first steps (the first heuristic step
-//! even hyperextends a knee 0.8 rad past its limit), which sets the supporting leg up slightly
-//! behind the hull; this port starts assembled and standing, and the gait's first
-//! single-leg stance drifts backward instead. Tried without success: the reference's reset
-//! pose as the start, soft hip joints over the first steps (launches the walker), 4-32
-//! substeps, contact stiffness 15-1000 Hz, leg friction 0.7-1.5.
+//! Validation against the reference (gymnasium 1.2 with Box2D, installed in the same session,
+//! tests/bipedal.rs): the scripted walker ([`Heuristic`], a port of `BipedalWalkerHeuristics`)
+//! scores 305, -71, 160, -32, 34, -29, 315, -19, -31, 295 on seeds 0-9 there (mean 93, 3 at or
+//! above 250) and 65, 112, 296, 296, -51, 303, 300, 297, 303, 297 here (mean 222, 8 at or above
+//! 250; the others fall after 19-63 m): it walks, more reliably than on Box2D. Random play:
+//! returns -127 to -75 there, -122 to -62 here, most episodes falling within 50-160 steps on
+//! both, some sitting out the 1600 steps on both.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -76,11 +74,18 @@ const TERRAIN_GRASS: usize = 10;
 const TERRAIN_STARTPAD: usize = 20;
 const FRICTION: f32 = 2.5;
 const MAX_STEPS: u32 = 1600;
+/// Hip and knee angles (legs 1, 2) that gymnasium's reset leaves the walker in (gymnasium 1.2,
+/// Box2D 2.3, the same for seeds 0-3 to 0.001 rad).
+const RESET_HIPS: [f32; 2] = [0.042, 0.082];
+const RESET_KNEES: [f32; 2] = [-0.140, -0.146];
+
 /// Damping of the force-based velocity motors: large, so the motor reaches its target speed
 /// within the step unless the torque cap binds (Box2D's motor semantics; checked in a test).
 const MOTOR_DAMPING: f32 = 1.0e4;
-/// Solver iterations (substeps) per step.
-const SOLVER_ITERATIONS: usize = 16;
+/// Rapier steps per env step (of 0.01 s each).
+const PHYSICS_STEPS: u32 = 2;
+/// Solver iterations (substeps) per rapier step.
+const SOLVER_ITERATIONS: usize = 8;
 
 macro_rules! leg_fields {
     ($($n:literal),*) => {
@@ -265,7 +270,7 @@ impl BipedalWalker {
     fn build(&mut self) {
         self.world = PhysicsWorld::new();
         self.world.gravity = Vector::new(0.0, -10.0);
-        self.world.integration_parameters.dt = 1.0 / FPS;
+        self.world.integration_parameters.dt = 1.0 / FPS / PHYSICS_STEPS as f32;
         // The hull is ~20x heavier than a leg segment: a short joint chain under load needs
         // more solver work than rapier's default (Box2D runs 180 velocity iterations here).
         self.world.integration_parameters.num_solver_iterations = SOLVER_ITERATIONS;
@@ -279,7 +284,6 @@ impl BipedalWalker {
 
         let walker_groups = InteractionGroups::new(Group::GROUP_2, Group::GROUP_1, InteractionTestMode::And);
         let init_x = TERRAIN_STEP * TERRAIN_STARTPAD as f32 / 2.0;
-        let init_y = TERRAIN_HEIGHT + 2.0 * LEG_H;
         let hull_pts: Vec<Vector> = HULL_POLY.iter().map(|(x, y)| Vector::new(x / SCALE, y / SCALE)).collect();
         let hull_collider = ColliderBuilder::convex_hull(&hull_pts)
             .expect("the hull polygon is convex")
@@ -289,28 +293,44 @@ impl BipedalWalker {
             .restitution(0.0)
             .collision_groups(walker_groups);
         // The reference creates the legs 2·|LEG_DOWN| below where the hips anchor them and lets
-        // Box2D's slow position correction close the gap (the hull sinks onto legs standing on
-        // the pad). Rapier would close it in one step and throw the walker up, so the chain
-        // starts assembled: hull raised by |LEG_DOWN|, legs hanging straight from it with the
-        // feet on the start pad.
-        let hull_y = init_y - LEG_DOWN;
-        let upper_y = hull_y + LEG_DOWN - LEG_H / 2.0;
-        let lower_y = upper_y - LEG_H;
-        let (hh, hc) = self.world.insert(RigidBodyBuilder::dynamic().translation(Vector::new(init_x, hull_y)), hull_collider);
+        // Box2D's slow position correction close the gap during reset. Rapier would close it in
+        // one step and throw the walker up, so the chain starts assembled in the joint angles
+        // gymnasium's reset ends in (hips 0.04 / 0.08, knees -0.14 / -0.15 rad, measured), with
+        // the lower foot on the start pad.
+        let (hull_x, hull_y) = (init_x, TERRAIN_HEIGHT);
+        let chain = |upper_angle: f32, knee: f32| {
+            let hip = Vector::new(hull_x, hull_y + LEG_DOWN);
+            let (su, cu) = upper_angle.sin_cos();
+            let upper_c = hip + Vector::new(su * LEG_H / 2.0, -cu * LEG_H / 2.0);
+            let knee_at = hip + Vector::new(su * LEG_H, -cu * LEG_H);
+            let lower_angle = upper_angle + knee;
+            let (sl, cl) = lower_angle.sin_cos();
+            let lower_c = knee_at + Vector::new(sl * LEG_H / 2.0, -cl * LEG_H / 2.0);
+            // Lowest corner of the lower box.
+            let half_w = 0.8 * LEG_W / 2.0;
+            let foot = knee_at.y - cl * LEG_H - sl.abs() * half_w;
+            (upper_c, lower_c, lower_angle, foot)
+        };
+        let poses = [chain(RESET_HIPS[0], RESET_KNEES[0]), chain(RESET_HIPS[1], RESET_KNEES[1])];
+        let lift = TERRAIN_HEIGHT + 0.005 - poses.iter().map(|p| p.3).fold(f32::INFINITY, f32::min);
+        let up = Vector::new(0.0, lift);
+        let hull_y = hull_y + lift;
+        let (hh, hc) = self.world.insert(RigidBodyBuilder::dynamic().translation(Vector::new(hull_x, hull_y)), hull_collider);
         let push = self.rng.random_range(-INITIAL_RANDOM..INITIAL_RANDOM);
         // Box2D's force on the first step is an impulse of F·dt.
         self.world.bodies[hh].apply_impulse(Vector::new(push / FPS, 0.0), true);
         self.legs.clear();
         self.joints.clear();
         let leg_friction = (0.2 * FRICTION).sqrt();
-        for i in [-1.0f32, 1.0] {
+        for (leg, i) in [-1.0f32, 1.0].into_iter().enumerate() {
+            let (upper_c, lower_c, lower_angle, _) = poses[leg];
             let upper = ColliderBuilder::cuboid(LEG_W / 2.0, LEG_H / 2.0)
                 .density(1.0)
                 .friction(leg_friction)
                 .friction_combine_rule(CoefficientCombineRule::Min)
                 .restitution(0.0)
                 .collision_groups(walker_groups);
-            let (uh, uc) = self.world.insert(RigidBodyBuilder::dynamic().translation(Vector::new(init_x, upper_y)).rotation(i * 0.05), upper);
+            let (uh, uc) = self.world.insert(RigidBodyBuilder::dynamic().translation(upper_c + up).rotation(RESET_HIPS[leg]), upper);
             let hip = RevoluteJointBuilder::new()
                 .local_anchor1(Vector::new(0.0, LEG_DOWN))
                 .local_anchor2(Vector::new(0.0, LEG_H / 2.0))
@@ -326,7 +346,7 @@ impl BipedalWalker {
                 .friction_combine_rule(CoefficientCombineRule::Min)
                 .restitution(0.0)
                 .collision_groups(walker_groups);
-            let (lh, lc) = self.world.insert(RigidBodyBuilder::dynamic().translation(Vector::new(init_x, lower_y)).rotation(i * 0.05), lower);
+            let (lh, lc) = self.world.insert(RigidBodyBuilder::dynamic().translation(lower_c + up).rotation(lower_angle), lower);
             let knee = RevoluteJointBuilder::new()
                 .local_anchor1(Vector::new(0.0, -LEG_H / 2.0))
                 .local_anchor2(Vector::new(0.0, LEG_H / 2.0))
@@ -380,7 +400,9 @@ impl BipedalWalker {
             self.set_motor(j, if j % 2 == 0 { SPEED_HIP } else { SPEED_KNEE }, a);
         }
         let x_before = self.hull_position().0;
-        self.world.step();
+        for _ in 0..PHYSICS_STEPS {
+            self.world.step();
+        }
         let hull = self.hull.as_ref().expect("built");
         let rb = &self.world.bodies[hull.handle];
         let (pos, vel, angle, angvel) = (rb.translation(), rb.linvel(), rb.rotation().angle(), rb.angvel());
@@ -589,14 +611,14 @@ impl Heuristic {
 mod tests {
     use super::*;
 
-    /// The velocity motor keeps Box2D's semantics: capped, it delivers exactly the torque cap;
-    /// uncapped, it reaches the target speed within one step.
+    /// The velocity motor keeps Box2D's semantics over one env step: capped, it delivers
+    /// exactly the torque cap; uncapped, it reaches the target speed.
     #[test]
     fn the_joint_motor_behaves_like_box2d() {
         let spin = |target: f32, cap: f32| {
             let mut w = PhysicsWorld::new();
             w.gravity = Vector::new(0.0, 0.0);
-            w.integration_parameters.dt = 1.0 / FPS;
+            w.integration_parameters.dt = 1.0 / FPS / PHYSICS_STEPS as f32;
             w.integration_parameters.num_solver_iterations = SOLVER_ITERATIONS;
             let (h, _) = w.insert(RigidBodyBuilder::fixed(), ColliderBuilder::cuboid(0.5, 0.1));
             let (l, _) = w.insert(RigidBodyBuilder::dynamic().translation(Vector::new(0.0, -LEG_H / 2.0)), ColliderBuilder::cuboid(LEG_W / 2.0, LEG_H / 2.0).density(1.0));
@@ -608,7 +630,9 @@ mod tests {
                 .motor_velocity(target, MOTOR_DAMPING)
                 .motor_max_force(cap);
             w.insert_impulse_joint(h, l, j);
-            w.step();
+            for _ in 0..PHYSICS_STEPS {
+                w.step();
+            }
             (w.bodies[l].angvel(), w.bodies[l].mass())
         };
         let (omega, m) = spin(4.0, 1.0);

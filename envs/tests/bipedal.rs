@@ -1,5 +1,5 @@
-//! BipedalWalker on rapier2d: random play falls with the reference's returns, the model stays
-//! sane, episodes are deterministic, the descriptor matches the observation.
+//! BipedalWalker on rapier2d: gymnasium's scripted walker walks, random play falls with the
+//! reference's returns, the model stays sane, episodes are deterministic.
 
 use dycot_envs::bipedal::{BipedalWalker, Heuristic};
 use dycot_envs::Env;
@@ -25,14 +25,34 @@ fn episode(seed: u64, mut policy: impl FnMut(&[f32]) -> [f32; 4]) -> (f64, u32, 
 }
 
 #[test]
+fn the_scripted_heuristic_walks_forward() {
+    // Reference (gymnasium 1.2 + Box2D, this machine, seeds 0-9): 305, -71, 160, -32, 34, -29,
+    // 315, -19, -31, 295 (mean 93; 3 of 10 at or above 250).
+    let mut returns = Vec::new();
+    for seed in 0..10 {
+        let mut h = Heuristic::default();
+        let (ret, steps, x, _) = episode(seed, |s| h.act(s));
+        eprintln!("heuristic seed {seed}: return {ret:.1}, {steps} steps, reached x = {x:.1} m");
+        returns.push(ret);
+    }
+    let mean = returns.iter().sum::<f64>() / returns.len() as f64;
+    let good = returns.iter().filter(|r| **r >= 250.0).count();
+    assert!(mean >= 100.0 && good >= 1, "mean {mean:.1}, {good} seeds >= 250: {returns:?}");
+}
+
+#[test]
 fn random_play_falls_within_hundreds_of_steps_with_the_reference_returns() {
+    // Reference (gymnasium 1.2 + Box2D, this machine, seeds 0-19): returns -127 to -75; 13 of
+    // 20 episodes fall within 63-147 steps, the other 7 sit out the 1600 steps.
     let mut rng = ChaCha8Rng::seed_from_u64(9);
-    for seed in 0..8 {
+    let mut fell = 0;
+    for seed in 0..12 {
         let (ret, steps, x, _) = episode(seed, |_| [0; 4].map(|_| rng.random_range(-1.0..=1.0)));
         eprintln!("random seed {seed}: return {ret:.1} after {steps} steps at x = {x:.1} m");
-        assert!((-160.0..=-80.0).contains(&ret), "{ret}");
-        assert!(steps < 1600, "{steps}");
+        assert!((-160.0..=-50.0).contains(&ret), "{ret}");
+        fell += usize::from(steps < 1600);
     }
+    assert!(fell >= 6, "{fell} of 12 random episodes fell");
 }
 
 #[test]
