@@ -2,8 +2,9 @@
 //! thread: for each seed, the first 10-episode deterministic evaluation (every 10k steps) that
 //! reaches 475, and env steps per CPU-second including updates. Prints one JSON object.
 //!
-//! Then SpaceMining with its built-in reward for `SM_STEPS` (default 1M) steps against a
-//! uniformly random policy on the same 10 evaluation seeds.
+//! Then SpaceMining with its built-in reward for `SM_STEPS` (default 1M) steps, with the paper's
+//! settings and with observation/reward normalisation (SB3's VecNormalize), against a uniformly
+//! random policy on the same 10 evaluation seeds.
 //!
 //! `cargo run --release --example bench_ppo [-- SEEDS STEPS SM_STEPS]`
 
@@ -43,23 +44,31 @@ fn main() {
     }
     let sm_steps: u64 = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(1_000_000);
     let sm = dycot_envs::descriptor("spacemining").unwrap();
-    let cfg = PpoConfig { total_timesteps: sm_steps, ..PpoConfig::default() };
-    let random = evaluate_random(sm, cfg.eval_episodes, cfg.eval_seed);
+    let base = PpoConfig { total_timesteps: sm_steps, ..PpoConfig::default() };
+    let random = evaluate_random(sm, base.eval_episodes, base.eval_seed);
     let random_mean = random.iter().sum::<f64>() / random.len() as f64;
-    let cpu0 = cpu_seconds();
-    let (sm_report, _) = train(sm, &RewardSource::Builtin, &cfg, &mut |_, _| {}).unwrap();
-    let sm_cpu = cpu_seconds() - cpu0;
-    let last5: Vec<f64> = sm_report.curve.iter().rev().take(5).map(|p| p.fitness_mean).collect();
-    let spacemining = serde_json::json!({
-        "steps": sm_report.steps,
-        "random_policy_fitness_mean": random_mean,
-        "trained_final_fitness": sm_report.final_fitness(),
-        "trained_last5_mean_fitness": last5.iter().sum::<f64>() / last5.len() as f64,
-        "trained_best_fitness": sm_report.curve.iter().map(|p| p.fitness_mean).fold(f64::MIN, f64::max),
-        "trained_final_success_rate": sm_report.curve.last().map(|p| p.success_rate),
-        "steps_per_cpu_second": sm_report.steps as f64 / sm_cpu,
-        "curve_every_100k": sm_report.curve.iter().filter(|p| p.steps % 100_000 == 0).map(|p| [p.steps as f64, p.fitness_mean]).collect::<Vec<_>>(),
-    });
+    // Paper settings as they are, and with SB3's VecNormalize (observation and reward
+    // normalisation with running statistics).
+    let spacemining: Vec<serde_json::Value> = [("paper_settings", base.clone()), ("with_vecnormalize", PpoConfig { normalize_obs: true, normalize_reward: true, ..base.clone() })]
+        .into_iter()
+        .map(|(name, cfg)| {
+            let cpu0 = cpu_seconds();
+            let (sm_report, _) = train(sm, &RewardSource::Builtin, &cfg, &mut |_, _| {}).unwrap();
+            let sm_cpu = cpu_seconds() - cpu0;
+            let last5: Vec<f64> = sm_report.curve.iter().rev().take(5).map(|p| p.fitness_mean).collect();
+            serde_json::json!({
+                "settings": name,
+                "steps": sm_report.steps,
+                "random_policy_fitness_mean": random_mean,
+                "trained_final_fitness": sm_report.final_fitness(),
+                "trained_last5_mean_fitness": last5.iter().sum::<f64>() / last5.len() as f64,
+                "trained_best_fitness": sm_report.curve.iter().map(|p| p.fitness_mean).fold(f64::MIN, f64::max),
+                "trained_final_success_rate": sm_report.curve.last().map(|p| p.success_rate),
+                "steps_per_cpu_second": sm_report.steps as f64 / sm_cpu,
+                "curve_every_100k": sm_report.curve.iter().filter(|p| p.steps % 100_000 == 0).map(|p| [p.steps as f64, p.fitness_mean]).collect::<Vec<_>>(),
+            })
+        })
+        .collect();
     let mean_rate = runs.iter().map(|r| r["steps_per_cpu_second"].as_f64().unwrap()).sum::<f64>() / runs.len() as f64;
     println!(
         "{}",
