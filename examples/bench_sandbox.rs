@@ -232,6 +232,42 @@ fn main() {
     let (demand_t, _) = instantiate_us(false);
     let us = |d: Duration| d.as_secs_f64() * 1e6;
 
+    // Interleaved: native and each wasm configuration measured back to back in every round, the
+    // ratio taken per round and the median reported, so that drift of a shared machine between
+    // the sequential measurements above does not enter the ratio.
+    let rounds = 11;
+    let slice = total / 4;
+    let limited: Vec<(&str, RewardModule, Sandbox)> = [("fuel_and_epoch", Limits::default()), ("epoch_only", Limits { fuel_per_transition: None, ..Limits::default() })]
+        .into_iter()
+        .map(|(name, limits)| {
+            let sb = Sandbox::new(limits).unwrap();
+            (name, sb.load(&compiled, env).unwrap(), sb)
+        })
+        .collect();
+    let mut per_round: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
+    for _ in 0..rounds {
+        let t = Instant::now();
+        for _ in 0..slice / 1024 {
+            native_batch(std::hint::black_box(b.words()), stride, &mut out);
+            std::hint::black_box(&out);
+        }
+        let native_ns = t.elapsed().as_nanos() as f64 / slice as f64;
+        for (name, module, _) in &limited {
+            for n in [64usize, 1024] {
+                let mut inst = module.instantiate().unwrap();
+                let wb = batch(module, n, 1);
+                inst.evaluate(&wb).unwrap();
+                let t = Instant::now();
+                for _ in 0..slice / n {
+                    std::hint::black_box(inst.evaluate(&wb).unwrap().reward(0));
+                }
+                let ns = t.elapsed().as_nanos() as f64 / slice as f64;
+                per_round.entry(format!("{name}_batched_{n}")).or_default().push(ns / native_ns);
+            }
+        }
+    }
+    let interleaved: serde_json::Map<String, serde_json::Value> = per_round.into_iter().map(|(k, v)| (k, median(v).into())).collect();
+
     let default_1024 = wasm["fuel_and_epoch"]["batched_1024"].as_f64().unwrap();
     let epoch_1024 = wasm["epoch_only"]["batched_1024"].as_f64().unwrap();
     let report = serde_json::json!({
@@ -244,6 +280,7 @@ fn main() {
             "fuel_and_epoch": default_1024 / native,
             "epoch_only": epoch_1024 / native,
         },
+        "ratio_to_native_interleaved_median_of_11_rounds": interleaved,
         "max_abs_diff_wasm_vs_native": max_diff,
         "trivial_reward_batched_1024_ns": host_overhead,
         "assemblyscript": { "batched_1024_fuel_and_epoch_ns": as_ns, "ratio_to_native": as_ns / native, "compile_seconds": as_compile_s },
