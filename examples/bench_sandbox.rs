@@ -263,6 +263,15 @@ fn main() {
                 }
                 let ns = t.elapsed().as_nanos() as f64 / slice as f64;
                 per_round.entry(format!("{name}_batched_{n}")).or_default().push(ns / native_ns);
+                // Records written straight into guest memory (`input_mut`), as native code
+                // reads them from where they were written: no copy per call.
+                inst.input_mut(n).unwrap().copy_from_slice(wb.words());
+                let t = Instant::now();
+                for _ in 0..slice / n {
+                    std::hint::black_box(inst.evaluate_in_place(n).unwrap().reward(0));
+                }
+                let ns = t.elapsed().as_nanos() as f64 / slice as f64;
+                per_round.entry(format!("{name}_batched_{n}_in_place")).or_default().push(ns / native_ns);
             }
         }
     }

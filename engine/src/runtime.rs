@@ -509,18 +509,25 @@ impl RewardInstance {
 
     /// Computes rewards for `batch` without checking the outputs (NaN and infinities pass).
     pub fn evaluate_unchecked(&mut self, batch: &TransitionBatch) -> Result<Outputs<'_>, RewardError> {
-        if let Some(e) = &self.poisoned {
-            return Err(RewardError::Abi { detail: format!("this instance trapped earlier ({e}); instantiate the module again") });
-        }
         if batch.layout != self.shared.layout {
             return Err(RewardError::Abi { detail: "batch layout differs from the module's".into() });
         }
         let n = batch.len();
+        self.input_mut(n)?.copy_from_slice(batch.words());
+        self.run(n)
+    }
+
+    /// The guest's input buffer for `n` records (`n × stride` words, the layout of
+    /// [`TransitionBatch::push`]), growing the guest's buffers when needed: write the records
+    /// here and call [`Self::evaluate_in_place`] to skip the copy `evaluate` makes.
+    pub fn input_mut(&mut self, n: usize) -> Result<&mut [f32], RewardError> {
+        if let Some(e) = &self.poisoned {
+            return Err(RewardError::Abi { detail: format!("this instance trapped earlier ({e}); instantiate the module again") });
+        }
         let limits = self.shared.limits;
         if n > limits.max_batch {
             return Err(RewardError::Abi { detail: format!("batch of {n} exceeds the limit of {}", limits.max_batch) });
         }
-        let stride_out = self.shared.components.len() + 1;
         if n > self.capacity {
             self.arm(SETUP_FUEL);
             let r = self.reserve.call(&mut self.store, n as i32);
@@ -532,17 +539,37 @@ impl RewardInstance {
             self.output_ptr = self.call_i32("dycot_output", ())? as u32 as usize;
             self.capacity = n;
         }
-        let stride = self.shared.layout.stride();
-        let (in_bytes, out_bytes) = (n * stride * 4, n * stride_out * 4);
-        {
-            let mem = self.memory.data_mut(&mut self.store);
-            let fits = |p: usize, len: usize| p.checked_add(len).is_some_and(|e| e <= mem.len());
-            if !fits(self.input_ptr, in_bytes) || !fits(self.output_ptr, out_bytes) {
-                return Err(RewardError::Abi { detail: "guest buffers lie outside its memory".into() });
-            }
-            // wasm memory is little-endian, like every host wasmtime runs on with Cranelift here.
-            mem[self.input_ptr..self.input_ptr + in_bytes].copy_from_slice(bytemuck::cast_slice(batch.words()));
+        let (in_bytes, out_bytes) = (n * self.shared.layout.stride() * 4, n * (self.shared.components.len() + 1) * 4);
+        let (input_ptr, output_ptr) = (self.input_ptr, self.output_ptr);
+        let mem = self.memory.data_mut(&mut self.store);
+        let fits = |p: usize, len: usize| p.checked_add(len).is_some_and(|e| e <= mem.len());
+        if !fits(input_ptr, in_bytes) || !fits(output_ptr, out_bytes) {
+            return Err(RewardError::Abi { detail: "guest buffers lie outside its memory".into() });
         }
+        // wasm memory is little-endian, like every host wasmtime runs on with Cranelift here.
+        bytemuck::try_cast_slice_mut(&mut mem[input_ptr..input_ptr + in_bytes]).map_err(|_| RewardError::Abi { detail: format!("guest input buffer at {input_ptr:#x} is not 4-byte aligned") })
+    }
+
+    /// Computes rewards for the `n` records written with [`Self::input_mut`] and checks every
+    /// output is a usable number.
+    pub fn evaluate_in_place(&mut self, n: usize) -> Result<Outputs<'_>, RewardError> {
+        if n > self.capacity {
+            return Err(RewardError::Abi { detail: format!("{n} records were not written: call input_mut({n}) first") });
+        }
+        self.run(n)?;
+        let out = Outputs { data: &self.outputs, stride: self.shared.components.len() + 1 };
+        validate(&out, &self.shared.components, self.shared.limits.max_abs_output)?;
+        Ok(Outputs { data: &self.outputs, stride: out.stride })
+    }
+
+    /// Runs `dycot_compute` over the `n` records in the guest's input buffer.
+    fn run(&mut self, n: usize) -> Result<Outputs<'_>, RewardError> {
+        if let Some(e) = &self.poisoned {
+            return Err(RewardError::Abi { detail: format!("this instance trapped earlier ({e}); instantiate the module again") });
+        }
+        let limits = self.shared.limits;
+        let stride_out = self.shared.components.len() + 1;
+        let out_bytes = n * stride_out * 4;
         let budget = limits.fuel_per_transition.map(|f| f.saturating_mul(n as u64).saturating_add(10_000));
         self.arm(budget.unwrap_or(0));
         let rc = match self.compute.call(&mut self.store, n as i32) {
@@ -554,7 +581,9 @@ impl RewardInstance {
             return Err(RewardError::Abi { detail: format!("dycot_compute returned {rc}") });
         }
         let mem = self.memory.data(&self.store);
-        let bytes = &mem[self.output_ptr..self.output_ptr + out_bytes];
+        let Some(bytes) = mem.get(self.output_ptr..self.output_ptr + out_bytes) else {
+            return Err(RewardError::Abi { detail: "guest output buffer lies outside its memory".into() });
+        };
         self.outputs.resize(n * stride_out, 0.0);
         bytemuck::cast_slice_mut::<f32, u8>(&mut self.outputs).copy_from_slice(bytes);
         Ok(Outputs { data: &self.outputs, stride: stride_out })

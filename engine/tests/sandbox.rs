@@ -361,3 +361,39 @@ fn assemblyscript_failures_are_typed_too() {
     }
     still_healthy();
 }
+
+#[test]
+fn records_written_in_place_give_the_same_outputs_without_a_copy() {
+    let compiled = compiler().compile(&Snippet::rust(GOOD), &cartpole::DESCRIPTOR).unwrap();
+    let m = sandbox().load(&compiled, &cartpole::DESCRIPTOR).unwrap();
+    let mut venv = VecEnv::new(4, 3, || Box::new(cartpole::CartPole::new()));
+    let mut b = TransitionBatch::new(m.layout());
+    for step in 0..50 {
+        let obs = venv.obs.clone();
+        let actions: Vec<f32> = (0..4).map(|i| ((step + i) % 2) as f32).collect();
+        venv.step(&actions);
+        for i in 0..4 {
+            b.push(i, venv.flags[i], &obs[i * 4..i * 4 + 4], &actions[i..i + 1], &venv.next_obs[i * 4..i * 4 + 4], &venv.quantities[i * 2..i * 2 + 2]);
+        }
+    }
+    let mut copied = m.instantiate().unwrap();
+    let expected: Vec<f32> = copied.evaluate(&b).unwrap().rewards().collect();
+    let mut inst = m.instantiate().unwrap();
+    assert!(matches!(inst.evaluate_in_place(10), Err(RewardError::Abi { .. })), "nothing written yet");
+    inst.input_mut(b.len()).unwrap().copy_from_slice(b.words());
+    let got: Vec<f32> = inst.evaluate_in_place(b.len()).unwrap().rewards().collect();
+    assert_eq!(got, expected);
+    // A NaN written in place is caught by the same output checks.
+    let stride = m.layout().stride();
+    inst.input_mut(1).unwrap()[6] = f32::NAN;
+    assert!(inst.evaluate_in_place(1).is_ok(), "a NaN observation the reward ignores is fine");
+    let nan_reward = compiler().compile(&Snippet::rust("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { t.obs.pole_angle() }\n"), &cartpole::DESCRIPTOR).unwrap();
+    let m2 = sandbox().load(&nan_reward, &cartpole::DESCRIPTOR).unwrap();
+    let mut i2 = m2.instantiate().unwrap();
+    let input = i2.input_mut(1).unwrap();
+    assert_eq!(input.len(), stride);
+    input.fill(0.0);
+    input[6] = f32::NAN; // obs pole_angle: header 4 words, then obs[2]
+    assert!(matches!(i2.evaluate_in_place(1), Err(RewardError::InvalidOutput { .. })));
+    assert!(inst.input_mut(1_000_000).is_err(), "over the batch limit");
+}
