@@ -2,6 +2,10 @@
 //! exp/tanh/sqrt terms) natively and in wasm under each limit configuration, snippet compile
 //! time, and instance creation time. Prints one JSON object.
 //!
+//! Two native baselines: with std's `exp`/`tanh` (glibc, what native Rust code gets) and with
+//! the guest prelude's inline versions (`guest-sdk/rust/math.rs`), which leaves only the
+//! sandbox's own cost in the ratio.
+//!
 //! `cargo run --release --example bench_sandbox`
 
 use std::time::{Duration, Instant};
@@ -68,23 +72,58 @@ const SNIPPET_AS: &str = r#"function compute_reward(t: Transition, c: Components
 }
 "#;
 
+#[path = "../guest-sdk/rust/math.rs"]
+#[allow(dead_code)]
+mod guest_math;
+use guest_math::GuestMath;
+
+/// Which `exp`/`tanh` the native baseline calls.
+trait Math {
+    fn exp(x: f32) -> f32;
+    fn tanh(x: f32) -> f32;
+}
+/// std's (glibc's libm): what a native Rust reward gets from `x.exp()`.
+struct StdMath;
+impl Math for StdMath {
+    #[inline(always)]
+    fn exp(x: f32) -> f32 {
+        x.exp()
+    }
+    #[inline(always)]
+    fn tanh(x: f32) -> f32 {
+        x.tanh()
+    }
+}
+/// The guest prelude's inline versions, natively: isolates the sandbox's own cost.
+struct InlineMath;
+impl Math for InlineMath {
+    #[inline(always)]
+    fn exp(x: f32) -> f32 {
+        x.guest_exp_()
+    }
+    #[inline(always)]
+    fn tanh(x: f32) -> f32 {
+        x.guest_tanh_()
+    }
+}
+
 /// The same reward, native. Writes reward + 6 components per transition like the guest.
 #[inline(never)]
-fn native_batch(words: &[f32], stride: usize, out: &mut [f32]) {
+fn native_batch<M: Math>(words: &[f32], stride: usize, out: &mut [f32]) {
     for (rec, o) in words.chunks_exact(stride).zip(out.chunks_exact_mut(7)) {
         let obs = &rec[4..28];
         let a = &rec[28..32];
         let next = &rec[32..56];
         let q = &rec[56..58];
-        let forward = 2.0 * next[2].tanh();
-        let upright = (-4.0 * next[0] * next[0]).exp();
+        let forward = 2.0 * M::tanh(next[2]);
+        let upright = M::exp(-4.0 * next[0] * next[0]);
         let torque = a[0] * a[0] + a[1] * a[1] + a[2] * a[2] + a[3] * a[3];
         let energy = -0.05 * torque.sqrt();
         let mut lidar_min = 1.0f32;
         for v in &next[14..24] {
             lidar_min = lidar_min.min(*v);
         }
-        let clearance = 0.1 * (lidar_min - 0.2).tanh();
+        let clearance = 0.1 * M::tanh(lidar_min - 0.2);
         let gait = 0.05 * (next[8] - next[13]).abs();
         let progress = q[0] - 0.5 * (next[1] - obs[1]).abs();
         o[1..].copy_from_slice(&[forward, upright, energy, clearance, gait, progress]);
@@ -178,18 +217,20 @@ fn main() {
     let b = batch(&m, 1024, 1);
     let stride = m.layout().stride();
     let mut out = vec![0f32; 1024 * 7];
-    let native = median(
-        (0..7)
-            .map(|_| {
-                let t = Instant::now();
-                for _ in 0..total / 1024 {
-                    native_batch(std::hint::black_box(b.words()), stride, &mut out);
-                    std::hint::black_box(&out);
-                }
-                t.elapsed().as_nanos() as f64 / total as f64
-            })
-            .collect(),
-    );
+    let native_ns = |inline: bool, n: usize, out: &mut [f32]| {
+        let t = Instant::now();
+        for _ in 0..n / 1024 {
+            if inline {
+                native_batch::<InlineMath>(std::hint::black_box(b.words()), stride, out);
+            } else {
+                native_batch::<StdMath>(std::hint::black_box(b.words()), stride, out);
+            }
+            std::hint::black_box(&out);
+        }
+        t.elapsed().as_nanos() as f64 / n as f64
+    };
+    let native_inline = median((0..7).map(|_| native_ns(true, total, &mut out)).collect());
+    let native = median((0..7).map(|_| native_ns(false, total, &mut out)).collect());
     let mut inst = m.instantiate().unwrap();
     let o = inst.evaluate(&b).unwrap();
     let max_diff = (0..1024).map(|i| (o.reward(i) - out[i * 7]).abs()).fold(0f32, f32::max);
@@ -245,13 +286,14 @@ fn main() {
         })
         .collect();
     let mut per_round: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
+    let mut per_round_inline: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
     for _ in 0..rounds {
-        let t = Instant::now();
-        for _ in 0..slice / 1024 {
-            native_batch(std::hint::black_box(b.words()), stride, &mut out);
-            std::hint::black_box(&out);
-        }
-        let native_ns = t.elapsed().as_nanos() as f64 / slice as f64;
+        let native_std_ns = native_ns(false, slice, &mut out);
+        let native_inline_ns = native_ns(true, slice, &mut out);
+        let mut record = |key: String, ns: f64| {
+            per_round.entry(key.clone()).or_default().push(ns / native_std_ns);
+            per_round_inline.entry(key).or_default().push(ns / native_inline_ns);
+        };
         for (name, module, _) in &limited {
             for n in [64usize, 1024] {
                 let mut inst = module.instantiate().unwrap();
@@ -261,8 +303,7 @@ fn main() {
                 for _ in 0..slice / n {
                     std::hint::black_box(inst.evaluate(&wb).unwrap().reward(0));
                 }
-                let ns = t.elapsed().as_nanos() as f64 / slice as f64;
-                per_round.entry(format!("{name}_batched_{n}")).or_default().push(ns / native_ns);
+                record(format!("{name}_batched_{n}"), t.elapsed().as_nanos() as f64 / slice as f64);
                 // Records written straight into guest memory (`input_mut`), as native code
                 // reads them from where they were written: no copy per call.
                 inst.input_mut(n).unwrap().copy_from_slice(wb.words());
@@ -270,12 +311,15 @@ fn main() {
                 for _ in 0..slice / n {
                     std::hint::black_box(inst.evaluate_in_place(n).unwrap().reward(0));
                 }
-                let ns = t.elapsed().as_nanos() as f64 / slice as f64;
-                per_round.entry(format!("{name}_batched_{n}_in_place")).or_default().push(ns / native_ns);
+                record(format!("{name}_batched_{n}_in_place"), t.elapsed().as_nanos() as f64 / slice as f64);
             }
         }
     }
-    let interleaved: serde_json::Map<String, serde_json::Value> = per_round.into_iter().map(|(k, v)| (k, median(v).into())).collect();
+    let medians = |m: std::collections::BTreeMap<String, Vec<f64>>| -> serde_json::Map<String, serde_json::Value> {
+        m.into_iter().map(|(k, v)| (k, median(v).into())).collect()
+    };
+    let interleaved = medians(per_round);
+    let interleaved_inline = medians(per_round_inline);
 
     let default_1024 = wasm["fuel_and_epoch"]["batched_1024"].as_f64().unwrap();
     let epoch_1024 = wasm["epoch_only"]["batched_1024"].as_f64().unwrap();
@@ -284,12 +328,14 @@ fn main() {
         "reward": "24-float obs shaping reward: tanh, exp, sqrt, min over 10 lidar values, 6 components",
         "transitions_per_measurement": total,
         "native_ns_per_transition": native,
+        "native_inline_math_ns_per_transition": native_inline,
         "wasm_ns_per_transition": wasm,
         "ratio_wasm_batched_1024_to_native": {
             "fuel_and_epoch": default_1024 / native,
             "epoch_only": epoch_1024 / native,
         },
         "ratio_to_native_interleaved_median_of_11_rounds": interleaved,
+        "ratio_to_native_inline_math_interleaved_median_of_11_rounds": interleaved_inline,
         "max_abs_diff_wasm_vs_native": max_diff,
         "trivial_reward_batched_1024_ns": host_overhead,
         "assemblyscript": { "batched_1024_fuel_and_epoch_ns": as_ns, "ratio_to_native": as_ns / native, "compile_seconds": as_compile_s },

@@ -1,7 +1,7 @@
 //! Guest ABI v1: the memory layout shared by the host and every reward module.
 //! `guest-sdk/ABI.md` is the prose version of this file.
 
-use dycot_envs::EnvDescriptor;
+use dycot_envs::{EnvDescriptor, TransitionFlags};
 
 /// The ABI version this host speaks; modules export it from `dycot_abi_version`.
 pub const ABI_VERSION: i32 = 1;
@@ -74,6 +74,25 @@ impl Layout {
     /// Words per transition record.
     pub fn stride(&self) -> usize {
         self.quantity_offset() + self.quantity_dim
+    }
+
+    /// Writes one transition as a record into `dst` (`stride` words), e.g. straight into guest
+    /// memory from `RewardInstance::input_mut`. Panics when a slice does not match the layout.
+    pub fn write_record(&self, dst: &mut [f32], env_index: usize, flags: TransitionFlags, obs: &[f32], action: &[f32], next_obs: &[f32], quantities: &[f32]) {
+        assert!(
+            dst.len() == self.stride()
+                && obs.len() == self.obs_dim
+                && next_obs.len() == self.obs_dim
+                && action.len() == self.action_dim
+                && quantities.len() == self.quantity_dim,
+            "transition does not match the layout"
+        );
+        let b = |v: bool| if v { 1.0 } else { 0.0 };
+        dst[..HEADER_WORDS].copy_from_slice(&[env_index as f32, b(flags.episode_start), b(flags.terminated), b(flags.truncated)]);
+        dst[self.obs_offset()..self.action_offset()].copy_from_slice(obs);
+        dst[self.action_offset()..self.next_obs_offset()].copy_from_slice(action);
+        dst[self.next_obs_offset()..self.quantity_offset()].copy_from_slice(next_obs);
+        dst[self.quantity_offset()..].copy_from_slice(quantities);
     }
 }
 

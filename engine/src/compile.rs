@@ -387,7 +387,7 @@ fn parse_rustc_json(stderr: &str, map: &LineMap) -> Vec<Diagnostic> {
             }
         }
         let message = if extra.is_empty() { message } else { format!("{message} ({})", extra.join("; ")) };
-        let message = relocate_mentions(&message, "reward.rs:", map);
+        let message = crate::scan::rust_unroute_names(&relocate_mentions(&message, "reward.rs:", map));
         out.push(Diagnostic { level: level.to_string(), code, message, line: sline, column: scol });
     }
     out

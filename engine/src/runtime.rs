@@ -356,17 +356,9 @@ impl TransitionBatch {
 
     /// Appends one transition.
     pub fn push(&mut self, env_index: usize, flags: TransitionFlags, obs: &[f32], action: &[f32], next_obs: &[f32], quantities: &[f32]) {
-        let l = self.layout;
-        assert!(
-            obs.len() == l.obs_dim && next_obs.len() == l.obs_dim && action.len() == l.action_dim && quantities.len() == l.quantity_dim,
-            "transition does not match the layout"
-        );
-        let b = |v: bool| if v { 1.0 } else { 0.0 };
-        self.words.extend_from_slice(&[env_index as f32, b(flags.episode_start), b(flags.terminated), b(flags.truncated)]);
-        self.words.extend_from_slice(obs);
-        self.words.extend_from_slice(action);
-        self.words.extend_from_slice(next_obs);
-        self.words.extend_from_slice(quantities);
+        let (start, stride) = (self.words.len(), self.layout.stride());
+        self.words.resize(start + stride, 0.0);
+        self.layout.write_record(&mut self.words[start..], env_index, flags, obs, action, next_obs, quantities);
     }
 }
 

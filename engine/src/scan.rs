@@ -189,10 +189,25 @@ fn component_name(args: TokenStream, line: usize, info: &mut SnippetInfo) -> Res
     Ok(())
 }
 
+/// Methods routed to the prelude's `guest_NAME_`, and whether the call has an argument.
+/// Longer names first, so that [`rust_unroute_names`] never cuts one inside another.
+const ROUTED_METHODS: &[(&str, bool)] = &[("exp_m1", false), ("tanh", false), ("exp", false), ("min", true), ("max", true)];
+
+/// Undoes the renaming of [`rust_route_calls`] in compiler messages, so that a diagnostic
+/// names the method the snippet wrote (`exp`, not `guest_exp_`).
+pub(crate) fn rust_unroute_names(message: &str) -> String {
+    let mut out = message.to_string();
+    for (name, _) in ROUTED_METHODS {
+        out = out.replace(&format!("guest_{name}_"), name);
+    }
+    out
+}
+
 /// Rewrites method calls `.min(arg)` / `.max(arg)` (with an argument; iterator `min()` is
 /// left alone) to the prelude's `guest_min_` / `guest_max_`, keeping every other byte, so
 /// lines and columns are unchanged apart from those names. Works on tokens: comments and
-/// strings are untouched.
+/// strings are untouched. Argument-less `.exp()`, `.exp_m1()` and `.tanh()` become the
+/// prelude's inline `guest_exp_()` etc. (see `guest-sdk/rust/math.rs`).
 ///
 /// Calls `.add("name", …)` and `.get("name")` naming a declared component become
 /// `.add_at(INDEX, …)` / `.get_at(INDEX)`, so no string comparison runs per transition.
@@ -227,12 +242,19 @@ fn collect_calls(stream: TokenStream, components: &[String], spots: &mut Vec<(us
         let Some(name) = ident_name(tt) else { continue };
         let dotted = i > 0 && is_punct(tokens.get(i - 1), '.');
         let Some(TokenTree::Group(args)) = tokens.get(i + 1) else { continue };
-        if !dotted || args.delimiter() != Delimiter::Parenthesis || args.stream().is_empty() {
+        if !dotted || args.delimiter() != Delimiter::Parenthesis {
             continue;
         }
         let start = tt.span().start();
+        let with_args = !args.stream().is_empty();
+        if ROUTED_METHODS.contains(&(name.as_str(), with_args)) {
+            spots.push((start.line, start.column, name.len(), format!("guest_{name}_")));
+            continue;
+        }
+        if !with_args {
+            continue;
+        }
         match name.as_str() {
-            "min" | "max" => spots.push((start.line, start.column, 3, format!("guest_{name}_"))),
             "add" | "get" => {
                 // `.add("name"` -> `.add_at(3`: replace from the method name to the end of the literal.
                 let Some(TokenTree::Literal(lit)) = args.stream().into_iter().next() else { continue };
@@ -495,6 +517,11 @@ mod tests {
         assert_eq!(
             out,
             "let a = x.guest_min_(y); // x.min(z) in a comment\nlet s = \"b.max(c)\"; let m = it.min(); let n = (p).guest_max_(q.guest_min_(r));"
+        );
+        let src = "let e = (-x).exp() + y.tanh().exp_m1(); let f = f32::exp(z); let g = h.exp(2); // w.exp()";
+        assert_eq!(
+            rust_route_calls(src, &[]),
+            "let e = (-x).guest_exp_() + y.guest_tanh_().guest_exp_m1_(); let f = f32::exp(z); let g = h.exp(2); // w.exp()"
         );
         let comps = ["up".to_string(), "é".to_string()];
         let src = "c.add(\"up\", 1.0); c.add( \"é\" , 2.0); let v = c.get(\"up\") + c.get(\"other\") + t.obs.get(2);";

@@ -257,6 +257,10 @@ pub fn rust_terms(d: &EnvDescriptor) -> Vec<Term> {
     out
 }
 
+/// The numeric helpers every Rust prelude carries (`guest-sdk/rust/math.rs`): NaN-correct
+/// `min`/`max` and inline `exp`/`exp_m1`/`tanh`, to which snippet calls are routed.
+pub const GUEST_MATH: &str = include_str!("../../guest-sdk/rust/math.rs");
+
 /// Assembles a Rust snippet for env `d`.
 pub fn assemble_rust(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> Assembled {
     let l = Layout::of(d);
@@ -330,14 +334,7 @@ pub fn assemble_rust(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> As
     // A `match` on string literals folds to a constant index once `add` is inlined.
     let arms: String = info.components.iter().enumerate().map(|(i, c)| format!("{c:?} => Some({i}), ")).collect();
     w(&mut p, &format!("#[inline(always)] fn component_index(name: &str) -> Option<usize> {{ match name {{ {arms}_ => None }} }}"));
-    w(&mut p, "/// `min`/`max` with Rust's semantics (a NaN argument yields the other one), written so that");
-    w(&mut p, "/// they compile to inline selects instead of libm calls on wasm. The host routes");
-    w(&mut p, "/// `x.min(y)` / `x.max(y)` in snippets here.");
-    w(&mut p, "pub trait GuestMinMax: Sized { fn guest_min_(self, o: Self) -> Self; fn guest_max_(self, o: Self) -> Self; }");
-    w(&mut p, "impl GuestMinMax for f32 { #[inline(always)] fn guest_min_(self, o: f32) -> f32 { if self.is_nan() { o } else if o.is_nan() || self < o { self } else { o } } #[inline(always)] fn guest_max_(self, o: f32) -> f32 { if self.is_nan() { o } else if o.is_nan() || self > o { self } else { o } } }");
-    w(&mut p, "impl GuestMinMax for f64 { #[inline(always)] fn guest_min_(self, o: f64) -> f64 { if self.is_nan() { o } else if o.is_nan() || self < o { self } else { o } } #[inline(always)] fn guest_max_(self, o: f64) -> f64 { if self.is_nan() { o } else if o.is_nan() || self > o { self } else { o } } }");
-    w(&mut p, "macro_rules! guest_ord_minmax { ($($t:ty)*) => { $(impl GuestMinMax for $t { #[inline(always)] fn guest_min_(self, o: $t) -> $t { core::cmp::min(self, o) } #[inline(always)] fn guest_max_(self, o: $t) -> $t { core::cmp::max(self, o) } })* } }");
-    w(&mut p, "guest_ord_minmax!(i8 i16 i32 i64 i128 isize u8 u16 u32 u64 u128 usize);");
+    p.push_str(GUEST_MATH);
     w(&mut p, "// ---- reward snippet ----");
     let snippet = &crate::scan::rust_route_calls(snippet, &info.components);
 

@@ -203,6 +203,20 @@ fn compile_errors_point_at_snippet_lines() {
 }
 
 #[test]
+fn compile_errors_name_the_method_the_snippet_wrote() {
+    // `.exp()` is routed to the prelude's inline `guest_exp_`; the diagnostic must not say so.
+    match run(rust_reward("    let k: i32 = 3;\n    k.exp() as f32")) {
+        Err(RewardError::Compile { diagnostics }) => {
+            let d = diagnostics.iter().find(|d| d.level == "error").unwrap();
+            assert_eq!(d.line, Some(3), "{diagnostics:?}");
+            assert!(d.message.contains("`exp`") && !d.message.contains("guest_"), "{}", d.message);
+        }
+        other => panic!("{other:?}"),
+    }
+    still_healthy();
+}
+
+#[test]
 fn compile_time_infinite_const_loop_is_stopped() {
     let src = "const fn spin() -> u64 { let mut i = 0u64; loop { i = i.wrapping_add(1); if i == 0 { break; } } i }
 const X: u64 = spin();

@@ -12,7 +12,8 @@ pub mod policy;
 
 use std::time::Instant;
 
-use dycot_engine::{RewardError, RewardInstance, RewardModule, TransitionBatch};
+use dycot_engine::abi::Layout;
+use dycot_engine::{RewardError, RewardInstance, RewardModule};
 use dycot_envs::{ActionSpace, Env, EnvDescriptor, VecEnv};
 use nalgebra::DMatrix;
 use rand::seq::SliceRandom;
@@ -309,9 +310,9 @@ pub fn train(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &PpoConfig
         vf_coef: cfg.vf_coef,
         normalize_advantage: cfg.normalize_advantage,
     };
-    let mut sandbox: Option<(RewardInstance, TransitionBatch)> = match reward {
+    let mut sandbox: Option<(RewardInstance, Layout)> = match reward {
         RewardSource::Builtin => None,
-        RewardSource::Module(m) => Some((m.instantiate().map_err(|e| format!("reward module: {e}"))?, TransitionBatch::new(m.layout()))),
+        RewardSource::Module(m) => Some((m.instantiate().map_err(|e| format!("reward module: {e}"))?, m.layout())),
     };
     let component_names: Vec<String> = match reward {
         RewardSource::Builtin => Vec::new(),
@@ -386,12 +387,14 @@ pub fn train(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &PpoConfig
                         rewards[i] = venv.rewards[i] as f32;
                     }
                 }
-                Some((inst, batch)) => {
-                    batch.clear();
-                    for i in 0..n {
-                        batch.push(i, venv.flags[i], &prev_obs[i * od..(i + 1) * od], &env_actions[i * ad..(i + 1) * ad], &venv.next_obs[i * od..(i + 1) * od], &venv.quantities[i * qd..(i + 1) * qd]);
-                    }
-                    match inst.evaluate(batch) {
+                Some((inst, layout)) => {
+                    // Records go straight into guest memory: no batch copy per step.
+                    let written = inst.input_mut(n).map(|input| {
+                        for (i, record) in input.chunks_exact_mut(layout.stride()).enumerate() {
+                            layout.write_record(record, i, venv.flags[i], &prev_obs[i * od..(i + 1) * od], &env_actions[i * ad..(i + 1) * ad], &venv.next_obs[i * od..(i + 1) * od], &venv.quantities[i * qd..(i + 1) * qd]);
+                        }
+                    });
+                    match written.and_then(|()| inst.evaluate_in_place(n)) {
                         Ok(out) => {
                             for i in 0..n {
                                 rewards[i] = out.reward(i);
