@@ -45,6 +45,8 @@ pub struct Summary {
     pub steps_to_threshold: Option<u64>,
     /// Environment steps trained.
     pub steps: u64,
+    /// Training steps of the saved policy (the best checkpoint's with `keep_best = true`).
+    pub policy_steps: u64,
     /// Wall-clock seconds.
     pub wall_seconds: f64,
     /// Environment steps per second.
@@ -103,6 +105,7 @@ pub fn train(env: &'static EnvDescriptor, reward_file: Option<&Path>, cfg: PpoCo
         best_fitness: best,
         steps_to_threshold: report.steps_to_threshold,
         steps: report.steps,
+        policy_steps: report.policy_steps,
         wall_seconds: report.wall_seconds,
         steps_per_second: report.steps_per_second,
         error: report.error.as_ref().map(|(step, e)| {

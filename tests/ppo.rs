@@ -169,3 +169,19 @@ fn normalised_training_saves_its_statistics_with_the_policy() {
     assert_eq!(loaded.norm, policy.norm);
     assert_eq!(evaluate(env, &policy.model, &policy.norm, 2, 5), evaluate(env, &loaded.model, &loaded.norm, 2, 5));
 }
+
+#[test]
+fn keep_best_returns_the_best_checkpoints_policy() {
+    let env = dycot_envs::descriptor("cartpole").unwrap();
+    let cfg = PpoConfig { total_timesteps: 12_000, n_steps: 512, eval_freq: 2_000, eval_episodes: 3, normalize_obs: true, keep_best: true, seed: 3, ..PpoConfig::default() };
+    let (report, policy) = train(env, &RewardSource::Builtin, &cfg, &mut |_, _| {}).unwrap();
+    let best = report.curve.iter().fold(&report.curve[0], |b, p| if p.fitness_mean > b.fitness_mean { p } else { b });
+    eprintln!("curve {:?}, kept {}", report.curve.iter().map(|p| (p.steps, p.fitness_mean)).collect::<Vec<_>>(), report.policy_steps);
+    assert_eq!(report.policy_steps, best.steps);
+    // The kept networks *and* the observation statistics of that moment reproduce its evaluation.
+    let again = evaluate(env, &policy.model, &policy.norm, cfg.eval_episodes, cfg.eval_seed);
+    assert!((again.iter().sum::<f64>() / again.len() as f64 - best.fitness_mean).abs() < 1e-9, "{again:?} vs {}", best.fitness_mean);
+
+    let (last, _) = train(env, &RewardSource::Builtin, &PpoConfig { keep_best: false, ..cfg }, &mut |_, _| {}).unwrap();
+    assert_eq!(last.policy_steps, last.steps);
+}

@@ -72,6 +72,9 @@ pub struct PpoConfig {
     pub eval_seed: u64,
     /// Seed of networks, sampling and training envs.
     pub seed: u64,
+    /// Return the policy of the best evaluation checkpoint instead of the last one, as SB3's
+    /// `EvalCallback(best_model_save_path=…)` keeps it; `TrainReport::policy_steps` says which.
+    pub keep_best: bool,
 }
 
 impl Default for PpoConfig {
@@ -99,6 +102,7 @@ impl Default for PpoConfig {
             eval_episodes: 10,
             eval_seed: 1_000_000,
             seed: 0,
+            keep_best: false,
         }
     }
 }
@@ -249,6 +253,10 @@ pub struct TrainReport {
     pub steps_to_threshold: Option<u64>,
     /// The reward module failure that stopped training, with the step it happened at.
     pub error: Option<(u64, RewardError)>,
+    /// Training steps of the returned policy: the last step, or the best checkpoint's with
+    /// `keep_best`.
+    #[serde(default)]
+    pub policy_steps: u64,
     /// Last loss statistics.
     #[serde(skip)]
     pub last_loss: LossStats,
@@ -345,8 +353,10 @@ pub fn train(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &PpoConfig
         steps_per_second: 0.0,
         steps_to_threshold: None,
         error: None,
+        policy_steps: 0,
         last_loss: LossStats::default(),
     };
+    let mut best: Option<(f64, ActorCritic, Normalizer, u64)> = None;
     let (mut finished_returns, mut comp_sums, mut comp_count) = (Vec::<f64>::new(), vec![0f64; component_names.len()], 0u64);
     let mut next_eval = cfg.eval_freq;
     let mut global_step = 0u64;
@@ -443,6 +453,9 @@ pub fn train(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &PpoConfig
                     report.steps_to_threshold = Some(global_step);
                 }
                 progress(&point, global_step);
+                if cfg.keep_best && best.as_ref().is_none_or(|b| point.fitness_mean > b.0) {
+                    best = Some((point.fitness_mean, model.clone(), norm.clone(), global_step));
+                }
                 report.curve.push(point);
                 while next_eval <= global_step {
                     next_eval += cfg.eval_freq;
@@ -502,6 +515,11 @@ pub fn train(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &PpoConfig
     report.steps = global_step;
     report.wall_seconds = start.elapsed().as_secs_f64();
     report.steps_per_second = global_step as f64 / report.wall_seconds.max(1e-9);
+    let (model, norm, policy_steps) = match best {
+        Some((_, m, n, step)) => (m, n, step),
+        None => (model, norm, global_step),
+    };
+    report.policy_steps = policy_steps;
     let policy = TrainedPolicy { model, norm, config: cfg.clone(), env: env.id.to_string() };
     Ok((report, policy))
 }

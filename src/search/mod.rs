@@ -1139,17 +1139,28 @@ impl Ctx {
 
     /// Checks the last attempt; on failure, repairs.
     async fn check_and_repair(self: Arc<Self>, mut c: Candidate, job: &CodeJob) -> Candidate {
+        if self.check_last(&mut c).await {
+            self.finish(c)
+        } else {
+            self.repair_loop(c, job).await
+        }
+    }
+
+    /// Sandbox-checks the source of the candidate's last attempt: accepts it, or records the
+    /// failure (class, message, snippet line) on that attempt for the Repair prompt.
+    async fn check_last(self: &Arc<Self>, c: &mut Candidate) -> bool {
         let source = c.attempts.last().map(|a| a.source.clone()).unwrap_or_default();
         match self.sandbox_check(source.clone()).await {
             Ok(module) => {
                 c.accept(source, module);
-                self.finish(c)
+                true
             }
             Err(f) => {
-                let a = c.attempts.last_mut().expect("an attempt");
-                a.error_kind = Some(f.kind);
-                a.error = Some(format!("{}\n{}", f.message, f.context).trim().to_string());
-                self.repair_loop(c, job).await
+                if let Some(a) = c.attempts.last_mut() {
+                    a.error_kind = Some(f.kind);
+                    a.error = Some(format!("{}\n{}", f.message, f.context).trim().to_string());
+                }
+                false
             }
         }
     }
@@ -1216,17 +1227,9 @@ impl Ctx {
                     if lines.is_some() {
                         c.lines = lines;
                     }
-                    c.attempts.push(Attempt { by: format!("repair:{model}"), answer: text, source: source.clone(), error_kind: None, error: None });
-                    match self.sandbox_check(source.clone()).await {
-                        Ok(module) => {
-                            c.accept(source, module);
-                            return self.finish(c);
-                        }
-                        Err(f) => {
-                            let a = c.attempts.last_mut().expect("just pushed");
-                            a.error_kind = Some(f.kind);
-                            a.error = Some(format!("{}\n{}", f.message, f.context).trim().to_string());
-                        }
+                    c.attempts.push(Attempt { by: format!("repair:{model}"), answer: text, source, error_kind: None, error: None });
+                    if self.check_last(&mut c).await {
+                        return self.finish(c);
                     }
                 }
             }
@@ -1242,15 +1245,8 @@ impl Ctx {
                     Ok(r) => match self.read_answer(&r.text, Mode::Structured, None, Method::ZeroShot) {
                         Ok((source, lines)) => {
                             c.lines = lines;
-                            c.attempts.push(Attempt { by: format!("code:{}", job.model), answer: r.text, source: source.clone(), error_kind: None, error: None });
-                            match self.sandbox_check(source.clone()).await {
-                                Ok(module) => c.accept(source, module),
-                                Err(f) => {
-                                    let a = c.attempts.last_mut().expect("just pushed");
-                                    a.error_kind = Some(f.kind);
-                                    a.error = Some(f.message);
-                                }
-                            }
+                            c.attempts.push(Attempt { by: format!("code:{}", job.model), answer: r.text, source, error_kind: None, error: None });
+                            self.check_last(&mut c).await;
                         }
                         Err(f) => c.attempts.push(Attempt { by: format!("code:{}", job.model), answer: r.text, source: String::new(), error_kind: Some(f.kind), error: Some(f.message) }),
                     },
