@@ -2,11 +2,13 @@
 //! thread: for each seed, the first 10-episode deterministic evaluation (every 10k steps) that
 //! reaches 475, and env steps per CPU-second including updates. Prints one JSON object.
 //!
-//! Then SpaceMining with its built-in reward for `SM_STEPS` (default 1M) steps, with the paper's
-//! settings and with observation/reward normalisation (SB3's VecNormalize), against a uniformly
-//! random policy on the same 10 evaluation seeds.
+//! Then SpaceMining with its built-in reward for `SM_STEPS` (default 1M) steps on `SM_SEEDS`
+//! (default 3) seeds, against a uniformly random policy. The fitness of one episode varies a lot
+//! (a random policy: sd ≈ 1700 around ≈ 3400), so every evaluation uses 50 episodes, and the
+//! best checkpoint (SB3's `EvalCallback` best model, `keep_best`) — picked on the evaluation
+//! seeds — is measured again on 100 held-out test seeds, where the pick cannot flatter it.
 //!
-//! `cargo run --release --example bench_ppo [-- SEEDS STEPS SM_STEPS]`
+//! `cargo run --release --example bench_ppo [-- SEEDS STEPS SM_STEPS SM_SEEDS]`
 
 use dycot::ppo::{evaluate_random, train, PpoConfig, RewardSource};
 
@@ -43,32 +45,8 @@ fn main() {
         }));
     }
     let sm_steps: u64 = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(1_000_000);
-    let sm = dycot_envs::descriptor("spacemining").unwrap();
-    let base = PpoConfig { total_timesteps: sm_steps, ..PpoConfig::default() };
-    let random = evaluate_random(sm, base.eval_episodes, base.eval_seed);
-    let random_mean = random.iter().sum::<f64>() / random.len() as f64;
-    // Paper settings as they are, and with SB3's VecNormalize (observation and reward
-    // normalisation with running statistics).
-    let spacemining: Vec<serde_json::Value> = [("paper_settings", base.clone()), ("with_vecnormalize", PpoConfig { normalize_obs: true, normalize_reward: true, ..base.clone() })]
-        .into_iter()
-        .map(|(name, cfg)| {
-            let cpu0 = cpu_seconds();
-            let (sm_report, _) = train(sm, &RewardSource::Builtin, &cfg, &mut |_, _| {}).unwrap();
-            let sm_cpu = cpu_seconds() - cpu0;
-            let last5: Vec<f64> = sm_report.curve.iter().rev().take(5).map(|p| p.fitness_mean).collect();
-            serde_json::json!({
-                "settings": name,
-                "steps": sm_report.steps,
-                "random_policy_fitness_mean": random_mean,
-                "trained_final_fitness": sm_report.final_fitness(),
-                "trained_last5_mean_fitness": last5.iter().sum::<f64>() / last5.len() as f64,
-                "trained_best_fitness": sm_report.curve.iter().map(|p| p.fitness_mean).fold(f64::MIN, f64::max),
-                "trained_final_success_rate": sm_report.curve.last().map(|p| p.success_rate),
-                "steps_per_cpu_second": sm_report.steps as f64 / sm_cpu,
-                "curve_every_100k": sm_report.curve.iter().filter(|p| p.steps % 100_000 == 0).map(|p| [p.steps as f64, p.fitness_mean]).collect::<Vec<_>>(),
-            })
-        })
-        .collect();
+    let sm_seeds: u64 = args.get(4).and_then(|s| s.parse().ok()).unwrap_or(3);
+    let spacemining = spacemining(sm_steps, sm_seeds);
     let mean_rate = runs.iter().map(|r| r["steps_per_cpu_second"].as_f64().unwrap()).sum::<f64>() / runs.len() as f64;
     println!(
         "{}",
@@ -84,4 +62,62 @@ fn main() {
         }))
         .unwrap()
     );
+}
+
+/// Mean and standard error of the mean.
+fn mean_se(v: &[f64]) -> serde_json::Value {
+    let n = v.len() as f64;
+    let m = v.iter().sum::<f64>() / n;
+    let var = v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / (n - 1.0).max(1.0);
+    serde_json::json!({ "mean": m, "se": (var / n).sqrt(), "episodes": v.len() })
+}
+
+/// SpaceMining, built-in reward: VecNormalize (observation and reward normalisation), 8 envs ×
+/// 256 steps per rollout (the same 2048-step rollouts as the paper's settings), other settings
+/// the paper's; 50-episode evaluations every 50k steps.
+fn spacemining(steps: u64, seeds: u64) -> serde_json::Value {
+    use dycot::ppo::evaluate;
+    let sm = dycot_envs::descriptor("spacemining").unwrap();
+    let base = PpoConfig {
+        total_timesteps: steps,
+        normalize_obs: true,
+        normalize_reward: true,
+        n_envs: 8,
+        n_steps: 256,
+        eval_freq: 50_000,
+        eval_episodes: 50,
+        keep_best: true,
+        ..PpoConfig::default()
+    };
+    let test_seed = 2_000_000;
+    let random_eval = evaluate_random(sm, base.eval_episodes, base.eval_seed);
+    let random_test = evaluate_random(sm, 100, test_seed);
+    let runs: Vec<serde_json::Value> = (0..seeds)
+        .map(|seed| {
+            let cfg = PpoConfig { seed, ..base.clone() };
+            let cpu0 = cpu_seconds();
+            let (report, best) = train(sm, &RewardSource::Builtin, &cfg, &mut |_, _| {}).unwrap();
+            let cpu = cpu_seconds() - cpu0;
+            let best_point = report.curve.iter().find(|p| p.steps == report.policy_steps).unwrap();
+            let test = evaluate(sm, &best.model, &best.norm, 100, test_seed);
+            serde_json::json!({
+                "seed": seed,
+                "final_fitness_eval_seeds": report.final_fitness(),
+                "final_fitness_se": report.curve.last().map(|p| p.fitness_std / (cfg.eval_episodes as f64).sqrt()),
+                "best_checkpoint_steps": report.policy_steps,
+                "best_checkpoint_fitness_eval_seeds": best_point.fitness_mean,
+                "best_checkpoint_fitness_test_seeds": mean_se(&test),
+                "best_checkpoint_success_rate_eval_seeds": best_point.success_rate,
+                "steps_per_cpu_second": report.steps as f64 / cpu,
+                "curve_every_100k": report.curve.iter().filter(|p| p.steps % 100_000 == 0).map(|p| [p.steps as f64, p.fitness_mean.round()]).collect::<Vec<_>>(),
+            })
+        })
+        .collect();
+    serde_json::json!({
+        "settings": "VecNormalize (obs + reward), 8 envs x 256 steps, otherwise appendix Table 3; eval 50 episodes every 50k; keep_best",
+        "steps": steps,
+        "random_policy_eval_seeds": mean_se(&random_eval),
+        "random_policy_test_seeds": mean_se(&random_test),
+        "runs": runs,
+    })
 }

@@ -8,6 +8,20 @@ use nalgebra::{DMatrix, DVector};
 use rand::Rng;
 use rand_distr::StandardNormal;
 
+// The reward guests' inline `tanh` (f64-evaluated, ≤ 0.505 ulp, tested in
+// `engine/tests/guest_math.rs`): glibc's `tanhf` + `expm1f` calls took ~60% of a CartPole
+// training run.
+#[path = "../../guest-sdk/rust/math.rs"]
+#[allow(dead_code)]
+mod guest_math;
+use guest_math::GuestMath;
+
+/// The hidden-layer activation.
+#[inline(always)]
+fn tanh(v: f32) -> f32 {
+    v.guest_tanh_()
+}
+
 /// A fully connected layer `y = W x + b`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Linear {
@@ -103,7 +117,7 @@ impl Mlp {
         for (i, layer) in self.layers.iter().enumerate() {
             let y = layer.forward(&h);
             inputs.push(h);
-            h = if i + 1 < self.layers.len() { y.map(f32::tanh) } else { y };
+            h = if i + 1 < self.layers.len() { y.map(tanh) } else { y };
         }
         (h, MlpTape { inputs })
     }
@@ -112,7 +126,7 @@ impl Mlp {
     pub fn predict(&self, x: &DMatrix<f32>) -> DMatrix<f32> {
         let mut h = self.layers[0].forward(x);
         for layer in &self.layers[1..] {
-            h.apply(|v| *v = v.tanh());
+            h.apply(|v| *v = tanh(*v));
             h = layer.forward(&h);
         }
         h
