@@ -8,18 +8,26 @@ use nalgebra::{DMatrix, DVector};
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-// The reward guests' inline `tanh` (f64-evaluated, ≤ 0.505 ulp, tested in
-// `engine/tests/guest_math.rs`): glibc's `tanhf` + `expm1f` calls took ~60% of a CartPole
-// training run.
-#[path = "../../guest-sdk/rust/math.rs"]
-#[allow(dead_code)]
-mod guest_math;
-use guest_math::GuestMath;
-
-/// The hidden-layer activation.
-#[inline(always)]
-fn tanh(v: f32) -> f32 {
-    v.guest_tanh_()
+/// tanh in place over a slice, branch-free so that the loop vectorises (glibc's `tanhf` +
+/// `expm1f` calls took ~60% of a CartPole training run). In f64: e^{2|x|} − 1 = 2^k·q + (2^k − 1)
+/// with q = e^r − 1, |r| ≤ ln2/2, by its Taylor series to r^8 (relative error 2e-10), then
+/// tanh = (e − 1)/((e − 1) + 2), rounded once to f32 with the sign of x. NaN stays NaN.
+pub fn tanh_in_place(v: &mut [f32]) {
+    const SHIFT: f64 = 6755399441055744.0; // 1.5·2^52: adding it rounds to an integer in the low bits
+    const LOG2E: f64 = std::f64::consts::LOG2_E;
+    const LN2: f64 = std::f64::consts::LN_2;
+    for x in v {
+        let a = x.abs() as f64;
+        // tanh(10) rounds to 1 in f32; the clamp keeps 2^k in range.
+        let y = 2.0 * if a > 10.0 { 10.0 } else { a };
+        let z = y * LOG2E + SHIFT;
+        let k = (z.to_bits() as i64).wrapping_sub(SHIFT.to_bits() as i64);
+        let r = y - (z - SHIFT) * LN2;
+        let scale = f64::from_bits((k.wrapping_add(1023) as u64) << 52);
+        let q = r * (1.0 + r * (1.0 / 2.0 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0 + r * (1.0 / 40320.0))))))));
+        let em1 = scale * q + (scale - 1.0);
+        *x = ((em1 / (em1 + 2.0)) as f32).copysign(*x);
+    }
 }
 
 /// A fully connected layer `y = W x + b`.
@@ -115,9 +123,12 @@ impl Mlp {
         let mut inputs = Vec::with_capacity(self.layers.len());
         let mut h = x.clone();
         for (i, layer) in self.layers.iter().enumerate() {
-            let y = layer.forward(&h);
+            let mut y = layer.forward(&h);
             inputs.push(h);
-            h = if i + 1 < self.layers.len() { y.map(tanh) } else { y };
+            if i + 1 < self.layers.len() {
+                tanh_in_place(y.as_mut_slice());
+            }
+            h = y;
         }
         (h, MlpTape { inputs })
     }
@@ -126,7 +137,7 @@ impl Mlp {
     pub fn predict(&self, x: &DMatrix<f32>) -> DMatrix<f32> {
         let mut h = self.layers[0].forward(x);
         for layer in &self.layers[1..] {
-            h.apply(|v| *v = tanh(*v));
+            tanh_in_place(h.as_mut_slice());
             h = layer.forward(&h);
         }
         h
@@ -242,5 +253,27 @@ impl Adam {
     /// The optimiser state as flat vectors (for checkpoints).
     pub fn state(&self) -> (&[f32], &[f32], i32) {
         (&self.m, &self.v, self.t)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::tanh_in_place;
+
+    #[test]
+    fn tanh_is_within_an_ulp_of_f64_tanh() {
+        let mut xs: Vec<f32> = (0..0x7f80_0000u32).step_by(4999).map(f32::from_bits).filter(|x| *x <= 30.0).flat_map(|x| [x, -x]).collect();
+        xs.extend([0.0, -0.0, f32::MIN_POSITIVE, 1e-45, 9.0, 10.0, 11.0, f32::MAX, f32::INFINITY, f32::NEG_INFINITY]);
+        let mut got = xs.clone();
+        tanh_in_place(&mut got);
+        for (x, t) in xs.iter().zip(&got) {
+            let want = (*x as f64).tanh();
+            let ulp = (want.abs().max(f32::MIN_POSITIVE as f64).log2().floor() - 23.0).exp2();
+            assert!((*t as f64 - want).abs() <= ulp, "tanh({x:e}) = {t:e}, want {want:e}");
+            assert_eq!(t.is_sign_negative(), x.is_sign_negative(), "sign of tanh({x:e})");
+        }
+        let mut nan = [f32::NAN];
+        tanh_in_place(&mut nan);
+        assert!(nan[0].is_nan());
     }
 }
