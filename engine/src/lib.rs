@@ -2,7 +2,8 @@
 //!
 //! This crate owns everything between a snippet's source text and the numbers it produces:
 //! token-level rejection of dangerous constructs ([`scan`]), assembly of the snippet with a
-//! prelude generated from the env's descriptor ([`snippet`]), the caged compiler run and the
+//! prelude generated from the env's descriptor plus the inline math of
+//! `guest-sdk/rust/math.rs` ([`snippet`]), the caged compiler run and the
 //! module cache ([`compile`]), toolchain discovery ([`toolchain`]), the guest ABI ([`abi`]),
 //! and execution under fuel, memory, stack and deadline limits ([`runtime`]). Every failure
 //! is a [`RewardError`]. It does not know about PPO, LLMs or the search loop.
