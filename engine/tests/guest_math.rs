@@ -89,6 +89,8 @@ fn special_values_match_std() {
     assert_eq!(f32::NAN.guest_min_(2.0), 2.0);
     assert_eq!(3.0f32.guest_max_(f32::NAN), 3.0);
     assert_eq!((-0.5f64).guest_exp_(), (-0.5f64).exp());
+    assert_eq!(f64::NAN.guest_max_(-1.0), -1.0);
+    assert_eq!(3usize.guest_min_(2), 2);
 }
 
 /// The same functions compiled into a reward module give bit-identical values in wasm.

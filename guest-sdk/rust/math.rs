@@ -19,27 +19,15 @@ pub trait GuestMinMax: Sized {
     fn guest_max_(self, o: Self) -> Self;
 }
 
-impl GuestMinMax for f32 {
-    #[inline(always)]
-    fn guest_min_(self, o: f32) -> f32 {
-        if self.is_nan() { o } else if o.is_nan() || self < o { self } else { o }
-    }
-    #[inline(always)]
-    fn guest_max_(self, o: f32) -> f32 {
-        if self.is_nan() { o } else if o.is_nan() || self > o { self } else { o }
-    }
+macro_rules! guest_float_minmax {
+    ($($t:ty)*) => { $(impl GuestMinMax for $t {
+        #[inline(always)]
+        fn guest_min_(self, o: $t) -> $t { if self.is_nan() { o } else if o.is_nan() || self < o { self } else { o } }
+        #[inline(always)]
+        fn guest_max_(self, o: $t) -> $t { if self.is_nan() { o } else if o.is_nan() || self > o { self } else { o } }
+    })* }
 }
-
-impl GuestMinMax for f64 {
-    #[inline(always)]
-    fn guest_min_(self, o: f64) -> f64 {
-        if self.is_nan() { o } else if o.is_nan() || self < o { self } else { o }
-    }
-    #[inline(always)]
-    fn guest_max_(self, o: f64) -> f64 {
-        if self.is_nan() { o } else if o.is_nan() || self > o { self } else { o }
-    }
-}
+guest_float_minmax!(f32 f64);
 
 macro_rules! guest_ord_minmax {
     ($($t:ty)*) => { $(impl GuestMinMax for $t {
