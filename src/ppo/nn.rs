@@ -12,7 +12,27 @@ use rand_distr::StandardNormal;
 /// `expm1f` calls took ~60% of a CartPole training run). In f64: e^{2|x|} − 1 = 2^k·q + (2^k − 1)
 /// with q = e^r − 1, |r| ≤ ln2/2, by its Taylor series to r^8 (relative error 2e-10), then
 /// tanh = (e − 1)/((e − 1) + 2), rounded once to f32 with the sign of x. NaN stays NaN.
+///
+/// On x86-64 CPUs with AVX2 the same loop runs 4 lanes wide instead of SSE2's 2. No FMA is
+/// enabled, so both paths perform the same IEEE operations and give bit-identical results.
 pub fn tanh_in_place(v: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2, checked just above.
+        unsafe { tanh_avx2(v) };
+        return;
+    }
+    tanh_loop(v)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn tanh_avx2(v: &mut [f32]) {
+    tanh_loop(v)
+}
+
+#[inline(always)]
+fn tanh_loop(v: &mut [f32]) {
     const SHIFT: f64 = 6755399441055744.0; // 1.5·2^52: adding it rounds to an integer in the low bits
     const LOG2E: f64 = std::f64::consts::LOG2_E;
     const LN2: f64 = std::f64::consts::LN_2;
@@ -28,6 +48,30 @@ pub fn tanh_in_place(v: &mut [f32]) {
         let em1 = scale * q + (scale - 1.0);
         *x = ((em1 / (em1 + 2.0)) as f32).copysign(*x);
     }
+}
+
+/// `op(a) · op(b)` where `op` transposes when asked, by matrixmultiply's sgemm straight over
+/// nalgebra's column-major storage (a transpose is a stride swap, never a copy). nalgebra's own
+/// product falls back to column-by-column gemv whenever a dimension is ≤ 5, which the 4-wide
+/// CartPole input and the 1-to-8-wide heads always hit.
+pub fn matmul(a: &DMatrix<f32>, transpose_a: bool, b: &DMatrix<f32>, transpose_b: bool) -> DMatrix<f32> {
+    // (rows, cols, row stride, column stride) of op(x).
+    let view = |x: &DMatrix<f32>, t: bool| {
+        let (r, c) = x.shape();
+        if t { (c, r, r as isize, 1isize) } else { (r, c, 1isize, r as isize) }
+    };
+    let (m, k, rsa, csa) = view(a, transpose_a);
+    let (k2, n, rsb, csb) = view(b, transpose_b);
+    assert_eq!(k, k2, "matmul: inner dimensions {k} and {k2} differ");
+    let mut c = DMatrix::<f32>::zeros(m, n);
+    if m > 0 && n > 0 {
+        // SAFETY: the pointers come from live matrices of exactly the shapes and strides given
+        // (column-major, checked above), and `c` is a distinct m × n matrix.
+        unsafe {
+            matrixmultiply::sgemm(m, k, n, 1.0, a.as_ptr(), rsa, csa, b.as_ptr(), rsb, csb, 0.0, c.as_mut_ptr(), 1, m as isize);
+        }
+    }
+    c
 }
 
 /// A fully connected layer `y = W x + b`.
@@ -67,7 +111,9 @@ impl Linear {
     }
 
     fn forward(&self, x: &DMatrix<f32>) -> DMatrix<f32> {
-        let mut y = &self.w * x;
+        // One column (acting in the rollout) is a gemv, which nalgebra does well without
+        // sgemm's packing; batches go through sgemm.
+        let mut y = if x.ncols() == 1 { &self.w * x } else { matmul(&self.w, false, x, false) };
         for mut col in y.column_iter_mut() {
             col += &self.b;
         }
@@ -150,11 +196,11 @@ impl Mlp {
         let mut delta = dout;
         for i in (0..n).rev() {
             let x = &tape.inputs[i];
-            let dw = &delta * x.transpose();
+            let dw = matmul(&delta, false, x, true);
             let db = delta.column_sum();
             if i > 0 {
                 // x = tanh(z) of the previous layer, so dz = (W^T delta) * (1 - x^2).
-                let mut dx = self.layers[i].w.transpose() * &delta;
+                let mut dx = matmul(&self.layers[i].w, true, &delta, false);
                 dx.zip_apply(x, |d, a| *d *= 1.0 - a * a);
                 delta = dx;
             }
@@ -258,7 +304,33 @@ impl Adam {
 
 #[cfg(test)]
 mod tests {
-    use super::tanh_in_place;
+    use super::{matmul, tanh_in_place, tanh_loop};
+    use nalgebra::DMatrix;
+
+    #[test]
+    fn matmul_matches_nalgebra_for_every_transpose_and_small_shapes() {
+        let m = |r: usize, c: usize, s: f32| DMatrix::<f32>::from_fn(r, c, |i, j| ((i * 7 + j * 3) as f32 * 0.37 + s).sin());
+        for (r, k, c) in [(1, 1, 1), (2, 64, 64), (64, 4, 64), (64, 64, 1), (8, 64, 3), (3, 5, 2)] {
+            let (a, b) = (m(r, k, 0.1), m(k, c, 0.7));
+            let want = &a * &b;
+            for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+                let a2 = if ta { a.transpose() } else { a.clone() };
+                let b2 = if tb { b.transpose() } else { b.clone() };
+                let got = matmul(&a2, ta, &b2, tb);
+                assert_eq!(got.shape(), want.shape());
+                assert!(got.iter().zip(want.iter()).all(|(g, w)| (g - w).abs() <= 1e-4 * (1.0 + w.abs())), "{r}x{k}x{c} {ta} {tb}");
+            }
+        }
+    }
+
+    #[test]
+    fn wide_and_generic_tanh_agree_bit_for_bit() {
+        let xs: Vec<f32> = (0..20_000).map(|i| (i as f32 - 10_000.0) * 1.3e-3).chain([f32::NAN, -0.0, 1e-40]).collect();
+        let (mut wide, mut generic) = (xs.clone(), xs.clone());
+        tanh_in_place(&mut wide);
+        tanh_loop(&mut generic);
+        assert!(wide.iter().zip(&generic).all(|(a, b)| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())));
+    }
 
     #[test]
     fn tanh_is_within_an_ulp_of_f64_tanh() {
