@@ -8,6 +8,8 @@
 //! best checkpoint (SB3's `EvalCallback` best model, `keep_best`) — picked on the evaluation
 //! seeds — is measured again on 100 held-out test seeds, where the pick cannot flatter it.
 //!
+//! Last, throughput on BipedalWalker and Ant (50k steps, paper settings, no evaluation).
+//!
 //! `cargo run --release --example bench_ppo [-- SEEDS STEPS SM_STEPS SM_SEEDS]`
 
 use dycot::ppo::{evaluate_random, train, PpoConfig, RewardSource};
@@ -47,6 +49,18 @@ fn main() {
     let sm_steps: u64 = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(1_000_000);
     let sm_seeds: u64 = args.get(4).and_then(|s| s.parse().ok()).unwrap_or(3);
     let spacemining = spacemining(sm_steps, sm_seeds);
+    // The physics envs: paper settings without evaluation (one final 1-episode evaluation),
+    // as SB3's throughput is usually quoted.
+    let physics: Vec<serde_json::Value> = ["bipedal_walker", "ant"]
+        .into_iter()
+        .map(|id| {
+            let env = dycot_envs::descriptor(id).unwrap();
+            let cfg = PpoConfig { total_timesteps: 50_000, eval_freq: 1_000_000, eval_episodes: 1, ..PpoConfig::default() };
+            let cpu0 = cpu_seconds();
+            let (report, _) = train(env, &RewardSource::Builtin, &cfg, &mut |_, _| {}).unwrap();
+            serde_json::json!({ "env": id, "steps": report.steps, "steps_per_cpu_second": report.steps as f64 / (cpu_seconds() - cpu0) })
+        })
+        .collect();
     let mean_rate = runs.iter().map(|r| r["steps_per_cpu_second"].as_f64().unwrap()).sum::<f64>() / runs.len() as f64;
     println!(
         "{}",
@@ -59,6 +73,7 @@ fn main() {
             "mean_steps_per_cpu_second": mean_rate,
             "runs": runs,
             "spacemining_builtin": spacemining,
+            "physics_envs_without_evaluation": physics,
         }))
         .unwrap()
     );
