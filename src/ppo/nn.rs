@@ -1,7 +1,7 @@
 //! Small dense networks with hand-written backward passes, and Adam.
 //!
 //! The networks are tiny (SB3's MlpPolicy: two hidden layers of 64 tanh units), so gradients
-//! are written out by hand over nalgebra matrices; `tests/ppo_gradients.rs` checks every one
+//! are written out by hand over nalgebra matrices; `tests/ppo.rs` checks every one
 //! against finite differences. Batches are columns: an input batch is `in_dim × B`.
 
 use nalgebra::{DMatrix, DVector};
@@ -64,7 +64,7 @@ pub fn matmul(a: &DMatrix<f32>, transpose_a: bool, b: &DMatrix<f32>, transpose_b
     let (k2, n, rsb, csb) = view(b, transpose_b);
     assert_eq!(k, k2, "matmul: inner dimensions {k} and {k2} differ");
     let mut c = DMatrix::<f32>::zeros(m, n);
-    if m > 0 && n > 0 {
+    if m > 0 && n > 0 && k > 0 {
         // SAFETY: the pointers come from live matrices of exactly the shapes and strides given
         // (column-major, checked above), and `c` is a distinct m × n matrix.
         unsafe {
