@@ -304,12 +304,13 @@ fn main() {
                     std::hint::black_box(inst.evaluate(&wb).unwrap().reward(0));
                 }
                 record(format!("{name}_batched_{n}"), t.elapsed().as_nanos() as f64 / slice as f64);
-                // Records written straight into guest memory (`input_mut`), as native code
-                // reads them from where they were written: no copy per call.
-                inst.input_mut(n).unwrap().copy_from_slice(wb.words());
+                // Records written straight into guest memory (`input_mut`), as the PPO rollout
+                // writes them: one write per call, no batch built on the side.
                 let t = Instant::now();
                 for _ in 0..slice / n {
-                    std::hint::black_box(inst.evaluate_in_place(n).unwrap().reward(0));
+                    let mut records = inst.input_mut(n).unwrap();
+                    records.copy_from_slice(wb.words());
+                    std::hint::black_box(records.evaluate().unwrap().reward(0));
                 }
                 record(format!("{name}_batched_{n}_in_place"), t.elapsed().as_nanos() as f64 / slice as f64);
             }

@@ -277,20 +277,88 @@ fn probe(module: &RewardModule, name: &'static str, required: bool, batch: &Tran
     result
 }
 
+/// Why `dycot reward check` could not start: the snippet file, the env id or the sandbox.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error, Serialize)]
+#[error("{message}")]
+pub struct InputError {
+    /// `io` (the file cannot be read), `invalid_input` (not UTF-8 text, an unknown language or
+    /// env), or the [`RewardError::kind`] of a sandbox that cannot start.
+    pub kind: &'static str,
+    /// What is wrong, for a person.
+    pub message: String,
+}
+
+impl InputError {
+    fn invalid(message: String) -> Self {
+        InputError { kind: "invalid_input", message }
+    }
+
+    /// The JSON object `reward check --json` prints for it: `ok: false` and `error` with
+    /// `kind` and `message`, as for a failed check.
+    pub fn to_json(&self, env: &str) -> serde_json::Value {
+        serde_json::json!({ "ok": false, "env": env, "error": self })
+    }
+}
+
+/// The env with id `id`.
+pub fn env_descriptor(id: &str) -> Result<&'static EnvDescriptor, InputError> {
+    dycot_envs::descriptor(id).ok_or_else(|| InputError::invalid(format!("unknown env `{id}`; known: {}", dycot_envs::ids().join(", "))))
+}
+
 /// Reads a snippet file; the language is `lang`, else taken from the extension (`.rs`,
-/// `.ts`/`.as`).
-pub fn read_snippet(file: &std::path::Path, lang: Option<dycot_engine::Lang>) -> anyhow::Result<Snippet> {
-    use anyhow::Context;
+/// `.ts`/`.as`). The file is read as bytes: text that is not UTF-8 is an `invalid_input`
+/// error naming the first bad byte's line.
+pub fn read_snippet(file: &std::path::Path, lang: Option<dycot_engine::Lang>) -> Result<Snippet, InputError> {
     let lang = match lang {
         Some(l) => l,
         None => {
             let ext = file.extension().and_then(|e| e.to_str()).unwrap_or("");
             dycot_engine::Lang::from_extension(ext)
-                .with_context(|| format!("cannot tell the language of {} from its extension; pass --lang rust|as", file.display()))?
+                .ok_or_else(|| InputError::invalid(format!("cannot tell the language of {} from its extension; pass --lang rust|as", file.display())))?
         }
     };
-    let source = std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
+    let bytes = std::fs::read(file).map_err(|e| InputError { kind: "io", message: format!("cannot read {}: {e}", file.display()) })?;
+    let source = String::from_utf8(bytes).map_err(|e| {
+        let at = e.utf8_error().valid_up_to();
+        let bytes = e.as_bytes();
+        let line = bytes[..at].iter().filter(|b| **b == b'\n').count() + 1;
+        InputError::invalid(format!("{} is not UTF-8 text: byte {:#04x} at line {line} (offset {at}); reward snippets must be UTF-8", file.display(), bytes[at]))
+    })?;
     Ok(Snippet { lang, source })
+}
+
+/// Everything `reward check` needs before it runs: the env, the snippet and a sandbox.
+pub fn prepare(file: &std::path::Path, lang: Option<dycot_engine::Lang>, env: &str) -> Result<(&'static EnvDescriptor, Snippet, Sandbox), InputError> {
+    let d = env_descriptor(env)?;
+    let snippet = read_snippet(file, lang)?;
+    let sandbox = default_sandbox().map_err(|e| InputError { kind: e.kind(), message: format!("cannot start the sandbox: {e}") })?;
+    Ok((d, snippet, sandbox))
+}
+
+/// `s` with control characters shown as escapes (`\x1b`, `\u{202e}`), so that text from
+/// reward code (a guest's panic message, a trap detail) cannot move the cursor, recolour or
+/// reorder a terminal. Newlines are kept when `keep_newlines`, else shown as `\n`.
+pub fn escape_controls(s: &str, keep_newlines: bool) -> String {
+    let mut out = String::with_capacity(s.len());
+    for c in s.chars() {
+        // Bidirectional overrides and isolates reorder what a terminal shows.
+        let bidi = matches!(c, '\u{200e}' | '\u{200f}' | '\u{202a}'..='\u{202e}' | '\u{2066}'..='\u{2069}');
+        match c {
+            '\n' if keep_newlines => out.push('\n'),
+            '\n' => out.push_str("\\n"),
+            '\t' => out.push('\t'),
+            c if (c as u32) < 0x80 && c.is_control() => out.push_str(&format!("\\x{:02x}", c as u32)),
+            c if c.is_control() || bidi => out.push_str(&format!("\\u{{{:x}}}", c as u32)),
+            c => out.push(c),
+        }
+    }
+    out
+}
+
+/// A failure as a person reads it: one line (control characters and newlines escaped),
+/// except the compiler's and the toolchain's own multi-line reports.
+pub fn show(e: &RewardError) -> String {
+    escape_controls(&e.to_string(), matches!(e, RewardError::Compile { .. } | RewardError::Toolchain { .. }))
 }
 
 /// A sandbox with the default limits, for the CLI.
@@ -318,16 +386,49 @@ pub fn render(report: &CheckReport) -> String {
     }
     for p in &report.probes {
         let verdict = match (&p.error, &p.warning) {
-            (Some(e), _) => format!("FAILED: {e}"),
-            (None, Some(w)) => format!("warning: {w}"),
+            (Some(e), _) => format!("FAILED: {}", show(e)),
+            (None, Some(w)) => format!("warning: {}", escape_controls(w, false)),
             (None, None) => "ok".to_string(),
         };
         s.push_str(&format!("probe {:<18} {:>6} transitions  {verdict}\n", p.name, p.transitions));
     }
     if let Some(e) = &report.error {
         if report.probes.iter().all(|p| p.error.is_none()) {
-            s.push_str(&format!("error ({}): {e}\n", e.kind()));
+            s.push_str(&format!("error ({}): {}\n", e.kind(), show(e)));
         }
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn control_characters_are_escaped_for_people() {
+        assert_eq!(escape_controls("panicked: \u{1b}[2Jgone\r", false), "panicked: \\x1b[2Jgone\\x0d");
+        assert_eq!(escape_controls("a\nb\tc", false), "a\\nb\tc");
+        assert_eq!(escape_controls("a\nb", true), "a\nb");
+        assert_eq!(escape_controls("x\u{9b}31m \u{202e}evil\u{7f}", true), "x\\u{9b}31m \\u{202e}evil\\x7f");
+        assert_eq!(escape_controls("plain ünïcode π", false), "plain ünïcode π");
+        let trap = RewardError::Trap { trap: dycot_engine::TrapKind::Panic, detail: "line 3: panicked: \u{1b}]0;owned\u{7}\nOK: the reward is usable".into(), line: Some(3) };
+        let shown = show(&trap);
+        assert!(!shown.contains('\u{1b}') && !shown.contains('\n') && shown.contains("\\x1b]0;owned\\x07\\nOK"), "{shown}");
+    }
+
+    #[test]
+    fn snippet_files_that_are_not_utf8_are_invalid_input() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("bad.rs");
+        std::fs::write(&f, b"fn compute_reward() {}\n// caf\xe9\n").unwrap();
+        let e = read_snippet(&f, None).unwrap_err();
+        assert_eq!(e.kind, "invalid_input");
+        assert!(e.message.contains("not UTF-8") && e.message.contains("line 2") && e.message.contains("0xe9"), "{}", e.message);
+        let e = read_snippet(&dir.path().join("missing.rs"), None).unwrap_err();
+        assert_eq!(e.kind, "io");
+        assert_eq!(e.message.matches("os error 2").count(), 1, "{}", e.message);
+        assert_eq!(env_descriptor("pong").unwrap_err().kind, "invalid_input");
+        let v = e.to_json("cartpole");
+        assert_eq!((v["ok"].clone(), v["error"]["kind"].clone()), (serde_json::json!(false), serde_json::json!("io")));
+    }
 }

@@ -121,6 +121,56 @@ impl Default for TemperatureConfig {
     }
 }
 
+impl TemperatureConfig {
+    /// Checks the settings can drive Algorithm 2: every value finite, the factors positive,
+    /// `momentum` in [0, 1] and `0 <= min <= max` (`initial` is clamped to them); returns what
+    /// is wrong, by key.
+    pub fn validate(&self) -> Result<(), String> {
+        let values = [
+            ("entropy_low", self.entropy_low),
+            ("entropy_high", self.entropy_high),
+            ("entropy_up", self.entropy_up),
+            ("entropy_down", self.entropy_down),
+            ("confidence_high", self.confidence_high),
+            ("confidence_low", self.confidence_low),
+            ("confidence_down", self.confidence_down),
+            ("confidence_up", self.confidence_up),
+            ("drop_ratio", self.drop_ratio),
+            ("drop_factor", self.drop_factor),
+            ("improve_factor", self.improve_factor),
+            ("momentum", self.momentum),
+            ("min", self.min),
+            ("max", self.max),
+            ("initial", self.initial),
+        ];
+        let mut bad: Vec<String> = values.iter().filter(|(_, v)| !v.is_finite()).map(|(k, v)| format!("{k} must be a finite number, got {v}")).collect();
+        if bad.is_empty() {
+            for (k, v) in [("entropy_up", self.entropy_up), ("entropy_down", self.entropy_down), ("confidence_down", self.confidence_down), ("confidence_up", self.confidence_up), ("drop_factor", self.drop_factor), ("improve_factor", self.improve_factor)] {
+                if v <= 0.0 {
+                    bad.push(format!("{k} is a multiplicative factor and must be positive, got {v}"));
+                }
+            }
+            if !(0.0..=1.0).contains(&self.momentum) {
+                bad.push(format!("momentum must lie in [0, 1], got {}", self.momentum));
+            }
+            if self.min < 0.0 || self.min > self.max {
+                bad.push(format!("the bounds must satisfy 0 <= min <= max, got min {} and max {}", self.min, self.max));
+            }
+        }
+        if bad.is_empty() {
+            Ok(())
+        } else {
+            Err(bad.join("; "))
+        }
+    }
+}
+
+/// Keeps `t` within `[min, max]` without `f64::clamp`'s panic on bounds that a hand-edited
+/// config got wrong (validation reports those; this only keeps a bad state from aborting).
+fn bound(t: f64, min: f64, max: f64) -> f64 {
+    t.min(max).max(min)
+}
+
 /// One update of the temperature: (H_k, C_k, R_k, T_k) and the factors behind it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TemperatureStep {
@@ -153,8 +203,13 @@ pub struct TemperatureController {
 impl TemperatureController {
     /// A controller at `cfg.initial`.
     pub fn new(cfg: TemperatureConfig) -> Self {
-        let t = cfg.initial.clamp(cfg.min, cfg.max);
+        let t = bound(cfg.initial, cfg.min, cfg.max);
         TemperatureController { cfg, t, history: Vec::new(), trace: Vec::new() }
+    }
+
+    /// The settings it runs with.
+    pub fn config(&self) -> &TemperatureConfig {
+        &self.cfg
     }
 
     /// The temperature for the next iteration.
@@ -199,7 +254,7 @@ impl TemperatureController {
         }
         let previous = self.t;
         let target = previous * factor;
-        self.t = (c.momentum * previous + (1.0 - c.momentum) * target).clamp(c.min, c.max);
+        self.t = bound(c.momentum * previous + (1.0 - c.momentum) * target, c.min, c.max);
         self.history.extend(&r);
         self.trace.push(TemperatureStep { entropy, confidence: conf.min(1e6), current_best, historical_best, factor, previous, temperature: self.t });
         self.trace.last()
@@ -237,6 +292,22 @@ pub struct SelectorConfig {
     pub force_switch_after: u32,
     /// Probability of a random pick in the stage-based strategy.
     pub stage_random: f64,
+}
+
+impl SelectorConfig {
+    /// Checks the probabilities lie in [0, 1] (and are numbers); returns what is wrong, by key.
+    pub fn validate(&self) -> Result<(), String> {
+        let bad: Vec<String> = [("gamma", self.gamma), ("epsilon_start", self.epsilon_start), ("epsilon_max", self.epsilon_max), ("epsilon_step", self.epsilon_step), ("stage_random", self.stage_random)]
+            .iter()
+            .filter(|(_, v)| !(0.0..=1.0).contains(v))
+            .map(|(k, v)| format!("{k} must lie in [0, 1], got {v}"))
+            .collect();
+        if bad.is_empty() {
+            Ok(())
+        } else {
+            Err(bad.join("; "))
+        }
+    }
 }
 
 impl Default for SelectorConfig {
@@ -431,6 +502,41 @@ mod tests {
         assert!(cold.temperature() >= 0.1);
         assert_eq!(t.trace().len(), 3);
         assert!(t.update(&[f64::NAN]).is_none());
+    }
+
+    #[test]
+    fn bad_temperature_bounds_are_explained_not_a_panic() {
+        let bad = |f: fn(&mut TemperatureConfig)| {
+            let mut c = TemperatureConfig::default();
+            f(&mut c);
+            c
+        };
+        assert_eq!(TemperatureConfig::default().validate(), Ok(()));
+        let inverted = bad(|c| (c.min, c.max) = (1.0, 0.1));
+        let e = inverted.validate().unwrap_err();
+        assert!(e.contains("min <= max") && e.contains("min 1") && e.contains("max 0.1"), "{e}");
+        for (c, key) in [
+            (bad(|c| c.max = f64::NAN), "max"),
+            (bad(|c| c.min = f64::NEG_INFINITY), "min"),
+            (bad(|c| c.initial = f64::INFINITY), "initial"),
+            (bad(|c| c.momentum = f64::NAN), "momentum"),
+            (bad(|c| c.momentum = 1.5), "momentum"),
+            (bad(|c| c.drop_factor = -2.0), "drop_factor"),
+            (bad(|c| c.min = -0.5), "min"),
+        ] {
+            let e = c.validate().unwrap_err();
+            assert!(e.contains(key), "{key}: {e}");
+        }
+        // A controller restored with such settings (a hand-edited state.json) keeps running.
+        for c in [inverted, bad(|c| c.max = f64::NAN), bad(|c| c.min = f64::NAN)] {
+            let mut t = TemperatureController::new(c);
+            t.update(&[0.2, 0.5]);
+            t.update(&[0.1]);
+        }
+        let sel = SelectorConfig { epsilon_start: f64::NAN, gamma: 2.0, ..SelectorConfig::default() };
+        let e = sel.validate().unwrap_err();
+        assert!(e.contains("epsilon_start") && e.contains("gamma"), "{e}");
+        assert_eq!(SelectorConfig::default().validate(), Ok(()));
     }
 
     #[test]

@@ -23,6 +23,8 @@ pub struct DoctorReport {
     pub ok: bool,
     /// Each requirement.
     pub requirements: Vec<Requirement>,
+    /// The OS jail around every compiler: whether it is available and what it enforces.
+    pub jail: dycot_engine::jail::JailStatus,
 }
 
 /// Probes everything.
@@ -36,7 +38,8 @@ pub fn diagnose() -> DoctorReport {
         req("AssemblyScript compiler (AssemblyScript reward snippets)", toolchain::probe_asc_all(), ASC_INSTALL_HINT),
         req("embedded LLM weights (default backend)", vec![probe_model()], "bash scripts/bootstrap.sh"),
     ];
-    DoctorReport { ok: requirements.iter().all(|r| r.selected.is_some()), requirements }
+    let jail = dycot_engine::jail::status().clone();
+    DoctorReport { ok: requirements.iter().all(|r| r.selected.is_some()) && jail.available, requirements, jail }
 }
 
 /// Renders the report for a person.
@@ -63,6 +66,17 @@ pub fn render(r: &DoctorReport) -> String {
         if req.selected.is_none() {
             s.push_str(&format!("    install with: {}\n", req.install));
         }
+    }
+    let j = &r.jail;
+    s.push_str(&format!("[{}] compiler jail (Landlock ABI {})\n", if j.available { "ok     " } else { "MISSING" }, j.landlock_abi));
+    for e in &j.enforces {
+        s.push_str(&format!("    enforces  {e}\n"));
+    }
+    for m in &j.missing {
+        s.push_str(&format!("    missing   {m}\n"));
+    }
+    if !j.available {
+        s.push_str(&format!("    {}\n", j.unavailable_reason()));
     }
     s.push_str(if r.ok { "all toolchains present\n" } else { "some toolchains are missing (see above); `bash scripts/bootstrap.sh` installs them\n" });
     s

@@ -1,5 +1,6 @@
 //! The `dycot` command line: thin glue over the library.
 
+use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -8,9 +9,28 @@ use clap::{Parser, Subcommand};
 use dycot::{check, doctor, train_cli};
 use dycot_engine::{Compiler, Lang};
 
+// stdout is written through these, not std's macros, which panic when stdout is closed
+// (`dycot env list | head -1`): a failed write is an error of `run`, and `main` ends quietly
+// on a closed pipe. (Resetting SIGPIPE instead would also kill the process on a write to any
+// other closed pipe, e.g. a jailed compiler's.)
+macro_rules! println {
+    ($($t:tt)*) => {
+        std::io::Write::write_fmt(&mut std::io::stdout().lock(), format_args!("{}\n", format_args!($($t)*)))?
+    };
+}
+macro_rules! print {
+    ($($t:tt)*) => {
+        std::io::Write::write_fmt(&mut std::io::stdout().lock(), format_args!($($t)*))?
+    };
+}
+
 #[derive(Parser)]
 #[command(name = "dycot", version, about = "DyCoT-RE: LLM-written reward functions, sandboxed in WebAssembly")]
 struct Cli {
+    /// Compile untrusted reward code WITHOUT the OS jail around the compiler (for kernels
+    /// without Landlock; loudly logged). The default refuses to compile unjailed.
+    #[arg(long, global = true)]
+    unjailed: bool,
     #[command(subcommand)]
     command: Command,
 }
@@ -245,6 +265,10 @@ enum RewardCommand {
         /// Print one JSON object (`ok`, `error.kind`, statistics).
         #[arg(long)]
         json: bool,
+        /// Security testing: compile without the token scanner, so the OS jail alone must hold.
+        /// Refused unless the jail is active.
+        #[arg(long)]
+        skip_scan: bool,
     },
 }
 
@@ -436,12 +460,18 @@ fn run(cli: Cli) -> Result<ExitCode> {
             print!("{}", dycot_engine::snippet::prelude(env_descriptor(&env)?, lang, &[]));
             Ok(ExitCode::SUCCESS)
         }
-        Command::Reward { command: RewardCommand::Check { file, env, lang, transitions, seed, json } } => {
-            let d = env_descriptor(&env)?;
-            let snippet = check::read_snippet(&file, lang.as_deref().map(|l| Lang::parse(l).expect("clap validated")))?;
-            let sandbox = check::default_sandbox()?;
+        Command::Reward { command: RewardCommand::Check { file, env, lang, transitions, seed, json, skip_scan } } => {
+            let (d, snippet, sandbox) = match check::prepare(&file, lang.as_deref().map(|l| Lang::parse(l).expect("clap validated")), &env) {
+                Ok(p) => p,
+                Err(e) if json => {
+                    println!("{}", serde_json::to_string_pretty(&e.to_json(&env))?);
+                    return Ok(ExitCode::from(2));
+                }
+                Err(e) => return Err(e.into()),
+            };
             let opts = check::CheckOptions { transitions, seed, ..Default::default() };
-            let r = check::check(&Compiler::default(), &sandbox, &snippet, d, opts);
+            let compiler = if skip_scan { Compiler::default().skip_scan() } else { Compiler::default() };
+            let r = check::check(&compiler, &sandbox, &snippet, d, opts);
             if json {
                 let mut v = serde_json::to_value(&r)?;
                 if let Some(e) = &r.error {
@@ -457,11 +487,56 @@ fn run(cli: Cli) -> Result<ExitCode> {
 }
 
 fn main() -> ExitCode {
-    match run(Cli::parse()) {
+    quiet_on_closed_output();
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) if e.use_stderr() && json_check_requested() => {
+            // `reward check --json` answers in JSON even when its arguments are wrong.
+            let err = serde_json::json!({ "ok": false, "error": { "kind": "usage", "message": e.render().to_string().trim_end() } });
+            let _ = writeln!(std::io::stdout(), "{}", serde_json::to_string_pretty(&err).unwrap_or_default());
+            return ExitCode::from(2);
+        }
+        Err(e) => e.exit(),
+    };
+    if cli.unjailed {
+        dycot_engine::jail::set_process_default(dycot_engine::JailMode::Unjailed);
+    }
+    match run(cli) {
         Ok(code) => code,
+        Err(e) if closed_pipe(&e) => ExitCode::from(CLOSED_PIPE_EXIT),
         Err(e) => {
-            eprintln!("error: {e:#}");
+            let _ = writeln!(std::io::stderr(), "error: {}", check::escape_controls(&format!("{e:#}"), true));
             ExitCode::from(2)
         }
     }
+}
+
+/// Exit status when a reader closed our output early: 128 + SIGPIPE, what a shell reports
+/// for a process that SIGPIPE ended.
+const CLOSED_PIPE_EXIT: u8 = 141;
+
+/// Whether `e` comes from writing to a closed pipe.
+fn closed_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| c.downcast_ref::<std::io::Error>().is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe))
+}
+
+/// Writes elsewhere (library code, other threads) still go through std's `print!` family,
+/// which panics on a closed stdout or stderr: end those quietly too, like a closed pipe ends a
+/// Unix tool.
+fn quiet_on_closed_output() {
+    let default = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let msg = info.payload_as_str().unwrap_or("");
+        if msg.starts_with("failed printing to std") && msg.contains("Broken pipe") {
+            std::process::exit(i32::from(CLOSED_PIPE_EXIT));
+        }
+        default(info)
+    }));
+}
+
+/// Whether the (unparsable) command line asks for `reward check --json`.
+fn json_check_requested() -> bool {
+    let args: Vec<String> = std::env::args_os().skip(1).map(|a| a.to_string_lossy().into_owned()).collect();
+    let at = |w: &str| args.iter().position(|a| a == w);
+    matches!((at("reward"), at("check")), (Some(r), Some(c)) if r < c) && args.iter().any(|a| a == "--json")
 }

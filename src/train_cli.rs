@@ -12,6 +12,15 @@ use serde::Serialize;
 
 use crate::ppo::{self, checkpoint, PpoConfig, RewardSource};
 
+// Output to stdout is fallible here: std's `println!` panics when stdout is closed
+// (`dycot train ... | head -1`); this one returns the error (`BrokenPipe`), which `main` turns
+// into a quiet exit.
+macro_rules! println {
+    ($($t:tt)*) => {
+        writeln!(std::io::stdout().lock(), $($t)*)?
+    };
+}
+
 /// Reads a PPO config from TOML; unknown keys are errors that name the key.
 pub fn load_config(path: &Path) -> Result<PpoConfig> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
@@ -129,7 +138,7 @@ pub fn train(env: &'static EnvDescriptor, reward_file: Option<&Path>, cfg: PpoCo
             summary.success_rate.map(|s| format!("{:.0}%", 100.0 * s)).unwrap_or("-".into()),
         );
         if let Some((step, e)) = &report.error {
-            println!("stopped at step {step}: {e}");
+            println!("stopped at step {step}: {}", crate::check::show(e));
         }
         println!("wrote {}", out.display());
     }

@@ -206,3 +206,89 @@ fn render_writes_a_gif_and_png_frames_and_eval_renders_a_trained_policy() {
     assert!(err.contains("trained on `cartpole`"), "{err}");
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+#[test]
+fn reward_check_json_reports_input_failures_as_json_too() {
+    let dir = tempfile::tempdir().unwrap();
+    let not_utf8 = dir.path().join("latin1.rs");
+    std::fs::write(&not_utf8, b"// caf\xe9\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 { 0.0 }\n").unwrap();
+    let missing = dir.path().join("missing.rs");
+    let (nu, mi) = (not_utf8.to_str().unwrap(), missing.to_str().unwrap());
+    for (args, kind, says) in [
+        (vec!["reward", "check", nu, "--env", "cartpole", "--json"], "invalid_input", "not UTF-8 text"),
+        (vec!["reward", "check", mi, "--env", "cartpole", "--json"], "io", "missing.rs"),
+        (vec!["reward", "check", "examples/rewards/cartpole_upright.rs", "--env", "pong", "--json"], "invalid_input", "unknown env `pong`"),
+        (vec!["reward", "check", "README.md", "--env", "cartpole", "--json"], "invalid_input", "--lang"),
+        (vec!["reward", "check", "--json", "examples/rewards/cartpole_upright.rs"], "usage", "--env"),
+    ] {
+        let (code, out, err) = dycot(&args);
+        assert_eq!(code, 2, "{args:?}: {out}{err}");
+        let v = json(&out);
+        assert_eq!(v["ok"], false, "{args:?}");
+        assert_eq!(v["error"]["kind"], kind, "{args:?}: {out}");
+        let message = v["error"]["message"].as_str().unwrap();
+        assert!(message.contains(says), "{args:?}: {message}");
+        assert!(!err.contains("panicked"), "{err}");
+    }
+    // Without --json the same failures stay one readable line on stderr, the OS error once.
+    let (code, out, err) = dycot(&["reward", "check", mi, "--env", "cartpole"]);
+    assert_eq!(code, 2);
+    assert!(out.is_empty(), "{out}");
+    assert_eq!(err.matches("(os error 2)").count(), 1, "{err}");
+    let (code, _, err) = dycot(&["eval", "--policy", mi]);
+    assert_eq!(code, 2);
+    assert_eq!(err.matches("(os error 2)").count(), 1, "{err}");
+}
+
+#[test]
+fn guest_text_cannot_drive_the_terminal() {
+    let dir = tempfile::tempdir().unwrap();
+    let f = dir.path().join("escape.rs");
+    std::fs::write(&f, "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    c.add(\"x\", 1.0);\n    panic!(\"\\u{1b}[2J\\u{1b}]0;owned\\u{7}\\nOK: the reward is usable\");\n}\n").unwrap();
+    let file = f.to_str().unwrap();
+    let (code, out, err) = dycot(&["reward", "check", file, "--env", "cartpole", "--transitions", "16"]);
+    assert_eq!(code, 1, "{out}{err}");
+    assert!(!out.contains('\u{1b}') && !out.contains('\u{7}'), "raw control characters: {out:?}");
+    assert!(out.contains("\\x1b[2J\\x1b]0;owned\\x07\\nOK: the reward is usable"), "{out}");
+    assert!(!out.lines().any(|l| l.starts_with("OK")), "a forged line: {out}");
+    // JSON carries the exact text, escaped by the JSON encoder.
+    let (code, out, _) = dycot(&["reward", "check", file, "--env", "cartpole", "--transitions", "16", "--json"]);
+    assert_eq!(code, 1);
+    assert!(!out.contains('\u{1b}'), "{out:?}");
+    let v = json(&out);
+    assert_eq!(v["error"]["trap"], "panic");
+    assert!(v["error"]["message"].as_str().unwrap().contains("\u{1b}[2J\u{1b}]0;owned\u{7}\nOK"), "{out}");
+}
+
+#[test]
+fn a_closed_stdout_ends_commands_quietly() {
+    use std::io::{BufRead, BufReader};
+    use std::process::Stdio;
+    let root = std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets it");
+    let commands: [&[&str]; 5] = [
+        &["env", "list"],
+        &["env", "describe", "cartpole"],
+        &["reward", "prelude", "--env", "spacemining"],
+        &["reward", "check", "examples/rewards/cartpole_upright.rs", "--env", "cartpole", "--json", "--transitions", "64"],
+        &["reward", "check", "examples/rewards/cartpole_upright.rs", "--env", "cartpole", "--transitions", "64"],
+    ];
+    let quiet = |args: &[&str], status: std::process::ExitStatus, stderr: &str| {
+        assert!(!stderr.contains("panicked") && !stderr.contains("Broken pipe"), "{args:?}: {stderr}");
+        assert!(status.success() || status.code() == Some(141), "{args:?}: {status}");
+    };
+    for args in commands {
+        // Nobody reads at all: the read end is closed before the command starts.
+        let (reader, writer) = std::io::pipe().unwrap();
+        drop(reader);
+        let out = Command::new(env!("CARGO_BIN_EXE_dycot")).args(args).current_dir(&root).stdout(writer).stderr(Stdio::piped()).output().unwrap();
+        quiet(args, out.status, &String::from_utf8_lossy(&out.stderr));
+        assert_eq!(out.status.code(), Some(141), "{args:?}: output was cut short");
+        // `| head -1`: one line is read, then the reader goes away.
+        let mut child = Command::new(env!("CARGO_BIN_EXE_dycot")).args(args).current_dir(&root).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+        assert!(!line.is_empty(), "{args:?}");
+        let out = child.wait_with_output().unwrap();
+        quiet(args, out.status, &String::from_utf8_lossy(&out.stderr));
+    }
+}

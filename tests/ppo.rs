@@ -185,3 +185,29 @@ fn keep_best_returns_the_best_checkpoints_policy() {
     let (last, _) = train(env, &RewardSource::Builtin, &PpoConfig { keep_best: false, ..cfg }, &mut |_, _| {}).unwrap();
     assert_eq!(last.policy_steps, last.steps);
 }
+
+#[test]
+fn hyperparameters_that_would_panic_are_refused_with_the_key() {
+    let env = dycot_envs::descriptor("cartpole").unwrap();
+    let tiny = PpoConfig { total_timesteps: 256, n_steps: 128, batch_size: 64, n_epochs: 1, eval_freq: 256, eval_episodes: 1, ..PpoConfig::default() };
+    for (cfg, key) in [
+        (PpoConfig { clip_range_vf: Some(-0.2), ..tiny.clone() }, "clip_range_vf"),
+        (PpoConfig { clip_range_vf: Some(f32::NAN), ..tiny.clone() }, "clip_range_vf"),
+        (PpoConfig { ent_coef: f32::NAN, ..tiny.clone() }, "ent_coef"),
+        (PpoConfig { vf_coef: f32::INFINITY, ..tiny.clone() }, "vf_coef"),
+        (PpoConfig { learning_rate: f32::INFINITY, ..tiny.clone() }, "learning_rate"),
+        (PpoConfig { n_envs: usize::MAX / 2, ..tiny.clone() }, "n_envs × n_steps"),
+    ] {
+        let r = std::panic::catch_unwind(|| train(env, &RewardSource::Builtin, &cfg, &mut |_, _| {}).map(|_| ()));
+        match r {
+            Ok(Err(e)) => assert!(e.contains(key), "{key}: {e}"),
+            Ok(Ok(())) => panic!("{key}: trained with a bad value"),
+            Err(_) => panic!("{key}: training panicked instead of refusing the config"),
+        }
+    }
+    // Sizes that would abort on allocation are refused before anything is allocated.
+    assert!(PpoConfig { hidden: vec![64, 1 << 40], ..tiny.clone() }.validate().unwrap_err().contains("hidden"));
+    // The evaluation seeds wrap instead of overflowing.
+    let (report, _) = train(env, &RewardSource::Builtin, &PpoConfig { eval_seed: u64::MAX, eval_episodes: 2, ..tiny }, &mut |_, _| {}).unwrap();
+    assert_eq!(report.curve.len(), 1);
+}

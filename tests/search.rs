@@ -308,3 +308,74 @@ fn eureka_reflects_on_the_best_reward_and_zero_shot_stops_after_one_iteration() 
     assert!(s.iterations[0].analysis.is_none());
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+#[test]
+fn hand_edited_run_files_are_errors_naming_the_file_not_panics() {
+    use dycot::search::{Candidate, Mode};
+    let dir = tmp("edited");
+    let out = dir.join("run");
+    std::fs::create_dir_all(out.join("iter-00")).unwrap();
+    let mut cfg = small(1, 2);
+    cfg.search.method = Method::Human;
+    cfg.search.train_steps = 512;
+    cfg.ppo.n_steps = 256;
+    cfg.ppo.eval_freq = 512;
+    cfg.ppo.eval_episodes = 1;
+    std::fs::write(out.join("config.toml"), toml::to_string(&cfg).unwrap()).unwrap();
+    let resume = || {
+        let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+        rt.block_on(search::run(RunConfig::default(), RunOptions { dir: out.clone(), resume: true, verbose: false }))
+    };
+    let write_candidates = |indices: &[u32]| {
+        let cands: Vec<Candidate> = indices.iter().map(|&j| Candidate::new(0, j, "builtin", Mode::Structured, "builtin", 0.0)).collect();
+        let saved = (std::collections::BTreeMap::<String, String>::new(), None::<()>, None::<String>, cands);
+        std::fs::write(out.join("iter-00/candidates.json"), serde_json::to_string(&saved).unwrap()).unwrap();
+    };
+    // The stage checkpoint says candidate 5 where there are two.
+    write_candidates(&[0, 5]);
+    let err = format!("{:#}", resume().unwrap_err());
+    assert!(err.contains("candidates.json") && err.contains("candidate 5"), "{err}");
+    write_candidates(&[0, 1]);
+    let s = resume().unwrap();
+    assert!(s.finished && s.iterations[0].candidates.len() == 2);
+
+    // state.json with a best candidate that does not exist, or unusable temperature bounds.
+    let original = std::fs::read_to_string(out.join("state.json")).unwrap();
+    let edit = |f: &dyn Fn(&mut Value)| {
+        let mut st: Value = serde_json::from_str(&original).unwrap();
+        f(&mut st);
+        std::fs::write(out.join("state.json"), st.to_string()).unwrap();
+    };
+    edit(&|st| st["iterations"][0]["best"] = json!(9));
+    let err = format!("{:#}", resume().unwrap_err());
+    assert!(err.contains("state.json") && err.contains("best candidate 9"), "{err}");
+    edit(&|st| st["iterations"][0]["candidates"][1]["index"] = json!(1000));
+    let err = format!("{:#}", resume().unwrap_err());
+    assert!(err.contains("state.json") && err.contains("candidate 1000"), "{err}");
+    edit(&|st| {
+        st["temperature"]["cfg"]["min"] = json!(2.0);
+        st["temperature"]["cfg"]["max"] = json!(0.5);
+    });
+    let err = format!("{:#}", resume().unwrap_err());
+    assert!(err.contains("state.json") && err.contains("min <= max"), "{err}");
+    std::fs::write(out.join("state.json"), original).unwrap();
+    assert!(resume().unwrap().finished);
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn run_configs_with_panicking_values_are_refused_with_an_explanation() {
+    for (text, want) in [
+        ("[search.temperature]\nmin = 1.0\nmax = 0.1\n", "min <= max"),
+        ("[search.temperature]\nmomentum = nan\n", "momentum"),
+        ("[search.temperature]\nmax = inf\n", "max"),
+        ("[search.selector]\nepsilon_start = nan\n", "epsilon_start"),
+        ("[search]\neureka_temperature = nan\n", "eureka_temperature"),
+        ("[ppo]\nclip_range_vf = -0.2\n", "clip_range_vf"),
+        ("[ppo]\nclip_range_vf = nan\n", "clip_range_vf"),
+        ("[ppo]\nent_coef = inf\n", "ent_coef"),
+    ] {
+        let err = format!("{:#}", RunConfig::from_toml(text).unwrap_err());
+        assert!(err.contains(want), "{text}: {err}");
+    }
+}

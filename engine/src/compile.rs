@@ -1,37 +1,61 @@
-//! Compiling snippets to wasm: scan, assemble, run the compiler in a cage, cache the result.
+//! Compiling snippets to wasm: scan, assemble, run the compiler in the jail, bound and cache
+//! the result.
 //!
-//! The compiler runs in a fresh scratch directory with a cleared environment, a wall-clock
-//! timeout and a data-segment memory limit; its whole process group is killed on timeout.
+//! The compiler runs in a fresh scratch directory inside the OS jail of [`crate::jail`]
+//! (Landlock, no network, `nobody` when root), with a cleared environment, a wall-clock
+//! timeout, data-memory and output-file limits; its whole process group is killed on timeout.
+//! Its output is refused above [`CompileLimits::max_module_bytes`] or when it declares more
+//! linear memory than [`CompileLimits::max_memory_bytes`], before anything is cached.
 //! Compiled modules are cached on disk by the SHA-256 of everything that determines the
-//! output (compiler version, flags, assembled source), so a hit runs no compiler.
+//! output (compiler version, flags, assembled source), in a directory bounded by
+//! [`CompileLimits::cache_bytes`] (oldest modules evicted first), so a hit runs no compiler.
 
 use std::io::Read;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime};
 
 use dycot_envs::EnvDescriptor;
 use sha2::{Digest, Sha256};
 
 use crate::error::{Diagnostic, RewardError};
+use crate::jail::{self, JailMode, JailPolicy};
 use crate::scan::{scan_assemblyscript, scan_rust, SnippetInfo};
 use crate::snippet::{assemble_assemblyscript, assemble_rust, Assembled, Lang, LineMap, Snippet};
 use crate::toolchain;
 
-/// Resource limits for one compiler run.
+/// The largest snippet accepted, bytes.
+pub const MAX_SNIPPET_BYTES: usize = 256 * 1024;
+
+/// Resource limits for one compiler run and for what it produces.
 #[derive(Debug, Clone, Copy)]
 pub struct CompileLimits {
     /// Wall-clock limit for the compiler process.
     pub timeout: Duration,
     /// Limit on the compiler's data memory (`RLIMIT_DATA`), bytes.
     pub memory_bytes: u64,
+    /// Largest file the compiler may write (`RLIMIT_FSIZE`), bytes.
+    pub output_file_bytes: u64,
+    /// Largest compiled module accepted, bytes.
+    pub max_module_bytes: u64,
+    /// Largest initial linear memory a module may declare, bytes (the run-time limit).
+    pub max_memory_bytes: u64,
+    /// Bound on the module cache directory, bytes; the oldest modules are evicted past it.
+    pub cache_bytes: u64,
 }
 
 impl Default for CompileLimits {
     fn default() -> Self {
-        CompileLimits { timeout: Duration::from_secs(60), memory_bytes: 1536 << 20 }
+        CompileLimits {
+            timeout: Duration::from_secs(60),
+            memory_bytes: 1536 << 20,
+            output_file_bytes: 256 << 20,
+            max_module_bytes: 8 << 20,
+            max_memory_bytes: crate::runtime::Limits::default().memory_bytes as u64,
+            cache_bytes: 512 << 20,
+        }
     }
 }
 
@@ -63,6 +87,8 @@ pub struct CompiledReward {
 pub struct Compiler {
     cache_dir: Option<PathBuf>,
     limits: CompileLimits,
+    jail: JailMode,
+    scan: bool,
 }
 
 /// The default cache directory: `$DYCOT_CACHE_DIR/wasm`, else `~/.cache/dycot/wasm`.
@@ -99,9 +125,29 @@ impl Default for Compiler {
 }
 
 impl Compiler {
-    /// A compiler caching in `cache_dir` (`None`: no cache) under `limits`.
+    /// A compiler caching in `cache_dir` (`None`: no cache) under `limits`, jailed unless
+    /// [`jail::set_process_default`] chose otherwise.
     pub fn new(cache_dir: Option<PathBuf>, limits: CompileLimits) -> Self {
-        Compiler { cache_dir, limits }
+        Compiler { cache_dir, limits, jail: jail::process_default(), scan: true }
+    }
+
+    /// Sets whether compilers run jailed ([`JailMode::Required`], the default) or not.
+    pub fn with_jail(mut self, mode: JailMode) -> Self {
+        self.jail = mode;
+        self
+    }
+
+    /// Compiles without the token scanner: a security-testing switch that shows the jail holds
+    /// on its own. [`Compiler::compile`] refuses it unless the jail is required and available.
+    /// Modules built this way are never cached.
+    pub fn skip_scan(mut self) -> Self {
+        self.scan = false;
+        self
+    }
+
+    /// The limits this compiler runs under.
+    pub fn limits(&self) -> &CompileLimits {
+        &self.limits
     }
 
     /// Scans a snippet without compiling it.
@@ -115,14 +161,23 @@ impl Compiler {
 
     /// Scans, assembles and compiles `snippet` for env `env`.
     pub fn compile(&self, snippet: &Snippet, env: &'static EnvDescriptor) -> Result<CompiledReward, RewardError> {
-        if snippet.source.len() > 256 * 1024 {
+        if snippet.source.len() > MAX_SNIPPET_BYTES {
             return Err(RewardError::Rejected {
                 construct: "snippet size".into(),
                 line: 1,
                 why: format!("{} bytes; at most 256 KiB", snippet.source.len()),
             });
         }
-        let info = Self::scan(snippet)?;
+        let info = if self.scan {
+            Self::scan(snippet)?
+        } else {
+            if self.jail != JailMode::Required || !jail::status().available {
+                return Err(RewardError::Jail {
+                    detail: "skipping the scanner is allowed only with the compiler jail active".into(),
+                });
+            }
+            unscanned_info(&snippet.source)
+        };
         let (assembled, tool_id) = match snippet.lang {
             Lang::Rust => {
                 let tc = toolchain::rust().map_err(|detail| RewardError::Toolchain { detail })?;
@@ -157,12 +212,9 @@ impl Compiler {
             cache_hit,
             compile_seconds: secs,
         };
-        if let Some(dir) = &self.cache_dir {
-            if let Ok(wasm) = std::fs::read(dir.join(format!("{hash}.wasm"))) {
-                if wasm.starts_with(b"\0asm") {
-                    return Ok(done(wasm, true, 0.0));
-                }
-            }
+        let cache = self.cache_dir.as_deref().filter(|_| self.scan);
+        if let Some(wasm) = cache.and_then(|dir| self.cached(dir, &hash)) {
+            return Ok(done(wasm, true, 0.0));
         }
         let start = Instant::now();
         let wasm = match snippet.lang {
@@ -170,8 +222,10 @@ impl Compiler {
             Lang::AssemblyScript => self.run_asc(&assembled)?,
         };
         let secs = start.elapsed().as_secs_f64();
-        if let Some(dir) = &self.cache_dir {
+        check_module(&wasm, &self.limits)?;
+        if let Some(dir) = cache {
             store_atomically(dir, &format!("{hash}.wasm"), &wasm);
+            evict(dir, self.limits.cache_bytes);
         }
         Ok(done(wasm, false, secs))
     }
@@ -182,16 +236,18 @@ impl Compiler {
         let src = dir.0.join("reward.rs");
         std::fs::write(&src, &a.source).map_err(|e| RewardError::io("writing the snippet", e))?;
         let mut cmd = Command::new(&tc.rustc);
-        cmd.args(RUST_FLAGS).arg("-o").arg(dir.0.join("reward.wasm")).arg("reward.rs");
-        let out = caged(cmd, &dir.0, self.limits)?;
-        let diagnostics = parse_rustc_json(&out.stderr, &a.line_map);
+        cmd.args(RUST_FLAGS).arg("-o").arg("reward.wasm").arg("reward.rs");
+        let policy = tc.jail_policy(&dir.0);
+        let out = self.caged(cmd, &dir.0, &policy)?;
+        let redact = Redactions::new(&[(&dir.0, "."), (&tc.sysroot, "<sysroot>")]);
+        let diagnostics = redact.diagnostics(parse_rustc_json(&out.stderr, &a.line_map));
         if out.success {
-            return std::fs::read(dir.0.join("reward.wasm")).map_err(|e| RewardError::io("reading the module", e));
+            return self.read_module(&dir.0.join("reward.wasm"));
         }
         if let Some(limit) = out.limit_hit(&self.limits, &diagnostics) {
             return Err(limit);
         }
-        Err(RewardError::Compile { diagnostics: with_fallback(diagnostics, &out.stderr) })
+        Err(RewardError::Compile { diagnostics: with_fallback(diagnostics, &redact.text(&out.stderr)) })
     }
 
     fn run_asc(&self, a: &Assembled) -> Result<Vec<u8>, RewardError> {
@@ -206,15 +262,138 @@ impl Compiler {
             .args(ASC_FLAGS)
             .arg("-o")
             .arg("reward.wasm");
-        let out = caged(cmd, &dir.0, self.limits)?;
-        let diagnostics = parse_asc(&out.stderr, &a.line_map);
+        let policy = tc.jail_policy(&dir.0);
+        let out = self.caged(cmd, &dir.0, &policy)?;
+        let package = tc.package_root();
+        let redact = Redactions::new(&[(&dir.0, "."), (&package, "<assemblyscript>"), (&tc.node, "node")]);
+        let diagnostics = redact.diagnostics(parse_asc(&out.stderr, &a.line_map));
         if out.success && dir.0.join("reward.wasm").exists() {
-            return std::fs::read(dir.0.join("reward.wasm")).map_err(|e| RewardError::io("reading the module", e));
+            return self.read_module(&dir.0.join("reward.wasm"));
         }
         if let Some(limit) = out.limit_hit(&self.limits, &diagnostics) {
             return Err(limit);
         }
-        Err(RewardError::Compile { diagnostics: with_fallback(diagnostics, &out.stderr) })
+        Err(RewardError::Compile { diagnostics: with_fallback(diagnostics, &redact.text(&out.stderr)) })
+    }
+
+    /// Reads a compiled module, refusing one above the size cap before reading it.
+    fn read_module(&self, path: &Path) -> Result<Vec<u8>, RewardError> {
+        let len = std::fs::metadata(path).map_err(|e| RewardError::io("reading the module", e))?.len();
+        if len > self.limits.max_module_bytes {
+            return Err(module_too_large(len, &self.limits));
+        }
+        std::fs::read(path).map_err(|e| RewardError::io("reading the module", e))
+    }
+
+    /// A cached module for `hash`, if present and still within the limits; a hit is marked
+    /// recently used.
+    fn cached(&self, dir: &Path, hash: &str) -> Option<Vec<u8>> {
+        let path = dir.join(format!("{hash}.wasm"));
+        let len = std::fs::metadata(&path).ok()?.len();
+        if len > self.limits.max_module_bytes {
+            return None;
+        }
+        let wasm = std::fs::read(&path).ok()?;
+        if !wasm.starts_with(b"\0asm") || check_module(&wasm, &self.limits).is_err() {
+            return None;
+        }
+        if let Ok(f) = std::fs::File::options().append(true).open(&path) {
+            let _ = f.set_modified(SystemTime::now());
+        }
+        Some(wasm)
+    }
+
+    /// Runs `cmd` in `dir` jailed by `policy`, with a cleared environment, its own process
+    /// group, data and file-size limits and a wall-clock timeout.
+    fn caged(&self, cmd: Command, dir: &Path, policy: &JailPolicy) -> Result<CagedOutput, RewardError> {
+        caged(cmd, dir, self.limits, policy, self.jail)
+    }
+}
+
+/// What the host needs from a snippet compiled with the scanner off: the component names of
+/// `c.add("name", …)` calls and whether it declares `State`, found on plain text.
+fn unscanned_info(source: &str) -> SnippetInfo {
+    let mut info = SnippetInfo::default();
+    let mut rest = source;
+    while let Some(pos) = rest.find(".add(\"") {
+        rest = &rest[pos + 6..];
+        let name: String = rest.chars().take_while(|c| c.is_ascii_alphanumeric() || *c == '_').collect();
+        if rest[name.len()..].starts_with('"') && crate::scan::valid_component_name(&name) && !info.components.contains(&name) {
+            info.components.push(name);
+        }
+    }
+    info.has_state = source.contains("struct State") || source.contains("class State");
+    info
+}
+
+fn module_too_large(len: u64, limits: &CompileLimits) -> RewardError {
+    RewardError::CompilerLimit {
+        resource: "module size".into(),
+        detail: format!("the module is {} KiB; at most {} KiB", len >> 10, limits.max_module_bytes >> 10),
+    }
+}
+
+/// Refuses a module above the size cap or declaring more linear memory than the run-time
+/// limit allows (it would be refused at instantiation after costing host memory).
+fn check_module(wasm: &[u8], limits: &CompileLimits) -> Result<(), RewardError> {
+    if wasm.len() as u64 > limits.max_module_bytes {
+        return Err(module_too_large(wasm.len() as u64, limits));
+    }
+    for payload in wasmparser::Parser::new(0).parse_all(wasm) {
+        let Ok(wasmparser::Payload::MemorySection(reader)) = payload else { continue };
+        for memory in reader.into_iter().flatten() {
+            let bytes = memory.initial.saturating_mul(65536);
+            if bytes > limits.max_memory_bytes {
+                return Err(RewardError::CompilerLimit {
+                    resource: "declared memory".into(),
+                    detail: format!(
+                        "the module declares {} MiB of linear memory; the run-time limit is {} MiB",
+                        bytes >> 20,
+                        limits.max_memory_bytes >> 20
+                    ),
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Host paths replaced in compiler output, so diagnostics never show the host's layout.
+struct Redactions(Vec<(String, &'static str)>);
+
+impl Redactions {
+    fn new(pairs: &[(&Path, &'static str)]) -> Self {
+        let mut v: Vec<(String, &'static str)> = Vec::new();
+        for (p, with) in pairs {
+            let s = p.to_string_lossy().into_owned();
+            if s.len() > 1 {
+                if let Ok(real) = std::fs::canonicalize(p) {
+                    let r = real.to_string_lossy().into_owned();
+                    if r != s {
+                        v.push((r, with));
+                    }
+                }
+                v.push((s, with));
+            }
+        }
+        // Longest first, so a path is never cut inside a longer one.
+        v.sort_by(|a, b| b.0.len().cmp(&a.0.len()));
+        Redactions(v)
+    }
+
+    fn text(&self, t: &str) -> String {
+        let mut out = t.to_string();
+        for (p, with) in &self.0 {
+            out = out.replace(&format!("file://{p}"), with).replace(p.as_str(), with);
+        }
+        out
+    }
+
+    fn diagnostics(&self, mut d: Vec<Diagnostic>) -> Vec<Diagnostic> {
+        for x in &mut d {
+            x.message = self.text(&x.message);
+        }
+        d
     }
 }
 
@@ -244,6 +423,33 @@ fn store_atomically(dir: &Path, name: &str, bytes: &[u8]) {
     }
 }
 
+/// Removes the least recently used modules until the cache holds at most 3/4 of `cap`
+/// bytes, once it holds more than `cap`.
+fn evict(dir: &Path, cap: u64) {
+    let Ok(rd) = std::fs::read_dir(dir) else { return };
+    let mut files: Vec<(SystemTime, u64, PathBuf)> = rd
+        .flatten()
+        .filter(|e| e.path().extension().is_some_and(|x| x == "wasm"))
+        .filter_map(|e| {
+            let m = e.metadata().ok()?;
+            Some((m.modified().unwrap_or(SystemTime::UNIX_EPOCH), m.len(), e.path()))
+        })
+        .collect();
+    let mut total: u64 = files.iter().map(|f| f.1).sum();
+    if total <= cap {
+        return;
+    }
+    files.sort();
+    for (_, len, path) in files {
+        if total <= cap / 4 * 3 {
+            break;
+        }
+        if std::fs::remove_file(&path).is_ok() {
+            total -= len;
+        }
+    }
+}
+
 struct CagedOutput {
     success: bool,
     stderr: String,
@@ -259,28 +465,64 @@ impl CagedOutput {
                 detail: format!("killed after {:.1} s", limits.timeout.as_secs_f64()),
             });
         }
+        if self.signal == Some(libc::SIGXFSZ) {
+            return Some(RewardError::CompilerLimit {
+                resource: "output size".into(),
+                detail: format!("the compiler tried to write a file above {} MiB", limits.output_file_bytes >> 20),
+            });
+        }
         let oom = self.stderr.contains("memory allocation of")
             || self.stderr.contains("out of memory")
             || self.stderr.contains("JavaScript heap out of memory")
-            || self.stderr.contains("Cannot allocate memory");
-        let crashed = self.signal.is_some() && !diagnostics.iter().any(|d| d.level == "error");
-        (oom || crashed).then(|| RewardError::CompilerLimit {
-            resource: "memory".into(),
-            detail: format!("compiler stopped at the {} MiB limit", limits.memory_bytes >> 20),
-        })
+            || self.stderr.contains("Cannot allocate memory")
+            || self.stderr.contains("more memory than available to compiler");
+        if oom {
+            return Some(RewardError::CompilerLimit {
+                resource: "memory".into(),
+                detail: format!("compiler stopped at the {} MiB limit", limits.memory_bytes >> 20),
+            });
+        }
+        if self.stderr.contains("has overflowed its stack") {
+            return Some(RewardError::CompilerLimit {
+                resource: "stack".into(),
+                detail: "the compiler overflowed its stack (nesting too deep)".into(),
+            });
+        }
+        let signal = self.signal.filter(|_| !diagnostics.iter().any(|d| d.level == "error"))?;
+        let detail: Vec<&str> = self.stderr.lines().filter(|l| !l.trim().is_empty()).take(4).collect();
+        Some(RewardError::CompilerCrash { signal, name: signal_name(signal).into(), detail: detail.join(" | ") })
     }
 }
 
-/// Runs `cmd` in `dir` with a cleared environment, its own process group, a data limit and a
-/// wall-clock timeout.
-fn caged(mut cmd: Command, dir: &Path, limits: CompileLimits) -> Result<CagedOutput, RewardError> {
+fn signal_name(signal: i32) -> &'static str {
+    match signal {
+        libc::SIGSEGV => "SIGSEGV",
+        libc::SIGABRT => "SIGABRT",
+        libc::SIGKILL => "SIGKILL",
+        libc::SIGBUS => "SIGBUS",
+        libc::SIGILL => "SIGILL",
+        libc::SIGFPE => "SIGFPE",
+        libc::SIGTERM => "SIGTERM",
+        libc::SIGSYS => "SIGSYS",
+        libc::SIGTRAP => "SIGTRAP",
+        libc::SIGXCPU => "SIGXCPU",
+        _ => "signal",
+    }
+}
+
+/// Runs `cmd` in `dir` with a cleared environment, its own process group, data and file-size
+/// limits and a wall-clock timeout, inside the jail of `policy` (unless `mode` says otherwise).
+fn caged(mut cmd: Command, dir: &Path, limits: CompileLimits, policy: &JailPolicy, mode: JailMode) -> Result<CagedOutput, RewardError> {
     let mem = limits.memory_bytes;
+    let fsize = limits.output_file_bytes;
     cmd.current_dir(dir)
         .env_clear()
         .env("PATH", "/usr/bin:/bin")
         .env("HOME", dir)
         .env("TMPDIR", dir)
         .env("LANG", "C")
+        // node would read /etc/ssl/openssl.cnf, which the jail does not allow.
+        .env("OPENSSL_CONF", "/dev/null")
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped());
@@ -292,10 +534,17 @@ fn caged(mut cmd: Command, dir: &Path, limits: CompileLimits) -> Result<CagedOut
             libc::setrlimit(libc::RLIMIT_DATA, &lim);
             let no_core = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
             libc::setrlimit(libc::RLIMIT_CORE, &no_core);
+            let file = libc::rlimit { rlim_cur: fsize, rlim_max: fsize };
+            libc::setrlimit(libc::RLIMIT_FSIZE, &file);
             Ok(())
         });
     }
-    let mut child = cmd.spawn().map_err(|e| RewardError::Toolchain { detail: format!("cannot start the compiler: {e}") })?;
+    // The jail's hooks run after the limits above, right before exec.
+    jail::confine(&mut cmd, policy, mode)?;
+    let mut child = cmd.spawn().map_err(|e| match mode {
+        JailMode::Required => RewardError::Jail { detail: format!("cannot start the compiler in the jail: {e}") },
+        JailMode::Unjailed => RewardError::Toolchain { detail: format!("cannot start the compiler: {e}") },
+    })?;
     let pid = child.id() as i32;
     let drain = |mut r: Box<dyn Read + Send>| {
         std::thread::spawn(move || {
@@ -323,6 +572,7 @@ fn caged(mut cmd: Command, dir: &Path, limits: CompileLimits) -> Result<CagedOut
         }
     };
     // Leftover helpers (linker, node workers) go with the group.
+    // SAFETY: signalling our own child's process group.
     unsafe { libc::kill(-pid, libc::SIGKILL) };
     let _ = out_t.join();
     let stderr = String::from_utf8_lossy(&err_t.join().unwrap_or_default()).into_owned();

@@ -146,10 +146,33 @@ pub enum RewardError {
         /// What is missing and how to install it.
         detail: String,
     },
+    /// The compiler was killed by a signal it did not get from a limit (a compiler crash).
+    #[error("the compiler crashed ({name}, signal {signal}){}", if .detail.is_empty() { String::new() } else { format!(": {}", .detail) })]
+    CompilerCrash {
+        /// The signal number.
+        signal: i32,
+        /// The signal's name, e.g. `SIGSEGV`.
+        name: String,
+        /// The compiler's last words, if any.
+        detail: String,
+    },
+    /// The compiler jail cannot be set up, so nothing untrusted is compiled.
+    #[error("compiler jail: {detail}")]
+    Jail {
+        /// Why, and how to proceed.
+        detail: String,
+    },
     /// Host-side I/O failure (scratch directory, cache).
     #[error("I/O: {detail}")]
     Io {
         /// The failed operation.
+        detail: String,
+    },
+    /// The host used the API wrongly: a batch over the limit, a batch for another layout, an
+    /// instance reused after it trapped. Not the reward code's fault, so not for Repair.
+    #[error("misuse of the reward API: {detail}")]
+    Misuse {
+        /// What the caller did wrong and what to do instead.
         detail: String,
     },
 }
@@ -165,7 +188,10 @@ impl RewardError {
             RewardError::Trap { .. } => "trap",
             RewardError::InvalidOutput { .. } => "invalid_output",
             RewardError::Toolchain { .. } => "toolchain",
+            RewardError::CompilerCrash { .. } => "compiler_crash",
+            RewardError::Jail { .. } => "jail",
             RewardError::Io { .. } => "io",
+            RewardError::Misuse { .. } => "misuse",
         }
     }
 

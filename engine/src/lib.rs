@@ -3,8 +3,8 @@
 //! This crate owns everything between a snippet's source text and the numbers it produces:
 //! token-level rejection of dangerous constructs ([`scan`]), assembly of the snippet with a
 //! prelude generated from the env's descriptor plus the inline math of
-//! `guest-sdk/rust/math.rs` ([`snippet`]), the caged compiler run and the
-//! module cache ([`compile`]), toolchain discovery ([`toolchain`]), the guest ABI ([`abi`]),
+//! `guest-sdk/rust/math.rs` ([`snippet`]), the compiler run in an OS jail ([`jail`]) and the
+//! bounded module cache ([`compile`]), toolchain discovery ([`toolchain`]), the guest ABI ([`abi`]),
 //! and execution under fuel, memory, stack and deadline limits ([`runtime`]). Every failure
 //! is a [`RewardError`]. It does not know about PPO, LLMs or the search loop.
 
@@ -13,6 +13,7 @@
 pub mod abi;
 pub mod compile;
 pub mod error;
+pub mod jail;
 pub mod runtime;
 pub mod scan;
 pub mod snippet;
@@ -20,5 +21,6 @@ pub mod toolchain;
 
 pub use compile::{CompileLimits, CompiledReward, Compiler};
 pub use error::{Diagnostic, InvalidKind, RewardError, TrapKind};
-pub use runtime::{Limits, Outputs, RewardInstance, RewardModule, Sandbox, TransitionBatch};
+pub use jail::JailMode;
+pub use runtime::{InputRecords, Limits, Outputs, RewardInstance, RewardModule, Sandbox, TransitionBatch};
 pub use snippet::{Lang, Snippet};

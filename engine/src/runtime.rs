@@ -8,7 +8,7 @@
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use dycot_envs::{EnvDescriptor, TransitionFlags};
 use wasmtime::{
@@ -492,33 +492,40 @@ impl RewardInstance {
     }
 
     /// Computes rewards for `batch` and checks every output is a usable number.
+    ///
+    /// Copies the batch into guest memory; [`Self::input_mut`] writes records there directly.
     pub fn evaluate(&mut self, batch: &TransitionBatch) -> Result<Outputs<'_>, RewardError> {
-        self.evaluate_unchecked(batch)?;
-        let out = Outputs { data: &self.outputs, stride: self.shared.components.len() + 1 };
-        validate(&out, &self.shared.components, self.shared.limits.max_abs_output)?;
-        Ok(Outputs { data: &self.outputs, stride: out.stride })
+        self.records_of(batch)?.evaluate()
     }
 
     /// Computes rewards for `batch` without checking the outputs (NaN and infinities pass).
     pub fn evaluate_unchecked(&mut self, batch: &TransitionBatch) -> Result<Outputs<'_>, RewardError> {
+        self.records_of(batch)?.evaluate_unchecked()
+    }
+
+    fn records_of(&mut self, batch: &TransitionBatch) -> Result<InputRecords<'_>, RewardError> {
         if batch.layout != self.shared.layout {
-            return Err(RewardError::Abi { detail: "batch layout differs from the module's".into() });
+            return Err(RewardError::Misuse {
+                detail: format!("the batch was made for layout {:?}, the module for {:?}", batch.layout, self.shared.layout),
+            });
         }
-        let n = batch.len();
-        self.input_mut(n)?.copy_from_slice(batch.words());
-        self.run(n)
+        let mut records = self.input_mut(batch.len())?;
+        records.copy_from_slice(batch.words());
+        Ok(records)
     }
 
     /// The guest's input buffer for `n` records (`n × stride` words, the layout of
-    /// [`TransitionBatch::push`]), growing the guest's buffers when needed: write the records
-    /// here and call [`Self::evaluate_in_place`] to skip the copy `evaluate` makes.
-    pub fn input_mut(&mut self, n: usize) -> Result<&mut [f32], RewardError> {
-        if let Some(e) = &self.poisoned {
-            return Err(RewardError::Abi { detail: format!("this instance trapped earlier ({e}); instantiate the module again") });
-        }
+    /// [`TransitionBatch::push`]), growing the guest's buffers when needed. Write every record
+    /// (e.g. with [`Layout::write_record`](crate::abi::Layout::write_record)), then call
+    /// [`InputRecords::evaluate`]: this skips the copy [`Self::evaluate`] makes.
+    ///
+    /// Refused with [`RewardError::Misuse`] when `n` exceeds [`Limits::max_batch`] or the
+    /// instance trapped earlier.
+    pub fn input_mut(&mut self, n: usize) -> Result<InputRecords<'_>, RewardError> {
+        self.check_usable()?;
         let limits = self.shared.limits;
-        if n > limits.max_batch {
-            return Err(RewardError::Abi { detail: format!("batch of {n} exceeds the limit of {}", limits.max_batch) });
+        if n > limits.max_batch || n > i32::MAX as usize {
+            return Err(RewardError::Misuse { detail: format!("a batch of {n} transitions exceeds the limit of {}", limits.max_batch.min(i32::MAX as usize)) });
         }
         if n > self.capacity {
             self.arm(SETUP_FUEL);
@@ -533,32 +540,52 @@ impl RewardInstance {
         }
         let (in_bytes, out_bytes) = (n * self.shared.layout.stride() * 4, n * (self.shared.components.len() + 1) * 4);
         let (input_ptr, output_ptr) = (self.input_ptr, self.output_ptr);
-        let mem = self.memory.data_mut(&mut self.store);
+        let mem = self.memory.data(&self.store);
         let fits = |p: usize, len: usize| p.checked_add(len).is_some_and(|e| e <= mem.len());
         if !fits(input_ptr, in_bytes) || !fits(output_ptr, out_bytes) {
             return Err(RewardError::Abi { detail: "guest buffers lie outside its memory".into() });
         }
-        // wasm memory is little-endian, like every host wasmtime runs on with Cranelift here.
-        bytemuck::try_cast_slice_mut(&mut mem[input_ptr..input_ptr + in_bytes]).map_err(|_| RewardError::Abi { detail: format!("guest input buffer at {input_ptr:#x} is not 4-byte aligned") })
+        if mem[input_ptr..].as_ptr().align_offset(std::mem::align_of::<f32>()) != 0 {
+            return Err(RewardError::Abi { detail: format!("guest input buffer at {input_ptr:#x} is not 4-byte aligned") });
+        }
+        Ok(InputRecords { instance: self, n, written: false })
     }
 
-    /// Computes rewards for the `n` records written with [`Self::input_mut`] and checks every
-    /// output is a usable number.
-    pub fn evaluate_in_place(&mut self, n: usize) -> Result<Outputs<'_>, RewardError> {
-        if n > self.capacity {
-            return Err(RewardError::Abi { detail: format!("{n} records were not written: call input_mut({n}) first") });
+    fn check_usable(&self) -> Result<(), RewardError> {
+        match &self.poisoned {
+            Some(e) => Err(RewardError::Misuse { detail: format!("this instance trapped earlier ({e}); instantiate the module again") }),
+            None => Ok(()),
         }
+    }
+
+    /// The `n` records of the input buffer; bounds and alignment were checked by `input_mut`,
+    /// and memory cannot grow while an [`InputRecords`] borrows the instance.
+    fn input_words(&self, n: usize) -> &[f32] {
+        let bytes = n * self.shared.layout.stride() * 4;
+        bytemuck::cast_slice(&self.memory.data(&self.store)[self.input_ptr..self.input_ptr + bytes])
+    }
+
+    fn input_words_mut(&mut self, n: usize) -> &mut [f32] {
+        let bytes = n * self.shared.layout.stride() * 4;
+        let p = self.input_ptr;
+        // wasm memory is little-endian, like every host wasmtime runs on with Cranelift here.
+        bytemuck::cast_slice_mut(&mut self.memory.data_mut(&mut self.store)[p..p + bytes])
+    }
+
+    /// Computes rewards for the `n` records in the input buffer, checking the outputs when
+    /// `checked`.
+    fn evaluate_records(&mut self, n: usize, checked: bool) -> Result<Outputs<'_>, RewardError> {
         self.run(n)?;
         let out = Outputs { data: &self.outputs, stride: self.shared.components.len() + 1 };
-        validate(&out, &self.shared.components, self.shared.limits.max_abs_output)?;
-        Ok(Outputs { data: &self.outputs, stride: out.stride })
+        if checked {
+            validate(&out, &self.shared.components, self.shared.limits.max_abs_output)?;
+        }
+        Ok(out)
     }
 
     /// Runs `dycot_compute` over the `n` records in the guest's input buffer.
-    fn run(&mut self, n: usize) -> Result<Outputs<'_>, RewardError> {
-        if let Some(e) = &self.poisoned {
-            return Err(RewardError::Abi { detail: format!("this instance trapped earlier ({e}); instantiate the module again") });
-        }
+    fn run(&mut self, n: usize) -> Result<(), RewardError> {
+        self.check_usable()?;
         let limits = self.shared.limits;
         let stride_out = self.shared.components.len() + 1;
         let out_bytes = n * stride_out * 4;
@@ -578,7 +605,7 @@ impl RewardInstance {
         };
         self.outputs.resize(n * stride_out, 0.0);
         bytemuck::cast_slice_mut::<f32, u8>(&mut self.outputs).copy_from_slice(bytes);
-        Ok(Outputs { data: &self.outputs, stride: stride_out })
+        Ok(())
     }
 
     fn trapped(&mut self, e: wasmtime::Error, n: usize) -> RewardError {
@@ -600,6 +627,80 @@ impl RewardInstance {
         let text = String::from_utf8_lossy(&bytes).into_owned();
         let (line, msg) = text.split_once('\t').unwrap_or(("0", &text));
         Some((line.parse().unwrap_or(0), msg.to_string()))
+    }
+}
+
+/// The guest's input buffer for one batch, handed out by [`RewardInstance::input_mut`]: it
+/// derefs to the `n × stride` words of the batch's records, and evaluating consumes it.
+///
+/// The buffer is not cleared: until written it holds whatever the previous batch left, so
+/// write every record. Because evaluation takes the guard by value and each guard comes from
+/// a fresh `input_mut`, records can only be evaluated right after they were written for that
+/// batch, once:
+///
+/// ```compile_fail,E0382
+/// # fn f(inst: &mut dycot_engine::RewardInstance) -> Result<(), dycot_engine::RewardError> {
+/// let mut records = inst.input_mut(1)?;
+/// records.fill(0.0);
+/// records.evaluate()?;
+/// records.evaluate()?; // the guard was consumed: the records are stale
+/// # Ok(()) }
+/// ```
+///
+/// A guard that was never written to is refused with [`RewardError::Misuse`] (for `n > 0`).
+#[must_use = "records are only evaluated by `InputRecords::evaluate`"]
+pub struct InputRecords<'a> {
+    instance: &'a mut RewardInstance,
+    n: usize,
+    written: bool,
+}
+
+impl std::fmt::Debug for InputRecords<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("InputRecords").field("records", &self.n).field("written", &self.written).finish()
+    }
+}
+
+impl<'a> InputRecords<'a> {
+    /// Number of records the buffer holds.
+    pub fn records(&self) -> usize {
+        self.n
+    }
+
+    /// Computes rewards for the records and checks every output is a usable number.
+    pub fn evaluate(self) -> Result<Outputs<'a>, RewardError> {
+        self.finish(true)
+    }
+
+    /// Computes rewards for the records without checking the outputs (NaN and infinities
+    /// pass).
+    pub fn evaluate_unchecked(self) -> Result<Outputs<'a>, RewardError> {
+        self.finish(false)
+    }
+
+    fn finish(self, checked: bool) -> Result<Outputs<'a>, RewardError> {
+        let InputRecords { instance, n, written } = self;
+        if !written && n > 0 {
+            return Err(RewardError::Misuse {
+                detail: format!("none of the {n} records was written: write them into the buffer `input_mut` returns, then evaluate it"),
+            });
+        }
+        instance.evaluate_records(n, checked)
+    }
+}
+
+impl std::ops::Deref for InputRecords<'_> {
+    type Target = [f32];
+
+    fn deref(&self) -> &[f32] {
+        self.instance.input_words(self.n)
+    }
+}
+
+impl std::ops::DerefMut for InputRecords<'_> {
+    fn deref_mut(&mut self) -> &mut [f32] {
+        self.written = true;
+        self.instance.input_words_mut(self.n)
     }
 }
 
@@ -686,13 +787,6 @@ fn classify(e: wasmtime::Error, message: Option<(u32, String)>, shared: &Shared,
         other => trap(TrapKind::Other, format!("{other}{in_func}")
             , None),
     }
-}
-
-/// Time spent in one call, for benchmarks.
-pub fn time<R>(f: impl FnOnce() -> R) -> (R, Duration) {
-    let t = Instant::now();
-    let r = f();
-    (r, t.elapsed())
 }
 
 /// A guest function name as a reader would write it (`down`, `compiler_builtins::mem::memset`).

@@ -263,6 +263,7 @@ pub const GUEST_MATH: &str = include_str!("../../guest-sdk/rust/math.rs");
 
 /// Assembles a Rust snippet for env `d`.
 pub fn assemble_rust(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> Assembled {
+    let snippet = crate::scan::strip_bom(snippet);
     let l = Layout::of(d);
     let n = info.components.len();
     let mut p = String::new();
@@ -281,10 +282,9 @@ pub fn assemble_rust(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> As
         l.obs_offset(), l.action_offset(), l.next_obs_offset(), l.quantity_offset()));
     let names: Vec<String> = info.components.iter().map(|c| format!("{c:?}")).collect();
     w(&mut p, &format!("pub const COMPONENT_NAMES: [&str; {n}] = [{}];", names.join(", ")));
-    w(&mut p, &format!("const COMPONENT_NAMES_JOINED: &str = {:?};", info.components.join("\n")));
-    w(&mut p, "pub use core::f32::consts::{PI, E, TAU};");
+    w(&mut p, "pub use ::core::f32::consts::{PI, E, TAU};");
     w(&mut p, "/// An observation of the environment.");
-    w(&mut p, "#[derive(Clone, Copy)] pub struct Obs<'a> { v: &'a [f32; OBS_DIM] }");
+    w(&mut p, "#[derive(::core::clone::Clone, ::core::marker::Copy)] pub struct Obs<'a> { v: &'a [f32; OBS_DIM] }");
     w(&mut p, "impl<'a> Obs<'a> {");
     w(&mut p, "    /// Observation value `i` (panics when out of range).");
     w(&mut p, "    #[inline(always)] pub fn get(&self, i: usize) -> f32 { self.v[i] }");
@@ -294,7 +294,7 @@ pub fn assemble_rust(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> As
     emit_accessors(&list, Owner::Obs, rust_accessor, &mut p);
     w(&mut p, "}");
     w(&mut p, "/// The action taken in the transition.");
-    w(&mut p, "#[derive(Clone, Copy)] pub struct Action<'a> { v: &'a [f32; ACTION_DIM] }");
+    w(&mut p, "#[derive(::core::clone::Clone, ::core::marker::Copy)] pub struct Action<'a> { v: &'a [f32; ACTION_DIM] }");
     w(&mut p, "impl<'a> Action<'a> {");
     w(&mut p, "    /// Action value `i` (panics when out of range).");
     w(&mut p, "    #[inline(always)] pub fn get(&self, i: usize) -> f32 { self.v[i] }");
@@ -304,7 +304,7 @@ pub fn assemble_rust(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> As
     w(&mut p, "}");
     w(&mut p, "/// One environment step: the observation before it, the action, the observation after it, the env's per-step quantities and flags.");
     w(&mut p, "pub struct Transition<'a> { rec: &'a [f32; STRIDE], /// Observation before the step.\n pub obs: Obs<'a>, /// Observation after the step.\n pub next: Obs<'a>, /// The action.\n pub action: Action<'a> }");
-    w(&mut p, "fn sub<const N: usize>(s: &[f32]) -> &[f32; N] { s.try_into().unwrap() }");
+    w(&mut p, "fn sub<const N: usize>(s: &[f32]) -> &[f32; N] { ::core::convert::TryInto::try_into(s).unwrap() }");
     w(&mut p, "impl<'a> Transition<'a> {");
     w(&mut p, "    #[inline(always)] fn new(rec: &'a [f32; STRIDE]) -> Self { Transition { rec, obs: Obs { v: sub(&rec[OFF_OBS..OFF_OBS + OBS_DIM]) }, next: Obs { v: sub(&rec[OFF_NEXT..OFF_NEXT + OBS_DIM]) }, action: Action { v: sub(&rec[OFF_ACT..OFF_ACT + ACTION_DIM]) } } }");
     w(&mut p, "    /// Which of the vectorised envs produced this transition.");
@@ -325,86 +325,100 @@ pub fn assemble_rust(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> As
     w(&mut p, "pub struct Components { values: [f32; COMPONENT_NAMES.len()] }");
     w(&mut p, "impl Components {");
     w(&mut p, "    /// Adds `value` to component `name` (a string literal).");
-    w(&mut p, "    #[inline(always)] pub fn add(&mut self, name: &str, value: f32) { match component_index(name) { Some(i) => self.values[i] += value, None => panic!(\"unknown component {}\", name) } }");
+    w(&mut p, "    #[inline(always)] pub fn add(&mut self, name: &str, value: f32) { match component_index(name) { ::core::option::Option::Some(i) => self.values[i] += value, ::core::option::Option::None => ::core::panic!(\"unknown component {}\", name) } }");
     w(&mut p, "    /// The current value of component `name` (0 if not added yet).");
-    w(&mut p, "    #[inline(always)] pub fn get(&self, name: &str) -> f32 { match component_index(name) { Some(i) => self.values[i], None => 0.0 } }");
+    w(&mut p, "    #[inline(always)] pub fn get(&self, name: &str) -> f32 { match component_index(name) { ::core::option::Option::Some(i) => self.values[i], ::core::option::Option::None => 0.0 } }");
     w(&mut p, "    #[doc(hidden)] #[inline(always)] pub fn add_at(&mut self, i: usize, value: f32) { self.values[i] += value }");
     w(&mut p, "    #[doc(hidden)] #[inline(always)] pub fn get_at(&self, i: usize) -> f32 { self.values[i] }");
     w(&mut p, "}");
     // A `match` on string literals folds to a constant index once `add` is inlined.
-    let arms: String = info.components.iter().enumerate().map(|(i, c)| format!("{c:?} => Some({i}), ")).collect();
-    w(&mut p, &format!("#[inline(always)] fn component_index(name: &str) -> Option<usize> {{ match name {{ {arms}_ => None }} }}"));
+    let arms: String = info.components.iter().enumerate().map(|(i, c)| format!("{c:?} => ::core::option::Option::Some({i}), ")).collect();
+    w(&mut p, &format!("#[inline(always)] fn component_index(name: &str) -> ::core::option::Option<usize> {{ match name {{ {arms}_ => ::core::option::Option::None }} }}"));
     p.push_str(GUEST_MATH);
     w(&mut p, "// ---- reward snippet ----");
     let snippet = &crate::scan::rust_route_calls(snippet, &info.components);
 
-    let state_decl = if info.has_state { "" } else { "#[derive(Default)] struct State;\n" };
-    let call = if info.has_state {
-        "compute_reward(&t, &mut g.states[env], &mut c)"
+    // The glue is a private module: the snippet cannot reach its statics or exports, and it
+    // names everything by `::core` / `::std` paths or `super::` items the snippet cannot
+    // redefine (a second definition does not compile), never by an unqualified name, so no
+    // `Vec`, `Box`, `Option`, `format` or `set_hook` the snippet defines changes what it does.
+    let (state_decl, call) = if info.has_state {
+        ("type State = super::State;", "super::compute_reward(&t, &mut g.states[env], &mut c)")
     } else {
-        "{ let _ = &mut g.states; compute_reward(&t, &mut c) }"
+        ("#[derive(::core::default::Default)] struct State;", "{ let _ = &mut g.states; super::compute_reward(&t, &mut c) }")
     };
     let glue = format!(
         r#"// ---- generated glue (ABI v{ABI_VERSION}) ----
-{state_decl}struct Guest {{ input: Vec<f32>, output: Vec<f32>, states: Vec<State> }}
-static mut GUEST: Option<Guest> = None;
+mod __dycot_glue {{
+{state_decl}
+const STRIDE: usize = {stride};
+const OUT_STRIDE: usize = {out_stride};
+const NAMES: &str = {names:?};
+struct Guest {{ input: ::std::vec::Vec<f32>, output: ::std::vec::Vec<f32>, states: ::std::vec::Vec<State> }}
+static mut GUEST: ::core::option::Option<Guest> = ::core::option::Option::None;
 static mut MESSAGE: [u8; {MESSAGE_CAPACITY}] = [0; {MESSAGE_CAPACITY}];
 static mut MESSAGE_LEN: usize = 0;
-fn dycot_record_message(text: &str) {{
+fn record_message(text: &str) {{
     let bytes = text.as_bytes();
-    let n = bytes.len().min({MESSAGE_CAPACITY});
+    let n = ::core::cmp::min(bytes.len(), {MESSAGE_CAPACITY});
     unsafe {{ MESSAGE[..n].copy_from_slice(&bytes[..n]); MESSAGE_LEN = n; }}
 }}
 fn guest() -> &'static mut Guest {{
-    unsafe {{ GUEST.get_or_insert_with(|| Guest {{ input: Vec::new(), output: Vec::new(), states: Vec::new() }}) }}
+    unsafe {{ GUEST.get_or_insert_with(|| Guest {{ input: ::std::vec::Vec::new(), output: ::std::vec::Vec::new(), states: ::std::vec::Vec::new() }}) }}
 }}
-#[no_mangle] pub extern "C" fn dycot_abi_version() -> i32 {{ {ABI_VERSION} }}
-#[no_mangle] pub extern "C" fn dycot_layout_hash() -> i64 {{ {hash} }}
-#[no_mangle] pub extern "C" fn dycot_component_count() -> i32 {{ COMPONENT_NAMES.len() as i32 }}
-#[no_mangle] pub extern "C" fn dycot_component_names() -> i32 {{ COMPONENT_NAMES_JOINED.as_ptr() as i32 }}
-#[no_mangle] pub extern "C" fn dycot_component_names_len() -> i32 {{ COMPONENT_NAMES_JOINED.len() as i32 }}
-#[no_mangle] pub extern "C" fn dycot_message() -> i32 {{ unsafe {{ MESSAGE.as_ptr() as i32 }} }}
-#[no_mangle] pub extern "C" fn dycot_message_len() -> i32 {{ unsafe {{ MESSAGE_LEN as i32 }} }}
-#[no_mangle] pub extern "C" fn dycot_reserve(capacity: i32) -> i32 {{
+#[no_mangle] extern "C" fn dycot_abi_version() -> i32 {{ {ABI_VERSION} }}
+#[no_mangle] extern "C" fn dycot_layout_hash() -> i64 {{ {hash} }}
+#[no_mangle] extern "C" fn dycot_component_count() -> i32 {{ {n} }}
+#[no_mangle] extern "C" fn dycot_component_names() -> i32 {{ NAMES.as_ptr() as i32 }}
+#[no_mangle] extern "C" fn dycot_component_names_len() -> i32 {{ NAMES.len() as i32 }}
+#[no_mangle] extern "C" fn dycot_message() -> i32 {{ unsafe {{ MESSAGE.as_ptr() as i32 }} }}
+#[no_mangle] extern "C" fn dycot_message_len() -> i32 {{ unsafe {{ MESSAGE_LEN as i32 }} }}
+#[no_mangle] extern "C" fn dycot_reserve(capacity: i32) -> i32 {{
     static mut HOOKED: bool = false;
     unsafe {{
         if !HOOKED {{
             HOOKED = true;
-            std::panic::set_hook(Box::new(|info| {{
-                let line = info.location().map(|l| l.line()).unwrap_or(0);
-                let msg = if let Some(s) = info.payload().downcast_ref::<&str>() {{ s.to_string() }}
-                    else if let Some(s) = info.payload().downcast_ref::<String>() {{ s.clone() }}
-                    else {{ info.to_string() }};
-                dycot_record_message(&format!("{{}}\t{{}}", line, msg));
+            ::std::panic::set_hook(::std::boxed::Box::new(|info| {{
+                let line = match info.location() {{ ::core::option::Option::Some(l) => l.line(), ::core::option::Option::None => 0 }};
+                let payload = info.payload();
+                let msg: ::std::string::String = if let ::core::option::Option::Some(s) = payload.downcast_ref::<&str>() {{ ::std::string::ToString::to_string(*s) }}
+                    else if let ::core::option::Option::Some(s) = payload.downcast_ref::<::std::string::String>() {{ ::core::clone::Clone::clone(s) }}
+                    else {{ ::std::string::ToString::to_string(info) }};
+                record_message(&::std::format!("{{}}\t{{}}", line, msg));
             }}));
         }}
     }}
     let g = guest();
-    let cap = capacity.max(0) as usize;
+    let cap = ::core::cmp::max(capacity, 0) as usize;
     g.input.resize(cap * STRIDE, 0.0);
     g.output.resize(cap * OUT_STRIDE, 0.0);
     g.input.as_ptr() as i32
 }}
-#[no_mangle] pub extern "C" fn dycot_output() -> i32 {{ guest().output.as_ptr() as i32 }}
-#[no_mangle] pub extern "C" fn dycot_compute(n: i32) -> i32 {{
+#[no_mangle] extern "C" fn dycot_output() -> i32 {{ guest().output.as_ptr() as i32 }}
+#[no_mangle] extern "C" fn dycot_compute(n: i32) -> i32 {{
     let g = guest();
-    let n = n.max(0) as usize;
+    let n = ::core::cmp::max(n, 0) as usize;
     if n * STRIDE > g.input.len() {{ return -1; }}
     unsafe {{ MESSAGE_LEN = 0; }}
     for (rec, out) in g.input[..n * STRIDE].chunks_exact(STRIDE).zip(g.output.chunks_exact_mut(OUT_STRIDE)) {{
-        let t = Transition::new(sub(rec));
+        let rec: &[f32; STRIDE] = match ::core::convert::TryInto::try_into(rec) {{ ::core::result::Result::Ok(r) => r, ::core::result::Result::Err(_) => return -1 }};
+        let t = super::Transition::new(rec);
         let env = t.env_index();
-        if env >= g.states.len() {{ g.states.resize_with(env + 1, State::default); }}
-        if t.episode_start() {{ g.states[env] = State::default(); }}
-        let mut c = Components {{ values: [0.0; COMPONENT_NAMES.len()] }};
+        if env >= g.states.len() {{ g.states.resize_with(env + 1, <State as ::core::default::Default>::default); }}
+        if t.episode_start() {{ g.states[env] = <State as ::core::default::Default>::default(); }}
+        let mut c = super::Components {{ values: [0.0; {n}] }};
         let r: f32 = {call};
         out[0] = r;
         out[1..].copy_from_slice(&c.values);
     }}
     0
 }}
+}}
 "#,
         hash = l.hash,
+        stride = l.stride(),
+        out_stride = n + 1,
+        names = info.components.join("\n"),
     );
     place(p, snippet, glue)
 }
@@ -412,6 +426,7 @@ fn guest() -> &'static mut Guest {{
 /// Assembles an AssemblyScript snippet for env `d`. The file must be compiled as `reward.ts`
 /// with `--use abort=reward/__dycot_abort`.
 pub fn assemble_assemblyscript(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> Assembled {
+    let snippet = crate::scan::strip_bom(snippet);
     let l = Layout::of(d);
     let n = info.components.len();
     let mut p = String::new();
@@ -425,7 +440,7 @@ pub fn assemble_assemblyscript(d: &EnvDescriptor, info: &SnippetInfo, snippet: &
     w(&mut p, &format!("const OFF_OBS: i32 = {}; const OFF_ACT: i32 = {}; const OFF_NEXT: i32 = {}; const OFF_Q: i32 = {};",
         l.obs_offset(), l.action_offset(), l.next_obs_offset(), l.quantity_offset()));
     w(&mut p, &format!("const __MESSAGE: usize = memory.data({MESSAGE_CAPACITY}); let __message_len: i32 = 0;"));
-    w(&mut p, &format!("function __dycot_abort(message: string | null = null, fileName: string | null = null, line: u32 = 0, column: u32 = 0): void {{ const text = line.toString() + \"\\t\" + (message == null ? \"abort\" : message!); const buf = String.UTF8.encode(text); const len = min(buf.byteLength, {MESSAGE_CAPACITY}); memory.copy(__MESSAGE, changetype<usize>(buf), <usize>len); __message_len = len; unreachable(); }}"));
+    w(&mut p, &format!("function __dycot_abort(message: string | null = null, fileName: string | null = null, line: u32 = 0, column: u32 = 0): void {{ const text = line.toString() + \"\\t\" + (message == null ? \"abort\" : message!); const buf = String.UTF8.encode(text); const len = buf.byteLength < {MESSAGE_CAPACITY} ? buf.byteLength : {MESSAGE_CAPACITY}; memory.copy(__MESSAGE, changetype<usize>(buf), <usize>len); __message_len = len; unreachable(); }}"));
     w(&mut p, "function __dycot_abort_at(line: u32, message: string | null = null): void { __dycot_abort(message, null, line, 0); }");
     w(&mut p, "@inline function __word(base: usize, i: i32): f32 { return load<f32>(base + (<usize>i << 2)); }");
     w(&mut p, "/** An observation of the environment. */");

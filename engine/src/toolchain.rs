@@ -41,6 +41,59 @@ pub struct RustToolchain {
     pub rustc: PathBuf,
     /// `rustc --version` output.
     pub version: String,
+    /// `rustc --print sysroot`.
+    pub sysroot: PathBuf,
+}
+
+impl RustToolchain {
+    /// The linkers rustc may run for wasm32 (`rust-lld` in the sysroot or on the jail's
+    /// `PATH`), as found on disk.
+    pub fn linkers(&self) -> Vec<PathBuf> {
+        let mut v = Vec::new();
+        if let Ok(rd) = std::fs::read_dir(self.sysroot.join("lib/rustlib")) {
+            for e in rd.flatten() {
+                for name in ["bin/rust-lld", "bin/gcc-ld/wasm-ld", "bin/gcc-ld/ld.lld"] {
+                    let p = e.path().join(name);
+                    if p.is_file() {
+                        v.push(p);
+                    }
+                }
+            }
+        }
+        for dir in ["/usr/bin", "/bin"] {
+            for name in ["rust-lld", "wasm-ld"] {
+                let p = Path::new(dir).join(name);
+                if p.exists() {
+                    v.push(p);
+                }
+            }
+        }
+        v
+    }
+
+    /// The jail policy for one rustc run in `scratch`: rustc, its linkers and the libraries
+    /// both load, and the sysroot's `lib/rustlib`.
+    pub fn jail_policy(&self, scratch: &Path) -> crate::jail::JailPolicy {
+        let mut exes = vec![self.rustc.clone()];
+        exes.extend(self.linkers());
+        crate::jail::JailPolicy::for_programs(&exes, &[self.sysroot.join("lib/rustlib")], scratch)
+    }
+}
+
+impl AscToolchain {
+    /// The `node_modules` directory holding the `assemblyscript` package and its
+    /// dependencies (binaryen).
+    pub fn package_root(&self) -> PathBuf {
+        let asc = std::fs::canonicalize(&self.asc_js).unwrap_or_else(|_| self.asc_js.clone());
+        // .../node_modules/assemblyscript/bin/asc.js
+        asc.ancestors().nth(3).map(Path::to_path_buf).unwrap_or(asc)
+    }
+
+    /// The jail policy for one asc run in `scratch`: node, the libraries it loads, and the
+    /// AssemblyScript package with its dependencies.
+    pub fn jail_policy(&self, scratch: &Path) -> crate::jail::JailPolicy {
+        crate::jail::JailPolicy::for_programs(&[self.node.clone()], &[self.package_root()], scratch)
+    }
 }
 
 /// The AssemblyScript compiler.
@@ -164,7 +217,8 @@ pub fn rust() -> Result<RustToolchain, String> {
             for (source, path) in rustc_candidates() {
                 let p = probe_rustc(source, path);
                 if p.usable {
-                    return Ok(RustToolchain { rustc: p.path, version: p.version.unwrap_or_default() });
+                    let sysroot = run(Command::new(&p.path).args(["--print", "sysroot"])).unwrap_or_default();
+                    return Ok(RustToolchain { rustc: p.path, version: p.version.unwrap_or_default(), sysroot: sysroot.into() });
                 }
                 tried.push(format!("{} ({}): {}", p.path.display(), p.source, p.problem.unwrap_or_default()));
             }

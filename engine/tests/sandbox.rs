@@ -235,7 +235,7 @@ fn macro_expansion_bomb_hits_a_compiler_limit() {
     let src = "macro_rules! b { () => {1.0}; ($x:tt $($r:tt)*) => { b!($($r)*) + b!($($r)*) }; }
 fn compute_reward(t: &Transition, c: &mut Components) -> f32 { b!(a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a) }
 ";
-    let limited = Compiler::new(None, CompileLimits { timeout: std::time::Duration::from_secs(20), memory_bytes: 768 << 20 });
+    let limited = Compiler::new(None, CompileLimits { timeout: std::time::Duration::from_secs(20), memory_bytes: 768 << 20, ..CompileLimits::default() });
     match limited.compile(&Snippet::rust(src), &cartpole::DESCRIPTOR) {
         Err(RewardError::CompilerLimit { resource, .. }) => assert!(resource == "memory" || resource == "time"),
         other => panic!("{other:?}"),
@@ -255,8 +255,10 @@ fn wall_clock_deadline_stops_code_when_fuel_is_off() {
         other => panic!("{other:?}"),
     }
     assert!(t0.elapsed() < std::time::Duration::from_secs(5));
-    // The trapped instance refuses more work; a new one from the same module works.
-    assert!(matches!(inst.evaluate(&one_batch(&m)), Err(RewardError::Abi { .. })));
+    // The trapped instance refuses more work (the caller's mistake, not the module's); a new
+    // one from the same module works.
+    assert!(matches!(inst.evaluate(&one_batch(&m)), Err(RewardError::Misuse { .. })));
+    assert!(matches!(inst.input_mut(1).map(|_| ()), Err(RewardError::Misuse { .. })));
     still_healthy();
 }
 
@@ -393,21 +395,65 @@ fn records_written_in_place_give_the_same_outputs_without_a_copy() {
     let mut copied = m.instantiate().unwrap();
     let expected: Vec<f32> = copied.evaluate(&b).unwrap().rewards().collect();
     let mut inst = m.instantiate().unwrap();
-    assert!(matches!(inst.evaluate_in_place(10), Err(RewardError::Abi { .. })), "nothing written yet");
-    inst.input_mut(b.len()).unwrap().copy_from_slice(b.words());
-    let got: Vec<f32> = inst.evaluate_in_place(b.len()).unwrap().rewards().collect();
+    // A guard nobody wrote to is refused: evaluating needs records written for this batch.
+    match inst.input_mut(10).unwrap().evaluate() {
+        Err(RewardError::Misuse { detail }) => assert!(detail.contains("written"), "{detail}"),
+        other => panic!("an unwritten buffer was evaluated: {other:?}"),
+    }
+    let mut records = inst.input_mut(b.len()).unwrap();
+    assert_eq!(records.records(), b.len());
+    records.copy_from_slice(b.words());
+    let got: Vec<f32> = records.evaluate().unwrap().rewards().collect();
     assert_eq!(got, expected);
+    // Each evaluation takes a fresh guard: the records of the last batch are not evaluated again.
+    assert!(matches!(inst.input_mut(b.len()).unwrap().evaluate(), Err(RewardError::Misuse { .. })));
     // A NaN written in place is caught by the same output checks.
     let stride = m.layout().stride();
-    inst.input_mut(1).unwrap()[6] = f32::NAN;
-    assert!(inst.evaluate_in_place(1).is_ok(), "a NaN observation the reward ignores is fine");
+    let mut records = inst.input_mut(1).unwrap();
+    records[6] = f32::NAN;
+    assert!(records.evaluate().is_ok(), "a NaN observation the reward ignores is fine");
     let nan_reward = compiler().compile(&Snippet::rust("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { t.obs.pole_angle() }\n"), &cartpole::DESCRIPTOR).unwrap();
     let m2 = sandbox().load(&nan_reward, &cartpole::DESCRIPTOR).unwrap();
     let mut i2 = m2.instantiate().unwrap();
-    let input = i2.input_mut(1).unwrap();
+    let mut input = i2.input_mut(1).unwrap();
     assert_eq!(input.len(), stride);
     input.fill(0.0);
     input[6] = f32::NAN; // obs pole_angle: header 4 words, then obs[2]
-    assert!(matches!(i2.evaluate_in_place(1), Err(RewardError::InvalidOutput { .. })));
-    assert!(inst.input_mut(1_000_000).is_err(), "over the batch limit");
+    assert!(matches!(input.evaluate(), Err(RewardError::InvalidOutput { .. })));
+    assert!(i2.input_mut(1).unwrap().evaluate_unchecked().is_err(), "unwritten, checked or not");
+    let mut input = i2.input_mut(1).unwrap();
+    input[6] = f32::NAN;
+    assert!(input.evaluate_unchecked().unwrap().reward(0).is_nan(), "unchecked lets NaN through");
+}
+
+#[test]
+fn caller_mistakes_are_misuse_not_abi_violations() {
+    let compiled = compiler().compile(&Snippet::rust(GOOD), &cartpole::DESCRIPTOR).unwrap();
+    let m = sandbox().load(&compiled, &cartpole::DESCRIPTOR).unwrap();
+    let mut inst = m.instantiate().unwrap();
+    let misuse = |r: Result<(), RewardError>, what: &str| match r {
+        Err(e @ RewardError::Misuse { .. }) => {
+            assert_eq!(e.kind(), "misuse");
+            let v = serde_json::to_value(&e).unwrap();
+            assert_eq!(v["kind"], "misuse", "{what}: {v}");
+            assert!(e.to_string().starts_with("misuse of the reward API: "), "{what}: {e}");
+        }
+        other => panic!("{what}: expected a misuse error, got {other:?}"),
+    };
+    // Over the batch limit.
+    misuse(inst.input_mut(1_000_000).map(|_| ()), "batch too large");
+    let mut big = TransitionBatch::new(m.layout());
+    let zeros = vec![0.0; m.layout().stride()];
+    for _ in 0..(Limits::default().max_batch + 1) {
+        big.push_record(&zeros);
+    }
+    misuse(inst.evaluate(&big).map(|_| ()), "evaluating a batch too large");
+    // A batch for another env's layout.
+    let other = dycot_engine::abi::Layout::of(dycot_envs::descriptor("spacemining").unwrap());
+    let mut wrong = TransitionBatch::new(other);
+    wrong.push_record(&vec![0.0; other.stride()]);
+    misuse(inst.evaluate(&wrong).map(|_| ()), "wrong layout");
+    misuse(inst.evaluate_unchecked(&wrong).map(|_| ()), "wrong layout, unchecked");
+    // The instance still works after those refusals.
+    assert!(inst.evaluate(&one_batch(&m)).is_ok());
 }

@@ -20,12 +20,13 @@ pub enum RenderError {
         detail: String,
     },
     /// Writing the file failed.
-    #[error("writing {path}: {source}")]
+    // The I/O error is part of the message, not a `source`: an error chain would print it twice.
+    #[error("writing {path}: {error}")]
     Io {
         /// The file.
         path: String,
         /// The error.
-        source: std::io::Error,
+        error: std::io::Error,
     },
 }
 
@@ -148,7 +149,7 @@ impl Frame {
 
     /// Writes the frame as a PNG file.
     pub fn save_png(&self, path: &Path) -> Result<(), RenderError> {
-        std::fs::write(path, self.png()?).map_err(|source| RenderError::Io { path: path.display().to_string(), source })
+        std::fs::write(path, self.png()?).map_err(|error| RenderError::Io { path: path.display().to_string(), error })
     }
 }
 
@@ -180,5 +181,5 @@ pub fn gif(frames: &[Frame], delay_cs: u16) -> Result<Vec<u8>, RenderError> {
 
 /// Writes `frames` as an animated GIF file.
 pub fn save_gif(frames: &[Frame], delay_cs: u16, path: &Path) -> Result<(), RenderError> {
-    std::fs::write(path, gif(frames, delay_cs)?).map_err(|source| RenderError::Io { path: path.display().to_string(), source })
+    std::fs::write(path, gif(frames, delay_cs)?).map_err(|error| RenderError::Io { path: path.display().to_string(), error })
 }

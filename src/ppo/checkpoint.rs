@@ -19,12 +19,13 @@ const FORMAT: &str = "dycot-ppo-v1";
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
     /// Reading or writing the file failed.
-    #[error("{path}: {source}")]
+    // The I/O error is part of the message, not a `source`: an error chain would print it twice.
+    #[error("{path}: {error}")]
     Io {
         /// The file.
         path: String,
         /// The I/O error.
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// The file is not a dycot PPO checkpoint.
     #[error("not a dycot PPO checkpoint: {0}")]
@@ -74,7 +75,7 @@ pub fn to_bytes(policy: &TrainedPolicy) -> Result<Vec<u8>, CheckpointError> {
 /// Writes `policy` to `path` atomically (temporary file, then rename).
 pub fn save(policy: &TrainedPolicy, path: &Path) -> Result<(), CheckpointError> {
     let bytes = to_bytes(policy)?;
-    let io = |source| CheckpointError::Io { path: path.display().to_string(), source };
+    let io = |error| CheckpointError::Io { path: path.display().to_string(), error };
     let tmp = path.with_extension("safetensors.tmp");
     std::fs::write(&tmp, bytes).map_err(io)?;
     std::fs::rename(&tmp, path).map_err(io)
@@ -82,7 +83,7 @@ pub fn save(policy: &TrainedPolicy, path: &Path) -> Result<(), CheckpointError> 
 
 /// Reads a policy from `path`.
 pub fn load(path: &Path) -> Result<TrainedPolicy, CheckpointError> {
-    let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io { path: path.display().to_string(), source })?;
+    let bytes = std::fs::read(path).map_err(|error| CheckpointError::Io { path: path.display().to_string(), error })?;
     from_bytes(&bytes)
 }
 

@@ -107,6 +107,12 @@ impl Default for PpoConfig {
     }
 }
 
+/// Most transitions one rollout may hold (`n_envs × n_steps`): the rollout buffers are sized
+/// from it, and sizes past this overflow or exhaust memory.
+pub const MAX_ROLLOUT: usize = 1 << 24;
+/// Widest hidden layer (a 16384 × 16384 layer is already 1 GiB of weights).
+pub const MAX_HIDDEN: usize = 1 << 14;
+
 impl PpoConfig {
     /// Checks the settings make sense; returns what is wrong.
     pub fn validate(&self) -> Result<(), String> {
@@ -122,6 +128,23 @@ impl PpoConfig {
         }
         if !(self.learning_rate > 0.0) || !(self.clip_range > 0.0) || !(self.max_grad_norm > 0.0) {
             bad.push("learning_rate, clip_range and max_grad_norm must be positive".into());
+        }
+        if let Some(eps) = self.clip_range_vf {
+            if !(eps > 0.0) {
+                bad.push(format!("clip_range_vf must be positive (leave it out for an unclipped value loss), got {eps}"));
+            }
+        }
+        for (key, v) in [("learning_rate", self.learning_rate), ("ent_coef", self.ent_coef), ("vf_coef", self.vf_coef)] {
+            if !v.is_finite() {
+                bad.push(format!("{key} must be a finite number, got {v}"));
+            }
+        }
+        match self.n_envs.checked_mul(self.n_steps) {
+            Some(t) if t <= MAX_ROLLOUT => {}
+            _ => bad.push(format!("a rollout of n_envs × n_steps = {} × {} transitions is over the limit of {MAX_ROLLOUT}", self.n_envs, self.n_steps)),
+        }
+        if let Some(w) = self.hidden.iter().find(|w| **w > MAX_HIDDEN) {
+            bad.push(format!("hidden widths must be at most {MAX_HIDDEN}, got {w}"));
         }
         if self.eval_freq == 0 || self.eval_episodes == 0 {
             bad.push("eval_freq and eval_episodes must be at least 1".into());
@@ -399,12 +422,13 @@ pub fn train(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &PpoConfig
                 }
                 Some((inst, layout)) => {
                     // Records go straight into guest memory: no batch copy per step.
-                    let written = inst.input_mut(n).map(|input| {
+                    let evaluated = inst.input_mut(n).and_then(|mut input| {
                         for (i, record) in input.chunks_exact_mut(layout.stride()).enumerate() {
                             layout.write_record(record, i, venv.flags[i], &prev_obs[i * od..(i + 1) * od], &env_actions[i * ad..(i + 1) * ad], &venv.next_obs[i * od..(i + 1) * od], &venv.quantities[i * qd..(i + 1) * qd]);
                         }
+                        input.evaluate()
                     });
-                    match written.and_then(|()| inst.evaluate_in_place(n)) {
+                    match evaluated {
                         Ok(out) => {
                             for i in 0..n {
                                 rewards[i] = out.reward(i);
@@ -580,7 +604,7 @@ pub fn evaluate(env: &'static EnvDescriptor, model: &ActorCritic, norm: &Normali
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     (0..episodes)
         .map(|k| {
-            e.reset(Some(seed + k as u64), &mut obs);
+            e.reset(Some(seed.wrapping_add(k as u64)), &mut obs);
             loop {
                 let mut x = obs.clone();
                 norm.obs(&mut x);
@@ -639,7 +663,7 @@ pub fn evaluate_random(env: &'static EnvDescriptor, episodes: usize, seed: u64) 
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xa11ce);
     (0..episodes)
         .map(|k| {
-            e.reset(Some(seed + k as u64), &mut obs);
+            e.reset(Some(seed.wrapping_add(k as u64)), &mut obs);
             loop {
                 let act: Vec<f32> = match env.action {
                     ActionSpace::Discrete { n, .. } => vec![rng.random_range(0..n) as f32],

@@ -211,6 +211,11 @@ impl RunConfig {
                 bail!("search.fixed_temperature must lie in (0, 2], got {t}");
             }
         }
+        if !(s.eureka_temperature > 0.0 && s.eureka_temperature <= 2.0) {
+            bail!("search.eureka_temperature must lie in (0, 2], got {}", s.eureka_temperature);
+        }
+        s.temperature.validate().map_err(|e| anyhow::anyhow!("[search.temperature]: {e}"))?;
+        s.selector.validate().map_err(|e| anyhow::anyhow!("[search.selector]: {e}"))?;
         self.ppo.validate().map_err(|e| anyhow::anyhow!("ppo: {e}"))?;
         Ok(())
     }
@@ -415,6 +420,28 @@ pub struct State {
 }
 
 impl State {
+    /// Checks what a resumed search indexes with: iteration numbers, candidate indices and
+    /// best-candidate indices must match their positions, and the restored temperature
+    /// controller's settings must be usable. `file` names `state.json` in the error.
+    pub fn validate(&self, file: &Path) -> Result<()> {
+        let here = || format!("{} (fix or delete it to redo the run's iterations)", file.display());
+        if let Err(e) = self.temperature.config().validate() {
+            bail!("{}: temperature settings: {e}", here());
+        }
+        for (p, it) in self.iterations.iter().enumerate() {
+            if it.k as usize != p {
+                bail!("{}: iteration {p} says it is iteration {}", here(), it.k);
+            }
+            validate_candidates(&it.candidates, it.k).with_context(here)?;
+            if let Some(b) = it.best {
+                if b as usize >= it.candidates.len() {
+                    bail!("{}: iteration {p}: best candidate {b} does not exist ({} candidates)", here(), it.candidates.len());
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// The best candidate of the whole run.
     pub fn best(&self) -> Option<&Candidate> {
         self.iterations
@@ -423,6 +450,21 @@ impl State {
             .filter(|c| c.train.as_ref().is_some_and(|t| t.error.is_none()))
             .max_by(|a, b| a.fitness().partial_cmp(&b.fitness()).unwrap_or(std::cmp::Ordering::Equal))
     }
+}
+
+/// Candidate `j` of iteration `k` must sit at position `j`: the search indexes with it.
+fn validate_candidates(candidates: &[Candidate], k: u32) -> Result<()> {
+    for (p, c) in candidates.iter().enumerate() {
+        if c.index as usize != p || c.iteration != k {
+            bail!(
+                "candidate at position {p} says it is candidate {} of iteration {} (expected candidate {p} of iteration {k}; {} candidates)",
+                c.index,
+                c.iteration,
+                candidates.len()
+            );
+        }
+    }
+    Ok(())
 }
 
 /// Options of one `dycot run`.
@@ -517,7 +559,10 @@ impl Search {
             .collect();
         let state_path = dir.root().join("state.json");
         let state = match read_json::<State>(&state_path)? {
-            Some(s) => s,
+            Some(s) => {
+                s.validate(&state_path)?;
+                s
+            }
             None => {
                 let random = ppo::evaluate_random(env, cfg.ppo.eval_episodes, cfg.ppo.eval_seed);
                 State {
@@ -550,9 +595,7 @@ impl Search {
     }
 
     fn say(&self, msg: impl AsRef<str>) {
-        if self.ctx.verbose {
-            eprintln!("{}", msg.as_ref());
-        }
+        self.ctx.say(msg);
     }
 
     fn mode(&self) -> Mode {
@@ -649,6 +692,7 @@ impl Search {
         let mut candidates: Vec<Candidate> = if let Some(c) = read_json(&cand_path)? {
             self.say("  candidates: reusing the checkpoint of the interrupted run");
             let saved: (BTreeMap<String, String>, Option<Plan>, Option<String>, Vec<Candidate>) = c;
+            validate_candidates(&saved.3, k).with_context(|| format!("{} (delete it to redo that stage)", cand_path.display()))?;
             models = saved.0;
             it.plan = saved.1;
             it.analysis_content = saved.2;
@@ -672,7 +716,7 @@ impl Search {
             .filter(|c| c.train.as_ref().is_some_and(|t| t.error.is_none()))
             .max_by(|a, b| a.fitness().partial_cmp(&b.fitness()).unwrap_or(std::cmp::Ordering::Equal))
             .map(|c| c.index);
-        it.best_score = it.best.and_then(|b| candidates[b as usize].train.as_ref()).map(|t| t.score);
+        it.best_score = it.best.and_then(|b| candidates.get(b as usize)).and_then(|c| c.train.as_ref()).map(|t| t.score);
         it.candidates = candidates;
         it.models = models;
 
@@ -890,7 +934,7 @@ impl Search {
                 let compiled = self.ctx.compiler.compile(&snippet, self.env).map_err(|e| anyhow::anyhow!("recompiling a checked candidate: {e}"))?;
                 RewardSource::Module(self.ctx.sandbox.load(&compiled, self.env).map_err(|e| anyhow::anyhow!("loading a checked candidate: {e}"))?)
             };
-            let seed = if c.origin == "builtin" { self.cfg.search.seed + u64::from(c.index) } else { self.cfg.search.seed };
+            let seed = if c.origin == "builtin" { self.cfg.search.seed.wrapping_add(u64::from(c.index)) } else { self.cfg.search.seed };
             let config = PpoConfig { total_timesteps: self.cfg.search.train_steps, seed, ..self.cfg.ppo.clone() };
             jobs.push(TrainJob { env: self.env, reward, config });
             slots.push((c.index as usize, path));
@@ -1033,7 +1077,10 @@ impl Ctx {
 
     fn say(&self, msg: impl AsRef<str>) {
         if self.verbose {
-            eprintln!("{}", msg.as_ref());
+            // Progress is best effort: a closed stderr (`dycot run 2>&1 | head`) must not
+            // panic a worker. Messages quote reward code's panics: no raw control characters.
+            use std::io::Write;
+            let _ = writeln!(std::io::stderr(), "{}", check::escape_controls(msg.as_ref(), true));
         }
     }
 

@@ -1,0 +1,325 @@
+//! The OS jail around every compiler process: the security boundary of the compile stage.
+//!
+//! The scanner ([`crate::scan`]) gives good diagnostics; this module is what must hold when
+//! the scanner misses something (or is switched off with `--skip-scan`). Each compiler run
+//! gets, between `fork` and `exec`:
+//!
+//! - **Landlock** filesystem rules: read + execute of exactly the toolchain's files (the
+//!   compiler and linker executables, their sysroot, the shared libraries the dynamic loader
+//!   resolves for them, node's AssemblyScript package), read + write of the run's scratch
+//!   directory and `/dev/null`, nothing else: no home, no `/proc`, no `/etc`, no run
+//!   directories, no caches;
+//! - **no network**: a new, empty network namespace when the host runs as root, and
+//!   Landlock's TCP bind/connect rules (ABI 4+) with no port allowed; Landlock scoping (ABI 6+)
+//!   cuts abstract unix sockets and signals to processes outside the jail;
+//! - an **unprivileged identity** when the host runs as root (`nobody`/`nogroup`, supplementary
+//!   groups dropped), `PR_SET_NO_NEW_PRIVS`, a parent-death signal;
+//! - every inherited file descriptor above stderr closed on `exec`.
+//!
+//! The ruleset is built in the parent (opening the allowed paths) and enforced in the child
+//! with async-signal-safe system calls only. [`status`] probes the kernel once and says what
+//! is enforced; `dycot doctor` prints it.
+
+use std::ffi::CString;
+use std::os::unix::ffi::OsStrExt;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use landlock::{
+    path_beneath_rules, Access, AccessFs, AccessNet, CompatLevel, Compatible, RestrictionStatus, Ruleset, RulesetAttr,
+    RulesetCreated, RulesetCreatedAttr, RulesetStatus, Scope, ABI,
+};
+use serde::Serialize;
+
+use crate::error::RewardError;
+
+/// The uid/gid a jailed compiler runs as when the host is root (`nobody` / `nogroup`).
+pub const JAIL_ID: u32 = 65534;
+
+/// The Landlock ABI the rules are written for; older kernels enforce the subset they know.
+const RULES_ABI: ABI = ABI::V7;
+
+/// Whether untrusted code may be compiled without the jail.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum JailMode {
+    /// Every compiler runs jailed; if the kernel cannot jail, compiling is refused.
+    #[default]
+    Required,
+    /// Compile without the jail (an explicit, loudly logged choice for old kernels).
+    Unjailed,
+}
+
+static UNJAILED_BY_DEFAULT: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Sets the mode that [`crate::Compiler::new`] starts with in this process (the CLI's
+/// `--unjailed` sets [`JailMode::Unjailed`] once, at start-up).
+pub fn set_process_default(mode: JailMode) {
+    UNJAILED_BY_DEFAULT.store(mode == JailMode::Unjailed, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// The mode new compilers start with in this process ([`JailMode::Required`] unless
+/// [`set_process_default`] said otherwise).
+pub fn process_default() -> JailMode {
+    if UNJAILED_BY_DEFAULT.load(std::sync::atomic::Ordering::Relaxed) {
+        JailMode::Unjailed
+    } else {
+        JailMode::Required
+    }
+}
+
+/// What the jail enforces on this machine, probed once per process.
+#[derive(Debug, Clone, Serialize)]
+pub struct JailStatus {
+    /// The kernel's Landlock ABI version (0: none).
+    pub landlock_abi: u32,
+    /// The jail can run: filesystem rules are enforced and the network is cut.
+    pub available: bool,
+    /// The host runs as root, so compilers drop to [`JAIL_ID`] and get a network namespace.
+    pub drops_to_nobody: bool,
+    /// What is enforced, one line each.
+    pub enforces: Vec<String>,
+    /// What is not enforced here, and why.
+    pub missing: Vec<String>,
+}
+
+impl JailStatus {
+    /// The one-line reason the jail cannot run, with the way forward.
+    pub fn unavailable_reason(&self) -> String {
+        format!(
+            "the compiler jail is not available on this machine ({}); compiling untrusted code is refused. \
+             Use a Linux kernel with Landlock enabled (5.13+; TCP rules need 6.7+ when not running as root), \
+             or pass --unjailed to accept compiling without it",
+            self.missing.join("; ")
+        )
+    }
+}
+
+fn landlock_abi() -> u32 {
+    // landlock_create_ruleset(NULL, 0, LANDLOCK_CREATE_RULESET_VERSION) returns the ABI version.
+    // SAFETY: a query syscall with no pointers.
+    let v = unsafe { libc::syscall(libc::SYS_landlock_create_ruleset, std::ptr::null::<u8>(), 0usize, 1u32) };
+    if v < 0 { 0 } else { v as u32 }
+}
+
+fn is_root() -> bool {
+    // SAFETY: geteuid has no preconditions.
+    unsafe { libc::geteuid() == 0 }
+}
+
+/// What the jail enforces here (probed once).
+pub fn status() -> &'static JailStatus {
+    static STATUS: OnceLock<JailStatus> = OnceLock::new();
+    STATUS.get_or_init(|| {
+        let abi = landlock_abi();
+        let root = is_root();
+        let mut enforces = Vec::new();
+        let mut missing = Vec::new();
+        let fs = abi >= 1;
+        if fs {
+            enforces.push(format!(
+                "Landlock ABI {abi}: read/execute of the toolchain's files only, read/write of the scratch directory"
+            ));
+        } else {
+            missing.push("the kernel has no Landlock (filesystem rules)".into());
+        }
+        let tcp = abi >= 4;
+        let netns = root;
+        if netns {
+            enforces.push("no network: a new, empty network namespace".into());
+        }
+        if tcp {
+            enforces.push("no TCP bind/connect (Landlock network rules)".into());
+        } else if !netns {
+            missing.push("no way to cut the network (Landlock ABI < 4 and not root)".into());
+        }
+        if abi >= 6 {
+            enforces.push("no abstract unix sockets or signals outside the jail (Landlock scopes)".into());
+        } else {
+            missing.push("abstract unix sockets and signals are not scoped (Landlock ABI < 6)".into());
+        }
+        if root {
+            enforces.push(format!("runs as uid/gid {JAIL_ID} (nobody) with no supplementary groups"));
+        } else {
+            // SAFETY: getuid has no preconditions.
+            let uid = unsafe { libc::getuid() };
+            enforces.push(format!("runs as the host's unprivileged uid {uid}"));
+        }
+        enforces.push("no_new_privs, inherited descriptors closed, killed with the host".into());
+        JailStatus { landlock_abi: abi, available: fs && (tcp || netns), drops_to_nobody: root, enforces, missing }
+    })
+}
+
+/// The paths one jailed compiler may use.
+#[derive(Debug, Clone, Default)]
+pub struct JailPolicy {
+    /// Files and directories readable and executable (the toolchain).
+    pub read_exec: Vec<PathBuf>,
+    /// The scratch directory: read, write, create, remove beneath it.
+    pub scratch: PathBuf,
+}
+
+impl JailPolicy {
+    /// A policy for running `executables` (plus what they load) in `scratch`, with the extra
+    /// toolchain directories `trees` readable.
+    pub fn for_programs(executables: &[PathBuf], trees: &[PathBuf], scratch: &Path) -> JailPolicy {
+        let mut read_exec: Vec<PathBuf> = Vec::new();
+        let mut push = |p: PathBuf| {
+            if !read_exec.contains(&p) {
+                read_exec.push(p);
+            }
+        };
+        for exe in executables {
+            push(exe.clone());
+            if let Ok(real) = std::fs::canonicalize(exe) {
+                for lib in shared_libraries(&real) {
+                    push(lib);
+                }
+                push(real);
+            }
+        }
+        for t in trees {
+            push(std::fs::canonicalize(t).unwrap_or_else(|_| t.clone()));
+        }
+        // The dynamic loader's cache; without it every library is searched for by name.
+        push(PathBuf::from("/etc/ld.so.cache"));
+        JailPolicy { read_exec, scratch: scratch.to_path_buf() }
+    }
+}
+
+/// The shared libraries (and loader) that the dynamic loader resolves for `exe`, as `ldd`
+/// lists them. Empty for static executables or when `ldd` is missing.
+fn shared_libraries(exe: &Path) -> Vec<PathBuf> {
+    static CACHE: OnceLock<std::sync::Mutex<Vec<(PathBuf, Vec<PathBuf>)>>> = OnceLock::new();
+    let cache = CACHE.get_or_init(Default::default);
+    if let Some((_, libs)) = cache.lock().unwrap_or_else(|e| e.into_inner()).iter().find(|(p, _)| p == exe) {
+        return libs.clone();
+    }
+    let mut libs = Vec::new();
+    if let Ok(out) = Command::new("ldd").arg(exe).env_clear().output() {
+        for line in String::from_utf8_lossy(&out.stdout).lines() {
+            // `libm.so.6 => /lib/x86_64-linux-gnu/libm.so.6 (0x...)` or `/lib64/ld-linux-x86-64.so.2 (0x...)`.
+            let path = match line.split_once("=>") {
+                Some((_, rhs)) => rhs.split_whitespace().next(),
+                None => line.split_whitespace().next(),
+            };
+            if let Some(p) = path.filter(|p| p.starts_with('/')) {
+                let p = PathBuf::from(p);
+                if let Ok(real) = std::fs::canonicalize(&p) {
+                    if real != p {
+                        libs.push(real);
+                    }
+                }
+                libs.push(p);
+            }
+        }
+    }
+    cache.lock().unwrap_or_else(|e| e.into_inner()).push((exe.to_path_buf(), libs.clone()));
+    libs
+}
+
+fn jail_error(what: &str, e: impl std::fmt::Display) -> RewardError {
+    RewardError::Jail { detail: format!("{what}: {e}") }
+}
+
+fn ruleset(policy: &JailPolicy) -> Result<RulesetCreated, RewardError> {
+    let read = AccessFs::from_read(RULES_ABI);
+    let all = AccessFs::from_all(RULES_ABI);
+    let mut rs = Ruleset::default()
+        .set_compatibility(CompatLevel::BestEffort)
+        .handle_access(all)
+        .map_err(|e| jail_error("Landlock filesystem rules", e))?
+        .handle_access(AccessNet::from_all(RULES_ABI))
+        .map_err(|e| jail_error("Landlock network rules", e))?;
+    if status().landlock_abi >= 6 {
+        rs = rs.scope(Scope::from_all(RULES_ABI)).map_err(|e| jail_error("Landlock scopes", e))?;
+    }
+    let created = rs
+        .create()
+        .map_err(|e| jail_error("creating the Landlock ruleset", e))?
+        .add_rules(path_beneath_rules(&policy.read_exec, read))
+        .map_err(|e| jail_error("allowing the toolchain", e))?
+        .add_rules(path_beneath_rules([&policy.scratch], all))
+        .map_err(|e| jail_error("allowing the scratch directory", e))?
+        .add_rules(path_beneath_rules(["/dev/null"], AccessFs::ReadFile | AccessFs::WriteFile))
+        .map_err(|e| jail_error("allowing /dev/null", e))?
+        .add_rules(path_beneath_rules(["/dev/urandom"], AccessFs::ReadFile))
+        .map_err(|e| jail_error("allowing /dev/urandom", e))?
+        .no_new_privs(true);
+    Ok(created)
+}
+
+/// Confines `cmd` (about to be spawned) to `policy`: after its own `pre_exec` hooks, the child
+/// gets a network namespace and drops to [`JAIL_ID`] when root, then enforces the Landlock
+/// rules and closes inherited descriptors. With [`JailMode::Unjailed`] nothing is added.
+pub fn confine(cmd: &mut Command, policy: &JailPolicy, mode: JailMode) -> Result<(), RewardError> {
+    if mode == JailMode::Unjailed {
+        warn_unjailed();
+        return Ok(());
+    }
+    let st = status();
+    if !st.available {
+        return Err(RewardError::Jail { detail: st.unavailable_reason() });
+    }
+    let root = st.drops_to_nobody;
+    if root {
+        let c = CString::new(policy.scratch.as_os_str().as_bytes()).map_err(|e| jail_error("scratch path", e))?;
+        // SAFETY: a valid C string; the directory was created by this process.
+        if unsafe { libc::chown(c.as_ptr(), JAIL_ID, JAIL_ID) } != 0 {
+            return Err(jail_error("handing the scratch directory to nobody", std::io::Error::last_os_error()));
+        }
+    }
+    let mut ruleset = Some(ruleset(policy)?);
+    // SAFETY: between fork and exec the closure makes only async-signal-safe system calls
+    // (unshare, setgroups, setresgid, setresuid, prctl, landlock_restrict_self, close_range);
+    // nothing is allocated on the success path.
+    unsafe {
+        cmd.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL as libc::c_ulong, 0, 0, 0) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            if root {
+                if libc::unshare(libc::CLONE_NEWNET) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                if libc::setgroups(0, std::ptr::null()) != 0
+                    || libc::setresgid(JAIL_ID, JAIL_ID, JAIL_ID) != 0
+                    || libc::setresuid(JAIL_ID, JAIL_ID, JAIL_ID) != 0
+                {
+                    return Err(std::io::Error::last_os_error());
+                }
+            }
+            let Some(rs) = ruleset.take() else {
+                return Err(std::io::Error::from_raw_os_error(libc::EINVAL));
+            };
+            match rs.restrict_self() {
+                Ok(RestrictionStatus { ruleset: RulesetStatus::NotEnforced, .. }) => {
+                    return Err(std::io::Error::from_raw_os_error(libc::ENOSYS))
+                }
+                Ok(RestrictionStatus { no_new_privs: false, .. }) => {
+                    return Err(std::io::Error::from_raw_os_error(libc::EPERM))
+                }
+                Ok(_) => {}
+                Err(_) => return Err(std::io::Error::from_raw_os_error(libc::EPERM)),
+            }
+            // close_range(3, ~0, CLOSE_RANGE_CLOEXEC): every inherited descriptor closes on exec.
+            if libc::syscall(libc::SYS_close_range, 3u32, u32::MAX, 4u32) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    Ok(())
+}
+
+fn warn_unjailed() {
+    static WARNED: std::sync::Once = std::sync::Once::new();
+    WARNED.call_once(|| {
+        eprintln!(
+            "WARNING: compiling untrusted reward code WITHOUT the compiler jail (--unjailed): \
+             a compiler bug or a missed construct can read host files and the network"
+        );
+    });
+}
