@@ -4,7 +4,7 @@
 //! the toolchains ([`doctor`]), the two dynamic controllers of the search ([`controllers`]), PPO training judged by the env's true fitness ([`ppo`],
 //! [`train_cli`]), the LLM backends with transcripts ([`llm`]), prompt templates
 //! filled from the env descriptors ([`prompts`]), the DyCoT-RE search with its baselines and
-//! run directories ([`search`]), HTML reports and run comparisons ([`report`]) and the command line (`src/main.rs`, thin glue over these
+//! run directories ([`search`]), output directories that are never overwritten unasked ([`outdir`]), HTML reports and run comparisons ([`report`]) and the command line (`src/main.rs`, thin glue over these
 //! modules and the `dycot-engine` / `dycot-envs` crates).
 
 #![warn(missing_docs)]
@@ -13,6 +13,7 @@ pub mod check;
 pub mod controllers;
 pub mod doctor;
 pub mod llm;
+pub mod outdir;
 pub mod ppo;
 pub mod prompts;
 pub mod report;

@@ -64,11 +64,11 @@ enum Command {
         /// Train on the env's built-in reward (the default).
         #[arg(long)]
         builtin: bool,
-        /// Total environment steps (overrides the config).
-        #[arg(long)]
+        /// Total environment steps (overrides the config; at least 1).
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
         steps: Option<u64>,
         /// Seed (overrides the config).
-        #[arg(long)]
+        #[arg(long, value_parser = parse_seed, allow_negative_numbers = true)]
         seed: Option<u64>,
         /// PPO settings as TOML (keys as in `config.toml` of a run).
         #[arg(long)]
@@ -76,6 +76,9 @@ enum Command {
         /// Output directory (default runs/train-<env>-<seed>).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Write into a non-empty --out that is not a training's, or replace a finished training.
+        #[arg(long)]
+        force: bool,
         /// Print the summary as one JSON object.
         #[arg(long)]
         json: bool,
@@ -103,11 +106,11 @@ enum Command {
         /// Candidates per iteration (K).
         #[arg(long)]
         candidates: Option<u32>,
-        /// PPO environment steps per candidate.
-        #[arg(long)]
+        /// PPO environment steps per candidate (at least 1).
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
         train_steps: Option<u64>,
         /// Seed.
-        #[arg(long)]
+        #[arg(long, value_parser = parse_seed, allow_negative_numbers = true)]
         seed: Option<u64>,
         /// structured, free-form or auto (structured on the embedded backend).
         #[arg(long)]
@@ -124,6 +127,9 @@ enum Command {
         /// Run directory (default runs/<env>-<method>-<seed>).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Write into a non-empty --out that holds no run (a finished run is never replaced).
+        #[arg(long)]
+        force: bool,
         /// Continue the run in this directory where it stopped.
         #[arg(long, conflicts_with_all = ["env", "config", "out"])]
         resume: Option<PathBuf>,
@@ -140,7 +146,7 @@ enum Command {
         #[arg(long)]
         policy: Option<PathBuf>,
         /// Episode seed.
-        #[arg(long, default_value_t = 1_000_000)]
+        #[arg(long, default_value_t = 1_000_000, value_parser = parse_seed, allow_negative_numbers = true)]
         seed: u64,
         /// The GIF to write.
         #[arg(long)]
@@ -179,11 +185,11 @@ enum Command {
         /// A policy.safetensors written by `dycot train`.
         #[arg(long)]
         policy: PathBuf,
-        /// Episodes.
-        #[arg(long, default_value_t = 10)]
+        /// Episodes (at least 1).
+        #[arg(long, default_value_t = 10, value_parser = parse_positive)]
         episodes: usize,
         /// Seed of the first episode.
-        #[arg(long, default_value_t = 1_000_000)]
+        #[arg(long, default_value_t = 1_000_000, value_parser = parse_seed, allow_negative_numbers = true)]
         seed: u64,
         /// Print one JSON object.
         #[arg(long)]
@@ -260,7 +266,7 @@ enum RewardCommand {
         #[arg(long, default_value_t = 4096)]
         transitions: usize,
         /// Seed of the envs and the random policy.
-        #[arg(long, default_value_t = 0)]
+        #[arg(long, default_value_t = 0, value_parser = parse_seed, allow_negative_numbers = true)]
         seed: u64,
         /// Print one JSON object (`ok`, `error.kind`, statistics).
         #[arg(long)]
@@ -270,6 +276,18 @@ enum RewardCommand {
         #[arg(long)]
         skip_scan: bool,
     },
+}
+
+/// Seeds are unsigned 64-bit integers; say so instead of clap's generic message.
+fn parse_seed(s: &str) -> Result<u64, String> {
+    s.trim().parse::<u64>().map_err(|_| format!("`{s}` is not a seed: seeds are unsigned integers from 0 to {}", u64::MAX))
+}
+
+fn parse_positive(s: &str) -> Result<usize, String> {
+    match s.trim().parse::<usize>() {
+        Ok(n) if n >= 1 => Ok(n),
+        _ => Err(format!("`{s}` must be a whole number of at least 1")),
+    }
 }
 
 fn env_descriptor(id: &str) -> Result<&'static dycot_envs::EnvDescriptor> {
@@ -318,7 +336,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             }
             Ok(if r.ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
         }
-        Command::Train { env, reward, builtin: _, steps, seed, config, out, json } => {
+        Command::Train { env, reward, builtin: _, steps, seed, config, out, json, force } => {
             let d = env_descriptor(&env)?;
             let mut cfg = match &config {
                 Some(p) => train_cli::load_config(p)?,
@@ -331,10 +349,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 cfg.seed = s;
             }
             let out = out.unwrap_or_else(|| train_cli::default_out(&env, cfg.seed));
+            dycot::outdir::claim(&out, &dycot::outdir::TRAINING, force)?;
             let ok = train_cli::train(d, reward.as_deref(), cfg, &out, json)?;
             Ok(if ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
         }
-        Command::Run { env, method, llm, url, replay, iterations, candidates, train_steps, seed, mode, fixed_temperature, fixed_model, config, out, resume, quiet } => {
+        Command::Run { env, method, llm, url, replay, iterations, candidates, train_steps, seed, mode, fixed_temperature, fixed_model, config, out, resume, quiet, force } => {
             use dycot::search::{self, Method, ModeChoice, RunConfig, RunOptions};
             let (cfg, dir, resume) = match resume {
                 Some(dir) => (RunConfig::default(), dir, true),
@@ -391,6 +410,9 @@ fn run(cli: Cli) -> Result<ExitCode> {
             };
             let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2).max(2);
             let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(threads).enable_all().build()?;
+            if !resume {
+                dycot::outdir::claim(&dir, &dycot::outdir::RUN, force)?;
+            }
             let state = rt.block_on(search::run(cfg, RunOptions { dir: dir.clone(), resume, verbose: !quiet }))?;
             let o = dycot::report::Outcomes::of(&state);
             match state.best() {

@@ -44,7 +44,9 @@ pub struct Summary {
     pub env: String,
     /// `builtin` or the snippet path.
     pub reward: String,
-    /// Mean fitness of the last evaluation.
+    /// Mean fitness of the saved policy (`policy.safetensors`), evaluated after the last
+    /// update (or at the kept checkpoint with `keep_best`); `dycot eval` of the file with the
+    /// same seeds reproduces it.
     pub final_fitness: Option<f64>,
     /// Success rate of the last evaluation.
     pub success_rate: Option<f64>,
@@ -130,11 +132,12 @@ pub fn train(env: &'static EnvDescriptor, reward_file: Option<&Path>, cfg: PpoCo
         println!("{}", serde_json::to_string(&summary)?);
     } else {
         println!(
-            "{} steps in {:.1} s ({:.0} steps/s); final fitness {}; success {}",
+            "{} steps in {:.1} s ({:.0} steps/s); final fitness {} (the saved policy, after the update at step {}); success {}",
             summary.steps,
             summary.wall_seconds,
             summary.steps_per_second,
             summary.final_fitness.map(|f| format!("{f:.1}")).unwrap_or("-".into()),
+            summary.policy_steps,
             summary.success_rate.map(|s| format!("{:.0}%", 100.0 * s)).unwrap_or("-".into()),
         );
         if let Some((step, e)) = &report.error {
@@ -180,7 +183,8 @@ pub fn render_episode(env: &'static EnvDescriptor, policy: Option<&ppo::TrainedP
     let mut e = dycot_envs::make(env.id).expect("descriptor belongs to an env");
     let (mut obs, mut q, mut act) = (vec![0f32; od], vec![0f32; qd], vec![0f32; ad]);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7e4d);
-    let every = (env.max_episode_steps as usize).div_ceil(max_frames.max(1)).max(1);
+    // The first frame, one every `every` steps and the last frame: at most `max_frames`.
+    let every = (env.max_episode_steps as usize).div_ceil(max_frames.saturating_sub(2).max(1)).max(1);
     let draw = |e: &dyn dycot_envs::Env| {
         let mut f = dycot_envs::render::Frame::new(size.0, size.1);
         e.render(&mut f);
@@ -221,6 +225,9 @@ pub fn render_episode(env: &'static EnvDescriptor, policy: Option<&ppo::TrainedP
 /// Runs `dycot render` (and `eval --render`): writes the GIF and, with `frames_dir`, every
 /// frame as PNG.
 pub fn render(env_id: Option<&str>, policy_path: Option<&Path>, seed: u64, out: &Path, frames_dir: Option<&Path>) -> Result<()> {
+    if !out.extension().is_some_and(|e| e.eq_ignore_ascii_case("gif")) {
+        bail!("{} is not a .gif path: the episode is written as an animated GIF (use --frames DIR for PNG frames)", out.display());
+    }
     let policy = policy_path.map(checkpoint::load).transpose()?;
     let id = match (&policy, env_id) {
         (Some(p), Some(id)) if p.env != id => bail!("{} was trained on `{}`, not `{id}`", policy_path.expect("some").display(), p.env),

@@ -171,6 +171,20 @@ fn normalised_training_saves_its_statistics_with_the_policy() {
 }
 
 #[test]
+fn the_reported_final_fitness_is_the_saved_policys() {
+    // 4096 steps end mid-rollout: the final checkpoint must still evaluate the updated policy.
+    let env = dycot_envs::descriptor("cartpole").unwrap();
+    let cfg = PpoConfig { total_timesteps: 4_096, seed: 1, ..PpoConfig::default() };
+    let (report, policy) = train(env, &RewardSource::Builtin, &cfg, &mut |_, _| {}).unwrap();
+    let bytes = checkpoint::to_bytes(&policy).unwrap();
+    let saved = checkpoint::from_bytes(&bytes).unwrap();
+    let again = evaluate(env, &saved.model, &saved.norm, cfg.eval_episodes, cfg.eval_seed);
+    let mean = again.iter().sum::<f64>() / again.len() as f64;
+    assert_eq!(Some(mean), report.final_fitness(), "curve {:?}", report.curve.iter().map(|p| (p.steps, p.fitness_mean)).collect::<Vec<_>>());
+    assert_eq!(report.curve.last().unwrap().steps, report.steps);
+}
+
+#[test]
 fn keep_best_returns_the_best_checkpoints_policy() {
     let env = dycot_envs::descriptor("cartpole").unwrap();
     let cfg = PpoConfig { total_timesteps: 12_000, n_steps: 512, eval_freq: 2_000, eval_episodes: 3, normalize_obs: true, keep_best: true, seed: 3, ..PpoConfig::default() };

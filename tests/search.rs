@@ -379,3 +379,23 @@ fn run_configs_with_panicking_values_are_refused_with_an_explanation() {
         assert!(err.contains(want), "{text}: {err}");
     }
 }
+
+#[test]
+fn a_run_whose_backend_is_down_stops_resumably() {
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    // A port nothing listens on: bind, note it, close.
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let dir = tmp("down");
+    let out = dir.join("run");
+    let mut cfg = small(1, 2);
+    cfg.llm.backend = BackendKind::Ollama;
+    cfg.llm.url = Some(format!("http://127.0.0.1:{port}"));
+    cfg.llm.attempts = 1;
+    let err = rt.block_on(search::run(cfg.clone(), RunOptions { dir: out.clone(), resume: false, verbose: false })).unwrap_err();
+    let msg = format!("{err:#}");
+    assert!(msg.contains("ollama") && msg.contains(&format!("127.0.0.1:{port}")) && msg.contains("--resume"), "{msg}");
+    assert!(!out.join("iter-00/candidates.json").exists(), "failed candidates were checkpointed");
+    // Resuming while it is still down stops the same way (the run is not "finished").
+    let err = rt.block_on(search::run(cfg, RunOptions { dir: out.clone(), resume: true, verbose: false })).unwrap_err();
+    assert!(format!("{err:#}").contains("cannot connect"), "{err:#}");
+}

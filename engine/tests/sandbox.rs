@@ -235,7 +235,8 @@ fn macro_expansion_bomb_hits_a_compiler_limit() {
     let src = "macro_rules! b { () => {1.0}; ($x:tt $($r:tt)*) => { b!($($r)*) + b!($($r)*) }; }
 fn compute_reward(t: &Transition, c: &mut Components) -> f32 { b!(a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a) }
 ";
-    let limited = Compiler::new(None, CompileLimits { timeout: std::time::Duration::from_secs(20), memory_bytes: 768 << 20, ..CompileLimits::default() });
+    // The scanner refuses macro definitions; with it off, the jailed compiler's limits stop the bomb.
+    let limited = Compiler::new(None, CompileLimits { timeout: std::time::Duration::from_secs(20), memory_bytes: 768 << 20, ..CompileLimits::default() }).skip_scan();
     match limited.compile(&Snippet::rust(src), &cartpole::DESCRIPTOR) {
         Err(RewardError::CompilerLimit { resource, .. }) => assert!(resource == "memory" || resource == "time"),
         other => panic!("{other:?}"),

@@ -39,10 +39,10 @@ fn big_snippet() -> String {
 fn repeated_scans_of_a_large_snippet_keep_memory_flat_and_never_panic() {
     let src = big_snippet();
     assert!(src.len() >= 200 * 1024 && src.len() <= 256 * 1024);
-    // Without clearing, each tokenisation would keep over 200 KiB: these 3 000 scans and 1 000
-    // assemblies would grow the process by about 900 MiB (and some 21 000, past 4 GiB of
-    // source on the thread, would panic). About 20 s in the dev profile on 2 cores.
-    let scans = 3_000;
+    // Without clearing, each tokenisation would keep about 230 KiB: these 2 400 scans and 800
+    // assemblies would grow the process by some 700 MiB (and about 21 000 tokenisations, past
+    // 4 GiB of source on the thread, would panic). About 20 s in the dev profile on 2 cores.
+    let scans = 2_400;
     for _ in 0..20 {
         scan_rust(&src).unwrap();
     }

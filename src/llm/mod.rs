@@ -300,12 +300,25 @@ pub struct Client {
     permits: Arc<Semaphore>,
     retry: RetryPolicy,
     transcript: Option<Arc<Transcript>>,
+    unreachable: Arc<std::sync::Mutex<Option<LlmError>>>,
 }
 
 impl Client {
     /// A client allowing `max_in_flight` concurrent requests.
     pub fn new(backend: Backend, max_in_flight: usize, retry: RetryPolicy, transcript: Option<Arc<Transcript>>) -> Self {
-        Client { backend: Arc::new(backend), permits: Arc::new(Semaphore::new(max_in_flight.max(1))), retry, transcript }
+        Client {
+            backend: Arc::new(backend),
+            permits: Arc::new(Semaphore::new(max_in_flight.max(1))),
+            retry,
+            transcript,
+            unreachable: Arc::default(),
+        }
+    }
+
+    /// The first "cannot connect" failure seen after all retries, if any: the backend is down,
+    /// and a run should stop (resumably) instead of recording every candidate as failed.
+    pub fn unreachable(&self) -> Option<LlmError> {
+        self.unreachable.lock().unwrap_or_else(|p| p.into_inner()).clone()
     }
 
     /// The backend.
@@ -333,6 +346,9 @@ impl Client {
         };
         if let Some(t) = &self.transcript {
             t.record(req, self.backend.name(), &result, started.elapsed());
+        }
+        if let Err(e @ LlmError::Connect { .. }) = &result {
+            self.unreachable.lock().unwrap_or_else(|p| p.into_inner()).get_or_insert_with(|| e.clone());
         }
         result
     }

@@ -286,9 +286,10 @@ pub struct TrainReport {
 }
 
 impl TrainReport {
-    /// The last checkpoint's fitness, if any.
+    /// The fitness of the saved policy: the checkpoint at [`TrainReport::policy_steps`] (the
+    /// last one, evaluated after the final update, unless `keep_best` kept an earlier one).
     pub fn final_fitness(&self) -> Option<f64> {
-        self.curve.last().map(|p| p.fitness_mean)
+        self.curve.iter().rev().find(|p| p.steps == self.policy_steps).or(self.curve.last()).map(|p| p.fitness_mean)
     }
 }
 
@@ -471,7 +472,8 @@ pub fn train(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &PpoConfig
                 }
             }
 
-            if global_step >= next_eval || global_step >= cfg.total_timesteps {
+            // The last checkpoint is taken after the final update (below), on the saved policy.
+            if global_step >= next_eval && global_step < cfg.total_timesteps {
                 let point = evaluate_point(env, &model, &norm, cfg, global_step, start, &mut finished_returns, &component_names, &mut comp_sums, &mut comp_count);
                 if report.steps_to_threshold.is_none() && point.fitness_mean >= env.success.fitness_threshold {
                     report.steps_to_threshold = Some(global_step);
@@ -536,6 +538,16 @@ pub fn train(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &PpoConfig
         }
     }
 
+    // The final checkpoint evaluates the policy after its last update, the one that is saved.
+    let point = evaluate_point(env, &model, &norm, cfg, global_step, start, &mut finished_returns, &component_names, &mut comp_sums, &mut comp_count);
+    if report.steps_to_threshold.is_none() && point.fitness_mean >= env.success.fitness_threshold {
+        report.steps_to_threshold = Some(global_step);
+    }
+    progress(&point, global_step);
+    if cfg.keep_best && best.as_ref().is_some_and(|b| point.fitness_mean > b.0) {
+        best = None;
+    }
+    report.curve.push(point);
     report.steps = global_step;
     report.wall_seconds = start.elapsed().as_secs_f64();
     report.steps_per_second = global_step as f64 / report.wall_seconds.max(1e-9);

@@ -488,8 +488,11 @@ pub fn normalise(d: &EnvDescriptor, random_fitness: f64, f: f64) -> f64 {
 /// Runs (or resumes) a search; returns the final state.
 pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
     let config = if opts.resume {
+        if !opts.dir.join("events.jsonl").is_file() && !opts.dir.join("state.json").is_file() {
+            bail!("{} is not a run directory (it has no events.jsonl or state.json); nothing to resume", opts.dir.display());
+        }
         let text = std::fs::read_to_string(opts.dir.join("config.toml")).with_context(|| format!("{} has no config.toml to resume from", opts.dir.display()))?;
-        RunConfig::from_toml(&text)?
+        RunConfig::from_toml(&text).with_context(|| format!("{}/config.toml is not a run config", opts.dir.display()))?
     } else {
         config.validate()?;
         if opts.dir.join("state.json").exists() || opts.dir.join("events.jsonl").exists() {
@@ -702,6 +705,7 @@ impl Search {
                 Method::Human => (0..self.cfg.search.candidates).map(|j| Candidate::new(k, j, "builtin", mode, "builtin", 0.0)).collect(),
                 _ => self.generate(k, temperature, mode, &mut models, &mut it).await?,
             };
+            self.stop_if_unreachable("Code")?;
             self.dir.write_json(&cand_path, &(&models, &it.plan, &it.analysis_content, &cands))?;
             cands
         };
@@ -726,9 +730,22 @@ impl Search {
                 let model = self.select("analysis", k)?;
                 it.models.insert("analysis".into(), model.clone());
                 it.analysis = Some(self.analyse(k, &best, &it, model, mode).await);
+                self.stop_if_unreachable("Analysis")?;
             }
         }
         Ok(it)
+    }
+
+    /// Stops the run, resumably, when the LLM backend could not be reached after its retries:
+    /// nothing of this iteration is saved as finished, so `--resume` redoes it.
+    fn stop_if_unreachable(&self, stage: &str) -> Result<()> {
+        if let Some(e) = self.ctx.client.as_ref().and_then(Client::unreachable) {
+            bail!(
+                "{e}\nthe run stopped at the {stage} stage of this iteration, before saving it; once the server answers, continue with `dycot run --resume {}`",
+                self.dir.root().display()
+            );
+        }
+        Ok(())
     }
 
     /// Step 7: controllers and persistence.

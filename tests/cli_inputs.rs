@@ -1,0 +1,47 @@
+//! Bad command-line input gets a message that says what is wrong, and nothing is written.
+
+use std::process::Command;
+
+fn dycot(args: &[&str]) -> (i32, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_dycot")).args(args).current_dir(env!("CARGO_MANIFEST_DIR")).output().unwrap();
+    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+#[test]
+fn zero_steps_and_zero_episodes_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("t");
+    let (code, _, err) = dycot(&["train", "--env", "cartpole", "--steps", "0", "--out", out.to_str().unwrap()]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--steps") && err.contains('0'), "{err}");
+    assert!(!out.exists(), "an untrained policy was written");
+    let (code, _, err) = dycot(&["eval", "--policy", "nope.safetensors", "--episodes", "0"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("at least 1"), "{err}");
+}
+
+#[test]
+fn a_negative_seed_says_seeds_are_unsigned() {
+    let (code, _, err) = dycot(&["train", "--env", "cartpole", "--seed", "-1"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("unsigned"), "{err}");
+}
+
+#[test]
+fn render_writes_only_gifs_and_at_most_200_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let png = dir.path().join("x.png");
+    let (code, _, err) = dycot(&["render", "--env", "cartpole", "--out", png.to_str().unwrap()]);
+    assert_ne!(code, 0);
+    assert!(err.contains(".gif"), "{err}");
+    assert!(!png.exists());
+    let gif = dir.path().join("x.gif");
+    let frames = dir.path().join("frames");
+    for (env, seed) in [("cartpole", "3"), ("bipedal_walker", "1")] {
+        let _ = std::fs::remove_dir_all(&frames);
+        let (code, out, err) = dycot(&["render", "--env", env, "--seed", seed, "--out", gif.to_str().unwrap(), "--frames", frames.to_str().unwrap()]);
+        assert_eq!(code, 0, "{out}{err}");
+        let n = std::fs::read_dir(&frames).unwrap().count();
+        assert!((2..=200).contains(&n), "{env}: {n} frames");
+    }
+}
