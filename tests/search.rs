@@ -322,6 +322,7 @@ fn hand_edited_run_files_are_errors_naming_the_file_not_panics() {
     cfg.ppo.eval_freq = 512;
     cfg.ppo.eval_episodes = 1;
     std::fs::write(out.join("config.toml"), toml::to_string(&cfg).unwrap()).unwrap();
+    std::fs::write(out.join("events.jsonl"), "").unwrap();
     let resume = || {
         let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
         rt.block_on(search::run(RunConfig::default(), RunOptions { dir: out.clone(), resume: true, verbose: false }))
@@ -398,4 +399,69 @@ fn a_run_whose_backend_is_down_stops_resumably() {
     // Resuming while it is still down stops the same way (the run is not "finished").
     let err = rt.block_on(search::run(cfg, RunOptions { dir: out.clone(), resume: true, verbose: false })).unwrap_err();
     assert!(format!("{err:#}").contains("cannot connect"), "{err:#}");
+}
+
+/// A fake Ollama answering with [`scripted`]; returns its URL and a count of the calls it got.
+fn fake_ollama(rt: &tokio::runtime::Runtime) -> (String, Arc<Mutex<u32>>) {
+    let calls: Arc<Mutex<u32>> = Arc::default();
+    let url = rt.block_on(async {
+        let app = Router::new()
+            .route(
+                "/api/chat",
+                post(|AxState(calls): AxState<Arc<Mutex<u32>>>, Json(body): Json<Value>| async move {
+                    *calls.lock().unwrap() += 1;
+                    let prompt = body["messages"][0]["content"].as_str().unwrap_or("").to_string();
+                    let seed = body["options"]["seed"].as_u64().unwrap_or(0);
+                    let model = body["model"].clone();
+                    Json(json!({"model": model, "message": {"role": "assistant", "content": scripted(&prompt, seed)}, "done": true, "prompt_eval_count": 10, "eval_count": 10}))
+                }),
+            )
+            .with_state(calls.clone());
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        tokio::spawn(async move { axum::serve(listener, app).await.unwrap() });
+        format!("http://{addr}")
+    });
+    (url, calls)
+}
+
+fn outcome(s: &State) -> Vec<Vec<(String, Option<f64>)>> {
+    s.iterations.iter().map(|it| it.candidates.iter().map(|c| (c.status(), c.fitness())).collect()).collect()
+}
+
+#[test]
+fn a_run_killed_after_any_llm_call_resumes_without_asking_again_and_ends_the_same() {
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let (url, calls) = fake_ollama(&rt);
+    let dir = tmp("killed");
+    let mut cfg = small(2, 3);
+    cfg.llm.backend = BackendKind::Ollama;
+    cfg.llm.url = Some(url);
+    cfg.search.method = Method::Dycot;
+    let whole = dir.join("whole");
+    let straight = rt.block_on(search::run(cfg, RunOptions { dir: whole.clone(), resume: false, verbose: false })).unwrap();
+    let total = *calls.lock().unwrap();
+    let transcript = std::fs::read_to_string(whole.join("transcript.jsonl")).unwrap();
+    let lines: Vec<&str> = transcript.lines().collect();
+    assert_eq!(lines.len() as u32, total);
+    // Killed after Think, mid-Code, after the repairs, after the first Analysis, and with the
+    // last line cut in half by the kill.
+    for kept in [1, 2, lines.len() / 2, lines.len() - 1] {
+        for cut in [false, true] {
+            let run = dir.join(format!("kill-{kept}-{cut}"));
+            std::fs::create_dir_all(&run).unwrap();
+            std::fs::copy(whole.join("config.toml"), run.join("config.toml")).unwrap();
+            std::fs::write(run.join("events.jsonl"), "").unwrap();
+            let mut text: String = lines[..kept].iter().map(|l| format!("{l}\n")).collect();
+            if cut {
+                text.push_str(&lines[kept][..lines[kept].len() / 2]);
+            }
+            std::fs::write(run.join("transcript.jsonl"), text).unwrap();
+            let before = *calls.lock().unwrap();
+            let resumed = rt.block_on(search::run(RunConfig::default(), RunOptions { dir: run.clone(), resume: true, verbose: false })).unwrap();
+            let asked = *calls.lock().unwrap() - before;
+            assert_eq!(asked as usize, lines.len() - kept, "kept {kept} (cut {cut}): the resumed run asked {asked} calls");
+            assert_eq!(outcome(&resumed), outcome(&straight), "kept {kept} (cut {cut})");
+        }
+    }
 }

@@ -272,14 +272,13 @@ pub fn confine(cmd: &mut Command, policy: &JailPolicy, mode: JailMode) -> Result
         }
     }
     let mut ruleset = Some(ruleset(policy)?);
+    let host = std::process::id() as libc::pid_t;
     // SAFETY: between fork and exec the closure makes only async-signal-safe system calls
-    // (unshare, setgroups, setresgid, setresuid, prctl, landlock_restrict_self, close_range);
+    // (unshare, setgroups, setresgid, setresuid, prctl, getppid, landlock_restrict_self,
+    // close_range);
     // nothing is allocated on the success path.
     unsafe {
         cmd.pre_exec(move || {
-            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL as libc::c_ulong, 0, 0, 0) != 0 {
-                return Err(std::io::Error::last_os_error());
-            }
             if root {
                 if libc::unshare(libc::CLONE_NEWNET) != 0 {
                     return Err(std::io::Error::last_os_error());
@@ -290,6 +289,11 @@ pub fn confine(cmd: &mut Command, policy: &JailPolicy, mode: JailMode) -> Result
                 {
                     return Err(std::io::Error::last_os_error());
                 }
+            }
+            // After the uid change, which clears the parent-death signal; a host that died
+            // before this point is caught by the parent check.
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL as libc::c_ulong, 0, 0, 0) != 0 || libc::getppid() != host {
+                return Err(std::io::Error::from_raw_os_error(libc::ESRCH));
             }
             let Some(rs) = ruleset.take() else {
                 return Err(std::io::Error::from_raw_os_error(libc::EINVAL));

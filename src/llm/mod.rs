@@ -301,6 +301,7 @@ pub struct Client {
     retry: RetryPolicy,
     transcript: Option<Arc<Transcript>>,
     unreachable: Arc<std::sync::Mutex<Option<LlmError>>>,
+    recorded: Option<Arc<std::sync::Mutex<Vec<transcript::Entry>>>>,
 }
 
 impl Client {
@@ -312,7 +313,39 @@ impl Client {
             retry,
             transcript,
             unreachable: Arc::default(),
+            recorded: None,
         }
+    }
+
+    /// Answers identical requests from these recorded calls (a resumed run's transcript)
+    /// instead of asking the backend again: a request matching a successful entry in role,
+    /// stage, iteration, candidate, model, sampling and every message gets that entry's
+    /// answer, each entry once, and nothing new is appended to the transcript.
+    pub fn reuse_answers(mut self, entries: Vec<transcript::Entry>) -> Self {
+        let ok: Vec<transcript::Entry> = entries.into_iter().filter(|e| e.response.is_some()).collect();
+        self.recorded = Some(Arc::new(std::sync::Mutex::new(ok)));
+        self
+    }
+
+    fn recorded_answer(&self, req: &Request) -> Option<Response> {
+        let mut entries = self.recorded.as_ref()?.lock().unwrap_or_else(|p| p.into_inner());
+        let i = entries.iter().position(|e| {
+            e.role == req.role
+                && e.tag == req.tag
+                && e.model == req.model
+                && e.seed == req.seed
+                && e.temperature.to_bits() == req.temperature.to_bits()
+                && e.messages == req.messages
+        })?;
+        let e = entries.remove(i);
+        Some(Response {
+            text: e.response.unwrap_or_default(),
+            prompt_tokens: e.prompt_tokens,
+            completion_tokens: e.completion_tokens,
+            latency_ms: 0.0,
+            backend: e.backend,
+            model: e.model,
+        })
     }
 
     /// The first "cannot connect" failure seen after all retries, if any: the backend is down,
@@ -329,6 +362,9 @@ impl Client {
     /// Completes `req`: waits for a permit, retries what may succeed on another attempt,
     /// checks the output, and records the call (success or failure) in the transcript.
     pub async fn complete(&self, req: &Request) -> Result<Response, LlmError> {
+        if let Some(r) = self.recorded_answer(req) {
+            return Ok(r);
+        }
         let _permit = self.permits.acquire().await.map_err(|_| LlmError::Config { detail: "client closed".into() })?;
         let started = Instant::now();
         let mut delay = self.retry.backoff;

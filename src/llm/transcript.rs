@@ -89,6 +89,41 @@ impl Transcript {
         }
     }
 
+    /// Cuts a last line left unfinished by a kill, so that appending continues on a line of
+    /// its own.
+    pub fn drop_unfinished_tail(path: &Path) -> std::io::Result<()> {
+        let text = match std::fs::read(path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+            Err(e) => return Err(e),
+        };
+        if text.is_empty() || text.ends_with(b"\n") {
+            return Ok(());
+        }
+        let keep = text.iter().rposition(|b| *b == b'\n').map_or(0, |i| i + 1);
+        std::fs::OpenOptions::new().write(true).open(path)?.set_len(keep as u64)
+    }
+
+    /// Reads the entries of a resumed run's transcript, skipping a last line cut short by a
+    /// kill; any other malformed line is an error naming its number.
+    pub fn read_for_resume(path: &Path) -> Result<Vec<Entry>, String> {
+        let text = match std::fs::read_to_string(path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+            Err(e) => return Err(format!("{}: {e}", path.display())),
+        };
+        let lines: Vec<(usize, &str)> = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()).collect();
+        let mut out = Vec::with_capacity(lines.len());
+        for (n, (i, l)) in lines.iter().enumerate() {
+            match serde_json::from_str(l) {
+                Ok(e) => out.push(e),
+                Err(_) if n + 1 == lines.len() && !text.ends_with('\n') => {}
+                Err(e) => return Err(format!("{} line {}: {e}", path.display(), i + 1)),
+            }
+        }
+        Ok(out)
+    }
+
     /// Reads every entry of a transcript file; a malformed line is an error naming its number.
     pub fn read(path: &Path) -> Result<Vec<Entry>, String> {
         let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;

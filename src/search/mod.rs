@@ -508,8 +508,14 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
     let client = if config.search.method == Method::Human {
         None
     } else {
-        let transcript = Arc::new(Transcript::open(&dir.root().join("transcript.jsonl")).context("opening the transcript")?);
-        Some(config.llm.client(Some(transcript))?)
+        let path = dir.root().join("transcript.jsonl");
+        let recorded = if opts.resume { Transcript::read_for_resume(&path).map_err(anyhow::Error::msg)? } else { Vec::new() };
+        if opts.resume {
+            Transcript::drop_unfinished_tail(&path).with_context(|| format!("repairing {}", path.display()))?;
+        }
+        let transcript = Arc::new(Transcript::open(&path).context("opening the transcript")?);
+        // A resumed run asks nothing that reached the transcript: those answers are reused.
+        Some(config.llm.client(Some(transcript))?.reuse_answers(recorded))
     };
     let mut search = Search::new(config, env, client, dir, opts.verbose)?;
     search.run().await?;
