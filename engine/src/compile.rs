@@ -377,7 +377,7 @@ impl Redactions {
             }
         }
         // Longest first, so a path is never cut inside a longer one.
-        v.sort_by(|a, b| b.0.len().cmp(&a.0.len()));
+        v.sort_by_key(|(p, _)| std::cmp::Reverse(p.len()));
         Redactions(v)
     }
 

@@ -192,7 +192,8 @@ impl JailPolicy {
 /// The shared libraries (and loader) that the dynamic loader resolves for `exe`, as `ldd`
 /// lists them. Empty for static executables or when `ldd` is missing.
 fn shared_libraries(exe: &Path) -> Vec<PathBuf> {
-    static CACHE: OnceLock<std::sync::Mutex<Vec<(PathBuf, Vec<PathBuf>)>>> = OnceLock::new();
+    type Resolved = Vec<(PathBuf, Vec<PathBuf>)>;
+    static CACHE: OnceLock<std::sync::Mutex<Resolved>> = OnceLock::new();
     let cache = CACHE.get_or_init(Default::default);
     if let Some((_, libs)) = cache.lock().unwrap_or_else(|e| e.into_inner()).iter().find(|(p, _)| p == exe) {
         return libs.clone();
