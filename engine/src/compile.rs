@@ -252,6 +252,11 @@ impl Compiler {
 
     fn run_asc(&self, a: &Assembled) -> Result<Vec<u8>, RewardError> {
         let tc = toolchain::asc().map_err(|detail| RewardError::Toolchain { detail })?;
+        let tc = if self.jail == JailMode::Required && jail::status().drops_to_nobody {
+            tc.for_jail().map_err(|detail| RewardError::Jail { detail })?
+        } else {
+            tc
+        };
         let dir = Scratch::new()?;
         std::fs::write(dir.0.join("reward.ts"), &a.source).map_err(|e| RewardError::io("writing the snippet", e))?;
         let heap_mb = (self.limits.memory_bytes >> 20).clamp(64, 4096) / 2;

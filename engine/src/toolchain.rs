@@ -80,7 +80,76 @@ impl RustToolchain {
     }
 }
 
+/// Whether `path` can be reached and read by other users (so by the jail's `nobody`): every
+/// ancestor directory searchable by others and the path itself readable by others.
+pub fn readable_by_others(path: &Path) -> bool {
+    use std::os::unix::fs::MetadataExt;
+    let Ok(real) = std::fs::canonicalize(path) else { return false };
+    real.ancestors().skip(1).all(|a| std::fs::metadata(a).is_ok_and(|m| m.mode() & 0o001 != 0))
+        && std::fs::metadata(&real).is_ok_and(|m| m.mode() & 0o004 != 0)
+}
+
+/// Copies the regular files and directories of `from` into `to` (symlinks are skipped),
+/// readable by everyone, without recursion.
+fn copy_tree(from: &Path, to: &Path) -> std::io::Result<()> {
+    use std::os::unix::fs::PermissionsExt;
+    let mut stack = vec![(from.to_path_buf(), to.to_path_buf())];
+    while let Some((src, dst)) = stack.pop() {
+        std::fs::create_dir_all(&dst)?;
+        std::fs::set_permissions(&dst, std::fs::Permissions::from_mode(0o755))?;
+        for e in std::fs::read_dir(&src)? {
+            let e = e?;
+            let kind = e.file_type()?;
+            let target = dst.join(e.file_name());
+            if kind.is_dir() {
+                stack.push((e.path(), target));
+            } else if kind.is_file() {
+                std::fs::copy(e.path(), &target)?;
+                std::fs::set_permissions(&target, std::fs::Permissions::from_mode(0o644))?;
+            }
+        }
+    }
+    Ok(())
+}
+
 impl AscToolchain {
+    /// This toolchain as the jail's `nobody` can read it: itself when its package is readable
+    /// by others, else (a checkout under a private home, say) a root-owned copy of the package
+    /// under `/var/cache/dycot/`, made once and reused.
+    pub fn for_jail(&self) -> Result<AscToolchain, String> {
+        let root = self.package_root();
+        if readable_by_others(&self.asc_js) && readable_by_others(&root) {
+            return Ok(self.clone());
+        }
+        static MIRROR: OnceLock<Result<AscToolchain, String>> = OnceLock::new();
+        MIRROR
+            .get_or_init(|| {
+                let asc = std::fs::canonicalize(&self.asc_js).map_err(|e| format!("{}: {e}", self.asc_js.display()))?;
+                let rel = asc.strip_prefix(&root).map_err(|_| format!("{} is not inside {}", asc.display(), root.display()))?.to_path_buf();
+                let tag: String = self.version.chars().map(|c| if c.is_ascii_alphanumeric() || c == '.' { c } else { '_' }).collect();
+                use sha2::Digest as _;
+                let key = hex::encode(&sha2::Sha256::digest(root.to_string_lossy().as_bytes())[..6]);
+                let base = Path::new("/var/cache/dycot");
+                let dest = base.join(format!("asc-{tag}-{key}"));
+                let done = dest.join(".complete");
+                if !done.is_file() {
+                    let tmp = base.join(format!(".asc-{tag}-{key}.{}", std::process::id()));
+                    let made = copy_tree(&root, &tmp.join("node_modules")).and_then(|_| std::fs::write(tmp.join(".complete"), b"")).and_then(|_| {
+                        use std::os::unix::fs::PermissionsExt;
+                        std::fs::set_permissions(base, std::fs::Permissions::from_mode(0o755))?;
+                        std::fs::set_permissions(&tmp, std::fs::Permissions::from_mode(0o755))?;
+                        match std::fs::rename(&tmp, &dest) {
+                            Err(_) if done.is_file() => std::fs::remove_dir_all(&tmp),
+                            other => other,
+                        }
+                    });
+                    made.map_err(|e| format!("the AssemblyScript package at {} is not readable by the jail's user, and copying it to {} failed: {e}", root.display(), dest.display()))?;
+                }
+                Ok(AscToolchain { node: self.node.clone(), asc_js: dest.join("node_modules").join(rel), version: self.version.clone() })
+            })
+            .clone()
+    }
+
     /// The `node_modules` directory holding the `assemblyscript` package and its
     /// dependencies (binaryen).
     pub fn package_root(&self) -> PathBuf {

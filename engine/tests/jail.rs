@@ -203,7 +203,7 @@ fn compile_errors_do_not_show_host_paths() {
 /// Runs a node script inside exactly the jail the AssemblyScript compiler gets, and returns
 /// (exit success, stdout).
 fn in_the_asc_jail(script: &str, setup: impl FnOnce(&mut Command)) -> (bool, String) {
-    let tc = toolchain::asc().expect("the AssemblyScript compiler (node) is installed");
+    let tc = toolchain::asc().expect("the AssemblyScript compiler (node) is installed").for_jail().unwrap();
     let scratch = tempfile::Builder::new().prefix("dycot-jail-scratch-").tempdir().unwrap();
     let policy = tc.jail_policy(scratch.path());
     let mut cmd = Command::new(&tc.node);

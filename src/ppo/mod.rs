@@ -130,7 +130,7 @@ impl PpoConfig {
             bad.push("learning_rate, clip_range and max_grad_norm must be positive".into());
         }
         if let Some(eps) = self.clip_range_vf {
-            if !(eps > 0.0) {
+            if eps.is_nan() || eps <= 0.0 {
                 bad.push(format!("clip_range_vf must be positive (leave it out for an unclipped value loss), got {eps}"));
             }
         }
