@@ -17,10 +17,17 @@ fn main() {
     let mut runs = Vec::new();
     for seed in 0..3 {
         let g = model.generate(&prompt, &Sampling { temperature: 0.7, seed, max_tokens: 96, ..Sampling::default() }).unwrap();
-        runs.push((g.prompt_tokens as f64 / g.prompt_seconds, g.completion_tokens as f64 / g.generate_seconds, g.prompt_tokens, g.completion_tokens));
+        runs.push((
+            g.prompt_tokens as f64 / g.prompt_seconds,
+            g.completion_tokens as f64 / g.generate_seconds,
+            g.prompt_tokens,
+            g.completion_tokens,
+        ));
     }
     let mean = |f: fn(&(f64, f64, u32, u32)) -> f64| runs.iter().map(f).sum::<f64>() / runs.len() as f64;
-    let rss_kb = std::fs::read_to_string("/proc/self/status").ok().and_then(|s| s.lines().find(|l| l.starts_with("VmHWM")).and_then(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok()));
+    let rss_kb = std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM")).and_then(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok()));
     println!(
         "{}",
         serde_json::to_string_pretty(&serde_json::json!({

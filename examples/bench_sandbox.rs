@@ -24,11 +24,30 @@ static BENCH_ENV: EnvDescriptor = EnvDescriptor {
     reference: "benchmark layout shaped like BipedalWalker-v3",
     task: "benchmark",
     observation: &[
-        f("hull_angle"), f("hull_angular_velocity"), f("vel_x"), f("vel_y"),
-        f("hip1_angle"), f("hip1_speed"), f("knee1_angle"), f("knee1_speed"), f("leg1_contact"),
-        f("hip2_angle"), f("hip2_speed"), f("knee2_angle"), f("knee2_speed"), f("leg2_contact"),
-        f("lidar0"), f("lidar1"), f("lidar2"), f("lidar3"), f("lidar4"),
-        f("lidar5"), f("lidar6"), f("lidar7"), f("lidar8"), f("lidar9"),
+        f("hull_angle"),
+        f("hull_angular_velocity"),
+        f("vel_x"),
+        f("vel_y"),
+        f("hip1_angle"),
+        f("hip1_speed"),
+        f("knee1_angle"),
+        f("knee1_speed"),
+        f("leg1_contact"),
+        f("hip2_angle"),
+        f("hip2_speed"),
+        f("knee2_angle"),
+        f("knee2_speed"),
+        f("leg2_contact"),
+        f("lidar0"),
+        f("lidar1"),
+        f("lidar2"),
+        f("lidar3"),
+        f("lidar4"),
+        f("lidar5"),
+        f("lidar6"),
+        f("lidar7"),
+        f("lidar8"),
+        f("lidar9"),
     ],
     action: ActionSpace::Continuous { dims: &[f("hip1"), f("knee1"), f("hip2"), f("knee2")] },
     quantities: &[f("progress"), f("fell")],
@@ -206,7 +225,8 @@ fn main() {
     };
 
     // Host-side cost of one call (copy in, call, copy out, validate) with a trivial reward.
-    let trivial = compiler.compile(&Snippet::rust("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { t.vel_x() }\n"), env).unwrap();
+    let trivial =
+        compiler.compile(&Snippet::rust("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { t.vel_x() }\n"), env).unwrap();
     let host_overhead = {
         let sb = Sandbox::new(Limits::default()).unwrap();
         wasm_ns(&sb.load(&trivial, env).unwrap(), 1024, total)
@@ -278,13 +298,14 @@ fn main() {
     // the sequential measurements above does not enter the ratio.
     let rounds = 11;
     let slice = total / 4;
-    let limited: Vec<(&str, RewardModule, Sandbox)> = [("fuel_and_epoch", Limits::default()), ("epoch_only", Limits { fuel_per_transition: None, ..Limits::default() })]
-        .into_iter()
-        .map(|(name, limits)| {
-            let sb = Sandbox::new(limits).unwrap();
-            (name, sb.load(&compiled, env).unwrap(), sb)
-        })
-        .collect();
+    let limited: Vec<(&str, RewardModule, Sandbox)> =
+        [("fuel_and_epoch", Limits::default()), ("epoch_only", Limits { fuel_per_transition: None, ..Limits::default() })]
+            .into_iter()
+            .map(|(name, limits)| {
+                let sb = Sandbox::new(limits).unwrap();
+                (name, sb.load(&compiled, env).unwrap(), sb)
+            })
+            .collect();
     let mut per_round: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
     let mut per_round_inline: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
     for _ in 0..rounds {

@@ -182,7 +182,14 @@ fn random_policy(module: &RewardModule, env: &'static EnvDescriptor, opts: Check
         venv.step(&actions);
         batch.clear();
         for i in 0..n {
-            batch.push(i, venv.flags[i], &obs[i * od..(i + 1) * od], &actions[i * ad..(i + 1) * ad], &venv.next_obs[i * od..(i + 1) * od], &venv.quantities[i * qd..(i + 1) * qd]);
+            batch.push(
+                i,
+                venv.flags[i],
+                &obs[i * od..(i + 1) * od],
+                &actions[i * ad..(i + 1) * ad],
+                &venv.next_obs[i * od..(i + 1) * od],
+                &venv.quantities[i * qd..(i + 1) * qd],
+            );
         }
         match inst.evaluate(&batch) {
             Ok(out) => {
@@ -313,8 +320,9 @@ pub fn read_snippet(file: &std::path::Path, lang: Option<dycot_engine::Lang>) ->
         Some(l) => l,
         None => {
             let ext = file.extension().and_then(|e| e.to_str()).unwrap_or("");
-            dycot_engine::Lang::from_extension(ext)
-                .ok_or_else(|| InputError::invalid(format!("cannot tell the language of {} from its extension; pass --lang rust|as", file.display())))?
+            dycot_engine::Lang::from_extension(ext).ok_or_else(|| {
+                InputError::invalid(format!("cannot tell the language of {} from its extension; pass --lang rust|as", file.display()))
+            })?
         }
     };
     let bytes = std::fs::read(file).map_err(|e| InputError { kind: "io", message: format!("cannot read {}: {e}", file.display()) })?;
@@ -322,13 +330,21 @@ pub fn read_snippet(file: &std::path::Path, lang: Option<dycot_engine::Lang>) ->
         let at = e.utf8_error().valid_up_to();
         let bytes = e.as_bytes();
         let line = bytes[..at].iter().filter(|b| **b == b'\n').count() + 1;
-        InputError::invalid(format!("{} is not UTF-8 text: byte {:#04x} at line {line} (offset {at}); reward snippets must be UTF-8", file.display(), bytes[at]))
+        InputError::invalid(format!(
+            "{} is not UTF-8 text: byte {:#04x} at line {line} (offset {at}); reward snippets must be UTF-8",
+            file.display(),
+            bytes[at]
+        ))
     })?;
     Ok(Snippet { lang, source })
 }
 
 /// Everything `reward check` needs before it runs: the env, the snippet and a sandbox.
-pub fn prepare(file: &std::path::Path, lang: Option<dycot_engine::Lang>, env: &str) -> Result<(&'static EnvDescriptor, Snippet, Sandbox), InputError> {
+pub fn prepare(
+    file: &std::path::Path,
+    lang: Option<dycot_engine::Lang>,
+    env: &str,
+) -> Result<(&'static EnvDescriptor, Snippet, Sandbox), InputError> {
     let d = env_descriptor(env)?;
     let snippet = read_snippet(file, lang)?;
     let sandbox = default_sandbox().map_err(|e| InputError { kind: e.kind(), message: format!("cannot start the sandbox: {e}") })?;
@@ -411,7 +427,11 @@ mod tests {
         assert_eq!(escape_controls("a\nb", true), "a\nb");
         assert_eq!(escape_controls("x\u{9b}31m \u{202e}evil\u{7f}", true), "x\\u{9b}31m \\u{202e}evil\\x7f");
         assert_eq!(escape_controls("plain ünïcode π", false), "plain ünïcode π");
-        let trap = RewardError::Trap { trap: dycot_engine::TrapKind::Panic, detail: "line 3: panicked: \u{1b}]0;owned\u{7}\nOK: the reward is usable".into(), line: Some(3) };
+        let trap = RewardError::Trap {
+            trap: dycot_engine::TrapKind::Panic,
+            detail: "line 3: panicked: \u{1b}]0;owned\u{7}\nOK: the reward is usable".into(),
+            line: Some(3),
+        };
         let shown = show(&trap);
         assert!(!shown.contains('\u{1b}') && !shown.contains('\n') && shown.contains("\\x1b]0;owned\\x07\\nOK"), "{shown}");
     }

@@ -143,9 +143,17 @@ impl TemperatureConfig {
             ("max", self.max),
             ("initial", self.initial),
         ];
-        let mut bad: Vec<String> = values.iter().filter(|(_, v)| !v.is_finite()).map(|(k, v)| format!("{k} must be a finite number, got {v}")).collect();
+        let mut bad: Vec<String> =
+            values.iter().filter(|(_, v)| !v.is_finite()).map(|(k, v)| format!("{k} must be a finite number, got {v}")).collect();
         if bad.is_empty() {
-            for (k, v) in [("entropy_up", self.entropy_up), ("entropy_down", self.entropy_down), ("confidence_down", self.confidence_down), ("confidence_up", self.confidence_up), ("drop_factor", self.drop_factor), ("improve_factor", self.improve_factor)] {
+            for (k, v) in [
+                ("entropy_up", self.entropy_up),
+                ("entropy_down", self.entropy_down),
+                ("confidence_down", self.confidence_down),
+                ("confidence_up", self.confidence_up),
+                ("drop_factor", self.drop_factor),
+                ("improve_factor", self.improve_factor),
+            ] {
                 if v <= 0.0 {
                     bad.push(format!("{k} is a multiplicative factor and must be positive, got {v}"));
                 }
@@ -256,7 +264,15 @@ impl TemperatureController {
         let target = previous * factor;
         self.t = bound(c.momentum * previous + (1.0 - c.momentum) * target, c.min, c.max);
         self.history.extend(&r);
-        self.trace.push(TemperatureStep { entropy, confidence: conf.min(1e6), current_best, historical_best, factor, previous, temperature: self.t });
+        self.trace.push(TemperatureStep {
+            entropy,
+            confidence: conf.min(1e6),
+            current_best,
+            historical_best,
+            factor,
+            previous,
+            temperature: self.t,
+        });
         self.trace.last()
     }
 }
@@ -297,11 +313,17 @@ pub struct SelectorConfig {
 impl SelectorConfig {
     /// Checks the probabilities lie in [0, 1] (and are numbers); returns what is wrong, by key.
     pub fn validate(&self) -> Result<(), String> {
-        let bad: Vec<String> = [("gamma", self.gamma), ("epsilon_start", self.epsilon_start), ("epsilon_max", self.epsilon_max), ("epsilon_step", self.epsilon_step), ("stage_random", self.stage_random)]
-            .iter()
-            .filter(|(_, v)| !(0.0..=1.0).contains(v))
-            .map(|(k, v)| format!("{k} must lie in [0, 1], got {v}"))
-            .collect();
+        let bad: Vec<String> = [
+            ("gamma", self.gamma),
+            ("epsilon_start", self.epsilon_start),
+            ("epsilon_max", self.epsilon_max),
+            ("epsilon_step", self.epsilon_step),
+            ("stage_random", self.stage_random),
+        ]
+        .iter()
+        .filter(|(_, v)| !(0.0..=1.0).contains(v))
+        .map(|(k, v)| format!("{k} must lie in [0, 1], got {v}"))
+        .collect();
         if bad.is_empty() {
             Ok(())
         } else {
@@ -396,7 +418,8 @@ impl ModelSelector {
 
     /// Picks the model for `stage` at `iteration`.
     pub fn select(&mut self, stage: &str, iteration: u32) -> Result<String, String> {
-        let pool = self.pools.get(stage).filter(|p| !p.is_empty()).ok_or_else(|| format!("no models configured for stage `{stage}`"))?.clone();
+        let pool =
+            self.pools.get(stage).filter(|p| !p.is_empty()).ok_or_else(|| format!("no models configured for stage `{stage}`"))?.clone();
         let mut rng = ChaCha8Rng::seed_from_u64(self.seed ^ (self.trace.len() as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15));
         let (model, reason, epsilon) = match &self.strategy {
             Strategy::RoundRobin => (pool[iteration as usize % pool.len()].clone(), "round_robin", None),
@@ -485,7 +508,13 @@ mod tests {
         let before = t.temperature();
         let s = t.update(&[0.2, 0.5, 0.35]).unwrap().clone();
         assert_eq!(s.historical_best, Some(1.0));
-        let entropy_factor = if s.entropy < 0.3 { 1.1 } else if s.entropy > 0.5 { 0.9 } else { 1.0 };
+        let entropy_factor = if s.entropy < 0.3 {
+            1.1
+        } else if s.entropy > 0.5 {
+            0.9
+        } else {
+            1.0
+        };
         assert!(close(s.factor, entropy_factor * 0.95 * 2.0), "{s:?}");
         assert!(close(s.temperature, (0.9 * before + 0.1 * before * s.factor).clamp(0.1, 1.0)));
         // Iteration 3: a new best (>= historical) -> x0.5.

@@ -50,7 +50,15 @@ pub fn render(r: &DoctorReport) -> String {
         s.push_str(&format!("[{mark}] {}\n", req.name));
         for c in &req.candidates {
             let used = req.selected.as_deref() == Some(&c.path.display().to_string()) && c.usable;
-            let state = if c.usable { if used { "used" } else { "usable" } } else { "no" };
+            let state = if c.usable {
+                if used {
+                    "used"
+                } else {
+                    "usable"
+                }
+            } else {
+                "no"
+            };
             s.push_str(&format!("    {:<7} {:<18} {}", state, c.source, c.path.display()));
             if let Some(v) = &c.version {
                 s.push_str(&format!("  ({v})"));
@@ -78,7 +86,11 @@ pub fn render(r: &DoctorReport) -> String {
     if !j.available {
         s.push_str(&format!("    {}\n", j.unavailable_reason()));
     }
-    s.push_str(if r.ok { "all toolchains present\n" } else { "some toolchains are missing (see above); `bash scripts/bootstrap.sh` installs them\n" });
+    s.push_str(if r.ok {
+        "all toolchains present\n"
+    } else {
+        "some toolchains are missing (see above); `bash scripts/bootstrap.sh` installs them\n"
+    });
     s
 }
 

@@ -326,11 +326,23 @@ fn run(cli: Cli) -> Result<ExitCode> {
             } else {
                 println!("{} ({} as `{}`), {} steps", file.display(), r.reference_env, r.env, r.steps);
                 for f in &r.fields {
-                    let verdict = if !f.checked { "info" } else if f.within { "ok" } else { "FAILED" };
-                    println!("  {:<18} max |dev| {:>10.3e} at step {:<4} (tolerance {:.0e})  {verdict}", f.field, f.max_abs, f.at_step, f.tolerance);
+                    let verdict = if !f.checked {
+                        "info"
+                    } else if f.within {
+                        "ok"
+                    } else {
+                        "FAILED"
+                    };
+                    println!(
+                        "  {:<18} max |dev| {:>10.3e} at step {:<4} (tolerance {:.0e})  {verdict}",
+                        f.field, f.max_abs, f.at_step, f.tolerance
+                    );
                 }
                 for m in &r.branch_mismatches {
-                    println!("  {} branch `{}` first disagrees at step {}: recorded {}, got {}", m.check, m.field, m.step, m.expected, m.got);
+                    println!(
+                        "  {} branch `{}` first disagrees at step {}: recorded {}, got {}",
+                        m.check, m.field, m.step, m.expected, m.got
+                    );
                 }
                 println!("{}", if r.ok { "agreement within tolerance" } else { "DISAGREEMENT" });
             }
@@ -353,13 +365,32 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let ok = train_cli::train(d, reward.as_deref(), cfg, &out, json)?;
             Ok(if ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
         }
-        Command::Run { env, method, llm, url, replay, iterations, candidates, train_steps, seed, mode, fixed_temperature, fixed_model, config, out, resume, quiet, force } => {
+        Command::Run {
+            env,
+            method,
+            llm,
+            url,
+            replay,
+            iterations,
+            candidates,
+            train_steps,
+            seed,
+            mode,
+            fixed_temperature,
+            fixed_model,
+            config,
+            out,
+            resume,
+            quiet,
+            force,
+        } => {
             use dycot::search::{self, Method, ModeChoice, RunConfig, RunOptions};
             let (cfg, dir, resume) = match resume {
                 Some(dir) => (RunConfig::default(), dir, true),
                 None => {
                     let mut cfg = match &config {
-                        Some(p) => RunConfig::from_toml(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| p.display().to_string())?,
+                        Some(p) => RunConfig::from_toml(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?)
+                            .with_context(|| p.display().to_string())?,
                         None => RunConfig::default(),
                     };
                     if let Some(e) = env {
@@ -404,7 +435,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     if fixed_model.is_some() {
                         cfg.search.fixed_model = fixed_model;
                     }
-                    let dir = out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}-{}", cfg.env, cfg.search.method.as_str(), cfg.search.seed)));
+                    let dir = out
+                        .unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}-{}", cfg.env, cfg.search.method.as_str(), cfg.search.seed)));
                     (cfg, dir, false)
                 }
             };
@@ -452,22 +484,30 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Llm { command: LlmCommand::Ping { backend, url, model, replay, timeout } } => {
-            use dycot::llm::{config::{BackendKind, LlmConfig}, Message, Request, Role};
-            let cfg = LlmConfig { backend: BackendKind::parse(&backend)?, url, replay, timeout_s: timeout, attempts: 1, ..LlmConfig::default() };
+            use dycot::llm::{
+                config::{BackendKind, LlmConfig},
+                Message, Request, Role,
+            };
+            let cfg =
+                LlmConfig { backend: BackendKind::parse(&backend)?, url, replay, timeout_s: timeout, attempts: 1, ..LlmConfig::default() };
             let client = cfg.client(None)?;
             let model = match (model, client.backend()) {
                 (Some(m), _) => m,
                 (None, dycot::llm::Backend::Embedded(e)) => e.name().to_string(),
                 (None, _) => cfg.pools.code[0].clone(),
             };
-            let mut req = Request::new(Role::Ping, &model, vec![Message::user("Reply with one short sentence: what is a reward function?")]);
+            let mut req =
+                Request::new(Role::Ping, &model, vec![Message::user("Reply with one short sentence: what is a reward function?")]);
             req.max_tokens = 48;
             req.tag.stage = "ping".into();
             let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
             let r = rt.block_on(client.complete(&req))?;
             println!("{} / {}: {}", r.backend, r.model, r.text.trim());
             let tps = if r.latency_ms > 0.0 { r.completion_tokens as f64 / (r.latency_ms / 1e3) } else { 0.0 };
-            println!("latency {:.0} ms, {} prompt + {} generated tokens, {tps:.1} tokens/s", r.latency_ms, r.prompt_tokens, r.completion_tokens);
+            println!(
+                "latency {:.0} ms, {} prompt + {} generated tokens, {tps:.1} tokens/s",
+                r.latency_ms, r.prompt_tokens, r.completion_tokens
+            );
             Ok(ExitCode::SUCCESS)
         }
         Command::Eval { env, policy, episodes, seed, json, render } => {
@@ -483,7 +523,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Reward { command: RewardCommand::Check { file, env, lang, transitions, seed, json, skip_scan } } => {
-            let (d, snippet, sandbox) = match check::prepare(&file, lang.as_deref().map(|l| Lang::parse(l).expect("clap validated")), &env) {
+            let (d, snippet, sandbox) = match check::prepare(&file, lang.as_deref().map(|l| Lang::parse(l).expect("clap validated")), &env)
+            {
                 Ok(p) => p,
                 Err(e) if json => {
                     println!("{}", serde_json::to_string_pretty(&e.to_json(&env))?);

@@ -64,7 +64,12 @@ pub fn claim(dir: &Path, output: &Output, force: bool) -> Result<()> {
         );
     }
     if !finished.is_empty() {
-        bail!("{} already holds {} ({}); choose another --out, or pass --force to replace it", dir.display(), output.what, finished.join(", "));
+        bail!(
+            "{} already holds {} ({}); choose another --out, or pass --force to replace it",
+            dir.display(),
+            output.what,
+            finished.join(", ")
+        );
     }
     Ok(())
 }

@@ -35,7 +35,8 @@ pub fn default_dir() -> PathBuf {
     if let Some(p) = std::env::var_os("DYCOT_PROMPTS") {
         return PathBuf::from(p);
     }
-    let from_cwd = std::env::current_dir().ok().and_then(|d| d.ancestors().map(|a| a.join("prompts")).find(|p| p.join("dycot_think.txt").is_file()));
+    let from_cwd =
+        std::env::current_dir().ok().and_then(|d| d.ancestors().map(|a| a.join("prompts")).find(|p| p.join("dycot_think.txt").is_file()));
     from_cwd.unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("prompts"))
 }
 
@@ -45,9 +46,18 @@ macro_rules! built_in {
 
 /// The templates shipped in `prompts/`, built into the binary as the fallback.
 const BUILT_IN: &[(&str, &str)] = built_in![
-    "dycot_think", "dycot_code", "dycot_repair", "dycot_analysis",
-    "dycot_think_structured", "dycot_code_structured", "dycot_repair_structured", "dycot_analysis_structured",
-    "eureka_code", "eureka_code_structured", "zero_shot_code", "zero_shot_code_structured",
+    "dycot_think",
+    "dycot_code",
+    "dycot_repair",
+    "dycot_analysis",
+    "dycot_think_structured",
+    "dycot_code_structured",
+    "dycot_repair_structured",
+    "dycot_analysis_structured",
+    "eureka_code",
+    "eureka_code_structured",
+    "zero_shot_code",
+    "zero_shot_code_structured",
 ];
 
 /// A loaded template.
@@ -106,12 +116,8 @@ impl Template {
 /// The environment's placeholder values: `TASK_DESC`, `SUCCESS`, `FITNESS`, `OBSERVABLES`,
 /// `INTERFACE`.
 pub fn env_values(d: &EnvDescriptor) -> BTreeMap<&'static str, String> {
-    let observables: String = d
-        .observation
-        .iter()
-        .chain(d.quantities)
-        .map(|f| format!("- {}: {} ({})\n", f.name, f.meaning, f.unit))
-        .collect();
+    let observables: String =
+        d.observation.iter().chain(d.quantities).map(|f| format!("- {}: {} ({})\n", f.name, f.meaning, f.unit)).collect();
     BTreeMap::from([
         ("TASK_DESC", d.task.to_string()),
         ("SUCCESS", d.success.description.to_string()),

@@ -11,9 +11,11 @@ use crate::search::{structured::Plan, Candidate, Iteration, RunConfig, State};
 
 /// Loads a run directory's config and state.
 pub fn load(dir: &Path) -> Result<(RunConfig, State)> {
-    let cfg_text = std::fs::read_to_string(dir.join("config.toml")).with_context(|| format!("{} is not a run directory (no config.toml)", dir.display()))?;
+    let cfg_text = std::fs::read_to_string(dir.join("config.toml"))
+        .with_context(|| format!("{} is not a run directory (no config.toml)", dir.display()))?;
     let cfg: RunConfig = toml::from_str(&cfg_text).with_context(|| format!("{}/config.toml", dir.display()))?;
-    let state = crate::search::rundir::read_json::<State>(&dir.join("state.json"))?.with_context(|| format!("{} has no finished iteration yet (no state.json)", dir.display()))?;
+    let state = crate::search::rundir::read_json::<State>(&dir.join("state.json"))?
+        .with_context(|| format!("{} has no finished iteration yet (no state.json)", dir.display()))?;
     Ok((cfg, state))
 }
 
@@ -31,8 +33,10 @@ struct Series<'a> {
 /// A line chart as inline SVG.
 fn line_chart(title: &str, x_label: &str, series: &[Series<'_>]) -> String {
     let (w, h, ml, mr, mt, mb) = (560.0, 260.0, 56.0, 120.0, 28.0, 36.0);
-    let pts: Vec<(f64, f64)> = series.iter().flat_map(|s| s.points.iter().copied()).filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
-    let mut svg = format!("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"11\">");
+    let pts: Vec<(f64, f64)> =
+        series.iter().flat_map(|s| s.points.iter().copied()).filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
+    let mut svg =
+        format!("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"11\">");
     let _ = write!(svg, "<text x=\"{ml}\" y=\"16\" font-size=\"13\" font-weight=\"bold\">{}</text>", esc(title));
     if pts.is_empty() {
         svg.push_str("<text x=\"60\" y=\"120\">no data</text></svg>");
@@ -60,14 +64,24 @@ fn line_chart(title: &str, x_label: &str, series: &[Series<'_>]) -> String {
     }
     let _ = write!(svg, "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">{}</text>", ml + pw / 2.0, h - 4.0, esc(x_label));
     for (i, s) in series.iter().enumerate() {
-        let p: Vec<String> = s.points.iter().filter(|(x, y)| x.is_finite() && y.is_finite()).map(|(x, y)| format!("{:.1},{:.1}", sx(*x), sy(*y))).collect();
+        let p: Vec<String> =
+            s.points.iter().filter(|(x, y)| x.is_finite() && y.is_finite()).map(|(x, y)| format!("{:.1},{:.1}", sx(*x), sy(*y))).collect();
         let _ = write!(svg, "<polyline fill=\"none\" stroke=\"{}\" stroke-width=\"2\" points=\"{}\"/>", s.color, p.join(" "));
         for q in &p {
             let (cx, cy) = q.split_once(',').unwrap_or(("0", "0"));
             let _ = write!(svg, "<circle cx=\"{cx}\" cy=\"{cy}\" r=\"3\" fill=\"{}\"/>", s.color);
         }
         let ly = mt + 12.0 + 16.0 * i as f64;
-        let _ = write!(svg, "<rect x=\"{}\" y=\"{}\" width=\"10\" height=\"10\" fill=\"{}\"/><text x=\"{}\" y=\"{}\">{}</text>", w - mr + 8.0, ly - 9.0, s.color, w - mr + 22.0, ly, esc(s.name));
+        let _ = write!(
+            svg,
+            "<rect x=\"{}\" y=\"{}\" width=\"10\" height=\"10\" fill=\"{}\"/><text x=\"{}\" y=\"{}\">{}</text>",
+            w - mr + 8.0,
+            ly - 9.0,
+            s.color,
+            w - mr + 22.0,
+            ly,
+            esc(s.name)
+        );
     }
     svg.push_str("</svg>");
     svg
@@ -95,7 +109,13 @@ pub fn contributions(c: &Candidate, plan: Option<&Plan>) -> Vec<(String, Option<
         .iter()
         .map(|name| {
             let mean = last.and_then(|p| p.components.iter().find(|(n, _)| n == name)).map(|(_, v)| *v);
-            let w = plan.and_then(|p| p.components.iter().find(|pc| &pc.name == name)).map(|pc| if pc.intent == crate::search::structured::Intent::Discourage { -pc.weight } else { pc.weight });
+            let w = plan.and_then(|p| p.components.iter().find(|pc| &pc.name == name)).map(|pc| {
+                if pc.intent == crate::search::structured::Intent::Discourage {
+                    -pc.weight
+                } else {
+                    pc.weight
+                }
+            });
             let contrib = match (w, mean) {
                 (Some(w), Some(m)) => Some(w * m),
                 (None, m) => m,
@@ -138,14 +158,22 @@ pub fn html(state: &State, cfg: &RunConfig) -> String {
         state.random_fitness,
         if state.finished { "finished" } else { "unfinished (resume with dycot run --resume)" }
     );
-    s.push_str(&line_chart("Fitness per iteration", "iteration", &[Series { name: "best", color: "#1f77b4", points: best }, Series { name: "mean", color: "#2ca02c", points: mean }]));
+    s.push_str(&line_chart(
+        "Fitness per iteration",
+        "iteration",
+        &[Series { name: "best", color: "#1f77b4", points: best }, Series { name: "mean", color: "#2ca02c", points: mean }],
+    ));
     let temp: Vec<(f64, f64)> = its.iter().map(|it| (x(it), it.temperature)).collect();
     let ent: Vec<(f64, f64)> = its.iter().map(|it| (x(it), it.entropy)).collect();
     let conf: Vec<(f64, f64)> = its.iter().map(|it| (x(it), it.confidence.min(5.0))).collect();
     s.push_str(&line_chart(
         "Controller trace: T_k, H_k, C_k (capped at 5)",
         "iteration",
-        &[Series { name: "temperature", color: "#d62728", points: temp }, Series { name: "entropy", color: "#9467bd", points: ent }, Series { name: "confidence", color: "#ff7f0e", points: conf }],
+        &[
+            Series { name: "temperature", color: "#d62728", points: temp },
+            Series { name: "entropy", color: "#9467bd", points: ent },
+            Series { name: "confidence", color: "#ff7f0e", points: conf },
+        ],
     ));
     // Models per stage and iteration, with the controller numbers (Table 5).
     s.push_str("<h2>Iterations (models, controllers)</h2><table><tr><th>k</th><th>think</th><th>code</th><th>repair</th><th>analysis</th><th>T_k</th><th>H_k</th><th>C_k</th><th>best fitness</th><th>seconds</th></tr>");
@@ -204,7 +232,11 @@ pub fn html(state: &State, cfg: &RunConfig) -> String {
         let _ = write!(s, "</table><pre>{}</pre>", esc(b.snippet.as_deref().unwrap_or("")));
         if let Some(t) = &b.train {
             let f: Vec<(f64, f64)> = t.curve.iter().map(|p| (p.steps as f64, p.fitness_mean)).collect();
-            s.push_str(&line_chart("Training curve of the best candidate (fitness)", "environment steps", &[Series { name: "fitness", color: "#1f77b4", points: f }]));
+            s.push_str(&line_chart(
+                "Training curve of the best candidate (fitness)",
+                "environment steps",
+                &[Series { name: "fitness", color: "#1f77b4", points: f }],
+            ));
         }
     }
     s.push_str("</body></html>\n");
@@ -280,7 +312,14 @@ pub struct CompareRow {
 /// The comparison row of one run.
 pub fn compare_row(dir: &Path) -> Result<CompareRow> {
     let (_cfg, state) = load(dir)?;
-    let fits: Vec<f64> = state.iterations.iter().flat_map(|it| it.candidates.iter()).filter(|c| c.status() == "trained").filter_map(|c| c.fitness()).filter(|f| f.is_finite()).collect();
+    let fits: Vec<f64> = state
+        .iterations
+        .iter()
+        .flat_map(|it| it.candidates.iter())
+        .filter(|c| c.status() == "trained")
+        .filter_map(|c| c.fitness())
+        .filter(|f| f.is_finite())
+        .collect();
     let n = fits.len();
     let avg = (n > 0).then(|| fits.iter().sum::<f64>() / n as f64);
     let std = avg.map(|m| (fits.iter().map(|f| (f - m) * (f - m)).sum::<f64>() / n as f64).sqrt());

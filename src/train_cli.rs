@@ -162,7 +162,10 @@ pub fn eval(env_id: Option<&str>, policy_path: &Path, episodes: usize, seed: u64
     let std = (fit.iter().map(|f| (f - mean) * (f - mean)).sum::<f64>() / fit.len() as f64).sqrt();
     let success = fit.iter().filter(|f| **f >= env.success.fitness_threshold).count() as f64 / fit.len() as f64;
     if json {
-        println!("{}", serde_json::json!({ "env": env.id, "episodes": fit.len(), "fitness_mean": mean, "fitness_std": std, "success_rate": success, "fitness": fit }));
+        println!(
+            "{}",
+            serde_json::json!({ "env": env.id, "episodes": fit.len(), "fitness_mean": mean, "fitness_std": std, "success_rate": success, "fitness": fit })
+        );
     } else {
         println!("{}: {} episodes, fitness {mean:.1} ± {std:.1}, success {:.0}%", env.id, fit.len(), 100.0 * success);
     }
@@ -177,7 +180,13 @@ pub fn default_out(env: &str, seed: u64) -> PathBuf {
 /// Frames of one episode of env `env` (seed `seed`) under `policy` (deterministic) or, without
 /// one, uniformly random actions; at most `max_frames` frames, evenly spaced. Returns the
 /// frames and the episode's fitness.
-pub fn render_episode(env: &'static EnvDescriptor, policy: Option<&ppo::TrainedPolicy>, seed: u64, max_frames: usize, size: (u32, u32)) -> (Vec<dycot_envs::render::Frame>, f64) {
+pub fn render_episode(
+    env: &'static EnvDescriptor,
+    policy: Option<&ppo::TrainedPolicy>,
+    seed: u64,
+    max_frames: usize,
+    size: (u32, u32),
+) -> (Vec<dycot_envs::render::Frame>, f64) {
     use rand::{Rng, SeedableRng};
     let (od, ad, qd) = (env.obs_dim(), env.action_dim(), env.quantity_dim());
     let mut e = dycot_envs::make(env.id).expect("descriptor belongs to an env");
@@ -249,6 +258,11 @@ pub fn render(env_id: Option<&str>, policy_path: Option<&Path>, seed: u64, out: 
         }
     }
     dycot_envs::render::save_gif(&frames, 4, out)?;
-    println!("{}: {} frames, episode fitness {fitness:.1} ({})", out.display(), frames.len(), if policy.is_some() { "policy" } else { "random actions" });
+    println!(
+        "{}: {} frames, episode fitness {fitness:.1} ({})",
+        out.display(),
+        frames.len(),
+        if policy.is_some() { "policy" } else { "random actions" }
+    );
     Ok(())
 }

@@ -4,7 +4,11 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 fn dycot(args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_dycot")).args(args).current_dir(std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets it")).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_dycot"))
+        .args(args)
+        .current_dir(std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets it"))
+        .output()
+        .unwrap();
     (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
 }
 
@@ -13,7 +17,9 @@ fn json(stdout: &str) -> serde_json::Value {
 }
 
 fn golden(name: &str) -> PathBuf {
-    let shared = std::env::var_os("DYCOT_SHARED").map(PathBuf::from).unwrap_or_else(|| Path::new(&std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets it")).join("../shared"));
+    let shared = std::env::var_os("DYCOT_SHARED")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(&std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets it")).join("../shared"));
     shared.join("golden").join(name)
 }
 
@@ -108,8 +114,18 @@ fn train_writes_curve_checkpoint_and_summary_and_eval_reads_it() {
     let cfg = dir.path().join("ppo.toml");
     std::fs::write(&cfg, "n_steps = 256\neval_freq = 2000\neval_episodes = 3\n").unwrap();
     let (code, stdout, err) = dycot(&[
-        "train", "--env", "cartpole", "--reward", "examples/rewards/cartpole_upright.rs", "--steps", "4000",
-        "--config", cfg.to_str().unwrap(), "--out", out.to_str().unwrap(), "--json",
+        "train",
+        "--env",
+        "cartpole",
+        "--reward",
+        "examples/rewards/cartpole_upright.rs",
+        "--steps",
+        "4000",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
     ]);
     assert_eq!(code, 0, "{stdout}{err}");
     let summary = json(&stdout);
@@ -135,7 +151,16 @@ fn a_trap_mid_training_stops_that_run_with_the_error_and_its_step() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
     let (code, stdout, err) = dycot(&[
-        "train", "--env", "cartpole", "--reward", "tests/fixtures/late_panic.rs", "--steps", "20000", "--out", out.to_str().unwrap(), "--json",
+        "train",
+        "--env",
+        "cartpole",
+        "--reward",
+        "tests/fixtures/late_panic.rs",
+        "--steps",
+        "20000",
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
     ]);
     assert_eq!(code, 1, "{stdout}{err}");
     let s = json(&stdout);
@@ -154,11 +179,13 @@ fn bad_configs_and_inputs_are_explained() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = dir.path().join("bad.toml");
     std::fs::write(&cfg, "n_stepz = 5\n").unwrap();
-    let (code, _, err) = dycot(&["train", "--env", "cartpole", "--config", cfg.to_str().unwrap(), "--out", dir.path().join("o").to_str().unwrap()]);
+    let (code, _, err) =
+        dycot(&["train", "--env", "cartpole", "--config", cfg.to_str().unwrap(), "--out", dir.path().join("o").to_str().unwrap()]);
     assert_eq!(code, 2);
     assert!(err.contains("n_stepz"), "{err}");
     std::fs::write(&cfg, "gamma = 3.0\n").unwrap();
-    let (code, _, err) = dycot(&["train", "--env", "cartpole", "--config", cfg.to_str().unwrap(), "--out", dir.path().join("o").to_str().unwrap()]);
+    let (code, _, err) =
+        dycot(&["train", "--env", "cartpole", "--config", cfg.to_str().unwrap(), "--out", dir.path().join("o").to_str().unwrap()]);
     assert_eq!(code, 2);
     assert!(err.contains("gamma"), "{err}");
     let bogus = dir.path().join("bogus.safetensors");
@@ -185,7 +212,8 @@ fn render_writes_a_gif_and_png_frames_and_eval_renders_a_trained_policy() {
     let gif = dir.join("random.gif");
     let frames = dir.join("frames");
     std::fs::create_dir_all(&dir).unwrap();
-    let (code, out, err) = dycot(&["render", "--env", "spacemining", "--seed", "3", "--out", gif.to_str().unwrap(), "--frames", frames.to_str().unwrap()]);
+    let (code, out, err) =
+        dycot(&["render", "--env", "spacemining", "--seed", "3", "--out", gif.to_str().unwrap(), "--frames", frames.to_str().unwrap()]);
     assert_eq!(code, 0, "{err}");
     assert!(out.contains("random actions"), "{out}");
     assert_eq!(&std::fs::read(&gif).unwrap()[..6], b"GIF89a");
@@ -201,7 +229,8 @@ fn render_writes_a_gif_and_png_frames_and_eval_renders_a_trained_policy() {
     assert_eq!(code, 0, "{err}");
     assert!(out.contains("(policy)"), "{out}");
     assert!(trained.is_file());
-    let (code, _, err) = dycot(&["render", "--env", "spacemining", "--policy", policy.to_str().unwrap(), "--out", trained.to_str().unwrap()]);
+    let (code, _, err) =
+        dycot(&["render", "--env", "spacemining", "--policy", policy.to_str().unwrap(), "--out", trained.to_str().unwrap()]);
     assert_eq!(code, 2);
     assert!(err.contains("trained on `cartpole`"), "{err}");
     std::fs::remove_dir_all(dir).unwrap();
@@ -280,11 +309,18 @@ fn a_closed_stdout_ends_commands_quietly() {
         // Nobody reads at all: the read end is closed before the command starts.
         let (reader, writer) = std::io::pipe().unwrap();
         drop(reader);
-        let out = Command::new(env!("CARGO_BIN_EXE_dycot")).args(args).current_dir(&root).stdout(writer).stderr(Stdio::piped()).output().unwrap();
+        let out =
+            Command::new(env!("CARGO_BIN_EXE_dycot")).args(args).current_dir(&root).stdout(writer).stderr(Stdio::piped()).output().unwrap();
         quiet(args, out.status, &String::from_utf8_lossy(&out.stderr));
         assert_eq!(out.status.code(), Some(141), "{args:?}: output was cut short");
         // `| head -1`: one line is read, then the reader goes away.
-        let mut child = Command::new(env!("CARGO_BIN_EXE_dycot")).args(args).current_dir(&root).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+        let mut child = Command::new(env!("CARGO_BIN_EXE_dycot"))
+            .args(args)
+            .current_dir(&root)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
         let mut line = String::new();
         BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
         assert!(!line.is_empty(), "{args:?}");

@@ -39,7 +39,8 @@ fn render_writes_only_gifs_and_at_most_200_frames() {
     let frames = dir.path().join("frames");
     for (env, seed) in [("cartpole", "3"), ("bipedal_walker", "1")] {
         let _ = std::fs::remove_dir_all(&frames);
-        let (code, out, err) = dycot(&["render", "--env", env, "--seed", seed, "--out", gif.to_str().unwrap(), "--frames", frames.to_str().unwrap()]);
+        let (code, out, err) =
+            dycot(&["render", "--env", env, "--seed", seed, "--out", gif.to_str().unwrap(), "--frames", frames.to_str().unwrap()]);
         assert_eq!(code, 0, "{out}{err}");
         let n = std::fs::read_dir(&frames).unwrap().count();
         assert!((2..=200).contains(&n), "{env}: {n} frames");

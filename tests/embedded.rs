@@ -11,7 +11,8 @@ fn client() -> Client {
 }
 
 fn req(text: &str, temperature: f32, seed: u64, max_tokens: u32) -> Request {
-    let mut r = Request::new(Role::Code, "SmolLM2-135M-Instruct.Q4_1", vec![Message::system("You are a helpful assistant."), Message::user(text)]);
+    let mut r =
+        Request::new(Role::Code, "SmolLM2-135M-Instruct.Q4_1", vec![Message::system("You are a helpful assistant."), Message::user(text)]);
     r.temperature = temperature;
     r.seed = Some(seed);
     r.max_tokens = max_tokens;
@@ -34,10 +35,13 @@ async fn generates_deterministically_per_seed_and_follows_grammars() {
     // At most two terms, so every sentence fits the token budget (forced text costs ~1 token
     // per character or two).
     let mut g = req("Write a reward expression for keeping a pole upright.", 1.0, 3, 120);
-    g.grammar = Some(r#"root ::= term (" + " term)?
+    g.grammar = Some(
+        r#"root ::= term (" + " term)?
 term ::= num " * " obs
 obs ::= "t.pole_angle().abs()" | "t.cart_position().abs()" | "t.cart_velocity()"
-num ::= "-"? [0-9] "." [0-9]"#.to_string());
+num ::= "-"? [0-9] "." [0-9]"#
+            .to_string(),
+    );
     for seed in 0..3 {
         g.seed = Some(seed);
         let out = c.complete(&g).await.unwrap();
@@ -50,7 +54,9 @@ num ::= "-"? [0-9] "." [0-9]"#.to_string());
     }
     // A JSON schema constrains the output to JSON.
     let mut j = req("Give a reward component.", 0.7, 1, 60);
-    j.json_schema = Some(serde_json::json!({"type": "object", "properties": {"name": {"type": "string", "maxLength": 12}, "weight": {"type": "number"}}, "required": ["name", "weight"]}));
+    j.json_schema = Some(
+        serde_json::json!({"type": "object", "properties": {"name": {"type": "string", "maxLength": 12}, "weight": {"type": "number"}}, "required": ["name", "weight"]}),
+    );
     let out = c.complete(&j).await.unwrap();
     let v: serde_json::Value = serde_json::from_str(&out.text).unwrap();
     assert!(v["name"].is_string() && v["weight"].is_number(), "{v}");
@@ -82,7 +88,8 @@ fn with_the_embedded_backend_every_pool_holds_the_loaded_model() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn concurrent_generations_on_one_model_both_succeed() {
     let path = default_model_path();
-    let c = Client::new(Backend::Embedded(Embedded::load(&path, 1).unwrap()), 2, RetryPolicy { attempts: 1, ..RetryPolicy::default() }, None);
+    let c =
+        Client::new(Backend::Embedded(Embedded::load(&path, 1).unwrap()), 2, RetryPolicy { attempts: 1, ..RetryPolicy::default() }, None);
     let (r1, r2) = (req("Name one colour.", 0.0, 1, 6), req("Name one colour.", 0.0, 1, 6));
     let (a, b) = tokio::join!(c.complete(&r1), c.complete(&r2));
     let (a, b) = (a.unwrap(), b.unwrap());

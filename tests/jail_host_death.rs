@@ -20,7 +20,8 @@ fn children(parent: u32) -> Vec<u32> {
 }
 
 fn alive(pid: u32) -> bool {
-    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| !s.rsplit_once(')').is_some_and(|(_, r)| r.trim_start().starts_with('Z')))
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .is_ok_and(|s| !s.rsplit_once(')').is_some_and(|(_, r)| r.trim_start().starts_with('Z')))
 }
 
 #[test]
@@ -40,7 +41,10 @@ fn a_blocked_jailed_compiler_is_killed_with_the_host() {
         .unwrap();
     let started = Instant::now();
     let compiler = loop {
-        if let Some(pid) = children(host.id()).into_iter().find(|p| std::fs::read_to_string(format!("/proc/{p}/cmdline")).is_ok_and(|c| c.contains("reward.rs"))) {
+        if let Some(pid) = children(host.id())
+            .into_iter()
+            .find(|p| std::fs::read_to_string(format!("/proc/{p}/cmdline")).is_ok_and(|c| c.contains("reward.rs")))
+        {
             break pid;
         }
         assert!(started.elapsed() < Duration::from_secs(30), "the compiler never started");

@@ -10,7 +10,9 @@ use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
-use dycot::llm::{ollama::Ollama, openai::OpenAi, replay::Replay, Backend, Client, LlmError, Message, Request, RetryPolicy, Role, Tag, Transcript};
+use dycot::llm::{
+    ollama::Ollama, openai::OpenAi, replay::Replay, Backend, Client, LlmError, Message, Request, RetryPolicy, Role, Tag, Transcript,
+};
 use serde_json::{json, Value};
 
 #[derive(Default)]
@@ -25,8 +27,14 @@ struct Fake {
 /// What the fake model does, chosen by the model name.
 async fn answer(fake: &Fake, model: &str, body: &Value) -> Result<String, Response> {
     match model {
-        "missing" => Err((StatusCode::NOT_FOUND, Json(json!({"error": format!("model \"{model}\" not found, try pulling it first"), "code": "model_not_found"}))).into_response()),
-        "flaky" if fake.flaky_failures.fetch_add(1, Ordering::SeqCst) < 2 => Err((StatusCode::INTERNAL_SERVER_ERROR, "overloaded").into_response()),
+        "missing" => Err((
+            StatusCode::NOT_FOUND,
+            Json(json!({"error": format!("model \"{model}\" not found, try pulling it first"), "code": "model_not_found"})),
+        )
+            .into_response()),
+        "flaky" if fake.flaky_failures.fetch_add(1, Ordering::SeqCst) < 2 => {
+            Err((StatusCode::INTERNAL_SERVER_ERROR, "overloaded").into_response())
+        }
         "slow" => {
             tokio::time::sleep(Duration::from_millis(1500)).await;
             Ok("late".into())
@@ -42,7 +50,11 @@ async fn answer(fake: &Fake, model: &str, body: &Value) -> Result<String, Respon
         }
         _ => {
             let last = body["messages"].as_array().and_then(|m| m.last()).and_then(|m| m["content"].as_str()).unwrap_or("");
-            Ok(if body.get("format").is_some() || body.get("response_format").is_some() { json!({"echo": last}).to_string() } else { format!("echo: {last}") })
+            Ok(if body.get("format").is_some() || body.get("response_format").is_some() {
+                json!({"echo": last}).to_string()
+            } else {
+                format!("echo: {last}")
+            })
         }
     }
 }
@@ -51,7 +63,8 @@ async fn ollama_chat(State(fake): State<Arc<Fake>>, Json(body): Json<Value>) -> 
     fake.bodies.lock().unwrap().push(body.clone());
     let model = body["model"].as_str().unwrap_or("").to_string();
     if model == "truncated" {
-        return (StatusCode::OK, "{\"model\":\"truncated\",\"message\":{\"role\":\"assistant\",\"content\":\"fn compute_rew").into_response();
+        return (StatusCode::OK, "{\"model\":\"truncated\",\"message\":{\"role\":\"assistant\",\"content\":\"fn compute_rew")
+            .into_response();
     }
     match answer(&fake, &model, &body).await {
         Ok(text) => Json(json!({"model": model, "message": {"role": "assistant", "content": text}, "done": true, "done_reason": "stop", "prompt_eval_count": 12, "eval_count": 5})).into_response(),
@@ -128,7 +141,9 @@ async fn faults_are_typed_errors_that_say_what_to_do() {
     let (url, _fake) = serve().await;
     let c = ollama_client(&url, 1);
     match c.complete(&req("missing", "x")).await {
-        Err(e @ LlmError::ModelNotFound { .. }) => assert!(e.to_string().contains("run `ollama pull missing`") && e.to_string().contains(&url), "{e}"),
+        Err(e @ LlmError::ModelNotFound { .. }) => {
+            assert!(e.to_string().contains("run `ollama pull missing`") && e.to_string().contains(&url), "{e}")
+        }
         other => panic!("{other:?}"),
     }
     assert!(matches!(c.complete(&req("slow", "x")).await, Err(LlmError::Timeout { .. })));
@@ -176,10 +191,12 @@ async fn server_errors_are_retried_with_backoff_but_not_found_is_not() {
 async fn concurrency_is_bounded_per_client() {
     let (url, fake) = serve().await;
     let c = Client::new(Backend::Ollama(Ollama::new(&url, Duration::from_secs(5)).unwrap()), 2, quick_retry(1), None);
-    let calls: Vec<_> = (0..6).map(|i| {
-        let c = c.clone();
-        tokio::spawn(async move { c.complete(&req("busy", &format!("{i}"))).await })
-    }).collect();
+    let calls: Vec<_> = (0..6)
+        .map(|i| {
+            let c = c.clone();
+            tokio::spawn(async move { c.complete(&req("busy", &format!("{i}"))).await })
+        })
+        .collect();
     for h in calls {
         h.await.unwrap().unwrap();
     }
@@ -208,7 +225,8 @@ async fn openai_backend_sends_the_key_but_never_records_it() {
     assert!(!text.contains("sk-test-secret"));
     assert_eq!(text.lines().count(), 2);
     // A wrong key is an HTTP 401 that says what to set.
-    let bad = Client::new(Backend::OpenAi(OpenAi::new(&url, Some("wrong".into()), Duration::from_secs(2)).unwrap()), 1, quick_retry(1), None);
+    let bad =
+        Client::new(Backend::OpenAi(OpenAi::new(&url, Some("wrong".into()), Duration::from_secs(2)).unwrap()), 1, quick_retry(1), None);
     match bad.complete(&req("local-model", "x")).await {
         Err(e @ LlmError::Http { status: 401, .. }) => assert!(e.to_string().contains("OPENAI_API_KEY")),
         other => panic!("{other:?}"),
@@ -255,7 +273,10 @@ async fn transcripts_record_every_call_and_replay_reproduces_them() {
 async fn llm_ping_prints_answer_and_speed() {
     let (url, _fake) = serve().await;
     let out = tokio::task::spawn_blocking(move || {
-        std::process::Command::new(env!("CARGO_BIN_EXE_dycot")).args(["llm", "ping", "--backend", "ollama", "--url", &url, "--model", "qwen2.5-coder:7b"]).output().unwrap()
+        std::process::Command::new(env!("CARGO_BIN_EXE_dycot"))
+            .args(["llm", "ping", "--backend", "ollama", "--url", &url, "--model", "qwen2.5-coder:7b"])
+            .output()
+            .unwrap()
     })
     .await
     .unwrap();

@@ -11,7 +11,11 @@ use rand_chacha::ChaCha8Rng;
 /// differences must not straddle the clip kinks (log-ratio ±0.18/0.22, value ±0.2).
 fn offset(rng: &mut ChaCha8Rng, far: f32) -> f32 {
     let sign = if rng.random::<bool>() { 1.0 } else { -1.0 };
-    if far > 0.0 && rng.random::<bool>() { sign * rng.random_range(far..far + 0.2) } else { sign * rng.random_range(0.0..0.1) }
+    if far > 0.0 && rng.random::<bool>() {
+        sign * rng.random_range(far..far + 0.2)
+    } else {
+        sign * rng.random_range(0.0..0.1)
+    }
 }
 
 fn batch(model: &ActorCritic, b: usize, rng: &mut ChaCha8Rng, far: f32) -> MiniBatch {
@@ -152,14 +156,27 @@ fn running_statistics_match_a_direct_computation() {
         let col: Vec<f64> = rows.iter().skip(d).step_by(2).map(|v| f64::from(*v)).collect();
         let mean = col.iter().sum::<f64>() / col.len() as f64;
         let var = col.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / col.len() as f64;
-        assert!((s.mean[d] - mean).abs() < 1e-3 && (s.var[d] - var).abs() / var < 1e-3, "dim {d}: {} {} vs {mean} {var}", s.mean[d], s.var[d]);
+        assert!(
+            (s.mean[d] - mean).abs() < 1e-3 && (s.var[d] - var).abs() / var < 1e-3,
+            "dim {d}: {} {} vs {mean} {var}",
+            s.mean[d],
+            s.var[d]
+        );
     }
 }
 
 #[test]
 fn normalised_training_saves_its_statistics_with_the_policy() {
     let env = dycot_envs::descriptor("cartpole").unwrap();
-    let cfg = PpoConfig { total_timesteps: 4_096, n_steps: 512, eval_freq: 4_096, eval_episodes: 2, normalize_obs: true, normalize_reward: true, ..PpoConfig::default() };
+    let cfg = PpoConfig {
+        total_timesteps: 4_096,
+        n_steps: 512,
+        eval_freq: 4_096,
+        eval_episodes: 2,
+        normalize_obs: true,
+        normalize_reward: true,
+        ..PpoConfig::default()
+    };
     let (_, policy) = train(env, &RewardSource::Builtin, &cfg, &mut |_, _| {}).unwrap();
     let obs = policy.norm.obs.as_ref().expect("observation statistics");
     assert!(obs.count > 4_000.0 && obs.var.iter().all(|v| *v > 0.0 && *v != 1.0));
@@ -180,14 +197,28 @@ fn the_reported_final_fitness_is_the_saved_policys() {
     let saved = checkpoint::from_bytes(&bytes).unwrap();
     let again = evaluate(env, &saved.model, &saved.norm, cfg.eval_episodes, cfg.eval_seed);
     let mean = again.iter().sum::<f64>() / again.len() as f64;
-    assert_eq!(Some(mean), report.final_fitness(), "curve {:?}", report.curve.iter().map(|p| (p.steps, p.fitness_mean)).collect::<Vec<_>>());
+    assert_eq!(
+        Some(mean),
+        report.final_fitness(),
+        "curve {:?}",
+        report.curve.iter().map(|p| (p.steps, p.fitness_mean)).collect::<Vec<_>>()
+    );
     assert_eq!(report.curve.last().unwrap().steps, report.steps);
 }
 
 #[test]
 fn keep_best_returns_the_best_checkpoints_policy() {
     let env = dycot_envs::descriptor("cartpole").unwrap();
-    let cfg = PpoConfig { total_timesteps: 12_000, n_steps: 512, eval_freq: 2_000, eval_episodes: 3, normalize_obs: true, keep_best: true, seed: 3, ..PpoConfig::default() };
+    let cfg = PpoConfig {
+        total_timesteps: 12_000,
+        n_steps: 512,
+        eval_freq: 2_000,
+        eval_episodes: 3,
+        normalize_obs: true,
+        keep_best: true,
+        seed: 3,
+        ..PpoConfig::default()
+    };
     let (report, policy) = train(env, &RewardSource::Builtin, &cfg, &mut |_, _| {}).unwrap();
     let best = report.curve.iter().fold(&report.curve[0], |b, p| if p.fitness_mean > b.fitness_mean { p } else { b });
     eprintln!("curve {:?}, kept {}", report.curve.iter().map(|p| (p.steps, p.fitness_mean)).collect::<Vec<_>>(), report.policy_steps);
@@ -203,7 +234,15 @@ fn keep_best_returns_the_best_checkpoints_policy() {
 #[test]
 fn hyperparameters_that_would_panic_are_refused_with_the_key() {
     let env = dycot_envs::descriptor("cartpole").unwrap();
-    let tiny = PpoConfig { total_timesteps: 256, n_steps: 128, batch_size: 64, n_epochs: 1, eval_freq: 256, eval_episodes: 1, ..PpoConfig::default() };
+    let tiny = PpoConfig {
+        total_timesteps: 256,
+        n_steps: 128,
+        batch_size: 64,
+        n_epochs: 1,
+        eval_freq: 256,
+        eval_episodes: 1,
+        ..PpoConfig::default()
+    };
     for (cfg, key) in [
         (PpoConfig { clip_range_vf: Some(-0.2), ..tiny.clone() }, "clip_range_vf"),
         (PpoConfig { clip_range_vf: Some(f32::NAN), ..tiny.clone() }, "clip_range_vf"),
@@ -222,6 +261,7 @@ fn hyperparameters_that_would_panic_are_refused_with_the_key() {
     // Sizes that would abort on allocation are refused before anything is allocated.
     assert!(PpoConfig { hidden: vec![64, 1 << 40], ..tiny.clone() }.validate().unwrap_err().contains("hidden"));
     // The evaluation seeds wrap instead of overflowing.
-    let (report, _) = train(env, &RewardSource::Builtin, &PpoConfig { eval_seed: u64::MAX, eval_episodes: 2, ..tiny }, &mut |_, _| {}).unwrap();
+    let (report, _) =
+        train(env, &RewardSource::Builtin, &PpoConfig { eval_seed: u64::MAX, eval_episodes: 2, ..tiny }, &mut |_, _| {}).unwrap();
     assert_eq!(report.curve.len(), 1);
 }

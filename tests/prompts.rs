@@ -4,21 +4,25 @@ use std::collections::BTreeMap;
 
 use dycot::prompts::{default_dir, env_values, PromptError, Template};
 
-const TEMPLATES: &[(&str, &str)] = &[
-    ("dycot", "think"),
-    ("dycot", "code"),
-    ("dycot", "analysis"),
-    ("dycot", "repair"),
-    ("eureka", "code"),
-    ("zero_shot", "code"),
-];
+const TEMPLATES: &[(&str, &str)] =
+    &[("dycot", "think"), ("dycot", "code"), ("dycot", "analysis"), ("dycot", "repair"), ("eureka", "code"), ("zero_shot", "code")];
 
 /// Values the loop supplies besides the env's own.
 fn loop_values() -> BTreeMap<&'static str, String> {
-    ["ANALYSIS_CONTENT", "TRAINING_METRICS", "BEHAVIOR_NOTES", "CURRENT_CODE", "ERROR_TYPE", "ERROR_MSG", "ERROR_CONTEXT", "FAULTY_CODE", "REFLECTION"]
-        .into_iter()
-        .map(|k| (k, format!("<{k}>")))
-        .collect()
+    [
+        "ANALYSIS_CONTENT",
+        "TRAINING_METRICS",
+        "BEHAVIOR_NOTES",
+        "CURRENT_CODE",
+        "ERROR_TYPE",
+        "ERROR_MSG",
+        "ERROR_CONTEXT",
+        "FAULTY_CODE",
+        "REFLECTION",
+    ]
+    .into_iter()
+    .map(|k| (k, format!("<{k}>")))
+    .collect()
 }
 
 #[test]

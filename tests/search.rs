@@ -58,7 +58,13 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
         entry("think", "think", 0, None, PLAN),
         entry("code", "code", 0, Some(0), GOOD),
         // 0/0 is NaN: the sandbox check refuses it, Repair fixes it.
-        entry("code", "code", 0, Some(1), "upright = (t.pole_angle() - t.pole_angle()) / (t.pole_angle() - t.pole_angle())\ncentered = t.cart_position().abs()\n"),
+        entry(
+            "code",
+            "code",
+            0,
+            Some(1),
+            "upright = (t.pole_angle() - t.pole_angle()) / (t.pole_angle() - t.pole_angle())\ncentered = t.cart_position().abs()\n",
+        ),
         entry("repair", "repair", 0, Some(1), "upright = 1.0 - t.pole_angle().abs() * 2.0\ncentered = t.cart_position().abs() * 0.5\n"),
         // Outside the grammar, and the repairs stay outside it: never usable.
         entry("code", "code", 0, Some(2), "upright = t.pole_angle().ln()\ncentered = 1.0\n"),
@@ -166,7 +172,8 @@ const RUST_GOOD: &str = "fn compute_reward(t: &Transition, c: &mut Components) -
 const RUST_TYPO: &str = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    let upright = 1.0 - t.pole_angel().abs();\n    c.add(\"upright\", upright);\n    upright\n}\n";
 // Passes the smoke checks (random episodes are short) but panics once training balances the pole.
 const RUST_LATE_TRAP: &str = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    c.add(\"alive\", 1.0);\n    if t.step_index() > 60.0 && t.step_index() < 400.0 {\n        panic!(\"the pole stayed up too long\");\n    }\n    1.0\n}\n";
-const RUST_NEVER: &str = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    let x: i32 = \"no\";\n    c.add(\"x\", 1.0);\n    1.0\n}\n";
+const RUST_NEVER: &str =
+    "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    let x: i32 = \"no\";\n    c.add(\"x\", 1.0);\n    1.0\n}\n";
 
 fn block(code: &str) -> String {
     format!("Here is the reward:\n```rust\n{code}```\n")
@@ -252,7 +259,9 @@ fn a_free_form_search_against_a_fake_ollama_server() {
     let think = bodies.iter().find(|b| b["messages"][0]["content"].as_str().unwrap().contains("DO NOT WRITE ANY CODE")).unwrap();
     assert_eq!(think["model"], "deepseek-r1:8b");
     let t1 = s.iterations[1].temperature;
-    assert!(bodies.iter().any(|b| (b["options"]["temperature"].as_f64().unwrap() - t1).abs() < 1e-6 && b["options"]["seed"].as_u64().unwrap() >= 1000));
+    assert!(bodies
+        .iter()
+        .any(|b| (b["options"]["temperature"].as_f64().unwrap() - t1).abs() < 1e-6 && b["options"]["seed"].as_u64().unwrap() >= 1000));
     std::fs::remove_dir_all(dir).unwrap();
 }
 
@@ -292,7 +301,8 @@ fn eureka_reflects_on_the_best_reward_and_zero_shot_stops_after_one_iteration() 
     assert_eq!(s.iterations.len(), 2);
     assert!(s.iterations.iter().all(|it| it.temperature == 1.0 && !it.models.contains_key("think")), "fixed temperature, no Think");
     assert!(s.temperature.trace().is_empty(), "no temperature controller");
-    let calls: Vec<Value> = std::fs::read_to_string(out.join("transcript.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let calls: Vec<Value> =
+        std::fs::read_to_string(out.join("transcript.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     let second = calls.iter().find(|c| c["iteration"] == 1).unwrap();
     let prompt = second["messages"][0]["content"].as_str().unwrap();
     assert!(prompt.contains("We trained a policy on this reward") && prompt.contains("fitness: ["), "{prompt}");
@@ -458,7 +468,8 @@ fn a_run_killed_after_any_llm_call_resumes_without_asking_again_and_ends_the_sam
             }
             std::fs::write(run.join("transcript.jsonl"), text).unwrap();
             let before = *calls.lock().unwrap();
-            let resumed = rt.block_on(search::run(RunConfig::default(), RunOptions { dir: run.clone(), resume: true, verbose: false })).unwrap();
+            let resumed =
+                rt.block_on(search::run(RunConfig::default(), RunOptions { dir: run.clone(), resume: true, verbose: false })).unwrap();
             let asked = *calls.lock().unwrap() - before;
             assert_eq!(asked as usize, lines.len() - kept, "kept {kept} (cut {cut}): the resumed run asked {asked} calls");
             assert_eq!(outcome(&resumed), outcome(&straight), "kept {kept} (cut {cut})");

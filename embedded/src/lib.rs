@@ -149,7 +149,8 @@ impl EmbeddedModel {
     /// completion prompt when it has none.
     pub fn render(&self, messages: &[(String, String)]) -> Result<String, EmbeddedError> {
         if let Some(t) = &self.template {
-            let chat: Result<Vec<LlamaChatMessage>, _> = messages.iter().map(|(r, c)| LlamaChatMessage::new(r.clone(), c.clone())).collect();
+            let chat: Result<Vec<LlamaChatMessage>, _> =
+                messages.iter().map(|(r, c)| LlamaChatMessage::new(r.clone(), c.clone())).collect();
             let chat = chat.map_err(|e| EmbeddedError::Generate(format!("message holds a NUL byte: {e}")))?;
             if let Ok(text) = self.model.apply_chat_template(t, &chat, true) {
                 return Ok(text);
@@ -243,11 +244,7 @@ impl EmbeddedModel {
 }
 
 fn first_stop(bytes: &[u8], stops: &[String]) -> Option<usize> {
-    stops
-        .iter()
-        .filter(|s| !s.is_empty())
-        .filter_map(|s| bytes.windows(s.len()).position(|w| w == s.as_bytes()))
-        .min()
+    stops.iter().filter(|s| !s.is_empty()).filter_map(|s| bytes.windows(s.len()).position(|w| w == s.as_bytes())).min()
 }
 
 fn capitalise(s: &str) -> String {

@@ -79,7 +79,16 @@ impl Layout {
     /// Writes one transition as a record into `dst` (`stride` words), e.g. straight into guest
     /// memory from `RewardInstance::input_mut`. Panics when a slice does not match the layout.
     #[allow(clippy::too_many_arguments)]
-    pub fn write_record(&self, dst: &mut [f32], env_index: usize, flags: TransitionFlags, obs: &[f32], action: &[f32], next_obs: &[f32], quantities: &[f32]) {
+    pub fn write_record(
+        &self,
+        dst: &mut [f32],
+        env_index: usize,
+        flags: TransitionFlags,
+        obs: &[f32],
+        action: &[f32],
+        next_obs: &[f32],
+        quantities: &[f32],
+    ) {
         assert!(
             dst.len() == self.stride()
                 && obs.len() == self.obs_dim

@@ -172,9 +172,7 @@ impl Compiler {
             Self::scan(snippet)?
         } else {
             if self.jail != JailMode::Required || !jail::status().available {
-                return Err(RewardError::Jail {
-                    detail: "skipping the scanner is allowed only with the compiler jail active".into(),
-                });
+                return Err(RewardError::Jail { detail: "skipping the scanner is allowed only with the compiler jail active".into() });
             }
             unscanned_info(&snippet.source)
         };
@@ -185,10 +183,7 @@ impl Compiler {
             }
             Lang::AssemblyScript => {
                 let tc = toolchain::asc().map_err(|detail| RewardError::Toolchain { detail })?;
-                (
-                    assemble_assemblyscript(env, &info, &snippet.source),
-                    format!("asc {}|{}", tc.version, ASC_FLAGS.join(" ")),
-                )
+                (assemble_assemblyscript(env, &info, &snippet.source), format!("asc {}|{}", tc.version, ASC_FLAGS.join(" ")))
             }
         };
         let hash = {
@@ -261,12 +256,7 @@ impl Compiler {
         std::fs::write(dir.0.join("reward.ts"), &a.source).map_err(|e| RewardError::io("writing the snippet", e))?;
         let heap_mb = (self.limits.memory_bytes >> 20).clamp(64, 4096) / 2;
         let mut cmd = Command::new(&tc.node);
-        cmd.arg(format!("--max-old-space-size={heap_mb}"))
-            .arg(&tc.asc_js)
-            .arg("reward.ts")
-            .args(ASC_FLAGS)
-            .arg("-o")
-            .arg("reward.wasm");
+        cmd.arg(format!("--max-old-space-size={heap_mb}")).arg(&tc.asc_js).arg("reward.ts").args(ASC_FLAGS).arg("-o").arg("reward.wasm");
         let policy = tc.jail_policy(&dir.0);
         let out = self.caged(cmd, &dir.0, &policy)?;
         let package = tc.package_root();

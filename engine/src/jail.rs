@@ -28,8 +28,8 @@ use std::process::Command;
 use std::sync::OnceLock;
 
 use landlock::{
-    path_beneath_rules, Access, AccessFs, AccessNet, CompatLevel, Compatible, RestrictionStatus, Ruleset, RulesetAttr,
-    RulesetCreated, RulesetCreatedAttr, RulesetStatus, Scope, ABI,
+    path_beneath_rules, Access, AccessFs, AccessNet, CompatLevel, Compatible, RestrictionStatus, Ruleset, RulesetAttr, RulesetCreated,
+    RulesetCreatedAttr, RulesetStatus, Scope, ABI,
 };
 use serde::Serialize;
 
@@ -101,7 +101,11 @@ fn landlock_abi() -> u32 {
     // landlock_create_ruleset(NULL, 0, LANDLOCK_CREATE_RULESET_VERSION) returns the ABI version.
     // SAFETY: a query syscall with no pointers.
     let v = unsafe { libc::syscall(libc::SYS_landlock_create_ruleset, std::ptr::null::<u8>(), 0usize, 1u32) };
-    if v < 0 { 0 } else { v as u32 }
+    if v < 0 {
+        0
+    } else {
+        v as u32
+    }
 }
 
 fn is_root() -> bool {
@@ -119,9 +123,7 @@ pub fn status() -> &'static JailStatus {
         let mut missing = Vec::new();
         let fs = abi >= 1;
         if fs {
-            enforces.push(format!(
-                "Landlock ABI {abi}: read/execute of the toolchain's files only, read/write of the scratch directory"
-            ));
+            enforces.push(format!("Landlock ABI {abi}: read/execute of the toolchain's files only, read/write of the scratch directory"));
         } else {
             missing.push("the kernel has no Landlock (filesystem rules)".into());
         }
@@ -303,9 +305,7 @@ pub fn confine(cmd: &mut Command, policy: &JailPolicy, mode: JailMode) -> Result
                 Ok(RestrictionStatus { ruleset: RulesetStatus::NotEnforced, .. }) => {
                     return Err(std::io::Error::from_raw_os_error(libc::ENOSYS))
                 }
-                Ok(RestrictionStatus { no_new_privs: false, .. }) => {
-                    return Err(std::io::Error::from_raw_os_error(libc::EPERM))
-                }
+                Ok(RestrictionStatus { no_new_privs: false, .. }) => return Err(std::io::Error::from_raw_os_error(libc::EPERM)),
                 Ok(_) => {}
                 Err(_) => return Err(std::io::Error::from_raw_os_error(libc::EPERM)),
             }

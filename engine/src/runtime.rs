@@ -12,11 +12,11 @@ use std::time::Duration;
 
 use dycot_envs::{EnvDescriptor, TransitionFlags};
 use wasmtime::{
-    Config, Engine, ExternType, InstanceAllocationStrategy, InstancePre, Linker, Memory, Module,
-    PoolingAllocationConfig, ResourceLimiter, Store, Trap, TypedFunc, ValType, WasmBacktrace,
+    Config, Engine, ExternType, InstanceAllocationStrategy, InstancePre, Linker, Memory, Module, PoolingAllocationConfig, ResourceLimiter,
+    Store, Trap, TypedFunc, ValType, WasmBacktrace,
 };
 
-use crate::abi::{Layout, ABI_VERSION, REQUIRED_EXPORTS, MESSAGE_CAPACITY};
+use crate::abi::{Layout, ABI_VERSION, MESSAGE_CAPACITY, REQUIRED_EXPORTS};
 use crate::compile::CompiledReward;
 use crate::error::{InvalidKind, RewardError, TrapKind};
 use crate::snippet::LineMap;
@@ -525,7 +525,9 @@ impl RewardInstance {
         self.check_usable()?;
         let limits = self.shared.limits;
         if n > limits.max_batch || n > i32::MAX as usize {
-            return Err(RewardError::Misuse { detail: format!("a batch of {n} transitions exceeds the limit of {}", limits.max_batch.min(i32::MAX as usize)) });
+            return Err(RewardError::Misuse {
+                detail: format!("a batch of {n} transitions exceeds the limit of {}", limits.max_batch.min(i32::MAX as usize)),
+            });
         }
         if n > self.capacity {
             self.arm(SETUP_FUEL);
@@ -739,9 +741,9 @@ fn validate(out: &Outputs<'_>, components: &[String], max_abs: f32) -> Result<()
 fn classify(e: wasmtime::Error, message: Option<(u32, String)>, shared: &Shared, limits: Limits, n: usize, during: &str) -> RewardError {
     let map_line = |l: u32| shared.line_map.and_then(|m| m.to_snippet(l));
     let depth = e.downcast_ref::<WasmBacktrace>().map(|b| b.frames().len()).unwrap_or(0);
-    let func = e.downcast_ref::<WasmBacktrace>().and_then(|b| {
-        b.frames().iter().find_map(|f| f.func_name().map(pretty_name)).filter(|n| !n.starts_with("dycot_"))
-    });
+    let func = e
+        .downcast_ref::<WasmBacktrace>()
+        .and_then(|b| b.frames().iter().find_map(|f| f.func_name().map(pretty_name)).filter(|n| !n.starts_with("dycot_")));
     let in_func = func.map(|f| format!(" (in `{f}`)")).unwrap_or_default();
     let trap = |kind: TrapKind, detail: String, line: Option<u32>| RewardError::Trap { trap: kind, detail, line };
     if let Some(m) = e.downcast_ref::<MemoryLimitExceeded>() {

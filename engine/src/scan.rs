@@ -62,8 +62,7 @@ const BANNED_IDENTS: &[(&str, &str)] = &[
 ];
 
 /// Attributes a snippet may use; every other one is refused.
-const ALLOWED_ATTRIBUTES: &[&str] =
-    &["derive", "inline", "allow", "warn", "deny", "cold", "must_use", "doc", "rustfmt", "cfg"];
+const ALLOWED_ATTRIBUTES: &[&str] = &["derive", "inline", "allow", "warn", "deny", "cold", "must_use", "doc", "rustfmt", "cfg"];
 
 fn reject(construct: impl Into<String>, line: usize, why: impl Into<String>) -> RewardError {
     RewardError::Rejected { construct: construct.into(), line: line as u32, why: why.into() }
@@ -75,13 +74,7 @@ fn nesting(line: usize) -> RewardError {
 
 fn lex_error(message: String, line: usize) -> RewardError {
     RewardError::Compile {
-        diagnostics: vec![Diagnostic {
-            level: "error".into(),
-            code: None,
-            message,
-            line: (line > 0).then_some(line as u32),
-            column: None,
-        }],
+        diagnostics: vec![Diagnostic { level: "error".into(), code: None, message, line: (line > 0).then_some(line as u32), column: None }],
     }
 }
 
@@ -200,7 +193,11 @@ fn add_component(info: &mut SnippetInfo, name: &str, line: usize) -> Result<(), 
         return Ok(());
     }
     if info.components.len() >= MAX_COMPONENTS {
-        return Err(reject(construct(), line, format!("more than {MAX_COMPONENTS} components; the component table holds at most {MAX_COMPONENTS}")));
+        return Err(reject(
+            construct(),
+            line,
+            format!("more than {MAX_COMPONENTS} components; the component table holds at most {MAX_COMPONENTS}"),
+        ));
     }
     let bytes: usize = info.components.iter().map(|c| c.len() + 1).sum::<usize>() + name.len();
     if bytes > MAX_COMPONENT_TABLE_BYTES {
@@ -252,9 +249,7 @@ fn check_rust_token(tokens: &[TokenTree], i: usize, info: &mut SnippetInfo, in_u
             }
             match name.as_str() {
                 // `macro` is a reserved word: only a macro 2.0 item puts a name after it.
-                "macro" if *ident == "macro" && matches!(next, Some(TokenTree::Ident(_))) => {
-                    return Err(reject("macro", line, MACRO_WHY))
-                }
+                "macro" if *ident == "macro" && matches!(next, Some(TokenTree::Ident(_))) => return Err(reject("macro", line, MACRO_WHY)),
                 "env" if bang => return Err(reject("env!", line, "reads the compiler's environment")),
                 "env" if *in_use => return Err(reject("use … env", line, "imports the environment API")),
                 "use" => *in_use = true,
@@ -316,11 +311,7 @@ fn attribute(tokens: &[TokenTree], i: usize) -> Result<(), RewardError> {
     match name {
         // `//!` comments: assembly turns them into plain comments (see `rust_route_calls`).
         Some(n) if inner && n == "doc" && is_inner_doc_comment(tokens, i) => Ok(()),
-        _ if inner => Err(reject(
-            shown(name.as_deref().unwrap_or("…")),
-            line,
-            "crate-level attributes belong to the host",
-        )),
+        _ if inner => Err(reject(shown(name.as_deref().unwrap_or("…")), line, "crate-level attributes belong to the host")),
         Some(n) if ALLOWED_ATTRIBUTES.contains(&n.as_str()) => Ok(()),
         Some(n) => Err(reject(shown(&n), line, format!("only these attributes are allowed: {}", ALLOWED_ATTRIBUTES.join(", ")))),
         None if is_punct(first.as_ref(), '$') => Err(reject("#[$…]", line, "attributes built by macros are not allowed")),
@@ -473,16 +464,57 @@ const AS_BANNED: &[(&str, &str)] = &[
 
 /// Built-in namespaces whose `load*`, `store*` and `atomic` members access raw memory
 /// (`i32.load8_u`, `i64.store32`, `f64.atomic…`); every member of `v128` is refused.
-const AS_TYPE_NAMESPACES: &[&str] =
-    &["i8", "i16", "i32", "i64", "isize", "u8", "u16", "u32", "u64", "usize", "bool", "f32", "f64", "v128", "i8x16", "i16x8", "i32x4", "i64x2", "f32x4", "f64x2"];
+const AS_TYPE_NAMESPACES: &[&str] = &[
+    "i8", "i16", "i32", "i64", "isize", "u8", "u16", "u32", "u64", "usize", "bool", "f32", "f64", "v128", "i8x16", "i16x8", "i32x4",
+    "i64x2", "f32x4", "f64x2",
+];
 
 /// Global names the prelude and glue rely on (types and builtins): a top-level declaration
 /// with one of these names would shadow it for the generated code too.
 const AS_RESERVED_GLOBALS: &[&str] = &[
-    "i8", "i16", "i32", "i64", "isize", "u8", "u16", "u32", "u64", "usize", "bool", "f32", "f64", "v128", "string", "void",
-    "never", "number", "boolean", "any", "auto", "String", "Array", "ArrayBuffer", "StaticArray", "Object", "Math", "Mathf",
-    "NaN", "Infinity", "isNaN", "isFinite", "abort", "unreachable", "changetype", "memory", "heap", "load", "store", "min",
-    "max", "abs", "sqrt",
+    "i8",
+    "i16",
+    "i32",
+    "i64",
+    "isize",
+    "u8",
+    "u16",
+    "u32",
+    "u64",
+    "usize",
+    "bool",
+    "f32",
+    "f64",
+    "v128",
+    "string",
+    "void",
+    "never",
+    "number",
+    "boolean",
+    "any",
+    "auto",
+    "String",
+    "Array",
+    "ArrayBuffer",
+    "StaticArray",
+    "Object",
+    "Math",
+    "Mathf",
+    "NaN",
+    "Infinity",
+    "isNaN",
+    "isFinite",
+    "abort",
+    "unreachable",
+    "changetype",
+    "memory",
+    "heap",
+    "load",
+    "store",
+    "min",
+    "max",
+    "abs",
+    "sqrt",
 ];
 
 /// Decorators an AssemblyScript snippet may use.
@@ -783,7 +815,9 @@ fn lex_as(src: &str) -> Result<Vec<AsTok>, RewardError> {
             let (start, s0) = (line, i);
             let mut s = String::new();
             loop {
-                let Some(&d) = b.get(i) else { return Err(lex_error("unterminated template string".into(), frames.last().map_or(start, |f| f.1))) };
+                let Some(&d) = b.get(i) else {
+                    return Err(lex_error("unterminated template string".into(), frames.last().map_or(start, |f| f.1)));
+                };
                 if d == '\\' {
                     if let Some(&e) = b.get(i + 1) {
                         s.push(e);
@@ -1279,7 +1313,10 @@ mod tests {
         assert_eq!(scan_assemblyscript(ok).unwrap().components, vec!["plain"]);
         // Substitutions are rewritten like other code.
         let src = "function f(c: Components): void { const s = `${c.get(\"a\")} ${abort()}`; }";
-        assert_eq!(as_rewrite_calls(src, 10, &["a".to_string()]), "function f(c: Components): void { const s = `${c.get_at(0)} ${__dycot_abort_at(11)}`; }");
+        assert_eq!(
+            as_rewrite_calls(src, 10, &["a".to_string()]),
+            "function f(c: Components): void { const s = `${c.get_at(0)} ${__dycot_abort_at(11)}`; }"
+        );
         let deep = format!("const s = {}1{};", "`${".repeat(200), "}`".repeat(200));
         assert_eq!(as_rejected(&deep).0, "nesting");
     }

@@ -81,8 +81,7 @@ pub struct LineMap {
 impl LineMap {
     /// The snippet line for an assembled-file line, or `None` when it is generated code.
     pub fn to_snippet(&self, assembled_line: u32) -> Option<u32> {
-        (assembled_line >= self.first_line && assembled_line < self.first_line + self.lines)
-            .then(|| assembled_line - self.first_line + 1)
+        (assembled_line >= self.first_line && assembled_line < self.first_line + self.lines).then(|| assembled_line - self.first_line + 1)
     }
 }
 
@@ -135,18 +134,43 @@ struct Accessor {
 /// Every descriptor-named accessor, in the order the preludes define them. Both language
 /// emitters and [`interface_summary`] are written from this one list.
 fn accessors(d: &EnvDescriptor) -> Vec<Accessor> {
-    let mut v: Vec<Accessor> = d.observation.iter().enumerate().map(|(i, f)| Accessor { owner: Owner::Obs, name: f.name, read: Read::Value(i), doc: doc(f) }).collect();
+    let mut v: Vec<Accessor> = d
+        .observation
+        .iter()
+        .enumerate()
+        .map(|(i, f)| Accessor { owner: Owner::Obs, name: f.name, read: Read::Value(i), doc: doc(f) })
+        .collect();
     match d.action {
         ActionSpace::Discrete { meanings, .. } => {
             let m: Vec<String> = meanings.iter().enumerate().map(|(i, s)| format!("{i} = {s}")).collect();
-            v.push(Accessor { owner: Owner::Action, name: "index", read: Read::ActionIndex, doc: format!("The discrete action index: {}.", m.join(", ")) });
+            v.push(Accessor {
+                owner: Owner::Action,
+                name: "index",
+                read: Read::ActionIndex,
+                doc: format!("The discrete action index: {}.", m.join(", ")),
+            });
         }
         ActionSpace::Continuous { dims } => {
-            v.extend(dims.iter().enumerate().map(|(i, f)| Accessor { owner: Owner::Action, name: f.name, read: Read::Value(i), doc: doc(f) }));
+            v.extend(dims.iter().enumerate().map(|(i, f)| Accessor {
+                owner: Owner::Action,
+                name: f.name,
+                read: Read::Value(i),
+                doc: doc(f),
+            }));
         }
     }
-    v.extend(d.quantities.iter().enumerate().map(|(i, f)| Accessor { owner: Owner::Transition, name: f.name, read: Read::Quantity(i), doc: doc(f) }));
-    v.extend(d.observation.iter().map(|f| Accessor { owner: Owner::Transition, name: f.name, read: Read::Next, doc: format!("After the step: {}", doc(f)) }));
+    v.extend(d.quantities.iter().enumerate().map(|(i, f)| Accessor {
+        owner: Owner::Transition,
+        name: f.name,
+        read: Read::Quantity(i),
+        doc: doc(f),
+    }));
+    v.extend(d.observation.iter().map(|f| Accessor {
+        owner: Owner::Transition,
+        name: f.name,
+        read: Read::Next,
+        doc: format!("After the step: {}", doc(f)),
+    }));
     v
 }
 
@@ -215,7 +239,8 @@ pub fn interface_summary(d: &EnvDescriptor) -> String {
         }
         s
     };
-    let mut s = section(Owner::Obs, "Observation (t.obs.NAME() before the step, t.next.NAME() after it; t.NAME() is the value after the step):");
+    let mut s =
+        section(Owner::Obs, "Observation (t.obs.NAME() before the step, t.next.NAME() after it; t.NAME() is the value after the step):");
     s.push_str(&section(Owner::Action, "Action (t.action.NAME()):"));
     s.push_str(&section(Owner::Transition, "Per-step quantities computed by the environment (t.NAME()):"));
     s.push_str("Flags: t.episode_start(), t.terminated(), t.truncated(), t.done() -> bool; t.env_index() -> usize\n");
@@ -278,8 +303,16 @@ pub fn assemble_rust(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> As
     w(&mut p, &format!("pub const QUANTITY_DIM: usize = {};", l.quantity_dim));
     w(&mut p, &format!("const STRIDE: usize = {};", l.stride()));
     w(&mut p, &format!("const OUT_STRIDE: usize = {};", n + 1));
-    w(&mut p, &format!("const OFF_OBS: usize = {}; const OFF_ACT: usize = {}; const OFF_NEXT: usize = {}; const OFF_Q: usize = {};",
-        l.obs_offset(), l.action_offset(), l.next_obs_offset(), l.quantity_offset()));
+    w(
+        &mut p,
+        &format!(
+            "const OFF_OBS: usize = {}; const OFF_ACT: usize = {}; const OFF_NEXT: usize = {}; const OFF_Q: usize = {};",
+            l.obs_offset(),
+            l.action_offset(),
+            l.next_obs_offset(),
+            l.quantity_offset()
+        ),
+    );
     let names: Vec<String> = info.components.iter().map(|c| format!("{c:?}")).collect();
     w(&mut p, &format!("pub const COMPONENT_NAMES: [&str; {n}] = [{}];", names.join(", ")));
     w(&mut p, "pub use ::core::f32::consts::{PI, E, TAU};");
@@ -435,10 +468,24 @@ pub fn assemble_assemblyscript(d: &EnvDescriptor, info: &SnippetInfo, snippet: &
         p.push('\n');
     };
     w(&mut p, &format!("// DyCoT guest prelude, ABI v{ABI_VERSION}, env `{}`. Generated from the env descriptor.", d.id));
-    w(&mut p, &format!("const OBS_DIM: i32 = {}; const ACTION_DIM: i32 = {}; const QUANTITY_DIM: i32 = {};", l.obs_dim, l.action_dim, l.quantity_dim));
+    w(
+        &mut p,
+        &format!(
+            "const OBS_DIM: i32 = {}; const ACTION_DIM: i32 = {}; const QUANTITY_DIM: i32 = {};",
+            l.obs_dim, l.action_dim, l.quantity_dim
+        ),
+    );
     w(&mut p, &format!("const STRIDE: i32 = {}; const OUT_STRIDE: i32 = {};", l.stride(), n + 1));
-    w(&mut p, &format!("const OFF_OBS: i32 = {}; const OFF_ACT: i32 = {}; const OFF_NEXT: i32 = {}; const OFF_Q: i32 = {};",
-        l.obs_offset(), l.action_offset(), l.next_obs_offset(), l.quantity_offset()));
+    w(
+        &mut p,
+        &format!(
+            "const OFF_OBS: i32 = {}; const OFF_ACT: i32 = {}; const OFF_NEXT: i32 = {}; const OFF_Q: i32 = {};",
+            l.obs_offset(),
+            l.action_offset(),
+            l.next_obs_offset(),
+            l.quantity_offset()
+        ),
+    );
     w(&mut p, &format!("const __MESSAGE: usize = memory.data({MESSAGE_CAPACITY}); let __message_len: i32 = 0;"));
     w(&mut p, &format!("function __dycot_abort(message: string | null = null, fileName: string | null = null, line: u32 = 0, column: u32 = 0): void {{ const text = line.toString() + \"\\t\" + (message == null ? \"abort\" : message!); const buf = String.UTF8.encode(text); const len = buf.byteLength < {MESSAGE_CAPACITY} ? buf.byteLength : {MESSAGE_CAPACITY}; memory.copy(__MESSAGE, changetype<usize>(buf), <usize>len); __message_len = len; unreachable(); }}"));
     w(&mut p, "function __dycot_abort_at(line: u32, message: string | null = null): void { __dycot_abort(message, null, line, 0); }");
@@ -483,8 +530,14 @@ pub fn assemble_assemblyscript(d: &EnvDescriptor, info: &SnippetInfo, snippet: &
     w(&mut p, "  /** Adds `value` to component `name` (a string literal). */");
     w(&mut p, "  add(name: string, value: f32): void { const i = __component_index(name); if (i < 0) abort(\"unknown component \" + name); const a = this.base + (<usize>(i + 1) << 2); store<f32>(a, load<f32>(a) + value); }");
     w(&mut p, "  /** The current value of component `name` (0 if not added yet). */");
-    w(&mut p, "  get(name: string): f32 { const i = __component_index(name); return i < 0 ? 0 : load<f32>(this.base + (<usize>(i + 1) << 2)); }");
-    w(&mut p, "  @inline add_at(i: i32, value: f32): void { const a = this.base + (<usize>(i + 1) << 2); store<f32>(a, load<f32>(a) + value); }");
+    w(
+        &mut p,
+        "  get(name: string): f32 { const i = __component_index(name); return i < 0 ? 0 : load<f32>(this.base + (<usize>(i + 1) << 2)); }",
+    );
+    w(
+        &mut p,
+        "  @inline add_at(i: i32, value: f32): void { const a = this.base + (<usize>(i + 1) << 2); store<f32>(a, load<f32>(a) + value); }",
+    );
     w(&mut p, "  @inline get_at(i: i32): f32 { return load<f32>(this.base + (<usize>(i + 1) << 2)); }");
     w(&mut p, "}");
     let mut idx = String::from("function __component_index(name: string): i32 {\n");

@@ -134,16 +134,24 @@ impl AscToolchain {
                 let done = dest.join(".complete");
                 if !done.is_file() {
                     let tmp = base.join(format!(".asc-{tag}-{key}.{}", std::process::id()));
-                    let made = copy_tree(&root, &tmp.join("node_modules")).and_then(|_| std::fs::write(tmp.join(".complete"), b"")).and_then(|_| {
-                        use std::os::unix::fs::PermissionsExt;
-                        std::fs::set_permissions(base, std::fs::Permissions::from_mode(0o755))?;
-                        std::fs::set_permissions(&tmp, std::fs::Permissions::from_mode(0o755))?;
-                        match std::fs::rename(&tmp, &dest) {
-                            Err(_) if done.is_file() => std::fs::remove_dir_all(&tmp),
-                            other => other,
-                        }
-                    });
-                    made.map_err(|e| format!("the AssemblyScript package at {} is not readable by the jail's user, and copying it to {} failed: {e}", root.display(), dest.display()))?;
+                    let made = copy_tree(&root, &tmp.join("node_modules"))
+                        .and_then(|_| std::fs::write(tmp.join(".complete"), b""))
+                        .and_then(|_| {
+                            use std::os::unix::fs::PermissionsExt;
+                            std::fs::set_permissions(base, std::fs::Permissions::from_mode(0o755))?;
+                            std::fs::set_permissions(&tmp, std::fs::Permissions::from_mode(0o755))?;
+                            match std::fs::rename(&tmp, &dest) {
+                                Err(_) if done.is_file() => std::fs::remove_dir_all(&tmp),
+                                other => other,
+                            }
+                        });
+                    made.map_err(|e| {
+                        format!(
+                            "the AssemblyScript package at {} is not readable by the jail's user, and copying it to {} failed: {e}",
+                            root.display(),
+                            dest.display()
+                        )
+                    })?;
                 }
                 Ok(AscToolchain { node: self.node.clone(), asc_js: dest.join("node_modules").join(rel), version: self.version.clone() })
             })
@@ -305,7 +313,8 @@ pub fn guest_sdk_dir() -> PathBuf {
     if let Some(p) = std::env::var_os("DYCOT_GUEST_SDK") {
         return PathBuf::from(p);
     }
-    let from_cwd = std::env::current_dir().ok().and_then(|d| d.ancestors().map(|a| a.join("guest-sdk")).find(|g| g.join("ABI.md").is_file()));
+    let from_cwd =
+        std::env::current_dir().ok().and_then(|d| d.ancestors().map(|a| a.join("guest-sdk")).find(|g| g.join("ABI.md").is_file()));
     from_cwd.unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../guest-sdk"))
 }
 
@@ -314,10 +323,7 @@ fn asc_candidates() -> Vec<(String, PathBuf)> {
     if let Some(p) = std::env::var_os("DYCOT_ASC") {
         c.push(("$DYCOT_ASC".to_string(), PathBuf::from(p)));
     }
-    c.push((
-        "project-local".into(),
-        guest_sdk_dir().join("assemblyscript/node_modules/assemblyscript/bin/asc.js"),
-    ));
+    c.push(("project-local".into(), guest_sdk_dir().join("assemblyscript/node_modules/assemblyscript/bin/asc.js")));
     for p in which_all("asc") {
         c.push(("PATH".into(), p));
     }

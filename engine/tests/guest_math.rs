@@ -67,16 +67,40 @@ fn exp_exp_m1_and_tanh_are_within_half_an_ulp() {
 #[test]
 fn special_values_match_std() {
     let specials = [
-        0.0, -0.0, f32::MIN_POSITIVE, -f32::MIN_POSITIVE, 1e-45, -1e-45, 1e-30, 3e-8, 1.2e-4, 1.0, -1.0, 9.0, 9.02, 10.0,
-        88.72, 88.73, 89.0, -87.3, -103.9, -104.0, -110.0, -200.0, 1e30, -1e30, f32::MAX, f32::MIN, f32::INFINITY,
-        f32::NEG_INFINITY, f32::NAN,
+        0.0,
+        -0.0,
+        f32::MIN_POSITIVE,
+        -f32::MIN_POSITIVE,
+        1e-45,
+        -1e-45,
+        1e-30,
+        3e-8,
+        1.2e-4,
+        1.0,
+        -1.0,
+        9.0,
+        9.02,
+        10.0,
+        88.72,
+        88.73,
+        89.0,
+        -87.3,
+        -103.9,
+        -104.0,
+        -110.0,
+        -200.0,
+        1e30,
+        -1e30,
+        f32::MAX,
+        f32::MIN,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        f32::NAN,
     ];
     for x in specials {
-        for (name, got, want) in [
-            ("exp", x.guest_exp_(), x.exp()),
-            ("exp_m1", x.guest_exp_m1_(), x.exp_m1()),
-            ("tanh", x.guest_tanh_(), x.tanh()),
-        ] {
+        for (name, got, want) in
+            [("exp", x.guest_exp_(), x.exp()), ("exp_m1", x.guest_exp_m1_(), x.exp_m1()), ("tanh", x.guest_tanh_(), x.tanh())]
+        {
             if want.is_nan() {
                 assert!(got.is_nan(), "{name}({x:e}) = {got:e}, want NaN");
             } else if want == 0.0 || want.is_infinite() {

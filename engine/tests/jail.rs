@@ -207,7 +207,14 @@ fn in_the_asc_jail(script: &str, setup: impl FnOnce(&mut Command)) -> (bool, Str
     let scratch = tempfile::Builder::new().prefix("dycot-jail-scratch-").tempdir().unwrap();
     let policy = tc.jail_policy(scratch.path());
     let mut cmd = Command::new(&tc.node);
-    cmd.arg("-e").arg(script).current_dir(scratch.path()).env_clear().env("OPENSSL_CONF", "/dev/null").stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped());
+    cmd.arg("-e")
+        .arg(script)
+        .current_dir(scratch.path())
+        .env_clear()
+        .env("OPENSSL_CONF", "/dev/null")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
     setup(&mut cmd);
     jail::confine(&mut cmd, &policy, JailMode::Required).expect("jail set up");
     let out = cmd.output().expect("node starts in the jail");
@@ -288,11 +295,18 @@ fn code_inside_the_jail_is_unprivileged_and_cannot_signal_the_host() {
         return;
     }
     let (_, out) = in_the_asc_jail(
-        &format!("console.log('uid=' + process.getuid() + ' gid=' + process.getgid() + ' groups=' + process.getgroups().join(',')); {}", attempt(&format!("process.kill({}, 0)", std::process::id()))),
+        &format!(
+            "console.log('uid=' + process.getuid() + ' gid=' + process.getgid() + ' groups=' + process.getgroups().join(',')); {}",
+            attempt(&format!("process.kill({}, 0)", std::process::id()))
+        ),
         |_| {},
     );
     if jail::status().drops_to_nobody {
-        assert!(out.contains(&format!("uid={} gid={} groups=\n", jail::JAIL_ID, jail::JAIL_ID)) || out.contains(&format!("uid={} gid={} groups=", jail::JAIL_ID, jail::JAIL_ID)), "{out}");
+        assert!(
+            out.contains(&format!("uid={} gid={} groups=\n", jail::JAIL_ID, jail::JAIL_ID))
+                || out.contains(&format!("uid={} gid={} groups=", jail::JAIL_ID, jail::JAIL_ID)),
+            "{out}"
+        );
     }
     assert!(out.contains("DENIED"), "the jailed process could signal the host: {out}");
 }

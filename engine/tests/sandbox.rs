@@ -69,7 +69,10 @@ fn rust_reward(body: &str) -> Snippet {
 
 #[test]
 fn infinite_loop_runs_out_of_fuel() {
-    let (detail, _) = expect_trap(rust_reward("    let mut x = t.pole_angle();\n    loop { x = x * 1.0001 + 1.0; if x.is_nan() { return x; } }"), TrapKind::Fuel);
+    let (detail, _) = expect_trap(
+        rust_reward("    let mut x = t.pole_angle();\n    loop { x = x * 1.0001 + 1.0; if x.is_nan() { return x; } }"),
+        TrapKind::Fuel,
+    );
     assert!(detail.contains("fuel"), "{detail}");
 }
 
@@ -115,7 +118,8 @@ fn panic_reports_message_and_snippet_line() {
     let (detail, line) = expect_trap(src, TrapKind::Panic);
     assert_eq!(line, Some(4), "{detail}");
     assert!(detail.contains("index out of bounds"), "{detail}");
-    let (detail, line) = expect_trap(rust_reward("    if t.pole_angle() > 0.0 {\n        panic!(\"leaning right\");\n    }\n    0.0"), TrapKind::Panic);
+    let (detail, line) =
+        expect_trap(rust_reward("    if t.pole_angle() > 0.0 {\n        panic!(\"leaning right\");\n    }\n    0.0"), TrapKind::Panic);
     assert_eq!(line, Some(3));
     assert!(detail.contains("leaning right"), "{detail}");
 }
@@ -236,7 +240,11 @@ fn macro_expansion_bomb_hits_a_compiler_limit() {
 fn compute_reward(t: &Transition, c: &mut Components) -> f32 { b!(a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a a) }
 ";
     // The scanner refuses macro definitions; with it off, the jailed compiler's limits stop the bomb.
-    let limited = Compiler::new(None, CompileLimits { timeout: std::time::Duration::from_secs(20), memory_bytes: 768 << 20, ..CompileLimits::default() }).skip_scan();
+    let limited = Compiler::new(
+        None,
+        CompileLimits { timeout: std::time::Duration::from_secs(20), memory_bytes: 768 << 20, ..CompileLimits::default() },
+    )
+    .skip_scan();
     match limited.compile(&Snippet::rust(src), &cartpole::DESCRIPTOR) {
         Err(RewardError::CompilerLimit { resource, .. }) => assert!(resource == "memory" || resource == "time"),
         other => panic!("{other:?}"),
@@ -246,8 +254,14 @@ fn compute_reward(t: &Transition, c: &mut Components) -> f32 { b!(a a a a a a a 
 
 #[test]
 fn wall_clock_deadline_stops_code_when_fuel_is_off() {
-    let sb = Sandbox::new(Limits { fuel_per_transition: None, deadline: Some(std::time::Duration::from_millis(100)), ..Limits::default() }).unwrap();
-    let compiled = compiler().compile(&rust_reward("    let mut x = t.pole_angle();\n    loop { x = x * 1.0001 + 1.0; if x.is_nan() { return x; } }"), &cartpole::DESCRIPTOR).unwrap();
+    let sb = Sandbox::new(Limits { fuel_per_transition: None, deadline: Some(std::time::Duration::from_millis(100)), ..Limits::default() })
+        .unwrap();
+    let compiled = compiler()
+        .compile(
+            &rust_reward("    let mut x = t.pole_angle();\n    loop { x = x * 1.0001 + 1.0; if x.is_nan() { return x; } }"),
+            &cartpole::DESCRIPTOR,
+        )
+        .unwrap();
     let m = sb.load(&compiled, &cartpole::DESCRIPTOR).unwrap();
     let mut inst = m.instantiate().unwrap();
     let t0 = std::time::Instant::now();
@@ -292,7 +306,14 @@ fn abi_round_trip_every_field_reaches_the_guest() {
     assert_eq!(m.components(), compiled.components.as_slice());
     let mut inst = m.instantiate().unwrap();
     let mut b = TransitionBatch::new(m.layout());
-    b.push(3, TransitionFlags { episode_start: true, terminated: false, truncated: true }, &[1.0, 2.0, 3.0, 4.0], &[1.0], &[0.5, 0.25, 0.125, 1.0], &[-10.0, 7.0]);
+    b.push(
+        3,
+        TransitionFlags { episode_start: true, terminated: false, truncated: true },
+        &[1.0, 2.0, 3.0, 4.0],
+        &[1.0],
+        &[0.5, 0.25, 0.125, 1.0],
+        &[-10.0, 7.0],
+    );
     b.push(0, TransitionFlags { episode_start: false, terminated: true, truncated: false }, &[0.0; 4], &[0.0], &[0.0; 4], &[10.0, 2.0]);
     let out = inst.evaluate(&b).unwrap();
     assert_eq!(out.components(0), &[1.0 + 4.0 + 12.0 + 32.0, 0.5 + 0.5 + 0.5 + 8.0, 1.0, 690.0, 24.0 + 1.0 + 4.0]);
@@ -343,15 +364,33 @@ fn rust_and_assemblyscript_agree_on_real_transitions() {
     let mut batch = TransitionBatch::new(mr.layout());
     let mut rng = 12345u64;
     for _ in 0..200 {
-        let actions: Vec<f32> = (0..8).map(|_| { rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1); (rng >> 63) as f32 }).collect();
+        let actions: Vec<f32> = (0..8)
+            .map(|_| {
+                rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1);
+                (rng >> 63) as f32
+            })
+            .collect();
         let obs = venv.obs.clone();
         venv.step(&actions);
         for i in 0..8 {
-            batch.push(i, venv.flags[i], &obs[i * 4..i * 4 + 4], &actions[i..i + 1], &venv.next_obs[i * 4..i * 4 + 4], &venv.quantities[i * 2..i * 2 + 2]);
+            batch.push(
+                i,
+                venv.flags[i],
+                &obs[i * 4..i * 4 + 4],
+                &actions[i..i + 1],
+                &venv.next_obs[i * 4..i * 4 + 4],
+                &venv.quantities[i * 2..i * 2 + 2],
+            );
         }
     }
-    let a: Vec<Vec<f32>> = { let o = ir.evaluate(&batch).unwrap(); (0..o.len()).map(|i| [&[o.reward(i)][..], o.components(i)].concat()).collect() };
-    let b: Vec<Vec<f32>> = { let o = ia.evaluate(&batch).unwrap(); (0..o.len()).map(|i| [&[o.reward(i)][..], o.components(i)].concat()).collect() };
+    let a: Vec<Vec<f32>> = {
+        let o = ir.evaluate(&batch).unwrap();
+        (0..o.len()).map(|i| [&[o.reward(i)][..], o.components(i)].concat()).collect()
+    };
+    let b: Vec<Vec<f32>> = {
+        let o = ia.evaluate(&batch).unwrap();
+        (0..o.len()).map(|i| [&[o.reward(i)][..], o.components(i)].concat()).collect()
+    };
     assert_eq!(a.len(), 1600);
     for (x, y) in a.iter().zip(&b) {
         for (p, q) in x.iter().zip(y) {
@@ -372,7 +411,9 @@ fn assemblyscript_failures_are_typed_too() {
         Err(RewardError::Compile { diagnostics }) => assert!(diagnostics.iter().any(|d| d.line == Some(2)), "{diagnostics:?}"),
         other => panic!("{other:?}"),
     }
-    match run(Snippet::assemblyscript("import { f } from \"./host\";\nfunction compute_reward(t: Transition, c: Components): f32 { return 0; }\n")) {
+    match run(Snippet::assemblyscript(
+        "import { f } from \"./host\";\nfunction compute_reward(t: Transition, c: Components): f32 { return 0; }\n",
+    )) {
         Err(RewardError::Rejected { construct, line, .. }) => assert_eq!((construct.as_str(), line), ("import", 1)),
         other => panic!("{other:?}"),
     }
@@ -390,7 +431,14 @@ fn records_written_in_place_give_the_same_outputs_without_a_copy() {
         let actions: Vec<f32> = (0..4).map(|i| ((step + i) % 2) as f32).collect();
         venv.step(&actions);
         for i in 0..4 {
-            b.push(i, venv.flags[i], &obs[i * 4..i * 4 + 4], &actions[i..i + 1], &venv.next_obs[i * 4..i * 4 + 4], &venv.quantities[i * 2..i * 2 + 2]);
+            b.push(
+                i,
+                venv.flags[i],
+                &obs[i * 4..i * 4 + 4],
+                &actions[i..i + 1],
+                &venv.next_obs[i * 4..i * 4 + 4],
+                &venv.quantities[i * 2..i * 2 + 2],
+            );
         }
     }
     let mut copied = m.instantiate().unwrap();
@@ -413,7 +461,12 @@ fn records_written_in_place_give_the_same_outputs_without_a_copy() {
     let mut records = inst.input_mut(1).unwrap();
     records[6] = f32::NAN;
     assert!(records.evaluate().is_ok(), "a NaN observation the reward ignores is fine");
-    let nan_reward = compiler().compile(&Snippet::rust("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { t.obs.pole_angle() }\n"), &cartpole::DESCRIPTOR).unwrap();
+    let nan_reward = compiler()
+        .compile(
+            &Snippet::rust("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { t.obs.pole_angle() }\n"),
+            &cartpole::DESCRIPTOR,
+        )
+        .unwrap();
     let m2 = sandbox().load(&nan_reward, &cartpole::DESCRIPTOR).unwrap();
     let mut i2 = m2.instantiate().unwrap();
     let mut input = i2.input_mut(1).unwrap();

@@ -108,7 +108,6 @@ macro_rules! obs_fields {
     };
 }
 
-
 /// The observation: 27 named state values, then the 78 contact-wrench values.
 static OBSERVATION: [Field; 105] = {
     let state: [Field; 27] = obs_fields!("1", "2", "3", "4");
@@ -137,7 +136,19 @@ macro_rules! wrench_names {
 }
 
 const CONTACT_NAMES: [&str; 78] = wrench_names!(
-    "torso", "leg1_root", "leg1_thigh", "leg1_shin", "leg2_root", "leg2_thigh", "leg2_shin", "leg3_root", "leg3_thigh", "leg3_shin", "leg4_root", "leg4_thigh", "leg4_shin"
+    "torso",
+    "leg1_root",
+    "leg1_thigh",
+    "leg1_shin",
+    "leg2_root",
+    "leg2_thigh",
+    "leg2_shin",
+    "leg3_root",
+    "leg3_thigh",
+    "leg3_shin",
+    "leg4_root",
+    "leg4_thigh",
+    "leg4_shin"
 );
 
 static ACTIONS: [Field; 8] = [
@@ -200,7 +211,10 @@ pub static DESCRIPTOR: EnvDescriptor = EnvDescriptor {
     quantities: &QUANTITIES,
     max_episode_steps: MAX_STEPS,
     fitness: "the built-in return of the episode (healthy bonus + forward velocity - control and contact costs, summed)",
-    success: SuccessCriterion { description: "the episode's built-in return reaches 3000 (steady walking for the full 1000 steps)", fitness_threshold: 3000.0 },
+    success: SuccessCriterion {
+        description: "the episode's built-in return reaches 3000 (steady walking for the full 1000 steps)",
+        fitness_threshold: 3000.0,
+    },
     builtin_reward: "1 (while healthy) + x velocity - 0.5 * sum(a^2) - 5e-4 * sum(clip(contact wrench, -1, 1)^2)",
 };
 
@@ -255,7 +269,11 @@ impl Ant {
     }
 
     fn capsule(a: Vector, b: Vector) -> ColliderBuilder {
-        ColliderBuilder::capsule_from_endpoints(a, b, RADIUS).density(DENSITY).friction(1.0).collision_groups(InteractionGroups::new(Group::GROUP_2, Group::GROUP_1, InteractionTestMode::And))
+        ColliderBuilder::capsule_from_endpoints(a, b, RADIUS).density(DENSITY).friction(1.0).collision_groups(InteractionGroups::new(
+            Group::GROUP_2,
+            Group::GROUP_1,
+            InteractionTestMode::And,
+        ))
     }
 
     /// Builds the model in the pose `qpos` (x, y, z, quaternion w x y z, 8 joint angles in tree
@@ -267,7 +285,10 @@ impl Ant {
         self.world.integration_parameters.num_solver_iterations = SOLVER_ITERATIONS;
         let floor = self.world.insert_body(RigidBodyBuilder::fixed());
         // MuJoCo's floor is a 40 m plane; a slab 200 m across stands in for it.
-        let ground = ColliderBuilder::cuboid(100.0, 100.0, 0.5).translation(Vector::new(0.0, 0.0, -0.5)).friction(1.0).collision_groups(InteractionGroups::new(Group::GROUP_1, Group::ALL, InteractionTestMode::And));
+        let ground = ColliderBuilder::cuboid(100.0, 100.0, 0.5)
+            .translation(Vector::new(0.0, 0.0, -0.5))
+            .friction(1.0)
+            .collision_groups(InteractionGroups::new(Group::GROUP_1, Group::ALL, InteractionTestMode::And));
         self.floor = Some(self.world.insert_collider(ground, Some(floor)));
         self.body_of.clear();
         self.legs.clear();
@@ -275,7 +296,14 @@ impl Ant {
         let rot = glam_quat(qpos[3], qpos[4], qpos[5], qpos[6]);
         let pos = Vector::new(qpos[0], qpos[1], qpos[2]);
         let torso = self.world.insert_body(RigidBodyBuilder::dynamic().pose(Pose::from_parts(pos, rot)));
-        let c = self.world.insert_collider(ColliderBuilder::ball(TORSO_RADIUS).density(DENSITY).friction(1.0).collision_groups(InteractionGroups::new(Group::GROUP_2, Group::GROUP_1, InteractionTestMode::And)), Some(torso));
+        let c = self.world.insert_collider(
+            ColliderBuilder::ball(TORSO_RADIUS).density(DENSITY).friction(1.0).collision_groups(InteractionGroups::new(
+                Group::GROUP_2,
+                Group::GROUP_1,
+                InteractionTestMode::And,
+            )),
+            Some(torso),
+        );
         self.body_of.push((c, 0));
         for (k, ((dx, dy), (ax, ay), (lo, hi))) in LEGS.iter().enumerate() {
             let d = Vector::new(*dx, *dy, 0.0);
@@ -289,10 +317,22 @@ impl Ant {
             let ankle = self.world.insert_body(RigidBodyBuilder::dynamic().pose(Pose::from_parts(hip_pos + rot * (0.2 * d), rot)));
             let ac = self.world.insert_collider(Self::capsule(Vector::ZERO, 0.4 * d), Some(ankle));
             self.body_of.push((ac, 3 + 3 * k));
-            let motor = |b: RevoluteJointBuilder| b.motor_model(MotorModel::ForceBased).motor_velocity(0.0, MOTOR_DAMPING).motor_max_force(0.0).contacts_enabled(false);
-            let hip_joint = motor(RevoluteJointBuilder::new(Vector::Z).local_anchor1(0.2 * d).local_anchor2(Vector::ZERO).limits([-30f32.to_radians(), 30f32.to_radians()]));
+            let motor = |b: RevoluteJointBuilder| {
+                b.motor_model(MotorModel::ForceBased).motor_velocity(0.0, MOTOR_DAMPING).motor_max_force(0.0).contacts_enabled(false)
+            };
+            let hip_joint = motor(
+                RevoluteJointBuilder::new(Vector::Z)
+                    .local_anchor1(0.2 * d)
+                    .local_anchor2(Vector::ZERO)
+                    .limits([-30f32.to_radians(), 30f32.to_radians()]),
+            );
             let hj = self.world.insert_multibody_joint(torso, hip, hip_joint).expect("a tree");
-            let ankle_joint = motor(RevoluteJointBuilder::new(unit(*ax, *ay, 0.0)).local_anchor1(0.2 * d).local_anchor2(Vector::ZERO).limits([lo.to_radians(), hi.to_radians()]));
+            let ankle_joint = motor(
+                RevoluteJointBuilder::new(unit(*ax, *ay, 0.0))
+                    .local_anchor1(0.2 * d)
+                    .local_anchor2(Vector::ZERO)
+                    .limits([lo.to_radians(), hi.to_radians()]),
+            );
             let aj = self.world.insert_multibody_joint(hip, ankle, ankle_joint).expect("a tree");
             self.legs.push(Leg { hip_body: hip, ankle_body: ankle, joints: [hj, aj] });
         }
@@ -370,7 +410,8 @@ impl Ant {
             let sign = if pair.collider1 == *c { -1.0 } else { 1.0 };
             let force = pair.total_impulse() * (sign / self.world.integration_parameters.dt);
             let pose1 = *self.world.colliders[pair.collider1].position();
-            let points: Vec<Vector> = pair.manifolds().iter().flat_map(|m| m.points.iter().map(move |p| pose1.transform_point(p.local_p1))).collect();
+            let points: Vec<Vector> =
+                pair.manifolds().iter().flat_map(|m| m.points.iter().map(move |p| pose1.transform_point(p.local_p1))).collect();
             let body = self.world.colliders[*c].parent().expect("attached");
             let com = self.world.bodies[body].center_of_mass();
             let at = if points.is_empty() { com } else { points.iter().copied().sum::<Vector>() / points.len() as f32 };

@@ -250,7 +250,13 @@ impl BipedalWalker {
         for i in 0..TERRAIN_LENGTH {
             self.terrain_x.push(i as f32 * TERRAIN_STEP);
             if !oneshot {
-                let sign = if TERRAIN_HEIGHT > y { 1.0 } else if TERRAIN_HEIGHT < y { -1.0 } else { 0.0 };
+                let sign = if TERRAIN_HEIGHT > y {
+                    1.0
+                } else if TERRAIN_HEIGHT < y {
+                    -1.0
+                } else {
+                    0.0
+                };
                 velocity = 0.8 * velocity + 0.01 * sign;
                 if i > TERRAIN_STARTPAD {
                     velocity += self.rng.random_range(-1.0f32..1.0) / SCALE;
@@ -277,9 +283,11 @@ impl BipedalWalker {
         self.generate_terrain();
         let ground = self.world.insert_body(RigidBodyBuilder::fixed());
         let points: Vec<Vector> = self.terrain().map(|(x, y)| Vector::new(x, y)).collect();
-        let terrain = ColliderBuilder::polyline(points, None)
-            .friction(FRICTION)
-            .collision_groups(InteractionGroups::new(Group::GROUP_1, Group::ALL, InteractionTestMode::And));
+        let terrain = ColliderBuilder::polyline(points, None).friction(FRICTION).collision_groups(InteractionGroups::new(
+            Group::GROUP_1,
+            Group::ALL,
+            InteractionTestMode::And,
+        ));
         self.terrain = Some(self.world.insert_collider(terrain, Some(ground)));
 
         let walker_groups = InteractionGroups::new(Group::GROUP_2, Group::GROUP_1, InteractionTestMode::And);
@@ -517,7 +525,8 @@ impl Env for BipedalWalker {
             f.rect(t.x, t.y, w, LEG_H, a, shade);
         }
         let (s, c) = r.sin_cos();
-        let poly: Vec<(f32, f32)> = HULL_POLY.iter().map(|(x, y)| (x / SCALE, y / SCALE)).map(|(x, y)| (p.x + x * c - y * s, p.y + x * s + y * c)).collect();
+        let poly: Vec<(f32, f32)> =
+            HULL_POLY.iter().map(|(x, y)| (x / SCALE, y / SCALE)).map(|(x, y)| (p.x + x * c - y * s, p.y + x * s + y * c)).collect();
         f.polygon(&poly, [127, 51, 229]);
     }
 }
@@ -621,7 +630,10 @@ mod tests {
             w.integration_parameters.dt = 1.0 / FPS / PHYSICS_STEPS as f32;
             w.integration_parameters.num_solver_iterations = SOLVER_ITERATIONS;
             let (h, _) = w.insert(RigidBodyBuilder::fixed(), ColliderBuilder::cuboid(0.5, 0.1));
-            let (l, _) = w.insert(RigidBodyBuilder::dynamic().translation(Vector::new(0.0, -LEG_H / 2.0)), ColliderBuilder::cuboid(LEG_W / 2.0, LEG_H / 2.0).density(1.0));
+            let (l, _) = w.insert(
+                RigidBodyBuilder::dynamic().translation(Vector::new(0.0, -LEG_H / 2.0)),
+                ColliderBuilder::cuboid(LEG_W / 2.0, LEG_H / 2.0).density(1.0),
+            );
             let j = RevoluteJointBuilder::new()
                 .local_anchor1(Vector::new(0.0, 0.0))
                 .local_anchor2(Vector::new(0.0, LEG_H / 2.0))

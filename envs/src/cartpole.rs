@@ -8,8 +8,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::descriptor::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
-use crate::render::Frame;
 use crate::env::{Env, StepOutcome};
+use crate::render::Frame;
 
 const GRAVITY: f64 = 9.8;
 const MASS_CART: f64 = 1.0;
@@ -38,7 +38,13 @@ pub static DESCRIPTOR: EnvDescriptor = EnvDescriptor {
     observation: &[
         Field::bounded("cart_position", "cart position on the track, 0 = centre; the episode ends beyond +-2.4", "m", -4.8, 4.8),
         Field::unbounded("cart_velocity", "cart velocity, positive to the right", "m/s"),
-        Field::bounded("pole_angle", "pole angle from vertical, positive = leaning right; the episode ends beyond +-0.2095", "rad", -0.418, 0.418),
+        Field::bounded(
+            "pole_angle",
+            "pole angle from vertical, positive = leaning right; the episode ends beyond +-0.2095",
+            "rad",
+            -0.418,
+            0.418,
+        ),
         Field::unbounded("pole_angular_velocity", "pole angular velocity, positive = rotating right", "rad/s"),
     ],
     action: ActionSpace::Discrete { n: 2, meanings: &["push cart to the left", "push cart to the right"] },
@@ -121,8 +127,8 @@ impl Env for CartPole {
         let force = if action[0] >= 0.5 { FORCE_MAG } else { -FORCE_MAG };
         let (sin_theta, cos_theta) = (theta.sin(), theta.cos());
         let temp = (force + POLE_MASS_LENGTH * (theta_dot * theta_dot) * sin_theta) / TOTAL_MASS;
-        let theta_acc = (GRAVITY * sin_theta - cos_theta * temp)
-            / (LENGTH * (4.0 / 3.0 - MASS_POLE * (cos_theta * cos_theta) / TOTAL_MASS));
+        let theta_acc =
+            (GRAVITY * sin_theta - cos_theta * temp) / (LENGTH * (4.0 / 3.0 - MASS_POLE * (cos_theta * cos_theta) / TOTAL_MASS));
         let x_acc = temp - POLE_MASS_LENGTH * theta_acc * cos_theta / TOTAL_MASS;
         self.state = [x + TAU * x_dot, x_dot + TAU * x_acc, theta + TAU * theta_dot, theta_dot + TAU * theta_acc];
 

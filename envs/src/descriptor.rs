@@ -23,13 +23,7 @@ pub struct Field {
 
 impl Field {
     /// A field with a documented range.
-    pub const fn bounded(
-        name: &'static str,
-        meaning: &'static str,
-        unit: &'static str,
-        low: f64,
-        high: f64,
-    ) -> Self {
+    pub const fn bounded(name: &'static str, meaning: &'static str, unit: &'static str, low: f64, high: f64) -> Self {
         Field { name, meaning, unit, range: Some((low, high)) }
     }
 
@@ -130,13 +124,7 @@ impl EnvDescriptor {
             ActionSpace::Discrete { n, .. } => format!("discrete{n}"),
             ActionSpace::Continuous { dims } => format!("box[{}]", names(dims)),
         };
-        format!(
-            "{}|obs[{}]|act:{}|q[{}]",
-            self.id,
-            names(self.observation),
-            action,
-            names(self.quantities)
-        )
+        format!("{}|obs[{}]|act:{}|q[{}]", self.id, names(self.observation), action, names(self.quantities))
     }
 
     /// Every accessor name the guest SDK generates for this env, with its kind; used to check

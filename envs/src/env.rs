@@ -126,7 +126,10 @@ impl VecEnv {
         let (od, ad, qd) = (d.obs_dim(), d.action_dim(), d.quantity_dim());
         assert_eq!(actions.len(), self.envs.len() * ad, "one action per env");
         self.finished.clear();
-        let one = |(((((env, start), act), next), q), obs): (((((&mut Box<dyn Env>, &mut bool), &[f32]), &mut [f32]), &mut [f32]), &mut [f32])| {
+        let one = |(((((env, start), act), next), q), obs): (
+            ((((&mut Box<dyn Env>, &mut bool), &[f32]), &mut [f32]), &mut [f32]),
+            &mut [f32],
+        )| {
             let out = env.step(act, next, q);
             let flags = TransitionFlags { episode_start: *start, terminated: out.terminated, truncated: out.truncated && !out.terminated };
             let done = out.terminated || out.truncated;
@@ -152,9 +155,11 @@ impl VecEnv {
                 .collect(),
             Some(pool) => {
                 use rayon::prelude::*;
-                let (envs, starts, next_obs, quantities, obs) = (&mut self.envs, &mut self.starts, &mut self.next_obs, &mut self.quantities, &mut self.obs);
+                let (envs, starts, next_obs, quantities, obs) =
+                    (&mut self.envs, &mut self.starts, &mut self.next_obs, &mut self.quantities, &mut self.obs);
                 let n = envs.len();
-                let mut qs: Vec<&mut [f32]> = if qd == 0 { (0..n).map(|_| &mut [][..]).collect() } else { quantities.chunks_mut(qd).collect() };
+                let mut qs: Vec<&mut [f32]> =
+                    if qd == 0 { (0..n).map(|_| &mut [][..]).collect() } else { quantities.chunks_mut(qd).collect() };
                 pool.install(|| {
                     envs.par_iter_mut()
                         .zip(starts.par_iter_mut())

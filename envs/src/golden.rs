@@ -125,9 +125,7 @@ fn floats(v: &Value, what: &str) -> Result<Vec<f64>, ReplayError> {
 }
 
 fn float4(v: &Value, what: &str) -> Result<[f64; 4], ReplayError> {
-    floats(v, what)?
-        .try_into()
-        .map_err(|_| ReplayError::Malformed(format!("`{what}` must hold 4 numbers")))
+    floats(v, what)?.try_into().map_err(|_| ReplayError::Malformed(format!("`{what}` must hold 4 numbers")))
 }
 
 /// Replays a golden trajectory given as JSON text.
@@ -163,9 +161,7 @@ fn replay_cartpole(doc: &Value) -> Result<ReplayReport, ReplayError> {
                 obs: floats(get(s, "obs")?, "obs")?,
                 state: float4(get(s, "state")?, "state")?,
                 reward: get(s, "reward")?.as_f64().ok_or_else(|| ReplayError::Malformed(format!("steps[{i}].reward")))?,
-                terminated: get(s, "terminated")?
-                    .as_bool()
-                    .ok_or_else(|| ReplayError::Malformed(format!("steps[{i}].terminated")))?,
+                terminated: get(s, "terminated")?.as_bool().ok_or_else(|| ReplayError::Malformed(format!("steps[{i}].terminated")))?,
             })
         })
         .collect::<Result<Vec<_>, ReplayError>>()?;
@@ -214,8 +210,7 @@ fn replay_cartpole(doc: &Value) -> Result<ReplayReport, ReplayError> {
         prev = s.state;
     }
 
-    let fields: Vec<FieldDeviation> =
-        [state_t, obs_t, reward_t, ol_state_t].into_iter().map(Tracker::finish).collect();
+    let fields: Vec<FieldDeviation> = [state_t, obs_t, reward_t, ol_state_t].into_iter().map(Tracker::finish).collect();
     let ok = fields.iter().all(|f| !f.checked || f.within) && !mismatches.iter().any(|m| m.check == "step");
     Ok(ReplayReport {
         reference_env: "CartPole-v1".into(),
@@ -318,5 +313,12 @@ fn replay_spacemining(doc: &Value) -> Result<ReplayReport, ReplayError> {
     }
     let fields: Vec<FieldDeviation> = std::iter::once(initial_t).chain(trackers).map(Tracker::finish).collect();
     let ok = fields.iter().all(|f| !f.checked || f.within) && mismatches.is_empty();
-    Ok(ReplayReport { reference_env: "SpaceMining".into(), env: "spacemining".into(), steps: steps.len(), fields, branch_mismatches: mismatches, ok })
+    Ok(ReplayReport {
+        reference_env: "SpaceMining".into(),
+        env: "spacemining".into(),
+        steps: steps.len(),
+        fields,
+        branch_mismatches: mismatches,
+        ok,
+    })
 }

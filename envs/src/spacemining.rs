@@ -14,8 +14,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::descriptor::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
-use crate::render::Frame;
 use crate::env::{Env, StepOutcome};
+use crate::render::Frame;
 
 const MAX_STEPS: u32 = 2000;
 const GRID: f64 = 80.0;
@@ -157,7 +157,13 @@ pub static DESCRIPTOR: EnvDescriptor = EnvDescriptor {
         Field::bounded("energy_depleted", "1 if energy ran out this step (the episode ends)", "flag", 0.0, 1.0),
         Field::bounded("tried_depleted_asteroid", "1 if the robot tried to mine an asteroid with no ore left", "flag", 0.0, 1.0),
         Field::bounded("distance_to_mothership", "distance from the robot to the mothership", "m", 0.0, 100.0),
-        Field::bounded("distance_to_nearest_asteroid", "distance to the nearest visible asteroid with ore; 15 when none is visible", "m", 0.0, 15.0),
+        Field::bounded(
+            "distance_to_nearest_asteroid",
+            "distance to the nearest visible asteroid with ore; 15 when none is visible",
+            "m",
+            0.0,
+            15.0,
+        ),
         Field::bounded("energy_level", "energy after this step", "units", 0.0, 150.0),
         Field::bounded("inventory_level", "ore carried after this step", "units", 0.0, 100.0),
         Field::bounded("collision_count", "obstacle collisions so far in the episode", "count", 0.0, 8.0),
@@ -170,7 +176,10 @@ pub static DESCRIPTOR: EnvDescriptor = EnvDescriptor {
     max_episode_steps: MAX_STEPS,
     fitness: "the reference fitness score at the end of the episode: rewards ore carried, energy, \
               depletion of the asteroids, closeness to ore and home, and time survived",
-    success: SuccessCriterion { description: "the episode ends with a fitness score of at least 3000 (a strong policy reaches about 3000)", fitness_threshold: 3000.0 },
+    success: SuccessCriterion {
+        description: "the episode ends with a fitness score of at least 3000 (a strong policy reaches about 3000)",
+        fitness_threshold: 3000.0,
+    },
     builtin_reward: "50 per mining step + 100 per delivery - 20 per obstacle hit - 10 per boundary hit - 0.1 * (energy - 10) + 0.01",
 };
 
@@ -332,7 +341,10 @@ impl SpaceMining {
         let carrying = if s.inventory > 0.0 { 1.0 } else { 0.0 };
         let steps = f64::from(self.steps);
         let rate = if self.steps > 0 { 1000.0 * depletion / steps.max(1.0) } else { 0.0 };
-        50.0 * s.inventory + 300.0 * s.energy / 100.0 + 200.0 * depletion + 100.0 * nearest * (1.0 - depletion)
+        50.0 * s.inventory
+            + 300.0 * s.energy / 100.0
+            + 200.0 * depletion
+            + 100.0 * nearest * (1.0 - depletion)
             + 100.0 * home * carrying
             + 500.0 * depletion
             + rate
@@ -384,7 +396,16 @@ impl Env for SpaceMining {
         let m = r.random_range(4..=7);
         let obstacles: Vec<[f64; 2]> = (0..m).map(|_| [r.random_range(20.0..60.0), r.random_range(20.0..60.0)]).collect();
         let obstacle_velocities: Vec<[f64; 2]> = (0..m).map(|_| [r.random_range(-0.2..0.2), r.random_range(-0.2..0.2)]).collect();
-        self.set_state(State { position, velocity: [0.0; 2], energy: FULL_ENERGY, inventory: 0.0, asteroids, resources, obstacles, obstacle_velocities });
+        self.set_state(State {
+            position,
+            velocity: [0.0; 2],
+            energy: FULL_ENERGY,
+            inventory: 0.0,
+            asteroids,
+            resources,
+            obstacles,
+            obstacle_velocities,
+        });
         self.observe(obs);
     }
 
@@ -509,7 +530,8 @@ impl Env for SpaceMining {
             terminated = true;
         }
         let b = |v: bool| if v { 1.0 } else { 0.0 };
-        let reward = 50.0 * b(info.mining_success) + 100.0 * b(info.delivery_success) - 20.0 * f64::from(info.obstacle_collisions)
+        let reward = 50.0 * b(info.mining_success) + 100.0 * b(info.delivery_success)
+            - 20.0 * f64::from(info.obstacle_collisions)
             - 10.0 * b(info.boundary_collision)
             - 0.1 * (s.energy - 10.0)
             + 0.01;

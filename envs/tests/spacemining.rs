@@ -4,7 +4,9 @@ use dycot_envs::spacemining::SpaceMining;
 use dycot_envs::{golden, Env};
 
 fn golden_file(name: &str) -> String {
-    let dir = std::env::var_os("DYCOT_SHARED").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets it")).join("../../shared"));
+    let dir = std::env::var_os("DYCOT_SHARED")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets it")).join("../../shared"));
     std::fs::read_to_string(dir.join("golden").join(name)).unwrap()
 }
 
@@ -63,12 +65,31 @@ fn seeded_episodes_are_deterministic_and_end() {
 
 #[test]
 fn every_descriptor_names_valid_unique_accessors() {
-    const RESERVED: &[&str] = &["obs", "next", "action", "env_index", "episode_start", "terminated", "truncated", "done", "quantities", "get", "values", "new", "index"];
+    const RESERVED: &[&str] = &[
+        "obs",
+        "next",
+        "action",
+        "env_index",
+        "episode_start",
+        "terminated",
+        "truncated",
+        "done",
+        "quantities",
+        "get",
+        "values",
+        "new",
+        "index",
+    ];
     for d in dycot_envs::all() {
         let names = d.accessor_names();
         let mut seen = std::collections::HashSet::new();
         for n in &names {
-            assert!(n.chars().next().unwrap().is_ascii_lowercase() && n.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_'), "{}: {n}", d.id);
+            assert!(
+                n.chars().next().unwrap().is_ascii_lowercase()
+                    && n.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_'),
+                "{}: {n}",
+                d.id
+            );
             assert!(seen.insert(*n), "{}: duplicate accessor {n}", d.id);
             assert!(!RESERVED.contains(n), "{}: {n} is reserved", d.id);
         }

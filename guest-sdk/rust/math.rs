@@ -49,14 +49,38 @@ pub trait GuestMath: Sized {
 
 /// 2^(j/32) for j = 0..32, correctly rounded f64 bit patterns.
 pub const EXP2_J_32: [u64; 32] = [
-    0x3ff0000000000000, 0x3ff059b0d3158574, 0x3ff0b5586cf9890f, 0x3ff11301d0125b51,
-    0x3ff172b83c7d517b, 0x3ff1d4873168b9aa, 0x3ff2387a6e756238, 0x3ff29e9df51fdee1,
-    0x3ff306fe0a31b715, 0x3ff371a7373aa9cb, 0x3ff3dea64c123422, 0x3ff44e086061892d,
-    0x3ff4bfdad5362a27, 0x3ff5342b569d4f82, 0x3ff5ab07dd485429, 0x3ff6247eb03a5585,
-    0x3ff6a09e667f3bcd, 0x3ff71f75e8ec5f74, 0x3ff7a11473eb0187, 0x3ff82589994cce13,
-    0x3ff8ace5422aa0db, 0x3ff93737b0cdc5e5, 0x3ff9c49182a3f090, 0x3ffa5503b23e255d,
-    0x3ffae89f995ad3ad, 0x3ffb7f76f2fb5e47, 0x3ffc199bdd85529c, 0x3ffcb720dcef9069,
-    0x3ffd5818dcfba487, 0x3ffdfc97337b9b5f, 0x3ffea4afa2a490da, 0x3fff50765b6e4540,
+    0x3ff0000000000000,
+    0x3ff059b0d3158574,
+    0x3ff0b5586cf9890f,
+    0x3ff11301d0125b51,
+    0x3ff172b83c7d517b,
+    0x3ff1d4873168b9aa,
+    0x3ff2387a6e756238,
+    0x3ff29e9df51fdee1,
+    0x3ff306fe0a31b715,
+    0x3ff371a7373aa9cb,
+    0x3ff3dea64c123422,
+    0x3ff44e086061892d,
+    0x3ff4bfdad5362a27,
+    0x3ff5342b569d4f82,
+    0x3ff5ab07dd485429,
+    0x3ff6247eb03a5585,
+    0x3ff6a09e667f3bcd,
+    0x3ff71f75e8ec5f74,
+    0x3ff7a11473eb0187,
+    0x3ff82589994cce13,
+    0x3ff8ace5422aa0db,
+    0x3ff93737b0cdc5e5,
+    0x3ff9c49182a3f090,
+    0x3ffa5503b23e255d,
+    0x3ffae89f995ad3ad,
+    0x3ffb7f76f2fb5e47,
+    0x3ffc199bdd85529c,
+    0x3ffcb720dcef9069,
+    0x3ffd5818dcfba487,
+    0x3ffdfc97337b9b5f,
+    0x3ffea4afa2a490da,
+    0x3fff50765b6e4540,
 ];
 
 /// e^x in f64 as `(scale, q)` with e^x = scale·(1 + q), for x in [−110, 100] (NaN propagates):
@@ -80,7 +104,13 @@ fn guest_exp_parts(x: f64) -> (f64, f64) {
 /// the result rounds to inf, 0 or −1 in f32 all the same.
 #[inline(always)]
 fn guest_exp_arg(x: f32) -> f64 {
-    if x > 100.0 { 100.0 } else if x < -110.0 { -110.0 } else { x as f64 }
+    if x > 100.0 {
+        100.0
+    } else if x < -110.0 {
+        -110.0
+    } else {
+        x as f64
+    }
 }
 
 impl GuestMath for f32 {

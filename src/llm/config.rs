@@ -150,9 +150,14 @@ impl LlmConfig {
                 Backend::Embedded(super::embedded::Embedded::load(&path, self.threads)?)
             }
             BackendKind::Ollama => Backend::Ollama(ollama::Ollama::new(self.url.as_deref().unwrap_or(ollama::DEFAULT_URL), timeout)?),
-            BackendKind::Openai => Backend::OpenAi(openai::OpenAi::new(self.url.as_deref().unwrap_or("http://127.0.0.1:8080"), self.api_key.clone(), timeout)?),
+            BackendKind::Openai => {
+                Backend::OpenAi(openai::OpenAi::new(self.url.as_deref().unwrap_or("http://127.0.0.1:8080"), self.api_key.clone(), timeout)?)
+            }
             BackendKind::Replay => {
-                let path = self.replay.as_ref().ok_or_else(|| LlmError::Config { detail: "the replay backend needs a transcript (llm.replay or --replay)".into() })?;
+                let path = self
+                    .replay
+                    .as_ref()
+                    .ok_or_else(|| LlmError::Config { detail: "the replay backend needs a transcript (llm.replay or --replay)".into() })?;
                 Backend::Replay(replay::Replay::from_file(path)?)
             }
         };
@@ -166,7 +171,8 @@ mod tests {
 
     #[test]
     fn toml_config_overrides_defaults_and_refuses_unknown_keys() {
-        let c = LlmConfig::from_toml("backend = \"ollama\"\nurl = \"http://10.0.0.5:11434\"\n[pools]\ncode = [\"qwen2.5-coder:14b\"]\n").unwrap();
+        let c = LlmConfig::from_toml("backend = \"ollama\"\nurl = \"http://10.0.0.5:11434\"\n[pools]\ncode = [\"qwen2.5-coder:14b\"]\n")
+            .unwrap();
         assert_eq!(c.backend, BackendKind::Ollama);
         assert_eq!(c.pools.code, ["qwen2.5-coder:14b"]);
         assert_eq!(c.pools.think, Pools::default().think, "unset pools keep the Table 1 defaults");

@@ -17,9 +17,9 @@ pub fn default_model_path() -> PathBuf {
     if let Some(p) = std::env::var_os("DYCOT_MODEL") {
         return PathBuf::from(p);
     }
-    let base = std::env::var_os("DYCOT_CACHE_DIR").map(PathBuf::from).unwrap_or_else(|| {
-        std::env::var_os("HOME").map(PathBuf::from).unwrap_or_else(std::env::temp_dir).join(".cache/dycot")
-    });
+    let base = std::env::var_os("DYCOT_CACHE_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| std::env::var_os("HOME").map(PathBuf::from).unwrap_or_else(std::env::temp_dir).join(".cache/dycot"));
     base.join("models").join(DEFAULT_MODEL_FILE)
 }
 
@@ -71,10 +71,18 @@ impl Embedded {
             model.generate(&prompt, &sampling)
         })
         .await
-        .map_err(|e| LlmError::BadOutput { backend: "embedded".into(), model: name.clone(), detail: format!("generation thread failed: {e}") })?
+        .map_err(|e| LlmError::BadOutput {
+            backend: "embedded".into(),
+            model: name.clone(),
+            detail: format!("generation thread failed: {e}"),
+        })?
         .map_err(|e| err(&name, e))?;
         if generation.truncated && req.json_schema.is_some() {
-            return Err(LlmError::BadOutput { backend: "embedded".into(), model: name, detail: format!("output truncated at {} tokens", req.max_tokens) });
+            return Err(LlmError::BadOutput {
+                backend: "embedded".into(),
+                model: name,
+                detail: format!("output truncated at {} tokens", req.max_tokens),
+            });
         }
         Ok(Response {
             text: generation.text,

@@ -411,7 +411,11 @@ pub(crate) fn transport_error(backend: &str, url: &str, model: &str, timeout: Du
     } else if e.is_connect() {
         LlmError::Connect { backend: backend.into(), url: url.into(), detail: root_cause(&e), hint: hint.into() }
     } else if e.is_decode() || e.is_body() {
-        LlmError::BadOutput { backend: backend.into(), model: model.into(), detail: format!("could not read the response body: {}", root_cause(&e)) }
+        LlmError::BadOutput {
+            backend: backend.into(),
+            model: model.into(),
+            detail: format!("could not read the response body: {}", root_cause(&e)),
+        }
     } else {
         LlmError::Connect { backend: backend.into(), url: url.into(), detail: root_cause(&e), hint: hint.into() }
     }

@@ -21,10 +21,8 @@ pub struct Ollama {
 impl Ollama {
     /// A client for the server at `url` (no trailing slash needed) with a per-request timeout.
     pub fn new(url: &str, timeout: Duration) -> Result<Self, LlmError> {
-        let http = reqwest::Client::builder()
-            .timeout(timeout)
-            .build()
-            .map_err(|e| LlmError::Config { detail: format!("HTTP client: {e}") })?;
+        let http =
+            reqwest::Client::builder().timeout(timeout).build().map_err(|e| LlmError::Config { detail: format!("HTTP client: {e}") })?;
         Ok(Ollama { url: url.trim_end_matches('/').to_string(), http, timeout })
     }
 
@@ -70,7 +68,13 @@ impl Ollama {
             });
         }
         if status >= 400 {
-            return Err(LlmError::Http { backend: "ollama".into(), model: req.model.clone(), url: self.url.clone(), status, body: text.chars().take(300).collect() });
+            return Err(LlmError::Http {
+                backend: "ollama".into(),
+                model: req.model.clone(),
+                url: self.url.clone(),
+                status,
+                body: text.chars().take(300).collect(),
+            });
         }
         let bad = |detail: String| LlmError::BadOutput { backend: "ollama".into(), model: req.model.clone(), detail };
         let v: Value = serde_json::from_str(&text).map_err(|e| bad(format!("response is not JSON ({e})")))?;

@@ -28,10 +28,8 @@ impl OpenAi {
     /// A client for `url` (e.g. `http://127.0.0.1:8080`; `/v1` is appended). `api_key`
     /// defaults to `$OPENAI_API_KEY`.
     pub fn new(url: &str, api_key: Option<String>, timeout: Duration) -> Result<Self, LlmError> {
-        let http = reqwest::Client::builder()
-            .timeout(timeout)
-            .build()
-            .map_err(|e| LlmError::Config { detail: format!("HTTP client: {e}") })?;
+        let http =
+            reqwest::Client::builder().timeout(timeout).build().map_err(|e| LlmError::Config { detail: format!("HTTP client: {e}") })?;
         let api_key = api_key.or_else(|| std::env::var("OPENAI_API_KEY").ok()).filter(|k| !k.is_empty());
         let url = url.trim_end_matches('/').trim_end_matches("/v1").to_string();
         Ok(OpenAi { url, http, timeout, api_key })
@@ -86,7 +84,11 @@ impl OpenAi {
             });
         }
         if status >= 400 {
-            let body = if status == 401 { "unauthorized: set OPENAI_API_KEY or llm.api_key".to_string() } else { text.chars().take(300).collect() };
+            let body = if status == 401 {
+                "unauthorized: set OPENAI_API_KEY or llm.api_key".to_string()
+            } else {
+                text.chars().take(300).collect()
+            };
             return Err(LlmError::Http { backend: "openai".into(), model: req.model.clone(), url: self.url.clone(), status, body });
         }
         let bad = |detail: String| LlmError::BadOutput { backend: "openai".into(), model: req.model.clone(), detail };

@@ -57,8 +57,11 @@ impl Replay {
                 }
             })
             .ok_or_else(|| LlmError::Replay {
-            detail: format!("no recorded answer left for role {:?}, stage `{}` (iteration {:?}, candidate {:?})", req.role, req.tag.stage, req.tag.iteration, req.tag.candidate),
-        })?;
+                detail: format!(
+                    "no recorded answer left for role {:?}, stage `{}` (iteration {:?}, candidate {:?})",
+                    req.role, req.tag.stage, req.tag.iteration, req.tag.candidate
+                ),
+            })?;
         Ok(Response {
             text: e.response.unwrap_or_default(),
             prompt_tokens: e.prompt_tokens,

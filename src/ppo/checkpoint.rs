@@ -154,7 +154,8 @@ pub fn from_bytes(bytes: &[u8]) -> Result<TrainedPolicy, CheckpointError> {
             count: tensor_f64(&st, &format!("{name}.count"), 1)?[0],
         }))
     };
-    let norm = Normalizer { obs: stats("obs_rms", config.normalize_obs, env.obs_dim())?, ret: stats("ret_rms", config.normalize_reward, 1)? };
+    let norm =
+        Normalizer { obs: stats("obs_rms", config.normalize_obs, env.obs_dim())?, ret: stats("ret_rms", config.normalize_reward, 1)? };
     let model = ActorCritic { pi, vf, log_std, head };
     let mut finite = true;
     super::nn::Params::visit(&model, &mut |s| finite &= s.iter().all(|v| v.is_finite()));

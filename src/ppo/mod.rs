@@ -141,7 +141,10 @@ impl PpoConfig {
         }
         match self.n_envs.checked_mul(self.n_steps) {
             Some(t) if t <= MAX_ROLLOUT => {}
-            _ => bad.push(format!("a rollout of n_envs × n_steps = {} × {} transitions is over the limit of {MAX_ROLLOUT}", self.n_envs, self.n_steps)),
+            _ => bad.push(format!(
+                "a rollout of n_envs × n_steps = {} × {} transitions is over the limit of {MAX_ROLLOUT}",
+                self.n_envs, self.n_steps
+            )),
         }
         if let Some(w) = self.hidden.iter().find(|w| **w > MAX_HIDDEN) {
             bad.push(format!("hidden widths must be at most {MAX_HIDDEN}, got {w}"));
@@ -321,7 +324,12 @@ pub fn head_for(d: &EnvDescriptor) -> ActionHead {
 }
 
 /// Trains PPO on env `env` with `reward`, returning the report and the final policy.
-pub fn train(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &PpoConfig, progress: Progress<'_>) -> Result<(TrainReport, TrainedPolicy), String> {
+pub fn train(
+    env: &'static EnvDescriptor,
+    reward: &RewardSource,
+    cfg: &PpoConfig,
+    progress: Progress<'_>,
+) -> Result<(TrainReport, TrainedPolicy), String> {
     cfg.validate()?;
     let make = || dycot_envs::make(env.id).expect("descriptor belongs to an env");
     let start = Instant::now();
@@ -331,10 +339,8 @@ pub fn train(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &PpoConfig
     let mut model = ActorCritic::new(od, head_for(env), &cfg.hidden, &mut rng);
     let mut params = flatten(&model);
     let mut adam = Adam::new(params.len(), 1e-5);
-    let mut norm = Normalizer {
-        obs: cfg.normalize_obs.then(|| RunningMeanStd::new(od)),
-        ret: cfg.normalize_reward.then(|| RunningMeanStd::new(1)),
-    };
+    let mut norm =
+        Normalizer { obs: cfg.normalize_obs.then(|| RunningMeanStd::new(od)), ret: cfg.normalize_reward.then(|| RunningMeanStd::new(1)) };
     let coefs = LossCoefs {
         clip_range: cfg.clip_range,
         clip_range_vf: cfg.clip_range_vf,
@@ -425,7 +431,15 @@ pub fn train(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &PpoConfig
                     // Records go straight into guest memory: no batch copy per step.
                     let evaluated = inst.input_mut(n).and_then(|mut input| {
                         for (i, record) in input.chunks_exact_mut(layout.stride()).enumerate() {
-                            layout.write_record(record, i, venv.flags[i], &prev_obs[i * od..(i + 1) * od], &env_actions[i * ad..(i + 1) * ad], &venv.next_obs[i * od..(i + 1) * od], &venv.quantities[i * qd..(i + 1) * qd]);
+                            layout.write_record(
+                                record,
+                                i,
+                                venv.flags[i],
+                                &prev_obs[i * od..(i + 1) * od],
+                                &env_actions[i * ad..(i + 1) * ad],
+                                &venv.next_obs[i * od..(i + 1) * od],
+                                &venv.quantities[i * qd..(i + 1) * qd],
+                            );
                         }
                         input.evaluate()
                     });
@@ -474,7 +488,18 @@ pub fn train(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &PpoConfig
 
             // The last checkpoint is taken after the final update (below), on the saved policy.
             if global_step >= next_eval && global_step < cfg.total_timesteps {
-                let point = evaluate_point(env, &model, &norm, cfg, global_step, start, &mut finished_returns, &component_names, &mut comp_sums, &mut comp_count);
+                let point = evaluate_point(
+                    env,
+                    &model,
+                    &norm,
+                    cfg,
+                    global_step,
+                    start,
+                    &mut finished_returns,
+                    &component_names,
+                    &mut comp_sums,
+                    &mut comp_count,
+                );
                 if report.steps_to_threshold.is_none() && point.fitness_mean >= env.success.fitness_threshold {
                     report.steps_to_threshold = Some(global_step);
                 }
@@ -489,7 +514,15 @@ pub fn train(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &PpoConfig
             }
             if global_step >= cfg.total_timesteps && t + 1 < t_max {
                 // The budget ends mid-rollout: train on what was collected.
-                truncate_rollout(t + 1, n, od, ad, &mut [&mut obs_buf], &mut act_buf, &mut [&mut logp_buf, &mut val_buf, &mut rew_buf, &mut start_buf, &mut adv_buf, &mut ret_buf]);
+                truncate_rollout(
+                    t + 1,
+                    n,
+                    od,
+                    ad,
+                    &mut [&mut obs_buf],
+                    &mut act_buf,
+                    &mut [&mut logp_buf, &mut val_buf, &mut rew_buf, &mut start_buf, &mut adv_buf, &mut ret_buf],
+                );
                 break;
             }
         }
@@ -539,7 +572,18 @@ pub fn train(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &PpoConfig
     }
 
     // The final checkpoint evaluates the policy after its last update, the one that is saved.
-    let point = evaluate_point(env, &model, &norm, cfg, global_step, start, &mut finished_returns, &component_names, &mut comp_sums, &mut comp_count);
+    let point = evaluate_point(
+        env,
+        &model,
+        &norm,
+        cfg,
+        global_step,
+        start,
+        &mut finished_returns,
+        &component_names,
+        &mut comp_sums,
+        &mut comp_count,
+    );
     if report.steps_to_threshold.is_none() && point.fitness_mean >= env.success.fitness_threshold {
         report.steps_to_threshold = Some(global_step);
     }
@@ -561,7 +605,17 @@ pub fn train(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &PpoConfig
 }
 
 #[allow(clippy::too_many_arguments)]
-fn minibatch(idx: &[usize], od: usize, ad: usize, obs: &[f32], act: &[f32], logp: &[f32], val: &[f32], adv: &[f32], ret: &[f32]) -> MiniBatch {
+fn minibatch(
+    idx: &[usize],
+    od: usize,
+    ad: usize,
+    obs: &[f32],
+    act: &[f32],
+    logp: &[f32],
+    val: &[f32],
+    adv: &[f32],
+    ret: &[f32],
+) -> MiniBatch {
     let b = idx.len();
     let mut o = DMatrix::zeros(od, b);
     let mut a = DMatrix::zeros(ad, b);
@@ -573,7 +627,15 @@ fn minibatch(idx: &[usize], od: usize, ad: usize, obs: &[f32], act: &[f32], logp
     MiniBatch { obs: o, actions: a, old_log_prob: pick(logp), old_values: pick(val), advantages: pick(adv), returns: pick(ret) }
 }
 
-fn truncate_rollout(len: usize, n: usize, od: usize, ad: usize, obs: &mut [&mut Vec<f32>], act: &mut Vec<f32>, per_step: &mut [&mut Vec<f32>]) {
+fn truncate_rollout(
+    len: usize,
+    n: usize,
+    od: usize,
+    ad: usize,
+    obs: &mut [&mut Vec<f32>],
+    act: &mut Vec<f32>,
+    per_step: &mut [&mut Vec<f32>],
+) {
     for o in obs.iter_mut() {
         o.truncate(len * n * od);
     }
@@ -605,7 +667,15 @@ fn evaluate_point(
     let components = names.iter().zip(comp_sums.iter()).map(|(n, s)| (n.clone(), s / (*comp_count).max(1) as f64)).collect();
     comp_sums.iter_mut().for_each(|s| *s = 0.0);
     *comp_count = 0;
-    EvalPoint { steps, fitness_mean: mean, fitness_std: std, success_rate: success, shaped_return: shaped, components, wall_seconds: start.elapsed().as_secs_f64() }
+    EvalPoint {
+        steps,
+        fitness_mean: mean,
+        fitness_std: std,
+        success_rate: success,
+        shaped_return: shaped,
+        components,
+        wall_seconds: start.elapsed().as_secs_f64(),
+    }
 }
 
 /// True fitness of `episodes` deterministic episodes with seeds `seed`, `seed + 1`, ….
@@ -646,11 +716,10 @@ pub struct TrainJob {
 /// returning their results in job order. Each job is independent; one failing job does not
 /// affect the others.
 pub fn train_many(jobs: Vec<TrainJob>, threads: Option<usize>) -> Vec<Result<(TrainReport, TrainedPolicy), String>> {
-    let workers = threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
-        .clamp(1, jobs.len().max(1));
+    let workers = threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)).clamp(1, jobs.len().max(1));
     let next = std::sync::atomic::AtomicUsize::new(0);
-    let results: Vec<std::sync::Mutex<Option<Result<(TrainReport, TrainedPolicy), String>>>> = jobs.iter().map(|_| std::sync::Mutex::new(None)).collect();
+    let results: Vec<std::sync::Mutex<Option<Result<(TrainReport, TrainedPolicy), String>>>> =
+        jobs.iter().map(|_| std::sync::Mutex::new(None)).collect();
     std::thread::scope(|s| {
         for _ in 0..workers {
             s.spawn(|| loop {

@@ -44,7 +44,11 @@ fn tanh_loop(v: &mut [f32]) {
         let k = (z.to_bits() as i64).wrapping_sub(SHIFT.to_bits() as i64);
         let r = y - (z - SHIFT) * LN2;
         let scale = f64::from_bits((k.wrapping_add(1023) as u64) << 52);
-        let q = r * (1.0 + r * (1.0 / 2.0 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0 + r * (1.0 / 40320.0))))))));
+        let q = r
+            * (1.0
+                + r * (1.0 / 2.0
+                    + r * (1.0 / 6.0
+                        + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0 + r * (1.0 / 40320.0))))))));
         let em1 = scale * q + (scale - 1.0);
         *x = ((em1 / (em1 + 2.0)) as f32).copysign(*x);
     }
@@ -58,7 +62,11 @@ pub fn matmul(a: &DMatrix<f32>, transpose_a: bool, b: &DMatrix<f32>, transpose_b
     // (rows, cols, row stride, column stride) of op(x).
     let view = |x: &DMatrix<f32>, t: bool| {
         let (r, c) = x.shape();
-        if t { (c, r, r as isize, 1isize) } else { (r, c, 1isize, r as isize) }
+        if t {
+            (c, r, r as isize, 1isize)
+        } else {
+            (r, c, 1isize, r as isize)
+        }
     };
     let (m, k, rsa, csa) = view(a, transpose_a);
     let (k2, n, rsb, csb) = view(b, transpose_b);

@@ -187,7 +187,12 @@ pub struct RunConfig {
 
 impl Default for RunConfig {
     fn default() -> Self {
-        RunConfig { env: "cartpole".into(), search: SearchConfig::default(), ppo: PpoConfig { eval_freq: 5_000, ..PpoConfig::default() }, llm: LlmConfig::default() }
+        RunConfig {
+            env: "cartpole".into(),
+            search: SearchConfig::default(),
+            ppo: PpoConfig { eval_freq: 5_000, ..PpoConfig::default() },
+            llm: LlmConfig::default(),
+        }
     }
 }
 
@@ -201,7 +206,8 @@ impl RunConfig {
 
     /// Checks the values make sense.
     pub fn validate(&self) -> Result<()> {
-        dycot_envs::descriptor(&self.env).with_context(|| format!("unknown env `{}` (known: {})", self.env, dycot_envs::ids().join(", ")))?;
+        dycot_envs::descriptor(&self.env)
+            .with_context(|| format!("unknown env `{}` (known: {})", self.env, dycot_envs::ids().join(", ")))?;
         let s = &self.search;
         if s.iterations == 0 || s.candidates == 0 || s.train_steps == 0 {
             bail!("search.iterations, search.candidates and search.train_steps must be at least 1");
@@ -332,7 +338,9 @@ impl Candidate {
             (Some(t), _) if t.error.is_some() => "trap_in_training".into(),
             (Some(_), _) => "trained".into(),
             (None, true) => "untrained".into(),
-            (None, false) => format!("failed:{}", self.attempts.last().and_then(|a| a.error_kind.clone()).unwrap_or_else(|| "unknown".into())),
+            (None, false) => {
+                format!("failed:{}", self.attempts.last().and_then(|a| a.error_kind.clone()).unwrap_or_else(|| "unknown".into()))
+            }
         }
     }
 
@@ -491,7 +499,8 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
         if !opts.dir.join("events.jsonl").is_file() && !opts.dir.join("state.json").is_file() {
             bail!("{} is not a run directory (it has no events.jsonl or state.json); nothing to resume", opts.dir.display());
         }
-        let text = std::fs::read_to_string(opts.dir.join("config.toml")).with_context(|| format!("{} has no config.toml to resume from", opts.dir.display()))?;
+        let text = std::fs::read_to_string(opts.dir.join("config.toml"))
+            .with_context(|| format!("{} has no config.toml to resume from", opts.dir.display()))?;
         RunConfig::from_toml(&text).with_context(|| format!("{}/config.toml is not a run config", opts.dir.display()))?
     } else {
         config.validate()?;
@@ -756,9 +765,11 @@ impl Search {
 
     /// Step 7: controllers and persistence.
     fn finish_iteration(&mut self, it: Iteration) -> Result<()> {
-        let scores: Vec<f64> = it.candidates.iter().filter_map(|c| c.train.as_ref().filter(|t| t.error.is_none()).map(|t| t.score)).collect();
+        let scores: Vec<f64> =
+            it.candidates.iter().filter_map(|c| c.train.as_ref().filter(|t| t.error.is_none()).map(|t| t.score)).collect();
         // Models that produced broken code score 0 for those candidates.
-        let with_failures: Vec<f64> = it.candidates.iter().map(|c| c.train.as_ref().filter(|t| t.error.is_none()).map_or(0.0, |t| t.score)).collect();
+        let with_failures: Vec<f64> =
+            it.candidates.iter().map(|c| c.train.as_ref().filter(|t| t.error.is_none()).map_or(0.0, |t| t.score)).collect();
         if self.cfg.search.method == Method::Dycot {
             if self.cfg.search.fixed_temperature.is_none() {
                 if let Some(step) = self.state.temperature.update(&scores) {
@@ -770,7 +781,12 @@ impl Search {
                 if stage == "analysis" {
                     continue; // scored by the next iteration's candidates
                 }
-                let repaired: Vec<f64> = it.candidates.iter().filter(|c| c.repaired()).map(|c| c.train.as_ref().filter(|t| t.error.is_none()).map_or(0.0, |t| t.score)).collect();
+                let repaired: Vec<f64> = it
+                    .candidates
+                    .iter()
+                    .filter(|c| c.repaired())
+                    .map(|c| c.train.as_ref().filter(|t| t.error.is_none()).map_or(0.0, |t| t.score))
+                    .collect();
                 match stage.as_str() {
                     "repair" if !repaired.is_empty() => sel.report(stage, model, &repaired),
                     "repair" => {}
@@ -810,7 +826,14 @@ impl Search {
     }
 
     /// Steps 1–4: plan, sample K candidates, check and repair them.
-    async fn generate(&mut self, k: u32, temperature: f64, mode: Mode, models: &mut BTreeMap<String, String>, it: &mut Iteration) -> Result<Vec<Candidate>> {
+    async fn generate(
+        &mut self,
+        k: u32,
+        temperature: f64,
+        mode: Mode,
+        models: &mut BTreeMap<String, String>,
+        it: &mut Iteration,
+    ) -> Result<Vec<Candidate>> {
         let method = self.cfg.search.method;
         let env_values = prompts::env_values(self.env);
         let prev = self.state.iterations.last().cloned();
@@ -847,14 +870,22 @@ impl Search {
             if let Some(best) = prev.as_ref().and_then(|p| p.best_candidate()) {
                 reflection = reward_reflection(best, mode, self.env);
             } else if let Some(p) = &prev {
-                reflection = format!("All {} rewards of the previous iteration failed; the last error was: {}", p.candidates.len(), p.candidates.last().and_then(|c| c.attempts.last()).and_then(|a| a.error.clone()).unwrap_or_default());
+                reflection = format!(
+                    "All {} rewards of the previous iteration failed; the last error was: {}",
+                    p.candidates.len(),
+                    p.candidates.last().and_then(|c| c.attempts.last()).and_then(|a| a.error.clone()).unwrap_or_default()
+                );
             }
         }
 
         // Step 3: K candidates in parallel.
         let k_total = self.cfg.search.candidates;
         let first = seeds.len() as u32;
-        self.say(format!("  code: {} candidates from {code_model} ({mode:?}){}", k_total - first, if first > 0 { ", plus the analysis's improved reward" } else { "" }));
+        self.say(format!(
+            "  code: {} candidates from {code_model} ({mode:?}){}",
+            k_total - first,
+            if first > 0 { ", plus the analysis's improved reward" } else { "" }
+        ));
         let mut tasks = tokio::task::JoinSet::new();
         for j in 0..k_total {
             let ctx = self.ctx.clone();
@@ -892,11 +923,24 @@ impl Search {
     fn seed_candidate(&self, k: u32, a: &AnalysisOut, src: String, temperature: f64, mode: Mode) -> Candidate {
         let mut c = Candidate::new(k, 0, "analysis", mode, &a.model, temperature);
         c.lines = a.improved_lines.clone();
-        c.attempts.push(Attempt { by: format!("analysis:{}", a.model), answer: a.text.clone(), source: src, error_kind: None, error: None });
+        c.attempts.push(Attempt {
+            by: format!("analysis:{}", a.model),
+            answer: a.text.clone(),
+            source: src,
+            error_kind: None,
+            error: None,
+        });
         c
     }
 
-    async fn think(&self, k: u32, model: &str, temperature: f64, mode: Mode, env_values: &BTreeMap<&'static str, String>) -> (Option<Plan>, Option<String>) {
+    async fn think(
+        &self,
+        k: u32,
+        model: &str,
+        temperature: f64,
+        mode: Mode,
+        env_values: &BTreeMap<&'static str, String>,
+    ) -> (Option<Plan>, Option<String>) {
         let client = self.ctx.client.as_ref().expect("LLM methods have a client");
         let role = if mode == Mode::Structured { "think_structured" } else { "think" };
         let prompt = match Template::load(&self.ctx.prompts, "dycot", role).and_then(|t| t.render(env_values)) {
@@ -954,8 +998,11 @@ impl Search {
             } else {
                 let Some(src) = &c.snippet else { continue };
                 let snippet = Snippet { lang: Lang::Rust, source: src.clone() };
-                let compiled = self.ctx.compiler.compile(&snippet, self.env).map_err(|e| anyhow::anyhow!("recompiling a checked candidate: {e}"))?;
-                RewardSource::Module(self.ctx.sandbox.load(&compiled, self.env).map_err(|e| anyhow::anyhow!("loading a checked candidate: {e}"))?)
+                let compiled =
+                    self.ctx.compiler.compile(&snippet, self.env).map_err(|e| anyhow::anyhow!("recompiling a checked candidate: {e}"))?;
+                RewardSource::Module(
+                    self.ctx.sandbox.load(&compiled, self.env).map_err(|e| anyhow::anyhow!("loading a checked candidate: {e}"))?,
+                )
             };
             let seed = if c.origin == "builtin" { self.cfg.search.seed.wrapping_add(u64::from(c.index)) } else { self.cfg.search.seed };
             let config = PpoConfig { total_timesteps: self.cfg.search.train_steps, seed, ..self.cfg.ppo.clone() };
@@ -1003,7 +1050,12 @@ impl Search {
             };
             match &outcome.error {
                 Some((step, kind, msg)) => self.say(format!("    candidate {}: stopped at step {step} ({kind}): {msg}", c.index)),
-                None => self.say(format!("    candidate {}: fitness {:.1} (success {:.0}%)", c.index, outcome.fitness, outcome.success_rate * 100.0)),
+                None => self.say(format!(
+                    "    candidate {}: fitness {:.1} (success {:.0}%)",
+                    c.index,
+                    outcome.fitness,
+                    outcome.success_rate * 100.0
+                )),
             }
             self.dir.event("trained", serde_json::json!({"k": k, "candidate": c.index, "fitness": outcome.fitness, "success_rate": outcome.success_rate, "error": outcome.error}));
             self.dir.write_json(&path, &outcome)?;
@@ -1026,7 +1078,8 @@ impl Search {
         };
         values.insert("CURRENT_CODE", current);
         let role = if mode == Mode::Structured { "analysis_structured" } else { "analysis" };
-        let mut out = AnalysisOut { model: model.clone(), text: String::new(), plan: None, improved: None, improved_lines: None, error: None };
+        let mut out =
+            AnalysisOut { model: model.clone(), text: String::new(), plan: None, improved: None, improved_lines: None, error: None };
         let prompt = match Template::load(&self.ctx.prompts, "dycot", role).and_then(|t| t.render(&values)) {
             Ok(p) => p,
             Err(e) => {
@@ -1051,9 +1104,13 @@ impl Search {
                     match structured::parse_plan(&r.text, self.env) {
                         Ok(plan) => {
                             // The improved reward: the best candidate's formulas for the components the plan keeps.
-                            let kept: Vec<Line> = best.lines.iter().flatten().filter(|l| plan.components.iter().any(|c| c.name == l.name)).cloned().collect();
+                            let kept: Vec<Line> =
+                                best.lines.iter().flatten().filter(|l| plan.components.iter().any(|c| c.name == l.name)).cloned().collect();
                             if !kept.is_empty() {
-                                let p = Plan { objective: plan.objective.clone(), components: plan.components.iter().filter(|c| kept.iter().any(|l| l.name == c.name)).cloned().collect() };
+                                let p = Plan {
+                                    objective: plan.objective.clone(),
+                                    components: plan.components.iter().filter(|c| kept.iter().any(|l| l.name == c.name)).cloned().collect(),
+                                };
                                 out.improved = Some(structured::assemble(&kept, Some(&p)));
                                 out.improved_lines = Some(kept);
                             }
@@ -1112,7 +1169,8 @@ impl Ctx {
         let mut values = prompts::env_values(self.env);
         values.insert("TERMS", structured::describe_terms(self.env));
         values.insert("EXAMPLE", structured::example_line(self.env));
-        let names: Option<Vec<String>> = job.plan.as_ref().filter(|_| job.method == Method::Dycot).map(|p| p.components.iter().map(|c| c.name.clone()).collect());
+        let names: Option<Vec<String>> =
+            job.plan.as_ref().filter(|_| job.method == Method::Dycot).map(|p| p.components.iter().map(|c| c.name.clone()).collect());
         let (method, role) = match (job.method, mode) {
             (Method::Dycot, Mode::Structured) if names.is_some() => ("dycot", "code_structured"),
             (Method::Dycot, Mode::FreeForm) => ("dycot", "code"),
@@ -1129,7 +1187,9 @@ impl Ctx {
             }
         }
         let previous = match &job.previous {
-            Some(lines) if !lines.is_empty() => format!("\nFormulas of the best reward so far (improve on them):\n{}", structured::lines_text(lines)),
+            Some(lines) if !lines.is_empty() => {
+                format!("\nFormulas of the best reward so far (improve on them):\n{}", structured::lines_text(lines))
+            }
             _ => String::new(),
         };
         values.insert("PREVIOUS", previous);
@@ -1152,14 +1212,20 @@ impl Ctx {
     fn read_answer(&self, text: &str, mode: Mode, plan: Option<&Plan>, method: Method) -> Result<(String, Option<Vec<Line>>), Failure> {
         match mode {
             Mode::Structured => {
-                let names: Option<Vec<String>> = plan.filter(|_| method == Method::Dycot).map(|p| p.components.iter().map(|c| c.name.clone()).collect());
-                let lines = structured::parse_lines(text, self.env, names.as_deref())
-                    .map_err(|e| Failure { kind: "grammar".into(), message: e.to_string(), context: text.lines().take(6).collect::<Vec<_>>().join("\n") })?;
+                let names: Option<Vec<String>> =
+                    plan.filter(|_| method == Method::Dycot).map(|p| p.components.iter().map(|c| c.name.clone()).collect());
+                let lines = structured::parse_lines(text, self.env, names.as_deref()).map_err(|e| Failure {
+                    kind: "grammar".into(),
+                    message: e.to_string(),
+                    context: text.lines().take(6).collect::<Vec<_>>().join("\n"),
+                })?;
                 Ok((structured::assemble(&lines, plan.filter(|_| method == Method::Dycot)), Some(lines)))
             }
-            Mode::FreeForm => extract_code(text)
-                .map(|c| (c, None))
-                .ok_or_else(|| Failure { kind: "no_code".into(), message: "the answer has no ```rust code block with fn compute_reward".into(), context: text.chars().take(300).collect() }),
+            Mode::FreeForm => extract_code(text).map(|c| (c, None)).ok_or_else(|| Failure {
+                kind: "no_code".into(),
+                message: "the answer has no ```rust code block with fn compute_reward".into(),
+                context: text.chars().take(300).collect(),
+            }),
         }
     }
 
@@ -1169,7 +1235,13 @@ impl Ctx {
         let src = source.clone();
         let report = tokio::task::spawn_blocking(move || {
             let snippet = Snippet { lang: Lang::Rust, source: src };
-            check::check(&ctx.compiler, &ctx.sandbox, &snippet, ctx.env, CheckOptions { transitions: ctx.search.smoke_transitions, num_envs: 8, seed: ctx.search.seed })
+            check::check(
+                &ctx.compiler,
+                &ctx.sandbox,
+                &snippet,
+                ctx.env,
+                CheckOptions { transitions: ctx.search.smoke_transitions, num_envs: 8, seed: ctx.search.seed },
+            )
         })
         .await
         .map_err(|e| Failure { kind: "host".into(), message: e.to_string(), context: String::new() })?;
@@ -1192,7 +1264,13 @@ impl Ctx {
                 let (source, lines) = match self.read_answer(&text, job.mode, job.plan.as_ref(), job.method) {
                     Ok((s, l)) => (s, l),
                     Err(f) => {
-                        c.attempts.push(Attempt { by: format!("code:{}", job.model), answer: text, source: String::new(), error_kind: Some(f.kind), error: Some(f.message) });
+                        c.attempts.push(Attempt {
+                            by: format!("code:{}", job.model),
+                            answer: text,
+                            source: String::new(),
+                            error_kind: Some(f.kind),
+                            error: Some(f.message),
+                        });
                         return self.repair_loop(c, &job).await;
                     }
                 };
@@ -1201,7 +1279,13 @@ impl Ctx {
                 self.check_and_repair(c, &job).await
             }
             Err(e) => {
-                c.attempts.push(Attempt { by: format!("code:{}", job.model), answer: String::new(), source: String::new(), error_kind: Some("llm".into()), error: Some(e) });
+                c.attempts.push(Attempt {
+                    by: format!("code:{}", job.model),
+                    answer: String::new(),
+                    source: String::new(),
+                    error_kind: Some("llm".into()),
+                    error: Some(e),
+                });
                 self.finish(c)
             }
         }
@@ -1246,19 +1330,34 @@ impl Ctx {
                 match slot.clone() {
                     Some(m) => m,
                     None => {
-                        let m = self.selector.lock().unwrap_or_else(|p| p.into_inner()).select("repair", job.k).unwrap_or_else(|_| job.model.clone());
+                        let m = self
+                            .selector
+                            .lock()
+                            .unwrap_or_else(|p| p.into_inner())
+                            .select("repair", job.k)
+                            .unwrap_or_else(|_| job.model.clone());
                         *slot = Some(m.clone());
                         m
                     }
                 }
             };
-            self.say(format!("    candidate {}: {} -> repair {} with {model}", c.index, last.error_kind.clone().unwrap_or_default(), n + 1));
+            self.say(format!(
+                "    candidate {}: {} -> repair {} with {model}",
+                c.index,
+                last.error_kind.clone().unwrap_or_default(),
+                n + 1
+            ));
             self.dir.event("repair", serde_json::json!({"k": job.k, "candidate": c.index, "attempt": n + 1, "model": model, "error_kind": last.error_kind, "error": last.error}));
             let mode = c.mode;
             let mut values = prompts::env_values(self.env);
             values.insert("TERMS", structured::describe_terms(self.env));
             values.insert("ERROR_TYPE", last.error_kind.clone().unwrap_or_default());
-            let (msg, ctxt) = last.error.clone().unwrap_or_default().split_once('\n').map_or_else(|| (last.error.clone().unwrap_or_default(), String::new()), |(a, b)| (a.to_string(), b.to_string()));
+            let (msg, ctxt) = last
+                .error
+                .clone()
+                .unwrap_or_default()
+                .split_once('\n')
+                .map_or_else(|| (last.error.clone().unwrap_or_default(), String::new()), |(a, b)| (a.to_string(), b.to_string()));
             values.insert("ERROR_MSG", msg);
             values.insert("ERROR_CONTEXT", if ctxt.is_empty() { "(none)".into() } else { ctxt });
             let faulty = match (&c.lines, mode) {
@@ -1271,7 +1370,13 @@ impl Ctx {
             let prompt = match Template::load(&self.prompts, "dycot", role).and_then(|t| t.render(&values)) {
                 Ok(p) => p,
                 Err(e) => {
-                    c.attempts.push(Attempt { by: format!("repair:{model}"), answer: String::new(), source: String::new(), error_kind: Some("prompt".into()), error: Some(e.to_string()) });
+                    c.attempts.push(Attempt {
+                        by: format!("repair:{model}"),
+                        answer: String::new(),
+                        source: String::new(),
+                        error_kind: Some("prompt".into()),
+                        error: Some(e.to_string()),
+                    });
                     break;
                 }
             };
@@ -1287,12 +1392,24 @@ impl Ctx {
             let text = match self.client().complete(&req).await {
                 Ok(r) => r.text,
                 Err(e) => {
-                    c.attempts.push(Attempt { by: format!("repair:{model}"), answer: String::new(), source: String::new(), error_kind: Some("llm".into()), error: Some(e.to_string()) });
+                    c.attempts.push(Attempt {
+                        by: format!("repair:{model}"),
+                        answer: String::new(),
+                        source: String::new(),
+                        error_kind: Some("llm".into()),
+                        error: Some(e.to_string()),
+                    });
                     continue;
                 }
             };
             match self.read_answer(&text, mode, job.plan.as_ref(), job.method) {
-                Err(f) => c.attempts.push(Attempt { by: format!("repair:{model}"), answer: text, source: String::new(), error_kind: Some(f.kind), error: Some(f.message) }),
+                Err(f) => c.attempts.push(Attempt {
+                    by: format!("repair:{model}"),
+                    answer: text,
+                    source: String::new(),
+                    error_kind: Some(f.kind),
+                    error: Some(f.message),
+                }),
                 Ok((source, lines)) => {
                     if lines.is_some() {
                         c.lines = lines;
@@ -1315,12 +1432,30 @@ impl Ctx {
                     Ok(r) => match self.read_answer(&r.text, Mode::Structured, None, Method::ZeroShot) {
                         Ok((source, lines)) => {
                             c.lines = lines;
-                            c.attempts.push(Attempt { by: format!("code:{}", job.model), answer: r.text, source, error_kind: None, error: None });
+                            c.attempts.push(Attempt {
+                                by: format!("code:{}", job.model),
+                                answer: r.text,
+                                source,
+                                error_kind: None,
+                                error: None,
+                            });
                             self.check_last(&mut c).await;
                         }
-                        Err(f) => c.attempts.push(Attempt { by: format!("code:{}", job.model), answer: r.text, source: String::new(), error_kind: Some(f.kind), error: Some(f.message) }),
+                        Err(f) => c.attempts.push(Attempt {
+                            by: format!("code:{}", job.model),
+                            answer: r.text,
+                            source: String::new(),
+                            error_kind: Some(f.kind),
+                            error: Some(f.message),
+                        }),
                     },
-                    Err(e) => c.attempts.push(Attempt { by: format!("code:{}", job.model), answer: String::new(), source: String::new(), error_kind: Some("llm".into()), error: Some(e.to_string()) }),
+                    Err(e) => c.attempts.push(Attempt {
+                        by: format!("code:{}", job.model),
+                        answer: String::new(),
+                        source: String::new(),
+                        error_kind: Some("llm".into()),
+                        error: Some(e.to_string()),
+                    }),
                 }
             }
         }
@@ -1351,7 +1486,9 @@ fn failure_of(e: &RewardError, source: &str) -> Failure {
     let context = match e {
         RewardError::Rejected { line, .. } => line_of(*line),
         RewardError::Trap { line: Some(l), .. } => line_of(*l),
-        RewardError::Compile { diagnostics } => diagnostics.iter().filter(|d| d.level == "error").filter_map(|d| d.line).map(line_of).collect::<Vec<_>>().join("\n"),
+        RewardError::Compile { diagnostics } => {
+            diagnostics.iter().filter(|d| d.level == "error").filter_map(|d| d.line).map(line_of).collect::<Vec<_>>().join("\n")
+        }
         _ => String::new(),
     };
     Failure { kind: e.kind().into(), message: e.to_string(), context }
@@ -1388,7 +1525,11 @@ fn describe_lines(lines: &[Line], plan: Option<&Plan>) -> String {
         .map(|l| {
             let c = plan.and_then(|p| p.components.iter().find(|c| c.name == l.name));
             match c {
-                Some(c) => format!("{} = {}   (intent {:?}, normalization {:?}, weight {:.2})\n", l.name, l.expr, c.intent, c.normalization, c.weight).to_lowercase(),
+                Some(c) => format!(
+                    "{} = {}   (intent {:?}, normalization {:?}, weight {:.2})\n",
+                    l.name, l.expr, c.intent, c.normalization, c.weight
+                )
+                .to_lowercase(),
                 None => format!("{} = {}\n", l.name, l.expr),
             }
         })
@@ -1418,7 +1559,13 @@ fn training_metrics(t: &TrainOutcome, it: &Iteration) -> String {
 /// Plain-language observations about the trained behaviour.
 fn behaviour_notes(t: &TrainOutcome, d: &EnvDescriptor, random: f64) -> String {
     let first = t.curve.first().map_or(t.fitness, |p| p.fitness_mean);
-    let trend = if t.fitness > first * 1.05 + 1e-9 { "improved" } else if t.fitness < first * 0.95 { "got worse" } else { "stayed flat" };
+    let trend = if t.fitness > first * 1.05 + 1e-9 {
+        "improved"
+    } else if t.fitness < first * 0.95 {
+        "got worse"
+    } else {
+        "stayed flat"
+    };
     let vs = if t.fitness > random { "better" } else { "no better" };
     format!(
         "fitness {trend} over training ({first:.1} -> {:.1}); the policy is {vs} than random ({random:.1}); success threshold {} reached by {:.0}% of evaluation episodes",
@@ -1435,10 +1582,17 @@ fn reward_reflection(best: &Candidate, mode: Mode, d: &EnvDescriptor) -> String 
         _ => best.snippet.clone().unwrap_or_default(),
     };
     let t = best.train.as_ref();
-    let mut s = format!("We trained a policy on this reward:\n{code}\nand tracked the values of its components and the task fitness ({}) at checkpoints:\n", d.fitness);
+    let mut s = format!(
+        "We trained a policy on this reward:\n{code}\nand tracked the values of its components and the task fitness ({}) at checkpoints:\n",
+        d.fitness
+    );
     if let Some(t) = t {
         for name in &best.components {
-            let vals: Vec<String> = t.curve.iter().map(|p| p.components.iter().find(|(n, _)| n == name).map_or("-".into(), |(_, v)| format!("{v:.3}"))).collect();
+            let vals: Vec<String> = t
+                .curve
+                .iter()
+                .map(|p| p.components.iter().find(|(n, _)| n == name).map_or("-".into(), |(_, v)| format!("{v:.3}")))
+                .collect();
             s.push_str(&format!("{name}: [{}]\n", vals.join(", ")));
         }
         let f: Vec<String> = t.curve.iter().map(|p| format!("{:.1}", p.fitness_mean)).collect();
@@ -1457,7 +1611,10 @@ mod tests {
         let a = "Here:\n```python\nprint(1)\n```\n```rust\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 { 1.0 }\n```\n";
         assert!(extract_code(a).unwrap().starts_with("fn compute_reward"));
         assert!(extract_code("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { 0.0 }").is_some());
-        assert!(extract_code("```rust\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 { 0.0 }").is_some(), "unterminated fence");
+        assert!(
+            extract_code("```rust\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 { 0.0 }").is_some(),
+            "unterminated fence"
+        );
         assert_eq!(extract_code("I cannot help with that."), None);
     }
 

@@ -33,7 +33,11 @@ impl RunDir {
     /// Opens `root`, creating it; the event log is appended to.
     pub fn open(root: &Path) -> Result<Self> {
         std::fs::create_dir_all(root).with_context(|| format!("creating run directory {}", root.display()))?;
-        let events = std::fs::OpenOptions::new().create(true).append(true).open(root.join("events.jsonl")).with_context(|| format!("opening {}/events.jsonl", root.display()))?;
+        let events = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(root.join("events.jsonl"))
+            .with_context(|| format!("opening {}/events.jsonl", root.display()))?;
         Ok(RunDir { root: root.to_path_buf(), events: Mutex::new(events) })
     }
 
@@ -78,7 +82,9 @@ impl RunDir {
 /// Reads JSON from `path` if the file exists.
 pub fn read_json<T: DeserializeOwned>(path: &Path) -> Result<Option<T>> {
     match std::fs::read_to_string(path) {
-        Ok(text) => Ok(Some(serde_json::from_str(&text).with_context(|| format!("{} is not valid (delete it to redo that stage)", path.display()))?)),
+        Ok(text) => Ok(Some(
+            serde_json::from_str(&text).with_context(|| format!("{} is not valid (delete it to redo that stage)", path.display()))?,
+        )),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
         Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
     }

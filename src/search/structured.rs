@@ -229,7 +229,11 @@ fn gbnf_literal(s: &str) -> String {
 /// step), or every term when it names none.
 fn terms_for(all: &[Term], c: Option<&ComponentPlan>) -> Vec<String> {
     let pick: Vec<String> = match c {
-        Some(c) => all.iter().filter(|t| c.observables.iter().any(|o| t.name.ends_with(&format!(".{o}()")))).map(|t| gbnf_literal(&t.name)).collect(),
+        Some(c) => all
+            .iter()
+            .filter(|t| c.observables.iter().any(|o| t.name.ends_with(&format!(".{o}()"))))
+            .map(|t| gbnf_literal(&t.name))
+            .collect(),
         None => Vec::new(),
     };
     if pick.is_empty() {
@@ -516,10 +520,13 @@ pub fn parse_expr(expr: &str, d: &EnvDescriptor) -> Result<String, String> {
     }
     let out = p.expr()?;
     if p.pos != p.toks.len() {
-        return Err(format!("unexpected `{}` after the expression", match &p.toks[p.pos] {
-            Tok::Num(n) | Tok::Ident(n) => n.clone(),
-            Tok::Sym(c) => c.to_string(),
-        }));
+        return Err(format!(
+            "unexpected `{}` after the expression",
+            match &p.toks[p.pos] {
+                Tok::Num(n) | Tok::Ident(n) => n.clone(),
+                Tok::Sym(c) => c.to_string(),
+            }
+        ));
     }
     Ok(out)
 }
@@ -543,7 +550,12 @@ pub fn parse_lines(text: &str, d: &EnvDescriptor, names: Option<&[String]>) -> R
             Some(ns) => match ns.iter().find(|n| n.as_str() == lhs) {
                 Some(n) if !taken.contains(n) => n.clone(),
                 Some(n) => return Err(StructuredError::Line { line: i + 1, detail: format!("component `{n}` given twice") }),
-                None => return Err(StructuredError::Line { line: i + 1, detail: format!("`{lhs}` is not a planned component ({})", ns.join(", ")) }),
+                None => {
+                    return Err(StructuredError::Line {
+                        line: i + 1,
+                        detail: format!("`{lhs}` is not a planned component ({})", ns.join(", ")),
+                    })
+                }
             },
             None => {
                 if out.len() == MAX_COMPONENTS {
@@ -615,7 +627,17 @@ mod tests {
         assert_eq!(parse_expr("-(t.obs.cart_position() * 2).powi(2)", d).unwrap(), "-(t.obs.cart_position() * 2.0_f32).powi(2)");
         assert_eq!(parse_expr("t.next.cart_velocity()", d).unwrap(), "t.cart_velocity()");
         assert_eq!(parse_expr("t.action.index() * 0.5", d).unwrap(), "(t.action.index() as f32) * 0.5_f32");
-        for bad in ["std::process::exit(1)", "t.secret()", "t.pole_angle().ln()", "1.0; loop {}", "t.obs.get(9)", "x", "(1.0", "t.pole_angle().powi(100)", ""] {
+        for bad in [
+            "std::process::exit(1)",
+            "t.secret()",
+            "t.pole_angle().ln()",
+            "1.0; loop {}",
+            "t.obs.get(9)",
+            "x",
+            "(1.0",
+            "t.pole_angle().powi(100)",
+            "",
+        ] {
             assert!(parse_expr(bad, d).is_err(), "{bad} must be refused");
         }
         let deep = format!("{}1.0{}", "(".repeat(40), ")".repeat(40));
@@ -633,7 +655,10 @@ mod tests {
         assert_eq!(p.components[0].observables, ["pole_angle"]);
         assert_eq!(p.components[0].weight, 10.0);
         assert_eq!(p.components[1].name, "upright_pole_2");
-        assert_eq!((p.components[1].intent, p.components[1].normalization, p.components[1].weight), (Intent::Discourage, Normalization::None, 1.0));
+        assert_eq!(
+            (p.components[1].intent, p.components[1].normalization, p.components[1].weight),
+            (Intent::Discourage, Normalization::None, 1.0)
+        );
         assert!(matches!(parse_plan("not json", d), Err(StructuredError::Json(_))));
         assert_eq!(parse_plan(r#"{"components":[]}"#, d), Err(StructuredError::NoComponents));
     }
@@ -642,15 +667,30 @@ mod tests {
     fn lines_follow_the_plan_and_assemble_into_a_reward() {
         let d = cp();
         let names = vec!["upright".to_string(), "centered".to_string()];
-        let lines = parse_lines("centered = t.cart_position().abs()\nupright = 1.0 - t.pole_angle().abs() * 5.0\n", d, Some(&names)).unwrap();
+        let lines =
+            parse_lines("centered = t.cart_position().abs()\nupright = 1.0 - t.pole_angle().abs() * 5.0\n", d, Some(&names)).unwrap();
         assert_eq!(lines[0].name, "upright", "plan order");
         assert!(matches!(parse_lines("upright = 1.0\n", d, Some(&names)), Err(StructuredError::Missing(m)) if m == "centered"));
         assert!(matches!(parse_lines("upright = 1.0\nspeed = 2.0\n", d, Some(&names)), Err(StructuredError::Line { line: 2, .. })));
         let plan = Plan {
             objective: String::new(),
             components: vec![
-                ComponentPlan { name: "upright".into(), observables: vec![], intent: Intent::Encourage, normalization: Normalization::Tanh, weight: 2.0, why: String::new() },
-                ComponentPlan { name: "centered".into(), observables: vec![], intent: Intent::Discourage, normalization: Normalization::None, weight: 0.5, why: String::new() },
+                ComponentPlan {
+                    name: "upright".into(),
+                    observables: vec![],
+                    intent: Intent::Encourage,
+                    normalization: Normalization::Tanh,
+                    weight: 2.0,
+                    why: String::new(),
+                },
+                ComponentPlan {
+                    name: "centered".into(),
+                    observables: vec![],
+                    intent: Intent::Discourage,
+                    normalization: Normalization::None,
+                    weight: 0.5,
+                    why: String::new(),
+                },
             ],
         };
         let src = assemble(&lines, Some(&plan));
@@ -664,7 +704,14 @@ mod tests {
         let d = cp();
         let plan = Plan {
             objective: String::new(),
-            components: vec![ComponentPlan { name: "upright".into(), observables: vec!["pole_angle".into()], intent: Intent::Encourage, normalization: Normalization::None, weight: 1.0, why: String::new() }],
+            components: vec![ComponentPlan {
+                name: "upright".into(),
+                observables: vec!["pole_angle".into()],
+                intent: Intent::Encourage,
+                normalization: Normalization::None,
+                weight: 1.0,
+                why: String::new(),
+            }],
         };
         let g = code_grammar(d, Some(&plan));
         assert!(g.starts_with("root ::= \"upright = \" vexpr0"), "{g}");
