@@ -63,6 +63,16 @@ pub fn confidence(values: &[f64]) -> f64 {
     }
 }
 
+/// Confidence as printed: a value at the record's cap (1e6) means the scores had no spread,
+/// which is shown as `∞`, not as a number.
+pub fn show_confidence(c: f64) -> String {
+    if c >= 1e6 {
+        "∞ (no spread)".into()
+    } else {
+        format!("{c:.2}")
+    }
+}
+
 /// Thresholds, factors and bounds of Algorithm 2 (the appendix's values by default).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

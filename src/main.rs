@@ -130,8 +130,9 @@ enum Command {
         /// Write into a non-empty --out that holds no run (a finished run is never replaced).
         #[arg(long)]
         force: bool,
-        /// Continue the run in this directory where it stopped.
-        #[arg(long, conflicts_with_all = ["env", "config", "out"])]
+        /// Continue the run in this directory where it stopped, with its own config.toml; only
+        /// --iterations (to continue a finished run further) and --quiet may go with it.
+        #[arg(long, conflicts_with_all = ["env", "config", "out", "method", "llm", "url", "replay", "candidates", "train_steps", "seed", "mode", "fixed_temperature", "fixed_model", "force"])]
         resume: Option<PathBuf>,
         /// Print only the final summary.
         #[arg(long)]
@@ -229,7 +230,7 @@ enum LlmCommand {
         /// Base URL of the server.
         #[arg(long)]
         url: Option<String>,
-        /// Model (default: the first of the code pool).
+        /// Model (default: the first of the code pool); for the embedded backend, a GGUF file to load.
         #[arg(long)]
         model: Option<String>,
         /// Transcript for the replay backend.
@@ -362,8 +363,12 @@ fn run(cli: Cli) -> Result<ExitCode> {
             }
             let out = out.unwrap_or_else(|| train_cli::default_out(&env, cfg.seed));
             dycot::outdir::claim(&out, &dycot::outdir::TRAINING, force)?;
-            let ok = train_cli::train(d, reward.as_deref(), cfg, &out, json)?;
-            Ok(if ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+            Ok(match train_cli::train(d, reward.as_deref(), cfg, &out, json)? {
+                train_cli::TrainEnd::Completed => ExitCode::SUCCESS,
+                train_cli::TrainEnd::RewardFailed => ExitCode::FAILURE,
+                // 128 + SIGINT, what a shell reports for a process an interrupt ended.
+                train_cli::TrainEnd::Interrupted => ExitCode::from(130),
+            })
         }
         Command::Run {
             env,
@@ -412,6 +417,12 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     if let Some(v) = iterations {
                         cfg.search.iterations = v;
                     }
+                    if matches!(cfg.search.method, Method::ZeroShot | Method::Human) {
+                        if let Some(v) = iterations.filter(|v| *v != 1) {
+                            bail!("--iterations {v}: the {} baseline runs one iteration", cfg.search.method.as_str());
+                        }
+                        cfg.search.iterations = 1;
+                    }
                     if let Some(v) = candidates {
                         cfg.search.candidates = v;
                     }
@@ -445,14 +456,22 @@ fn run(cli: Cli) -> Result<ExitCode> {
             if !resume {
                 dycot::outdir::claim(&dir, &dycot::outdir::RUN, force)?;
             }
-            let state = rt.block_on(search::run(cfg, RunOptions { dir: dir.clone(), resume, verbose: !quiet }))?;
+            let opts = RunOptions { dir: dir.clone(), resume, verbose: !quiet, iterations: iterations.filter(|_| resume) };
+            let state = rt.block_on(search::run(cfg, opts))?;
             let o = dycot::report::Outcomes::of(&state);
+            let fitness = |b: &search::Candidate| b.fitness().map_or("-".into(), |f| format!("{f:.2}"));
             match state.best() {
+                Some(b) if state.method == Method::Human => println!(
+                    "human baseline (the env's built-in reward): best fitness {} of {} trainings; report {}/report.html",
+                    fitness(b),
+                    state.iterations.iter().map(|it| it.candidates.len()).sum::<usize>(),
+                    dir.display()
+                ),
                 Some(b) => println!(
-                    "best reward: iteration {}, candidate {}, fitness {:.2} ({} of {} candidates usable, {} after repair); {}/best/reward.rs, report {}/report.html",
-                    b.iteration + 1,
+                    "best reward: iteration {}, candidate {}, fitness {} ({} of {} candidates usable, {} after repair); {}/best/reward.rs, report {}/report.html",
+                    b.iteration,
                     b.index,
-                    b.fitness().unwrap_or(f64::NAN),
+                    fitness(b),
                     o.usable,
                     o.generated,
                     o.repaired,
@@ -488,12 +507,24 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 config::{BackendKind, LlmConfig},
                 Message, Request, Role,
             };
-            let cfg =
+            let mut cfg =
                 LlmConfig { backend: BackendKind::parse(&backend)?, url, replay, timeout_s: timeout, attempts: 1, ..LlmConfig::default() };
+            // The embedded backend's model is a GGUF file: `--model` names one to load.
+            if cfg.backend == BackendKind::Embedded {
+                if let Some(m) = model.as_deref().filter(|m| std::path::Path::new(m).is_file()) {
+                    cfg.model_path = Some(PathBuf::from(m));
+                }
+            }
             let client = cfg.client(None)?;
             let model = match (model, client.backend()) {
+                (Some(m), dycot::llm::Backend::Embedded(e)) if m != e.name() && cfg.model_path.is_none() => {
+                    bail!("--model `{m}`: no such GGUF file; the embedded backend's default model is `{}`", e.name())
+                }
+                (_, dycot::llm::Backend::Embedded(e)) => e.name().to_string(),
+                (Some(m), dycot::llm::Backend::Replay(r)) if !r.models().contains(&m) => {
+                    bail!("--model `{m}`: the transcript has no answers of it; it has: {}", r.models().join(", "))
+                }
                 (Some(m), _) => m,
-                (None, dycot::llm::Backend::Embedded(e)) => e.name().to_string(),
                 (None, _) => cfg.pools.code[0].clone(),
             };
             let mut req =

@@ -42,25 +42,18 @@ fn line_chart(title: &str, x_label: &str, series: &[Series<'_>]) -> String {
         svg.push_str("<text x=\"60\" y=\"120\">no data</text></svg>");
         return svg;
     }
-    let (mut x0, mut x1) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.0), b.max(p.0)));
-    let (mut y0, mut y1) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1), b.max(p.1)));
-    if x1 - x0 < 1e-12 {
-        x0 -= 0.5;
-        x1 += 0.5;
-    }
-    if y1 - y0 < 1e-12 {
-        y0 -= 0.5;
-        y1 += 0.5;
-    }
+    let (x0, x1) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.0), b.max(p.0)));
+    let (y0, y1) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1), b.max(p.1)));
+    let ((x0, x1), (y0, y1)) = (padded(x0, x1), padded(y0, y1));
     let (pw, ph) = (w - ml - mr, h - mt - mb);
     let sx = |x: f64| ml + (x - x0) / (x1 - x0) * pw;
     let sy = |y: f64| mt + ph - (y - y0) / (y1 - y0) * ph;
     let _ = write!(svg, "<rect x=\"{ml}\" y=\"{mt}\" width=\"{pw}\" height=\"{ph}\" fill=\"none\" stroke=\"#999\"/>");
-    for i in 0..=4 {
-        let y = y0 + (y1 - y0) * f64::from(i) / 4.0;
-        let _ = write!(svg, "<text x=\"{}\" y=\"{}\" text-anchor=\"end\">{}</text>", ml - 4.0, sy(y) + 4.0, short(y));
-        let x = x0 + (x1 - x0) * f64::from(i) / 4.0;
-        let _ = write!(svg, "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">{}</text>", sx(x), h - mb + 14.0, short(x));
+    for (y, label) in ticks(y0, y1, pts.iter().map(|p| p.1)) {
+        let _ = write!(svg, "<text x=\"{}\" y=\"{}\" text-anchor=\"end\">{label}</text>", ml - 4.0, sy(y) + 4.0);
+    }
+    for (x, label) in ticks(x0, x1, pts.iter().map(|p| p.0)) {
+        let _ = write!(svg, "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">{label}</text>", sx(x), h - mb + 14.0);
     }
     let _ = write!(svg, "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">{}</text>", ml + pw / 2.0, h - 4.0, esc(x_label));
     for (i, s) in series.iter().enumerate() {
@@ -85,6 +78,33 @@ fn line_chart(title: &str, x_label: &str, series: &[Series<'_>]) -> String {
     }
     svg.push_str("</svg>");
     svg
+}
+
+/// A range of one value is widened around it, so that it can be drawn.
+fn padded(lo: f64, hi: f64) -> (f64, f64) {
+    if hi - lo < 1e-12 {
+        (lo - 0.5, hi + 0.5)
+    } else {
+        (lo, hi)
+    }
+}
+
+/// Axis ticks over `lo..=hi`: five evenly spaced, or, when the data holds a single value, that
+/// value alone; a tick whose label repeats the previous one's is dropped.
+fn ticks(lo: f64, hi: f64, mut data: impl Iterator<Item = f64>) -> Vec<(f64, String)> {
+    let first = data.next().unwrap_or(lo);
+    if data.all(|v| v == first) {
+        return vec![(first, short(first))];
+    }
+    let mut out: Vec<(f64, String)> = Vec::new();
+    for i in 0..=4 {
+        let v = lo + (hi - lo) * f64::from(i) / 4.0;
+        let label = short(v);
+        if out.last().is_none_or(|(_, l)| *l != label) {
+            out.push((v, label));
+        }
+    }
+    out
 }
 
 fn short(v: f64) -> String {
@@ -129,7 +149,7 @@ pub fn contributions(c: &Candidate, plan: Option<&Plan>) -> Vec<(String, Option<
 /// The HTML report of a run.
 pub fn html(state: &State, cfg: &RunConfig) -> String {
     let its = &state.iterations;
-    let x = |it: &Iteration| f64::from(it.k + 1);
+    let x = |it: &Iteration| f64::from(it.k);
     let best: Vec<(f64, f64)> = its.iter().filter_map(|it| it.best_candidate().and_then(|c| c.fitness()).map(|f| (x(it), f))).collect();
     let mean: Vec<(f64, f64)> = its
         .iter()
@@ -181,15 +201,15 @@ pub fn html(state: &State, cfg: &RunConfig) -> String {
         let m = |st: &str| esc(it.models.get(st).map_or("–", String::as_str));
         let _ = write!(
             s,
-            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.3}</td><td>{:.3}</td><td>{:.2}</td><td>{}</td><td>{:.0}</td></tr>",
-            it.k + 1,
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.3}</td><td>{:.3}</td><td>{}</td><td>{}</td><td>{:.0}</td></tr>",
+            it.k,
             m("think"),
             m("code"),
             m("repair"),
             m("analysis"),
             it.temperature,
             it.entropy,
-            it.confidence.min(1e6),
+            crate::controllers::show_confidence(it.confidence),
             opt(it.best_candidate().and_then(|c| c.fitness())),
             it.seconds
         );
@@ -203,7 +223,7 @@ pub fn html(state: &State, cfg: &RunConfig) -> String {
         let _ = write!(
             s,
             "<tr><td>{}</td><td>{}</td><td>{}</td><td>{:?}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"{class}\">{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
-            c.iteration + 1,
+            c.iteration,
             c.index,
             esc(&c.origin),
             c.mode,
@@ -225,7 +245,7 @@ pub fn html(state: &State, cfg: &RunConfig) -> String {
     );
     if let Some(b) = state.best() {
         let plan = its.get(b.iteration as usize).and_then(|it| it.plan.as_ref());
-        let _ = write!(s, "<h2>Best reward (iteration {}, candidate {}, fitness {})</h2><table><tr><th>component</th><th>weight</th><th>contribution</th></tr>", b.iteration + 1, b.index, opt(b.fitness()));
+        let _ = write!(s, "<h2>Best reward (iteration {}, candidate {}, fitness {})</h2><table><tr><th>component</th><th>weight</th><th>contribution</th></tr>", b.iteration, b.index, opt(b.fitness()));
         for (n, w, c) in contributions(b, plan) {
             let _ = write!(s, "<tr><td>{}</td><td>{}</td><td>{}</td></tr>", esc(&n), opt(w), opt(c));
         }
@@ -301,13 +321,20 @@ pub struct CompareRow {
     pub min_fitness: Option<f64>,
     /// Population standard deviation.
     pub std_fitness: Option<f64>,
-    /// Reward efficiency ratio: average / std.
+    /// Reward efficiency ratio over the trained candidates' fitness normalised per env
+    /// (0 = random play, 1 = the success threshold): mean / std, with the std floored at
+    /// [`EFFICIENCY_STD_FLOOR`]; `None` when the mean is not above random play (consistently
+    /// failing rewards are not efficient) or fewer than two candidates trained.
     pub efficiency_ratio: Option<f64>,
     /// Candidates trained (N).
     pub n: usize,
     /// Candidate outcomes.
     pub outcomes: Outcomes,
 }
+
+/// The smallest spread the efficiency ratio divides by: candidates agreeing closer than 1% of
+/// the way from random play to the threshold count as agreeing that closely.
+pub const EFFICIENCY_STD_FLOOR: f64 = 0.01;
 
 /// The comparison row of one run.
 pub fn compare_row(dir: &Path) -> Result<CompareRow> {
@@ -341,13 +368,20 @@ pub fn compare_row(dir: &Path) -> Result<CompareRow> {
         max_fitness: fits.iter().copied().reduce(f64::max),
         min_fitness: fits.iter().copied().reduce(f64::min),
         std_fitness: std,
-        efficiency_ratio: match (avg, std) {
-            (Some(a), Some(s)) if s > 0.0 => Some(a / s),
-            _ => None,
-        },
+        efficiency_ratio: dycot_envs::descriptor(&state.env).and_then(|d| efficiency(d, state.random_fitness, &fits)),
         n,
         outcomes: Outcomes::of(&state),
     })
+}
+
+fn efficiency(d: &dycot_envs::EnvDescriptor, random_fitness: f64, fits: &[f64]) -> Option<f64> {
+    let z: Vec<f64> = fits.iter().map(|f| crate::search::normalise(d, random_fitness, *f)).collect();
+    if z.len() < 2 {
+        return None;
+    }
+    let mean = z.iter().sum::<f64>() / z.len() as f64;
+    let std = (z.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / z.len() as f64).sqrt();
+    (mean > 0.0).then(|| mean / std.max(EFFICIENCY_STD_FLOOR))
 }
 
 /// The rows as a text table.
@@ -378,5 +412,37 @@ pub fn compare_table(rows: &[CompareRow]) -> String {
             r.n
         );
     }
+    s.push_str(
+        "eff = mean / std of the trained candidates' fitness normalised per env (0 = random play, 1 = success threshold; std at least 0.01); – when no better than random play\n",
+    );
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_axis_over_one_value_has_one_tick_and_labels_never_repeat() {
+        let (lo, hi) = padded(4096.0, 4096.0);
+        assert_eq!(ticks(lo, hi, [4096.0, 4096.0].into_iter()), [(4096.0, "4096".to_string())]);
+        let labels: Vec<String> = ticks(4096.0, 4097.0, [4096.0, 4097.0].into_iter()).into_iter().map(|t| t.1).collect();
+        assert_eq!(labels, ["4096", "4097"]);
+        assert_eq!(ticks(0.0, 1.0, [0.0, 1.0].into_iter()).len(), 5);
+        let svg = line_chart("t", "steps", &[Series { name: "f", color: "#000", points: vec![(4096.0, 20.0)] }]);
+        assert_eq!(svg.matches(">4096<").count(), 1, "{svg}");
+    }
+
+    #[test]
+    fn rewards_no_better_than_random_play_have_no_efficiency() {
+        let d = dycot_envs::descriptor("cartpole").unwrap();
+        // Near-zero fitness with almost no spread: consistent failure, not efficiency.
+        assert_eq!(efficiency(d, 21.0, &[0.01, 0.02, 0.015]), None);
+        assert_eq!(efficiency(d, 21.0, &[480.0]), None, "one candidate has no spread");
+        let good = efficiency(d, 21.0, &[480.0, 475.0, 470.0]).unwrap();
+        let mixed = efficiency(d, 21.0, &[480.0, 100.0, 30.0]).unwrap();
+        assert!(good > mixed && mixed > 0.0, "{good} {mixed}");
+        // Identical scores divide by the floor, not by zero.
+        assert!(efficiency(d, 21.0, &[475.0, 475.0]).unwrap().is_finite());
+    }
 }

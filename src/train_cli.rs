@@ -64,12 +64,47 @@ pub struct Summary {
     pub steps_per_second: f64,
     /// The reward failure that stopped training early, if any.
     pub error: Option<serde_json::Value>,
+    /// Whether an interrupt (Ctrl-C) ended training early; the policy as last updated was
+    /// evaluated and saved.
+    pub interrupted: bool,
     /// Output directory.
     pub out: String,
 }
 
-/// Runs `dycot train`; returns whether training completed without a reward failure.
-pub fn train(env: &'static EnvDescriptor, reward_file: Option<&Path>, cfg: PpoConfig, out: &Path, json: bool) -> Result<bool> {
+/// How `dycot train` ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TrainEnd {
+    /// The whole budget was trained.
+    Completed,
+    /// The reward module failed; training stopped at that step.
+    RewardFailed,
+    /// An interrupt stopped it; what existed was saved.
+    Interrupted,
+}
+
+/// Set by the SIGINT handler that [`train`] installs.
+static INTERRUPTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+extern "C" fn on_sigint(_: libc::c_int) {
+    INTERRUPTED.store(true, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// The first Ctrl-C asks training to stop and save; the handler then resets itself
+/// (`SA_RESETHAND`), so a second one ends the process at once.
+fn stop_on_first_interrupt() {
+    // SAFETY: a zeroed sigaction is valid; the handler only stores to an atomic, which is
+    // async-signal-safe.
+    unsafe {
+        let mut sa: libc::sigaction = std::mem::zeroed();
+        sa.sa_sigaction = on_sigint as *const () as libc::sighandler_t;
+        sa.sa_flags = libc::SA_RESETHAND | libc::SA_RESTART;
+        libc::sigemptyset(&mut sa.sa_mask);
+        libc::sigaction(libc::SIGINT, &sa, std::ptr::null_mut());
+    }
+}
+
+/// Runs `dycot train` and says how it ended.
+pub fn train(env: &'static EnvDescriptor, reward_file: Option<&Path>, cfg: PpoConfig, out: &Path, json: bool) -> Result<TrainEnd> {
     let reward = match reward_file {
         Some(f) => reward_from_file(f, env)?,
         None => RewardSource::Builtin,
@@ -82,10 +117,17 @@ pub fn train(env: &'static EnvDescriptor, reward_file: Option<&Path>, cfg: PpoCo
 
     let bar = if json { ProgressBar::hidden() } else { ProgressBar::new(cfg.total_timesteps) };
     bar.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} steps  {per_sec}  ETA {eta}  {msg}").expect("template"));
+    // Without a terminal the bar does not draw: each checkpoint is a line on stderr instead.
+    let lines = !json && !std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let total = cfg.total_timesteps;
     let mut io_error = None;
     let mut on_eval = |p: &ppo::EvalPoint, steps: u64| {
         bar.set_position(steps);
-        bar.set_message(format!("fitness {:.1} ± {:.1}, success {:.0}%", p.fitness_mean, p.fitness_std, 100.0 * p.success_rate));
+        let msg = format!("fitness {:.1} ± {:.1}, success {:.0}%", p.fitness_mean, p.fitness_std, 100.0 * p.success_rate);
+        if lines {
+            eprintln!("step {steps}/{total} ({:.0} s): {msg}", p.wall_seconds);
+        }
+        bar.set_message(msg);
         // Written as they happen, so a killed run keeps its curve.
         let line = serde_json::to_string(p).expect("point serialises");
         let row = format!(
@@ -101,7 +143,10 @@ pub fn train(env: &'static EnvDescriptor, reward_file: Option<&Path>, cfg: PpoCo
             io_error.get_or_insert(e);
         }
     };
-    let (report, policy) = ppo::train(env, &reward, &cfg, &mut on_eval).map_err(|e| anyhow::anyhow!("config: {e}"))?;
+    INTERRUPTED.store(false, std::sync::atomic::Ordering::Relaxed);
+    stop_on_first_interrupt();
+    let watch = ppo::Watch { on_eval: &mut on_eval, on_update: &mut |steps| bar.set_position(steps), stop: Some(&INTERRUPTED) };
+    let (report, policy) = ppo::train_watched(env, &reward, &cfg, watch).map_err(|e| anyhow::anyhow!("config: {e}"))?;
     bar.finish_and_clear();
     if let Some(e) = io_error {
         bail!("writing the learning curve: {e}");
@@ -125,6 +170,7 @@ pub fn train(env: &'static EnvDescriptor, reward_file: Option<&Path>, cfg: PpoCo
             v["step"] = (*step).into();
             v
         }),
+        interrupted: report.interrupted,
         out: out.display().to_string(),
     };
     std::fs::write(out.join("summary.json"), serde_json::to_string_pretty(&summary)?)?;
@@ -143,9 +189,21 @@ pub fn train(env: &'static EnvDescriptor, reward_file: Option<&Path>, cfg: PpoCo
         if let Some((step, e)) = &report.error {
             println!("stopped at step {step}: {}", crate::check::show(e));
         }
+        if report.interrupted {
+            println!(
+                "interrupted at step {} of {}: saved the policy as last updated, with its evaluation",
+                report.steps, cfg.total_timesteps
+            );
+        }
         println!("wrote {}", out.display());
     }
-    Ok(report.error.is_none())
+    Ok(if report.error.is_some() {
+        TrainEnd::RewardFailed
+    } else if report.interrupted {
+        TrainEnd::Interrupted
+    } else {
+        TrainEnd::Completed
+    })
 }
 
 /// Runs `dycot eval`.

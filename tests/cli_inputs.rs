@@ -46,3 +46,48 @@ fn render_writes_only_gifs_and_at_most_200_frames() {
         assert!((2..=200).contains(&n), "{env}: {n} frames");
     }
 }
+
+#[test]
+fn baselines_refuse_iterations_they_would_ignore_and_resume_refuses_settings_it_would_ignore() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("r");
+    for method in ["human", "zero-shot"] {
+        let (code, _, err) = dycot(&["run", "--env", "cartpole", "--method", method, "--iterations", "3", "--out", out.to_str().unwrap()]);
+        assert_eq!(code, 2, "{err}");
+        assert!(err.contains("one iteration"), "{err}");
+        assert!(!out.exists());
+    }
+    let (code, _, err) = dycot(&["run", "--resume", out.to_str().unwrap(), "--candidates", "8"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--candidates"), "{err}");
+}
+
+#[test]
+fn the_human_baseline_says_what_it_trained_and_points_to_nothing_missing() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("h");
+    let (code, stdout, err) = dycot(&[
+        "run",
+        "--env",
+        "cartpole",
+        "--method",
+        "human",
+        "--candidates",
+        "1",
+        "--train-steps",
+        "512",
+        "--quiet",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{stdout}{err}");
+    assert!(stdout.contains("human baseline") && stdout.contains("1 trainings"), "{stdout}");
+    assert!(!stdout.contains("reward.rs") && !stdout.contains("usable"), "{stdout}");
+}
+
+#[test]
+fn llm_ping_refuses_a_model_the_embedded_backend_does_not_have() {
+    let (code, _, err) = dycot(&["llm", "ping", "--model", "nothere.gguf"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("nothere.gguf") && err.contains("SmolLM2"), "{err}");
+}

@@ -34,12 +34,26 @@ fn small(iterations: u32, candidates: u32) -> RunConfig {
 
 fn run(cfg: RunConfig, dir: &Path, resume: bool) -> State {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-    rt.block_on(search::run(cfg, RunOptions { dir: dir.to_path_buf(), resume, verbose: true })).unwrap()
+    rt.block_on(search::run(cfg, RunOptions { dir: dir.to_path_buf(), resume, verbose: true, iterations: None })).unwrap()
 }
 
+/// A recorded answer, by the Table 1 model a DyCoT run would have asked (the replay takes
+/// its pools from the transcript).
 fn entry(role: &str, stage: &str, k: u32, j: Option<u32>, text: &str) -> Value {
-    json!({"time": 0.0, "role": role, "stage": stage, "iteration": k, "candidate": j, "backend": "scripted", "model": "scripted",
+    let model = match (role, k) {
+        ("think", _) => "deepseek-r1:8b",
+        ("code", 0) => "qwen2.5-coder:7b",
+        ("code", _) => "codegemma:7b",
+        ("repair", _) => "deepseek-coder:6.7b",
+        _ => "gemma3:4b",
+    };
+    json!({"time": 0.0, "role": role, "stage": stage, "iteration": k, "candidate": j, "backend": "scripted", "model": model,
            "temperature": 0.7, "seed": null, "messages": [], "response": text, "prompt_tokens": 1, "completion_tokens": 1, "latency_ms": 0.0, "error": null})
+}
+
+fn try_run(cfg: RunConfig, dir: &Path, resume: bool, iterations: Option<u32>) -> anyhow::Result<State> {
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    rt.block_on(search::run(cfg, RunOptions { dir: dir.to_path_buf(), resume, verbose: false, iterations }))
 }
 
 const PLAN: &str = r#"{"objective":"keep the pole up","components":[
@@ -122,6 +136,31 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
     let again = run(RunConfig::default(), &out, true);
     assert_eq!(again.iterations.len(), 2);
 
+    // A replay of the run's own transcript with default settings takes the mode (structured)
+    // and the pools from the transcript, and reproduces the run.
+    let mut re = small(2, 3);
+    re.llm.backend = BackendKind::Replay;
+    re.llm.replay = Some(out.join("transcript.jsonl"));
+    let replayed = run(re, &dir.join("re"), false);
+    assert_eq!(outcome(&replayed), outcome(&s));
+    assert_eq!(
+        replayed.iterations.iter().map(|it| it.models.clone()).collect::<Vec<_>>(),
+        s.iterations.iter().map(|it| it.models.clone()).collect::<Vec<_>>()
+    );
+
+    // --resume with more iterations continues a finished run: the last iteration gets its
+    // Analysis, then the loop goes on; fewer iterations than done are refused.
+    let ext = dir.join("ext");
+    copy_dir(&out, &ext);
+    let err = try_run(RunConfig::default(), &ext, true, Some(1)).unwrap_err();
+    assert!(err.to_string().contains("already has 2 finished iterations"), "{err}");
+    let extended = try_run(RunConfig::default(), &ext, true, Some(3)).unwrap();
+    assert!(extended.finished && extended.iterations.len() == 3);
+    assert!(extended.iterations[1].analysis.is_some(), "the extended run analysed its old last iteration");
+    assert_eq!(outcome(&extended)[..2], outcome(&s)[..]);
+    assert_eq!(extended.iterations[2].candidates[0].origin, "analysis");
+    assert!(std::fs::read_to_string(ext.join("config.toml")).unwrap().contains("iterations = 3"));
+
     // Kill simulation: the run stopped after generating iteration 1's candidates and before
     // their training and the state update. Resuming reuses every finished stage: no Code or
     // Repair call is made again, and the trainings reproduce the same fitness.
@@ -145,7 +184,7 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
     assert_eq!(new_calls, 0, "nothing finished was asked again");
     // A directory that holds a run is not overwritten.
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
-    let err = rt.block_on(search::run(cfg, RunOptions { dir: out.clone(), resume: false, verbose: false })).unwrap_err();
+    let err = rt.block_on(search::run(cfg, RunOptions { dir: out.clone(), resume: false, verbose: false, iterations: None })).unwrap_err();
     assert!(err.to_string().contains("--resume"), "{err}");
     // compare reads both runs.
     let rows = [dycot::report::compare_row(&out).unwrap(), dycot::report::compare_row(&cut).unwrap()];
@@ -230,7 +269,7 @@ fn a_free_form_search_against_a_fake_ollama_server() {
     cfg.llm.url = Some(url);
     cfg.search.method = Method::Dycot;
     let out = dir.join("run");
-    let s = rt.block_on(search::run(cfg, RunOptions { dir: out.clone(), resume: false, verbose: true })).unwrap();
+    let s = rt.block_on(search::run(cfg, RunOptions { dir: out.clone(), resume: false, verbose: true, iterations: None })).unwrap();
 
     let it0 = &s.iterations[0];
     assert_eq!(it0.mode, search::Mode::FreeForm, "auto mode is free-form on Ollama");
@@ -262,6 +301,27 @@ fn a_free_form_search_against_a_fake_ollama_server() {
     assert!(bodies
         .iter()
         .any(|b| (b["options"]["temperature"].as_f64().unwrap() - t1).abs() < 1e-6 && b["options"]["seed"].as_u64().unwrap() >= 1000));
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn a_replay_that_runs_dry_or_a_model_it_lacks_is_an_error_not_a_finished_run() {
+    let dir = tmp("dry");
+    let transcript = dir.join("script.jsonl");
+    let script = [entry("think", "think", 0, None, PLAN), entry("code", "code", 0, Some(0), GOOD)];
+    std::fs::write(&transcript, script.iter().map(|e| format!("{e}\n")).collect::<String>()).unwrap();
+    let mut cfg = small(1, 2);
+    cfg.llm.backend = BackendKind::Replay;
+    cfg.llm.replay = Some(transcript);
+    let err = try_run(cfg.clone(), &dir.join("run"), false, None).unwrap_err();
+    let msg = format!("{err:#}");
+    assert!(msg.contains("no recorded answer left") && msg.contains("Code stage"), "{msg}");
+    assert!(!dir.join("run/iter-00/candidates.json").exists());
+    let mut fixed = cfg;
+    fixed.search.fixed_model = Some("nosuchmodel".into());
+    let err = try_run(fixed, &dir.join("fixed"), false, None).unwrap_err();
+    let msg = format!("{err:#}");
+    assert!(msg.contains("nosuchmodel") && msg.contains("qwen2.5-coder:7b"), "{msg}");
     std::fs::remove_dir_all(dir).unwrap();
 }
 
@@ -335,7 +395,7 @@ fn hand_edited_run_files_are_errors_naming_the_file_not_panics() {
     std::fs::write(out.join("events.jsonl"), "").unwrap();
     let resume = || {
         let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-        rt.block_on(search::run(RunConfig::default(), RunOptions { dir: out.clone(), resume: true, verbose: false }))
+        rt.block_on(search::run(RunConfig::default(), RunOptions { dir: out.clone(), resume: true, verbose: false, iterations: None }))
     };
     let write_candidates = |indices: &[u32]| {
         let cands: Vec<Candidate> = indices.iter().map(|&j| Candidate::new(0, j, "builtin", Mode::Structured, "builtin", 0.0)).collect();
@@ -402,12 +462,14 @@ fn a_run_whose_backend_is_down_stops_resumably() {
     cfg.llm.backend = BackendKind::Ollama;
     cfg.llm.url = Some(format!("http://127.0.0.1:{port}"));
     cfg.llm.attempts = 1;
-    let err = rt.block_on(search::run(cfg.clone(), RunOptions { dir: out.clone(), resume: false, verbose: false })).unwrap_err();
+    let err = rt
+        .block_on(search::run(cfg.clone(), RunOptions { dir: out.clone(), resume: false, verbose: false, iterations: None }))
+        .unwrap_err();
     let msg = format!("{err:#}");
     assert!(msg.contains("ollama") && msg.contains(&format!("127.0.0.1:{port}")) && msg.contains("--resume"), "{msg}");
     assert!(!out.join("iter-00/candidates.json").exists(), "failed candidates were checkpointed");
     // Resuming while it is still down stops the same way (the run is not "finished").
-    let err = rt.block_on(search::run(cfg, RunOptions { dir: out.clone(), resume: true, verbose: false })).unwrap_err();
+    let err = rt.block_on(search::run(cfg, RunOptions { dir: out.clone(), resume: true, verbose: false, iterations: None })).unwrap_err();
     assert!(format!("{err:#}").contains("cannot connect"), "{err:#}");
 }
 
@@ -449,7 +511,8 @@ fn a_run_killed_after_any_llm_call_resumes_without_asking_again_and_ends_the_sam
     cfg.llm.url = Some(url);
     cfg.search.method = Method::Dycot;
     let whole = dir.join("whole");
-    let straight = rt.block_on(search::run(cfg, RunOptions { dir: whole.clone(), resume: false, verbose: false })).unwrap();
+    let straight =
+        rt.block_on(search::run(cfg, RunOptions { dir: whole.clone(), resume: false, verbose: false, iterations: None })).unwrap();
     let total = *calls.lock().unwrap();
     let transcript = std::fs::read_to_string(whole.join("transcript.jsonl")).unwrap();
     let lines: Vec<&str> = transcript.lines().collect();
@@ -468,8 +531,12 @@ fn a_run_killed_after_any_llm_call_resumes_without_asking_again_and_ends_the_sam
             }
             std::fs::write(run.join("transcript.jsonl"), text).unwrap();
             let before = *calls.lock().unwrap();
-            let resumed =
-                rt.block_on(search::run(RunConfig::default(), RunOptions { dir: run.clone(), resume: true, verbose: false })).unwrap();
+            let resumed = rt
+                .block_on(search::run(
+                    RunConfig::default(),
+                    RunOptions { dir: run.clone(), resume: true, verbose: false, iterations: None },
+                ))
+                .unwrap();
             let asked = *calls.lock().unwrap() - before;
             assert_eq!(asked as usize, lines.len() - kept, "kept {kept} (cut {cut}): the resumed run asked {asked} calls");
             assert_eq!(outcome(&resumed), outcome(&straight), "kept {kept} (cut {cut})");

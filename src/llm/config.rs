@@ -130,10 +130,11 @@ impl LlmConfig {
     }
 
     /// The pools in force with `backend`: the embedded backend has one model, so every role's
-    /// pool holds it; other backends use the configured pools.
+    /// pool holds it; a replay uses the recorded run's pools; servers use the configured ones.
     pub fn pools_for(&self, backend: &Backend) -> Pools {
         match backend {
             Backend::Embedded(e) => Pools::single(e.name()),
+            Backend::Replay(r) => r.pools(&self.pools),
             _ => self.pools.clone(),
         }
     }
@@ -196,7 +197,7 @@ mod tests {
         std::fs::write(&path, "").unwrap();
         let cfg = LlmConfig { backend: BackendKind::Replay, replay: Some(path), ..LlmConfig::default() };
         let client = cfg.client(None).unwrap();
-        assert_eq!(cfg.pools_for(client.backend()), cfg.pools);
+        assert_eq!(cfg.pools_for(client.backend()), cfg.pools, "an empty transcript keeps the configured pools");
         assert_eq!(Pools::single("m").of(Role::Repair), ["m"]);
         std::fs::remove_dir_all(dir).unwrap();
     }

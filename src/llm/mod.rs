@@ -348,8 +348,9 @@ impl Client {
         })
     }
 
-    /// The first "cannot connect" failure seen after all retries, if any: the backend is down,
-    /// and a run should stop (resumably) instead of recording every candidate as failed.
+    /// The first failure that means the backend cannot answer at all, if any: a server that
+    /// cannot be reached after all retries, or a replay whose transcript has no answer left. A
+    /// run should stop (resumably) instead of recording every candidate as failed.
     pub fn unreachable(&self) -> Option<LlmError> {
         self.unreachable.lock().unwrap_or_else(|p| p.into_inner()).clone()
     }
@@ -383,7 +384,7 @@ impl Client {
         if let Some(t) = &self.transcript {
             t.record(req, self.backend.name(), &result, started.elapsed());
         }
-        if let Err(e @ LlmError::Connect { .. }) = &result {
+        if let Err(e @ (LlmError::Connect { .. } | LlmError::Replay { .. })) = &result {
             self.unreachable.lock().unwrap_or_else(|p| p.into_inner()).get_or_insert_with(|| e.clone());
         }
         result

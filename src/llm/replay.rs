@@ -6,6 +6,7 @@ use std::collections::{HashMap, VecDeque};
 use std::path::Path;
 use std::sync::Mutex;
 
+use super::config::Pools;
 use super::transcript::{Entry, Transcript};
 use super::{LlmError, Request, Response, Role};
 
@@ -14,6 +15,8 @@ use super::{LlmError, Request, Response, Role};
 pub struct Replay {
     queues: Mutex<HashMap<(Role, String), VecDeque<Entry>>>,
     models: Vec<String>,
+    pools: Vec<(Role, String)>,
+    structured: Option<bool>,
 }
 
 impl Replay {
@@ -26,19 +29,50 @@ impl Replay {
     /// Builds a replay from entries (successful ones are kept).
     pub fn from_entries(entries: Vec<Entry>) -> Self {
         let mut queues: HashMap<(Role, String), VecDeque<Entry>> = HashMap::new();
-        let mut models = Vec::new();
+        let (mut models, mut pools) = (Vec::new(), Vec::new());
+        // The mode of the recorded run shows in its first plan or code request (a free-form
+        // run may regenerate a failed candidate in structured mode later).
+        let structured = entries.iter().find(|e| matches!(e.role, Role::Think | Role::Code)).map(|e| e.constrained);
         for e in entries.into_iter().filter(|e| e.response.is_some()) {
             if !models.contains(&e.model) {
                 models.push(e.model.clone());
             }
+            if !pools.contains(&(e.role, e.model.clone())) {
+                pools.push((e.role, e.model.clone()));
+            }
             queues.entry((e.role, e.tag.stage.clone())).or_default().push_back(e);
         }
-        Replay { queues: Mutex::new(queues), models }
+        Replay { queues: Mutex::new(queues), models, pools, structured }
     }
 
     /// Models that appear in the transcript.
     pub fn models(&self) -> Vec<String> {
         self.models.clone()
+    }
+
+    /// The recorded run's pools: each role's models in the order they first answered; a role
+    /// the transcript never asked keeps its pool from `configured`.
+    pub fn pools(&self, configured: &Pools) -> Pools {
+        let of = |role: Role, fallback: &[String]| {
+            let m: Vec<String> = self.pools.iter().filter(|(r, _)| *r == role).map(|(_, m)| m.clone()).collect();
+            if m.is_empty() {
+                fallback.to_vec()
+            } else {
+                m
+            }
+        };
+        Pools {
+            think: of(Role::Think, &configured.think),
+            code: of(Role::Code, &configured.code),
+            repair: of(Role::Repair, &configured.repair),
+            analysis: of(Role::Analysis, &configured.analysis),
+        }
+    }
+
+    /// Whether the recorded run was in structured mode (its first Think or Code request was
+    /// constrained); `None` when the transcript has neither.
+    pub fn structured(&self) -> Option<bool> {
+        self.structured
     }
 
     /// The next recorded answer for this request's role and stage.

@@ -30,6 +30,9 @@ pub struct Entry {
     pub seed: Option<u64>,
     /// The messages sent.
     pub messages: Vec<Message>,
+    /// Whether the answer was constrained by a JSON schema or a grammar (structured mode).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub constrained: bool,
     /// The answer's text (absent on error).
     pub response: Option<String>,
     /// Prompt tokens.
@@ -76,6 +79,7 @@ impl Transcript {
             temperature: req.temperature,
             seed: req.seed,
             messages: req.messages.clone(),
+            constrained: req.json_schema.is_some() || req.grammar.is_some(),
             response,
             prompt_tokens,
             completion_tokens,

@@ -283,6 +283,8 @@ pub struct TrainReport {
     /// `keep_best`.
     #[serde(default)]
     pub policy_steps: u64,
+    /// Whether [`Watch::stop`] ended training before its budget.
+    pub interrupted: bool,
     /// Last loss statistics.
     #[serde(skip)]
     pub last_loss: LossStats,
@@ -312,6 +314,18 @@ pub struct TrainedPolicy {
 /// Called at each evaluation checkpoint (for progress display and early stopping).
 pub type Progress<'a> = &'a mut dyn FnMut(&EvalPoint, u64);
 
+/// What a caller sees of a training run as it goes, and how it ends one early.
+pub struct Watch<'a> {
+    /// Called at each evaluation checkpoint.
+    pub on_eval: Progress<'a>,
+    /// Called after each PPO update with the environment steps so far.
+    pub on_update: &'a mut dyn FnMut(u64),
+    /// Once set, training stops at the next environment step: the partial rollout is
+    /// dropped, the policy as last updated is evaluated and returned, and the report says
+    /// [`TrainReport::interrupted`].
+    pub stop: Option<&'a std::sync::atomic::AtomicBool>,
+}
+
 /// The action head for an env.
 pub fn head_for(d: &EnvDescriptor) -> ActionHead {
     match d.action {
@@ -330,6 +344,18 @@ pub fn train(
     cfg: &PpoConfig,
     progress: Progress<'_>,
 ) -> Result<(TrainReport, TrainedPolicy), String> {
+    train_watched(env, reward, cfg, Watch { on_eval: progress, on_update: &mut |_| {}, stop: None })
+}
+
+/// [`train`], reporting each update and stoppable from another thread (or a signal handler).
+pub fn train_watched(
+    env: &'static EnvDescriptor,
+    reward: &RewardSource,
+    cfg: &PpoConfig,
+    watch: Watch<'_>,
+) -> Result<(TrainReport, TrainedPolicy), String> {
+    let Watch { on_eval: progress, on_update, stop } = watch;
+    let stopped = || stop.is_some_and(|s| s.load(std::sync::atomic::Ordering::Relaxed));
     cfg.validate()?;
     let make = || dycot_envs::make(env.id).expect("descriptor belongs to an env");
     let start = Instant::now();
@@ -384,6 +410,7 @@ pub fn train(
         steps_to_threshold: None,
         error: None,
         policy_steps: 0,
+        interrupted: false,
         last_loss: LossStats::default(),
     };
     let mut best: Option<(f64, ActorCritic, Normalizer, u64)> = None;
@@ -398,6 +425,11 @@ pub fn train(
 
         // ---- rollout ----
         for t in 0..t_max {
+            if stopped() {
+                // The partial rollout trains nothing: the policy is the one of the last update.
+                report.interrupted = true;
+                break 'training;
+            }
             let mut obs = venv.obs.clone();
             if let Some(s) = norm.obs.as_mut() {
                 s.update(&obs);
@@ -566,6 +598,7 @@ pub fn train(
                 report.last_loss = stats;
             }
         }
+        on_update(global_step);
         if t_len < t_max {
             break;
         }

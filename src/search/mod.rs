@@ -484,6 +484,9 @@ pub struct RunOptions {
     pub resume: bool,
     /// Print progress to stderr.
     pub verbose: bool,
+    /// With `resume`: the run's new number of iterations (at least those it has), which
+    /// continues a finished run.
+    pub iterations: Option<u32>,
 }
 
 /// Fitness normalised per env: (f − random) / (threshold − random), clamped to [0, 1].
@@ -501,7 +504,12 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
         }
         let text = std::fs::read_to_string(opts.dir.join("config.toml"))
             .with_context(|| format!("{} has no config.toml to resume from", opts.dir.display()))?;
-        RunConfig::from_toml(&text).with_context(|| format!("{}/config.toml is not a run config", opts.dir.display()))?
+        let mut config = RunConfig::from_toml(&text).with_context(|| format!("{}/config.toml is not a run config", opts.dir.display()))?;
+        if let Some(n) = opts.iterations.filter(|n| *n != config.search.iterations) {
+            config.search.iterations = n;
+            config.validate()?;
+        }
+        config
     } else {
         config.validate()?;
         if opts.dir.join("state.json").exists() || opts.dir.join("events.jsonl").exists() {
@@ -510,7 +518,13 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
         config
     };
     let dir = RunDir::open(&opts.dir)?;
-    if !opts.resume {
+    if let Some(n) = opts.iterations.filter(|_| opts.resume) {
+        let done = read_json::<State>(&dir.root().join("state.json"))?.map_or(0, |s| s.iterations.len());
+        if (n as usize) < done {
+            bail!("{} already has {done} finished iterations; --iterations {n} cannot undo them", opts.dir.display());
+        }
+    }
+    if !opts.resume || opts.iterations.is_some() {
         dir.write_text(&dir.root().join("config.toml"), &toml::to_string(&config).context("serialising the config")?)?;
     }
     let env = dycot_envs::descriptor(&config.env).expect("validated");
@@ -526,9 +540,31 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
         // A resumed run asks nothing that reached the transcript: those answers are reused.
         Some(config.llm.client(Some(transcript))?.reuse_answers(recorded))
     };
+    if let (Some(m), Some(c)) = (&config.search.fixed_model, &client) {
+        offered(c.backend(), m).await?;
+    }
     let mut search = Search::new(config, env, client, dir, opts.verbose)?;
     search.run().await?;
     Ok(search.state)
+}
+
+/// Refuses a `--fixed-model` the backend does not have, so that no answer is labelled with a
+/// model that did not write it. A server that cannot be asked is not refused here: the run
+/// stops at its first call instead, naming the server.
+async fn offered(backend: &Backend, model: &str) -> Result<()> {
+    let listed = match backend.list_models().await {
+        Ok(l) => l,
+        Err(_) if matches!(backend, Backend::Ollama(_) | Backend::OpenAi(_)) => return Ok(()),
+        Err(e) => return Err(e.into()),
+    };
+    if listed.iter().any(|m| m == model || *m == format!("{model}:latest")) {
+        return Ok(());
+    }
+    bail!(
+        "--fixed-model `{model}`: the {} backend has no such model; it offers: {}",
+        backend.name(),
+        if listed.is_empty() { "none".to_string() } else { listed.join(", ") }
+    )
 }
 
 /// The running search.
@@ -622,6 +658,7 @@ impl Search {
             ModeChoice::FreeForm => Mode::FreeForm,
             ModeChoice::Auto => match self.ctx.client.as_ref().map(|c| c.backend()) {
                 Some(Backend::Embedded(_)) => Mode::Structured,
+                Some(Backend::Replay(r)) if r.structured() == Some(true) => Mode::Structured,
                 _ => Mode::FreeForm,
             },
         }
@@ -635,11 +672,17 @@ impl Search {
     }
 
     async fn run(&mut self) -> Result<()> {
+        let done = self.state.iterations.len() as u32;
+        if self.state.finished && self.iterations() > done {
+            self.say(format!("extending the finished run from {done} to {} iterations", self.iterations()));
+            self.state.finished = false;
+            self.analyse_last().await?;
+        }
         if self.state.finished {
-            self.say(format!("run in {} is already finished", self.dir.root().display()));
+            self.say(format!("run in {} is already finished ({done} iterations)", self.dir.root().display()));
             return Ok(());
         }
-        let start_k = self.state.iterations.len() as u32;
+        let start_k = done;
         self.dir.event("run_start", serde_json::json!({"env": self.env.id, "method": self.cfg.search.method, "resume_from": start_k, "random_fitness": self.state.random_fitness}));
         self.say(format!(
             "dycot run: env {}, method {}, {} iterations x {} candidates, {} PPO steps each; random-policy fitness {:.1}",
@@ -702,7 +745,12 @@ impl Search {
             analysis: None,
             seconds: 0.0,
         };
-        self.say(format!("[iteration {}/{n}] T_k = {temperature:.3}, mode {mode:?}", k + 1));
+        let numbered = format!("[iteration {k}] ({} of {n})", k + 1);
+        if method == Method::Human {
+            self.say(format!("{numbered} the env's built-in reward, {} PPO trainings", self.cfg.search.candidates));
+        } else {
+            self.say(format!("{numbered} T_k = {temperature:.3}, mode {mode:?}"));
+        }
         self.dir.event("iteration_start", serde_json::json!({"k": k, "temperature": temperature, "mode": mode}));
 
         // Candidates: from the stage checkpoint if this iteration was interrupted after Code.
@@ -751,13 +799,37 @@ impl Search {
         Ok(it)
     }
 
+    /// A finished DyCoT run has no Analysis of its last iteration; one that is extended needs
+    /// it to seed the next iteration.
+    async fn analyse_last(&mut self) -> Result<()> {
+        let Some(last) = self.state.iterations.last().cloned() else { return Ok(()) };
+        if self.cfg.search.method != Method::Dycot || last.analysis.is_some() {
+            return Ok(());
+        }
+        let Some(best) = last.best_candidate().cloned() else { return Ok(()) };
+        let model = self.select("analysis", last.k)?;
+        let analysis = self.analyse(last.k, &best, &last, model.clone(), last.mode).await;
+        self.stop_if_unreachable("Analysis")?;
+        let it = self.state.iterations.last_mut().expect("checked");
+        it.models.insert("analysis".into(), model);
+        it.analysis = Some(analysis);
+        self.persist()
+    }
+
     /// Stops the run, resumably, when the LLM backend could not be reached after its retries:
     /// nothing of this iteration is saved as finished, so `--resume` redoes it.
     fn stop_if_unreachable(&self, stage: &str) -> Result<()> {
         if let Some(e) = self.ctx.client.as_ref().and_then(Client::unreachable) {
+            let dir = self.dir.root().display();
+            let next = match e {
+                crate::llm::LlmError::Replay { .. } => {
+                    "a replay can only answer what its transcript recorded: replay a transcript of a run with the same settings".to_string()
+                }
+                _ => format!("once the server answers, continue with `dycot run --resume {dir}`"),
+            };
             bail!(
-                "{e}\nthe run stopped at the {stage} stage of this iteration, before saving it; once the server answers, continue with `dycot run --resume {}`",
-                self.dir.root().display()
+                "{e}\nthe run in {dir} stopped at the {stage} stage of iteration {}, before saving it; {next}",
+                self.state.iterations.len()
             );
         }
         Ok(())
@@ -801,12 +873,12 @@ impl Search {
         }
         let best = it.best_candidate().map(|c| (c.index, c.fitness()));
         self.say(format!(
-            "  iteration {} done in {:.0} s: best fitness {}, H_k {:.3}, C_k {:.2}",
-            it.k + 1,
+            "  iteration {} done in {:.0} s: best fitness {}, H_k {:.3}, C_k {}",
+            it.k,
             it.seconds,
             best.and_then(|b| b.1).map_or("-".into(), |f| format!("{f:.1}")),
             it.entropy,
-            it.confidence
+            crate::controllers::show_confidence(it.confidence)
         ));
         self.dir.event(
             "iteration_end",
