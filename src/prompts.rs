@@ -115,9 +115,21 @@ impl Template {
 
 /// The environment's placeholder values: `TASK_DESC`, `SUCCESS`, `FITNESS`, `OBSERVABLES`,
 /// `INTERFACE`.
+///
+/// Long observation vectors are listed as blocks of alike fields (`- {torso, leg1_root}_contact_
+/// {tx, fz} [27..=104]: …`), so that a prompt grows with what an env's values mean, not with
+/// how many there are.
 pub fn env_values(d: &EnvDescriptor) -> BTreeMap<&'static str, String> {
-    let observables: String =
-        d.observation.iter().chain(d.quantities).map(|f| format!("- {}: {} ({})\n", f.name, f.meaning, f.unit)).collect();
+    let list = |fields: &[dycot_envs::Field], indexed: bool| -> String {
+        dycot_envs::blocks(fields)
+            .iter()
+            .map(|b| {
+                let at = if indexed && b.members.len() > 1 { format!(" {}", b.index_text()) } else { String::new() };
+                format!("- {}{at}: {}\n", b.names, b.doc())
+            })
+            .collect()
+    };
+    let observables = list(d.observation, true) + &list(d.quantities, false);
     BTreeMap::from([
         ("TASK_DESC", d.task.to_string()),
         ("SUCCESS", d.success.description.to_string()),

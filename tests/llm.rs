@@ -137,6 +137,33 @@ async fn ollama_round_trip_forwards_sampling_settings_and_lists_models() {
 }
 
 #[tokio::test]
+async fn ollama_is_asked_for_a_context_that_holds_the_prompt_and_a_prompt_beyond_it_is_not_sent() {
+    let (url, fake) = serve().await;
+    let c = ollama_client(&url, 1).with_context_tokens(4096);
+    // About 2,000 tokens of prompt: more than Ollama's 2048-token default context with the
+    // answer, so without num_ctx the server would drop its start.
+    let long = "reward shaping for a walking robot ".repeat(200);
+    let mut r = req("qwen2.5-coder:7b", &long);
+    r.max_tokens = 512;
+    let b = c.budget(&r).unwrap();
+    assert!(!b.exact && b.prompt_tokens as usize >= long.len() / 4, "{b:?}");
+    c.complete(&r).await.unwrap();
+    let num_ctx = fake.bodies.lock().unwrap()[0]["options"]["num_ctx"].as_u64().unwrap() as u32;
+    assert!(num_ctx >= b.prompt_tokens + 512 && num_ctx <= 4096 && num_ctx % 256 == 0, "num_ctx {num_ctx} for {b:?}");
+    // Twice as long does not fit 4096 tokens: a typed error, and nothing reaches the server.
+    let mut too_long = req("qwen2.5-coder:7b", &long.repeat(2));
+    too_long.max_tokens = 512;
+    match c.complete(&too_long).await {
+        Err(e @ LlmError::PromptTooLong { .. }) => {
+            let msg = e.to_string();
+            assert!(msg.contains("code prompt") && msg.contains("4096-token context") && msg.contains("estimated"), "{msg}");
+        }
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(fake.bodies.lock().unwrap().len(), 1, "the long prompt was sent");
+}
+
+#[tokio::test]
 async fn faults_are_typed_errors_that_say_what_to_do() {
     let (url, _fake) = serve().await;
     let c = ollama_client(&url, 1);

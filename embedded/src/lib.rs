@@ -68,13 +68,13 @@ pub struct Sampling {
     /// CPU threads (1 by default: generation collapses with OpenMP spinning when other work,
     /// such as RL rollouts, shares the cores).
     pub threads: i32,
-    /// Context window in tokens.
+    /// Most tokens of context (prompt + answer) the generation may use.
     pub n_ctx: u32,
 }
 
 impl Default for Sampling {
     fn default() -> Self {
-        Sampling { temperature: 0.7, seed: 0, max_tokens: 256, stop: Vec::new(), grammar: None, json_schema: None, threads: 1, n_ctx: 4096 }
+        Sampling { temperature: 0.7, seed: 0, max_tokens: 256, stop: Vec::new(), grammar: None, json_schema: None, threads: 1, n_ctx: 8192 }
     }
 }
 
@@ -140,6 +140,17 @@ impl EmbeddedModel {
         &self.path
     }
 
+    /// The context length the model was trained for (GGUF `<arch>.context_length`).
+    pub fn trained_context(&self) -> u32 {
+        self.model.n_ctx_train()
+    }
+
+    /// Tokens of `prompt` (a rendered prompt, special tokens parsed), as [`Self::generate`]
+    /// will feed it.
+    pub fn count_tokens(&self, prompt: &str) -> usize {
+        self.model.vocab().tokenize(prompt.as_bytes(), true, true).len()
+    }
+
     /// Whether the GGUF carries a chat template.
     pub fn has_chat_template(&self) -> bool {
         self.template.is_some()
@@ -164,25 +175,29 @@ impl EmbeddedModel {
         Ok(text)
     }
 
-    /// Generates a continuation of `prompt`.
+    /// Generates a continuation of `prompt`, in a context of at most `s.n_ctx` tokens sized
+    /// to the prompt and `s.max_tokens` (a smaller context allocates less and starts faster).
     pub fn generate(&self, prompt: &str, s: &Sampling) -> Result<Generation, EmbeddedError> {
         let backend = backend()?;
         let threads = s.threads.max(1);
+        let vocab = self.model.vocab();
+        let tokens = vocab.tokenize(prompt.as_bytes(), true, true);
+        let limit = s.n_ctx.max(64);
+        if tokens.is_empty() || tokens.len() + 1 >= limit as usize {
+            return Err(EmbeddedError::PromptTooLong { tokens: tokens.len(), ctx: limit });
+        }
+        let needed = (tokens.len() as u32 + s.max_tokens + 1).div_ceil(256) * 256;
+        let n_ctx = needed.min(limit);
         let params = LlamaContextParams::default()
-            .with_n_ctx(NonZeroU32::new(s.n_ctx.max(64)))
-            .with_n_batch(s.n_ctx.max(64))
+            .with_n_ctx(NonZeroU32::new(n_ctx))
+            .with_n_batch(n_ctx)
             .with_n_threads(threads)
             .with_n_threads_batch(threads);
         let mut ctx = {
             let _one_at_a_time = self.new_context.lock().unwrap_or_else(|p| p.into_inner());
             self.model.new_context(backend, params).map_err(|e| EmbeddedError::Generate(e.to_string()))?
         };
-        let vocab = self.model.vocab();
-        let tokens = vocab.tokenize(prompt.as_bytes(), true, true);
         let ctx_size = ctx.n_ctx();
-        if tokens.is_empty() || tokens.len() + 1 >= ctx_size as usize {
-            return Err(EmbeddedError::PromptTooLong { tokens: tokens.len(), ctx: ctx_size });
-        }
         let t0 = Instant::now();
         let mut batch = LlamaBatch::new(ctx_size as usize, 1);
         let last = tokens.len() - 1;

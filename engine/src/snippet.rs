@@ -95,11 +95,7 @@ pub struct Assembled {
 }
 
 fn doc(f: &Field) -> String {
-    let range = match f.range {
-        Some((lo, hi)) => format!(", range [{lo}, {hi}]"),
-        None => String::new(),
-    };
-    format!("{} ({}{range})", f.meaning.replace('\n', " "), f.unit)
+    f.doc()
 }
 
 /// The type a generated accessor belongs to.
@@ -231,20 +227,55 @@ pub fn prelude(d: &EnvDescriptor, lang: Lang, components: &[String]) -> String {
 /// prompts show them to the Code, Repair and Analysis models. Generated from the same
 /// descriptor data as the preludes, so prompts and accessors cannot drift apart.
 pub fn interface_summary(d: &EnvDescriptor) -> String {
-    let list = accessors(d);
-    let section = |owner: Owner, head: &str| -> String {
-        let mut s = format!("{head}\n");
-        for a in list.iter().filter(|a| a.owner == owner && a.read != Read::Next) {
-            s.push_str(&format!("- {}(): {}\n", a.name, a.doc));
-        }
-        s
-    };
-    let mut s =
-        section(Owner::Obs, "Observation (t.obs.NAME() before the step, t.next.NAME() after it; t.NAME() is the value after the step):");
-    s.push_str(&section(Owner::Action, "Action (t.action.NAME()):"));
-    s.push_str(&section(Owner::Transition, "Per-step quantities computed by the environment (t.NAME()):"));
+    let mut s = String::from("Observation (t.obs.NAME() before the step, t.next.NAME() after it; t.NAME() is the value after the step):\n");
+    s.push_str(&block_lines(d.observation, None, "()"));
+    s.push_str("Action (t.action.NAME()):\n");
+    s.push_str(&action_lines(d, None));
+    s.push_str("Per-step quantities computed by the environment (t.NAME()):\n");
+    s.push_str(&block_lines(d.quantities, None, "()"));
     s.push_str("Flags: t.episode_start(), t.terminated(), t.truncated(), t.done() -> bool; t.env_index() -> usize\n");
     s
+}
+
+/// The `f32` values structured reward formulas may read, grouped into blocks of alike fields;
+/// with `only`, just the fields of those names (the plan's observables). The same terms as
+/// [`rust_terms`], written compactly for prompts.
+pub fn terms_summary(d: &EnvDescriptor, only: Option<&[String]>) -> String {
+    let mut s = String::new();
+    let obs = block_lines(d.observation, only, "");
+    if !obs.is_empty() {
+        s.push_str("Observation values, NAME as listed: t.obs.NAME() before the step, t.NAME() after it:\n");
+        s.push_str(&obs);
+    }
+    let act = action_lines(d, only);
+    if !act.is_empty() {
+        s.push_str("Action values: t.action.NAME():\n");
+        s.push_str(&act);
+    }
+    let q = block_lines(d.quantities, only, "");
+    if !q.is_empty() {
+        s.push_str("Per-step quantities: t.NAME():\n");
+        s.push_str(&q);
+    }
+    s
+}
+
+/// One line per block of alike fields (`- hip{1..4}_angle(): …`), keeping only fields named in
+/// `only` when given.
+fn block_lines(fields: &[Field], only: Option<&[String]>, call: &str) -> String {
+    let kept: Vec<Field> = fields.iter().copied().filter(|f| only.is_none_or(|o| o.iter().any(|n| n == f.name))).collect();
+    dycot_envs::blocks(&kept).iter().map(|b| format!("- {}: {}\n", b.names_with(call), b.doc())).collect()
+}
+
+fn action_lines(d: &EnvDescriptor, only: Option<&[String]>) -> String {
+    match d.action {
+        ActionSpace::Discrete { .. } if only.is_some_and(|o| !o.iter().any(|n| n == "index")) => String::new(),
+        ActionSpace::Discrete { .. } => {
+            let a = accessors(d).into_iter().find(|a| a.read == Read::ActionIndex).expect("discrete envs have an index accessor");
+            format!("- index(): {}\n", a.doc)
+        }
+        ActionSpace::Continuous { dims } => block_lines(dims, only, "()"),
+    }
 }
 
 /// One `f32`-valued term a Rust reward expression may read, with its meaning.

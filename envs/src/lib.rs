@@ -17,7 +17,7 @@ pub mod golden;
 pub mod render;
 pub mod spacemining;
 
-pub use descriptor::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
+pub use descriptor::{blocks, ActionSpace, Block, EnvDescriptor, Field, SuccessCriterion};
 pub use env::{Env, StepOutcome, TransitionFlags, VecEnv};
 
 /// Descriptors of every environment, in a stable order.

@@ -102,6 +102,11 @@ pub struct LlmConfig {
     pub max_in_flight: usize,
     /// Attempts per request (retryable failures only).
     pub attempts: u32,
+    /// Most tokens of context one request may use, prompt and answer together. The embedded
+    /// model's trained context caps it further (its KV cache, about 23 KB per token for
+    /// SmolLM2-135M, is sized to each request); Ollama is sent `num_ctx` sized to each
+    /// request up to this; for OpenAI-compatible servers it is the context to assume.
+    pub context_tokens: u32,
     /// Model pools per role (for the embedded backend every pool holds the loaded model).
     pub pools: Pools,
 }
@@ -118,6 +123,7 @@ impl Default for LlmConfig {
             timeout_s: 300.0,
             max_in_flight: 4,
             attempts: 3,
+            context_tokens: super::DEFAULT_CONTEXT_TOKENS,
             pools: Pools::default(),
         }
     }
@@ -141,8 +147,10 @@ impl LlmConfig {
 
     /// Builds the client this config describes.
     pub fn client(&self, transcript: Option<Arc<Transcript>>) -> Result<Client, LlmError> {
-        if !(self.timeout_s > 0.0) || self.max_in_flight == 0 || self.attempts == 0 {
-            return Err(LlmError::Config { detail: "timeout_s, max_in_flight and attempts must be positive".into() });
+        if !(self.timeout_s > 0.0) || self.max_in_flight == 0 || self.attempts == 0 || self.context_tokens < 256 {
+            return Err(LlmError::Config {
+                detail: "timeout_s, max_in_flight and attempts must be positive, and context_tokens at least 256".into(),
+            });
         }
         let timeout = Duration::from_secs_f64(self.timeout_s);
         let backend = match self.backend {
@@ -162,7 +170,8 @@ impl LlmConfig {
                 Backend::Replay(replay::Replay::from_file(path)?)
             }
         };
-        Ok(Client::new(backend, self.max_in_flight, RetryPolicy { attempts: self.attempts, ..RetryPolicy::default() }, transcript))
+        Ok(Client::new(backend, self.max_in_flight, RetryPolicy { attempts: self.attempts, ..RetryPolicy::default() }, transcript)
+            .with_context_tokens(self.context_tokens))
     }
 }
 

@@ -51,6 +51,23 @@ impl Embedded {
         &self.name
     }
 
+    /// The context length the model was trained for.
+    pub fn trained_context(&self) -> u32 {
+        self.model.trained_context()
+    }
+
+    /// `(prompt tokens, trained context)` of `messages` rendered with the chat template, as
+    /// [`Self::complete`] would feed them.
+    pub fn measure(&self, messages: &[super::Message]) -> (u32, u32) {
+        let pairs: Vec<(String, String)> = messages.iter().map(|m| (m.role.clone(), m.content.clone())).collect();
+        let tokens = match self.model.render(&pairs) {
+            Ok(p) => self.model.count_tokens(&p),
+            // Rendering fails only on a NUL byte; generation then reports it.
+            Err(_) => 0,
+        };
+        (tokens as u32, self.model.trained_context())
+    }
+
     /// One completion (the request's model name is informational: one model is loaded).
     pub async fn complete(&self, req: &Request) -> Result<Response, LlmError> {
         let messages: Vec<(String, String)> = req.messages.iter().map(|m| (m.role.clone(), m.content.clone())).collect();
@@ -62,7 +79,7 @@ impl Embedded {
             grammar: req.grammar.clone(),
             json_schema: req.json_schema.as_ref().map(|s| s.to_string()),
             threads: self.threads,
-            ..Sampling::default()
+            n_ctx: req.num_ctx.unwrap_or_else(|| self.model.trained_context()),
         };
         let (model, name) = (self.model.clone(), self.name.clone());
         let t0 = std::time::Instant::now();

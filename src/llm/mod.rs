@@ -94,6 +94,10 @@ pub struct Request {
     pub grammar: Option<String>,
     /// Where in the search this request belongs.
     pub tag: Tag,
+    /// Context window (prompt + answer tokens) to ask the server for: set by [`Client`] from
+    /// the prompt's budget (Ollama's `num_ctx`).
+    #[serde(default)]
+    pub num_ctx: Option<u32>,
 }
 
 impl Request {
@@ -110,6 +114,7 @@ impl Request {
             json_schema: None,
             grammar: None,
             tag: Tag::default(),
+            num_ctx: None,
         }
     }
 }
@@ -196,6 +201,28 @@ pub enum LlmError {
         /// What was wrong (empty, truncated, not JSON, malformed body).
         detail: String,
     },
+    /// The prompt and its answer budget do not fit the model's context; nothing was sent.
+    #[error(
+        "{backend}: the {stage} prompt is {prompt_tokens} tokens ({counted}), which with the {answer_tokens}-token answer budget exceeds the {context}-token context of {model}; {hint}"
+    )]
+    PromptTooLong {
+        /// Backend name.
+        backend: String,
+        /// Model.
+        model: String,
+        /// The search stage (`think`, `code`, `repair`, `analysis`, `ping`).
+        stage: String,
+        /// Prompt tokens.
+        prompt_tokens: u32,
+        /// The answer's token budget (`max_tokens`).
+        answer_tokens: u32,
+        /// Tokens of context available.
+        context: u32,
+        /// How the prompt was measured: the model's tokenizer or a conservative estimate.
+        counted: String,
+        /// The settings to change.
+        hint: String,
+    },
     /// The replay transcript has no answer for this request.
     #[error("replay: {detail}")]
     Replay {
@@ -228,6 +255,7 @@ impl LlmError {
             LlmError::ModelNotFound { .. } => "model_not_found",
             LlmError::Http { .. } => "http",
             LlmError::BadOutput { .. } => "bad_output",
+            LlmError::PromptTooLong { .. } => "prompt_too_long",
             LlmError::Replay { .. } => "replay",
             LlmError::Config { .. } => "config",
         }
@@ -267,6 +295,20 @@ impl Backend {
         }
     }
 
+    /// Measures `req` against the context available with this backend (`cap` tokens at most);
+    /// `None` for a replay, which sends nothing.
+    pub fn budget(&self, req: &Request, cap: u32) -> Option<Budget> {
+        let (prompt_tokens, context, exact) = match self {
+            Backend::Replay(_) => return None,
+            Backend::Embedded(e) => {
+                let (tokens, trained) = e.measure(&req.messages);
+                (tokens, trained.min(cap), true)
+            }
+            Backend::Ollama(_) | Backend::OpenAi(_) => (estimate_tokens(&req.messages), cap, false),
+        };
+        Some(Budget { prompt_tokens, answer_tokens: req.max_tokens, context, exact })
+    }
+
     /// Models the backend offers.
     pub async fn list_models(&self) -> Result<Vec<String>, LlmError> {
         match self {
@@ -277,6 +319,38 @@ impl Backend {
         }
     }
 }
+
+/// A prompt measured against the context it must fit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Budget {
+    /// Prompt tokens (chat template included where the backend renders one).
+    pub prompt_tokens: u32,
+    /// The answer's token budget.
+    pub answer_tokens: u32,
+    /// Tokens of context available to the request.
+    pub context: u32,
+    /// Whether `prompt_tokens` comes from the model's own tokenizer (else an estimate that
+    /// errs on the long side).
+    pub exact: bool,
+}
+
+impl Budget {
+    /// Whether prompt and answer fit.
+    pub fn fits(&self) -> bool {
+        self.prompt_tokens.saturating_add(self.answer_tokens) <= self.context
+    }
+}
+
+/// A conservative token count for text sent to a server whose tokenizer we do not have:
+/// one token per 3 bytes (tokenizers of the paper's models average 3.5–4.5 bytes per token on
+/// English and code) plus 8 per message for the chat template.
+pub fn estimate_tokens(messages: &[Message]) -> u32 {
+    messages.iter().map(|m| (m.content.len() as u32).div_ceil(3) + 8).sum::<u32>() + 8
+}
+
+/// Default context (prompt + answer tokens) of a request: SmolLM2's trained context, and a
+/// size the paper's 8k–128k-context models all have.
+pub const DEFAULT_CONTEXT_TOKENS: u32 = 8192;
 
 /// Retry settings.
 #[derive(Debug, Clone, Copy)]
@@ -302,6 +376,7 @@ pub struct Client {
     transcript: Option<Arc<Transcript>>,
     unreachable: Arc<std::sync::Mutex<Option<LlmError>>>,
     recorded: Option<Arc<std::sync::Mutex<Vec<transcript::Entry>>>>,
+    context_tokens: u32,
 }
 
 impl Client {
@@ -314,6 +389,49 @@ impl Client {
             transcript,
             unreachable: Arc::default(),
             recorded: None,
+            context_tokens: DEFAULT_CONTEXT_TOKENS,
+        }
+    }
+
+    /// Allows requests `tokens` of context (prompt + answer) at most (default
+    /// [`DEFAULT_CONTEXT_TOKENS`]); the embedded model's own trained context caps it further.
+    pub fn with_context_tokens(mut self, tokens: u32) -> Self {
+        self.context_tokens = tokens.max(1);
+        self
+    }
+
+    /// How `req` measures against the context it would get; `None` for a replay.
+    pub fn budget(&self, req: &Request) -> Option<Budget> {
+        self.backend.budget(req, self.context_tokens)
+    }
+
+    fn too_long(&self, req: &Request, b: Budget) -> LlmError {
+        let stage = if req.tag.stage.is_empty() { "ping".to_string() } else { req.tag.stage.clone() };
+        let budget_key = match stage.as_str() {
+            "repair" => "search.code_tokens".to_string(),
+            s => format!("search.{s}_tokens"),
+        };
+        let hint = match self.backend.as_ref() {
+            Backend::Embedded(e) if b.context < e.trained_context() => format!(
+                "raise llm.context_tokens (now {}; the model was trained for {}), lower the answer budget ({budget_key}) or shorten the template in prompts/",
+                self.context_tokens,
+                e.trained_context()
+            ),
+            Backend::Embedded(_) => format!("lower the answer budget ({budget_key}), shorten the template in prompts/, or use a model with a longer context"),
+            _ => format!(
+                "raise llm.context_tokens (now {}) if the model's context is longer, lower the answer budget ({budget_key}) or shorten the template in prompts/",
+                self.context_tokens
+            ),
+        };
+        LlmError::PromptTooLong {
+            backend: self.backend.name().into(),
+            model: req.model.clone(),
+            stage,
+            prompt_tokens: b.prompt_tokens,
+            answer_tokens: b.answer_tokens,
+            context: b.context,
+            counted: if b.exact { "counted by the model's tokenizer".into() } else { "estimated at 3 bytes per token".into() },
+            hint,
         }
     }
 
@@ -362,9 +480,27 @@ impl Client {
 
     /// Completes `req`: waits for a permit, retries what may succeed on another attempt,
     /// checks the output, and records the call (success or failure) in the transcript.
+    ///
+    /// Every prompt is measured first (see [`Client::budget`]): one that does not fit with its
+    /// answer budget is an [`LlmError::PromptTooLong`] and is not sent, never truncated; Ollama
+    /// is asked for a context (`num_ctx`) sized to the prompt and answer.
     pub async fn complete(&self, req: &Request) -> Result<Response, LlmError> {
         if let Some(r) = self.recorded_answer(req) {
             return Ok(r);
+        }
+        let mut sized;
+        let mut req = req;
+        if let Some(b) = self.budget(req) {
+            if !b.fits() {
+                let e = self.too_long(req, b);
+                if let Some(t) = &self.transcript {
+                    t.record(req, self.backend.name(), &Err(e.clone()), Duration::ZERO);
+                }
+                return Err(e);
+            }
+            sized = req.clone();
+            sized.num_ctx = Some((b.prompt_tokens + b.answer_tokens).div_ceil(256).saturating_mul(256).min(b.context));
+            req = &sized;
         }
         let _permit = self.permits.acquire().await.map_err(|_| LlmError::Config { detail: "client closed".into() })?;
         let started = Instant::now();

@@ -44,6 +44,11 @@ impl Ollama {
         if !req.stop.is_empty() {
             options["stop"] = json!(req.stop);
         }
+        // Without it Ollama uses its default context (2048–4096 tokens) and silently drops
+        // the start of longer prompts.
+        if let Some(n) = req.num_ctx {
+            options["num_ctx"] = json!(n);
+        }
         let mut body = json!({ "model": req.model, "messages": req.messages, "stream": false, "options": options });
         if let Some(schema) = &req.json_schema {
             body["format"] = schema.clone();

@@ -17,6 +17,7 @@
 //! iteration, repair only) and `human` (the env's built-in reward). Each stage has a
 //! structured mode ([`structured`]) for small models and the paper's free-form mode.
 
+pub mod prompt;
 pub mod rundir;
 pub mod structured;
 
@@ -33,9 +34,10 @@ use serde::{Deserialize, Serialize};
 use crate::check::{self, CheckOptions};
 use crate::controllers::{confidence, kde_entropy, ModelSelector, SelectorConfig, Strategy, TemperatureConfig, TemperatureController};
 use crate::llm::config::LlmConfig;
-use crate::llm::{Backend, Client, Message, Request, Role, Tag, Transcript};
+use crate::llm::{Backend, Client, Request, Role, Transcript};
 use crate::ppo::{self, EvalPoint, PpoConfig, RewardSource, TrainJob};
-use crate::prompts::{self, Template};
+pub use prompt::CodeJob;
+use prompt::{RepairInput, StagePrompts};
 use rundir::{read_json, RunDir};
 use structured::{Line, Plan};
 
@@ -631,7 +633,7 @@ impl Search {
                 }
             }
         };
-        let prompts = cfg.search.prompts.clone().unwrap_or_else(prompts::default_dir);
+        let prompts = cfg.search.prompts.clone().unwrap_or_else(crate::prompts::default_dir);
         let sandbox = check::default_sandbox().map_err(|e| anyhow::anyhow!("sandbox: {e}"))?;
         let ctx = Arc::new(Ctx {
             env,
@@ -907,7 +909,6 @@ impl Search {
         it: &mut Iteration,
     ) -> Result<Vec<Candidate>> {
         let method = self.cfg.search.method;
-        let env_values = prompts::env_values(self.env);
         let prev = self.state.iterations.last().cloned();
         let code_model = self.select("code", k)?;
         models.insert("code".into(), code_model.clone());
@@ -932,7 +933,7 @@ impl Search {
                 None => {
                     let model = self.select("think", k)?;
                     models.insert("think".into(), model.clone());
-                    let (plan, text) = self.think(k, &model, temperature, mode, &env_values).await;
+                    let (plan, text) = self.think(k, &model, temperature, mode).await;
                     it.plan = plan;
                     it.analysis_content = text;
                 }
@@ -1005,32 +1006,16 @@ impl Search {
         c
     }
 
-    async fn think(
-        &self,
-        k: u32,
-        model: &str,
-        temperature: f64,
-        mode: Mode,
-        env_values: &BTreeMap<&'static str, String>,
-    ) -> (Option<Plan>, Option<String>) {
+    async fn think(&self, k: u32, model: &str, temperature: f64, mode: Mode) -> (Option<Plan>, Option<String>) {
         let client = self.ctx.client.as_ref().expect("LLM methods have a client");
-        let role = if mode == Mode::Structured { "think_structured" } else { "think" };
-        let prompt = match Template::load(&self.ctx.prompts, "dycot", role).and_then(|t| t.render(env_values)) {
-            Ok(p) => p,
+        let req = match self.ctx.stage_prompts().think(k, model, temperature, mode) {
+            Ok(r) => r,
             Err(e) => {
                 self.dir.event("think_failed", serde_json::json!({"k": k, "error": e.to_string()}));
                 return (None, None);
             }
         };
         self.say(format!("  think: {model}"));
-        let mut req = Request::new(Role::Think, model, vec![Message::user(prompt)]);
-        req.temperature = temperature as f32;
-        req.seed = Some(self.cfg.search.seed.wrapping_add(u64::from(k) * 1000));
-        req.max_tokens = self.cfg.search.think_tokens;
-        req.tag = Tag { stage: "think".into(), iteration: Some(k), candidate: None };
-        if mode == Mode::Structured {
-            req.json_schema = Some(structured::think_schema(self.env, false));
-        }
         match client.complete(&req).await {
             Ok(r) if mode == Mode::Structured => match structured::parse_plan(&r.text, self.env) {
                 Ok(plan) => {
@@ -1140,34 +1125,17 @@ impl Search {
     /// Step 6: the Analysis stage.
     async fn analyse(&self, k: u32, best: &Candidate, it: &Iteration, model: String, mode: Mode) -> AnalysisOut {
         let client = self.ctx.client.as_ref().expect("dycot has a client");
-        let mut values = prompts::env_values(self.env);
         let t = best.train.as_ref().expect("best is trained");
-        values.insert("TRAINING_METRICS", training_metrics(t, it));
-        values.insert("BEHAVIOR_NOTES", behaviour_notes(t, self.env, self.state.random_fitness));
-        let current = match (&best.lines, mode) {
-            (Some(lines), Mode::Structured) => describe_lines(lines, it.plan.as_ref()),
-            _ => best.snippet.clone().unwrap_or_default(),
-        };
-        values.insert("CURRENT_CODE", current);
-        let role = if mode == Mode::Structured { "analysis_structured" } else { "analysis" };
         let mut out =
             AnalysisOut { model: model.clone(), text: String::new(), plan: None, improved: None, improved_lines: None, error: None };
-        let prompt = match Template::load(&self.ctx.prompts, "dycot", role).and_then(|t| t.render(&values)) {
-            Ok(p) => p,
+        let req = match self.ctx.stage_prompts().analysis(it, best, &model, mode, self.state.random_fitness) {
+            Ok(r) => r,
             Err(e) => {
                 out.error = Some(e.to_string());
                 return out;
             }
         };
         self.say(format!("  analysis: {model} on candidate {} (fitness {:.1})", best.index, t.fitness));
-        let mut req = Request::new(Role::Analysis, &model, vec![Message::user(prompt)]);
-        req.temperature = it.temperature as f32;
-        req.seed = Some(self.cfg.search.seed.wrapping_add(u64::from(k) * 1000 + 999));
-        req.max_tokens = self.cfg.search.analysis_tokens;
-        req.tag = Tag { stage: "analysis".into(), iteration: Some(k), candidate: None };
-        if mode == Mode::Structured {
-            req.json_schema = Some(structured::think_schema(self.env, true));
-        }
         match client.complete(&req).await {
             Err(e) => out.error = Some(e.to_string()),
             Ok(r) => {
@@ -1200,21 +1168,6 @@ impl Search {
     }
 }
 
-/// What one Code task needs.
-#[derive(Debug, Clone)]
-struct CodeJob {
-    k: u32,
-    j: u32,
-    model: String,
-    temperature: f64,
-    mode: Mode,
-    method: Method,
-    plan: Option<Plan>,
-    analysis_content: String,
-    previous: Option<Vec<Line>>,
-    reflection: String,
-}
-
 /// Why an answer is not a usable reward.
 struct Failure {
     kind: String,
@@ -1236,48 +1189,13 @@ impl Ctx {
         }
     }
 
-    /// Code prompt, request and grammar of candidate `job.j`.
+    fn stage_prompts(&self) -> StagePrompts<'_> {
+        StagePrompts { dir: &self.prompts, env: self.env, search: &self.search }
+    }
+
+    /// Code request of candidate `job.j`.
     fn code_request(&self, job: &CodeJob, mode: Mode) -> Result<Request, String> {
-        let mut values = prompts::env_values(self.env);
-        values.insert("TERMS", structured::describe_terms(self.env));
-        values.insert("EXAMPLE", structured::example_line(self.env));
-        let names: Option<Vec<String>> =
-            job.plan.as_ref().filter(|_| job.method == Method::Dycot).map(|p| p.components.iter().map(|c| c.name.clone()).collect());
-        let (method, role) = match (job.method, mode) {
-            (Method::Dycot, Mode::Structured) if names.is_some() => ("dycot", "code_structured"),
-            (Method::Dycot, Mode::FreeForm) => ("dycot", "code"),
-            (Method::Eureka, Mode::Structured) => ("eureka", "code_structured"),
-            (Method::Eureka, Mode::FreeForm) => ("eureka", "code"),
-            (_, Mode::Structured) => ("zero_shot", "code_structured"),
-            (_, Mode::FreeForm) => ("zero_shot", "code"),
-        };
-        if let Some(plan) = &job.plan {
-            values.insert("COMPONENTS", structured::describe_plan(plan));
-            if let Some(ns) = &names {
-                let first = ns.first().cloned().unwrap_or_default();
-                values.insert("EXAMPLE", format!("{first} = ...\n(then one line for each further component: {})", ns.join(", ")));
-            }
-        }
-        let previous = match &job.previous {
-            Some(lines) if !lines.is_empty() => {
-                format!("\nFormulas of the best reward so far (improve on them):\n{}", structured::lines_text(lines))
-            }
-            _ => String::new(),
-        };
-        values.insert("PREVIOUS", previous);
-        values.insert("ANALYSIS_CONTENT", job.analysis_content.clone());
-        values.insert("REFLECTION", job.reflection.clone());
-        let text = Template::load(&self.prompts, method, role).and_then(|t| t.render(&values)).map_err(|e| e.to_string())?;
-        let mut req = Request::new(Role::Code, &job.model, vec![Message::user(text)]);
-        req.temperature = job.temperature as f32;
-        req.seed = Some(self.search.seed.wrapping_add(u64::from(job.k) * 1000 + u64::from(job.j)));
-        req.max_tokens = self.search.code_tokens;
-        req.tag = Tag { stage: "code".into(), iteration: Some(job.k), candidate: Some(job.j) };
-        if mode == Mode::Structured {
-            let plan = job.plan.as_ref().filter(|_| names.is_some() && method == "dycot");
-            req.grammar = Some(structured::code_grammar(self.env, plan));
-        }
-        Ok(req)
+        self.stage_prompts().code(job, mode).map_err(|e| e.to_string())
     }
 
     /// Reads an answer into a snippet (structured: parsed lines assembled by the host).
@@ -1421,26 +1339,15 @@ impl Ctx {
             ));
             self.dir.event("repair", serde_json::json!({"k": job.k, "candidate": c.index, "attempt": n + 1, "model": model, "error_kind": last.error_kind, "error": last.error}));
             let mode = c.mode;
-            let mut values = prompts::env_values(self.env);
-            values.insert("TERMS", structured::describe_terms(self.env));
-            values.insert("ERROR_TYPE", last.error_kind.clone().unwrap_or_default());
-            let (msg, ctxt) = last
-                .error
-                .clone()
-                .unwrap_or_default()
-                .split_once('\n')
-                .map_or_else(|| (last.error.clone().unwrap_or_default(), String::new()), |(a, b)| (a.to_string(), b.to_string()));
-            values.insert("ERROR_MSG", msg);
-            values.insert("ERROR_CONTEXT", if ctxt.is_empty() { "(none)".into() } else { ctxt });
             let faulty = match (&c.lines, mode) {
                 (Some(lines), Mode::Structured) if last.error_kind.as_deref() != Some("grammar") => structured::lines_text(lines),
                 _ if last.source.is_empty() => last.answer.clone(),
                 _ => last.source.clone(),
             };
-            values.insert("FAULTY_CODE", faulty);
-            let role = if mode == Mode::Structured { "repair_structured" } else { "repair" };
-            let prompt = match Template::load(&self.prompts, "dycot", role).and_then(|t| t.render(&values)) {
-                Ok(p) => p,
+            let (kind, error) = (last.error_kind.clone().unwrap_or_default(), last.error.clone().unwrap_or_default());
+            let input = RepairInput { error_kind: &kind, error: &error, faulty: &faulty, n };
+            let req = match self.stage_prompts().repair(job, c.index, mode, &model, &input) {
+                Ok(r) => r,
                 Err(e) => {
                     c.attempts.push(Attempt {
                         by: format!("repair:{model}"),
@@ -1452,15 +1359,6 @@ impl Ctx {
                     break;
                 }
             };
-            let mut req = Request::new(Role::Repair, &model, vec![Message::user(prompt)]);
-            req.temperature = job.temperature as f32;
-            req.seed = Some(self.search.seed.wrapping_add(u64::from(job.k) * 1000 + u64::from(c.index) + 100 * u64::from(n + 1)));
-            req.max_tokens = self.search.code_tokens * 2;
-            req.tag = Tag { stage: "repair".into(), iteration: Some(job.k), candidate: Some(c.index) };
-            let plan = job.plan.as_ref().filter(|_| job.method == Method::Dycot);
-            if mode == Mode::Structured {
-                req.grammar = Some(structured::code_grammar(self.env, plan));
-            }
             let text = match self.client().complete(&req).await {
                 Ok(r) => r.text,
                 Err(e) => {
@@ -1588,63 +1486,6 @@ pub fn extract_code(text: &str) -> Option<String> {
         .or_else(|| blocks.iter().find(|(_, b)| has_fn(b)))
         .map(|(_, b)| b.trim().to_string() + "\n")
         .or_else(|| has_fn(text).then(|| text.trim().to_string() + "\n"))
-}
-
-/// Structured formulas with their plan's weights, for Analysis prompts.
-fn describe_lines(lines: &[Line], plan: Option<&Plan>) -> String {
-    lines
-        .iter()
-        .map(|l| {
-            let c = plan.and_then(|p| p.components.iter().find(|c| c.name == l.name));
-            match c {
-                Some(c) => format!(
-                    "{} = {}   (intent {:?}, normalization {:?}, weight {:.2})\n",
-                    l.name, l.expr, c.intent, c.normalization, c.weight
-                )
-                .to_lowercase(),
-                None => format!("{} = {}\n", l.name, l.expr),
-            }
-        })
-        .collect()
-}
-
-/// Checkpoint-wise fitness, success and component means, as text for Analysis.
-fn training_metrics(t: &TrainOutcome, it: &Iteration) -> String {
-    let mut s = String::new();
-    for p in &t.curve {
-        let comps: Vec<String> = p.components.iter().map(|(n, v)| format!("{n}={v:.3}")).collect();
-        s.push_str(&format!(
-            "\nstep {}: fitness {:.1} ± {:.1}, success {:.0}%, shaped return {}, component means [{}]",
-            p.steps,
-            p.fitness_mean,
-            p.fitness_std,
-            p.success_rate * 100.0,
-            p.shaped_return.map_or("-".into(), |r| format!("{r:.2}")),
-            comps.join(", ")
-        ));
-    }
-    let others: Vec<String> = it.candidates.iter().filter_map(|c| c.fitness().map(|f| format!("{f:.1}"))).collect();
-    s.push_str(&format!("\nfitness of all candidates this iteration: [{}]", others.join(", ")));
-    s
-}
-
-/// Plain-language observations about the trained behaviour.
-fn behaviour_notes(t: &TrainOutcome, d: &EnvDescriptor, random: f64) -> String {
-    let first = t.curve.first().map_or(t.fitness, |p| p.fitness_mean);
-    let trend = if t.fitness > first * 1.05 + 1e-9 {
-        "improved"
-    } else if t.fitness < first * 0.95 {
-        "got worse"
-    } else {
-        "stayed flat"
-    };
-    let vs = if t.fitness > random { "better" } else { "no better" };
-    format!(
-        "fitness {trend} over training ({first:.1} -> {:.1}); the policy is {vs} than random ({random:.1}); success threshold {} reached by {:.0}% of evaluation episodes",
-        t.fitness,
-        d.success.fitness_threshold,
-        t.success_rate * 100.0
-    )
 }
 
 /// Eureka's reward reflection: the best reward, its component values at checkpoints, fitness.

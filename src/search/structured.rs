@@ -210,9 +210,12 @@ pub fn describe_plan(plan: &Plan) -> String {
     s.to_lowercase()
 }
 
-/// The expression terms as prompt text.
-pub fn describe_terms(d: &EnvDescriptor) -> String {
-    rust_terms(d).iter().map(|t| format!("- {}: {}\n", t.name, t.doc)).collect()
+/// The expression terms as prompt text, grouped into blocks of alike fields; with a plan, only
+/// the values its components observe (what the grammar allows them), unless it names none.
+pub fn describe_terms(d: &EnvDescriptor, plan: Option<&Plan>) -> String {
+    let observed: Vec<String> = plan.map(|p| p.components.iter().flat_map(|c| c.observables.iter().cloned()).collect()).unwrap_or_default();
+    let all_planned = plan.is_some_and(|p| p.components.iter().all(|c| !c.observables.is_empty()));
+    dycot_engine::snippet::terms_summary(d, (all_planned && !observed.is_empty()).then_some(observed.as_slice()))
 }
 
 /// A one-line example answer built from the env's first observation.

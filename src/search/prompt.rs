@@ -1,0 +1,284 @@
+//! Each stage's request: its prompt template from `prompts/` filled from the env descriptor and
+//! the search's state, its answer budget, its output constraint (JSON schema or grammar) and its
+//! seed. The search loop and the prompt-budget tests build requests only through these
+//! functions, so what is measured is what is sent.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use dycot_envs::EnvDescriptor;
+
+use super::structured::{self, Line, Plan};
+use super::{Candidate, Iteration, Method, Mode, SearchConfig, TrainOutcome};
+use crate::llm::{Message, Request, Role, Tag};
+use crate::prompts::{self, PromptError, Template};
+
+/// Seed offsets within iteration k's block of [`SEEDS_PER_ITERATION`] seeds: Code sample j uses
+/// `j`, its n-th repair `j + REPAIR_SEEDS * n`, Think and Analysis the last two.
+pub const SEEDS_PER_ITERATION: u64 = 1000;
+const REPAIR_SEEDS: u64 = 100;
+const THINK_SEED: u64 = 0;
+const ANALYSIS_SEED: u64 = SEEDS_PER_ITERATION - 1;
+
+fn seed(cfg: &SearchConfig, k: u32, offset: u64) -> Option<u64> {
+    Some(cfg.seed.wrapping_add(u64::from(k) * SEEDS_PER_ITERATION + offset))
+}
+
+/// Longest diagnostic text (characters) a Repair prompt quotes; the rest is cut with a note
+/// saying how much was left out.
+pub const MAX_DIAGNOSTIC_CHARS: usize = 1500;
+
+/// Most checkpoints an Analysis prompt lists (evenly spaced, the last always included).
+pub const MAX_CHECKPOINTS: usize = 6;
+
+/// Builds the stage requests of one search.
+#[derive(Debug, Clone, Copy)]
+pub struct StagePrompts<'a> {
+    /// The template directory.
+    pub dir: &'a Path,
+    /// The env.
+    pub env: &'static EnvDescriptor,
+    /// Budgets and seed.
+    pub search: &'a SearchConfig,
+}
+
+/// What one Code request needs.
+#[derive(Debug, Clone)]
+pub struct CodeJob {
+    /// Iteration.
+    pub k: u32,
+    /// Candidate index.
+    pub j: u32,
+    /// Code model.
+    pub model: String,
+    /// Sampling temperature T_k.
+    pub temperature: f64,
+    /// Structured or free-form.
+    pub mode: Mode,
+    /// The method (which template).
+    pub method: Method,
+    /// Think's plan or the previous Analysis's, if any.
+    pub plan: Option<Plan>,
+    /// The free-form plan text (Think or Analysis answer).
+    pub analysis_content: String,
+    /// The best formulas so far (structured), to improve on.
+    pub previous: Option<Vec<Line>>,
+    /// Eureka's reward reflection.
+    pub reflection: String,
+}
+
+impl CodeJob {
+    /// The plan, when this job's method follows one (DyCoT).
+    pub fn followed_plan(&self) -> Option<&Plan> {
+        self.plan.as_ref().filter(|_| self.method == Method::Dycot)
+    }
+}
+
+/// The failed attempt a Repair request is about.
+#[derive(Debug, Clone)]
+pub struct RepairInput<'a> {
+    /// Error class (`compile_error`, `trap`, `grammar`, …).
+    pub error_kind: &'a str,
+    /// The diagnostic: first line the message, the rest its context.
+    pub error: &'a str,
+    /// The code (or answer) that failed.
+    pub faulty: &'a str,
+    /// Which repair this is (0 = the first).
+    pub n: u32,
+}
+
+impl StagePrompts<'_> {
+    fn render(&self, method: &str, role: &str, values: &BTreeMap<&str, String>) -> Result<String, PromptError> {
+        Template::load(self.dir, method, role)?.render(values)
+    }
+
+    /// Step 2: the Think request of iteration k.
+    pub fn think(&self, k: u32, model: &str, temperature: f64, mode: Mode) -> Result<Request, PromptError> {
+        let role = if mode == Mode::Structured { "think_structured" } else { "think" };
+        let prompt = self.render("dycot", role, &prompts::env_values(self.env))?;
+        let mut req = Request::new(Role::Think, model, vec![Message::user(prompt)]);
+        req.temperature = temperature as f32;
+        req.seed = seed(self.search, k, THINK_SEED);
+        req.max_tokens = self.search.think_tokens;
+        req.tag = Tag { stage: "think".into(), iteration: Some(k), candidate: None };
+        if mode == Mode::Structured {
+            req.json_schema = Some(structured::think_schema(self.env, false));
+        }
+        Ok(req)
+    }
+
+    /// Step 3: the Code request of candidate `job.j` in `mode`.
+    pub fn code(&self, job: &CodeJob, mode: Mode) -> Result<Request, PromptError> {
+        let plan = job.followed_plan();
+        let mut values = prompts::env_values(self.env);
+        values.insert("TERMS", structured::describe_terms(self.env, plan));
+        values.insert("EXAMPLE", structured::example_line(self.env));
+        let (method, role) = match (job.method, mode) {
+            (Method::Dycot, Mode::Structured) if plan.is_some() => ("dycot", "code_structured"),
+            (Method::Dycot, Mode::FreeForm) => ("dycot", "code"),
+            (Method::Eureka, Mode::Structured) => ("eureka", "code_structured"),
+            (Method::Eureka, Mode::FreeForm) => ("eureka", "code"),
+            (_, Mode::Structured) => ("zero_shot", "code_structured"),
+            (_, Mode::FreeForm) => ("zero_shot", "code"),
+        };
+        if let Some(p) = &job.plan {
+            values.insert("COMPONENTS", structured::describe_plan(p));
+        }
+        if let Some(p) = plan {
+            let names: Vec<&str> = p.components.iter().map(|c| c.name.as_str()).collect();
+            values.insert("EXAMPLE", format!("{} = ...\n(then one line for each further component: {})", names[0], names.join(", ")));
+        }
+        let previous = match &job.previous {
+            Some(lines) if !lines.is_empty() => {
+                format!("\nFormulas of the best reward so far (improve on them):\n{}", structured::lines_text(lines))
+            }
+            _ => String::new(),
+        };
+        values.insert("PREVIOUS", previous);
+        values.insert("ANALYSIS_CONTENT", job.analysis_content.clone());
+        values.insert("REFLECTION", job.reflection.clone());
+        let mut req = Request::new(Role::Code, &job.model, vec![Message::user(self.render(method, role, &values)?)]);
+        req.temperature = job.temperature as f32;
+        req.seed = seed(self.search, job.k, u64::from(job.j));
+        req.max_tokens = self.search.code_tokens;
+        req.tag = Tag { stage: "code".into(), iteration: Some(job.k), candidate: Some(job.j) };
+        if mode == Mode::Structured {
+            req.grammar = Some(structured::code_grammar(self.env, plan.filter(|_| method == "dycot")));
+        }
+        Ok(req)
+    }
+
+    /// Step 4: the `input.n`-th Repair request of candidate `job.j`, whose last attempt was in
+    /// `mode`.
+    pub fn repair(&self, job: &CodeJob, index: u32, mode: Mode, model: &str, input: &RepairInput<'_>) -> Result<Request, PromptError> {
+        let plan = job.followed_plan();
+        let mut values = prompts::env_values(self.env);
+        values.insert("TERMS", structured::describe_terms(self.env, plan));
+        values.insert("ERROR_TYPE", input.error_kind.to_string());
+        let (msg, context) = input.error.split_once('\n').unwrap_or((input.error, ""));
+        values.insert("ERROR_MSG", bounded(msg));
+        values.insert("ERROR_CONTEXT", if context.is_empty() { "(none)".into() } else { bounded(context) });
+        values.insert("FAULTY_CODE", input.faulty.to_string());
+        let role = if mode == Mode::Structured { "repair_structured" } else { "repair" };
+        let mut req = Request::new(Role::Repair, model, vec![Message::user(self.render("dycot", role, &values)?)]);
+        req.temperature = job.temperature as f32;
+        req.seed = seed(self.search, job.k, u64::from(index) + REPAIR_SEEDS * u64::from(input.n + 1));
+        req.max_tokens = self.search.code_tokens * 2;
+        req.tag = Tag { stage: "repair".into(), iteration: Some(job.k), candidate: Some(index) };
+        if mode == Mode::Structured {
+            req.grammar = Some(structured::code_grammar(self.env, plan));
+        }
+        Ok(req)
+    }
+
+    /// Step 6: the Analysis request on iteration `it`'s best candidate.
+    pub fn analysis(&self, it: &Iteration, best: &Candidate, model: &str, mode: Mode, random_fitness: f64) -> Result<Request, PromptError> {
+        let mut values = prompts::env_values(self.env);
+        let t = best.train.as_ref().ok_or_else(|| PromptError::Missing { template: "analysis".into(), name: "TRAINING_METRICS".into() })?;
+        values.insert("TRAINING_METRICS", training_metrics(t, it));
+        values.insert("BEHAVIOR_NOTES", behaviour_notes(t, self.env, random_fitness));
+        let current = match (&best.lines, mode) {
+            (Some(lines), Mode::Structured) => describe_lines(lines, it.plan.as_ref()),
+            _ => best.snippet.clone().unwrap_or_default(),
+        };
+        values.insert("CURRENT_CODE", current);
+        let role = if mode == Mode::Structured { "analysis_structured" } else { "analysis" };
+        let mut req = Request::new(Role::Analysis, model, vec![Message::user(self.render("dycot", role, &values)?)]);
+        req.temperature = it.temperature as f32;
+        req.seed = seed(self.search, it.k, ANALYSIS_SEED);
+        req.max_tokens = self.search.analysis_tokens;
+        req.tag = Tag { stage: "analysis".into(), iteration: Some(it.k), candidate: None };
+        if mode == Mode::Structured {
+            req.json_schema = Some(structured::think_schema(self.env, true));
+        }
+        Ok(req)
+    }
+}
+
+/// `text` up to [`MAX_DIAGNOSTIC_CHARS`], with a note of what was cut.
+fn bounded(text: &str) -> String {
+    match text.char_indices().nth(MAX_DIAGNOSTIC_CHARS) {
+        None => text.to_string(),
+        Some((at, _)) => format!("{}\n[{} more characters of the diagnostic left out]", &text[..at], text[at..].chars().count()),
+    }
+}
+
+/// Structured formulas with their plan's weights, for Analysis prompts.
+fn describe_lines(lines: &[Line], plan: Option<&Plan>) -> String {
+    lines
+        .iter()
+        .map(|l| match plan.and_then(|p| p.components.iter().find(|c| c.name == l.name)) {
+            Some(c) => {
+                format!("{} = {}   (intent {:?}, normalization {:?}, weight {:.2})\n", l.name, l.expr, c.intent, c.normalization, c.weight)
+                    .to_lowercase()
+            }
+            None => format!("{} = {}\n", l.name, l.expr),
+        })
+        .collect()
+}
+
+/// At most [`MAX_CHECKPOINTS`] checkpoints, evenly spaced, ending with the last.
+fn sampled<T>(all: &[T]) -> Vec<&T> {
+    if all.len() <= MAX_CHECKPOINTS {
+        return all.iter().collect();
+    }
+    (0..MAX_CHECKPOINTS).map(|i| &all[(i * (all.len() - 1)).div_ceil(MAX_CHECKPOINTS - 1)]).collect()
+}
+
+/// Fitness, success and per-component means at (at most [`MAX_CHECKPOINTS`]) checkpoints, and
+/// every candidate's fitness, as text for Analysis.
+fn training_metrics(t: &TrainOutcome, it: &Iteration) -> String {
+    let mut s = String::new();
+    for p in sampled(&t.curve) {
+        let comps: Vec<String> = p.components.iter().map(|(n, v)| format!("{n}={v:.3}")).collect();
+        s.push_str(&format!(
+            "\nstep {}: fitness {:.1} ± {:.1}, success {:.0}%, shaped return {}, component means [{}]",
+            p.steps,
+            p.fitness_mean,
+            p.fitness_std,
+            p.success_rate * 100.0,
+            p.shaped_return.map_or("-".into(), |r| format!("{r:.2}")),
+            comps.join(", ")
+        ));
+    }
+    let others: Vec<String> = it.candidates.iter().filter_map(|c| c.fitness().map(|f| format!("{f:.1}"))).collect();
+    s.push_str(&format!("\nfitness of all candidates this iteration: [{}]", others.join(", ")));
+    s
+}
+
+/// Plain-language observations about the trained behaviour.
+fn behaviour_notes(t: &TrainOutcome, d: &EnvDescriptor, random: f64) -> String {
+    let first = t.curve.first().map_or(t.fitness, |p| p.fitness_mean);
+    let trend = if t.fitness > first * 1.05 + 1e-9 {
+        "improved"
+    } else if t.fitness < first * 0.95 {
+        "got worse"
+    } else {
+        "stayed flat"
+    };
+    let vs = if t.fitness > random { "better" } else { "no better" };
+    format!(
+        "fitness {trend} over training ({first:.1} -> {:.1}); the policy is {vs} than random ({random:.1}); success threshold {} reached by {:.0}% of evaluation episodes",
+        t.fitness,
+        d.success.fitness_threshold,
+        t.success_rate * 100.0
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn long_diagnostics_are_cut_with_a_note_and_checkpoints_are_sampled() {
+        let long = "x".repeat(MAX_DIAGNOSTIC_CHARS + 10);
+        let b = bounded(&long);
+        assert!(b.starts_with(&"x".repeat(MAX_DIAGNOSTIC_CHARS)) && b.ends_with("[10 more characters of the diagnostic left out]"), "{b}");
+        assert_eq!(bounded("short"), "short");
+        let all: Vec<u32> = (0..20).collect();
+        let s: Vec<u32> = sampled(&all).into_iter().copied().collect();
+        assert_eq!(s.len(), MAX_CHECKPOINTS);
+        assert_eq!((s[0], *s.last().unwrap()), (0, 19));
+        assert!(s.windows(2).all(|w| w[0] < w[1]), "{s:?}");
+    }
+}
