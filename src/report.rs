@@ -328,6 +328,9 @@ pub struct CompareRow {
     pub efficiency_ratio: Option<f64>,
     /// Candidates trained (N).
     pub n: usize,
+    /// Mean fitness of random play on the evaluation seeds (what "no better than random"
+    /// means for this env).
+    pub random_fitness: f64,
     /// Candidate outcomes.
     pub outcomes: Outcomes,
 }
@@ -370,6 +373,7 @@ pub fn compare_row(dir: &Path) -> Result<CompareRow> {
         std_fitness: std,
         efficiency_ratio: dycot_envs::descriptor(&state.env).and_then(|d| efficiency(d, state.random_fitness, &fits)),
         n,
+        random_fitness: state.random_fitness,
         outcomes: Outcomes::of(&state),
     })
 }
@@ -387,18 +391,35 @@ fn efficiency(d: &dycot_envs::EnvDescriptor, random_fitness: f64, fits: &[f64]) 
 /// The rows as a text table.
 pub fn compare_table(rows: &[CompareRow]) -> String {
     let mut s = format!(
-        "{:<28} {:<12} {:<9} {:>9} {:>9} {:>8} {:>8} {:>9} | {:>9} {:>9} {:>9} {:>8} {:>7} {:>4}\n",
-        "run", "env", "method", "final", "steps>=th", "success", "early", "late gain", "avg", "max", "min", "std", "eff", "N"
+        "{:<28} {:<14} {:<9} {:>7} {:>9} {:>9} {:>9} {:>8} {:>8} {:>9} | {:>9} {:>9} {:>9} {:>8} {:>7} {:>4}\n",
+        "run",
+        "env",
+        "method",
+        "usable",
+        "random",
+        "final",
+        "steps>=th",
+        "success",
+        "early",
+        "late gain",
+        "avg",
+        "max",
+        "min",
+        "std",
+        "eff",
+        "N"
     );
     let o = |v: Option<f64>| v.filter(|x| x.is_finite()).map_or("–".to_string(), |x| format!("{x:.2}"));
     for r in rows {
         let name: String = r.run.chars().rev().take(28).collect::<Vec<_>>().into_iter().rev().collect();
         let _ = writeln!(
             s,
-            "{:<28} {:<12} {:<9} {:>9} {:>9} {:>8} {:>8} {:>9} | {:>9} {:>9} {:>9} {:>8} {:>7} {:>4}",
+            "{:<28} {:<14} {:<9} {:>7} {:>9} {:>9} {:>9} {:>8} {:>8} {:>9} | {:>9} {:>9} {:>9} {:>8} {:>7} {:>4}",
             name,
             r.env,
             r.method,
+            format!("{}/{}", r.outcomes.usable, r.outcomes.generated),
+            o(Some(r.random_fitness)),
             o(r.final_fitness),
             r.steps_to_threshold.map_or("–".into(), |v| v.to_string()),
             o(r.success_rate),

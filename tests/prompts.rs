@@ -35,9 +35,15 @@ fn every_template_renders_for_every_env_with_its_accessors() {
             let text = t.render(&values).unwrap();
             assert!(!text.contains("{{"), "{method}_{role} left a placeholder for {}", d.id);
             if text.contains("accessors") {
-                // The accessor list is the descriptor's, field by field.
-                for f in d.observation.iter().chain(d.quantities) {
-                    assert!(text.contains(&format!("- {}(): ", f.name)), "{method}_{role} lacks {} for {}", f.name, d.id);
+                // The accessor list is the descriptor's: every field, alone or in its block of
+                // alike fields.
+                for fields in [d.observation, d.quantities] {
+                    let blocks = dycot_envs::blocks(fields);
+                    assert_eq!(blocks.iter().map(|b| b.members.len()).sum::<usize>(), fields.len());
+                    for b in &blocks {
+                        let line = format!("- {}: ", b.names_with("()"));
+                        assert!(text.contains(&line), "{method}_{role} lacks {line} for {}", d.id);
+                    }
                 }
             }
         }
