@@ -89,12 +89,17 @@ fn padded(lo: f64, hi: f64) -> (f64, f64) {
     }
 }
 
-/// Axis ticks over `lo..=hi`: five evenly spaced, or, when the data holds a single value, that
-/// value alone; a tick whose label repeats the previous one's is dropped.
-fn ticks(lo: f64, hi: f64, mut data: impl Iterator<Item = f64>) -> Vec<(f64, String)> {
-    let first = data.next().unwrap_or(lo);
-    if data.all(|v| v == first) {
+/// Axis ticks over `lo..=hi`: five evenly spaced; each integer when the data are a few
+/// integers (iterations); the value alone when the data hold a single value. A tick whose
+/// label repeats the previous one's is dropped.
+fn ticks(lo: f64, hi: f64, data: impl Iterator<Item = f64>) -> Vec<(f64, String)> {
+    let data: Vec<f64> = data.collect();
+    let first = data.first().copied().unwrap_or(lo);
+    if data.iter().all(|v| *v == first) {
         return vec![(first, short(first))];
+    }
+    if data.iter().all(|v| v.fract() == 0.0) && hi - lo <= 10.0 {
+        return (lo.ceil() as i64..=hi.floor() as i64).map(|i| (i as f64, i.to_string())).collect();
     }
     let mut out: Vec<(f64, String)> = Vec::new();
     for i in 0..=4 {
@@ -449,7 +454,9 @@ mod tests {
         assert_eq!(ticks(lo, hi, [4096.0, 4096.0].into_iter()), [(4096.0, "4096".to_string())]);
         let labels: Vec<String> = ticks(4096.0, 4097.0, [4096.0, 4097.0].into_iter()).into_iter().map(|t| t.1).collect();
         assert_eq!(labels, ["4096", "4097"]);
-        assert_eq!(ticks(0.0, 1.0, [0.0, 1.0].into_iter()).len(), 5);
+        assert_eq!(ticks(0.0, 1.0, [0.0, 0.5, 1.0].into_iter()).len(), 5);
+        let iterations: Vec<String> = ticks(0.0, 2.0, [0.0, 1.0, 2.0].into_iter()).into_iter().map(|t| t.1).collect();
+        assert_eq!(iterations, ["0", "1", "2"], "integer axes have integer ticks");
         let svg = line_chart("t", "steps", &[Series { name: "f", color: "#000", points: vec![(4096.0, 20.0)] }]);
         assert_eq!(svg.matches(">4096<").count(), 1, "{svg}");
     }
