@@ -44,7 +44,8 @@ pub fn kde_entropy(values: &[f64]) -> f64 {
         .collect();
     let total: f64 = density.iter().sum();
     let entropy: f64 = density.iter().map(|d| d / total).filter(|p| *p > 0.0).map(|p| -p * p.ln()).sum();
-    (entropy / (KDE_GRID as f64).ln()).clamp(0.0, 1.0)
+    // `+ 0.0` turns a -0.0 (all mass in one bin) into 0.0, which prints without a sign.
+    (entropy / (KDE_GRID as f64).ln()).clamp(0.0, 1.0) + 0.0
 }
 
 /// Confidence = 1 / coefficient of variation = |mean| / std (population std). No spread gives
@@ -499,6 +500,7 @@ mod tests {
     fn entropy_is_zero_when_concentrated_and_high_when_spread() {
         assert_eq!(kde_entropy(&[1.0, 1.0, 1.0]), 0.0);
         assert_eq!(kde_entropy(&[2.0]), 0.0);
+        assert!(kde_entropy(&[0.5, 0.5 + 1e-9]).is_sign_positive(), "printed as 0.000, not -0.000");
         let spread = kde_entropy(&[0.0, 0.14, 0.29, 0.43, 0.57, 0.71, 0.86, 1.0]);
         let narrow = kde_entropy(&[0.49, 0.5, 0.51, 0.5]);
         assert!(spread > 0.5 && spread <= 1.0, "{spread}");

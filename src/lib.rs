@@ -17,5 +17,6 @@ pub mod outdir;
 pub mod ppo;
 pub mod prompts;
 pub mod report;
+pub mod run;
 pub mod search;
 pub mod train_cli;

@@ -7,7 +7,8 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use serde::Serialize;
 
-use crate::search::{structured::Plan, Candidate, Iteration, RunConfig, State};
+use crate::run::{Candidate, Iteration, Plan, State};
+use crate::search::RunConfig;
 
 /// Loads a run directory's config and state.
 pub fn load(dir: &Path) -> Result<(RunConfig, State)> {
@@ -151,6 +152,65 @@ pub fn contributions(c: &Candidate, plan: Option<&Plan>) -> Vec<(String, Option<
         .collect()
 }
 
+/// Colours of per-candidate series.
+const PALETTE: [&str; 8] = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf"];
+
+/// One iteration: the plan the Code stage worked from, every trained candidate's learning
+/// curve, and the Analysis's reasoning.
+fn iteration_section(it: &Iteration) -> String {
+    let mut s = format!("<h2>Iteration {}</h2>", it.k);
+    if let Some(plan) = &it.plan {
+        let _ = write!(
+            s,
+            "<p><b>Plan</b>: {}</p><table><tr><th>component</th><th>observables</th><th>intent</th><th>normalization</th><th>weight</th><th>why</th></tr>",
+            esc(&plan.objective)
+        );
+        for c in &plan.components {
+            let _ = write!(
+                s,
+                "<tr><td>{}</td><td>{}</td><td>{:?}</td><td>{:?}</td><td>{:.2}</td><td>{}</td></tr>",
+                esc(&c.name),
+                esc(&c.observables.join(", ")),
+                c.intent,
+                c.normalization,
+                c.weight,
+                esc(&c.why)
+            );
+        }
+        s.push_str("</table>");
+    } else if let Some(text) = &it.analysis_content {
+        let _ = write!(s, "<p><b>Plan</b> (free-form):</p><pre>{}</pre>", esc(text));
+    }
+    let names: Vec<String> = it.candidates.iter().map(|c| format!("candidate {}", c.index)).collect();
+    let series: Vec<Series<'_>> = it
+        .candidates
+        .iter()
+        .zip(&names)
+        .filter_map(|(c, name)| {
+            let t = c.train.as_ref()?;
+            let points = t.curve.iter().map(|p| (p.steps as f64, p.fitness_mean)).collect();
+            Some(Series { name, color: PALETTE[c.index as usize % PALETTE.len()], points })
+        })
+        .collect();
+    if !series.is_empty() {
+        s.push_str(&line_chart(&format!("Iteration {}: every trained candidate's fitness", it.k), "environment steps", &series));
+    }
+    if let Some(a) = &it.analysis {
+        match (&a.plan, &a.error) {
+            (Some(p), _) => {
+                let _ = write!(s, "<p><b>Analysis</b> ({}): {}</p>", esc(&a.model), esc(&p.objective));
+            }
+            (None, Some(e)) => {
+                let _ = write!(s, "<p><b>Analysis</b> ({}) failed: {}</p>", esc(&a.model), esc(e));
+            }
+            (None, None) => {
+                let _ = write!(s, "<p><b>Analysis</b> ({}):</p><pre>{}</pre>", esc(&a.model), esc(&a.text));
+            }
+        }
+    }
+    s
+}
+
 /// The HTML report of a run.
 pub fn html(state: &State, cfg: &RunConfig) -> String {
     let its = &state.iterations;
@@ -203,15 +263,15 @@ pub fn html(state: &State, cfg: &RunConfig) -> String {
     // Models per stage and iteration, with the controller numbers (Table 5).
     s.push_str("<h2>Iterations (models, controllers)</h2><table><tr><th>k</th><th>think</th><th>code</th><th>repair</th><th>analysis</th><th>T_k</th><th>H_k</th><th>C_k</th><th>best fitness</th><th>seconds</th></tr>");
     for it in its {
-        let m = |st: &str| esc(it.models.get(st).map_or("–", String::as_str));
+        let m = |st: crate::run::Stage| esc(it.models.get(&st).map_or("–", String::as_str));
         let _ = write!(
             s,
             "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.3}</td><td>{:.3}</td><td>{}</td><td>{}</td><td>{:.0}</td></tr>",
             it.k,
-            m("think"),
-            m("code"),
-            m("repair"),
-            m("analysis"),
+            m(crate::run::Stage::Think),
+            m(crate::run::Stage::Code),
+            m(crate::run::Stage::Repair),
+            m(crate::run::Stage::Analysis),
             it.temperature,
             it.entropy,
             crate::controllers::show_confidence(it.confidence),
@@ -223,25 +283,28 @@ pub fn html(state: &State, cfg: &RunConfig) -> String {
     s.push_str("<h2>Candidates</h2><table><tr><th>k</th><th>#</th><th>origin</th><th>mode</th><th>model</th><th>attempts</th><th>repaired</th><th>status</th><th>fitness</th><th>success</th><th>last error</th></tr>");
     for c in its.iter().flat_map(|it| it.candidates.iter()) {
         let status = c.status();
-        let class = if status == "trained" { "ok" } else { "bad" };
+        let class = if status == crate::run::Status::Trained { "ok" } else { "bad" };
         let err = c.attempts.iter().rev().find_map(|a| a.error.clone()).unwrap_or_default();
         let _ = write!(
             s,
             "<tr><td>{}</td><td>{}</td><td>{}</td><td>{:?}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"{class}\">{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
             c.iteration,
             c.index,
-            esc(&c.origin),
+            c.origin.as_str(),
             c.mode,
             esc(&c.model),
             c.attempts.len(),
             if c.repaired() { "yes" } else { "" },
-            esc(&status),
+            esc(&status.to_string()),
             opt(c.fitness()),
             opt(c.train.as_ref().map(|t| t.success_rate)),
             esc(&err.chars().take(140).collect::<String>())
         );
     }
     s.push_str("</table>");
+    for it in its {
+        s.push_str(&iteration_section(it));
+    }
     let outcomes = Outcomes::of(state);
     let _ = write!(
         s,
@@ -287,12 +350,12 @@ impl Outcomes {
     /// Counts over every candidate of `state`.
     pub fn of(state: &State) -> Self {
         let mut o = Outcomes::default();
-        for c in state.iterations.iter().flat_map(|it| it.candidates.iter()).filter(|c| c.origin != "builtin") {
+        for c in state.iterations.iter().flat_map(|it| it.candidates.iter()).filter(|c| c.origin != crate::run::Origin::Builtin) {
             o.generated += 1;
             o.usable += usize::from(c.usable());
             o.repaired += usize::from(c.usable() && c.repaired());
             o.failed += usize::from(!c.usable());
-            o.trained += usize::from(c.status() == "trained");
+            o.trained += usize::from(c.status() == crate::run::Status::Trained);
         }
         o
     }
@@ -351,7 +414,7 @@ pub fn compare_row(dir: &Path) -> Result<CompareRow> {
         .iterations
         .iter()
         .flat_map(|it| it.candidates.iter())
-        .filter(|c| c.status() == "trained")
+        .filter(|c| c.status() == crate::run::Status::Trained)
         .filter_map(|c| c.fitness())
         .filter(|f| f.is_finite())
         .collect();

@@ -129,3 +129,21 @@ async fn structured_code_answers_parse_and_compile() {
     }
     assert!(complete >= 1, "no answer finished within the budget");
 }
+
+/// The default Think prompt of the largest env (Ant: 105 observation values) fits the real
+/// model's context and yields a plan the host reads.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_think_stage_on_ant_fits_and_plans() {
+    use dycot::search::prompt::StagePrompts;
+    use dycot::search::{structured::parse_plan, Mode, SearchConfig};
+    let d = dycot_envs::descriptor("ant").unwrap();
+    let search = SearchConfig::default();
+    let dir = dycot::prompts::default_dir();
+    let sp = StagePrompts { dir: &dir, env: d, search: &search };
+    let req = sp.think(0, "SmolLM2-135M-Instruct.Q4_1", 0.7, Mode::Structured).unwrap();
+    let c = client();
+    assert!(c.budget(&req).unwrap().fits());
+    let out = c.complete(&req).await.unwrap();
+    let plan = parse_plan(&out.text, d).unwrap_or_else(|e| panic!("{e}: {}", out.text));
+    assert!(!plan.components.is_empty());
+}

@@ -9,7 +9,7 @@ use dycot::llm::{Backend, Client, Request, RetryPolicy};
 use dycot::ppo::EvalPoint;
 use dycot::search::prompt::{CodeJob, RepairInput, StagePrompts, MAX_DIAGNOSTIC_CHARS};
 use dycot::search::structured::{ComponentPlan, Intent, Line, Normalization, Plan, MAX_COMPONENTS};
-use dycot::search::{Candidate, Iteration, Method, Mode, SearchConfig, TrainOutcome};
+use dycot::search::{Candidate, Iteration, Method, Mode, Origin, SearchConfig, TrainOutcome};
 use dycot_envs::EnvDescriptor;
 
 fn client() -> Client {
@@ -54,7 +54,7 @@ fn worst_lines(plan: &Plan) -> Vec<Line> {
 }
 
 fn trained(d: &EnvDescriptor, k: u32, j: u32, plan: &Plan) -> Candidate {
-    let mut c = Candidate::new(k, j, "code", Mode::Structured, "SmolLM2-135M-Instruct.Q4_1", 0.7);
+    let mut c = Candidate::new(k, j, Origin::Code, Mode::Structured, "SmolLM2-135M-Instruct.Q4_1", 0.7);
     c.lines = Some(worst_lines(plan));
     c.snippet = Some(format!("// {}\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 {{ 0.0 }}\n", prose(256)));
     c.components = plan.components.iter().map(|p| p.name.clone()).collect();

@@ -8,7 +8,7 @@ use axum::extract::State as AxState;
 use axum::routing::post;
 use axum::{Json, Router};
 use dycot::llm::config::BackendKind;
-use dycot::search::{self, Method, ModeChoice, RunConfig, RunOptions, State};
+use dycot::search::{self, Method, ModeChoice, Origin, RunConfig, RunOptions, Stage, State, Status};
 use serde_json::{json, Value};
 
 fn tmp(name: &str) -> PathBuf {
@@ -99,7 +99,7 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
 
     assert!(s.finished);
     let it0 = &s.iterations[0];
-    let status: Vec<String> = it0.candidates.iter().map(|c| c.status()).collect();
+    let status: Vec<String> = it0.candidates.iter().map(|c| c.status().to_string()).collect();
     assert_eq!(status, ["trained", "trained", "failed:grammar"], "{status:?}");
     assert!(!it0.candidates[0].repaired() && it0.candidates[1].repaired());
     assert_eq!(it0.candidates[1].attempts[0].error_kind.as_deref(), Some("invalid_output"), "{:?}", it0.candidates[1].attempts[0]);
@@ -107,13 +107,13 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
     assert_eq!(it0.candidates[0].components, ["upright", "centered"]);
     // The Analysis stage's improved reward is candidate 0 of the next iteration, with its weights.
     let seed = &s.iterations[1].candidates[0];
-    assert_eq!(seed.origin, "analysis");
+    assert_eq!(seed.origin.as_str(), "analysis");
     assert!(seed.snippet.as_deref().unwrap().contains("const W_UPRIGHT: f32 = 2.0;"), "{:?}", seed.snippet);
-    assert_eq!(s.iterations[1].candidates.iter().filter(|c| c.status() == "trained").count(), 3);
+    assert_eq!(s.iterations[1].candidates.iter().filter(|c| c.status() == Status::Trained).count(), 3);
     // Algorithm 1 over the Table 1 pools: each code model is tried once before scores decide.
-    let code_models: Vec<&str> = s.iterations.iter().map(|it| it.models["code"].as_str()).collect();
+    let code_models: Vec<&str> = s.iterations.iter().map(|it| it.models[&Stage::Code].as_str()).collect();
     assert_eq!(code_models, ["qwen2.5-coder:7b", "codegemma:7b"]);
-    assert_eq!(it0.models.get("repair").map(String::as_str), Some("deepseek-coder:6.7b"));
+    assert_eq!(it0.models.get(&Stage::Repair).map(String::as_str), Some("deepseek-coder:6.7b"));
     // Algorithm 2: one update per iteration; the second iteration ran at the first update's T.
     assert_eq!(s.temperature.trace().len(), 2);
     assert_eq!(s.iterations[0].temperature, 0.7);
@@ -129,6 +129,10 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
     assert!(std::fs::read_to_string(out.join("best/reward.rs")).unwrap().contains("fn compute_reward"));
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
     assert!(html.contains("<svg") && html.contains("Best reward") && html.contains("failed:grammar"));
+    // Each iteration shows its plan, every trained candidate's curve and the Analysis reasoning.
+    assert!(html.contains("<h2>Iteration 0</h2>") && html.contains("keep the pole up") && html.contains("pole_angle"), "plan");
+    assert!(html.contains("Iteration 1: every trained candidate&#39;s fitness") || html.contains("Iteration 1: every trained candidate's fitness"));
+    assert!(html.contains("upright works; centering matters less"), "analysis reasoning");
     let transcript_lines = std::fs::read_to_string(out.join("transcript.jsonl")).unwrap().lines().count();
     assert_eq!(transcript_lines, script.len());
 
@@ -158,7 +162,7 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
     assert!(extended.finished && extended.iterations.len() == 3);
     assert!(extended.iterations[1].analysis.is_some(), "the extended run analysed its old last iteration");
     assert_eq!(outcome(&extended)[..2], outcome(&s)[..]);
-    assert_eq!(extended.iterations[2].candidates[0].origin, "analysis");
+    assert_eq!(extended.iterations[2].candidates[0].origin.as_str(), "analysis");
     assert!(std::fs::read_to_string(ext.join("config.toml")).unwrap().contains("iterations = 3"));
 
     // Kill simulation: the run stopped after generating iteration 1's candidates and before
@@ -275,24 +279,24 @@ fn a_free_form_search_against_a_fake_ollama_server() {
     assert_eq!(it0.mode, search::Mode::FreeForm, "auto mode is free-form on Ollama");
     let c = &it0.candidates;
     // Good code trains.
-    assert_eq!(c[0].status(), "trained");
+    assert_eq!(c[0].status().to_string(), "trained");
     assert!(!c[0].repaired());
     // Broken code: the compile error names the snippet line, Repair fixes it.
     assert!(c[1].repaired() && c[1].usable(), "{:?}", c[1].attempts);
     assert_eq!(c[1].attempts[0].error_kind.as_deref(), Some("compile"));
     assert!(c[1].attempts[0].error.as_deref().unwrap().contains("line 2"), "{:?}", c[1].attempts[0].error);
     // Code that traps once the policy learns: training stops cleanly with the step.
-    assert_eq!(c[2].status(), "trap_in_training", "{:?}", c[2].train.as_ref().map(|t| &t.error));
+    assert_eq!(c[2].status().to_string(), "trap_in_training", "{:?}", c[2].train.as_ref().map(|t| &t.error));
     let (step, kind, msg) = c[2].train.as_ref().unwrap().error.clone().unwrap();
     assert!(step > 0 && kind == "trap" && msg.contains("stayed up"), "{step} {kind} {msg}");
     // Code that never compiles: two repairs fail, then the structured fallback gives a reward.
     let kinds: Vec<Option<&str>> = c[3].attempts.iter().map(|a| a.error_kind.as_deref()).collect();
     assert_eq!(kinds, [Some("compile"), Some("compile"), Some("compile"), None], "{:?}", c[3].attempts);
     assert_eq!((c[3].origin.as_str(), c[3].mode), ("fallback", search::Mode::Structured));
-    assert_eq!(c[3].status(), "trained");
+    assert_eq!(c[3].status().to_string(), "trained");
     // The free-form Analysis answer's code block is the next iteration's first candidate.
-    assert_eq!(s.iterations[1].candidates[0].origin, "analysis");
-    assert_eq!(s.iterations[1].candidates[0].status(), "trained");
+    assert_eq!(s.iterations[1].candidates[0].origin.as_str(), "analysis");
+    assert_eq!(s.iterations[1].candidates[0].status().to_string(), "trained");
     // Requests carried the stage's model from the Table 1 pools and the controller's temperature.
     let bodies = seen.lock().unwrap();
     let think = bodies.iter().find(|b| b["messages"][0]["content"].as_str().unwrap().contains("DO NOT WRITE ANY CODE")).unwrap();
@@ -334,7 +338,7 @@ fn the_human_baseline_trains_the_builtin_reward_without_an_llm() {
     cfg.llm.model_path = Some(dir.join("missing.gguf"));
     let s = run(cfg, &dir.join("run"), false);
     assert_eq!(s.iterations.len(), 1);
-    assert!(s.iterations[0].candidates.iter().all(|c| c.origin == "builtin" && c.status() == "trained"));
+    assert!(s.iterations[0].candidates.iter().all(|c| c.origin == Origin::Builtin && c.status() == Status::Trained));
     let curve = |j: usize| s.iterations[0].candidates[j].train.as_ref().unwrap().curve.iter().map(|p| p.fitness_mean).collect::<Vec<_>>();
     assert_ne!(curve(0), curve(1), "the seeds differ per candidate");
     std::fs::remove_dir_all(dir).unwrap();
@@ -359,7 +363,7 @@ fn eureka_reflects_on_the_best_reward_and_zero_shot_stops_after_one_iteration() 
     let out = dir.join("eureka");
     let s = run(cfg.clone(), &out, false);
     assert_eq!(s.iterations.len(), 2);
-    assert!(s.iterations.iter().all(|it| it.temperature == 1.0 && !it.models.contains_key("think")), "fixed temperature, no Think");
+    assert!(s.iterations.iter().all(|it| it.temperature == 1.0 && !it.models.contains_key(&Stage::Think)), "fixed temperature, no Think");
     assert!(s.temperature.trace().is_empty(), "no temperature controller");
     let calls: Vec<Value> =
         std::fs::read_to_string(out.join("transcript.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
@@ -398,7 +402,8 @@ fn hand_edited_run_files_are_errors_naming_the_file_not_panics() {
         rt.block_on(search::run(RunConfig::default(), RunOptions { dir: out.clone(), resume: true, verbose: false, iterations: None }))
     };
     let write_candidates = |indices: &[u32]| {
-        let cands: Vec<Candidate> = indices.iter().map(|&j| Candidate::new(0, j, "builtin", Mode::Structured, "builtin", 0.0)).collect();
+        let cands: Vec<Candidate> =
+            indices.iter().map(|&j| Candidate::new(0, j, Origin::Builtin, Mode::Structured, "builtin", 0.0)).collect();
         let saved = (std::collections::BTreeMap::<String, String>::new(), None::<()>, None::<String>, cands);
         std::fs::write(out.join("iter-00/candidates.json"), serde_json::to_string(&saved).unwrap()).unwrap();
     };
@@ -498,7 +503,7 @@ fn fake_ollama(rt: &tokio::runtime::Runtime) -> (String, Arc<Mutex<u32>>) {
 }
 
 fn outcome(s: &State) -> Vec<Vec<(String, Option<f64>)>> {
-    s.iterations.iter().map(|it| it.candidates.iter().map(|c| (c.status(), c.fitness())).collect()).collect()
+    s.iterations.iter().map(|it| it.candidates.iter().map(|c| (c.status().to_string(), c.fitness())).collect()).collect()
 }
 
 #[test]

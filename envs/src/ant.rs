@@ -31,7 +31,7 @@
 //! - The random generator is ChaCha8, not numpy's: noise has the reference's distribution, not
 //!   its values.
 //!
-//! Validation against gymnasium 1.2 + MuJoCo 3 (installed in the same session, same machine):
+//! Validation against gymnasium 1.2 + MuJoCo 3 (installed in a venv on the same machine):
 //! random play ends after 43–170 steps with returns −95 to −4 on the reference (seeds 0–9) and
 //! after 50–1000 steps with returns −342 to −14 here (the rapier ant survives 1000 random steps
 //! more often); a PD trot (tests/ant.rs) walks 24.3–24.7 m here and 24.3–24.8 m (seed 2: 10.3)

@@ -38,7 +38,7 @@
 //!   is rapier's wrapped angle, where Box2D's is continuous (only differs after a full turn,
 //!   which ends the episode anyway).
 //!
-//! Validation against the reference (gymnasium 1.2 with Box2D, installed in the same session,
+//! Validation against the reference (gymnasium 1.2 with Box2D, installed in a venv on the same machine,
 //! tests/bipedal.rs): the scripted walker ([`Heuristic`], a port of `BipedalWalkerHeuristics`)
 //! scores 305, -71, 160, -32, 34, -29, 315, -19, -31, 295 on seeds 0-9 there (mean 93, 3 at or
 //! above 250) and 65, 112, 296, 296, -51, 303, 300, 297, 303, 297 here (mean 222, 8 at or above

@@ -21,6 +21,11 @@ pub mod prompt;
 pub mod rundir;
 pub mod structured;
 
+use crate::run::validate_candidates;
+pub use crate::run::{
+    AnalysisOut, Attempt, Author, Candidate, CodeCheckpoint, Iteration, Method, Mode, Origin, Stage, State, Status, TrainOutcome,
+};
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
@@ -35,58 +40,11 @@ use crate::check::{self, CheckOptions};
 use crate::controllers::{confidence, kde_entropy, ModelSelector, SelectorConfig, Strategy, TemperatureConfig, TemperatureController};
 use crate::llm::config::LlmConfig;
 use crate::llm::{Backend, Client, Request, Role, Transcript};
-use crate::ppo::{self, EvalPoint, PpoConfig, RewardSource, TrainJob};
+use crate::ppo::{self, PpoConfig, RewardSource, TrainJob};
 pub use prompt::CodeJob;
 use prompt::{RepairInput, StagePrompts};
 use rundir::{read_json, RunDir};
 use structured::{Line, Plan};
-
-/// Which search to run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Method {
-    /// The full DyCoT-RE loop.
-    Dycot,
-    /// Eureka's loop: sampling with reward reflection, no CoT, no controllers.
-    Eureka,
-    /// One direct prompt, repair only.
-    ZeroShot,
-    /// The env's built-in reward (the paper's human baseline).
-    Human,
-}
-
-impl Method {
-    /// Parses `dycot`, `eureka`, `zero-shot`, `human`.
-    pub fn parse(s: &str) -> Result<Self> {
-        Ok(match s {
-            "dycot" => Method::Dycot,
-            "eureka" => Method::Eureka,
-            "zero-shot" | "zero_shot" => Method::ZeroShot,
-            "human" => Method::Human,
-            other => bail!("unknown method `{other}` (dycot, eureka, zero-shot, human)"),
-        })
-    }
-
-    /// The name used in prompts' file names and reports.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Method::Dycot => "dycot",
-            Method::Eureka => "eureka",
-            Method::ZeroShot => "zero_shot",
-            Method::Human => "human",
-        }
-    }
-}
-
-/// How a stage asks for its output.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Mode {
-    /// JSON plans and grammar-constrained expressions; the host writes the code.
-    Structured,
-    /// The paper's prompts: prose analysis, Rust code blocks.
-    FreeForm,
-}
 
 /// The configured mode: `auto` is structured on the embedded backend, free-form elsewhere.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -229,254 +187,6 @@ impl RunConfig {
     }
 }
 
-/// One try at a candidate's code.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Attempt {
-    /// `code`, `analysis` or `repair`, with the model.
-    pub by: String,
-    /// The model's raw answer.
-    pub answer: String,
-    /// The snippet it gave (empty when none could be read).
-    pub source: String,
-    /// The failure class (`rejected`, `compile`, `trap`, `invalid_output`, `no_code`, `grammar`, `llm`…).
-    pub error_kind: Option<String>,
-    /// The failure, as the Repair stage saw it.
-    pub error: Option<String>,
-}
-
-/// Training results of one candidate.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct TrainOutcome {
-    /// Final mean fitness (deterministic evaluation at the last checkpoint).
-    pub fitness: f64,
-    /// Its std.
-    pub fitness_std: f64,
-    /// Success rate at the last checkpoint.
-    pub success_rate: f64,
-    /// Best checkpoint fitness.
-    pub best_fitness: f64,
-    /// First step whose evaluation met the success threshold.
-    pub steps_to_threshold: Option<u64>,
-    /// Steps trained.
-    pub steps: u64,
-    /// Wall seconds.
-    pub wall_seconds: f64,
-    /// The learning curve.
-    pub curve: Vec<EvalPoint>,
-    /// A reward failure that stopped training: (step, kind, message).
-    pub error: Option<(u64, String, String)>,
-    /// Fitness normalised per env: 0 = random policy, 1 = the success threshold.
-    pub score: f64,
-}
-
-/// One candidate reward of an iteration.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Candidate {
-    /// Iteration.
-    pub iteration: u32,
-    /// Index within the iteration.
-    pub index: u32,
-    /// `code`, `analysis` (the Analysis stage's improved reward), `fallback`, `builtin`.
-    pub origin: String,
-    /// How it was generated.
-    pub mode: Mode,
-    /// The model that wrote it.
-    pub model: String,
-    /// Sampling temperature.
-    pub temperature: f64,
-    /// Structured mode: the component expressions of the final attempt.
-    pub lines: Option<Vec<Line>>,
-    /// Every attempt, in order (the last one is final).
-    pub attempts: Vec<Attempt>,
-    /// The usable snippet, if any attempt passed the checks.
-    pub snippet: Option<String>,
-    /// Module hash of the usable snippet.
-    pub wasm_hash: Option<String>,
-    /// Its component names.
-    pub components: Vec<String>,
-    /// Training results, when it was trained.
-    pub train: Option<TrainOutcome>,
-}
-
-impl Candidate {
-    /// A candidate with no attempt yet.
-    pub fn new(iteration: u32, index: u32, origin: &str, mode: Mode, model: &str, temperature: f64) -> Self {
-        Candidate {
-            iteration,
-            index,
-            origin: origin.into(),
-            mode,
-            model: model.into(),
-            temperature,
-            lines: None,
-            attempts: Vec::new(),
-            snippet: None,
-            wasm_hash: None,
-            components: Vec::new(),
-            train: None,
-        }
-    }
-
-    /// Records that `source` passed the sandbox checks as module `hash` with `components`.
-    fn accept(&mut self, source: String, (hash, components): (String, Vec<String>)) {
-        self.snippet = Some(source);
-        self.wasm_hash = Some(hash);
-        self.components = components;
-    }
-
-    /// Passed the sandbox checks (possibly after repair).
-    pub fn usable(&self) -> bool {
-        self.snippet.is_some()
-    }
-
-    /// Needed at least one repair.
-    pub fn repaired(&self) -> bool {
-        self.attempts.iter().any(|a| a.by.starts_with("repair"))
-    }
-
-    /// `trained`, `trap_in_training`, `failed:<kind>` or `untrained`.
-    pub fn status(&self) -> String {
-        match (&self.train, self.usable()) {
-            (Some(t), _) if t.error.is_some() => "trap_in_training".into(),
-            (Some(_), _) => "trained".into(),
-            (None, true) => "untrained".into(),
-            (None, false) => {
-                format!("failed:{}", self.attempts.last().and_then(|a| a.error_kind.clone()).unwrap_or_else(|| "unknown".into()))
-            }
-        }
-    }
-
-    /// The trained fitness, if any.
-    pub fn fitness(&self) -> Option<f64> {
-        self.train.as_ref().map(|t| t.fitness)
-    }
-}
-
-/// What the Analysis stage returned.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct AnalysisOut {
-    /// The model.
-    pub model: String,
-    /// Its answer (reasoning and code, or JSON).
-    pub text: String,
-    /// Structured mode: the revised plan.
-    pub plan: Option<Plan>,
-    /// The improved reward's snippet (free-form: its code block; structured: the best
-    /// candidate's kept formulas under the revised plan).
-    pub improved: Option<String>,
-    /// Structured mode: the improved reward's formulas.
-    pub improved_lines: Option<Vec<Line>>,
-    /// Why no usable answer came back.
-    pub error: Option<String>,
-}
-
-/// One finished iteration.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Iteration {
-    /// k.
-    pub k: u32,
-    /// The mode of the Code stage.
-    pub mode: Mode,
-    /// `T_k`.
-    pub temperature: f64,
-    /// Model chosen per stage.
-    pub models: BTreeMap<String, String>,
-    /// The plan the Code stage worked from (structured).
-    pub plan: Option<Plan>,
-    /// The analysis text the Code stage worked from (Think answer or previous Analysis).
-    pub analysis_content: Option<String>,
-    /// Candidates.
-    pub candidates: Vec<Candidate>,
-    /// KDE entropy of the candidates' normalised fitness (H_k).
-    pub entropy: f64,
-    /// Confidence 1/CV of the same values (C_k).
-    pub confidence: f64,
-    /// Best normalised fitness (R_k).
-    pub best_score: Option<f64>,
-    /// Index of the best candidate.
-    pub best: Option<u32>,
-    /// The Analysis stage's answer (absent on the last iteration and for other methods).
-    pub analysis: Option<AnalysisOut>,
-    /// Seconds the iteration took.
-    pub seconds: f64,
-}
-
-impl Iteration {
-    /// The best candidate.
-    pub fn best_candidate(&self) -> Option<&Candidate> {
-        self.best.and_then(|b| self.candidates.get(b as usize))
-    }
-}
-
-/// Everything the search knows, persisted after each iteration (`state.json`).
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct State {
-    /// Env id.
-    pub env: String,
-    /// The method.
-    pub method: Method,
-    /// Backend name.
-    pub backend: String,
-    /// Mean fitness of a random policy on the evaluation seeds (the normalisation's 0).
-    pub random_fitness: f64,
-    /// Finished iterations.
-    pub iterations: Vec<Iteration>,
-    /// Algorithm 2 state.
-    pub temperature: TemperatureController,
-    /// Algorithm 1 state.
-    pub selector: ModelSelector,
-    /// All iterations done.
-    pub finished: bool,
-}
-
-impl State {
-    /// Checks what a resumed search indexes with: iteration numbers, candidate indices and
-    /// best-candidate indices must match their positions, and the restored temperature
-    /// controller's settings must be usable. `file` names `state.json` in the error.
-    pub fn validate(&self, file: &Path) -> Result<()> {
-        let here = || format!("{} (fix or delete it to redo the run's iterations)", file.display());
-        if let Err(e) = self.temperature.config().validate() {
-            bail!("{}: temperature settings: {e}", here());
-        }
-        for (p, it) in self.iterations.iter().enumerate() {
-            if it.k as usize != p {
-                bail!("{}: iteration {p} says it is iteration {}", here(), it.k);
-            }
-            validate_candidates(&it.candidates, it.k).with_context(here)?;
-            if let Some(b) = it.best {
-                if b as usize >= it.candidates.len() {
-                    bail!("{}: iteration {p}: best candidate {b} does not exist ({} candidates)", here(), it.candidates.len());
-                }
-            }
-        }
-        Ok(())
-    }
-
-    /// The best candidate of the whole run.
-    pub fn best(&self) -> Option<&Candidate> {
-        self.iterations
-            .iter()
-            .flat_map(|it| it.candidates.iter())
-            .filter(|c| c.train.as_ref().is_some_and(|t| t.error.is_none()))
-            .max_by(|a, b| a.fitness().partial_cmp(&b.fitness()).unwrap_or(std::cmp::Ordering::Equal))
-    }
-}
-
-/// Candidate `j` of iteration `k` must sit at position `j`: the search indexes with it.
-fn validate_candidates(candidates: &[Candidate], k: u32) -> Result<()> {
-    for (p, c) in candidates.iter().enumerate() {
-        if c.index as usize != p || c.iteration != k {
-            bail!(
-                "candidate at position {p} says it is candidate {} of iteration {} (expected candidate {p} of iteration {k}; {} candidates)",
-                c.index,
-                c.iteration,
-                candidates.len()
-            );
-        }
-    }
-    Ok(())
-}
-
 /// Options of one `dycot run`.
 #[derive(Debug, Clone)]
 pub struct RunOptions {
@@ -593,7 +303,8 @@ struct Ctx {
 }
 
 /// Which stage's model goes in which pool.
-const STAGES: [(&str, Role); 4] = [("think", Role::Think), ("code", Role::Code), ("repair", Role::Repair), ("analysis", Role::Analysis)];
+const STAGES: [(Stage, Role); 4] =
+    [(Stage::Think, Role::Think), (Stage::Code, Role::Code), (Stage::Repair, Role::Repair), (Stage::Analysis, Role::Analysis)];
 
 impl Search {
     fn new(cfg: RunConfig, env: &'static EnvDescriptor, client: Option<Client>, dir: RunDir, verbose: bool) -> Result<Self> {
@@ -610,7 +321,7 @@ impl Search {
                     None if cfg.search.method == Method::Eureka => pools.of(Role::Code).iter().take(1).cloned().collect(),
                     None => pools.of(*role).to_vec(),
                 };
-                (stage.to_string(), pool)
+                (stage.as_str().to_string(), pool)
             })
             .collect();
         let state_path = dir.root().join("state.json");
@@ -715,8 +426,8 @@ impl Search {
         self.dir.write_json(&self.dir.root().join("state.json"), &self.state)
     }
 
-    fn select(&self, stage: &str, k: u32) -> Result<String> {
-        self.ctx.selector.lock().unwrap_or_else(|p| p.into_inner()).select(stage, k).map_err(|e| anyhow::anyhow!(e))
+    fn select(&self, stage: Stage, k: u32) -> Result<String> {
+        self.ctx.selector.lock().unwrap_or_else(|p| p.into_inner()).select(stage.as_str(), k).map_err(|e| anyhow::anyhow!(e))
     }
 
     /// Steps 1–6 of iteration k.
@@ -759,20 +470,28 @@ impl Search {
         let cand_path = idir.join("candidates.json");
         let mut candidates: Vec<Candidate> = if let Some(c) = read_json(&cand_path)? {
             self.say("  candidates: reusing the checkpoint of the interrupted run");
-            let saved: (BTreeMap<String, String>, Option<Plan>, Option<String>, Vec<Candidate>) = c;
-            validate_candidates(&saved.3, k).with_context(|| format!("{} (delete it to redo that stage)", cand_path.display()))?;
-            models = saved.0;
-            it.plan = saved.1;
-            it.analysis_content = saved.2;
-            saved.3
+            let saved: CodeCheckpoint = c;
+            validate_candidates(&saved.candidates, k).with_context(|| format!("{} (delete it to redo that stage)", cand_path.display()))?;
+            models = saved.models;
+            it.plan = saved.plan;
+            it.analysis_content = saved.analysis_content;
+            saved.candidates
         } else {
             let cands = match method {
-                Method::Human => (0..self.cfg.search.candidates).map(|j| Candidate::new(k, j, "builtin", mode, "builtin", 0.0)).collect(),
+                Method::Human => {
+                    (0..self.cfg.search.candidates).map(|j| Candidate::new(k, j, Origin::Builtin, mode, "builtin", 0.0)).collect()
+                }
                 _ => self.generate(k, temperature, mode, &mut models, &mut it).await?,
             };
             self.stop_if_unreachable("Code")?;
-            self.dir.write_json(&cand_path, &(&models, &it.plan, &it.analysis_content, &cands))?;
-            cands
+            let checkpoint = CodeCheckpoint {
+                models: models.clone(),
+                plan: it.plan.clone(),
+                analysis_content: it.analysis_content.clone(),
+                candidates: cands,
+            };
+            self.dir.write_json(&cand_path, &checkpoint)?;
+            checkpoint.candidates
         };
 
         // Step 5: train every usable candidate (trainings already on disk are reused).
@@ -792,8 +511,8 @@ impl Search {
         // Step 6: analysis of the best candidate seeds the next iteration.
         if method == Method::Dycot && k + 1 < n {
             if let Some(best) = it.best_candidate().cloned() {
-                let model = self.select("analysis", k)?;
-                it.models.insert("analysis".into(), model.clone());
+                let model = self.select(Stage::Analysis, k)?;
+                it.models.insert(Stage::Analysis, model.clone());
                 it.analysis = Some(self.analyse(k, &best, &it, model, mode).await);
                 self.stop_if_unreachable("Analysis")?;
             }
@@ -809,11 +528,11 @@ impl Search {
             return Ok(());
         }
         let Some(best) = last.best_candidate().cloned() else { return Ok(()) };
-        let model = self.select("analysis", last.k)?;
+        let model = self.select(Stage::Analysis, last.k)?;
         let analysis = self.analyse(last.k, &best, &last, model.clone(), last.mode).await;
         self.stop_if_unreachable("Analysis")?;
         let it = self.state.iterations.last_mut().expect("checked");
-        it.models.insert("analysis".into(), model);
+        it.models.insert(Stage::Analysis, model);
         it.analysis = Some(analysis);
         self.persist()
     }
@@ -851,8 +570,8 @@ impl Search {
                 }
             }
             let mut sel = self.ctx.selector.lock().unwrap_or_else(|p| p.into_inner());
-            for (stage, model) in &it.models {
-                if stage == "analysis" {
+            for (&stage, model) in &it.models {
+                if stage == Stage::Analysis {
                     continue; // scored by the next iteration's candidates
                 }
                 let repaired: Vec<f64> = it
@@ -861,15 +580,15 @@ impl Search {
                     .filter(|c| c.repaired())
                     .map(|c| c.train.as_ref().filter(|t| t.error.is_none()).map_or(0.0, |t| t.score))
                     .collect();
-                match stage.as_str() {
-                    "repair" if !repaired.is_empty() => sel.report(stage, model, &repaired),
-                    "repair" => {}
-                    _ => sel.report(stage, model, &with_failures),
+                match stage {
+                    Stage::Repair if !repaired.is_empty() => sel.report(stage.as_str(), model, &repaired),
+                    Stage::Repair => {}
+                    _ => sel.report(stage.as_str(), model, &with_failures),
                 }
             }
             if let Some(prev) = self.state.iterations.last() {
                 if let Some(a) = &prev.analysis {
-                    sel.report("analysis", &a.model, &with_failures);
+                    sel.report(Stage::Analysis.as_str(), &a.model, &with_failures);
                 }
             }
         }
@@ -905,13 +624,13 @@ impl Search {
         k: u32,
         temperature: f64,
         mode: Mode,
-        models: &mut BTreeMap<String, String>,
+        models: &mut BTreeMap<Stage, String>,
         it: &mut Iteration,
     ) -> Result<Vec<Candidate>> {
         let method = self.cfg.search.method;
         let prev = self.state.iterations.last().cloned();
-        let code_model = self.select("code", k)?;
-        models.insert("code".into(), code_model.clone());
+        let code_model = self.select(Stage::Code, k)?;
+        models.insert(Stage::Code, code_model.clone());
         let mut seeds: Vec<Candidate> = Vec::new();
         let mut reflection = String::new();
 
@@ -931,8 +650,8 @@ impl Search {
                     it.analysis_content = p.analysis_content.clone();
                 }
                 None => {
-                    let model = self.select("think", k)?;
-                    models.insert("think".into(), model.clone());
+                    let model = self.select(Stage::Think, k)?;
+                    models.insert(Stage::Think, model.clone());
                     let (plan, text) = self.think(k, &model, temperature, mode).await;
                     it.plan = plan;
                     it.analysis_content = text;
@@ -988,21 +707,15 @@ impl Search {
         }
         out.sort_by_key(|c| c.index);
         if let Some(m) = self.ctx.repair_model.lock().unwrap_or_else(|p| p.into_inner()).clone() {
-            models.insert("repair".into(), m);
+            models.insert(Stage::Repair, m);
         }
         Ok(out)
     }
 
     fn seed_candidate(&self, k: u32, a: &AnalysisOut, src: String, temperature: f64, mode: Mode) -> Candidate {
-        let mut c = Candidate::new(k, 0, "analysis", mode, &a.model, temperature);
+        let mut c = Candidate::new(k, 0, Origin::Analysis, mode, &a.model, temperature);
         c.lines = a.improved_lines.clone();
-        c.attempts.push(Attempt {
-            by: format!("analysis:{}", a.model),
-            answer: a.text.clone(),
-            source: src,
-            error_kind: None,
-            error: None,
-        });
+        c.attempts.push(Attempt::answered(Author::new(Stage::Analysis, &a.model), a.text.clone(), src));
         c
     }
 
@@ -1050,7 +763,7 @@ impl Search {
                 c.train = Some(t);
                 continue;
             }
-            let reward = if c.origin == "builtin" {
+            let reward = if c.origin == Origin::Builtin {
                 RewardSource::Builtin
             } else {
                 let Some(src) = &c.snippet else { continue };
@@ -1061,7 +774,8 @@ impl Search {
                     self.ctx.sandbox.load(&compiled, self.env).map_err(|e| anyhow::anyhow!("loading a checked candidate: {e}"))?,
                 )
             };
-            let seed = if c.origin == "builtin" { self.cfg.search.seed.wrapping_add(u64::from(c.index)) } else { self.cfg.search.seed };
+            let seed =
+                if c.origin == Origin::Builtin { self.cfg.search.seed.wrapping_add(u64::from(c.index)) } else { self.cfg.search.seed };
             let config = PpoConfig { total_timesteps: self.cfg.search.train_steps, seed, ..self.cfg.ppo.clone() };
             jobs.push(TrainJob { env: self.env, reward, config });
             slots.push((c.index as usize, path));
@@ -1244,7 +958,7 @@ impl Ctx {
 
     /// One fresh candidate: Code, then checks and repairs.
     async fn candidate(self: Arc<Self>, job: CodeJob) -> Candidate {
-        let mut c = Candidate::new(job.k, job.j, "code", job.mode, &job.model, job.temperature);
+        let mut c = Candidate::new(job.k, job.j, Origin::Code, job.mode, &job.model, job.temperature);
         let answer = match self.code_request(&job, job.mode) {
             Ok(req) => self.client().complete(&req).await.map(|r| r.text).map_err(|e| e.to_string()),
             Err(e) => Err(e),
@@ -1254,28 +968,16 @@ impl Ctx {
                 let (source, lines) = match self.read_answer(&text, job.mode, job.plan.as_ref(), job.method) {
                     Ok((s, l)) => (s, l),
                     Err(f) => {
-                        c.attempts.push(Attempt {
-                            by: format!("code:{}", job.model),
-                            answer: text,
-                            source: String::new(),
-                            error_kind: Some(f.kind),
-                            error: Some(f.message),
-                        });
+                        c.attempts.push(Attempt::failed(Author::new(Stage::Code, &job.model), text, &f.kind, f.message));
                         return self.repair_loop(c, &job).await;
                     }
                 };
                 c.lines = lines;
-                c.attempts.push(Attempt { by: format!("code:{}", job.model), answer: text, source, error_kind: None, error: None });
+                c.attempts.push(Attempt::answered(Author::new(Stage::Code, &job.model), text, source));
                 self.check_and_repair(c, &job).await
             }
             Err(e) => {
-                c.attempts.push(Attempt {
-                    by: format!("code:{}", job.model),
-                    answer: String::new(),
-                    source: String::new(),
-                    error_kind: Some("llm".into()),
-                    error: Some(e),
-                });
+                c.attempts.push(Attempt::failed(Author::new(Stage::Code, &job.model), String::new(), "llm", e));
                 self.finish(c)
             }
         }
@@ -1324,7 +1026,7 @@ impl Ctx {
                             .selector
                             .lock()
                             .unwrap_or_else(|p| p.into_inner())
-                            .select("repair", job.k)
+                            .select(Stage::Repair.as_str(), job.k)
                             .unwrap_or_else(|_| job.model.clone());
                         *slot = Some(m.clone());
                         m
@@ -1349,83 +1051,47 @@ impl Ctx {
             let req = match self.stage_prompts().repair(job, c.index, mode, &model, &input) {
                 Ok(r) => r,
                 Err(e) => {
-                    c.attempts.push(Attempt {
-                        by: format!("repair:{model}"),
-                        answer: String::new(),
-                        source: String::new(),
-                        error_kind: Some("prompt".into()),
-                        error: Some(e.to_string()),
-                    });
+                    c.attempts.push(Attempt::failed(Author::new(Stage::Repair, &model), String::new(), "prompt", e.to_string()));
                     break;
                 }
             };
             let text = match self.client().complete(&req).await {
                 Ok(r) => r.text,
                 Err(e) => {
-                    c.attempts.push(Attempt {
-                        by: format!("repair:{model}"),
-                        answer: String::new(),
-                        source: String::new(),
-                        error_kind: Some("llm".into()),
-                        error: Some(e.to_string()),
-                    });
+                    c.attempts.push(Attempt::failed(Author::new(Stage::Repair, &model), String::new(), "llm", e.to_string()));
                     continue;
                 }
             };
             match self.read_answer(&text, mode, job.plan.as_ref(), job.method) {
-                Err(f) => c.attempts.push(Attempt {
-                    by: format!("repair:{model}"),
-                    answer: text,
-                    source: String::new(),
-                    error_kind: Some(f.kind),
-                    error: Some(f.message),
-                }),
+                Err(f) => c.attempts.push(Attempt::failed(Author::new(Stage::Repair, &model), text, &f.kind, f.message)),
                 Ok((source, lines)) => {
                     if lines.is_some() {
                         c.lines = lines;
                     }
-                    c.attempts.push(Attempt { by: format!("repair:{model}"), answer: text, source, error_kind: None, error: None });
+                    c.attempts.push(Attempt::answered(Author::new(Stage::Repair, &model), text, source));
                     if self.check_last(&mut c).await {
                         return self.finish(c);
                     }
                 }
             }
         }
-        if c.mode == Mode::FreeForm && self.search.fallback_structured && job.method != Method::Eureka && c.origin == "code" {
+        if c.mode == Mode::FreeForm && self.search.fallback_structured && job.method != Method::Eureka && c.origin == Origin::Code {
             self.say(format!("    candidate {}: still failing after {attempts} repairs, regenerating in structured mode", c.index));
             self.dir.event("fallback_structured", serde_json::json!({"k": job.k, "candidate": c.index}));
             c.mode = Mode::Structured;
-            c.origin = "fallback".into();
+            c.origin = Origin::Fallback;
             let fallback = CodeJob { plan: None, method: Method::ZeroShot, ..job.clone() };
             if let Ok(req) = self.code_request(&fallback, Mode::Structured) {
                 match self.client().complete(&req).await {
                     Ok(r) => match self.read_answer(&r.text, Mode::Structured, None, Method::ZeroShot) {
                         Ok((source, lines)) => {
                             c.lines = lines;
-                            c.attempts.push(Attempt {
-                                by: format!("code:{}", job.model),
-                                answer: r.text,
-                                source,
-                                error_kind: None,
-                                error: None,
-                            });
+                            c.attempts.push(Attempt::answered(Author::new(Stage::Code, &job.model), r.text, source));
                             self.check_last(&mut c).await;
                         }
-                        Err(f) => c.attempts.push(Attempt {
-                            by: format!("code:{}", job.model),
-                            answer: r.text,
-                            source: String::new(),
-                            error_kind: Some(f.kind),
-                            error: Some(f.message),
-                        }),
+                        Err(f) => c.attempts.push(Attempt::failed(Author::new(Stage::Code, &job.model), r.text, &f.kind, f.message)),
                     },
-                    Err(e) => c.attempts.push(Attempt {
-                        by: format!("code:{}", job.model),
-                        answer: String::new(),
-                        source: String::new(),
-                        error_kind: Some("llm".into()),
-                        error: Some(e.to_string()),
-                    }),
+                    Err(e) => c.attempts.push(Attempt::failed(Author::new(Stage::Code, &job.model), String::new(), "llm", e.to_string())),
                 }
             }
         }
@@ -1445,7 +1111,7 @@ impl Ctx {
             format!("unusable: {}", c.attempts.last().and_then(|a| a.error.clone()).unwrap_or_default().lines().next().unwrap_or(""))
         };
         self.say(format!("    candidate {}: {verdict}", c.index));
-        self.dir.event("candidate", serde_json::json!({"k": c.iteration, "candidate": c.index, "usable": c.usable(), "repaired": c.repaired(), "attempts": c.attempts.len(), "wasm_hash": c.wasm_hash, "status": c.status()}));
+        self.dir.event("candidate", serde_json::json!({"k": c.iteration, "candidate": c.index, "usable": c.usable(), "repaired": c.repaired(), "attempts": c.attempts.len(), "wasm_hash": c.wasm_hash, "status": c.status().to_string()}));
         c
     }
 }

@@ -14,7 +14,6 @@ use std::fmt::Write as _;
 
 use dycot_engine::snippet::{rust_terms, Term};
 use dycot_envs::EnvDescriptor;
-use serde::{Deserialize, Serialize};
 
 /// Most components a plan may have.
 pub const MAX_COMPONENTS: usize = 4;
@@ -25,29 +24,7 @@ const MAX_DEPTH: usize = 12;
 /// Methods taking no argument.
 const UNARY_METHODS: [&str; 4] = ["abs", "exp", "tanh", "sqrt"];
 
-/// Whether a component rewards or penalises its value.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Intent {
-    /// Added with weight +w.
-    Encourage,
-    /// Added with weight −w.
-    Discourage,
-}
-
-/// How the host maps a component's expression value `e` before weighting.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Normalization {
-    /// `e` as is.
-    None,
-    /// `tanh(e)`.
-    Tanh,
-    /// `1 − e^(−|e|)`: a saturating magnitude in [0, 1).
-    Exp,
-    /// `clamp(e, −1, 1)`.
-    Clamp,
-}
+pub use crate::run::{ComponentPlan, Intent, Line, Normalization, Plan};
 
 impl Normalization {
     fn apply(self, e: &str) -> String {
@@ -58,33 +35,6 @@ impl Normalization {
             Normalization::Clamp => format!("({e}).clamp(-1.0, 1.0)"),
         }
     }
-}
-
-/// One planned reward component.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ComponentPlan {
-    /// Identifier-safe name (lowercase, digits, `_`).
-    pub name: String,
-    /// Accessor names it should use.
-    pub observables: Vec<String>,
-    /// Reward or penalty.
-    pub intent: Intent,
-    /// Mapping applied by the host.
-    pub normalization: Normalization,
-    /// Weight wᵢ ≥ 0 (the sign comes from the intent).
-    pub weight: f64,
-    /// What the component is for, in the model's words.
-    #[serde(default)]
-    pub why: String,
-}
-
-/// The structured output of Think (or Analysis): the objective and the components.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Plan {
-    /// The objective, in the model's words (Analysis: its reasoning).
-    pub objective: String,
-    /// 1 to [`MAX_COMPONENTS`] components with distinct names.
-    pub components: Vec<ComponentPlan>,
 }
 
 /// Why a structured answer was refused.
@@ -289,17 +239,6 @@ pub fn code_grammar(d: &EnvDescriptor, plan: Option<&Plan>) -> String {
         unary.join(" | ")
     ));
     g
-}
-
-/// One component's expression, parsed and rendered as Rust.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Line {
-    /// Component name.
-    pub name: String,
-    /// The expression as the model wrote it (whitespace normalised).
-    pub expr: String,
-    /// The checked Rust expression (literals typed `f32`, accessors as the prelude defines them).
-    pub rust: String,
 }
 
 #[derive(Debug, Clone, PartialEq)]

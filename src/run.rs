@@ -1,0 +1,543 @@
+//! The persisted run model: what a search writes into its run directory (`state.json`,
+//! `iter-KK/candidates.json`, `cand-JJ.json`, `train-JJ.json`) and what reports and comparisons
+//! read back. The search and the report both depend on it; it depends on neither.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+
+use crate::controllers::{ModelSelector, TemperatureController};
+use crate::ppo::EvalPoint;
+
+/// Which search to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// The full DyCoT-RE loop.
+    Dycot,
+    /// Eureka's loop: sampling with reward reflection, no CoT, no controllers.
+    Eureka,
+    /// One direct prompt, repair only.
+    ZeroShot,
+    /// The env's built-in reward (the paper's human baseline).
+    Human,
+}
+
+impl Method {
+    /// Parses `dycot`, `eureka`, `zero-shot`, `human`.
+    pub fn parse(s: &str) -> Result<Self> {
+        Ok(match s {
+            "dycot" => Method::Dycot,
+            "eureka" => Method::Eureka,
+            "zero-shot" | "zero_shot" => Method::ZeroShot,
+            "human" => Method::Human,
+            other => bail!("unknown method `{other}` (dycot, eureka, zero-shot, human)"),
+        })
+    }
+
+    /// The name used in prompts' file names and reports.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Method::Dycot => "dycot",
+            Method::Eureka => "eureka",
+            Method::ZeroShot => "zero_shot",
+            Method::Human => "human",
+        }
+    }
+}
+
+/// How a stage asks for its output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    /// JSON plans and grammar-constrained expressions; the host writes the code.
+    Structured,
+    /// The paper's prompts: prose analysis, Rust code blocks.
+    FreeForm,
+}
+
+/// Where a candidate's code came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Origin {
+    /// A Code sample.
+    Code,
+    /// The previous iteration's Analysis (its improved reward is candidate 0).
+    Analysis,
+    /// A free-form candidate regenerated in structured mode after its repairs failed.
+    Fallback,
+    /// The env's built-in reward (the human baseline).
+    Builtin,
+}
+
+impl Origin {
+    /// The name persisted and shown in reports.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Origin::Code => "code",
+            Origin::Analysis => "analysis",
+            Origin::Fallback => "fallback",
+            Origin::Builtin => "builtin",
+        }
+    }
+}
+
+/// A stage of the loop that asks a model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Stage {
+    /// Task decomposition.
+    Think,
+    /// Reward code.
+    Code,
+    /// Fixing failed code.
+    Repair,
+    /// Reading training results.
+    Analysis,
+}
+
+impl Stage {
+    /// Every stage, in loop order.
+    pub const ALL: [Stage; 4] = [Stage::Think, Stage::Code, Stage::Repair, Stage::Analysis];
+
+    /// The stage's name (`think`, `code`, `repair`, `analysis`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Stage::Think => "think",
+            Stage::Code => "code",
+            Stage::Repair => "repair",
+            Stage::Analysis => "analysis",
+        }
+    }
+
+    /// The stage called `name`.
+    pub fn parse(name: &str) -> Option<Stage> {
+        Stage::ALL.into_iter().find(|s| s.as_str() == name)
+    }
+}
+
+/// Who wrote an attempt: a stage and its model; persisted as `stage:model`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Author {
+    /// The stage.
+    pub stage: Stage,
+    /// The model.
+    pub model: String,
+}
+
+impl Author {
+    /// `stage` with `model`.
+    pub fn new(stage: Stage, model: &str) -> Self {
+        Author { stage, model: model.to_string() }
+    }
+}
+
+impl std::fmt::Display for Author {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}:{}", self.stage.as_str(), self.model)
+    }
+}
+
+impl Serialize for Author {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
+impl<'de> Deserialize<'de> for Author {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let text = String::deserialize(d)?;
+        let (stage, model) = text.split_once(':').unwrap_or((&text, ""));
+        let stage = Stage::parse(stage)
+            .ok_or_else(|| serde::de::Error::custom(format!("`{text}` is not `stage:model` with stage think, code, repair or analysis")))?;
+        Ok(Author { stage, model: model.to_string() })
+    }
+}
+
+/// What became of a candidate.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Status {
+    /// Trained to the end.
+    Trained,
+    /// Its reward failed during training.
+    TrapInTraining,
+    /// Usable, not (yet) trained.
+    Untrained,
+    /// Never usable; the last attempt's failure class.
+    Failed(String),
+}
+
+impl std::fmt::Display for Status {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Status::Trained => f.write_str("trained"),
+            Status::TrapInTraining => f.write_str("trap_in_training"),
+            Status::Untrained => f.write_str("untrained"),
+            Status::Failed(kind) => write!(f, "failed:{kind}"),
+        }
+    }
+}
+
+/// One try at a candidate's code.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Attempt {
+    /// The stage and model that wrote it.
+    pub by: Author,
+    /// The model's raw answer.
+    pub answer: String,
+    /// The snippet it gave (empty when none could be read).
+    pub source: String,
+    /// The failure class (`rejected`, `compile`, `trap`, `invalid_output`, `no_code`, `grammar`, `llm`…).
+    pub error_kind: Option<String>,
+    /// The failure, as the Repair stage saw it.
+    pub error: Option<String>,
+}
+
+impl Attempt {
+    /// An answer that gave `source` (checks not run yet).
+    pub fn answered(by: Author, answer: String, source: String) -> Self {
+        Attempt { by, answer, source, error_kind: None, error: None }
+    }
+
+    /// An attempt that failed with class `kind` before giving usable code.
+    pub fn failed(by: Author, answer: String, kind: &str, error: String) -> Self {
+        Attempt { by, answer, source: String::new(), error_kind: Some(kind.to_string()), error: Some(error) }
+    }
+}
+
+/// Training results of one candidate.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainOutcome {
+    /// Final mean fitness (deterministic evaluation at the last checkpoint).
+    pub fitness: f64,
+    /// Its std.
+    pub fitness_std: f64,
+    /// Success rate at the last checkpoint.
+    pub success_rate: f64,
+    /// Best checkpoint fitness.
+    pub best_fitness: f64,
+    /// First step whose evaluation met the success threshold.
+    pub steps_to_threshold: Option<u64>,
+    /// Steps trained.
+    pub steps: u64,
+    /// Wall seconds.
+    pub wall_seconds: f64,
+    /// The learning curve.
+    pub curve: Vec<EvalPoint>,
+    /// A reward failure that stopped training: (step, kind, message).
+    pub error: Option<(u64, String, String)>,
+    /// Fitness normalised per env: 0 = random policy, 1 = the success threshold.
+    pub score: f64,
+}
+
+/// One candidate reward of an iteration.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Candidate {
+    /// Iteration.
+    pub iteration: u32,
+    /// Index within the iteration.
+    pub index: u32,
+    /// Where its code came from.
+    pub origin: Origin,
+    /// How it was generated.
+    pub mode: Mode,
+    /// The model that wrote it.
+    pub model: String,
+    /// Sampling temperature.
+    pub temperature: f64,
+    /// Structured mode: the component expressions of the final attempt.
+    pub lines: Option<Vec<Line>>,
+    /// Every attempt, in order (the last one is final).
+    pub attempts: Vec<Attempt>,
+    /// The usable snippet, if any attempt passed the checks.
+    pub snippet: Option<String>,
+    /// Module hash of the usable snippet.
+    pub wasm_hash: Option<String>,
+    /// Its component names.
+    pub components: Vec<String>,
+    /// Training results, when it was trained.
+    pub train: Option<TrainOutcome>,
+}
+
+impl Candidate {
+    /// A candidate with no attempt yet.
+    pub fn new(iteration: u32, index: u32, origin: Origin, mode: Mode, model: &str, temperature: f64) -> Self {
+        Candidate {
+            iteration,
+            index,
+            origin,
+            mode,
+            model: model.into(),
+            temperature,
+            lines: None,
+            attempts: Vec::new(),
+            snippet: None,
+            wasm_hash: None,
+            components: Vec::new(),
+            train: None,
+        }
+    }
+
+    /// Records that `source` passed the sandbox checks as module `hash` with `components`.
+    pub(crate) fn accept(&mut self, source: String, (hash, components): (String, Vec<String>)) {
+        self.snippet = Some(source);
+        self.wasm_hash = Some(hash);
+        self.components = components;
+    }
+
+    /// Passed the sandbox checks (possibly after repair).
+    pub fn usable(&self) -> bool {
+        self.snippet.is_some()
+    }
+
+    /// Needed at least one repair.
+    pub fn repaired(&self) -> bool {
+        self.attempts.iter().any(|a| a.by.stage == Stage::Repair)
+    }
+
+    /// What became of it.
+    pub fn status(&self) -> Status {
+        match (&self.train, self.usable()) {
+            (Some(t), _) if t.error.is_some() => Status::TrapInTraining,
+            (Some(_), _) => Status::Trained,
+            (None, true) => Status::Untrained,
+            (None, false) => Status::Failed(self.attempts.last().and_then(|a| a.error_kind.clone()).unwrap_or_else(|| "unknown".into())),
+        }
+    }
+
+    /// The trained fitness, if any.
+    pub fn fitness(&self) -> Option<f64> {
+        self.train.as_ref().map(|t| t.fitness)
+    }
+}
+
+/// What the Analysis stage returned.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct AnalysisOut {
+    /// The model.
+    pub model: String,
+    /// Its answer (reasoning and code, or JSON).
+    pub text: String,
+    /// Structured mode: the revised plan.
+    pub plan: Option<Plan>,
+    /// The improved reward's snippet (free-form: its code block; structured: the best
+    /// candidate's kept formulas under the revised plan).
+    pub improved: Option<String>,
+    /// Structured mode: the improved reward's formulas.
+    pub improved_lines: Option<Vec<Line>>,
+    /// Why no usable answer came back.
+    pub error: Option<String>,
+}
+
+/// One finished iteration.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Iteration {
+    /// k.
+    pub k: u32,
+    /// The mode of the Code stage.
+    pub mode: Mode,
+    /// `T_k`.
+    pub temperature: f64,
+    /// Model chosen per stage.
+    pub models: BTreeMap<Stage, String>,
+    /// The plan the Code stage worked from (structured).
+    pub plan: Option<Plan>,
+    /// The analysis text the Code stage worked from (Think answer or previous Analysis).
+    pub analysis_content: Option<String>,
+    /// Candidates.
+    pub candidates: Vec<Candidate>,
+    /// KDE entropy of the candidates' normalised fitness (H_k).
+    pub entropy: f64,
+    /// Confidence 1/CV of the same values (C_k).
+    pub confidence: f64,
+    /// Best normalised fitness (R_k).
+    pub best_score: Option<f64>,
+    /// Index of the best candidate.
+    pub best: Option<u32>,
+    /// The Analysis stage's answer (absent on the last iteration and for other methods).
+    pub analysis: Option<AnalysisOut>,
+    /// Seconds the iteration took.
+    pub seconds: f64,
+}
+
+impl Iteration {
+    /// The best candidate.
+    pub fn best_candidate(&self) -> Option<&Candidate> {
+        self.best.and_then(|b| self.candidates.get(b as usize))
+    }
+}
+
+/// Everything the search knows, persisted after each iteration (`state.json`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct State {
+    /// Env id.
+    pub env: String,
+    /// The method.
+    pub method: Method,
+    /// Backend name.
+    pub backend: String,
+    /// Mean fitness of a random policy on the evaluation seeds (the normalisation's 0).
+    pub random_fitness: f64,
+    /// Finished iterations.
+    pub iterations: Vec<Iteration>,
+    /// Algorithm 2 state.
+    pub temperature: TemperatureController,
+    /// Algorithm 1 state.
+    pub selector: ModelSelector,
+    /// All iterations done.
+    pub finished: bool,
+}
+
+impl State {
+    /// Checks what a resumed search indexes with: iteration numbers, candidate indices and
+    /// best-candidate indices must match their positions, and the restored temperature
+    /// controller's settings must be usable. `file` names `state.json` in the error.
+    pub fn validate(&self, file: &Path) -> Result<()> {
+        let here = || format!("{} (fix or delete it to redo the run's iterations)", file.display());
+        if let Err(e) = self.temperature.config().validate() {
+            bail!("{}: temperature settings: {e}", here());
+        }
+        for (p, it) in self.iterations.iter().enumerate() {
+            if it.k as usize != p {
+                bail!("{}: iteration {p} says it is iteration {}", here(), it.k);
+            }
+            validate_candidates(&it.candidates, it.k).with_context(here)?;
+            if let Some(b) = it.best {
+                if b as usize >= it.candidates.len() {
+                    bail!("{}: iteration {p}: best candidate {b} does not exist ({} candidates)", here(), it.candidates.len());
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The best candidate of the whole run.
+    pub fn best(&self) -> Option<&Candidate> {
+        self.iterations
+            .iter()
+            .flat_map(|it| it.candidates.iter())
+            .filter(|c| c.train.as_ref().is_some_and(|t| t.error.is_none()))
+            .max_by(|a, b| a.fitness().partial_cmp(&b.fitness()).unwrap_or(std::cmp::Ordering::Equal))
+    }
+}
+
+/// Candidate `j` of iteration `k` must sit at position `j`: the search indexes with it.
+pub(crate) fn validate_candidates(candidates: &[Candidate], k: u32) -> Result<()> {
+    for (p, c) in candidates.iter().enumerate() {
+        if c.index as usize != p || c.iteration != k {
+            bail!(
+                "candidate at position {p} says it is candidate {} of iteration {} (expected candidate {p} of iteration {k}; {} candidates)",
+                c.index,
+                c.iteration,
+                candidates.len()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Whether a component rewards or penalises its value.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Intent {
+    /// Added with weight +w.
+    Encourage,
+    /// Added with weight −w.
+    Discourage,
+}
+
+/// How the host maps a component's expression value `e` before weighting.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Normalization {
+    /// `e` as is.
+    None,
+    /// `tanh(e)`.
+    Tanh,
+    /// `1 − e^(−|e|)`: a saturating magnitude in [0, 1).
+    Exp,
+    /// `clamp(e, −1, 1)`.
+    Clamp,
+}
+
+/// One planned reward component.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ComponentPlan {
+    /// Identifier-safe name (lowercase, digits, `_`).
+    pub name: String,
+    /// Accessor names it should use.
+    pub observables: Vec<String>,
+    /// Reward or penalty.
+    pub intent: Intent,
+    /// Mapping applied by the host.
+    pub normalization: Normalization,
+    /// Weight wᵢ ≥ 0 (the sign comes from the intent).
+    pub weight: f64,
+    /// What the component is for, in the model's words.
+    #[serde(default)]
+    pub why: String,
+}
+
+/// The structured output of Think (or Analysis): the objective and the components.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Plan {
+    /// The objective, in the model's words (Analysis: its reasoning).
+    pub objective: String,
+    /// 1 to [`MAX_COMPONENTS`](crate::search::structured::MAX_COMPONENTS) components with distinct names.
+    pub components: Vec<ComponentPlan>,
+}
+
+/// One component's expression, parsed and rendered as Rust.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Line {
+    /// Component name.
+    pub name: String,
+    /// The expression as the model wrote it (whitespace normalised).
+    pub expr: String,
+    /// The checked Rust expression (literals typed `f32`, accessors as the prelude defines them).
+    pub rust: String,
+}
+
+/// `iter-KK/candidates.json`: the iteration's candidates as generated (before training), with
+/// the plan and models they came from, so that a resumed run does not ask for them again.
+#[derive(Debug, Clone, Serialize)]
+pub struct CodeCheckpoint {
+    /// Model chosen per stage so far.
+    pub models: BTreeMap<Stage, String>,
+    /// The plan the Code stage worked from.
+    pub plan: Option<Plan>,
+    /// The analysis text the Code stage worked from.
+    pub analysis_content: Option<String>,
+    /// The candidates, checked and repaired.
+    pub candidates: Vec<Candidate>,
+}
+
+impl<'de> Deserialize<'de> for CodeCheckpoint {
+    /// Reads the named form, and the positional `[models, plan, analysis, candidates]` array
+    /// that earlier run directories hold.
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        struct Named {
+            models: BTreeMap<Stage, String>,
+            plan: Option<Plan>,
+            analysis_content: Option<String>,
+            candidates: Vec<Candidate>,
+        }
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Stored {
+            Named(Named),
+            Positional(BTreeMap<Stage, String>, Option<Plan>, Option<String>, Vec<Candidate>),
+        }
+        match Stored::deserialize(d)? {
+            Stored::Named(n) => {
+                Ok(CodeCheckpoint { models: n.models, plan: n.plan, analysis_content: n.analysis_content, candidates: n.candidates })
+            }
+            Stored::Positional(models, plan, analysis_content, candidates) => {
+                Ok(CodeCheckpoint { models, plan, analysis_content, candidates })
+            }
+        }
+    }
+}
