@@ -7,7 +7,7 @@
 
 use dycot_engine::{Compiler, Limits, RewardError, RewardInstance, RewardModule, Sandbox, Snippet, TransitionBatch};
 use dycot_envs::{ActionSpace, EnvDescriptor, Field, TransitionFlags, VecEnv};
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
@@ -145,18 +145,6 @@ pub fn check(compiler: &Compiler, sandbox: &Sandbox, snippet: &Snippet, env: &'s
     report
 }
 
-fn random_action(space: &ActionSpace, rng: &mut ChaCha8Rng, out: &mut Vec<f32>) {
-    match space {
-        ActionSpace::Discrete { n, .. } => out.push(rng.random_range(0..*n) as f32),
-        ActionSpace::Continuous { dims } => {
-            for d in *dims {
-                let (lo, hi) = d.range.unwrap_or((-1.0, 1.0));
-                out.push(rng.random_range(lo..=hi) as f32);
-            }
-        }
-    }
-}
-
 fn random_policy(module: &RewardModule, env: &'static EnvDescriptor, opts: CheckOptions, report: &mut CheckReport) -> ProbeResult {
     let n = opts.num_envs.max(1);
     let mut result = ProbeResult { name: "random_policy", transitions: 0, required: true, error: None, warning: None };
@@ -167,16 +155,15 @@ fn random_policy(module: &RewardModule, env: &'static EnvDescriptor, opts: Check
             return result;
         }
     };
-    let mut venv = VecEnv::new(n, opts.seed, || dycot_envs::make(env.id).expect("env exists"));
+    let mut venv = VecEnv::new(n, opts.seed, || dycot_envs::instantiate(env));
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5eed);
     let (od, ad, qd) = (env.obs_dim(), env.action_dim(), env.quantity_dim());
     let mut batch = TransitionBatch::new(module.layout());
-    let mut actions = Vec::with_capacity(n * ad);
+    let mut actions = vec![0f32; n * ad];
     let (mut fuel, mut fuel_n) = (0u64, 0usize);
     while result.transitions < opts.transitions {
-        actions.clear();
-        for _ in 0..n {
-            random_action(&env.action, &mut rng, &mut actions);
+        for a in actions.chunks_mut(ad) {
+            env.action.sample(&mut rng, a);
         }
         let obs = venv.obs.clone();
         venv.step(&actions);

@@ -51,12 +51,7 @@ pub fn kde_entropy(values: &[f64]) -> f64 {
 /// Confidence = 1 / coefficient of variation = |mean| / std (population std). No spread gives
 /// infinity; a zero mean gives 0.
 pub fn confidence(values: &[f64]) -> f64 {
-    if values.is_empty() {
-        return 0.0;
-    }
-    let n = values.len() as f64;
-    let mean = values.iter().sum::<f64>() / n;
-    let std = (values.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / n).sqrt();
+    let Some((mean, std)) = crate::stats::mean_std(values) else { return 0.0 };
     if std == 0.0 {
         f64::INFINITY
     } else {
@@ -64,10 +59,19 @@ pub fn confidence(values: &[f64]) -> f64 {
     }
 }
 
-/// Confidence as printed: a value at the record's cap (1e6) means the scores had no spread,
-/// which is shown as `∞`, not as a number.
+/// Confidence as recorded: 1/CV capped at this, since JSON has no infinity (scores without
+/// spread have infinite confidence).
+pub const CONFIDENCE_CAP: f64 = 1e6;
+
+/// [`confidence`] as recorded in run files, at most [`CONFIDENCE_CAP`].
+pub fn recorded_confidence(values: &[f64]) -> f64 {
+    confidence(values).min(CONFIDENCE_CAP)
+}
+
+/// Confidence as printed: a value at [`CONFIDENCE_CAP`] means the scores had no spread, which
+/// is shown as `∞`, not as a number.
 pub fn show_confidence(c: f64) -> String {
-    if c >= 1e6 {
+    if c >= CONFIDENCE_CAP {
         "∞ (no spread)".into()
     } else {
         format!("{c:.2}")
@@ -195,7 +199,7 @@ fn bound(t: f64, min: f64, max: f64) -> f64 {
 pub struct TemperatureStep {
     /// KDE entropy of this iteration's rewards.
     pub entropy: f64,
-    /// Confidence (1/CV), capped at 1e6 for the record.
+    /// Confidence (1/CV), at most [`CONFIDENCE_CAP`].
     pub confidence: f64,
     /// Best reward of this iteration.
     pub current_best: f64,
@@ -277,7 +281,7 @@ impl TemperatureController {
         self.history.extend(&r);
         self.trace.push(TemperatureStep {
             entropy,
-            confidence: conf.min(1e6),
+            confidence: conf.min(CONFIDENCE_CAP),
             current_best,
             historical_best,
             factor,

@@ -19,4 +19,5 @@ pub mod prompts;
 pub mod report;
 pub mod run;
 pub mod search;
+pub mod stats;
 pub mod train_cli;

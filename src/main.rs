@@ -88,12 +88,12 @@ enum Command {
         /// Env id.
         #[arg(long, required_unless_present_any = ["resume", "config"])]
         env: Option<String>,
-        /// dycot (default), eureka, zero-shot or human.
-        #[arg(long)]
-        method: Option<String>,
-        /// LLM backend: embedded (default), ollama, openai or replay.
-        #[arg(long)]
-        llm: Option<String>,
+        /// The method (default dycot).
+        #[arg(long, value_enum)]
+        method: Option<dycot::search::Method>,
+        /// LLM backend (default embedded).
+        #[arg(long, value_enum)]
+        llm: Option<dycot::llm::config::BackendKind>,
         /// Base URL of the LLM server.
         #[arg(long)]
         url: Option<String>,
@@ -112,9 +112,9 @@ enum Command {
         /// Seed.
         #[arg(long, value_parser = parse_seed, allow_negative_numbers = true)]
         seed: Option<u64>,
-        /// structured, free-form or auto (structured on the embedded backend).
-        #[arg(long)]
-        mode: Option<String>,
+        /// Stage mode (default auto: structured on the embedded backend, free-form on servers).
+        #[arg(long, value_enum)]
+        mode: Option<dycot::search::ModeChoice>,
         /// Ablation: no temperature controller, this temperature throughout.
         #[arg(long)]
         fixed_temperature: Option<f64>,
@@ -224,9 +224,9 @@ enum EnvCommand {
 enum LlmCommand {
     /// Send one short prompt and print the answer, tokens/s and latency.
     Ping {
-        /// Backend: embedded (in-process GGUF), ollama, openai or replay.
-        #[arg(long, default_value = "embedded")]
-        backend: String,
+        /// Backend.
+        #[arg(long, value_enum, default_value = "embedded")]
+        backend: dycot::llm::config::BackendKind,
         /// Base URL of the server.
         #[arg(long)]
         url: Option<String>,
@@ -389,7 +389,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             quiet,
             force,
         } => {
-            use dycot::search::{self, Method, ModeChoice, RunConfig, RunOptions};
+            use dycot::search::{self, Method, RunConfig, RunOptions};
             let (cfg, dir, resume) = match resume {
                 Some(dir) => (RunConfig::default(), dir, true),
                 None => {
@@ -403,10 +403,10 @@ fn run(cli: Cli) -> Result<ExitCode> {
                         cfg.env = e;
                     }
                     if let Some(m) = method {
-                        cfg.search.method = Method::parse(&m)?;
+                        cfg.search.method = m;
                     }
                     if let Some(b) = llm {
-                        cfg.llm.backend = dycot::llm::config::BackendKind::parse(&b)?;
+                        cfg.llm.backend = b;
                     }
                     if url.is_some() {
                         cfg.llm.url = url;
@@ -433,12 +433,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                         cfg.search.seed = v;
                     }
                     if let Some(m) = mode {
-                        cfg.search.mode = match m.as_str() {
-                            "structured" => ModeChoice::Structured,
-                            "free-form" | "free_form" => ModeChoice::FreeForm,
-                            "auto" => ModeChoice::Auto,
-                            other => bail!("unknown mode `{other}` (structured, free-form, auto)"),
-                        };
+                        cfg.search.mode = m;
                     }
                     if fixed_temperature.is_some() {
                         cfg.search.fixed_temperature = fixed_temperature;
@@ -507,8 +502,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 config::{BackendKind, LlmConfig},
                 Message, Request, Role,
             };
-            let mut cfg =
-                LlmConfig { backend: BackendKind::parse(&backend)?, url, replay, timeout_s: timeout, attempts: 1, ..LlmConfig::default() };
+            let mut cfg = LlmConfig { backend, url, replay, timeout_s: timeout, attempts: 1, ..LlmConfig::default() };
             // The embedded backend's model is a GGUF file: `--model` names one to load.
             if cfg.backend == BackendKind::Embedded {
                 if let Some(m) = model.as_deref().filter(|m| std::path::Path::new(m).is_file()) {

@@ -419,8 +419,7 @@ pub fn compare_row(dir: &Path) -> Result<CompareRow> {
         .filter(|f| f.is_finite())
         .collect();
     let n = fits.len();
-    let avg = (n > 0).then(|| fits.iter().sum::<f64>() / n as f64);
-    let std = avg.map(|m| (fits.iter().map(|f| (f - m) * (f - m)).sum::<f64>() / n as f64).sqrt());
+    let (avg, std) = crate::stats::mean_std(&fits).map_or((None, None), |(m, s)| (Some(m), Some(s)));
     let best = state.best();
     let curve = best.and_then(|b| b.train.as_ref()).map(|t| t.curve.clone()).unwrap_or_default();
     let half = curve.len() / 2;
@@ -451,8 +450,7 @@ fn efficiency(d: &dycot_envs::EnvDescriptor, random_fitness: f64, fits: &[f64]) 
     if z.len() < 2 {
         return None;
     }
-    let mean = z.iter().sum::<f64>() / z.len() as f64;
-    let std = (z.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / z.len() as f64).sqrt();
+    let (mean, std) = crate::stats::mean_std(&z)?;
     (mean > 0.0).then(|| mean / std.max(EFFICIENCY_STD_FLOOR))
 }
 

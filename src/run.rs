@@ -12,7 +12,7 @@ use crate::controllers::{ModelSelector, TemperatureController};
 use crate::ppo::EvalPoint;
 
 /// Which search to run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum Method {
     /// The full DyCoT-RE loop.
@@ -20,6 +20,7 @@ pub enum Method {
     /// Eureka's loop: sampling with reward reflection, no CoT, no controllers.
     Eureka,
     /// One direct prompt, repair only.
+    #[value(alias = "zero_shot")]
     ZeroShot,
     /// The env's built-in reward (the paper's human baseline).
     Human,

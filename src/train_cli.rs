@@ -216,8 +216,7 @@ pub fn eval(env_id: Option<&str>, policy_path: &Path, episodes: usize, seed: u64
     }
     let env = dycot_envs::descriptor(&policy.env).expect("checked at load");
     let fit = ppo::evaluate(env, &policy.model, &policy.norm, episodes.max(1), seed);
-    let mean = fit.iter().sum::<f64>() / fit.len() as f64;
-    let std = (fit.iter().map(|f| (f - mean) * (f - mean)).sum::<f64>() / fit.len() as f64).sqrt();
+    let (mean, std) = crate::stats::mean_std(&fit).expect("at least one episode");
     let success = fit.iter().filter(|f| **f >= env.success.fitness_threshold).count() as f64 / fit.len() as f64;
     if json {
         println!(
@@ -245,9 +244,9 @@ pub fn render_episode(
     max_frames: usize,
     size: (u32, u32),
 ) -> (Vec<dycot_envs::render::Frame>, f64) {
-    use rand::{Rng, SeedableRng};
+    use rand::SeedableRng;
     let (od, ad, qd) = (env.obs_dim(), env.action_dim(), env.quantity_dim());
-    let mut e = dycot_envs::make(env.id).expect("descriptor belongs to an env");
+    let mut e = dycot_envs::instantiate(env);
     let (mut obs, mut q, mut act) = (vec![0f32; od], vec![0f32; qd], vec![0f32; ad]);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7e4d);
     // The first frame, one every `every` steps and the last frame: at most `max_frames`.
@@ -267,15 +266,7 @@ pub fn render_episode(
                 let acted = p.model.act(&nalgebra::DMatrix::from_column_slice(od, 1, &x), true, &mut rng);
                 p.model.env_action(acted.actions.as_slice(), &mut act);
             }
-            None => match env.action {
-                dycot_envs::ActionSpace::Discrete { n, .. } => act[0] = rng.random_range(0..n) as f32,
-                dycot_envs::ActionSpace::Continuous { dims } => {
-                    for (a, d) in act.iter_mut().zip(dims) {
-                        let (lo, hi) = d.range.unwrap_or((-1.0, 1.0));
-                        *a = rng.random_range(lo as f32..=hi as f32);
-                    }
-                }
-            },
+            None => env.action.sample(&mut rng, &mut act),
         }
         let out = e.step(&act, &mut obs, &mut q);
         let done = out.terminated || out.truncated;

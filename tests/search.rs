@@ -131,7 +131,10 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
     assert!(html.contains("<svg") && html.contains("Best reward") && html.contains("failed:grammar"));
     // Each iteration shows its plan, every trained candidate's curve and the Analysis reasoning.
     assert!(html.contains("<h2>Iteration 0</h2>") && html.contains("keep the pole up") && html.contains("pole_angle"), "plan");
-    assert!(html.contains("Iteration 1: every trained candidate&#39;s fitness") || html.contains("Iteration 1: every trained candidate's fitness"));
+    assert!(
+        html.contains("Iteration 1: every trained candidate&#39;s fitness")
+            || html.contains("Iteration 1: every trained candidate's fitness")
+    );
     assert!(html.contains("upright works; centering matters less"), "analysis reasoning");
     let transcript_lines = std::fs::read_to_string(out.join("transcript.jsonl")).unwrap().lines().count();
     assert_eq!(transcript_lines, script.len());

@@ -70,6 +70,21 @@ impl ActionSpace {
             ActionSpace::Continuous { dims } => dims.len(),
         }
     }
+
+    /// A uniformly random action into `out` (length [`Self::dim`]): an index in `0..n`, or each
+    /// dimension uniform over its range (`[-1, 1]` where it has none). What "random play" and
+    /// random-policy checks mean everywhere.
+    pub fn sample<R: rand::Rng + ?Sized>(&self, rng: &mut R, out: &mut [f32]) {
+        match self {
+            ActionSpace::Discrete { n, .. } => out[0] = rng.random_range(0..*n) as f32,
+            ActionSpace::Continuous { dims } => {
+                for (a, d) in out.iter_mut().zip(dims.iter()) {
+                    let (lo, hi) = d.range.unwrap_or((-1.0, 1.0));
+                    *a = rng.random_range(lo as f32..=hi as f32);
+                }
+            }
+        }
+    }
 }
 
 /// When an episode counts as a success (for the paper's success rate).

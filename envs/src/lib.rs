@@ -20,26 +20,51 @@ pub mod spacemining;
 pub use descriptor::{blocks, ActionSpace, Block, EnvDescriptor, Field, SuccessCriterion};
 pub use env::{Env, StepOutcome, TransitionFlags, VecEnv};
 
+/// A built-in env: its descriptor and how to make one.
+struct BuiltIn {
+    descriptor: &'static EnvDescriptor,
+    make: fn() -> Box<dyn Env>,
+}
+
+/// The built-in envs, in a stable order: the one table [`all`], [`descriptor`] and [`make`] read.
+const BUILT_IN: [BuiltIn; 4] = [
+    BuiltIn { descriptor: &cartpole::DESCRIPTOR, make: || Box::new(cartpole::CartPole::new()) },
+    BuiltIn { descriptor: &spacemining::DESCRIPTOR, make: || Box::new(spacemining::SpaceMining::new()) },
+    BuiltIn { descriptor: &bipedal::DESCRIPTOR, make: || Box::new(bipedal::BipedalWalker::new()) },
+    BuiltIn { descriptor: &ant::DESCRIPTOR, make: || Box::new(ant::Ant::new()) },
+];
+
 /// Descriptors of every environment, in a stable order.
 pub fn all() -> &'static [&'static EnvDescriptor] {
-    static ALL: [&EnvDescriptor; 4] = [&cartpole::DESCRIPTOR, &spacemining::DESCRIPTOR, &bipedal::DESCRIPTOR, &ant::DESCRIPTOR];
+    static ALL: [&EnvDescriptor; BUILT_IN.len()] = {
+        let mut out = [BUILT_IN[0].descriptor; BUILT_IN.len()];
+        let mut i = 0;
+        while i < out.len() {
+            out[i] = BUILT_IN[i].descriptor;
+            i += 1;
+        }
+        out
+    };
     &ALL
 }
 
 /// The descriptor of env `id`, if there is one.
 pub fn descriptor(id: &str) -> Option<&'static EnvDescriptor> {
-    all().iter().copied().find(|d| d.id == id)
+    BUILT_IN.iter().find(|b| b.descriptor.id == id).map(|b| b.descriptor)
 }
 
 /// A fresh instance of env `id`, if there is one.
 pub fn make(id: &str) -> Option<Box<dyn Env>> {
-    match id {
-        "cartpole" => Some(Box::new(cartpole::CartPole::new())),
-        "spacemining" => Some(Box::new(spacemining::SpaceMining::new())),
-        "bipedal_walker" => Some(Box::new(bipedal::BipedalWalker::new())),
-        "ant" => Some(Box::new(ant::Ant::new())),
-        _ => None,
-    }
+    BUILT_IN.iter().find(|b| b.descriptor.id == id).map(|b| (b.make)())
+}
+
+/// A fresh instance of the env `d` describes.
+///
+/// # Panics
+/// If `d` is not a built-in env's descriptor (every descriptor is one: they are `'static`
+/// items of this crate).
+pub fn instantiate(d: &EnvDescriptor) -> Box<dyn Env> {
+    make(d.id).unwrap_or_else(|| panic!("`{}` is not a built-in env", d.id))
 }
 
 /// Names of all envs, for error messages.

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use super::{ollama, openai, replay, Backend, Client, LlmError, RetryPolicy, Role, Transcript};
 
 /// The backend kinds.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum BackendKind {
     /// A GGUF model in-process (the default: needs no server).

@@ -357,7 +357,7 @@ pub fn train_watched(
     let Watch { on_eval: progress, on_update, stop } = watch;
     let stopped = || stop.is_some_and(|s| s.load(std::sync::atomic::Ordering::Relaxed));
     cfg.validate()?;
-    let make = || dycot_envs::make(env.id).expect("descriptor belongs to an env");
+    let make = || dycot_envs::instantiate(env);
     let start = Instant::now();
     let (n, t_max) = (cfg.n_envs, cfg.n_steps);
     let (od, ad, qd) = (env.obs_dim(), env.action_dim(), env.quantity_dim());
@@ -692,8 +692,7 @@ fn evaluate_point(
     comp_count: &mut u64,
 ) -> EvalPoint {
     let fit = evaluate(env, model, norm, cfg.eval_episodes, cfg.eval_seed);
-    let mean = fit.iter().sum::<f64>() / fit.len() as f64;
-    let std = (fit.iter().map(|f| (f - mean) * (f - mean)).sum::<f64>() / fit.len() as f64).sqrt();
+    let (mean, std) = crate::stats::mean_std(&fit).unwrap_or((f64::NAN, f64::NAN));
     let success = fit.iter().filter(|f| **f >= env.success.fitness_threshold).count() as f64 / fit.len() as f64;
     let shaped = (!finished.is_empty()).then(|| finished.iter().sum::<f64>() / finished.len() as f64);
     finished.clear();
@@ -714,7 +713,7 @@ fn evaluate_point(
 /// True fitness of `episodes` deterministic episodes with seeds `seed`, `seed + 1`, ….
 pub fn evaluate(env: &'static EnvDescriptor, model: &ActorCritic, norm: &Normalizer, episodes: usize, seed: u64) -> Vec<f64> {
     let (od, ad, qd) = (env.obs_dim(), env.action_dim(), env.quantity_dim());
-    let mut e: Box<dyn Env> = dycot_envs::make(env.id).expect("descriptor belongs to an env");
+    let mut e: Box<dyn Env> = dycot_envs::instantiate(env);
     let (mut obs, mut q, mut act) = (vec![0f32; od], vec![0f32; qd], vec![0f32; ad]);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     (0..episodes)
@@ -770,25 +769,15 @@ pub fn train_many(jobs: Vec<TrainJob>, threads: Option<usize>) -> Vec<Result<(Tr
 /// True fitness of `episodes` episodes of a uniformly random policy with seeds `seed`, `seed + 1`, …
 /// (the baseline a trained policy must beat).
 pub fn evaluate_random(env: &'static EnvDescriptor, episodes: usize, seed: u64) -> Vec<f64> {
-    use rand::Rng;
     let (od, qd) = (env.obs_dim(), env.quantity_dim());
-    let mut e: Box<dyn Env> = dycot_envs::make(env.id).expect("descriptor belongs to an env");
-    let (mut obs, mut q) = (vec![0f32; od], vec![0f32; qd]);
+    let mut e: Box<dyn Env> = dycot_envs::instantiate(env);
+    let (mut obs, mut q, mut act) = (vec![0f32; od], vec![0f32; qd], vec![0f32; env.action_dim()]);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xa11ce);
     (0..episodes)
         .map(|k| {
             e.reset(Some(seed.wrapping_add(k as u64)), &mut obs);
             loop {
-                let act: Vec<f32> = match env.action {
-                    ActionSpace::Discrete { n, .. } => vec![rng.random_range(0..n) as f32],
-                    ActionSpace::Continuous { dims } => dims
-                        .iter()
-                        .map(|d| {
-                            let (lo, hi) = d.range.unwrap_or((-1.0, 1.0));
-                            rng.random_range(lo as f32..=hi as f32)
-                        })
-                        .collect(),
-                };
+                env.action.sample(&mut rng, &mut act);
                 let out = e.step(&act, &mut obs, &mut q);
                 if out.terminated || out.truncated {
                     return e.fitness();

@@ -37,7 +37,9 @@ use dycot_envs::EnvDescriptor;
 use serde::{Deserialize, Serialize};
 
 use crate::check::{self, CheckOptions};
-use crate::controllers::{confidence, kde_entropy, ModelSelector, SelectorConfig, Strategy, TemperatureConfig, TemperatureController};
+use crate::controllers::{
+    kde_entropy, recorded_confidence, ModelSelector, SelectorConfig, Strategy, TemperatureConfig, TemperatureController,
+};
 use crate::llm::config::LlmConfig;
 use crate::llm::{Backend, Client, Request, Role, Transcript};
 use crate::ppo::{self, PpoConfig, RewardSource, TrainJob};
@@ -47,7 +49,7 @@ use rundir::{read_json, RunDir};
 use structured::{Line, Plan};
 
 /// The configured mode: `auto` is structured on the embedded backend, free-form elsewhere.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum ModeChoice {
     /// Structured for the embedded backend, free-form for servers.
@@ -55,6 +57,7 @@ pub enum ModeChoice {
     /// Always structured.
     Structured,
     /// Always free-form.
+    #[value(alias = "free_form")]
     FreeForm,
 }
 
@@ -498,7 +501,7 @@ impl Search {
         self.train(k, &idir, &mut candidates).await?;
         let scores: Vec<f64> = candidates.iter().filter_map(|c| c.train.as_ref().filter(|t| t.error.is_none()).map(|t| t.score)).collect();
         it.entropy = kde_entropy(&scores);
-        it.confidence = confidence(&scores).min(1e6);
+        it.confidence = recorded_confidence(&scores);
         it.best = candidates
             .iter()
             .filter(|c| c.train.as_ref().is_some_and(|t| t.error.is_none()))
