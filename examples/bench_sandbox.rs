@@ -91,6 +91,8 @@ const SNIPPET_AS: &str = r#"function compute_reward(t: Transition, c: Components
 }
 "#;
 
+// `!(x >= t)` in the guest math sends NaN down the slow path on purpose.
+#[allow(clippy::neg_cmp_op_on_partial_ord)]
 #[path = "../guest-sdk/rust/math.rs"]
 #[allow(dead_code)]
 mod guest_math;

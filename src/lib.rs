@@ -8,6 +8,8 @@
 //! modules and the `dycot-engine` / `dycot-envs` crates).
 
 #![warn(missing_docs)]
+// `!(x > 0.0)` is how settings refuse NaN along with non-positive values.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod check;
 pub mod controllers;

@@ -149,7 +149,7 @@ async fn ollama_is_asked_for_a_context_that_holds_the_prompt_and_a_prompt_beyond
     assert!(!b.exact && b.prompt_tokens as usize >= long.len() / 4, "{b:?}");
     c.complete(&r).await.unwrap();
     let num_ctx = fake.bodies.lock().unwrap()[0]["options"]["num_ctx"].as_u64().unwrap() as u32;
-    assert!(num_ctx >= b.prompt_tokens + 512 && num_ctx <= 4096 && num_ctx % 256 == 0, "num_ctx {num_ctx} for {b:?}");
+    assert!(num_ctx >= b.prompt_tokens + 512 && num_ctx <= 4096 && num_ctx.is_multiple_of(256), "num_ctx {num_ctx} for {b:?}");
     // Twice as long does not fit 4096 tokens: a typed error, and nothing reaches the server.
     let mut too_long = req("qwen2.5-coder:7b", &long.repeat(2));
     too_long.max_tokens = 512;

@@ -35,7 +35,7 @@ fn an_interrupt_during_train_saves_the_policy_and_its_summary() {
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["interrupted"], true);
     let steps = summary["steps"].as_u64().unwrap();
-    assert!(steps >= 4096 && steps < 100_000_000, "{summary}");
+    assert!((4096..100_000_000).contains(&steps), "{summary}");
     // The saved policy is the one whose evaluation the summary reports.
     let eval = Command::new(env!("CARGO_BIN_EXE_dycot"))
         .args(["eval", "--policy", out.join("policy.safetensors").to_str().unwrap(), "--episodes", "3", "--json"])

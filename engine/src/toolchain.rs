@@ -169,7 +169,7 @@ impl AscToolchain {
     /// The jail policy for one asc run in `scratch`: node, the libraries it loads, and the
     /// AssemblyScript package with its dependencies.
     pub fn jail_policy(&self, scratch: &Path) -> crate::jail::JailPolicy {
-        crate::jail::JailPolicy::for_programs(&[self.node.clone()], &[self.package_root()], scratch)
+        crate::jail::JailPolicy::for_programs(std::slice::from_ref(&self.node), &[self.package_root()], scratch)
     }
 }
 

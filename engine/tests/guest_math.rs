@@ -1,6 +1,8 @@
 //! The Rust prelude's inline math (`guest-sdk/rust/math.rs`): accurate to ~0.5 ulp against
 //! an f64 reference, std's special values, and bit-identical inside wasm.
 
+// `!(x >= t)` in the guest math sends NaN down the slow path on purpose.
+#[allow(clippy::neg_cmp_op_on_partial_ord)]
 #[path = "../../guest-sdk/rust/math.rs"]
 mod guest_math;
 
@@ -42,7 +44,9 @@ fn table_holds_2_to_the_j_over_32() {
 
 #[test]
 fn exp_exp_m1_and_tanh_are_within_half_an_ulp() {
-    let cases: [(&str, fn(f32) -> f32, fn(f64) -> f64, f32, f32, fn(f32) -> f32); 3] = [
+    // (name, ours, f64 reference, low, high, std's f32 version)
+    type Case = (&'static str, fn(f32) -> f32, fn(f64) -> f64, f32, f32, fn(f32) -> f32);
+    let cases: [Case; 3] = [
         ("exp", |x| x.guest_exp_(), f64::exp, -110.0, 100.0, f32::exp),
         ("exp_m1", |x| x.guest_exp_m1_(), f64::exp_m1, -110.0, 100.0, f32::exp_m1),
         ("tanh", |x| x.guest_tanh_(), f64::tanh, -20.0, 20.0, f32::tanh),

@@ -71,8 +71,11 @@ const UNREACHABLE_SPEED: f32 = 1.0e4;
 /// Damping of the force-based motors (large: the cap always binds).
 const MOTOR_DAMPING: f32 = 1.0e4;
 
+/// An (x, y) pair, or a (low, high) range.
+type Pair = (f32, f32);
+
 /// The four legs: planar direction, ankle axis, ankle range (degrees).
-const LEGS: [((f32, f32), (f32, f32), (f32, f32)); 4] = [
+const LEGS: [(Pair, Pair, Pair); 4] = [
     ((1.0, 1.0), (-1.0, 1.0), (30.0, 70.0)),
     ((-1.0, 1.0), (1.0, 1.0), (-70.0, -30.0)),
     ((-1.0, -1.0), (-1.0, 1.0), (-70.0, -30.0)),

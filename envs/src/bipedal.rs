@@ -90,7 +90,7 @@ const SOLVER_ITERATIONS: usize = 8;
 macro_rules! leg_fields {
     ($($n:literal),*) => {
         [
-            Field::bounded("hull_angle", "hull angle, positive = nose up (counter-clockwise)", "rad", -3.1416, 3.1416),
+            Field::bounded("hull_angle", "hull angle, positive = nose up (counter-clockwise)", "rad", -std::f64::consts::PI, std::f64::consts::PI),
             Field::unbounded("hull_angular_velocity", "hull angular velocity scaled as 2*omega/50", "-"),
             Field::unbounded("hull_velocity_x", "forward velocity scaled as 0.12*vx; about 0.29 is a brisk walk", "-"),
             Field::unbounded("hull_velocity_y", "vertical velocity scaled as 0.08*vy", "-"),

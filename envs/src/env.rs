@@ -72,6 +72,10 @@ pub struct VecEnv {
     pool: Option<rayon::ThreadPool>,
 }
 
+/// One env's share of a batched step: the env, its episode-start flag, its action, and its
+/// next-observation, quantity and observation slices.
+type StepSlot<'a> = (((((&'a mut Box<dyn Env>, &'a mut bool), &'a [f32]), &'a mut [f32]), &'a mut [f32]), &'a mut [f32]);
+
 impl VecEnv {
     /// Builds `n` envs with `make` and resets env `i` with seed `seed + i`.
     pub fn new(n: usize, seed: u64, mut make: impl FnMut() -> Box<dyn Env>) -> Self {
@@ -126,10 +130,7 @@ impl VecEnv {
         let (od, ad, qd) = (d.obs_dim(), d.action_dim(), d.quantity_dim());
         assert_eq!(actions.len(), self.envs.len() * ad, "one action per env");
         self.finished.clear();
-        let one = |(((((env, start), act), next), q), obs): (
-            ((((&mut Box<dyn Env>, &mut bool), &[f32]), &mut [f32]), &mut [f32]),
-            &mut [f32],
-        )| {
+        let one = |(((((env, start), act), next), q), obs): StepSlot<'_>| {
             let out = env.step(act, next, q);
             let flags = TransitionFlags { episode_start: *start, terminated: out.terminated, truncated: out.truncated && !out.terminated };
             let done = out.terminated || out.truncated;

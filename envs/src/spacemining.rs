@@ -471,9 +471,9 @@ impl Env for SpaceMining {
                 self.collision_count += 1;
                 if d > 0.0 {
                     let u = [away[0] / d, away[1] / d];
-                    for k in 0..2 {
-                        s.velocity[k] = (f64::from(s.velocity[k]) + 5.0 * u[k]) as f32;
-                        s.position[k] += 2.0 * u[k];
+                    for (k, uk) in u.into_iter().enumerate() {
+                        s.velocity[k] = (f64::from(s.velocity[k]) + 5.0 * uk) as f32;
+                        s.position[k] += 2.0 * uk;
                     }
                 }
             }

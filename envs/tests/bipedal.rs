@@ -66,7 +66,7 @@ fn episodes_are_deterministic_and_terrains_follow_the_seed() {
     assert_eq!(a.0, b.0);
     let terrain = |seed| {
         let mut e = BipedalWalker::new();
-        e.reset(Some(seed), &mut vec![0.0; 24]);
+        e.reset(Some(seed), &mut [0.0; 24]);
         e.terrain().collect::<Vec<_>>()
     };
     let (t1, t2) = (terrain(1), terrain(2));

@@ -90,8 +90,8 @@ pub const EXP2_J_32: [u64; 32] = [
 fn guest_exp_parts(x: f64) -> (f64, f64) {
     // Adding 1.5·2^52 rounds x·32/ln2 to an integer m held in the low mantissa bits.
     const SHIFT: f64 = 6755399441055744.0;
-    const INV_LN2_32: f64 = 46.16624130844682829;
-    const LN2_32: f64 = 0.021660849392498290;
+    const INV_LN2_32: f64 = 46.16624130844683;
+    const LN2_32: f64 = 0.02166084939249829;
     let z = x * INV_LN2_32 + SHIFT;
     let m = (z.to_bits() as i64).wrapping_sub(SHIFT.to_bits() as i64);
     let r = x - (z - SHIFT) * LN2_32;

@@ -207,7 +207,7 @@ pub enum LlmError {
     )]
     PromptTooLong {
         /// Backend name.
-        backend: String,
+        backend: &'static str,
         /// Model.
         model: String,
         /// The search stage (`think`, `code`, `repair`, `analysis`, `ping`).
@@ -219,7 +219,7 @@ pub enum LlmError {
         /// Tokens of context available.
         context: u32,
         /// How the prompt was measured: the model's tokenizer or a conservative estimate.
-        counted: String,
+        counted: &'static str,
         /// The settings to change.
         hint: String,
     },
@@ -424,13 +424,13 @@ impl Client {
             ),
         };
         LlmError::PromptTooLong {
-            backend: self.backend.name().into(),
+            backend: self.backend.name(),
             model: req.model.clone(),
             stage,
             prompt_tokens: b.prompt_tokens,
             answer_tokens: b.answer_tokens,
             context: b.context,
-            counted: if b.exact { "counted by the model's tokenizer".into() } else { "estimated at 3 bytes per token".into() },
+            counted: if b.exact { "counted by the model's tokenizer" } else { "estimated at 3 bytes per token" },
             hint,
         }
     }

@@ -311,6 +311,9 @@ pub struct TrainedPolicy {
     pub env: String,
 }
 
+/// A training's report and policy, or why it could not start (a config error).
+pub type Trained = Result<(TrainReport, TrainedPolicy), String>;
+
 /// Called at each evaluation checkpoint (for progress display and early stopping).
 pub type Progress<'a> = &'a mut dyn FnMut(&EvalPoint, u64);
 
@@ -338,22 +341,12 @@ pub fn head_for(d: &EnvDescriptor) -> ActionHead {
 }
 
 /// Trains PPO on env `env` with `reward`, returning the report and the final policy.
-pub fn train(
-    env: &'static EnvDescriptor,
-    reward: &RewardSource,
-    cfg: &PpoConfig,
-    progress: Progress<'_>,
-) -> Result<(TrainReport, TrainedPolicy), String> {
+pub fn train(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &PpoConfig, progress: Progress<'_>) -> Trained {
     train_watched(env, reward, cfg, Watch { on_eval: progress, on_update: &mut |_| {}, stop: None })
 }
 
 /// [`train`], reporting each update and stoppable from another thread (or a signal handler).
-pub fn train_watched(
-    env: &'static EnvDescriptor,
-    reward: &RewardSource,
-    cfg: &PpoConfig,
-    watch: Watch<'_>,
-) -> Result<(TrainReport, TrainedPolicy), String> {
+pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &PpoConfig, watch: Watch<'_>) -> Trained {
     let Watch { on_eval: progress, on_update, stop } = watch;
     let stopped = || stop.is_some_and(|s| s.load(std::sync::atomic::Ordering::Relaxed));
     cfg.validate()?;
@@ -455,8 +448,8 @@ pub fn train_watched(
             // Reward: the env's own, or the sandboxed module's, one call over all envs.
             match sandbox.as_mut() {
                 None => {
-                    for i in 0..n {
-                        rewards[i] = venv.rewards[i] as f32;
+                    for (r, v) in rewards.iter_mut().zip(&venv.rewards) {
+                        *r = *v as f32;
                     }
                 }
                 Some((inst, layout)) => {
@@ -477,8 +470,8 @@ pub fn train_watched(
                     });
                     match evaluated {
                         Ok(out) => {
-                            for i in 0..n {
-                                rewards[i] = out.reward(i);
+                            for (i, r) in rewards.iter_mut().enumerate() {
+                                *r = out.reward(i);
                                 for (s, v) in comp_sums.iter_mut().zip(out.components(i)) {
                                     *s += f64::from(*v);
                                 }
@@ -747,11 +740,10 @@ pub struct TrainJob {
 /// Runs `jobs` concurrently on `threads` worker threads (default: the machine's parallelism),
 /// returning their results in job order. Each job is independent; one failing job does not
 /// affect the others.
-pub fn train_many(jobs: Vec<TrainJob>, threads: Option<usize>) -> Vec<Result<(TrainReport, TrainedPolicy), String>> {
+pub fn train_many(jobs: Vec<TrainJob>, threads: Option<usize>) -> Vec<Trained> {
     let workers = threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)).clamp(1, jobs.len().max(1));
     let next = std::sync::atomic::AtomicUsize::new(0);
-    let results: Vec<std::sync::Mutex<Option<Result<(TrainReport, TrainedPolicy), String>>>> =
-        jobs.iter().map(|_| std::sync::Mutex::new(None)).collect();
+    let results: Vec<std::sync::Mutex<Option<Trained>>> = jobs.iter().map(|_| std::sync::Mutex::new(None)).collect();
     std::thread::scope(|s| {
         for _ in 0..workers {
             s.spawn(|| loop {
