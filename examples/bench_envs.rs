@@ -6,8 +6,8 @@
 
 use std::time::Instant;
 
-use dycot_envs::{ActionSpace, EnvDescriptor, VecEnv};
-use rand::{Rng, SeedableRng};
+use dycot_envs::{EnvDescriptor, VecEnv};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 fn cpu_seconds() -> f64 {
@@ -19,21 +19,15 @@ fn cpu_seconds() -> f64 {
 }
 
 fn random_actions(d: &EnvDescriptor, n: usize, rng: &mut ChaCha8Rng, out: &mut Vec<f32>) {
-    out.clear();
-    for _ in 0..n {
-        match d.action {
-            ActionSpace::Discrete { n, .. } => out.push(rng.random_range(0..n) as f32),
-            ActionSpace::Continuous { dims } => out.extend(dims.iter().map(|f| {
-                let (lo, hi) = f.range.unwrap_or((-1.0, 1.0));
-                rng.random_range(lo as f32..=hi as f32)
-            })),
-        }
+    out.resize(n * d.action_dim(), 0.0);
+    for a in out.chunks_mut(d.action_dim()) {
+        d.action.sample(rng, a);
     }
 }
 
 /// Steps per wall-second (and per CPU-second) of `n` envs on `threads` threads.
 fn vec_rate(d: &'static EnvDescriptor, n: usize, threads: usize, steps: usize) -> (f64, f64) {
-    let mut v = VecEnv::new(n, 0, || dycot_envs::make(d.id).unwrap()).with_threads(threads);
+    let mut v = VecEnv::new(n, 0, || dycot_envs::instantiate(d)).with_threads(threads);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut actions = Vec::new();
     let rounds = steps / n;

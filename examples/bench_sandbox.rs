@@ -14,48 +14,47 @@ use dycot_engine::{CompileLimits, Compiler, Limits, RewardModule, Sandbox, Snipp
 use dycot_envs::{ActionSpace, EnvDescriptor, Field, SuccessCriterion, TransitionFlags};
 use rand::{Rng, SeedableRng};
 
-const fn f(name: &'static str) -> Field {
-    Field::unbounded(name, "benchmark field", "-")
+/// BipedalWalker's observation layout (24 values), as a benchmark env built at run time.
+fn bench_env() -> EnvDescriptor {
+    let fields = |names: &[&str]| names.iter().map(|n| Field::unbounded(*n, "benchmark field", "-")).collect::<Vec<_>>();
+    EnvDescriptor {
+        id: "bench24".into(),
+        reference: "benchmark layout shaped like BipedalWalker-v3".into(),
+        task: "benchmark".into(),
+        observation: fields(&[
+            "hull_angle",
+            "hull_angular_velocity",
+            "vel_x",
+            "vel_y",
+            "hip1_angle",
+            "hip1_speed",
+            "knee1_angle",
+            "knee1_speed",
+            "leg1_contact",
+            "hip2_angle",
+            "hip2_speed",
+            "knee2_angle",
+            "knee2_speed",
+            "leg2_contact",
+            "lidar0",
+            "lidar1",
+            "lidar2",
+            "lidar3",
+            "lidar4",
+            "lidar5",
+            "lidar6",
+            "lidar7",
+            "lidar8",
+            "lidar9",
+        ]),
+        action: ActionSpace::Continuous { dims: fields(&["hip1", "knee1", "hip2", "knee2"]) },
+        quantities: fields(&["progress", "fell"]),
+        max_episode_steps: 1600,
+        fitness: "benchmark".into(),
+        success: SuccessCriterion { description: "benchmark".into(), fitness_threshold: 0.0 },
+        builtin_reward: "benchmark".into(),
+    }
 }
-
-/// BipedalWalker's observation layout (24 values), as a benchmark env.
-static BENCH_ENV: EnvDescriptor = EnvDescriptor {
-    id: "bench24",
-    reference: "benchmark layout shaped like BipedalWalker-v3",
-    task: "benchmark",
-    observation: &[
-        f("hull_angle"),
-        f("hull_angular_velocity"),
-        f("vel_x"),
-        f("vel_y"),
-        f("hip1_angle"),
-        f("hip1_speed"),
-        f("knee1_angle"),
-        f("knee1_speed"),
-        f("leg1_contact"),
-        f("hip2_angle"),
-        f("hip2_speed"),
-        f("knee2_angle"),
-        f("knee2_speed"),
-        f("leg2_contact"),
-        f("lidar0"),
-        f("lidar1"),
-        f("lidar2"),
-        f("lidar3"),
-        f("lidar4"),
-        f("lidar5"),
-        f("lidar6"),
-        f("lidar7"),
-        f("lidar8"),
-        f("lidar9"),
-    ],
-    action: ActionSpace::Continuous { dims: &[f("hip1"), f("knee1"), f("hip2"), f("knee2")] },
-    quantities: &[f("progress"), f("fell")],
-    max_episode_steps: 1600,
-    fitness: "benchmark",
-    success: SuccessCriterion { description: "benchmark", fitness_threshold: 0.0 },
-    builtin_reward: "benchmark",
-};
 
 const SNIPPET: &str = r#"fn compute_reward(t: &Transition, c: &mut Components) -> f32 {
     c.add("forward", 2.0 * t.vel_x().tanh());
@@ -190,7 +189,8 @@ fn wasm_ns(module: &RewardModule, n: usize, total: usize) -> f64 {
 fn main() {
     let total = 1 << 20;
     let compiler = Compiler::new(None, CompileLimits::default());
-    let env: &'static EnvDescriptor = &BENCH_ENV;
+    let bench = bench_env();
+    let env = &bench;
     let compiled = compiler.compile(&Snippet::rust(SNIPPET), env).expect("benchmark snippet compiles");
     if let Some(path) = std::env::var_os("DYCOT_BENCH_DUMP") {
         std::fs::write(path, compiled.wasm.as_slice()).unwrap();

@@ -1,7 +1,8 @@
 //! `dycot reward check`: is a snippet usable as a reward?
 //!
 //! Compiles and loads the snippet, runs it on transitions from a random policy in the real
-//! env (batched as training would), then on adversarial inputs generated from the env's
+//! env (batched as training would; for an env known only by a descriptor file, on transitions
+//! sampled from its documented ranges), then on adversarial inputs generated from the env's
 //! descriptor (zeros, range bounds, huge values, NaN observations), and reports each
 //! component's statistics, fuel per transition and the first failure.
 
@@ -63,7 +64,8 @@ impl Stats {
 /// Outcome of one probe set.
 #[derive(Debug, Clone, Serialize)]
 pub struct ProbeResult {
-    /// `random_policy`, `zeros`, `range_bounds`, `huge_values`, `nan_observations`.
+    /// `random_policy` (`sampled` for an interface without an env), `zeros`, `range_bounds`,
+    /// `huge_values`, `nan_observations`.
     pub name: &'static str,
     /// Transitions evaluated.
     pub transitions: usize,
@@ -145,9 +147,64 @@ pub fn check(compiler: &Compiler, sandbox: &Sandbox, snippet: &Snippet, env: &'s
     report
 }
 
+/// Fills `batch` with the next `n` transitions to check.
+type Source = Box<dyn FnMut(&mut TransitionBatch)>;
+
+/// Transitions of a uniformly random policy in `n` copies of the built-in env.
+fn rollout(env: &'static EnvDescriptor, n: usize, seed: u64) -> Source {
+    let mut venv = VecEnv::new(n, seed, || dycot_envs::instantiate(env));
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+    let (od, ad, qd) = (env.obs_dim(), env.action_dim(), env.quantity_dim());
+    let mut actions = vec![0f32; n * ad];
+    let mut obs = vec![0f32; n * od];
+    Box::new(move |batch| {
+        for a in actions.chunks_mut(ad) {
+            env.action.sample(&mut rng, a);
+        }
+        obs.copy_from_slice(&venv.obs);
+        venv.step(&actions);
+        for i in 0..n {
+            let at = |d: usize| i * d..(i + 1) * d;
+            batch.push(i, venv.flags[i], &obs[at(od)], &actions[at(ad)], &venv.next_obs[at(od)], &venv.quantities[at(qd)]);
+        }
+    })
+}
+
+/// Synthetic transitions for an interface without dynamics (a descriptor file): every value
+/// uniform over its documented range (`[-10, 10]` where it has none), actions as random play
+/// samples them, and episodes of 64 steps per env slot.
+fn sampled(env: &'static EnvDescriptor, n: usize, seed: u64) -> Source {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5a3b1e);
+    let mut step = 0usize;
+    Box::new(move |batch| {
+        use rand::Rng;
+        let fill = |fields: &[Field], rng: &mut ChaCha8Rng| -> Vec<f32> {
+            fields
+                .iter()
+                .map(|f| {
+                    let (lo, hi) = f.range.unwrap_or((-10.0, 10.0));
+                    rng.random_range(lo as f32..=hi as f32)
+                })
+                .collect()
+        };
+        let mut action = vec![0f32; env.action_dim()];
+        for i in 0..n {
+            let (obs, next, q) = (fill(&env.observation, &mut rng), fill(&env.observation, &mut rng), fill(&env.quantities, &mut rng));
+            env.action.sample(&mut rng, &mut action);
+            let end = step % 64 == 63;
+            let flags =
+                TransitionFlags { episode_start: step.is_multiple_of(64), terminated: end && i % 2 == 0, truncated: end && i % 2 == 1 };
+            batch.push(i, flags, &obs, &action, &next, &q);
+        }
+        step += 1;
+    })
+}
+
 fn random_policy(module: &RewardModule, env: &'static EnvDescriptor, opts: CheckOptions, report: &mut CheckReport) -> ProbeResult {
     let n = opts.num_envs.max(1);
-    let mut result = ProbeResult { name: "random_policy", transitions: 0, required: true, error: None, warning: None };
+    let built_in = dycot_envs::is_built_in(env);
+    let name = if built_in { "random_policy" } else { "sampled" };
+    let mut result = ProbeResult { name, transitions: 0, required: true, error: None, warning: None };
     let mut inst = match module.instantiate() {
         Ok(i) => i,
         Err(e) => {
@@ -155,29 +212,12 @@ fn random_policy(module: &RewardModule, env: &'static EnvDescriptor, opts: Check
             return result;
         }
     };
-    let mut venv = VecEnv::new(n, opts.seed, || dycot_envs::instantiate(env));
-    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5eed);
-    let (od, ad, qd) = (env.obs_dim(), env.action_dim(), env.quantity_dim());
+    let mut next = if built_in { rollout(env, n, opts.seed) } else { sampled(env, n, opts.seed) };
     let mut batch = TransitionBatch::new(module.layout());
-    let mut actions = vec![0f32; n * ad];
     let (mut fuel, mut fuel_n) = (0u64, 0usize);
     while result.transitions < opts.transitions {
-        for a in actions.chunks_mut(ad) {
-            env.action.sample(&mut rng, a);
-        }
-        let obs = venv.obs.clone();
-        venv.step(&actions);
         batch.clear();
-        for i in 0..n {
-            batch.push(
-                i,
-                venv.flags[i],
-                &obs[i * od..(i + 1) * od],
-                &actions[i * ad..(i + 1) * ad],
-                &venv.next_obs[i * od..(i + 1) * od],
-                &venv.quantities[i * qd..(i + 1) * qd],
-            );
-        }
+        next(&mut batch);
         match inst.evaluate(&batch) {
             Ok(out) => {
                 for i in 0..out.len() {
@@ -210,8 +250,8 @@ fn adversarial(module: &RewardModule, env: &EnvDescriptor) -> Vec<(&'static str,
         TransitionFlags { episode_start: false, terminated: true, truncated: false },
         TransitionFlags { episode_start: false, terminated: false, truncated: true },
     ];
-    let actions: Vec<Vec<f32>> = match env.action {
-        ActionSpace::Discrete { n, .. } => (0..n).map(|a| vec![a as f32]).collect(),
+    let actions: Vec<Vec<f32>> = match &env.action {
+        ActionSpace::Discrete { n, .. } => (0..*n).map(|a| vec![a as f32]).collect(),
         ActionSpace::Continuous { dims } => {
             let at = |pick: fn((f64, f64)) -> f64| dims.iter().map(|d| pick(d.range.unwrap_or((-1.0, 1.0))) as f32).collect();
             vec![at(|_| 0.0), at(|r| r.0), at(|r| r.1)]
@@ -222,7 +262,7 @@ fn adversarial(module: &RewardModule, env: &EnvDescriptor) -> Vec<(&'static str,
     };
     let make = |obs_value: &dyn Fn(&Field, usize) -> f32, q_value: &dyn Fn(&Field, usize) -> f32| {
         let mut b = TransitionBatch::new(module.layout());
-        let (obs, q) = (fill(env.observation, obs_value), fill(env.quantities, q_value));
+        let (obs, q) = (fill(&env.observation, obs_value), fill(&env.quantities, q_value));
         for (k, flags) in all_flags.iter().enumerate() {
             for a in &actions {
                 b.push(k % 3, *flags, &obs, a, &obs, &q);
@@ -294,9 +334,31 @@ impl InputError {
     }
 }
 
-/// The env with id `id`.
+/// The built-in env with id `id` (what `train` and `run` need: an env to step).
 pub fn env_descriptor(id: &str) -> Result<&'static EnvDescriptor, InputError> {
-    dycot_envs::descriptor(id).ok_or_else(|| InputError::invalid(format!("unknown env `{id}`; known: {}", dycot_envs::ids().join(", "))))
+    dycot_envs::descriptor(id).ok_or_else(|| {
+        let hint = if is_descriptor_path(id) { " (a descriptor file describes an interface; training needs a built-in env)" } else { "" };
+        InputError::invalid(format!("unknown env `{id}`; known: {}{hint}", dycot_envs::ids().join(", ")))
+    })
+}
+
+/// Whether an `--env` argument names a descriptor file rather than an env id.
+fn is_descriptor_path(arg: &str) -> bool {
+    arg.ends_with(".json") || arg.contains(std::path::MAIN_SEPARATOR)
+}
+
+/// The interface `arg` names: a built-in env id, or a descriptor JSON file (a path ending in
+/// `.json`) for an env described at run time, read and validated as untrusted input. A
+/// descriptor read from a file lives as long as the process (commands read one).
+pub fn interface(arg: &str) -> Result<&'static EnvDescriptor, InputError> {
+    if !is_descriptor_path(arg) {
+        return env_descriptor(arg);
+    }
+    match EnvDescriptor::load(std::path::Path::new(arg)) {
+        Ok(d) => Ok(dycot_envs::descriptor(&d.id).filter(|b| **b == d).unwrap_or_else(|| Box::leak(Box::new(d)))),
+        Err(e @ dycot_envs::SpecError::Io { .. }) => Err(InputError { kind: "io", message: e.to_string() }),
+        Err(e) => Err(InputError::invalid(e.to_string())),
+    }
 }
 
 /// Reads a snippet file; the language is `lang`, else taken from the extension (`.rs`,
@@ -332,7 +394,7 @@ pub fn prepare(
     lang: Option<dycot_engine::Lang>,
     env: &str,
 ) -> Result<(&'static EnvDescriptor, Snippet, Sandbox), InputError> {
-    let d = env_descriptor(env)?;
+    let d = interface(env)?;
     let snippet = read_snippet(file, lang)?;
     let sandbox = default_sandbox().map_err(|e| InputError { kind: e.kind(), message: format!("cannot start the sandbox: {e}") })?;
     Ok((d, snippet, sandbox))

@@ -205,9 +205,9 @@ enum Command {
 enum EnvCommand {
     /// List the environments.
     List,
-    /// Print an environment's interface descriptor as JSON.
+    /// Print an environment's interface descriptor as JSON (or validate a descriptor file).
     Describe {
-        /// Env id (see `dycot env list`).
+        /// Env id (see `dycot env list`), or a descriptor `.json` file to validate and print.
         env: String,
     },
     /// Replay a recorded reference trajectory and compare step by step.
@@ -246,7 +246,7 @@ enum LlmCommand {
 enum RewardCommand {
     /// Print the generated prelude (typed accessors) that snippets for an env compile against.
     Prelude {
-        /// Env id.
+        /// Env id, or a descriptor `.json` file for an env described at run time.
         #[arg(long)]
         env: String,
         /// Language.
@@ -257,7 +257,7 @@ enum RewardCommand {
     Check {
         /// The snippet file (.rs for Rust, .ts/.as for AssemblyScript).
         file: PathBuf,
-        /// Env id.
+        /// Env id, or a descriptor `.json` file (then synthetic transitions sampled from its ranges replace the random policy).
         #[arg(long)]
         env: String,
         /// Snippet language (default: from the file extension).
@@ -291,13 +291,6 @@ fn parse_positive(s: &str) -> Result<usize, String> {
     }
 }
 
-fn env_descriptor(id: &str) -> Result<&'static dycot_envs::EnvDescriptor> {
-    match dycot_envs::descriptor(id) {
-        Some(d) => Ok(d),
-        None => bail!("unknown env `{id}`; known: {}", dycot_envs::ids().join(", ")),
-    }
-}
-
 fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
         Command::Doctor { json } => {
@@ -316,7 +309,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Env { command: EnvCommand::Describe { env } } => {
-            println!("{}", env_descriptor(&env)?.to_json());
+            println!("{}", check::interface(&env)?.to_json());
             Ok(ExitCode::SUCCESS)
         }
         Command::Env { command: EnvCommand::Replay { file, json } } => {
@@ -350,7 +343,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(if r.ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
         }
         Command::Train { env, reward, builtin: _, steps, seed, config, out, json, force } => {
-            let d = env_descriptor(&env)?;
+            let d = check::env_descriptor(&env)?;
             let mut cfg = match &config {
                 Some(p) => train_cli::load_config(p)?,
                 None => dycot::ppo::PpoConfig::default(),
@@ -399,7 +392,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                         None => RunConfig::default(),
                     };
                     if let Some(e) = env {
-                        env_descriptor(&e)?;
+                        check::env_descriptor(&e)?;
                         cfg.env = e;
                     }
                     if let Some(m) = method {
@@ -544,7 +537,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
         Command::Reward { command: RewardCommand::Prelude { env, lang } } => {
             let lang = Lang::parse(&lang).expect("clap validated");
-            print!("{}", dycot_engine::snippet::prelude(env_descriptor(&env)?, lang, &[]));
+            print!("{}", dycot_engine::snippet::prelude(check::interface(&env)?, lang, &[]));
             Ok(ExitCode::SUCCESS)
         }
         Command::Reward { command: RewardCommand::Check { file, env, lang, transitions, seed, json, skip_scan } } => {

@@ -129,7 +129,7 @@ pub fn env_values(d: &EnvDescriptor) -> BTreeMap<&'static str, String> {
             })
             .collect()
     };
-    let observables = list(d.observation, true) + &list(d.quantities, false);
+    let observables = list(&d.observation, true) + &list(&d.quantities, false);
     BTreeMap::from([
         ("TASK_DESC", d.task.to_string()),
         ("SUCCESS", d.success.description.to_string()),

@@ -294,7 +294,7 @@ pub fn render(env_id: Option<&str>, policy_path: Option<&Path>, seed: u64, out: 
         (None, None) => bail!("pass --env or --policy"),
     };
     let env = dycot_envs::descriptor(&id).with_context(|| format!("unknown env `{id}` (known: {})", dycot_envs::ids().join(", ")))?;
-    let size = match env.id {
+    let size = match env.id.as_str() {
         "cartpole" => (480, 240),
         "bipedal_walker" => (480, 320),
         _ => (360, 360),

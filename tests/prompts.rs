@@ -37,7 +37,7 @@ fn every_template_renders_for_every_env_with_its_accessors() {
             if text.contains("accessors") {
                 // The accessor list is the descriptor's: every field, alone or in its block of
                 // alike fields.
-                for fields in [d.observation, d.quantities] {
+                for fields in [&d.observation, &d.quantities] {
                     let blocks = dycot_envs::blocks(fields);
                     assert_eq!(blocks.iter().map(|b| b.members.len()).sum::<usize>(), fields.len());
                     for b in &blocks {

@@ -17,7 +17,7 @@ use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime};
 
-use dycot_envs::EnvDescriptor;
+use dycot_spec::EnvDescriptor;
 use sha2::{Digest, Sha256};
 
 use crate::error::{Diagnostic, RewardError};
@@ -65,7 +65,7 @@ pub struct CompiledReward {
     /// Source language.
     pub lang: Lang,
     /// Env id the module was built for.
-    pub env: &'static str,
+    pub env: String,
     /// The wasm bytes.
     pub wasm: Arc<Vec<u8>>,
     /// Hex SHA-256 cache key.
@@ -160,7 +160,8 @@ impl Compiler {
     }
 
     /// Scans, assembles and compiles `snippet` for env `env`.
-    pub fn compile(&self, snippet: &Snippet, env: &'static EnvDescriptor) -> Result<CompiledReward, RewardError> {
+    pub fn compile(&self, snippet: &Snippet, env: &EnvDescriptor) -> Result<CompiledReward, RewardError> {
+        env.validate().map_err(|e| RewardError::Descriptor { detail: e.to_string() })?;
         if snippet.source.len() > MAX_SNIPPET_BYTES {
             return Err(RewardError::Rejected {
                 construct: "snippet size".into(),
@@ -198,7 +199,7 @@ impl Compiler {
         };
         let done = |wasm: Vec<u8>, cache_hit: bool, secs: f64| CompiledReward {
             lang: snippet.lang,
-            env: env.id,
+            env: env.id.clone(),
             wasm: Arc::new(wasm),
             hash: hash.clone(),
             components: info.components.clone(),

@@ -168,6 +168,13 @@ pub enum RewardError {
         /// The failed operation.
         detail: String,
     },
+    /// The env descriptor the snippet is to be built for is not usable (names, texts or sizes
+    /// that the generated prelude cannot carry). Not the reward code's fault, so not for Repair.
+    #[error("{detail}")]
+    Descriptor {
+        /// What `dycot_spec::EnvDescriptor::validate` found.
+        detail: String,
+    },
     /// The host used the API wrongly: a batch over the limit, a batch for another layout, an
     /// instance reused after it trapped. Not the reward code's fault, so not for Repair.
     #[error("misuse of the reward API: {detail}")]
@@ -192,6 +199,7 @@ impl RewardError {
             RewardError::Jail { .. } => "jail",
             RewardError::Io { .. } => "io",
             RewardError::Misuse { .. } => "misuse",
+            RewardError::Descriptor { .. } => "descriptor",
         }
     }
 

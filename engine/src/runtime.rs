@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use dycot_envs::{EnvDescriptor, TransitionFlags};
+use dycot_spec::{EnvDescriptor, TransitionFlags};
 use wasmtime::{
     Config, Engine, ExternType, InstanceAllocationStrategy, InstancePre, Linker, Memory, Module, PoolingAllocationConfig, ResourceLimiter,
     Store, Trap, TypedFunc, ValType, WasmBacktrace,
@@ -143,7 +143,7 @@ impl Sandbox {
     }
 
     /// Loads a compiled snippet for env `env`, checking the ABI.
-    pub fn load(&self, compiled: &CompiledReward, env: &'static EnvDescriptor) -> Result<RewardModule, RewardError> {
+    pub fn load(&self, compiled: &CompiledReward, env: &EnvDescriptor) -> Result<RewardModule, RewardError> {
         let m = self.load_wasm(&compiled.wasm, env, Some(compiled.line_map))?;
         if m.components() != compiled.components.as_slice() {
             return Err(RewardError::Abi {
@@ -155,7 +155,7 @@ impl Sandbox {
 
     /// Loads raw wasm bytes (any producer) for env `env`, checking the ABI: no imports, the
     /// required exports with their types, the ABI version and the env's layout hash.
-    pub fn load_wasm(&self, wasm: &[u8], env: &'static EnvDescriptor, line_map: Option<LineMap>) -> Result<RewardModule, RewardError> {
+    pub fn load_wasm(&self, wasm: &[u8], env: &EnvDescriptor, line_map: Option<LineMap>) -> Result<RewardModule, RewardError> {
         let module = Module::new(&self.engine, wasm).map_err(|e| RewardError::Abi { detail: format!("not a valid wasm module: {e}") })?;
         if let Some(imp) = module.imports().next() {
             let what = match imp.ty() {
@@ -174,7 +174,7 @@ impl Sandbox {
             .instantiate_pre(&module)
             .map_err(|e| RewardError::Abi { detail: format!("cannot pre-instantiate: {e}") })?;
         let layout = Layout::of(env);
-        let mut shared = Shared { pre, layout, env, components: Vec::new(), line_map, limits: self.limits };
+        let mut shared = Shared { pre, layout, env: Arc::new(env.clone()), components: Vec::new(), line_map, limits: self.limits };
         // One probe instance reads the module's declarations.
         let mut probe = RewardInstance::new(Arc::new(shared.clone_without_components()))?;
         let version = probe.call_i32("dycot_abi_version", ())?;
@@ -262,7 +262,7 @@ impl ResourceLimiter for GuestState {
 struct Shared {
     pre: InstancePre<GuestState>,
     layout: Layout,
-    env: &'static EnvDescriptor,
+    env: Arc<EnvDescriptor>,
     components: Vec<String>,
     line_map: Option<LineMap>,
     limits: Limits,
@@ -273,7 +273,7 @@ impl Shared {
         Shared {
             pre: self.pre.clone(),
             layout: self.layout,
-            env: self.env,
+            env: self.env.clone(),
             components: Vec::new(),
             line_map: self.line_map,
             limits: self.limits,
@@ -305,8 +305,8 @@ impl RewardModule {
     }
 
     /// The env the module was built for.
-    pub fn env(&self) -> &'static EnvDescriptor {
-        self.shared.env
+    pub fn env(&self) -> &EnvDescriptor {
+        &self.shared.env
     }
 
     /// A fresh instance with empty per-env state.

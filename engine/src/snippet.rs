@@ -5,7 +5,7 @@
 //! and glue that implements the ABI exports, and remembers where the snippet starts so that
 //! compiler diagnostics and panic locations map back to the snippet's own lines.
 
-use dycot_envs::{ActionSpace, EnvDescriptor, Field};
+use dycot_spec::{ActionSpace, EnvDescriptor, Field};
 
 use crate::abi::{Layout, ABI_VERSION, HEADER_WORDS, MESSAGE_CAPACITY};
 use crate::scan::SnippetInfo;
@@ -94,8 +94,15 @@ pub struct Assembled {
     pub line_map: LineMap,
 }
 
+/// The field's doc as generated code carries it in a comment: line breaks, other control
+/// characters and `*/` cannot end the comment, whatever a descriptor's text holds (descriptors
+/// are validated before compiling too; this holds on its own).
 fn doc(f: &Field) -> String {
-    f.doc()
+    comment_safe(&f.doc())
+}
+
+fn comment_safe(s: &str) -> String {
+    s.chars().map(|c| if c.is_control() || matches!(c, '\u{2028}' | '\u{2029}') { ' ' } else { c }).collect::<String>().replace("*/", "* /")
 }
 
 /// The type a generated accessor belongs to.
@@ -120,23 +127,23 @@ enum Read {
 }
 
 /// One accessor the preludes generate, independent of the guest language.
-struct Accessor {
+struct Accessor<'d> {
     owner: Owner,
-    name: &'static str,
+    name: &'d str,
     read: Read,
     doc: String,
 }
 
 /// Every descriptor-named accessor, in the order the preludes define them. Both language
 /// emitters and [`interface_summary`] are written from this one list.
-fn accessors(d: &EnvDescriptor) -> Vec<Accessor> {
+fn accessors(d: &EnvDescriptor) -> Vec<Accessor<'_>> {
     let mut v: Vec<Accessor> = d
         .observation
         .iter()
         .enumerate()
-        .map(|(i, f)| Accessor { owner: Owner::Obs, name: f.name, read: Read::Value(i), doc: doc(f) })
+        .map(|(i, f)| Accessor { owner: Owner::Obs, name: &f.name, read: Read::Value(i), doc: doc(f) })
         .collect();
-    match d.action {
+    match &d.action {
         ActionSpace::Discrete { meanings, .. } => {
             let m: Vec<String> = meanings.iter().enumerate().map(|(i, s)| format!("{i} = {s}")).collect();
             v.push(Accessor {
@@ -149,7 +156,7 @@ fn accessors(d: &EnvDescriptor) -> Vec<Accessor> {
         ActionSpace::Continuous { dims } => {
             v.extend(dims.iter().enumerate().map(|(i, f)| Accessor {
                 owner: Owner::Action,
-                name: f.name,
+                name: &f.name,
                 read: Read::Value(i),
                 doc: doc(f),
             }));
@@ -157,13 +164,13 @@ fn accessors(d: &EnvDescriptor) -> Vec<Accessor> {
     }
     v.extend(d.quantities.iter().enumerate().map(|(i, f)| Accessor {
         owner: Owner::Transition,
-        name: f.name,
+        name: &f.name,
         read: Read::Quantity(i),
         doc: doc(f),
     }));
     v.extend(d.observation.iter().map(|f| Accessor {
         owner: Owner::Transition,
-        name: f.name,
+        name: &f.name,
         read: Read::Next,
         doc: format!("After the step: {}", doc(f)),
     }));
@@ -228,11 +235,11 @@ pub fn prelude(d: &EnvDescriptor, lang: Lang, components: &[String]) -> String {
 /// descriptor data as the preludes, so prompts and accessors cannot drift apart.
 pub fn interface_summary(d: &EnvDescriptor) -> String {
     let mut s = String::from("Observation (t.obs.NAME() before the step, t.next.NAME() after it; t.NAME() is the value after the step):\n");
-    s.push_str(&block_lines(d.observation, None, "()"));
+    s.push_str(&block_lines(&d.observation, None, "()"));
     s.push_str("Action (t.action.NAME()):\n");
     s.push_str(&action_lines(d, None));
     s.push_str("Per-step quantities computed by the environment (t.NAME()):\n");
-    s.push_str(&block_lines(d.quantities, None, "()"));
+    s.push_str(&block_lines(&d.quantities, None, "()"));
     s.push_str("Flags: t.episode_start(), t.terminated(), t.truncated(), t.done() -> bool; t.env_index() -> usize\n");
     s
 }
@@ -242,7 +249,7 @@ pub fn interface_summary(d: &EnvDescriptor) -> String {
 /// [`rust_terms`], written compactly for prompts.
 pub fn terms_summary(d: &EnvDescriptor, only: Option<&[String]>) -> String {
     let mut s = String::new();
-    let obs = block_lines(d.observation, only, "");
+    let obs = block_lines(&d.observation, only, "");
     if !obs.is_empty() {
         s.push_str("Observation values, NAME as listed: t.obs.NAME() before the step, t.NAME() after it:\n");
         s.push_str(&obs);
@@ -252,7 +259,7 @@ pub fn terms_summary(d: &EnvDescriptor, only: Option<&[String]>) -> String {
         s.push_str("Action values: t.action.NAME():\n");
         s.push_str(&act);
     }
-    let q = block_lines(d.quantities, only, "");
+    let q = block_lines(&d.quantities, only, "");
     if !q.is_empty() {
         s.push_str("Per-step quantities: t.NAME():\n");
         s.push_str(&q);
@@ -263,12 +270,12 @@ pub fn terms_summary(d: &EnvDescriptor, only: Option<&[String]>) -> String {
 /// One line per block of alike fields (`- hip{1..4}_angle(): …`), keeping only fields named in
 /// `only` when given.
 fn block_lines(fields: &[Field], only: Option<&[String]>, call: &str) -> String {
-    let kept: Vec<Field> = fields.iter().copied().filter(|f| only.is_none_or(|o| o.iter().any(|n| n == f.name))).collect();
-    dycot_envs::blocks(&kept).iter().map(|b| format!("- {}: {}\n", b.names_with(call), b.doc())).collect()
+    let kept: Vec<Field> = fields.iter().filter(|f| only.is_none_or(|o| o.contains(&f.name))).cloned().collect();
+    dycot_spec::blocks(&kept).iter().map(|b| format!("- {}: {}\n", b.names_with(call), b.doc())).collect()
 }
 
 fn action_lines(d: &EnvDescriptor, only: Option<&[String]>) -> String {
-    match d.action {
+    match &d.action {
         ActionSpace::Discrete { .. } if only.is_some_and(|o| !o.iter().any(|n| n == "index")) => String::new(),
         ActionSpace::Discrete { .. } => {
             let a = accessors(d).into_iter().find(|a| a.read == Read::ActionIndex).expect("discrete envs have an index accessor");

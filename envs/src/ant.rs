@@ -37,14 +37,16 @@
 //! more often); a PD trot (tests/ant.rs) walks 24.3–24.7 m here and 24.3–24.8 m (seed 2: 10.3)
 //! there; the reference runs 3 676 random steps per CPU-second here, this port 14 000 (3.8x).
 
+use std::sync::LazyLock;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use rapier3d::prelude::*;
 
-use crate::descriptor::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
 use crate::env::{Env, StepOutcome};
 use crate::render::Frame;
+use dycot_spec::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
 
 /// The reference's timestep and frame skip: one env step lasts 0.05 s.
 const TIMESTEP: f32 = 0.01;
@@ -112,25 +114,13 @@ macro_rules! obs_fields {
 }
 
 /// The observation: 27 named state values, then the 78 contact-wrench values.
-static OBSERVATION: [Field; 105] = {
-    let state: [Field; 27] = obs_fields!("1", "2", "3", "4");
-    let mut all = [Field::unbounded("contact", "external contact wrench component", "N or N*m"); 105];
-    let mut i = 0;
-    while i < 27 {
-        all[i] = state[i];
-        i += 1;
-    }
-    let mut b = 0;
-    while b < 13 {
-        let mut k = 0;
-        while k < 6 {
-            all[27 + 6 * b + k] = Field::unbounded(CONTACT_NAMES[6 * b + k], "external contact wrench on one body: torque about its centre of mass (x, y, z), then force (x, y, z); mostly 0 off the floor", "N*m or N");
-            k += 1;
-        }
-        b += 1;
-    }
+fn observation() -> Vec<Field> {
+    let contact =
+        "external contact wrench on one body: torque about its centre of mass (x, y, z), then force (x, y, z); mostly 0 off the floor";
+    let mut all: Vec<Field> = obs_fields!("1", "2", "3", "4").into();
+    all.extend(CONTACT_NAMES.iter().map(|name| Field::unbounded(*name, contact, "N*m or N")));
     all
-};
+}
 
 macro_rules! wrench_names {
     ($($body:literal),*) => {
@@ -154,16 +144,18 @@ const CONTACT_NAMES: [&str; 78] = wrench_names!(
     "leg4_shin"
 );
 
-static ACTIONS: [Field; 8] = [
-    Field::bounded("hip4", "torque of the hip of leg 4 (share of 150 N*m)", "-", -1.0, 1.0),
-    Field::bounded("ankle4", "torque of the ankle of leg 4", "-", -1.0, 1.0),
-    Field::bounded("hip1", "torque of the hip of leg 1", "-", -1.0, 1.0),
-    Field::bounded("ankle1", "torque of the ankle of leg 1", "-", -1.0, 1.0),
-    Field::bounded("hip2", "torque of the hip of leg 2", "-", -1.0, 1.0),
-    Field::bounded("ankle2", "torque of the ankle of leg 2", "-", -1.0, 1.0),
-    Field::bounded("hip3", "torque of the hip of leg 3", "-", -1.0, 1.0),
-    Field::bounded("ankle3", "torque of the ankle of leg 3", "-", -1.0, 1.0),
-];
+fn actions() -> Vec<Field> {
+    vec![
+        Field::bounded("hip4", "torque of the hip of leg 4 (share of 150 N*m)", "-", -1.0, 1.0),
+        Field::bounded("ankle4", "torque of the ankle of leg 4", "-", -1.0, 1.0),
+        Field::bounded("hip1", "torque of the hip of leg 1", "-", -1.0, 1.0),
+        Field::bounded("ankle1", "torque of the ankle of leg 1", "-", -1.0, 1.0),
+        Field::bounded("hip2", "torque of the hip of leg 2", "-", -1.0, 1.0),
+        Field::bounded("ankle2", "torque of the ankle of leg 2", "-", -1.0, 1.0),
+        Field::bounded("hip3", "torque of the hip of leg 3", "-", -1.0, 1.0),
+        Field::bounded("ankle3", "torque of the ankle of leg 3", "-", -1.0, 1.0),
+    ]
+}
 
 /// Indices of the per-step quantities.
 pub mod q {
@@ -187,39 +179,42 @@ pub mod q {
     pub const DISTANCE_FROM_ORIGIN: usize = 8;
 }
 
-static QUANTITIES: [Field; 9] = [
-    Field::unbounded("x_velocity", "forward velocity of the torso over this step (the main reward term)", "m/s"),
-    Field::unbounded("y_velocity", "sideways velocity of the torso over this step", "m/s"),
-    Field::unbounded("x_position", "torso x position (the ant starts near 0)", "m"),
-    Field::bounded("torso_height", "torso height above the floor; the episode ends outside [0.2, 1.0]", "m", 0.0, 2.0),
-    Field::bounded("uprightness", "z component of the torso's up axis: 1 upright, 0 on its side, -1 upside down", "-", -1.0, 1.0),
-    Field::bounded("ctrl_cost", "0.5 * sum of squared actions this step", "-", 0.0, 4.0),
-    Field::unbounded("contact_cost", "5e-4 * sum of squared clipped contact wrenches this step", "-"),
-    Field::bounded("healthy", "1 while the torso height is within [0.2, 1.0]", "flag", 0.0, 1.0),
-    Field::unbounded("distance_from_origin", "horizontal distance of the torso from where it started", "m"),
-];
+fn quantities() -> Vec<Field> {
+    vec![
+        Field::unbounded("x_velocity", "forward velocity of the torso over this step (the main reward term)", "m/s"),
+        Field::unbounded("y_velocity", "sideways velocity of the torso over this step", "m/s"),
+        Field::unbounded("x_position", "torso x position (the ant starts near 0)", "m"),
+        Field::bounded("torso_height", "torso height above the floor; the episode ends outside [0.2, 1.0]", "m", 0.0, 2.0),
+        Field::bounded("uprightness", "z component of the torso's up axis: 1 upright, 0 on its side, -1 upside down", "-", -1.0, 1.0),
+        Field::bounded("ctrl_cost", "0.5 * sum of squared actions this step", "-", 0.0, 4.0),
+        Field::unbounded("contact_cost", "5e-4 * sum of squared clipped contact wrenches this step", "-"),
+        Field::bounded("healthy", "1 while the torso height is within [0.2, 1.0]", "flag", 0.0, 1.0),
+        Field::unbounded("distance_from_origin", "horizontal distance of the torso from where it started", "m"),
+    ]
+}
 
 /// The Ant descriptor.
-pub static DESCRIPTOR: EnvDescriptor = EnvDescriptor {
-    id: "ant",
-    reference: "gymnasium Ant-v5 (MuJoCo, ant.xml); here on rapier3d",
+pub static DESCRIPTOR: LazyLock<EnvDescriptor> = LazyLock::new(|| EnvDescriptor {
+    id: "ant".into(),
+    reference: "gymnasium Ant-v5 (MuJoCo, ant.xml); here on rapier3d".into(),
     task: "A four-legged robot (a ball torso with four two-jointed legs: a hip turning about the \
            vertical and an ankle lifting the shin) must walk forward along +x as fast as \
            possible for 1000 steps (50 s) while keeping its torso between 0.2 and 1.0 m above \
            the floor; falling out of that range ends the episode. Actions are eight joint \
            torques in [-1, 1]. Observations are the torso height, orientation and velocities, \
-           the joint angles and speeds, and the contact forces on every body.",
-    observation: &OBSERVATION,
-    action: ActionSpace::Continuous { dims: &ACTIONS },
-    quantities: &QUANTITIES,
+           the joint angles and speeds, and the contact forces on every body."
+        .into(),
+    observation: observation(),
+    action: ActionSpace::Continuous { dims: actions() },
+    quantities: quantities(),
     max_episode_steps: MAX_STEPS,
-    fitness: "the built-in return of the episode (healthy bonus + forward velocity - control and contact costs, summed)",
+    fitness: "the built-in return of the episode (healthy bonus + forward velocity - control and contact costs, summed)".into(),
     success: SuccessCriterion {
-        description: "the episode's built-in return reaches 3000 (steady walking for the full 1000 steps)",
+        description: "the episode's built-in return reaches 3000 (steady walking for the full 1000 steps)".into(),
         fitness_threshold: 3000.0,
     },
-    builtin_reward: "1 (while healthy) + x velocity - 0.5 * sum(a^2) - 5e-4 * sum(clip(contact wrench, -1, 1)^2)",
-};
+    builtin_reward: "1 (while healthy) + x velocity - 0.5 * sum(a^2) - 5e-4 * sum(clip(contact wrench, -1, 1)^2)".into(),
+});
 
 /// One leg's bodies and joints.
 struct Leg {

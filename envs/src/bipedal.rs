@@ -46,13 +46,15 @@
 //! returns -127 to -75 there, -122 to -62 here, most episodes falling within 50-160 steps on
 //! both, some sitting out the 1600 steps on both.
 
+use std::sync::LazyLock;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rapier2d::prelude::*;
 
-use crate::descriptor::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
 use crate::env::{Env, StepOutcome};
 use crate::render::Frame;
+use dycot_spec::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
 
 const FPS: f32 = 50.0;
 const SCALE: f32 = 30.0;
@@ -115,14 +117,18 @@ macro_rules! leg_fields {
     };
 }
 
-static OBSERVATION: [Field; 24] = leg_fields!("1", "2");
+fn observation() -> Vec<Field> {
+    leg_fields!("1", "2").into()
+}
 
-static ACTIONS: [Field; 4] = [
-    Field::bounded("hip1", "torque of the hip of leg 1 (sign = direction, magnitude = share of 80 N·m)", "-", -1.0, 1.0),
-    Field::bounded("knee1", "torque of the knee of leg 1", "-", -1.0, 1.0),
-    Field::bounded("hip2", "torque of the hip of leg 2", "-", -1.0, 1.0),
-    Field::bounded("knee2", "torque of the knee of leg 2", "-", -1.0, 1.0),
-];
+fn actions() -> Vec<Field> {
+    vec![
+        Field::bounded("hip1", "torque of the hip of leg 1 (sign = direction, magnitude = share of 80 N·m)", "-", -1.0, 1.0),
+        Field::bounded("knee1", "torque of the knee of leg 1", "-", -1.0, 1.0),
+        Field::bounded("hip2", "torque of the hip of leg 2", "-", -1.0, 1.0),
+        Field::bounded("knee2", "torque of the knee of leg 2", "-", -1.0, 1.0),
+    ]
+}
 
 /// Indices of the per-step quantities.
 pub mod q {
@@ -142,33 +148,37 @@ pub mod q {
     pub const DISTANCE_TO_GOAL: usize = 6;
 }
 
-static QUANTITIES: [Field; 7] = [
-    Field::unbounded("hull_x", "hull x position from the start of the terrain (the walker starts at 4.7, the finish is at 88.7)", "m"),
-    Field::unbounded("hull_y", "hull height above the terrain's base line (the terrain lies around 3.3)", "m"),
-    Field::unbounded("forward_velocity", "hull forward velocity", "m/s"),
-    Field::unbounded("progress", "forward distance the hull moved this step", "m"),
-    Field::bounded("effort", "sum over the four joints of the clipped |action| this step", "-", 0.0, 4.0),
-    Field::bounded("fell", "1 if the hull touched the ground or the walker left at the left edge (the episode ends)", "flag", 0.0, 1.0),
-    Field::unbounded("distance_to_goal", "distance from the hull to the finish line", "m"),
-];
+fn quantities() -> Vec<Field> {
+    vec![
+        Field::unbounded("hull_x", "hull x position from the start of the terrain (the walker starts at 4.7, the finish is at 88.7)", "m"),
+        Field::unbounded("hull_y", "hull height above the terrain's base line (the terrain lies around 3.3)", "m"),
+        Field::unbounded("forward_velocity", "hull forward velocity", "m/s"),
+        Field::unbounded("progress", "forward distance the hull moved this step", "m"),
+        Field::bounded("effort", "sum over the four joints of the clipped |action| this step", "-", 0.0, 4.0),
+        Field::bounded("fell", "1 if the hull touched the ground or the walker left at the left edge (the episode ends)", "flag", 0.0, 1.0),
+        Field::unbounded("distance_to_goal", "distance from the hull to the finish line", "m"),
+    ]
+}
 
 /// The BipedalWalker descriptor.
-pub static DESCRIPTOR: EnvDescriptor = EnvDescriptor {
-    id: "bipedal_walker",
-    reference: "gymnasium BipedalWalker-v3 (Box2D), normal terrain; here on rapier2d",
+pub static DESCRIPTOR: LazyLock<EnvDescriptor> = LazyLock::new(|| {
+    EnvDescriptor {
+    id: "bipedal_walker".into(),
+    reference: "gymnasium BipedalWalker-v3 (Box2D), normal terrain; here on rapier2d".into(),
     task: "A two-legged robot (a hull with two legs, each with a hip and a knee motor) must walk \
            forward to the right across slightly uneven grass terrain to the far end, about 84 m \
            away, within 1600 steps (32 s), without the hull touching the ground. Actions are \
            four torques in [-1, 1] (hip and knee of each leg). Observations are the hull angle \
-           and velocities, joint angles and speeds, foot contacts and 10 lidar distances ahead.",
-    observation: &OBSERVATION,
-    action: ActionSpace::Continuous { dims: &ACTIONS },
-    quantities: &QUANTITIES,
+           and velocities, joint angles and speeds, foot contacts and 10 lidar distances ahead.".into(),
+    observation: observation(),
+    action: ActionSpace::Continuous { dims: actions() },
+    quantities: quantities(),
     max_episode_steps: MAX_STEPS,
-    fitness: "the built-in return of the episode: about 300 for walking to the end efficiently, -100 for a fall",
-    success: SuccessCriterion { description: "the episode's built-in return reaches 300 (the task's 'solved' level)", fitness_threshold: 300.0 },
-    builtin_reward: "130 * (hull x progress) / 30 - 5 * (change of |hull angle|) - 0.028 * sum |a|; -100 when the hull touches the ground or the walker leaves at the left",
-};
+    fitness: "the built-in return of the episode: about 300 for walking to the end efficiently, -100 for a fall".into(),
+    success: SuccessCriterion { description: "the episode's built-in return reaches 300 (the task's 'solved' level)".into(), fitness_threshold: 300.0 },
+    builtin_reward: "130 * (hull x progress) / 30 - 5 * (change of |hull angle|) - 0.028 * sum |a|; -100 when the hull touches the ground or the walker leaves at the left".into(),
+}
+});
 
 struct Body {
     handle: RigidBodyHandle,

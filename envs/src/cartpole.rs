@@ -4,12 +4,14 @@
 //! Deviation: the initial state is drawn from U(-0.05, 0.05)^4 like gymnasium, but with this
 //! crate's generator, so a seed gives a different (equally distributed) start than numpy's.
 
+use std::sync::LazyLock;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::descriptor::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
 use crate::env::{Env, StepOutcome};
 use crate::render::Frame;
+use dycot_spec::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
 
 const GRAVITY: f64 = 9.8;
 const MASS_CART: f64 = 1.0;
@@ -26,16 +28,17 @@ const X_THRESHOLD: f64 = 2.4;
 const MAX_STEPS: u32 = 500;
 
 /// The CartPole-v1 descriptor.
-pub static DESCRIPTOR: EnvDescriptor = EnvDescriptor {
-    id: "cartpole",
-    reference: "CartPole-v1 (gymnasium 1.4.0)",
+pub static DESCRIPTOR: LazyLock<EnvDescriptor> = LazyLock::new(|| EnvDescriptor {
+    id: "cartpole".into(),
+    reference: "CartPole-v1 (gymnasium 1.4.0)".into(),
     task: "A pole is attached by an unactuated joint to a cart that moves along a frictionless \
            track. Each step the agent pushes the cart left or right with a fixed force of 10 N. \
            The pole starts nearly upright; the goal is to keep it upright and the cart on the \
            track for as long as possible. The episode ends when the pole leans more than 12 \
            degrees (0.2095 rad) from vertical, when the cart leaves the track (|x| > 2.4 m), \
-           or after 500 steps.",
-    observation: &[
+           or after 500 steps."
+        .into(),
+    observation: vec![
         Field::bounded("cart_position", "cart position on the track, 0 = centre; the episode ends beyond +-2.4", "m", -4.8, 4.8),
         Field::unbounded("cart_velocity", "cart velocity, positive to the right", "m/s"),
         Field::bounded(
@@ -47,19 +50,19 @@ pub static DESCRIPTOR: EnvDescriptor = EnvDescriptor {
         ),
         Field::unbounded("pole_angular_velocity", "pole angular velocity, positive = rotating right", "rad/s"),
     ],
-    action: ActionSpace::Discrete { n: 2, meanings: &["push cart to the left", "push cart to the right"] },
-    quantities: &[
+    action: ActionSpace::Discrete { n: 2, meanings: vec!["push cart to the left".to_string(), "push cart to the right".to_string()] },
+    quantities: vec![
         Field::bounded("applied_force", "horizontal force applied to the cart this step", "N", -10.0, 10.0),
         Field::bounded("step_index", "steps taken in this episode, counting this one", "steps", 1.0, 500.0),
     ],
     max_episode_steps: MAX_STEPS,
-    fitness: "number of steps the pole stayed up in the episode (the built-in return), at most 500",
+    fitness: "number of steps the pole stayed up in the episode (the built-in return), at most 500".into(),
     success: SuccessCriterion {
-        description: "the episode lasts at least 475 steps (gymnasium's reward threshold)",
+        description: "the episode lasts at least 475 steps (gymnasium's reward threshold)".into(),
         fitness_threshold: 475.0,
     },
-    builtin_reward: "+1 for every step, including the step on which the episode terminates",
-};
+    builtin_reward: "+1 for every step, including the step on which the episode terminates".into(),
+});
 
 /// CartPole-v1.
 #[derive(Debug, Clone)]

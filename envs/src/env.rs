@@ -1,7 +1,7 @@
 //! The environment interface and the vectorised runner.
 
-use crate::descriptor::EnvDescriptor;
 use crate::render::Frame;
+use dycot_spec::{EnvDescriptor, TransitionFlags};
 
 /// What one `step` returns besides the observation and quantities it writes.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -35,17 +35,6 @@ pub trait Env: Send {
 
     /// Draws the current state into `frame` (sets its view; any size works).
     fn render(&self, frame: &mut Frame);
-}
-
-/// One transition of a vectorised step, as seen by reward code.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct TransitionFlags {
-    /// This transition is the first of its episode.
-    pub episode_start: bool,
-    /// The episode terminated with this transition.
-    pub terminated: bool,
-    /// The episode was truncated with this transition.
-    pub truncated: bool,
 }
 
 /// N environments stepped together with automatic reset.

@@ -1,28 +1,29 @@
 //! `dycot-envs`: the environments DyCoT-RE trains on, and their interface descriptors.
 //!
 //! This crate owns the [`Env`] trait, the vectorised runner [`VecEnv`], each environment's
-//! dynamics, its [`EnvDescriptor`] (the single source of truth that reward accessors, prompts
-//! and tools are generated from), replay of reference trajectories ([`golden`]) and rendering
+//! dynamics and its [`EnvDescriptor`] (the type lives in `dycot-spec`; each env builds its
+//! own, and [`BUILT_IN`](all) lists them once), replay of reference trajectories ([`golden`]) and rendering
 //! to PNG frames and GIF animations ([`render`]). It knows
 //! nothing about WebAssembly, PPO or LLMs.
 
 #![warn(missing_docs)]
 
+use std::sync::LazyLock;
+
 pub mod ant;
 pub mod bipedal;
 pub mod cartpole;
-pub mod descriptor;
 pub mod env;
 pub mod golden;
 pub mod render;
 pub mod spacemining;
 
-pub use descriptor::{blocks, ActionSpace, Block, EnvDescriptor, Field, SuccessCriterion};
-pub use env::{Env, StepOutcome, TransitionFlags, VecEnv};
+pub use dycot_spec::{blocks, ActionSpace, Block, EnvDescriptor, Field, SpecError, SuccessCriterion, TransitionFlags};
+pub use env::{Env, StepOutcome, VecEnv};
 
 /// A built-in env: its descriptor and how to make one.
 struct BuiltIn {
-    descriptor: &'static EnvDescriptor,
+    descriptor: &'static LazyLock<EnvDescriptor>,
     make: fn() -> Box<dyn Env>,
 }
 
@@ -36,21 +37,13 @@ const BUILT_IN: [BuiltIn; 4] = [
 
 /// Descriptors of every environment, in a stable order.
 pub fn all() -> &'static [&'static EnvDescriptor] {
-    static ALL: [&EnvDescriptor; BUILT_IN.len()] = {
-        let mut out = [BUILT_IN[0].descriptor; BUILT_IN.len()];
-        let mut i = 0;
-        while i < out.len() {
-            out[i] = BUILT_IN[i].descriptor;
-            i += 1;
-        }
-        out
-    };
+    static ALL: LazyLock<Vec<&'static EnvDescriptor>> = LazyLock::new(|| BUILT_IN.iter().map(|b| &**b.descriptor).collect());
     &ALL
 }
 
 /// The descriptor of env `id`, if there is one.
 pub fn descriptor(id: &str) -> Option<&'static EnvDescriptor> {
-    BUILT_IN.iter().find(|b| b.descriptor.id == id).map(|b| b.descriptor)
+    BUILT_IN.iter().find(|b| b.descriptor.id == id).map(|b| &**b.descriptor)
 }
 
 /// A fresh instance of env `id`, if there is one.
@@ -61,13 +54,19 @@ pub fn make(id: &str) -> Option<Box<dyn Env>> {
 /// A fresh instance of the env `d` describes.
 ///
 /// # Panics
-/// If `d` is not a built-in env's descriptor (every descriptor is one: they are `'static`
-/// items of this crate).
+/// If `d` is not a built-in env's descriptor: a descriptor read from a file describes an
+/// interface, not dynamics, and has no env to make ([`is_built_in`] tells).
 pub fn instantiate(d: &EnvDescriptor) -> Box<dyn Env> {
-    make(d.id).unwrap_or_else(|| panic!("`{}` is not a built-in env", d.id))
+    assert!(is_built_in(d), "`{}` is not a built-in env's descriptor", d.id);
+    make(&d.id).expect("a built-in env")
+}
+
+/// Whether `d` is exactly the descriptor of a built-in env (so [`instantiate`] can make it).
+pub fn is_built_in(d: &EnvDescriptor) -> bool {
+    descriptor(&d.id).is_some_and(|b| std::ptr::eq(b, d) || b == d)
 }
 
 /// Names of all envs, for error messages.
 pub fn ids() -> Vec<&'static str> {
-    all().iter().map(|d| d.id).collect()
+    all().iter().map(|d| d.id.as_str()).collect()
 }

@@ -10,12 +10,14 @@
 //! gives a different (equally distributed) layout than numpy's; golden replays restore the
 //! recorded state instead.
 
+use std::sync::LazyLock;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::descriptor::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
 use crate::env::{Env, StepOutcome};
 use crate::render::Frame;
+use dycot_spec::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
 
 const MAX_STEPS: u32 = 2000;
 const GRID: f64 = 80.0;
@@ -48,33 +50,8 @@ macro_rules! asteroid_fields {
     };
 }
 
-const ASTEROID_FIELDS: [Field; 45] = {
-    let a: [[Field; 3]; 15] = unflatten(asteroid_fields!(0 1 2 3 4 5 6 7 8 9 10 11 12 13 14));
-    flatten_fields(a)
-};
-
-const fn unflatten(v: [Field; 45]) -> [[Field; 3]; 15] {
-    let mut out = [[v[0]; 3]; 15];
-    let mut i = 0;
-    while i < 45 {
-        out[i / 3][i % 3] = v[i];
-        i += 1;
-    }
-    out
-}
-
-const fn flatten_fields(a: [[Field; 3]; 15]) -> [Field; 45] {
-    let mut out = [a[0][0]; 45];
-    let mut i = 0;
-    while i < 45 {
-        out[i] = a[i / 3][i % 3];
-        i += 1;
-    }
-    out
-}
-
-const OBSERVATION: [Field; 53] = {
-    let head = [
+fn observation() -> Vec<Field> {
+    let mut out = vec![
         Field::bounded("agent_x", "agent x position in the field", "m", 5.0, 75.0),
         Field::bounded("agent_y", "agent y position in the field", "m", 5.0, 75.0),
         Field::unbounded("velocity_x", "agent velocity along x", "m/s"),
@@ -82,24 +59,11 @@ const OBSERVATION: [Field; 53] = {
         Field::bounded("energy", "energy left; 0 ends the episode, a delivery refills it to 150", "units", 0.0, 150.0),
         Field::bounded("inventory", "ore carried, to be delivered to the mothership", "units", 0.0, 100.0),
     ];
-    let tail = [
-        Field::bounded("mothership_dx", "x offset from the agent to the mothership", "m", -80.0, 80.0),
-        Field::bounded("mothership_dy", "y offset from the agent to the mothership", "m", -80.0, 80.0),
-    ];
-    let mut out = [head[0]; 53];
-    let mut i = 0;
-    while i < 6 {
-        out[i] = head[i];
-        i += 1;
-    }
-    while i < 51 {
-        out[i] = ASTEROID_FIELDS[i - 6];
-        i += 1;
-    }
-    out[51] = tail[0];
-    out[52] = tail[1];
+    out.extend(asteroid_fields!(0 1 2 3 4 5 6 7 8 9 10 11 12 13 14));
+    out.push(Field::bounded("mothership_dx", "x offset from the agent to the mothership", "m", -80.0, 80.0));
+    out.push(Field::bounded("mothership_dy", "y offset from the agent to the mothership", "m", -80.0, 80.0));
     out
-};
+}
 
 /// Index of each named per-step quantity in [`DESCRIPTOR`]`.quantities`.
 mod q {
@@ -125,9 +89,9 @@ mod q {
 }
 
 /// The SpaceMining descriptor.
-pub static DESCRIPTOR: EnvDescriptor = EnvDescriptor {
-    id: "spacemining",
-    reference: "SpaceMining (space_mining reference environment)",
+pub static DESCRIPTOR: LazyLock<EnvDescriptor> = LazyLock::new(|| EnvDescriptor {
+    id: "spacemining".into(),
+    reference: "SpaceMining (space_mining reference environment)".into(),
     task: "A mining robot flies in a square 80 x 80 m field (it is kept inside [5, 75] on each axis; \
            hitting that boundary bounces it back). It controls its thrust along x and y and can switch \
            its mining laser on. 8-12 asteroids carry 25-40 units of ore each; while mining within 8 m of \
@@ -138,16 +102,17 @@ pub static DESCRIPTOR: EnvDescriptor = EnvDescriptor {
            obstacles drift through the field; touching one (within 1.5 m) knocks the robot away, and \
            8 collisions end the episode. The robot only sees asteroids within 15 m. The episode also \
            ends when every asteroid is depleted, or after 2000 steps. Goal: mine and deliver as much \
-           ore as possible while keeping energy up and avoiding collisions.",
-    observation: &OBSERVATION,
+           ore as possible while keeping energy up and avoiding collisions."
+        .into(),
+    observation: observation(),
     action: ActionSpace::Continuous {
-        dims: &[
+        dims: vec![
             Field::bounded("thrust_x", "thrust along x, times 20 N", "-", -1.0, 1.0),
             Field::bounded("thrust_y", "thrust along y, times 20 N", "-", -1.0, 1.0),
             Field::bounded("mine", "mining laser: on when above 0.5", "-", 0.0, 1.0),
         ],
     },
-    quantities: &[
+    quantities: vec![
         Field::bounded("mining_success", "1 if ore was extracted this step", "flag", 0.0, 1.0),
         Field::bounded("mining_amount", "ore extracted this step", "units", 0.0, 24.0),
         Field::bounded("delivery_success", "1 if ore was delivered to the mothership this step", "flag", 0.0, 1.0),
@@ -175,13 +140,14 @@ pub static DESCRIPTOR: EnvDescriptor = EnvDescriptor {
     ],
     max_episode_steps: MAX_STEPS,
     fitness: "the reference fitness score at the end of the episode: rewards ore carried, energy, \
-              depletion of the asteroids, closeness to ore and home, and time survived",
+              depletion of the asteroids, closeness to ore and home, and time survived"
+        .into(),
     success: SuccessCriterion {
-        description: "the episode ends with a fitness score of at least 3000 (a strong policy reaches about 3000)",
+        description: "the episode ends with a fitness score of at least 3000 (a strong policy reaches about 3000)".into(),
         fitness_threshold: 3000.0,
     },
-    builtin_reward: "50 per mining step + 100 per delivery - 20 per obstacle hit - 10 per boundary hit - 0.1 * (energy - 10) + 0.01",
-};
+    builtin_reward: "50 per mining step + 100 per delivery - 20 per obstacle hit - 10 per boundary hit - 0.1 * (energy - 10) + 0.01".into(),
+});
 
 /// The full state of a SpaceMining episode (what golden files record after reset).
 #[derive(Debug, Clone, PartialEq)]

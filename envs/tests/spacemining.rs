@@ -64,38 +64,12 @@ fn seeded_episodes_are_deterministic_and_end() {
 }
 
 #[test]
-fn every_descriptor_names_valid_unique_accessors() {
-    const RESERVED: &[&str] = &[
-        "obs",
-        "next",
-        "action",
-        "env_index",
-        "episode_start",
-        "terminated",
-        "truncated",
-        "done",
-        "quantities",
-        "get",
-        "values",
-        "new",
-        "index",
-    ];
+fn every_built_in_descriptor_is_valid_and_round_trips() {
     for d in dycot_envs::all() {
-        let names = d.accessor_names();
-        let mut seen = std::collections::HashSet::new();
-        for n in &names {
-            assert!(
-                n.chars().next().unwrap().is_ascii_lowercase()
-                    && n.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_'),
-                "{}: {n}",
-                d.id
-            );
-            assert!(seen.insert(*n), "{}: duplicate accessor {n}", d.id);
-            assert!(!RESERVED.contains(n), "{}: {n} is reserved", d.id);
-        }
-        let env = dycot_envs::make(d.id).unwrap();
-        assert_eq!(env.descriptor().id, d.id);
-        assert!(!d.task.is_empty() && d.max_episode_steps > 0);
-        serde_json::from_str::<serde_json::Value>(&d.to_json()).unwrap();
+        d.validate().unwrap_or_else(|e| panic!("{}: {e}", d.id));
+        assert_eq!(&dycot_envs::EnvDescriptor::from_json(&d.to_json()).unwrap(), *d, "{}", d.id);
+        let env = dycot_envs::make(&d.id).unwrap();
+        assert_eq!(env.descriptor(), *d);
+        assert!(dycot_envs::is_built_in(d));
     }
 }

@@ -1,23 +1,22 @@
 //! Threaded stepping and rendering, for every env.
 
 use dycot_envs::render::{gif, Frame};
-use dycot_envs::{ActionSpace, VecEnv};
-use rand::{Rng, SeedableRng};
+use dycot_envs::VecEnv;
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 fn actions(d: &dycot_envs::EnvDescriptor, n: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
-    (0..n)
-        .flat_map(|_| match d.action {
-            ActionSpace::Discrete { n, .. } => vec![rng.random_range(0..n) as f32],
-            ActionSpace::Continuous { dims } => dims.iter().map(|_| rng.random_range(-1.0f32..=1.0)).collect(),
-        })
-        .collect()
+    let mut out = vec![0f32; n * d.action_dim()];
+    for a in out.chunks_mut(d.action_dim()) {
+        d.action.sample(rng, a);
+    }
+    out
 }
 
 #[test]
 fn threaded_vec_envs_step_bit_identically_to_sequential_ones() {
     for d in dycot_envs::all() {
-        let make = || dycot_envs::make(d.id).unwrap();
+        let make = || dycot_envs::instantiate(d);
         let mut seq = VecEnv::new(7, 3, make);
         let mut par = VecEnv::new(7, 3, make).with_threads(2);
         let mut rng = ChaCha8Rng::seed_from_u64(5);
@@ -41,7 +40,7 @@ fn threaded_vec_envs_step_bit_identically_to_sequential_ones() {
 #[test]
 fn every_env_renders_frames_that_change_and_encode() {
     for d in dycot_envs::all() {
-        let mut e = dycot_envs::make(d.id).unwrap();
+        let mut e = dycot_envs::instantiate(d);
         let mut obs = vec![0.0; d.obs_dim()];
         let mut q = vec![0.0; d.quantity_dim()];
         e.reset(Some(1), &mut obs);

@@ -331,8 +331,8 @@ pub struct Watch<'a> {
 
 /// The action head for an env.
 pub fn head_for(d: &EnvDescriptor) -> ActionHead {
-    match d.action {
-        ActionSpace::Discrete { n, .. } => ActionHead::Categorical { n },
+    match &d.action {
+        ActionSpace::Discrete { n, .. } => ActionHead::Categorical { n: *n },
         ActionSpace::Continuous { dims } => ActionHead::Gaussian {
             low: dims.iter().map(|f| f.range.map_or(-1.0, |r| r.0 as f32)).collect(),
             high: dims.iter().map(|f| f.range.map_or(1.0, |r| r.1 as f32)).collect(),

@@ -336,7 +336,7 @@ impl Search {
             None => {
                 let random = ppo::evaluate_random(env, cfg.ppo.eval_episodes, cfg.ppo.eval_seed);
                 State {
-                    env: env.id.into(),
+                    env: env.id.clone(),
                     method: cfg.search.method,
                     backend: client.as_ref().map_or("none", |c| c.backend().name()).into(),
                     random_fitness: random.iter().sum::<f64>() / random.len().max(1) as f64,

@@ -170,7 +170,7 @@ pub fn describe_terms(d: &EnvDescriptor, plan: Option<&Plan>) -> String {
 
 /// A one-line example answer built from the env's first observation.
 pub fn example_line(d: &EnvDescriptor) -> String {
-    let name = d.observation.first().map_or("x", |f| f.name);
+    let name = d.observation.first().map_or("x", |f| &f.name);
     format!("small_{name} = 1.0 - t.{name}().abs().min(1.0)")
 }
 

@@ -1,166 +1,8 @@
-//! Interface descriptors: the one source of truth about what an environment exposes.
-//!
-//! A descriptor names every observation index, every action dimension and every per-step
-//! quantity a reward function may read, with its meaning and units. The guest accessors, the
-//! prompts and `dycot env describe` are all generated from it.
+//! Blocks of alike fields: how prompts describe a long observation vector in a few lines.
 
 use serde::Serialize;
 
-/// One named value a reward function may read: an observation entry, an action dimension or
-/// a per-step quantity.
-#[derive(Debug, Clone, Copy, Serialize)]
-pub struct Field {
-    /// Identifier used for the guest accessor (`snake_case`, a valid Rust and AssemblyScript
-    /// method name).
-    pub name: &'static str,
-    /// What the value means, written for a reader who has never seen the environment.
-    pub meaning: &'static str,
-    /// Units, or "-" when dimensionless.
-    pub unit: &'static str,
-    /// Documented range `[low, high]`; `None` where unbounded.
-    pub range: Option<(f64, f64)>,
-}
-
-/// `meaning (unit, range [lo, hi])`: how accessor docs and prompts describe a value.
-fn describe(meaning: &str, unit: &str, range: Option<(f64, f64)>) -> String {
-    let range = range.map_or(String::new(), |(lo, hi)| format!(", range [{lo}, {hi}]"));
-    format!("{} ({unit}{range})", meaning.replace('\n', " "))
-}
-
-impl Field {
-    /// The field's meaning with unit and range, as accessor docs and prompts show it.
-    pub fn doc(&self) -> String {
-        describe(self.meaning, self.unit, self.range)
-    }
-
-    /// A field with a documented range.
-    pub const fn bounded(name: &'static str, meaning: &'static str, unit: &'static str, low: f64, high: f64) -> Self {
-        Field { name, meaning, unit, range: Some((low, high)) }
-    }
-
-    /// A field without a documented range.
-    pub const fn unbounded(name: &'static str, meaning: &'static str, unit: &'static str) -> Self {
-        Field { name, meaning, unit, range: None }
-    }
-}
-
-/// The action layout of an environment.
-#[derive(Debug, Clone, Copy, Serialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
-pub enum ActionSpace {
-    /// One integer action in `0..n`, passed to the env (and to reward code) as a single `f32`.
-    Discrete {
-        /// Number of actions.
-        n: usize,
-        /// Meaning of each action index.
-        meanings: &'static [&'static str],
-    },
-    /// A box of continuous actions, one named field per dimension.
-    Continuous {
-        /// The dimensions in order; each `range` holds the bounds.
-        dims: &'static [Field],
-    },
-}
-
-impl ActionSpace {
-    /// Number of `f32` values one action occupies.
-    pub fn dim(&self) -> usize {
-        match self {
-            ActionSpace::Discrete { .. } => 1,
-            ActionSpace::Continuous { dims } => dims.len(),
-        }
-    }
-
-    /// A uniformly random action into `out` (length [`Self::dim`]): an index in `0..n`, or each
-    /// dimension uniform over its range (`[-1, 1]` where it has none). What "random play" and
-    /// random-policy checks mean everywhere.
-    pub fn sample<R: rand::Rng + ?Sized>(&self, rng: &mut R, out: &mut [f32]) {
-        match self {
-            ActionSpace::Discrete { n, .. } => out[0] = rng.random_range(0..*n) as f32,
-            ActionSpace::Continuous { dims } => {
-                for (a, d) in out.iter_mut().zip(dims.iter()) {
-                    let (lo, hi) = d.range.unwrap_or((-1.0, 1.0));
-                    *a = rng.random_range(lo as f32..=hi as f32);
-                }
-            }
-        }
-    }
-}
-
-/// When an episode counts as a success (for the paper's success rate).
-#[derive(Debug, Clone, Copy, Serialize)]
-pub struct SuccessCriterion {
-    /// The criterion in words.
-    pub description: &'static str,
-    /// An episode succeeds when its fitness is at least this.
-    pub fitness_threshold: f64,
-}
-
-/// Everything reward code, prompts and tools need to know about one environment.
-#[derive(Debug, Clone, Copy, Serialize)]
-pub struct EnvDescriptor {
-    /// Short identifier used on the command line (`cartpole`).
-    pub id: &'static str,
-    /// The reference environment this one reproduces (`CartPole-v1`).
-    pub reference: &'static str,
-    /// Natural-language task description for an LLM that has never seen the environment.
-    pub task: &'static str,
-    /// Observation entries in index order.
-    pub observation: &'static [Field],
-    /// Action layout.
-    pub action: ActionSpace,
-    /// Named per-step quantities computed by the env during `step`, in order.
-    pub quantities: &'static [Field],
-    /// Episodes are truncated after this many steps.
-    pub max_episode_steps: u32,
-    /// How the task's true fitness of an episode is measured.
-    pub fitness: &'static str,
-    /// The success criterion.
-    pub success: SuccessCriterion,
-    /// The env's built-in ("human") reward, in words.
-    pub builtin_reward: &'static str,
-}
-
-impl EnvDescriptor {
-    /// Number of observation values.
-    pub fn obs_dim(&self) -> usize {
-        self.observation.len()
-    }
-
-    /// Number of `f32` values per action.
-    pub fn action_dim(&self) -> usize {
-        self.action.dim()
-    }
-
-    /// Number of per-step quantities.
-    pub fn quantity_dim(&self) -> usize {
-        self.quantities.len()
-    }
-
-    /// The descriptor as pretty JSON (what `dycot env describe` prints).
-    pub fn to_json(&self) -> String {
-        serde_json::to_string_pretty(self).expect("descriptor serialises")
-    }
-
-    /// A canonical string of everything that determines the guest memory layout; modules
-    /// compiled for one layout are refused by another.
-    pub fn layout_signature(&self) -> String {
-        let names = |fs: &[Field]| fs.iter().map(|f| f.name).collect::<Vec<_>>().join(",");
-        let action = match self.action {
-            ActionSpace::Discrete { n, .. } => format!("discrete{n}"),
-            ActionSpace::Continuous { dims } => format!("box[{}]", names(dims)),
-        };
-        format!("{}|obs[{}]|act:{}|q[{}]", self.id, names(self.observation), action, names(self.quantities))
-    }
-
-    /// Every accessor name the guest SDK generates for this env, with its kind; used to check
-    /// that names are valid and unique.
-    pub fn accessor_names(&self) -> Vec<&'static str> {
-        let mut v: Vec<&'static str> = self.observation.iter().map(|f| f.name).collect();
-        v.extend(self.quantities.iter().map(|f| f.name));
-        v
-    }
-}
+use crate::descriptor::{describe, Field};
 
 /// Fields that read alike, described once: a run of a long observation vector such as Ant's
 /// 78 contact-wrench values or SpaceMining's asteroid slots. A field unlike any other is a
@@ -172,13 +14,13 @@ pub struct Block {
     /// `{torso, leg1_root}_contact_{tx, fz}`.
     pub names: String,
     /// Every member's name, in index order.
-    pub members: Vec<&'static str>,
+    pub members: Vec<String>,
     /// Indices of the members within the field list.
     pub indices: Vec<usize>,
     /// The shared meaning; where the members differ by a number, it reads `#`.
     pub meaning: String,
     /// The shared unit.
-    pub unit: &'static str,
+    pub unit: String,
     /// The shared range, if every member has the same one.
     pub range: Option<(f64, f64)>,
 }
@@ -195,7 +37,7 @@ impl Block {
 
     /// The shared meaning with unit and range, as prompts show it.
     pub fn doc(&self) -> String {
-        describe(&self.meaning, self.unit, self.range)
+        describe(&self.meaning, &self.unit, self.range)
     }
 
     /// The indices as text: `[5]`, `[27..=104]`, `[0, 3, .., 42]` for a uniform stride, else
@@ -220,7 +62,9 @@ const MIN_BLOCK: usize = 3;
 /// the same unit, form one block (in order of their first member) when there are at least
 /// three of them; every other field is a block of its own.
 pub fn blocks(fields: &[Field]) -> Vec<Block> {
-    let key = |f: &Field| (mask_digits(f.meaning), f.unit);
+    fn key(f: &Field) -> (String, &str) {
+        (mask_digits(&f.meaning), f.unit.as_str())
+    }
     let mut out: Vec<Block> = Vec::new();
     let mut placed = vec![false; fields.len()];
     for i in 0..fields.len() {
@@ -233,11 +77,13 @@ pub fn blocks(fields: &[Field]) -> Vec<Block> {
         for &j in &group {
             placed[j] = true;
         }
-        let members: Vec<&'static str> = group.iter().map(|&j| fields[j].name).collect();
+        let members: Vec<&str> = group.iter().map(|&j| fields[j].name.as_str()).collect();
         let range = fields[group[0]].range.filter(|r| group.iter().all(|&j| fields[j].range == Some(*r)));
-        let meanings: Vec<&str> = group.iter().map(|&j| fields[j].meaning).collect();
+        let meanings: Vec<&str> = group.iter().map(|&j| fields[j].meaning.as_str()).collect();
         let meaning = shared_meaning(&meanings);
-        out.push(Block { names: compact_names(&members), members, indices: group, meaning, unit: fields[i].unit, range });
+        let names = compact_names(&members);
+        let members = members.into_iter().map(str::to_string).collect();
+        out.push(Block { names, members, indices: group, meaning, unit: fields[i].unit.clone(), range });
     }
     out
 }
@@ -259,9 +105,9 @@ fn runs(s: &str) -> Vec<&str> {
 /// Whether the block's `#` loses nothing: every number that differs between the members'
 /// meanings is a number in that member's name (`hip3_angle`: "leg 3"), so the name says it.
 fn lossless(fields: &[Field], group: &[usize]) -> bool {
-    let split: Vec<Vec<&str>> = group.iter().map(|&j| runs(fields[j].meaning)).collect();
+    let split: Vec<Vec<&str>> = group.iter().map(|&j| runs(&fields[j].meaning)).collect();
     group.iter().zip(&split).all(|(&j, mine)| {
-        let in_name: Vec<&str> = runs(fields[j].name).into_iter().filter(|r| r.starts_with(|c: char| c.is_ascii_digit())).collect();
+        let in_name: Vec<&str> = runs(&fields[j].name).into_iter().filter(|r| r.starts_with(|c: char| c.is_ascii_digit())).collect();
         mine.iter().enumerate().all(|(i, r)| {
             let differs = split.iter().any(|o| o.get(i) != Some(r));
             !differs || !r.starts_with(|c: char| c.is_ascii_digit()) || in_name.contains(r)
