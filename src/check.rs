@@ -8,6 +8,8 @@
 
 use dycot_engine::{Compiler, Limits, RewardError, RewardInstance, RewardModule, Sandbox, Snippet, TransitionBatch};
 use dycot_envs::{ActionSpace, EnvDescriptor, Field, TransitionFlags, VecEnv};
+
+use crate::reward::RewardSource;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
@@ -147,47 +149,49 @@ pub fn check(compiler: &Compiler, sandbox: &Sandbox, snippet: &Snippet, env: &'s
     report
 }
 
-/// Fills `batch` with the next `n` transitions to check.
-type Source = Box<dyn FnMut(&mut TransitionBatch)>;
+/// Scores the next `n` transitions, calling `visit(i, reward, components)` for each, and
+/// returns the fuel the call used.
+type Source = Box<dyn FnMut(&mut dyn FnMut(usize, f32, &[f32])) -> Result<Option<u64>, RewardError>>;
 
-/// Transitions of a uniformly random policy in `n` copies of the built-in env.
-fn rollout(env: &'static EnvDescriptor, n: usize, seed: u64) -> Source {
+/// Transitions of a uniformly random policy in `n` copies of the built-in env, scored as
+/// training scores them.
+fn rollout(module: &RewardModule, env: &'static EnvDescriptor, n: usize, seed: u64) -> Result<Source, RewardError> {
+    let mut rewarder = RewardSource::Module(module.clone()).rewarder()?;
     let mut venv = VecEnv::new(n, seed, || dycot_envs::instantiate(env));
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
-    let (od, ad, qd) = (env.obs_dim(), env.action_dim(), env.quantity_dim());
+    let ad = env.action_dim();
     let mut actions = vec![0f32; n * ad];
-    let mut obs = vec![0f32; n * od];
-    Box::new(move |batch| {
+    Ok(Box::new(move |visit| {
         for a in actions.chunks_mut(ad) {
             env.action.sample(&mut rng, a);
         }
-        obs.copy_from_slice(&venv.obs);
         venv.step(&actions);
-        for i in 0..n {
-            let at = |d: usize| i * d..(i + 1) * d;
-            batch.push(i, venv.flags[i], &obs[at(od)], &actions[at(ad)], &venv.next_obs[at(od)], &venv.quantities[at(qd)]);
-        }
-    })
+        rewarder.score(&venv, &actions, |i, r, c| visit(i, r, c))?;
+        Ok(rewarder.last_fuel())
+    }))
 }
 
 /// Synthetic transitions for an interface without dynamics (a descriptor file): every value
 /// uniform over its documented range (`[-10, 10]` where it has none), actions as random play
 /// samples them, and episodes of 64 steps per env slot.
-fn sampled(env: &'static EnvDescriptor, n: usize, seed: u64) -> Source {
+fn sampled(module: &RewardModule, env: &'static EnvDescriptor, n: usize, seed: u64) -> Result<Source, RewardError> {
+    use rand::Rng;
+    let mut inst = module.instantiate()?;
+    let mut batch = TransitionBatch::new(module.layout());
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5a3b1e);
     let mut step = 0usize;
-    Box::new(move |batch| {
-        use rand::Rng;
-        let fill = |fields: &[Field], rng: &mut ChaCha8Rng| -> Vec<f32> {
-            fields
-                .iter()
-                .map(|f| {
-                    let (lo, hi) = f.range.unwrap_or((-10.0, 10.0));
-                    rng.random_range(lo as f32..=hi as f32)
-                })
-                .collect()
-        };
-        let mut action = vec![0f32; env.action_dim()];
+    let fill = |fields: &[Field], rng: &mut ChaCha8Rng| -> Vec<f32> {
+        fields
+            .iter()
+            .map(|f| {
+                let (lo, hi) = f.range.unwrap_or((-10.0, 10.0));
+                rng.random_range(lo as f32..=hi as f32)
+            })
+            .collect()
+    };
+    let mut action = vec![0f32; env.action_dim()];
+    Ok(Box::new(move |visit| {
+        batch.clear();
         for i in 0..n {
             let (obs, next, q) = (fill(&env.observation, &mut rng), fill(&env.observation, &mut rng), fill(&env.quantities, &mut rng));
             env.action.sample(&mut rng, &mut action);
@@ -197,7 +201,12 @@ fn sampled(env: &'static EnvDescriptor, n: usize, seed: u64) -> Source {
             batch.push(i, flags, &obs, &action, &next, &q);
         }
         step += 1;
-    })
+        let out = inst.evaluate(&batch)?;
+        for i in 0..out.len() {
+            visit(i, out.reward(i), out.components(i));
+        }
+        Ok(inst.last_fuel())
+    }))
 }
 
 fn random_policy(module: &RewardModule, env: &'static EnvDescriptor, opts: CheckOptions, report: &mut CheckReport) -> ProbeResult {
@@ -205,36 +214,34 @@ fn random_policy(module: &RewardModule, env: &'static EnvDescriptor, opts: Check
     let built_in = dycot_envs::is_built_in(env);
     let name = if built_in { "random_policy" } else { "sampled" };
     let mut result = ProbeResult { name, transitions: 0, required: true, error: None, warning: None };
-    let mut inst = match module.instantiate() {
-        Ok(i) => i,
+    let source = if built_in { rollout(module, env, n, opts.seed) } else { sampled(module, env, n, opts.seed) };
+    let mut next = match source {
+        Ok(s) => s,
         Err(e) => {
             result.error = Some(e);
             return result;
         }
     };
-    let mut next = if built_in { rollout(env, n, opts.seed) } else { sampled(env, n, opts.seed) };
-    let mut batch = TransitionBatch::new(module.layout());
     let (mut fuel, mut fuel_n) = (0u64, 0usize);
     while result.transitions < opts.transitions {
-        batch.clear();
-        next(&mut batch);
-        match inst.evaluate(&batch) {
-            Ok(out) => {
-                for i in 0..out.len() {
-                    report.outputs[0].see(out.reward(i));
-                    for (s, v) in report.outputs[1..].iter_mut().zip(out.components(i)) {
-                        s.see(*v);
-                    }
+        let outputs = &mut report.outputs;
+        let scored = next(&mut |_, reward, components| {
+            outputs[0].see(reward);
+            for (s, v) in outputs[1..].iter_mut().zip(components) {
+                s.see(*v);
+            }
+        });
+        match scored {
+            Ok(used) => {
+                if let Some(f) = used {
+                    fuel += f;
+                    fuel_n += n;
                 }
             }
             Err(e) => {
                 result.error = Some(e);
                 break;
             }
-        }
-        if let Some(f) = inst.last_fuel() {
-            fuel += f;
-            fuel_n += n;
         }
         result.transitions += n;
     }

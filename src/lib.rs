@@ -1,11 +1,14 @@
 //! `dycot`: the host of DyCoT-RE.
 //!
 //! The host owns what runs around the sandbox: checking reward snippets ([`check`]), probing
-//! the toolchains ([`doctor`]), the two dynamic controllers of the search ([`controllers`]), PPO training judged by the env's true fitness ([`ppo`],
-//! [`train_cli`]), the LLM backends with transcripts ([`llm`]), prompt templates
-//! filled from the env descriptors ([`prompts`]), the DyCoT-RE search with its baselines and
-//! run directories ([`search`]), output directories that are never overwritten unasked ([`outdir`]), HTML reports and run comparisons ([`report`]) and the command line (`src/main.rs`, thin glue over these
-//! modules and the `dycot-engine` / `dycot-envs` crates).
+//! the toolchains ([`doctor`]), where rewards come from during training ([`reward`]), the two
+//! dynamic controllers of the search ([`controllers`]), PPO training judged by the env's true
+//! fitness ([`ppo`], [`train_cli`]), the LLM backends with transcripts ([`llm`]), prompt
+//! templates filled from the env descriptors ([`prompts`]), the DyCoT-RE search with its
+//! baselines ([`search`]) and the run directories it persists ([`run`]), output directories
+//! that are never overwritten unasked ([`outdir`]), HTML reports and run comparisons
+//! ([`report`]), statistics ([`stats`]) and the command line (`src/main.rs`, thin glue over
+//! these modules and the `dycot-spec` / `dycot-engine` / `dycot-envs` crates).
 
 #![warn(missing_docs)]
 // `!(x > 0.0)` is how settings refuse NaN along with non-positive values.
@@ -19,6 +22,7 @@ pub mod outdir;
 pub mod ppo;
 pub mod prompts;
 pub mod report;
+pub mod reward;
 pub mod run;
 pub mod search;
 pub mod stats;

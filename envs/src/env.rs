@@ -39,14 +39,16 @@ pub trait Env: Send {
 
 /// N environments stepped together with automatic reset.
 ///
-/// Buffers are flat and row-major (`env * dim + i`). After `step`, `next_obs` holds the real
-/// observation reached by each transition (also at episode end), while `obs` holds where
-/// each env now stands (the reset observation after an episode ended).
+/// Buffers are flat and row-major (`env * dim + i`). After `step`, `prev_obs` holds where each
+/// transition started, `next_obs` the real observation it reached (also at episode end), and
+/// `obs` where each env now stands (the reset observation after an episode ended).
 pub struct VecEnv {
     envs: Vec<Box<dyn Env>>,
     descriptor: &'static EnvDescriptor,
     /// Current observations, the policy's input.
     pub obs: Vec<f32>,
+    /// Observations the last step started from (its transitions' `obs`).
+    pub prev_obs: Vec<f32>,
     /// Observations reached by the last step, before any auto-reset.
     pub next_obs: Vec<f32>,
     /// Per-step quantities of the last step.
@@ -74,6 +76,7 @@ impl VecEnv {
         let mut v = VecEnv {
             descriptor: d,
             obs: vec![0.0; n * d.obs_dim()],
+            prev_obs: vec![0.0; n * d.obs_dim()],
             next_obs: vec![0.0; n * d.obs_dim()],
             quantities: vec![0.0; n * d.quantity_dim()],
             rewards: vec![0.0; n],
@@ -119,6 +122,7 @@ impl VecEnv {
         let (od, ad, qd) = (d.obs_dim(), d.action_dim(), d.quantity_dim());
         assert_eq!(actions.len(), self.envs.len() * ad, "one action per env");
         self.finished.clear();
+        self.prev_obs.copy_from_slice(&self.obs);
         let one = |(((((env, start), act), next), q), obs): StepSlot<'_>| {
             let out = env.step(act, next, q);
             let flags = TransitionFlags { episode_start: *start, terminated: out.terminated, truncated: out.truncated && !out.terminated };

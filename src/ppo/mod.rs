@@ -7,22 +7,27 @@
 //! actor-critic and the loss, [`checkpoint`] the safetensors format.
 
 pub mod checkpoint;
+mod evaluation;
 pub mod nn;
 pub mod policy;
+mod rollout;
 
 use std::time::Instant;
 
-use dycot_engine::abi::Layout;
-use dycot_engine::{RewardError, RewardInstance, RewardModule};
-use dycot_envs::{ActionSpace, Env, EnvDescriptor, VecEnv};
+use dycot_engine::RewardError;
+use dycot_envs::{ActionSpace, EnvDescriptor, VecEnv};
 use nalgebra::DMatrix;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+pub use crate::reward::RewardSource;
+use evaluation::Checkpoints;
+pub use evaluation::{evaluate, evaluate_random};
 use nn::{flatten, unflatten, Adam};
-use policy::{ActionHead, ActorCritic, LossCoefs, LossStats, MiniBatch};
+use policy::{ActionHead, ActorCritic, LossCoefs, LossStats};
+use rollout::RolloutBuffer;
 
 /// PPO settings. Defaults are the paper's (appendix Table 3) on SB3's PPO defaults.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -158,15 +163,6 @@ impl PpoConfig {
             Err(bad.join("; "))
         }
     }
-}
-
-/// Where training rewards come from.
-#[derive(Clone)]
-pub enum RewardSource {
-    /// The env's built-in reward (the paper's "Human" baseline).
-    Builtin,
-    /// A sandboxed reward module, evaluated once per step over all envs.
-    Module(RewardModule),
 }
 
 /// Running mean and variance (Chan et al. parallel update), as SB3's `RunningMeanStd`.
@@ -347,13 +343,12 @@ pub fn train(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &PpoConfig
 
 /// [`train`], reporting each update and stoppable from another thread (or a signal handler).
 pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &PpoConfig, watch: Watch<'_>) -> Trained {
-    let Watch { on_eval: progress, on_update, stop } = watch;
+    let Watch { on_eval, on_update, stop } = watch;
     let stopped = || stop.is_some_and(|s| s.load(std::sync::atomic::Ordering::Relaxed));
     cfg.validate()?;
-    let make = || dycot_envs::instantiate(env);
     let start = Instant::now();
     let (n, t_max) = (cfg.n_envs, cfg.n_steps);
-    let (od, ad, qd) = (env.obs_dim(), env.action_dim(), env.quantity_dim());
+    let (od, ad) = (env.obs_dim(), env.action_dim());
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let mut model = ActorCritic::new(od, head_for(env), &cfg.hidden, &mut rng);
     let mut params = flatten(&model);
@@ -367,48 +362,22 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
         vf_coef: cfg.vf_coef,
         normalize_advantage: cfg.normalize_advantage,
     };
-    let mut sandbox: Option<(RewardInstance, Layout)> = match reward {
-        RewardSource::Builtin => None,
-        RewardSource::Module(m) => Some((m.instantiate().map_err(|e| format!("reward module: {e}"))?, m.layout())),
-    };
-    let component_names: Vec<String> = match reward {
-        RewardSource::Builtin => Vec::new(),
-        RewardSource::Module(m) => m.components().to_vec(),
+    let mut rewarder = reward.rewarder().map_err(|e| format!("reward module: {e}"))?;
+    let component_names = reward.components().to_vec();
+    let reward_name = match reward {
+        RewardSource::Builtin => "builtin".to_string(),
+        RewardSource::Module(_) => component_names.join("+"),
     };
 
-    // ---- storage (step-major: index = t * n + env) ----
-    let mut obs_buf = vec![0f32; t_max * n * od];
-    let mut act_buf = vec![0f32; t_max * n * ad];
-    let mut logp_buf = vec![0f32; t_max * n];
-    let mut val_buf = vec![0f32; t_max * n];
-    let mut rew_buf = vec![0f32; t_max * n];
-    let mut start_buf = vec![0f32; t_max * n];
-    let mut adv_buf = vec![0f32; t_max * n];
-    let mut ret_buf = vec![0f32; t_max * n];
-
-    let mut venv = VecEnv::new(n, cfg.seed.wrapping_mul(7919).wrapping_add(1), make);
+    let mut buffer = RolloutBuffer::new(t_max, n, od, ad);
+    let mut venv = VecEnv::new(n, cfg.seed.wrapping_mul(7919).wrapping_add(1), || dycot_envs::instantiate(env));
     let mut episode_starts = vec![1f32; n];
     let mut shaped_ep_return = vec![0f64; n];
     let mut discounted_ret = vec![0f64; n];
     let mut env_actions = vec![0f32; n * ad];
     let mut rewards = vec![0f32; n];
-
-    let mut report = TrainReport {
-        env: env.id.to_string(),
-        reward: if component_names.is_empty() && sandbox.is_none() { "builtin".into() } else { component_names.join("+") },
-        curve: Vec::new(),
-        steps: 0,
-        wall_seconds: 0.0,
-        steps_per_second: 0.0,
-        steps_to_threshold: None,
-        error: None,
-        policy_steps: 0,
-        interrupted: false,
-        last_loss: LossStats::default(),
-    };
-    let mut best: Option<(f64, ActorCritic, Normalizer, u64)> = None;
-    let (mut finished_returns, mut comp_sums, mut comp_count) = (Vec::<f64>::new(), vec![0f64; component_names.len()], 0u64);
-    let mut next_eval = cfg.eval_freq;
+    let mut checkpoints = Checkpoints::new(env, cfg, component_names, start, on_eval);
+    let (mut error, mut interrupted, mut last_loss) = (None, false, LossStats::default());
     let mut global_step = 0u64;
 
     'training: while global_step < cfg.total_timesteps {
@@ -417,73 +386,36 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
         let lr = if cfg.linear_lr_decay { cfg.learning_rate * progress_remaining } else { cfg.learning_rate };
 
         // ---- rollout ----
+        buffer.reset();
         for t in 0..t_max {
             if stopped() {
                 // The partial rollout trains nothing: the policy is the one of the last update.
-                report.interrupted = true;
+                interrupted = true;
                 break 'training;
             }
-            let mut obs = venv.obs.clone();
-            if let Some(s) = norm.obs.as_mut() {
-                s.update(&obs);
-            }
-            norm.obs(&mut obs);
-            obs_buf[t * n * od..(t + 1) * n * od].copy_from_slice(&obs);
-            start_buf[t * n..(t + 1) * n].copy_from_slice(&episode_starts);
+            let obs = buffer.begin_step(&venv.obs, &episode_starts, &mut norm);
 
             // ALGO LOGIC: action logic
-            let acted = model.act(&DMatrix::from_column_slice(od, n, &obs), false, &mut rng);
-            for i in 0..n {
-                let raw = &acted.actions.as_slice()[i * ad..(i + 1) * ad];
-                act_buf[(t * n + i) * ad..(t * n + i + 1) * ad].copy_from_slice(raw);
-                model.env_action(raw, &mut env_actions[i * ad..(i + 1) * ad]);
+            let acted = model.act(&DMatrix::from_column_slice(od, n, obs), false, &mut rng);
+            for (raw, env_action) in acted.actions.as_slice().chunks(ad).zip(env_actions.chunks_mut(ad)) {
+                model.env_action(raw, env_action);
             }
-            logp_buf[t * n..(t + 1) * n].copy_from_slice(&acted.log_prob);
-            val_buf[t * n..(t + 1) * n].copy_from_slice(&acted.values);
+            buffer.record_policy(acted.actions.as_slice(), &acted.log_prob, &acted.values);
 
-            let prev_obs = venv.obs.clone();
             venv.step(&env_actions);
             global_step += n as u64;
 
             // Reward: the env's own, or the sandboxed module's, one call over all envs.
-            match sandbox.as_mut() {
-                None => {
-                    for (r, v) in rewards.iter_mut().zip(&venv.rewards) {
-                        *r = *v as f32;
-                    }
-                }
-                Some((inst, layout)) => {
-                    // Records go straight into guest memory: no batch copy per step.
-                    let evaluated = inst.input_mut(n).and_then(|mut input| {
-                        for (i, record) in input.chunks_exact_mut(layout.stride()).enumerate() {
-                            layout.write_record(
-                                record,
-                                i,
-                                venv.flags[i],
-                                &prev_obs[i * od..(i + 1) * od],
-                                &env_actions[i * ad..(i + 1) * ad],
-                                &venv.next_obs[i * od..(i + 1) * od],
-                                &venv.quantities[i * qd..(i + 1) * qd],
-                            );
-                        }
-                        input.evaluate()
-                    });
-                    match evaluated {
-                        Ok(out) => {
-                            for (i, r) in rewards.iter_mut().enumerate() {
-                                *r = out.reward(i);
-                                for (s, v) in comp_sums.iter_mut().zip(out.components(i)) {
-                                    *s += f64::from(*v);
-                                }
-                            }
-                            comp_count += n as u64;
-                        }
-                        Err(e) => {
-                            report.error = Some((global_step, e));
-                            break 'training;
-                        }
-                    }
-                }
+            let scored = rewarder.score(&venv, &env_actions, |i, r, components| {
+                rewards[i] = r;
+                checkpoints.components(components);
+            });
+            if let Err(e) = scored {
+                error = Some((global_step, e));
+                break 'training;
+            }
+            if matches!(reward, RewardSource::Module(_)) {
+                checkpoints.component_steps(n as u64);
             }
 
             for i in 0..n {
@@ -501,85 +433,35 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
                     norm.obs(&mut last);
                     r += cfg.gamma * model.values(&DMatrix::from_column_slice(od, 1, &last))[0];
                 }
-                rew_buf[t * n + i] = r;
+                buffer.set_reward(i, r);
                 let done = flags.terminated || flags.truncated;
                 episode_starts[i] = if done { 1.0 } else { 0.0 };
                 if done {
-                    finished_returns.push(shaped_ep_return[i]);
+                    checkpoints.episode_finished(shaped_ep_return[i]);
                     shaped_ep_return[i] = 0.0;
                     discounted_ret[i] = 0.0;
                 }
             }
 
-            // The last checkpoint is taken after the final update (below), on the saved policy.
-            if global_step >= next_eval && global_step < cfg.total_timesteps {
-                let point = evaluate_point(
-                    env,
-                    &model,
-                    &norm,
-                    cfg,
-                    global_step,
-                    start,
-                    &mut finished_returns,
-                    &component_names,
-                    &mut comp_sums,
-                    &mut comp_count,
-                );
-                if report.steps_to_threshold.is_none() && point.fitness_mean >= env.success.fitness_threshold {
-                    report.steps_to_threshold = Some(global_step);
-                }
-                progress(&point, global_step);
-                if cfg.keep_best && best.as_ref().is_none_or(|b| point.fitness_mean > b.0) {
-                    best = Some((point.fitness_mean, model.clone(), norm.clone(), global_step));
-                }
-                report.curve.push(point);
-                while next_eval <= global_step {
-                    next_eval += cfg.eval_freq;
-                }
-            }
+            checkpoints.after_step(global_step, &model, &norm);
             if global_step >= cfg.total_timesteps && t + 1 < t_max {
                 // The budget ends mid-rollout: train on what was collected.
-                truncate_rollout(
-                    t + 1,
-                    n,
-                    od,
-                    ad,
-                    &mut [&mut obs_buf],
-                    &mut act_buf,
-                    &mut [&mut logp_buf, &mut val_buf, &mut rew_buf, &mut start_buf, &mut adv_buf, &mut ret_buf],
-                );
                 break;
             }
         }
-        let t_len = rew_buf.len() / n;
 
         // ---- bootstrap value if not done; GAE(λ) ----
         let mut last_obs = venv.obs.clone();
         norm.obs(&mut last_obs);
         let last_values = model.values(&DMatrix::from_column_slice(od, n, &last_obs));
-        for i in 0..n {
-            let mut last_gae = 0f32;
-            for t in (0..t_len).rev() {
-                let (next_non_terminal, next_value) = if t == t_len - 1 {
-                    (1.0 - episode_starts[i], last_values[i])
-                } else {
-                    (1.0 - start_buf[(t + 1) * n + i], val_buf[(t + 1) * n + i])
-                };
-                let delta = rew_buf[t * n + i] + cfg.gamma * next_value * next_non_terminal - val_buf[t * n + i];
-                last_gae = delta + cfg.gamma * cfg.gae_lambda * next_non_terminal * last_gae;
-                adv_buf[t * n + i] = last_gae;
-                ret_buf[t * n + i] = last_gae + val_buf[t * n + i];
-            }
-        }
+        buffer.compute_returns_and_advantage(&last_values, &episode_starts, cfg.gamma, cfg.gae_lambda);
 
         // ---- optimise the policy and value networks ----
-        let total = t_len * n;
-        let mut order: Vec<usize> = (0..total).collect();
+        let mut order: Vec<usize> = (0..buffer.transitions()).collect();
         for _epoch in 0..cfg.n_epochs {
             order.shuffle(&mut rng);
             for chunk in order.chunks(cfg.batch_size) {
-                let mb = minibatch(chunk, od, ad, &obs_buf, &act_buf, &logp_buf, &val_buf, &adv_buf, &ret_buf);
-                let (stats, grad) = model.loss_and_grad(&mb, &coefs);
+                let (stats, grad) = model.loss_and_grad(&buffer.minibatch(chunk), &coefs);
                 let mut g = flatten(&grad);
                 let norm2 = g.iter().map(|x| x * x).sum::<f32>().sqrt();
                 if norm2 > cfg.max_grad_norm {
@@ -588,142 +470,33 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
                 }
                 adam.step(&mut params, &g, lr);
                 unflatten(&mut model, &params);
-                report.last_loss = stats;
+                last_loss = stats;
             }
         }
         on_update(global_step);
-        if t_len < t_max {
+        if buffer.len() < t_max {
             break;
         }
     }
 
     // The final checkpoint evaluates the policy after its last update, the one that is saved.
-    let point = evaluate_point(
-        env,
-        &model,
-        &norm,
-        cfg,
-        global_step,
-        start,
-        &mut finished_returns,
-        &component_names,
-        &mut comp_sums,
-        &mut comp_count,
-    );
-    if report.steps_to_threshold.is_none() && point.fitness_mean >= env.success.fitness_threshold {
-        report.steps_to_threshold = Some(global_step);
-    }
-    progress(&point, global_step);
-    if cfg.keep_best && best.as_ref().is_some_and(|b| point.fitness_mean > b.0) {
-        best = None;
-    }
-    report.curve.push(point);
-    report.steps = global_step;
-    report.wall_seconds = start.elapsed().as_secs_f64();
-    report.steps_per_second = global_step as f64 / report.wall_seconds.max(1e-9);
-    let (model, norm, policy_steps) = match best {
-        Some((_, m, n, step)) => (m, n, step),
-        None => (model, norm, global_step),
+    let (curve, steps_to_threshold, kept) = checkpoints.finish(global_step, model, norm);
+    let wall_seconds = start.elapsed().as_secs_f64();
+    let report = TrainReport {
+        env: env.id.to_string(),
+        reward: reward_name,
+        curve,
+        steps: global_step,
+        wall_seconds,
+        steps_per_second: global_step as f64 / wall_seconds.max(1e-9),
+        steps_to_threshold,
+        error,
+        policy_steps: kept.steps,
+        interrupted,
+        last_loss,
     };
-    report.policy_steps = policy_steps;
-    let policy = TrainedPolicy { model, norm, config: cfg.clone(), env: env.id.to_string() };
+    let policy = TrainedPolicy { model: kept.model, norm: kept.norm, config: cfg.clone(), env: env.id.to_string() };
     Ok((report, policy))
-}
-
-#[allow(clippy::too_many_arguments)]
-fn minibatch(
-    idx: &[usize],
-    od: usize,
-    ad: usize,
-    obs: &[f32],
-    act: &[f32],
-    logp: &[f32],
-    val: &[f32],
-    adv: &[f32],
-    ret: &[f32],
-) -> MiniBatch {
-    let b = idx.len();
-    let mut o = DMatrix::zeros(od, b);
-    let mut a = DMatrix::zeros(ad, b);
-    for (c, &k) in idx.iter().enumerate() {
-        o.column_mut(c).copy_from_slice(&obs[k * od..(k + 1) * od]);
-        a.column_mut(c).copy_from_slice(&act[k * ad..(k + 1) * ad]);
-    }
-    let pick = |v: &[f32]| idx.iter().map(|&k| v[k]).collect::<Vec<_>>();
-    MiniBatch { obs: o, actions: a, old_log_prob: pick(logp), old_values: pick(val), advantages: pick(adv), returns: pick(ret) }
-}
-
-fn truncate_rollout(
-    len: usize,
-    n: usize,
-    od: usize,
-    ad: usize,
-    obs: &mut [&mut Vec<f32>],
-    act: &mut Vec<f32>,
-    per_step: &mut [&mut Vec<f32>],
-) {
-    for o in obs.iter_mut() {
-        o.truncate(len * n * od);
-    }
-    act.truncate(len * n * ad);
-    for v in per_step.iter_mut() {
-        v.truncate(len * n);
-    }
-}
-
-#[allow(clippy::too_many_arguments)]
-fn evaluate_point(
-    env: &'static EnvDescriptor,
-    model: &ActorCritic,
-    norm: &Normalizer,
-    cfg: &PpoConfig,
-    steps: u64,
-    start: Instant,
-    finished: &mut Vec<f64>,
-    names: &[String],
-    comp_sums: &mut [f64],
-    comp_count: &mut u64,
-) -> EvalPoint {
-    let fit = evaluate(env, model, norm, cfg.eval_episodes, cfg.eval_seed);
-    let (mean, std) = crate::stats::mean_std(&fit).unwrap_or((f64::NAN, f64::NAN));
-    let success = fit.iter().filter(|f| **f >= env.success.fitness_threshold).count() as f64 / fit.len() as f64;
-    let shaped = (!finished.is_empty()).then(|| finished.iter().sum::<f64>() / finished.len() as f64);
-    finished.clear();
-    let components = names.iter().zip(comp_sums.iter()).map(|(n, s)| (n.clone(), s / (*comp_count).max(1) as f64)).collect();
-    comp_sums.iter_mut().for_each(|s| *s = 0.0);
-    *comp_count = 0;
-    EvalPoint {
-        steps,
-        fitness_mean: mean,
-        fitness_std: std,
-        success_rate: success,
-        shaped_return: shaped,
-        components,
-        wall_seconds: start.elapsed().as_secs_f64(),
-    }
-}
-
-/// True fitness of `episodes` deterministic episodes with seeds `seed`, `seed + 1`, ….
-pub fn evaluate(env: &'static EnvDescriptor, model: &ActorCritic, norm: &Normalizer, episodes: usize, seed: u64) -> Vec<f64> {
-    let (od, ad, qd) = (env.obs_dim(), env.action_dim(), env.quantity_dim());
-    let mut e: Box<dyn Env> = dycot_envs::instantiate(env);
-    let (mut obs, mut q, mut act) = (vec![0f32; od], vec![0f32; qd], vec![0f32; ad]);
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    (0..episodes)
-        .map(|k| {
-            e.reset(Some(seed.wrapping_add(k as u64)), &mut obs);
-            loop {
-                let mut x = obs.clone();
-                norm.obs(&mut x);
-                let acted = model.act(&DMatrix::from_column_slice(od, 1, &x), true, &mut rng);
-                model.env_action(acted.actions.as_slice(), &mut act);
-                let out = e.step(&act, &mut obs, &mut q);
-                if out.terminated || out.truncated {
-                    return e.fitness();
-                }
-            }
-        })
-        .collect()
 }
 
 /// One training job for [`train_many`].
@@ -756,25 +529,4 @@ pub fn train_many(jobs: Vec<TrainJob>, threads: Option<usize>) -> Vec<Trained> {
         }
     });
     results.into_iter().map(|m| m.into_inner().expect("result slot").expect("every job ran")).collect()
-}
-
-/// True fitness of `episodes` episodes of a uniformly random policy with seeds `seed`, `seed + 1`, …
-/// (the baseline a trained policy must beat).
-pub fn evaluate_random(env: &'static EnvDescriptor, episodes: usize, seed: u64) -> Vec<f64> {
-    let (od, qd) = (env.obs_dim(), env.quantity_dim());
-    let mut e: Box<dyn Env> = dycot_envs::instantiate(env);
-    let (mut obs, mut q, mut act) = (vec![0f32; od], vec![0f32; qd], vec![0f32; env.action_dim()]);
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xa11ce);
-    (0..episodes)
-        .map(|k| {
-            e.reset(Some(seed.wrapping_add(k as u64)), &mut obs);
-            loop {
-                env.action.sample(&mut rng, &mut act);
-                let out = e.step(&act, &mut obs, &mut q);
-                if out.terminated || out.truncated {
-                    return e.fitness();
-                }
-            }
-        })
-        .collect()
 }

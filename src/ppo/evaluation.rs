@@ -1,0 +1,195 @@
+//! Judging a policy by the task's true fitness: deterministic evaluation episodes, the
+//! checkpoint hook training calls after each step, and random play as the baseline.
+
+use std::time::Instant;
+
+use dycot_envs::{Env, EnvDescriptor};
+use nalgebra::DMatrix;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::policy::ActorCritic;
+use super::{EvalPoint, Normalizer, PpoConfig, Progress};
+
+/// What training reports between checkpoints: returns of finished training episodes under the
+/// reward being trained on, and the per-step sums of each reward component.
+struct SinceCheckpoint {
+    finished_returns: Vec<f64>,
+    component_sums: Vec<f64>,
+    component_steps: u64,
+}
+
+/// The best checkpoint so far, for `keep_best`.
+struct Best {
+    fitness: f64,
+    model: ActorCritic,
+    norm: Normalizer,
+    steps: u64,
+}
+
+/// Evaluation at fixed checkpoints (every `eval_freq` steps, and after the final update) and
+/// keep-best, outside the rollout: training tells it about episodes and components as they
+/// happen and calls [`Checkpoints::after_step`]; [`Checkpoints::finish`] takes the last one.
+pub(super) struct Checkpoints<'a> {
+    env: &'static EnvDescriptor,
+    cfg: &'a PpoConfig,
+    component_names: Vec<String>,
+    start: Instant,
+    next_eval: u64,
+    since: SinceCheckpoint,
+    best: Option<Best>,
+    progress: Progress<'a>,
+    /// Checkpoints taken, in order.
+    pub curve: Vec<EvalPoint>,
+    /// First checkpoint step whose mean fitness met the success criterion.
+    pub steps_to_threshold: Option<u64>,
+}
+
+/// The policy training returns: the last one, or the best checkpoint's with `keep_best`.
+pub(super) struct Kept {
+    pub model: ActorCritic,
+    pub norm: Normalizer,
+    pub steps: u64,
+}
+
+impl<'a> Checkpoints<'a> {
+    pub fn new(
+        env: &'static EnvDescriptor,
+        cfg: &'a PpoConfig,
+        component_names: Vec<String>,
+        start: Instant,
+        progress: Progress<'a>,
+    ) -> Self {
+        let since = SinceCheckpoint { finished_returns: Vec::new(), component_sums: vec![0.0; component_names.len()], component_steps: 0 };
+        Checkpoints {
+            env,
+            cfg,
+            component_names,
+            start,
+            next_eval: cfg.eval_freq,
+            since,
+            best: None,
+            progress,
+            curve: Vec::new(),
+            steps_to_threshold: None,
+        }
+    }
+
+    /// A training episode ended with this return under the trained reward.
+    pub fn episode_finished(&mut self, shaped_return: f64) {
+        self.since.finished_returns.push(shaped_return);
+    }
+
+    /// One env's step gave these component values.
+    pub fn components(&mut self, values: &[f32]) {
+        for (s, v) in self.since.component_sums.iter_mut().zip(values) {
+            *s += f64::from(*v);
+        }
+    }
+
+    /// `n` env steps had their components counted.
+    pub fn component_steps(&mut self, n: u64) {
+        self.since.component_steps += n;
+    }
+
+    /// After each vectorised step: evaluates when a checkpoint is due. The last checkpoint is
+    /// taken by [`Self::finish`], after the final update, on the policy that is saved.
+    pub fn after_step(&mut self, steps: u64, model: &ActorCritic, norm: &Normalizer) {
+        if steps < self.next_eval || steps >= self.cfg.total_timesteps {
+            return;
+        }
+        let point = self.take(steps, model, norm);
+        if self.cfg.keep_best && self.best.as_ref().is_none_or(|b| point.fitness_mean > b.fitness) {
+            self.best = Some(Best { fitness: point.fitness_mean, model: model.clone(), norm: norm.clone(), steps });
+        }
+        self.curve.push(point);
+        while self.next_eval <= steps {
+            self.next_eval += self.cfg.eval_freq;
+        }
+    }
+
+    /// The final checkpoint, and the policy to return.
+    pub fn finish(mut self, steps: u64, model: ActorCritic, norm: Normalizer) -> (Vec<EvalPoint>, Option<u64>, Kept) {
+        let point = self.take(steps, &model, &norm);
+        let last_is_best = self.best.as_ref().is_some_and(|b| point.fitness_mean > b.fitness);
+        self.curve.push(point);
+        let kept = match self.best.filter(|_| !last_is_best) {
+            Some(b) => Kept { model: b.model, norm: b.norm, steps: b.steps },
+            None => Kept { model, norm, steps },
+        };
+        (self.curve, self.steps_to_threshold, kept)
+    }
+
+    fn take(&mut self, steps: u64, model: &ActorCritic, norm: &Normalizer) -> EvalPoint {
+        let (env, cfg) = (self.env, self.cfg);
+        let fit = evaluate(env, model, norm, cfg.eval_episodes, cfg.eval_seed);
+        let (mean, std) = crate::stats::mean_std(&fit).unwrap_or((f64::NAN, f64::NAN));
+        let success = fit.iter().filter(|f| **f >= env.success.fitness_threshold).count() as f64 / fit.len() as f64;
+        let since = &mut self.since;
+        let finished = &since.finished_returns;
+        let shaped = (!finished.is_empty()).then(|| finished.iter().sum::<f64>() / finished.len() as f64);
+        since.finished_returns.clear();
+        let per_step = since.component_steps.max(1) as f64;
+        let components = self.component_names.iter().zip(&since.component_sums).map(|(n, s)| (n.clone(), s / per_step)).collect();
+        since.component_sums.iter_mut().for_each(|s| *s = 0.0);
+        since.component_steps = 0;
+        let point = EvalPoint {
+            steps,
+            fitness_mean: mean,
+            fitness_std: std,
+            success_rate: success,
+            shaped_return: shaped,
+            components,
+            wall_seconds: self.start.elapsed().as_secs_f64(),
+        };
+        if self.steps_to_threshold.is_none() && point.fitness_mean >= env.success.fitness_threshold {
+            self.steps_to_threshold = Some(steps);
+        }
+        (self.progress)(&point, steps);
+        point
+    }
+}
+
+/// True fitness of `episodes` deterministic episodes with seeds `seed`, `seed + 1`, ….
+pub fn evaluate(env: &'static EnvDescriptor, model: &ActorCritic, norm: &Normalizer, episodes: usize, seed: u64) -> Vec<f64> {
+    let (od, ad, qd) = (env.obs_dim(), env.action_dim(), env.quantity_dim());
+    let mut e: Box<dyn Env> = dycot_envs::instantiate(env);
+    let (mut obs, mut q, mut act) = (vec![0f32; od], vec![0f32; qd], vec![0f32; ad]);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..episodes)
+        .map(|k| {
+            e.reset(Some(seed.wrapping_add(k as u64)), &mut obs);
+            loop {
+                let mut x = obs.clone();
+                norm.obs(&mut x);
+                let acted = model.act(&DMatrix::from_column_slice(od, 1, &x), true, &mut rng);
+                model.env_action(acted.actions.as_slice(), &mut act);
+                let out = e.step(&act, &mut obs, &mut q);
+                if out.terminated || out.truncated {
+                    return e.fitness();
+                }
+            }
+        })
+        .collect()
+}
+
+/// True fitness of `episodes` episodes of a uniformly random policy with seeds `seed`, `seed + 1`, …
+/// (the baseline a trained policy must beat).
+pub fn evaluate_random(env: &'static EnvDescriptor, episodes: usize, seed: u64) -> Vec<f64> {
+    let (od, qd) = (env.obs_dim(), env.quantity_dim());
+    let mut e: Box<dyn Env> = dycot_envs::instantiate(env);
+    let (mut obs, mut q, mut act) = (vec![0f32; od], vec![0f32; qd], vec![0f32; env.action_dim()]);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xa11ce);
+    (0..episodes)
+        .map(|k| {
+            e.reset(Some(seed.wrapping_add(k as u64)), &mut obs);
+            loop {
+                env.action.sample(&mut rng, &mut act);
+                let out = e.step(&act, &mut obs, &mut q);
+                if out.terminated || out.truncated {
+                    return e.fitness();
+                }
+            }
+        })
+        .collect()
+}
