@@ -17,9 +17,13 @@
 //! iteration, repair only) and `human` (the env's built-in reward). Each stage has a
 //! structured mode ([`structured`]) for small models and the paper's free-form mode.
 
+mod answer;
+pub mod config;
+mod feedback;
 pub mod prompt;
 pub mod rundir;
 pub mod structured;
+mod worker;
 
 use crate::run::validate_candidates;
 pub use crate::run::{
@@ -27,182 +31,23 @@ pub use crate::run::{
 };
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use dycot_engine::{Compiler, Lang, RewardError, Sandbox, Snippet};
+use dycot_engine::{Compiler, Lang, Snippet};
 use dycot_envs::EnvDescriptor;
-use serde::{Deserialize, Serialize};
 
-use crate::check::{self, CheckOptions};
-use crate::controllers::{
-    kde_entropy, recorded_confidence, ModelSelector, SelectorConfig, Strategy, TemperatureConfig, TemperatureController,
-};
-use crate::llm::config::LlmConfig;
-use crate::llm::{Backend, Client, Request, Role, Transcript};
+use crate::controllers::{kde_entropy, recorded_confidence, ModelSelector, TemperatureController};
+use crate::llm::{Backend, Client, Role, Transcript};
 use crate::ppo::{self, PpoConfig, RewardSource, TrainJob};
+pub use answer::extract_code;
+pub use config::{ModeChoice, RunConfig, RunOptions, SearchConfig};
 pub use prompt::CodeJob;
-use prompt::{RepairInput, StagePrompts};
 use rundir::{read_json, RunDir};
 use structured::{Line, Plan};
-
-/// The configured mode: `auto` is structured on the embedded backend, free-form elsewhere.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "snake_case")]
-pub enum ModeChoice {
-    /// Structured for the embedded backend, free-form for servers.
-    Auto,
-    /// Always structured.
-    Structured,
-    /// Always free-form.
-    #[value(alias = "free_form")]
-    FreeForm,
-}
-
-/// Search settings (the `[search]` table of a run config).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct SearchConfig {
-    /// The method.
-    pub method: Method,
-    /// Iterations of the loop.
-    pub iterations: u32,
-    /// Candidates sampled per iteration (K).
-    pub candidates: u32,
-    /// PPO environment steps per candidate.
-    pub train_steps: u64,
-    /// Seed of sampling, selection and training.
-    pub seed: u64,
-    /// Repair attempts per failing candidate.
-    pub repair_attempts: u32,
-    /// Structured or free-form stages.
-    pub mode: ModeChoice,
-    /// A free-form candidate that still fails after its repairs is regenerated in structured mode.
-    pub fallback_structured: bool,
-    /// Switches the temperature controller off (ablation).
-    pub fixed_temperature: Option<f64>,
-    /// Switches model selection off: every stage uses this model (ablation).
-    pub fixed_model: Option<String>,
-    /// Eureka's sampling temperature.
-    pub eureka_temperature: f64,
-    /// Transitions of the random-policy smoke check.
-    pub smoke_transitions: usize,
-    /// Token budgets of the stages.
-    pub think_tokens: u32,
-    /// Token budget of one Code or Repair answer.
-    pub code_tokens: u32,
-    /// Token budget of an Analysis answer.
-    pub analysis_tokens: u32,
-    /// Concurrent trainings (default: the machine's parallelism).
-    pub train_threads: Option<usize>,
-    /// Model selection strategy.
-    pub strategy: Strategy,
-    /// Algorithm 2 settings.
-    pub temperature: TemperatureConfig,
-    /// Algorithm 1 settings.
-    pub selector: SelectorConfig,
-    /// Prompt template directory (default `prompts/`).
-    pub prompts: Option<PathBuf>,
-}
-
-impl Default for SearchConfig {
-    fn default() -> Self {
-        SearchConfig {
-            method: Method::Dycot,
-            iterations: 3,
-            candidates: 4,
-            train_steps: 20_000,
-            seed: 0,
-            repair_attempts: 2,
-            mode: ModeChoice::Auto,
-            fallback_structured: true,
-            fixed_temperature: None,
-            fixed_model: None,
-            eureka_temperature: 1.0,
-            smoke_transitions: 512,
-            think_tokens: 400,
-            code_tokens: 256,
-            analysis_tokens: 450,
-            train_threads: None,
-            strategy: Strategy::Performance,
-            temperature: TemperatureConfig::default(),
-            selector: SelectorConfig::default(),
-            prompts: None,
-        }
-    }
-}
-
-/// A whole run's configuration, as written to `config.toml`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct RunConfig {
-    /// Env id.
-    pub env: String,
-    /// The search.
-    pub search: SearchConfig,
-    /// PPO settings of every candidate's training (`total_timesteps` comes from `search.train_steps`).
-    pub ppo: PpoConfig,
-    /// LLM backend and pools.
-    pub llm: LlmConfig,
-}
-
-impl Default for RunConfig {
-    fn default() -> Self {
-        RunConfig {
-            env: "cartpole".into(),
-            search: SearchConfig::default(),
-            ppo: PpoConfig { eval_freq: 5_000, ..PpoConfig::default() },
-            llm: LlmConfig::default(),
-        }
-    }
-}
-
-impl RunConfig {
-    /// Reads a config from TOML; unknown keys are errors naming the key.
-    pub fn from_toml(text: &str) -> Result<Self> {
-        let c: RunConfig = toml::from_str(text).context("run config")?;
-        c.validate()?;
-        Ok(c)
-    }
-
-    /// Checks the values make sense.
-    pub fn validate(&self) -> Result<()> {
-        dycot_envs::descriptor(&self.env)
-            .with_context(|| format!("unknown env `{}` (known: {})", self.env, dycot_envs::ids().join(", ")))?;
-        let s = &self.search;
-        if s.iterations == 0 || s.candidates == 0 || s.train_steps == 0 {
-            bail!("search.iterations, search.candidates and search.train_steps must be at least 1");
-        }
-        if let Some(t) = s.fixed_temperature {
-            if !(t > 0.0 && t <= 2.0) {
-                bail!("search.fixed_temperature must lie in (0, 2], got {t}");
-            }
-        }
-        if !(s.eureka_temperature > 0.0 && s.eureka_temperature <= 2.0) {
-            bail!("search.eureka_temperature must lie in (0, 2], got {}", s.eureka_temperature);
-        }
-        s.temperature.validate().map_err(|e| anyhow::anyhow!("[search.temperature]: {e}"))?;
-        s.selector.validate().map_err(|e| anyhow::anyhow!("[search.selector]: {e}"))?;
-        self.ppo.validate().map_err(|e| anyhow::anyhow!("ppo: {e}"))?;
-        Ok(())
-    }
-}
-
-/// Options of one `dycot run`.
-#[derive(Debug, Clone)]
-pub struct RunOptions {
-    /// Run directory.
-    pub dir: PathBuf,
-    /// Continue the run in `dir` (its `config.toml` wins).
-    pub resume: bool,
-    /// Print progress to stderr.
-    pub verbose: bool,
-    /// With `resume`: the run's new number of iterations (at least those it has), which
-    /// continues a finished run.
-    pub iterations: Option<u32>,
-}
+use worker::{Ctx, Step};
 
 /// Fitness normalised per env: (f − random) / (threshold − random), clamped to [0, 1].
 pub fn normalise(d: &EnvDescriptor, random_fitness: f64, f: f64) -> f64 {
@@ -291,20 +136,6 @@ struct Search {
     dir: Arc<RunDir>,
 }
 
-/// What candidate tasks share.
-struct Ctx {
-    env: &'static EnvDescriptor,
-    client: Option<Client>,
-    compiler: Compiler,
-    sandbox: Sandbox,
-    prompts: PathBuf,
-    search: SearchConfig,
-    verbose: bool,
-    dir: Arc<RunDir>,
-    selector: Mutex<ModelSelector>,
-    repair_model: Mutex<Option<String>>,
-}
-
 /// Which stage's model goes in which pool.
 const STAGES: [(Stage, Role); 4] =
     [(Stage::Think, Role::Think), (Stage::Code, Role::Code), (Stage::Repair, Role::Repair), (Stage::Analysis, Role::Analysis)];
@@ -348,7 +179,7 @@ impl Search {
             }
         };
         let prompts = cfg.search.prompts.clone().unwrap_or_else(crate::prompts::default_dir);
-        let sandbox = check::default_sandbox().map_err(|e| anyhow::anyhow!("sandbox: {e}"))?;
+        let sandbox = crate::check::default_sandbox().map_err(|e| anyhow::anyhow!("sandbox: {e}"))?;
         let ctx = Arc::new(Ctx {
             env,
             client,
@@ -663,13 +494,9 @@ impl Search {
         }
         if method == Method::Eureka {
             if let Some(best) = prev.as_ref().and_then(|p| p.best_candidate()) {
-                reflection = reward_reflection(best, mode, self.env);
+                reflection = feedback::reward_reflection(best, mode, self.env);
             } else if let Some(p) = &prev {
-                reflection = format!(
-                    "All {} rewards of the previous iteration failed; the last error was: {}",
-                    p.candidates.len(),
-                    p.candidates.last().and_then(|c| c.attempts.last()).and_then(|a| a.error.clone()).unwrap_or_default()
-                );
+                reflection = feedback::all_failed(&p.candidates);
             }
         }
 
@@ -699,8 +526,11 @@ impl Search {
             };
             tasks.spawn(async move {
                 match seed {
-                    Some(c) => ctx.check_and_repair(c, &job).await,
-                    None => ctx.candidate(job).await,
+                    Some(c) => ctx.work(c, job, Step::Check { next_repair: 0 }).await,
+                    None => {
+                        let c = Candidate::new(job.k, job.j, Origin::Code, job.mode, &job.model, job.temperature);
+                        ctx.work(c, job, Step::Code).await
+                    }
                 }
             });
         }
@@ -883,305 +713,6 @@ impl Search {
         self.dir.event("analysis", serde_json::json!({"k": k, "model": model, "error": out.error, "improved": out.improved.is_some()}));
         out
     }
-}
-
-/// Why an answer is not a usable reward.
-struct Failure {
-    kind: String,
-    message: String,
-    context: String,
-}
-
-impl Ctx {
-    fn client(&self) -> &Client {
-        self.client.as_ref().expect("LLM methods have a client")
-    }
-
-    fn say(&self, msg: impl AsRef<str>) {
-        if self.verbose {
-            // Progress is best effort: a closed stderr (`dycot run 2>&1 | head`) must not
-            // panic a worker. Messages quote reward code's panics: no raw control characters.
-            use std::io::Write;
-            let _ = writeln!(std::io::stderr(), "{}", check::escape_controls(msg.as_ref(), true));
-        }
-    }
-
-    fn stage_prompts(&self) -> StagePrompts<'_> {
-        StagePrompts { dir: &self.prompts, env: self.env, search: &self.search }
-    }
-
-    /// Code request of candidate `job.j`.
-    fn code_request(&self, job: &CodeJob, mode: Mode) -> Result<Request, String> {
-        self.stage_prompts().code(job, mode).map_err(|e| e.to_string())
-    }
-
-    /// Reads an answer into a snippet (structured: parsed lines assembled by the host).
-    fn read_answer(&self, text: &str, mode: Mode, plan: Option<&Plan>, method: Method) -> Result<(String, Option<Vec<Line>>), Failure> {
-        match mode {
-            Mode::Structured => {
-                let names: Option<Vec<String>> =
-                    plan.filter(|_| method == Method::Dycot).map(|p| p.components.iter().map(|c| c.name.clone()).collect());
-                let lines = structured::parse_lines(text, self.env, names.as_deref()).map_err(|e| Failure {
-                    kind: "grammar".into(),
-                    message: e.to_string(),
-                    context: text.lines().take(6).collect::<Vec<_>>().join("\n"),
-                })?;
-                Ok((structured::assemble(&lines, plan.filter(|_| method == Method::Dycot)), Some(lines)))
-            }
-            Mode::FreeForm => extract_code(text).map(|c| (c, None)).ok_or_else(|| Failure {
-                kind: "no_code".into(),
-                message: "the answer has no ```rust code block with fn compute_reward".into(),
-                context: text.chars().take(300).collect(),
-            }),
-        }
-    }
-
-    /// Compiles and smoke-checks `source` in the sandbox.
-    async fn sandbox_check(self: &Arc<Self>, source: String) -> Result<(String, Vec<String>), Failure> {
-        let ctx = self.clone();
-        let src = source.clone();
-        let report = tokio::task::spawn_blocking(move || {
-            let snippet = Snippet { lang: Lang::Rust, source: src };
-            check::check(
-                &ctx.compiler,
-                &ctx.sandbox,
-                &snippet,
-                ctx.env,
-                CheckOptions { transitions: ctx.search.smoke_transitions, num_envs: 8, seed: ctx.search.seed },
-            )
-        })
-        .await
-        .map_err(|e| Failure { kind: "host".into(), message: e.to_string(), context: String::new() })?;
-        match (report.ok, report.error) {
-            (true, _) => Ok((report.wasm_hash.unwrap_or_default(), report.outputs.iter().skip(1).map(|o| o.name.clone()).collect())),
-            (false, Some(e)) => Err(failure_of(&e, &source)),
-            (false, None) => Err(Failure { kind: "check".into(), message: "the sandbox check failed".into(), context: String::new() }),
-        }
-    }
-
-    /// One fresh candidate: Code, then checks and repairs.
-    async fn candidate(self: Arc<Self>, job: CodeJob) -> Candidate {
-        let mut c = Candidate::new(job.k, job.j, Origin::Code, job.mode, &job.model, job.temperature);
-        let answer = match self.code_request(&job, job.mode) {
-            Ok(req) => self.client().complete(&req).await.map(|r| r.text).map_err(|e| e.to_string()),
-            Err(e) => Err(e),
-        };
-        match answer {
-            Ok(text) => {
-                let (source, lines) = match self.read_answer(&text, job.mode, job.plan.as_ref(), job.method) {
-                    Ok((s, l)) => (s, l),
-                    Err(f) => {
-                        c.attempts.push(Attempt::failed(Author::new(Stage::Code, &job.model), text, &f.kind, f.message));
-                        return self.repair_loop(c, &job).await;
-                    }
-                };
-                c.lines = lines;
-                c.attempts.push(Attempt::answered(Author::new(Stage::Code, &job.model), text, source));
-                self.check_and_repair(c, &job).await
-            }
-            Err(e) => {
-                c.attempts.push(Attempt::failed(Author::new(Stage::Code, &job.model), String::new(), "llm", e));
-                self.finish(c)
-            }
-        }
-    }
-
-    /// Checks the last attempt; on failure, repairs.
-    async fn check_and_repair(self: Arc<Self>, mut c: Candidate, job: &CodeJob) -> Candidate {
-        if self.check_last(&mut c).await {
-            self.finish(c)
-        } else {
-            self.repair_loop(c, job).await
-        }
-    }
-
-    /// Sandbox-checks the source of the candidate's last attempt: accepts it, or records the
-    /// failure (class, message, snippet line) on that attempt for the Repair prompt.
-    async fn check_last(self: &Arc<Self>, c: &mut Candidate) -> bool {
-        let source = c.attempts.last().map(|a| a.source.clone()).unwrap_or_default();
-        match self.sandbox_check(source.clone()).await {
-            Ok(module) => {
-                c.accept(source, module);
-                true
-            }
-            Err(f) => {
-                if let Some(a) = c.attempts.last_mut() {
-                    a.error_kind = Some(f.kind);
-                    a.error = Some(format!("{}\n{}", f.message, f.context).trim().to_string());
-                }
-                false
-            }
-        }
-    }
-
-    /// Up to `repair_attempts` Repair calls on the last failed attempt; then, for free-form
-    /// answers, one structured regeneration when allowed.
-    async fn repair_loop(self: Arc<Self>, mut c: Candidate, job: &CodeJob) -> Candidate {
-        let attempts = if job.method == Method::Eureka { 0 } else { self.search.repair_attempts };
-        for n in 0..attempts {
-            let last = c.attempts.last().expect("a failed attempt").clone();
-            let model = {
-                let mut slot = self.repair_model.lock().unwrap_or_else(|p| p.into_inner());
-                match slot.clone() {
-                    Some(m) => m,
-                    None => {
-                        let m = self
-                            .selector
-                            .lock()
-                            .unwrap_or_else(|p| p.into_inner())
-                            .select(Stage::Repair.as_str(), job.k)
-                            .unwrap_or_else(|_| job.model.clone());
-                        *slot = Some(m.clone());
-                        m
-                    }
-                }
-            };
-            self.say(format!(
-                "    candidate {}: {} -> repair {} with {model}",
-                c.index,
-                last.error_kind.clone().unwrap_or_default(),
-                n + 1
-            ));
-            self.dir.event("repair", serde_json::json!({"k": job.k, "candidate": c.index, "attempt": n + 1, "model": model, "error_kind": last.error_kind, "error": last.error}));
-            let mode = c.mode;
-            let faulty = match (&c.lines, mode) {
-                (Some(lines), Mode::Structured) if last.error_kind.as_deref() != Some("grammar") => structured::lines_text(lines),
-                _ if last.source.is_empty() => last.answer.clone(),
-                _ => last.source.clone(),
-            };
-            let (kind, error) = (last.error_kind.clone().unwrap_or_default(), last.error.clone().unwrap_or_default());
-            let input = RepairInput { error_kind: &kind, error: &error, faulty: &faulty, n };
-            let req = match self.stage_prompts().repair(job, c.index, mode, &model, &input) {
-                Ok(r) => r,
-                Err(e) => {
-                    c.attempts.push(Attempt::failed(Author::new(Stage::Repair, &model), String::new(), "prompt", e.to_string()));
-                    break;
-                }
-            };
-            let text = match self.client().complete(&req).await {
-                Ok(r) => r.text,
-                Err(e) => {
-                    c.attempts.push(Attempt::failed(Author::new(Stage::Repair, &model), String::new(), "llm", e.to_string()));
-                    continue;
-                }
-            };
-            match self.read_answer(&text, mode, job.plan.as_ref(), job.method) {
-                Err(f) => c.attempts.push(Attempt::failed(Author::new(Stage::Repair, &model), text, &f.kind, f.message)),
-                Ok((source, lines)) => {
-                    if lines.is_some() {
-                        c.lines = lines;
-                    }
-                    c.attempts.push(Attempt::answered(Author::new(Stage::Repair, &model), text, source));
-                    if self.check_last(&mut c).await {
-                        return self.finish(c);
-                    }
-                }
-            }
-        }
-        if c.mode == Mode::FreeForm && self.search.fallback_structured && job.method != Method::Eureka && c.origin == Origin::Code {
-            self.say(format!("    candidate {}: still failing after {attempts} repairs, regenerating in structured mode", c.index));
-            self.dir.event("fallback_structured", serde_json::json!({"k": job.k, "candidate": c.index}));
-            c.mode = Mode::Structured;
-            c.origin = Origin::Fallback;
-            let fallback = CodeJob { plan: None, method: Method::ZeroShot, ..job.clone() };
-            if let Ok(req) = self.code_request(&fallback, Mode::Structured) {
-                match self.client().complete(&req).await {
-                    Ok(r) => match self.read_answer(&r.text, Mode::Structured, None, Method::ZeroShot) {
-                        Ok((source, lines)) => {
-                            c.lines = lines;
-                            c.attempts.push(Attempt::answered(Author::new(Stage::Code, &job.model), r.text, source));
-                            self.check_last(&mut c).await;
-                        }
-                        Err(f) => c.attempts.push(Attempt::failed(Author::new(Stage::Code, &job.model), r.text, &f.kind, f.message)),
-                    },
-                    Err(e) => c.attempts.push(Attempt::failed(Author::new(Stage::Code, &job.model), String::new(), "llm", e.to_string())),
-                }
-            }
-        }
-        self.finish(c)
-    }
-
-    /// Writes the candidate's files and reports it.
-    fn finish(&self, c: Candidate) -> Candidate {
-        if let Ok(d) = self.dir.iter_dir(c.iteration) {
-            let src = c.snippet.clone().or_else(|| c.attempts.last().map(|a| a.source.clone())).unwrap_or_default();
-            let _ = self.dir.write_text(&d.join(format!("cand-{:02}.rs", c.index)), &src);
-            let _ = self.dir.write_json(&d.join(format!("cand-{:02}.json", c.index)), &c);
-        }
-        let verdict = if c.usable() {
-            format!("usable{} ({} components)", if c.repaired() { " after repair" } else { "" }, c.components.len())
-        } else {
-            format!("unusable: {}", c.attempts.last().and_then(|a| a.error.clone()).unwrap_or_default().lines().next().unwrap_or(""))
-        };
-        self.say(format!("    candidate {}: {verdict}", c.index));
-        self.dir.event("candidate", serde_json::json!({"k": c.iteration, "candidate": c.index, "usable": c.usable(), "repaired": c.repaired(), "attempts": c.attempts.len(), "wasm_hash": c.wasm_hash, "status": c.status().to_string()}));
-        c
-    }
-}
-
-/// The failure the Repair stage sees: class, message, the snippet line it points at.
-fn failure_of(e: &RewardError, source: &str) -> Failure {
-    let line_of = |l: u32| source.lines().nth(l.saturating_sub(1) as usize).map(|s| format!("line {l}: {}", s.trim())).unwrap_or_default();
-    let context = match e {
-        RewardError::Rejected { line, .. } => line_of(*line),
-        RewardError::Trap { line: Some(l), .. } => line_of(*l),
-        RewardError::Compile { diagnostics } => {
-            diagnostics.iter().filter(|d| d.level == "error").filter_map(|d| d.line).map(line_of).collect::<Vec<_>>().join("\n")
-        }
-        _ => String::new(),
-    };
-    Failure { kind: e.kind().into(), message: e.to_string(), context }
-}
-
-/// The Rust code block of a free-form answer (```rust, then any fenced block, then a bare
-/// answer that defines `compute_reward`).
-pub fn extract_code(text: &str) -> Option<String> {
-    let mut blocks = Vec::new();
-    let mut rest = text;
-    while let Some(start) = rest.find("```") {
-        let after = &rest[start + 3..];
-        let (lang, body) = after.split_once('\n').unwrap_or(("", after));
-        let Some(end) = body.find("```") else {
-            blocks.push((lang.trim().to_string(), body.to_string()));
-            break;
-        };
-        blocks.push((lang.trim().to_string(), body[..end].to_string()));
-        rest = &body[end + 3..];
-    }
-    let has_fn = |s: &str| s.contains("fn compute_reward");
-    blocks
-        .iter()
-        .find(|(l, b)| l == "rust" && has_fn(b))
-        .or_else(|| blocks.iter().find(|(_, b)| has_fn(b)))
-        .map(|(_, b)| b.trim().to_string() + "\n")
-        .or_else(|| has_fn(text).then(|| text.trim().to_string() + "\n"))
-}
-
-/// Eureka's reward reflection: the best reward, its component values at checkpoints, fitness.
-fn reward_reflection(best: &Candidate, mode: Mode, d: &EnvDescriptor) -> String {
-    let code = match (&best.lines, mode) {
-        (Some(lines), Mode::Structured) => structured::lines_text(lines),
-        _ => best.snippet.clone().unwrap_or_default(),
-    };
-    let t = best.train.as_ref();
-    let mut s = format!(
-        "We trained a policy on this reward:\n{code}\nand tracked the values of its components and the task fitness ({}) at checkpoints:\n",
-        d.fitness
-    );
-    if let Some(t) = t {
-        for name in &best.components {
-            let vals: Vec<String> = t
-                .curve
-                .iter()
-                .map(|p| p.components.iter().find(|(n, _)| n == name).map_or("-".into(), |(_, v)| format!("{v:.3}")))
-                .collect();
-            s.push_str(&format!("{name}: [{}]\n", vals.join(", ")));
-        }
-        let f: Vec<String> = t.curve.iter().map(|p| format!("{:.1}", p.fitness_mean)).collect();
-        s.push_str(&format!("fitness: [{}]\nsuccess rate: {:.0}%\n", f.join(", "), t.success_rate * 100.0));
-    }
-    s.push_str("Analyse this feedback and write an improved reward.");
-    s
 }
 
 #[cfg(test)]

@@ -1,0 +1,84 @@
+//! Reading an LLM's answer into reward code: the code block of a free-form answer, the
+//! formulas of a structured one, and why an answer (or the code it holds) is unusable, in the
+//! words the Repair stage reads.
+
+use dycot_engine::RewardError;
+use dycot_envs::EnvDescriptor;
+
+use super::structured::{self, Line, Plan};
+use super::{Method, Mode};
+
+/// Why an answer is not a usable reward.
+pub(super) struct Failure {
+    /// The failure class (a `RewardError` kind, `grammar`, `no_code`, ...).
+    pub kind: String,
+    /// What is wrong.
+    pub message: String,
+    /// Where: the snippet lines the failure points at, or the start of the answer.
+    pub context: String,
+}
+
+/// Reads an answer into a snippet (structured: parsed lines assembled by the host).
+pub(super) fn read_answer(
+    env: &EnvDescriptor,
+    text: &str,
+    mode: Mode,
+    plan: Option<&Plan>,
+    method: Method,
+) -> Result<(String, Option<Vec<Line>>), Failure> {
+    match mode {
+        Mode::Structured => {
+            let names: Option<Vec<String>> =
+                plan.filter(|_| method == Method::Dycot).map(|p| p.components.iter().map(|c| c.name.clone()).collect());
+            let lines = structured::parse_lines(text, env, names.as_deref()).map_err(|e| Failure {
+                kind: "grammar".into(),
+                message: e.to_string(),
+                context: text.lines().take(6).collect::<Vec<_>>().join("\n"),
+            })?;
+            Ok((structured::assemble(&lines, plan.filter(|_| method == Method::Dycot)), Some(lines)))
+        }
+        Mode::FreeForm => extract_code(text).map(|c| (c, None)).ok_or_else(|| Failure {
+            kind: "no_code".into(),
+            message: "the answer has no ```rust code block with fn compute_reward".into(),
+            context: text.chars().take(300).collect(),
+        }),
+    }
+}
+
+/// The failure the Repair stage sees: class, message, the snippet line it points at.
+pub(super) fn failure_of(e: &RewardError, source: &str) -> Failure {
+    let line_of = |l: u32| source.lines().nth(l.saturating_sub(1) as usize).map(|s| format!("line {l}: {}", s.trim())).unwrap_or_default();
+    let context = match e {
+        RewardError::Rejected { line, .. } => line_of(*line),
+        RewardError::Trap { line: Some(l), .. } => line_of(*l),
+        RewardError::Compile { diagnostics } => {
+            diagnostics.iter().filter(|d| d.level == "error").filter_map(|d| d.line).map(line_of).collect::<Vec<_>>().join("\n")
+        }
+        _ => String::new(),
+    };
+    Failure { kind: e.kind().into(), message: e.to_string(), context }
+}
+
+/// The Rust code block of a free-form answer (```rust, then any fenced block, then a bare
+/// answer that defines `compute_reward`).
+pub fn extract_code(text: &str) -> Option<String> {
+    let mut blocks = Vec::new();
+    let mut rest = text;
+    while let Some(start) = rest.find("```") {
+        let after = &rest[start + 3..];
+        let (lang, body) = after.split_once('\n').unwrap_or(("", after));
+        let Some(end) = body.find("```") else {
+            blocks.push((lang.trim().to_string(), body.to_string()));
+            break;
+        };
+        blocks.push((lang.trim().to_string(), body[..end].to_string()));
+        rest = &body[end + 3..];
+    }
+    let has_fn = |s: &str| s.contains("fn compute_reward");
+    blocks
+        .iter()
+        .find(|(l, b)| l == "rust" && has_fn(b))
+        .or_else(|| blocks.iter().find(|(_, b)| has_fn(b)))
+        .map(|(_, b)| b.trim().to_string() + "\n")
+        .or_else(|| has_fn(text).then(|| text.trim().to_string() + "\n"))
+}

@@ -1,0 +1,168 @@
+//! What a run is configured with: `run.toml`'s `[search]`, `[ppo]` and `[llm]` tables, and the
+//! options of one `dycot run`.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+
+use super::Method;
+use crate::controllers::{SelectorConfig, Strategy, TemperatureConfig};
+use crate::llm::config::LlmConfig;
+use crate::ppo::PpoConfig;
+
+/// The configured mode: `auto` is structured on the embedded backend, free-form elsewhere.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum ModeChoice {
+    /// Structured for the embedded backend, free-form for servers.
+    Auto,
+    /// Always structured.
+    Structured,
+    /// Always free-form.
+    #[value(alias = "free_form")]
+    FreeForm,
+}
+
+/// Search settings (the `[search]` table of a run config).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SearchConfig {
+    /// The method.
+    pub method: Method,
+    /// Iterations of the loop.
+    pub iterations: u32,
+    /// Candidates sampled per iteration (K).
+    pub candidates: u32,
+    /// PPO environment steps per candidate.
+    pub train_steps: u64,
+    /// Seed of sampling, selection and training.
+    pub seed: u64,
+    /// Repair attempts per failing candidate.
+    pub repair_attempts: u32,
+    /// Structured or free-form stages.
+    pub mode: ModeChoice,
+    /// A free-form candidate that still fails after its repairs is regenerated in structured mode.
+    pub fallback_structured: bool,
+    /// Switches the temperature controller off (ablation).
+    pub fixed_temperature: Option<f64>,
+    /// Switches model selection off: every stage uses this model (ablation).
+    pub fixed_model: Option<String>,
+    /// Eureka's sampling temperature.
+    pub eureka_temperature: f64,
+    /// Transitions of the random-policy smoke check.
+    pub smoke_transitions: usize,
+    /// Token budgets of the stages.
+    pub think_tokens: u32,
+    /// Token budget of one Code or Repair answer.
+    pub code_tokens: u32,
+    /// Token budget of an Analysis answer.
+    pub analysis_tokens: u32,
+    /// Concurrent trainings (default: the machine's parallelism).
+    pub train_threads: Option<usize>,
+    /// Model selection strategy.
+    pub strategy: Strategy,
+    /// Algorithm 2 settings.
+    pub temperature: TemperatureConfig,
+    /// Algorithm 1 settings.
+    pub selector: SelectorConfig,
+    /// Prompt template directory (default `prompts/`).
+    pub prompts: Option<PathBuf>,
+}
+
+impl Default for SearchConfig {
+    fn default() -> Self {
+        SearchConfig {
+            method: Method::Dycot,
+            iterations: 3,
+            candidates: 4,
+            train_steps: 20_000,
+            seed: 0,
+            repair_attempts: 2,
+            mode: ModeChoice::Auto,
+            fallback_structured: true,
+            fixed_temperature: None,
+            fixed_model: None,
+            eureka_temperature: 1.0,
+            smoke_transitions: 512,
+            think_tokens: 400,
+            code_tokens: 256,
+            analysis_tokens: 450,
+            train_threads: None,
+            strategy: Strategy::Performance,
+            temperature: TemperatureConfig::default(),
+            selector: SelectorConfig::default(),
+            prompts: None,
+        }
+    }
+}
+
+/// A whole run's configuration, as written to `config.toml`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
+    /// Env id.
+    pub env: String,
+    /// The search.
+    pub search: SearchConfig,
+    /// PPO settings of every candidate's training (`total_timesteps` comes from `search.train_steps`).
+    pub ppo: PpoConfig,
+    /// LLM backend and pools.
+    pub llm: LlmConfig,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        RunConfig {
+            env: "cartpole".into(),
+            search: SearchConfig::default(),
+            ppo: PpoConfig { eval_freq: 5_000, ..PpoConfig::default() },
+            llm: LlmConfig::default(),
+        }
+    }
+}
+
+impl RunConfig {
+    /// Reads a config from TOML; unknown keys are errors naming the key.
+    pub fn from_toml(text: &str) -> Result<Self> {
+        let c: RunConfig = toml::from_str(text).context("run config")?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// Checks the values make sense.
+    pub fn validate(&self) -> Result<()> {
+        dycot_envs::descriptor(&self.env)
+            .with_context(|| format!("unknown env `{}` (known: {})", self.env, dycot_envs::ids().join(", ")))?;
+        let s = &self.search;
+        if s.iterations == 0 || s.candidates == 0 || s.train_steps == 0 {
+            bail!("search.iterations, search.candidates and search.train_steps must be at least 1");
+        }
+        if let Some(t) = s.fixed_temperature {
+            if !(t > 0.0 && t <= 2.0) {
+                bail!("search.fixed_temperature must lie in (0, 2], got {t}");
+            }
+        }
+        if !(s.eureka_temperature > 0.0 && s.eureka_temperature <= 2.0) {
+            bail!("search.eureka_temperature must lie in (0, 2], got {}", s.eureka_temperature);
+        }
+        s.temperature.validate().map_err(|e| anyhow::anyhow!("[search.temperature]: {e}"))?;
+        s.selector.validate().map_err(|e| anyhow::anyhow!("[search.selector]: {e}"))?;
+        self.ppo.validate().map_err(|e| anyhow::anyhow!("ppo: {e}"))?;
+        Ok(())
+    }
+}
+
+/// Options of one `dycot run`.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// Run directory.
+    pub dir: PathBuf,
+    /// Continue the run in `dir` (its `config.toml` wins).
+    pub resume: bool,
+    /// Print progress to stderr.
+    pub verbose: bool,
+    /// With `resume`: the run's new number of iterations (at least those it has), which
+    /// continues a finished run.
+    pub iterations: Option<u32>,
+}

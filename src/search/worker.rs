@@ -1,0 +1,269 @@
+//! The candidate worker: one candidate from its Code answer (or the Analysis's improved
+//! reward) through sandbox checks and Repair to a usable reward or a recorded failure, as one
+//! state machine ([`Step`]). Candidates of an iteration run as concurrent tasks sharing a
+//! [`Ctx`].
+
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+
+use dycot_engine::{Compiler, Lang, Sandbox, Snippet};
+use dycot_envs::EnvDescriptor;
+
+use super::answer::{failure_of, read_answer, Failure};
+use super::config::SearchConfig;
+use super::prompt::{CodeJob, RepairInput, StagePrompts};
+use super::rundir::RunDir;
+use super::{structured, Attempt, Author, Candidate, Method, Mode, Origin, Stage};
+use crate::check::{self, CheckOptions};
+use crate::controllers::ModelSelector;
+use crate::llm::{Client, Request};
+
+/// What candidate tasks share.
+pub(super) struct Ctx {
+    pub env: &'static EnvDescriptor,
+    pub client: Option<Client>,
+    pub compiler: Compiler,
+    pub sandbox: Sandbox,
+    pub prompts: PathBuf,
+    pub search: SearchConfig,
+    pub verbose: bool,
+    pub dir: Arc<RunDir>,
+    pub selector: Mutex<ModelSelector>,
+    /// The Repair model of this iteration, chosen at its first repair.
+    pub repair_model: Mutex<Option<String>>,
+}
+
+/// Where a candidate's worker stands: the stage about to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Step {
+    /// Ask the Code model (a fresh candidate).
+    Code,
+    /// Compile and smoke-check the last attempt; on failure, Repair call `next_repair`.
+    Check {
+        /// The Repair call that follows a failure.
+        next_repair: u32,
+    },
+    /// Repair call `n` (from 0) on the last failed attempt.
+    Repair {
+        /// Which call.
+        n: u32,
+    },
+    /// Repairs used up: one structured regeneration of a free-form candidate, where allowed.
+    Fallback,
+    /// Write the candidate's files and report it.
+    Done,
+}
+
+impl Ctx {
+    pub(super) fn client(&self) -> &Client {
+        self.client.as_ref().expect("LLM methods have a client")
+    }
+
+    pub(super) fn say(&self, msg: impl AsRef<str>) {
+        if self.verbose {
+            // Progress is best effort: a closed stderr (`dycot run 2>&1 | head`) must not
+            // panic a worker. Messages quote reward code's panics: no raw control characters.
+            use std::io::Write;
+            let _ = writeln!(std::io::stderr(), "{}", check::escape_controls(msg.as_ref(), true));
+        }
+    }
+
+    pub(super) fn stage_prompts(&self) -> StagePrompts<'_> {
+        StagePrompts { dir: &self.prompts, env: self.env, search: &self.search }
+    }
+
+    /// Code request of candidate `job.j`.
+    fn code_request(&self, job: &CodeJob, mode: Mode) -> Result<Request, String> {
+        self.stage_prompts().code(job, mode).map_err(|e| e.to_string())
+    }
+
+    /// Compiles and smoke-checks `source` in the sandbox.
+    async fn sandbox_check(self: &Arc<Self>, source: String) -> Result<(String, Vec<String>), Failure> {
+        let ctx = self.clone();
+        let src = source.clone();
+        let report = tokio::task::spawn_blocking(move || {
+            let snippet = Snippet { lang: Lang::Rust, source: src };
+            check::check(
+                &ctx.compiler,
+                &ctx.sandbox,
+                &snippet,
+                ctx.env,
+                CheckOptions { transitions: ctx.search.smoke_transitions, num_envs: 8, seed: ctx.search.seed },
+            )
+        })
+        .await
+        .map_err(|e| Failure { kind: "host".into(), message: e.to_string(), context: String::new() })?;
+        match (report.ok, report.error) {
+            (true, _) => Ok((report.wasm_hash.unwrap_or_default(), report.outputs.iter().skip(1).map(|o| o.name.clone()).collect())),
+            (false, Some(e)) => Err(failure_of(&e, &source)),
+            (false, None) => Err(Failure { kind: "check".into(), message: "the sandbox check failed".into(), context: String::new() }),
+        }
+    }
+
+    /// Runs candidate `c` from `step` to the end. A fresh candidate starts at [`Step::Code`],
+    /// the Analysis's improved reward at [`Step::Check`].
+    pub(super) async fn work(self: Arc<Self>, mut c: Candidate, job: CodeJob, mut step: Step) -> Candidate {
+        let repairs = if job.method == Method::Eureka { 0 } else { self.search.repair_attempts };
+        loop {
+            step = match step {
+                Step::Code => self.code(&mut c, &job).await,
+                Step::Check { .. } if self.check_last(&mut c).await => Step::Done,
+                Step::Check { next_repair } => Step::Repair { n: next_repair },
+                Step::Repair { n } if n >= repairs => Step::Fallback,
+                Step::Repair { n } => self.repair(&mut c, &job, n).await,
+                Step::Fallback => {
+                    self.fallback(&mut c, &job).await;
+                    Step::Done
+                }
+                Step::Done => return self.finish(c),
+            };
+        }
+    }
+
+    /// The Code stage: one answer, read into a snippet.
+    async fn code(&self, c: &mut Candidate, job: &CodeJob) -> Step {
+        let by = Author::new(Stage::Code, &job.model);
+        let answer = match self.code_request(job, job.mode) {
+            Ok(req) => self.client().complete(&req).await.map(|r| r.text).map_err(|e| e.to_string()),
+            Err(e) => Err(e),
+        };
+        let text = match answer {
+            Ok(text) => text,
+            Err(e) => {
+                c.attempts.push(Attempt::failed(by, String::new(), "llm", e));
+                return Step::Done;
+            }
+        };
+        match read_answer(self.env, &text, job.mode, job.plan.as_ref(), job.method) {
+            Ok((source, lines)) => {
+                c.lines = lines;
+                c.attempts.push(Attempt::answered(by, text, source));
+                Step::Check { next_repair: 0 }
+            }
+            Err(f) => {
+                c.attempts.push(Attempt::failed(by, text, &f.kind, f.message));
+                Step::Repair { n: 0 }
+            }
+        }
+    }
+
+    /// This iteration's Repair model: selected at the first repair, then kept.
+    fn repair_model(&self, job: &CodeJob) -> String {
+        let mut slot = self.repair_model.lock().unwrap_or_else(|p| p.into_inner());
+        slot.get_or_insert_with(|| {
+            self.selector
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .select(Stage::Repair.as_str(), job.k)
+                .unwrap_or_else(|_| job.model.clone())
+        })
+        .clone()
+    }
+
+    /// Repair call `n` on the last failed attempt: the faulty code and its typed diagnostic.
+    async fn repair(&self, c: &mut Candidate, job: &CodeJob, n: u32) -> Step {
+        let last = c.attempts.last().expect("a failed attempt").clone();
+        let model = self.repair_model(job);
+        let by = Author::new(Stage::Repair, &model);
+        self.say(format!("    candidate {}: {} -> repair {} with {model}", c.index, last.error_kind.clone().unwrap_or_default(), n + 1));
+        self.dir.event("repair", serde_json::json!({"k": job.k, "candidate": c.index, "attempt": n + 1, "model": model, "error_kind": last.error_kind, "error": last.error}));
+        let mode = c.mode;
+        let faulty = match (&c.lines, mode) {
+            (Some(lines), Mode::Structured) if last.error_kind.as_deref() != Some("grammar") => structured::lines_text(lines),
+            _ if last.source.is_empty() => last.answer.clone(),
+            _ => last.source.clone(),
+        };
+        let (kind, error) = (last.error_kind.clone().unwrap_or_default(), last.error.clone().unwrap_or_default());
+        let input = RepairInput { error_kind: &kind, error: &error, faulty: &faulty, n };
+        let req = match self.stage_prompts().repair(job, c.index, mode, &model, &input) {
+            Ok(r) => r,
+            Err(e) => {
+                c.attempts.push(Attempt::failed(by, String::new(), "prompt", e.to_string()));
+                return Step::Fallback;
+            }
+        };
+        let text = match self.client().complete(&req).await {
+            Ok(r) => r.text,
+            Err(e) => {
+                c.attempts.push(Attempt::failed(by, String::new(), "llm", e.to_string()));
+                return Step::Repair { n: n + 1 };
+            }
+        };
+        match read_answer(self.env, &text, mode, job.plan.as_ref(), job.method) {
+            Err(f) => {
+                c.attempts.push(Attempt::failed(by, text, &f.kind, f.message));
+                Step::Repair { n: n + 1 }
+            }
+            Ok((source, lines)) => {
+                if lines.is_some() {
+                    c.lines = lines;
+                }
+                c.attempts.push(Attempt::answered(by, text, source));
+                Step::Check { next_repair: n + 1 }
+            }
+        }
+    }
+
+    /// A free-form Code candidate that repairs could not fix is asked for once more in
+    /// structured mode (when `fallback_structured` allows it).
+    async fn fallback(self: &Arc<Self>, c: &mut Candidate, job: &CodeJob) {
+        if !(c.mode == Mode::FreeForm && self.search.fallback_structured && job.method != Method::Eureka && c.origin == Origin::Code) {
+            return;
+        }
+        let repairs = self.search.repair_attempts;
+        self.say(format!("    candidate {}: still failing after {repairs} repairs, regenerating in structured mode", c.index));
+        self.dir.event("fallback_structured", serde_json::json!({"k": job.k, "candidate": c.index}));
+        c.mode = Mode::Structured;
+        c.origin = Origin::Fallback;
+        let fallback = CodeJob { plan: None, method: Method::ZeroShot, ..job.clone() };
+        let Ok(req) = self.code_request(&fallback, Mode::Structured) else { return };
+        let by = Author::new(Stage::Code, &job.model);
+        match self.client().complete(&req).await {
+            Ok(r) => match read_answer(self.env, &r.text, Mode::Structured, None, Method::ZeroShot) {
+                Ok((source, lines)) => {
+                    c.lines = lines;
+                    c.attempts.push(Attempt::answered(by, r.text, source));
+                    self.check_last(c).await;
+                }
+                Err(f) => c.attempts.push(Attempt::failed(by, r.text, &f.kind, f.message)),
+            },
+            Err(e) => c.attempts.push(Attempt::failed(by, String::new(), "llm", e.to_string())),
+        }
+    }
+
+    /// Sandbox-checks the source of the candidate's last attempt: accepts it, or records the
+    /// failure (class, message, snippet line) on that attempt for the Repair prompt.
+    async fn check_last(self: &Arc<Self>, c: &mut Candidate) -> bool {
+        let source = c.attempts.last().map(|a| a.source.clone()).unwrap_or_default();
+        match self.sandbox_check(source.clone()).await {
+            Ok(module) => {
+                c.accept(source, module);
+                true
+            }
+            Err(f) => {
+                if let Some(a) = c.attempts.last_mut() {
+                    a.error_kind = Some(f.kind);
+                    a.error = Some(format!("{}\n{}", f.message, f.context).trim().to_string());
+                }
+                false
+            }
+        }
+    }
+
+    /// Writes the candidate's files and reports it.
+    fn finish(&self, c: Candidate) -> Candidate {
+        if let Ok(d) = self.dir.iter_dir(c.iteration) {
+            let src = c.snippet.clone().or_else(|| c.attempts.last().map(|a| a.source.clone())).unwrap_or_default();
+            let _ = self.dir.write_text(&d.join(format!("cand-{:02}.rs", c.index)), &src);
+            let _ = self.dir.write_json(&d.join(format!("cand-{:02}.json", c.index)), &c);
+        }
+        let verdict = if c.usable() {
+            format!("usable{} ({} components)", if c.repaired() { " after repair" } else { "" }, c.components.len())
+        } else {
+            format!("unusable: {}", c.attempts.last().and_then(|a| a.error.clone()).unwrap_or_default().lines().next().unwrap_or(""))
+        };
+        self.say(format!("    candidate {}: {verdict}", c.index));
+        self.dir.event("candidate", serde_json::json!({"k": c.iteration, "candidate": c.index, "usable": c.usable(), "repaired": c.repaired(), "attempts": c.attempts.len(), "wasm_hash": c.wasm_hash, "status": c.status().to_string()}));
+        c
+    }
+}
