@@ -477,7 +477,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Report { dir, out } => {
             let (cfg, state) = dycot::report::load(&dir)?;
             let out = out.unwrap_or_else(|| dir.join("report.html"));
-            std::fs::write(&out, dycot::report::html(&state, &cfg)).with_context(|| format!("writing {}", out.display()))?;
+            std::fs::write(&out, dycot::report::html(&state, &cfg, dycot::report::episode_gif(&dir).as_deref()))
+                .with_context(|| format!("writing {}", out.display()))?;
             println!("{}", out.display());
             Ok(ExitCode::SUCCESS)
         }

@@ -211,8 +211,20 @@ fn iteration_section(it: &Iteration) -> String {
     s
 }
 
-/// The HTML report of a run.
-pub fn html(state: &State, cfg: &RunConfig) -> String {
+/// Largest episode GIF a report embeds.
+pub const MAX_EPISODE_GIF_BYTES: u64 = 16 << 20;
+
+/// The run's `best/episode.gif` (written when a best candidate's policy is known), if it is
+/// there and not over [`MAX_EPISODE_GIF_BYTES`].
+pub fn episode_gif(dir: &Path) -> Option<Vec<u8>> {
+    let path = dir.join("best").join("episode.gif");
+    let meta = std::fs::symlink_metadata(&path).ok()?;
+    (meta.is_file() && meta.len() <= MAX_EPISODE_GIF_BYTES).then(|| std::fs::read(&path).ok()).flatten().filter(|b| b.starts_with(b"GIF8"))
+}
+
+/// The HTML report of a run; `episode_gif` (see [`episode_gif`]) is embedded with the best
+/// reward.
+pub fn html(state: &State, cfg: &RunConfig, episode_gif: Option<&[u8]>) -> String {
     let its = &state.iterations;
     let x = |it: &Iteration| f64::from(it.k);
     let best: Vec<(f64, f64)> = its.iter().filter_map(|it| it.best_candidate().and_then(|c| c.fitness()).map(|f| (x(it), f))).collect();
@@ -325,6 +337,14 @@ pub fn html(state: &State, cfg: &RunConfig) -> String {
                 "environment steps",
                 &[Series { name: "fitness", color: "#1f77b4", points: f }],
             ));
+        }
+        if let Some(gif) = episode_gif {
+            use base64::Engine as _;
+            let _ = write!(
+                s,
+                "<h3>An episode of the best candidate's policy</h3><img alt=\"episode of the best policy\" src=\"data:image/gif;base64,{}\">",
+                base64::engine::general_purpose::STANDARD.encode(gif)
+            );
         }
     }
     s.push_str("</body></html>\n");

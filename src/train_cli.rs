@@ -280,6 +280,16 @@ pub fn render_episode(
     (frames, e.fitness())
 }
 
+/// The frame size episodes of `env` are drawn at: wide for the side views, square for the
+/// top views.
+pub fn frame_size(env: &EnvDescriptor) -> (u32, u32) {
+    match env.id.as_str() {
+        "cartpole" => (480, 240),
+        "bipedal_walker" => (480, 320),
+        _ => (360, 360),
+    }
+}
+
 /// Runs `dycot render` (and `eval --render`): writes the GIF and, with `frames_dir`, every
 /// frame as PNG.
 pub fn render(env_id: Option<&str>, policy_path: Option<&Path>, seed: u64, out: &Path, frames_dir: Option<&Path>) -> Result<()> {
@@ -294,12 +304,7 @@ pub fn render(env_id: Option<&str>, policy_path: Option<&Path>, seed: u64, out: 
         (None, None) => bail!("pass --env or --policy"),
     };
     let env = dycot_envs::descriptor(&id).with_context(|| format!("unknown env `{id}` (known: {})", dycot_envs::ids().join(", ")))?;
-    let size = match env.id.as_str() {
-        "cartpole" => (480, 240),
-        "bipedal_walker" => (480, 320),
-        _ => (360, 360),
-    };
-    let (frames, fitness) = render_episode(env, policy.as_ref(), seed, 200, size);
+    let (frames, fitness) = render_episode(env, policy.as_ref(), seed, 200, frame_size(env));
     if let Some(dir) = frames_dir {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         for (i, f) in frames.iter().enumerate() {

@@ -136,6 +136,14 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
             || html.contains("Iteration 1: every trained candidate's fitness")
     );
     assert!(html.contains("upright works; centering matters less"), "analysis reasoning");
+    // The best candidate's policy is kept, and one of its episodes is embedded in the report.
+    let best: Value = serde_json::from_str(&std::fs::read_to_string(out.join("best/summary.json")).unwrap()).unwrap();
+    let trained = format!("iter-{:02}/policy-{:02}.safetensors", best["iteration"].as_u64().unwrap(), best["candidate"].as_u64().unwrap());
+    assert!(out.join(&trained).is_file(), "{trained}");
+    dycot::ppo::checkpoint::load(&out.join("best/policy.safetensors")).expect("the best policy loads");
+    let gif = std::fs::read(out.join("best/episode.gif")).unwrap();
+    assert!(gif.starts_with(b"GIF89a"));
+    assert!(html.contains("data:image/gif;base64,R0lGODlh"), "the episode GIF is embedded");
     let transcript_lines = std::fs::read_to_string(out.join("transcript.jsonl")).unwrap().lines().count();
     assert_eq!(transcript_lines, script.len());
 

@@ -249,7 +249,7 @@ impl Search {
         self.state.finished = true;
         self.persist()?;
         self.dir.event("run_end", serde_json::json!({"best_fitness": self.state.best().and_then(|c| c.fitness())}));
-        let html = crate::report::html(&self.state, &self.cfg);
+        let html = crate::report::html(&self.state, &self.cfg, crate::report::episode_gif(self.dir.root()).as_deref());
         self.dir.write_text(&self.dir.root().join("report.html"), &html)?;
         self.say(format!("report: {}", self.dir.root().join("report.html").display()));
         Ok(())
@@ -447,9 +447,31 @@ impl Search {
             if let Some(src) = &b.snippet {
                 self.dir.write_text(&bdir.join("reward.rs"), src)?;
             }
-            self.dir.write_json(&bdir.join("summary.json"), &serde_json::json!({"iteration": b.iteration, "candidate": b.index, "fitness": b.fitness(), "model": b.model, "components": b.components}))?;
+            let summary = serde_json::json!({"iteration": b.iteration, "candidate": b.index, "fitness": b.fitness(), "model": b.model, "components": b.components});
+            let unchanged = read_json::<serde_json::Value>(&bdir.join("summary.json")).ok().flatten().is_some_and(|v| v == summary);
+            self.dir.write_json(&bdir.join("summary.json"), &summary)?;
+            if !unchanged || !bdir.join("episode.gif").is_file() {
+                self.record_best_episode(&b, &bdir);
+            }
         }
         Ok(())
+    }
+
+    /// Copies the best candidate's policy to `best/policy.safetensors` and renders one of its
+    /// episodes to `best/episode.gif` (the report embeds it). Best effort: a run without them
+    /// is complete.
+    fn record_best_episode(&self, b: &Candidate, bdir: &Path) {
+        let policy = self.dir.root().join(format!("iter-{:02}", b.iteration)).join(format!("policy-{:02}.safetensors", b.index));
+        let Ok(trained) = ppo::checkpoint::load(&policy) else { return };
+        if std::fs::copy(&policy, bdir.join("policy.safetensors")).is_err() {
+            return;
+        }
+        let (frames, _) =
+            crate::train_cli::render_episode(self.env, Some(&trained), self.cfg.ppo.eval_seed, 80, crate::train_cli::frame_size(self.env));
+        let tmp = bdir.join("episode.gif.part");
+        if dycot_envs::render::save_gif(&frames, 4, &tmp).is_ok() {
+            let _ = std::fs::rename(&tmp, bdir.join("episode.gif"));
+        }
     }
 
     /// Steps 1–4: plan, sample K candidates, check and repair them.
@@ -623,7 +645,11 @@ impl Search {
         for ((i, path), r) in slots.into_iter().zip(results) {
             let c = &mut cands[i];
             let outcome = match r {
-                Ok((report, _policy)) => {
+                Ok((report, policy)) => {
+                    let policy_path = idir.join(format!("policy-{:02}.safetensors", c.index));
+                    if let Err(e) = ppo::checkpoint::save(&policy, &policy_path) {
+                        self.say(format!("    candidate {}: policy not saved: {e}", c.index));
+                    }
                     let last = report.curve.last();
                     let fitness = last.map_or(self.state.random_fitness, |p| p.fitness_mean);
                     TrainOutcome {

@@ -13,15 +13,35 @@ use super::{Candidate, Iteration, Method, Mode, SearchConfig, TrainOutcome};
 use crate::llm::{Message, Request, Role, Tag};
 use crate::prompts::{self, PromptError, Template};
 
-/// Seed offsets within iteration k's block of [`SEEDS_PER_ITERATION`] seeds: Code sample j uses
-/// `j`, its n-th repair `j + REPAIR_SEEDS * n`, Think and Analysis the last two.
-pub const SEEDS_PER_ITERATION: u64 = 1000;
-const REPAIR_SEEDS: u64 = 100;
-const THINK_SEED: u64 = 0;
-const ANALYSIS_SEED: u64 = SEEDS_PER_ITERATION - 1;
+/// The sampling-seed streams of a search: every stage call draws its seed from its own
+/// stream, keyed by iteration `k`, candidate `j` and repair `n`, so no two calls of a run share
+/// a seed however many candidates, repairs or iterations it has.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SeedStream {
+    /// Think of iteration `k`.
+    Think,
+    /// Code sample `j` of iteration `k`.
+    Code,
+    /// Repair `n` of candidate `j` of iteration `k`.
+    Repair,
+    /// Analysis of iteration `k`.
+    Analysis,
+}
 
-fn seed(cfg: &SearchConfig, k: u32, offset: u64) -> Option<u64> {
-    Some(cfg.seed.wrapping_add(u64::from(k) * SEEDS_PER_ITERATION + offset))
+/// The seed of `stream`'s call `(k, j, n)` in a search seeded with `base`: SplitMix64 over
+/// the key, so distinct keys give unrelated seeds.
+pub fn stream_seed(base: u64, stream: SeedStream, k: u32, j: u32, n: u32) -> u64 {
+    fn splitmix(mut z: u64) -> u64 {
+        z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+    [stream as u64 + 1, u64::from(k), u64::from(j), u64::from(n)].into_iter().fold(splitmix(base), |h, part| splitmix(h ^ part))
+}
+
+fn seed(cfg: &SearchConfig, stream: SeedStream, k: u32, j: u32, n: u32) -> Option<u64> {
+    Some(stream_seed(cfg.seed, stream, k, j, n))
 }
 
 /// Longest diagnostic text (characters) a Repair prompt quotes; the rest is cut with a note
@@ -98,7 +118,7 @@ impl StagePrompts<'_> {
         let prompt = self.render("dycot", role, &prompts::env_values(self.env))?;
         let mut req = Request::new(Role::Think, model, vec![Message::user(prompt)]);
         req.temperature = temperature as f32;
-        req.seed = seed(self.search, k, THINK_SEED);
+        req.seed = seed(self.search, SeedStream::Think, k, 0, 0);
         req.max_tokens = self.search.think_tokens;
         req.tag = Tag { stage: "think".into(), iteration: Some(k), candidate: None };
         if mode == Mode::Structured {
@@ -139,7 +159,7 @@ impl StagePrompts<'_> {
         values.insert("REFLECTION", job.reflection.clone());
         let mut req = Request::new(Role::Code, &job.model, vec![Message::user(self.render(method, role, &values)?)]);
         req.temperature = job.temperature as f32;
-        req.seed = seed(self.search, job.k, u64::from(job.j));
+        req.seed = seed(self.search, SeedStream::Code, job.k, job.j, 0);
         req.max_tokens = self.search.code_tokens;
         req.tag = Tag { stage: "code".into(), iteration: Some(job.k), candidate: Some(job.j) };
         if mode == Mode::Structured {
@@ -162,7 +182,7 @@ impl StagePrompts<'_> {
         let role = if mode == Mode::Structured { "repair_structured" } else { "repair" };
         let mut req = Request::new(Role::Repair, model, vec![Message::user(self.render("dycot", role, &values)?)]);
         req.temperature = job.temperature as f32;
-        req.seed = seed(self.search, job.k, u64::from(index) + REPAIR_SEEDS * u64::from(input.n + 1));
+        req.seed = seed(self.search, SeedStream::Repair, job.k, index, input.n);
         req.max_tokens = self.search.code_tokens * 2;
         req.tag = Tag { stage: "repair".into(), iteration: Some(job.k), candidate: Some(index) };
         if mode == Mode::Structured {
@@ -185,7 +205,7 @@ impl StagePrompts<'_> {
         let role = if mode == Mode::Structured { "analysis_structured" } else { "analysis" };
         let mut req = Request::new(Role::Analysis, model, vec![Message::user(self.render("dycot", role, &values)?)]);
         req.temperature = it.temperature as f32;
-        req.seed = seed(self.search, it.k, ANALYSIS_SEED);
+        req.seed = seed(self.search, SeedStream::Analysis, it.k, 0, 0);
         req.max_tokens = self.search.analysis_tokens;
         req.tag = Tag { stage: "analysis".into(), iteration: Some(it.k), candidate: None };
         if mode == Mode::Structured {
@@ -280,5 +300,21 @@ mod tests {
         assert_eq!(s.len(), MAX_CHECKPOINTS);
         assert_eq!((s[0], *s.last().unwrap()), (0, 19));
         assert!(s.windows(2).all(|w| w[0] < w[1]), "{s:?}");
+    }
+
+    #[test]
+    fn no_two_stage_calls_share_a_seed_even_with_many_candidates() {
+        let mut seen = std::collections::HashSet::new();
+        for k in 0..20 {
+            assert!(seen.insert(stream_seed(7, SeedStream::Think, k, 0, 0)));
+            assert!(seen.insert(stream_seed(7, SeedStream::Analysis, k, 0, 0)));
+            for j in 0..1000 {
+                assert!(seen.insert(stream_seed(7, SeedStream::Code, k, j, 0)), "k {k} j {j}");
+                for n in 0..3 {
+                    assert!(seen.insert(stream_seed(7, SeedStream::Repair, k, j, n)), "k {k} j {j} n {n}");
+                }
+            }
+        }
+        assert_ne!(stream_seed(7, SeedStream::Code, 0, 0, 0), stream_seed(8, SeedStream::Code, 0, 0, 0));
     }
 }
