@@ -227,10 +227,49 @@ pub struct TrainOutcome {
     pub wall_seconds: f64,
     /// The learning curve.
     pub curve: Vec<EvalPoint>,
-    /// A reward failure that stopped training: (step, kind, message).
-    pub error: Option<(u64, String, String)>,
+    /// A reward failure that stopped training.
+    pub error: Option<TrainError>,
     /// Fitness normalised per env: 0 = random policy, 1 = the success threshold.
     pub score: f64,
+}
+
+/// Why a candidate's training stopped early.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct TrainError {
+    /// Environment steps trained when it happened (0: training could not start).
+    pub step: u64,
+    /// The failure class: a reward error's kind (`trap`, `invalid_output`, …) or `training`.
+    pub kind: String,
+    /// What happened.
+    pub message: String,
+}
+
+impl<'de> Deserialize<'de> for TrainError {
+    /// Reads `{"step", "kind", "message"}`, and the `[step, kind, message]` of older runs.
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct Named {
+            step: u64,
+            kind: String,
+            message: String,
+        }
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Form {
+            Named(Named),
+            Positional(u64, String, String),
+        }
+        Ok(match Form::deserialize(d)? {
+            Form::Named(Named { step, kind, message }) | Form::Positional(step, kind, message) => TrainError { step, kind, message },
+        })
+    }
+}
+
+impl std::fmt::Display for TrainError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "stopped at step {} ({}): {}", self.step, self.kind, self.message)
+    }
 }
 
 /// One candidate reward of an iteration.
@@ -540,5 +579,21 @@ impl<'de> Deserialize<'de> for CodeCheckpoint {
                 Ok(CodeCheckpoint { models, plan, analysis_content, candidates })
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn train_errors_read_in_the_named_and_the_older_positional_form() {
+        let e = TrainError { step: 61, kind: "trap".into(), message: "panicked".into() };
+        let named = serde_json::to_string(&e).unwrap();
+        assert_eq!(named, r#"{"step":61,"kind":"trap","message":"panicked"}"#);
+        assert_eq!(serde_json::from_str::<TrainError>(&named).unwrap(), e);
+        assert_eq!(serde_json::from_str::<TrainError>(r#"[61, "trap", "panicked"]"#).unwrap(), e);
+        assert!(serde_json::from_str::<TrainError>(r#"{"step": 1, "kind": "trap"}"#).is_err());
+        assert!(serde_json::from_str::<TrainError>(r#"[1, "trap"]"#).is_err());
     }
 }

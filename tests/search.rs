@@ -298,8 +298,8 @@ fn a_free_form_search_against_a_fake_ollama_server() {
     assert!(c[1].attempts[0].error.as_deref().unwrap().contains("line 2"), "{:?}", c[1].attempts[0].error);
     // Code that traps once the policy learns: training stops cleanly with the step.
     assert_eq!(c[2].status().to_string(), "trap_in_training", "{:?}", c[2].train.as_ref().map(|t| &t.error));
-    let (step, kind, msg) = c[2].train.as_ref().unwrap().error.clone().unwrap();
-    assert!(step > 0 && kind == "trap" && msg.contains("stayed up"), "{step} {kind} {msg}");
+    let e = c[2].train.as_ref().unwrap().error.clone().unwrap();
+    assert!(e.step > 0 && e.kind == "trap" && e.message.contains("stayed up"), "{e}");
     // Code that never compiles: two repairs fail, then the structured fallback gives a reward.
     let kinds: Vec<Option<&str>> = c[3].attempts.iter().map(|a| a.error_kind.as_deref()).collect();
     assert_eq!(kinds, [Some("compile"), Some("compile"), Some("compile"), None], "{:?}", c[3].attempts);

@@ -27,7 +27,8 @@ mod worker;
 
 use crate::run::validate_candidates;
 pub use crate::run::{
-    AnalysisOut, Attempt, Author, Candidate, CodeCheckpoint, Iteration, Method, Mode, Origin, Stage, State, Status, TrainOutcome,
+    AnalysisOut, Attempt, Author, Candidate, CodeCheckpoint, Iteration, Method, Mode, Origin, Stage, State, Status, TrainError,
+    TrainOutcome,
 };
 
 use std::collections::BTreeMap;
@@ -661,7 +662,11 @@ impl Search {
                         steps: report.steps,
                         wall_seconds: report.wall_seconds,
                         curve: report.curve.clone(),
-                        error: report.error.as_ref().map(|(s, e)| (*s, e.kind().to_string(), e.to_string())),
+                        error: report.error.as_ref().map(|(step, e)| TrainError {
+                            step: *step,
+                            kind: e.kind().to_string(),
+                            message: e.to_string(),
+                        }),
                         score: normalise(self.env, self.state.random_fitness, fitness),
                     }
                 }
@@ -674,12 +679,12 @@ impl Search {
                     steps: 0,
                     wall_seconds: 0.0,
                     curve: Vec::new(),
-                    error: Some((0, "training".into(), e)),
+                    error: Some(TrainError { step: 0, kind: "training".into(), message: e }),
                     score: 0.0,
                 },
             };
             match &outcome.error {
-                Some((step, kind, msg)) => self.say(format!("    candidate {}: stopped at step {step} ({kind}): {msg}", c.index)),
+                Some(e) => self.say(format!("    candidate {}: {e}", c.index)),
                 None => self.say(format!(
                     "    candidate {}: fitness {:.1} (success {:.0}%)",
                     c.index,
