@@ -8,6 +8,7 @@ use axum::extract::State as AxState;
 use axum::routing::post;
 use axum::{Json, Router};
 use dycot::llm::config::BackendKind;
+use dycot::search::prompt::{stream_seed, SeedStream};
 use dycot::search::{self, Method, ModeChoice, Origin, RunConfig, RunOptions, Stage, State, Status};
 use serde_json::{json, Value};
 
@@ -233,6 +234,17 @@ fn block(code: &str) -> String {
     format!("Here is the reward:\n```rust\n{code}```\n")
 }
 
+/// The iteration, candidate and repair a request's seed belongs to in a search seeded with 0
+/// (Think and Analysis calls give candidate and repair 0).
+fn seed_slot(seed: u64) -> Option<(SeedStream, u32, u32, u32)> {
+    let streams = [SeedStream::Think, SeedStream::Code, SeedStream::Repair, SeedStream::Analysis];
+    streams.into_iter().find_map(|st| {
+        (0..10)
+            .flat_map(|k| (0..10).flat_map(move |j| (0..4).map(move |n| (k, j, n))))
+            .find_map(|(k, j, n)| (stream_seed(0, st, k, j, n) == seed).then_some((st, k, j, n)))
+    })
+}
+
 /// The fake model: answers by what the prompt asks, and for Code by the candidate's seed.
 fn scripted(prompt: &str, seed: u64) -> String {
     if prompt.contains("DO NOT WRITE ANY CODE") {
@@ -247,11 +259,11 @@ fn scripted(prompt: &str, seed: u64) -> String {
     if prompt.contains("name = formula") {
         return "alive = 1.0 - t.pole_angle().abs()\n".into();
     }
-    match seed % 1000 {
-        _ if seed >= 1000 => block(RUST_GOOD),
-        0 => block(RUST_GOOD),
-        1 => block(RUST_TYPO),
-        2 => block(RUST_LATE_TRAP),
+    match seed_slot(seed) {
+        Some((SeedStream::Code, k, _, _)) if k > 0 => block(RUST_GOOD),
+        Some((SeedStream::Code, 0, 0, _)) => block(RUST_GOOD),
+        Some((SeedStream::Code, 0, 1, _)) => block(RUST_TYPO),
+        Some((SeedStream::Code, 0, 2, _)) => block(RUST_LATE_TRAP),
         _ => block(RUST_NEVER),
     }
 }
@@ -313,9 +325,8 @@ fn a_free_form_search_against_a_fake_ollama_server() {
     let think = bodies.iter().find(|b| b["messages"][0]["content"].as_str().unwrap().contains("DO NOT WRITE ANY CODE")).unwrap();
     assert_eq!(think["model"], "deepseek-r1:8b");
     let t1 = s.iterations[1].temperature;
-    assert!(bodies
-        .iter()
-        .any(|b| (b["options"]["temperature"].as_f64().unwrap() - t1).abs() < 1e-6 && b["options"]["seed"].as_u64().unwrap() >= 1000));
+    assert!(bodies.iter().any(|b| (b["options"]["temperature"].as_f64().unwrap() - t1).abs() < 1e-6
+        && seed_slot(b["options"]["seed"].as_u64().unwrap()).is_some_and(|(_, k, _, _)| k == 1)));
     std::fs::remove_dir_all(dir).unwrap();
 }
 
