@@ -157,6 +157,95 @@ impl<'de> Deserialize<'de> for Author {
     }
 }
 
+/// Why an attempt gave no usable reward, or why training stopped: the sandbox's failure
+/// classes ([`dycot_engine::RewardError::kind`]), the answer's, the stage's and the host's.
+/// Serialised as the snake-case name (`compile`, `no_code`, …); a name this version does not
+/// know (a run written by another version) reads as [`FailureKind::Other`].
+#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FailureKind {
+    /// The scanner refused a construct.
+    Rejected,
+    /// The compiler reported errors.
+    Compile,
+    /// The compiler hit a time, memory or output limit.
+    CompilerLimit,
+    /// The compiler crashed.
+    CompilerCrash,
+    /// The compiler jail could not be set up.
+    Jail,
+    /// The module does not speak the guest ABI.
+    Abi,
+    /// The module trapped (fuel, memory, stack, panic, …).
+    Trap,
+    /// The module returned NaN, an infinity or a value over the magnitude bound.
+    InvalidOutput,
+    /// A toolchain is missing.
+    Toolchain,
+    /// Host I/O failed.
+    Io,
+    /// The host used the reward API wrongly.
+    Misuse,
+    /// The env descriptor cannot carry a prelude.
+    Descriptor,
+    /// A structured answer broke the formula grammar.
+    Grammar,
+    /// A free-form answer had no code block with `compute_reward`.
+    NoCode,
+    /// The LLM call failed (unreachable, timed out, refused).
+    Llm,
+    /// The stage's prompt could not be built (a template, or a prompt over the context).
+    Prompt,
+    /// A host task failed (a worker panicked).
+    Host,
+    /// The sandbox check failed without a typed error.
+    Check,
+    /// Training could not run (a PPO setting, a module that cannot be instantiated).
+    Training,
+    /// A class this version does not know.
+    #[serde(untagged)]
+    Other(String),
+}
+
+impl FailureKind {
+    /// The class of a sandbox failure.
+    pub fn of(e: &dycot_engine::RewardError) -> Self {
+        serde_json::from_value(serde_json::Value::String(e.kind().to_string())).unwrap_or_else(|_| FailureKind::Other(e.kind().to_string()))
+    }
+
+    /// The snake-case name, as persisted and shown.
+    pub fn as_str(&self) -> &str {
+        match self {
+            FailureKind::Rejected => "rejected",
+            FailureKind::Compile => "compile",
+            FailureKind::CompilerLimit => "compiler_limit",
+            FailureKind::CompilerCrash => "compiler_crash",
+            FailureKind::Jail => "jail",
+            FailureKind::Abi => "abi",
+            FailureKind::Trap => "trap",
+            FailureKind::InvalidOutput => "invalid_output",
+            FailureKind::Toolchain => "toolchain",
+            FailureKind::Io => "io",
+            FailureKind::Misuse => "misuse",
+            FailureKind::Descriptor => "descriptor",
+            FailureKind::Grammar => "grammar",
+            FailureKind::NoCode => "no_code",
+            FailureKind::Llm => "llm",
+            FailureKind::Prompt => "prompt",
+            FailureKind::Host => "host",
+            FailureKind::Check => "check",
+            FailureKind::Training => "training",
+            FailureKind::Other(s) => s,
+        }
+    }
+}
+
+impl std::fmt::Display for FailureKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// What became of a candidate.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Status {
@@ -166,8 +255,8 @@ pub enum Status {
     TrapInTraining,
     /// Usable, not (yet) trained.
     Untrained,
-    /// Never usable; the last attempt's failure class.
-    Failed(String),
+    /// Never usable; the last attempt's failure class (`None`: it recorded none).
+    Failed(Option<FailureKind>),
 }
 
 impl std::fmt::Display for Status {
@@ -176,7 +265,7 @@ impl std::fmt::Display for Status {
             Status::Trained => f.write_str("trained"),
             Status::TrapInTraining => f.write_str("trap_in_training"),
             Status::Untrained => f.write_str("untrained"),
-            Status::Failed(kind) => write!(f, "failed:{kind}"),
+            Status::Failed(kind) => write!(f, "failed:{}", kind.as_ref().map_or("unknown", |k| k.as_str())),
         }
     }
 }
@@ -190,8 +279,8 @@ pub struct Attempt {
     pub answer: String,
     /// The snippet it gave (empty when none could be read).
     pub source: String,
-    /// The failure class (`rejected`, `compile`, `trap`, `invalid_output`, `no_code`, `grammar`, `llm`…).
-    pub error_kind: Option<String>,
+    /// The failure class.
+    pub error_kind: Option<FailureKind>,
     /// The failure, as the Repair stage saw it.
     pub error: Option<String>,
 }
@@ -203,8 +292,8 @@ impl Attempt {
     }
 
     /// An attempt that failed with class `kind` before giving usable code.
-    pub fn failed(by: Author, answer: String, kind: &str, error: String) -> Self {
-        Attempt { by, answer, source: String::new(), error_kind: Some(kind.to_string()), error: Some(error) }
+    pub fn failed(by: Author, answer: String, kind: FailureKind, error: String) -> Self {
+        Attempt { by, answer, source: String::new(), error_kind: Some(kind), error: Some(error) }
     }
 }
 
@@ -238,8 +327,9 @@ pub struct TrainOutcome {
 pub struct TrainError {
     /// Environment steps trained when it happened (0: training could not start).
     pub step: u64,
-    /// The failure class: a reward error's kind (`trap`, `invalid_output`, …) or `training`.
-    pub kind: String,
+    /// The failure class: a reward error's ([`FailureKind::Trap`], …) or
+    /// [`FailureKind::Training`].
+    pub kind: FailureKind,
     /// What happened.
     pub message: String,
 }
@@ -251,14 +341,14 @@ impl<'de> Deserialize<'de> for TrainError {
         #[serde(deny_unknown_fields)]
         struct Named {
             step: u64,
-            kind: String,
+            kind: FailureKind,
             message: String,
         }
         #[derive(Deserialize)]
         #[serde(untagged)]
         enum Form {
             Named(Named),
-            Positional(u64, String, String),
+            Positional(u64, FailureKind, String),
         }
         Ok(match Form::deserialize(d)? {
             Form::Named(Named { step, kind, message }) | Form::Positional(step, kind, message) => TrainError { step, kind, message },
@@ -343,7 +433,7 @@ impl Candidate {
             (Some(t), _) if t.error.is_some() => Status::TrapInTraining,
             (Some(_), _) => Status::Trained,
             (None, true) => Status::Untrained,
-            (None, false) => Status::Failed(self.attempts.last().and_then(|a| a.error_kind.clone()).unwrap_or_else(|| "unknown".into())),
+            (None, false) => Status::Failed(self.attempts.last().and_then(|a| a.error_kind.clone())),
         }
     }
 
@@ -588,12 +678,27 @@ mod tests {
 
     #[test]
     fn train_errors_read_in_the_named_and_the_older_positional_form() {
-        let e = TrainError { step: 61, kind: "trap".into(), message: "panicked".into() };
+        let e = TrainError { step: 61, kind: FailureKind::Trap, message: "panicked".into() };
         let named = serde_json::to_string(&e).unwrap();
         assert_eq!(named, r#"{"step":61,"kind":"trap","message":"panicked"}"#);
         assert_eq!(serde_json::from_str::<TrainError>(&named).unwrap(), e);
         assert_eq!(serde_json::from_str::<TrainError>(r#"[61, "trap", "panicked"]"#).unwrap(), e);
         assert!(serde_json::from_str::<TrainError>(r#"{"step": 1, "kind": "trap"}"#).is_err());
         assert!(serde_json::from_str::<TrainError>(r#"[1, "trap"]"#).is_err());
+    }
+
+    #[test]
+    fn failure_kinds_are_the_sandbox_kinds_and_unknown_ones_survive() {
+        use dycot_engine::{RewardError, TrapKind};
+        let trap = RewardError::Trap { trap: TrapKind::Panic, detail: String::new(), line: None };
+        assert_eq!(FailureKind::of(&trap), FailureKind::Trap);
+        assert_eq!(FailureKind::of(&RewardError::Descriptor { detail: String::new() }), FailureKind::Descriptor);
+        for k in [FailureKind::CompilerLimit, FailureKind::NoCode, FailureKind::InvalidOutput, FailureKind::Other("future".into())] {
+            let json = serde_json::to_string(&k).unwrap();
+            assert_eq!(json, format!("\"{}\"", k.as_str()));
+            assert_eq!(serde_json::from_str::<FailureKind>(&json).unwrap(), k);
+        }
+        assert_eq!(Status::Failed(Some(FailureKind::Grammar)).to_string(), "failed:grammar");
+        assert_eq!(Status::Failed(None).to_string(), "failed:unknown");
     }
 }

@@ -9,7 +9,7 @@ use axum::routing::post;
 use axum::{Json, Router};
 use dycot::llm::config::BackendKind;
 use dycot::search::prompt::{stream_seed, SeedStream};
-use dycot::search::{self, Method, ModeChoice, Origin, RunConfig, RunOptions, Stage, State, Status};
+use dycot::search::{self, FailureKind, Method, ModeChoice, Origin, RunConfig, RunOptions, Stage, State, Status};
 use serde_json::{json, Value};
 
 fn tmp(name: &str) -> PathBuf {
@@ -103,7 +103,7 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
     let status: Vec<String> = it0.candidates.iter().map(|c| c.status().to_string()).collect();
     assert_eq!(status, ["trained", "trained", "failed:grammar"], "{status:?}");
     assert!(!it0.candidates[0].repaired() && it0.candidates[1].repaired());
-    assert_eq!(it0.candidates[1].attempts[0].error_kind.as_deref(), Some("invalid_output"), "{:?}", it0.candidates[1].attempts[0]);
+    assert_eq!(it0.candidates[1].attempts[0].error_kind, Some(FailureKind::InvalidOutput), "{:?}", it0.candidates[1].attempts[0]);
     assert_eq!(it0.candidates[2].attempts.len(), 3, "one code attempt and two repairs");
     assert_eq!(it0.candidates[0].components, ["upright", "centered"]);
     // The Analysis stage's improved reward is candidate 0 of the next iteration, with its weights.
@@ -306,14 +306,14 @@ fn a_free_form_search_against_a_fake_ollama_server() {
     assert!(!c[0].repaired());
     // Broken code: the compile error names the snippet line, Repair fixes it.
     assert!(c[1].repaired() && c[1].usable(), "{:?}", c[1].attempts);
-    assert_eq!(c[1].attempts[0].error_kind.as_deref(), Some("compile"));
+    assert_eq!(c[1].attempts[0].error_kind, Some(FailureKind::Compile));
     assert!(c[1].attempts[0].error.as_deref().unwrap().contains("line 2"), "{:?}", c[1].attempts[0].error);
     // Code that traps once the policy learns: training stops cleanly with the step.
     assert_eq!(c[2].status().to_string(), "trap_in_training", "{:?}", c[2].train.as_ref().map(|t| &t.error));
     let e = c[2].train.as_ref().unwrap().error.clone().unwrap();
-    assert!(e.step > 0 && e.kind == "trap" && e.message.contains("stayed up"), "{e}");
+    assert!(e.step > 0 && e.kind == FailureKind::Trap && e.message.contains("stayed up"), "{e}");
     // Code that never compiles: two repairs fail, then the structured fallback gives a reward.
-    let kinds: Vec<Option<&str>> = c[3].attempts.iter().map(|a| a.error_kind.as_deref()).collect();
+    let kinds: Vec<Option<&str>> = c[3].attempts.iter().map(|a| a.error_kind.as_ref().map(|k| k.as_str())).collect();
     assert_eq!(kinds, [Some("compile"), Some("compile"), Some("compile"), None], "{:?}", c[3].attempts);
     assert_eq!((c[3].origin.as_str(), c[3].mode), ("fallback", search::Mode::Structured));
     assert_eq!(c[3].status().to_string(), "trained");

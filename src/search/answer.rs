@@ -6,12 +6,12 @@ use dycot_engine::RewardError;
 use dycot_envs::EnvDescriptor;
 
 use super::structured::{self, Line, Plan};
-use super::{Method, Mode};
+use super::{FailureKind, Method, Mode};
 
 /// Why an answer is not a usable reward.
 pub(super) struct Failure {
-    /// The failure class (a `RewardError` kind, `grammar`, `no_code`, ...).
-    pub kind: String,
+    /// The failure class.
+    pub kind: FailureKind,
     /// What is wrong.
     pub message: String,
     /// Where: the snippet lines the failure points at, or the start of the answer.
@@ -31,14 +31,14 @@ pub(super) fn read_answer(
             let names: Option<Vec<String>> =
                 plan.filter(|_| method == Method::Dycot).map(|p| p.components.iter().map(|c| c.name.clone()).collect());
             let lines = structured::parse_lines(text, env, names.as_deref()).map_err(|e| Failure {
-                kind: "grammar".into(),
+                kind: FailureKind::Grammar,
                 message: e.to_string(),
                 context: text.lines().take(6).collect::<Vec<_>>().join("\n"),
             })?;
             Ok((structured::assemble(&lines, plan.filter(|_| method == Method::Dycot)), Some(lines)))
         }
         Mode::FreeForm => extract_code(text).map(|c| (c, None)).ok_or_else(|| Failure {
-            kind: "no_code".into(),
+            kind: FailureKind::NoCode,
             message: "the answer has no ```rust code block with fn compute_reward".into(),
             context: text.chars().take(300).collect(),
         }),
@@ -56,7 +56,7 @@ pub(super) fn failure_of(e: &RewardError, source: &str) -> Failure {
         }
         _ => String::new(),
     };
-    Failure { kind: e.kind().into(), message: e.to_string(), context }
+    Failure { kind: FailureKind::of(e), message: e.to_string(), context }
 }
 
 /// The Rust code block of a free-form answer (```rust, then any fenced block, then a bare

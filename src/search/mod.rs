@@ -27,8 +27,8 @@ mod worker;
 
 use crate::run::validate_candidates;
 pub use crate::run::{
-    AnalysisOut, Attempt, Author, Candidate, CodeCheckpoint, Iteration, Method, Mode, Origin, Stage, State, Status, TrainError,
-    TrainOutcome,
+    AnalysisOut, Attempt, Author, Candidate, CodeCheckpoint, FailureKind, Iteration, Method, Mode, Origin, Stage, State, Status,
+    TrainError, TrainOutcome,
 };
 
 use std::collections::BTreeMap;
@@ -664,7 +664,7 @@ impl Search {
                         curve: report.curve.clone(),
                         error: report.error.as_ref().map(|(step, e)| TrainError {
                             step: *step,
-                            kind: e.kind().to_string(),
+                            kind: FailureKind::of(e),
                             message: e.to_string(),
                         }),
                         score: normalise(self.env, self.state.random_fitness, fitness),
@@ -679,7 +679,7 @@ impl Search {
                     steps: 0,
                     wall_seconds: 0.0,
                     curve: Vec::new(),
-                    error: Some(TrainError { step: 0, kind: "training".into(), message: e }),
+                    error: Some(TrainError { step: 0, kind: FailureKind::Training, message: e }),
                     score: 0.0,
                 },
             };

@@ -13,7 +13,7 @@ use super::answer::{failure_of, read_answer, Failure};
 use super::config::SearchConfig;
 use super::prompt::{CodeJob, RepairInput, StagePrompts};
 use super::rundir::RunDir;
-use super::{structured, Attempt, Author, Candidate, Method, Mode, Origin, Stage};
+use super::{structured, Attempt, Author, Candidate, FailureKind, Method, Mode, Origin, Stage};
 use crate::check::{self, CheckOptions};
 use crate::controllers::ModelSelector;
 use crate::llm::{Client, Request};
@@ -92,11 +92,11 @@ impl Ctx {
             )
         })
         .await
-        .map_err(|e| Failure { kind: "host".into(), message: e.to_string(), context: String::new() })?;
+        .map_err(|e| Failure { kind: FailureKind::Host, message: e.to_string(), context: String::new() })?;
         match (report.ok, report.error) {
             (true, _) => Ok((report.wasm_hash.unwrap_or_default(), report.outputs.iter().skip(1).map(|o| o.name.clone()).collect())),
             (false, Some(e)) => Err(failure_of(&e, &source)),
-            (false, None) => Err(Failure { kind: "check".into(), message: "the sandbox check failed".into(), context: String::new() }),
+            (false, None) => Err(Failure { kind: FailureKind::Check, message: "the sandbox check failed".into(), context: String::new() }),
         }
     }
 
@@ -130,7 +130,7 @@ impl Ctx {
         let text = match answer {
             Ok(text) => text,
             Err(e) => {
-                c.attempts.push(Attempt::failed(by, String::new(), "llm", e));
+                c.attempts.push(Attempt::failed(by, String::new(), FailureKind::Llm, e));
                 return Step::Done;
             }
         };
@@ -141,7 +141,7 @@ impl Ctx {
                 Step::Check { next_repair: 0 }
             }
             Err(f) => {
-                c.attempts.push(Attempt::failed(by, text, &f.kind, f.message));
+                c.attempts.push(Attempt::failed(by, text, f.kind, f.message));
                 Step::Repair { n: 0 }
             }
         }
@@ -165,33 +165,38 @@ impl Ctx {
         let last = c.attempts.last().expect("a failed attempt").clone();
         let model = self.repair_model(job);
         let by = Author::new(Stage::Repair, &model);
-        self.say(format!("    candidate {}: {} -> repair {} with {model}", c.index, last.error_kind.clone().unwrap_or_default(), n + 1));
+        self.say(format!(
+            "    candidate {}: {} -> repair {} with {model}",
+            c.index,
+            last.error_kind.as_ref().map_or("", |k| k.as_str()),
+            n + 1
+        ));
         self.dir.event("repair", serde_json::json!({"k": job.k, "candidate": c.index, "attempt": n + 1, "model": model, "error_kind": last.error_kind, "error": last.error}));
         let mode = c.mode;
         let faulty = match (&c.lines, mode) {
-            (Some(lines), Mode::Structured) if last.error_kind.as_deref() != Some("grammar") => structured::lines_text(lines),
+            (Some(lines), Mode::Structured) if last.error_kind != Some(FailureKind::Grammar) => structured::lines_text(lines),
             _ if last.source.is_empty() => last.answer.clone(),
             _ => last.source.clone(),
         };
-        let (kind, error) = (last.error_kind.clone().unwrap_or_default(), last.error.clone().unwrap_or_default());
-        let input = RepairInput { error_kind: &kind, error: &error, faulty: &faulty, n };
+        let (kind, error) = (last.error_kind.as_ref().map_or("", |k| k.as_str()), last.error.clone().unwrap_or_default());
+        let input = RepairInput { error_kind: kind, error: &error, faulty: &faulty, n };
         let req = match self.stage_prompts().repair(job, c.index, mode, &model, &input) {
             Ok(r) => r,
             Err(e) => {
-                c.attempts.push(Attempt::failed(by, String::new(), "prompt", e.to_string()));
+                c.attempts.push(Attempt::failed(by, String::new(), FailureKind::Prompt, e.to_string()));
                 return Step::Fallback;
             }
         };
         let text = match self.client().complete(&req).await {
             Ok(r) => r.text,
             Err(e) => {
-                c.attempts.push(Attempt::failed(by, String::new(), "llm", e.to_string()));
+                c.attempts.push(Attempt::failed(by, String::new(), FailureKind::Llm, e.to_string()));
                 return Step::Repair { n: n + 1 };
             }
         };
         match read_answer(self.env, &text, mode, job.plan.as_ref(), job.method) {
             Err(f) => {
-                c.attempts.push(Attempt::failed(by, text, &f.kind, f.message));
+                c.attempts.push(Attempt::failed(by, text, f.kind, f.message));
                 Step::Repair { n: n + 1 }
             }
             Ok((source, lines)) => {
@@ -225,9 +230,9 @@ impl Ctx {
                     c.attempts.push(Attempt::answered(by, r.text, source));
                     self.check_last(c).await;
                 }
-                Err(f) => c.attempts.push(Attempt::failed(by, r.text, &f.kind, f.message)),
+                Err(f) => c.attempts.push(Attempt::failed(by, r.text, f.kind, f.message)),
             },
-            Err(e) => c.attempts.push(Attempt::failed(by, String::new(), "llm", e.to_string())),
+            Err(e) => c.attempts.push(Attempt::failed(by, String::new(), FailureKind::Llm, e.to_string())),
         }
     }
 
