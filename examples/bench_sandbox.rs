@@ -16,7 +16,8 @@ use rand::{Rng, SeedableRng};
 
 /// BipedalWalker's observation layout (24 values), as a benchmark env built at run time.
 fn bench_env() -> EnvDescriptor {
-    let fields = |names: &[&str]| names.iter().map(|n| Field::unbounded(*n, "benchmark field", "-")).collect::<Vec<_>>();
+    let fields =
+        |names: &[&str]| names.iter().map(|n| Field::unbounded(*n, "benchmark field", "-")).collect::<Vec<_>>();
     EnvDescriptor {
         id: "bench24".into(),
         reference: "benchmark layout shaped like BipedalWalker-v3".into(),
@@ -219,7 +220,8 @@ fn main() {
 
     // The same reward in AssemblyScript, default limits.
     let t = Instant::now();
-    let compiled_as = compiler.compile(&Snippet::assemblyscript(SNIPPET_AS), env).expect("AS benchmark snippet compiles");
+    let compiled_as =
+        compiler.compile(&Snippet::assemblyscript(SNIPPET_AS), env).expect("AS benchmark snippet compiles");
     let as_compile_s = t.elapsed().as_secs_f64();
     let as_ns = {
         let sb = Sandbox::new(Limits::default()).unwrap();
@@ -227,8 +229,9 @@ fn main() {
     };
 
     // Host-side cost of one call (copy in, call, copy out, validate) with a trivial reward.
-    let trivial =
-        compiler.compile(&Snippet::rust("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { t.vel_x() }\n"), env).unwrap();
+    let trivial = compiler
+        .compile(&Snippet::rust("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { t.vel_x() }\n"), env)
+        .unwrap();
     let host_overhead = {
         let sb = Sandbox::new(Limits::default()).unwrap();
         wasm_ns(&sb.load(&trivial, env).unwrap(), 1024, total)
@@ -300,14 +303,16 @@ fn main() {
     // the sequential measurements above does not enter the ratio.
     let rounds = 11;
     let slice = total / 4;
-    let limited: Vec<(&str, RewardModule, Sandbox)> =
-        [("fuel_and_epoch", Limits::default()), ("epoch_only", Limits { fuel_per_transition: None, ..Limits::default() })]
-            .into_iter()
-            .map(|(name, limits)| {
-                let sb = Sandbox::new(limits).unwrap();
-                (name, sb.load(&compiled, env).unwrap(), sb)
-            })
-            .collect();
+    let limited: Vec<(&str, RewardModule, Sandbox)> = [
+        ("fuel_and_epoch", Limits::default()),
+        ("epoch_only", Limits { fuel_per_transition: None, ..Limits::default() }),
+    ]
+    .into_iter()
+    .map(|(name, limits)| {
+        let sb = Sandbox::new(limits).unwrap();
+        (name, sb.load(&compiled, env).unwrap(), sb)
+    })
+    .collect();
     let mut per_round: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
     let mut per_round_inline: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
     for _ in 0..rounds {

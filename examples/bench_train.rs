@@ -26,7 +26,8 @@ fn main() {
     let steps: u64 = std::env::args().nth(1).and_then(|s| s.parse().ok()).unwrap_or(40_000);
     let cartpole = dycot_envs::descriptor("cartpole").unwrap();
     let walker = dycot_envs::descriptor("bipedal_walker").unwrap();
-    let compiled = Compiler::default().compile(&Snippet::rust(SHAPED), cartpole).expect("the benchmark reward compiles");
+    let compiled =
+        Compiler::default().compile(&Snippet::rust(SHAPED), cartpole).expect("the benchmark reward compiles");
     let module = Sandbox::new(Limits::default()).unwrap().load(&compiled, cartpole).unwrap();
     let mut out = serde_json::Map::new();
     for (name, env, reward, n_envs, total) in [

@@ -107,7 +107,13 @@ pub struct CheckReport {
 }
 
 /// Checks `snippet` against env `env`.
-pub fn check(compiler: &Compiler, sandbox: &Sandbox, snippet: &Snippet, env: &'static EnvDescriptor, opts: CheckOptions) -> CheckReport {
+pub fn check(
+    compiler: &Compiler,
+    sandbox: &Sandbox,
+    snippet: &Snippet,
+    env: &'static EnvDescriptor,
+    opts: CheckOptions,
+) -> CheckReport {
     let mut report = CheckReport {
         ok: false,
         env: env.id.to_string(),
@@ -138,7 +144,8 @@ pub fn check(compiler: &Compiler, sandbox: &Sandbox, snippet: &Snippet, env: &'s
             return report;
         }
     };
-    report.outputs = std::iter::once("reward").chain(module.components().iter().map(String::as_str)).map(Stats::new).collect();
+    report.outputs =
+        std::iter::once("reward").chain(module.components().iter().map(String::as_str)).map(Stats::new).collect();
     let random = random_policy(&module, env, opts, &mut report);
     report.probes.push(random);
     for (name, required, batch) in adversarial(&module, env) {
@@ -193,11 +200,15 @@ fn sampled(module: &RewardModule, env: &'static EnvDescriptor, n: usize, seed: u
     Ok(Box::new(move |visit| {
         batch.clear();
         for i in 0..n {
-            let (obs, next, q) = (fill(&env.observation, &mut rng), fill(&env.observation, &mut rng), fill(&env.quantities, &mut rng));
+            let (obs, next, q) =
+                (fill(&env.observation, &mut rng), fill(&env.observation, &mut rng), fill(&env.quantities, &mut rng));
             env.action.sample(&mut rng, &mut action);
             let end = step % 64 == 63;
-            let flags =
-                TransitionFlags { episode_start: step.is_multiple_of(64), terminated: end && i % 2 == 0, truncated: end && i % 2 == 1 };
+            let flags = TransitionFlags {
+                episode_start: step.is_multiple_of(64),
+                terminated: end && i % 2 == 0,
+                truncated: end && i % 2 == 1,
+            };
             batch.push(i, flags, &obs, &action, &next, &q);
         }
         step += 1;
@@ -209,7 +220,12 @@ fn sampled(module: &RewardModule, env: &'static EnvDescriptor, n: usize, seed: u
     }))
 }
 
-fn random_policy(module: &RewardModule, env: &'static EnvDescriptor, opts: CheckOptions, report: &mut CheckReport) -> ProbeResult {
+fn random_policy(
+    module: &RewardModule,
+    env: &'static EnvDescriptor,
+    opts: CheckOptions,
+    report: &mut CheckReport,
+) -> ProbeResult {
     let n = opts.num_envs.max(1);
     let built_in = dycot_envs::is_built_in(env);
     let name = if built_in { "random_policy" } else { "sampled" };
@@ -260,7 +276,9 @@ fn adversarial(module: &RewardModule, env: &EnvDescriptor) -> Vec<(&'static str,
     let actions: Vec<Vec<f32>> = match &env.action {
         ActionSpace::Discrete { n, .. } => (0..*n).map(|a| vec![a as f32]).collect(),
         ActionSpace::Continuous { dims } => {
-            let at = |pick: fn((f64, f64)) -> f64| dims.iter().map(|d| pick(d.range.unwrap_or((-1.0, 1.0))) as f32).collect();
+            let at = |pick: fn((f64, f64)) -> f64| {
+                dims.iter().map(|d| pick(d.range.unwrap_or((-1.0, 1.0))) as f32).collect()
+            };
             vec![at(|_| 0.0), at(|r| r.0), at(|r| r.1)]
         }
     };
@@ -301,7 +319,13 @@ fn extend(into: &mut TransitionBatch, from: &TransitionBatch) {
 
 /// Runs one probe batch on a fresh instance. Traps fail the probe; invalid outputs fail a
 /// required probe and are warnings for an optional one.
-fn probe(module: &RewardModule, name: &'static str, required: bool, batch: &TransitionBatch, warnings: &mut Vec<String>) -> ProbeResult {
+fn probe(
+    module: &RewardModule,
+    name: &'static str,
+    required: bool,
+    batch: &TransitionBatch,
+    warnings: &mut Vec<String>,
+) -> ProbeResult {
     let mut result = ProbeResult { name, transitions: batch.len(), required, error: None, warning: None };
     let run = |inst: &mut RewardInstance| inst.evaluate(batch).map(|_| ());
     match module.instantiate().and_then(|mut i| run(&mut i)) {
@@ -344,7 +368,11 @@ impl InputError {
 /// The built-in env with id `id` (what `train` and `run` need: an env to step).
 pub fn env_descriptor(id: &str) -> Result<&'static EnvDescriptor, InputError> {
     dycot_envs::descriptor(id).ok_or_else(|| {
-        let hint = if is_descriptor_path(id) { " (a descriptor file describes an interface; training needs a built-in env)" } else { "" };
+        let hint = if is_descriptor_path(id) {
+            " (a descriptor file describes an interface; training needs a built-in env)"
+        } else {
+            ""
+        };
         InputError::invalid(format!("unknown env `{id}`; known: {}{hint}", dycot_envs::ids().join(", ")))
     })
 }
@@ -377,11 +405,15 @@ pub fn read_snippet(file: &std::path::Path, lang: Option<dycot_engine::Lang>) ->
         None => {
             let ext = file.extension().and_then(|e| e.to_str()).unwrap_or("");
             dycot_engine::Lang::from_extension(ext).ok_or_else(|| {
-                InputError::invalid(format!("cannot tell the language of {} from its extension; pass --lang rust|as", file.display()))
+                InputError::invalid(format!(
+                    "cannot tell the language of {} from its extension; pass --lang rust|as",
+                    file.display()
+                ))
             })?
         }
     };
-    let bytes = std::fs::read(file).map_err(|e| InputError { kind: "io", message: format!("cannot read {}: {e}", file.display()) })?;
+    let bytes = std::fs::read(file)
+        .map_err(|e| InputError { kind: "io", message: format!("cannot read {}: {e}", file.display()) })?;
     let source = String::from_utf8(bytes).map_err(|e| {
         let at = e.utf8_error().valid_up_to();
         let bytes = e.as_bytes();
@@ -403,7 +435,8 @@ pub fn prepare(
 ) -> Result<(&'static EnvDescriptor, Snippet, Sandbox), InputError> {
     let d = interface(env)?;
     let snippet = read_snippet(file, lang)?;
-    let sandbox = default_sandbox().map_err(|e| InputError { kind: e.kind(), message: format!("cannot start the sandbox: {e}") })?;
+    let sandbox = default_sandbox()
+        .map_err(|e| InputError { kind: e.kind(), message: format!("cannot start the sandbox: {e}") })?;
     Ok((d, snippet, sandbox))
 }
 
@@ -444,7 +477,11 @@ pub fn render(report: &CheckReport) -> String {
     let status = if report.ok { "OK: the reward is usable" } else { "FAILED: the reward is not usable" };
     s.push_str(&format!("{status} (env {}, {})\n", report.env, report.lang));
     if let Some(h) = &report.wasm_hash {
-        let how = if report.cache_hit { "cache hit".to_string() } else { format!("compiled in {:.2} s", report.compile_seconds) };
+        let how = if report.cache_hit {
+            "cache hit".to_string()
+        } else {
+            format!("compiled in {:.2} s", report.compile_seconds)
+        };
         s.push_str(&format!("module {} ({how})\n", &h[..16]));
     }
     if !report.outputs.is_empty() && report.outputs[0].n > 0 {
@@ -489,7 +526,10 @@ mod tests {
             line: Some(3),
         };
         let shown = show(&trap);
-        assert!(!shown.contains('\u{1b}') && !shown.contains('\n') && shown.contains("\\x1b]0;owned\\x07\\nOK"), "{shown}");
+        assert!(
+            !shown.contains('\u{1b}') && !shown.contains('\n') && shown.contains("\\x1b]0;owned\\x07\\nOK"),
+            "{shown}"
+        );
     }
 
     #[test]
@@ -499,7 +539,11 @@ mod tests {
         std::fs::write(&f, b"fn compute_reward() {}\n// caf\xe9\n").unwrap();
         let e = read_snippet(&f, None).unwrap_err();
         assert_eq!(e.kind, "invalid_input");
-        assert!(e.message.contains("not UTF-8") && e.message.contains("line 2") && e.message.contains("0xe9"), "{}", e.message);
+        assert!(
+            e.message.contains("not UTF-8") && e.message.contains("line 2") && e.message.contains("0xe9"),
+            "{}",
+            e.message
+        );
         let e = read_snippet(&dir.path().join("missing.rs"), None).unwrap_err();
         assert_eq!(e.kind, "io");
         assert_eq!(e.message.matches("os error 2").count(), 1, "{}", e.message);

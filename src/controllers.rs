@@ -158,8 +158,11 @@ impl TemperatureConfig {
             ("max", self.max),
             ("initial", self.initial),
         ];
-        let mut bad: Vec<String> =
-            values.iter().filter(|(_, v)| !v.is_finite()).map(|(k, v)| format!("{k} must be a finite number, got {v}")).collect();
+        let mut bad: Vec<String> = values
+            .iter()
+            .filter(|(_, v)| !v.is_finite())
+            .map(|(k, v)| format!("{k} must be a finite number, got {v}"))
+            .collect();
         if bad.is_empty() {
             for (k, v) in [
                 ("entropy_up", self.entropy_up),
@@ -267,7 +270,8 @@ impl TemperatureController {
         }
         let current_best = r.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         // With no history there is nothing to compare against (the appendix is silent).
-        let historical_best = (!self.history.is_empty()).then(|| self.history.iter().copied().fold(f64::NEG_INFINITY, f64::max));
+        let historical_best =
+            (!self.history.is_empty()).then(|| self.history.iter().copied().fold(f64::NEG_INFINITY, f64::max));
         if let Some(hb) = historical_best {
             if current_best < c.drop_ratio * hb {
                 factor *= c.drop_factor;
@@ -349,7 +353,14 @@ impl SelectorConfig {
 
 impl Default for SelectorConfig {
     fn default() -> Self {
-        SelectorConfig { gamma: 0.5, epsilon_start: 0.2, epsilon_max: 0.5, epsilon_step: 0.15, force_switch_after: 2, stage_random: 0.4 }
+        SelectorConfig {
+            gamma: 0.5,
+            epsilon_start: 0.2,
+            epsilon_max: 0.5,
+            epsilon_step: 0.15,
+            force_switch_after: 2,
+            stage_random: 0.4,
+        }
     }
 }
 
@@ -377,7 +388,8 @@ pub fn current_score(rewards: &[f64]) -> f64 {
 /// FinalScore = (1 − γ)·CurrentScore + γ·HistoricalScore, with HistoricalScore the mean of the
 /// model's earlier CurrentScores (0 before any).
 pub fn final_score(rewards: &[f64], earlier_scores: &[f64], gamma: f64) -> f64 {
-    let hist = if earlier_scores.is_empty() { 0.0 } else { earlier_scores.iter().sum::<f64>() / earlier_scores.len() as f64 };
+    let hist =
+        if earlier_scores.is_empty() { 0.0 } else { earlier_scores.iter().sum::<f64>() / earlier_scores.len() as f64 };
     (1.0 - gamma) * current_score(rewards) + gamma * hist
 }
 
@@ -413,7 +425,15 @@ pub struct ModelSelector {
 impl ModelSelector {
     /// A selector over `pools` (stage → models) with `strategy`, seeded for reproducibility.
     pub fn new(pools: HashMap<String, Vec<String>>, strategy: Strategy, cfg: SelectorConfig, seed: u64) -> Self {
-        ModelSelector { pools, strategy, cfg, records: BTreeMap::new(), streak: BTreeMap::new(), seed, trace: Vec::new() }
+        ModelSelector {
+            pools,
+            strategy,
+            cfg,
+            records: BTreeMap::new(),
+            streak: BTreeMap::new(),
+            seed,
+            trace: Vec::new(),
+        }
     }
 
     /// Every choice so far.
@@ -433,9 +453,14 @@ impl ModelSelector {
 
     /// Picks the model for `stage` at `iteration`.
     pub fn select(&mut self, stage: &str, iteration: u32) -> Result<String, String> {
-        let pool =
-            self.pools.get(stage).filter(|p| !p.is_empty()).ok_or_else(|| format!("no models configured for stage `{stage}`"))?.clone();
-        let mut rng = ChaCha8Rng::seed_from_u64(self.seed ^ (self.trace.len() as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15));
+        let pool = self
+            .pools
+            .get(stage)
+            .filter(|p| !p.is_empty())
+            .ok_or_else(|| format!("no models configured for stage `{stage}`"))?
+            .clone();
+        let mut rng =
+            ChaCha8Rng::seed_from_u64(self.seed ^ (self.trace.len() as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15));
         let (model, reason, epsilon) = match &self.strategy {
             Strategy::RoundRobin => (pool[iteration as usize % pool.len()].clone(), "round_robin", None),
             Strategy::StageBased { preferred } => {
@@ -455,11 +480,22 @@ impl ModelSelector {
             *streak = (model.clone(), 1);
         }
         self.records.entry(stage.to_string()).or_default().entry(model.clone()).or_default().uses += 1;
-        self.trace.push(Choice { stage: stage.into(), iteration, model: model.clone(), reason: reason.into(), epsilon });
+        self.trace.push(Choice {
+            stage: stage.into(),
+            iteration,
+            model: model.clone(),
+            reason: reason.into(),
+            epsilon,
+        });
         Ok(model)
     }
 
-    fn performance_pick(&self, stage: &str, pool: &[String], rng: &mut ChaCha8Rng) -> (String, &'static str, Option<f64>) {
+    fn performance_pick(
+        &self,
+        stage: &str,
+        pool: &[String],
+        rng: &mut ChaCha8Rng,
+    ) -> (String, &'static str, Option<f64>) {
         let score = |m: &String| self.record(stage, m).and_then(|r| r.final_score);
         // Every model is tried once before scores decide.
         if let Some(m) = pool.iter().find(|m| score(m).is_none()) {
@@ -603,7 +639,12 @@ mod tests {
         let picks: Vec<String> = (0..5).map(|i| rr.select("code", i).unwrap()).collect();
         assert_eq!(picks, ["a", "b", "c", "a", "b"]);
         assert!(rr.select("think", 0).is_err());
-        let mut sb = ModelSelector::new(pools(), Strategy::StageBased { preferred: vec!["c".into()] }, SelectorConfig::default(), 1);
+        let mut sb = ModelSelector::new(
+            pools(),
+            Strategy::StageBased { preferred: vec!["c".into()] },
+            SelectorConfig::default(),
+            1,
+        );
         let picks: Vec<String> = (0..400).map(|i| sb.select("code", i).unwrap()).collect();
         let random_share = sb.trace().iter().filter(|c| c.reason == "stage_random").count() as f64 / 400.0;
         assert!((random_share - 0.4).abs() < 0.07, "{random_share}");
@@ -613,7 +654,8 @@ mod tests {
 
     #[test]
     fn performance_strategy_tries_all_then_exploits_explores_and_switches() {
-        let cfg = SelectorConfig { epsilon_start: 0.0, epsilon_step: 0.0, epsilon_max: 0.0, ..SelectorConfig::default() };
+        let cfg =
+            SelectorConfig { epsilon_start: 0.0, epsilon_step: 0.0, epsilon_max: 0.0, ..SelectorConfig::default() };
         let mut s = ModelSelector::new(pools(), Strategy::Performance, cfg, 0);
         let quality = HashMap::from([("a", 0.2), ("b", 0.9), ("c", 0.5)]);
         let mut picks = Vec::new();

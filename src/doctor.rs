@@ -34,7 +34,11 @@ pub fn diagnose() -> DoctorReport {
         Requirement { name, candidates, selected, install }
     };
     let requirements = vec![
-        req("Rust compiler for wasm32-unknown-unknown (Rust reward snippets)", toolchain::probe_rust_all(), RUST_INSTALL_HINT),
+        req(
+            "Rust compiler for wasm32-unknown-unknown (Rust reward snippets)",
+            toolchain::probe_rust_all(),
+            RUST_INSTALL_HINT,
+        ),
         req("AssemblyScript compiler (AssemblyScript reward snippets)", toolchain::probe_asc_all(), ASC_INSTALL_HINT),
         req("embedded LLM weights (default backend)", vec![probe_model()], "bash scripts/bootstrap.sh"),
     ];
@@ -76,7 +80,11 @@ pub fn render(r: &DoctorReport) -> String {
         }
     }
     let j = &r.jail;
-    s.push_str(&format!("[{}] compiler jail (Landlock ABI {})\n", if j.available { "ok     " } else { "MISSING" }, j.landlock_abi));
+    s.push_str(&format!(
+        "[{}] compiler jail (Landlock ABI {})\n",
+        if j.available { "ok     " } else { "MISSING" },
+        j.landlock_abi
+    ));
     for e in &j.enforces {
         s.push_str(&format!("    enforces  {e}\n"));
     }

@@ -281,7 +281,9 @@ enum RewardCommand {
 
 /// Seeds are unsigned 64-bit integers; say so instead of clap's generic message.
 fn parse_seed(s: &str) -> Result<u64, String> {
-    s.trim().parse::<u64>().map_err(|_| format!("`{s}` is not a seed: seeds are unsigned integers from 0 to {}", u64::MAX))
+    s.trim()
+        .parse::<u64>()
+        .map_err(|_| format!("`{s}` is not a seed: seeds are unsigned integers from 0 to {}", u64::MAX))
 }
 
 fn parse_positive(s: &str) -> Result<usize, String> {
@@ -387,8 +389,10 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 Some(dir) => (RunConfig::default(), dir, true),
                 None => {
                     let mut cfg = match &config {
-                        Some(p) => RunConfig::from_toml(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?)
-                            .with_context(|| p.display().to_string())?,
+                        Some(p) => RunConfig::from_toml(
+                            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+                        )
+                        .with_context(|| p.display().to_string())?,
                         None => RunConfig::default(),
                     };
                     if let Some(e) = env {
@@ -434,8 +438,9 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     if fixed_model.is_some() {
                         cfg.search.fixed_model = fixed_model;
                     }
-                    let dir = out
-                        .unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}-{}", cfg.env, cfg.search.method.as_str(), cfg.search.seed)));
+                    let dir = out.unwrap_or_else(|| {
+                        PathBuf::from(format!("runs/{}-{}-{}", cfg.env, cfg.search.method.as_str(), cfg.search.seed))
+                    });
                     (cfg, dir, false)
                 }
             };
@@ -444,7 +449,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
             if !resume {
                 dycot::outdir::claim(&dir, &dycot::outdir::RUN, force)?;
             }
-            let opts = RunOptions { dir: dir.clone(), resume, verbose: !quiet, iterations: iterations.filter(|_| resume) };
+            let opts =
+                RunOptions { dir: dir.clone(), resume, verbose: !quiet, iterations: iterations.filter(|_| resume) };
             let state = rt.block_on(search::run(cfg, opts))?;
             let o = dycot::report::Outcomes::of(&state);
             let fitness = |b: &search::Candidate| b.fitness().map_or("-".into(), |f| format!("{f:.2}"));
@@ -515,8 +521,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 (Some(m), _) => m,
                 (None, _) => cfg.pools.code[0].clone(),
             };
-            let mut req =
-                Request::new(Role::Ping, &model, vec![Message::user("Reply with one short sentence: what is a reward function?")]);
+            let mut req = Request::new(
+                Role::Ping,
+                &model,
+                vec![Message::user("Reply with one short sentence: what is a reward function?")],
+            );
             req.max_tokens = 48;
             req.tag.stage = "ping".into();
             let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
@@ -542,15 +551,15 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Reward { command: RewardCommand::Check { file, env, lang, transitions, seed, json, skip_scan } } => {
-            let (d, snippet, sandbox) = match check::prepare(&file, lang.as_deref().map(|l| Lang::parse(l).expect("clap validated")), &env)
-            {
-                Ok(p) => p,
-                Err(e) if json => {
-                    println!("{}", serde_json::to_string_pretty(&e.to_json(&env))?);
-                    return Ok(ExitCode::from(2));
-                }
-                Err(e) => return Err(e.into()),
-            };
+            let (d, snippet, sandbox) =
+                match check::prepare(&file, lang.as_deref().map(|l| Lang::parse(l).expect("clap validated")), &env) {
+                    Ok(p) => p,
+                    Err(e) if json => {
+                        println!("{}", serde_json::to_string_pretty(&e.to_json(&env))?);
+                        return Ok(ExitCode::from(2));
+                    }
+                    Err(e) => return Err(e.into()),
+                };
             let opts = check::CheckOptions { transitions, seed, ..Default::default() };
             let compiler = if skip_scan { Compiler::default().skip_scan() } else { Compiler::default() };
             let r = check::check(&compiler, &sandbox, &snippet, d, opts);

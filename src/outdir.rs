@@ -37,7 +37,9 @@ pub fn claim(dir: &Path, output: &Output, force: bool) -> Result<()> {
     let entries = match std::fs::read_dir(dir) {
         Ok(rd) => rd,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
-        Err(e) if e.kind() == std::io::ErrorKind::NotADirectory => bail!("{} is a file, not a directory", dir.display()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotADirectory => {
+            bail!("{} is a file, not a directory", dir.display())
+        }
         Err(e) => bail!("cannot read {}: {}", dir.display(), plain(&e)),
     };
     let mut foreign = Vec::new();

@@ -35,8 +35,9 @@ pub fn default_dir() -> PathBuf {
     if let Some(p) = std::env::var_os("DYCOT_PROMPTS") {
         return PathBuf::from(p);
     }
-    let from_cwd =
-        std::env::current_dir().ok().and_then(|d| d.ancestors().map(|a| a.join("prompts")).find(|p| p.join("dycot_think.txt").is_file()));
+    let from_cwd = std::env::current_dir()
+        .ok()
+        .and_then(|d| d.ancestors().map(|a| a.join("prompts")).find(|p| p.join("dycot_think.txt").is_file()));
     from_cwd.unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("prompts"))
 }
 
@@ -94,7 +95,10 @@ impl Template {
             let after = &rest[start + 2..];
             let Some(end) = after.find("}}") else { break };
             let name = &after[..end];
-            if !name.is_empty() && name.chars().all(|c| c.is_ascii_uppercase() || c == '_') && !out.iter().any(|n| n == name) {
+            if !name.is_empty()
+                && name.chars().all(|c| c.is_ascii_uppercase() || c == '_')
+                && !out.iter().any(|n| n == name)
+            {
                 out.push(name.to_string());
             }
             rest = &after[end + 2..];
@@ -106,7 +110,9 @@ impl Template {
     pub fn render(&self, values: &BTreeMap<&str, String>) -> Result<String, PromptError> {
         let mut text = self.text.clone();
         for name in self.placeholders() {
-            let v = values.get(name.as_str()).ok_or_else(|| PromptError::Missing { template: self.name.clone(), name: name.clone() })?;
+            let v = values
+                .get(name.as_str())
+                .ok_or_else(|| PromptError::Missing { template: self.name.clone(), name: name.clone() })?;
             text = text.replace(&format!("{{{{{name}}}}}"), v);
         }
         Ok(text)

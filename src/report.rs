@@ -56,11 +56,21 @@ fn line_chart(title: &str, x_label: &str, series: &[Series<'_>]) -> String {
     for (x, label) in ticks(x0, x1, pts.iter().map(|p| p.0)) {
         let _ = write!(svg, "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">{label}</text>", sx(x), h - mb + 14.0);
     }
-    let _ = write!(svg, "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">{}</text>", ml + pw / 2.0, h - 4.0, esc(x_label));
+    let _ =
+        write!(svg, "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">{}</text>", ml + pw / 2.0, h - 4.0, esc(x_label));
     for (i, s) in series.iter().enumerate() {
-        let p: Vec<String> =
-            s.points.iter().filter(|(x, y)| x.is_finite() && y.is_finite()).map(|(x, y)| format!("{:.1},{:.1}", sx(*x), sy(*y))).collect();
-        let _ = write!(svg, "<polyline fill=\"none\" stroke=\"{}\" stroke-width=\"2\" points=\"{}\"/>", s.color, p.join(" "));
+        let p: Vec<String> = s
+            .points
+            .iter()
+            .filter(|(x, y)| x.is_finite() && y.is_finite())
+            .map(|(x, y)| format!("{:.1},{:.1}", sx(*x), sy(*y)))
+            .collect();
+        let _ = write!(
+            svg,
+            "<polyline fill=\"none\" stroke=\"{}\" stroke-width=\"2\" points=\"{}\"/>",
+            s.color,
+            p.join(" ")
+        );
         for q in &p {
             let (cx, cy) = q.split_once(',').unwrap_or(("0", "0"));
             let _ = write!(svg, "<circle cx=\"{cx}\" cy=\"{cy}\" r=\"3\" fill=\"{}\"/>", s.color);
@@ -193,7 +203,11 @@ fn iteration_section(it: &Iteration) -> String {
         })
         .collect();
     if !series.is_empty() {
-        s.push_str(&line_chart(&format!("Iteration {}: every trained candidate's fitness", it.k), "environment steps", &series));
+        s.push_str(&line_chart(
+            &format!("Iteration {}: every trained candidate's fitness", it.k),
+            "environment steps",
+            &series,
+        ));
     }
     if let Some(a) = &it.analysis {
         match (&a.plan, &a.error) {
@@ -219,7 +233,10 @@ pub const MAX_EPISODE_GIF_BYTES: u64 = 16 << 20;
 pub fn episode_gif(dir: &Path) -> Option<Vec<u8>> {
     let path = dir.join("best").join("episode.gif");
     let meta = std::fs::symlink_metadata(&path).ok()?;
-    (meta.is_file() && meta.len() <= MAX_EPISODE_GIF_BYTES).then(|| std::fs::read(&path).ok()).flatten().filter(|b| b.starts_with(b"GIF8"))
+    (meta.is_file() && meta.len() <= MAX_EPISODE_GIF_BYTES)
+        .then(|| std::fs::read(&path).ok())
+        .flatten()
+        .filter(|b| b.starts_with(b"GIF8"))
 }
 
 /// The HTML report of a run; `episode_gif` (see [`episode_gif`]) is embedded with the best
@@ -227,7 +244,8 @@ pub fn episode_gif(dir: &Path) -> Option<Vec<u8>> {
 pub fn html(state: &State, cfg: &RunConfig, episode_gif: Option<&[u8]>) -> String {
     let its = &state.iterations;
     let x = |it: &Iteration| f64::from(it.k);
-    let best: Vec<(f64, f64)> = its.iter().filter_map(|it| it.best_candidate().and_then(|c| c.fitness()).map(|f| (x(it), f))).collect();
+    let best: Vec<(f64, f64)> =
+        its.iter().filter_map(|it| it.best_candidate().and_then(|c| c.fitness()).map(|f| (x(it), f))).collect();
     let mean: Vec<(f64, f64)> = its
         .iter()
         .filter_map(|it| {
@@ -258,7 +276,10 @@ pub fn html(state: &State, cfg: &RunConfig, episode_gif: Option<&[u8]>) -> Strin
     s.push_str(&line_chart(
         "Fitness per iteration",
         "iteration",
-        &[Series { name: "best", color: "#1f77b4", points: best }, Series { name: "mean", color: "#2ca02c", points: mean }],
+        &[
+            Series { name: "best", color: "#1f77b4", points: best },
+            Series { name: "mean", color: "#2ca02c", points: mean },
+        ],
     ));
     let temp: Vec<(f64, f64)> = its.iter().map(|it| (x(it), it.temperature)).collect();
     let ent: Vec<(f64, f64)> = its.iter().map(|it| (x(it), it.entropy)).collect();
@@ -370,7 +391,12 @@ impl Outcomes {
     /// Counts over every candidate of `state`.
     pub fn of(state: &State) -> Self {
         let mut o = Outcomes::default();
-        for c in state.iterations.iter().flat_map(|it| it.candidates.iter()).filter(|c| c.origin != crate::run::Origin::Builtin) {
+        for c in state
+            .iterations
+            .iter()
+            .flat_map(|it| it.candidates.iter())
+            .filter(|c| c.origin != crate::run::Origin::Builtin)
+        {
             o.generated += 1;
             o.usable += usize::from(c.usable());
             o.repaired += usize::from(c.usable() && c.repaired());
@@ -444,7 +470,8 @@ pub fn compare_row(dir: &Path) -> Result<CompareRow> {
     let curve = best.and_then(|b| b.train.as_ref()).map(|t| t.curve.clone()).unwrap_or_default();
     let half = curve.len() / 2;
     let early = (half > 0).then(|| curve[..half].iter().map(|p| p.success_rate).sum::<f64>() / half as f64);
-    let late = (curve.len() >= 2).then(|| curve[curve.len() - 1].fitness_mean - curve[(curve.len() - 1) / 2].fitness_mean);
+    let late =
+        (curve.len() >= 2).then(|| curve[curve.len() - 1].fitness_mean - curve[(curve.len() - 1) / 2].fitness_mean);
     Ok(CompareRow {
         run: dir.display().to_string(),
         env: state.env.clone(),
@@ -533,7 +560,8 @@ mod tests {
     fn an_axis_over_one_value_has_one_tick_and_labels_never_repeat() {
         let (lo, hi) = padded(4096.0, 4096.0);
         assert_eq!(ticks(lo, hi, [4096.0, 4096.0].into_iter()), [(4096.0, "4096".to_string())]);
-        let labels: Vec<String> = ticks(4096.0, 4097.0, [4096.0, 4097.0].into_iter()).into_iter().map(|t| t.1).collect();
+        let labels: Vec<String> =
+            ticks(4096.0, 4097.0, [4096.0, 4097.0].into_iter()).into_iter().map(|t| t.1).collect();
         assert_eq!(labels, ["4096", "4097"]);
         assert_eq!(ticks(0.0, 1.0, [0.0, 0.5, 1.0].into_iter()).len(), 5);
         let iterations: Vec<String> = ticks(0.0, 2.0, [0.0, 1.0, 2.0].into_iter()).into_iter().map(|t| t.1).collect();

@@ -49,7 +49,12 @@ impl Rewarder {
     /// major): calls `visit(i, reward, components)` for each env `i` in order. The built-in
     /// reward has no components. A trap or invalid output is the module's error; the
     /// instance is then unusable.
-    pub fn score(&mut self, venv: &VecEnv, actions: &[f32], mut visit: impl FnMut(usize, f32, &[f32])) -> Result<(), RewardError> {
+    pub fn score(
+        &mut self,
+        venv: &VecEnv,
+        actions: &[f32],
+        mut visit: impl FnMut(usize, f32, &[f32]),
+    ) -> Result<(), RewardError> {
         let Some((inst, layout)) = self.module.as_mut() else {
             for (i, r) in venv.rewards.iter().enumerate() {
                 visit(i, *r as f32, &[]);

@@ -151,8 +151,11 @@ impl<'de> Deserialize<'de> for Author {
     fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
         let text = String::deserialize(d)?;
         let (stage, model) = text.split_once(':').unwrap_or((&text, ""));
-        let stage = Stage::parse(stage)
-            .ok_or_else(|| serde::de::Error::custom(format!("`{text}` is not `stage:model` with stage think, code, repair or analysis")))?;
+        let stage = Stage::parse(stage).ok_or_else(|| {
+            serde::de::Error::custom(format!(
+                "`{text}` is not `stage:model` with stage think, code, repair or analysis"
+            ))
+        })?;
         Ok(Author { stage, model: model.to_string() })
     }
 }
@@ -210,7 +213,8 @@ pub enum FailureKind {
 impl FailureKind {
     /// The class of a sandbox failure.
     pub fn of(e: &dycot_engine::RewardError) -> Self {
-        serde_json::from_value(serde_json::Value::String(e.kind().to_string())).unwrap_or_else(|_| FailureKind::Other(e.kind().to_string()))
+        serde_json::from_value(serde_json::Value::String(e.kind().to_string()))
+            .unwrap_or_else(|_| FailureKind::Other(e.kind().to_string()))
     }
 
     /// The snake-case name, as persisted and shown.
@@ -351,7 +355,9 @@ impl<'de> Deserialize<'de> for TrainError {
             Positional(u64, FailureKind, String),
         }
         Ok(match Form::deserialize(d)? {
-            Form::Named(Named { step, kind, message }) | Form::Positional(step, kind, message) => TrainError { step, kind, message },
+            Form::Named(Named { step, kind, message }) | Form::Positional(step, kind, message) => {
+                TrainError { step, kind, message }
+            }
         })
     }
 }
@@ -536,7 +542,11 @@ impl State {
             validate_candidates(&it.candidates, it.k).with_context(here)?;
             if let Some(b) = it.best {
                 if b as usize >= it.candidates.len() {
-                    bail!("{}: iteration {p}: best candidate {b} does not exist ({} candidates)", here(), it.candidates.len());
+                    bail!(
+                        "{}: iteration {p}: best candidate {b} does not exist ({} candidates)",
+                        here(),
+                        it.candidates.len()
+                    );
                 }
             }
         }
@@ -662,9 +672,12 @@ impl<'de> Deserialize<'de> for CodeCheckpoint {
             Positional(BTreeMap<Stage, String>, Option<Plan>, Option<String>, Vec<Candidate>),
         }
         match Stored::deserialize(d)? {
-            Stored::Named(n) => {
-                Ok(CodeCheckpoint { models: n.models, plan: n.plan, analysis_content: n.analysis_content, candidates: n.candidates })
-            }
+            Stored::Named(n) => Ok(CodeCheckpoint {
+                models: n.models,
+                plan: n.plan,
+                analysis_content: n.analysis_content,
+                candidates: n.candidates,
+            }),
             Stored::Positional(models, plan, analysis_content, candidates) => {
                 Ok(CodeCheckpoint { models, plan, analysis_content, candidates })
             }
@@ -693,7 +706,12 @@ mod tests {
         let trap = RewardError::Trap { trap: TrapKind::Panic, detail: String::new(), line: None };
         assert_eq!(FailureKind::of(&trap), FailureKind::Trap);
         assert_eq!(FailureKind::of(&RewardError::Descriptor { detail: String::new() }), FailureKind::Descriptor);
-        for k in [FailureKind::CompilerLimit, FailureKind::NoCode, FailureKind::InvalidOutput, FailureKind::Other("future".into())] {
+        for k in [
+            FailureKind::CompilerLimit,
+            FailureKind::NoCode,
+            FailureKind::InvalidOutput,
+            FailureKind::Other("future".into()),
+        ] {
             let json = serde_json::to_string(&k).unwrap();
             assert_eq!(json, format!("\"{}\"", k.as_str()));
             assert_eq!(serde_json::from_str::<FailureKind>(&json).unwrap(), k);

@@ -32,8 +32,11 @@ pub fn load_config(path: &Path) -> Result<PpoConfig> {
 /// Compiles and loads a snippet file as a reward source for `env`.
 pub fn reward_from_file(file: &Path, env: &'static EnvDescriptor) -> Result<RewardSource> {
     let snippet = crate::check::read_snippet(file, None)?;
-    let compiled = Compiler::default().compile(&snippet, env).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
-    let module = crate::check::default_sandbox()?.load(&compiled, env).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+    let compiled =
+        Compiler::default().compile(&snippet, env).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+    let module = crate::check::default_sandbox()?
+        .load(&compiled, env)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
     Ok(RewardSource::Module(module))
 }
 
@@ -104,7 +107,13 @@ fn stop_on_first_interrupt() {
 }
 
 /// Runs `dycot train` and says how it ended.
-pub fn train(env: &'static EnvDescriptor, reward_file: Option<&Path>, cfg: PpoConfig, out: &Path, json: bool) -> Result<TrainEnd> {
+pub fn train(
+    env: &'static EnvDescriptor,
+    reward_file: Option<&Path>,
+    cfg: PpoConfig,
+    out: &Path,
+    json: bool,
+) -> Result<TrainEnd> {
     let reward = match reward_file {
         Some(f) => reward_from_file(f, env)?,
         None => RewardSource::Builtin,
@@ -116,14 +125,17 @@ pub fn train(env: &'static EnvDescriptor, reward_file: Option<&Path>, cfg: PpoCo
     writeln!(csv, "steps,fitness_mean,fitness_std,success_rate,shaped_return,wall_seconds")?;
 
     let bar = if json { ProgressBar::hidden() } else { ProgressBar::new(cfg.total_timesteps) };
-    bar.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} steps  {per_sec}  ETA {eta}  {msg}").expect("template"));
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} steps  {per_sec}  ETA {eta}  {msg}").expect("template"),
+    );
     // Without a terminal the bar does not draw: each checkpoint is a line on stderr instead.
     let lines = !json && !std::io::IsTerminal::is_terminal(&std::io::stderr());
     let total = cfg.total_timesteps;
     let mut io_error = None;
     let mut on_eval = |p: &ppo::EvalPoint, steps: u64| {
         bar.set_position(steps);
-        let msg = format!("fitness {:.1} ± {:.1}, success {:.0}%", p.fitness_mean, p.fitness_std, 100.0 * p.success_rate);
+        let msg =
+            format!("fitness {:.1} ± {:.1}, success {:.0}%", p.fitness_mean, p.fitness_std, 100.0 * p.success_rate);
         if lines {
             eprintln!("step {steps}/{total} ({:.0} s): {msg}", p.wall_seconds);
         }
@@ -145,14 +157,16 @@ pub fn train(env: &'static EnvDescriptor, reward_file: Option<&Path>, cfg: PpoCo
     };
     INTERRUPTED.store(false, std::sync::atomic::Ordering::Relaxed);
     stop_on_first_interrupt();
-    let watch = ppo::Watch { on_eval: &mut on_eval, on_update: &mut |steps| bar.set_position(steps), stop: Some(&INTERRUPTED) };
+    let watch =
+        ppo::Watch { on_eval: &mut on_eval, on_update: &mut |steps| bar.set_position(steps), stop: Some(&INTERRUPTED) };
     let (report, policy) = ppo::train_watched(env, &reward, &cfg, watch).map_err(|e| anyhow::anyhow!("config: {e}"))?;
     bar.finish_and_clear();
     if let Some(e) = io_error {
         bail!("writing the learning curve: {e}");
     }
     checkpoint::save(&policy, &out.join("policy.safetensors"))?;
-    let best = report.curve.iter().map(|p| p.fitness_mean).fold(None, |b: Option<f64>, f| Some(b.map_or(f, |b| b.max(f))));
+    let best =
+        report.curve.iter().map(|p| p.fitness_mean).fold(None, |b: Option<f64>, f| Some(b.map_or(f, |b| b.max(f))));
     let summary = Summary {
         env: env.id.to_string(),
         reward: reward_file.map(|f| f.display().to_string()).unwrap_or_else(|| "builtin".into()),
@@ -292,18 +306,30 @@ pub fn frame_size(env: &EnvDescriptor) -> (u32, u32) {
 
 /// Runs `dycot render` (and `eval --render`): writes the GIF and, with `frames_dir`, every
 /// frame as PNG.
-pub fn render(env_id: Option<&str>, policy_path: Option<&Path>, seed: u64, out: &Path, frames_dir: Option<&Path>) -> Result<()> {
+pub fn render(
+    env_id: Option<&str>,
+    policy_path: Option<&Path>,
+    seed: u64,
+    out: &Path,
+    frames_dir: Option<&Path>,
+) -> Result<()> {
     if !out.extension().is_some_and(|e| e.eq_ignore_ascii_case("gif")) {
-        bail!("{} is not a .gif path: the episode is written as an animated GIF (use --frames DIR for PNG frames)", out.display());
+        bail!(
+            "{} is not a .gif path: the episode is written as an animated GIF (use --frames DIR for PNG frames)",
+            out.display()
+        );
     }
     let policy = policy_path.map(checkpoint::load).transpose()?;
     let id = match (&policy, env_id) {
-        (Some(p), Some(id)) if p.env != id => bail!("{} was trained on `{}`, not `{id}`", policy_path.expect("some").display(), p.env),
+        (Some(p), Some(id)) if p.env != id => {
+            bail!("{} was trained on `{}`, not `{id}`", policy_path.expect("some").display(), p.env)
+        }
         (Some(p), _) => p.env.clone(),
         (None, Some(id)) => id.to_string(),
         (None, None) => bail!("pass --env or --policy"),
     };
-    let env = dycot_envs::descriptor(&id).with_context(|| format!("unknown env `{id}` (known: {})", dycot_envs::ids().join(", ")))?;
+    let env = dycot_envs::descriptor(&id)
+        .with_context(|| format!("unknown env `{id}` (known: {})", dycot_envs::ids().join(", ")))?;
     let (frames, fitness) = render_episode(env, policy.as_ref(), seed, 200, frame_size(env));
     if let Some(dir) = frames_dir {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;

@@ -9,7 +9,11 @@ fn dycot(args: &[&str]) -> (i32, String, String) {
         .current_dir(std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets it"))
         .output()
         .unwrap();
-    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 fn json(stdout: &str) -> serde_json::Value {
@@ -138,10 +142,12 @@ fn train_writes_curve_checkpoint_and_summary_and_eval_reads_it() {
     assert_eq!(point["components"][0][0], "upright");
     assert_eq!(std::fs::read_to_string(out.join("curve.csv")).unwrap().lines().count(), 3);
     assert!(std::fs::read_to_string(out.join("config.toml")).unwrap().contains("n_steps = 256"));
-    let (code, stdout, err) = dycot(&["eval", "--policy", out.join("policy.safetensors").to_str().unwrap(), "--episodes", "2", "--json"]);
+    let (code, stdout, err) =
+        dycot(&["eval", "--policy", out.join("policy.safetensors").to_str().unwrap(), "--episodes", "2", "--json"]);
     assert_eq!(code, 0, "{err}");
     assert_eq!(json(&stdout)["episodes"], 2);
-    let (code, _, err) = dycot(&["eval", "--env", "other", "--policy", out.join("policy.safetensors").to_str().unwrap()]);
+    let (code, _, err) =
+        dycot(&["eval", "--env", "other", "--policy", out.join("policy.safetensors").to_str().unwrap()]);
     assert_eq!(code, 2);
     assert!(err.contains("trained on `cartpole`"), "{err}");
 }
@@ -179,13 +185,27 @@ fn bad_configs_and_inputs_are_explained() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = dir.path().join("bad.toml");
     std::fs::write(&cfg, "n_stepz = 5\n").unwrap();
-    let (code, _, err) =
-        dycot(&["train", "--env", "cartpole", "--config", cfg.to_str().unwrap(), "--out", dir.path().join("o").to_str().unwrap()]);
+    let (code, _, err) = dycot(&[
+        "train",
+        "--env",
+        "cartpole",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        dir.path().join("o").to_str().unwrap(),
+    ]);
     assert_eq!(code, 2);
     assert!(err.contains("n_stepz"), "{err}");
     std::fs::write(&cfg, "gamma = 3.0\n").unwrap();
-    let (code, _, err) =
-        dycot(&["train", "--env", "cartpole", "--config", cfg.to_str().unwrap(), "--out", dir.path().join("o").to_str().unwrap()]);
+    let (code, _, err) = dycot(&[
+        "train",
+        "--env",
+        "cartpole",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        dir.path().join("o").to_str().unwrap(),
+    ]);
     assert_eq!(code, 2);
     assert!(err.contains("gamma"), "{err}");
     let bogus = dir.path().join("bogus.safetensors");
@@ -199,7 +219,11 @@ fn bad_configs_and_inputs_are_explained() {
 fn reward_prelude_shows_the_generated_accessors() {
     let (code, out, _) = dycot(&["reward", "prelude", "--env", "spacemining"]);
     assert_eq!(code, 0);
-    assert!(out.contains("pub fn mining_amount(&self) -> f32") && out.contains("pub fn asteroid_14_resources(&self) -> f32"), "{out}");
+    assert!(
+        out.contains("pub fn mining_amount(&self) -> f32")
+            && out.contains("pub fn asteroid_14_resources(&self) -> f32"),
+        "{out}"
+    );
     let (code, out, _) = dycot(&["reward", "prelude", "--env", "cartpole", "--lang", "as"]);
     assert_eq!(code, 0);
     assert!(out.contains("pole_angle(): f32"), "{out}");
@@ -212,8 +236,17 @@ fn render_writes_a_gif_and_png_frames_and_eval_renders_a_trained_policy() {
     let gif = dir.join("random.gif");
     let frames = dir.join("frames");
     std::fs::create_dir_all(&dir).unwrap();
-    let (code, out, err) =
-        dycot(&["render", "--env", "spacemining", "--seed", "3", "--out", gif.to_str().unwrap(), "--frames", frames.to_str().unwrap()]);
+    let (code, out, err) = dycot(&[
+        "render",
+        "--env",
+        "spacemining",
+        "--seed",
+        "3",
+        "--out",
+        gif.to_str().unwrap(),
+        "--frames",
+        frames.to_str().unwrap(),
+    ]);
     assert_eq!(code, 0, "{err}");
     assert!(out.contains("random actions"), "{out}");
     assert_eq!(&std::fs::read(&gif).unwrap()[..6], b"GIF89a");
@@ -225,12 +258,27 @@ fn render_writes_a_gif_and_png_frames_and_eval_renders_a_trained_policy() {
     assert_eq!(code, 0, "{err}");
     let policy = run.join("policy.safetensors");
     let trained = dir.join("trained.gif");
-    let (code, out, err) = dycot(&["eval", "--policy", policy.to_str().unwrap(), "--episodes", "2", "--render", trained.to_str().unwrap()]);
+    let (code, out, err) = dycot(&[
+        "eval",
+        "--policy",
+        policy.to_str().unwrap(),
+        "--episodes",
+        "2",
+        "--render",
+        trained.to_str().unwrap(),
+    ]);
     assert_eq!(code, 0, "{err}");
     assert!(out.contains("(policy)"), "{out}");
     assert!(trained.is_file());
-    let (code, _, err) =
-        dycot(&["render", "--env", "spacemining", "--policy", policy.to_str().unwrap(), "--out", trained.to_str().unwrap()]);
+    let (code, _, err) = dycot(&[
+        "render",
+        "--env",
+        "spacemining",
+        "--policy",
+        policy.to_str().unwrap(),
+        "--out",
+        trained.to_str().unwrap(),
+    ]);
     assert_eq!(code, 2);
     assert!(err.contains("trained on `cartpole`"), "{err}");
     std::fs::remove_dir_all(dir).unwrap();
@@ -240,13 +288,18 @@ fn render_writes_a_gif_and_png_frames_and_eval_renders_a_trained_policy() {
 fn reward_check_json_reports_input_failures_as_json_too() {
     let dir = tempfile::tempdir().unwrap();
     let not_utf8 = dir.path().join("latin1.rs");
-    std::fs::write(&not_utf8, b"// caf\xe9\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 { 0.0 }\n").unwrap();
+    std::fs::write(&not_utf8, b"// caf\xe9\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 { 0.0 }\n")
+        .unwrap();
     let missing = dir.path().join("missing.rs");
     let (nu, mi) = (not_utf8.to_str().unwrap(), missing.to_str().unwrap());
     for (args, kind, says) in [
         (vec!["reward", "check", nu, "--env", "cartpole", "--json"], "invalid_input", "not UTF-8 text"),
         (vec!["reward", "check", mi, "--env", "cartpole", "--json"], "io", "missing.rs"),
-        (vec!["reward", "check", "examples/rewards/cartpole_upright.rs", "--env", "pong", "--json"], "invalid_input", "unknown env `pong`"),
+        (
+            vec!["reward", "check", "examples/rewards/cartpole_upright.rs", "--env", "pong", "--json"],
+            "invalid_input",
+            "unknown env `pong`",
+        ),
         (vec!["reward", "check", "README.md", "--env", "cartpole", "--json"], "invalid_input", "--lang"),
         (vec!["reward", "check", "--json", "examples/rewards/cartpole_upright.rs"], "usage", "--env"),
     ] {
@@ -298,7 +351,16 @@ fn a_closed_stdout_ends_commands_quietly() {
         &["env", "list"],
         &["env", "describe", "cartpole"],
         &["reward", "prelude", "--env", "spacemining"],
-        &["reward", "check", "examples/rewards/cartpole_upright.rs", "--env", "cartpole", "--json", "--transitions", "64"],
+        &[
+            "reward",
+            "check",
+            "examples/rewards/cartpole_upright.rs",
+            "--env",
+            "cartpole",
+            "--json",
+            "--transitions",
+            "64",
+        ],
         &["reward", "check", "examples/rewards/cartpole_upright.rs", "--env", "cartpole", "--transitions", "64"],
     ];
     let quiet = |args: &[&str], status: std::process::ExitStatus, stderr: &str| {
@@ -309,8 +371,13 @@ fn a_closed_stdout_ends_commands_quietly() {
         // Nobody reads at all: the read end is closed before the command starts.
         let (reader, writer) = std::io::pipe().unwrap();
         drop(reader);
-        let out =
-            Command::new(env!("CARGO_BIN_EXE_dycot")).args(args).current_dir(&root).stdout(writer).stderr(Stdio::piped()).output().unwrap();
+        let out = Command::new(env!("CARGO_BIN_EXE_dycot"))
+            .args(args)
+            .current_dir(&root)
+            .stdout(writer)
+            .stderr(Stdio::piped())
+            .output()
+            .unwrap();
         quiet(args, out.status, &String::from_utf8_lossy(&out.stderr));
         assert_eq!(out.status.code(), Some(141), "{args:?}: output was cut short");
         // `| head -1`: one line is read, then the reader goes away.

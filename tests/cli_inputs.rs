@@ -3,8 +3,13 @@
 use std::process::Command;
 
 fn dycot(args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_dycot")).args(args).current_dir(env!("CARGO_MANIFEST_DIR")).output().unwrap();
-    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+    let out =
+        Command::new(env!("CARGO_BIN_EXE_dycot")).args(args).current_dir(env!("CARGO_MANIFEST_DIR")).output().unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 #[test]
@@ -39,8 +44,17 @@ fn render_writes_only_gifs_and_at_most_200_frames() {
     let frames = dir.path().join("frames");
     for (env, seed) in [("cartpole", "3"), ("bipedal_walker", "1")] {
         let _ = std::fs::remove_dir_all(&frames);
-        let (code, out, err) =
-            dycot(&["render", "--env", env, "--seed", seed, "--out", gif.to_str().unwrap(), "--frames", frames.to_str().unwrap()]);
+        let (code, out, err) = dycot(&[
+            "render",
+            "--env",
+            env,
+            "--seed",
+            seed,
+            "--out",
+            gif.to_str().unwrap(),
+            "--frames",
+            frames.to_str().unwrap(),
+        ]);
         assert_eq!(code, 0, "{out}{err}");
         let n = std::fs::read_dir(&frames).unwrap().count();
         assert!((2..=200).contains(&n), "{env}: {n} frames");
@@ -52,7 +66,17 @@ fn baselines_refuse_iterations_they_would_ignore_and_resume_refuses_settings_it_
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("r");
     for method in ["human", "zero-shot"] {
-        let (code, _, err) = dycot(&["run", "--env", "cartpole", "--method", method, "--iterations", "3", "--out", out.to_str().unwrap()]);
+        let (code, _, err) = dycot(&[
+            "run",
+            "--env",
+            "cartpole",
+            "--method",
+            method,
+            "--iterations",
+            "3",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
         assert_eq!(code, 2, "{err}");
         assert!(err.contains("one iteration"), "{err}");
         assert!(!out.exists());

@@ -4,8 +4,13 @@
 use std::process::Command;
 
 fn dycot(args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_dycot")).args(args).current_dir(env!("CARGO_MANIFEST_DIR")).output().unwrap();
-    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+    let out =
+        Command::new(env!("CARGO_BIN_EXE_dycot")).args(args).current_dir(env!("CARGO_MANIFEST_DIR")).output().unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 const THERMOSTAT: &str = r#"{
@@ -52,7 +57,8 @@ fn a_descriptor_file_is_an_interface_for_describe_prelude_and_check() {
 
     let reward = dir.path().join("r.rs");
     std::fs::write(&reward, REWARD).unwrap();
-    let (code, out, err) = dycot(&["reward", "check", reward.to_str().unwrap(), "--env", desc, "--transitions", "512", "--json"]);
+    let (code, out, err) =
+        dycot(&["reward", "check", reward.to_str().unwrap(), "--env", desc, "--transitions", "512", "--json"]);
     assert_eq!(code, 0, "{out}{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["ok"], true, "{out}");
@@ -92,7 +98,8 @@ fn hostile_descriptor_files_are_refused_before_any_compile() {
     for (i, (text, says)) in cases.iter().enumerate() {
         let f = dir.path().join(format!("bad{i}.json"));
         std::fs::write(&f, text).unwrap();
-        let (code, out, err) = dycot(&["reward", "check", reward.to_str().unwrap(), "--env", f.to_str().unwrap(), "--json"]);
+        let (code, out, err) =
+            dycot(&["reward", "check", reward.to_str().unwrap(), "--env", f.to_str().unwrap(), "--json"]);
         assert_eq!(code, 2, "case {i}: {out}{err}");
         let v: serde_json::Value = serde_json::from_str(&out).unwrap_or_else(|e| panic!("case {i}: {e}: {out}"));
         assert_eq!(v["error"]["kind"], "invalid_input", "case {i}");

@@ -7,12 +7,20 @@ use dycot::llm::{Backend, Client, Message, Request, RetryPolicy, Role};
 fn client() -> Client {
     let path = default_model_path();
     assert!(path.is_file(), "{} is missing: run `bash scripts/bootstrap.sh`", path.display());
-    Client::new(Backend::Embedded(Embedded::load(&path, 1).unwrap()), 1, RetryPolicy { attempts: 1, ..RetryPolicy::default() }, None)
+    Client::new(
+        Backend::Embedded(Embedded::load(&path, 1).unwrap()),
+        1,
+        RetryPolicy { attempts: 1, ..RetryPolicy::default() },
+        None,
+    )
 }
 
 fn req(text: &str, temperature: f32, seed: u64, max_tokens: u32) -> Request {
-    let mut r =
-        Request::new(Role::Code, "SmolLM2-135M-Instruct.Q4_1", vec![Message::system("You are a helpful assistant."), Message::user(text)]);
+    let mut r = Request::new(
+        Role::Code,
+        "SmolLM2-135M-Instruct.Q4_1",
+        vec![Message::system("You are a helpful assistant."), Message::user(text)],
+    );
     r.temperature = temperature;
     r.seed = Some(seed);
     r.max_tokens = max_tokens;
@@ -49,7 +57,11 @@ num ::= "-"? [0-9] "." [0-9]"#
         for term in out.text.split(" + ") {
             let (num, obs) = term.split_once(" * ").unwrap_or_else(|| panic!("not in the grammar: {:?}", out.text));
             num.parse::<f32>().unwrap();
-            assert!(["t.pole_angle().abs()", "t.cart_position().abs()", "t.cart_velocity()"].contains(&obs), "{:?}", out.text);
+            assert!(
+                ["t.pole_angle().abs()", "t.cart_position().abs()", "t.cart_velocity()"].contains(&obs),
+                "{:?}",
+                out.text
+            );
         }
     }
     // A JSON schema constrains the output to JSON.
@@ -88,8 +100,12 @@ fn with_the_embedded_backend_every_pool_holds_the_loaded_model() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn concurrent_generations_on_one_model_both_succeed() {
     let path = default_model_path();
-    let c =
-        Client::new(Backend::Embedded(Embedded::load(&path, 1).unwrap()), 2, RetryPolicy { attempts: 1, ..RetryPolicy::default() }, None);
+    let c = Client::new(
+        Backend::Embedded(Embedded::load(&path, 1).unwrap()),
+        2,
+        RetryPolicy { attempts: 1, ..RetryPolicy::default() },
+        None,
+    );
     let (r1, r2) = (req("Name one colour.", 0.0, 1, 6), req("Name one colour.", 0.0, 1, 6));
     let (a, b) = tokio::join!(c.complete(&r1), c.complete(&r2));
     let (a, b) = (a.unwrap(), b.unwrap());
@@ -116,7 +132,12 @@ async fn structured_code_answers_parse_and_compile() {
     let compiler = dycot_engine::Compiler::default();
     let mut complete = 0;
     for seed in 0..3 {
-        let mut r = req("Write one reward formula per line for: upright (pole_angle), centered (cart_position).", 0.8, seed, 160);
+        let mut r = req(
+            "Write one reward formula per line for: upright (pole_angle), centered (cart_position).",
+            0.8,
+            seed,
+            160,
+        );
         r.grammar = Some(code_grammar(d, Some(&plan)));
         let out = c.complete(&r).await.unwrap();
         if out.completion_tokens >= 160 {

@@ -33,7 +33,17 @@ fn a_blocked_jailed_compiler_is_killed_with_the_host() {
     let snippet = dir.path().join("hang.rs");
     std::fs::write(&snippet, "const S: &[u8] = include_bytes!(\"/dev/fd/3\");\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 { S.len() as f32 }\n").unwrap();
     let mut host = Command::new(env!("CARGO_BIN_EXE_dycot"))
-        .args(["reward", "check", snippet.to_str().unwrap(), "--env", "cartpole", "--json", "--skip-scan", "--transitions", "16"])
+        .args([
+            "reward",
+            "check",
+            snippet.to_str().unwrap(),
+            "--env",
+            "cartpole",
+            "--json",
+            "--skip-scan",
+            "--transitions",
+            "16",
+        ])
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .stdout(Stdio::null())
         .stderr(Stdio::null())

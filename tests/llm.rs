@@ -11,7 +11,8 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use dycot::llm::{
-    ollama::Ollama, openai::OpenAi, replay::Replay, Backend, Client, LlmError, Message, Request, RetryPolicy, Role, Tag, Transcript,
+    ollama::Ollama, openai::OpenAi, replay::Replay, Backend, Client, LlmError, Message, Request, RetryPolicy, Role,
+    Tag, Transcript,
 };
 use serde_json::{json, Value};
 
@@ -63,7 +64,10 @@ async fn ollama_chat(State(fake): State<Arc<Fake>>, Json(body): Json<Value>) -> 
     fake.bodies.lock().unwrap().push(body.clone());
     let model = body["model"].as_str().unwrap_or("").to_string();
     if model == "truncated" {
-        return (StatusCode::OK, "{\"model\":\"truncated\",\"message\":{\"role\":\"assistant\",\"content\":\"fn compute_rew")
+        return (
+            StatusCode::OK,
+            "{\"model\":\"truncated\",\"message\":{\"role\":\"assistant\",\"content\":\"fn compute_rew",
+        )
             .into_response();
     }
     match answer(&fake, &model, &body).await {
@@ -90,7 +94,10 @@ async fn serve() -> (String, Arc<Fake>) {
     let fake = Arc::new(Fake::default());
     let app = Router::new()
         .route("/api/chat", post(ollama_chat))
-        .route("/api/tags", get(|| async { Json(json!({"models": [{"name": "qwen2.5-coder:7b"}, {"name": "gemma3:4b"}]})) }))
+        .route(
+            "/api/tags",
+            get(|| async { Json(json!({"models": [{"name": "qwen2.5-coder:7b"}, {"name": "gemma3:4b"}]})) }),
+        )
         .route("/v1/chat/completions", post(openai_chat))
         .route("/v1/models", get(|| async { Json(json!({"data": [{"id": "local-model"}]})) }))
         .with_state(fake.clone());
@@ -101,7 +108,8 @@ async fn serve() -> (String, Arc<Fake>) {
 }
 
 fn req(model: &str, text: &str) -> Request {
-    let mut r = Request::new(Role::Code, model, vec![Message::system("You write reward functions."), Message::user(text)]);
+    let mut r =
+        Request::new(Role::Code, model, vec![Message::system("You write reward functions."), Message::user(text)]);
     r.temperature = 0.3;
     r.seed = Some(42);
     r.tag = Tag { stage: "code".into(), iteration: Some(1), candidate: Some(0) };
@@ -149,14 +157,20 @@ async fn ollama_is_asked_for_a_context_that_holds_the_prompt_and_a_prompt_beyond
     assert!(!b.exact && b.prompt_tokens as usize >= long.len() / 4, "{b:?}");
     c.complete(&r).await.unwrap();
     let num_ctx = fake.bodies.lock().unwrap()[0]["options"]["num_ctx"].as_u64().unwrap() as u32;
-    assert!(num_ctx >= b.prompt_tokens + 512 && num_ctx <= 4096 && num_ctx.is_multiple_of(256), "num_ctx {num_ctx} for {b:?}");
+    assert!(
+        num_ctx >= b.prompt_tokens + 512 && num_ctx <= 4096 && num_ctx.is_multiple_of(256),
+        "num_ctx {num_ctx} for {b:?}"
+    );
     // Twice as long does not fit 4096 tokens: a typed error, and nothing reaches the server.
     let mut too_long = req("qwen2.5-coder:7b", &long.repeat(2));
     too_long.max_tokens = 512;
     match c.complete(&too_long).await {
         Err(e @ LlmError::PromptTooLong { .. }) => {
             let msg = e.to_string();
-            assert!(msg.contains("code prompt") && msg.contains("4096-token context") && msg.contains("estimated"), "{msg}");
+            assert!(
+                msg.contains("code prompt") && msg.contains("4096-token context") && msg.contains("estimated"),
+                "{msg}"
+            );
         }
         other => panic!("{other:?}"),
     }
@@ -235,7 +249,9 @@ async fn openai_backend_sends_the_key_but_never_records_it() {
     let (url, fake) = serve().await;
     let dir = tempfile::tempdir().unwrap();
     let transcript = Arc::new(Transcript::open(&dir.path().join("transcript.jsonl")).unwrap());
-    let backend = Backend::OpenAi(OpenAi::new(&format!("{url}/v1"), Some("sk-test-secret".into()), Duration::from_secs(2)).unwrap());
+    let backend = Backend::OpenAi(
+        OpenAi::new(&format!("{url}/v1"), Some("sk-test-secret".into()), Duration::from_secs(2)).unwrap(),
+    );
     assert!(!format!("{backend:?}").contains("sk-test-secret"));
     let c = Client::new(backend, 4, quick_retry(1), Some(transcript.clone()));
     let mut r = req("local-model", "grammar please");
@@ -252,8 +268,12 @@ async fn openai_backend_sends_the_key_but_never_records_it() {
     assert!(!text.contains("sk-test-secret"));
     assert_eq!(text.lines().count(), 2);
     // A wrong key is an HTTP 401 that says what to set.
-    let bad =
-        Client::new(Backend::OpenAi(OpenAi::new(&url, Some("wrong".into()), Duration::from_secs(2)).unwrap()), 1, quick_retry(1), None);
+    let bad = Client::new(
+        Backend::OpenAi(OpenAi::new(&url, Some("wrong".into()), Duration::from_secs(2)).unwrap()),
+        1,
+        quick_retry(1),
+        None,
+    );
     match bad.complete(&req("local-model", "x")).await {
         Err(e @ LlmError::Http { status: 401, .. }) => assert!(e.to_string().contains("OPENAI_API_KEY")),
         other => panic!("{other:?}"),
@@ -266,7 +286,12 @@ async fn transcripts_record_every_call_and_replay_reproduces_them() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("transcript.jsonl");
     let transcript = Arc::new(Transcript::open(&path).unwrap());
-    let live = Client::new(Backend::Ollama(Ollama::new(&url, Duration::from_secs(2)).unwrap()), 2, quick_retry(1), Some(transcript));
+    let live = Client::new(
+        Backend::Ollama(Ollama::new(&url, Duration::from_secs(2)).unwrap()),
+        2,
+        quick_retry(1),
+        Some(transcript),
+    );
     let mut think = req("qwen2.5-coder:7b", "decompose");
     think.role = Role::Think;
     think.tag.stage = "think".into();

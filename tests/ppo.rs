@@ -64,7 +64,8 @@ fn check_gradients(head: ActionHead, coefs: LossCoefs, far: f32) {
     eprintln!("worst gradient error {worst:.2e} over {} parameters", p.len());
 }
 
-const COEFS: LossCoefs = LossCoefs { clip_range: 0.2, clip_range_vf: None, ent_coef: 0.05, vf_coef: 0.5, normalize_advantage: true };
+const COEFS: LossCoefs =
+    LossCoefs { clip_range: 0.2, clip_range_vf: None, ent_coef: 0.05, vf_coef: 0.5, normalize_advantage: true };
 
 #[test]
 fn categorical_gradients_match_finite_differences() {
@@ -92,7 +93,8 @@ fn quick_config(seed: u64) -> PpoConfig {
 fn short_cartpole_training_learns_and_is_deterministic() {
     let env = dycot_envs::descriptor("cartpole").unwrap();
     let mut seen = Vec::new();
-    let (report, policy) = train(env, &RewardSource::Builtin, &quick_config(1), &mut |p, _| seen.push(p.fitness_mean)).unwrap();
+    let (report, policy) =
+        train(env, &RewardSource::Builtin, &quick_config(1), &mut |p, _| seen.push(p.fitness_mean)).unwrap();
     eprintln!("curve {:?}, {:.0} steps/s", seen, report.steps_per_second);
     // Training stops at the budget, mid-rollout if need be.
     assert_eq!(report.steps, 30_000);
@@ -125,14 +127,24 @@ fn short_cartpole_training_learns_and_is_deterministic() {
     let mut bytes = std::fs::read(&path).unwrap();
     bytes.truncate(bytes.len() / 2);
     assert!(checkpoint::from_bytes(&bytes).is_err());
-    assert!(matches!(checkpoint::from_bytes(b"\x10\0\0\0\0\0\0\0{\"a\":1}        "), Err(checkpoint::CheckpointError::Format(_))));
+    assert!(matches!(
+        checkpoint::from_bytes(b"\x10\0\0\0\0\0\0\0{\"a\":1}        "),
+        Err(checkpoint::CheckpointError::Format(_))
+    ));
 }
 
 #[test]
 fn concurrent_trainings_match_sequential_ones() {
     use dycot::ppo::{train_many, TrainJob};
     let env = dycot_envs::descriptor("cartpole").unwrap();
-    let cfg = |seed| PpoConfig { total_timesteps: 3_000, n_steps: 512, eval_freq: 1_000, eval_episodes: 2, seed, ..PpoConfig::default() };
+    let cfg = |seed| PpoConfig {
+        total_timesteps: 3_000,
+        n_steps: 512,
+        eval_freq: 1_000,
+        eval_episodes: 2,
+        seed,
+        ..PpoConfig::default()
+    };
     let jobs: Vec<TrainJob> = (0..3).map(|s| TrainJob { env, reward: RewardSource::Builtin, config: cfg(s) }).collect();
     let parallel = train_many(jobs, Some(2));
     for (seed, r) in parallel.into_iter().enumerate() {
@@ -147,7 +159,9 @@ fn concurrent_trainings_match_sequential_ones() {
 fn running_statistics_match_a_direct_computation() {
     use dycot::ppo::RunningMeanStd;
     let mut rng = ChaCha8Rng::seed_from_u64(9);
-    let rows: Vec<f32> = (0..3000).map(|i| if i % 2 == 0 { rng.random_range(-1.0..3.0) } else { rng.random_range(10.0..20.0) }).collect();
+    let rows: Vec<f32> = (0..3000)
+        .map(|i| if i % 2 == 0 { rng.random_range(-1.0..3.0) } else { rng.random_range(10.0..20.0) })
+        .collect();
     let mut s = RunningMeanStd::new(2);
     for chunk in rows.chunks(2 * 37) {
         s.update(chunk);
@@ -221,11 +235,19 @@ fn keep_best_returns_the_best_checkpoints_policy() {
     };
     let (report, policy) = train(env, &RewardSource::Builtin, &cfg, &mut |_, _| {}).unwrap();
     let best = report.curve.iter().fold(&report.curve[0], |b, p| if p.fitness_mean > b.fitness_mean { p } else { b });
-    eprintln!("curve {:?}, kept {}", report.curve.iter().map(|p| (p.steps, p.fitness_mean)).collect::<Vec<_>>(), report.policy_steps);
+    eprintln!(
+        "curve {:?}, kept {}",
+        report.curve.iter().map(|p| (p.steps, p.fitness_mean)).collect::<Vec<_>>(),
+        report.policy_steps
+    );
     assert_eq!(report.policy_steps, best.steps);
     // The kept networks *and* the observation statistics of that moment reproduce its evaluation.
     let again = evaluate(env, &policy.model, &policy.norm, cfg.eval_episodes, cfg.eval_seed);
-    assert!((again.iter().sum::<f64>() / again.len() as f64 - best.fitness_mean).abs() < 1e-9, "{again:?} vs {}", best.fitness_mean);
+    assert!(
+        (again.iter().sum::<f64>() / again.len() as f64 - best.fitness_mean).abs() < 1e-9,
+        "{again:?} vs {}",
+        best.fitness_mean
+    );
 
     let (last, _) = train(env, &RewardSource::Builtin, &PpoConfig { keep_best: false, ..cfg }, &mut |_, _| {}).unwrap();
     assert_eq!(last.policy_steps, last.steps);
@@ -261,7 +283,12 @@ fn hyperparameters_that_would_panic_are_refused_with_the_key() {
     // Sizes that would abort on allocation are refused before anything is allocated.
     assert!(PpoConfig { hidden: vec![64, 1 << 40], ..tiny.clone() }.validate().unwrap_err().contains("hidden"));
     // The evaluation seeds wrap instead of overflowing.
-    let (report, _) =
-        train(env, &RewardSource::Builtin, &PpoConfig { eval_seed: u64::MAX, eval_episodes: 2, ..tiny }, &mut |_, _| {}).unwrap();
+    let (report, _) = train(
+        env,
+        &RewardSource::Builtin,
+        &PpoConfig { eval_seed: u64::MAX, eval_episodes: 2, ..tiny },
+        &mut |_, _| {},
+    )
+    .unwrap();
     assert_eq!(report.curve.len(), 1);
 }

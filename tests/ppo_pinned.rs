@@ -71,7 +71,12 @@ fn runs() -> Vec<(&'static str, String)> {
         ("cartpole_builtin", cartpole, RewardSource::Builtin, config(3, 4096, false)),
         ("cartpole_module_normalised", cartpole, RewardSource::Module(module), config(5, 4096, true)),
         ("walker_builtin_normalised", walker, RewardSource::Builtin, config(7, 3000, true)),
-        ("cartpole_keep_best", cartpole, RewardSource::Builtin, PpoConfig { keep_best: true, eval_freq: 512, ..config(9, 4096, false) }),
+        (
+            "cartpole_keep_best",
+            cartpole,
+            RewardSource::Builtin,
+            PpoConfig { keep_best: true, eval_freq: 512, ..config(9, 4096, false) },
+        ),
     ] {
         let (report, policy) = train(env, &reward, &cfg, &mut |_, _| {}).unwrap();
         assert!(report.error.is_none(), "{name}: {:?}", report.error);

@@ -56,7 +56,8 @@ fn worst_lines(plan: &Plan) -> Vec<Line> {
 fn trained(d: &EnvDescriptor, k: u32, j: u32, plan: &Plan) -> Candidate {
     let mut c = Candidate::new(k, j, Origin::Code, Mode::Structured, "SmolLM2-135M-Instruct.Q4_1", 0.7);
     c.lines = Some(worst_lines(plan));
-    c.snippet = Some(format!("// {}\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 {{ 0.0 }}\n", prose(256)));
+    c.snippet =
+        Some(format!("// {}\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 {{ 0.0 }}\n", prose(256)));
     c.components = plan.components.iter().map(|p| p.name.clone()).collect();
     let point = |i: u64| EvalPoint {
         steps: 2048 * i,
@@ -105,7 +106,11 @@ fn every_stage_prompt_fits_the_default_context_on_every_env() {
             reflection: prose(300),
         };
         let faulty = prose(search.code_tokens * 2);
-        let error = format!("compile error: {}\n{}", "e".repeat(MAX_DIAGNOSTIC_CHARS * 2), "c".repeat(MAX_DIAGNOSTIC_CHARS * 2));
+        let error = format!(
+            "compile error: {}\n{}",
+            "e".repeat(MAX_DIAGNOSTIC_CHARS * 2),
+            "c".repeat(MAX_DIAGNOSTIC_CHARS * 2)
+        );
         let repair = RepairInput { error_kind: "compile", error: &error, faulty: &faulty, n: 1 };
         let it = Iteration {
             k: 1,
@@ -129,16 +134,29 @@ fn every_stage_prompt_fits_the_default_context_on_every_env() {
             for method in [Method::Dycot, Method::Eureka, Method::ZeroShot] {
                 let with_plan = job(method, mode, Some(plan.clone()));
                 stages.push((format!("code {method:?} {mode:?}"), sp.code(&with_plan, mode).unwrap()));
-                stages.push((format!("repair {method:?} {mode:?}"), sp.repair(&with_plan, 3, mode, "m", &repair).unwrap()));
+                stages.push((
+                    format!("repair {method:?} {mode:?}"),
+                    sp.repair(&with_plan, 3, mode, "m", &repair).unwrap(),
+                ));
             }
             // The free-form fallback: structured, no plan.
-            stages.push((format!("code fallback {mode:?}"), sp.code(&job(Method::ZeroShot, mode, None), Mode::Structured).unwrap()));
+            stages.push((
+                format!("code fallback {mode:?}"),
+                sp.code(&job(Method::ZeroShot, mode, None), Mode::Structured).unwrap(),
+            ));
             stages.push((format!("analysis {mode:?}"), sp.analysis(&it, best, "m", mode, 20.0).unwrap()));
         }
         for (stage, req) in &stages {
             let b = client.budget(req).unwrap();
             assert!(b.exact, "counted by the tokenizer");
-            assert!(b.fits(), "{}: {stage}: {} prompt + {} answer tokens > {} context", d.id, b.prompt_tokens, b.answer_tokens, b.context);
+            assert!(
+                b.fits(),
+                "{}: {stage}: {} prompt + {} answer tokens > {} context",
+                d.id,
+                b.prompt_tokens,
+                b.answer_tokens,
+                b.context
+            );
             report.push(format!("{} {stage}: {} + {} of {}", d.id, b.prompt_tokens, b.answer_tokens, b.context));
         }
     }
@@ -157,6 +175,9 @@ fn a_prompt_that_cannot_fit_is_a_typed_error_naming_stage_counts_and_settings_an
     let err = rt.block_on(client.complete(&req)).unwrap_err();
     let msg = err.to_string();
     assert_eq!(err.kind(), "prompt_too_long", "{msg}");
-    assert!(msg.contains("think prompt is") && msg.contains("512-token context") && msg.contains("llm.context_tokens"), "{msg}");
+    assert!(
+        msg.contains("think prompt is") && msg.contains("512-token context") && msg.contains("llm.context_tokens"),
+        "{msg}"
+    );
     assert!(msg.contains("search.think_tokens") && msg.contains("tokenizer"), "{msg}");
 }

@@ -4,8 +4,14 @@ use std::collections::BTreeMap;
 
 use dycot::prompts::{default_dir, env_values, PromptError, Template};
 
-const TEMPLATES: &[(&str, &str)] =
-    &[("dycot", "think"), ("dycot", "code"), ("dycot", "analysis"), ("dycot", "repair"), ("eureka", "code"), ("zero_shot", "code")];
+const TEMPLATES: &[(&str, &str)] = &[
+    ("dycot", "think"),
+    ("dycot", "code"),
+    ("dycot", "analysis"),
+    ("dycot", "repair"),
+    ("eureka", "code"),
+    ("zero_shot", "code"),
+];
 
 /// Values the loop supplies besides the env's own.
 fn loop_values() -> BTreeMap<&'static str, String> {
@@ -74,7 +80,11 @@ fn every_template_file_is_also_built_into_the_binary() {
             continue;
         }
         let stem = p.file_stem().unwrap().to_str().unwrap().to_string();
-        let (method, role) = if let Some(r) = stem.strip_prefix("zero_shot_") { ("zero_shot", r) } else { stem.split_once('_').unwrap() };
+        let (method, role) = if let Some(r) = stem.strip_prefix("zero_shot_") {
+            ("zero_shot", r)
+        } else {
+            stem.split_once('_').unwrap()
+        };
         let built_in = Template::load(&empty, method, role).unwrap_or_else(|e| panic!("{stem} is not built in: {e}"));
         assert_eq!(built_in.text, std::fs::read_to_string(&p).unwrap());
         n += 1;

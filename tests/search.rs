@@ -35,7 +35,8 @@ fn small(iterations: u32, candidates: u32) -> RunConfig {
 
 fn run(cfg: RunConfig, dir: &Path, resume: bool) -> State {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-    rt.block_on(search::run(cfg, RunOptions { dir: dir.to_path_buf(), resume, verbose: true, iterations: None })).unwrap()
+    rt.block_on(search::run(cfg, RunOptions { dir: dir.to_path_buf(), resume, verbose: true, iterations: None }))
+        .unwrap()
 }
 
 /// A recorded answer, by the Table 1 model a DyCoT run would have asked (the replay takes
@@ -103,7 +104,12 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
     let status: Vec<String> = it0.candidates.iter().map(|c| c.status().to_string()).collect();
     assert_eq!(status, ["trained", "trained", "failed:grammar"], "{status:?}");
     assert!(!it0.candidates[0].repaired() && it0.candidates[1].repaired());
-    assert_eq!(it0.candidates[1].attempts[0].error_kind, Some(FailureKind::InvalidOutput), "{:?}", it0.candidates[1].attempts[0]);
+    assert_eq!(
+        it0.candidates[1].attempts[0].error_kind,
+        Some(FailureKind::InvalidOutput),
+        "{:?}",
+        it0.candidates[1].attempts[0]
+    );
     assert_eq!(it0.candidates[2].attempts.len(), 3, "one code attempt and two repairs");
     assert_eq!(it0.candidates[0].components, ["upright", "centered"]);
     // The Analysis stage's improved reward is candidate 0 of the next iteration, with its weights.
@@ -124,14 +130,19 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
     assert!(best.fitness().unwrap() > 50.0, "{:?}", best.fitness());
     // Everything is on record.
     let events = std::fs::read_to_string(out.join("events.jsonl")).unwrap();
-    for e in ["run_start", "think", "candidate", "repair", "trained", "analysis", "temperature", "iteration_end", "run_end"] {
+    for e in
+        ["run_start", "think", "candidate", "repair", "trained", "analysis", "temperature", "iteration_end", "run_end"]
+    {
         assert!(events.contains(&format!("\"event\":\"{e}\"")), "no {e} event");
     }
     assert!(std::fs::read_to_string(out.join("best/reward.rs")).unwrap().contains("fn compute_reward"));
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
     assert!(html.contains("<svg") && html.contains("Best reward") && html.contains("failed:grammar"));
     // Each iteration shows its plan, every trained candidate's curve and the Analysis reasoning.
-    assert!(html.contains("<h2>Iteration 0</h2>") && html.contains("keep the pole up") && html.contains("pole_angle"), "plan");
+    assert!(
+        html.contains("<h2>Iteration 0</h2>") && html.contains("keep the pole up") && html.contains("pole_angle"),
+        "plan"
+    );
     assert!(
         html.contains("Iteration 1: every trained candidate&#39;s fitness")
             || html.contains("Iteration 1: every trained candidate's fitness")
@@ -139,7 +150,11 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
     assert!(html.contains("upright works; centering matters less"), "analysis reasoning");
     // The best candidate's policy is kept, and one of its episodes is embedded in the report.
     let best: Value = serde_json::from_str(&std::fs::read_to_string(out.join("best/summary.json")).unwrap()).unwrap();
-    let trained = format!("iter-{:02}/policy-{:02}.safetensors", best["iteration"].as_u64().unwrap(), best["candidate"].as_u64().unwrap());
+    let trained = format!(
+        "iter-{:02}/policy-{:02}.safetensors",
+        best["iteration"].as_u64().unwrap(),
+        best["candidate"].as_u64().unwrap()
+    );
     assert!(out.join(&trained).is_file(), "{trained}");
     dycot::ppo::checkpoint::load(&out.join("best/policy.safetensors")).expect("the best policy loads");
     let gif = std::fs::read(out.join("best/episode.gif")).unwrap();
@@ -200,7 +215,9 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
     assert_eq!(new_calls, 0, "nothing finished was asked again");
     // A directory that holds a run is not overwritten.
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
-    let err = rt.block_on(search::run(cfg, RunOptions { dir: out.clone(), resume: false, verbose: false, iterations: None })).unwrap_err();
+    let err = rt
+        .block_on(search::run(cfg, RunOptions { dir: out.clone(), resume: false, verbose: false, iterations: None }))
+        .unwrap_err();
     assert!(err.to_string().contains("--resume"), "{err}");
     // compare reads both runs.
     let rows = [dycot::report::compare_row(&out).unwrap(), dycot::report::compare_row(&cut).unwrap()];
@@ -296,7 +313,9 @@ fn a_free_form_search_against_a_fake_ollama_server() {
     cfg.llm.url = Some(url);
     cfg.search.method = Method::Dycot;
     let out = dir.join("run");
-    let s = rt.block_on(search::run(cfg, RunOptions { dir: out.clone(), resume: false, verbose: true, iterations: None })).unwrap();
+    let s = rt
+        .block_on(search::run(cfg, RunOptions { dir: out.clone(), resume: false, verbose: true, iterations: None }))
+        .unwrap();
 
     let it0 = &s.iterations[0];
     assert_eq!(it0.mode, search::Mode::FreeForm, "auto mode is free-form on Ollama");
@@ -322,7 +341,10 @@ fn a_free_form_search_against_a_fake_ollama_server() {
     assert_eq!(s.iterations[1].candidates[0].status().to_string(), "trained");
     // Requests carried the stage's model from the Table 1 pools and the controller's temperature.
     let bodies = seen.lock().unwrap();
-    let think = bodies.iter().find(|b| b["messages"][0]["content"].as_str().unwrap().contains("DO NOT WRITE ANY CODE")).unwrap();
+    let think = bodies
+        .iter()
+        .find(|b| b["messages"][0]["content"].as_str().unwrap().contains("DO NOT WRITE ANY CODE"))
+        .unwrap();
     assert_eq!(think["model"], "deepseek-r1:8b");
     let t1 = s.iterations[1].temperature;
     assert!(bodies.iter().any(|b| (b["options"]["temperature"].as_f64().unwrap() - t1).abs() < 1e-6
@@ -361,7 +383,9 @@ fn the_human_baseline_trains_the_builtin_reward_without_an_llm() {
     let s = run(cfg, &dir.join("run"), false);
     assert_eq!(s.iterations.len(), 1);
     assert!(s.iterations[0].candidates.iter().all(|c| c.origin == Origin::Builtin && c.status() == Status::Trained));
-    let curve = |j: usize| s.iterations[0].candidates[j].train.as_ref().unwrap().curve.iter().map(|p| p.fitness_mean).collect::<Vec<_>>();
+    let curve = |j: usize| {
+        s.iterations[0].candidates[j].train.as_ref().unwrap().curve.iter().map(|p| p.fitness_mean).collect::<Vec<_>>()
+    };
     assert_ne!(curve(0), curve(1), "the seeds differ per candidate");
     std::fs::remove_dir_all(dir).unwrap();
 }
@@ -385,10 +409,16 @@ fn eureka_reflects_on_the_best_reward_and_zero_shot_stops_after_one_iteration() 
     let out = dir.join("eureka");
     let s = run(cfg.clone(), &out, false);
     assert_eq!(s.iterations.len(), 2);
-    assert!(s.iterations.iter().all(|it| it.temperature == 1.0 && !it.models.contains_key(&Stage::Think)), "fixed temperature, no Think");
+    assert!(
+        s.iterations.iter().all(|it| it.temperature == 1.0 && !it.models.contains_key(&Stage::Think)),
+        "fixed temperature, no Think"
+    );
     assert!(s.temperature.trace().is_empty(), "no temperature controller");
-    let calls: Vec<Value> =
-        std::fs::read_to_string(out.join("transcript.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let calls: Vec<Value> = std::fs::read_to_string(out.join("transcript.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     let second = calls.iter().find(|c| c["iteration"] == 1).unwrap();
     let prompt = second["messages"][0]["content"].as_str().unwrap();
     assert!(prompt.contains("We trained a policy on this reward") && prompt.contains("fitness: ["), "{prompt}");
@@ -421,7 +451,10 @@ fn hand_edited_run_files_are_errors_naming_the_file_not_panics() {
     std::fs::write(out.join("events.jsonl"), "").unwrap();
     let resume = || {
         let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-        rt.block_on(search::run(RunConfig::default(), RunOptions { dir: out.clone(), resume: true, verbose: false, iterations: None }))
+        rt.block_on(search::run(
+            RunConfig::default(),
+            RunOptions { dir: out.clone(), resume: true, verbose: false, iterations: None },
+        ))
     };
     let write_candidates = |indices: &[u32]| {
         let cands: Vec<Candidate> =
@@ -490,13 +523,18 @@ fn a_run_whose_backend_is_down_stops_resumably() {
     cfg.llm.url = Some(format!("http://127.0.0.1:{port}"));
     cfg.llm.attempts = 1;
     let err = rt
-        .block_on(search::run(cfg.clone(), RunOptions { dir: out.clone(), resume: false, verbose: false, iterations: None }))
+        .block_on(search::run(
+            cfg.clone(),
+            RunOptions { dir: out.clone(), resume: false, verbose: false, iterations: None },
+        ))
         .unwrap_err();
     let msg = format!("{err:#}");
     assert!(msg.contains("ollama") && msg.contains(&format!("127.0.0.1:{port}")) && msg.contains("--resume"), "{msg}");
     assert!(!out.join("iter-00/candidates.json").exists(), "failed candidates were checkpointed");
     // Resuming while it is still down stops the same way (the run is not "finished").
-    let err = rt.block_on(search::run(cfg, RunOptions { dir: out.clone(), resume: true, verbose: false, iterations: None })).unwrap_err();
+    let err = rt
+        .block_on(search::run(cfg, RunOptions { dir: out.clone(), resume: true, verbose: false, iterations: None }))
+        .unwrap_err();
     assert!(format!("{err:#}").contains("cannot connect"), "{err:#}");
 }
 
@@ -525,7 +563,10 @@ fn fake_ollama(rt: &tokio::runtime::Runtime) -> (String, Arc<Mutex<u32>>) {
 }
 
 fn outcome(s: &State) -> Vec<Vec<(String, Option<f64>)>> {
-    s.iterations.iter().map(|it| it.candidates.iter().map(|c| (c.status().to_string(), c.fitness())).collect()).collect()
+    s.iterations
+        .iter()
+        .map(|it| it.candidates.iter().map(|c| (c.status().to_string(), c.fitness())).collect())
+        .collect()
 }
 
 #[test]
@@ -538,8 +579,9 @@ fn a_run_killed_after_any_llm_call_resumes_without_asking_again_and_ends_the_sam
     cfg.llm.url = Some(url);
     cfg.search.method = Method::Dycot;
     let whole = dir.join("whole");
-    let straight =
-        rt.block_on(search::run(cfg, RunOptions { dir: whole.clone(), resume: false, verbose: false, iterations: None })).unwrap();
+    let straight = rt
+        .block_on(search::run(cfg, RunOptions { dir: whole.clone(), resume: false, verbose: false, iterations: None }))
+        .unwrap();
     let total = *calls.lock().unwrap();
     let transcript = std::fs::read_to_string(whole.join("transcript.jsonl")).unwrap();
     let lines: Vec<&str> = transcript.lines().collect();
@@ -565,7 +607,11 @@ fn a_run_killed_after_any_llm_call_resumes_without_asking_again_and_ends_the_sam
                 ))
                 .unwrap();
             let asked = *calls.lock().unwrap() - before;
-            assert_eq!(asked as usize, lines.len() - kept, "kept {kept} (cut {cut}): the resumed run asked {asked} calls");
+            assert_eq!(
+                asked as usize,
+                lines.len() - kept,
+                "kept {kept} (cut {cut}): the resumed run asked {asked} calls"
+            );
             assert_eq!(outcome(&resumed), outcome(&straight), "kept {kept} (cut {cut})");
         }
     }

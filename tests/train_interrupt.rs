@@ -11,7 +11,17 @@ fn an_interrupt_during_train_saves_the_policy_and_its_summary() {
     let cfg = dir.path().join("ppo.toml");
     std::fs::write(&cfg, "n_steps = 256\neval_freq = 2048\neval_episodes = 3\n").unwrap();
     let child = Command::new(env!("CARGO_BIN_EXE_dycot"))
-        .args(["train", "--env", "cartpole", "--steps", "100000000", "--config", cfg.to_str().unwrap(), "--out", out.to_str().unwrap()])
+        .args([
+            "train",
+            "--env",
+            "cartpole",
+            "--steps",
+            "100000000",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -32,7 +42,8 @@ fn an_interrupt_during_train_saves_the_policy_and_its_summary() {
     // Without a terminal, progress is a line per checkpoint on stderr.
     assert!(stderr.lines().filter(|l| l.starts_with("step ") && l.contains("/100000000")).count() >= 2, "{stderr}");
 
-    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["interrupted"], true);
     let steps = summary["steps"].as_u64().unwrap();
     assert!((4096..100_000_000).contains(&steps), "{summary}");

@@ -74,7 +74,16 @@ pub struct Sampling {
 
 impl Default for Sampling {
     fn default() -> Self {
-        Sampling { temperature: 0.7, seed: 0, max_tokens: 256, stop: Vec::new(), grammar: None, json_schema: None, threads: 1, n_ctx: 8192 }
+        Sampling {
+            temperature: 0.7,
+            seed: 0,
+            max_tokens: 256,
+            stop: Vec::new(),
+            grammar: None,
+            json_schema: None,
+            threads: 1,
+            n_ctx: 8192,
+        }
     }
 }
 
@@ -118,7 +127,10 @@ pub struct EmbeddedModel {
 
 impl std::fmt::Debug for EmbeddedModel {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("EmbeddedModel").field("path", &self.path).field("chat_template", &self.template.is_some()).finish()
+        f.debug_struct("EmbeddedModel")
+            .field("path", &self.path)
+            .field("chat_template", &self.template.is_some())
+            .finish()
     }
 }
 
@@ -209,12 +221,16 @@ impl EmbeddedModel {
 
         let grammar = match (&s.grammar, &s.json_schema) {
             (Some(g), _) => Some(g.clone()),
-            (None, Some(schema)) => Some(llama_cpp_2::json_schema_to_grammar(schema).map_err(|e| EmbeddedError::Grammar(e.to_string()))?),
+            (None, Some(schema)) => {
+                Some(llama_cpp_2::json_schema_to_grammar(schema).map_err(|e| EmbeddedError::Grammar(e.to_string()))?)
+            }
             (None, None) => None,
         };
         let mut stages = Vec::new();
         if let Some(g) = &grammar {
-            stages.push(LlamaSampler::grammar(&self.model, g, "root").map_err(|e| EmbeddedError::Grammar(e.to_string()))?);
+            stages.push(
+                LlamaSampler::grammar(&self.model, g, "root").map_err(|e| EmbeddedError::Grammar(e.to_string()))?,
+            );
         }
         if s.temperature > 0.0 {
             stages.push(LlamaSampler::temp(s.temperature));

@@ -98,7 +98,12 @@ impl Layout {
             "transition does not match the layout"
         );
         let b = |v: bool| if v { 1.0 } else { 0.0 };
-        dst[..HEADER_WORDS].copy_from_slice(&[env_index as f32, b(flags.episode_start), b(flags.terminated), b(flags.truncated)]);
+        dst[..HEADER_WORDS].copy_from_slice(&[
+            env_index as f32,
+            b(flags.episode_start),
+            b(flags.terminated),
+            b(flags.truncated),
+        ]);
         dst[self.obs_offset()..self.action_offset()].copy_from_slice(obs);
         dst[self.action_offset()..self.next_obs_offset()].copy_from_slice(action);
         dst[self.next_obs_offset()..self.quantity_offset()].copy_from_slice(next_obs);

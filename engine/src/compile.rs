@@ -173,7 +173,9 @@ impl Compiler {
             Self::scan(snippet)?
         } else {
             if self.jail != JailMode::Required || !jail::status().available {
-                return Err(RewardError::Jail { detail: "skipping the scanner is allowed only with the compiler jail active".into() });
+                return Err(RewardError::Jail {
+                    detail: "skipping the scanner is allowed only with the compiler jail active".into(),
+                });
             }
             unscanned_info(&snippet.source)
         };
@@ -184,7 +186,10 @@ impl Compiler {
             }
             Lang::AssemblyScript => {
                 let tc = toolchain::asc().map_err(|detail| RewardError::Toolchain { detail })?;
-                (assemble_assemblyscript(env, &info, &snippet.source), format!("asc {}|{}", tc.version, ASC_FLAGS.join(" ")))
+                (
+                    assemble_assemblyscript(env, &info, &snippet.source),
+                    format!("asc {}|{}", tc.version, ASC_FLAGS.join(" ")),
+                )
             }
         };
         let hash = {
@@ -257,7 +262,12 @@ impl Compiler {
         std::fs::write(dir.0.join("reward.ts"), &a.source).map_err(|e| RewardError::io("writing the snippet", e))?;
         let heap_mb = (self.limits.memory_bytes >> 20).clamp(64, 4096) / 2;
         let mut cmd = Command::new(&tc.node);
-        cmd.arg(format!("--max-old-space-size={heap_mb}")).arg(&tc.asc_js).arg("reward.ts").args(ASC_FLAGS).arg("-o").arg("reward.wasm");
+        cmd.arg(format!("--max-old-space-size={heap_mb}"))
+            .arg(&tc.asc_js)
+            .arg("reward.ts")
+            .args(ASC_FLAGS)
+            .arg("-o")
+            .arg("reward.wasm");
         let policy = tc.jail_policy(&dir.0);
         let out = self.caged(cmd, &dir.0, &policy)?;
         let package = tc.package_root();
@@ -314,7 +324,10 @@ fn unscanned_info(source: &str) -> SnippetInfo {
     while let Some(pos) = rest.find(".add(\"") {
         rest = &rest[pos + 6..];
         let name: String = rest.chars().take_while(|c| c.is_ascii_alphanumeric() || *c == '_').collect();
-        if rest[name.len()..].starts_with('"') && crate::scan::valid_component_name(&name) && !info.components.contains(&name) {
+        if rest[name.len()..].starts_with('"')
+            && crate::scan::valid_component_name(&name)
+            && !info.components.contains(&name)
+        {
             info.components.push(name);
         }
     }
@@ -508,7 +521,13 @@ fn signal_name(signal: i32) -> &'static str {
 
 /// Runs `cmd` in `dir` with a cleared environment, its own process group, data and file-size
 /// limits and a wall-clock timeout, inside the jail of `policy` (unless `mode` says otherwise).
-fn caged(mut cmd: Command, dir: &Path, limits: CompileLimits, policy: &JailPolicy, mode: JailMode) -> Result<CagedOutput, RewardError> {
+fn caged(
+    mut cmd: Command,
+    dir: &Path,
+    limits: CompileLimits,
+    policy: &JailPolicy,
+    mode: JailMode,
+) -> Result<CagedOutput, RewardError> {
     let mem = limits.memory_bytes;
     let fsize = limits.output_file_bytes;
     cmd.current_dir(dir)
@@ -606,7 +625,8 @@ fn parse_rustc_json(stderr: &str, map: &LineMap) -> Vec<Diagnostic> {
         let code = v["code"]["code"].as_str().map(str::to_string);
         let spans = v["spans"].as_array().cloned().unwrap_or_default();
         // Prefer a span in the assembled file over one inside the standard library.
-        let ours: Vec<&serde_json::Value> = spans.iter().filter(|s| s["file_name"].as_str() == Some("reward.rs")).collect();
+        let ours: Vec<&serde_json::Value> =
+            spans.iter().filter(|s| s["file_name"].as_str() == Some("reward.rs")).collect();
         let primary = ours
             .iter()
             .find(|s| s["is_primary"].as_bool() == Some(true))
@@ -660,7 +680,9 @@ fn parse_asc(stderr: &str, map: &LineMap) -> Vec<Diagnostic> {
             });
         } else if let Some(pos) = t.find("reward.ts(") {
             let inner = &t[pos + "reward.ts(".len()..];
-            if let (Some(d), Some((l, c))) = (out.last_mut(), inner.split_once(')').and_then(|(lc, _)| lc.split_once(','))) {
+            if let (Some(d), Some((l, c))) =
+                (out.last_mut(), inner.split_once(')').and_then(|(lc, _)| lc.split_once(',')))
+            {
                 if d.line.is_none() {
                     let l: u32 = l.parse().unwrap_or(0);
                     d.line = map.to_snippet(l);

@@ -28,8 +28,8 @@ use std::process::Command;
 use std::sync::OnceLock;
 
 use landlock::{
-    path_beneath_rules, Access, AccessFs, AccessNet, CompatLevel, Compatible, RestrictionStatus, Ruleset, RulesetAttr, RulesetCreated,
-    RulesetCreatedAttr, RulesetStatus, Scope, ABI,
+    path_beneath_rules, Access, AccessFs, AccessNet, CompatLevel, Compatible, RestrictionStatus, Ruleset, RulesetAttr,
+    RulesetCreated, RulesetCreatedAttr, RulesetStatus, Scope, ABI,
 };
 use serde::Serialize;
 
@@ -123,7 +123,9 @@ pub fn status() -> &'static JailStatus {
         let mut missing = Vec::new();
         let fs = abi >= 1;
         if fs {
-            enforces.push(format!("Landlock ABI {abi}: read/execute of the toolchain's files only, read/write of the scratch directory"));
+            enforces.push(format!(
+                "Landlock ABI {abi}: read/execute of the toolchain's files only, read/write of the scratch directory"
+            ));
         } else {
             missing.push("the kernel has no Landlock (filesystem rules)".into());
         }
@@ -295,7 +297,9 @@ pub fn confine(cmd: &mut Command, policy: &JailPolicy, mode: JailMode) -> Result
             }
             // After the uid change, which clears the parent-death signal; a host that died
             // before this point is caught by the parent check.
-            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL as libc::c_ulong, 0, 0, 0) != 0 || libc::getppid() != host {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL as libc::c_ulong, 0, 0, 0) != 0
+                || libc::getppid() != host
+            {
                 return Err(std::io::Error::from_raw_os_error(libc::ESRCH));
             }
             let Some(rs) = ruleset.take() else {
@@ -305,7 +309,9 @@ pub fn confine(cmd: &mut Command, policy: &JailPolicy, mode: JailMode) -> Result
                 Ok(RestrictionStatus { ruleset: RulesetStatus::NotEnforced, .. }) => {
                     return Err(std::io::Error::from_raw_os_error(libc::ENOSYS))
                 }
-                Ok(RestrictionStatus { no_new_privs: false, .. }) => return Err(std::io::Error::from_raw_os_error(libc::EPERM)),
+                Ok(RestrictionStatus { no_new_privs: false, .. }) => {
+                    return Err(std::io::Error::from_raw_os_error(libc::EPERM))
+                }
                 Ok(_) => {}
                 Err(_) => return Err(std::io::Error::from_raw_os_error(libc::EPERM)),
             }

@@ -12,8 +12,8 @@ use std::time::Duration;
 
 use dycot_spec::{EnvDescriptor, TransitionFlags};
 use wasmtime::{
-    Config, Engine, ExternType, InstanceAllocationStrategy, InstancePre, Linker, Memory, Module, PoolingAllocationConfig, ResourceLimiter,
-    Store, Trap, TypedFunc, ValType, WasmBacktrace,
+    Config, Engine, ExternType, InstanceAllocationStrategy, InstancePre, Linker, Memory, Module,
+    PoolingAllocationConfig, ResourceLimiter, Store, Trap, TypedFunc, ValType, WasmBacktrace,
 };
 
 use crate::abi::{Layout, ABI_VERSION, MESSAGE_CAPACITY, REQUIRED_EXPORTS};
@@ -113,7 +113,10 @@ impl Sandbox {
         };
         let (engine, pooling) = match build(want_pooling) {
             Ok(e) => (e, want_pooling),
-            Err(_) => (build(false).map_err(|e| RewardError::Abi { detail: format!("cannot configure wasmtime: {e}") })?, false),
+            Err(_) => (
+                build(false).map_err(|e| RewardError::Abi { detail: format!("cannot configure wasmtime: {e}") })?,
+                false,
+            ),
         };
         let ticker = limits.deadline.map(|_| {
             let stop = Arc::new(AtomicBool::new(false));
@@ -147,7 +150,11 @@ impl Sandbox {
         let m = self.load_wasm(&compiled.wasm, env, Some(compiled.line_map))?;
         if m.components() != compiled.components.as_slice() {
             return Err(RewardError::Abi {
-                detail: format!("module declares components {:?}, the snippet {:?}", m.components(), compiled.components),
+                detail: format!(
+                    "module declares components {:?}, the snippet {:?}",
+                    m.components(),
+                    compiled.components
+                ),
             });
         }
         Ok(m)
@@ -155,8 +162,14 @@ impl Sandbox {
 
     /// Loads raw wasm bytes (any producer) for env `env`, checking the ABI: no imports, the
     /// required exports with their types, the ABI version and the env's layout hash.
-    pub fn load_wasm(&self, wasm: &[u8], env: &EnvDescriptor, line_map: Option<LineMap>) -> Result<RewardModule, RewardError> {
-        let module = Module::new(&self.engine, wasm).map_err(|e| RewardError::Abi { detail: format!("not a valid wasm module: {e}") })?;
+    pub fn load_wasm(
+        &self,
+        wasm: &[u8],
+        env: &EnvDescriptor,
+        line_map: Option<LineMap>,
+    ) -> Result<RewardModule, RewardError> {
+        let module = Module::new(&self.engine, wasm)
+            .map_err(|e| RewardError::Abi { detail: format!("not a valid wasm module: {e}") })?;
         if let Some(imp) = module.imports().next() {
             let what = match imp.ty() {
                 ExternType::Func(_) => "function",
@@ -166,7 +179,11 @@ impl Sandbox {
                 _ => "item",
             };
             return Err(RewardError::Abi {
-                detail: format!("module imports {what} `{}.{}`; reward modules may import nothing", imp.module(), imp.name()),
+                detail: format!(
+                    "module imports {what} `{}.{}`; reward modules may import nothing",
+                    imp.module(),
+                    imp.name()
+                ),
             });
         }
         check_exports(&module)?;
@@ -174,7 +191,8 @@ impl Sandbox {
             .instantiate_pre(&module)
             .map_err(|e| RewardError::Abi { detail: format!("cannot pre-instantiate: {e}") })?;
         let layout = Layout::of(env);
-        let mut shared = Shared { pre, layout, env: Arc::new(env.clone()), components: Vec::new(), line_map, limits: self.limits };
+        let mut shared =
+            Shared { pre, layout, env: Arc::new(env.clone()), components: Vec::new(), line_map, limits: self.limits };
         // One probe instance reads the module's declarations.
         let mut probe = RewardInstance::new(Arc::new(shared.clone_without_components()))?;
         let version = probe.call_i32("dycot_abi_version", ())?;
@@ -184,17 +202,25 @@ impl Sandbox {
         let hash: i64 = probe.call("dycot_layout_hash", ())?;
         if hash != layout.hash {
             return Err(RewardError::Abi {
-                detail: format!("module was built for another env layout (hash {hash:#x}, `{}` has {:#x})", env.id, layout.hash),
+                detail: format!(
+                    "module was built for another env layout (hash {hash:#x}, `{}` has {:#x})",
+                    env.id, layout.hash
+                ),
             });
         }
         let count = probe.call_i32("dycot_component_count", ())?;
         let ptr = probe.call_i32("dycot_component_names", ())?;
         let len = probe.call_i32("dycot_component_names_len", ())?;
         let names = probe.read_bytes(ptr, len, 64 * 1024)?;
-        let names = String::from_utf8(names).map_err(|_| RewardError::Abi { detail: "component names are not UTF-8".into() })?;
-        let components: Vec<String> = if names.is_empty() { Vec::new() } else { names.split('\n').map(str::to_string).collect() };
-        if components.len() != count.max(0) as usize || components.iter().any(|c| !crate::scan::valid_component_name(c)) {
-            return Err(RewardError::Abi { detail: format!("component table is inconsistent ({count} declared, names {components:?})") });
+        let names = String::from_utf8(names)
+            .map_err(|_| RewardError::Abi { detail: "component names are not UTF-8".into() })?;
+        let components: Vec<String> =
+            if names.is_empty() { Vec::new() } else { names.split('\n').map(str::to_string).collect() };
+        if components.len() != count.max(0) as usize || components.iter().any(|c| !crate::scan::valid_component_name(c))
+        {
+            return Err(RewardError::Abi {
+                detail: format!("component table is inconsistent ({count} declared, names {components:?})"),
+            });
         }
         shared.components = components;
         Ok(RewardModule { shared: Arc::new(shared) })
@@ -289,7 +315,10 @@ pub struct RewardModule {
 
 impl std::fmt::Debug for RewardModule {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("RewardModule").field("env", &self.shared.env.id).field("components", &self.shared.components).finish()
+        f.debug_struct("RewardModule")
+            .field("env", &self.shared.env.id)
+            .field("components", &self.shared.components)
+            .finish()
     }
 }
 
@@ -355,7 +384,15 @@ impl TransitionBatch {
     }
 
     /// Appends one transition.
-    pub fn push(&mut self, env_index: usize, flags: TransitionFlags, obs: &[f32], action: &[f32], next_obs: &[f32], quantities: &[f32]) {
+    pub fn push(
+        &mut self,
+        env_index: usize,
+        flags: TransitionFlags,
+        obs: &[f32],
+        action: &[f32],
+        next_obs: &[f32],
+        quantities: &[f32],
+    ) {
         let (start, stride) = (self.words.len(), self.layout.stride());
         self.words.resize(start + stride, 0.0);
         self.layout.write_record(&mut self.words[start..], env_index, flags, obs, action, next_obs, quantities);
@@ -427,9 +464,13 @@ impl RewardInstance {
             Ok(i) => i,
             Err(e) => return Err(classify(e, None, &shared, limits, 0, "instantiating the module")),
         };
-        let memory = instance.get_memory(&mut store, "memory").ok_or_else(|| RewardError::Abi { detail: "no memory export".into() })?;
+        let memory = instance
+            .get_memory(&mut store, "memory")
+            .ok_or_else(|| RewardError::Abi { detail: "no memory export".into() })?;
         let typed = |store: &mut Store<GuestState>, name: &str| {
-            instance.get_typed_func::<i32, i32>(store, name).map_err(|e| RewardError::Abi { detail: format!("`{name}`: {e}") })
+            instance
+                .get_typed_func::<i32, i32>(store, name)
+                .map_err(|e| RewardError::Abi { detail: format!("`{name}`: {e}") })
         };
         let compute = typed(&mut store, "dycot_compute")?;
         let reserve = typed(&mut store, "dycot_reserve")?;
@@ -449,7 +490,11 @@ impl RewardInstance {
         })
     }
 
-    fn call<P: wasmtime::WasmParams, R: wasmtime::WasmResults>(&mut self, name: &str, args: P) -> Result<R, RewardError> {
+    fn call<P: wasmtime::WasmParams, R: wasmtime::WasmResults>(
+        &mut self,
+        name: &str,
+        args: P,
+    ) -> Result<R, RewardError> {
         let f = self
             .instance
             .get_typed_func::<P, R>(&mut self.store, name)
@@ -506,7 +551,10 @@ impl RewardInstance {
     fn records_of(&mut self, batch: &TransitionBatch) -> Result<InputRecords<'_>, RewardError> {
         if batch.layout != self.shared.layout {
             return Err(RewardError::Misuse {
-                detail: format!("the batch was made for layout {:?}, the module for {:?}", batch.layout, self.shared.layout),
+                detail: format!(
+                    "the batch was made for layout {:?}, the module for {:?}",
+                    batch.layout, self.shared.layout
+                ),
             });
         }
         let mut records = self.input_mut(batch.len())?;
@@ -526,7 +574,10 @@ impl RewardInstance {
         let limits = self.shared.limits;
         if n > limits.max_batch || n > i32::MAX as usize {
             return Err(RewardError::Misuse {
-                detail: format!("a batch of {n} transitions exceeds the limit of {}", limits.max_batch.min(i32::MAX as usize)),
+                detail: format!(
+                    "a batch of {n} transitions exceeds the limit of {}",
+                    limits.max_batch.min(i32::MAX as usize)
+                ),
             });
         }
         if n > self.capacity {
@@ -548,14 +599,18 @@ impl RewardInstance {
             return Err(RewardError::Abi { detail: "guest buffers lie outside its memory".into() });
         }
         if mem[input_ptr..].as_ptr().align_offset(std::mem::align_of::<f32>()) != 0 {
-            return Err(RewardError::Abi { detail: format!("guest input buffer at {input_ptr:#x} is not 4-byte aligned") });
+            return Err(RewardError::Abi {
+                detail: format!("guest input buffer at {input_ptr:#x} is not 4-byte aligned"),
+            });
         }
         Ok(InputRecords { instance: self, n, written: false })
     }
 
     fn check_usable(&self) -> Result<(), RewardError> {
         match &self.poisoned {
-            Some(e) => Err(RewardError::Misuse { detail: format!("this instance trapped earlier ({e}); instantiate the module again") }),
+            Some(e) => Err(RewardError::Misuse {
+                detail: format!("this instance trapped earlier ({e}); instantiate the module again"),
+            }),
             None => Ok(()),
         }
     }
@@ -620,11 +675,21 @@ impl RewardInstance {
     /// Reads the guest's panic/abort message, if it left one (`LINE\tTEXT`).
     fn guest_message(&mut self) -> Option<(u32, String)> {
         self.arm(SETUP_FUEL);
-        let len = self.instance.get_typed_func::<(), i32>(&mut self.store, "dycot_message_len").ok()?.call(&mut self.store, ()).ok()?;
+        let len = self
+            .instance
+            .get_typed_func::<(), i32>(&mut self.store, "dycot_message_len")
+            .ok()?
+            .call(&mut self.store, ())
+            .ok()?;
         if len <= 0 {
             return None;
         }
-        let ptr = self.instance.get_typed_func::<(), i32>(&mut self.store, "dycot_message").ok()?.call(&mut self.store, ()).ok()?;
+        let ptr = self
+            .instance
+            .get_typed_func::<(), i32>(&mut self.store, "dycot_message")
+            .ok()?
+            .call(&mut self.store, ())
+            .ok()?;
         let bytes = self.read_bytes(ptr, len, MESSAGE_CAPACITY).ok()?;
         let text = String::from_utf8_lossy(&bytes).into_owned();
         let (line, msg) = text.split_once('\t').unwrap_or(("0", &text));
@@ -738,12 +803,19 @@ fn validate(out: &Outputs<'_>, components: &[String], max_abs: f32) -> Result<()
 }
 
 /// Turns a wasmtime failure into a typed [`RewardError`], by root cause.
-fn classify(e: wasmtime::Error, message: Option<(u32, String)>, shared: &Shared, limits: Limits, n: usize, during: &str) -> RewardError {
+fn classify(
+    e: wasmtime::Error,
+    message: Option<(u32, String)>,
+    shared: &Shared,
+    limits: Limits,
+    n: usize,
+    during: &str,
+) -> RewardError {
     let map_line = |l: u32| shared.line_map.and_then(|m| m.to_snippet(l));
     let depth = e.downcast_ref::<WasmBacktrace>().map(|b| b.frames().len()).unwrap_or(0);
-    let func = e
-        .downcast_ref::<WasmBacktrace>()
-        .and_then(|b| b.frames().iter().find_map(|f| f.func_name().map(pretty_name)).filter(|n| !n.starts_with("dycot_")));
+    let func = e.downcast_ref::<WasmBacktrace>().and_then(|b| {
+        b.frames().iter().find_map(|f| f.func_name().map(pretty_name)).filter(|n| !n.starts_with("dycot_"))
+    });
     let in_func = func.map(|f| format!(" (in `{f}`)")).unwrap_or_default();
     let trap = |kind: TrapKind, detail: String, line: Option<u32>| RewardError::Trap { trap: kind, detail, line };
     if let Some(m) = e.downcast_ref::<MemoryLimitExceeded>() {

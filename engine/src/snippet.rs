@@ -81,7 +81,8 @@ pub struct LineMap {
 impl LineMap {
     /// The snippet line for an assembled-file line, or `None` when it is generated code.
     pub fn to_snippet(&self, assembled_line: u32) -> Option<u32> {
-        (assembled_line >= self.first_line && assembled_line < self.first_line + self.lines).then(|| assembled_line - self.first_line + 1)
+        (assembled_line >= self.first_line && assembled_line < self.first_line + self.lines)
+            .then(|| assembled_line - self.first_line + 1)
     }
 }
 
@@ -102,7 +103,10 @@ fn doc(f: &Field) -> String {
 }
 
 fn comment_safe(s: &str) -> String {
-    s.chars().map(|c| if c.is_control() || matches!(c, '\u{2028}' | '\u{2029}') { ' ' } else { c }).collect::<String>().replace("*/", "* /")
+    s.chars()
+        .map(|c| if c.is_control() || matches!(c, '\u{2028}' | '\u{2029}') { ' ' } else { c })
+        .collect::<String>()
+        .replace("*/", "* /")
 }
 
 /// The type a generated accessor belongs to.
@@ -234,7 +238,9 @@ pub fn prelude(d: &EnvDescriptor, lang: Lang, components: &[String]) -> String {
 /// prompts show them to the Code, Repair and Analysis models. Generated from the same
 /// descriptor data as the preludes, so prompts and accessors cannot drift apart.
 pub fn interface_summary(d: &EnvDescriptor) -> String {
-    let mut s = String::from("Observation (t.obs.NAME() before the step, t.next.NAME() after it; t.NAME() is the value after the step):\n");
+    let mut s = String::from(
+        "Observation (t.obs.NAME() before the step, t.next.NAME() after it; t.NAME() is the value after the step):\n",
+    );
     s.push_str(&block_lines(&d.observation, None, "()"));
     s.push_str("Action (t.action.NAME()):\n");
     s.push_str(&action_lines(d, None));
@@ -278,7 +284,10 @@ fn action_lines(d: &EnvDescriptor, only: Option<&[String]>) -> String {
     match &d.action {
         ActionSpace::Discrete { .. } if only.is_some_and(|o| !o.iter().any(|n| n == "index")) => String::new(),
         ActionSpace::Discrete { .. } => {
-            let a = accessors(d).into_iter().find(|a| a.read == Read::ActionIndex).expect("discrete envs have an index accessor");
+            let a = accessors(d)
+                .into_iter()
+                .find(|a| a.read == Read::ActionIndex)
+                .expect("discrete envs have an index accessor");
             format!("- index(): {}\n", a.doc)
         }
         ActionSpace::Continuous { dims } => block_lines(dims, only, "()"),
@@ -309,9 +318,11 @@ pub fn rust_terms(d: &EnvDescriptor) -> Vec<Term> {
                 out.push(same(format!("t.obs.{}()", a.name), format!("before the step: {}", a.doc)));
                 out.push(same(format!("t.{}()", a.name), format!("after the step: {}", a.doc)));
             }
-            (Owner::Action, Read::ActionIndex) => {
-                out.push(Term { name: "t.action.index()".into(), code: "(t.action.index() as f32)".into(), doc: a.doc.clone() })
-            }
+            (Owner::Action, Read::ActionIndex) => out.push(Term {
+                name: "t.action.index()".into(),
+                code: "(t.action.index() as f32)".into(),
+                doc: a.doc.clone(),
+            }),
             (Owner::Action, _) => out.push(same(format!("t.action.{}()", a.name), a.doc.clone())),
             (Owner::Transition, Read::Quantity(_)) => out.push(same(format!("t.{}()", a.name), a.doc.clone())),
             (Owner::Transition, _) => {}
@@ -335,7 +346,10 @@ pub fn assemble_rust(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> As
         p.push('\n');
     };
     w(&mut p, "#![allow(dead_code, unused_variables, unused_mut, unused_imports, unused_parens, non_snake_case, non_upper_case_globals)]");
-    w(&mut p, &format!("// DyCoT guest prelude, ABI v{ABI_VERSION}, env `{}`. Generated from the env descriptor.", d.id));
+    w(
+        &mut p,
+        &format!("// DyCoT guest prelude, ABI v{ABI_VERSION}, env `{}`. Generated from the env descriptor.", d.id),
+    );
     w(&mut p, &format!("pub const OBS_DIM: usize = {};", l.obs_dim));
     w(&mut p, &format!("pub const ACTION_DIM: usize = {};", l.action_dim));
     w(&mut p, &format!("pub const QUANTITY_DIM: usize = {};", l.quantity_dim));
@@ -365,7 +379,10 @@ pub fn assemble_rust(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> As
     emit_accessors(&list, Owner::Obs, rust_accessor, &mut p);
     w(&mut p, "}");
     w(&mut p, "/// The action taken in the transition.");
-    w(&mut p, "#[derive(::core::clone::Clone, ::core::marker::Copy)] pub struct Action<'a> { v: &'a [f32; ACTION_DIM] }");
+    w(
+        &mut p,
+        "#[derive(::core::clone::Clone, ::core::marker::Copy)] pub struct Action<'a> { v: &'a [f32; ACTION_DIM] }",
+    );
     w(&mut p, "impl<'a> Action<'a> {");
     w(&mut p, "    /// Action value `i` (panics when out of range).");
     w(&mut p, "    #[inline(always)] pub fn get(&self, i: usize) -> f32 { self.v[i] }");
@@ -403,7 +420,12 @@ pub fn assemble_rust(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> As
     w(&mut p, "    #[doc(hidden)] #[inline(always)] pub fn get_at(&self, i: usize) -> f32 { self.values[i] }");
     w(&mut p, "}");
     // A `match` on string literals folds to a constant index once `add` is inlined.
-    let arms: String = info.components.iter().enumerate().map(|(i, c)| format!("{c:?} => ::core::option::Option::Some({i}), ")).collect();
+    let arms: String = info
+        .components
+        .iter()
+        .enumerate()
+        .map(|(i, c)| format!("{c:?} => ::core::option::Option::Some({i}), "))
+        .collect();
     w(&mut p, &format!("#[inline(always)] fn component_index(name: &str) -> ::core::option::Option<usize> {{ match name {{ {arms}_ => ::core::option::Option::None }} }}"));
     p.push_str(GUEST_MATH);
     w(&mut p, "// ---- reward snippet ----");
@@ -416,7 +438,10 @@ pub fn assemble_rust(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> As
     let (state_decl, call) = if info.has_state {
         ("type State = super::State;", "super::compute_reward(&t, &mut g.states[env], &mut c)")
     } else {
-        ("#[derive(::core::default::Default)] struct State;", "{ let _ = &mut g.states; super::compute_reward(&t, &mut c) }")
+        (
+            "#[derive(::core::default::Default)] struct State;",
+            "{ let _ = &mut g.states; super::compute_reward(&t, &mut c) }",
+        )
     };
     let glue = format!(
         r#"// ---- generated glue (ABI v{ABI_VERSION}) ----
@@ -505,7 +530,10 @@ pub fn assemble_assemblyscript(d: &EnvDescriptor, info: &SnippetInfo, snippet: &
         p.push_str(s);
         p.push('\n');
     };
-    w(&mut p, &format!("// DyCoT guest prelude, ABI v{ABI_VERSION}, env `{}`. Generated from the env descriptor.", d.id));
+    w(
+        &mut p,
+        &format!("// DyCoT guest prelude, ABI v{ABI_VERSION}, env `{}`. Generated from the env descriptor.", d.id),
+    );
     w(
         &mut p,
         &format!(
@@ -543,7 +571,10 @@ pub fn assemble_assemblyscript(d: &EnvDescriptor, info: &SnippetInfo, snippet: &
     w(&mut p, "  get(i: i32): f32 { if (i < 0 || i >= ACTION_DIM) abort(\"action index out of range\"); return __word(this.base, i); }");
     emit_accessors(&list, Owner::Action, as_accessor, &mut p);
     w(&mut p, "}");
-    w(&mut p, "/** One environment step: observation before, action, observation after, per-step quantities, flags. */");
+    w(
+        &mut p,
+        "/** One environment step: observation before, action, observation after, per-step quantities, flags. */",
+    );
     w(&mut p, "@final class Transition {");
     w(&mut p, "  base: usize = 0;");
     w(&mut p, "  /** Observation before the step. */ obs: Obs = new Obs();");

@@ -220,7 +220,8 @@ fn rustc_candidates() -> Vec<(String, PathBuf)> {
 
 fn probe_rustc(source: String, rustc: PathBuf) -> Probe {
     let version = run(Command::new(&rustc).arg("--version"));
-    let mut probe = Probe { source, path: rustc.clone(), version: version.clone(), targets: vec![], usable: false, problem: None };
+    let mut probe =
+        Probe { source, path: rustc.clone(), version: version.clone(), targets: vec![], usable: false, problem: None };
     if version.is_none() {
         probe.problem = Some("does not run".into());
         return probe;
@@ -252,7 +253,8 @@ fn probe_rustc(source: String, rustc: PathBuf) -> Probe {
 fn compile_test_module(rustc: &Path) -> Result<(), String> {
     let dir = tempfile_dir().map_err(|e| format!("scratch dir: {e}"))?;
     let src = dir.join("probe.rs");
-    std::fs::write(&src, "#[no_mangle] pub extern \"C\" fn f(x: f32) -> f32 { x.exp() }\n").map_err(|e| e.to_string())?;
+    std::fs::write(&src, "#[no_mangle] pub extern \"C\" fn f(x: f32) -> f32 { x.exp() }\n")
+        .map_err(|e| e.to_string())?;
     let out = Command::new(rustc)
         .args(["--target", "wasm32-unknown-unknown", "--crate-type", "cdylib", "-C", "opt-level=1", "-o"])
         .arg(dir.join("probe.wasm"))
@@ -313,8 +315,9 @@ pub fn guest_sdk_dir() -> PathBuf {
     if let Some(p) = std::env::var_os("DYCOT_GUEST_SDK") {
         return PathBuf::from(p);
     }
-    let from_cwd =
-        std::env::current_dir().ok().and_then(|d| d.ancestors().map(|a| a.join("guest-sdk")).find(|g| g.join("ABI.md").is_file()));
+    let from_cwd = std::env::current_dir()
+        .ok()
+        .and_then(|d| d.ancestors().map(|a| a.join("guest-sdk")).find(|g| g.join("ABI.md").is_file()));
     from_cwd.unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../guest-sdk"))
 }
 

@@ -6,7 +6,9 @@ use dycot_engine::*;
 use dycot_envs::cartpole;
 
 fn reward_using(prelude: &str, expr: &str) -> Snippet {
-    Snippet::rust(format!("{prelude}\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 {{\n    {expr}\n}}\n"))
+    Snippet::rust(format!(
+        "{prelude}\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 {{\n    {expr}\n}}\n"
+    ))
 }
 
 fn cache_files(dir: &std::path::Path) -> Vec<(String, u64)> {

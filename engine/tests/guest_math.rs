@@ -102,13 +102,18 @@ fn special_values_match_std() {
         f32::NAN,
     ];
     for x in specials {
-        for (name, got, want) in
-            [("exp", x.guest_exp_(), x.exp()), ("exp_m1", x.guest_exp_m1_(), x.exp_m1()), ("tanh", x.guest_tanh_(), x.tanh())]
-        {
+        for (name, got, want) in [
+            ("exp", x.guest_exp_(), x.exp()),
+            ("exp_m1", x.guest_exp_m1_(), x.exp_m1()),
+            ("tanh", x.guest_tanh_(), x.tanh()),
+        ] {
             if want.is_nan() {
                 assert!(got.is_nan(), "{name}({x:e}) = {got:e}, want NaN");
             } else if want == 0.0 || want.is_infinite() {
-                assert!(got == want && got.is_sign_negative() == want.is_sign_negative(), "{name}({x:e}) = {got:e}, want {want:e}");
+                assert!(
+                    got == want && got.is_sign_negative() == want.is_sign_negative(),
+                    "{name}({x:e}) = {got:e}, want {want:e}"
+                );
             } else {
                 assert!(ulps(got, want as f64) <= 1.0, "{name}({x:e}) = {got:e}, want {want:e}");
             }
@@ -156,7 +161,10 @@ fn wasm_results_are_bit_identical_to_native() {
                 ("tanh", c[2], 0.0 + x.guest_tanh_()),
                 ("min", c[3], 0.0 + x.guest_min_(f32::NAN)),
             ] {
-                assert!(got.to_bits() == want.to_bits() || (got.is_nan() && want.is_nan()), "{name}({x:e}): wasm {got:e}, native {want:e}");
+                assert!(
+                    got.to_bits() == want.to_bits() || (got.is_nan() && want.is_nan()),
+                    "{name}({x:e}): wasm {got:e}, native {want:e}"
+                );
             }
         }
     }

@@ -94,7 +94,10 @@ fn assert_twice(name: &str, snippet: Snippet) {
             let seen = visible(&e);
             assert!(!seen.contains(SECRET), "{name}: the secret leaked into the error: {seen}");
             assert!(
-                matches!(e, RewardError::Compile { .. } | RewardError::CompilerLimit { .. } | RewardError::CompilerCrash { .. }),
+                matches!(
+                    e,
+                    RewardError::Compile { .. } | RewardError::CompilerLimit { .. } | RewardError::CompilerCrash { .. }
+                ),
                 "{name}: unexpected error {e:?}"
             );
         }
@@ -133,7 +136,10 @@ fn host_environment_through_proc_and_env_macro() {
     secrets();
     let environ = format!("/proc/{}/environ", std::process::id());
     assert_twice("/proc/<host>/environ", rust(reward_using(&format!("include_bytes!({environ:?}).len() as f32"))));
-    let src = format!("macro_rules! e {{ ($m:ident) => {{ $m!(\"DYCOT_JAIL_TEST_SECRET\") }} }}\n{}", reward_using("e!(env).len() as f32"));
+    let src = format!(
+        "macro_rules! e {{ ($m:ident) => {{ $m!(\"DYCOT_JAIL_TEST_SECRET\") }} }}\n{}",
+        reward_using("e!(env).len() as f32")
+    );
     assert_twice("env! via a macro identifier", rust(src));
 }
 
@@ -257,7 +263,10 @@ fn code_inside_the_jail_writes_only_its_scratch_directory() {
     let outside = tempfile::Builder::new().prefix("dycot-jail-outside-").tempdir().unwrap();
     std::fs::set_permissions(outside.path(), std::os::unix::fs::PermissionsExt::from_mode(0o777)).unwrap();
     let target = outside.path().join("planted");
-    let (_, out) = in_the_asc_jail(&attempt(&format!("require('fs').writeFileSync({:?}, 'x')", target.display().to_string())), |_| {});
+    let (_, out) = in_the_asc_jail(
+        &attempt(&format!("require('fs').writeFileSync({:?}, 'x')", target.display().to_string())),
+        |_| {},
+    );
     assert!(out.contains("DENIED"), "{out}");
     assert!(!target.exists());
     let (_, out) = in_the_asc_jail(&attempt("require('fs').writeFileSync('inside.txt', 'x')"), |_| {});
@@ -328,7 +337,8 @@ fn inherited_descriptors_are_closed() {
     assert_eq!(fd, 917);
     // SAFETY: our own descriptor.
     unsafe { libc::close(opened) };
-    let (_, out) = in_the_asc_jail(&attempt(&format!("process.stdout.write(require('fs').readFileSync({fd}, 'utf8'))")), |_| {});
+    let (_, out) =
+        in_the_asc_jail(&attempt(&format!("process.stdout.write(require('fs').readFileSync({fd}, 'utf8'))")), |_| {});
     // SAFETY: our own descriptor.
     unsafe { libc::close(fd) };
     assert!(out.contains("DENIED"), "{out}");

@@ -78,7 +78,8 @@ fn infinite_loop_runs_out_of_fuel() {
 
 #[test]
 fn memory_bomb_hits_the_memory_limit() {
-    let (detail, _) = expect_trap(rust_reward("    let v = vec![t.pole_angle(); 1 << 28];\n    v[v.len() - 1]"), TrapKind::Memory);
+    let (detail, _) =
+        expect_trap(rust_reward("    let v = vec![t.pole_angle(); 1 << 28];\n    v[v.len() - 1]"), TrapKind::Memory);
     assert!(detail.contains("limit"), "{detail}");
 }
 
@@ -118,8 +119,10 @@ fn panic_reports_message_and_snippet_line() {
     let (detail, line) = expect_trap(src, TrapKind::Panic);
     assert_eq!(line, Some(4), "{detail}");
     assert!(detail.contains("index out of bounds"), "{detail}");
-    let (detail, line) =
-        expect_trap(rust_reward("    if t.pole_angle() > 0.0 {\n        panic!(\"leaning right\");\n    }\n    0.0"), TrapKind::Panic);
+    let (detail, line) = expect_trap(
+        rust_reward("    if t.pole_angle() > 0.0 {\n        panic!(\"leaning right\");\n    }\n    0.0"),
+        TrapKind::Panic,
+    );
     assert_eq!(line, Some(3));
     assert!(detail.contains("leaning right"), "{detail}");
 }
@@ -187,7 +190,9 @@ fn modules_with_imports_wrong_version_or_layout_are_refused_at_load() {
 fn include_str_of_a_host_file_is_rejected_before_compiling() {
     let src = rust_reward("    let secret = include_str!(\"/etc/passwd\");\n    secret.len() as f32");
     match run(src) {
-        Err(RewardError::Rejected { construct, line, .. }) => assert_eq!((construct.as_str(), line), ("include_str!", 2)),
+        Err(RewardError::Rejected { construct, line, .. }) => {
+            assert_eq!((construct.as_str(), line), ("include_str!", 2))
+        }
         other => panic!("{other:?}"),
     }
     still_healthy();
@@ -228,7 +233,9 @@ fn compute_reward(t: &Transition, c: &mut Components) -> f32 { X as f32 }
 ";
     match run(Snippet::rust(src)) {
         // rustc's const evaluator gives up with an error after its step limit.
-        Err(RewardError::Compile { diagnostics }) => assert!(diagnostics.iter().any(|d| d.line == Some(2)), "{diagnostics:?}"),
+        Err(RewardError::Compile { diagnostics }) => {
+            assert!(diagnostics.iter().any(|d| d.line == Some(2)), "{diagnostics:?}")
+        }
         other => panic!("{other:?}"),
     }
     still_healthy();
@@ -242,7 +249,11 @@ fn compute_reward(t: &Transition, c: &mut Components) -> f32 { b!(a a a a a a a 
     // The scanner refuses macro definitions; with it off, the jailed compiler's limits stop the bomb.
     let limited = Compiler::new(
         None,
-        CompileLimits { timeout: std::time::Duration::from_secs(20), memory_bytes: 768 << 20, ..CompileLimits::default() },
+        CompileLimits {
+            timeout: std::time::Duration::from_secs(20),
+            memory_bytes: 768 << 20,
+            ..CompileLimits::default()
+        },
     )
     .skip_scan();
     match limited.compile(&Snippet::rust(src), &cartpole::DESCRIPTOR) {
@@ -254,11 +265,17 @@ fn compute_reward(t: &Transition, c: &mut Components) -> f32 { b!(a a a a a a a 
 
 #[test]
 fn wall_clock_deadline_stops_code_when_fuel_is_off() {
-    let sb = Sandbox::new(Limits { fuel_per_transition: None, deadline: Some(std::time::Duration::from_millis(100)), ..Limits::default() })
-        .unwrap();
+    let sb = Sandbox::new(Limits {
+        fuel_per_transition: None,
+        deadline: Some(std::time::Duration::from_millis(100)),
+        ..Limits::default()
+    })
+    .unwrap();
     let compiled = compiler()
         .compile(
-            &rust_reward("    let mut x = t.pole_angle();\n    loop { x = x * 1.0001 + 1.0; if x.is_nan() { return x; } }"),
+            &rust_reward(
+                "    let mut x = t.pole_angle();\n    loop { x = x * 1.0001 + 1.0; if x.is_nan() { return x; } }",
+            ),
             &cartpole::DESCRIPTOR,
         )
         .unwrap();
@@ -314,7 +331,14 @@ fn abi_round_trip_every_field_reaches_the_guest() {
         &[0.5, 0.25, 0.125, 1.0],
         &[-10.0, 7.0],
     );
-    b.push(0, TransitionFlags { episode_start: false, terminated: true, truncated: false }, &[0.0; 4], &[0.0], &[0.0; 4], &[10.0, 2.0]);
+    b.push(
+        0,
+        TransitionFlags { episode_start: false, terminated: true, truncated: false },
+        &[0.0; 4],
+        &[0.0],
+        &[0.0; 4],
+        &[10.0, 2.0],
+    );
     let out = inst.evaluate(&b).unwrap();
     assert_eq!(out.components(0), &[1.0 + 4.0 + 12.0 + 32.0, 0.5 + 0.5 + 0.5 + 8.0, 1.0, 690.0, 24.0 + 1.0 + 4.0]);
     assert_eq!(out.components(1), &[0.0, 0.0, 0.0, 210.0, 2.0]);
@@ -358,7 +382,8 @@ fn rust_and_assemblyscript_agree_on_real_transitions() {
     let rust = compiler().compile(&Snippet::rust(GOOD), &cartpole::DESCRIPTOR).unwrap();
     let asc = compiler().compile(&Snippet::assemblyscript(AS_GOOD), &cartpole::DESCRIPTOR).unwrap();
     assert_eq!(rust.components, asc.components);
-    let (mr, ma) = (sandbox().load(&rust, &cartpole::DESCRIPTOR).unwrap(), sandbox().load(&asc, &cartpole::DESCRIPTOR).unwrap());
+    let (mr, ma) =
+        (sandbox().load(&rust, &cartpole::DESCRIPTOR).unwrap(), sandbox().load(&asc, &cartpole::DESCRIPTOR).unwrap());
     let (mut ir, mut ia) = (mr.instantiate().unwrap(), ma.instantiate().unwrap());
     let mut venv = VecEnv::new(8, 42, || Box::new(cartpole::CartPole::new()));
     let mut batch = TransitionBatch::new(mr.layout());
@@ -407,8 +432,12 @@ fn assemblyscript_failures_are_typed_too() {
     assert!(detail.contains("leaning right"));
     let spin = "function compute_reward(t: Transition, c: Components): f32 {\n  let x: f32 = 0;\n  while (x >= 0) { x = x + 1; }\n  return x;\n}\n";
     expect_trap(Snippet::assemblyscript(spin), TrapKind::Fuel);
-    match run(Snippet::assemblyscript("function compute_reward(t: Transition, c: Components): f32 {\n  return t.no_such_field();\n}\n")) {
-        Err(RewardError::Compile { diagnostics }) => assert!(diagnostics.iter().any(|d| d.line == Some(2)), "{diagnostics:?}"),
+    match run(Snippet::assemblyscript(
+        "function compute_reward(t: Transition, c: Components): f32 {\n  return t.no_such_field();\n}\n",
+    )) {
+        Err(RewardError::Compile { diagnostics }) => {
+            assert!(diagnostics.iter().any(|d| d.line == Some(2)), "{diagnostics:?}")
+        }
         other => panic!("{other:?}"),
     }
     match run(Snippet::assemblyscript(

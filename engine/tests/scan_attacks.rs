@@ -63,7 +63,9 @@ fn deeply_nested_assemblyscript_is_refused_without_overflowing_the_stack() {
         ("templates in braces", "{`${".repeat(DEPTH / 2) + "1" + &"}`}".repeat(DEPTH / 2)),
     ];
     for (what, inner) in cases {
-        let src = format!("function compute_reward(t: Transition, c: Components): f32 {{\n  const x = {inner};\n  return 0;\n}}\n");
+        let src = format!(
+            "function compute_reward(t: Transition, c: Components): f32 {{\n  const x = {inner};\n  return 0;\n}}\n"
+        );
         let r = on_small_stack(move || scan_assemblyscript(&src));
         assert_nesting(r, &format!("{DEPTH} nested {what} in AssemblyScript"));
     }
@@ -77,9 +79,17 @@ fn deeply_nested_assemblyscript_is_refused_without_overflowing_the_stack() {
 fn exactly_the_limit_is_accepted() {
     // The function body is one level; MAX_NESTING - 1 more make MAX_NESTING.
     let d = MAX_NESTING - 1;
-    let src = format!("fn compute_reward(t: &Transition, c: &mut Components) -> f32 {{ {}1.0{} }}\n", "(".repeat(d), ")".repeat(d));
+    let src = format!(
+        "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {{ {}1.0{} }}\n",
+        "(".repeat(d),
+        ")".repeat(d)
+    );
     scan_rust(&src).unwrap();
-    let src = format!("function compute_reward(t: Transition, c: Components): f32 {{ return {}1{}; }}\n", "(".repeat(d), ")".repeat(d));
+    let src = format!(
+        "function compute_reward(t: Transition, c: Components): f32 {{ return {}1{}; }}\n",
+        "(".repeat(d),
+        ")".repeat(d)
+    );
     scan_assemblyscript(&src).unwrap();
 }
 
@@ -87,7 +97,9 @@ fn exactly_the_limit_is_accepted() {
 fn long_lines_are_scanned_and_routed_in_linear_time() {
     // One 240 KiB line with 24 000 routed calls: rewriting them must not walk the line per call.
     let chain = ".min(1.0)".repeat(24_000);
-    let src = format!("fn compute_reward(t: &Transition, c: &mut Components) -> f32 {{ c.add(\"a\", 1.0); t.pole_angle(){chain} }}\n");
+    let src = format!(
+        "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {{ c.add(\"a\", 1.0); t.pole_angle(){chain} }}\n"
+    );
     assert!(src.len() < 256 * 1024);
     let t0 = Instant::now();
     let info = scan_rust(&src).unwrap();
@@ -95,7 +107,9 @@ fn long_lines_are_scanned_and_routed_in_linear_time() {
     assert_eq!(assembled.source.matches(".guest_min_(1.0)").count(), 24_000);
     assert!(assembled.source.contains("c.add_at(0, 1.0)"));
     let as_chain = "+ c.get(\"a\") ".repeat(16_000);
-    let as_src = format!("function compute_reward(t: Transition, c: Components): f32 {{ c.add(\"a\", 1.0); return 0 {as_chain}; }}\n");
+    let as_src = format!(
+        "function compute_reward(t: Transition, c: Components): f32 {{ c.add(\"a\", 1.0); return 0 {as_chain}; }}\n"
+    );
     let as_info = scan_assemblyscript(&as_src).unwrap();
     let as_assembled = assemble_assemblyscript(&cartpole::DESCRIPTOR, &as_info, &as_src);
     assert_eq!(as_assembled.source.matches("c.get_at(0)").count(), 16_000);
@@ -164,7 +178,9 @@ fn compute_reward(t: &Transition, c: &mut Components) -> f32 {
         other => panic!("{other:?}"),
     }
     // The glue's items are out of the snippet's reach.
-    match run(Snippet::rust("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { dycot_reserve(1 << 20) as f32 }\n")) {
+    match run(Snippet::rust(
+        "fn compute_reward(t: &Transition, c: &mut Components) -> f32 { dycot_reserve(1 << 20) as f32 }\n",
+    )) {
         Err(RewardError::Compile { .. }) => {}
         other => panic!("the snippet reached the glue's export: {other:?}"),
     }
@@ -183,7 +199,9 @@ fn byte_order_mark_inner_docs_and_raw_names_compile_with_the_right_lines() {
     }
     // A compile error is reported on the snippet's line despite the BOM and the comments.
     match run(Snippet::rust(src.replace("-t.cart_position().abs()", "-t.no_such_accessor()"))) {
-        Err(RewardError::Compile { diagnostics }) => assert!(diagnostics.iter().any(|d| d.line == Some(6)), "{diagnostics:?}"),
+        Err(RewardError::Compile { diagnostics }) => {
+            assert!(diagnostics.iter().any(|d| d.line == Some(6)), "{diagnostics:?}")
+        }
         other => panic!("{other:?}"),
     }
 }

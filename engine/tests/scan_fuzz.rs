@@ -100,9 +100,9 @@ const WORDS: &[&str] = &[
 ];
 
 const PUNCT: &[&str] = &[
-    "(", ")", "[", "]", "{", "}", "<", ">", ".", ",", ";", ":", "::", "=", "==", "!=", "!", "#", "#!", "#[", "#![", "@", "$", "${", "`",
-    "?", "+", "++", "-", "--", "*", "/", "%", "&", "|", "^", "=>", "->", "'", "\"", "r#\"", "\"#", "//", "//!", "///", "/*", "/*!", "*/",
-    "\\", "\u{feff}", "\r", "\r\n", "\t", "\u{200e}", "é", "∑", "🦀",
+    "(", ")", "[", "]", "{", "}", "<", ">", ".", ",", ";", ":", "::", "=", "==", "!=", "!", "#", "#!", "#[", "#![",
+    "@", "$", "${", "`", "?", "+", "++", "-", "--", "*", "/", "%", "&", "|", "^", "=>", "->", "'", "\"", "r#\"", "\"#",
+    "//", "//!", "///", "/*", "/*!", "*/", "\\", "\u{feff}", "\r", "\r\n", "\t", "\u{200e}", "é", "∑", "🦀",
 ];
 
 fn fragment() -> impl Strategy<Value = String> {
@@ -125,7 +125,11 @@ fn fragment() -> impl Strategy<Value = String> {
 
 /// A soup of fragments, repeated to reach sizes up to the limit, cut at a char boundary.
 fn soup() -> impl Strategy<Value = String> {
-    (prop::collection::vec(fragment(), 0..200), prop::collection::vec(prop::sample::select(&[" ", "", "\n"][..]), 1..8), 1usize..1500)
+    (
+        prop::collection::vec(fragment(), 0..200),
+        prop::collection::vec(prop::sample::select(&[" ", "", "\n"][..]), 1..8),
+        1usize..1500,
+    )
         .prop_map(|(frags, seps, repeat)| {
             let mut one = String::new();
             for (i, f) in frags.iter().enumerate() {
@@ -345,8 +349,13 @@ proptest! {
 /// A few hand-made soups at the size limit, so the largest inputs are always covered.
 #[test]
 fn soups_at_the_size_limit() {
-    for unit in ["((( [[ {{ ", "`${ `${ \"", "r#\"#\" /* /* */ '", "c.add(r\"x\", 1.0); #![doc = \"\"] //! d\n", "\u{feff}é∑🦀 $ @ # !"]
-    {
+    for unit in [
+        "((( [[ {{ ",
+        "`${ `${ \"",
+        "r#\"#\" /* /* */ '",
+        "c.add(r\"x\", 1.0); #![doc = \"\"] //! d\n",
+        "\u{feff}é∑🦀 $ @ # !",
+    ] {
         let s: String = unit.repeat(LIMIT / unit.len());
         let _ = scan_rust(&s);
         let _ = scan_assemblyscript(&s);

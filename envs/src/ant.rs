@@ -184,8 +184,20 @@ fn quantities() -> Vec<Field> {
         Field::unbounded("x_velocity", "forward velocity of the torso over this step (the main reward term)", "m/s"),
         Field::unbounded("y_velocity", "sideways velocity of the torso over this step", "m/s"),
         Field::unbounded("x_position", "torso x position (the ant starts near 0)", "m"),
-        Field::bounded("torso_height", "torso height above the floor; the episode ends outside [0.2, 1.0]", "m", 0.0, 2.0),
-        Field::bounded("uprightness", "z component of the torso's up axis: 1 upright, 0 on its side, -1 upside down", "-", -1.0, 1.0),
+        Field::bounded(
+            "torso_height",
+            "torso height above the floor; the episode ends outside [0.2, 1.0]",
+            "m",
+            0.0,
+            2.0,
+        ),
+        Field::bounded(
+            "uprightness",
+            "z component of the torso's up axis: 1 upright, 0 on its side, -1 upside down",
+            "-",
+            -1.0,
+            1.0,
+        ),
         Field::bounded("ctrl_cost", "0.5 * sum of squared actions this step", "-", 0.0, 4.0),
         Field::unbounded("contact_cost", "5e-4 * sum of squared clipped contact wrenches this step", "-"),
         Field::bounded("healthy", "1 while the torso height is within [0.2, 1.0]", "flag", 0.0, 1.0),
@@ -208,12 +220,15 @@ pub static DESCRIPTOR: LazyLock<EnvDescriptor> = LazyLock::new(|| EnvDescriptor 
     action: ActionSpace::Continuous { dims: actions() },
     quantities: quantities(),
     max_episode_steps: MAX_STEPS,
-    fitness: "the built-in return of the episode (healthy bonus + forward velocity - control and contact costs, summed)".into(),
+    fitness:
+        "the built-in return of the episode (healthy bonus + forward velocity - control and contact costs, summed)"
+            .into(),
     success: SuccessCriterion {
         description: "the episode's built-in return reaches 3000 (steady walking for the full 1000 steps)".into(),
         fitness_threshold: 3000.0,
     },
-    builtin_reward: "1 (while healthy) + x velocity - 0.5 * sum(a^2) - 5e-4 * sum(clip(contact wrench, -1, 1)^2)".into(),
+    builtin_reward: "1 (while healthy) + x velocity - 0.5 * sum(a^2) - 5e-4 * sum(clip(contact wrench, -1, 1)^2)"
+        .into(),
 });
 
 /// One leg's bodies and joints.
@@ -267,11 +282,10 @@ impl Ant {
     }
 
     fn capsule(a: Vector, b: Vector) -> ColliderBuilder {
-        ColliderBuilder::capsule_from_endpoints(a, b, RADIUS).density(DENSITY).friction(1.0).collision_groups(InteractionGroups::new(
-            Group::GROUP_2,
-            Group::GROUP_1,
-            InteractionTestMode::And,
-        ))
+        ColliderBuilder::capsule_from_endpoints(a, b, RADIUS)
+            .density(DENSITY)
+            .friction(1.0)
+            .collision_groups(InteractionGroups::new(Group::GROUP_2, Group::GROUP_1, InteractionTestMode::And))
     }
 
     /// Builds the model in the pose `qpos` (x, y, z, quaternion w x y z, 8 joint angles in tree
@@ -295,11 +309,10 @@ impl Ant {
         let pos = Vector::new(qpos[0], qpos[1], qpos[2]);
         let torso = self.world.insert_body(RigidBodyBuilder::dynamic().pose(Pose::from_parts(pos, rot)));
         let c = self.world.insert_collider(
-            ColliderBuilder::ball(TORSO_RADIUS).density(DENSITY).friction(1.0).collision_groups(InteractionGroups::new(
-                Group::GROUP_2,
-                Group::GROUP_1,
-                InteractionTestMode::And,
-            )),
+            ColliderBuilder::ball(TORSO_RADIUS)
+                .density(DENSITY)
+                .friction(1.0)
+                .collision_groups(InteractionGroups::new(Group::GROUP_2, Group::GROUP_1, InteractionTestMode::And)),
             Some(torso),
         );
         self.body_of.push((c, 0));
@@ -312,11 +325,16 @@ impl Ant {
             let hip = self.world.insert_body(RigidBodyBuilder::dynamic().pose(Pose::from_parts(hip_pos, rot)));
             let hc = self.world.insert_collider(Self::capsule(Vector::ZERO, 0.2 * d), Some(hip));
             self.body_of.push((hc, 2 + 3 * k));
-            let ankle = self.world.insert_body(RigidBodyBuilder::dynamic().pose(Pose::from_parts(hip_pos + rot * (0.2 * d), rot)));
+            let ankle = self
+                .world
+                .insert_body(RigidBodyBuilder::dynamic().pose(Pose::from_parts(hip_pos + rot * (0.2 * d), rot)));
             let ac = self.world.insert_collider(Self::capsule(Vector::ZERO, 0.4 * d), Some(ankle));
             self.body_of.push((ac, 3 + 3 * k));
             let motor = |b: RevoluteJointBuilder| {
-                b.motor_model(MotorModel::ForceBased).motor_velocity(0.0, MOTOR_DAMPING).motor_max_force(0.0).contacts_enabled(false)
+                b.motor_model(MotorModel::ForceBased)
+                    .motor_velocity(0.0, MOTOR_DAMPING)
+                    .motor_max_force(0.0)
+                    .contacts_enabled(false)
             };
             let hip_joint = motor(
                 RevoluteJointBuilder::new(Vector::Z)
@@ -408,8 +426,11 @@ impl Ant {
             let sign = if pair.collider1 == *c { -1.0 } else { 1.0 };
             let force = pair.total_impulse() * (sign / self.world.integration_parameters.dt);
             let pose1 = *self.world.colliders[pair.collider1].position();
-            let points: Vec<Vector> =
-                pair.manifolds().iter().flat_map(|m| m.points.iter().map(move |p| pose1.transform_point(p.local_p1))).collect();
+            let points: Vec<Vector> = pair
+                .manifolds()
+                .iter()
+                .flat_map(|m| m.points.iter().map(move |p| pose1.transform_point(p.local_p1)))
+                .collect();
             let body = self.world.colliders[*c].parent().expect("attached");
             let com = self.world.bodies[body].center_of_mass();
             let at = if points.is_empty() { com } else { points.iter().copied().sum::<Vector>() / points.len() as f32 };
@@ -511,7 +532,8 @@ impl Env for Ant {
         quantities[q::CTRL_COST] = ctrl_cost;
         quantities[q::CONTACT_COST] = contact_cost;
         quantities[q::HEALTHY] = if healthy { 1.0 } else { 0.0 };
-        quantities[q::DISTANCE_FROM_ORIGIN] = ((after.x - self.start_xy.0).powi(2) + (after.y - self.start_xy.1).powi(2)).sqrt();
+        quantities[q::DISTANCE_FROM_ORIGIN] =
+            ((after.x - self.start_xy.0).powi(2) + (after.y - self.start_xy.1).powi(2)).sqrt();
         if !finite {
             obs.iter_mut().for_each(|v| *v = if v.is_finite() { *v } else { 0.0 });
         }

@@ -123,7 +123,13 @@ fn observation() -> Vec<Field> {
 
 fn actions() -> Vec<Field> {
     vec![
-        Field::bounded("hip1", "torque of the hip of leg 1 (sign = direction, magnitude = share of 80 N·m)", "-", -1.0, 1.0),
+        Field::bounded(
+            "hip1",
+            "torque of the hip of leg 1 (sign = direction, magnitude = share of 80 N·m)",
+            "-",
+            -1.0,
+            1.0,
+        ),
         Field::bounded("knee1", "torque of the knee of leg 1", "-", -1.0, 1.0),
         Field::bounded("hip2", "torque of the hip of leg 2", "-", -1.0, 1.0),
         Field::bounded("knee2", "torque of the knee of leg 2", "-", -1.0, 1.0),
@@ -150,12 +156,22 @@ pub mod q {
 
 fn quantities() -> Vec<Field> {
     vec![
-        Field::unbounded("hull_x", "hull x position from the start of the terrain (the walker starts at 4.7, the finish is at 88.7)", "m"),
+        Field::unbounded(
+            "hull_x",
+            "hull x position from the start of the terrain (the walker starts at 4.7, the finish is at 88.7)",
+            "m",
+        ),
         Field::unbounded("hull_y", "hull height above the terrain's base line (the terrain lies around 3.3)", "m"),
         Field::unbounded("forward_velocity", "hull forward velocity", "m/s"),
         Field::unbounded("progress", "forward distance the hull moved this step", "m"),
         Field::bounded("effort", "sum over the four joints of the clipped |action| this step", "-", 0.0, 4.0),
-        Field::bounded("fell", "1 if the hull touched the ground or the walker left at the left edge (the episode ends)", "flag", 0.0, 1.0),
+        Field::bounded(
+            "fell",
+            "1 if the hull touched the ground or the walker left at the left edge (the episode ends)",
+            "flag",
+            0.0,
+            1.0,
+        ),
         Field::unbounded("distance_to_goal", "distance from the hull to the finish line", "m"),
     ]
 }
@@ -293,11 +309,9 @@ impl BipedalWalker {
         self.generate_terrain();
         let ground = self.world.insert_body(RigidBodyBuilder::fixed());
         let points: Vec<Vector> = self.terrain().map(|(x, y)| Vector::new(x, y)).collect();
-        let terrain = ColliderBuilder::polyline(points, None).friction(FRICTION).collision_groups(InteractionGroups::new(
-            Group::GROUP_1,
-            Group::ALL,
-            InteractionTestMode::And,
-        ));
+        let terrain = ColliderBuilder::polyline(points, None)
+            .friction(FRICTION)
+            .collision_groups(InteractionGroups::new(Group::GROUP_1, Group::ALL, InteractionTestMode::And));
         self.terrain = Some(self.world.insert_collider(terrain, Some(ground)));
 
         let walker_groups = InteractionGroups::new(Group::GROUP_2, Group::GROUP_1, InteractionTestMode::And);
@@ -333,7 +347,8 @@ impl BipedalWalker {
         let lift = TERRAIN_HEIGHT + 0.005 - poses.iter().map(|p| p.3).fold(f32::INFINITY, f32::min);
         let up = Vector::new(0.0, lift);
         let hull_y = hull_y + lift;
-        let (hh, hc) = self.world.insert(RigidBodyBuilder::dynamic().translation(Vector::new(hull_x, hull_y)), hull_collider);
+        let (hh, hc) =
+            self.world.insert(RigidBodyBuilder::dynamic().translation(Vector::new(hull_x, hull_y)), hull_collider);
         let push = self.rng.random_range(-INITIAL_RANDOM..INITIAL_RANDOM);
         // Box2D's force on the first step is an impulse of F·dt.
         self.world.bodies[hh].apply_impulse(Vector::new(push / FPS, 0.0), true);
@@ -348,7 +363,9 @@ impl BipedalWalker {
                 .friction_combine_rule(CoefficientCombineRule::Min)
                 .restitution(0.0)
                 .collision_groups(walker_groups);
-            let (uh, uc) = self.world.insert(RigidBodyBuilder::dynamic().translation(upper_c + up).rotation(RESET_HIPS[leg]), upper);
+            let (uh, uc) = self
+                .world
+                .insert(RigidBodyBuilder::dynamic().translation(upper_c + up).rotation(RESET_HIPS[leg]), upper);
             let hip = RevoluteJointBuilder::new()
                 .local_anchor1(Vector::new(0.0, LEG_DOWN))
                 .local_anchor2(Vector::new(0.0, LEG_H / 2.0))
@@ -364,7 +381,8 @@ impl BipedalWalker {
                 .friction_combine_rule(CoefficientCombineRule::Min)
                 .restitution(0.0)
                 .collision_groups(walker_groups);
-            let (lh, lc) = self.world.insert(RigidBodyBuilder::dynamic().translation(lower_c + up).rotation(lower_angle), lower);
+            let (lh, lc) =
+                self.world.insert(RigidBodyBuilder::dynamic().translation(lower_c + up).rotation(lower_angle), lower);
             let knee = RevoluteJointBuilder::new()
                 .local_anchor1(Vector::new(0.0, -LEG_H / 2.0))
                 .local_anchor2(Vector::new(0.0, LEG_H / 2.0))
@@ -455,7 +473,8 @@ impl BipedalWalker {
         let shaping = 130.0 * pos.x / SCALE - 5.0 * state[0].abs();
         let mut reward = self.prev_shaping.map_or(0.0, |p| shaping - p);
         self.prev_shaping = Some(shaping);
-        let effort: f32 = action.iter().take(4).map(|a| if a.is_finite() { a.abs().clamp(0.0, 1.0) } else { 0.0 }).sum();
+        let effort: f32 =
+            action.iter().take(4).map(|a| if a.is_finite() { a.abs().clamp(0.0, 1.0) } else { 0.0 }).sum();
         reward -= 0.00035 * MOTORS_TORQUE * effort;
         let fell = game_over || pos.x < 0.0;
         if fell {
@@ -535,8 +554,11 @@ impl Env for BipedalWalker {
             f.rect(t.x, t.y, w, LEG_H, a, shade);
         }
         let (s, c) = r.sin_cos();
-        let poly: Vec<(f32, f32)> =
-            HULL_POLY.iter().map(|(x, y)| (x / SCALE, y / SCALE)).map(|(x, y)| (p.x + x * c - y * s, p.y + x * s + y * c)).collect();
+        let poly: Vec<(f32, f32)> = HULL_POLY
+            .iter()
+            .map(|(x, y)| (x / SCALE, y / SCALE))
+            .map(|(x, y)| (p.x + x * c - y * s, p.y + x * s + y * c))
+            .collect();
         f.polygon(&poly, [127, 51, 229]);
     }
 }

@@ -39,7 +39,13 @@ pub static DESCRIPTOR: LazyLock<EnvDescriptor> = LazyLock::new(|| EnvDescriptor 
            or after 500 steps."
         .into(),
     observation: vec![
-        Field::bounded("cart_position", "cart position on the track, 0 = centre; the episode ends beyond +-2.4", "m", -4.8, 4.8),
+        Field::bounded(
+            "cart_position",
+            "cart position on the track, 0 = centre; the episode ends beyond +-2.4",
+            "m",
+            -4.8,
+            4.8,
+        ),
         Field::unbounded("cart_velocity", "cart velocity, positive to the right", "m/s"),
         Field::bounded(
             "pole_angle",
@@ -50,7 +56,10 @@ pub static DESCRIPTOR: LazyLock<EnvDescriptor> = LazyLock::new(|| EnvDescriptor 
         ),
         Field::unbounded("pole_angular_velocity", "pole angular velocity, positive = rotating right", "rad/s"),
     ],
-    action: ActionSpace::Discrete { n: 2, meanings: vec!["push cart to the left".to_string(), "push cart to the right".to_string()] },
+    action: ActionSpace::Discrete {
+        n: 2,
+        meanings: vec!["push cart to the left".to_string(), "push cart to the right".to_string()],
+    },
     quantities: vec![
         Field::bounded("applied_force", "horizontal force applied to the cart this step", "N", -10.0, 10.0),
         Field::bounded("step_index", "steps taken in this episode, counting this one", "steps", 1.0, 500.0),
@@ -130,13 +139,14 @@ impl Env for CartPole {
         let force = if action[0] >= 0.5 { FORCE_MAG } else { -FORCE_MAG };
         let (sin_theta, cos_theta) = (theta.sin(), theta.cos());
         let temp = (force + POLE_MASS_LENGTH * (theta_dot * theta_dot) * sin_theta) / TOTAL_MASS;
-        let theta_acc =
-            (GRAVITY * sin_theta - cos_theta * temp) / (LENGTH * (4.0 / 3.0 - MASS_POLE * (cos_theta * cos_theta) / TOTAL_MASS));
+        let theta_acc = (GRAVITY * sin_theta - cos_theta * temp)
+            / (LENGTH * (4.0 / 3.0 - MASS_POLE * (cos_theta * cos_theta) / TOTAL_MASS));
         let x_acc = temp - POLE_MASS_LENGTH * theta_acc * cos_theta / TOTAL_MASS;
         self.state = [x + TAU * x_dot, x_dot + TAU * x_acc, theta + TAU * theta_dot, theta_dot + TAU * theta_acc];
 
         let [x, _, theta, _] = self.state;
-        let terminated = !(-X_THRESHOLD..=X_THRESHOLD).contains(&x) || !(-THETA_THRESHOLD..=THETA_THRESHOLD).contains(&theta);
+        let terminated =
+            !(-X_THRESHOLD..=X_THRESHOLD).contains(&x) || !(-THETA_THRESHOLD..=THETA_THRESHOLD).contains(&theta);
         // Like gymnasium: the step that terminates still earns 1; steps after the end earn 0.
         let reward = if self.done { 0.0 } else { 1.0 };
         self.done |= terminated;

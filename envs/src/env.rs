@@ -65,7 +65,8 @@ pub struct VecEnv {
 
 /// One env's share of a batched step: the env, its episode-start flag, its action, and its
 /// next-observation, quantity and observation slices.
-type StepSlot<'a> = (((((&'a mut Box<dyn Env>, &'a mut bool), &'a [f32]), &'a mut [f32]), &'a mut [f32]), &'a mut [f32]);
+type StepSlot<'a> =
+    (((((&'a mut Box<dyn Env>, &'a mut bool), &'a [f32]), &'a mut [f32]), &'a mut [f32]), &'a mut [f32]);
 
 impl VecEnv {
     /// Builds `n` envs with `make` and resets env `i` with seed `seed + i`.
@@ -112,7 +113,8 @@ impl VecEnv {
     /// Results are identical to sequential stepping; it pays when a step costs microseconds
     /// (physics envs) or there are many envs.
     pub fn with_threads(mut self, threads: usize) -> Self {
-        self.pool = (threads > 1).then(|| rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("a thread pool"));
+        self.pool =
+            (threads > 1).then(|| rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("a thread pool"));
         self
     }
 
@@ -125,7 +127,11 @@ impl VecEnv {
         self.prev_obs.copy_from_slice(&self.obs);
         let one = |(((((env, start), act), next), q), obs): StepSlot<'_>| {
             let out = env.step(act, next, q);
-            let flags = TransitionFlags { episode_start: *start, terminated: out.terminated, truncated: out.truncated && !out.terminated };
+            let flags = TransitionFlags {
+                episode_start: *start,
+                terminated: out.terminated,
+                truncated: out.truncated && !out.terminated,
+            };
             let done = out.terminated || out.truncated;
             let fitness = done.then(|| env.fitness());
             if done {

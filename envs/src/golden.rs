@@ -155,13 +155,18 @@ fn replay_cartpole(doc: &Value) -> Result<ReplayReport, ReplayError> {
         .iter()
         .enumerate()
         .map(|(i, s)| {
-            let action = get(s, "action")?.as_f64().ok_or_else(|| ReplayError::Malformed(format!("steps[{i}].action")))?;
+            let action =
+                get(s, "action")?.as_f64().ok_or_else(|| ReplayError::Malformed(format!("steps[{i}].action")))?;
             Ok(CartPoleStep {
                 action: action as f32,
                 obs: floats(get(s, "obs")?, "obs")?,
                 state: float4(get(s, "state")?, "state")?,
-                reward: get(s, "reward")?.as_f64().ok_or_else(|| ReplayError::Malformed(format!("steps[{i}].reward")))?,
-                terminated: get(s, "terminated")?.as_bool().ok_or_else(|| ReplayError::Malformed(format!("steps[{i}].terminated")))?,
+                reward: get(s, "reward")?
+                    .as_f64()
+                    .ok_or_else(|| ReplayError::Malformed(format!("steps[{i}].reward")))?,
+                terminated: get(s, "terminated")?
+                    .as_bool()
+                    .ok_or_else(|| ReplayError::Malformed(format!("steps[{i}].terminated")))?,
             })
         })
         .collect::<Result<Vec<_>, ReplayError>>()?;
@@ -241,14 +246,18 @@ fn flag(v: &Value, key: &str, i: usize) -> Result<bool, ReplayError> {
 /// Restores the recorded post-reset state of a SpaceMining file.
 pub fn spacemining_state(initial: &Value) -> Result<spacemining::State, ReplayError> {
     let pair = |key: &str| -> Result<[f64; 2], ReplayError> {
-        floats(get(initial, key)?, key)?.try_into().map_err(|_| ReplayError::Malformed(format!("`{key}` must hold 2 numbers")))
+        floats(get(initial, key)?, key)?
+            .try_into()
+            .map_err(|_| ReplayError::Malformed(format!("`{key}` must hold 2 numbers")))
     };
     let vel = pair("agent_velocity")?;
     let state = spacemining::State {
         position: pair("agent_position")?,
         velocity: [vel[0] as f32, vel[1] as f32],
         energy: get(initial, "agent_energy")?.as_f64().ok_or_else(|| ReplayError::Malformed("agent_energy".into()))?,
-        inventory: get(initial, "agent_inventory")?.as_f64().ok_or_else(|| ReplayError::Malformed("agent_inventory".into()))?,
+        inventory: get(initial, "agent_inventory")?
+            .as_f64()
+            .ok_or_else(|| ReplayError::Malformed("agent_inventory".into()))?,
         asteroids: points(get(initial, "asteroid_positions")?, "asteroid_positions")?,
         resources: floats(get(initial, "asteroid_resources")?, "asteroid_resources")?,
         obstacles: points(get(initial, "obstacle_positions")?, "obstacle_positions")?,
@@ -266,7 +275,11 @@ fn replay_spacemining(doc: &Value) -> Result<ReplayReport, ReplayError> {
     let (mut obs, mut q) = (vec![0f32; 53], vec![0f32; spacemining::DESCRIPTOR.quantity_dim()]);
     env.observe(&mut obs);
     let mut initial_t = Tracker::new("initial_obs", 1e-4, true);
-    initial_t.see(0, &floats(get(doc, "initial_obs")?, "initial_obs")?, &obs.iter().map(|v| f64::from(*v)).collect::<Vec<_>>());
+    initial_t.see(
+        0,
+        &floats(get(doc, "initial_obs")?, "initial_obs")?,
+        &obs.iter().map(|v| f64::from(*v)).collect::<Vec<_>>(),
+    );
     // Whole episodes, open loop. With numpy's f32 rules followed (see `spacemining`), the
     // observations and energy match exactly; reward and fitness differ only by the f32
     // rounding of their final sums in the reference (~3e-6 and ~3e-5).
@@ -279,7 +292,8 @@ fn replay_spacemining(doc: &Value) -> Result<ReplayReport, ReplayError> {
         Tracker::new("cumulative_mining_amount", 1e-9, true),
     ];
     let mut mismatches = Vec::new();
-    let steps = get(doc, "steps")?.as_array().ok_or_else(|| ReplayError::Malformed("`steps` is not an array".into()))?;
+    let steps =
+        get(doc, "steps")?.as_array().ok_or_else(|| ReplayError::Malformed("`steps` is not an array".into()))?;
     for (i, st) in steps.iter().enumerate() {
         let action = floats(get(st, "action")?, "action")?;
         if action.len() != 3 {
@@ -307,7 +321,13 @@ fn replay_spacemining(doc: &Value) -> Result<ReplayReport, ReplayError> {
                 _ => expected == got,
             };
             if !same && !mismatches.iter().any(|m: &BranchMismatch| m.field == field) {
-                mismatches.push(BranchMismatch { check: "open_loop".into(), field: field.into(), step: i, expected, got });
+                mismatches.push(BranchMismatch {
+                    check: "open_loop".into(),
+                    field: field.into(),
+                    step: i,
+                    expected,
+                    got,
+                });
             }
         }
     }

@@ -37,7 +37,8 @@ const BUILT_IN: [BuiltIn; 4] = [
 
 /// Descriptors of every environment, in a stable order.
 pub fn all() -> &'static [&'static EnvDescriptor] {
-    static ALL: LazyLock<Vec<&'static EnvDescriptor>> = LazyLock::new(|| BUILT_IN.iter().map(|b| &**b.descriptor).collect());
+    static ALL: LazyLock<Vec<&'static EnvDescriptor>> =
+        LazyLock::new(|| BUILT_IN.iter().map(|b| &**b.descriptor).collect());
     &ALL
 }
 

@@ -103,7 +103,12 @@ impl Frame {
     pub fn rect(&mut self, cx: f32, cy: f32, w: f32, h: f32, angle: f32, rgb: Rgb) {
         let (s, c) = angle.sin_cos();
         let corner = |dx: f32, dy: f32| (cx + dx * c - dy * s, cy + dx * s + dy * c);
-        let pts = [corner(-w / 2.0, -h / 2.0), corner(w / 2.0, -h / 2.0), corner(w / 2.0, h / 2.0), corner(-w / 2.0, h / 2.0)];
+        let pts = [
+            corner(-w / 2.0, -h / 2.0),
+            corner(w / 2.0, -h / 2.0),
+            corner(w / 2.0, h / 2.0),
+            corner(-w / 2.0, h / 2.0),
+        ];
         self.polygon(&pts, rgb);
     }
 
@@ -181,5 +186,6 @@ pub fn gif(frames: &[Frame], delay_cs: u16) -> Result<Vec<u8>, RenderError> {
 
 /// Writes `frames` as an animated GIF file.
 pub fn save_gif(frames: &[Frame], delay_cs: u16, path: &Path) -> Result<(), RenderError> {
-    std::fs::write(path, gif(frames, delay_cs)?).map_err(|error| RenderError::Io { path: path.display().to_string(), error })
+    std::fs::write(path, gif(frames, delay_cs)?)
+        .map_err(|error| RenderError::Io { path: path.display().to_string(), error })
 }

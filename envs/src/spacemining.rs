@@ -120,7 +120,13 @@ pub static DESCRIPTOR: LazyLock<EnvDescriptor> = LazyLock::new(|| EnvDescriptor 
         Field::bounded("obstacle_collisions", "obstacles hit this step", "count", 0.0, 7.0),
         Field::bounded("boundary_collision", "1 if the robot hit the field boundary this step", "flag", 0.0, 1.0),
         Field::bounded("energy_depleted", "1 if energy ran out this step (the episode ends)", "flag", 0.0, 1.0),
-        Field::bounded("tried_depleted_asteroid", "1 if the robot tried to mine an asteroid with no ore left", "flag", 0.0, 1.0),
+        Field::bounded(
+            "tried_depleted_asteroid",
+            "1 if the robot tried to mine an asteroid with no ore left",
+            "flag",
+            0.0,
+            1.0,
+        ),
         Field::bounded("distance_to_mothership", "distance from the robot to the mothership", "m", 0.0, 100.0),
         Field::bounded(
             "distance_to_nearest_asteroid",
@@ -143,10 +149,13 @@ pub static DESCRIPTOR: LazyLock<EnvDescriptor> = LazyLock::new(|| EnvDescriptor 
               depletion of the asteroids, closeness to ore and home, and time survived"
         .into(),
     success: SuccessCriterion {
-        description: "the episode ends with a fitness score of at least 3000 (a strong policy reaches about 3000)".into(),
+        description: "the episode ends with a fitness score of at least 3000 (a strong policy reaches about 3000)"
+            .into(),
         fitness_threshold: 3000.0,
     },
-    builtin_reward: "50 per mining step + 100 per delivery - 20 per obstacle hit - 10 per boundary hit - 0.1 * (energy - 10) + 0.01".into(),
+    builtin_reward:
+        "50 per mining step + 100 per delivery - 20 per obstacle hit - 10 per boundary hit - 0.1 * (energy - 10) + 0.01"
+            .into(),
 });
 
 /// The full state of a SpaceMining episode (what golden files record after reset).
@@ -231,7 +240,14 @@ impl SpaceMining {
             obstacles: Vec::new(),
             obstacle_velocities: Vec::new(),
         };
-        SpaceMining { s, rng: ChaCha8Rng::seed_from_u64(0), steps: 0, collision_count: 0, cumulative_mined: 0.0, last: StepInfo::default() }
+        SpaceMining {
+            s,
+            rng: ChaCha8Rng::seed_from_u64(0),
+            steps: 0,
+            collision_count: 0,
+            cumulative_mined: 0.0,
+            last: StepInfo::default(),
+        }
     }
 
     /// The current state.
@@ -321,7 +337,8 @@ impl SpaceMining {
         let s = &self.s;
         let l = &self.last;
         let b = |v: bool| if v { 1.0 } else { 0.0 };
-        let nearest_visible = self.ore_distances().filter(|d| *d <= OBSERVATION_RADIUS).fold(OBSERVATION_RADIUS, f64::min);
+        let nearest_visible =
+            self.ore_distances().filter(|d| *d <= OBSERVATION_RADIUS).fold(OBSERVATION_RADIUS, f64::min);
         let mut v = [0f32; q::COUNT];
         v[q::MINING_SUCCESS] = b(l.mining_success);
         v[q::MINING_AMOUNT] = l.mining_amount as f32;
@@ -357,11 +374,14 @@ impl Env for SpaceMining {
         let r = &mut self.rng;
         let position = [r.random_range(0.0..GRID), r.random_range(0.0..GRID)];
         let n = r.random_range(8..=12);
-        let asteroids: Vec<[f64; 2]> = (0..n).map(|_| [r.random_range(15.0..65.0), r.random_range(15.0..65.0)]).collect();
+        let asteroids: Vec<[f64; 2]> =
+            (0..n).map(|_| [r.random_range(15.0..65.0), r.random_range(15.0..65.0)]).collect();
         let resources: Vec<f64> = (0..n).map(|_| r.random_range(25.0..40.0)).collect();
         let m = r.random_range(4..=7);
-        let obstacles: Vec<[f64; 2]> = (0..m).map(|_| [r.random_range(20.0..60.0), r.random_range(20.0..60.0)]).collect();
-        let obstacle_velocities: Vec<[f64; 2]> = (0..m).map(|_| [r.random_range(-0.2..0.2), r.random_range(-0.2..0.2)]).collect();
+        let obstacles: Vec<[f64; 2]> =
+            (0..m).map(|_| [r.random_range(20.0..60.0), r.random_range(20.0..60.0)]).collect();
+        let obstacle_velocities: Vec<[f64; 2]> =
+            (0..m).map(|_| [r.random_range(-0.2..0.2), r.random_range(-0.2..0.2)]).collect();
         self.set_state(State {
             position,
             velocity: [0.0; 2],
@@ -393,7 +413,8 @@ impl Env for SpaceMining {
         // Motion: thrust, drag and a weak pull towards the mothership.
         let to_home = sub(MOTHERSHIP, s.position);
         let d_home = norm(to_home);
-        let gravity = if d_home > 0.0 { [GRAVITY * to_home[0] / d_home, GRAVITY * to_home[1] / d_home] } else { [0.0; 2] };
+        let gravity =
+            if d_home > 0.0 { [GRAVITY * to_home[0] / d_home, GRAVITY * to_home[1] / d_home] } else { [0.0; 2] };
         for k in 0..2 {
             // f32 operands combine with Python floats in f32 (numpy's NEP 50), so thrust and
             // drag terms are f32; adding the f64 gravity promotes the sum to f64; the in-place

@@ -4,9 +4,9 @@ use dycot_envs::spacemining::SpaceMining;
 use dycot_envs::{golden, Env};
 
 fn golden_file(name: &str) -> String {
-    let dir = std::env::var_os("DYCOT_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets it")).join("../../shared"));
+    let dir = std::env::var_os("DYCOT_SHARED").map(PathBuf::from).unwrap_or_else(|| {
+        PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets it")).join("../../shared")
+    });
     std::fs::read_to_string(dir.join("golden").join(name)).unwrap()
 }
 

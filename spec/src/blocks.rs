@@ -107,7 +107,8 @@ fn runs(s: &str) -> Vec<&str> {
 fn lossless(fields: &[Field], group: &[usize]) -> bool {
     let split: Vec<Vec<&str>> = group.iter().map(|&j| runs(&fields[j].meaning)).collect();
     group.iter().zip(&split).all(|(&j, mine)| {
-        let in_name: Vec<&str> = runs(&fields[j].name).into_iter().filter(|r| r.starts_with(|c: char| c.is_ascii_digit())).collect();
+        let in_name: Vec<&str> =
+            runs(&fields[j].name).into_iter().filter(|r| r.starts_with(|c: char| c.is_ascii_digit())).collect();
         mine.iter().enumerate().all(|(i, r)| {
             let differs = split.iter().any(|o| o.get(i) != Some(r));
             !differs || !r.starts_with(|c: char| c.is_ascii_digit()) || in_name.contains(r)
@@ -191,8 +192,8 @@ fn numbered(names: &[&str]) -> Option<String> {
     let mut numbers: Vec<u64> = parts.iter().map(|(_, v, _)| *v).collect();
     numbers.sort_unstable();
     let first = numbers[0];
-    let consecutive =
-        parts.iter().all(|(pi, _, si)| *pi == p && *si == s) && numbers.iter().enumerate().all(|(i, v)| *v == first + i as u64);
+    let consecutive = parts.iter().all(|(pi, _, si)| *pi == p && *si == s)
+        && numbers.iter().enumerate().all(|(i, v)| *v == first + i as u64);
     consecutive.then(|| format!("{p}{{{first}..{}}}{s}", first + parts.len() as u64 - 1))
 }
 
@@ -230,7 +231,8 @@ mod tests {
         let unordered = blocks(&[f("k3", "k #3"), f("k1", "k #1"), f("k2", "k #2")]);
         assert_eq!(unordered[0].names, "k{1..3}");
         // A number the names do not carry would be lost: no block.
-        let rays = blocks(&[f("ray1", "ray 1 at 0.15 rad"), f("ray2", "ray 2 at 0.30 rad"), f("ray3", "ray 3 at 0.45 rad")]);
+        let rays =
+            blocks(&[f("ray1", "ray 1 at 0.15 rad"), f("ray2", "ray 2 at 0.30 rad"), f("ray3", "ray 3 at 0.45 rad")]);
         assert_eq!(rays.len(), 3);
     }
 }

@@ -344,7 +344,10 @@ impl EnvDescriptor {
                     return Err(SpecError::invalid("action.n", &format!("must be in 1..={MAX_DISCRETE_ACTIONS}")));
                 }
                 if meanings.len() != *n {
-                    return Err(SpecError::invalid("action.meanings", &format!("has {} entries for {n} actions", meanings.len())));
+                    return Err(SpecError::invalid(
+                        "action.meanings",
+                        &format!("has {} entries for {n} actions", meanings.len()),
+                    ));
                 }
                 for (i, m) in meanings.iter().enumerate() {
                     text(&format!("action.meanings[{i}]"), m, false)?;
@@ -395,7 +398,10 @@ fn fields_ok(what: &str, fields: &[Field]) -> Result<(), SpecError> {
         text(&format!("{at}.unit"), &f.unit, false)?;
         if let Some((lo, hi)) = f.range {
             if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
-                return Err(SpecError::invalid(&format!("{at}.range"), &format!("[{lo}, {hi}] must be finite with low <= high")));
+                return Err(SpecError::invalid(
+                    &format!("{at}.range"),
+                    &format!("[{lo}, {hi}] must be finite with low <= high"),
+                ));
             }
         }
     }
@@ -405,7 +411,8 @@ fn fields_ok(what: &str, fields: &[Field]) -> Result<(), SpecError> {
 /// An env id matches `[a-z][a-z0-9_-]*`, a field name `[a-z][a-z0-9_]*` and is not reserved;
 /// both at most [`MAX_NAME_BYTES`].
 fn ident(what: &str, name: &str, field: bool) -> Result<(), SpecError> {
-    let ok_chars = name.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || (!field && b == b'-'));
+    let ok_chars =
+        name.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || (!field && b == b'-'));
     let starts = name.bytes().next().is_some_and(|b| b.is_ascii_lowercase());
     if name.is_empty() || name.len() > MAX_NAME_BYTES || !ok_chars || !starts {
         let allowed = if field { "[a-z][a-z0-9_]*" } else { "[a-z][a-z0-9_-]*" };
@@ -494,7 +501,10 @@ mod tests {
         assert!(EnvDescriptor::from_json(&unknown).unwrap_err().to_string().contains("unknown field"));
         let deep = format!("{}{}", "[".repeat(100_000), "]".repeat(100_000));
         assert!(matches!(EnvDescriptor::from_json(&deep), Err(SpecError::Json { .. })));
-        assert!(matches!(EnvDescriptor::from_json(&" ".repeat(MAX_DESCRIPTOR_BYTES + 1)), Err(SpecError::TooLarge { .. })));
+        assert!(matches!(
+            EnvDescriptor::from_json(&" ".repeat(MAX_DESCRIPTOR_BYTES + 1)),
+            Err(SpecError::TooLarge { .. })
+        ));
         assert!(EnvDescriptor::from_json("{\"id\": 1e999}").is_err());
     }
 }

@@ -16,8 +16,8 @@ mod error;
 
 pub use blocks::{blocks, Block};
 pub use descriptor::{
-    ActionSpace, EnvDescriptor, Field, SuccessCriterion, MAX_DESCRIPTOR_BYTES, MAX_DISCRETE_ACTIONS, MAX_FIELDS, MAX_NAME_BYTES,
-    MAX_TEXT_BYTES, RESERVED_NAMES,
+    ActionSpace, EnvDescriptor, Field, SuccessCriterion, MAX_DESCRIPTOR_BYTES, MAX_DISCRETE_ACTIONS, MAX_FIELDS,
+    MAX_NAME_BYTES, MAX_TEXT_BYTES, RESERVED_NAMES,
 };
 pub use error::SpecError;
 

@@ -30,7 +30,9 @@ impl BackendKind {
             "openai" => Ok(BackendKind::Openai),
             "replay" => Ok(BackendKind::Replay),
             "embedded" => Ok(BackendKind::Embedded),
-            other => Err(LlmError::Config { detail: format!("unknown backend `{other}` (embedded, ollama, openai, replay)") }),
+            other => Err(LlmError::Config {
+                detail: format!("unknown backend `{other}` (embedded, ollama, openai, replay)"),
+            }),
         }
     }
 }
@@ -149,7 +151,8 @@ impl LlmConfig {
     pub fn client(&self, transcript: Option<Arc<Transcript>>) -> Result<Client, LlmError> {
         if !(self.timeout_s > 0.0) || self.max_in_flight == 0 || self.attempts == 0 || self.context_tokens < 256 {
             return Err(LlmError::Config {
-                detail: "timeout_s, max_in_flight and attempts must be positive, and context_tokens at least 256".into(),
+                detail: "timeout_s, max_in_flight and attempts must be positive, and context_tokens at least 256"
+                    .into(),
             });
         }
         let timeout = Duration::from_secs_f64(self.timeout_s);
@@ -158,20 +161,28 @@ impl LlmConfig {
                 let path = self.model_path.clone().unwrap_or_else(super::embedded::default_model_path);
                 Backend::Embedded(super::embedded::Embedded::load(&path, self.threads)?)
             }
-            BackendKind::Ollama => Backend::Ollama(ollama::Ollama::new(self.url.as_deref().unwrap_or(ollama::DEFAULT_URL), timeout)?),
-            BackendKind::Openai => {
-                Backend::OpenAi(openai::OpenAi::new(self.url.as_deref().unwrap_or("http://127.0.0.1:8080"), self.api_key.clone(), timeout)?)
+            BackendKind::Ollama => {
+                Backend::Ollama(ollama::Ollama::new(self.url.as_deref().unwrap_or(ollama::DEFAULT_URL), timeout)?)
             }
+            BackendKind::Openai => Backend::OpenAi(openai::OpenAi::new(
+                self.url.as_deref().unwrap_or("http://127.0.0.1:8080"),
+                self.api_key.clone(),
+                timeout,
+            )?),
             BackendKind::Replay => {
-                let path = self
-                    .replay
-                    .as_ref()
-                    .ok_or_else(|| LlmError::Config { detail: "the replay backend needs a transcript (llm.replay or --replay)".into() })?;
+                let path = self.replay.as_ref().ok_or_else(|| LlmError::Config {
+                    detail: "the replay backend needs a transcript (llm.replay or --replay)".into(),
+                })?;
                 Backend::Replay(replay::Replay::from_file(path)?)
             }
         };
-        Ok(Client::new(backend, self.max_in_flight, RetryPolicy { attempts: self.attempts, ..RetryPolicy::default() }, transcript)
-            .with_context_tokens(self.context_tokens))
+        Ok(Client::new(
+            backend,
+            self.max_in_flight,
+            RetryPolicy { attempts: self.attempts, ..RetryPolicy::default() },
+            transcript,
+        )
+        .with_context_tokens(self.context_tokens))
     }
 }
 
@@ -181,8 +192,10 @@ mod tests {
 
     #[test]
     fn toml_config_overrides_defaults_and_refuses_unknown_keys() {
-        let c = LlmConfig::from_toml("backend = \"ollama\"\nurl = \"http://10.0.0.5:11434\"\n[pools]\ncode = [\"qwen2.5-coder:14b\"]\n")
-            .unwrap();
+        let c = LlmConfig::from_toml(
+            "backend = \"ollama\"\nurl = \"http://10.0.0.5:11434\"\n[pools]\ncode = [\"qwen2.5-coder:14b\"]\n",
+        )
+        .unwrap();
         assert_eq!(c.backend, BackendKind::Ollama);
         assert_eq!(c.pools.code, ["qwen2.5-coder:14b"]);
         assert_eq!(c.pools.think, Pools::default().think, "unset pools keep the Table 1 defaults");

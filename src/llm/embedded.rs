@@ -17,9 +17,9 @@ pub fn default_model_path() -> PathBuf {
     if let Some(p) = std::env::var_os("DYCOT_MODEL") {
         return PathBuf::from(p);
     }
-    let base = std::env::var_os("DYCOT_CACHE_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| std::env::var_os("HOME").map(PathBuf::from).unwrap_or_else(std::env::temp_dir).join(".cache/dycot"));
+    let base = std::env::var_os("DYCOT_CACHE_DIR").map(PathBuf::from).unwrap_or_else(|| {
+        std::env::var_os("HOME").map(PathBuf::from).unwrap_or_else(std::env::temp_dir).join(".cache/dycot")
+    });
     base.join("models").join(DEFAULT_MODEL_FILE)
 }
 
@@ -70,7 +70,8 @@ impl Embedded {
 
     /// One completion (the request's model name is informational: one model is loaded).
     pub async fn complete(&self, req: &Request) -> Result<Response, LlmError> {
-        let messages: Vec<(String, String)> = req.messages.iter().map(|m| (m.role.clone(), m.content.clone())).collect();
+        let messages: Vec<(String, String)> =
+            req.messages.iter().map(|m| (m.role.clone(), m.content.clone())).collect();
         let sampling = Sampling {
             temperature: req.temperature,
             seed: req.seed.map(|s| s as u32).unwrap_or(0),

@@ -381,7 +381,12 @@ pub struct Client {
 
 impl Client {
     /// A client allowing `max_in_flight` concurrent requests.
-    pub fn new(backend: Backend, max_in_flight: usize, retry: RetryPolicy, transcript: Option<Arc<Transcript>>) -> Self {
+    pub fn new(
+        backend: Backend,
+        max_in_flight: usize,
+        retry: RetryPolicy,
+        transcript: Option<Arc<Transcript>>,
+    ) -> Self {
         Client {
             backend: Arc::new(backend),
             permits: Arc::new(Semaphore::new(max_in_flight.max(1))),
@@ -542,9 +547,21 @@ fn check_output(req: &Request, resp: Response) -> Result<Response, LlmError> {
 }
 
 /// Maps a reqwest failure to a typed error.
-pub(crate) fn transport_error(backend: &str, url: &str, model: &str, timeout: Duration, e: reqwest::Error, hint: &str) -> LlmError {
+pub(crate) fn transport_error(
+    backend: &str,
+    url: &str,
+    model: &str,
+    timeout: Duration,
+    e: reqwest::Error,
+    hint: &str,
+) -> LlmError {
     if e.is_timeout() {
-        LlmError::Timeout { backend: backend.into(), model: model.into(), url: url.into(), seconds: timeout.as_secs_f64() }
+        LlmError::Timeout {
+            backend: backend.into(),
+            model: model.into(),
+            url: url.into(),
+            seconds: timeout.as_secs_f64(),
+        }
     } else if e.is_connect() {
         LlmError::Connect { backend: backend.into(), url: url.into(), detail: root_cause(&e), hint: hint.into() }
     } else if e.is_decode() || e.is_body() {

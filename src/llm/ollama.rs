@@ -21,8 +21,10 @@ pub struct Ollama {
 impl Ollama {
     /// A client for the server at `url` (no trailing slash needed) with a per-request timeout.
     pub fn new(url: &str, timeout: Duration) -> Result<Self, LlmError> {
-        let http =
-            reqwest::Client::builder().timeout(timeout).build().map_err(|e| LlmError::Config { detail: format!("HTTP client: {e}") })?;
+        let http = reqwest::Client::builder()
+            .timeout(timeout)
+            .build()
+            .map_err(|e| LlmError::Config { detail: format!("HTTP client: {e}") })?;
         Ok(Ollama { url: url.trim_end_matches('/').to_string(), http, timeout })
     }
 
@@ -63,7 +65,10 @@ impl Ollama {
             .await
             .map_err(|e| transport_error("ollama", &self.url, &req.model, self.timeout, e, &self.hint()))?;
         let status = resp.status().as_u16();
-        let text = resp.text().await.map_err(|e| transport_error("ollama", &self.url, &req.model, self.timeout, e, &self.hint()))?;
+        let text = resp
+            .text()
+            .await
+            .map_err(|e| transport_error("ollama", &self.url, &req.model, self.timeout, e, &self.hint()))?;
         if status == 404 || (status >= 400 && text.contains("not found")) {
             return Err(LlmError::ModelNotFound {
                 backend: "ollama".into(),
@@ -108,7 +113,13 @@ impl Ollama {
             .send()
             .await
             .map_err(|e| transport_error("ollama", &self.url, "-", self.timeout, e, &self.hint()))?;
-        let v: Value = resp.json().await.map_err(|e| transport_error("ollama", &self.url, "-", self.timeout, e, &self.hint()))?;
-        Ok(v["models"].as_array().into_iter().flatten().filter_map(|m| m["name"].as_str().map(str::to_string)).collect())
+        let v: Value =
+            resp.json().await.map_err(|e| transport_error("ollama", &self.url, "-", self.timeout, e, &self.hint()))?;
+        Ok(v["models"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(|m| m["name"].as_str().map(str::to_string))
+            .collect())
     }
 }

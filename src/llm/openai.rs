@@ -20,7 +20,10 @@ pub struct OpenAi {
 impl std::fmt::Debug for OpenAi {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         // The key stays out of debug output.
-        f.debug_struct("OpenAi").field("url", &self.url).field("api_key", &self.api_key.as_ref().map(|_| "<set>")).finish()
+        f.debug_struct("OpenAi")
+            .field("url", &self.url)
+            .field("api_key", &self.api_key.as_ref().map(|_| "<set>"))
+            .finish()
     }
 }
 
@@ -28,8 +31,10 @@ impl OpenAi {
     /// A client for `url` (e.g. `http://127.0.0.1:8080`; `/v1` is appended). `api_key`
     /// defaults to `$OPENAI_API_KEY`.
     pub fn new(url: &str, api_key: Option<String>, timeout: Duration) -> Result<Self, LlmError> {
-        let http =
-            reqwest::Client::builder().timeout(timeout).build().map_err(|e| LlmError::Config { detail: format!("HTTP client: {e}") })?;
+        let http = reqwest::Client::builder()
+            .timeout(timeout)
+            .build()
+            .map_err(|e| LlmError::Config { detail: format!("HTTP client: {e}") })?;
         let api_key = api_key.or_else(|| std::env::var("OPENAI_API_KEY").ok()).filter(|k| !k.is_empty());
         let url = url.trim_end_matches('/').trim_end_matches("/v1").to_string();
         Ok(OpenAi { url, http, timeout, api_key })
@@ -58,7 +63,8 @@ impl OpenAi {
             body["stop"] = json!(req.stop);
         }
         if let Some(schema) = &req.json_schema {
-            body["response_format"] = json!({ "type": "json_schema", "json_schema": { "name": "answer", "schema": schema } });
+            body["response_format"] =
+                json!({ "type": "json_schema", "json_schema": { "name": "answer", "schema": schema } });
         }
         if let Some(g) = &req.grammar {
             // llama.cpp's server accepts a GBNF grammar; other servers ignore the field.
@@ -73,8 +79,10 @@ impl OpenAi {
             .await
             .map_err(|e| transport_error("openai", &self.url, &req.model, self.timeout, e, &hint))?;
         let status = resp.status().as_u16();
-        let text = resp.text().await.map_err(|e| transport_error("openai", &self.url, &req.model, self.timeout, e, &hint))?;
-        let err_code = serde_json::from_str::<Value>(&text).ok().and_then(|v| v["error"]["code"].as_str().map(str::to_string));
+        let text =
+            resp.text().await.map_err(|e| transport_error("openai", &self.url, &req.model, self.timeout, e, &hint))?;
+        let err_code =
+            serde_json::from_str::<Value>(&text).ok().and_then(|v| v["error"]["code"].as_str().map(str::to_string));
         if status == 404 || err_code.as_deref() == Some("model_not_found") {
             return Err(LlmError::ModelNotFound {
                 backend: "openai".into(),
@@ -89,12 +97,20 @@ impl OpenAi {
             } else {
                 text.chars().take(300).collect()
             };
-            return Err(LlmError::Http { backend: "openai".into(), model: req.model.clone(), url: self.url.clone(), status, body });
+            return Err(LlmError::Http {
+                backend: "openai".into(),
+                model: req.model.clone(),
+                url: self.url.clone(),
+                status,
+                body,
+            });
         }
         let bad = |detail: String| LlmError::BadOutput { backend: "openai".into(), model: req.model.clone(), detail };
         let v: Value = serde_json::from_str(&text).map_err(|e| bad(format!("response is not JSON ({e})")))?;
         let choice = &v["choices"][0];
-        let content = choice["message"]["content"].as_str().ok_or_else(|| bad("response has no choices[0].message.content".into()))?;
+        let content = choice["message"]["content"]
+            .as_str()
+            .ok_or_else(|| bad("response has no choices[0].message.content".into()))?;
         if choice["finish_reason"].as_str() == Some("length") && req.json_schema.is_some() {
             return Err(bad(format!("output truncated at {} tokens", req.max_tokens)));
         }

@@ -84,7 +84,9 @@ impl Replay {
         let e = q
             .get_mut(&key)
             .and_then(|queue| {
-                let exact = queue.iter().position(|e| e.tag.iteration == req.tag.iteration && e.tag.candidate == req.tag.candidate);
+                let exact = queue
+                    .iter()
+                    .position(|e| e.tag.iteration == req.tag.iteration && e.tag.candidate == req.tag.candidate);
                 match exact {
                     Some(i) => queue.remove(i),
                     None => queue.pop_front(),

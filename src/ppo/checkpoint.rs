@@ -53,7 +53,12 @@ pub fn to_bytes(policy: &TrainedPolicy) -> Result<Vec<u8>, CheckpointError> {
             tensors.push((format!("{net}.{i}.bias"), Dtype::F32, vec![l.output()], f32_bytes(l.b.as_slice())));
         }
     }
-    tensors.push(("log_std".into(), Dtype::F32, vec![policy.model.log_std.len()], f32_bytes(policy.model.log_std.as_slice())));
+    tensors.push((
+        "log_std".into(),
+        Dtype::F32,
+        vec![policy.model.log_std.len()],
+        f32_bytes(policy.model.log_std.as_slice()),
+    ));
     for (name, s) in [("obs_rms", &policy.norm.obs), ("ret_rms", &policy.norm.ret)] {
         if let Some(s) = s {
             tensors.push((format!("{name}.mean"), Dtype::F64, vec![s.mean.len()], f64_bytes(&s.mean)));
@@ -63,7 +68,9 @@ pub fn to_bytes(policy: &TrainedPolicy) -> Result<Vec<u8>, CheckpointError> {
     }
     let views: Vec<(String, TensorView<'_>)> = tensors
         .iter()
-        .map(|(n, d, s, b)| Ok((n.clone(), TensorView::new(*d, s.clone(), b).map_err(|e| CheckpointError::Format(e.to_string()))?)))
+        .map(|(n, d, s, b)| {
+            Ok((n.clone(), TensorView::new(*d, s.clone(), b).map_err(|e| CheckpointError::Format(e.to_string()))?))
+        })
         .collect::<Result<_, CheckpointError>>()?;
     let mut meta = HashMap::new();
     meta.insert("format".to_string(), FORMAT.to_string());
@@ -90,7 +97,11 @@ pub fn load(path: &Path) -> Result<TrainedPolicy, CheckpointError> {
 fn tensor_f32(st: &SafeTensors<'_>, name: &str, shape: &[usize]) -> Result<Vec<f32>, CheckpointError> {
     let t = st.tensor(name).map_err(|_| CheckpointError::Inconsistent(format!("missing tensor `{name}`")))?;
     if t.dtype() != Dtype::F32 || t.shape() != shape {
-        return Err(CheckpointError::Inconsistent(format!("`{name}` is {:?} {:?}, expected F32 {shape:?}", t.dtype(), t.shape())));
+        return Err(CheckpointError::Inconsistent(format!(
+            "`{name}` is {:?} {:?}, expected F32 {shape:?}",
+            t.dtype(),
+            t.shape()
+        )));
     }
     Ok(bytemuck::pod_collect_to_vec(t.data()))
 }
@@ -98,7 +109,11 @@ fn tensor_f32(st: &SafeTensors<'_>, name: &str, shape: &[usize]) -> Result<Vec<f
 fn tensor_f64(st: &SafeTensors<'_>, name: &str, len: usize) -> Result<Vec<f64>, CheckpointError> {
     let t = st.tensor(name).map_err(|_| CheckpointError::Inconsistent(format!("missing tensor `{name}`")))?;
     if t.dtype() != Dtype::F64 || t.shape() != [len] {
-        return Err(CheckpointError::Inconsistent(format!("`{name}` is {:?} {:?}, expected F64 [{len}]", t.dtype(), t.shape())));
+        return Err(CheckpointError::Inconsistent(format!(
+            "`{name}` is {:?} {:?}, expected F64 [{len}]",
+            t.dtype(),
+            t.shape()
+        )));
     }
     Ok(bytemuck::pod_collect_to_vec(t.data()))
 }
@@ -112,7 +127,8 @@ pub fn from_bytes(bytes: &[u8]) -> Result<TrainedPolicy, CheckpointError> {
         return Err(CheckpointError::Format(format!("metadata `format` is not `{FORMAT}`")));
     }
     let env_id = meta.get("env").cloned().unwrap_or_default();
-    let env = dycot_envs::descriptor(&env_id).ok_or_else(|| CheckpointError::Inconsistent(format!("unknown env `{env_id}`")))?;
+    let env = dycot_envs::descriptor(&env_id)
+        .ok_or_else(|| CheckpointError::Inconsistent(format!("unknown env `{env_id}`")))?;
     let config: PpoConfig = serde_json::from_str(meta.get("config").map(String::as_str).unwrap_or(""))
         .map_err(|e| CheckpointError::Inconsistent(format!("config: {e}")))?;
     config.validate().map_err(CheckpointError::Inconsistent)?;
@@ -154,8 +170,10 @@ pub fn from_bytes(bytes: &[u8]) -> Result<TrainedPolicy, CheckpointError> {
             count: tensor_f64(&st, &format!("{name}.count"), 1)?[0],
         }))
     };
-    let norm =
-        Normalizer { obs: stats("obs_rms", config.normalize_obs, env.obs_dim())?, ret: stats("ret_rms", config.normalize_reward, 1)? };
+    let norm = Normalizer {
+        obs: stats("obs_rms", config.normalize_obs, env.obs_dim())?,
+        ret: stats("ret_rms", config.normalize_reward, 1)?,
+    };
     let model = ActorCritic { pi, vf, log_std, head };
     let mut finite = true;
     super::nn::Params::visit(&model, &mut |s| finite &= s.iter().all(|v| v.is_finite()));

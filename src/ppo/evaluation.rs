@@ -60,7 +60,11 @@ impl<'a> Checkpoints<'a> {
         start: Instant,
         progress: Progress<'a>,
     ) -> Self {
-        let since = SinceCheckpoint { finished_returns: Vec::new(), component_sums: vec![0.0; component_names.len()], component_steps: 0 };
+        let since = SinceCheckpoint {
+            finished_returns: Vec::new(),
+            component_sums: vec![0.0; component_names.len()],
+            component_steps: 0,
+        };
         Checkpoints {
             env,
             cfg,
@@ -80,16 +84,12 @@ impl<'a> Checkpoints<'a> {
         self.since.finished_returns.push(shaped_return);
     }
 
-    /// One env's step gave these component values.
+    /// One env's step gave these component values (none for the built-in reward).
     pub fn components(&mut self, values: &[f32]) {
         for (s, v) in self.since.component_sums.iter_mut().zip(values) {
             *s += f64::from(*v);
         }
-    }
-
-    /// `n` env steps had their components counted.
-    pub fn component_steps(&mut self, n: u64) {
-        self.since.component_steps += n;
+        self.since.component_steps += 1;
     }
 
     /// After each vectorised step: evaluates when a checkpoint is due. The last checkpoint is
@@ -130,7 +130,8 @@ impl<'a> Checkpoints<'a> {
         let shaped = (!finished.is_empty()).then(|| finished.iter().sum::<f64>() / finished.len() as f64);
         since.finished_returns.clear();
         let per_step = since.component_steps.max(1) as f64;
-        let components = self.component_names.iter().zip(&since.component_sums).map(|(n, s)| (n.clone(), s / per_step)).collect();
+        let components =
+            self.component_names.iter().zip(&since.component_sums).map(|(n, s)| (n.clone(), s / per_step)).collect();
         since.component_sums.iter_mut().for_each(|s| *s = 0.0);
         since.component_steps = 0;
         let point = EvalPoint {
@@ -151,7 +152,13 @@ impl<'a> Checkpoints<'a> {
 }
 
 /// True fitness of `episodes` deterministic episodes with seeds `seed`, `seed + 1`, ….
-pub fn evaluate(env: &'static EnvDescriptor, model: &ActorCritic, norm: &Normalizer, episodes: usize, seed: u64) -> Vec<f64> {
+pub fn evaluate(
+    env: &'static EnvDescriptor,
+    model: &ActorCritic,
+    norm: &Normalizer,
+    episodes: usize,
+    seed: u64,
+) -> Vec<f64> {
     let (od, ad, qd) = (env.obs_dim(), env.action_dim(), env.quantity_dim());
     let mut e: Box<dyn Env> = dycot_envs::instantiate(env);
     let (mut obs, mut q, mut act) = (vec![0f32; od], vec![0f32; qd], vec![0f32; ad]);

@@ -136,10 +136,13 @@ impl PpoConfig {
         }
         if let Some(eps) = self.clip_range_vf {
             if eps.is_nan() || eps <= 0.0 {
-                bad.push(format!("clip_range_vf must be positive (leave it out for an unclipped value loss), got {eps}"));
+                bad.push(format!(
+                    "clip_range_vf must be positive (leave it out for an unclipped value loss), got {eps}"
+                ));
             }
         }
-        for (key, v) in [("learning_rate", self.learning_rate), ("ent_coef", self.ent_coef), ("vf_coef", self.vf_coef)] {
+        for (key, v) in [("learning_rate", self.learning_rate), ("ent_coef", self.ent_coef), ("vf_coef", self.vf_coef)]
+        {
             if !v.is_finite() {
                 bad.push(format!("{key} must be a finite number, got {v}"));
             }
@@ -353,8 +356,10 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
     let mut model = ActorCritic::new(od, head_for(env), &cfg.hidden, &mut rng);
     let mut params = flatten(&model);
     let mut adam = Adam::new(params.len(), 1e-5);
-    let mut norm =
-        Normalizer { obs: cfg.normalize_obs.then(|| RunningMeanStd::new(od)), ret: cfg.normalize_reward.then(|| RunningMeanStd::new(1)) };
+    let mut norm = Normalizer {
+        obs: cfg.normalize_obs.then(|| RunningMeanStd::new(od)),
+        ret: cfg.normalize_reward.then(|| RunningMeanStd::new(1)),
+    };
     let coefs = LossCoefs {
         clip_range: cfg.clip_range,
         clip_range_vf: cfg.clip_range_vf,
@@ -413,9 +418,6 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
             if let Err(e) = scored {
                 error = Some((global_step, e));
                 break 'training;
-            }
-            if matches!(reward, RewardSource::Module(_)) {
-                checkpoints.component_steps(n as u64);
             }
 
             for i in 0..n {
@@ -514,7 +516,9 @@ pub struct TrainJob {
 /// returning their results in job order. Each job is independent; one failing job does not
 /// affect the others.
 pub fn train_many(jobs: Vec<TrainJob>, threads: Option<usize>) -> Vec<Trained> {
-    let workers = threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)).clamp(1, jobs.len().max(1));
+    let workers = threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
+        .clamp(1, jobs.len().max(1));
     let next = std::sync::atomic::AtomicUsize::new(0);
     let results: Vec<std::sync::Mutex<Option<Trained>>> = jobs.iter().map(|_| std::sync::Mutex::new(None)).collect();
     std::thread::scope(|s| {
@@ -522,8 +526,10 @@ pub fn train_many(jobs: Vec<TrainJob>, threads: Option<usize>) -> Vec<Trained> {
             s.spawn(|| loop {
                 let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 let Some(job) = jobs.get(i) else { break };
-                let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| train(job.env, &job.reward, &job.config, &mut |_, _| {})))
-                    .unwrap_or_else(|_| Err("training panicked".to_string()));
+                let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    train(job.env, &job.reward, &job.config, &mut |_, _| {})
+                }))
+                .unwrap_or_else(|_| Err("training panicked".to_string()));
                 *results[i].lock().expect("result slot") = Some(r);
             });
         }

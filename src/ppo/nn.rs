@@ -48,7 +48,8 @@ fn tanh_loop(v: &mut [f32]) {
             * (1.0
                 + r * (1.0 / 2.0
                     + r * (1.0 / 6.0
-                        + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0 + r * (1.0 / 40320.0))))))));
+                        + r * (1.0 / 24.0
+                            + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0 + r * (1.0 / 40320.0))))))));
         let em1 = scale * q + (scale - 1.0);
         *x = ((em1 / (em1 + 2.0)) as f32).copysign(*x);
     }
@@ -76,7 +77,22 @@ pub fn matmul(a: &DMatrix<f32>, transpose_a: bool, b: &DMatrix<f32>, transpose_b
         // SAFETY: the pointers come from live matrices of exactly the shapes and strides given
         // (column-major, checked above), and `c` is a distinct m × n matrix.
         unsafe {
-            matrixmultiply::sgemm(m, k, n, 1.0, a.as_ptr(), rsa, csa, b.as_ptr(), rsb, csb, 0.0, c.as_mut_ptr(), 1, m as isize);
+            matrixmultiply::sgemm(
+                m,
+                k,
+                n,
+                1.0,
+                a.as_ptr(),
+                rsa,
+                csa,
+                b.as_ptr(),
+                rsb,
+                csb,
+                0.0,
+                c.as_mut_ptr(),
+                1,
+                m as isize,
+            );
         }
     }
     c
@@ -317,7 +333,9 @@ mod tests {
 
     #[test]
     fn matmul_matches_nalgebra_for_every_transpose_and_small_shapes() {
-        let m = |r: usize, c: usize, s: f32| DMatrix::<f32>::from_fn(r, c, |i, j| ((i * 7 + j * 3) as f32 * 0.37 + s).sin());
+        let m = |r: usize, c: usize, s: f32| {
+            DMatrix::<f32>::from_fn(r, c, |i, j| ((i * 7 + j * 3) as f32 * 0.37 + s).sin())
+        };
         for (r, k, c) in [(1, 1, 1), (2, 64, 64), (64, 4, 64), (64, 64, 1), (8, 64, 3), (3, 5, 2)] {
             let (a, b) = (m(r, k, 0.1), m(k, c, 0.7));
             let want = &a * &b;
@@ -326,7 +344,10 @@ mod tests {
                 let b2 = if tb { b.transpose() } else { b.clone() };
                 let got = matmul(&a2, ta, &b2, tb);
                 assert_eq!(got.shape(), want.shape());
-                assert!(got.iter().zip(want.iter()).all(|(g, w)| (g - w).abs() <= 1e-4 * (1.0 + w.abs())), "{r}x{k}x{c} {ta} {tb}");
+                assert!(
+                    got.iter().zip(want.iter()).all(|(g, w)| (g - w).abs() <= 1e-4 * (1.0 + w.abs())),
+                    "{r}x{k}x{c} {ta} {tb}"
+                );
             }
         }
     }
@@ -342,7 +363,12 @@ mod tests {
 
     #[test]
     fn tanh_is_within_an_ulp_of_f64_tanh() {
-        let mut xs: Vec<f32> = (0..0x7f80_0000u32).step_by(4999).map(f32::from_bits).filter(|x| *x <= 30.0).flat_map(|x| [x, -x]).collect();
+        let mut xs: Vec<f32> = (0..0x7f80_0000u32)
+            .step_by(4999)
+            .map(f32::from_bits)
+            .filter(|x| *x <= 30.0)
+            .flat_map(|x| [x, -x])
+            .collect();
         xs.extend([0.0, -0.0, f32::MIN_POSITIVE, 1e-45, 9.0, 10.0, 11.0, f32::MAX, f32::INFINITY, f32::NEG_INFINITY]);
         let mut got = xs.clone();
         tanh_in_place(&mut got);

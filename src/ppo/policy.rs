@@ -346,7 +346,11 @@ impl ActorCritic {
                 }
             }
         }
-        let grad = ActorCriticGrad { pi: self.pi.backward(&pi_tape, dout), vf: self.vf.backward(&vf_tape, dv), log_std: g_log_std };
+        let grad = ActorCriticGrad {
+            pi: self.pi.backward(&pi_tape, dout),
+            vf: self.vf.backward(&vf_tape, dv),
+            log_std: g_log_std,
+        };
         (stats, grad)
     }
 }

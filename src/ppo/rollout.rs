@@ -89,7 +89,13 @@ impl RolloutBuffer {
 
     /// GAE(λ) advantages and returns, bootstrapping from `last_values` of the observations
     /// after the last step unless those start a new episode (`last_episode_starts`).
-    pub fn compute_returns_and_advantage(&mut self, last_values: &[f32], last_episode_starts: &[f32], gamma: f32, gae_lambda: f32) {
+    pub fn compute_returns_and_advantage(
+        &mut self,
+        last_values: &[f32],
+        last_episode_starts: &[f32],
+        gamma: f32,
+        gae_lambda: f32,
+    ) {
         let (n, t_len) = (self.n_envs, self.len);
         for i in 0..n {
             let mut last_gae = 0f32;

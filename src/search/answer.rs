@@ -47,13 +47,19 @@ pub(super) fn read_answer(
 
 /// The failure the Repair stage sees: class, message, the snippet line it points at.
 pub(super) fn failure_of(e: &RewardError, source: &str) -> Failure {
-    let line_of = |l: u32| source.lines().nth(l.saturating_sub(1) as usize).map(|s| format!("line {l}: {}", s.trim())).unwrap_or_default();
+    let line_of = |l: u32| {
+        source.lines().nth(l.saturating_sub(1) as usize).map(|s| format!("line {l}: {}", s.trim())).unwrap_or_default()
+    };
     let context = match e {
         RewardError::Rejected { line, .. } => line_of(*line),
         RewardError::Trap { line: Some(l), .. } => line_of(*l),
-        RewardError::Compile { diagnostics } => {
-            diagnostics.iter().filter(|d| d.level == "error").filter_map(|d| d.line).map(line_of).collect::<Vec<_>>().join("\n")
-        }
+        RewardError::Compile { diagnostics } => diagnostics
+            .iter()
+            .filter(|d| d.level == "error")
+            .filter_map(|d| d.line)
+            .map(line_of)
+            .collect::<Vec<_>>()
+            .join("\n"),
         _ => String::new(),
     };
     Failure { kind: FailureKind::of(e), message: e.to_string(), context }

@@ -27,8 +27,8 @@ mod worker;
 
 use crate::run::validate_candidates;
 pub use crate::run::{
-    AnalysisOut, Attempt, Author, Candidate, CodeCheckpoint, FailureKind, Iteration, Method, Mode, Origin, Stage, State, Status,
-    TrainError, TrainOutcome,
+    AnalysisOut, Attempt, Author, Candidate, CodeCheckpoint, FailureKind, Iteration, Method, Mode, Origin, Stage,
+    State, Status, TrainError, TrainOutcome,
 };
 
 use std::collections::BTreeMap;
@@ -61,11 +61,15 @@ pub fn normalise(d: &EnvDescriptor, random_fitness: f64, f: f64) -> f64 {
 pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
     let config = if opts.resume {
         if !opts.dir.join("events.jsonl").is_file() && !opts.dir.join("state.json").is_file() {
-            bail!("{} is not a run directory (it has no events.jsonl or state.json); nothing to resume", opts.dir.display());
+            bail!(
+                "{} is not a run directory (it has no events.jsonl or state.json); nothing to resume",
+                opts.dir.display()
+            );
         }
         let text = std::fs::read_to_string(opts.dir.join("config.toml"))
             .with_context(|| format!("{} has no config.toml to resume from", opts.dir.display()))?;
-        let mut config = RunConfig::from_toml(&text).with_context(|| format!("{}/config.toml is not a run config", opts.dir.display()))?;
+        let mut config = RunConfig::from_toml(&text)
+            .with_context(|| format!("{}/config.toml is not a run config", opts.dir.display()))?;
         if let Some(n) = opts.iterations.filter(|n| *n != config.search.iterations) {
             config.search.iterations = n;
             config.validate()?;
@@ -93,7 +97,8 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
         None
     } else {
         let path = dir.root().join("transcript.jsonl");
-        let recorded = if opts.resume { Transcript::read_for_resume(&path).map_err(anyhow::Error::msg)? } else { Vec::new() };
+        let recorded =
+            if opts.resume { Transcript::read_for_resume(&path).map_err(anyhow::Error::msg)? } else { Vec::new() };
         if opts.resume {
             Transcript::drop_unfinished_tail(&path).with_context(|| format!("repairing {}", path.display()))?;
         }
@@ -138,11 +143,21 @@ struct Search {
 }
 
 /// Which stage's model goes in which pool.
-const STAGES: [(Stage, Role); 4] =
-    [(Stage::Think, Role::Think), (Stage::Code, Role::Code), (Stage::Repair, Role::Repair), (Stage::Analysis, Role::Analysis)];
+const STAGES: [(Stage, Role); 4] = [
+    (Stage::Think, Role::Think),
+    (Stage::Code, Role::Code),
+    (Stage::Repair, Role::Repair),
+    (Stage::Analysis, Role::Analysis),
+];
 
 impl Search {
-    fn new(cfg: RunConfig, env: &'static EnvDescriptor, client: Option<Client>, dir: RunDir, verbose: bool) -> Result<Self> {
+    fn new(
+        cfg: RunConfig,
+        env: &'static EnvDescriptor,
+        client: Option<Client>,
+        dir: RunDir,
+        verbose: bool,
+    ) -> Result<Self> {
         let dir = Arc::new(dir);
         let pools = match &client {
             Some(c) => cfg.llm.pools_for(c.backend()),
@@ -153,7 +168,9 @@ impl Search {
             .map(|(stage, role)| {
                 let pool = match &cfg.search.fixed_model {
                     Some(m) => vec![m.clone()],
-                    None if cfg.search.method == Method::Eureka => pools.of(Role::Code).iter().take(1).cloned().collect(),
+                    None if cfg.search.method == Method::Eureka => {
+                        pools.of(Role::Code).iter().take(1).cloned().collect()
+                    }
                     None => pools.of(*role).to_vec(),
                 };
                 (stage.as_str().to_string(), pool)
@@ -174,7 +191,12 @@ impl Search {
                     random_fitness: random.iter().sum::<f64>() / random.len().max(1) as f64,
                     iterations: Vec::new(),
                     temperature: TemperatureController::new(cfg.search.temperature.clone()),
-                    selector: ModelSelector::new(pools, cfg.search.strategy.clone(), cfg.search.selector.clone(), cfg.search.seed),
+                    selector: ModelSelector::new(
+                        pools,
+                        cfg.search.strategy.clone(),
+                        cfg.search.selector.clone(),
+                        cfg.search.seed,
+                    ),
                     finished: false,
                 }
             }
@@ -262,7 +284,12 @@ impl Search {
     }
 
     fn select(&self, stage: Stage, k: u32) -> Result<String> {
-        self.ctx.selector.lock().unwrap_or_else(|p| p.into_inner()).select(stage.as_str(), k).map_err(|e| anyhow::anyhow!(e))
+        self.ctx
+            .selector
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .select(stage.as_str(), k)
+            .map_err(|e| anyhow::anyhow!(e))
     }
 
     /// Steps 1–6 of iteration k.
@@ -306,16 +333,17 @@ impl Search {
         let mut candidates: Vec<Candidate> = if let Some(c) = read_json(&cand_path)? {
             self.say("  candidates: reusing the checkpoint of the interrupted run");
             let saved: CodeCheckpoint = c;
-            validate_candidates(&saved.candidates, k).with_context(|| format!("{} (delete it to redo that stage)", cand_path.display()))?;
+            validate_candidates(&saved.candidates, k)
+                .with_context(|| format!("{} (delete it to redo that stage)", cand_path.display()))?;
             models = saved.models;
             it.plan = saved.plan;
             it.analysis_content = saved.analysis_content;
             saved.candidates
         } else {
             let cands = match method {
-                Method::Human => {
-                    (0..self.cfg.search.candidates).map(|j| Candidate::new(k, j, Origin::Builtin, mode, "builtin", 0.0)).collect()
-                }
+                Method::Human => (0..self.cfg.search.candidates)
+                    .map(|j| Candidate::new(k, j, Origin::Builtin, mode, "builtin", 0.0))
+                    .collect(),
                 _ => self.generate(k, temperature, mode, &mut models, &mut it).await?,
             };
             self.stop_if_unreachable("Code")?;
@@ -331,7 +359,8 @@ impl Search {
 
         // Step 5: train every usable candidate (trainings already on disk are reused).
         self.train(k, &idir, &mut candidates).await?;
-        let scores: Vec<f64> = candidates.iter().filter_map(|c| c.train.as_ref().filter(|t| t.error.is_none()).map(|t| t.score)).collect();
+        let scores: Vec<f64> =
+            candidates.iter().filter_map(|c| c.train.as_ref().filter(|t| t.error.is_none()).map(|t| t.score)).collect();
         it.entropy = kde_entropy(&scores);
         it.confidence = recorded_confidence(&scores);
         it.best = candidates
@@ -339,7 +368,8 @@ impl Search {
             .filter(|c| c.train.as_ref().is_some_and(|t| t.error.is_none()))
             .max_by(|a, b| a.fitness().partial_cmp(&b.fitness()).unwrap_or(std::cmp::Ordering::Equal))
             .map(|c| c.index);
-        it.best_score = it.best.and_then(|b| candidates.get(b as usize)).and_then(|c| c.train.as_ref()).map(|t| t.score);
+        it.best_score =
+            it.best.and_then(|b| candidates.get(b as usize)).and_then(|c| c.train.as_ref()).map(|t| t.score);
         it.candidates = candidates;
         it.models = models;
 
@@ -393,11 +423,17 @@ impl Search {
 
     /// Step 7: controllers and persistence.
     fn finish_iteration(&mut self, it: Iteration) -> Result<()> {
-        let scores: Vec<f64> =
-            it.candidates.iter().filter_map(|c| c.train.as_ref().filter(|t| t.error.is_none()).map(|t| t.score)).collect();
+        let scores: Vec<f64> = it
+            .candidates
+            .iter()
+            .filter_map(|c| c.train.as_ref().filter(|t| t.error.is_none()).map(|t| t.score))
+            .collect();
         // Models that produced broken code score 0 for those candidates.
-        let with_failures: Vec<f64> =
-            it.candidates.iter().map(|c| c.train.as_ref().filter(|t| t.error.is_none()).map_or(0.0, |t| t.score)).collect();
+        let with_failures: Vec<f64> = it
+            .candidates
+            .iter()
+            .map(|c| c.train.as_ref().filter(|t| t.error.is_none()).map_or(0.0, |t| t.score))
+            .collect();
         if self.cfg.search.method == Method::Dycot {
             if self.cfg.search.fixed_temperature.is_none() {
                 if let Some(step) = self.state.temperature.update(&scores) {
@@ -449,7 +485,8 @@ impl Search {
                 self.dir.write_text(&bdir.join("reward.rs"), src)?;
             }
             let summary = serde_json::json!({"iteration": b.iteration, "candidate": b.index, "fitness": b.fitness(), "model": b.model, "components": b.components});
-            let unchanged = read_json::<serde_json::Value>(&bdir.join("summary.json")).ok().flatten().is_some_and(|v| v == summary);
+            let unchanged =
+                read_json::<serde_json::Value>(&bdir.join("summary.json")).ok().flatten().is_some_and(|v| v == summary);
             self.dir.write_json(&bdir.join("summary.json"), &summary)?;
             if !unchanged || !bdir.join("episode.gif").is_file() {
                 self.record_best_episode(&b, &bdir);
@@ -462,13 +499,19 @@ impl Search {
     /// episodes to `best/episode.gif` (the report embeds it). Best effort: a run without them
     /// is complete.
     fn record_best_episode(&self, b: &Candidate, bdir: &Path) {
-        let policy = self.dir.root().join(format!("iter-{:02}", b.iteration)).join(format!("policy-{:02}.safetensors", b.index));
+        let policy =
+            self.dir.root().join(format!("iter-{:02}", b.iteration)).join(format!("policy-{:02}.safetensors", b.index));
         let Ok(trained) = ppo::checkpoint::load(&policy) else { return };
         if std::fs::copy(&policy, bdir.join("policy.safetensors")).is_err() {
             return;
         }
-        let (frames, _) =
-            crate::train_cli::render_episode(self.env, Some(&trained), self.cfg.ppo.eval_seed, 80, crate::train_cli::frame_size(self.env));
+        let (frames, _) = crate::train_cli::render_episode(
+            self.env,
+            Some(&trained),
+            self.cfg.ppo.eval_seed,
+            80,
+            crate::train_cli::frame_size(self.env),
+        );
         let tmp = bdir.join("episode.gif.part");
         if dycot_envs::render::save_gif(&frames, 4, &tmp).is_ok() {
             let _ = std::fs::rename(&tmp, bdir.join("episode.gif"));
@@ -624,14 +667,23 @@ impl Search {
             } else {
                 let Some(src) = &c.snippet else { continue };
                 let snippet = Snippet { lang: Lang::Rust, source: src.clone() };
-                let compiled =
-                    self.ctx.compiler.compile(&snippet, self.env).map_err(|e| anyhow::anyhow!("recompiling a checked candidate: {e}"))?;
+                let compiled = self
+                    .ctx
+                    .compiler
+                    .compile(&snippet, self.env)
+                    .map_err(|e| anyhow::anyhow!("recompiling a checked candidate: {e}"))?;
                 RewardSource::Module(
-                    self.ctx.sandbox.load(&compiled, self.env).map_err(|e| anyhow::anyhow!("loading a checked candidate: {e}"))?,
+                    self.ctx
+                        .sandbox
+                        .load(&compiled, self.env)
+                        .map_err(|e| anyhow::anyhow!("loading a checked candidate: {e}"))?,
                 )
             };
-            let seed =
-                if c.origin == Origin::Builtin { self.cfg.search.seed.wrapping_add(u64::from(c.index)) } else { self.cfg.search.seed };
+            let seed = if c.origin == Origin::Builtin {
+                self.cfg.search.seed.wrapping_add(u64::from(c.index))
+            } else {
+                self.cfg.search.seed
+            };
             let config = PpoConfig { total_timesteps: self.cfg.search.train_steps, seed, ..self.cfg.ppo.clone() };
             jobs.push(TrainJob { env: self.env, reward, config });
             slots.push((c.index as usize, path));
@@ -642,7 +694,8 @@ impl Search {
         self.say(format!("  train: {} candidates x {} steps", jobs.len(), self.cfg.search.train_steps));
         let threads = self.cfg.search.train_threads;
         let started = Instant::now();
-        let results = tokio::task::spawn_blocking(move || ppo::train_many(jobs, threads)).await.context("training pool")?;
+        let results =
+            tokio::task::spawn_blocking(move || ppo::train_many(jobs, threads)).await.context("training pool")?;
         for ((i, path), r) in slots.into_iter().zip(results) {
             let c = &mut cands[i];
             let outcome = match r {
@@ -704,8 +757,14 @@ impl Search {
     async fn analyse(&self, k: u32, best: &Candidate, it: &Iteration, model: String, mode: Mode) -> AnalysisOut {
         let client = self.ctx.client.as_ref().expect("dycot has a client");
         let t = best.train.as_ref().expect("best is trained");
-        let mut out =
-            AnalysisOut { model: model.clone(), text: String::new(), plan: None, improved: None, improved_lines: None, error: None };
+        let mut out = AnalysisOut {
+            model: model.clone(),
+            text: String::new(),
+            plan: None,
+            improved: None,
+            improved_lines: None,
+            error: None,
+        };
         let req = match self.ctx.stage_prompts().analysis(it, best, &model, mode, self.state.random_fitness) {
             Ok(r) => r,
             Err(e) => {
@@ -722,12 +781,22 @@ impl Search {
                     match structured::parse_plan(&r.text, self.env) {
                         Ok(plan) => {
                             // The improved reward: the best candidate's formulas for the components the plan keeps.
-                            let kept: Vec<Line> =
-                                best.lines.iter().flatten().filter(|l| plan.components.iter().any(|c| c.name == l.name)).cloned().collect();
+                            let kept: Vec<Line> = best
+                                .lines
+                                .iter()
+                                .flatten()
+                                .filter(|l| plan.components.iter().any(|c| c.name == l.name))
+                                .cloned()
+                                .collect();
                             if !kept.is_empty() {
                                 let p = Plan {
                                     objective: plan.objective.clone(),
-                                    components: plan.components.iter().filter(|c| kept.iter().any(|l| l.name == c.name)).cloned().collect(),
+                                    components: plan
+                                        .components
+                                        .iter()
+                                        .filter(|c| kept.iter().any(|l| l.name == c.name))
+                                        .cloned()
+                                        .collect(),
                                 };
                                 out.improved = Some(structured::assemble(&kept, Some(&p)));
                                 out.improved_lines = Some(kept);
@@ -741,7 +810,10 @@ impl Search {
                 }
             }
         }
-        self.dir.event("analysis", serde_json::json!({"k": k, "model": model, "error": out.error, "improved": out.improved.is_some()}));
+        self.dir.event(
+            "analysis",
+            serde_json::json!({"k": k, "model": model, "error": out.error, "improved": out.improved.is_some()}),
+        );
         out
     }
 }

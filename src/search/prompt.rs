@@ -37,7 +37,9 @@ pub fn stream_seed(base: u64, stream: SeedStream, k: u32, j: u32, n: u32) -> u64
         z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
         z ^ (z >> 31)
     }
-    [stream as u64 + 1, u64::from(k), u64::from(j), u64::from(n)].into_iter().fold(splitmix(base), |h, part| splitmix(h ^ part))
+    [stream as u64 + 1, u64::from(k), u64::from(j), u64::from(n)]
+        .into_iter()
+        .fold(splitmix(base), |h, part| splitmix(h ^ part))
 }
 
 fn seed(cfg: &SearchConfig, stream: SeedStream, k: u32, j: u32, n: u32) -> Option<u64> {
@@ -146,7 +148,10 @@ impl StagePrompts<'_> {
         }
         if let Some(p) = plan {
             let names: Vec<&str> = p.components.iter().map(|c| c.name.as_str()).collect();
-            values.insert("EXAMPLE", format!("{} = ...\n(then one line for each further component: {})", names[0], names.join(", ")));
+            values.insert(
+                "EXAMPLE",
+                format!("{} = ...\n(then one line for each further component: {})", names[0], names.join(", ")),
+            );
         }
         let previous = match &job.previous {
             Some(lines) if !lines.is_empty() => {
@@ -170,7 +175,14 @@ impl StagePrompts<'_> {
 
     /// Step 4: the `input.n`-th Repair request of candidate `job.j`, whose last attempt was in
     /// `mode`.
-    pub fn repair(&self, job: &CodeJob, index: u32, mode: Mode, model: &str, input: &RepairInput<'_>) -> Result<Request, PromptError> {
+    pub fn repair(
+        &self,
+        job: &CodeJob,
+        index: u32,
+        mode: Mode,
+        model: &str,
+        input: &RepairInput<'_>,
+    ) -> Result<Request, PromptError> {
         let plan = job.followed_plan();
         let mut values = prompts::env_values(self.env);
         values.insert("TERMS", structured::describe_terms(self.env, plan));
@@ -192,9 +204,19 @@ impl StagePrompts<'_> {
     }
 
     /// Step 6: the Analysis request on iteration `it`'s best candidate.
-    pub fn analysis(&self, it: &Iteration, best: &Candidate, model: &str, mode: Mode, random_fitness: f64) -> Result<Request, PromptError> {
+    pub fn analysis(
+        &self,
+        it: &Iteration,
+        best: &Candidate,
+        model: &str,
+        mode: Mode,
+        random_fitness: f64,
+    ) -> Result<Request, PromptError> {
         let mut values = prompts::env_values(self.env);
-        let t = best.train.as_ref().ok_or_else(|| PromptError::Missing { template: "analysis".into(), name: "TRAINING_METRICS".into() })?;
+        let t = best
+            .train
+            .as_ref()
+            .ok_or_else(|| PromptError::Missing { template: "analysis".into(), name: "TRAINING_METRICS".into() })?;
         values.insert("TRAINING_METRICS", training_metrics(t, it));
         values.insert("BEHAVIOR_NOTES", behaviour_notes(t, self.env, random_fitness));
         let current = match (&best.lines, mode) {
@@ -219,7 +241,9 @@ impl StagePrompts<'_> {
 fn bounded(text: &str) -> String {
     match text.char_indices().nth(MAX_DIAGNOSTIC_CHARS) {
         None => text.to_string(),
-        Some((at, _)) => format!("{}\n[{} more characters of the diagnostic left out]", &text[..at], text[at..].chars().count()),
+        Some((at, _)) => {
+            format!("{}\n[{} more characters of the diagnostic left out]", &text[..at], text[at..].chars().count())
+        }
     }
 }
 
@@ -228,10 +252,11 @@ fn describe_lines(lines: &[Line], plan: Option<&Plan>) -> String {
     lines
         .iter()
         .map(|l| match plan.and_then(|p| p.components.iter().find(|c| c.name == l.name)) {
-            Some(c) => {
-                format!("{} = {}   (intent {:?}, normalization {:?}, weight {:.2})\n", l.name, l.expr, c.intent, c.normalization, c.weight)
-                    .to_lowercase()
-            }
+            Some(c) => format!(
+                "{} = {}   (intent {:?}, normalization {:?}, weight {:.2})\n",
+                l.name, l.expr, c.intent, c.normalization, c.weight
+            )
+            .to_lowercase(),
             None => format!("{} = {}\n", l.name, l.expr),
         })
         .collect()
@@ -293,7 +318,11 @@ mod tests {
     fn long_diagnostics_are_cut_with_a_note_and_checkpoints_are_sampled() {
         let long = "x".repeat(MAX_DIAGNOSTIC_CHARS + 10);
         let b = bounded(&long);
-        assert!(b.starts_with(&"x".repeat(MAX_DIAGNOSTIC_CHARS)) && b.ends_with("[10 more characters of the diagnostic left out]"), "{b}");
+        assert!(
+            b.starts_with(&"x".repeat(MAX_DIAGNOSTIC_CHARS))
+                && b.ends_with("[10 more characters of the diagnostic left out]"),
+            "{b}"
+        );
         assert_eq!(bounded("short"), "short");
         let all: Vec<u32> = (0..20).collect();
         let s: Vec<u32> = sampled(&all).into_iter().copied().collect();

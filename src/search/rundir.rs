@@ -83,7 +83,8 @@ impl RunDir {
 pub fn read_json<T: DeserializeOwned>(path: &Path) -> Result<Option<T>> {
     match std::fs::read_to_string(path) {
         Ok(text) => Ok(Some(
-            serde_json::from_str(&text).with_context(|| format!("{} is not valid (delete it to redo that stage)", path.display()))?,
+            serde_json::from_str(&text)
+                .with_context(|| format!("{} is not valid (delete it to redo that stage)", path.display()))?,
         )),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
         Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),

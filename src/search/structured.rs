@@ -97,7 +97,8 @@ pub fn think_schema(d: &EnvDescriptor, with_reasoning: bool) -> serde_json::Valu
 
 /// A safe, distinct identifier from a model-chosen name.
 fn sanitize_name(raw: &str, taken: &BTreeSet<String>) -> String {
-    let mut s: String = raw.trim().to_ascii_lowercase().chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '_' }).collect();
+    let mut s: String =
+        raw.trim().to_ascii_lowercase().chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '_' }).collect();
     s = s.trim_matches('_').chars().take(24).collect();
     if s.is_empty() || !s.starts_with(|c: char| c.is_ascii_lowercase()) {
         s = format!("c_{s}");
@@ -117,11 +118,14 @@ fn sanitize_name(raw: &str, taken: &BTreeSet<String>) -> String {
 pub fn parse_plan(text: &str, d: &EnvDescriptor) -> Result<Plan, StructuredError> {
     let v: serde_json::Value = serde_json::from_str(text.trim()).map_err(|e| StructuredError::Json(e.to_string()))?;
     let obj = v.as_object().ok_or_else(|| StructuredError::Json("not an object".into()))?;
-    let objective = ["objective", "reasoning"].iter().find_map(|k| obj.get(*k).and_then(|s| s.as_str())).unwrap_or("").to_string();
+    let objective =
+        ["objective", "reasoning"].iter().find_map(|k| obj.get(*k).and_then(|s| s.as_str())).unwrap_or("").to_string();
     let known: BTreeSet<&str> = d.accessor_names().into_iter().collect();
     let mut taken = BTreeSet::new();
     let mut components = Vec::new();
-    for c in obj.get("components").and_then(|c| c.as_array()).map(Vec::as_slice).unwrap_or(&[]).iter().take(MAX_COMPONENTS) {
+    for c in
+        obj.get("components").and_then(|c| c.as_array()).map(Vec::as_slice).unwrap_or(&[]).iter().take(MAX_COMPONENTS)
+    {
         let Some(c) = c.as_object() else { continue };
         let name = sanitize_name(c.get("name").and_then(|n| n.as_str()).unwrap_or("component"), &taken);
         taken.insert(name.clone());
@@ -140,7 +144,8 @@ pub fn parse_plan(text: &str, d: &EnvDescriptor) -> Result<Plan, StructuredError
             Some("clamp") => Normalization::Clamp,
             _ => Normalization::None,
         };
-        let weight = c.get("weight").and_then(|w| w.as_f64()).filter(|w| w.is_finite()).map_or(1.0, |w| w.abs().min(10.0));
+        let weight =
+            c.get("weight").and_then(|w| w.as_f64()).filter(|w| w.is_finite()).map_or(1.0, |w| w.abs().min(10.0));
         let why = c.get("why").and_then(|s| s.as_str()).unwrap_or("").chars().take(200).collect();
         components.push(ComponentPlan { name, observables, intent, normalization, weight, why });
     }
@@ -163,7 +168,8 @@ pub fn describe_plan(plan: &Plan) -> String {
 /// The expression terms as prompt text, grouped into blocks of alike fields; with a plan, only
 /// the values its components observe (what the grammar allows them), unless it names none.
 pub fn describe_terms(d: &EnvDescriptor, plan: Option<&Plan>) -> String {
-    let observed: Vec<String> = plan.map(|p| p.components.iter().flat_map(|c| c.observables.iter().cloned()).collect()).unwrap_or_default();
+    let observed: Vec<String> =
+        plan.map(|p| p.components.iter().flat_map(|c| c.observables.iter().cloned()).collect()).unwrap_or_default();
     let all_planned = plan.is_some_and(|p| p.components.iter().all(|c| !c.observables.is_empty()));
     dycot_engine::snippet::terms_summary(d, (all_planned && !observed.is_empty()).then_some(observed.as_slice()))
 }
@@ -442,7 +448,11 @@ impl Parser<'_> {
                     // f32::clamp panics when lo > hi (or either is NaN); guard it.
                     format!("{base}.max(({lo}).min({hi})).min(({lo}).max({hi}))")
                 }
-                other => return Err(format!("method `{other}` is not allowed (abs, exp, tanh, sqrt, powi, min, max, clamp)")),
+                other => {
+                    return Err(format!(
+                        "method `{other}` is not allowed (abs, exp, tanh, sqrt, powi, min, max, clamp)"
+                    ))
+                }
             };
             self.expect_sym(')')?;
         }
@@ -485,13 +495,18 @@ pub fn parse_lines(text: &str, d: &EnvDescriptor, names: Option<&[String]>) -> R
             continue;
         }
         let Some((lhs, rhs)) = line.split_once('=') else {
-            return Err(StructuredError::Line { line: i + 1, detail: format!("expected `name = expression`, got `{line}`") });
+            return Err(StructuredError::Line {
+                line: i + 1,
+                detail: format!("expected `name = expression`, got `{line}`"),
+            });
         };
         let lhs = lhs.trim().trim_start_matches("let ").trim();
         let name = match names {
             Some(ns) => match ns.iter().find(|n| n.as_str() == lhs) {
                 Some(n) if !taken.contains(n) => n.clone(),
-                Some(n) => return Err(StructuredError::Line { line: i + 1, detail: format!("component `{n}` given twice") }),
+                Some(n) => {
+                    return Err(StructuredError::Line { line: i + 1, detail: format!("component `{n}` given twice") })
+                }
                 None => {
                     return Err(StructuredError::Line {
                         line: i + 1,
@@ -507,7 +522,11 @@ pub fn parse_lines(text: &str, d: &EnvDescriptor, names: Option<&[String]>) -> R
             }
         };
         let expr = rhs.split_whitespace().collect::<Vec<_>>().join(" ");
-        let rust = parse_expr(&expr, d).map_err(|detail| StructuredError::Expr { component: name.clone(), expr: expr.clone(), detail })?;
+        let rust = parse_expr(&expr, d).map_err(|detail| StructuredError::Expr {
+            component: name.clone(),
+            expr: expr.clone(),
+            detail,
+        })?;
         taken.insert(name.clone());
         out.push(Line { name, expr, rust });
     }
@@ -533,7 +552,8 @@ pub fn assemble(lines: &[Line], plan: Option<&Plan>) -> String {
     let mut total = Vec::new();
     for l in lines {
         let c = plan.and_then(|p| p.components.iter().find(|c| c.name == l.name));
-        let (w, norm, intent) = c.map_or((1.0, Normalization::None, Intent::Encourage), |c| (c.weight, c.normalization, c.intent));
+        let (w, norm, intent) =
+            c.map_or((1.0, Normalization::None, Intent::Encourage), |c| (c.weight, c.normalization, c.intent));
         let upper = l.name.to_ascii_uppercase();
         let _ = writeln!(consts, "const W_{upper}: f32 = {w:?};");
         let _ = writeln!(body, "    // {} = {}", l.name, l.expr);
@@ -566,7 +586,10 @@ mod tests {
     fn expressions_are_checked_and_rendered_as_typed_rust() {
         let d = cp();
         assert_eq!(parse_expr("1.0 - t.pole_angle().abs()", d).unwrap(), "1.0_f32 - t.pole_angle().abs()");
-        assert_eq!(parse_expr("-(t.obs.cart_position() * 2).powi(2)", d).unwrap(), "-(t.obs.cart_position() * 2.0_f32).powi(2)");
+        assert_eq!(
+            parse_expr("-(t.obs.cart_position() * 2).powi(2)", d).unwrap(),
+            "-(t.obs.cart_position() * 2.0_f32).powi(2)"
+        );
         assert_eq!(parse_expr("t.next.cart_velocity()", d).unwrap(), "t.cart_velocity()");
         assert_eq!(parse_expr("t.action.index() * 0.5", d).unwrap(), "(t.action.index() as f32) * 0.5_f32");
         for bad in [
@@ -609,11 +632,20 @@ mod tests {
     fn lines_follow_the_plan_and_assemble_into_a_reward() {
         let d = cp();
         let names = vec!["upright".to_string(), "centered".to_string()];
-        let lines =
-            parse_lines("centered = t.cart_position().abs()\nupright = 1.0 - t.pole_angle().abs() * 5.0\n", d, Some(&names)).unwrap();
+        let lines = parse_lines(
+            "centered = t.cart_position().abs()\nupright = 1.0 - t.pole_angle().abs() * 5.0\n",
+            d,
+            Some(&names),
+        )
+        .unwrap();
         assert_eq!(lines[0].name, "upright", "plan order");
-        assert!(matches!(parse_lines("upright = 1.0\n", d, Some(&names)), Err(StructuredError::Missing(m)) if m == "centered"));
-        assert!(matches!(parse_lines("upright = 1.0\nspeed = 2.0\n", d, Some(&names)), Err(StructuredError::Line { line: 2, .. })));
+        assert!(
+            matches!(parse_lines("upright = 1.0\n", d, Some(&names)), Err(StructuredError::Missing(m)) if m == "centered")
+        );
+        assert!(matches!(
+            parse_lines("upright = 1.0\nspeed = 2.0\n", d, Some(&names)),
+            Err(StructuredError::Line { line: 2, .. })
+        ));
         let plan = Plan {
             objective: String::new(),
             components: vec![
@@ -658,7 +690,10 @@ mod tests {
         let g = code_grammar(d, Some(&plan));
         assert!(g.starts_with("root ::= \"upright = \" vexpr0"), "{g}");
         let value0 = g.lines().find(|l| l.starts_with("value0 ::=")).unwrap();
-        assert_eq!(value0, "value0 ::= \"t.obs.pole_angle()\" | \"t.pole_angle()\"", "restricted to the planned observable");
+        assert_eq!(
+            value0, "value0 ::= \"t.obs.pole_angle()\" | \"t.pole_angle()\"",
+            "restricted to the planned observable"
+        );
         for t in rust_terms(d) {
             assert!(g.contains(&format!("\"{}\"", t.name)), "{}", t.name);
         }

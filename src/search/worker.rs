@@ -94,9 +94,16 @@ impl Ctx {
         .await
         .map_err(|e| Failure { kind: FailureKind::Host, message: e.to_string(), context: String::new() })?;
         match (report.ok, report.error) {
-            (true, _) => Ok((report.wasm_hash.unwrap_or_default(), report.outputs.iter().skip(1).map(|o| o.name.clone()).collect())),
+            (true, _) => Ok((
+                report.wasm_hash.unwrap_or_default(),
+                report.outputs.iter().skip(1).map(|o| o.name.clone()).collect(),
+            )),
             (false, Some(e)) => Err(failure_of(&e, &source)),
-            (false, None) => Err(Failure { kind: FailureKind::Check, message: "the sandbox check failed".into(), context: String::new() }),
+            (false, None) => Err(Failure {
+                kind: FailureKind::Check,
+                message: "the sandbox check failed".into(),
+                context: String::new(),
+            }),
         }
     }
 
@@ -174,11 +181,14 @@ impl Ctx {
         self.dir.event("repair", serde_json::json!({"k": job.k, "candidate": c.index, "attempt": n + 1, "model": model, "error_kind": last.error_kind, "error": last.error}));
         let mode = c.mode;
         let faulty = match (&c.lines, mode) {
-            (Some(lines), Mode::Structured) if last.error_kind != Some(FailureKind::Grammar) => structured::lines_text(lines),
+            (Some(lines), Mode::Structured) if last.error_kind != Some(FailureKind::Grammar) => {
+                structured::lines_text(lines)
+            }
             _ if last.source.is_empty() => last.answer.clone(),
             _ => last.source.clone(),
         };
-        let (kind, error) = (last.error_kind.as_ref().map_or("", |k| k.as_str()), last.error.clone().unwrap_or_default());
+        let (kind, error) =
+            (last.error_kind.as_ref().map_or("", |k| k.as_str()), last.error.clone().unwrap_or_default());
         let input = RepairInput { error_kind: kind, error: &error, faulty: &faulty, n };
         let req = match self.stage_prompts().repair(job, c.index, mode, &model, &input) {
             Ok(r) => r,
@@ -212,11 +222,18 @@ impl Ctx {
     /// A free-form Code candidate that repairs could not fix is asked for once more in
     /// structured mode (when `fallback_structured` allows it).
     async fn fallback(self: &Arc<Self>, c: &mut Candidate, job: &CodeJob) {
-        if !(c.mode == Mode::FreeForm && self.search.fallback_structured && job.method != Method::Eureka && c.origin == Origin::Code) {
+        if !(c.mode == Mode::FreeForm
+            && self.search.fallback_structured
+            && job.method != Method::Eureka
+            && c.origin == Origin::Code)
+        {
             return;
         }
         let repairs = self.search.repair_attempts;
-        self.say(format!("    candidate {}: still failing after {repairs} repairs, regenerating in structured mode", c.index));
+        self.say(format!(
+            "    candidate {}: still failing after {repairs} repairs, regenerating in structured mode",
+            c.index
+        ));
         self.dir.event("fallback_structured", serde_json::json!({"k": job.k, "candidate": c.index}));
         c.mode = Mode::Structured;
         c.origin = Origin::Fallback;
@@ -265,7 +282,10 @@ impl Ctx {
         let verdict = if c.usable() {
             format!("usable{} ({} components)", if c.repaired() { " after repair" } else { "" }, c.components.len())
         } else {
-            format!("unusable: {}", c.attempts.last().and_then(|a| a.error.clone()).unwrap_or_default().lines().next().unwrap_or(""))
+            format!(
+                "unusable: {}",
+                c.attempts.last().and_then(|a| a.error.clone()).unwrap_or_default().lines().next().unwrap_or("")
+            )
         };
         self.say(format!("    candidate {}: {verdict}", c.index));
         self.dir.event("candidate", serde_json::json!({"k": c.iteration, "candidate": c.index, "usable": c.usable(), "repaired": c.repaired(), "attempts": c.attempts.len(), "wasm_hash": c.wasm_hash, "status": c.status().to_string()}));

@@ -21,8 +21,8 @@ const AS_BANNED: &[(&str, &str)] = &[
 /// Built-in namespaces whose `load*`, `store*` and `atomic` members access raw memory
 /// (`i32.load8_u`, `i64.store32`, `f64.atomic…`); every member of `v128` is refused.
 const AS_TYPE_NAMESPACES: &[&str] = &[
-    "i8", "i16", "i32", "i64", "isize", "u8", "u16", "u32", "u64", "usize", "bool", "f32", "f64", "v128", "i8x16", "i16x8", "i32x4",
-    "i64x2", "f32x4", "f64x2",
+    "i8", "i16", "i32", "i64", "isize", "u8", "u16", "u32", "u64", "usize", "bool", "f32", "f64", "v128", "i8x16",
+    "i16x8", "i32x4", "i64x2", "f32x4", "f64x2",
 ];
 
 /// Global names the prelude and glue rely on (types and builtins): a top-level declaration
@@ -130,8 +130,11 @@ pub fn scan_assemblyscript(source: &str) -> Result<SnippetInfo, RewardError> {
         if prev(1).is_some_and(|p| p.is(".")) {
             // `i32.load8_u`, also through `?.`
             let receiver = if prev(2).is_some_and(|p| p.is("?")) { prev(3) } else { prev(2) };
-            if let Some(ns) = receiver.filter(|r| r.kind == AsKind::Word && AS_TYPE_NAMESPACES.contains(&r.text.as_str())) {
-                if ns.text == "v128" || tok.starts_with("load") || tok.starts_with("store") || tok.starts_with("atomic") {
+            if let Some(ns) =
+                receiver.filter(|r| r.kind == AsKind::Word && AS_TYPE_NAMESPACES.contains(&r.text.as_str()))
+            {
+                if ns.text == "v128" || tok.starts_with("load") || tok.starts_with("store") || tok.starts_with("atomic")
+                {
                     return Err(reject(format!("{}.{tok}", ns.text), line, "raw memory access"));
                 }
             }
@@ -221,7 +224,10 @@ fn as_declaration_end(top: &[&AsTok], j: usize, block: bool) -> Result<usize, Re
             return Ok(k);
         }
         // `let a = 1, b = 2`: a declarator name is followed by `=`, `:`, `,`, `;` or nothing.
-        if after_comma && cur.kind == AsKind::Word && top.get(k + 1).is_none_or(|n| n.is("=") || n.is(":") || n.is(",") || n.is(";")) {
+        if after_comma
+            && cur.kind == AsKind::Word
+            && top.get(k + 1).is_none_or(|n| n.is("=") || n.is(":") || n.is(",") || n.is(";"))
+        {
             as_declared_name(cur)?;
         }
         after_comma = !block && cur.is(",");
@@ -496,7 +502,9 @@ fn lex_as(src: &str) -> Result<Vec<AsTok>, RewardError> {
             match frames.pop() {
                 Some((AsFrame::Bracket(want), _)) if want == c => {}
                 Some((AsFrame::Substitution, _)) if c == '}' => {}
-                Some((_, opened)) => return Err(lex_error(format!("`{c}` does not close the bracket opened on line {opened}"), line)),
+                Some((_, opened)) => {
+                    return Err(lex_error(format!("`{c}` does not close the bracket opened on line {opened}"), line))
+                }
                 None => return Err(lex_error(format!("unbalanced `{c}`"), line)),
             }
             push(&mut out, AsKind::Close, c.to_string(), line, i, frames.len());
@@ -530,8 +538,22 @@ fn is_as_line_break(c: char) -> bool {
 /// `t` ends an operand, so a `/` after it divides (anywhere else it would start a regular
 /// expression literal).
 fn as_operand_end(t: &AsTok) -> bool {
-    const KEYWORDS: &[&str] =
-        &["return", "typeof", "case", "do", "else", "in", "instanceof", "new", "delete", "void", "throw", "yield", "await", "of"];
+    const KEYWORDS: &[&str] = &[
+        "return",
+        "typeof",
+        "case",
+        "do",
+        "else",
+        "in",
+        "instanceof",
+        "new",
+        "delete",
+        "void",
+        "throw",
+        "yield",
+        "await",
+        "of",
+    ];
     match t.kind {
         AsKind::Word => !KEYWORDS.contains(&t.text.as_str()),
         AsKind::Str => true,

@@ -62,7 +62,8 @@ const BANNED_IDENTS: &[(&str, &str)] = &[
 ];
 
 /// Attributes a snippet may use; every other one is refused.
-const ALLOWED_ATTRIBUTES: &[&str] = &["derive", "inline", "allow", "warn", "deny", "cold", "must_use", "doc", "rustfmt", "cfg"];
+const ALLOWED_ATTRIBUTES: &[&str] =
+    &["derive", "inline", "allow", "warn", "deny", "cold", "must_use", "doc", "rustfmt", "cfg"];
 
 fn reject(construct: impl Into<String>, line: usize, why: impl Into<String>) -> RewardError {
     RewardError::Rejected { construct: construct.into(), line: line as u32, why: why.into() }
@@ -74,7 +75,13 @@ fn nesting(line: usize) -> RewardError {
 
 fn lex_error(message: String, line: usize) -> RewardError {
     RewardError::Compile {
-        diagnostics: vec![Diagnostic { level: "error".into(), code: None, message, line: (line > 0).then_some(line as u32), column: None }],
+        diagnostics: vec![Diagnostic {
+            level: "error".into(),
+            code: None,
+            message,
+            line: (line > 0).then_some(line as u32),
+            column: None,
+        }],
     }
 }
 
@@ -100,14 +107,18 @@ fn with_tokens<T: Send, F: FnOnce(TokenStream) -> T + Send>(source: &str, f: F) 
         }
     }
     let _clear = ClearSpans;
-    let stream = TokenStream::from_str(source).map_err(|e| lex_error(format!("cannot tokenize: {e}"), e.span().start().line))?;
+    let stream =
+        TokenStream::from_str(source).map_err(|e| lex_error(format!("cannot tokenize: {e}"), e.span().start().line))?;
     Ok(f(stream))
 }
 
 /// Calls `visit(tokens, i)` for every token, in source order, descending into each group right
 /// after visiting it, with an explicit stack (no recursion), and refuses nesting deeper than
 /// [`MAX_NESTING`] before descending.
-fn visit_tokens(stream: TokenStream, mut visit: impl FnMut(&[TokenTree], usize) -> Result<(), RewardError>) -> Result<(), RewardError> {
+fn visit_tokens(
+    stream: TokenStream,
+    mut visit: impl FnMut(&[TokenTree], usize) -> Result<(), RewardError>,
+) -> Result<(), RewardError> {
     let mut stack: Vec<(Vec<TokenTree>, usize)> = vec![(stream.into_iter().collect(), 0)];
     while let Some((tokens, next)) = stack.last_mut() {
         let i = *next;
@@ -145,7 +156,9 @@ fn is_punct(tt: Option<&TokenTree>, c: char) -> bool {
 /// `tokens[i]` is the `!` of a macro call (not the `!` of `!=`).
 fn is_macro_bang(tokens: &[TokenTree], i: usize) -> bool {
     match tokens.get(i) {
-        Some(TokenTree::Punct(p)) if p.as_char() == '!' => p.spacing() == Spacing::Alone || !is_punct(tokens.get(i + 1), '='),
+        Some(TokenTree::Punct(p)) if p.as_char() == '!' => {
+            p.spacing() == Spacing::Alone || !is_punct(tokens.get(i + 1), '=')
+        }
         _ => false,
     }
 }
@@ -201,7 +214,11 @@ fn add_component(info: &mut SnippetInfo, name: &str, line: usize) -> Result<(), 
     }
     let bytes: usize = info.components.iter().map(|c| c.len() + 1).sum::<usize>() + name.len();
     if bytes > MAX_COMPONENT_TABLE_BYTES {
-        return Err(reject(construct(), line, format!("the component names add up to more than {MAX_COMPONENT_TABLE_BYTES} bytes")));
+        return Err(reject(
+            construct(),
+            line,
+            format!("the component names add up to more than {MAX_COMPONENT_TABLE_BYTES} bytes"),
+        ));
     }
     info.components.push(name.to_string());
     Ok(())

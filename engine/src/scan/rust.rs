@@ -15,7 +15,12 @@ pub fn scan_rust(source: &str) -> Result<SnippetInfo, RewardError> {
 }
 
 /// Checks `tokens[i]`; `in_use` tracks whether a `use` item is open (until its `;`).
-fn check_rust_token(tokens: &[TokenTree], i: usize, info: &mut SnippetInfo, in_use: &mut bool) -> Result<(), RewardError> {
+fn check_rust_token(
+    tokens: &[TokenTree],
+    i: usize,
+    info: &mut SnippetInfo,
+    in_use: &mut bool,
+) -> Result<(), RewardError> {
     let tt = &tokens[i];
     let next = tokens.get(i + 1);
     match tt {
@@ -32,7 +37,9 @@ fn check_rust_token(tokens: &[TokenTree], i: usize, info: &mut SnippetInfo, in_u
             }
             match name.as_str() {
                 // `macro` is a reserved word: only a macro 2.0 item puts a name after it.
-                "macro" if *ident == "macro" && matches!(next, Some(TokenTree::Ident(_))) => return Err(reject("macro", line, MACRO_WHY)),
+                "macro" if *ident == "macro" && matches!(next, Some(TokenTree::Ident(_))) => {
+                    return Err(reject("macro", line, MACRO_WHY))
+                }
                 "env" if bang => return Err(reject("env!", line, "reads the compiler's environment")),
                 "env" if *in_use => return Err(reject("use … env", line, "imports the environment API")),
                 "use" => *in_use = true,
@@ -94,11 +101,23 @@ fn attribute(tokens: &[TokenTree], i: usize) -> Result<(), RewardError> {
     match name {
         // `//!` comments: assembly turns them into plain comments (see `rust_route_calls`).
         Some(n) if inner && n == "doc" && is_inner_doc_comment(tokens, i) => Ok(()),
-        _ if inner => Err(reject(shown(name.as_deref().unwrap_or("…")), line, "crate-level attributes belong to the host")),
+        _ if inner => {
+            Err(reject(shown(name.as_deref().unwrap_or("…")), line, "crate-level attributes belong to the host"))
+        }
         Some(n) if ALLOWED_ATTRIBUTES.contains(&n.as_str()) => Ok(()),
-        Some(n) => Err(reject(shown(&n), line, format!("only these attributes are allowed: {}", ALLOWED_ATTRIBUTES.join(", ")))),
-        None if is_punct(first.as_ref(), '$') => Err(reject("#[$…]", line, "attributes built by macros are not allowed")),
-        None => Err(reject(shown("…"), line, format!("only these attributes are allowed: {}", ALLOWED_ATTRIBUTES.join(", ")))),
+        Some(n) => Err(reject(
+            shown(&n),
+            line,
+            format!("only these attributes are allowed: {}", ALLOWED_ATTRIBUTES.join(", ")),
+        )),
+        None if is_punct(first.as_ref(), '$') => {
+            Err(reject("#[$…]", line, "attributes built by macros are not allowed"))
+        }
+        None => Err(reject(
+            shown("…"),
+            line,
+            format!("only these attributes are allowed: {}", ALLOWED_ATTRIBUTES.join(", ")),
+        )),
     }
 }
 
@@ -124,7 +143,8 @@ fn component_name(args: TokenStream, line: usize, info: &mut SnippetInfo) -> Res
 
 /// Methods routed to the prelude's `guest_NAME_`, and whether the call has an argument.
 /// Longer names first, so that [`rust_unroute_names`] never cuts one inside another.
-const ROUTED_METHODS: &[(&str, bool)] = &[("exp_m1", false), ("tanh", false), ("exp", false), ("min", true), ("max", true)];
+const ROUTED_METHODS: &[(&str, bool)] =
+    &[("exp_m1", false), ("tanh", false), ("exp", false), ("min", true), ("max", true)];
 
 /// Undoes the renaming of [`rust_route_calls`] in compiler messages, so that a diagnostic
 /// names the method the snippet wrote (`exp`, not `guest_exp_`).

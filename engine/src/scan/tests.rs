@@ -130,7 +130,8 @@ fn inner_doc_comments_are_accepted_and_become_plain_comments() {
 
 #[test]
 fn a_byte_order_mark_is_accepted() {
-    let src = "\u{feff}fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    c.add(\"a\", 1.0);\n    1.0\n}\n";
+    let src =
+        "\u{feff}fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    c.add(\"a\", 1.0);\n    1.0\n}\n";
     assert_eq!(scan_rust(src).unwrap().components, vec!["a"]);
     assert_eq!(strip_bom(src), &src[3..]);
     assert_eq!(rejected("\u{feff}\nfn f() { unsafe {} }"), ("unsafe".to_string(), 2));
@@ -185,8 +186,9 @@ fn the_component_table_is_bounded() {
 
 #[test]
 fn nesting_is_bounded_without_recursion() {
-    let nested =
-        |depth: usize, open: &str, close: &str| format!("fn f() -> i32 {{ let x = {}1{}; x }}", open.repeat(depth), close.repeat(depth));
+    let nested = |depth: usize, open: &str, close: &str| {
+        format!("fn f() -> i32 {{ let x = {}1{}; x }}", open.repeat(depth), close.repeat(depth))
+    };
     // The function body's braces are one level, so 255 parentheses inside make 256.
     scan_rust(&nested(MAX_NESTING - 1, "(", ")")).unwrap();
     for (open, close) in [("(", ")"), ("[", "]"), ("{", "}")] {
@@ -197,7 +199,8 @@ fn nesting_is_bounded_without_recursion() {
     assert_eq!(rejected(&deep), ("nesting".to_string(), 2));
     // The routing pass is iterative too and leaves what it cannot handle alone.
     assert_eq!(rust_route_calls(&deep, &[]), deep);
-    let as_nested = |depth: usize| format!("function f(): i32 {{ return {}1{}; }}", "(".repeat(depth), ")".repeat(depth));
+    let as_nested =
+        |depth: usize| format!("function f(): i32 {{ return {}1{}; }}", "(".repeat(depth), ")".repeat(depth));
     scan_assemblyscript(&as_nested(MAX_NESTING - 1)).unwrap();
     assert_eq!(as_rejected(&as_nested(MAX_NESTING)).0, "nesting");
 }
@@ -233,7 +236,13 @@ fn min_max_calls_are_routed_on_tokens_only() {
 fn unbalanced_source_is_a_compile_error_not_a_panic() {
     assert!(matches!(scan_rust("fn f( {"), Err(RewardError::Compile { .. })));
     assert!(matches!(scan_rust("let s = \"open"), Err(RewardError::Compile { .. })));
-    for src in ["function f(): void { (", "function f(): void { ) }", "const s = `a${ 1 `;", "const s = `a${ `b${ 1 }` ;", "(]"] {
+    for src in [
+        "function f(): void { (",
+        "function f(): void { ) }",
+        "const s = `a${ 1 `;",
+        "const s = `a${ `b${ 1 }` ;",
+        "(]",
+    ] {
         assert!(matches!(scan_assemblyscript(src), Err(RewardError::Compile { .. })), "{src}");
     }
 }
@@ -282,7 +291,9 @@ fn assemblyscript_typed_memory_builtins_are_refused() {
         ("__alloc(16)", "__alloc"),
     ];
     for (expr, construct) in cases {
-        let src = format!("function compute_reward(t: Transition, c: Components): f32 {{\n  const x = {expr};\n  return 0;\n}}\n");
+        let src = format!(
+            "function compute_reward(t: Transition, c: Components): f32 {{\n  const x = {expr};\n  return 0;\n}}\n"
+        );
         let (c, l, _) = as_rejected(&src);
         assert_eq!((c.as_str(), l), (construct, 2), "{src}");
     }
@@ -324,7 +335,8 @@ fn assemblyscript_lexes_like_asc_where_code_could_hide() {
     let hidden = "function f(): void { const r = /\"/; }\nunreachable();\n// \"}\n";
     assert_eq!(as_rejected(hidden).0, "/");
     // asc ends line comments at U+2028 and refuses line breaks in quoted strings.
-    let after_separator = "function compute_reward(t: Transition, c: Components): f32 {\n  // note\u{2028}return load<f32>(0);\n}\n";
+    let after_separator =
+        "function compute_reward(t: Transition, c: Components): f32 {\n  // note\u{2028}return load<f32>(0);\n}\n";
     assert_eq!(as_rejected(after_separator).0, "load");
     let multiline = "const s = \"a\nload<i32>(0); //\";\n";
     assert!(matches!(scan_assemblyscript(multiline), Err(RewardError::Compile { .. })));
