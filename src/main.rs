@@ -115,6 +115,9 @@ enum Command {
         /// Stage mode (default auto: structured on the embedded backend, free-form on servers).
         #[arg(long, value_enum)]
         mode: Option<dycot::search::ModeChoice>,
+        /// The language rewards are written in (default rust; `as` needs free-form mode).
+        #[arg(long, value_parser = ["rust", "as"])]
+        lang: Option<String>,
         /// Ablation: no temperature controller, this temperature throughout.
         #[arg(long)]
         fixed_temperature: Option<f64>,
@@ -132,7 +135,7 @@ enum Command {
         force: bool,
         /// Continue the run in this directory where it stopped, with its own config.toml; only
         /// --iterations (to continue a finished run further) and --quiet may go with it.
-        #[arg(long, conflicts_with_all = ["env", "config", "out", "method", "llm", "url", "replay", "candidates", "train_steps", "seed", "mode", "fixed_temperature", "fixed_model", "force"])]
+        #[arg(long, conflicts_with_all = ["env", "config", "out", "method", "llm", "url", "replay", "candidates", "train_steps", "seed", "mode", "lang", "fixed_temperature", "fixed_model", "force"])]
         resume: Option<PathBuf>,
         /// Print only the final summary.
         #[arg(long)]
@@ -376,6 +379,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             train_steps,
             seed,
             mode,
+            lang,
             fixed_temperature,
             fixed_model,
             config,
@@ -401,6 +405,9 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     }
                     if let Some(m) = method {
                         cfg.search.method = m;
+                    }
+                    if let Some(l) = &lang {
+                        cfg.search.lang = Lang::parse(l).expect("clap validated");
                     }
                     if let Some(b) = llm {
                         cfg.llm.backend = b;

@@ -59,6 +59,11 @@ const BUILT_IN: &[(&str, &str)] = built_in![
     "eureka_code_structured",
     "zero_shot_code",
     "zero_shot_code_structured",
+    "dycot_code_as",
+    "dycot_repair_as",
+    "dycot_analysis_as",
+    "eureka_code_as",
+    "zero_shot_code_as",
 ];
 
 /// A loaded template.

@@ -262,9 +262,10 @@ pub fn html(state: &State, cfg: &RunConfig, episode_gif: Option<&[u8]>) -> Strin
     );
     let _ = write!(
         s,
-        "<h1>DyCoT-RE run: {} — method {}</h1><p>backend {}, {} iterations × {} candidates, {} PPO steps per candidate, seed {}; random-policy fitness {:.2}; {}</p>",
+        "<h1>DyCoT-RE run: {} — method {}</h1><p>rewards in {}, backend {}, {} iterations × {} candidates, {} PPO steps per candidate, seed {}; random-policy fitness {:.2}; {}</p>",
         esc(&state.env),
         state.method.as_str(),
+        cfg.search.lang.as_str(),
         esc(&state.backend),
         its.len(),
         cfg.search.candidates,
@@ -416,6 +417,8 @@ pub struct CompareRow {
     pub env: String,
     /// Method.
     pub method: String,
+    /// The language the rewards were written in (`rust`, `assemblyscript`).
+    pub lang: String,
     /// Table 1: final fitness of the best reward.
     pub final_fitness: Option<f64>,
     /// Table 1: first step whose evaluation met the success threshold (best reward's training).
@@ -455,7 +458,7 @@ pub const EFFICIENCY_STD_FLOOR: f64 = 0.01;
 
 /// The comparison row of one run.
 pub fn compare_row(dir: &Path) -> Result<CompareRow> {
-    let (_cfg, state) = load(dir)?;
+    let (cfg, state) = load(dir)?;
     let fits: Vec<f64> = state
         .iterations
         .iter()
@@ -476,6 +479,7 @@ pub fn compare_row(dir: &Path) -> Result<CompareRow> {
         run: dir.display().to_string(),
         env: state.env.clone(),
         method: state.method.as_str().into(),
+        lang: cfg.search.lang.as_str().into(),
         final_fitness: best.and_then(|b| b.fitness()),
         steps_to_threshold: best.and_then(|b| b.train.as_ref()).and_then(|t| t.steps_to_threshold),
         success_rate: best.and_then(|b| b.train.as_ref()).map(|t| t.success_rate),
@@ -530,7 +534,7 @@ pub fn compare_table(rows: &[CompareRow]) -> String {
             "{:<28} {:<14} {:<9} {:>7} {:>9} {:>9} {:>9} {:>8} {:>8} {:>9} | {:>9} {:>9} {:>9} {:>8} {:>7} {:>4}",
             name,
             r.env,
-            r.method,
+            if r.lang == "rust" { r.method.clone() } else { format!("{}/{}", r.method, r.lang.get(..2).unwrap_or("")) },
             format!("{}/{}", r.outcomes.usable, r.outcomes.generated),
             o(Some(r.random_fitness)),
             o(r.final_fitness),

@@ -379,6 +379,9 @@ pub struct Candidate {
     pub origin: Origin,
     /// How it was generated.
     pub mode: Mode,
+    /// The language of its code (runs written before languages were recorded are Rust).
+    #[serde(default)]
+    pub lang: dycot_engine::Lang,
     /// The model that wrote it.
     pub model: String,
     /// Sampling temperature.
@@ -405,6 +408,7 @@ impl Candidate {
             index,
             origin,
             mode,
+            lang: dycot_engine::Lang::Rust,
             model: model.into(),
             temperature,
             lines: None,

@@ -146,6 +146,20 @@ fn every_stage_prompt_fits_the_default_context_on_every_env() {
             ));
             stages.push((format!("analysis {mode:?}"), sp.analysis(&it, best, "m", mode, 20.0).unwrap()));
         }
+        // Free-form AssemblyScript prompts.
+        let as_search = SearchConfig { lang: dycot_engine::Lang::AssemblyScript, ..search.clone() };
+        let sp_as = StagePrompts { dir: &dir, env: d, search: &as_search };
+        for method in [Method::Dycot, Method::Eureka, Method::ZeroShot] {
+            let with_plan = job(method, Mode::FreeForm, Some(plan.clone()));
+            let code = sp_as.code(&with_plan, Mode::FreeForm).unwrap();
+            assert!(code.messages[0].content.contains("AssemblyScript"), "{method:?}");
+            stages.push((format!("code {method:?} as"), code));
+            stages.push((
+                format!("repair {method:?} as"),
+                sp_as.repair(&with_plan, 3, Mode::FreeForm, "m", &repair).unwrap(),
+            ));
+        }
+        stages.push(("analysis as".into(), sp_as.analysis(&it, best, "m", Mode::FreeForm, 20.0).unwrap()));
         for (stage, req) in &stages {
             let b = client.budget(req).unwrap();
             assert!(b.exact, "counted by the tokenizer");

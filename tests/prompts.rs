@@ -11,6 +11,11 @@ const TEMPLATES: &[(&str, &str)] = &[
     ("dycot", "repair"),
     ("eureka", "code"),
     ("zero_shot", "code"),
+    ("dycot", "code_as"),
+    ("dycot", "analysis_as"),
+    ("dycot", "repair_as"),
+    ("eureka", "code_as"),
+    ("zero_shot", "code_as"),
 ];
 
 /// Values the loop supplies besides the env's own.

@@ -285,6 +285,77 @@ fn scripted(prompt: &str, seed: u64) -> String {
     }
 }
 
+const AS_GOOD: &str = "function compute_reward(t: Transition, c: Components): f32 {\n  const upright: f32 = 1.0 - Mathf.min(Mathf.abs(t.pole_angle()) / 0.21, 1.0);\n  c.add(\"upright\", upright);\n  return upright;\n}\n";
+const AS_TYPO: &str = "function compute_reward(t: Transition, c: Components): f32 {\n  const upright: f32 = 1.0 - Mathf.abs(t.pole_angel());\n  c.add(\"upright\", upright);\n  return upright;\n}\n";
+const AS_LATE_TRAP: &str = "function compute_reward(t: Transition, c: Components): f32 {\n  c.add(\"alive\", 1.0);\n  if (t.step_index() > 60.0 && t.step_index() < 400.0) {\n    abort(\"the pole stayed up too long\");\n  }\n  return 1.0;\n}\n";
+
+/// The fake model for AssemblyScript runs: like [`scripted`], answering in ```ts blocks.
+fn scripted_as(prompt: &str, seed: u64) -> String {
+    let ts = |code: &str| format!("Here is the reward:\n```ts\n{code}```\n");
+    if prompt.contains("DO NOT WRITE ANY CODE") {
+        return "1. Keep the pole upright.\n2. Primary: pole angle near zero.".into();
+    }
+    if prompt.contains("code debugging specialist") {
+        return ts(AS_GOOD);
+    }
+    if prompt.contains("performance analysis specialist") {
+        return format!("Part 1: upright works.\nPart 2:\n{}", ts(AS_GOOD));
+    }
+    match seed_slot(seed) {
+        Some((SeedStream::Code, 0, 1, _)) => ts(AS_TYPO),
+        Some((SeedStream::Code, 0, 2, _)) => ts(AS_LATE_TRAP),
+        _ => ts(AS_GOOD),
+    }
+}
+
+#[test]
+fn an_assemblyscript_search_repairs_a_compile_error_and_records_a_trap_in_training() {
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let (url, _) = fake_ollama_answering(&rt, scripted_as);
+    let dir = tmp("as-search");
+    let mut cfg = small(1, 3);
+    cfg.llm.backend = BackendKind::Ollama;
+    cfg.llm.url = Some(url);
+    cfg.search.lang = dycot_engine::Lang::AssemblyScript;
+    let out = dir.join("run");
+    let s = rt
+        .block_on(search::run(
+            cfg.clone(),
+            RunOptions { dir: out.clone(), resume: false, verbose: true, iterations: None },
+        ))
+        .unwrap();
+    let c = &s.iterations[0].candidates;
+    assert!(c.iter().all(|c| c.lang == dycot_engine::Lang::AssemblyScript));
+    assert_eq!(c[0].status().to_string(), "trained", "{:?}", c[0].attempts);
+    // The AssemblyScript compiler's error names the snippet line; Repair fixes it.
+    assert_eq!(c[1].attempts[0].error_kind, Some(FailureKind::Compile), "{:?}", c[1].attempts);
+    assert!(c[1].attempts[0].error.as_deref().unwrap().contains("line 2"), "{:?}", c[1].attempts[0].error);
+    assert!(c[1].repaired() && c[1].status().to_string() == "trained", "{:?}", c[1].attempts);
+    let e = c[2].train.as_ref().and_then(|t| t.error.clone()).expect("the late trap stops training");
+    assert!(e.step > 0 && e.kind == FailureKind::Trap && e.message.contains("stayed up"), "{e}");
+    let iter = out.join("iter-00");
+    assert!(std::fs::read_to_string(iter.join("cand-00.ts")).unwrap().contains("function compute_reward"));
+    assert!(!iter.join("cand-00.rs").exists());
+    assert!(std::fs::read_to_string(out.join("best/reward.ts")).unwrap().contains("Mathf"));
+    let transcript = std::fs::read_to_string(out.join("transcript.jsonl")).unwrap();
+    assert!(
+        transcript.contains("in AssemblyScript") && transcript.contains("```ts"),
+        "the prompts ask for AssemblyScript"
+    );
+
+    // Structured mode writes Rust: AssemblyScript with it is refused, not silently changed.
+    let mut structured = cfg;
+    structured.search.mode = ModeChoice::Structured;
+    let err = rt
+        .block_on(search::run(
+            structured,
+            RunOptions { dir: dir.join("structured"), resume: false, verbose: false, iterations: None },
+        ))
+        .unwrap_err();
+    assert!(format!("{err:#}").contains("free-form"), "{err:#}");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
 #[test]
 fn a_free_form_search_against_a_fake_ollama_server() {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
@@ -540,17 +611,22 @@ fn a_run_whose_backend_is_down_stops_resumably() {
 
 /// A fake Ollama answering with [`scripted`]; returns its URL and a count of the calls it got.
 fn fake_ollama(rt: &tokio::runtime::Runtime) -> (String, Arc<Mutex<u32>>) {
+    fake_ollama_answering(rt, scripted)
+}
+
+/// A fake Ollama answering with `answer(prompt, seed)`.
+fn fake_ollama_answering(rt: &tokio::runtime::Runtime, answer: fn(&str, u64) -> String) -> (String, Arc<Mutex<u32>>) {
     let calls: Arc<Mutex<u32>> = Arc::default();
     let url = rt.block_on(async {
         let app = Router::new()
             .route(
                 "/api/chat",
-                post(|AxState(calls): AxState<Arc<Mutex<u32>>>, Json(body): Json<Value>| async move {
+                post(move |AxState(calls): AxState<Arc<Mutex<u32>>>, Json(body): Json<Value>| async move {
                     *calls.lock().unwrap() += 1;
                     let prompt = body["messages"][0]["content"].as_str().unwrap_or("").to_string();
                     let seed = body["options"]["seed"].as_u64().unwrap_or(0);
                     let model = body["model"].clone();
-                    Json(json!({"model": model, "message": {"role": "assistant", "content": scripted(&prompt, seed)}, "done": true, "prompt_eval_count": 10, "eval_count": 10}))
+                    Json(json!({"model": model, "message": {"role": "assistant", "content": answer(&prompt, seed)}, "done": true, "prompt_eval_count": 10, "eval_count": 10}))
                 }),
             )
             .with_state(calls.clone());

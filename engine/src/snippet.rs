@@ -11,12 +11,15 @@ use crate::abi::{Layout, ABI_VERSION, HEADER_WORDS, MESSAGE_CAPACITY};
 use crate::scan::SnippetInfo;
 
 /// The language a snippet is written in.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Lang {
     /// Rust, compiled by rustc for `wasm32-unknown-unknown`.
+    #[default]
+    #[serde(alias = "rs")]
     Rust,
     /// AssemblyScript, compiled by `asc`.
+    #[serde(alias = "as", alias = "ts")]
     AssemblyScript,
 }
 
@@ -36,6 +39,14 @@ impl Lang {
             "rust" | "rs" => Some(Lang::Rust),
             "as" | "assemblyscript" | "ts" => Some(Lang::AssemblyScript),
             _ => None,
+        }
+    }
+
+    /// The file extension snippets in this language are saved with (`rs`, `ts`).
+    pub fn extension(self) -> &'static str {
+        match self {
+            Lang::Rust => "rs",
+            Lang::AssemblyScript => "ts",
         }
     }
 

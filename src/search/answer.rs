@@ -2,7 +2,7 @@
 //! formulas of a structured one, and why an answer (or the code it holds) is unusable, in the
 //! words the Repair stage reads.
 
-use dycot_engine::RewardError;
+use dycot_engine::{Lang, RewardError};
 use dycot_envs::EnvDescriptor;
 
 use super::structured::{self, Line, Plan};
@@ -25,6 +25,7 @@ pub(super) fn read_answer(
     mode: Mode,
     plan: Option<&Plan>,
     method: Method,
+    lang: Lang,
 ) -> Result<(String, Option<Vec<Line>>), Failure> {
     match mode {
         Mode::Structured => {
@@ -37,9 +38,12 @@ pub(super) fn read_answer(
             })?;
             Ok((structured::assemble(&lines, plan.filter(|_| method == Method::Dycot)), Some(lines)))
         }
-        Mode::FreeForm => extract_code(text).map(|c| (c, None)).ok_or_else(|| Failure {
+        Mode::FreeForm => extract_code(text, lang).map(|c| (c, None)).ok_or_else(|| Failure {
             kind: FailureKind::NoCode,
-            message: "the answer has no ```rust code block with fn compute_reward".into(),
+            message: match lang {
+                Lang::Rust => "the answer has no ```rust code block with fn compute_reward".into(),
+                Lang::AssemblyScript => "the answer has no ```ts code block with function compute_reward".into(),
+            },
             context: text.chars().take(300).collect(),
         }),
     }
@@ -65,9 +69,11 @@ pub(super) fn failure_of(e: &RewardError, source: &str) -> Failure {
     Failure { kind: FailureKind::of(e), message: e.to_string(), context }
 }
 
-/// The Rust code block of a free-form answer (```rust, then any fenced block, then a bare
-/// answer that defines `compute_reward`).
-pub fn extract_code(text: &str) -> Option<String> {
+/// The code block of a free-form answer in `lang`: a block tagged with the language (```rust;
+/// ```ts, ```typescript or ```assemblyscript), then any fenced block, then a bare answer,
+/// that defines `compute_reward` (`fn compute_reward` in Rust, `function compute_reward` in
+/// AssemblyScript).
+pub fn extract_code(text: &str, lang: Lang) -> Option<String> {
     let mut blocks = Vec::new();
     let mut rest = text;
     while let Some(start) = rest.find("```") {
@@ -80,10 +86,14 @@ pub fn extract_code(text: &str) -> Option<String> {
         blocks.push((lang.trim().to_string(), body[..end].to_string()));
         rest = &body[end + 3..];
     }
-    let has_fn = |s: &str| s.contains("fn compute_reward");
+    let (tags, def): (&[&str], &str) = match lang {
+        Lang::Rust => (&["rust", "rs"], "fn compute_reward"),
+        Lang::AssemblyScript => (&["ts", "typescript", "assemblyscript", "as"], "function compute_reward"),
+    };
+    let has_fn = |s: &str| s.contains(def);
     blocks
         .iter()
-        .find(|(l, b)| l == "rust" && has_fn(b))
+        .find(|(l, b)| tags.contains(&l.to_ascii_lowercase().as_str()) && has_fn(b))
         .or_else(|| blocks.iter().find(|(_, b)| has_fn(b)))
         .map(|(_, b)| b.trim().to_string() + "\n")
         .or_else(|| has_fn(text).then(|| text.trim().to_string() + "\n"))

@@ -10,6 +10,7 @@ use super::Method;
 use crate::controllers::{SelectorConfig, Strategy, TemperatureConfig};
 use crate::llm::config::LlmConfig;
 use crate::ppo::PpoConfig;
+use dycot_engine::Lang;
 
 /// The configured mode: `auto` is structured on the embedded backend, free-form elsewhere.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -38,6 +39,8 @@ pub struct SearchConfig {
     pub train_steps: u64,
     /// Seed of sampling, selection and training.
     pub seed: u64,
+    /// The language the LLM writes rewards in (`rust` or `as`); structured mode writes Rust.
+    pub lang: Lang,
     /// Repair attempts per failing candidate.
     pub repair_attempts: u32,
     /// Structured or free-form stages.
@@ -78,6 +81,7 @@ impl Default for SearchConfig {
             candidates: 4,
             train_steps: 20_000,
             seed: 0,
+            lang: Lang::Rust,
             repair_attempts: 2,
             mode: ModeChoice::Auto,
             fallback_structured: true,

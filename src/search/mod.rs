@@ -110,6 +110,15 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
         offered(c.backend(), m).await?;
     }
     let mut search = Search::new(config, env, client, dir, opts.verbose)?;
+    if search.cfg.search.lang == Lang::AssemblyScript
+        && search.cfg.search.method != Method::Human
+        && search.mode() == Mode::Structured
+    {
+        bail!(
+            "rewards in AssemblyScript need free-form mode: structured mode assembles Rust from formulas \
+             (and is the default for the embedded model); pass --mode free-form, or --lang rust"
+        );
+    }
     search.run().await?;
     Ok(search.state)
 }
@@ -482,7 +491,9 @@ impl Search {
             let bdir = self.dir.root().join("best");
             std::fs::create_dir_all(&bdir)?;
             if let Some(src) = &b.snippet {
-                self.dir.write_text(&bdir.join("reward.rs"), src)?;
+                let other = if b.lang == Lang::Rust { Lang::AssemblyScript } else { Lang::Rust };
+                let _ = std::fs::remove_file(bdir.join(format!("reward.{}", other.extension())));
+                self.dir.write_text(&bdir.join(format!("reward.{}", b.lang.extension())), src)?;
             }
             let summary = serde_json::json!({"iteration": b.iteration, "candidate": b.index, "fitness": b.fitness(), "model": b.model, "components": b.components});
             let unchanged =
@@ -613,6 +624,7 @@ impl Search {
 
     fn seed_candidate(&self, k: u32, a: &AnalysisOut, src: String, temperature: f64, mode: Mode) -> Candidate {
         let mut c = Candidate::new(k, 0, Origin::Analysis, mode, &a.model, temperature);
+        c.lang = if mode == Mode::Structured { Lang::Rust } else { self.cfg.search.lang };
         c.lines = a.improved_lines.clone();
         c.attempts.push(Attempt::answered(Author::new(Stage::Analysis, &a.model), a.text.clone(), src));
         c
@@ -666,7 +678,7 @@ impl Search {
                 RewardSource::Builtin
             } else {
                 let Some(src) = &c.snippet else { continue };
-                let snippet = Snippet { lang: Lang::Rust, source: src.clone() };
+                let snippet = Snippet { lang: c.lang, source: src.clone() };
                 let compiled = self
                     .ctx
                     .compiler
@@ -806,7 +818,7 @@ impl Search {
                         Err(e) => out.error = Some(e.to_string()),
                     }
                 } else {
-                    out.improved = extract_code(&r.text);
+                    out.improved = extract_code(&r.text, self.cfg.search.lang);
                 }
             }
         }
@@ -825,13 +837,19 @@ mod tests {
     #[test]
     fn code_is_extracted_from_fenced_or_bare_answers() {
         let a = "Here:\n```python\nprint(1)\n```\n```rust\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 { 1.0 }\n```\n";
-        assert!(extract_code(a).unwrap().starts_with("fn compute_reward"));
-        assert!(extract_code("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { 0.0 }").is_some());
+        assert!(extract_code(a, Lang::Rust).unwrap().starts_with("fn compute_reward"));
         assert!(
-            extract_code("```rust\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 { 0.0 }").is_some(),
+            extract_code("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { 0.0 }", Lang::Rust).is_some()
+        );
+        assert!(
+            extract_code("```rust\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 { 0.0 }", Lang::Rust)
+                .is_some(),
             "unterminated fence"
         );
-        assert_eq!(extract_code("I cannot help with that."), None);
+        assert_eq!(extract_code("I cannot help with that.", Lang::Rust), None);
+        let ts = "Here:\n```rust\nfn compute_reward() {}\n```\n```typescript\nfunction compute_reward(t: Transition, c: Components): f32 { return 0.0; }\n```";
+        assert!(extract_code(ts, Lang::AssemblyScript).unwrap().starts_with("function compute_reward"));
+        assert!(extract_code(ts, Lang::Rust).unwrap().starts_with("fn compute_reward"));
     }
 
     #[test]

@@ -10,6 +10,8 @@ use dycot_envs::EnvDescriptor;
 
 use super::structured::{self, Line, Plan};
 use super::{Candidate, Iteration, Method, Mode, SearchConfig, TrainOutcome};
+use dycot_engine::Lang;
+
 use crate::llm::{Message, Request, Role, Tag};
 use crate::prompts::{self, PromptError, Template};
 
@@ -110,6 +112,15 @@ pub struct RepairInput<'a> {
 }
 
 impl StagePrompts<'_> {
+    /// The template role for code in the run's language: free-form AssemblyScript prompts are
+    /// `<role>_as`; structured prompts (and Rust) keep their names.
+    fn in_lang(&self, role: &str, mode: Mode) -> String {
+        match (mode, self.search.lang) {
+            (Mode::FreeForm, Lang::AssemblyScript) => format!("{role}_as"),
+            _ => role.to_string(),
+        }
+    }
+
     fn render(&self, method: &str, role: &str, values: &BTreeMap<&str, String>) -> Result<String, PromptError> {
         Template::load(self.dir, method, role)?.render(values)
     }
@@ -162,7 +173,8 @@ impl StagePrompts<'_> {
         values.insert("PREVIOUS", previous);
         values.insert("ANALYSIS_CONTENT", job.analysis_content.clone());
         values.insert("REFLECTION", job.reflection.clone());
-        let mut req = Request::new(Role::Code, &job.model, vec![Message::user(self.render(method, role, &values)?)]);
+        let role = self.in_lang(role, mode);
+        let mut req = Request::new(Role::Code, &job.model, vec![Message::user(self.render(method, &role, &values)?)]);
         req.temperature = job.temperature as f32;
         req.seed = seed(self.search, SeedStream::Code, job.k, job.j, 0);
         req.max_tokens = self.search.code_tokens;
@@ -191,8 +203,9 @@ impl StagePrompts<'_> {
         values.insert("ERROR_MSG", bounded(msg));
         values.insert("ERROR_CONTEXT", if context.is_empty() { "(none)".into() } else { bounded(context) });
         values.insert("FAULTY_CODE", input.faulty.to_string());
-        let role = if mode == Mode::Structured { "repair_structured" } else { "repair" };
-        let mut req = Request::new(Role::Repair, model, vec![Message::user(self.render("dycot", role, &values)?)]);
+        let role =
+            if mode == Mode::Structured { "repair_structured".to_string() } else { self.in_lang("repair", mode) };
+        let mut req = Request::new(Role::Repair, model, vec![Message::user(self.render("dycot", &role, &values)?)]);
         req.temperature = job.temperature as f32;
         req.seed = seed(self.search, SeedStream::Repair, job.k, index, input.n);
         req.max_tokens = self.search.code_tokens * 2;
@@ -224,8 +237,9 @@ impl StagePrompts<'_> {
             _ => best.snippet.clone().unwrap_or_default(),
         };
         values.insert("CURRENT_CODE", current);
-        let role = if mode == Mode::Structured { "analysis_structured" } else { "analysis" };
-        let mut req = Request::new(Role::Analysis, model, vec![Message::user(self.render("dycot", role, &values)?)]);
+        let role =
+            if mode == Mode::Structured { "analysis_structured".to_string() } else { self.in_lang("analysis", mode) };
+        let mut req = Request::new(Role::Analysis, model, vec![Message::user(self.render("dycot", &role, &values)?)]);
         req.temperature = it.temperature as f32;
         req.seed = seed(self.search, SeedStream::Analysis, it.k, 0, 0);
         req.max_tokens = self.search.analysis_tokens;

@@ -78,11 +78,11 @@ impl Ctx {
     }
 
     /// Compiles and smoke-checks `source` in the sandbox.
-    async fn sandbox_check(self: &Arc<Self>, source: String) -> Result<(String, Vec<String>), Failure> {
+    async fn sandbox_check(self: &Arc<Self>, source: String, lang: Lang) -> Result<(String, Vec<String>), Failure> {
         let ctx = self.clone();
         let src = source.clone();
         let report = tokio::task::spawn_blocking(move || {
-            let snippet = Snippet { lang: Lang::Rust, source: src };
+            let snippet = Snippet { lang, source: src };
             check::check(
                 &ctx.compiler,
                 &ctx.sandbox,
@@ -141,7 +141,8 @@ impl Ctx {
                 return Step::Done;
             }
         };
-        match read_answer(self.env, &text, job.mode, job.plan.as_ref(), job.method) {
+        c.lang = if job.mode == Mode::Structured { Lang::Rust } else { self.search.lang };
+        match read_answer(self.env, &text, job.mode, job.plan.as_ref(), job.method, c.lang) {
             Ok((source, lines)) => {
                 c.lines = lines;
                 c.attempts.push(Attempt::answered(by, text, source));
@@ -204,7 +205,7 @@ impl Ctx {
                 return Step::Repair { n: n + 1 };
             }
         };
-        match read_answer(self.env, &text, mode, job.plan.as_ref(), job.method) {
+        match read_answer(self.env, &text, mode, job.plan.as_ref(), job.method, c.lang) {
             Err(f) => {
                 c.attempts.push(Attempt::failed(by, text, f.kind, f.message));
                 Step::Repair { n: n + 1 }
@@ -236,12 +237,13 @@ impl Ctx {
         ));
         self.dir.event("fallback_structured", serde_json::json!({"k": job.k, "candidate": c.index}));
         c.mode = Mode::Structured;
+        c.lang = Lang::Rust;
         c.origin = Origin::Fallback;
         let fallback = CodeJob { plan: None, method: Method::ZeroShot, ..job.clone() };
         let Ok(req) = self.code_request(&fallback, Mode::Structured) else { return };
         let by = Author::new(Stage::Code, &job.model);
         match self.client().complete(&req).await {
-            Ok(r) => match read_answer(self.env, &r.text, Mode::Structured, None, Method::ZeroShot) {
+            Ok(r) => match read_answer(self.env, &r.text, Mode::Structured, None, Method::ZeroShot, Lang::Rust) {
                 Ok((source, lines)) => {
                     c.lines = lines;
                     c.attempts.push(Attempt::answered(by, r.text, source));
@@ -257,7 +259,7 @@ impl Ctx {
     /// failure (class, message, snippet line) on that attempt for the Repair prompt.
     async fn check_last(self: &Arc<Self>, c: &mut Candidate) -> bool {
         let source = c.attempts.last().map(|a| a.source.clone()).unwrap_or_default();
-        match self.sandbox_check(source.clone()).await {
+        match self.sandbox_check(source.clone(), c.lang).await {
             Ok(module) => {
                 c.accept(source, module);
                 true
@@ -276,7 +278,7 @@ impl Ctx {
     fn finish(&self, c: Candidate) -> Candidate {
         if let Ok(d) = self.dir.iter_dir(c.iteration) {
             let src = c.snippet.clone().or_else(|| c.attempts.last().map(|a| a.source.clone())).unwrap_or_default();
-            let _ = self.dir.write_text(&d.join(format!("cand-{:02}.rs", c.index)), &src);
+            let _ = self.dir.write_text(&d.join(format!("cand-{:02}.{}", c.index, c.lang.extension())), &src);
             let _ = self.dir.write_json(&d.join(format!("cand-{:02}.json", c.index)), &c);
         }
         let verdict = if c.usable() {
