@@ -187,12 +187,13 @@ fn sampled(module: &RewardModule, env: &'static EnvDescriptor, n: usize, seed: u
     let mut batch = TransitionBatch::new(module.layout());
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5a3b1e);
     let mut step = 0usize;
+    // In f64, then rounded: no range a descriptor holds can make this fail.
     let fill = |fields: &[Field], rng: &mut ChaCha8Rng| -> Vec<f32> {
         fields
             .iter()
             .map(|f| {
                 let (lo, hi) = f.range.unwrap_or((-10.0, 10.0));
-                rng.random_range(lo as f32..=hi as f32)
+                (lo + (hi - lo) * rng.random::<f64>()) as f32
             })
             .collect()
     };

@@ -92,6 +92,9 @@ fn hostile_descriptor_files_are_refused_before_any_compile() {
         (THERMOSTAT.replace("outside temperature", "a\u{2028}evil()"), "U+2028"),
         (THERMOSTAT.replace("\"outside\"", "\"terminated\""), "reserved"),
         (THERMOSTAT.replace("[5.0, 35.0]", "[35.0, 5.0]"), "low <= high"),
+        // Finite in f64 but not in f32, where values live (sampling it used to panic).
+        (THERMOSTAT.replace("[5.0, 35.0]", "[-3e38, 3e38]"), "finite as f32"),
+        (THERMOSTAT.replace("[0.0, 1.0]", "[-1e300, 1e300]"), "finite as f32"),
         (THERMOSTAT.replace("\"max_episode_steps\"", "\"surprise\": 1, \"max_episode_steps\""), "unknown field"),
         ("[".repeat(200_000), "not a valid env descriptor"),
     ];

@@ -135,8 +135,9 @@ pub const MAX_DESCRIPTOR_BYTES: usize = 1 << 20;
 /// Most observation values, action dimensions or quantities a descriptor may declare: bounds
 /// the guest record (and so the sandbox's memory per transition).
 pub const MAX_FIELDS: usize = 4096;
-/// Most discrete actions.
-pub const MAX_DISCRETE_ACTIONS: usize = 1 << 16;
+/// Most discrete actions: `reward check` probes every action under each flag combination in
+/// one batch, which must stay within the sandbox's batch limit.
+pub const MAX_DISCRETE_ACTIONS: usize = 4096;
 /// Longest identifier (env id or field name), in bytes.
 pub const MAX_NAME_BYTES: usize = 64;
 /// Longest text (task, meanings, units), in bytes.
@@ -397,10 +398,12 @@ fn fields_ok(what: &str, fields: &[Field]) -> Result<(), SpecError> {
         text(&format!("{at}.meaning"), &f.meaning, false)?;
         text(&format!("{at}.unit"), &f.unit, false)?;
         if let Some((lo, hi)) = f.range {
-            if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+            // Values are f32 in the guest and in sampling: the bounds and the width must be too.
+            let (lo32, hi32) = (lo as f32, hi as f32);
+            if !(lo.is_finite() && hi.is_finite() && lo <= hi && (hi32 - lo32).is_finite()) {
                 return Err(SpecError::invalid(
                     &format!("{at}.range"),
-                    &format!("[{lo}, {hi}] must be finite with low <= high"),
+                    &format!("[{lo}, {hi}] must be finite with low <= high, and its width finite as f32"),
                 ));
             }
         }
@@ -490,6 +493,9 @@ mod tests {
         refuse(&|d| d.observation[0].meaning = "a\u{2028}evil()".into(), "U+2028");
         refuse(&|d| d.observation[0].meaning = "a */ evil() /*".into(), "*/");
         refuse(&|d| d.observation[0].range = Some((1.0, -1.0)), "low <= high");
+        refuse(&|d| d.observation[0].range = Some((-3e38, 3e38)), "finite as f32");
+        refuse(&|d| d.quantities[0].range = Some((-1e39, 1e39)), "finite as f32");
+        refuse(&|d| d.action = ActionSpace::Discrete { n: 5000, meanings: vec![String::new(); 5000] }, "1..=4096");
         refuse(&|d| d.quantities[0].name = "x".into(), "unique");
         refuse(&|d| d.action = ActionSpace::Discrete { n: 3, meanings: vec!["a".into()] }, "3 actions");
         refuse(&|d| d.action = ActionSpace::Continuous { dims: vec![] }, "at least one");
