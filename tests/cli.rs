@@ -3,18 +3,8 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-fn dycot(args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_dycot"))
-        .args(args)
-        .current_dir(std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets it"))
-        .output()
-        .unwrap();
-    (
-        out.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
+mod common;
+use common::dycot;
 
 fn json(stdout: &str) -> serde_json::Value {
     serde_json::from_str(stdout).unwrap_or_else(|e| panic!("not JSON ({e}): {stdout}"))

@@ -1,16 +1,7 @@
 //! Bad command-line input gets a message that says what is wrong, and nothing is written.
 
-use std::process::Command;
-
-fn dycot(args: &[&str]) -> (i32, String, String) {
-    let out =
-        Command::new(env!("CARGO_BIN_EXE_dycot")).args(args).current_dir(env!("CARGO_MANIFEST_DIR")).output().unwrap();
-    (
-        out.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
+mod common;
+use common::dycot;
 
 #[test]
 fn zero_steps_and_zero_episodes_are_refused() {

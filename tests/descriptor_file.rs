@@ -1,17 +1,8 @@
 //! An env described at run time: a descriptor JSON file drives `env describe`, the prelude
 //! and `reward check` (real compiles), and a hostile one is refused with the field named.
 
-use std::process::Command;
-
-fn dycot(args: &[&str]) -> (i32, String, String) {
-    let out =
-        Command::new(env!("CARGO_BIN_EXE_dycot")).args(args).current_dir(env!("CARGO_MANIFEST_DIR")).output().unwrap();
-    (
-        out.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
+mod common;
+use common::dycot;
 
 const THERMOSTAT: &str = r#"{
   "id": "thermostat",

@@ -1,0 +1,15 @@
+//! What the CLI tests share: running the real `dycot` binary.
+
+use std::process::Command;
+
+/// Runs `dycot args…` in the package root; returns the exit code (-1 for a signal), stdout and
+/// stderr.
+pub fn dycot(args: &[&str]) -> (i32, String, String) {
+    let out =
+        Command::new(env!("CARGO_BIN_EXE_dycot")).args(args).current_dir(env!("CARGO_MANIFEST_DIR")).output().unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
