@@ -281,6 +281,25 @@ fn main() {
     };
     let _ = std::fs::remove_dir_all(&dir);
 
+    // AssemblyScript compile time, cold (a node process per snippet) against one warm worker,
+    // interleaved over distinct snippets; the warm worker's first compile includes its start.
+    let cold = Compiler::new(None, CompileLimits::default()).cold_asc();
+    let warm = Compiler::new(None, CompileLimits::default());
+    let timed = |c: &Compiler, i: usize| {
+        let s = Snippet::assemblyscript(format!("// variant {i} {}\n{SNIPPET_AS}", std::process::id()));
+        let t = Instant::now();
+        c.compile(&s, env).expect("AS benchmark snippet compiles");
+        t.elapsed().as_secs_f64()
+    };
+    let warm_first = timed(&warm, 0);
+    let (mut as_cold, mut as_warm) = (Vec::new(), Vec::new());
+    for i in 1..=9 {
+        as_cold.push(timed(&cold, i));
+        as_warm.push(timed(&warm, i));
+    }
+    let as_cold_median = median(as_cold.clone());
+    let as_warm_median = median(as_warm.clone());
+
     let instantiate_us = |pooling: bool| {
         let sb = Sandbox::with_pooling(Limits::default(), pooling).unwrap();
         let m = sb.load(&compiled, env).unwrap();
@@ -367,7 +386,16 @@ fn main() {
         "ratio_to_native_inline_math_interleaved_median_of_11_rounds": interleaved_inline,
         "max_abs_diff_wasm_vs_native": max_diff,
         "trivial_reward_batched_1024_ns": host_overhead,
-        "assemblyscript": { "batched_1024_fuel_and_epoch_ns": as_ns, "ratio_to_native": as_ns / native, "compile_seconds": as_compile_s },
+        "assemblyscript": {
+            "batched_1024_fuel_and_epoch_ns": as_ns,
+            "ratio_to_native": as_ns / native,
+            "compile_seconds": as_compile_s,
+            "compile_seconds_cold_median_of_9": as_cold_median,
+            "compile_seconds_warm_median_of_9": as_warm_median,
+            "compile_seconds_warm_first_with_worker_start": warm_first,
+            "cold_to_warm_ratio": as_cold_median / as_warm_median,
+            "warm_workers_started": warm.asc_workers_started(),
+        },
         "fuel_per_transition": inst.last_fuel().map(|f| f as f64 / 1024.0),
         "compile_seconds": { "median": median(compile_s.clone()), "min": compile_s.iter().cloned().fold(f64::MAX, f64::min), "max": compile_s.iter().cloned().fold(0.0, f64::max), "cache_hit": hit },
         "instantiate_us": { "pooling": us(pool_t), "pooling_active": pooled, "on_demand": us(demand_t) },

@@ -20,6 +20,7 @@ use std::time::{Duration, Instant, SystemTime};
 use dycot_spec::EnvDescriptor;
 use sha2::{Digest, Sha256};
 
+use crate::asc_worker;
 use crate::error::{Diagnostic, RewardError};
 use crate::jail::{self, JailMode, JailPolicy};
 use crate::scan::{scan_assemblyscript, scan_rust, SnippetInfo};
@@ -89,6 +90,9 @@ pub struct Compiler {
     limits: CompileLimits,
     jail: JailMode,
     scan: bool,
+    /// Warm AssemblyScript workers shared by this compiler's clones; `None`: a cold `asc`
+    /// process per snippet.
+    asc_workers: Option<Arc<asc_worker::Pool>>,
 }
 
 /// The default cache directory: `$DYCOT_CACHE_DIR/wasm`, else `~/.cache/dycot/wasm`.
@@ -128,7 +132,20 @@ impl Compiler {
     /// A compiler caching in `cache_dir` (`None`: no cache) under `limits`, jailed unless
     /// [`jail::set_process_default`] chose otherwise.
     pub fn new(cache_dir: Option<PathBuf>, limits: CompileLimits) -> Self {
-        Compiler { cache_dir, limits, jail: jail::process_default(), scan: true }
+        Compiler {
+            cache_dir,
+            limits,
+            jail: jail::process_default(),
+            scan: true,
+            asc_workers: Some(Arc::default()),
+        }
+    }
+
+    /// Compiles AssemblyScript with a fresh `asc` process per snippet instead of warm workers
+    /// (slower: node and the compiler start every time).
+    pub fn cold_asc(mut self) -> Self {
+        self.asc_workers = None;
+        self
     }
 
     /// Sets whether compilers run jailed ([`JailMode::Required`], the default) or not.
@@ -143,6 +160,13 @@ impl Compiler {
     pub fn skip_scan(mut self) -> Self {
         self.scan = false;
         self
+    }
+
+    /// How many warm AssemblyScript workers this compiler (and its clones) started; each
+    /// compiles up to [`asc_worker::MAX_JOBS`] snippets and is replaced after a compiler
+    /// exception or a limit.
+    pub fn asc_workers_started(&self) -> u64 {
+        self.asc_workers.as_ref().map_or(0, |p| p.started())
     }
 
     /// The limits this compiler runs under.
@@ -258,11 +282,20 @@ impl Compiler {
         } else {
             tc
         };
+        if let Some(pool) = &self.asc_workers {
+            let done = pool.compile(&tc, ASC_FLAGS, self.limits, self.jail, &a.source, |p| self.read_module(p))?;
+            if let Some(wasm) = done.wasm {
+                return wasm;
+            }
+            return Err(self.asc_failure(&tc, &done.root, done.out, a));
+        }
         let dir = Scratch::new()?;
         std::fs::write(dir.0.join("reward.ts"), &a.source).map_err(|e| RewardError::io("writing the snippet", e))?;
         let heap_mb = (self.limits.memory_bytes >> 20).clamp(64, 4096) / 2;
         let mut cmd = Command::new(&tc.node);
+        // With source maps on, asc.js runs in this process instead of starting a second node.
         cmd.arg(format!("--max-old-space-size={heap_mb}"))
+            .arg("--enable-source-maps")
             .arg(&tc.asc_js)
             .arg("reward.ts")
             .args(ASC_FLAGS)
@@ -270,16 +303,21 @@ impl Compiler {
             .arg("reward.wasm");
         let policy = tc.jail_policy(&dir.0);
         let out = self.caged(cmd, &dir.0, &policy)?;
-        let package = tc.package_root();
-        let redact = Redactions::new(&[(&dir.0, "."), (&package, "<assemblyscript>"), (&tc.node, "node")]);
-        let diagnostics = redact.diagnostics(parse_asc(&out.stderr, &a.line_map));
         if out.success && dir.0.join("reward.wasm").exists() {
             return self.read_module(&dir.0.join("reward.wasm"));
         }
+        Err(self.asc_failure(&tc, &dir.0, out, a))
+    }
+
+    /// The error for an asc run that produced no module, with host paths redacted.
+    fn asc_failure(&self, tc: &toolchain::AscToolchain, dir: &Path, out: CagedOutput, a: &Assembled) -> RewardError {
+        let package = tc.package_root();
+        let redact = Redactions::new(&[(dir, "."), (&package, "<assemblyscript>"), (&tc.node, "node")]);
+        let diagnostics = redact.diagnostics(parse_asc(&out.stderr, &a.line_map));
         if let Some(limit) = out.limit_hit(&self.limits, &diagnostics) {
-            return Err(limit);
+            return limit;
         }
-        Err(RewardError::Compile { diagnostics: with_fallback(diagnostics, &redact.text(&out.stderr)) })
+        RewardError::Compile { diagnostics: with_fallback(diagnostics, &redact.text(&out.stderr)) }
     }
 
     /// Reads a compiled module, refusing one above the size cap before reading it.
@@ -407,11 +445,15 @@ impl Redactions {
 }
 
 /// A scratch directory removed on drop.
-struct Scratch(PathBuf);
+pub(crate) struct Scratch(PathBuf);
 
 impl Scratch {
-    fn new() -> Result<Self, RewardError> {
+    pub(crate) fn new() -> Result<Self, RewardError> {
         toolchain::tempfile_dir().map(Scratch).map_err(|e| RewardError::io("creating a scratch directory", e))
+    }
+
+    pub(crate) fn path(&self) -> &Path {
+        &self.0
     }
 }
 
@@ -459,11 +501,12 @@ fn evict(dir: &Path, cap: u64) {
     }
 }
 
-struct CagedOutput {
-    success: bool,
-    stderr: String,
-    timed_out: bool,
-    signal: Option<i32>,
+/// How one compiler run ended.
+pub(crate) struct CagedOutput {
+    pub success: bool,
+    pub stderr: String,
+    pub timed_out: bool,
+    pub signal: Option<i32>,
 }
 
 impl CagedOutput {
@@ -522,46 +565,15 @@ fn signal_name(signal: i32) -> &'static str {
 /// Runs `cmd` in `dir` with a cleared environment, its own process group, data and file-size
 /// limits and a wall-clock timeout, inside the jail of `policy` (unless `mode` says otherwise).
 fn caged(
-    mut cmd: Command,
+    cmd: Command,
     dir: &Path,
     limits: CompileLimits,
     policy: &JailPolicy,
     mode: JailMode,
 ) -> Result<CagedOutput, RewardError> {
-    let mem = limits.memory_bytes;
-    let fsize = limits.output_file_bytes;
-    cmd.current_dir(dir)
-        .env_clear()
-        .env("PATH", "/usr/bin:/bin")
-        .env("HOME", dir)
-        .env("TMPDIR", dir)
-        .env("LANG", "C")
-        // node would read /etc/ssl/openssl.cnf, which the jail does not allow.
-        .env("OPENSSL_CONF", "/dev/null")
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped());
-    // SAFETY: only async-signal-safe calls (setpgid, setrlimit) between fork and exec.
-    unsafe {
-        cmd.pre_exec(move || {
-            libc::setpgid(0, 0);
-            let lim = libc::rlimit { rlim_cur: mem, rlim_max: mem };
-            libc::setrlimit(libc::RLIMIT_DATA, &lim);
-            let no_core = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
-            libc::setrlimit(libc::RLIMIT_CORE, &no_core);
-            let file = libc::rlimit { rlim_cur: fsize, rlim_max: fsize };
-            libc::setrlimit(libc::RLIMIT_FSIZE, &file);
-            Ok(())
-        });
-    }
-    // The jail's hooks run after the limits above, right before exec.
-    jail::confine(&mut cmd, policy, mode)?;
-    let mut child = cmd.spawn().map_err(|e| match mode {
-        JailMode::Required => RewardError::Jail { detail: format!("cannot start the compiler in the jail: {e}") },
-        JailMode::Unjailed => RewardError::Toolchain { detail: format!("cannot start the compiler: {e}") },
-    })?;
+    let mut child = spawn_caged(cmd, dir, limits, policy, mode, false)?;
     let pid = child.id() as i32;
-    let drain = |mut r: Box<dyn Read + Send>| {
+        let drain = |mut r: Box<dyn Read + Send>| {
         std::thread::spawn(move || {
             let mut buf = Vec::new();
             let _ = r.by_ref().take(4 << 20).read_to_end(&mut buf);
@@ -593,6 +605,51 @@ fn caged(
     let stderr = String::from_utf8_lossy(&err_t.join().unwrap_or_default()).into_owned();
     use std::os::unix::process::ExitStatusExt;
     Ok(CagedOutput { success: status.success() && !timed_out, stderr, timed_out, signal: status.signal() })
+}
+
+/// Starts `cmd` in `dir` with a cleared environment, its own process group, data and
+/// file-size limits, inside the jail of `policy` (unless `mode` says otherwise); stdout and
+/// stderr are piped, and stdin too when `stdin` is set.
+pub(crate) fn spawn_caged(
+    mut cmd: Command,
+    dir: &Path,
+    limits: CompileLimits,
+    policy: &JailPolicy,
+    mode: JailMode,
+    stdin: bool,
+) -> Result<std::process::Child, RewardError> {
+    let mem = limits.memory_bytes;
+    let fsize = limits.output_file_bytes;
+    cmd.current_dir(dir)
+        .env_clear()
+        .env("PATH", "/usr/bin:/bin")
+        .env("HOME", dir)
+        .env("TMPDIR", dir)
+        .env("LANG", "C")
+        // node would read /etc/ssl/openssl.cnf, which the jail does not allow.
+        .env("OPENSSL_CONF", "/dev/null")
+        .stdin(if stdin { Stdio::piped() } else { Stdio::null() })
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    // SAFETY: only async-signal-safe calls (setpgid, setrlimit) between fork and exec.
+    unsafe {
+        cmd.pre_exec(move || {
+            libc::setpgid(0, 0);
+            let lim = libc::rlimit { rlim_cur: mem, rlim_max: mem };
+            libc::setrlimit(libc::RLIMIT_DATA, &lim);
+            let no_core = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+            libc::setrlimit(libc::RLIMIT_CORE, &no_core);
+            let file = libc::rlimit { rlim_cur: fsize, rlim_max: fsize };
+            libc::setrlimit(libc::RLIMIT_FSIZE, &file);
+            Ok(())
+        });
+    }
+    // The jail's hooks run after the limits above, right before exec.
+    jail::confine(&mut cmd, policy, mode)?;
+    cmd.spawn().map_err(|e| match mode {
+        JailMode::Required => RewardError::Jail { detail: format!("cannot start the compiler in the jail: {e}") },
+        JailMode::Unjailed => RewardError::Toolchain { detail: format!("cannot start the compiler: {e}") },
+    })
 }
 
 fn with_fallback(mut diagnostics: Vec<Diagnostic>, stderr: &str) -> Vec<Diagnostic> {

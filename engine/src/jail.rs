@@ -270,11 +270,7 @@ pub fn confine(cmd: &mut Command, policy: &JailPolicy, mode: JailMode) -> Result
     }
     let root = st.drops_to_nobody;
     if root {
-        let c = CString::new(policy.scratch.as_os_str().as_bytes()).map_err(|e| jail_error("scratch path", e))?;
-        // SAFETY: a valid C string; the directory was created by this process.
-        if unsafe { libc::chown(c.as_ptr(), JAIL_ID, JAIL_ID) } != 0 {
-            return Err(jail_error("handing the scratch directory to nobody", std::io::Error::last_os_error()));
-        }
+        hand_over(&policy.scratch)?;
     }
     let mut ruleset = Some(ruleset(policy)?);
     let host = std::process::id() as libc::pid_t;
@@ -321,6 +317,17 @@ pub fn confine(cmd: &mut Command, policy: &JailPolicy, mode: JailMode) -> Result
             }
             Ok(())
         });
+    }
+    Ok(())
+}
+
+/// Gives a directory this process created to the jail's user ([`JAIL_ID`]), so a compiler
+/// dropped to it can write there.
+pub fn hand_over(dir: &Path) -> Result<(), RewardError> {
+    let c = CString::new(dir.as_os_str().as_bytes()).map_err(|e| jail_error("scratch path", e))?;
+    // SAFETY: a valid C string; the directory was created by this process.
+    if unsafe { libc::chown(c.as_ptr(), JAIL_ID, JAIL_ID) } != 0 {
+        return Err(jail_error("handing the scratch directory to nobody", std::io::Error::last_os_error()));
     }
     Ok(())
 }

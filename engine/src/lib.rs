@@ -11,6 +11,7 @@
 #![warn(missing_docs)]
 
 pub mod abi;
+mod asc_worker;
 pub mod compile;
 pub mod error;
 pub mod jail;
