@@ -419,6 +419,9 @@ pub struct CompareRow {
     pub method: String,
     /// The language the rewards were written in (`rust`, `assemblyscript`).
     pub lang: String,
+    /// How Code candidates were asked for (`structured`, `free_form`; `mixed` when a resumed
+    /// run changed it, `none` without Code candidates).
+    pub mode: String,
     /// Table 1: final fitness of the best reward.
     pub final_fitness: Option<f64>,
     /// Table 1: first step whose evaluation met the success threshold (best reward's training).
@@ -480,6 +483,7 @@ pub fn compare_row(dir: &Path) -> Result<CompareRow> {
         env: state.env.clone(),
         method: state.method.as_str().into(),
         lang: cfg.search.lang.as_str().into(),
+        mode: code_mode(&state).into(),
         final_fitness: best.and_then(|b| b.fitness()),
         steps_to_threshold: best.and_then(|b| b.train.as_ref()).and_then(|t| t.steps_to_threshold),
         success_rate: best.and_then(|b| b.train.as_ref()).map(|t| t.success_rate),
@@ -496,6 +500,17 @@ pub fn compare_row(dir: &Path) -> Result<CompareRow> {
     })
 }
 
+/// The mode of a run's Code candidates (fallbacks and Analysis seeds do not count).
+fn code_mode(state: &State) -> &'static str {
+    let mut modes =
+        state.iterations.iter().flat_map(|it| &it.candidates).filter(|c| c.origin == crate::run::Origin::Code).map(|c| c.mode);
+    match modes.next() {
+        None => "none",
+        Some(first) if modes.all(|m| m == first) => first.as_str(),
+        Some(_) => "mixed",
+    }
+}
+
 fn efficiency(d: &dycot_envs::EnvDescriptor, random_fitness: f64, fits: &[f64]) -> Option<f64> {
     let z: Vec<f64> = fits.iter().map(|f| crate::search::normalise(d, random_fitness, *f)).collect();
     if z.len() < 2 {
@@ -508,11 +523,13 @@ fn efficiency(d: &dycot_envs::EnvDescriptor, random_fitness: f64, fits: &[f64]) 
 /// The rows as a text table.
 pub fn compare_table(rows: &[CompareRow]) -> String {
     let mut s = format!(
-        "{:<28} {:<14} {:<9} {:>7} {:>9} {:>9} {:>9} {:>8} {:>8} {:>9} | {:>9} {:>9} {:>9} {:>8} {:>7} {:>4}\n",
+        "{:<28} {:<14} {:<9} {:<10} {:>7} {:>7} {:>9} {:>9} {:>9} {:>8} {:>8} {:>9} | {:>9} {:>9} {:>9} {:>8} {:>7} {:>4}\n",
         "run",
         "env",
         "method",
+        "mode",
         "usable",
+        "trained",
         "random",
         "final",
         "steps>=th",
@@ -531,11 +548,13 @@ pub fn compare_table(rows: &[CompareRow]) -> String {
         let name: String = r.run.chars().rev().take(28).collect::<Vec<_>>().into_iter().rev().collect();
         let _ = writeln!(
             s,
-            "{:<28} {:<14} {:<9} {:>7} {:>9} {:>9} {:>9} {:>8} {:>8} {:>9} | {:>9} {:>9} {:>9} {:>8} {:>7} {:>4}",
+            "{:<28} {:<14} {:<9} {:<10} {:>7} {:>7} {:>9} {:>9} {:>9} {:>8} {:>8} {:>9} | {:>9} {:>9} {:>9} {:>8} {:>7} {:>4}",
             name,
             r.env,
             if r.lang == "rust" { r.method.clone() } else { format!("{}/{}", r.method, r.lang.get(..2).unwrap_or("")) },
+            r.mode,
             format!("{}/{}", r.outcomes.usable, r.outcomes.generated),
+            format!("{}/{}", r.outcomes.trained, r.outcomes.generated),
             o(Some(r.random_fitness)),
             o(r.final_fitness),
             r.steps_to_threshold.map_or("–".into(), |v| v.to_string()),

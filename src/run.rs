@@ -55,8 +55,18 @@ impl Method {
 pub enum Mode {
     /// JSON plans and grammar-constrained expressions; the host writes the code.
     Structured,
-    /// The paper's prompts: prose analysis, Rust code blocks.
+    /// The paper's prompts: prose analysis, code blocks in the run's language.
     FreeForm,
+}
+
+impl Mode {
+    /// The name persisted and shown in reports.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Mode::Structured => "structured",
+            Mode::FreeForm => "free_form",
+        }
+    }
 }
 
 /// Where a candidate's code came from.

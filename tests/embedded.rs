@@ -145,8 +145,12 @@ async fn structured_code_answers_parse_and_compile() {
         }
         complete += 1;
         let lines = parse_lines(&out.text, d, Some(&names)).unwrap_or_else(|e| panic!("{e}: {:?}", out.text));
-        let src = assemble(&lines, Some(&plan));
-        compiler.compile(&dycot_engine::Snippet::rust(src.clone()), d).unwrap_or_else(|e| panic!("{e}\n{src}"));
+        for lang in [dycot_engine::Lang::Rust, dycot_engine::Lang::AssemblyScript] {
+            let source = assemble(&lines, Some(&plan), lang, d).unwrap();
+            compiler
+                .compile(&dycot_engine::Snippet { lang, source: source.clone() }, d)
+                .unwrap_or_else(|e| panic!("{e}\n{source}"));
+        }
     }
     assert!(complete >= 1, "no answer finished within the budget");
 }

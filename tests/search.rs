@@ -343,16 +343,107 @@ fn an_assemblyscript_search_repairs_a_compile_error_and_records_a_trap_in_traini
         "the prompts ask for AssemblyScript"
     );
 
-    // Structured mode writes Rust: AssemblyScript with it is refused, not silently changed.
-    let mut structured = cfg;
-    structured.search.mode = ModeChoice::Structured;
-    let err = rt
-        .block_on(search::run(
-            structured,
-            RunOptions { dir: dir.join("structured"), resume: false, verbose: false, iterations: None },
-        ))
-        .unwrap_err();
-    assert!(format!("{err:#}").contains("free-form"), "{err:#}");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+const AS_NEVER: &str =
+    "function compute_reward(t: Transition, c: Components): f32 {\n  const x: i32 = \"no\";\n  c.add(\"x\", 1.0);\n  return 1.0;\n}\n";
+
+/// A free-form Code answer for candidate slot `j` of the share test, in the language of the
+/// given snippets: good, a typo Repair fixes, an error no repair fixes, a late trap.
+fn share_answer(prompt: &str, seed: u64, wrap: fn(&str) -> String, [good, typo, never, late]: [&str; 4]) -> String {
+    if prompt.contains("DO NOT WRITE ANY CODE") {
+        return "1. Keep the pole upright.\n2. Primary: pole angle near zero.".into();
+    }
+    match seed_slot(seed) {
+        Some((SeedStream::Repair, 0, 1, _)) => wrap(good),
+        Some((SeedStream::Code, 0, 0, _)) => wrap(good),
+        Some((SeedStream::Code, 0, 1, _)) => wrap(typo),
+        Some((SeedStream::Code, 0, 3, _)) => wrap(late),
+        _ => wrap(never),
+    }
+}
+
+fn share_rust(prompt: &str, seed: u64) -> String {
+    share_answer(prompt, seed, block, [RUST_GOOD, RUST_TYPO, RUST_NEVER, RUST_LATE_TRAP])
+}
+
+fn share_as(prompt: &str, seed: u64) -> String {
+    share_answer(prompt, seed, |c| format!("```ts\n{c}```\n"), [AS_GOOD, AS_TYPO, AS_NEVER, AS_LATE_TRAP])
+}
+
+/// The structured answers (language-neutral: the host writes the code): good formulas, 0/0
+/// that Repair fixes, formulas outside the grammar that no repair fixes, and 0/0 only
+/// between steps 60 and 400 (passes the smoke checks, fails in training).
+fn share_structured(prompt: &str, seed: u64) -> String {
+    if prompt.contains("Answer as JSON") {
+        return PLAN.into();
+    }
+    let late = "((60.0 - t.step_index()).max(0.0) + (t.step_index() - 400.0).max(0.0))";
+    match seed_slot(seed) {
+        Some((SeedStream::Repair, 0, 1, _)) | Some((SeedStream::Code, 0, 0, _)) => GOOD.into(),
+        Some((SeedStream::Code, 0, 1, _)) => {
+            "upright = (t.pole_angle() - t.pole_angle()) / (t.pole_angle() - t.pole_angle())\ncentered = t.cart_position().abs()\n".into()
+        }
+        Some((SeedStream::Code, 0, 3, _)) => format!("upright = {late} / {late}\ncentered = t.cart_position().abs()\n"),
+        _ => "upright = t.pole_angle().ln()\ncentered = 1.0\n".into(),
+    }
+}
+
+/// The share of candidates that compile and that train, per language and mode, from one
+/// scripted fake server: the same four kinds of answer give the same counts in Rust and
+/// AssemblyScript, free-form and structured, and `dycot compare` reports them.
+#[test]
+fn compile_and_train_shares_per_language_and_mode_are_counted_and_compared() {
+    use dycot_engine::Lang;
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let dir = tmp("shares");
+    let cases: [(Lang, ModeChoice, fn(&str, u64) -> String); 4] = [
+        (Lang::Rust, ModeChoice::FreeForm, share_rust),
+        (Lang::AssemblyScript, ModeChoice::FreeForm, share_as),
+        (Lang::Rust, ModeChoice::Structured, share_structured),
+        (Lang::AssemblyScript, ModeChoice::Structured, share_structured),
+    ];
+    let mut rows = Vec::new();
+    for (lang, mode, answer) in cases {
+        let (url, _) = fake_ollama_answering(&rt, answer);
+        let mut cfg = small(1, 4);
+        cfg.llm.backend = BackendKind::Ollama;
+        cfg.llm.url = Some(url);
+        cfg.search.lang = lang;
+        cfg.search.mode = mode;
+        cfg.search.fallback_structured = false;
+        let out = dir.join(format!("{}-{mode:?}", lang.as_str()));
+        let s = rt
+            .block_on(search::run(cfg, RunOptions { dir: out.clone(), resume: false, verbose: false, iterations: None }))
+            .unwrap();
+        let c = &s.iterations[0].candidates;
+        let status: Vec<String> = c.iter().map(|c| c.status().to_string()).collect();
+        assert!(c.iter().all(|c| c.lang == lang), "{lang:?} {mode:?}");
+        assert_eq!(status[0], "trained", "{lang:?} {mode:?}: {status:?}");
+        assert!(c[1].repaired() && status[1] == "trained", "{lang:?} {mode:?}: {status:?} {:?}", c[1].attempts);
+        assert!(status[2].starts_with("failed"), "{lang:?} {mode:?}: {status:?}");
+        let late = c[3].train.as_ref().and_then(|t| t.error.clone());
+        assert!(late.is_some_and(|e| e.step > 0), "{lang:?} {mode:?}: {status:?}");
+        if mode == ModeChoice::Structured {
+            let ext = if lang == Lang::Rust { "rs" } else { "ts" };
+            let code = std::fs::read_to_string(out.join(format!("iter-00/cand-00.{ext}"))).unwrap();
+            assert!(code.contains("Assembled by the host"), "{code}");
+        }
+        let row = dycot::report::compare_row(&out).unwrap();
+        assert_eq!(
+            (row.outcomes.generated, row.outcomes.usable, row.outcomes.repaired, row.outcomes.trained),
+            (4, 3, 1, 2),
+            "{lang:?} {mode:?}"
+        );
+        assert_eq!(row.lang, lang.as_str());
+        assert_eq!(row.mode, if mode == ModeChoice::Structured { "structured" } else { "free_form" });
+        rows.push(row);
+    }
+    let table = dycot::report::compare_table(&rows);
+    assert!(table.contains("structured") && table.contains("free_form") && table.contains("dycot/as"), "{table}");
+    assert_eq!(table.matches(" 3/4 ").count(), 4, "{table}");
+    assert_eq!(table.matches(" 2/4 ").count(), 4, "{table}");
     std::fs::remove_dir_all(dir).unwrap();
 }
 

@@ -263,7 +263,7 @@ pub fn interface_summary(d: &EnvDescriptor) -> String {
 
 /// The `f32` values structured reward formulas may read, grouped into blocks of alike fields;
 /// with `only`, just the fields of those names (the plan's observables). The same terms as
-/// [`rust_terms`], written compactly for prompts.
+/// [`terms`], written compactly for prompts.
 pub fn terms_summary(d: &EnvDescriptor, only: Option<&[String]>) -> String {
     let mut s = String::new();
     let obs = block_lines(&d.observation, only, "");
@@ -313,6 +313,9 @@ pub struct Term {
     /// The `f32` Rust expression it stands for (differs from `name` only for a discrete
     /// action index, which is converted).
     pub code: String,
+    /// The `f32` AssemblyScript expression it stands for (the same accessors; a discrete
+    /// action index is cast).
+    pub code_as: String,
     /// What it means, with unit and range.
     pub doc: String,
 }
@@ -320,8 +323,8 @@ pub struct Term {
 /// Every `f32` term over the descriptor's accessors (observation before and after the step,
 /// action, per-step quantities), in prelude order: the terminals of structured reward
 /// expressions. Generated from the same accessor list as the preludes.
-pub fn rust_terms(d: &EnvDescriptor) -> Vec<Term> {
-    let same = |name: String, doc: String| Term { code: name.clone(), name, doc };
+pub fn terms(d: &EnvDescriptor) -> Vec<Term> {
+    let same = |name: String, doc: String| Term { code: name.clone(), code_as: name.clone(), name, doc };
     let mut out = Vec::new();
     for a in &accessors(d) {
         match (a.owner, a.read) {
@@ -332,6 +335,7 @@ pub fn rust_terms(d: &EnvDescriptor) -> Vec<Term> {
             (Owner::Action, Read::ActionIndex) => out.push(Term {
                 name: "t.action.index()".into(),
                 code: "(t.action.index() as f32)".into(),
+                code_as: "(<f32>t.action.index())".into(),
                 doc: a.doc.clone(),
             }),
             (Owner::Action, _) => out.push(same(format!("t.action.{}()", a.name), a.doc.clone())),

@@ -36,7 +36,10 @@ pub(super) fn read_answer(
                 message: e.to_string(),
                 context: text.lines().take(6).collect::<Vec<_>>().join("\n"),
             })?;
-            Ok((structured::assemble(&lines, plan.filter(|_| method == Method::Dycot)), Some(lines)))
+            let code = structured::assemble(&lines, plan.filter(|_| method == Method::Dycot), lang, env).map_err(|e| {
+                Failure { kind: FailureKind::Grammar, message: e.to_string(), context: String::new() }
+            })?;
+            Ok((code, Some(lines)))
         }
         Mode::FreeForm => extract_code(text, lang).map(|c| (c, None)).ok_or_else(|| Failure {
             kind: FailureKind::NoCode,

@@ -110,15 +110,6 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
         offered(c.backend(), m).await?;
     }
     let mut search = Search::new(config, env, client, dir, opts.verbose)?;
-    if search.cfg.search.lang == Lang::AssemblyScript
-        && search.cfg.search.method != Method::Human
-        && search.mode() == Mode::Structured
-    {
-        bail!(
-            "rewards in AssemblyScript need free-form mode: structured mode assembles Rust from formulas \
-             (and is the default for the embedded model); pass --mode free-form, or --lang rust"
-        );
-    }
     search.run().await?;
     Ok(search.state)
 }
@@ -810,8 +801,13 @@ impl Search {
                                         .cloned()
                                         .collect(),
                                 };
-                                out.improved = Some(structured::assemble(&kept, Some(&p)));
-                                out.improved_lines = Some(kept);
+                                match structured::assemble(&kept, Some(&p), best.lang, self.env) {
+                                    Ok(code) => {
+                                        out.improved = Some(code);
+                                        out.improved_lines = Some(kept);
+                                    }
+                                    Err(e) => out.error = Some(e.to_string()),
+                                }
                             }
                             out.plan = Some(plan);
                         }

@@ -4,7 +4,7 @@
 //! returns its reward components as data under a JSON schema ([`think_schema`] → [`Plan`]),
 //! and the Code stage writes one expression per component under a GBNF grammar
 //! ([`code_grammar`]) whose terminals are exactly the env's accessors (from
-//! [`dycot_engine::snippet::rust_terms`], the list the guest prelude is generated from),
+//! [`dycot_engine::snippet::terms`], the list the guest prelude is generated from),
 //! numeric literals, arithmetic and a whitelist of math methods. The host re-parses every
 //! expression ([`parse_lines`]) — backends that ignore grammars cannot smuggle code in — and
 //! assembles the snippet R = Σ wᵢ·rᵢ ([`assemble`]), so every accepted sample compiles.
@@ -12,7 +12,8 @@
 use std::collections::BTreeSet;
 use std::fmt::Write as _;
 
-use dycot_engine::snippet::{rust_terms, Term};
+use dycot_engine::snippet::{terms, Term};
+use dycot_engine::Lang;
 use dycot_envs::EnvDescriptor;
 
 /// Most components a plan may have.
@@ -27,12 +28,16 @@ const UNARY_METHODS: [&str; 4] = ["abs", "exp", "tanh", "sqrt"];
 pub use crate::run::{ComponentPlan, Intent, Line, Normalization, Plan};
 
 impl Normalization {
-    fn apply(self, e: &str) -> String {
-        match self {
-            Normalization::None => e.to_string(),
-            Normalization::Tanh => format!("({e}).tanh()"),
-            Normalization::Exp => format!("(1.0_f32 - (-(({e}).abs())).exp())"),
-            Normalization::Clamp => format!("({e}).clamp(-1.0, 1.0)"),
+    fn apply(self, e: &str, lang: Lang) -> String {
+        match (self, lang) {
+            (Normalization::None, _) => e.to_string(),
+            (Normalization::Tanh, Lang::Rust) => format!("({e}).tanh()"),
+            (Normalization::Exp, Lang::Rust) => format!("(1.0_f32 - (-(({e}).abs())).exp())"),
+            (Normalization::Clamp, Lang::Rust) => format!("({e}).clamp(-1.0, 1.0)"),
+            (Normalization::Tanh, Lang::AssemblyScript) => format!("Mathf.tanh({e})"),
+            (Normalization::Exp, Lang::AssemblyScript) => format!("(<f32>1.0 - Mathf.exp(-Mathf.abs({e})))"),
+            // wasm's f32.min/max keep NaN, like f32::clamp.
+            (Normalization::Clamp, Lang::AssemblyScript) => format!("Mathf.min(Mathf.max({e}, <f32>-1.0), <f32>1.0)"),
         }
     }
 }
@@ -207,7 +212,7 @@ fn terms_for(all: &[Term], c: Option<&ComponentPlan>) -> Vec<String> {
 /// in order, each restricted to the values of its planned observables; without, 1 to
 /// [`MAX_COMPONENTS`] lines with names of the model's choosing over all values.
 pub fn code_grammar(d: &EnvDescriptor, plan: Option<&Plan>) -> String {
-    let all = rust_terms(d);
+    let all = terms(d);
     let mut g = String::new();
     let mut value_rules = Vec::new();
     match plan {
@@ -290,6 +295,70 @@ fn tokenize(s: &str) -> Result<Vec<Tok>, String> {
     Ok(out)
 }
 
+/// A checked expression: the same tree renders as Rust or AssemblyScript.
+#[derive(Debug, Clone, PartialEq)]
+enum Ast {
+    /// A decimal literal with a fractional part (`2` is read as `2.0`).
+    Num(String),
+    /// Index into the env's [`Term`]s.
+    Term(usize),
+    Neg(Box<Ast>),
+    Bin(Box<Ast>, char, Box<Ast>),
+    Paren(Box<Ast>),
+    Call(Box<Ast>, Method),
+}
+
+#[derive(Debug, Clone, PartialEq)]
+enum Method {
+    Unary(&'static str),
+    Powi(u8),
+    Min(Box<Ast>),
+    Max(Box<Ast>),
+    Clamp(Box<Ast>, Box<Ast>),
+}
+
+impl Ast {
+    fn render(&self, terms: &[Term], lang: Lang) -> String {
+        let r = |a: &Ast| a.render(terms, lang);
+        match (self, lang) {
+            (Ast::Num(n), Lang::Rust) => format!("{n}_f32"),
+            (Ast::Num(n), Lang::AssemblyScript) => format!("<f32>{n}"),
+            (Ast::Term(i), Lang::Rust) => terms[*i].code.clone(),
+            (Ast::Term(i), Lang::AssemblyScript) => terms[*i].code_as.clone(),
+            (Ast::Neg(a), _) => format!("-{}", r(a)),
+            (Ast::Bin(a, op, b), _) => format!("{} {op} {}", r(a), r(b)),
+            (Ast::Paren(a), _) => format!("({})", r(a)),
+            (Ast::Call(base, m), Lang::Rust) => {
+                let b = r(base);
+                match m {
+                    Method::Unary(name) => format!("{b}.{name}()"),
+                    Method::Powi(k) => format!("{b}.powi({k})"),
+                    Method::Min(a) => format!("{b}.min({})", r(a)),
+                    Method::Max(a) => format!("{b}.max({})", r(a)),
+                    // f32::clamp panics when lo > hi (or either is NaN); guard it.
+                    Method::Clamp(lo, hi) => {
+                        let (lo, hi) = (r(lo), r(hi));
+                        format!("{b}.max(({lo}).min({hi})).min(({lo}).max({hi}))")
+                    }
+                }
+            }
+            (Ast::Call(base, m), Lang::AssemblyScript) => {
+                let b = r(base);
+                match m {
+                    Method::Unary(name) => format!("Mathf.{name}({b})"),
+                    Method::Powi(k) => format!("Mathf.pow({b}, <f32>{k})"),
+                    Method::Min(a) => format!("Mathf.min({b}, {})", r(a)),
+                    Method::Max(a) => format!("Mathf.max({b}, {})", r(a)),
+                    Method::Clamp(lo, hi) => {
+                        let (lo, hi) = (r(lo), r(hi));
+                        format!("Mathf.min(Mathf.max({b}, Mathf.min({lo}, {hi})), Mathf.max({lo}, {hi}))")
+                    }
+                }
+            }
+        }
+    }
+}
+
 struct Parser<'a> {
     toks: Vec<Tok>,
     pos: usize,
@@ -329,59 +398,60 @@ impl Parser<'_> {
         }
     }
 
-    fn expr(&mut self) -> Result<String, String> {
+    fn deeper(&mut self) -> Result<(), String> {
         self.depth += 1;
         if self.depth > MAX_DEPTH {
             return Err("nested too deeply".into());
         }
-        let mut s = self.term()?;
+        Ok(())
+    }
+
+    fn expr(&mut self) -> Result<Ast, String> {
+        self.deeper()?;
+        let mut e = self.term()?;
         while let Some(Tok::Sym(c @ ('+' | '-'))) = self.peek().cloned() {
             self.pos += 1;
-            s = format!("{s} {c} {}", self.term()?);
+            e = Ast::Bin(Box::new(e), c, Box::new(self.term()?));
         }
         self.depth -= 1;
-        Ok(s)
+        Ok(e)
     }
 
-    fn term(&mut self) -> Result<String, String> {
-        let mut s = self.factor()?;
+    fn term(&mut self) -> Result<Ast, String> {
+        let mut e = self.factor()?;
         while let Some(Tok::Sym(c @ ('*' | '/'))) = self.peek().cloned() {
             self.pos += 1;
-            s = format!("{s} {c} {}", self.factor()?);
+            e = Ast::Bin(Box::new(e), c, Box::new(self.factor()?));
         }
-        Ok(s)
+        Ok(e)
     }
 
-    fn factor(&mut self) -> Result<String, String> {
+    fn factor(&mut self) -> Result<Ast, String> {
         if self.eat_sym('-') {
-            self.depth += 1;
-            if self.depth > MAX_DEPTH {
-                return Err("nested too deeply".into());
-            }
+            self.deeper()?;
             let f = self.factor()?;
             self.depth -= 1;
-            return Ok(format!("-{f}"));
+            return Ok(Ast::Neg(Box::new(f)));
         }
         self.primary()
     }
 
-    fn number(&mut self) -> Option<String> {
+    fn number(&mut self) -> Option<Ast> {
         if let Some(Tok::Num(n)) = self.peek().cloned() {
             self.pos += 1;
-            let n = if n.contains('.') { n } else { format!("{n}.0") };
-            return Some(format!("{n}_f32"));
+            return Some(Ast::Num(if n.contains('.') { n } else { format!("{n}.0") }));
         }
         None
     }
 
-    fn primary(&mut self) -> Result<String, String> {
+    fn primary(&mut self) -> Result<Ast, String> {
         if let Some(n) = self.number() {
             return Ok(n);
         }
         let base = if self.eat_sym('(') {
             let e = self.expr()?;
             self.expect_sym(')')?;
-            format!("({e})")
+            Ast::Paren(Box::new(e))
         } else {
             self.value()?
         };
@@ -389,7 +459,7 @@ impl Parser<'_> {
     }
 
     /// `t.NAME()`, `t.obs.NAME()`, `t.next.NAME()` or `t.action.NAME()`, checked against the terms.
-    fn value(&mut self) -> Result<String, String> {
+    fn value(&mut self) -> Result<Ast, String> {
         let t = self.ident()?;
         if t != "t" {
             return Err(format!("unknown name `{t}` (values are read as t.NAME())"));
@@ -407,8 +477,8 @@ impl Parser<'_> {
                 return self
                     .terms
                     .iter()
-                    .find(|term| term.name == written)
-                    .map(|term| term.code.clone())
+                    .position(|term| term.name == written)
+                    .map(Ast::Term)
                     .ok_or_else(|| format!("`{written}` is not one of the env's values"));
             }
             path.push(id);
@@ -418,7 +488,7 @@ impl Parser<'_> {
         }
     }
 
-    fn methods(&mut self, mut base: String) -> Result<String, String> {
+    fn methods(&mut self, mut base: Ast) -> Result<Ast, String> {
         let mut n = 0;
         while self.peek() == Some(&Tok::Sym('.')) {
             n += 1;
@@ -428,25 +498,23 @@ impl Parser<'_> {
             self.pos += 1;
             let m = self.ident()?;
             self.expect_sym('(')?;
-            base = match m.as_str() {
-                _ if UNARY_METHODS.contains(&m.as_str()) => format!("{base}.{m}()"),
+            let method = match m.as_str() {
+                _ if UNARY_METHODS.contains(&m.as_str()) => {
+                    Method::Unary(UNARY_METHODS.iter().find(|u| **u == m).expect("contained"))
+                }
                 "powi" => match self.peek().cloned() {
                     Some(Tok::Num(k)) if !k.contains('.') && k.len() == 1 && ("1".."5").contains(&k.as_str()) => {
                         self.pos += 1;
-                        format!("{base}.powi({k})")
+                        Method::Powi(k.parse().expect("one digit"))
                     }
                     _ => return Err("powi takes an integer 1 to 4".into()),
                 },
-                "min" | "max" => {
-                    let a = self.expr()?;
-                    format!("{base}.{m}({a})")
-                }
+                "min" => Method::Min(Box::new(self.expr()?)),
+                "max" => Method::Max(Box::new(self.expr()?)),
                 "clamp" => {
                     let lo = self.expr()?;
                     self.expect_sym(',')?;
-                    let hi = self.expr()?;
-                    // f32::clamp panics when lo > hi (or either is NaN); guard it.
-                    format!("{base}.max(({lo}).min({hi})).min(({lo}).max({hi}))")
+                    Method::Clamp(Box::new(lo), Box::new(self.expr()?))
                 }
                 other => {
                     return Err(format!(
@@ -455,17 +523,18 @@ impl Parser<'_> {
                 }
             };
             self.expect_sym(')')?;
+            base = Ast::Call(Box::new(base), method);
         }
         Ok(base)
     }
 }
 
-/// Parses one expression against env `d`'s terms, returning the Rust it stands for.
-pub fn parse_expr(expr: &str, d: &EnvDescriptor) -> Result<String, String> {
+/// Parses one expression against env `d`'s terms, returning the code it stands for in `lang`.
+pub fn parse_expr_in(expr: &str, d: &EnvDescriptor, lang: Lang) -> Result<String, String> {
     if expr.len() > MAX_EXPR_CHARS {
         return Err(format!("longer than {MAX_EXPR_CHARS} characters"));
     }
-    let terms = rust_terms(d);
+    let terms = terms(d);
     let mut p = Parser { toks: tokenize(expr)?, pos: 0, terms: &terms, depth: 0 };
     if p.toks.is_empty() {
         return Err("empty expression".into());
@@ -480,7 +549,12 @@ pub fn parse_expr(expr: &str, d: &EnvDescriptor) -> Result<String, String> {
             }
         ));
     }
-    Ok(out)
+    Ok(out.render(&terms, lang))
+}
+
+/// Parses one expression against env `d`'s terms, returning the Rust it stands for.
+pub fn parse_expr(expr: &str, d: &EnvDescriptor) -> Result<String, String> {
+    parse_expr_in(expr, d, Lang::Rust)
 }
 
 /// Parses a Code answer of `name = expression` lines. With `names`, each must appear once
@@ -543,30 +617,64 @@ pub fn parse_lines(text: &str, d: &EnvDescriptor, names: Option<&[String]>) -> R
     Ok(out)
 }
 
-/// Assembles the Rust snippet R = Σ wᵢ·rᵢ. With a plan, each line's component takes the
-/// plan's intent, normalisation and weight; without (free-names mode), weight +1 and no
-/// normalisation. Every component is bounded to [−5, 5] (NaN stays NaN, for the checks).
-pub fn assemble(lines: &[Line], plan: Option<&Plan>) -> String {
+/// Assembles the snippet R = Σ wᵢ·rᵢ in `lang` for env `d`. With a plan, each line's
+/// component takes the plan's intent, normalisation and weight; without (free-names mode),
+/// weight +1 and no normalisation. Every component is bounded to [−5, 5] (NaN stays NaN, for
+/// the checks). Expressions are parsed again from what the model wrote, so lines read back
+/// from a run directory cannot carry anything the grammar does not allow.
+pub fn assemble(lines: &[Line], plan: Option<&Plan>, lang: Lang, d: &EnvDescriptor) -> Result<String, StructuredError> {
     let mut consts = String::new();
     let mut body = String::new();
     let mut total = Vec::new();
-    for l in lines {
+    let mut names = BTreeSet::new();
+    for l in lines.iter().take(MAX_COMPONENTS) {
+        let name = sanitize_name(&l.name, &names);
+        names.insert(name.clone());
+        let code = parse_expr_in(&l.expr, d, lang).map_err(|detail| StructuredError::Expr {
+            component: name.clone(),
+            expr: l.expr.clone(),
+            detail,
+        })?;
         let c = plan.and_then(|p| p.components.iter().find(|c| c.name == l.name));
-        let (w, norm, intent) =
-            c.map_or((1.0, Normalization::None, Intent::Encourage), |c| (c.weight, c.normalization, c.intent));
-        let upper = l.name.to_ascii_uppercase();
-        let _ = writeln!(consts, "const W_{upper}: f32 = {w:?};");
-        let _ = writeln!(body, "    // {} = {}", l.name, l.expr);
-        // f32::clamp keeps NaN (max/min would hide it from the sandbox checks).
-        let _ = writeln!(body, "    let r_{}: f32 = ({}).clamp(-5.0, 5.0);", l.name, norm.apply(&l.rust));
-        let _ = writeln!(body, "    c.add(\"{}\", r_{});", l.name, l.name);
+        let (w, norm, intent) = c.map_or((1.0, Normalization::None, Intent::Encourage), |c| {
+            (c.weight.abs().min(10.0), c.normalization, c.intent)
+        });
+        let w = if w.is_finite() { w } else { 1.0 };
+        let upper = name.to_ascii_uppercase();
+        let value = norm.apply(&code, lang);
+        // One line whatever the file said: the comment cannot end early.
+        let expr = l.expr.split_whitespace().collect::<Vec<_>>().join(" ");
+        match lang {
+            Lang::Rust => {
+                let _ = writeln!(consts, "const W_{upper}: f32 = {w:?};");
+                let _ = writeln!(body, "    // {name} = {expr}");
+                // f32::clamp keeps NaN (max/min would hide it from the sandbox checks).
+                let _ = writeln!(body, "    let r_{name}: f32 = ({value}).clamp(-5.0, 5.0);");
+                let _ = writeln!(body, "    c.add(\"{name}\", r_{name});");
+            }
+            Lang::AssemblyScript => {
+                let _ = writeln!(body, "  const W_{upper}: f32 = {w:?};");
+                let _ = writeln!(body, "  // {name} = {expr}");
+                let _ = writeln!(body, "  const r_{name}: f32 = Mathf.min(Mathf.max({value}, <f32>-5.0), <f32>5.0);");
+                let _ = writeln!(body, "  c.add(\"{name}\", r_{name});");
+            }
+        }
         let sign = if intent == Intent::Discourage { "-" } else { "" };
-        total.push(format!("{sign}W_{upper} * r_{}", l.name));
+        total.push(format!("{sign}W_{upper} * r_{name}"));
     }
-    format!(
-        "// Assembled by the host from a structured answer: R = sum of w_i * r_i.\n{consts}\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 {{\n{body}    {}\n}}\n",
-        total.join(" + ").replace("+ -", "- ")
-    )
+    if total.is_empty() {
+        return Err(StructuredError::NoComponents);
+    }
+    let total = total.join(" + ").replace("+ -", "- ");
+    let head = "// Assembled by the host from a structured answer: R = sum of w_i * r_i.";
+    Ok(match lang {
+        Lang::Rust => format!(
+            "{head}\n{consts}\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 {{\n{body}    {total}\n}}\n"
+        ),
+        Lang::AssemblyScript => format!(
+            "{head}\nfunction compute_reward(t: Transition, c: Components): f32 {{\n{body}  return {total};\n}}\n"
+        ),
+    })
 }
 
 /// The lines as the model-facing text they came from (`name = expression`).
@@ -592,6 +700,13 @@ mod tests {
         );
         assert_eq!(parse_expr("t.next.cart_velocity()", d).unwrap(), "t.cart_velocity()");
         assert_eq!(parse_expr("t.action.index() * 0.5", d).unwrap(), "(t.action.index() as f32) * 0.5_f32");
+        let as_ = |e: &str| parse_expr_in(e, d, Lang::AssemblyScript).unwrap();
+        assert_eq!(as_("-(t.obs.cart_position() * 2).powi(2)"), "-Mathf.pow((t.obs.cart_position() * <f32>2.0), <f32>2)");
+        assert_eq!(as_("t.action.index() * 0.5"), "(<f32>t.action.index()) * <f32>0.5");
+        assert_eq!(
+            as_("t.pole_angle().abs().clamp(0.1, 0.2).max(1)"),
+            "Mathf.max(Mathf.min(Mathf.max(Mathf.abs(t.pole_angle()), Mathf.min(<f32>0.1, <f32>0.2)), Mathf.max(<f32>0.1, <f32>0.2)), <f32>1.0)"
+        );
         for bad in [
             "std::process::exit(1)",
             "t.secret()",
@@ -667,8 +782,22 @@ mod tests {
                 },
             ],
         };
-        let src = assemble(&lines, Some(&plan));
+        let src = assemble(&lines, Some(&plan), Lang::Rust, d).unwrap();
         assert!(src.contains("W_UPRIGHT * r_upright - W_CENTERED * r_centered"), "{src}");
+        let ts = assemble(&lines, Some(&plan), Lang::AssemblyScript, d).unwrap();
+        assert!(ts.contains("function compute_reward(t: Transition, c: Components): f32 {"), "{ts}");
+        assert!(ts.contains("return W_UPRIGHT * r_upright - W_CENTERED * r_centered;"), "{ts}");
+        assert!(ts.contains("Mathf.tanh(<f32>1.0 - Mathf.abs(t.pole_angle()) * <f32>5.0)"), "{ts}");
+        // Lines read back from a run directory are parsed again: code cannot ride in them.
+        let mut hostile = lines.clone();
+        hostile[0].expr = "1.0\n  }\n  fn evil() { loop {} }\n".into();
+        hostile[0].rust = "loop {}".into();
+        let e = assemble(&hostile, Some(&plan), Lang::Rust, d).unwrap_err();
+        assert!(matches!(e, StructuredError::Expr { .. }), "{e}");
+        hostile[0].expr = "1.0\n - t.pole_angle()".into();
+        let src = assemble(&hostile, Some(&plan), Lang::Rust, d).unwrap();
+        assert!(src.contains("// upright = 1.0 - t.pole_angle()\n"), "{src}");
+        assert!(!src.contains("loop"), "{src}");
         let free = parse_lines("Alive Bonus = 1.0\n", d, None).unwrap();
         assert_eq!(free[0].name, "alive_bonus");
     }
@@ -694,7 +823,7 @@ mod tests {
             value0, "value0 ::= \"t.obs.pole_angle()\" | \"t.pole_angle()\"",
             "restricted to the planned observable"
         );
-        for t in rust_terms(d) {
+        for t in terms(d) {
             assert!(g.contains(&format!("\"{}\"", t.name)), "{}", t.name);
         }
         assert!(code_grammar(d, None).contains("line ::="));

@@ -141,7 +141,7 @@ impl Ctx {
                 return Step::Done;
             }
         };
-        c.lang = if job.mode == Mode::Structured { Lang::Rust } else { self.search.lang };
+        c.lang = self.search.lang;
         match read_answer(self.env, &text, job.mode, job.plan.as_ref(), job.method, c.lang) {
             Ok((source, lines)) => {
                 c.lines = lines;
@@ -237,13 +237,12 @@ impl Ctx {
         ));
         self.dir.event("fallback_structured", serde_json::json!({"k": job.k, "candidate": c.index}));
         c.mode = Mode::Structured;
-        c.lang = Lang::Rust;
         c.origin = Origin::Fallback;
         let fallback = CodeJob { plan: None, method: Method::ZeroShot, ..job.clone() };
         let Ok(req) = self.code_request(&fallback, Mode::Structured) else { return };
         let by = Author::new(Stage::Code, &job.model);
         match self.client().complete(&req).await {
-            Ok(r) => match read_answer(self.env, &r.text, Mode::Structured, None, Method::ZeroShot, Lang::Rust) {
+            Ok(r) => match read_answer(self.env, &r.text, Mode::Structured, None, Method::ZeroShot, c.lang) {
                 Ok((source, lines)) => {
                     c.lines = lines;
                     c.attempts.push(Attempt::answered(by, r.text, source));
