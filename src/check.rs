@@ -6,7 +6,7 @@
 //! descriptor (zeros, range bounds, huge values, NaN observations), and reports each
 //! component's statistics, fuel per transition and the first failure.
 
-use dycot_engine::{Compiler, Limits, RewardError, RewardInstance, RewardModule, Sandbox, Snippet, TransitionBatch};
+use dycot_engine::{CompiledReward, Compiler, Limits, RewardError, RewardInstance, RewardModule, Sandbox, Snippet, TransitionBatch};
 use dycot_envs::{ActionSpace, EnvDescriptor, Field, TransitionFlags, VecEnv};
 
 use crate::reward::RewardSource;
@@ -114,6 +114,18 @@ pub fn check(
     env: &'static EnvDescriptor,
     opts: CheckOptions,
 ) -> CheckReport {
+    check_keeping(compiler, sandbox, snippet, env, opts).0
+}
+
+/// [`check`], also returning the loaded module and what it was loaded from when the reward
+/// is usable.
+pub fn check_keeping(
+    compiler: &Compiler,
+    sandbox: &Sandbox,
+    snippet: &Snippet,
+    env: &'static EnvDescriptor,
+    opts: CheckOptions,
+) -> (CheckReport, Option<(RewardModule, CompiledReward)>) {
     let mut report = CheckReport {
         ok: false,
         env: env.id.to_string(),
@@ -131,7 +143,7 @@ pub fn check(
         Ok(c) => c,
         Err(e) => {
             report.error = Some(e);
-            return report;
+            return (report, None);
         }
     };
     report.wasm_hash = Some(compiled.hash.clone());
@@ -141,7 +153,7 @@ pub fn check(
         Ok(m) => m,
         Err(e) => {
             report.error = Some(e);
-            return report;
+            return (report, None);
         }
     };
     report.outputs =
@@ -153,7 +165,19 @@ pub fn check(
     }
     report.error = report.probes.iter().find(|p| p.required && p.error.is_some()).and_then(|p| p.error.clone());
     report.ok = report.error.is_none();
-    report
+    let kept = report.ok.then_some((module, compiled));
+    (report, kept)
+}
+
+impl CheckReport {
+    /// The JSON object `dycot reward check --json` prints (the error with its message).
+    pub fn to_json(&self) -> serde_json::Value {
+        let mut v = serde_json::to_value(self).expect("a report serialises");
+        if let Some(e) = &self.error {
+            v["error"]["message"] = e.to_string().into();
+        }
+        v
+    }
 }
 
 /// Scores the next `n` transitions, calling `visit(i, reward, components)` for each, and

@@ -53,6 +53,24 @@ enum Command {
         #[command(subcommand)]
         command: RewardCommand,
     },
+    /// Serve the sandbox over HTTP to tenants (compile, check, evaluate, train).
+    Serve {
+        #[command(subcommand)]
+        command: Option<ServeCommand>,
+        /// Address to listen on (default 127.0.0.1:8080; port 0 picks a free one).
+        #[arg(long)]
+        listen: Option<String>,
+        /// Tenants file (TOML, `[[tenant]]` with `name` and `token_sha256`); without it the
+        /// server has one local tenant and listens on loopback only.
+        #[arg(long)]
+        tenants: Option<PathBuf>,
+        /// Directory for stored rewards and compile caches (kept across restarts).
+        #[arg(long)]
+        data_dir: Option<PathBuf>,
+        /// Server settings (TOML): limits, timeouts, pools, the maximal quotas.
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
     /// Train PPO on an env's built-in reward or a sandboxed reward snippet.
     Train {
         /// Env id.
@@ -115,7 +133,7 @@ enum Command {
         /// Stage mode (default auto: structured on the embedded backend, free-form on servers).
         #[arg(long, value_enum)]
         mode: Option<dycot::search::ModeChoice>,
-        /// The language rewards are written in (default rust; `as` needs free-form mode).
+        /// The language rewards are written in (default rust).
         #[arg(long, value_parser = ["rust", "as"])]
         lang: Option<String>,
         /// Ablation: no temperature controller, this temperature throughout.
@@ -246,6 +264,15 @@ enum LlmCommand {
 }
 
 #[derive(Subcommand)]
+enum ServeCommand {
+    /// Print the hex SHA-256 of a token, as a tenants file's `token_sha256` holds it.
+    HashToken {
+        /// The token.
+        token: String,
+    },
+}
+
+#[derive(Subcommand)]
 enum RewardCommand {
     /// Print the generated prelude (typed accessors) that snippets for an env compile against.
     Prelude {
@@ -298,6 +325,32 @@ fn parse_positive(s: &str) -> Result<usize, String> {
 
 fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
+        Command::Serve { command: Some(ServeCommand::HashToken { token }), .. } => {
+            println!("{}", dycot::serve::tenants::hash_token(&token));
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Serve { command: None, listen, tenants, data_dir, config } => {
+            let mut cfg = match &config {
+                Some(p) => dycot::serve::ServeConfig::load(p)?,
+                None => dycot::serve::ServeConfig::default(),
+            };
+            if let Some(l) = listen {
+                cfg.listen = l;
+            }
+            if let Some(d) = &data_dir {
+                std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+            }
+            tracing_subscriber::fmt().with_writer(std::io::stderr).with_target(false).init();
+            let opts = dycot::serve::ServeOptions {
+                config: cfg,
+                tenants,
+                data_dir,
+                local_token: std::env::var("DYCOT_SERVE_TOKEN").ok().filter(|t| !t.is_empty()),
+            };
+            let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+            rt.block_on(dycot::serve::serve(opts))?;
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Doctor { json } => {
             let r = doctor::diagnose();
             if json {
@@ -469,7 +522,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     dir.display()
                 ),
                 Some(b) => println!(
-                    "best reward: iteration {}, candidate {}, fitness {} ({} of {} candidates usable, {} after repair); {}/best/reward.rs, report {}/report.html",
+                    "best reward: iteration {}, candidate {}, fitness {} ({} of {} candidates usable, {} after repair); {}/best/reward.{}, report {}/report.html",
                     b.iteration,
                     b.index,
                     fitness(b),
@@ -477,6 +530,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     o.generated,
                     o.repaired,
                     dir.display(),
+                    b.lang.extension(),
                     dir.display()
                 ),
                 None => println!("no candidate trained successfully ({} generated); see {}/report.html", o.generated, dir.display()),
@@ -571,11 +625,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let compiler = if skip_scan { Compiler::default().skip_scan() } else { Compiler::default() };
             let r = check::check(&compiler, &sandbox, &snippet, d, opts);
             if json {
-                let mut v = serde_json::to_value(&r)?;
-                if let Some(e) = &r.error {
-                    v["error"]["message"] = e.to_string().into();
-                }
-                println!("{}", serde_json::to_string_pretty(&v)?);
+                println!("{}", serde_json::to_string_pretty(&r.to_json())?);
             } else {
                 print!("{}", check::render(&r));
             }

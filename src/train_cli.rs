@@ -74,6 +74,34 @@ pub struct Summary {
     pub out: String,
 }
 
+impl Summary {
+    /// The summary of a finished training of `env` with the reward named `reward`.
+    pub fn new(env: &EnvDescriptor, reward: String, report: &ppo::TrainReport, out: &str) -> Summary {
+        let best =
+            report.curve.iter().map(|p| p.fitness_mean).fold(None, |b: Option<f64>, f| Some(b.map_or(f, |b| b.max(f))));
+        Summary {
+            env: env.id.to_string(),
+            reward,
+            final_fitness: report.final_fitness(),
+            success_rate: report.curve.last().map(|p| p.success_rate),
+            best_fitness: best,
+            steps_to_threshold: report.steps_to_threshold,
+            steps: report.steps,
+            policy_steps: report.policy_steps,
+            wall_seconds: report.wall_seconds,
+            steps_per_second: report.steps_per_second,
+            error: report.error.as_ref().map(|(step, e)| {
+                let mut v = serde_json::to_value(e).expect("error serialises");
+                v["message"] = e.to_string().into();
+                v["step"] = (*step).into();
+                v
+            }),
+            interrupted: report.interrupted,
+            out: out.to_string(),
+        }
+    }
+}
+
 /// How `dycot train` ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum TrainEnd {
@@ -165,28 +193,8 @@ pub fn train(
         bail!("writing the learning curve: {e}");
     }
     checkpoint::save(&policy, &out.join("policy.safetensors"))?;
-    let best =
-        report.curve.iter().map(|p| p.fitness_mean).fold(None, |b: Option<f64>, f| Some(b.map_or(f, |b| b.max(f))));
-    let summary = Summary {
-        env: env.id.to_string(),
-        reward: reward_file.map(|f| f.display().to_string()).unwrap_or_else(|| "builtin".into()),
-        final_fitness: report.final_fitness(),
-        success_rate: report.curve.last().map(|p| p.success_rate),
-        best_fitness: best,
-        steps_to_threshold: report.steps_to_threshold,
-        steps: report.steps,
-        policy_steps: report.policy_steps,
-        wall_seconds: report.wall_seconds,
-        steps_per_second: report.steps_per_second,
-        error: report.error.as_ref().map(|(step, e)| {
-            let mut v = serde_json::to_value(e).expect("error serialises");
-            v["message"] = e.to_string().into();
-            v["step"] = (*step).into();
-            v
-        }),
-        interrupted: report.interrupted,
-        out: out.display().to_string(),
-    };
+    let reward_name = reward_file.map(|f| f.display().to_string()).unwrap_or_else(|| "builtin".into());
+    let summary = Summary::new(env, reward_name, &report, &out.display().to_string());
     std::fs::write(out.join("summary.json"), serde_json::to_string_pretty(&summary)?)?;
     if json {
         println!("{}", serde_json::to_string(&summary)?);

@@ -362,6 +362,11 @@ impl TransitionBatch {
         self.words.len() / self.layout.stride()
     }
 
+    /// The record layout.
+    pub fn layout(&self) -> Layout {
+        self.layout
+    }
+
     /// No transitions yet.
     pub fn is_empty(&self) -> bool {
         self.words.is_empty()

@@ -7,7 +7,7 @@
 //! <run>/state.json         controllers and finished iterations, replaced atomically per iteration
 //! <run>/iter-KK/           stage checkpoints of iteration KK: plan.json, candidates.json,
 //!                          cand-JJ.rs (final snippet), train-JJ.json (metrics and curve)
-//! <run>/best/reward.rs     the best reward so far, with best/summary.json
+//! <run>/best/reward.rs     the best reward so far (.ts in AssemblyScript), with best/summary.json
 //! <run>/report.html        written at the end (and by `dycot report`)
 //! ```
 //!

@@ -1,0 +1,148 @@
+//! Stored rewards: in memory, and with `--data-dir` on disk per tenant, written atomically
+//! (temporary file, `fsync`, rename: the metadata file last), so a killed server loses no
+//! reward it answered `201` for and leaves nothing that breaks the next start.
+//!
+//! Layout: `<data-dir>/tenants/<tenant key>/rewards/<id>.wasm` and `<id>.json`, and the
+//! tenant's own compile cache in `<data-dir>/tenants/<tenant key>/cache/`.
+
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+
+use dycot_engine::snippet::LineMap;
+use dycot_engine::{Lang, RewardModule};
+use dycot_envs::EnvDescriptor;
+use serde::{Deserialize, Serialize};
+
+/// Largest metadata file read back, bytes (the snippet is at most 256 KiB).
+const MAX_META_BYTES: u64 = 2 << 20;
+
+/// What is persisted of a reward beside its module.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Meta {
+    /// Stable id: a hash of tenant, env, language and code.
+    pub id: String,
+    /// Env id.
+    pub env: String,
+    /// Language.
+    pub lang: Lang,
+    /// The snippet.
+    pub code: String,
+    /// Component names.
+    pub components: Vec<String>,
+    /// The `reward check` object.
+    pub check: serde_json::Value,
+    /// Unix seconds when stored.
+    pub created: u64,
+    /// Where the snippet sits in the assembled program (for trap lines).
+    pub first_line: u32,
+    /// Snippet lines.
+    pub lines: u32,
+}
+
+/// A stored, loaded reward.
+#[derive(Debug)]
+pub struct Reward {
+    /// Its metadata.
+    pub meta: Meta,
+    /// The env it is for.
+    pub env: &'static EnvDescriptor,
+    /// The loaded module.
+    pub module: RewardModule,
+}
+
+/// The on-disk part of the store, for one tenant.
+#[derive(Debug, Clone)]
+pub struct TenantDir(pub PathBuf);
+
+impl TenantDir {
+    fn rewards(&self) -> PathBuf {
+        self.0.join("rewards")
+    }
+
+    /// The tenant's compile cache.
+    pub fn cache(&self) -> PathBuf {
+        self.0.join("cache")
+    }
+
+    /// Writes a reward: module, then metadata (its presence is what makes the reward exist).
+    pub fn save(&self, meta: &Meta, wasm: &[u8]) -> std::io::Result<()> {
+        let dir = self.rewards();
+        std::fs::create_dir_all(&dir)?;
+        write_atomically(&dir, &format!("{}.wasm", meta.id), wasm)?;
+        let json = serde_json::to_vec(meta).expect("metadata serialises");
+        write_atomically(&dir, &format!("{}.json", meta.id), &json)
+    }
+
+    /// Removes a reward (metadata first).
+    pub fn remove(&self, id: &str) -> std::io::Result<()> {
+        let dir = self.rewards();
+        std::fs::remove_file(dir.join(format!("{id}.json")))?;
+        let _ = std::fs::remove_file(dir.join(format!("{id}.wasm")));
+        Ok(())
+    }
+
+    /// Every stored reward's metadata and module bytes; unreadable or half-written entries
+    /// are skipped with a warning (and stray temporary files removed).
+    pub fn load_all(&self) -> Vec<(Meta, Vec<u8>)> {
+        let dir = self.rewards();
+        let Ok(rd) = std::fs::read_dir(&dir) else { return Vec::new() };
+        let mut out = Vec::new();
+        for e in rd.flatten() {
+            let path = e.path();
+            let name = e.file_name().to_string_lossy().into_owned();
+            if name.starts_with('.') && name.ends_with(".tmp") {
+                let _ = std::fs::remove_file(&path);
+                continue;
+            }
+            if path.extension().is_none_or(|x| x != "json") {
+                continue;
+            }
+            match read_entry(&path) {
+                Ok(entry) => out.push(entry),
+                Err(why) => tracing::warn!(file = %path.display(), %why, "skipping a stored reward"),
+            }
+        }
+        out
+    }
+}
+
+fn read_entry(path: &Path) -> Result<(Meta, Vec<u8>), String> {
+    let len = std::fs::metadata(path).map_err(|e| e.to_string())?.len();
+    if len > MAX_META_BYTES {
+        return Err(format!("{len} bytes"));
+    }
+    let meta: Meta = serde_json::from_slice(&std::fs::read(path).map_err(|e| e.to_string())?)
+        .map_err(|e| format!("not reward metadata: {e}"))?;
+    let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    if meta.id != stem {
+        return Err("the id does not match the file name".into());
+    }
+    let wasm_path = path.with_extension("wasm");
+    let wasm_len = std::fs::metadata(&wasm_path).map_err(|e| format!("module: {e}"))?.len();
+    if wasm_len > dycot_engine::CompileLimits::default().max_module_bytes {
+        return Err(format!("module of {wasm_len} bytes"));
+    }
+    let wasm = std::fs::read(&wasm_path).map_err(|e| format!("module: {e}"))?;
+    Ok((meta, wasm))
+}
+
+fn write_atomically(dir: &Path, name: &str, bytes: &[u8]) -> std::io::Result<()> {
+    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
+    let mut f = std::fs::File::create(&tmp)?;
+    f.write_all(bytes)?;
+    f.sync_all()?;
+    drop(f);
+    std::fs::rename(&tmp, dir.join(name))?;
+    if let Ok(d) = std::fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+    Ok(())
+}
+
+impl Meta {
+    /// The line map persisted with it.
+    pub fn line_map(&self) -> LineMap {
+        LineMap { first_line: self.first_line, lines: self.lines }
+    }
+}
