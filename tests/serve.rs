@@ -396,3 +396,81 @@ fn wait_for(s: &Server, job: &str) -> Value {
     }
     panic!("job {job} did not finish");
 }
+
+/// The `dycot serve` process: started on port 0, read until it says where it listens.
+struct Process {
+    child: std::process::Child,
+    url: String,
+}
+
+fn spawn_serve(args: &[&str]) -> Process {
+    use std::io::BufRead;
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_dycot"))
+        .arg("serve")
+        .args(["--listen", "127.0.0.1:0"])
+        .args(args)
+        .env("DYCOT_SERVE_TOKEN", "local-token")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut out = std::io::BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    out.read_line(&mut line).unwrap();
+    let url = line.trim().strip_prefix("listening on ").unwrap_or_else(|| panic!("{line:?}")).to_string();
+    assert!(url.starts_with("http://127.0.0.1:") && !url.ends_with(":0"), "{url}");
+    let mut second = String::new();
+    out.read_line(&mut second).unwrap();
+    assert!(second.contains("one local tenant"), "{second:?}");
+    std::thread::spawn(move || std::io::copy(&mut out, &mut std::io::sink()));
+    Process { child, url }
+}
+
+fn blocking(url: &str, method: &str, path: &str, body: Option<Value>) -> (u16, Value) {
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    rt.block_on(async {
+        let mut req = reqwest::Client::new().request(method.parse().unwrap(), format!("{url}{path}")).bearer_auth("local-token");
+        if let Some(b) = body {
+            req = req.json(&b);
+        }
+        let res = req.send().await.unwrap();
+        let st = res.status().as_u16();
+        (st, res.json().await.unwrap_or(Value::Null))
+    })
+}
+
+#[test]
+fn the_process_drains_a_request_in_flight_on_sigterm_and_a_kill_loses_no_stored_reward() {
+    let refused = std::process::Command::new(env!("CARGO_BIN_EXE_dycot"))
+        .args(["serve", "--listen", "0.0.0.0:0"])
+        .output()
+        .unwrap();
+    assert_eq!(refused.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("without --tenants"), "{refused:?}");
+
+    let dir = tmp("process");
+    let data = dir.join("data");
+    let data_arg = data.to_str().unwrap();
+    let mut p = spawn_serve(&["--data-dir", data_arg]);
+    let (st, v) = blocking(&p.url, "POST", "/v1/rewards", Some(json!({"env": "cartpole", "code": GOOD})));
+    assert_eq!(st, 201, "{v}");
+    let id = v["id"].as_str().unwrap().to_string();
+    // kill -9 right after the answer: the reward is on disk.
+    p.child.kill().unwrap();
+    p.child.wait().unwrap();
+
+    let mut p = spawn_serve(&["--data-dir", data_arg]);
+    assert_eq!(blocking(&p.url, "GET", &format!("/v1/rewards/{id}"), None).0, 200, "kept across kill -9");
+    // A compile is in flight when SIGTERM arrives: it is answered, then the process exits 0.
+    let url = p.url.clone();
+    let code = GOOD.replace("0.1 *", "0.2 *");
+    let inflight = std::thread::spawn(move || blocking(&url, "POST", "/v1/rewards", Some(json!({"env": "cartpole", "code": code}))));
+    std::thread::sleep(Duration::from_millis(150));
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(p.child.id() as i32, libc::SIGTERM) };
+    let (st, v) = inflight.join().unwrap();
+    assert_eq!(st, 201, "the request in flight finished: {v}");
+    let status = p.child.wait().unwrap();
+    assert_eq!(status.code(), Some(0), "a clean exit after draining");
+    std::fs::remove_dir_all(dir).unwrap();
+}
