@@ -351,6 +351,19 @@ fn stored_rewards_survive_a_restart_without_compiling_again() {
     let (_, text, _) = s.raw("GET", "/metrics", Some("local-token"), None);
     assert!(String::from_utf8(text).unwrap().contains("dycot_compiles_total 0"), "nothing compiled after the restart");
     assert!(!rewards.join(".junk.json.123.tmp").exists(), "stray temporary files are removed");
+
+    // Two replicas on one volume: what one stores or removes, the other sees.
+    let replica = Server::start(None, ServeConfig::default(), Some(&data));
+    let code = GOOD.replace("0.1 *", "0.3 *");
+    let (st, v) = s.call("POST", "/v1/rewards", Some("local-token"), Some(json!({"env": "cartpole", "code": code})));
+    assert_eq!(st, 201);
+    let other = v["id"].as_str().unwrap().to_string();
+    assert_eq!(replica.call("GET", &format!("/v1/rewards/{other}"), Some("local-token"), None).0, 200);
+    assert_eq!(replica.call("GET", "/v1/rewards", Some("local-token"), None).1["rewards"].as_array().unwrap().len(), 2);
+    assert_eq!(replica.call("DELETE", &format!("/v1/rewards/{other}"), Some("local-token"), None).0, 204);
+    assert_eq!(s.call("GET", &format!("/v1/rewards/{other}"), Some("local-token"), None).0, 404);
+    assert_eq!(s.call("GET", "/v1/rewards/..%2F..%2Fetc%2Fpasswd", Some("local-token"), None).0, 404);
+    replica.stop();
     s.stop();
     std::fs::remove_dir_all(dir).unwrap();
 }

@@ -314,8 +314,7 @@ async fn create_reward(
     let lang = lang_of(&req.lang)?;
     let ts = &app.tenants[t];
     let id = reward_id(&ts.tenant.name, &env.id, lang, &req.code);
-    let existing = ts.rewards.lock().unwrap_or_else(|e| e.into_inner()).get(&id).cloned();
-    if let Some(r) = existing {
+    if let Ok(r) = reward_of(ts, &id) {
         app.metrics.compile(0.0, true);
         let body = json!({"id": id, "ok": true, "existing": true, "check": r.meta.check});
         return Ok((StatusCode::CREATED, Json(body)).into_response());
@@ -375,12 +374,44 @@ async fn create_reward(
     Ok((StatusCode::CREATED, Json(json!({"id": id, "ok": true, "check": check}))).into_response())
 }
 
+/// Reward `id` of tenant `ts`. With a data dir the disk is the truth (replicas may share it):
+/// a reward another replica removed is gone here too, one it stored is loaded.
 fn reward_of(ts: &TenantState, id: &str) -> ApiResult<Arc<Reward>> {
-    ts.rewards.lock().unwrap_or_else(|e| e.into_inner()).get(id).cloned().ok_or_else(|| ApiError::not_found("reward"))
+    let in_memory = ts.rewards.lock().unwrap_or_else(|e| e.into_inner()).get(id).cloned();
+    let Some(dir) = &ts.dir else { return in_memory.ok_or_else(|| ApiError::not_found("reward")) };
+    if !dir.exists(id) {
+        if in_memory.is_some() {
+            ts.rewards.lock().unwrap_or_else(|e| e.into_inner()).remove(id);
+        }
+        return Err(ApiError::not_found("reward"));
+    }
+    if let Some(r) = in_memory {
+        return Ok(r);
+    }
+    load_stored(ts, id).ok_or_else(|| ApiError::not_found("reward"))
+}
+
+fn load_stored(ts: &TenantState, id: &str) -> Option<Arc<Reward>> {
+    let (meta, wasm) = ts.dir.as_ref()?.load_one(id)?;
+    let env = dycot_envs::descriptor(&meta.env)?;
+    let module = ts.sandbox.load_wasm(&wasm, env, Some(meta.line_map())).ok()?;
+    let r = Arc::new(Reward { meta, env, module });
+    ts.rewards.lock().unwrap_or_else(|e| e.into_inner()).insert(id.to_string(), r.clone());
+    Some(r)
 }
 
 async fn list_rewards(State(app): State<Arc<App>>, Extension(Who(t)): Extension<Who>) -> Json<Value> {
     let ts = &app.tenants[t];
+    if let Some(dir) = &ts.dir {
+        let on_disk = dir.ids();
+        ts.rewards.lock().unwrap_or_else(|e| e.into_inner()).retain(|id, _| on_disk.contains(id));
+        for id in on_disk {
+            let known = ts.rewards.lock().unwrap_or_else(|e| e.into_inner()).contains_key(&id);
+            if !known {
+                load_stored(ts, &id);
+            }
+        }
+    }
     let mut list: Vec<Value> =
         ts.rewards.lock().unwrap_or_else(|e| e.into_inner()).values().map(|r| summary(r)).collect();
     list.sort_by_key(|v| (v["created"].as_u64(), v["id"].as_str().map(String::from)));
@@ -405,10 +436,8 @@ async fn delete_reward(
     Path(id): Path<String>,
 ) -> ApiResult<StatusCode> {
     let ts = &app.tenants[t];
-    let removed = ts.rewards.lock().unwrap_or_else(|e| e.into_inner()).remove(&id);
-    if removed.is_none() {
-        return Err(ApiError::not_found("reward"));
-    }
+    reward_of(ts, &id)?;
+    ts.rewards.lock().unwrap_or_else(|e| e.into_inner()).remove(&id);
     ts.sessions.lock().unwrap_or_else(|e| e.into_inner()).drop_reward(&id);
     if let Some(dir) = &ts.dir {
         dir.remove(&id).map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "io", format!("removing: {e}")))?;

@@ -82,6 +82,28 @@ impl TenantDir {
         Ok(())
     }
 
+    /// Whether reward `id` is on disk (another replica sharing the volume may have removed it).
+    pub fn exists(&self, id: &str) -> bool {
+        valid_id(id) && self.rewards().join(format!("{id}.json")).is_file()
+    }
+
+    /// Reward `id` from disk (another replica sharing the volume may have stored it).
+    pub fn load_one(&self, id: &str) -> Option<(Meta, Vec<u8>)> {
+        if !valid_id(id) {
+            return None;
+        }
+        read_entry(&self.rewards().join(format!("{id}.json"))).ok()
+    }
+
+    /// The ids on disk.
+    pub fn ids(&self) -> Vec<String> {
+        let Ok(rd) = std::fs::read_dir(self.rewards()) else { return Vec::new() };
+        rd.flatten()
+            .filter_map(|e| e.file_name().to_str()?.strip_suffix(".json").map(String::from))
+            .filter(|id| valid_id(id))
+            .collect()
+    }
+
     /// Every stored reward's metadata and module bytes; unreadable or half-written entries
     /// are skipped with a warning (and stray temporary files removed).
     pub fn load_all(&self) -> Vec<(Meta, Vec<u8>)> {
@@ -105,6 +127,11 @@ impl TenantDir {
         }
         out
     }
+}
+
+/// Ids are 32 lowercase hex digits; nothing else names a file.
+pub fn valid_id(id: &str) -> bool {
+    id.len() == 32 && id.bytes().all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
 }
 
 fn read_entry(path: &Path) -> Result<(Meta, Vec<u8>), String> {
