@@ -20,7 +20,8 @@ compute_reward = namespace["compute_reward"]
 
 
 class Handler(BaseHTTPRequestHandler):
-    protocol_version = "HTTP/1.1"
+    protocol_version = "HTTP/1.1"  # keep-alive, as the Rust side's client uses
+    disable_nagle_algorithm = True  # else each answer waits on the peer's delayed ACK (40 ms)
 
     def do_POST(self):
         body = self.rfile.read(int(self.headers.get("Content-Length", "0")))

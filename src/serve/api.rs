@@ -12,7 +12,7 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Extension, Json, Router};
 use dycot_engine::{Lang, RewardError, RewardInstance, RewardModule, Snippet, TransitionBatch};
-use dycot_envs::{EnvDescriptor, TransitionFlags};
+use dycot_envs::EnvDescriptor;
 use serde::Deserialize;
 use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
@@ -21,8 +21,7 @@ use super::store::{Meta, Reward};
 use super::{App, TenantState};
 use crate::reward::RewardSource;
 
-/// Largest `env_index` accepted in a transition.
-pub const MAX_ENV_INDEX: usize = 4095;
+use super::transitions::MAX_ENV_INDEX;
 
 /// An error answer: a status and `{"ok": false, "error": {"kind", "message", ...}}`.
 #[derive(Debug)]
@@ -477,50 +476,8 @@ impl Sessions {
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
-struct EvalRequest {
-    transitions: Vec<TransitionIn>,
-    #[serde(default)]
-    session: Option<String>,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct TransitionIn {
-    obs: Vec<f64>,
-    action: Vec<f64>,
-    next_obs: Vec<f64>,
-    #[serde(default)]
-    quantities: Option<Vec<f64>>,
-    #[serde(default)]
-    terminated: bool,
-    #[serde(default)]
-    truncated: bool,
-    #[serde(default)]
-    episode_start: bool,
-    #[serde(default)]
-    env_index: usize,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
 struct EvalQuery {
     session: Option<String>,
-}
-
-/// Converts and checks one field of transition `i`.
-fn field(i: usize, name: &str, values: &[f64], want: usize, out: &mut Vec<f32>) -> ApiResult<()> {
-    if values.len() != want {
-        return Err(ApiError::bad(format!("transition {i}: `{name}` has {} values; the env has {want}", values.len())));
-    }
-    out.clear();
-    for (k, v) in values.iter().enumerate() {
-        let x = *v as f32;
-        if !x.is_finite() {
-            return Err(ApiError::bad(format!("transition {i}: {name}[{k}] = {v} is not a finite f32")));
-        }
-        out.push(x);
-    }
-    Ok(())
 }
 
 fn check_session(name: &str) -> ApiResult<()> {
@@ -528,26 +485,6 @@ fn check_session(name: &str) -> ApiResult<()> {
         return Err(ApiError::bad("`session` must be 1 to 128 characters without control characters"));
     }
     Ok(())
-}
-
-/// Builds the batch of a JSON evaluate request.
-fn json_batch(r: &Reward, req: &EvalRequest) -> ApiResult<TransitionBatch> {
-    let d = r.env;
-    let mut batch = TransitionBatch::new(r.module.layout());
-    let (mut obs, mut act, mut next, mut q) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    let zeros = vec![0.0; d.quantity_dim()];
-    for (i, t) in req.transitions.iter().enumerate() {
-        field(i, "obs", &t.obs, d.obs_dim(), &mut obs)?;
-        field(i, "action", &t.action, d.action_dim(), &mut act)?;
-        field(i, "next_obs", &t.next_obs, d.obs_dim(), &mut next)?;
-        field(i, "quantities", t.quantities.as_deref().unwrap_or(&zeros), d.quantity_dim(), &mut q)?;
-        if t.env_index > MAX_ENV_INDEX {
-            return Err(ApiError::bad(format!("transition {i}: env_index {} is above {MAX_ENV_INDEX}", t.env_index)));
-        }
-        let flags = TransitionFlags { episode_start: t.episode_start, terminated: t.terminated, truncated: t.truncated };
-        batch.push(t.env_index, flags, &obs, &act, &next, &q);
-    }
-    Ok(batch)
 }
 
 /// Builds the batch of a binary evaluate request: little-endian f32 records as the ABI lays
@@ -625,8 +562,18 @@ async fn evaluate(
     let (batch, session) = if binary {
         (binary_batch(&r, &body)?, q.session)
     } else {
-        let req: EvalRequest = parse(&headers, &body)?;
-        (json_batch(&r, &req)?, req.session.or(q.session))
+        let ct = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("application/json");
+        if !ct.starts_with("application/json") {
+            return Err(ApiError::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "invalid_input",
+                format!("expected application/json or application/octet-stream, got {ct}"),
+            ));
+        }
+        let text = std::str::from_utf8(&body).map_err(|e| ApiError::bad(format!("the body is not UTF-8: {e}")))?;
+        let req = super::transitions::parse(text, r.env, r.module.layout())
+            .map_err(|e| ApiError::bad(format!("malformed request: {e}")))?;
+        (req.batch, req.session.or(q.session))
     };
     if let Some(s) = &session {
         check_session(s)?;
@@ -638,6 +585,8 @@ async fn evaluate(
     let key = session.map(|s| (id.clone(), s));
     let kept = key.as_ref().and_then(|k| ts.sessions.lock().unwrap_or_else(|e| e.into_inner()).take(k));
     let worker = r.clone();
+    // Only a call that started fresh can be replayed to find the failing transition.
+    let fresh = kept.is_none();
     let result = tokio::task::spawn_blocking(move || {
         let mut inst = match kept {
             Some(i) => i,
@@ -664,7 +613,7 @@ async fn evaluate(
             Err(e) => {
                 let at = match &e {
                     RewardError::InvalidOutput { transition, .. } => Some(*transition),
-                    _ if key_is_none(&e) => failing_index(&worker.module, &batch),
+                    RewardError::Trap { .. } if fresh => failing_index(&worker.module, &batch),
                     _ => None,
                 };
                 Err((e, at))
@@ -700,12 +649,6 @@ async fn evaluate(
             Err(ApiError::reward(&e, at))
         }
     }
-}
-
-/// Whether the failing transition can be found by replaying prefixes in a fresh instance
-/// (traps, not session-dependent state; a sessionless call always starts fresh).
-fn key_is_none(e: &RewardError) -> bool {
-    matches!(e, RewardError::Trap { .. })
 }
 
 #[derive(Deserialize)]

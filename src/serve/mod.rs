@@ -15,6 +15,7 @@ pub mod jobs;
 pub mod metrics;
 pub mod store;
 pub mod tenants;
+pub mod transitions;
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
