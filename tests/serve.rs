@@ -228,6 +228,10 @@ fn every_failure_class_is_typed_over_http_and_the_next_request_is_served() {
         ("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { t.pole_angel() }\n", "compile"),
         ("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { loop {} }\n", "trap"),
         ("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { f32::NAN }\n", "invalid_output"),
+        (
+            "fn big() -> &'static [u8] { static Z: [u8; 128 << 20] = [0; 128 << 20]; &Z }\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 { big()[t.env_index() % 1000] as f32 }\n",
+            "compiler_limit",
+        ),
     ];
     let eval = json!({"transitions": [transition(0.1, 0.0)]});
     for (code, kind) in fails {

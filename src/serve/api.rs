@@ -521,31 +521,20 @@ fn binary_batch(r: &Reward, body: &[u8]) -> ApiResult<TransitionBatch> {
     Ok(batch)
 }
 
-/// The first transition whose prefix fails in a fresh instance (bisection), if any does.
+/// The transition a fresh instance fails at, replaying the batch one transition per call (the
+/// instance keeps its state across calls as it does within a batch, and only the failing call
+/// traps); `None` when the replay does not fail.
 fn failing_index(module: &RewardModule, batch: &TransitionBatch) -> Option<usize> {
-    let stride = batch.layout().stride();
-    let words = batch.words();
-    let n = batch.len();
-    let fails = |k: usize| {
-        let mut b = TransitionBatch::new(batch.layout());
-        for r in words[..k * stride].chunks_exact(stride) {
-            b.push_record(r);
-        }
-        module.instantiate().is_ok_and(|mut inst| inst.evaluate(&b).is_err())
-    };
-    if !fails(n) {
-        return None;
-    }
-    let (mut lo, mut hi) = (0, n); // prefix lo passes, prefix hi fails
-    while hi - lo > 1 {
-        let mid = (lo + hi) / 2;
-        if fails(mid) {
-            hi = mid;
-        } else {
-            lo = mid;
+    let mut inst = module.instantiate().ok()?;
+    let mut one = TransitionBatch::new(batch.layout());
+    for (i, record) in batch.words().chunks_exact(batch.layout().stride()).enumerate() {
+        one.clear();
+        one.push_record(record);
+        if inst.evaluate(&one).is_err() {
+            return Some(i);
         }
     }
-    Some(hi - 1)
+    None
 }
 
 async fn evaluate(
