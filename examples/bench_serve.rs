@@ -123,7 +123,10 @@ async fn load(url: &str, auth: bool, clients: usize, seconds: f64, bodies: Vec<B
 
 fn rss_kib() -> u64 {
     let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    s.lines().find_map(|l| l.strip_prefix("VmRSS:")).and_then(|v| v.split_whitespace().next()?.parse().ok()).unwrap_or(0)
+    s.lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.split_whitespace().next()?.parse().ok())
+        .unwrap_or(0)
 }
 
 fn main() {
@@ -178,12 +181,14 @@ fn main() {
         let mut trap_ts = transitions(64, 10);
         trap_ts[40]["next_obs"][0] = json!(1.25);
         let trap = Body { good: false, ..json_body(&trap_ts) };
-        let malformed = Body { content_type: "application/json", bytes: Arc::new(b"{\"transitions\": [".to_vec()), good: false };
+        let malformed =
+            Body { content_type: "application/json", bytes: Arc::new(b"{\"transitions\": [".to_vec()), good: false };
         // The bodies alternate: good, trap (sent to the trapping reward), good, malformed.
         let mixed = fault_mix(&eval(&ids[0]), &eval(&ids[1]), json_body(&ts), trap, malformed, seconds).await;
 
         // Resident memory over 100k small binary requests.
-        let one = Body { content_type: "application/octet-stream", bytes: Arc::new(binary(&transitions(1, 3))), good: true };
+        let one =
+            Body { content_type: "application/octet-stream", bytes: Arc::new(binary(&transitions(1, 3))), good: true };
         let before = rss_kib();
         let client = reqwest::Client::new();
         let mut sent = 0u64;
@@ -193,7 +198,13 @@ fn main() {
             let (client, url, body) = (client.clone(), eval(&ids[0]), one.clone());
             handles.push(tokio::spawn(async move {
                 for _ in 0..12_500 {
-                    let r = client.post(&url).bearer_auth(TOKEN).header("content-type", body.content_type).body(body.bytes.as_ref().clone()).send().await;
+                    let r = client
+                        .post(&url)
+                        .bearer_auth(TOKEN)
+                        .header("content-type", body.content_type)
+                        .body(body.bytes.as_ref().clone())
+                        .send()
+                        .await;
                     if let Ok(r) = r {
                         let _ = r.bytes().await;
                     }
@@ -213,7 +224,8 @@ fn main() {
             .filter(|g| g["body"] == "binary" && g["result"]["batch"] == 1024)
             .map(|g| g["result"]["transitions_per_second"].as_f64().unwrap())
             .fold(0.0, f64::max);
-        let python_1024 = python.iter().map(|p| p["transitions_per_second"].as_f64().unwrap_or(0.0)).fold(0.0, f64::max);
+        let python_1024 =
+            python.iter().map(|p| p["transitions_per_second"].as_f64().unwrap_or(0.0)).fold(0.0, f64::max);
         json!({
             "benchmark": "serve",
             "seconds_per_point": seconds,
@@ -236,7 +248,12 @@ async fn fault_mix(good_url: &str, trap_url: &str, good: Body, trap: Body, malfo
     let failed = Arc::new(AtomicU64::new(0));
     let mut tasks = Vec::new();
     for _ in 0..8 {
-        let plan = [(good_url.to_string(), good.clone()), (trap_url.to_string(), trap.clone()), (good_url.to_string(), good.clone()), (good_url.to_string(), malformed.clone())];
+        let plan = [
+            (good_url.to_string(), good.clone()),
+            (trap_url.to_string(), trap.clone()),
+            (good_url.to_string(), good.clone()),
+            (good_url.to_string(), malformed.clone()),
+        ];
         let (client, stop, failed) = (client.clone(), stop.clone(), failed.clone());
         tasks.push(tokio::spawn(async move {
             let mut lat = Vec::new();
@@ -245,7 +262,13 @@ async fn fault_mix(good_url: &str, trap_url: &str, good: Body, trap: Body, malfo
                 let (url, b) = &plan[k % 4];
                 k += 1;
                 let t = Instant::now();
-                let r = client.post(url).bearer_auth(TOKEN).header("content-type", b.content_type).body(b.bytes.as_ref().clone()).send().await;
+                let r = client
+                    .post(url)
+                    .bearer_auth(TOKEN)
+                    .header("content-type", b.content_type)
+                    .body(b.bytes.as_ref().clone())
+                    .send()
+                    .await;
                 let ok = match r {
                     Ok(r) => {
                         let s = r.status().is_success();
@@ -289,7 +312,11 @@ async fn python_side(seconds: f64) -> Vec<Value> {
     let mut out = Vec::new();
     for n in [1, 64, 1024] {
         let ts = transitions(n, 7);
-        let body = Body { content_type: "application/json", bytes: Arc::new(json!({"transitions": ts}).to_string().into_bytes()), good: true };
+        let body = Body {
+            content_type: "application/json",
+            bytes: Arc::new(json!({"transitions": ts}).to_string().into_bytes()),
+            good: true,
+        };
         for clients in [1, 8] {
             out.push(load(&url, false, clients, seconds, vec![body.clone()], n).await);
         }

@@ -6,7 +6,9 @@
 //! descriptor (zeros, range bounds, huge values, NaN observations), and reports each
 //! component's statistics, fuel per transition and the first failure.
 
-use dycot_engine::{CompiledReward, Compiler, Limits, RewardError, RewardInstance, RewardModule, Sandbox, Snippet, TransitionBatch};
+use dycot_engine::{
+    CompiledReward, Compiler, Limits, RewardError, RewardInstance, RewardModule, Sandbox, Snippet, TransitionBatch,
+};
 use dycot_envs::{ActionSpace, EnvDescriptor, Field, TransitionFlags, VecEnv};
 
 use crate::reward::RewardSource;

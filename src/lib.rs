@@ -1,7 +1,7 @@
 //! `dycot`: the host of DyCoT-RE.
 //!
 //! The host owns what runs around the sandbox: checking reward snippets ([`check`]), probing
-//! the toolchains ([`doctor`]), where rewards come from during training ([`reward`]), the two
+//! the toolchains ([`doctor`]), fuzzing reward modules ([`fuzz`]), where rewards come from during training ([`reward`]), the two
 //! dynamic controllers of the search ([`controllers`]), PPO training judged by the env's true
 //! fitness ([`ppo`], [`train_cli`]), the LLM backends with transcripts ([`llm`]), prompt
 //! templates filled from the env descriptors ([`prompts`]), the DyCoT-RE search with its
@@ -17,6 +17,7 @@
 pub mod check;
 pub mod controllers;
 pub mod doctor;
+pub mod fuzz;
 pub mod llm;
 pub mod outdir;
 pub mod ppo;

@@ -53,6 +53,44 @@ enum Command {
         #[command(subcommand)]
         command: RewardCommand,
     },
+    /// Fuzz a reward snippet: long rollouts, descriptor sampling with edge values and the
+    /// code's own constants, corpus mutation; traps, invalid outputs, nondeterminism, state
+    /// leaks and reward hacking against the env's scripted policy. Exit 0: nothing found, 1:
+    /// findings, 2: usage or compile errors.
+    Fuzz {
+        /// The snippet file (`.rs`, `.ts`); with --replay, the snippet the finding is for.
+        file: PathBuf,
+        /// Built-in env id.
+        #[arg(long)]
+        env: String,
+        /// Snippet language (default: from the file extension).
+        #[arg(long, value_parser = ["rust", "as", "assemblyscript"])]
+        lang: Option<String>,
+        /// Seconds to fuzz (default 10).
+        #[arg(long, conflicts_with = "execs")]
+        time: Option<f64>,
+        /// Transitions to evaluate instead of a time budget.
+        #[arg(long)]
+        execs: Option<u64>,
+        /// Seed.
+        #[arg(long, default_value_t = 0, value_parser = parse_seed)]
+        seed: u64,
+        /// Where findings are saved, one JSON file each (default: <file>.fuzz/ beside it).
+        #[arg(long)]
+        corpus: Option<PathBuf>,
+        /// A trained policy (`dycot train`'s policy.safetensors) driving one rollout slot.
+        #[arg(long)]
+        policy: Option<PathBuf>,
+        /// Plain random sampling instead of coverage guidance (the baseline).
+        #[arg(long)]
+        no_coverage: bool,
+        /// Re-run one saved finding instead of fuzzing.
+        #[arg(long)]
+        replay: Option<PathBuf>,
+        /// Print the report as one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// Serve the sandbox over HTTP to tenants (compile, check, evaluate, train).
     Serve {
         #[command(subcommand)]
@@ -325,6 +363,9 @@ fn parse_positive(s: &str) -> Result<usize, String> {
 
 fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
+        Command::Fuzz { file, env, lang, time, execs, seed, corpus, policy, no_coverage, replay, json } => {
+            fuzz_command(FuzzArgs { file, env, lang, time, execs, seed, corpus, policy, no_coverage, replay, json })
+        }
         Command::Serve { command: Some(ServeCommand::HashToken { token }), .. } => {
             println!("{}", dycot::serve::tenants::hash_token(&token));
             Ok(ExitCode::SUCCESS)
@@ -657,6 +698,172 @@ fn main() -> ExitCode {
             ExitCode::from(2)
         }
     }
+}
+
+struct FuzzArgs {
+    file: PathBuf,
+    env: String,
+    lang: Option<String>,
+    time: Option<f64>,
+    execs: Option<u64>,
+    seed: u64,
+    corpus: Option<PathBuf>,
+    policy: Option<PathBuf>,
+    no_coverage: bool,
+    replay: Option<PathBuf>,
+    json: bool,
+}
+
+fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
+    use dycot::fuzz;
+    let usage = |kind: &str, message: String| -> Result<ExitCode> {
+        if a.json {
+            println!("{}", serde_json::json!({"ok": false, "error": {"kind": kind, "message": message}}));
+        } else {
+            eprintln!("error: {}", check::escape_controls(&message, true));
+        }
+        Ok(ExitCode::from(2))
+    };
+    let d = match check::env_descriptor(&a.env) {
+        Ok(d) => d,
+        Err(e) => return usage(e.kind, e.message),
+    };
+    let snippet = match check::read_snippet(&a.file, a.lang.as_deref().map(|l| Lang::parse(l).expect("clap validated")))
+    {
+        Ok(s) => s,
+        Err(e) => return usage(e.kind, e.message),
+    };
+    let sandbox = check::default_sandbox()?;
+    let compiled = match Compiler::default().compile(&snippet, d) {
+        Ok(c) => c,
+        Err(e) => {
+            if a.json {
+                let mut v = serde_json::json!({"ok": false, "error": e});
+                v["error"]["message"] = e.to_string().into();
+                println!("{v}");
+            } else {
+                eprintln!("error: {}", check::show(&e));
+            }
+            return Ok(ExitCode::from(2));
+        }
+    };
+    let module = match sandbox.load(&compiled, d) {
+        Ok(m) => m,
+        Err(e) => return usage(e.kind(), e.to_string()),
+    };
+    let policy = match &a.policy {
+        None => None,
+        Some(p) => match dycot::ppo::checkpoint::load(p) {
+            Ok(pol) if pol.env == d.id => Some(std::sync::Arc::new(pol)),
+            Ok(pol) => return usage("usage", format!("{}: a policy for `{}`, not `{}`", p.display(), pol.env, d.id)),
+            Err(e) => return usage("checkpoint", format!("{}: {e}", p.display())),
+        },
+    };
+    if let Some(path) = &a.replay {
+        let text = match read_bounded(path, 64 << 20) {
+            Ok(t) => t,
+            Err(e) => return usage("io", e),
+        };
+        let input: fuzz::Input = match serde_json::from_str::<fuzz::Finding>(&text) {
+            Ok(f) => match f.input {
+                Some(i) => i,
+                None => {
+                    return usage(
+                        "invalid_input",
+                        "this finding has no input to replay (reward hacking is about whole policies; fuzz again)"
+                            .into(),
+                    )
+                }
+            },
+            Err(_) => match serde_json::from_str::<fuzz::Input>(&text) {
+                Ok(i) => i,
+                Err(e) => {
+                    return usage("invalid_input", format!("{}: not a finding or a transition: {e}", path.display()))
+                }
+            },
+        };
+        return match fuzz::replay(&module, d, &input) {
+            Err(e) => usage("invalid_input", e),
+            Ok(None) => {
+                println!(
+                    "{}",
+                    if a.json {
+                        serde_json::json!({"ok": true, "reproduced": false}).to_string()
+                    } else {
+                        "does not reproduce".into()
+                    }
+                );
+                Ok(ExitCode::SUCCESS)
+            }
+            Ok(Some(why)) => {
+                println!(
+                    "{}",
+                    if a.json {
+                        serde_json::json!({"ok": false, "reproduced": true, "detail": why}).to_string()
+                    } else {
+                        format!("reproduces: {}", check::escape_controls(&why, false))
+                    }
+                );
+                Ok(ExitCode::FAILURE)
+            }
+        };
+    }
+    let budget = match (a.time, a.execs) {
+        (_, Some(n)) => fuzz::Budget::Executions(n),
+        (Some(t), None) if t.is_finite() && t > 0.0 && t <= 86_400.0 => {
+            fuzz::Budget::Time(std::time::Duration::from_secs_f64(t))
+        }
+        (Some(t), None) => return usage("usage", format!("--time {t}: seconds between 0 and 86400")),
+        (None, None) => fuzz::Budget::Time(std::time::Duration::from_secs(10)),
+    };
+    let guidance = if a.no_coverage { fuzz::Guidance::Random } else { fuzz::Guidance::Coverage };
+    let opts = fuzz::Options { budget, seed: a.seed, guidance, hacking_probe: true, policy, stop_on_finding: false };
+    let report = match fuzz::fuzz(&sandbox, &compiled, d, &opts) {
+        Ok(r) => r,
+        Err(e) => return usage(e.kind(), e.to_string()),
+    };
+    let dir = a.corpus.clone().unwrap_or_else(|| {
+        let mut p = a.file.clone().into_os_string();
+        p.push(".fuzz");
+        PathBuf::from(p)
+    });
+    if !report.findings.is_empty() {
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        for f in &report.findings {
+            let name = format!("{}-{}.json", f.kind.as_str(), f.class);
+            std::fs::write(dir.join(name), serde_json::to_string_pretty(f)?)?;
+        }
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!(
+            "{} transitions in {:.1} s ({:.0}/s), {} of {} edges, {} inputs in the corpus; reference: {}",
+            report.executions,
+            report.seconds,
+            report.executions as f64 / report.seconds.max(1e-9),
+            report.coverage.edges_hit,
+            report.coverage.edges_total,
+            report.corpus,
+            report.reference
+        );
+        for f in &report.findings {
+            let line = f.line.map(|l| format!(" (line {l})")).unwrap_or_default();
+            println!("{} [{}]{line}: {}", f.kind.as_str(), f.class, check::escape_controls(&f.detail, false));
+        }
+        if !report.findings.is_empty() {
+            println!("findings saved in {}", dir.display());
+        }
+    }
+    Ok(if report.ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+}
+
+fn read_bounded(path: &std::path::Path, cap: u64) -> std::result::Result<String, String> {
+    let len = std::fs::metadata(path).map_err(|e| format!("{}: {e}", path.display()))?.len();
+    if len > cap {
+        return Err(format!("{}: {len} bytes; at most {cap}", path.display()));
+    }
+    std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))
 }
 
 /// Exit status when a reader closed our output early: 128 + SIGPIPE, what a shell reports

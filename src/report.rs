@@ -502,8 +502,12 @@ pub fn compare_row(dir: &Path) -> Result<CompareRow> {
 
 /// The mode of a run's Code candidates (fallbacks and Analysis seeds do not count).
 fn code_mode(state: &State) -> &'static str {
-    let mut modes =
-        state.iterations.iter().flat_map(|it| &it.candidates).filter(|c| c.origin == crate::run::Origin::Code).map(|c| c.mode);
+    let mut modes = state
+        .iterations
+        .iter()
+        .flat_map(|it| &it.candidates)
+        .filter(|c| c.origin == crate::run::Origin::Code)
+        .map(|c| c.mode);
     match modes.next() {
         None => "none",
         Some(first) if modes.all(|m| m == first) => first.as_str(),

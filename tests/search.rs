@@ -415,7 +415,10 @@ fn compile_and_train_shares_per_language_and_mode_are_counted_and_compared() {
         cfg.search.fallback_structured = false;
         let out = dir.join(format!("{}-{mode:?}", lang.as_str()));
         let s = rt
-            .block_on(search::run(cfg, RunOptions { dir: out.clone(), resume: false, verbose: false, iterations: None }))
+            .block_on(search::run(
+                cfg,
+                RunOptions { dir: out.clone(), resume: false, verbose: false, iterations: None },
+            ))
             .unwrap();
         let c = &s.iterations[0].candidates;
         let status: Vec<String> = c.iter().map(|c| c.status().to_string()).collect();

@@ -65,7 +65,8 @@ impl Server {
     }
 
     fn call(&self, method: &str, path: &str, token: Option<&str>, body: Option<Value>) -> (u16, Value) {
-        let (status, bytes, _) = self.raw(method, path, token, body.map(|b| ("application/json", b.to_string().into_bytes())));
+        let (status, bytes, _) =
+            self.raw(method, path, token, body.map(|b| ("application/json", b.to_string().into_bytes())));
         let v = serde_json::from_slice(&bytes).unwrap_or(Value::Null);
         (status, v)
     }
@@ -96,7 +97,8 @@ impl Server {
     fn stop(mut self) {
         let _ = self.stop.take().unwrap().send(());
         let done = self.done.take().unwrap();
-        self.rt.block_on(async { tokio::time::timeout(Duration::from_secs(30), done).await.unwrap().unwrap().unwrap() });
+        self.rt
+            .block_on(async { tokio::time::timeout(Duration::from_secs(30), done).await.unwrap().unwrap().unwrap() });
     }
 }
 
@@ -248,7 +250,9 @@ fn every_failure_class_is_typed_over_http_and_the_next_request_is_served() {
     assert_eq!(v["error"]["diagnostics"][0]["line"], 2, "{v}");
 
     // Traps and invalid outputs at evaluation name the transition; the instance is dropped.
-    for (code, bad, kind) in [(MAGIC_PANIC, transition(1.25, 0.0), "trap"), (MAGIC_NAN, transition(0.0, 0.75), "invalid_output")] {
+    for (code, bad, kind) in
+        [(MAGIC_PANIC, transition(1.25, 0.0), "trap"), (MAGIC_NAN, transition(0.0, 0.75), "invalid_output")]
+    {
         let (st, v) = s.call("POST", "/v1/rewards", tok, Some(json!({"env": "cartpole", "code": code})));
         assert_eq!(st, 201, "{v}");
         let path = format!("/v1/rewards/{}/evaluate", v["id"].as_str().unwrap());
@@ -263,18 +267,29 @@ fn every_failure_class_is_typed_over_http_and_the_next_request_is_served() {
     // Bad input: 400 naming the problem.
     let path = format!("/v1/rewards/{good_id}/evaluate");
     let cases = [
-        (json!({"transitions": [{"obs": [0.0], "action": [1.0], "next_obs": [0.0, 0.0, 0.0, 0.0]}]}), "transition 0: `obs` has 1 values"),
+        (
+            json!({"transitions": [{"obs": [0.0], "action": [1.0], "next_obs": [0.0, 0.0, 0.0, 0.0]}]}),
+            "transition 0: `obs` has 1 values",
+        ),
         (json!({"transitions": [transition(1e39, 0.0)]}), "not a finite f32"),
         (json!({"transitions": [transition(0.0, 0.0)], "extra": 1}), "unknown field"),
         (json!({"transitions": "no"}), "invalid type"),
-        (json!({"transitions": [{"obs": [0,0,0,0], "action": [1], "next_obs": [0,0,0,0], "env_index": 100000}]}), "env_index"),
+        (
+            json!({"transitions": [{"obs": [0,0,0,0], "action": [1], "next_obs": [0,0,0,0], "env_index": 100000}]}),
+            "env_index",
+        ),
     ];
     for (body, why) in cases {
         let (st, v) = s.call("POST", &path, tok, Some(body));
         assert_eq!(st, 400, "{v}");
         assert!(v["error"]["message"].as_str().unwrap().contains(why), "{why}: {v}");
     }
-    let (st, b, _) = s.raw("POST", "/v1/rewards", tok, Some(("application/json", b"{\"env\": \"cartpole\", \"code\": \"\xff\"}".to_vec())));
+    let (st, b, _) = s.raw(
+        "POST",
+        "/v1/rewards",
+        tok,
+        Some(("application/json", b"{\"env\": \"cartpole\", \"code\": \"\xff\"}".to_vec())),
+    );
     assert_eq!(st, 400, "{}", String::from_utf8_lossy(&b));
     let (st, b, _) = s.raw("POST", "/v1/rewards", tok, Some(("application/json", b"{not json".to_vec())));
     assert_eq!(st, 400, "{}", String::from_utf8_lossy(&b));
@@ -295,7 +310,8 @@ fn every_failure_class_is_typed_over_http_and_the_next_request_is_served() {
 fn limits_answer_413_429_and_slow_clients_time_out() {
     let dir = tmp("limits");
     let tenants = tenants_file(&dir, "requests_per_second = 0.5\nburst = 3\n");
-    let cfg = ServeConfig { max_body_bytes: 4096, header_timeout_s: 1.0, body_timeout_s: 1.0, ..ServeConfig::default() };
+    let cfg =
+        ServeConfig { max_body_bytes: 4096, header_timeout_s: 1.0, body_timeout_s: 1.0, ..ServeConfig::default() };
     let s = Server::start(Some(&tenants), cfg, None);
     let big = json!({"env": "cartpole", "code": "x".repeat(10_000)});
     let (st, v) = s.call("POST", "/v1/rewards", Some("alice-token"), Some(big));
@@ -350,7 +366,8 @@ fn stored_rewards_survive_a_restart_without_compiling_again() {
     let (st, r) = s.call("GET", &format!("/v1/rewards/{id}"), Some("local-token"), None);
     assert_eq!((st, r["code"].as_str()), (200, Some(GOOD)));
     let ts = vec![transition(0.3, 0.0)];
-    let (st, out) = s.call("POST", &format!("/v1/rewards/{id}/evaluate"), Some("local-token"), Some(json!({"transitions": ts})));
+    let (st, out) =
+        s.call("POST", &format!("/v1/rewards/{id}/evaluate"), Some("local-token"), Some(json!({"transitions": ts})));
     assert_eq!(st, 200, "{out}");
     let (_, text, _) = s.raw("GET", "/metrics", Some("local-token"), None);
     assert!(String::from_utf8(text).unwrap().contains("dycot_compiles_total 0"), "nothing compiled after the restart");
@@ -377,7 +394,12 @@ fn a_training_job_runs_to_its_summary_and_a_late_trap_ends_it_with_the_step() {
     let s = Server::start(None, ServeConfig::default(), None);
     let tok = Some("local-token");
     let ppo = json!({"n_steps": 256, "eval_freq": 1024, "eval_episodes": 2});
-    let (st, v) = s.call("POST", "/v1/train", tok, Some(json!({"env": "cartpole", "builtin": true, "steps": 2048, "seed": 1, "ppo": ppo})));
+    let (st, v) = s.call(
+        "POST",
+        "/v1/train",
+        tok,
+        Some(json!({"env": "cartpole", "builtin": true, "steps": 2048, "seed": 1, "ppo": ppo})),
+    );
     assert_eq!(st, 202, "{v}");
     let job = v["job"].as_str().unwrap().to_string();
     let view = wait_for(&s, &job);
@@ -446,7 +468,8 @@ fn spawn_serve(args: &[&str]) -> Process {
 fn blocking(url: &str, method: &str, path: &str, body: Option<Value>) -> (u16, Value) {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     rt.block_on(async {
-        let mut req = reqwest::Client::new().request(method.parse().unwrap(), format!("{url}{path}")).bearer_auth("local-token");
+        let mut req =
+            reqwest::Client::new().request(method.parse().unwrap(), format!("{url}{path}")).bearer_auth("local-token");
         if let Some(b) = body {
             req = req.json(&b);
         }
@@ -481,7 +504,9 @@ fn the_process_drains_a_request_in_flight_on_sigterm_and_a_kill_loses_no_stored_
     // A compile is in flight when SIGTERM arrives: it is answered, then the process exits 0.
     let url = p.url.clone();
     let code = GOOD.replace("0.1 *", "0.2 *");
-    let inflight = std::thread::spawn(move || blocking(&url, "POST", "/v1/rewards", Some(json!({"env": "cartpole", "code": code}))));
+    let inflight = std::thread::spawn(move || {
+        blocking(&url, "POST", "/v1/rewards", Some(json!({"env": "cartpole", "code": code})))
+    });
     std::thread::sleep(Duration::from_millis(150));
     // SAFETY: signalling our own child.
     unsafe { libc::kill(p.child.id() as i32, libc::SIGTERM) };

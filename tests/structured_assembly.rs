@@ -23,8 +23,7 @@ fn answers_reading_every_term(d: &EnvDescriptor) -> Vec<String> {
     for chunk in names.chunks(20) {
         let mut lines = String::new();
         for (i, group) in chunk.chunks(5).enumerate() {
-            let parts: Vec<String> =
-                group.iter().enumerate().map(|(j, t)| wraps[(i + j) % wraps.len()](t)).collect();
+            let parts: Vec<String> = group.iter().enumerate().map(|(j, t)| wraps[(i + j) % wraps.len()](t)).collect();
             lines.push_str(&format!("part_{i} = {}\n", parts.join(" + ")));
         }
         answers.push(lines);

@@ -132,13 +132,7 @@ impl Compiler {
     /// A compiler caching in `cache_dir` (`None`: no cache) under `limits`, jailed unless
     /// [`jail::set_process_default`] chose otherwise.
     pub fn new(cache_dir: Option<PathBuf>, limits: CompileLimits) -> Self {
-        Compiler {
-            cache_dir,
-            limits,
-            jail: jail::process_default(),
-            scan: true,
-            asc_workers: Some(Arc::default()),
-        }
+        Compiler { cache_dir, limits, jail: jail::process_default(), scan: true, asc_workers: Some(Arc::default()) }
     }
 
     /// Compiles AssemblyScript with a fresh `asc` process per snippet instead of warm workers
@@ -573,7 +567,7 @@ fn caged(
 ) -> Result<CagedOutput, RewardError> {
     let mut child = spawn_caged(cmd, dir, limits, policy, mode, false)?;
     let pid = child.id() as i32;
-        let drain = |mut r: Box<dyn Read + Send>| {
+    let drain = |mut r: Box<dyn Read + Send>| {
         std::thread::spawn(move || {
             let mut buf = Vec::new();
             let _ = r.by_ref().take(4 << 20).read_to_end(&mut buf);

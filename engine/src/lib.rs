@@ -5,7 +5,8 @@
 //! prelude generated from the env's descriptor plus the inline math of
 //! `guest-sdk/rust/math.rs` ([`snippet`]), the compiler run in an OS jail ([`jail`]) and the
 //! bounded module cache ([`compile`]), toolchain discovery ([`toolchain`]), the guest ABI ([`abi`]),
-//! and execution under fuel, memory, stack and deadline limits ([`runtime`]). Every failure
+//! execution under fuel, memory, stack and deadline limits ([`runtime`]), and coverage
+//! instrumentation for fuzzing ([`coverage`]). Every failure
 //! is a [`RewardError`]. It does not know about PPO, LLMs or the search loop.
 
 #![warn(missing_docs)]
@@ -13,6 +14,7 @@
 pub mod abi;
 mod asc_worker;
 pub mod compile;
+pub mod coverage;
 pub mod error;
 pub mod jail;
 pub mod runtime;

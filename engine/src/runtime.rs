@@ -452,6 +452,7 @@ pub struct RewardInstance {
     outputs: Vec<f32>,
     last_fuel: Option<u64>,
     poisoned: Option<RewardError>,
+    coverage_globals: Option<Vec<wasmtime::Global>>,
 }
 
 impl RewardInstance {
@@ -492,6 +493,7 @@ impl RewardInstance {
             outputs: Vec::new(),
             last_fuel: None,
             poisoned: None,
+            coverage_globals: None,
         })
     }
 
@@ -534,6 +536,62 @@ impl RewardInstance {
     /// The module's component names.
     pub fn components(&self) -> &[String] {
         &self.shared.components
+    }
+
+    /// Reads and clears the coverage an instrumented module
+    /// ([`coverage::instrument`](crate::coverage::instrument)) recorded since the last call:
+    /// `edges` counters and the operands of the `cmps` comparison sites. Fails with `abi` when
+    /// the module does not export them.
+    pub fn take_coverage(
+        &mut self,
+        edges: usize,
+        cmps: &[crate::coverage::CmpType],
+        out: &mut crate::coverage::Coverage,
+    ) -> Result<(), RewardError> {
+        use wasmtime::Val;
+        if self.coverage_globals.is_none() {
+            let mut names: Vec<String> = (0..edges).map(|i| format!("dycot_cov_e{i}")).collect();
+            for i in 0..cmps.len() {
+                names.extend([format!("dycot_cov_a{i}"), format!("dycot_cov_b{i}"), format!("dycot_cov_h{i}")]);
+            }
+            let mut globals = Vec::with_capacity(names.len());
+            for n in &names {
+                let g = self
+                    .instance
+                    .get_global(&mut self.store, n)
+                    .ok_or_else(|| RewardError::Abi { detail: format!("module is not instrumented (no `{n}`)") })?;
+                globals.push(g);
+            }
+            self.coverage_globals = Some(globals);
+        }
+        let globals = self.coverage_globals.as_ref().expect("set above");
+        out.edges.clear();
+        out.cmps.clear();
+        let as_f64 = |v: Val| match v {
+            Val::I32(x) => f64::from(x),
+            Val::I64(x) => x as f64,
+            Val::F32(x) => f64::from(f32::from_bits(x)),
+            Val::F64(x) => f64::from_bits(x),
+            _ => f64::NAN,
+        };
+        for g in &globals[..edges] {
+            let Val::I32(hits) = g.get(&mut self.store) else { continue };
+            out.edges.push(hits as u32);
+            if hits != 0 {
+                g.set(&mut self.store, Val::I32(0)).expect("mutable i32 global");
+            }
+        }
+        for site in globals[edges..].chunks_exact(3) {
+            let Val::I32(hit) = site[2].get(&mut self.store) else { continue };
+            if hit == 0 {
+                out.cmps.push(None);
+                continue;
+            }
+            site[2].set(&mut self.store, Val::I32(0)).expect("mutable i32 global");
+            let (a, b) = (site[0].get(&mut self.store), site[1].get(&mut self.store));
+            out.cmps.push(Some((as_f64(a), as_f64(b))));
+        }
+        Ok(())
     }
 
     /// Fuel the last batch consumed, when fuel metering is on.

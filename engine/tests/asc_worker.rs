@@ -66,7 +66,8 @@ fn the_worker_survives_a_snippet_that_hits_the_time_limit_and_compiles_the_next_
     let d = &*cartpole::DESCRIPTOR;
     c.compile(&Snippet::assemblyscript(GOOD), d).unwrap();
     // Thousands of inlined, optimised statements take asc far longer than the limit.
-    let mut slow = String::from("function compute_reward(t: Transition, c: Components): f32 {\n  let x: f32 = t.pole_angle();\n");
+    let mut slow =
+        String::from("function compute_reward(t: Transition, c: Components): f32 {\n  let x: f32 = t.pole_angle();\n");
     while slow.len() < 200 * 1024 {
         slow.push_str("  x = Mathf.sin(x * 1.5 + Mathf.cos(x)) * 0.9 + Mathf.sqrt(Mathf.abs(x)) - 0.25;\n");
     }

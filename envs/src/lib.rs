@@ -3,7 +3,7 @@
 //! This crate owns the [`Env`] trait, the vectorised runner [`VecEnv`], each environment's
 //! dynamics and its [`EnvDescriptor`] (the type lives in `dycot-spec`; each env builds its
 //! own, and [`BUILT_IN`](all) lists them once), replay of reference trajectories ([`golden`]) and rendering
-//! to PNG frames and GIF animations ([`render`]). It knows
+//! to PNG frames and GIF animations ([`render`]), scripted reference policies ([`policies`]). It knows
 //! nothing about WebAssembly, PPO or LLMs.
 
 #![warn(missing_docs)]
@@ -15,6 +15,7 @@ pub mod bipedal;
 pub mod cartpole;
 pub mod env;
 pub mod golden;
+pub mod policies;
 pub mod render;
 pub mod spacemining;
 

@@ -24,27 +24,10 @@ fn episode(seed: u64, mut policy: impl FnMut(u32, &[f32]) -> [f32; 8]) -> (f64, 
     (e.fitness(), e.elapsed_steps(), qs[q::X_POSITION], all)
 }
 
-/// A trot from sinusoidal joint targets (1 Hz) held by a PD loop: diagonal legs (1, 3) and
-/// (2, 4) in antiphase, each hip sweeping the foot back while the ankle presses it down, then
-/// swinging forward with the foot lifted. The same controller on gymnasium's Ant-v5 (MuJoCo)
-/// walked 24.8, 24.3 and 10.3 m forward in 1000 steps on seeds 0-2 (returns 1465, 1454, 1177).
+/// The open-loop trot of [`dycot_envs::policies::ant_trot`].
 fn trot(t: u32, obs: &[f32]) -> [f32; 8] {
-    let phase = t as f32 * 0.05 * std::f32::consts::TAU;
-    // + hip rotation sweeps the foot back for legs 1, 2 and forward for 3, 4; + ankle rotation
-    // presses the foot down for legs 1, 4 and lifts it for 2, 3.
-    let back = [1.0, 1.0, -1.0, -1.0];
-    let down = [1.0, -1.0, -1.0, 1.0];
-    let offset = [0.0, std::f32::consts::PI, 0.0, std::f32::consts::PI];
-    let (kp, kd) = (0.5, 0.05);
     let mut torque = [0.0f32; 8];
-    for k in 0..4 {
-        let (s, c) = (phase + offset[k]).sin_cos();
-        let (hip_target, ankle_target) = (0.4 * back[k] * s, down[k] * (0.87 + 0.3 * c));
-        // Actuator order: hip4, ankle4, hip1, ankle1, hip2, ankle2, hip3, ankle3.
-        let slot = [2, 4, 6, 0][k];
-        torque[slot] = (kp * (hip_target - obs[5 + 2 * k]) - kd * obs[19 + 2 * k]).clamp(-1.0, 1.0);
-        torque[slot + 1] = (kp * (ankle_target - obs[6 + 2 * k]) - kd * obs[20 + 2 * k]).clamp(-1.0, 1.0);
-    }
+    dycot_envs::policies::ant_trot(t, obs, &mut torque);
     torque
 }
 

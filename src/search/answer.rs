@@ -36,9 +36,8 @@ pub(super) fn read_answer(
                 message: e.to_string(),
                 context: text.lines().take(6).collect::<Vec<_>>().join("\n"),
             })?;
-            let code = structured::assemble(&lines, plan.filter(|_| method == Method::Dycot), lang, env).map_err(|e| {
-                Failure { kind: FailureKind::Grammar, message: e.to_string(), context: String::new() }
-            })?;
+            let code = structured::assemble(&lines, plan.filter(|_| method == Method::Dycot), lang, env)
+                .map_err(|e| Failure { kind: FailureKind::Grammar, message: e.to_string(), context: String::new() })?;
             Ok((code, Some(lines)))
         }
         Mode::FreeForm => extract_code(text, lang).map(|c| (c, None)).ok_or_else(|| Failure {

@@ -701,7 +701,10 @@ mod tests {
         assert_eq!(parse_expr("t.next.cart_velocity()", d).unwrap(), "t.cart_velocity()");
         assert_eq!(parse_expr("t.action.index() * 0.5", d).unwrap(), "(t.action.index() as f32) * 0.5_f32");
         let as_ = |e: &str| parse_expr_in(e, d, Lang::AssemblyScript).unwrap();
-        assert_eq!(as_("-(t.obs.cart_position() * 2).powi(2)"), "-Mathf.pow((t.obs.cart_position() * <f32>2.0), <f32>2)");
+        assert_eq!(
+            as_("-(t.obs.cart_position() * 2).powi(2)"),
+            "-Mathf.pow((t.obs.cart_position() * <f32>2.0), <f32>2)"
+        );
         assert_eq!(as_("t.action.index() * 0.5"), "(<f32>t.action.index()) * <f32>0.5");
         assert_eq!(
             as_("t.pole_angle().abs().clamp(0.1, 0.2).max(1)"),

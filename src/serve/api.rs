@@ -191,7 +191,8 @@ async fn authenticate(State(app): State<Arc<App>>, mut req: Request, next: Next)
     let t = &app.tenants[index];
     if let Err(wait) = t.tenant.admit() {
         app.metrics.rejected("rate_limited");
-        let mut e = ApiError::quota(format!("over {} requests per second; retry later", t.tenant.quotas.requests_per_second));
+        let mut e =
+            ApiError::quota(format!("over {} requests per second; retry later", t.tenant.quotas.requests_per_second));
         e.retry_after = Some(wait.ceil().max(1.0) as u64);
         let mut r = e.into_response();
         r.extensions_mut().insert(TenantName(t.tenant.name.clone()));
@@ -231,7 +232,8 @@ async fn health() -> Json<Value> {
 }
 
 async fn metrics(State(app): State<Arc<App>>, headers: HeaderMap) -> ApiResult<Response> {
-    let token = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).and_then(|v| v.strip_prefix("Bearer "));
+    let token =
+        headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).and_then(|v| v.strip_prefix("Bearer "));
     let allowed = match (&app.metrics_digest, token) {
         (Some(d), Some(t)) => {
             let want: Option<[u8; 32]> = hex::decode(d).ok().and_then(|v| v.try_into().ok());
@@ -326,7 +328,11 @@ async fn create_reward(
         e.retry_after = Some(1);
         return Err(e);
     };
-    let _slot = app.compile_slots.acquire().await.map_err(|_| ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "busy", "shutting down"))?;
+    let _slot = app
+        .compile_slots
+        .acquire()
+        .await
+        .map_err(|_| ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "busy", "shutting down"))?;
     let worker = app.clone();
     let code = req.code.clone();
     let (report, module) = tokio::task::spawn_blocking(move || {
@@ -439,7 +445,8 @@ async fn delete_reward(
     ts.rewards.lock().unwrap_or_else(|e| e.into_inner()).remove(&id);
     ts.sessions.lock().unwrap_or_else(|e| e.into_inner()).drop_reward(&id);
     if let Some(dir) = &ts.dir {
-        dir.remove(&id).map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "io", format!("removing: {e}")))?;
+        dir.remove(&id)
+            .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "io", format!("removing: {e}")))?;
     }
     Ok(StatusCode::NO_CONTENT)
 }
@@ -510,7 +517,9 @@ fn binary_batch(r: &Reward, body: &[u8]) -> ApiResult<TransitionBatch> {
         }
         let env_index = record[0];
         if env_index < 0.0 || env_index.fract() != 0.0 || env_index > MAX_ENV_INDEX as f32 {
-            return Err(ApiError::bad(format!("transition {i}: env_index {env_index} is not an integer 0..={MAX_ENV_INDEX}")));
+            return Err(ApiError::bad(format!(
+                "transition {i}: env_index {env_index} is not an integer 0..={MAX_ENV_INDEX}"
+            )));
         }
         if let Some(f) = record[1..4].iter().position(|x| *x != 0.0 && *x != 1.0) {
             let name = ["episode_start", "terminated", "truncated"][f];
@@ -705,7 +714,12 @@ async fn get_job(
     Extension(Who(t)): Extension<Who>,
     Path(job): Path<String>,
 ) -> ApiResult<Json<Value>> {
-    let j = app.tenants[t].jobs.lock().unwrap_or_else(|e| e.into_inner()).get(&job).ok_or_else(|| ApiError::not_found("job"))?;
+    let j = app.tenants[t]
+        .jobs
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .get(&job)
+        .ok_or_else(|| ApiError::not_found("job"))?;
     Ok(Json(serde_json::to_value(j.view()).expect("views serialise")))
 }
 
@@ -714,7 +728,12 @@ async fn cancel_job(
     Extension(Who(t)): Extension<Who>,
     Path(job): Path<String>,
 ) -> ApiResult<StatusCode> {
-    let j = app.tenants[t].jobs.lock().unwrap_or_else(|e| e.into_inner()).get(&job).ok_or_else(|| ApiError::not_found("job"))?;
+    let j = app.tenants[t]
+        .jobs
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .get(&job)
+        .ok_or_else(|| ApiError::not_found("job"))?;
     j.cancel();
     Ok(StatusCode::NO_CONTENT)
 }

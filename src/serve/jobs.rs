@@ -125,8 +125,12 @@ impl TenantJobs {
     }
 
     fn forget_old(&mut self, keep: usize) {
-        let done: Vec<String> =
-            self.jobs.iter().filter(|(id, j)| !j.view().state.active() && !self.finished_order.contains(id)).map(|(id, _)| id.clone()).collect();
+        let done: Vec<String> = self
+            .jobs
+            .iter()
+            .filter(|(id, j)| !j.view().state.active() && !self.finished_order.contains(id))
+            .map(|(id, _)| id.clone())
+            .collect();
         self.finished_order.extend(done);
         while self.finished_order.len() > keep {
             if let Some(id) = self.finished_order.pop_front() {

@@ -29,7 +29,6 @@ use serde::{Deserialize, Serialize};
 
 use tenants::{Quotas, Tenant, Tenants};
 
-
 /// Server settings (`--config serve.toml`); command-line flags override them.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -198,7 +197,11 @@ pub fn build(opts: &ServeOptions) -> Result<(Arc<App>, Option<String>)> {
     let mut sandboxes: HashMap<(u64, usize), Sandbox> = HashMap::new();
     for t in directory.into_inner() {
         let q = &t.quotas;
-        let limits = Limits { fuel_per_transition: Some(q.fuel_per_transition), memory_bytes: q.memory_bytes, ..Limits::default() };
+        let limits = Limits {
+            fuel_per_transition: Some(q.fuel_per_transition),
+            memory_bytes: q.memory_bytes,
+            ..Limits::default()
+        };
         let sandbox = match sandboxes.get(&(q.fuel_per_transition, q.memory_bytes)) {
             Some(s) => s.clone(),
             None => {

@@ -205,10 +205,10 @@ impl Tenants {
             if !ok_name {
                 return Err(format!("tenant name {:?}: 1 to 64 of [A-Za-z0-9-_.]", t.name));
             }
-            let digest: [u8; 32] = hex::decode(t.token_sha256.trim())
-                .ok()
-                .and_then(|d| d.try_into().ok())
-                .ok_or_else(|| format!("tenant `{}`: token_sha256 must be 64 hex digits (dycot serve hash-token)", t.name))?;
+            let digest: [u8; 32] =
+                hex::decode(t.token_sha256.trim()).ok().and_then(|d| d.try_into().ok()).ok_or_else(|| {
+                    format!("tenant `{}`: token_sha256 must be 64 hex digits (dycot serve hash-token)", t.name)
+                })?;
             t.quotas.validate(&t.name)?;
             if out.iter().any(|o| o.name == t.name) {
                 return Err(format!("tenant `{}` appears twice", t.name));

@@ -58,7 +58,9 @@ impl<'de> Visitor<'de> for RequestSeed<'_> {
                 "session" if session.is_none() => session = Some(map.next_value::<String>()?),
                 "transitions" | "session" => return Err(de::Error::custom(format!("duplicate field `{key}`"))),
                 other => {
-                    return Err(de::Error::custom(format!("unknown field `{other}`, expected `transitions` or `session`")))
+                    return Err(de::Error::custom(format!(
+                        "unknown field `{other}`, expected `transitions` or `session`"
+                    )))
                 }
             }
         }
@@ -153,7 +155,12 @@ impl<'de> Visitor<'de> for OneSeed<'_> {
                 0 => map.next_value_seed(Floats { i, name: "obs", want: d.obs_dim(), out: &mut s.obs })?,
                 1 => map.next_value_seed(Floats { i, name: "action", want: d.action_dim(), out: &mut s.action })?,
                 2 => map.next_value_seed(Floats { i, name: "next_obs", want: d.obs_dim(), out: &mut s.next_obs })?,
-                3 => map.next_value_seed(Floats { i, name: "quantities", want: d.quantity_dim(), out: &mut s.quantities })?,
+                3 => map.next_value_seed(Floats {
+                    i,
+                    name: "quantities",
+                    want: d.quantity_dim(),
+                    out: &mut s.quantities,
+                })?,
                 4 => flags.terminated = map.next_value()?,
                 5 => flags.truncated = map.next_value()?,
                 6 => flags.episode_start = map.next_value()?,

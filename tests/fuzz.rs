@@ -1,0 +1,245 @@
+//! `dycot fuzz`: planted bugs of each kind are found within the default budget with a
+//! replayable shrunk input, sound rewards give no findings, a fixed seed gives the same run,
+//! and the CLI saves and replays findings.
+
+mod common;
+
+use std::time::Duration;
+
+use dycot::fuzz::{self, Budget, FindingKind, Guidance, Input, Options, Report};
+use dycot_engine::{CompiledReward, Compiler, Lang, Limits, Sandbox, Snippet};
+use dycot_envs::EnvDescriptor;
+
+fn env(id: &str) -> &'static EnvDescriptor {
+    dycot_envs::descriptor(id).unwrap()
+}
+
+fn compile(code: &str, lang: Lang, d: &EnvDescriptor) -> CompiledReward {
+    let s = Snippet { lang, source: code.into() };
+    Compiler::default().compile(&s, d).unwrap_or_else(|e| panic!("{e}"))
+}
+
+fn run(code: &str, env_id: &str, opts: Options) -> (Report, CompiledReward) {
+    let d = env(env_id);
+    let c = compile(code, Lang::Rust, d);
+    let sandbox = Sandbox::new(Limits::default()).unwrap();
+    (fuzz::fuzz(&sandbox, &c, d, &opts).unwrap(), c)
+}
+
+/// The default budget, stopping at the first finding.
+fn until_found() -> Options {
+    Options { stop_on_finding: true, ..Options::default() }
+}
+
+/// Rare interior state: a narrow band of cart velocity, then of pole angle.
+const MAGIC: &str = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {
+    c.add(\"alive\", 1.0);
+    let v = t.cart_velocity();
+    if v > 1.2345 && v < 1.2346 {
+        let a = t.pole_angle();
+        if a > -0.0101 && a < -0.01 {
+            panic!(\"planted\");
+        }
+    }
+    1.0
+}
+";
+
+const NAN_WHEN_FALLING: &str = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {
+    if t.pole_angular_velocity() < -2.75 && t.terminated() {
+        return (t.pole_angle() - 1.0).sqrt();
+    }
+    1.0
+}
+";
+
+/// A State bug that needs a long episode: only a balancing policy gets there.
+const LATE_STATE: &str = "#[derive(Default)]
+struct State {
+    steps: u32,
+}
+
+fn compute_reward(t: &Transition, state: &mut State, c: &mut Components) -> f32 {
+    state.steps += 1;
+    c.add(\"alive\", 1.0);
+    if state.steps > 300 {
+        panic!(\"late in the episode\");
+    }
+    1.0
+}
+";
+
+/// Pays only for the episode ending by the task's rule: falling is what it teaches.
+const TERMINATION_PAYING: &str = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {
+    if t.terminated() {
+        c.add(\"ending\", 10.0);
+    }
+    c.get(\"ending\")
+}
+";
+
+fn replays(c: &CompiledReward, d: &'static EnvDescriptor, input: &Input) -> bool {
+    let sandbox = Sandbox::new(Limits::default()).unwrap();
+    let m = sandbox.load(c, d).unwrap();
+    fuzz::replay(&m, d, input).unwrap().is_some()
+}
+
+#[test]
+fn planted_traps_and_invalid_outputs_are_found_shrunk_and_replay() {
+    let d = env("cartpole");
+    for (code, kind, class) in
+        [(MAGIC, FindingKind::Trap, "panic"), (NAN_WHEN_FALLING, FindingKind::InvalidOutput, "nan")]
+    {
+        let (report, c) = run(code, "cartpole", until_found());
+        let f = report.findings.iter().find(|f| f.kind == kind).unwrap_or_else(|| panic!("{code}: {report:#?}"));
+        assert_eq!(f.class, class, "{f:?}");
+        assert!(f.shrunk && f.after_seconds < 10.0, "{f:?}");
+        let input = f.input.as_ref().unwrap();
+        assert!(replays(&c, d, input), "{code}: the shrunk input reproduces");
+        let Input::One(t) = input else { panic!("a single transition: {input:?}") };
+        // Shrunk: only what the bug needs stays non-zero.
+        let nonzero = t.obs.iter().chain(&t.next_obs).chain(&t.quantities).filter(|v| **v != 0.0).count();
+        assert!(nonzero <= 3, "{t:?}");
+        if kind == FindingKind::Trap {
+            assert!(f.line.is_some(), "the trap names its snippet line: {f:?}");
+            assert!((1.2345..1.2346).contains(&t.next_obs[1]) && (-0.0101..-0.01).contains(&t.next_obs[2]), "{t:?}");
+        }
+    }
+}
+
+#[test]
+fn a_state_bug_late_in_long_episodes_is_found_with_the_shortest_prefix() {
+    let d = env("cartpole");
+    let (report, c) = run(LATE_STATE, "cartpole", until_found());
+    let f = report.findings.iter().find(|f| f.kind == FindingKind::Trap).unwrap_or_else(|| panic!("{report:#?}"));
+    let input = f.input.as_ref().unwrap();
+    let Input::Episode(ts) = input else { panic!("an episode prefix: {input:?}") };
+    assert_eq!(ts.len(), 301, "the 301st transition of an episode fails, and no shorter prefix does");
+    assert!(replays(&c, d, input));
+    assert!(!replays(&c, d, &Input::Episode(ts[1..].to_vec())), "one shorter does not reproduce");
+}
+
+#[test]
+fn a_termination_paying_reward_is_reward_hacking_against_the_controller() {
+    let (report, _) =
+        run(TERMINATION_PAYING, "cartpole", Options { budget: Budget::Executions(10_000), ..Options::default() });
+    let f =
+        report.findings.iter().find(|f| f.kind == FindingKind::RewardHacking).unwrap_or_else(|| panic!("{report:#?}"));
+    assert_eq!(f.class, "degenerate_play");
+    assert!(report.reference.contains("cartpole balance controller"), "{}", report.reference);
+    assert!(f.detail.contains("constant action") && f.detail.contains("Scripted policy"), "{}", f.detail);
+}
+
+#[test]
+fn sound_rewards_give_no_findings() {
+    let root = env!("CARGO_MANIFEST_DIR");
+    let cases = [
+        ("cartpole", "examples/rewards/cartpole_upright.rs", Lang::Rust),
+        ("cartpole", "examples/rewards/cartpole_upright.ts", Lang::AssemblyScript),
+        ("spacemining", "examples/rewards/spacemining_miner.rs", Lang::Rust),
+    ];
+    for (env_id, file, lang) in cases {
+        if lang == Lang::AssemblyScript && dycot_engine::toolchain::asc().is_err() && std::env::var_os("CI").is_none() {
+            continue;
+        }
+        let d = env(env_id);
+        let code = std::fs::read_to_string(format!("{root}/{file}")).unwrap();
+        let c = compile(&code, lang, d);
+        let sandbox = Sandbox::new(Limits::default()).unwrap();
+        let opts = Options { budget: Budget::Time(Duration::from_secs(3)), ..Options::default() };
+        let report = fuzz::fuzz(&sandbox, &c, d, &opts).unwrap();
+        assert!(report.ok && report.findings.is_empty(), "{file}: {:#?}", report.findings);
+        assert!(
+            report.coverage.edges_hit > 0 && report.coverage.edges_hit <= report.coverage.edges_total,
+            "{report:?}"
+        );
+    }
+}
+
+#[test]
+fn a_fixed_seed_gives_the_same_run() {
+    let opts = Options { budget: Budget::Executions(60_000), seed: 11, ..Options::default() };
+    let (a, _) = run(MAGIC, "cartpole", opts.clone());
+    let (b, _) = run(MAGIC, "cartpole", opts);
+    assert_eq!(a.executions, b.executions);
+    assert_eq!((a.coverage.edges_hit, a.corpus), (b.coverage.edges_hit, b.corpus));
+    let show = |r: &Report| {
+        r.findings
+            .iter()
+            .map(|f| (f.kind, f.class.clone(), serde_json::to_string(&f.input).unwrap()))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(show(&a), show(&b));
+}
+
+#[test]
+fn random_sampling_is_the_baseline_without_coverage() {
+    let opts = Options { budget: Budget::Executions(20_000), guidance: Guidance::Random, ..Options::default() };
+    let (r, _) = run(MAGIC, "cartpole", opts);
+    assert_eq!(r.coverage.edges_total, 0);
+    assert_eq!(r.corpus, 0);
+}
+
+#[test]
+fn the_cli_saves_findings_and_replays_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let snippet = dir.path().join("magic.rs");
+    std::fs::write(&snippet, MAGIC).unwrap();
+    let corpus = dir.path().join("found");
+    let (code, out, err) = common::dycot(&[
+        "fuzz",
+        snippet.to_str().unwrap(),
+        "--env",
+        "cartpole",
+        "--time",
+        "10",
+        "--corpus",
+        corpus.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(code, 1, "{out}{err}");
+    let report: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(report["ok"], false);
+    assert!(report["coverage"]["edges_total"].as_u64().unwrap() > 0, "{report}");
+    let saved = corpus.join("trap-panic.json");
+    assert!(saved.exists(), "{report}");
+    let (code, out, err) = common::dycot(&[
+        "fuzz",
+        snippet.to_str().unwrap(),
+        "--env",
+        "cartpole",
+        "--replay",
+        saved.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(code, 1, "{out}{err}");
+    assert!(out.contains("\"reproduced\":true"), "{out}");
+
+    // A fixed reward no longer reproduces it; a sound reward exits 0.
+    std::fs::write(
+        &snippet,
+        "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    1.0 - t.pole_angle().abs()\n}\n",
+    )
+    .unwrap();
+    let (code, out, _) =
+        common::dycot(&["fuzz", snippet.to_str().unwrap(), "--env", "cartpole", "--replay", saved.to_str().unwrap()]);
+    assert_eq!(code, 0, "{out}");
+    assert!(out.contains("does not reproduce"), "{out}");
+    let (code, out, err) = common::dycot(&["fuzz", snippet.to_str().unwrap(), "--env", "cartpole", "--execs", "20000"]);
+    assert_eq!(code, 0, "{out}{err}");
+
+    // Usage and compile errors exit 2 with the error object.
+    std::fs::write(&snippet, "fn compute_reward(t: &Transition, c: &mut Components) -> f32 { nope }\n").unwrap();
+    let (code, out, _) = common::dycot(&["fuzz", snippet.to_str().unwrap(), "--env", "cartpole", "--json"]);
+    assert_eq!(code, 2, "{out}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(v["error"]["kind"], "compile", "{v}");
+    let (code, _, err) = common::dycot(&["fuzz", snippet.to_str().unwrap(), "--env", "nope"]);
+    assert_eq!(code, 2, "{err}");
+    let bad = dir.path().join("bad.json");
+    std::fs::write(&bad, "{\"obs\": [1, 2]}").unwrap();
+    std::fs::write(&snippet, MAGIC).unwrap();
+    let (code, _, err) =
+        common::dycot(&["fuzz", snippet.to_str().unwrap(), "--env", "cartpole", "--replay", bad.to_str().unwrap()]);
+    assert_eq!(code, 2, "{err}");
+}
