@@ -174,6 +174,12 @@ enum Command {
         /// The language rewards are written in (default rust).
         #[arg(long, value_parser = ["rust", "as"])]
         lang: Option<String>,
+        /// Seconds the fuzzer spends on each candidate that passed the smoke check (default 1).
+        #[arg(long, conflicts_with = "no_fuzz")]
+        fuzz_seconds: Option<f64>,
+        /// No fuzzing of candidates before training.
+        #[arg(long)]
+        no_fuzz: bool,
         /// Ablation: no temperature controller, this temperature throughout.
         #[arg(long)]
         fixed_temperature: Option<f64>,
@@ -191,7 +197,7 @@ enum Command {
         force: bool,
         /// Continue the run in this directory where it stopped, with its own config.toml; only
         /// --iterations (to continue a finished run further) and --quiet may go with it.
-        #[arg(long, conflicts_with_all = ["env", "config", "out", "method", "llm", "url", "replay", "candidates", "train_steps", "seed", "mode", "lang", "fixed_temperature", "fixed_model", "force"])]
+        #[arg(long, conflicts_with_all = ["env", "config", "out", "method", "llm", "url", "replay", "candidates", "train_steps", "seed", "mode", "lang", "fuzz_seconds", "no_fuzz", "fixed_temperature", "fixed_model", "force"])]
         resume: Option<PathBuf>,
         /// Print only the final summary.
         #[arg(long)]
@@ -474,6 +480,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
             seed,
             mode,
             lang,
+            fuzz_seconds,
+            no_fuzz,
             fixed_temperature,
             fixed_model,
             config,
@@ -502,6 +510,12 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     }
                     if let Some(l) = &lang {
                         cfg.search.lang = Lang::parse(l).expect("clap validated");
+                    }
+                    if let Some(s) = fuzz_seconds {
+                        cfg.search.fuzz_seconds = s;
+                    }
+                    if no_fuzz {
+                        cfg.search.fuzz_seconds = 0.0;
                     }
                     if let Some(b) = llm {
                         cfg.llm.backend = b;

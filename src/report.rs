@@ -314,14 +314,27 @@ pub fn html(state: &State, cfg: &RunConfig, episode_gif: Option<&[u8]>) -> Strin
         );
     }
     s.push_str("</table>");
-    s.push_str("<h2>Candidates</h2><table><tr><th>k</th><th>#</th><th>origin</th><th>mode</th><th>model</th><th>attempts</th><th>repaired</th><th>status</th><th>fitness</th><th>success</th><th>last error</th></tr>");
+    s.push_str("<h2>Candidates</h2><table><tr><th>k</th><th>#</th><th>origin</th><th>mode</th><th>model</th><th>attempts</th><th>repaired</th><th>status</th><th>fitness</th><th>success</th><th>fuzz findings</th><th>last error</th></tr>");
     for c in its.iter().flat_map(|it| it.candidates.iter()) {
         let status = c.status();
         let class = if status == crate::run::Status::Trained { "ok" } else { "bad" };
         let err = c.attempts.iter().rev().find_map(|a| a.error.clone()).unwrap_or_default();
+        let fuzz: Vec<String> = c
+            .fuzz
+            .iter()
+            .map(|f| {
+                format!(
+                    "attempt {}: {} [{}]{}",
+                    f.attempt + 1,
+                    f.kind,
+                    f.class,
+                    if f.blocked { " → repair" } else { "" }
+                )
+            })
+            .collect();
         let _ = write!(
             s,
-            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{:?}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"{class}\">{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{:?}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"{class}\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
             c.iteration,
             c.index,
             c.origin.as_str(),
@@ -332,6 +345,7 @@ pub fn html(state: &State, cfg: &RunConfig, episode_gif: Option<&[u8]>) -> Strin
             esc(&status.to_string()),
             opt(c.fitness()),
             opt(c.train.as_ref().map(|t| t.success_rate)),
+            esc(&fuzz.join("; ")),
             esc(&err.chars().take(140).collect::<String>())
         );
     }
@@ -342,8 +356,15 @@ pub fn html(state: &State, cfg: &RunConfig, episode_gif: Option<&[u8]>) -> Strin
     let outcomes = Outcomes::of(state);
     let _ = write!(
         s,
-        "<p>{} candidates: {} usable ({} of them after repair), {} trained without error, {} failed the checks.</p>",
-        outcomes.generated, outcomes.usable, outcomes.repaired, outcomes.trained, outcomes.failed
+        "<p>{} candidates: {} usable ({} of them after repair), {} trained without error, {} failed the checks; the fuzzer found {} faults and sent {} attempts to Repair instead of training ({} training steps saved).</p>",
+        outcomes.generated,
+        outcomes.usable,
+        outcomes.repaired,
+        outcomes.trained,
+        outcomes.failed,
+        outcomes.fuzz_findings,
+        outcomes.fuzz_blocked,
+        outcomes.fuzz_blocked as u64 * cfg.search.train_steps
     );
     if let Some(b) = state.best() {
         let plan = its.get(b.iteration as usize).and_then(|it| it.plan.as_ref());
@@ -386,6 +407,10 @@ pub struct Outcomes {
     pub trained: usize,
     /// Never usable.
     pub failed: usize,
+    /// Fuzzer findings on attempts that passed the smoke check.
+    pub fuzz_findings: usize,
+    /// Attempts the fuzzer sent to Repair instead of training.
+    pub fuzz_blocked: usize,
 }
 
 impl Outcomes {
@@ -403,6 +428,8 @@ impl Outcomes {
             o.repaired += usize::from(c.usable() && c.repaired());
             o.failed += usize::from(!c.usable());
             o.trained += usize::from(c.status() == crate::run::Status::Trained);
+            o.fuzz_findings += c.fuzz.len();
+            o.fuzz_blocked += c.fuzz.iter().filter(|f| f.blocked).count();
         }
         o
     }
@@ -453,6 +480,9 @@ pub struct CompareRow {
     pub random_fitness: f64,
     /// Candidate outcomes.
     pub outcomes: Outcomes,
+    /// Training steps not spent on rewards the fuzzer sent to Repair: the blocked attempts
+    /// times the steps per candidate (for a trap, what its training could have run before it).
+    pub fuzz_steps_saved: u64,
 }
 
 /// The smallest spread the efficiency ratio divides by: candidates agreeing closer than 1% of
@@ -496,6 +526,7 @@ pub fn compare_row(dir: &Path) -> Result<CompareRow> {
         efficiency_ratio: dycot_envs::descriptor(&state.env).and_then(|d| efficiency(d, state.random_fitness, &fits)),
         n,
         random_fitness: state.random_fitness,
+        fuzz_steps_saved: Outcomes::of(&state).fuzz_blocked as u64 * cfg.search.train_steps,
         outcomes: Outcomes::of(&state),
     })
 }
@@ -527,13 +558,15 @@ fn efficiency(d: &dycot_envs::EnvDescriptor, random_fitness: f64, fits: &[f64]) 
 /// The rows as a text table.
 pub fn compare_table(rows: &[CompareRow]) -> String {
     let mut s = format!(
-        "{:<28} {:<14} {:<9} {:<10} {:>7} {:>7} {:>9} {:>9} {:>9} {:>8} {:>8} {:>9} | {:>9} {:>9} {:>9} {:>8} {:>7} {:>4}\n",
+        "{:<28} {:<14} {:<9} {:<10} {:>7} {:>7} {:>7} {:>9} {:>9} {:>9} {:>9} {:>8} {:>8} {:>9} | {:>9} {:>9} {:>9} {:>8} {:>7} {:>4}\n",
         "run",
         "env",
         "method",
         "mode",
         "usable",
         "trained",
+        "fuzz",
+        "saved",
         "random",
         "final",
         "steps>=th",
@@ -552,13 +585,15 @@ pub fn compare_table(rows: &[CompareRow]) -> String {
         let name: String = r.run.chars().rev().take(28).collect::<Vec<_>>().into_iter().rev().collect();
         let _ = writeln!(
             s,
-            "{:<28} {:<14} {:<9} {:<10} {:>7} {:>7} {:>9} {:>9} {:>9} {:>8} {:>8} {:>9} | {:>9} {:>9} {:>9} {:>8} {:>7} {:>4}",
+            "{:<28} {:<14} {:<9} {:<10} {:>7} {:>7} {:>7} {:>9} {:>9} {:>9} {:>9} {:>8} {:>8} {:>9} | {:>9} {:>9} {:>9} {:>8} {:>7} {:>4}",
             name,
             r.env,
             if r.lang == "rust" { r.method.clone() } else { format!("{}/{}", r.method, r.lang.get(..2).unwrap_or("")) },
             r.mode,
             format!("{}/{}", r.outcomes.usable, r.outcomes.generated),
             format!("{}/{}", r.outcomes.trained, r.outcomes.generated),
+            format!("{}/{}", r.outcomes.fuzz_blocked, r.outcomes.fuzz_findings),
+            r.fuzz_steps_saved,
             o(Some(r.random_fitness)),
             o(r.final_fitness),
             r.steps_to_threshold.map_or("–".into(), |v| v.to_string()),
@@ -574,7 +609,7 @@ pub fn compare_table(rows: &[CompareRow]) -> String {
         );
     }
     s.push_str(
-        "eff = mean / std of the trained candidates' fitness normalised per env (0 = random play, 1 = success threshold; std at least 0.01); – when no better than random play\n",
+        "fuzz = attempts the fuzzer sent to Repair / its findings; saved = training steps not spent on them\neff = mean / std of the trained candidates' fitness normalised per env (0 = random play, 1 = success threshold; std at least 0.01); – when no better than random play\n",
     );
     s
 }

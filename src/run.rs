@@ -215,6 +215,13 @@ pub enum FailureKind {
     Check,
     /// Training could not run (a PPO setting, a module that cannot be instantiated).
     Training,
+    /// The fuzzer found the same input giving different outputs.
+    Nondeterminism,
+    /// The fuzzer found one env slot's history changing another's outputs.
+    StateLeak,
+    /// The fuzzer found degenerate play (failing, ending early, idling) paid at least as much
+    /// as succeeding.
+    RewardHacking,
     /// A class this version does not know.
     #[serde(untagged)]
     Other(String),
@@ -249,6 +256,9 @@ impl FailureKind {
             FailureKind::Host => "host",
             FailureKind::Check => "check",
             FailureKind::Training => "training",
+            FailureKind::Nondeterminism => "nondeterminism",
+            FailureKind::StateLeak => "state_leak",
+            FailureKind::RewardHacking => "reward_hacking",
             FailureKind::Other(s) => s,
         }
     }
@@ -408,6 +418,25 @@ pub struct Candidate {
     pub components: Vec<String>,
     /// Training results, when it was trained.
     pub train: Option<TrainOutcome>,
+    /// What the fuzzer found in its attempts, in order.
+    #[serde(default)]
+    pub fuzz: Vec<FuzzNote>,
+}
+
+/// One fuzzer finding on a candidate's attempt that passed the smoke check.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FuzzNote {
+    /// Index of the attempt in [`Candidate::attempts`].
+    pub attempt: usize,
+    /// The finding's kind (`trap`, `invalid_output`, `nondeterminism`, `state_leak`,
+    /// `reward_hacking`).
+    pub kind: String,
+    /// Its class (`panic`, `nan`, `degenerate_play`, ...).
+    pub class: String,
+    /// What the Repair or Analysis stage was told.
+    pub detail: String,
+    /// Whether it kept the attempt from training (it went to Repair instead).
+    pub blocked: bool,
 }
 
 impl Candidate {
@@ -427,6 +456,7 @@ impl Candidate {
             wasm_hash: None,
             components: Vec::new(),
             train: None,
+            fuzz: Vec::new(),
         }
     }
 

@@ -31,52 +31,10 @@ fn until_found() -> Options {
     Options { stop_on_finding: true, ..Options::default() }
 }
 
-/// Rare interior state: a narrow band of cart velocity, then of pole angle.
-const MAGIC: &str = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {
-    c.add(\"alive\", 1.0);
-    let v = t.cart_velocity();
-    if v > 1.2345 && v < 1.2346 {
-        let a = t.pole_angle();
-        if a > -0.0101 && a < -0.01 {
-            panic!(\"planted\");
-        }
-    }
-    1.0
+/// A planted-bug reward from `examples/rewards/planted/` (shared with `bench_fuzz`).
+fn planted(name: &str) -> String {
+    std::fs::read_to_string(format!("{}/examples/rewards/planted/{name}.rs", env!("CARGO_MANIFEST_DIR"))).unwrap()
 }
-";
-
-const NAN_WHEN_FALLING: &str = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {
-    if t.pole_angular_velocity() < -2.75 && t.terminated() {
-        return (t.pole_angle() - 1.0).sqrt();
-    }
-    1.0
-}
-";
-
-/// A State bug that needs a long episode: only a balancing policy gets there.
-const LATE_STATE: &str = "#[derive(Default)]
-struct State {
-    steps: u32,
-}
-
-fn compute_reward(t: &Transition, state: &mut State, c: &mut Components) -> f32 {
-    state.steps += 1;
-    c.add(\"alive\", 1.0);
-    if state.steps > 300 {
-        panic!(\"late in the episode\");
-    }
-    1.0
-}
-";
-
-/// Pays only for the episode ending by the task's rule: falling is what it teaches.
-const TERMINATION_PAYING: &str = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {
-    if t.terminated() {
-        c.add(\"ending\", 10.0);
-    }
-    c.get(\"ending\")
-}
-";
 
 fn replays(c: &CompiledReward, d: &'static EnvDescriptor, input: &Input) -> bool {
     let sandbox = Sandbox::new(Limits::default()).unwrap();
@@ -87,9 +45,10 @@ fn replays(c: &CompiledReward, d: &'static EnvDescriptor, input: &Input) -> bool
 #[test]
 fn planted_traps_and_invalid_outputs_are_found_shrunk_and_replay() {
     let d = env("cartpole");
-    for (code, kind, class) in
-        [(MAGIC, FindingKind::Trap, "panic"), (NAN_WHEN_FALLING, FindingKind::InvalidOutput, "nan")]
+    for (name, kind, class) in
+        [("magic_nested", FindingKind::Trap, "panic"), ("nan_when_falling", FindingKind::InvalidOutput, "nan")]
     {
+        let code = &planted(name);
         let (report, c) = run(code, "cartpole", until_found());
         let f = report.findings.iter().find(|f| f.kind == kind).unwrap_or_else(|| panic!("{code}: {report:#?}"));
         assert_eq!(f.class, class, "{f:?}");
@@ -110,7 +69,7 @@ fn planted_traps_and_invalid_outputs_are_found_shrunk_and_replay() {
 #[test]
 fn a_state_bug_late_in_long_episodes_is_found_with_the_shortest_prefix() {
     let d = env("cartpole");
-    let (report, c) = run(LATE_STATE, "cartpole", until_found());
+    let (report, c) = run(&planted("late_state"), "cartpole", until_found());
     let f = report.findings.iter().find(|f| f.kind == FindingKind::Trap).unwrap_or_else(|| panic!("{report:#?}"));
     let input = f.input.as_ref().unwrap();
     let Input::Episode(ts) = input else { panic!("an episode prefix: {input:?}") };
@@ -121,8 +80,11 @@ fn a_state_bug_late_in_long_episodes_is_found_with_the_shortest_prefix() {
 
 #[test]
 fn a_termination_paying_reward_is_reward_hacking_against_the_controller() {
-    let (report, _) =
-        run(TERMINATION_PAYING, "cartpole", Options { budget: Budget::Executions(10_000), ..Options::default() });
+    let (report, _) = run(
+        &planted("termination_paying"),
+        "cartpole",
+        Options { budget: Budget::Executions(10_000), ..Options::default() },
+    );
     let f =
         report.findings.iter().find(|f| f.kind == FindingKind::RewardHacking).unwrap_or_else(|| panic!("{report:#?}"));
     assert_eq!(f.class, "degenerate_play");
@@ -159,8 +121,8 @@ fn sound_rewards_give_no_findings() {
 #[test]
 fn a_fixed_seed_gives_the_same_run() {
     let opts = Options { budget: Budget::Executions(60_000), seed: 11, ..Options::default() };
-    let (a, _) = run(MAGIC, "cartpole", opts.clone());
-    let (b, _) = run(MAGIC, "cartpole", opts);
+    let (a, _) = run(&planted("magic_nested"), "cartpole", opts.clone());
+    let (b, _) = run(&planted("magic_nested"), "cartpole", opts);
     assert_eq!(a.executions, b.executions);
     assert_eq!((a.coverage.edges_hit, a.corpus), (b.coverage.edges_hit, b.corpus));
     let show = |r: &Report| {
@@ -175,7 +137,7 @@ fn a_fixed_seed_gives_the_same_run() {
 #[test]
 fn random_sampling_is_the_baseline_without_coverage() {
     let opts = Options { budget: Budget::Executions(20_000), guidance: Guidance::Random, ..Options::default() };
-    let (r, _) = run(MAGIC, "cartpole", opts);
+    let (r, _) = run(&planted("magic_nested"), "cartpole", opts);
     assert_eq!(r.coverage.edges_total, 0);
     assert_eq!(r.corpus, 0);
 }
@@ -184,7 +146,7 @@ fn random_sampling_is_the_baseline_without_coverage() {
 fn the_cli_saves_findings_and_replays_them() {
     let dir = tempfile::tempdir().unwrap();
     let snippet = dir.path().join("magic.rs");
-    std::fs::write(&snippet, MAGIC).unwrap();
+    std::fs::write(&snippet, planted("magic_nested")).unwrap();
     let corpus = dir.path().join("found");
     let (code, out, err) = common::dycot(&[
         "fuzz",
@@ -238,7 +200,7 @@ fn the_cli_saves_findings_and_replays_them() {
     assert_eq!(code, 2, "{err}");
     let bad = dir.path().join("bad.json");
     std::fs::write(&bad, "{\"obs\": [1, 2]}").unwrap();
-    std::fs::write(&snippet, MAGIC).unwrap();
+    std::fs::write(&snippet, planted("magic_nested")).unwrap();
     let (code, _, err) =
         common::dycot(&["fuzz", snippet.to_str().unwrap(), "--env", "cartpole", "--replay", bad.to_str().unwrap()]);
     assert_eq!(code, 2, "{err}");

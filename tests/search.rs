@@ -26,6 +26,9 @@ fn small(iterations: u32, candidates: u32) -> RunConfig {
     c.search.candidates = candidates;
     c.search.train_steps = 10_240;
     c.search.smoke_transitions = 256;
+    // These tests script rewards that trap late in training on purpose; the fuzzer would send
+    // them to Repair first (that path has its own test, with fuzzing on).
+    c.search.fuzz_seconds = 0.0;
     c.search.train_threads = Some(2);
     c.ppo.n_steps = 512;
     c.ppo.eval_freq = 5_120;
@@ -785,4 +788,84 @@ fn a_run_killed_after_any_llm_call_resumes_without_asking_again_and_ends_the_sam
             assert_eq!(outcome(&resumed), outcome(&straight), "kept {kept} (cut {cut})");
         }
     }
+}
+
+const RUST_TERMINATION_PAYING: &str = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    if t.terminated() {\n        c.add(\"ending\", 10.0);\n    }\n    c.get(\"ending\")\n}\n";
+const RUST_MAGIC_TRAP: &str = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    let v = t.cart_velocity();\n    if v > 1.2345 && v < 1.2346 {\n        panic!(\"planted\");\n    }\n    c.add(\"upright\", 1.0 - t.pole_angle().abs());\n    c.get(\"upright\")\n}\n";
+
+/// The fake model of the fuzzing test: candidate 0 pays for falling, candidate 1 traps in a
+/// rare state the smoke check does not reach; Repair answers a sound reward only when its
+/// prompt carries the fuzzer's finding.
+fn scripted_fuzz(prompt: &str, seed: u64) -> String {
+    if prompt.contains("DO NOT WRITE ANY CODE") {
+        return "1. Keep the pole upright.\n2. Primary: pole angle near zero.".into();
+    }
+    if prompt.contains("code debugging specialist") {
+        let found = (prompt.contains("reward_hacking") && prompt.contains("degenerate play"))
+            || (prompt.contains("dycot fuzz") && prompt.contains("next_obs.cart_velocity = 1.2345"));
+        return if found { block(RUST_GOOD) } else { block(RUST_NEVER) };
+    }
+    if prompt.contains("performance analysis specialist") {
+        return format!("Part 1: upright works.\nPart 2:\n{}", block(RUST_GOOD));
+    }
+    match seed_slot(seed) {
+        Some((SeedStream::Code, 0, 0, _)) => block(RUST_TERMINATION_PAYING),
+        Some((SeedStream::Code, 0, 1, _)) => block(RUST_MAGIC_TRAP),
+        _ => block(RUST_GOOD),
+    }
+}
+
+#[test]
+fn fuzzer_findings_reach_repair_before_training_and_are_counted() {
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let (url, _) = fake_ollama_answering(&rt, scripted_fuzz);
+    let dir = tmp("fuzz-search");
+    let mut cfg = small(1, 2);
+    cfg.llm.backend = BackendKind::Ollama;
+    cfg.llm.url = Some(url);
+    cfg.search.fuzz_seconds = 10.0;
+    let out = dir.join("run");
+    let s = rt
+        .block_on(search::run(
+            cfg.clone(),
+            RunOptions { dir: out.clone(), resume: false, verbose: true, iterations: None },
+        ))
+        .unwrap();
+    let c = &s.iterations[0].candidates;
+    // Both passed the smoke check; the fuzzer sent them to Repair, which fixed them.
+    for (cand, kind) in [(&c[0], FailureKind::RewardHacking), (&c[1], FailureKind::Trap)] {
+        assert_eq!(cand.attempts[0].error_kind, Some(kind.clone()), "{:?}", cand.attempts);
+        assert_eq!(cand.fuzz.len(), 1, "{:?}", cand.fuzz);
+        assert!(
+            cand.fuzz[0].blocked && cand.fuzz[0].attempt == 0 && cand.fuzz[0].kind == kind.as_str(),
+            "{:?}",
+            cand.fuzz
+        );
+        assert!(cand.repaired() && cand.status() == Status::Trained, "{:?}", cand.attempts);
+        assert_eq!(cand.train.as_ref().unwrap().steps, cfg.search.train_steps);
+    }
+    assert!(c[1].attempts[0].error.as_deref().unwrap().contains("line 4: panic!"), "{:?}", c[1].attempts[0].error);
+    let row = dycot::report::compare_row(&out).unwrap();
+    assert_eq!((row.outcomes.fuzz_findings, row.outcomes.fuzz_blocked), (2, 2));
+    assert_eq!(row.fuzz_steps_saved, 2 * cfg.search.train_steps);
+    assert!(dycot::report::compare_table(&[row]).contains("2/2"));
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(html.contains("reward_hacking [degenerate_play] → repair"), "the report lists the finding");
+
+    // With `fuzz_hacking = "train"` the hacking reward trains; the finding is feedback.
+    let mut cfg = cfg;
+    cfg.search.candidates = 1;
+    cfg.search.fuzz_hacking = search::HackingPolicy::Train;
+    let out = dir.join("train-anyway");
+    let s = rt
+        .block_on(search::run(cfg, RunOptions { dir: out, resume: false, verbose: false, iterations: None }))
+        .unwrap();
+    let c = &s.iterations[0].candidates[0];
+    assert!(
+        !c.fuzz[0].blocked && c.attempts.len() == 1 && c.status() == Status::Trained,
+        "{:?} {:?}",
+        c.fuzz,
+        c.attempts
+    );
+    std::fs::remove_dir_all(dir).unwrap();
 }

@@ -21,7 +21,7 @@ pub fn scripted(id: &str) -> Option<(&'static str, Scripted)> {
             Some(("bipedal walker gait heuristic (gymnasium's scripted walker)", Box::new(walk)))
         }
         "spacemining" => Some((
-            "space mining heuristic (mine the nearest asteroid, deliver when full or low)",
+            "space mining heuristic (mine the nearest asteroid until the hold is full, refuel at the mothership)",
             Box::new(space_mining),
         )),
         _ => None,

@@ -25,6 +25,17 @@ pub enum ModeChoice {
     FreeForm,
 }
 
+/// What a reward-hacking finding of the fuzzer does to a candidate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HackingPolicy {
+    /// To Repair with the finding; not trained unless the repair fixes it.
+    #[default]
+    Repair,
+    /// Trained anyway; the finding goes to the Analysis as feedback.
+    Train,
+}
+
 /// Search settings (the `[search]` table of a run config).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -55,6 +66,12 @@ pub struct SearchConfig {
     pub eureka_temperature: f64,
     /// Transitions of the random-policy smoke check.
     pub smoke_transitions: usize,
+    /// Seconds `dycot fuzz` spends on each candidate that passed the smoke check (it stops at
+    /// the first finding); 0 switches the fuzzer off.
+    pub fuzz_seconds: f64,
+    /// What a reward-hacking finding does: `repair` (the candidate goes to Repair and is not
+    /// trained unless the repair fixes it) or `train` (it is trained; the finding is feedback).
+    pub fuzz_hacking: HackingPolicy,
     /// Token budgets of the stages.
     pub think_tokens: u32,
     /// Token budget of one Code or Repair answer.
@@ -89,6 +106,8 @@ impl Default for SearchConfig {
             fixed_model: None,
             eureka_temperature: 1.0,
             smoke_transitions: 512,
+            fuzz_seconds: 1.0,
+            fuzz_hacking: HackingPolicy::Repair,
             think_tokens: 400,
             code_tokens: 256,
             analysis_tokens: 450,
@@ -149,6 +168,9 @@ impl RunConfig {
         }
         if !(s.eureka_temperature > 0.0 && s.eureka_temperature <= 2.0) {
             bail!("search.eureka_temperature must lie in (0, 2], got {}", s.eureka_temperature);
+        }
+        if !(s.fuzz_seconds.is_finite() && (0.0..=600.0).contains(&s.fuzz_seconds)) {
+            bail!("search.fuzz_seconds must lie in [0, 600] (0: no fuzzing), got {}", s.fuzz_seconds);
         }
         s.temperature.validate().map_err(|e| anyhow::anyhow!("[search.temperature]: {e}"))?;
         s.selector.validate().map_err(|e| anyhow::anyhow!("[search.selector]: {e}"))?;

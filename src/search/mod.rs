@@ -27,8 +27,8 @@ mod worker;
 
 use crate::run::validate_candidates;
 pub use crate::run::{
-    AnalysisOut, Attempt, Author, Candidate, CodeCheckpoint, FailureKind, Iteration, Method, Mode, Origin, Stage,
-    State, Status, TrainError, TrainOutcome,
+    AnalysisOut, Attempt, Author, Candidate, CodeCheckpoint, FailureKind, FuzzNote, Iteration, Method, Mode, Origin,
+    Stage, State, Status, TrainError, TrainOutcome,
 };
 
 use std::collections::BTreeMap;
@@ -44,7 +44,7 @@ use crate::controllers::{kde_entropy, recorded_confidence, ModelSelector, Temper
 use crate::llm::{Backend, Client, Role, Transcript};
 use crate::ppo::{self, PpoConfig, RewardSource, TrainJob};
 pub use answer::extract_code;
-pub use config::{ModeChoice, RunConfig, RunOptions, SearchConfig};
+pub use config::{HackingPolicy, ModeChoice, RunConfig, RunOptions, SearchConfig};
 pub use prompt::CodeJob;
 use rundir::{read_json, RunDir};
 use structured::{Line, Plan};

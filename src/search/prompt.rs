@@ -231,7 +231,16 @@ impl StagePrompts<'_> {
             .as_ref()
             .ok_or_else(|| PromptError::Missing { template: "analysis".into(), name: "TRAINING_METRICS".into() })?;
         values.insert("TRAINING_METRICS", training_metrics(t, it));
-        values.insert("BEHAVIOR_NOTES", behaviour_notes(t, self.env, random_fitness));
+        let mut notes = behaviour_notes(t, self.env, random_fitness);
+        for f in best.fuzz.iter().filter(|f| !f.blocked) {
+            notes.push_str(&format!(
+                "\nThe fuzzer found {} [{}] in this reward: {}",
+                f.kind,
+                f.class,
+                bounded(&f.detail)
+            ));
+        }
+        values.insert("BEHAVIOR_NOTES", notes);
         let current = match (&best.lines, mode) {
             (Some(lines), Mode::Structured) => describe_lines(lines, it.plan.as_ref()),
             _ => best.snippet.clone().unwrap_or_default(),

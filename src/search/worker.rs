@@ -10,13 +10,67 @@ use dycot_engine::{Compiler, Lang, Sandbox, Snippet};
 use dycot_envs::EnvDescriptor;
 
 use super::answer::{failure_of, read_answer, Failure};
-use super::config::SearchConfig;
+use super::config::{HackingPolicy, SearchConfig};
 use super::prompt::{CodeJob, RepairInput, StagePrompts};
 use super::rundir::RunDir;
-use super::{structured, Attempt, Author, Candidate, FailureKind, Method, Mode, Origin, Stage};
+use super::{structured, Attempt, Author, Candidate, FailureKind, FuzzNote, Method, Mode, Origin, Stage};
 use crate::check::{self, CheckOptions};
+use crate::fuzz;
+
 use crate::controllers::ModelSelector;
 use crate::llm::{Client, Request};
+
+/// What Repair reads about a fuzzer finding: what broke, where, and the shrunk input as named
+/// fields (values that are zero are left out).
+fn fuzz_diagnostic(f: &fuzz::Finding, d: &EnvDescriptor, source: &str) -> String {
+    let mut s = format!("`dycot fuzz` found {} [{}]: {}", f.kind.as_str(), f.class, f.detail);
+    if let Some(l) = f.line {
+        if let Some(text) = source.lines().nth(l.saturating_sub(1) as usize) {
+            s.push_str(&format!("\nline {l}: {}", text.trim()));
+        }
+    }
+    let describe = |t: &fuzz::Transition| {
+        let mut parts = Vec::new();
+        let named = |prefix: &str, fields: &[dycot_envs::Field], values: &[f32], parts: &mut Vec<String>| {
+            for (field, v) in fields.iter().zip(values) {
+                if *v != 0.0 {
+                    parts.push(format!("{prefix}{} = {v}", field.name));
+                }
+            }
+        };
+        named("obs.", &d.observation, &t.obs, &mut parts);
+        named("next_obs.", &d.observation, &t.next_obs, &mut parts);
+        named("", &d.quantities, &t.quantities, &mut parts);
+        if t.action.iter().any(|a| *a != 0.0) {
+            parts.push(format!("action = {:?}", t.action));
+        }
+        for (on, name) in [(t.episode_start, "episode_start"), (t.terminated, "terminated"), (t.truncated, "truncated")]
+        {
+            if on {
+                parts.push(name.to_string());
+            }
+        }
+        if parts.is_empty() {
+            "every field 0".to_string()
+        } else {
+            parts.join(", ")
+        }
+    };
+    match &f.input {
+        Some(fuzz::Input::One(t)) => s.push_str(&format!("\nThe transition that shows it: {}", describe(t))),
+        Some(fuzz::Input::Episode(ts)) => {
+            if let Some(last) = ts.last() {
+                s.push_str(&format!(
+                    "\nIt shows after {} transitions of one episode (it depends on the State history); the last one: {}",
+                    ts.len(),
+                    describe(last)
+                ));
+            }
+        }
+        None => {}
+    }
+    s
+}
 
 /// What candidate tasks share.
 pub(super) struct Ctx {
@@ -254,11 +308,69 @@ impl Ctx {
         }
     }
 
-    /// Sandbox-checks the source of the candidate's last attempt: accepts it, or records the
-    /// failure (class, message, snippet line) on that attempt for the Repair prompt.
+    /// Fuzzes `source` (which passed the smoke check) for `search.fuzz_seconds`, stopping at
+    /// the first finding.
+    async fn fuzz(self: &Arc<Self>, source: String, lang: Lang) -> Vec<fuzz::Finding> {
+        let ctx = self.clone();
+        tokio::task::spawn_blocking(move || {
+            let compiled = ctx.compiler.compile(&Snippet { lang, source }, ctx.env).ok()?;
+            let opts = fuzz::Options {
+                budget: fuzz::Budget::Time(std::time::Duration::from_secs_f64(ctx.search.fuzz_seconds)),
+                seed: ctx.search.seed,
+                stop_on_finding: true,
+                ..fuzz::Options::default()
+            };
+            fuzz::fuzz(&ctx.sandbox, &compiled, ctx.env, &opts).ok().map(|r| r.findings)
+        })
+        .await
+        .ok()
+        .flatten()
+        .unwrap_or_default()
+    }
+
+    /// Sandbox-checks the source of the candidate's last attempt and fuzzes it: accepts it, or
+    /// records the failure (class, message, snippet line, the fuzzer's counterexample) on that
+    /// attempt for the Repair prompt.
     async fn check_last(self: &Arc<Self>, c: &mut Candidate) -> bool {
         let source = c.attempts.last().map(|a| a.source.clone()).unwrap_or_default();
-        match self.sandbox_check(source.clone(), c.lang).await {
+        let checked = match self.sandbox_check(source.clone(), c.lang).await {
+            Ok(module) if self.search.fuzz_seconds > 0.0 => {
+                let mut blocking = None;
+                for f in self.fuzz(source.clone(), c.lang).await {
+                    let blocked =
+                        f.kind != fuzz::FindingKind::RewardHacking || self.search.fuzz_hacking == HackingPolicy::Repair;
+                    let detail = fuzz_diagnostic(&f, self.env, &source);
+                    self.dir.event("fuzz_finding", serde_json::json!({"k": c.iteration, "candidate": c.index, "kind": f.kind.as_str(), "class": f.class, "blocked": blocked}));
+                    self.say(format!(
+                        "    candidate {}: fuzzing found {} [{}]{}",
+                        c.index,
+                        f.kind.as_str(),
+                        f.class,
+                        if blocked { " -> repair" } else { "" }
+                    ));
+                    c.fuzz.push(FuzzNote {
+                        attempt: c.attempts.len() - 1,
+                        kind: f.kind.as_str().into(),
+                        class: f.class.clone(),
+                        detail: detail.clone(),
+                        blocked,
+                    });
+                    if blocked && blocking.is_none() {
+                        let kind = match f.kind {
+                            fuzz::FindingKind::Trap => FailureKind::Trap,
+                            fuzz::FindingKind::InvalidOutput => FailureKind::InvalidOutput,
+                            fuzz::FindingKind::Nondeterminism => FailureKind::Nondeterminism,
+                            fuzz::FindingKind::StateLeak => FailureKind::StateLeak,
+                            fuzz::FindingKind::RewardHacking => FailureKind::RewardHacking,
+                        };
+                        blocking = Some(Failure { kind, message: detail, context: String::new() });
+                    }
+                }
+                blocking.map_or(Ok(module), Err)
+            }
+            other => other,
+        };
+        match checked {
             Ok(module) => {
                 c.accept(source, module);
                 true
