@@ -192,7 +192,8 @@ pub enum Input {
 }
 
 impl Input {
-    fn transitions(&self) -> &[Transition] {
+    /// The transitions, in order.
+    pub fn transitions(&self) -> &[Transition] {
         match self {
             Input::One(t) => std::slice::from_ref(t),
             Input::Episode(ts) => ts,

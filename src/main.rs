@@ -714,6 +714,13 @@ fn main() -> ExitCode {
     }
 }
 
+/// A `POST /v1/rewards/{id}/evaluate` body, as `--replay` reads it.
+#[derive(serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct EvaluateBody {
+    transitions: Vec<dycot::fuzz::Transition>,
+}
+
 struct FuzzArgs {
     file: PathBuf,
     env: String,
@@ -791,9 +798,15 @@ fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
             },
             Err(_) => match serde_json::from_str::<fuzz::Input>(&text) {
                 Ok(i) => i,
-                Err(e) => {
-                    return usage("invalid_input", format!("{}: not a finding or a transition: {e}", path.display()))
-                }
+                Err(e) => match serde_json::from_str::<EvaluateBody>(&text) {
+                    Ok(b) => fuzz::Input::Episode(b.transitions),
+                    Err(_) => {
+                        return usage(
+                            "invalid_input",
+                            format!("{}: not a finding, a transition or an evaluate request: {e}", path.display()),
+                        )
+                    }
+                },
             },
         };
         return match fuzz::replay(&module, d, &input) {
@@ -845,7 +858,15 @@ fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         for f in &report.findings {
             let name = format!("{}-{}.json", f.kind.as_str(), f.class);
-            std::fs::write(dir.join(name), serde_json::to_string_pretty(f)?)?;
+            std::fs::write(dir.join(&name), serde_json::to_string_pretty(f)?)?;
+            if let Some(input) = &f.input {
+                // The same input as a body `POST /v1/rewards/{id}/evaluate` accepts.
+                let request = serde_json::json!({ "transitions": input.transitions() });
+                std::fs::write(
+                    dir.join(name.replace(".json", ".request.json")),
+                    serde_json::to_string_pretty(&request)?,
+                )?;
+            }
         }
     }
     if a.json {

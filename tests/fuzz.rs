@@ -176,6 +176,13 @@ fn the_cli_saves_findings_and_replays_them() {
     ]);
     assert_eq!(code, 1, "{out}{err}");
     assert!(out.contains("\"reproduced\":true"), "{out}");
+    // The same input as an evaluate request body (what the serve API takes) replays too.
+    let request = corpus.join("trap-panic.request.json");
+    let body: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&request).unwrap()).unwrap();
+    assert_eq!(body["transitions"].as_array().map(Vec::len), Some(1), "{body}");
+    let (code, out, err) =
+        common::dycot(&["fuzz", snippet.to_str().unwrap(), "--env", "cartpole", "--replay", request.to_str().unwrap()]);
+    assert_eq!(code, 1, "{out}{err}");
 
     // A fixed reward no longer reproduces it; a sound reward exits 0.
     std::fs::write(
@@ -189,6 +196,45 @@ fn the_cli_saves_findings_and_replays_them() {
     assert!(out.contains("does not reproduce"), "{out}");
     let (code, out, err) = common::dycot(&["fuzz", snippet.to_str().unwrap(), "--env", "cartpole", "--execs", "20000"]);
     assert_eq!(code, 0, "{out}{err}");
+
+    // A trained policy drives one rollout slot; a policy for another env is a usage error.
+    let trained = dir.path().join("trained");
+    let (code, out, err) = common::dycot(&[
+        "train",
+        "--env",
+        "cartpole",
+        "--builtin",
+        "--steps",
+        "2048",
+        "--out",
+        trained.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{out}{err}");
+    let policy = trained.join("policy.safetensors");
+    let args = [
+        "fuzz",
+        snippet.to_str().unwrap(),
+        "--env",
+        "cartpole",
+        "--execs",
+        "20000",
+        "--policy",
+        policy.to_str().unwrap(),
+    ];
+    let (code, out, err) = common::dycot(&args);
+    assert_eq!(code, 0, "{out}{err}");
+    let any_env = dir.path().join("constant.rs");
+    std::fs::write(&any_env, "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    0.5\n}\n").unwrap();
+    let (code, _, err) = common::dycot(&[
+        "fuzz",
+        any_env.to_str().unwrap(),
+        "--env",
+        "spacemining",
+        "--policy",
+        policy.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("a policy for `cartpole`"), "{err}");
 
     // Usage and compile errors exit 2 with the error object.
     std::fs::write(&snippet, "fn compute_reward(t: &Transition, c: &mut Components) -> f32 { nope }\n").unwrap();

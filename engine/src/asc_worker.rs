@@ -95,7 +95,8 @@ impl Worker {
         let mut cmd = Command::new(&tc.node);
         cmd.arg(format!("--max-old-space-size={heap_mb}")).arg("worker.mjs").arg(&dist).arg(flags_json);
         let policy = tc.jail_policy(root.path());
-        let mut child = spawn_caged(cmd, root.path(), limits, &policy, mode, true)?;
+        let dir = root.path().to_path_buf();
+        let mut child = on_keeper_thread(move || spawn_caged(cmd, &dir, limits, &policy, mode, true))?;
         let stdin = child.stdin.take().expect("piped");
         let stdout = child.stdout.take().expect("piped");
         let stderr_pipe = child.stderr.take().expect("piped");
@@ -176,6 +177,37 @@ impl Drop for Worker {
         // SAFETY: signalling our own child's process group.
         unsafe { libc::kill(-pid, libc::SIGKILL) };
         let _ = self.child.wait();
+    }
+}
+
+/// Runs `f` on one thread that lives as long as the process. The jail gives every compiler
+/// the parent-death signal (`PR_SET_PDEATHSIG`), which fires when the *thread* that spawned it
+/// exits; a warm worker outlives the caller's thread (tokio's blocking pool retires idle
+/// threads, test threads end), so workers are spawned from here.
+fn on_keeper_thread<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> T {
+    type Job = Box<dyn FnOnce() + Send>;
+    static KEEPER: std::sync::OnceLock<mpsc::Sender<Job>> = std::sync::OnceLock::new();
+    let keeper = KEEPER.get_or_init(|| {
+        let (tx, rx) = mpsc::channel::<Job>();
+        std::thread::Builder::new()
+            .name("dycot-asc-keeper".into())
+            .spawn(move || {
+                for job in rx {
+                    job();
+                }
+            })
+            .expect("the keeper thread starts");
+        tx
+    });
+    let (tx, rx) = mpsc::sync_channel(1);
+    keeper
+        .send(Box::new(move || {
+            let _ = tx.send(std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)));
+        }))
+        .expect("the keeper thread lives as long as the process");
+    match rx.recv().expect("the keeper thread runs every job") {
+        Ok(v) => v,
+        Err(panic) => std::panic::resume_unwind(panic),
     }
 }
 
@@ -265,6 +297,9 @@ impl Pool {
             let at = v.iter().rposition(|w| w.mode == mode);
             at.map(|i| v.swap_remove(i))
         };
+        // A worker that died while idle (killed from outside) is replaced, not reported as a
+        // crash of the next snippet.
+        let idle = idle.and_then(|mut w| matches!(w.child.try_wait(), Ok(None)).then_some(w));
         let mut worker = match idle {
             Some(w) => w,
             None => {

@@ -81,3 +81,25 @@ fn the_worker_survives_a_snippet_that_hits_the_time_limit_and_compiles_the_next_
     assert_eq!(next.components, ["upright"]);
     assert_eq!(c.asc_workers_started(), 2, "the timed-out worker is replaced once");
 }
+
+#[test]
+fn a_worker_outlives_the_thread_that_started_it() {
+    if !installed() {
+        return;
+    }
+    // The jail's parent-death signal fires when the spawning thread exits; the search compiles
+    // on tokio's blocking threads, which come and go.
+    let c = std::sync::Arc::new(uncached(CompileLimits::default()));
+    let d = &*cartpole::DESCRIPTOR;
+    let first = {
+        let c = c.clone();
+        std::thread::spawn(move || c.compile(&Snippet::assemblyscript(GOOD), &cartpole::DESCRIPTOR).map(|m| m.wasm))
+            .join()
+            .unwrap()
+            .unwrap()
+    };
+    std::thread::sleep(Duration::from_millis(300));
+    let again = c.compile(&Snippet::assemblyscript(GOOD), d).unwrap();
+    assert_eq!(*again.wasm, *first);
+    assert_eq!(c.asc_workers_started(), 1, "the same warm worker compiled both");
+}

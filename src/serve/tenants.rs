@@ -271,10 +271,12 @@ mod tests {
         let wait = a.admit().unwrap_err();
         assert!(wait > 0.0 && wait <= 0.2, "{wait}");
 
+        let plain_token = format!("[[tenant]]\nname = \"a\"\ntoken_sha256 = \"{}\"\ntoken = \"x\"\n", hash_token("x"));
         for (bad, why) in [
             ("[[tenant]]\nname = \"a\"\ntoken_sha256 = \"zz\"\n", "64 hex"),
             ("[[tenant]]\nname = \"a b\"\ntoken_sha256 = \"00\"\n", "tenant name"),
-            ("[[tenant]]\nname = \"a\"\ntoken = \"x\"\n", "unknown field"),
+            (plain_token.as_str(), "unknown field"),
+            ("[[tenant]]\nname = \"a\"\ntoken = \"x\"\n", "token_sha256"),
             ("", "no [[tenant]]"),
         ] {
             std::fs::write(&p, bad).unwrap();
