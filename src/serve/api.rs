@@ -607,7 +607,24 @@ async fn evaluate(
             Err(e) => Err(e),
         };
         match out {
-            Ok((rewards, comps)) => Ok((rewards, comps, inst.last_fuel(), Some(inst))),
+            // The answer is encoded here, off the async threads.
+            Ok((rewards, comps)) => {
+                let bytes = if binary {
+                    let mut out = Vec::with_capacity(4 * rewards.len() * (1 + comps.len()));
+                    for v in rewards.iter().chain(comps.iter().flatten()) {
+                        out.extend_from_slice(&v.to_le_bytes());
+                    }
+                    out
+                } else {
+                    let answer = EvalAnswer {
+                        rewards: &rewards,
+                        components: NamedColumns(&worker.meta.components, &comps),
+                        fuel: inst.last_fuel(),
+                    };
+                    serde_json::to_vec(&answer).expect("finite f32 columns serialise")
+                };
+                Ok((bytes, rewards.len(), Some(inst)))
+            }
             Err(e) => {
                 let at = match &e {
                     RewardError::InvalidOutput { transition, .. } => Some(*transition),
@@ -621,21 +638,13 @@ async fn evaluate(
     .await
     .map_err(|_| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "host", "the evaluation worker failed"))?;
     match result {
-        Ok((rewards, comps, fuel, inst)) => {
-            app.metrics.transitions(rewards.len());
+        Ok((bytes, n, inst)) => {
+            app.metrics.transitions(n);
             if let (Some(k), Some(inst)) = (key, inst) {
                 ts.sessions.lock().unwrap_or_else(|e| e.into_inner()).put(k, inst, app.cfg.max_sessions_per_tenant);
             }
-            if binary {
-                let mut out = Vec::with_capacity(4 * rewards.len() * (1 + comps.len()));
-                for v in rewards.iter().chain(comps.iter().flatten()) {
-                    out.extend_from_slice(&v.to_le_bytes());
-                }
-                return Ok(([(header::CONTENT_TYPE, "application/octet-stream")], out).into_response());
-            }
-            let components: serde_json::Map<String, Value> =
-                r.meta.components.iter().cloned().zip(comps.into_iter().map(|c| json!(c))).collect();
-            Ok(Json(json!({"rewards": rewards, "components": components, "fuel": fuel})).into_response())
+            let ct = if binary { "application/octet-stream" } else { "application/json" };
+            Ok(([(header::CONTENT_TYPE, ct)], bytes).into_response())
         }
         // A failed instance is dropped here: nothing of it reaches another request.
         Err((e, at)) => {
@@ -646,6 +655,28 @@ async fn evaluate(
             app.metrics.trap(kind);
             Err(ApiError::reward(&e, at))
         }
+    }
+}
+
+/// The JSON answer of an evaluation: rewards, each component's column by name, fuel.
+#[derive(serde::Serialize)]
+struct EvalAnswer<'a> {
+    rewards: &'a [f32],
+    components: NamedColumns<'a>,
+    fuel: Option<u64>,
+}
+
+/// Component columns as a JSON object in component order.
+struct NamedColumns<'a>(&'a [String], &'a [Vec<f32>]);
+
+impl serde::Serialize for NamedColumns<'_> {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeMap;
+        let mut m = s.serialize_map(Some(self.0.len()))?;
+        for (name, column) in self.0.iter().zip(self.1) {
+            m.serialize_entry(name, column)?;
+        }
+        m.end()
     }
 }
 
