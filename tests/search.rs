@@ -396,12 +396,15 @@ fn share_structured(prompt: &str, seed: u64) -> String {
 /// The share of candidates that compile and that train, per language and mode, from one
 /// scripted fake server: the same four kinds of answer give the same counts in Rust and
 /// AssemblyScript, free-form and structured, and `dycot compare` reports them.
+/// A fake model: the answer to a prompt with a seed.
+type Answer = fn(&str, u64) -> String;
+
 #[test]
 fn compile_and_train_shares_per_language_and_mode_are_counted_and_compared() {
     use dycot_engine::Lang;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     let dir = tmp("shares");
-    let cases: [(Lang, ModeChoice, fn(&str, u64) -> String); 4] = [
+    let cases: [(Lang, ModeChoice, Answer); 4] = [
         (Lang::Rust, ModeChoice::FreeForm, share_rust),
         (Lang::AssemblyScript, ModeChoice::FreeForm, share_as),
         (Lang::Rust, ModeChoice::Structured, share_structured),
@@ -853,7 +856,6 @@ fn fuzzer_findings_reach_repair_before_training_and_are_counted() {
     assert!(html.contains("reward_hacking [degenerate_play] → repair"), "the report lists the finding");
 
     // With `fuzz_hacking = "train"` the hacking reward trains; the finding is feedback.
-    let mut cfg = cfg;
     cfg.search.candidates = 1;
     cfg.search.fuzz_hacking = search::HackingPolicy::Train;
     let out = dir.join("train-anyway");

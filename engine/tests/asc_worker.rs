@@ -50,7 +50,7 @@ fn a_warm_worker_builds_the_same_module_as_a_cold_run_and_is_reused() {
 
     // A compile error is ordinary output: the same worker takes the next snippet, and a
     // snippet changed after the error compiles fresh (nothing of the last job is left).
-    let again = warm.compile(&Snippet::assemblyscript(&GOOD.replace("1.0", "2.0")), d).unwrap();
+    let again = warm.compile(&Snippet::assemblyscript(GOOD.replace("1.0", "2.0")), d).unwrap();
     assert_ne!(again.wasm, w.wasm);
     assert_eq!(warm.asc_workers_started(), 1);
     assert_eq!(cold.asc_workers_started(), 0);

@@ -67,12 +67,7 @@ fn instrumented_modules_give_identical_outputs() {
         let Some(c) = compiled(snippet) else { continue };
         let plain = sandbox.load(&c, d).unwrap();
         let cov = instrument(&c.wasm).unwrap();
-        assert!(
-            cov.edges > 10 && cov.cmps.iter().any(|t| *t == CmpType::F32),
-            "{} edges, {:?}",
-            cov.edges,
-            cov.cmps.len()
-        );
+        assert!(cov.edges > 10 && cov.cmps.contains(&CmpType::F32), "{} edges, {:?}", cov.edges, cov.cmps.len());
         let inst = sandbox.load_wasm(&cov.wasm, d, Some(c.line_map)).unwrap();
         let (mut a, mut b) = (plain.instantiate().unwrap(), inst.instantiate().unwrap());
         let mut rng = ChaCha8Rng::seed_from_u64(7);

@@ -499,7 +499,7 @@ fn check_session(name: &str) -> ApiResult<()> {
 fn binary_batch(r: &Reward, body: &[u8]) -> ApiResult<TransitionBatch> {
     let layout = r.module.layout();
     let stride = layout.stride();
-    if body.len() % (stride * 4) != 0 {
+    if !body.len().is_multiple_of(stride * 4) {
         return Err(ApiError::bad(format!(
             "the body is {} bytes; records are {stride} little-endian f32 ({} bytes) each",
             body.len(),
