@@ -893,12 +893,16 @@ fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
     Ok(if report.ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
 }
 
+/// Reads at most `cap` bytes of UTF-8 text (a device or FIFO has no length to check first).
 fn read_bounded(path: &std::path::Path, cap: u64) -> std::result::Result<String, String> {
-    let len = std::fs::metadata(path).map_err(|e| format!("{}: {e}", path.display()))?.len();
-    if len > cap {
-        return Err(format!("{}: {len} bytes; at most {cap}", path.display()));
+    use std::io::Read;
+    let err = |e: std::io::Error| format!("{}: {e}", path.display());
+    let mut bytes = Vec::new();
+    std::fs::File::open(path).map_err(err)?.take(cap + 1).read_to_end(&mut bytes).map_err(err)?;
+    if bytes.len() as u64 > cap {
+        return Err(format!("{}: more than {cap} bytes", path.display()));
     }
-    std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))
+    String::from_utf8(bytes).map_err(|_| format!("{}: not UTF-8", path.display()))
 }
 
 /// Exit status when a reader closed our output early: 128 + SIGPIPE, what a shell reports

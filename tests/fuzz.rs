@@ -250,4 +250,11 @@ fn the_cli_saves_findings_and_replays_them() {
     let (code, _, err) =
         common::dycot(&["fuzz", snippet.to_str().unwrap(), "--env", "cartpole", "--replay", bad.to_str().unwrap()]);
     assert_eq!(code, 2, "{err}");
+    // Endless inputs are read up to a bound, not to the end.
+    for flag in ["--replay", "--policy"] {
+        let (code, _, err) =
+            common::dycot(&["fuzz", snippet.to_str().unwrap(), "--env", "cartpole", flag, "/dev/zero"]);
+        assert_eq!(code, 2, "{flag}: {err}");
+        assert!(err.contains("/dev/zero"), "{flag}: {err}");
+    }
 }

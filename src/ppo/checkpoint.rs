@@ -88,9 +88,23 @@ pub fn save(policy: &TrainedPolicy, path: &Path) -> Result<(), CheckpointError> 
     std::fs::rename(&tmp, path).map_err(io)
 }
 
-/// Reads a policy from `path`.
+/// The largest checkpoint read, bytes: far above any policy PPO here trains (a few MiB), so a
+/// hostile or mistaken path (a disk image, `/dev/zero`) cannot exhaust memory.
+pub const MAX_CHECKPOINT_BYTES: u64 = 256 << 20;
+
+/// Reads a policy from `path` (at most [`MAX_CHECKPOINT_BYTES`]).
 pub fn load(path: &Path) -> Result<TrainedPolicy, CheckpointError> {
-    let bytes = std::fs::read(path).map_err(|error| CheckpointError::Io { path: path.display().to_string(), error })?;
+    use std::io::Read;
+    let io = |error| CheckpointError::Io { path: path.display().to_string(), error };
+    let mut bytes = Vec::new();
+    std::fs::File::open(path).map_err(io)?.take(MAX_CHECKPOINT_BYTES + 1).read_to_end(&mut bytes).map_err(io)?;
+    if bytes.len() as u64 > MAX_CHECKPOINT_BYTES {
+        return Err(CheckpointError::Format(format!(
+            "{} is larger than {} MiB",
+            path.display(),
+            MAX_CHECKPOINT_BYTES >> 20
+        )));
+    }
     from_bytes(&bytes)
 }
 
