@@ -61,7 +61,9 @@ fn the_worker_survives_a_snippet_that_hits_the_time_limit_and_compiles_the_next_
     if !installed() {
         return;
     }
-    let limits = CompileLimits { timeout: Duration::from_secs(4), ..CompileLimits::default() };
+    // Long enough for a worker to start on a loaded machine (node + asc: up to ~6 s), far
+    // shorter than the slow snippet below (over 60 s).
+    let limits = CompileLimits { timeout: Duration::from_secs(15), ..CompileLimits::default() };
     let c = uncached(limits);
     let d = &*cartpole::DESCRIPTOR;
     c.compile(&Snippet::assemblyscript(GOOD), d).unwrap();
