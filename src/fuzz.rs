@@ -965,7 +965,7 @@ fn returns(
     let mut b = TransitionBatch::new(module.layout());
     for e in 0..episodes {
         let mut inst = module.instantiate().ok()?;
-        env.reset(Some(seed + e), &mut obs);
+        env.reset(Some(seed.wrapping_add(e)), &mut obs);
         for t in 0..d.max_episode_steps.max(1) {
             policy.act(d, &mut rng, t, &obs, &mut action);
             let step = env.step(&action, &mut next, &mut q);

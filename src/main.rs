@@ -858,14 +858,11 @@ fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         for f in &report.findings {
             let name = format!("{}-{}.json", f.kind.as_str(), f.class);
-            std::fs::write(dir.join(&name), serde_json::to_string_pretty(f)?)?;
+            replace_file(&dir, &name, &serde_json::to_string_pretty(f)?)?;
             if let Some(input) = &f.input {
                 // The same input as a body `POST /v1/rewards/{id}/evaluate` accepts.
                 let request = serde_json::json!({ "transitions": input.transitions() });
-                std::fs::write(
-                    dir.join(name.replace(".json", ".request.json")),
-                    serde_json::to_string_pretty(&request)?,
-                )?;
+                replace_file(&dir, &name.replace(".json", ".request.json"), &serde_json::to_string_pretty(&request)?)?;
             }
         }
     }
@@ -887,21 +884,30 @@ fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
             println!("{} [{}]{line}: {}", f.kind.as_str(), f.class, check::escape_controls(&f.detail, false));
         }
         if !report.findings.is_empty() {
-            println!("findings saved in {}", dir.display());
+            println!("findings saved in {}", check::escape_controls(&dir.display().to_string(), false));
         }
     }
     Ok(if report.ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
 }
 
-/// Reads at most `cap` bytes of UTF-8 text (a device or FIFO has no length to check first).
+/// Writes `dir/name` as a new file renamed into place: whatever stood at that name (a symlink
+/// someone planted in a shared corpus directory) is replaced, never written through.
+fn replace_file(dir: &std::path::Path, name: &str, text: &str) -> Result<()> {
+    use std::io::Write;
+    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&tmp)
+        .with_context(|| format!("creating {}", tmp.display()))?;
+    f.write_all(text.as_bytes()).with_context(|| format!("writing {}", tmp.display()))?;
+    drop(f);
+    std::fs::rename(&tmp, dir.join(name)).with_context(|| format!("renaming {} into place", tmp.display()))
+}
+
+/// Reads a regular file of at most `cap` bytes of UTF-8 text.
 fn read_bounded(path: &std::path::Path, cap: u64) -> std::result::Result<String, String> {
-    use std::io::Read;
-    let err = |e: std::io::Error| format!("{}: {e}", path.display());
-    let mut bytes = Vec::new();
-    std::fs::File::open(path).map_err(err)?.take(cap + 1).read_to_end(&mut bytes).map_err(err)?;
-    if bytes.len() as u64 > cap {
-        return Err(format!("{}: more than {cap} bytes", path.display()));
-    }
+    let bytes = dycot_spec::files::read_limited(path, cap).map_err(|e| format!("{}: {e}", path.display()))?;
     String::from_utf8(bytes).map_err(|_| format!("{}: not UTF-8", path.display()))
 }
 

@@ -250,6 +250,40 @@ fn the_cli_saves_findings_and_replays_them() {
     let (code, _, err) =
         common::dycot(&["fuzz", snippet.to_str().unwrap(), "--env", "cartpole", "--replay", bad.to_str().unwrap()]);
     assert_eq!(code, 2, "{err}");
+    // The largest seed works; a snippet path that is a device is refused.
+    let (code, out, err) = common::dycot(&[
+        "fuzz",
+        snippet.to_str().unwrap(),
+        "--env",
+        "cartpole",
+        "--execs",
+        "2000",
+        "--seed",
+        &u64::MAX.to_string(),
+    ]);
+    assert_eq!(code, 1, "{out}{err}");
+    let (code, _, err) = common::dycot(&["fuzz", "/dev/zero", "--lang", "rust", "--env", "cartpole"]);
+    assert!(code == 2 && err.contains("not a regular file"), "{code}: {err}");
+    // A symlink planted in the corpus directory is replaced, not written through.
+    let victim = dir.path().join("victim.txt");
+    std::fs::write(&victim, "ORIGINAL").unwrap();
+    let planted_dir = dir.path().join("shared-corpus");
+    std::fs::create_dir(&planted_dir).unwrap();
+    std::os::unix::fs::symlink(&victim, planted_dir.join("trap-panic.json")).unwrap();
+    let args = [
+        "fuzz",
+        snippet.to_str().unwrap(),
+        "--env",
+        "cartpole",
+        "--time",
+        "10",
+        "--corpus",
+        planted_dir.to_str().unwrap(),
+    ];
+    let (code, out, err) = common::dycot(&args);
+    assert_eq!(code, 1, "{out}{err}");
+    assert_eq!(std::fs::read_to_string(&victim).unwrap(), "ORIGINAL");
+    assert!(!planted_dir.join("trap-panic.json").is_symlink());
     // Endless inputs are read up to a bound, not to the end.
     for flag in ["--replay", "--policy"] {
         let (code, _, err) =

@@ -204,6 +204,17 @@ fn tenants_are_authenticated_and_isolated_and_results_match_the_library() {
     let floats: Vec<f32> = bytes.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect();
     assert_eq!(floats.len(), 2 * 3, "rewards, then each component");
     assert_eq!(&floats[..2], got.as_slice());
+    // Bodies up to `max_body_bytes` (8 MiB), not a framework default, are read: 40,000
+    // records are 2.4 MB.
+    let many: Vec<u8> = words[..layout.stride()]
+        .iter()
+        .flat_map(|w| w.to_le_bytes())
+        .cycle()
+        .take(40_000 * layout.stride() * 4)
+        .collect();
+    let (st, bytes, _) =
+        s.raw("POST", &format!("{path}/evaluate"), Some("alice-token"), Some(("application/octet-stream", many)));
+    assert_eq!((st, bytes.len()), (200, 40_000 * 3 * 4));
 
     let (st, r) = s.call("GET", &path, Some("alice-token"), None);
     assert_eq!((st, r["code"].as_str()), (200, Some(GOOD)));
@@ -421,6 +432,41 @@ fn a_training_job_runs_to_its_summary_and_a_late_trap_ends_it_with_the_step() {
     assert_eq!(s.call("POST", "/v1/train", tok, Some(json!({"env": "cartpole", "builtin": true, "steps": 0}))).0, 400);
     assert_eq!(s.call("POST", "/v1/train", tok, Some(json!({"env": "cartpole"}))).0, 400);
     assert_eq!(s.call("GET", "/v1/jobs/nope", tok, None).0, 404);
+
+    // A training may not buy gigabytes or hours of a worker.
+    for ppo in [
+        json!({"n_epochs": 1_000_000_000}),
+        json!({"hidden": [16, 16, 16, 16, 16]}),
+        json!({"hidden": [16384, 16384]}),
+        json!({"n_envs": 1024, "n_steps": 4096}),
+    ] {
+        let (st, v) = s.call(
+            "POST",
+            "/v1/train",
+            tok,
+            Some(json!({"env": "cartpole", "builtin": true, "steps": 1000, "ppo": ppo})),
+        );
+        assert_eq!(st, 400, "{ppo}: {v}");
+    }
+    // A running job stops promptly when cancelled, also in the middle of a long update.
+    let ppo = json!({"n_steps": 4096, "batch_size": 8, "n_epochs": 100});
+    let (st, v) = s.call(
+        "POST",
+        "/v1/train",
+        tok,
+        Some(json!({"env": "cartpole", "builtin": true, "steps": 1_000_000, "ppo": ppo})),
+    );
+    assert_eq!(st, 202, "{v}");
+    let job = format!("/v1/jobs/{}", v["job"].as_str().unwrap());
+    while s.call("GET", &job, tok, None).1["state"] == "queued" {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    assert_eq!(s.call("DELETE", &job, tok, None).0, 204);
+    let asked = std::time::Instant::now();
+    let view = wait_for(&s, v["job"].as_str().unwrap());
+    assert_eq!(view["state"], "cancelled", "{view}");
+    assert!(asked.elapsed() < Duration::from_secs(5), "stopped {:?} after the cancel", asked.elapsed());
     s.stop();
 }
 
@@ -515,4 +561,31 @@ fn the_process_drains_a_request_in_flight_on_sigterm_and_a_kill_loses_no_stored_
     let status = p.child.wait().unwrap();
     assert_eq!(status.code(), Some(0), "a clean exit after draining");
     std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn state_persists_across_calls_only_within_a_named_session() {
+    let s = Server::start(None, ServeConfig::default(), None);
+    let tok = Some("local-token");
+    let counter = "#[derive(Default)]\nstruct State {\n    n: f32,\n}\n\nfn compute_reward(t: &Transition, state: &mut State, c: &mut Components) -> f32 {\n    state.n += 1.0;\n    state.n\n}\n";
+    let (st, v) = s.call("POST", "/v1/rewards", tok, Some(json!({"env": "cartpole", "code": counter})));
+    assert_eq!(st, 201, "{v}");
+    let path = format!("/v1/rewards/{}/evaluate", v["id"].as_str().unwrap());
+    let ts = vec![transition(0.1, 0.0), transition(0.2, 0.0), transition(0.3, 0.0)];
+    let rewards = |body: Value| {
+        let (st, bytes, headers) = s.raw("POST", &path, tok, Some(("application/json", body.to_string().into_bytes())));
+        assert_eq!(st, 200);
+        let v: Value = serde_json::from_slice(&bytes).unwrap();
+        let r: Vec<f64> = v["rewards"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+        (r, headers.get("x-dycot-session").map(|h| h.to_str().unwrap().to_string()))
+    };
+    // Without a session each call starts fresh.
+    for _ in 0..2 {
+        assert_eq!(rewards(json!({"transitions": ts})), (vec![1.0, 2.0, 3.0], None));
+    }
+    // With one, the state goes on, and the answer says whether it did.
+    assert_eq!(rewards(json!({"transitions": ts, "session": "a"})), (vec![1.0, 2.0, 3.0], Some("new".into())));
+    assert_eq!(rewards(json!({"transitions": ts, "session": "a"})), (vec![4.0, 5.0, 6.0], Some("continued".into())));
+    assert_eq!(rewards(json!({"transitions": ts, "session": "b"})), (vec![1.0, 2.0, 3.0], Some("new".into())));
+    s.stop();
 }

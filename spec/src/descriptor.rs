@@ -296,7 +296,7 @@ impl EnvDescriptor {
         if len > MAX_DESCRIPTOR_BYTES as u64 {
             return Err(SpecError::TooLarge { bytes: len as usize, limit: MAX_DESCRIPTOR_BYTES });
         }
-        let bytes = std::fs::read(path).map_err(io)?;
+        let bytes = crate::files::read_limited(path, MAX_DESCRIPTOR_BYTES as u64).map_err(io)?;
         let text = String::from_utf8(bytes)
             .map_err(|e| SpecError::Json { message: format!("not UTF-8 at byte {}", e.utf8_error().valid_up_to()) })?;
         Self::from_json(&text)

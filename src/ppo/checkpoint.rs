@@ -94,17 +94,8 @@ pub const MAX_CHECKPOINT_BYTES: u64 = 256 << 20;
 
 /// Reads a policy from `path` (at most [`MAX_CHECKPOINT_BYTES`]).
 pub fn load(path: &Path) -> Result<TrainedPolicy, CheckpointError> {
-    use std::io::Read;
-    let io = |error| CheckpointError::Io { path: path.display().to_string(), error };
-    let mut bytes = Vec::new();
-    std::fs::File::open(path).map_err(io)?.take(MAX_CHECKPOINT_BYTES + 1).read_to_end(&mut bytes).map_err(io)?;
-    if bytes.len() as u64 > MAX_CHECKPOINT_BYTES {
-        return Err(CheckpointError::Format(format!(
-            "{} is larger than {} MiB",
-            path.display(),
-            MAX_CHECKPOINT_BYTES >> 20
-        )));
-    }
+    let bytes = dycot_spec::files::read_limited(path, MAX_CHECKPOINT_BYTES)
+        .map_err(|error| CheckpointError::Io { path: path.display().to_string(), error })?;
     from_bytes(&bytes)
 }
 

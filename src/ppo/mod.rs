@@ -117,6 +117,8 @@ impl Default for PpoConfig {
 pub const MAX_ROLLOUT: usize = 1 << 24;
 /// Widest hidden layer (a 16384 × 16384 layer is already 1 GiB of weights).
 pub const MAX_HIDDEN: usize = 1 << 14;
+/// Most hidden layers.
+pub const MAX_LAYERS: usize = 64;
 
 impl PpoConfig {
     /// Checks the settings make sense; returns what is wrong.
@@ -127,6 +129,9 @@ impl PpoConfig {
         }
         if self.hidden.is_empty() || self.hidden.contains(&0) {
             bad.push("hidden must list at least one non-zero width".into());
+        }
+        if self.hidden.len() > MAX_LAYERS {
+            bad.push(format!("hidden lists {} layers; at most {MAX_LAYERS}", self.hidden.len()));
         }
         if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.gae_lambda) {
             bad.push("gamma and gae_lambda must lie in [0, 1]".into());
@@ -460,9 +465,14 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
 
         // ---- optimise the policy and value networks ----
         let mut order: Vec<usize> = (0..buffer.transitions()).collect();
-        for _epoch in 0..cfg.n_epochs {
+        'update: for _epoch in 0..cfg.n_epochs {
             order.shuffle(&mut rng);
             for chunk in order.chunks(cfg.batch_size) {
+                // A stop request ends the update too (a long one could take minutes); the
+                // rollout loop then stops at its next step.
+                if stopped() {
+                    break 'update;
+                }
                 let (stats, grad) = model.loss_and_grad(&buffer.minibatch(chunk), &coefs);
                 let mut g = flatten(&grad);
                 let norm2 = g.iter().map(|x| x * x).sum::<f32>().sqrt();

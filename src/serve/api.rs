@@ -96,6 +96,9 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/metrics", get(metrics))
         .merge(authed)
         .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "not_found", "no such route") })
+        // `buffer_body` enforces `max_body_bytes` (with a JSON 413); axum's own 2 MiB default
+        // on the `Bytes` extractor would cut below it with a plain-text answer.
+        .layer(axum::extract::DefaultBodyLimit::disable())
         .layer(middleware::from_fn_with_state(app.clone(), buffer_body))
         .layer(middleware::from_fn_with_state(app.clone(), bound_in_flight))
         .layer(middleware::from_fn_with_state(app.clone(), observe))
@@ -580,6 +583,7 @@ async fn evaluate(
     if batch.len() > max {
         return Err(ApiError::bad(format!("{} transitions; at most {max} per request", batch.len())));
     }
+    let named_session = session.is_some();
     let key = session.map(|s| (id.clone(), s));
     let kept = key.as_ref().and_then(|k| ts.sessions.lock().unwrap_or_else(|e| e.into_inner()).take(k));
     let worker = r.clone();
@@ -644,7 +648,14 @@ async fn evaluate(
                 ts.sessions.lock().unwrap_or_else(|e| e.into_inner()).put(k, inst, app.cfg.max_sessions_per_tenant);
             }
             let ct = if binary { "application/octet-stream" } else { "application/json" };
-            Ok(([(header::CONTENT_TYPE, ct)], bytes).into_response())
+            let mut res = ([(header::CONTENT_TYPE, ct)], bytes).into_response();
+            // Sessions are bounded per tenant (least recently used go first): say whether this
+            // call continued one or started it afresh.
+            if named_session {
+                let v = HeaderValue::from_static(if fresh { "new" } else { "continued" });
+                res.headers_mut().insert("x-dycot-session", v);
+            }
+            Ok(res)
         }
         // A failed instance is dropped here: nothing of it reaches another request.
         Err((e, at)) => {
@@ -733,11 +744,36 @@ async fn train(
         return Err(ApiError::bad(format!("`steps` must be 1 to {max_steps}")));
     }
     cfg.validate().map_err(|e| ApiError::bad(format!("`ppo`: {e}")))?;
+    serve_sized(&cfg).map_err(|e| ApiError::bad(format!("`ppo`: {e}")))?;
     if ts.jobs.lock().unwrap_or_else(|e| e.into_inner()).active() >= ts.tenant.quotas.max_running_jobs {
         return Err(ApiError::quota(format!("at most {} jobs queued or running", ts.tenant.quotas.max_running_jobs)));
     }
     let job = super::jobs::submit(&app, t, env, reward, name, cfg);
     Ok((StatusCode::ACCEPTED, Json(json!({"job": job}))).into_response())
+}
+
+/// Hidden layers a served training may have.
+const SERVE_MAX_LAYERS: usize = 4;
+/// Widest hidden layer a served training may have.
+const SERVE_MAX_WIDTH: usize = 1024;
+/// Most epochs per update a served training may run.
+const SERVE_MAX_EPOCHS: usize = 100;
+/// Most transitions per rollout (`n_envs × n_steps`) a served training may collect.
+const SERVE_MAX_ROLLOUT: usize = 1 << 20;
+
+/// The service's bounds on one training's cost, tighter than what `dycot train` accepts: a
+/// request must not buy gigabytes or hours of a worker.
+fn serve_sized(cfg: &crate::ppo::PpoConfig) -> Result<(), String> {
+    if cfg.hidden.len() > SERVE_MAX_LAYERS || cfg.hidden.iter().any(|w| *w > SERVE_MAX_WIDTH) {
+        return Err(format!("at most {SERVE_MAX_LAYERS} hidden layers of at most {SERVE_MAX_WIDTH} units"));
+    }
+    if cfg.n_epochs > SERVE_MAX_EPOCHS {
+        return Err(format!("n_epochs is at most {SERVE_MAX_EPOCHS}"));
+    }
+    if cfg.n_envs.saturating_mul(cfg.n_steps) > SERVE_MAX_ROLLOUT {
+        return Err(format!("n_envs × n_steps is at most {SERVE_MAX_ROLLOUT}"));
+    }
+    Ok(())
 }
 
 async fn get_job(
