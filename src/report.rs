@@ -508,6 +508,7 @@ pub fn compare_row(dir: &Path) -> Result<CompareRow> {
     let early = (half > 0).then(|| curve[..half].iter().map(|p| p.success_rate).sum::<f64>() / half as f64);
     let late =
         (curve.len() >= 2).then(|| curve[curve.len() - 1].fitness_mean - curve[(curve.len() - 1) / 2].fitness_mean);
+    let outcomes = Outcomes::of(&state);
     Ok(CompareRow {
         run: dir.display().to_string(),
         env: state.env.clone(),
@@ -526,8 +527,8 @@ pub fn compare_row(dir: &Path) -> Result<CompareRow> {
         efficiency_ratio: dycot_envs::descriptor(&state.env).and_then(|d| efficiency(d, state.random_fitness, &fits)),
         n,
         random_fitness: state.random_fitness,
-        fuzz_steps_saved: Outcomes::of(&state).fuzz_blocked as u64 * cfg.search.train_steps,
-        outcomes: Outcomes::of(&state),
+        fuzz_steps_saved: outcomes.fuzz_blocked as u64 * cfg.search.train_steps,
+        outcomes,
     })
 }
 

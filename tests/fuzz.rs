@@ -142,46 +142,34 @@ fn random_sampling_is_the_baseline_without_coverage() {
     assert_eq!(r.corpus, 0);
 }
 
+/// Runs `dycot fuzz <snippet> --env cartpole <extra>…`.
+fn fuzz_cartpole(snippet: &std::path::Path, extra: &[&str]) -> (i32, String, String) {
+    let mut args = vec!["fuzz", snippet.to_str().unwrap(), "--env", "cartpole"];
+    args.extend_from_slice(extra);
+    common::dycot(&args)
+}
+
 #[test]
 fn the_cli_saves_findings_and_replays_them() {
     let dir = tempfile::tempdir().unwrap();
     let snippet = dir.path().join("magic.rs");
     std::fs::write(&snippet, planted("magic_nested")).unwrap();
     let corpus = dir.path().join("found");
-    let (code, out, err) = common::dycot(&[
-        "fuzz",
-        snippet.to_str().unwrap(),
-        "--env",
-        "cartpole",
-        "--time",
-        "10",
-        "--corpus",
-        corpus.to_str().unwrap(),
-        "--json",
-    ]);
+    let (code, out, err) = fuzz_cartpole(&snippet, &["--time", "10", "--corpus", corpus.to_str().unwrap(), "--json"]);
     assert_eq!(code, 1, "{out}{err}");
     let report: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
     assert_eq!(report["ok"], false);
     assert!(report["coverage"]["edges_total"].as_u64().unwrap() > 0, "{report}");
     let saved = corpus.join("trap-panic.json");
     assert!(saved.exists(), "{report}");
-    let (code, out, err) = common::dycot(&[
-        "fuzz",
-        snippet.to_str().unwrap(),
-        "--env",
-        "cartpole",
-        "--replay",
-        saved.to_str().unwrap(),
-        "--json",
-    ]);
+    let (code, out, err) = fuzz_cartpole(&snippet, &["--replay", saved.to_str().unwrap(), "--json"]);
     assert_eq!(code, 1, "{out}{err}");
     assert!(out.contains("\"reproduced\":true"), "{out}");
     // The same input as an evaluate request body (what the serve API takes) replays too.
     let request = corpus.join("trap-panic.request.json");
     let body: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&request).unwrap()).unwrap();
     assert_eq!(body["transitions"].as_array().map(Vec::len), Some(1), "{body}");
-    let (code, out, err) =
-        common::dycot(&["fuzz", snippet.to_str().unwrap(), "--env", "cartpole", "--replay", request.to_str().unwrap()]);
+    let (code, out, err) = fuzz_cartpole(&snippet, &["--replay", request.to_str().unwrap()]);
     assert_eq!(code, 1, "{out}{err}");
 
     // A fixed reward no longer reproduces it; a sound reward exits 0.
@@ -190,11 +178,10 @@ fn the_cli_saves_findings_and_replays_them() {
         "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    1.0 - t.pole_angle().abs()\n}\n",
     )
     .unwrap();
-    let (code, out, _) =
-        common::dycot(&["fuzz", snippet.to_str().unwrap(), "--env", "cartpole", "--replay", saved.to_str().unwrap()]);
+    let (code, out, _) = fuzz_cartpole(&snippet, &["--replay", saved.to_str().unwrap()]);
     assert_eq!(code, 0, "{out}");
     assert!(out.contains("does not reproduce"), "{out}");
-    let (code, out, err) = common::dycot(&["fuzz", snippet.to_str().unwrap(), "--env", "cartpole", "--execs", "20000"]);
+    let (code, out, err) = fuzz_cartpole(&snippet, &["--execs", "20000"]);
     assert_eq!(code, 0, "{out}{err}");
 
     // A trained policy drives one rollout slot; a policy for another env is a usage error.
@@ -211,17 +198,7 @@ fn the_cli_saves_findings_and_replays_them() {
     ]);
     assert_eq!(code, 0, "{out}{err}");
     let policy = trained.join("policy.safetensors");
-    let args = [
-        "fuzz",
-        snippet.to_str().unwrap(),
-        "--env",
-        "cartpole",
-        "--execs",
-        "20000",
-        "--policy",
-        policy.to_str().unwrap(),
-    ];
-    let (code, out, err) = common::dycot(&args);
+    let (code, out, err) = fuzz_cartpole(&snippet, &["--execs", "20000", "--policy", policy.to_str().unwrap()]);
     assert_eq!(code, 0, "{out}{err}");
     let any_env = dir.path().join("constant.rs");
     std::fs::write(&any_env, "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    0.5\n}\n").unwrap();
@@ -238,7 +215,7 @@ fn the_cli_saves_findings_and_replays_them() {
 
     // Usage and compile errors exit 2 with the error object.
     std::fs::write(&snippet, "fn compute_reward(t: &Transition, c: &mut Components) -> f32 { nope }\n").unwrap();
-    let (code, out, _) = common::dycot(&["fuzz", snippet.to_str().unwrap(), "--env", "cartpole", "--json"]);
+    let (code, out, _) = fuzz_cartpole(&snippet, &["--json"]);
     assert_eq!(code, 2, "{out}");
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
     assert_eq!(v["error"]["kind"], "compile", "{v}");
@@ -247,20 +224,10 @@ fn the_cli_saves_findings_and_replays_them() {
     let bad = dir.path().join("bad.json");
     std::fs::write(&bad, "{\"obs\": [1, 2]}").unwrap();
     std::fs::write(&snippet, planted("magic_nested")).unwrap();
-    let (code, _, err) =
-        common::dycot(&["fuzz", snippet.to_str().unwrap(), "--env", "cartpole", "--replay", bad.to_str().unwrap()]);
+    let (code, _, err) = fuzz_cartpole(&snippet, &["--replay", bad.to_str().unwrap()]);
     assert_eq!(code, 2, "{err}");
     // The largest seed works; a snippet path that is a device is refused.
-    let (code, out, err) = common::dycot(&[
-        "fuzz",
-        snippet.to_str().unwrap(),
-        "--env",
-        "cartpole",
-        "--execs",
-        "2000",
-        "--seed",
-        &u64::MAX.to_string(),
-    ]);
+    let (code, out, err) = fuzz_cartpole(&snippet, &["--execs", "2000", "--seed", &u64::MAX.to_string()]);
     assert_eq!(code, 1, "{out}{err}");
     let (code, _, err) = common::dycot(&["fuzz", "/dev/zero", "--lang", "rust", "--env", "cartpole"]);
     assert!(code == 2 && err.contains("not a regular file"), "{code}: {err}");
@@ -270,24 +237,13 @@ fn the_cli_saves_findings_and_replays_them() {
     let planted_dir = dir.path().join("shared-corpus");
     std::fs::create_dir(&planted_dir).unwrap();
     std::os::unix::fs::symlink(&victim, planted_dir.join("trap-panic.json")).unwrap();
-    let args = [
-        "fuzz",
-        snippet.to_str().unwrap(),
-        "--env",
-        "cartpole",
-        "--time",
-        "10",
-        "--corpus",
-        planted_dir.to_str().unwrap(),
-    ];
-    let (code, out, err) = common::dycot(&args);
+    let (code, out, err) = fuzz_cartpole(&snippet, &["--time", "10", "--corpus", planted_dir.to_str().unwrap()]);
     assert_eq!(code, 1, "{out}{err}");
     assert_eq!(std::fs::read_to_string(&victim).unwrap(), "ORIGINAL");
     assert!(!planted_dir.join("trap-panic.json").is_symlink());
     // Endless inputs are read up to a bound, not to the end.
     for flag in ["--replay", "--policy"] {
-        let (code, _, err) =
-            common::dycot(&["fuzz", snippet.to_str().unwrap(), "--env", "cartpole", flag, "/dev/zero"]);
+        let (code, _, err) = fuzz_cartpole(&snippet, &[flag, "/dev/zero"]);
         assert_eq!(code, 2, "{flag}: {err}");
         assert!(err.contains("/dev/zero"), "{flag}: {err}");
     }
