@@ -442,7 +442,7 @@ pub fn read_snippet(file: &std::path::Path, lang: Option<dycot_engine::Lang>) ->
     // Snippets over the compiler's bound are refused there with a precise error; reading
     // stops well before anything could exhaust memory.
     let cap = 4 * dycot_engine::compile::MAX_SNIPPET_BYTES as u64;
-    let bytes = dycot_spec::files::read_limited(file, cap)
+    let bytes = dycot_spec::files::read_file(file, cap)
         .map_err(|e| InputError { kind: "io", message: format!("cannot read {}: {e}", file.display()) })?;
     let source = String::from_utf8(bytes).map_err(|e| {
         let at = e.utf8_error().valid_up_to();
@@ -576,7 +576,7 @@ mod tests {
         );
         let e = read_snippet(&dir.path().join("missing.rs"), None).unwrap_err();
         assert_eq!(e.kind, "io");
-        assert_eq!(e.message.matches("os error 2").count(), 1, "{}", e.message);
+        assert_eq!(e.message.matches("no such file").count(), 1, "{}", e.message);
         assert_eq!(env_descriptor("pong").unwrap_err().kind, "invalid_input");
         let v = e.to_json("cartpole");
         assert_eq!((v["ok"].clone(), v["error"]["kind"].clone()), (serde_json::json!(false), serde_json::json!("io")));

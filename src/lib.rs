@@ -7,7 +7,8 @@
 //! templates filled from the env descriptors ([`prompts`]), the DyCoT-RE search with its
 //! baselines ([`search`]) and the run directories it persists ([`run`]), output directories
 //! that are never overwritten unasked ([`outdir`]), HTML reports and run comparisons
-//! ([`report`]), the multi-tenant evaluation service ([`serve`]), statistics ([`stats`]) and the command line (`src/main.rs`, thin glue over
+//! ([`report`]), the multi-tenant evaluation service ([`serve`]), statistics ([`stats`]), bounded reads and safe parse errors for files nobody vouches for
+//! ([`untrusted`]) and the command line (`src/main.rs`, thin glue over
 //! these modules and the `dycot-spec` / `dycot-engine` / `dycot-envs` crates).
 
 #![warn(missing_docs)]
@@ -29,3 +30,4 @@ pub mod search;
 pub mod serve;
 pub mod stats;
 pub mod train_cli;
+pub mod untrusted;

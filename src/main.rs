@@ -75,7 +75,7 @@ enum Command {
         /// Seed.
         #[arg(long, default_value_t = 0, value_parser = parse_seed)]
         seed: u64,
-        /// Where findings are saved, one JSON file each (default: <file>.fuzz/ beside it).
+        /// Where findings are saved, one JSON file each (default: runs/fuzz/<snippet file name>/).
         #[arg(long)]
         corpus: Option<PathBuf>,
         /// A trained policy (`dycot train`'s policy.safetensors) driving one rollout slot.
@@ -108,6 +108,9 @@ enum Command {
         /// Server settings (TOML): limits, timeouts, pools, the maximal quotas.
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Log lines as text (coloured only on a terminal) or as one JSON object each.
+        #[arg(long, value_enum, default_value = "text")]
+        log_format: LogFormat,
     },
     /// Train PPO on an env's built-in reward or a sandboxed reward snippet.
     Train {
@@ -121,7 +124,7 @@ enum Command {
         #[arg(long)]
         builtin: bool,
         /// Total environment steps (overrides the config; at least 1).
-        #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+        #[arg(long, value_parser = parse_steps)]
         steps: Option<u64>,
         /// Seed (overrides the config).
         #[arg(long, value_parser = parse_seed, allow_negative_numbers = true)]
@@ -163,7 +166,7 @@ enum Command {
         #[arg(long)]
         candidates: Option<u32>,
         /// PPO environment steps per candidate (at least 1).
-        #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+        #[arg(long, value_parser = parse_steps)]
         train_steps: Option<u64>,
         /// Seed.
         #[arg(long, value_parser = parse_seed, allow_negative_numbers = true)]
@@ -266,6 +269,15 @@ enum Command {
     },
 }
 
+/// How `dycot serve` writes its log lines.
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum LogFormat {
+    /// One line of text each (ANSI colour only when stderr is a terminal).
+    Text,
+    /// One JSON object each, for log pipelines.
+    Json,
+}
+
 #[derive(Subcommand)]
 enum EnvCommand {
     /// List the environments.
@@ -360,6 +372,15 @@ fn parse_seed(s: &str) -> Result<u64, String> {
         .map_err(|_| format!("`{s}` is not a seed: seeds are unsigned integers from 0 to {}", u64::MAX))
 }
 
+/// Environment steps: a whole number of at least 1.
+fn parse_steps(s: &str) -> Result<u64, String> {
+    match s.trim().parse::<u64>() {
+        Ok(n) if n >= 1 => Ok(n),
+        Ok(_) => Err("at least 1 step is needed".into()),
+        Err(_) => Err(format!("`{s}` is not a number of steps: a whole number of at least 1")),
+    }
+}
+
 fn parse_positive(s: &str) -> Result<usize, String> {
     match s.trim().parse::<usize>() {
         Ok(n) if n >= 1 => Ok(n),
@@ -376,7 +397,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             println!("{}", dycot::serve::tenants::hash_token(&token));
             Ok(ExitCode::SUCCESS)
         }
-        Command::Serve { command: None, listen, tenants, data_dir, config } => {
+        Command::Serve { command: None, listen, tenants, data_dir, config, log_format } => {
             let mut cfg = match &config {
                 Some(p) => dycot::serve::ServeConfig::load(p)?,
                 None => dycot::serve::ServeConfig::default(),
@@ -387,7 +408,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
             if let Some(d) = &data_dir {
                 std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
             }
-            tracing_subscriber::fmt().with_writer(std::io::stderr).with_target(false).init();
+            let logs = tracing_subscriber::fmt().with_writer(std::io::stderr).with_target(false);
+            match log_format {
+                LogFormat::Json => logs.json().flatten_event(true).init(),
+                LogFormat::Text => logs.with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr())).init(),
+            }
             let opts = dycot::serve::ServeOptions {
                 config: cfg,
                 tenants,
@@ -418,7 +443,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Env { command: EnvCommand::Replay { file, json } } => {
-            let text = std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
+            let text = dycot::untrusted::read_text(&file, 256 << 20)?;
             let r = dycot_envs::golden::replay_str(&text).with_context(|| format!("replaying {}", file.display()))?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
@@ -459,7 +484,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             if let Some(s) = seed {
                 cfg.seed = s;
             }
-            let out = out.unwrap_or_else(|| train_cli::default_out(&env, cfg.seed));
+            let out = out.unwrap_or_else(|| train_cli::default_out(&d.id, cfg.seed));
             dycot::outdir::claim(&out, &dycot::outdir::TRAINING, force)?;
             Ok(match train_cli::train(d, reward.as_deref(), cfg, &out, json)? {
                 train_cli::TrainEnd::Completed => ExitCode::SUCCESS,
@@ -495,15 +520,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 Some(dir) => (RunConfig::default(), dir, true),
                 None => {
                     let mut cfg = match &config {
-                        Some(p) => RunConfig::from_toml(
-                            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-                        )
-                        .with_context(|| p.display().to_string())?,
+                        Some(p) => RunConfig::load(p)?,
                         None => RunConfig::default(),
                     };
                     if let Some(e) = env {
-                        check::env_descriptor(&e)?;
-                        cfg.env = e;
+                        cfg.env = check::env_descriptor(&e)?.id.clone();
                     }
                     if let Some(m) = method {
                         cfg.search.method = m;
@@ -599,7 +620,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Report { dir, out } => {
             let (cfg, state) = dycot::report::load(&dir)?;
             let out = out.unwrap_or_else(|| dir.join("report.html"));
-            std::fs::write(&out, dycot::report::html(&state, &cfg, dycot::report::episode_gif(&dir).as_deref()))
+            let html = dycot::report::html(&state, &cfg, dycot::report::episode_gif(&dir).as_deref());
+            dycot_spec::files::write_replacing(&out, html.as_bytes(), 0o644)
                 .with_context(|| format!("writing {}", out.display()))?;
             println!("{}", out.display());
             Ok(ExitCode::SUCCESS)
@@ -774,10 +796,13 @@ fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
     };
     let policy = match &a.policy {
         None => None,
-        Some(p) => match dycot::ppo::checkpoint::load(p) {
+        Some(p) => match train_cli::policy_file(p)
+            .map_err(|e| e.to_string())
+            .and_then(|p| dycot::ppo::checkpoint::load(&p).map_err(|e| e.to_string()))
+        {
             Ok(pol) if pol.env == d.id => Some(std::sync::Arc::new(pol)),
             Ok(pol) => return usage("usage", format!("{}: a policy for `{}`, not `{}`", p.display(), pol.env, d.id)),
-            Err(e) => return usage("checkpoint", format!("{}: {e}", p.display())),
+            Err(e) => return usage("checkpoint", e),
         },
     };
     if let Some(path) = &a.replay {
@@ -850,9 +875,8 @@ fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
         Err(e) => return usage(e.kind(), e.to_string()),
     };
     let dir = a.corpus.clone().unwrap_or_else(|| {
-        let mut p = a.file.clone().into_os_string();
-        p.push(".fuzz");
-        PathBuf::from(p)
+        let name = a.file.file_name().map_or_else(|| "snippet".into(), |n| n.to_string_lossy().into_owned());
+        PathBuf::from("runs/fuzz").join(name)
     });
     if !report.findings.is_empty() {
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -893,21 +917,14 @@ fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
 /// Writes `dir/name` as a new file renamed into place: whatever stood at that name (a symlink
 /// someone planted in a shared corpus directory) is replaced, never written through.
 fn replace_file(dir: &std::path::Path, name: &str, text: &str) -> Result<()> {
-    use std::io::Write;
-    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
-    let mut f = std::fs::OpenOptions::new()
-        .write(true)
-        .create_new(true)
-        .open(&tmp)
-        .with_context(|| format!("creating {}", tmp.display()))?;
-    f.write_all(text.as_bytes()).with_context(|| format!("writing {}", tmp.display()))?;
-    drop(f);
-    std::fs::rename(&tmp, dir.join(name)).with_context(|| format!("renaming {} into place", tmp.display()))
+    let path = dir.join(name);
+    dycot_spec::files::write_replacing(&path, text.as_bytes(), 0o644)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// Reads a regular file of at most `cap` bytes of UTF-8 text.
 fn read_bounded(path: &std::path::Path, cap: u64) -> std::result::Result<String, String> {
-    let bytes = dycot_spec::files::read_limited(path, cap).map_err(|e| format!("{}: {e}", path.display()))?;
+    let bytes = dycot_spec::files::read_file(path, cap).map_err(|e| format!("{}: {e}", path.display()))?;
     String::from_utf8(bytes).map_err(|_| format!("{}: not UTF-8", path.display()))
 }
 

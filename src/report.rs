@@ -8,14 +8,14 @@ use anyhow::{Context, Result};
 use serde::Serialize;
 
 use crate::run::{Candidate, Iteration, Plan, State};
+use crate::search::rundir::RunFile;
 use crate::search::RunConfig;
 
 /// Loads a run directory's config and state.
 pub fn load(dir: &Path) -> Result<(RunConfig, State)> {
-    let cfg_text = std::fs::read_to_string(dir.join("config.toml"))
-        .with_context(|| format!("{} is not a run directory (no config.toml)", dir.display()))?;
-    let cfg: RunConfig = toml::from_str(&cfg_text).with_context(|| format!("{}/config.toml", dir.display()))?;
-    let state = crate::search::rundir::read_json::<State>(&dir.join("state.json"))?
+    let cfg = RunConfig::load_in(dir)?;
+    let state = RunFile::State
+        .read_json::<State>(dir)?
         .with_context(|| format!("{} has no finished iteration yet (no state.json)", dir.display()))?;
     Ok((cfg, state))
 }
@@ -231,11 +231,8 @@ pub const MAX_EPISODE_GIF_BYTES: u64 = 16 << 20;
 /// The run's `best/episode.gif` (written when a best candidate's policy is known), if it is
 /// there and not over [`MAX_EPISODE_GIF_BYTES`].
 pub fn episode_gif(dir: &Path) -> Option<Vec<u8>> {
-    let path = dir.join("best").join("episode.gif");
-    let meta = std::fs::symlink_metadata(&path).ok()?;
-    (meta.is_file() && meta.len() <= MAX_EPISODE_GIF_BYTES)
-        .then(|| std::fs::read(&path).ok())
-        .flatten()
+    dycot_spec::files::read_in(dir, RunFile::BestEpisode.rel(), MAX_EPISODE_GIF_BYTES)
+        .ok()
         .filter(|b| b.starts_with(b"GIF8"))
 }
 

@@ -21,10 +21,14 @@ macro_rules! println {
     };
 }
 
+/// Writes a whole output file, replacing (never writing through) what stood at its name.
+fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
+    dycot_spec::files::write_replacing(path, bytes, 0o644).with_context(|| format!("writing {}", path.display()))
+}
+
 /// Reads a PPO config from TOML; unknown keys are errors that name the key.
 pub fn load_config(path: &Path) -> Result<PpoConfig> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let cfg: PpoConfig = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let cfg: PpoConfig = crate::untrusted::read_toml(path, crate::untrusted::MAX_CONFIG_BYTES)?;
     cfg.validate().map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     Ok(cfg)
 }
@@ -147,9 +151,13 @@ pub fn train(
         None => RewardSource::Builtin,
     };
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    std::fs::write(out.join("config.toml"), toml::to_string(&cfg)?)?;
-    let mut jsonl = std::fs::File::create(out.join("curve.jsonl"))?;
-    let mut csv = std::fs::File::create(out.join("curve.csv"))?;
+    let created = |name: &str| {
+        dycot_spec::files::create_replacing(&out.join(name), 0o644)
+            .with_context(|| format!("creating {}", out.join(name).display()))
+    };
+    write_file(&out.join("config.toml"), toml::to_string(&cfg)?.as_bytes())?;
+    let mut jsonl = created("curve.jsonl")?;
+    let mut csv = created("curve.csv")?;
     writeln!(csv, "steps,fitness_mean,fitness_std,success_rate,shaped_return,wall_seconds")?;
 
     let bar = if json { ProgressBar::hidden() } else { ProgressBar::new(cfg.total_timesteps) };
@@ -195,7 +203,7 @@ pub fn train(
     checkpoint::save(&policy, &out.join("policy.safetensors"))?;
     let reward_name = reward_file.map(|f| f.display().to_string()).unwrap_or_else(|| "builtin".into());
     let summary = Summary::new(env, reward_name, &report, &out.display().to_string());
-    std::fs::write(out.join("summary.json"), serde_json::to_string_pretty(&summary)?)?;
+    write_file(&out.join("summary.json"), serde_json::to_string_pretty(&summary)?.as_bytes())?;
     if json {
         println!("{}", serde_json::to_string(&summary)?);
     } else {
@@ -230,9 +238,10 @@ pub fn train(
 
 /// Runs `dycot eval`.
 pub fn eval(env_id: Option<&str>, policy_path: &Path, episodes: usize, seed: u64, json: bool) -> Result<()> {
+    let policy_path = &policy_file(policy_path)?;
     let policy = checkpoint::load(policy_path)?;
     if let Some(id) = env_id {
-        if id != policy.env {
+        if dycot_envs::descriptor(id).map(|d| d.id.as_str()) != Some(policy.env.as_str()) {
             bail!("{} was trained on `{}`, not `{id}`", policy_path.display(), policy.env);
         }
     }
@@ -249,6 +258,24 @@ pub fn eval(env_id: Option<&str>, policy_path: &Path, episodes: usize, seed: u64
         println!("{}: {} episodes, fitness {mean:.1} ± {std:.1}, success {:.0}%", env.id, fit.len(), 100.0 * success);
     }
     Ok(())
+}
+
+/// The checkpoint `path` names: the file itself, or in a directory, a training's
+/// `policy.safetensors` or a run's best policy (`best/policy.safetensors`).
+pub fn policy_file(path: &Path) -> Result<PathBuf> {
+    if !path.is_dir() {
+        return Ok(path.to_path_buf());
+    }
+    for candidate in [path.join("policy.safetensors"), path.join("best").join("policy.safetensors")] {
+        if candidate.is_file() {
+            return Ok(candidate);
+        }
+    }
+    bail!(
+        "{} is a directory without a policy ({}); give a policy.safetensors that `dycot train` or `dycot run` wrote",
+        path.display(),
+        crate::outdir::what_is(path)
+    )
 }
 
 /// The default output directory: `runs/train-<env>-<seed>`.
@@ -327,10 +354,12 @@ pub fn render(
             out.display()
         );
     }
-    let policy = policy_path.map(checkpoint::load).transpose()?;
+    let policy_path = policy_path.map(policy_file).transpose()?;
+    let policy = policy_path.as_deref().map(checkpoint::load).transpose()?;
+    let env_id = env_id.map(|id| dycot_envs::descriptor(id).map_or(id, |d| d.id.as_str()));
     let id = match (&policy, env_id) {
         (Some(p), Some(id)) if p.env != id => {
-            bail!("{} was trained on `{}`, not `{id}`", policy_path.expect("some").display(), p.env)
+            bail!("{} was trained on `{}`, not `{id}`", policy_path.as_deref().expect("some").display(), p.env)
         }
         (Some(p), _) => p.env.clone(),
         (None, Some(id)) => id.to_string(),

@@ -90,7 +90,7 @@ impl Worker {
         std::fs::write(root.path().join("worker.mjs"), WORKER_JS)
             .map_err(|e| RewardError::io("writing the compile worker", e))?;
         let heap_mb = (limits.memory_bytes >> 20).clamp(64, 4096) / 2;
-        let dist = tc.package_root().join("assemblyscript/dist/asc.js");
+        let dist = tc.library();
         let flags_json = serde_json::to_string(flags).expect("strings serialise");
         let mut cmd = Command::new(&tc.node);
         cmd.arg(format!("--max-old-space-size={heap_mb}")).arg("worker.mjs").arg(&dist).arg(flags_json);
@@ -310,7 +310,7 @@ impl Pool {
         let (out, reusable) = worker.compile(source, limits)?;
         let dir = worker.job_dir();
         let wasm_path = dir.join("reward.wasm");
-        let wasm = (out.success && wasm_path.exists()).then(|| read(&wasm_path));
+        let wasm = (out.success && crate::compile::left(&wasm_path)).then(|| read(&wasm_path));
         let root = worker.root.path().to_path_buf();
         let _ = std::fs::remove_dir_all(&dir);
         if reusable {

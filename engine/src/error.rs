@@ -146,14 +146,16 @@ pub enum RewardError {
         /// What is missing and how to install it.
         detail: String,
     },
-    /// The compiler was killed by a signal it did not get from a limit (a compiler crash).
-    #[error("the compiler crashed ({name}, signal {signal}){}", if .detail.is_empty() { String::new() } else { format!(": {}", .detail) })]
+    /// The compiler was killed by a signal it did not get from a limit, or left output that is
+    /// not a module file of its own (a link, a hard link, a FIFO, a device, another owner's
+    /// file): a compiler crash or a compromised compiler. Nothing of such output is read.
+    #[error("the compiler crashed ({name}{}){}", .signal.map(|s| format!(", signal {s}")).unwrap_or_default(), if .detail.is_empty() { String::new() } else { format!(": {}", .detail) })]
     CompilerCrash {
-        /// The signal number.
-        signal: i32,
-        /// The signal's name, e.g. `SIGSEGV`.
+        /// The signal number, when a signal ended it.
+        signal: Option<i32>,
+        /// The signal's name (`SIGSEGV`), or `bad_output` for output that is not a plain file.
         name: String,
-        /// The compiler's last words, if any.
+        /// The compiler's last words, or what was wrong with its output.
         detail: String,
     },
     /// The compiler jail cannot be set up, so nothing untrusted is compiled.

@@ -44,7 +44,7 @@ impl Default for Limits {
         Limits {
             fuel_per_transition: Some(100_000),
             deadline: Some(Duration::from_secs(2)),
-            memory_bytes: 64 << 20,
+            memory_bytes: crate::compile::DEFAULT_MEMORY_BYTES,
             max_wasm_stack: 512 << 10,
             max_abs_output: 1e6,
             max_batch: 1 << 16,

@@ -159,11 +159,26 @@ impl AscToolchain {
     }
 
     /// The `node_modules` directory holding the `assemblyscript` package and its
-    /// dependencies (binaryen).
+    /// dependencies (binaryen), which the jail lets the compiler read; for a script that is
+    /// not inside such a package, only the script's own directory.
     pub fn package_root(&self) -> PathBuf {
         let asc = std::fs::canonicalize(&self.asc_js).unwrap_or_else(|_| self.asc_js.clone());
         // .../node_modules/assemblyscript/bin/asc.js
-        asc.ancestors().nth(3).map(Path::to_path_buf).unwrap_or(asc)
+        match asc.ancestors().nth(3) {
+            Some(root) if root.file_name().is_some_and(|n| n == "node_modules") => root.to_path_buf(),
+            _ => asc.parent().map_or_else(|| asc.clone(), Path::to_path_buf),
+        }
+    }
+
+    /// The module a warm worker imports: the package's library entry (`dist/asc.js`), or for
+    /// a script outside a package the script itself.
+    pub fn library(&self) -> PathBuf {
+        let root = self.package_root();
+        if root.file_name().is_some_and(|n| n == "node_modules") {
+            root.join("assemblyscript/dist/asc.js")
+        } else {
+            self.asc_js.clone()
+        }
     }
 
     /// The jail policy for one asc run in `scratch`: node, the libraries it loads, and the

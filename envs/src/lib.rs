@@ -26,15 +26,37 @@ pub use env::{Env, StepOutcome, VecEnv};
 struct BuiltIn {
     descriptor: &'static LazyLock<EnvDescriptor>,
     make: fn() -> Box<dyn Env>,
+    /// Other names it answers to: the reference's id (gymnasium's `CartPole-v1`), matched
+    /// without regard to case.
+    aliases: &'static [&'static str],
 }
 
 /// The built-in envs, in a stable order: the one table [`all`], [`descriptor`] and [`make`] read.
 const BUILT_IN: [BuiltIn; 4] = [
-    BuiltIn { descriptor: &cartpole::DESCRIPTOR, make: || Box::new(cartpole::CartPole::new()) },
-    BuiltIn { descriptor: &spacemining::DESCRIPTOR, make: || Box::new(spacemining::SpaceMining::new()) },
-    BuiltIn { descriptor: &bipedal::DESCRIPTOR, make: || Box::new(bipedal::BipedalWalker::new()) },
-    BuiltIn { descriptor: &ant::DESCRIPTOR, make: || Box::new(ant::Ant::new()) },
+    BuiltIn {
+        descriptor: &cartpole::DESCRIPTOR,
+        make: || Box::new(cartpole::CartPole::new()),
+        aliases: &["CartPole-v1", "CartPole"],
+    },
+    BuiltIn {
+        descriptor: &spacemining::DESCRIPTOR,
+        make: || Box::new(spacemining::SpaceMining::new()),
+        aliases: &["SpaceMining", "SpaceMining-v0"],
+    },
+    BuiltIn {
+        descriptor: &bipedal::DESCRIPTOR,
+        make: || Box::new(bipedal::BipedalWalker::new()),
+        aliases: &["BipedalWalker-v3", "BipedalWalker"],
+    },
+    BuiltIn { descriptor: &ant::DESCRIPTOR, make: || Box::new(ant::Ant::new()), aliases: &["Ant-v5", "Ant"] },
 ];
+
+fn find(id: &str) -> Option<&'static BuiltIn> {
+    BUILT_IN
+        .iter()
+        .find(|b| b.descriptor.id == id)
+        .or_else(|| BUILT_IN.iter().find(|b| b.aliases.iter().any(|a| a.eq_ignore_ascii_case(id))))
+}
 
 /// Descriptors of every environment, in a stable order.
 pub fn all() -> &'static [&'static EnvDescriptor] {
@@ -43,14 +65,20 @@ pub fn all() -> &'static [&'static EnvDescriptor] {
     &ALL
 }
 
-/// The descriptor of env `id`, if there is one.
+/// The descriptor of env `id` (or of its reference name, such as `CartPole-v1`), if there is
+/// one; its `id` is the canonical name.
 pub fn descriptor(id: &str) -> Option<&'static EnvDescriptor> {
-    BUILT_IN.iter().find(|b| b.descriptor.id == id).map(|b| &**b.descriptor)
+    find(id).map(|b| &**b.descriptor)
 }
 
-/// A fresh instance of env `id`, if there is one.
+/// A fresh instance of env `id` (or its reference name), if there is one.
 pub fn make(id: &str) -> Option<Box<dyn Env>> {
-    BUILT_IN.iter().find(|b| b.descriptor.id == id).map(|b| (b.make)())
+    find(id).map(|b| (b.make)())
+}
+
+/// The other names env `id` answers to (gymnasium's ids).
+pub fn aliases(id: &str) -> &'static [&'static str] {
+    find(id).map_or(&[], |b| b.aliases)
 }
 
 /// A fresh instance of the env `d` describes.

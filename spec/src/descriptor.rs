@@ -284,19 +284,21 @@ impl EnvDescriptor {
         if text.len() > MAX_DESCRIPTOR_BYTES {
             return Err(SpecError::TooLarge { bytes: text.len(), limit: MAX_DESCRIPTOR_BYTES });
         }
-        let d: EnvDescriptor = serde_json::from_str(text).map_err(|e| SpecError::Json { message: e.to_string() })?;
+        let d: EnvDescriptor = serde_json::from_str(text).map_err(|e| SpecError::Json {
+            message: crate::files::ParseError::json("the descriptor", &e).to_string(),
+        })?;
         d.validate()?;
         Ok(d)
     }
 
     /// Reads and validates a descriptor file (see [`Self::from_json`]).
     pub fn load(path: &std::path::Path) -> Result<Self, SpecError> {
-        let io = |e: std::io::Error| SpecError::Io { path: path.display().to_string(), message: e.to_string() };
-        let len = std::fs::metadata(path).map_err(io)?.len();
-        if len > MAX_DESCRIPTOR_BYTES as u64 {
-            return Err(SpecError::TooLarge { bytes: len as usize, limit: MAX_DESCRIPTOR_BYTES });
-        }
-        let bytes = crate::files::read_limited(path, MAX_DESCRIPTOR_BYTES as u64).map_err(io)?;
+        let bytes = crate::files::read_file(path, MAX_DESCRIPTOR_BYTES as u64).map_err(|e| match e {
+            crate::files::ReadError::TooLarge { len, .. } => {
+                SpecError::TooLarge { bytes: len as usize, limit: MAX_DESCRIPTOR_BYTES }
+            }
+            e => SpecError::Io { path: path.display().to_string(), message: e.to_string() },
+        })?;
         let text = String::from_utf8(bytes)
             .map_err(|e| SpecError::Json { message: format!("not UTF-8 at byte {}", e.utf8_error().valid_up_to()) })?;
         Self::from_json(&text)

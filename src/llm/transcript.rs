@@ -55,7 +55,7 @@ pub struct Transcript {
 impl Transcript {
     /// Opens (creating or appending to) the transcript at `path`.
     pub fn open(path: &Path) -> std::io::Result<Self> {
-        let file = std::fs::OpenOptions::new().create(true).append(true).open(path)?;
+        let file = dycot_spec::files::open_append(path, 0o644)?;
         Ok(Transcript { path: path.to_path_buf(), file: Mutex::new(file) })
     }
 
@@ -95,25 +95,27 @@ impl Transcript {
 
     /// Cuts a last line left unfinished by a kill, so that appending continues on a line of
     /// its own.
-    pub fn drop_unfinished_tail(path: &Path) -> std::io::Result<()> {
-        let text = match std::fs::read(path) {
+    pub fn drop_unfinished_tail(path: &Path) -> Result<(), String> {
+        let text = match read_bounded(path) {
             Ok(t) => t,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
-            Err(e) => return Err(e),
+            Err(e) if e.is_not_found() => return Ok(()),
+            Err(e) => return Err(format!("{}: {e}", path.display())),
         };
         if text.is_empty() || text.ends_with(b"\n") {
             return Ok(());
         }
         let keep = text.iter().rposition(|b| *b == b'\n').map_or(0, |i| i + 1);
-        std::fs::OpenOptions::new().write(true).open(path)?.set_len(keep as u64)
+        dycot_spec::files::open_append(path, 0o644)
+            .and_then(|f| f.set_len(keep as u64))
+            .map_err(|e| format!("{}: {e}", path.display()))
     }
 
     /// Reads the entries of a resumed run's transcript, skipping a last line cut short by a
     /// kill; any other malformed line is an error naming its number.
     pub fn read_for_resume(path: &Path) -> Result<Vec<Entry>, String> {
-        let text = match std::fs::read_to_string(path) {
-            Ok(t) => t,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        let text = match read_bounded(path) {
+            Ok(t) => String::from_utf8(t).map_err(|_| format!("{}: not UTF-8 text", path.display()))?,
+            Err(e) if e.is_not_found() => return Ok(Vec::new()),
             Err(e) => return Err(format!("{}: {e}", path.display())),
         };
         let lines: Vec<(usize, &str)> = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()).collect();
@@ -122,19 +124,37 @@ impl Transcript {
             match serde_json::from_str(l) {
                 Ok(e) => out.push(e),
                 Err(_) if n + 1 == lines.len() && !text.ends_with('\n') => {}
-                Err(e) => return Err(format!("{} line {}: {e}", path.display(), i + 1)),
+                Err(e) => return Err(line_error(path, *i, &e)),
             }
         }
         Ok(out)
     }
 
-    /// Reads every entry of a transcript file; a malformed line is an error naming its number.
+    /// Reads every entry of a transcript file a person named (`--replay`); a malformed line is
+    /// an error naming its number.
     pub fn read(path: &Path) -> Result<Vec<Entry>, String> {
-        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let bytes =
+            dycot_spec::files::read_file(path, MAX_TRANSCRIPT_BYTES).map_err(|e| format!("{}: {e}", path.display()))?;
+        let text = String::from_utf8(bytes).map_err(|_| format!("{}: not UTF-8 text", path.display()))?;
         text.lines()
             .enumerate()
             .filter(|(_, l)| !l.trim().is_empty())
-            .map(|(i, l)| serde_json::from_str(l).map_err(|e| format!("{} line {}: {e}", path.display(), i + 1)))
+            .map(|(i, l)| serde_json::from_str(l).map_err(|e| line_error(path, i, &e)))
             .collect()
     }
+}
+
+/// The largest transcript read back, bytes (thousands of calls fit many times over).
+pub const MAX_TRANSCRIPT_BYTES: u64 = 256 << 20;
+
+/// A run's own transcript: its last name is not followed (a planted link is refused).
+fn read_bounded(path: &Path) -> Result<Vec<u8>, dycot_spec::files::ReadError> {
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    dycot_spec::files::read_in(dir, path.file_name().unwrap_or_default(), MAX_TRANSCRIPT_BYTES)
+}
+
+/// A malformed line `i` (0-based): its number and what was expected, none of its bytes.
+fn line_error(path: &Path, i: usize, e: &serde_json::Error) -> String {
+    let p = dycot_spec::files::ParseError::json(format!("{} line {}", path.display(), i + 1), e);
+    format!("{}: {}", p.file, p.message)
 }

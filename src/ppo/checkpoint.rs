@@ -27,6 +27,15 @@ pub enum CheckpointError {
         /// The I/O error.
         error: std::io::Error,
     },
+    /// The file could not be read (missing, a link where none is followed, not a regular
+    /// file, over [`MAX_CHECKPOINT_BYTES`]).
+    #[error("{path}: {error}")]
+    Read {
+        /// The file.
+        path: String,
+        /// Why it was not read.
+        error: dycot_spec::files::ReadError,
+    },
     /// The file is not a dycot PPO checkpoint.
     #[error("not a dycot PPO checkpoint: {0}")]
     Format(String),
@@ -82,20 +91,25 @@ pub fn to_bytes(policy: &TrainedPolicy) -> Result<Vec<u8>, CheckpointError> {
 /// Writes `policy` to `path` atomically (temporary file, then rename).
 pub fn save(policy: &TrainedPolicy, path: &Path) -> Result<(), CheckpointError> {
     let bytes = to_bytes(policy)?;
-    let io = |error| CheckpointError::Io { path: path.display().to_string(), error };
-    let tmp = path.with_extension("safetensors.tmp");
-    std::fs::write(&tmp, bytes).map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)
+    dycot_spec::files::write_replacing(path, &bytes, 0o644)
+        .map_err(|error| CheckpointError::Io { path: path.display().to_string(), error })
 }
 
 /// The largest checkpoint read, bytes: far above any policy PPO here trains (a few MiB), so a
 /// hostile or mistaken path (a disk image, `/dev/zero`) cannot exhaust memory.
 pub const MAX_CHECKPOINT_BYTES: u64 = 256 << 20;
 
-/// Reads a policy from `path` (at most [`MAX_CHECKPOINT_BYTES`]).
+/// Reads a policy from `path`, a path a person named (at most [`MAX_CHECKPOINT_BYTES`]).
 pub fn load(path: &Path) -> Result<TrainedPolicy, CheckpointError> {
-    let bytes = dycot_spec::files::read_limited(path, MAX_CHECKPOINT_BYTES)
-        .map_err(|error| CheckpointError::Io { path: path.display().to_string(), error })?;
+    let bytes = dycot_spec::files::read_file(path, MAX_CHECKPOINT_BYTES)
+        .map_err(|error| CheckpointError::Read { path: path.display().to_string(), error })?;
+    from_bytes(&bytes)
+}
+
+/// Reads a policy from `rel` inside `dir` (a run directory) with no link followed below `dir`.
+pub fn load_in(dir: &Path, rel: &Path) -> Result<TrainedPolicy, CheckpointError> {
+    let bytes = dycot_spec::files::read_in(dir, rel, MAX_CHECKPOINT_BYTES)
+        .map_err(|error| CheckpointError::Read { path: rel.display().to_string(), error })?;
     from_bytes(&bytes)
 }
 

@@ -1,7 +1,7 @@
 //! What a run is configured with: `run.toml`'s `[search]`, `[ppo]` and `[llm]` tables, and the
 //! options of one `dycot run`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
@@ -148,9 +148,45 @@ impl Default for RunConfig {
 impl RunConfig {
     /// Reads a config from TOML; unknown keys are errors naming the key.
     pub fn from_toml(text: &str) -> Result<Self> {
-        let c: RunConfig = toml::from_str(text).context("run config")?;
+        let c: RunConfig = crate::untrusted::toml("run config", text)?;
+        let c = c.canonical();
         c.validate()?;
         Ok(c)
+    }
+
+    /// Reads a config file a person named (`--config run.toml`).
+    pub fn load(path: &Path) -> Result<Self> {
+        let c: RunConfig = crate::untrusted::read_toml(path, crate::untrusted::MAX_CONFIG_BYTES)?;
+        let c = c.canonical();
+        c.validate().with_context(|| path.display().to_string())?;
+        Ok(c)
+    }
+
+    /// Reads the `config.toml` of the run directory `dir`, which is hostile input: bounded,
+    /// no link followed, errors without its bytes.
+    pub fn load_in(dir: &Path) -> Result<Self> {
+        use super::rundir::RunFile;
+        let c: RunConfig = RunFile::Config.read_toml(dir).map_err(|e| {
+            if e.is_not_found() {
+                anyhow::anyhow!(
+                    "{} is not a run directory: it has no config.toml ({})",
+                    dir.display(),
+                    crate::outdir::what_is(dir)
+                )
+            } else {
+                anyhow::Error::new(e)
+            }
+        })?;
+        c.validate().with_context(|| RunFile::Config.shown(dir))?;
+        Ok(c)
+    }
+
+    /// The env named by its canonical id (`cartpole` for `CartPole-v1`).
+    fn canonical(mut self) -> Self {
+        if let Some(d) = dycot_envs::descriptor(&self.env) {
+            self.env = d.id.clone();
+        }
+        self
     }
 
     /// Checks the values make sense.

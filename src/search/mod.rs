@@ -46,7 +46,7 @@ use crate::ppo::{self, PpoConfig, RewardSource, TrainJob};
 pub use answer::extract_code;
 pub use config::{HackingPolicy, ModeChoice, RunConfig, RunOptions, SearchConfig};
 pub use prompt::CodeJob;
-use rundir::{read_json, RunDir};
+use rundir::{RunDir, RunFile};
 use structured::{Line, Plan};
 use worker::{Ctx, Step};
 
@@ -66,10 +66,7 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
                 opts.dir.display()
             );
         }
-        let text = std::fs::read_to_string(opts.dir.join("config.toml"))
-            .with_context(|| format!("{} has no config.toml to resume from", opts.dir.display()))?;
-        let mut config = RunConfig::from_toml(&text)
-            .with_context(|| format!("{}/config.toml is not a run config", opts.dir.display()))?;
+        let mut config = RunConfig::load_in(&opts.dir)?;
         if let Some(n) = opts.iterations.filter(|n| *n != config.search.iterations) {
             config.search.iterations = n;
             config.validate()?;
@@ -84,7 +81,7 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
     };
     let dir = RunDir::open(&opts.dir)?;
     if let Some(n) = opts.iterations.filter(|_| opts.resume) {
-        let done = read_json::<State>(&dir.root().join("state.json"))?.map_or(0, |s| s.iterations.len());
+        let done = dir.read_json::<State>(RunFile::State)?.map_or(0, |s| s.iterations.len());
         if (n as usize) < done {
             bail!("{} already has {done} finished iterations; --iterations {n} cannot undo them", opts.dir.display());
         }
@@ -100,7 +97,7 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
         let recorded =
             if opts.resume { Transcript::read_for_resume(&path).map_err(anyhow::Error::msg)? } else { Vec::new() };
         if opts.resume {
-            Transcript::drop_unfinished_tail(&path).with_context(|| format!("repairing {}", path.display()))?;
+            Transcript::drop_unfinished_tail(&path).map_err(|e| anyhow::anyhow!("repairing the transcript: {e}"))?;
         }
         let transcript = Arc::new(Transcript::open(&path).context("opening the transcript")?);
         // A resumed run asks nothing that reached the transcript: those answers are reused.
@@ -177,7 +174,7 @@ impl Search {
             })
             .collect();
         let state_path = dir.root().join("state.json");
-        let state = match read_json::<State>(&state_path)? {
+        let state = match dir.read_json::<State>(RunFile::State)? {
             Some(s) => {
                 s.validate(&state_path)?;
                 s
@@ -330,7 +327,11 @@ impl Search {
 
         // Candidates: from the stage checkpoint if this iteration was interrupted after Code.
         let cand_path = idir.join("candidates.json");
-        let mut candidates: Vec<Candidate> = if let Some(c) = read_json(&cand_path)? {
+        let mut candidates: Vec<Candidate> = if let Some(c) = self
+            .dir
+            .read_json(RunFile::Candidates(k))
+            .map_err(|e| anyhow::anyhow!("{e} (delete it to redo that stage)"))?
+        {
             self.say("  candidates: reusing the checkpoint of the interrupted run");
             let saved: CodeCheckpoint = c;
             validate_candidates(&saved.candidates, k)
@@ -479,16 +480,19 @@ impl Search {
         self.state.iterations.push(it);
         self.persist()?;
         if let Some(b) = self.state.best().cloned() {
-            let bdir = self.dir.root().join("best");
-            std::fs::create_dir_all(&bdir)?;
+            let bdir = self.dir.subdir("best")?;
             if let Some(src) = &b.snippet {
                 let other = if b.lang == Lang::Rust { Lang::AssemblyScript } else { Lang::Rust };
                 let _ = std::fs::remove_file(bdir.join(format!("reward.{}", other.extension())));
                 self.dir.write_text(&bdir.join(format!("reward.{}", b.lang.extension())), src)?;
             }
             let summary = serde_json::json!({"iteration": b.iteration, "candidate": b.index, "fitness": b.fitness(), "model": b.model, "components": b.components});
-            let unchanged =
-                read_json::<serde_json::Value>(&bdir.join("summary.json")).ok().flatten().is_some_and(|v| v == summary);
+            let unchanged = self
+                .dir
+                .read_json::<serde_json::Value>(RunFile::BestSummary)
+                .ok()
+                .flatten()
+                .is_some_and(|v| v == summary);
             self.dir.write_json(&bdir.join("summary.json"), &summary)?;
             if !unchanged || !bdir.join("episode.gif").is_file() {
                 self.record_best_episode(&b, &bdir);
@@ -501,10 +505,9 @@ impl Search {
     /// episodes to `best/episode.gif` (the report embeds it). Best effort: a run without them
     /// is complete.
     fn record_best_episode(&self, b: &Candidate, bdir: &Path) {
-        let policy =
-            self.dir.root().join(format!("iter-{:02}", b.iteration)).join(format!("policy-{:02}.safetensors", b.index));
-        let Ok(trained) = ppo::checkpoint::load(&policy) else { return };
-        if std::fs::copy(&policy, bdir.join("policy.safetensors")).is_err() {
+        let Ok(bytes) = RunFile::Policy(b.iteration, b.index).read(self.dir.root()) else { return };
+        let Ok(trained) = ppo::checkpoint::from_bytes(&bytes) else { return };
+        if self.dir.write_bytes(&bdir.join("policy.safetensors"), &bytes).is_err() {
             return;
         }
         let (frames, _) = crate::train_cli::render_episode(
@@ -514,9 +517,8 @@ impl Search {
             80,
             crate::train_cli::frame_size(self.env),
         );
-        let tmp = bdir.join("episode.gif.part");
-        if dycot_envs::render::save_gif(&frames, 4, &tmp).is_ok() {
-            let _ = std::fs::rename(&tmp, bdir.join("episode.gif"));
+        if let Ok(gif) = dycot_envs::render::gif(&frames, 4) {
+            let _ = self.dir.write_bytes(&bdir.join("episode.gif"), &gif);
         }
     }
 
@@ -661,7 +663,11 @@ impl Search {
         let mut slots = Vec::new();
         for c in cands.iter_mut() {
             let path = idir.join(format!("train-{:02}.json", c.index));
-            if let Some(t) = read_json::<TrainOutcome>(&path)? {
+            if let Some(t) = self
+                .dir
+                .read_json::<TrainOutcome>(RunFile::Training(k, c.index))
+                .map_err(|e| anyhow::anyhow!("{e} (delete it to redo that training)"))?
+            {
                 c.train = Some(t);
                 continue;
             }

@@ -13,14 +13,106 @@
 //!
 //! A killed run keeps every finished iteration and, inside the unfinished one, every finished
 //! stage (plan, generated candidates) and every finished training; `--resume` reuses them.
+//!
+//! A run directory holds LLM output and can be edited by anyone who can write it, so it is
+//! hostile when read back: every file is read through [`RunFile`] (its own cap, no symbolic
+//! link followed below the run directory, regular files only), parse errors name the file,
+//! line and column but never its bytes, and writes never go through a planted link (appends
+//! refuse links, whole files are new files renamed into place, subdirectories must be real
+//! directories).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
+
+use crate::untrusted::{self, FileError};
+
+/// A file of a run directory that the host reads back, with its path and its cap.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RunFile {
+    /// `config.toml`.
+    Config,
+    /// `state.json`.
+    State,
+    /// `transcript.jsonl`.
+    Transcript,
+    /// `iter-KK/candidates.json`.
+    Candidates(u32),
+    /// `iter-KK/train-JJ.json`.
+    Training(u32, u32),
+    /// `iter-KK/policy-JJ.safetensors`.
+    Policy(u32, u32),
+    /// `best/summary.json`.
+    BestSummary,
+    /// `best/episode.gif`.
+    BestEpisode,
+}
+
+impl RunFile {
+    /// The path below the run directory.
+    pub fn rel(self) -> PathBuf {
+        match self {
+            RunFile::Config => "config.toml".into(),
+            RunFile::State => "state.json".into(),
+            RunFile::Transcript => "transcript.jsonl".into(),
+            RunFile::Candidates(k) => format!("iter-{k:02}/candidates.json").into(),
+            RunFile::Training(k, j) => format!("iter-{k:02}/train-{j:02}.json").into(),
+            RunFile::Policy(k, j) => format!("iter-{k:02}/policy-{j:02}.safetensors").into(),
+            RunFile::BestSummary => "best/summary.json".into(),
+            RunFile::BestEpisode => "best/episode.gif".into(),
+        }
+    }
+
+    /// The largest such file read, bytes: well above what a run writes (a transcript of
+    /// thousands of calls, a state of hundreds of iterations), far below what could exhaust
+    /// the host's memory.
+    pub fn cap(self) -> u64 {
+        match self {
+            RunFile::Config | RunFile::BestSummary => untrusted::MAX_CONFIG_BYTES,
+            RunFile::State => 64 << 20,
+            RunFile::Transcript => crate::llm::transcript::MAX_TRANSCRIPT_BYTES,
+            RunFile::Candidates(_) | RunFile::Training(..) => 16 << 20,
+            RunFile::Policy(..) => crate::ppo::checkpoint::MAX_CHECKPOINT_BYTES,
+            RunFile::BestEpisode => 16 << 20,
+        }
+    }
+
+    /// How messages name it: `<root>/<rel>`.
+    pub fn shown(self, root: &Path) -> String {
+        root.join(self.rel()).display().to_string()
+    }
+
+    /// Reads it from the run directory `root`.
+    pub fn read(self, root: &Path) -> Result<Vec<u8>, FileError> {
+        dycot_spec::files::read_in(root, self.rel(), self.cap())
+            .map_err(|error| FileError::Read { file: self.shown(root), error })
+    }
+
+    /// Reads it as UTF-8 text.
+    pub fn read_text(self, root: &Path) -> Result<String, FileError> {
+        String::from_utf8(self.read(root)?)
+            .map_err(|_| FileError::Read { file: self.shown(root), error: dycot_spec::files::ReadError::NotUtf8 })
+    }
+
+    /// Reads and parses it as JSON; `None` when it does not exist.
+    pub fn read_json<T: DeserializeOwned>(self, root: &Path) -> Result<Option<T>, FileError> {
+        match self.read_text(root) {
+            Ok(text) => Ok(Some(untrusted::json(&self.shown(root), &text)?)),
+            Err(e) if e.is_not_found() => Ok(None),
+            Err(e) => Err(e),
+        }
+    }
+
+    /// Reads and parses it as TOML.
+    pub fn read_toml<T: DeserializeOwned>(self, root: &Path) -> Result<T, FileError> {
+        let text = self.read_text(root)?;
+        Ok(untrusted::toml(&self.shown(root), &text)?)
+    }
+}
 
 /// A run directory.
 #[derive(Debug)]
@@ -33,11 +125,7 @@ impl RunDir {
     /// Opens `root`, creating it; the event log is appended to.
     pub fn open(root: &Path) -> Result<Self> {
         std::fs::create_dir_all(root).with_context(|| format!("creating run directory {}", root.display()))?;
-        let events = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(root.join("events.jsonl"))
-            .with_context(|| format!("opening {}/events.jsonl", root.display()))?;
+        let events = open_append(&root.join("events.jsonl"))?;
         Ok(RunDir { root: root.to_path_buf(), events: Mutex::new(events) })
     }
 
@@ -48,9 +136,28 @@ impl RunDir {
 
     /// `iter-KK/` of iteration `k`, created.
     pub fn iter_dir(&self, k: u32) -> Result<PathBuf> {
-        let d = self.root.join(format!("iter-{k:02}"));
-        std::fs::create_dir_all(&d).with_context(|| format!("creating {}", d.display()))?;
+        self.subdir(&format!("iter-{k:02}"))
+    }
+
+    /// The subdirectory `name`, created; one that is not a real directory (a link planted in
+    /// its place) is an error, so nothing is written outside the run.
+    pub fn subdir(&self, name: &str) -> Result<PathBuf> {
+        let d = self.root.join(name);
+        match std::fs::create_dir(&d) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+            Err(e) => return Err(e).with_context(|| format!("creating {}", d.display())),
+        }
+        let meta = std::fs::symlink_metadata(&d).with_context(|| format!("creating {}", d.display()))?;
+        if !meta.is_dir() {
+            bail!("{} is not a directory of the run (a link or a file stands there); remove it", d.display());
+        }
         Ok(d)
+    }
+
+    /// Reads a file of this run.
+    pub fn read_json<T: DeserializeOwned>(&self, file: RunFile) -> Result<Option<T>, FileError> {
+        file.read_json(&self.root)
     }
 
     /// Appends one event (`{"time":…, "event": name, …fields}`) and flushes it.
@@ -77,22 +184,48 @@ impl RunDir {
     pub fn write_text(&self, path: &Path, text: &str) -> Result<()> {
         write_atomic(path, text.as_bytes())
     }
-}
 
-/// Reads JSON from `path` if the file exists.
-pub fn read_json<T: DeserializeOwned>(path: &Path) -> Result<Option<T>> {
-    match std::fs::read_to_string(path) {
-        Ok(text) => Ok(Some(
-            serde_json::from_str(&text)
-                .with_context(|| format!("{} is not valid (delete it to redo that stage)", path.display()))?,
-        )),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-        Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
+    /// Writes bytes to `path` atomically.
+    pub fn write_bytes(&self, path: &Path, bytes: &[u8]) -> Result<()> {
+        write_atomic(path, bytes)
     }
 }
 
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+/// Opens `path` for appending; a link or anything but a regular file there is refused.
+fn open_append(path: &Path) -> Result<std::fs::File> {
+    dycot_spec::files::open_append(path, 0o644)
+        .with_context(|| format!("opening {} (a run appends only to its own files)", path.display()))
+}
+
+/// Writes `bytes` to a new file beside `path` and renames it into place: whatever stood at
+/// `path` (a link someone planted) is replaced, never written through.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    dycot_spec::files::write_replacing(path, bytes, 0o644).with_context(|| format!("writing {}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn writes_replace_planted_links_and_appends_refuse_them() {
+        let d = tempfile::tempdir().unwrap();
+        let secret = d.path().join("secret");
+        std::fs::write(&secret, "keep").unwrap();
+        let run = d.path().join("run");
+        std::fs::create_dir(&run).unwrap();
+        std::os::unix::fs::symlink(&secret, run.join("state.json")).unwrap();
+        write_atomic(&run.join("state.json"), b"{}").unwrap();
+        assert_eq!(std::fs::read_to_string(&secret).unwrap(), "keep");
+        assert!(std::fs::symlink_metadata(run.join("state.json")).unwrap().is_file());
+        std::os::unix::fs::symlink(&secret, run.join("events.jsonl")).unwrap();
+        let e = format!("{:#}", RunDir::open(&run).unwrap_err());
+        assert!(e.contains("symbolic link"), "{e}");
+        assert_eq!(std::fs::read_to_string(&secret).unwrap(), "keep");
+        std::fs::remove_file(run.join("events.jsonl")).unwrap();
+        let dir = RunDir::open(&run).unwrap();
+        std::os::unix::fs::symlink(d.path(), run.join("iter-03")).unwrap();
+        assert!(format!("{:#}", dir.iter_dir(3).unwrap_err()).contains("not a directory of the run"));
+        assert!(dir.iter_dir(4).unwrap().is_dir());
+    }
 }

@@ -17,6 +17,7 @@ use serde::Deserialize;
 use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
 
+use super::compile_queue::Refused;
 use super::store::{Meta, Reward};
 use super::{App, TenantState};
 use crate::reward::RewardSource;
@@ -114,7 +115,11 @@ async fn observe(State(app): State<Arc<App>>, req: Request, next: Next) -> Respo
     };
     let route = req.extensions().get::<MatchedPath>().map_or("unmatched".to_string(), |p| p.as_str().to_string());
     let method = req.method().clone();
+    // A client that disconnects drops this future: the guard still logs the request.
+    let mut gone =
+        ClientGone { app: Some(app.clone()), id: id.clone(), route: route.clone(), method: method.clone(), start };
     let mut res = next.run(req).await;
+    gone.app = None;
     let status = res.status().as_u16();
     let secs = start.elapsed().as_secs_f64();
     app.metrics.request(&route, status, secs);
@@ -124,6 +129,35 @@ async fn observe(State(app): State<Arc<App>>, req: Request, next: Next) -> Respo
         res.headers_mut().insert("x-request-id", v);
     }
     res
+}
+
+/// Status logged for a request whose client went away before the answer (nginx's 499).
+pub const CLIENT_GONE: u16 = 499;
+
+/// Logs and counts a request dropped before it was answered (the client disconnected).
+struct ClientGone {
+    app: Option<Arc<App>>,
+    id: String,
+    route: String,
+    method: axum::http::Method,
+    start: Instant,
+}
+
+impl Drop for ClientGone {
+    fn drop(&mut self) {
+        let Some(app) = self.app.take() else { return };
+        let secs = self.start.elapsed().as_secs_f64();
+        app.metrics.request(&self.route, CLIENT_GONE, secs);
+        let (id, method, route) = (&self.id, &self.method, &self.route);
+        tracing::info!(request_id = %id, %method, %route, status = CLIENT_GONE, latency_ms = secs * 1e3, "request ended: the client disconnected");
+    }
+}
+
+/// The token of an `Authorization: Bearer <token>` header (the scheme in any case, RFC 9110).
+fn bearer(headers: &HeaderMap) -> Option<&str> {
+    let v = headers.get(header::AUTHORIZATION)?.to_str().ok()?.trim_start();
+    let (scheme, token) = v.split_once(' ')?;
+    scheme.eq_ignore_ascii_case("bearer").then(|| token.trim()).filter(|t| !t.is_empty())
 }
 
 /// At most `max_in_flight` requests at once; the rest are `503` at once.
@@ -175,13 +209,8 @@ fn too_large(limit: usize) -> ApiError {
 
 /// `Authorization: Bearer <token>` → the tenant, then its token bucket.
 async fn authenticate(State(app): State<Arc<App>>, mut req: Request, next: Next) -> Response {
-    let token = req
-        .headers()
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "))
-        .map(str::trim);
-    let Some(token) = token else {
+    let token = bearer(req.headers()).map(str::to_owned);
+    let Some(token) = token.as_deref() else {
         app.metrics.rejected("unauthenticated");
         return ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "missing `Authorization: Bearer <token>`")
             .into_response();
@@ -235,8 +264,7 @@ async fn health() -> Json<Value> {
 }
 
 async fn metrics(State(app): State<Arc<App>>, headers: HeaderMap) -> ApiResult<Response> {
-    let token =
-        headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).and_then(|v| v.strip_prefix("Bearer "));
+    let token = bearer(&headers);
     let allowed = match (&app.metrics_digest, token) {
         (Some(d), Some(t)) => {
             let want: Option<[u8; 32]> = hex::decode(d).ok().and_then(|v| v.try_into().ok());
@@ -326,19 +354,21 @@ async fn create_reward(
     if ts.rewards.lock().unwrap_or_else(|e| e.into_inner()).len() >= ts.tenant.quotas.max_rewards {
         return Err(ApiError::quota(format!("at most {} stored rewards; delete some", ts.tenant.quotas.max_rewards)));
     }
-    let Ok(_tenant_slot) = ts.tenant.compiles.try_acquire() else {
-        let mut e = ApiError::quota(format!("at most {} compiles at once", ts.tenant.quotas.concurrent_compiles));
-        e.retry_after = Some(1);
-        return Err(e);
+    let slot = match app.compiles.acquire(t).await {
+        Ok(slot) => slot,
+        Err(Refused::Quota) => {
+            let mut e = ApiError::quota(format!("at most {} compiles at once", ts.tenant.quotas.concurrent_compiles));
+            e.retry_after = Some(1);
+            return Err(e);
+        }
+        Err(Refused::Closed) => return Err(ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "busy", "shutting down")),
     };
-    let _slot = app
-        .compile_slots
-        .acquire()
-        .await
-        .map_err(|_| ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "busy", "shutting down"))?;
     let worker = app.clone();
     let code = req.code.clone();
+    // The slot goes with the compile: a client that disconnects does not free the worker
+    // its compiler still occupies.
     let (report, module) = tokio::task::spawn_blocking(move || {
+        let _slot = slot;
         let ts = &worker.tenants[t];
         let snippet = Snippet { lang, source: code };
         crate::check::check_keeping(&ts.compiler, &ts.sandbox, &snippet, env, crate::check::CheckOptions::default())

@@ -11,6 +11,7 @@
 //! drains in-flight requests for at most the drain timeout.
 
 pub mod api;
+pub mod compile_queue;
 pub mod jobs;
 pub mod metrics;
 pub mod store;
@@ -84,8 +85,7 @@ impl Default for ServeConfig {
 impl ServeConfig {
     /// Reads a config file (TOML), refusing unknown keys and values that cannot work.
     pub fn load(path: &Path) -> Result<ServeConfig> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let cfg: ServeConfig = toml::from_str(&text).with_context(|| format!("{}", path.display()))?;
+        let cfg: ServeConfig = crate::untrusted::read_toml(path, crate::untrusted::MAX_CONFIG_BYTES)?;
         cfg.validate().with_context(|| format!("{}", path.display()))?;
         Ok(cfg)
     }
@@ -135,8 +135,8 @@ pub struct App {
     pub cfg: ServeConfig,
     /// Tenants by position; [`App::tenant`] finds one by token.
     pub tenants: Vec<TenantState>,
-    /// Compiles running at once.
-    pub compile_slots: tokio::sync::Semaphore,
+    /// Compiles: per-tenant quotas, the worker pool, served to the tenants in turn.
+    pub compiles: Arc<compile_queue::CompileQueue>,
     /// Requests in flight.
     pub in_flight: tokio::sync::Semaphore,
     /// Training jobs running at once.
@@ -237,10 +237,11 @@ pub fn build(opts: &ServeOptions) -> Result<(Arc<App>, Option<String>)> {
         });
     }
     let metrics_digest = cfg.metrics_token_sha256.clone().or_else(|| local_token.as_deref().map(tenants::hash_token));
+    let quotas: Vec<usize> = states.iter().map(|s| s.tenant.quotas.concurrent_compiles as usize).collect();
     let app = App {
         cfg: cfg.clone(),
+        compiles: compile_queue::CompileQueue::new(cfg.compile_workers, &quotas),
         tenants: states,
-        compile_slots: tokio::sync::Semaphore::new(cfg.compile_workers),
         in_flight: tokio::sync::Semaphore::new(cfg.max_in_flight),
         job_slots: Arc::new(tokio::sync::Semaphore::new(cfg.job_workers)),
         metrics: metrics::Metrics::default(),
@@ -319,6 +320,7 @@ pub async fn run(
     drop(listener);
     tracing::info!("shutting down: draining in-flight requests");
     app.shutting_down.store(true, std::sync::atomic::Ordering::Relaxed);
+    app.compiles.close();
     jobs::stop_all(&app);
     let drain = Duration::from_secs_f64(app.cfg.drain_timeout_s);
     if tokio::time::timeout(drain, graceful.shutdown()).await.is_err() {

@@ -135,28 +135,26 @@ pub fn valid_id(id: &str) -> bool {
 }
 
 fn read_entry(path: &Path) -> Result<(Meta, Vec<u8>), String> {
-    let len = std::fs::metadata(path).map_err(|e| e.to_string())?.len();
-    if len > MAX_META_BYTES {
-        return Err(format!("{len} bytes"));
-    }
-    let meta: Meta = serde_json::from_slice(&std::fs::read(path).map_err(|e| e.to_string())?)
-        .map_err(|e| format!("not reward metadata: {e}"))?;
+    let no_follow = |p: &Path, cap: u64| {
+        let dir = p.parent().unwrap_or(Path::new("."));
+        let name = p.file_name().unwrap_or_default();
+        dycot_spec::files::read_in(dir, name, cap).map_err(|e| e.to_string())
+    };
+    let meta: Meta = serde_json::from_slice(&no_follow(path, MAX_META_BYTES)?)
+        .map_err(|e| dycot_spec::files::ParseError::json("reward metadata", &e).to_string())?;
     let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
     if meta.id != stem {
         return Err("the id does not match the file name".into());
     }
     let wasm_path = path.with_extension("wasm");
-    let wasm_len = std::fs::metadata(&wasm_path).map_err(|e| format!("module: {e}"))?.len();
-    if wasm_len > dycot_engine::CompileLimits::default().max_module_bytes {
-        return Err(format!("module of {wasm_len} bytes"));
-    }
-    let wasm = std::fs::read(&wasm_path).map_err(|e| format!("module: {e}"))?;
+    let wasm = no_follow(&wasm_path, dycot_engine::CompileLimits::default().max_module_bytes)
+        .map_err(|e| format!("module: {e}"))?;
     Ok((meta, wasm))
 }
 
 fn write_atomically(dir: &Path, name: &str, bytes: &[u8]) -> std::io::Result<()> {
     let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
-    let mut f = std::fs::File::create(&tmp)?;
+    let mut f = dycot_spec::files::create_replacing(&tmp, 0o600)?;
     f.write_all(bytes)?;
     f.sync_all()?;
     drop(f);

@@ -115,8 +115,6 @@ pub struct Tenant {
     /// Effective quotas (capped by the server's maxima).
     pub quotas: Quotas,
     bucket: Mutex<Bucket>,
-    /// Compiles running now.
-    pub compiles: tokio::sync::Semaphore,
 }
 
 #[derive(Debug)]
@@ -131,7 +129,6 @@ impl Tenant {
             name,
             digest,
             bucket: Mutex::new(Bucket { tokens: f64::from(quotas.burst), at: Instant::now() }),
-            compiles: tokio::sync::Semaphore::new(quotas.concurrent_compiles as usize),
             quotas,
         }
     }
@@ -185,12 +182,7 @@ fn same(a: &[u8; 32], b: &[u8; 32]) -> bool {
 impl Tenants {
     /// Reads a tenants file (TOML, `[[tenant]]` tables), quotas capped by `max`.
     pub fn load(path: &Path, max: &Quotas) -> Result<Tenants, String> {
-        let len = std::fs::metadata(path).map_err(|e| format!("{}: {e}", path.display()))?.len();
-        if len > MAX_FILE_BYTES {
-            return Err(format!("{}: {len} bytes; a tenants file is at most 1 MiB", path.display()));
-        }
-        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        let file: TenantsFile = toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+        let file: TenantsFile = crate::untrusted::read_toml(path, MAX_FILE_BYTES).map_err(|e| e.to_string())?;
         if file.tenant.is_empty() {
             return Err(format!("{}: no [[tenant]] tables", path.display()));
         }
