@@ -1,28 +1,49 @@
-# dycot serve in a container. Build from the repository root:
-#   docker build -f deploy/Dockerfile -t dycot-serve .
-# The compiler jail needs Landlock (Linux >= 5.13, on by default on current distributions) and
-# the capabilities to drop to nobody and unshare the network for each compiler run; the
-# container runs as root with no other privilege (no --privileged).
-FROM rust:1-bookworm AS build
-RUN apt-get update && apt-get install -y --no-install-recommends cmake clang libclang-dev nodejs npm \
+# dycot serve in a container. From the repository root, with Docker or Podman:
+#
+#   docker build -f deploy/Dockerfile -t localhost/dycot-serve .
+#       compiles dycot inside the image (stage `build`, a Rust image), then the runtime;
+#   podman build -f deploy/Dockerfile --target prebuilt --build-arg DYCOT_BIN=target/release/dycot \
+#       -t localhost/dycot-serve .
+#       copies a dycot you built (`cargo build --release --bin dycot`) into the runtime.
+#
+# The runtime is Debian with the compilers reward snippets need at run time: Debian's rustc
+# (a plain executable, not a rustup proxy) with the wasm32 standard library, and node with the
+# project's pinned AssemblyScript compiler. The compiler jail needs Landlock (Linux 5.13+;
+# nothing else, no --privileged). It cuts each compiler's network with a network namespace,
+# made inside a new user namespace when the container may not make one itself: Podman's default
+# seccomp profile allows that; Docker's and Kubernetes' RuntimeDefault profiles refuse
+# unshare(2), and the jail then cuts TCP with Landlock alone (ABI 4+, Linux 6.7+), which
+# `dycot doctor --for serve` reports. `dycot doctor --for serve` below fails the build where
+# the jail cannot run at all.
+ARG DEBIAN=debian:bookworm-slim
+ARG RUST=rust:1-bookworm
+
+FROM ${DEBIAN} AS runtime
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends rustc libstd-rust-dev-wasm32 nodejs npm ca-certificates \
+    && rm -rf /var/lib/apt/lists/*
+COPY guest-sdk /opt/dycot/guest-sdk
+RUN npm ci --prefix /opt/dycot/guest-sdk/assemblyscript --no-audit --no-fund --loglevel=error \
+    && chmod -R a+rX /opt/dycot
+ENV DYCOT_GUEST_SDK=/opt/dycot/guest-sdk DYCOT_CACHE_DIR=/var/cache/dycot DYCOT_WASM_RUSTC=/usr/bin/rustc
+EXPOSE 8080
+VOLUME ["/data"]
+ENTRYPOINT ["dycot", "serve", "--listen", "0.0.0.0:8080", "--tenants", "/etc/dycot/tenants.toml", "--data-dir", "/data", "--log-format", "json"]
+
+# A dycot built outside the image.
+FROM runtime AS prebuilt
+ARG DYCOT_BIN=target/release/dycot
+COPY ${DYCOT_BIN} /usr/local/bin/dycot
+RUN dycot doctor --for serve
+
+# dycot built inside the image.
+FROM ${RUST} AS build
+RUN apt-get update && apt-get install -y --no-install-recommends cmake clang libclang-dev \
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
 COPY . .
-RUN rustup target add wasm32-unknown-unknown \
-    && npm ci --prefix guest-sdk/assemblyscript \
-    && cargo build --release --locked --bin dycot
+RUN cargo build --release --locked --bin dycot
 
-FROM debian:bookworm-slim
-RUN apt-get update && apt-get install -y --no-install-recommends nodejs ca-certificates \
-    && rm -rf /var/lib/apt/lists/*
-# The Rust toolchain with the wasm32 standard library compiles reward snippets at run time.
-COPY --from=build /usr/local/rustup /usr/local/rustup
-COPY --from=build /usr/local/cargo/bin/rustc /usr/local/cargo/bin/rustc
-ENV RUSTUP_HOME=/usr/local/rustup PATH=/usr/local/cargo/bin:$PATH
+FROM runtime AS serve
 COPY --from=build /src/target/release/dycot /usr/local/bin/dycot
-COPY --from=build /src/guest-sdk /opt/dycot/guest-sdk
-ENV DYCOT_GUEST_SDK=/opt/dycot/guest-sdk DYCOT_CACHE_DIR=/var/cache/dycot
-RUN dycot doctor
-EXPOSE 8080
-VOLUME ["/data"]
-ENTRYPOINT ["dycot", "serve", "--listen", "0.0.0.0:8080", "--tenants", "/etc/dycot/tenants.toml", "--data-dir", "/data"]
+RUN dycot doctor --for serve

@@ -3,6 +3,9 @@
 # (or drop the volume for a per-worker cache: rewards are then per replica; use session
 # affinity). Readiness and liveness on /v1/health. Limits follow the sandbox: up to
 # compile_workers compiles of up to 1.5 GiB each, plus 64 MiB per running reward instance.
+# The image: build it (deploy/Dockerfile), push it to your registry and name it below; a fixed
+# tag with IfNotPresent never pulls `latest` from a public registry by surprise. /metrics needs
+# its own token: put the SHA-256 of one into serve.toml (`dycot serve hash-token <token>`).
 apiVersion: v1
 kind: Secret
 metadata:
@@ -24,6 +27,7 @@ data:
     max_in_flight = 256
     job_workers = 1
     drain_timeout_s = 30
+    metrics_token_sha256 = "REPLACE_WITH_THE_HEX_SHA256_OF_THE_METRICS_TOKEN"
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -40,8 +44,12 @@ spec:
       terminationGracePeriodSeconds: 40   # drain_timeout_s plus margin: SIGTERM drains
       containers:
         - name: dycot
-          image: dycot-serve:latest
+          image: registry.example.com/dycot-serve:0.1.0   # your registry and tag
+          imagePullPolicy: IfNotPresent
           args: ["--config", "/etc/dycot-config/serve.toml"]
+          securityContext:
+            allowPrivilegeEscalation: false   # the jail sets no_new_privs itself too
+            seccompProfile: {type: RuntimeDefault}  # no unshare(2): TCP is cut by Landlock (doctor says so)
           ports: [{containerPort: 8080, name: http}]
           readinessProbe:
             httpGet: {path: /v1/health, port: http}

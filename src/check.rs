@@ -337,6 +337,15 @@ fn adversarial(module: &RewardModule, env: &EnvDescriptor) -> Vec<(&'static str,
     ]
 }
 
+/// What an optional probe feeds the reward, for the words that explain its warnings.
+pub fn probe_feeds(name: &str) -> &'static str {
+    match name {
+        "huge_values" => "±1e6 in every observation and quantity",
+        "nan_observations" => "NaN in every observation",
+        _ => "values outside the env's documented ranges",
+    }
+}
+
 fn extend(into: &mut TransitionBatch, from: &TransitionBatch) {
     let stride = from.words().len() / from.len().max(1);
     for rec in from.words().chunks_exact(stride) {
@@ -526,7 +535,11 @@ pub fn render(report: &CheckReport) -> String {
     for p in &report.probes {
         let verdict = match (&p.error, &p.warning) {
             (Some(e), _) => format!("FAILED: {}", show(e)),
-            (None, Some(w)) => format!("warning: {}", escape_controls(w, false)),
+            (None, Some(w)) => format!(
+                "warning: {}\n      only a warning: this probe feeds {}, which the env never produces, so training never sees it",
+                escape_controls(w, false),
+                probe_feeds(p.name)
+            ),
             (None, None) => "ok".to_string(),
         };
         s.push_str(&format!("probe {:<18} {:>6} transitions  {verdict}\n", p.name, p.transitions));

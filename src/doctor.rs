@@ -3,11 +3,27 @@
 use dycot_engine::toolchain::{self, Probe, ASC_INSTALL_HINT, RUST_INSTALL_HINT};
 use serde::Serialize;
 
-/// One required piece of the toolchain, with every candidate probed.
+/// What the machine is checked for: each command needs a different part of the toolchain.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Purpose {
+    /// Everything (`dycot run` with the embedded model, in both languages).
+    All,
+    /// `dycot run` with the default (embedded) model and Rust rewards.
+    Run,
+    /// `dycot serve`: the compilers and the jail; no model weights.
+    Serve,
+    /// `dycot train`, `reward check`, `fuzz`: the compilers and the jail.
+    Check,
+}
+
+/// One piece of the toolchain, with every candidate probed.
 #[derive(Debug, Clone, Serialize)]
 pub struct Requirement {
     /// What it is for.
     pub name: &'static str,
+    /// Whether the purpose checked needs it (an unneeded piece is shown but does not fail).
+    pub needed: bool,
     /// The candidates, in probe order.
     pub candidates: Vec<Probe>,
     /// The candidate that will be used.
@@ -19,38 +35,56 @@ pub struct Requirement {
 /// The whole report.
 #[derive(Debug, Clone, Serialize)]
 pub struct DoctorReport {
-    /// Every requirement is met.
+    /// Every requirement of the purpose is met.
     pub ok: bool,
+    /// What was checked for.
+    pub purpose: Purpose,
     /// Each requirement.
     pub requirements: Vec<Requirement>,
     /// The OS jail around every compiler: whether it is available and what it enforces.
     pub jail: dycot_engine::jail::JailStatus,
 }
 
-/// Probes everything.
-pub fn diagnose() -> DoctorReport {
-    let req = |name, candidates: Vec<Probe>, install| {
+/// Probes everything; `ok` judges what `purpose` needs.
+pub fn diagnose(purpose: Purpose) -> DoctorReport {
+    let req = |name, needed, candidates: Vec<Probe>, install| {
         let selected = candidates.iter().find(|p| p.usable).map(|p| p.path.display().to_string());
-        Requirement { name, candidates, selected, install }
+        Requirement { name, needed, candidates, selected, install }
     };
     let requirements = vec![
         req(
             "Rust compiler for wasm32-unknown-unknown (Rust reward snippets)",
+            true,
             toolchain::probe_rust_all(),
             RUST_INSTALL_HINT,
         ),
-        req("AssemblyScript compiler (AssemblyScript reward snippets)", toolchain::probe_asc_all(), ASC_INSTALL_HINT),
-        req("embedded LLM weights (default backend)", vec![probe_model()], "bash scripts/bootstrap.sh"),
+        req(
+            "AssemblyScript compiler (AssemblyScript reward snippets)",
+            purpose == Purpose::All,
+            toolchain::probe_asc_all(),
+            ASC_INSTALL_HINT,
+        ),
+        req(
+            "embedded LLM weights (default backend)",
+            matches!(purpose, Purpose::All | Purpose::Run),
+            vec![probe_model()],
+            "bash scripts/bootstrap.sh",
+        ),
     ];
     let jail = dycot_engine::jail::status().clone();
-    DoctorReport { ok: requirements.iter().all(|r| r.selected.is_some()) && jail.available, requirements, jail }
+    let ok = requirements.iter().all(|r| r.selected.is_some() || !r.needed) && jail.available;
+    DoctorReport { ok, purpose, requirements, jail }
 }
 
 /// Renders the report for a person.
 pub fn render(r: &DoctorReport) -> String {
     let mut s = String::new();
     for req in &r.requirements {
-        let mark = if req.selected.is_some() { "ok     " } else { "MISSING" };
+        let mark = match (req.selected.is_some(), req.needed) {
+            (true, _) => "ok     ",
+            (false, true) => "MISSING",
+            (false, false) => "absent ",
+        };
         s.push_str(&format!("[{mark}] {}\n", req.name));
         for c in &req.candidates {
             let used = req.selected.as_deref() == Some(&c.path.display().to_string()) && c.usable;
@@ -76,7 +110,8 @@ pub fn render(r: &DoctorReport) -> String {
             s.push('\n');
         }
         if req.selected.is_none() {
-            s.push_str(&format!("    install with: {}\n", req.install));
+            let unneeded = if req.needed { "" } else { " (not needed for this purpose)" };
+            s.push_str(&format!("    install with: {}{unneeded}\n", req.install));
         }
     }
     let j = &r.jail;
@@ -94,10 +129,18 @@ pub fn render(r: &DoctorReport) -> String {
     if !j.available {
         s.push_str(&format!("    {}\n", j.unavailable_reason()));
     }
-    s.push_str(if r.ok {
-        "all toolchains present\n"
+    let what = match r.purpose {
+        Purpose::All => "everything",
+        Purpose::Run => "dycot run",
+        Purpose::Serve => "dycot serve",
+        Purpose::Check => "dycot train / reward check / fuzz",
+    };
+    s.push_str(&if r.ok {
+        format!("ready for {what}\n")
+    } else if !r.jail.available {
+        format!("not ready for {what}: the compiler jail cannot run here (see above)\n")
     } else {
-        "some toolchains are missing (see above); `bash scripts/bootstrap.sh` installs them\n"
+        format!("not ready for {what}: missing pieces (see above); `bash scripts/bootstrap.sh` installs them\n")
     });
     s
 }

@@ -42,6 +42,9 @@ enum Command {
         /// Print the report as JSON.
         #[arg(long)]
         json: bool,
+        /// What to judge the machine for (exit 0 when it is ready for that).
+        #[arg(long = "for", value_enum, default_value = "all")]
+        purpose: doctor::Purpose,
     },
     /// Environments: list, describe, replay reference trajectories.
     Env {
@@ -423,8 +426,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
             rt.block_on(dycot::serve::serve(opts))?;
             Ok(ExitCode::SUCCESS)
         }
-        Command::Doctor { json } => {
-            let r = doctor::diagnose();
+        Command::Doctor { json, purpose } => {
+            let r = doctor::diagnose(purpose);
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
@@ -583,11 +586,23 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2).max(2);
             let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(threads).enable_all().build()?;
             if !resume {
+                // Before the directory exists: a server that does not answer fails once, here.
+                rt.block_on(search::preflight::check(&cfg))?;
                 dycot::outdir::claim(&dir, &dycot::outdir::RUN, force)?;
             }
             let opts =
                 RunOptions { dir: dir.clone(), resume, verbose: !quiet, iterations: iterations.filter(|_| resume) };
-            let state = rt.block_on(search::run(cfg, opts))?;
+            let state = rt.block_on(async {
+                tokio::select! {
+                    r = search::run(cfg, opts) => r.map(Some),
+                    _ = tokio::signal::ctrl_c() => Ok(None),
+                }
+            });
+            let Some(state) = state? else {
+                let _ = writeln!(std::io::stderr(), "\n{}", search::interrupted_message(&dir));
+                // The trainings and generations still running on other threads end with the process.
+                std::process::exit(130);
+            };
             let o = dycot::report::Outcomes::of(&state);
             let fitness = |b: &search::Candidate| b.fitness().map_or("-".into(), |f| format!("{f:.2}"));
             match state.best() {

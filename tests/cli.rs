@@ -302,14 +302,14 @@ fn reward_check_json_reports_input_failures_as_json_too() {
         assert!(message.contains(says), "{args:?}: {message}");
         assert!(!err.contains("panicked"), "{err}");
     }
-    // Without --json the same failures stay one readable line on stderr, the OS error once.
+    // Without --json the same failures stay one readable line on stderr, the cause once.
     let (code, out, err) = dycot(&["reward", "check", mi, "--env", "cartpole"]);
     assert_eq!(code, 2);
     assert!(out.is_empty(), "{out}");
-    assert_eq!(err.matches("(os error 2)").count(), 1, "{err}");
+    assert_eq!(err.matches("no such file").count(), 1, "{err}");
     let (code, _, err) = dycot(&["eval", "--policy", mi]);
     assert_eq!(code, 2);
-    assert_eq!(err.matches("(os error 2)").count(), 1, "{err}");
+    assert_eq!(err.matches("no such file").count(), 1, "{err}");
 }
 
 #[test]

@@ -61,13 +61,17 @@ fn steps(body: &[String]) -> Vec<Step> {
             continue;
         };
         let mut command = first.to_string();
-        // Continuations and heredocs.
-        let heredoc = first.split("<<").nth(1).map(|t| t.trim().trim_matches('\'').trim_matches('"').to_string());
+        // Continuations, then a heredoc begun on any of their lines.
         while command.ends_with('\\') && i < body.len() {
             command.push('\n');
             command.push_str(&body[i]);
             i += 1;
         }
+        let heredoc = command
+            .rsplit("<<")
+            .next()
+            .filter(|_| command.contains("<<"))
+            .map(|t| t.split_whitespace().next().unwrap_or("").trim_matches('\'').trim_matches('"').to_string());
         if let Some(end) = heredoc.filter(|e| !e.is_empty()) {
             while i < body.len() {
                 command.push('\n');
@@ -208,10 +212,13 @@ fn default_cache() -> String {
 
 #[test]
 fn the_harness_reads_commands_outputs_and_exit_codes() {
-    let b = blocks("x\n```console\n$ echo a \\\n  b\na b\n$ cat <<'T'\nq\nT\nq\n$ false\n[exit 1]\n$ sleep 9 &\n```\n");
+    let b = blocks(
+        "x\n```console\n$ echo a \\\n  b\na b\n$ cat <<'T'\nq\nT\nq\n$ false\n[exit 1]\n$ sleep 9 &\n$ cat \\\n  -n <<E\nz\nE\n```\n",
+    );
     assert_eq!(b.len(), 1);
     let s = &b[0].1;
-    assert_eq!(s.len(), 4);
+    assert_eq!(s.len(), 5);
+    assert_eq!(s[4].command, "cat \\\n  -n <<E\nz\nE");
     assert_eq!(s[0].command, "echo a \\\n  b");
     assert_eq!(s[0].expected, vec!["a b"]);
     assert_eq!(s[1].command, "cat <<'T'\nq\nT");

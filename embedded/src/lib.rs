@@ -190,6 +190,17 @@ impl EmbeddedModel {
     /// Generates a continuation of `prompt`, in a context of at most `s.n_ctx` tokens sized
     /// to the prompt and `s.max_tokens` (a smaller context allocates less and starts faster).
     pub fn generate(&self, prompt: &str, s: &Sampling) -> Result<Generation, EmbeddedError> {
+        self.generate_observed(prompt, s, &mut |_| {})
+    }
+
+    /// [`Self::generate`], calling `on_token` with the number of tokens generated so far after
+    /// each one (for progress displays).
+    pub fn generate_observed(
+        &self,
+        prompt: &str,
+        s: &Sampling,
+        on_token: &mut dyn FnMut(u32),
+    ) -> Result<Generation, EmbeddedError> {
         let backend = backend()?;
         let threads = s.threads.max(1);
         let vocab = self.model.vocab();
@@ -253,6 +264,7 @@ impl EmbeddedModel {
             }
             bytes.extend(vocab.token_to_piece(token, false, None));
             generated += 1;
+            on_token(generated);
             if let Some(cut) = first_stop(&bytes, &s.stop) {
                 bytes.truncate(cut);
                 truncated = false;

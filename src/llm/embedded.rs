@@ -68,8 +68,13 @@ impl Embedded {
         (tokens as u32, self.model.trained_context())
     }
 
-    /// One completion (the request's model name is informational: one model is loaded).
-    pub async fn complete(&self, req: &Request) -> Result<Response, LlmError> {
+    /// One completion (the request's model name is informational: one model is loaded);
+    /// `on_token` hears how many tokens are generated as they come.
+    pub async fn complete(
+        &self,
+        req: &Request,
+        on_token: Option<super::progress::TokenObserver>,
+    ) -> Result<Response, LlmError> {
         let messages: Vec<(String, String)> =
             req.messages.iter().map(|m| (m.role.clone(), m.content.clone())).collect();
         let sampling = Sampling {
@@ -86,7 +91,11 @@ impl Embedded {
         let t0 = std::time::Instant::now();
         let generation = tokio::task::spawn_blocking(move || {
             let prompt = model.render(&messages)?;
-            model.generate(&prompt, &sampling)
+            model.generate_observed(&prompt, &sampling, &mut |n| {
+                if let Some(o) = &on_token {
+                    o.tokens(n)
+                }
+            })
         })
         .await
         .map_err(|e| LlmError::BadOutput {

@@ -12,6 +12,7 @@ pub mod config;
 pub mod embedded;
 pub mod ollama;
 pub mod openai;
+pub mod progress;
 pub mod replay;
 pub mod transcript;
 
@@ -286,12 +287,21 @@ impl Backend {
         }
     }
 
-    async fn complete_once(&self, req: &Request) -> Result<Response, LlmError> {
+    /// The server's base URL, for servers.
+    pub fn url(&self) -> Option<&str> {
+        match self {
+            Backend::Ollama(b) => Some(b.url()),
+            Backend::OpenAi(b) => Some(b.url()),
+            Backend::Replay(_) | Backend::Embedded(_) => None,
+        }
+    }
+
+    async fn complete_once(&self, req: &Request, on_token: Option<&progress::TokenObserver>) -> Result<Response, LlmError> {
         match self {
             Backend::Ollama(b) => b.complete(req).await,
             Backend::OpenAi(b) => b.complete(req).await,
             Backend::Replay(b) => b.complete(req),
-            Backend::Embedded(b) => b.complete(req).await,
+            Backend::Embedded(b) => b.complete(req, on_token.cloned()).await,
         }
     }
 
@@ -377,6 +387,7 @@ pub struct Client {
     unreachable: Arc<std::sync::Mutex<Option<LlmError>>>,
     recorded: Option<Arc<std::sync::Mutex<Vec<transcript::Entry>>>>,
     context_tokens: u32,
+    progress: Option<Arc<progress::Progress>>,
 }
 
 impl Client {
@@ -395,7 +406,19 @@ impl Client {
             unreachable: Arc::default(),
             recorded: None,
             context_tokens: DEFAULT_CONTEXT_TOKENS,
+            progress: None,
         }
+    }
+
+    /// Shows each call's progress on `p` (see [`progress`]).
+    pub fn with_progress(mut self, p: Arc<progress::Progress>) -> Self {
+        self.progress = Some(p);
+        self
+    }
+
+    /// The progress display calls report to, if any.
+    pub fn progress(&self) -> Option<&Arc<progress::Progress>> {
+        self.progress.as_ref()
     }
 
     /// Allows requests `tokens` of context (prompt + answer) at most (default
@@ -508,11 +531,14 @@ impl Client {
             req = &sized;
         }
         let _permit = self.permits.acquire().await.map_err(|_| LlmError::Config { detail: "client closed".into() })?;
+        let counts = matches!(*self.backend, Backend::Embedded(_));
+        let call = self.progress.as_ref().map(|p| p.start(req, counts));
+        let observer = call.as_ref().map(progress::Call::observer);
         let started = Instant::now();
         let mut delay = self.retry.backoff;
         let mut attempt = 1;
         let result = loop {
-            let r = self.backend.complete_once(req).await.and_then(|resp| check_output(req, resp));
+            let r = self.backend.complete_once(req, observer.as_ref()).await.and_then(|resp| check_output(req, resp));
             match r {
                 Err(e) if e.retryable() && attempt < self.retry.attempts => {
                     tokio::time::sleep(delay).await;
@@ -522,6 +548,9 @@ impl Client {
                 other => break other,
             }
         };
+        if let Some(c) = call {
+            c.finish(result.as_ref());
+        }
         if let Some(t) = &self.transcript {
             t.record(req, self.backend.name(), &result, started.elapsed());
         }

@@ -28,6 +28,11 @@ impl std::fmt::Debug for OpenAi {
 }
 
 impl OpenAi {
+    /// The base URL (without `/v1`).
+    pub fn url(&self) -> &str {
+        &self.url
+    }
+
     /// A client for `url` (e.g. `http://127.0.0.1:8080`; `/v1` is appended). `api_key`
     /// defaults to `$OPENAI_API_KEY`.
     pub fn new(url: &str, api_key: Option<String>, timeout: Duration) -> Result<Self, LlmError> {

@@ -20,6 +20,7 @@
 mod answer;
 pub mod config;
 mod feedback;
+pub mod preflight;
 pub mod prompt;
 pub mod rundir;
 pub mod structured;
@@ -101,7 +102,8 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
         }
         let transcript = Arc::new(Transcript::open(&path).context("opening the transcript")?);
         // A resumed run asks nothing that reached the transcript: those answers are reused.
-        Some(config.llm.client(Some(transcript))?.reuse_answers(recorded))
+        let client = config.llm.client(Some(transcript))?.reuse_answers(recorded);
+        Some(if opts.verbose { client.with_progress(crate::llm::progress::Progress::for_stderr()) } else { client })
     };
     if let (Some(m), Some(c)) = (&config.search.fixed_model, &client) {
         offered(c.backend(), m).await?;
@@ -109,6 +111,18 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
     let mut search = Search::new(config, env, client, dir, opts.verbose)?;
     search.run().await?;
     Ok(search.state)
+}
+
+/// What a run interrupted by Ctrl-C leaves, and how to go on: its finished iterations (read
+/// back from `state.json`) and the `--resume` command.
+pub fn interrupted_message(dir: &Path) -> String {
+    let done = RunFile::State.read_json::<State>(dir).ok().flatten().map_or(0, |s| s.iterations.len());
+    let total = RunConfig::load_in(dir).map(|c| c.search.iterations).ok();
+    let of = total.map(|t| format!(" of {t}")).unwrap_or_default();
+    let shown = crate::check::escape_controls(&dir.display().to_string(), false);
+    format!(
+        "interrupted: {done}{of} iterations finished and saved in {shown} (the unfinished one keeps its finished stages, trainings and LLM answers); continue with:\n  dycot run --resume {shown}"
+    )
 }
 
 /// Refuses a `--fixed-model` the backend does not have, so that no answer is labelled with a

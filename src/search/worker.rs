@@ -117,8 +117,15 @@ impl Ctx {
         if self.verbose {
             // Progress is best effort: a closed stderr (`dycot run 2>&1 | head`) must not
             // panic a worker. Messages quote reward code's panics: no raw control characters.
-            use std::io::Write;
-            let _ = writeln!(std::io::stderr(), "{}", check::escape_controls(msg.as_ref(), true));
+            let line = check::escape_controls(msg.as_ref(), true);
+            match self.client.as_ref().and_then(Client::progress) {
+                // Above the live lines of the calls in flight.
+                Some(p) => p.say(&line),
+                None => {
+                    use std::io::Write;
+                    let _ = writeln!(std::io::stderr(), "{line}");
+                }
+            }
         }
     }
 

@@ -9,16 +9,23 @@
 //!   resolves for them, node's AssemblyScript package), read + write of the run's scratch
 //!   directory and `/dev/null`, nothing else: no home, no `/proc`, no `/etc`, no run
 //!   directories, no caches;
-//! - **no network**: a new, empty network namespace when the host runs as root, and
-//!   Landlock's TCP bind/connect rules (ABI 4+) with no port allowed; Landlock scoping (ABI 6+)
-//!   cuts abstract unix sockets and signals to processes outside the jail;
+//! - **no network**: a new, empty network namespace — made directly where the host may
+//!   (root with `CAP_SYS_ADMIN`), else inside a new user namespace after the uid change
+//!   (a container's root, or an unprivileged host, where the kernel allows user namespaces) —
+//!   and Landlock's TCP bind/connect rules (ABI 4+) with no port allowed; Landlock scoping
+//!   (ABI 6+) cuts abstract unix sockets and signals to processes outside the jail;
 //! - an **unprivileged identity** when the host runs as root (`nobody`/`nogroup`, supplementary
 //!   groups dropped), `PR_SET_NO_NEW_PRIVS`, a parent-death signal;
 //! - every inherited file descriptor above stderr closed on `exec`.
 //!
 //! The ruleset is built in the parent (opening the allowed paths) and enforced in the child
-//! with async-signal-safe system calls only. [`status`] probes the kernel once and says what
-//! is enforced; `dycot doctor` prints it.
+//! with async-signal-safe system calls only. [`status`] tries each layer once in a throw-away
+//! child ([`probe`]) and says what is enforced and, for what is not, which capability or
+//! setting is missing; `dycot doctor` prints it.
+
+mod probe;
+
+pub use probe::NetworkCut;
 
 use std::ffi::CString;
 use std::os::unix::ffi::OsStrExt;
@@ -77,8 +84,10 @@ pub struct JailStatus {
     pub landlock_abi: u32,
     /// The jail can run: filesystem rules are enforced and the network is cut.
     pub available: bool,
-    /// The host runs as root, so compilers drop to [`JAIL_ID`] and get a network namespace.
+    /// The host runs as root and may change uid, so compilers drop to [`JAIL_ID`].
     pub drops_to_nobody: bool,
+    /// How compilers are cut from the network.
+    pub network: NetworkCut,
     /// What is enforced, one line each.
     pub enforces: Vec<String>,
     /// What is not enforced here, and why.
@@ -113,46 +122,78 @@ fn is_root() -> bool {
     unsafe { libc::geteuid() == 0 }
 }
 
-/// What the jail enforces here (probed once).
+/// What the jail enforces here: each layer tried once in a throw-away child.
 pub fn status() -> &'static JailStatus {
     static STATUS: OnceLock<JailStatus> = OnceLock::new();
     STATUS.get_or_init(|| {
         let abi = landlock_abi();
         let root = is_root();
+        let p = probe::probe(root);
         let mut enforces = Vec::new();
         let mut missing = Vec::new();
-        let fs = abi >= 1;
-        if fs {
-            enforces.push(format!(
+        let fs = abi >= 1 && p.landlock.is_ok();
+        match p.landlock {
+            Ok(()) if abi >= 1 => enforces.push(format!(
                 "Landlock ABI {abi}: read/execute of the toolchain's files only, read/write of the scratch directory"
-            ));
-        } else {
-            missing.push("the kernel has no Landlock (filesystem rules)".into());
+            )),
+            Err(e) if abi >= 1 => missing.push(format!(
+                "Landlock ABI {abi} is there but a child could not enforce it: {}",
+                probe::explain("landlock", e)
+            )),
+            _ => missing.push("the kernel has no Landlock (filesystem rules)".into()),
         }
-        let tcp = abi >= 4;
-        let netns = root;
-        if netns {
-            enforces.push("no network: a new, empty network namespace".into());
+        let drops = root && p.drop_uid.is_ok();
+        if let (true, Err(e)) = (root, p.drop_uid) {
+            missing.push(format!("cannot drop to nobody: {}", probe::explain("drop_uid", e)));
         }
-        if tcp {
+        let network = match (root && p.netns.is_ok(), p.userns.is_ok()) {
+            (true, _) => NetworkCut::Namespace,
+            (false, true) => NetworkCut::UserNamespace,
+            (false, false) if abi >= 4 => NetworkCut::LandlockTcp,
+            _ => NetworkCut::None,
+        };
+        let netns_why = p.netns.err().map(|e| probe::explain("netns", e)).unwrap_or_default();
+        let userns_why = p.userns.err().map(|e| probe::explain("userns", e)).unwrap_or_default();
+        match network {
+            NetworkCut::Namespace => enforces.push("no network: a new, empty network namespace".into()),
+            NetworkCut::UserNamespace => {
+                enforces.push("no network: a new, empty network namespace inside a user namespace".into());
+                if root {
+                    missing.push(format!("a network namespace made directly ({netns_why}); a user namespace is used"));
+                }
+            }
+            NetworkCut::LandlockTcp => missing.push(format!(
+                "no network namespace: {}{userns_why}; only TCP is cut",
+                if root { format!("{netns_why}; ") } else { String::new() }
+            )),
+            NetworkCut::None => missing.push(format!(
+                "no way to cut the network: no namespace ({userns_why}) and Landlock ABI {abi} < 4 has no TCP rules"
+            )),
+        }
+        if abi >= 4 && fs {
             enforces.push("no TCP bind/connect (Landlock network rules)".into());
-        } else if !netns {
-            missing.push("no way to cut the network (Landlock ABI < 4 and not root)".into());
         }
         if abi >= 6 {
             enforces.push("no abstract unix sockets or signals outside the jail (Landlock scopes)".into());
         } else {
             missing.push("abstract unix sockets and signals are not scoped (Landlock ABI < 6)".into());
         }
-        if root {
+        if drops {
             enforces.push(format!("runs as uid/gid {JAIL_ID} (nobody) with no supplementary groups"));
         } else {
             // SAFETY: getuid has no preconditions.
             let uid = unsafe { libc::getuid() };
-            enforces.push(format!("runs as the host's unprivileged uid {uid}"));
+            enforces.push(format!("runs as the host's uid {uid}"));
         }
         enforces.push("no_new_privs, inherited descriptors closed, killed with the host".into());
-        JailStatus { landlock_abi: abi, available: fs && (tcp || netns), drops_to_nobody: root, enforces, missing }
+        JailStatus {
+            landlock_abi: abi,
+            available: fs && network != NetworkCut::None,
+            drops_to_nobody: drops,
+            network,
+            enforces,
+            missing,
+        }
     })
 }
 
@@ -257,8 +298,8 @@ fn ruleset(policy: &JailPolicy) -> Result<RulesetCreated, RewardError> {
 }
 
 /// Confines `cmd` (about to be spawned) to `policy`: after its own `pre_exec` hooks, the child
-/// gets a network namespace and drops to [`JAIL_ID`] when root, then enforces the Landlock
-/// rules and closes inherited descriptors. With [`JailMode::Unjailed`] nothing is added.
+/// gets a network namespace as [`status`] found possible and drops to [`JAIL_ID`] when root,
+/// then enforces the Landlock rules and closes inherited descriptors. With [`JailMode::Unjailed`] nothing is added.
 pub fn confine(cmd: &mut Command, policy: &JailPolicy, mode: JailMode) -> Result<(), RewardError> {
     if mode == JailMode::Unjailed {
         warn_unjailed();
@@ -269,6 +310,7 @@ pub fn confine(cmd: &mut Command, policy: &JailPolicy, mode: JailMode) -> Result
         return Err(RewardError::Jail { detail: st.unavailable_reason() });
     }
     let root = st.drops_to_nobody;
+    let (netns, userns) = (st.network == NetworkCut::Namespace, st.network == NetworkCut::UserNamespace);
     if root {
         hand_over(&policy.scratch)?;
     }
@@ -280,16 +322,20 @@ pub fn confine(cmd: &mut Command, policy: &JailPolicy, mode: JailMode) -> Result
     // nothing is allocated on the success path.
     unsafe {
         cmd.pre_exec(move || {
-            if root {
-                if libc::unshare(libc::CLONE_NEWNET) != 0 {
-                    return Err(std::io::Error::last_os_error());
-                }
-                if libc::setgroups(0, std::ptr::null()) != 0
+            if netns && libc::unshare(libc::CLONE_NEWNET) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            if root
+                && (libc::setgroups(0, std::ptr::null()) != 0
                     || libc::setresgid(JAIL_ID, JAIL_ID, JAIL_ID) != 0
-                    || libc::setresuid(JAIL_ID, JAIL_ID, JAIL_ID) != 0
-                {
-                    return Err(std::io::Error::last_os_error());
-                }
+                    || libc::setresuid(JAIL_ID, JAIL_ID, JAIL_ID) != 0)
+            {
+                return Err(std::io::Error::last_os_error());
+            }
+            // Without the capability for a network namespace: one inside a user namespace
+            // owned by the (now unprivileged) compiler; its capabilities there end at exec.
+            if userns && libc::unshare(libc::CLONE_NEWUSER | libc::CLONE_NEWNET) != 0 {
+                return Err(std::io::Error::last_os_error());
             }
             // After the uid change, which clears the parent-death signal; a host that died
             // before this point is caught by the parent check.

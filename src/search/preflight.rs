@@ -1,0 +1,75 @@
+//! Checks made before a run directory exists: that the LLM backend answers and offers the
+//! models the run will ask for. A run that cannot start fails once, with what to do, instead
+//! of creating its directory and failing at its first call.
+
+use std::time::Duration;
+
+use anyhow::{bail, Result};
+
+use super::{Method, RunConfig};
+use crate::llm::config::BackendKind;
+use crate::llm::Role;
+
+/// How long the reachability check waits for a server.
+const REACH_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// The roles a method asks models for.
+fn roles(method: Method) -> &'static [Role] {
+    match method {
+        Method::Dycot => &[Role::Think, Role::Code, Role::Repair, Role::Analysis],
+        Method::Eureka => &[Role::Code],
+        Method::ZeroShot => &[Role::Code, Role::Repair],
+        Method::Human => &[],
+    }
+}
+
+/// Fails with what to do when the run's backend cannot serve it: a server that does not
+/// answer, or one without a model the pools (or `--fixed-model`) name. The embedded and replay
+/// backends are checked when they load (a missing model file, a transcript that is not one).
+pub async fn check(cfg: &RunConfig) -> Result<()> {
+    if cfg.search.method == Method::Human || !matches!(cfg.llm.backend, BackendKind::Ollama | BackendKind::Openai) {
+        return Ok(());
+    }
+    let mut quick = cfg.llm.clone();
+    quick.timeout_s = REACH_TIMEOUT.as_secs_f64();
+    quick.attempts = 1;
+    let client = quick.client(None)?;
+    let backend = client.backend();
+    let url = backend.url().unwrap_or_default();
+    let (name, start) = match cfg.llm.backend {
+        BackendKind::Ollama => ("Ollama", "start it with `ollama serve`"),
+        _ => ("OpenAI-compatible", "start the server"),
+    };
+    let offered = match backend.list_models().await {
+        Ok(m) => m,
+        Err(e) => bail!(
+            "the {name} server at {url} does not answer ({e}); {start}, pass --url for another address, or run with the embedded model (--llm embedded)"
+        ),
+    };
+    let wanted: Vec<String> = match &cfg.search.fixed_model {
+        Some(m) => vec![m.clone()],
+        None => {
+            let mut w: Vec<String> =
+                roles(cfg.search.method).iter().flat_map(|r| cfg.llm.pools.of(*r).iter().cloned()).collect();
+            w.sort();
+            w.dedup();
+            w
+        }
+    };
+    let has = |m: &str| offered.iter().any(|o| o == m || *o == format!("{m}:latest"));
+    let missing: Vec<&String> = wanted.iter().filter(|m| !has(m)).collect();
+    if missing.is_empty() {
+        return Ok(());
+    }
+    let names = missing.iter().map(|m| format!("`{m}`")).collect::<Vec<_>>().join(", ");
+    let listed = if offered.is_empty() { "none".to_string() } else { offered.join(", ") };
+    match cfg.llm.backend {
+        BackendKind::Ollama => bail!(
+            "the Ollama server at {url} has no {names} (it has: {listed}); pull them (`ollama pull {}`) or name the models to use in [llm.pools] of a run.toml (see README: Using a real model server)",
+            missing[0]
+        ),
+        _ => bail!(
+            "the server at {url} offers {listed}, not {names}; name the models to use in [llm.pools] of a run.toml (think, code, repair, analysis; see README: Using a real model server), or --fixed-model <one of them>"
+        ),
+    }
+}
