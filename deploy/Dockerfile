@@ -7,7 +7,8 @@
 #       copies a dycot you built (`cargo build --release --bin dycot`) into the runtime.
 #
 # The runtime is Debian with the compilers reward snippets need at run time: Debian's rustc
-# (a plain executable, not a rustup proxy) with the wasm32 standard library, and node with the
+# (a plain executable, not a rustup proxy) with the wasm32 standard library and its linker
+# (`rust-lld`, from lld), and node with the
 # project's pinned AssemblyScript compiler. The compiler jail needs Landlock (Linux 5.13+;
 # nothing else, no --privileged). It cuts each compiler's network with a network namespace,
 # made inside a new user namespace when the container may not make one itself: Podman's default
@@ -20,30 +21,31 @@ ARG RUST=rust:1-bookworm
 
 FROM ${DEBIAN} AS runtime
 RUN apt-get update \
-    && apt-get install -y --no-install-recommends rustc libstd-rust-dev-wasm32 nodejs npm ca-certificates \
+    && apt-get install -y --no-install-recommends rustc libstd-rust-dev-wasm32 lld nodejs ca-certificates \
     && rm -rf /var/lib/apt/lists/*
-COPY guest-sdk /opt/dycot/guest-sdk
-RUN npm ci --prefix /opt/dycot/guest-sdk/assemblyscript --no-audit --no-fund --loglevel=error \
-    && chmod -R a+rX /opt/dycot
 ENV DYCOT_GUEST_SDK=/opt/dycot/guest-sdk DYCOT_CACHE_DIR=/var/cache/dycot DYCOT_WASM_RUSTC=/usr/bin/rustc
 EXPOSE 8080
 VOLUME ["/data"]
 ENTRYPOINT ["dycot", "serve", "--listen", "0.0.0.0:8080", "--tenants", "/etc/dycot/tenants.toml", "--data-dir", "/data", "--log-format", "json"]
 
-# A dycot built outside the image.
+# A dycot built outside the image, with the guest SDK as `bash scripts/bootstrap.sh` left it
+# (the pinned AssemblyScript compiler in guest-sdk/assemblyscript/node_modules).
 FROM runtime AS prebuilt
 ARG DYCOT_BIN=target/release/dycot
+COPY guest-sdk /opt/dycot/guest-sdk
 COPY ${DYCOT_BIN} /usr/local/bin/dycot
-RUN dycot doctor --for serve
+RUN chmod -R a+rX /opt/dycot && dycot doctor --for serve
 
-# dycot built inside the image.
+# dycot and the AssemblyScript compiler installed inside the image.
 FROM ${RUST} AS build
-RUN apt-get update && apt-get install -y --no-install-recommends cmake clang libclang-dev \
+RUN apt-get update && apt-get install -y --no-install-recommends cmake clang libclang-dev nodejs npm \
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
 COPY . .
-RUN cargo build --release --locked --bin dycot
+RUN npm ci --prefix guest-sdk/assemblyscript --no-audit --no-fund --loglevel=error \
+    && cargo build --release --locked --bin dycot
 
 FROM runtime AS serve
+COPY --from=build /src/guest-sdk /opt/dycot/guest-sdk
 COPY --from=build /src/target/release/dycot /usr/local/bin/dycot
-RUN dycot doctor --for serve
+RUN chmod -R a+rX /opt/dycot && dycot doctor --for serve

@@ -137,10 +137,11 @@ fn the_deploy_image_builds_starts_and_serves_a_reward() {
     let conf = containers_conf(work.path());
     ensure_base(&conf, work.path());
 
-    // The build context: the Dockerfile, the guest SDK and this run's dycot, without debug info.
+    // The build context: the Dockerfile, the guest SDK (with the AssemblyScript compiler the
+    // bootstrap installed) and this run's dycot, without debug info.
     let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
     let ctx = work.path().join("context");
-    copy_tree(&repo.join("guest-sdk"), &ctx.join("guest-sdk"), &["node_modules"]);
+    copy_tree(&repo.join("guest-sdk"), &ctx.join("guest-sdk"), &[]);
     std::fs::copy(repo.join("deploy/Dockerfile"), ctx.join("Dockerfile")).unwrap();
     ok(
         "objcopy",
@@ -178,7 +179,10 @@ fn the_deploy_image_builds_starts_and_serves_a_reward() {
     std::fs::create_dir_all(&etc).unwrap();
     std::fs::write(
         etc.join("tenants.toml"),
-        format!("[[tenant]]\nname = \"lab\"\ntoken_sha256 = \"{}\"\n", dycot::serve::tenants::hash_token("container-token")),
+        format!(
+            "[[tenant]]\nname = \"lab\"\ntoken_sha256 = \"{}\"\n",
+            dycot::serve::tenants::hash_token("container-token")
+        ),
     )
     .unwrap();
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
@@ -201,7 +205,11 @@ fn the_deploy_image_builds_starts_and_serves_a_reward() {
     );
     let deadline = Instant::now() + Duration::from_secs(60);
     while http(port, "GET", "/v1/health", None).0 != 200 {
-        assert!(Instant::now() < deadline, "the container never answered: {}", ok("logs", podman(&conf, &["logs", &name])));
+        assert!(
+            Instant::now() < deadline,
+            "the container never answered: {}",
+            ok("logs", podman(&conf, &["logs", &name]))
+        );
         std::thread::sleep(Duration::from_millis(500));
     }
     let code = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 { c.add(\"upright\", 1.0 - t.pole_angle().abs()); c.get(\"upright\") }";

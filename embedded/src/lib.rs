@@ -201,88 +201,226 @@ impl EmbeddedModel {
         s: &Sampling,
         on_token: &mut dyn FnMut(u32),
     ) -> Result<Generation, EmbeddedError> {
-        let backend = backend()?;
-        let threads = s.threads.max(1);
-        let vocab = self.model.vocab();
-        let tokens = vocab.tokenize(prompt.as_bytes(), true, true);
-        let limit = s.n_ctx.max(64);
-        if tokens.is_empty() || tokens.len() + 1 >= limit as usize {
-            return Err(EmbeddedError::PromptTooLong { tokens: tokens.len(), ctx: limit });
+        let jobs = [Job { prompt, sampling: s }];
+        let mut observe = |_: usize, n: u32| on_token(n);
+        self.generate_batch(&jobs, s.threads, &mut observe).pop().expect("one result per job")
+    }
+
+    /// Generates a continuation of every job's prompt at once, as parallel sequences of one
+    /// context: each decode step computes one token of every unfinished sequence, so the
+    /// weights are read once for all of them. Each sequence has its own KV cache (not shared
+    /// with the others) and its own sampler, so a job's output depends only on its own prompt
+    /// and sampling, not on which jobs it was batched with (`tests/embedded.rs` checks this).
+    /// `on_token(job, n)` hears each job's token count as it grows.
+    pub fn generate_batch(
+        &self,
+        jobs: &[Job<'_>],
+        threads: i32,
+        on_token: &mut dyn FnMut(usize, u32),
+    ) -> Vec<Result<Generation, EmbeddedError>> {
+        match self.run_batch(jobs, threads, on_token) {
+            Ok(r) => r,
+            Err(e) => jobs.iter().map(|_| Err(e.clone())).collect(),
         }
-        let needed = (tokens.len() as u32 + s.max_tokens + 1).div_ceil(256) * 256;
-        let n_ctx = needed.min(limit);
+    }
+
+    fn run_batch(
+        &self,
+        jobs: &[Job<'_>],
+        threads: i32,
+        on_token: &mut dyn FnMut(usize, u32),
+    ) -> Result<Vec<Result<Generation, EmbeddedError>>, EmbeddedError> {
+        let backend = backend()?;
+        let threads = threads.max(1);
+        let vocab = self.model.vocab();
+        let gen_err = |e: &dyn std::fmt::Display| EmbeddedError::Generate(e.to_string());
+        // Each job: its tokens, or why it cannot run (and it is left out).
+        let mut out: Vec<Option<Result<Generation, EmbeddedError>>> = (0..jobs.len()).map(|_| None).collect();
+        let mut seqs: Vec<Seq> = Vec::new();
+        for (i, job) in jobs.iter().enumerate() {
+            let tokens = vocab.tokenize(job.prompt.as_bytes(), true, true);
+            let limit = job.sampling.n_ctx.max(64);
+            if tokens.is_empty() || tokens.len() + 1 >= limit as usize {
+                out[i] = Some(Err(EmbeddedError::PromptTooLong { tokens: tokens.len(), ctx: limit }));
+                continue;
+            }
+            let needed = ((tokens.len() as u32 + job.sampling.max_tokens + 1).div_ceil(256) * 256).min(limit);
+            let sampler = sampler_for(&self.model, job.sampling);
+            match sampler {
+                Ok(sampler) => seqs.push(Seq::new(i, tokens, needed, sampler)),
+                Err(e) => out[i] = Some(Err(e)),
+            }
+        }
+        if seqs.is_empty() {
+            return Ok(out.into_iter().map(|o| o.expect("every job answered")).collect());
+        }
+        // One KV stream per sequence, each the size the longest job needs.
+        let per_seq = seqs.iter().map(|q| q.ctx).max().expect("some");
+        let n_seq = seqs.len() as u32;
+        let longest_prompt = seqs.iter().map(|q| q.prompt.len()).max().expect("some") as u32;
         let params = LlamaContextParams::default()
-            .with_n_ctx(NonZeroU32::new(n_ctx))
-            .with_n_batch(n_ctx)
+            .with_n_ctx(NonZeroU32::new(per_seq * n_seq))
+            .with_n_batch(longest_prompt.max(n_seq))
+            .with_n_seq_max(n_seq)
+            .with_kv_unified(false)
             .with_n_threads(threads)
             .with_n_threads_batch(threads);
         let mut ctx = {
             let _one_at_a_time = self.new_context.lock().unwrap_or_else(|p| p.into_inner());
-            self.model.new_context(backend, params).map_err(|e| EmbeddedError::Generate(e.to_string()))?
+            self.model.new_context(backend, params).map_err(|e| gen_err(&e))?
         };
-        let ctx_size = ctx.n_ctx();
         let t0 = Instant::now();
-        let mut batch = LlamaBatch::new(ctx_size as usize, 1);
-        let last = tokens.len() - 1;
-        for (i, t) in tokens.iter().enumerate() {
-            batch.add(*t, i as i32, &[0], i == last).map_err(|e| EmbeddedError::Generate(e.to_string()))?;
-        }
-        ctx.decode(&mut batch).map_err(|e| EmbeddedError::Generate(e.to_string()))?;
-        let prompt_seconds = t0.elapsed().as_secs_f64();
-
-        let grammar = match (&s.grammar, &s.json_schema) {
-            (Some(g), _) => Some(g.clone()),
-            (None, Some(schema)) => {
-                Some(llama_cpp_2::json_schema_to_grammar(schema).map_err(|e| EmbeddedError::Grammar(e.to_string()))?)
-            }
-            (None, None) => None,
-        };
-        let mut stages = Vec::new();
-        if let Some(g) = &grammar {
-            stages.push(
-                LlamaSampler::grammar(&self.model, g, "root").map_err(|e| EmbeddedError::Grammar(e.to_string()))?,
-            );
-        }
-        if s.temperature > 0.0 {
-            stages.push(LlamaSampler::temp(s.temperature));
-            stages.push(LlamaSampler::dist(s.seed));
-        } else {
-            stages.push(LlamaSampler::greedy());
-        }
-        let mut sampler = LlamaSampler::chain_simple(stages);
-
-        let t1 = Instant::now();
-        let mut bytes: Vec<u8> = Vec::new();
-        let mut n_cur = tokens.len() as i32;
-        let mut generated = 0u32;
-        let mut truncated = true;
-        while generated < s.max_tokens && (n_cur as u32) < ctx_size {
-            let token = sampler.sample(&ctx, batch.n_tokens() - 1);
-            if vocab.is_eog(token) {
-                truncated = false;
-                break;
-            }
-            bytes.extend(vocab.token_to_piece(token, false, None));
-            generated += 1;
-            on_token(generated);
-            if let Some(cut) = first_stop(&bytes, &s.stop) {
-                bytes.truncate(cut);
-                truncated = false;
-                break;
-            }
+        // Prompts, one sequence per decode (each fills its own stream).
+        let mut batch = LlamaBatch::new(longest_prompt.max(n_seq) as usize, n_seq as i32);
+        for (sid, q) in seqs.iter_mut().enumerate() {
             batch.clear();
-            batch.add(token, n_cur, &[0], true).map_err(|e| EmbeddedError::Generate(e.to_string()))?;
-            n_cur += 1;
-            ctx.decode(&mut batch).map_err(|e| EmbeddedError::Generate(e.to_string()))?;
+            let last = q.prompt.len() - 1;
+            for (p, t) in q.prompt.iter().enumerate() {
+                batch.add(*t, p as i32, &[sid as i32], p == last).map_err(|e| gen_err(&e))?;
+            }
+            ctx.decode(&mut batch).map_err(|e| gen_err(&e))?;
+            q.logits_at = batch.n_tokens() - 1;
+            q.prompt_seconds = t0.elapsed().as_secs_f64();
+            // The next prompt's logits overwrite this one's: sample its first token now.
+            q.step(&ctx, &vocab, &jobs[q.job].sampling);
+            on_token(q.job, q.generated);
         }
-        Ok(Generation {
-            text: String::from_utf8_lossy(&bytes).into_owned(),
-            prompt_tokens: tokens.len() as u32,
-            completion_tokens: generated,
-            prompt_seconds,
-            generate_seconds: t1.elapsed().as_secs_f64(),
-            truncated,
-        })
+        let t1 = Instant::now();
+        // Generation: one token of every unfinished sequence per decode.
+        loop {
+            batch.clear();
+            for (sid, q) in seqs.iter_mut().enumerate() {
+                if let Some(token) = q.pending.take() {
+                    q.logits_at = batch.n_tokens();
+                    batch.add(token, q.pos, &[sid as i32], true).map_err(|e| gen_err(&e))?;
+                    q.pos += 1;
+                }
+            }
+            if batch.n_tokens() == 0 {
+                break;
+            }
+            ctx.decode(&mut batch).map_err(|e| gen_err(&e))?;
+            for q in seqs.iter_mut().filter(|q| !q.done) {
+                q.step(&ctx, &vocab, &jobs[q.job].sampling);
+                on_token(q.job, q.generated);
+            }
+        }
+        let generate_seconds = t1.elapsed().as_secs_f64();
+        for q in seqs {
+            out[q.job] = Some(Ok(Generation {
+                text: String::from_utf8_lossy(&q.bytes).into_owned(),
+                prompt_tokens: q.prompt.len() as u32,
+                completion_tokens: q.generated,
+                prompt_seconds: q.prompt_seconds,
+                generate_seconds,
+                truncated: q.truncated,
+            }));
+        }
+        Ok(out.into_iter().map(|o| o.expect("every job answered")).collect())
+    }
+}
+
+/// One generation of a batch: a rendered prompt and how to sample its answer.
+#[derive(Debug, Clone, Copy)]
+pub struct Job<'a> {
+    /// The rendered prompt.
+    pub prompt: &'a str,
+    /// Temperature, seed, budget, stops, grammar (`threads` is the batch's, not the job's).
+    pub sampling: &'a Sampling,
+}
+
+fn sampler_for(model: &LlamaModel, s: &Sampling) -> Result<LlamaSampler, EmbeddedError> {
+    let grammar = match (&s.grammar, &s.json_schema) {
+        (Some(g), _) => Some(g.clone()),
+        (None, Some(schema)) => {
+            Some(llama_cpp_2::json_schema_to_grammar(schema).map_err(|e| EmbeddedError::Grammar(e.to_string()))?)
+        }
+        (None, None) => None,
+    };
+    let mut stages = Vec::new();
+    if let Some(g) = &grammar {
+        stages.push(LlamaSampler::grammar(model, g, "root").map_err(|e| EmbeddedError::Grammar(e.to_string()))?);
+    }
+    if s.temperature > 0.0 {
+        stages.push(LlamaSampler::temp(s.temperature));
+        stages.push(LlamaSampler::dist(s.seed));
+    } else {
+        stages.push(LlamaSampler::greedy());
+    }
+    Ok(LlamaSampler::chain_simple(stages))
+}
+
+/// One sequence of a batch while it generates.
+struct Seq {
+    job: usize,
+    prompt: Vec<llama_cpp_2::token::LlamaToken>,
+    ctx: u32,
+    sampler: LlamaSampler,
+    /// Where this sequence's logits are in the last decoded batch.
+    logits_at: i32,
+    /// The token sampled but not yet decoded.
+    pending: Option<llama_cpp_2::token::LlamaToken>,
+    pos: i32,
+    bytes: Vec<u8>,
+    generated: u32,
+    done: bool,
+    truncated: bool,
+    prompt_seconds: f64,
+}
+
+impl Seq {
+    fn new(job: usize, prompt: Vec<llama_cpp_2::token::LlamaToken>, ctx: u32, sampler: LlamaSampler) -> Self {
+        let pos = prompt.len() as i32;
+        Seq {
+            job,
+            prompt,
+            ctx,
+            sampler,
+            logits_at: 0,
+            pending: None,
+            pos,
+            bytes: Vec::new(),
+            generated: 0,
+            done: false,
+            truncated: true,
+            prompt_seconds: 0.0,
+        }
+    }
+
+    /// Samples the next token from this sequence's logits, or ends the sequence (end of
+    /// generation, a stop sequence, its token budget or its context).
+    fn step(
+        &mut self,
+        ctx: &llama_cpp_2::context::LlamaContext<'_>,
+        vocab: &llama_cpp_2::vocab::LlamaVocab<'_>,
+        s: &Sampling,
+    ) {
+        if self.done {
+            return;
+        }
+        if self.generated >= s.max_tokens || (self.pos as u32) >= self.ctx {
+            self.done = true;
+            return;
+        }
+        let token = self.sampler.sample(ctx, self.logits_at);
+        if vocab.is_eog(token) {
+            self.truncated = false;
+            self.done = true;
+            return;
+        }
+        self.bytes.extend(vocab.token_to_piece(token, false, None));
+        self.generated += 1;
+        if let Some(cut) = first_stop(&self.bytes, &s.stop) {
+            self.bytes.truncate(cut);
+            self.truncated = false;
+            self.done = true;
+            return;
+        }
+        if self.generated >= s.max_tokens || (self.pos as u32 + 1) >= self.ctx {
+            self.done = true;
+            return;
+        }
+        self.pending = Some(token);
     }
 }
 

@@ -96,7 +96,7 @@ pub struct LlmConfig {
     pub replay: Option<PathBuf>,
     /// GGUF file for the embedded backend (default: the bootstrapped SmolLM2-135M).
     pub model_path: Option<PathBuf>,
-    /// CPU threads per embedded generation.
+    /// CPU threads of the embedded model's generation (0: every core, at most 4).
     pub threads: i32,
     /// Per-request timeout, seconds.
     pub timeout_s: f64,
@@ -121,7 +121,7 @@ impl Default for LlmConfig {
             api_key: None,
             replay: None,
             model_path: None,
-            threads: 1,
+            threads: 0,
             timeout_s: 300.0,
             max_in_flight: 4,
             attempts: 3,

@@ -1,5 +1,8 @@
 //! The embedded backend: a GGUF model run in-process by llama.cpp (`dycot-embedded`), the
-//! default when no server is configured. Generation runs on tokio's blocking pool.
+//! default when no server is configured. Requests that arrive together (a stage's K candidates)
+//! are generated together, as parallel sequences of one batch on one generation thread
+//! (`EmbeddedModel::generate_batch`); a request's answer depends only on its own prompt and
+//! sampling, so batching changes speed, not results.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -29,6 +32,39 @@ pub struct Embedded {
     model: Arc<EmbeddedModel>,
     name: String,
     threads: i32,
+    queue: Arc<std::sync::Mutex<Queue>>,
+}
+
+/// Requests waiting for the generation thread, and whether one runs.
+#[derive(Debug, Default)]
+struct Queue {
+    waiting: Vec<Waiting>,
+    running: bool,
+}
+
+struct Waiting {
+    prompt: String,
+    sampling: Sampling,
+    on_token: Option<super::progress::TokenObserver>,
+    reply: tokio::sync::oneshot::Sender<Result<dycot_embedded::Generation, EmbeddedError>>,
+}
+
+impl std::fmt::Debug for Waiting {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Waiting").field("max_tokens", &self.sampling.max_tokens).finish()
+    }
+}
+
+/// Most sequences generated in one batch.
+const MAX_BATCH: usize = 16;
+
+/// How long the generation thread waits for the rest of a stage's requests before it starts.
+const GATHER: std::time::Duration = std::time::Duration::from_millis(30);
+
+/// The CPU threads a generation uses when the config leaves it to the machine (`threads = 0`):
+/// every core, at most 4 (a 135M-parameter model gains little beyond).
+pub fn auto_threads() -> i32 {
+    std::thread::available_parallelism().map_or(2, |n| n.get()).min(4) as i32
 }
 
 fn err(model: &str, e: EmbeddedError) -> LlmError {
@@ -39,11 +75,33 @@ fn err(model: &str, e: EmbeddedError) -> LlmError {
 }
 
 impl Embedded {
-    /// Loads the GGUF at `path`; `threads` CPU threads per generation.
+    /// Loads the GGUF at `path`; `threads` CPU threads per generation batch (0: [`auto_threads`]).
     pub fn load(path: &Path, threads: i32) -> Result<Self, LlmError> {
         let name = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "model".into());
         let model = EmbeddedModel::load(path).map_err(|e| err(&name, e))?;
-        Ok(Embedded { model: Arc::new(model), name, threads: threads.max(1) })
+        let threads = if threads <= 0 { auto_threads() } else { threads };
+        Ok(Embedded { model: Arc::new(model), name, threads, queue: Arc::default() })
+    }
+
+    /// Generates `prompt` in the next batch of the generation thread, starting the thread when
+    /// none runs.
+    async fn generate(
+        &self,
+        prompt: String,
+        sampling: Sampling,
+        on_token: Option<super::progress::TokenObserver>,
+    ) -> Result<dycot_embedded::Generation, EmbeddedError> {
+        let (reply, answer) = tokio::sync::oneshot::channel();
+        let start = {
+            let mut q = self.queue.lock().unwrap_or_else(|p| p.into_inner());
+            q.waiting.push(Waiting { prompt, sampling, on_token, reply });
+            !std::mem::replace(&mut q.running, true)
+        };
+        if start {
+            let (model, queue, threads) = (self.model.clone(), self.queue.clone(), self.threads);
+            tokio::task::spawn_blocking(move || generation_thread(&model, &queue, threads));
+        }
+        answer.await.map_err(|_| EmbeddedError::Generate("the generation thread ended without an answer".into()))?
     }
 
     /// The model's name (its file stem), which is what every pool holds for this backend.
@@ -87,23 +145,10 @@ impl Embedded {
             threads: self.threads,
             n_ctx: req.num_ctx.unwrap_or_else(|| self.model.trained_context()),
         };
-        let (model, name) = (self.model.clone(), self.name.clone());
         let t0 = std::time::Instant::now();
-        let generation = tokio::task::spawn_blocking(move || {
-            let prompt = model.render(&messages)?;
-            model.generate_observed(&prompt, &sampling, &mut |n| {
-                if let Some(o) = &on_token {
-                    o.tokens(n)
-                }
-            })
-        })
-        .await
-        .map_err(|e| LlmError::BadOutput {
-            backend: "embedded".into(),
-            model: name.clone(),
-            detail: format!("generation thread failed: {e}"),
-        })?
-        .map_err(|e| err(&name, e))?;
+        let prompt = self.model.render(&messages).map_err(|e| err(&self.name, e))?;
+        let generation = self.generate(prompt, sampling, on_token).await.map_err(|e| err(&self.name, e))?;
+        let name = self.name.clone();
         if generation.truncated && req.json_schema.is_some() {
             return Err(LlmError::BadOutput {
                 backend: "embedded".into(),
@@ -119,5 +164,48 @@ impl Embedded {
             backend: "embedded".into(),
             model: self.name.clone(),
         })
+    }
+}
+
+/// Takes every waiting request (up to [`MAX_BATCH`]), generates them as one batch, answers
+/// each, and goes on while requests wait; ends when none does.
+fn generation_thread(model: &EmbeddedModel, queue: &std::sync::Mutex<Queue>, threads: i32) {
+    /// A panic ends the thread: the queue learns that none runs, and requests still waiting
+    /// get an error instead of waiting for ever.
+    struct Ending<'a>(&'a std::sync::Mutex<Queue>);
+    impl Drop for Ending<'_> {
+        fn drop(&mut self) {
+            if std::thread::panicking() {
+                let mut q = self.0.lock().unwrap_or_else(|p| p.into_inner());
+                q.running = false;
+                q.waiting.clear();
+            }
+        }
+    }
+    let _ending = Ending(queue);
+    std::thread::sleep(GATHER);
+    loop {
+        let batch: Vec<Waiting> = {
+            let mut q = queue.lock().unwrap_or_else(|p| p.into_inner());
+            if q.waiting.is_empty() {
+                // Under the lock: a request pushed after this starts a new thread.
+                q.running = false;
+                return;
+            }
+            let n = q.waiting.len().min(MAX_BATCH);
+            q.waiting.drain(..n).collect()
+        };
+        let jobs: Vec<dycot_embedded::Job<'_>> =
+            batch.iter().map(|w| dycot_embedded::Job { prompt: &w.prompt, sampling: &w.sampling }).collect();
+        let mut observe = |i: usize, n: u32| {
+            if let Some(o) = &batch[i].on_token {
+                o.tokens(n)
+            }
+        };
+        let results = model.generate_batch(&jobs, threads, &mut observe);
+        drop(jobs);
+        for (w, r) in batch.into_iter().zip(results) {
+            let _ = w.reply.send(r);
+        }
     }
 }

@@ -296,7 +296,11 @@ impl Backend {
         }
     }
 
-    async fn complete_once(&self, req: &Request, on_token: Option<&progress::TokenObserver>) -> Result<Response, LlmError> {
+    async fn complete_once(
+        &self,
+        req: &Request,
+        on_token: Option<&progress::TokenObserver>,
+    ) -> Result<Response, LlmError> {
         match self {
             Backend::Ollama(b) => b.complete(req).await,
             Backend::OpenAi(b) => b.complete(req).await,

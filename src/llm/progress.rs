@@ -36,7 +36,8 @@ pub struct Progress {
 impl Progress {
     /// Live lines when stderr is a terminal, finished-call lines otherwise.
     pub fn for_stderr() -> Arc<Self> {
-        let live = std::io::stderr().is_terminal().then(|| MultiProgress::with_draw_target(ProgressDrawTarget::stderr()));
+        let live =
+            std::io::stderr().is_terminal().then(|| MultiProgress::with_draw_target(ProgressDrawTarget::stderr()));
         Arc::new(Progress { live })
     }
 

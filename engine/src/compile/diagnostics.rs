@@ -124,6 +124,41 @@ pub(crate) fn parse_rustc_json(stderr: &str, map: &LineMap) -> Vec<Diagnostic> {
     out
 }
 
+/// Adds `did you mean `…`?` to diagnostics about an unknown property or name that is within a
+/// small edit distance of one of `names` (the env's accessors), as rustc does on its own;
+/// asc does not, and the Repair stage needs the fix in the message.
+pub(crate) fn suggest_similar(diagnostics: &mut [Diagnostic], names: &[&str]) {
+    for d in diagnostics.iter_mut() {
+        let unknown = ["Property '", "Cannot find name '"]
+            .iter()
+            .find_map(|p| d.message.split_once(p).and_then(|(_, rest)| rest.split_once('\'').map(|(n, _)| n)));
+        let Some(unknown) = unknown.filter(|u| u.len() <= 64) else { continue };
+        let best = names
+            .iter()
+            .filter(|n| **n != unknown)
+            .map(|n| (edit_distance(unknown, n), *n))
+            .filter(|(dist, n)| *dist <= 2.max(n.len() / 4))
+            .min();
+        if let Some((_, name)) = best {
+            d.message.push_str(&format!(" (did you mean `{name}`?)"));
+        }
+    }
+}
+
+/// Levenshtein distance over bytes (names are ASCII identifiers, at most 64 bytes here).
+fn edit_distance(a: &str, b: &str) -> usize {
+    let (a, b) = (a.as_bytes(), b.as_bytes());
+    let mut prev: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.iter().enumerate() {
+        let mut cur = vec![i + 1];
+        for (j, cb) in b.iter().enumerate() {
+            cur.push((prev[j] + usize::from(ca != cb)).min(prev[j + 1] + 1).min(cur[j] + 1));
+        }
+        prev = cur;
+    }
+    prev[b.len()]
+}
+
 /// Child notes of one rustc diagnostic carried into its message.
 const MAX_CHILD_NOTES: usize = 6;
 

@@ -24,7 +24,7 @@ use dycot_spec::EnvDescriptor;
 use sha2::{Digest, Sha256};
 
 pub(crate) use cage::{caged, spawn_caged, CagedOutput, Scratch};
-use diagnostics::{parse_asc, parse_rustc_json, with_fallback, Redactions};
+use diagnostics::{parse_asc, parse_rustc_json, suggest_similar, with_fallback, Redactions};
 pub use limits::{CompileLimits, DEFAULT_MEMORY_BYTES, MAX_SNIPPET_BYTES};
 pub(crate) use output::left;
 use output::{check_module, evict, read_compiler_output, store_atomically};
@@ -252,7 +252,7 @@ impl Compiler {
         let start = Instant::now();
         let wasm = match snippet.lang {
             Lang::Rust => self.run_rustc(&assembled)?,
-            Lang::AssemblyScript => self.run_asc(&assembled)?,
+            Lang::AssemblyScript => self.run_asc(&assembled).map_err(|e| with_suggestions(e, env))?,
         };
         let secs = start.elapsed().as_secs_f64();
         check_module(&wasm, &self.limits)?;
@@ -366,6 +366,18 @@ impl Compiler {
     fn caged(&self, cmd: Command, dir: &Path, policy: &JailPolicy) -> Result<CagedOutput, RewardError> {
         caged(cmd, dir, self.limits, policy, self.jail)
     }
+}
+
+/// asc's compile errors about unknown names, with the env's accessor the snippet likely meant.
+fn with_suggestions(e: RewardError, env: &EnvDescriptor) -> RewardError {
+    let RewardError::Compile { mut diagnostics } = e else { return e };
+    let mut names: Vec<&str> = env.observation.iter().chain(&env.quantities).map(|f| f.name.as_str()).collect();
+    if let dycot_spec::ActionSpace::Continuous { dims } = &env.action {
+        names.extend(dims.iter().map(|f| f.name.as_str()));
+    }
+    names.extend(["obs", "next", "action", "episode_start", "terminated", "truncated", "env_index"]);
+    suggest_similar(&mut diagnostics, &names);
+    RewardError::Compile { diagnostics }
 }
 
 /// What the host needs from a snippet compiled with the scanner off: the component names of
