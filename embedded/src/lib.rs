@@ -282,7 +282,7 @@ impl EmbeddedModel {
             q.logits_at = batch.n_tokens() - 1;
             q.prompt_seconds = t0.elapsed().as_secs_f64();
             // The next prompt's logits overwrite this one's: sample its first token now.
-            q.step(&ctx, &vocab, &jobs[q.job].sampling);
+            q.step(&ctx, &vocab, jobs[q.job].sampling);
             on_token(q.job, q.generated);
         }
         let t1 = Instant::now();
@@ -301,7 +301,7 @@ impl EmbeddedModel {
             }
             ctx.decode(&mut batch).map_err(|e| gen_err(&e))?;
             for q in seqs.iter_mut().filter(|q| !q.done) {
-                q.step(&ctx, &vocab, &jobs[q.job].sampling);
+                q.step(&ctx, &vocab, jobs[q.job].sampling);
                 on_token(q.job, q.generated);
             }
         }

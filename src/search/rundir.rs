@@ -30,6 +30,7 @@ use serde::de::DeserializeOwned;
 use serde::Serialize;
 
 use crate::untrusted::{self, FileError};
+use dycot_spec::files::ReadError;
 
 /// A file of a run directory that the host reads back, with its path and its cap.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -118,15 +119,19 @@ impl RunFile {
 #[derive(Debug)]
 pub struct RunDir {
     root: PathBuf,
+    dir: dycot_spec::files::Dir,
     events: Mutex<std::fs::File>,
 }
 
 impl RunDir {
     /// Opens `root`, creating it; the event log is appended to.
     pub fn open(root: &Path) -> Result<Self> {
-        std::fs::create_dir_all(root).with_context(|| format!("creating run directory {}", root.display()))?;
-        let events = open_append(&root.join("events.jsonl"))?;
-        Ok(RunDir { root: root.to_path_buf(), events: Mutex::new(events) })
+        let dir = dycot_spec::files::Dir::create(root)
+            .with_context(|| format!("creating run directory {}", root.display()))?;
+        let events = dir.open_append(Path::new("events.jsonl"), 0o644).with_context(|| {
+            format!("opening {} (a run appends only to its own files)", root.join("events.jsonl").display())
+        })?;
+        Ok(RunDir { root: root.to_path_buf(), dir, events: Mutex::new(events) })
     }
 
     /// The directory.
@@ -143,16 +148,13 @@ impl RunDir {
     /// its place) is an error, so nothing is written outside the run.
     pub fn subdir(&self, name: &str) -> Result<PathBuf> {
         let d = self.root.join(name);
-        match std::fs::create_dir(&d) {
-            Ok(()) => {}
-            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
-            Err(e) => return Err(e).with_context(|| format!("creating {}", d.display())),
+        match self.dir.sub(name, 0o755) {
+            Ok(_) => Ok(d),
+            Err(ReadError::Link | ReadError::NotRegular(_)) => {
+                bail!("{} is not a directory of the run (a link or a file stands there); remove it", d.display())
+            }
+            Err(e) => Err(e).with_context(|| format!("creating {}", d.display())),
         }
-        let meta = std::fs::symlink_metadata(&d).with_context(|| format!("creating {}", d.display()))?;
-        if !meta.is_dir() {
-            bail!("{} is not a directory of the run (a link or a file stands there); remove it", d.display());
-        }
-        Ok(d)
     }
 
     /// Reads a file of this run.
@@ -177,24 +179,25 @@ impl RunDir {
 
     /// Writes `value` as JSON to `path` atomically (temporary file, then rename).
     pub fn write_json<T: Serialize>(&self, path: &Path, value: &T) -> Result<()> {
-        write_atomic(path, serde_json::to_string_pretty(value)?.as_bytes())
+        self.write_bytes(path, serde_json::to_string_pretty(value)?.as_bytes())
     }
 
     /// Writes text to `path` atomically.
     pub fn write_text(&self, path: &Path, text: &str) -> Result<()> {
-        write_atomic(path, text.as_bytes())
+        self.write_bytes(path, text.as_bytes())
     }
 
-    /// Writes bytes to `path` atomically.
+    /// Writes bytes to `path` atomically. A path inside the run is written through the run's
+    /// open directory with no link followed below it, so a subdirectory swapped for a link
+    /// after [`RunDir::subdir`] checked it cannot lead the write out of the run.
     pub fn write_bytes(&self, path: &Path, bytes: &[u8]) -> Result<()> {
-        write_atomic(path, bytes)
+        match path.strip_prefix(&self.root) {
+            Ok(rel) => {
+                self.dir.write_replacing(rel, bytes, 0o644).with_context(|| format!("writing {}", path.display()))
+            }
+            Err(_) => write_atomic(path, bytes),
+        }
     }
-}
-
-/// Opens `path` for appending; a link or anything but a regular file there is refused.
-fn open_append(path: &Path) -> Result<std::fs::File> {
-    dycot_spec::files::open_append(path, 0o644)
-        .with_context(|| format!("opening {} (a run appends only to its own files)", path.display()))
 }
 
 /// Writes `bytes` to a new file beside `path` and renames it into place: whatever stood at
