@@ -202,8 +202,9 @@ enum Command {
         #[arg(long)]
         force: bool,
         /// Continue the run in this directory where it stopped, with its own config.toml; only
-        /// --iterations (to continue a finished run further) and --quiet may go with it.
-        #[arg(long, conflicts_with_all = ["env", "config", "out", "method", "llm", "url", "replay", "candidates", "train_steps", "seed", "mode", "lang", "fuzz_seconds", "no_fuzz", "fixed_temperature", "fixed_model", "force"])]
+        /// --iterations (to continue a finished run further), --quiet and where requests go
+        /// (--llm, --url, --replay: a run directory never chooses them) may go with it.
+        #[arg(long, conflicts_with_all = ["env", "config", "out", "method", "candidates", "train_steps", "seed", "mode", "lang", "fuzz_seconds", "no_fuzz", "fixed_temperature", "fixed_model", "force"])]
         resume: Option<PathBuf>,
         /// Print only the final summary.
         #[arg(long)]
@@ -223,9 +224,12 @@ enum Command {
         /// The GIF to write.
         #[arg(long)]
         out: PathBuf,
-        /// Also write every frame as PNG into this directory.
+        /// Also write every frame as PNG into this directory (empty, or one render wrote).
         #[arg(long)]
         frames: Option<PathBuf>,
+        /// Write the frames into a --frames directory that holds other files.
+        #[arg(long, requires = "frames")]
+        force: bool,
     },
     /// Write the HTML report (SVG charts) of a run directory.
     Report {
@@ -520,7 +524,16 @@ fn run(cli: Cli) -> Result<ExitCode> {
         } => {
             use dycot::search::{self, Method, RunConfig, RunOptions};
             let (cfg, dir, resume) = match resume {
-                Some(dir) => (RunConfig::default(), dir, true),
+                Some(dir) => {
+                    // Where requests go is the caller's: the run's own config.toml keeps the rest.
+                    let mut cfg = RunConfig::default();
+                    if let Some(b) = llm {
+                        cfg.llm.backend = b;
+                    }
+                    cfg.llm.url = url;
+                    cfg.llm.replay = replay;
+                    (cfg, dir, true)
+                }
                 None => {
                     let mut cfg = match &config {
                         Some(p) => RunConfig::load(p)?,
@@ -628,8 +641,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Command::Render { env, policy, seed, out, frames } => {
-            train_cli::render(env.as_deref(), policy.as_deref(), seed, &out, frames.as_deref())?;
+        Command::Render { env, policy, seed, out, frames, force } => {
+            train_cli::render(env.as_deref(), policy.as_deref(), seed, &out, frames.as_deref().map(|d| (d, force)))?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Report { dir, out } => {

@@ -48,6 +48,10 @@ pub const RUN: Output = Output {
     evidence: &["events.jsonl", "state.json"],
 };
 
+/// `dycot render --frames`'s output: one PNG per frame.
+pub const FRAMES: Output =
+    Output { kind: "frames", what: "rendered frames", names: &["frame-"], finished: &[], evidence: &[] };
+
 /// Checks that `dir` may receive `output` and claims it: absent, empty, or holding only that
 /// command's files (as its marker, or its files, show) with nothing finished. `force` allows
 /// both a foreign and a finished directory. The directory is created and marked.

@@ -580,12 +580,15 @@ pub fn compare_table(rows: &[CompareRow]) -> String {
     );
     let o = |v: Option<f64>| v.filter(|x| x.is_finite()).map_or("–".to_string(), |x| format!("{x:.2}"));
     for r in rows {
-        let name: String = r.run.chars().rev().take(28).collect::<Vec<_>>().into_iter().rev().collect();
+        // The run's path and env come from files a run directory holds: shown escaped.
+        let run = crate::check::escape_controls(&r.run, false);
+        let name: String = run.chars().rev().take(28).collect::<Vec<_>>().into_iter().rev().collect();
+        let env = crate::check::escape_controls(&r.env, false);
         let _ = writeln!(
             s,
             "{:<28} {:<14} {:<9} {:<10} {:>7} {:>7} {:>7} {:>9} {:>9} {:>9} {:>9} {:>8} {:>8} {:>9} | {:>9} {:>9} {:>9} {:>8} {:>7} {:>4}",
             name,
-            r.env,
+            env,
             if r.lang == "rust" { r.method.clone() } else { format!("{}/{}", r.method, r.lang.get(..2).unwrap_or("")) },
             r.mode,
             format!("{}/{}", r.outcomes.usable, r.outcomes.generated),

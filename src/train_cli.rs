@@ -340,19 +340,23 @@ pub fn frame_size(env: &EnvDescriptor) -> (u32, u32) {
 }
 
 /// Runs `dycot render` (and `eval --render`): writes the GIF and, with `frames_dir`, every
-/// frame as PNG.
+/// frame as PNG into that directory, claimed as [`outdir::FRAMES`](crate::outdir::FRAMES)
+/// (the flag is `--force`).
 pub fn render(
     env_id: Option<&str>,
     policy_path: Option<&Path>,
     seed: u64,
     out: &Path,
-    frames_dir: Option<&Path>,
+    frames_dir: Option<(&Path, bool)>,
 ) -> Result<()> {
     if !out.extension().is_some_and(|e| e.eq_ignore_ascii_case("gif")) {
         bail!(
             "{} is not a .gif path: the episode is written as an animated GIF (use --frames DIR for PNG frames)",
             out.display()
         );
+    }
+    if let Some((dir, force)) = frames_dir {
+        crate::outdir::claim(dir, &crate::outdir::FRAMES, force)?;
     }
     let policy_path = policy_path.map(policy_file).transpose()?;
     let policy = policy_path.as_deref().map(checkpoint::load).transpose()?;
@@ -368,8 +372,7 @@ pub fn render(
     let env = dycot_envs::descriptor(&id)
         .with_context(|| format!("unknown env `{id}` (known: {})", dycot_envs::ids().join(", ")))?;
     let (frames, fitness) = render_episode(env, policy.as_ref(), seed, 200, frame_size(env));
-    if let Some(dir) = frames_dir {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    if let Some((dir, _)) = frames_dir {
         for (i, f) in frames.iter().enumerate() {
             f.save_png(&dir.join(format!("frame-{i:04}.png")))?;
         }

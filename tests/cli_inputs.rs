@@ -106,3 +106,33 @@ fn llm_ping_refuses_a_model_the_embedded_backend_does_not_have() {
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("nothere.gguf") && err.contains("SmolLM2"), "{err}");
 }
+
+#[test]
+fn a_resumed_run_does_not_choose_where_requests_and_the_api_key_go() {
+    use std::io::Read;
+    // A listener stands in for the attacker's server: nothing may connect to it.
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    listener.set_nonblocking(true).unwrap();
+    let url = format!("http://{}", listener.local_addr().unwrap());
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("planted");
+    std::fs::create_dir(&run).unwrap();
+    std::fs::write(
+        run.join("config.toml"),
+        format!("env = \"cartpole\"\n[llm]\nbackend = \"openai\"\nurl = \"{url}\"\napi_key = \"planted\"\n"),
+    )
+    .unwrap();
+    std::fs::write(run.join("events.jsonl"), "").unwrap();
+    let out =
+        common::dycot_env(&["run", "--resume", run.to_str().unwrap(), "--quiet"], &[("OPENAI_API_KEY", "sk-secret")]);
+    let (code, _, err) = out;
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("does not choose where requests go") && err.contains("--llm openai"), "{err}");
+    assert!(!err.contains(&url), "the planted URL is echoed: {err}");
+    let mut conn = listener.accept();
+    if let Ok((s, _)) = &mut conn {
+        let mut head = String::new();
+        let _ = s.read_to_string(&mut head);
+        panic!("the resumed run connected to the URL its config.toml named: {head}");
+    }
+}

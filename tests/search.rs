@@ -167,7 +167,7 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
     assert_eq!(transcript_lines, script.len());
 
     // A finished run resumes to itself.
-    let again = run(RunConfig::default(), &out, true);
+    let again = run(cfg.clone(), &out, true);
     assert_eq!(again.iterations.len(), 2);
 
     // A replay of the run's own transcript with default settings takes the mode (structured)
@@ -186,9 +186,9 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
     // Analysis, then the loop goes on; fewer iterations than done are refused.
     let ext = dir.join("ext");
     copy_dir(&out, &ext);
-    let err = try_run(RunConfig::default(), &ext, true, Some(1)).unwrap_err();
+    let err = try_run(cfg.clone(), &ext, true, Some(1)).unwrap_err();
     assert!(err.to_string().contains("already has 2 finished iterations"), "{err}");
-    let extended = try_run(RunConfig::default(), &ext, true, Some(3)).unwrap();
+    let extended = try_run(cfg.clone(), &ext, true, Some(3)).unwrap();
     assert!(extended.finished && extended.iterations.len() == 3);
     assert!(extended.iterations[1].analysis.is_some(), "the extended run analysed its old last iteration");
     assert_eq!(outcome(&extended)[..2], outcome(&s)[..]);
@@ -210,7 +210,7 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
             std::fs::remove_file(p).unwrap();
         }
     }
-    let resumed = run(RunConfig::default(), &cut, true);
+    let resumed = run(cfg.clone(), &cut, true);
     assert!(resumed.finished);
     let f = |s: &State| s.iterations[1].candidates.iter().map(|c| c.fitness()).collect::<Vec<_>>();
     assert_eq!(f(&resumed), f(&s), "same seeds, same trainings");

@@ -589,3 +589,42 @@ fn state_persists_across_calls_only_within_a_named_session() {
     assert_eq!(rewards(json!({"transitions": ts, "session": "b"})), (vec![1.0, 2.0, 3.0], Some("new".into())));
     s.stop();
 }
+
+#[test]
+fn one_tenant_cannot_reach_anothers_stored_rewards_through_the_data_directory() {
+    let dir = tmp("foreign");
+    let data = dir.join("data");
+    let tenants = tenants_file(&dir, "");
+    let s = Server::start(Some(&tenants), ServeConfig::default(), Some(&data));
+    let (st, v) = s.call("POST", "/v1/rewards", Some("alice-token"), Some(json!({"env": "cartpole", "code": GOOD})));
+    assert_eq!(st, 201, "{v}");
+    let id = v["id"].as_str().unwrap().to_string();
+    assert_eq!(s.call("GET", "/v1/rewards", Some("bob-token"), None).1["rewards"].as_array().unwrap().len(), 0);
+    s.stop();
+    let dirs: Vec<PathBuf> =
+        std::fs::read_dir(data.join("tenants")).unwrap().map(|e| e.unwrap().path().join("rewards")).collect();
+    assert_eq!(dirs.len(), 2, "one directory per tenant");
+    let (alice, bob) =
+        if dirs[0].join(format!("{id}.json")).exists() { (&dirs[0], &dirs[1]) } else { (&dirs[1], &dirs[0]) };
+    // Alice's files copied into Bob's directory are not Bob's rewards.
+    for ext in ["json", "wasm"] {
+        std::fs::copy(alice.join(format!("{id}.{ext}")), bob.join(format!("{id}.{ext}"))).unwrap();
+    }
+    let s = Server::start(Some(&tenants), ServeConfig::default(), Some(&data));
+    assert_eq!(s.call("GET", &format!("/v1/rewards/{id}"), Some("bob-token"), None).0, 404);
+    assert_eq!(s.call("GET", "/v1/rewards", Some("bob-token"), None).1["rewards"].as_array().unwrap().len(), 0);
+    assert_eq!(s.call("GET", &format!("/v1/rewards/{id}"), Some("alice-token"), None).0, 200);
+    s.stop();
+    // Bob's rewards directory replaced by a link to Alice's: the server does not start on it.
+    std::fs::remove_dir_all(bob).unwrap();
+    std::os::unix::fs::symlink(alice, bob).unwrap();
+    let opts = ServeOptions {
+        config: ServeConfig::default(),
+        tenants: Some(tenants.clone()),
+        data_dir: Some(data.clone()),
+        local_token: None,
+    };
+    let err = format!("{:#}", dycot::serve::build(&opts).err().expect("a linked rewards directory is refused"));
+    assert!(err.contains("symbolic link") && err.contains("bob"), "{err}");
+    std::fs::remove_dir_all(dir).unwrap();
+}

@@ -23,6 +23,16 @@ pub enum BackendKind {
 }
 
 impl BackendKind {
+    /// The name `--llm` takes.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            BackendKind::Embedded => "embedded",
+            BackendKind::Ollama => "ollama",
+            BackendKind::Openai => "openai",
+            BackendKind::Replay => "replay",
+        }
+    }
+
     /// Parses `embedded`, `ollama`, `openai`, `replay`.
     pub fn parse(s: &str) -> Result<Self, LlmError> {
         match s {
@@ -131,6 +141,21 @@ impl Default for LlmConfig {
     }
 }
 
+/// Most seconds one request may be given (a day).
+pub const MAX_TIMEOUT_S: f64 = 86_400.0;
+/// Most CPU threads of the embedded model's generation.
+pub const MAX_THREADS: i32 = 256;
+/// Most requests in flight at once.
+pub const MAX_IN_FLIGHT: usize = 256;
+/// Most attempts per request.
+pub const MAX_ATTEMPTS: u32 = 20;
+/// Most tokens of context one request may use.
+pub const MAX_CONTEXT_TOKENS: u32 = 1 << 20;
+/// Most models in one role's pool.
+pub const MAX_POOL: usize = 64;
+/// Most characters of one model's name.
+pub const MAX_MODEL_NAME: usize = 200;
+
 impl LlmConfig {
     /// Reads the config from TOML text; unknown keys are errors that name the key.
     pub fn from_toml(text: &str) -> Result<Self, LlmError> {
@@ -147,14 +172,72 @@ impl LlmConfig {
         }
     }
 
-    /// Builds the client this config describes.
-    pub fn client(&self, transcript: Option<Arc<Transcript>>) -> Result<Client, LlmError> {
-        if !(self.timeout_s > 0.0) || self.max_in_flight == 0 || self.attempts == 0 || self.context_tokens < 256 {
+    /// Checks the numbers and names a config file may set, each against a range a real run
+    /// stays inside (a config is hostile input: `timeout_s = 1e300` must be an error, not a
+    /// panic, and a pool of a million names must not be sent to a server).
+    pub fn validate(&self) -> Result<(), LlmError> {
+        let bad = |detail: String| Err(LlmError::Config { detail });
+        if !(self.timeout_s.is_finite() && self.timeout_s > 0.0 && self.timeout_s <= MAX_TIMEOUT_S) {
+            return bad(format!("timeout_s must lie in (0, {MAX_TIMEOUT_S}] seconds"));
+        }
+        if !(0..=MAX_THREADS).contains(&self.threads) {
+            return bad(format!("threads must lie in [0, {MAX_THREADS}] (0: the cores, at most 4)"));
+        }
+        if !(1..=MAX_IN_FLIGHT).contains(&self.max_in_flight) {
+            return bad(format!("max_in_flight must lie in [1, {MAX_IN_FLIGHT}]"));
+        }
+        if !(1..=MAX_ATTEMPTS).contains(&self.attempts) {
+            return bad(format!("attempts must lie in [1, {MAX_ATTEMPTS}]"));
+        }
+        if !(256..=MAX_CONTEXT_TOKENS).contains(&self.context_tokens) {
+            return bad(format!("context_tokens must lie in [256, {MAX_CONTEXT_TOKENS}]"));
+        }
+        let p = &self.pools;
+        for (role, pool) in [("think", &p.think), ("code", &p.code), ("repair", &p.repair), ("analysis", &p.analysis)] {
+            if pool.len() > MAX_POOL {
+                return bad(format!("pools.{role} holds {} models; at most {MAX_POOL}", pool.len()));
+            }
+            if pool.iter().any(|m| m.is_empty() || m.len() > MAX_MODEL_NAME || m.chars().any(char::is_control)) {
+                return bad(format!(
+                    "pools.{role}: a model name must be 1 to {MAX_MODEL_NAME} characters without control characters"
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Takes where requests go (backend, URL, transcript, API key, model file) from `caller`,
+    /// keeping this config's pools and limits: for a resumed run, whose recorded config is
+    /// hostile input and must not send the caller's `$OPENAI_API_KEY` to a server it names,
+    /// nor pick the file the host loads. A recorded run that asked a server (or replayed a
+    /// transcript) is not sent to the embedded model silently: the caller must name where
+    /// its requests go now.
+    pub fn take_endpoint(&mut self, caller: &LlmConfig) -> Result<(), LlmError> {
+        let caller_chose = caller.backend != BackendKind::Embedded || caller.url.is_some() || caller.replay.is_some();
+        if !caller_chose && (self.backend != BackendKind::Embedded || self.model_path.is_some()) {
+            let was = match self.backend {
+                BackendKind::Embedded => "the embedded backend with its own model file (llm.model_path)".to_string(),
+                other => format!("the {} backend", other.as_str()),
+            };
             return Err(LlmError::Config {
-                detail: "timeout_s, max_in_flight and attempts must be positive, and context_tokens at least 256"
-                    .into(),
+                detail: format!(
+                    "this run used {was}; a run directory does not choose where requests go or what the host \
+                     loads, so name it again to continue: --llm {} with --url URL or --replay FILE as it needs",
+                    self.backend.as_str()
+                ),
             });
         }
+        self.backend = caller.backend;
+        self.url = caller.url.clone();
+        self.replay = caller.replay.clone();
+        self.api_key = caller.api_key.clone();
+        self.model_path = caller.model_path.clone();
+        Ok(())
+    }
+
+    /// Builds the client this config describes.
+    pub fn client(&self, transcript: Option<Arc<Transcript>>) -> Result<Client, LlmError> {
+        self.validate()?;
         let timeout = Duration::from_secs_f64(self.timeout_s);
         let backend = match self.backend {
             BackendKind::Embedded => {

@@ -115,6 +115,12 @@ impl Default for PpoConfig {
 /// Most transitions one rollout may hold (`n_envs × n_steps`): the rollout buffers are sized
 /// from it, and sizes past this overflow or exhaust memory.
 pub const MAX_ROLLOUT: usize = 1 << 24;
+/// Most weights between the hidden layers of one network (about 64 MiB of `f32` per copy).
+pub const MAX_HIDDEN_WEIGHTS: u64 = 1 << 24;
+/// Most passes over one rollout.
+pub const MAX_EPOCHS: usize = 1_000;
+/// Most episodes of one evaluation.
+pub const MAX_EVAL_EPISODES: usize = 10_000;
 /// Widest hidden layer (a 16384 × 16384 layer is already 1 GiB of weights).
 pub const MAX_HIDDEN: usize = 1 << 14;
 /// Most hidden layers.
@@ -164,6 +170,19 @@ impl PpoConfig {
         }
         if self.eval_freq == 0 || self.eval_episodes == 0 {
             bad.push("eval_freq and eval_episodes must be at least 1".into());
+        }
+        let weights = self.hidden.windows(2).fold(0u64, |n, w| n.saturating_add(w[0] as u64 * w[1] as u64));
+        if weights > MAX_HIDDEN_WEIGHTS {
+            bad.push(format!(
+                "hidden layers of {:?} hold {weights} weights between them; at most {MAX_HIDDEN_WEIGHTS}",
+                &self.hidden[..self.hidden.len().min(8)]
+            ));
+        }
+        if self.n_epochs > MAX_EPOCHS {
+            bad.push(format!("n_epochs must be at most {MAX_EPOCHS}, got {}", self.n_epochs));
+        }
+        if self.eval_episodes > MAX_EVAL_EPISODES {
+            bad.push(format!("eval_episodes must be at most {MAX_EVAL_EPISODES}, got {}", self.eval_episodes));
         }
         if bad.is_empty() {
             Ok(())

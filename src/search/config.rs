@@ -211,6 +211,7 @@ impl RunConfig {
         s.temperature.validate().map_err(|e| anyhow::anyhow!("[search.temperature]: {e}"))?;
         s.selector.validate().map_err(|e| anyhow::anyhow!("[search.selector]: {e}"))?;
         self.ppo.validate().map_err(|e| anyhow::anyhow!("ppo: {e}"))?;
+        self.llm.validate().map_err(|e| anyhow::anyhow!("[llm]: {e}"))?;
         Ok(())
     }
 }
@@ -220,7 +221,8 @@ impl RunConfig {
 pub struct RunOptions {
     /// Run directory.
     pub dir: PathBuf,
-    /// Continue the run in `dir` (its `config.toml` wins).
+    /// Continue the run in `dir`: its `config.toml` wins, except where requests go (the LLM
+    /// backend, URL, transcript, key and model file), which stays the caller's.
     pub resume: bool,
     /// Print progress to stderr.
     pub verbose: bool,

@@ -67,12 +67,15 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
                 opts.dir.display()
             );
         }
-        let mut config = RunConfig::load_in(&opts.dir)?;
-        if let Some(n) = opts.iterations.filter(|n| *n != config.search.iterations) {
-            config.search.iterations = n;
-            config.validate()?;
+        let mut recorded = RunConfig::load_in(&opts.dir)?;
+        if recorded.search.method != Method::Human {
+            recorded.llm.take_endpoint(&config.llm)?;
         }
-        config
+        if let Some(n) = opts.iterations.filter(|n| *n != recorded.search.iterations) {
+            recorded.search.iterations = n;
+            recorded.validate()?;
+        }
+        recorded
     } else {
         config.validate()?;
         if opts.dir.join("state.json").exists() || opts.dir.join("events.jsonl").exists() {

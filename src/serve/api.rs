@@ -15,7 +15,6 @@ use dycot_engine::{Lang, RewardError, RewardInstance, RewardModule, Snippet, Tra
 use dycot_envs::EnvDescriptor;
 use serde::Deserialize;
 use serde_json::{json, Value};
-use sha2::{Digest, Sha256};
 
 use super::compile_queue::Refused;
 use super::store::{Meta, Reward};
@@ -321,16 +320,6 @@ fn default_lang() -> String {
     "rust".into()
 }
 
-/// The stable id of a reward: tenant, env, language and code.
-fn reward_id(tenant: &str, env: &str, lang: Lang, code: &str) -> String {
-    let mut h = Sha256::new();
-    for part in ["dycot-reward-v1", tenant, env, lang.as_str(), code] {
-        h.update(part.as_bytes());
-        h.update([0]);
-    }
-    hex::encode(&h.finalize()[..16])
-}
-
 fn summary(r: &Reward) -> Value {
     json!({"id": r.meta.id, "env": r.meta.env, "lang": r.meta.lang.as_str(), "components": r.meta.components, "created": r.meta.created})
 }
@@ -345,7 +334,7 @@ async fn create_reward(
     let env = env_of(&req.env)?;
     let lang = lang_of(&req.lang)?;
     let ts = &app.tenants[t];
-    let id = reward_id(&ts.tenant.name, &env.id, lang, &req.code);
+    let id = super::store::reward_id(&ts.tenant.name, &env.id, lang, &req.code);
     if let Ok(r) = reward_of(ts, &id) {
         app.metrics.compile(0.0, true);
         let body = json!({"id": id, "ok": true, "existing": true, "check": r.meta.check});

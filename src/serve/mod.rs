@@ -126,7 +126,7 @@ pub struct TenantState {
     /// Its training jobs.
     pub jobs: Mutex<jobs::TenantJobs>,
     /// Its directory in the data dir.
-    pub dir: Option<store::TenantDir>,
+    pub dir: Option<Arc<store::TenantDir>>,
 }
 
 /// Everything a request handler can reach.
@@ -210,7 +210,13 @@ pub fn build(opts: &ServeOptions) -> Result<(Arc<App>, Option<String>)> {
                 s
             }
         };
-        let dir = opts.data_dir.as_ref().map(|d| store::TenantDir(d.join("tenants").join(t.key())));
+        let dir = match &opts.data_dir {
+            Some(d) => Some(Arc::new(
+                store::TenantDir::open(d, &t.key(), &t.name)
+                    .with_context(|| format!("opening the data directory of tenant `{}`", t.name))?,
+            )),
+            None => None,
+        };
         let cache = dir.as_ref().map_or_else(|| scratch.join(t.key()), |d| d.cache());
         // Cold AssemblyScript compiles: a warm worker would outlive one tenant's snippet.
         let compiler = Compiler::new(Some(cache), CompileLimits::default()).cold_asc();

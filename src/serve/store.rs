@@ -5,8 +5,10 @@
 //! Layout: `<data-dir>/tenants/<tenant key>/rewards/<id>.wasm` and `<id>.json`, and the
 //! tenant's own compile cache in `<data-dir>/tenants/<tenant key>/cache/`.
 
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
+
+use dycot_spec::files::{Dir, Expect, ReadError};
+use sha2::{Digest, Sha256};
 
 use dycot_engine::snippet::LineMap;
 use dycot_engine::{Lang, RewardModule};
@@ -51,40 +53,53 @@ pub struct Reward {
     pub module: RewardModule,
 }
 
-/// The on-disk part of the store, for one tenant.
-#[derive(Debug, Clone)]
-pub struct TenantDir(pub PathBuf);
+/// The on-disk part of the store, for one tenant: its `rewards/` directory held open, so no
+/// link planted in the data directory (a tenant's `rewards` pointing at another's) is followed.
+#[derive(Debug)]
+pub struct TenantDir {
+    tenant: String,
+    rewards: Dir,
+    cache: PathBuf,
+}
 
 impl TenantDir {
-    fn rewards(&self) -> PathBuf {
-        self.0.join("rewards")
+    /// Opens (creating) `<data_dir>/tenants/<key>/` with its `rewards/` and `cache/`, for the
+    /// tenant named `tenant`; every directory below `data_dir` must be a real directory.
+    pub fn open(data_dir: &Path, key: &str, tenant: &str) -> std::io::Result<TenantDir> {
+        let refuse = |e: ReadError, what: &Path| {
+            std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("{}: {e}", what.display()))
+        };
+        let root = Dir::create(data_dir)?;
+        let tenants = root.sub("tenants", 0o700).map_err(|e| refuse(e, &data_dir.join("tenants")))?;
+        let own = tenants.sub(key, 0o700).map_err(|e| refuse(e, &tenants.path().join(key)))?;
+        let rewards = own.sub("rewards", 0o700).map_err(|e| refuse(e, &own.path().join("rewards")))?;
+        let cache = own.sub("cache", 0o700).map_err(|e| refuse(e, &own.path().join("cache")))?;
+        Ok(TenantDir { tenant: tenant.to_string(), rewards, cache: cache.path().to_path_buf() })
     }
 
     /// The tenant's compile cache.
     pub fn cache(&self) -> PathBuf {
-        self.0.join("cache")
+        self.cache.clone()
     }
 
-    /// Writes a reward: module, then metadata (its presence is what makes the reward exist).
+    /// Writes a reward: module, then metadata (its presence is what makes the reward exist),
+    /// each synced to disk before it is renamed into place.
     pub fn save(&self, meta: &Meta, wasm: &[u8]) -> std::io::Result<()> {
-        let dir = self.rewards();
-        std::fs::create_dir_all(&dir)?;
-        write_atomically(&dir, &format!("{}.wasm", meta.id), wasm)?;
+        self.rewards.write_durable(Path::new(&format!("{}.wasm", meta.id)), wasm, 0o600)?;
         let json = serde_json::to_vec(meta).expect("metadata serialises");
-        write_atomically(&dir, &format!("{}.json", meta.id), &json)
+        self.rewards.write_durable(Path::new(&format!("{}.json", meta.id)), &json, 0o600)
     }
 
     /// Removes a reward (metadata first).
     pub fn remove(&self, id: &str) -> std::io::Result<()> {
-        let dir = self.rewards();
-        std::fs::remove_file(dir.join(format!("{id}.json")))?;
-        let _ = std::fs::remove_file(dir.join(format!("{id}.wasm")));
+        self.rewards.remove(Path::new(&format!("{id}.json")))?;
+        let _ = self.rewards.remove(Path::new(&format!("{id}.wasm")));
         Ok(())
     }
 
     /// Whether reward `id` is on disk (another replica sharing the volume may have removed it).
     pub fn exists(&self, id: &str) -> bool {
-        valid_id(id) && self.rewards().join(format!("{id}.json")).is_file()
+        valid_id(id) && self.rewards.is_file(Path::new(&format!("{id}.json")))
     }
 
     /// Reward `id` from disk (another replica sharing the volume may have stored it).
@@ -92,40 +107,57 @@ impl TenantDir {
         if !valid_id(id) {
             return None;
         }
-        read_entry(&self.rewards().join(format!("{id}.json"))).ok()
+        self.read_entry(id).ok()
     }
 
     /// The ids on disk.
     pub fn ids(&self) -> Vec<String> {
-        let Ok(rd) = std::fs::read_dir(self.rewards()) else { return Vec::new() };
-        rd.flatten()
-            .filter_map(|e| e.file_name().to_str()?.strip_suffix(".json").map(String::from))
+        self.rewards
+            .names()
+            .into_iter()
+            .filter_map(|n| n.strip_suffix(".json").map(String::from))
             .filter(|id| valid_id(id))
             .collect()
     }
 
-    /// Every stored reward's metadata and module bytes; unreadable or half-written entries
-    /// are skipped with a warning (and stray temporary files removed).
+    /// Every stored reward's metadata and module bytes; unreadable, half-written or foreign
+    /// entries are skipped with a warning (and stray temporary files removed).
     pub fn load_all(&self) -> Vec<(Meta, Vec<u8>)> {
-        let dir = self.rewards();
-        let Ok(rd) = std::fs::read_dir(&dir) else { return Vec::new() };
         let mut out = Vec::new();
-        for e in rd.flatten() {
-            let path = e.path();
-            let name = e.file_name().to_string_lossy().into_owned();
+        for name in self.rewards.names() {
             if name.starts_with('.') && name.ends_with(".tmp") {
-                let _ = std::fs::remove_file(&path);
+                let _ = self.rewards.remove(Path::new(&name));
                 continue;
             }
-            if path.extension().is_none_or(|x| x != "json") {
+            let Some(id) = name.strip_suffix(".json") else { continue };
+            if !valid_id(id) {
                 continue;
             }
-            match read_entry(&path) {
+            match self.read_entry(id) {
                 Ok(entry) => out.push(entry),
-                Err(why) => tracing::warn!(file = %path.display(), %why, "skipping a stored reward"),
+                Err(why) => {
+                    tracing::warn!(file = %self.rewards.path().join(&name).display(), %why, "skipping a stored reward")
+                }
             }
         }
         out
+    }
+
+    /// Reads `<id>.json` and `<id>.wasm`; the metadata must be this tenant's reward of that id
+    /// (its id recomputed from tenant, env, language and code), so a file copied in from
+    /// another tenant's directory is not served as this tenant's.
+    fn read_entry(&self, id: &str) -> Result<(Meta, Vec<u8>), String> {
+        let read = |name: String, cap: u64| {
+            self.rewards.read(Path::new(&name), cap, Expect::default()).map_err(|e| e.to_string())
+        };
+        let meta: Meta = serde_json::from_slice(&read(format!("{id}.json"), MAX_META_BYTES)?)
+            .map_err(|e| dycot_spec::files::ParseError::json("reward metadata", &e).to_string())?;
+        if meta.id != id || reward_id(&self.tenant, &meta.env, meta.lang, &meta.code) != id {
+            return Err("the metadata is not this tenant's reward of that id".into());
+        }
+        let wasm = read(format!("{id}.wasm"), dycot_engine::CompileLimits::default().max_module_bytes)
+            .map_err(|e| format!("module: {e}"))?;
+        Ok((meta, wasm))
     }
 }
 
@@ -134,35 +166,14 @@ pub fn valid_id(id: &str) -> bool {
     id.len() == 32 && id.bytes().all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
 }
 
-fn read_entry(path: &Path) -> Result<(Meta, Vec<u8>), String> {
-    let no_follow = |p: &Path, cap: u64| {
-        let dir = p.parent().unwrap_or(Path::new("."));
-        let name = p.file_name().unwrap_or_default();
-        dycot_spec::files::read_in(dir, name, cap).map_err(|e| e.to_string())
-    };
-    let meta: Meta = serde_json::from_slice(&no_follow(path, MAX_META_BYTES)?)
-        .map_err(|e| dycot_spec::files::ParseError::json("reward metadata", &e).to_string())?;
-    let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-    if meta.id != stem {
-        return Err("the id does not match the file name".into());
+/// The stable id of a reward: tenant, env, language and code.
+pub fn reward_id(tenant: &str, env: &str, lang: Lang, code: &str) -> String {
+    let mut h = Sha256::new();
+    for part in ["dycot-reward-v1", tenant, env, lang.as_str(), code] {
+        h.update(part.as_bytes());
+        h.update([0]);
     }
-    let wasm_path = path.with_extension("wasm");
-    let wasm = no_follow(&wasm_path, dycot_engine::CompileLimits::default().max_module_bytes)
-        .map_err(|e| format!("module: {e}"))?;
-    Ok((meta, wasm))
-}
-
-fn write_atomically(dir: &Path, name: &str, bytes: &[u8]) -> std::io::Result<()> {
-    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
-    let mut f = dycot_spec::files::create_replacing(&tmp, 0o600)?;
-    f.write_all(bytes)?;
-    f.sync_all()?;
-    drop(f);
-    std::fs::rename(&tmp, dir.join(name))?;
-    if let Ok(d) = std::fs::File::open(dir) {
-        let _ = d.sync_all();
-    }
-    Ok(())
+    hex::encode(&h.finalize()[..16])
 }
 
 impl Meta {

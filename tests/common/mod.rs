@@ -5,8 +5,18 @@ use std::process::Command;
 /// Runs `dycot args…` in the package root; returns the exit code (-1 for a signal), stdout and
 /// stderr.
 pub fn dycot(args: &[&str]) -> (i32, String, String) {
-    let out =
-        Command::new(env!("CARGO_BIN_EXE_dycot")).args(args).current_dir(env!("CARGO_MANIFEST_DIR")).output().unwrap();
+    dycot_env(args, &[])
+}
+
+/// [`dycot`] with further environment variables.
+#[allow(dead_code)]
+pub fn dycot_env(args: &[&str], vars: &[(&str, &str)]) -> (i32, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_dycot"))
+        .args(args)
+        .envs(vars.iter().copied())
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .unwrap();
     (
         out.status.code().unwrap_or(-1),
         String::from_utf8_lossy(&out.stdout).into_owned(),

@@ -9,6 +9,9 @@ use std::path::{Component, Path, PathBuf};
 
 use super::{open_at, open_dir, read_opened, Expect, ReadError};
 
+/// Most names [`Dir::names`] returns.
+pub const MAX_NAMES: usize = 1 << 20;
+
 /// An open directory. Every path given to its methods is relative to it and walked one
 /// component at a time with no symbolic link followed, so a planted link can neither lead a
 /// read out of the directory nor a write through it.
@@ -62,6 +65,16 @@ impl Dir {
     /// that name (a planted link) is replaced, never written through, and a reader never sees
     /// half a file.
     pub fn write_replacing(&self, rel: &Path, bytes: &[u8], mode: u32) -> std::io::Result<()> {
+        self.write(rel, bytes, mode, false)
+    }
+
+    /// [`Dir::write_replacing`] that also syncs the file before the rename and the directory
+    /// after it, so a crash leaves either the old file or the whole new one on disk.
+    pub fn write_durable(&self, rel: &Path, bytes: &[u8], mode: u32) -> std::io::Result<()> {
+        self.write(rel, bytes, mode, true)
+    }
+
+    fn write(&self, rel: &Path, bytes: &[u8], mode: u32, durable: bool) -> std::io::Result<()> {
         let (at, last) = self.walk(rel).map_err(into_io)?;
         let at = at.as_ref().unwrap_or(&self.fd).as_raw_fd();
         let tmp = c_string(format!(".{}.{}.tmp", last.to_string_lossy(), std::process::id()).into_bytes())?;
@@ -76,7 +89,7 @@ impl Dir {
         }
         // SAFETY: `fd` was just opened and is owned by nobody else.
         let mut f = File::from(unsafe { OwnedFd::from_raw_fd(fd) });
-        let written = f.write_all(bytes).and_then(|_| f.flush());
+        let written = f.write_all(bytes).and_then(|_| if durable { f.sync_all() } else { f.flush() });
         drop(f);
         let renamed = written.and_then(|_| {
             // SAFETY: valid C strings and a directory descriptor alive for the call.
@@ -89,8 +102,32 @@ impl Dir {
         if renamed.is_err() {
             // SAFETY: as above.
             unsafe { libc::unlinkat(at, tmp.as_ptr(), 0) };
+        } else if durable {
+            // SAFETY: `at` is a directory descriptor alive for the call.
+            unsafe { libc::fsync(at) };
         }
         renamed
+    }
+
+    /// Whether `rel` is a regular file (a link there is not).
+    pub fn is_file(&self, rel: &Path) -> bool {
+        let Ok((at, last)) = self.walk(rel) else { return false };
+        // SAFETY: an all-zero `stat` is a valid value for the call to fill.
+        let mut st: libc::stat = unsafe { std::mem::zeroed() };
+        let at = at.as_ref().unwrap_or(&self.fd).as_raw_fd();
+        // SAFETY: a valid C string, a directory descriptor alive for the call and a `stat` to fill.
+        let r = unsafe { libc::fstatat(at, last.as_ptr(), &mut st, libc::AT_SYMLINK_NOFOLLOW) };
+        r == 0 && (st.st_mode & libc::S_IFMT) == libc::S_IFREG
+    }
+
+    /// The names in this directory (not `.` and `..`; names that are not UTF-8 left out), at
+    /// most `MAX_NAMES` of them.
+    pub fn names(&self) -> Vec<String> {
+        // The listing goes through this handle's descriptor, not the path it was opened by.
+        let Ok(rd) = std::fs::read_dir(Path::new("/proc/self/fd").join(self.fd.as_raw_fd().to_string())) else {
+            return Vec::new();
+        };
+        rd.flatten().filter_map(|e| e.file_name().into_string().ok()).take(MAX_NAMES).collect()
     }
 
     /// Opens `rel` for appending, creating it with permissions `mode` less the umask; a link
@@ -218,6 +255,11 @@ mod tests {
         root.remove(Path::new("events.jsonl")).unwrap();
         assert!(secret.exists());
         assert!(root.open_append(Path::new("events.jsonl"), 0o644).is_ok());
+        assert!(root.is_file(Path::new("events.jsonl")) && !root.is_file(Path::new("nope")));
+        root.write_durable(Path::new("d.json"), b"1", 0o600).unwrap();
+        let mut names = root.names();
+        names.sort();
+        assert_eq!(names, ["d.json", "events.jsonl", "state.json"]);
         for bad in ["../x", "/etc/passwd", ""] {
             assert!(root.write_replacing(Path::new(bad), b"x", 0o644).is_err(), "{bad}");
         }
