@@ -409,7 +409,11 @@ pub fn env_descriptor(id: &str) -> Result<&'static EnvDescriptor, InputError> {
         } else {
             ""
         };
-        InputError::invalid(format!("unknown env `{id}`; known: {}{hint}", dycot_envs::ids().join(", ")))
+        InputError::invalid(format!(
+            "unknown env `{}`; known: {}{hint}",
+            dycot_envs::shown_id(id),
+            dycot_envs::ids().join(", ")
+        ))
     })
 }
 

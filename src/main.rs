@@ -1,7 +1,7 @@
 //! The `dycot` command line: thin glue over the library.
 
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{bail, Context, Result};
@@ -907,6 +907,16 @@ fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
         PathBuf::from("runs/fuzz").join(name)
     });
     if !report.findings.is_empty() {
+        if a.corpus.is_none() {
+            // The default place is below the working directory: no link planted there
+            // (`runs`, `runs/fuzz`, the snippet's directory) is followed.
+            let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            dycot_spec::files::Dir::create(Path::new("runs"))
+                .map_err(dycot_spec::files::ReadError::Io)
+                .and_then(|runs| runs.sub("fuzz", 0o755))
+                .and_then(|fuzz| fuzz.sub(&name, 0o755))
+                .with_context(|| format!("creating {} (a link there is not followed)", dir.display()))?;
+        }
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         for f in &report.findings {
             let name = format!("{}-{}.json", f.kind.as_str(), f.class);

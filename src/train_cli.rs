@@ -369,8 +369,9 @@ pub fn render(
         (None, Some(id)) => id.to_string(),
         (None, None) => bail!("pass --env or --policy"),
     };
-    let env = dycot_envs::descriptor(&id)
-        .with_context(|| format!("unknown env `{id}` (known: {})", dycot_envs::ids().join(", ")))?;
+    let env = dycot_envs::descriptor(&id).with_context(|| {
+        format!("unknown env `{}` (known: {})", dycot_envs::shown_id(&id), dycot_envs::ids().join(", "))
+    })?;
     let (frames, fitness) = render_episode(env, policy.as_ref(), seed, 200, frame_size(env));
     if let Some((dir, _)) = frames_dir {
         for (i, f) in frames.iter().enumerate() {

@@ -96,6 +96,18 @@ pub fn is_built_in(d: &EnvDescriptor) -> bool {
     descriptor(&d.id).is_some_and(|b| std::ptr::eq(b, d) || b == d)
 }
 
+/// An env id someone typed or a file named, as a message may show it: control characters as
+/// `?` and at most 64 characters (an id from a hostile file is neither a terminal escape nor a
+/// megabyte of text in an error).
+pub fn shown_id(id: &str) -> String {
+    const MAX: usize = 64;
+    let mut s: String = id.chars().take(MAX).map(|c| if c.is_control() { '?' } else { c }).collect();
+    if id.chars().nth(MAX).is_some() {
+        s.push('…');
+    }
+    s
+}
+
 /// Names of all envs, for error messages.
 pub fn ids() -> Vec<&'static str> {
     all().iter().map(|d| d.id.as_str()).collect()

@@ -147,7 +147,7 @@ pub fn from_bytes(bytes: &[u8]) -> Result<TrainedPolicy, CheckpointError> {
     }
     let env_id = meta.get("env").cloned().unwrap_or_default();
     let env = dycot_envs::descriptor(&env_id)
-        .ok_or_else(|| CheckpointError::Inconsistent(format!("unknown env `{env_id}`")))?;
+        .ok_or_else(|| CheckpointError::Inconsistent(format!("unknown env `{}`", dycot_envs::shown_id(&env_id))))?;
     let config: PpoConfig = serde_json::from_str(meta.get("config").map(String::as_str).unwrap_or(""))
         .map_err(|e| CheckpointError::Inconsistent(format!("config: {e}")))?;
     config.validate().map_err(CheckpointError::Inconsistent)?;

@@ -191,8 +191,9 @@ impl RunConfig {
 
     /// Checks the values make sense.
     pub fn validate(&self) -> Result<()> {
-        dycot_envs::descriptor(&self.env)
-            .with_context(|| format!("unknown env `{}` (known: {})", self.env, dycot_envs::ids().join(", ")))?;
+        dycot_envs::descriptor(&self.env).with_context(|| {
+            format!("unknown env `{}` (known: {})", dycot_envs::shown_id(&self.env), dycot_envs::ids().join(", "))
+        })?;
         let s = &self.search;
         if s.iterations == 0 || s.candidates == 0 || s.train_steps == 0 {
             bail!("search.iterations, search.candidates and search.train_steps must be at least 1");

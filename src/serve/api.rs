@@ -235,23 +235,40 @@ async fn authenticate(State(app): State<Arc<App>>, mut req: Request, next: Next)
     res
 }
 
+/// The body's media type: `Content-Type` up to its parameters, in lower case (no header
+/// counts as JSON); the header as a message may show it otherwise.
+fn media_type(headers: &HeaderMap) -> Result<&'static str, String> {
+    let Some(v) = headers.get(header::CONTENT_TYPE) else { return Ok("application/json") };
+    let raw = v.to_str().unwrap_or("");
+    let media = raw.split(';').next().unwrap_or("").trim().to_ascii_lowercase();
+    match media.as_str() {
+        "application/json" => Ok("application/json"),
+        "application/octet-stream" => Ok("application/octet-stream"),
+        _ => Err(raw.chars().take(80).map(|c| if c.is_control() { '?' } else { c }).collect()),
+    }
+}
+
 /// A JSON body as `T`, with a 400 naming what is wrong.
 fn parse<T: serde::de::DeserializeOwned>(headers: &HeaderMap, body: &[u8]) -> ApiResult<T> {
-    let ct = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("application/json");
-    if !ct.starts_with("application/json") {
-        return Err(ApiError::new(
-            StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            "invalid_input",
-            format!("expected Content-Type: application/json, got {ct}"),
-        ));
+    match media_type(headers) {
+        Ok("application/json") => {}
+        found => {
+            let other = found.map_or_else(|raw| raw, str::to_string);
+            return Err(ApiError::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "invalid_input",
+                format!("expected Content-Type: application/json, got {other}"),
+            ));
+        }
     }
     let text = std::str::from_utf8(body).map_err(|e| ApiError::bad(format!("the body is not UTF-8: {e}")))?;
     serde_json::from_str(text).map_err(|e| ApiError::bad(format!("malformed request: {e}")))
 }
 
 fn env_of(id: &str) -> ApiResult<&'static EnvDescriptor> {
-    dycot_envs::descriptor(id)
-        .ok_or_else(|| ApiError::bad(format!("unknown env `{id}`; known: {}", dycot_envs::ids().join(", "))))
+    dycot_envs::descriptor(id).ok_or_else(|| {
+        ApiError::bad(format!("unknown env `{}`; known: {}", dycot_envs::shown_id(id), dycot_envs::ids().join(", ")))
+    })
 }
 
 fn lang_of(s: &str) -> ApiResult<Lang> {
@@ -578,18 +595,19 @@ async fn evaluate(
 ) -> ApiResult<Response> {
     let ts = &app.tenants[t];
     let r = reward_of(ts, &id)?;
-    let binary = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()) == Some("application/octet-stream");
-    let (batch, session) = if binary {
-        (binary_batch(&r, &body)?, q.session)
-    } else {
-        let ct = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("application/json");
-        if !ct.starts_with("application/json") {
+    let binary = match media_type(&headers) {
+        Ok(m) => m == "application/octet-stream",
+        Err(ct) => {
             return Err(ApiError::new(
                 StatusCode::UNSUPPORTED_MEDIA_TYPE,
                 "invalid_input",
                 format!("expected application/json or application/octet-stream, got {ct}"),
-            ));
+            ))
         }
+    };
+    let (batch, session) = if binary {
+        (binary_batch(&r, &body)?, q.session)
+    } else {
         let text = std::str::from_utf8(&body).map_err(|e| ApiError::bad(format!("the body is not UTF-8: {e}")))?;
         let req = super::transitions::parse(text, r.env, r.module.layout())
             .map_err(|e| ApiError::bad(format!("malformed request: {e}")))?;
