@@ -245,9 +245,8 @@ impl EmbeddedModel {
                 continue;
             }
             let needed = ((tokens.len() as u32 + job.sampling.max_tokens + 1).div_ceil(256) * 256).min(limit);
-            let sampler = sampler_for(&self.model, job.sampling);
-            match sampler {
-                Ok(sampler) => seqs.push(Seq::new(i, tokens, needed, sampler)),
+            match samplers_for(&self.model, job.sampling) {
+                Ok((grammar, pick)) => seqs.push(Seq::new(i, tokens, needed, grammar, pick)),
                 Err(e) => out[i] = Some(Err(e)),
             }
         }
@@ -329,7 +328,10 @@ pub struct Job<'a> {
     pub sampling: &'a Sampling,
 }
 
-fn sampler_for(model: &LlamaModel, s: &Sampling) -> Result<LlamaSampler, EmbeddedError> {
+/// The samplers of one job: the grammar (when its output is constrained) apart from the chain
+/// that picks a token, so that the grammar, the costly part, is applied to the whole
+/// vocabulary only when the chain's pick breaks it (see [`Seq::step`]).
+fn samplers_for(model: &LlamaModel, s: &Sampling) -> Result<(Option<LlamaSampler>, LlamaSampler), EmbeddedError> {
     let grammar = match (&s.grammar, &s.json_schema) {
         (Some(g), _) => Some(g.clone()),
         (None, Some(schema)) => {
@@ -337,17 +339,15 @@ fn sampler_for(model: &LlamaModel, s: &Sampling) -> Result<LlamaSampler, Embedde
         }
         (None, None) => None,
     };
-    let mut stages = Vec::new();
-    if let Some(g) = &grammar {
-        stages.push(LlamaSampler::grammar(model, g, "root").map_err(|e| EmbeddedError::Grammar(e.to_string()))?);
-    }
-    if s.temperature > 0.0 {
-        stages.push(LlamaSampler::temp(s.temperature));
-        stages.push(LlamaSampler::dist(s.seed));
+    let grammar = grammar
+        .map(|g| LlamaSampler::grammar(model, &g, "root").map_err(|e| EmbeddedError::Grammar(e.to_string())))
+        .transpose()?;
+    let pick = if s.temperature > 0.0 {
+        LlamaSampler::chain_simple([LlamaSampler::temp(s.temperature), LlamaSampler::dist(s.seed)])
     } else {
-        stages.push(LlamaSampler::greedy());
-    }
-    Ok(LlamaSampler::chain_simple(stages))
+        LlamaSampler::greedy()
+    };
+    Ok((grammar, pick))
 }
 
 /// One sequence of a batch while it generates.
@@ -355,7 +355,10 @@ struct Seq {
     job: usize,
     prompt: Vec<llama_cpp_2::token::LlamaToken>,
     ctx: u32,
-    sampler: LlamaSampler,
+    /// The output constraint, if any.
+    grammar: Option<LlamaSampler>,
+    /// Temperature and the seeded draw (or greedy).
+    pick: LlamaSampler,
     /// Where this sequence's logits are in the last decoded batch.
     logits_at: i32,
     /// The token sampled but not yet decoded.
@@ -369,13 +372,20 @@ struct Seq {
 }
 
 impl Seq {
-    fn new(job: usize, prompt: Vec<llama_cpp_2::token::LlamaToken>, ctx: u32, sampler: LlamaSampler) -> Self {
+    fn new(
+        job: usize,
+        prompt: Vec<llama_cpp_2::token::LlamaToken>,
+        ctx: u32,
+        grammar: Option<LlamaSampler>,
+        pick: LlamaSampler,
+    ) -> Self {
         let pos = prompt.len() as i32;
         Seq {
             job,
             prompt,
             ctx,
-            sampler,
+            grammar,
+            pick,
             logits_at: 0,
             pending: None,
             pos,
@@ -402,7 +412,7 @@ impl Seq {
             self.done = true;
             return;
         }
-        let token = self.sampler.sample(ctx, self.logits_at);
+        let token = self.sample(ctx, vocab);
         if vocab.is_eog(token) {
             self.truncated = false;
             self.done = true;
@@ -421,6 +431,50 @@ impl Seq {
             return;
         }
         self.pending = Some(token);
+    }
+}
+
+impl Seq {
+    /// Draws the next token. Under a grammar, the chain draws from the whole distribution
+    /// first and only that one token is checked against the grammar; when the grammar
+    /// refuses it, the grammar masks the whole vocabulary and the chain draws again. This is
+    /// rejection sampling: a token comes out with the probability the constrained
+    /// distribution gives it, at the cost of one grammar check per token instead of one per
+    /// vocabulary entry (49,152 for SmolLM2) on most steps.
+    fn sample(
+        &mut self,
+        ctx: &llama_cpp_2::context::LlamaContext<'_>,
+        vocab: &llama_cpp_2::vocab::LlamaVocab<'_>,
+    ) -> llama_cpp_2::token::LlamaToken {
+        use llama_cpp_2::token::data::LlamaTokenData;
+        use llama_cpp_2::token::data_array::LlamaTokenDataArray;
+        let Some(grammar) = self.grammar.as_mut() else { return self.pick.sample(ctx, self.logits_at) };
+        let mut all = ctx.token_data_array_ith(self.logits_at);
+        self.pick.apply(&mut all);
+        let first = all.selected_token();
+        let allowed = first.is_some_and(|t| {
+            let logit = ctx.get_logits_ith(self.logits_at)[t.0 as usize];
+            let mut one = LlamaTokenDataArray::from_iter([LlamaTokenData::new(t, logit, 0.0)], false);
+            grammar.apply(&mut one);
+            one.data[0].logit().is_finite()
+        });
+        let token = match first {
+            Some(t) if allowed => t,
+            _ => {
+                let mut all = ctx.token_data_array_ith(self.logits_at);
+                grammar.apply(&mut all);
+                self.pick.apply(&mut all);
+                let drawn = all.selected.and_then(|i| all.data.get(i)).filter(|d| d.logit().is_finite());
+                match drawn {
+                    Some(d) => d.id(),
+                    // A grammar that allows no token here: the answer ends (nothing accepted).
+                    None => return vocab.eos(),
+                }
+            }
+        };
+        grammar.accept(token);
+        self.pick.accept(token);
+        token
     }
 }
 
