@@ -455,7 +455,7 @@ pub fn read_snippet(file: &std::path::Path, lang: Option<dycot_engine::Lang>) ->
     // Snippets over the compiler's bound are refused there with a precise error; reading
     // stops well before anything could exhaust memory.
     let cap = 4 * dycot_engine::compile::MAX_SNIPPET_BYTES as u64;
-    let bytes = dycot_spec::files::read_file(file, cap)
+    let bytes = dycot_interface::files::read_file(file, cap)
         .map_err(|e| InputError { kind: "io", message: format!("cannot read {}: {e}", file.display()) })?;
     let source = String::from_utf8(bytes).map_err(|e| {
         let at = e.utf8_error().valid_up_to();

@@ -9,7 +9,7 @@
 //! that are never overwritten unasked ([`outdir`]), HTML reports and run comparisons
 //! ([`report`]), the multi-tenant evaluation service ([`serve`]), statistics ([`stats`]), bounded reads and safe parse errors for files nobody vouches for
 //! ([`untrusted`]) and the command line (`src/main.rs`, thin glue over
-//! these modules and the `dycot-spec` / `dycot-engine` / `dycot-envs` crates).
+//! these modules and the `dycot-interface` / `dycot-engine` / `dycot-envs` crates).
 
 #![warn(missing_docs)]
 // `!(x > 0.0)` is how settings refuse NaN along with non-positive values.

@@ -649,7 +649,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let (cfg, state) = dycot::report::load(&dir)?;
             let out = out.unwrap_or_else(|| dir.join("report.html"));
             let html = dycot::report::html(&state, &cfg, dycot::report::episode_gif(&dir).as_deref());
-            dycot_spec::files::write_replacing(&out, html.as_bytes(), 0o644)
+            dycot_interface::files::write_replacing(&out, html.as_bytes(), 0o644)
                 .with_context(|| format!("writing {}", out.display()))?;
             println!("{}", out.display());
             Ok(ExitCode::SUCCESS)
@@ -911,8 +911,8 @@ fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
             // The default place is below the working directory: no link planted there
             // (`runs`, `runs/fuzz`, the snippet's directory) is followed.
             let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-            dycot_spec::files::Dir::create(Path::new("runs"))
-                .map_err(dycot_spec::files::ReadError::Io)
+            dycot_interface::files::Dir::create(Path::new("runs"))
+                .map_err(dycot_interface::files::ReadError::Io)
                 .and_then(|runs| runs.sub("fuzz", 0o755))
                 .and_then(|fuzz| fuzz.sub(&name, 0o755))
                 .with_context(|| format!("creating {} (a link there is not followed)", dir.display()))?;
@@ -956,13 +956,13 @@ fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
 /// someone planted in a shared corpus directory) is replaced, never written through.
 fn replace_file(dir: &std::path::Path, name: &str, text: &str) -> Result<()> {
     let path = dir.join(name);
-    dycot_spec::files::write_replacing(&path, text.as_bytes(), 0o644)
+    dycot_interface::files::write_replacing(&path, text.as_bytes(), 0o644)
         .with_context(|| format!("writing {}", path.display()))
 }
 
 /// Reads a regular file of at most `cap` bytes of UTF-8 text.
 fn read_bounded(path: &std::path::Path, cap: u64) -> std::result::Result<String, String> {
-    let bytes = dycot_spec::files::read_file(path, cap).map_err(|e| format!("{}: {e}", path.display()))?;
+    let bytes = dycot_interface::files::read_file(path, cap).map_err(|e| format!("{}: {e}", path.display()))?;
     String::from_utf8(bytes).map_err(|_| format!("{}: not UTF-8", path.display()))
 }
 

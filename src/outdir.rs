@@ -114,7 +114,7 @@ fn legacy_own(dir: &Path, output: &Output, names: &[String]) -> bool {
     if !output.evidence.iter().any(|e| names.iter().any(|n| n == e)) {
         return false;
     }
-    let Ok(text) = dycot_spec::files::read_in_text(dir, "config.toml", crate::untrusted::MAX_CONFIG_BYTES) else {
+    let Ok(text) = dycot_interface::files::read_in_text(dir, "config.toml", crate::untrusted::MAX_CONFIG_BYTES) else {
         return false;
     };
     match output.kind {
@@ -125,12 +125,12 @@ fn legacy_own(dir: &Path, output: &Output, names: &[String]) -> bool {
 
 fn mark(dir: &Path, output: &Output) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    dycot_spec::files::write_replacing(&dir.join(MARKER), format!("{}\n", output.kind).as_bytes(), 0o644)
+    dycot_interface::files::write_replacing(&dir.join(MARKER), format!("{}\n", output.kind).as_bytes(), 0o644)
         .with_context(|| format!("writing {}", dir.join(MARKER).display()))
 }
 
 fn marker_kind(dir: &Path) -> Option<String> {
-    let text = dycot_spec::files::read_in_text(dir, MARKER, 64).ok()?;
+    let text = dycot_interface::files::read_in_text(dir, MARKER, 64).ok()?;
     Some(text.trim().to_string())
 }
 

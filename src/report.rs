@@ -231,7 +231,7 @@ pub const MAX_EPISODE_GIF_BYTES: u64 = 16 << 20;
 /// The run's `best/episode.gif` (written when a best candidate's policy is known), if it is
 /// there and not over [`MAX_EPISODE_GIF_BYTES`].
 pub fn episode_gif(dir: &Path) -> Option<Vec<u8>> {
-    dycot_spec::files::read_in(dir, RunFile::BestEpisode.rel(), MAX_EPISODE_GIF_BYTES)
+    dycot_interface::files::read_in(dir, RunFile::BestEpisode.rel(), MAX_EPISODE_GIF_BYTES)
         .ok()
         .filter(|b| b.starts_with(b"GIF8"))
 }

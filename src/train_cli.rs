@@ -23,7 +23,7 @@ macro_rules! println {
 
 /// Writes a whole output file, replacing (never writing through) what stood at its name.
 fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
-    dycot_spec::files::write_replacing(path, bytes, 0o644).with_context(|| format!("writing {}", path.display()))
+    dycot_interface::files::write_replacing(path, bytes, 0o644).with_context(|| format!("writing {}", path.display()))
 }
 
 /// Reads a PPO config from TOML; unknown keys are errors that name the key.
@@ -152,7 +152,7 @@ pub fn train(
     };
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let created = |name: &str| {
-        dycot_spec::files::create_replacing(&out.join(name), 0o644)
+        dycot_interface::files::create_replacing(&out.join(name), 0o644)
             .with_context(|| format!("creating {}", out.join(name).display()))
     };
     write_file(&out.join("config.toml"), toml::to_string(&cfg)?.as_bytes())?;

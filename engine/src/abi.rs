@@ -1,7 +1,7 @@
 //! Guest ABI v1: the memory layout shared by the host and every reward module.
 //! `guest-sdk/ABI.md` is the prose version of this file.
 
-use dycot_spec::{EnvDescriptor, TransitionFlags};
+use dycot_interface::{EnvDescriptor, TransitionFlags};
 
 /// The ABI version this host speaks; modules export it from `dycot_abi_version`.
 pub const ABI_VERSION: i32 = 1;

@@ -174,7 +174,7 @@ pub enum RewardError {
     /// that the generated prelude cannot carry). Not the reward code's fault, so not for Repair.
     #[error("{detail}")]
     Descriptor {
-        /// What `dycot_spec::EnvDescriptor::validate` found.
+        /// What `dycot_interface::EnvDescriptor::validate` found.
         detail: String,
     },
     /// The host used the API wrongly: a batch over the limit, a batch for another layout, an

@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use dycot_spec::{EnvDescriptor, TransitionFlags};
+use dycot_interface::{EnvDescriptor, TransitionFlags};
 use wasmtime::{
     Config, Engine, ExternType, InstanceAllocationStrategy, InstancePre, Linker, Memory, Module,
     PoolingAllocationConfig, ResourceLimiter, Store, Trap, TypedFunc, ValType, WasmBacktrace,

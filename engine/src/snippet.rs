@@ -5,7 +5,7 @@
 //! and glue that implements the ABI exports, and remembers where the snippet starts so that
 //! compiler diagnostics and panic locations map back to the snippet's own lines.
 
-use dycot_spec::{ActionSpace, EnvDescriptor, Field};
+use dycot_interface::{ActionSpace, EnvDescriptor, Field};
 
 use crate::abi::{Layout, ABI_VERSION, HEADER_WORDS, MESSAGE_CAPACITY};
 use crate::scan::SnippetInfo;
@@ -288,7 +288,7 @@ pub fn terms_summary(d: &EnvDescriptor, only: Option<&[String]>) -> String {
 /// `only` when given.
 fn block_lines(fields: &[Field], only: Option<&[String]>, call: &str) -> String {
     let kept: Vec<Field> = fields.iter().filter(|f| only.is_none_or(|o| o.contains(&f.name))).cloned().collect();
-    dycot_spec::blocks(&kept).iter().map(|b| format!("- {}: {}\n", b.names_with(call), b.doc())).collect()
+    dycot_interface::blocks(&kept).iter().map(|b| format!("- {}: {}\n", b.names_with(call), b.doc())).collect()
 }
 
 fn action_lines(d: &EnvDescriptor, only: Option<&[String]>) -> String {

@@ -46,7 +46,7 @@ use rapier3d::prelude::*;
 
 use crate::env::{Env, StepOutcome};
 use crate::render::Frame;
-use dycot_spec::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
+use dycot_interface::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
 
 /// The reference's timestep and frame skip: one env step lasts 0.05 s.
 const TIMESTEP: f32 = 0.01;

@@ -54,7 +54,7 @@ use rapier2d::prelude::*;
 
 use crate::env::{Env, StepOutcome};
 use crate::render::Frame;
-use dycot_spec::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
+use dycot_interface::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
 
 const FPS: f32 = 50.0;
 const SCALE: f32 = 30.0;

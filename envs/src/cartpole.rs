@@ -11,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::env::{Env, StepOutcome};
 use crate::render::Frame;
-use dycot_spec::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
+use dycot_interface::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
 
 const GRAVITY: f64 = 9.8;
 const MASS_CART: f64 = 1.0;

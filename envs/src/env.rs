@@ -1,7 +1,7 @@
 //! The environment interface and the vectorised runner.
 
 use crate::render::Frame;
-use dycot_spec::{EnvDescriptor, TransitionFlags};
+use dycot_interface::{EnvDescriptor, TransitionFlags};
 
 /// What one `step` returns besides the observation and quantities it writes.
 #[derive(Debug, Clone, Copy, PartialEq)]

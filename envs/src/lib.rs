@@ -1,7 +1,7 @@
 //! `dycot-envs`: the environments DyCoT-RE trains on, and their interface descriptors.
 //!
 //! This crate owns the [`Env`] trait, the vectorised runner [`VecEnv`], each environment's
-//! dynamics and its [`EnvDescriptor`] (the type lives in `dycot-spec`; each env builds its
+//! dynamics and its [`EnvDescriptor`] (the type lives in `dycot-interface`; each env builds its
 //! own, and [`BUILT_IN`](all) lists them once), replay of reference trajectories ([`golden`]) and rendering
 //! to PNG frames and GIF animations ([`render`]), scripted reference policies ([`policies`]). It knows
 //! nothing about WebAssembly, PPO or LLMs.
@@ -19,7 +19,9 @@ pub mod policies;
 pub mod render;
 pub mod spacemining;
 
-pub use dycot_spec::{blocks, ActionSpace, Block, EnvDescriptor, Field, SpecError, SuccessCriterion, TransitionFlags};
+pub use dycot_interface::{
+    blocks, ActionSpace, Block, EnvDescriptor, Field, SpecError, SuccessCriterion, TransitionFlags,
+};
 pub use env::{Env, StepOutcome, VecEnv};
 
 /// A built-in env: its descriptor and how to make one.

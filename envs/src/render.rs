@@ -154,7 +154,7 @@ impl Frame {
 
     /// Writes the frame as a PNG file.
     pub fn save_png(&self, path: &Path) -> Result<(), RenderError> {
-        dycot_spec::files::write_replacing(path, &self.png()?, 0o644)
+        dycot_interface::files::write_replacing(path, &self.png()?, 0o644)
             .map_err(|error| RenderError::Io { path: path.display().to_string(), error })
     }
 }
@@ -187,6 +187,6 @@ pub fn gif(frames: &[Frame], delay_cs: u16) -> Result<Vec<u8>, RenderError> {
 
 /// Writes `frames` as an animated GIF file.
 pub fn save_gif(frames: &[Frame], delay_cs: u16, path: &Path) -> Result<(), RenderError> {
-    dycot_spec::files::write_replacing(path, &gif(frames, delay_cs)?, 0o644)
+    dycot_interface::files::write_replacing(path, &gif(frames, delay_cs)?, 0o644)
         .map_err(|error| RenderError::Io { path: path.display().to_string(), error })
 }

@@ -17,7 +17,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::env::{Env, StepOutcome};
 use crate::render::Frame;
-use dycot_spec::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
+use dycot_interface::{ActionSpace, EnvDescriptor, Field, SuccessCriterion};
 
 const MAX_STEPS: u32 = 2000;
 const GRID: f64 = 80.0;

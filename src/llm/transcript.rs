@@ -55,7 +55,7 @@ pub struct Transcript {
 impl Transcript {
     /// Opens (creating or appending to) the transcript at `path`.
     pub fn open(path: &Path) -> std::io::Result<Self> {
-        let file = dycot_spec::files::open_append(path, 0o644)?;
+        let file = dycot_interface::files::open_append(path, 0o644)?;
         Ok(Transcript { path: path.to_path_buf(), file: Mutex::new(file) })
     }
 
@@ -105,7 +105,7 @@ impl Transcript {
             return Ok(());
         }
         let keep = text.iter().rposition(|b| *b == b'\n').map_or(0, |i| i + 1);
-        dycot_spec::files::open_append(path, 0o644)
+        dycot_interface::files::open_append(path, 0o644)
             .and_then(|f| f.set_len(keep as u64))
             .map_err(|e| format!("{}: {e}", path.display()))
     }
@@ -133,8 +133,8 @@ impl Transcript {
     /// Reads every entry of a transcript file a person named (`--replay`); a malformed line is
     /// an error naming its number.
     pub fn read(path: &Path) -> Result<Vec<Entry>, String> {
-        let bytes =
-            dycot_spec::files::read_file(path, MAX_TRANSCRIPT_BYTES).map_err(|e| format!("{}: {e}", path.display()))?;
+        let bytes = dycot_interface::files::read_file(path, MAX_TRANSCRIPT_BYTES)
+            .map_err(|e| format!("{}: {e}", path.display()))?;
         let text = String::from_utf8(bytes).map_err(|_| format!("{}: not UTF-8 text", path.display()))?;
         text.lines()
             .enumerate()
@@ -148,13 +148,13 @@ impl Transcript {
 pub const MAX_TRANSCRIPT_BYTES: u64 = 256 << 20;
 
 /// A run's own transcript: its last name is not followed (a planted link is refused).
-fn read_bounded(path: &Path) -> Result<Vec<u8>, dycot_spec::files::ReadError> {
+fn read_bounded(path: &Path) -> Result<Vec<u8>, dycot_interface::files::ReadError> {
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    dycot_spec::files::read_in(dir, path.file_name().unwrap_or_default(), MAX_TRANSCRIPT_BYTES)
+    dycot_interface::files::read_in(dir, path.file_name().unwrap_or_default(), MAX_TRANSCRIPT_BYTES)
 }
 
 /// A malformed line `i` (0-based): its number and what was expected, none of its bytes.
 fn line_error(path: &Path, i: usize, e: &serde_json::Error) -> String {
-    let p = dycot_spec::files::ParseError::json(format!("{} line {}", path.display(), i + 1), e);
+    let p = dycot_interface::files::ParseError::json(format!("{} line {}", path.display(), i + 1), e);
     format!("{}: {}", p.file, p.message)
 }

@@ -34,7 +34,7 @@ pub enum CheckpointError {
         /// The file.
         path: String,
         /// Why it was not read.
-        error: dycot_spec::files::ReadError,
+        error: dycot_interface::files::ReadError,
     },
     /// The file is not a dycot PPO checkpoint.
     #[error("not a dycot PPO checkpoint: {0}")]
@@ -91,7 +91,7 @@ pub fn to_bytes(policy: &TrainedPolicy) -> Result<Vec<u8>, CheckpointError> {
 /// Writes `policy` to `path` atomically (temporary file, then rename).
 pub fn save(policy: &TrainedPolicy, path: &Path) -> Result<(), CheckpointError> {
     let bytes = to_bytes(policy)?;
-    dycot_spec::files::write_replacing(path, &bytes, 0o644)
+    dycot_interface::files::write_replacing(path, &bytes, 0o644)
         .map_err(|error| CheckpointError::Io { path: path.display().to_string(), error })
 }
 
@@ -101,14 +101,14 @@ pub const MAX_CHECKPOINT_BYTES: u64 = 256 << 20;
 
 /// Reads a policy from `path`, a path a person named (at most [`MAX_CHECKPOINT_BYTES`]).
 pub fn load(path: &Path) -> Result<TrainedPolicy, CheckpointError> {
-    let bytes = dycot_spec::files::read_file(path, MAX_CHECKPOINT_BYTES)
+    let bytes = dycot_interface::files::read_file(path, MAX_CHECKPOINT_BYTES)
         .map_err(|error| CheckpointError::Read { path: path.display().to_string(), error })?;
     from_bytes(&bytes)
 }
 
 /// Reads a policy from `rel` inside `dir` (a run directory) with no link followed below `dir`.
 pub fn load_in(dir: &Path, rel: &Path) -> Result<TrainedPolicy, CheckpointError> {
-    let bytes = dycot_spec::files::read_in(dir, rel, MAX_CHECKPOINT_BYTES)
+    let bytes = dycot_interface::files::read_in(dir, rel, MAX_CHECKPOINT_BYTES)
         .map_err(|error| CheckpointError::Read { path: rel.display().to_string(), error })?;
     from_bytes(&bytes)
 }

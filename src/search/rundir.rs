@@ -30,7 +30,7 @@ use serde::de::DeserializeOwned;
 use serde::Serialize;
 
 use crate::untrusted::{self, FileError};
-use dycot_spec::files::ReadError;
+use dycot_interface::files::ReadError;
 
 /// A file of a run directory that the host reads back, with its path and its cap.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -89,14 +89,14 @@ impl RunFile {
 
     /// Reads it from the run directory `root`.
     pub fn read(self, root: &Path) -> Result<Vec<u8>, FileError> {
-        dycot_spec::files::read_in(root, self.rel(), self.cap())
+        dycot_interface::files::read_in(root, self.rel(), self.cap())
             .map_err(|error| FileError::Read { file: self.shown(root), error })
     }
 
     /// Reads it as UTF-8 text.
     pub fn read_text(self, root: &Path) -> Result<String, FileError> {
         String::from_utf8(self.read(root)?)
-            .map_err(|_| FileError::Read { file: self.shown(root), error: dycot_spec::files::ReadError::NotUtf8 })
+            .map_err(|_| FileError::Read { file: self.shown(root), error: dycot_interface::files::ReadError::NotUtf8 })
     }
 
     /// Reads and parses it as JSON; `None` when it does not exist.
@@ -119,14 +119,14 @@ impl RunFile {
 #[derive(Debug)]
 pub struct RunDir {
     root: PathBuf,
-    dir: dycot_spec::files::Dir,
+    dir: dycot_interface::files::Dir,
     events: Mutex<std::fs::File>,
 }
 
 impl RunDir {
     /// Opens `root`, creating it; the event log is appended to.
     pub fn open(root: &Path) -> Result<Self> {
-        let dir = dycot_spec::files::Dir::create(root)
+        let dir = dycot_interface::files::Dir::create(root)
             .with_context(|| format!("creating run directory {}", root.display()))?;
         let events = dir.open_append(Path::new("events.jsonl"), 0o644).with_context(|| {
             format!("opening {} (a run appends only to its own files)", root.join("events.jsonl").display())
@@ -203,7 +203,7 @@ impl RunDir {
 /// Writes `bytes` to a new file beside `path` and renames it into place: whatever stood at
 /// `path` (a link someone planted) is replaced, never written through.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    dycot_spec::files::write_replacing(path, bytes, 0o644).with_context(|| format!("writing {}", path.display()))
+    dycot_interface::files::write_replacing(path, bytes, 0o644).with_context(|| format!("writing {}", path.display()))
 }
 
 #[cfg(test)]

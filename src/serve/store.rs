@@ -7,7 +7,7 @@
 
 use std::path::{Path, PathBuf};
 
-use dycot_spec::files::{Dir, Expect, ReadError};
+use dycot_interface::files::{Dir, Expect, ReadError};
 use sha2::{Digest, Sha256};
 
 use dycot_engine::snippet::LineMap;
@@ -151,7 +151,7 @@ impl TenantDir {
             self.rewards.read(Path::new(&name), cap, Expect::default()).map_err(|e| e.to_string())
         };
         let meta: Meta = serde_json::from_slice(&read(format!("{id}.json"), MAX_META_BYTES)?)
-            .map_err(|e| dycot_spec::files::ParseError::json("reward metadata", &e).to_string())?;
+            .map_err(|e| dycot_interface::files::ParseError::json("reward metadata", &e).to_string())?;
         if meta.id != id || reward_id(&self.tenant, &meta.env, meta.lang, &meta.code) != id {
             return Err("the metadata is not this tenant's reward of that id".into());
         }

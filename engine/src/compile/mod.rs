@@ -20,7 +20,7 @@ use std::process::Command;
 use std::sync::Arc;
 use std::time::{Instant, SystemTime};
 
-use dycot_spec::EnvDescriptor;
+use dycot_interface::EnvDescriptor;
 use sha2::{Digest, Sha256};
 
 pub(crate) use cage::{caged, spawn_caged, CagedOutput, Scratch};
@@ -351,11 +351,11 @@ impl Compiler {
     /// recently used.
     fn cached(&self, dir: &Path, hash: &str) -> Option<Vec<u8>> {
         let path = dir.join(format!("{hash}.wasm"));
-        let wasm = dycot_spec::files::read_in(dir, format!("{hash}.wasm"), self.limits.max_module_bytes).ok()?;
+        let wasm = dycot_interface::files::read_in(dir, format!("{hash}.wasm"), self.limits.max_module_bytes).ok()?;
         if !wasm.starts_with(b"\0asm") || check_module(&wasm, &self.limits).is_err() {
             return None;
         }
-        if let Ok(f) = dycot_spec::files::open_append(&path, 0o600) {
+        if let Ok(f) = dycot_interface::files::open_append(&path, 0o600) {
             let _ = f.set_modified(SystemTime::now());
         }
         Some(wasm)
@@ -372,7 +372,7 @@ impl Compiler {
 fn with_suggestions(e: RewardError, env: &EnvDescriptor) -> RewardError {
     let RewardError::Compile { mut diagnostics } = e else { return e };
     let mut names: Vec<&str> = env.observation.iter().chain(&env.quantities).map(|f| f.name.as_str()).collect();
-    if let dycot_spec::ActionSpace::Continuous { dims } = &env.action {
+    if let dycot_interface::ActionSpace::Continuous { dims } = &env.action {
         names.extend(dims.iter().map(|f| f.name.as_str()));
     }
     names.extend(["obs", "next", "action", "episode_start", "terminated", "truncated", "env_index"]);

@@ -56,7 +56,7 @@ pub(crate) fn left(path: &Path) -> bool {
 /// Reads a compiler's output file (see `Compiler::read_module`): `bad_output` crashes for
 /// anything but a plain file of the compiler's own, `compiler_limit` above the module cap.
 pub(crate) fn read_compiler_output(path: &Path, uid: u32, limits: &CompileLimits) -> Result<Vec<u8>, RewardError> {
-    use dycot_spec::files::{self, Expect, ReadError};
+    use dycot_interface::files::{self, Expect, ReadError};
     let dir = path.parent().unwrap_or(Path::new("."));
     let name = path.file_name().unwrap_or_default();
     let expect = Expect { owner: Some(uid), single_link: true, settled: true };
@@ -86,7 +86,7 @@ pub(crate) fn store_atomically(dir: &Path, name: &str, bytes: &[u8]) {
     }
     // A cache directory an earlier version made world-readable is closed too.
     let _ = std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700));
-    let _ = dycot_spec::files::write_replacing(&dir.join(name), bytes, 0o600);
+    let _ = dycot_interface::files::write_replacing(&dir.join(name), bytes, 0o600);
 }
 
 /// Removes the least recently used modules until the cache holds at most 3/4 of `cap`

@@ -1,4 +1,4 @@
-//! `dycot-spec`: the interface shared by the environments, the sandbox and the host.
+//! `dycot-interface`: the interface shared by the environments, the sandbox and the host.
 //!
 //! This crate owns the [`EnvDescriptor`] (what an environment exposes to reward code:
 //! observation, action space, per-step quantities, task, fitness and success), the
