@@ -1,13 +1,14 @@
 //! `dycot`: the host of DyCoT-RE.
 //!
-//! The host owns what runs around the sandbox: checking reward snippets ([`check`]), probing
+//! The host owns what runs around the sandbox: smoke-checking reward snippets ([`smoke`]) and the `reward check` command's input and report ([`check`]), probing
 //! the toolchains ([`doctor`]), fuzzing reward modules ([`fuzz`]), where rewards come from during training ([`reward`]), the two
 //! dynamic controllers of the search ([`controllers`]), PPO training judged by the env's true
 //! fitness ([`ppo`], [`train_cli`]), the LLM backends with transcripts ([`llm`]), prompt
-//! templates filled from the env descriptors ([`prompts`]), the DyCoT-RE search with its
-//! baselines ([`search`]) and the run directories it persists ([`run`]), output directories
+//! templates filled from the env descriptors ([`prompts`]), the run model: config, run
+//! directory, persisted state and scoring ([`run`]), the DyCoT-RE search with its baselines
+//! that writes it ([`search`]; the caller writes the report), output directories
 //! that are never overwritten unasked ([`outdir`]), HTML reports and run comparisons
-//! ([`report`]), the multi-tenant evaluation service ([`serve`]), statistics ([`stats`]), bounded reads and safe parse errors for files nobody vouches for
+//! ([`report`]), the multi-tenant evaluation service ([`serve`]), statistics ([`stats`]), text for terminals ([`terminal`]), bounded reads and safe parse errors for files nobody vouches for
 //! ([`untrusted`]) and the command line (`src/main.rs`, thin glue over
 //! these modules and the `dycot-interface` / `dycot-engine` / `dycot-envs` crates).
 
@@ -28,6 +29,8 @@ pub mod reward;
 pub mod run;
 pub mod search;
 pub mod serve;
+pub mod smoke;
 pub mod stats;
+pub mod terminal;
 pub mod train_cli;
 pub mod untrusted;

@@ -92,7 +92,7 @@ pub fn claim(dir: &Path, output: &Output, force: bool) -> Result<()> {
                 "{} is not empty and does not hold {} written by dycot (it has {}); choose another --out, or pass --force to write into it",
                 dir.display(),
                 output.what,
-                foreign.iter().take(3).map(|n| format!("`{}`", crate::check::escape_controls(n, false))).collect::<Vec<_>>().join(", ")
+                foreign.iter().take(3).map(|n| format!("`{}`", crate::terminal::escape_controls(n, false))).collect::<Vec<_>>().join(", ")
             );
         }
         let finished: Vec<&String> = names.iter().filter(|n| output.finished.contains(&n.as_str())).collect();
@@ -119,7 +119,7 @@ fn legacy_own(dir: &Path, output: &Output, names: &[String]) -> bool {
     };
     match output.kind {
         "training" => crate::untrusted::toml::<crate::ppo::PpoConfig>("config.toml", &text).is_ok(),
-        _ => crate::untrusted::toml::<crate::search::RunConfig>("config.toml", &text).is_ok(),
+        _ => crate::untrusted::toml::<crate::run::RunConfig>("config.toml", &text).is_ok(),
     }
 }
 
@@ -159,7 +159,7 @@ pub fn what_is(dir: &Path) -> String {
 fn training_words(dir: &Path) -> String {
     format!(
         "it holds a `dycot train` output; its policy is {} (for `dycot eval --policy`)",
-        crate::check::escape_controls(&dir.join("policy.safetensors").display().to_string(), false)
+        crate::terminal::escape_controls(&dir.join("policy.safetensors").display().to_string(), false)
     )
 }
 

@@ -7,11 +7,19 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use serde::Serialize;
 
+use crate::run::dir::RunFile;
+use crate::run::RunConfig;
 use crate::run::{Candidate, Iteration, Plan, State};
-use crate::search::rundir::RunFile;
-use crate::search::RunConfig;
 
-/// Loads a run directory's config and state.
+/// Writes the HTML report of the run in `dir` to `out`.
+pub fn write(dir: &Path, out: &Path) -> Result<()> {
+    let (cfg, state) = load(dir)?;
+    let html = html(&state, &cfg, episode_gif(dir).as_deref());
+    dycot_interface::files::write_replacing(out, html.as_bytes(), 0o644)
+        .with_context(|| format!("writing {}", out.display()))
+}
+
+/// Reads a run directory's config and state (bounded, no link followed below it).
 pub fn load(dir: &Path) -> Result<(RunConfig, State)> {
     let cfg = RunConfig::load_in(dir)?;
     let state = RunFile::State
@@ -146,7 +154,7 @@ pub fn contributions(c: &Candidate, plan: Option<&Plan>) -> Vec<(String, Option<
         .map(|name| {
             let mean = last.and_then(|p| p.components.iter().find(|(n, _)| n == name)).map(|(_, v)| *v);
             let w = plan.and_then(|p| p.components.iter().find(|pc| &pc.name == name)).map(|pc| {
-                if pc.intent == crate::search::structured::Intent::Discourage {
+                if pc.intent == crate::run::Intent::Discourage {
                     -pc.weight
                 } else {
                     pc.weight
@@ -545,7 +553,7 @@ fn code_mode(state: &State) -> &'static str {
 }
 
 fn efficiency(d: &dycot_envs::EnvDescriptor, random_fitness: f64, fits: &[f64]) -> Option<f64> {
-    let z: Vec<f64> = fits.iter().map(|f| crate::search::normalise(d, random_fitness, *f)).collect();
+    let z: Vec<f64> = fits.iter().map(|f| crate::run::normalise(d, random_fitness, *f)).collect();
     if z.len() < 2 {
         return None;
     }
@@ -581,9 +589,9 @@ pub fn compare_table(rows: &[CompareRow]) -> String {
     let o = |v: Option<f64>| v.filter(|x| x.is_finite()).map_or("–".to_string(), |x| format!("{x:.2}"));
     for r in rows {
         // The run's path and env come from files a run directory holds: shown escaped.
-        let run = crate::check::escape_controls(&r.run, false);
+        let run = crate::terminal::escape_controls(&r.run, false);
         let name: String = run.chars().rev().take(28).collect::<Vec<_>>().into_iter().rev().collect();
-        let env = crate::check::escape_controls(&r.env, false);
+        let env = crate::terminal::escape_controls(&r.env, false);
         let _ = writeln!(
             s,
             "{:<28} {:<14} {:<9} {:<10} {:>7} {:>7} {:>7} {:>9} {:>9} {:>9} {:>9} {:>8} {:>8} {:>9} | {:>9} {:>9} {:>9} {:>8} {:>7} {:>4}",

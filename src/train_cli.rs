@@ -38,72 +38,21 @@ pub fn reward_from_file(file: &Path, env: &'static EnvDescriptor) -> Result<Rewa
     let snippet = crate::check::read_snippet(file, None)?;
     let compiled =
         Compiler::default().compile(&snippet, env).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
-    let module = crate::check::default_sandbox()?
+    let module = crate::smoke::default_sandbox()?
         .load(&compiled, env)
         .map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
     Ok(RewardSource::Module(module))
 }
 
-/// What `dycot train --json` prints and `summary.json` holds.
+/// What `dycot train --json` prints and `summary.json` holds: the training's summary and
+/// where it was written.
 #[derive(Debug, Serialize)]
 pub struct Summary {
-    /// Env id.
-    pub env: String,
-    /// `builtin` or the snippet path.
-    pub reward: String,
-    /// Mean fitness of the saved policy (`policy.safetensors`), evaluated after the last
-    /// update (or at the kept checkpoint with `keep_best`); `dycot eval` of the file with the
-    /// same seeds reproduces it.
-    pub final_fitness: Option<f64>,
-    /// Success rate of the last evaluation.
-    pub success_rate: Option<f64>,
-    /// Best evaluation fitness.
-    pub best_fitness: Option<f64>,
-    /// First evaluated step whose mean fitness met the success threshold.
-    pub steps_to_threshold: Option<u64>,
-    /// Environment steps trained.
-    pub steps: u64,
-    /// Training steps of the saved policy (the best checkpoint's with `keep_best = true`).
-    pub policy_steps: u64,
-    /// Wall-clock seconds.
-    pub wall_seconds: f64,
-    /// Environment steps per second.
-    pub steps_per_second: f64,
-    /// The reward failure that stopped training early, if any.
-    pub error: Option<serde_json::Value>,
-    /// Whether an interrupt (Ctrl-C) ended training early; the policy as last updated was
-    /// evaluated and saved.
-    pub interrupted: bool,
+    /// The training.
+    #[serde(flatten)]
+    pub train: ppo::TrainSummary,
     /// Output directory.
     pub out: String,
-}
-
-impl Summary {
-    /// The summary of a finished training of `env` with the reward named `reward`.
-    pub fn new(env: &EnvDescriptor, reward: String, report: &ppo::TrainReport, out: &str) -> Summary {
-        let best =
-            report.curve.iter().map(|p| p.fitness_mean).fold(None, |b: Option<f64>, f| Some(b.map_or(f, |b| b.max(f))));
-        Summary {
-            env: env.id.to_string(),
-            reward,
-            final_fitness: report.final_fitness(),
-            success_rate: report.curve.last().map(|p| p.success_rate),
-            best_fitness: best,
-            steps_to_threshold: report.steps_to_threshold,
-            steps: report.steps,
-            policy_steps: report.policy_steps,
-            wall_seconds: report.wall_seconds,
-            steps_per_second: report.steps_per_second,
-            error: report.error.as_ref().map(|(step, e)| {
-                let mut v = serde_json::to_value(e).expect("error serialises");
-                v["message"] = e.to_string().into();
-                v["step"] = (*step).into();
-                v
-            }),
-            interrupted: report.interrupted,
-            out: out.to_string(),
-        }
-    }
 }
 
 /// How `dycot train` ended.
@@ -202,19 +151,19 @@ pub fn train(
     }
     checkpoint::save(&policy, &out.join("policy.safetensors"))?;
     let reward_name = reward_file.map(|f| f.display().to_string()).unwrap_or_else(|| "builtin".into());
-    let summary = Summary::new(env, reward_name, &report, &out.display().to_string());
+    let summary = Summary { train: ppo::TrainSummary::new(env, reward_name, &report), out: out.display().to_string() };
     write_file(&out.join("summary.json"), serde_json::to_string_pretty(&summary)?.as_bytes())?;
     if json {
         println!("{}", serde_json::to_string(&summary)?);
     } else {
         println!(
             "{} steps in {:.1} s ({:.0} steps/s); final fitness {} (the saved policy, after the update at step {}); success {}",
-            summary.steps,
-            summary.wall_seconds,
-            summary.steps_per_second,
-            summary.final_fitness.map(|f| format!("{f:.1}")).unwrap_or("-".into()),
-            summary.policy_steps,
-            summary.success_rate.map(|s| format!("{:.0}%", 100.0 * s)).unwrap_or("-".into()),
+            summary.train.steps,
+            summary.train.wall_seconds,
+            summary.train.steps_per_second,
+            summary.train.final_fitness.map(|f| format!("{f:.1}")).unwrap_or("-".into()),
+            summary.train.policy_steps,
+            summary.train.success_rate.map(|s| format!("{:.0}%", 100.0 * s)).unwrap_or("-".into()),
         );
         if let Some((step, e)) = &report.error {
             println!("stopped at step {step}: {}", crate::check::show(e));
@@ -283,61 +232,7 @@ pub fn default_out(env: &str, seed: u64) -> PathBuf {
     PathBuf::from(format!("runs/train-{env}-{seed}"))
 }
 
-/// Frames of one episode of env `env` (seed `seed`) under `policy` (deterministic) or, without
-/// one, uniformly random actions; at most `max_frames` frames, evenly spaced. Returns the
-/// frames and the episode's fitness.
-pub fn render_episode(
-    env: &'static EnvDescriptor,
-    policy: Option<&ppo::TrainedPolicy>,
-    seed: u64,
-    max_frames: usize,
-    size: (u32, u32),
-) -> (Vec<dycot_envs::render::Frame>, f64) {
-    use rand::SeedableRng;
-    let (od, ad, qd) = (env.obs_dim(), env.action_dim(), env.quantity_dim());
-    let mut e = dycot_envs::instantiate(env);
-    let (mut obs, mut q, mut act) = (vec![0f32; od], vec![0f32; qd], vec![0f32; ad]);
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7e4d);
-    // The first frame, one every `every` steps and the last frame: at most `max_frames`.
-    let every = (env.max_episode_steps as usize).div_ceil(max_frames.saturating_sub(2).max(1)).max(1);
-    let draw = |e: &dyn dycot_envs::Env| {
-        let mut f = dycot_envs::render::Frame::new(size.0, size.1);
-        e.render(&mut f);
-        f
-    };
-    e.reset(Some(seed), &mut obs);
-    let mut frames = vec![draw(e.as_ref())];
-    for step in 1.. {
-        match policy {
-            Some(p) => {
-                let mut x = obs.clone();
-                p.norm.obs(&mut x);
-                let acted = p.model.act(&nalgebra::DMatrix::from_column_slice(od, 1, &x), true, &mut rng);
-                p.model.env_action(acted.actions.as_slice(), &mut act);
-            }
-            None => env.action.sample(&mut rng, &mut act),
-        }
-        let out = e.step(&act, &mut obs, &mut q);
-        let done = out.terminated || out.truncated;
-        if step % every == 0 || done {
-            frames.push(draw(e.as_ref()));
-        }
-        if done {
-            break;
-        }
-    }
-    (frames, e.fitness())
-}
-
-/// The frame size episodes of `env` are drawn at: wide for the side views, square for the
-/// top views.
-pub fn frame_size(env: &EnvDescriptor) -> (u32, u32) {
-    match env.id.as_str() {
-        "cartpole" => (480, 240),
-        "bipedal_walker" => (480, 320),
-        _ => (360, 360),
-    }
-}
+use crate::ppo::render::{frame_size, render_episode};
 
 /// Runs `dycot render` (and `eval --render`): writes the GIF and, with `frames_dir`, every
 /// frame as PNG into that directory, claimed as [`outdir::FRAMES`](crate::outdir::FRAMES)

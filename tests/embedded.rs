@@ -159,8 +159,9 @@ async fn structured_code_answers_parse_and_compile() {
 /// model's context and yields a plan the host reads.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_think_stage_on_ant_fits_and_plans() {
+    use dycot::run::{Mode, SearchConfig};
     use dycot::search::prompt::StagePrompts;
-    use dycot::search::{structured::parse_plan, Mode, SearchConfig};
+    use dycot::search::structured::parse_plan;
     let d = dycot_envs::descriptor("ant").unwrap();
     let search = SearchConfig::default();
     let dir = dycot::prompts::default_dir();

@@ -8,8 +8,9 @@ use axum::extract::State as AxState;
 use axum::routing::post;
 use axum::{Json, Router};
 use dycot::llm::config::BackendKind;
+use dycot::run::{FailureKind, Method, ModeChoice, Origin, RunConfig, RunOptions, Stage, State, Status};
+use dycot::search;
 use dycot::search::prompt::{stream_seed, SeedStream};
-use dycot::search::{self, FailureKind, Method, ModeChoice, Origin, RunConfig, RunOptions, Stage, State, Status};
 use serde_json::{json, Value};
 
 fn tmp(name: &str) -> PathBuf {
@@ -139,6 +140,7 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
         assert!(events.contains(&format!("\"event\":\"{e}\"")), "no {e} event");
     }
     assert!(std::fs::read_to_string(out.join("best/reward.rs")).unwrap().contains("fn compute_reward"));
+    dycot::report::write(&out, &out.join("report.html")).unwrap();
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
     assert!(html.contains("<svg") && html.contains("Best reward") && html.contains("failed:grammar"));
     // Each iteration shows its plan, every trained candidate's curve and the Analysis reasoning.
@@ -489,7 +491,7 @@ fn a_free_form_search_against_a_fake_ollama_server() {
         .unwrap();
 
     let it0 = &s.iterations[0];
-    assert_eq!(it0.mode, search::Mode::FreeForm, "auto mode is free-form on Ollama");
+    assert_eq!(it0.mode, dycot::run::Mode::FreeForm, "auto mode is free-form on Ollama");
     let c = &it0.candidates;
     // Good code trains.
     assert_eq!(c[0].status().to_string(), "trained");
@@ -505,7 +507,7 @@ fn a_free_form_search_against_a_fake_ollama_server() {
     // Code that never compiles: two repairs fail, then the structured fallback gives a reward.
     let kinds: Vec<Option<&str>> = c[3].attempts.iter().map(|a| a.error_kind.as_ref().map(|k| k.as_str())).collect();
     assert_eq!(kinds, [Some("compile"), Some("compile"), Some("compile"), None], "{:?}", c[3].attempts);
-    assert_eq!((c[3].origin.as_str(), c[3].mode), ("fallback", search::Mode::Structured));
+    assert_eq!((c[3].origin.as_str(), c[3].mode), ("fallback", dycot::run::Mode::Structured));
     assert_eq!(c[3].status().to_string(), "trained");
     // The free-form Analysis answer's code block is the next iteration's first candidate.
     assert_eq!(s.iterations[1].candidates[0].origin.as_str(), "analysis");
@@ -608,7 +610,7 @@ fn eureka_reflects_on_the_best_reward_and_zero_shot_stops_after_one_iteration() 
 
 #[test]
 fn hand_edited_run_files_are_errors_naming_the_file_not_panics() {
-    use dycot::search::{Candidate, Mode};
+    use dycot::run::{Candidate, Mode};
     let dir = tmp("edited");
     let out = dir.join("run");
     std::fs::create_dir_all(out.join("iter-00")).unwrap();
@@ -756,7 +758,10 @@ fn a_run_killed_after_any_llm_call_resumes_without_asking_again_and_ends_the_sam
     cfg.search.method = Method::Dycot;
     let whole = dir.join("whole");
     let straight = rt
-        .block_on(search::run(cfg, RunOptions { dir: whole.clone(), resume: false, verbose: false, iterations: None }))
+        .block_on(search::run(
+            cfg.clone(),
+            RunOptions { dir: whole.clone(), resume: false, verbose: false, iterations: None },
+        ))
         .unwrap();
     let total = *calls.lock().unwrap();
     let transcript = std::fs::read_to_string(whole.join("transcript.jsonl")).unwrap();
@@ -776,9 +781,10 @@ fn a_run_killed_after_any_llm_call_resumes_without_asking_again_and_ends_the_sam
             }
             std::fs::write(run.join("transcript.jsonl"), text).unwrap();
             let before = *calls.lock().unwrap();
+            // Where requests go is named again on resume, as `--llm ollama --url URL` does.
             let resumed = rt
                 .block_on(search::run(
-                    RunConfig::default(),
+                    cfg.clone(),
                     RunOptions { dir: run.clone(), resume: true, verbose: false, iterations: None },
                 ))
                 .unwrap();
@@ -852,12 +858,13 @@ fn fuzzer_findings_reach_repair_before_training_and_are_counted() {
     assert_eq!((row.outcomes.fuzz_findings, row.outcomes.fuzz_blocked), (2, 2));
     assert_eq!(row.fuzz_steps_saved, 2 * cfg.search.train_steps);
     assert!(dycot::report::compare_table(&[row]).contains("2/2"));
+    dycot::report::write(&out, &out.join("report.html")).unwrap();
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
     assert!(html.contains("reward_hacking [degenerate_play] → repair"), "the report lists the finding");
 
     // With `fuzz_hacking = "train"` the hacking reward trains; the finding is feedback.
     cfg.search.candidates = 1;
-    cfg.search.fuzz_hacking = search::HackingPolicy::Train;
+    cfg.search.fuzz_hacking = dycot::run::HackingPolicy::Train;
     let out = dir.join("train-anyway");
     let s = rt
         .block_on(search::run(cfg, RunOptions { dir: out, resume: false, verbose: false, iterations: None }))

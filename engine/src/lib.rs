@@ -12,7 +12,6 @@
 #![warn(missing_docs)]
 
 pub mod abi;
-mod asc_worker;
 pub mod compile;
 pub mod coverage;
 pub mod error;

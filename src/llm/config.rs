@@ -6,7 +6,8 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
-use super::{ollama, openai, replay, Backend, Client, LlmError, RetryPolicy, Role, Transcript};
+pub use super::pools::Pools;
+use super::{ollama, openai, replay, Backend, Client, LlmError, RetryPolicy, Transcript};
 
 /// The backend kinds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -43,50 +44,6 @@ impl BackendKind {
             other => Err(LlmError::Config {
                 detail: format!("unknown backend `{other}` (embedded, ollama, openai, replay)"),
             }),
-        }
-    }
-}
-
-/// Model pools per role (appendix Table 1), tags included.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct Pools {
-    /// Environment understanding (Think).
-    pub think: Vec<String>,
-    /// Reward design (Code).
-    pub code: Vec<String>,
-    /// Error debugging (Repair).
-    pub repair: Vec<String>,
-    /// Performance analysis (Analysis).
-    pub analysis: Vec<String>,
-}
-
-impl Default for Pools {
-    fn default() -> Self {
-        let v = |a: &[&str]| a.iter().map(|s| s.to_string()).collect();
-        Pools {
-            think: v(&["deepseek-r1:8b", "deepseek-coder:6.7b"]),
-            code: v(&["qwen2.5-coder:7b", "codegemma:7b"]),
-            repair: v(&["deepseek-coder:6.7b", "qwen2.5:7b"]),
-            analysis: v(&["gemma3:4b", "llama3.1:8b"]),
-        }
-    }
-}
-
-impl Pools {
-    /// Every pool holding just `model` (the embedded backend's pools).
-    pub fn single(model: &str) -> Self {
-        let v = vec![model.to_string()];
-        Pools { think: v.clone(), code: v.clone(), repair: v.clone(), analysis: v }
-    }
-
-    /// The pool of `role` (ping uses the code pool).
-    pub fn of(&self, role: Role) -> &[String] {
-        match role {
-            Role::Think => &self.think,
-            Role::Code | Role::Ping => &self.code,
-            Role::Repair => &self.repair,
-            Role::Analysis => &self.analysis,
         }
     }
 }
@@ -235,6 +192,23 @@ impl LlmConfig {
         Ok(())
     }
 
+    /// The flags that name where requests go, as `dycot run --resume` needs them again
+    /// (empty for the embedded model), each value shown escaped.
+    pub fn resume_flags(&self) -> String {
+        let shown = |s: &str| crate::terminal::escape_controls(s, false);
+        let mut f = String::new();
+        if self.backend != BackendKind::Embedded {
+            f.push_str(&format!(" --llm {}", self.backend.as_str()));
+        }
+        if let Some(u) = &self.url {
+            f.push_str(&format!(" --url {}", shown(u)));
+        }
+        if let Some(r) = &self.replay {
+            f.push_str(&format!(" --replay {}", shown(&r.display().to_string())));
+        }
+        f
+    }
+
     /// Builds the client this config describes.
     pub fn client(&self, transcript: Option<Arc<Transcript>>) -> Result<Client, LlmError> {
         self.validate()?;
@@ -272,6 +246,7 @@ impl LlmConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::llm::Role;
 
     #[test]
     fn toml_config_overrides_defaults_and_refuses_unknown_keys() {

@@ -12,6 +12,7 @@ pub mod config;
 pub mod embedded;
 pub mod ollama;
 pub mod openai;
+pub mod pools;
 pub mod progress;
 pub mod replay;
 pub mod transcript;

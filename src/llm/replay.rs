@@ -6,7 +6,7 @@ use std::collections::{HashMap, VecDeque};
 use std::path::Path;
 use std::sync::Mutex;
 
-use super::config::Pools;
+use super::pools::Pools;
 use super::transcript::{Entry, Transcript};
 use super::{LlmError, Request, Response, Role};
 

@@ -10,7 +10,11 @@ pub mod checkpoint;
 mod evaluation;
 pub mod nn;
 pub mod policy;
+pub mod render;
 mod rollout;
+mod summary;
+
+pub use summary::TrainSummary;
 
 use std::time::Instant;
 

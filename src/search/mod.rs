@@ -10,7 +10,8 @@
 //! 5. PPO trains on every usable candidate concurrently and measures the env's true fitness;
 //! 6. Analysis reads the best candidate's metrics and returns an improved reward, which seeds
 //!    the next iteration;
-//! 7. the controllers update and the iteration is persisted ([`rundir`]).
+//! 7. the controllers update and the iteration is persisted ([`crate::run::dir`]); [`run`] returns
+//!    the final state, and the caller writes the report ([`crate::report::write`]).
 //!
 //! Methods: `dycot` (all of it), `eureka` (K samples at a fixed temperature from one model,
 //! reward reflection, no Think, no controllers, no repair), `zero-shot` (one direct prompt, one
@@ -18,18 +19,17 @@
 //! structured mode ([`structured`]) for small models and the paper's free-form mode.
 
 mod answer;
-pub mod config;
 mod feedback;
 pub mod preflight;
 pub mod prompt;
-pub mod rundir;
 pub mod structured;
 mod worker;
 
-use crate::run::validate_candidates;
-pub use crate::run::{
-    AnalysisOut, Attempt, Author, Candidate, CodeCheckpoint, FailureKind, FuzzNote, Iteration, Method, Mode, Origin,
-    Stage, State, Status, TrainError, TrainOutcome,
+use crate::run::dir::{RunDir, RunFile};
+use crate::run::{
+    normalise, validate_candidates, AnalysisOut, Attempt, Author, Candidate, CodeCheckpoint, FailureKind, FuzzNote,
+    Iteration, Method, Mode, ModeChoice, Origin, RunConfig, RunOptions, SearchConfig, Stage, State, TrainError,
+    TrainOutcome,
 };
 
 use std::collections::BTreeMap;
@@ -45,18 +45,9 @@ use crate::controllers::{kde_entropy, recorded_confidence, ModelSelector, Temper
 use crate::llm::{Backend, Client, Role, Transcript};
 use crate::ppo::{self, PpoConfig, RewardSource, TrainJob};
 pub use answer::extract_code;
-pub use config::{HackingPolicy, ModeChoice, RunConfig, RunOptions, SearchConfig};
 pub use prompt::CodeJob;
-use rundir::{RunDir, RunFile};
 use structured::{Line, Plan};
 use worker::{Ctx, Step};
-
-/// Fitness normalised per env: (f − random) / (threshold − random), clamped to [0, 1].
-pub fn normalise(d: &EnvDescriptor, random_fitness: f64, f: f64) -> f64 {
-    let span = d.success.fitness_threshold - random_fitness;
-    let span = if span.abs() < 1e-9 { d.success.fitness_threshold.abs().max(1.0) } else { span };
-    ((f - random_fitness) / span).clamp(0.0, 1.0)
-}
 
 /// Runs (or resumes) a search; returns the final state.
 pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
@@ -120,11 +111,13 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
 /// back from `state.json`) and the `--resume` command.
 pub fn interrupted_message(dir: &Path) -> String {
     let done = RunFile::State.read_json::<State>(dir).ok().flatten().map_or(0, |s| s.iterations.len());
-    let total = RunConfig::load_in(dir).map(|c| c.search.iterations).ok();
+    let cfg = RunConfig::load_in(dir).ok();
+    let total = cfg.as_ref().map(|c| c.search.iterations);
+    let flags = cfg.map(|c| c.llm.resume_flags()).unwrap_or_default();
     let of = total.map(|t| format!(" of {t}")).unwrap_or_default();
-    let shown = crate::check::escape_controls(&dir.display().to_string(), false);
+    let shown = crate::terminal::escape_controls(&dir.display().to_string(), false);
     format!(
-        "interrupted: {done}{of} iterations finished and saved in {shown} (the unfinished one keeps its finished stages, trainings and LLM answers); continue with:\n  dycot run --resume {shown}"
+        "interrupted: {done}{of} iterations finished and saved in {shown} (the unfinished one keeps its finished stages, trainings and LLM answers); continue with:\n  dycot run --resume {shown}{flags}"
     )
 }
 
@@ -216,7 +209,7 @@ impl Search {
             }
         };
         let prompts = cfg.search.prompts.clone().unwrap_or_else(crate::prompts::default_dir);
-        let sandbox = crate::check::default_sandbox().map_err(|e| anyhow::anyhow!("sandbox: {e}"))?;
+        let sandbox = crate::smoke::default_sandbox().map_err(|e| anyhow::anyhow!("sandbox: {e}"))?;
         let ctx = Arc::new(Ctx {
             env,
             client,
@@ -286,9 +279,6 @@ impl Search {
         self.state.finished = true;
         self.persist()?;
         self.dir.event("run_end", serde_json::json!({"best_fitness": self.state.best().and_then(|c| c.fitness())}));
-        let html = crate::report::html(&self.state, &self.cfg, crate::report::episode_gif(self.dir.root()).as_deref());
-        self.dir.write_text(&self.dir.root().join("report.html"), &html)?;
-        self.say(format!("report: {}", self.dir.root().join("report.html").display()));
         Ok(())
     }
 
@@ -429,7 +419,10 @@ impl Search {
                 crate::llm::LlmError::Replay { .. } => {
                     "a replay can only answer what its transcript recorded: replay a transcript of a run with the same settings".to_string()
                 }
-                _ => format!("once the server answers, continue with `dycot run --resume {dir}`"),
+                _ => format!(
+                    "once the server answers, continue with `dycot run --resume {dir}{}`",
+                    self.cfg.llm.resume_flags()
+                ),
             };
             bail!(
                 "{e}\nthe run in {dir} stopped at the {stage} stage of iteration {}, before saving it; {next}",
@@ -527,12 +520,12 @@ impl Search {
         if self.dir.write_bytes(&bdir.join("policy.safetensors"), &bytes).is_err() {
             return;
         }
-        let (frames, _) = crate::train_cli::render_episode(
+        let (frames, _) = crate::ppo::render::render_episode(
             self.env,
             Some(&trained),
             self.cfg.ppo.eval_seed,
             80,
-            crate::train_cli::frame_size(self.env),
+            crate::ppo::render::frame_size(self.env),
         );
         if let Ok(gif) = dycot_envs::render::gif(&frames, 4) {
             let _ = self.dir.write_bytes(&bdir.join("episode.gif"), &gif);

@@ -10,12 +10,12 @@ use dycot_engine::{Compiler, Lang, Sandbox, Snippet};
 use dycot_envs::EnvDescriptor;
 
 use super::answer::{failure_of, read_answer, Failure};
-use super::config::{HackingPolicy, SearchConfig};
 use super::prompt::{CodeJob, RepairInput, StagePrompts};
-use super::rundir::RunDir;
 use super::{structured, Attempt, Author, Candidate, FailureKind, FuzzNote, Method, Mode, Origin, Stage};
-use crate::check::{self, CheckOptions};
 use crate::fuzz;
+use crate::run::dir::RunDir;
+use crate::run::{HackingPolicy, SearchConfig};
+use crate::smoke::{self, CheckOptions};
 
 use crate::controllers::ModelSelector;
 use crate::llm::{Client, Request};
@@ -117,7 +117,7 @@ impl Ctx {
         if self.verbose {
             // Progress is best effort: a closed stderr (`dycot run 2>&1 | head`) must not
             // panic a worker. Messages quote reward code's panics: no raw control characters.
-            let line = check::escape_controls(msg.as_ref(), true);
+            let line = crate::terminal::escape_controls(msg.as_ref(), true);
             match self.client.as_ref().and_then(Client::progress) {
                 // Above the live lines of the calls in flight.
                 Some(p) => p.say(&line),
@@ -144,7 +144,7 @@ impl Ctx {
         let src = source.clone();
         let report = tokio::task::spawn_blocking(move || {
             let snippet = Snippet { lang, source: src };
-            check::check(
+            smoke::check(
                 &ctx.compiler,
                 &ctx.sandbox,
                 &snippet,

@@ -377,7 +377,7 @@ async fn create_reward(
         let _slot = slot;
         let ts = &worker.tenants[t];
         let snippet = Snippet { lang, source: code };
-        crate::check::check_keeping(&ts.compiler, &ts.sandbox, &snippet, env, crate::check::CheckOptions::default())
+        crate::smoke::check_keeping(&ts.compiler, &ts.sandbox, &snippet, env, crate::smoke::CheckOptions::default())
     })
     .await
     .map_err(|_| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "host", "the check worker failed"))?;

@@ -191,11 +191,8 @@ pub fn submit(
             let trained = ppo::train_watched(env, &reward, &cfg, watch);
             match trained {
                 Ok((report, _policy)) => {
-                    let summary = crate::train_cli::Summary::new(env, reward_name, &report, "");
-                    let mut value = serde_json::to_value(&summary).expect("summary serialises");
-                    if let Some(o) = value.as_object_mut() {
-                        o.remove("out");
-                    }
+                    let summary = ppo::TrainSummary::new(env, reward_name, &report);
+                    let value = serde_json::to_value(&summary).expect("summary serialises");
                     job.steps_done.store(report.steps, Ordering::Relaxed);
                     job.set(|v| {
                         v.state = if report.interrupted { JobState::Cancelled } else { JobState::Finished };

@@ -10,6 +10,7 @@
 //! output (compiler version, flags, assembled source), in a directory bounded by
 //! [`CompileLimits::cache_bytes`] (oldest modules evicted first), so a hit runs no compiler.
 
+mod asc_worker;
 mod cage;
 mod diagnostics;
 mod limits;
@@ -23,13 +24,12 @@ use std::time::{Instant, SystemTime};
 use dycot_interface::EnvDescriptor;
 use sha2::{Digest, Sha256};
 
-pub(crate) use cage::{caged, spawn_caged, CagedOutput, Scratch};
+use cage::{caged, CagedOutput, Scratch};
 use diagnostics::{parse_asc, parse_rustc_json, suggest_similar, with_fallback, Redactions};
 pub use limits::{CompileLimits, DEFAULT_MEMORY_BYTES, MAX_SNIPPET_BYTES};
 pub(crate) use output::left;
 use output::{check_module, evict, read_compiler_output, store_atomically};
 
-use crate::asc_worker;
 use crate::error::RewardError;
 use crate::jail::{self, JailMode, JailPolicy};
 use crate::scan::{scan_assemblyscript, scan_rust, SnippetInfo};

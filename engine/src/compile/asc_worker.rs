@@ -18,7 +18,8 @@ use std::time::{Duration, Instant};
 
 use serde::Deserialize;
 
-use crate::compile::{spawn_caged, CagedOutput, CompileLimits, Scratch};
+use super::cage::{spawn_caged, CagedOutput, Scratch};
+use super::limits::CompileLimits;
 use crate::error::RewardError;
 use crate::jail::{self, JailMode};
 use crate::toolchain::AscToolchain;
@@ -310,7 +311,7 @@ impl Pool {
         let (out, reusable) = worker.compile(source, limits)?;
         let dir = worker.job_dir();
         let wasm_path = dir.join("reward.wasm");
-        let wasm = (out.success && crate::compile::left(&wasm_path)).then(|| read(&wasm_path));
+        let wasm = (out.success && super::output::left(&wasm_path)).then(|| read(&wasm_path));
         let root = worker.root.path().to_path_buf();
         let _ = std::fs::remove_dir_all(&dir);
         if reusable {

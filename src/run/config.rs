@@ -165,7 +165,7 @@ impl RunConfig {
     /// Reads the `config.toml` of the run directory `dir`, which is hostile input: bounded,
     /// no link followed, errors without its bytes.
     pub fn load_in(dir: &Path) -> Result<Self> {
-        use super::rundir::RunFile;
+        use super::dir::RunFile;
         let c: RunConfig = RunFile::Config.read_toml(dir).map_err(|e| {
             if e.is_not_found() {
                 anyhow::anyhow!(

@@ -1,6 +1,13 @@
-//! The persisted run model: what a search writes into its run directory (`state.json`,
-//! `iter-KK/candidates.json`, `cand-JJ.json`, `train-JJ.json`) and what reports and comparisons
-//! read back. The search and the report both depend on it; it depends on neither.
+//! The run model: the run config ([`config`]), the run directory and the bounded reading of
+//! its files ([`dir`]), what a search persists there (`state.json`, `iter-KK/candidates.json`,
+//! `cand-JJ.json`, `train-JJ.json`: the types below) and how fitness is scored across envs
+//! ([`normalise`]). The search writes it, the report and comparisons read it back; it depends
+//! on neither.
+
+pub mod config;
+pub mod dir;
+
+pub use config::{HackingPolicy, ModeChoice, RunConfig, RunOptions, SearchConfig};
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -10,6 +17,14 @@ use serde::{Deserialize, Serialize};
 
 use crate::controllers::{ModelSelector, TemperatureController};
 use crate::ppo::EvalPoint;
+use dycot_envs::EnvDescriptor;
+
+/// Fitness normalised per env: (f − random) / (threshold − random), clamped to [0, 1].
+pub fn normalise(d: &EnvDescriptor, random_fitness: f64, f: f64) -> f64 {
+    let span = d.success.fitness_threshold - random_fitness;
+    let span = if span.abs() < 1e-9 { d.success.fitness_threshold.abs().max(1.0) } else { span };
+    ((f - random_fitness) / span).clamp(0.0, 1.0)
+}
 
 /// Which search to run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]

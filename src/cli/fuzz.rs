@@ -1,0 +1,212 @@
+//! `dycot fuzz`: arguments to options, a finding replayed, findings saved.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+use dycot::{check, train_cli};
+use dycot_engine::{Compiler, Lang};
+
+/// A `POST /v1/rewards/{id}/evaluate` body, as `--replay` reads it.
+#[derive(serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(crate) struct EvaluateBody {
+    transitions: Vec<dycot::fuzz::Transition>,
+}
+
+/// `dycot fuzz`'s arguments.
+pub(crate) struct FuzzArgs {
+    pub(crate) file: PathBuf,
+    pub(crate) env: String,
+    pub(crate) lang: Option<String>,
+    pub(crate) time: Option<f64>,
+    pub(crate) execs: Option<u64>,
+    pub(crate) seed: u64,
+    pub(crate) corpus: Option<PathBuf>,
+    pub(crate) policy: Option<PathBuf>,
+    pub(crate) no_coverage: bool,
+    pub(crate) replay: Option<PathBuf>,
+    pub(crate) json: bool,
+}
+
+/// Runs `dycot fuzz`.
+pub(crate) fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
+    use dycot::fuzz;
+    let usage = |kind: &str, message: String| -> Result<ExitCode> {
+        if a.json {
+            println!("{}", serde_json::json!({"ok": false, "error": {"kind": kind, "message": message}}));
+        } else {
+            eprintln!("error: {}", dycot::terminal::escape_controls(&message, true));
+        }
+        Ok(ExitCode::from(2))
+    };
+    let d = match check::env_descriptor(&a.env) {
+        Ok(d) => d,
+        Err(e) => return usage(e.kind, e.message),
+    };
+    let snippet = match check::read_snippet(&a.file, a.lang.as_deref().map(|l| Lang::parse(l).expect("clap validated")))
+    {
+        Ok(s) => s,
+        Err(e) => return usage(e.kind, e.message),
+    };
+    let sandbox = dycot::smoke::default_sandbox()?;
+    let compiled = match Compiler::default().compile(&snippet, d) {
+        Ok(c) => c,
+        Err(e) => {
+            if a.json {
+                let mut v = serde_json::json!({"ok": false, "error": e});
+                v["error"]["message"] = e.to_string().into();
+                println!("{v}");
+            } else {
+                eprintln!("error: {}", check::show(&e));
+            }
+            return Ok(ExitCode::from(2));
+        }
+    };
+    let module = match sandbox.load(&compiled, d) {
+        Ok(m) => m,
+        Err(e) => return usage(e.kind(), e.to_string()),
+    };
+    let policy = match &a.policy {
+        None => None,
+        Some(p) => match train_cli::policy_file(p)
+            .map_err(|e| e.to_string())
+            .and_then(|p| dycot::ppo::checkpoint::load(&p).map_err(|e| e.to_string()))
+        {
+            Ok(pol) if pol.env == d.id => Some(std::sync::Arc::new(pol)),
+            Ok(pol) => return usage("usage", format!("{}: a policy for `{}`, not `{}`", p.display(), pol.env, d.id)),
+            Err(e) => return usage("checkpoint", e),
+        },
+    };
+    if let Some(path) = &a.replay {
+        let text = match read_bounded(path, 64 << 20) {
+            Ok(t) => t,
+            Err(e) => return usage("io", e),
+        };
+        let input: fuzz::Input = match serde_json::from_str::<fuzz::Finding>(&text) {
+            Ok(f) => match f.input {
+                Some(i) => i,
+                None => {
+                    return usage(
+                        "invalid_input",
+                        "this finding has no input to replay (reward hacking is about whole policies; fuzz again)"
+                            .into(),
+                    )
+                }
+            },
+            Err(_) => match serde_json::from_str::<fuzz::Input>(&text) {
+                Ok(i) => i,
+                Err(e) => match serde_json::from_str::<EvaluateBody>(&text) {
+                    Ok(b) => fuzz::Input::Episode(b.transitions),
+                    Err(_) => {
+                        return usage(
+                            "invalid_input",
+                            format!("{}: not a finding, a transition or an evaluate request: {e}", path.display()),
+                        )
+                    }
+                },
+            },
+        };
+        return match fuzz::replay(&module, d, &input) {
+            Err(e) => usage("invalid_input", e),
+            Ok(None) => {
+                println!(
+                    "{}",
+                    if a.json {
+                        serde_json::json!({"ok": true, "reproduced": false}).to_string()
+                    } else {
+                        "does not reproduce".into()
+                    }
+                );
+                Ok(ExitCode::SUCCESS)
+            }
+            Ok(Some(why)) => {
+                println!(
+                    "{}",
+                    if a.json {
+                        serde_json::json!({"ok": false, "reproduced": true, "detail": why}).to_string()
+                    } else {
+                        format!("reproduces: {}", dycot::terminal::escape_controls(&why, false))
+                    }
+                );
+                Ok(ExitCode::FAILURE)
+            }
+        };
+    }
+    let budget = match (a.time, a.execs) {
+        (_, Some(n)) => fuzz::Budget::Executions(n),
+        (Some(t), None) if t.is_finite() && t > 0.0 && t <= 86_400.0 => {
+            fuzz::Budget::Time(std::time::Duration::from_secs_f64(t))
+        }
+        (Some(t), None) => return usage("usage", format!("--time {t}: seconds between 0 and 86400")),
+        (None, None) => fuzz::Budget::Time(std::time::Duration::from_secs(10)),
+    };
+    let guidance = if a.no_coverage { fuzz::Guidance::Random } else { fuzz::Guidance::Coverage };
+    let opts = fuzz::Options { budget, seed: a.seed, guidance, hacking_probe: true, policy, stop_on_finding: false };
+    let report = match fuzz::fuzz(&sandbox, &compiled, d, &opts) {
+        Ok(r) => r,
+        Err(e) => return usage(e.kind(), e.to_string()),
+    };
+    let dir = a.corpus.clone().unwrap_or_else(|| {
+        let name = a.file.file_name().map_or_else(|| "snippet".into(), |n| n.to_string_lossy().into_owned());
+        PathBuf::from("runs/fuzz").join(name)
+    });
+    if !report.findings.is_empty() {
+        if a.corpus.is_none() {
+            // The default place is below the working directory: no link planted there
+            // (`runs`, `runs/fuzz`, the snippet's directory) is followed.
+            let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            dycot_interface::files::Dir::create(Path::new("runs"))
+                .map_err(dycot_interface::files::ReadError::Io)
+                .and_then(|runs| runs.sub("fuzz", 0o755))
+                .and_then(|fuzz| fuzz.sub(&name, 0o755))
+                .with_context(|| format!("creating {} (a link there is not followed)", dir.display()))?;
+        }
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        for f in &report.findings {
+            let name = format!("{}-{}.json", f.kind.as_str(), f.class);
+            replace_file(&dir, &name, &serde_json::to_string_pretty(f)?)?;
+            if let Some(input) = &f.input {
+                // The same input as a body `POST /v1/rewards/{id}/evaluate` accepts.
+                let request = serde_json::json!({ "transitions": input.transitions() });
+                replace_file(&dir, &name.replace(".json", ".request.json"), &serde_json::to_string_pretty(&request)?)?;
+            }
+        }
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!(
+            "{} transitions in {:.1} s ({:.0}/s), {} of {} edges, {} inputs in the corpus; reference: {}",
+            report.executions,
+            report.seconds,
+            report.executions as f64 / report.seconds.max(1e-9),
+            report.coverage.edges_hit,
+            report.coverage.edges_total,
+            report.corpus,
+            report.reference
+        );
+        for f in &report.findings {
+            let line = f.line.map(|l| format!(" (line {l})")).unwrap_or_default();
+            println!("{} [{}]{line}: {}", f.kind.as_str(), f.class, dycot::terminal::escape_controls(&f.detail, false));
+        }
+        if !report.findings.is_empty() {
+            println!("findings saved in {}", dycot::terminal::escape_controls(&dir.display().to_string(), false));
+        }
+    }
+    Ok(if report.ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+}
+
+/// Writes `dir/name` as a new file renamed into place: whatever stood at that name (a symlink
+/// someone planted in a shared corpus directory) is replaced, never written through.
+pub(crate) fn replace_file(dir: &std::path::Path, name: &str, text: &str) -> Result<()> {
+    let path = dir.join(name);
+    dycot_interface::files::write_replacing(&path, text.as_bytes(), 0o644)
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+/// Reads a regular file of at most `cap` bytes of UTF-8 text.
+pub(crate) fn read_bounded(path: &std::path::Path, cap: u64) -> std::result::Result<String, String> {
+    let bytes = dycot_interface::files::read_file(path, cap).map_err(|e| format!("{}: {e}", path.display()))?;
+    String::from_utf8(bytes).map_err(|_| format!("{}: not UTF-8", path.display()))
+}

@@ -1,0 +1,156 @@
+//! `dycot run`: a search from the command line, its report and its summary line.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{bail, Result};
+use dycot::check;
+use dycot_engine::Lang;
+
+use super::args::RunArgs;
+
+/// Runs `dycot run` (or `--resume`).
+pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
+    let RunArgs {
+        env,
+        method,
+        llm,
+        url,
+        replay,
+        iterations,
+        candidates,
+        train_steps,
+        seed,
+        mode,
+        lang,
+        fuzz_seconds,
+        no_fuzz,
+        fixed_temperature,
+        fixed_model,
+        config,
+        out,
+        resume,
+        quiet,
+        force,
+    } = a;
+    use dycot::run::{Method, RunConfig, RunOptions};
+    use dycot::search;
+    let (cfg, dir, resume) = match resume {
+        Some(dir) => {
+            // Where requests go is the caller's: the run's own config.toml keeps the rest.
+            let mut cfg = RunConfig::default();
+            if let Some(b) = llm {
+                cfg.llm.backend = b;
+            }
+            cfg.llm.url = url;
+            cfg.llm.replay = replay;
+            (cfg, dir, true)
+        }
+        None => {
+            let mut cfg = match &config {
+                Some(p) => RunConfig::load(p)?,
+                None => RunConfig::default(),
+            };
+            if let Some(e) = env {
+                cfg.env = check::env_descriptor(&e)?.id.clone();
+            }
+            if let Some(m) = method {
+                cfg.search.method = m;
+            }
+            if let Some(l) = &lang {
+                cfg.search.lang = Lang::parse(l).expect("clap validated");
+            }
+            if let Some(s) = fuzz_seconds {
+                cfg.search.fuzz_seconds = s;
+            }
+            if no_fuzz {
+                cfg.search.fuzz_seconds = 0.0;
+            }
+            if let Some(b) = llm {
+                cfg.llm.backend = b;
+            }
+            if url.is_some() {
+                cfg.llm.url = url;
+            }
+            if replay.is_some() {
+                cfg.llm.replay = replay;
+            }
+            if let Some(v) = iterations {
+                cfg.search.iterations = v;
+            }
+            if matches!(cfg.search.method, Method::ZeroShot | Method::Human) {
+                if let Some(v) = iterations.filter(|v| *v != 1) {
+                    bail!("--iterations {v}: the {} baseline runs one iteration", cfg.search.method.as_str());
+                }
+                cfg.search.iterations = 1;
+            }
+            if let Some(v) = candidates {
+                cfg.search.candidates = v;
+            }
+            if let Some(v) = train_steps {
+                cfg.search.train_steps = v;
+            }
+            if let Some(v) = seed {
+                cfg.search.seed = v;
+            }
+            if let Some(m) = mode {
+                cfg.search.mode = m;
+            }
+            if fixed_temperature.is_some() {
+                cfg.search.fixed_temperature = fixed_temperature;
+            }
+            if fixed_model.is_some() {
+                cfg.search.fixed_model = fixed_model;
+            }
+            let dir = out.unwrap_or_else(|| {
+                PathBuf::from(format!("runs/{}-{}-{}", cfg.env, cfg.search.method.as_str(), cfg.search.seed))
+            });
+            (cfg, dir, false)
+        }
+    };
+    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2).max(2);
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(threads).enable_all().build()?;
+    if !resume {
+        // Before the directory exists: a server that does not answer fails once, here.
+        rt.block_on(search::preflight::check(&cfg))?;
+        dycot::outdir::claim(&dir, &dycot::outdir::RUN, force)?;
+    }
+    let opts = RunOptions { dir: dir.clone(), resume, verbose: !quiet, iterations: iterations.filter(|_| resume) };
+    let state = rt.block_on(async {
+        tokio::select! {
+            r = search::run(cfg, opts) => r.map(Some),
+            _ = tokio::signal::ctrl_c() => Ok(None),
+        }
+    });
+    let Some(state) = state? else {
+        let _ = writeln!(std::io::stderr(), "\n{}", search::interrupted_message(&dir));
+        // The trainings and generations still running on other threads end with the process.
+        std::process::exit(130);
+    };
+    dycot::report::write(&dir, &dir.join("report.html"))?;
+    let o = dycot::report::Outcomes::of(&state);
+    let fitness = |b: &dycot::run::Candidate| b.fitness().map_or("-".into(), |f| format!("{f:.2}"));
+    match state.best() {
+        Some(b) if state.method == Method::Human => println!(
+            "human baseline (the env's built-in reward): best fitness {} of {} trainings; report {}/report.html",
+            fitness(b),
+            state.iterations.iter().map(|it| it.candidates.len()).sum::<usize>(),
+            dir.display()
+        ),
+        Some(b) => println!(
+            "best reward: iteration {}, candidate {}, fitness {} ({} of {} candidates usable, {} after repair); {}/best/reward.{}, report {}/report.html",
+            b.iteration,
+            b.index,
+            fitness(b),
+            o.usable,
+            o.generated,
+            o.repaired,
+            dir.display(),
+            b.lang.extension(),
+            dir.display()
+        ),
+        None => println!("no candidate trained successfully ({} generated); see {}/report.html", o.generated, dir.display()),
+    }
+    Ok(ExitCode::SUCCESS)
+}
