@@ -101,7 +101,7 @@ fn sound_rewards_give_no_findings() {
         ("spacemining", "examples/rewards/spacemining_miner.rs", Lang::Rust),
     ];
     for (env_id, file, lang) in cases {
-        if lang == Lang::AssemblyScript && dycot_engine::toolchain::asc().is_err() && std::env::var_os("CI").is_none() {
+        if lang == Lang::AssemblyScript && dycot_engine::toolchain::require_asc(file).is_none() {
             continue;
         }
         let d = env(env_id);

@@ -8,8 +8,9 @@ use dycot::llm::embedded::{default_model_path, Embedded};
 use dycot::llm::{Backend, Client, Request, RetryPolicy};
 use dycot::ppo::EvalPoint;
 use dycot::run::{Candidate, Iteration, Method, Mode, Origin, SearchConfig, TrainOutcome};
+use dycot::run::{ComponentPlan, Intent, Line, Normalization, Plan};
 use dycot::search::prompt::{CodeJob, RepairInput, StagePrompts, MAX_DIAGNOSTIC_CHARS};
-use dycot::search::structured::{ComponentPlan, Intent, Line, Normalization, Plan, MAX_COMPONENTS};
+use dycot::search::structured::MAX_COMPONENTS;
 use dycot_envs::EnvDescriptor;
 
 fn client() -> Client {

@@ -1,7 +1,8 @@
 //! Structured formulas assemble into Rust and AssemblyScript that compile for every built-in
 //! env's accessors and compute the same rewards on real transitions.
 
-use dycot::search::structured::{assemble, parse_lines, ComponentPlan, Intent, Normalization, Plan};
+use dycot::run::{ComponentPlan, Intent, Normalization, Plan};
+use dycot::search::structured::{assemble, parse_lines};
 use dycot_engine::snippet::terms;
 use dycot_engine::{CompileLimits, Compiler, Lang, Limits, Sandbox, Snippet, TransitionBatch};
 use dycot_envs::{EnvDescriptor, VecEnv};
@@ -80,8 +81,7 @@ fn random_play(d: &'static EnvDescriptor, layout: dycot_engine::abi::Layout) -> 
 
 #[test]
 fn structured_formulas_compile_in_both_languages_for_every_env_and_agree() {
-    if dycot_engine::toolchain::asc().is_err() && std::env::var_os("CI").is_none() {
-        eprintln!("skipped: the AssemblyScript compiler is not installed");
+    if dycot_engine::toolchain::require_asc("structured_formulas_compile_in_both_languages").is_none() {
         return;
     }
     let compiler = Compiler::new(None, CompileLimits::default());

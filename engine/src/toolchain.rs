@@ -377,6 +377,23 @@ pub fn probe_asc_all() -> Vec<Probe> {
     asc_candidates().into_iter().map(|(s, p)| probe_asc(s, p)).collect()
 }
 
+/// For tests that need the AssemblyScript compiler: the toolchain, or `None` after printing
+/// why `test` is skipped; in CI (`$CI` set) a missing compiler is a failure, not a skip.
+pub fn require_asc(test: &str) -> Option<AscToolchain> {
+    match asc() {
+        Ok(tc) => Some(tc),
+        Err(why) if std::env::var_os("CI").is_some() => {
+            panic!("{test}: the AssemblyScript compiler must be installed in CI ({why})")
+        }
+        Err(why) => {
+            eprintln!(
+                "skipped {test}: the AssemblyScript compiler is not installed ({why}; bash scripts/bootstrap.sh)"
+            );
+            None
+        }
+    }
+}
+
 /// The first usable AssemblyScript compiler, probed once per process.
 pub fn asc() -> Result<AscToolchain, String> {
     static FOUND: OnceLock<Result<AscToolchain, String>> = OnceLock::new();

@@ -22,11 +22,7 @@ fn uncached(limits: CompileLimits) -> Compiler {
 }
 
 fn installed() -> bool {
-    let ok = toolchain::asc().is_ok();
-    if !ok && std::env::var_os("CI").is_some() {
-        panic!("the AssemblyScript compiler must be installed in CI");
-    }
-    ok
+    toolchain::require_asc("asc_worker").is_some()
 }
 
 #[test]

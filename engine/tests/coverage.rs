@@ -52,8 +52,8 @@ fn one(layout: abi::Layout, angle: f32, velocity: f32) -> TransitionBatch {
 }
 
 fn compiled(snippet: Snippet) -> Option<CompiledReward> {
-    if snippet.lang == Lang::AssemblyScript && toolchain::asc().is_err() {
-        assert!(std::env::var_os("CI").is_none(), "the AssemblyScript compiler must be installed in CI");
+    if snippet.lang == Lang::AssemblyScript && toolchain::require_asc("coverage of an AssemblyScript snippet").is_none()
+    {
         return None;
     }
     Some(Compiler::new(None, CompileLimits::default()).compile(&snippet, &cartpole::DESCRIPTOR).unwrap())

@@ -231,3 +231,19 @@ pub struct RunOptions {
     /// continues a finished run.
     pub iterations: Option<u32>,
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn run_configs_refuse_unknown_keys_and_bad_values() {
+        let c = RunConfig::from_toml("env = \"cartpole\"\n[search]\niterations = 2\nmethod = \"zero-shot\"\n").unwrap();
+        assert_eq!((c.search.iterations, c.search.method), (2, Method::ZeroShot));
+        assert!(RunConfig::from_toml("[search]\niteratons = 2\n").unwrap_err().to_string().contains("run config"));
+        assert!(RunConfig::from_toml("env = \"pong\"\n").is_err());
+        assert!(RunConfig::from_toml("[search]\ncandidates = 0\n").is_err());
+        let round = RunConfig::from_toml(&toml::to_string(&RunConfig::default()).unwrap()).unwrap();
+        assert_eq!(round, RunConfig::default());
+    }
+}

@@ -778,4 +778,13 @@ mod tests {
         assert_eq!(Status::Failed(Some(FailureKind::Grammar)).to_string(), "failed:grammar");
         assert_eq!(Status::Failed(None).to_string(), "failed:unknown");
     }
+
+    #[test]
+    fn fitness_is_normalised_between_random_and_the_threshold() {
+        let d = dycot_envs::descriptor("cartpole").unwrap();
+        assert_eq!(normalise(d, 25.0, 25.0), 0.0);
+        assert_eq!(normalise(d, 25.0, 500.0), 1.0);
+        assert!((normalise(d, 25.0, 250.0) - 225.0 / 450.0).abs() < 1e-12);
+        assert_eq!(normalise(d, 25.0, 3.0), 0.0);
+    }
 }

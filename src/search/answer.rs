@@ -5,8 +5,9 @@
 use dycot_engine::{Lang, RewardError};
 use dycot_envs::EnvDescriptor;
 
-use super::structured::{self, Line, Plan};
+use super::structured;
 use super::{FailureKind, Method, Mode};
+use crate::run::{Line, Plan};
 
 /// Why an answer is not a usable reward.
 pub(super) struct Failure {

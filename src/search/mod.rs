@@ -23,6 +23,7 @@ mod feedback;
 pub mod preflight;
 pub mod prompt;
 pub mod structured;
+mod train;
 mod worker;
 
 use crate::run::dir::{RunDir, RunFile};
@@ -44,9 +45,9 @@ use dycot_envs::EnvDescriptor;
 use crate::controllers::{kde_entropy, recorded_confidence, ModelSelector, TemperatureController};
 use crate::llm::{Backend, Client, Role, Transcript};
 use crate::ppo::{self, PpoConfig, RewardSource, TrainJob};
+use crate::run::{Line, Plan};
 pub use answer::extract_code;
 pub use prompt::CodeJob;
-use structured::{Line, Plan};
 use worker::{Ctx, Step};
 
 /// Runs (or resumes) a search; returns the final state.
@@ -667,111 +668,6 @@ impl Search {
         }
     }
 
-    /// Step 5: trains the usable candidates concurrently; each result is written as it lands.
-    async fn train(&self, k: u32, idir: &Path, cands: &mut [Candidate]) -> Result<()> {
-        let mut jobs = Vec::new();
-        let mut slots = Vec::new();
-        for c in cands.iter_mut() {
-            let path = idir.join(format!("train-{:02}.json", c.index));
-            if let Some(t) = self
-                .dir
-                .read_json::<TrainOutcome>(RunFile::Training(k, c.index))
-                .map_err(|e| anyhow::anyhow!("{e} (delete it to redo that training)"))?
-            {
-                c.train = Some(t);
-                continue;
-            }
-            let reward = if c.origin == Origin::Builtin {
-                RewardSource::Builtin
-            } else {
-                let Some(src) = &c.snippet else { continue };
-                let snippet = Snippet { lang: c.lang, source: src.clone() };
-                let compiled = self
-                    .ctx
-                    .compiler
-                    .compile(&snippet, self.env)
-                    .map_err(|e| anyhow::anyhow!("recompiling a checked candidate: {e}"))?;
-                RewardSource::Module(
-                    self.ctx
-                        .sandbox
-                        .load(&compiled, self.env)
-                        .map_err(|e| anyhow::anyhow!("loading a checked candidate: {e}"))?,
-                )
-            };
-            let seed = if c.origin == Origin::Builtin {
-                self.cfg.search.seed.wrapping_add(u64::from(c.index))
-            } else {
-                self.cfg.search.seed
-            };
-            let config = PpoConfig { total_timesteps: self.cfg.search.train_steps, seed, ..self.cfg.ppo.clone() };
-            jobs.push(TrainJob { env: self.env, reward, config });
-            slots.push((c.index as usize, path));
-        }
-        if jobs.is_empty() {
-            return Ok(());
-        }
-        self.say(format!("  train: {} candidates x {} steps", jobs.len(), self.cfg.search.train_steps));
-        let threads = self.cfg.search.train_threads;
-        let started = Instant::now();
-        let results =
-            tokio::task::spawn_blocking(move || ppo::train_many(jobs, threads)).await.context("training pool")?;
-        for ((i, path), r) in slots.into_iter().zip(results) {
-            let c = &mut cands[i];
-            let outcome = match r {
-                Ok((report, policy)) => {
-                    let policy_path = idir.join(format!("policy-{:02}.safetensors", c.index));
-                    if let Err(e) = ppo::checkpoint::save(&policy, &policy_path) {
-                        self.say(format!("    candidate {}: policy not saved: {e}", c.index));
-                    }
-                    let last = report.curve.last();
-                    let fitness = last.map_or(self.state.random_fitness, |p| p.fitness_mean);
-                    TrainOutcome {
-                        fitness,
-                        fitness_std: last.map_or(0.0, |p| p.fitness_std),
-                        success_rate: last.map_or(0.0, |p| p.success_rate),
-                        best_fitness: report.curve.iter().map(|p| p.fitness_mean).fold(f64::NEG_INFINITY, f64::max),
-                        steps_to_threshold: report.steps_to_threshold,
-                        steps: report.steps,
-                        wall_seconds: report.wall_seconds,
-                        curve: report.curve.clone(),
-                        error: report.error.as_ref().map(|(step, e)| TrainError {
-                            step: *step,
-                            kind: FailureKind::of(e),
-                            message: e.to_string(),
-                        }),
-                        score: normalise(self.env, self.state.random_fitness, fitness),
-                    }
-                }
-                Err(e) => TrainOutcome {
-                    fitness: f64::NAN,
-                    fitness_std: 0.0,
-                    success_rate: 0.0,
-                    best_fitness: f64::NAN,
-                    steps_to_threshold: None,
-                    steps: 0,
-                    wall_seconds: 0.0,
-                    curve: Vec::new(),
-                    error: Some(TrainError { step: 0, kind: FailureKind::Training, message: e }),
-                    score: 0.0,
-                },
-            };
-            match &outcome.error {
-                Some(e) => self.say(format!("    candidate {}: {e}", c.index)),
-                None => self.say(format!(
-                    "    candidate {}: fitness {:.1} (success {:.0}%)",
-                    c.index,
-                    outcome.fitness,
-                    outcome.success_rate * 100.0
-                )),
-            }
-            self.dir.event("trained", serde_json::json!({"k": k, "candidate": c.index, "fitness": outcome.fitness, "success_rate": outcome.success_rate, "error": outcome.error}));
-            self.dir.write_json(&path, &outcome)?;
-            c.train = Some(outcome);
-        }
-        self.say(format!("  train: done in {:.1} s", started.elapsed().as_secs_f64()));
-        Ok(())
-    }
-
     /// Step 6: the Analysis stage.
     async fn analyse(&self, k: u32, best: &Candidate, it: &Iteration, model: String, mode: Mode) -> AnalysisOut {
         let client = self.ctx.client.as_ref().expect("dycot has a client");
@@ -862,25 +758,5 @@ mod tests {
         let ts = "Here:\n```rust\nfn compute_reward() {}\n```\n```typescript\nfunction compute_reward(t: Transition, c: Components): f32 { return 0.0; }\n```";
         assert!(extract_code(ts, Lang::AssemblyScript).unwrap().starts_with("function compute_reward"));
         assert!(extract_code(ts, Lang::Rust).unwrap().starts_with("fn compute_reward"));
-    }
-
-    #[test]
-    fn fitness_is_normalised_between_random_and_the_threshold() {
-        let d = dycot_envs::descriptor("cartpole").unwrap();
-        assert_eq!(normalise(d, 25.0, 25.0), 0.0);
-        assert_eq!(normalise(d, 25.0, 500.0), 1.0);
-        assert!((normalise(d, 25.0, 250.0) - 225.0 / 450.0).abs() < 1e-12);
-        assert_eq!(normalise(d, 25.0, 3.0), 0.0);
-    }
-
-    #[test]
-    fn run_configs_refuse_unknown_keys_and_bad_values() {
-        let c = RunConfig::from_toml("env = \"cartpole\"\n[search]\niterations = 2\nmethod = \"zero-shot\"\n").unwrap();
-        assert_eq!((c.search.iterations, c.search.method), (2, Method::ZeroShot));
-        assert!(RunConfig::from_toml("[search]\niteratons = 2\n").unwrap_err().to_string().contains("run config"));
-        assert!(RunConfig::from_toml("env = \"pong\"\n").is_err());
-        assert!(RunConfig::from_toml("[search]\ncandidates = 0\n").is_err());
-        let round = RunConfig::from_toml(&toml::to_string(&RunConfig::default()).unwrap()).unwrap();
-        assert_eq!(round, RunConfig::default());
     }
 }

@@ -8,8 +8,9 @@ use std::path::Path;
 
 use dycot_envs::EnvDescriptor;
 
-use super::structured::{self, Line, Plan};
+use super::structured;
 use super::{Candidate, Iteration, Method, Mode, SearchConfig, TrainOutcome};
+use crate::run::{Line, Plan};
 use dycot_engine::Lang;
 
 use crate::llm::{Message, Request, Role, Tag};

@@ -54,11 +54,16 @@ impl Dir {
         Ok(Dir { fd, path: self.path.join(name) })
     }
 
+    /// Opens `rel` for reading without blocking on a FIFO; the caller checks what it opened
+    /// (see [`read_opened`](super::read_opened)).
+    pub fn open_file(&self, rel: &Path) -> Result<File, ReadError> {
+        let (at, last) = self.walk(rel)?;
+        open_at(at.as_ref().unwrap_or(&self.fd).as_raw_fd(), last.as_bytes(), false).map(File::from)
+    }
+
     /// Reads `rel` when it is a regular file of at most `cap` bytes that meets `expect`.
     pub fn read(&self, rel: &Path, cap: u64, expect: Expect) -> Result<Vec<u8>, ReadError> {
-        let (at, last) = self.walk(rel)?;
-        let fd = open_at(at.as_ref().unwrap_or(&self.fd).as_raw_fd(), last.as_bytes(), false)?;
-        read_opened(File::from(fd), cap, expect)
+        read_opened(self.open_file(rel)?, cap, expect)
     }
 
     /// Writes `bytes` to a new file beside `rel` and renames it into place: whatever stood at

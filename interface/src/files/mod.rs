@@ -27,10 +27,10 @@ pub use parse::{line_column, ParseError, MAX_ERROR_CHARS};
 use std::fmt;
 use std::fs::{File, Metadata};
 use std::io::Read;
-use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
+use std::os::fd::{FromRawFd, OwnedFd};
 use std::os::unix::ffi::OsStrExt;
 use std::os::unix::fs::{FileTypeExt, MetadataExt};
-use std::path::{Component, Path};
+use std::path::Path;
 
 /// Why a file was not read.
 #[derive(Debug)]
@@ -164,20 +164,7 @@ pub fn read_in_expecting(dir: &Path, rel: &Path, cap: u64, expect: Expect) -> Re
 /// Opens `rel` inside `dir` for reading with no symbolic link followed below `dir`, without
 /// blocking on a FIFO; the caller checks what it opened (see [`read_opened`]).
 pub fn open_in(dir: &Path, rel: &Path) -> Result<File, ReadError> {
-    let mut parts = Vec::new();
-    for c in rel.components() {
-        match c {
-            Component::Normal(p) => parts.push(p.as_bytes()),
-            Component::CurDir => {}
-            _ => return Err(ReadError::BadPath),
-        }
-    }
-    let Some((last, dirs)) = parts.split_last() else { return Err(ReadError::BadPath) };
-    let mut at = open_dir(libc::AT_FDCWD, dir.as_os_str().as_bytes(), true)?;
-    for d in dirs {
-        at = open_dir(at.as_raw_fd(), d, false)?;
-    }
-    open_at(at.as_raw_fd(), last, false).map(File::from)
+    Dir::open(dir)?.open_file(rel)
 }
 
 /// Checks an opened file (regular, within `cap`, as `expect` says) and reads it, at most
