@@ -600,18 +600,25 @@ fn one_tenant_cannot_reach_anothers_stored_rewards_through_the_data_directory() 
     assert_eq!(st, 201, "{v}");
     let id = v["id"].as_str().unwrap().to_string();
     assert_eq!(s.call("GET", "/v1/rewards", Some("bob-token"), None).1["rewards"].as_array().unwrap().len(), 0);
+    let bobs = GOOD.replace("0.1 *", "0.3 *");
+    let (st, v) = s.call("POST", "/v1/rewards", Some("bob-token"), Some(json!({"env": "cartpole", "code": bobs})));
+    assert_eq!(st, 201, "{v}");
+    let bob_id = v["id"].as_str().unwrap().to_string();
     s.stop();
     let dirs: Vec<PathBuf> =
         std::fs::read_dir(data.join("tenants")).unwrap().map(|e| e.unwrap().path().join("rewards")).collect();
     assert_eq!(dirs.len(), 2, "one directory per tenant");
     let (alice, bob) =
         if dirs[0].join(format!("{id}.json")).exists() { (&dirs[0], &dirs[1]) } else { (&dirs[1], &dirs[0]) };
-    // Alice's files copied into Bob's directory are not Bob's rewards.
+    // Alice's files copied into Bob's directory are not Bob's rewards, and Alice's module put in
+    // place of Bob's own is not loaded as his.
     for ext in ["json", "wasm"] {
         std::fs::copy(alice.join(format!("{id}.{ext}")), bob.join(format!("{id}.{ext}"))).unwrap();
     }
+    std::fs::copy(alice.join(format!("{id}.wasm")), bob.join(format!("{bob_id}.wasm"))).unwrap();
     let s = Server::start(Some(&tenants), ServeConfig::default(), Some(&data));
     assert_eq!(s.call("GET", &format!("/v1/rewards/{id}"), Some("bob-token"), None).0, 404);
+    assert_eq!(s.call("GET", &format!("/v1/rewards/{bob_id}"), Some("bob-token"), None).0, 404);
     assert_eq!(s.call("GET", "/v1/rewards", Some("bob-token"), None).1["rewards"].as_array().unwrap().len(), 0);
     assert_eq!(s.call("GET", &format!("/v1/rewards/{id}"), Some("alice-token"), None).0, 200);
     s.stop();

@@ -127,6 +127,9 @@ fn disconnected_compiles_never_run_more_compilers_than_the_pool_and_are_all_logg
         let logged = log.matches("/v1/rewards").count();
         if logged >= 5 {
             assert!(log.contains("client disconnected") || log.contains("429"), "{log}");
+            for line in log.lines().filter(|l| l.contains("client disconnected")) {
+                assert!(line.contains("tenant=local"), "the line names the tenant: {line}");
+            }
             break;
         }
         assert!(Instant::now() < deadline, "only {logged} of 5 requests logged:\n{log}");

@@ -40,6 +40,15 @@ pub struct Meta {
     pub first_line: u32,
     /// Snippet lines.
     pub lines: u32,
+    /// SHA-256 of the module file, hex: a module copied in from elsewhere is not loaded as
+    /// this reward's (entries without it are skipped).
+    #[serde(default)]
+    pub wasm_sha256: String,
+}
+
+/// The digest [`Meta::wasm_sha256`] holds.
+pub fn module_digest(wasm: &[u8]) -> String {
+    hex::encode(Sha256::digest(wasm))
 }
 
 /// A stored, loaded reward.
@@ -157,6 +166,9 @@ impl TenantDir {
         }
         let wasm = read(format!("{id}.wasm"), dycot_engine::CompileLimits::default().max_module_bytes)
             .map_err(|e| format!("module: {e}"))?;
+        if module_digest(&wasm) != meta.wasm_sha256 {
+            return Err("the module is not the one its metadata was stored with".into());
+        }
         Ok((meta, wasm))
     }
 }

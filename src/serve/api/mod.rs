@@ -115,7 +115,7 @@ pub fn router(app: Arc<App>) -> Router {
 }
 
 /// Request id, one log line, metrics.
-async fn observe(State(app): State<Arc<App>>, req: Request, next: Next) -> Response {
+async fn observe(State(app): State<Arc<App>>, mut req: Request, next: Next) -> Response {
     let start = Instant::now();
     let id = {
         use rand::Rng;
@@ -123,9 +123,19 @@ async fn observe(State(app): State<Arc<App>>, req: Request, next: Next) -> Respo
     };
     let route = req.extensions().get::<MatchedPath>().map_or("unmatched".to_string(), |p| p.as_str().to_string());
     let method = req.method().clone();
+    // Authentication names the tenant here, so that a request whose client went away is
+    // still logged with it.
+    let slot = TenantSlot::default();
+    req.extensions_mut().insert(slot.clone());
     // A client that disconnects drops this future: the guard still logs the request.
-    let mut gone =
-        ClientGone { app: Some(app.clone()), id: id.clone(), route: route.clone(), method: method.clone(), start };
+    let mut gone = ClientGone {
+        app: Some(app.clone()),
+        id: id.clone(),
+        route: route.clone(),
+        method: method.clone(),
+        start,
+        tenant: slot,
+    };
     let mut res = next.run(req).await;
     gone.app = None;
     let status = res.status().as_u16();
@@ -149,7 +159,12 @@ struct ClientGone {
     route: String,
     method: axum::http::Method,
     start: Instant,
+    tenant: TenantSlot,
 }
+
+/// The tenant of a request once authentication knew it, shared with [`ClientGone`].
+#[derive(Clone, Default)]
+struct TenantSlot(Arc<std::sync::OnceLock<String>>);
 
 impl Drop for ClientGone {
     fn drop(&mut self) {
@@ -157,7 +172,8 @@ impl Drop for ClientGone {
         let secs = self.start.elapsed().as_secs_f64();
         app.metrics.request(&self.route, CLIENT_GONE, secs);
         let (id, method, route) = (&self.id, &self.method, &self.route);
-        tracing::info!(request_id = %id, %method, %route, status = CLIENT_GONE, latency_ms = secs * 1e3, "request ended: the client disconnected");
+        let tenant = self.tenant.0.get().map_or("-", String::as_str);
+        tracing::info!(request_id = %id, %tenant, %method, %route, status = CLIENT_GONE, latency_ms = secs * 1e3, "request ended: the client disconnected");
     }
 }
 
@@ -237,6 +253,9 @@ async fn authenticate(State(app): State<Arc<App>>, mut req: Request, next: Next)
         let mut r = e.into_response();
         r.extensions_mut().insert(TenantName(t.tenant.name.clone()));
         return r;
+    }
+    if let Some(slot) = req.extensions().get::<TenantSlot>() {
+        let _ = slot.0.set(t.tenant.name.clone());
     }
     req.extensions_mut().insert(Who(index));
     let mut res = next.run(req).await;

@@ -81,6 +81,7 @@ pub(super) async fn create_reward(
         check: check.clone(),
         created,
         first_line: line_map.first_line,
+        wasm_sha256: super::super::store::module_digest(&compiled.wasm),
         lines: line_map.lines,
     };
     if let Some(dir) = &ts.dir {
