@@ -635,3 +635,29 @@ fn one_tenant_cannot_reach_anothers_stored_rewards_through_the_data_directory() 
     assert!(err.contains("symbolic link") && err.contains("bob"), "{err}");
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+#[test]
+fn a_cache_directory_swapped_for_a_link_while_serving_is_not_written_through() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tmp("cache-swap");
+    let data = dir.join("data");
+    let outside = dir.join("outside");
+    std::fs::create_dir(&outside).unwrap();
+    std::fs::set_permissions(&outside, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let s = Server::start(None, ServeConfig::default(), Some(&data));
+    let tenant = std::fs::read_dir(data.join("tenants")).unwrap().next().unwrap().unwrap().path();
+    std::fs::rename(tenant.join("cache"), tenant.join("cache.real")).unwrap();
+    std::os::unix::fs::symlink(&outside, tenant.join("cache")).unwrap();
+    let (st, v) = s.call("POST", "/v1/rewards", Some("local-token"), Some(json!({"env": "cartpole", "code": GOOD})));
+    assert_eq!(st, 201, "{v}");
+    s.stop();
+    assert!(std::fs::read_dir(&outside).unwrap().next().is_none(), "the module was cached through the link");
+    assert_eq!(
+        std::fs::metadata(&outside).unwrap().permissions().mode() & 0o777,
+        0o755,
+        "the link's target was chmodded"
+    );
+    let cached = std::fs::read_dir(tenant.join("cache.real")).unwrap().filter_map(|e| e.ok()).count();
+    assert!(cached >= 1, "the module was cached in the directory the server opened");
+    std::fs::remove_dir_all(dir).unwrap();
+}

@@ -68,7 +68,7 @@ pub struct Reward {
 pub struct TenantDir {
     tenant: String,
     rewards: Dir,
-    cache: PathBuf,
+    cache: Dir,
 }
 
 impl TenantDir {
@@ -83,12 +83,14 @@ impl TenantDir {
         let own = tenants.sub(key, 0o700).map_err(|e| refuse(e, &tenants.path().join(key)))?;
         let rewards = own.sub("rewards", 0o700).map_err(|e| refuse(e, &own.path().join("rewards")))?;
         let cache = own.sub("cache", 0o700).map_err(|e| refuse(e, &own.path().join("cache")))?;
-        Ok(TenantDir { tenant: tenant.to_string(), rewards, cache: cache.path().to_path_buf() })
+        Ok(TenantDir { tenant: tenant.to_string(), rewards, cache })
     }
 
-    /// The tenant's compile cache.
+    /// The tenant's compile cache, as a path through the descriptor held open on it: the
+    /// cache directory swapped for a link while the server runs does not redirect the
+    /// compiler's cache writes.
     pub fn cache(&self) -> PathBuf {
-        self.cache.clone()
+        self.cache.held_path()
     }
 
     /// Writes a reward: module, then metadata (its presence is what makes the reward exist),

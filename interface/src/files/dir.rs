@@ -39,6 +39,13 @@ impl Dir {
         &self.path
     }
 
+    /// A path that names this directory as it was opened (`/proc/self/fd/N`), whatever has
+    /// happened to its name since: for code that takes a path, so that a name swapped for a
+    /// link after the open does not redirect it. Valid while this handle lives.
+    pub fn held_path(&self) -> PathBuf {
+        Path::new("/proc/self/fd").join(self.fd.as_raw_fd().to_string())
+    }
+
     /// The subdirectory `name` (one component), created when missing with permissions `mode`
     /// less the umask; a link or a file standing at that name is an error.
     pub fn sub(&self, name: &str, mode: u32) -> Result<Dir, ReadError> {
@@ -129,7 +136,7 @@ impl Dir {
     /// most `MAX_NAMES` of them.
     pub fn names(&self) -> Vec<String> {
         // The listing goes through this handle's descriptor, not the path it was opened by.
-        let Ok(rd) = std::fs::read_dir(Path::new("/proc/self/fd").join(self.fd.as_raw_fd().to_string())) else {
+        let Ok(rd) = std::fs::read_dir(self.held_path()) else {
             return Vec::new();
         };
         rd.flatten().filter_map(|e| e.file_name().into_string().ok()).take(MAX_NAMES).collect()
