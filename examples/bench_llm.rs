@@ -3,8 +3,8 @@
 //!
 //! `cargo run --release --example bench_llm`
 
-use dycot::llm::embedded::default_model_path;
 use dycot_embedded::{EmbeddedModel, Sampling};
+use dycot_llm::embedded::default_model_path;
 
 fn main() {
     let path = default_model_path();

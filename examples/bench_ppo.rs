@@ -12,7 +12,7 @@
 //!
 //! `cargo run --release --example bench_ppo [-- SEEDS STEPS SM_STEPS SM_SEEDS]`
 
-use dycot::ppo::{evaluate_random, train, PpoConfig, RewardSource};
+use dycot_ppo::{evaluate_random, train, PpoConfig, RewardSource};
 
 fn cpu_seconds() -> f64 {
     // SAFETY: getrusage writes into the struct we own.
@@ -91,7 +91,7 @@ fn mean_se(v: &[f64]) -> serde_json::Value {
 /// 256 steps per rollout (the same 2048-step rollouts as the paper's settings), other settings
 /// the paper's; 50-episode evaluations every 50k steps.
 fn spacemining(steps: u64, seeds: u64) -> serde_json::Value {
-    use dycot::ppo::evaluate;
+    use dycot_ppo::evaluate;
     let sm = dycot_envs::descriptor("spacemining").unwrap();
     let base = PpoConfig {
         total_timesteps: steps,

@@ -11,7 +11,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use dycot::serve::{ServeConfig, ServeOptions};
+use dycot_serve::{ServeConfig, ServeOptions};
 use serde_json::{json, Value};
 
 const GOOD: &str = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {
@@ -132,16 +132,16 @@ fn rss_kib() -> u64 {
 fn main() {
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build().unwrap();
     let cfg = ServeConfig {
-        max: dycot::serve::tenants::Quotas { requests_per_second: 1e9, burst: u32::MAX, ..Default::default() },
+        max: dycot_serve::tenants::Quotas { requests_per_second: 1e9, burst: u32::MAX, ..Default::default() },
         ..ServeConfig::default()
     };
     let opts = ServeOptions { config: cfg, tenants: None, data_dir: None, local_token: Some(TOKEN.into()) };
-    let (app, _) = dycot::serve::build(&opts).unwrap();
+    let (app, _) = dycot_serve::build(&opts).unwrap();
     let seconds: f64 = std::env::var("BENCH_SECONDS").ok().and_then(|s| s.parse().ok()).unwrap_or(1.5);
     let report = rt.block_on(async move {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let base = format!("http://{}", listener.local_addr().unwrap());
-        tokio::spawn(dycot::serve::run(listener, app, std::future::pending()));
+        tokio::spawn(dycot_serve::run(listener, app, std::future::pending()));
         let client = reqwest::Client::new();
         let mut ids = Vec::new();
         for code in [GOOD, MAGIC] {

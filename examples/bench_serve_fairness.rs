@@ -11,8 +11,8 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use dycot::serve::tenants::hash_token;
-use dycot::serve::{ServeConfig, ServeOptions};
+use dycot_serve::tenants::hash_token;
+use dycot_serve::{ServeConfig, ServeOptions};
 use serde_json::json;
 
 const ROUNDS: usize = 7;
@@ -65,12 +65,12 @@ fn main() {
     let config = ServeConfig { compile_workers: 2, ..ServeConfig::default() };
     let opts = ServeOptions { config, tenants: Some(tenants), data_dir: None, local_token: None };
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-    let (app, _) = dycot::serve::build(&opts).unwrap();
+    let (app, _) = dycot_serve::build(&opts).unwrap();
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let report = rt.block_on(async move {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let url = format!("http://{}", listener.local_addr().unwrap());
-        let server = tokio::spawn(dycot::serve::run(listener, app, async {
+        let server = tokio::spawn(dycot_serve::run(listener, app, async {
             let _ = stop_rx.await;
         }));
         let client = reqwest::Client::builder().timeout(Duration::from_secs(300)).build().unwrap();

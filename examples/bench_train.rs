@@ -4,8 +4,8 @@
 //!
 //! `cargo run --release --example bench_train [-- STEPS]`
 
-use dycot::ppo::{train, PpoConfig, RewardSource};
 use dycot_engine::{Compiler, Limits, Sandbox, Snippet};
+use dycot_ppo::{train, PpoConfig, RewardSource};
 
 fn cpu_seconds() -> f64 {
     // SAFETY: getrusage writes into the struct we own.

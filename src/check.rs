@@ -1,12 +1,12 @@
 //! `dycot reward check`: the command's input (the snippet file, the env id or descriptor
-//! file) with typed errors, and the [smoke check](crate::smoke)'s report for a person.
+//! file) with typed errors, and the [smoke check](dycot_ppo::smoke)'s report for a person.
 
 use dycot_engine::{RewardError, Sandbox, Snippet};
 use dycot_envs::EnvDescriptor;
 use serde::Serialize;
 
-use crate::smoke::{default_sandbox, probe_feeds, CheckReport};
-use crate::terminal::escape_controls;
+use dycot_interface::text::escape_controls;
+use dycot_ppo::smoke::{default_sandbox, probe_feeds, CheckReport};
 
 /// Why `dycot reward check` could not start: the snippet file, the env id or the sandbox.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error, Serialize)]
@@ -132,7 +132,7 @@ pub fn render(report: &CheckReport) -> String {
         };
         s.push_str(&format!("module {} ({how})\n", &h[..16]));
     }
-    if !report.outputs.is_empty() && report.outputs[0].n > 0 {
+    if !report.outputs.is_empty() && report.outputs[0].count() > 0 {
         s.push_str(&format!("{:<24} {:>12} {:>12} {:>12}\n", "output", "min", "mean", "max"));
         for o in &report.outputs {
             s.push_str(&format!("{:<24} {:>12.5} {:>12.5} {:>12.5}\n", o.name, o.min, o.mean, o.max));

@@ -51,7 +51,7 @@ pub fn kde_entropy(values: &[f64]) -> f64 {
 /// Confidence = 1 / coefficient of variation = |mean| / std (population std). No spread gives
 /// infinity; a zero mean gives 0.
 pub fn confidence(values: &[f64]) -> f64 {
-    let Some((mean, std)) = crate::stats::mean_std(values) else { return 0.0 };
+    let Some((mean, std)) = dycot_ppo::stats::mean_std(values) else { return 0.0 };
     if std == 0.0 {
         f64::INFINITY
     } else {

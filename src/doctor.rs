@@ -149,7 +149,7 @@ pub fn render(r: &DoctorReport) -> String {
 const MODEL_SIZE: u64 = 98_362_432;
 
 fn probe_model() -> Probe {
-    let path = crate::llm::embedded::default_model_path();
+    let path = dycot_llm::embedded::default_model_path();
     let size = std::fs::metadata(&path).map(|m| m.len()).ok();
     let (usable, problem) = match size {
         Some(MODEL_SIZE) => (true, None),

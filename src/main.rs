@@ -46,13 +46,13 @@ fn run(cli: Cli) -> Result<ExitCode> {
             })
         }
         Command::Serve { command: Some(ServeCommand::HashToken { token }), .. } => {
-            println!("{}", dycot::serve::tenants::hash_token(&token));
+            println!("{}", dycot_serve::tenants::hash_token(&token));
             Ok(ExitCode::SUCCESS)
         }
         Command::Serve { command: None, listen, tenants, data_dir, config, log_format } => {
             let mut cfg = match &config {
-                Some(p) => dycot::serve::ServeConfig::load(p)?,
-                None => dycot::serve::ServeConfig::default(),
+                Some(p) => dycot_serve::ServeConfig::load(p)?,
+                None => dycot_serve::ServeConfig::default(),
             };
             if let Some(l) = listen {
                 cfg.listen = l;
@@ -65,14 +65,14 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 LogFormat::Json => logs.json().flatten_event(true).init(),
                 LogFormat::Text => logs.with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr())).init(),
             }
-            let opts = dycot::serve::ServeOptions {
+            let opts = dycot_serve::ServeOptions {
                 config: cfg,
                 tenants,
                 data_dir,
                 local_token: std::env::var("DYCOT_SERVE_TOKEN").ok().filter(|t| !t.is_empty()),
             };
             let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
-            rt.block_on(dycot::serve::serve(opts))?;
+            rt.block_on(dycot_serve::serve(opts))?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Doctor { json, purpose } => {
@@ -95,7 +95,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Env { command: EnvCommand::Replay { file, json } } => {
-            let text = dycot::untrusted::read_text(&file, 256 << 20)?;
+            let text = dycot_interface::untrusted::read_text(&file, 256 << 20)?;
             let r = dycot_envs::golden::replay_str(&text).with_context(|| format!("replaying {}", file.display()))?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
@@ -128,7 +128,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let d = check::env_descriptor(&env)?;
             let mut cfg = match &config {
                 Some(p) => train_cli::load_config(p)?,
-                None => dycot::ppo::PpoConfig::default(),
+                None => dycot_ppo::PpoConfig::default(),
             };
             if let Some(s) = steps {
                 cfg.total_timesteps = s;
@@ -166,7 +166,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Llm { command: LlmCommand::Ping { backend, url, model, replay, timeout } } => {
-            use dycot::llm::{
+            use dycot_llm::{
                 config::{BackendKind, LlmConfig},
                 Message, Request, Role,
             };
@@ -179,11 +179,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
             }
             let client = cfg.client(None)?;
             let model = match (model, client.backend()) {
-                (Some(m), dycot::llm::Backend::Embedded(e)) if m != e.name() && cfg.model_path.is_none() => {
+                (Some(m), dycot_llm::Backend::Embedded(e)) if m != e.name() && cfg.model_path.is_none() => {
                     bail!("--model `{m}`: no such GGUF file; the embedded backend's default model is `{}`", e.name())
                 }
-                (_, dycot::llm::Backend::Embedded(e)) => e.name().to_string(),
-                (Some(m), dycot::llm::Backend::Replay(r)) if !r.models().contains(&m) => {
+                (_, dycot_llm::Backend::Embedded(e)) => e.name().to_string(),
+                (Some(m), dycot_llm::Backend::Replay(r)) if !r.models().contains(&m) => {
                     bail!("--model `{m}`: the transcript has no answers of it; it has: {}", r.models().join(", "))
                 }
                 (Some(m), _) => m,
@@ -228,9 +228,9 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     }
                     Err(e) => return Err(e.into()),
                 };
-            let opts = dycot::smoke::CheckOptions { transitions, seed, ..Default::default() };
+            let opts = dycot_ppo::smoke::CheckOptions { transitions, seed, ..Default::default() };
             let compiler = if skip_scan { Compiler::default().skip_scan() } else { Compiler::default() };
-            let r = dycot::smoke::check(&compiler, &sandbox, &snippet, d, opts);
+            let r = dycot_ppo::smoke::check(&compiler, &sandbox, &snippet, d, opts);
             if json {
                 println!("{}", serde_json::to_string_pretty(&r.to_json())?);
             } else {
@@ -260,7 +260,11 @@ fn main() -> ExitCode {
         Ok(code) => code,
         Err(e) if closed_pipe(&e) => ExitCode::from(CLOSED_PIPE_EXIT),
         Err(e) => {
-            let _ = writeln!(std::io::stderr(), "error: {}", dycot::terminal::escape_controls(&format!("{e:#}"), true));
+            let _ = writeln!(
+                std::io::stderr(),
+                "error: {}",
+                dycot_interface::text::escape_controls(&format!("{e:#}"), true)
+            );
             ExitCode::from(2)
         }
     }

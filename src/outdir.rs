@@ -92,7 +92,7 @@ pub fn claim(dir: &Path, output: &Output, force: bool) -> Result<()> {
                 "{} is not empty and does not hold {} written by dycot (it has {}); choose another --out, or pass --force to write into it",
                 dir.display(),
                 output.what,
-                foreign.iter().take(3).map(|n| format!("`{}`", crate::terminal::escape_controls(n, false))).collect::<Vec<_>>().join(", ")
+                foreign.iter().take(3).map(|n| format!("`{}`", dycot_interface::text::escape_controls(n, false))).collect::<Vec<_>>().join(", ")
             );
         }
         let finished: Vec<&String> = names.iter().filter(|n| output.finished.contains(&n.as_str())).collect();
@@ -114,12 +114,14 @@ fn legacy_own(dir: &Path, output: &Output, names: &[String]) -> bool {
     if !output.evidence.iter().any(|e| names.iter().any(|n| n == e)) {
         return false;
     }
-    let Ok(text) = dycot_interface::files::read_in_text(dir, "config.toml", crate::untrusted::MAX_CONFIG_BYTES) else {
+    let Ok(text) =
+        dycot_interface::files::read_in_text(dir, "config.toml", dycot_interface::untrusted::MAX_CONFIG_BYTES)
+    else {
         return false;
     };
     match output.kind {
-        "training" => crate::untrusted::toml::<crate::ppo::PpoConfig>("config.toml", &text).is_ok(),
-        _ => crate::untrusted::toml::<crate::run::RunConfig>("config.toml", &text).is_ok(),
+        "training" => dycot_interface::untrusted::toml::<dycot_ppo::PpoConfig>("config.toml", &text).is_ok(),
+        _ => dycot_interface::untrusted::toml::<crate::run::RunConfig>("config.toml", &text).is_ok(),
     }
 }
 
@@ -159,7 +161,7 @@ pub fn what_is(dir: &Path) -> String {
 fn training_words(dir: &Path) -> String {
     format!(
         "it holds a `dycot train` output; its policy is {} (for `dycot eval --policy`)",
-        crate::terminal::escape_controls(&dir.join("policy.safetensors").display().to_string(), false)
+        dycot_interface::text::escape_controls(&dir.join("policy.safetensors").display().to_string(), false)
     )
 }
 
@@ -209,7 +211,7 @@ mod tests {
         assert_eq!(std::fs::read_to_string(d.path().join("config.toml")).unwrap(), "[search]\niterations = 9\n");
         // A directory an earlier version wrote (no marker, but its own files) is still its own.
         let old = tempfile::tempdir().unwrap();
-        std::fs::write(old.path().join("config.toml"), toml::to_string(&crate::ppo::PpoConfig::default()).unwrap())
+        std::fs::write(old.path().join("config.toml"), toml::to_string(&dycot_ppo::PpoConfig::default()).unwrap())
             .unwrap();
         std::fs::write(old.path().join("curve.jsonl"), "").unwrap();
         claim(old.path(), &TRAINING, false).unwrap();

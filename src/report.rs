@@ -506,7 +506,7 @@ pub fn compare_row(dir: &Path) -> Result<CompareRow> {
         .filter(|f| f.is_finite())
         .collect();
     let n = fits.len();
-    let (avg, std) = crate::stats::mean_std(&fits).map_or((None, None), |(m, s)| (Some(m), Some(s)));
+    let (avg, std) = dycot_ppo::stats::mean_std(&fits).map_or((None, None), |(m, s)| (Some(m), Some(s)));
     let best = state.best();
     let curve = best.and_then(|b| b.train.as_ref()).map(|t| t.curve.clone()).unwrap_or_default();
     let half = curve.len() / 2;
@@ -557,7 +557,7 @@ fn efficiency(d: &dycot_envs::EnvDescriptor, random_fitness: f64, fits: &[f64]) 
     if z.len() < 2 {
         return None;
     }
-    let (mean, std) = crate::stats::mean_std(&z)?;
+    let (mean, std) = dycot_ppo::stats::mean_std(&z)?;
     (mean > 0.0).then(|| mean / std.max(EFFICIENCY_STD_FLOOR))
 }
 
@@ -589,9 +589,9 @@ pub fn compare_table(rows: &[CompareRow]) -> String {
     let o = |v: Option<f64>| v.filter(|x| x.is_finite()).map_or("–".to_string(), |x| format!("{x:.2}"));
     for r in rows {
         // The run's path and env come from files a run directory holds: shown escaped.
-        let run = crate::terminal::escape_controls(&r.run, false);
+        let run = dycot_interface::text::escape_controls(&r.run, false);
         let name: String = run.chars().rev().take(28).collect::<Vec<_>>().into_iter().rev().collect();
-        let env = crate::terminal::escape_controls(&r.env, false);
+        let env = dycot_interface::text::escape_controls(&r.env, false);
         let _ = writeln!(
             s,
             "{:<28} {:<14} {:<9} {:<10} {:>7} {:>7} {:>7} {:>9} {:>9} {:>9} {:>9} {:>8} {:>8} {:>9} | {:>9} {:>9} {:>9} {:>8} {:>7} {:>4}",

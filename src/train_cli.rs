@@ -10,7 +10,7 @@ use dycot_envs::EnvDescriptor;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
-use crate::ppo::{self, checkpoint, PpoConfig, RewardSource};
+use dycot_ppo::{self, checkpoint, PpoConfig, RewardSource};
 
 // Output to stdout is fallible here: std's `println!` panics when stdout is closed
 // (`dycot train ... | head -1`); this one returns the error (`BrokenPipe`), which `main` turns
@@ -28,7 +28,7 @@ fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
 
 /// Reads a PPO config from TOML; unknown keys are errors that name the key.
 pub fn load_config(path: &Path) -> Result<PpoConfig> {
-    let cfg: PpoConfig = crate::untrusted::read_toml(path, crate::untrusted::MAX_CONFIG_BYTES)?;
+    let cfg: PpoConfig = dycot_interface::untrusted::read_toml(path, dycot_interface::untrusted::MAX_CONFIG_BYTES)?;
     cfg.validate().map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     Ok(cfg)
 }
@@ -38,7 +38,7 @@ pub fn reward_from_file(file: &Path, env: &'static EnvDescriptor) -> Result<Rewa
     let snippet = crate::check::read_snippet(file, None)?;
     let compiled =
         Compiler::default().compile(&snippet, env).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
-    let module = crate::smoke::default_sandbox()?
+    let module = dycot_ppo::smoke::default_sandbox()?
         .load(&compiled, env)
         .map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
     Ok(RewardSource::Module(module))
@@ -50,7 +50,7 @@ pub fn reward_from_file(file: &Path, env: &'static EnvDescriptor) -> Result<Rewa
 pub struct Summary {
     /// The training.
     #[serde(flatten)]
-    pub train: ppo::TrainSummary,
+    pub train: dycot_ppo::TrainSummary,
     /// Output directory.
     pub out: String,
 }
@@ -117,7 +117,7 @@ pub fn train(
     let lines = !json && !std::io::IsTerminal::is_terminal(&std::io::stderr());
     let total = cfg.total_timesteps;
     let mut io_error = None;
-    let mut on_eval = |p: &ppo::EvalPoint, steps: u64| {
+    let mut on_eval = |p: &dycot_ppo::EvalPoint, steps: u64| {
         bar.set_position(steps);
         let msg =
             format!("fitness {:.1} ± {:.1}, success {:.0}%", p.fitness_mean, p.fitness_std, 100.0 * p.success_rate);
@@ -142,16 +142,21 @@ pub fn train(
     };
     INTERRUPTED.store(false, std::sync::atomic::Ordering::Relaxed);
     stop_on_first_interrupt();
-    let watch =
-        ppo::Watch { on_eval: &mut on_eval, on_update: &mut |steps| bar.set_position(steps), stop: Some(&INTERRUPTED) };
-    let (report, policy) = ppo::train_watched(env, &reward, &cfg, watch).map_err(|e| anyhow::anyhow!("config: {e}"))?;
+    let watch = dycot_ppo::Watch {
+        on_eval: &mut on_eval,
+        on_update: &mut |steps| bar.set_position(steps),
+        stop: Some(&INTERRUPTED),
+    };
+    let (report, policy) =
+        dycot_ppo::train_watched(env, &reward, &cfg, watch).map_err(|e| anyhow::anyhow!("config: {e}"))?;
     bar.finish_and_clear();
     if let Some(e) = io_error {
         bail!("writing the learning curve: {e}");
     }
     checkpoint::save(&policy, &out.join("policy.safetensors"))?;
     let reward_name = reward_file.map(|f| f.display().to_string()).unwrap_or_else(|| "builtin".into());
-    let summary = Summary { train: ppo::TrainSummary::new(env, reward_name, &report), out: out.display().to_string() };
+    let summary =
+        Summary { train: dycot_ppo::TrainSummary::new(env, reward_name, &report), out: out.display().to_string() };
     write_file(&out.join("summary.json"), serde_json::to_string_pretty(&summary)?.as_bytes())?;
     if json {
         println!("{}", serde_json::to_string(&summary)?);
@@ -195,8 +200,8 @@ pub fn eval(env_id: Option<&str>, policy_path: &Path, episodes: usize, seed: u64
         }
     }
     let env = dycot_envs::descriptor(&policy.env).expect("checked at load");
-    let fit = ppo::evaluate(env, &policy.model, &policy.norm, episodes.max(1), seed);
-    let (mean, std) = crate::stats::mean_std(&fit).expect("at least one episode");
+    let fit = dycot_ppo::evaluate(env, &policy.model, &policy.norm, episodes.max(1), seed);
+    let (mean, std) = dycot_ppo::stats::mean_std(&fit).expect("at least one episode");
     let success = fit.iter().filter(|f| **f >= env.success.fitness_threshold).count() as f64 / fit.len() as f64;
     if json {
         println!(
@@ -232,7 +237,7 @@ pub fn default_out(env: &str, seed: u64) -> PathBuf {
     PathBuf::from(format!("runs/train-{env}-{seed}"))
 }
 
-use crate::ppo::render::{frame_size, render_episode};
+use dycot_ppo::render::{frame_size, render_episode};
 
 /// Runs `dycot render` (and `eval --render`): writes the GIF and, with `frames_dir`, every
 /// frame as PNG into that directory, claimed as [`outdir::FRAMES`](crate::outdir::FRAMES)

@@ -181,7 +181,7 @@ fn the_deploy_image_builds_starts_and_serves_a_reward() {
         etc.join("tenants.toml"),
         format!(
             "[[tenant]]\nname = \"lab\"\ntoken_sha256 = \"{}\"\n",
-            dycot::serve::tenants::hash_token("container-token")
+            dycot_serve::tenants::hash_token("container-token")
         ),
     )
     .unwrap();

@@ -1,8 +1,8 @@
 //! The embedded backend on the real default model (SmolLM2-135M-Instruct, fetched by
 //! `scripts/bootstrap.sh`): it generates, honours seeds, and follows a grammar.
 
-use dycot::llm::embedded::{default_model_path, Embedded};
-use dycot::llm::{Backend, Client, Message, Request, RetryPolicy, Role};
+use dycot_llm::embedded::{default_model_path, Embedded};
+use dycot_llm::{Backend, Client, Message, Request, RetryPolicy, Role};
 
 fn client() -> Client {
     let path = default_model_path();
@@ -87,8 +87,8 @@ fn a_missing_model_file_says_how_to_get_it() {
 
 #[test]
 fn with_the_embedded_backend_every_pool_holds_the_loaded_model() {
-    use dycot::llm::config::LlmConfig;
-    use dycot::llm::Role;
+    use dycot_llm::config::LlmConfig;
+    use dycot_llm::Role;
     let cfg = LlmConfig::default();
     let client = cfg.client(None).expect("the default config loads the bootstrapped model");
     let pools = cfg.pools_for(client.backend());

@@ -10,7 +10,7 @@ use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
-use dycot::llm::{
+use dycot_llm::{
     ollama::Ollama, openai::OpenAi, replay::Replay, Backend, Client, LlmError, Message, Request, RetryPolicy, Role,
     Tag, Transcript,
 };

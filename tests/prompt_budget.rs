@@ -4,14 +4,14 @@
 //! longest texts the schema permits, answers as long as their budgets, diagnostics beyond
 //! their cut, and training curves longer than Analysis lists.
 
-use dycot::llm::embedded::{default_model_path, Embedded};
-use dycot::llm::{Backend, Client, Request, RetryPolicy};
-use dycot::ppo::EvalPoint;
 use dycot::run::{Candidate, Iteration, Method, Mode, Origin, SearchConfig, TrainOutcome};
 use dycot::run::{ComponentPlan, Intent, Line, Normalization, Plan};
 use dycot::search::prompt::{CodeJob, RepairInput, StagePrompts, MAX_DIAGNOSTIC_CHARS};
 use dycot::search::structured::MAX_COMPONENTS;
 use dycot_envs::EnvDescriptor;
+use dycot_llm::embedded::{default_model_path, Embedded};
+use dycot_llm::{Backend, Client, Request, RetryPolicy};
+use dycot_ppo::EvalPoint;
 
 fn client() -> Client {
     let path = default_model_path();

@@ -7,9 +7,9 @@ use std::sync::{Arc, Mutex};
 use axum::extract::State as AxState;
 use axum::routing::post;
 use axum::{Json, Router};
-use dycot::llm::config::BackendKind;
 use dycot::run::{FailureKind, Method, ModeChoice, Origin, RunConfig, RunOptions, Stage, State, Status};
 use dycot::search;
+use dycot_llm::config::BackendKind;
 use serde_json::{json, Value};
 
 #[path = "search/fixtures.rs"]
@@ -159,7 +159,7 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
         best["candidate"].as_u64().unwrap()
     );
     assert!(out.join(&trained).is_file(), "{trained}");
-    dycot::ppo::checkpoint::load(&out.join("best/policy.safetensors")).expect("the best policy loads");
+    dycot_ppo::checkpoint::load(&out.join("best/policy.safetensors")).expect("the best policy loads");
     let gif = std::fs::read(out.join("best/episode.gif")).unwrap();
     assert!(gif.starts_with(b"GIF89a"));
     assert!(html.contains("data:image/gif;base64,R0lGODlh"), "the episode GIF is embedded");

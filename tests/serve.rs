@@ -6,8 +6,8 @@ use std::net::TcpStream;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use dycot::serve::tenants::hash_token;
-use dycot::serve::{ServeConfig, ServeOptions};
+use dycot_serve::tenants::hash_token;
+use dycot_serve::{ServeConfig, ServeOptions};
 use serde_json::{json, Value};
 
 const GOOD: &str = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {
@@ -51,12 +51,12 @@ impl Server {
             data_dir: data_dir.map(Path::to_path_buf),
             local_token: Some("local-token".into()),
         };
-        let (app, _) = dycot::serve::build(&opts).unwrap();
+        let (app, _) = dycot_serve::build(&opts).unwrap();
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
         let (url, done) = rt.block_on(async {
             let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
             let url = format!("http://{}", listener.local_addr().unwrap());
-            let done = tokio::spawn(dycot::serve::run(listener, app, async {
+            let done = tokio::spawn(dycot_serve::run(listener, app, async {
                 let _ = rx.await;
             }));
             (url, done)
@@ -631,7 +631,7 @@ fn one_tenant_cannot_reach_anothers_stored_rewards_through_the_data_directory() 
         data_dir: Some(data.clone()),
         local_token: None,
     };
-    let err = format!("{:#}", dycot::serve::build(&opts).err().expect("a linked rewards directory is refused"));
+    let err = format!("{:#}", dycot_serve::build(&opts).err().expect("a linked rewards directory is refused"));
     assert!(err.contains("symbolic link") && err.contains("bob"), "{err}");
     std::fs::remove_dir_all(dir).unwrap();
 }

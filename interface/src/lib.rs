@@ -3,7 +3,9 @@
 //! This crate owns the [`EnvDescriptor`] (what an environment exposes to reward code:
 //! observation, action space, per-step quantities, task, fitness and success), the
 //! [`TransitionFlags`] every transition carries, [`blocks`], the grouping of alike fields
-//! that prompts use, and [`files`], bounded reads of files nobody vouches for. It has no physics, no WebAssembly and no LLMs, so the sandbox
+//! that prompts use, [`files`], bounded reads of files nobody vouches for, [`untrusted`], their
+//! parsing with errors that never echo a file's bytes, and [`text`], text from such sources
+//! made safe for a terminal. It has no physics, no WebAssembly and no LLMs, so the sandbox
 //! (`dycot-engine`) and the environments (`dycot-envs`) both build on it without depending on
 //! each other. Descriptors are plain data: built in code by the built-in envs, or read from a
 //! JSON file for an env described at run time.
@@ -14,6 +16,8 @@ mod blocks;
 mod descriptor;
 mod error;
 pub mod files;
+pub mod text;
+pub mod untrusted;
 
 pub use blocks::{blocks, Block};
 pub use descriptor::{

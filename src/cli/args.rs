@@ -228,7 +228,7 @@ pub(crate) enum LlmCommand {
     Ping {
         /// Backend.
         #[arg(long, value_enum, default_value = "embedded")]
-        backend: dycot::llm::config::BackendKind,
+        backend: dycot_llm::config::BackendKind,
         /// Base URL of the server.
         #[arg(long)]
         url: Option<String>,
@@ -324,7 +324,7 @@ pub(crate) struct RunArgs {
     pub(crate) method: Option<dycot::run::Method>,
     /// LLM backend (default embedded).
     #[arg(long, value_enum)]
-    pub(crate) llm: Option<dycot::llm::config::BackendKind>,
+    pub(crate) llm: Option<dycot_llm::config::BackendKind>,
     /// Base URL of the LLM server.
     #[arg(long)]
     pub(crate) url: Option<String>,

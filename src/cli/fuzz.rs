@@ -36,7 +36,7 @@ pub(crate) fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
         if a.json {
             println!("{}", serde_json::json!({"ok": false, "error": {"kind": kind, "message": message}}));
         } else {
-            eprintln!("error: {}", dycot::terminal::escape_controls(&message, true));
+            eprintln!("error: {}", dycot_interface::text::escape_controls(&message, true));
         }
         Ok(ExitCode::from(2))
     };
@@ -49,7 +49,7 @@ pub(crate) fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
         Ok(s) => s,
         Err(e) => return usage(e.kind, e.message),
     };
-    let sandbox = dycot::smoke::default_sandbox()?;
+    let sandbox = dycot_ppo::smoke::default_sandbox()?;
     let compiled = match Compiler::default().compile(&snippet, d) {
         Ok(c) => c,
         Err(e) => {
@@ -71,7 +71,7 @@ pub(crate) fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
         None => None,
         Some(p) => match train_cli::policy_file(p)
             .map_err(|e| e.to_string())
-            .and_then(|p| dycot::ppo::checkpoint::load(&p).map_err(|e| e.to_string()))
+            .and_then(|p| dycot_ppo::checkpoint::load(&p).map_err(|e| e.to_string()))
         {
             Ok(pol) if pol.env == d.id => Some(std::sync::Arc::new(pol)),
             Ok(pol) => return usage("usage", format!("{}: a policy for `{}`, not `{}`", p.display(), pol.env, d.id)),
@@ -126,7 +126,7 @@ pub(crate) fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
                     if a.json {
                         serde_json::json!({"ok": false, "reproduced": true, "detail": why}).to_string()
                     } else {
-                        format!("reproduces: {}", dycot::terminal::escape_controls(&why, false))
+                        format!("reproduces: {}", dycot_interface::text::escape_controls(&why, false))
                     }
                 );
                 Ok(ExitCode::FAILURE)
@@ -188,10 +188,15 @@ pub(crate) fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
         );
         for f in &report.findings {
             let line = f.line.map(|l| format!(" (line {l})")).unwrap_or_default();
-            println!("{} [{}]{line}: {}", f.kind.as_str(), f.class, dycot::terminal::escape_controls(&f.detail, false));
+            println!(
+                "{} [{}]{line}: {}",
+                f.kind.as_str(),
+                f.class,
+                dycot_interface::text::escape_controls(&f.detail, false)
+            );
         }
         if !report.findings.is_empty() {
-            println!("findings saved in {}", dycot::terminal::escape_controls(&dir.display().to_string(), false));
+            println!("findings saved in {}", dycot_interface::text::escape_controls(&dir.display().to_string(), false));
         }
     }
     Ok(if report.ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })

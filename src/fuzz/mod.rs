@@ -44,7 +44,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::ppo::TrainedPolicy;
+use dycot_ppo::TrainedPolicy;
 
 /// Transitions per evaluated batch.
 const BATCH: usize = 256;
@@ -176,7 +176,7 @@ impl Transition {
         if self.values().any(|v| !v.is_finite()) {
             return Err("values must be finite".into());
         }
-        if self.env_index > crate::serve::transitions::MAX_ENV_INDEX {
+        if self.env_index > dycot_serve::transitions::MAX_ENV_INDEX {
             return Err("env_index is too large".into());
         }
         Ok(())

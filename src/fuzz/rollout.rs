@@ -80,7 +80,7 @@ impl Fuzzer<'_> {
                 );
             }
             r.venv.step(&r.actions);
-            crate::reward::write_step_records(&layout, &r.venv, &r.actions, &mut r.records);
+            dycot_ppo::reward::write_step_records(&layout, &r.venv, &r.actions, &mut r.records);
             records.extend_from_slice(&r.records);
             for i in 0..SLOTS {
                 let f = r.venv.flags[i];

@@ -8,9 +8,9 @@ use serde::{Deserialize, Serialize};
 
 use super::Method;
 use crate::controllers::{SelectorConfig, Strategy, TemperatureConfig};
-use crate::llm::config::LlmConfig;
-use crate::ppo::PpoConfig;
 use dycot_engine::Lang;
+use dycot_llm::config::LlmConfig;
+use dycot_ppo::PpoConfig;
 
 /// The configured mode: `auto` is structured on the embedded backend, free-form elsewhere.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -148,7 +148,7 @@ impl Default for RunConfig {
 impl RunConfig {
     /// Reads a config from TOML; unknown keys are errors naming the key.
     pub fn from_toml(text: &str) -> Result<Self> {
-        let c: RunConfig = crate::untrusted::toml("run config", text)?;
+        let c: RunConfig = dycot_interface::untrusted::toml("run config", text)?;
         let c = c.canonical();
         c.validate()?;
         Ok(c)
@@ -156,7 +156,7 @@ impl RunConfig {
 
     /// Reads a config file a person named (`--config run.toml`).
     pub fn load(path: &Path) -> Result<Self> {
-        let c: RunConfig = crate::untrusted::read_toml(path, crate::untrusted::MAX_CONFIG_BYTES)?;
+        let c: RunConfig = dycot_interface::untrusted::read_toml(path, dycot_interface::untrusted::MAX_CONFIG_BYTES)?;
         let c = c.canonical();
         c.validate().with_context(|| path.display().to_string())?;
         Ok(c)

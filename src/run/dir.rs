@@ -3,7 +3,7 @@
 //! ```text
 //! <run>/config.toml        the whole run config (what --resume reads back)
 //! <run>/events.jsonl       append-only event log, one JSON object per line, flushed per event
-//! <run>/transcript.jsonl   every LLM call (see llm::Transcript)
+//! <run>/transcript.jsonl   every LLM call (see dycot_llm::Transcript)
 //! <run>/state.json         controllers and finished iterations, replaced atomically per iteration
 //! <run>/iter-KK/           stage checkpoints of iteration KK: plan.json, candidates.json,
 //!                          cand-JJ.rs (final snippet), train-JJ.json (metrics and curve)
@@ -29,8 +29,8 @@ use anyhow::{bail, Context, Result};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
-use crate::untrusted::{self, FileError};
 use dycot_interface::files::ReadError;
+use dycot_interface::untrusted::{self, FileError};
 
 /// A file of a run directory that the host reads back, with its path and its cap.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -75,9 +75,9 @@ impl RunFile {
         match self {
             RunFile::Config | RunFile::BestSummary => untrusted::MAX_CONFIG_BYTES,
             RunFile::State => 64 << 20,
-            RunFile::Transcript => crate::llm::transcript::MAX_TRANSCRIPT_BYTES,
+            RunFile::Transcript => dycot_llm::transcript::MAX_TRANSCRIPT_BYTES,
             RunFile::Candidates(_) | RunFile::Training(..) => 16 << 20,
-            RunFile::Policy(..) => crate::ppo::checkpoint::MAX_CHECKPOINT_BYTES,
+            RunFile::Policy(..) => dycot_ppo::checkpoint::MAX_CHECKPOINT_BYTES,
             RunFile::BestEpisode => 16 << 20,
         }
     }

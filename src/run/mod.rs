@@ -16,8 +16,8 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
 use crate::controllers::{ModelSelector, TemperatureController};
-use crate::ppo::EvalPoint;
 use dycot_envs::EnvDescriptor;
+use dycot_ppo::EvalPoint;
 
 /// Fitness normalised per env: (f − random) / (threshold − random), clamped to [0, 1].
 pub fn normalise(d: &EnvDescriptor, random_fitness: f64, f: f64) -> f64 {

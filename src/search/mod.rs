@@ -43,10 +43,10 @@ use dycot_engine::{Compiler, Lang, Snippet};
 use dycot_envs::EnvDescriptor;
 
 use crate::controllers::{kde_entropy, recorded_confidence, ModelSelector, TemperatureController};
-use crate::llm::{Backend, Client, Role, Transcript};
-use crate::ppo::{self, PpoConfig, RewardSource, TrainJob};
 use crate::run::{Line, Plan};
 pub use answer::extract_code;
+use dycot_llm::{Backend, Client, Role, Transcript};
+use dycot_ppo::{self, PpoConfig, RewardSource, TrainJob};
 pub use prompt::CodeJob;
 use worker::{Ctx, Step};
 
@@ -98,7 +98,7 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
         let transcript = Arc::new(Transcript::open(&path).context("opening the transcript")?);
         // A resumed run asks nothing that reached the transcript: those answers are reused.
         let client = config.llm.client(Some(transcript))?.reuse_answers(recorded);
-        Some(if opts.verbose { client.with_progress(crate::llm::progress::Progress::for_stderr()) } else { client })
+        Some(if opts.verbose { client.with_progress(dycot_llm::progress::Progress::for_stderr()) } else { client })
     };
     if let (Some(m), Some(c)) = (&config.search.fixed_model, &client) {
         offered(c.backend(), m).await?;
@@ -116,7 +116,7 @@ pub fn interrupted_message(dir: &Path) -> String {
     let total = cfg.as_ref().map(|c| c.search.iterations);
     let flags = cfg.map(|c| c.llm.resume_flags()).unwrap_or_default();
     let of = total.map(|t| format!(" of {t}")).unwrap_or_default();
-    let shown = crate::terminal::escape_controls(&dir.display().to_string(), false);
+    let shown = dycot_interface::text::escape_controls(&dir.display().to_string(), false);
     format!(
         "interrupted: {done}{of} iterations finished and saved in {shown} (the unfinished one keeps its finished stages, trainings and LLM answers); continue with:\n  dycot run --resume {shown}{flags}"
     )
@@ -169,7 +169,7 @@ impl Search {
         let dir = Arc::new(dir);
         let pools = match &client {
             Some(c) => cfg.llm.pools_for(c.backend()),
-            None => crate::llm::config::Pools::single("builtin"),
+            None => dycot_llm::config::Pools::single("builtin"),
         };
         let pools: std::collections::HashMap<String, Vec<String>> = STAGES
             .iter()
@@ -191,7 +191,7 @@ impl Search {
                 s
             }
             None => {
-                let random = ppo::evaluate_random(env, cfg.ppo.eval_episodes, cfg.ppo.eval_seed);
+                let random = dycot_ppo::evaluate_random(env, cfg.ppo.eval_episodes, cfg.ppo.eval_seed);
                 State {
                     env: env.id.clone(),
                     method: cfg.search.method,
@@ -210,7 +210,7 @@ impl Search {
             }
         };
         let prompts = cfg.search.prompts.clone().unwrap_or_else(crate::prompts::default_dir);
-        let sandbox = crate::smoke::default_sandbox().map_err(|e| anyhow::anyhow!("sandbox: {e}"))?;
+        let sandbox = dycot_ppo::smoke::default_sandbox().map_err(|e| anyhow::anyhow!("sandbox: {e}"))?;
         let ctx = Arc::new(Ctx {
             env,
             client,
@@ -417,7 +417,7 @@ impl Search {
         if let Some(e) = self.ctx.client.as_ref().and_then(Client::unreachable) {
             let dir = self.dir.root().display();
             let next = match e {
-                crate::llm::LlmError::Replay { .. } => {
+                dycot_llm::LlmError::Replay { .. } => {
                     "a replay can only answer what its transcript recorded: replay a transcript of a run with the same settings".to_string()
                 }
                 _ => format!(
@@ -517,16 +517,16 @@ impl Search {
     /// is complete.
     fn record_best_episode(&self, b: &Candidate, bdir: &Path) {
         let Ok(bytes) = RunFile::Policy(b.iteration, b.index).read(self.dir.root()) else { return };
-        let Ok(trained) = ppo::checkpoint::from_bytes(&bytes) else { return };
+        let Ok(trained) = dycot_ppo::checkpoint::from_bytes(&bytes) else { return };
         if self.dir.write_bytes(&bdir.join("policy.safetensors"), &bytes).is_err() {
             return;
         }
-        let (frames, _) = crate::ppo::render::render_episode(
+        let (frames, _) = dycot_ppo::render::render_episode(
             self.env,
             Some(&trained),
             self.cfg.ppo.eval_seed,
             80,
-            crate::ppo::render::frame_size(self.env),
+            dycot_ppo::render::frame_size(self.env),
         );
         if let Ok(gif) = dycot_envs::render::gif(&frames, 4) {
             let _ = self.dir.write_bytes(&bdir.join("episode.gif"), &gif);

@@ -7,8 +7,8 @@ use std::time::Duration;
 use anyhow::{bail, Result};
 
 use super::{Method, RunConfig};
-use crate::llm::config::BackendKind;
-use crate::llm::Role;
+use dycot_llm::config::BackendKind;
+use dycot_llm::Role;
 
 /// How long the reachability check waits for a server.
 const REACH_TIMEOUT: Duration = Duration::from_secs(5);

@@ -13,8 +13,8 @@ use super::{Candidate, Iteration, Method, Mode, SearchConfig, TrainOutcome};
 use crate::run::{Line, Plan};
 use dycot_engine::Lang;
 
-use crate::llm::{Message, Request, Role, Tag};
 use crate::prompts::{self, PromptError, Template};
+use dycot_llm::{Message, Request, Role, Tag};
 
 /// The sampling-seed streams of a search: every stage call draws its seed from its own
 /// stream, keyed by iteration `k`, candidate `j` and repair `n`, so no two calls of a run share

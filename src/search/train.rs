@@ -51,13 +51,13 @@ impl Search {
         let threads = self.cfg.search.train_threads;
         let started = Instant::now();
         let results =
-            tokio::task::spawn_blocking(move || ppo::train_many(jobs, threads)).await.context("training pool")?;
+            tokio::task::spawn_blocking(move || dycot_ppo::train_many(jobs, threads)).await.context("training pool")?;
         for ((i, path), r) in slots.into_iter().zip(results) {
             let c = &mut cands[i];
             let outcome = match r {
                 Ok((report, policy)) => {
                     let policy_path = idir.join(format!("policy-{:02}.safetensors", c.index));
-                    if let Err(e) = ppo::checkpoint::save(&policy, &policy_path) {
+                    if let Err(e) = dycot_ppo::checkpoint::save(&policy, &policy_path) {
                         self.say(format!("    candidate {}: policy not saved: {e}", c.index));
                     }
                     let last = report.curve.last();

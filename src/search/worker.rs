@@ -15,10 +15,10 @@ use super::{structured, Attempt, Author, Candidate, FailureKind, FuzzNote, Metho
 use crate::fuzz;
 use crate::run::dir::RunDir;
 use crate::run::{HackingPolicy, SearchConfig};
-use crate::smoke::{self, CheckOptions};
+use dycot_ppo::smoke::{self, CheckOptions};
 
 use crate::controllers::ModelSelector;
-use crate::llm::{Client, Request};
+use dycot_llm::{Client, Request};
 
 /// What Repair reads about a fuzzer finding: what broke, where, and the shrunk input as named
 /// fields (values that are zero are left out).
@@ -117,7 +117,7 @@ impl Ctx {
         if self.verbose {
             // Progress is best effort: a closed stderr (`dycot run 2>&1 | head`) must not
             // panic a worker. Messages quote reward code's panics: no raw control characters.
-            let line = crate::terminal::escape_controls(msg.as_ref(), true);
+            let line = dycot_interface::text::escape_controls(msg.as_ref(), true);
             match self.client.as_ref().and_then(Client::progress) {
                 // Above the live lines of the calls in flight.
                 Some(p) => p.say(&line),

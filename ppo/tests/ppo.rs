@@ -1,8 +1,8 @@
 //! PPO: gradients against finite differences, a real CartPole training, save/load, determinism.
 
-use dycot::ppo::nn::{flatten, unflatten};
-use dycot::ppo::policy::{ActionHead, ActorCritic, LossCoefs, MiniBatch};
-use dycot::ppo::{checkpoint, evaluate, train, PpoConfig, RewardSource};
+use dycot_ppo::nn::{flatten, unflatten};
+use dycot_ppo::policy::{ActionHead, ActorCritic, LossCoefs, MiniBatch};
+use dycot_ppo::{checkpoint, evaluate, train, PpoConfig, RewardSource};
 use nalgebra::DMatrix;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -106,7 +106,7 @@ fn short_cartpole_training_learns_and_is_deterministic() {
 
     // Same seed, same curve.
     let (again, _) = train(env, &RewardSource::Builtin, &quick_config(1), &mut |_, _| {}).unwrap();
-    let fit = |r: &dycot::ppo::TrainReport| r.curve.iter().map(|p| p.fitness_mean).collect::<Vec<_>>();
+    let fit = |r: &dycot_ppo::TrainReport| r.curve.iter().map(|p| p.fitness_mean).collect::<Vec<_>>();
     assert_eq!(fit(&report), fit(&again));
 
     // Save / load round trip gives identical actions.
@@ -135,7 +135,7 @@ fn short_cartpole_training_learns_and_is_deterministic() {
 
 #[test]
 fn concurrent_trainings_match_sequential_ones() {
-    use dycot::ppo::{train_many, TrainJob};
+    use dycot_ppo::{train_many, TrainJob};
     let env = dycot_envs::descriptor("cartpole").unwrap();
     let cfg = |seed| PpoConfig {
         total_timesteps: 3_000,
@@ -150,14 +150,14 @@ fn concurrent_trainings_match_sequential_ones() {
     for (seed, r) in parallel.into_iter().enumerate() {
         let (report, _) = r.unwrap();
         let (alone, _) = train(env, &RewardSource::Builtin, &cfg(seed as u64), &mut |_, _| {}).unwrap();
-        let fit = |r: &dycot::ppo::TrainReport| r.curve.iter().map(|p| p.fitness_mean).collect::<Vec<_>>();
+        let fit = |r: &dycot_ppo::TrainReport| r.curve.iter().map(|p| p.fitness_mean).collect::<Vec<_>>();
         assert_eq!(fit(&report), fit(&alone), "seed {seed}");
     }
 }
 
 #[test]
 fn running_statistics_match_a_direct_computation() {
-    use dycot::ppo::RunningMeanStd;
+    use dycot_ppo::RunningMeanStd;
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let rows: Vec<f32> = (0..3000)
         .map(|i| if i % 2 == 0 { rng.random_range(-1.0..3.0) } else { rng.random_range(10.0..20.0) })

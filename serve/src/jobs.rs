@@ -8,8 +8,8 @@ use std::sync::{Arc, Mutex};
 
 use serde::Serialize;
 
-use crate::ppo::{self, EvalPoint, PpoConfig};
-use crate::reward::RewardSource;
+use dycot_ppo::reward::RewardSource;
+use dycot_ppo::{EvalPoint, PpoConfig};
 
 use super::App;
 
@@ -187,11 +187,11 @@ pub fn submit(
             let job = worker;
             let mut on_eval = |p: &EvalPoint, _steps: u64| job.set(|v| v.curve.push(p.clone()));
             let mut on_update = |steps: u64| job.steps_done.store(steps, Ordering::Relaxed);
-            let watch = ppo::Watch { on_eval: &mut on_eval, on_update: &mut on_update, stop: Some(&job.stop) };
-            let trained = ppo::train_watched(env, &reward, &cfg, watch);
+            let watch = dycot_ppo::Watch { on_eval: &mut on_eval, on_update: &mut on_update, stop: Some(&job.stop) };
+            let trained = dycot_ppo::train_watched(env, &reward, &cfg, watch);
             match trained {
                 Ok((report, _policy)) => {
-                    let summary = ppo::TrainSummary::new(env, reward_name, &report);
+                    let summary = dycot_ppo::TrainSummary::new(env, reward_name, &report);
                     let value = serde_json::to_value(&summary).expect("summary serialises");
                     job.steps_done.store(report.steps, Ordering::Relaxed);
                     job.set(|v| {

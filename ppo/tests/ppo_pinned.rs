@@ -7,9 +7,9 @@
 //! The values were recorded on x86_64 with AVX2 and FMA, where matrixmultiply picks its FMA
 //! kernels; other CPUs round differently, so there the test checks that two runs agree.
 
-use dycot::ppo::nn::flatten;
-use dycot::ppo::{train, PpoConfig, RewardSource, TrainReport, TrainedPolicy};
 use dycot_engine::{Compiler, Limits, Sandbox, Snippet};
+use dycot_ppo::nn::flatten;
+use dycot_ppo::{train, PpoConfig, RewardSource, TrainReport, TrainedPolicy};
 use sha2::{Digest, Sha256};
 
 fn fingerprint(report: &TrainReport, policy: &TrainedPolicy) -> String {

@@ -1,4 +1,4 @@
-//! LLM backends for the four roles (Think, Code, Repair, Analysis) behind one async interface.
+//! `dycot-llm`: LLM backends for the four stages (Think, Code, Repair, Analysis) behind one async interface.
 //!
 //! A [`Request`] carries the role, model, messages, sampling settings and optional
 //! structured-output constraints; a [`Response`] the text, token counts, latency and who
@@ -7,8 +7,17 @@
 //! run's [`Transcript`]. Backends: [`ollama`], [`openai`] (any OpenAI-compatible server) and
 //! [`replay`] (answers from a recorded transcript) and [`embedded`] (a GGUF model run
 //! in-process by llama.cpp, the default when no server is configured).
+//!
+//! It owns requests, backends, retries, transcripts, replay and the model pools per stage
+//! ([`Stage`], [`pools`]). It does not build prompts, choose models (the search's model
+//! selector does) or read answers for code: those belong to the search (`dycot`). The
+//! llama.cpp backend is behind the `embedded` feature (on by default); without it the crate
+//! links no native code.
+
+#![warn(missing_docs)]
 
 pub mod config;
+#[cfg(feature = "embedded")]
 pub mod embedded;
 pub mod ollama;
 pub mod openai;
@@ -274,6 +283,7 @@ pub enum Backend {
     /// Recorded answers.
     Replay(replay::Replay),
     /// A GGUF model in-process (llama.cpp).
+    #[cfg(feature = "embedded")]
     Embedded(embedded::Embedded),
 }
 
@@ -284,6 +294,7 @@ impl Backend {
             Backend::Ollama(_) => "ollama",
             Backend::OpenAi(_) => "openai",
             Backend::Replay(_) => "replay",
+            #[cfg(feature = "embedded")]
             Backend::Embedded(_) => "embedded",
         }
     }
@@ -293,7 +304,9 @@ impl Backend {
         match self {
             Backend::Ollama(b) => Some(b.url()),
             Backend::OpenAi(b) => Some(b.url()),
-            Backend::Replay(_) | Backend::Embedded(_) => None,
+            Backend::Replay(_) => None,
+            #[cfg(feature = "embedded")]
+            Backend::Embedded(_) => None,
         }
     }
 
@@ -305,7 +318,11 @@ impl Backend {
         match self {
             Backend::Ollama(b) => b.complete(req).await,
             Backend::OpenAi(b) => b.complete(req).await,
-            Backend::Replay(b) => b.complete(req),
+            Backend::Replay(b) => {
+                let _ = on_token;
+                b.complete(req)
+            }
+            #[cfg(feature = "embedded")]
             Backend::Embedded(b) => b.complete(req, on_token.cloned()).await,
         }
     }
@@ -315,6 +332,7 @@ impl Backend {
     pub fn budget(&self, req: &Request, cap: u32) -> Option<Budget> {
         let (prompt_tokens, context, exact) = match self {
             Backend::Replay(_) => return None,
+            #[cfg(feature = "embedded")]
             Backend::Embedded(e) => {
                 let (tokens, trained) = e.measure(&req.messages);
                 (tokens, trained.min(cap), true)
@@ -324,12 +342,23 @@ impl Backend {
         Some(Budget { prompt_tokens, answer_tokens: req.max_tokens, context, exact })
     }
 
+    /// Whether the backend counts prompt and answer tokens itself (the embedded model), so that
+    /// progress can show them as they come.
+    fn counts_tokens(&self) -> bool {
+        match self {
+            #[cfg(feature = "embedded")]
+            Backend::Embedded(_) => true,
+            _ => false,
+        }
+    }
+
     /// Models the backend offers.
     pub async fn list_models(&self) -> Result<Vec<String>, LlmError> {
         match self {
             Backend::Ollama(b) => b.list_models().await,
             Backend::OpenAi(b) => b.list_models().await,
             Backend::Replay(b) => Ok(b.models()),
+            #[cfg(feature = "embedded")]
             Backend::Embedded(b) => Ok(vec![b.name().to_string()]),
         }
     }
@@ -445,11 +474,13 @@ impl Client {
             s => format!("search.{s}_tokens"),
         };
         let hint = match self.backend.as_ref() {
+            #[cfg(feature = "embedded")]
             Backend::Embedded(e) if b.context < e.trained_context() => format!(
                 "raise llm.context_tokens (now {}; the model was trained for {}), lower the answer budget ({budget_key}) or shorten the template in prompts/",
                 self.context_tokens,
                 e.trained_context()
             ),
+            #[cfg(feature = "embedded")]
             Backend::Embedded(_) => format!("lower the answer budget ({budget_key}), shorten the template in prompts/, or use a model with a longer context"),
             _ => format!(
                 "raise llm.context_tokens (now {}) if the model's context is longer, lower the answer budget ({budget_key}) or shorten the template in prompts/",
@@ -536,7 +567,7 @@ impl Client {
             req = &sized;
         }
         let _permit = self.permits.acquire().await.map_err(|_| LlmError::Config { detail: "client closed".into() })?;
-        let counts = matches!(*self.backend, Backend::Embedded(_));
+        let counts = self.backend.counts_tokens();
         let call = self.progress.as_ref().map(|p| p.start(req, counts));
         let observer = call.as_ref().map(progress::Call::observer);
         let started = Instant::now();

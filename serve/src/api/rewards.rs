@@ -55,7 +55,13 @@ pub(super) async fn create_reward(
         let _slot = slot;
         let ts = &worker.tenants[t];
         let snippet = Snippet { lang, source: code };
-        crate::smoke::check_keeping(&ts.compiler, &ts.sandbox, &snippet, env, crate::smoke::CheckOptions::default())
+        dycot_ppo::smoke::check_keeping(
+            &ts.compiler,
+            &ts.sandbox,
+            &snippet,
+            env,
+            dycot_ppo::smoke::CheckOptions::default(),
+        )
     })
     .await
     .map_err(|_| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "host", "the check worker failed"))?;

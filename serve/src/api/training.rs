@@ -41,9 +41,9 @@ pub(super) async fn train(
             (RewardSource::Module(r.module.clone()), id.to_string())
         }
     };
-    let mut cfg: crate::ppo::PpoConfig = match req.ppo {
+    let mut cfg: dycot_ppo::PpoConfig = match req.ppo {
         Some(v) => serde_json::from_value(v).map_err(|e| ApiError::bad(format!("`ppo`: {e}")))?,
-        None => crate::ppo::PpoConfig::default(),
+        None => dycot_ppo::PpoConfig::default(),
     };
     if let Some(s) = req.steps {
         cfg.total_timesteps = s;
@@ -75,7 +75,7 @@ pub(super) const SERVE_MAX_ROLLOUT: usize = 1 << 20;
 
 /// The service's bounds on one training's cost, tighter than what `dycot train` accepts: a
 /// request must not buy gigabytes or hours of a worker.
-pub(super) fn serve_sized(cfg: &crate::ppo::PpoConfig) -> Result<(), String> {
+pub(super) fn serve_sized(cfg: &dycot_ppo::PpoConfig) -> Result<(), String> {
     if cfg.hidden.len() > SERVE_MAX_LAYERS || cfg.hidden.iter().any(|w| *w > SERVE_MAX_WIDTH) {
         return Err(format!("at most {SERVE_MAX_LAYERS} hidden layers of at most {SERVE_MAX_WIDTH} units"));
     }

@@ -28,7 +28,7 @@ use serde_json::{json, Value};
 use super::compile_queue::Refused;
 use super::store::{Meta, Reward};
 use super::{App, TenantState};
-use crate::reward::RewardSource;
+use dycot_ppo::reward::RewardSource;
 
 use super::transitions::MAX_ENV_INDEX;
 

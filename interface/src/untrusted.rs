@@ -1,12 +1,11 @@
 //! Reading and parsing the files nobody vouches for: configs, transcripts, run directories,
 //! answers saved by earlier runs. Reads are bounded and refuse links where none is expected
-//! ([`dycot_interface::files`]); parse errors name the file, line and column and what was
+//! ([`crate::files`]); parse errors name the file, line and column and what was
 //! expected, never the file's bytes ([`ParseError`]).
 
 use std::path::Path;
 
-use dycot_interface::files::{self, ReadError};
-pub use dycot_interface::files::{line_column, ParseError};
+use crate::files::{self, line_column, ParseError, ReadError};
 use serde::de::DeserializeOwned;
 
 /// Why a file nobody vouches for could not be used.

@@ -49,10 +49,15 @@ pub struct Stats {
     #[serde(skip)]
     sum: f64,
     #[serde(skip)]
-    pub(crate) n: u64,
+    n: u64,
 }
 
 impl Stats {
+    /// How many values were seen.
+    pub fn count(&self) -> u64 {
+        self.n
+    }
+
     fn new(name: &str) -> Self {
         Stats { name: name.to_string(), min: f64::INFINITY, max: f64::NEG_INFINITY, mean: 0.0, sum: 0.0, n: 0 }
     }

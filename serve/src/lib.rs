@@ -1,4 +1,4 @@
-//! `dycot serve`: the sandbox as an isolated, multi-tenant HTTP service.
+//! `dycot-serve`: the library behind `dycot serve`, the sandbox as an isolated, multi-tenant HTTP service.
 //!
 //! Tenants ([`tenants`]) submit reward snippets, which are compiled in the jailed compiler and
 //! checked exactly as `dycot reward check` does, evaluate batches of transitions on them
@@ -9,6 +9,14 @@
 //! read timeout (`413`, `408`); authentication (`401`) and the tenant's token bucket (`429`).
 //! Header reads are bounded by hyper's header timeout; a shutdown signal stops accepting and
 //! drains in-flight requests for at most the drain timeout.
+//!
+//! It owns the HTTP surface, tenants, quotas, stored rewards, sessions, the compile queue and
+//! training jobs. Compiling and running reward code is `dycot-engine`'s, training is
+//! `dycot-ppo`'s; it has no LLM and no search.
+
+#![warn(missing_docs)]
+// `!(x > 0.0)` is how settings refuse NaN along with non-positive values.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod api;
 pub mod compile_queue;
@@ -85,7 +93,8 @@ impl Default for ServeConfig {
 impl ServeConfig {
     /// Reads a config file (TOML), refusing unknown keys and values that cannot work.
     pub fn load(path: &Path) -> Result<ServeConfig> {
-        let cfg: ServeConfig = crate::untrusted::read_toml(path, crate::untrusted::MAX_CONFIG_BYTES)?;
+        let cfg: ServeConfig =
+            dycot_interface::untrusted::read_toml(path, dycot_interface::untrusted::MAX_CONFIG_BYTES)?;
         cfg.validate().with_context(|| format!("{}", path.display()))?;
         Ok(cfg)
     }

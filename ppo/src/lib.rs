@@ -1,17 +1,31 @@
-//! PPO as Stable-Baselines3 implements it, with rewards from the env or from a sandboxed wasm
-//! module, judged by the env's true fitness.
+//! `dycot-ppo`: the trainer that judges a reward. PPO as Stable-Baselines3 implements it,
+//! with rewards from the env or from a sandboxed wasm module, judged by the env's true fitness.
 //!
 //! [`train`] reads top to bottom like CleanRL's single-file PPO: storage, rollout ("action
 //! logic", reward source, truncation bootstrap), GAE, then the clipped-loss epochs, then
 //! evaluation at fixed checkpoints. [`nn`] holds the networks and Adam, [`policy`] the
-//! actor-critic and the loss, [`checkpoint`] the safetensors format.
+//! actor-critic and the loss, [`checkpoint`] the safetensors format, [`reward`] where rewards
+//! come from during training, [`smoke`] the pre-training check of a reward module on random
+//! play and adversarial inputs, [`render`] episode frames, [`stats`] summary statistics.
+//!
+//! It owns training, evaluation and checkpoints. It does not compile or sandbox reward code
+//! (`dycot-engine` does; this crate runs the modules it is given), has no environments of its
+//! own (`dycot-envs`), and knows nothing of LLMs, searches or HTTP: the search (`dycot`) and
+//! the service (`dycot-serve`) call it.
+
+#![warn(missing_docs)]
+// `!(x > 0.0)` is how settings refuse NaN along with non-positive values.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod checkpoint;
 mod evaluation;
 pub mod nn;
 pub mod policy;
 pub mod render;
+pub mod reward;
 mod rollout;
+pub mod smoke;
+pub mod stats;
 mod summary;
 
 pub use summary::TrainSummary;

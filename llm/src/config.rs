@@ -123,6 +123,7 @@ impl LlmConfig {
     /// pool holds it; a replay uses the recorded run's pools; servers use the configured ones.
     pub fn pools_for(&self, backend: &Backend) -> Pools {
         match backend {
+            #[cfg(feature = "embedded")]
             Backend::Embedded(e) => Pools::single(e.name()),
             Backend::Replay(r) => r.pools(&self.pools),
             _ => self.pools.clone(),
@@ -195,7 +196,7 @@ impl LlmConfig {
     /// The flags that name where requests go, as `dycot run --resume` needs them again
     /// (empty for the embedded model), each value shown escaped.
     pub fn resume_flags(&self) -> String {
-        let shown = |s: &str| crate::terminal::escape_controls(s, false);
+        let shown = |s: &str| dycot_interface::text::escape_controls(s, false);
         let mut f = String::new();
         if self.backend != BackendKind::Embedded {
             f.push_str(&format!(" --llm {}", self.backend.as_str()));
@@ -214,9 +215,16 @@ impl LlmConfig {
         self.validate()?;
         let timeout = Duration::from_secs_f64(self.timeout_s);
         let backend = match self.backend {
+            #[cfg(feature = "embedded")]
             BackendKind::Embedded => {
                 let path = self.model_path.clone().unwrap_or_else(super::embedded::default_model_path);
                 Backend::Embedded(super::embedded::Embedded::load(&path, self.threads)?)
+            }
+            #[cfg(not(feature = "embedded"))]
+            BackendKind::Embedded => {
+                return Err(LlmError::Config {
+                    detail: "this build has no embedded backend (dycot-llm's feature `embedded`): name a server with --llm ollama|openai".into(),
+                })
             }
             BackendKind::Ollama => {
                 Backend::Ollama(ollama::Ollama::new(self.url.as_deref().unwrap_or(ollama::DEFAULT_URL), timeout)?)
@@ -246,7 +254,7 @@ impl LlmConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::llm::Role;
+    use crate::Role;
 
     #[test]
     fn toml_config_overrides_defaults_and_refuses_unknown_keys() {

@@ -182,7 +182,8 @@ fn same(a: &[u8; 32], b: &[u8; 32]) -> bool {
 impl Tenants {
     /// Reads a tenants file (TOML, `[[tenant]]` tables), quotas capped by `max`.
     pub fn load(path: &Path, max: &Quotas) -> Result<Tenants, String> {
-        let file: TenantsFile = crate::untrusted::read_toml(path, MAX_FILE_BYTES).map_err(|e| e.to_string())?;
+        let file: TenantsFile =
+            dycot_interface::untrusted::read_toml(path, MAX_FILE_BYTES).map_err(|e| e.to_string())?;
         if file.tenant.is_empty() {
             return Err(format!("{}: no [[tenant]] tables", path.display()));
         }
