@@ -109,7 +109,7 @@ pub fn prepare(
     let d = interface(env)?;
     let snippet = read_snippet(file, lang)?;
     let sandbox = default_sandbox()
-        .map_err(|e| InputError { kind: e.kind(), message: format!("cannot start the sandbox: {e}") })?;
+        .map_err(|e| InputError { kind: e.kind().as_str(), message: format!("cannot start the sandbox: {e}") })?;
     Ok((d, snippet, sandbox))
 }
 

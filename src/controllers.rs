@@ -7,7 +7,9 @@
 //! (returns differ by orders of magnitude across envs). Where the appendix leaves a detail
 //! open, the choice is stated on the item.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
+
+use dycot_llm::Stage;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -393,11 +395,16 @@ pub fn final_score(rewards: &[f64], earlier_scores: &[f64], gamma: f64) -> f64 {
     (1.0 - gamma) * current_score(rewards) + gamma * hist
 }
 
+/// A stage was asked for a model and its pool is empty.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("no models configured for stage `{0}`")]
+pub struct NoModels(pub Stage);
+
 /// Why a model was chosen.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Choice {
-    /// Stage name.
-    pub stage: String,
+    /// The stage.
+    pub stage: Stage,
     /// Iteration.
     pub iteration: u32,
     /// The model.
@@ -412,19 +419,19 @@ pub struct Choice {
 /// and the number of choices made so far, so a resumed search draws what a straight one would.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ModelSelector {
-    pools: HashMap<String, Vec<String>>,
+    pools: BTreeMap<Stage, Vec<String>>,
     strategy: Strategy,
     cfg: SelectorConfig,
     /// stage -> model -> record.
-    records: BTreeMap<String, BTreeMap<String, ModelRecord>>,
-    streak: BTreeMap<String, (String, u32)>,
+    records: BTreeMap<Stage, BTreeMap<String, ModelRecord>>,
+    streak: BTreeMap<Stage, (String, u32)>,
     seed: u64,
     trace: Vec<Choice>,
 }
 
 impl ModelSelector {
     /// A selector over `pools` (stage → models) with `strategy`, seeded for reproducibility.
-    pub fn new(pools: HashMap<String, Vec<String>>, strategy: Strategy, cfg: SelectorConfig, seed: u64) -> Self {
+    pub fn new(pools: BTreeMap<Stage, Vec<String>>, strategy: Strategy, cfg: SelectorConfig, seed: u64) -> Self {
         ModelSelector {
             pools,
             strategy,
@@ -442,8 +449,8 @@ impl ModelSelector {
     }
 
     /// The record of `model` in `stage`.
-    pub fn record(&self, stage: &str, model: &str) -> Option<&ModelRecord> {
-        self.records.get(stage).and_then(|m| m.get(model))
+    pub fn record(&self, stage: Stage, model: &str) -> Option<&ModelRecord> {
+        self.records.get(&stage).and_then(|m| m.get(model))
     }
 
     /// ε for a model used `k` consecutive times.
@@ -452,13 +459,8 @@ impl ModelSelector {
     }
 
     /// Picks the model for `stage` at `iteration`.
-    pub fn select(&mut self, stage: &str, iteration: u32) -> Result<String, String> {
-        let pool = self
-            .pools
-            .get(stage)
-            .filter(|p| !p.is_empty())
-            .ok_or_else(|| format!("no models configured for stage `{stage}`"))?
-            .clone();
+    pub fn select(&mut self, stage: Stage, iteration: u32) -> Result<String, NoModels> {
+        let pool = self.pools.get(&stage).filter(|p| !p.is_empty()).ok_or(NoModels(stage))?.clone();
         let mut rng =
             ChaCha8Rng::seed_from_u64(self.seed ^ (self.trace.len() as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15));
         let (model, reason, epsilon) = match &self.strategy {
@@ -473,26 +475,20 @@ impl ModelSelector {
             }
             Strategy::Performance => self.performance_pick(stage, &pool, &mut rng),
         };
-        let streak = self.streak.entry(stage.to_string()).or_insert((model.clone(), 0));
+        let streak = self.streak.entry(stage).or_insert((model.clone(), 0));
         if streak.0 == model {
             streak.1 += 1;
         } else {
             *streak = (model.clone(), 1);
         }
-        self.records.entry(stage.to_string()).or_default().entry(model.clone()).or_default().uses += 1;
-        self.trace.push(Choice {
-            stage: stage.into(),
-            iteration,
-            model: model.clone(),
-            reason: reason.into(),
-            epsilon,
-        });
+        self.records.entry(stage).or_default().entry(model.clone()).or_default().uses += 1;
+        self.trace.push(Choice { stage, iteration, model: model.clone(), reason: reason.into(), epsilon });
         Ok(model)
     }
 
     fn performance_pick(
         &self,
-        stage: &str,
+        stage: Stage,
         pool: &[String],
         rng: &mut ChaCha8Rng,
     ) -> (String, &'static str, Option<f64>) {
@@ -503,7 +499,7 @@ impl ModelSelector {
         }
         let mut ranked: Vec<&String> = pool.iter().collect();
         ranked.sort_by(|a, b| score(b).partial_cmp(&score(a)).unwrap_or(std::cmp::Ordering::Equal));
-        let (last, k) = self.streak.get(stage).cloned().unwrap_or_default();
+        let (last, k) = self.streak.get(&stage).cloned().unwrap_or_default();
         let eps = self.epsilon(if ranked[0] == &last { k + 1 } else { 1 });
         if pool.len() > 1 && ranked[0] == &last && k >= self.cfg.force_switch_after {
             return (ranked[1].clone(), "forced_switch", Some(eps));
@@ -516,13 +512,13 @@ impl ModelSelector {
     }
 
     /// Records the (normalised) rewards that `model` produced in `stage` this iteration.
-    pub fn report(&mut self, stage: &str, model: &str, rewards: &[f64]) {
+    pub fn report(&mut self, stage: Stage, model: &str, rewards: &[f64]) {
         let rewards: Vec<f64> = rewards.iter().copied().filter(|r| r.is_finite()).collect();
         if rewards.is_empty() {
             return;
         }
         let gamma = self.cfg.gamma;
-        let rec = self.records.entry(stage.to_string()).or_default().entry(model.to_string()).or_default();
+        let rec = self.records.entry(stage).or_default().entry(model.to_string()).or_default();
         rec.final_score = Some(final_score(&rewards, &rec.scores, gamma));
         rec.scores.push(current_score(&rewards));
     }
@@ -629,23 +625,23 @@ mod tests {
         assert!((final_score(&[0.5, 1.0], &[0.2, 0.4], 0.5) - (0.5 * cs + 0.5 * 0.3)).abs() < 1e-12);
     }
 
-    fn pools() -> HashMap<String, Vec<String>> {
-        HashMap::from([("code".to_string(), vec!["a".to_string(), "b".to_string(), "c".to_string()])])
+    fn pools() -> BTreeMap<Stage, Vec<String>> {
+        BTreeMap::from([(Stage::Code, vec!["a".to_string(), "b".to_string(), "c".to_string()])])
     }
 
     #[test]
     fn round_robin_and_stage_based_follow_their_rules() {
         let mut rr = ModelSelector::new(pools(), Strategy::RoundRobin, SelectorConfig::default(), 0);
-        let picks: Vec<String> = (0..5).map(|i| rr.select("code", i).unwrap()).collect();
+        let picks: Vec<String> = (0..5).map(|i| rr.select(Stage::Code, i).unwrap()).collect();
         assert_eq!(picks, ["a", "b", "c", "a", "b"]);
-        assert!(rr.select("think", 0).is_err());
+        assert!(rr.select(Stage::Think, 0).is_err());
         let mut sb = ModelSelector::new(
             pools(),
             Strategy::StageBased { preferred: vec!["c".into()] },
             SelectorConfig::default(),
             1,
         );
-        let picks: Vec<String> = (0..400).map(|i| sb.select("code", i).unwrap()).collect();
+        let picks: Vec<String> = (0..400).map(|i| sb.select(Stage::Code, i).unwrap()).collect();
         let random_share = sb.trace().iter().filter(|c| c.reason == "stage_random").count() as f64 / 400.0;
         assert!((random_share - 0.4).abs() < 0.07, "{random_share}");
         assert!(sb.trace().iter().filter(|c| c.reason == "stage_preferred").all(|c| c.model == "c"));
@@ -657,11 +653,11 @@ mod tests {
         let cfg =
             SelectorConfig { epsilon_start: 0.0, epsilon_step: 0.0, epsilon_max: 0.0, ..SelectorConfig::default() };
         let mut s = ModelSelector::new(pools(), Strategy::Performance, cfg, 0);
-        let quality = HashMap::from([("a", 0.2), ("b", 0.9), ("c", 0.5)]);
+        let quality = std::collections::HashMap::from([("a", 0.2), ("b", 0.9), ("c", 0.5)]);
         let mut picks = Vec::new();
         for i in 0..7 {
-            let m = s.select("code", i).unwrap();
-            s.report("code", &m, &[quality[m.as_str()], quality[m.as_str()] - 0.1]);
+            let m = s.select(Stage::Code, i).unwrap();
+            s.report(Stage::Code, &m, &[quality[m.as_str()], quality[m.as_str()] - 0.1]);
             picks.push(m);
         }
         assert_eq!(picks, ["a", "b", "c", "b", "b", "c", "b"]);
@@ -678,17 +674,17 @@ mod tests {
         let mut a = ModelSelector::new(pools(), Strategy::Performance, SelectorConfig::default(), 9);
         let mut t = TemperatureController::new(TemperatureConfig::default());
         for i in 0..4 {
-            let m = a.select("code", i).unwrap();
-            a.report("code", &m, &[0.1 * f64::from(i), 0.3]);
+            let m = a.select(Stage::Code, i).unwrap();
+            a.report(Stage::Code, &m, &[0.1 * f64::from(i), 0.3]);
             t.update(&[0.1 * f64::from(i), 0.3]);
         }
         let mut b: ModelSelector = serde_json::from_str(&serde_json::to_string(&a).unwrap()).unwrap();
         let mut u: TemperatureController = serde_json::from_str(&serde_json::to_string(&t).unwrap()).unwrap();
         for i in 4..30 {
-            let (ma, mb) = (a.select("code", i).unwrap(), b.select("code", i).unwrap());
+            let (ma, mb) = (a.select(Stage::Code, i).unwrap(), b.select(Stage::Code, i).unwrap());
             assert_eq!(ma, mb, "iteration {i}");
-            a.report("code", &ma, &[0.5]);
-            b.report("code", &mb, &[0.5]);
+            a.report(Stage::Code, &ma, &[0.5]);
+            b.report(Stage::Code, &mb, &[0.5]);
             assert_eq!(t.update(&[0.4, 0.6]).cloned(), u.update(&[0.4, 0.6]).cloned());
         }
         assert!(a.trace().iter().any(|c| c.reason == "explore"), "exploration happens with the default epsilon");

@@ -195,7 +195,6 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 vec![Message::user("Reply with one short sentence: what is a reward function?")],
             );
             req.max_tokens = 48;
-            req.tag.stage = "ping".into();
             let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
             let r = rt.block_on(client.complete(&req))?;
             println!("{} / {}: {}", r.backend, r.model, r.text.trim());

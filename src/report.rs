@@ -302,15 +302,15 @@ pub fn html(state: &State, cfg: &RunConfig, episode_gif: Option<&[u8]>) -> Strin
     // Models per stage and iteration, with the controller numbers (Table 5).
     s.push_str("<h2>Iterations (models, controllers)</h2><table><tr><th>k</th><th>think</th><th>code</th><th>repair</th><th>analysis</th><th>T_k</th><th>H_k</th><th>C_k</th><th>best fitness</th><th>seconds</th></tr>");
     for it in its {
-        let m = |st: crate::run::Stage| esc(it.models.get(&st).map_or("–", String::as_str));
+        let m = |st: dycot_llm::Stage| esc(it.models.get(&st).map_or("–", String::as_str));
         let _ = write!(
             s,
             "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.3}</td><td>{:.3}</td><td>{}</td><td>{}</td><td>{:.0}</td></tr>",
             it.k,
-            m(crate::run::Stage::Think),
-            m(crate::run::Stage::Code),
-            m(crate::run::Stage::Repair),
-            m(crate::run::Stage::Analysis),
+            m(dycot_llm::Stage::Think),
+            m(dycot_llm::Stage::Code),
+            m(dycot_llm::Stage::Repair),
+            m(dycot_llm::Stage::Analysis),
             it.temperature,
             it.entropy,
             crate::controllers::show_confidence(it.confidence),

@@ -170,8 +170,8 @@ pub fn train(
             summary.train.policy_steps,
             summary.train.success_rate.map(|s| format!("{:.0}%", 100.0 * s)).unwrap_or("-".into()),
         );
-        if let Some((step, e)) = &report.error {
-            println!("stopped at step {step}: {}", crate::check::show(e));
+        if let Some(f) = &report.error {
+            println!("stopped at step {}: {}", f.step, crate::check::show(&f.error));
         }
         if report.interrupted {
             println!(

@@ -2,7 +2,7 @@
 //! `scripts/bootstrap.sh`): it generates, honours seeds, and follows a grammar.
 
 use dycot_llm::embedded::{default_model_path, Embedded};
-use dycot_llm::{Backend, Client, Message, Request, RetryPolicy, Role};
+use dycot_llm::{Backend, Client, Message, Request, RetryPolicy, Stage};
 
 fn client() -> Client {
     let path = default_model_path();
@@ -17,7 +17,7 @@ fn client() -> Client {
 
 fn req(text: &str, temperature: f32, seed: u64, max_tokens: u32) -> Request {
     let mut r = Request::new(
-        Role::Code,
+        Stage::Code,
         "SmolLM2-135M-Instruct.Q4_1",
         vec![Message::system("You are a helpful assistant."), Message::user(text)],
     );
@@ -88,11 +88,11 @@ fn a_missing_model_file_says_how_to_get_it() {
 #[test]
 fn with_the_embedded_backend_every_pool_holds_the_loaded_model() {
     use dycot_llm::config::LlmConfig;
-    use dycot_llm::Role;
+    use dycot_llm::Stage;
     let cfg = LlmConfig::default();
     let client = cfg.client(None).expect("the default config loads the bootstrapped model");
     let pools = cfg.pools_for(client.backend());
-    for role in [Role::Think, Role::Code, Role::Repair, Role::Analysis] {
+    for role in [Stage::Think, Stage::Code, Stage::Repair, Stage::Analysis] {
         assert_eq!(pools.of(role), ["SmolLM2-135M-Instruct.Q4_1"]);
     }
 }

@@ -12,7 +12,7 @@ use axum::routing::{get, post};
 use axum::{Json, Router};
 use dycot_llm::{
     ollama::Ollama, openai::OpenAi, replay::Replay, Backend, Client, LlmError, Message, Request, RetryPolicy, Role,
-    Tag, Transcript,
+    Stage, Tag, Transcript,
 };
 use serde_json::{json, Value};
 
@@ -109,10 +109,10 @@ async fn serve() -> (String, Arc<Fake>) {
 
 fn req(model: &str, text: &str) -> Request {
     let mut r =
-        Request::new(Role::Code, model, vec![Message::system("You write reward functions."), Message::user(text)]);
+        Request::new(Stage::Code, model, vec![Message::system("You write reward functions."), Message::user(text)]);
     r.temperature = 0.3;
     r.seed = Some(42);
-    r.tag = Tag { stage: "code".into(), iteration: Some(1), candidate: Some(0) };
+    r.tag = Tag { iteration: Some(1), candidate: Some(0) };
     r
 }
 
@@ -293,8 +293,7 @@ async fn transcripts_record_every_call_and_replay_reproduces_them() {
         Some(transcript),
     );
     let mut think = req("qwen2.5-coder:7b", "decompose");
-    think.role = Role::Think;
-    think.tag.stage = "think".into();
+    think.role = Stage::Think.into();
     let a = live.complete(&think).await.unwrap();
     let b = live.complete(&req("qwen2.5-coder:7b", "code one")).await.unwrap();
     let c = live.complete(&req("qwen2.5-coder:7b", "code two")).await.unwrap();
@@ -302,7 +301,7 @@ async fn transcripts_record_every_call_and_replay_reproduces_them() {
 
     let entries = Transcript::read(&path).unwrap();
     assert_eq!(entries.len(), 4);
-    assert_eq!(entries[0].role, Role::Think);
+    assert_eq!(entries[0].role, Role::Stage(Stage::Think));
     assert_eq!(entries[1].tag.iteration, Some(1));
     assert_eq!(entries[1].temperature, 0.3);
     assert_eq!(entries[1].seed, Some(42));

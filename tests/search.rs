@@ -7,9 +7,10 @@ use std::sync::{Arc, Mutex};
 use axum::extract::State as AxState;
 use axum::routing::post;
 use axum::{Json, Router};
-use dycot::run::{FailureKind, Method, ModeChoice, Origin, RunConfig, RunOptions, Stage, State, Status};
+use dycot::run::{FailureKind, Method, ModeChoice, Origin, RunConfig, RunOptions, State, Status};
 use dycot::search;
 use dycot_llm::config::BackendKind;
+use dycot_llm::Stage;
 use serde_json::{json, Value};
 
 #[path = "search/fixtures.rs"]
@@ -108,7 +109,7 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
     assert!(!it0.candidates[0].repaired() && it0.candidates[1].repaired());
     assert_eq!(
         it0.candidates[1].attempts[0].error_kind,
-        Some(FailureKind::InvalidOutput),
+        Some(FailureKind::Sandbox(dycot_engine::ErrorKind::InvalidOutput)),
         "{:?}",
         it0.candidates[1].attempts[0]
     );
@@ -250,11 +251,19 @@ fn an_assemblyscript_search_repairs_a_compile_error_and_records_a_trap_in_traini
     assert!(c.iter().all(|c| c.lang == dycot_engine::Lang::AssemblyScript));
     assert_eq!(c[0].status().to_string(), "trained", "{:?}", c[0].attempts);
     // The AssemblyScript compiler's error names the snippet line; Repair fixes it.
-    assert_eq!(c[1].attempts[0].error_kind, Some(FailureKind::Compile), "{:?}", c[1].attempts);
+    assert_eq!(
+        c[1].attempts[0].error_kind,
+        Some(FailureKind::Sandbox(dycot_engine::ErrorKind::Compile)),
+        "{:?}",
+        c[1].attempts
+    );
     assert!(c[1].attempts[0].error.as_deref().unwrap().contains("line 2"), "{:?}", c[1].attempts[0].error);
     assert!(c[1].repaired() && c[1].status().to_string() == "trained", "{:?}", c[1].attempts);
     let e = c[2].train.as_ref().and_then(|t| t.error.clone()).expect("the late trap stops training");
-    assert!(e.step > 0 && e.kind == FailureKind::Trap && e.message.contains("stayed up"), "{e}");
+    assert!(
+        e.step > 0 && e.kind == FailureKind::Sandbox(dycot_engine::ErrorKind::Trap) && e.message.contains("stayed up"),
+        "{e}"
+    );
     let iter = out.join("iter-00");
     assert!(std::fs::read_to_string(iter.join("cand-00.ts")).unwrap().contains("function compute_reward"));
     assert!(!iter.join("cand-00.rs").exists());
@@ -365,12 +374,15 @@ fn a_free_form_search_against_a_fake_ollama_server() {
     assert!(!c[0].repaired());
     // Broken code: the compile error names the snippet line, Repair fixes it.
     assert!(c[1].repaired() && c[1].usable(), "{:?}", c[1].attempts);
-    assert_eq!(c[1].attempts[0].error_kind, Some(FailureKind::Compile));
+    assert_eq!(c[1].attempts[0].error_kind, Some(FailureKind::Sandbox(dycot_engine::ErrorKind::Compile)));
     assert!(c[1].attempts[0].error.as_deref().unwrap().contains("line 2"), "{:?}", c[1].attempts[0].error);
     // Code that traps once the policy learns: training stops cleanly with the step.
     assert_eq!(c[2].status().to_string(), "trap_in_training", "{:?}", c[2].train.as_ref().map(|t| &t.error));
     let e = c[2].train.as_ref().unwrap().error.clone().unwrap();
-    assert!(e.step > 0 && e.kind == FailureKind::Trap && e.message.contains("stayed up"), "{e}");
+    assert!(
+        e.step > 0 && e.kind == FailureKind::Sandbox(dycot_engine::ErrorKind::Trap) && e.message.contains("stayed up"),
+        "{e}"
+    );
     // Code that never compiles: two repairs fail, then the structured fallback gives a reward.
     let kinds: Vec<Option<&str>> = c[3].attempts.iter().map(|a| a.error_kind.as_ref().map(|k| k.as_str())).collect();
     assert_eq!(kinds, [Some("compile"), Some("compile"), Some("compile"), None], "{:?}", c[3].attempts);
@@ -655,7 +667,9 @@ fn fuzzer_findings_reach_repair_before_training_and_are_counted() {
         .unwrap();
     let c = &s.iterations[0].candidates;
     // Both passed the smoke check; the fuzzer sent them to Repair, which fixed them.
-    for (cand, kind) in [(&c[0], FailureKind::RewardHacking), (&c[1], FailureKind::Trap)] {
+    for (cand, kind) in
+        [(&c[0], FailureKind::RewardHacking), (&c[1], FailureKind::Sandbox(dycot_engine::ErrorKind::Trap))]
+    {
         assert_eq!(cand.attempts[0].error_kind, Some(kind.clone()), "{:?}", cand.attempts);
         assert_eq!(cand.fuzz.len(), 1, "{:?}", cand.fuzz);
         assert!(

@@ -2,11 +2,31 @@
 
 use serde::Serialize;
 
+/// How serious a compiler diagnostic is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Level {
+    /// The snippet does not compile.
+    Error,
+    /// It compiles; the compiler still points at something.
+    Warning,
+}
+
+impl Level {
+    /// `error` or `warning`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Level::Error => "error",
+            Level::Warning => "warning",
+        }
+    }
+}
+
 /// One compiler diagnostic, mapped back to the snippet's own lines.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Diagnostic {
-    /// `error` or `warning`.
-    pub level: String,
+    /// Error or warning.
+    pub level: Level,
     /// Compiler code such as `E0425` or `TS2304`, when given.
     pub code: Option<String>,
     /// The compiler's message.
@@ -23,7 +43,7 @@ impl std::fmt::Display for Diagnostic {
             Some(l) => write!(f, "line {l}: ")?,
             None => write!(f, "(generated code): ")?,
         }
-        write!(f, "{}", self.level)?;
+        write!(f, "{}", self.level.as_str())?;
         if let Some(c) = &self.code {
             write!(f, "[{c}]")?;
         }
@@ -84,6 +104,131 @@ pub enum InvalidKind {
     Magnitude,
 }
 
+impl InvalidKind {
+    /// Stable snake-case name (`nan`, `inf`, `magnitude`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            InvalidKind::Nan => "nan",
+            InvalidKind::Inf => "inf",
+            InvalidKind::Magnitude => "magnitude",
+        }
+    }
+}
+
+/// Which limit stopped a compiler.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub enum LimitResource {
+    /// Its wall-clock time.
+    #[serde(rename = "time")]
+    Time,
+    /// Its address space.
+    #[serde(rename = "memory")]
+    Memory,
+    /// Its stack (nesting too deep).
+    #[serde(rename = "stack")]
+    Stack,
+    /// The size of a file it wrote.
+    #[serde(rename = "output size")]
+    OutputSize,
+    /// The size of the module it produced.
+    #[serde(rename = "module size")]
+    ModuleSize,
+    /// The linear memory the module declares.
+    #[serde(rename = "declared memory")]
+    DeclaredMemory,
+}
+
+impl LimitResource {
+    /// The name in messages and JSON (`time`, `output size`, …).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LimitResource::Time => "time",
+            LimitResource::Memory => "memory",
+            LimitResource::Stack => "stack",
+            LimitResource::OutputSize => "output size",
+            LimitResource::ModuleSize => "module size",
+            LimitResource::DeclaredMemory => "declared memory",
+        }
+    }
+}
+
+/// The class of a [`RewardError`], as its JSON `kind` names it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ErrorKind {
+    /// [`RewardError::Rejected`].
+    Rejected,
+    /// [`RewardError::Compile`].
+    Compile,
+    /// [`RewardError::CompilerLimit`].
+    CompilerLimit,
+    /// [`RewardError::Abi`].
+    Abi,
+    /// [`RewardError::Trap`].
+    Trap,
+    /// [`RewardError::InvalidOutput`].
+    InvalidOutput,
+    /// [`RewardError::Toolchain`].
+    Toolchain,
+    /// [`RewardError::CompilerCrash`].
+    CompilerCrash,
+    /// [`RewardError::Jail`].
+    Jail,
+    /// [`RewardError::Io`].
+    Io,
+    /// [`RewardError::Misuse`].
+    Misuse,
+    /// [`RewardError::Descriptor`].
+    Descriptor,
+}
+
+impl ErrorKind {
+    /// Every class.
+    pub const ALL: [ErrorKind; 12] = [
+        ErrorKind::Rejected,
+        ErrorKind::Compile,
+        ErrorKind::CompilerLimit,
+        ErrorKind::Abi,
+        ErrorKind::Trap,
+        ErrorKind::InvalidOutput,
+        ErrorKind::Toolchain,
+        ErrorKind::CompilerCrash,
+        ErrorKind::Jail,
+        ErrorKind::Io,
+        ErrorKind::Misuse,
+        ErrorKind::Descriptor,
+    ];
+
+    /// Stable snake-case name (`rejected`, `compile`, `trap`, ...).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ErrorKind::Rejected => "rejected",
+            ErrorKind::Compile => "compile",
+            ErrorKind::CompilerLimit => "compiler_limit",
+            ErrorKind::Abi => "abi",
+            ErrorKind::Trap => "trap",
+            ErrorKind::InvalidOutput => "invalid_output",
+            ErrorKind::Toolchain => "toolchain",
+            ErrorKind::CompilerCrash => "compiler_crash",
+            ErrorKind::Jail => "jail",
+            ErrorKind::Io => "io",
+            ErrorKind::Misuse => "misuse",
+            ErrorKind::Descriptor => "descriptor",
+        }
+    }
+
+    /// The class named `name`.
+    pub fn parse(name: &str) -> Option<ErrorKind> {
+        ErrorKind::ALL.into_iter().find(|k| k.as_str() == name)
+    }
+}
+
+impl std::fmt::Display for ErrorKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// Everything that can go wrong with a reward snippet, from source to output.
 #[derive(Debug, Clone, PartialEq, thiserror::Error, Serialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
@@ -99,16 +244,16 @@ pub enum RewardError {
         why: String,
     },
     /// The compiler refused the snippet.
-    #[error("compile failed:\n{}", .diagnostics.iter().filter(|d| d.level == "error").map(|d| d.to_string()).collect::<Vec<_>>().join("\n"))]
+    #[error("compile failed:\n{}", .diagnostics.iter().filter(|d| d.level == Level::Error).map(|d| d.to_string()).collect::<Vec<_>>().join("\n"))]
     Compile {
         /// Errors (and warnings) in snippet coordinates.
         diagnostics: Vec<Diagnostic>,
     },
     /// The compiler ran out of time or memory (e.g. a const-evaluation loop, a macro bomb).
-    #[error("compiler {resource} limit exceeded ({detail})")]
+    #[error("compiler {} limit exceeded ({detail})", .resource.as_str())]
     CompilerLimit {
-        /// `time` or `memory`.
-        resource: String,
+        /// The limit.
+        resource: LimitResource,
         /// The limit that was hit.
         detail: String,
     },
@@ -187,22 +332,30 @@ pub enum RewardError {
 }
 
 impl RewardError {
-    /// Stable name of the failure class (`rejected`, `compile`, `trap`, ...), as in JSON output.
-    pub fn kind(&self) -> &'static str {
+    /// The failure class, as the JSON `kind` names it.
+    pub fn kind(&self) -> ErrorKind {
         match self {
-            RewardError::Rejected { .. } => "rejected",
-            RewardError::Compile { .. } => "compile",
-            RewardError::CompilerLimit { .. } => "compiler_limit",
-            RewardError::Abi { .. } => "abi",
-            RewardError::Trap { .. } => "trap",
-            RewardError::InvalidOutput { .. } => "invalid_output",
-            RewardError::Toolchain { .. } => "toolchain",
-            RewardError::CompilerCrash { .. } => "compiler_crash",
-            RewardError::Jail { .. } => "jail",
-            RewardError::Io { .. } => "io",
-            RewardError::Misuse { .. } => "misuse",
-            RewardError::Descriptor { .. } => "descriptor",
+            RewardError::Rejected { .. } => ErrorKind::Rejected,
+            RewardError::Compile { .. } => ErrorKind::Compile,
+            RewardError::CompilerLimit { .. } => ErrorKind::CompilerLimit,
+            RewardError::Abi { .. } => ErrorKind::Abi,
+            RewardError::Trap { .. } => ErrorKind::Trap,
+            RewardError::InvalidOutput { .. } => ErrorKind::InvalidOutput,
+            RewardError::Toolchain { .. } => ErrorKind::Toolchain,
+            RewardError::CompilerCrash { .. } => ErrorKind::CompilerCrash,
+            RewardError::Jail { .. } => ErrorKind::Jail,
+            RewardError::Io { .. } => ErrorKind::Io,
+            RewardError::Misuse { .. } => ErrorKind::Misuse,
+            RewardError::Descriptor { .. } => ErrorKind::Descriptor,
         }
+    }
+
+    /// The error as JSON, as every command and route answers it: `kind`, the variant's fields
+    /// and `message`, the text a person reads.
+    pub fn to_json(&self) -> serde_json::Value {
+        let mut v = serde_json::to_value(self).expect("a reward error serialises");
+        v["message"] = self.to_string().into();
+        v
     }
 
     pub(crate) fn io(what: impl std::fmt::Display, e: std::io::Error) -> Self {

@@ -22,7 +22,7 @@ pub mod snippet;
 pub mod toolchain;
 
 pub use compile::{CompileLimits, CompiledReward, Compiler};
-pub use error::{Diagnostic, InvalidKind, RewardError, TrapKind};
+pub use error::{Diagnostic, ErrorKind, InvalidKind, Level, LimitResource, RewardError, TrapKind};
 pub use jail::JailMode;
 pub use runtime::{InputRecords, Limits, Outputs, RewardInstance, RewardModule, Sandbox, TransitionBatch};
 pub use snippet::{Lang, Snippet};

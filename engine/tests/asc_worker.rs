@@ -72,7 +72,7 @@ fn the_worker_survives_a_snippet_that_hits_the_time_limit_and_compiles_the_next_
     slow.push_str("  return x;\n}\n");
     let e = c.compile(&Snippet::assemblyscript(&slow), d).unwrap_err();
     assert!(
-        matches!(&e, RewardError::CompilerLimit { resource, .. } if resource == "time"),
+        matches!(&e, RewardError::CompilerLimit { resource, .. } if *resource == dycot_engine::LimitResource::Time),
         "expected the time limit, got {e}"
     );
     let next = c.compile(&Snippet::assemblyscript(GOOD), d).expect("the next snippet compiles");

@@ -30,7 +30,9 @@ fn a_large_static_is_refused_before_caching() {
     // 4 MiB of non-zero data: a module well above the 1 MiB cap.
     let s = reward_using("static BIG: [u8; 4 << 20] = [7; 4 << 20];", "BIG[t.env_index() % (4 << 20)] as f32");
     match c.compile(&s, &cartpole::DESCRIPTOR) {
-        Err(RewardError::CompilerLimit { resource, detail }) => assert_eq!(resource, "module size", "{detail}"),
+        Err(RewardError::CompilerLimit { resource, detail }) => {
+            assert_eq!(resource, LimitResource::ModuleSize, "{detail}")
+        }
         other => panic!("expected the module size limit, got {other:?}"),
     }
     assert!(cache_files(dir.path()).is_empty(), "a refused module was cached");
@@ -47,7 +49,7 @@ fn a_declared_memory_above_the_runtime_limit_is_refused() {
     );
     match c.compile(&s, &cartpole::DESCRIPTOR) {
         Err(RewardError::CompilerLimit { resource, .. }) => {
-            assert!(resource == "declared memory" || resource == "module size", "{resource}")
+            assert!(matches!(resource, LimitResource::DeclaredMemory | LimitResource::ModuleSize), "{resource:?}")
         }
         other => panic!("expected a compiler limit, got {other:?}"),
     }

@@ -184,7 +184,7 @@ fn expect_refused(what: &str, compiler: &Compiler, snippet: &Snippet, cache: &Pa
         Ok(c) => panic!("{what}: a planted output was accepted ({} bytes)", c.wasm.len()),
         Err(e) => e,
     };
-    assert!(matches!(e.kind(), "compiler_crash" | "compiler_limit"), "{what}: {e:?}");
+    assert!(matches!(e.kind(), ErrorKind::CompilerCrash | ErrorKind::CompilerLimit), "{what}: {e:?}");
     let shown = format!("{e} {e:?} {}", serde_json::to_string(&e).unwrap());
     assert!(!shown.contains(SECRET) && !shown.contains("PATH=") && !shown.contains("HOME="), "{what}: {shown}");
     assert!(took < Duration::from_secs(10), "{what}: took {took:?}");

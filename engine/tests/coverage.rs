@@ -121,5 +121,5 @@ fn an_uninstrumented_module_has_no_coverage_to_read() {
     let m = sandbox.load(&c, &cartpole::DESCRIPTOR).unwrap();
     let mut inst = m.instantiate().unwrap();
     let err = inst.take_coverage(3, &[], &mut Coverage::default()).unwrap_err();
-    assert_eq!(err.kind(), "abi", "{err}");
+    assert_eq!(err.kind(), dycot_engine::ErrorKind::Abi, "{err}");
 }

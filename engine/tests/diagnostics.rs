@@ -8,7 +8,7 @@ use dycot_envs::cartpole;
 fn compile_error(snippet: Snippet) -> String {
     match Compiler::new(None, CompileLimits::default()).compile(&snippet, &cartpole::DESCRIPTOR) {
         Err(RewardError::Compile { diagnostics }) => {
-            let d = diagnostics.iter().find(|d| d.level == "error").expect("an error");
+            let d = diagnostics.iter().find(|d| d.level == dycot_engine::Level::Error).expect("an error");
             assert_eq!(d.line, Some(2), "{diagnostics:?}");
             serde_json::to_string(&d).unwrap()
         }

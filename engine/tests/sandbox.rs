@@ -202,7 +202,7 @@ fn include_str_of_a_host_file_is_rejected_before_compiling() {
 fn compile_errors_point_at_snippet_lines() {
     match run(rust_reward("    let a = t.pole_angle();\n    a + undefined_name")) {
         Err(RewardError::Compile { diagnostics }) => {
-            let d = diagnostics.iter().find(|d| d.level == "error").unwrap();
+            let d = diagnostics.iter().find(|d| d.level == Level::Error).unwrap();
             assert_eq!(d.line, Some(3), "{diagnostics:?}");
             assert_eq!(d.code.as_deref(), Some("E0425"));
         }
@@ -216,7 +216,7 @@ fn compile_errors_name_the_method_the_snippet_wrote() {
     // `.exp()` is routed to the prelude's inline `guest_exp_`; the diagnostic must not say so.
     match run(rust_reward("    let k: i32 = 3;\n    k.exp() as f32")) {
         Err(RewardError::Compile { diagnostics }) => {
-            let d = diagnostics.iter().find(|d| d.level == "error").unwrap();
+            let d = diagnostics.iter().find(|d| d.level == Level::Error).unwrap();
             assert_eq!(d.line, Some(3), "{diagnostics:?}");
             assert!(d.message.contains("`exp`") && !d.message.contains("guest_"), "{}", d.message);
         }
@@ -257,7 +257,9 @@ fn compute_reward(t: &Transition, c: &mut Components) -> f32 { b!(a a a a a a a 
     )
     .skip_scan();
     match limited.compile(&Snippet::rust(src), &cartpole::DESCRIPTOR) {
-        Err(RewardError::CompilerLimit { resource, .. }) => assert!(resource == "memory" || resource == "time"),
+        Err(RewardError::CompilerLimit { resource, .. }) => {
+            assert!(matches!(resource, LimitResource::Memory | LimitResource::Time))
+        }
         other => panic!("{other:?}"),
     }
     still_healthy();
@@ -516,7 +518,7 @@ fn caller_mistakes_are_misuse_not_abi_violations() {
     let mut inst = m.instantiate().unwrap();
     let misuse = |r: Result<(), RewardError>, what: &str| match r {
         Err(e @ RewardError::Misuse { .. }) => {
-            assert_eq!(e.kind(), "misuse");
+            assert_eq!(e.kind(), ErrorKind::Misuse);
             let v = serde_json::to_value(&e).unwrap();
             assert_eq!(v["kind"], "misuse", "{what}: {v}");
             assert!(e.to_string().starts_with("misuse of the reward API: "), "{what}: {e}");

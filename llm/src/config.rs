@@ -254,7 +254,7 @@ impl LlmConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::Role;
+    use crate::Stage;
 
     #[test]
     fn toml_config_overrides_defaults_and_refuses_unknown_keys() {
@@ -286,7 +286,7 @@ mod tests {
         let cfg = LlmConfig { backend: BackendKind::Replay, replay: Some(path), ..LlmConfig::default() };
         let client = cfg.client(None).unwrap();
         assert_eq!(cfg.pools_for(client.backend()), cfg.pools, "an empty transcript keeps the configured pools");
-        assert_eq!(Pools::single("m").of(Role::Repair), ["m"]);
+        assert_eq!(Pools::single("m").of(Stage::Repair), ["m"]);
         std::fs::remove_dir_all(dir).unwrap();
     }
 }

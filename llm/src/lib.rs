@@ -34,10 +34,10 @@ use tokio::sync::Semaphore;
 
 pub use transcript::Transcript;
 
-/// The stage a request serves.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+/// A stage of the loop that asks a model; each has its own pool ([`pools::Pools`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
-pub enum Role {
+pub enum Stage {
     /// Decomposes the task into sub-goals.
     Think,
     /// Writes reward code.
@@ -46,8 +46,96 @@ pub enum Role {
     Repair,
     /// Reads training results and revises the reward.
     Analysis,
+}
+
+impl Stage {
+    /// Every stage, in loop order.
+    pub const ALL: [Stage; 4] = [Stage::Think, Stage::Code, Stage::Repair, Stage::Analysis];
+
+    /// The stage's name (`think`, `code`, `repair`, `analysis`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Stage::Think => "think",
+            Stage::Code => "code",
+            Stage::Repair => "repair",
+            Stage::Analysis => "analysis",
+        }
+    }
+
+    /// The stage's name as prose writes it (`Think`, `Code`, `Repair`, `Analysis`).
+    pub fn title(self) -> &'static str {
+        match self {
+            Stage::Think => "Think",
+            Stage::Code => "Code",
+            Stage::Repair => "Repair",
+            Stage::Analysis => "Analysis",
+        }
+    }
+
+    /// The stage called `name`.
+    pub fn parse(name: &str) -> Option<Stage> {
+        Stage::ALL.into_iter().find(|s| s.as_str() == name)
+    }
+}
+
+impl std::fmt::Display for Stage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// What a request is for: a stage of the loop, or a connectivity check. Serialised as the
+/// stage's name, or `ping`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Role {
+    /// A stage of the loop.
+    Stage(Stage),
     /// A connectivity check (`dycot llm ping`).
     Ping,
+}
+
+impl Role {
+    /// `think`, `code`, `repair`, `analysis` or `ping`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::Stage(s) => s.as_str(),
+            Role::Ping => "ping",
+        }
+    }
+
+    /// The stage, unless this is a ping.
+    pub fn stage(self) -> Option<Stage> {
+        match self {
+            Role::Stage(s) => Some(s),
+            Role::Ping => None,
+        }
+    }
+}
+
+impl From<Stage> for Role {
+    fn from(s: Stage) -> Self {
+        Role::Stage(s)
+    }
+}
+
+impl Serialize for Role {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(self.as_str())
+    }
+}
+
+impl<'de> Deserialize<'de> for Role {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let name = String::deserialize(d)?;
+        match Stage::parse(&name) {
+            Some(s) => Ok(Role::Stage(s)),
+            None if name == "ping" => Ok(Role::Ping),
+            None => Err(serde::de::Error::custom(format!(
+                "unknown role `{}` (think, code, repair, analysis, ping)",
+                name.escape_debug().take(64).collect::<String>()
+            ))),
+        }
+    }
 }
 
 /// One chat message.
@@ -71,11 +159,10 @@ impl Message {
     }
 }
 
-/// Where in a search a request was made (for transcripts and replay).
+/// Where in a search a request was made (for transcripts and replay); the stage is the
+/// request's [`Role`].
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Tag {
-    /// Stage name, e.g. `think`, `code`, `repair`.
-    pub stage: String,
     /// Search iteration.
     pub iteration: Option<u32>,
     /// Candidate index within the iteration.
@@ -113,9 +200,9 @@ pub struct Request {
 
 impl Request {
     /// A request with default sampling settings (temperature 0.7, 512 tokens).
-    pub fn new(role: Role, model: impl Into<String>, messages: Vec<Message>) -> Self {
+    pub fn new(role: impl Into<Role>, model: impl Into<String>, messages: Vec<Message>) -> Self {
         Request {
-            role,
+            role: role.into(),
             model: model.into(),
             messages,
             temperature: 0.7,
@@ -468,10 +555,9 @@ impl Client {
     }
 
     fn too_long(&self, req: &Request, b: Budget) -> LlmError {
-        let stage = if req.tag.stage.is_empty() { "ping".to_string() } else { req.tag.stage.clone() };
-        let budget_key = match stage.as_str() {
-            "repair" => "search.code_tokens".to_string(),
-            s => format!("search.{s}_tokens"),
+        let budget_key = match req.role {
+            Role::Stage(Stage::Repair) => "search.code_tokens".to_string(),
+            r => format!("search.{}_tokens", r.as_str()),
         };
         let hint = match self.backend.as_ref() {
             #[cfg(feature = "embedded")]
@@ -490,7 +576,7 @@ impl Client {
         LlmError::PromptTooLong {
             backend: self.backend.name(),
             model: req.model.clone(),
-            stage,
+            stage: req.role.as_str().to_string(),
             prompt_tokens: b.prompt_tokens,
             answer_tokens: b.answer_tokens,
             context: b.context,

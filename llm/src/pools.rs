@@ -1,11 +1,11 @@
-//! The model pools per role (appendix Table 1), which model selection (Algorithm 1) chooses
+//! The model pools per stage (appendix Table 1), which model selection (Algorithm 1) chooses
 //! from.
 
 use serde::{Deserialize, Serialize};
 
-use super::Role;
+use super::Stage;
 
-/// Model pools per role (appendix Table 1), tags included.
+/// Model pools per stage (appendix Table 1), tags included; the fields are the config's keys.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Pools {
@@ -38,13 +38,13 @@ impl Pools {
         Pools { think: v.clone(), code: v.clone(), repair: v.clone(), analysis: v }
     }
 
-    /// The pool of `role` (ping uses the code pool).
-    pub fn of(&self, role: Role) -> &[String] {
-        match role {
-            Role::Think => &self.think,
-            Role::Code | Role::Ping => &self.code,
-            Role::Repair => &self.repair,
-            Role::Analysis => &self.analysis,
+    /// The pool of `stage`.
+    pub fn of(&self, stage: Stage) -> &[String] {
+        match stage {
+            Stage::Think => &self.think,
+            Stage::Code => &self.code,
+            Stage::Repair => &self.repair,
+            Stage::Analysis => &self.analysis,
         }
     }
 }

@@ -93,10 +93,10 @@ fn b_prefix(bar: &ProgressBar, label: &str) {
 
 /// `think`, `code 2`, `repair 1` (stage and candidate).
 fn label(req: &Request) -> String {
-    let stage = if req.tag.stage.is_empty() { format!("{:?}", req.role).to_lowercase() } else { req.tag.stage.clone() };
+    let stage = req.role.as_str();
     match req.tag.candidate {
         Some(j) => format!("{stage} {j}"),
-        None => stage,
+        None => stage.to_string(),
     }
 }
 

@@ -1,5 +1,5 @@
 //! Answers from a recorded transcript, for deterministic re-runs of a whole search and for
-//! tests. Requests are matched by role and stage, preferring the entry recorded for the same
+//! tests. Requests are matched by role, preferring the entry recorded for the same
 //! iteration and candidate, else in recorded order; failed calls in the transcript are skipped.
 
 use std::collections::{HashMap, VecDeque};
@@ -8,14 +8,14 @@ use std::sync::Mutex;
 
 use super::pools::Pools;
 use super::transcript::{Entry, Transcript};
-use super::{LlmError, Request, Response, Role};
+use super::{LlmError, Request, Response, Role, Stage};
 
 /// A replay backend.
 #[derive(Debug)]
 pub struct Replay {
-    queues: Mutex<HashMap<(Role, String), VecDeque<Entry>>>,
+    queues: Mutex<HashMap<Role, VecDeque<Entry>>>,
     models: Vec<String>,
-    pools: Vec<(Role, String)>,
+    pools: Vec<(Stage, String)>,
     structured: Option<bool>,
 }
 
@@ -28,19 +28,20 @@ impl Replay {
 
     /// Builds a replay from entries (successful ones are kept).
     pub fn from_entries(entries: Vec<Entry>) -> Self {
-        let mut queues: HashMap<(Role, String), VecDeque<Entry>> = HashMap::new();
+        let mut queues: HashMap<Role, VecDeque<Entry>> = HashMap::new();
         let (mut models, mut pools) = (Vec::new(), Vec::new());
         // The mode of the recorded run shows in its first plan or code request (a free-form
         // run may regenerate a failed candidate in structured mode later).
-        let structured = entries.iter().find(|e| matches!(e.role, Role::Think | Role::Code)).map(|e| e.constrained);
+        let structured =
+            entries.iter().find(|e| matches!(e.role, Role::Stage(Stage::Think | Stage::Code))).map(|e| e.constrained);
         for e in entries.into_iter().filter(|e| e.response.is_some()) {
             if !models.contains(&e.model) {
                 models.push(e.model.clone());
             }
-            if !pools.contains(&(e.role, e.model.clone())) {
-                pools.push((e.role, e.model.clone()));
+            if let Some(stage) = e.role.stage().filter(|s| !pools.contains(&(*s, e.model.clone()))) {
+                pools.push((stage, e.model.clone()));
             }
-            queues.entry((e.role, e.tag.stage.clone())).or_default().push_back(e);
+            queues.entry(e.role).or_default().push_back(e);
         }
         Replay { queues: Mutex::new(queues), models, pools, structured }
     }
@@ -50,11 +51,11 @@ impl Replay {
         self.models.clone()
     }
 
-    /// The recorded run's pools: each role's models in the order they first answered; a role
+    /// The recorded run's pools: each stage's models in the order they first answered; a stage
     /// the transcript never asked keeps its pool from `configured`.
     pub fn pools(&self, configured: &Pools) -> Pools {
-        let of = |role: Role, fallback: &[String]| {
-            let m: Vec<String> = self.pools.iter().filter(|(r, _)| *r == role).map(|(_, m)| m.clone()).collect();
+        let of = |stage: Stage, fallback: &[String]| {
+            let m: Vec<String> = self.pools.iter().filter(|(s, _)| *s == stage).map(|(_, m)| m.clone()).collect();
             if m.is_empty() {
                 fallback.to_vec()
             } else {
@@ -62,10 +63,10 @@ impl Replay {
             }
         };
         Pools {
-            think: of(Role::Think, &configured.think),
-            code: of(Role::Code, &configured.code),
-            repair: of(Role::Repair, &configured.repair),
-            analysis: of(Role::Analysis, &configured.analysis),
+            think: of(Stage::Think, &configured.think),
+            code: of(Stage::Code, &configured.code),
+            repair: of(Stage::Repair, &configured.repair),
+            analysis: of(Stage::Analysis, &configured.analysis),
         }
     }
 
@@ -75,10 +76,10 @@ impl Replay {
         self.structured
     }
 
-    /// The next recorded answer for this request's role and stage.
+    /// The next recorded answer for this request's role.
     pub fn complete(&self, req: &Request) -> Result<Response, LlmError> {
         let mut q = self.queues.lock().unwrap_or_else(|p| p.into_inner());
-        let key = (req.role, req.tag.stage.clone());
+        let key = req.role;
         // Concurrent requests arrive in any order: prefer the answer recorded for this exact
         // iteration and candidate, else the next one of the stage.
         let e = q
@@ -94,8 +95,10 @@ impl Replay {
             })
             .ok_or_else(|| LlmError::Replay {
                 detail: format!(
-                    "no recorded answer left for role {:?}, stage `{}` (iteration {:?}, candidate {:?})",
-                    req.role, req.tag.stage, req.tag.iteration, req.tag.candidate
+                    "no recorded answer left for stage `{}` (iteration {:?}, candidate {:?})",
+                    req.role.as_str(),
+                    req.tag.iteration,
+                    req.tag.candidate
                 ),
             })?;
         Ok(Response {

@@ -15,9 +15,10 @@ use super::{LlmError, Message, Request, Response, Role, Tag};
 pub struct Entry {
     /// Seconds since the Unix epoch when the call finished.
     pub time: f64,
-    /// The role.
+    /// The stage asked (or `ping`); a `stage` key that older transcripts repeat it in is
+    /// ignored.
     pub role: Role,
-    /// Stage, iteration and candidate.
+    /// Iteration and candidate.
     #[serde(flatten)]
     pub tag: Tag,
     /// Backend name.

@@ -300,6 +300,30 @@ pub struct EvalPoint {
     pub wall_seconds: f64,
 }
 
+/// The reward failure that stopped a training early, and the step it happened at.
+/// Serialised as the error's JSON ([`RewardError::to_json`]) with `step` added.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainFailure {
+    /// Environment steps taken when the reward failed.
+    pub step: u64,
+    /// The failure.
+    pub error: RewardError,
+}
+
+impl Serialize for TrainFailure {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let mut v = self.error.to_json();
+        v["step"] = self.step.into();
+        v.serialize(s)
+    }
+}
+
+impl std::fmt::Display for TrainFailure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "stopped at step {}: {}", self.step, self.error)
+    }
+}
+
 /// The result of one training run.
 #[derive(Debug, Clone, Serialize)]
 pub struct TrainReport {
@@ -319,7 +343,7 @@ pub struct TrainReport {
     /// mean fitness (sample efficiency), if any.
     pub steps_to_threshold: Option<u64>,
     /// The reward module failure that stopped training, with the step it happened at.
-    pub error: Option<(u64, RewardError)>,
+    pub error: Option<TrainFailure>,
     /// Training steps of the returned policy: the last step, or the best checkpoint's with
     /// `keep_best`.
     #[serde(default)]
@@ -458,7 +482,7 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
                 checkpoints.components(components);
             });
             if let Err(e) = scored {
-                error = Some((global_step, e));
+                error = Some(TrainFailure { step: global_step, error: e });
                 break 'training;
             }
 

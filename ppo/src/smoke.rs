@@ -183,7 +183,7 @@ impl CheckReport {
     pub fn to_json(&self) -> serde_json::Value {
         let mut v = serde_json::to_value(self).expect("a report serialises");
         if let Some(e) = &self.error {
-            v["error"]["message"] = e.to_string().into();
+            v["error"] = e.to_json();
         }
         v
     }

@@ -3,7 +3,7 @@
 use dycot_envs::EnvDescriptor;
 use serde::Serialize;
 
-use super::TrainReport;
+use super::{TrainFailure, TrainReport};
 
 /// A finished training in numbers: what `dycot train --json` prints (with its output
 /// directory) and what a `serve` training job answers.
@@ -32,7 +32,7 @@ pub struct TrainSummary {
     /// Environment steps per second.
     pub steps_per_second: f64,
     /// The reward failure that stopped training early, if any.
-    pub error: Option<serde_json::Value>,
+    pub error: Option<TrainFailure>,
     /// Whether an interrupt (Ctrl-C) ended training early; the policy as last updated was
     /// evaluated and saved.
     pub interrupted: bool,
@@ -54,12 +54,7 @@ impl TrainSummary {
             policy_steps: report.policy_steps,
             wall_seconds: report.wall_seconds,
             steps_per_second: report.steps_per_second,
-            error: report.error.as_ref().map(|(step, e)| {
-                let mut v = serde_json::to_value(e).expect("error serialises");
-                v["message"] = e.to_string().into();
-                v["step"] = (*step).into();
-                v
-            }),
+            error: report.error.clone(),
             interrupted: report.interrupted,
         }
     }

@@ -54,9 +54,7 @@ pub(crate) fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
         Ok(c) => c,
         Err(e) => {
             if a.json {
-                let mut v = serde_json::json!({"ok": false, "error": e});
-                v["error"]["message"] = e.to_string().into();
-                println!("{v}");
+                println!("{}", serde_json::json!({"ok": false, "error": e.to_json()}));
             } else {
                 eprintln!("error: {}", check::show(&e));
             }
@@ -65,7 +63,7 @@ pub(crate) fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
     };
     let module = match sandbox.load(&compiled, d) {
         Ok(m) => m,
-        Err(e) => return usage(e.kind(), e.to_string()),
+        Err(e) => return usage(e.kind().as_str(), e.to_string()),
     };
     let policy = match &a.policy {
         None => None,
@@ -145,7 +143,7 @@ pub(crate) fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
     let opts = fuzz::Options { budget, seed: a.seed, guidance, hacking_probe: true, policy, stop_on_finding: false };
     let report = match fuzz::fuzz(&sandbox, &compiled, d, &opts) {
         Ok(r) => r,
-        Err(e) => return usage(e.kind(), e.to_string()),
+        Err(e) => return usage(e.kind().as_str(), e.to_string()),
     };
     let dir = a.corpus.clone().unwrap_or_else(|| {
         let name = a.file.file_name().map_or_else(|| "snippet".into(), |n| n.to_string_lossy().into_owned());

@@ -2,6 +2,7 @@
 //! field towards simple values, an episode to its shortest failing prefix.
 
 use super::*;
+use dycot_engine::InvalidKind;
 
 /// The first failure of `inputs` evaluated one per call, in order, in a fresh instance.
 pub(super) fn first_failure(module: &RewardModule, inputs: &[Transition]) -> Option<(usize, RewardError)> {
@@ -32,11 +33,11 @@ pub(super) fn class_of(e: &RewardError) -> (FindingKind, String, Option<u32>) {
     match e {
         RewardError::Trap { trap, line, .. } => (FindingKind::Trap, trap.as_str().to_string(), *line),
         RewardError::InvalidOutput { invalid, .. } => {
-            let c = match format!("{invalid:?}").to_lowercase().as_str() {
-                "magnitude" => "huge".to_string(),
-                other => other.to_string(),
+            let c = match invalid {
+                InvalidKind::Magnitude => "huge",
+                other => other.as_str(),
             };
-            (FindingKind::InvalidOutput, c, None)
+            (FindingKind::InvalidOutput, c.to_string(), None)
         }
         other => (FindingKind::Trap, other.kind().to_string(), None),
     }

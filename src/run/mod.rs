@@ -16,7 +16,9 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
 use crate::controllers::{ModelSelector, TemperatureController};
+use dycot_engine::ErrorKind;
 use dycot_envs::EnvDescriptor;
+use dycot_llm::Stage;
 use dycot_ppo::EvalPoint;
 
 /// Fitness normalised per env: (f − random) / (threshold − random), clamped to [0, 1].
@@ -110,40 +112,6 @@ impl Origin {
     }
 }
 
-/// A stage of the loop that asks a model.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Stage {
-    /// Task decomposition.
-    Think,
-    /// Reward code.
-    Code,
-    /// Fixing failed code.
-    Repair,
-    /// Reading training results.
-    Analysis,
-}
-
-impl Stage {
-    /// Every stage, in loop order.
-    pub const ALL: [Stage; 4] = [Stage::Think, Stage::Code, Stage::Repair, Stage::Analysis];
-
-    /// The stage's name (`think`, `code`, `repair`, `analysis`).
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Stage::Think => "think",
-            Stage::Code => "code",
-            Stage::Repair => "repair",
-            Stage::Analysis => "analysis",
-        }
-    }
-
-    /// The stage called `name`.
-    pub fn parse(name: &str) -> Option<Stage> {
-        Stage::ALL.into_iter().find(|s| s.as_str() == name)
-    }
-}
-
 /// Who wrote an attempt: a stage and its model; persisted as `stage:model`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Author {
@@ -186,36 +154,13 @@ impl<'de> Deserialize<'de> for Author {
 }
 
 /// Why an attempt gave no usable reward, or why training stopped: the sandbox's failure
-/// classes ([`dycot_engine::RewardError::kind`]), the answer's, the stage's and the host's.
+/// classes ([`dycot_engine::ErrorKind`]), the answer's, the stage's and the host's.
 /// Serialised as the snake-case name (`compile`, `no_code`, …); a name this version does not
 /// know (a run written by another version) reads as [`FailureKind::Other`].
-#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub enum FailureKind {
-    /// The scanner refused a construct.
-    Rejected,
-    /// The compiler reported errors.
-    Compile,
-    /// The compiler hit a time, memory or output limit.
-    CompilerLimit,
-    /// The compiler crashed.
-    CompilerCrash,
-    /// The compiler jail could not be set up.
-    Jail,
-    /// The module does not speak the guest ABI.
-    Abi,
-    /// The module trapped (fuel, memory, stack, panic, …).
-    Trap,
-    /// The module returned NaN, an infinity or a value over the magnitude bound.
-    InvalidOutput,
-    /// A toolchain is missing.
-    Toolchain,
-    /// Host I/O failed.
-    Io,
-    /// The host used the reward API wrongly.
-    Misuse,
-    /// The env descriptor cannot carry a prelude.
-    Descriptor,
+    /// The sandbox refused or failed the reward (scanner, compiler, ABI, trap, output, …).
+    Sandbox(ErrorKind),
     /// A structured answer broke the formula grammar.
     Grammar,
     /// A free-form answer had no code block with `compute_reward`.
@@ -238,44 +183,57 @@ pub enum FailureKind {
     /// as succeeding.
     RewardHacking,
     /// A class this version does not know.
-    #[serde(untagged)]
     Other(String),
 }
 
 impl FailureKind {
+    /// The classes that are not the sandbox's, each with its name.
+    const OWN: [(FailureKind, &'static str); 10] = [
+        (FailureKind::Grammar, "grammar"),
+        (FailureKind::NoCode, "no_code"),
+        (FailureKind::Llm, "llm"),
+        (FailureKind::Prompt, "prompt"),
+        (FailureKind::Host, "host"),
+        (FailureKind::Check, "check"),
+        (FailureKind::Training, "training"),
+        (FailureKind::Nondeterminism, "nondeterminism"),
+        (FailureKind::StateLeak, "state_leak"),
+        (FailureKind::RewardHacking, "reward_hacking"),
+    ];
+
     /// The class of a sandbox failure.
     pub fn of(e: &dycot_engine::RewardError) -> Self {
-        serde_json::from_value(serde_json::Value::String(e.kind().to_string()))
-            .unwrap_or_else(|_| FailureKind::Other(e.kind().to_string()))
+        FailureKind::Sandbox(e.kind())
+    }
+
+    /// The class named `name` ([`FailureKind::Other`] for a name this version does not know).
+    pub fn parse(name: &str) -> Self {
+        if let Some(k) = ErrorKind::parse(name) {
+            return FailureKind::Sandbox(k);
+        }
+        Self::OWN.into_iter().find(|(_, n)| *n == name).map_or_else(|| FailureKind::Other(name.to_string()), |(k, _)| k)
     }
 
     /// The snake-case name, as persisted and shown.
     pub fn as_str(&self) -> &str {
         match self {
-            FailureKind::Rejected => "rejected",
-            FailureKind::Compile => "compile",
-            FailureKind::CompilerLimit => "compiler_limit",
-            FailureKind::CompilerCrash => "compiler_crash",
-            FailureKind::Jail => "jail",
-            FailureKind::Abi => "abi",
-            FailureKind::Trap => "trap",
-            FailureKind::InvalidOutput => "invalid_output",
-            FailureKind::Toolchain => "toolchain",
-            FailureKind::Io => "io",
-            FailureKind::Misuse => "misuse",
-            FailureKind::Descriptor => "descriptor",
-            FailureKind::Grammar => "grammar",
-            FailureKind::NoCode => "no_code",
-            FailureKind::Llm => "llm",
-            FailureKind::Prompt => "prompt",
-            FailureKind::Host => "host",
-            FailureKind::Check => "check",
-            FailureKind::Training => "training",
-            FailureKind::Nondeterminism => "nondeterminism",
-            FailureKind::StateLeak => "state_leak",
-            FailureKind::RewardHacking => "reward_hacking",
+            FailureKind::Sandbox(k) => k.as_str(),
             FailureKind::Other(s) => s,
+            own => Self::OWN.iter().find(|(k, _)| k == own).map_or("other", |(_, n)| n),
         }
+    }
+}
+
+impl Serialize for FailureKind {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(self.as_str())
+    }
+}
+
+impl<'de> Deserialize<'de> for FailureKind {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let name = String::deserialize(d)?;
+        Ok(FailureKind::parse(&name))
     }
 }
 
@@ -366,7 +324,7 @@ pub struct TrainOutcome {
 pub struct TrainError {
     /// Environment steps trained when it happened (0: training could not start).
     pub step: u64,
-    /// The failure class: a reward error's ([`FailureKind::Trap`], …) or
+    /// The failure class: a reward error's ([`FailureKind::Sandbox`]: `trap`, …) or
     /// [`FailureKind::Training`].
     pub kind: FailureKind,
     /// What happened.
@@ -394,6 +352,12 @@ impl<'de> Deserialize<'de> for TrainError {
                 TrainError { step, kind, message }
             }
         })
+    }
+}
+
+impl From<&dycot_ppo::TrainFailure> for TrainError {
+    fn from(f: &dycot_ppo::TrainFailure) -> Self {
+        TrainError { step: f.step, kind: FailureKind::of(&f.error), message: f.error.to_string() }
     }
 }
 
@@ -750,7 +714,11 @@ mod tests {
 
     #[test]
     fn train_errors_read_in_the_named_and_the_older_positional_form() {
-        let e = TrainError { step: 61, kind: FailureKind::Trap, message: "panicked".into() };
+        let e = TrainError {
+            step: 61,
+            kind: FailureKind::Sandbox(dycot_engine::ErrorKind::Trap),
+            message: "panicked".into(),
+        };
         let named = serde_json::to_string(&e).unwrap();
         assert_eq!(named, r#"{"step":61,"kind":"trap","message":"panicked"}"#);
         assert_eq!(serde_json::from_str::<TrainError>(&named).unwrap(), e);
@@ -763,12 +731,15 @@ mod tests {
     fn failure_kinds_are_the_sandbox_kinds_and_unknown_ones_survive() {
         use dycot_engine::{RewardError, TrapKind};
         let trap = RewardError::Trap { trap: TrapKind::Panic, detail: String::new(), line: None };
-        assert_eq!(FailureKind::of(&trap), FailureKind::Trap);
-        assert_eq!(FailureKind::of(&RewardError::Descriptor { detail: String::new() }), FailureKind::Descriptor);
+        assert_eq!(FailureKind::of(&trap), FailureKind::Sandbox(dycot_engine::ErrorKind::Trap));
+        assert_eq!(
+            FailureKind::of(&RewardError::Descriptor { detail: String::new() }),
+            FailureKind::Sandbox(dycot_engine::ErrorKind::Descriptor)
+        );
         for k in [
-            FailureKind::CompilerLimit,
+            FailureKind::Sandbox(dycot_engine::ErrorKind::CompilerLimit),
             FailureKind::NoCode,
-            FailureKind::InvalidOutput,
+            FailureKind::Sandbox(dycot_engine::ErrorKind::InvalidOutput),
             FailureKind::Other("future".into()),
         ] {
             let json = serde_json::to_string(&k).unwrap();

@@ -62,7 +62,7 @@ pub(super) fn failure_of(e: &RewardError, source: &str) -> Failure {
         RewardError::Trap { line: Some(l), .. } => line_of(*l),
         RewardError::Compile { diagnostics } => diagnostics
             .iter()
-            .filter(|d| d.level == "error")
+            .filter(|d| d.level == dycot_engine::Level::Error)
             .filter_map(|d| d.line)
             .map(line_of)
             .collect::<Vec<_>>()

@@ -29,8 +29,7 @@ mod worker;
 use crate::run::dir::{RunDir, RunFile};
 use crate::run::{
     normalise, validate_candidates, AnalysisOut, Attempt, Author, Candidate, CodeCheckpoint, FailureKind, FuzzNote,
-    Iteration, Method, Mode, ModeChoice, Origin, RunConfig, RunOptions, SearchConfig, Stage, State, TrainError,
-    TrainOutcome,
+    Iteration, Method, Mode, ModeChoice, Origin, RunConfig, RunOptions, SearchConfig, State, TrainError, TrainOutcome,
 };
 
 use std::collections::BTreeMap;
@@ -45,7 +44,7 @@ use dycot_envs::EnvDescriptor;
 use crate::controllers::{kde_entropy, recorded_confidence, ModelSelector, TemperatureController};
 use crate::run::{Line, Plan};
 pub use answer::extract_code;
-use dycot_llm::{Backend, Client, Role, Transcript};
+use dycot_llm::{Backend, Client, Stage, Transcript};
 use dycot_ppo::{self, PpoConfig, RewardSource, TrainJob};
 pub use prompt::CodeJob;
 use worker::{Ctx, Step};
@@ -150,14 +149,6 @@ struct Search {
     dir: Arc<RunDir>,
 }
 
-/// Which stage's model goes in which pool.
-const STAGES: [(Stage, Role); 4] = [
-    (Stage::Think, Role::Think),
-    (Stage::Code, Role::Code),
-    (Stage::Repair, Role::Repair),
-    (Stage::Analysis, Role::Analysis),
-];
-
 impl Search {
     fn new(
         cfg: RunConfig,
@@ -171,17 +162,17 @@ impl Search {
             Some(c) => cfg.llm.pools_for(c.backend()),
             None => dycot_llm::config::Pools::single("builtin"),
         };
-        let pools: std::collections::HashMap<String, Vec<String>> = STAGES
-            .iter()
-            .map(|(stage, role)| {
+        let pools: BTreeMap<Stage, Vec<String>> = Stage::ALL
+            .into_iter()
+            .map(|stage| {
                 let pool = match &cfg.search.fixed_model {
                     Some(m) => vec![m.clone()],
                     None if cfg.search.method == Method::Eureka => {
-                        pools.of(Role::Code).iter().take(1).cloned().collect()
+                        pools.of(Stage::Code).iter().take(1).cloned().collect()
                     }
-                    None => pools.of(*role).to_vec(),
+                    None => pools.of(stage).to_vec(),
                 };
-                (stage.as_str().to_string(), pool)
+                (stage, pool)
             })
             .collect();
         let state_path = dir.root().join("state.json");
@@ -289,12 +280,7 @@ impl Search {
     }
 
     fn select(&self, stage: Stage, k: u32) -> Result<String> {
-        self.ctx
-            .selector
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .select(stage.as_str(), k)
-            .map_err(|e| anyhow::anyhow!(e))
+        self.ctx.selector.lock().unwrap_or_else(|p| p.into_inner()).select(stage, k).map_err(anyhow::Error::from)
     }
 
     /// Steps 1–6 of iteration k.
@@ -355,7 +341,7 @@ impl Search {
                     .collect(),
                 _ => self.generate(k, temperature, mode, &mut models, &mut it).await?,
             };
-            self.stop_if_unreachable("Code")?;
+            self.stop_if_unreachable(Stage::Code)?;
             let checkpoint = CodeCheckpoint {
                 models: models.clone(),
                 plan: it.plan.clone(),
@@ -388,7 +374,7 @@ impl Search {
                 let model = self.select(Stage::Analysis, k)?;
                 it.models.insert(Stage::Analysis, model.clone());
                 it.analysis = Some(self.analyse(k, &best, &it, model, mode).await);
-                self.stop_if_unreachable("Analysis")?;
+                self.stop_if_unreachable(Stage::Analysis)?;
             }
         }
         Ok(it)
@@ -404,7 +390,7 @@ impl Search {
         let Some(best) = last.best_candidate().cloned() else { return Ok(()) };
         let model = self.select(Stage::Analysis, last.k)?;
         let analysis = self.analyse(last.k, &best, &last, model.clone(), last.mode).await;
-        self.stop_if_unreachable("Analysis")?;
+        self.stop_if_unreachable(Stage::Analysis)?;
         let it = self.state.iterations.last_mut().expect("checked");
         it.models.insert(Stage::Analysis, model);
         it.analysis = Some(analysis);
@@ -413,7 +399,7 @@ impl Search {
 
     /// Stops the run, resumably, when the LLM backend could not be reached after its retries:
     /// nothing of this iteration is saved as finished, so `--resume` redoes it.
-    fn stop_if_unreachable(&self, stage: &str) -> Result<()> {
+    fn stop_if_unreachable(&self, stage: Stage) -> Result<()> {
         if let Some(e) = self.ctx.client.as_ref().and_then(Client::unreachable) {
             let dir = self.dir.root().display();
             let next = match e {
@@ -426,7 +412,8 @@ impl Search {
                 ),
             };
             bail!(
-                "{e}\nthe run in {dir} stopped at the {stage} stage of iteration {}, before saving it; {next}",
+                "{e}\nthe run in {dir} stopped at the {} stage of iteration {}, before saving it; {next}",
+                stage.title(),
                 self.state.iterations.len()
             );
         }
@@ -464,14 +451,14 @@ impl Search {
                     .map(|c| c.train.as_ref().filter(|t| t.error.is_none()).map_or(0.0, |t| t.score))
                     .collect();
                 match stage {
-                    Stage::Repair if !repaired.is_empty() => sel.report(stage.as_str(), model, &repaired),
+                    Stage::Repair if !repaired.is_empty() => sel.report(stage, model, &repaired),
                     Stage::Repair => {}
-                    _ => sel.report(stage.as_str(), model, &with_failures),
+                    _ => sel.report(stage, model, &with_failures),
                 }
             }
             if let Some(prev) = self.state.iterations.last() {
                 if let Some(a) = &prev.analysis {
-                    sel.report(Stage::Analysis.as_str(), &a.model, &with_failures);
+                    sel.report(Stage::Analysis, &a.model, &with_failures);
                 }
             }
         }

@@ -8,17 +8,17 @@ use anyhow::{bail, Result};
 
 use super::{Method, RunConfig};
 use dycot_llm::config::BackendKind;
-use dycot_llm::Role;
+use dycot_llm::Stage;
 
 /// How long the reachability check waits for a server.
 const REACH_TIMEOUT: Duration = Duration::from_secs(5);
 
 /// The roles a method asks models for.
-fn roles(method: Method) -> &'static [Role] {
+fn roles(method: Method) -> &'static [Stage] {
     match method {
-        Method::Dycot => &[Role::Think, Role::Code, Role::Repair, Role::Analysis],
-        Method::Eureka => &[Role::Code],
-        Method::ZeroShot => &[Role::Code, Role::Repair],
+        Method::Dycot => &[Stage::Think, Stage::Code, Stage::Repair, Stage::Analysis],
+        Method::Eureka => &[Stage::Code],
+        Method::ZeroShot => &[Stage::Code, Stage::Repair],
         Method::Human => &[],
     }
 }

@@ -14,7 +14,7 @@ use crate::run::{Line, Plan};
 use dycot_engine::Lang;
 
 use crate::prompts::{self, PromptError, Template};
-use dycot_llm::{Message, Request, Role, Tag};
+use dycot_llm::{Message, Request, Stage, Tag};
 
 /// The sampling-seed streams of a search: every stage call draws its seed from its own
 /// stream, keyed by iteration `k`, candidate `j` and repair `n`, so no two calls of a run share
@@ -122,19 +122,20 @@ impl StagePrompts<'_> {
         }
     }
 
-    fn render(&self, method: &str, role: &str, values: &BTreeMap<&str, String>) -> Result<String, PromptError> {
-        Template::load(self.dir, method, role)?.render(values)
+    /// Fills the template of `method` (`prompts/<method>_<role>.txt`) with `values`.
+    fn render(&self, method: Method, role: &str, values: &BTreeMap<&str, String>) -> Result<String, PromptError> {
+        Template::load(self.dir, method.as_str(), role)?.render(values)
     }
 
     /// Step 2: the Think request of iteration k.
     pub fn think(&self, k: u32, model: &str, temperature: f64, mode: Mode) -> Result<Request, PromptError> {
         let role = if mode == Mode::Structured { "think_structured" } else { "think" };
-        let prompt = self.render("dycot", role, &prompts::env_values(self.env))?;
-        let mut req = Request::new(Role::Think, model, vec![Message::user(prompt)]);
+        let prompt = self.render(Method::Dycot, role, &prompts::env_values(self.env))?;
+        let mut req = Request::new(Stage::Think, model, vec![Message::user(prompt)]);
         req.temperature = temperature as f32;
         req.seed = seed(self.search, SeedStream::Think, k, 0, 0);
         req.max_tokens = self.search.think_tokens;
-        req.tag = Tag { stage: "think".into(), iteration: Some(k), candidate: None };
+        req.tag = Tag { iteration: Some(k), candidate: None };
         if mode == Mode::Structured {
             req.json_schema = Some(structured::think_schema(self.env, false));
         }
@@ -148,12 +149,12 @@ impl StagePrompts<'_> {
         values.insert("TERMS", structured::describe_terms(self.env, plan));
         values.insert("EXAMPLE", structured::example_line(self.env));
         let (method, role) = match (job.method, mode) {
-            (Method::Dycot, Mode::Structured) if plan.is_some() => ("dycot", "code_structured"),
-            (Method::Dycot, Mode::FreeForm) => ("dycot", "code"),
-            (Method::Eureka, Mode::Structured) => ("eureka", "code_structured"),
-            (Method::Eureka, Mode::FreeForm) => ("eureka", "code"),
-            (_, Mode::Structured) => ("zero_shot", "code_structured"),
-            (_, Mode::FreeForm) => ("zero_shot", "code"),
+            (Method::Dycot, Mode::Structured) if plan.is_some() => (Method::Dycot, "code_structured"),
+            (Method::Dycot, Mode::FreeForm) => (Method::Dycot, "code"),
+            (Method::Eureka, Mode::Structured) => (Method::Eureka, "code_structured"),
+            (Method::Eureka, Mode::FreeForm) => (Method::Eureka, "code"),
+            (_, Mode::Structured) => (Method::ZeroShot, "code_structured"),
+            (_, Mode::FreeForm) => (Method::ZeroShot, "code"),
         };
         if let Some(p) = &job.plan {
             values.insert("COMPONENTS", structured::describe_plan(p));
@@ -175,13 +176,13 @@ impl StagePrompts<'_> {
         values.insert("ANALYSIS_CONTENT", job.analysis_content.clone());
         values.insert("REFLECTION", job.reflection.clone());
         let role = self.in_lang(role, mode);
-        let mut req = Request::new(Role::Code, &job.model, vec![Message::user(self.render(method, &role, &values)?)]);
+        let mut req = Request::new(Stage::Code, &job.model, vec![Message::user(self.render(method, &role, &values)?)]);
         req.temperature = job.temperature as f32;
         req.seed = seed(self.search, SeedStream::Code, job.k, job.j, 0);
         req.max_tokens = self.search.code_tokens;
-        req.tag = Tag { stage: "code".into(), iteration: Some(job.k), candidate: Some(job.j) };
+        req.tag = Tag { iteration: Some(job.k), candidate: Some(job.j) };
         if mode == Mode::Structured {
-            req.grammar = Some(structured::code_grammar(self.env, plan.filter(|_| method == "dycot")));
+            req.grammar = Some(structured::code_grammar(self.env, plan.filter(|_| method == Method::Dycot)));
         }
         Ok(req)
     }
@@ -206,11 +207,12 @@ impl StagePrompts<'_> {
         values.insert("FAULTY_CODE", input.faulty.to_string());
         let role =
             if mode == Mode::Structured { "repair_structured".to_string() } else { self.in_lang("repair", mode) };
-        let mut req = Request::new(Role::Repair, model, vec![Message::user(self.render("dycot", &role, &values)?)]);
+        let mut req =
+            Request::new(Stage::Repair, model, vec![Message::user(self.render(Method::Dycot, &role, &values)?)]);
         req.temperature = job.temperature as f32;
         req.seed = seed(self.search, SeedStream::Repair, job.k, index, input.n);
         req.max_tokens = self.search.code_tokens * 2;
-        req.tag = Tag { stage: "repair".into(), iteration: Some(job.k), candidate: Some(index) };
+        req.tag = Tag { iteration: Some(job.k), candidate: Some(index) };
         if mode == Mode::Structured {
             req.grammar = Some(structured::code_grammar(self.env, plan));
         }
@@ -249,11 +251,12 @@ impl StagePrompts<'_> {
         values.insert("CURRENT_CODE", current);
         let role =
             if mode == Mode::Structured { "analysis_structured".to_string() } else { self.in_lang("analysis", mode) };
-        let mut req = Request::new(Role::Analysis, model, vec![Message::user(self.render("dycot", &role, &values)?)]);
+        let mut req =
+            Request::new(Stage::Analysis, model, vec![Message::user(self.render(Method::Dycot, &role, &values)?)]);
         req.temperature = it.temperature as f32;
         req.seed = seed(self.search, SeedStream::Analysis, it.k, 0, 0);
         req.max_tokens = self.search.analysis_tokens;
-        req.tag = Tag { stage: "analysis".into(), iteration: Some(it.k), candidate: None };
+        req.tag = Tag { iteration: Some(it.k), candidate: None };
         if mode == Mode::Structured {
             req.json_schema = Some(structured::think_schema(self.env, true));
         }

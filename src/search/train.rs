@@ -71,11 +71,7 @@ impl Search {
                         steps: report.steps,
                         wall_seconds: report.wall_seconds,
                         curve: report.curve.clone(),
-                        error: report.error.as_ref().map(|(step, e)| TrainError {
-                            step: *step,
-                            kind: FailureKind::of(e),
-                            message: e.to_string(),
-                        }),
+                        error: report.error.as_ref().map(TrainError::from),
                         score: normalise(self.env, self.state.random_fitness, fitness),
                     }
                 }

@@ -11,10 +11,11 @@ use dycot_envs::EnvDescriptor;
 
 use super::answer::{failure_of, read_answer, Failure};
 use super::prompt::{CodeJob, RepairInput, StagePrompts};
-use super::{structured, Attempt, Author, Candidate, FailureKind, FuzzNote, Method, Mode, Origin, Stage};
+use super::{structured, Attempt, Author, Candidate, FailureKind, FuzzNote, Method, Mode, Origin};
 use crate::fuzz;
 use crate::run::dir::RunDir;
 use crate::run::{HackingPolicy, SearchConfig};
+use dycot_llm::Stage;
 use dycot_ppo::smoke::{self, CheckOptions};
 
 use crate::controllers::ModelSelector;
@@ -223,7 +224,7 @@ impl Ctx {
             self.selector
                 .lock()
                 .unwrap_or_else(|p| p.into_inner())
-                .select(Stage::Repair.as_str(), job.k)
+                .select(Stage::Repair, job.k)
                 .unwrap_or_else(|_| job.model.clone())
         })
         .clone()
@@ -364,8 +365,10 @@ impl Ctx {
                     });
                     if blocked && blocking.is_none() {
                         let kind = match f.kind {
-                            fuzz::FindingKind::Trap => FailureKind::Trap,
-                            fuzz::FindingKind::InvalidOutput => FailureKind::InvalidOutput,
+                            fuzz::FindingKind::Trap => FailureKind::Sandbox(dycot_engine::ErrorKind::Trap),
+                            fuzz::FindingKind::InvalidOutput => {
+                                FailureKind::Sandbox(dycot_engine::ErrorKind::InvalidOutput)
+                            }
                             fuzz::FindingKind::Nondeterminism => FailureKind::Nondeterminism,
                             fuzz::FindingKind::StateLeak => FailureKind::StateLeak,
                             fuzz::FindingKind::RewardHacking => FailureKind::RewardHacking,

@@ -8,7 +8,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use super::limits::CompileLimits;
-use crate::error::{Diagnostic, RewardError};
+use crate::error::{Diagnostic, LimitResource, RewardError};
 use crate::jail::{self, JailMode, JailPolicy};
 use crate::toolchain;
 
@@ -43,13 +43,13 @@ impl CagedOutput {
     pub(crate) fn limit_hit(&self, limits: &CompileLimits, diagnostics: &[Diagnostic]) -> Option<RewardError> {
         if self.timed_out {
             return Some(RewardError::CompilerLimit {
-                resource: "time".into(),
+                resource: LimitResource::Time,
                 detail: format!("killed after {:.1} s", limits.timeout.as_secs_f64()),
             });
         }
         if self.signal == Some(libc::SIGXFSZ) {
             return Some(RewardError::CompilerLimit {
-                resource: "output size".into(),
+                resource: LimitResource::OutputSize,
                 detail: format!("the compiler tried to write a file above {} MiB", limits.output_file_bytes >> 20),
             });
         }
@@ -60,17 +60,17 @@ impl CagedOutput {
             || self.stderr.contains("more memory than available to compiler");
         if oom {
             return Some(RewardError::CompilerLimit {
-                resource: "memory".into(),
+                resource: LimitResource::Memory,
                 detail: format!("compiler stopped at the {} MiB limit", limits.memory_bytes >> 20),
             });
         }
         if self.stderr.contains("has overflowed its stack") {
             return Some(RewardError::CompilerLimit {
-                resource: "stack".into(),
+                resource: LimitResource::Stack,
                 detail: "the compiler overflowed its stack (nesting too deep)".into(),
             });
         }
-        let signal = self.signal.filter(|_| !diagnostics.iter().any(|d| d.level == "error"))?;
+        let signal = self.signal.filter(|_| !diagnostics.iter().any(|d| d.level == crate::Level::Error))?;
         let detail: Vec<&str> = self.stderr.lines().filter(|l| !l.trim().is_empty()).take(4).collect();
         Some(RewardError::CompilerCrash {
             signal: Some(signal),

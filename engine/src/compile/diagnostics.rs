@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use crate::error::Diagnostic;
+use crate::error::{Diagnostic, Level};
 use crate::snippet::LineMap;
 
 /// Host paths replaced in compiler output, so diagnostics never show the host's layout.
@@ -46,10 +46,10 @@ impl Redactions {
 }
 
 pub(crate) fn with_fallback(mut diagnostics: Vec<Diagnostic>, stderr: &str) -> Vec<Diagnostic> {
-    if !diagnostics.iter().any(|d| d.level == "error") {
+    if !diagnostics.iter().any(|d| d.level == Level::Error) {
         let text: String = stderr.lines().filter(|l| !l.trim().is_empty()).take(8).collect::<Vec<_>>().join("\n");
         diagnostics.push(Diagnostic {
-            level: "error".into(),
+            level: Level::Error,
             code: None,
             message: if text.is_empty() { "the compiler failed without a message".into() } else { text },
             line: None,
@@ -119,7 +119,13 @@ pub(crate) fn parse_rustc_json(stderr: &str, map: &LineMap) -> Vec<Diagnostic> {
         }
         let message = if extra.is_empty() { message } else { format!("{message} ({})", extra.join("; ")) };
         let message = crate::scan::rust_unroute_names(&relocate_mentions(&message, "reward.rs:", map));
-        out.push(Diagnostic { level: level.to_string(), code, message, line: sline, column: scol });
+        out.push(Diagnostic {
+            level: if level == "error" { Level::Error } else { Level::Warning },
+            code,
+            message,
+            line: sline,
+            column: scol,
+        });
     }
     out
 }
@@ -183,7 +189,7 @@ pub(crate) fn parse_asc(stderr: &str, map: &LineMap) -> Vec<Diagnostic> {
                 _ => (None, rest.to_string()),
             };
             out.push(Diagnostic {
-                level: if *h == "ERROR" { "error".into() } else { "warning".into() },
+                level: if *h == "ERROR" { Level::Error } else { Level::Warning },
                 code,
                 message,
                 line: None,

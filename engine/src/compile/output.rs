@@ -5,11 +5,11 @@ use std::path::{Path, PathBuf};
 use std::time::SystemTime;
 
 use super::limits::CompileLimits;
-use crate::error::RewardError;
+use crate::error::{LimitResource, RewardError};
 
 pub(crate) fn module_too_large(len: u64, limits: &CompileLimits) -> RewardError {
     RewardError::CompilerLimit {
-        resource: "module size".into(),
+        resource: LimitResource::ModuleSize,
         detail: format!("the module is {} KiB; at most {} KiB", len >> 10, limits.max_module_bytes >> 10),
     }
 }
@@ -35,7 +35,7 @@ pub(crate) fn check_module(wasm: &[u8], limits: &CompileLimits) -> Result<(), Re
             let bytes = memory.initial.saturating_mul(65536);
             if bytes > limits.max_memory_bytes {
                 return Err(RewardError::CompilerLimit {
-                    resource: "declared memory".into(),
+                    resource: LimitResource::DeclaredMemory,
                     detail: format!(
                         "the module declares {} MiB of linear memory; the run-time limit is {} MiB",
                         bytes >> 20,
@@ -63,7 +63,7 @@ pub(crate) fn read_compiler_output(path: &Path, uid: u32, limits: &CompileLimits
     files::read_in_expecting(dir, Path::new(name), limits.max_module_bytes, expect).map_err(|e| match e {
         ReadError::TooLarge { len, .. } => module_too_large(len, limits),
         ReadError::Grew { .. } => RewardError::CompilerLimit {
-            resource: "module size".into(),
+            resource: LimitResource::ModuleSize,
             detail: format!("the module grew past {} bytes while it was read", limits.max_module_bytes),
         },
         ReadError::Io(e) => RewardError::io("reading the module", e),

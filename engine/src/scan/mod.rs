@@ -76,7 +76,7 @@ fn nesting(line: usize) -> RewardError {
 fn lex_error(message: String, line: usize) -> RewardError {
     RewardError::Compile {
         diagnostics: vec![Diagnostic {
-            level: "error".into(),
+            level: crate::Level::Error,
             code: None,
             message,
             line: (line > 0).then_some(line as u32),

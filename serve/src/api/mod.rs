@@ -59,8 +59,7 @@ impl ApiError {
 
     /// A reward's failure, as `reward check --json` shows it.
     fn reward(e: &RewardError, transition: Option<usize>) -> Self {
-        let mut body = serde_json::to_value(e).expect("errors serialise");
-        body["message"] = e.to_string().into();
+        let mut body = e.to_json();
         if let Some(i) = transition {
             body["transition"] = i.into();
         }
