@@ -10,6 +10,11 @@ pub const ABI_VERSION: i32 = 1;
 /// `env_index`, `episode_start`, `terminated`, `truncated` (all as `f32` numbers).
 pub const HEADER_WORDS: usize = 4;
 
+/// Largest `env_index` a transition may carry (an integer as `f32` in the record header,
+/// exact far beyond it): the service and the fuzzer refuse larger ones, and modules may size
+/// per-slot state by it.
+pub const MAX_ENV_INDEX: usize = 4095;
+
 /// Names of the functions a module must export, besides `memory`.
 pub const REQUIRED_EXPORTS: &[&str] = &[
     "dycot_abi_version",

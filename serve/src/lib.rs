@@ -24,7 +24,6 @@ pub mod jobs;
 pub mod metrics;
 pub mod store;
 pub mod tenants;
-pub mod transitions;
 
 use std::collections::HashMap;
 use std::net::SocketAddr;

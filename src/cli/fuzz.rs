@@ -7,13 +7,6 @@ use anyhow::{Context, Result};
 use dycot::{check, train_cli};
 use dycot_engine::{Compiler, Lang};
 
-/// A `POST /v1/rewards/{id}/evaluate` body, as `--replay` reads it.
-#[derive(serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-pub(crate) struct EvaluateBody {
-    transitions: Vec<dycot::fuzz::Transition>,
-}
-
 /// `dycot fuzz`'s arguments.
 pub(crate) struct FuzzArgs {
     pub(crate) file: PathBuf,
@@ -81,32 +74,15 @@ pub(crate) fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
             Ok(t) => t,
             Err(e) => return usage("io", e),
         };
-        let input: fuzz::Input = match serde_json::from_str::<fuzz::Finding>(&text) {
-            Ok(f) => match f.input {
-                Some(i) => i,
-                None => {
-                    return usage(
-                        "invalid_input",
-                        "this finding has no input to replay (reward hacking is about whole policies; fuzz again)"
-                            .into(),
-                    )
-                }
-            },
-            Err(_) => match serde_json::from_str::<fuzz::Input>(&text) {
-                Ok(i) => i,
-                Err(e) => match serde_json::from_str::<EvaluateBody>(&text) {
-                    Ok(b) => fuzz::Input::Episode(b.transitions),
-                    Err(_) => {
-                        return usage(
-                            "invalid_input",
-                            format!("{}: not a finding, a transition or an evaluate request: {e}", path.display()),
-                        )
-                    }
-                },
-            },
+        let input = match fuzz::read_input(&text, d) {
+            Ok(i) => i,
+            Err(e @ fuzz::ReplayError::Unreadable { .. }) => {
+                return usage("invalid_input", format!("{}: {e}", path.display()))
+            }
+            Err(e) => return usage("invalid_input", e.to_string()),
         };
         return match fuzz::replay(&module, d, &input) {
-            Err(e) => usage("invalid_input", e),
+            Err(e) => usage("invalid_input", e.to_string()),
             Ok(None) => {
                 println!(
                     "{}",

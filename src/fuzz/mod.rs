@@ -38,6 +38,7 @@ use std::time::{Duration, Instant};
 
 use dycot_engine::abi::{Layout, HEADER_WORDS};
 use dycot_engine::coverage::{self, CmpType, Coverage, Instrumented};
+use dycot_engine::transition::{read_request, Transition, TransitionError};
 use dycot_engine::{CompiledReward, RewardError, RewardInstance, RewardModule, Sandbox, TransitionBatch};
 use dycot_envs::{ActionSpace, EnvDescriptor, TransitionFlags, VecEnv};
 use rand::{Rng, SeedableRng};
@@ -105,89 +106,6 @@ impl Default for Options {
             policy: None,
             stop_on_finding: false,
         }
-    }
-}
-
-/// One transition, in the serve API's transition format.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Transition {
-    /// Observation before the step.
-    pub obs: Vec<f32>,
-    /// Action.
-    pub action: Vec<f32>,
-    /// Observation after the step.
-    pub next_obs: Vec<f32>,
-    /// Per-step quantities.
-    #[serde(default)]
-    pub quantities: Vec<f32>,
-    /// The episode ended by the task's rule.
-    #[serde(default)]
-    pub terminated: bool,
-    /// The episode was cut by the step limit.
-    #[serde(default)]
-    pub truncated: bool,
-    /// First transition of an episode.
-    #[serde(default)]
-    pub episode_start: bool,
-    /// Env slot.
-    #[serde(default)]
-    pub env_index: usize,
-}
-
-impl Transition {
-    fn from_record(layout: &Layout, r: &[f32]) -> Transition {
-        let (o, a, n, q) =
-            (layout.obs_offset(), layout.action_offset(), layout.next_obs_offset(), layout.quantity_offset());
-        Transition {
-            env_index: r[0] as usize,
-            episode_start: r[1] != 0.0,
-            terminated: r[2] != 0.0,
-            truncated: r[3] != 0.0,
-            obs: r[o..a].to_vec(),
-            action: r[a..n].to_vec(),
-            next_obs: r[n..q].to_vec(),
-            quantities: r[q..layout.stride()].to_vec(),
-        }
-    }
-
-    fn push(&self, batch: &mut TransitionBatch) {
-        let flags = TransitionFlags {
-            episode_start: self.episode_start,
-            terminated: self.terminated,
-            truncated: self.truncated,
-        };
-        batch.push(self.env_index, flags, &self.obs, &self.action, &self.next_obs, &self.quantities);
-    }
-
-    /// Whether it fits env `d` (lengths, finite values, env slot bound).
-    pub fn fits(&self, d: &EnvDescriptor) -> Result<(), String> {
-        let lens = [
-            ("obs", self.obs.len(), d.obs_dim()),
-            ("action", self.action.len(), d.action_dim()),
-            ("next_obs", self.next_obs.len(), d.obs_dim()),
-            ("quantities", self.quantities.len(), d.quantity_dim()),
-        ];
-        for (name, got, want) in lens {
-            if got != want {
-                return Err(format!("`{name}` has {got} values; the env has {want}"));
-            }
-        }
-        if self.values().any(|v| !v.is_finite()) {
-            return Err("values must be finite".into());
-        }
-        if self.env_index > dycot_serve::transitions::MAX_ENV_INDEX {
-            return Err("env_index is too large".into());
-        }
-        Ok(())
-    }
-
-    fn values(&self) -> impl Iterator<Item = &f32> {
-        self.obs.iter().chain(&self.action).chain(&self.next_obs).chain(&self.quantities)
-    }
-
-    fn values_mut(&mut self) -> impl Iterator<Item = &mut f32> {
-        self.obs.iter_mut().chain(&mut self.action).chain(&mut self.next_obs).chain(&mut self.quantities)
     }
 }
 
@@ -472,15 +390,84 @@ pub fn fuzz(
     })
 }
 
+/// Why a finding's input cannot be replayed.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ReplayError {
+    /// The text is none of the forms [`read_input`] reads.
+    #[error("not a finding, a transition or an evaluate request: {detail}")]
+    Unreadable {
+        /// Why the parser stopped (position and expectation).
+        detail: String,
+    },
+    /// A finding without an input (reward hacking is about whole policies).
+    #[error("this finding has no input to replay (reward hacking is about whole policies; fuzz again)")]
+    NoInput,
+    /// Too few or too many transitions.
+    #[error("a finding holds 1 to {MAX_REPLAY} transitions")]
+    Size,
+    /// A transition does not fit the env.
+    #[error(transparent)]
+    Transition(#[from] TransitionError),
+}
+
+/// The input of a saved finding, in any of its forms: a finding file (`dycot fuzz --corpus`),
+/// its input alone (one transition or a list), or an evaluate request's body
+/// (`{"transitions": [...]}`) for env `d`.
+pub fn read_input(text: &str, d: &EnvDescriptor) -> Result<Input, ReplayError> {
+    let complete = |mut i: Input| {
+        match &mut i {
+            Input::One(t) => t.complete(d),
+            Input::Episode(ts) => ts.iter_mut().for_each(|t| t.complete(d)),
+        }
+        i
+    };
+    if let Ok(f) = serde_json::from_str::<Finding>(text) {
+        return f.input.map(complete).ok_or(ReplayError::NoInput);
+    }
+    let as_input = match serde_json::from_str::<Input>(text) {
+        Ok(i) => return Ok(complete(i)),
+        Err(e) => e,
+    };
+    match read_request(text, d) {
+        Ok(ts) => Ok(Input::Episode(ts)),
+        Err(_) => Err(ReplayError::Unreadable { detail: as_input.to_string() }),
+    }
+}
+
 /// Re-runs a saved finding's input on `module`; `Some` with the failure when it still fails,
 /// `Err` when the input does not fit the env.
-pub fn replay(module: &RewardModule, d: &EnvDescriptor, input: &Input) -> Result<Option<String>, String> {
+pub fn replay(module: &RewardModule, d: &EnvDescriptor, input: &Input) -> Result<Option<String>, ReplayError> {
     let inputs = input.transitions();
     if inputs.is_empty() || inputs.len() > MAX_REPLAY {
-        return Err(format!("a finding holds 1 to {MAX_REPLAY} transitions"));
+        return Err(ReplayError::Size);
     }
     for (i, t) in inputs.iter().enumerate() {
-        t.fits(d).map_err(|e| format!("transition {i}: {e}"))?;
+        t.fits(d).map_err(|e| e.at(i))?;
     }
     Ok(first_failure(module, inputs).map(|(i, e)| format!("transition {i}: {e}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_finding_is_read_in_each_of_its_forms() {
+        let d = &*dycot_envs::cartpole::DESCRIPTOR;
+        let one = r#"{"obs": [0.5, 0, 0, 0], "action": [1], "next_obs": [0, 0, 0, 0]}"#;
+        let finding = format!(
+            r#"{{"kind": "trap", "class": "panic", "detail": "x", "line": 3, "input": {one}, "shrunk": true}}"#
+        );
+        let from_finding = read_input(&finding, d).unwrap();
+        assert_eq!(from_finding.transitions()[0].obs[0], 0.5);
+        assert_eq!(read_input(one, d).unwrap(), from_finding);
+        assert_eq!(read_input(&format!("[{one}, {one}]"), d).unwrap().transitions().len(), 2);
+        let request = read_input(&format!(r#"{{"transitions": [{one}], "session": "s"}}"#), d).unwrap();
+        assert_eq!(request.transitions(), from_finding.transitions());
+
+        let hacking = r#"{"kind": "reward_hacking", "class": "idle", "detail": "x", "line": null, "input": null, "shrunk": false}"#;
+        assert_eq!(read_input(hacking, d), Err(ReplayError::NoInput));
+        let e = read_input(r#"{"password": "hunter2"}"#, d).unwrap_err();
+        assert!(matches!(e, ReplayError::Unreadable { .. }) && !e.to_string().contains("hunter2"), "{e}");
+    }
 }

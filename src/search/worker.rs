@@ -30,7 +30,7 @@ fn fuzz_diagnostic(f: &fuzz::Finding, d: &EnvDescriptor, source: &str) -> String
             s.push_str(&format!("\nline {l}: {}", text.trim()));
         }
     }
-    let describe = |t: &fuzz::Transition| {
+    let describe = |t: &dycot_engine::transition::Transition| {
         let mut parts = Vec::new();
         let named = |prefix: &str, fields: &[dycot_envs::Field], values: &[f32], parts: &mut Vec<String>| {
             for (field, v) in fields.iter().zip(values) {

@@ -122,7 +122,7 @@ pub(super) async fn evaluate(
         (binary_batch(&r, &body)?, q.session)
     } else {
         let text = std::str::from_utf8(&body).map_err(|e| ApiError::bad(format!("the body is not UTF-8: {e}")))?;
-        let req = super::super::transitions::parse(text, r.env, r.module.layout())
+        let req = dycot_engine::transition::parse_request(text, r.env, r.module.layout())
             .map_err(|e| ApiError::bad(format!("malformed request: {e}")))?;
         (req.batch, req.session.or(q.session))
     };

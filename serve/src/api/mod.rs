@@ -30,7 +30,7 @@ use super::store::{Meta, Reward};
 use super::{App, TenantState};
 use dycot_ppo::reward::RewardSource;
 
-use super::transitions::MAX_ENV_INDEX;
+use dycot_engine::abi::MAX_ENV_INDEX;
 
 /// An error answer: a status and `{"ok": false, "error": {"kind", "message", ...}}`.
 #[derive(Debug)]

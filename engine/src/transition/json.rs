@@ -4,12 +4,12 @@
 
 use std::fmt;
 
-use dycot_engine::TransitionBatch;
-use dycot_envs::{EnvDescriptor, TransitionFlags};
+use dycot_interface::{EnvDescriptor, TransitionFlags};
 use serde::de::{self, DeserializeSeed, Deserializer, MapAccess, SeqAccess, Visitor};
 
-/// Largest `env_index` accepted in a transition.
-pub const MAX_ENV_INDEX: usize = 4095;
+use super::TransitionError;
+use crate::abi::{Layout, MAX_ENV_INDEX};
+use crate::TransitionBatch;
 
 /// An evaluate request: the batch and the optional session name.
 pub struct EvalRequest {
@@ -20,16 +20,16 @@ pub struct EvalRequest {
 }
 
 /// Parses `{"transitions": [...], "session": "..."}` for env `d` into a batch of `layout`.
-pub fn parse(text: &str, d: &EnvDescriptor, layout: dycot_engine::abi::Layout) -> Result<EvalRequest, String> {
+pub fn parse_request(text: &str, d: &EnvDescriptor, layout: Layout) -> Result<EvalRequest, TransitionError> {
     let mut de = serde_json::Deserializer::from_str(text);
-    let req = RequestSeed { d, layout }.deserialize(&mut de).map_err(|e| e.to_string())?;
-    de.end().map_err(|e| e.to_string())?;
+    let req = RequestSeed { d, layout }.deserialize(&mut de).map_err(TransitionError::from_json)?;
+    de.end().map_err(TransitionError::from_json)?;
     Ok(req)
 }
 
 struct RequestSeed<'a> {
     d: &'a EnvDescriptor,
-    layout: dycot_engine::abi::Layout,
+    layout: Layout,
 }
 
 impl<'de> DeserializeSeed<'de> for RequestSeed<'_> {
@@ -71,7 +71,7 @@ impl<'de> Visitor<'de> for RequestSeed<'_> {
 
 struct ListSeed<'a> {
     d: &'a EnvDescriptor,
-    layout: dycot_engine::abi::Layout,
+    layout: Layout,
 }
 
 impl<'de> DeserializeSeed<'de> for ListSeed<'_> {
