@@ -142,7 +142,7 @@ impl TemperatureConfig {
     /// Checks the settings can drive Algorithm 2: every value finite, the factors positive,
     /// `momentum` in [0, 1] and `0 <= min <= max` (`initial` is clamped to them); returns what
     /// is wrong, by key.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), dycot_interface::InvalidSettings> {
         let values = [
             ("entropy_low", self.entropy_low),
             ("entropy_high", self.entropy_high),
@@ -185,11 +185,7 @@ impl TemperatureConfig {
                 bad.push(format!("the bounds must satisfy 0 <= min <= max, got min {} and max {}", self.min, self.max));
             }
         }
-        if bad.is_empty() {
-            Ok(())
-        } else {
-            Err(bad.join("; "))
-        }
+        dycot_interface::InvalidSettings::check(bad)
     }
 }
 
@@ -333,7 +329,7 @@ pub struct SelectorConfig {
 
 impl SelectorConfig {
     /// Checks the probabilities lie in [0, 1] (and are numbers); returns what is wrong, by key.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), dycot_interface::InvalidSettings> {
         let bad: Vec<String> = [
             ("gamma", self.gamma),
             ("epsilon_start", self.epsilon_start),
@@ -345,11 +341,7 @@ impl SelectorConfig {
         .filter(|(_, v)| !(0.0..=1.0).contains(v))
         .map(|(k, v)| format!("{k} must lie in [0, 1], got {v}"))
         .collect();
-        if bad.is_empty() {
-            Ok(())
-        } else {
-            Err(bad.join("; "))
-        }
+        dycot_interface::InvalidSettings::check(bad)
     }
 }
 
@@ -590,7 +582,7 @@ mod tests {
         };
         assert_eq!(TemperatureConfig::default().validate(), Ok(()));
         let inverted = bad(|c| (c.min, c.max) = (1.0, 0.1));
-        let e = inverted.validate().unwrap_err();
+        let e = inverted.validate().unwrap_err().to_string();
         assert!(e.contains("min <= max") && e.contains("min 1") && e.contains("max 0.1"), "{e}");
         for (c, key) in [
             (bad(|c| c.max = f64::NAN), "max"),
@@ -601,7 +593,7 @@ mod tests {
             (bad(|c| c.drop_factor = -2.0), "drop_factor"),
             (bad(|c| c.min = -0.5), "min"),
         ] {
-            let e = c.validate().unwrap_err();
+            let e = c.validate().unwrap_err().to_string();
             assert!(e.contains(key), "{key}: {e}");
         }
         // A controller restored with such settings (a hand-edited state.json) keeps running.
@@ -611,7 +603,7 @@ mod tests {
             t.update(&[0.1]);
         }
         let sel = SelectorConfig { epsilon_start: f64::NAN, gamma: 2.0, ..SelectorConfig::default() };
-        let e = sel.validate().unwrap_err();
+        let e = sel.validate().unwrap_err().to_string();
         assert!(e.contains("epsilon_start") && e.contains("gamma"), "{e}");
         assert_eq!(SelectorConfig::default().validate(), Ok(()));
     }

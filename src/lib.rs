@@ -6,8 +6,8 @@
 //! ([`controllers`]), prompt templates filled from the env descriptors ([`prompts`]), HTML
 //! reports and run comparisons ([`report`]), fuzzing of reward modules ([`fuzz`]), the
 //! `reward check` command's input and report ([`check`]), toolchain probes ([`doctor`]),
-//! output directories never overwritten unasked ([`outdir`]), the `train` command's glue
-//! ([`train_cli`]) and the command line (`src/main.rs`, `src/cli/`).
+//! output directories never overwritten unasked ([`outdir`]); the command line is the binary's
+//! (`src/main.rs`, `src/cli/`).
 //!
 //! What it does not own lives in crates below it, which never depend on it:
 //! `dycot-interface` (env descriptors, transition flags, bounded reads of untrusted files),
@@ -28,4 +28,3 @@ pub mod prompts;
 pub mod report;
 pub mod run;
 pub mod search;
-pub mod train_cli;

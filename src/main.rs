@@ -6,7 +6,8 @@ use std::process::ExitCode;
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
-use dycot::{check, doctor, train_cli};
+use cli::train;
+use dycot::{check, doctor};
 use dycot_engine::{Compiler, Lang};
 
 // stdout is written through these, not std's macros, which panic when stdout is closed
@@ -127,7 +128,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Train { env, reward, builtin: _, steps, seed, config, out, json, force } => {
             let d = check::env_descriptor(&env)?;
             let mut cfg = match &config {
-                Some(p) => train_cli::load_config(p)?,
+                Some(p) => train::load_config(p)?,
                 None => dycot_ppo::PpoConfig::default(),
             };
             if let Some(s) = steps {
@@ -136,18 +137,18 @@ fn run(cli: Cli) -> Result<ExitCode> {
             if let Some(s) = seed {
                 cfg.seed = s;
             }
-            let out = out.unwrap_or_else(|| train_cli::default_out(&d.id, cfg.seed));
+            let out = out.unwrap_or_else(|| train::default_out(&d.id, cfg.seed));
             dycot::outdir::claim(&out, &dycot::outdir::TRAINING, force)?;
-            Ok(match train_cli::train(d, reward.as_deref(), cfg, &out, json)? {
-                train_cli::TrainEnd::Completed => ExitCode::SUCCESS,
-                train_cli::TrainEnd::RewardFailed => ExitCode::FAILURE,
+            Ok(match train::train(d, reward.as_deref(), cfg, &out, json)? {
+                train::TrainEnd::Completed => ExitCode::SUCCESS,
+                train::TrainEnd::RewardFailed => ExitCode::FAILURE,
                 // 128 + SIGINT, what a shell reports for a process an interrupt ended.
-                train_cli::TrainEnd::Interrupted => ExitCode::from(130),
+                train::TrainEnd::Interrupted => ExitCode::from(130),
             })
         }
         Command::Run(a) => cli::search::run(a),
         Command::Render { env, policy, seed, out, frames, force } => {
-            train_cli::render(env.as_deref(), policy.as_deref(), seed, &out, frames.as_deref().map(|d| (d, force)))?;
+            train::render(env.as_deref(), policy.as_deref(), seed, &out, frames.as_deref().map(|d| (d, force)))?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Report { dir, out } => {
@@ -157,7 +158,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Compare { dirs, json } => {
-            let rows = dirs.iter().map(|d| dycot::report::compare_row(d)).collect::<Result<Vec<_>>>()?;
+            let rows = dirs.iter().map(|d| dycot::report::compare_row(d)).collect::<Result<Vec<_>, _>>()?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&rows)?);
             } else {
@@ -206,9 +207,9 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Eval { env, policy, episodes, seed, json, render } => {
-            train_cli::eval(env.as_deref(), &policy, episodes, seed, json)?;
+            train::eval(env.as_deref(), &policy, episodes, seed, json)?;
             if let Some(gif) = render {
-                train_cli::render(env.as_deref(), Some(&policy), seed, &gif, None)?;
+                train::render(env.as_deref(), Some(&policy), seed, &gif, None)?;
             }
             Ok(ExitCode::SUCCESS)
         }

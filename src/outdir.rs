@@ -8,8 +8,6 @@
 
 use std::path::Path;
 
-use anyhow::{bail, Context, Result};
-
 /// The file [`claim`] writes into a directory it hands to a command.
 pub const MARKER: &str = ".dycot-output";
 
@@ -38,6 +36,23 @@ pub const TRAINING: Output = Output {
     evidence: &["curve.jsonl", "curve.csv"],
 };
 
+/// Why a directory was not claimed.
+#[derive(Debug, thiserror::Error)]
+pub enum ClaimError {
+    /// It may not receive this output (a file, another command's output, a user's files, a
+    /// finished result); says which and what to pass instead.
+    #[error("{0}")]
+    Refused(String),
+    /// It could not be created or marked.
+    #[error("{what}: {error}")]
+    Io {
+        /// What was being done, with the path.
+        what: String,
+        /// The operating system's reason.
+        error: std::io::Error,
+    },
+}
+
 /// `dycot run`'s output.
 pub const RUN: Output = Output {
     kind: "run",
@@ -55,14 +70,14 @@ pub const FRAMES: Output =
 /// Checks that `dir` may receive `output` and claims it: absent, empty, or holding only that
 /// command's files (as its marker, or its files, show) with nothing finished. `force` allows
 /// both a foreign and a finished directory. The directory is created and marked.
-pub fn claim(dir: &Path, output: &Output, force: bool) -> Result<()> {
+pub fn claim(dir: &Path, output: &Output, force: bool) -> Result<(), ClaimError> {
     let entries = match std::fs::read_dir(dir) {
         Ok(rd) => rd,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return mark(dir, output),
         Err(e) if e.kind() == std::io::ErrorKind::NotADirectory => {
-            bail!("{} is a file, not a directory", dir.display())
+            return Err(ClaimError::Refused(format!("{} is a file, not a directory", dir.display())))
         }
-        Err(e) => bail!("cannot read {}: {}", dir.display(), plain(&e)),
+        Err(e) => return Err(ClaimError::Refused(format!("cannot read {}: {}", dir.display(), plain(&e)))),
     };
     let mut names = Vec::new();
     for e in entries.flatten() {
@@ -71,11 +86,11 @@ pub fn claim(dir: &Path, output: &Output, force: bool) -> Result<()> {
     if !force {
         let marked = names.iter().any(|n| n == MARKER);
         if marked && marker_kind(dir).as_deref() != Some(output.kind) {
-            bail!(
+            return Err(ClaimError::Refused(format!(
                 "{} holds output of another dycot command ({}); choose another --out, or pass --force to write into it",
                 dir.display(),
                 what_is(dir)
-            );
+            )));
         }
         let ours = |name: &str| {
             name == MARKER
@@ -88,21 +103,21 @@ pub fn claim(dir: &Path, output: &Output, force: bool) -> Result<()> {
         }
         if !foreign.is_empty() {
             foreign.sort();
-            bail!(
+            return Err(ClaimError::Refused(format!(
                 "{} is not empty and does not hold {} written by dycot (it has {}); choose another --out, or pass --force to write into it",
                 dir.display(),
                 output.what,
                 foreign.iter().take(3).map(|n| format!("`{}`", dycot_interface::text::escape_controls(n, false))).collect::<Vec<_>>().join(", ")
-            );
+            )));
         }
         let finished: Vec<&String> = names.iter().filter(|n| output.finished.contains(&n.as_str())).collect();
         if !finished.is_empty() {
-            bail!(
+            return Err(ClaimError::Refused(format!(
                 "{} already holds {} ({}); choose another --out, or pass --force to replace it",
                 dir.display(),
                 output.what,
                 finished.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", ")
-            );
+            )));
         }
     }
     mark(dir, output)
@@ -125,10 +140,11 @@ fn legacy_own(dir: &Path, output: &Output, names: &[String]) -> bool {
     }
 }
 
-fn mark(dir: &Path, output: &Output) -> Result<()> {
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+fn mark(dir: &Path, output: &Output) -> Result<(), ClaimError> {
+    std::fs::create_dir_all(dir)
+        .map_err(|error| ClaimError::Io { what: format!("creating {}", dir.display()), error })?;
     dycot_interface::files::write_replacing(&dir.join(MARKER), format!("{}\n", output.kind).as_bytes(), 0o644)
-        .with_context(|| format!("writing {}", dir.join(MARKER).display()))
+        .map_err(|error| ClaimError::Io { what: format!("writing {}", dir.join(MARKER).display()), error })
 }
 
 fn marker_kind(dir: &Path) -> Option<String> {

@@ -4,27 +4,26 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
-use anyhow::{Context, Result};
 use serde::Serialize;
 
 use crate::run::dir::RunFile;
-use crate::run::RunConfig;
 use crate::run::{Candidate, Iteration, Plan, State};
+use crate::run::{RunConfig, RunError};
 
 /// Writes the HTML report of the run in `dir` to `out`.
-pub fn write(dir: &Path, out: &Path) -> Result<()> {
+pub fn write(dir: &Path, out: &Path) -> Result<(), RunError> {
     let (cfg, state) = load(dir)?;
     let html = html(&state, &cfg, episode_gif(dir).as_deref());
     dycot_interface::files::write_replacing(out, html.as_bytes(), 0o644)
-        .with_context(|| format!("writing {}", out.display()))
+        .map_err(|e| RunError::io(format!("writing {}", out.display()), e))
 }
 
 /// Reads a run directory's config and state (bounded, no link followed below it).
-pub fn load(dir: &Path) -> Result<(RunConfig, State)> {
+pub fn load(dir: &Path) -> Result<(RunConfig, State), RunError> {
     let cfg = RunConfig::load_in(dir)?;
-    let state = RunFile::State
-        .read_json::<State>(dir)?
-        .with_context(|| format!("{} has no finished iteration yet (no state.json)", dir.display()))?;
+    let state = RunFile::State.read_json::<State>(dir)?.ok_or_else(|| {
+        RunError::Directory(format!("{} has no finished iteration yet (no state.json)", dir.display()))
+    })?;
     Ok((cfg, state))
 }
 
@@ -495,7 +494,7 @@ pub struct CompareRow {
 pub const EFFICIENCY_STD_FLOOR: f64 = 0.01;
 
 /// The comparison row of one run.
-pub fn compare_row(dir: &Path) -> Result<CompareRow> {
+pub fn compare_row(dir: &Path) -> Result<CompareRow, RunError> {
     let (cfg, state) = load(dir)?;
     let fits: Vec<f64> = state
         .iterations

@@ -61,7 +61,7 @@ fn entry(role: &str, stage: &str, k: u32, j: Option<u32>, text: &str) -> Value {
            "temperature": 0.7, "seed": null, "messages": [], "response": text, "prompt_tokens": 1, "completion_tokens": 1, "latency_ms": 0.0, "error": null})
 }
 
-fn try_run(cfg: RunConfig, dir: &Path, resume: bool, iterations: Option<u32>) -> anyhow::Result<State> {
+fn try_run(cfg: RunConfig, dir: &Path, resume: bool, iterations: Option<u32>) -> Result<State, search::SearchError> {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     rt.block_on(search::run(cfg, RunOptions { dir: dir.to_path_buf(), resume, verbose: false, iterations }))
 }

@@ -38,7 +38,7 @@ const MAGIC_NAN: &str = "fn compute_reward(t: &Transition, c: &mut Components) -
 struct Server {
     url: String,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
-    done: Option<tokio::task::JoinHandle<anyhow::Result<()>>>,
+    done: Option<tokio::task::JoinHandle<Result<(), dycot_serve::ServeError>>>,
     rt: tokio::runtime::Runtime,
 }
 

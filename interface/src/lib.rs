@@ -16,6 +16,7 @@ mod blocks;
 mod descriptor;
 mod error;
 pub mod files;
+mod settings;
 pub mod text;
 pub mod untrusted;
 
@@ -25,6 +26,7 @@ pub use descriptor::{
     MAX_NAME_BYTES, MAX_TEXT_BYTES, RESERVED_NAMES,
 };
 pub use error::SpecError;
+pub use settings::InvalidSettings;
 
 /// How one transition relates to its episode, as seen by reward code.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]

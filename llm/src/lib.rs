@@ -32,7 +32,7 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 use tokio::sync::Semaphore;
 
-pub use transcript::Transcript;
+pub use transcript::{Transcript, TranscriptError};
 
 /// A stage of the loop that asks a model; each has its own pool ([`pools::Pools`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]

@@ -22,7 +22,7 @@ pub struct Replay {
 impl Replay {
     /// Loads a transcript file.
     pub fn from_file(path: &Path) -> Result<Self, LlmError> {
-        let entries = Transcript::read(path).map_err(|detail| LlmError::Replay { detail })?;
+        let entries = Transcript::read(path).map_err(|e| LlmError::Replay { detail: e.to_string() })?;
         Ok(Self::from_entries(entries))
     }
 

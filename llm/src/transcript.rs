@@ -46,6 +46,23 @@ pub struct Entry {
     pub error: Option<String>,
 }
 
+/// A transcript that cannot be read or repaired: the file and what is wrong (a line's number
+/// and what was expected, never its bytes).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{file}: {detail}")]
+pub struct TranscriptError {
+    /// The file, as named in messages.
+    pub file: String,
+    /// What is wrong.
+    pub detail: String,
+}
+
+impl TranscriptError {
+    fn new(path: &Path, detail: impl std::fmt::Display) -> Self {
+        TranscriptError { file: path.display().to_string(), detail: detail.to_string() }
+    }
+}
+
 /// An append-only JSONL transcript.
 #[derive(Debug)]
 pub struct Transcript {
@@ -96,11 +113,11 @@ impl Transcript {
 
     /// Cuts a last line left unfinished by a kill, so that appending continues on a line of
     /// its own.
-    pub fn drop_unfinished_tail(path: &Path) -> Result<(), String> {
+    pub fn drop_unfinished_tail(path: &Path) -> Result<(), TranscriptError> {
         let text = match read_bounded(path) {
             Ok(t) => t,
             Err(e) if e.is_not_found() => return Ok(()),
-            Err(e) => return Err(format!("{}: {e}", path.display())),
+            Err(e) => return Err(TranscriptError::new(path, e)),
         };
         if text.is_empty() || text.ends_with(b"\n") {
             return Ok(());
@@ -108,16 +125,16 @@ impl Transcript {
         let keep = text.iter().rposition(|b| *b == b'\n').map_or(0, |i| i + 1);
         dycot_interface::files::open_append(path, 0o644)
             .and_then(|f| f.set_len(keep as u64))
-            .map_err(|e| format!("{}: {e}", path.display()))
+            .map_err(|e| TranscriptError::new(path, e))
     }
 
     /// Reads the entries of a resumed run's transcript, skipping a last line cut short by a
     /// kill; any other malformed line is an error naming its number.
-    pub fn read_for_resume(path: &Path) -> Result<Vec<Entry>, String> {
+    pub fn read_for_resume(path: &Path) -> Result<Vec<Entry>, TranscriptError> {
         let text = match read_bounded(path) {
-            Ok(t) => String::from_utf8(t).map_err(|_| format!("{}: not UTF-8 text", path.display()))?,
+            Ok(t) => String::from_utf8(t).map_err(|_| TranscriptError::new(path, "not UTF-8 text"))?,
             Err(e) if e.is_not_found() => return Ok(Vec::new()),
-            Err(e) => return Err(format!("{}: {e}", path.display())),
+            Err(e) => return Err(TranscriptError::new(path, e)),
         };
         let lines: Vec<(usize, &str)> = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()).collect();
         let mut out = Vec::with_capacity(lines.len());
@@ -133,10 +150,10 @@ impl Transcript {
 
     /// Reads every entry of a transcript file a person named (`--replay`); a malformed line is
     /// an error naming its number.
-    pub fn read(path: &Path) -> Result<Vec<Entry>, String> {
-        let bytes = dycot_interface::files::read_file(path, MAX_TRANSCRIPT_BYTES)
-            .map_err(|e| format!("{}: {e}", path.display()))?;
-        let text = String::from_utf8(bytes).map_err(|_| format!("{}: not UTF-8 text", path.display()))?;
+    pub fn read(path: &Path) -> Result<Vec<Entry>, TranscriptError> {
+        let bytes =
+            dycot_interface::files::read_file(path, MAX_TRANSCRIPT_BYTES).map_err(|e| TranscriptError::new(path, e))?;
+        let text = String::from_utf8(bytes).map_err(|_| TranscriptError::new(path, "not UTF-8 text"))?;
         text.lines()
             .enumerate()
             .filter(|(_, l)| !l.trim().is_empty())
@@ -155,7 +172,7 @@ fn read_bounded(path: &Path) -> Result<Vec<u8>, dycot_interface::files::ReadErro
 }
 
 /// A malformed line `i` (0-based): its number and what was expected, none of its bytes.
-fn line_error(path: &Path, i: usize, e: &serde_json::Error) -> String {
+fn line_error(path: &Path, i: usize, e: &serde_json::Error) -> TranscriptError {
     let p = dycot_interface::files::ParseError::json(format!("{} line {}", path.display(), i + 1), e);
-    format!("{}: {}", p.file, p.message)
+    TranscriptError { file: p.file, detail: p.message }
 }

@@ -150,7 +150,7 @@ pub fn from_bytes(bytes: &[u8]) -> Result<TrainedPolicy, CheckpointError> {
         .ok_or_else(|| CheckpointError::Inconsistent(format!("unknown env `{}`", dycot_envs::shown_id(&env_id))))?;
     let config: PpoConfig = serde_json::from_str(meta.get("config").map(String::as_str).unwrap_or(""))
         .map_err(|e| CheckpointError::Inconsistent(format!("config: {e}")))?;
-    config.validate().map_err(CheckpointError::Inconsistent)?;
+    config.validate().map_err(|e| CheckpointError::Inconsistent(e.to_string()))?;
     let head: ActionHead = head_for(env);
     let widths = |out: usize| {
         let mut w = vec![env.obs_dim()];

@@ -146,7 +146,7 @@ pub const MAX_LAYERS: usize = 64;
 
 impl PpoConfig {
     /// Checks the settings make sense; returns what is wrong.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), dycot_interface::InvalidSettings> {
         let mut bad = Vec::new();
         if self.n_envs == 0 || self.n_steps == 0 || self.batch_size == 0 || self.n_epochs == 0 {
             bad.push("n_envs, n_steps, batch_size and n_epochs must be at least 1".to_string());
@@ -202,11 +202,7 @@ impl PpoConfig {
         if self.eval_episodes > MAX_EVAL_EPISODES {
             bad.push(format!("eval_episodes must be at most {MAX_EVAL_EPISODES}, got {}", self.eval_episodes));
         }
-        if bad.is_empty() {
-            Ok(())
-        } else {
-            Err(bad.join("; "))
-        }
+        dycot_interface::InvalidSettings::check(bad)
     }
 }
 
@@ -376,8 +372,23 @@ pub struct TrainedPolicy {
     pub env: String,
 }
 
-/// A training's report and policy, or why it could not start (a config error).
-pub type Trained = Result<(TrainReport, TrainedPolicy), String>;
+/// Why a training could not run (a reward failure during training is not this: it ends the
+/// training early and is reported in [`TrainReport::error`]).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CannotTrain {
+    /// The config cannot be used.
+    #[error(transparent)]
+    Settings(#[from] dycot_interface::InvalidSettings),
+    /// The reward module cannot be instantiated.
+    #[error("reward module: {0}")]
+    Reward(#[from] RewardError),
+    /// A training thread panicked (a bug of the host, reported rather than spread).
+    #[error("training panicked")]
+    Panicked,
+}
+
+/// A training's report and policy, or why it could not run.
+pub type Trained = Result<(TrainReport, TrainedPolicy), CannotTrain>;
 
 /// Called at each evaluation checkpoint (for progress display and early stopping).
 pub type Progress<'a> = &'a mut dyn FnMut(&EvalPoint, u64);
@@ -433,7 +444,7 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
         vf_coef: cfg.vf_coef,
         normalize_advantage: cfg.normalize_advantage,
     };
-    let mut rewarder = reward.rewarder().map_err(|e| format!("reward module: {e}"))?;
+    let mut rewarder = reward.rewarder()?;
     let component_names = reward.components().to_vec();
     let reward_name = match reward {
         RewardSource::Builtin => "builtin".to_string(),
@@ -600,7 +611,7 @@ pub fn train_many(jobs: Vec<TrainJob>, threads: Option<usize>) -> Vec<Trained> {
                 let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
                     train(job.env, &job.reward, &job.config, &mut |_, _| {})
                 }))
-                .unwrap_or_else(|_| Err("training panicked".to_string()));
+                .unwrap_or(Err(CannotTrain::Panicked));
                 *results[i].lock().expect("result slot") = Some(r);
             });
         }

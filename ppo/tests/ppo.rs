@@ -275,13 +275,17 @@ fn hyperparameters_that_would_panic_are_refused_with_the_key() {
     ] {
         let r = std::panic::catch_unwind(|| train(env, &RewardSource::Builtin, &cfg, &mut |_, _| {}).map(|_| ()));
         match r {
-            Ok(Err(e)) => assert!(e.contains(key), "{key}: {e}"),
+            Ok(Err(e)) => assert!(e.to_string().contains(key), "{key}: {e}"),
             Ok(Ok(())) => panic!("{key}: trained with a bad value"),
             Err(_) => panic!("{key}: training panicked instead of refusing the config"),
         }
     }
     // Sizes that would abort on allocation are refused before anything is allocated.
-    assert!(PpoConfig { hidden: vec![64, 1 << 40], ..tiny.clone() }.validate().unwrap_err().contains("hidden"));
+    assert!(PpoConfig { hidden: vec![64, 1 << 40], ..tiny.clone() }
+        .validate()
+        .unwrap_err()
+        .to_string()
+        .contains("hidden"));
     // The evaluation seeds wrap instead of overflowing.
     let (report, _) = train(
         env,

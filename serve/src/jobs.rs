@@ -201,7 +201,7 @@ pub fn submit(
                 }
                 Err(e) => job.set(|v| {
                     v.state = JobState::Failed;
-                    v.error = Some(e);
+                    v.error = Some(e.to_string());
                 }),
             }
         })

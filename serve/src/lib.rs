@@ -20,6 +20,7 @@
 
 pub mod api;
 pub mod compile_queue;
+mod error;
 pub mod jobs;
 pub mod metrics;
 pub mod store;
@@ -31,11 +32,15 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use anyhow::{bail, Context, Result};
 use dycot_engine::{CompileLimits, Compiler, Limits, Sandbox};
+use dycot_interface::InvalidSettings;
 use serde::{Deserialize, Serialize};
 
+pub use error::ServeError;
 use tenants::{Quotas, Tenant, Tenants};
+
+/// The service's result.
+pub type Result<T, E = ServeError> = std::result::Result<T, E>;
 
 /// Server settings (`--config serve.toml`); command-line flags override them.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -94,11 +99,11 @@ impl ServeConfig {
     pub fn load(path: &Path) -> Result<ServeConfig> {
         let cfg: ServeConfig =
             dycot_interface::untrusted::read_toml(path, dycot_interface::untrusted::MAX_CONFIG_BYTES)?;
-        cfg.validate().with_context(|| format!("{}", path.display()))?;
+        cfg.validate().map_err(|e| e.within(path.display()))?;
         Ok(cfg)
     }
 
-    fn validate(&self) -> Result<()> {
+    fn validate(&self) -> Result<(), InvalidSettings> {
         let secs = [
             ("header_timeout_s", self.header_timeout_s),
             ("body_timeout_s", self.body_timeout_s),
@@ -106,14 +111,16 @@ impl ServeConfig {
         ];
         for (name, v) in secs {
             if !(v.is_finite() && v > 0.0 && v <= 86_400.0) {
-                bail!("{name} must be between 0 and 86400 seconds, not {v}");
+                return Err(InvalidSettings::one(format!("{name} must be between 0 and 86400 seconds, not {v}")));
             }
         }
         if self.max_body_bytes == 0 || self.compile_workers == 0 || self.max_in_flight == 0 || self.job_workers == 0 {
-            bail!("max_body_bytes, compile_workers, max_in_flight and job_workers must be at least 1");
+            return Err(InvalidSettings::one(
+                "max_body_bytes, compile_workers, max_in_flight and job_workers must be at least 1",
+            ));
         }
         if self.max.requests_per_second.is_nan() || self.max.requests_per_second <= 0.0 {
-            bail!("max.requests_per_second must be positive");
+            return Err(InvalidSettings::one("max.requests_per_second must be positive"));
         }
         Ok(())
     }
@@ -190,7 +197,7 @@ pub fn build(opts: &ServeOptions) -> Result<(Arc<App>, Option<String>)> {
     let cfg = &opts.config;
     cfg.validate()?;
     let (directory, local_token) = match &opts.tenants {
-        Some(path) => (Tenants::load(path, &cfg.max).map_err(anyhow::Error::msg)?, None),
+        Some(path) => (Tenants::load(path, &cfg.max)?, None),
         None => {
             let token = opts.local_token.clone().unwrap_or_else(|| {
                 use rand::Rng;
@@ -213,16 +220,15 @@ pub fn build(opts: &ServeOptions) -> Result<(Arc<App>, Option<String>)> {
         let sandbox = match sandboxes.get(&(q.fuel_per_transition, q.memory_bytes)) {
             Some(s) => s.clone(),
             None => {
-                let s = Sandbox::with_pooling(limits, false).map_err(|e| anyhow::anyhow!("sandbox: {e}"))?;
+                let s = Sandbox::with_pooling(limits, false)?;
                 sandboxes.insert((q.fuel_per_transition, q.memory_bytes), s.clone());
                 s
             }
         };
         let dir = match &opts.data_dir {
-            Some(d) => Some(Arc::new(
-                store::TenantDir::open(d, &t.key(), &t.name)
-                    .with_context(|| format!("opening the data directory of tenant `{}`", t.name))?,
-            )),
+            Some(d) => Some(Arc::new(store::TenantDir::open(d, &t.key(), &t.name).map_err(|error| {
+                ServeError::Io { what: format!("opening the data directory of tenant `{}`", t.name), error }
+            })?)),
             None => None,
         };
         let cache = dir.as_ref().map_or_else(|| scratch.join(t.key()), |d| d.cache());
@@ -267,20 +273,24 @@ pub fn build(opts: &ServeOptions) -> Result<(Arc<App>, Option<String>)> {
 
 /// Runs the server until SIGINT or SIGTERM, then drains and returns.
 pub async fn serve(opts: ServeOptions) -> Result<()> {
-    let addr: SocketAddr = opts
-        .config
-        .listen
-        .parse()
-        .with_context(|| format!("--listen {}: not an address like 127.0.0.1:8080", opts.config.listen))?;
+    let addr: SocketAddr = opts.config.listen.parse().map_err(|_| {
+        ServeError::Refused(format!(
+            "--listen {}: not an address like 127.0.0.1:8080",
+            dycot_interface::text::escape_controls(&opts.config.listen, false)
+        ))
+    })?;
     if opts.tenants.is_none() && !addr.ip().is_loopback() {
-        bail!(
+        return Err(ServeError::Refused(format!(
             "refusing to listen on {addr} without --tenants: with no tenants file the server has one local tenant \
              and listens on loopback only"
-        );
+        )));
     }
     let (app, local_token) = build(&opts)?;
-    let listener = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("listening on {addr}"))?;
-    let local = listener.local_addr()?;
+    let listener = tokio::net::TcpListener::bind(addr)
+        .await
+        .map_err(|error| ServeError::Io { what: format!("listening on {addr}"), error })?;
+    let local =
+        listener.local_addr().map_err(|error| ServeError::Io { what: format!("listening on {addr}"), error })?;
     println!("listening on http://{local}");
     if let Some(token) = &local_token {
         let shown = if opts.local_token.is_some() { "(from DYCOT_SERVE_TOKEN)".to_string() } else { token.clone() };

@@ -157,21 +157,32 @@ impl TenantDir {
     /// Reads `<id>.json` and `<id>.wasm`; the metadata must be this tenant's reward of that id
     /// (its id recomputed from tenant, env, language and code), so a file copied in from
     /// another tenant's directory is not served as this tenant's.
-    fn read_entry(&self, id: &str) -> Result<(Meta, Vec<u8>), String> {
+    fn read_entry(&self, id: &str) -> Result<(Meta, Vec<u8>), SkippedEntry> {
+        let skip = |why: String| SkippedEntry(why);
         let read = |name: String, cap: u64| {
-            self.rewards.read(Path::new(&name), cap, Expect::default()).map_err(|e| e.to_string())
+            self.rewards.read(Path::new(&name), cap, Expect::default()).map_err(|e| skip(e.to_string()))
         };
         let meta: Meta = serde_json::from_slice(&read(format!("{id}.json"), MAX_META_BYTES)?)
-            .map_err(|e| dycot_interface::files::ParseError::json("reward metadata", &e).to_string())?;
+            .map_err(|e| skip(dycot_interface::files::ParseError::json("reward metadata", &e).to_string()))?;
         if meta.id != id || reward_id(&self.tenant, &meta.env, meta.lang, &meta.code) != id {
-            return Err("the metadata is not this tenant's reward of that id".into());
+            return Err(skip("the metadata is not this tenant's reward of that id".into()));
         }
         let wasm = read(format!("{id}.wasm"), dycot_engine::CompileLimits::default().max_module_bytes)
-            .map_err(|e| format!("module: {e}"))?;
+            .map_err(|SkippedEntry(e)| skip(format!("module: {e}")))?;
         if module_digest(&wasm) != meta.wasm_sha256 {
-            return Err("the module is not the one its metadata was stored with".into());
+            return Err(skip("the module is not the one its metadata was stored with".into()));
         }
         Ok((meta, wasm))
+    }
+}
+
+/// Why a stored entry is not served (it is skipped, and the start goes on): what was wrong.
+#[derive(Debug)]
+struct SkippedEntry(String);
+
+impl std::fmt::Display for SkippedEntry {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
     }
 }
 

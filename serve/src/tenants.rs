@@ -7,7 +7,10 @@ use std::path::Path;
 use std::sync::Mutex;
 use std::time::Instant;
 
+use dycot_interface::InvalidSettings;
 use serde::{Deserialize, Serialize};
+
+use crate::ServeError;
 use sha2::{Digest, Sha256};
 
 /// Largest tenants file read, bytes.
@@ -71,8 +74,8 @@ impl Quotas {
         }
     }
 
-    fn validate(&self, who: &str) -> Result<(), String> {
-        let bad = |what: &str| Err(format!("tenant `{who}`: {what}"));
+    fn validate(&self, who: &str) -> Result<(), InvalidSettings> {
+        let bad = |what: &str| Err(InvalidSettings::one(format!("tenant `{who}`: {what}")));
         if !(self.requests_per_second.is_finite() && self.requests_per_second > 0.0) {
             return bad("requests_per_second must be a positive number");
         }
@@ -181,14 +184,14 @@ fn same(a: &[u8; 32], b: &[u8; 32]) -> bool {
 
 impl Tenants {
     /// Reads a tenants file (TOML, `[[tenant]]` tables), quotas capped by `max`.
-    pub fn load(path: &Path, max: &Quotas) -> Result<Tenants, String> {
-        let file: TenantsFile =
-            dycot_interface::untrusted::read_toml(path, MAX_FILE_BYTES).map_err(|e| e.to_string())?;
+    pub fn load(path: &Path, max: &Quotas) -> Result<Tenants, ServeError> {
+        let file: TenantsFile = dycot_interface::untrusted::read_toml(path, MAX_FILE_BYTES)?;
+        let bad = |what: String| ServeError::Settings(InvalidSettings::one(format!("{}: {what}", path.display())));
         if file.tenant.is_empty() {
-            return Err(format!("{}: no [[tenant]] tables", path.display()));
+            return Err(bad("no [[tenant]] tables".into()));
         }
         if file.tenant.len() > MAX_TENANTS {
-            return Err(format!("{}: more than {MAX_TENANTS} tenants", path.display()));
+            return Err(bad(format!("more than {MAX_TENANTS} tenants")));
         }
         let mut out: Vec<Tenant> = Vec::new();
         for t in file.tenant {
@@ -196,18 +199,19 @@ impl Tenants {
                 && t.name.len() <= 64
                 && t.name.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c));
             if !ok_name {
-                return Err(format!("tenant name {:?}: 1 to 64 of [A-Za-z0-9-_.]", t.name));
+                let shown: String = t.name.escape_debug().take(64).collect();
+                return Err(bad(format!("tenant name \"{shown}\": 1 to 64 of [A-Za-z0-9-_.]")));
             }
             let digest: [u8; 32] =
                 hex::decode(t.token_sha256.trim()).ok().and_then(|d| d.try_into().ok()).ok_or_else(|| {
-                    format!("tenant `{}`: token_sha256 must be 64 hex digits (dycot serve hash-token)", t.name)
+                    bad(format!("tenant `{}`: token_sha256 must be 64 hex digits (dycot serve hash-token)", t.name))
                 })?;
-            t.quotas.validate(&t.name)?;
+            t.quotas.validate(&t.name).map_err(|e| e.within(path.display()))?;
             if out.iter().any(|o| o.name == t.name) {
-                return Err(format!("tenant `{}` appears twice", t.name));
+                return Err(bad(format!("tenant `{}` appears twice", t.name)));
             }
             if out.iter().any(|o| same(&o.digest, &digest)) {
-                return Err(format!("tenant `{}` has the same token as another tenant", t.name));
+                return Err(bad(format!("tenant `{}` has the same token as another tenant", t.name)));
             }
             out.push(Tenant::new(t.name, digest, t.quotas.capped(max)));
         }
@@ -273,7 +277,7 @@ mod tests {
             ("", "no [[tenant]]"),
         ] {
             std::fs::write(&p, bad).unwrap();
-            let e = Tenants::load(&p, &Quotas::default()).unwrap_err();
+            let e = Tenants::load(&p, &Quotas::default()).unwrap_err().to_string();
             assert!(e.contains(why), "{bad:?}: {e}");
         }
         let dup = format!(
@@ -281,6 +285,6 @@ mod tests {
             hash_token("same")
         );
         std::fs::write(&p, dup).unwrap();
-        assert!(Tenants::load(&p, &Quotas::default()).unwrap_err().contains("same token"));
+        assert!(Tenants::load(&p, &Quotas::default()).unwrap_err().to_string().contains("same token"));
     }
 }

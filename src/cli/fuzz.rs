@@ -3,8 +3,9 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+use super::train;
 use anyhow::{Context, Result};
-use dycot::{check, train_cli};
+use dycot::check;
 use dycot_engine::{Compiler, Lang};
 
 /// `dycot fuzz`'s arguments.
@@ -60,7 +61,7 @@ pub(crate) fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
     };
     let policy = match &a.policy {
         None => None,
-        Some(p) => match train_cli::policy_file(p)
+        Some(p) => match train::policy_file(p)
             .map_err(|e| e.to_string())
             .and_then(|p| dycot_ppo::checkpoint::load(&p).map_err(|e| e.to_string()))
         {

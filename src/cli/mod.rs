@@ -4,3 +4,4 @@
 pub(crate) mod args;
 pub(crate) mod fuzz;
 pub(crate) mod search;
+pub(crate) mod train;

@@ -3,7 +3,10 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use dycot_interface::untrusted::FileError;
+use dycot_interface::InvalidSettings;
+
+use super::RunError;
 use serde::{Deserialize, Serialize};
 
 use super::Method;
@@ -147,37 +150,37 @@ impl Default for RunConfig {
 
 impl RunConfig {
     /// Reads a config from TOML; unknown keys are errors naming the key.
-    pub fn from_toml(text: &str) -> Result<Self> {
-        let c: RunConfig = dycot_interface::untrusted::toml("run config", text)?;
+    pub fn from_toml(text: &str) -> Result<Self, RunError> {
+        let c: RunConfig = dycot_interface::untrusted::toml("run config", text).map_err(FileError::from)?;
         let c = c.canonical();
         c.validate()?;
         Ok(c)
     }
 
     /// Reads a config file a person named (`--config run.toml`).
-    pub fn load(path: &Path) -> Result<Self> {
+    pub fn load(path: &Path) -> Result<Self, RunError> {
         let c: RunConfig = dycot_interface::untrusted::read_toml(path, dycot_interface::untrusted::MAX_CONFIG_BYTES)?;
         let c = c.canonical();
-        c.validate().with_context(|| path.display().to_string())?;
+        c.validate().map_err(|e| e.within(path.display()))?;
         Ok(c)
     }
 
     /// Reads the `config.toml` of the run directory `dir`, which is hostile input: bounded,
     /// no link followed, errors without its bytes.
-    pub fn load_in(dir: &Path) -> Result<Self> {
+    pub fn load_in(dir: &Path) -> Result<Self, RunError> {
         use super::dir::RunFile;
         let c: RunConfig = RunFile::Config.read_toml(dir).map_err(|e| {
             if e.is_not_found() {
-                anyhow::anyhow!(
+                RunError::Directory(format!(
                     "{} is not a run directory: it has no config.toml ({})",
                     dir.display(),
                     crate::outdir::what_is(dir)
-                )
+                ))
             } else {
-                anyhow::Error::new(e)
+                RunError::File(e)
             }
         })?;
-        c.validate().with_context(|| RunFile::Config.shown(dir))?;
+        c.validate().map_err(|e| e.within(RunFile::Config.shown(dir)))?;
         Ok(c)
     }
 
@@ -190,29 +193,41 @@ impl RunConfig {
     }
 
     /// Checks the values make sense.
-    pub fn validate(&self) -> Result<()> {
-        dycot_envs::descriptor(&self.env).with_context(|| {
-            format!("unknown env `{}` (known: {})", dycot_envs::shown_id(&self.env), dycot_envs::ids().join(", "))
-        })?;
+    pub fn validate(&self) -> Result<(), InvalidSettings> {
+        if dycot_envs::descriptor(&self.env).is_none() {
+            return Err(InvalidSettings::one(format!(
+                "unknown env `{}` (known: {})",
+                dycot_envs::shown_id(&self.env),
+                dycot_envs::ids().join(", ")
+            )));
+        }
         let s = &self.search;
         if s.iterations == 0 || s.candidates == 0 || s.train_steps == 0 {
-            bail!("search.iterations, search.candidates and search.train_steps must be at least 1");
+            return Err(InvalidSettings::one(
+                "search.iterations, search.candidates and search.train_steps must be at least 1",
+            ));
         }
         if let Some(t) = s.fixed_temperature {
             if !(t > 0.0 && t <= 2.0) {
-                bail!("search.fixed_temperature must lie in (0, 2], got {t}");
+                return Err(InvalidSettings::one(format!("search.fixed_temperature must lie in (0, 2], got {t}")));
             }
         }
         if !(s.eureka_temperature > 0.0 && s.eureka_temperature <= 2.0) {
-            bail!("search.eureka_temperature must lie in (0, 2], got {}", s.eureka_temperature);
+            return Err(InvalidSettings::one(format!(
+                "search.eureka_temperature must lie in (0, 2], got {}",
+                s.eureka_temperature
+            )));
         }
         if !(s.fuzz_seconds.is_finite() && (0.0..=600.0).contains(&s.fuzz_seconds)) {
-            bail!("search.fuzz_seconds must lie in [0, 600] (0: no fuzzing), got {}", s.fuzz_seconds);
+            return Err(InvalidSettings::one(format!(
+                "search.fuzz_seconds must lie in [0, 600] (0: no fuzzing), got {}",
+                s.fuzz_seconds
+            )));
         }
-        s.temperature.validate().map_err(|e| anyhow::anyhow!("[search.temperature]: {e}"))?;
-        s.selector.validate().map_err(|e| anyhow::anyhow!("[search.selector]: {e}"))?;
-        self.ppo.validate().map_err(|e| anyhow::anyhow!("ppo: {e}"))?;
-        self.llm.validate().map_err(|e| anyhow::anyhow!("[llm]: {e}"))?;
+        s.temperature.validate().map_err(|e| e.within("[search.temperature]"))?;
+        s.selector.validate().map_err(|e| e.within("[search.selector]"))?;
+        self.ppo.validate().map_err(|e| e.within("ppo"))?;
+        self.llm.validate().map_err(|e| InvalidSettings::one(format!("[llm]: {e}")))?;
         Ok(())
     }
 }

@@ -25,10 +25,10 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
-use anyhow::{bail, Context, Result};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
+use super::RunError;
 use dycot_interface::files::ReadError;
 use dycot_interface::untrusted::{self, FileError};
 
@@ -125,11 +125,14 @@ pub struct RunDir {
 
 impl RunDir {
     /// Opens `root`, creating it; the event log is appended to.
-    pub fn open(root: &Path) -> Result<Self> {
+    pub fn open(root: &Path) -> Result<Self, RunError> {
         let dir = dycot_interface::files::Dir::create(root)
-            .with_context(|| format!("creating run directory {}", root.display()))?;
-        let events = dir.open_append(Path::new("events.jsonl"), 0o644).with_context(|| {
-            format!("opening {} (a run appends only to its own files)", root.join("events.jsonl").display())
+            .map_err(|e| RunError::io(format!("creating run directory {}", root.display()), e))?;
+        let events = dir.open_append(Path::new("events.jsonl"), 0o644).map_err(|e| {
+            RunError::io(
+                format!("opening {} (a run appends only to its own files)", root.join("events.jsonl").display()),
+                e,
+            )
         })?;
         Ok(RunDir { root: root.to_path_buf(), dir, events: Mutex::new(events) })
     }
@@ -140,20 +143,21 @@ impl RunDir {
     }
 
     /// `iter-KK/` of iteration `k`, created.
-    pub fn iter_dir(&self, k: u32) -> Result<PathBuf> {
+    pub fn iter_dir(&self, k: u32) -> Result<PathBuf, RunError> {
         self.subdir(&format!("iter-{k:02}"))
     }
 
     /// The subdirectory `name`, created; one that is not a real directory (a link planted in
     /// its place) is an error, so nothing is written outside the run.
-    pub fn subdir(&self, name: &str) -> Result<PathBuf> {
+    pub fn subdir(&self, name: &str) -> Result<PathBuf, RunError> {
         let d = self.root.join(name);
         match self.dir.sub(name, 0o755) {
             Ok(_) => Ok(d),
-            Err(ReadError::Link | ReadError::NotRegular(_)) => {
-                bail!("{} is not a directory of the run (a link or a file stands there); remove it", d.display())
-            }
-            Err(e) => Err(e).with_context(|| format!("creating {}", d.display())),
+            Err(ReadError::Link | ReadError::NotRegular(_)) => Err(RunError::Directory(format!(
+                "{} is not a directory of the run (a link or a file stands there); remove it",
+                d.display()
+            ))),
+            Err(e) => Err(RunError::Directory(format!("creating {}: {e}", d.display()))),
         }
     }
 
@@ -178,23 +182,26 @@ impl RunDir {
     }
 
     /// Writes `value` as JSON to `path` atomically (temporary file, then rename).
-    pub fn write_json<T: Serialize>(&self, path: &Path, value: &T) -> Result<()> {
-        self.write_bytes(path, serde_json::to_string_pretty(value)?.as_bytes())
+    pub fn write_json<T: Serialize>(&self, path: &Path, value: &T) -> Result<(), RunError> {
+        let text = serde_json::to_string_pretty(value)
+            .map_err(|e| RunError::io(format!("writing {}", path.display()), std::io::Error::other(e)))?;
+        self.write_bytes(path, text.as_bytes())
     }
 
     /// Writes text to `path` atomically.
-    pub fn write_text(&self, path: &Path, text: &str) -> Result<()> {
+    pub fn write_text(&self, path: &Path, text: &str) -> Result<(), RunError> {
         self.write_bytes(path, text.as_bytes())
     }
 
     /// Writes bytes to `path` atomically. A path inside the run is written through the run's
     /// open directory with no link followed below it, so a subdirectory swapped for a link
     /// after [`RunDir::subdir`] checked it cannot lead the write out of the run.
-    pub fn write_bytes(&self, path: &Path, bytes: &[u8]) -> Result<()> {
+    pub fn write_bytes(&self, path: &Path, bytes: &[u8]) -> Result<(), RunError> {
         match path.strip_prefix(&self.root) {
-            Ok(rel) => {
-                self.dir.write_replacing(rel, bytes, 0o644).with_context(|| format!("writing {}", path.display()))
-            }
+            Ok(rel) => self
+                .dir
+                .write_replacing(rel, bytes, 0o644)
+                .map_err(|e| RunError::io(format!("writing {}", path.display()), e)),
             Err(_) => write_atomic(path, bytes),
         }
     }
@@ -202,8 +209,9 @@ impl RunDir {
 
 /// Writes `bytes` to a new file beside `path` and renames it into place: whatever stood at
 /// `path` (a link someone planted) is replaced, never written through.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    dycot_interface::files::write_replacing(path, bytes, 0o644).with_context(|| format!("writing {}", path.display()))
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RunError> {
+    dycot_interface::files::write_replacing(path, bytes, 0o644)
+        .map_err(|e| RunError::io(format!("writing {}", path.display()), e))
 }
 
 #[cfg(test)]

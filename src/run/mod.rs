@@ -6,13 +6,15 @@
 
 pub mod config;
 pub mod dir;
+mod error;
+
+pub use error::RunError;
 
 pub use config::{HackingPolicy, ModeChoice, RunConfig, RunOptions, SearchConfig};
 
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
 use crate::controllers::{ModelSelector, TemperatureController};
@@ -45,13 +47,18 @@ pub enum Method {
 
 impl Method {
     /// Parses `dycot`, `eureka`, `zero-shot`, `human`.
-    pub fn parse(s: &str) -> Result<Self> {
+    pub fn parse(s: &str) -> Result<Self, dycot_interface::InvalidSettings> {
         Ok(match s {
             "dycot" => Method::Dycot,
             "eureka" => Method::Eureka,
             "zero-shot" | "zero_shot" => Method::ZeroShot,
             "human" => Method::Human,
-            other => bail!("unknown method `{other}` (dycot, eureka, zero-shot, human)"),
+            other => {
+                return Err(dycot_interface::InvalidSettings::one(format!(
+                    "unknown method `{}` (dycot, eureka, zero-shot, human)",
+                    dycot_interface::text::escape_controls(other, false)
+                )))
+            }
         })
     }
 
@@ -553,23 +560,23 @@ impl State {
     /// Checks what a resumed search indexes with: iteration numbers, candidate indices and
     /// best-candidate indices must match their positions, and the restored temperature
     /// controller's settings must be usable. `file` names `state.json` in the error.
-    pub fn validate(&self, file: &Path) -> Result<()> {
+    pub fn validate(&self, file: &Path) -> Result<(), RunError> {
         let here = || format!("{} (fix or delete it to redo the run's iterations)", file.display());
         if let Err(e) = self.temperature.config().validate() {
-            bail!("{}: temperature settings: {e}", here());
+            return Err(RunError::State(format!("{}: temperature settings: {e}", here())));
         }
         for (p, it) in self.iterations.iter().enumerate() {
             if it.k as usize != p {
-                bail!("{}: iteration {p} says it is iteration {}", here(), it.k);
+                return Err(RunError::State(format!("{}: iteration {p} says it is iteration {}", here(), it.k)));
             }
-            validate_candidates(&it.candidates, it.k).with_context(here)?;
+            validate_candidates(&it.candidates, it.k).map_err(|e| RunError::State(format!("{}: {e}", here())))?;
             if let Some(b) = it.best {
                 if b as usize >= it.candidates.len() {
-                    bail!(
+                    return Err(RunError::State(format!(
                         "{}: iteration {p}: best candidate {b} does not exist ({} candidates)",
                         here(),
                         it.candidates.len()
-                    );
+                    )));
                 }
             }
         }
@@ -587,15 +594,15 @@ impl State {
 }
 
 /// Candidate `j` of iteration `k` must sit at position `j`: the search indexes with it.
-pub(crate) fn validate_candidates(candidates: &[Candidate], k: u32) -> Result<()> {
+pub(crate) fn validate_candidates(candidates: &[Candidate], k: u32) -> Result<(), RunError> {
     for (p, c) in candidates.iter().enumerate() {
         if c.index as usize != p || c.iteration != k {
-            bail!(
+            return Err(RunError::State(format!(
                 "candidate at position {p} says it is candidate {} of iteration {} (expected candidate {p} of iteration {k}; {} candidates)",
                 c.index,
                 c.iteration,
                 candidates.len()
-            );
+            )));
         }
     }
     Ok(())

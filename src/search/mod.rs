@@ -19,6 +19,7 @@
 //! structured mode ([`structured`]) for small models and the paper's free-form mode.
 
 mod answer;
+mod error;
 mod feedback;
 pub mod preflight;
 pub mod prompt;
@@ -29,7 +30,8 @@ mod worker;
 use crate::run::dir::{RunDir, RunFile};
 use crate::run::{
     normalise, validate_candidates, AnalysisOut, Attempt, Author, Candidate, CodeCheckpoint, FailureKind, FuzzNote,
-    Iteration, Method, Mode, ModeChoice, Origin, RunConfig, RunOptions, SearchConfig, State, TrainError, TrainOutcome,
+    Iteration, Method, Mode, ModeChoice, Origin, RunConfig, RunError, RunOptions, SearchConfig, State, TrainError,
+    TrainOutcome,
 };
 
 use std::collections::BTreeMap;
@@ -37,7 +39,6 @@ use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
 use dycot_engine::{Compiler, Lang, Snippet};
 use dycot_envs::EnvDescriptor;
 
@@ -46,6 +47,7 @@ use crate::run::{Line, Plan};
 pub use answer::extract_code;
 use dycot_llm::{Backend, Client, Stage, Transcript};
 use dycot_ppo::{self, PpoConfig, RewardSource, TrainJob};
+pub use error::{Result, SearchError};
 pub use prompt::CodeJob;
 use worker::{Ctx, Step};
 
@@ -53,10 +55,10 @@ use worker::{Ctx, Step};
 pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
     let config = if opts.resume {
         if !opts.dir.join("events.jsonl").is_file() && !opts.dir.join("state.json").is_file() {
-            bail!(
+            return Err(SearchError::Refused(format!(
                 "{} is not a run directory (it has no events.jsonl or state.json); nothing to resume",
                 opts.dir.display()
-            );
+            )));
         }
         let mut recorded = RunConfig::load_in(&opts.dir)?;
         if recorded.search.method != Method::Human {
@@ -70,7 +72,10 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
     } else {
         config.validate()?;
         if opts.dir.join("state.json").exists() || opts.dir.join("events.jsonl").exists() {
-            bail!("{} already holds a run; pass --resume to continue it or choose another --out", opts.dir.display());
+            return Err(SearchError::Refused(format!(
+                "{} already holds a run; pass --resume to continue it or choose another --out",
+                opts.dir.display()
+            )));
         }
         config
     };
@@ -78,23 +83,33 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
     if let Some(n) = opts.iterations.filter(|_| opts.resume) {
         let done = dir.read_json::<State>(RunFile::State)?.map_or(0, |s| s.iterations.len());
         if (n as usize) < done {
-            bail!("{} already has {done} finished iterations; --iterations {n} cannot undo them", opts.dir.display());
+            return Err(SearchError::Refused(format!(
+                "{} already has {done} finished iterations; --iterations {n} cannot undo them",
+                opts.dir.display()
+            )));
         }
     }
     if !opts.resume || opts.iterations.is_some() {
-        dir.write_text(&dir.root().join("config.toml"), &toml::to_string(&config).context("serialising the config")?)?;
+        dir.write_text(&dir.root().join("config.toml"), &toml::to_string(&config).expect("a run config serialises"))?;
     }
     let env = dycot_envs::descriptor(&config.env).expect("validated");
     let client = if config.search.method == Method::Human {
         None
     } else {
         let path = dir.root().join("transcript.jsonl");
-        let recorded =
-            if opts.resume { Transcript::read_for_resume(&path).map_err(anyhow::Error::msg)? } else { Vec::new() };
+        let recorded = if opts.resume {
+            Transcript::read_for_resume(&path).map_err(|e| SearchError::Refused(e.to_string()))?
+        } else {
+            Vec::new()
+        };
         if opts.resume {
-            Transcript::drop_unfinished_tail(&path).map_err(|e| anyhow::anyhow!("repairing the transcript: {e}"))?;
+            Transcript::drop_unfinished_tail(&path)
+                .map_err(|e| RunError::Directory(format!("repairing the transcript: {e}")))?;
         }
-        let transcript = Arc::new(Transcript::open(&path).context("opening the transcript")?);
+        let transcript = Arc::new(
+            Transcript::open(&path)
+                .map_err(|e| RunError::io(format!("opening the transcript {}", path.display()), e))?,
+        );
         // A resumed run asks nothing that reached the transcript: those answers are reused.
         let client = config.llm.client(Some(transcript))?.reuse_answers(recorded);
         Some(if opts.verbose { client.with_progress(dycot_llm::progress::Progress::for_stderr()) } else { client })
@@ -133,11 +148,11 @@ async fn offered(backend: &Backend, model: &str) -> Result<()> {
     if listed.iter().any(|m| m == model || *m == format!("{model}:latest")) {
         return Ok(());
     }
-    bail!(
+    Err(SearchError::Refused(format!(
         "--fixed-model `{model}`: the {} backend has no such model; it offers: {}",
         backend.name(),
         if listed.is_empty() { "none".to_string() } else { listed.join(", ") }
-    )
+    )))
 }
 
 /// The running search.
@@ -201,7 +216,8 @@ impl Search {
             }
         };
         let prompts = cfg.search.prompts.clone().unwrap_or_else(crate::prompts::default_dir);
-        let sandbox = dycot_ppo::smoke::default_sandbox().map_err(|e| anyhow::anyhow!("sandbox: {e}"))?;
+        let sandbox =
+            dycot_ppo::smoke::default_sandbox().map_err(|error| SearchError::Sandbox { what: "sandbox", error })?;
         let ctx = Arc::new(Ctx {
             env,
             client,
@@ -276,11 +292,16 @@ impl Search {
 
     fn persist(&mut self) -> Result<()> {
         self.state.selector = self.ctx.selector.lock().unwrap_or_else(|p| p.into_inner()).clone();
-        self.dir.write_json(&self.dir.root().join("state.json"), &self.state)
+        Ok(self.dir.write_json(&self.dir.root().join("state.json"), &self.state)?)
     }
 
     fn select(&self, stage: Stage, k: u32) -> Result<String> {
-        self.ctx.selector.lock().unwrap_or_else(|p| p.into_inner()).select(stage, k).map_err(anyhow::Error::from)
+        self.ctx
+            .selector
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .select(stage, k)
+            .map_err(|e| SearchError::Refused(e.to_string()))
     }
 
     /// Steps 1–6 of iteration k.
@@ -324,12 +345,12 @@ impl Search {
         let mut candidates: Vec<Candidate> = if let Some(c) = self
             .dir
             .read_json(RunFile::Candidates(k))
-            .map_err(|e| anyhow::anyhow!("{e} (delete it to redo that stage)"))?
+            .map_err(|e| RunError::State(format!("{e} (delete it to redo that stage)")))?
         {
             self.say("  candidates: reusing the checkpoint of the interrupted run");
             let saved: CodeCheckpoint = c;
             validate_candidates(&saved.candidates, k)
-                .with_context(|| format!("{} (delete it to redo that stage)", cand_path.display()))?;
+                .map_err(|e| RunError::State(format!("{}: {e} (delete it to redo that stage)", cand_path.display())))?;
             models = saved.models;
             it.plan = saved.plan;
             it.analysis_content = saved.analysis_content;
@@ -411,11 +432,11 @@ impl Search {
                     self.cfg.llm.resume_flags()
                 ),
             };
-            bail!(
+            return Err(SearchError::Llm(format!(
                 "{e}\nthe run in {dir} stopped at the {} stage of iteration {}, before saving it; {next}",
                 stage.title(),
                 self.state.iterations.len()
-            );
+            )));
         }
         Ok(())
     }
@@ -436,7 +457,7 @@ impl Search {
         if self.cfg.search.method == Method::Dycot {
             if self.cfg.search.fixed_temperature.is_none() {
                 if let Some(step) = self.state.temperature.update(&scores) {
-                    self.dir.event("temperature", serde_json::to_value(step)?);
+                    self.dir.event("temperature", serde_json::to_value(step).expect("a temperature step serialises"));
                 }
             }
             let mut sel = self.ctx.selector.lock().unwrap_or_else(|p| p.into_inner());
@@ -604,7 +625,7 @@ impl Search {
         }
         let mut out: Vec<Candidate> = Vec::new();
         while let Some(r) = tasks.join_next().await {
-            out.push(r.context("a candidate task failed")?);
+            out.push(r.map_err(|e| SearchError::Host(format!("a candidate task failed: {e}")))?);
         }
         out.sort_by_key(|c| c.index);
         if let Some(m) = self.ctx.repair_model.lock().unwrap_or_else(|p| p.into_inner()).clone() {

@@ -4,9 +4,7 @@
 
 use std::time::Duration;
 
-use anyhow::{bail, Result};
-
-use super::{Method, RunConfig};
+use super::{Method, Result, RunConfig, SearchError};
 use dycot_llm::config::BackendKind;
 use dycot_llm::Stage;
 
@@ -42,9 +40,11 @@ pub async fn check(cfg: &RunConfig) -> Result<()> {
     };
     let offered = match backend.list_models().await {
         Ok(m) => m,
-        Err(e) => bail!(
-            "the {name} server at {url} does not answer ({e}); {start}, pass --url for another address, or run with the embedded model (--llm embedded)"
-        ),
+        Err(e) => {
+            return Err(SearchError::Llm(format!(
+                "the {name} server at {url} does not answer ({e}); {start}, pass --url for another address, or run with the embedded model (--llm embedded)"
+            )))
+        }
     };
     let wanted: Vec<String> = match &cfg.search.fixed_model {
         Some(m) => vec![m.clone()],
@@ -63,13 +63,13 @@ pub async fn check(cfg: &RunConfig) -> Result<()> {
     }
     let names = missing.iter().map(|m| format!("`{m}`")).collect::<Vec<_>>().join(", ");
     let listed = if offered.is_empty() { "none".to_string() } else { offered.join(", ") };
-    match cfg.llm.backend {
-        BackendKind::Ollama => bail!(
+    Err(SearchError::Llm(match cfg.llm.backend {
+        BackendKind::Ollama => format!(
             "the Ollama server at {url} has no {names} (it has: {listed}); pull them (`ollama pull {}`) or name the models to use in [llm.pools] of a run.toml (see README: Using a real model server)",
             missing[0]
         ),
-        _ => bail!(
+        _ => format!(
             "the server at {url} offers {listed}, not {names}; name the models to use in [llm.pools] of a run.toml (think, code, repair, analysis; see README: Using a real model server), or --fixed-model <one of them>"
         ),
-    }
+    }))
 }

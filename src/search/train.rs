@@ -2,6 +2,7 @@
 //! lands, so a resumed run trains only what had not finished.
 
 use super::*;
+use crate::run::RunError;
 
 impl Search {
     /// Step 5: trains the usable candidates concurrently; each result is written as it lands.
@@ -13,7 +14,7 @@ impl Search {
             if let Some(t) = self
                 .dir
                 .read_json::<TrainOutcome>(RunFile::Training(k, c.index))
-                .map_err(|e| anyhow::anyhow!("{e} (delete it to redo that training)"))?
+                .map_err(|e| RunError::State(format!("{e} (delete it to redo that training)")))?
             {
                 c.train = Some(t);
                 continue;
@@ -27,12 +28,12 @@ impl Search {
                     .ctx
                     .compiler
                     .compile(&snippet, self.env)
-                    .map_err(|e| anyhow::anyhow!("recompiling a checked candidate: {e}"))?;
+                    .map_err(|error| SearchError::Sandbox { what: "recompiling a checked candidate", error })?;
                 RewardSource::Module(
                     self.ctx
                         .sandbox
                         .load(&compiled, self.env)
-                        .map_err(|e| anyhow::anyhow!("loading a checked candidate: {e}"))?,
+                        .map_err(|error| SearchError::Sandbox { what: "loading a checked candidate", error })?,
                 )
             };
             let seed = if c.origin == Origin::Builtin {
@@ -50,8 +51,9 @@ impl Search {
         self.say(format!("  train: {} candidates x {} steps", jobs.len(), self.cfg.search.train_steps));
         let threads = self.cfg.search.train_threads;
         let started = Instant::now();
-        let results =
-            tokio::task::spawn_blocking(move || dycot_ppo::train_many(jobs, threads)).await.context("training pool")?;
+        let results = tokio::task::spawn_blocking(move || dycot_ppo::train_many(jobs, threads))
+            .await
+            .map_err(|e| SearchError::Host(format!("training pool: {e}")))?;
         for ((i, path), r) in slots.into_iter().zip(results) {
             let c = &mut cands[i];
             let outcome = match r {
@@ -84,7 +86,7 @@ impl Search {
                     steps: 0,
                     wall_seconds: 0.0,
                     curve: Vec::new(),
-                    error: Some(TrainError { step: 0, kind: FailureKind::Training, message: e }),
+                    error: Some(TrainError { step: 0, kind: FailureKind::Training, message: e.to_string() }),
                     score: 0.0,
                 },
             };

@@ -135,8 +135,8 @@ impl Ctx {
     }
 
     /// Code request of candidate `job.j`.
-    fn code_request(&self, job: &CodeJob, mode: Mode) -> Result<Request, String> {
-        self.stage_prompts().code(job, mode).map_err(|e| e.to_string())
+    fn code_request(&self, job: &CodeJob, mode: Mode) -> Result<Request, crate::prompts::PromptError> {
+        self.stage_prompts().code(job, mode)
     }
 
     /// Compiles and smoke-checks `source` in the sandbox.
@@ -193,13 +193,15 @@ impl Ctx {
     async fn code(&self, c: &mut Candidate, job: &CodeJob) -> Step {
         let by = Author::new(Stage::Code, &job.model);
         let answer = match self.code_request(job, job.mode) {
-            Ok(req) => self.client().complete(&req).await.map(|r| r.text).map_err(|e| e.to_string()),
-            Err(e) => Err(e),
+            Ok(req) => {
+                self.client().complete(&req).await.map(|r| r.text).map_err(|e| (FailureKind::Llm, e.to_string()))
+            }
+            Err(e) => Err((FailureKind::Prompt, e.to_string())),
         };
         let text = match answer {
             Ok(text) => text,
-            Err(e) => {
-                c.attempts.push(Attempt::failed(by, String::new(), FailureKind::Llm, e));
+            Err((kind, e)) => {
+                c.attempts.push(Attempt::failed(by, String::new(), kind, e));
                 return Step::Done;
             }
         };

@@ -110,7 +110,7 @@ pub(super) async fn evaluate(
     let r = reward_of(ts, &id)?;
     let binary = match media_type(&headers) {
         Ok(m) => m == "application/octet-stream",
-        Err(ct) => {
+        Err(super::UnsupportedMedia(ct)) => {
             return Err(ApiError::new(
                 StatusCode::UNSUPPORTED_MEDIA_TYPE,
                 "invalid_input",

@@ -262,16 +262,20 @@ async fn authenticate(State(app): State<Arc<App>>, mut req: Request, next: Next)
     res
 }
 
+/// A `Content-Type` the service does not read, as a message may show it (at most 80
+/// characters, control characters as `?`).
+struct UnsupportedMedia(String);
+
 /// The body's media type: `Content-Type` up to its parameters, in lower case (no header
-/// counts as JSON); the header as a message may show it otherwise.
-fn media_type(headers: &HeaderMap) -> Result<&'static str, String> {
+/// counts as JSON).
+fn media_type(headers: &HeaderMap) -> Result<&'static str, UnsupportedMedia> {
     let Some(v) = headers.get(header::CONTENT_TYPE) else { return Ok("application/json") };
     let raw = v.to_str().unwrap_or("");
     let media = raw.split(';').next().unwrap_or("").trim().to_ascii_lowercase();
     match media.as_str() {
         "application/json" => Ok("application/json"),
         "application/octet-stream" => Ok("application/octet-stream"),
-        _ => Err(raw.chars().take(80).map(|c| if c.is_control() { '?' } else { c }).collect()),
+        _ => Err(UnsupportedMedia(raw.chars().take(80).map(|c| if c.is_control() { '?' } else { c }).collect())),
     }
 }
 
@@ -280,7 +284,7 @@ fn parse<T: serde::de::DeserializeOwned>(headers: &HeaderMap, body: &[u8]) -> Ap
     match media_type(headers) {
         Ok("application/json") => {}
         found => {
-            let other = found.map_or_else(|raw| raw, str::to_string);
+            let other = found.map_or_else(|UnsupportedMedia(raw)| raw, str::to_string);
             return Err(ApiError::new(
                 StatusCode::UNSUPPORTED_MEDIA_TYPE,
                 "invalid_input",

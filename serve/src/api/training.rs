@@ -75,15 +75,17 @@ pub(super) const SERVE_MAX_ROLLOUT: usize = 1 << 20;
 
 /// The service's bounds on one training's cost, tighter than what `dycot train` accepts: a
 /// request must not buy gigabytes or hours of a worker.
-pub(super) fn serve_sized(cfg: &dycot_ppo::PpoConfig) -> Result<(), String> {
+pub(super) fn serve_sized(cfg: &dycot_ppo::PpoConfig) -> Result<(), dycot_interface::InvalidSettings> {
     if cfg.hidden.len() > SERVE_MAX_LAYERS || cfg.hidden.iter().any(|w| *w > SERVE_MAX_WIDTH) {
-        return Err(format!("at most {SERVE_MAX_LAYERS} hidden layers of at most {SERVE_MAX_WIDTH} units"));
+        return Err(dycot_interface::InvalidSettings::one(format!(
+            "at most {SERVE_MAX_LAYERS} hidden layers of at most {SERVE_MAX_WIDTH} units"
+        )));
     }
     if cfg.n_epochs > SERVE_MAX_EPOCHS {
-        return Err(format!("n_epochs is at most {SERVE_MAX_EPOCHS}"));
+        return Err(dycot_interface::InvalidSettings::one(format!("n_epochs is at most {SERVE_MAX_EPOCHS}")));
     }
     if cfg.n_envs.saturating_mul(cfg.n_steps) > SERVE_MAX_ROLLOUT {
-        return Err(format!("n_envs × n_steps is at most {SERVE_MAX_ROLLOUT}"));
+        return Err(dycot_interface::InvalidSettings::one(format!("n_envs × n_steps is at most {SERVE_MAX_ROLLOUT}")));
     }
     Ok(())
 }

@@ -11,7 +11,7 @@ pub(super) enum Tok {
     Sym(char),
 }
 
-pub(super) fn tokenize(s: &str) -> Result<Vec<Tok>, String> {
+pub(super) fn tokenize(s: &str) -> Result<Vec<Tok>, ExprError> {
     let cs: Vec<char> = s.chars().collect();
     let mut i = 0;
     let mut out = Vec::new();
@@ -41,7 +41,7 @@ pub(super) fn tokenize(s: &str) -> Result<Vec<Tok>, String> {
             out.push(Tok::Sym(c));
             i += 1;
         } else {
-            return Err(format!("unexpected character `{c}`"));
+            return Err(ExprError(format!("unexpected character `{c}`")));
         }
     }
     Ok(out)
@@ -132,33 +132,33 @@ impl Parser<'_> {
         }
     }
 
-    fn expect_sym(&mut self, c: char) -> Result<(), String> {
+    fn expect_sym(&mut self, c: char) -> Result<(), ExprError> {
         if self.eat_sym(c) {
             Ok(())
         } else {
-            Err(format!("expected `{c}`"))
+            Err(ExprError(format!("expected `{c}`")))
         }
     }
 
-    fn ident(&mut self) -> Result<String, String> {
+    fn ident(&mut self) -> Result<String, ExprError> {
         match self.toks.get(self.pos).cloned() {
             Some(Tok::Ident(s)) => {
                 self.pos += 1;
                 Ok(s)
             }
-            _ => Err("expected a name".into()),
+            _ => Err(ExprError("expected a name".into())),
         }
     }
 
-    fn deeper(&mut self) -> Result<(), String> {
+    fn deeper(&mut self) -> Result<(), ExprError> {
         self.depth += 1;
         if self.depth > MAX_DEPTH {
-            return Err("nested too deeply".into());
+            return Err(ExprError("nested too deeply".into()));
         }
         Ok(())
     }
 
-    fn expr(&mut self) -> Result<Ast, String> {
+    fn expr(&mut self) -> Result<Ast, ExprError> {
         self.deeper()?;
         let mut e = self.term()?;
         while let Some(Tok::Sym(c @ ('+' | '-'))) = self.peek().cloned() {
@@ -169,7 +169,7 @@ impl Parser<'_> {
         Ok(e)
     }
 
-    fn term(&mut self) -> Result<Ast, String> {
+    fn term(&mut self) -> Result<Ast, ExprError> {
         let mut e = self.factor()?;
         while let Some(Tok::Sym(c @ ('*' | '/'))) = self.peek().cloned() {
             self.pos += 1;
@@ -178,7 +178,7 @@ impl Parser<'_> {
         Ok(e)
     }
 
-    fn factor(&mut self) -> Result<Ast, String> {
+    fn factor(&mut self) -> Result<Ast, ExprError> {
         if self.eat_sym('-') {
             self.deeper()?;
             let f = self.factor()?;
@@ -196,7 +196,7 @@ impl Parser<'_> {
         None
     }
 
-    fn primary(&mut self) -> Result<Ast, String> {
+    fn primary(&mut self) -> Result<Ast, ExprError> {
         if let Some(n) = self.number() {
             return Ok(n);
         }
@@ -211,10 +211,10 @@ impl Parser<'_> {
     }
 
     /// `t.NAME()`, `t.obs.NAME()`, `t.next.NAME()` or `t.action.NAME()`, checked against the terms.
-    fn value(&mut self) -> Result<Ast, String> {
+    fn value(&mut self) -> Result<Ast, ExprError> {
         let t = self.ident()?;
         if t != "t" {
-            return Err(format!("unknown name `{t}` (values are read as t.NAME())"));
+            return Err(ExprError(format!("unknown name `{t}` (values are read as t.NAME())")));
         }
         let mut path = vec![t];
         loop {
@@ -231,21 +231,21 @@ impl Parser<'_> {
                     .iter()
                     .position(|term| term.name == written)
                     .map(Ast::Term)
-                    .ok_or_else(|| format!("`{written}` is not one of the env's values"));
+                    .ok_or_else(|| ExprError(format!("`{written}` is not one of the env's values")));
             }
             path.push(id);
             if path.len() > 2 {
-                return Err("unknown accessor path".into());
+                return Err(ExprError("unknown accessor path".into()));
             }
         }
     }
 
-    fn methods(&mut self, mut base: Ast) -> Result<Ast, String> {
+    fn methods(&mut self, mut base: Ast) -> Result<Ast, ExprError> {
         let mut n = 0;
         while self.peek() == Some(&Tok::Sym('.')) {
             n += 1;
             if n > 4 {
-                return Err("too many chained methods".into());
+                return Err(ExprError("too many chained methods".into()));
             }
             self.pos += 1;
             let m = self.ident()?;
@@ -259,7 +259,7 @@ impl Parser<'_> {
                         self.pos += 1;
                         Method::Powi(k.parse().expect("one digit"))
                     }
-                    _ => return Err("powi takes an integer 1 to 4".into()),
+                    _ => return Err(ExprError("powi takes an integer 1 to 4".into())),
                 },
                 "min" => Method::Min(Box::new(self.expr()?)),
                 "max" => Method::Max(Box::new(self.expr()?)),
@@ -269,9 +269,9 @@ impl Parser<'_> {
                     Method::Clamp(Box::new(lo), Box::new(self.expr()?))
                 }
                 other => {
-                    return Err(format!(
+                    return Err(ExprError(format!(
                         "method `{other}` is not allowed (abs, exp, tanh, sqrt, powi, min, max, clamp)"
-                    ))
+                    )))
                 }
             };
             self.expect_sym(')')?;
@@ -281,30 +281,35 @@ impl Parser<'_> {
     }
 }
 
+/// Why a formula was refused: what the grammar expected or what is unknown, for Repair.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct ExprError(pub String);
+
 /// Parses one expression against env `d`'s terms, returning the code it stands for in `lang`.
-pub fn parse_expr_in(expr: &str, d: &EnvDescriptor, lang: Lang) -> Result<String, String> {
+pub fn parse_expr_in(expr: &str, d: &EnvDescriptor, lang: Lang) -> Result<String, ExprError> {
     if expr.len() > MAX_EXPR_CHARS {
-        return Err(format!("longer than {MAX_EXPR_CHARS} characters"));
+        return Err(ExprError(format!("longer than {MAX_EXPR_CHARS} characters")));
     }
     let terms = terms(d);
     let mut p = Parser { toks: tokenize(expr)?, pos: 0, terms: &terms, depth: 0 };
     if p.toks.is_empty() {
-        return Err("empty expression".into());
+        return Err(ExprError("empty expression".into()));
     }
     let out = p.expr()?;
     if p.pos != p.toks.len() {
-        return Err(format!(
+        return Err(ExprError(format!(
             "unexpected `{}` after the expression",
             match &p.toks[p.pos] {
                 Tok::Num(n) | Tok::Ident(n) => n.clone(),
                 Tok::Sym(c) => c.to_string(),
             }
-        ));
+        )));
     }
     Ok(out.render(&terms, lang))
 }
 
 /// Parses one expression against env `d`'s terms, returning the Rust it stands for.
-pub fn parse_expr(expr: &str, d: &EnvDescriptor) -> Result<String, String> {
+pub fn parse_expr(expr: &str, d: &EnvDescriptor) -> Result<String, ExprError> {
     parse_expr_in(expr, d, Lang::Rust)
 }

@@ -11,7 +11,7 @@
 
 mod expr;
 
-pub use expr::{parse_expr, parse_expr_in};
+pub use expr::{parse_expr, parse_expr_in, ExprError};
 
 use std::collections::BTreeSet;
 use std::fmt::Write as _;
@@ -298,7 +298,7 @@ pub fn parse_lines(text: &str, d: &EnvDescriptor, names: Option<&[String]>) -> R
         let rust = parse_expr(&expr, d).map_err(|detail| StructuredError::Expr {
             component: name.clone(),
             expr: expr.clone(),
-            detail,
+            detail: detail.to_string(),
         })?;
         taken.insert(name.clone());
         out.push(Line { name, expr, rust });
@@ -332,7 +332,7 @@ pub fn assemble(lines: &[Line], plan: Option<&Plan>, lang: Lang, d: &EnvDescript
         let code = parse_expr_in(&l.expr, d, lang).map_err(|detail| StructuredError::Expr {
             component: name.clone(),
             expr: l.expr.clone(),
-            detail,
+            detail: detail.to_string(),
         })?;
         let c = plan.and_then(|p| p.components.iter().find(|c| c.name == l.name));
         let (w, norm, intent) = c.map_or((1.0, Normalization::None, Intent::Encourage), |c| {
@@ -423,7 +423,7 @@ mod tests {
             assert!(parse_expr(bad, d).is_err(), "{bad} must be refused");
         }
         let deep = format!("{}1.0{}", "(".repeat(40), ")".repeat(40));
-        assert!(parse_expr(&deep, d).unwrap_err().contains("deep"));
+        assert!(parse_expr(&deep, d).unwrap_err().to_string().contains("deep"));
     }
 
     #[test]

@@ -27,15 +27,15 @@ fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
 }
 
 /// Reads a PPO config from TOML; unknown keys are errors that name the key.
-pub fn load_config(path: &Path) -> Result<PpoConfig> {
+pub(crate) fn load_config(path: &Path) -> Result<PpoConfig> {
     let cfg: PpoConfig = dycot_interface::untrusted::read_toml(path, dycot_interface::untrusted::MAX_CONFIG_BYTES)?;
     cfg.validate().map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     Ok(cfg)
 }
 
 /// Compiles and loads a snippet file as a reward source for `env`.
-pub fn reward_from_file(file: &Path, env: &'static EnvDescriptor) -> Result<RewardSource> {
-    let snippet = crate::check::read_snippet(file, None)?;
+pub(crate) fn reward_from_file(file: &Path, env: &'static EnvDescriptor) -> Result<RewardSource> {
+    let snippet = dycot::check::read_snippet(file, None)?;
     let compiled =
         Compiler::default().compile(&snippet, env).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
     let module = dycot_ppo::smoke::default_sandbox()?
@@ -47,7 +47,7 @@ pub fn reward_from_file(file: &Path, env: &'static EnvDescriptor) -> Result<Rewa
 /// What `dycot train --json` prints and `summary.json` holds: the training's summary and
 /// where it was written.
 #[derive(Debug, Serialize)]
-pub struct Summary {
+pub(crate) struct Summary {
     /// The training.
     #[serde(flatten)]
     pub train: dycot_ppo::TrainSummary,
@@ -57,7 +57,7 @@ pub struct Summary {
 
 /// How `dycot train` ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum TrainEnd {
+pub(crate) enum TrainEnd {
     /// The whole budget was trained.
     Completed,
     /// The reward module failed; training stopped at that step.
@@ -88,7 +88,7 @@ fn stop_on_first_interrupt() {
 }
 
 /// Runs `dycot train` and says how it ended.
-pub fn train(
+pub(crate) fn train(
     env: &'static EnvDescriptor,
     reward_file: Option<&Path>,
     cfg: PpoConfig,
@@ -171,7 +171,7 @@ pub fn train(
             summary.train.success_rate.map(|s| format!("{:.0}%", 100.0 * s)).unwrap_or("-".into()),
         );
         if let Some(f) = &report.error {
-            println!("stopped at step {}: {}", f.step, crate::check::show(&f.error));
+            println!("stopped at step {}: {}", f.step, dycot::check::show(&f.error));
         }
         if report.interrupted {
             println!(
@@ -191,7 +191,7 @@ pub fn train(
 }
 
 /// Runs `dycot eval`.
-pub fn eval(env_id: Option<&str>, policy_path: &Path, episodes: usize, seed: u64, json: bool) -> Result<()> {
+pub(crate) fn eval(env_id: Option<&str>, policy_path: &Path, episodes: usize, seed: u64, json: bool) -> Result<()> {
     let policy_path = &policy_file(policy_path)?;
     let policy = checkpoint::load(policy_path)?;
     if let Some(id) = env_id {
@@ -216,7 +216,7 @@ pub fn eval(env_id: Option<&str>, policy_path: &Path, episodes: usize, seed: u64
 
 /// The checkpoint `path` names: the file itself, or in a directory, a training's
 /// `policy.safetensors` or a run's best policy (`best/policy.safetensors`).
-pub fn policy_file(path: &Path) -> Result<PathBuf> {
+pub(crate) fn policy_file(path: &Path) -> Result<PathBuf> {
     if !path.is_dir() {
         return Ok(path.to_path_buf());
     }
@@ -228,21 +228,21 @@ pub fn policy_file(path: &Path) -> Result<PathBuf> {
     bail!(
         "{} is a directory without a policy ({}); give a policy.safetensors that `dycot train` or `dycot run` wrote",
         path.display(),
-        crate::outdir::what_is(path)
+        dycot::outdir::what_is(path)
     )
 }
 
 /// The default output directory: `runs/train-<env>-<seed>`.
-pub fn default_out(env: &str, seed: u64) -> PathBuf {
+pub(crate) fn default_out(env: &str, seed: u64) -> PathBuf {
     PathBuf::from(format!("runs/train-{env}-{seed}"))
 }
 
 use dycot_ppo::render::{frame_size, render_episode};
 
 /// Runs `dycot render` (and `eval --render`): writes the GIF and, with `frames_dir`, every
-/// frame as PNG into that directory, claimed as [`outdir::FRAMES`](crate::outdir::FRAMES)
+/// frame as PNG into that directory, claimed as [`outdir::FRAMES`](dycot::outdir::FRAMES)
 /// (the flag is `--force`).
-pub fn render(
+pub(crate) fn render(
     env_id: Option<&str>,
     policy_path: Option<&Path>,
     seed: u64,
@@ -256,7 +256,7 @@ pub fn render(
         );
     }
     if let Some((dir, force)) = frames_dir {
-        crate::outdir::claim(dir, &crate::outdir::FRAMES, force)?;
+        dycot::outdir::claim(dir, &dycot::outdir::FRAMES, force)?;
     }
     let policy_path = policy_path.map(policy_file).transpose()?;
     let policy = policy_path.as_deref().map(checkpoint::load).transpose()?;
