@@ -90,18 +90,17 @@ pub(super) fn serve_sized(cfg: &dycot_ppo::PpoConfig) -> Result<(), dycot_interf
     Ok(())
 }
 
+/// Tenant `t`'s job `id` (another tenant's job is not found, as an unknown one is).
+fn job_of(app: &App, t: usize, id: &str) -> ApiResult<Arc<crate::jobs::Job>> {
+    app.tenants[t].jobs.lock().unwrap_or_else(|e| e.into_inner()).get(id).ok_or_else(|| ApiError::not_found("job"))
+}
+
 pub(super) async fn get_job(
     State(app): State<Arc<App>>,
     Extension(Who(t)): Extension<Who>,
     Path(job): Path<String>,
 ) -> ApiResult<Json<Value>> {
-    let j = app.tenants[t]
-        .jobs
-        .lock()
-        .unwrap_or_else(|e| e.into_inner())
-        .get(&job)
-        .ok_or_else(|| ApiError::not_found("job"))?;
-    Ok(Json(serde_json::to_value(j.view()).expect("views serialise")))
+    Ok(Json(serde_json::to_value(job_of(&app, t, &job)?.view()).expect("views serialise")))
 }
 
 pub(super) async fn cancel_job(
@@ -109,12 +108,6 @@ pub(super) async fn cancel_job(
     Extension(Who(t)): Extension<Who>,
     Path(job): Path<String>,
 ) -> ApiResult<StatusCode> {
-    let j = app.tenants[t]
-        .jobs
-        .lock()
-        .unwrap_or_else(|e| e.into_inner())
-        .get(&job)
-        .ok_or_else(|| ApiError::not_found("job"))?;
-    j.cancel();
+    job_of(&app, t, &job)?.cancel();
     Ok(StatusCode::NO_CONTENT)
 }
