@@ -9,14 +9,16 @@ REPS=${REPS:-3}
 FILE=src/search/mod.rs
 cp "$FILE" /tmp/bench_rebuild.orig
 trap 'cp /tmp/bench_rebuild.orig "$FILE"' EXIT
-cargo test --workspace --no-run -q 2>/dev/null
+LOG=/tmp/bench_rebuild.log
+build_tests() { cargo test --workspace --no-run -q >"$LOG" 2>&1 || { echo "bench_rebuild: the build failed (see $LOG):" >&2; tail -5 "$LOG" >&2; exit 1; }; }
+build_tests
 build=() test=() linked=()
 for i in $(seq 1 "$REPS"); do
   cp /tmp/bench_rebuild.orig "$FILE"
   echo "const REBUILD_PROBE: u32 = $i; const _: u32 = REBUILD_PROBE;" >>"$FILE"
   touch /tmp/bench_rebuild.mark
   t0=$(date +%s.%N)
-  cargo test --workspace --no-run -q 2>/dev/null
+  build_tests
   t1=$(date +%s.%N)
   cargo test -p dycot --lib -q >/dev/null 2>&1
   t2=$(date +%s.%N)

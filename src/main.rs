@@ -1,10 +1,9 @@
 //! The `dycot` command line: thin glue over the library.
 
 use std::io::Write;
-use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use clap::Parser;
 use cli::train;
 use dycot::{check, doctor};
@@ -167,35 +166,10 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Llm { command: LlmCommand::Ping { backend, url, model, replay, timeout } } => {
-            use dycot_llm::{
-                config::{BackendKind, LlmConfig},
-                Message, Request, Role,
-            };
-            let mut cfg = LlmConfig { backend, url, replay, timeout_s: timeout, attempts: 1, ..LlmConfig::default() };
-            // The embedded backend's model is a GGUF file: `--model` names one to load.
-            if cfg.backend == BackendKind::Embedded {
-                if let Some(m) = model.as_deref().filter(|m| std::path::Path::new(m).is_file()) {
-                    cfg.model_path = Some(PathBuf::from(m));
-                }
-            }
+            let cfg = dycot_llm::ping::config(backend, url, replay, timeout, model.as_deref());
             let client = cfg.client(None)?;
-            let model = match (model, client.backend()) {
-                (Some(m), dycot_llm::Backend::Embedded(e)) if m != e.name() && cfg.model_path.is_none() => {
-                    bail!("--model `{m}`: no such GGUF file; the embedded backend's default model is `{}`", e.name())
-                }
-                (_, dycot_llm::Backend::Embedded(e)) => e.name().to_string(),
-                (Some(m), dycot_llm::Backend::Replay(r)) if !r.models().contains(&m) => {
-                    bail!("--model `{m}`: the transcript has no answers of it; it has: {}", r.models().join(", "))
-                }
-                (Some(m), _) => m,
-                (None, _) => cfg.pools.code[0].clone(),
-            };
-            let mut req = Request::new(
-                Role::Ping,
-                &model,
-                vec![Message::user("Reply with one short sentence: what is a reward function?")],
-            );
-            req.max_tokens = 48;
+            let model = dycot_llm::ping::model(&cfg, client.backend(), model)?;
+            let req = dycot_llm::ping::request(&model);
             let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
             let r = rt.block_on(client.complete(&req))?;
             println!("{} / {}: {}", r.backend, r.model, r.text.trim());

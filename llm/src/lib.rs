@@ -21,6 +21,7 @@ pub mod config;
 pub mod embedded;
 pub mod ollama;
 pub mod openai;
+pub mod ping;
 pub mod pools;
 pub mod progress;
 pub mod replay;
