@@ -1,10 +1,10 @@
 //! `dycot fuzz`: arguments to options, a finding replayed, findings saved.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 use super::train;
-use anyhow::{Context, Result};
+use anyhow::Result;
 use dycot::check;
 use dycot_engine::{Compiler, Lang};
 
@@ -126,28 +126,7 @@ pub(crate) fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
         let name = a.file.file_name().map_or_else(|| "snippet".into(), |n| n.to_string_lossy().into_owned());
         PathBuf::from("runs/fuzz").join(name)
     });
-    if !report.findings.is_empty() {
-        if a.corpus.is_none() {
-            // The default place is below the working directory: no link planted there
-            // (`runs`, `runs/fuzz`, the snippet's directory) is followed.
-            let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-            dycot_interface::files::Dir::create(Path::new("runs"))
-                .map_err(dycot_interface::files::ReadError::Io)
-                .and_then(|runs| runs.sub("fuzz", 0o755))
-                .and_then(|fuzz| fuzz.sub(&name, 0o755))
-                .with_context(|| format!("creating {} (a link there is not followed)", dir.display()))?;
-        }
-        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-        for f in &report.findings {
-            let name = format!("{}-{}.json", f.kind.as_str(), f.class);
-            replace_file(&dir, &name, &serde_json::to_string_pretty(f)?)?;
-            if let Some(input) = &f.input {
-                // The same input as a body `POST /v1/rewards/{id}/evaluate` accepts.
-                let request = serde_json::json!({ "transitions": input.transitions() });
-                replace_file(&dir, &name.replace(".json", ".request.json"), &serde_json::to_string_pretty(&request)?)?;
-            }
-        }
-    }
+    fuzz::corpus::save(&dir, &report.findings, a.corpus.is_none())?;
     if a.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
@@ -175,14 +154,6 @@ pub(crate) fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
         }
     }
     Ok(if report.ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
-}
-
-/// Writes `dir/name` as a new file renamed into place: whatever stood at that name (a symlink
-/// someone planted in a shared corpus directory) is replaced, never written through.
-pub(crate) fn replace_file(dir: &std::path::Path, name: &str, text: &str) -> Result<()> {
-    let path = dir.join(name);
-    dycot_interface::files::write_replacing(&path, text.as_bytes(), 0o644)
-        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// Reads a regular file of at most `cap` bytes of UTF-8 text.

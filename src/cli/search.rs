@@ -4,7 +4,7 @@ use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use dycot::check;
 use dycot_engine::Lang;
 
@@ -48,61 +48,31 @@ pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
             (cfg, dir, true)
         }
         None => {
-            let mut cfg = match &config {
+            let cfg = match &config {
                 Some(p) => RunConfig::load(p)?,
                 None => RunConfig::default(),
             };
-            if let Some(e) = env {
-                cfg.env = check::env_descriptor(&e)?.id.clone();
-            }
-            if let Some(m) = method {
-                cfg.search.method = m;
-            }
-            if let Some(l) = &lang {
-                cfg.search.lang = Lang::parse(l).expect("clap validated");
-            }
-            if let Some(s) = fuzz_seconds {
-                cfg.search.fuzz_seconds = s;
-            }
-            if no_fuzz {
-                cfg.search.fuzz_seconds = 0.0;
-            }
-            if let Some(b) = llm {
-                cfg.llm.backend = b;
-            }
-            if url.is_some() {
-                cfg.llm.url = url;
-            }
-            if replay.is_some() {
-                cfg.llm.replay = replay;
-            }
-            if let Some(v) = iterations {
-                cfg.search.iterations = v;
-            }
-            if matches!(cfg.search.method, Method::ZeroShot | Method::Human) {
-                if let Some(v) = iterations.filter(|v| *v != 1) {
-                    bail!("--iterations {v}: the {} baseline runs one iteration", cfg.search.method.as_str());
-                }
-                cfg.search.iterations = 1;
-            }
-            if let Some(v) = candidates {
-                cfg.search.candidates = v;
-            }
-            if let Some(v) = train_steps {
-                cfg.search.train_steps = v;
-            }
-            if let Some(v) = seed {
-                cfg.search.seed = v;
-            }
-            if let Some(m) = mode {
-                cfg.search.mode = m;
-            }
-            if fixed_temperature.is_some() {
-                cfg.search.fixed_temperature = fixed_temperature;
-            }
-            if fixed_model.is_some() {
-                cfg.search.fixed_model = fixed_model;
-            }
+            // The env is resolved here for `reward check`'s message (a descriptor file is named
+            // as one); every other flag is the library's.
+            let env = env.map(|e| check::env_descriptor(&e).map(|d| d.id.clone())).transpose()?;
+            let overrides = dycot::run::Overrides {
+                env,
+                method,
+                lang: lang.map(|l| Lang::parse(&l).expect("clap validated")),
+                fuzz_seconds,
+                no_fuzz,
+                backend: llm,
+                url,
+                replay,
+                iterations,
+                candidates,
+                train_steps,
+                seed,
+                mode,
+                fixed_temperature,
+                fixed_model,
+            };
+            let cfg = overrides.apply(cfg)?;
             let dir = out.unwrap_or_else(|| {
                 PathBuf::from(format!("runs/{}-{}-{}", cfg.env, cfg.search.method.as_str(), cfg.search.seed))
             });

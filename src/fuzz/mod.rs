@@ -22,6 +22,7 @@
 //! against the env's scripted policy, no reward for failing, ending early or idling at least as
 //! high as for succeeding (`reward_hacking`).
 
+pub mod corpus;
 mod generate;
 mod hacking;
 mod rollout;

@@ -7,8 +7,10 @@
 pub mod config;
 pub mod dir;
 mod error;
+mod overrides;
 
 pub use error::RunError;
+pub use overrides::Overrides;
 
 pub use config::{HackingPolicy, ModeChoice, RunConfig, RunOptions, SearchConfig};
 
