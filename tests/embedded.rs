@@ -175,15 +175,16 @@ async fn the_think_stage_on_ant_fits_and_plans() {
 }
 
 /// A request's answer does not depend on what it is generated with: alone, in a batch with
-/// others, in another order, with another thread count, each job gets the same text (sampled
-/// at a temperature with its own seed, one of them under a grammar). This is what lets the
-/// backend batch whatever arrives together and a resumed run still end as an uninterrupted one.
+/// others, in another order, with another thread count, beside jobs with the same prompt (whose
+/// prompt is decoded once and shared), each job gets the same text (sampled at a temperature
+/// with its own seed, one of them under a grammar). This is what lets the backend batch
+/// whatever arrives together and a resumed run still end as an uninterrupted one.
 #[test]
 fn a_batched_job_gets_the_text_it_gets_alone() {
     use dycot_embedded::{EmbeddedModel, Job, Sampling};
     let m = EmbeddedModel::load(&default_model_path()).unwrap();
     let prompt = |t: &str| m.render(&[("user".to_string(), t.to_string())]).unwrap();
-    let prompts = [prompt("Name one colour."), prompt("Write a short poem about the sea."), prompt("Count to five.")];
+    let poem = prompt("Write a short poem about the sea.");
     let s = |seed, max_tokens, grammar: Option<&str>| Sampling {
         temperature: 0.9,
         seed,
@@ -191,20 +192,26 @@ fn a_batched_job_gets_the_text_it_gets_alone() {
         grammar: grammar.map(str::to_string),
         ..Sampling::default()
     };
-    let samplings = [s(1, 24, None), s(2, 40, None), s(3, 16, Some("root ::= [0-9] (\", \" [0-9])*"))];
-    let alone: Vec<String> = (0..3).map(|i| m.generate(&prompts[i], &samplings[i]).unwrap().text).collect();
+    // Jobs 1 and 3 share a prompt, with their own seeds.
+    let jobs = [
+        (prompt("Name one colour."), s(1, 24, None)),
+        (poem.clone(), s(2, 40, None)),
+        (prompt("Count to five."), s(3, 16, Some("root ::= [0-9] (\", \" [0-9])*"))),
+        (poem, s(4, 40, None)),
+    ];
+    let alone: Vec<String> = jobs.iter().map(|(p, s)| m.generate(p, s).unwrap().text).collect();
     assert!(alone.iter().all(|t| !t.is_empty()), "{alone:?}");
+    assert_ne!(alone[1], alone[3], "two seeds on one prompt give two texts");
     let batch = |order: &[usize], threads: i32| -> Vec<String> {
-        let jobs: Vec<Job<'_>> = order.iter().map(|&i| Job { prompt: &prompts[i], sampling: &samplings[i] }).collect();
+        let batched: Vec<Job<'_>> = order.iter().map(|&i| Job { prompt: &jobs[i].0, sampling: &jobs[i].1 }).collect();
         let texts: Vec<String> =
-            m.generate_batch(&jobs, threads, &mut |_, _| {}).into_iter().map(|r| r.unwrap().text).collect();
-        let mut back = vec![String::new(); 3];
-        for (k, &i) in order.iter().enumerate() {
-            back[i] = texts[k].clone();
-        }
-        back.into_iter().enumerate().filter(|(i, _)| order.contains(i)).map(|(_, t)| t).collect()
+            m.generate_batch(&batched, threads, &mut |_, _| {}).into_iter().map(|r| r.unwrap().text).collect();
+        let mut back: Vec<(usize, String)> = order.iter().copied().zip(texts).collect();
+        back.sort();
+        back.into_iter().map(|(_, t)| t).collect()
     };
-    assert_eq!(batch(&[0, 1, 2], 1), alone, "batched, one thread");
-    assert_eq!(batch(&[2, 0, 1], 2), alone, "another order, two threads");
-    assert_eq!(batch(&[1, 2], 2), alone[1..].to_vec(), "a subset");
+    assert_eq!(batch(&[0, 1, 2, 3], 1), alone, "batched, one thread");
+    assert_eq!(batch(&[3, 2, 0, 1], 2), alone, "another order, two threads");
+    assert_eq!(batch(&[1, 2], 2), alone[1..3].to_vec(), "a subset");
+    assert_eq!(batch(&[3, 1], 1), vec![alone[1].clone(), alone[3].clone()], "only the shared prompt");
 }

@@ -208,9 +208,10 @@ impl EmbeddedModel {
 
     /// Generates a continuation of every job's prompt at once, as parallel sequences of one
     /// context: each decode step computes one token of every unfinished sequence, so the
-    /// weights are read once for all of them. Each sequence has its own KV cache (not shared
-    /// with the others) and its own sampler, so a job's output depends only on its own prompt
-    /// and sampling, not on which jobs it was batched with (`tests/embedded.rs` checks this).
+    /// weights are read once for all of them. Each sequence has its own KV cache and its own
+    /// sampler; jobs with the same prompt decode it once and copy the cache. A job's output
+    /// depends only on its own prompt and sampling, not on which jobs it was batched with
+    /// (`tests/embedded.rs` checks this).
     /// `on_token(job, n)` hears each job's token count as it grows.
     pub fn generate_batch(
         &self,
@@ -269,20 +270,36 @@ impl EmbeddedModel {
             self.model.new_context(backend, params).map_err(|e| gen_err(&e))?
         };
         let t0 = Instant::now();
-        // Prompts, one sequence per decode (each fills its own stream).
+        // Prompts, one decode per distinct prompt (each fills its own stream). A sequence
+        // whose prompt an earlier one already decoded takes a copy of that stream and samples
+        // its first token from the same logits: the same numbers it would have computed
+        // itself, once instead of once per sequence (a stage's K candidates share a prompt).
         let mut batch = LlamaBatch::new(longest_prompt.max(n_seq) as usize, n_seq as i32);
-        for (sid, q) in seqs.iter_mut().enumerate() {
+        for lead in 0..seqs.len() {
+            if seqs[..lead].iter().any(|l| l.prompt == seqs[lead].prompt) {
+                continue; // Decoded with its leader.
+            }
             batch.clear();
-            let last = q.prompt.len() - 1;
-            for (p, t) in q.prompt.iter().enumerate() {
-                batch.add(*t, p as i32, &[sid as i32], p == last).map_err(|e| gen_err(&e))?;
+            let last = seqs[lead].prompt.len() - 1;
+            for (p, t) in seqs[lead].prompt.iter().enumerate() {
+                batch.add(*t, p as i32, &[lead as i32], p == last).map_err(|e| gen_err(&e))?;
             }
             ctx.decode(&mut batch).map_err(|e| gen_err(&e))?;
-            q.logits_at = batch.n_tokens() - 1;
-            q.prompt_seconds = t0.elapsed().as_secs_f64();
-            // The next prompt's logits overwrite this one's: sample its first token now.
-            q.step(&ctx, &vocab, jobs[q.job].sampling);
-            on_token(q.job, q.generated);
+            // The next prompt's logits overwrite these: every sequence of this prompt samples
+            // its first token now.
+            for sid in lead..seqs.len() {
+                if seqs[sid].prompt != seqs[lead].prompt {
+                    continue;
+                }
+                if sid != lead {
+                    ctx.copy_kv_cache_seq(lead as i32, sid as i32, None, None).map_err(|e| gen_err(&e))?;
+                }
+                let q = &mut seqs[sid];
+                q.logits_at = batch.n_tokens() - 1;
+                q.prompt_seconds = t0.elapsed().as_secs_f64();
+                q.step(&ctx, &vocab, jobs[q.job].sampling);
+                on_token(q.job, q.generated);
+            }
         }
         let t1 = Instant::now();
         // Generation: one token of every unfinished sequence per decode.
