@@ -41,6 +41,9 @@ async fn answer(fake: &Fake, model: &str, body: &Value) -> Result<String, Respon
             Ok("late".into())
         }
         "empty" => Ok(String::new()),
+        // Answers their token budget cut short (`done_reason` / `finish_reason` "length").
+        "cut" => Ok(r#"{"items": ["a", "b", "c"#.into()),
+        "cut-early" => Ok(r#"{"ite"#.into()),
         "prose" => Ok("Here is the JSON you asked for: {".into()),
         "busy" => {
             let now = fake.in_flight.fetch_add(1, Ordering::SeqCst) + 1;
@@ -71,7 +74,10 @@ async fn ollama_chat(State(fake): State<Arc<Fake>>, Json(body): Json<Value>) -> 
             .into_response();
     }
     match answer(&fake, &model, &body).await {
-        Ok(text) => Json(json!({"model": model, "message": {"role": "assistant", "content": text}, "done": true, "done_reason": "stop", "prompt_eval_count": 12, "eval_count": 5})).into_response(),
+        Ok(text) => {
+            let reason = if model.starts_with("cut") { "length" } else { "stop" };
+            Json(json!({"model": model, "message": {"role": "assistant", "content": text}, "done": true, "done_reason": reason, "prompt_eval_count": 12, "eval_count": 5})).into_response()
+        }
         Err(r) => r,
     }
 }
@@ -85,7 +91,10 @@ async fn openai_chat(State(fake): State<Arc<Fake>>, headers: HeaderMap, Json(bod
     }
     let model = body["model"].as_str().unwrap_or("").to_string();
     match answer(&fake, &model, &body).await {
-        Ok(text) => Json(json!({"model": model, "choices": [{"message": {"role": "assistant", "content": text}, "finish_reason": "stop"}], "usage": {"prompt_tokens": 20, "completion_tokens": 7}})).into_response(),
+        Ok(text) => {
+            let reason = if model.starts_with("cut") { "length" } else { "stop" };
+            Json(json!({"model": model, "choices": [{"message": {"role": "assistant", "content": text}, "finish_reason": reason}], "usage": {"prompt_tokens": 20, "completion_tokens": 7}})).into_response()
+        }
         Err(r) => r,
     }
 }
@@ -122,6 +131,34 @@ fn quick_retry(attempts: u32) -> RetryPolicy {
 
 fn ollama_client(url: &str, attempts: u32) -> Client {
     Client::new(Backend::Ollama(Ollama::new(url, Duration::from_millis(600)).unwrap()), 4, quick_retry(attempts), None)
+}
+
+/// A structured answer its token budget cut short keeps its whole elements, on either wire
+/// format; one with nothing whole is an error that says it was cut.
+#[tokio::test]
+async fn a_cut_short_structured_answer_keeps_what_is_whole() {
+    let (url, _fake) = serve().await;
+    let schema =
+        json!({"type": "object", "properties": {"items": {"type": "array", "minItems": 1}}, "required": ["items"]});
+    let openai = Client::new(
+        Backend::OpenAi(OpenAi::new(&url, Some("sk-test-secret".into()), Duration::from_millis(600)).unwrap()),
+        4,
+        quick_retry(1),
+        None,
+    );
+    for c in [ollama_client(&url, 1), openai] {
+        let mut cut = req("cut", "as json");
+        cut.json_schema = Some(schema.clone());
+        assert_eq!(c.complete(&cut).await.unwrap().text, r#"{"items":["a","b","c"]}"#);
+        let mut early = req("cut-early", "as json");
+        early.json_schema = Some(schema.clone());
+        match c.complete(&early).await {
+            Err(LlmError::BadOutput { detail, .. }) => assert!(detail.contains("truncated"), "{detail}"),
+            other => panic!("{other:?}"),
+        }
+        // Without a schema the cut text is the answer, as the server gave it.
+        assert_eq!(c.complete(&req("cut", "plain")).await.unwrap().text, r#"{"items": ["a", "b", "c"#);
+    }
 }
 
 #[tokio::test]

@@ -148,16 +148,14 @@ impl Embedded {
         let t0 = std::time::Instant::now();
         let prompt = self.model.render(&messages).map_err(|e| err(&self.name, e))?;
         let generation = self.generate(prompt, sampling, on_token).await.map_err(|e| err(&self.name, e))?;
-        let name = self.name.clone();
-        if generation.truncated && req.json_schema.is_some() {
-            return Err(LlmError::BadOutput {
-                backend: "embedded".into(),
-                model: name,
-                detail: format!("output truncated at {} tokens", req.max_tokens),
-            });
+        let mut text = generation.text;
+        if generation.truncated {
+            // What the budget left whole is kept (an Analysis cut inside its reasoning still
+            // holds its components).
+            text = super::truncated::keep_whole(&text, req, "embedded", &self.name)?;
         }
         Ok(Response {
-            text: generation.text,
+            text,
             prompt_tokens: generation.prompt_tokens,
             completion_tokens: generation.completion_tokens,
             latency_ms: t0.elapsed().as_secs_f64() * 1e3,

@@ -26,6 +26,7 @@ pub mod pools;
 pub mod progress;
 pub mod replay;
 pub mod transcript;
+pub mod truncated;
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};

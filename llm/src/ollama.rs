@@ -92,11 +92,12 @@ impl Ollama {
         if v["done"].as_bool() == Some(false) {
             return Err(bad("the server reported an unfinished answer".into()));
         }
-        if v["done_reason"].as_str() == Some("length") && req.json_schema.is_some() {
-            return Err(bad(format!("output truncated at {} tokens", req.max_tokens)));
-        }
+        let text = match v["done_reason"].as_str() {
+            Some("length") => crate::truncated::keep_whole(content, req, "ollama", &req.model)?,
+            _ => content.to_string(),
+        };
         Ok(Response {
-            text: content.to_string(),
+            text,
             prompt_tokens: v["prompt_eval_count"].as_u64().unwrap_or(0) as u32,
             completion_tokens: v["eval_count"].as_u64().unwrap_or(0) as u32,
             latency_ms: t0.elapsed().as_secs_f64() * 1e3,

@@ -116,11 +116,12 @@ impl OpenAi {
         let content = choice["message"]["content"]
             .as_str()
             .ok_or_else(|| bad("response has no choices[0].message.content".into()))?;
-        if choice["finish_reason"].as_str() == Some("length") && req.json_schema.is_some() {
-            return Err(bad(format!("output truncated at {} tokens", req.max_tokens)));
-        }
+        let text = match choice["finish_reason"].as_str() {
+            Some("length") => crate::truncated::keep_whole(content, req, "openai", &req.model)?,
+            _ => content.to_string(),
+        };
         Ok(Response {
-            text: content.to_string(),
+            text,
             prompt_tokens: v["usage"]["prompt_tokens"].as_u64().unwrap_or(0) as u32,
             completion_tokens: v["usage"]["completion_tokens"].as_u64().unwrap_or(0) as u32,
             latency_ms: t0.elapsed().as_secs_f64() * 1e3,
