@@ -11,13 +11,17 @@
 #     checked by size and SHA-256; nothing imports Python at run time.
 #   - with --tests, what only the tests need: Podman, runc and debootstrap (the container
 #     test builds deploy/Dockerfile), curl (the README's examples).
+# With --build it installs only what `cargo build` needs (cargo, cmake, libclang) and stops, so
+# that the README's commands can start the build and fetch the rest while it runs.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 for_tests=0
+build_only=0
 for a in "$@"; do
   case "$a" in
     --tests) for_tests=1 ;;
-    *) echo "[bootstrap] unknown argument: $a (only --tests)" >&2; exit 2 ;;
+    --build) build_only=1 ;;
+    *) echo "[bootstrap] unknown argument: $a (--tests or --build)" >&2; exit 2 ;;
   esac
 done
 log() { echo "[bootstrap] $*" >&2; }
@@ -51,6 +55,18 @@ wasm_rustc() {
 if ! command -v cargo >/dev/null 2>&1; then
   log "cargo is not installed; install Rust first (https://rustup.rs)"; exit 1
 fi
+if ! command -v cmake >/dev/null 2>&1; then
+  log "installing cmake (needed to build llama.cpp)"
+  apt_install cmake
+fi
+if ! { ldconfig -p 2>/dev/null | grep -q 'libclang[-.0-9]*\.so' || [ -n "${LIBCLANG_PATH:-}" ]; }; then
+  log "installing libclang (llama.cpp's Rust bindings are generated with bindgen)"
+  apt_install libclang-dev
+fi
+if [ "$build_only" = 1 ]; then
+  log "ready to build: cargo, cmake, libclang"
+  exit 0
+fi
 
 if ! rc=$(wasm_rustc); then
   log "no rustc with the wasm32 standard library; installing Debian's rustc + libstd-rust-dev-wasm32"
@@ -69,14 +85,6 @@ have=$(node -p "require('$asc_dir/node_modules/assemblyscript/package.json').ver
 if [ "$want" != "$have" ]; then
   log "installing the AssemblyScript compiler $want (project-local)"
   npm ci --prefix "$asc_dir" --no-audit --no-fund --loglevel=error >/dev/null
-fi
-if ! command -v cmake >/dev/null 2>&1; then
-  log "installing cmake (needed to build llama.cpp)"
-  apt_install cmake
-fi
-if ! { ldconfig -p 2>/dev/null | grep -q 'libclang[-.0-9]*\.so' || [ -n "${LIBCLANG_PATH:-}" ]; }; then
-  log "installing libclang (llama.cpp's Rust bindings are generated with bindgen)"
-  apt_install libclang-dev
 fi
 
 model_dir="${DYCOT_CACHE_DIR:-$HOME/.cache/dycot}/models"

@@ -5,8 +5,14 @@
 # `dycot run` (e.g. --llm ollama, --iterations 5). An interrupted run is resumed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# What the build needs first; the rest (wasm toolchain, asc, model) is fetched while it runs.
+bash scripts/bootstrap.sh --build
+cargo build --release --locked --bin dycot &
+build=$!
+trap 'kill "$build" 2>/dev/null || true' EXIT
 bash scripts/bootstrap.sh
-cargo build --release --locked --bin dycot
+wait "$build"
+trap - EXIT
 dycot="${CARGO_TARGET_DIR:-target}/release/dycot"
 "$dycot" doctor
 out=runs/main-cartpole
