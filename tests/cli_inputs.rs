@@ -98,6 +98,10 @@ fn the_human_baseline_says_what_it_trained_and_points_to_nothing_missing() {
     assert_eq!(code, 0, "{stdout}{err}");
     assert!(stdout.contains("human baseline") && stdout.contains("1 trainings"), "{stdout}");
     assert!(!stdout.contains("reward.rs") && !stdout.contains("usable"), "{stdout}");
+    // A baseline runs one iteration: resuming it for more is refused, not a silent success.
+    let (code, stdout, err) = dycot(&["run", "--resume", out.to_str().unwrap(), "--iterations", "3", "--quiet"]);
+    assert_ne!(code, 0, "{stdout}{err}");
+    assert!(err.contains("--iterations 3") && err.contains("human baseline"), "{err}");
 }
 
 #[test]

@@ -65,6 +65,13 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
             recorded.llm.take_endpoint(&config.llm)?;
         }
         if let Some(n) = opts.iterations.filter(|n| *n != recorded.search.iterations) {
+            if matches!(recorded.search.method, Method::ZeroShot | Method::Human) {
+                return Err(SearchError::Refused(format!(
+                    "--iterations {n}: {} holds a {} baseline run, which runs one iteration",
+                    opts.dir.display(),
+                    recorded.search.method.as_str()
+                )));
+            }
             recorded.search.iterations = n;
             recorded.validate()?;
         }
