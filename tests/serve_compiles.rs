@@ -1,6 +1,7 @@
 //! `dycot serve`'s compile slots belong to the compiles: clients that send a slow snippet and
 //! disconnect never get more compilers running than `compile_workers`, every such request is
-//! still logged, and the bearer scheme is matched in any case.
+//! still logged, a connection that ends in an error is logged, and the bearer scheme is matched
+//! in any case.
 
 use std::io::{BufRead, Read, Write};
 use std::net::TcpStream;
@@ -147,5 +148,27 @@ fn the_bearer_scheme_is_case_insensitive() {
     for bad in ["Basic local-token", "Bearerlocal-token", "Bearer", "Bearer wrong-token"] {
         let answer = request(&s.addr, "GET", "/v1/envs", bad, "");
         assert!(answer.starts_with("HTTP/1.1 401"), "{bad}: {answer}");
+    }
+}
+
+/// A client that stalls inside its headers is cut at the header timeout, and the log says so,
+/// with the client's address.
+#[test]
+fn a_connection_cut_for_stalling_is_logged() {
+    let (s, _dir) = serve("header_timeout_s = 0.5\n");
+    let mut c = TcpStream::connect(&s.addr).unwrap();
+    let local = c.local_addr().unwrap().to_string();
+    c.write_all(b"GET /v1/envs HTTP/1.1\r\nHost: x\r\n").unwrap();
+    c.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    let mut rest = Vec::new();
+    let _ = c.read_to_end(&mut rest);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let log = s.log.lock().unwrap().clone();
+        if log.contains("connection ended with an error") && log.contains(&local) {
+            break;
+        }
+        assert!(Instant::now() < deadline, "no line for the stalled connection {local}:\n{log}");
+        std::thread::sleep(Duration::from_millis(50));
     }
 }

@@ -321,7 +321,7 @@ pub async fn run(
     let header_timeout = Duration::from_secs_f64(app.cfg.header_timeout_s);
     tokio::pin!(stop);
     loop {
-        let (stream, _peer) = tokio::select! {
+        let (stream, peer) = tokio::select! {
             accepted = listener.accept() => match accepted {
                 Ok(a) => a,
                 Err(e) => {
@@ -338,7 +338,12 @@ pub async fn run(
         let conn = builder.serve_connection(TokioIo::new(stream), service);
         let watched = graceful.watch(conn);
         tokio::spawn(async move {
-            let _ = watched.await;
+            // A connection that ends in an error (a client that stalls past the header timeout,
+            // sends oversized or malformed headers, or resets) is one line, naming the peer;
+            // hyper's message names the fault, not the bytes the client sent.
+            if let Err(e) = watched.await {
+                tracing::info!(%peer, error = %e, "connection ended with an error");
+            }
         });
     }
     drop(listener);
