@@ -6,7 +6,8 @@
 //! the guest prelude's inline versions (`guest-sdk/rust/math.rs`), which leaves only the
 //! sandbox's own cost in the ratio.
 //!
-//! `cargo run --release --example bench_sandbox`
+//! `cargo run --release --example bench_sandbox`; `DYCOT_BENCH_SPIN=wasm` (or `native`) runs only
+//! the batched loop for 10 s instead, for `perf record`.
 
 use std::time::{Duration, Instant};
 
@@ -195,6 +196,27 @@ fn main() {
     let compiled = compiler.compile(&Snippet::rust(SNIPPET), env).expect("benchmark snippet compiles");
     if let Some(path) = std::env::var_os("DYCOT_BENCH_DUMP") {
         std::fs::write(path, compiled.wasm.as_slice()).unwrap();
+        return;
+    }
+    if let Ok(what) = std::env::var("DYCOT_BENCH_SPIN") {
+        // Profiling aid: one loop for 10 s, `wasm` or `native`, for `perf record`.
+        let sb = Sandbox::new(Limits::default()).unwrap();
+        let m = sb.load(&compiled, env).unwrap();
+        let b = batch(&m, 1024, 1);
+        let mut inst = m.instantiate().unwrap();
+        let mut out = vec![0f32; 1024 * 7];
+        let t = Instant::now();
+        let mut calls = 0u64;
+        while t.elapsed() < Duration::from_secs(10) {
+            if what == "wasm" {
+                std::hint::black_box(inst.evaluate(&b).unwrap().reward(0));
+            } else {
+                native_batch::<InlineMath>(std::hint::black_box(b.words()), m.layout().stride(), &mut out);
+                std::hint::black_box(&out);
+            }
+            calls += 1;
+        }
+        eprintln!("{what}: {:.1} ns/transition", t.elapsed().as_nanos() as f64 / (calls * 1024) as f64);
         return;
     }
 

@@ -450,12 +450,18 @@ pub fn assemble_rust(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> As
     // names everything by `::core` / `::std` paths or `super::` items the snippet cannot
     // redefine (a second definition does not compile), never by an unqualified name, so no
     // `Vec`, `Box`, `Option`, `format` or `set_hook` the snippet defines changes what it does.
-    let (state_decl, call) = if info.has_state {
-        ("type State = super::State;", "super::compute_reward(&t, &mut g.states[env], &mut c)")
+    // A snippet without `State` gets no per-record state bookkeeping at all.
+    let (state_decl, call, state_prep) = if info.has_state {
+        (
+            "type State = super::State;",
+            "super::compute_reward(&t, &mut g.states[env], &mut c)",
+            "let env = t.env_index();\n        if env >= g.states.len() { g.states.resize_with(env + 1, <State as ::core::default::Default>::default); }\n        if t.episode_start() { g.states[env] = <State as ::core::default::Default>::default(); }",
+        )
     } else {
         (
             "#[derive(::core::default::Default)] struct State;",
             "{ let _ = &mut g.states; super::compute_reward(&t, &mut c) }",
+            "",
         )
     };
     let glue = format!(
@@ -514,9 +520,7 @@ fn guest() -> &'static mut Guest {{
     for (rec, out) in g.input[..n * STRIDE].chunks_exact(STRIDE).zip(g.output.chunks_exact_mut(OUT_STRIDE)) {{
         let rec: &[f32; STRIDE] = match ::core::convert::TryInto::try_into(rec) {{ ::core::result::Result::Ok(r) => r, ::core::result::Result::Err(_) => return -1 }};
         let t = super::Transition::new(rec);
-        let env = t.env_index();
-        if env >= g.states.len() {{ g.states.resize_with(env + 1, <State as ::core::default::Default>::default); }}
-        if t.episode_start() {{ g.states[env] = <State as ::core::default::Default>::default(); }}
+        {state_prep}
         let mut c = super::Components {{ values: [0.0; {n}] }};
         let r: f32 = {call};
         out[0] = r;

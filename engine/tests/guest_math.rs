@@ -126,6 +126,34 @@ fn special_values_match_std() {
     assert_eq!(3usize.guest_min_(2), 2);
 }
 
+/// `min`/`max` follow Rust's rule case by case: a NaN argument yields the other, otherwise the
+/// smaller (larger) one, and of two equal values (`0.0` and `-0.0` included) the argument `o`.
+#[test]
+fn min_and_max_follow_the_rule_for_every_pair() {
+    let values = [f32::NAN, -f32::NAN, f32::NEG_INFINITY, -1.5, -0.0, 0.0, 1e-45, 2.0, f32::INFINITY];
+    for a in values {
+        for b in values {
+            let (min, max) = (a.guest_min_(b), a.guest_max_(b));
+            let (want_min, want_max) = if a.is_nan() {
+                (b, b)
+            } else if b.is_nan() {
+                (a, a)
+            } else {
+                (if a < b { a } else { b }, if a > b { a } else { b })
+            };
+            for (got, want, what) in [(min, want_min, "min"), (max, want_max, "max")] {
+                assert!(
+                    got.to_bits() == want.to_bits() || (got.is_nan() && want.is_nan()),
+                    "{a:?}.{what}({b:?}) = {got:?}, want {want:?}"
+                );
+            }
+            let (a64, b64) = (f64::from(a), f64::from(b));
+            let got = a64.guest_min_(b64);
+            assert!(got.is_nan() == (a.is_nan() && b.is_nan()) && (got.is_nan() || got == f64::from(min)));
+        }
+    }
+}
+
 /// The same functions compiled into a reward module give bit-identical values in wasm.
 #[test]
 fn wasm_results_are_bit_identical_to_native() {
@@ -135,6 +163,7 @@ fn wasm_results_are_bit_identical_to_native() {
     c.add(\"m\", x.exp_m1());
     c.add(\"h\", x.tanh());
     c.add(\"lo\", x.min(t.pole_angle()));
+    c.add(\"hi\", t.pole_angle().max(x));
     0.0
 }
 ";
@@ -160,6 +189,7 @@ fn wasm_results_are_bit_identical_to_native() {
                 ("exp_m1", c[1], 0.0 + x.guest_exp_m1_()),
                 ("tanh", c[2], 0.0 + x.guest_tanh_()),
                 ("min", c[3], 0.0 + x.guest_min_(f32::NAN)),
+                ("max", c[4], 0.0 + f32::NAN.guest_max_(x)),
             ] {
                 assert!(
                     got.to_bits() == want.to_bits() || (got.is_nan() && want.is_nan()),

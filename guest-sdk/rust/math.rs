@@ -11,7 +11,8 @@
 // toolchain).
 
 /// `min`/`max` with Rust's semantics (a NaN argument yields the other one), written so that
-/// they compile to inline selects instead of libm calls on wasm.
+/// they compile to one inline select instead of libm calls on wasm: a NaN `self` fails the
+/// comparison and yields `o`, a NaN `o` yields `self`.
 pub trait GuestMinMax: Sized {
     /// `self.min(o)`.
     fn guest_min_(self, o: Self) -> Self;
@@ -22,9 +23,9 @@ pub trait GuestMinMax: Sized {
 macro_rules! guest_float_minmax {
     ($($t:ty)*) => { $(impl GuestMinMax for $t {
         #[inline(always)]
-        fn guest_min_(self, o: $t) -> $t { if self.is_nan() { o } else if o.is_nan() || self < o { self } else { o } }
+        fn guest_min_(self, o: $t) -> $t { if self < o || o.is_nan() { self } else { o } }
         #[inline(always)]
-        fn guest_max_(self, o: $t) -> $t { if self.is_nan() { o } else if o.is_nan() || self > o { self } else { o } }
+        fn guest_max_(self, o: $t) -> $t { if self > o || o.is_nan() { self } else { o } }
     })* }
 }
 guest_float_minmax!(f32 f64);

@@ -14,7 +14,6 @@ pub struct RewardInstance {
     pub(super) capacity: usize,
     pub(super) input_ptr: usize,
     pub(super) output_ptr: usize,
-    pub(super) outputs: Vec<f32>,
     pub(super) last_fuel: Option<u64>,
     pub(super) poisoned: Option<RewardError>,
     pub(super) coverage_globals: Option<Vec<wasmtime::Global>>,
@@ -55,7 +54,6 @@ impl RewardInstance {
             capacity: 0,
             input_ptr: 0,
             output_ptr: 0,
-            outputs: Vec::new(),
             last_fuel: None,
             poisoned: None,
             coverage_globals: None,
@@ -226,10 +224,13 @@ impl RewardInstance {
         if !fits(input_ptr, in_bytes) || !fits(output_ptr, out_bytes) {
             return Err(RewardError::Abi { detail: "guest buffers lie outside its memory".into() });
         }
-        if mem[input_ptr..].as_ptr().align_offset(std::mem::align_of::<f32>()) != 0 {
-            return Err(RewardError::Abi {
-                detail: format!("guest input buffer at {input_ptr:#x} is not 4-byte aligned"),
-            });
+        // Linear memory starts page-aligned, so an offset's alignment is the address's.
+        for (what, p) in [("input", input_ptr), ("output", output_ptr)] {
+            if mem[p..].as_ptr().align_offset(std::mem::align_of::<f32>()) != 0 {
+                return Err(RewardError::Abi {
+                    detail: format!("guest {what} buffer at {p:#x} is not 4-byte aligned"),
+                });
+            }
         }
         Ok(InputRecords { instance: self, n, written: false })
     }
@@ -261,7 +262,13 @@ impl RewardInstance {
     /// `checked`.
     pub(super) fn evaluate_records(&mut self, n: usize, checked: bool) -> Result<Outputs<'_>, RewardError> {
         self.run(n)?;
-        let out = Outputs { data: &self.outputs, stride: self.shared.components.len() + 1 };
+        let stride = self.shared.components.len() + 1;
+        let bytes = n * stride * 4;
+        // `run` checked the range; `input_mut` checked the alignment of both buffers. The
+        // outputs are read where the guest wrote them: memory cannot change while they borrow
+        // the instance.
+        let data = bytemuck::cast_slice(&self.memory.data(&self.store)[self.output_ptr..self.output_ptr + bytes]);
+        let out = Outputs { data, stride };
         if checked {
             validate(&out, &self.shared.components, self.shared.limits.max_abs_output)?;
         }
@@ -284,12 +291,11 @@ impl RewardInstance {
         if rc != 0 {
             return Err(RewardError::Abi { detail: format!("dycot_compute returned {rc}") });
         }
-        let mem = self.memory.data(&self.store);
-        let Some(bytes) = mem.get(self.output_ptr..self.output_ptr + out_bytes) else {
+        // The guest may have grown its memory or moved nothing; either way the output range is
+        // checked again after the call.
+        if self.memory.data(&self.store).get(self.output_ptr..self.output_ptr + out_bytes).is_none() {
             return Err(RewardError::Abi { detail: "guest output buffer lies outside its memory".into() });
-        };
-        self.outputs.resize(n * stride_out, 0.0);
-        bytemuck::cast_slice_mut::<f32, u8>(&mut self.outputs).copy_from_slice(bytes);
+        }
         Ok(())
     }
 
@@ -331,8 +337,11 @@ pub(super) fn ticks(d: Duration) -> u64 {
 
 /// Checks each reward and component is finite and within `max_abs`.
 pub(super) fn validate(out: &Outputs<'_>, components: &[String], max_abs: f32) -> Result<(), RewardError> {
-    // Fast path: one pass over all values (NaN fails `<=`).
-    if out.data.iter().all(|v| v.abs() <= max_abs) {
+    // Fast path: one pass over all values (NaN fails `<=`), in blocks the compiler vectorises
+    // (no early exit inside a block).
+    let block_ok = |b: &[f32]| b.iter().fold(true, |ok, v| ok & (v.abs() <= max_abs));
+    let blocks = out.data.chunks_exact(32);
+    if block_ok(blocks.remainder()) && blocks.clone().all(block_ok) {
         return Ok(());
     }
     for i in 0..out.len() {
