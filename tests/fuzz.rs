@@ -226,8 +226,9 @@ fn the_cli_saves_findings_and_replays_them() {
     std::fs::write(&snippet, planted("magic_nested")).unwrap();
     let (code, _, err) = fuzz_cartpole(&snippet, &["--replay", bad.to_str().unwrap()]);
     assert_eq!(code, 2, "{err}");
-    // The largest seed works; a snippet path that is a device is refused.
-    let (code, out, err) = fuzz_cartpole(&snippet, &["--execs", "2000", "--seed", &u64::MAX.to_string()]);
+    // The largest seed works (its search finds the planted bug after ~2,100 transitions); a
+    // snippet path that is a device is refused.
+    let (code, out, err) = fuzz_cartpole(&snippet, &["--execs", "10000", "--seed", &u64::MAX.to_string()]);
     assert_eq!(code, 1, "{out}{err}");
     let (code, _, err) = common::dycot(&["fuzz", "/dev/zero", "--lang", "rust", "--env", "cartpole"]);
     assert!(code == 2 && err.contains("not a regular file"), "{code}: {err}");

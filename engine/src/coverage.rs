@@ -1,8 +1,8 @@
 //! Coverage instrumentation of reward modules, for fuzzing.
 //!
-//! [`instrument`] rewrites a validated module so that running it also records, in exported
-//! mutable globals and nowhere else (linear memory, the stack and every result stay as they
-//! were):
+//! [`instrument`] rewrites a validated module so that running it also records, in a second
+//! linear memory of its own ([`COVERAGE_MEMORY`], fixed size, exported) and nowhere else (the
+//! guest's memory, its globals, the stack and every result stay as they were):
 //! - **edges**: one `i32` hit counter per branch destination — each function's entry, each arm
 //!   of an `if`/`else`, each loop head, the code after each `br_if` and after each block's
 //!   `end` (where `br`/`br_table` land), and the two outcomes of each `select` (compilers
@@ -12,15 +12,17 @@
 //!   of its last execution, so the host can see which values the code tests against and steer
 //!   inputs toward them (libFuzzer's value profile, AFL++'s CmpLog).
 //!
-//! The globals are exported as `dycot_cov_e{N}` and `dycot_cov_a{N}` / `dycot_cov_b{N}`;
-//! [`RewardInstance::coverage`](crate::RewardInstance::coverage) reads them. Sites beyond
-//! [`MAX_EDGES`] / [`MAX_CMPS`] are left uninstrumented, so a large module costs bounded
-//! memory. Instrumentation adds instructions, and so fuel: a reward that runs close to its
-//! fuel limit can run out of fuel only when instrumented; callers confirm every failure on the
-//! original module.
+//! The memory holds one [`CMP_SITE_BYTES`]-byte record per comparison site from offset 0
+//! (operand `a` at +0, `b` at +8, each stored with its own type, and an `i32` hit flag at
+//! +16), then from [`edge_offset`] the edge counters (4 bytes each), so
+//! [`RewardInstance::take_coverage`](crate::RewardInstance::take_coverage) reads and clears
+//! all of it as one slice. Sites beyond [`MAX_EDGES`] / [`MAX_CMPS`] are left
+//! uninstrumented, so a large module costs bounded memory. Instrumentation adds instructions,
+//! and so fuel: a reward that runs close to its fuel limit can run out of fuel only when
+//! instrumented; callers confirm every failure on the original module.
 
 use wasm_encoder::reencode::{Reencode, RoundtripReencoder};
-use wasm_encoder::{ConstExpr, ExportKind, GlobalType, Instruction, ValType};
+use wasm_encoder::{ExportKind, Instruction, MemArg, MemoryType, ValType};
 use wasmparser::{Operator, Parser, Payload};
 
 use crate::RewardError;
@@ -29,6 +31,23 @@ use crate::RewardError;
 pub const MAX_EDGES: usize = 8192;
 /// The most comparison sites one module gets.
 pub const MAX_CMPS: usize = 2048;
+/// The export name of the coverage memory.
+pub const COVERAGE_MEMORY: &str = "dycot_cov";
+/// Bytes of one comparison site's record in the coverage memory.
+pub const CMP_SITE_BYTES: usize = 24;
+/// The most pages a coverage memory has ([`MAX_EDGES`] counters and [`MAX_CMPS`] records fit).
+pub const MAX_COVERAGE_PAGES: u64 = 2;
+const PAGE: usize = 65536;
+
+/// Where the edge counters start in the coverage memory of a module with `cmps` comparison sites.
+pub fn edge_offset(cmps: usize) -> usize {
+    cmps * CMP_SITE_BYTES
+}
+
+/// The bytes of the coverage memory that hold records and counters.
+pub fn coverage_bytes(edges: usize, cmps: usize) -> usize {
+    edge_offset(cmps) + edges * 4
+}
 
 /// The value type a comparison compares.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -44,24 +63,6 @@ pub enum CmpType {
 }
 
 impl CmpType {
-    fn val_type(self) -> ValType {
-        match self {
-            CmpType::I32 => ValType::I32,
-            CmpType::I64 => ValType::I64,
-            CmpType::F32 => ValType::F32,
-            CmpType::F64 => ValType::F64,
-        }
-    }
-
-    fn zero(self) -> ConstExpr {
-        match self {
-            CmpType::I32 => ConstExpr::i32_const(0),
-            CmpType::I64 => ConstExpr::i64_const(0),
-            CmpType::F32 => ConstExpr::f32_const(0.0.into()),
-            CmpType::F64 => ConstExpr::f64_const(0.0.into()),
-        }
-    }
-
     /// Index of the type's first temporary local among the four pairs appended per function.
     fn temp(self) -> u32 {
         match self {
@@ -73,14 +74,14 @@ impl CmpType {
     }
 }
 
-/// A module with coverage instrumentation, and what its globals mean.
+/// A module with coverage instrumentation, and what its coverage memory holds.
 #[derive(Debug, Clone)]
 pub struct Instrumented {
     /// The rewritten module.
     pub wasm: Vec<u8>,
-    /// Edge counters it exports.
+    /// Edge counters it keeps.
     pub edges: usize,
-    /// The type of each comparison site whose operands it exports.
+    /// The type of each comparison site whose operands it keeps.
     pub cmps: Vec<CmpType>,
 }
 
@@ -135,11 +136,9 @@ fn is_select(op: &Operator) -> bool {
     matches!(op, Operator::Select | Operator::TypedSelect { .. } | Operator::TypedSelectMulti { .. })
 }
 
-/// Global indices of the instrumentation: edges after the module's own globals, then three
-/// per comparison site (operand a, operand b, a hit flag).
+/// The coverage memory's index and how many sites of each kind get instrumented.
 struct Sites {
-    first_edge: u32,
-    first_cmp: u32,
+    memory: u32,
     edges: usize,
     max_edges: usize,
     cmps: Vec<CmpType>,
@@ -147,16 +146,26 @@ struct Sites {
 }
 
 impl Sites {
+    fn arg(&self, offset: usize, align: u32) -> MemArg {
+        MemArg { offset: offset as u64, align, memory_index: self.memory }
+    }
+
     fn edge(&mut self, f: &mut wasm_encoder::Function) {
         if self.edges >= self.max_edges {
             return;
         }
-        let g = self.first_edge + self.edges as u32;
+        let at = self.arg(edge_offset(self.max_cmps) + 4 * self.edges, 2);
         self.edges += 1;
-        f.instruction(&Instruction::GlobalGet(g));
-        f.instruction(&Instruction::I32Const(1));
-        f.instruction(&Instruction::I32Add);
-        f.instruction(&Instruction::GlobalSet(g));
+        for i in [
+            Instruction::I32Const(0),
+            Instruction::I32Const(0),
+            Instruction::I32Load(at),
+            Instruction::I32Const(1),
+            Instruction::I32Add,
+            Instruction::I32Store(at),
+        ] {
+            f.instruction(&i);
+        }
     }
 
     /// Before a `select`: one edge for each operand it picks (branchless code is still two
@@ -180,17 +189,27 @@ impl Sites {
         if self.cmps.len() >= self.max_cmps {
             return;
         }
-        let g = self.first_cmp + 3 * self.cmps.len() as u32;
+        let site = CMP_SITE_BYTES * self.cmps.len();
         self.cmps.push(t);
         let (ta, tb) = (temp_base + t.temp(), temp_base + t.temp() + 1);
+        let store = |offset: usize| match t {
+            CmpType::I32 => Instruction::I32Store(self.arg(offset, 2)),
+            CmpType::I64 => Instruction::I64Store(self.arg(offset, 3)),
+            CmpType::F32 => Instruction::F32Store(self.arg(offset, 2)),
+            CmpType::F64 => Instruction::F64Store(self.arg(offset, 3)),
+        };
         for i in [
             Instruction::LocalSet(tb),
-            Instruction::LocalTee(ta),
-            Instruction::GlobalSet(g),
+            Instruction::LocalSet(ta),
+            Instruction::I32Const(0),
+            Instruction::LocalGet(ta),
+            store(site),
+            Instruction::I32Const(0),
             Instruction::LocalGet(tb),
-            Instruction::GlobalSet(g + 1),
+            store(site + 8),
+            Instruction::I32Const(0),
             Instruction::I32Const(1),
-            Instruction::GlobalSet(g + 2),
+            Instruction::I32Store(self.arg(site + 16, 2)),
             Instruction::LocalGet(ta),
             Instruction::LocalGet(tb),
         ] {
@@ -202,17 +221,17 @@ impl Sites {
 /// Rewrites `wasm` (a module that already passed validation and the ABI check) with edge
 /// counters and comparison operand logs.
 pub fn instrument(wasm: &[u8]) -> Result<Instrumented, RewardError> {
-    // Pass 1: the module's globals (ours are appended after them), each defined function's
-    // parameter count (temporaries are numbered after parameters and locals), and how many
-    // sites there are (edge globals come before comparison globals).
-    let mut own_globals = 0u32;
+    // Pass 1: the module's memories (the coverage memory is appended after them), each
+    // defined function's parameter count (temporaries are numbered after parameters and
+    // locals), and how many sites there are.
+    let mut memories = None;
     let mut param_counts: Vec<u32> = Vec::new();
     let mut func_params: Vec<u32> = Vec::new();
     let (mut total_edges, mut total_cmps) = (0usize, 0usize);
     for payload in Parser::new(0).parse_all(wasm) {
         match payload.map_err(abi)? {
             Payload::ImportSection(_) => return Err(abi("reward modules import nothing")),
-            Payload::GlobalSection(s) => own_globals += s.count(),
+            Payload::MemorySection(s) => memories = Some(s.count()),
             Payload::TypeSection(s) => {
                 for ty in s.into_iter_err_on_gc_types() {
                     param_counts.push(ty.map_err(abi)?.params().len() as u32);
@@ -238,19 +257,21 @@ pub fn instrument(wasm: &[u8]) -> Result<Instrumented, RewardError> {
             _ => {}
         }
     }
-    let edges = total_edges.min(MAX_EDGES);
+    if memories != Some(1) {
+        return Err(abi("a reward module defines exactly one memory"));
+    }
     let mut sites = Sites {
-        first_edge: own_globals,
-        first_cmp: own_globals + edges as u32,
+        memory: 1,
         edges: 0,
-        max_edges: edges,
+        max_edges: total_edges.min(MAX_EDGES),
         cmps: Vec::new(),
         max_cmps: total_cmps.min(MAX_CMPS),
     };
+    let pages = coverage_bytes(sites.max_edges, sites.max_cmps).div_ceil(PAGE).max(1) as u64;
+    debug_assert!(pages <= MAX_COVERAGE_PAGES);
 
     let mut module = wasm_encoder::Module::new();
     let mut rt = RoundtripReencoder;
-    let mut globals_done = false;
     // The code pass comes first (it decides each comparison site's type); sections are
     // assembled in module order afterwards.
     let mut bodies = Vec::new();
@@ -262,48 +283,28 @@ pub fn instrument(wasm: &[u8]) -> Result<Instrumented, RewardError> {
             bodies.push(rewrite_body(&body, params, &mut sites)?);
         }
     }
-    let globals_section =
-        |reader: Option<wasmparser::GlobalSectionReader<'_>>| -> Result<wasm_encoder::GlobalSection, RewardError> {
-            let mut g = wasm_encoder::GlobalSection::new();
-            if let Some(r) = reader {
-                RoundtripReencoder.parse_global_section(&mut g, r).map_err(abi)?;
-            }
-            let i32_mut = GlobalType { val_type: ValType::I32, mutable: true, shared: false };
-            for _ in 0..sites.edges {
-                g.global(i32_mut, &ConstExpr::i32_const(0));
-            }
-            for t in &sites.cmps {
-                let ty = GlobalType { val_type: t.val_type(), mutable: true, shared: false };
-                g.global(ty, &t.zero());
-                g.global(ty, &t.zero());
-                g.global(i32_mut, &ConstExpr::i32_const(0));
-            }
-            Ok(g)
-        };
+    let mut exported = false;
     for payload in Parser::new(0).parse_all(wasm) {
         let payload = payload.map_err(abi)?;
         match &payload {
-            Payload::GlobalSection(reader) => {
-                module.section(&globals_section(Some(reader.clone()))?);
-                globals_done = true;
+            Payload::MemorySection(reader) => {
+                let mut m = wasm_encoder::MemorySection::new();
+                rt.parse_memory_section(&mut m, reader.clone()).map_err(abi)?;
+                m.memory(MemoryType {
+                    minimum: pages,
+                    maximum: Some(pages),
+                    memory64: false,
+                    shared: false,
+                    page_size_log2: None,
+                });
+                module.section(&m);
             }
             Payload::ExportSection(reader) => {
-                if !globals_done {
-                    module.section(&globals_section(None)?);
-                    globals_done = true;
-                }
                 let mut e = wasm_encoder::ExportSection::new();
                 rt.parse_export_section(&mut e, reader.clone()).map_err(abi)?;
-                for i in 0..sites.edges {
-                    e.export(&format!("dycot_cov_e{i}"), ExportKind::Global, sites.first_edge + i as u32);
-                }
-                for i in 0..sites.cmps.len() {
-                    let g = sites.first_cmp + 3 * i as u32;
-                    e.export(&format!("dycot_cov_a{i}"), ExportKind::Global, g);
-                    e.export(&format!("dycot_cov_b{i}"), ExportKind::Global, g + 1);
-                    e.export(&format!("dycot_cov_h{i}"), ExportKind::Global, g + 2);
-                }
+                e.export(COVERAGE_MEMORY, ExportKind::Memory, sites.memory);
                 module.section(&e);
+                exported = true;
             }
             Payload::CodeSectionStart { .. } => {
                 let mut code = wasm_encoder::CodeSection::new();
@@ -320,7 +321,7 @@ pub fn instrument(wasm: &[u8]) -> Result<Instrumented, RewardError> {
             }
         }
     }
-    if !globals_done {
+    if !exported {
         return Err(abi("the module has no export section"));
     }
     let out = module.finish();

@@ -82,6 +82,9 @@ fn instrumented_modules_give_identical_outputs() {
                 .map(|i| (y.reward(i).to_bits(), y.components(i).iter().map(|v| v.to_bits()).collect()))
                 .collect();
             assert_eq!(xs, ys, "{:?} round {round}", c.lang);
+            // The counters live in their own memory: the guest's memory is byte for byte the
+            // same as the uninstrumented module's.
+            assert!(a.guest_memory() == b.guest_memory(), "{:?} round {round}: guest memory differs", c.lang);
         }
     }
 }

@@ -147,9 +147,13 @@ fn nan_inf_and_huge_outputs_are_invalid() {
 
 fn abi_module(import: bool, version: i32, hash: i64) -> Vec<u8> {
     let imp = if import { r#"(import "env" "read_file" (func $rf (param i32) (result i32)))"# } else { "" };
+    abi_module_with(imp, "", version, hash)
+}
+
+fn abi_module_with(imp: &str, extra: &str, version: i32, hash: i64) -> Vec<u8> {
     wat::parse_str(format!(
         r#"(module {imp}
-          (memory (export "memory") 2)
+          (memory (export "memory") 2) {extra}
           (func (export "dycot_abi_version") (result i32) i32.const {version})
           (func (export "dycot_layout_hash") (result i64) i64.const {hash})
           (func (export "dycot_component_count") (result i32) i32.const 0)
@@ -184,6 +188,19 @@ fn modules_with_imports_wrong_version_or_layout_are_refused_at_load() {
     expect_abi(&abi_module(false, 1, hash ^ 1), "another env layout");
     expect_abi(b"\0asm\x01\0\0\0garbage", "not a valid wasm module");
     expect_abi(&wat::parse_str("(module (memory (export \"memory\") 1))").unwrap(), "dycot_abi_version");
+}
+
+/// A second memory would be a second memory limit: only the fuzzer's fixed-size coverage
+/// memory is allowed beside the guest's.
+#[test]
+fn a_second_memory_is_refused_unless_it_is_a_small_fixed_coverage_memory() {
+    let hash = dycot_engine::abi::Layout::of(&cartpole::DESCRIPTOR).hash;
+    let with = |extra: &str| abi_module_with("", extra, 1, hash);
+    sandbox().load_wasm(&with(r#"(memory (export "dycot_cov") 1 1)"#), &cartpole::DESCRIPTOR, None).unwrap();
+    expect_abi(&with("(memory 1)"), "2 memories");
+    expect_abi(&with(r#"(memory (export "dycot_cov") 1)"#), "fixed-size `dycot_cov`");
+    expect_abi(&with(r#"(memory (export "dycot_cov") 3 3)"#), "at most 2 pages");
+    expect_abi(&with(r#"(memory (export "dycot_cov") 1 1) (memory 1)"#), "3 or more memories");
 }
 
 #[test]

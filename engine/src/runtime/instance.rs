@@ -16,7 +16,7 @@ pub struct RewardInstance {
     pub(super) output_ptr: usize,
     pub(super) last_fuel: Option<u64>,
     pub(super) poisoned: Option<RewardError>,
-    pub(super) coverage_globals: Option<Vec<wasmtime::Global>>,
+    pub(super) coverage_memory: Option<Memory>,
 }
 
 impl RewardInstance {
@@ -56,7 +56,7 @@ impl RewardInstance {
             output_ptr: 0,
             last_fuel: None,
             poisoned: None,
-            coverage_globals: None,
+            coverage_memory: None,
         })
     }
 
@@ -103,58 +103,55 @@ impl RewardInstance {
 
     /// Reads and clears the coverage an instrumented module
     /// ([`coverage::instrument`](crate::coverage::instrument)) recorded since the last call:
-    /// `edges` counters and the operands of the `cmps` comparison sites. Fails with `abi` when
-    /// the module does not export them.
+    /// `edges` counters and the operands of the `cmps` comparison sites, read from its coverage
+    /// memory as one slice. Fails with `abi` when the module has no such memory or it is too
+    /// small for them.
     pub fn take_coverage(
         &mut self,
         edges: usize,
         cmps: &[crate::coverage::CmpType],
         out: &mut crate::coverage::Coverage,
     ) -> Result<(), RewardError> {
-        use wasmtime::Val;
-        if self.coverage_globals.is_none() {
-            let mut names: Vec<String> = (0..edges).map(|i| format!("dycot_cov_e{i}")).collect();
-            for i in 0..cmps.len() {
-                names.extend([format!("dycot_cov_a{i}"), format!("dycot_cov_b{i}"), format!("dycot_cov_h{i}")]);
+        use crate::coverage::{coverage_bytes, edge_offset, CmpType, COVERAGE_MEMORY};
+        let memory = match self.coverage_memory {
+            Some(m) => m,
+            None => {
+                let m = self.instance.get_memory(&mut self.store, COVERAGE_MEMORY).ok_or_else(|| RewardError::Abi {
+                    detail: format!("module is not instrumented (no `{COVERAGE_MEMORY}` memory)"),
+                })?;
+                self.coverage_memory = Some(m);
+                m
             }
-            let mut globals = Vec::with_capacity(names.len());
-            for n in &names {
-                let g = self
-                    .instance
-                    .get_global(&mut self.store, n)
-                    .ok_or_else(|| RewardError::Abi { detail: format!("module is not instrumented (no `{n}`)") })?;
-                globals.push(g);
-            }
-            self.coverage_globals = Some(globals);
-        }
-        let globals = self.coverage_globals.as_ref().expect("set above");
-        out.edges.clear();
-        out.cmps.clear();
-        let as_f64 = |v: Val| match v {
-            Val::I32(x) => f64::from(x),
-            Val::I64(x) => x as f64,
-            Val::F32(x) => f64::from(f32::from_bits(x)),
-            Val::F64(x) => f64::from_bits(x),
-            _ => f64::NAN,
         };
-        for g in &globals[..edges] {
-            let Val::I32(hits) = g.get(&mut self.store) else { continue };
-            out.edges.push(hits as u32);
-            if hits != 0 {
-                g.set(&mut self.store, Val::I32(0)).expect("mutable i32 global");
-            }
-        }
-        for site in globals[edges..].chunks_exact(3) {
-            let Val::I32(hit) = site[2].get(&mut self.store) else { continue };
-            if hit == 0 {
-                out.cmps.push(None);
-                continue;
-            }
-            site[2].set(&mut self.store, Val::I32(0)).expect("mutable i32 global");
-            let (a, b) = (site[0].get(&mut self.store), site[1].get(&mut self.store));
-            out.cmps.push(Some((as_f64(a), as_f64(b))));
-        }
+        let bytes = coverage_bytes(edges, cmps.len());
+        let Some(data) = memory.data_mut(&mut self.store).get_mut(..bytes) else {
+            return Err(RewardError::Abi { detail: format!("the coverage memory holds fewer than {bytes} bytes") });
+        };
+        let word = |at: usize| u32::from_le_bytes(data[at..at + 4].try_into().expect("4 bytes"));
+        let dword = |at: usize| u64::from_le_bytes(data[at..at + 8].try_into().expect("8 bytes"));
+        out.edges.clear();
+        out.edges.extend((0..edges).map(|i| word(edge_offset(cmps.len()) + 4 * i)));
+        out.cmps.clear();
+        out.cmps.extend(cmps.iter().enumerate().map(|(i, t)| {
+            let at = i * crate::coverage::CMP_SITE_BYTES;
+            (word(at + 16) != 0).then(|| {
+                let value = |at: usize| match t {
+                    CmpType::I32 => f64::from(word(at) as i32),
+                    CmpType::I64 => dword(at) as i64 as f64,
+                    CmpType::F32 => f64::from(f32::from_bits(word(at))),
+                    CmpType::F64 => f64::from_bits(dword(at)),
+                };
+                (value(at), value(at + 8))
+            })
+        }));
+        data.fill(0);
         Ok(())
+    }
+
+    /// The guest's linear memory as it is now, read-only (for inspection: what a reward left
+    /// behind, or that instrumentation left it alone).
+    pub fn guest_memory(&self) -> &[u8] {
+        self.memory.data(&self.store)
     }
 
     /// Fuel the last batch consumed, when fuel metering is on.

@@ -109,8 +109,10 @@ impl Sandbox {
                 .cranelift_opt_level(wasmtime::OptLevel::Speed);
             if pooling {
                 let mut p = PoolingAllocationConfig::new();
+                // Two memories per module: the guest's and, when instrumented, its coverage.
                 p.total_core_instances(POOL_INSTANCES)
-                    .total_memories(POOL_INSTANCES)
+                    .max_memories_per_module(2)
+                    .total_memories(2 * POOL_INSTANCES)
                     .total_tables(POOL_INSTANCES)
                     .max_memory_size(limits.memory_bytes);
                 c.allocation_strategy(InstanceAllocationStrategy::Pooling(p));
@@ -174,6 +176,7 @@ impl Sandbox {
         env: &EnvDescriptor,
         line_map: Option<LineMap>,
     ) -> Result<RewardModule, RewardError> {
+        check_memories(wasm)?;
         let module = Module::new(&self.engine, wasm)
             .map_err(|e| RewardError::Abi { detail: format!("not a valid wasm module: {e}") })?;
         if let Some(imp) = module.imports().next() {
@@ -230,6 +233,58 @@ impl Sandbox {
         }
         shared.components = components;
         Ok(RewardModule { shared: Arc::new(shared) })
+    }
+}
+
+/// A reward module defines one memory, its `memory` export; the only second memory allowed is
+/// the fixed-size coverage memory [`coverage::instrument`](crate::coverage::instrument) adds,
+/// so no module gets more memory than the limit through a second one.
+fn check_memories(wasm: &[u8]) -> Result<(), RewardError> {
+    use wasmparser::{ExternalKind, Payload};
+    let abi = |detail: String| RewardError::Abi { detail };
+    let (mut memories, mut exports) = (Vec::new(), Vec::new());
+    for payload in wasmparser::Parser::new(0).parse_all(wasm) {
+        match payload.map_err(|e| abi(format!("not a valid wasm module: {e}")))? {
+            Payload::MemorySection(r) => {
+                for m in r.into_iter().take(3) {
+                    memories.push(m.map_err(|e| abi(format!("not a valid wasm module: {e}")))?);
+                }
+            }
+            Payload::ExportSection(r) => {
+                for e in r {
+                    let e = e.map_err(|e| abi(format!("not a valid wasm module: {e}")))?;
+                    if e.kind == ExternalKind::Memory {
+                        exports.push((e.name.to_string(), e.index as usize));
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+    let index_of = |name: &str| exports.iter().find(|(n, _)| n == name).map(|(_, i)| *i);
+    match memories.len() {
+        1 => Ok(()),
+        2 => {
+            let cov = index_of(crate::coverage::COVERAGE_MEMORY).and_then(|i| memories.get(i).map(|m| (i, m)));
+            match cov {
+                Some((i, m))
+                    if m.maximum == Some(m.initial)
+                        && m.initial <= crate::coverage::MAX_COVERAGE_PAGES
+                        && index_of("memory").is_some_and(|j| j != i) =>
+                {
+                    Ok(())
+                }
+                _ => Err(abi(format!(
+                    "module defines 2 memories; the second must be the fixed-size `{}` memory of at most {} pages",
+                    crate::coverage::COVERAGE_MEMORY,
+                    crate::coverage::MAX_COVERAGE_PAGES
+                ))),
+            }
+        }
+        n => Err(abi(format!(
+            "module defines {n}{} memories; reward modules define one",
+            if n > 2 { " or more" } else { "" }
+        ))),
     }
 }
 
