@@ -221,10 +221,31 @@ impl Fuzzer<'_> {
         });
     }
 
+    /// The values record word `idx` may take (see [`Self::refresh_domains`]).
+    pub(super) fn domain(&self, idx: usize) -> (f32, f32) {
+        let (lo, hi, _) = self.domains[idx];
+        (lo, hi)
+    }
+
+    /// Recomputes every word's domain; called whenever the ranges rollouts reached change.
+    pub(super) fn refresh_domains(&mut self) {
+        self.domains = (0..self.layout.stride())
+            .map(|idx| {
+                if idx < HEADER_WORDS {
+                    return (0.0, 1.0, false);
+                }
+                let (lo, hi) = self.computed_domain(idx);
+                let discrete = matches!(self.d.action, ActionSpace::Discrete { .. })
+                    && (self.layout.action_offset()..self.layout.next_obs_offset()).contains(&idx);
+                (lo, hi, discrete)
+            })
+            .collect();
+    }
+
     /// The values record word `idx` may take: the field's documented range, else the range
     /// rollouts reached widened by its span on each side (`[-10, 10]` before any rollout).
     /// Values outside are not inputs the env can produce, so a reward is not faulted for them.
-    pub(super) fn domain(&self, idx: usize) -> (f32, f32) {
+    fn computed_domain(&self, idx: usize) -> (f32, f32) {
         let (l, d) = (&self.layout, self.d);
         let (field, seen) = if idx < l.action_offset() {
             let k = idx - l.obs_offset();
@@ -257,8 +278,7 @@ impl Fuzzer<'_> {
     }
 
     pub(super) fn discrete_action(&self, idx: usize) -> bool {
-        matches!(self.d.action, ActionSpace::Discrete { .. })
-            && (self.layout.action_offset()..self.layout.next_obs_offset()).contains(&idx)
+        self.domains[idx].2
     }
 
     /// Whether `v` is a value word `idx` may take.
@@ -270,8 +290,8 @@ impl Fuzzer<'_> {
     /// A value for record word `idx`: from the dictionary (when guided and the value is in
     /// the word's domain) or uniform over the domain.
     pub(super) fn sample_word(&mut self, idx: usize) -> f32 {
-        let (lo, hi) = self.domain(idx);
-        if self.discrete_action(idx) {
+        let (lo, hi, discrete) = self.domains[idx];
+        if discrete {
             return self.rng.random_range(0..=hi as u32) as f32;
         }
         if self.guided && self.rng.random_bool(0.3) {

@@ -240,6 +240,9 @@ struct Fuzzer<'a> {
     dict: Dictionary,
     /// Per value field (obs, then quantities) the range rollouts reached.
     seen_ranges: Vec<(f32, f32)>,
+    /// Per record word: the values it may take and whether it is a discrete action (from the
+    /// descriptor and `seen_ranges`; [`Fuzzer::refresh_domains`]).
+    domains: Vec<(f32, f32, bool)>,
     corpus: Vec<Vec<f32>>,
     findings: Vec<Finding>,
     executions: u64,
@@ -326,6 +329,7 @@ pub fn fuzz(
         rng: ChaCha8Rng::seed_from_u64(opts.seed),
         dict,
         seen_ranges: vec![(f32::INFINITY, f32::NEG_INFINITY); d.obs_dim() + d.quantity_dim()],
+        domains: Vec::new(),
         corpus: Vec::new(),
         findings: Vec::new(),
         executions: 0,
@@ -333,6 +337,7 @@ pub fn fuzz(
         batch: TransitionBatch::new(module.layout()),
         trained: opts.policy.clone(),
     };
+    fz.refresh_domains();
     let reference = if opts.hacking_probe {
         let (reference, hacking) = reward_hacking(&module, d, opts.seed);
         if let Some(f) = hacking {

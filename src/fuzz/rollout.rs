@@ -97,6 +97,7 @@ impl Fuzzer<'_> {
                 }
             }
         }
+        self.refresh_domains();
         for rec in records.chunks_exact(stride) {
             self.batch.push_record(rec);
         }

@@ -90,6 +90,8 @@ impl std::fmt::Debug for Sandbox {
 
 /// How many instances the pooling allocator keeps slots for.
 const POOL_INSTANCES: u32 = 256;
+/// Bytes of each pooled memory and table kept resident between instances.
+const KEEP_RESIDENT: usize = 1 << 20;
 
 impl Sandbox {
     /// A sandbox with `limits`; uses the pooling allocator where the host allows it.
@@ -115,6 +117,11 @@ impl Sandbox {
                     .total_memories(2 * POOL_INSTANCES)
                     .total_tables(POOL_INSTANCES)
                     .max_memory_size(limits.memory_bytes);
+                // A slot freed by a short-lived instance (the fuzzer makes one per batch) is
+                // zeroed in place up to this size instead of given back to the kernel, so the
+                // next instance does not fault its pages in again: instantiate + evaluate 256
+                // transitions 137-198 -> 89 us (bench_sandbox, three rounds each).
+                p.linear_memory_keep_resident(KEEP_RESIDENT).table_keep_resident(KEEP_RESIDENT);
                 c.allocation_strategy(InstanceAllocationStrategy::Pooling(p));
             }
             Engine::new(&c)
