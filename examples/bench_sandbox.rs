@@ -335,6 +335,20 @@ fn main() {
         }
         (t.elapsed() / n, sb.pooling())
     };
+    // A fresh instance as the fuzzer uses one: instantiated, 256 transitions evaluated (the
+    // guest's first buffers allocated, its pages touched), dropped.
+    let instantiate_and_evaluate_us = {
+        let sb = Sandbox::new(Limits::default()).unwrap();
+        let m = sb.load(&compiled, env).unwrap();
+        let b = batch(&m, 256, 1);
+        let n = 2000;
+        let t = Instant::now();
+        for _ in 0..n {
+            let mut inst = m.instantiate().unwrap();
+            std::hint::black_box(inst.evaluate(&b).unwrap().reward(0));
+        }
+        (t.elapsed() / n).as_secs_f64() * 1e6
+    };
     let (pool_t, pooled) = instantiate_us(true);
     let (demand_t, _) = instantiate_us(false);
     let us = |d: Duration| d.as_secs_f64() * 1e6;
@@ -421,6 +435,7 @@ fn main() {
         "fuel_per_transition": inst.last_fuel().map(|f| f as f64 / 1024.0),
         "compile_seconds": { "median": median(compile_s.clone()), "min": compile_s.iter().cloned().fold(f64::MAX, f64::min), "max": compile_s.iter().cloned().fold(0.0, f64::max), "cache_hit": hit },
         "instantiate_us": { "pooling": us(pool_t), "pooling_active": pooled, "on_demand": us(demand_t) },
+        "instantiate_evaluate_256_drop_us": instantiate_and_evaluate_us,
         "wasm_module_bytes": compiled.wasm.len(),
     });
     println!("{}", serde_json::to_string_pretty(&report).unwrap());

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Regenerates the benchmark figures the README quotes. Each bench (`examples/bench_NAME.rs`)
-# runs ROUNDS times; every run's JSON goes to OUT/NAME.rK.json, and OUT/NAME.md tables each
-# numeric figure's min / median / max over the rounds. OUT/machine.md says what the machine
-# was and what else it was doing before each run (load average, the busiest other processes).
+# runs ROUNDS times; every run's JSON goes to OUT/NAME.rK.json, and OUT/NAME.md says what the
+# machine was and what else it was doing before each run (load average, the busiest other
+# processes), then tables each numeric figure's min / median / max over the rounds.
 #
 #   bash scripts/bench.sh                       # every bench, 3 rounds, into docs/bench
 #   BENCHES="sandbox fuzz" ROUNDS=5 bash scripts/bench.sh
@@ -27,29 +27,28 @@ cargo build --release --locked "${examples[@]}"
 target=$(cargo metadata --format-version 1 --no-deps | python3 -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')
 
 mkdir -p "$OUT"
-machine="$OUT/machine.md"
-{
-    echo "# The machine of the last \`scripts/bench.sh\` run"
-    echo
+machine() {
     echo "- date: $(date -u +%Y-%m-%dT%H:%M:%SZ); commit $(git rev-parse --short HEAD)$(git diff --quiet HEAD -- . ':!docs/bench' || echo ' (with uncommitted changes)')"
     echo "- CPU: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2- | sed 's/^ *//'), $(nproc) cores; memory $(free -g | awk '/Mem:/{print $2}') GiB"
     echo "- build: release profile (the workspace's crates keep debug assertions and overflow checks, see Cargo.toml)"
     echo
-    echo "| bench | round | load average (1/5/15 min) before | busiest other processes before (% CPU) |"
-    echo "| --- | --- | --- | --- |"
-} >"$machine"
+    echo "| round | load average (1/5/15 min) before | busiest other processes before (% CPU over their lifetime) |"
+    echo "| --- | --- | --- |"
+}
 
 busy() {
-    ps -eo pcpu=,comm= --sort=-pcpu | awk -v self="$$" '$1 > 1.0 && $2 != "ps" { printf "%s %s%%, ", $2, $1 }' | head -c 300 | sed 's/, $//'
+    ps -eo pcpu=,comm= --sort=-pcpu | awk '$1 > 1.0 && $2 != "ps" { printf "%s %s%%, ", $2, $1 }' | head -c 300 | sed 's/, $//'
 }
 
 for b in $BENCHES; do
+    machine >"$OUT/$b.machine.part"
     for k in $(seq 1 "$ROUNDS"); do
         echo "bench_$b: round $k of $ROUNDS" >&2
-        echo "| $b | $k | $(cut -d' ' -f1-3 /proc/loadavg) | $(busy) |" >>"$machine"
+        echo "| $k | $(cut -d' ' -f1-3 /proc/loadavg) | $(busy) |" >>"$OUT/$b.machine.part"
         "$target/release/examples/bench_$b" >"$OUT/$b.r$k.json.part"
         mv "$OUT/$b.r$k.json.part" "$OUT/$b.r$k.json"
     done
-    python3 scripts/bench_summary.py "$b" "$OUT" "$ROUNDS" >"$OUT/$b.md"
+    python3 scripts/bench_summary.py "$b" "$OUT" "$ROUNDS" "$OUT/$b.machine.part" >"$OUT/$b.md"
+    rm "$OUT/$b.machine.part"
     echo "wrote $OUT/$b.md" >&2
 done

@@ -1,6 +1,7 @@
 """Tables one bench's rounds: every numeric figure of OUT/NAME.rK.json (nested keys joined
 with '.', list items by index) with its min, median and max over the rounds. Standard library
-only. Usage: python3 scripts/bench_summary.py NAME OUT ROUNDS > OUT/NAME.md"""
+only. Usage: python3 scripts/bench_summary.py NAME OUT ROUNDS MACHINE_FILE > OUT/NAME.md, where
+MACHINE_FILE (Markdown) says what the machine was and did during the rounds."""
 
 import json
 import statistics
@@ -28,15 +29,17 @@ def fmt(x):
 
 
 def main():
-    name, out, rounds = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    name, out, rounds, machine = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
     runs = []
     for k in range(1, rounds + 1):
         with open(f"{out}/{name}.r{k}.json") as f:
             runs.append(dict(leaves(json.load(f))))
     keys = list(dict.fromkeys(k for r in runs for k in r))
-    print(f"# bench_{name}: {rounds} round(s)\n")
-    print(f"Each run's JSON is `{name}.rK.json` beside this file; the machine and its load before each")
-    print("run are in `machine.md`. A figure missing from a round (e.g. `null`) is left out of its row.\n")
+    print(f"# bench_{name}: {rounds} round(s), by `scripts/bench.sh`\n")
+    with open(machine) as f:
+        print(f.read())
+    print(f"Each run's JSON is `{name}.rK.json` beside this file. A figure missing from a round (e.g.")
+    print("`null`) is left out of its row.\n")
     print("| figure | min | median | max | rounds |")
     print("| --- | --- | --- | --- | --- |")
     for key in keys:
