@@ -44,9 +44,9 @@ pub fn edge_offset(cmps: usize) -> usize {
     cmps * CMP_SITE_BYTES
 }
 
-/// The bytes of the coverage memory that hold records and counters.
-pub fn coverage_bytes(edges: usize, cmps: usize) -> usize {
-    edge_offset(cmps) + edges * 4
+/// The bytes of the coverage memory that hold records and counters (`None` past `usize`).
+pub fn coverage_bytes(edges: usize, cmps: usize) -> Option<usize> {
+    cmps.checked_mul(CMP_SITE_BYTES)?.checked_add(edges.checked_mul(4)?)
 }
 
 /// The value type a comparison compares.
@@ -267,7 +267,8 @@ pub fn instrument(wasm: &[u8]) -> Result<Instrumented, RewardError> {
         cmps: Vec::new(),
         max_cmps: total_cmps.min(MAX_CMPS),
     };
-    let pages = coverage_bytes(sites.max_edges, sites.max_cmps).div_ceil(PAGE).max(1) as u64;
+    let bytes = coverage_bytes(sites.max_edges, sites.max_cmps).expect("bounded by MAX_EDGES and MAX_CMPS");
+    let pages = bytes.div_ceil(PAGE).max(1) as u64;
     debug_assert!(pages <= MAX_COVERAGE_PAGES);
 
     let mut module = wasm_encoder::Module::new();

@@ -101,6 +101,11 @@ fn edges_follow_branches_and_comparisons_show_the_constants() {
         inst.evaluate(&one(m.layout(), angle, velocity)).unwrap();
         let mut out = Coverage::default();
         inst.take_coverage(cov.edges, &cov.cmps, &mut out).unwrap();
+        // More counters than the memory holds, up to sizes past `usize`, are an ABI error.
+        for edges in [1 << 20, usize::MAX / 4 + 2, usize::MAX] {
+            let err = inst.take_coverage(edges, &cov.cmps, &mut Coverage::default()).unwrap_err();
+            assert_eq!(err.kind(), dycot_engine::ErrorKind::Abi, "{err}");
+        }
         // A second read sees the counters cleared.
         let mut again = Coverage::default();
         inst.take_coverage(cov.edges, &cov.cmps, &mut again).unwrap();

@@ -201,6 +201,10 @@ fn a_second_memory_is_refused_unless_it_is_a_small_fixed_coverage_memory() {
     expect_abi(&with(r#"(memory (export "dycot_cov") 1)"#), "fixed-size `dycot_cov`");
     expect_abi(&with(r#"(memory (export "dycot_cov") 3 3)"#), "at most 2 pages");
     expect_abi(&with(r#"(memory (export "dycot_cov") 1 1) (memory 1)"#), "3 or more memories");
+    // The guest's own memory under the coverage memory's name would let a coverage read
+    // clear it.
+    let both = abi_module_with("", r#"(export "dycot_cov" (memory 0))"#, 1, hash);
+    expect_abi(&both, "its only memory as `dycot_cov`");
 }
 
 #[test]

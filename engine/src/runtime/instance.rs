@@ -123,10 +123,11 @@ impl RewardInstance {
                 m
             }
         };
-        let bytes = coverage_bytes(edges, cmps.len());
-        let Some(data) = memory.data_mut(&mut self.store).get_mut(..bytes) else {
-            return Err(RewardError::Abi { detail: format!("the coverage memory holds fewer than {bytes} bytes") });
+        let too_small = || RewardError::Abi {
+            detail: format!("the coverage memory is too small for {edges} edges and {} comparisons", cmps.len()),
         };
+        let bytes = coverage_bytes(edges, cmps.len()).ok_or_else(too_small)?;
+        let Some(data) = memory.data_mut(&mut self.store).get_mut(..bytes) else { return Err(too_small()) };
         let word = |at: usize| u32::from_le_bytes(data[at..at + 4].try_into().expect("4 bytes"));
         let dword = |at: usize| u64::from_le_bytes(data[at..at + 8].try_into().expect("8 bytes"));
         out.edges.clear();

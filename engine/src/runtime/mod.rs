@@ -270,6 +270,10 @@ fn check_memories(wasm: &[u8]) -> Result<(), RewardError> {
     }
     let index_of = |name: &str| exports.iter().find(|(n, _)| n == name).map(|(_, i)| *i);
     match memories.len() {
+        1 if index_of(crate::coverage::COVERAGE_MEMORY).is_some() => Err(abi(format!(
+            "module exports its only memory as `{}`, the name of the fuzzer's coverage memory",
+            crate::coverage::COVERAGE_MEMORY
+        ))),
         1 => Ok(()),
         2 => {
             let cov = index_of(crate::coverage::COVERAGE_MEMORY).and_then(|i| memories.get(i).map(|m| (i, m)));
