@@ -205,6 +205,16 @@ fn a_second_memory_is_refused_unless_it_is_a_small_fixed_coverage_memory() {
     // clear it.
     let both = abi_module_with("", r#"(export "dycot_cov" (memory 0))"#, 1, hash);
     expect_abi(&both, "its only memory as `dycot_cov`");
+    // An initial size over the memory limit is the same ABI error with or without pooling.
+    let limit_pages = Limits::default().memory_bytes / 65536;
+    let big = wat::parse_str(format!("(module (memory (export \"memory\") {}))", limit_pages + 1)).unwrap();
+    for pooling in [true, false] {
+        let sb = Sandbox::with_pooling(Limits::default(), pooling).unwrap();
+        match sb.load_wasm(&big, &cartpole::DESCRIPTOR, None) {
+            Err(RewardError::Abi { detail }) => assert!(detail.contains("bytes of initial memory"), "{detail}"),
+            other => panic!("pooling {pooling}: {other:?}"),
+        }
+    }
 }
 
 #[test]

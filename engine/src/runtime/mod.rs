@@ -183,7 +183,7 @@ impl Sandbox {
         env: &EnvDescriptor,
         line_map: Option<LineMap>,
     ) -> Result<RewardModule, RewardError> {
-        check_memories(wasm)?;
+        check_memories(wasm, self.limits.memory_bytes)?;
         let module = Module::new(&self.engine, wasm)
             .map_err(|e| RewardError::Abi { detail: format!("not a valid wasm module: {e}") })?;
         if let Some(imp) = module.imports().next() {
@@ -243,10 +243,11 @@ impl Sandbox {
     }
 }
 
-/// A reward module defines one memory, its `memory` export; the only second memory allowed is
-/// the fixed-size coverage memory [`coverage::instrument`](crate::coverage::instrument) adds,
-/// so no module gets more memory than the limit through a second one.
-fn check_memories(wasm: &[u8]) -> Result<(), RewardError> {
+/// A reward module defines one memory, its `memory` export, whose initial size is within
+/// `limit` bytes; the only second memory allowed is the fixed-size coverage memory
+/// [`coverage::instrument`](crate::coverage::instrument) adds, so no module gets more memory
+/// than the limit through a second one.
+fn check_memories(wasm: &[u8], limit: usize) -> Result<(), RewardError> {
     use wasmparser::{ExternalKind, Payload};
     let abi = |detail: String| RewardError::Abi { detail };
     let (mut memories, mut exports) = (Vec::new(), Vec::new());
@@ -269,6 +270,13 @@ fn check_memories(wasm: &[u8]) -> Result<(), RewardError> {
         }
     }
     let index_of = |name: &str| exports.iter().find(|(n, _)| n == name).map(|(_, i)| *i);
+    for m in &memories {
+        let page = 1u64.checked_shl(m.page_size_log2.unwrap_or(16)).unwrap_or(u64::MAX);
+        let initial = m.initial.saturating_mul(page);
+        if initial > limit as u64 {
+            return Err(abi(format!("module declares {initial} bytes of initial memory; the limit is {limit} bytes")));
+        }
+    }
     match memories.len() {
         1 if index_of(crate::coverage::COVERAGE_MEMORY).is_some() => Err(abi(format!(
             "module exports its only memory as `{}`, the name of the fuzzer's coverage memory",
