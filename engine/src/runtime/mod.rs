@@ -119,8 +119,8 @@ impl Sandbox {
                     .max_memory_size(limits.memory_bytes);
                 // A slot freed by a short-lived instance (the fuzzer makes one per batch) is
                 // zeroed in place up to this size instead of given back to the kernel, so the
-                // next instance does not fault its pages in again: instantiate + evaluate 256
-                // transitions 137-198 -> 89 us (bench_sandbox, three rounds each).
+                // next instance does not fault its pages in again: 10 s of guided fuzzing
+                // 7.8-10.5M -> 9.9-14.0M transitions (README, "The sandbox and the fuzzer").
                 p.linear_memory_keep_resident(KEEP_RESIDENT).table_keep_resident(KEEP_RESIDENT);
                 c.allocation_strategy(InstanceAllocationStrategy::Pooling(p));
             }
@@ -250,17 +250,18 @@ impl Sandbox {
 fn check_memories(wasm: &[u8], limit: usize) -> Result<(), RewardError> {
     use wasmparser::{ExternalKind, Payload};
     let abi = |detail: String| RewardError::Abi { detail };
+    let invalid = |e: wasmparser::BinaryReaderError| abi(format!("not a valid wasm module: {e}"));
     let (mut memories, mut exports) = (Vec::new(), Vec::new());
     for payload in wasmparser::Parser::new(0).parse_all(wasm) {
-        match payload.map_err(|e| abi(format!("not a valid wasm module: {e}")))? {
+        match payload.map_err(invalid)? {
             Payload::MemorySection(r) => {
                 for m in r.into_iter().take(3) {
-                    memories.push(m.map_err(|e| abi(format!("not a valid wasm module: {e}")))?);
+                    memories.push(m.map_err(invalid)?);
                 }
             }
             Payload::ExportSection(r) => {
                 for e in r {
-                    let e = e.map_err(|e| abi(format!("not a valid wasm module: {e}")))?;
+                    let e = e.map_err(invalid)?;
                     if e.kind == ExternalKind::Memory {
                         exports.push((e.name.to_string(), e.index as usize));
                     }
