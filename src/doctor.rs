@@ -43,6 +43,60 @@ pub struct DoctorReport {
     pub requirements: Vec<Requirement>,
     /// The OS jail around every compiler: whether it is available and what it enforces.
     pub jail: dycot_engine::jail::JailStatus,
+    /// The Ray cluster of `--executor ray`, when an address was given or `RAY_ADDRESS` is set.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cluster: Option<ClusterReport>,
+}
+
+/// What a Ray cluster's Jobs API says of itself.
+#[derive(Debug, Clone, Serialize)]
+pub struct ClusterReport {
+    /// The dashboard's address.
+    pub address: String,
+    /// Whether it answered.
+    pub reachable: bool,
+    /// Ray's version.
+    pub ray_version: Option<String>,
+    /// CPUs of its live nodes.
+    pub cpus: Option<f64>,
+    /// CPUs not in use.
+    pub free_cpus: Option<f64>,
+    /// Why it cannot be used.
+    pub problem: Option<String>,
+}
+
+/// Asks the cluster at `address` for its version and CPUs (the token from the environment,
+/// as `dycot run --executor ray` takes it).
+pub async fn probe_cluster(address: &str) -> ClusterReport {
+    let mut r = ClusterReport {
+        address: dycot_interface::text::escape_controls(address, false),
+        reachable: false,
+        ray_version: None,
+        cpus: None,
+        free_cpus: None,
+        problem: None,
+    };
+    let client = dycot_ray::Address::parse(address).and_then(|a| {
+        r.address = a.to_string();
+        dycot_ray::JobsClient::new(a, dycot_ray::Token::from_env()?)
+    });
+    let answer = match client {
+        Ok(c) => match c.version().await {
+            Ok(v) => c.cpus().await.map(|cpus| (v, cpus)),
+            Err(e) => Err(e),
+        },
+        Err(e) => Err(e),
+    };
+    match answer {
+        Ok((v, cpus)) => {
+            r.reachable = true;
+            r.ray_version = Some(dycot_interface::text::escape_controls(&v.ray_version, false));
+            r.cpus = Some(cpus.total);
+            r.free_cpus = Some(cpus.free());
+        }
+        Err(e) => r.problem = Some(e.to_string()),
+    }
+    r
 }
 
 /// Probes everything; `ok` judges what `purpose` needs.
@@ -73,7 +127,7 @@ pub fn diagnose(purpose: Purpose) -> DoctorReport {
     ];
     let jail = dycot_engine::jail::status().clone();
     let ok = requirements.iter().all(|r| r.selected.is_some() || !r.needed) && jail.available;
-    DoctorReport { ok, purpose, requirements, jail }
+    DoctorReport { ok, purpose, requirements, jail, cluster: None }
 }
 
 /// Renders the report for a person.
@@ -128,6 +182,18 @@ pub fn render(r: &DoctorReport) -> String {
     }
     if !j.available {
         s.push_str(&format!("    {}\n", j.unavailable_reason()));
+    }
+    if let Some(c) = &r.cluster {
+        match (&c.ray_version, c.cpus, c.free_cpus) {
+            (Some(v), Some(cpus), Some(free)) => {
+                s.push_str(&format!("[ok     ] Ray cluster at {}: Ray {v}, {cpus} CPUs, {free} free\n", c.address))
+            }
+            _ => s.push_str(&format!(
+                "[MISSING] Ray cluster at {}\n    {}\n",
+                c.address,
+                c.problem.as_deref().unwrap_or("no answer")
+            )),
+        }
     }
     let what = match r.purpose {
         Purpose::All => "everything",

@@ -4,7 +4,8 @@
 //! ([`search`]; the caller writes the report), the run model — config, run directory,
 //! persisted state and scoring ([`run`]) — the two dynamic controllers and the model selector
 //! ([`controllers`]), prompt templates filled from the env descriptors ([`prompts`]), HTML
-//! reports and run comparisons ([`report`]), fuzzing of reward modules ([`fuzz`]), the
+//! reports and run comparisons ([`report`]), where trainings run — this process or a Ray
+//! cluster — and the cluster worker ([`executor`]), fuzzing of reward modules ([`fuzz`]), the
 //! `reward check` command's input and report ([`check`]), toolchain probes ([`doctor`]),
 //! output directories never overwritten unasked ([`outdir`]); the command line is the binary's
 //! (`src/main.rs`, `src/cli/`).
@@ -13,7 +14,8 @@
 //! `dycot-interface` (env descriptors, transition flags, bounded reads of untrusted files),
 //! `dycot-engine` (the sandbox: scan, jail, compile, run under limits), `dycot-envs` (the
 //! environments), `dycot-ppo` (training, reward sources, checkpoints, the smoke check),
-//! `dycot-llm` (LLM backends, transcripts, replay) and `dycot-serve` (the HTTP service).
+//! `dycot-llm` (LLM backends, transcripts, replay), `dycot-serve` (the HTTP service) and
+//! `dycot-ray` (the client of Ray's Jobs REST API).
 
 #![warn(missing_docs)]
 // `!(x > 0.0)` is how settings refuse NaN along with non-positive values.
@@ -22,6 +24,7 @@
 pub mod check;
 pub mod controllers;
 pub mod doctor;
+pub mod executor;
 pub mod fuzz;
 pub mod outdir;
 pub mod prompts;

@@ -45,6 +45,17 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 json,
             })
         }
+        Command::Worker { job_dir } => {
+            let mut out = std::io::stdout().lock();
+            match dycot::executor::worker::run(&job_dir, &mut out) {
+                Ok(()) => Ok(ExitCode::SUCCESS),
+                Err(e) => {
+                    drop(out);
+                    eprintln!("dycot worker: {e}");
+                    Ok(ExitCode::from(3))
+                }
+            }
+        }
         Command::Serve { command: Some(ServeCommand::HashToken { token }), .. } => {
             println!("{}", dycot_serve::tenants::hash_token(&token));
             Ok(ExitCode::SUCCESS)
@@ -75,8 +86,16 @@ fn run(cli: Cli) -> Result<ExitCode> {
             rt.block_on(dycot_serve::serve(opts))?;
             Ok(ExitCode::SUCCESS)
         }
-        Command::Doctor { json, purpose } => {
-            let r = doctor::diagnose(purpose);
+        Command::Doctor { json, purpose, ray_address } => {
+            let mut r = doctor::diagnose(purpose);
+            let address =
+                ray_address.clone().or_else(|| std::env::var(dycot_ray::ADDRESS_VAR).ok().filter(|a| !a.is_empty()));
+            if let Some(a) = address {
+                let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+                let c = rt.block_on(doctor::probe_cluster(&a));
+                r.ok &= c.reachable || ray_address.is_none();
+                r.cluster = Some(c);
+            }
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {

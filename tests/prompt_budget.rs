@@ -80,6 +80,7 @@ fn trained(d: &EnvDescriptor, k: u32, j: u32, plan: &Plan) -> Candidate {
         curve: (1..=20).map(point).collect(),
         error: None,
         score: 0.3,
+        failed_attempts: Vec::new(),
     });
     let _ = d;
     c

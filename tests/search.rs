@@ -43,8 +43,11 @@ fn small(iterations: u32, candidates: u32) -> RunConfig {
 
 fn run(cfg: RunConfig, dir: &Path, resume: bool) -> State {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-    rt.block_on(search::run(cfg, RunOptions { dir: dir.to_path_buf(), resume, verbose: true, iterations: None }))
-        .unwrap()
+    rt.block_on(search::run(
+        cfg,
+        RunOptions { dir: dir.to_path_buf(), resume, verbose: true, iterations: None, ..Default::default() },
+    ))
+    .unwrap()
 }
 
 /// A recorded answer, by the Table 1 model a DyCoT run would have asked (the replay takes
@@ -63,7 +66,10 @@ fn entry(role: &str, stage: &str, k: u32, j: Option<u32>, text: &str) -> Value {
 
 fn try_run(cfg: RunConfig, dir: &Path, resume: bool, iterations: Option<u32>) -> Result<State, search::SearchError> {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-    rt.block_on(search::run(cfg, RunOptions { dir: dir.to_path_buf(), resume, verbose: false, iterations }))
+    rt.block_on(search::run(
+        cfg,
+        RunOptions { dir: dir.to_path_buf(), resume, verbose: false, iterations, ..Default::default() },
+    ))
 }
 
 #[test]
@@ -220,7 +226,10 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
     // A directory that holds a run is not overwritten.
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     let err = rt
-        .block_on(search::run(cfg, RunOptions { dir: out.clone(), resume: false, verbose: false, iterations: None }))
+        .block_on(search::run(
+            cfg,
+            RunOptions { dir: out.clone(), resume: false, verbose: false, iterations: None, ..Default::default() },
+        ))
         .unwrap_err();
     assert!(err.to_string().contains("--resume"), "{err}");
     // compare reads both runs.
@@ -244,7 +253,7 @@ fn an_assemblyscript_search_repairs_a_compile_error_and_records_a_trap_in_traini
     let s = rt
         .block_on(search::run(
             cfg.clone(),
-            RunOptions { dir: out.clone(), resume: false, verbose: true, iterations: None },
+            RunOptions { dir: out.clone(), resume: false, verbose: true, iterations: None, ..Default::default() },
         ))
         .unwrap();
     let c = &s.iterations[0].candidates;
@@ -301,7 +310,7 @@ fn compile_and_train_shares_per_language_and_mode_are_counted_and_compared() {
         let s = rt
             .block_on(search::run(
                 cfg,
-                RunOptions { dir: out.clone(), resume: false, verbose: false, iterations: None },
+                RunOptions { dir: out.clone(), resume: false, verbose: false, iterations: None, ..Default::default() },
             ))
             .unwrap();
         let c = &s.iterations[0].candidates;
@@ -363,7 +372,10 @@ fn a_free_form_search_against_a_fake_ollama_server() {
     cfg.search.method = Method::Dycot;
     let out = dir.join("run");
     let s = rt
-        .block_on(search::run(cfg, RunOptions { dir: out.clone(), resume: false, verbose: true, iterations: None }))
+        .block_on(search::run(
+            cfg,
+            RunOptions { dir: out.clone(), resume: false, verbose: true, iterations: None, ..Default::default() },
+        ))
         .unwrap();
 
     let it0 = &s.iterations[0];
@@ -505,7 +517,7 @@ fn hand_edited_run_files_are_errors_naming_the_file_not_panics() {
         let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
         rt.block_on(search::run(
             RunConfig::default(),
-            RunOptions { dir: out.clone(), resume: true, verbose: false, iterations: None },
+            RunOptions { dir: out.clone(), resume: true, verbose: false, iterations: None, ..Default::default() },
         ))
     };
     let write_candidates = |indices: &[u32]| {
@@ -577,7 +589,7 @@ fn a_run_whose_backend_is_down_stops_resumably() {
     let err = rt
         .block_on(search::run(
             cfg.clone(),
-            RunOptions { dir: out.clone(), resume: false, verbose: false, iterations: None },
+            RunOptions { dir: out.clone(), resume: false, verbose: false, iterations: None, ..Default::default() },
         ))
         .unwrap_err();
     let msg = format!("{err:#}");
@@ -585,7 +597,10 @@ fn a_run_whose_backend_is_down_stops_resumably() {
     assert!(!out.join("iter-00/candidates.json").exists(), "failed candidates were checkpointed");
     // Resuming while it is still down stops the same way (the run is not "finished").
     let err = rt
-        .block_on(search::run(cfg, RunOptions { dir: out.clone(), resume: true, verbose: false, iterations: None }))
+        .block_on(search::run(
+            cfg,
+            RunOptions { dir: out.clone(), resume: true, verbose: false, iterations: None, ..Default::default() },
+        ))
         .unwrap_err();
     assert!(format!("{err:#}").contains("cannot connect"), "{err:#}");
 }
@@ -610,7 +625,7 @@ fn a_run_killed_after_any_llm_call_resumes_without_asking_again_and_ends_the_sam
     let straight = rt
         .block_on(search::run(
             cfg.clone(),
-            RunOptions { dir: whole.clone(), resume: false, verbose: false, iterations: None },
+            RunOptions { dir: whole.clone(), resume: false, verbose: false, iterations: None, ..Default::default() },
         ))
         .unwrap();
     let total = *calls.lock().unwrap();
@@ -635,7 +650,13 @@ fn a_run_killed_after_any_llm_call_resumes_without_asking_again_and_ends_the_sam
             let resumed = rt
                 .block_on(search::run(
                     cfg.clone(),
-                    RunOptions { dir: run.clone(), resume: true, verbose: false, iterations: None },
+                    RunOptions {
+                        dir: run.clone(),
+                        resume: true,
+                        verbose: false,
+                        iterations: None,
+                        ..Default::default()
+                    },
                 ))
                 .unwrap();
             let asked = *calls.lock().unwrap() - before;
@@ -662,7 +683,7 @@ fn fuzzer_findings_reach_repair_before_training_and_are_counted() {
     let s = rt
         .block_on(search::run(
             cfg.clone(),
-            RunOptions { dir: out.clone(), resume: false, verbose: true, iterations: None },
+            RunOptions { dir: out.clone(), resume: false, verbose: true, iterations: None, ..Default::default() },
         ))
         .unwrap();
     let c = &s.iterations[0].candidates;
@@ -694,7 +715,10 @@ fn fuzzer_findings_reach_repair_before_training_and_are_counted() {
     cfg.search.fuzz_hacking = dycot::run::HackingPolicy::Train;
     let out = dir.join("train-anyway");
     let s = rt
-        .block_on(search::run(cfg, RunOptions { dir: out, resume: false, verbose: false, iterations: None }))
+        .block_on(search::run(
+            cfg,
+            RunOptions { dir: out, resume: false, verbose: false, iterations: None, ..Default::default() },
+        ))
         .unwrap();
     let c = &s.iterations[0].candidates[0];
     assert!(

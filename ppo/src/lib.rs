@@ -598,6 +598,16 @@ pub struct TrainJob {
 /// returning their results in job order. Each job is independent; one failing job does not
 /// affect the others.
 pub fn train_many(jobs: Vec<TrainJob>, threads: Option<usize>) -> Vec<Trained> {
+    train_many_watched(jobs, threads, &|_, _| {})
+}
+
+/// [`train_many`], calling `on_eval(job, point)` at each evaluation checkpoint of each job
+/// (from the job's worker thread).
+pub fn train_many_watched(
+    jobs: Vec<TrainJob>,
+    threads: Option<usize>,
+    on_eval: &(dyn Fn(usize, &EvalPoint) + Sync),
+) -> Vec<Trained> {
     let workers = threads
         .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
         .clamp(1, jobs.len().max(1));
@@ -609,7 +619,7 @@ pub fn train_many(jobs: Vec<TrainJob>, threads: Option<usize>) -> Vec<Trained> {
                 let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 let Some(job) = jobs.get(i) else { break };
                 let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                    train(job.env, &job.reward, &job.config, &mut |_, _| {})
+                    train(job.env, &job.reward, &job.config, &mut |p, _| on_eval(i, p))
                 }))
                 .unwrap_or(Err(CannotTrain::Panicked));
                 *results[i].lock().expect("result slot") = Some(r);

@@ -26,6 +26,10 @@ pub(crate) enum Command {
         /// What to judge the machine for (exit 0 when it is ready for that).
         #[arg(long = "for", value_enum, default_value = "all")]
         purpose: doctor::Purpose,
+        /// Also ask the Ray cluster at this dashboard address (default: $RAY_ADDRESS, when set)
+        /// for its Ray version and CPUs; an unreachable one given here fails the check.
+        #[arg(long)]
+        ray_address: Option<String>,
     },
     /// Environments: list, describe, replay reference trajectories.
     Env {
@@ -74,6 +78,14 @@ pub(crate) enum Command {
         /// Print the report as one JSON object.
         #[arg(long)]
         json: bool,
+    },
+    /// Run one training shipped by `dycot run --executor ray` (what a Ray job runs on a cluster
+    /// node): reads job.json and reward.wasm from --job-dir, validates the module, trains and
+    /// prints its result lines.
+    Worker {
+        /// The job's working directory.
+        #[arg(long, default_value = ".")]
+        job_dir: PathBuf,
     },
     /// Serve the sandbox over HTTP to tenants (compile, check, evaluate, train).
     Serve {
@@ -372,9 +384,19 @@ pub(crate) struct RunArgs {
     pub(crate) force: bool,
     /// Continue the run in this directory where it stopped, with its own config.toml; only
     /// --iterations (to continue a finished run further), --quiet and where requests go
-    /// (--llm, --url, --replay: a run directory never chooses them) may go with it.
+    /// (--llm, --url, --replay, --executor, --ray-address: a run directory never chooses
+    /// them) may go with it.
     #[arg(long, conflicts_with_all = ["env", "config", "out", "method", "candidates", "train_steps", "seed", "mode", "lang", "fuzz_seconds", "no_fuzz", "fixed_temperature", "fixed_model", "force"])]
     pub(crate) resume: Option<PathBuf>,
+    /// Where the trainings run: `local` (this machine, the default) or `ray` (one Ray job per
+    /// training on the cluster at --ray-address, else $RAY_ADDRESS, else
+    /// http://127.0.0.1:8265; a token in $RAY_AUTH_TOKEN). With --resume it replaces the
+    /// run's recorded executor.
+    #[arg(long, value_enum)]
+    pub(crate) executor: Option<dycot::executor::ExecutorKind>,
+    /// The Ray dashboard's address (`http://HEAD:8265`), for --executor ray.
+    #[arg(long)]
+    pub(crate) ray_address: Option<String>,
     /// Print only the final summary.
     #[arg(long)]
     pub(crate) quiet: bool,

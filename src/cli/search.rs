@@ -9,6 +9,8 @@ use dycot::check;
 use dycot_engine::Lang;
 
 use super::args::RunArgs;
+use dycot::executor::ray::ActiveJobs;
+use dycot::executor::{ExecutorChoice, ExecutorKind};
 
 /// Runs `dycot run` (or `--resume`).
 pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
@@ -31,12 +33,19 @@ pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
         config,
         out,
         resume,
+        executor,
+        ray_address,
         quiet,
         force,
     } = a;
     use dycot::run::{Method, RunConfig, RunOptions};
     use dycot::search;
-    let (cfg, dir, resume) = match resume {
+    if ray_address.is_some() && executor == Some(ExecutorKind::Local) {
+        anyhow::bail!("--ray-address is for --executor ray");
+    }
+    let chosen = (executor.is_some() || ray_address.is_some())
+        .then(|| ExecutorChoice { kind: executor.unwrap_or(ExecutorKind::Ray), address: ray_address });
+    let (mut cfg, dir, resume) = match resume {
         Some(dir) => {
             // Where requests go is the caller's: the run's own config.toml keeps the rest.
             let mut cfg = RunConfig::default();
@@ -79,6 +88,10 @@ pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
             (cfg, dir, false)
         }
     };
+    if let (Some(e), false) = (&chosen, resume) {
+        e.apply(&mut cfg.executor);
+        cfg.validate()?;
+    }
     let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2).max(2);
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(threads).enable_all().build()?;
     if !resume {
@@ -86,7 +99,15 @@ pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
         rt.block_on(search::preflight::check(&cfg))?;
         dycot::outdir::claim(&dir, &dycot::outdir::RUN, force)?;
     }
-    let opts = RunOptions { dir: dir.clone(), resume, verbose: !quiet, iterations: iterations.filter(|_| resume) };
+    let active_jobs = ActiveJobs::default();
+    let opts = RunOptions {
+        dir: dir.clone(),
+        resume,
+        verbose: !quiet,
+        iterations: iterations.filter(|_| resume),
+        executor: chosen.filter(|_| resume),
+        active_jobs: active_jobs.clone(),
+    };
     let state = rt.block_on(async {
         tokio::select! {
             r = search::run(cfg, opts) => r.map(Some),
@@ -94,6 +115,10 @@ pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
         }
     });
     let Some(state) = state? else {
+        let stopped = rt.block_on(active_jobs.stop_all());
+        if stopped > 0 {
+            let _ = writeln!(std::io::stderr(), "\nstopped {stopped} training job(s) on the Ray cluster");
+        }
         let _ = writeln!(std::io::stderr(), "\n{}", search::interrupted_message(&dir));
         // The trainings and generations still running on other threads end with the process.
         std::process::exit(130);

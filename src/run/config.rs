@@ -11,6 +11,8 @@ use serde::{Deserialize, Serialize};
 
 use super::Method;
 use crate::controllers::{SelectorConfig, Strategy, TemperatureConfig};
+use crate::executor::ray::ActiveJobs;
+use crate::executor::{ExecutorChoice, ExecutorConfig};
 use dycot_engine::Lang;
 use dycot_llm::config::LlmConfig;
 use dycot_ppo::PpoConfig;
@@ -135,6 +137,8 @@ pub struct RunConfig {
     pub ppo: PpoConfig,
     /// LLM backend and pools.
     pub llm: LlmConfig,
+    /// Where the trainings run.
+    pub executor: ExecutorConfig,
 }
 
 impl Default for RunConfig {
@@ -144,6 +148,7 @@ impl Default for RunConfig {
             search: SearchConfig::default(),
             ppo: PpoConfig { eval_freq: 5_000, ..PpoConfig::default() },
             llm: LlmConfig::default(),
+            executor: ExecutorConfig::default(),
         }
     }
 }
@@ -228,12 +233,13 @@ impl RunConfig {
         s.selector.validate().map_err(|e| e.within("[search.selector]"))?;
         self.ppo.validate().map_err(|e| e.within("ppo"))?;
         self.llm.validate().map_err(|e| InvalidSettings::one(format!("[llm]: {e}")))?;
+        self.executor.validate()?;
         Ok(())
     }
 }
 
 /// Options of one `dycot run`.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct RunOptions {
     /// Run directory.
     pub dir: PathBuf,
@@ -245,6 +251,11 @@ pub struct RunOptions {
     /// With `resume`: the run's new number of iterations (at least those it has), which
     /// continues a finished run.
     pub iterations: Option<u32>,
+    /// With `resume`: where the trainings run now, instead of the recorded `[executor]`.
+    pub executor: Option<ExecutorChoice>,
+    /// The cluster jobs the run has submitted and not seen end (the `ray` executor), for the
+    /// caller to stop on Ctrl-C.
+    pub active_jobs: ActiveJobs,
 }
 
 #[cfg(test)]

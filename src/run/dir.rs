@@ -6,7 +6,8 @@
 //! <run>/transcript.jsonl   every LLM call (see dycot_llm::Transcript)
 //! <run>/state.json         controllers and finished iterations, replaced atomically per iteration
 //! <run>/iter-KK/           stage checkpoints of iteration KK: plan.json, candidates.json,
-//!                          cand-JJ.rs (final snippet), train-JJ.json (metrics and curve)
+//!                          cand-JJ.rs (final snippet), train-JJ.json (metrics and curve),
+//!                          remote-JJ.json (its cluster jobs, with the `ray` executor)
 //! <run>/best/reward.rs     the best reward so far (.ts in AssemblyScript), with best/summary.json
 //! <run>/report.html        written at the end (and by `dycot report`)
 //! ```
@@ -47,6 +48,8 @@ pub enum RunFile {
     Training(u32, u32),
     /// `iter-KK/policy-JJ.safetensors`.
     Policy(u32, u32),
+    /// `iter-KK/remote-JJ.json`: the cluster jobs of a training on the `ray` executor.
+    Remote(u32, u32),
     /// `best/summary.json`.
     BestSummary,
     /// `best/episode.gif`.
@@ -63,6 +66,7 @@ impl RunFile {
             RunFile::Candidates(k) => format!("iter-{k:02}/candidates.json").into(),
             RunFile::Training(k, j) => format!("iter-{k:02}/train-{j:02}.json").into(),
             RunFile::Policy(k, j) => format!("iter-{k:02}/policy-{j:02}.safetensors").into(),
+            RunFile::Remote(k, j) => format!("iter-{k:02}/remote-{j:02}.json").into(),
             RunFile::BestSummary => "best/summary.json".into(),
             RunFile::BestEpisode => "best/episode.gif".into(),
         }
@@ -73,7 +77,7 @@ impl RunFile {
     /// the host's memory.
     pub fn cap(self) -> u64 {
         match self {
-            RunFile::Config | RunFile::BestSummary => untrusted::MAX_CONFIG_BYTES,
+            RunFile::Config | RunFile::BestSummary | RunFile::Remote(..) => untrusted::MAX_CONFIG_BYTES,
             RunFile::State => 64 << 20,
             RunFile::Transcript => dycot_llm::transcript::MAX_TRANSCRIPT_BYTES,
             RunFile::Candidates(_) | RunFile::Training(..) => 16 << 20,

@@ -326,6 +326,10 @@ pub struct TrainOutcome {
     pub error: Option<TrainError>,
     /// Fitness normalised per env: 0 = random policy, 1 = the success threshold.
     pub score: f64,
+    /// Why earlier attempts of this training failed (cluster jobs that failed, were stopped,
+    /// or sent a result the host refused).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub failed_attempts: Vec<String>,
 }
 
 /// Why a candidate's training stopped early.

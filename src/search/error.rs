@@ -33,6 +33,10 @@ pub enum SearchError {
         /// The sandbox's error.
         error: RewardError,
     },
+    /// The Ray cluster of the `ray` executor cannot be reached or refused a request; the run
+    /// stopped resumable.
+    #[error("{0}")]
+    Cluster(String),
     /// A host task failed (a worker panicked).
     #[error("{0}")]
     Host(String),

@@ -43,6 +43,8 @@ use dycot_engine::{Compiler, Lang, Snippet};
 use dycot_envs::EnvDescriptor;
 
 use crate::controllers::{kde_entropy, recorded_confidence, ModelSelector, TemperatureController};
+use crate::executor::ray::RayExecutor;
+use crate::executor::ExecutorKind;
 use crate::run::{Line, Plan};
 pub use answer::extract_code;
 use dycot_llm::{Backend, Client, Stage, Transcript};
@@ -61,6 +63,10 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
             )));
         }
         let mut recorded = RunConfig::load_in(&opts.dir)?;
+        if let Some(e) = &opts.executor {
+            e.apply(&mut recorded.executor);
+            recorded.validate()?;
+        }
         if recorded.search.method != Method::Human {
             recorded.llm.take_endpoint(&config.llm)?;
         }
@@ -124,7 +130,16 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
     if let (Some(m), Some(c)) = (&config.search.fixed_model, &client) {
         offered(c.backend(), m).await?;
     }
+    let executor = match config.executor.kind {
+        ExecutorKind::Local => None,
+        ExecutorKind::Ray => Some(Arc::new(
+            RayExecutor::connect(&config.executor, opts.active_jobs.clone())
+                .await
+                .map_err(|e| SearchError::Cluster(format!("{e}\nthe run in {} cannot train", opts.dir.display())))?,
+        )),
+    };
     let mut search = Search::new(config, env, client, dir, opts.verbose)?;
+    search.executor = executor;
     search.run().await?;
     Ok(search.state)
 }
@@ -169,6 +184,8 @@ struct Search {
     ctx: Arc<Ctx>,
     state: State,
     dir: Arc<RunDir>,
+    /// The `ray` executor; `None`: trainings run in this process.
+    executor: Option<Arc<RayExecutor>>,
 }
 
 impl Search {
@@ -237,7 +254,7 @@ impl Search {
             selector: Mutex::new(state.selector.clone()),
             repair_model: Mutex::new(None),
         });
-        Ok(Search { cfg, env, ctx, state, dir })
+        Ok(Search { cfg, env, ctx, state, dir, executor: None })
     }
 
     fn say(&self, msg: impl AsRef<str>) {

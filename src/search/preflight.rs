@@ -1,5 +1,5 @@
 //! Checks made before a run directory exists: that the LLM backend answers and offers the
-//! models the run will ask for. A run that cannot start fails once, with what to do, instead
+//! models the run will ask for, and that the `ray` executor's cluster answers. A run that cannot start fails once, with what to do, instead
 //! of creating its directory and failing at its first call.
 
 use std::time::Duration;
@@ -25,6 +25,11 @@ fn roles(method: Method) -> &'static [Stage] {
 /// answer, or one without a model the pools (or `--fixed-model`) name. The embedded and replay
 /// backends are checked when they load (a missing model file, a transcript that is not one).
 pub async fn check(cfg: &RunConfig) -> Result<()> {
+    if cfg.executor.kind == crate::executor::ExecutorKind::Ray {
+        crate::executor::ray::RayExecutor::connect(&cfg.executor, Default::default())
+            .await
+            .map_err(|e| SearchError::Cluster(format!("{e}\nthe run did not start (--executor ray)")))?;
+    }
     if cfg.search.method == Method::Human || !matches!(cfg.llm.backend, BackendKind::Ollama | BackendKind::Openai) {
         return Ok(());
     }

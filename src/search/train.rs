@@ -1,16 +1,33 @@
-//! Step 5 of an iteration: PPO on every usable candidate at once, each result written as it
-//! lands, so a resumed run trains only what had not finished.
+//! Step 5 of an iteration: PPO on every usable candidate at once, on the run's executor (this
+//! process, or one Ray job per candidate), each result written as it lands, so a resumed run
+//! trains only what had not finished.
 
 use super::*;
+use crate::executor::ray::{RayExecutor, RemoteOutcome, RemoteTraining};
+use crate::executor::wire::TrainSummary;
 use crate::run::RunError;
+use dycot_ppo::TrainedPolicy;
+
+/// A candidate's training, ready to run.
+struct Pending {
+    index: usize,
+    reward: RewardSource,
+    /// The module's bytes and components, for a cluster job.
+    module: Option<(Arc<Vec<u8>>, Vec<String>)>,
+    config: PpoConfig,
+}
+
+/// How a training ended, wherever it ran.
+enum Finished {
+    Trained { summary: TrainSummary, policy: Option<Box<TrainedPolicy>>, failed: Vec<String> },
+    Failed { message: String, failed: Vec<String> },
+}
 
 impl Search {
     /// Step 5: trains the usable candidates concurrently; each result is written as it lands.
     pub(super) async fn train(&self, k: u32, idir: &Path, cands: &mut [Candidate]) -> Result<()> {
-        let mut jobs = Vec::new();
-        let mut slots = Vec::new();
+        let mut pending = Vec::new();
         for c in cands.iter_mut() {
-            let path = idir.join(format!("train-{:02}.json", c.index));
             if let Some(t) = self
                 .dir
                 .read_json::<TrainOutcome>(RunFile::Training(k, c.index))
@@ -19,8 +36,8 @@ impl Search {
                 c.train = Some(t);
                 continue;
             }
-            let reward = if c.origin == Origin::Builtin {
-                RewardSource::Builtin
+            let (reward, module) = if c.origin == Origin::Builtin {
+                (RewardSource::Builtin, None)
             } else {
                 let Some(src) = &c.snippet else { continue };
                 let snippet = Snippet { lang: c.lang, source: src.clone() };
@@ -29,12 +46,12 @@ impl Search {
                     .compiler
                     .compile(&snippet, self.env)
                     .map_err(|error| SearchError::Sandbox { what: "recompiling a checked candidate", error })?;
-                RewardSource::Module(
-                    self.ctx
-                        .sandbox
-                        .load(&compiled, self.env)
-                        .map_err(|error| SearchError::Sandbox { what: "loading a checked candidate", error })?,
-                )
+                let module = self
+                    .ctx
+                    .sandbox
+                    .load(&compiled, self.env)
+                    .map_err(|error| SearchError::Sandbox { what: "loading a checked candidate", error })?;
+                (RewardSource::Module(module), Some((compiled.wasm.clone(), compiled.components.clone())))
             };
             let seed = if c.origin == Origin::Builtin {
                 self.cfg.search.seed.wrapping_add(u64::from(c.index))
@@ -42,68 +59,195 @@ impl Search {
                 self.cfg.search.seed
             };
             let config = PpoConfig { total_timesteps: self.cfg.search.train_steps, seed, ..self.cfg.ppo.clone() };
-            jobs.push(TrainJob { env: self.env, reward, config });
-            slots.push((c.index as usize, path));
+            pending.push(Pending { index: c.index as usize, reward, module, config });
         }
-        if jobs.is_empty() {
+        if pending.is_empty() {
             return Ok(());
         }
-        self.say(format!("  train: {} candidates x {} steps", jobs.len(), self.cfg.search.train_steps));
-        let threads = self.cfg.search.train_threads;
+        let total = self.cfg.search.train_steps;
         let started = Instant::now();
-        let results = tokio::task::spawn_blocking(move || dycot_ppo::train_many(jobs, threads))
-            .await
-            .map_err(|e| SearchError::Host(format!("training pool: {e}")))?;
-        for ((i, path), r) in slots.into_iter().zip(results) {
-            let c = &mut cands[i];
-            let outcome = match r {
-                Ok((report, policy)) => {
-                    let policy_path = idir.join(format!("policy-{:02}.safetensors", c.index));
-                    if let Err(e) = dycot_ppo::checkpoint::save(&policy, &policy_path) {
-                        self.say(format!("    candidate {}: policy not saved: {e}", c.index));
-                    }
-                    let last = report.curve.last();
-                    let fitness = last.map_or(self.state.random_fitness, |p| p.fitness_mean);
-                    TrainOutcome {
-                        fitness,
-                        fitness_std: last.map_or(0.0, |p| p.fitness_std),
-                        success_rate: last.map_or(0.0, |p| p.success_rate),
-                        best_fitness: report.curve.iter().map(|p| p.fitness_mean).fold(f64::NEG_INFINITY, f64::max),
-                        steps_to_threshold: report.steps_to_threshold,
-                        steps: report.steps,
-                        wall_seconds: report.wall_seconds,
-                        curve: report.curve.clone(),
-                        error: report.error.as_ref().map(TrainError::from),
-                        score: normalise(self.env, self.state.random_fitness, fitness),
-                    }
+        match &self.executor {
+            None => {
+                self.say(format!("  train: {} candidates x {total} steps", pending.len()));
+                for (i, fin) in self.train_local(pending).await? {
+                    self.record(k, idir, &mut cands[i], fin)?;
                 }
-                Err(e) => TrainOutcome {
-                    fitness: f64::NAN,
-                    fitness_std: 0.0,
-                    success_rate: 0.0,
-                    best_fitness: f64::NAN,
-                    steps_to_threshold: None,
-                    steps: 0,
-                    wall_seconds: 0.0,
-                    curve: Vec::new(),
-                    error: Some(TrainError { step: 0, kind: FailureKind::Training, message: e.to_string() }),
-                    score: 0.0,
-                },
-            };
-            match &outcome.error {
-                Some(e) => self.say(format!("    candidate {}: {e}", c.index)),
-                None => self.say(format!(
-                    "    candidate {}: fitness {:.1} (success {:.0}%)",
-                    c.index,
-                    outcome.fitness,
-                    outcome.success_rate * 100.0
-                )),
             }
-            self.dir.event("trained", serde_json::json!({"k": k, "candidate": c.index, "fitness": outcome.fitness, "success_rate": outcome.success_rate, "error": outcome.error}));
-            self.dir.write_json(&path, &outcome)?;
-            c.train = Some(outcome);
+            Some(ray) => {
+                self.say(format!(
+                    "  train: {} candidates x {total} steps on the Ray cluster at {}",
+                    pending.len(),
+                    ray.address()
+                ));
+                self.train_remote(ray, k, idir, pending, cands).await?;
+            }
         }
         self.say(format!("  train: done in {:.1} s", started.elapsed().as_secs_f64()));
+        Ok(())
+    }
+
+    /// Trains on this machine's threads.
+    async fn train_local(&self, pending: Vec<Pending>) -> Result<Vec<(usize, Finished)>> {
+        let slots: Vec<usize> = pending.iter().map(|p| p.index).collect();
+        let jobs: Vec<TrainJob> =
+            pending.into_iter().map(|p| TrainJob { env: self.env, reward: p.reward, config: p.config }).collect();
+        let threads = self.cfg.search.train_threads;
+        let ctx = self.ctx.clone();
+        let total = self.cfg.search.train_steps;
+        let shown = slots.clone();
+        let results = tokio::task::spawn_blocking(move || {
+            let on_eval = |job: usize, p: &dycot_ppo::EvalPoint| {
+                ctx.say(format!(
+                    "    candidate {}: {}/{total} steps, fitness {:.1}",
+                    shown[job], p.steps, p.fitness_mean
+                ));
+            };
+            dycot_ppo::train_many_watched(jobs, threads, &on_eval)
+        })
+        .await
+        .map_err(|e| SearchError::Host(format!("training pool: {e}")))?;
+        Ok(slots
+            .into_iter()
+            .zip(results)
+            .map(|(i, r)| {
+                let fin = match r {
+                    Ok((report, policy)) => Finished::Trained {
+                        summary: TrainSummary::of(&report),
+                        policy: Some(Box::new(policy)),
+                        failed: Vec::new(),
+                    },
+                    Err(e) => Finished::Failed { message: e.to_string(), failed: Vec::new() },
+                };
+                (i, fin)
+            })
+            .collect())
+    }
+
+    /// Trains as one Ray job per candidate; each result is recorded as it lands. A cluster that
+    /// stops answering stops the run, resumable.
+    async fn train_remote(
+        &self,
+        ray: &Arc<RayExecutor>,
+        k: u32,
+        idir: &Path,
+        pending: Vec<Pending>,
+        cands: &mut [Candidate],
+    ) -> Result<()> {
+        let total = self.cfg.search.train_steps;
+        let mut tasks = tokio::task::JoinSet::new();
+        for p in pending {
+            let t = RemoteTraining {
+                k,
+                candidate: p.index as u32,
+                env: self.env.id.clone(),
+                module: p.module,
+                config: p.config,
+            };
+            let (ray, dir, ctx) = (ray.clone(), self.dir.clone(), self.ctx.clone());
+            tasks.spawn(async move {
+                let progress = |steps: u64| ctx.say(format!("    candidate {}: {steps}/{total} steps", t.candidate));
+                (t.candidate as usize, ray.train(&dir, &t, &progress).await)
+            });
+        }
+        let mut stopped = None;
+        while let Some(joined) = tasks.join_next().await {
+            let (i, r) = joined.map_err(|e| SearchError::Host(format!("cluster training task: {e}")))?;
+            let fin = match r {
+                Ok(RemoteOutcome::Trained { summary, policy, failed }) => {
+                    let policy = policy.and_then(|b| match dycot_ppo::checkpoint::from_bytes(&b) {
+                        Ok(p) if p.env == self.env.id => Some(Box::new(p)),
+                        Ok(_) | Err(_) => {
+                            self.say(format!(
+                                "    candidate {i}: the worker's policy checkpoint was refused (not a policy for {})",
+                                self.env.id
+                            ));
+                            None
+                        }
+                    });
+                    Finished::Trained { summary, policy, failed }
+                }
+                Ok(RemoteOutcome::Refused { reason, failed }) => {
+                    Finished::Failed { message: format!("the cluster worker refused the job: {reason}"), failed }
+                }
+                Ok(RemoteOutcome::GaveUp { failed }) => Finished::Failed {
+                    message: format!("every one of the {} cluster jobs failed", failed.len()),
+                    failed,
+                },
+                Err(e) => {
+                    stopped.get_or_insert(e);
+                    continue;
+                }
+            };
+            self.record(k, idir, &mut cands[i], fin)?;
+        }
+        match stopped {
+            None => Ok(()),
+            Some(crate::executor::ray::RemoteError::Run(e)) => Err(e.into()),
+            Some(crate::executor::ray::RemoteError::Cluster(e)) => {
+                let dir = self.dir.root().display();
+                Err(SearchError::Cluster(format!(
+                    "{e}\nthe run in {dir} stopped while training iteration {k}; its jobs are recorded, and once the cluster answers, `dycot run --resume {dir}{}` finds them again",
+                    self.cfg.llm.resume_flags()
+                )))
+            }
+        }
+    }
+
+    /// Writes one finished training (`train-JJ.json`, the policy) and shows it.
+    fn record(&self, k: u32, idir: &Path, c: &mut Candidate, fin: Finished) -> Result<()> {
+        let outcome = match fin {
+            Finished::Trained { summary, policy, failed } => {
+                if let Some(policy) = &policy {
+                    let policy_path = idir.join(format!("policy-{:02}.safetensors", c.index));
+                    if let Err(e) = dycot_ppo::checkpoint::save(policy, &policy_path) {
+                        self.say(format!("    candidate {}: policy not saved: {e}", c.index));
+                    }
+                }
+                let last = summary.curve.last();
+                let fitness = last.map_or(self.state.random_fitness, |p| p.fitness_mean);
+                TrainOutcome {
+                    fitness,
+                    fitness_std: last.map_or(0.0, |p| p.fitness_std),
+                    success_rate: last.map_or(0.0, |p| p.success_rate),
+                    best_fitness: summary.curve.iter().map(|p| p.fitness_mean).fold(f64::NEG_INFINITY, f64::max),
+                    steps_to_threshold: summary.steps_to_threshold,
+                    steps: summary.steps,
+                    wall_seconds: summary.wall_seconds,
+                    score: normalise(self.env, self.state.random_fitness, fitness),
+                    curve: summary.curve,
+                    error: summary.error,
+                    failed_attempts: failed,
+                }
+            }
+            Finished::Failed { message, failed } => TrainOutcome {
+                fitness: f64::NAN,
+                fitness_std: 0.0,
+                success_rate: 0.0,
+                best_fitness: f64::NAN,
+                steps_to_threshold: None,
+                steps: 0,
+                wall_seconds: 0.0,
+                curve: Vec::new(),
+                error: Some(TrainError { step: 0, kind: FailureKind::Training, message }),
+                score: 0.0,
+                failed_attempts: failed,
+            },
+        };
+        match &outcome.error {
+            Some(e) => self.say(format!("    candidate {}: {e}", c.index)),
+            None => self.say(format!(
+                "    candidate {}: fitness {:.1} (success {:.0}%)",
+                c.index,
+                outcome.fitness,
+                outcome.success_rate * 100.0
+            )),
+        }
+        for reason in &outcome.failed_attempts {
+            self.say(format!("    candidate {}: retried after {reason}", c.index));
+        }
+        self.dir.event("trained", serde_json::json!({"k": k, "candidate": c.index, "fitness": outcome.fitness, "success_rate": outcome.success_rate, "error": outcome.error, "failed_attempts": outcome.failed_attempts}));
+        self.dir.write_json(&idir.join(format!("train-{:02}.json", c.index)), &outcome)?;
+        c.train = Some(outcome);
         Ok(())
     }
 }

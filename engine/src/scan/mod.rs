@@ -168,7 +168,7 @@ fn line_of(tt: &TokenTree) -> usize {
 }
 
 /// A component name must be a plain identifier so it is safe to print, embed and compare.
-pub(crate) fn valid_component_name(name: &str) -> bool {
+pub fn valid_component_name(name: &str) -> bool {
     let mut chars = name.chars();
     matches!(chars.next(), Some(c) if c.is_ascii_alphabetic() || c == '_')
         && chars.all(|c| c.is_ascii_alphanumeric() || c == '_')

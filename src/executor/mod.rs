@@ -1,0 +1,123 @@
+//! Where a search's trainings run: `local` (threads of this process) or `ray` (one Ray job per
+//! training on a cluster, through Ray's Jobs REST API; [`ray`]). The LLM stages and the
+//! sandbox checks stay on the host either way; what crosses the network is described in
+//! [`wire`], and what a cluster node runs in [`worker`].
+
+pub mod ray;
+pub mod wire;
+pub mod worker;
+
+use serde::{Deserialize, Serialize};
+
+use dycot_interface::InvalidSettings;
+use dycot_ray::{Address, RayError};
+
+/// The default dashboard address of a Ray head on this machine.
+pub const DEFAULT_ADDRESS: &str = "http://127.0.0.1:8265";
+
+/// Which executor runs the trainings.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum ExecutorKind {
+    /// Concurrent trainings in this process.
+    #[default]
+    Local,
+    /// One Ray job per training on a Ray cluster.
+    Ray,
+}
+
+/// The `[executor]` table of a run config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ExecutorConfig {
+    /// `local` or `ray`.
+    pub kind: ExecutorKind,
+    /// The Ray dashboard's address (`http://HEAD:8265`); default `$RAY_ADDRESS`, else
+    /// [`DEFAULT_ADDRESS`].
+    pub address: Option<String>,
+    /// Tries per training: a job that fails, is stopped, loses its worker or sends a result
+    /// the host refuses is submitted again, up to this many times in all.
+    pub max_attempts: u32,
+    /// The command that starts `dycot` on the cluster's nodes (a program name on their PATH
+    /// or an absolute path).
+    pub worker: String,
+    /// CPUs each training reserves (`entrypoint_num_cpus`): a training steps its envs on one
+    /// thread, so 1 unless the nodes run other work beside it.
+    pub cpus_per_training: f64,
+    /// Seconds between two looks at a running job.
+    pub poll_seconds: f64,
+}
+
+impl Default for ExecutorConfig {
+    fn default() -> Self {
+        ExecutorConfig {
+            kind: ExecutorKind::Local,
+            address: None,
+            max_attempts: 3,
+            worker: "dycot".into(),
+            cpus_per_training: 1.0,
+            poll_seconds: 1.0,
+        }
+    }
+}
+
+impl ExecutorConfig {
+    /// Checks the settings.
+    pub fn validate(&self) -> Result<(), InvalidSettings> {
+        let mut bad = Vec::new();
+        if !(1..=20).contains(&self.max_attempts) {
+            bad.push(format!("max_attempts must be 1 to 20, not {}", self.max_attempts));
+        }
+        let plain = |c: char| c.is_ascii_alphanumeric() || "_./-+".contains(c);
+        if self.worker.is_empty() || self.worker.len() > 4096 || !self.worker.chars().all(plain) {
+            bad.push("worker must be a program name or path of letters, digits and _./-+ (it is run by a shell on the nodes)".into());
+        }
+        if !(self.cpus_per_training.is_finite() && self.cpus_per_training > 0.0 && self.cpus_per_training <= 1024.0) {
+            bad.push("cpus_per_training must be above 0 and at most 1024".into());
+        }
+        if !(self.poll_seconds.is_finite() && (0.05..=60.0).contains(&self.poll_seconds)) {
+            bad.push("poll_seconds must be 0.05 to 60".into());
+        }
+        if let Some(a) = &self.address {
+            if let Err(e) = Address::parse(a) {
+                bad.push(e.to_string());
+            }
+        }
+        InvalidSettings::check(bad).map_err(|e| e.within("[executor]"))
+    }
+
+    /// The cluster's address: the configured one, else `$RAY_ADDRESS`, else
+    /// [`DEFAULT_ADDRESS`].
+    pub fn address(&self) -> Result<Address, RayError> {
+        match &self.address {
+            Some(a) => Address::parse(a),
+            None => match std::env::var(dycot_ray::ADDRESS_VAR).ok().filter(|a| !a.trim().is_empty()) {
+                Some(a) => Address::parse(&a),
+                None => Address::parse(DEFAULT_ADDRESS),
+            },
+        }
+    }
+}
+
+/// Where a caller wants the trainings (`--executor`, `--ray-address`), over a config's or a
+/// resumed run's `[executor]`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ExecutorChoice {
+    /// The executor.
+    pub kind: ExecutorKind,
+    /// The cluster's address, when given.
+    pub address: Option<String>,
+}
+
+impl ExecutorChoice {
+    /// Puts the choice into `cfg`, keeping its other settings.
+    pub fn apply(&self, cfg: &mut ExecutorConfig) {
+        cfg.kind = self.kind;
+        if let Some(a) = &self.address {
+            cfg.address = Some(a.clone());
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;

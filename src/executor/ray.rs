@@ -1,0 +1,353 @@
+//! The `ray` executor: each training is one Ray job, submitted through the Jobs REST API with
+//! the compiled module and its settings as the job's package; its result comes back in the
+//! job's logs and is read as untrusted input ([`wire::read_logs`]).
+//!
+//! A training's jobs are recorded in `iter-KK/remote-JJ.json` before each submission, under
+//! ids derived from the run, iteration, candidate and attempt, so a resumed run finds the job
+//! it had submitted (still running, or finished) instead of submitting it again. A job that
+//! fails, is stopped, disappears or sends a result the host refuses is retried up to
+//! [`ExecutorConfig::max_attempts`] times, each reason recorded; a cluster that stops answering
+//! is an error, and the run stops resumable.
+
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use super::wire::{self, JobSpec, RewardSpec, TrainSummary, FORMAT, JOB_FILE, MODULE_FILE};
+use super::ExecutorConfig;
+use crate::run::dir::{RunDir, RunFile};
+use crate::run::RunError;
+use dycot_ppo::PpoConfig;
+use dycot_ray::{JobInfo, JobRequest, JobStatus, JobsClient, Package, RayError, RuntimeEnv, Token};
+
+/// Looks at a job that fail in a row (the cluster not answering) before the run stops.
+const MAX_MISSED_LOOKS: u32 = 10;
+/// The longest reason recorded for a failed attempt, characters.
+const MAX_REASON_CHARS: usize = 1000;
+
+/// Jobs this process submitted and has not seen end, so that Ctrl-C can stop them.
+#[derive(Debug, Clone, Default)]
+pub struct ActiveJobs(Arc<Mutex<BTreeMap<String, JobsClient>>>);
+
+impl ActiveJobs {
+    fn insert(&self, id: &str, client: &JobsClient) {
+        self.0.lock().expect("active jobs").insert(id.to_string(), client.clone());
+    }
+
+    fn remove(&self, id: &str) {
+        self.0.lock().expect("active jobs").remove(id);
+    }
+
+    /// Asks the cluster to stop every job still running; returns how many it stopped.
+    pub async fn stop_all(&self) -> usize {
+        let jobs: Vec<(String, JobsClient)> =
+            std::mem::take(&mut *self.0.lock().expect("active jobs")).into_iter().collect();
+        let mut stopped = 0;
+        for (id, client) in jobs {
+            if matches!(client.stop(&id).await, Ok(true)) {
+                stopped += 1;
+            }
+        }
+        stopped
+    }
+}
+
+/// One training for the cluster.
+#[derive(Debug, Clone)]
+pub struct RemoteTraining {
+    /// Iteration.
+    pub k: u32,
+    /// Candidate index.
+    pub candidate: u32,
+    /// Env id.
+    pub env: String,
+    /// The compiled module and its components; `None`: the env's built-in reward.
+    pub module: Option<(Arc<Vec<u8>>, Vec<String>)>,
+    /// Settings, budget and seed included.
+    pub config: PpoConfig,
+}
+
+/// How a remote training ended.
+#[derive(Debug, Clone)]
+pub enum RemoteOutcome {
+    /// A job trained it.
+    Trained {
+        /// The result.
+        summary: TrainSummary,
+        /// The policy checkpoint as the worker sent it (validate it before use).
+        policy: Option<Vec<u8>>,
+        /// Reasons of the attempts that failed before.
+        failed: Vec<String>,
+    },
+    /// The worker refused the job (its module did not validate there, or its settings).
+    Refused {
+        /// The worker's reason.
+        reason: String,
+        /// Reasons of the attempts that failed before.
+        failed: Vec<String>,
+    },
+    /// Every attempt failed.
+    GaveUp {
+        /// The reason of each attempt.
+        failed: Vec<String>,
+    },
+}
+
+/// The cluster's jobs of one training, as `iter-KK/remote-JJ.json` records them.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Record {
+    /// The run's part of the job ids: 16 hex digits, drawn when the record is made.
+    run: String,
+    /// Attempts in order: `None` while a job may still run, else why it ended (`trained` for
+    /// the one that did).
+    attempts: Vec<Option<String>>,
+}
+
+impl Record {
+    fn job_id(&self, k: u32, candidate: u32, attempt: usize) -> String {
+        format!("dycot-{}-k{k:02}-c{candidate:02}-a{attempt}", self.run)
+    }
+
+    fn check(&self, max_attempts: u32) -> Result<(), String> {
+        if self.run.len() != 16 || !self.run.bytes().all(|b| b.is_ascii_hexdigit()) {
+            return Err("its run id is not 16 hex digits".into());
+        }
+        if self.attempts.len() > max_attempts.max(20) as usize {
+            return Err("it records more attempts than any run makes".into());
+        }
+        if self.attempts.iter().flatten().any(|r| r.chars().count() > MAX_REASON_CHARS) {
+            return Err("a reason is over its length".into());
+        }
+        Ok(())
+    }
+
+    fn failed(&self) -> Vec<String> {
+        self.attempts.iter().flatten().filter(|r| *r != "trained").cloned().collect()
+    }
+}
+
+/// How one job ended.
+enum JobEnd {
+    Trained(TrainSummary, Option<Vec<u8>>),
+    Refused(String),
+    Failed(String),
+}
+
+/// The `ray` executor: a connection to the cluster and the settings.
+#[derive(Debug, Clone)]
+pub struct RayExecutor {
+    client: JobsClient,
+    cfg: ExecutorConfig,
+    active: ActiveJobs,
+}
+
+impl RayExecutor {
+    /// Connects to the configured cluster (checking that its Jobs API answers); jobs it submits
+    /// are tracked in `active`.
+    pub async fn connect(cfg: &ExecutorConfig, active: ActiveJobs) -> Result<RayExecutor, RayError> {
+        let client = JobsClient::new(cfg.address()?, Token::from_env()?)?;
+        client.version().await?;
+        Ok(RayExecutor { client, cfg: cfg.clone(), active })
+    }
+
+    /// The cluster's address.
+    pub fn address(&self) -> String {
+        self.client.address().to_string()
+    }
+
+    /// Trains `t` on the cluster, reattaching to the job a killed run had submitted. Calls
+    /// `progress(steps)` as evaluation checkpoints come in. An error means the cluster stopped
+    /// answering (or the run directory failed): the record keeps the job for `--resume`.
+    pub async fn train(
+        &self,
+        dir: &RunDir,
+        t: &RemoteTraining,
+        progress: &(dyn Fn(u64) + Send + Sync),
+    ) -> Result<RemoteOutcome, RemoteError> {
+        let path = dir.iter_dir(t.k)?.join(format!("remote-{:02}.json", t.candidate));
+        let mut rec = match dir.read_json::<Record>(RunFile::Remote(t.k, t.candidate))? {
+            Some(r) => {
+                r.check(self.cfg.max_attempts).map_err(|e| {
+                    RunError::State(format!(
+                        "{}: {e} (delete it to train again)",
+                        RunFile::Remote(t.k, t.candidate).shown(dir.root())
+                    ))
+                })?;
+                r
+            }
+            None => Record { run: format!("{:016x}", rand::random::<u64>()), attempts: Vec::new() },
+        };
+        loop {
+            let attempt = match rec.attempts.last() {
+                // A job that may still run, or the one that trained (its train-JJ.json was not
+                // written): follow it again rather than submit another.
+                Some(None) => rec.attempts.len() - 1,
+                Some(Some(r)) if r == "trained" => rec.attempts.len() - 1,
+                _ if rec.attempts.len() >= self.cfg.max_attempts as usize => {
+                    return Ok(RemoteOutcome::GaveUp { failed: rec.failed() })
+                }
+                _ => {
+                    rec.attempts.push(None);
+                    dir.write_json(&path, &rec)?;
+                    rec.attempts.len() - 1
+                }
+            };
+            let id = rec.job_id(t.k, t.candidate, attempt);
+            self.active.insert(&id, &self.client);
+            let end = self.run_job(&id, t, progress).await;
+            self.active.remove(&id);
+            let short = |r: &str| r.chars().take(MAX_REASON_CHARS - 60).collect::<String>();
+            let (recorded, outcome) = match end? {
+                JobEnd::Trained(summary, policy) => {
+                    ("trained".to_string(), Some(RemoteOutcome::Trained { summary, policy, failed: rec.failed() }))
+                }
+                JobEnd::Refused(reason) => (
+                    format!("job {id}: the worker refused it: {}", short(&reason)),
+                    Some(RemoteOutcome::Refused { reason, failed: rec.failed() }),
+                ),
+                JobEnd::Failed(reason) => (format!("job {id}: {}", short(&reason)), None),
+            };
+            rec.attempts[attempt] = Some(recorded);
+            dir.write_json(&path, &rec)?;
+            if let Some(o) = outcome {
+                return Ok(o);
+            }
+        }
+    }
+
+    /// Submits job `id` unless the cluster has it, then follows it to its end.
+    async fn run_job(
+        &self,
+        id: &str,
+        t: &RemoteTraining,
+        progress: &(dyn Fn(u64) + Send + Sync),
+    ) -> Result<JobEnd, RayError> {
+        if self.client.job(id).await?.is_none() {
+            self.submit(id, t).await?;
+        }
+        let total = t.config.total_timesteps;
+        let poll = Duration::from_secs_f64(self.cfg.poll_seconds);
+        let (mut missed, mut shown) = (0, 0);
+        loop {
+            tokio::time::sleep(poll).await;
+            let looked = async {
+                let info = self.client.job(id).await?;
+                let logs = match &info {
+                    Some(i) if i.status != JobStatus::Pending => Some(self.client.logs(id).await?),
+                    _ => None,
+                };
+                Ok::<_, RayError>((info, logs))
+            };
+            let (info, logs) = match looked.await {
+                Ok(l) => {
+                    missed = 0;
+                    l
+                }
+                Err(e) if e.is_transient() && missed + 1 < MAX_MISSED_LOOKS => {
+                    missed += 1;
+                    continue;
+                }
+                Err(e) => return Err(e),
+            };
+            let Some(info) = info else { return Ok(JobEnd::Failed("the cluster lost the job".into())) };
+            let reading = match logs.as_deref().map(|l| wire::read_logs(l, id, total)).transpose() {
+                Ok(r) => r.unwrap_or_default(),
+                Err(e) => {
+                    let _ = self.client.stop(id).await;
+                    return Ok(JobEnd::Failed(format!("its result was refused: {e}")));
+                }
+            };
+            if reading.steps > shown {
+                shown = reading.steps;
+                progress(shown);
+            }
+            if let Some((summary, policy)) = reading.done {
+                return Ok(JobEnd::Trained(summary, policy));
+            }
+            if let Some(reason) = reading.refused {
+                return Ok(JobEnd::Refused(reason));
+            }
+            if info.status.is_terminal() {
+                return Ok(JobEnd::Failed(ended(&info)));
+            }
+        }
+    }
+
+    /// Uploads the job's package and submits it.
+    async fn submit(&self, id: &str, t: &RemoteTraining) -> Result<(), RayError> {
+        let reward = match &t.module {
+            Some((wasm, components)) => RewardSpec::Module {
+                sha256: hex::encode(Sha256::digest(wasm.as_slice())),
+                components: components.clone(),
+            },
+            None => RewardSpec::Builtin,
+        };
+        let spec = JobSpec { format: FORMAT, job: id.to_string(), env: t.env.clone(), ppo: t.config.clone(), reward };
+        let spec = serde_json::to_vec_pretty(&spec).expect("a job spec serialises");
+        let mut files: Vec<(&str, &[u8])> = vec![(JOB_FILE, &spec)];
+        if let Some((wasm, _)) = &t.module {
+            files.push((MODULE_FILE, wasm.as_slice()));
+        }
+        let package = Package::zip(&files);
+        let working_dir = self.client.upload(&package).await?;
+        let metadata = BTreeMap::from([
+            ("dycot_job".to_string(), id.to_string()),
+            ("iteration".to_string(), t.k.to_string()),
+            ("candidate".to_string(), t.candidate.to_string()),
+            ("env".to_string(), t.env.clone()),
+        ]);
+        self.client
+            .submit(&JobRequest {
+                entrypoint: format!("{} worker --job-dir .", self.cfg.worker),
+                submission_id: id.to_string(),
+                runtime_env: RuntimeEnv { working_dir, env_vars: BTreeMap::new() },
+                metadata,
+                entrypoint_num_cpus: self.cfg.cpus_per_training,
+            })
+            .await
+    }
+}
+
+/// Why an ended job gave no result, in the cluster's words (escaped, shortened).
+fn ended(info: &JobInfo) -> String {
+    let mut s = match info.status {
+        JobStatus::Stopped => "the job was stopped".to_string(),
+        JobStatus::Succeeded => "the job ended without a result".to_string(),
+        _ => "the job failed".to_string(),
+    };
+    if let Some(code) = info.driver_exit_code {
+        s.push_str(&format!(" (exit status {code})"));
+    }
+    if let Some(t) = &info.error_type {
+        s.push_str(&format!(
+            " [{}]",
+            dycot_interface::text::escape_controls(&t.chars().take(80).collect::<String>(), false)
+        ));
+    }
+    if let Some(m) = info.message.as_deref().map(str::trim).filter(|m| !m.is_empty()) {
+        let m: String = m.chars().take(300).collect();
+        s.push_str(&format!(": {}", dycot_interface::text::escape_controls(&m, false)));
+    }
+    s
+}
+
+/// Why a remote training could not be followed to its end.
+#[derive(Debug, thiserror::Error)]
+pub enum RemoteError {
+    /// The cluster did not answer, or refused a request.
+    #[error(transparent)]
+    Cluster(#[from] RayError),
+    /// The run directory.
+    #[error(transparent)]
+    Run(#[from] RunError),
+}
+
+impl From<dycot_interface::untrusted::FileError> for RemoteError {
+    fn from(e: dycot_interface::untrusted::FileError) -> Self {
+        RemoteError::Run(RunError::File(e))
+    }
+}

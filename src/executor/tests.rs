@@ -1,0 +1,143 @@
+use super::wire::{self, read_logs, JobSpec, Line, RewardSpec, TrainSummary, FORMAT, JOB_FILE, MODULE_FILE};
+use super::*;
+use dycot_ppo::{EvalPoint, PpoConfig};
+
+fn point(steps: u64) -> EvalPoint {
+    EvalPoint {
+        steps,
+        fitness_mean: 20.0,
+        fitness_std: 1.0,
+        success_rate: 0.0,
+        shaped_return: Some(3.0),
+        components: vec![("upright".into(), 0.5)],
+        wall_seconds: 0.1,
+    }
+}
+
+fn done(job: &str, steps: u64) -> Line {
+    let summary =
+        TrainSummary { curve: vec![point(steps)], steps, wall_seconds: 1.0, steps_to_threshold: None, error: None };
+    Line::Done { job: job.into(), summary, policy: Some(wire::encode_policy(b"bytes")) }
+}
+
+#[test]
+fn a_workers_own_lines_are_read_and_everything_else_ignored() {
+    let logs = format!(
+        "Runtime env is setting up.\n{}\nsome stderr\n{}\n",
+        Line::Eval { job: "j".into(), point: point(1024) }.to_log(),
+        done("j", 2048).to_log()
+    );
+    let r = read_logs(&logs, "j", 2048).unwrap();
+    assert_eq!(r.steps, 2048);
+    let (summary, policy) = r.done.unwrap();
+    assert_eq!(summary.curve.len(), 1);
+    assert_eq!(policy.as_deref(), Some(&b"bytes"[..]));
+}
+
+#[test]
+fn hostile_result_lines_are_refused() {
+    let ok = done("j", 2048).to_log();
+    let cases = [
+        (done("other", 2048).to_log(), "another job"),
+        (format!("{}{{\"kind\":\"done\"", wire::LINE_PREFIX), "cut off"),
+        (format!("{}{{\"kind\":\"eval\",\"job\":\"j\",\"point\":{{}}}}", wire::LINE_PREFIX), "unexpected"),
+        (ok.replace("\"success_rate\":0.0", "\"success_rate\":2.0"), "impossible values"),
+        (ok.replace("\"fitness_mean\":20.0", "\"fitness_mean\":1e400"), "not a result line"),
+        (ok.replace("\"steps\":2048,\"wall", "\"steps\":999999,\"wall"), "impossible totals"),
+        (ok.replace("\"upright\"", "\"up right\""), "impossible values"),
+        (ok.replace("Ynl0ZXM=", "!!!"), "not base64"),
+        (format!("{ok}\n{ok}"), "after the job's final one"),
+        (ok.replace("\"kind\":\"done\"", "\"kind\":\"done\",\"extra\":1"), "unexpected"),
+    ];
+    for (logs, why) in cases {
+        let err = read_logs(&logs, "j", 2048).unwrap_err();
+        assert!(err.contains(why), "{why}: {err}");
+    }
+    let refused =
+        format!("{}{}", wire::LINE_PREFIX, serde_json::json!({"kind": "refused", "job": "j", "error": "bad\u{1b}[2J"}));
+    assert_eq!(read_logs(&refused, "j", 2048).unwrap().refused.as_deref(), Some("bad\\u{1b}[2J"));
+}
+
+fn job_dir(name: &str, spec: &JobSpec, module: Option<&[u8]>) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("dycot-worker-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    std::fs::write(d.join(JOB_FILE), serde_json::to_string(spec).unwrap()).unwrap();
+    if let Some(m) = module {
+        std::fs::write(d.join(MODULE_FILE), m).unwrap();
+    }
+    d
+}
+
+fn spec(reward: RewardSpec) -> JobSpec {
+    let ppo = PpoConfig {
+        total_timesteps: 512,
+        n_steps: 128,
+        batch_size: 64,
+        eval_freq: 256,
+        eval_episodes: 1,
+        ..PpoConfig::default()
+    };
+    JobSpec { format: FORMAT, job: "dycot-00-k00-c00-a0".into(), env: "cartpole".into(), ppo, reward }
+}
+
+#[test]
+fn the_worker_trains_a_builtin_job_and_its_lines_read_back() {
+    let s = spec(RewardSpec::Builtin);
+    let dir = job_dir("builtin", &s, None);
+    let mut out = Vec::new();
+    worker::run(&dir, &mut out).unwrap();
+    let r = read_logs(std::str::from_utf8(&out).unwrap(), &s.job, 512).unwrap();
+    let (summary, policy) = r.done.unwrap();
+    assert_eq!(summary.steps, 512);
+    assert_eq!(summary.curve.len(), 2);
+    let policy = dycot_ppo::checkpoint::from_bytes(&policy.unwrap()).unwrap();
+    assert_eq!(policy.env, "cartpole");
+}
+
+#[test]
+fn the_worker_refuses_modules_that_do_not_validate_without_running_them() {
+    // A module importing a function: valid wasm, not a reward module.
+    let importing: &[u8] = &[0, b'a', b's', b'm', 1, 0, 0, 0, 1, 4, 1, 0x60, 0, 0, 2, 7, 1, 1, b'm', 1, b'f', 0, 0];
+    let sha = |b: &[u8]| hex::encode(<sha2::Sha256 as sha2::Digest>::digest(b));
+    let cases: [(&str, JobSpec, Option<&[u8]>, &str); 4] = [
+        (
+            "imports",
+            spec(RewardSpec::Module { sha256: sha(importing), components: vec![] }),
+            Some(importing),
+            "reward module",
+        ),
+        (
+            "tampered",
+            spec(RewardSpec::Module { sha256: sha(b"other"), components: vec![] }),
+            Some(importing),
+            "SHA-256",
+        ),
+        ("missing", spec(RewardSpec::Module { sha256: sha(importing), components: vec![] }), None, MODULE_FILE),
+        ("format", JobSpec { format: FORMAT + 1, ..spec(RewardSpec::Builtin) }, None, "format"),
+    ];
+    for (name, s, module, why) in cases {
+        let dir = job_dir(name, &s, module);
+        let mut out = Vec::new();
+        let err = worker::run(&dir, &mut out).unwrap_err();
+        assert!(err.to_string().contains(why), "{name}: {err}");
+        let r = read_logs(std::str::from_utf8(&out).unwrap(), &s.job, 512).unwrap();
+        assert!(r.refused.is_some() && r.done.is_none() && r.steps == 0, "{name}: {r:?}");
+    }
+}
+
+#[test]
+fn executor_settings_are_checked() {
+    assert!(ExecutorConfig::default().validate().is_ok());
+    for bad in [
+        ExecutorConfig { max_attempts: 0, ..Default::default() },
+        ExecutorConfig { worker: "dycot; rm -rf /".into(), ..Default::default() },
+        ExecutorConfig { cpus_per_training: f64::NAN, ..Default::default() },
+        ExecutorConfig { poll_seconds: 0.0, ..Default::default() },
+        ExecutorConfig { address: Some("ray://head:10001".into()), ..Default::default() },
+    ] {
+        assert!(bad.validate().is_err(), "{bad:?}");
+    }
+    let c = ExecutorConfig { address: Some("head:8265".into()), ..Default::default() };
+    assert_eq!(c.address().unwrap().as_str(), "http://head:8265");
+}

@@ -1,0 +1,249 @@
+//! What crosses the network between the host and a worker: the job's files going out
+//! ([`JobSpec`] beside the compiled module), the worker's result lines coming back in its logs
+//! ([`Line`]). The host reads those lines as untrusted input ([`read_logs`]): every line is
+//! bounded, parsed into typed values, checked for sense (finite numbers, steps within the
+//! budget, its own job id) and never echoed raw.
+
+use base64::Engine as _;
+use serde::{Deserialize, Serialize};
+
+use crate::run::TrainError;
+use dycot_ppo::{EvalPoint, PpoConfig, TrainReport};
+
+/// The job description's name in the job's working dir.
+pub const JOB_FILE: &str = "job.json";
+/// The compiled reward module's name in the job's working dir.
+pub const MODULE_FILE: &str = "reward.wasm";
+/// What starts a result line in a job's logs; other lines are Ray's or the worker's messages.
+pub const LINE_PREFIX: &str = "dycot-job ";
+/// The version of this format; a worker refuses any other.
+pub const FORMAT: u32 = 1;
+/// The longest result line the host reads, bytes (a policy checkpoint in base64 included).
+pub const MAX_LINE_BYTES: usize = 32 << 20;
+/// The most evaluation points one training reports.
+const MAX_POINTS: usize = 100_000;
+/// The longest error message a worker reports, characters.
+const MAX_MESSAGE_CHARS: usize = 4096;
+
+/// One training, as a worker receives it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JobSpec {
+    /// [`FORMAT`].
+    pub format: u32,
+    /// The job's Ray submission id; every result line names it.
+    pub job: String,
+    /// Env id (one of the built-in envs).
+    pub env: String,
+    /// PPO settings, budget (`total_timesteps`) and seed included.
+    pub ppo: PpoConfig,
+    /// The reward.
+    pub reward: RewardSpec,
+}
+
+/// The reward a job trains on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum RewardSpec {
+    /// The env's built-in reward.
+    Builtin,
+    /// The module in [`MODULE_FILE`].
+    Module {
+        /// Hex SHA-256 of the module's bytes.
+        sha256: String,
+        /// The component names the module must declare.
+        components: Vec<String>,
+    },
+}
+
+/// What a training reports at its end: the part of [`TrainReport`] a candidate records.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainSummary {
+    /// Evaluation checkpoints, in order.
+    pub curve: Vec<EvalPoint>,
+    /// Environment steps taken.
+    pub steps: u64,
+    /// Wall-clock seconds of the training.
+    pub wall_seconds: f64,
+    /// First step whose evaluation met the success threshold.
+    pub steps_to_threshold: Option<u64>,
+    /// The reward failure that stopped training early.
+    pub error: Option<TrainError>,
+}
+
+impl TrainSummary {
+    /// The summary of a finished training.
+    pub fn of(report: &TrainReport) -> TrainSummary {
+        TrainSummary {
+            curve: report.curve.clone(),
+            steps: report.steps,
+            wall_seconds: report.wall_seconds,
+            steps_to_threshold: report.steps_to_threshold,
+            error: report.error.as_ref().map(TrainError::from),
+        }
+    }
+
+    /// Checks a summary that came from elsewhere against the job's budget.
+    fn check(&self, total: u64) -> Result<(), String> {
+        if self.curve.len() > MAX_POINTS {
+            return Err(format!("{} evaluation points (at most {MAX_POINTS})", self.curve.len()));
+        }
+        let mut last = 0;
+        for p in &self.curve {
+            check_point(p, total)?;
+            if p.steps < last {
+                return Err("evaluation points are out of order".into());
+            }
+            last = p.steps;
+        }
+        if self.steps > total.saturating_mul(2) || !finite_nonneg(self.wall_seconds) {
+            return Err(format!("impossible totals ({} steps of a budget of {total})", self.steps));
+        }
+        if self.steps_to_threshold.is_some_and(|s| s > self.steps) {
+            return Err("the threshold step is past the last step".into());
+        }
+        if let Some(e) = &self.error {
+            if e.message.chars().count() > MAX_MESSAGE_CHARS || e.step > self.steps {
+                return Err("the error report is over its bounds".into());
+            }
+        }
+        Ok(())
+    }
+}
+
+fn finite_nonneg(x: f64) -> bool {
+    x.is_finite() && x >= 0.0
+}
+
+fn check_point(p: &EvalPoint, total: u64) -> Result<(), String> {
+    let ok = p.steps <= total.saturating_mul(2)
+        && p.fitness_mean.is_finite()
+        && finite_nonneg(p.fitness_std)
+        && (0.0..=1.0).contains(&p.success_rate)
+        && p.shaped_return.is_none_or(f64::is_finite)
+        && finite_nonneg(p.wall_seconds)
+        && p.components.len() <= dycot_engine::scan::MAX_COMPONENTS
+        && p.components.iter().all(|(n, v)| v.is_finite() && dycot_engine::scan::valid_component_name(n));
+    if ok {
+        Ok(())
+    } else {
+        Err(format!("an evaluation point at step {} holds impossible values", p.steps))
+    }
+}
+
+/// One result line of a worker, after [`LINE_PREFIX`].
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Line {
+    /// An evaluation checkpoint, as it happens.
+    Eval {
+        /// The job's id.
+        job: String,
+        /// The checkpoint.
+        point: EvalPoint,
+    },
+    /// The training ended.
+    Done {
+        /// The job's id.
+        job: String,
+        /// What it reports.
+        summary: TrainSummary,
+        /// The trained policy as a safetensors checkpoint, base64.
+        policy: Option<String>,
+    },
+    /// The worker refused the job (its module did not validate, its spec is not one).
+    Refused {
+        /// The job's id.
+        job: String,
+        /// Why.
+        error: String,
+    },
+}
+
+impl Line {
+    /// The line as a worker prints it.
+    pub fn to_log(&self) -> String {
+        format!("{LINE_PREFIX}{}", serde_json::to_string(self).expect("a result line serialises"))
+    }
+}
+
+/// What the host reads from a job's logs so far.
+#[derive(Debug, Clone, Default)]
+pub struct Reading {
+    /// Steps of the last evaluation checkpoint.
+    pub steps: u64,
+    /// The final result, once the worker printed it.
+    pub done: Option<(TrainSummary, Option<Vec<u8>>)>,
+    /// The worker's refusal, if it refused the job.
+    pub refused: Option<String>,
+}
+
+/// Reads the result lines of job `job` (budget `total` steps) from its logs. A result line
+/// that does not parse, breaks a bound, or names another job makes the whole reading an error:
+/// such a worker's result is not used.
+pub fn read_logs(logs: &str, job: &str, total: u64) -> Result<Reading, String> {
+    let mut r = Reading::default();
+    for (n, line) in logs.lines().enumerate() {
+        let Some(body) = line.strip_prefix(LINE_PREFIX) else { continue };
+        let at = |e: String| format!("result line {} of the job's logs: {e}", n + 1);
+        if body.len() > MAX_LINE_BYTES {
+            return Err(at(format!("over {MAX_LINE_BYTES} bytes")));
+        }
+        let parsed: Line =
+            serde_json::from_str(body).map_err(|e| at(format!("not a result line ({})", e.classify_name())))?;
+        let claimed = match &parsed {
+            Line::Eval { job, .. } | Line::Done { job, .. } | Line::Refused { job, .. } => job,
+        };
+        if claimed != job {
+            return Err(at("it claims to be another job's result".into()));
+        }
+        if r.done.is_some() || r.refused.is_some() {
+            return Err(at("a result line after the job's final one".into()));
+        }
+        match parsed {
+            Line::Eval { point, .. } => {
+                check_point(&point, total).map_err(at)?;
+                r.steps = r.steps.max(point.steps);
+            }
+            Line::Done { summary, policy, .. } => {
+                summary.check(total).map_err(at)?;
+                let policy = policy
+                    .map(|b| base64::engine::general_purpose::STANDARD.decode(b))
+                    .transpose()
+                    .map_err(|_| at("the policy is not base64".into()))?;
+                r.steps = summary.steps;
+                r.done = Some((summary, policy));
+            }
+            Line::Refused { error, .. } => {
+                r.refused = Some(dycot_interface::text::escape_controls(
+                    &error.chars().take(MAX_MESSAGE_CHARS).collect::<String>(),
+                    false,
+                ));
+            }
+        }
+    }
+    Ok(r)
+}
+
+/// The classification of a JSON error without its position's text.
+trait Classify {
+    fn classify_name(&self) -> String;
+}
+
+impl Classify for serde_json::Error {
+    fn classify_name(&self) -> String {
+        let what = match self.classify() {
+            serde_json::error::Category::Io => "unreadable",
+            serde_json::error::Category::Syntax => "invalid JSON",
+            serde_json::error::Category::Data => "unexpected fields or values",
+            serde_json::error::Category::Eof => "cut off",
+        };
+        format!("{what} at column {}", self.column())
+    }
+}
+
+/// Encodes a policy checkpoint for [`Line::Done`].
+pub fn encode_policy(bytes: &[u8]) -> String {
+    base64::engine::general_purpose::STANDARD.encode(bytes)
+}

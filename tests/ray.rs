@@ -1,0 +1,327 @@
+//! The `ray` executor against a real Ray head on loopback (Ray from the project's venv, which
+//! `scripts/bootstrap.sh --tests` installs), with token authentication on: the same results
+//! as the local executor, a stopped job retried, a killed host reattaching on resume without
+//! resubmitting, Ctrl-C stopping the run's jobs, a lying worker refused, an unreachable
+//! cluster named. One test holds the head so that it is stopped even when a check fails.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use dycot::executor::{ExecutorConfig, ExecutorKind};
+use dycot::run::{ModeChoice, RunConfig, RunOptions, State};
+use dycot::search;
+use dycot_llm::config::BackendKind;
+use serde_json::{json, Value};
+
+#[path = "search/fixtures.rs"]
+#[allow(dead_code)]
+mod fixtures;
+use fixtures::{GOOD, PLAN};
+
+const OTHER: &str = "upright = 1.0 - t.pole_angle().abs() * 2.0\ncentered = t.cart_position().abs() * 0.5\n";
+
+/// A Ray head started for this test, stopped on drop.
+struct Head {
+    ray: PathBuf,
+    address: String,
+    token: String,
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+impl Head {
+    fn start() -> Head {
+        let ray = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/ray");
+        assert!(ray.is_file(), "no Ray at {}: run `bash scripts/bootstrap.sh --tests`", ray.display());
+        let token = format!("{:032x}", rand::random::<u128>());
+        let port = free_port();
+        let head = Head { ray, address: format!("http://127.0.0.1:{port}"), token };
+        let temp = std::env::temp_dir().join(format!("dyray-{}", std::process::id()));
+        let ports = [free_port(), free_port(), free_port(), free_port()];
+        let status = Command::new(&head.ray)
+            .args([
+                "start",
+                "--head",
+                "--num-cpus",
+                "2",
+                "--dashboard-host",
+                "127.0.0.1",
+                "--node-ip-address",
+                "127.0.0.1",
+            ])
+            .args(["--dashboard-port", &port.to_string(), "--port", &ports[0].to_string()])
+            .args(["--dashboard-agent-listen-port", &ports[1].to_string()])
+            .args(["--ray-client-server-port", &ports[2].to_string(), "--metrics-export-port", &ports[3].to_string()])
+            .args(["--disable-usage-stats", "--temp-dir"])
+            .arg(&temp)
+            .envs(head.env())
+            .status()
+            .unwrap();
+        assert!(status.success(), "ray start failed");
+        let deadline = Instant::now() + Duration::from_secs(90);
+        while head.get("/api/version").is_none() {
+            assert!(Instant::now() < deadline, "the Ray dashboard did not answer at {}", head.address);
+            std::thread::sleep(Duration::from_millis(500));
+        }
+        head
+    }
+
+    fn env(&self) -> [(&'static str, String); 3] {
+        [
+            ("RAY_AUTH_TOKEN", self.token.clone()),
+            ("RAY_AUTH_MODE", "token".into()),
+            ("RAY_USAGE_STATS_ENABLED", "0".into()),
+        ]
+    }
+
+    fn http(&self, method: reqwest::Method, path: &str) -> Option<Value> {
+        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+        rt.block_on(async {
+            let c = reqwest::Client::new();
+            let r = c.request(method, format!("{}{path}", self.address)).bearer_auth(&self.token).send().await.ok()?;
+            if !r.status().is_success() {
+                return None;
+            }
+            r.json().await.ok()
+        })
+    }
+
+    fn get(&self, path: &str) -> Option<Value> {
+        self.http(reqwest::Method::GET, path)
+    }
+
+    /// Every job id the cluster has.
+    fn jobs(&self) -> Vec<String> {
+        let list = self.get("/api/jobs/").unwrap();
+        list.as_array().unwrap().iter().filter_map(|j| j["submission_id"].as_str().map(String::from)).collect()
+    }
+
+    fn status(&self, id: &str) -> Option<String> {
+        self.get(&format!("/api/jobs/{id}")).and_then(|j| j["status"].as_str().map(String::from))
+    }
+}
+
+impl Drop for Head {
+    fn drop(&mut self) {
+        let _ = Command::new(&self.ray).args(["stop", "--force"]).envs(self.env()).status();
+    }
+}
+
+fn entry(role: &str, k: u32, j: Option<u32>, text: &str) -> Value {
+    json!({"time": 0.0, "role": role, "stage": role, "iteration": k, "candidate": j, "backend": "scripted", "model": "m",
+           "temperature": 0.7, "seed": null, "messages": [], "response": text, "prompt_tokens": 1, "completion_tokens": 1,
+           "latency_ms": 0.0, "error": null})
+}
+
+/// A one-iteration structured search of two candidates, answered from a transcript, training
+/// `steps` steps each on the executor `kind`.
+fn config(root: &Path, steps: u64, kind: ExecutorKind, address: &str) -> RunConfig {
+    let transcript = root.join("script.jsonl");
+    if !transcript.exists() {
+        let script = [entry("think", 0, None, PLAN), entry("code", 0, Some(0), GOOD), entry("code", 0, Some(1), OTHER)];
+        std::fs::write(&transcript, script.iter().map(|e| format!("{e}\n")).collect::<String>()).unwrap();
+    }
+    let mut c = RunConfig::default();
+    c.search.iterations = 1;
+    c.search.candidates = 2;
+    c.search.train_steps = steps;
+    c.search.smoke_transitions = 256;
+    c.search.fuzz_seconds = 0.0;
+    c.search.train_threads = Some(2);
+    c.search.mode = ModeChoice::Structured;
+    c.ppo.n_steps = 256;
+    c.ppo.eval_freq = 1024;
+    c.ppo.eval_episodes = 2;
+    c.llm.backend = BackendKind::Replay;
+    c.llm.replay = Some(transcript);
+    c.executor = ExecutorConfig {
+        kind,
+        address: Some(address.to_string()),
+        worker: env!("CARGO_BIN_EXE_dycot").into(),
+        poll_seconds: 0.2,
+        ..ExecutorConfig::default()
+    };
+    c
+}
+
+fn run(cfg: RunConfig, dir: &Path, resume: bool) -> Result<State, search::SearchError> {
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    rt.block_on(search::run(cfg, RunOptions { dir: dir.to_path_buf(), resume, verbose: true, ..Default::default() }))
+}
+
+fn fitness(s: &State) -> Vec<(Option<f64>, usize)> {
+    s.iterations[0].candidates.iter().map(|c| (c.fitness(), c.train.as_ref().map_or(0, |t| t.curve.len()))).collect()
+}
+
+fn record(dir: &Path, j: u32) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join(format!("iter-00/remote-{j:02}.json"))).unwrap()).unwrap()
+}
+
+/// The id of candidate `j`'s latest job, once its record exists.
+fn job_id(dir: &Path, j: u32) -> Option<String> {
+    let text = std::fs::read_to_string(dir.join(format!("iter-00/remote-{j:02}.json"))).ok()?;
+    let r: Value = serde_json::from_str(&text).ok()?;
+    let n = r["attempts"].as_array()?.len();
+    Some(format!("dycot-{}-k00-c{j:02}-a{}", r["run"].as_str()?, n.checked_sub(1)?))
+}
+
+fn wait_running(head: &Head, dir: &Path, j: u32) -> String {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        if let Some(id) = job_id(dir, j) {
+            if head.status(&id).as_deref() == Some("RUNNING") {
+                return id;
+            }
+        }
+        assert!(Instant::now() < deadline, "candidate {j}'s job never ran");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("dycot-ray-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn the_ray_executor_on_a_real_head() {
+    let head = Head::start();
+    std::env::set_var("RAY_AUTH_TOKEN", &head.token);
+    let root = tmp("runs");
+
+    // The same run on both executors gives the same fitness and curves, and the cluster's
+    // results carry policies and a record of their jobs.
+    let local = run(config(&root, 2048, ExecutorKind::Local, &head.address), &root.join("local"), false).unwrap();
+    let ray_dir = root.join("ray");
+    let remote = run(config(&root, 2048, ExecutorKind::Ray, &head.address), &ray_dir, false).unwrap();
+    assert_eq!(fitness(&local), fitness(&remote));
+    assert!(fitness(&remote).iter().all(|(f, n)| f.is_some() && *n == 2), "{:?}", fitness(&remote));
+    for j in 0..2 {
+        assert_eq!(record(&ray_dir, j)["attempts"], json!(["trained"]));
+        assert!(ray_dir.join(format!("iter-00/policy-{j:02}.safetensors")).is_file());
+    }
+    let submitted = head.jobs();
+    assert_eq!(submitted.len(), 2, "{submitted:?}");
+
+    // A resumed run whose trainings were not recorded finds the finished jobs again.
+    for f in ["state.json", "iter-00/train-00.json", "iter-00/train-01.json"] {
+        std::fs::remove_file(ray_dir.join(f)).unwrap();
+    }
+    let resumed = run(config(&root, 2048, ExecutorKind::Ray, &head.address), &ray_dir, true).unwrap();
+    assert_eq!(fitness(&resumed), fitness(&local));
+    assert_eq!(head.jobs().len(), 2, "resume submitted again: {:?}", head.jobs());
+
+    // A host killed while its jobs run reattaches to them on resume.
+    let killed = root.join("killed");
+    let cfg = config(&root, 12_288, ExecutorKind::Ray, &head.address);
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let (c, d) = (cfg.clone(), killed.clone());
+    let host = std::thread::spawn(move || {
+        let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+        rt.block_on(async {
+            let opts = RunOptions { dir: d, resume: false, verbose: true, ..Default::default() };
+            tokio::select! { r = search::run(c, opts) => Some(r.map(|_| ())), _ = rx => None }
+        })
+    });
+    let first = wait_running(&head, &killed, 0);
+    tx.send(()).unwrap();
+    assert!(host.join().unwrap().is_none(), "the run ended before it was killed");
+    let after_kill = run(cfg.clone(), &killed, true).unwrap();
+    assert_eq!(record(&killed, 0)["attempts"], json!(["trained"]));
+    assert!(!head.jobs().iter().any(|id| id.ends_with("-a1")), "{:?}", head.jobs());
+    assert!(head.jobs().contains(&first));
+
+    // A job stopped mid-run is retried; the run ends as it would have.
+    let stopped = root.join("stopped");
+    let (c, d) = (cfg.clone(), stopped.clone());
+    let host = std::thread::spawn(move || run(c, &d, false));
+    let id = wait_running(&head, &stopped, 0);
+    head.http(reqwest::Method::POST, &format!("/api/jobs/{id}/stop")).unwrap();
+    let retried = host.join().unwrap().unwrap();
+    assert_eq!(fitness(&retried), fitness(&after_kill));
+    let attempts = record(&stopped, 0)["attempts"].clone();
+    assert_eq!(attempts.as_array().unwrap().len(), 2, "{attempts}");
+    assert!(attempts[0].as_str().unwrap().contains("stopped"), "{attempts}");
+    let t = retried.iterations[0].candidates[0].train.as_ref().unwrap();
+    assert_eq!(t.failed_attempts.len(), 1, "{:?}", t.failed_attempts);
+
+    // Ctrl-C on the host stops the run's jobs.
+    let interrupted = root.join("interrupted");
+    let toml_path = root.join("run.toml");
+    let mut c = cfg.clone();
+    c.llm.replay = None;
+    c.llm.backend = BackendKind::Embedded;
+    std::fs::write(&toml_path, toml::to_string(&c).unwrap()).unwrap();
+    let child = Command::new(env!("CARGO_BIN_EXE_dycot"))
+        .args(["run", "--config"])
+        .arg(&toml_path)
+        .args(["--llm", "replay", "--replay"])
+        .arg(root.join("script.jsonl"))
+        .arg("--out")
+        .arg(&interrupted)
+        .envs(head.env())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let id = wait_running(&head, &interrupted, 0);
+    assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(130), "{stderr}");
+    assert!(stderr.contains("training job(s) on the Ray cluster"), "{stderr}");
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while head.status(&id).as_deref() != Some("STOPPED") {
+        assert!(Instant::now() < deadline, "job {id} is {:?} after Ctrl-C", head.status(&id));
+        std::thread::sleep(Duration::from_millis(200));
+    }
+
+    // A worker whose result claims to be another job's is refused, each attempt recorded.
+    let liar = root.join("liar.sh");
+    std::fs::write(
+        &liar,
+        "#!/bin/sh\necho 'dycot-job {\"kind\":\"refused\",\"job\":\"dycot-0000000000000000-k00-c00-a0\",\"error\":\"x\"}'\n",
+    )
+    .unwrap();
+    std::fs::set_permissions(&liar, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+    let mut c = config(&root, 2048, ExecutorKind::Ray, &head.address);
+    c.executor.worker = liar.display().to_string();
+    c.executor.max_attempts = 2;
+    let lied = run(c, &root.join("lied"), false).unwrap();
+    for cand in &lied.iterations[0].candidates {
+        let t = cand.train.as_ref().unwrap();
+        assert!(t.error.as_ref().unwrap().message.contains("every one of the 2 cluster jobs failed"), "{:?}", t.error);
+        assert_eq!(t.failed_attempts.len(), 2);
+        assert!(
+            t.failed_attempts.iter().all(|r| r.contains("claims to be another job's result")),
+            "{:?}",
+            t.failed_attempts
+        );
+    }
+
+    // `dycot doctor` reports the cluster.
+    let out = Command::new(env!("CARGO_BIN_EXE_dycot"))
+        .args(["doctor", "--for", "check", "--ray-address", &head.address])
+        .envs(head.env())
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains(&format!("Ray cluster at {}: Ray 2.", head.address)) && text.contains("2 CPUs"), "{text}");
+    drop(head);
+}
+
+#[test]
+fn an_unreachable_cluster_is_a_typed_error_naming_it() {
+    let port = free_port();
+    let root = tmp("unreachable");
+    let cfg = config(&root, 2048, ExecutorKind::Ray, &format!("http://127.0.0.1:{port}"));
+    let err = run(cfg, &root.join("run"), false).unwrap_err();
+    assert!(matches!(err, search::SearchError::Cluster(_)), "{err}");
+    let msg = err.to_string();
+    assert!(msg.contains(&format!("127.0.0.1:{port}")) && msg.contains("ray status"), "{msg}");
+}
