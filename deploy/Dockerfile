@@ -1,4 +1,6 @@
-# dycot serve in a container. From the repository root, with Docker or Podman:
+# dycot serve in a container, and (stages ray-worker, ray-worker-prebuilt) the image of a Ray
+# cluster that runs `dycot run --executor ray`'s trainings (docs/ray.md). From the repository
+# root, with Docker or Podman:
 #
 #   docker build -f deploy/Dockerfile -t localhost/dycot-serve .
 #       compiles dycot inside the image (stage `build`, a Rust image), then the runtime;
@@ -49,3 +51,22 @@ FROM runtime AS serve
 COPY --from=build /src/guest-sdk /opt/dycot/guest-sdk
 COPY --from=build /src/target/release/dycot /usr/local/bin/dycot
 RUN chmod -R a+rX /opt/dycot && dycot doctor --for serve
+
+# A Ray node for `dycot run --executor ray` (docs/ray.md): Ray at the version the tests pin,
+# and the dycot binary; no compiler and no snippet source (the host ships compiled, validated
+# modules, and `dycot worker` validates them again before running one).
+FROM ${DEBIAN} AS ray-base
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends python3 python3-venv ca-certificates \
+    && rm -rf /var/lib/apt/lists/* \
+    && python3 -m venv /opt/ray \
+    && /opt/ray/bin/pip install --no-cache-dir "ray[default]==2.61.0"
+ENV PATH=/opt/ray/bin:$PATH RAY_USAGE_STATS_ENABLED=0
+ENTRYPOINT []
+
+FROM ray-base AS ray-worker-prebuilt
+ARG DYCOT_BIN=target/release/dycot
+COPY ${DYCOT_BIN} /usr/local/bin/dycot
+
+FROM ray-base AS ray-worker
+COPY --from=build /src/target/release/dycot /usr/local/bin/dycot

@@ -8,10 +8,12 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use dycot::executor::{ExecutorConfig, ExecutorKind};
+use dycot::executor::{ExecutorChoice, ExecutorConfig, ExecutorKind};
 use dycot::run::{ModeChoice, RunConfig, RunOptions, State};
 use dycot::search;
 use dycot_llm::config::BackendKind;
+use dycot_ray::local::LocalHead;
+use dycot_ray::JobStatus;
 use serde_json::{json, Value};
 
 #[path = "search/fixtures.rs"]
@@ -21,11 +23,11 @@ use fixtures::{GOOD, PLAN};
 
 const OTHER: &str = "upright = 1.0 - t.pole_angle().abs() * 2.0\ncentered = t.cart_position().abs() * 0.5\n";
 
-/// A Ray head started for this test, stopped on drop.
+/// A Ray head started for this test (stopped on drop), and what the checks ask it.
 struct Head {
-    ray: PathBuf,
+    local: LocalHead,
     address: String,
-    token: String,
+    rt: tokio::runtime::Runtime,
 }
 
 fn free_port() -> u16 {
@@ -36,77 +38,23 @@ impl Head {
     fn start() -> Head {
         let ray = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/ray");
         assert!(ray.is_file(), "no Ray at {}: run `bash scripts/bootstrap.sh --tests`", ray.display());
-        let token = format!("{:032x}", rand::random::<u128>());
-        let port = free_port();
-        let head = Head { ray, address: format!("http://127.0.0.1:{port}"), token };
-        let temp = std::env::temp_dir().join(format!("dyray-{}", std::process::id()));
-        let ports = [free_port(), free_port(), free_port(), free_port()];
-        let status = Command::new(&head.ray)
-            .args([
-                "start",
-                "--head",
-                "--num-cpus",
-                "2",
-                "--dashboard-host",
-                "127.0.0.1",
-                "--node-ip-address",
-                "127.0.0.1",
-            ])
-            .args(["--dashboard-port", &port.to_string(), "--port", &ports[0].to_string()])
-            .args(["--dashboard-agent-listen-port", &ports[1].to_string()])
-            .args(["--ray-client-server-port", &ports[2].to_string(), "--metrics-export-port", &ports[3].to_string()])
-            .args(["--disable-usage-stats", "--temp-dir"])
-            .arg(&temp)
-            .envs(head.env())
-            .status()
-            .unwrap();
-        assert!(status.success(), "ray start failed");
-        let deadline = Instant::now() + Duration::from_secs(90);
-        while head.get("/api/version").is_none() {
-            assert!(Instant::now() < deadline, "the Ray dashboard did not answer at {}", head.address);
-            std::thread::sleep(Duration::from_millis(500));
-        }
-        head
+        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+        let local = rt.block_on(LocalHead::start(&ray, 2, Duration::from_secs(120))).unwrap();
+        Head { address: local.address().to_string(), local, rt }
     }
 
     fn env(&self) -> [(&'static str, String); 3] {
-        [
-            ("RAY_AUTH_TOKEN", self.token.clone()),
-            ("RAY_AUTH_MODE", "token".into()),
-            ("RAY_USAGE_STATS_ENABLED", "0".into()),
-        ]
+        self.local.env()
     }
 
-    fn http(&self, method: reqwest::Method, path: &str) -> Option<Value> {
-        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
-        rt.block_on(async {
-            let c = reqwest::Client::new();
-            let r = c.request(method, format!("{}{path}", self.address)).bearer_auth(&self.token).send().await.ok()?;
-            if !r.status().is_success() {
-                return None;
-            }
-            r.json().await.ok()
-        })
+    fn status(&self, id: &str) -> Option<JobStatus> {
+        let c = self.local.client().unwrap();
+        self.rt.block_on(c.job(id)).unwrap().map(|j| j.status)
     }
 
-    fn get(&self, path: &str) -> Option<Value> {
-        self.http(reqwest::Method::GET, path)
-    }
-
-    /// Every job id the cluster has.
-    fn jobs(&self) -> Vec<String> {
-        let list = self.get("/api/jobs/").unwrap();
-        list.as_array().unwrap().iter().filter_map(|j| j["submission_id"].as_str().map(String::from)).collect()
-    }
-
-    fn status(&self, id: &str) -> Option<String> {
-        self.get(&format!("/api/jobs/{id}")).and_then(|j| j["status"].as_str().map(String::from))
-    }
-}
-
-impl Drop for Head {
-    fn drop(&mut self) {
-        let _ = Command::new(&self.ray).args(["stop", "--force"]).envs(self.env()).status();
+    fn stop(&self, id: &str) {
+        let c = self.local.client().unwrap();
+        assert!(self.rt.block_on(c.stop(id)).unwrap(), "job {id} was not running");
     }
 }
 
@@ -147,9 +95,18 @@ fn config(root: &Path, steps: u64, kind: ExecutorKind, address: &str) -> RunConf
     c
 }
 
+/// Runs (or resumes, naming the executor again as a resume must) a search.
 fn run(cfg: RunConfig, dir: &Path, resume: bool) -> Result<State, search::SearchError> {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-    rt.block_on(search::run(cfg, RunOptions { dir: dir.to_path_buf(), resume, verbose: true, ..Default::default() }))
+    let executor = resume.then(|| ExecutorChoice {
+        kind: cfg.executor.kind,
+        address: cfg.executor.address.clone(),
+        worker: Some(cfg.executor.worker.clone()),
+    });
+    rt.block_on(search::run(
+        cfg,
+        RunOptions { dir: dir.to_path_buf(), resume, verbose: true, executor, ..Default::default() },
+    ))
 }
 
 fn fitness(s: &State) -> Vec<(Option<f64>, usize)> {
@@ -172,7 +129,7 @@ fn wait_running(head: &Head, dir: &Path, j: u32) -> String {
     let deadline = Instant::now() + Duration::from_secs(120);
     loop {
         if let Some(id) = job_id(dir, j) {
-            if head.status(&id).as_deref() == Some("RUNNING") {
+            if head.status(&id) == Some(JobStatus::Running) {
                 return id;
             }
         }
@@ -191,7 +148,9 @@ fn tmp(name: &str) -> PathBuf {
 #[test]
 fn the_ray_executor_on_a_real_head() {
     let head = Head::start();
-    std::env::set_var("RAY_AUTH_TOKEN", &head.token);
+    for (k, v) in head.env() {
+        std::env::set_var(k, v);
+    }
     let root = tmp("runs");
 
     // The same run on both executors gives the same fitness and curves, and the cluster's
@@ -205,8 +164,11 @@ fn the_ray_executor_on_a_real_head() {
         assert_eq!(record(&ray_dir, j)["attempts"], json!(["trained"]));
         assert!(ray_dir.join(format!("iter-00/policy-{j:02}.safetensors")).is_file());
     }
-    let submitted = head.jobs();
-    assert_eq!(submitted.len(), 2, "{submitted:?}");
+    let unsubmitted = |dir: &Path| {
+        let second: Vec<String> = (0..2).filter_map(|j| job_id(dir, j)).map(|id| id.replace("-a0", "-a1")).collect();
+        second.iter().all(|id| head.status(id).is_none())
+    };
+    assert!(unsubmitted(&ray_dir));
 
     // A resumed run whose trainings were not recorded finds the finished jobs again.
     for f in ["state.json", "iter-00/train-00.json", "iter-00/train-01.json"] {
@@ -214,7 +176,16 @@ fn the_ray_executor_on_a_real_head() {
     }
     let resumed = run(config(&root, 2048, ExecutorKind::Ray, &head.address), &ray_dir, true).unwrap();
     assert_eq!(fitness(&resumed), fitness(&local));
-    assert_eq!(head.jobs().len(), 2, "resume submitted again: {:?}", head.jobs());
+    assert!(unsubmitted(&ray_dir), "resume submitted again");
+    for j in 0..2 {
+        assert_eq!(record(&ray_dir, j)["attempts"], json!(["trained"]));
+    }
+
+    // A resumed run never takes the cluster, or what runs on it, from its directory.
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let unnamed = RunOptions { dir: ray_dir.clone(), resume: true, ..Default::default() };
+    let err = rt.block_on(search::run(RunConfig::default(), unnamed)).unwrap_err();
+    assert!(err.to_string().contains("name it again"), "{err}");
 
     // A host killed while its jobs run reattaches to them on resume.
     let killed = root.join("killed");
@@ -233,15 +204,16 @@ fn the_ray_executor_on_a_real_head() {
     assert!(host.join().unwrap().is_none(), "the run ended before it was killed");
     let after_kill = run(cfg.clone(), &killed, true).unwrap();
     assert_eq!(record(&killed, 0)["attempts"], json!(["trained"]));
-    assert!(!head.jobs().iter().any(|id| id.ends_with("-a1")), "{:?}", head.jobs());
-    assert!(head.jobs().contains(&first));
+    assert!(unsubmitted(&killed), "resume submitted again");
+    assert_eq!(job_id(&killed, 0).as_deref(), Some(first.as_str()));
+    assert_eq!(head.status(&first), Some(JobStatus::Succeeded));
 
     // A job stopped mid-run is retried; the run ends as it would have.
     let stopped = root.join("stopped");
     let (c, d) = (cfg.clone(), stopped.clone());
     let host = std::thread::spawn(move || run(c, &d, false));
     let id = wait_running(&head, &stopped, 0);
-    head.http(reqwest::Method::POST, &format!("/api/jobs/{id}/stop")).unwrap();
+    head.stop(&id);
     let retried = host.join().unwrap().unwrap();
     assert_eq!(fitness(&retried), fitness(&after_kill));
     let attempts = record(&stopped, 0)["attempts"].clone();
@@ -276,7 +248,7 @@ fn the_ray_executor_on_a_real_head() {
     assert_eq!(out.status.code(), Some(130), "{stderr}");
     assert!(stderr.contains("training job(s) on the Ray cluster"), "{stderr}");
     let deadline = Instant::now() + Duration::from_secs(30);
-    while head.status(&id).as_deref() != Some("STOPPED") {
+    while head.status(&id) != Some(JobStatus::Stopped) {
         assert!(Instant::now() < deadline, "job {id} is {:?} after Ctrl-C", head.status(&id));
         std::thread::sleep(Duration::from_millis(200));
     }
@@ -285,7 +257,7 @@ fn the_ray_executor_on_a_real_head() {
     let liar = root.join("liar.sh");
     std::fs::write(
         &liar,
-        "#!/bin/sh\necho 'dycot-job {\"kind\":\"refused\",\"job\":\"dycot-0000000000000000-k00-c00-a0\",\"error\":\"x\"}'\n",
+        "#!/bin/sh\necho 'dycot-job {\"refused\":{\"job\":\"dycot-0000000000000000-k00-c00-a0\",\"error\":\"x\"}}'\n",
     )
     .unwrap();
     std::fs::set_permissions(&liar, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();

@@ -96,7 +96,8 @@ pub(crate) fn excerpt(body: &[u8]) -> String {
             out.push('…');
             break;
         }
-        if c.is_control() {
+        // Control characters, and the bidirectional overrides that reorder what a terminal shows.
+        if c.is_control() || matches!(c, '\u{202a}'..='\u{202e}' | '\u{2066}'..='\u{2069}') {
             out.extend(c.escape_default());
         } else {
             out.push(c);

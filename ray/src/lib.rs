@@ -8,10 +8,13 @@
 //! parsed into typed values, and quoted in errors only as one short, escaped line. Redirects
 //! are not followed (a redirect would carry the token elsewhere).
 //!
+//! [`local::LocalHead`] starts a one-node head on loopback for tests and benchmarks.
+//!
 //! Does not own: what a job runs or what its logs mean (the `dycot` host's executor), nor any
 //! scheduling, retry or placement: Ray does those.
 
 mod error;
+pub mod local;
 mod package;
 
 use std::collections::BTreeMap;
@@ -55,12 +58,21 @@ impl Address {
         if url.query().is_some() || url.fragment().is_some() || !matches!(url.path(), "" | "/") {
             return Err(bad("expected scheme://host:port with no path"));
         }
-        Ok(Address(full.trim_end_matches('/').to_string()))
+        Ok(Address(url.as_str().trim_end_matches('/').to_string()))
     }
 
     /// The address as text.
     pub fn as_str(&self) -> &str {
         &self.0
+    }
+
+    /// Whether requests go unencrypted (`http://`) to a host other than this machine's
+    /// loopback, where a token can be read on the way.
+    pub fn is_plain_http_to_another_host(&self) -> bool {
+        let Ok(url) = reqwest::Url::parse(&self.0) else { return true };
+        let host = url.host_str().unwrap_or_default().trim_start_matches('[').trim_end_matches(']');
+        let loopback = host == "localhost" || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback());
+        url.scheme() == "http" && !loopback
     }
 }
 
@@ -359,8 +371,18 @@ impl JobsClient {
         }
     }
 
+    /// Parses an answer; the error names the JSON error's class and place, never the
+    /// answer's text (serde quotes unexpected values).
     fn parse<T: serde::de::DeserializeOwned>(&self, body: &[u8], what: &str) -> Result<T, RayError> {
-        serde_json::from_slice(body).map_err(|e| self.malformed(what, &format!("not the expected JSON ({e})")))
+        serde_json::from_slice(body).map_err(|e| {
+            let class = match e.classify() {
+                serde_json::error::Category::Io => "unreadable",
+                serde_json::error::Category::Syntax => "invalid JSON",
+                serde_json::error::Category::Data => "unexpected fields or values",
+                serde_json::error::Category::Eof => "cut off",
+            };
+            self.malformed(what, &format!("not the expected JSON ({class} at line {} column {})", e.line(), e.column()))
+        })
     }
 
     fn malformed(&self, what: &str, detail: &str) -> RayError {

@@ -7,6 +7,10 @@ fn addresses_are_normalised_and_odd_ones_refused() {
     for bad in ["ray://head:10001", "ftp://head", "http://user:pw@head:8265", "http://head:8265/api", "http://"] {
         assert!(matches!(Address::parse(bad), Err(RayError::BadAddress { .. })), "{bad}");
     }
+    let exposed = |a: &str| Address::parse(a).unwrap().is_plain_http_to_another_host();
+    assert!(exposed("http://head:8265") && exposed("10.0.0.2:8265"));
+    assert!(!exposed("http://127.0.0.1:8265") && !exposed("http://[::1]:8265") && !exposed("http://localhost:8265"));
+    assert!(!exposed("https://head:8265"));
 }
 
 #[test]

@@ -384,8 +384,8 @@ pub(crate) struct RunArgs {
     pub(crate) force: bool,
     /// Continue the run in this directory where it stopped, with its own config.toml; only
     /// --iterations (to continue a finished run further), --quiet and where requests go
-    /// (--llm, --url, --replay, --executor, --ray-address: a run directory never chooses
-    /// them) may go with it.
+    /// (--llm, --url, --replay, --executor, --ray-address, --ray-worker: a run directory
+    /// never chooses them) may go with it.
     #[arg(long, conflicts_with_all = ["env", "config", "out", "method", "candidates", "train_steps", "seed", "mode", "lang", "fuzz_seconds", "no_fuzz", "fixed_temperature", "fixed_model", "force"])]
     pub(crate) resume: Option<PathBuf>,
     /// Where the trainings run: `local` (this machine, the default) or `ray` (one Ray job per
@@ -397,6 +397,9 @@ pub(crate) struct RunArgs {
     /// The Ray dashboard's address (`http://HEAD:8265`), for --executor ray.
     #[arg(long)]
     pub(crate) ray_address: Option<String>,
+    /// How the cluster's nodes start dycot (default `dycot`, on their PATH), for --executor ray.
+    #[arg(long)]
+    pub(crate) ray_worker: Option<String>,
     /// Print only the final summary.
     #[arg(long)]
     pub(crate) quiet: bool,

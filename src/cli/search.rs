@@ -35,16 +35,20 @@ pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
         resume,
         executor,
         ray_address,
+        ray_worker,
         quiet,
         force,
     } = a;
     use dycot::run::{Method, RunConfig, RunOptions};
     use dycot::search;
-    if ray_address.is_some() && executor == Some(ExecutorKind::Local) {
-        anyhow::bail!("--ray-address is for --executor ray");
+    if (ray_address.is_some() || ray_worker.is_some()) && executor == Some(ExecutorKind::Local) {
+        anyhow::bail!("--ray-address and --ray-worker are for --executor ray");
     }
-    let chosen = (executor.is_some() || ray_address.is_some())
-        .then(|| ExecutorChoice { kind: executor.unwrap_or(ExecutorKind::Ray), address: ray_address });
+    let chosen = (executor.is_some() || ray_address.is_some() || ray_worker.is_some()).then(|| ExecutorChoice {
+        kind: executor.unwrap_or(ExecutorKind::Ray),
+        address: ray_address,
+        worker: ray_worker,
+    });
     let (mut cfg, dir, resume) = match resume {
         Some(dir) => {
             // Where requests go is the caller's: the run's own config.toml keeps the rest.

@@ -99,14 +99,18 @@ impl ExecutorConfig {
     }
 }
 
-/// Where a caller wants the trainings (`--executor`, `--ray-address`), over a config's or a
-/// resumed run's `[executor]`.
+/// Where a caller wants the trainings (`--executor`, `--ray-address`, `--ray-worker`), over
+/// a config's `[executor]`, or over a resumed run's (whose recorded address and worker are
+/// never used: a run directory does not choose where jobs and the token go, or what the nodes
+/// run).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ExecutorChoice {
     /// The executor.
     pub kind: ExecutorKind,
     /// The cluster's address, when given.
     pub address: Option<String>,
+    /// The nodes' command for `dycot`, when given.
+    pub worker: Option<String>,
 }
 
 impl ExecutorChoice {
@@ -116,6 +120,45 @@ impl ExecutorChoice {
         if let Some(a) = &self.address {
             cfg.address = Some(a.clone());
         }
+        if let Some(w) = &self.worker {
+            cfg.worker = w.clone();
+        }
+    }
+
+    /// Takes over the `[executor]` of a resumed run: its retry and polling settings stay, its
+    /// address and worker are dropped for the caller's (or the defaults). `None` is refused
+    /// for a run that trained on a cluster: the caller names the executor again.
+    pub fn resume(choice: Option<&ExecutorChoice>, recorded: &mut ExecutorConfig) -> Result<(), String> {
+        match choice {
+            None if recorded.kind == ExecutorKind::Ray => Err(
+                "this run trained on a Ray cluster: name it again to resume there (--executor ray, with --ray-address and --ray-worker where they are not the defaults; a run directory never chooses them), or pass --executor local".into(),
+            ),
+            None => Ok(()),
+            Some(c) => {
+                recorded.address = None;
+                recorded.worker = ExecutorConfig::default().worker;
+                c.apply(recorded);
+                Ok(())
+            }
+        }
+    }
+}
+
+impl ExecutorConfig {
+    /// The flags that resume a run on this executor (empty for `local`).
+    pub fn resume_flags(&self) -> String {
+        if self.kind == ExecutorKind::Local {
+            return String::new();
+        }
+        let shown = |s: &str| dycot_interface::text::escape_controls(s, false);
+        let mut f = String::from(" --executor ray");
+        if let Some(a) = &self.address {
+            f.push_str(&format!(" --ray-address {}", shown(a)));
+        }
+        if self.worker != ExecutorConfig::default().worker {
+            f.push_str(&format!(" --ray-worker {}", shown(&self.worker)));
+        }
+        f
     }
 }
 

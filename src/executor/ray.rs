@@ -41,16 +41,22 @@ impl ActiveJobs {
         self.0.lock().expect("active jobs").remove(id);
     }
 
-    /// Asks the cluster to stop every job still running; returns how many it stopped.
+    /// Asks the cluster to stop every job still running, all at once and for at most 10 s;
+    /// returns how many it stopped.
     pub async fn stop_all(&self) -> usize {
         let jobs: Vec<(String, JobsClient)> =
             std::mem::take(&mut *self.0.lock().expect("active jobs")).into_iter().collect();
-        let mut stopped = 0;
+        let mut tasks = tokio::task::JoinSet::new();
         for (id, client) in jobs {
-            if matches!(client.stop(&id).await, Ok(true)) {
-                stopped += 1;
-            }
+            tasks.spawn(async move { matches!(client.stop(&id).await, Ok(true)) });
         }
+        let mut stopped = 0;
+        let _ = tokio::time::timeout(Duration::from_secs(10), async {
+            while let Some(r) = tasks.join_next().await {
+                stopped += usize::from(matches!(r, Ok(true)));
+            }
+        })
+        .await;
         stopped
     }
 }
@@ -102,6 +108,9 @@ pub enum RemoteOutcome {
 struct Record {
     /// The run's part of the job ids: 16 hex digits, drawn when the record is made.
     run: String,
+    /// SHA-256 of the module the jobs train on (`None`: the built-in reward); a record of
+    /// another module is not this training's.
+    module: Option<String>,
     /// Attempts in order: `None` while a job may still run, else why it ended (`trained` for
     /// the one that did).
     attempts: Vec<Option<String>>,
@@ -126,7 +135,8 @@ impl Record {
     }
 
     fn failed(&self) -> Vec<String> {
-        self.attempts.iter().flatten().filter(|r| *r != "trained").cloned().collect()
+        let shown = |r: &String| dycot_interface::text::escape_controls(r, false);
+        self.attempts.iter().flatten().filter(|r| *r != "trained").map(shown).collect()
     }
 }
 
@@ -143,15 +153,33 @@ pub struct RayExecutor {
     client: JobsClient,
     cfg: ExecutorConfig,
     active: ActiveJobs,
+    /// Bounds how many jobs' logs are held and parsed at once.
+    reading: Arc<tokio::sync::Semaphore>,
+    /// Whether the token goes over plain HTTP to another host.
+    exposed: bool,
 }
 
 impl RayExecutor {
     /// Connects to the configured cluster (checking that its Jobs API answers); jobs it submits
     /// are tracked in `active`.
     pub async fn connect(cfg: &ExecutorConfig, active: ActiveJobs) -> Result<RayExecutor, RayError> {
-        let client = JobsClient::new(cfg.address()?, Token::from_env()?)?;
+        let address = cfg.address()?;
+        let token = Token::from_env()?;
+        let exposed = token.is_some() && address.is_plain_http_to_another_host();
+        let client = JobsClient::new(address, token)?;
         client.version().await?;
-        Ok(RayExecutor { client, cfg: cfg.clone(), active })
+        let reading = Arc::new(tokio::sync::Semaphore::new(2));
+        Ok(RayExecutor { client, cfg: cfg.clone(), active, reading, exposed })
+    }
+
+    /// A warning for the user when the cluster's token travels unencrypted to another host.
+    pub fn warning(&self) -> Option<String> {
+        self.exposed.then(|| {
+            format!(
+                "warning: the Ray token goes to {} over plain HTTP; put the dashboard behind TLS (https://) or reach it through an SSH tunnel or a port-forward to 127.0.0.1",
+                self.client.address()
+            )
+        })
     }
 
     /// The cluster's address.
@@ -169,6 +197,9 @@ impl RayExecutor {
         progress: &(dyn Fn(u64) + Send + Sync),
     ) -> Result<RemoteOutcome, RemoteError> {
         let path = dir.iter_dir(t.k)?.join(format!("remote-{:02}.json", t.candidate));
+        let module = t.module.as_ref().map(|(wasm, _)| hex::encode(Sha256::digest(wasm.as_slice())));
+        let fresh =
+            || Record { run: format!("{:016x}", rand::random::<u64>()), module: module.clone(), attempts: Vec::new() };
         let mut rec = match dir.read_json::<Record>(RunFile::Remote(t.k, t.candidate))? {
             Some(r) => {
                 r.check(self.cfg.max_attempts).map_err(|e| {
@@ -177,28 +208,33 @@ impl RayExecutor {
                         RunFile::Remote(t.k, t.candidate).shown(dir.root())
                     ))
                 })?;
-                r
+                // Jobs of another module (the candidate was generated again) are not this one's.
+                if r.module == module {
+                    r
+                } else {
+                    fresh()
+                }
             }
-            None => Record { run: format!("{:016x}", rand::random::<u64>()), attempts: Vec::new() },
+            None => fresh(),
         };
         loop {
-            let attempt = match rec.attempts.last() {
+            let (attempt, fresh) = match rec.attempts.last() {
                 // A job that may still run, or the one that trained (its train-JJ.json was not
                 // written): follow it again rather than submit another.
-                Some(None) => rec.attempts.len() - 1,
-                Some(Some(r)) if r == "trained" => rec.attempts.len() - 1,
+                Some(None) => (rec.attempts.len() - 1, false),
+                Some(Some(r)) if r == "trained" => (rec.attempts.len() - 1, false),
                 _ if rec.attempts.len() >= self.cfg.max_attempts as usize => {
                     return Ok(RemoteOutcome::GaveUp { failed: rec.failed() })
                 }
                 _ => {
                     rec.attempts.push(None);
                     dir.write_json(&path, &rec)?;
-                    rec.attempts.len() - 1
+                    (rec.attempts.len() - 1, true)
                 }
             };
             let id = rec.job_id(t.k, t.candidate, attempt);
             self.active.insert(&id, &self.client);
-            let end = self.run_job(&id, t, progress).await;
+            let end = self.run_job(&id, t, fresh, progress).await;
             self.active.remove(&id);
             let short = |r: &str| r.chars().take(MAX_REASON_CHARS - 60).collect::<String>();
             let (recorded, outcome) = match end? {
@@ -219,15 +255,22 @@ impl RayExecutor {
         }
     }
 
-    /// Submits job `id` unless the cluster has it, then follows it to its end.
+    /// Submits job `id` unless the cluster has it, then follows it to its end. A `fresh`
+    /// attempt's id must be new to the cluster: a job already there was not submitted by this
+    /// run, and is not adopted.
     async fn run_job(
         &self,
         id: &str,
         t: &RemoteTraining,
+        fresh: bool,
         progress: &(dyn Fn(u64) + Send + Sync),
     ) -> Result<JobEnd, RayError> {
-        if self.client.job(id).await?.is_none() {
-            self.submit(id, t).await?;
+        match self.client.job(id).await? {
+            None => self.submit(id, t).await?,
+            Some(_) if fresh => {
+                return Ok(JobEnd::Failed("a job with this id that this run did not submit is on the cluster".into()))
+            }
+            Some(_) => {}
         }
         let total = t.config.total_timesteps;
         let poll = Duration::from_secs_f64(self.cfg.poll_seconds);
@@ -236,13 +279,17 @@ impl RayExecutor {
             tokio::time::sleep(poll).await;
             let looked = async {
                 let info = self.client.job(id).await?;
-                let logs = match &info {
-                    Some(i) if i.status != JobStatus::Pending => Some(self.client.logs(id).await?),
+                let reading = match &info {
+                    Some(i) if i.status != JobStatus::Pending => {
+                        let _permit = self.reading.acquire().await.expect("the semaphore is never closed");
+                        let logs = self.client.logs(id).await?;
+                        Some(wire::read_logs(&logs, id, total, i.status.is_terminal()))
+                    }
                     _ => None,
                 };
-                Ok::<_, RayError>((info, logs))
+                Ok::<_, RayError>((info, reading))
             };
-            let (info, logs) = match looked.await {
+            let (info, reading) = match looked.await {
                 Ok(l) => {
                     missed = 0;
                     l
@@ -254,7 +301,7 @@ impl RayExecutor {
                 Err(e) => return Err(e),
             };
             let Some(info) = info else { return Ok(JobEnd::Failed("the cluster lost the job".into())) };
-            let reading = match logs.as_deref().map(|l| wire::read_logs(l, id, total)).transpose() {
+            let reading = match reading.transpose() {
                 Ok(r) => r.unwrap_or_default(),
                 Err(e) => {
                     let _ = self.client.stop(id).await;

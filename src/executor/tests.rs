@@ -27,7 +27,7 @@ fn a_workers_own_lines_are_read_and_everything_else_ignored() {
         Line::Eval { job: "j".into(), point: point(1024) }.to_log(),
         done("j", 2048).to_log()
     );
-    let r = read_logs(&logs, "j", 2048).unwrap();
+    let r = read_logs(&logs, "j", 2048, true).unwrap();
     assert_eq!(r.steps, 2048);
     let (summary, policy) = r.done.unwrap();
     assert_eq!(summary.curve.len(), 1);
@@ -35,27 +35,47 @@ fn a_workers_own_lines_are_read_and_everything_else_ignored() {
 }
 
 #[test]
+fn a_last_line_still_being_written_waits_for_its_newline() {
+    let done = done("j", 2048).to_log();
+    let (half, _) = done.split_at(done.len() / 2);
+    let r = read_logs(
+        &format!("{}\n{half}", Line::Eval { job: "j".into(), point: point(1024) }.to_log()),
+        "j",
+        2048,
+        false,
+    );
+    let r = r.unwrap();
+    assert!(r.done.is_none() && r.steps == 1024);
+    assert!(read_logs(half, "j", 2048, true).is_err(), "once the job ended, a cut line is refused");
+    assert!(read_logs(&format!("{done}\n"), "j", 2048, false).unwrap().done.is_some());
+}
+
+#[test]
 fn hostile_result_lines_are_refused() {
     let ok = done("j", 2048).to_log();
     let cases = [
         (done("other", 2048).to_log(), "another job"),
-        (format!("{}{{\"kind\":\"done\"", wire::LINE_PREFIX), "cut off"),
-        (format!("{}{{\"kind\":\"eval\",\"job\":\"j\",\"point\":{{}}}}", wire::LINE_PREFIX), "unexpected"),
+        (format!("{}{{\"done\":{{\"job\":\"j\"", wire::LINE_PREFIX), "cut off"),
+        (format!("{}{{\"eval\":{{\"job\":\"j\",\"point\":{{}}}}}}", wire::LINE_PREFIX), "unexpected"),
+        (
+            format!("{}{{\"eval\":{{\"job\":\"j\",\"x\":[{}0]}}}}", wire::LINE_PREFIX, "0,".repeat(40_000)),
+            "over 65536 bytes",
+        ),
         (ok.replace("\"success_rate\":0.0", "\"success_rate\":2.0"), "impossible values"),
         (ok.replace("\"fitness_mean\":20.0", "\"fitness_mean\":1e400"), "not a result line"),
         (ok.replace("\"steps\":2048,\"wall", "\"steps\":999999,\"wall"), "impossible totals"),
         (ok.replace("\"upright\"", "\"up right\""), "impossible values"),
         (ok.replace("Ynl0ZXM=", "!!!"), "not base64"),
         (format!("{ok}\n{ok}"), "after the job's final one"),
-        (ok.replace("\"kind\":\"done\"", "\"kind\":\"done\",\"extra\":1"), "unexpected"),
+        (ok.replace("{\"done\":{", "{\"done\":{\"extra\":1,"), "unexpected"),
     ];
     for (logs, why) in cases {
-        let err = read_logs(&logs, "j", 2048).unwrap_err();
+        let err = read_logs(&logs, "j", 2048, true).unwrap_err();
         assert!(err.contains(why), "{why}: {err}");
     }
     let refused =
-        format!("{}{}", wire::LINE_PREFIX, serde_json::json!({"kind": "refused", "job": "j", "error": "bad\u{1b}[2J"}));
-    assert_eq!(read_logs(&refused, "j", 2048).unwrap().refused.as_deref(), Some("bad\\u{1b}[2J"));
+        format!("{}{}", wire::LINE_PREFIX, serde_json::json!({"refused": {"job": "j", "error": "bad\u{1b}[2J"}}));
+    assert_eq!(read_logs(&refused, "j", 2048, true).unwrap().refused.as_deref(), Some("bad\\u{1b}[2J"));
 }
 
 fn job_dir(name: &str, spec: &JobSpec, module: Option<&[u8]>) -> std::path::PathBuf {
@@ -87,7 +107,7 @@ fn the_worker_trains_a_builtin_job_and_its_lines_read_back() {
     let dir = job_dir("builtin", &s, None);
     let mut out = Vec::new();
     worker::run(&dir, &mut out).unwrap();
-    let r = read_logs(std::str::from_utf8(&out).unwrap(), &s.job, 512).unwrap();
+    let r = read_logs(std::str::from_utf8(&out).unwrap(), &s.job, 512, true).unwrap();
     let (summary, policy) = r.done.unwrap();
     assert_eq!(summary.steps, 512);
     assert_eq!(summary.curve.len(), 2);
@@ -121,7 +141,7 @@ fn the_worker_refuses_modules_that_do_not_validate_without_running_them() {
         let mut out = Vec::new();
         let err = worker::run(&dir, &mut out).unwrap_err();
         assert!(err.to_string().contains(why), "{name}: {err}");
-        let r = read_logs(std::str::from_utf8(&out).unwrap(), &s.job, 512).unwrap();
+        let r = read_logs(std::str::from_utf8(&out).unwrap(), &s.job, 512, true).unwrap();
         assert!(r.refused.is_some() && r.done.is_none() && r.steps == 0, "{name}: {r:?}");
     }
 }

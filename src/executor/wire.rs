@@ -18,8 +18,11 @@ pub const MODULE_FILE: &str = "reward.wasm";
 pub const LINE_PREFIX: &str = "dycot-job ";
 /// The version of this format; a worker refuses any other.
 pub const FORMAT: u32 = 1;
-/// The longest result line the host reads, bytes (a policy checkpoint in base64 included).
+/// The longest final result line the host reads, bytes (a policy checkpoint in base64
+/// included).
 pub const MAX_LINE_BYTES: usize = 32 << 20;
+/// The longest evaluation or refusal line, bytes.
+const MAX_SMALL_LINE_BYTES: usize = 64 << 10;
 /// The most evaluation points one training reports.
 const MAX_POINTS: usize = 100_000;
 /// The longest error message a worker reports, characters.
@@ -132,9 +135,11 @@ fn check_point(p: &EvalPoint, total: u64) -> Result<(), String> {
     }
 }
 
-/// One result line of a worker, after [`LINE_PREFIX`].
+/// One result line of a worker, after [`LINE_PREFIX`]: `{"eval": {…}}`, `{"done": {…}}` or
+/// `{"refused": {…}}` (externally tagged, so an unknown field fails where it stands, before
+/// anything after it is read).
 #[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
 pub enum Line {
     /// An evaluation checkpoint, as it happens.
     Eval {
@@ -179,16 +184,24 @@ pub struct Reading {
     pub refused: Option<String>,
 }
 
-/// Reads the result lines of job `job` (budget `total` steps) from its logs. A result line
-/// that does not parse, breaks a bound, or names another job makes the whole reading an error:
-/// such a worker's result is not used.
-pub fn read_logs(logs: &str, job: &str, total: u64) -> Result<Reading, String> {
+/// Reads the result lines of job `job` (budget `total` steps) from its logs. `ended`: the job
+/// has ended, so its logs are complete; before that, a last line without its newline may still
+/// be being written and is left for the next reading. A result line that does not parse,
+/// breaks a bound, or names another job makes the whole reading an error: such a worker's
+/// result is not used.
+pub fn read_logs(logs: &str, job: &str, total: u64, ended: bool) -> Result<Reading, String> {
     let mut r = Reading::default();
+    let logs = match logs.rfind('\n') {
+        Some(end) if !ended => &logs[..end],
+        None if !ended => "",
+        _ => logs,
+    };
     for (n, line) in logs.lines().enumerate() {
         let Some(body) = line.strip_prefix(LINE_PREFIX) else { continue };
         let at = |e: String| format!("result line {} of the job's logs: {e}", n + 1);
-        if body.len() > MAX_LINE_BYTES {
-            return Err(at(format!("over {MAX_LINE_BYTES} bytes")));
+        let cap = if body.starts_with("{\"done\"") { MAX_LINE_BYTES } else { MAX_SMALL_LINE_BYTES };
+        if body.len() > cap {
+            return Err(at(format!("over {cap} bytes")));
         }
         let parsed: Line =
             serde_json::from_str(body).map_err(|e| at(format!("not a result line ({})", e.classify_name())))?;
@@ -206,8 +219,11 @@ pub fn read_logs(logs: &str, job: &str, total: u64) -> Result<Reading, String> {
                 check_point(&point, total).map_err(at)?;
                 r.steps = r.steps.max(point.steps);
             }
-            Line::Done { summary, policy, .. } => {
+            Line::Done { mut summary, policy, .. } => {
                 summary.check(total).map_err(at)?;
+                if let Some(e) = &mut summary.error {
+                    e.message = dycot_interface::text::escape_controls(&e.message, false);
+                }
                 let policy = policy
                     .map(|b| base64::engine::general_purpose::STANDARD.decode(b))
                     .transpose()

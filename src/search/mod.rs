@@ -44,7 +44,7 @@ use dycot_envs::EnvDescriptor;
 
 use crate::controllers::{kde_entropy, recorded_confidence, ModelSelector, TemperatureController};
 use crate::executor::ray::RayExecutor;
-use crate::executor::ExecutorKind;
+use crate::executor::{ExecutorChoice, ExecutorKind};
 use crate::run::{Line, Plan};
 pub use answer::extract_code;
 use dycot_llm::{Backend, Client, Stage, Transcript};
@@ -63,10 +63,8 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
             )));
         }
         let mut recorded = RunConfig::load_in(&opts.dir)?;
-        if let Some(e) = &opts.executor {
-            e.apply(&mut recorded.executor);
-            recorded.validate()?;
-        }
+        ExecutorChoice::resume(opts.executor.as_ref(), &mut recorded.executor).map_err(SearchError::Refused)?;
+        recorded.validate()?;
         if recorded.search.method != Method::Human {
             recorded.llm.take_endpoint(&config.llm)?;
         }
@@ -139,6 +137,9 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
         )),
     };
     let mut search = Search::new(config, env, client, dir, opts.verbose)?;
+    if let Some(w) = executor.as_ref().and_then(|e| e.warning()) {
+        search.say(w);
+    }
     search.executor = executor;
     search.run().await?;
     Ok(search.state)
@@ -150,7 +151,7 @@ pub fn interrupted_message(dir: &Path) -> String {
     let done = RunFile::State.read_json::<State>(dir).ok().flatten().map_or(0, |s| s.iterations.len());
     let cfg = RunConfig::load_in(dir).ok();
     let total = cfg.as_ref().map(|c| c.search.iterations);
-    let flags = cfg.map(|c| c.llm.resume_flags()).unwrap_or_default();
+    let flags = cfg.map(|c| c.llm.resume_flags() + &c.executor.resume_flags()).unwrap_or_default();
     let of = total.map(|t| format!(" of {t}")).unwrap_or_default();
     let shown = dycot_interface::text::escape_controls(&dir.display().to_string(), false);
     format!(
@@ -452,8 +453,9 @@ impl Search {
                     "a replay can only answer what its transcript recorded: replay a transcript of a run with the same settings".to_string()
                 }
                 _ => format!(
-                    "once the server answers, continue with `dycot run --resume {dir}{}`",
-                    self.cfg.llm.resume_flags()
+                    "once the server answers, continue with `dycot run --resume {dir}{}{}`",
+                    self.cfg.llm.resume_flags(),
+                    self.cfg.executor.resume_flags()
                 ),
             };
             return Err(SearchError::Llm(format!(

@@ -186,8 +186,9 @@ impl Search {
             Some(crate::executor::ray::RemoteError::Cluster(e)) => {
                 let dir = self.dir.root().display();
                 Err(SearchError::Cluster(format!(
-                    "{e}\nthe run in {dir} stopped while training iteration {k}; its jobs are recorded, and once the cluster answers, `dycot run --resume {dir}{}` finds them again",
-                    self.cfg.llm.resume_flags()
+                    "{e}\nthe run in {dir} stopped while training iteration {k}; its jobs are recorded, and once the cluster answers, `dycot run --resume {dir}{}{}` finds them again",
+                    self.cfg.llm.resume_flags(),
+                    self.cfg.executor.resume_flags()
                 )))
             }
         }
