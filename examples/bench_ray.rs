@@ -2,8 +2,8 @@
 //! trainings (CartPole, the default run's budget of 20k PPO steps each, one compiled reward
 //! module) on this process's threads and as 4 Ray jobs on a one-node head on loopback with
 //! as many CPUs as the machine, alternating, `BENCH_ROUNDS` (default 3) times; and the per-job
-//! overhead: submit → first evaluation seen by the host, and the job's wall time minus the
-//! training's own. Prints one JSON object.
+//! overhead of one job alone (nothing queued beside it): submit → first evaluation seen by the
+//! host, and submit → summary back minus the training's own time. Prints one JSON object.
 //!
 //! Needs Ray in the project's venv (`bash scripts/bootstrap.sh --tests`) or `RAY=path/to/ray`,
 //! and the `dycot` binary beside the examples (`cargo build --release --bin dycot`).
@@ -27,6 +27,39 @@ fn stats(xs: &[f64]) -> serde_json::Value {
     let mut v = xs.to_vec();
     v.sort_by(f64::total_cmp);
     serde_json::json!({"min": v[0], "median": v[v.len() / 2], "max": v[v.len() - 1]})
+}
+
+/// Trains `n` candidates as concurrent Ray jobs; per candidate: (index, final fitness,
+/// seconds from submission to the first evaluation the host saw, seconds of the job's wall
+/// time beyond the training's own).
+fn ray_iteration(
+    rt: &tokio::runtime::Runtime,
+    ray_exec: &Arc<RayExecutor>,
+    dir: &std::path::Path,
+    n: u32,
+    training: &dyn Fn(u32) -> RemoteTraining,
+) -> Vec<(usize, f64, f64, f64)> {
+    let dir = Arc::new(RunDir::open(dir).unwrap());
+    rt.block_on(async {
+        let mut tasks = tokio::task::JoinSet::new();
+        for c in 0..n {
+            let (ray_exec, dir, training) = (ray_exec.clone(), dir.clone(), training(c));
+            tasks.spawn(async move {
+                let submitted = Instant::now();
+                let first = Arc::new(Mutex::new(None));
+                let seen = first.clone();
+                let progress = move |_: u64| {
+                    seen.lock().unwrap().get_or_insert(submitted.elapsed().as_secs_f64());
+                };
+                let out = ray_exec.train(&dir, &training, &progress).await.unwrap();
+                let wall = submitted.elapsed().as_secs_f64();
+                let RemoteOutcome::Trained { summary, .. } = out else { panic!("the job did not train") };
+                let first = first.lock().unwrap().unwrap_or(wall);
+                (c as usize, summary.curve.last().unwrap().fitness_mean, first, wall - summary.wall_seconds)
+            });
+        }
+        tasks.join_all().await
+    })
 }
 
 fn main() {
@@ -59,6 +92,13 @@ fn main() {
     let scratch = std::env::temp_dir().join(format!("dycot-bench-ray-{}", std::process::id()));
 
     let (mut local_s, mut ray_s, mut first_eval, mut overhead) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let training = |c: u32| RemoteTraining {
+        k: 0,
+        candidate: c,
+        env: env.id.clone(),
+        module: Some((compiled.wasm.clone(), compiled.components.clone())),
+        config: config.clone(),
+    };
     let mut fitness_equal = true;
     for round in 0..rounds {
         let t = Instant::now();
@@ -71,41 +111,16 @@ fn main() {
             .collect();
         local_s.push(t.elapsed().as_secs_f64());
 
-        let dir = Arc::new(RunDir::open(&scratch.join(format!("r{round}"))).unwrap());
         let t = Instant::now();
-        let results: Vec<(usize, f64, f64, f64)> = rt.block_on(async {
-            let mut tasks = tokio::task::JoinSet::new();
-            for c in 0..CANDIDATES {
-                let (ray_exec, dir) = (ray_exec.clone(), dir.clone());
-                let training = RemoteTraining {
-                    k: 0,
-                    candidate: c,
-                    env: env.id.clone(),
-                    module: Some((compiled.wasm.clone(), compiled.components.clone())),
-                    config: config.clone(),
-                };
-                tasks.spawn(async move {
-                    let submitted = Instant::now();
-                    let first = Arc::new(Mutex::new(None));
-                    let seen = first.clone();
-                    let progress = move |_: u64| {
-                        seen.lock().unwrap().get_or_insert(submitted.elapsed().as_secs_f64());
-                    };
-                    let out = ray_exec.train(&dir, &training, &progress).await.unwrap();
-                    let wall = submitted.elapsed().as_secs_f64();
-                    let RemoteOutcome::Trained { summary, .. } = out else { panic!("the job did not train") };
-                    let first = first.lock().unwrap().unwrap_or(wall);
-                    (c as usize, summary.curve.last().unwrap().fitness_mean, first, wall - summary.wall_seconds)
-                });
-            }
-            tasks.join_all().await
-        });
+        let results = ray_iteration(&rt, &ray_exec, &scratch.join(format!("r{round}")), CANDIDATES, &training);
         ray_s.push(t.elapsed().as_secs_f64());
-        for (i, f, first, extra) in &results {
+        for (i, f, ..) in &results {
             fitness_equal &= *f == local[*i];
-            first_eval.push(*first);
-            overhead.push(*extra);
         }
+        // One job alone, nothing queued beside it: the executor's own overhead.
+        let alone = ray_iteration(&rt, &ray_exec, &scratch.join(format!("alone{round}")), 1, &training);
+        first_eval.push(alone[0].2);
+        overhead.push(alone[0].3);
     }
     drop(head);
     let _ = std::fs::remove_dir_all(&scratch);

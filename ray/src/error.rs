@@ -85,25 +85,16 @@ impl RayError {
     }
 }
 
-/// The last non-empty line of an answer (where a Python traceback names its exception),
-/// control characters escaped, at most 240 characters.
+/// The last non-empty line of an answer (where a Python traceback names its exception), at
+/// most 240 characters, control characters and bidirectional overrides escaped.
 pub(crate) fn excerpt(body: &[u8]) -> String {
     let text = String::from_utf8_lossy(&body[..body.len().min(1 << 16)]);
     let line = text.lines().rev().map(str::trim).find(|l| !l.is_empty()).unwrap_or("(empty answer)");
-    let mut out = String::new();
-    for c in line.chars() {
-        if out.chars().count() >= 240 {
-            out.push('…');
-            break;
-        }
-        // Control characters, and the bidirectional overrides that reorder what a terminal shows.
-        if c.is_control() || matches!(c, '\u{202a}'..='\u{202e}' | '\u{2066}'..='\u{2069}') {
-            out.extend(c.escape_default());
-        } else {
-            out.push(c);
-        }
+    let mut short: String = line.chars().take(240).collect();
+    if short.len() < line.len() {
+        short.push('…');
     }
-    out
+    dycot_interface::text::escape_controls(&short, false)
 }
 
 /// The innermost cause of a transport error (reqwest's outer messages say little).

@@ -24,7 +24,7 @@ fn job_ids_outside_the_clients_alphabet_are_not_sent() {
 #[test]
 fn excerpts_are_one_escaped_short_line() {
     let body = b"Traceback:\n  File x\nValueError: \x1b[31mbad\x07 thing\n\n";
-    assert_eq!(error::excerpt(body), "ValueError: \\u{1b}[31mbad\\u{7} thing");
+    assert_eq!(error::excerpt(body), "ValueError: \\x1b[31mbad\\x07 thing");
     assert!(error::excerpt(&[b'a'; 5000]).chars().count() <= 241);
     assert_eq!(error::excerpt(b""), "(empty answer)");
 }
@@ -97,7 +97,7 @@ async fn a_hostile_dashboard_gets_typed_errors() {
     // An error answer is quoted as one escaped line.
     let (addr, task) = fake(response(500, &[], b"Traceback\nValueError: \x1b[2Jno".to_vec())).await;
     let err = JobsClient::new(addr, token).unwrap().stop("j1").await.unwrap_err();
-    assert!(err.to_string().ends_with("ValueError: \\u{1b}[2Jno"), "{err}");
+    assert!(err.to_string().ends_with("ValueError: \\x1b[2Jno"), "{err}");
     assert!(err.is_transient());
     task.abort();
 }

@@ -75,7 +75,7 @@ fn hostile_result_lines_are_refused() {
     }
     let refused =
         format!("{}{}", wire::LINE_PREFIX, serde_json::json!({"refused": {"job": "j", "error": "bad\u{1b}[2J"}}));
-    assert_eq!(read_logs(&refused, "j", 2048, true).unwrap().refused.as_deref(), Some("bad\\u{1b}[2J"));
+    assert_eq!(read_logs(&refused, "j", 2048, true).unwrap().refused.as_deref(), Some("bad\\x1b[2J"));
 }
 
 fn job_dir(name: &str, spec: &JobSpec, module: Option<&[u8]>) -> std::path::PathBuf {

@@ -234,6 +234,9 @@ impl Search {
                 failed_attempts: failed,
             },
         };
+        for reason in &outcome.failed_attempts {
+            self.say(format!("    candidate {}: an attempt failed: {reason}", c.index));
+        }
         match &outcome.error {
             Some(e) => self.say(format!("    candidate {}: {e}", c.index)),
             None => self.say(format!(
@@ -242,9 +245,6 @@ impl Search {
                 outcome.fitness,
                 outcome.success_rate * 100.0
             )),
-        }
-        for reason in &outcome.failed_attempts {
-            self.say(format!("    candidate {}: retried after {reason}", c.index));
         }
         self.dir.event("trained", serde_json::json!({"k": k, "candidate": c.index, "fitness": outcome.fitness, "success_rate": outcome.success_rate, "error": outcome.error, "failed_attempts": outcome.failed_attempts}));
         self.dir.write_json(&idir.join(format!("train-{:02}.json", c.index)), &outcome)?;
