@@ -19,7 +19,7 @@ use serde_json::{json, Value};
 #[path = "search/fixtures.rs"]
 #[allow(dead_code)]
 mod fixtures;
-use fixtures::{GOOD, PLAN};
+use fixtures::{block, GOOD, PLAN, RUST_GOOD, RUST_MAGIC_TRAP};
 
 const OTHER: &str = "upright = 1.0 - t.pole_angle().abs() * 2.0\ncentered = t.cart_position().abs() * 0.5\n";
 
@@ -50,6 +50,12 @@ impl Head {
     fn status(&self, id: &str) -> Option<JobStatus> {
         let c = self.local.client().unwrap();
         self.rt.block_on(c.job(id)).unwrap().map(|j| j.status)
+    }
+
+    fn job_ids(&self) -> Vec<(String, JobStatus)> {
+        let c = self.local.client().unwrap();
+        let jobs = self.rt.block_on(c.jobs()).unwrap();
+        jobs.into_iter().filter_map(|j| Some((j.submission_id?, j.status))).collect()
     }
 
     fn stop(&self, id: &str) {
@@ -275,6 +281,30 @@ fn the_ray_executor_on_a_real_head() {
             t.failed_attempts
         );
     }
+
+    // Fuzz passes go to the cluster too: a planted trap is found there and repaired.
+    let transcript = root.join("fuzz-script.jsonl");
+    let script = [
+        entry("think", 0, None, "1. Keep the pole upright."),
+        entry("code", 0, Some(0), &block(RUST_GOOD)),
+        entry("code", 0, Some(1), &block(RUST_MAGIC_TRAP)),
+        entry("repair", 0, Some(1), &block(RUST_GOOD)),
+    ];
+    std::fs::write(&transcript, script.iter().map(|e| format!("{e}\n")).collect::<String>()).unwrap();
+    let mut c = config(&root, 2048, ExecutorKind::Ray, &head.address);
+    c.llm.replay = Some(transcript);
+    c.search.mode = ModeChoice::FreeForm;
+    c.search.fuzz_seconds = 5.0;
+    let fuzz_jobs = |h: &Head| h.job_ids().into_iter().filter(|(id, _)| id.contains("-fuzz-")).count();
+    let before = fuzz_jobs(&head);
+    let fuzzed = run(c, &root.join("fuzzed"), false).unwrap();
+    let trapped = &fuzzed.iterations[0].candidates[1];
+    assert_eq!(trapped.fuzz.len(), 1, "{:?}", trapped.fuzz);
+    assert!(trapped.fuzz[0].blocked && trapped.repaired(), "{:?}", trapped.attempts);
+    assert!(trapped.attempts[0].error.as_deref().unwrap().contains("line 4"), "{:?}", trapped.attempts[0]);
+    // Candidate 0, candidate 1's first code and its repair: three passes, each one job.
+    assert_eq!(fuzz_jobs(&head) - before, 3, "{:?}", head.job_ids());
+    assert!(head.job_ids().iter().filter(|(id, _)| id.contains("-fuzz-")).all(|(_, s)| *s == JobStatus::Succeeded));
 
     // `dycot doctor` reports the cluster.
     let out = Command::new(env!("CARGO_BIN_EXE_dycot"))

@@ -192,6 +192,9 @@ pub struct JobInfo {
     /// The metadata it was submitted with.
     #[serde(default)]
     pub metadata: Option<BTreeMap<String, String>>,
+    /// Its submission id.
+    #[serde(default)]
+    pub submission_id: Option<String>,
 }
 
 /// A job to submit (`POST /api/jobs/`).
@@ -294,6 +297,13 @@ impl JobsClient {
         }
         let body = self.body(resp, what, MAX_ANSWER_BYTES).await?;
         self.parse(&body, what).map(Some)
+    }
+
+    /// Every job the cluster knows (`GET /api/jobs/`).
+    pub async fn jobs(&self) -> Result<Vec<JobInfo>, RayError> {
+        let what = "GET /api/jobs/";
+        let body = self.send(self.http.get(self.url("/api/jobs/")), what, MAX_LOG_BYTES).await?;
+        self.parse(&body, what)
     }
 
     /// A job's logs so far (`GET /api/jobs/{id}/logs`), up to [`MAX_LOG_BYTES`].

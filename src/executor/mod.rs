@@ -46,6 +46,9 @@ pub struct ExecutorConfig {
     pub cpus_per_training: f64,
     /// Seconds between two looks at a running job.
     pub poll_seconds: f64,
+    /// Whether candidates' fuzz passes run on the cluster too (each is then one job; a pass
+    /// that cannot run there runs on the host).
+    pub fuzz_on_cluster: bool,
 }
 
 impl Default for ExecutorConfig {
@@ -57,6 +60,7 @@ impl Default for ExecutorConfig {
             worker: "dycot".into(),
             cpus_per_training: 1.0,
             poll_seconds: 1.0,
+            fuzz_on_cluster: true,
         }
     }
 }

@@ -16,10 +16,13 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use super::wire::{self, JobSpec, RewardSpec, TrainSummary, FORMAT, JOB_FILE, MODULE_FILE};
+use super::wire::{self, Expected, FuzzTask, JobSpec, RewardSpec, Task, TrainSummary, FORMAT, JOB_FILE, MODULE_FILE};
 use super::ExecutorConfig;
+use crate::fuzz::Finding;
 use crate::run::dir::{RunDir, RunFile};
 use crate::run::RunError;
+use dycot_engine::CompiledReward;
+use dycot_envs::EnvDescriptor;
 use dycot_ppo::PpoConfig;
 use dycot_ray::{JobInfo, JobRequest, JobStatus, JobsClient, Package, RayError, RuntimeEnv, Token};
 
@@ -143,6 +146,7 @@ impl Record {
 /// How one job ended.
 enum JobEnd {
     Trained(TrainSummary, Option<Vec<u8>>),
+    Fuzzed(Vec<Finding>),
     Refused(String),
     Failed(String),
 }
@@ -196,6 +200,8 @@ impl RayExecutor {
         t: &RemoteTraining,
         progress: &(dyn Fn(u64) + Send + Sync),
     ) -> Result<RemoteOutcome, RemoteError> {
+        let env = dycot_envs::descriptor(&t.env)
+            .ok_or_else(|| RunError::State(format!("`{}` is not a built-in env", dycot_envs::shown_id(&t.env))))?;
         let path = dir.iter_dir(t.k)?.join(format!("remote-{:02}.json", t.candidate));
         let module = t.module.as_ref().map(|(wasm, _)| hex::encode(Sha256::digest(wasm.as_slice())));
         let fresh =
@@ -234,7 +240,15 @@ impl RayExecutor {
             };
             let id = rec.job_id(t.k, t.candidate, attempt);
             self.active.insert(&id, &self.client);
-            let end = self.run_job(&id, t, fresh, progress).await;
+            let job = Job {
+                env,
+                module: t.module.as_ref().map(|(wasm, components)| (wasm.as_slice(), components.as_slice())),
+                task: Task::Train { ppo: t.config.clone() },
+                steps: t.config.total_timesteps,
+                lines: 0,
+                labels: vec![("iteration".into(), t.k.to_string()), ("candidate".into(), t.candidate.to_string())],
+            };
+            let end = self.run_job(&id, &job, fresh, progress).await;
             self.active.remove(&id);
             let short = |r: &str| r.chars().take(MAX_REASON_CHARS - 60).collect::<String>();
             let (recorded, outcome) = match end? {
@@ -245,6 +259,7 @@ impl RayExecutor {
                     format!("job {id}: the worker refused it: {}", short(&reason)),
                     Some(RemoteOutcome::Refused { reason, failed: rec.failed() }),
                 ),
+                JobEnd::Fuzzed(_) => (format!("job {id}: a fuzz result for a training"), None),
                 JobEnd::Failed(reason) => (format!("job {id}: {}", short(&reason)), None),
             };
             rec.attempts[attempt] = Some(recorded);
@@ -261,18 +276,18 @@ impl RayExecutor {
     async fn run_job(
         &self,
         id: &str,
-        t: &RemoteTraining,
+        job: &Job<'_>,
         fresh: bool,
         progress: &(dyn Fn(u64) + Send + Sync),
     ) -> Result<JobEnd, RayError> {
         match self.client.job(id).await? {
-            None => self.submit(id, t).await?,
+            None => self.submit(id, job).await?,
             Some(_) if fresh => {
                 return Ok(JobEnd::Failed("a job with this id that this run did not submit is on the cluster".into()))
             }
             Some(_) => {}
         }
-        let total = t.config.total_timesteps;
+        let want = Expected { job: id, env: job.env, steps: job.steps, lines: job.lines };
         let poll = Duration::from_secs_f64(self.cfg.poll_seconds);
         let (mut missed, mut shown) = (0, 0);
         loop {
@@ -283,7 +298,7 @@ impl RayExecutor {
                     Some(i) if i.status != JobStatus::Pending => {
                         let _permit = self.reading.acquire().await.expect("the semaphore is never closed");
                         let logs = self.client.logs(id).await?;
-                        Some(wire::read_logs(&logs, id, total, i.status.is_terminal()))
+                        Some(wire::read_logs(&logs, want, i.status.is_terminal()))
                     }
                     _ => None,
                 };
@@ -315,6 +330,9 @@ impl RayExecutor {
             if let Some((summary, policy)) = reading.done {
                 return Ok(JobEnd::Trained(summary, policy));
             }
+            if let Some(findings) = reading.fuzzed {
+                return Ok(JobEnd::Fuzzed(findings));
+            }
             if let Some(reason) = reading.refused {
                 return Ok(JobEnd::Refused(reason));
             }
@@ -325,28 +343,28 @@ impl RayExecutor {
     }
 
     /// Uploads the job's package and submits it.
-    async fn submit(&self, id: &str, t: &RemoteTraining) -> Result<(), RayError> {
-        let reward = match &t.module {
-            Some((wasm, components)) => RewardSpec::Module {
-                sha256: hex::encode(Sha256::digest(wasm.as_slice())),
-                components: components.clone(),
-            },
+    async fn submit(&self, id: &str, job: &Job<'_>) -> Result<(), RayError> {
+        let reward = match job.module {
+            Some((wasm, components)) => {
+                RewardSpec::Module { sha256: hex::encode(Sha256::digest(wasm)), components: components.to_vec() }
+            }
             None => RewardSpec::Builtin,
         };
-        let spec = JobSpec { format: FORMAT, job: id.to_string(), env: t.env.clone(), ppo: t.config.clone(), reward };
+        let spec =
+            JobSpec { format: FORMAT, job: id.to_string(), env: job.env.id.clone(), reward, task: job.task.clone() };
         let spec = serde_json::to_vec_pretty(&spec).expect("a job spec serialises");
         let mut files: Vec<(&str, &[u8])> = vec![(JOB_FILE, &spec)];
-        if let Some((wasm, _)) = &t.module {
-            files.push((MODULE_FILE, wasm.as_slice()));
+        if let Some((wasm, _)) = job.module {
+            files.push((MODULE_FILE, wasm));
         }
         let package = Package::zip(&files);
         let working_dir = self.client.upload(&package).await?;
-        let metadata = BTreeMap::from([
+        let mut metadata = BTreeMap::from([
             ("dycot_job".to_string(), id.to_string()),
-            ("iteration".to_string(), t.k.to_string()),
-            ("candidate".to_string(), t.candidate.to_string()),
-            ("env".to_string(), t.env.clone()),
+            ("env".to_string(), job.env.id.clone()),
+            ("task".to_string(), if matches!(job.task, Task::Fuzz(_)) { "fuzz" } else { "train" }.to_string()),
         ]);
+        metadata.extend(job.labels.iter().cloned());
         self.client
             .submit(&JobRequest {
                 entrypoint: format!("{} worker --job-dir .", self.cfg.worker),
@@ -357,6 +375,63 @@ impl RayExecutor {
             })
             .await
     }
+
+    /// Fuzzes a candidate's compiled module on the cluster for `seconds` (stopping at the
+    /// first finding), as one job tried up to `max_attempts` times. Fuzz passes are not
+    /// recorded: a resumed run fuzzes again. The error says why no pass ran.
+    pub async fn fuzz(
+        &self,
+        env: &'static EnvDescriptor,
+        compiled: &CompiledReward,
+        seconds: f64,
+        seed: u64,
+    ) -> Result<Vec<Finding>, String> {
+        let task = Task::Fuzz(FuzzTask {
+            seconds,
+            seed,
+            lang: compiled.lang,
+            first_line: compiled.line_map.first_line,
+            lines: compiled.line_map.lines,
+            has_state: compiled.has_state,
+        });
+        let job = Job {
+            env,
+            module: Some((compiled.wasm.as_slice(), &compiled.components)),
+            task,
+            steps: 0,
+            lines: compiled.line_map.lines,
+            labels: Vec::new(),
+        };
+        let run = format!("{:016x}", rand::random::<u64>());
+        let mut failed = Vec::new();
+        for attempt in 0..self.cfg.max_attempts {
+            let id = format!("dycot-{run}-fuzz-a{attempt}");
+            self.active.insert(&id, &self.client);
+            let end = self.run_job(&id, &job, true, &|_| {}).await;
+            self.active.remove(&id);
+            match end.map_err(|e| e.to_string())? {
+                JobEnd::Fuzzed(findings) => return Ok(findings),
+                JobEnd::Refused(reason) => return Err(format!("the worker refused it: {reason}")),
+                JobEnd::Trained(..) => failed.push(format!("job {id}: a training result for a fuzz pass")),
+                JobEnd::Failed(reason) => failed.push(format!("job {id}: {reason}")),
+            }
+        }
+        Err(failed.join("; "))
+    }
+}
+
+/// What one job runs, and what its results must fit.
+struct Job<'a> {
+    env: &'static EnvDescriptor,
+    /// The module's bytes and components; `None`: the built-in reward.
+    module: Option<(&'a [u8], &'a [String])>,
+    task: Task,
+    /// A training's budget (0 for a fuzz pass).
+    steps: u64,
+    /// The snippet's line count (findings' lines).
+    lines: u32,
+    /// Metadata beside the job's id, env and task.
+    labels: Vec<(String, String)>,
 }
 
 /// Why an ended job gave no result, in the cluster's words (escaped, shortened).

@@ -1,6 +1,12 @@
-use super::wire::{self, read_logs, JobSpec, Line, RewardSpec, TrainSummary, FORMAT, JOB_FILE, MODULE_FILE};
+use super::wire::{
+    self, read_logs, Expected, JobSpec, Line, RewardSpec, Task, TrainSummary, FORMAT, JOB_FILE, MODULE_FILE,
+};
 use super::*;
 use dycot_ppo::{EvalPoint, PpoConfig};
+
+fn want(job: &str, steps: u64) -> Expected<'_> {
+    Expected { job, env: dycot_envs::descriptor("cartpole").unwrap(), steps, lines: 10 }
+}
 
 fn point(steps: u64) -> EvalPoint {
     EvalPoint {
@@ -27,7 +33,7 @@ fn a_workers_own_lines_are_read_and_everything_else_ignored() {
         Line::Eval { job: "j".into(), point: point(1024) }.to_log(),
         done("j", 2048).to_log()
     );
-    let r = read_logs(&logs, "j", 2048, true).unwrap();
+    let r = read_logs(&logs, want("j", 2048), true).unwrap();
     assert_eq!(r.steps, 2048);
     let (summary, policy) = r.done.unwrap();
     assert_eq!(summary.curve.len(), 1);
@@ -40,14 +46,13 @@ fn a_last_line_still_being_written_waits_for_its_newline() {
     let (half, _) = done.split_at(done.len() / 2);
     let r = read_logs(
         &format!("{}\n{half}", Line::Eval { job: "j".into(), point: point(1024) }.to_log()),
-        "j",
-        2048,
+        want("j", 2048),
         false,
     );
     let r = r.unwrap();
     assert!(r.done.is_none() && r.steps == 1024);
-    assert!(read_logs(half, "j", 2048, true).is_err(), "once the job ended, a cut line is refused");
-    assert!(read_logs(&format!("{done}\n"), "j", 2048, false).unwrap().done.is_some());
+    assert!(read_logs(half, want("j", 2048), true).is_err(), "once the job ended, a cut line is refused");
+    assert!(read_logs(&format!("{done}\n"), want("j", 2048), false).unwrap().done.is_some());
 }
 
 #[test]
@@ -70,12 +75,12 @@ fn hostile_result_lines_are_refused() {
         (ok.replace("{\"done\":{", "{\"done\":{\"extra\":1,"), "unexpected"),
     ];
     for (logs, why) in cases {
-        let err = read_logs(&logs, "j", 2048, true).unwrap_err();
+        let err = read_logs(&logs, want("j", 2048), true).unwrap_err();
         assert!(err.contains(why), "{why}: {err}");
     }
     let refused =
         format!("{}{}", wire::LINE_PREFIX, serde_json::json!({"refused": {"job": "j", "error": "bad\u{1b}[2J"}}));
-    assert_eq!(read_logs(&refused, "j", 2048, true).unwrap().refused.as_deref(), Some("bad\\x1b[2J"));
+    assert_eq!(read_logs(&refused, want("j", 2048), true).unwrap().refused.as_deref(), Some("bad\\x1b[2J"));
 }
 
 fn job_dir(name: &str, spec: &JobSpec, module: Option<&[u8]>) -> std::path::PathBuf {
@@ -98,7 +103,13 @@ fn spec(reward: RewardSpec) -> JobSpec {
         eval_episodes: 1,
         ..PpoConfig::default()
     };
-    JobSpec { format: FORMAT, job: "dycot-00-k00-c00-a0".into(), env: "cartpole".into(), ppo, reward }
+    JobSpec {
+        format: FORMAT,
+        job: "dycot-00-k00-c00-a0".into(),
+        env: "cartpole".into(),
+        reward,
+        task: Task::Train { ppo },
+    }
 }
 
 #[test]
@@ -107,7 +118,7 @@ fn the_worker_trains_a_builtin_job_and_its_lines_read_back() {
     let dir = job_dir("builtin", &s, None);
     let mut out = Vec::new();
     worker::run(&dir, &mut out).unwrap();
-    let r = read_logs(std::str::from_utf8(&out).unwrap(), &s.job, 512, true).unwrap();
+    let r = read_logs(std::str::from_utf8(&out).unwrap(), want(&s.job, 512), true).unwrap();
     let (summary, policy) = r.done.unwrap();
     assert_eq!(summary.steps, 512);
     assert_eq!(summary.curve.len(), 2);
@@ -141,7 +152,7 @@ fn the_worker_refuses_modules_that_do_not_validate_without_running_them() {
         let mut out = Vec::new();
         let err = worker::run(&dir, &mut out).unwrap_err();
         assert!(err.to_string().contains(why), "{name}: {err}");
-        let r = read_logs(std::str::from_utf8(&out).unwrap(), &s.job, 512, true).unwrap();
+        let r = read_logs(std::str::from_utf8(&out).unwrap(), want(&s.job, 512), true).unwrap();
         assert!(r.refused.is_some() && r.done.is_none() && r.steps == 0, "{name}: {r:?}");
     }
 }
@@ -160,4 +171,36 @@ fn executor_settings_are_checked() {
     }
     let c = ExecutorConfig { address: Some("head:8265".into()), ..Default::default() };
     assert_eq!(c.address().unwrap().as_str(), "http://head:8265");
+}
+
+#[test]
+fn the_worker_fuzzes_a_module_and_its_findings_read_back_checked() {
+    let env = dycot_envs::descriptor("cartpole").unwrap();
+    let source = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    let v = t.cart_velocity();\n    if v > 1.2345 && v < 1.2346 {\n        panic!(\"planted\");\n    }\n    c.add(\"upright\", 1.0 - t.pole_angle().abs());\n    c.get(\"upright\")\n}\n";
+    let compiled = dycot_engine::Compiler::default().compile(&dycot_engine::Snippet::rust(source), env).unwrap();
+    let task = wire::FuzzTask {
+        seconds: 20.0,
+        seed: 0,
+        lang: compiled.lang,
+        first_line: compiled.line_map.first_line,
+        lines: compiled.line_map.lines,
+        has_state: compiled.has_state,
+    };
+    let sha256 = hex::encode(<sha2::Sha256 as sha2::Digest>::digest(compiled.wasm.as_slice()));
+    let reward = RewardSpec::Module { sha256, components: compiled.components.clone() };
+    let s = JobSpec { task: Task::Fuzz(task), ..spec(reward) };
+    let dir = job_dir("fuzz", &s, Some(&compiled.wasm));
+    let mut out = Vec::new();
+    worker::run(&dir, &mut out).unwrap();
+    let logs = String::from_utf8(out).unwrap();
+    let lines = compiled.line_map.lines;
+    let r = read_logs(&logs, Expected { job: &s.job, env, steps: 0, lines }, true).unwrap();
+    let findings = r.fuzzed.unwrap();
+    assert_eq!(findings.len(), 1, "{findings:?}");
+    assert_eq!((findings[0].kind, findings[0].line), (crate::fuzz::FindingKind::Trap, Some(4)));
+    // A finding whose input does not fit the env, or whose line is past the snippet, is refused.
+    let mut wrong = Expected { job: &s.job, env: dycot_envs::descriptor("ant").unwrap(), steps: 0, lines };
+    assert!(read_logs(&logs, wrong, true).unwrap_err().contains("input"));
+    wrong = Expected { env, lines: 2, ..wrong };
+    assert!(read_logs(&logs, wrong, true).unwrap_err().contains("line"));
 }

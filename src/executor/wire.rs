@@ -1,13 +1,17 @@
 //! What crosses the network between the host and a worker: the job's files going out
-//! ([`JobSpec`] beside the compiled module), the worker's result lines coming back in its logs
-//! ([`Line`]). The host reads those lines as untrusted input ([`read_logs`]): every line is
+//! ([`JobSpec`] beside the compiled module: a training or a fuzz pass), the worker's result
+//! lines coming back in its logs ([`Line`]). The host reads those lines as untrusted input ([`read_logs`]): every line is
 //! bounded, parsed into typed values, checked for sense (finite numbers, steps within the
 //! budget, its own job id) and never echoed raw.
 
 use base64::Engine as _;
 use serde::{Deserialize, Serialize};
 
+use crate::fuzz::{Finding, FindingKind, Input};
 use crate::run::TrainError;
+use dycot_engine::transition::Transition;
+use dycot_engine::Lang;
+use dycot_envs::EnvDescriptor;
 use dycot_ppo::{EvalPoint, PpoConfig, TrainReport};
 
 /// The job description's name in the job's working dir.
@@ -23,6 +27,12 @@ pub const FORMAT: u32 = 1;
 pub const MAX_LINE_BYTES: usize = 32 << 20;
 /// The longest evaluation or refusal line, bytes.
 const MAX_SMALL_LINE_BYTES: usize = 64 << 10;
+/// The longest fuzz result line, bytes.
+const MAX_FUZZ_LINE_BYTES: usize = 4 << 20;
+/// The most findings one fuzz pass reports.
+const MAX_FINDINGS: usize = 16;
+/// The most transitions of one finding's input.
+const MAX_FINDING_TRANSITIONS: usize = 10_000;
 /// The most evaluation points one training reports.
 const MAX_POINTS: usize = 100_000;
 /// The longest error message a worker reports, characters.
@@ -38,10 +48,121 @@ pub struct JobSpec {
     pub job: String,
     /// Env id (one of the built-in envs).
     pub env: String,
-    /// PPO settings, budget (`total_timesteps`) and seed included.
-    pub ppo: PpoConfig,
     /// The reward.
     pub reward: RewardSpec,
+    /// What to do with it.
+    pub task: Task,
+}
+
+/// What a job does with its reward.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum Task {
+    /// Train PPO on it.
+    Train {
+        /// PPO settings, budget (`total_timesteps`) and seed included.
+        ppo: PpoConfig,
+    },
+    /// Fuzz it (`dycot fuzz`, stopping at the first finding).
+    Fuzz(FuzzTask),
+}
+
+/// A fuzz pass of a candidate's module.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FuzzTask {
+    /// Seconds to fuzz.
+    pub seconds: f64,
+    /// Seed.
+    pub seed: u64,
+    /// The snippet's language.
+    pub lang: Lang,
+    /// Where the snippet sits in the assembled program (for findings' snippet lines).
+    pub first_line: u32,
+    /// The snippet's line count.
+    pub lines: u32,
+    /// Whether the snippet keeps per-env state.
+    pub has_state: bool,
+}
+
+/// A finding as it crosses the network: its input as a plain list (no untagged enum, which
+/// would buffer hostile input before checking it).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RemoteFinding {
+    kind: FindingKind,
+    class: String,
+    detail: String,
+    line: Option<u32>,
+    /// The reproducer's transitions; empty: none (reward hacking).
+    transitions: Vec<Transition>,
+    /// Whether they are an episode prefix rather than one transition.
+    episode: bool,
+    shrunk: bool,
+    after_executions: u64,
+    after_seconds: f64,
+}
+
+impl RemoteFinding {
+    /// A finding as a worker sends it.
+    pub fn of(f: &Finding) -> RemoteFinding {
+        let (transitions, episode) = match &f.input {
+            None => (Vec::new(), false),
+            Some(Input::One(t)) => (vec![t.clone()], false),
+            Some(Input::Episode(ts)) => (ts.clone(), true),
+        };
+        RemoteFinding {
+            kind: f.kind,
+            class: f.class.clone(),
+            detail: f.detail.clone(),
+            line: f.line,
+            transitions,
+            episode,
+            shrunk: f.shrunk,
+            after_executions: f.after_executions,
+            after_seconds: f.after_seconds,
+        }
+    }
+
+    /// The finding, once it is one for env `d` and a snippet of `lines` lines.
+    fn into_finding(self, d: &EnvDescriptor, lines: u32) -> Result<Finding, String> {
+        let bad = |what: &str| Err(format!("a finding's {what} is out of its bounds"));
+        if self.class.chars().count() > 64 || self.detail.chars().count() > MAX_MESSAGE_CHARS {
+            return bad("text");
+        }
+        if self.line.is_some_and(|l| l == 0 || l > lines) {
+            return bad("line");
+        }
+        if self.transitions.len() > MAX_FINDING_TRANSITIONS || (!self.episode && self.transitions.len() > 1) {
+            return bad("input");
+        }
+        if self.transitions.iter().any(|t| t.fits(d).is_err()) {
+            return bad("input");
+        }
+        if !finite_nonneg(self.after_seconds) {
+            return bad("time");
+        }
+        let mut transitions = self.transitions;
+        let input = match (self.episode, transitions.pop()) {
+            (_, None) => None,
+            (false, Some(t)) => Some(Input::One(t)),
+            (true, Some(t)) => {
+                transitions.push(t);
+                Some(Input::Episode(transitions))
+            }
+        };
+        let shown = |s: &str| dycot_interface::text::escape_controls(s, false);
+        Ok(Finding {
+            kind: self.kind,
+            class: shown(&self.class),
+            detail: shown(&self.detail),
+            line: self.line,
+            input,
+            shrunk: self.shrunk,
+            after_executions: self.after_executions,
+            after_seconds: self.after_seconds,
+        })
+    }
 }
 
 /// The reward a job trains on.
@@ -157,6 +278,13 @@ pub enum Line {
         /// The trained policy as a safetensors checkpoint, base64.
         policy: Option<String>,
     },
+    /// A fuzz pass ended.
+    Fuzzed {
+        /// The job's id.
+        job: String,
+        /// What it found (at most one, it stops at the first).
+        findings: Vec<RemoteFinding>,
+    },
     /// The worker refused the job (its module did not validate, its spec is not one).
     Refused {
         /// The job's id.
@@ -180,16 +308,31 @@ pub struct Reading {
     pub steps: u64,
     /// The final result, once the worker printed it.
     pub done: Option<(TrainSummary, Option<Vec<u8>>)>,
+    /// A fuzz pass's findings, once the worker printed them.
+    pub fuzzed: Option<Vec<Finding>>,
     /// The worker's refusal, if it refused the job.
     pub refused: Option<String>,
 }
 
-/// Reads the result lines of job `job` (budget `total` steps) from its logs. `ended`: the job
-/// has ended, so its logs are complete; before that, a last line without its newline may still
-/// be being written and is left for the next reading. A result line that does not parse,
-/// breaks a bound, or names another job makes the whole reading an error: such a worker's
-/// result is not used.
-pub fn read_logs(logs: &str, job: &str, total: u64, ended: bool) -> Result<Reading, String> {
+/// What a job's results must fit.
+#[derive(Debug, Clone, Copy)]
+pub struct Expected<'a> {
+    /// The job's id.
+    pub job: &'a str,
+    /// Its env.
+    pub env: &'a EnvDescriptor,
+    /// A training's budget, steps (0 for a fuzz pass).
+    pub steps: u64,
+    /// A fuzz pass's snippet line count.
+    pub lines: u32,
+}
+
+/// Reads the result lines of a job from its logs. `ended`: the job has ended, so its logs are
+/// complete; before that, a last line without its newline may still be being written and is
+/// left for the next reading. A result line that does not parse, breaks a bound, or names
+/// another job makes the whole reading an error: such a worker's result is not used.
+pub fn read_logs(logs: &str, want: Expected<'_>, ended: bool) -> Result<Reading, String> {
+    let (job, total) = (want.job, want.steps);
     let mut r = Reading::default();
     let logs = match logs.rfind('\n') {
         Some(end) if !ended => &logs[..end],
@@ -199,19 +342,27 @@ pub fn read_logs(logs: &str, job: &str, total: u64, ended: bool) -> Result<Readi
     for (n, line) in logs.lines().enumerate() {
         let Some(body) = line.strip_prefix(LINE_PREFIX) else { continue };
         let at = |e: String| format!("result line {} of the job's logs: {e}", n + 1);
-        let cap = if body.starts_with("{\"done\"") { MAX_LINE_BYTES } else { MAX_SMALL_LINE_BYTES };
+        let cap = if body.starts_with("{\"done\"") {
+            MAX_LINE_BYTES
+        } else if body.starts_with("{\"fuzzed\"") {
+            MAX_FUZZ_LINE_BYTES
+        } else {
+            MAX_SMALL_LINE_BYTES
+        };
         if body.len() > cap {
             return Err(at(format!("over {cap} bytes")));
         }
         let parsed: Line =
             serde_json::from_str(body).map_err(|e| at(format!("not a result line ({})", e.classify_name())))?;
         let claimed = match &parsed {
-            Line::Eval { job, .. } | Line::Done { job, .. } | Line::Refused { job, .. } => job,
+            Line::Eval { job, .. } | Line::Done { job, .. } | Line::Fuzzed { job, .. } | Line::Refused { job, .. } => {
+                job
+            }
         };
         if claimed != job {
             return Err(at("it claims to be another job's result".into()));
         }
-        if r.done.is_some() || r.refused.is_some() {
+        if r.done.is_some() || r.fuzzed.is_some() || r.refused.is_some() {
             return Err(at("a result line after the job's final one".into()));
         }
         match parsed {
@@ -230,6 +381,14 @@ pub fn read_logs(logs: &str, job: &str, total: u64, ended: bool) -> Result<Readi
                     .map_err(|_| at("the policy is not base64".into()))?;
                 r.steps = summary.steps;
                 r.done = Some((summary, policy));
+            }
+            Line::Fuzzed { findings, .. } => {
+                if findings.len() > MAX_FINDINGS {
+                    return Err(at(format!("{} findings (at most {MAX_FINDINGS})", findings.len())));
+                }
+                let found: Result<Vec<Finding>, String> =
+                    findings.into_iter().map(|f| f.into_finding(want.env, want.lines)).collect();
+                r.fuzzed = Some(found.map_err(at)?);
             }
             Line::Refused { error, .. } => {
                 r.refused = Some(dycot_interface::text::escape_controls(

@@ -136,11 +136,10 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
                 .map_err(|e| SearchError::Cluster(format!("{e}\nthe run in {} cannot train", opts.dir.display())))?,
         )),
     };
-    let mut search = Search::new(config, env, client, dir, opts.verbose)?;
-    if let Some(w) = executor.as_ref().and_then(|e| e.warning()) {
+    let mut search = Search::new(config, env, client, dir, opts.verbose, executor)?;
+    if let Some(w) = search.executor.as_ref().and_then(|e| e.warning()) {
         search.say(w);
     }
-    search.executor = executor;
     search.run().await?;
     Ok(search.state)
 }
@@ -196,6 +195,7 @@ impl Search {
         client: Option<Client>,
         dir: RunDir,
         verbose: bool,
+        executor: Option<Arc<RayExecutor>>,
     ) -> Result<Self> {
         let dir = Arc::new(dir);
         let pools = match &client {
@@ -254,8 +254,9 @@ impl Search {
             dir: dir.clone(),
             selector: Mutex::new(state.selector.clone()),
             repair_model: Mutex::new(None),
+            remote_fuzz: executor.clone().filter(|_| cfg.executor.fuzz_on_cluster),
         });
-        Ok(Search { cfg, env, ctx, state, dir, executor: None })
+        Ok(Search { cfg, env, ctx, state, dir, executor })
     }
 
     fn say(&self, msg: impl AsRef<str>) {

@@ -86,6 +86,8 @@ pub(super) struct Ctx {
     pub selector: Mutex<ModelSelector>,
     /// The Repair model of this iteration, chosen at its first repair.
     pub repair_model: Mutex<Option<String>>,
+    /// The cluster fuzz passes go to (the `ray` executor with `fuzz_on_cluster`).
+    pub remote_fuzz: Option<Arc<crate::executor::ray::RayExecutor>>,
 }
 
 /// Where a candidate's worker stands: the stage about to run.
@@ -320,7 +322,20 @@ impl Ctx {
 
     /// Fuzzes `source` (which passed the smoke check) for `search.fuzz_seconds`, stopping at
     /// the first finding.
+    /// With a cluster for fuzz passes, the pass runs there; one that cannot (the cluster does
+    /// not answer, every job failed) runs here instead.
     async fn fuzz(self: &Arc<Self>, source: String, lang: Lang) -> Vec<fuzz::Finding> {
+        if let Some(ray) = &self.remote_fuzz {
+            let ctx = self.clone();
+            let snippet = Snippet { lang, source: source.clone() };
+            let compiled = tokio::task::spawn_blocking(move || ctx.compiler.compile(&snippet, ctx.env).ok());
+            if let Ok(Some(compiled)) = compiled.await {
+                match ray.fuzz(self.env, &compiled, self.search.fuzz_seconds, self.search.seed).await {
+                    Ok(findings) => return findings,
+                    Err(e) => self.say(format!("    fuzzing on the Ray cluster failed ({e}); fuzzing here instead")),
+                }
+            }
+        }
         let ctx = self.clone();
         tokio::task::spawn_blocking(move || {
             let compiled = ctx.compiler.compile(&Snippet { lang, source }, ctx.env).ok()?;
