@@ -282,6 +282,20 @@ fn the_ray_executor_on_a_real_head() {
         );
     }
 
+    // A job that goes silent is stopped after `stall_seconds` and counted as a failed attempt.
+    let sleeper = root.join("sleeper.sh");
+    std::fs::write(&sleeper, "#!/bin/sh\nsleep 120\n").unwrap();
+    std::fs::set_permissions(&sleeper, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+    let mut c = config(&root, 2048, ExecutorKind::Ray, &head.address);
+    c.executor.worker = sleeper.display().to_string();
+    c.executor.max_attempts = 1;
+    c.executor.stall_seconds = 3.0;
+    let silent = run(c, &root.join("silent"), false).unwrap();
+    for cand in &silent.iterations[0].candidates {
+        let t = cand.train.as_ref().unwrap();
+        assert!(t.failed_attempts[0].contains("sent no result for 3 s"), "{:?}", t.failed_attempts);
+    }
+
     // Fuzz passes go to the cluster too: a planted trap is found there and repaired.
     let transcript = root.join("fuzz-script.jsonl");
     let script = [

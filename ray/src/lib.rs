@@ -381,17 +381,12 @@ impl JobsClient {
         }
     }
 
-    /// Parses an answer; the error names the JSON error's class and place, never the
-    /// answer's text (serde quotes unexpected values).
+    /// Parses an answer; the error says where and what the format expected, never the
+    /// answer's own text ([`dycot_interface::files::ParseError`]).
     fn parse<T: serde::de::DeserializeOwned>(&self, body: &[u8], what: &str) -> Result<T, RayError> {
         serde_json::from_slice(body).map_err(|e| {
-            let class = match e.classify() {
-                serde_json::error::Category::Io => "unreadable",
-                serde_json::error::Category::Syntax => "invalid JSON",
-                serde_json::error::Category::Data => "unexpected fields or values",
-                serde_json::error::Category::Eof => "cut off",
-            };
-            self.malformed(what, &format!("not the expected JSON ({class} at line {} column {})", e.line(), e.column()))
+            let e = dycot_interface::files::ParseError::json("the answer", &e);
+            self.malformed(what, &format!("not the expected JSON ({e})"))
         })
     }
 

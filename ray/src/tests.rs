@@ -91,7 +91,8 @@ async fn a_hostile_dashboard_gets_typed_errors() {
     // Unexpected JSON, and an impossible CPU report.
     let (addr, task) = fake(response(200, &[], br#"{"status": "EXPLODED"}"#.to_vec())).await;
     let c = JobsClient::new(addr, token.clone()).unwrap();
-    assert!(matches!(c.job("j1").await.unwrap_err(), RayError::Malformed { .. }));
+    let err = c.job("j1").await.unwrap_err();
+    assert!(matches!(err, RayError::Malformed { .. }) && !err.to_string().contains("EXPLODED"), "{err}");
     assert!(matches!(c.cpus().await.unwrap_err(), RayError::Malformed { .. }));
     task.abort();
     // An error answer is quoted as one escaped line.

@@ -46,6 +46,9 @@ pub struct ExecutorConfig {
     pub cpus_per_training: f64,
     /// Seconds between two looks at a running job.
     pub poll_seconds: f64,
+    /// Seconds a job may go without news (waiting for CPUs, or running without a new
+    /// evaluation checkpoint) before it is stopped and counted as a failed attempt.
+    pub stall_seconds: f64,
     /// Whether candidates' fuzz passes run on the cluster too (each is then one job; a pass
     /// that cannot run there runs on the host).
     pub fuzz_on_cluster: bool,
@@ -60,6 +63,7 @@ impl Default for ExecutorConfig {
             worker: "dycot".into(),
             cpus_per_training: 1.0,
             poll_seconds: 1.0,
+            stall_seconds: 1800.0,
             fuzz_on_cluster: true,
         }
     }
@@ -81,6 +85,9 @@ impl ExecutorConfig {
         }
         if !(self.poll_seconds.is_finite() && (0.05..=60.0).contains(&self.poll_seconds)) {
             bad.push("poll_seconds must be 0.05 to 60".into());
+        }
+        if !(self.stall_seconds.is_finite() && self.stall_seconds >= 1.0) {
+            bad.push("stall_seconds must be at least 1".into());
         }
         if let Some(a) = &self.address {
             if let Err(e) = Address::parse(a) {

@@ -290,6 +290,8 @@ impl RayExecutor {
         let want = Expected { job: id, env: job.env, steps: job.steps, lines: job.lines };
         let poll = Duration::from_secs_f64(self.cfg.poll_seconds);
         let (mut missed, mut shown) = (0, 0);
+        let stall = Duration::from_secs_f64(self.cfg.stall_seconds);
+        let mut last_news = std::time::Instant::now();
         loop {
             tokio::time::sleep(poll).await;
             let looked = async {
@@ -326,6 +328,7 @@ impl RayExecutor {
             if reading.steps > shown {
                 shown = reading.steps;
                 progress(shown);
+                last_news = std::time::Instant::now();
             }
             if let Some((summary, policy)) = reading.done {
                 return Ok(JobEnd::Trained(summary, policy));
@@ -338,6 +341,19 @@ impl RayExecutor {
             }
             if info.status.is_terminal() {
                 return Ok(JobEnd::Failed(ended(&info)));
+            }
+            if last_news.elapsed() > stall {
+                let _ = self.client.stop(id).await;
+                let what = if info.status == JobStatus::Pending {
+                    format!(
+                        "it waited {:.0} s for {} free CPUs and was stopped",
+                        stall.as_secs_f64(),
+                        self.cfg.cpus_per_training
+                    )
+                } else {
+                    format!("it sent no result for {:.0} s and was stopped", stall.as_secs_f64())
+                };
+                return Ok(JobEnd::Failed(what));
             }
         }
     }

@@ -33,6 +33,9 @@ fn a_workers_own_lines_are_read_and_everything_else_ignored() {
         Line::Eval { job: "j".into(), point: point(1024) }.to_log(),
         done("j", 2048).to_log()
     );
+    let update = Line::Update { job: "j".into(), steps: 1536 }.to_log();
+    assert_eq!(read_logs(&format!("{update}\n"), want("j", 2048), false).unwrap().steps, 1536);
+    assert!(read_logs(&update.replace("1536", "9999"), want("j", 2048), true).is_err(), "past the budget");
     let r = read_logs(&logs, want("j", 2048), true).unwrap();
     assert_eq!(r.steps, 2048);
     let (summary, policy) = r.done.unwrap();
@@ -60,8 +63,8 @@ fn hostile_result_lines_are_refused() {
     let ok = done("j", 2048).to_log();
     let cases = [
         (done("other", 2048).to_log(), "another job"),
-        (format!("{}{{\"done\":{{\"job\":\"j\"", wire::LINE_PREFIX), "cut off"),
-        (format!("{}{{\"eval\":{{\"job\":\"j\",\"point\":{{}}}}}}", wire::LINE_PREFIX), "unexpected"),
+        (format!("{}{{\"done\":{{\"job\":\"j\"", wire::LINE_PREFIX), "EOF while parsing"),
+        (format!("{}{{\"eval\":{{\"job\":\"j\",\"point\":{{}}}}}}", wire::LINE_PREFIX), "missing field"),
         (
             format!("{}{{\"eval\":{{\"job\":\"j\",\"x\":[{}0]}}}}", wire::LINE_PREFIX, "0,".repeat(40_000)),
             "over 65536 bytes",
@@ -72,7 +75,7 @@ fn hostile_result_lines_are_refused() {
         (ok.replace("\"upright\"", "\"up right\""), "impossible values"),
         (ok.replace("Ynl0ZXM=", "!!!"), "not base64"),
         (format!("{ok}\n{ok}"), "after the job's final one"),
-        (ok.replace("{\"done\":{", "{\"done\":{\"extra\":1,"), "unexpected"),
+        (ok.replace("{\"done\":{", "{\"done\":{\"extra\":1,"), "unknown field `extra`"),
     ];
     for (logs, why) in cases {
         let err = read_logs(&logs, want("j", 2048), true).unwrap_err();

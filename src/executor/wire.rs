@@ -262,6 +262,13 @@ fn check_point(p: &EvalPoint, total: u64) -> Result<(), String> {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", deny_unknown_fields)]
 pub enum Line {
+    /// Steps trained so far, between checkpoints (at most every few seconds).
+    Update {
+        /// The job's id.
+        job: String,
+        /// Environment steps so far.
+        steps: u64,
+    },
     /// An evaluation checkpoint, as it happens.
     Eval {
         /// The job's id.
@@ -353,11 +360,13 @@ pub fn read_logs(logs: &str, want: Expected<'_>, ended: bool) -> Result<Reading,
             return Err(at(format!("over {cap} bytes")));
         }
         let parsed: Line =
-            serde_json::from_str(body).map_err(|e| at(format!("not a result line ({})", e.classify_name())))?;
+            dycot_interface::untrusted::json("the line", body).map_err(|e| at(format!("not a result line ({e})")))?;
         let claimed = match &parsed {
-            Line::Eval { job, .. } | Line::Done { job, .. } | Line::Fuzzed { job, .. } | Line::Refused { job, .. } => {
-                job
-            }
+            Line::Update { job, .. }
+            | Line::Eval { job, .. }
+            | Line::Done { job, .. }
+            | Line::Fuzzed { job, .. }
+            | Line::Refused { job, .. } => job,
         };
         if claimed != job {
             return Err(at("it claims to be another job's result".into()));
@@ -366,6 +375,12 @@ pub fn read_logs(logs: &str, want: Expected<'_>, ended: bool) -> Result<Reading,
             return Err(at("a result line after the job's final one".into()));
         }
         match parsed {
+            Line::Update { steps, .. } => {
+                if steps > total.saturating_mul(2) {
+                    return Err(at(format!("{steps} steps of a budget of {total}")));
+                }
+                r.steps = r.steps.max(steps);
+            }
             Line::Eval { point, .. } => {
                 check_point(&point, total).map_err(at)?;
                 r.steps = r.steps.max(point.steps);
@@ -399,23 +414,6 @@ pub fn read_logs(logs: &str, want: Expected<'_>, ended: bool) -> Result<Reading,
         }
     }
     Ok(r)
-}
-
-/// The classification of a JSON error without its position's text.
-trait Classify {
-    fn classify_name(&self) -> String;
-}
-
-impl Classify for serde_json::Error {
-    fn classify_name(&self) -> String {
-        let what = match self.classify() {
-            serde_json::error::Category::Io => "unreadable",
-            serde_json::error::Category::Syntax => "invalid JSON",
-            serde_json::error::Category::Data => "unexpected fields or values",
-            serde_json::error::Category::Eof => "cut off",
-        };
-        format!("{what} at column {}", self.column())
-    }
 }
 
 /// Encodes a policy checkpoint for [`Line::Done`].

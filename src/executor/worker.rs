@@ -22,6 +22,9 @@ use dycot_ppo::{PpoConfig, RewardSource, Watch};
 const MAX_JOB_BYTES: u64 = 1 << 20;
 /// Cap of the module, bytes.
 const MAX_MODULE_BYTES: u64 = 64 << 20;
+/// The longest a training goes without a result line: an update line is printed after
+/// this much silence, so the host sees it alive between evaluation checkpoints.
+const UPDATE_EVERY: std::time::Duration = std::time::Duration::from_secs(10);
 
 /// Why a worker did not train.
 #[derive(Debug, thiserror::Error)]
@@ -106,15 +109,25 @@ fn train(
     reward: &RewardSource,
     out: &mut impl Write,
 ) -> Result<(), WorkerError> {
-    let mut failed: Option<std::io::Error> = None;
-    let mut on_eval = |p: &dycot_ppo::EvalPoint, _: u64| {
-        let line = Line::Eval { job: spec.job.clone(), point: p.clone() }.to_log();
-        if let Err(e) = writeln!(out, "{line}").and_then(|_| out.flush()) {
+    // Both callbacks print; they share the output and when it last said something.
+    let state = std::cell::RefCell::new((out, None::<std::io::Error>, std::time::Instant::now()));
+    let say = |line: Line| {
+        let mut s = state.borrow_mut();
+        let (out, failed, last) = &mut *s;
+        if let Err(e) = writeln!(out, "{}", line.to_log()).and_then(|_| out.flush()) {
             failed.get_or_insert(e);
         }
+        *last = std::time::Instant::now();
     };
-    let trained =
-        dycot_ppo::train_watched(env, reward, ppo, Watch { on_eval: &mut on_eval, on_update: &mut |_| {}, stop: None });
+    let mut on_eval = |p: &dycot_ppo::EvalPoint, _: u64| say(Line::Eval { job: spec.job.clone(), point: p.clone() });
+    let mut on_update = |steps: u64| {
+        if state.borrow().2.elapsed() >= UPDATE_EVERY {
+            say(Line::Update { job: spec.job.clone(), steps });
+        }
+    };
+    let watch = Watch { on_eval: &mut on_eval, on_update: &mut on_update, stop: None };
+    let trained = dycot_ppo::train_watched(env, reward, ppo, watch);
+    let (out, failed, _) = state.into_inner();
     if let Some(e) = failed {
         return Err(e.into());
     }
