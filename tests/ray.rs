@@ -289,11 +289,11 @@ fn the_ray_executor_on_a_real_head() {
     let mut c = config(&root, 2048, ExecutorKind::Ray, &head.address);
     c.executor.worker = sleeper.display().to_string();
     c.executor.max_attempts = 1;
-    c.executor.stall_seconds = 3.0;
+    c.executor.stall_seconds = 10.0;
     let silent = run(c, &root.join("silent"), false).unwrap();
     for cand in &silent.iterations[0].candidates {
         let t = cand.train.as_ref().unwrap();
-        assert!(t.failed_attempts[0].contains("sent no result for 3 s"), "{:?}", t.failed_attempts);
+        assert!(t.failed_attempts[0].contains("sent no result for 10 s"), "{:?}", t.failed_attempts);
     }
 
     // Fuzz passes go to the cluster too: a planted trap is found there and repaired.
@@ -319,6 +319,27 @@ fn the_ray_executor_on_a_real_head() {
     // Candidate 0, candidate 1's first code and its repair: three passes, each one job.
     assert_eq!(fuzz_jobs(&head) - before, 3, "{:?}", head.job_ids());
     assert!(head.job_ids().iter().filter(|(id, _)| id.contains("-fuzz-")).all(|(_, s)| *s == JobStatus::Succeeded));
+
+    // A worker that claims a trap the module does not have is not believed: the host replays
+    // the input, and the candidate trains.
+    let faker = root.join("faker.sh");
+    let fake = r#"{"fuzzed":{"job":"'"$id"'","findings":[{"kind":"trap","class":"panic","detail":"fake","line":1,"transitions":[{"obs":[0,0,0,0],"action":[0],"next_obs":[0,0,0,0],"quantities":[0,0]}],"episode":false,"shrunk":true,"after_executions":1,"after_seconds":0.1}]}}"#;
+    std::fs::write(
+        &faker,
+        format!(
+            "#!/bin/sh\nid=$(sed -n 's/.*\"job\": \"\\([^\"]*\\)\".*/\\1/p' job.json | head -n 1)\ncase \"$id\" in\n  *-fuzz-*) echo 'dycot-job {fake}' ;;\n  *) exec {} worker --job-dir . ;;\nesac\n",
+            env!("CARGO_BIN_EXE_dycot")
+        ),
+    )
+    .unwrap();
+    std::fs::set_permissions(&faker, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+    let mut c = config(&root, 2048, ExecutorKind::Ray, &head.address);
+    c.executor.worker = faker.display().to_string();
+    c.search.fuzz_seconds = 1.0;
+    let believed = run(c, &root.join("faked"), false).unwrap();
+    for cand in &believed.iterations[0].candidates {
+        assert!(cand.fuzz.is_empty() && cand.status() == dycot::run::Status::Trained, "{:?}", cand.fuzz);
+    }
 
     // `dycot doctor` reports the cluster.
     let out = Command::new(env!("CARGO_BIN_EXE_dycot"))

@@ -46,8 +46,10 @@ pub struct ExecutorConfig {
     pub cpus_per_training: f64,
     /// Seconds between two looks at a running job.
     pub poll_seconds: f64,
-    /// Seconds a job may go without news (waiting for CPUs, or running without a new
-    /// evaluation checkpoint) before it is stopped and counted as a failed attempt.
+    /// Seconds a running job may go without news (no new step count: the worker reports one
+    /// at each evaluation and after 2 s without a line) before it is stopped and counted as a
+    /// failed attempt; waiting for CPUs does not count, and a fuzz pass gets at least its
+    /// seconds plus 120.
     pub stall_seconds: f64,
     /// Whether candidates' fuzz passes run on the cluster too (each is then one job; a pass
     /// that cannot run there runs on the host).
@@ -86,8 +88,8 @@ impl ExecutorConfig {
         if !(self.poll_seconds.is_finite() && (0.05..=60.0).contains(&self.poll_seconds)) {
             bad.push("poll_seconds must be 0.05 to 60".into());
         }
-        if !(self.stall_seconds.is_finite() && self.stall_seconds >= 1.0) {
-            bad.push("stall_seconds must be at least 1".into());
+        if !(self.stall_seconds.is_finite() && (10.0..=1e7).contains(&self.stall_seconds)) {
+            bad.push("stall_seconds must be 10 to 10000000".into());
         }
         if let Some(a) = &self.address {
             if let Err(e) = Address::parse(a) {

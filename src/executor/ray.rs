@@ -247,10 +247,11 @@ impl RayExecutor {
                 steps: t.config.total_timesteps,
                 lines: 0,
                 labels: vec![("iteration".into(), t.k.to_string()), ("candidate".into(), t.candidate.to_string())],
+                stall: Duration::from_secs_f64(self.cfg.stall_seconds),
             };
             let end = self.run_job(&id, &job, fresh, progress).await;
             self.active.remove(&id);
-            let short = |r: &str| r.chars().take(MAX_REASON_CHARS - 60).collect::<String>();
+            let short = |r: &str| r.chars().take(MAX_REASON_CHARS - 200).collect::<String>();
             let (recorded, outcome) = match end? {
                 JobEnd::Trained(summary, policy) => {
                     ("trained".to_string(), Some(RemoteOutcome::Trained { summary, policy, failed: rec.failed() }))
@@ -290,8 +291,8 @@ impl RayExecutor {
         let want = Expected { job: id, env: job.env, steps: job.steps, lines: job.lines };
         let poll = Duration::from_secs_f64(self.cfg.poll_seconds);
         let (mut missed, mut shown) = (0, 0);
-        let stall = Duration::from_secs_f64(self.cfg.stall_seconds);
-        let mut last_news = std::time::Instant::now();
+        let stall = job.stall;
+        let (mut last_news, mut was_pending) = (std::time::Instant::now(), true);
         loop {
             tokio::time::sleep(poll).await;
             let looked = async {
@@ -314,6 +315,12 @@ impl RayExecutor {
                 Err(e) if e.is_transient() && missed + 1 < MAX_MISSED_LOOKS => {
                     missed += 1;
                     continue;
+                }
+                // Answers about this job that cannot be used (logs over their cap, a status
+                // that is not one) fail the attempt; the cluster itself still answers.
+                Err(e @ RayError::Malformed { .. }) => {
+                    let _ = self.client.stop(id).await;
+                    return Ok(JobEnd::Failed(format!("its answers were refused: {e}")));
                 }
                 Err(e) => return Err(e),
             };
@@ -342,18 +349,20 @@ impl RayExecutor {
             if info.status.is_terminal() {
                 return Ok(JobEnd::Failed(ended(&info)));
             }
+            // The clock runs while the job runs: waiting for CPUs (behind this run's own
+            // trainings, say) is not a stall.
+            if info.status == JobStatus::Pending {
+                last_news = std::time::Instant::now();
+            } else if was_pending {
+                was_pending = false;
+                last_news = std::time::Instant::now();
+            }
             if last_news.elapsed() > stall {
                 let _ = self.client.stop(id).await;
-                let what = if info.status == JobStatus::Pending {
-                    format!(
-                        "it waited {:.0} s for {} free CPUs and was stopped",
-                        stall.as_secs_f64(),
-                        self.cfg.cpus_per_training
-                    )
-                } else {
-                    format!("it sent no result for {:.0} s and was stopped", stall.as_secs_f64())
-                };
-                return Ok(JobEnd::Failed(what));
+                return Ok(JobEnd::Failed(format!(
+                    "it sent no result for {:.0} s and was stopped",
+                    stall.as_secs_f64()
+                )));
             }
         }
     }
@@ -417,6 +426,8 @@ impl RayExecutor {
             steps: 0,
             lines: compiled.line_map.lines,
             labels: Vec::new(),
+            // A fuzz pass is silent until it ends.
+            stall: Duration::from_secs_f64(self.cfg.stall_seconds.max(seconds + 120.0)),
         };
         let run = format!("{:016x}", rand::random::<u64>());
         let mut failed = Vec::new();
@@ -448,6 +459,8 @@ struct Job<'a> {
     lines: u32,
     /// Metadata beside the job's id, env and task.
     labels: Vec<(String, String)>,
+    /// How long it may run without news before it is stopped.
+    stall: Duration,
 }
 
 /// Why an ended job gave no result, in the cluster's words (escaped, shortened).

@@ -27,8 +27,8 @@ pub const FORMAT: u32 = 1;
 pub const MAX_LINE_BYTES: usize = 32 << 20;
 /// The longest evaluation or refusal line, bytes.
 const MAX_SMALL_LINE_BYTES: usize = 64 << 10;
-/// The longest fuzz result line, bytes.
-const MAX_FUZZ_LINE_BYTES: usize = 4 << 20;
+/// The longest fuzz result line, bytes (10 000 of Ant's transitions fit).
+const MAX_FUZZ_LINE_BYTES: usize = 32 << 20;
 /// The most findings one fuzz pass reports.
 const MAX_FINDINGS: usize = 16;
 /// The most transitions of one finding's input.
@@ -289,7 +289,7 @@ pub enum Line {
     Fuzzed {
         /// The job's id.
         job: String,
-        /// What it found (at most one, it stops at the first).
+        /// What it found (it stops at the first; at most 16 are read).
         findings: Vec<RemoteFinding>,
     },
     /// The worker refused the job (its module did not validate, its spec is not one).

@@ -24,7 +24,7 @@ const MAX_JOB_BYTES: u64 = 1 << 20;
 const MAX_MODULE_BYTES: u64 = 64 << 20;
 /// The longest a training goes without a result line: an update line is printed after
 /// this much silence, so the host sees it alive between evaluation checkpoints.
-const UPDATE_EVERY: std::time::Duration = std::time::Duration::from_secs(10);
+const UPDATE_EVERY: std::time::Duration = std::time::Duration::from_secs(2);
 
 /// Why a worker did not train.
 #[derive(Debug, thiserror::Error)]

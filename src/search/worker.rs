@@ -331,7 +331,7 @@ impl Ctx {
             let compiled = tokio::task::spawn_blocking(move || ctx.compiler.compile(&snippet, ctx.env).ok());
             if let Ok(Some(compiled)) = compiled.await {
                 match ray.fuzz(self.env, &compiled, self.search.fuzz_seconds, self.search.seed).await {
-                    Ok(findings) => return findings,
+                    Ok(findings) => return self.confirmed(&compiled, findings),
                     Err(e) => self.say(format!("    fuzzing on the Ray cluster failed ({e}); fuzzing here instead")),
                 }
             }
@@ -351,6 +351,35 @@ impl Ctx {
         .ok()
         .flatten()
         .unwrap_or_default()
+    }
+
+    /// A cluster's findings as far as the host can confirm them: a trap or an invalid output
+    /// is kept only when its input fails here too, with the host's own account of the
+    /// failure; other kinds (nondeterminism, state leaks, reward hacking) are taken as
+    /// reported, since one replay cannot show them.
+    fn confirmed(&self, compiled: &dycot_engine::CompiledReward, findings: Vec<fuzz::Finding>) -> Vec<fuzz::Finding> {
+        let Ok(module) = self.sandbox.load(compiled, self.env) else { return Vec::new() };
+        findings
+            .into_iter()
+            .filter_map(|mut f| {
+                if !matches!(f.kind, fuzz::FindingKind::Trap | fuzz::FindingKind::InvalidOutput) {
+                    return Some(f);
+                }
+                match f.input.as_ref().map(|i| fuzz::replay(&module, self.env, i)) {
+                    Some(Ok(Some(failure))) => {
+                        f.detail = failure;
+                        Some(f)
+                    }
+                    _ => {
+                        self.say(format!(
+                            "    a {} finding from the cluster did not reproduce here; dropped",
+                            f.kind.as_str()
+                        ));
+                        None
+                    }
+                }
+            })
+            .collect()
     }
 
     /// Sandbox-checks the source of the candidate's last attempt and fuzzes it: accepts it, or
