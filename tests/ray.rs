@@ -144,6 +144,14 @@ fn wait_running(head: &Head, dir: &Path, j: u32) -> String {
     }
 }
 
+/// An executable shell script `name` in `root`: a worker command for the cluster's nodes.
+fn worker_script(root: &Path, name: &str, body: &str) -> PathBuf {
+    let path = root.join(name);
+    std::fs::write(&path, format!("#!/bin/sh\n{body}")).unwrap();
+    std::fs::set_permissions(&path, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+    path
+}
+
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("dycot-ray-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -260,13 +268,11 @@ fn the_ray_executor_on_a_real_head() {
     }
 
     // A worker whose result claims to be another job's is refused, each attempt recorded.
-    let liar = root.join("liar.sh");
-    std::fs::write(
-        &liar,
-        "#!/bin/sh\necho 'dycot-job {\"refused\":{\"job\":\"dycot-0000000000000000-k00-c00-a0\",\"error\":\"x\"}}'\n",
-    )
-    .unwrap();
-    std::fs::set_permissions(&liar, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+    let liar = worker_script(
+        &root,
+        "liar.sh",
+        "echo 'dycot-job {\"refused\":{\"job\":\"dycot-0000000000000000-k00-c00-a0\",\"error\":\"x\"}}'\n",
+    );
     let mut c = config(&root, 2048, ExecutorKind::Ray, &head.address);
     c.executor.worker = liar.display().to_string();
     c.executor.max_attempts = 2;
@@ -283,9 +289,7 @@ fn the_ray_executor_on_a_real_head() {
     }
 
     // A job that goes silent is stopped after `stall_seconds` and counted as a failed attempt.
-    let sleeper = root.join("sleeper.sh");
-    std::fs::write(&sleeper, "#!/bin/sh\nsleep 120\n").unwrap();
-    std::fs::set_permissions(&sleeper, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+    let sleeper = worker_script(&root, "sleeper.sh", "sleep 120\n");
     let mut c = config(&root, 2048, ExecutorKind::Ray, &head.address);
     c.executor.worker = sleeper.display().to_string();
     c.executor.max_attempts = 1;
@@ -322,17 +326,12 @@ fn the_ray_executor_on_a_real_head() {
 
     // A worker that claims a trap the module does not have is not believed: the host replays
     // the input, and the candidate trains.
-    let faker = root.join("faker.sh");
     let fake = r#"{"fuzzed":{"job":"'"$id"'","findings":[{"kind":"trap","class":"panic","detail":"fake","line":1,"transitions":[{"obs":[0,0,0,0],"action":[0],"next_obs":[0,0,0,0],"quantities":[0,0]}],"episode":false,"shrunk":true,"after_executions":1,"after_seconds":0.1}]}}"#;
-    std::fs::write(
-        &faker,
-        format!(
-            "#!/bin/sh\nid=$(sed -n 's/.*\"job\": \"\\([^\"]*\\)\".*/\\1/p' job.json | head -n 1)\ncase \"$id\" in\n  *-fuzz-*) echo 'dycot-job {fake}' ;;\n  *) exec {} worker --job-dir . ;;\nesac\n",
-            env!("CARGO_BIN_EXE_dycot")
-        ),
-    )
-    .unwrap();
-    std::fs::set_permissions(&faker, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+    let body = format!(
+        "id=$(sed -n 's/.*\"job\": \"\\([^\"]*\\)\".*/\\1/p' job.json | head -n 1)\ncase \"$id\" in\n  *-fuzz-*) echo 'dycot-job {fake}' ;;\n  *) exec {} worker --job-dir . ;;\nesac\n",
+        env!("CARGO_BIN_EXE_dycot")
+    );
+    let faker = worker_script(&root, "faker.sh", &body);
     let mut c = config(&root, 2048, ExecutorKind::Ray, &head.address);
     c.executor.worker = faker.display().to_string();
     c.search.fuzz_seconds = 1.0;
