@@ -148,14 +148,16 @@ if [ "$for_tests" = 1 ]; then
     log "installing for the tests: ${missing[*]}"
     apt_install "${missing[@]}"
   fi
-  # The project's Python venv: Ray (its head, dashboard and job server) for the ray
-  # executor's tests, at the version pinned here.
+  # The project's Python venv, at the versions pinned here: Ray (its head, dashboard and job
+  # server) for the ray executor's tests, TensorBoard (its event reader) for the log tests.
   venv="$root/.venv"
   ray_pin="2.61.0"
-  if ! { [ -x "$venv/bin/ray" ] && [ "$("$venv/bin/python" -c 'import ray; print(ray.__version__)' 2>/dev/null)" = "$ray_pin" ]; }; then
-    log "installing Ray $ray_pin into $venv (the ray executor's tests start a head on loopback)"
+  tb_pin="2.20.0"
+  have="$("$venv/bin/python" -c 'import ray, tensorboard; print(ray.__version__, tensorboard.__version__)' 2>/dev/null || true)"
+  if ! { [ -x "$venv/bin/ray" ] && [ "$have" = "$ray_pin $tb_pin" ]; }; then
+    log "installing Ray $ray_pin and TensorBoard $tb_pin into $venv (for the tests)"
     python3 -m venv "$venv" 2>/dev/null || { apt_install python3-venv; python3 -m venv "$venv"; }
-    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check "ray[default]==$ray_pin"
+    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check "ray[default]==$ray_pin" "tensorboard==$tb_pin"
   fi
 fi
 log "ready: wasm rustc $rc, asc $want, model $model"

@@ -497,8 +497,12 @@ impl ModelSelector {
             return (ranked[1].clone(), "forced_switch", Some(eps));
         }
         if pool.len() > 1 && rng.random::<f64>() < eps {
-            let others: Vec<&&String> = ranked.iter().skip(1).collect();
-            return ((*others[rng.random_range(0..others.len())]).clone(), "explore", Some(eps));
+            // Eq. 12: a random model other than the current one (the best-ranked before any).
+            let current = if last.is_empty() { ranked[0] } else { &last };
+            let others: Vec<&String> = pool.iter().filter(|m| *m != current).collect();
+            if !others.is_empty() {
+                return (others[rng.random_range(0..others.len())].clone(), "explore", Some(eps));
+            }
         }
         (ranked[0].clone(), "best", Some(eps))
     }
@@ -659,6 +663,31 @@ mod tests {
         // ε rises with repeated use and is capped.
         let s = ModelSelector::new(pools(), Strategy::Performance, SelectorConfig::default(), 0);
         assert_eq!([s.epsilon(1), s.epsilon(2), s.epsilon(3), s.epsilon(9)], [0.2, 0.35, 0.5, 0.5]);
+    }
+
+    #[test]
+    fn exploration_never_picks_the_current_model_and_can_pick_the_best() {
+        let cfg = SelectorConfig {
+            epsilon_start: 1.0,
+            epsilon_step: 0.0,
+            epsilon_max: 1.0,
+            force_switch_after: 99,
+            ..SelectorConfig::default()
+        };
+        let mut s = ModelSelector::new(pools(), Strategy::Performance, cfg, 3);
+        let quality = std::collections::HashMap::from([("a", 0.2), ("b", 0.9), ("c", 0.5)]);
+        let mut previous = String::new();
+        let mut picked_best_by_exploring = false;
+        for i in 0..40 {
+            let m = s.select(Stage::Code, i).unwrap();
+            s.report(Stage::Code, &m, &[quality[m.as_str()]]);
+            if s.trace().last().unwrap().reason == "explore" {
+                assert_ne!(m, previous, "iteration {i}: Eq. 12 excludes the current model");
+                picked_best_by_exploring |= m == "b";
+            }
+            previous = m;
+        }
+        assert!(picked_best_by_exploring, "away from a worse current model, the best is among the others");
     }
 
     #[test]

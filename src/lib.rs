@@ -7,7 +7,8 @@
 //! reports and run comparisons ([`report`]), where trainings run — this process or a Ray
 //! cluster — and the cluster worker ([`executor`]), fuzzing of reward modules ([`fuzz`]), the
 //! `reward check` command's input and report ([`check`]), toolchain probes ([`doctor`]),
-//! output directories never overwritten unasked ([`outdir`]); the command line is the binary's
+//! output directories never overwritten unasked ([`outdir`]), TensorBoard event logs of
+//! trainings and searches ([`tensorboard`]); the command line is the binary's
 //! (`src/main.rs`, `src/cli/`).
 //!
 //! What it does not own lives in crates below it, which never depend on it:
@@ -25,9 +26,11 @@ pub mod check;
 pub mod controllers;
 pub mod doctor;
 pub mod executor;
+pub mod experiment;
 pub mod fuzz;
 pub mod outdir;
 pub mod prompts;
 pub mod report;
 pub mod run;
 pub mod search;
+pub mod tensorboard;

@@ -26,7 +26,7 @@ macro_rules! print {
 
 mod cli;
 
-use cli::args::{Cli, Command, EnvCommand, LlmCommand, LogFormat, RewardCommand, ServeCommand};
+use cli::args::{Cli, Command, EnvCommand, ExperimentCommand, LlmCommand, LogFormat, RewardCommand, ServeCommand};
 
 fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
@@ -45,6 +45,10 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 json,
             })
         }
+        Command::Experiment { command: ExperimentCommand::Run { grid, out, parallel, quiet } } => {
+            cli::experiment::run(&grid, &out, parallel, quiet)
+        }
+        Command::Experiment { command: ExperimentCommand::Report { dir } } => cli::experiment::report(&dir),
         Command::Worker { job_dir } => {
             let mut out = std::io::stdout().lock();
             match dycot::executor::worker::run(&job_dir, &mut out) {

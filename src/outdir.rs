@@ -31,7 +31,7 @@ pub struct Output {
 pub const TRAINING: Output = Output {
     kind: "training",
     what: "a training",
-    names: &["config.toml", "curve.jsonl", "curve.csv", "policy.safetensors", "summary.json"],
+    names: &["config.toml", "curve.jsonl", "curve.csv", "policy.safetensors", "summary.json", "tb"],
     finished: &["policy.safetensors", "summary.json"],
     evidence: &["curve.jsonl", "curve.csv"],
 };
@@ -57,7 +57,7 @@ pub enum ClaimError {
 pub const RUN: Output = Output {
     kind: "run",
     what: "a run",
-    names: &["config.toml", "events.jsonl", "transcript.jsonl", "state.json", "report.html", "best", "iter-"],
+    names: &["config.toml", "events.jsonl", "transcript.jsonl", "state.json", "report.html", "best", "iter-", "tb"],
     // An existing run is refused by the search itself, which points to `--resume`.
     finished: &[],
     evidence: &["events.jsonl", "state.json"],

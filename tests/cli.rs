@@ -385,3 +385,141 @@ fn a_closed_stdout_ends_commands_quietly() {
         quiet(args, out.status, &String::from_utf8_lossy(&out.stderr));
     }
 }
+
+/// Every tag of a log, read back by TensorBoard's own event reader from the project's venv.
+fn tensorboard_tags(logdir: &Path) -> serde_json::Value {
+    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
+    assert!(python.is_file(), "no venv at {}: run `bash scripts/bootstrap.sh --tests`", python.display());
+    let out = std::process::Command::new(python).arg("tests/python/tb_read.py").arg(logdir).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn train_logs_sb3_tags_that_tensorboard_reads_back_as_the_curve_says() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let cfg = dir.path().join("ppo.toml");
+    std::fs::write(&cfg, "n_steps = 512\neval_freq = 1000\neval_episodes = 2\n").unwrap();
+    let (code, stdout, err) = dycot(&[
+        "train",
+        "--env",
+        "cartpole",
+        "--reward",
+        "examples/rewards/cartpole_upright.rs",
+        "--steps",
+        "3072",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(code, 0, "{stdout}{err}");
+    let runs = tensorboard_tags(&out.join("tb"));
+    let tags = &runs["."];
+    let curve: Vec<serde_json::Value> = std::fs::read_to_string(out.join("curve.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    // Evaluations at 1000, 2000, 3000 and the final one at 3072.
+    assert_eq!(curve.len(), 4);
+    let at = |tag: &str| -> Vec<(u64, f64)> {
+        tags[tag]
+            .as_array()
+            .unwrap_or_else(|| panic!("no {tag} in {tags}"))
+            .iter()
+            .map(|e| (e[0].as_u64().unwrap(), e[1].as_f64().unwrap()))
+            .collect()
+    };
+    for (tag, key) in [("eval/mean_reward", "fitness_mean"), ("eval/success_rate", "success_rate")] {
+        let logged = at(tag);
+        assert_eq!(logged.len(), curve.len(), "{tag}");
+        for ((step, v), p) in logged.iter().zip(&curve) {
+            assert_eq!(*step, p["steps"].as_u64().unwrap(), "{tag}");
+            let want = p[key].as_f64().unwrap();
+            assert!((v - want).abs() <= 1e-5 * want.abs().max(1.0), "{tag} at {step}: {v} vs {want}");
+        }
+    }
+    let upright = at("reward/upright");
+    for ((_, v), p) in upright.iter().zip(&curve) {
+        let want = p["components"][0][1].as_f64().unwrap();
+        assert!((v - want).abs() <= 1e-5 * want.abs().max(1.0), "reward/upright: {v} vs {want}");
+    }
+    // One record per PPO update (6 rollouts of 512 steps), under SB3's tag names.
+    for tag in [
+        "rollout/ep_rew_mean",
+        "rollout/ep_len_mean",
+        "train/approx_kl",
+        "train/clip_fraction",
+        "train/entropy_loss",
+        "train/policy_gradient_loss",
+        "train/value_loss",
+        "train/explained_variance",
+        "train/learning_rate",
+        "time/fps",
+    ] {
+        let steps: Vec<u64> = at(tag).iter().map(|e| e.0).collect();
+        assert_eq!(steps, [512, 1024, 1536, 2048, 2560, 3072], "{tag}");
+    }
+    // The linear schedule: 3e-4 at the first update, falling.
+    let lr = at("train/learning_rate");
+    assert!((lr[0].1 - 3e-4).abs() < 1e-9 && lr[5].1 < lr[0].1, "{lr:?}");
+    assert!(at("train/entropy_loss").iter().all(|e| e.1 < 0.0), "SB3's sign: minus the entropy");
+    // A second training into the same directory replaces the log rather than adding to it.
+    let (code, _, err) = dycot(&[
+        "train",
+        "--env",
+        "cartpole",
+        "--steps",
+        "1024",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        dir.path().join("other").to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(tensorboard_tags(&dir.path().join("other/tb"))["."]["eval/mean_reward"].as_array().unwrap().len(), 2);
+}
+
+#[test]
+fn patience_stops_a_training_that_stopped_improving() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let cfg = dir.path().join("ppo.toml");
+    // A learning rate that cannot move the policy: no evaluation after the first improves.
+    std::fs::write(&cfg, "n_steps = 256\neval_freq = 256\neval_episodes = 2\nlearning_rate = 1e-12\npatience = 2\n")
+        .unwrap();
+    let (code, stdout, err) = dycot(&[
+        "train",
+        "--env",
+        "cartpole",
+        "--steps",
+        "20000",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(code, 0, "{stdout}{err}");
+    let s = json(&stdout);
+    assert_eq!(s["early_stopped"], true, "{s}");
+    // The first evaluation sets the best; the next two do not beat it.
+    assert_eq!(s["steps"], 3 * 256, "{s}");
+    let curve = std::fs::read_to_string(out.join("curve.jsonl")).unwrap();
+    assert_eq!(curve.lines().count(), 3, "the last checkpoint is not taken twice: {curve}");
+    std::fs::write(&cfg, "patience = 0\n").unwrap();
+    let (code, _, err) = dycot(&[
+        "train",
+        "--env",
+        "cartpole",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        dir.path().join("o").to_str().unwrap(),
+    ]);
+    assert_eq!(code, 2);
+    assert!(err.contains("patience"), "{err}");
+}

@@ -38,6 +38,8 @@ pub(super) struct Checkpoints<'a> {
     next_eval: u64,
     since: SinceCheckpoint,
     best: Option<Best>,
+    /// Best mean fitness so far and evaluations since it, for early stopping.
+    plateau: (f64, u32),
     progress: Progress<'a>,
     /// Checkpoints taken, in order.
     pub curve: Vec<EvalPoint>,
@@ -73,6 +75,7 @@ impl<'a> Checkpoints<'a> {
             next_eval: cfg.eval_freq,
             since,
             best: None,
+            plateau: (f64::NEG_INFINITY, 0),
             progress,
             curve: Vec::new(),
             steps_to_threshold: None,
@@ -92,25 +95,42 @@ impl<'a> Checkpoints<'a> {
         self.since.component_steps += 1;
     }
 
-    /// After each vectorised step: evaluates when a checkpoint is due. The last checkpoint is
-    /// taken by [`Self::finish`], after the final update, on the policy that is saved.
-    pub fn after_step(&mut self, steps: u64, model: &ActorCritic, norm: &Normalizer) {
+    /// After each vectorised step: evaluates when a checkpoint is due, and says whether
+    /// training should stop there ([`PpoConfig::patience`] evaluations without a new best).
+    /// The last checkpoint is taken by [`Self::finish`], on the policy that is saved.
+    pub fn after_step(&mut self, steps: u64, model: &ActorCritic, norm: &Normalizer) -> bool {
         if steps < self.next_eval || steps >= self.cfg.total_timesteps {
-            return;
+            return false;
         }
         let point = self.take(steps, model, norm);
         if self.cfg.keep_best && self.best.as_ref().is_none_or(|b| point.fitness_mean > b.fitness) {
             self.best = Some(Best { fitness: point.fitness_mean, model: model.clone(), norm: norm.clone(), steps });
         }
+        let (best, since) = &mut self.plateau;
+        if point.fitness_mean > *best {
+            (*best, *since) = (point.fitness_mean, 0);
+        } else {
+            *since += 1;
+        }
+        let stop = self.cfg.patience.is_some_and(|p| *since >= p);
         self.curve.push(point);
         while self.next_eval <= steps {
             self.next_eval += self.cfg.eval_freq;
         }
+        stop
     }
 
     /// The final checkpoint, and the policy to return.
+    /// A checkpoint already taken at `steps` (training stopped right after it) is that of the
+    /// same policy and is not taken again.
     pub fn finish(mut self, steps: u64, model: ActorCritic, norm: Normalizer) -> (Vec<EvalPoint>, Option<u64>, Kept) {
-        let point = self.take(steps, &model, &norm);
+        let point = match self.curve.pop() {
+            Some(p) if p.steps == steps => p,
+            last => {
+                self.curve.extend(last);
+                self.take(steps, &model, &norm)
+            }
+        };
         let last_is_best = self.best.as_ref().is_some_and(|b| point.fitness_mean > b.fitness);
         self.curve.push(point);
         let kept = match self.best.filter(|_| !last_is_best) {
@@ -122,7 +142,7 @@ impl<'a> Checkpoints<'a> {
 
     fn take(&mut self, steps: u64, model: &ActorCritic, norm: &Normalizer) -> EvalPoint {
         let (env, cfg) = (self.env, self.cfg);
-        let fit = evaluate(env, model, norm, cfg.eval_episodes, cfg.eval_seed);
+        let fit = evaluate_seeds(env, model, norm, &cfg.eval_seed_list());
         let (mean, std) = crate::stats::mean_std(&fit).unwrap_or((f64::NAN, f64::NAN));
         let success = fit.iter().filter(|f| **f >= env.success.fitness_threshold).count() as f64 / fit.len() as f64;
         let since = &mut self.since;
@@ -159,13 +179,20 @@ pub fn evaluate(
     episodes: usize,
     seed: u64,
 ) -> Vec<f64> {
+    let seeds: Vec<u64> = (0..episodes as u64).map(|k| seed.wrapping_add(k)).collect();
+    evaluate_seeds(env, model, norm, &seeds)
+}
+
+/// True fitness of one deterministic episode per seed of `seeds`, in order.
+pub fn evaluate_seeds(env: &'static EnvDescriptor, model: &ActorCritic, norm: &Normalizer, seeds: &[u64]) -> Vec<f64> {
     let (od, ad, qd) = (env.obs_dim(), env.action_dim(), env.quantity_dim());
     let mut e: Box<dyn Env> = dycot_envs::instantiate(env);
     let (mut obs, mut q, mut act) = (vec![0f32; od], vec![0f32; qd], vec![0f32; ad]);
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    (0..episodes)
-        .map(|k| {
-            e.reset(Some(seed.wrapping_add(k as u64)), &mut obs);
+    let mut rng = ChaCha8Rng::seed_from_u64(seeds.first().copied().unwrap_or(0));
+    seeds
+        .iter()
+        .map(|&seed| {
+            e.reset(Some(seed), &mut obs);
             loop {
                 let mut x = obs.clone();
                 norm.obs(&mut x);
@@ -183,13 +210,20 @@ pub fn evaluate(
 /// True fitness of `episodes` episodes of a uniformly random policy with seeds `seed`, `seed + 1`, …
 /// (the baseline a trained policy must beat).
 pub fn evaluate_random(env: &'static EnvDescriptor, episodes: usize, seed: u64) -> Vec<f64> {
+    let seeds: Vec<u64> = (0..episodes as u64).map(|k| seed.wrapping_add(k)).collect();
+    evaluate_random_seeds(env, &seeds)
+}
+
+/// [`evaluate_random`] with one episode per seed of `seeds`, in order.
+pub fn evaluate_random_seeds(env: &'static EnvDescriptor, seeds: &[u64]) -> Vec<f64> {
     let (od, qd) = (env.obs_dim(), env.quantity_dim());
     let mut e: Box<dyn Env> = dycot_envs::instantiate(env);
     let (mut obs, mut q, mut act) = (vec![0f32; od], vec![0f32; qd], vec![0f32; env.action_dim()]);
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xa11ce);
-    (0..episodes)
-        .map(|k| {
-            e.reset(Some(seed.wrapping_add(k as u64)), &mut obs);
+    let mut rng = ChaCha8Rng::seed_from_u64(seeds.first().copied().unwrap_or(0) ^ 0xa11ce);
+    seeds
+        .iter()
+        .map(|&seed| {
+            e.reset(Some(seed), &mut obs);
             loop {
                 env.action.sample(&mut rng, &mut act);
                 let out = e.step(&act, &mut obs, &mut q);

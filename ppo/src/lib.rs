@@ -19,6 +19,7 @@
 
 pub mod checkpoint;
 mod evaluation;
+pub mod logger;
 pub mod nn;
 pub mod policy;
 pub mod render;
@@ -28,6 +29,7 @@ pub mod smoke;
 pub mod stats;
 mod summary;
 
+pub use logger::UpdateLog;
 pub use summary::TrainSummary;
 
 use std::time::Instant;
@@ -42,7 +44,7 @@ use serde::{Deserialize, Serialize};
 
 pub use crate::reward::RewardSource;
 use evaluation::Checkpoints;
-pub use evaluation::{evaluate, evaluate_random};
+pub use evaluation::{evaluate, evaluate_random, evaluate_random_seeds, evaluate_seeds};
 use nn::{flatten, unflatten, Adam};
 use policy::{ActionHead, ActorCritic, LossCoefs, LossStats};
 use rollout::RolloutBuffer;
@@ -91,13 +93,21 @@ pub struct PpoConfig {
     pub eval_freq: u64,
     /// Deterministic evaluation episodes per checkpoint.
     pub eval_episodes: usize,
-    /// Seed of the first evaluation episode (episode k uses `eval_seed + k`).
+    /// Seed of the first evaluation episode (episode k uses `eval_seed + k`), unless
+    /// `eval_seeds` lists them.
     pub eval_seed: u64,
+    /// The evaluation episodes' seeds, repeated in turn over the `eval_episodes` episodes
+    /// (the appendix's fixed `[5, 10, 15, 20, 25]`); empty: `eval_seed + k`.
+    pub eval_seeds: Vec<u64>,
     /// Seed of networks, sampling and training envs.
     pub seed: u64,
     /// Return the policy of the best evaluation checkpoint instead of the last one, as SB3's
     /// `EvalCallback(best_model_save_path=…)` keeps it; `TrainReport::policy_steps` says which.
     pub keep_best: bool,
+    /// Stop once this many evaluations in a row brought no new best mean fitness (the
+    /// appendix's early stopping; SB3's `StopTrainingOnNoModelImprovement`, which stops one
+    /// evaluation later). `None` trains the whole budget.
+    pub patience: Option<u32>,
 }
 
 impl Default for PpoConfig {
@@ -124,8 +134,10 @@ impl Default for PpoConfig {
             eval_freq: 10_000,
             eval_episodes: 10,
             eval_seed: 1_000_000,
+            eval_seeds: Vec::new(),
             seed: 0,
             keep_best: false,
+            patience: None,
         }
     }
 }
@@ -145,6 +157,16 @@ pub const MAX_HIDDEN: usize = 1 << 14;
 pub const MAX_LAYERS: usize = 64;
 
 impl PpoConfig {
+    /// The seed of each evaluation episode: `eval_seeds` in turn, or `eval_seed + k`.
+    pub fn eval_seed_list(&self) -> Vec<u64> {
+        (0..self.eval_episodes)
+            .map(|k| match self.eval_seeds.as_slice() {
+                [] => self.eval_seed.wrapping_add(k as u64),
+                seeds => seeds[k % seeds.len()],
+            })
+            .collect()
+    }
+
     /// Checks the settings make sense; returns what is wrong.
     pub fn validate(&self) -> Result<(), dycot_interface::InvalidSettings> {
         let mut bad = Vec::new();
@@ -185,6 +207,12 @@ impl PpoConfig {
         }
         if let Some(w) = self.hidden.iter().find(|w| **w > MAX_HIDDEN) {
             bad.push(format!("hidden widths must be at most {MAX_HIDDEN}, got {w}"));
+        }
+        if self.eval_seeds.len() > MAX_EVAL_EPISODES {
+            bad.push(format!("eval_seeds lists {} seeds; at most {MAX_EVAL_EPISODES}", self.eval_seeds.len()));
+        }
+        if self.patience == Some(0) {
+            bad.push("patience must be at least 1 evaluation (leave it out to train the whole budget)".into());
         }
         if self.eval_freq == 0 || self.eval_episodes == 0 {
             bad.push("eval_freq and eval_episodes must be at least 1".into());
@@ -346,6 +374,9 @@ pub struct TrainReport {
     pub policy_steps: u64,
     /// Whether [`Watch::stop`] ended training before its budget.
     pub interrupted: bool,
+    /// Whether [`PpoConfig::patience`] ended training before its budget.
+    #[serde(default)]
+    pub early_stopped: bool,
     /// Last loss statistics.
     #[serde(skip)]
     pub last_loss: LossStats,
@@ -397,8 +428,8 @@ pub type Progress<'a> = &'a mut dyn FnMut(&EvalPoint, u64);
 pub struct Watch<'a> {
     /// Called at each evaluation checkpoint.
     pub on_eval: Progress<'a>,
-    /// Called after each PPO update with the environment steps so far.
-    pub on_update: &'a mut dyn FnMut(u64),
+    /// Called after each PPO update with the logger's record of it.
+    pub on_update: &'a mut dyn FnMut(&UpdateLog),
     /// Once set, training stops at the next environment step: the partial rollout is
     /// dropped, the policy as last updated is evaluated and returned, and the report says
     /// [`TrainReport::interrupted`].
@@ -418,7 +449,7 @@ pub fn head_for(d: &EnvDescriptor) -> ActionHead {
 
 /// Trains PPO on env `env` with `reward`, returning the report and the final policy.
 pub fn train(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &PpoConfig, progress: Progress<'_>) -> Trained {
-    train_watched(env, reward, cfg, Watch { on_eval: progress, on_update: &mut |_| {}, stop: None })
+    train_watched(env, reward, cfg, Watch { on_eval: progress, on_update: &mut |_: &UpdateLog| {}, stop: None })
 }
 
 /// [`train`], reporting each update and stoppable from another thread (or a signal handler).
@@ -455,11 +486,14 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
     let mut venv = VecEnv::new(n, cfg.seed.wrapping_mul(7919).wrapping_add(1), || dycot_envs::instantiate(env));
     let mut episode_starts = vec![1f32; n];
     let mut shaped_ep_return = vec![0f64; n];
+    let mut ep_len = vec![0u64; n];
+    let mut episodes = logger::EpisodeWindow::default();
+    let mut n_updates = 0u64;
     let mut discounted_ret = vec![0f64; n];
     let mut env_actions = vec![0f32; n * ad];
     let mut rewards = vec![0f32; n];
     let mut checkpoints = Checkpoints::new(env, cfg, component_names, start, on_eval);
-    let (mut error, mut interrupted, mut last_loss) = (None, false, LossStats::default());
+    let (mut error, mut interrupted, mut early_stopped, mut last_loss) = (None, false, false, LossStats::default());
     let mut global_step = 0u64;
 
     'training: while global_step < cfg.total_timesteps {
@@ -500,6 +534,7 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
             for i in 0..n {
                 let flags = venv.flags[i];
                 shaped_ep_return[i] += f64::from(rewards[i]);
+                ep_len[i] += 1;
                 let mut r = rewards[i];
                 if let Some(s) = norm.ret.as_mut() {
                     discounted_ret[i] = discounted_ret[i] * f64::from(cfg.gamma) + f64::from(r);
@@ -517,12 +552,18 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
                 episode_starts[i] = if done { 1.0 } else { 0.0 };
                 if done {
                     checkpoints.episode_finished(shaped_ep_return[i]);
+                    episodes.push(shaped_ep_return[i], ep_len[i]);
                     shaped_ep_return[i] = 0.0;
+                    ep_len[i] = 0;
                     discounted_ret[i] = 0.0;
                 }
             }
 
-            checkpoints.after_step(global_step, &model, &norm);
+            if checkpoints.after_step(global_step, &model, &norm) {
+                // No new best for `patience` evaluations: the partial rollout trains nothing.
+                early_stopped = true;
+                break 'training;
+            }
             if global_step >= cfg.total_timesteps && t + 1 < t_max {
                 // The budget ends mid-rollout: train on what was collected.
                 break;
@@ -537,6 +578,7 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
 
         // ---- optimise the policy and value networks ----
         let mut order: Vec<usize> = (0..buffer.transitions()).collect();
+        let mut means = logger::LossMeans::default();
         'update: for _epoch in 0..cfg.n_epochs {
             order.shuffle(&mut rng);
             for chunk in order.chunks(cfg.batch_size) {
@@ -554,10 +596,30 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
                 }
                 adam.step(&mut params, &g, lr);
                 unflatten(&mut model, &params);
+                means.add(&stats);
                 last_loss = stats;
             }
         }
-        on_update(global_step);
+        n_updates += 1;
+        let (ep_rew_mean, ep_len_mean) = episodes.means();
+        let [approx_kl, clip_fraction, entropy_loss, policy_gradient_loss, value_loss, loss] = means.means();
+        let (values, returns) = buffer.values_and_returns();
+        on_update(&UpdateLog {
+            steps: global_step,
+            n_updates,
+            ep_rew_mean,
+            ep_len_mean,
+            approx_kl,
+            clip_fraction,
+            entropy_loss,
+            policy_gradient_loss,
+            value_loss,
+            loss,
+            explained_variance: logger::explained_variance(values, returns),
+            learning_rate: f64::from(lr),
+            clip_range: f64::from(cfg.clip_range),
+            fps: global_step as f64 / start.elapsed().as_secs_f64().max(1e-9),
+        });
         if buffer.len() < t_max {
             break;
         }
@@ -577,6 +639,7 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
         error,
         policy_steps: kept.steps,
         interrupted,
+        early_stopped,
         last_loss,
     };
     let policy = TrainedPolicy { model: kept.model, norm: kept.norm, config: cfg.clone(), env: env.id.to_string() };
@@ -598,15 +661,24 @@ pub struct TrainJob {
 /// returning their results in job order. Each job is independent; one failing job does not
 /// affect the others.
 pub fn train_many(jobs: Vec<TrainJob>, threads: Option<usize>) -> Vec<Trained> {
-    train_many_watched(jobs, threads, &|_, _| {})
+    train_many_watched(jobs, threads, &|_, _: TrainEvent<'_>| {})
 }
 
-/// [`train_many`], calling `on_eval(job, point)` at each evaluation checkpoint of each job
-/// (from the job's worker thread).
+/// What [`train_many_watched`] reports of one job as it trains.
+#[derive(Debug, Clone, Copy)]
+pub enum TrainEvent<'a> {
+    /// A PPO update finished.
+    Update(&'a UpdateLog),
+    /// An evaluation checkpoint was taken.
+    Eval(&'a EvalPoint),
+}
+
+/// [`train_many`], calling `on_event(job, event)` after each update and at each evaluation
+/// checkpoint of each job (from the job's worker thread).
 pub fn train_many_watched(
     jobs: Vec<TrainJob>,
     threads: Option<usize>,
-    on_eval: &(dyn Fn(usize, &EvalPoint) + Sync),
+    on_event: &(dyn Fn(usize, TrainEvent<'_>) + Sync),
 ) -> Vec<Trained> {
     let workers = threads
         .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
@@ -619,7 +691,12 @@ pub fn train_many_watched(
                 let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 let Some(job) = jobs.get(i) else { break };
                 let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                    train(job.env, &job.reward, &job.config, &mut |p, _| on_eval(i, p))
+                    let watch = Watch {
+                        on_eval: &mut |p, _| on_event(i, TrainEvent::Eval(p)),
+                        on_update: &mut |u| on_event(i, TrainEvent::Update(u)),
+                        stop: None,
+                    };
+                    train_watched(job.env, &job.reward, &job.config, watch)
                 }))
                 .unwrap_or(Err(CannotTrain::Panicked));
                 *results[i].lock().expect("result slot") = Some(r);

@@ -118,6 +118,12 @@ impl RolloutBuffer {
         self.len * self.n_envs
     }
 
+    /// The value estimates and the GAE returns of the stored transitions.
+    pub fn values_and_returns(&self) -> (&[f32], &[f32]) {
+        let t = self.transitions();
+        (&self.values[..t], &self.returns[..t])
+    }
+
     /// The minibatch of the stored transitions at `idx` (each `< transitions()`).
     pub fn minibatch(&self, idx: &[usize]) -> MiniBatch {
         let (od, ad, b) = (self.obs_dim, self.act_dim, idx.len());

@@ -36,6 +36,8 @@ pub struct TrainSummary {
     /// Whether an interrupt (Ctrl-C) ended training early; the policy as last updated was
     /// evaluated and saved.
     pub interrupted: bool,
+    /// Whether early stopping (`patience`) ended it before its budget.
+    pub early_stopped: bool,
 }
 
 impl TrainSummary {
@@ -56,6 +58,7 @@ impl TrainSummary {
             steps_per_second: report.steps_per_second,
             error: report.error.clone(),
             interrupted: report.interrupted,
+            early_stopped: report.early_stopped,
         }
     }
 }

@@ -186,7 +186,7 @@ pub fn submit(
         let done = tokio::task::spawn_blocking(move || {
             let job = worker;
             let mut on_eval = |p: &EvalPoint, _steps: u64| job.set(|v| v.curve.push(p.clone()));
-            let mut on_update = |steps: u64| job.steps_done.store(steps, Ordering::Relaxed);
+            let mut on_update = |u: &dycot_ppo::UpdateLog| job.steps_done.store(u.steps, Ordering::Relaxed);
             let watch = dycot_ppo::Watch { on_eval: &mut on_eval, on_update: &mut on_update, stop: Some(&job.stop) };
             let trained = dycot_ppo::train_watched(env, &reward, &cfg, watch);
             match trained {

@@ -31,6 +31,12 @@ pub(crate) enum Command {
         #[arg(long)]
         ray_address: Option<String>,
     },
+    /// The paper's evaluation: run a grid of searches (envs × methods × seeds and the
+    /// ablations), resumable cell by cell, and report its tables beside the paper's.
+    Experiment {
+        #[command(subcommand)]
+        command: ExperimentCommand,
+    },
     /// Environments: list, describe, replay reference trajectories.
     Env {
         #[command(subcommand)]
@@ -213,6 +219,30 @@ pub(crate) enum LogFormat {
     Text,
     /// One JSON object each, for log pipelines.
     Json,
+}
+
+#[derive(Subcommand)]
+pub(crate) enum ExperimentCommand {
+    /// Run every unfinished cell of a grid (each a `dycot run` into DIR/cells/<id>/), then
+    /// write the report. Exit 0: all cells finished; 1: some failed; 130: stopped (Ctrl-C).
+    Run {
+        /// The grid file (`experiments/smoke.toml`, `laptop.toml`, `paper.toml`, or your own).
+        grid: PathBuf,
+        /// The experiment directory (run again with the same grid to continue it).
+        #[arg(long)]
+        out: PathBuf,
+        /// Cells at once (default: the grid's `parallel`, else the machine's cores).
+        #[arg(long)]
+        parallel: Option<usize>,
+        /// No line per cell on stderr.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Write DIR/report/: index.html, and per table a CSV, the paper's CSV and Markdown.
+    Report {
+        /// The experiment directory.
+        dir: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]

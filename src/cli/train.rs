@@ -106,6 +106,19 @@ pub(crate) fn train(
     };
     write_file(&out.join("config.toml"), toml::to_string(&cfg)?.as_bytes())?;
     let mut jsonl = created("curve.jsonl")?;
+    let tb = dycot_interface::files::Dir::open(out)
+        .and_then(|d| d.sub("tb", 0o755))
+        .map_err(|e| anyhow::anyhow!("creating {}: {e}", out.join("tb").display()))?;
+    // The TensorBoard log: its first failure is reported, and training goes on without it.
+    let log = std::cell::RefCell::new((Some(dycot::tensorboard::EventLog::create(&tb, true)?), None));
+    let logged = |write: &dyn Fn(&mut dycot::tensorboard::EventLog) -> Result<(), dycot::tensorboard::LogError>| {
+        let mut l = log.borrow_mut();
+        let (writer, failed) = &mut *l;
+        if let Some(e) = writer.as_mut().and_then(|w| write(w).err()) {
+            *writer = None;
+            *failed = Some(e);
+        }
+    };
     let mut csv = created("curve.csv")?;
     writeln!(csv, "steps,fitness_mean,fitness_std,success_rate,shaped_return,wall_seconds")?;
 
@@ -139,12 +152,16 @@ pub(crate) fn train(
         if let Err(e) = writeln!(jsonl, "{line}").and_then(|_| writeln!(csv, "{row}")).and_then(|_| jsonl.flush()) {
             io_error.get_or_insert(e);
         }
+        logged(&|w| w.eval(p));
     };
     INTERRUPTED.store(false, std::sync::atomic::Ordering::Relaxed);
     stop_on_first_interrupt();
     let watch = dycot_ppo::Watch {
         on_eval: &mut on_eval,
-        on_update: &mut |steps| bar.set_position(steps),
+        on_update: &mut |u| {
+            bar.set_position(u.steps);
+            logged(&|w| w.update(u));
+        },
         stop: Some(&INTERRUPTED),
     };
     let (report, policy) =
@@ -152,6 +169,9 @@ pub(crate) fn train(
     bar.finish_and_clear();
     if let Some(e) = io_error {
         bail!("writing the learning curve: {e}");
+    }
+    if let (_, Some(e)) = log.into_inner() {
+        eprintln!("warning: {e}; the TensorBoard log stops there");
     }
     checkpoint::save(&policy, &out.join("policy.safetensors"))?;
     let reward_name = reward_file.map(|f| f.display().to_string()).unwrap_or_else(|| "builtin".into());

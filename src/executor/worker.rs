@@ -120,9 +120,9 @@ fn train(
         *last = std::time::Instant::now();
     };
     let mut on_eval = |p: &dycot_ppo::EvalPoint, _: u64| say(Line::Eval { job: spec.job.clone(), point: p.clone() });
-    let mut on_update = |steps: u64| {
+    let mut on_update = |u: &dycot_ppo::UpdateLog| {
         if state.borrow().2.elapsed() >= UPDATE_EVERY {
-            say(Line::Update { job: spec.job.clone(), steps });
+            say(Line::Update { job: spec.job.clone(), steps: u.steps });
         }
     };
     let watch = Watch { on_eval: &mut on_eval, on_update: &mut on_update, stop: None };

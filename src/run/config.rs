@@ -213,8 +213,10 @@ impl RunConfig {
             ));
         }
         if let Some(t) = s.fixed_temperature {
-            if !(t > 0.0 && t <= 2.0) {
-                return Err(InvalidSettings::one(format!("search.fixed_temperature must lie in (0, 2], got {t}")));
+            if !(0.0..=2.0).contains(&t) {
+                return Err(InvalidSettings::one(format!(
+                    "search.fixed_temperature must lie in [0, 2] (0: greedy), got {t}"
+                )));
             }
         }
         if !(s.eureka_temperature > 0.0 && s.eureka_temperature <= 2.0) {

@@ -165,6 +165,24 @@ impl RunDir {
         }
     }
 
+    /// The TensorBoard log directory `tb/<parts…>` (e.g. `["search"]`, `["iter-00",
+    /// "candidate-01"]`), created one real directory at a time (a link on the way is an error).
+    pub fn tb_dir(&self, parts: &[&str]) -> Result<dycot_interface::files::Dir, RunError> {
+        let mut dir = self.dir.sub("tb", 0o755);
+        let mut shown = self.root.join("tb");
+        for p in parts {
+            shown.push(p);
+            dir = dir.and_then(|d| d.sub(p, 0o755));
+        }
+        dir.map_err(|e| match e {
+            ReadError::Link | ReadError::NotRegular(_) => RunError::Directory(format!(
+                "{} is not a directory of the run (a link or a file stands on its way); remove it",
+                shown.display()
+            )),
+            e => RunError::Directory(format!("creating {}: {e}", shown.display())),
+        })
+    }
+
     /// Reads a file of this run.
     pub fn read_json<T: DeserializeOwned>(&self, file: RunFile) -> Result<Option<T>, FileError> {
         file.read_json(&self.root)

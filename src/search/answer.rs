@@ -101,3 +101,26 @@ pub fn extract_code(text: &str, lang: Lang) -> Option<String> {
         .map(|(_, b)| b.trim().to_string() + "\n")
         .or_else(|| has_fn(text).then(|| text.trim().to_string() + "\n"))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn code_is_extracted_from_fenced_or_bare_answers() {
+        let a = "Here:\n```python\nprint(1)\n```\n```rust\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 { 1.0 }\n```\n";
+        assert!(extract_code(a, Lang::Rust).unwrap().starts_with("fn compute_reward"));
+        assert!(
+            extract_code("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { 0.0 }", Lang::Rust).is_some()
+        );
+        assert!(
+            extract_code("```rust\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 { 0.0 }", Lang::Rust)
+                .is_some(),
+            "unterminated fence"
+        );
+        assert_eq!(extract_code("I cannot help with that.", Lang::Rust), None);
+        let ts = "Here:\n```rust\nfn compute_reward() {}\n```\n```typescript\nfunction compute_reward(t: Transition, c: Components): f32 { return 0.0; }\n```";
+        assert!(extract_code(ts, Lang::AssemblyScript).unwrap().starts_with("function compute_reward"));
+        assert!(extract_code(ts, Lang::Rust).unwrap().starts_with("fn compute_reward"));
+    }
+}

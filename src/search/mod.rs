@@ -24,6 +24,7 @@ mod feedback;
 pub mod preflight;
 pub mod prompt;
 pub mod structured;
+mod tb;
 mod train;
 mod worker;
 
@@ -222,7 +223,7 @@ impl Search {
                 s
             }
             None => {
-                let random = dycot_ppo::evaluate_random(env, cfg.ppo.eval_episodes, cfg.ppo.eval_seed);
+                let random = dycot_ppo::evaluate_random_seeds(env, &cfg.ppo.eval_seed_list());
                 State {
                     env: env.id.clone(),
                     method: cfg.search.method,
@@ -523,6 +524,7 @@ impl Search {
             "iteration_end",
             serde_json::json!({"k": it.k, "best": best.map(|b| b.0), "best_fitness": best.and_then(|b| b.1), "entropy": it.entropy, "confidence": it.confidence, "seconds": it.seconds}),
         );
+        self.log_iteration(&it);
         self.state.iterations.push(it);
         self.persist()?;
         if let Some(b) = self.state.best().cloned() {
@@ -770,28 +772,5 @@ impl Search {
             serde_json::json!({"k": k, "model": model, "error": out.error, "improved": out.improved.is_some()}),
         );
         out
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn code_is_extracted_from_fenced_or_bare_answers() {
-        let a = "Here:\n```python\nprint(1)\n```\n```rust\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 { 1.0 }\n```\n";
-        assert!(extract_code(a, Lang::Rust).unwrap().starts_with("fn compute_reward"));
-        assert!(
-            extract_code("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { 0.0 }", Lang::Rust).is_some()
-        );
-        assert!(
-            extract_code("```rust\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 { 0.0 }", Lang::Rust)
-                .is_some(),
-            "unterminated fence"
-        );
-        assert_eq!(extract_code("I cannot help with that.", Lang::Rust), None);
-        let ts = "Here:\n```rust\nfn compute_reward() {}\n```\n```typescript\nfunction compute_reward(t: Transition, c: Components): f32 { return 0.0; }\n```";
-        assert!(extract_code(ts, Lang::AssemblyScript).unwrap().starts_with("function compute_reward"));
-        assert!(extract_code(ts, Lang::Rust).unwrap().starts_with("fn compute_reward"));
     }
 }

@@ -6,7 +6,8 @@ use super::*;
 use crate::executor::ray::{RayExecutor, RemoteOutcome, RemoteTraining};
 use crate::executor::wire::TrainSummary;
 use crate::run::RunError;
-use dycot_ppo::TrainedPolicy;
+use crate::tensorboard::EventLog;
+use dycot_ppo::{TrainEvent, TrainedPolicy};
 
 /// A candidate's training, ready to run.
 struct Pending {
@@ -69,7 +70,7 @@ impl Search {
         match &self.executor {
             None => {
                 self.say(format!("  train: {} candidates x {total} steps", pending.len()));
-                for (i, fin) in self.train_local(pending).await? {
+                for (i, fin) in self.train_local(k, pending).await? {
                     self.record(k, idir, &mut cands[i], fin)?;
                 }
             }
@@ -86,9 +87,10 @@ impl Search {
         Ok(())
     }
 
-    /// Trains on this machine's threads.
-    async fn train_local(&self, pending: Vec<Pending>) -> Result<Vec<(usize, Finished)>> {
+    /// Trains on this machine's threads, each training logging to its TensorBoard log.
+    async fn train_local(&self, k: u32, pending: Vec<Pending>) -> Result<Vec<(usize, Finished)>> {
         let slots: Vec<usize> = pending.iter().map(|p| p.index).collect();
+        let logs: Vec<Mutex<Option<EventLog>>> = slots.iter().map(|&j| Mutex::new(self.candidate_log(k, j))).collect();
         let jobs: Vec<TrainJob> =
             pending.into_iter().map(|p| TrainJob { env: self.env, reward: p.reward, config: p.config }).collect();
         let threads = self.cfg.search.train_threads;
@@ -96,13 +98,24 @@ impl Search {
         let total = self.cfg.search.train_steps;
         let shown = slots.clone();
         let results = tokio::task::spawn_blocking(move || {
-            let on_eval = |job: usize, p: &dycot_ppo::EvalPoint| {
-                ctx.say(format!(
-                    "    candidate {}: {}/{total} steps, fitness {:.1}",
-                    shown[job], p.steps, p.fitness_mean
-                ));
+            let on_event = |job: usize, event: TrainEvent<'_>| {
+                let mut log = logs[job].lock().unwrap_or_else(|p| p.into_inner());
+                let written = match event {
+                    TrainEvent::Eval(p) => {
+                        ctx.say(format!(
+                            "    candidate {}: {}/{total} steps, fitness {:.1}",
+                            shown[job], p.steps, p.fitness_mean
+                        ));
+                        log.as_mut().map(|l| l.eval(p))
+                    }
+                    TrainEvent::Update(u) => log.as_mut().map(|l| l.update(u)),
+                };
+                if let Some(Err(e)) = written {
+                    ctx.say(format!("    candidate {}: {e}; its TensorBoard log stops there", shown[job]));
+                    *log = None;
+                }
             };
-            dycot_ppo::train_many_watched(jobs, threads, &on_eval)
+            dycot_ppo::train_many_watched(jobs, threads, &on_event)
         })
         .await
         .map_err(|e| SearchError::Host(format!("training pool: {e}")))?;
@@ -154,6 +167,12 @@ impl Search {
             let (i, r) = joined.map_err(|e| SearchError::Host(format!("cluster training task: {e}")))?;
             let fin = match r {
                 Ok(RemoteOutcome::Trained { summary, policy, failed }) => {
+                    // A cluster job reports its evaluations, not its updates: the log has those.
+                    if let Some(mut log) = self.candidate_log(k, i) {
+                        if let Some(e) = summary.curve.iter().find_map(|p| log.eval(p).err()) {
+                            self.say(format!("    candidate {i}: {e}"));
+                        }
+                    }
                     let policy = policy.and_then(|b| match dycot_ppo::checkpoint::from_bytes(&b) {
                         Ok(p) if p.env == self.env.id => Some(Box::new(p)),
                         Ok(_) | Err(_) => {

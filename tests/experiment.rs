@@ -1,0 +1,145 @@
+//! `dycot experiment`: the shipped smoke grid run for real on the embedded model, stopped with
+//! Ctrl-C after its first cell and continued (no finished cell run again, no LLM call made
+//! again), then reported; a changed grid and a damaged cell.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Command, Stdio};
+
+mod common;
+use common::dycot;
+
+fn transcripts(cells: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(cells)
+        .unwrap()
+        .flatten()
+        .filter_map(|e| {
+            let t = std::fs::read(e.path().join("transcript.jsonl")).ok()?;
+            Some((e.file_name().to_string_lossy().into_owned(), t))
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn the_smoke_grid_runs_stops_resumes_and_reports_beside_the_paper() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("exp");
+    let out_s = out.to_str().unwrap();
+
+    // Run 1, one cell at a time: Ctrl-C once the first cell is done.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_dycot"))
+        .args(["experiment", "run", "experiments/smoke.toml", "--out", out_s, "--parallel", "1"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut seen = Vec::new();
+    for line in BufReader::new(child.stderr.take().unwrap()).lines() {
+        let line = line.unwrap();
+        seen.push(line.clone());
+        if line.contains(": done in") {
+            // SAFETY: signalling the child this test started.
+            unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
+        }
+    }
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(130), "{seen:#?}");
+    assert!(seen.iter().any(|l| l.contains("experiment: 6 cells (0 already done), 1 at once")), "{seen:#?}");
+    let first = transcripts(&out.join("cells"));
+    assert!(!first.is_empty());
+
+    // Run 2 finishes the grid: what was finished is not run again, nor asked of the model again.
+    let (code, stdout, err) = dycot(&["experiment", "run", "experiments/smoke.toml", "--out", out_s]);
+    assert_eq!(code, 0, "{stdout}{err}");
+    let already: usize = err
+        .lines()
+        .find_map(|l| l.split(" cells (").nth(1)?.split(' ').next()?.parse().ok())
+        .unwrap_or_else(|| panic!("{err}"));
+    assert!(already >= 1, "{err}");
+    assert!(stdout.contains("6 of 6 cells finished"), "{stdout}");
+    let second = transcripts(&out.join("cells"));
+    for (cell, t) in &first {
+        let now = &second.iter().find(|(c, _)| c == cell).unwrap().1;
+        assert!(now.starts_with(t), "cell {cell}: a recorded LLM exchange changed");
+    }
+    let done_first: Vec<&String> =
+        first.iter().map(|(c, _)| c).filter(|c| seen.iter().any(|l| l.contains(&format!("{c}: done in")))).collect();
+    for cell in &done_first {
+        assert!(!err.contains(&format!("{cell}: started")), "finished cell {cell} ran again: {err}");
+        let before = &first.iter().find(|(c, _)| c == *cell).unwrap().1;
+        assert_eq!(&second.iter().find(|(c, _)| c == *cell).unwrap().1, before);
+    }
+
+    // Run 3: nothing left to do.
+    let (code, _, err) = dycot(&["experiment", "run", "experiments/smoke.toml", "--out", out_s]);
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("6 cells (6 already done)") && !err.contains("started"), "{err}");
+    assert_eq!(transcripts(&out.join("cells")), second);
+
+    // The report: each table beside the paper's.
+    let report = out.join("report");
+    for t in ["table1", "table2", "table3", "table4", "table5", "appendix_d"] {
+        for ext in ["csv", "paper.csv", "md"] {
+            assert!(report.join(format!("{t}.{ext}")).is_file(), "{t}.{ext}");
+        }
+    }
+    let t1 = std::fs::read_to_string(report.join("table1.csv")).unwrap();
+    assert!(t1.starts_with("env,method,seeds,final fitness"), "{t1}");
+    assert!(t1.contains("cartpole,dycot,2,") && t1.contains("cartpole,zero_shot,2,"), "{t1}");
+    let p1 = std::fs::read_to_string(report.join("table1.paper.csv")).unwrap();
+    assert!(p1.contains("cartpole,dycot,15000,99,+3.2"), "{p1}");
+    let t2 = std::fs::read_to_string(report.join("table2.csv")).unwrap();
+    assert!(t2.contains("cartpole,0.6,") && t2.contains("cartpole,dynamic,"), "{t2}");
+    let t5 = std::fs::read_to_string(report.join("table5.csv")).unwrap();
+    assert_eq!(t5.lines().count(), 3, "two iterations of the best run: {t5}");
+    let html = std::fs::read_to_string(report.join("index.html")).unwrap();
+    assert!(html.contains("Figure 5") && html.contains("<svg") && html.contains("The paper"));
+    assert!(html.contains("SmolLM2-135M (embedded)"), "our side names its model");
+    let (code, stdout, err) = dycot(&["experiment", "report", out_s]);
+    assert_eq!(code, 0, "{err}");
+    assert!(stdout.contains("### Table 1") && stdout.contains("| cartpole | dycot | 2 |"), "{stdout}");
+
+    // A grid that changes a started cell's settings is refused, naming the cell.
+    let changed = tmp.path().join("changed.toml");
+    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments/smoke.toml")).unwrap();
+    std::fs::write(&changed, text.replace("train_steps = 2048", "train_steps = 4096")).unwrap();
+    let (code, _, err) = dycot(&["experiment", "run", changed.to_str().unwrap(), "--out", out_s]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("cell cartpole-dycot-s0: the grid now gives it other settings"), "{err}");
+
+    // A damaged cell (its state replaced by garbage, a link for its config) is left out of the
+    // report, which is still written.
+    let cell = out.join("cells/cartpole-zero_shot-s1");
+    std::fs::write(cell.join("state.json"), "{\"not\": \"a state\"").unwrap();
+    std::fs::remove_file(cell.join("config.toml")).unwrap();
+    std::os::unix::fs::symlink("/etc/passwd", cell.join("config.toml")).unwrap();
+    let (code, stdout, err) = dycot(&["experiment", "report", out_s]);
+    assert_eq!(code, 0, "{err}");
+    assert!(stdout.contains("not finished, left out: cartpole-zero_shot-s1"), "{stdout}");
+    assert!(!stdout.contains("root:"), "{stdout}");
+    let t1 = std::fs::read_to_string(report.join("table1.csv")).unwrap();
+    assert!(t1.contains("cartpole,zero_shot,1,"), "{t1}");
+}
+
+#[test]
+fn bad_grids_and_directories_are_explained() {
+    let tmp = tempfile::tempdir().unwrap();
+    let grid = tmp.path().join("g.toml");
+    std::fs::write(&grid, "[grid]\nenvs = [\"pong\"]\n").unwrap();
+    let (code, _, err) =
+        dycot(&["experiment", "run", grid.to_str().unwrap(), "--out", tmp.path().join("o").to_str().unwrap()]);
+    assert_eq!(code, 2);
+    assert!(err.contains("unknown env `pong`") && err.contains("g.toml"), "{err}");
+    let (code, _, err) = dycot(&["experiment", "report", tmp.path().to_str().unwrap()]);
+    assert_eq!(code, 2);
+    assert!(err.contains("grid.toml"), "{err}");
+    // A directory holding someone's files is not taken over.
+    std::fs::write(tmp.path().join("mine.txt"), "x").unwrap();
+    std::fs::write(&grid, "[grid]\nenvs = [\"cartpole\"]\n").unwrap();
+    let (code, _, err) = dycot(&["experiment", "run", grid.to_str().unwrap(), "--out", tmp.path().to_str().unwrap()]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("mine.txt") || err.contains("--force") || err.contains("another"), "{err}");
+}
