@@ -121,11 +121,17 @@ impl<'a> Checkpoints<'a> {
     }
 
     /// The final checkpoint, and the policy to return.
-    /// A checkpoint already taken at `steps` (training stopped right after it) is that of the
-    /// same policy and is not taken again.
-    pub fn finish(mut self, steps: u64, model: ActorCritic, norm: Normalizer) -> (Vec<EvalPoint>, Option<u64>, Kept) {
+    /// With `just_taken` (early stopping ended training at the checkpoint it had just taken,
+    /// with no update since), that checkpoint is the final one and is not taken again.
+    pub fn finish(
+        mut self,
+        steps: u64,
+        model: ActorCritic,
+        norm: Normalizer,
+        just_taken: bool,
+    ) -> (Vec<EvalPoint>, Option<u64>, Kept) {
         let point = match self.curve.pop() {
-            Some(p) if p.steps == steps => p,
+            Some(p) if just_taken && p.steps == steps => p,
             last => {
                 self.curve.extend(last);
                 self.take(steps, &model, &norm)

@@ -626,7 +626,7 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
     }
 
     // The final checkpoint evaluates the policy after its last update, the one that is saved.
-    let (curve, steps_to_threshold, kept) = checkpoints.finish(global_step, model, norm);
+    let (curve, steps_to_threshold, kept) = checkpoints.finish(global_step, model, norm, early_stopped);
     let wall_seconds = start.elapsed().as_secs_f64();
     let report = TrainReport {
         env: env.id.to_string(),

@@ -21,6 +21,8 @@ use crate::run::{Method, RunConfig};
 
 /// Most cells one grid may hold.
 pub const MAX_CELLS: usize = 4096;
+/// Most cells run at once.
+pub const MAX_PARALLEL: usize = 256;
 
 /// Why a grid cannot be read or run, or a report not written.
 #[derive(Debug, thiserror::Error)]
@@ -147,8 +149,20 @@ impl Grid {
         if a.envs.is_empty() || a.methods.is_empty() || a.seeds.is_empty() {
             return Err(bad("[grid] needs at least one of each of envs, methods and seeds".into()));
         }
-        if a.parallel == Some(0) {
-            return Err(bad("[grid] parallel must be at least 1".into()));
+        if a.parallel.is_some_and(|p| p == 0 || p > MAX_PARALLEL) {
+            return Err(bad(format!("[grid] parallel must lie in [1, {MAX_PARALLEL}]")));
+        }
+        // The size first, from the axes' lengths, before anything is built from them.
+        let abl = a.ablation_envs.as_ref().map_or(a.envs.len(), Vec::len);
+        let count = a
+            .envs
+            .len()
+            .checked_mul(a.methods.len())
+            .zip(abl.checked_mul(a.temperatures.len() + a.models.len()))
+            .and_then(|(m, x)| m.checked_add(x))
+            .and_then(|k| k.checked_mul(a.seeds.len()));
+        if count.is_none_or(|c| c > MAX_CELLS) {
+            return Err(bad(format!("the grid has more than {MAX_CELLS} cells")));
         }
         let canonical = |e: &String| {
             dycot_envs::descriptor(e).map(|d| d.id.clone()).ok_or_else(|| {
@@ -167,6 +181,8 @@ impl Grid {
         if let Some(t) = a.temperatures.iter().find(|t| !(0.0..=2.0).contains(*t)) {
             return Err(bad(format!("[grid] temperatures must lie in [0, 2], got {t}")));
         }
+        // -0.0 is 0.0 (one cell, one row).
+        let temperatures: Vec<f64> = a.temperatures.iter().map(|t| t + 0.0).collect();
         if let Some(m) = a.models.iter().find(|m| m.is_empty() || m.len() > 200 || m.chars().any(char::is_control)) {
             return Err(bad(format!(
                 "[grid] models must be names of 1 to 200 characters without control characters, got {:?}",
@@ -176,14 +192,11 @@ impl Grid {
         let main = envs.iter().flat_map(|e| a.methods.iter().map(move |m| (e, *m, Ablation::None)));
         let temps = ablation_envs
             .iter()
-            .flat_map(|e| a.temperatures.iter().map(move |t| (e, Method::Dycot, Ablation::Temperature(*t))));
+            .flat_map(|e| temperatures.iter().map(move |t| (e, Method::Dycot, Ablation::Temperature(*t))));
         let models = ablation_envs
             .iter()
             .flat_map(|e| a.models.iter().map(move |m| (e, Method::Dycot, Ablation::Model(m.clone()))));
         let kinds: Vec<_> = main.chain(temps).chain(models).collect();
-        if kinds.len().saturating_mul(a.seeds.len()) > MAX_CELLS {
-            return Err(bad(format!("the grid has more than {MAX_CELLS} cells")));
-        }
         let mut cells = Vec::new();
         let mut seen = std::collections::BTreeSet::new();
         for (env, method, ablation) in kinds {
@@ -196,7 +209,7 @@ impl Grid {
                     Ablation::None => String::new(),
                     Ablation::Temperature(t) => {
                         config.search.fixed_temperature = Some(*t);
-                        format!("-t{t:.2}")
+                        format!("-t{}", temperature_key(*t))
                     }
                     Ablation::Model(m) => {
                         config.search.fixed_model = Some(m.clone());
@@ -213,6 +226,12 @@ impl Grid {
         }
         Ok(cells)
     }
+}
+
+/// A temperature as cell ids and Table 2 show it (two decimals; two temperatures that agree
+/// to two decimals are one cell).
+pub fn temperature_key(t: f64) -> String {
+    format!("{:.2}", t + 0.0)
 }
 
 /// `name` with every character but ASCII letters, digits, `.` and `-` as `_` (at most 48).
@@ -258,6 +277,16 @@ mod tests {
             let e = Grid::from_toml(text).unwrap_err().to_string();
             assert!(e.contains(needle), "{text}: {e}");
         }
+        // Repeated values cannot make the axes' product huge before the count is checked.
+        let wide = format!(
+            "[grid]\nenvs = [{}]\nmethods = [{}]\n",
+            vec!["\"ant\""; 50_000].join(","),
+            vec!["\"dycot\""; 50_000].join(",")
+        );
+        assert!(Grid::from_toml(&wide).unwrap_err().to_string().contains("4096"));
+        assert!(Grid::from_toml("[grid]\nenvs = [\"cartpole\"]\nparallel = 100000\n").is_err());
+        let g = Grid::from_toml("[grid]\nenvs = [\"cartpole\"]\ntemperatures = [-0.0, 0.0]\n");
+        assert!(g.unwrap_err().to_string().contains("repeated"), "-0.0 and 0.0 are one cell");
         let many = format!(
             "[grid]\nenvs = [\"cartpole\"]\nseeds = [{}]\n",
             (0..5000).map(|s| s.to_string()).collect::<Vec<_>>().join(",")

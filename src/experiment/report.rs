@@ -46,12 +46,21 @@ pub struct Table {
     pub paper_rows: Vec<Vec<String>>,
 }
 
+/// One env's panel of Figure 5: per method, every trained candidate's final fitness.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Panel {
+    /// Env id.
+    pub env: String,
+    /// (method, fitness values).
+    pub groups: Vec<(String, Vec<f64>)>,
+}
+
 /// Everything the report shows.
 pub struct Report {
     /// Tables 1 to 5 and Appendix D.
     pub tables: Vec<Table>,
     /// Figure 5: per env, the final fitness of dycot's and zero-shot's trained candidates.
-    pub figure5: Vec<(String, Vec<(String, Vec<f64>)>)>,
+    pub figure5: Vec<Panel>,
     /// Cells not finished (not in the tables).
     pub missing: Vec<String>,
 }
@@ -71,14 +80,56 @@ pub fn load(dir: &Path) -> Result<(Grid, Vec<Finished>, Vec<String>), Experiment
         .map_err(|e| ExperimentError::Directory(format!("{}: {e}", dir.join("grid.toml").display())))?;
     let mut done = Vec::new();
     let mut missing = Vec::new();
+    let mut budget = MAX_STATE_BYTES;
     for cell in grid.cells()? {
-        let cdir = super::runner::cell_dir(dir, &cell);
-        match (crate::report::load(&cdir), crate::report::compare_row(&cdir)) {
-            (Ok((config, state)), Ok(row)) if state.finished => done.push(Finished { cell, config, state, row }),
-            _ => missing.push(cell.id),
+        match load_cell(dir, &cell, &mut budget) {
+            Ok((config, state, row)) => done.push(Finished { cell, config, state, row }),
+            Err(why) => missing.push(format!("{} ({why})", cell.id)),
         }
     }
     Ok((grid, done, missing))
+}
+
+/// Most bytes of cells' `state.json` one report reads, all cells together.
+pub const MAX_STATE_BYTES: u64 = 512 << 20;
+
+/// A finished cell's config, state and comparison row, or why it is left out: its directory
+/// must be a real directory (no link) below a real `cells/`, its recorded settings the grid's,
+/// and its state within what is left of the report's budget.
+fn load_cell(dir: &Path, cell: &Cell, budget: &mut u64) -> Result<(RunConfig, State, CompareRow), String> {
+    let cdir = super::runner::cell_dir(dir, cell);
+    for d in [dir.join("cells"), cdir.clone()] {
+        match std::fs::symlink_metadata(&d) {
+            Ok(m) if m.is_dir() => {}
+            Ok(_) => return Err("not a directory of the experiment (a link or a file stands there)".into()),
+            Err(_) => return Err("not started".into()),
+        }
+    }
+    let size = std::fs::symlink_metadata(cdir.join("state.json")).map_err(|_| "no state yet".to_string())?.len();
+    if size > *budget {
+        return Err(format!("over the report's budget of {MAX_STATE_BYTES} bytes of run states"));
+    }
+    *budget -= size;
+    let (config, state) = crate::report::load(&cdir).map_err(|_| "no usable state".to_string())?;
+    if !state.finished {
+        return Err("not finished".into());
+    }
+    if !same_cell(&config, &cell.config) {
+        return Err("its config.toml is not the grid's cell".into());
+    }
+    let row = crate::report::compare_row(&cdir).map_err(|_| "no usable state".to_string())?;
+    Ok((config, state, row))
+}
+
+/// Whether a run's recorded config is the cell's (what the tables group and compare by).
+pub fn same_cell(recorded: &RunConfig, cell: &RunConfig) -> bool {
+    let (r, c) = (&recorded.search, &cell.search);
+    recorded.env == cell.env
+        && (r.method, r.seed, r.iterations, r.candidates, r.train_steps)
+            == (c.method, c.seed, c.iterations, c.candidates, c.train_steps)
+        && r.fixed_temperature == c.fixed_temperature
+        && r.fixed_model == c.fixed_model
+        && recorded.ppo == cell.ppo
 }
 
 fn f(v: Option<f64>, digits: usize) -> String {
@@ -110,10 +161,10 @@ fn ours_note(cells: &[&Finished]) -> String {
             |p| p.display().to_string(),
         );
         backends.insert(format!("{} ({model})", llm.backend.as_str()));
-        let s = &c.config.search;
+        let s = &c.cell.config.search;
         budgets.insert(format!(
             "{} iterations × {} candidates, {} PPO steps each, evaluation every {} steps with {} episodes",
-            s.iterations, s.candidates, s.train_steps, c.config.ppo.eval_freq, c.config.ppo.eval_episodes
+            s.iterations, s.candidates, s.train_steps, c.cell.config.ppo.eval_freq, c.cell.config.ppo.eval_episodes
         ));
     }
     let join = |s: std::collections::BTreeSet<String>| s.into_iter().collect::<Vec<_>>().join("; ");
@@ -128,7 +179,7 @@ pub fn build(grid: &Grid, done: &[Finished], missing: Vec<String>) -> Report {
     let mut tables = vec![table1(grid, &main, &paper, &paper_note)];
     tables.push(spreads(done, &paper, &paper_note, true));
     tables.push(spreads(done, &paper, &paper_note, false));
-    let best = main.iter().filter(|c| c.config.search.method == Method::Dycot).max_by(|a, b| {
+    let best = main.iter().filter(|c| c.cell.config.search.method == Method::Dycot).max_by(|a, b| {
         a.row.final_fitness.unwrap_or(f64::NEG_INFINITY).total_cmp(&b.row.final_fitness.unwrap_or(f64::NEG_INFINITY))
     });
     let (t4, t5) = evolution(best.copied(), &paper, &paper_note);
@@ -141,13 +192,15 @@ pub fn build(grid: &Grid, done: &[Finished], missing: Vec<String>) -> Report {
         .map(|env| {
             let of = |m: Method| {
                 stats::fitnesses(
-                    main.iter().filter(|c| c.config.env == env && c.config.search.method == m).map(|c| &c.state),
+                    main.iter()
+                        .filter(|c| c.cell.config.env == env && c.cell.config.search.method == m)
+                        .map(|c| &c.state),
                 )
             };
-            (
-                env.clone(),
-                vec![("dycot".to_string(), of(Method::Dycot)), ("zero-shot".to_string(), of(Method::ZeroShot))],
-            )
+            Panel {
+                env: env.clone(),
+                groups: vec![("dycot".to_string(), of(Method::Dycot)), ("zero-shot".to_string(), of(Method::ZeroShot))],
+            }
         })
         .collect();
     Report { tables, figure5, missing }
@@ -158,7 +211,7 @@ fn table1(grid: &Grid, main: &[&Finished], paper: &PaperValues, paper_note: &str
     for env in grid.grid.envs.iter().filter_map(|e| dycot_envs::descriptor(e)) {
         for method in &grid.grid.methods {
             let cells: Vec<&&Finished> =
-                main.iter().filter(|c| c.config.env == env.id && c.config.search.method == *method).collect();
+                main.iter().filter(|c| c.cell.config.env == env.id && c.cell.config.search.method == *method).collect();
             if cells.is_empty() {
                 continue;
             }
@@ -239,16 +292,16 @@ fn spreads(done: &[Finished], paper: &PaperValues, paper_note: &str, temperature
         .filter(|c| {
             matches!((&c.cell.ablation, temperature), (Ablation::Temperature(_), true) | (Ablation::Model(_), false))
         })
-        .map(|c| c.config.env.as_str())
+        .map(|c| c.cell.config.env.as_str())
         .collect();
     envs.dedup();
     for env in envs {
         let mut settings: Vec<(String, Vec<&State>)> = Vec::new();
-        for c in done.iter().filter(|c| c.config.env == env) {
+        for c in done.iter().filter(|c| c.cell.config.env == env) {
             let key = match (&c.cell.ablation, temperature) {
-                (Ablation::Temperature(t), true) => format!("{t:.1}"),
+                (Ablation::Temperature(t), true) => super::temperature_key(*t),
                 (Ablation::Model(m), false) => dycot_interface::text::escape_controls(m, false),
-                (Ablation::None, _) if c.config.search.method == Method::Dycot => "dynamic".into(),
+                (Ablation::None, _) if c.cell.config.search.method == Method::Dycot => "dynamic".into(),
                 _ => continue,
             };
             match settings.iter_mut().find(|(k, _)| *k == key) {
@@ -289,7 +342,7 @@ fn spreads(done: &[Finished], paper: &PaperValues, paper_note: &str, temperature
         .iter()
         .filter(|c| match (&c.cell.ablation, temperature) {
             (Ablation::Temperature(_), true) | (Ablation::Model(_), false) => true,
-            (Ablation::None, _) => c.config.search.method == Method::Dycot,
+            (Ablation::None, _) => c.cell.config.search.method == Method::Dycot,
             _ => false,
         })
         .collect();
@@ -403,8 +456,10 @@ fn evolution(best: Option<&Finished>, paper: &PaperValues, paper_note: &str) -> 
 fn appendix_d(grid: &Grid, main: &[&Finished], paper: &PaperValues, paper_note: &str) -> Table {
     let mut rows = Vec::new();
     for env in grid.grid.envs.iter().filter_map(|e| dycot_envs::descriptor(e)) {
-        let cells: Vec<&&Finished> =
-            main.iter().filter(|c| c.config.env == env.id && c.config.search.method == Method::Dycot).collect();
+        let cells: Vec<&&Finished> = main
+            .iter()
+            .filter(|c| c.cell.config.env == env.id && c.cell.config.search.method == Method::Dycot)
+            .collect();
         let states: Vec<&State> = cells.iter().map(|c| &c.state).collect();
         if let Some(s) = stats::signal_separation(&states) {
             rows.push(vec![
@@ -428,7 +483,7 @@ fn appendix_d(grid: &Grid, main: &[&Finished], paper: &PaperValues, paper_note: 
             ]
         })
         .collect();
-    let cells: Vec<&Finished> = main.iter().copied().filter(|c| c.config.search.method == Method::Dycot).collect();
+    let cells: Vec<&Finished> = main.iter().copied().filter(|c| c.cell.config.search.method == Method::Dycot).collect();
     Table {
         id: "appendix_d",
         title: "Appendix D: signal separation".into(),

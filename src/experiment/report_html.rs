@@ -5,7 +5,7 @@
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use super::report::{Report, Table};
+use super::report::{Panel, Report, Table};
 use super::ExperimentError;
 
 fn esc(s: &str) -> String {
@@ -33,8 +33,18 @@ fn csv(columns: &[String], rows: &[Vec<String>]) -> String {
     out
 }
 
+/// A Markdown table cell: HTML and control characters escaped, and what Markdown would make a
+/// link, an image, a code span or a column break (`[ ] ! ` |`) taken literally.
 fn md_cell(s: &str) -> String {
-    esc(s).replace('|', "\\|").replace(['\n', '\r'], " ")
+    let s = dycot_interface::text::escape_controls(&esc(s).replace(['\n', '\r'], " "), false);
+    let mut out = String::with_capacity(s.len());
+    for c in s.chars() {
+        if matches!(c, '|' | '[' | ']' | '!' | '`') {
+            out.push('\\');
+        }
+        out.push(c);
+    }
+    out
 }
 
 fn markdown(columns: &[String], rows: &[Vec<String>]) -> String {
@@ -90,11 +100,11 @@ fn quantile(v: &[f64], q: f64) -> f64 {
 
 /// Figure 5: per env, a box (quartiles, median, whiskers at min and max) and the points of each
 /// method's candidates' final fitness.
-pub fn figure5(panels: &[(String, Vec<(String, Vec<f64>)>)]) -> String {
+pub fn figure5(panels: &[Panel]) -> String {
     let (pw, h, top, bottom) = (220.0, 260.0, 30.0, 40.0);
     let w = pw * panels.len().max(1) as f64;
     let mut s = format!("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"11\">");
-    for (p, (env, groups)) in panels.iter().enumerate() {
+    for (p, Panel { env, groups }) in panels.iter().enumerate() {
         let x0 = p as f64 * pw;
         let all: Vec<f64> = groups.iter().flat_map(|g| g.1.iter().copied()).filter(|v| v.is_finite()).collect();
         let (lo, hi) = match (all.iter().copied().reduce(f64::min), all.iter().copied().reduce(f64::max)) {
@@ -223,16 +233,18 @@ mod tests {
         assert_eq!(csv_field("-53.01"), "-53.01");
         assert_eq!(csv_field("-collision"), "'-collision");
         assert_eq!(md_cell("a|b<script>"), "a\\|b&lt;script&gt;");
+        assert_eq!(md_cell("![x](http://e/)"), "\\!\\[x\\](http://e/)");
+        assert!(!md_cell("a\u{1b}[2Jb").contains('\u{1b}'));
         let t = html_table(&["<b>".into()], &[vec!["</td><script>alert(1)</script>".into()]]);
         assert!(!t.contains("<script>") && t.contains("&lt;/td&gt;&lt;script&gt;"), "{t}");
     }
 
     #[test]
     fn figure5_draws_a_box_per_group() {
-        let svg = figure5(&[(
-            "cartpole".into(),
-            vec![("dycot".into(), vec![1.0, 2.0, 3.0, 500.0]), ("zero-shot".into(), vec![])],
-        )]);
+        let svg = figure5(&[Panel {
+            env: "cartpole".into(),
+            groups: vec![("dycot".into(), vec![1.0, 2.0, 3.0, 500.0]), ("zero-shot".into(), vec![])],
+        }]);
         assert_eq!(svg.matches("<rect").count(), 1);
         assert_eq!(svg.matches("<circle").count(), 4);
         assert!(svg.contains("zero-shot (N=0)"));
