@@ -92,7 +92,7 @@ fn the_smoke_grid_runs_stops_resumes_and_reports_beside_the_paper() {
     let p1 = std::fs::read_to_string(report.join("table1.paper.csv")).unwrap();
     assert!(p1.contains("cartpole,dycot,15000,99,+3.2"), "{p1}");
     let t2 = std::fs::read_to_string(report.join("table2.csv")).unwrap();
-    assert!(t2.contains("cartpole,0.6,") && t2.contains("cartpole,dynamic,"), "{t2}");
+    assert!(t2.contains("cartpole,0.60,") && t2.contains("cartpole,dynamic,"), "{t2}");
     let t5 = std::fs::read_to_string(report.join("table5.csv")).unwrap();
     assert_eq!(t5.lines().count(), 3, "two iterations of the best run: {t5}");
     let html = std::fs::read_to_string(report.join("index.html")).unwrap();

@@ -205,6 +205,10 @@ impl Grid {
                 config.env = env.clone();
                 config.search.method = method;
                 config.search.seed = seed;
+                if matches!(method, Method::ZeroShot | Method::Human) {
+                    // What the run records for a one-iteration baseline.
+                    config.search.iterations = 1;
+                }
                 let tag = match &ablation {
                     Ablation::None => String::new(),
                     Ablation::Temperature(t) => {
