@@ -2,18 +2,10 @@
 
 use std::path::Path;
 use std::process::ExitCode;
-use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result};
 use dycot::experiment::runner::{self, CellStatus};
 use dycot::experiment::{report, Grid};
-
-/// Set by the SIGINT handler [`run`] installs.
-static STOP: AtomicBool = AtomicBool::new(false);
-
-extern "C" fn on_sigint(_: libc::c_int) {
-    STOP.store(true, Ordering::Relaxed);
-}
 
 /// Runs `dycot experiment run`: the unfinished cells, then the report.
 pub(crate) fn run(grid_file: &Path, out: &Path, parallel: Option<usize>, quiet: bool) -> Result<ExitCode> {
@@ -22,21 +14,14 @@ pub(crate) fn run(grid_file: &Path, out: &Path, parallel: Option<usize>, quiet: 
         anyhow::bail!("--parallel must be at least 1");
     }
     let exe = std::env::current_exe().context("finding the dycot binary the cells run in")?;
-    // SAFETY: a zeroed sigaction is valid; the handler only stores to an atomic, which is
-    // async-signal-safe. The first Ctrl-C lets the cells save and stop; a second ends it.
-    unsafe {
-        let mut sa: libc::sigaction = std::mem::zeroed();
-        sa.sa_sigaction = on_sigint as *const () as libc::sighandler_t;
-        sa.sa_flags = libc::SA_RESETHAND | libc::SA_RESTART;
-        libc::sigemptyset(&mut sa.sa_mask);
-        libc::sigaction(libc::SIGINT, &sa, std::ptr::null_mut());
-    }
+    // The first Ctrl-C lets the cells save and stop; a second ends it.
+    let stop = super::stop_on_first_interrupt();
     let opts = runner::Options {
         out,
         exe: &exe,
         parallel: parallel.unwrap_or_else(|| grid.parallel()),
         verbose: !quiet,
-        stop: &STOP,
+        stop,
     };
     let outcome = runner::run(&grid, &opts)?;
     let failed: Vec<&str> =

@@ -66,27 +66,6 @@ pub(crate) enum TrainEnd {
     Interrupted,
 }
 
-/// Set by the SIGINT handler that [`train`] installs.
-static INTERRUPTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
-
-extern "C" fn on_sigint(_: libc::c_int) {
-    INTERRUPTED.store(true, std::sync::atomic::Ordering::Relaxed);
-}
-
-/// The first Ctrl-C asks training to stop and save; the handler then resets itself
-/// (`SA_RESETHAND`), so a second one ends the process at once.
-fn stop_on_first_interrupt() {
-    // SAFETY: a zeroed sigaction is valid; the handler only stores to an atomic, which is
-    // async-signal-safe.
-    unsafe {
-        let mut sa: libc::sigaction = std::mem::zeroed();
-        sa.sa_sigaction = on_sigint as *const () as libc::sighandler_t;
-        sa.sa_flags = libc::SA_RESETHAND | libc::SA_RESTART;
-        libc::sigemptyset(&mut sa.sa_mask);
-        libc::sigaction(libc::SIGINT, &sa, std::ptr::null_mut());
-    }
-}
-
 /// Runs `dycot train` and says how it ended.
 pub(crate) fn train(
     env: &'static EnvDescriptor,
@@ -154,15 +133,14 @@ pub(crate) fn train(
         }
         logged(&|w| w.eval(p));
     };
-    INTERRUPTED.store(false, std::sync::atomic::Ordering::Relaxed);
-    stop_on_first_interrupt();
+    let interrupted = super::stop_on_first_interrupt();
     let watch = dycot_ppo::Watch {
         on_eval: &mut on_eval,
         on_update: &mut |u| {
             bar.set_position(u.steps);
             logged(&|w| w.update(u));
         },
-        stop: Some(&INTERRUPTED),
+        stop: Some(interrupted),
     };
     let (report, policy) =
         dycot_ppo::train_watched(env, &reward, &cfg, watch).map_err(|e| anyhow::anyhow!("config: {e}"))?;
