@@ -6,8 +6,9 @@
 //! the guest prelude's inline versions (`guest-sdk/rust/math.rs`), which leaves only the
 //! sandbox's own cost in the ratio.
 //!
-//! `cargo run --release --example bench_sandbox`; `DYCOT_BENCH_SPIN=wasm` (or `native`) runs only
-//! the batched loop for 10 s instead, for `perf record`.
+//! `cargo run --release --example bench_sandbox`; `DYCOT_BENCH_SPIN=wasm` (or `native`,
+//! `instantiate`) runs only that loop for 10 s instead, for `perf record`; `DYCOT_BENCH_SPIN=as`
+//! times only the AssemblyScript reward against native std.
 
 use std::time::{Duration, Instant};
 
@@ -198,8 +199,35 @@ fn main() {
         std::fs::write(path, compiled.wasm.as_slice()).unwrap();
         return;
     }
+    if std::env::var("DYCOT_BENCH_SPIN").as_deref() == Ok("as") {
+        // The AssemblyScript reward against native std only (for trying asc's settings).
+        let compiled_as =
+            compiler.compile(&Snippet::assemblyscript(SNIPPET_AS), env).expect("AS benchmark snippet compiles");
+        let sb = Sandbox::new(Limits::default()).unwrap();
+        let m = sb.load(&compiled_as, env).unwrap();
+        let b = batch(&m, 1024, 1);
+        let mut out = vec![0f32; 1024 * 7];
+        let (mut wasm, mut native) = (Vec::new(), Vec::new());
+        for _ in 0..7 {
+            wasm.push(wasm_ns(&m, 1024, total / 4));
+            let t = Instant::now();
+            for _ in 0..total / 4 / 1024 {
+                native_batch::<StdMath>(std::hint::black_box(b.words()), m.layout().stride(), &mut out);
+                std::hint::black_box(&out);
+            }
+            native.push(t.elapsed().as_nanos() as f64 / (total / 4) as f64);
+        }
+        let (w, n) = (median(wasm), median(native));
+        eprintln!(
+            "as: {w:.1} ns, native std {n:.1} ns per transition: {:.2}x ({} bytes)",
+            w / n,
+            compiled_as.wasm.len()
+        );
+        return;
+    }
     if let Ok(what) = std::env::var("DYCOT_BENCH_SPIN") {
-        // Profiling aid: one loop for 10 s, `wasm` or `native`, for `perf record`.
+        // Profiling aid: one loop for 10 s, `wasm`, `native` or `instantiate` (and drop), for
+        // `perf record`.
         let sb = Sandbox::new(Limits::default()).unwrap();
         let m = sb.load(&compiled, env).unwrap();
         let b = batch(&m, 1024, 1);
@@ -210,13 +238,20 @@ fn main() {
         while t.elapsed() < Duration::from_secs(10) {
             if what == "wasm" {
                 std::hint::black_box(inst.evaluate(&b).unwrap().reward(0));
+            } else if what == "instantiate" {
+                drop(std::hint::black_box(m.instantiate().unwrap()));
             } else {
                 native_batch::<InlineMath>(std::hint::black_box(b.words()), m.layout().stride(), &mut out);
                 std::hint::black_box(&out);
             }
             calls += 1;
         }
-        eprintln!("{what}: {:.1} ns/transition", t.elapsed().as_nanos() as f64 / (calls * 1024) as f64);
+        let per = if what == "instantiate" { 1 } else { 1024 };
+        eprintln!(
+            "{what}: {:.1} ns per {}",
+            t.elapsed().as_nanos() as f64 / (calls * per) as f64,
+            if per == 1 { "instance" } else { "transition" }
+        );
         return;
     }
 

@@ -2,7 +2,8 @@
 # Installs what DyCoT-RE needs and is missing, and nothing else. Safe to run again.
 #   - cargo (the host toolchain) must already exist;
 #   - a rustc whose sysroot has the wasm32-unknown-unknown std (probed like the engine does:
-#     $DYCOT_WASM_RUSTC, rustup's, PATH, Debian's), else Debian's rustc + libstd-rust-dev-wasm32;
+#     $DYCOT_WASM_RUSTC, rustup's, PATH, Debian's): rustup's gets the target added where rustup
+#     exists, else Debian's rustc + libstd-rust-dev-wasm32 is installed;
 #   - node + npm, else Debian's;
 #   - the AssemblyScript compiler, project-local, at the version pinned by the lockfile;
 #   - cmake and libclang (llama.cpp's build and its bindgen bindings need them);
@@ -69,6 +70,13 @@ if [ "$build_only" = 1 ]; then
   exit 0
 fi
 
+# rustup's current compiler is preferred over Debian's older one: it compiles a snippet in
+# about half the time (README, "The sandbox and the fuzzer"). The engine mirrors it for the
+# jail's user when it lives under a private home.
+if command -v rustup >/dev/null 2>&1 && ! has_wasm_std "$(rustup which rustc 2>/dev/null || true)"; then
+  log "adding the wasm32-unknown-unknown standard library to rustup's toolchain"
+  rustup target add wasm32-unknown-unknown || log "rustup could not add the wasm32 target; trying Debian's"
+fi
 if ! rc=$(wasm_rustc); then
   log "no rustc with the wasm32 standard library; installing Debian's rustc + libstd-rust-dev-wasm32"
   apt_install rustc libstd-rust-dev-wasm32

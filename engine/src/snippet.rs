@@ -350,6 +350,10 @@ pub fn terms(d: &EnvDescriptor) -> Vec<Term> {
 /// `min`/`max` and inline `exp`/`exp_m1`/`tanh`, to which snippet calls are routed.
 pub const GUEST_MATH: &str = include_str!("../../guest-sdk/rust/math.rs");
 
+/// The AssemblyScript prelude's inline math, copied into every AssemblyScript module
+/// (`guest-sdk/assemblyscript/math.ts`): the Rust prelude's algorithms, the same results.
+pub const GUEST_MATH_AS: &str = include_str!("../../guest-sdk/assemblyscript/math.ts");
+
 /// Assembles a Rust snippet for env `d`.
 pub fn assemble_rust(d: &EnvDescriptor, info: &SnippetInfo, snippet: &str) -> Assembled {
     let snippet = crate::scan::strip_bom(snippet);
@@ -574,12 +578,13 @@ pub fn assemble_assemblyscript(d: &EnvDescriptor, info: &SnippetInfo, snippet: &
     w(&mut p, &format!("const __MESSAGE: usize = memory.data({MESSAGE_CAPACITY}); let __message_len: i32 = 0;"));
     w(&mut p, &format!("function __dycot_abort(message: string | null = null, fileName: string | null = null, line: u32 = 0, column: u32 = 0): void {{ const text = line.toString() + \"\\t\" + (message == null ? \"abort\" : message!); const buf = String.UTF8.encode(text); const len = buf.byteLength < {MESSAGE_CAPACITY} ? buf.byteLength : {MESSAGE_CAPACITY}; memory.copy(__MESSAGE, changetype<usize>(buf), <usize>len); __message_len = len; unreachable(); }}"));
     w(&mut p, "function __dycot_abort_at(line: u32, message: string | null = null): void { __dycot_abort(message, null, line, 0); }");
+    p.push_str(GUEST_MATH_AS);
     w(&mut p, "@inline function __word(base: usize, i: i32): f32 { return load<f32>(base + (<usize>i << 2)); }");
     w(&mut p, "/** An observation of the environment. */");
     w(&mut p, "@final class Obs {");
     w(&mut p, "  base: usize = 0;");
     w(&mut p, "  /** Observation value `i` (aborts when out of range). */");
-    w(&mut p, "  get(i: i32): f32 { if (i < 0 || i >= OBS_DIM) abort(\"observation index out of range\"); return __word(this.base, i); }");
+    w(&mut p, "  @inline get(i: i32): f32 { if (i < 0 || i >= OBS_DIM) abort(\"observation index out of range\"); return __word(this.base, i); }");
     let list = accessors(d);
     emit_accessors(&list, Owner::Obs, as_accessor, &mut p);
     w(&mut p, "}");
@@ -587,7 +592,7 @@ pub fn assemble_assemblyscript(d: &EnvDescriptor, info: &SnippetInfo, snippet: &
     w(&mut p, "@final class Action {");
     w(&mut p, "  base: usize = 0;");
     w(&mut p, "  /** Action value `i` (aborts when out of range). */");
-    w(&mut p, "  get(i: i32): f32 { if (i < 0 || i >= ACTION_DIM) abort(\"action index out of range\"); return __word(this.base, i); }");
+    w(&mut p, "  @inline get(i: i32): f32 { if (i < 0 || i >= ACTION_DIM) abort(\"action index out of range\"); return __word(this.base, i); }");
     emit_accessors(&list, Owner::Action, as_accessor, &mut p);
     w(&mut p, "}");
     w(
@@ -675,17 +680,21 @@ export function dycot_reserve(capacity: i32): usize {{
 }}
 export function dycot_output(): usize {{ return __output; }}
 export function dycot_compute(n: i32): i32 {{
-  if (n > __capacity) return -1;
+  if (n < 0 || n > __capacity) return -1;
   __message_len = 0;
+  // One fill for the batch: wasmtime runs `memory.fill` as a call into the host.
+  memory.fill(__output, 0, <usize>n * <usize>OUT_STRIDE * 4);
   for (let i = 0; i < n; i++) {{
     __t.__set(__input + <usize>i * <usize>STRIDE * 4);
     const out = __output + <usize>i * <usize>OUT_STRIDE * 4;
-    memory.fill(out, 0, <usize>OUT_STRIDE * 4);
     __c.base = out;
     {env_prep}
     const r: f32 = {call};
     store<f32>(out, r);
   }}
+  // The minimal runtime collects only when asked; here no guest frame holds a reference. Its
+  // cost is the live objects (the glue's, the States) plus the batch's garbage.
+  __collect();
   return 0;
 }}
 "#,

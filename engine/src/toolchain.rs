@@ -71,6 +71,77 @@ impl RustToolchain {
         v
     }
 
+    /// This toolchain as the jail's `nobody` can run it: itself when rustc and its sysroot are
+    /// readable by others, else (rustup's toolchains under a private home, say) a root-owned
+    /// mirror of what a wasm32 compile needs under `/var/cache/dycot/` — `bin/rustc`, the
+    /// compiler's shared libraries, the wasm32 standard library and the linkers — made once
+    /// (hard links where the file system allows, else copies) and reused.
+    pub fn for_jail(&self) -> Result<RustToolchain, String> {
+        let rustlib = self.sysroot.join("lib/rustlib");
+        if readable_by_others(&self.rustc) && readable_by_others(&rustlib) {
+            return Ok(self.clone());
+        }
+        static MIRROR: OnceLock<Result<RustToolchain, String>> = OnceLock::new();
+        MIRROR.get_or_init(|| self.mirror(Path::new("/var/cache/dycot"))).clone()
+    }
+
+    fn mirror(&self, base: &Path) -> Result<RustToolchain, String> {
+        use std::os::unix::fs::PermissionsExt;
+        let dest = base.join(format!("rustc-{}-{}", file_tag(&self.version), path_key(&self.sysroot)));
+        let done = dest.join(".complete");
+        if !done.is_file() {
+            let tmp = base.join(format!(".rustc-{}.{}", path_key(&self.sysroot), std::process::id()));
+            let _ = std::fs::remove_dir_all(&tmp);
+            let host = self.linkers().into_iter().find_map(|l| {
+                l.strip_prefix(self.sysroot.join("lib/rustlib"))
+                    .ok()
+                    .and_then(|r| r.components().next())
+                    .map(|c| c.as_os_str().to_owned())
+            });
+            let mut parts: Vec<PathBuf> = vec!["bin/rustc".into(), "lib/rustlib/wasm32-unknown-unknown".into()];
+            if let Some(host) = host {
+                parts.push(Path::new("lib/rustlib").join(host).join("bin"));
+            }
+            let made = (|| -> std::io::Result<()> {
+                std::fs::create_dir_all(base)?;
+                std::fs::set_permissions(base, std::fs::Permissions::from_mode(0o755))?;
+                std::fs::create_dir_all(tmp.join("lib"))?;
+                for e in std::fs::read_dir(self.sysroot.join("lib"))? {
+                    let e = e?;
+                    if e.file_type()?.is_file() && e.file_name().to_string_lossy().contains(".so") {
+                        link_or_copy(&e.path(), &tmp.join("lib").join(e.file_name()))?;
+                    }
+                }
+                for part in &parts {
+                    let src = self.sysroot.join(part);
+                    if src.is_dir() {
+                        copy_tree(&src, &tmp.join(part))?;
+                    } else {
+                        std::fs::create_dir_all(tmp.join(part).parent().unwrap_or(&tmp))?;
+                        link_or_copy(&src, &tmp.join(part))?;
+                    }
+                }
+                for d in [tmp.join("bin"), tmp.join("lib"), tmp.join("lib/rustlib"), tmp.clone()] {
+                    std::fs::set_permissions(&d, std::fs::Permissions::from_mode(0o755))?;
+                }
+                std::fs::write(tmp.join(".complete"), b"")?;
+                match std::fs::rename(&tmp, &dest) {
+                    Err(_) if done.is_file() => std::fs::remove_dir_all(&tmp),
+                    other => other,
+                }
+            })();
+            made.map_err(|e| {
+                let _ = std::fs::remove_dir_all(&tmp);
+                format!(
+                    "the Rust toolchain at {} is not readable by the jail's user, and mirroring it to {} failed: {e}",
+                    self.sysroot.display(),
+                    dest.display()
+                )
+            })?;
+        }
+        Ok(RustToolchain { rustc: dest.join("bin/rustc"), version: self.version.clone(), sysroot: dest })
+    }
+
     /// The jail policy for one rustc run in `scratch`: rustc, its linkers and the libraries
     /// both load, and the sysroot's `lib/rustlib`.
     pub fn jail_policy(&self, scratch: &Path) -> crate::jail::JailPolicy {
@@ -89,8 +160,8 @@ pub fn readable_by_others(path: &Path) -> bool {
         && std::fs::metadata(&real).is_ok_and(|m| m.mode() & 0o004 != 0)
 }
 
-/// Copies the regular files and directories of `from` into `to` (symlinks are skipped),
-/// readable by everyone, without recursion.
+/// Copies the regular files and directories of `from` into `to` (symlinks are skipped; files
+/// as by [`link_or_copy`]), readable by everyone, without recursion.
 fn copy_tree(from: &Path, to: &Path) -> std::io::Result<()> {
     use std::os::unix::fs::PermissionsExt;
     let mut stack = vec![(from.to_path_buf(), to.to_path_buf())];
@@ -104,12 +175,34 @@ fn copy_tree(from: &Path, to: &Path) -> std::io::Result<()> {
             if kind.is_dir() {
                 stack.push((e.path(), target));
             } else if kind.is_file() {
-                std::fs::copy(e.path(), &target)?;
-                std::fs::set_permissions(&target, std::fs::Permissions::from_mode(0o644))?;
+                link_or_copy(&e.path(), &target)?;
             }
         }
     }
     Ok(())
+}
+
+/// `to` as a hard link to the regular file `from` when both lie on one file system and
+/// `from` is readable by others, else a copy readable by everyone (executable if `from` is).
+fn link_or_copy(from: &Path, to: &Path) -> std::io::Result<()> {
+    use std::os::unix::fs::PermissionsExt;
+    let mode = std::fs::metadata(from)?.permissions().mode();
+    if mode & 0o004 != 0 && std::fs::hard_link(from, to).is_ok() {
+        return Ok(());
+    }
+    std::fs::copy(from, to)?;
+    std::fs::set_permissions(to, std::fs::Permissions::from_mode(if mode & 0o100 != 0 { 0o755 } else { 0o644 }))
+}
+
+/// `version` reduced to characters safe in a file name.
+fn file_tag(version: &str) -> String {
+    version.chars().take(64).map(|c| if c.is_ascii_alphanumeric() || c == '.' { c } else { '_' }).collect()
+}
+
+/// A short key naming the toolchain at `path` (its mirror differs per source location).
+fn path_key(path: &Path) -> String {
+    use sha2::Digest as _;
+    hex::encode(&sha2::Sha256::digest(path.to_string_lossy().as_bytes())[..6])
 }
 
 impl AscToolchain {
@@ -126,9 +219,7 @@ impl AscToolchain {
             .get_or_init(|| {
                 let asc = std::fs::canonicalize(&self.asc_js).map_err(|e| format!("{}: {e}", self.asc_js.display()))?;
                 let rel = asc.strip_prefix(&root).map_err(|_| format!("{} is not inside {}", asc.display(), root.display()))?.to_path_buf();
-                let tag: String = self.version.chars().map(|c| if c.is_ascii_alphanumeric() || c == '.' { c } else { '_' }).collect();
-                use sha2::Digest as _;
-                let key = hex::encode(&sha2::Sha256::digest(root.to_string_lossy().as_bytes())[..6]);
+                let (tag, key) = (file_tag(&self.version), path_key(&root));
                 let base = Path::new("/var/cache/dycot");
                 let dest = base.join(format!("asc-{tag}-{key}"));
                 let done = dest.join(".complete");
@@ -409,4 +500,59 @@ pub fn asc() -> Result<AscToolchain, String> {
             Err(format!("the AssemblyScript compiler is not installed; run `{ASC_INSTALL_HINT}` (or set DYCOT_ASC)"))
         })
         .clone()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::os::unix::fs::PermissionsExt;
+
+    /// A toolchain under a private directory is mirrored with what a wasm32 compile needs,
+    /// readable by others, executables still executable, and the mirror is reused.
+    #[test]
+    fn a_private_rust_toolchain_is_mirrored_for_the_jail() {
+        let home = tempfile::tempdir().unwrap();
+        std::fs::set_permissions(home.path(), std::fs::Permissions::from_mode(0o700)).unwrap();
+        let sysroot = home.path().join("toolchain");
+        let file = |rel: &str, mode: u32| {
+            let p = sysroot.join(rel);
+            std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+            std::fs::write(&p, rel).unwrap();
+            std::fs::set_permissions(&p, std::fs::Permissions::from_mode(mode)).unwrap();
+        };
+        file("bin/rustc", 0o755);
+        file("bin/cargo", 0o755);
+        file("lib/librustc_driver-1.so", 0o644);
+        file("lib/libLLVM.so.22.1", 0o644);
+        file("lib/rustlib/wasm32-unknown-unknown/lib/libstd-1.rlib", 0o644);
+        file("lib/rustlib/x86_64-unknown-linux-gnu/bin/rust-lld", 0o755);
+        file("lib/rustlib/x86_64-unknown-linux-gnu/bin/gcc-ld/wasm-ld", 0o755);
+        file("lib/rustlib/x86_64-unknown-linux-gnu/lib/libstd-host.rlib", 0o644);
+        let tc = RustToolchain { rustc: sysroot.join("bin/rustc"), version: "rustc 9.9.9 (test)".into(), sysroot };
+        let base = tempfile::tempdir().unwrap();
+        let m = tc.mirror(base.path()).unwrap();
+        assert_eq!(m.rustc, m.sysroot.join("bin/rustc"));
+        assert_eq!(m.version, tc.version);
+        let mode = |rel: &str| std::fs::metadata(m.sysroot.join(rel)).map(|md| md.permissions().mode() & 0o777);
+        for (rel, want) in [
+            ("bin/rustc", 0o755),
+            ("lib/librustc_driver-1.so", 0o644),
+            ("lib/libLLVM.so.22.1", 0o644),
+            ("lib/rustlib/wasm32-unknown-unknown/lib/libstd-1.rlib", 0o644),
+            ("lib/rustlib/x86_64-unknown-linux-gnu/bin/rust-lld", 0o755),
+            ("lib/rustlib/x86_64-unknown-linux-gnu/bin/gcc-ld/wasm-ld", 0o755),
+        ] {
+            assert_eq!(mode(rel).unwrap_or_else(|e| panic!("{rel}: {e}")), want, "{rel}");
+            assert_eq!(std::fs::read_to_string(m.sysroot.join(rel)).unwrap(), rel);
+        }
+        // Only what a wasm32 compile needs: no other tools, no host standard library.
+        assert!(mode("bin/cargo").is_err());
+        assert!(mode("lib/rustlib/x86_64-unknown-linux-gnu/lib/libstd-host.rlib").is_err());
+        for dir in ["", "bin", "lib", "lib/rustlib"] {
+            assert_eq!(mode(dir).unwrap(), 0o755, "{dir:?}");
+        }
+        // Made once: a second call finds the completed mirror.
+        std::fs::remove_file(tc.sysroot.join("bin/rustc")).unwrap();
+        assert_eq!(tc.mirror(base.path()).unwrap().rustc, m.rustc);
+    }
 }

@@ -199,3 +199,46 @@ fn wasm_results_are_bit_identical_to_native() {
         }
     }
 }
+
+/// The AssemblyScript prelude's math (`guest-sdk/assemblyscript/math.ts`, to which
+/// `Mathf.exp`/`expm1`/`tanh` are routed) gives the Rust prelude's results, bit for bit.
+#[test]
+fn assemblyscript_math_is_bit_identical_to_the_rust_prelude() {
+    let Some(_) = toolchain::require_asc("assemblyscript_math_is_bit_identical_to_the_rust_prelude") else { return };
+    let snippet = "function compute_reward(t: Transition, c: Components): f32 {
+  const x = t.cart_position();
+  c.add(\"e\", Mathf.exp(x));
+  c.add(\"m\", Mathf.expm1(x));
+  c.add(\"h\", Mathf.tanh(x));
+  return 0;
+}
+";
+    let dir = tempfile::tempdir().unwrap();
+    let compiler = Compiler::new(Some(dir.path().to_path_buf()), CompileLimits::default());
+    let compiled = compiler.compile(&Snippet::assemblyscript(snippet), &cartpole::DESCRIPTOR).unwrap();
+    let m = Sandbox::new(Limits::default()).unwrap().load(&compiled, &cartpole::DESCRIPTOR).unwrap();
+    let mut inst = m.instantiate().unwrap();
+
+    let mut xs = sweep(-120.0, 120.0, 100_003);
+    xs.extend([0.0, -0.0, 1e-45, 2.9802322e-8, -1.2207031e-4, 10.0, f32::MAX, f32::MIN, f32::INFINITY]);
+    xs.extend([f32::NEG_INFINITY, f32::NAN, 88.73, -103.9]);
+    let flags = TransitionFlags { episode_start: false, terminated: false, truncated: false };
+    for chunk in xs.chunks(4096) {
+        let mut b = TransitionBatch::new(m.layout());
+        for &x in chunk {
+            b.push(0, flags, &[0.0; 4], &[1.0], &[x, 0.0, 0.0, 0.0], &[0.0, 0.0]);
+        }
+        let out = inst.evaluate_unchecked(&b).unwrap();
+        for (i, &x) in chunk.iter().enumerate() {
+            let c = out.components(i);
+            for (name, got, want) in
+                [("exp", c[0], x.guest_exp_()), ("expm1", c[1], x.guest_exp_m1_()), ("tanh", c[2], x.guest_tanh_())]
+            {
+                assert!(
+                    got.to_bits() == (0.0 + want).to_bits() || (got.is_nan() && want.is_nan()),
+                    "{name}({x:e}): AssemblyScript {got:e}, Rust prelude {want:e}"
+                );
+            }
+        }
+    }
+}

@@ -263,9 +263,10 @@ const X: u64 = spin();
 fn compute_reward(t: &Transition, c: &mut Components) -> f32 { X as f32 }
 ";
     match run(Snippet::rust(src)) {
-        // rustc's const evaluator gives up with an error after its step limit.
+        // rustc's const evaluator gives up with an error after its step limit, pointing at
+        // the loop (current rustc) or at the constant (1.63).
         Err(RewardError::Compile { diagnostics }) => {
-            assert!(diagnostics.iter().any(|d| d.line == Some(2)), "{diagnostics:?}")
+            assert!(diagnostics.iter().any(|d| matches!(d.line, Some(1 | 2))), "{diagnostics:?}")
         }
         other => panic!("{other:?}"),
     }
@@ -480,6 +481,40 @@ fn assemblyscript_failures_are_typed_too() {
         other => panic!("{other:?}"),
     }
     still_healthy();
+}
+
+/// Garbage a reward makes per transition is collected between batches (the minimal runtime
+/// collects at the end of a batch when the heap grew), while `State` objects survive: 300 MiB
+/// of short-lived arrays pass through one instance under the 64 MiB memory limit.
+#[test]
+fn assemblyscript_garbage_is_collected_between_batches() {
+    let src = "class State { steps: i32 = 0; trail: Array<f32> = new Array<f32>(); }
+function compute_reward(t: Transition, state: State, c: Components): f32 {
+  const v = new Array<f32>(64);
+  v[7] = t.pole_angle();
+  state.steps += 1;
+  if (state.trail.length < 8) state.trail.push(<f32>state.steps);
+  return v[7] + <f32>(state.steps % 100000) + <f32>state.trail.length;
+}
+";
+    let compiled = compiler().compile(&Snippet::assemblyscript(src), &cartpole::DESCRIPTOR).unwrap();
+    let m = sandbox().load(&compiled, &cartpole::DESCRIPTOR).unwrap();
+    let mut inst = m.instantiate().unwrap();
+    let n = 4096;
+    let mut b = TransitionBatch::new(m.layout());
+    for i in 0..n {
+        b.push(0, flags(i == 0), &[0.0; 4], &[1.0], &[0.0; 4], &[0.0, 0.0]);
+    }
+    let mut later = TransitionBatch::new(m.layout());
+    for _ in 0..n {
+        later.push(0, flags(false), &[0.0; 4], &[1.0], &[0.0; 4], &[0.0, 0.0]);
+    }
+    inst.evaluate(&b).unwrap();
+    for batch in 1..300 {
+        let out = inst.evaluate(&later).unwrap_or_else(|e| panic!("batch {batch}: {e}"));
+        let steps = ((batch * n + n) % 100_000) as f32;
+        assert_eq!(out.reward(n - 1), steps + 8.0, "batch {batch}");
+    }
 }
 
 #[test]

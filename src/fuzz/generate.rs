@@ -188,8 +188,8 @@ impl Fuzzer<'_> {
         if records[..i * stride].chunks_exact(stride).any(|r| r[0] == slot) {
             return;
         }
-        let inputs = self.transitions(&records[..(i + 1) * stride]);
-        let t = &inputs[i];
+        // Only the picked transition is built; its batch prefix only for a finding.
+        let t = &Transition::from_record(&self.layout, &records[i * stride..(i + 1) * stride]);
         let mut moved = t.clone();
         moved.env_index = (t.env_index + 1 + self.rng.random_range(0..7)) % 64;
         self.executions += 1;
@@ -205,7 +205,7 @@ impl Fuzzer<'_> {
         let (kind, class, input) = if same_slot_alone.as_ref().is_some_and(|a| a[0] == out) {
             (FindingKind::Nondeterminism, "env_slot", Input::One(t.clone()))
         } else if same_slot_alone.as_ref().is_some_and(|a| a[0] == alone[0]) {
-            (FindingKind::StateLeak, "other_slot", Input::Episode(inputs.clone()))
+            (FindingKind::StateLeak, "other_slot", Input::Episode(self.transitions(&records[..(i + 1) * stride])))
         } else {
             (FindingKind::Nondeterminism, "fresh_instance", Input::One(t.clone()))
         };

@@ -99,7 +99,12 @@ const RUST_FLAGS: &[&str] = &[
     "--error-format=json",
 ];
 
-const ASC_FLAGS: &[&str] = &["-O3", "--runtime", "incremental", "--use", "abort=reward/__dycot_abort", "--noColors"];
+/// `--runtime minimal`: the TLSF heap and a mark-and-sweep collector with no shadow stack (the
+/// incremental runtime's spills of every reference around every call: 98 -> 124 ns per
+/// transition of the benchmark reward); the glue collects at the end of every batch, when no
+/// guest frame holds a reference. `--converge` reruns binaryen's passes to a fixed point.
+const ASC_FLAGS: &[&str] =
+    &["-O3", "--converge", "--runtime", "minimal", "--use", "abort=reward/__dycot_abort", "--noColors"];
 
 impl Default for Compiler {
     fn default() -> Self {
@@ -265,6 +270,11 @@ impl Compiler {
 
     fn run_rustc(&self, a: &Assembled) -> Result<Vec<u8>, RewardError> {
         let tc = self.rust_toolchain()?;
+        let tc = if self.jail == JailMode::Required && jail::status().drops_to_nobody {
+            tc.for_jail().map_err(|detail| RewardError::Jail { detail })?
+        } else {
+            tc
+        };
         let dir = Scratch::new()?;
         let src = dir.path().join("reward.rs");
         std::fs::write(&src, &a.source).map_err(|e| RewardError::io("writing the snippet", e))?;

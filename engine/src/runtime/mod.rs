@@ -122,6 +122,9 @@ impl Sandbox {
                 // next instance does not fault its pages in again: 10 s of guided fuzzing
                 // 7.8-10.5M -> 9.9-14.0M transitions (README, "The sandbox and the fuzzer").
                 p.linear_memory_keep_resident(KEEP_RESIDENT).table_keep_resident(KEEP_RESIDENT);
+                // Where the kernel has PAGEMAP_SCAN (Linux 6.7+), only the pages an instance
+                // touched are reset, not the whole resident megabyte.
+                p.pagemap_scan(wasmtime::Enabled::Auto);
                 c.allocation_strategy(InstanceAllocationStrategy::Pooling(p));
             }
             Engine::new(&c)

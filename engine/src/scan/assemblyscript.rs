@@ -302,7 +302,9 @@ fn as_top_level(tokens: &[AsTok]) -> Result<(), RewardError> {
 /// Rewrites AssemblyScript calls on tokens (strings and comments are untouched):
 /// `abort(` becomes `__dycot_abort_at(LINE + offset, ` so explicit aborts report their line,
 /// and `.add("name"` / `.get("name"` of a declared component become `.add_at(INDEX` /
-/// `.get_at(INDEX`, so no string comparison runs per transition.
+/// `.get_at(INDEX`, so no string comparison runs per transition; `Mathf.exp(`, `Mathf.expm1(`
+/// and `Mathf.tanh(` become the prelude's inline `__guest_expf(` etc.
+/// (`guest-sdk/assemblyscript/math.ts`).
 pub(crate) fn as_rewrite_calls(source: &str, line_offset: u32, components: &[String]) -> String {
     let Ok(tokens) = lex_as(source) else { return source.to_string() };
     let chars: Vec<char> = source.chars().collect();
@@ -321,6 +323,14 @@ pub(crate) fn as_rewrite_calls(source: &str, line_offset: u32, components: &[Str
             let l = t.line as u32 + line_offset;
             out.push_str(&if empty { format!("__dycot_abort_at({l}") } else { format!("__dycot_abort_at({l}, ") });
             copied = paren + 1;
+        }
+        if t.text == "Mathf" && !member && tokens.get(i + 1).is_some_and(|n| n.is(".")) {
+            let (Some(f), Some(paren)) = (tokens.get(i + 2), tokens.get(i + 3)) else { continue };
+            if f.kind == AsKind::Word && matches!(f.text.as_str(), "exp" | "expm1" | "tanh") && paren.is("(") {
+                out.extend(&chars[copied..t.start]);
+                out.push_str(&format!("__guest_{}f", f.text));
+                copied = paren.start;
+            }
         }
         if (t.text == "add" || t.text == "get") && called && member {
             let (Some(lit), Some(next)) = (tokens.get(i + 2), tokens.get(i + 3)) else { continue };
