@@ -373,3 +373,73 @@ async fn llm_ping_prints_answer_and_speed() {
     assert!(stdout.contains("ollama / qwen2.5-coder:7b: echo: Reply with one short sentence"), "{stdout}");
     assert!(stdout.contains("tokens/s"), "{stdout}");
 }
+
+/// A raw HTTP server on loopback answering every request with `mib` MiB of `x`, declared up
+/// front (`Content-Length`) or streamed in chunks with no length.
+async fn huge_answers(mib: usize, chunked: bool) -> String {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let url = format!("http://{}", listener.local_addr().unwrap());
+    tokio::spawn(async move {
+        while let Ok((mut sock, _)) = listener.accept().await {
+            tokio::spawn(async move {
+                let mut buf = vec![0u8; 64 << 10];
+                let _ = sock.read(&mut buf).await;
+                let chunk = vec![b'x'; 1 << 20];
+                if chunked {
+                    let _ = sock
+                        .write_all(
+                            b"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\nTransfer-Encoding: chunked\r\n\r\n",
+                        )
+                        .await;
+                    for _ in 0..mib {
+                        let head = format!("{:x}\r\n", chunk.len());
+                        if sock.write_all(head.as_bytes()).await.is_err()
+                            || sock.write_all(&chunk).await.is_err()
+                            || sock.write_all(b"\r\n").await.is_err()
+                        {
+                            return;
+                        }
+                    }
+                    let _ = sock.write_all(b"0\r\n\r\n").await;
+                } else {
+                    let head = format!(
+                        "HTTP/1.1 200 OK\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n",
+                        mib << 20
+                    );
+                    let _ = sock.write_all(head.as_bytes()).await;
+                    for _ in 0..mib {
+                        if sock.write_all(&chunk).await.is_err() {
+                            return;
+                        }
+                    }
+                }
+            });
+        }
+    });
+    url
+}
+
+/// A server whose answer is larger than the cap (declared or streamed) gives a typed error
+/// after at most the cap is read, on both backends and for the model list too.
+#[tokio::test]
+async fn an_oversized_answer_is_refused_without_reading_it_all() {
+    for chunked in [false, true] {
+        let url = huge_answers(40, chunked).await;
+        let ollama = Ollama::new(&url, Duration::from_secs(20)).unwrap();
+        let openai = OpenAi::new(&url, None, Duration::from_secs(20)).unwrap();
+        for (which, got) in [
+            ("ollama chat", ollama.complete(&req("m", "hi")).await.map(|r| r.text)),
+            ("ollama tags", ollama.list_models().await.map(|m| m.join(","))),
+            ("openai chat", openai.complete(&req("m", "hi")).await.map(|r| r.text)),
+            ("openai models", openai.list_models().await.map(|m| m.join(","))),
+        ] {
+            match got {
+                Err(LlmError::BadOutput { detail, .. }) => {
+                    assert!(detail.contains("larger than 16 MiB"), "{which} (chunked {chunked}): {detail}")
+                }
+                other => panic!("{which} (chunked {chunked}): {other:?}"),
+            }
+        }
+    }
+}

@@ -729,3 +729,43 @@ fn fuzzer_findings_reach_repair_before_training_and_are_counted() {
     );
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+/// With `search.think_every_iteration` the Think stage runs on every iteration, and the Code
+/// prompt of a later iteration carries the fresh decomposition and the previous Analysis.
+#[test]
+fn think_every_iteration_thinks_again_with_the_analysis_after_it() {
+    let dir = tmp("think-every");
+    let transcript = dir.join("script.jsonl");
+    let analysis = r#"{"reasoning":"ANALYSIS-MARK centering matters less","components":[
+      {"name":"upright","why":"keep","observables":["pole_angle"],"intent":"encourage","normalization":"none","weight":2.0},
+      {"name":"centered","why":"smaller","observables":["cart_position"],"intent":"discourage","normalization":"tanh","weight":0.1}]}"#;
+    let script = [
+        entry("think", "think", 0, None, PLAN),
+        entry("code", "code", 0, Some(0), GOOD),
+        entry("analysis", "analysis", 0, None, analysis),
+        entry("think", "think", 1, None, PLAN),
+        entry("code", "code", 1, Some(1), GOOD),
+    ];
+    std::fs::write(&transcript, script.iter().map(|e| format!("{e}\n")).collect::<String>()).unwrap();
+    let mut cfg = small(2, 2);
+    cfg.search.candidates = 1;
+    cfg.llm.backend = BackendKind::Replay;
+    cfg.llm.replay = Some(transcript);
+    cfg.search.mode = ModeChoice::Structured;
+    cfg.search.think_every_iteration = true;
+    let out = dir.join("run");
+    let s = run(cfg, &out, false);
+    assert!(s.finished);
+    let events = std::fs::read_to_string(out.join("events.jsonl")).unwrap();
+    let thinks: Vec<u64> = events
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter(|e| e["event"] == "think")
+        .map(|e| e["k"].as_u64().unwrap())
+        .collect();
+    assert_eq!(thinks, [0, 1], "one Think per iteration");
+    assert!(s.iterations[1].models.contains_key(&Stage::Think));
+    let content = s.iterations[1].analysis_content.as_deref().unwrap();
+    let (think_at, analysis_at) = (content.find("keep the pole up"), content.find("ANALYSIS-MARK"));
+    assert!(think_at.is_some() && analysis_at.is_some() && think_at < analysis_at, "{content}");
+}

@@ -242,7 +242,8 @@ fn every_failure_class_is_typed_over_http_and_the_next_request_is_served() {
         ("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { loop {} }\n", "trap"),
         ("fn compute_reward(t: &Transition, c: &mut Components) -> f32 { f32::NAN }\n", "invalid_output"),
         (
-            "fn big() -> &'static [u8] { static Z: [u8; 128 << 20] = [0; 128 << 20]; &Z }\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 { big()[t.env_index() % 1000] as f32 }\n",
+            // 128 MiB of data no optimiser can fold away (a zero or uniform array it can).
+            "fn big() -> &'static [[u8; 2]] { static Z: [[u8; 2]; 64 << 20] = [[1, 2]; 64 << 20]; &Z }\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 { big()[t.env_index() % 1000][t.env_index() % 2] as f32 }\n",
             "compiler_limit",
         ),
     ];

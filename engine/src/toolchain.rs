@@ -81,16 +81,24 @@ impl RustToolchain {
         if readable_by_others(&self.rustc) && readable_by_others(&rustlib) {
             return Ok(self.clone());
         }
-        static MIRROR: OnceLock<Result<RustToolchain, String>> = OnceLock::new();
-        MIRROR.get_or_init(|| self.mirror(Path::new("/var/cache/dycot"))).clone()
+        type Mirrors = std::sync::Mutex<std::collections::HashMap<(PathBuf, PathBuf), Result<RustToolchain, String>>>;
+        static MIRRORS: OnceLock<Mirrors> = OnceLock::new();
+        let mut made = MIRRORS.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
+        made.entry((self.rustc.clone(), self.sysroot.clone()))
+            .or_insert_with(|| self.mirror(Path::new("/var/cache/dycot")))
+            .clone()
     }
 
     fn mirror(&self, base: &Path) -> Result<RustToolchain, String> {
         use std::os::unix::fs::PermissionsExt;
-        let dest = base.join(format!("rustc-{}-{}", file_tag(&self.version), path_key(&self.sysroot)));
+        let key = path_key(Path::new(&format!("{}\0{}", self.rustc.display(), self.sysroot.display())));
+        let dest = base.join(format!("rustc-{}-{key}", file_tag(&self.version)));
+        // The compiler keeps its file name (a wrapper may act on its own name).
+        let name = self.rustc.file_name().map_or_else(|| "rustc".into(), |n| n.to_os_string());
+        let rustc = Path::new("bin").join(&name);
         let done = dest.join(".complete");
         if !done.is_file() {
-            let tmp = base.join(format!(".rustc-{}.{}", path_key(&self.sysroot), std::process::id()));
+            let tmp = base.join(format!(".rustc-{key}.{}", std::process::id()));
             let _ = std::fs::remove_dir_all(&tmp);
             let host = self.linkers().into_iter().find_map(|l| {
                 l.strip_prefix(self.sysroot.join("lib/rustlib"))
@@ -98,7 +106,7 @@ impl RustToolchain {
                     .and_then(|r| r.components().next())
                     .map(|c| c.as_os_str().to_owned())
             });
-            let mut parts: Vec<PathBuf> = vec!["bin/rustc".into(), "lib/rustlib/wasm32-unknown-unknown".into()];
+            let mut parts: Vec<PathBuf> = vec!["lib/rustlib/wasm32-unknown-unknown".into()];
             if let Some(host) = host {
                 parts.push(Path::new("lib/rustlib").join(host).join("bin"));
             }
@@ -106,6 +114,8 @@ impl RustToolchain {
                 std::fs::create_dir_all(base)?;
                 std::fs::set_permissions(base, std::fs::Permissions::from_mode(0o755))?;
                 std::fs::create_dir_all(tmp.join("lib"))?;
+                std::fs::create_dir_all(tmp.join("bin"))?;
+                link_or_copy(&self.rustc, &tmp.join(&rustc))?;
                 for e in std::fs::read_dir(self.sysroot.join("lib"))? {
                     let e = e?;
                     if e.file_type()?.is_file() && e.file_name().to_string_lossy().contains(".so") {
@@ -139,7 +149,7 @@ impl RustToolchain {
                 )
             })?;
         }
-        Ok(RustToolchain { rustc: dest.join("bin/rustc"), version: self.version.clone(), sysroot: dest })
+        Ok(RustToolchain { rustc: dest.join(rustc), version: self.version.clone(), sysroot: dest })
     }
 
     /// The jail policy for one rustc run in `scratch`: rustc, its linkers and the libraries
@@ -214,9 +224,11 @@ impl AscToolchain {
         if readable_by_others(&self.asc_js) && readable_by_others(&root) {
             return Ok(self.clone());
         }
-        static MIRROR: OnceLock<Result<AscToolchain, String>> = OnceLock::new();
-        MIRROR
-            .get_or_init(|| {
+        type Mirrors = std::sync::Mutex<std::collections::HashMap<PathBuf, Result<AscToolchain, String>>>;
+        static MIRRORS: OnceLock<Mirrors> = OnceLock::new();
+        let mut made = MIRRORS.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
+        made.entry(self.asc_js.clone())
+            .or_insert_with(|| {
                 let asc = std::fs::canonicalize(&self.asc_js).map_err(|e| format!("{}: {e}", self.asc_js.display()))?;
                 let rel = asc.strip_prefix(&root).map_err(|_| format!("{} is not inside {}", asc.display(), root.display()))?.to_path_buf();
                 let (tag, key) = (file_tag(&self.version), path_key(&root));

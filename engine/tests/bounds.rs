@@ -42,10 +42,11 @@ fn a_large_static_is_refused_before_caching() {
 fn a_declared_memory_above_the_runtime_limit_is_refused() {
     let limits = CompileLimits { max_memory_bytes: 16 << 20, ..CompileLimits::default() };
     let c = Compiler::new(None, limits);
-    // Zero-initialised: a small module that declares a 32 MiB memory.
+    // Zero-initialised but mutable (so no optimiser folds its reads away): a small module
+    // that declares a 32 MiB memory.
     let s = reward_using(
-        "fn big() -> &'static [u8] { static Z: [u8; 32 << 20] = [0; 32 << 20]; &Z }",
-        "big()[t.env_index() % (32 << 20)] as f32",
+        "static Z: std::sync::Mutex<[u8; 32 << 20]> = std::sync::Mutex::new([0; 32 << 20]);",
+        "{ let mut z = Z.lock().unwrap(); z[t.env_index() % 7] += 1; z[t.env_index() % (32 << 20)] as f32 }",
     );
     match c.compile(&s, &cartpole::DESCRIPTOR) {
         Err(RewardError::CompilerLimit { resource, .. }) => {

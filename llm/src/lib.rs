@@ -16,6 +16,7 @@
 
 #![warn(missing_docs)]
 
+pub mod body;
 pub mod config;
 #[cfg(feature = "embedded")]
 pub mod embedded;

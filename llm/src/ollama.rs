@@ -5,6 +5,7 @@ use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
 
+use super::body::{read_capped, read_json, Source, MAX_ANSWER_BYTES};
 use super::{transport_error, LlmError, Request, Response};
 
 /// The default base URL.
@@ -65,10 +66,9 @@ impl Ollama {
             .await
             .map_err(|e| transport_error("ollama", &self.url, &req.model, self.timeout, e, &self.hint()))?;
         let status = resp.status().as_u16();
-        let text = resp
-            .text()
-            .await
-            .map_err(|e| transport_error("ollama", &self.url, &req.model, self.timeout, e, &self.hint()))?;
+        let hint = self.hint();
+        let from = Source { backend: "ollama", url: &self.url, model: &req.model, timeout: self.timeout, hint: &hint };
+        let text = read_capped(resp, MAX_ANSWER_BYTES, &from).await?;
         if status == 404 || (status >= 400 && text.contains("not found")) {
             return Err(LlmError::ModelNotFound {
                 backend: "ollama".into(),
@@ -114,8 +114,9 @@ impl Ollama {
             .send()
             .await
             .map_err(|e| transport_error("ollama", &self.url, "-", self.timeout, e, &self.hint()))?;
-        let v: Value =
-            resp.json().await.map_err(|e| transport_error("ollama", &self.url, "-", self.timeout, e, &self.hint()))?;
+        let hint = self.hint();
+        let from = Source { backend: "ollama", url: &self.url, model: "-", timeout: self.timeout, hint: &hint };
+        let v = read_json(resp, &from).await?;
         Ok(v["models"]
             .as_array()
             .into_iter()

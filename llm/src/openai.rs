@@ -6,6 +6,7 @@ use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
 
+use super::body::{read_capped, read_json, Source, MAX_ANSWER_BYTES};
 use super::{transport_error, LlmError, Request, Response};
 
 /// An OpenAI-compatible server.
@@ -84,8 +85,8 @@ impl OpenAi {
             .await
             .map_err(|e| transport_error("openai", &self.url, &req.model, self.timeout, e, &hint))?;
         let status = resp.status().as_u16();
-        let text =
-            resp.text().await.map_err(|e| transport_error("openai", &self.url, &req.model, self.timeout, e, &hint))?;
+        let from = Source { backend: "openai", url: &self.url, model: &req.model, timeout: self.timeout, hint: &hint };
+        let text = read_capped(resp, MAX_ANSWER_BYTES, &from).await?;
         let err_code =
             serde_json::from_str::<Value>(&text).ok().and_then(|v| v["error"]["code"].as_str().map(str::to_string));
         if status == 404 || err_code.as_deref() == Some("model_not_found") {
@@ -137,7 +138,8 @@ impl OpenAi {
             .send()
             .await
             .map_err(|e| transport_error("openai", &self.url, "-", self.timeout, e, ""))?;
-        let v: Value = resp.json().await.map_err(|e| transport_error("openai", &self.url, "-", self.timeout, e, ""))?;
+        let from = Source { backend: "openai", url: &self.url, model: "-", timeout: self.timeout, hint: "" };
+        let v = read_json(resp, &from).await?;
         Ok(v["data"].as_array().into_iter().flatten().filter_map(|m| m["id"].as_str().map(str::to_string)).collect())
     }
 }

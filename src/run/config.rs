@@ -77,6 +77,13 @@ pub struct SearchConfig {
     /// What a reward-hacking finding does: `repair` (the candidate goes to Repair and is not
     /// trained unless the repair fixes it) or `train` (it is trained; the finding is feedback).
     pub fuzz_hacking: HackingPolicy,
+    /// Train iteration k's candidates on a seed drawn from `seed` and k (the paper randomises
+    /// training seeds per iteration); off: every training uses `seed`.
+    pub train_seed_per_iteration: bool,
+    /// Think on every iteration, as the paper's loop does (its decomposition first, the
+    /// previous Analysis after it in the Code prompt); off: Think on the first iteration only,
+    /// later ones start from the previous Analysis.
+    pub think_every_iteration: bool,
     /// Token budgets of the stages.
     pub think_tokens: u32,
     /// Token budget of one Code or Repair answer.
@@ -113,6 +120,8 @@ impl Default for SearchConfig {
             smoke_transitions: 512,
             fuzz_seconds: 1.0,
             fuzz_hacking: HackingPolicy::Repair,
+            train_seed_per_iteration: false,
+            think_every_iteration: false,
             think_tokens: 400,
             code_tokens: 256,
             analysis_tokens: 450,

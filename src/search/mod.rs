@@ -586,8 +586,10 @@ impl Search {
         let mut seeds: Vec<Candidate> = Vec::new();
         let mut reflection = String::new();
 
-        // Step 2: the plan — Think on the first iteration, the previous Analysis afterwards.
+        // Step 2: the plan — Think on the first iteration (on every one with
+        // `search.think_every_iteration`, as the paper's loop), the previous Analysis after.
         if method == Method::Dycot {
+            let mut previous = true;
             match prev.as_ref().and_then(|p| p.analysis.clone()).filter(|a| a.error.is_none()) {
                 Some(a) => {
                     it.plan = a.plan.clone().or_else(|| prev.as_ref().and_then(|p| p.plan.clone()));
@@ -601,13 +603,18 @@ impl Search {
                     it.plan = p.plan.clone();
                     it.analysis_content = p.analysis_content.clone();
                 }
-                None => {
-                    let model = self.select(Stage::Think, k)?;
-                    models.insert(Stage::Think, model.clone());
-                    let (plan, text) = self.think(k, &model, temperature, mode).await;
-                    it.plan = plan;
-                    it.analysis_content = text;
-                }
+                None => previous = false,
+            }
+            if !previous || self.cfg.search.think_every_iteration {
+                let model = self.select(Stage::Think, k)?;
+                models.insert(Stage::Think, model.clone());
+                let (plan, text) = self.think(k, &model, temperature, mode).await;
+                // A fresh plan replaces the previous one; its text comes before the Analysis.
+                it.plan = plan.or(it.plan.take());
+                it.analysis_content = match (text, it.analysis_content.take()) {
+                    (Some(t), Some(a)) => Some(format!("{t}\n\nAnalysis of the previous iteration:\n{a}")),
+                    (t, a) => t.or(a),
+                };
             }
         }
         if method == Method::Eureka {

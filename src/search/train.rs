@@ -54,11 +54,12 @@ impl Search {
                     .map_err(|error| SearchError::Sandbox { what: "loading a checked candidate", error })?;
                 (RewardSource::Module(module), Some((compiled.wasm.clone(), compiled.components.clone())))
             };
-            let seed = if c.origin == Origin::Builtin {
-                self.cfg.search.seed.wrapping_add(u64::from(c.index))
+            let base = if self.cfg.search.train_seed_per_iteration {
+                iteration_seed(self.cfg.search.seed, k)
             } else {
                 self.cfg.search.seed
             };
+            let seed = if c.origin == Origin::Builtin { base.wrapping_add(u64::from(c.index)) } else { base };
             let config = PpoConfig { total_timesteps: self.cfg.search.train_steps, seed, ..self.cfg.ppo.clone() };
             pending.push(Pending { index: c.index as usize, reward, module, config });
         }
@@ -269,5 +270,30 @@ impl Search {
         self.dir.write_json(&idir.join(format!("train-{:02}.json", c.index)), &outcome)?;
         c.train = Some(outcome);
         Ok(())
+    }
+}
+
+/// The training seed of iteration `k` when seeds are drawn per iteration: SplitMix64 of the
+/// run's seed and `k` (every candidate of one iteration trains on the same seed).
+pub(crate) fn iteration_seed(seed: u64, k: u32) -> u64 {
+    let mut z = seed.wrapping_add(u64::from(k).wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::iteration_seed;
+
+    #[test]
+    fn iteration_seeds_differ_per_iteration_and_run_and_repeat() {
+        let seeds: Vec<u64> = (0..8).map(|k| iteration_seed(0, k)).collect();
+        let mut unique = seeds.clone();
+        unique.sort_unstable();
+        unique.dedup();
+        assert_eq!(unique.len(), seeds.len(), "{seeds:?}");
+        assert_ne!(iteration_seed(0, 1), iteration_seed(1, 1));
+        assert_eq!(iteration_seed(7, 3), iteration_seed(7, 3));
     }
 }
