@@ -136,7 +136,10 @@ fn f(v: Option<f64>, digits: usize) -> String {
     v.filter(|x| x.is_finite()).map_or("–".into(), |x| format!("{x:.digits$}"))
 }
 
+/// Mean ± std of the finite `values` (an iteration with nothing trained has no entropy).
 fn pm(values: &[f64], digits: usize) -> String {
+    let values: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
+    let values = values.as_slice();
     match dycot_ppo::stats::mean_std(values) {
         Some((m, s)) if values.len() > 1 => format!("{m:.digits$} ± {s:.digits$}"),
         Some((m, _)) => format!("{m:.digits$}"),
@@ -511,4 +514,14 @@ pub fn write(dir: &Path) -> Result<(Report, Vec<std::path::PathBuf>), Experiment
 /// A table's Markdown (ours, then the paper's), as the report's `.md` files hold it.
 pub fn markdown_of(t: &Table) -> String {
     super::report_html::table_markdown(t)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_mean_leaves_out_values_that_are_not_finite() {
+        assert_eq!(super::pm(&[f64::NAN], 3), "–");
+        assert_eq!(super::pm(&[f64::NAN, 2.0], 1), "2.0");
+        assert!(!super::pm(&[f64::NAN, 1.0, 3.0, f64::INFINITY], 1).contains("NaN"));
+    }
 }
