@@ -136,6 +136,16 @@ fn f(v: Option<f64>, digits: usize) -> String {
     v.filter(|x| x.is_finite()).map_or("–".into(), |x| format!("{x:.digits$}"))
 }
 
+/// `(mean, std)` as `m ± s` to 3 digits; `–` where there is none (no iteration of a run with
+/// two trained candidates has a within-iteration entropy).
+fn mean_sd((m, sd): (f64, f64)) -> String {
+    if m.is_finite() {
+        format!("{m:.3} ± {:.3}", if sd.is_finite() { sd } else { 0.0 })
+    } else {
+        "–".into()
+    }
+}
+
 /// Mean ± std of the finite `values` (an iteration with nothing trained has no entropy).
 fn pm(values: &[f64], digits: usize) -> String {
     let values: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
@@ -465,13 +475,7 @@ fn appendix_d(grid: &Grid, main: &[&Finished], paper: &PaperValues, paper_note: 
             .collect();
         let states: Vec<&State> = cells.iter().map(|c| &c.state).collect();
         if let Some(s) = stats::signal_separation(&states) {
-            rows.push(vec![
-                env.id.clone(),
-                s.runs.to_string(),
-                format!("{:.3} ± {:.3}", s.h_noise.0, s.h_noise.1),
-                format!("{:.3} ± {:.3}", s.h_total.0, s.h_total.1),
-                f(s.ratio, 2),
-            ]);
+            rows.push(vec![env.id.clone(), s.runs.to_string(), mean_sd(s.h_noise), mean_sd(s.h_total), f(s.ratio, 2)]);
         }
     }
     let paper_rows = paper
@@ -521,6 +525,8 @@ mod tests {
     #[test]
     fn a_mean_leaves_out_values_that_are_not_finite() {
         assert_eq!(super::pm(&[f64::NAN], 3), "–");
+        assert_eq!(super::mean_sd((f64::NAN, f64::NAN)), "–");
+        assert_eq!(super::mean_sd((0.5, 0.25)), "0.500 ± 0.250");
         assert_eq!(super::pm(&[f64::NAN, 2.0], 1), "2.0");
         assert!(!super::pm(&[f64::NAN, 1.0, 3.0, f64::INFINITY], 1).contains("NaN"));
     }
