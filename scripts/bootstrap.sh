@@ -12,7 +12,8 @@
 #     checked by size and SHA-256; nothing imports Python at run time.
 #   - with --tests, what only the tests need: Podman, runc and debootstrap (the container
 #     test builds deploy/Dockerfile), curl (the README's examples), and the project's Python
-#     venv (.venv) with Ray at a pinned version (the ray executor's tests start a local head).
+#     venv (.venv) at pinned versions: Ray (the ray executor's tests start a local head),
+#     TensorBoard, and maturin, numpy, gymnasium and pytest (the Python package's tests).
 # With --build it installs only what `cargo build` needs (cargo, cmake, libclang) and stops, so
 # that the README's commands can start the build and fetch the rest while it runs.
 set -euo pipefail
@@ -157,15 +158,21 @@ if [ "$for_tests" = 1 ]; then
     apt_install "${missing[@]}"
   fi
   # The project's Python venv, at the versions pinned here: Ray (its head, dashboard and job
-  # server) for the ray executor's tests, TensorBoard (its event reader) for the log tests.
+  # server) for the ray executor's tests, TensorBoard (its event reader) for the log tests,
+  # maturin, numpy, gymnasium and pytest for the Python package `dycot` (python/) and its tests.
   venv="$root/.venv"
-  ray_pin="2.61.0"
-  tb_pin="2.20.0"
-  have="$("$venv/bin/python" -c 'import ray, tensorboard; print(ray.__version__, tensorboard.__version__)' 2>/dev/null || true)"
-  if ! { [ -x "$venv/bin/ray" ] && [ "$have" = "$ray_pin $tb_pin" ]; }; then
-    log "installing Ray $ray_pin and TensorBoard $tb_pin into $venv (for the tests)"
+  pins="ray[default]==2.61.0 tensorboard==2.20.0 maturin==1.16.0 numpy==2.3.5 gymnasium==1.2.3 pytest==8.4.2"
+  want_versions="2.61.0 2.20.0 1.16.0 2.3.5 1.2.3 8.4.2"
+  have="$("$venv/bin/python" - 2>/dev/null <<'PY' || true
+import importlib.metadata as m
+print(" ".join(m.version(p) for p in ["ray", "tensorboard", "maturin", "numpy", "gymnasium", "pytest"]))
+PY
+)"
+  if ! { [ -x "$venv/bin/ray" ] && [ "$have" = "$want_versions" ]; }; then
+    log "installing into $venv (for the tests): $pins"
     python3 -m venv "$venv" 2>/dev/null || { apt_install python3-venv; python3 -m venv "$venv"; }
-    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check "ray[default]==$ray_pin" "tensorboard==$tb_pin"
+    # shellcheck disable=SC2086  # one word per pin
+    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check $pins
   fi
 fi
 log "ready: wasm rustc $rc, asc $want, model $model"

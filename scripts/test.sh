@@ -14,3 +14,6 @@ bash scripts/bootstrap.sh --tests
 wait "$build"
 trap - EXIT
 cargo test --workspace --release --locked "$@"
+# The Python package: built by maturin into the project's venv (on top of the same release
+# build), then its pytest suite against real compiles, the CLI and a served `dycot serve`.
+bash scripts/python.sh test

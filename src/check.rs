@@ -113,6 +113,65 @@ pub fn prepare(
     Ok((d, snippet, sandbox))
 }
 
+/// Largest transitions file `dycot reward eval` reads.
+pub const MAX_TRANSITIONS_BYTES: u64 = 64 << 20;
+
+/// `dycot reward eval`: compiles `snippet`, reads the transitions file (the service's evaluate
+/// body) and evaluates it in one fresh instance. Returns the JSON to print, `ok: true` with
+/// `rewards`, `components` (name to column) and `fuel`, or `ok: false` with `error` (the
+/// engine's error object; `transition` where known), and whether it succeeded.
+pub fn evaluate_file(
+    compiler: &dycot_engine::Compiler,
+    sandbox: &Sandbox,
+    snippet: &Snippet,
+    d: &EnvDescriptor,
+    transitions: &std::path::Path,
+) -> (serde_json::Value, bool) {
+    let fail = |error: serde_json::Value| (serde_json::json!({"ok": false, "env": d.id, "error": error}), false);
+    let input = |message: String| fail(serde_json::json!({"kind": "invalid_input", "message": message}));
+    let module = match compiler.compile(snippet, d).and_then(|c| sandbox.load(&c, d)) {
+        Ok(m) => m,
+        Err(e) => return fail(e.to_json()),
+    };
+    let bytes = match dycot_interface::files::read_file(transitions, MAX_TRANSITIONS_BYTES) {
+        Ok(b) => b,
+        Err(e) => return input(format!("cannot read {}: {e}", transitions.display())),
+    };
+    let Ok(text) = std::str::from_utf8(&bytes) else {
+        return input(format!("{} is not UTF-8 text", transitions.display()));
+    };
+    let batch = match dycot_engine::transition::parse_request(text, d, module.layout()) {
+        Ok(r) => r.batch,
+        Err(e) => return input(format!("{}: {e}", transitions.display())),
+    };
+    let mut inst = match module.instantiate() {
+        Ok(i) => i,
+        Err(e) => return fail(e.to_json()),
+    };
+    match inst.evaluate(&batch) {
+        Ok(out) => {
+            let rewards: Vec<f32> = out.rewards().collect();
+            let mut components = serde_json::Map::new();
+            for (k, name) in module.components().iter().enumerate() {
+                let column: Vec<f32> = (0..out.len()).map(|i| out.components(i)[k]).collect();
+                components.insert(name.clone(), column.into());
+            }
+            let fuel = inst.last_fuel();
+            (
+                serde_json::json!({"ok": true, "env": d.id, "rewards": rewards, "components": components, "fuel": fuel}),
+                true,
+            )
+        }
+        Err(e) => {
+            let mut error = e.to_json();
+            if let Some(i) = module.failing_transition(&e, &batch) {
+                error["transition"] = i.into();
+            }
+            fail(error)
+        }
+    }
+}
+
 /// A failure as a person reads it: one line (control characters and newlines escaped),
 /// except the compiler's and the toolchain's own multi-line reports.
 pub fn show(e: &RewardError) -> String {

@@ -235,6 +235,17 @@ fn run(cli: Cli) -> Result<ExitCode> {
             }
             Ok(if r.ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
         }
+        Command::Reward { command: RewardCommand::Eval { file, env, lang, transitions } } => {
+            let lang = lang.as_deref().map(|l| Lang::parse(l).expect("clap validated"));
+            let (answer, ok) = match check::prepare(&file, lang, &env) {
+                Ok((d, snippet, sandbox)) => {
+                    check::evaluate_file(&Compiler::default(), &sandbox, &snippet, d, &transitions)
+                }
+                Err(e) => (e.to_json(&env), false),
+            };
+            println!("{}", serde_json::to_string(&answer)?);
+            Ok(if ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+        }
     }
 }
 

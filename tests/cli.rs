@@ -523,3 +523,41 @@ fn patience_stops_a_training_that_stopped_improving() {
     assert_eq!(code, 2);
     assert!(err.contains("patience"), "{err}");
 }
+
+#[test]
+fn reward_eval_prints_rewards_for_given_transitions_and_names_a_failing_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let code = dir.path().join("r.rs");
+    std::fs::write(
+        &code,
+        "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    let v = [t.cart_position()];\n    c.add(\"x\", v[if t.terminated() { 2 } else { 0 }]);\n    c.get(\"x\")\n}\n",
+    )
+    .unwrap();
+    let t = |x: f32, terminated: bool| serde_json::json!({"obs": [0, 0, 0, 0], "action": [1], "next_obs": [x, 0, 0, 0], "terminated": terminated, "quantities": [10, 1]});
+    let write = |name: &str, ts: Vec<serde_json::Value>| {
+        let p = dir.path().join(name);
+        std::fs::write(&p, serde_json::json!({ "transitions": ts }).to_string()).unwrap();
+        p
+    };
+    let eval = |file: &Path| {
+        let (code, out, _) = dycot(&[
+            "reward",
+            "eval",
+            code.to_str().unwrap(),
+            "--env",
+            "cartpole",
+            "--transitions",
+            file.to_str().unwrap(),
+        ]);
+        (code, json(&out))
+    };
+    let (status, v) = eval(&write("ok.json", vec![t(0.5, false), t(-1.25, false)]));
+    assert_eq!(status, 0, "{v}");
+    assert_eq!(v["rewards"], serde_json::json!([0.5, -1.25]));
+    assert_eq!(v["components"]["x"], serde_json::json!([0.5, -1.25]));
+    let (status, v) = eval(&write("trap.json", vec![t(0.5, false), t(0.5, false), t(0.5, true)]));
+    assert_eq!((status, v["ok"].as_bool()), (1, Some(false)), "{v}");
+    assert_eq!((v["error"]["kind"].as_str(), v["error"]["transition"].as_u64()), (Some("trap"), Some(2)), "{v}");
+    let (status, v) = eval(&write("bad.json", vec![serde_json::json!({"obs": [0, 0]})]));
+    assert_eq!((status, v["error"]["kind"].as_str()), (1, Some("invalid_input")), "{v}");
+}

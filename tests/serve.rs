@@ -662,3 +662,67 @@ fn a_cache_directory_swapped_for_a_link_while_serving_is_not_written_through() {
     assert!(cached >= 1, "the module was cached in the directory the server opened");
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+#[test]
+fn a_described_env_is_compiled_evaluated_and_stored_with_its_descriptor() {
+    let dir = tmp("described");
+    let data = dir.join("data");
+    let mut d: Value = serde_json::from_str(&dycot_envs::descriptor("cartpole").unwrap().to_json()).unwrap();
+    d["id"] = json!("my_cart");
+    d["observation"][0]["meaning"] = json!("where the cart is");
+    let s = Server::start(None, ServeConfig::default(), Some(&data));
+    let create = |body: Value| s.call("POST", "/v1/rewards", Some("local-token"), Some(body));
+    let (st, v) = create(json!({"descriptor": d, "code": GOOD}));
+    assert_eq!(st, 201, "{v}");
+    let id = v["id"].as_str().unwrap().to_string();
+    assert_eq!(v["check"]["probes"][0]["name"], "sampled", "no dynamics: sampled transitions");
+    let (_, summary) = s.call("GET", &format!("/v1/rewards/{id}"), Some("local-token"), None);
+    assert_eq!((summary["env"].as_str(), summary["described"].as_bool()), (Some("my_cart"), Some(true)));
+    let (st, out) = s.call(
+        "POST",
+        &format!("/v1/rewards/{id}/evaluate"),
+        Some("local-token"),
+        Some(json!({"transitions": [transition(0.5, 0.0)]})),
+    );
+    assert_eq!(st, 200, "{out}");
+    assert_eq!(out["rewards"][0].as_f64().unwrap() as f32, local_rewards(GOOD, &[transition(0.5, 0.0)])[0]);
+
+    // The id covers the descriptor; a built-in env's exact descriptor is that env.
+    let builtin: Value = serde_json::from_str(&dycot_envs::descriptor("cartpole").unwrap().to_json()).unwrap();
+    let (_, by_env) = create(json!({"env": "cartpole", "code": GOOD}));
+    let (_, by_descriptor) = create(json!({"descriptor": builtin, "code": GOOD}));
+    assert_eq!(by_env["id"], by_descriptor["id"]);
+    assert_ne!(by_env["id"].as_str(), Some(id.as_str()));
+    // A described reward does not train on a built-in env.
+    let (st, v) = s.call(
+        "POST",
+        "/v1/train",
+        Some("local-token"),
+        Some(json!({"env": "cartpole", "reward_id": id, "steps": 1000})),
+    );
+    assert_eq!(st, 400, "{v}");
+
+    // Refused: an invalid descriptor (typed), both or neither of env and descriptor.
+    let mut bad = d.clone();
+    bad["observation"][1]["name"] = json!("fn");
+    let (st, v) = create(json!({"descriptor": bad, "code": GOOD}));
+    assert_eq!((st, v["error"]["kind"].as_str()), (422, Some("descriptor")), "{v}");
+    assert_eq!(create(json!({"descriptor": d, "env": "cartpole", "code": GOOD})).0, 400);
+    assert_eq!(create(json!({"code": GOOD})).0, 400);
+    s.stop();
+
+    // Stored with its descriptor: served after a restart; one edited on disk is not served.
+    let s = Server::start(None, ServeConfig::default(), Some(&data));
+    let path = format!("/v1/rewards/{id}/evaluate");
+    let body = json!({"transitions": [transition(0.5, 0.0)]});
+    assert_eq!(s.call("POST", &path, Some("local-token"), Some(body.clone())).0, 200);
+    s.stop();
+    let rewards = std::fs::read_dir(data.join("tenants")).unwrap().next().unwrap().unwrap().path().join("rewards");
+    let meta_path = rewards.join(format!("{id}.json"));
+    let meta = std::fs::read_to_string(&meta_path).unwrap();
+    std::fs::write(&meta_path, meta.replace("where the cart is", "where the cart was")).unwrap();
+    let s = Server::start(None, ServeConfig::default(), Some(&data));
+    assert_eq!(s.call("POST", &path, Some("local-token"), Some(body)).0, 404);
+    s.stop();
+    std::fs::remove_dir_all(dir).unwrap();
+}

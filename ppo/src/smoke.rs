@@ -120,7 +120,7 @@ pub fn check(
     compiler: &Compiler,
     sandbox: &Sandbox,
     snippet: &Snippet,
-    env: &'static EnvDescriptor,
+    env: &EnvDescriptor,
     opts: CheckOptions,
 ) -> CheckReport {
     check_keeping(compiler, sandbox, snippet, env, opts).0
@@ -132,7 +132,7 @@ pub fn check_keeping(
     compiler: &Compiler,
     sandbox: &Sandbox,
     snippet: &Snippet,
-    env: &'static EnvDescriptor,
+    env: &EnvDescriptor,
     opts: CheckOptions,
 ) -> (CheckReport, Option<(RewardModule, CompiledReward)>) {
     let mut report = CheckReport {
@@ -214,8 +214,9 @@ fn rollout(module: &RewardModule, env: &'static EnvDescriptor, n: usize, seed: u
 /// Synthetic transitions for an interface without dynamics (a descriptor file): every value
 /// uniform over its documented range (`[-10, 10]` where it has none), actions as random play
 /// samples them, and episodes of 64 steps per env slot.
-fn sampled(module: &RewardModule, env: &'static EnvDescriptor, n: usize, seed: u64) -> Result<Source, RewardError> {
+fn sampled(module: &RewardModule, env: &EnvDescriptor, n: usize, seed: u64) -> Result<Source, RewardError> {
     use rand::Rng;
+    let env = env.clone();
     let mut inst = module.instantiate()?;
     let mut batch = TransitionBatch::new(module.layout());
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5a3b1e);
@@ -256,15 +257,18 @@ fn sampled(module: &RewardModule, env: &'static EnvDescriptor, n: usize, seed: u
 
 fn random_policy(
     module: &RewardModule,
-    env: &'static EnvDescriptor,
+    env: &EnvDescriptor,
     opts: CheckOptions,
     report: &mut CheckReport,
 ) -> ProbeResult {
     let n = opts.num_envs.max(1);
-    let built_in = dycot_envs::is_built_in(env);
-    let name = if built_in { "random_policy" } else { "sampled" };
+    let built_in = dycot_envs::descriptor(&env.id).filter(|b| *b == env);
+    let name = if built_in.is_some() { "random_policy" } else { "sampled" };
     let mut result = ProbeResult { name, transitions: 0, required: true, error: None, warning: None };
-    let source = if built_in { rollout(module, env, n, opts.seed) } else { sampled(module, env, n, opts.seed) };
+    let source = match built_in {
+        Some(b) => rollout(module, b, n, opts.seed),
+        None => sampled(module, env, n, opts.seed),
+    };
     let mut next = match source {
         Ok(s) => s,
         Err(e) => {

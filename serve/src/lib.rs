@@ -237,8 +237,8 @@ pub fn build(opts: &ServeOptions) -> Result<(Arc<App>, Option<String>)> {
         let mut rewards = HashMap::new();
         if let Some(d) = &dir {
             for (meta, wasm) in d.load_all() {
-                let Some(env) = dycot_envs::descriptor(&meta.env) else { continue };
-                match sandbox.load_wasm(&wasm, env, Some(meta.line_map())) {
+                let Some(env) = meta.env_descriptor() else { continue };
+                match sandbox.load_wasm(&wasm, &env, Some(meta.line_map())) {
                     Ok(module) => {
                         rewards.insert(meta.id.clone(), Arc::new(store::Reward { meta, env, module }));
                     }

@@ -6,6 +6,7 @@
 //! tenant's own compile cache in `<data-dir>/tenants/<tenant key>/cache/`.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use dycot_interface::files::{Dir, Expect, ReadError};
 use sha2::{Digest, Sha256};
@@ -44,6 +45,10 @@ pub struct Meta {
     /// this reward's (entries without it are skipped).
     #[serde(default)]
     pub wasm_sha256: String,
+    /// The env's descriptor when the client described it (`"descriptor"` instead of `"env"`);
+    /// validated again when read back.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub descriptor: Option<EnvDescriptor>,
 }
 
 /// The digest [`Meta::wasm_sha256`] holds.
@@ -56,8 +61,8 @@ pub fn module_digest(wasm: &[u8]) -> String {
 pub struct Reward {
     /// Its metadata.
     pub meta: Meta,
-    /// The env it is for.
-    pub env: &'static EnvDescriptor,
+    /// The env it is for: a built-in env's descriptor or one the client sent.
+    pub env: Arc<EnvDescriptor>,
     /// The loaded module.
     pub module: RewardModule,
 }
@@ -164,7 +169,10 @@ impl TenantDir {
         };
         let meta: Meta = serde_json::from_slice(&read(format!("{id}.json"), MAX_META_BYTES)?)
             .map_err(|e| skip(dycot_interface::files::ParseError::json("reward metadata", &e).to_string()))?;
-        if meta.id != id || reward_id(&self.tenant, &meta.env, meta.lang, &meta.code) != id {
+        if let Some(d) = &meta.descriptor {
+            d.validate().map_err(|e| skip(format!("its descriptor: {e}")))?;
+        }
+        if meta.id != id || reward_id(&self.tenant, &meta.env_key(), meta.lang, &meta.code) != id {
             return Err(skip("the metadata is not this tenant's reward of that id".into()));
         }
         let wasm = read(format!("{id}.wasm"), dycot_engine::CompileLimits::default().max_module_bytes)
@@ -191,7 +199,7 @@ pub fn valid_id(id: &str) -> bool {
     id.len() == 32 && id.bytes().all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
 }
 
-/// The stable id of a reward: tenant, env, language and code.
+/// The stable id of a reward: tenant, env (its [`Meta::env_key`]), language and code.
 pub fn reward_id(tenant: &str, env: &str, lang: Lang, code: &str) -> String {
     let mut h = Sha256::new();
     for part in ["dycot-reward-v1", tenant, env, lang.as_str(), code] {
@@ -201,7 +209,34 @@ pub fn reward_id(tenant: &str, env: &str, lang: Lang, code: &str) -> String {
     hex::encode(&h.finalize()[..16])
 }
 
+/// What a reward's id says about its env: a built-in env's id, or the whole descriptor the
+/// client sent (so the same code for two described envs gets two ids).
+pub fn env_key(env: &EnvDescriptor, described: bool) -> String {
+    if described {
+        format!("descriptor:{}", env.to_json())
+    } else {
+        env.id.clone()
+    }
+}
+
 impl Meta {
+    /// [`env_key`] of this reward's env.
+    pub fn env_key(&self) -> String {
+        match &self.descriptor {
+            Some(d) => env_key(d, true),
+            None => self.env.clone(),
+        }
+    }
+
+    /// The descriptor of this reward's env: the one the client sent, else the built-in env's
+    /// (`None` for an env this build does not have).
+    pub fn env_descriptor(&self) -> Option<Arc<EnvDescriptor>> {
+        match &self.descriptor {
+            Some(d) => Some(Arc::new(d.clone())),
+            None => dycot_envs::descriptor(&self.env).map(|d| Arc::new(d.clone())),
+        }
+    }
+
     /// The line map persisted with it.
     pub fn line_map(&self) -> LineMap {
         LineMap { first_line: self.first_line, lines: self.lines }

@@ -330,6 +330,21 @@ pub(crate) enum RewardCommand {
         #[arg(long)]
         skip_scan: bool,
     },
+    /// Compile a snippet and print its rewards and components for given transitions (JSON).
+    Eval {
+        /// The snippet file (.rs for Rust, .ts/.as for AssemblyScript).
+        file: PathBuf,
+        /// Env id, or a descriptor `.json` file.
+        #[arg(long)]
+        env: String,
+        /// Snippet language (default: from the file extension).
+        #[arg(long, value_parser = ["rust", "as"])]
+        lang: Option<String>,
+        /// The transitions: `{"transitions": [{"obs": [...], "action": [...], "next_obs": [...], ...}]}`,
+        /// the body `POST /v1/rewards/{id}/evaluate` takes; evaluated in order in one fresh instance.
+        #[arg(long)]
+        transitions: PathBuf,
+    },
 }
 
 /// Seeds are unsigned 64-bit integers; say so instead of clap's generic message.

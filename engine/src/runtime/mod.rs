@@ -426,4 +426,28 @@ impl RewardModule {
     pub fn instantiate(&self) -> Result<RewardInstance, RewardError> {
         RewardInstance::new(self.shared.clone())
     }
+
+    /// Where in `batch` the evaluation that failed with `error` went wrong: the transition
+    /// an invalid output names, or for a trap (which does not say where in a batch it
+    /// happened) the transition a fresh instance fails at when the batch is replayed one
+    /// transition per call (the instance keeps its state across calls as it does within a
+    /// batch, and only the failing call traps). `None` for other errors, and for a trap the
+    /// replay does not reproduce (one that depended on state from earlier batches).
+    pub fn failing_transition(&self, error: &RewardError, batch: &TransitionBatch) -> Option<usize> {
+        match error {
+            RewardError::InvalidOutput { transition, .. } => return Some(*transition),
+            RewardError::Trap { .. } => {}
+            _ => return None,
+        }
+        let mut inst = self.instantiate().ok()?;
+        let mut one = TransitionBatch::new(batch.layout());
+        for (i, record) in batch.words().chunks_exact(batch.layout().stride()).enumerate() {
+            one.clear();
+            one.push_record(record);
+            if inst.evaluate(&one).is_err() {
+                return Some(i);
+            }
+        }
+        None
+    }
 }

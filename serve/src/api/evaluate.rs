@@ -82,22 +82,6 @@ pub(super) fn binary_batch(r: &Reward, body: &[u8]) -> ApiResult<TransitionBatch
     Ok(batch)
 }
 
-/// The transition a fresh instance fails at, replaying the batch one transition per call (the
-/// instance keeps its state across calls as it does within a batch, and only the failing call
-/// traps); `None` when the replay does not fail.
-pub(super) fn failing_index(module: &RewardModule, batch: &TransitionBatch) -> Option<usize> {
-    let mut inst = module.instantiate().ok()?;
-    let mut one = TransitionBatch::new(batch.layout());
-    for (i, record) in batch.words().chunks_exact(batch.layout().stride()).enumerate() {
-        one.clear();
-        one.push_record(record);
-        if inst.evaluate(&one).is_err() {
-            return Some(i);
-        }
-    }
-    None
-}
-
 pub(super) async fn evaluate(
     State(app): State<Arc<App>>,
     Extension(Who(t)): Extension<Who>,
@@ -122,7 +106,7 @@ pub(super) async fn evaluate(
         (binary_batch(&r, &body)?, q.session)
     } else {
         let text = std::str::from_utf8(&body).map_err(|e| ApiError::bad(format!("the body is not UTF-8: {e}")))?;
-        let req = dycot_engine::transition::parse_request(text, r.env, r.module.layout())
+        let req = dycot_engine::transition::parse_request(text, &r.env, r.module.layout())
             .map_err(|e| ApiError::bad(format!("malformed request: {e}")))?;
         (req.batch, req.session.or(q.session))
     };
@@ -137,7 +121,6 @@ pub(super) async fn evaluate(
     let key = session.map(|s| (id.clone(), s));
     let kept = key.as_ref().and_then(|k| ts.sessions.lock().unwrap_or_else(|e| e.into_inner()).take(k));
     let worker = r.clone();
-    // Only a call that started fresh can be replayed to find the failing transition.
     let fresh = kept.is_none();
     let result = tokio::task::spawn_blocking(move || {
         let mut inst = match kept {
@@ -180,10 +163,10 @@ pub(super) async fn evaluate(
                 Ok((bytes, rewards.len(), Some(inst)))
             }
             Err(e) => {
+                // Only a call that started fresh can be replayed to find a trap's transition.
                 let at = match &e {
-                    RewardError::InvalidOutput { transition, .. } => Some(*transition),
-                    RewardError::Trap { .. } if fresh => failing_index(&worker.module, &batch),
-                    _ => None,
+                    RewardError::Trap { .. } if !fresh => None,
+                    e => worker.module.failing_transition(e, &batch),
                 };
                 Err((e, at))
             }

@@ -20,7 +20,7 @@ use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Extension, Json, Router};
-use dycot_engine::{Lang, RewardError, RewardInstance, RewardModule, Snippet, TransitionBatch};
+use dycot_engine::{Lang, RewardError, RewardInstance, Snippet, TransitionBatch};
 use dycot_envs::EnvDescriptor;
 use serde::Deserialize;
 use serde_json::{json, Value};

@@ -5,10 +5,26 @@ use super::*;
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 pub(super) struct CreateReward {
-    env: String,
+    /// A built-in env's id, or
+    #[serde(default)]
+    env: Option<String>,
+    /// the descriptor of an env the client describes (validated like a descriptor file).
+    #[serde(default)]
+    descriptor: Option<serde_json::Value>,
     #[serde(default = "default_lang")]
     lang: String,
     code: String,
+}
+
+/// The env a `"descriptor"` describes, validated like a descriptor file, and whether it is a
+/// described one (`false` where it is exactly a built-in env's descriptor).
+fn described_env(v: &serde_json::Value) -> ApiResult<(Arc<EnvDescriptor>, bool)> {
+    let d = EnvDescriptor::from_json(&v.to_string())
+        .map_err(|e| ApiError::reward(&RewardError::Descriptor { detail: format!("`descriptor`: {e}") }, None))?;
+    Ok(match dycot_envs::descriptor(&d.id).filter(|b| **b == d) {
+        Some(b) => (Arc::new(b.clone()), false),
+        None => (Arc::new(d), true),
+    })
 }
 
 pub(super) fn default_lang() -> String {
@@ -16,7 +32,7 @@ pub(super) fn default_lang() -> String {
 }
 
 pub(super) fn summary(r: &Reward) -> Value {
-    json!({"id": r.meta.id, "env": r.meta.env, "lang": r.meta.lang.as_str(), "components": r.meta.components, "created": r.meta.created})
+    json!({"id": r.meta.id, "env": r.meta.env, "described": r.meta.descriptor.is_some(), "lang": r.meta.lang.as_str(), "components": r.meta.components, "created": r.meta.created})
 }
 
 pub(super) async fn create_reward(
@@ -26,10 +42,15 @@ pub(super) async fn create_reward(
     body: Bytes,
 ) -> ApiResult<Response> {
     let req: CreateReward = parse(&headers, &body)?;
-    let env = env_of(&req.env)?;
+    let (env, described) = match (&req.env, &req.descriptor) {
+        (Some(id), None) => (Arc::new(env_of(id)?.clone()), false),
+        (None, Some(d)) => described_env(d)?,
+        _ => return Err(ApiError::bad("give exactly one of `env` (a built-in env id) and `descriptor`")),
+    };
     let lang = lang_of(&req.lang)?;
     let ts = &app.tenants[t];
-    let id = super::super::store::reward_id(&ts.tenant.name, &env.id, lang, &req.code);
+    let env_key = super::super::store::env_key(&env, described);
+    let id = super::super::store::reward_id(&ts.tenant.name, &env_key, lang, &req.code);
     if let Ok(r) = reward_of(ts, &id) {
         app.metrics.compile(0.0, true);
         let body = json!({"id": id, "ok": true, "existing": true, "check": r.meta.check});
@@ -49,6 +70,7 @@ pub(super) async fn create_reward(
     };
     let worker = app.clone();
     let code = req.code.clone();
+    let checked_env = env.clone();
     // The slot goes with the compile: a client that disconnects does not free the worker
     // its compiler still occupies.
     let (report, module) = tokio::task::spawn_blocking(move || {
@@ -59,7 +81,7 @@ pub(super) async fn create_reward(
             &ts.compiler,
             &ts.sandbox,
             &snippet,
-            env,
+            &checked_env,
             dycot_ppo::smoke::CheckOptions::default(),
         )
     })
@@ -89,6 +111,7 @@ pub(super) async fn create_reward(
         first_line: line_map.first_line,
         wasm_sha256: super::super::store::module_digest(&compiled.wasm),
         lines: line_map.lines,
+        descriptor: described.then(|| (*env).clone()),
     };
     if let Some(dir) = &ts.dir {
         let wasm = compiled.wasm.clone();
@@ -122,8 +145,8 @@ pub(super) fn reward_of(ts: &TenantState, id: &str) -> ApiResult<Arc<Reward>> {
 
 pub(super) fn load_stored(ts: &TenantState, id: &str) -> Option<Arc<Reward>> {
     let (meta, wasm) = ts.dir.as_ref()?.load_one(id)?;
-    let env = dycot_envs::descriptor(&meta.env)?;
-    let module = ts.sandbox.load_wasm(&wasm, env, Some(meta.line_map())).ok()?;
+    let env = meta.env_descriptor()?;
+    let module = ts.sandbox.load_wasm(&wasm, &env, Some(meta.line_map())).ok()?;
     let r = Arc::new(Reward { meta, env, module });
     ts.rewards.lock().unwrap_or_else(|e| e.into_inner()).insert(id.to_string(), r.clone());
     Some(r)

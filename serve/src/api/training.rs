@@ -35,8 +35,12 @@ pub(super) async fn train(
         (None, true) => (RewardSource::Builtin, "builtin".to_string()),
         (Some(id), false) => {
             let r = reward_of(ts, id)?;
-            if r.env.id != env.id {
-                return Err(ApiError::bad(format!("reward {id} is for env `{}`, not `{}`", r.env.id, env.id)));
+            if *r.env != *env {
+                let described = if r.meta.descriptor.is_some() { " (described by its client)" } else { "" };
+                return Err(ApiError::bad(format!(
+                    "reward {id} is for env `{}`{described}, not `{}`",
+                    r.env.id, env.id
+                )));
             }
             (RewardSource::Module(r.module.clone()), id.to_string())
         }

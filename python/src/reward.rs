@@ -1,0 +1,382 @@
+//! A compiled reward from Python: compile in the jail, evaluate numpy batches with the GIL
+//! released, check and fuzz.
+
+use std::sync::{Arc, Mutex, OnceLock};
+use std::time::Duration;
+
+use dycot_engine::{
+    CompiledReward, Compiler, Lang, Limits, RewardError, RewardInstance, RewardModule, Sandbox, Snippet,
+    TransitionBatch,
+};
+use dycot_envs::{ActionSpace, EnvDescriptor, TransitionFlags};
+use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
+use pyo3::exceptions::{PyTypeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use crate::descriptor::Descriptor;
+use crate::errors::reward_error;
+
+/// The process's compiler: jailed, caching modules in the default cache directory, with warm
+/// AssemblyScript workers shared by every `Reward`.
+fn compiler() -> &'static Compiler {
+    static C: OnceLock<Compiler> = OnceLock::new();
+    C.get_or_init(Compiler::default)
+}
+
+/// Most distinct limit sets whose sandbox (a wasmtime engine with its instance pool and epoch
+/// thread) the process keeps; a `Reward` with yet other limits gets a sandbox of its own.
+const MAX_SANDBOXES: usize = 8;
+
+/// The sandbox for `limits`, shared by every `Reward` with the same limits.
+fn sandbox(limits: Limits) -> Result<Arc<Sandbox>, RewardError> {
+    static KEPT: Mutex<Vec<(Limits, Arc<Sandbox>)>> = Mutex::new(Vec::new());
+    let mut kept = KEPT.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some((_, s)) = kept.iter().find(|(l, _)| *l == limits) {
+        return Ok(s.clone());
+    }
+    let s = Arc::new(Sandbox::new(limits)?);
+    if kept.len() < MAX_SANDBOXES {
+        kept.push((limits, s.clone()));
+    }
+    Ok(s)
+}
+
+/// `limits=` (a dict; missing keys keep their defaults, unknown keys are an error) as
+/// [`Limits`].
+fn parse_limits(d: Option<&Bound<'_, PyDict>>) -> PyResult<Limits> {
+    let mut l = Limits::default();
+    let Some(d) = d else { return Ok(l) };
+    for (k, v) in d.iter() {
+        let key: String = k.extract().map_err(|_| PyTypeError::new_err("limits keys must be strings"))?;
+        let positive = |what: &str| -> PyResult<u64> {
+            let n: u64 = v
+                .extract()
+                .map_err(|_| PyValueError::new_err(format!("limits[{what:?}] must be a positive integer")))?;
+            if n == 0 {
+                return Err(PyValueError::new_err(format!("limits[{what:?}] must be at least 1")));
+            }
+            Ok(n)
+        };
+        match key.as_str() {
+            "fuel_per_transition" => l.fuel_per_transition = if v.is_none() { None } else { Some(positive(&key)?) },
+            "deadline_seconds" => {
+                l.deadline = if v.is_none() {
+                    None
+                } else {
+                    let s: f64 = v.extract()?;
+                    if !(s.is_finite() && s > 0.0 && s <= 3600.0) {
+                        return Err(PyValueError::new_err("limits['deadline_seconds'] must be in (0, 3600] or None"));
+                    }
+                    Some(Duration::from_secs_f64(s))
+                }
+            }
+            "memory_bytes" => {
+                let n = positive(&key)?;
+                if n > 4 << 30 {
+                    return Err(PyValueError::new_err("limits['memory_bytes'] is at most 4 GiB (wasm32)"));
+                }
+                l.memory_bytes = n as usize;
+            }
+            "max_wasm_stack" => {
+                let n = positive(&key)?;
+                if n > 64 << 20 {
+                    return Err(PyValueError::new_err("limits['max_wasm_stack'] is at most 64 MiB"));
+                }
+                l.max_wasm_stack = n as usize;
+            }
+            "max_batch" => {
+                let n = positive(&key)?;
+                if n > 1 << 24 {
+                    return Err(PyValueError::new_err("limits['max_batch'] is at most 16777216"));
+                }
+                l.max_batch = n as usize;
+            }
+            "max_abs_output" => {
+                let x: f32 = v.extract()?;
+                if !(x.is_finite() && x > 0.0) {
+                    return Err(PyValueError::new_err("limits['max_abs_output'] must be a positive finite number"));
+                }
+                l.max_abs_output = x;
+            }
+            other => {
+                return Err(PyValueError::new_err(format!(
+                    "unknown limit {other:?}; known: fuel_per_transition, deadline_seconds, memory_bytes, max_wasm_stack, max_batch, max_abs_output"
+                )))
+            }
+        }
+    }
+    Ok(l)
+}
+
+/// What `evaluate` returns: the rewards `(n,)` and the components `(components, n)`.
+type Columns<'py> = (Bound<'py, PyArray1<f32>>, Bound<'py, PyArray2<f32>>);
+
+/// Rewards and component-major components, or the error with the transition it names.
+type Evaluated = Result<(Vec<f32>, Vec<f32>), (RewardError, Option<usize>)>;
+
+/// A reward snippet compiled in the jail and loaded in the sandbox, with one instance whose
+/// `State` persists across `evaluate` calls.
+#[pyclass(frozen, module = "dycot._native")]
+pub(crate) struct Reward {
+    env: Arc<EnvDescriptor>,
+    snippet: Snippet,
+    sandbox: Arc<Sandbox>,
+    compiled: CompiledReward,
+    module: RewardModule,
+    instance: Mutex<RewardInstance>,
+}
+
+#[pymethods]
+impl Reward {
+    /// Compiles `code` (`lang` `"rust"` or `"as"`) for `descriptor` under `limits`.
+    #[new]
+    #[pyo3(signature = (code, descriptor, lang = "rust", limits = None))]
+    fn new(
+        py: Python<'_>,
+        code: String,
+        descriptor: &Descriptor,
+        lang: &str,
+        limits: Option<&Bound<'_, PyDict>>,
+    ) -> PyResult<Self> {
+        let lang = Lang::parse(lang)
+            .ok_or_else(|| PyValueError::new_err(format!("unknown language {lang:?}; use \"rust\" or \"as\"")))?;
+        let limits = parse_limits(limits)?;
+        let env = descriptor.inner.clone();
+        let snippet = Snippet { lang, source: code };
+        let built = py.detach(|| -> Result<_, RewardError> {
+            let sandbox = sandbox(limits)?;
+            let compiled = compiler().compile(&snippet, &env)?;
+            let module = sandbox.load(&compiled, &env)?;
+            let instance = module.instantiate()?;
+            Ok((sandbox, compiled, module, instance))
+        });
+        let (sandbox, compiled, module, instance) = built.map_err(|e| reward_error(py, &e, None))?;
+        Ok(Reward { env, snippet, sandbox, compiled, module, instance: Mutex::new(instance) })
+    }
+
+    /// Component names, in output order.
+    #[getter]
+    fn components(&self) -> Vec<String> {
+        self.module.components().to_vec()
+    }
+
+    /// The module's hash (its cache key).
+    #[getter]
+    fn wasm_hash(&self) -> &str {
+        &self.compiled.hash
+    }
+
+    /// Whether the module came from the cache.
+    #[getter]
+    fn cache_hit(&self) -> bool {
+        self.compiled.cache_hit
+    }
+
+    /// The descriptor the reward was compiled for.
+    #[getter]
+    fn descriptor(&self) -> Descriptor {
+        Descriptor { inner: self.env.clone() }
+    }
+
+    /// The snippet's source.
+    #[getter]
+    fn code(&self) -> &str {
+        &self.snippet.source
+    }
+
+    /// `"rust"` or `"as"`.
+    #[getter]
+    fn lang(&self) -> &'static str {
+        self.snippet.lang.as_str()
+    }
+
+    /// Forgets every env slot's `State` (a fresh instance).
+    fn reset(&self, py: Python<'_>) -> PyResult<()> {
+        let fresh = py.detach(|| self.module.instantiate()).map_err(|e| reward_error(py, &e, None))?;
+        *self.instance.lock().unwrap_or_else(|e| e.into_inner()) = fresh;
+        Ok(())
+    }
+
+    /// Rewards and components (shape `(components, n)`) of `n` transitions given as
+    /// C-contiguous float32 arrays: `obs` and `next_obs` `(n, obs_dim)`, `action`
+    /// `(n, action_dim)`, `flags` `(n, 3)` (episode_start, terminated, truncated as 0/1),
+    /// `quantities` `(n, quantity_dim)`, `env_index` int64 `(n,)`.
+    #[allow(clippy::too_many_arguments)]
+    fn evaluate<'py>(
+        &self,
+        py: Python<'py>,
+        obs: PyReadonlyArray2<'py, f32>,
+        action: PyReadonlyArray2<'py, f32>,
+        next_obs: PyReadonlyArray2<'py, f32>,
+        flags: PyReadonlyArray2<'py, f32>,
+        quantities: PyReadonlyArray2<'py, f32>,
+        env_index: PyReadonlyArray1<'py, i64>,
+    ) -> PyResult<Columns<'py>> {
+        let d = &*self.env;
+        let n = obs.shape()[0];
+        let shape = |name: &str, a: &[usize], want: usize| -> PyResult<()> {
+            if a != [n, want] {
+                return Err(PyValueError::new_err(format!("`{name}` has shape {a:?}; expected ({n}, {want})")));
+            }
+            Ok(())
+        };
+        shape("obs", obs.shape(), d.obs_dim())?;
+        shape("next_obs", next_obs.shape(), d.obs_dim())?;
+        shape("action", action.shape(), d.action_dim())?;
+        shape("flags", flags.shape(), 3)?;
+        shape("quantities", quantities.shape(), d.quantity_dim())?;
+        if env_index.shape() != [n] {
+            return Err(PyValueError::new_err(format!(
+                "`env_index` has shape {:?}; expected ({n},)",
+                env_index.shape()
+            )));
+        }
+        let contiguous = |name: &str| PyValueError::new_err(format!("`{name}` must be C-contiguous"));
+        let (o, a, no) = (
+            obs.as_slice().map_err(|_| contiguous("obs"))?,
+            action.as_slice().map_err(|_| contiguous("action"))?,
+            next_obs.as_slice().map_err(|_| contiguous("next_obs"))?,
+        );
+        let (f, q, ix) = (
+            flags.as_slice().map_err(|_| contiguous("flags"))?,
+            quantities.as_slice().map_err(|_| contiguous("quantities"))?,
+            env_index.as_slice().map_err(|_| contiguous("env_index"))?,
+        );
+        let batch = batch_of(d, self.module.layout(), n, [o, a, no, f, q], ix).map_err(PyValueError::new_err)?;
+        let c = self.module.components().len();
+        let result = py.detach(|| -> Evaluated {
+            let mut inst = self.instance.lock().unwrap_or_else(|e| e.into_inner());
+            let failed = match inst.evaluate(&batch) {
+                Ok(out) => {
+                    let rewards: Vec<f32> = out.rewards().collect();
+                    let mut comps = vec![0f32; c * n];
+                    for i in 0..n {
+                        for (k, v) in out.components(i).iter().enumerate() {
+                            comps[k * n + i] = *v;
+                        }
+                    }
+                    return Ok((rewards, comps));
+                }
+                Err(e) => e,
+            };
+            // The failed instance is replaced: the object stays usable, its State starts over.
+            if let Ok(fresh) = self.module.instantiate() {
+                *inst = fresh;
+            }
+            let at = self.module.failing_transition(&failed, &batch);
+            Err((failed, at))
+        });
+        let (rewards, comps) = result.map_err(|(e, at)| reward_error(py, &e, at))?;
+        let comps = PyArray1::from_vec(py, comps).reshape([c, n])?;
+        Ok((PyArray1::from_vec(py, rewards), comps))
+    }
+
+    /// The smoke check `dycot reward check --json` runs, as its JSON text.
+    fn check(&self, py: Python<'_>) -> PyResult<String> {
+        let report = py.detach(|| {
+            dycot_ppo::smoke::check(compiler(), &self.sandbox, &self.snippet, &self.env, Default::default())
+        });
+        Ok(report.to_json().to_string())
+    }
+
+    /// Fuzzes the reward for `seconds` (or `executions` transitions) as `dycot fuzz --json`
+    /// does, stopping at the first finding when `stop_on_finding`; returns its report as JSON
+    /// text. Needs a built-in env (the fuzzer rolls it out).
+    #[pyo3(signature = (seconds = 10.0, executions = None, seed = 0, coverage = true, policy = None, stop_on_finding = false))]
+    #[allow(clippy::too_many_arguments)]
+    fn fuzz(
+        &self,
+        py: Python<'_>,
+        seconds: f64,
+        executions: Option<u64>,
+        seed: u64,
+        coverage: bool,
+        policy: Option<std::path::PathBuf>,
+        stop_on_finding: bool,
+    ) -> PyResult<String> {
+        use dycot::fuzz;
+        let env = dycot_envs::descriptor(&self.env.id).filter(|b| **b == *self.env).ok_or_else(|| {
+            PyValueError::new_err(format!(
+                "fuzzing rolls out the env; `{}` is known only by its descriptor (use check() for it)",
+                dycot_envs::shown_id(&self.env.id)
+            ))
+        })?;
+        let budget = match executions {
+            Some(0) => return Err(PyValueError::new_err("executions must be at least 1")),
+            Some(n) => fuzz::Budget::Executions(n),
+            None if seconds.is_finite() && seconds > 0.0 && seconds <= 86_400.0 => {
+                fuzz::Budget::Time(Duration::from_secs_f64(seconds))
+            }
+            None => return Err(PyValueError::new_err(format!("seconds={seconds}: between 0 and 86400"))),
+        };
+        let policy = match policy {
+            None => None,
+            Some(p) => {
+                let pol = dycot_ppo::checkpoint::load(&p)
+                    .map_err(|e| PyValueError::new_err(format!("policy {}: {e}", p.display())))?;
+                if pol.env != env.id {
+                    return Err(PyValueError::new_err(format!(
+                        "policy {}: trained on `{}`, not `{}`",
+                        p.display(),
+                        pol.env,
+                        env.id
+                    )));
+                }
+                Some(Arc::new(pol))
+            }
+        };
+        let guidance = if coverage { fuzz::Guidance::Coverage } else { fuzz::Guidance::Random };
+        let opts = fuzz::Options { budget, seed, guidance, hacking_probe: true, policy, stop_on_finding };
+        let report = py.detach(|| fuzz::fuzz(&self.sandbox, &self.compiled, env, &opts));
+        let report = report.map_err(|e| reward_error(py, &e, None))?;
+        Ok(serde_json::to_string(&report).expect("a fuzz report serialises"))
+    }
+}
+
+/// The records of `n` transitions from the columns `[obs, action, next_obs, flags,
+/// quantities]` (row-major, shapes already checked) and `env_index`, each value checked as
+/// the service checks a binary request: flags 0 or 1, env slots `0..=MAX_ENV_INDEX`, discrete
+/// actions integers in `0..n`.
+fn batch_of(
+    d: &EnvDescriptor,
+    layout: dycot_engine::abi::Layout,
+    n: usize,
+    [obs, action, next_obs, flags, quantities]: [&[f32]; 5],
+    env_index: &[i64],
+) -> Result<TransitionBatch, String> {
+    let (od, ad, qd) = (d.obs_dim(), d.action_dim(), d.quantity_dim());
+    let mut batch = TransitionBatch::new(layout);
+    for i in 0..n {
+        let slot = env_index[i];
+        if !(0..=dycot_engine::abi::MAX_ENV_INDEX as i64).contains(&slot) {
+            return Err(format!("env_index[{i}] = {slot}: env slots are 0..={}", dycot_engine::abi::MAX_ENV_INDEX));
+        }
+        let fl = &flags[3 * i..3 * i + 3];
+        let mut bits = [false; 3];
+        for (k, (b, v)) in bits.iter_mut().zip(fl).enumerate() {
+            if *v != 0.0 && *v != 1.0 {
+                let name = ["episode_start", "terminated", "truncated"][k];
+                return Err(format!("{name}[{i}] = {v}: flags are 0 or 1"));
+            }
+            *b = *v == 1.0;
+        }
+        let act = &action[ad * i..ad * (i + 1)];
+        if let ActionSpace::Discrete { n: k, .. } = &d.action {
+            let a = act[0];
+            if !(a.fract() == 0.0 && a >= 0.0 && (a as usize) < *k) {
+                return Err(format!("action[{i}] = {a}: a discrete action is an integer in 0..{k}"));
+            }
+        }
+        let flags = TransitionFlags { episode_start: bits[0], terminated: bits[1], truncated: bits[2] };
+        batch.push(
+            slot as usize,
+            flags,
+            &obs[od * i..od * (i + 1)],
+            act,
+            &next_obs[od * i..od * (i + 1)],
+            &quantities[qd * i..qd * (i + 1)],
+        );
+    }
+    Ok(batch)
+}
