@@ -560,4 +560,12 @@ fn reward_eval_prints_rewards_for_given_transitions_and_names_a_failing_one() {
     assert_eq!((v["error"]["kind"].as_str(), v["error"]["transition"].as_u64()), (Some("trap"), Some(2)), "{v}");
     let (status, v) = eval(&write("bad.json", vec![serde_json::json!({"obs": [0, 0]})]));
     assert_eq!((status, v["error"]["kind"].as_str()), (1, Some("invalid_input")), "{v}");
+    // An action the env cannot take never reaches the guest.
+    for bad in [serde_json::json!([7]), serde_json::json!([0.5]), serde_json::json!([-1])] {
+        let mut one = t(0.5, false);
+        one["action"] = bad;
+        let (status, v) = eval(&write("action.json", vec![one]));
+        assert_eq!((status, v["error"]["kind"].as_str()), (1, Some("invalid_input")), "{v}");
+        assert!(v["error"]["message"].as_str().unwrap().contains("discrete action"), "{v}");
+    }
 }

@@ -709,6 +709,28 @@ fn a_described_env_is_compiled_evaluated_and_stored_with_its_descriptor() {
     assert_eq!((st, v["error"]["kind"].as_str()), (422, Some("descriptor")), "{v}");
     assert_eq!(create(json!({"descriptor": d, "env": "cartpole", "code": GOOD})).0, 400);
     assert_eq!(create(json!({"code": GOOD})).0, 400);
+    // The largest metadata there can be (a descriptor near its bound, code whose control
+    // characters JSON escapes sixfold) is stored readable: it is served after the restart.
+    let mut big = d.clone();
+    big["id"] = json!("big");
+    let field = |i: usize| json!({"name": format!("o{i}"), "meaning": "x".repeat(8000), "unit": "-"});
+    big["observation"] = Value::Array((0..125).map(field).collect());
+    let reads = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    c.add(\"a\", t.next.get(0));\n    c.get(\"a\")\n}\n";
+    let code = format!("{reads}// {}\n", "\u{1}".repeat(250_000));
+    let (st, v) = create(json!({"descriptor": big, "code": code}));
+    assert_eq!(st, 201, "{v}");
+    let big_id = v["id"].as_str().unwrap().to_string();
+    // Actions the env cannot take are refused on both encodings.
+    let (_, by_env) = create(json!({"env": "cartpole", "code": GOOD}));
+    let eval = format!("/v1/rewards/{}/evaluate", by_env["id"].as_str().unwrap());
+    let mut seven = transition(0.5, 0.0);
+    seven["action"] = json!([7]);
+    let (st, v) = s.call("POST", &eval, Some("local-token"), Some(json!({"transitions": [seven]})));
+    assert_eq!(st, 400, "{v}");
+    let record: Vec<u8> =
+        [0f32, 0., 0., 0., 0., 0., 0., 0., 1.5, 0., 0., 0., 0., 0., 1.].iter().flat_map(|x| x.to_le_bytes()).collect();
+    let (st, body, _) = s.raw("POST", &eval, Some("local-token"), Some(("application/octet-stream", record)));
+    assert_eq!(st, 400, "{}", String::from_utf8_lossy(&body));
     s.stop();
 
     // Stored with its descriptor: served after a restart; one edited on disk is not served.
@@ -716,6 +738,7 @@ fn a_described_env_is_compiled_evaluated_and_stored_with_its_descriptor() {
     let path = format!("/v1/rewards/{id}/evaluate");
     let body = json!({"transitions": [transition(0.5, 0.0)]});
     assert_eq!(s.call("POST", &path, Some("local-token"), Some(body.clone())).0, 200);
+    assert_eq!(s.call("GET", &format!("/v1/rewards/{big_id}"), Some("local-token"), None).0, 200);
     s.stop();
     let rewards = std::fs::read_dir(data.join("tenants")).unwrap().next().unwrap().unwrap().path().join("rewards");
     let meta_path = rewards.join(format!("{id}.json"));

@@ -161,6 +161,10 @@ pub const RESERVED_NAMES: &[&str] = &[
     "rec",
     "v",
     "base",
+    // Conversion methods every value has (`Into`, `TryInto`): as accessors they would shadow
+    // the conversions the generated code relies on.
+    "into",
+    "try_into",
     // Rust keywords (strict and reserved).
     "as",
     "async",

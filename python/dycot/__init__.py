@@ -174,8 +174,13 @@ class Descriptor:
         if isinstance(names, Mapping):
             obs_names = list(names.get("observation", []))
             act_names = list(names["action"]) if "action" in names else None
+        elif isinstance(names, str):
+            raise ValueError("names must be a list of observation names (or a dict with 'observation' and 'action' lists)")
         else:
             obs_names, act_names = list(names), None
+        for n in obs_names + (act_names or []):
+            if not isinstance(n, str):
+                raise ValueError(f"names: {n!r} is not a string; names are snake_case identifiers")
         spec = getattr(env, "spec", None)
         ref = getattr(spec, "id", None) or type(getattr(env, "unwrapped", env)).__name__
 
@@ -279,6 +284,9 @@ class Descriptor:
         """Whether this is exactly a built-in env's descriptor (fuzzing needs one)."""
         return self._native.built_in
 
+    def __reduce__(self):
+        return (_descriptor_from_json, (self.to_json(),))
+
     def __eq__(self, other: object) -> bool:
         return isinstance(other, Descriptor) and self._native == other._native
 
@@ -287,6 +295,10 @@ class Descriptor:
 
     def __repr__(self) -> str:
         return repr(self._native)
+
+
+def _descriptor_from_json(text: str) -> Descriptor:
+    return Descriptor(_native.Descriptor.from_json(text))
 
 
 DescriptorLike = Union[Descriptor, Mapping[str, Any], str, "os.PathLike[str]"]
@@ -304,24 +316,45 @@ def _resolve(env: Optional[str], descriptor: Optional[DescriptorLike]) -> Descri
     return Descriptor.from_file(descriptor)  # type: ignore[arg-type]
 
 
+def _numeric(name: str, x: ArrayLike, dtype: Any) -> np.ndarray:
+    """``x`` as a C-contiguous array of ``dtype``, refusing what is not plain numbers (strings,
+    objects, complex values) and float values that float32 cannot hold."""
+    a = np.asarray(x)
+    if a.dtype.kind not in "biuf":
+        raise ValueError(f"`{name}` must hold numbers, got dtype {a.dtype}")
+    with np.errstate(over="ignore"):  # an overflow is reported below, as an error
+        out = np.ascontiguousarray(a, dtype=dtype)
+    if a.dtype.kind == "f" and a.dtype.itemsize > 4 and np.dtype(dtype).kind == "f":
+        overflow = np.isinf(out) & np.isfinite(a)
+        if overflow.any():
+            at = tuple(int(i) for i in np.argwhere(overflow)[0])
+            raise ValueError(f"`{name}`{list(at)} = {a[at]!r} is too large for float32")
+    return out
+
+
 class _Columns:
-    """Batched transition arguments as the C-contiguous float32 arrays the engine reads."""
+    """Batched transition arguments as the C-contiguous float32 arrays the engine reads,
+    with shapes checked against the descriptor (the engine checks them again)."""
 
     @staticmethod
     def prepare(d: Descriptor, obs, action, next_obs, terminated, truncated, episode_start, quantities, env_index):
-        obs = np.ascontiguousarray(obs, dtype=np.float32)
-        if obs.ndim != 2:
-            raise ValueError(f"`obs` must be 2-D (n, {d.obs_dim}), got shape {obs.shape}")
+        obs = _numeric("obs", obs, np.float32)
+        if obs.ndim != 2 or obs.shape[1] != d.obs_dim:
+            raise ValueError(f"`obs` has shape {obs.shape}; expected (n, {d.obs_dim})")
         n = obs.shape[0]
-        next_obs = np.ascontiguousarray(next_obs, dtype=np.float32)
-        action = np.ascontiguousarray(action, dtype=np.float32)
-        if action.ndim == 1 and d.action_dim == 1:
-            action = action.reshape(n, 1) if action.shape[0] == n else action
+        next_obs = _numeric("next_obs", next_obs, np.float32)
+        if next_obs.shape != (n, d.obs_dim):
+            raise ValueError(f"`next_obs` has shape {next_obs.shape}; expected ({n}, {d.obs_dim})")
+        action = _numeric("action", action, np.float32)
+        if action.ndim == 1 and d.action_dim == 1 and action.shape[0] == n:
+            action = action.reshape(n, 1)
+        if action.shape != (n, d.action_dim):
+            raise ValueError(f"`action` has shape {action.shape}; expected ({n}, {d.action_dim})")
         flags = np.zeros((n, 3), dtype=np.float32)
         for k, (name, col) in enumerate((("episode_start", episode_start), ("terminated", terminated), ("truncated", truncated))):
             if col is None:
                 continue
-            col = np.asarray(col, dtype=np.float32).reshape(-1)
+            col = _numeric(name, col, np.float32).reshape(-1)
             if col.shape[0] != n:
                 raise ValueError(f"`{name}` has {col.shape[0]} values for {n} transitions")
             flags[:, k] = col
@@ -330,13 +363,23 @@ class _Columns:
                 raise ValueError(f"env `{d.id}` declares {d.quantity_dim} per-step quantities: pass quantities= (n, {d.quantity_dim})")
             quantities = np.zeros((n, 0), dtype=np.float32)
         else:
-            quantities = np.ascontiguousarray(quantities, dtype=np.float32)
+            quantities = _numeric("quantities", quantities, np.float32)
+            if quantities.shape != (n, d.quantity_dim):
+                raise ValueError(f"`quantities` has shape {quantities.shape}; expected ({n}, {d.quantity_dim})")
         if env_index is None:
             if n > MAX_ENV_INDEX + 1:
                 raise ValueError(f"{n} transitions: pass env_index= (each transition's env slot, 0..{MAX_ENV_INDEX})")
             env_index = np.arange(n, dtype=np.int64)
         else:
-            env_index = np.ascontiguousarray(np.broadcast_to(np.asarray(env_index, dtype=np.int64), (n,)))
+            raw = np.asarray(env_index)
+            if raw.dtype.kind not in "iu":
+                raise ValueError(f"`env_index` must hold integers (env slots 0..{MAX_ENV_INDEX}), got dtype {raw.dtype}")
+            raw = np.broadcast_to(raw, (n,))
+            bad = (raw < 0) | (raw > MAX_ENV_INDEX)
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise ValueError(f"env_index[{i}] = {raw[i]}: env slots are 0..={MAX_ENV_INDEX}")
+            env_index = np.ascontiguousarray(raw, dtype=np.int64)
         return obs, action, next_obs, flags, quantities, env_index
 
 

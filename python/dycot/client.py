@@ -128,7 +128,7 @@ class RemoteReward:
         )
         n = obs.shape[0]
         records = np.concatenate(
-            [env_index.astype(np.float32).reshape(n, 1), flags, obs, action.reshape(n, -1), next_obs, quantities], axis=1
+            [env_index.astype(np.float32).reshape(n, 1), flags, obs, action, next_obs, quantities], axis=1
         )
         body = np.ascontiguousarray(records, dtype="<f4").tobytes()
         raw, _ = self._client._request(

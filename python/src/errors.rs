@@ -1,8 +1,9 @@
 //! Engine errors as the Python exceptions of `dycot.errors`: one class per error kind, each
-//! carrying `kind`, `line`, `message` and `details` (the error object `reward check --json`
-//! prints).
+//! carrying `kind`, `line`, `message` (control and bidirectional characters escaped, as the
+//! CLI shows them) and `details` (the error object `reward check --json` prints).
 
 use dycot_engine::{ErrorKind, Level, RewardError};
+use dycot_interface::text::escape_controls;
 use pyo3::prelude::*;
 
 /// The `dycot.errors` class of an error kind.
@@ -64,12 +65,14 @@ pub(crate) fn reward_error(py: Python<'_>, e: &RewardError, transition: Option<u
             message = format!("transition {i}: {message}");
         }
     }
+    // Guest text (a panic message, a component name) reaches a terminal with a traceback.
+    let message = escape_controls(&message, matches!(e, RewardError::Compile { .. } | RewardError::Toolchain { .. }));
     raise(py, class_name(e.kind()), e.kind().as_str(), line_of(e), message, details)
 }
 
 /// A descriptor that does not validate, as `dycot.errors.DescriptorError`.
 pub(crate) fn descriptor_error(py: Python<'_>, e: &dycot_interface::SpecError) -> PyErr {
-    let message = e.to_string();
+    let message = escape_controls(&e.to_string(), false);
     let details = serde_json::json!({"kind": "descriptor", "message": message});
     raise(py, "DescriptorError", "descriptor", None, message, details)
 }

@@ -8,7 +8,7 @@ use dycot_engine::{
     CompiledReward, Compiler, Lang, Limits, RewardError, RewardInstance, RewardModule, Sandbox, Snippet,
     TransitionBatch,
 };
-use dycot_envs::{ActionSpace, EnvDescriptor, TransitionFlags};
+use dycot_envs::{EnvDescriptor, TransitionFlags};
 use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
@@ -80,8 +80,8 @@ fn parse_limits(d: Option<&Bound<'_, PyDict>>) -> PyResult<Limits> {
             }
             "max_wasm_stack" => {
                 let n = positive(&key)?;
-                if n > 64 << 20 {
-                    return Err(PyValueError::new_err("limits['max_wasm_stack'] is at most 64 MiB"));
+                if n > 1 << 20 {
+                    return Err(PyValueError::new_err("limits['max_wasm_stack'] is at most 1 MiB (1048576)"));
                 }
                 l.max_wasm_stack = n as usize;
             }
@@ -336,8 +336,8 @@ impl Reward {
 
 /// The records of `n` transitions from the columns `[obs, action, next_obs, flags,
 /// quantities]` (row-major, shapes already checked) and `env_index`, each value checked as
-/// the service checks a binary request: flags 0 or 1, env slots `0..=MAX_ENV_INDEX`, discrete
-/// actions integers in `0..n`.
+/// the service checks a binary request: flags 0 or 1, env slots `0..=MAX_ENV_INDEX`, actions
+/// the env's space can produce ([`dycot_engine::transition::check_action`]).
 fn batch_of(
     d: &EnvDescriptor,
     layout: dycot_engine::abi::Layout,
@@ -362,12 +362,7 @@ fn batch_of(
             *b = *v == 1.0;
         }
         let act = &action[ad * i..ad * (i + 1)];
-        if let ActionSpace::Discrete { n: k, .. } = &d.action {
-            let a = act[0];
-            if !(a.fract() == 0.0 && a >= 0.0 && (a as usize) < *k) {
-                return Err(format!("action[{i}] = {a}: a discrete action is an integer in 0..{k}"));
-            }
-        }
+        dycot_engine::transition::check_action(d, act).map_err(|e| format!("transition {i}: {e}"))?;
         let flags = TransitionFlags { episode_start: bits[0], terminated: bits[1], truncated: bits[2] };
         batch.push(
             slot as usize,

@@ -109,3 +109,20 @@ def test_a_described_env_through_the_service(service):
     bad["observation"][0]["name"] = "Not An Identifier"
     with pytest.raises(dycot.DescriptorError):
         client.Reward(PENDULUM, descriptor=bad)
+
+
+def test_client_shapes_are_checked_before_sending_and_empty_batches_work(service):
+    remote = dycot.Client(service, TOKEN).Reward(UPRIGHT, env="cartpole")
+    z = np.zeros((0, 4), np.float32)
+    rewards, parts = remote.evaluate(z, np.zeros(0), z, np.zeros(0), quantities=np.zeros((0, 2)))
+    assert rewards.shape == (0,) and all(v.shape == (0,) for v in parts.values())
+    with pytest.raises(ValueError, match="`obs` has shape"):
+        remote.evaluate(np.zeros((2, 5)), [0, 1], np.zeros((2, 5)), [0, 0], quantities=np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="`next_obs` has shape"):
+        remote.evaluate(np.zeros((1, 4)), [0], np.zeros((1, 2, 2)), [0], quantities=np.zeros((1, 2)))
+    with pytest.raises(ValueError, match="discrete action"):
+        # Checked by the service: the client sends what it is given.
+        try:
+            remote.evaluate(np.zeros((1, 4)), [7], np.zeros((1, 4)), [0], quantities=np.zeros((1, 2)))
+        except ServiceError as e:
+            raise ValueError(e.details["message"]) from None

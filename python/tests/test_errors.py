@@ -151,3 +151,44 @@ def test_the_interpreter_survives_hostile_snippets():
         out = subprocess.run([sys.executable, "-c", prog], capture_output=True, text=True, cwd=ROOT, timeout=300)
         assert out.returncode == 0, out.stderr
         assert out.stdout.split()[0] == want.strip(), out.stdout + out.stderr
+
+
+def test_guest_text_in_a_message_cannot_drive_the_terminal():
+    r = dycot.Reward(snippet('    panic!("\\x1b[31mred\\x1b]0;title\\x07\\u{202e}")'), env="cartpole")
+    z = np.zeros((1, 4), np.float32)
+    with pytest.raises(errors.Trap) as e:
+        r.evaluate(z, [0], z, [False], quantities=[[10, 1]])
+    assert "\x1b" not in e.value.message and "\x07" not in e.value.message and "\u202e" not in e.value.message
+    assert "\\x1b[31mred" in e.value.message and "\\u{202e}" in e.value.message
+
+
+def test_inputs_that_are_not_plain_numbers_are_value_errors():
+    r = dycot.Reward(UPRIGHT, env="cartpole")
+    obs, action, nxt, term, q = cartpole_batch(3)
+    for kwargs, match in [
+        ({"env_index": [0.5, 0.7, 0.9]}, "integers"),
+        ({"env_index": ["7", "7", "7"]}, "integers"),
+        ({"env_index": [True, False, True]}, "integers"),
+        ({"env_index": np.array([2**64 - 1] * 3, np.uint64)}, "18446744073709551615"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            r.evaluate(obs, action, nxt, term, quantities=q, **kwargs)
+    with pytest.raises(ValueError, match="numbers"):
+        r.evaluate(obs.astype(str), action, nxt, term, quantities=q)
+    with pytest.raises(ValueError, match="numbers"):
+        r.evaluate(obs.astype(complex), action, nxt, term, quantities=q)
+    huge = obs.astype(np.float64)
+    huge[1, 2] = 1e300
+    with pytest.raises(ValueError, match=r"obs`\[1, 2\].*too large for float32"):
+        r.evaluate(huge, action, nxt, term, quantities=q)
+    with pytest.raises(ValueError, match="at most 1 MiB"):
+        dycot.Reward(UPRIGHT, env="cartpole", limits={"max_wasm_stack": 64 << 20})
+
+
+def test_names_the_generated_code_needs_are_reserved():
+    for name in ["into", "try_into"]:
+        d = dycot.describe("cartpole")
+        d["id"] = "mine"
+        d["observation"][0]["name"] = name
+        with pytest.raises(errors.DescriptorError, match="reserved"):
+            dycot.Descriptor.from_dict(d)

@@ -142,3 +142,13 @@ fn compute_reward(t: &Transition, s: &mut State, c: &mut Components) -> f32 {
             episodes += 1
             env.reset()
     assert episodes >= 3
+
+
+def test_descriptors_pickle_and_names_must_be_strings():
+    import copy
+    import pickle
+
+    d = pendulum_descriptor()
+    assert pickle.loads(pickle.dumps(d)) == d and copy.deepcopy(d) == d
+    with pytest.raises(ValueError, match="not a string"):
+        dycot.Descriptor.from_gymnasium(gym.make("Pendulum-v1"), names=[1, 2, 3])

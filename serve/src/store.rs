@@ -16,8 +16,9 @@ use dycot_engine::{Lang, RewardModule};
 use dycot_envs::EnvDescriptor;
 use serde::{Deserialize, Serialize};
 
-/// Largest metadata file read back, bytes (the snippet is at most 256 KiB).
-const MAX_META_BYTES: u64 = 2 << 20;
+/// Largest metadata file read back, bytes (the snippet is at most 256 KiB, a descriptor 1 MiB):
+/// a reward whose metadata would be larger is refused, not stored unreadable.
+pub const MAX_META_BYTES: u64 = 4 << 20;
 
 /// What is persisted of a reward beside its module.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -220,6 +221,11 @@ pub fn env_key(env: &EnvDescriptor, described: bool) -> String {
 }
 
 impl Meta {
+    /// Bytes its metadata file takes.
+    pub fn stored_len(&self) -> u64 {
+        serde_json::to_vec(self).map_or(u64::MAX, |v| v.len() as u64)
+    }
+
     /// [`env_key`] of this reward's env.
     pub fn env_key(&self) -> String {
         match &self.descriptor {

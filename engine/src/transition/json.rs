@@ -181,6 +181,7 @@ impl<'de> Visitor<'de> for OneSeed<'_> {
             s.quantities.clear();
             s.quantities.resize(d.quantity_dim(), 0.0);
         }
+        super::check_action(d, &s.action).map_err(fail)?;
         self.batch.push(env_index, flags, &s.obs, &s.action, &s.next_obs, &s.quantities);
         Ok(())
     }

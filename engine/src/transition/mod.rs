@@ -99,7 +99,8 @@ impl Transition {
         }
     }
 
-    /// Whether it fits env `d` (lengths, finite values, env slot bound).
+    /// Whether it fits env `d` (lengths, finite values, env slot bound, an action the env's
+    /// space can produce).
     pub fn fits(&self, d: &EnvDescriptor) -> Result<(), TransitionError> {
         let lens = [
             ("obs", self.obs.len(), d.obs_dim()),
@@ -118,7 +119,7 @@ impl Transition {
         if self.env_index > MAX_ENV_INDEX {
             return Err(TransitionError::new(format!("env_index {} is above {MAX_ENV_INDEX}", self.env_index)));
         }
-        Ok(())
+        check_action(d, &self.action).map_err(TransitionError::new)
     }
 
     /// Its numbers in record order: obs, action, next_obs, quantities.
@@ -130,6 +131,20 @@ impl Transition {
     pub fn values_mut(&mut self) -> impl Iterator<Item = &mut f32> {
         self.obs.iter_mut().chain(&mut self.action).chain(&mut self.next_obs).chain(&mut self.quantities)
     }
+}
+
+/// Whether `action` is one env `d`'s action space can produce: a discrete action is one
+/// integer index in `0..n` (what `Transition::action().index()` gives the guest). Every path
+/// that takes transitions from outside (the service, `reward eval`, replayed findings, Python)
+/// checks it, so a guest never sees an index the env has no meaning for.
+pub fn check_action(d: &EnvDescriptor, action: &[f32]) -> Result<(), String> {
+    if let dycot_interface::ActionSpace::Discrete { n, .. } = &d.action {
+        let a = action.first().copied().unwrap_or(f32::NAN);
+        if !(a.fract() == 0.0 && a >= 0.0 && (a as usize) < *n) {
+            return Err(format!("action {a}: a discrete action is an integer in 0..{n}"));
+        }
+    }
+    Ok(())
 }
 
 /// The transitions of an evaluate request (`{"transitions": [...], "session": ...}`) for env

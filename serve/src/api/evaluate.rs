@@ -77,6 +77,9 @@ pub(super) fn binary_batch(r: &Reward, body: &[u8]) -> ApiResult<TransitionBatch
             let name = ["episode_start", "terminated", "truncated"][f];
             return Err(ApiError::bad(format!("transition {i}: flag {name} must be 0 or 1")));
         }
+        let action = &record[layout.action_offset()..layout.next_obs_offset()];
+        dycot_engine::transition::check_action(r.module.env(), action)
+            .map_err(|e| ApiError::bad(format!("transition {i}: {e}")))?;
         batch.push_record(&record);
     }
     Ok(batch)

@@ -113,6 +113,18 @@ pub(super) async fn create_reward(
         lines: line_map.lines,
         descriptor: described.then(|| (*env).clone()),
     };
+    // Escaped control characters in the code and a descriptor near its bound can make the
+    // metadata larger than a restart reads back: refuse it rather than store it unreadable.
+    let limit = super::super::store::MAX_META_BYTES;
+    if meta.stored_len() > limit {
+        return Err(ApiError::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "too_large",
+            format!(
+                "the reward with its descriptor takes over {limit} bytes to store; shorten the code or the descriptor"
+            ),
+        ));
+    }
     if let Some(dir) = &ts.dir {
         let wasm = compiled.wasm.clone();
         let dir = dir.clone();
