@@ -4,7 +4,7 @@ and `exec()`'d as plain Python, and the gymnasium wrapper's cost per env step.
     bash scripts/python.sh develop && .venv/bin/python examples/python/bench_reward.py [--rounds 5]
 
 Prints one JSON object: per case min/median/max over rounds. `--mujoco` also times the wrapper
-on MuJoCo's InvertedPendulum-v5 (installs the `mujoco` package into the venv on first use).
+on MuJoCo's InvertedPendulum-v5 (installs `mujoco` and `imageio` into the venv on first use).
 """
 
 import argparse
@@ -125,9 +125,10 @@ def main():
     wrap["CartPole-v1"] = {k: stats([p[k] * 1e6 for p in per]) for k in ("plain", "sandboxed")}
     if a.mujoco:
         try:
+            import imageio  # noqa: F401
             import mujoco  # noqa: F401
-        except ImportError:
-            subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "mujoco==3.3.7"], check=True)
+        except ImportError:  # gymnasium[mujoco]'s packages
+            subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "mujoco==3.3.7", "imageio==2.37.0"], check=True)
         make = lambda: gym.make("InvertedPendulum-v5")  # noqa: E731
         names = {"observation": ["cart_position", "pole_angle", "cart_velocity", "pole_angular_velocity"], "action": ["force"]}
         d = dycot.Descriptor.from_gymnasium(make(), names=names)

@@ -322,9 +322,10 @@ def _numeric(name: str, x: ArrayLike, dtype: Any) -> np.ndarray:
     a = np.asarray(x)
     if a.dtype.kind not in "biuf":
         raise ValueError(f"`{name}` must hold numbers, got dtype {a.dtype}")
+    if not (a.dtype.kind == "f" and a.dtype.itemsize > 4 and dtype is np.float32):
+        return np.ascontiguousarray(a, dtype=dtype)  # no value of these overflows float32
     with np.errstate(over="ignore"):  # an overflow is reported below, as an error
         out = np.ascontiguousarray(a, dtype=dtype)
-    if a.dtype.kind == "f" and a.dtype.itemsize > 4 and np.dtype(dtype).kind == "f":
         overflow = np.isinf(out) & np.isfinite(a)
         if overflow.any():
             at = tuple(int(i) for i in np.argwhere(overflow)[0])
@@ -374,11 +375,12 @@ class _Columns:
             raw = np.asarray(env_index)
             if raw.dtype.kind not in "iu":
                 raise ValueError(f"`env_index` must hold integers (env slots 0..{MAX_ENV_INDEX}), got dtype {raw.dtype}")
-            raw = np.broadcast_to(raw, (n,))
-            bad = (raw < 0) | (raw > MAX_ENV_INDEX)
-            if bad.any():
-                i = int(np.argmax(bad))
-                raise ValueError(f"env_index[{i}] = {raw[i]}: env slots are 0..={MAX_ENV_INDEX}")
+            if raw.ndim == 0:
+                raw = np.full(n, raw, dtype=np.int64)
+            elif raw.dtype.kind == "u" and raw.size and raw.max() > MAX_ENV_INDEX:
+                # Named here: as int64 the value could wrap; the engine checks every other slot.
+                i = int(np.argmax(raw > MAX_ENV_INDEX))
+                raise ValueError(f"env_index[{i}] = {raw.reshape(-1)[i]}: env slots are 0..={MAX_ENV_INDEX}")
             env_index = np.ascontiguousarray(raw, dtype=np.int64)
         return obs, action, next_obs, flags, quantities, env_index
 

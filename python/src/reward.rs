@@ -243,28 +243,33 @@ impl Reward {
             quantities.as_slice().map_err(|_| contiguous("quantities"))?,
             env_index.as_slice().map_err(|_| contiguous("env_index"))?,
         );
-        let batch = batch_of(d, self.module.layout(), n, [o, a, no, f, q], ix).map_err(PyValueError::new_err)?;
-        let c = self.module.components().len();
+        let rows = Rows { d, n, obs: o, action: a, next_obs: no, flags: f, quantities: q, env_index: ix };
+        rows.check().map_err(PyValueError::new_err)?;
+        let (layout, c) = (self.module.layout(), self.module.components().len());
         let result = py.detach(|| -> Evaluated {
             let mut inst = self.instance.lock().unwrap_or_else(|e| e.into_inner());
-            let failed = match inst.evaluate(&batch) {
-                Ok(out) => {
-                    let rewards: Vec<f32> = out.rewards().collect();
-                    let mut comps = vec![0f32; c * n];
-                    for i in 0..n {
-                        for (k, v) in out.components(i).iter().enumerate() {
-                            comps[k * n + i] = *v;
-                        }
+            // Records are written straight into guest memory: no intermediate batch.
+            let evaluated = inst.input_mut(n).and_then(|mut records| {
+                rows.write(layout, &mut records);
+                let out = records.evaluate()?;
+                let rewards: Vec<f32> = out.rewards().collect();
+                let mut comps = vec![0f32; c * n];
+                for i in 0..n {
+                    for (k, v) in out.components(i).iter().enumerate() {
+                        comps[k * n + i] = *v;
                     }
-                    return Ok((rewards, comps));
                 }
+                Ok((rewards, comps))
+            });
+            let failed = match evaluated {
+                Ok(columns) => return Ok(columns),
                 Err(e) => e,
             };
             // The failed instance is replaced: the object stays usable, its State starts over.
             if let Ok(fresh) = self.module.instantiate() {
                 *inst = fresh;
             }
-            let at = self.module.failing_transition(&failed, &batch);
+            let at = self.module.failing_transition(&failed, &rows.batch(layout));
             Err((failed, at))
         });
         let (rewards, comps) = result.map_err(|(e, at)| reward_error(py, &e, at))?;
@@ -334,44 +339,66 @@ impl Reward {
     }
 }
 
-/// The records of `n` transitions from the columns `[obs, action, next_obs, flags,
-/// quantities]` (row-major, shapes already checked) and `env_index`, each value checked as
-/// the service checks a binary request: flags 0 or 1, env slots `0..=MAX_ENV_INDEX`, actions
-/// the env's space can produce ([`dycot_engine::transition::check_action`]).
-fn batch_of(
-    d: &EnvDescriptor,
-    layout: dycot_engine::abi::Layout,
+/// `n` transitions as the row-major columns Python passed (shapes already checked).
+struct Rows<'a> {
+    d: &'a EnvDescriptor,
     n: usize,
-    [obs, action, next_obs, flags, quantities]: [&[f32]; 5],
-    env_index: &[i64],
-) -> Result<TransitionBatch, String> {
-    let (od, ad, qd) = (d.obs_dim(), d.action_dim(), d.quantity_dim());
-    let mut batch = TransitionBatch::new(layout);
-    for i in 0..n {
-        let slot = env_index[i];
-        if !(0..=dycot_engine::abi::MAX_ENV_INDEX as i64).contains(&slot) {
-            return Err(format!("env_index[{i}] = {slot}: env slots are 0..={}", dycot_engine::abi::MAX_ENV_INDEX));
+    obs: &'a [f32],
+    action: &'a [f32],
+    next_obs: &'a [f32],
+    /// `(n, 3)`: episode_start, terminated, truncated.
+    flags: &'a [f32],
+    quantities: &'a [f32],
+    env_index: &'a [i64],
+}
+
+impl Rows<'_> {
+    /// Checks each value as the service checks a binary request: flags 0 or 1, env slots
+    /// `0..=MAX_ENV_INDEX`, actions the env's space can produce
+    /// ([`dycot_engine::transition::check_action`]).
+    fn check(&self) -> Result<(), String> {
+        let max = dycot_engine::abi::MAX_ENV_INDEX;
+        if let Some((i, slot)) = self.env_index.iter().enumerate().find(|(_, s)| !(0..=max as i64).contains(s)) {
+            return Err(format!("env_index[{i}] = {slot}: env slots are 0..={max}"));
         }
-        let fl = &flags[3 * i..3 * i + 3];
-        let mut bits = [false; 3];
-        for (k, (b, v)) in bits.iter_mut().zip(fl).enumerate() {
-            if *v != 0.0 && *v != 1.0 {
-                let name = ["episode_start", "terminated", "truncated"][k];
-                return Err(format!("{name}[{i}] = {v}: flags are 0 or 1"));
-            }
-            *b = *v == 1.0;
+        if let Some(k) = self.flags.iter().position(|v| *v != 0.0 && *v != 1.0) {
+            let name = ["episode_start", "terminated", "truncated"][k % 3];
+            return Err(format!("{name}[{}] = {}: flags are 0 or 1", k / 3, self.flags[k]));
         }
-        let act = &action[ad * i..ad * (i + 1)];
-        dycot_engine::transition::check_action(d, act).map_err(|e| format!("transition {i}: {e}"))?;
-        let flags = TransitionFlags { episode_start: bits[0], terminated: bits[1], truncated: bits[2] };
-        batch.push(
-            slot as usize,
-            flags,
-            &obs[od * i..od * (i + 1)],
-            act,
-            &next_obs[od * i..od * (i + 1)],
-            &quantities[qd * i..qd * (i + 1)],
-        );
+        let ad = self.d.action_dim();
+        for i in 0..self.n {
+            dycot_engine::transition::check_action(self.d, &self.action[ad * i..ad * (i + 1)])
+                .map_err(|e| format!("transition {i}: {e}"))?;
+        }
+        Ok(())
     }
-    Ok(batch)
+
+    /// Writes the records into `dst` (`n × stride` words of `layout`).
+    fn write(&self, layout: dycot_engine::abi::Layout, dst: &mut [f32]) {
+        let (od, ad, qd) = (self.d.obs_dim(), self.d.action_dim(), self.d.quantity_dim());
+        for (i, rec) in dst.chunks_exact_mut(layout.stride()).enumerate().take(self.n) {
+            let f = &self.flags[3 * i..3 * i + 3];
+            let flags = TransitionFlags { episode_start: f[0] == 1.0, terminated: f[1] == 1.0, truncated: f[2] == 1.0 };
+            layout.write_record(
+                rec,
+                self.env_index[i] as usize,
+                flags,
+                &self.obs[od * i..od * (i + 1)],
+                &self.action[ad * i..ad * (i + 1)],
+                &self.next_obs[od * i..od * (i + 1)],
+                &self.quantities[qd * i..qd * (i + 1)],
+            );
+        }
+    }
+
+    /// The records as a batch (to replay one that failed).
+    fn batch(&self, layout: dycot_engine::abi::Layout) -> TransitionBatch {
+        let mut words = vec![0f32; self.n * layout.stride()];
+        self.write(layout, &mut words);
+        let mut batch = TransitionBatch::new(layout);
+        for rec in words.chunks_exact(layout.stride()) {
+            batch.push_record(rec);
+        }
+        batch
+    }
 }
