@@ -57,21 +57,8 @@ __all__ = [
     "Reward",
     "Client",
     "errors",
-    "RewardError",
-    "Rejected",
-    "CompileError",
-    "CompilerLimit",
-    "CompilerCrash",
-    "JailError",
-    "AbiError",
-    "Trap",
-    "InvalidOutput",
-    "ToolchainMissing",
-    "DescriptorError",
-    "HostIOError",
-    "Misuse",
     "MAX_ENV_INDEX",
-]
+] + [name for name in errors.__all__ if name != "from_details"]
 
 #: Largest env slot (``env_index``) a transition may name; ``State`` is kept per slot.
 MAX_ENV_INDEX: int = _native.MAX_ENV_INDEX

@@ -47,44 +47,42 @@ class SandboxedReward(gymnasium.Wrapper):
             raise ValueError(f"the reward's env `{d.id}` declares {d.quantity_dim} per-step quantities: pass quantities=fn(env, action, info)")
         self.reward_fn = reward
         self._quantities = quantities
-        self._slot = reward.claim_slot()
-        self._obs: Optional[np.ndarray] = None
-        self._start = True
+        self._names = reward.components
         self._dims = (d.obs_dim, d.action_dim, d.quantity_dim)
+        # One transition's columns, reused every step (the engine checks every value).
+        od, ad, qd = self._dims
+        self._obs, self._action, self._next = (np.zeros((1, n), np.float32) for n in (od, ad, od))
+        self._flags = np.zeros((1, 3), np.float32)
+        self._q = np.zeros((1, qd), np.float32)
+        self._slot = np.array([reward.claim_slot()], np.int64)
+        self._started = False
 
-    def _flat(self, obs: Any) -> np.ndarray:
-        flat = np.asarray(obs, dtype=np.float32).reshape(1, -1)
-        if flat.shape[1] != self._dims[0]:
-            raise ValueError(f"the env's observation has {flat.shape[1]} values; the reward's descriptor has {self._dims[0]}")
-        return flat
+    def _put(self, dst: np.ndarray, value: Any, what: str) -> None:
+        flat = np.asarray(value, dtype=np.float32).reshape(-1)
+        if flat.size != dst.shape[1]:
+            raise ValueError(f"the env's {what} has {flat.size} values; the reward's descriptor has {dst.shape[1]}")
+        dst[0] = flat
 
     def reset(self, **kwargs: Any):
         obs, info = self.env.reset(**kwargs)
-        self._obs = self._flat(obs)
-        self._start = True
+        self._put(self._obs, obs, "observation")
+        self._flags[0, 0] = 1.0  # the next transition starts an episode: State starts over
+        self._started = True
         return obs, info
 
     def step(self, action: Any):
-        if self._obs is None:
+        if not self._started:
             raise RuntimeError("step() before reset()")
         next_obs, env_reward, terminated, truncated, info = self.env.step(action)
-        nxt = self._flat(next_obs)
-        q = None
+        self._put(self._action, action, "action")
+        self._put(self._next, next_obs, "observation")
+        self._flags[0, 1], self._flags[0, 2] = bool(terminated), bool(truncated)
         if self._quantities is not None:
-            q = np.asarray(self._quantities(self.env, action, info), dtype=np.float32).reshape(1, -1)
-        rewards, parts = self.reward_fn.evaluate(
-            self._obs,
-            np.asarray(action, dtype=np.float32).reshape(1, -1),
-            nxt,
-            [terminated],
-            truncated=[truncated],
-            episode_start=[self._start],
-            quantities=q,
-            env_index=[self._slot],
-        )
-        self._obs, self._start = nxt, False
+            self._put(self._q, self._quantities(self.env, action, info), "quantities")
+        rewards, comps = self.reward_fn._native.evaluate(self._obs, self._action, self._next, self._flags, self._q, self._slot)
+        self._obs[0] = self._next[0]
+        self._flags[0, 0] = 0.0
         info = dict(info)
         info["env_reward"] = env_reward
-        info["reward_components"] = {k: float(v[0]) for k, v in parts.items()}
+        info["reward_components"] = {name: float(comps[k, 0]) for k, name in enumerate(self._names)}
         return next_obs, float(rewards[0]), terminated, truncated, info
-

@@ -152,3 +152,12 @@ def test_descriptors_pickle_and_names_must_be_strings():
     assert pickle.loads(pickle.dumps(d)) == d and copy.deepcopy(d) == d
     with pytest.raises(ValueError, match="not a string"):
         dycot.Descriptor.from_gymnasium(gym.make("Pendulum-v1"), names=[1, 2, 3])
+
+
+def test_the_wrapper_refuses_an_env_that_does_not_match_the_descriptor():
+    r = dycot.Reward(PENDULUM, descriptor=pendulum_descriptor())
+    env = SandboxedReward(gym.make("MountainCarContinuous-v0"), r)  # 2 observation values, not 3
+    with pytest.raises(ValueError, match="observation has 2 values; the reward's descriptor has 3"):
+        env.reset(seed=0)
+    with pytest.raises(RuntimeError, match="before reset"):
+        SandboxedReward(gym.make("Pendulum-v1"), r).step([0.0])
