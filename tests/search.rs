@@ -753,9 +753,14 @@ fn think_every_iteration_thinks_again_with_the_analysis_after_it() {
     cfg.llm.replay = Some(transcript);
     cfg.search.mode = ModeChoice::Structured;
     cfg.search.think_every_iteration = true;
+    cfg.search.train_seed_per_iteration = true;
     let out = dir.join("run");
     let s = run(cfg, &out, false);
     assert!(s.finished);
+    // Each iteration trains with a seed of its own, recorded with the training.
+    let seeds: Vec<Option<u64>> =
+        s.iterations.iter().map(|it| it.candidates[0].train.as_ref().and_then(|t| t.seed)).collect();
+    assert!(seeds.iter().all(Option::is_some) && seeds[0] != seeds[1], "{seeds:?}");
     let events = std::fs::read_to_string(out.join("events.jsonl")).unwrap();
     let thinks: Vec<u64> = events
         .lines()

@@ -330,6 +330,9 @@ pub struct TrainOutcome {
     /// or sent a result the host refused).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub failed_attempts: Vec<String>,
+    /// The PPO seed the training ran with (`None` in states written before it was recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
 }
 
 /// Why a candidate's training stopped early.

@@ -54,12 +54,7 @@ impl Search {
                     .map_err(|error| SearchError::Sandbox { what: "loading a checked candidate", error })?;
                 (RewardSource::Module(module), Some((compiled.wasm.clone(), compiled.components.clone())))
             };
-            let base = if self.cfg.search.train_seed_per_iteration {
-                iteration_seed(self.cfg.search.seed, k)
-            } else {
-                self.cfg.search.seed
-            };
-            let seed = if c.origin == Origin::Builtin { base.wrapping_add(u64::from(c.index)) } else { base };
+            let seed = self.train_seed(k, c);
             let config = PpoConfig { total_timesteps: self.cfg.search.train_steps, seed, ..self.cfg.ppo.clone() };
             pending.push(Pending { index: c.index as usize, reward, module, config });
         }
@@ -215,7 +210,23 @@ impl Search {
     }
 
     /// Writes one finished training (`train-JJ.json`, the policy) and shows it.
+    /// The PPO seed of candidate `c` in iteration `k`: the run's seed, or iteration k's with
+    /// `search.train_seed_per_iteration`; the human baseline's candidates add their index.
+    fn train_seed(&self, k: u32, c: &Candidate) -> u64 {
+        let base = if self.cfg.search.train_seed_per_iteration {
+            iteration_seed(self.cfg.search.seed, k)
+        } else {
+            self.cfg.search.seed
+        };
+        if c.origin == Origin::Builtin {
+            base.wrapping_add(u64::from(c.index))
+        } else {
+            base
+        }
+    }
+
     fn record(&self, k: u32, idir: &Path, c: &mut Candidate, fin: Finished) -> Result<()> {
+        let seed = Some(self.train_seed(k, c));
         let outcome = match fin {
             Finished::Trained { summary, policy, failed } => {
                 if let Some(policy) = &policy {
@@ -238,6 +249,7 @@ impl Search {
                     curve: summary.curve,
                     error: summary.error,
                     failed_attempts: failed,
+                    seed,
                 }
             }
             Finished::Failed { message, failed } => TrainOutcome {
@@ -252,6 +264,7 @@ impl Search {
                 error: Some(TrainError { step: 0, kind: FailureKind::Training, message }),
                 score: 0.0,
                 failed_attempts: failed,
+                seed,
             },
         };
         for reason in &outcome.failed_attempts {
