@@ -40,7 +40,7 @@ CASES = {
         'fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    std::fs::read_to_string("/etc/passwd").unwrap().len() as f32\n}\n',
     ),
     "NaN": (
-        "import math\ndef compute_dense_reward(next_obs):\n    return math.sqrt(next_obs[2] - 1.0) if next_obs[2] < 0 else 1.0\n",
+        "import numpy as np\ndef compute_dense_reward(next_obs):\n    return float(np.sqrt(next_obs[2] - 1.0)) if next_obs[2] < 0 else 1.0\n",
         "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    if t.pole_angle() < 0.0 { (t.pole_angle() - 1.0).sqrt() } else { 1.0 }\n}\n",
     ),
 }
