@@ -8,7 +8,7 @@ use dycot_engine::{
     CompiledReward, Compiler, Lang, Limits, RewardError, RewardInstance, RewardModule, Sandbox, Snippet,
     TransitionBatch,
 };
-use dycot_envs::{EnvDescriptor, TransitionFlags};
+use dycot_envs::EnvDescriptor;
 use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
@@ -365,29 +365,39 @@ impl Rows<'_> {
             let name = ["episode_start", "terminated", "truncated"][k % 3];
             return Err(format!("{name}[{}] = {}: flags are 0 or 1", k / 3, self.flags[k]));
         }
-        let ad = self.d.action_dim();
-        for i in 0..self.n {
-            dycot_engine::transition::check_action(self.d, &self.action[ad * i..ad * (i + 1)])
-                .map_err(|e| format!("transition {i}: {e}"))?;
+        if let dycot_envs::ActionSpace::Discrete { n, .. } = &self.d.action {
+            // One word per action; the engine's check names the first bad one.
+            let bad = self.action.iter().position(|a| !(a.fract() == 0.0 && *a >= 0.0 && (*a as usize) < *n));
+            if let Some(i) = bad {
+                dycot_engine::transition::check_action(self.d, &self.action[i..i + 1])
+                    .map_err(|e| format!("transition {i}: {e}"))?;
+            }
         }
         Ok(())
     }
 
-    /// Writes the records into `dst` (`n × stride` words of `layout`).
+    /// Writes the records into `dst` (`n × stride` words of `layout`, the layout of
+    /// [`dycot_engine::abi::Layout::write_record`]: env slot and flags, obs, action, next obs,
+    /// quantities), column by column: the flags are already the 0/1 words a record holds.
     fn write(&self, layout: dycot_engine::abi::Layout, dst: &mut [f32]) {
         let (od, ad, qd) = (self.d.obs_dim(), self.d.action_dim(), self.d.quantity_dim());
-        for (i, rec) in dst.chunks_exact_mut(layout.stride()).enumerate().take(self.n) {
-            let f = &self.flags[3 * i..3 * i + 3];
-            let flags = TransitionFlags { episode_start: f[0] == 1.0, terminated: f[1] == 1.0, truncated: f[2] == 1.0 };
-            layout.write_record(
-                rec,
-                self.env_index[i] as usize,
-                flags,
-                &self.obs[od * i..od * (i + 1)],
-                &self.action[ad * i..ad * (i + 1)],
-                &self.next_obs[od * i..od * (i + 1)],
-                &self.quantities[qd * i..qd * (i + 1)],
-            );
+        let (o, a, no, q) =
+            (layout.obs_offset(), layout.action_offset(), layout.next_obs_offset(), layout.quantity_offset());
+        let rows = dst.chunks_exact_mut(layout.stride()).take(self.n);
+        let cols = self
+            .env_index
+            .iter()
+            .zip(self.flags.chunks_exact(3))
+            .zip(self.obs.chunks_exact(od))
+            .zip(self.action.chunks_exact(ad))
+            .zip(self.next_obs.chunks_exact(od));
+        for (i, (rec, ((((slot, flags), obs), action), next))) in rows.zip(cols).enumerate() {
+            rec[0] = *slot as f32;
+            rec[1..4].copy_from_slice(flags);
+            rec[o..a].copy_from_slice(obs);
+            rec[a..no].copy_from_slice(action);
+            rec[no..q].copy_from_slice(next);
+            rec[q..].copy_from_slice(&self.quantities[qd * i..qd * (i + 1)]);
         }
     }
 
