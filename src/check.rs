@@ -60,7 +60,7 @@ pub fn interface(arg: &str) -> Result<&'static EnvDescriptor, InputError> {
         return env_descriptor(arg);
     }
     match EnvDescriptor::load(std::path::Path::new(arg)) {
-        Ok(d) => Ok(dycot_envs::descriptor(&d.id).filter(|b| **b == d).unwrap_or_else(|| Box::leak(Box::new(d)))),
+        Ok(d) => Ok(dycot_envs::built_in(&d).unwrap_or_else(|| Box::leak(Box::new(d)))),
         Err(e @ dycot_envs::SpecError::Io { .. }) => Err(InputError { kind: "io", message: e.to_string() }),
         Err(e) => Err(InputError::invalid(e.to_string())),
     }

@@ -93,9 +93,16 @@ pub fn instantiate(d: &EnvDescriptor) -> Box<dyn Env> {
     make(&d.id).expect("a built-in env")
 }
 
+/// The built-in env's descriptor when `d` is exactly one (a descriptor that lives as long as
+/// the process, and whose env [`instantiate`] can make); `None` for an interface known only by
+/// its descriptor.
+pub fn built_in(d: &EnvDescriptor) -> Option<&'static EnvDescriptor> {
+    descriptor(&d.id).filter(|b| std::ptr::eq(*b, d) || *b == d)
+}
+
 /// Whether `d` is exactly the descriptor of a built-in env (so [`instantiate`] can make it).
 pub fn is_built_in(d: &EnvDescriptor) -> bool {
-    descriptor(&d.id).is_some_and(|b| std::ptr::eq(b, d) || b == d)
+    built_in(d).is_some()
 }
 
 /// An env id someone typed or a file named, as a message may show it: control characters as

@@ -262,7 +262,7 @@ fn random_policy(
     report: &mut CheckReport,
 ) -> ProbeResult {
     let n = opts.num_envs.max(1);
-    let built_in = dycot_envs::descriptor(&env.id).filter(|b| *b == env);
+    let built_in = dycot_envs::built_in(env);
     let name = if built_in.is_some() { "random_policy" } else { "sampled" };
     let mut result = ProbeResult { name, transitions: 0, required: true, error: None, warning: None };
     let source = match built_in {

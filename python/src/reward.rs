@@ -301,7 +301,7 @@ impl Reward {
         stop_on_finding: bool,
     ) -> PyResult<String> {
         use dycot::fuzz;
-        let env = dycot_envs::descriptor(&self.env.id).filter(|b| **b == *self.env).ok_or_else(|| {
+        let env = dycot_envs::built_in(&self.env).ok_or_else(|| {
             PyValueError::new_err(format!(
                 "fuzzing rolls out the env; `{}` is known only by its descriptor (use check() for it)",
                 dycot_envs::shown_id(&self.env.id)
@@ -365,13 +365,8 @@ impl Rows<'_> {
             let name = ["episode_start", "terminated", "truncated"][k % 3];
             return Err(format!("{name}[{}] = {}: flags are 0 or 1", k / 3, self.flags[k]));
         }
-        if let dycot_envs::ActionSpace::Discrete { n, .. } = &self.d.action {
-            // One word per action; the engine's check names the first bad one.
-            let bad = self.action.iter().position(|a| !(a.fract() == 0.0 && *a >= 0.0 && (*a as usize) < *n));
-            if let Some(i) = bad {
-                dycot_engine::transition::check_action(self.d, &self.action[i..i + 1])
-                    .map_err(|e| format!("transition {i}: {e}"))?;
-            }
+        for (i, action) in self.action.chunks_exact(self.d.action_dim()).enumerate() {
+            dycot_engine::transition::check_action(self.d, action).map_err(|e| format!("transition {i}: {e}"))?;
         }
         Ok(())
     }

@@ -137,6 +137,7 @@ impl Transition {
 /// integer index in `0..n` (what `Transition::action().index()` gives the guest). Every path
 /// that takes transitions from outside (the service, `reward eval`, replayed findings, Python)
 /// checks it, so a guest never sees an index the env has no meaning for.
+#[inline]
 pub fn check_action(d: &EnvDescriptor, action: &[f32]) -> Result<(), String> {
     if let dycot_interface::ActionSpace::Discrete { n, .. } = &d.action {
         let a = action.first().copied().unwrap_or(f32::NAN);

@@ -21,7 +21,7 @@ pub(super) struct CreateReward {
 fn described_env(v: &serde_json::Value) -> ApiResult<(Arc<EnvDescriptor>, bool)> {
     let d = EnvDescriptor::from_json(&v.to_string())
         .map_err(|e| ApiError::reward(&RewardError::Descriptor { detail: format!("`descriptor`: {e}") }, None))?;
-    Ok(match dycot_envs::descriptor(&d.id).filter(|b| **b == d) {
+    Ok(match dycot_envs::built_in(&d) {
         Some(b) => (Arc::new(b.clone()), false),
         None => (Arc::new(d), true),
     })
