@@ -34,7 +34,7 @@ fn vec_rate(d: &'static EnvDescriptor, n: usize, threads: usize, steps: usize) -
     let (t0, c0) = (Instant::now(), cpu_seconds());
     for _ in 0..rounds {
         random_actions(d, n, &mut rng, &mut actions);
-        v.step(&actions);
+        v.step(&actions).expect("a built-in env");
     }
     let total = (rounds * n) as f64;
     (total / t0.elapsed().as_secs_f64(), total / (cpu_seconds() - c0))

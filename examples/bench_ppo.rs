@@ -105,8 +105,8 @@ fn spacemining(steps: u64, seeds: u64) -> serde_json::Value {
         ..PpoConfig::default()
     };
     let test_seed = 2_000_000;
-    let random_eval = evaluate_random(sm, base.eval_episodes, base.eval_seed);
-    let random_test = evaluate_random(sm, 100, test_seed);
+    let random_eval = evaluate_random(sm, base.eval_episodes, base.eval_seed).expect("a built-in env");
+    let random_test = evaluate_random(sm, 100, test_seed).expect("a built-in env");
     let runs: Vec<serde_json::Value> = (0..seeds)
         .map(|seed| {
             let cfg = PpoConfig { seed, ..base.clone() };
@@ -114,7 +114,7 @@ fn spacemining(steps: u64, seeds: u64) -> serde_json::Value {
             let (report, best) = train(sm, &RewardSource::Builtin, &cfg, &mut |_, _| {}).unwrap();
             let cpu = cpu_seconds() - cpu0;
             let best_point = report.curve.iter().find(|p| p.steps == report.policy_steps).unwrap();
-            let test = evaluate(sm, &best.model, &best.norm, 100, test_seed);
+            let test = evaluate(sm, &best.model, &best.norm, 100, test_seed).expect("a built-in env");
             serde_json::json!({
                 "seed": seed,
                 "final_fitness_eval_seeds": report.final_fitness(),

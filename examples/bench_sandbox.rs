@@ -55,6 +55,7 @@ fn bench_env() -> EnvDescriptor {
         max_episode_steps: 1600,
         fitness: "benchmark".into(),
         success: SuccessCriterion { description: "benchmark".into(), fitness_threshold: 0.0 },
+        fitness_key: None,
         builtin_reward: "benchmark".into(),
     }
 }

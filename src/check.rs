@@ -47,6 +47,35 @@ pub fn env_descriptor(id: &str) -> Result<&'static EnvDescriptor, InputError> {
     })
 }
 
+/// The env `--env id` (with `--descriptor FILE` for a gymnasium env `gym:<id>`, which is
+/// registered for this process, and `--step-timeout` seconds for its worker) names: what
+/// `train` and `fuzz` step.
+pub fn env_or_gym(
+    id: &str,
+    descriptor: Option<&std::path::Path>,
+    step_timeout: Option<f64>,
+) -> Result<&'static EnvDescriptor, InputError> {
+    if !crate::gym::is_gym(id) {
+        if descriptor.is_some() {
+            return Err(InputError::invalid(format!(
+                "--descriptor is for a gymnasium env (`--env gym:<id>`); `{}` is built in",
+                dycot_envs::shown_id(id)
+            )));
+        }
+        return env_descriptor(id);
+    }
+    let mut settings = crate::gym::GymSettings { descriptor: descriptor.map(Into::into), ..Default::default() };
+    if let Some(t) = step_timeout {
+        settings.step_timeout_seconds = t;
+    }
+    settings.load(id).map_err(|e| match e {
+        crate::gym::GymSetupError::Descriptor { error: dycot_envs::SpecError::Io { .. }, .. } => {
+            InputError { kind: "io", message: e.to_string() }
+        }
+        e => InputError::invalid(e.to_string()),
+    })
+}
+
 /// Whether an `--env` argument names a descriptor file rather than an env id.
 fn is_descriptor_path(arg: &str) -> bool {
     arg.ends_with(".json") || arg.contains(std::path::MAIN_SEPARATOR)

@@ -28,6 +28,7 @@ pub mod doctor;
 pub mod executor;
 pub mod experiment;
 pub mod fuzz;
+pub mod gym;
 pub mod outdir;
 pub mod prompts;
 pub mod report;

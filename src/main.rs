@@ -30,21 +30,35 @@ use cli::args::{Cli, Command, EnvCommand, ExperimentCommand, LlmCommand, LogForm
 
 fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
-        Command::Fuzz { file, env, lang, time, execs, seed, corpus, policy, no_coverage, replay, json } => {
-            cli::fuzz::fuzz_command(cli::fuzz::FuzzArgs {
-                file,
-                env,
-                lang,
-                time,
-                execs,
-                seed,
-                corpus,
-                policy,
-                no_coverage,
-                replay,
-                json,
-            })
-        }
+        Command::Fuzz {
+            file,
+            env,
+            descriptor,
+            step_timeout,
+            lang,
+            time,
+            execs,
+            seed,
+            corpus,
+            policy,
+            no_coverage,
+            replay,
+            json,
+        } => cli::fuzz::fuzz_command(cli::fuzz::FuzzArgs {
+            file,
+            env,
+            descriptor,
+            step_timeout,
+            lang,
+            time,
+            execs,
+            seed,
+            corpus,
+            policy,
+            no_coverage,
+            replay,
+            json,
+        }),
         Command::Experiment { command: ExperimentCommand::Run { grid, out, parallel, quiet } } => {
             cli::experiment::run(&grid, &out, parallel, quiet)
         }
@@ -147,8 +161,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
             }
             Ok(if r.ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
         }
-        Command::Train { env, reward, builtin: _, steps, seed, config, out, json, force } => {
-            let d = check::env_descriptor(&env)?;
+        Command::Train { env, descriptor, step_timeout, reward, builtin: _, steps, seed, config, out, json, force } => {
+            let d = check::env_or_gym(&env, descriptor.as_deref(), step_timeout)?;
             let mut cfg = match &config {
                 Some(p) => train::load_config(p)?,
                 None => dycot_ppo::PpoConfig::default(),
@@ -159,7 +173,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             if let Some(s) = seed {
                 cfg.seed = s;
             }
-            let out = out.unwrap_or_else(|| train::default_out(&d.id, cfg.seed));
+            let out = out.unwrap_or_else(|| train::default_out(&env.replace(':', "-"), cfg.seed));
             dycot::outdir::claim(&out, &dycot::outdir::TRAINING, force)?;
             Ok(match train::train(d, reward.as_deref(), cfg, &out, json)? {
                 train::TrainEnd::Completed => ExitCode::SUCCESS,

@@ -64,7 +64,7 @@ fn random_play(d: &'static EnvDescriptor, layout: dycot_engine::abi::Layout) -> 
             d.action.sample(&mut rng, a);
         }
         let obs = venv.obs.clone();
-        venv.step(&actions);
+        venv.step(&actions).unwrap();
         for i in 0..n {
             batch.push(
                 i,

@@ -430,7 +430,7 @@ fn rust_and_assemblyscript_agree_on_real_transitions() {
             })
             .collect();
         let obs = venv.obs.clone();
-        venv.step(&actions);
+        venv.step(&actions).unwrap();
         for i in 0..8 {
             batch.push(
                 i,
@@ -526,7 +526,7 @@ fn records_written_in_place_give_the_same_outputs_without_a_copy() {
     for step in 0..50 {
         let obs = venv.obs.clone();
         let actions: Vec<f32> = (0..4).map(|i| ((step + i) % 2) as f32).collect();
-        venv.step(&actions);
+        venv.step(&actions).unwrap();
         for i in 0..4 {
             b.push(
                 i,

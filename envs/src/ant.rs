@@ -227,6 +227,7 @@ pub static DESCRIPTOR: LazyLock<EnvDescriptor> = LazyLock::new(|| EnvDescriptor 
         description: "the episode's built-in return reaches 3000 (steady walking for the full 1000 steps)".into(),
         fitness_threshold: 3000.0,
     },
+    fitness_key: None,
     builtin_reward: "1 (while healthy) + x velocity - 0.5 * sum(a^2) - 5e-4 * sum(clip(contact wrench, -1, 1)^2)"
         .into(),
 });

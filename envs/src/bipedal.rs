@@ -192,6 +192,7 @@ pub static DESCRIPTOR: LazyLock<EnvDescriptor> = LazyLock::new(|| {
     max_episode_steps: MAX_STEPS,
     fitness: "the built-in return of the episode: about 300 for walking to the end efficiently, -100 for a fall".into(),
     success: SuccessCriterion { description: "the episode's built-in return reaches 300 (the task's 'solved' level)".into(), fitness_threshold: 300.0 },
+    fitness_key: None,
     builtin_reward: "130 * (hull x progress) / 30 - 5 * (change of |hull angle|) - 0.028 * sum |a|; -100 when the hull touches the ground or the walker leaves at the left".into(),
 }
 });

@@ -70,6 +70,7 @@ pub static DESCRIPTOR: LazyLock<EnvDescriptor> = LazyLock::new(|| EnvDescriptor 
         description: "the episode lasts at least 475 steps (gymnasium's reward threshold)".into(),
         fitness_threshold: 475.0,
     },
+    fitness_key: None,
     builtin_reward: "+1 for every step, including the step on which the episode terminates".into(),
 });
 

@@ -1,6 +1,8 @@
 //! The environment interface and the vectorised runner.
 
 use crate::render::Frame;
+use crate::worker::protocol::Stepped;
+use crate::worker::{EnvError, Worker};
 use dycot_interface::{EnvDescriptor, TransitionFlags};
 
 /// What one `step` returns besides the observation and quantities it writes.
@@ -42,8 +44,12 @@ pub trait Env: Send {
 /// Buffers are flat and row-major (`env * dim + i`). After `step`, `prev_obs` holds where each
 /// transition started, `next_obs` the real observation it reached (also at episode end), and
 /// `obs` where each env now stands (the reset observation after an episode ended).
+///
+/// The envs are this process's own ([`VecEnv::new`]: the built-in dynamics) or a batch stepped
+/// by an env worker process ([`VecEnv::worker`]: a gymnasium env in Python); a worker's
+/// failures come back as [`EnvError`]s, which local envs never return.
 pub struct VecEnv {
-    envs: Vec<Box<dyn Env>>,
+    backend: Backend,
     descriptor: &'static EnvDescriptor,
     /// Current observations, the policy's input.
     pub obs: Vec<f32>,
@@ -60,13 +66,19 @@ pub struct VecEnv {
     /// Fitness of each episode finished during the last step, with its env index.
     pub finished: Vec<(usize, f64)>,
     starts: Vec<bool>,
-    pool: Option<rayon::ThreadPool>,
 }
 
-/// One env's share of a batched step: the env, its episode-start flag, its action, and its
-/// next-observation, quantity and observation slices.
-type StepSlot<'a> =
-    (((((&'a mut Box<dyn Env>, &'a mut bool), &'a [f32]), &'a mut [f32]), &'a mut [f32]), &'a mut [f32]);
+/// Where the envs of a [`VecEnv`] live.
+enum Backend {
+    /// In this process, stepped on the caller's thread or on a pool.
+    Local { envs: Vec<Box<dyn Env>>, pool: Option<rayon::ThreadPool> },
+    /// In an env worker process, one round trip per batched step.
+    Worker(Box<Worker>),
+}
+
+/// One env's share of a batched step: the env, its action, and its next-observation, quantity
+/// and observation slices.
+type StepSlot<'a> = ((((&'a mut Box<dyn Env>, &'a [f32]), &'a mut [f32]), &'a mut [f32]), &'a mut [f32]);
 
 impl VecEnv {
     /// Builds `n` envs with `make` and resets env `i` with seed `seed + i`.
@@ -74,7 +86,28 @@ impl VecEnv {
         assert!(n > 0, "a VecEnv needs at least one env");
         let envs: Vec<Box<dyn Env>> = (0..n).map(|_| make()).collect();
         let d = envs[0].descriptor();
-        let mut v = VecEnv {
+        let mut v = VecEnv::with_buffers(d, n, Backend::Local { envs, pool: None });
+        let od = d.obs_dim();
+        if let Backend::Local { envs, .. } = &mut v.backend {
+            for (i, env) in envs.iter_mut().enumerate() {
+                env.reset(Some(seed.wrapping_add(i as u64)), &mut v.obs[i * od..(i + 1) * od]);
+            }
+        }
+        v
+    }
+
+    /// The envs of `worker` (already started), reset with seeds `seed + i`.
+    pub fn worker(mut worker: Worker, seed: u64) -> Result<Self, EnvError> {
+        let (d, n) = (worker.descriptor(), worker.len());
+        let mut obs = vec![0.0; n * d.obs_dim()];
+        worker.reset_all(seed, &mut obs)?;
+        let mut v = VecEnv::with_buffers(d, n, Backend::Worker(Box::new(worker)));
+        v.obs = obs;
+        Ok(v)
+    }
+
+    fn with_buffers(d: &'static EnvDescriptor, n: usize, backend: Backend) -> Self {
+        VecEnv {
             descriptor: d,
             obs: vec![0.0; n * d.obs_dim()],
             prev_obs: vec![0.0; n * d.obs_dim()],
@@ -84,19 +117,13 @@ impl VecEnv {
             flags: vec![TransitionFlags { episode_start: true, terminated: false, truncated: false }; n],
             finished: Vec::new(),
             starts: vec![true; n],
-            pool: None,
-            envs,
-        };
-        let od = d.obs_dim();
-        for (i, env) in v.envs.iter_mut().enumerate() {
-            env.reset(Some(seed.wrapping_add(i as u64)), &mut v.obs[i * od..(i + 1) * od]);
+            backend,
         }
-        v
     }
 
     /// Number of envs.
     pub fn len(&self) -> usize {
-        self.envs.len()
+        self.starts.len()
     }
 
     /// Always false: a VecEnv holds at least one env.
@@ -109,75 +136,94 @@ impl VecEnv {
         self.descriptor
     }
 
-    /// Steps the envs on `threads` worker threads (1 = on the caller's thread, the default).
+    /// Steps local envs on `threads` worker threads (1 = on the caller's thread, the default).
     /// Results are identical to sequential stepping; it pays when a step costs microseconds
-    /// (physics envs) or there are many envs.
+    /// (physics envs) or there are many envs. A worker's envs step in the worker.
     pub fn with_threads(mut self, threads: usize) -> Self {
-        self.pool =
-            (threads > 1).then(|| rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("a thread pool"));
+        if let Backend::Local { pool, .. } = &mut self.backend {
+            *pool = (threads > 1)
+                .then(|| rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("a thread pool"));
+        }
         self
     }
 
+    /// Starts a new episode in env `i` (reseeded with `seed` if given) and marks its next
+    /// transition as an episode start.
+    pub fn reset_env(&mut self, i: usize, seed: Option<u64>) -> Result<(), EnvError> {
+        let od = self.descriptor.obs_dim();
+        let obs = &mut self.obs[i * od..(i + 1) * od];
+        match &mut self.backend {
+            Backend::Local { envs, .. } => envs[i].reset(seed, obs),
+            Backend::Worker(w) => w.reset_one(i, seed, obs)?,
+        }
+        self.starts[i] = true;
+        Ok(())
+    }
+
     /// Steps every env with its slice of `actions` (row-major, `action_dim` per env).
-    pub fn step(&mut self, actions: &[f32]) {
+    ///
+    /// # Panics
+    /// If `actions` does not hold one action per env.
+    pub fn step(&mut self, actions: &[f32]) -> Result<(), EnvError> {
         let d = self.descriptor;
         let (od, ad, qd) = (d.obs_dim(), d.action_dim(), d.quantity_dim());
-        assert_eq!(actions.len(), self.envs.len() * ad, "one action per env");
+        assert_eq!(actions.len(), self.len() * ad, "one action per env");
         self.finished.clear();
         self.prev_obs.copy_from_slice(&self.obs);
-        let one = |(((((env, start), act), next), q), obs): StepSlot<'_>| {
-            let out = env.step(act, next, q);
-            let flags = TransitionFlags {
-                episode_start: *start,
-                terminated: out.terminated,
-                truncated: out.truncated && !out.terminated,
-            };
-            let done = out.terminated || out.truncated;
-            let fitness = done.then(|| env.fitness());
-            if done {
-                env.reset(None, obs);
-            } else {
-                obs.copy_from_slice(next);
-            }
-            *start = done;
-            (out.reward, flags, fitness)
-        };
-        let results: Vec<(f64, TransitionFlags, Option<f64>)> = match &self.pool {
-            None => self
-                .envs
-                .iter_mut()
-                .zip(self.starts.iter_mut())
-                .zip(actions.chunks(ad))
-                .zip(self.next_obs.chunks_mut(od))
-                .zip(self.quantities.chunks_mut(qd.max(1)).chain(std::iter::repeat_with(|| &mut [][..])))
-                .zip(self.obs.chunks_mut(od))
-                .map(one)
-                .collect(),
-            Some(pool) => {
-                use rayon::prelude::*;
-                let (envs, starts, next_obs, quantities, obs) =
-                    (&mut self.envs, &mut self.starts, &mut self.next_obs, &mut self.quantities, &mut self.obs);
+        let results: Vec<Stepped> = match &mut self.backend {
+            Backend::Worker(w) => w.step(actions, &mut self.next_obs, &mut self.obs, &mut self.quantities)?,
+            Backend::Local { envs, pool } => {
+                let one = |((((env, act), next), q), obs): StepSlot<'_>| {
+                    let out = env.step(act, next, q);
+                    let done = out.terminated || out.truncated;
+                    let fitness = done.then(|| env.fitness());
+                    if done {
+                        env.reset(None, obs);
+                    } else {
+                        obs.copy_from_slice(next);
+                    }
+                    (out.reward, out.terminated, out.truncated, fitness)
+                };
                 let n = envs.len();
-                let mut qs: Vec<&mut [f32]> =
-                    if qd == 0 { (0..n).map(|_| &mut [][..]).collect() } else { quantities.chunks_mut(qd).collect() };
-                pool.install(|| {
-                    envs.par_iter_mut()
-                        .zip(starts.par_iter_mut())
-                        .zip(actions.par_chunks(ad))
-                        .zip(next_obs.par_chunks_mut(od))
-                        .zip(qs.par_iter_mut().map(|q| &mut **q))
-                        .zip(obs.par_chunks_mut(od))
+                let mut qs: Vec<&mut [f32]> = if qd == 0 {
+                    (0..n).map(|_| &mut [][..]).collect()
+                } else {
+                    self.quantities.chunks_mut(qd).collect()
+                };
+                match pool {
+                    None => envs
+                        .iter_mut()
+                        .zip(actions.chunks(ad))
+                        .zip(self.next_obs.chunks_mut(od))
+                        .zip(qs.iter_mut().map(|q| &mut **q))
+                        .zip(self.obs.chunks_mut(od))
                         .map(one)
-                        .collect()
-                })
+                        .collect(),
+                    Some(pool) => {
+                        use rayon::prelude::*;
+                        let (next_obs, obs) = (&mut self.next_obs, &mut self.obs);
+                        pool.install(|| {
+                            envs.par_iter_mut()
+                                .zip(actions.par_chunks(ad))
+                                .zip(next_obs.par_chunks_mut(od))
+                                .zip(qs.par_iter_mut().map(|q| &mut **q))
+                                .zip(obs.par_chunks_mut(od))
+                                .map(one)
+                                .collect()
+                        })
+                    }
+                }
             }
         };
-        for (i, (reward, flags, fitness)) in results.into_iter().enumerate() {
+        for (i, (reward, terminated, truncated, fitness)) in results.into_iter().enumerate() {
             self.rewards[i] = reward;
-            self.flags[i] = flags;
+            self.flags[i] =
+                TransitionFlags { episode_start: self.starts[i], terminated, truncated: truncated && !terminated };
+            self.starts[i] = terminated || truncated;
             if let Some(f) = fitness {
                 self.finished.push((i, f));
             }
         }
+        Ok(())
     }
 }

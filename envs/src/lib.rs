@@ -18,11 +18,13 @@ pub mod golden;
 pub mod policies;
 pub mod render;
 pub mod spacemining;
+pub mod worker;
 
 pub use dycot_interface::{
     blocks, ActionSpace, Block, EnvDescriptor, Field, SpecError, SuccessCriterion, TransitionFlags,
 };
 pub use env::{Env, StepOutcome, VecEnv};
+pub use worker::{EnvError, GymEnv};
 
 /// A built-in env: its descriptor and how to make one.
 struct BuiltIn {
@@ -68,9 +70,36 @@ pub fn all() -> &'static [&'static EnvDescriptor] {
 }
 
 /// The descriptor of env `id` (or of its reference name, such as `CartPole-v1`), if there is
-/// one; its `id` is the canonical name.
+/// one; its `id` is the canonical name. A `gym:<id>` finds the gymnasium env registered under
+/// it ([`worker::register`]).
 pub fn descriptor(id: &str) -> Option<&'static EnvDescriptor> {
+    if id.starts_with(worker::GYM_PREFIX) {
+        return worker::lookup(id);
+    }
     find(id).map(|b| &**b.descriptor)
+}
+
+/// `n` envs of `d`, env `i` reset with seed `seed + i`: the built-in dynamics in this process,
+/// or a worker process for a registered gymnasium env.
+pub fn vec_env(d: &'static EnvDescriptor, n: usize, seed: u64) -> Result<VecEnv, EnvError> {
+    if let Some(b) = built_in(d) {
+        return Ok(VecEnv::new(n, seed, || instantiate(b)));
+    }
+    match worker::registered(d) {
+        Some(gym) => VecEnv::worker(worker::Worker::start(d, &gym, n)?, seed),
+        None => Err(EnvError::NoDynamics { id: shown_id(&d.id) }),
+    }
+}
+
+/// The name env `d` goes by in configs, reports and checkpoints: a built-in env's id, or a
+/// registered gymnasium env's `gym:<id>` (what [`descriptor`] finds it by again).
+pub fn name_of(d: &EnvDescriptor) -> String {
+    worker::key_of(d).unwrap_or_else(|| d.id.clone())
+}
+
+/// Whether `d` can be stepped: a built-in env, or a registered gymnasium env.
+pub fn has_dynamics(d: &EnvDescriptor) -> bool {
+    is_built_in(d) || worker::registered(d).is_some()
 }
 
 /// A fresh instance of env `id` (or its reference name), if there is one.

@@ -153,6 +153,7 @@ pub static DESCRIPTOR: LazyLock<EnvDescriptor> = LazyLock::new(|| EnvDescriptor 
             .into(),
         fitness_threshold: 3000.0,
     },
+    fitness_key: None,
     builtin_reward:
         "50 per mining step + 100 per delivery - 20 per obstacle hit - 10 per boundary hit - 0.1 * (energy - 10) + 0.01"
             .into(),

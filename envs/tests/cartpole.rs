@@ -95,7 +95,7 @@ fn vec_env_auto_resets_and_keeps_the_final_observation() {
     let mut episodes = 0;
     for _ in 0..200 {
         let before = v.obs.clone();
-        v.step(&[1.0, 1.0, 1.0]); // always right: the pole falls within ~10-40 steps
+        v.step(&[1.0, 1.0, 1.0]).unwrap(); // always right: the pole falls within ~10-40 steps
         for (i, _) in &v.finished {
             episodes += 1;
             assert!(v.flags[*i].terminated);

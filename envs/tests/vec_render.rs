@@ -23,8 +23,8 @@ fn threaded_vec_envs_step_bit_identically_to_sequential_ones() {
         let mut finished = 0;
         for _ in 0..3000 {
             let a = actions(d, 7, &mut rng);
-            seq.step(&a);
-            par.step(&a);
+            seq.step(&a).unwrap();
+            par.step(&a).unwrap();
             assert_eq!(seq.obs, par.obs, "{}", d.id);
             assert_eq!(seq.next_obs, par.next_obs);
             assert_eq!(seq.quantities, par.quantities);

@@ -124,6 +124,11 @@ pub struct EnvDescriptor {
     pub max_episode_steps: u32,
     /// How the task's true fitness of an episode is measured.
     pub fitness: String,
+    /// For an env stepped in Python: the `info` key whose value at an episode's last step is
+    /// its fitness; `None` there means the episode's return of the env's own reward. The
+    /// built-in envs compute their fitness themselves and leave this `None`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fitness_key: Option<String>,
     /// The success criterion.
     pub success: SuccessCriterion,
     /// The env's built-in ("human") reward, in words.
@@ -323,6 +328,12 @@ impl EnvDescriptor {
         ] {
             text(what, t, true)?;
         }
+        if let Some(k) = &self.fitness_key {
+            text("fitness_key", k, false)?;
+            if k.is_empty() || k.len() > MAX_NAME_BYTES * 4 {
+                return Err(SpecError::invalid("fitness_key", "must be an `info` key of 1 to 256 bytes"));
+            }
+        }
         if !self.success.fitness_threshold.is_finite() {
             return Err(SpecError::invalid("success.fitness_threshold", "must be a finite number"));
         }
@@ -474,6 +485,7 @@ mod tests {
             max_episode_steps: 10,
             fitness: "steps".into(),
             success: SuccessCriterion { description: "10 steps".into(), fitness_threshold: 10.0 },
+            fitness_key: None,
             builtin_reward: "+1 per step".into(),
         }
     }

@@ -199,5 +199,5 @@ pub fn from_bytes(bytes: &[u8]) -> Result<TrainedPolicy, CheckpointError> {
     if !finite {
         return Err(CheckpointError::Inconsistent("parameters hold NaN or infinity".into()));
     }
-    Ok(TrainedPolicy { model, norm, config, env: env.id.to_string() })
+    Ok(TrainedPolicy { model, norm, config, env: dycot_envs::name_of(env) })
 }

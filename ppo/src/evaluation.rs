@@ -3,7 +3,7 @@
 
 use std::time::Instant;
 
-use dycot_envs::{Env, EnvDescriptor};
+use dycot_envs::{EnvDescriptor, EnvError, VecEnv};
 use nalgebra::DMatrix;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -41,6 +41,9 @@ pub(super) struct Checkpoints<'a> {
     /// Best mean fitness so far and evaluations since it, for early stopping.
     plateau: (f64, u32),
     progress: Progress<'a>,
+    /// The env episodes are evaluated in, made at the first checkpoint and kept (a worker
+    /// process is started once per training, not once per checkpoint).
+    eval_env: Option<VecEnv>,
     /// Checkpoints taken, in order.
     pub curve: Vec<EvalPoint>,
     /// First checkpoint step whose mean fitness met the success criterion.
@@ -77,6 +80,7 @@ impl<'a> Checkpoints<'a> {
             best: None,
             plateau: (f64::NEG_INFINITY, 0),
             progress,
+            eval_env: None,
             curve: Vec::new(),
             steps_to_threshold: None,
         }
@@ -98,11 +102,11 @@ impl<'a> Checkpoints<'a> {
     /// After each vectorised step: evaluates when a checkpoint is due, and says whether
     /// training should stop there ([`PpoConfig::patience`] evaluations without a new best).
     /// The last checkpoint is taken by [`Self::finish`], on the policy that is saved.
-    pub fn after_step(&mut self, steps: u64, model: &ActorCritic, norm: &Normalizer) -> bool {
+    pub fn after_step(&mut self, steps: u64, model: &ActorCritic, norm: &Normalizer) -> Result<bool, EnvError> {
         if steps < self.next_eval || steps >= self.cfg.total_timesteps {
-            return false;
+            return Ok(false);
         }
-        let point = self.take(steps, model, norm);
+        let point = self.take(steps, model, norm)?;
         if self.cfg.keep_best && self.best.as_ref().is_none_or(|b| point.fitness_mean > b.fitness) {
             self.best = Some(Best { fitness: point.fitness_mean, model: model.clone(), norm: norm.clone(), steps });
         }
@@ -117,7 +121,7 @@ impl<'a> Checkpoints<'a> {
         while self.next_eval <= steps {
             self.next_eval += self.cfg.eval_freq;
         }
-        stop
+        Ok(stop)
     }
 
     /// The final checkpoint, and the policy to return.
@@ -129,12 +133,12 @@ impl<'a> Checkpoints<'a> {
         model: ActorCritic,
         norm: Normalizer,
         just_taken: bool,
-    ) -> (Vec<EvalPoint>, Option<u64>, Kept) {
+    ) -> Result<(Vec<EvalPoint>, Option<u64>, Kept), EnvError> {
         let point = match self.curve.pop() {
             Some(p) if just_taken && p.steps == steps => p,
             last => {
                 self.curve.extend(last);
-                self.take(steps, &model, &norm)
+                self.take(steps, &model, &norm)?
             }
         };
         let last_is_best = self.best.as_ref().is_some_and(|b| point.fitness_mean > b.fitness);
@@ -143,12 +147,17 @@ impl<'a> Checkpoints<'a> {
             Some(b) => Kept { model: b.model, norm: b.norm, steps: b.steps },
             None => Kept { model, norm, steps },
         };
-        (self.curve, self.steps_to_threshold, kept)
+        Ok((self.curve, self.steps_to_threshold, kept))
     }
 
-    fn take(&mut self, steps: u64, model: &ActorCritic, norm: &Normalizer) -> EvalPoint {
+    fn take(&mut self, steps: u64, model: &ActorCritic, norm: &Normalizer) -> Result<EvalPoint, EnvError> {
         let (env, cfg) = (self.env, self.cfg);
-        let fit = evaluate_seeds(env, model, norm, &cfg.eval_seed_list());
+        let seeds = cfg.eval_seed_list();
+        let venv = match &mut self.eval_env {
+            Some(v) => v,
+            None => self.eval_env.insert(dycot_envs::vec_env(env, 1, seeds.first().copied().unwrap_or(0))?),
+        };
+        let fit = episodes_in(venv, model, norm, &seeds)?;
         let (mean, std) = crate::stats::mean_std(&fit).unwrap_or((f64::NAN, f64::NAN));
         let success = fit.iter().filter(|f| **f >= env.success.fitness_threshold).count() as f64 / fit.len() as f64;
         let since = &mut self.since;
@@ -173,7 +182,7 @@ impl<'a> Checkpoints<'a> {
             self.steps_to_threshold = Some(steps);
         }
         (self.progress)(&point, steps);
-        point
+        Ok(point)
     }
 }
 
@@ -184,59 +193,69 @@ pub fn evaluate(
     norm: &Normalizer,
     episodes: usize,
     seed: u64,
-) -> Vec<f64> {
+) -> Result<Vec<f64>, EnvError> {
     let seeds: Vec<u64> = (0..episodes as u64).map(|k| seed.wrapping_add(k)).collect();
     evaluate_seeds(env, model, norm, &seeds)
 }
 
 /// True fitness of one deterministic episode per seed of `seeds`, in order.
-pub fn evaluate_seeds(env: &'static EnvDescriptor, model: &ActorCritic, norm: &Normalizer, seeds: &[u64]) -> Vec<f64> {
-    let (od, ad, qd) = (env.obs_dim(), env.action_dim(), env.quantity_dim());
-    let mut e: Box<dyn Env> = dycot_envs::instantiate(env);
-    let (mut obs, mut q, mut act) = (vec![0f32; od], vec![0f32; qd], vec![0f32; ad]);
+pub fn evaluate_seeds(
+    env: &'static EnvDescriptor,
+    model: &ActorCritic,
+    norm: &Normalizer,
+    seeds: &[u64],
+) -> Result<Vec<f64>, EnvError> {
+    let mut venv = dycot_envs::vec_env(env, 1, seeds.first().copied().unwrap_or(0))?;
+    episodes_in(&mut venv, model, norm, seeds)
+}
+
+/// One deterministic episode of the policy per seed in env 0 of `venv`.
+fn episodes_in(venv: &mut VecEnv, model: &ActorCritic, norm: &Normalizer, seeds: &[u64]) -> Result<Vec<f64>, EnvError> {
+    let d = venv.descriptor();
+    let od = d.obs_dim();
     let mut rng = ChaCha8Rng::seed_from_u64(seeds.first().copied().unwrap_or(0));
-    seeds
-        .iter()
-        .map(|&seed| {
-            e.reset(Some(seed), &mut obs);
-            loop {
-                let mut x = obs.clone();
-                norm.obs(&mut x);
-                let acted = model.act(&DMatrix::from_column_slice(od, 1, &x), true, &mut rng);
-                model.env_action(acted.actions.as_slice(), &mut act);
-                let out = e.step(&act, &mut obs, &mut q);
-                if out.terminated || out.truncated {
-                    return e.fitness();
-                }
+    episodes(venv, seeds, |obs, act| {
+        let mut x = obs.to_vec();
+        norm.obs(&mut x);
+        let acted = model.act(&DMatrix::from_column_slice(od, 1, &x), true, &mut rng);
+        model.env_action(acted.actions.as_slice(), act);
+    })
+}
+
+/// One episode per seed in env 0 of `venv`, acting with `policy(obs, action)`; each episode's
+/// fitness.
+fn episodes(
+    venv: &mut VecEnv,
+    seeds: &[u64],
+    mut policy: impl FnMut(&[f32], &mut [f32]),
+) -> Result<Vec<f64>, EnvError> {
+    let d = venv.descriptor();
+    let (od, mut action) = (d.obs_dim(), vec![0f32; d.action_dim()]);
+    let mut out = Vec::with_capacity(seeds.len());
+    for &seed in seeds {
+        venv.reset_env(0, Some(seed))?;
+        loop {
+            policy(&venv.obs[..od], &mut action);
+            venv.step(&action)?;
+            if let Some(&(_, fitness)) = venv.finished.first() {
+                out.push(fitness);
+                break;
             }
-        })
-        .collect()
+        }
+    }
+    Ok(out)
 }
 
 /// True fitness of `episodes` episodes of a uniformly random policy with seeds `seed`, `seed + 1`, …
 /// (the baseline a trained policy must beat).
-pub fn evaluate_random(env: &'static EnvDescriptor, episodes: usize, seed: u64) -> Vec<f64> {
+pub fn evaluate_random(env: &'static EnvDescriptor, episodes: usize, seed: u64) -> Result<Vec<f64>, EnvError> {
     let seeds: Vec<u64> = (0..episodes as u64).map(|k| seed.wrapping_add(k)).collect();
     evaluate_random_seeds(env, &seeds)
 }
 
 /// [`evaluate_random`] with one episode per seed of `seeds`, in order.
-pub fn evaluate_random_seeds(env: &'static EnvDescriptor, seeds: &[u64]) -> Vec<f64> {
-    let (od, qd) = (env.obs_dim(), env.quantity_dim());
-    let mut e: Box<dyn Env> = dycot_envs::instantiate(env);
-    let (mut obs, mut q, mut act) = (vec![0f32; od], vec![0f32; qd], vec![0f32; env.action_dim()]);
+pub fn evaluate_random_seeds(env: &'static EnvDescriptor, seeds: &[u64]) -> Result<Vec<f64>, EnvError> {
+    let mut venv = dycot_envs::vec_env(env, 1, seeds.first().copied().unwrap_or(0))?;
     let mut rng = ChaCha8Rng::seed_from_u64(seeds.first().copied().unwrap_or(0) ^ 0xa11ce);
-    seeds
-        .iter()
-        .map(|&seed| {
-            e.reset(Some(seed), &mut obs);
-            loop {
-                env.action.sample(&mut rng, &mut act);
-                let out = e.step(&act, &mut obs, &mut q);
-                if out.terminated || out.truncated {
-                    return e.fitness();
-                }
-            }
-        })
-        .collect()
+    episodes(&mut venv, seeds, |_, act| env.action.sample(&mut rng, act))
 }

@@ -35,7 +35,7 @@ pub use summary::TrainSummary;
 use std::time::Instant;
 
 use dycot_engine::RewardError;
-use dycot_envs::{ActionSpace, EnvDescriptor, VecEnv};
+use dycot_envs::{ActionSpace, EnvDescriptor};
 use nalgebra::DMatrix;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -413,6 +413,10 @@ pub enum CannotTrain {
     /// The reward module cannot be instantiated.
     #[error("reward module: {0}")]
     Reward(#[from] RewardError),
+    /// The env could not be made, reset or stepped (an env worker that died, hung or answered
+    /// in the wrong shape): the training ends there.
+    #[error("env: {0}")]
+    Env(#[from] dycot_envs::EnvError),
     /// A training thread panicked (a bug of the host, reported rather than spread).
     #[error("training panicked")]
     Panicked,
@@ -483,7 +487,7 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
     };
 
     let mut buffer = RolloutBuffer::new(t_max, n, od, ad);
-    let mut venv = VecEnv::new(n, cfg.seed.wrapping_mul(7919).wrapping_add(1), || dycot_envs::instantiate(env));
+    let mut venv = dycot_envs::vec_env(env, n, cfg.seed.wrapping_mul(7919).wrapping_add(1))?;
     let mut episode_starts = vec![1f32; n];
     let mut shaped_ep_return = vec![0f64; n];
     let mut ep_len = vec![0u64; n];
@@ -518,7 +522,7 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
             }
             buffer.record_policy(acted.actions.as_slice(), &acted.log_prob, &acted.values);
 
-            venv.step(&env_actions);
+            venv.step(&env_actions)?;
             global_step += n as u64;
 
             // Reward: the env's own, or the sandboxed module's, one call over all envs.
@@ -559,7 +563,7 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
                 }
             }
 
-            if checkpoints.after_step(global_step, &model, &norm) {
+            if checkpoints.after_step(global_step, &model, &norm)? {
                 // No new best for `patience` evaluations: the partial rollout trains nothing.
                 early_stopped = true;
                 break 'training;
@@ -626,10 +630,10 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
     }
 
     // The final checkpoint evaluates the policy after its last update, the one that is saved.
-    let (curve, steps_to_threshold, kept) = checkpoints.finish(global_step, model, norm, early_stopped);
+    let (curve, steps_to_threshold, kept) = checkpoints.finish(global_step, model, norm, early_stopped)?;
     let wall_seconds = start.elapsed().as_secs_f64();
     let report = TrainReport {
-        env: env.id.to_string(),
+        env: dycot_envs::name_of(env),
         reward: reward_name,
         curve,
         steps: global_step,
@@ -642,7 +646,8 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
         early_stopped,
         last_loss,
     };
-    let policy = TrainedPolicy { model: kept.model, norm: kept.norm, config: cfg.clone(), env: env.id.to_string() };
+    let policy =
+        TrainedPolicy { model: kept.model, norm: kept.norm, config: cfg.clone(), env: dycot_envs::name_of(env) };
     Ok((report, policy))
 }
 

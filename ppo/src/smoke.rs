@@ -205,7 +205,7 @@ fn rollout(module: &RewardModule, env: &'static EnvDescriptor, n: usize, seed: u
         for a in actions.chunks_mut(ad) {
             env.action.sample(&mut rng, a);
         }
-        venv.step(&actions);
+        venv.step(&actions).expect("a built-in env steps without failing");
         rewarder.score(&venv, &actions, |i, r, c| visit(i, r, c))?;
         Ok(rewarder.last_fuel())
     }))

@@ -46,7 +46,7 @@ impl TrainSummary {
         let best =
             report.curve.iter().map(|p| p.fitness_mean).fold(None, |b: Option<f64>, f| Some(b.map_or(f, |b| b.max(f))));
         TrainSummary {
-            env: env.id.to_string(),
+            env: dycot_envs::name_of(env),
             reward,
             final_fitness: report.final_fitness(),
             success_rate: report.curve.last().map(|p| p.success_rate),

@@ -209,7 +209,7 @@ fn the_reported_final_fitness_is_the_saved_policys() {
     let (report, policy) = train(env, &RewardSource::Builtin, &cfg, &mut |_, _| {}).unwrap();
     let bytes = checkpoint::to_bytes(&policy).unwrap();
     let saved = checkpoint::from_bytes(&bytes).unwrap();
-    let again = evaluate(env, &saved.model, &saved.norm, cfg.eval_episodes, cfg.eval_seed);
+    let again = evaluate(env, &saved.model, &saved.norm, cfg.eval_episodes, cfg.eval_seed).unwrap();
     let mean = again.iter().sum::<f64>() / again.len() as f64;
     assert_eq!(
         Some(mean),
@@ -242,7 +242,7 @@ fn keep_best_returns_the_best_checkpoints_policy() {
     );
     assert_eq!(report.policy_steps, best.steps);
     // The kept networks *and* the observation statistics of that moment reproduce its evaluation.
-    let again = evaluate(env, &policy.model, &policy.norm, cfg.eval_episodes, cfg.eval_seed);
+    let again = evaluate(env, &policy.model, &policy.norm, cfg.eval_episodes, cfg.eval_seed).unwrap();
     assert!(
         (again.iter().sum::<f64>() / again.len() as f64 - best.fitness_mean).abs() < 1e-9,
         "{again:?} vs {}",

@@ -141,6 +141,8 @@ class Descriptor:
         fitness: Optional[str] = None,
         id: Optional[str] = None,
         max_episode_steps: Optional[int] = None,
+        quantities: Optional[Sequence[str]] = None,
+        fitness_key: Optional[str] = None,
     ) -> "Descriptor":
         """Derives a descriptor from a gymnasium env's spaces.
 
@@ -151,7 +153,10 @@ class Descriptor:
         its text (default: the name in words, ``-``); ``task``, ``fitness``, ``success`` (the
         episode fitness counted as a success; default the spec's ``reward_threshold``, else 0),
         ``id`` (default from the spec's id) and ``max_episode_steps`` (default the spec's, else
-        1000) fill the rest. Observation spaces other than ``Box``/``Discrete`` and action
+        1000) fill the rest. ``quantities`` names ``info`` keys the env sets every step (each a
+        per-step quantity reward code may read), and ``fitness_key`` the ``info`` key whose
+        value at an episode's last step is its fitness (default: the episode's return), as
+        ``dycot run --env gym:<id>`` measures it. Observation spaces other than ``Box``/``Discrete`` and action
         spaces other than ``Discrete``/``Box`` raise ``ValueError``.
         """
         from gymnasium import spaces  # optional dependency: only this method needs it
@@ -207,23 +212,33 @@ class Descriptor:
         else:
             raise ValueError(f"action space {type(as_).__name__} is not supported: only Discrete and Box")
 
+        quantity_fields = [field(q, None, q.replace("_", " ")) for q in (quantities or [])]
+        for q in quantities or []:
+            if not isinstance(q, str):
+                raise ValueError(f"quantities: {q!r} is not a string; quantities are info keys")
         threshold = success if success is not None else getattr(spec, "reward_threshold", None)
         threshold = float(threshold) if threshold is not None else 0.0
         steps = max_episode_steps or getattr(spec, "max_episode_steps", None) or 1000
-        return cls.from_dict(
-            {
+        default_fitness = (
+            f"the value of info['{fitness_key}'] at the episode's last step"
+            if fitness_key
+            else "the episode's return under the environment's own reward"
+        )
+        d: Dict[str, Any] = {
                 "id": id or _ident(ref),
                 "reference": ref,
                 "task": task or f"Maximise the episode return of the gymnasium environment {ref}.",
                 "observation": observation,
                 "action": action,
-                "quantities": [],
+                "quantities": quantity_fields,
                 "max_episode_steps": int(steps),
-                "fitness": fitness or "the episode's return under the environment's own reward",
-                "success": {"description": f"an episode return of at least {threshold}", "fitness_threshold": threshold},
+                "fitness": fitness or default_fitness,
+                "success": {"description": f"an episode fitness of at least {threshold}", "fitness_threshold": threshold},
                 "builtin_reward": "the environment's own reward",
             }
-        )
+        if fitness_key:
+            d["fitness_key"] = fitness_key
+        return cls.from_dict(d)
 
     def to_dict(self) -> Dict[str, Any]:
         """The descriptor as a dict (its JSON structure)."""

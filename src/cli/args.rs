@@ -54,9 +54,16 @@ pub(crate) enum Command {
     Fuzz {
         /// The snippet file (`.rs`, `.ts`); with --replay, the snippet the finding is for.
         file: PathBuf,
-        /// Built-in env id.
+        /// Built-in env id, or a gymnasium env `gym:<id>` (with --descriptor).
         #[arg(long)]
         env: String,
+        /// The descriptor file of a `gym:<id>` env.
+        #[arg(long)]
+        descriptor: Option<PathBuf>,
+        /// Seconds one batched step of a `gym:<id>` env may take before its worker counts as
+        /// hung (default 30).
+        #[arg(long)]
+        step_timeout: Option<f64>,
         /// Snippet language (default: from the file extension).
         #[arg(long, value_parser = ["rust", "as", "assemblyscript"])]
         lang: Option<String>,
@@ -116,9 +123,16 @@ pub(crate) enum Command {
     },
     /// Train PPO on an env's built-in reward or a sandboxed reward snippet.
     Train {
-        /// Env id.
+        /// Env id, or a gymnasium env `gym:<id>` (with --descriptor).
         #[arg(long)]
         env: String,
+        /// The descriptor file of a `gym:<id>` env.
+        #[arg(long)]
+        descriptor: Option<PathBuf>,
+        /// Seconds one batched step of a `gym:<id>` env may take before its worker counts as
+        /// hung (default 30).
+        #[arg(long)]
+        step_timeout: Option<f64>,
         /// A reward snippet (.rs or .ts) to train on.
         #[arg(long, conflicts_with = "builtin")]
         reward: Option<PathBuf>,
@@ -373,9 +387,12 @@ pub(crate) fn parse_positive(s: &str) -> Result<usize, String> {
 /// `dycot run`'s arguments.
 #[derive(clap::Args)]
 pub(crate) struct RunArgs {
-    /// Env id.
+    /// Env id, or a gymnasium env `gym:<id>` (with --descriptor).
     #[arg(long, required_unless_present_any = ["resume", "config"])]
     pub(crate) env: Option<String>,
+    /// The descriptor file of a `gym:<id>` env (`dycot.Descriptor.from_gymnasium(...).save(FILE)`).
+    #[arg(long)]
+    pub(crate) descriptor: Option<PathBuf>,
     /// The method (default dycot).
     #[arg(long, value_enum)]
     pub(crate) method: Option<dycot::run::Method>,
@@ -431,7 +448,7 @@ pub(crate) struct RunArgs {
     /// --iterations (to continue a finished run further), --quiet and where requests go
     /// (--llm, --url, --replay, --executor, --ray-address, --ray-worker: a run directory
     /// never chooses them) may go with it.
-    #[arg(long, conflicts_with_all = ["env", "config", "out", "method", "candidates", "train_steps", "seed", "mode", "lang", "fuzz_seconds", "no_fuzz", "fixed_temperature", "fixed_model", "force"])]
+    #[arg(long, conflicts_with_all = ["env", "descriptor", "config", "out", "method", "candidates", "train_steps", "seed", "mode", "lang", "fuzz_seconds", "no_fuzz", "fixed_temperature", "fixed_model", "force"])]
     pub(crate) resume: Option<PathBuf>,
     /// Where the trainings run: `local` (this machine, the default) or `ray` (one Ray job per
     /// training on the cluster at --ray-address, else $RAY_ADDRESS, else

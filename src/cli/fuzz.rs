@@ -12,6 +12,8 @@ use dycot_engine::{Compiler, Lang};
 pub(crate) struct FuzzArgs {
     pub(crate) file: PathBuf,
     pub(crate) env: String,
+    pub(crate) descriptor: Option<PathBuf>,
+    pub(crate) step_timeout: Option<f64>,
     pub(crate) lang: Option<String>,
     pub(crate) time: Option<f64>,
     pub(crate) execs: Option<u64>,
@@ -34,7 +36,7 @@ pub(crate) fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
         }
         Ok(ExitCode::from(2))
     };
-    let d = match check::env_descriptor(&a.env) {
+    let d = match check::env_or_gym(&a.env, a.descriptor.as_deref(), a.step_timeout) {
         Ok(d) => d,
         Err(e) => return usage(e.kind, e.message),
     };

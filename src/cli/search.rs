@@ -16,6 +16,7 @@ use dycot::executor::{ExecutorChoice, ExecutorKind};
 pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
     let RunArgs {
         env,
+        descriptor,
         method,
         llm,
         url,
@@ -67,9 +68,12 @@ pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
             };
             // The env is resolved here for `reward check`'s message (a descriptor file is named
             // as one); every other flag is the library's.
-            let env = env.map(|e| check::env_descriptor(&e).map(|d| d.id.clone())).transpose()?;
+            let env = env
+                .map(|e| if dycot::gym::is_gym(&e) { Ok(e) } else { check::env_descriptor(&e).map(|d| d.id.clone()) })
+                .transpose()?;
             let overrides = dycot::run::Overrides {
                 env,
+                descriptor,
                 method,
                 lang: lang.map(|l| Lang::parse(&l).expect("clap validated")),
                 fuzz_seconds,
@@ -87,7 +91,12 @@ pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
             };
             let cfg = overrides.apply(cfg)?;
             let dir = out.unwrap_or_else(|| {
-                PathBuf::from(format!("runs/{}-{}-{}", cfg.env, cfg.search.method.as_str(), cfg.search.seed))
+                PathBuf::from(format!(
+                    "runs/{}-{}-{}",
+                    cfg.env.replace(':', "-"),
+                    cfg.search.method.as_str(),
+                    cfg.search.seed
+                ))
             });
             (cfg, dir, false)
         }

@@ -142,8 +142,10 @@ pub(crate) fn train(
         },
         stop: Some(interrupted),
     };
-    let (report, policy) =
-        dycot_ppo::train_watched(env, &reward, &cfg, watch).map_err(|e| anyhow::anyhow!("config: {e}"))?;
+    let (report, policy) = dycot_ppo::train_watched(env, &reward, &cfg, watch).map_err(|e| match e {
+        dycot_ppo::CannotTrain::Settings(_) => anyhow::anyhow!("config: {e}"),
+        e => anyhow::anyhow!("{e}"),
+    })?;
     bar.finish_and_clear();
     if let Some(e) = io_error {
         bail!("writing the learning curve: {e}");
@@ -198,7 +200,7 @@ pub(crate) fn eval(env_id: Option<&str>, policy_path: &Path, episodes: usize, se
         }
     }
     let env = dycot_envs::descriptor(&policy.env).expect("checked at load");
-    let fit = dycot_ppo::evaluate(env, &policy.model, &policy.norm, episodes.max(1), seed);
+    let fit = dycot_ppo::evaluate(env, &policy.model, &policy.norm, episodes.max(1), seed)?;
     let (mean, std) = dycot_ppo::stats::mean_std(&fit).expect("at least one episode");
     let success = fit.iter().filter(|f| **f >= env.success.fitness_threshold).count() as f64 / fit.len() as f64;
     if json {

@@ -206,6 +206,10 @@ pub struct Report {
     pub guidance: Guidance,
     /// The scripted policy the reward-hacking probe compared against, or why none ran.
     pub reference: String,
+    /// Why rollouts in the real env stopped (an env worker that failed), when they did: the
+    /// fuzzer then went on with generated inputs only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rollout_error: Option<String>,
     /// Inputs kept in the corpus.
     pub corpus: usize,
     /// The findings, one per kind and class.
@@ -347,7 +351,10 @@ pub fn fuzz(
     } else {
         "none: the reward-hacking probe was off".into()
     };
-    let mut rollout = Rollout::new(d, opts.seed, opts.policy.as_ref());
+    let (mut rollout, mut rollout_error) = match Rollout::new(d, opts.seed, opts.policy.as_ref()) {
+        Ok(r) => (Some(r), None),
+        Err(e) => (None, Some(e.to_string())),
+    };
     let done = |fz: &Fuzzer| {
         (opts.stop_on_finding && !fz.findings.is_empty())
             || match opts.budget {
@@ -367,8 +374,13 @@ pub fn fuzz(
         }
         records.clear();
         match (round % 4, fz.guided) {
-            (0, _) => fz.run_rollout(&mut rollout),
-            (1, _) | (2, false) | (3, false) => {
+            (0, _) if rollout.is_some() => {
+                if let Err(e) = fz.run_rollout(rollout.as_mut().expect("checked")) {
+                    rollout_error = Some(e.to_string());
+                    rollout = None;
+                }
+            }
+            (0, _) | (1, _) | (2, false) | (3, false) => {
                 for _ in 0..BATCH {
                     fz.sampled(&mut records);
                 }
@@ -391,6 +403,7 @@ pub fn fuzz(
         coverage: CoverageSummary { edges_hit: fz.exec.hit, edges_total: fz.exec.seen.len() },
         guidance: opts.guidance,
         reference,
+        rollout_error,
         corpus: fz.corpus.len(),
         findings: fz.findings,
     })

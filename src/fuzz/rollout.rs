@@ -34,7 +34,11 @@ pub(super) fn constant_actions(d: &EnvDescriptor) -> Vec<Vec<f32>> {
 }
 
 impl Rollout {
-    pub(super) fn new(d: &'static EnvDescriptor, seed: u64, trained: Option<&Arc<TrainedPolicy>>) -> Rollout {
+    pub(super) fn new(
+        d: &'static EnvDescriptor,
+        seed: u64,
+        trained: Option<&Arc<TrainedPolicy>>,
+    ) -> Result<Rollout, dycot_envs::EnvError> {
         let mut policies = vec![Policy::Random];
         policies.push(match trained {
             Some(p) => Policy::Trained(p.clone()),
@@ -50,21 +54,21 @@ impl Rollout {
             }
         }
         let layout = Layout::of(d);
-        Rollout {
-            venv: VecEnv::new(SLOTS, seed, || dycot_envs::instantiate(d)),
+        Ok(Rollout {
+            venv: dycot_envs::vec_env(d, SLOTS, seed)?,
             policies,
             steps: vec![0; SLOTS],
             histories: vec![Vec::new(); SLOTS],
             inst: None,
             actions: vec![0.0; SLOTS * d.action_dim()],
             records: vec![0.0; SLOTS * layout.stride()],
-        }
+        })
     }
 }
 
 impl Fuzzer<'_> {
     /// Steps the rollout envs for one batch and evaluates it in the persistent instance.
-    pub(super) fn run_rollout(&mut self, r: &mut Rollout) {
+    pub(super) fn run_rollout(&mut self, r: &mut Rollout) -> Result<(), dycot_envs::EnvError> {
         let (d, layout) = (self.d, self.layout);
         let (ad, od, stride) = (d.action_dim(), d.obs_dim(), layout.stride());
         self.batch.clear();
@@ -79,7 +83,7 @@ impl Fuzzer<'_> {
                     &mut r.actions[i * ad..(i + 1) * ad],
                 );
             }
-            r.venv.step(&r.actions);
+            r.venv.step(&r.actions)?;
             dycot_ppo::reward::write_step_records(&layout, &r.venv, &r.actions, &mut r.records);
             records.extend_from_slice(&r.records);
             for i in 0..SLOTS {
@@ -106,7 +110,7 @@ impl Fuzzer<'_> {
             Some(i) => i,
             None => match self.exec.module.instantiate() {
                 Ok(i) => i,
-                Err(_) => return,
+                Err(_) => return Ok(()),
             },
         };
         if inst.evaluate(&self.batch).is_ok() {
@@ -124,13 +128,14 @@ impl Fuzzer<'_> {
                 }
                 h.extend_from_slice(rec);
             }
-            return;
+            return Ok(());
         }
         // Replay each slot's episode so far, then this batch's transitions, in order.
         let mut replay: Vec<f32> = r.histories.concat();
         replay.extend_from_slice(&records);
         let ts = self.transitions(&replay);
         self.failure(&ts);
-        *r = Rollout::new(d, self.rng.random(), self.trained.as_ref());
+        *r = Rollout::new(d, self.rng.random(), self.trained.as_ref())?;
+        Ok(())
     }
 }

@@ -148,6 +148,8 @@ pub struct RunConfig {
     pub llm: LlmConfig,
     /// Where the trainings run.
     pub executor: ExecutorConfig,
+    /// How a gymnasium env (`env = "gym:<id>"`) is run: its descriptor file, the interpreter.
+    pub gym: crate::gym::GymSettings,
 }
 
 impl Default for RunConfig {
@@ -158,6 +160,7 @@ impl Default for RunConfig {
             ppo: PpoConfig { eval_freq: 5_000, ..PpoConfig::default() },
             llm: LlmConfig::default(),
             executor: ExecutorConfig::default(),
+            gym: crate::gym::GymSettings::default(),
         }
     }
 }
@@ -171,9 +174,16 @@ impl RunConfig {
         Ok(c)
     }
 
-    /// Reads a config file a person named (`--config run.toml`).
+    /// Reads a config file a person named (`--config run.toml`); a relative `gym.descriptor`
+    /// is taken from the file's directory.
     pub fn load(path: &Path) -> Result<Self, RunError> {
-        let c: RunConfig = dycot_interface::untrusted::read_toml(path, dycot_interface::untrusted::MAX_CONFIG_BYTES)?;
+        let mut c: RunConfig =
+            dycot_interface::untrusted::read_toml(path, dycot_interface::untrusted::MAX_CONFIG_BYTES)?;
+        // A descriptor named in the file is found from the file's directory.
+        if let (Some(d), Some(base)) = (&c.gym.descriptor, path.parent()) {
+            c.gym.descriptor = Some(base.join(d));
+        }
+        c.gym = c.gym.absolute();
         let c = c.canonical();
         c.validate().map_err(|e| e.within(path.display()))?;
         Ok(c)
@@ -200,7 +210,7 @@ impl RunConfig {
 
     /// The env named by its canonical id (`cartpole` for `CartPole-v1`).
     fn canonical(mut self) -> Self {
-        if let Some(d) = dycot_envs::descriptor(&self.env) {
+        if let Some(d) = dycot_envs::descriptor(&self.env).filter(|_| !crate::gym::is_gym(&self.env)) {
             self.env = d.id.clone();
         }
         self
@@ -208,7 +218,15 @@ impl RunConfig {
 
     /// Checks the values make sense.
     pub fn validate(&self) -> Result<(), InvalidSettings> {
-        if dycot_envs::descriptor(&self.env).is_none() {
+        if crate::gym::is_gym(&self.env) {
+            self.gym.validate(&self.env).map_err(|e| InvalidSettings::one(e.to_string()))?;
+            if self.executor.kind != crate::executor::ExecutorKind::Local {
+                return Err(InvalidSettings::one(format!(
+                    "`{}` is stepped by an env worker on this machine: its trainings run with executor `local`",
+                    dycot_envs::shown_id(&self.env)
+                )));
+            }
+        } else if dycot_envs::descriptor(&self.env).is_none() {
             return Err(InvalidSettings::one(format!(
                 "unknown env `{}` (known: {})",
                 dycot_envs::shown_id(&self.env),

@@ -54,6 +54,9 @@ pub enum RunFile {
     BestSummary,
     /// `best/episode.gif`.
     BestEpisode,
+    /// `env.json`: the descriptor of a gymnasium env, copied in when the run starts (a resumed
+    /// run reads this copy, not the file it came from).
+    Descriptor,
 }
 
 impl RunFile {
@@ -69,6 +72,7 @@ impl RunFile {
             RunFile::Remote(k, j) => format!("iter-{k:02}/remote-{j:02}.json").into(),
             RunFile::BestSummary => "best/summary.json".into(),
             RunFile::BestEpisode => "best/episode.gif".into(),
+            RunFile::Descriptor => "env.json".into(),
         }
     }
 
@@ -83,6 +87,7 @@ impl RunFile {
             RunFile::Candidates(_) | RunFile::Training(..) => 16 << 20,
             RunFile::Policy(..) => dycot_ppo::checkpoint::MAX_CHECKPOINT_BYTES,
             RunFile::BestEpisode => 16 << 20,
+            RunFile::Descriptor => dycot_interface::MAX_DESCRIPTOR_BYTES as u64,
         }
     }
 

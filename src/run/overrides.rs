@@ -11,8 +11,10 @@ use super::{Method, ModeChoice, RunConfig};
 /// Settings given on the command line; each one given replaces the config's.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Overrides {
-    /// `--env` (an id or an alias such as `CartPole-v1`).
+    /// `--env` (an id, an alias such as `CartPole-v1`, or a gymnasium env `gym:<id>`).
     pub env: Option<String>,
+    /// `--descriptor`: the descriptor file of a `gym:<id>` env.
+    pub descriptor: Option<PathBuf>,
     /// `--method`.
     pub method: Option<Method>,
     /// `--lang`.
@@ -47,7 +49,13 @@ impl Overrides {
     /// `cfg` with these settings in place; an unknown env or an iteration count a one-shot
     /// baseline cannot run is refused (the rest is checked by [`RunConfig::validate`]).
     pub fn apply(self, mut cfg: RunConfig) -> Result<RunConfig, InvalidSettings> {
-        if let Some(e) = self.env {
+        if let Some(p) = self.descriptor {
+            cfg.gym.descriptor = Some(p);
+            cfg.gym = cfg.gym.absolute();
+        }
+        if let Some(e) = self.env.as_ref().filter(|e| crate::gym::is_gym(e)) {
+            cfg.env = e.clone();
+        } else if let Some(e) = self.env {
             let d = dycot_envs::descriptor(&e).ok_or_else(|| {
                 InvalidSettings::one(format!(
                     "unknown env `{}`; known: {}",

@@ -104,7 +104,7 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
     if !opts.resume || opts.iterations.is_some() {
         dir.write_text(&dir.root().join("config.toml"), &toml::to_string(&config).expect("a run config serialises"))?;
     }
-    let env = dycot_envs::descriptor(&config.env).expect("validated");
+    let env = env_of(&config, &dir)?;
     let client = if config.search.method == Method::Human {
         None
     } else {
@@ -143,6 +143,28 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
     }
     search.run().await?;
     Ok(search.state)
+}
+
+/// The env a run steps: a built-in one, or its gymnasium env registered for this process with
+/// the descriptor copied into the run directory when it started (a resumed run reads that
+/// copy, so an edited or deleted original changes nothing).
+fn env_of(config: &RunConfig, dir: &RunDir) -> Result<&'static EnvDescriptor> {
+    if !crate::gym::is_gym(&config.env) {
+        return Ok(dycot_envs::descriptor(&config.env).expect("validated"));
+    }
+    let refused = |e: crate::gym::GymSetupError| SearchError::Refused(e.to_string());
+    let copy = match RunFile::Descriptor.read_text(dir.root()) {
+        Ok(text) => EnvDescriptor::from_json(&text).map_err(|error| {
+            refused(crate::gym::GymSetupError::Descriptor { path: RunFile::Descriptor.shown(dir.root()), error })
+        })?,
+        Err(e) if e.is_not_found() => {
+            let d = config.gym.read_descriptor(&config.env).map_err(refused)?;
+            dir.write_text(&dir.root().join(RunFile::Descriptor.rel()), &d.to_json())?;
+            d
+        }
+        Err(e) => return Err(RunError::File(e).into()),
+    };
+    config.gym.register(&config.env, copy).map_err(refused)
 }
 
 /// What a run interrupted by Ctrl-C leaves, and how to go on: its finished iterations (read
@@ -223,9 +245,10 @@ impl Search {
                 s
             }
             None => {
-                let random = dycot_ppo::evaluate_random_seeds(env, &cfg.ppo.eval_seed_list());
+                let random = dycot_ppo::evaluate_random_seeds(env, &cfg.ppo.eval_seed_list())
+                    .map_err(|e| SearchError::Refused(format!("random play in `{}`: {e}", cfg.env)))?;
                 State {
-                    env: env.id.clone(),
+                    env: dycot_envs::name_of(env),
                     method: cfg.search.method,
                     backend: client.as_ref().map_or("none", |c| c.backend().name()).into(),
                     random_fitness: random.iter().sum::<f64>() / random.len().max(1) as f64,
@@ -553,6 +576,10 @@ impl Search {
     /// episodes to `best/episode.gif` (the report embeds it). Best effort: a run without them
     /// is complete.
     fn record_best_episode(&self, b: &Candidate, bdir: &Path) {
+        if !dycot_envs::is_built_in(self.env) {
+            // An env stepped in Python has no renderer here.
+            return;
+        }
         let Ok(bytes) = RunFile::Policy(b.iteration, b.index).read(self.dir.root()) else { return };
         let Ok(trained) = dycot_ppo::checkpoint::from_bytes(&bytes) else { return };
         if self.dir.write_bytes(&bdir.join("policy.safetensors"), &bytes).is_err() {

@@ -1,6 +1,7 @@
 //! Checks made before a run directory exists: that the LLM backend answers and offers the
-//! models the run will ask for, and that the `ray` executor's cluster answers. A run that cannot start fails once, with what to do, instead
-//! of creating its directory and failing at its first call.
+//! models the run will ask for, that the `ray` executor's cluster answers, and that a
+//! gymnasium env's worker starts. A run that cannot start fails once, with what to do,
+//! instead of creating its directory and failing at its first call.
 
 use std::time::Duration;
 
@@ -25,6 +26,12 @@ fn roles(method: Method) -> &'static [Stage] {
 /// answer, or one without a model the pools (or `--fixed-model`) name. The embedded and replay
 /// backends are checked when they load (a missing model file, a transcript that is not one).
 pub async fn check(cfg: &RunConfig) -> Result<()> {
+    if crate::gym::is_gym(&cfg.env) {
+        // The descriptor and one env made, reset and shape-checked by a worker, before the run
+        // directory exists.
+        let d = cfg.gym.load(&cfg.env).map_err(|e| SearchError::Refused(e.to_string()))?;
+        dycot_envs::vec_env(d, 1, 0).map_err(|e| SearchError::Refused(format!("`{}`: {e}", cfg.env)))?;
+    }
     if cfg.executor.kind == crate::executor::ExecutorKind::Ray {
         crate::executor::ray::RayExecutor::connect(&cfg.executor, Default::default())
             .await

@@ -1,0 +1,234 @@
+"""`dycot train/fuzz/run --env gym:<id>`: the host steps gymnasium envs in a worker process
+(`python -m dycot.envworker`) and keeps PPO, the sandbox, the fuzzer and the search in Rust.
+Every test runs the real binary against real gymnasium envs: Pendulum-v1 (not one of the
+project's envs) and the test envs of `gymenvs/`, one per way a worker can fail."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import pytest
+
+import dycot
+from conftest import dycot_bin
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE / "gymenvs"))
+import dycot_test_envs  # noqa: E402  (registers the Drift envs)
+
+PENDULUM_REWARD = """
+fn compute_reward(t: &Transition, c: &mut Components) -> f32 {
+    c.add("upright", t.next.cos_theta());
+    c.add("still", -0.1 * t.next.angular_velocity().abs());
+    c.get("upright") + c.get("still")
+}
+"""
+
+DRIFT_REWARD = """
+fn compute_reward(t: &Transition, c: &mut Components) -> f32 {
+    c.add("centred", -t.next.position().abs());
+    c.get("centred")
+}
+"""
+
+
+def worker_env():
+    env = dict(os.environ)
+    env["DYCOT_PYTHON"] = sys.executable
+    env["PYTHONPATH"] = os.pathsep.join([str(HERE / "gymenvs"), env.get("PYTHONPATH", "")])
+    return env
+
+
+def dycot_cli(*args, timeout=600):
+    return subprocess.run([dycot_bin(), *map(str, args)], capture_output=True, text=True, env=worker_env(), timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def pendulum(tmp_path_factory):
+    path = tmp_path_factory.mktemp("pendulum") / "pendulum.json"
+    d = dycot.Descriptor.from_gymnasium(
+        gym.make("Pendulum-v1"),
+        names=["cos_theta", "sin_theta", "angular_velocity"],
+        task="Swing the pendulum up and keep it upright using little torque.",
+        success=-200.0,
+    )
+    d.save(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def drift(tmp_path_factory):
+    path = tmp_path_factory.mktemp("drift") / "drift.json"
+    d = dycot.Descriptor.from_gymnasium(
+        gym.make("Drift-ok-v0"),
+        names=["position", "velocity"],
+        id="drift",
+        fitness_key="closeness",
+        success=-0.1,
+    )
+    d.save(path)
+    return path
+
+
+def test_train_on_a_gymnasium_env_with_a_sandboxed_reward(pendulum, tmp_path):
+    (tmp_path / "r.rs").write_text(PENDULUM_REWARD)
+    p = dycot_cli("train", "--env", "gym:Pendulum-v1", "--descriptor", pendulum, "--reward", tmp_path / "r.rs",
+                  "--steps", 2048, "--out", tmp_path / "out", "--json")
+    assert p.returncode == 0, p.stderr
+    summary = json.loads(p.stdout)
+    assert summary["env"] == "gym:Pendulum-v1" and summary["steps"] == 2048
+    # Pendulum's own return is negative: 200 steps of at least -16.3 each.
+    assert -3300 < summary["final_fitness"] < 0, summary
+    curve = [json.loads(l) for l in (tmp_path / "out" / "curve.jsonl").read_text().splitlines()]
+    assert curve and [name for name, _ in curve[-1]["components"]] == ["upright", "still"]
+
+
+def test_fitness_comes_from_the_descriptors_info_key(drift, tmp_path):
+    p = dycot_cli("train", "--env", "gym:dycot_test_envs:Drift-ok-v0", "--descriptor", drift, "--steps", 1024,
+                  "--out", tmp_path / "out", "--json")
+    assert p.returncode == 0, p.stderr
+    fit = json.loads(p.stdout)["final_fitness"]
+    # -|x| at the last step: within [-5, 0], not the 50-step return of the env's own reward.
+    assert -5.0 <= fit <= 0.0, fit
+
+
+@pytest.mark.parametrize(
+    "mode, message",
+    [
+        ("crash", "the env worker exited (exit status: 3)"),
+        ("hang", "the env worker did not answer within 2 s (stepping); it was stopped"),
+        ("shape", "the env does not match its descriptor: an observation of 3 values; the descriptor has 2"),
+        ("raise", "the env worker failed: RuntimeError: the env broke \\x1b[2J here"),
+        ("nan", "the env worker sent an invalid frame: an observation value 0 is NaN"),
+    ],
+)
+def test_a_failing_worker_is_a_typed_error_that_ends_the_training(drift, tmp_path, mode, message):
+    p = dycot_cli("train", "--env", f"gym:dycot_test_envs:Drift-{mode}-v0", "--descriptor", drift, "--steps", 512,
+                  "--step-timeout", 2, "--out", tmp_path / "out", timeout=60)
+    assert p.returncode != 0
+    assert message in p.stderr, p.stderr
+    assert "\x1b" not in p.stderr and "panicked" not in p.stderr
+
+
+def test_a_descriptor_of_the_wrong_shape_is_refused_before_training(pendulum, tmp_path):
+    p = dycot_cli("train", "--env", "gym:dycot_test_envs:Drift-ok-v0", "--descriptor", pendulum, "--steps", 512,
+                  "--out", tmp_path / "out")
+    assert p.returncode != 0
+    assert "2 observation values where the descriptor has 3" in p.stderr, p.stderr
+
+
+def test_fuzz_rolls_out_in_the_worker_and_reports_when_it_cannot(drift, tmp_path):
+    (tmp_path / "r.rs").write_text(DRIFT_REWARD)
+    ok = dycot_cli("fuzz", tmp_path / "r.rs", "--env", "gym:dycot_test_envs:Drift-ok-v0", "--descriptor", drift,
+                   "--execs", 20000, "--json", "--corpus", tmp_path / "c1")
+    assert ok.returncode == 0, ok.stderr
+    report = json.loads(ok.stdout)
+    assert report["ok"] and "rollout_error" not in report, report
+    crashed = dycot_cli("fuzz", tmp_path / "r.rs", "--env", "gym:dycot_test_envs:Drift-crash-v0", "--descriptor",
+                        drift, "--execs", 20000, "--json", "--corpus", tmp_path / "c2")
+    report = json.loads(crashed.stdout)
+    assert report["executions"] >= 20000 and "exited" in report["rollout_error"], report
+
+
+def entry(role, k, j, text, model="qwen2.5-coder:7b"):
+    return {"time": 0.0, "role": role, "stage": role, "iteration": k, "candidate": j, "backend": "scripted",
+            "model": model, "temperature": 0.7, "seed": None, "messages": [], "response": text,
+            "prompt_tokens": 1, "completion_tokens": 1, "latency_ms": 0.0, "error": None}
+
+
+def code(body):
+    return "```rust\nfn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n" + body + "\n}\n```"
+
+
+def transcript(path):
+    script = [
+        entry("think", 0, None, "Reward keeping the pendulum upright (cos theta near 1) and still."),
+        entry("code", 0, 0, code('    c.add("upright", t.next.cos_theta());\n    c.get("upright")')),
+        # A host file read: refused before compiling, and Repair fixes it.
+        entry("code", 0, 1, code('    let s = std::fs::read_to_string("/etc/passwd").unwrap();\n    s.len() as f32')),
+        entry("repair", 0, 1, code('    c.add("still", -t.next.angular_velocity().abs());\n    c.get("still")')),
+        entry("analysis", 0, None, "Upright works best; add a small penalty on speed.", model="gemma3:4b"),
+        entry("code", 1, 0, code('    c.add("upright", t.next.cos_theta());\n    c.add("still", -0.1 * t.next.angular_velocity().abs());\n    c.get("upright") + c.get("still")')),
+        entry("code", 1, 1, code('    c.add("upright", t.next.cos_theta());\n    c.get("upright")')),
+    ]
+    path.write_text("".join(json.dumps(e) + "\n" for e in script))
+
+
+def run_search(env, descriptor, tmp_path, name):
+    transcript(tmp_path / "script.jsonl")
+    out = tmp_path / name
+    p = dycot_cli("run", "--env", env, "--descriptor", descriptor, "--llm", "replay", "--replay",
+                  tmp_path / "script.jsonl", "--mode", "free-form", "--iterations", 2, "--candidates", 2,
+                  "--train-steps", 2048, "--fuzz-seconds", 0.5, "--out", out)
+    return p, out
+
+
+def test_a_search_on_a_gymnasium_env_end_to_end(pendulum, tmp_path):
+    p, out = run_search("gym:Pendulum-v1", pendulum, tmp_path, "run")
+    assert p.returncode == 0, p.stderr + p.stdout
+    assert "best reward: iteration" in p.stdout, p.stdout
+    state = json.loads((out / "state.json").read_text())
+    assert state["finished"] and state["env"] == "gym:Pendulum-v1"
+    trained = [c for it in state["iterations"] for c in it["candidates"] if c.get("train")]
+    assert len(trained) == 4, [c.get("attempts") for it in state["iterations"] for c in it["candidates"]]
+    repaired = state["iterations"][0]["candidates"][1]
+    assert len(repaired["attempts"]) == 2 and "std::fs" in repaired["attempts"][0]["error"], repaired["attempts"]
+    # The descriptor the run used is kept beside it; the report names the env.
+    assert json.loads((out / "env.json").read_text())["reference"] == "Pendulum-v1"
+    assert "gym:Pendulum-v1" in (out / "report.html").read_text()
+    # Resuming a finished run with one more iteration reads the copy, not the original file.
+    os.rename(pendulum, str(pendulum) + ".moved")
+    try:
+        with open(tmp_path / "script.jsonl", "a") as f:
+            f.write(json.dumps(entry("analysis", 1, None, "Keep both terms.", model="gemma3:4b")) + "\n")
+            f.write(json.dumps(entry("code", 2, 1, code('    c.add("upright", t.next.cos_theta());\n    c.get("upright")'))) + "\n")
+        again = dycot_cli("run", "--resume", out, "--iterations", 3, "--llm", "replay", "--replay", tmp_path / "script.jsonl")
+        assert again.returncode == 0, again.stderr + again.stdout
+        assert len(json.loads((out / "state.json").read_text())["iterations"]) == 3
+    finally:
+        os.rename(str(pendulum) + ".moved", pendulum)
+
+
+def test_a_search_survives_an_env_that_crashes(drift, tmp_path):
+    script = [
+        entry("think", 0, None, "Reward staying near the origin."),
+        entry("code", 0, 0, code('    c.add("centred", -t.next.position().abs());\n    c.get("centred")')),
+        entry("code", 0, 1, code('    c.add("slow", -t.next.velocity().abs());\n    c.get("slow")')),
+    ]
+    (tmp_path / "script.jsonl").write_text("".join(json.dumps(e) + "\n" for e in script))
+    # The env from a run config, its descriptor named relative to the config file.
+    conf = tmp_path / "conf"
+    conf.mkdir()
+    (conf / "drift.json").write_text(drift.read_text())
+    (conf / "run.toml").write_text(
+        'env = "gym:dycot_test_envs:Drift-crash-late-v0"\n[gym]\ndescriptor = "drift.json"\nstep_timeout_seconds = 5\n'
+        '[search]\niterations = 1\ncandidates = 2\ntrain_steps = 4096\nfuzz_seconds = 0\nmode = "free_form"\n'
+    )
+    p = dycot_cli("run", "--config", conf / "run.toml", "--llm", "replay", "--replay", tmp_path / "script.jsonl",
+                  "--out", tmp_path / "run")
+    # Random play (500 steps) runs; each training's worker exits at its 1500th step: those
+    # trainings end with the error, and the search finishes and says so.
+    assert p.returncode == 0, p.stderr + p.stdout
+    assert "no candidate trained successfully" in p.stdout, p.stdout
+    state = json.loads((tmp_path / "run" / "state.json").read_text())
+    assert state["finished"]
+    assert "env worker exited" in json.dumps(state), json.dumps(state)[:2000]
+
+
+def test_the_readme_gym_block_runs(tmp_path):
+    text = (HERE.parents[1] / "README.md").read_text()
+    section = text[text.index("### The search on your own gymnasium env"):]
+    block = section[section.index("```sh\n") + 6:]
+    block = block[: block.index("```")]
+    transcript(tmp_path / "script.jsonl")
+    # The embedded model would take minutes per answer: the same run answered from a transcript.
+    block = block.replace("--iterations 1", f"--llm replay --replay {tmp_path / 'script.jsonl'} --mode free-form --iterations 1")
+    env = worker_env()
+    env["PATH"] = os.pathsep.join([str(Path(dycot_bin()).parent), str(Path(sys.executable).parent), env["PATH"]])
+    block = block.replace(".venv/bin/python", sys.executable)
+    p = subprocess.run(["bash", "-euo", "pipefail", "-c", block], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr + p.stdout
+    assert "final fitness" in p.stdout and "best reward: iteration 0" in p.stdout, p.stdout
