@@ -7,22 +7,24 @@
 #   bash scripts/bench.sh                       # every bench, 3 rounds, into docs/bench
 #   BENCHES="sandbox fuzz" ROUNDS=5 bash scripts/bench.sh
 #
-# BENCHES: any of sandbox fuzz serve ppo envs ray (default: all; ray starts a one-node Ray head
-# on loopback from the project's venv). Each bench's own knobs pass
+# BENCHES: any of sandbox fuzz serve ppo envs ray bridge (default: all; ray starts a one-node
+# Ray head on loopback from the project's venv; bridge steps gymnasium's CartPole-v1 through the
+# env worker, with the package built into that venv). Each bench's own knobs pass
 # through (e.g. SM_STEPS / SM_SEEDS for ppo). Benches run one after another, never beside
 # each other or beside a build; the release profile is the one `scripts/main.sh` builds.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-BENCHES=${BENCHES:-"sandbox fuzz serve ppo envs ray"}
+BENCHES=${BENCHES:-"sandbox fuzz serve ppo envs ray bridge"}
 ROUNDS=${ROUNDS:-3}
 OUT=${OUT:-docs/bench}
 case "$ROUNDS" in '' | *[!0-9]* | 0) echo "ROUNDS must be a positive whole number, not '$ROUNDS'" >&2; exit 2 ;; esac
 for b in $BENCHES; do
-    [ -f "examples/bench_$b.rs" ] || { echo "no bench '$b' (examples/bench_$b.rs); choose from: sandbox fuzz serve ppo envs ray" >&2; exit 2; }
+    [ -f "examples/bench_$b.rs" ] || { echo "no bench '$b' (examples/bench_$b.rs); choose from: sandbox fuzz serve ppo envs ray bridge" >&2; exit 2; }
 done
 
 # The wasm toolchain and asc the sandbox benches compile with; Ray's venv for bench_ray.
-case " $BENCHES " in *" ray "*) bash scripts/bootstrap.sh --tests ;; *) bash scripts/bootstrap.sh ;; esac
+case " $BENCHES " in *" ray "* | *" bridge "*) bash scripts/bootstrap.sh --tests ;; *) bash scripts/bootstrap.sh ;; esac
+case " $BENCHES " in *" bridge "*) bash scripts/python.sh develop ;; esac
 examples=()
 for b in $BENCHES; do examples+=(--example "bench_$b"); done
 cargo build --release --locked --bin dycot "${examples[@]}"

@@ -73,60 +73,75 @@ class Batch:
             raise ShapeError(f"the env has {first.action_space.n} actions; the descriptor has {action['n']}")
         self.action_shape = getattr(first.action_space, "shape", ())
         self.action_dtype = getattr(first.action_space, "dtype", np.float32)
-        self.returns = np.zeros(n, np.float64)
-        self.next_obs = np.zeros((n, self.od), np.float32)
+        self.returns = [0.0] * n
         self.obs = np.zeros((n, self.od), np.float32)
-        self.q = np.zeros((n, self.qd), np.float32)
-        self.rewards = np.zeros(n, np.float64)
-        self.flags = np.zeros(n, np.uint8)
-        self.fitness = np.full(n, np.nan, np.float64)
+        self.nan_row = [float("nan")] * n
+        self.q_pack = struct.Struct(f"<{n * self.qd}f")
+        self.d_pack = struct.Struct(f"<{n}d")
 
-    def _flat(self, o: Any, out: np.ndarray) -> None:
+    def _flat(self, o: Any) -> np.ndarray:
         a = np.asarray(o, dtype=np.float32).reshape(-1)
         if a.size != self.od:
             raise ShapeError(f"an observation of {a.size} values; the descriptor has {self.od}")
-        out[:] = a
+        return a
+
+    def _stack(self, observations: List[Any]) -> np.ndarray:
+        """The batch's observations as one ``(n, od)`` float32 array (one conversion)."""
+        try:
+            a = np.asarray(observations, dtype=np.float32)
+        except ValueError:
+            a = None
+        if a is None or a.size != self.n * self.od:
+            for o in observations:
+                self._flat(o)
+            raise ShapeError("observations of different sizes")
+        return a.reshape(self.n, self.od)
 
     def reset_one(self, i: int, seed: Any, out: np.ndarray) -> None:
         o, _ = self.envs[i].reset(seed=seed)
-        self._flat(o, out)
+        out[:] = self._flat(o)
         self.returns[i] = 0.0
 
     def step(self, actions: np.ndarray) -> bytes:
-        self.fitness.fill(np.nan)
+        rows = actions.tolist()
+        reached, resets, rewards, flags, fitness, q = [], [], [], bytearray(self.n), list(self.nan_row), []
         for i, env in enumerate(self.envs):
-            a = actions[i]
-            act: Any = int(a[0]) if self.discrete else a.astype(self.action_dtype).reshape(self.action_shape)
+            act: Any = int(rows[i][0]) if self.discrete else np.asarray(rows[i], self.action_dtype).reshape(self.action_shape)
             o, r, terminated, truncated, info = env.step(act)
-            self._flat(o, self.next_obs[i])
-            for k, name in enumerate(self.quantities):
+            reached.append(o)
+            for name in self.quantities:
                 if name not in info:
                     raise ShapeError(f"info has no quantity '{name}' (keys: {', '.join(sorted(map(str, info))[:20])})")
-                self.q[i, k] = float(info[name])
+                q.append(float(info[name]))
             r = float(r)
-            self.rewards[i] = r
-            self.returns[i] += r
-            done = bool(terminated) or bool(truncated)
-            self.flags[i] = (1 if terminated else 0) | (2 if truncated else 0)
-            if done:
+            rewards.append(r)
+            ret = self.returns[i] + r
+            flags[i] = (1 if terminated else 0) | (2 if truncated else 0)
+            if terminated or truncated:
                 if self.fitness_key is not None:
                     if self.fitness_key not in info:
                         raise ShapeError(f"info has no fitness key '{self.fitness_key}' at the episode's end")
-                    self.fitness[i] = float(info[self.fitness_key])
+                    fitness[i] = float(info[self.fitness_key])
                 else:
-                    self.fitness[i] = self.returns[i]
-                self.reset_one(i, None, self.obs[i])
+                    fitness[i] = ret
+                self.returns[i] = 0.0
+                resets.append((i, env.reset()[0]))
             else:
-                self.obs[i] = self.next_obs[i]
+                self.returns[i] = ret
+        next_obs = self._stack(reached)
+        obs = next_obs.copy()
+        for i, o in resets:
+            obs[i] = self._flat(o)
+        self.obs = obs
         return b"".join(
             (
                 b"O",
-                self.next_obs.tobytes(),
-                self.obs.tobytes(),
-                self.q.tobytes(),
-                self.rewards.tobytes(),
-                self.flags.tobytes(),
-                self.fitness.tobytes(),
+                next_obs.tobytes(),
+                obs.tobytes(),
+                self.q_pack.pack(*q),
+                self.d_pack.pack(*rewards),
+                bytes(flags),
+                self.d_pack.pack(*fitness),
             )
         )
 

@@ -232,3 +232,12 @@ def test_the_readme_gym_block_runs(tmp_path):
     p = subprocess.run(["bash", "-euo", "pipefail", "-c", block], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr + p.stdout
     assert "final fitness" in p.stdout and "best reward: iteration 0" in p.stdout, p.stdout
+
+
+def test_a_discrete_observation_and_action_space(tmp_path):
+    path = tmp_path / "lake.json"
+    dycot.Descriptor.from_gymnasium(gym.make("FrozenLake-v1"), names=["cell"], id="lake", success=1.0).save(path)
+    p = dycot_cli("train", "--env", "gym:FrozenLake-v1", "--descriptor", path, "--steps", 1024, "--out",
+                  tmp_path / "out", "--json")
+    assert p.returncode == 0, p.stderr
+    assert 0.0 <= json.loads(p.stdout)["final_fitness"] <= 1.0
