@@ -49,6 +49,9 @@ pub enum GymSetupError {
     /// Registration refused the env.
     #[error(transparent)]
     Env(#[from] EnvError),
+    /// The run directory's copy of the descriptor cannot be read or written.
+    #[error("{0}")]
+    RunDir(String),
 }
 
 fn descriptor_error(path: &str, error: &SpecError) -> String {
@@ -57,6 +60,12 @@ fn descriptor_error(path: &str, error: &SpecError) -> String {
         SpecError::Io { .. } => error.to_string(),
         e => format!("{path}: {e}"),
     }
+}
+
+/// `env` as part of a directory name (`runs/train-<this>-0`): every character but
+/// `A-Z a-z 0-9 . _ -` as `-`, so that no id (`ALE/Pong-v5`, `../x`) names another directory.
+pub fn dir_name(env: &str) -> String {
+    env.chars().map(|c| if c.is_ascii_alphanumeric() || "._-".contains(c) { c } else { '-' }).collect()
 }
 
 /// Whether `env` names a gymnasium env (`gym:<id>`).

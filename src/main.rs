@@ -30,35 +30,7 @@ use cli::args::{Cli, Command, EnvCommand, ExperimentCommand, LlmCommand, LogForm
 
 fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
-        Command::Fuzz {
-            file,
-            env,
-            descriptor,
-            step_timeout,
-            lang,
-            time,
-            execs,
-            seed,
-            corpus,
-            policy,
-            no_coverage,
-            replay,
-            json,
-        } => cli::fuzz::fuzz_command(cli::fuzz::FuzzArgs {
-            file,
-            env,
-            descriptor,
-            step_timeout,
-            lang,
-            time,
-            execs,
-            seed,
-            corpus,
-            policy,
-            no_coverage,
-            replay,
-            json,
-        }),
+        Command::Fuzz(a) => cli::fuzz::fuzz_command(a),
         Command::Experiment { command: ExperimentCommand::Run { grid, out, parallel, quiet } } => {
             cli::experiment::run(&grid, &out, parallel, quiet)
         }
@@ -173,7 +145,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
             if let Some(s) = seed {
                 cfg.seed = s;
             }
-            let out = out.unwrap_or_else(|| train::default_out(&env.replace(':', "-"), cfg.seed));
+            let out =
+                out.unwrap_or_else(|| train::default_out(&dycot::gym::dir_name(&dycot_envs::name_of(d)), cfg.seed));
             dycot::outdir::claim(&out, &dycot::outdir::TRAINING, force)?;
             Ok(match train::train(d, reward.as_deref(), cfg, &out, json)? {
                 train::TrainEnd::Completed => ExitCode::SUCCESS,

@@ -386,14 +386,7 @@ fn a_closed_stdout_ends_commands_quietly() {
     }
 }
 
-/// Every tag of a log, read back by TensorBoard's own event reader from the project's venv.
-fn tensorboard_tags(logdir: &Path) -> serde_json::Value {
-    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
-    assert!(python.is_file(), "no venv at {}: run `bash scripts/bootstrap.sh --tests`", python.display());
-    let out = std::process::Command::new(python).arg("tests/python/tb_read.py").arg(logdir).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    serde_json::from_slice(&out.stdout).unwrap()
-}
+use common::tensorboard_tags;
 
 #[test]
 fn train_logs_sb3_tags_that_tensorboard_reads_back_as_the_curve_says() {

@@ -14,6 +14,8 @@ use dycot::search;
 use dycot_llm::config::BackendKind;
 use dycot_ray::local::LocalHead;
 use dycot_ray::JobStatus;
+mod common;
+
 use serde_json::{json, Value};
 
 #[path = "search/fixtures.rs"]
@@ -178,6 +180,16 @@ fn the_ray_executor_on_a_real_head() {
         assert_eq!(record(&ray_dir, j)["attempts"], json!(["trained"]));
         assert!(ray_dir.join(format!("iter-00/policy-{j:02}.safetensors")).is_file());
     }
+    // A cluster job's TensorBoard log holds what a local one does: every update's `train/*`,
+    // `rollout/*` and evaluation at the same steps with the same values (only the speed differs).
+    let tags = |dir: &Path| {
+        let mut t = common::tensorboard_tags(&dir.join("tb/iter-00/candidate-00"));
+        t["."].as_object_mut().unwrap().remove("time/fps");
+        t
+    };
+    let local_tags = tags(&root.join("local"));
+    assert!(local_tags["."]["train/approx_kl"].as_array().is_some_and(|a| !a.is_empty()), "{local_tags}");
+    assert_eq!(tags(&ray_dir), local_tags);
     let unsubmitted = |dir: &Path| {
         let second: Vec<String> = (0..2).filter_map(|j| job_id(dir, j)).map(|id| id.replace("-a0", "-a1")).collect();
         second.iter().all(|id| head.status(id).is_none())

@@ -7,8 +7,12 @@
 pub fn escape_controls(s: &str, keep_newlines: bool) -> String {
     let mut out = String::with_capacity(s.len());
     for c in s.chars() {
-        // Bidirectional overrides and isolates reorder what a terminal shows.
-        let bidi = matches!(c, '\u{200e}' | '\u{200f}' | '\u{202a}'..='\u{202e}' | '\u{2066}'..='\u{2069}');
+        // Bidirectional marks, overrides and isolates reorder what a terminal shows; line and
+        // paragraph separators break lines; zero-width characters hide text.
+        let bidi = matches!(
+            c,
+            '\u{061c}' | '\u{200b}'..='\u{200f}' | '\u{2028}'..='\u{202e}' | '\u{2066}'..='\u{2069}' | '\u{feff}'
+        );
         match c {
             '\n' if keep_newlines => out.push('\n'),
             '\n' => out.push_str("\\n"),
@@ -32,5 +36,6 @@ mod tests {
         assert_eq!(escape_controls("a\nb", true), "a\nb");
         assert_eq!(escape_controls("x\u{9b}31m \u{202e}evil\u{7f}", true), "x\\u{9b}31m \\u{202e}evil\\x7f");
         assert_eq!(escape_controls("plain ünïcode π", false), "plain ünïcode π");
+        assert_eq!(escape_controls("a\u{2028}b\u{61c}\u{200b}\u{feff}", true), "a\\u{2028}b\\u{61c}\\u{200b}\\u{feff}");
     }
 }

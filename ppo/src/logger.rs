@@ -12,6 +12,12 @@ use crate::EvalPoint;
 /// Training episodes the `rollout/*` means are taken over (SB3's `stats_window_size`).
 pub const EPISODE_WINDOW: usize = 100;
 
+/// JSON's `null` (how serde_json writes NaN) read back as NaN: a diverged update's record
+/// still reads.
+fn null_is_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
 /// The logger's record after one PPO update: means over the update's minibatches, as SB3's
 /// `PPO.train` logs them.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -26,25 +32,35 @@ pub struct UpdateLog {
     /// Mean length of the same episodes.
     pub ep_len_mean: Option<f64>,
     /// Mean of SB3's `mean((r - 1) - log r)` over the minibatches.
+    #[serde(deserialize_with = "null_is_nan")]
     pub approx_kl: f64,
     /// Mean share of samples whose ratio was clipped.
+    #[serde(deserialize_with = "null_is_nan")]
     pub clip_fraction: f64,
     /// Minus the mean entropy (SB3's sign).
+    #[serde(deserialize_with = "null_is_nan")]
     pub entropy_loss: f64,
     /// Mean clipped surrogate loss.
+    #[serde(deserialize_with = "null_is_nan")]
     pub policy_gradient_loss: f64,
     /// Mean value loss (before `vf_coef`).
+    #[serde(deserialize_with = "null_is_nan")]
     pub value_loss: f64,
     /// Mean total loss.
+    #[serde(deserialize_with = "null_is_nan")]
     pub loss: f64,
     /// `1 - Var(returns - values) / Var(returns)` over the rollout (NaN when the returns do not
     /// vary).
+    #[serde(deserialize_with = "null_is_nan")]
     pub explained_variance: f64,
     /// The learning rate of this update.
+    #[serde(deserialize_with = "null_is_nan")]
     pub learning_rate: f64,
     /// ε of the clipped surrogate.
+    #[serde(deserialize_with = "null_is_nan")]
     pub clip_range: f64,
     /// Environment steps per second since training started.
+    #[serde(deserialize_with = "null_is_nan")]
     pub fps: f64,
 }
 

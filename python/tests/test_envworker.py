@@ -241,3 +241,79 @@ def test_a_discrete_observation_and_action_space(tmp_path):
                   tmp_path / "out", "--json")
     assert p.returncode == 0, p.stderr
     assert 0.0 <= json.loads(p.stdout)["final_fitness"] <= 1.0
+
+
+def test_ctrl_c_ends_a_gym_training_in_order(drift, tmp_path):
+    # A terminal's Ctrl-C goes to the whole process group: the worker, in a group of its own,
+    # does not see it; the host stops, evaluates and saves as for a built-in env.
+    import signal
+    import time
+
+    p = subprocess.Popen([dycot_bin(), "train", "--env", "gym:dycot_test_envs:Drift-ok-v0", "--descriptor", drift,
+                          "--steps", "10000000", "--out", str(tmp_path / "out")], env=worker_env(),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        time.sleep(4)
+        os.killpg(p.pid, signal.SIGINT)
+        out, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 130, err
+    assert "interrupted at step" in out + err and (tmp_path / "out" / "policy.safetensors").is_file(), out + err
+
+
+def test_what_an_env_starts_ends_with_its_worker(drift, tmp_path):
+    pids = tmp_path / "pids"
+    env = worker_env()
+    env["DRIFT_HELPER_PIDS"] = str(pids)
+    p = subprocess.run([dycot_bin(), "train", "--env", "gym:dycot_test_envs:Drift-helper-v0", "--descriptor", drift,
+                        "--steps", "512", "--out", str(tmp_path / "out")], env=env, capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0, p.stderr
+    started = [int(x) for x in pids.read_text().split()]
+    assert started
+    for pid in started:
+        try:
+            os.kill(pid, 0)
+            alive = open(f"/proc/{pid}/stat").read().split()[2] != "Z"
+        except (ProcessLookupError, FileNotFoundError):
+            alive = False
+        assert not alive, f"helper {pid} outlived its worker"
+
+
+FAKE_WORKER = r'''
+import json, struct, sys, time
+inp, out = sys.stdin.buffer, sys.stdout.buffer
+assert inp.read(1) == b"H"
+(n,) = struct.unpack("<I", inp.read(4))
+hello = json.loads(inp.read(n))
+d = hello["descriptor"]
+ad = 1 if d["action"]["kind"] == "discrete" else len(d["action"]["dims"])
+od, envs = len(d["observation"]), hello["n"]
+out.write(b"O" + struct.pack("<5I", 1, envs, od, ad, len(d.get("quantities", [])))); out.flush()
+assert inp.read(1) == b"A"; inp.read(8)
+out.write(b"O" + bytes(4 * envs * od)); out.flush()
+time.sleep(1000)  # and never reads again: the host's next request fills the pipe
+'''
+
+
+def test_a_worker_that_stops_reading_cannot_block_the_host(tmp_path):
+    fake = tmp_path / "fakepy"
+    (tmp_path / "fake_worker.py").write_text(FAKE_WORKER)
+    fake.write_text(f"#!/bin/sh\nexec {sys.executable} {tmp_path / 'fake_worker.py'}\n")
+    fake.chmod(0o755)
+    dims = [{"name": f"a{i}", "meaning": "a force", "unit": "N", "range": [-1.0, 1.0]} for i in range(4096)]
+    wide = {"id": "wide", "reference": "none", "task": "Keep x at 0.", "max_episode_steps": 100,
+            "observation": [{"name": "x", "meaning": "position", "unit": "m", "range": None}],
+            "action": {"kind": "continuous", "dims": dims}, "fitness": "return",
+            "success": {"description": "return above 0", "fitness_threshold": 0.0}, "builtin_reward": "-|x|"}
+    (tmp_path / "wide.json").write_text(json.dumps(wide))
+    (tmp_path / "ppo.toml").write_text("n_envs = 8\n")
+    env = worker_env()
+    env["DYCOT_PYTHON"] = str(fake)
+    p = subprocess.run([dycot_bin(), "train", "--env", "gym:Wide-v0", "--descriptor", tmp_path / "wide.json",
+                        "--config", tmp_path / "ppo.toml", "--steps", "512", "--step-timeout", "2", "--out",
+                        tmp_path / "out"], env=env, capture_output=True, text=True, timeout=60)
+    assert p.returncode != 0
+    assert "did not answer within 2 s (stepping)" in p.stderr, p.stderr

@@ -51,47 +51,7 @@ pub(crate) enum Command {
     /// code's own constants, corpus mutation; traps, invalid outputs, nondeterminism, state
     /// leaks and reward hacking against the env's scripted policy. Exit 0: nothing found, 1:
     /// findings, 2: usage or compile errors.
-    Fuzz {
-        /// The snippet file (`.rs`, `.ts`); with --replay, the snippet the finding is for.
-        file: PathBuf,
-        /// Built-in env id, or a gymnasium env `gym:<id>` (with --descriptor).
-        #[arg(long)]
-        env: String,
-        /// The descriptor file of a `gym:<id>` env.
-        #[arg(long)]
-        descriptor: Option<PathBuf>,
-        /// Seconds one batched step of a `gym:<id>` env may take before its worker counts as
-        /// hung (default 30).
-        #[arg(long)]
-        step_timeout: Option<f64>,
-        /// Snippet language (default: from the file extension).
-        #[arg(long, value_parser = ["rust", "as", "assemblyscript"])]
-        lang: Option<String>,
-        /// Seconds to fuzz (default 10).
-        #[arg(long, conflicts_with = "execs")]
-        time: Option<f64>,
-        /// Transitions to evaluate instead of a time budget.
-        #[arg(long)]
-        execs: Option<u64>,
-        /// Seed.
-        #[arg(long, default_value_t = 0, value_parser = parse_seed)]
-        seed: u64,
-        /// Where findings are saved, one JSON file each (default: runs/fuzz/<snippet file name>/).
-        #[arg(long)]
-        corpus: Option<PathBuf>,
-        /// A trained policy (`dycot train`'s policy.safetensors) driving one rollout slot.
-        #[arg(long)]
-        policy: Option<PathBuf>,
-        /// Plain random sampling instead of coverage guidance (the baseline).
-        #[arg(long)]
-        no_coverage: bool,
-        /// Re-run one saved finding instead of fuzzing.
-        #[arg(long)]
-        replay: Option<PathBuf>,
-        /// Print the report as one JSON object.
-        #[arg(long)]
-        json: bool,
-    },
+    Fuzz(FuzzArgs),
     /// Run one training shipped by `dycot run --executor ray` (what a Ray job runs on a cluster
     /// node): reads job.json and reward.wasm from --job-dir, validates the module, trains and
     /// prints its result lines.
@@ -382,6 +342,50 @@ pub(crate) fn parse_positive(s: &str) -> Result<usize, String> {
         Ok(n) if n >= 1 => Ok(n),
         _ => Err(format!("`{s}` must be a whole number of at least 1")),
     }
+}
+
+/// `dycot fuzz`'s arguments.
+#[derive(clap::Args)]
+pub(crate) struct FuzzArgs {
+    /// The snippet file (`.rs`, `.ts`); with --replay, the snippet the finding is for.
+    pub(crate) file: PathBuf,
+    /// Built-in env id, or a gymnasium env `gym:<id>` (with --descriptor).
+    #[arg(long)]
+    pub(crate) env: String,
+    /// The descriptor file of a `gym:<id>` env.
+    #[arg(long)]
+    pub(crate) descriptor: Option<PathBuf>,
+    /// Seconds one batched step of a `gym:<id>` env may take before its worker counts as
+    /// hung (default 30).
+    #[arg(long)]
+    pub(crate) step_timeout: Option<f64>,
+    /// Snippet language (default: from the file extension).
+    #[arg(long, value_parser = ["rust", "as", "assemblyscript"])]
+    pub(crate) lang: Option<String>,
+    /// Seconds to fuzz (default 10).
+    #[arg(long, conflicts_with = "execs")]
+    pub(crate) time: Option<f64>,
+    /// Transitions to evaluate instead of a time budget.
+    #[arg(long)]
+    pub(crate) execs: Option<u64>,
+    /// Seed.
+    #[arg(long, default_value_t = 0, value_parser = parse_seed)]
+    pub(crate) seed: u64,
+    /// Where findings are saved, one JSON file each (default: runs/fuzz/<snippet file name>/).
+    #[arg(long)]
+    pub(crate) corpus: Option<PathBuf>,
+    /// A trained policy (`dycot train`'s policy.safetensors) driving one rollout slot.
+    #[arg(long)]
+    pub(crate) policy: Option<PathBuf>,
+    /// Plain random sampling instead of coverage guidance (the baseline).
+    #[arg(long)]
+    pub(crate) no_coverage: bool,
+    /// Re-run one saved finding instead of fuzzing.
+    #[arg(long)]
+    pub(crate) replay: Option<PathBuf>,
+    /// Print the report as one JSON object.
+    #[arg(long)]
+    pub(crate) json: bool,
 }
 
 /// `dycot run`'s arguments.

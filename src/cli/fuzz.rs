@@ -8,22 +8,7 @@ use anyhow::Result;
 use dycot::check;
 use dycot_engine::{Compiler, Lang};
 
-/// `dycot fuzz`'s arguments.
-pub(crate) struct FuzzArgs {
-    pub(crate) file: PathBuf,
-    pub(crate) env: String,
-    pub(crate) descriptor: Option<PathBuf>,
-    pub(crate) step_timeout: Option<f64>,
-    pub(crate) lang: Option<String>,
-    pub(crate) time: Option<f64>,
-    pub(crate) execs: Option<u64>,
-    pub(crate) seed: u64,
-    pub(crate) corpus: Option<PathBuf>,
-    pub(crate) policy: Option<PathBuf>,
-    pub(crate) no_coverage: bool,
-    pub(crate) replay: Option<PathBuf>,
-    pub(crate) json: bool,
-}
+pub(crate) use super::args::FuzzArgs;
 
 /// Runs `dycot fuzz`.
 pub(crate) fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {

@@ -93,7 +93,7 @@ pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
             let dir = out.unwrap_or_else(|| {
                 PathBuf::from(format!(
                     "runs/{}-{}-{}",
-                    cfg.env.replace(':', "-"),
+                    dycot::gym::dir_name(&cfg.env),
                     cfg.search.method.as_str(),
                     cfg.search.seed
                 ))

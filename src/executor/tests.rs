@@ -21,9 +21,56 @@ fn point(steps: u64) -> EvalPoint {
 }
 
 fn done(job: &str, steps: u64) -> Line {
-    let summary =
-        TrainSummary { curve: vec![point(steps)], steps, wall_seconds: 1.0, steps_to_threshold: None, error: None };
+    let summary = TrainSummary {
+        curve: vec![point(steps)],
+        steps,
+        wall_seconds: 1.0,
+        steps_to_threshold: None,
+        error: None,
+        updates: Vec::new(),
+    };
     Line::Done { job: job.into(), summary, policy: Some(wire::encode_policy(b"bytes")) }
+}
+
+fn update(n_updates: u64, steps: u64) -> dycot_ppo::UpdateLog {
+    dycot_ppo::UpdateLog {
+        steps,
+        n_updates,
+        ep_rew_mean: Some(20.0),
+        ep_len_mean: None,
+        approx_kl: 0.01,
+        clip_fraction: 0.1,
+        entropy_loss: -0.69,
+        policy_gradient_loss: -0.01,
+        value_loss: f64::NAN,
+        loss: 1.0,
+        explained_variance: f64::NAN,
+        learning_rate: 3e-4,
+        clip_range: 0.2,
+        fps: 1000.0,
+    }
+}
+
+#[test]
+fn a_jobs_update_records_arrive_with_its_result_and_are_checked() {
+    let with = |updates: Vec<dycot_ppo::UpdateLog>| {
+        let Line::Done { job, mut summary, policy } = done("j", 2048) else { unreachable!() };
+        summary.updates = updates;
+        read_logs(&format!("{}\n", Line::Done { job, summary, policy }.to_log()), want("j", 2048), true)
+    };
+    // NaN (a loss JSON writes as null) reads back as NaN.
+    let r = with(vec![update(1, 1024), update(2, 2048)]).unwrap();
+    let updates = r.done.unwrap().0.updates;
+    assert_eq!(updates.len(), 2);
+    assert!(updates[1].explained_variance.is_nan() && updates[1].approx_kl == 0.01);
+    for bad in [
+        vec![update(1, 2048), update(2, 1024)],
+        vec![update(1, 1024), update(3, 2048)],
+        vec![update(1, 4096)],
+        vec![dycot_ppo::UpdateLog { approx_kl: 1e300, ..update(1, 1024) }],
+    ] {
+        assert!(with(bad).is_err());
+    }
 }
 
 #[test]

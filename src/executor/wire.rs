@@ -12,7 +12,7 @@ use crate::run::TrainError;
 use dycot_engine::transition::Transition;
 use dycot_engine::Lang;
 use dycot_envs::EnvDescriptor;
-use dycot_ppo::{EvalPoint, PpoConfig, TrainReport};
+use dycot_ppo::{EvalPoint, PpoConfig, TrainReport, UpdateLog};
 
 /// The job description's name in the job's working dir.
 pub const JOB_FILE: &str = "job.json";
@@ -194,7 +194,15 @@ pub struct TrainSummary {
     pub steps_to_threshold: Option<u64>,
     /// The reward failure that stopped training early.
     pub error: Option<TrainError>,
+    /// The logger's record of each PPO update, in order: a cluster job sends them with its
+    /// result for the run's TensorBoard log (a local training logs them as they happen and
+    /// leaves this empty).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub updates: Vec<UpdateLog>,
 }
+
+/// Most update records a result may carry (a million steps in 2048-step rollouts are 489).
+pub const MAX_UPDATES: usize = 1 << 16;
 
 impl TrainSummary {
     /// The summary of a finished training.
@@ -205,6 +213,7 @@ impl TrainSummary {
             wall_seconds: report.wall_seconds,
             steps_to_threshold: report.steps_to_threshold,
             error: report.error.as_ref().map(TrainError::from),
+            updates: Vec::new(),
         }
     }
 
@@ -231,6 +240,23 @@ impl TrainSummary {
             if e.message.chars().count() > MAX_MESSAGE_CHARS || e.step > self.steps {
                 return Err("the error report is over its bounds".into());
             }
+        }
+        if self.updates.len() > MAX_UPDATES {
+            return Err(format!("{} update records (at most {MAX_UPDATES})", self.updates.len()));
+        }
+        let mut last = 0;
+        for (i, u) in self.updates.iter().enumerate() {
+            let values = [u.approx_kl, u.clip_fraction, u.entropy_loss, u.policy_gradient_loss, u.value_loss]
+                .into_iter()
+                .chain([u.loss, u.explained_variance, u.learning_rate, u.clip_range, u.fps])
+                .chain(u.ep_rew_mean)
+                .chain(u.ep_len_mean);
+            // NaN stands for a value JSON could not carry (a diverged loss); infinities come as NaN too.
+            let sane = values.into_iter().all(|v| v.is_nan() || v.abs() < 1e30);
+            if u.steps < last || u.steps > self.steps || u.n_updates != i as u64 + 1 || !sane {
+                return Err(format!("update record {i} is out of order or holds impossible values"));
+            }
+            last = u.steps;
         }
         Ok(())
     }

@@ -120,7 +120,9 @@ fn train(
         *last = std::time::Instant::now();
     };
     let mut on_eval = |p: &dycot_ppo::EvalPoint, _: u64| say(Line::Eval { job: spec.job.clone(), point: p.clone() });
+    let mut updates = Vec::new();
     let mut on_update = |u: &dycot_ppo::UpdateLog| {
+        updates.push(u.clone());
         if state.borrow().2.elapsed() >= UPDATE_EVERY {
             say(Line::Update { job: spec.job.clone(), steps: u.steps });
         }
@@ -133,7 +135,8 @@ fn train(
     }
     let (report, policy) = trained.map_err(|e| WorkerError::Training(e.to_string()))?;
     let policy = dycot_ppo::checkpoint::to_bytes(&policy).ok().map(|b| encode_policy(&b));
-    let line = Line::Done { job: spec.job.clone(), summary: TrainSummary::of(&report), policy }.to_log();
+    let summary = TrainSummary { updates, ..TrainSummary::of(&report) };
+    let line = Line::Done { job: spec.job.clone(), summary, policy }.to_log();
     writeln!(out, "{line}")?;
     out.flush()?;
     Ok(())

@@ -6,9 +6,11 @@
 
 pub mod config;
 pub mod dir;
+mod env;
 mod error;
 mod overrides;
 
+pub use env::env_of_run;
 pub use error::RunError;
 pub use overrides::Overrides;
 

@@ -104,7 +104,7 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
     if !opts.resume || opts.iterations.is_some() {
         dir.write_text(&dir.root().join("config.toml"), &toml::to_string(&config).expect("a run config serialises"))?;
     }
-    let env = env_of(&config, &dir)?;
+    let env = crate::run::env_of_run(&config, &dir).map_err(|e| SearchError::Refused(e.to_string()))?;
     let client = if config.search.method == Method::Human {
         None
     } else {
@@ -143,28 +143,6 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
     }
     search.run().await?;
     Ok(search.state)
-}
-
-/// The env a run steps: a built-in one, or its gymnasium env registered for this process with
-/// the descriptor copied into the run directory when it started (a resumed run reads that
-/// copy, so an edited or deleted original changes nothing).
-fn env_of(config: &RunConfig, dir: &RunDir) -> Result<&'static EnvDescriptor> {
-    if !crate::gym::is_gym(&config.env) {
-        return Ok(dycot_envs::descriptor(&config.env).expect("validated"));
-    }
-    let refused = |e: crate::gym::GymSetupError| SearchError::Refused(e.to_string());
-    let copy = match RunFile::Descriptor.read_text(dir.root()) {
-        Ok(text) => EnvDescriptor::from_json(&text).map_err(|error| {
-            refused(crate::gym::GymSetupError::Descriptor { path: RunFile::Descriptor.shown(dir.root()), error })
-        })?,
-        Err(e) if e.is_not_found() => {
-            let d = config.gym.read_descriptor(&config.env).map_err(refused)?;
-            dir.write_text(&dir.root().join(RunFile::Descriptor.rel()), &d.to_json())?;
-            d
-        }
-        Err(e) => return Err(RunError::File(e).into()),
-    };
-    config.gym.register(&config.env, copy).map_err(refused)
 }
 
 /// What a run interrupted by Ctrl-C leaves, and how to go on: its finished iterations (read

@@ -163,9 +163,19 @@ impl Search {
             let (i, r) = joined.map_err(|e| SearchError::Host(format!("cluster training task: {e}")))?;
             let fin = match r {
                 Ok(RemoteOutcome::Trained { summary, policy, failed }) => {
-                    // A cluster job reports its evaluations, not its updates: the log has those.
+                    // The job's updates and evaluations, in the order they happened.
                     if let Some(mut log) = self.candidate_log(k, i) {
-                        if let Some(e) = summary.curve.iter().find_map(|p| log.eval(p).err()) {
+                        let (mut evals, mut failed) = (summary.curve.iter().peekable(), None);
+                        for u in &summary.updates {
+                            while let Some(p) = evals.next_if(|p| p.steps < u.steps) {
+                                failed = failed.or(log.eval(p).err());
+                            }
+                            failed = failed.or(log.update(u).err());
+                        }
+                        for p in evals {
+                            failed = failed.or(log.eval(p).err());
+                        }
+                        if let Some(e) = failed {
                             self.say(format!("    candidate {i}: {e}"));
                         }
                     }

@@ -118,16 +118,20 @@ pub enum EnvError {
     Protocol(String),
 }
 
+/// The tail of a worker's stderr as an error shows it: each line behind `  | `, so that no
+/// line of it can pass for the host's own output.
 fn stderr_tail(s: &str) -> String {
     if s.trim().is_empty() {
         String::new()
     } else {
-        format!("; its stderr ended with:\n{}", s.trim_end())
+        let lines: Vec<String> = s.trim_end().lines().map(|l| format!("  | {l}")).collect();
+        format!("; its stderr ended with:\n{}", lines.join("\n"))
     }
 }
 
-/// Text a worker wrote, as an error may show it: control characters escaped, at most `max`
-/// bytes (the end kept when `tail`).
+/// Text a worker wrote, as an error may show it: control characters escaped (newlines too,
+/// except in a stderr `tail`, whose lines [`EnvError`] marks), at most `max` bytes (the end
+/// kept when `tail`).
 pub(crate) fn shown(bytes: &[u8], max: usize, tail: bool) -> String {
     let text = String::from_utf8_lossy(bytes);
     let text: String = if text.len() <= max {
@@ -139,7 +143,7 @@ pub(crate) fn shown(bytes: &[u8], max: usize, tail: bool) -> String {
         let end = text.char_indices().map(|(i, _)| i).take_while(|&i| i <= max).last().unwrap_or(0);
         format!("{}…", &text[..end])
     };
-    escape_controls(&text, true)
+    escape_controls(&text, tail)
 }
 
 /// A registered env: its descriptor (alive as long as the process) and how to run it.
@@ -161,10 +165,10 @@ pub const MAX_REGISTERED: usize = 64;
 pub fn register(env: GymEnv) -> Result<&'static EnvDescriptor, EnvError> {
     if env.id.is_empty()
         || env.id.len() > MAX_GYM_ID_BYTES
-        || env.id.chars().any(|c| c.is_control() || c.is_whitespace())
+        || !env.id.chars().all(|c| c.is_ascii_alphanumeric() || "_-.:/".contains(c))
     {
         return Err(EnvError::Registration(format!(
-            "`{}` is not a gymnasium id (1 to {MAX_GYM_ID_BYTES} bytes, no spaces or control characters)",
+            "`{}` is not a gymnasium id (1 to {MAX_GYM_ID_BYTES} of A-Z a-z 0-9 _ - . : /, as in `ALE/Pong-v5` or `my_module:MyEnv-v0`)",
             crate::shown_id(&env.id)
         )));
     }

@@ -4,7 +4,8 @@
 use std::collections::VecDeque;
 use std::io::{Read, Write};
 use std::os::fd::AsRawFd;
-use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
+use std::os::unix::process::CommandExt;
+use std::process::{Child, ChildStdin, ChildStdout, Command, ExitStatus, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -29,6 +30,8 @@ pub struct Worker {
     reply: Vec<u8>,
     /// Set once the worker failed: every later call returns this error.
     failed: Option<EnvError>,
+    /// The worker was waited for (its process group id is no longer its own).
+    reaped: bool,
 }
 
 impl Worker {
@@ -44,6 +47,9 @@ impl Worker {
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
+            // Its own process group: a terminal's Ctrl-C reaches the host, which ends its
+            // training in order, not the worker; and the group is what is killed at the end.
+            .process_group(0)
             .spawn()
             .map_err(|e| EnvError::Spawn { python: python.clone(), message: e.to_string() })?;
         let (stdin, stdout, err) = (
@@ -51,6 +57,9 @@ impl Worker {
             child.stdout.take().expect("piped stdout"),
             child.stderr.take().expect("piped stderr"),
         );
+        // Writes wait under the same deadline as reads: a worker that stops reading cannot
+        // block the host on a full pipe.
+        set_nonblocking(&stdin);
         let stderr = Arc::new(Mutex::new(VecDeque::with_capacity(STDERR_TAIL_BYTES)));
         spawn_stderr_tail(err, stderr.clone());
         let shape = Shape { n, obs_dim: d.obs_dim(), action_dim: d.action_dim(), quantity_dim: d.quantity_dim() };
@@ -65,6 +74,7 @@ impl Worker {
             request: Vec::new(),
             reply: Vec::new(),
             failed: None,
+            reaped: false,
         };
         let hello = serde_json::json!({
             "version": protocol::VERSION,
@@ -133,10 +143,7 @@ impl Worker {
             return Err(e.clone());
         }
         let deadline = Instant::now() + timeout;
-        if let Err(e) = self.stdin.write_all(&self.request).and_then(|()| self.stdin.flush()) {
-            let err = self.exited().unwrap_or(EnvError::Exited { status: e.to_string(), stderr: self.stderr_text() });
-            return Err(self.fail(err));
-        }
+        self.write_request(deadline, what, timeout)?;
         let mut status = [0u8; 1];
         self.read_exact(&mut status, deadline, what, timeout)?;
         match status[0] {
@@ -177,11 +184,8 @@ impl Worker {
         let mut filled = 0;
         while filled < buf.len() {
             let left = deadline.saturating_duration_since(Instant::now());
-            if left.is_zero() || !readable(&self.stdout, left) {
-                let _ = self.child.kill();
-                let _ = self.child.wait();
-                let e = EnvError::Timeout { what, seconds: timeout.as_secs_f64(), stderr: self.stderr_text() };
-                return Err(self.fail(e));
+            if left.is_zero() || !ready(self.stdout.as_raw_fd(), libc::POLLIN, left) {
+                return Err(self.timed_out(what, timeout));
             }
             match self.stdout.read(&mut buf[filled..]) {
                 Ok(0) => {
@@ -199,17 +203,88 @@ impl Worker {
         Ok(())
     }
 
+    /// Writes the request, waiting for room in the pipe until `deadline`.
+    fn write_request(&mut self, deadline: Instant, what: &'static str, timeout: Duration) -> Result<(), EnvError> {
+        let mut written = 0;
+        while written < self.request.len() {
+            match self.stdin.write(&self.request[written..]) {
+                Ok(0) => return Err(self.gone("closed its input")),
+                Ok(k) => written += k,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                    let left = deadline.saturating_duration_since(Instant::now());
+                    if left.is_zero() || !ready(self.stdin.as_raw_fd(), libc::POLLOUT, left) {
+                        return Err(self.timed_out(what, timeout));
+                    }
+                }
+                Err(e) => return Err(self.gone(&e.to_string())),
+            }
+        }
+        Ok(())
+    }
+
+    /// The worker went away mid-conversation: its exit as the error (or `why`).
+    fn gone(&mut self, why: &str) -> EnvError {
+        let e = self.exited().unwrap_or_else(|| EnvError::Exited { status: why.into(), stderr: self.stderr_text() });
+        self.fail(e)
+    }
+
+    /// The deadline passed: the worker is stopped, and the error says so (or that it had
+    /// exited, if it had: a process it left behind kept the pipe open).
+    fn timed_out(&mut self, what: &'static str, timeout: Duration) -> EnvError {
+        let e = match self.exited_now() {
+            Some(e) => e,
+            None => {
+                self.kill_group();
+                EnvError::Timeout { what, seconds: timeout.as_secs_f64(), stderr: self.stderr_text() }
+            }
+        };
+        self.fail(e)
+    }
+
     /// The worker's exit as an error, once it has exited (waiting a moment for it).
     fn exited(&mut self) -> Option<EnvError> {
         for _ in 0..50 {
-            if let Ok(Some(status)) = self.child.try_wait() {
-                // Let the stderr thread drain what the worker wrote last.
-                std::thread::sleep(Duration::from_millis(20));
-                return Some(EnvError::Exited { status: status.to_string(), stderr: self.stderr_text() });
+            if let Some(e) = self.exited_now() {
+                return Some(e);
             }
             std::thread::sleep(Duration::from_millis(10));
         }
         None
+    }
+
+    /// The worker's exit as an error if it has exited; what it left in its group is killed.
+    fn exited_now(&mut self) -> Option<EnvError> {
+        if !self.has_exited() {
+            return None;
+        }
+        let status = self.kill_group().map_or_else(|| "unknown status".into(), |s| s.to_string());
+        // Let the stderr thread drain what the worker wrote last.
+        std::thread::sleep(Duration::from_millis(20));
+        Some(EnvError::Exited { status, stderr: self.stderr_text() })
+    }
+
+    /// Whether the worker has exited, without reaping it (so that its process group id stays
+    /// its own until [`Self::kill_group`]).
+    fn has_exited(&self) -> bool {
+        // SAFETY: `info` is a valid, zeroed siginfo_t that waitid fills.
+        let mut info: libc::siginfo_t = unsafe { std::mem::zeroed() };
+        let flags = libc::WEXITED | libc::WNOHANG | libc::WNOWAIT;
+        let r = unsafe { libc::waitid(libc::P_PID, self.child.id(), &mut info, flags) };
+        // SAFETY: waitid succeeded and filled `info` (si_pid is 0 while the child runs).
+        r == 0 && unsafe { info.si_pid() } != 0
+    }
+
+    /// Kills the worker's process group (the worker and what it started in it) and reaps
+    /// the worker, returning how it ended.
+    fn kill_group(&mut self) -> Option<ExitStatus> {
+        if !self.reaped {
+            // SAFETY: a plain syscall. The group is the worker's own (process_group(0)) and,
+            // the worker not being reaped yet, its id cannot have been reused.
+            unsafe { libc::kill(-(self.child.id() as libc::pid_t), libc::SIGKILL) };
+            self.reaped = true;
+        }
+        self.child.wait().ok()
     }
 
     fn stderr_text(&self) -> String {
@@ -227,30 +302,41 @@ impl Worker {
 
 impl Drop for Worker {
     fn drop(&mut self) {
-        if self.failed.is_none() && self.stdin.write_all(b"Q").and_then(|()| self.stdin.flush()).is_ok() {
+        // Asked to quit (one non-blocking write), given a second, then its group is killed
+        // either way: whatever the env started goes with it.
+        if self.failed.is_none() && matches!(self.stdin.write(b"Q"), Ok(1)) {
             for _ in 0..100 {
-                if matches!(self.child.try_wait(), Ok(Some(_))) {
-                    return;
+                if self.has_exited() {
+                    break;
                 }
                 std::thread::sleep(Duration::from_millis(10));
             }
         }
-        let _ = self.child.kill();
-        let _ = self.child.wait();
+        self.kill_group();
     }
 }
 
-/// Whether `out` has bytes to read (or was closed) within `wait`.
-fn readable(out: &ChildStdout, wait: Duration) -> bool {
-    let mut fd = libc::pollfd { fd: out.as_raw_fd(), events: libc::POLLIN, revents: 0 };
+/// Whether `fd` is ready for `events` (or was closed) within `wait`.
+fn ready(fd: std::os::fd::RawFd, events: libc::c_short, wait: Duration) -> bool {
+    let mut p = libc::pollfd { fd, events, revents: 0 };
     let ms = wait.as_millis().clamp(1, i32::MAX as u128) as i32;
     loop {
         // SAFETY: one valid pollfd for the duration of the call.
-        let r = unsafe { libc::poll(&mut fd, 1, ms) };
+        let r = unsafe { libc::poll(&mut p, 1, ms) };
         if r < 0 && std::io::Error::last_os_error().kind() == std::io::ErrorKind::Interrupted {
             continue;
         }
         return r > 0;
+    }
+}
+
+/// Makes writes to the worker's stdin return `WouldBlock` instead of waiting.
+fn set_nonblocking(stdin: &ChildStdin) {
+    let fd = stdin.as_raw_fd();
+    // SAFETY: fcntl on a descriptor this process owns.
+    unsafe {
+        let flags = libc::fcntl(fd, libc::F_GETFL);
+        libc::fcntl(fd, libc::F_SETFL, flags | libc::O_NONBLOCK);
     }
 }
 

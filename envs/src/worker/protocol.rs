@@ -124,13 +124,22 @@ pub fn check_hello(payload: &[u8], expected: Shape) -> Result<(), EnvError> {
     }
 }
 
-/// Copies `bytes` (little-endian `f32`s) into `out`, refusing non-finite values.
+/// Largest magnitude of a value a worker may send: beyond it sums and statistics (returns,
+/// fitness means, the observation normaliser) overflow.
+pub const MAX_MAGNITUDE: f64 = 1e30;
+
+fn in_range(v: f64) -> bool {
+    v.is_finite() && v.abs() <= MAX_MAGNITUDE
+}
+
+/// Copies `bytes` (little-endian `f32`s) into `out`, refusing values that are not finite or
+/// beyond [`MAX_MAGNITUDE`].
 pub fn read_f32s(bytes: &[u8], out: &mut [f32], what: &str) -> Result<(), EnvError> {
     debug_assert_eq!(bytes.len(), 4 * out.len());
     for (k, (o, b)) in out.iter_mut().zip(bytes.chunks_exact(4)).enumerate() {
         let v = f32::from_le_bytes(b.try_into().expect("4 bytes"));
-        if !v.is_finite() {
-            return Err(EnvError::Protocol(format!("{what} value {k} is {v}")));
+        if !in_range(f64::from(v)) {
+            return Err(EnvError::Protocol(format!("{what} value {k} is {v} (at most ±1e30)")));
         }
         *o = v;
     }
@@ -165,16 +174,16 @@ pub fn read_step(
     (0..n)
         .map(|i| {
             let reward = f64_at(rewards, i);
-            if !reward.is_finite() {
-                return Err(EnvError::Protocol(format!("env {i}'s reward is {reward}")));
+            if !in_range(reward) {
+                return Err(EnvError::Protocol(format!("env {i}'s reward is {reward} (at most ±1e30)")));
             }
             if flags[i] > 3 {
                 return Err(EnvError::Protocol(format!("env {i}'s flags byte is {}", flags[i])));
             }
             let (terminated, truncated) = (flags[i] & 1 != 0, flags[i] & 2 != 0);
             let fitness = (terminated || truncated).then(|| f64_at(fitness, i));
-            if let Some(f) = fitness.filter(|f| !f.is_finite()) {
-                return Err(EnvError::Protocol(format!("env {i}'s episode fitness is {f}")));
+            if let Some(f) = fitness.filter(|f| !in_range(*f)) {
+                return Err(EnvError::Protocol(format!("env {i}'s episode fitness is {f} (at most ±1e30)")));
             }
             Ok((reward, terminated, truncated, fitness))
         })
@@ -223,6 +232,8 @@ mod tests {
         assert!(go(&good[1..]).contains("bytes"));
         assert!(go(&reply(SHAPE, &[0, 9], &[0.0, 1.0], 0.0)).contains("flags byte is 9"));
         assert!(go(&reply(SHAPE, &[0, 1], &[0.0, f64::INFINITY], 0.0)).contains("fitness is inf"));
+        assert!(go(&reply(SHAPE, &[0, 1], &[0.0, -1e31], 0.0)).contains("at most ±1e30"));
+        assert!(go(&reply(SHAPE, &[0, 0], &[0.0, 0.0], 3e38)).contains("observation value 0 is"));
         assert!(go(&reply(SHAPE, &[0, 0], &[0.0, 0.0], f32::NAN)).contains("NaN"));
     }
 

@@ -18,6 +18,13 @@ class Drift(gym.Env):
 
     def __init__(self, mode: str = "ok"):
         self.mode = mode
+        if mode == "helper":
+            # A process the env starts (a simulator server, say); its pid goes to a file.
+            import subprocess
+
+            helper = subprocess.Popen(["sleep", "300"])
+            with open(os.environ["DRIFT_HELPER_PIDS"], "a") as f:
+                f.write(f"{helper.pid}\n")
         self.observation_space = spaces.Box(-5.0, 5.0, (2,), np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
         self.x, self.v, self.t = 0.0, 0.0, 0
@@ -32,7 +39,7 @@ class Drift(gym.Env):
         STEPS_IN_PROCESS[0] += 1
         if self.mode == "crash-late" and STEPS_IN_PROCESS[0] >= 1500:
             os._exit(4)
-        if self.t == 5 and self.mode not in ("ok", "crash-late"):
+        if self.t == 5 and self.mode not in ("ok", "crash-late", "helper"):
             if self.mode == "crash":
                 os._exit(3)
             if self.mode == "hang":
@@ -49,5 +56,5 @@ class Drift(gym.Env):
         return np.array([self.x, self.v], np.float32), -abs(self.x), False, False, info
 
 
-for mode in ["ok", "crash", "hang", "shape", "raise", "nan", "crash-late"]:
+for mode in ["ok", "crash", "hang", "shape", "raise", "nan", "crash-late", "helper"]:
     gym.register(f"Drift-{mode}-v0", entry_point=Drift, kwargs={"mode": mode}, max_episode_steps=50)
