@@ -61,19 +61,18 @@ pub fn confidence(values: &[f64]) -> f64 {
     }
 }
 
-/// Confidence as recorded: 1/CV capped at this, since JSON has no infinity (scores without
-/// spread have infinite confidence).
-pub const CONFIDENCE_CAP: f64 = 1e6;
-
-/// [`confidence`] as recorded in run files, at most [`CONFIDENCE_CAP`].
-pub fn recorded_confidence(values: &[f64]) -> f64 {
-    confidence(values).min(CONFIDENCE_CAP)
+/// JSON has no infinity: serde_json writes an infinite C_k (scores without spread) as `null`,
+/// and this reads it back as infinity.
+pub fn null_is_infinite<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::INFINITY))
 }
 
-/// Confidence as printed: a value at [`CONFIDENCE_CAP`] means the scores had no spread, which
-/// is shown as `∞`, not as a number.
+/// Run files written before C_k was kept unbounded hold this for "no spread".
+const OLD_CONFIDENCE_CAP: f64 = 1e6;
+
+/// Confidence as printed: scores without spread have infinite confidence, shown as `∞`.
 pub fn show_confidence(c: f64) -> String {
-    if c >= CONFIDENCE_CAP {
+    if c.is_infinite() || c >= OLD_CONFIDENCE_CAP {
         "∞ (no spread)".into()
     } else {
         format!("{c:.2}")
@@ -100,7 +99,8 @@ pub struct TemperatureConfig {
     pub confidence_down: f64,
     /// Factor for low confidence.
     pub confidence_up: f64,
-    /// The current best below `drop_ratio` × the historical best is a performance drop.
+    /// The current best below `drop_ratio` × the historical best (for a negative best: as far
+    /// below it as that) is a performance drop.
     pub drop_ratio: f64,
     /// Factor on a performance drop.
     pub drop_factor: f64,
@@ -200,7 +200,8 @@ fn bound(t: f64, min: f64, max: f64) -> f64 {
 pub struct TemperatureStep {
     /// KDE entropy of this iteration's rewards.
     pub entropy: f64,
-    /// Confidence (1/CV), at most [`CONFIDENCE_CAP`].
+    /// Confidence (1/CV); infinite (`null` in JSON) for rewards without spread.
+    #[serde(deserialize_with = "null_is_infinite")]
     pub confidence: f64,
     /// Best reward of this iteration.
     pub current_best: f64,
@@ -271,7 +272,9 @@ impl TemperatureController {
         let historical_best =
             (!self.history.is_empty()).then(|| self.history.iter().copied().fold(f64::NEG_INFINITY, f64::max));
         if let Some(hb) = historical_best {
-            if current_best < c.drop_ratio * hb {
+            // `drop_ratio × hb` for a positive best; normalised fitness below random play is
+            // negative, and a drop is then the same distance below it.
+            if current_best < hb - (1.0 - c.drop_ratio) * hb.abs() {
                 factor *= c.drop_factor;
             } else if current_best >= hb {
                 factor *= c.improve_factor;
@@ -283,7 +286,7 @@ impl TemperatureController {
         self.history.extend(&r);
         self.trace.push(TemperatureStep {
             entropy,
-            confidence: conf.min(CONFIDENCE_CAP),
+            confidence: conf,
             current_best,
             historical_best,
             factor,
@@ -376,7 +379,10 @@ pub fn current_score(rewards: &[f64]) -> f64 {
     let max = rewards.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     let mean = rewards.iter().sum::<f64>() / n;
     let std = (rewards.iter().map(|r| (r - mean) * (r - mean)).sum::<f64>() / n).sqrt();
-    (0.7 * max + 0.3 * mean) * (0.8 + 0.2 * (-std).exp())
+    let base = 0.7 * max + 0.3 * mean;
+    // base · (0.8 + 0.2·e^(−σ)) for base ≥ 0; below random play (negative normalised fitness)
+    // the same share of |base| is taken off, so spread never raises a score.
+    base - base.abs() * 0.2 * (1.0 - (-std).exp())
 }
 
 /// FinalScore = (1 − γ)·CurrentScore + γ·HistoricalScore, with HistoricalScore the mean of the
@@ -619,6 +625,29 @@ mod tests {
         assert!((cs - 0.925 * (0.8 + 0.2 * (-0.25f64).exp())).abs() < 1e-12);
         assert!((final_score(&[0.5, 1.0], &[], 0.5) - 0.5 * cs).abs() < 1e-12);
         assert!((final_score(&[0.5, 1.0], &[0.2, 0.4], 0.5) - (0.5 * cs + 0.5 * 0.3)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn below_random_play_spread_never_helps_and_a_drop_is_still_a_drop() {
+        // Unclamped normalised fitness is negative below random play: more spread, lower score.
+        let (tight, spread) = (current_score(&[-0.5, -0.5]), current_score(&[-0.9, -0.1]));
+        assert!((tight + 0.5).abs() < 1e-12 && spread < current_score(&[-0.22, -0.22]), "{tight} {spread}");
+        // Historical best -0.2: -0.5 is a drop (x2), -0.21 is not, 0.0 improves (x0.5).
+        let step = |now: &[f64]| {
+            let mut t = TemperatureController::new(TemperatureConfig::default());
+            t.update(&[-0.2, -0.2]);
+            let s = t.update(now).unwrap();
+            s.factor / (1.1 * 0.95)
+        };
+        assert!(close(step(&[-0.5, -0.5]), 2.0));
+        assert!(close(step(&[-0.21, -0.21]), 1.0));
+        assert!(close(step(&[0.0, 0.0]), 0.5));
+        // C_k without spread is infinite, recorded as JSON null and read back.
+        let mut t = TemperatureController::new(TemperatureConfig::default());
+        let json = serde_json::to_string(t.update(&[0.3, 0.3]).unwrap()).unwrap();
+        assert!(json.contains("\"confidence\":null"), "{json}");
+        let back: TemperatureStep = serde_json::from_str(&json).unwrap();
+        assert!(back.confidence.is_infinite() && show_confidence(back.confidence).starts_with('∞'));
     }
 
     fn pools() -> BTreeMap<Stage, Vec<String>> {

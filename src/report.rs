@@ -552,7 +552,8 @@ fn code_mode(state: &State) -> &'static str {
 }
 
 fn efficiency(d: &dycot_envs::EnvDescriptor, random_fitness: f64, fits: &[f64]) -> Option<f64> {
-    let z: Vec<f64> = fits.iter().map(|f| crate::run::normalise(d, random_fitness, *f)).collect();
+    // The efficiency ratio is over fitness between random play and the threshold.
+    let z: Vec<f64> = fits.iter().map(|f| crate::run::normalise(d, random_fitness, *f).clamp(0.0, 1.0)).collect();
     if z.len() < 2 {
         return None;
     }

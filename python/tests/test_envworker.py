@@ -185,8 +185,19 @@ def test_a_search_on_a_gymnasium_env_end_to_end(pendulum, tmp_path):
         with open(tmp_path / "script.jsonl", "a") as f:
             f.write(json.dumps(entry("analysis", 1, None, "Keep both terms.", model="gemma3:4b")) + "\n")
             f.write(json.dumps(entry("code", 2, 1, code('    c.add("upright", t.next.cos_theta());\n    c.get("upright")'))) + "\n")
-        again = dycot_cli("run", "--resume", out, "--iterations", 3, "--llm", "replay", "--replay", tmp_path / "script.jsonl")
+        resume = ["run", "--resume", out, "--iterations", 3, "--llm", "replay", "--replay", tmp_path / "script.jsonl"]
+        # Stepping the env runs its code: a resume names it again, and the directory's own
+        # `[gym] python` is not the interpreter it runs on.
+        refused = dycot_cli(*resume)
+        assert refused.returncode != 0 and "name it again" in refused.stderr, refused.stderr
+        planted = tmp_path / "planted.sh"
+        planted.write_text(f"#!/bin/sh\ntouch {tmp_path / 'PLANTED'}\nexit 1\n")
+        planted.chmod(0o755)
+        conf = (out / "config.toml").read_text().replace("[gym]\n", f'[gym]\npython = "{planted}"\n', 1)
+        (out / "config.toml").write_text(conf)
+        again = dycot_cli(*resume, "--env", "gym:Pendulum-v1")
         assert again.returncode == 0, again.stderr + again.stdout
+        assert not (tmp_path / "PLANTED").exists()
         assert len(json.loads((out / "state.json").read_text())["iterations"]) == 3
     finally:
         os.rename(str(pendulum) + ".moved", pendulum)
@@ -294,15 +305,33 @@ od, envs = len(d["observation"]), hello["n"]
 out.write(b"O" + struct.pack("<5I", 1, envs, od, ad, len(d.get("quantities", [])))); out.flush()
 assert inp.read(1) == b"A"; inp.read(8)
 out.write(b"O" + bytes(4 * envs * od)); out.flush()
-time.sleep(1000)  # and never reads again: the host's next request fills the pipe
+if sys.argv[1] == "stop-reading":
+    time.sleep(1000)  # and never reads again: the host's next request fills the pipe
+while True:  # every step answered, no episode ever ending
+    assert inp.read(1) == b"S"; inp.read(4 * envs * ad)
+    out.write(b"O" + bytes(8 * envs * od) + bytes(8 * envs) + bytes(envs) + bytes(8 * envs)); out.flush()
 '''
 
 
-def test_a_worker_that_stops_reading_cannot_block_the_host(tmp_path):
+def fake_python(tmp_path, mode):
     fake = tmp_path / "fakepy"
     (tmp_path / "fake_worker.py").write_text(FAKE_WORKER)
-    fake.write_text(f"#!/bin/sh\nexec {sys.executable} {tmp_path / 'fake_worker.py'}\n")
+    fake.write_text(f"#!/bin/sh\nexec {sys.executable} {tmp_path / 'fake_worker.py'} {mode}\n")
     fake.chmod(0o755)
+    return fake
+
+
+def test_an_episode_that_never_ends_is_an_error_not_a_hang(drift, tmp_path):
+    env = worker_env()
+    env["DYCOT_PYTHON"] = str(fake_python(tmp_path, "endless"))
+    p = subprocess.run([dycot_bin(), "train", "--env", "gym:Endless-v0", "--descriptor", str(drift), "--steps", "256",
+                        "--out", str(tmp_path / "out")], env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode != 0
+    assert "ran 50 steps without ending its episode" in p.stderr, p.stderr
+
+
+def test_a_worker_that_stops_reading_cannot_block_the_host(tmp_path):
+    fake = fake_python(tmp_path, "stop-reading")
     dims = [{"name": f"a{i}", "meaning": "a force", "unit": "N", "range": [-1.0, 1.0]} for i in range(4096)]
     wide = {"id": "wide", "reference": "none", "task": "Keep x at 0.", "max_episode_steps": 100,
             "observation": [{"name": "x", "meaning": "position", "unit": "m", "range": None}],

@@ -449,10 +449,11 @@ pub(crate) struct RunArgs {
     #[arg(long)]
     pub(crate) force: bool,
     /// Continue the run in this directory where it stopped, with its own config.toml; only
-    /// --iterations (to continue a finished run further), --quiet and where requests go
-    /// (--llm, --url, --replay, --executor, --ray-address, --ray-worker: a run directory
-    /// never chooses them) may go with it.
-    #[arg(long, conflicts_with_all = ["env", "descriptor", "config", "out", "method", "candidates", "train_steps", "seed", "mode", "lang", "fuzz_seconds", "no_fuzz", "fixed_temperature", "fixed_model", "force"])]
+    /// --iterations (to continue a finished run further), --quiet, --env (the run's env named
+    /// again; required for a gymnasium env, whose code a run directory does not choose) and
+    /// where requests go (--llm, --url, --replay, --executor, --ray-address, --ray-worker: a
+    /// run directory never chooses them) may go with it.
+    #[arg(long, conflicts_with_all = ["descriptor", "config", "out", "method", "candidates", "train_steps", "seed", "mode", "lang", "fuzz_seconds", "no_fuzz", "fixed_temperature", "fixed_model", "force"])]
     pub(crate) resume: Option<PathBuf>,
     /// Where the trainings run: `local` (this machine, the default) or `ray` (one Ray job per
     /// training on the cluster at --ray-address, else $RAY_ADDRESS, else

@@ -50,6 +50,7 @@ pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
         address: ray_address,
         worker: ray_worker,
     });
+    let named_env = env.clone().filter(|_| resume.is_some());
     let (mut cfg, dir, resume) = match resume {
         Some(dir) => {
             // Where requests go is the caller's: the run's own config.toml keeps the rest.
@@ -119,6 +120,7 @@ pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
         verbose: !quiet,
         iterations: iterations.filter(|_| resume),
         executor: chosen.filter(|_| resume),
+        env: named_env,
         active_jobs: active_jobs.clone(),
     };
     let state = rt.block_on(async {

@@ -282,6 +282,9 @@ pub struct RunOptions {
     pub iterations: Option<u32>,
     /// With `resume`: where the trainings run now, instead of the recorded `[executor]`.
     pub executor: Option<ExecutorChoice>,
+    /// With `resume`: the env named again (`--env`). A run on a gymnasium env resumes only
+    /// when it is: stepping it runs that env's code, which a run directory does not choose.
+    pub env: Option<String>,
     /// The cluster jobs the run has submitted and not seen end (the `ray` executor), for the
     /// caller to stop on Ctrl-C.
     pub active_jobs: ActiveJobs,

@@ -27,11 +27,13 @@ use dycot_envs::EnvDescriptor;
 use dycot_llm::Stage;
 use dycot_ppo::EvalPoint;
 
-/// Fitness normalised per env: (f − random) / (threshold − random), clamped to [0, 1].
+/// Fitness normalised per env: (f − random) / (threshold − random), so 0 is random play and 1
+/// the success threshold; below random play it is negative, past the threshold above 1 (the
+/// controllers see it unclamped).
 pub fn normalise(d: &EnvDescriptor, random_fitness: f64, f: f64) -> f64 {
     let span = d.success.fitness_threshold - random_fitness;
     let span = if span.abs() < 1e-9 { d.success.fitness_threshold.abs().max(1.0) } else { span };
-    ((f - random_fitness) / span).clamp(0.0, 1.0)
+    (f - random_fitness) / span
 }
 
 /// Which search to run.
@@ -536,7 +538,8 @@ pub struct Iteration {
     pub candidates: Vec<Candidate>,
     /// KDE entropy of the candidates' normalised fitness (H_k).
     pub entropy: f64,
-    /// Confidence 1/CV of the same values (C_k).
+    /// Confidence 1/CV of the same values (C_k); infinite (`null` in JSON) without spread.
+    #[serde(deserialize_with = "crate::controllers::null_is_infinite")]
     pub confidence: f64,
     /// Best normalised fitness (R_k).
     pub best_score: Option<f64>,
@@ -781,8 +784,9 @@ mod tests {
     fn fitness_is_normalised_between_random_and_the_threshold() {
         let d = dycot_envs::descriptor("cartpole").unwrap();
         assert_eq!(normalise(d, 25.0, 25.0), 0.0);
-        assert_eq!(normalise(d, 25.0, 500.0), 1.0);
+        assert_eq!(normalise(d, 25.0, 475.0), 1.0);
+        assert!((normalise(d, 25.0, 500.0) - 475.0 / 450.0).abs() < 1e-12);
         assert!((normalise(d, 25.0, 250.0) - 225.0 / 450.0).abs() < 1e-12);
-        assert_eq!(normalise(d, 25.0, 3.0), 0.0);
+        assert!((normalise(d, 25.0, 3.0) + 22.0 / 450.0).abs() < 1e-12);
     }
 }

@@ -32,6 +32,10 @@ pub struct Worker {
     failed: Option<EnvError>,
     /// The worker was waited for (its process group id is no longer its own).
     reaped: bool,
+    /// Steps of each env's current episode, counted here: an env that runs past the
+    /// descriptor's `max_episode_steps` without ending its episode is an error, so that no
+    /// episode (an evaluation waits for its end) lasts for ever.
+    elapsed: Vec<u32>,
 }
 
 impl Worker {
@@ -75,6 +79,7 @@ impl Worker {
             reply: Vec::new(),
             failed: None,
             reaped: false,
+            elapsed: vec![0; n],
         };
         let hello = serde_json::json!({
             "version": protocol::VERSION,
@@ -111,6 +116,7 @@ impl Worker {
         self.request = protocol::reset_all(seed);
         let len = 4 * obs.len();
         self.call("resetting", self.step_timeout, len)?;
+        self.elapsed.iter_mut().for_each(|e| *e = 0);
         protocol::read_f32s(&self.reply, obs, "a reset observation").map_err(|e| self.fail(e))
     }
 
@@ -119,6 +125,7 @@ impl Worker {
         assert!(i < self.shape.n, "env {i} of {}", self.shape.n);
         self.request = protocol::reset_one(i, seed);
         self.call("resetting", self.step_timeout, 4 * obs.len())?;
+        self.elapsed[i] = 0;
         protocol::read_f32s(&self.reply, obs, "a reset observation").map_err(|e| self.fail(e))
     }
 
@@ -133,7 +140,19 @@ impl Worker {
     ) -> Result<Vec<Stepped>, EnvError> {
         protocol::step(actions, &mut self.request);
         self.call("stepping", self.step_timeout, self.shape.step_reply_len())?;
-        protocol::read_step(&self.reply, self.shape, next_obs, obs, quantities).map_err(|e| self.fail(e))
+        let stepped =
+            protocol::read_step(&self.reply, self.shape, next_obs, obs, quantities).map_err(|e| self.fail(e))?;
+        let max = self.descriptor.max_episode_steps;
+        for (i, (_, terminated, truncated, _)) in stepped.iter().enumerate() {
+            self.elapsed[i] = if *terminated || *truncated { 0 } else { self.elapsed[i] + 1 };
+            if self.elapsed[i] >= max {
+                let e = EnvError::Protocol(format!(
+                    "env {i} ran {max} steps without ending its episode (the descriptor's max_episode_steps is {max})"
+                ));
+                return Err(self.fail(e));
+            }
+        }
+        Ok(stepped)
     }
 
     /// Sends the request and reads a reply of `len` payload bytes (or an error frame) into
