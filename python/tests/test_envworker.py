@@ -198,6 +198,13 @@ def test_a_search_on_a_gymnasium_env_end_to_end(pendulum, tmp_path):
         again = dycot_cli(*resume, "--env", "gym:Pendulum-v1")
         assert again.returncode == 0, again.stderr + again.stdout
         assert not (tmp_path / "PLANTED").exists()
+        # An env.json edited since the run started is refused, not mixed into the run.
+        edited = json.loads((out / "env.json").read_text())
+        edited["observation"][0]["meaning"] = "something else"
+        (out / "env.json").write_text(json.dumps(edited))
+        changed = dycot_cli("run", "--resume", out, "--iterations", 4, "--llm", "replay", "--replay",
+                            tmp_path / "script.jsonl", "--env", "gym:Pendulum-v1")
+        assert changed.returncode != 0 and "not the one this run started with" in changed.stderr, changed.stderr
         assert len(json.loads((out / "state.json").read_text())["iterations"]) == 3
     finally:
         os.rename(str(pendulum) + ".moved", pendulum)

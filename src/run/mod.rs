@@ -561,8 +561,12 @@ impl Iteration {
 /// Everything the search knows, persisted after each iteration (`state.json`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct State {
-    /// Env id.
+    /// Env id (`gym:<id>` for a gymnasium env).
     pub env: String,
+    /// SHA-256 of a gymnasium env's descriptor (the run directory's `env.json`): a resume
+    /// refuses another.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub descriptor_sha256: Option<String>,
     /// The method.
     pub method: Method,
     /// Backend name.

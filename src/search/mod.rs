@@ -23,6 +23,7 @@ mod error;
 mod feedback;
 pub mod preflight;
 pub mod prompt;
+mod resume;
 pub mod structured;
 mod tb;
 mod train;
@@ -65,7 +66,7 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
         }
         let mut recorded = RunConfig::load_in(&opts.dir)?;
         ExecutorChoice::resume(opts.executor.as_ref(), &mut recorded.executor).map_err(SearchError::Refused)?;
-        resumed_env(&opts, &mut recorded, &config)?;
+        resume::resumed_env(&opts, &mut recorded, &config)?;
         recorded.validate()?;
         if recorded.search.method != Method::Human {
             recorded.llm.take_endpoint(&config.llm)?;
@@ -152,52 +153,13 @@ pub fn interrupted_message(dir: &Path) -> String {
     let done = RunFile::State.read_json::<State>(dir).ok().flatten().map_or(0, |s| s.iterations.len());
     let cfg = RunConfig::load_in(dir).ok();
     let total = cfg.as_ref().map(|c| c.search.iterations);
-    let flags = cfg.map(|c| c.llm.resume_flags() + &c.executor.resume_flags() + &env_flag(&c)).unwrap_or_default();
+    let flags =
+        cfg.map(|c| c.llm.resume_flags() + &c.executor.resume_flags() + &resume::env_flag(&c)).unwrap_or_default();
     let of = total.map(|t| format!(" of {t}")).unwrap_or_default();
     let shown = dycot_interface::text::escape_controls(&dir.display().to_string(), false);
     format!(
         "interrupted: {done}{of} iterations finished and saved in {shown} (the unfinished one keeps its finished stages, trainings and LLM answers); continue with:\n  dycot run --resume {shown}{flags}"
     )
-}
-
-/// A resumed run's env: a gymnasium env only when the caller names it again (`--env`), run by
-/// the caller's interpreter (`$DYCOT_PYTHON`, `./.venv`), never the directory's `[gym] python`;
-/// a built-in env named again must be the recorded one.
-fn resumed_env(opts: &RunOptions, recorded: &mut RunConfig, caller: &RunConfig) -> Result<()> {
-    let shown = |e: &str| dycot_envs::shown_id(e);
-    let named = opts
-        .env
-        .as_deref()
-        .map(|e| dycot_envs::descriptor(e).filter(|_| !crate::gym::is_gym(e)).map_or(e, |d| d.id.as_str()));
-    if crate::gym::is_gym(&recorded.env) {
-        if named != Some(recorded.env.as_str()) {
-            return Err(SearchError::Refused(format!(
-                "{} is a run on the gymnasium env `{}`: stepping it runs that env's code, which a run directory does not choose; name it again: dycot run --resume {} --env {}",
-                opts.dir.display(),
-                shown(&recorded.env),
-                opts.dir.display(),
-                shown(&recorded.env)
-            )));
-        }
-        recorded.gym.python = caller.gym.python.clone();
-    } else if let Some(n) = named.filter(|n| *n != recorded.env) {
-        return Err(SearchError::Refused(format!(
-            "--env {}: {} is a run on `{}`",
-            shown(n),
-            opts.dir.display(),
-            shown(&recorded.env)
-        )));
-    }
-    Ok(())
-}
-
-/// ` --env gym:<id>` for the resume command of a run on a gymnasium env.
-fn env_flag(c: &RunConfig) -> String {
-    if crate::gym::is_gym(&c.env) {
-        format!(" --env {}", dycot_interface::text::escape_controls(&c.env, false))
-    } else {
-        String::new()
-    }
 }
 
 /// Refuses a `--fixed-model` the backend does not have, so that no answer is labelled with a
@@ -261,6 +223,7 @@ impl Search {
         let state = match dir.read_json::<State>(RunFile::State)? {
             Some(s) => {
                 s.validate(&state_path)?;
+                resume::same_env(&s, env, &state_path)?;
                 s
             }
             None => {
@@ -268,6 +231,7 @@ impl Search {
                     .map_err(|e| SearchError::Refused(format!("random play in `{}`: {e}", cfg.env)))?;
                 State {
                     env: dycot_envs::name_of(env),
+                    descriptor_sha256: resume::descriptor_hash(env),
                     method: cfg.search.method,
                     backend: client.as_ref().map_or("none", |c| c.backend().name()).into(),
                     random_fitness: random.iter().sum::<f64>() / random.len().max(1) as f64,
