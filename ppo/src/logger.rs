@@ -12,9 +12,9 @@ use crate::EvalPoint;
 /// Training episodes the `rollout/*` means are taken over (SB3's `stats_window_size`).
 pub const EPISODE_WINDOW: usize = 100;
 
-/// JSON's `null` (how serde_json writes NaN) read back as NaN: a diverged update's record
-/// still reads.
-fn null_is_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+/// JSON's `null` (how serde_json writes NaN and the infinities) read back as NaN: a diverged
+/// update's record, or a training that could not run, still reads.
+pub fn null_is_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
     Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 

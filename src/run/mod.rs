@@ -312,14 +312,14 @@ impl Attempt {
 pub struct TrainOutcome {
     /// Final mean fitness (deterministic evaluation at the last checkpoint); NaN for a
     /// training that could not run (written as `null`).
-    #[serde(deserialize_with = "null_is_nan")]
+    #[serde(deserialize_with = "dycot_ppo::logger::null_is_nan")]
     pub fitness: f64,
     /// Its std.
     pub fitness_std: f64,
     /// Success rate at the last checkpoint.
     pub success_rate: f64,
     /// Best checkpoint fitness (NaN, written as `null`, where there was none).
-    #[serde(deserialize_with = "null_is_nan")]
+    #[serde(deserialize_with = "dycot_ppo::logger::null_is_nan")]
     pub best_fitness: f64,
     /// First step whose evaluation met the success threshold.
     pub steps_to_threshold: Option<u64>,
@@ -340,12 +340,6 @@ pub struct TrainOutcome {
     /// The PPO seed the training ran with (`None` in states written before it was recorded).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
-}
-
-/// A number JSON wrote as `null` (serde_json's spelling of NaN and the infinities) is read
-/// back as NaN.
-fn null_is_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
-    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
 /// Why a candidate's training stopped early.
