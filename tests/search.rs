@@ -16,61 +16,9 @@ use serde_json::{json, Value};
 #[path = "search/fixtures.rs"]
 mod fixtures;
 use fixtures::*;
-
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dycot-search-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-/// A run config sized for tests: small PPO budgets, few evaluation episodes.
-fn small(iterations: u32, candidates: u32) -> RunConfig {
-    let mut c = RunConfig::default();
-    c.search.iterations = iterations;
-    c.search.candidates = candidates;
-    c.search.train_steps = 10_240;
-    c.search.smoke_transitions = 256;
-    // These tests script rewards that trap late in training on purpose; the fuzzer would send
-    // them to Repair first (that path has its own test, with fuzzing on).
-    c.search.fuzz_seconds = 0.0;
-    c.search.train_threads = Some(2);
-    c.ppo.n_steps = 512;
-    c.ppo.eval_freq = 5_120;
-    c.ppo.eval_episodes = 3;
-    c
-}
-
-fn run(cfg: RunConfig, dir: &Path, resume: bool) -> State {
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-    rt.block_on(search::run(
-        cfg,
-        RunOptions { dir: dir.to_path_buf(), resume, verbose: true, iterations: None, ..Default::default() },
-    ))
-    .unwrap()
-}
-
-/// A recorded answer, by the Table 1 model a DyCoT run would have asked (the replay takes
-/// its pools from the transcript).
-fn entry(role: &str, stage: &str, k: u32, j: Option<u32>, text: &str) -> Value {
-    let model = match (role, k) {
-        ("think", _) => "deepseek-r1:8b",
-        ("code", 0) => "qwen2.5-coder:7b",
-        ("code", _) => "codegemma:7b",
-        ("repair", _) => "deepseek-coder:6.7b",
-        _ => "gemma3:4b",
-    };
-    json!({"time": 0.0, "role": role, "stage": stage, "iteration": k, "candidate": j, "backend": "scripted", "model": model,
-           "temperature": 0.7, "seed": null, "messages": [], "response": text, "prompt_tokens": 1, "completion_tokens": 1, "latency_ms": 0.0, "error": null})
-}
-
-fn try_run(cfg: RunConfig, dir: &Path, resume: bool, iterations: Option<u32>) -> Result<State, search::SearchError> {
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-    rt.block_on(search::run(
-        cfg,
-        RunOptions { dir: dir.to_path_buf(), resume, verbose: false, iterations, ..Default::default() },
-    ))
-}
+#[path = "search/harness.rs"]
+mod harness;
+use harness::*;
 
 #[test]
 fn a_scripted_structured_search_repairs_records_and_resumes() {
@@ -241,9 +189,9 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
 }
 
 #[test]
-fn an_assemblyscript_search_repairs_a_compile_error_and_records_a_trap_in_training() {
+fn an_assemblyscript_search_repairs_a_compile_error_and_a_trap_in_training() {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-    let (url, _) = fake_ollama_answering(&rt, scripted_as);
+    let (url, calls) = fake_ollama_answering(&rt, scripted_as);
     let dir = tmp("as-search");
     let mut cfg = small(1, 3);
     cfg.llm.backend = BackendKind::Ollama;
@@ -268,11 +216,16 @@ fn an_assemblyscript_search_repairs_a_compile_error_and_records_a_trap_in_traini
     );
     assert!(c[1].attempts[0].error.as_deref().unwrap().contains("line 2"), "{:?}", c[1].attempts[0].error);
     assert!(c[1].repaired() && c[1].status().to_string() == "trained", "{:?}", c[1].attempts);
-    let e = c[2].train.as_ref().and_then(|t| t.error.clone()).expect("the late trap stops training");
-    assert!(
-        e.step > 0 && e.kind == FailureKind::Sandbox(dycot_engine::ErrorKind::Trap) && e.message.contains("stayed up"),
-        "{e}"
-    );
+    // The late trap stops its training; Repair gets the trap with its training step, and the
+    // repaired reward is trained again.
+    let trap = &c[2].attempts[0];
+    assert_eq!(trap.error_kind, Some(FailureKind::Sandbox(dycot_engine::ErrorKind::Trap)), "{:?}", c[2].attempts);
+    let said = trap.error.as_deref().unwrap();
+    assert!(said.contains("during PPO training, at environment step") && said.contains("stayed up"), "{said}");
+    assert!(c[2].repaired() && c[2].status().to_string() == "trained", "{:?} {:?}", c[2].attempts, c[2].train);
+    assert!(c[2].snippet.as_deref().unwrap().contains("Mathf.min"), "the repaired code is the one trained");
+    let events = std::fs::read_to_string(out.join("events.jsonl")).unwrap();
+    assert!(events.contains("\"event\":\"training_failure_to_repair\""), "{events}");
     let iter = out.join("iter-00");
     assert!(std::fs::read_to_string(iter.join("cand-00.ts")).unwrap().contains("function compute_reward"));
     assert!(!iter.join("cand-00.rs").exists());
@@ -282,6 +235,25 @@ fn an_assemblyscript_search_repairs_a_compile_error_and_records_a_trap_in_traini
         transcript.contains("in AssemblyScript") && transcript.contains("```ts"),
         "the prompts ask for AssemblyScript"
     );
+    // Killed after the repair's checkpoint, before the retraining finished: the resumed run
+    // trains the repaired reward again, to the same fitness, asking the model nothing.
+    let cut = dir.join("cut");
+    copy_dir(&out, &cut);
+    let mut st: Value = serde_json::from_str(&std::fs::read_to_string(cut.join("state.json")).unwrap()).unwrap();
+    st["iterations"].as_array_mut().unwrap().clear();
+    st["finished"] = json!(false);
+    std::fs::write(cut.join("state.json"), st.to_string()).unwrap();
+    std::fs::remove_file(cut.join("iter-00/train-02.json")).unwrap();
+    let asked = *calls.lock().unwrap();
+    let resumed = rt
+        .block_on(search::run(
+            cfg,
+            RunOptions { dir: cut.clone(), resume: true, verbose: false, iterations: None, ..Default::default() },
+        ))
+        .unwrap();
+    assert_eq!(*calls.lock().unwrap(), asked, "nothing was asked again");
+    let fitness = |s: &State| s.iterations[0].candidates.iter().map(|c| c.fitness()).collect::<Vec<_>>();
+    assert_eq!(fitness(&resumed), fitness(&s));
 
     std::fs::remove_dir_all(dir).unwrap();
 }
@@ -306,6 +278,9 @@ fn compile_and_train_shares_per_language_and_mode_are_counted_and_compared() {
         cfg.search.lang = lang;
         cfg.search.mode = mode;
         cfg.search.fallback_structured = false;
+        // The late trap's failed training is counted as such (Repair after training has its
+        // own tests).
+        cfg.search.repair_after_training = false;
         let out = dir.join(format!("{}-{mode:?}", lang.as_str()));
         let s = rt
             .block_on(search::run(
@@ -388,13 +363,12 @@ fn a_free_form_search_against_a_fake_ollama_server() {
     assert!(c[1].repaired() && c[1].usable(), "{:?}", c[1].attempts);
     assert_eq!(c[1].attempts[0].error_kind, Some(FailureKind::Sandbox(dycot_engine::ErrorKind::Compile)));
     assert!(c[1].attempts[0].error.as_deref().unwrap().contains("line 2"), "{:?}", c[1].attempts[0].error);
-    // Code that traps once the policy learns: training stops cleanly with the step.
-    assert_eq!(c[2].status().to_string(), "trap_in_training", "{:?}", c[2].train.as_ref().map(|t| &t.error));
-    let e = c[2].train.as_ref().unwrap().error.clone().unwrap();
-    assert!(
-        e.step > 0 && e.kind == FailureKind::Sandbox(dycot_engine::ErrorKind::Trap) && e.message.contains("stayed up"),
-        "{e}"
-    );
+    // Code that traps once the policy learns: training stops with the step and the trap goes
+    // to Repair; both repairs fail to compile, and the structured fallback's reward trains.
+    let kinds: Vec<Option<&str>> = c[2].attempts.iter().map(|a| a.error_kind.as_ref().map(|k| k.as_str())).collect();
+    assert_eq!(kinds, [Some("trap"), Some("compile"), Some("compile"), None], "{:?}", c[2].attempts);
+    assert!(c[2].attempts[0].error.as_deref().unwrap().contains("stayed up"), "{:?}", c[2].attempts[0]);
+    assert_eq!((c[2].origin.as_str(), c[2].status().to_string().as_str()), ("fallback", "trained"));
     // Code that never compiles: two repairs fail, then the structured fallback gives a reward.
     let kinds: Vec<Option<&str>> = c[3].attempts.iter().map(|a| a.error_kind.as_ref().map(|k| k.as_str())).collect();
     assert_eq!(kinds, [Some("compile"), Some("compile"), Some("compile"), None], "{:?}", c[3].attempts);
@@ -603,13 +577,6 @@ fn a_run_whose_backend_is_down_stops_resumably() {
         ))
         .unwrap_err();
     assert!(format!("{err:#}").contains("cannot connect"), "{err:#}");
-}
-
-fn outcome(s: &State) -> Vec<Vec<(String, Option<f64>)>> {
-    s.iterations
-        .iter()
-        .map(|it| it.candidates.iter().map(|c| (c.status().to_string(), c.fitness())).collect())
-        .collect()
 }
 
 #[test]

@@ -84,6 +84,10 @@ pub struct SearchConfig {
     /// previous Analysis after it in the Code prompt); off: Think on the first iteration only,
     /// later ones start from the previous Analysis.
     pub think_every_iteration: bool,
+    /// A reward that fails during PPO training (a trap, exhausted fuel or memory, an invalid
+    /// output at step N) goes to Repair with that failure, using the repairs it has left, and
+    /// is trained again if the repair fixes it; off: the failed training is the result.
+    pub repair_after_training: bool,
     /// Token budgets of the stages.
     pub think_tokens: u32,
     /// Token budget of one Code or Repair answer.
@@ -122,6 +126,7 @@ impl Default for SearchConfig {
             fuzz_hacking: HackingPolicy::Repair,
             train_seed_per_iteration: false,
             think_every_iteration: false,
+            repair_after_training: true,
             think_tokens: 400,
             code_tokens: 256,
             analysis_tokens: 450,

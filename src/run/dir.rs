@@ -193,6 +193,12 @@ impl RunDir {
         file.read_json(&self.root)
     }
 
+    /// Removes a file of this run (a missing one is not an error; a link standing on its way
+    /// is, and nothing outside the run is touched).
+    pub fn remove(&self, file: RunFile) -> Result<(), RunError> {
+        self.dir.remove(&file.rel()).map_err(|e| RunError::io(format!("removing {}", file.shown(&self.root)), e))
+    }
+
     /// Appends one event (`{"time":…, "event": name, …fields}`) and flushes it.
     pub fn event(&self, name: &str, fields: serde_json::Value) {
         let mut obj = serde_json::Map::new();

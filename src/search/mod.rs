@@ -8,6 +8,8 @@
 //! 4. each candidate is compiled and smoke-checked in the sandbox; failures go to Repair with
 //!    the typed diagnostics, up to `repair_attempts` times;
 //! 5. PPO trains on every usable candidate concurrently and measures the env's true fitness;
+//!    a reward that fails during training goes to Repair with the failure and its step, and
+//!    is trained again if the repair fixes it ([`retrain`]);
 //! 6. Analysis reads the best candidate's metrics and returns an improved reward, which seeds
 //!    the next iteration;
 //! 7. the controllers update and the iteration is persisted ([`crate::run::dir`]); [`run`] returns
@@ -24,6 +26,7 @@ mod feedback;
 pub mod preflight;
 pub mod prompt;
 mod resume;
+mod retrain;
 pub mod structured;
 mod tb;
 mod train;
@@ -408,6 +411,7 @@ impl Search {
 
         // Step 5: train every usable candidate (trainings already on disk are reused).
         self.train(k, &idir, &mut candidates).await?;
+        self.repair_after_training(k, &idir, &it, &mut candidates, &mut models).await?;
         let scores: Vec<f64> =
             candidates.iter().filter_map(|c| c.train.as_ref().filter(|t| t.error.is_none()).map(|t| t.score)).collect();
         it.entropy = kde_entropy(&scores);
@@ -647,18 +651,7 @@ impl Search {
         for j in 0..k_total {
             let ctx = self.ctx.clone();
             let seed = seeds.get(j as usize).cloned();
-            let job = CodeJob {
-                k,
-                j,
-                model: code_model.clone(),
-                temperature,
-                mode,
-                method,
-                plan: it.plan.clone(),
-                analysis_content: it.analysis_content.clone().unwrap_or_default(),
-                previous: prev.as_ref().and_then(|p| p.best_candidate()).and_then(|c| c.lines.clone()),
-                reflection: reflection.clone(),
-            };
+            let job = self.code_job(k, j, &code_model, it, &reflection);
             tasks.spawn(async move {
                 match seed {
                     Some(c) => ctx.work(c, job, Step::Check { next_repair: 0 }).await,

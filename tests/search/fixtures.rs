@@ -85,7 +85,9 @@ pub fn scripted_as(prompt: &str, seed: u64) -> String {
         return "1. Keep the pole upright.\n2. Primary: pole angle near zero.".into();
     }
     if prompt.contains("code debugging specialist") {
-        return ts(AS_GOOD);
+        // The typo, or the late trap when the prompt says it failed during training.
+        let fixable = prompt.contains("pole_angel") || prompt.contains("during PPO training, at environment step");
+        return ts(if fixable { AS_GOOD } else { AS_NEVER });
     }
     if prompt.contains("performance analysis specialist") {
         return format!("Part 1: upright works.\nPart 2:\n{}", ts(AS_GOOD));
