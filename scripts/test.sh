@@ -14,6 +14,9 @@ bash scripts/bootstrap.sh --tests
 wait "$build"
 trap - EXIT
 cargo test --workspace --release --locked "$@"
+# The dashboard in headless Chromium: a package of its own outside the workspace (its WebDriver
+# client's dependencies never change the workspace's builds), run against the `dycot` above.
+cargo test --release --locked --manifest-path tests/browser/Cargo.toml
 # The Python package: built by maturin into the project's venv (on top of the same release
 # build), then its pytest suite against real compiles, the CLI and a served `dycot serve`.
 bash scripts/python.sh test

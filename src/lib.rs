@@ -8,7 +8,8 @@
 //! cluster — and the cluster worker ([`executor`]), fuzzing of reward modules ([`fuzz`]), the
 //! `reward check` command's input and report ([`check`]), toolchain probes ([`doctor`]),
 //! output directories never overwritten unasked ([`outdir`]), TensorBoard event logs of
-//! trainings and searches ([`tensorboard`]); the command line is the binary's
+//! trainings and searches ([`tensorboard`]), the live dashboard of runs ([`dashboard`]) and the
+//! channel of a person's notes between iterations ([`human`]); the command line is the binary's
 //! (`src/main.rs`, `src/cli/`).
 //!
 //! What it does not own lives in crates below it, which never depend on it:
@@ -24,11 +25,13 @@
 
 pub mod check;
 pub mod controllers;
+pub mod dashboard;
 pub mod doctor;
 pub mod executor;
 pub mod experiment;
 pub mod fuzz;
 pub mod gym;
+pub mod human;
 pub mod outdir;
 pub mod prompts;
 pub mod report;

@@ -166,6 +166,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             println!("{}", out.display());
             Ok(ExitCode::SUCCESS)
         }
+        Command::Dashboard { dirs, listen } => cli::dashboard::run(dirs, &listen),
         Command::Compare { dirs, json } => {
             let rows = dirs.iter().map(|d| dycot::report::compare_row(d)).collect::<Result<Vec<_>, _>>()?;
             if json {

@@ -37,10 +37,16 @@ pub struct LogError {
     pub detail: String,
 }
 
+/// Sees each record of a training's log as it is written.
+pub type Watcher = Box<dyn FnMut(dycot_ppo::TrainEvent<'_>) + Send>;
+
 /// One event file, appended to and flushed record by record.
 pub struct EventLog {
     writer: EventWriter<BufWriter<File>>,
     dir: PathBuf,
+    /// Given every update and checkpoint written (the search's event log, which the
+    /// dashboard follows).
+    watcher: Option<Watcher>,
 }
 
 impl std::fmt::Debug for EventLog {
@@ -67,7 +73,7 @@ impl EventLog {
         let file = dir.open_append(Path::new(&name), 0o644).map_err(|e| err(format!("creating {name}: {e}")))?;
         let writer =
             EventWriter::from_writer(BufWriter::new(file), Default::default()).map_err(|e| err(e.to_string()))?;
-        let mut log = EventLog { writer, dir: dir.path().to_path_buf() };
+        let mut log = EventLog { writer, dir: dir.path().to_path_buf(), watcher: None };
         // The record TensorBoard's own writers start a file with.
         log.event(0, event::What::FileVersion("brain.Event:2".into()))?;
         Ok(log)
@@ -116,13 +122,25 @@ impl EventLog {
         self.event(step, event::What::Summary(Summary { value: vec![value] }))
     }
 
+    /// This log with `watcher` given every update and checkpoint before it is written.
+    pub fn watched(mut self, watcher: Watcher) -> Self {
+        self.watcher = Some(watcher);
+        self
+    }
+
     /// A PPO update's logger record, at its environment step.
     pub fn update(&mut self, u: &UpdateLog) -> Result<(), LogError> {
+        if let Some(w) = self.watcher.as_mut() {
+            w(dycot_ppo::TrainEvent::Update(u));
+        }
         self.scalars(u.steps, u.scalars())
     }
 
     /// An evaluation checkpoint, at its environment step.
     pub fn eval(&mut self, p: &EvalPoint) -> Result<(), LogError> {
+        if let Some(w) = self.watcher.as_mut() {
+            w(dycot_ppo::TrainEvent::Eval(p));
+        }
         self.scalars(p.steps, p.scalars())
     }
 

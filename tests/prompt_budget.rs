@@ -128,6 +128,8 @@ fn every_stage_prompt_fits_the_default_context_on_every_env() {
             best_score: Some(0.3),
             best: Some(0),
             analysis: None,
+            // The longest note a person may give (`--human-feedback`).
+            feedback: Some(prose(1000).chars().take(dycot::human::MAX_NOTE_CHARS).collect()),
             seconds: 1.0,
         };
         let best = &it.candidates[0];

@@ -149,6 +149,18 @@ pub(crate) enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Watch runs in the browser: finished or running run directories, read from disk, side by
+    /// side with `compare`'s table, updated live as their event logs grow. Prints `dashboard
+    /// on http://…` and serves until Ctrl-C.
+    Dashboard {
+        /// Run directories.
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// Address to listen on (port 0 picks a free one); off loopback every request needs a
+        /// token: $DYCOT_DASHBOARD_TOKEN, else one is made and printed.
+        #[arg(long, default_value = "127.0.0.1:0")]
+        listen: String,
+    },
     /// Compare runs: the paper's Table 1 metrics and Table 2/3 statistics side by side.
     Compare {
         /// Run directories.
@@ -450,9 +462,10 @@ pub(crate) struct RunArgs {
     pub(crate) force: bool,
     /// Continue the run in this directory where it stopped, with its own config.toml; only
     /// --iterations (to continue a finished run further), --quiet, --env (the run's env named
-    /// again; required for a gymnasium env, whose code a run directory does not choose) and
-    /// where requests go (--llm, --url, --replay, --executor, --ray-address, --ray-worker: a
-    /// run directory never chooses them) may go with it.
+    /// again; required for a gymnasium env, whose code a run directory does not choose), the
+    /// person's options (--dashboard, --human-feedback, --feedback-timeout) and where requests
+    /// go (--llm, --url, --replay, --executor, --ray-address, --ray-worker: a run directory
+    /// never chooses them) may go with it.
     #[arg(long, conflicts_with_all = ["descriptor", "config", "out", "method", "candidates", "train_steps", "seed", "mode", "lang", "fuzz_seconds", "no_fuzz", "fixed_temperature", "fixed_model", "force"])]
     pub(crate) resume: Option<PathBuf>,
     /// Where the trainings run: `local` (this machine, the default) or `ray` (one Ray job per
@@ -470,4 +483,25 @@ pub(crate) struct RunArgs {
     /// Print only the final summary.
     #[arg(long)]
     pub(crate) quiet: bool,
+    /// Serve this run's live dashboard at ADDR (default 127.0.0.1:0: a free loopback port),
+    /// printed as `dashboard on http://…`; it closes with the run. An address off loopback
+    /// needs a token on every request: $DYCOT_DASHBOARD_TOKEN, else one is made and printed.
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = "127.0.0.1:0")]
+    pub(crate) dashboard: Option<String>,
+    /// After each iteration's trainings, wait for a person's note for its Analysis: on the
+    /// dashboard's page with --dashboard (whose button also turns this on), else one line on
+    /// the terminal. A note is kept in the run and reused by --resume without asking again.
+    #[arg(long)]
+    pub(crate) human_feedback: bool,
+    /// Seconds to wait for a note before going on without one (default: wait for it).
+    #[arg(long, value_name = "SECS", value_parser = parse_timeout)]
+    pub(crate) feedback_timeout: Option<f64>,
+}
+
+/// A timeout in seconds: positive and finite.
+pub(crate) fn parse_timeout(s: &str) -> Result<f64, String> {
+    match s.trim().parse::<f64>() {
+        Ok(t) if t.is_finite() && t > 0.0 && t <= 1e7 => Ok(t),
+        _ => Err(format!("`{s}` is not a timeout: seconds above 0 (at most 10^7)")),
+    }
 }

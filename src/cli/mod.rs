@@ -2,6 +2,7 @@
 //! few lines. What they do beyond arguments and output is library code.
 
 pub(crate) mod args;
+pub(crate) mod dashboard;
 pub(crate) mod experiment;
 pub(crate) mod fuzz;
 pub(crate) mod search;

@@ -11,6 +11,8 @@ use dycot_engine::Lang;
 use super::args::RunArgs;
 use dycot::executor::ray::ActiveJobs;
 use dycot::executor::{ExecutorChoice, ExecutorKind};
+use dycot::human::{Feedback, Source};
+use std::time::Duration;
 
 /// Runs `dycot run` (or `--resume`).
 pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
@@ -39,9 +41,15 @@ pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
         ray_worker,
         quiet,
         force,
+        dashboard,
+        human_feedback,
+        feedback_timeout,
     } = a;
     use dycot::run::{Method, RunConfig, RunOptions};
     use dycot::search;
+    if feedback_timeout.is_some() && !human_feedback && dashboard.is_none() {
+        anyhow::bail!("--feedback-timeout is for --human-feedback or --dashboard");
+    }
     if (ray_address.is_some() || ray_worker.is_some()) && executor == Some(ExecutorKind::Local) {
         anyhow::bail!("--ray-address and --ray-worker are for --executor ray");
     }
@@ -102,6 +110,9 @@ pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
             (cfg, dir, false)
         }
     };
+    if human_feedback && !resume && cfg.search.method != Method::Dycot {
+        anyhow::bail!("--human-feedback is for --method dycot: its Analysis stage is what reads the note");
+    }
     if let (Some(e), false) = (&chosen, resume) {
         e.apply(&mut cfg.executor);
         cfg.validate()?;
@@ -113,6 +124,18 @@ pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
         rt.block_on(search::preflight::check(&cfg))?;
         dycot::outdir::claim(&dir, &dycot::outdir::RUN, force)?;
     }
+    // A person's notes: from the dashboard's page (whose button may turn asking on), else
+    // from the terminal when asked for.
+    let source = if dashboard.is_some() { Source::Page } else { Source::Terminal };
+    let human = (human_feedback || dashboard.is_some())
+        .then(|| Feedback::new(source, human_feedback, feedback_timeout.map(Duration::from_secs_f64)));
+    let dashboard = match &dashboard {
+        Some(listen) => {
+            let run = dycot::dashboard::Run { dir: dir.clone(), feedback: human.clone() };
+            Some(super::dashboard::start(&rt, listen, vec![run])?)
+        }
+        None => None,
+    };
     let active_jobs = ActiveJobs::default();
     let opts = RunOptions {
         dir: dir.clone(),
@@ -122,6 +145,7 @@ pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
         executor: chosen.filter(|_| resume),
         env: named_env,
         active_jobs: active_jobs.clone(),
+        human,
     };
     let state = rt.block_on(async {
         tokio::select! {
@@ -129,6 +153,9 @@ pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
             _ = tokio::signal::ctrl_c() => Ok(None),
         }
     });
+    if let Some(d) = &dashboard {
+        rt.block_on(d.linger());
+    }
     let Some(state) = state? else {
         let stopped = rt.block_on(active_jobs.stop_all());
         if stopped > 0 {

@@ -293,6 +293,9 @@ pub struct RunOptions {
     /// The cluster jobs the run has submitted and not seen end (the `ray` executor), for the
     /// caller to stop on Ctrl-C.
     pub active_jobs: ActiveJobs,
+    /// Where a person's notes for the Analysis come from (`--human-feedback`, the dashboard);
+    /// `None`: nobody is asked (notes recorded in the run are still reused).
+    pub human: Option<crate::human::Feedback>,
 }
 
 #[cfg(test)]

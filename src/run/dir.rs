@@ -7,7 +7,8 @@
 //! <run>/state.json         controllers and finished iterations, replaced atomically per iteration
 //! <run>/iter-KK/           stage checkpoints of iteration KK: plan.json, candidates.json,
 //!                          cand-JJ.rs (final snippet), train-JJ.json (metrics and curve),
-//!                          remote-JJ.json (its cluster jobs, with the `ray` executor)
+//!                          remote-JJ.json (its cluster jobs, with the `ray` executor),
+//!                          feedback.json (a person's note for its Analysis)
 //! <run>/best/reward.rs     the best reward so far (.ts in AssemblyScript), with best/summary.json
 //! <run>/report.html        written at the end (and by `dycot report`)
 //! ```
@@ -57,6 +58,12 @@ pub enum RunFile {
     /// `env.json`: the descriptor of a gymnasium env, copied in when the run starts (a resumed
     /// run reads this copy, not the file it came from).
     Descriptor,
+    /// `iter-KK/cand-JJ.json`: a candidate as its worker finished it.
+    CandidateRecord(u32, u32),
+    /// `iter-KK/feedback.json`: what became of the request for a person's note.
+    Feedback(u32),
+    /// `events.jsonl` (the dashboard follows it in bounded chunks).
+    Events,
 }
 
 impl RunFile {
@@ -73,6 +80,9 @@ impl RunFile {
             RunFile::BestSummary => "best/summary.json".into(),
             RunFile::BestEpisode => "best/episode.gif".into(),
             RunFile::Descriptor => "env.json".into(),
+            RunFile::CandidateRecord(k, j) => format!("iter-{k:02}/cand-{j:02}.json").into(),
+            RunFile::Feedback(k) => format!("iter-{k:02}/feedback.json").into(),
+            RunFile::Events => "events.jsonl".into(),
         }
     }
 
@@ -81,10 +91,13 @@ impl RunFile {
     /// the host's memory.
     pub fn cap(self) -> u64 {
         match self {
-            RunFile::Config | RunFile::BestSummary | RunFile::Remote(..) => untrusted::MAX_CONFIG_BYTES,
+            RunFile::Config | RunFile::BestSummary | RunFile::Remote(..) | RunFile::Feedback(_) => {
+                untrusted::MAX_CONFIG_BYTES
+            }
             RunFile::State => 64 << 20,
             RunFile::Transcript => dycot_llm::transcript::MAX_TRANSCRIPT_BYTES,
-            RunFile::Candidates(_) | RunFile::Training(..) => 16 << 20,
+            RunFile::Candidates(_) | RunFile::Training(..) | RunFile::CandidateRecord(..) => 16 << 20,
+            RunFile::Events => 64 << 20,
             RunFile::Policy(..) => dycot_ppo::checkpoint::MAX_CHECKPOINT_BYTES,
             RunFile::BestEpisode => 16 << 20,
             RunFile::Descriptor => dycot_interface::MAX_DESCRIPTOR_BYTES as u64,

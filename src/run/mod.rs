@@ -541,6 +541,9 @@ pub struct Iteration {
     pub best: Option<u32>,
     /// The Analysis stage's answer (absent on the last iteration and for other methods).
     pub analysis: Option<AnalysisOut>,
+    /// A person's note for the Analysis ([`crate::human`]), cleaned and bounded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub feedback: Option<String>,
     /// Seconds the iteration took.
     pub seconds: f64,
 }

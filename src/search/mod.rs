@@ -23,6 +23,7 @@
 mod answer;
 mod error;
 mod feedback;
+mod human;
 pub mod preflight;
 pub mod prompt;
 mod resume;
@@ -143,6 +144,7 @@ pub async fn run(config: RunConfig, opts: RunOptions) -> Result<State> {
         )),
     };
     let mut search = Search::new(config, env, client, dir, opts.verbose, executor)?;
+    search.human = opts.human.clone();
     if let Some(w) = search.executor.as_ref().and_then(|e| e.warning()) {
         search.say(w);
     }
@@ -193,6 +195,8 @@ struct Search {
     dir: Arc<RunDir>,
     /// The `ray` executor; `None`: trainings run in this process.
     executor: Option<Arc<RayExecutor>>,
+    /// Where a person's notes come from ([`crate::human`]); `None`: nobody is asked.
+    human: Option<crate::human::Feedback>,
 }
 
 impl Search {
@@ -266,7 +270,7 @@ impl Search {
             repair_model: Mutex::new(None),
             remote_fuzz: executor.clone().filter(|_| cfg.executor.fuzz_on_cluster),
         });
-        Ok(Search { cfg, env, ctx, state, dir, executor })
+        Ok(Search { cfg, env, ctx, state, dir, executor, human: None })
     }
 
     fn say(&self, msg: impl AsRef<str>) {
@@ -366,6 +370,7 @@ impl Search {
             best_score: None,
             best: None,
             analysis: None,
+            feedback: None,
             seconds: 0.0,
         };
         let numbered = format!("[iteration {k}] ({} of {n})", k + 1);
@@ -431,6 +436,7 @@ impl Search {
             if let Some(best) = it.best_candidate().cloned() {
                 let model = self.select(Stage::Analysis, k)?;
                 it.models.insert(Stage::Analysis, model.clone());
+                it.feedback = self.human_note(k, &it).await?;
                 it.analysis = Some(self.analyse(k, &best, &it, model, mode).await);
                 self.stop_if_unreachable(Stage::Analysis)?;
             }
@@ -441,17 +447,18 @@ impl Search {
     /// A finished DyCoT run has no Analysis of its last iteration; one that is extended needs
     /// it to seed the next iteration.
     async fn analyse_last(&mut self) -> Result<()> {
-        let Some(last) = self.state.iterations.last().cloned() else { return Ok(()) };
+        let Some(mut last) = self.state.iterations.last().cloned() else { return Ok(()) };
         if self.cfg.search.method != Method::Dycot || last.analysis.is_some() {
             return Ok(());
         }
         let Some(best) = last.best_candidate().cloned() else { return Ok(()) };
         let model = self.select(Stage::Analysis, last.k)?;
+        last.feedback = self.human_note(last.k, &last).await?;
         let analysis = self.analyse(last.k, &best, &last, model.clone(), last.mode).await;
         self.stop_if_unreachable(Stage::Analysis)?;
         let it = self.state.iterations.last_mut().expect("checked");
         it.models.insert(Stage::Analysis, model);
-        it.analysis = Some(analysis);
+        (it.analysis, it.feedback) = (Some(analysis), last.feedback);
         self.persist()
     }
 

@@ -243,6 +243,9 @@ impl StagePrompts<'_> {
                 bounded(&f.detail)
             ));
         }
+        if let Some(note) = &it.feedback {
+            notes.push_str(&human_note(note));
+        }
         values.insert("BEHAVIOR_NOTES", notes);
         let current = match (&best.lines, mode) {
             (Some(lines), Mode::Structured) => describe_lines(lines, it.plan.as_ref()),
@@ -261,6 +264,19 @@ impl StagePrompts<'_> {
             req.json_schema = Some(structured::think_schema(self.env, true));
         }
         Ok(req)
+    }
+}
+
+/// A person's note ([`crate::human`]) as the Analysis reads it, among the behaviour notes:
+/// cleaned and bounded again here, since a state file read back may hold anything.
+pub fn human_note(note: &str) -> String {
+    let note = crate::human::clean(note).unwrap_or_else(|_| {
+        let cut: String = note.chars().take(crate::human::MAX_NOTE_CHARS).collect();
+        crate::human::clean(&cut).ok().flatten().map(|c| c.chars().take(crate::human::MAX_NOTE_CHARS).collect())
+    });
+    match note {
+        Some(n) => format!("\nHuman feedback from a person watching this training (take it into account):\n{n}"),
+        None => String::new(),
     }
 }
 

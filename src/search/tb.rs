@@ -2,20 +2,43 @@
 //! `tb/iter-KK/candidate-JJ/`, the search's own record in `tb/search/`. A log that cannot be
 //! written is said once and left out; it never stops a run.
 
+use std::time::{Duration, Instant};
+
+use dycot_ppo::TrainEvent;
+use serde_json::json;
+
 use super::Search;
 use crate::run::Iteration;
 use crate::tensorboard::EventLog;
 
 impl Search {
     /// A fresh log for candidate `j`'s training in iteration `k` (an earlier, unfinished
-    /// attempt's log is replaced).
+    /// attempt's log is replaced). Its checkpoints, and its updates at most once a second, are
+    /// also `train_progress` events of the run (what the dashboard draws the curve from).
     pub(super) fn candidate_log(&self, k: u32, j: usize) -> Option<EventLog> {
         let made = self
             .dir
             .tb_dir(&[&format!("iter-{k:02}"), &format!("candidate-{j:02}")])
             .map_err(|e| e.to_string())
             .and_then(|d| EventLog::create(&d, true).map_err(|e| e.to_string()));
-        made.map_err(|e| self.say(format!("    candidate {j}: no TensorBoard log: {e}"))).ok()
+        let (dir, total) = (self.dir.clone(), self.cfg.search.train_steps);
+        let mut last = None::<Instant>;
+        let watcher = move |e: TrainEvent<'_>| match e {
+            TrainEvent::Eval(p) => {
+                dir.event(
+                    "train_progress",
+                    json!({"k": k, "candidate": j, "steps": p.steps, "total": total, "point": p}),
+                );
+            }
+            TrainEvent::Update(u) if last.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) => {
+                last = Some(Instant::now());
+                dir.event("train_progress", json!({"k": k, "candidate": j, "steps": u.steps, "total": total}));
+            }
+            TrainEvent::Update(_) => {}
+        };
+        made.map(|log| log.watched(Box::new(watcher)))
+            .map_err(|e| self.say(format!("    candidate {j}: no TensorBoard log: {e}")))
+            .ok()
     }
 
     /// Iteration `k`'s record in `tb/search/` at step `k`: `T_k`, `H_k`, `C_k`, the best

@@ -176,6 +176,15 @@ impl Ctx {
     pub(super) async fn work(self: Arc<Self>, mut c: Candidate, job: CodeJob, mut step: Step) -> Candidate {
         let repairs = if job.method == Method::Eureka { 0 } else { self.search.repair_attempts };
         loop {
+            let shown = match step {
+                Step::Code => Some("generating"),
+                Step::Check { .. } => Some("checking"),
+                Step::Repair { n } if n < repairs => Some("repairing"),
+                _ => None,
+            };
+            if let Some(stage) = shown {
+                self.stage(&c, stage);
+            }
             step = match step {
                 Step::Code => self.code(&mut c, &job).await,
                 Step::Check { .. } if self.check_last(&mut c).await => Step::Done,
@@ -189,6 +198,15 @@ impl Ctx {
                 Step::Done => return self.finish(c),
             };
         }
+    }
+
+    /// Records that candidate `c` enters `stage` (`generating`, `checking`, `fuzzing`,
+    /// `repairing`): what the dashboard shows while it works.
+    fn stage(&self, c: &Candidate, stage: &str) {
+        self.dir.event(
+            "candidate_stage",
+            serde_json::json!({"k": c.iteration, "candidate": c.index, "stage": stage, "attempts": c.attempts.len()}),
+        );
     }
 
     /// The Code stage: one answer, read into a snippet.
@@ -389,6 +407,7 @@ impl Ctx {
         let source = c.attempts.last().map(|a| a.source.clone()).unwrap_or_default();
         let checked = match self.sandbox_check(source.clone(), c.lang).await {
             Ok(module) if self.search.fuzz_seconds > 0.0 => {
+                self.stage(c, "fuzzing");
                 let mut blocking = None;
                 for f in self.fuzz(source.clone(), c.lang).await {
                     let blocked =
