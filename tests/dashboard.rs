@@ -115,6 +115,10 @@ fn the_dashboard_follows_a_run_takes_a_note_for_its_analysis_and_a_resume_reuses
         let cleaned = "the cart drifts right \\x1b[2J <script>alert(1)</script>\nsecond line\\u{202e}";
         assert_eq!(body["note"], cleaned);
         assert_eq!(post(&client, &url, json!({"k": 0, "note": "twice"})).await.0, 409, "nothing waits any more");
+        // The page's switch: no more asking from here on.
+        let (status, body) = post(&client, &format!("{url}/wanted"), json!({"on": false})).await;
+        assert_eq!((status, body["wanted"].clone()), (200, json!(false)));
+        assert!(!human.wanted());
 
         // The rest of the run, live.
         let rest = live.until("run_end").await;

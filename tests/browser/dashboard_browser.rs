@@ -268,6 +268,7 @@ fn the_page_follows_a_run_takes_a_typed_note_and_keeps_llm_markup_inert() {
         c.find(Locator::Css("#cand-0-1-0")).await.unwrap().click().await.unwrap();
         until_js(&c, 30, "the best candidate's details", "return document.querySelector('#iter-0-1 .detail .code') !== null;").await;
         until_js(&c, 30, "the episode GIF loaded", "const i = document.querySelector('.best img'); return i.complete && i.naturalWidth > 0;").await;
+        c.set_window_size(1500, 1900).await.unwrap();
         let p = screenshot(&c, "dashboard.png").await;
         eprintln!("screenshot: {}", p.display());
         c.close().await.unwrap();

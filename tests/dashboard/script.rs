@@ -17,8 +17,13 @@ pub const XSS: &str = "</textarea></pre><script>window.__dycot_xss = 1; alert(1)
 pub const ANALYSIS_MODEL: &str = "gemma3:4b<img src=x onerror=\"window.__dycot_xss = 3\">";
 
 pub fn good(comment: &str) -> String {
+    upright(comment, "0.21")
+}
+
+/// An upright reward normalised by `scale` radians.
+pub fn upright(comment: &str, scale: &str) -> String {
     format!(
-        "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {{\n    // {comment}\n    let upright = 1.0 - (t.pole_angle().abs() / 0.21).min(1.0);\n    c.add(\"upright\", upright);\n    upright\n}}\n"
+        "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {{\n    // {comment}\n    let upright = 1.0 - (t.pole_angle().abs() / {scale}).min(1.0);\n    c.add(\"upright\", upright);\n    upright\n}}\n"
     )
 }
 
@@ -55,7 +60,7 @@ pub fn script(dir: &Path, iterations: u32) -> PathBuf {
             e.push(entry("code", 0, Some(0), code_model, &block(&good(XSS))));
         }
         e.push(entry("code", k, Some(1), code_model, &block(TYPO)));
-        e.push(entry("repair", k, Some(1), "deepseek-coder:6.7b", &block(&good("repaired"))));
+        e.push(entry("repair", k, Some(1), "deepseek-coder:6.7b", &block(&upright("repaired", "0.1"))));
         if k + 1 < iterations {
             let analysis = format!("Part 1: the upright component works {XSS}.\nPart 2:\n{}", block(&good("improved")));
             e.push(entry("analysis", k, None, ANALYSIS_MODEL, &analysis));

@@ -63,7 +63,7 @@
   }
   function candidate(it, j) {
     if (!it.cands.has(j)) {
-      it.cands.set(j, { j, state: 'generating', steps: 0, total: 0, fitness: null, error: null, points: [], findings: [] });
+      it.cands.set(j, { j, state: 'generating', steps: 0, total: 0, fitness: null, error: null, repairs: 0, points: [], findings: [] });
     }
     return it.cands.get(j);
   }
@@ -76,13 +76,16 @@
     const j = typeof e.candidate === 'number' ? e.candidate : null;
     const c = it && j !== null ? candidate(it, j) : null;
     switch (e.event) {
-      case 'run_start': R.started = true; R.finished = false; break;
+      case 'run_start':
+        R.started = true; R.finished = false;
+        R.env = str(e.env); R.method = str(e.method); R.random = num(e.random_fitness);
+        break;
       case 'run_end': R.finished = true; R.waiting = null; refreshState(); break;
       case 'iteration_start': it.temperature = num(e.temperature); it.mode = str(e.mode); break;
       case 'think': if (e.model) it.models.think = str(e.model); break;
       case 'candidate_stage': if (c) c.state = str(e.stage); break;
       case 'repair':
-        if (c) { c.state = 'repairing'; c.error = str(e.error); }
+        if (c) { c.state = 'repairing'; c.error = str(e.error); c.repairs += 1; }
         if (e.model) it.models.repair = str(e.model);
         break;
       case 'fallback_structured': if (c) c.state = 'regenerating'; break;
@@ -344,9 +347,9 @@
     if (s) {
       replace(dom.meta,
         el('span', {}, el('b', { text: 'dir ' }), s.dir),
-        el('span', {}, el('b', { text: 'env ' }), str(s.env)),
-        el('span', {}, el('b', { text: 'method ' }), str(s.method)),
-        el('span', {}, el('b', { text: 'random play ' }), fmt(s.random_fitness, 1)),
+        el('span', {}, el('b', { text: 'env ' }), str(s.env || R.env)),
+        el('span', {}, el('b', { text: 'method ' }), str(s.method || R.method)),
+        el('span', {}, el('b', { text: 'random play ' }), fmt(s.random_fitness !== null ? s.random_fitness : R.random, 1)),
         el('span', {}, el('b', { text: 'events ' }), String(R.events)),
         s.log && s.log.error ? el('span', { class: 'error', text: s.log.error }) : null,
         s.log && s.log.skipped ? el('span', { class: 'error', text: s.log.skipped + ' unreadable event lines skipped' }) : null,
@@ -354,7 +357,7 @@
       dom.config.textContent = s.config && s.config.toml ? s.config.toml : str(s.config && s.config.error);
     }
     renderFeedback(r, R, dom, s);
-    renderBest(r, dom, s);
+    renderBest(r, R, dom, s);
     renderTrace(R, dom);
     for (const k of [...R.its.keys()].sort((a, b) => b - a)) renderIteration(r, R, k, dom);
   }
@@ -379,11 +382,28 @@
       : '';
   }
 
-  function renderBest(r, dom, s) {
+  // The best trained candidate the events tell of, before state.json has it.
+  function liveBest(R) {
+    let best = null;
+    for (const it of R.its.values()) {
+      for (const c of it.cands.values()) {
+        if (c.state === 'trained' && c.fitness !== null && (!best || c.fitness > best.fitness)) best = { k: it.k, j: c.j, fitness: c.fitness };
+      }
+    }
+    return best;
+  }
+
+  function renderBest(r, R, dom, s) {
     const b = s && s.best;
-    const key = b ? [b.iteration, b.candidate, b.fitness, s.has_episode].join(':') : 'none';
+    const lb = liveBest(R);
+    const key = b ? [b.iteration, b.candidate, b.fitness, s.has_episode].join(':') : lb ? 'live:' + [lb.k, lb.j, lb.fitness].join(':') : 'none';
     if (dom.bestKey === key) return;
     dom.bestKey = key;
+    if (!b && lb) {
+      replace(dom.best, el('span', {}, 'iteration ' + lb.k + ', candidate ' + lb.j + ': fitness ' + fmt(lb.fitness, 1),
+        el('span', { class: 'muted', text: ' (its iteration is not finished yet; the episode and code follow when it is)' })));
+      return;
+    }
     if (!b) { replace(dom.best, el('span', { class: 'muted', text: 'none trained yet' })); return; }
     const facts = el('div', {},
       el('div', {}, 'iteration ' + b.iteration + ', candidate ' + b.candidate + ': fitness ' + fmt(b.fitness, 1)),
@@ -454,7 +474,11 @@
       }
       row.classList.toggle('selected', !!(R.selected && R.selected.k === k && R.selected.j === j));
       const progress = c.total ? el('progress', { max: c.total, value: Math.min(c.steps, c.total) }) : null;
-      const why = c.error || (dc && dc.train && dc.train.error && dc.train.error.message) || '';
+      const good = ['usable', 'training', 'trained'].includes(c.state);
+      const repairs = c.repairs || (dc ? (dc.attempts || []).filter((a) => str(a.by).startsWith('repair:')).length : 0);
+      const why = good
+        ? (repairs ? 'usable after ' + repairs + ' repair(s)' : '')
+        : c.error || (dc && dc.train && dc.train.error && dc.train.error.message) || '';
       row.dataset.state = c.state;
       replace(row,
         el('td', { class: 'num', text: j }),
