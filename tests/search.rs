@@ -1,7 +1,6 @@
 //! Whole searches, end to end: real wasm compiles, real PPO trainings (small), LLM answers
 //! scripted through the replay backend and through a fake Ollama server on loopback.
 
-use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
 use axum::extract::State as AxState;
