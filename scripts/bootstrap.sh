@@ -12,7 +12,7 @@
 #     checked by size and SHA-256; nothing imports Python at run time.
 #   - with --tests, what only the tests need: Podman, runc and debootstrap (the container
 #     test builds deploy/Dockerfile), curl (the README's examples), Chromium and chromedriver
-#     (the dashboard's browser test, tests/dashboard_browser.rs), and the project's Python
+#     (the dashboard's browser test, tests/browser/), and the project's Python
 #     venv (.venv) at pinned versions: Ray (the ray executor's tests start a local head),
 #     TensorBoard, and maturin, numpy, gymnasium and pytest (the Python package's tests).
 # With --build it installs only what `cargo build` needs (cargo, cmake, libclang) and stops, so
