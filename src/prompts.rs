@@ -100,28 +100,52 @@ impl Template {
             let after = &rest[start + 2..];
             let Some(end) = after.find("}}") else { break };
             let name = &after[..end];
-            if !name.is_empty()
-                && name.chars().all(|c| c.is_ascii_uppercase() || c == '_')
-                && !out.iter().any(|n| n == name)
-            {
-                out.push(name.to_string());
+            if is_placeholder(name) {
+                if !out.iter().any(|n| n == name) {
+                    out.push(name.to_string());
+                }
+                rest = &after[end + 2..];
+            } else {
+                rest = after;
             }
-            rest = &after[end + 2..];
         }
         out
     }
 
     /// Fills every placeholder from `values`; a placeholder without a value is an error.
+    ///
+    /// One pass over the template: a value is copied in as it is and never searched for
+    /// placeholders itself, so `{{CURRENT_CODE}}` inside a person's note or an LLM's answer
+    /// stays that text instead of pulling in another value (and growing the prompt).
     pub fn render(&self, values: &BTreeMap<&str, String>) -> Result<String, PromptError> {
-        let mut text = self.text.clone();
-        for name in self.placeholders() {
-            let v = values
-                .get(name.as_str())
-                .ok_or_else(|| PromptError::Missing { template: self.name.clone(), name: name.clone() })?;
-            text = text.replace(&format!("{{{{{name}}}}}"), v);
+        let mut out = String::with_capacity(self.text.len());
+        let mut rest = self.text.as_str();
+        while let Some(start) = rest.find("{{") {
+            out.push_str(&rest[..start]);
+            let after = &rest[start + 2..];
+            match after.find("}}").map(|end| (&after[..end], end)) {
+                Some((name, end)) if is_placeholder(name) => {
+                    let v = values
+                        .get(name)
+                        .ok_or_else(|| PromptError::Missing { template: self.name.clone(), name: name.to_string() })?;
+                    out.push_str(v);
+                    rest = &after[end + 2..];
+                }
+                _ => {
+                    out.push_str("{{");
+                    rest = after;
+                }
+            }
         }
-        Ok(text)
+        out.push_str(rest);
+        Ok(out)
     }
+}
+
+/// Whether `name` (what stands between `{{` and `}}`) names a placeholder: capitals and
+/// underscores.
+fn is_placeholder(name: &str) -> bool {
+    !name.is_empty() && name.chars().all(|c| c.is_ascii_uppercase() || c == '_')
 }
 
 /// The environment's placeholder values: `TASK_DESC`, `SUCCESS`, `FITNESS`, `OBSERVABLES`,
@@ -148,4 +172,22 @@ pub fn env_values(d: &EnvDescriptor) -> BTreeMap<&'static str, String> {
         ("OBSERVABLES", observables),
         ("INTERFACE", dycot_engine::snippet::interface_summary(d)),
     ])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn values_are_copied_in_and_never_expanded_again() {
+        let t = Template { name: "t".into(), text: "a {{NOTE}} b {{CODE}} {{ not one }} {{x}} {{CODE}}".into() };
+        assert_eq!(t.placeholders(), ["NOTE", "CODE"]);
+        let values =
+            BTreeMap::from([("NOTE", "{{CODE}}{{CODE}} {{NOTE}}".to_string()), ("CODE", "fn r()".to_string())]);
+        assert_eq!(t.render(&values).unwrap(), "a {{CODE}}{{CODE}} {{NOTE}} b fn r() {{ not one }} {{x}} fn r()");
+        let unclosed = Template { name: "u".into(), text: "{{ {{CODE}} {{CODE".into() };
+        assert_eq!(unclosed.render(&values).unwrap(), "{{ fn r() {{CODE");
+        let missing = Template { name: "m".into(), text: "{{GONE}}".into() };
+        assert!(matches!(missing.render(&values), Err(PromptError::Missing { .. })));
+    }
 }

@@ -20,12 +20,21 @@ pub fn escape_controls(s: &str, keep_newlines: bool) -> String {
 }
 
 /// Format characters (Unicode category Cf: bidirectional marks and controls, zero-width and
-/// invisible operators, tags), line and paragraph separators, and the blank fillers: what a
-/// terminal shows as nothing, or uses to reorder or break what follows.
+/// invisible operators, tags), line and paragraph separators, the blank fillers and the
+/// invisible modifiers (variation selectors, the combining grapheme joiner, Mongolian free
+/// variation selectors, Khmer inherent vowels, the braille blank, the ideographic space): what
+/// a terminal shows as nothing, or uses to reorder, break or smuggle what follows.
 fn invisible(c: char) -> bool {
     matches!(
         c,
         '\u{00ad}'
+            | '\u{034f}'
+            | '\u{17b4}'..='\u{17b5}'
+            | '\u{180b}'..='\u{180f}'
+            | '\u{2800}'
+            | '\u{3000}'
+            | '\u{fe00}'..='\u{fe0f}'
+            | '\u{e0100}'..='\u{e01ef}'
             | '\u{0600}'..='\u{0605}'
             | '\u{061c}'
             | '\u{06dd}'
@@ -33,7 +42,6 @@ fn invisible(c: char) -> bool {
             | '\u{0890}'..='\u{0891}'
             | '\u{08e2}'
             | '\u{115f}'..='\u{1160}'
-            | '\u{180e}'
             | '\u{200b}'..='\u{200f}'
             | '\u{2028}'..='\u{202e}'
             | '\u{2060}'..='\u{206f}'
@@ -64,5 +72,9 @@ mod tests {
         assert_eq!(escape_controls("plain ünïcode π", false), "plain ünïcode π");
         assert_eq!(escape_controls("a\u{2028}b\u{61c}\u{200b}\u{feff}", true), "a\\u{2028}b\\u{61c}\\u{200b}\\u{feff}");
         assert_eq!(escape_controls("x\u{2064}\u{e0041}\u{ad}\u{3164}y", true), "x\\u{2064}\\u{e0041}\\u{ad}\\u{3164}y");
+        assert_eq!(
+            escape_controls("a\u{fe0f}b\u{e0100}c\u{34f}d\u{180b}e\u{2800}f\u{3000}g\u{17b4}h", true),
+            "a\\u{fe0f}b\\u{e0100}c\\u{34f}d\\u{180b}e\\u{2800}f\\u{3000}g\\u{17b4}h"
+        );
     }
 }
