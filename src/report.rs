@@ -147,12 +147,20 @@ fn opt(v: Option<f64>) -> String {
 /// Each component of a candidate with its weight and its contribution (weight × mean value at
 /// the last checkpoint, signed by intent), as in the paper's Table 4.
 pub fn contributions(c: &Candidate, plan: Option<&Plan>) -> Vec<(String, Option<f64>, Option<f64>)> {
-    let last = c.train.as_ref().and_then(|t| t.curve.last());
+    // Looked up by name (a hostile record may name very many components: no nested scans).
+    let mut means = std::collections::HashMap::new();
+    for (n, v) in c.train.as_ref().and_then(|t| t.curve.last()).iter().flat_map(|p| p.components.iter()) {
+        means.entry(n.as_str()).or_insert(*v);
+    }
+    let mut planned = std::collections::HashMap::new();
+    for pc in plan.iter().flat_map(|p| p.components.iter()) {
+        planned.entry(pc.name.as_str()).or_insert(pc);
+    }
     c.components
         .iter()
         .map(|name| {
-            let mean = last.and_then(|p| p.components.iter().find(|(n, _)| n == name)).map(|(_, v)| *v);
-            let w = plan.and_then(|p| p.components.iter().find(|pc| &pc.name == name)).map(|pc| {
+            let mean = means.get(name.as_str()).copied();
+            let w = planned.get(name.as_str()).map(|pc| {
                 if pc.intent == crate::run::Intent::Discourage {
                     -pc.weight
                 } else {

@@ -18,6 +18,8 @@ use serde_json::{json, Value};
 
 #[path = "dashboard/http.rs"]
 mod http;
+#[path = "dashboard/limits.rs"]
+mod limits;
 #[path = "dashboard/script.rs"]
 mod script;
 use http::*;
@@ -389,14 +391,21 @@ fn off_loopback_every_request_needs_the_token_and_on_loopback_a_loopback_host() 
             .await
             .unwrap();
         assert_eq!(r.status(), 413);
-        // Event streams are bounded in number.
+        // Event streams are bounded in number (from several addresses: each has its own bound).
+        let from = |i: u8| {
+            reqwest::Client::builder().local_address(std::net::IpAddr::from([127, 0, 0, 10 + i])).build().unwrap()
+        };
         let mut open = Vec::new();
-        for _ in 0..dashboard::server::MAX_STREAMS {
-            let r = reqwest::Client::new().get(format!("{base}/events")).send().await.unwrap();
+        for i in 0..dashboard::server::MAX_STREAMS {
+            let r = from((i / dashboard::server::MAX_STREAMS_PER_IP) as u8)
+                .get(format!("{base}/events"))
+                .send()
+                .await
+                .unwrap();
             assert_eq!(r.status(), 200);
             open.push(r);
         }
-        assert_eq!(reqwest::Client::new().get(format!("{base}/events")).send().await.unwrap().status(), 503);
+        assert_eq!(from(100).get(format!("{base}/events")).send().await.unwrap().status(), 503);
         drop(open);
         s.stop();
     });

@@ -141,7 +141,7 @@ pub async fn start(opts: Options) -> Result<Started, DashboardError> {
         (Some(t), true) => format!("http://{local}/?token={t}"),
         _ => format!("http://{local}/"),
     };
-    let app = Arc::new(server::App::new(opts.runs, token, local.port()));
+    let app = Arc::new(server::App::new(opts.runs, token, local));
     let task = tokio::spawn(server::run(listener, app));
     Ok(Started { addr: local, url, token_required, task })
 }

@@ -2,9 +2,13 @@
 //! an iteration's details, the best episode's GIF, and the feedback endpoints; and the layer
 //! every request passes (host or token check, same-origin check of writes, security headers).
 
+use std::collections::HashMap;
 use std::convert::Infallible;
-use std::net::SocketAddr;
-use std::sync::Arc;
+use std::future::Future;
+use std::net::{IpAddr, SocketAddr};
+use std::pin::Pin;
+use std::sync::{Arc, Mutex};
+use std::task::{Context, Poll};
 use std::time::Duration;
 
 use axum::extract::{DefaultBodyLimit, Path, Query, Request, State};
@@ -13,7 +17,7 @@ use axum::middleware::{self, Next};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
-use axum::{Json, Router};
+use axum::{Extension, Json, Router};
 use serde::Deserialize;
 use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
@@ -30,15 +34,26 @@ const APP_CSS: &str = include_str!("assets/app.css");
 
 /// Event streams open at once; more are answered `503`.
 pub const MAX_STREAMS: usize = 32;
+/// Event streams open at once from one client address; more are answered `503`.
+pub const MAX_STREAMS_PER_IP: usize = 8;
 /// Connections open at once; more are closed at once.
 pub const MAX_CONNECTIONS: usize = 256;
+/// Connections open at once from one client address; more are closed at once.
+pub const MAX_CONNECTIONS_PER_IP: usize = 32;
+/// Requests that read run files (`/state`, an iteration) served at once; more are answered
+/// `503` (each is bounded in memory, so this bounds them all together).
+pub const MAX_HEAVY_REQUESTS: usize = 4;
+/// Longest a request may take, its body read included (event streams excepted): `408`.
+pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(30);
+/// Longest a client may leave what is sent to it unread before its connection is closed.
+pub const WRITE_TIMEOUT: Duration = Duration::from_secs(30);
 /// Largest request body, bytes.
 pub const MAX_BODY_BYTES: usize = 64 << 10;
 /// The cookie a token is kept in once a page opened the URL with it.
 const COOKIE: &str = "dycot_dashboard";
 /// What the page may load and run: its own script, style and images, nothing inline, nothing
 /// from elsewhere.
-pub const CSP: &str = "default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' data:; \
+pub const CSP: &str = "default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self'; \
                        connect-src 'self'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'";
 
 /// One run being shown.
@@ -48,19 +63,91 @@ struct Shown {
     feedback: Option<Feedback>,
 }
 
+/// What one dashboard serves at once, and how long it waits.
+#[derive(Debug, Clone)]
+pub struct Limits {
+    /// [`MAX_CONNECTIONS`].
+    pub connections: usize,
+    /// [`MAX_CONNECTIONS_PER_IP`].
+    pub connections_per_ip: usize,
+    /// [`MAX_STREAMS`].
+    pub streams: usize,
+    /// [`MAX_STREAMS_PER_IP`].
+    pub streams_per_ip: usize,
+    /// [`MAX_HEAVY_REQUESTS`].
+    pub heavy: usize,
+    /// [`REQUEST_TIMEOUT`].
+    pub request_timeout: Duration,
+    /// [`WRITE_TIMEOUT`].
+    pub write_timeout: Duration,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            connections: MAX_CONNECTIONS,
+            connections_per_ip: MAX_CONNECTIONS_PER_IP,
+            streams: MAX_STREAMS,
+            streams_per_ip: MAX_STREAMS_PER_IP,
+            heavy: MAX_HEAVY_REQUESTS,
+            request_timeout: REQUEST_TIMEOUT,
+            write_timeout: WRITE_TIMEOUT,
+        }
+    }
+}
+
+/// Counts per client address, each count released by dropping its [`Counted`].
+#[derive(Default, Clone)]
+struct PerIp(Arc<Mutex<HashMap<IpAddr, usize>>>);
+
+/// One count of a [`PerIp`].
+struct Counted(PerIp, IpAddr);
+
+impl PerIp {
+    /// One more for `ip`, unless it has `max` already.
+    fn take(&self, ip: IpAddr, max: usize) -> Option<Counted> {
+        let mut m = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        let n = m.entry(ip).or_insert(0);
+        if *n >= max {
+            return None;
+        }
+        *n += 1;
+        Some(Counted(self.clone(), ip))
+    }
+}
+
+impl Drop for Counted {
+    fn drop(&mut self) {
+        let mut m = (self.0).0.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(n) = m.get_mut(&self.1) {
+            *n -= 1;
+            if *n == 0 {
+                m.remove(&self.1);
+            }
+        }
+    }
+}
+
+/// The client's address, set on each request by [`run`].
+#[derive(Debug, Clone, Copy)]
+struct Peer(IpAddr);
+
 /// The dashboard's state, shared by every request.
 pub struct App {
     runs: Vec<Shown>,
     token_digest: Option<[u8; 32]>,
-    port: u16,
+    local: SocketAddr,
     changed: watch::Sender<u64>,
+    limits: Limits,
     streams: Arc<Semaphore>,
+    streams_per_ip: PerIp,
+    heavy: Arc<Semaphore>,
 }
 
 impl App {
-    /// The dashboard of `runs`; requests need `token` when one is given; `port` is the port
-    /// it listens on (what a loopback `Host` header must name).
-    pub fn new(runs: Vec<Run>, token: Option<String>, port: u16) -> Self {
+    /// The dashboard of `runs`; requests need `token` when one is given; `local` is the
+    /// address it listens on (a loopback `Host` header must name its port).
+    pub fn new(runs: Vec<Run>, token: Option<String>, local: SocketAddr) -> Self {
         let runs = runs
             .into_iter()
             .map(|r| Shown { log: RunLog::new(&r.dir), files: RunFiles::new(&r.dir), feedback: r.feedback })
@@ -68,10 +155,34 @@ impl App {
         App {
             runs,
             token_digest: token.map(|t| Sha256::digest(t.as_bytes()).into()),
-            port,
+            local,
             changed: watch::channel(0).0,
+            limits: Limits::default(),
             streams: Arc::new(Semaphore::new(MAX_STREAMS)),
+            streams_per_ip: PerIp::default(),
+            heavy: Arc::new(Semaphore::new(MAX_HEAVY_REQUESTS)),
         }
+    }
+
+    /// The same with other limits (tests use small ones).
+    pub fn with_limits(mut self, limits: Limits) -> Self {
+        self.streams = Arc::new(Semaphore::new(limits.streams));
+        self.heavy = Arc::new(Semaphore::new(limits.heavy));
+        self.limits = limits;
+        self
+    }
+
+    /// Reads the run logs now (what the server's poller does every [`POLL_INTERVAL`]).
+    pub fn poll_now(&self) {
+        self.poll();
+    }
+
+    /// A slot for a request that reads run files, or `503`.
+    fn heavy(&self) -> Result<OwnedSemaphorePermit, Response> {
+        self.heavy
+            .clone()
+            .try_acquire_owned()
+            .map_err(|_| error(StatusCode::SERVICE_UNAVAILABLE, "busy: too many requests read the runs now; try again"))
     }
 
     /// Reads every run's log for what was appended; wakes the streams when anything was.
@@ -118,8 +229,13 @@ impl App {
                 return Err(r);
             }
         } else {
-            let port = self.port;
-            let allowed = [format!("127.0.0.1:{port}"), format!("localhost:{port}"), format!("[::1]:{port}")];
+            let port = self.local.port();
+            let allowed = [
+                format!("127.0.0.1:{port}"),
+                format!("localhost:{port}"),
+                format!("[::1]:{port}"),
+                self.local.to_string(),
+            ];
             if !allowed.iter().any(|a| a.eq_ignore_ascii_case(host)) {
                 return Err(error(
                     StatusCode::FORBIDDEN,
@@ -175,7 +291,16 @@ pub fn router(app: Arc<App>) -> Router {
 
 async fn guard(State(app): State<Arc<App>>, req: Request, next: Next) -> Response {
     let mut r = match app.admit(&req) {
-        Ok(()) => next.run(req).await,
+        // An event stream lasts; every other request, its body read included, has a time.
+        Ok(()) if req.uri().path() == "/events" => next.run(req).await,
+        Ok(()) => match tokio::time::timeout(app.limits.request_timeout, next.run(req)).await {
+            Ok(r) => r,
+            Err(_) => {
+                let mut r = error(StatusCode::REQUEST_TIMEOUT, "the request took too long");
+                r.headers_mut().insert(header::CONNECTION, HeaderValue::from_static("close"));
+                r
+            }
+        },
         Err(r) => r,
     };
     let h = r.headers_mut();
@@ -217,15 +342,20 @@ async fn index(State(app): State<Arc<App>>, Query(q): Query<IndexQuery>) -> Resp
 
 /// Every run's summary, `compare`'s table, and where each run's notes stand.
 async fn state(State(app): State<Arc<App>>) -> Response {
+    let permit = match app.heavy() {
+        Ok(p) => p,
+        Err(e) => return e,
+    };
     let blocking = app.clone();
     let built = tokio::task::spawn_blocking(move || {
+        let _permit = permit;
         let mut rows = Vec::new();
         let runs: Vec<Value> = blocking
             .runs
             .iter()
             .enumerate()
             .map(|(i, r)| {
-                let mut v = r.files.summary(&r.log.values());
+                let mut v = r.files.summary(&r.log.live());
                 rows.extend(r.files.compare());
                 v["index"] = i.into();
                 v["log"] = serde_json::to_value(r.log.status()).unwrap_or(Value::Null);
@@ -249,8 +379,17 @@ async fn iteration(State(app): State<Arc<App>>, Path((r, k)): Path<(usize, u32)>
     if let Err(e) = app.run(r) {
         return e;
     }
+    let permit = match app.heavy() {
+        Ok(p) => p,
+        Err(e) => return e,
+    };
     let blocking = app.clone();
-    match tokio::task::spawn_blocking(move || blocking.runs[r].files.iteration(k)).await {
+    // The permit goes with the work: a client that leaves does not free its slot early.
+    let work = move || {
+        let _permit = permit;
+        blocking.runs[r].files.iteration(k)
+    };
+    match tokio::task::spawn_blocking(work).await {
         Ok(Some(v)) => Json(v).into_response(),
         Ok(None) => error(StatusCode::NOT_FOUND, "no such iteration (yet)"),
         Err(_) => error(StatusCode::INTERNAL_SERVER_ERROR, "reading the iteration failed"),
@@ -318,6 +457,8 @@ async fn wanted(State(app): State<Arc<App>>, Path(r): Path<usize>, Json(body): J
 #[derive(Deserialize)]
 struct EventsQuery {
     run: Option<usize>,
+    /// Where to go on from, as `Last-Event-ID` (for a page that opens a new stream itself).
+    last: Option<String>,
 }
 
 /// Where one event stream stands: the next event of each run it follows.
@@ -328,7 +469,7 @@ struct Cursor {
     generations: Vec<u64>,
     turn: usize,
     rx: watch::Receiver<u64>,
-    _permit: OwnedSemaphorePermit,
+    _permit: (OwnedSemaphorePermit, Option<Counted>),
 }
 
 impl Cursor {
@@ -369,10 +510,22 @@ impl Cursor {
 
 /// `GET /events`: every event of every run (or of `?run=R`) from the start, or from the
 /// `Last-Event-ID` the browser sends when it reconnects, then each new one.
-async fn events(State(app): State<Arc<App>>, Query(q): Query<EventsQuery>, headers: HeaderMap) -> Response {
+async fn events(
+    State(app): State<Arc<App>>,
+    Query(q): Query<EventsQuery>,
+    peer: Option<Extension<Peer>>,
+    headers: HeaderMap,
+) -> Response {
     if q.run.is_some_and(|r| r >= app.runs.len()) {
         return error(StatusCode::NOT_FOUND, "no such run");
     }
+    let mine = match peer {
+        Some(Extension(Peer(ip))) => match app.streams_per_ip.take(ip, app.limits.streams_per_ip) {
+            Some(c) => Some(c),
+            None => return error(StatusCode::SERVICE_UNAVAILABLE, "too many event streams are open from this address"),
+        },
+        None => None,
+    };
     let Ok(permit) = app.streams.clone().try_acquire_owned() else {
         return error(StatusCode::SERVICE_UNAVAILABLE, "too many event streams are open");
     };
@@ -380,12 +533,14 @@ async fn events(State(app): State<Arc<App>>, Query(q): Query<EventsQuery>, heade
     let next = headers
         .get("last-event-id")
         .and_then(|h| h.to_str().ok())
+        .or(q.last.as_deref())
         .map(|id| id.split('.').map(str::parse::<usize>).collect::<Result<Vec<_>, _>>())
         .and_then(Result::ok)
         .filter(|v| v.len() == n)
         .unwrap_or_else(|| vec![0; n]);
     let generations = app.runs.iter().map(|r| r.log.status().generation).collect();
-    let cursor = Cursor { rx: app.changed.subscribe(), app, only: q.run, next, generations, turn: 0, _permit: permit };
+    let cursor =
+        Cursor { rx: app.changed.subscribe(), app, only: q.run, next, generations, turn: 0, _permit: (permit, mine) };
     let stream = futures_util::stream::unfold(cursor, |mut c| async move {
         loop {
             c.rx.borrow_and_update();
@@ -422,24 +577,99 @@ pub async fn run(listener: tokio::net::TcpListener, app: Arc<App>) {
             tokio::time::sleep(POLL_INTERVAL).await;
         }
     }));
+    let limits = app.limits.clone();
     let router = router(app);
-    let connections = Arc::new(Semaphore::new(MAX_CONNECTIONS));
+    let connections = Arc::new(Semaphore::new(limits.connections));
+    let per_ip = PerIp::default();
     loop {
-        let (stream, _peer): (_, SocketAddr) = match listener.accept().await {
+        let (stream, peer): (_, SocketAddr) = match listener.accept().await {
             Ok(a) => a,
             Err(_) => {
                 tokio::time::sleep(Duration::from_millis(50)).await;
                 continue;
             }
         };
+        // One address cannot take every slot: the others keep room.
+        let Some(mine) = per_ip.take(peer.ip(), limits.connections_per_ip) else { continue };
         let Ok(permit) = connections.clone().try_acquire_owned() else { continue };
-        let service = hyper_util::service::TowerToHyperService::new(router.clone());
+        let service = hyper_util::service::TowerToHyperService::new(router.clone().layer(Extension(Peer(peer.ip()))));
         let mut builder = hyper::server::conn::http1::Builder::new();
         builder.timer(TokioTimer::new()).header_read_timeout(Duration::from_secs(10)).max_buf_size(64 << 10);
-        let conn = builder.serve_connection(TokioIo::new(stream), service);
+        let io = WriteTimeout { io: stream, timeout: limits.write_timeout, stalled: None };
+        let conn = builder.serve_connection(TokioIo::new(io), service);
         tokio::spawn(async move {
             let _ = conn.await;
-            drop(permit);
+            drop((permit, mine));
         });
+    }
+}
+
+/// A connection whose writes fail once the client has left them waiting for
+/// [`Limits::write_timeout`] (a client that does not read loses its connection, and its
+/// event stream's slot).
+struct WriteTimeout {
+    io: tokio::net::TcpStream,
+    timeout: Duration,
+    stalled: Option<Pin<Box<tokio::time::Sleep>>>,
+}
+
+impl WriteTimeout {
+    fn timed<T>(&mut self, cx: &mut Context<'_>, r: Poll<std::io::Result<T>>) -> Poll<std::io::Result<T>> {
+        match r {
+            Poll::Pending => {
+                let timeout = self.timeout;
+                let stalled = self.stalled.get_or_insert_with(|| Box::pin(tokio::time::sleep(timeout)));
+                if stalled.as_mut().poll(cx).is_ready() {
+                    return Poll::Ready(Err(std::io::Error::new(
+                        std::io::ErrorKind::TimedOut,
+                        "the client does not read what is sent",
+                    )));
+                }
+                Poll::Pending
+            }
+            done => {
+                self.stalled = None;
+                done
+            }
+        }
+    }
+}
+
+impl tokio::io::AsyncRead for WriteTimeout {
+    fn poll_read(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        buf: &mut tokio::io::ReadBuf<'_>,
+    ) -> Poll<std::io::Result<()>> {
+        Pin::new(&mut self.io).poll_read(cx, buf)
+    }
+}
+
+impl tokio::io::AsyncWrite for WriteTimeout {
+    fn poll_write(mut self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &[u8]) -> Poll<std::io::Result<usize>> {
+        let r = Pin::new(&mut self.io).poll_write(cx, buf);
+        self.timed(cx, r)
+    }
+
+    fn poll_write_vectored(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        bufs: &[std::io::IoSlice<'_>],
+    ) -> Poll<std::io::Result<usize>> {
+        let r = Pin::new(&mut self.io).poll_write_vectored(cx, bufs);
+        self.timed(cx, r)
+    }
+
+    fn is_write_vectored(&self) -> bool {
+        self.io.is_write_vectored()
+    }
+
+    fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
+        let r = Pin::new(&mut self.io).poll_flush(cx);
+        self.timed(cx, r)
+    }
+
+    fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
+        Pin::new(&mut self.io).poll_shutdown(cx)
     }
 }

@@ -23,6 +23,14 @@ use crate::run::{Candidate, CodeCheckpoint, Iteration, Plan, RunConfig, State, T
 
 /// Most candidates per iteration read from their records while the iteration runs.
 const MAX_CANDIDATES: u32 = 256;
+/// Most bytes of files one iteration's page reads, all its files together; the files beyond
+/// are left out (the JSON names them in `left_out`).
+pub const MAX_ITERATION_BYTES: u64 = 32 << 20;
+/// Longest text (an answer, code, a diagnostic) an iteration's JSON carries, characters;
+/// longer ones are cut, saying so.
+pub const MAX_TEXT_CHARS: usize = 64 << 10;
+/// Most reward components shown per candidate.
+pub const MAX_COMPONENTS_SHOWN: usize = 256;
 
 /// What `state.json` and `config.toml` held when last read.
 struct Loaded {
@@ -46,6 +54,46 @@ fn stamp_of(dir: &Path, file: RunFile) -> (u64, i64, i64) {
     dycot_interface::files::open_in(dir, &file.rel())
         .and_then(|f| f.metadata().map_err(dycot_interface::files::ReadError::Io))
         .map_or((0, 0, 0), |m| (m.len(), m.mtime(), m.mtime_nsec()))
+}
+
+/// Size of a run file as opened (no link followed), 0 when missing.
+fn size_of(dir: &Path, file: RunFile) -> u64 {
+    stamp_of(dir, file).0
+}
+
+/// What one iteration's page may still read.
+struct Budget {
+    left: u64,
+    left_out: Vec<String>,
+}
+
+impl Budget {
+    /// Whether `file` fits what is left (and takes its size from it); else it is named in
+    /// `left_out`.
+    fn take(&mut self, dir: &Path, file: RunFile) -> bool {
+        let size = size_of(dir, file);
+        if size > self.left {
+            self.left_out.push(file.rel().display().to_string());
+            return false;
+        }
+        self.left -= size;
+        true
+    }
+}
+
+/// Cuts every string in `v` longer than `max` characters, saying how much was left out.
+pub fn clip_texts(v: &mut Value, max: usize) {
+    match v {
+        Value::String(s) => {
+            let n = s.chars().count();
+            if n > max {
+                *s = format!("{}\n… ({} more characters not shown)", clip(s, max).trim_end_matches('…'), n - max);
+            }
+        }
+        Value::Array(a) => a.iter_mut().for_each(|x| clip_texts(x, max)),
+        Value::Object(o) => o.values_mut().for_each(|x| clip_texts(x, max)),
+        _ => {}
+    }
 }
 
 impl RunFiles {
@@ -84,8 +132,8 @@ impl RunFiles {
         self.loaded().compare.clone()
     }
 
-    /// The run's summary (see the module doc); `events` is its event history.
-    pub fn summary(&self, events: &[Value]) -> Value {
+    /// The run's summary (see the module doc); `live` is what its events tell.
+    pub fn summary(&self, live: &Live) -> Value {
         let l = self.loaded();
         let iterations: Vec<Value> = l.state.iter().flat_map(|s| s.iterations.iter()).map(iteration_summary).collect();
         let best = l.state.as_ref().and_then(|s| s.best()).map(|b| {
@@ -102,15 +150,24 @@ impl RunFiles {
             "finished": l.state.as_ref().is_some_and(|s| s.finished),
             "iterations": iterations,
             "best": best,
-            "has_episode": dycot_interface::files::open_in(&self.dir, &RunFile::BestEpisode.rel()).is_ok(),
+            "has_episode": dycot_interface::files::open_in(&self.dir, &RunFile::BestEpisode.rel())
+                .and_then(|f| f.metadata().map_err(dycot_interface::files::ReadError::Io))
+                .is_ok_and(|m| m.is_file()),
             "compare": l.compare,
-            "live": live(events),
+            "live": live,
         })
     }
 
-    /// Iteration `k` in full: from `state.json` once finished, else from its files on disk;
-    /// `None` when the run has no such iteration yet.
+    /// Iteration `k` in full: from `state.json` once finished, else from its files on disk
+    /// (at most [`MAX_ITERATION_BYTES`] of them); texts cut to [`MAX_TEXT_CHARS`]; `None`
+    /// when the run has no such iteration yet.
     pub fn iteration(&self, k: u32) -> Option<Value> {
+        let mut v = self.iteration_in_full(k)?;
+        clip_texts(&mut v, MAX_TEXT_CHARS);
+        Some(v)
+    }
+
+    fn iteration_in_full(&self, k: u32) -> Option<Value> {
         let l = self.loaded();
         if let Some(it) = l.state.as_ref().and_then(|s| s.iterations.get(k as usize)) {
             let mut v = serde_json::to_value(it).ok()?;
@@ -118,13 +175,21 @@ impl RunFiles {
             v["finished"] = true.into();
             return Some(v);
         }
-        let checkpoint = RunFile::Candidates(k).read_json::<CodeCheckpoint>(&self.dir);
+        let mut budget = Budget { left: MAX_ITERATION_BYTES, left_out: Vec::new() };
+        let checkpoint = if budget.take(&self.dir, RunFile::Candidates(k)) {
+            RunFile::Candidates(k).read_json::<CodeCheckpoint>(&self.dir)
+        } else {
+            Ok(None)
+        };
         let (models, plan, analysis_content, mut candidates, mut errors) = match checkpoint {
             Ok(Some(c)) => (c.models, c.plan, c.analysis_content, c.candidates, Vec::new()),
             other => {
                 let mut errors: Vec<String> = other.err().map(|e| e.to_string()).into_iter().collect();
                 let mut found = Vec::new();
                 for j in 0..l.candidates {
+                    if !budget.take(&self.dir, RunFile::CandidateRecord(k, j)) {
+                        continue;
+                    }
                     match RunFile::CandidateRecord(k, j).read_json::<Candidate>(&self.dir) {
                         Ok(Some(c)) if c.index == j && c.iteration == k => found.push(c),
                         Ok(_) => {}
@@ -139,6 +204,9 @@ impl RunFiles {
             return None;
         }
         for c in candidates.iter_mut().filter(|c| c.train.is_none()) {
+            if !budget.take(&self.dir, RunFile::Training(k, c.index)) {
+                continue;
+            }
             match RunFile::Training(k, c.index).read_json::<TrainOutcome>(&self.dir) {
                 Ok(t) => c.train = t,
                 Err(e) => errors.push(e.to_string()),
@@ -151,9 +219,17 @@ impl RunFiles {
                 None
             }
         };
+        if !budget.left_out.is_empty() {
+            errors.push(format!(
+                "{} file(s) of this iteration left out: together they are over the {} MiB one page reads",
+                budget.left_out.len(),
+                MAX_ITERATION_BYTES >> 20
+            ));
+        }
         let mut v = json!({
             "k": k, "models": models, "plan": plan, "analysis_content": analysis_content,
             "candidates": candidates, "feedback": feedback, "finished": false, "errors": errors,
+            "left_out": budget.left_out,
         });
         decorate(&mut v, &candidates, plan.as_ref());
         Some(v)
@@ -165,11 +241,14 @@ fn decorate(v: &mut Value, candidates: &[Candidate], plan: Option<&Plan>) {
     let Some(list) = v.get_mut("candidates").and_then(Value::as_array_mut) else { return };
     for (cv, c) in list.iter_mut().zip(candidates) {
         cv["status"] = c.status().to_string().into();
-        let contributions: Vec<Value> = crate::report::contributions(c, plan)
-            .into_iter()
+        let all = crate::report::contributions(c, plan);
+        let contributions: Vec<Value> = all
+            .iter()
+            .take(MAX_COMPONENTS_SHOWN)
             .map(|(name, weight, contribution)| json!({"name": name, "weight": weight, "contribution": contribution}))
             .collect();
         cv["contributions"] = contributions.into();
+        cv["contributions_left_out"] = all.len().saturating_sub(MAX_COMPONENTS_SHOWN).into();
     }
 }
 
@@ -191,7 +270,7 @@ fn iteration_summary(it: &Iteration) -> Value {
 }
 
 /// One candidate as the events tell it.
-#[derive(Debug, Default, Serialize)]
+#[derive(Debug, Clone, Default, Serialize)]
 pub struct LiveCandidate {
     /// `generating`, `checking`, `fuzzing`, `repairing`, `usable`, `unusable`, `training`,
     /// `trained`, `failed_in_training`.
@@ -209,7 +288,7 @@ pub struct LiveCandidate {
 }
 
 /// One iteration as the events tell it.
-#[derive(Debug, Default, Serialize)]
+#[derive(Debug, Clone, Default, Serialize)]
 pub struct LiveIteration {
     /// `T_k`.
     pub temperature: Option<f64>,
@@ -224,7 +303,7 @@ pub struct LiveIteration {
 }
 
 /// The run as its events tell it, for scripts.
-#[derive(Debug, Default, Serialize)]
+#[derive(Debug, Clone, Default, Serialize)]
 pub struct Live {
     /// The last iteration started.
     pub k: Option<u64>,
@@ -234,54 +313,95 @@ pub struct Live {
     pub waiting_feedback: Option<u64>,
     /// Iterations by k.
     pub iterations: BTreeMap<u64, LiveIteration>,
+    /// Candidates kept, all iterations together.
+    pub candidates: usize,
+    /// Events about iterations or candidates beyond the bounds, not folded in.
+    pub left_out: u64,
 }
 
-/// Folds the events into [`Live`].
-pub fn live(events: &[Value]) -> Live {
-    let mut live = Live::default();
-    let text = |e: &Value, key: &str| e.get(key).and_then(Value::as_str).map(str::to_string);
-    for e in events {
+/// Most iterations [`Live`] keeps (the events of others are left out, and counted).
+pub const MAX_LIVE_ITERATIONS: usize = 1024;
+/// Most candidates [`Live`] keeps, all iterations together.
+pub const MAX_LIVE_CANDIDATES: usize = 8192;
+/// Longest text [`Live`] keeps of an event (a model name, an error, a note), characters.
+pub const MAX_LIVE_TEXT_CHARS: usize = 400;
+
+/// `s`, cut to at most `max` characters (with `…` where it was cut).
+pub fn clip(s: &str, max: usize) -> String {
+    match s.char_indices().nth(max) {
+        Some((at, _)) => format!("{}…", &s[..at]),
+        None => s.to_string(),
+    }
+}
+
+impl Live {
+    /// Folds one more event in: the summary stays bounded whatever the events hold (at most
+    /// [`MAX_LIVE_ITERATIONS`] iterations and [`MAX_LIVE_CANDIDATES`] candidates, texts cut
+    /// to [`MAX_LIVE_TEXT_CHARS`]); what does not fit is counted in `left_out`.
+    pub fn fold(&mut self, e: &Value) {
+        let text = |key: &str| e.get(key).and_then(Value::as_str).map(|t| clip(t, MAX_LIVE_TEXT_CHARS));
         let name = e.get("event").and_then(Value::as_str).unwrap_or("");
         let k = e.get("k").and_then(Value::as_u64);
         match (name, k) {
-            ("run_start", _) => live.finished = false,
-            ("run_end", _) => live.finished = true,
-            ("iteration_start", Some(k)) => {
-                live.k = Some(k);
-                live.iterations.entry(k).or_default().temperature = e.get("temperature").and_then(Value::as_f64);
-            }
-            ("iteration_end", Some(k)) => live.iterations.entry(k).or_default().ended = true,
-            ("feedback_wait", Some(k)) => live.waiting_feedback = Some(k),
-            ("feedback", Some(k)) => {
-                live.waiting_feedback = None;
-                live.iterations.entry(k).or_default().feedback = text(e, "note");
-            }
-            ("think" | "analysis", Some(k)) => {
-                if let Some(m) = text(e, "model") {
-                    live.iterations.entry(k).or_default().models.insert(name.to_string(), m);
-                }
-            }
+            ("run_start", _) => self.finished = false,
+            ("run_end", _) => self.finished = true,
+            ("feedback_wait", Some(k)) => self.waiting_feedback = Some(k),
             (_, Some(k)) => {
-                let Some(j) = e.get("candidate").and_then(Value::as_u64) else { continue };
-                let it = live.iterations.entry(k).or_default();
+                if !self.iterations.contains_key(&k) && self.iterations.len() >= MAX_LIVE_ITERATIONS {
+                    self.left_out += 1;
+                    return;
+                }
+                let candidate = e.get("candidate").and_then(Value::as_u64);
+                let it = self.iterations.entry(k).or_default();
+                match name {
+                    "iteration_start" => {
+                        self.k = Some(k);
+                        it.temperature = e.get("temperature").and_then(Value::as_f64);
+                        return;
+                    }
+                    "iteration_end" => {
+                        it.ended = true;
+                        return;
+                    }
+                    "feedback" => {
+                        self.waiting_feedback = None;
+                        it.feedback = text("note");
+                        return;
+                    }
+                    "think" | "analysis" => {
+                        if let Some(m) = text("model") {
+                            it.models.insert(name.to_string(), m);
+                        }
+                        return;
+                    }
+                    _ => {}
+                }
+                let Some(j) = candidate else { return };
                 if name == "repair" {
-                    if let Some(m) = text(e, "model") {
+                    if let Some(m) = text("model") {
                         it.models.insert("repair".into(), m);
                     }
                 }
+                if !it.candidates.contains_key(&j) {
+                    if self.candidates >= MAX_LIVE_CANDIDATES {
+                        self.left_out += 1;
+                        return;
+                    }
+                    self.candidates += 1;
+                }
                 let c = it.candidates.entry(j).or_default();
                 match name {
-                    "candidate_stage" => c.state = text(e, "stage").unwrap_or_default(),
+                    "candidate_stage" => c.state = text("stage").unwrap_or_default(),
                     "repair" => {
                         c.state = "repairing".into();
-                        c.error = text(e, "error");
+                        c.error = text("error");
                     }
                     "fuzz_finding" => c.findings += 1,
                     "candidate" => {
                         let usable = e.get("usable").and_then(Value::as_bool).unwrap_or(false);
                         c.state = if usable { "usable" } else { "unusable" }.into();
                         if !usable {
-                            c.error = text(e, "status");
+                            c.error = text("status");
                         }
                     }
                     "train_progress" => {
@@ -293,8 +413,9 @@ pub fn live(events: &[Value]) -> Live {
                         let failed = e.get("error").is_some_and(|v| !v.is_null());
                         c.state = if failed { "failed_in_training" } else { "trained" }.into();
                         c.fitness = e.get("fitness").and_then(Value::as_f64);
-                        c.error =
-                            failed.then(|| e["error"].get("message").and_then(Value::as_str).unwrap_or("").into());
+                        c.error = failed.then(|| {
+                            clip(e["error"].get("message").and_then(Value::as_str).unwrap_or(""), MAX_LIVE_TEXT_CHARS)
+                        });
                     }
                     "training_failure_to_repair" => c.state = "repairing".into(),
                     _ => {}
@@ -302,6 +423,14 @@ pub fn live(events: &[Value]) -> Live {
             }
             _ => {}
         }
+    }
+}
+
+/// Folds the events into [`Live`].
+pub fn live(events: &[Value]) -> Live {
+    let mut live = Live::default();
+    for e in events {
+        live.fold(e);
     }
     live
 }
@@ -332,5 +461,47 @@ mod tests {
         assert_eq!(it.models["repair"], "m");
         assert_eq!(l.waiting_feedback, Some(0));
         assert!(!l.finished);
+    }
+
+    #[test]
+    fn many_components_are_looked_up_by_name_and_capped() {
+        use crate::run::{ComponentPlan, Intent, Mode, Normalization, Origin};
+        let n = 100_000;
+        let names: Vec<String> = (0..n).map(|i| format!("c{i}")).collect();
+        let mut c = Candidate::new(0, 0, Origin::Code, Mode::Structured, "m", 0.5);
+        c.components = names.clone();
+        let plan = Plan {
+            objective: "o".into(),
+            components: names
+                .iter()
+                .rev()
+                .map(|name| ComponentPlan {
+                    name: name.clone(),
+                    observables: Vec::new(),
+                    intent: Intent::Discourage,
+                    normalization: Normalization::None,
+                    weight: 2.0,
+                    why: String::new(),
+                })
+                .collect(),
+        };
+        let mut v = json!({"candidates": [{}]});
+        let t = std::time::Instant::now();
+        decorate(&mut v, std::slice::from_ref(&c), Some(&plan));
+        assert!(t.elapsed().as_secs_f64() < 5.0, "took {:?}", t.elapsed());
+        let shown = v["candidates"][0]["contributions"].as_array().unwrap();
+        assert_eq!(shown.len(), MAX_COMPONENTS_SHOWN);
+        assert_eq!(shown[0]["weight"], -2.0);
+        assert_eq!(v["candidates"][0]["contributions_left_out"], n - MAX_COMPONENTS_SHOWN);
+    }
+
+    #[test]
+    fn long_texts_are_cut_saying_so() {
+        let mut v = json!({"a": ["é".repeat(10), {"b": "x".repeat(25)}], "n": 1});
+        clip_texts(&mut v, 20);
+        assert_eq!(v["a"][0], "é".repeat(10));
+        let b = v["a"][1]["b"].as_str().unwrap();
+        assert!(b.starts_with(&"x".repeat(20)) && b.ends_with("(5 more characters not shown)"), "{b}");
+        assert_eq!(v["n"], 1);
     }
 }

@@ -14,6 +14,7 @@ use std::sync::{Arc, RwLock};
 
 use serde::Serialize;
 
+use super::view::Live;
 use crate::run::dir::RunFile;
 
 /// Longest event line kept, bytes.
@@ -50,6 +51,7 @@ struct Log {
     partial: Vec<u8>,
     skipping: bool,
     status: LogStatus,
+    live: Live,
 }
 
 /// The event history of one run directory.
@@ -96,10 +98,10 @@ impl RunLog {
         (log.status.generation, log.events.get(from..end).map(<[_]>::to_vec).unwrap_or_default())
     }
 
-    /// Every event kept, parsed again (for the live summary).
-    pub fn values(&self) -> Vec<serde_json::Value> {
-        let log = self.log.read().unwrap_or_else(|p| p.into_inner());
-        log.events.iter().filter_map(|e| serde_json::from_str(e).ok()).collect()
+    /// The live summary of the events kept, folded in as each was read (bounded: see
+    /// [`Live::fold`]), so a request never parses the history again.
+    pub fn live(&self) -> Live {
+        self.log.read().unwrap_or_else(|p| p.into_inner()).live.clone()
     }
 
     /// How the log stands.
@@ -186,11 +188,13 @@ fn keep(log: &mut Log, line: &[u8]) {
     }
     log.bytes += text.len();
     log.events.push(text.into());
+    log.live.fold(&value);
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::dashboard::view::{MAX_LIVE_CANDIDATES, MAX_LIVE_ITERATIONS, MAX_LIVE_TEXT_CHARS};
     use std::io::Write;
 
     #[test]
@@ -218,6 +222,42 @@ mod tests {
         assert!(log.poll());
         let (generation, got) = log.events(0, 10);
         assert_eq!((generation, got.len()), (1, 1));
+    }
+
+    #[test]
+    fn the_live_summary_is_folded_as_events_come_and_stays_bounded() {
+        let d = tempfile::tempdir().unwrap();
+        let log = RunLog::new(d.path());
+        let mut f = std::fs::File::create(d.path().join("events.jsonl")).unwrap();
+        writeln!(f, "{{\"event\":\"iteration_start\",\"k\":0,\"temperature\":0.5}}").unwrap();
+        assert!(log.poll());
+        assert_eq!(log.live().iterations[&0].temperature, Some(0.5));
+        // Hostile events: many iterations and candidates, long texts.
+        let long = "m".repeat(100_000);
+        let mut text = String::new();
+        for k in 0..(MAX_LIVE_ITERATIONS as u64 + 50) {
+            text.push_str(&format!(
+                "{{\"event\":\"think\",\"k\":{k},\"model\":\"{}\"}}\n",
+                &long[..(k as usize % 3) * 1000]
+            ));
+        }
+        for j in 0..(MAX_LIVE_CANDIDATES as u64 + 10) {
+            text.push_str(&format!("{{\"event\":\"repair\",\"k\":1,\"candidate\":{j},\"error\":\"e\"}}\n"));
+        }
+        text.push_str(&format!("{{\"event\":\"repair\",\"k\":2,\"candidate\":0,\"error\":\"{long}\"}}\n"));
+        f.write_all(text.as_bytes()).unwrap();
+        while log.poll() {}
+        let live = log.live();
+        assert_eq!(live.iterations.len(), MAX_LIVE_ITERATIONS);
+        assert_eq!(live.candidates, MAX_LIVE_CANDIDATES);
+        assert!(live.left_out >= 60, "{}", live.left_out);
+        assert!(live.iterations[&2].models.values().all(|m| m.chars().count() <= MAX_LIVE_TEXT_CHARS + 1));
+        let bytes = serde_json::to_string(&live).unwrap().len();
+        assert!(bytes < 4 << 20, "the summary stays small: {bytes} bytes");
+        // A replaced log starts the summary again.
+        std::fs::write(d.path().join("events.jsonl"), "{\"event\":\"run_end\"}\n").unwrap();
+        assert!(log.poll());
+        assert!(log.live().finished && log.live().iterations.is_empty());
     }
 
     #[test]

@@ -39,7 +39,26 @@
     if (v === undefined || v === null || typeof v !== 'number' || !isFinite(v)) return '–';
     return v.toFixed(d === undefined ? 2 : d);
   }
-  function str(v) { return v === undefined || v === null ? '' : String(v); }
+  // Text of a value from a run: strings and numbers as they are, anything else (an object,
+  // which could carry its own toString) as JSON, never by calling into it.
+  function str(v) {
+    if (v === undefined || v === null) return '';
+    const t = typeof v;
+    if (t === 'string') return v;
+    if (t === 'number' || t === 'boolean') return String(v);
+    try { return JSON.stringify(v) || ''; } catch (_) { return ''; }
+  }
+  function index(v) { return typeof v === 'number' && Number.isInteger(v) && v >= 0 ? v : null; }
+  // Most points drawn per curve, iterations shown per run.
+  const MAX_POINTS = 2000;
+  const MAX_ITERATIONS_SHOWN = 200;
+  function downsample(points) {
+    if (points.length <= MAX_POINTS) return points;
+    const step = points.length / MAX_POINTS, out = [];
+    for (let i = 0; i < MAX_POINTS - 1; i++) out.push(points[Math.floor(i * step)]);
+    out.push(points[points.length - 1]);
+    return out;
+  }
   function num(v) { return typeof v === 'number' && isFinite(v) ? v : null; }
 
   // ---- the model, folded from the events ----
@@ -71,9 +90,12 @@
   function apply(r, e) {
     const R = run(r);
     R.events += 1;
-    const k = typeof e.k === 'number' ? e.k : null;
+    const k = index(e.k);
+    const j = index(e.candidate);
+    // Events about an iteration need a valid k; anything else is ignored.
+    if (typeof e.event !== 'string') return;
+    if (k === null && e.event !== 'run_start' && e.event !== 'run_end') { dirty(r); return; }
     const it = k === null ? null : iteration(R, k);
-    const j = typeof e.candidate === 'number' ? e.candidate : null;
     const c = it && j !== null ? candidate(it, j) : null;
     switch (e.event) {
       case 'run_start':
@@ -101,7 +123,7 @@
           c.state = 'training';
           c.steps = num(e.steps) || c.steps;
           c.total = num(e.total) || c.total;
-          if (e.point && num(e.point.fitness_mean) !== null) {
+          if (e.point && typeof e.point === 'object' && num(e.point.fitness_mean) !== null) {
             c.points.push([num(e.point.steps) || 0, e.point.fitness_mean]);
             it.curveVersion += 1;
           }
@@ -112,7 +134,7 @@
           const failed = e.error !== null && e.error !== undefined;
           c.state = failed ? 'failed_in_training' : 'trained';
           c.fitness = num(e.fitness);
-          if (failed) c.error = str(e.error.message || e.error);
+          if (failed) c.error = str(typeof e.error === 'object' && e.error.message !== undefined ? e.error.message : e.error);
         }
         fetchIteration(r, k);
         break;
@@ -149,18 +171,28 @@
     if (timers.has(key)) return;
     timers.set(key, setTimeout(() => { timers.delete(key); f(); }, ms));
   }
+  // One fetch of an iteration in flight at once: events meanwhile ask for one more after it.
+  const inFlight = new Map();
   function fetchIteration(r, k) {
     if (k === null) return;
-    later('it:' + r + ':' + k, 250, async () => {
+    const key = 'it:' + r + ':' + k;
+    if (inFlight.has(key)) { inFlight.set(key, true); return; }
+    later(key, 250, async () => {
+      if (inFlight.has(key)) { inFlight.set(key, true); return; }
+      inFlight.set(key, false);
       try {
         const resp = await fetch('/api/runs/' + r + '/iterations/' + k);
-        if (!resp.ok) return;
-        const d = await resp.json();
-        const R = run(r);
-        R.details.set(k, d);
-        R.detailVersion.set(k, (R.detailVersion.get(k) || 0) + 1);
-        dirty(r);
+        if (resp.ok) {
+          const d = await resp.json();
+          const R = run(r);
+          R.details.set(k, d);
+          R.detailVersion.set(k, (R.detailVersion.get(k) || 0) + 1);
+          dirty(r);
+        }
       } catch (_) { /* the next event asks again */ }
+      const again = inFlight.get(key);
+      inFlight.delete(key);
+      if (again) fetchIteration(r, k);
     });
   }
   function refreshState() {
@@ -196,16 +228,24 @@
   function lineChart(title, xLabel, series, opts) {
     const W = (opts && opts.width) || 520, H = (opts && opts.height) || 200;
     const m = { l: 48, r: 10, t: 22, b: 30 };
-    const pts = series.flatMap((s) => s.points);
+    series = series.map((s) => Object.assign({}, s, { points: downsample(s.points) }));
+    let n = 0, x0 = Infinity, x1 = -Infinity, y0 = Infinity, y1 = -Infinity;
+    for (const s of series) {
+      for (const p of s.points) {
+        n += 1;
+        if (p[0] < x0) x0 = p[0];
+        if (p[0] > x1) x1 = p[0];
+        if (p[1] < y0) y0 = p[1];
+        if (p[1] > y1) y1 = p[1];
+      }
+    }
     const root = svg('svg', { class: 'chart', viewBox: '0 0 ' + W + ' ' + H, width: W, height: H, role: 'img' });
     root.appendChild(svg('title', {}, title));
     root.appendChild(svg('text', { x: m.l, y: 14 }, title));
-    if (pts.length === 0) {
+    if (n === 0) {
       root.appendChild(svg('text', { x: m.l, y: H / 2 }, 'no points yet'));
       return root;
     }
-    let x0 = Math.min(...pts.map((p) => p[0])), x1 = Math.max(...pts.map((p) => p[0]));
-    let y0 = Math.min(...pts.map((p) => p[1])), y1 = Math.max(...pts.map((p) => p[1]));
     if (x1 === x0) { x1 = x0 + 1; }
     if (y1 === y0) { y0 -= 1; y1 += 1; }
     const pad = (y1 - y0) * 0.05; y0 -= pad; y1 += pad;
@@ -277,6 +317,7 @@
       trace: el('div'),
       config: el('pre'),
       iterations: el('div'),
+      more: el('div', { class: 'muted' }),
       its: new Map(),
     };
     root.appendChild(el('h2', {}, dom.title, dom.status));
@@ -288,6 +329,7 @@
     root.appendChild(el('details', {}, el('summary', { text: 'Run config (config.toml)' }), dom.config));
     root.appendChild(el('h3', { text: 'Iterations' }));
     root.appendChild(dom.iterations);
+    root.appendChild(dom.more);
     buildFeedback(r, dom);
     document.getElementById('runs').appendChild(root);
     R.dom = dom;
@@ -359,7 +401,10 @@
     renderFeedback(r, R, dom, s);
     renderBest(r, R, dom, s);
     renderTrace(R, dom);
-    for (const k of [...R.its.keys()].sort((a, b) => b - a)) renderIteration(r, R, k, dom);
+    const ks = [...R.its.keys()].sort((a, b) => b - a);
+    for (const k of ks.slice(0, MAX_ITERATIONS_SHOWN)) renderIteration(r, R, k, dom);
+    dom.more.textContent = ks.length > MAX_ITERATIONS_SHOWN
+      ? (ks.length - MAX_ITERATIONS_SHOWN) + ' older iteration(s) not shown (the last ' + MAX_ITERATIONS_SHOWN + ' are); /state and /api/runs/' + r + '/iterations/K have them all' : '';
   }
 
   function renderFeedback(r, R, dom, s) {
@@ -440,7 +485,8 @@
       append(v.root, [v.head, v.kv, v.models, v.plan, v.curves, v.table, v.detail, v.note, v.analysis]);
       v.table.appendChild(el('tr', {}, ['#', 'origin', 'model', 'state', 'training', 'fitness', 'why'].map((h) => el('th', { text: h }))));
       // Newest first: insert before the previous newest.
-      const after = [...dom.its.keys()].filter((x) => x > k).sort((a, b) => a - b)[0];
+      let after;
+      for (const x of dom.its.keys()) if (x > k && (after === undefined || x < after)) after = x;
       dom.iterations.insertBefore(v.root, after === undefined ? dom.iterations.firstChild : dom.its.get(after).root.nextSibling);
       dom.its.set(k, v);
     }
@@ -585,13 +631,31 @@
     } catch (_) { /* the events still come */ }
     ((summary && summary.runs) || []).forEach((_, r) => dirty(r));
     renderCompare();
-    const source = new EventSource('/events');
-    source.addEventListener('open', () => { badge.textContent = 'live'; badge.className = 'badge live'; });
-    source.addEventListener('error', () => { badge.textContent = 'disconnected (retrying)'; badge.className = 'badge down'; });
+    connect();
+  }
+
+  // The event stream; after an error (the server gone, a 503 when it has too many streams)
+  // the page opens a new one itself, waiting longer each time, going on from the last event.
+  let lastId = null;
+  let backoff = 1000;
+  function connect() {
+    const badge = document.getElementById('connection');
+    const source = new EventSource('/events' + (lastId ? '?last=' + encodeURIComponent(lastId) : ''));
+    source.addEventListener('open', () => { badge.textContent = 'live'; badge.className = 'badge live'; backoff = 1000; });
+    source.addEventListener('error', () => {
+      badge.textContent = 'disconnected (retrying)'; badge.className = 'badge down';
+      source.close();
+      const wait = backoff;
+      backoff = Math.min(backoff * 2, 30000);
+      setTimeout(connect, wait + Math.floor(Math.random() * 500));
+    });
     source.addEventListener('run', (m) => {
+      if (m.lastEventId) lastId = m.lastEventId;
       let d;
       try { d = JSON.parse(m.data); } catch (_) { return; }
-      if (d && typeof d.run === 'number' && d.e && typeof d.e === 'object') apply(d.run, d.e);
+      if (d && index(d.run) !== null && d.e && typeof d.e === 'object' && !Array.isArray(d.e)) {
+        try { apply(d.run, d.e); } catch (_) { /* a malformed event is ignored */ }
+      }
     });
     source.addEventListener('reset', () => location.reload());
   }
