@@ -274,3 +274,65 @@ fn the_page_follows_a_run_takes_a_typed_note_and_keeps_llm_markup_inert() {
         c.close().await.unwrap();
     });
 }
+
+/// Events a run directory could hold that once broke the page: a `toString` key where text is
+/// expected, a `k` that is no number, 120,000 points of one curve and 300 iterations. The page
+/// still renders: the last 200 iterations (saying so), each curve drawn with at most 2,000 points.
+#[test]
+fn hostile_events_do_not_break_the_page() {
+    let (Some(chromium), Some(driver)) = (which("chromium"), which("chromedriver")) else {
+        assert!(std::env::var_os("CI").is_none(), "chromium or chromedriver is missing in CI");
+        eprintln!("skipped: no chromium/chromedriver on PATH");
+        return;
+    };
+    let dir = tmp("browser-hostile");
+    let out = dir.join("run");
+    std::fs::create_dir_all(&out).unwrap();
+    let mut log = String::from("{\"event\":\"run_start\",\"env\":{\"toString\":1},\"method\":[1]}\n");
+    log.push_str(
+        "{\"event\":\"iteration_start\",\"k\":\"x\"}\n{\"event\":\"iteration_start\",\"k\":{\"toString\":1}}\n",
+    );
+    for k in 0..300 {
+        log.push_str(&format!(
+            "{{\"event\":\"iteration_start\",\"k\":{k},\"temperature\":0.5,\"mode\":{{\"toString\":1}}}}\n"
+        ));
+    }
+    for i in 0..120_000u64 {
+        log.push_str(&format!(
+            "{{\"event\":\"train_progress\",\"k\":299,\"candidate\":0,\"steps\":{i},\"total\":120000,\"point\":{{\"steps\":{i},\"fitness_mean\":{}}}}}\n",
+            i % 97
+        ));
+    }
+    std::fs::write(out.join("events.jsonl"), log).unwrap();
+    let mut board = Group::spawn(
+        Command::new(dycot()).args(["dashboard", out.to_str().unwrap()]).current_dir(root()).stdout(Stdio::piped()),
+    );
+    let mut line = String::new();
+    BufReader::new(board.0.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    let url = line.trim().strip_prefix("dashboard on ").unwrap().to_string();
+    let (_driver, driver_url) = chromedriver(&driver, &artefacts().join("chromedriver-hostile.log"));
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    rt.block_on(async {
+        let c = browser(&driver_url, &chromium, &dir.join("profile")).await;
+        c.goto(&url).await.unwrap();
+        let got = until_js(
+            &c,
+            120,
+            "the hostile run rendered",
+            "
+            const r = document.getElementById('run-0');
+            if (!r || r.dataset.events !== String(120302 + 1)) return null;
+            const poly = document.querySelector('#iter-0-299 polyline');
+            if (!poly) return null;
+            return { iterations: document.querySelectorAll('#run-0 .iteration').length,
+                     points: poly.getAttribute('points').split(' ').length,
+                     more: r.textContent.includes('100 older iteration(s) not shown') };
+        ",
+        )
+        .await;
+        assert_eq!(got["iterations"], 200, "{got}");
+        assert!(got["points"].as_u64().unwrap() <= 2000, "{got}");
+        assert_eq!(got["more"], true, "{got}");
+        c.close().await.unwrap();
+    });
+}
