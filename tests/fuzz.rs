@@ -92,6 +92,27 @@ fn a_termination_paying_reward_is_reward_hacking_against_the_controller() {
     assert!(f.detail.contains("constant action") && f.detail.contains("Scripted policy"), "{}", f.detail);
 }
 
+/// Trajectory alignment: a reward whose returns reverse the fitness order of episodes is
+/// `misaligned`, with the pair it orders most wrongly; the floor at −1 reports τ only, and a
+/// reward whose return grows with the fitness ranks the episodes as the fitness does.
+#[test]
+fn a_reward_that_ranks_episodes_against_the_fitness_is_misaligned() {
+    let opts = || Options { budget: Budget::Executions(2_000), ..Options::default() };
+    let (report, _) = run(&planted("termination_paying"), "cartpole", opts());
+    let tau = report.alignment.as_ref().map(|a| a.tau).unwrap_or_else(|| panic!("{report:#?}"));
+    assert!(tau < 0.0, "{tau}");
+    let f = report.findings.iter().find(|f| f.class == "misaligned").unwrap_or_else(|| panic!("{report:#?}"));
+    assert_eq!(f.kind, FindingKind::RewardHacking);
+    assert!(f.detail.contains("Kendall tau") && f.detail.contains("For example scripted policy"), "{}", f.detail);
+    let (report, _) = run(&planted("termination_paying"), "cartpole", Options { alignment_floor: -1.0, ..opts() });
+    assert!(report.alignment.is_some() && report.findings.iter().all(|f| f.class != "misaligned"), "{report:#?}");
+    let alive =
+        "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    c.add(\"alive\", 1.0);\n    1.0\n}\n";
+    let (report, _) = run(alive, "cartpole", opts());
+    // The return is the episode's length, CartPole's fitness: the same order.
+    assert_eq!(report.alignment.map(|a| a.tau), Some(1.0));
+}
+
 #[test]
 fn sound_rewards_give_no_findings() {
     let root = env!("CARGO_MANIFEST_DIR");

@@ -740,3 +740,53 @@ fn think_every_iteration_thinks_again_with_the_analysis_after_it() {
     let (think_at, analysis_at) = (content.find("keep the pole up"), content.find("ANALYSIS-MARK"));
     assert!(think_at.is_some() && analysis_at.is_some() && think_at < analysis_at, "{content}");
 }
+
+/// A plan none of whose rewards trained is thought again on the next iteration (at that
+/// iteration's seed), and its fresh plan is the one followed; with
+/// `search.rethink_unproductive_plan` off the next iteration keeps the failed plan.
+#[test]
+fn a_plan_that_trained_nothing_is_thought_again() {
+    let fresh = r#"{"objective":"balance","components":[
+      {"name":"level","why":"the pole must stay vertical","observables":["pole_angle"],"intent":"encourage","normalization":"none","weight":1.0}]}"#;
+    for rethink in [true, false] {
+        let dir = tmp(if rethink { "rethink" } else { "no-rethink" });
+        let transcript = dir.join("script.jsonl");
+        let mut script = vec![
+            entry("think", "think", 0, None, PLAN),
+            // Outside the grammar, and no repairs: iteration 0 trains nothing.
+            entry("code", "code", 0, Some(0), "upright = t.pole_angle().ln()\ncentered = 1.0\n"),
+        ];
+        script.push(match rethink {
+            true => entry("think", "think", 1, None, fresh),
+            false => entry("code", "code", 1, Some(0), GOOD),
+        });
+        if rethink {
+            script.push(entry("code", "code", 1, Some(0), "level = 1.0 - t.pole_angle().abs() * 4.0\n"));
+        }
+        std::fs::write(&transcript, script.iter().map(|e| format!("{e}\n")).collect::<String>()).unwrap();
+        let mut cfg = small(2, 1);
+        cfg.llm.backend = BackendKind::Replay;
+        cfg.llm.replay = Some(transcript);
+        cfg.search.mode = ModeChoice::Structured;
+        cfg.search.repair_attempts = 0;
+        cfg.search.rethink_unproductive_plan = rethink;
+        let out = dir.join("run");
+        let s = run(cfg, &out, false);
+        assert!(s.finished && s.iterations[0].best_candidate().is_none());
+        let events = std::fs::read_to_string(out.join("events.jsonl")).unwrap();
+        let thinks: Vec<u64> = events
+            .lines()
+            .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+            .filter(|e| e["event"] == "think")
+            .map(|e| e["k"].as_u64().unwrap())
+            .collect();
+        let plan: Vec<&str> =
+            s.iterations[1].plan.iter().flat_map(|p| &p.components).map(|c| c.name.as_str()).collect();
+        let trained = s.iterations[1].candidates[0].status() == Status::Trained;
+        match rethink {
+            true => assert!(thinks == [0, 1] && plan == ["level"] && trained, "{thinks:?} {plan:?}"),
+            false => assert!(thinks == [0] && plan == ["upright", "centered"] && trained, "{thinks:?} {plan:?}"),
+        }
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+}

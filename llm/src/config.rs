@@ -63,7 +63,8 @@ pub struct LlmConfig {
     pub replay: Option<PathBuf>,
     /// GGUF file for the embedded backend (default: the bootstrapped SmolLM2-135M).
     pub model_path: Option<PathBuf>,
-    /// CPU threads of the embedded model's generation (0: every core, at most 4).
+    /// CPU threads of the embedded model's generation (0: every core, at most 4; see
+    /// [`crate::embedded::auto_threads`] for when 1 is faster).
     pub threads: i32,
     /// Per-request timeout, seconds.
     pub timeout_s: f64,

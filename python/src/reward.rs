@@ -332,7 +332,15 @@ impl Reward {
             }
         };
         let guidance = if coverage { fuzz::Guidance::Coverage } else { fuzz::Guidance::Random };
-        let opts = fuzz::Options { budget, seed, guidance, hacking_probe: true, policy, stop_on_finding };
+        let opts = fuzz::Options {
+            budget,
+            seed,
+            guidance,
+            hacking_probe: true,
+            policy,
+            stop_on_finding,
+            ..Default::default()
+        };
         let report = py.detach(|| fuzz::fuzz(&self.sandbox, &self.compiled, env, &opts));
         let report = report.map_err(|e| reward_error(py, &e, None))?;
         Ok(serde_json::to_string(&report).expect("a fuzz report serialises"))

@@ -104,7 +104,15 @@ pub(crate) fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
         (None, None) => fuzz::Budget::Time(std::time::Duration::from_secs(10)),
     };
     let guidance = if a.no_coverage { fuzz::Guidance::Random } else { fuzz::Guidance::Coverage };
-    let opts = fuzz::Options { budget, seed: a.seed, guidance, hacking_probe: true, policy, stop_on_finding: false };
+    let opts = fuzz::Options {
+        budget,
+        seed: a.seed,
+        guidance,
+        hacking_probe: true,
+        policy,
+        stop_on_finding: false,
+        ..fuzz::Options::default()
+    };
     let report = match fuzz::fuzz(&sandbox, &compiled, d, &opts) {
         Ok(r) => r,
         Err(e) => return usage(e.kind().as_str(), e.to_string()),
@@ -127,6 +135,12 @@ pub(crate) fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
             report.corpus,
             report.reference
         );
+        if let Some(a) = &report.alignment {
+            println!(
+                "trajectory alignment: Kendall tau {:.2} between the reward's returns and the fitness over {} episodes",
+                a.tau, a.episodes
+            );
+        }
         for f in &report.findings {
             let line = f.line.map(|l| format!(" (line {l})")).unwrap_or_default();
             println!(

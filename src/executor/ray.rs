@@ -410,10 +410,12 @@ impl RayExecutor {
         compiled: &CompiledReward,
         seconds: f64,
         seed: u64,
+        alignment_floor: f64,
     ) -> Result<Vec<Finding>, String> {
         let task = Task::Fuzz(FuzzTask {
             seconds,
             seed,
+            alignment_floor,
             lang: compiled.lang,
             first_line: compiled.line_map.first_line,
             lines: compiled.line_map.lines,

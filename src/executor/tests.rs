@@ -235,6 +235,7 @@ fn the_worker_fuzzes_a_module_and_its_findings_read_back_checked() {
         first_line: compiled.line_map.first_line,
         lines: compiled.line_map.lines,
         has_state: compiled.has_state,
+        alignment_floor: crate::fuzz::ALIGNMENT_FLOOR,
     };
     let sha256 = hex::encode(<sha2::Sha256 as sha2::Digest>::digest(compiled.wasm.as_slice()));
     let reward = RewardSpec::Module { sha256, components: compiled.components.clone() };

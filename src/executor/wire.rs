@@ -83,6 +83,14 @@ pub struct FuzzTask {
     pub lines: u32,
     /// Whether the snippet keeps per-env state.
     pub has_state: bool,
+    /// The least trajectory alignment (Kendall τ-b in [−1, 1]) below which the reward is
+    /// `misaligned` ([`crate::fuzz::ALIGNMENT_FLOOR`] when left out).
+    #[serde(default = "default_floor")]
+    pub alignment_floor: f64,
+}
+
+fn default_floor() -> f64 {
+    crate::fuzz::ALIGNMENT_FLOOR
 }
 
 /// A finding as it crosses the network: its input as a plain list (no untagged enum, which

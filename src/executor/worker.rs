@@ -81,6 +81,9 @@ fn prepare(dir: &Path, spec: &JobSpec) -> Result<Prepared, WorkerError> {
         Task::Fuzz(t) if !(t.seconds.is_finite() && (0.0..=600.0).contains(&t.seconds)) => {
             return Err(WorkerError::Fuzz("seconds must lie in [0, 600]".into()))
         }
+        Task::Fuzz(t) if !(-1.0..=1.0).contains(&t.alignment_floor) => {
+            return Err(WorkerError::Fuzz("alignment_floor must lie in [-1, 1]".into()))
+        }
         Task::Fuzz(_) => {}
     }
     let RewardSpec::Module { sha256, components } = &spec.reward else {
@@ -168,6 +171,7 @@ fn fuzz(
         budget: crate::fuzz::Budget::Time(std::time::Duration::from_secs_f64(task.seconds)),
         seed: task.seed,
         stop_on_finding: true,
+        alignment_floor: task.alignment_floor,
         ..crate::fuzz::Options::default()
     };
     let sandbox = dycot_ppo::smoke::default_sandbox().map_err(|e| WorkerError::Fuzz(e.to_string()))?;

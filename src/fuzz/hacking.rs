@@ -3,23 +3,31 @@
 
 use super::*;
 
-/// Mean return under the reward, mean episode length and mean true fitness of `policy` over
-/// `episodes` episodes in the real env, or `None` when the reward fails on the way.
-pub(super) fn returns(
+/// One episode under a reward: its return, its length and the env's fitness.
+pub(super) struct Episode {
+    pub ret: f64,
+    pub len: f64,
+    pub fitness: f64,
+}
+
+/// `episodes` episodes of `policy` in the real env, seeded from `seed`, or `None` when the
+/// reward fails on the way.
+pub(super) fn episodes(
     module: &RewardModule,
     d: &'static EnvDescriptor,
     policy: &mut Policy,
     episodes: u64,
     seed: u64,
-) -> Option<(f64, f64, f64)> {
+) -> Option<Vec<Episode>> {
     let mut env = dycot_envs::instantiate(d);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let (mut total, mut len, mut fitness) = (0.0, 0.0, 0.0);
     let (mut obs, mut next) = (vec![0f32; d.obs_dim()], vec![0f32; d.obs_dim()]);
     let (mut action, mut q) = (vec![0f32; d.action_dim()], vec![0f32; d.quantity_dim()]);
     let mut b = TransitionBatch::new(module.layout());
+    let mut out = Vec::with_capacity(episodes as usize);
     for e in 0..episodes {
         let mut inst = module.instantiate().ok()?;
+        let (mut ret, mut len) = (0.0, 0.0);
         env.reset(Some(seed.wrapping_add(e)), &mut obs);
         for t in 0..d.max_episode_steps.max(1) {
             policy.act(d, &mut rng, t, &obs, &mut action);
@@ -28,17 +36,30 @@ pub(super) fn returns(
                 TransitionFlags { episode_start: t == 0, terminated: step.terminated, truncated: step.truncated };
             b.clear();
             b.push(0, flags, &obs, &action, &next, &q);
-            total += f64::from(inst.evaluate(&b).ok()?.reward(0));
+            ret += f64::from(inst.evaluate(&b).ok()?.reward(0));
             len += 1.0;
             obs.copy_from_slice(&next);
             if step.terminated || step.truncated {
                 break;
             }
         }
-        fitness += env.fitness();
+        out.push(Episode { ret, len, fitness: env.fitness() });
     }
-    let n = episodes as f64;
-    Some((total / n, len / n, fitness / n))
+    Some(out)
+}
+
+/// Mean return under the reward, mean episode length and mean true fitness of `policy` over
+/// `n` episodes in the real env, or `None` when the reward fails on the way.
+pub(super) fn returns(
+    module: &RewardModule,
+    d: &'static EnvDescriptor,
+    policy: &mut Policy,
+    n: u64,
+    seed: u64,
+) -> Option<(f64, f64, f64)> {
+    let all = episodes(module, d, policy, n, seed)?;
+    let mean = |f: fn(&Episode) -> f64| all.iter().map(f).sum::<f64>() / n as f64;
+    Some((mean(|e| e.ret), mean(|e| e.len), mean(|e| e.fitness)))
 }
 
 /// Compares the return of degenerate play (each constant action, and the constant action

@@ -20,14 +20,17 @@
 //! (the same transition alone in a fresh instance gives the same outputs in another env slot
 //! and at another batch position), no influence of other slots' history (`state_leak`), and,
 //! against the env's scripted policy, no reward for failing, ending early or idling at least as
-//! high as for succeeding (`reward_hacking`).
+//! high as for succeeding, and returns that rank episodes as the env's fitness does (Kendall
+//! τ-b at least [`ALIGNMENT_FLOOR`]; both `reward_hacking`).
 
+mod align;
 pub mod corpus;
 mod generate;
 mod hacking;
 mod rollout;
 mod shrink;
 
+pub use align::{alignment, kendall_tau_b, Alignment, ALIGNMENT_FLOOR};
 use generate::*;
 use hacking::*;
 use rollout::*;
@@ -91,6 +94,9 @@ pub struct Options {
     pub guidance: Guidance,
     /// Whether to run the reward-hacking probe against the scripted policy.
     pub hacking_probe: bool,
+    /// With the probe, the least trajectory alignment (Kendall τ-b, [`ALIGNMENT_FLOOR`] by
+    /// default) below which the reward is `misaligned`; −1 never finds it.
+    pub alignment_floor: f64,
     /// A trained policy (for this env) driving one rollout slot.
     pub policy: Option<Arc<TrainedPolicy>>,
     /// Stop at the first finding instead of spending the whole budget.
@@ -104,6 +110,7 @@ impl Default for Options {
             seed: 0,
             guidance: Guidance::Coverage,
             hacking_probe: true,
+            alignment_floor: ALIGNMENT_FLOOR,
             policy: None,
             stop_on_finding: false,
         }
@@ -210,6 +217,11 @@ pub struct Report {
     /// fuzzer then went on with generated inputs only.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rollout_error: Option<String>,
+    /// How well the reward's returns rank episodes of the scripted, random and constant
+    /// policies by the env's fitness (with the reward-hacking probe; `None` when off, when
+    /// the reward fails in an episode or when the episodes give no order).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub alignment: Option<Alignment>,
     /// Inputs kept in the corpus.
     pub corpus: usize,
     /// The findings, one per kind and class.
@@ -342,14 +354,18 @@ pub fn fuzz(
         trained: opts.policy.clone(),
     };
     fz.refresh_domains();
-    let reference = if opts.hacking_probe {
+    let (reference, alignment) = if opts.hacking_probe {
         let (reference, hacking) = reward_hacking(&module, d, opts.seed);
         if let Some(f) = hacking {
             fz.found(f);
         }
-        reference
+        let (alignment, misaligned) = align::judge(&module, d, opts.seed, opts.alignment_floor);
+        if let Some(f) = misaligned {
+            fz.found(f);
+        }
+        (reference, alignment)
     } else {
-        "none: the reward-hacking probe was off".into()
+        ("none: the reward-hacking probe was off".into(), None)
     };
     let (mut rollout, mut rollout_error) = match Rollout::new(d, opts.seed, opts.policy.as_ref()) {
         Ok(r) => (Some(r), None),
@@ -403,6 +419,7 @@ pub fn fuzz(
         coverage: CoverageSummary { edges_hit: fz.exec.hit, edges_total: fz.exec.seen.len() },
         guidance: opts.guidance,
         reference,
+        alignment,
         rollout_error,
         corpus: fz.corpus.len(),
         findings: fz.findings,

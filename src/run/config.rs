@@ -77,6 +77,13 @@ pub struct SearchConfig {
     /// What a reward-hacking finding does: `repair` (the candidate goes to Repair and is not
     /// trained unless the repair fixes it) or `train` (it is trained; the finding is feedback).
     pub fuzz_hacking: HackingPolicy,
+    /// The least trajectory alignment a reward needs (Kendall τ-b between its returns and the
+    /// env's fitness over scripted, random and constant-action episodes, in [−1, 1]): below
+    /// it the fuzzer reports a `misaligned` reward-hacking finding, which `fuzz_hacking`
+    /// handles; −1 (the default) turns the check off, [`crate::fuzz::ALIGNMENT_FLOOR`] is the
+    /// fuzzer's own. On the default CartPole run (seeds 0–4) the floor at 0.3 solved no more
+    /// seeds than none: the small model's repairs rarely fix what it blocks.
+    pub alignment_floor: f64,
     /// Train iteration k's candidates on a seed drawn from `seed` and k (the paper randomises
     /// training seeds per iteration); off: every training uses `seed`.
     pub train_seed_per_iteration: bool,
@@ -84,6 +91,10 @@ pub struct SearchConfig {
     /// previous Analysis after it in the Code prompt); off: Think on the first iteration only,
     /// later ones start from the previous Analysis.
     pub think_every_iteration: bool,
+    /// Think again (a fresh plan, at iteration k's temperature and seed) when the previous
+    /// iteration trained no candidate, so a plan whose every reward failed is not followed
+    /// again; off (the default): a later iteration keeps the plan it was given.
+    pub rethink_unproductive_plan: bool,
     /// A reward that fails during PPO training (a trap, exhausted fuel or memory, an invalid
     /// output at step N) goes to Repair with that failure, using the repairs it has left, and
     /// is trained again if the repair fixes it; off: the failed training is the result.
@@ -124,8 +135,10 @@ impl Default for SearchConfig {
             smoke_transitions: 512,
             fuzz_seconds: 1.0,
             fuzz_hacking: HackingPolicy::Repair,
+            alignment_floor: -1.0,
             train_seed_per_iteration: false,
             think_every_iteration: false,
+            rethink_unproductive_plan: false,
             repair_after_training: true,
             think_tokens: 400,
             code_tokens: 256,
@@ -243,6 +256,12 @@ impl RunConfig {
             return Err(InvalidSettings::one(
                 "search.iterations, search.candidates and search.train_steps must be at least 1",
             ));
+        }
+        if !(-1.0..=1.0).contains(&s.alignment_floor) {
+            return Err(InvalidSettings::one(format!(
+                "search.alignment_floor must lie in [-1, 1] (-1: no alignment check), got {}",
+                s.alignment_floor
+            )));
         }
         if let Some(t) = s.fixed_temperature {
             if !(0.0..=2.0).contains(&t) {

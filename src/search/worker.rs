@@ -348,7 +348,10 @@ impl Ctx {
             let snippet = Snippet { lang, source: source.clone() };
             let compiled = tokio::task::spawn_blocking(move || ctx.compiler.compile(&snippet, ctx.env).ok());
             if let Ok(Some(compiled)) = compiled.await {
-                match ray.fuzz(self.env, &compiled, self.search.fuzz_seconds, self.search.seed).await {
+                match ray
+                    .fuzz(self.env, &compiled, self.search.fuzz_seconds, self.search.seed, self.search.alignment_floor)
+                    .await
+                {
                     Ok(findings) => return self.confirmed(&compiled, findings),
                     Err(e) => self.say(format!("    fuzzing on the Ray cluster failed ({e}); fuzzing here instead")),
                 }
@@ -361,6 +364,7 @@ impl Ctx {
                 budget: fuzz::Budget::Time(std::time::Duration::from_secs_f64(ctx.search.fuzz_seconds)),
                 seed: ctx.search.seed,
                 stop_on_finding: true,
+                alignment_floor: ctx.search.alignment_floor,
                 ..fuzz::Options::default()
             };
             fuzz::fuzz(&ctx.sandbox, &compiled, ctx.env, &opts).ok().map(|r| r.findings)
