@@ -727,13 +727,7 @@ fn think_every_iteration_thinks_again_with_the_analysis_after_it() {
     let seeds: Vec<Option<u64>> =
         s.iterations.iter().map(|it| it.candidates[0].train.as_ref().and_then(|t| t.seed)).collect();
     assert!(seeds.iter().all(Option::is_some) && seeds[0] != seeds[1], "{seeds:?}");
-    let events = std::fs::read_to_string(out.join("events.jsonl")).unwrap();
-    let thinks: Vec<u64> = events
-        .lines()
-        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
-        .filter(|e| e["event"] == "think")
-        .map(|e| e["k"].as_u64().unwrap())
-        .collect();
+    let thinks = think_iterations(&out);
     assert_eq!(thinks, [0, 1], "one Think per iteration");
     assert!(s.iterations[1].models.contains_key(&Stage::Think));
     let content = s.iterations[1].analysis_content.as_deref().unwrap();
@@ -773,13 +767,7 @@ fn a_plan_that_trained_nothing_is_thought_again() {
         let out = dir.join("run");
         let s = run(cfg, &out, false);
         assert!(s.finished && s.iterations[0].best_candidate().is_none());
-        let events = std::fs::read_to_string(out.join("events.jsonl")).unwrap();
-        let thinks: Vec<u64> = events
-            .lines()
-            .filter_map(|l| serde_json::from_str::<Value>(l).ok())
-            .filter(|e| e["event"] == "think")
-            .map(|e| e["k"].as_u64().unwrap())
-            .collect();
+        let thinks = think_iterations(&out);
         let plan: Vec<&str> =
             s.iterations[1].plan.iter().flat_map(|p| &p.components).map(|c| c.name.as_str()).collect();
         let trained = s.iterations[1].candidates[0].status() == Status::Trained;

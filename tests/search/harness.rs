@@ -73,3 +73,14 @@ pub fn outcome(s: &State) -> Vec<Vec<(String, Option<f64>)>> {
         .map(|it| it.candidates.iter().map(|c| (c.status().to_string(), c.fitness())).collect())
         .collect()
 }
+
+/// The iterations whose Think stage answered, from the run's `events.jsonl`.
+pub fn think_iterations(run: &Path) -> Vec<u64> {
+    let events = std::fs::read_to_string(run.join("events.jsonl")).unwrap();
+    events
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter(|e| e["event"] == "think")
+        .map(|e| e["k"].as_u64().unwrap())
+        .collect()
+}
