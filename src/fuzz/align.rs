@@ -68,9 +68,9 @@ fn ranked(module: &RewardModule, d: &'static EnvDescriptor, seed: u64) -> Option
     Some(out)
 }
 
-/// The alignment of `module`'s reward on `d`, from episodes seeded from `seed`; `None` when
-/// the reward fails in an episode or the episodes give no order (every fitness or every
-/// return equal).
+/// The alignment of `module`'s reward on `d`, from episodes seeded from `seed`; `None` for an
+/// env that is not built in, when the reward fails in an episode, or when the episodes give no
+/// order (every fitness or every return equal).
 pub fn alignment(module: &RewardModule, d: &'static EnvDescriptor, seed: u64) -> Option<Alignment> {
     judge(module, d, seed, -1.0).0
 }
@@ -84,6 +84,10 @@ pub(super) fn judge(
     seed: u64,
     floor: f64,
 ) -> (Option<Alignment>, Option<Finding>) {
+    // An env stepped in Python has no rollouts here.
+    if !dycot_envs::is_built_in(d) {
+        return (None, None);
+    }
     let Some(eps) = ranked(module, d, seed) else { return (None, None) };
     let pairs: Vec<(f64, f64)> = eps.iter().map(|(_, e)| (e.ret, e.fitness)).collect();
     let Some(tau) = kendall_tau_b(&pairs) else { return (None, None) };
