@@ -12,12 +12,12 @@ use std::time::{Duration, Instant};
 
 use dycot::dashboard::server::{self, App, Limits};
 use dycot::dashboard::view::{MAX_ITERATION_BYTES, MAX_LIVE_ITERATIONS};
-use dycot::dashboard::{Options, Run};
+use dycot::dashboard::Run;
 use serde_json::Value;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
 use super::script::tmp;
-use super::{get_json, runtime};
+use super::{get_json, runtime, start};
 
 /// A dashboard of `dir` with `limits`, served in the background; its address.
 async fn serve(dir: &Path, limits: Limits) -> SocketAddr {
@@ -89,13 +89,7 @@ fn one_address_cannot_take_every_connection_and_a_slow_body_times_out() {
     std::fs::write(dir.join("events.jsonl"), "{\"event\":\"run_start\"}\n").unwrap();
     let rt = runtime();
     rt.block_on(async {
-        let s = dycot::dashboard::start(Options {
-            listen: "127.0.0.1:0".into(),
-            runs: vec![Run { dir: dir.clone(), feedback: None }],
-            token: None,
-        })
-        .await
-        .unwrap();
+        let s = start(vec![Run { dir: dir.clone(), feedback: None }], "127.0.0.1:0", None).await;
         // Idle connections from one address, more than the server takes at all.
         let mut idle = Vec::new();
         for _ in 0..server::MAX_CONNECTIONS + 8 {
@@ -181,13 +175,7 @@ fn the_address_listened_on_is_a_host_it_answers_and_a_fifo_is_no_episode() {
     assert_eq!(unsafe { libc::mkfifo(fifo.as_ptr(), 0o644) }, 0);
     let rt = runtime();
     rt.block_on(async {
-        let s = dycot::dashboard::start(Options {
-            listen: "127.0.0.2:0".into(),
-            runs: vec![Run { dir: dir.clone(), feedback: None }],
-            token: None,
-        })
-        .await
-        .unwrap();
+        let s = start(vec![Run { dir: dir.clone(), feedback: None }], "127.0.0.2:0", None).await;
         assert!(s.url.starts_with("http://127.0.0.2:"), "{}", s.url);
         let state: Value = get_json(&reqwest::Client::new(), &format!("{}state", s.url)).await;
         assert_eq!(state["runs"][0]["has_episode"], false);
