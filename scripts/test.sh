@@ -4,6 +4,15 @@
 # overflow checks; see Cargo.toml), so the two commands share one build.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# The reference files (shared/golden) sit beside the checkout; a clone of a local checkout
+# elsewhere finds them beside the checkout it was cloned from. DYCOT_SHARED overrides both.
+if [ -z "${DYCOT_SHARED:-}" ] && [ ! -d ../shared/golden ]; then
+    origin="$(git config --get remote.origin.url 2>/dev/null || true)"
+    if [ -n "$origin" ] && [ -d "$origin/../shared/golden" ]; then
+        DYCOT_SHARED="$(cd "$origin/../shared" && pwd)"
+        export DYCOT_SHARED
+    fi
+fi
 # What the build needs first; the rest (wasm toolchain, asc, model, the tests' services) is
 # fetched while the tests build.
 bash scripts/bootstrap.sh --build
