@@ -18,6 +18,8 @@ use fixtures::*;
 #[path = "search/harness.rs"]
 mod harness;
 use harness::*;
+#[path = "search/signs.rs"]
+mod signs;
 
 #[test]
 fn a_scripted_structured_search_repairs_records_and_resumes() {

@@ -75,6 +75,26 @@ pub fn alignment(module: &RewardModule, d: &'static EnvDescriptor, seed: u64) ->
     judge(module, d, seed, -1.0).0
 }
 
+/// What each of a reward's components earns in the alignment's episodes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ComponentReturns {
+    /// The components, in [`RewardModule::components`] order.
+    pub components: Vec<String>,
+    /// Per episode: each component's return (in that order) and the env's fitness.
+    pub episodes: Vec<(Vec<f64>, f64)>,
+}
+
+/// The component returns of `module`'s reward in the episodes [`alignment`] ranks, seeded
+/// from `seed`; `None` where [`alignment`] has none (an env that is not built in, a reward
+/// that fails in an episode) or the module declares no component.
+pub fn component_returns(module: &RewardModule, d: &'static EnvDescriptor, seed: u64) -> Option<ComponentReturns> {
+    if !dycot_envs::is_built_in(d) || module.components().is_empty() {
+        return None;
+    }
+    let episodes = ranked(module, d, seed)?.into_iter().map(|(_, e)| (e.components, e.fitness)).collect();
+    Some(ComponentReturns { components: module.components().to_vec(), episodes })
+}
+
 /// The alignment, and a `misaligned` finding when τ-b is below `floor` and the env has a
 /// scripted policy (without one, every episode may fail alike and the order is noise). The
 /// finding names the pair of episodes the reward orders most wrongly.

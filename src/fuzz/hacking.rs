@@ -8,6 +8,8 @@ pub(super) struct Episode {
     pub ret: f64,
     pub len: f64,
     pub fitness: f64,
+    /// Each component's return, in [`RewardModule::components`] order.
+    pub components: Vec<f64>,
 }
 
 /// `episodes` episodes of `policy` in the real env, seeded from `seed`, or `None` when the
@@ -28,6 +30,7 @@ pub(super) fn episodes(
     for e in 0..episodes {
         let mut inst = module.instantiate().ok()?;
         let (mut ret, mut len) = (0.0, 0.0);
+        let mut components = vec![0f64; module.components().len()];
         env.reset(Some(seed.wrapping_add(e)), &mut obs);
         for t in 0..d.max_episode_steps.max(1) {
             policy.act(d, &mut rng, t, &obs, &mut action);
@@ -36,14 +39,18 @@ pub(super) fn episodes(
                 TransitionFlags { episode_start: t == 0, terminated: step.terminated, truncated: step.truncated };
             b.clear();
             b.push(0, flags, &obs, &action, &next, &q);
-            ret += f64::from(inst.evaluate(&b).ok()?.reward(0));
+            let out = inst.evaluate(&b).ok()?;
+            ret += f64::from(out.reward(0));
+            for (sum, v) in components.iter_mut().zip(out.components(0)) {
+                *sum += f64::from(*v);
+            }
             len += 1.0;
             obs.copy_from_slice(&next);
             if step.terminated || step.truncated {
                 break;
             }
         }
-        out.push(Episode { ret, len, fitness: env.fitness() });
+        out.push(Episode { ret, len, fitness: env.fitness(), components });
     }
     Some(out)
 }

@@ -30,7 +30,7 @@ mod hacking;
 mod rollout;
 mod shrink;
 
-pub use align::{alignment, kendall_tau_b, Alignment, ALIGNMENT_FLOOR};
+pub use align::{alignment, component_returns, kendall_tau_b, Alignment, ComponentReturns, ALIGNMENT_FLOOR};
 use generate::*;
 use hacking::*;
 use rollout::*;

@@ -84,6 +84,12 @@ pub struct SearchConfig {
     /// fuzzer's own. On the default CartPole run (seeds 0–4) the floor at 0.3 solved no more
     /// seeds than none: the small model's repairs rarely fix what it blocks.
     pub alignment_floor: f64,
+    /// Structured candidates: before fuzzing, the host scores every choice of component signs
+    /// (2^K, from the components' returns in the alignment's episodes, no model call) by
+    /// Kendall τ-b against the env's fitness and reverses the intents of the best choice when
+    /// it ranks the episodes at least [`crate::search::SIGN_MARGIN`] better than the model's
+    /// own (envs with a scripted policy only); off: the model's intents are kept.
+    pub sign_search: bool,
     /// Train iteration k's candidates on a seed drawn from `seed` and k (the paper randomises
     /// training seeds per iteration); off: every training uses `seed`.
     pub train_seed_per_iteration: bool,
@@ -136,6 +142,7 @@ impl Default for SearchConfig {
             fuzz_seconds: 1.0,
             fuzz_hacking: HackingPolicy::Repair,
             alignment_floor: -1.0,
+            sign_search: false,
             train_seed_per_iteration: false,
             think_every_iteration: false,
             rethink_unproductive_plan: false,

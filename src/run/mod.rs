@@ -9,10 +9,12 @@ pub mod dir;
 mod env;
 mod error;
 mod overrides;
+mod plan;
 
 pub use env::env_of_run;
 pub use error::RunError;
 pub use overrides::Overrides;
+pub use plan::{ComponentPlan, Intent, Line, Normalization, Plan, SignFlip};
 
 pub use config::{HackingPolicy, ModeChoice, RunConfig, RunOptions, SearchConfig};
 
@@ -423,6 +425,9 @@ pub struct Candidate {
     /// What the fuzzer found in its attempts, in order.
     #[serde(default)]
     pub fuzz: Vec<FuzzNote>,
+    /// The host's sign search reversed intents in the usable snippet (`search.sign_search`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub signs: Option<SignFlip>,
 }
 
 /// One fuzzer finding on a candidate's attempt that passed the smoke check.
@@ -459,6 +464,7 @@ impl Candidate {
             components: Vec::new(),
             train: None,
             fuzz: Vec::new(),
+            signs: None,
         }
     }
 
@@ -630,68 +636,6 @@ pub(crate) fn validate_candidates(candidates: &[Candidate], k: u32) -> Result<()
         }
     }
     Ok(())
-}
-
-/// Whether a component rewards or penalises its value.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Intent {
-    /// Added with weight +w.
-    Encourage,
-    /// Added with weight −w.
-    Discourage,
-}
-
-/// How the host maps a component's expression value `e` before weighting.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Normalization {
-    /// `e` as is.
-    None,
-    /// `tanh(e)`.
-    Tanh,
-    /// `1 − e^(−|e|)`: a saturating magnitude in [0, 1).
-    Exp,
-    /// `clamp(e, −1, 1)`.
-    Clamp,
-}
-
-/// One planned reward component.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ComponentPlan {
-    /// Identifier-safe name (lowercase, digits, `_`).
-    pub name: String,
-    /// Accessor names it should use.
-    pub observables: Vec<String>,
-    /// Reward or penalty.
-    pub intent: Intent,
-    /// Mapping applied by the host.
-    pub normalization: Normalization,
-    /// Weight wᵢ ≥ 0 (the sign comes from the intent).
-    pub weight: f64,
-    /// What the component is for, in the model's words.
-    #[serde(default)]
-    pub why: String,
-}
-
-/// The structured output of Think (or Analysis): the objective and the components.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Plan {
-    /// The objective, in the model's words (Analysis: its reasoning).
-    pub objective: String,
-    /// 1 to [`MAX_COMPONENTS`](crate::search::structured::MAX_COMPONENTS) components with distinct names.
-    pub components: Vec<ComponentPlan>,
-}
-
-/// One component's expression, parsed and rendered as Rust.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Line {
-    /// Component name.
-    pub name: String,
-    /// The expression as the model wrote it (whitespace normalised).
-    pub expr: String,
-    /// The checked Rust expression (literals typed `f32`, accessors as the prelude defines them).
-    pub rust: String,
 }
 
 /// `iter-KK/candidates.json`: the iteration's candidates as generated (before training), with

@@ -28,6 +28,7 @@ pub mod preflight;
 pub mod prompt;
 mod resume;
 mod retrain;
+mod signs;
 mod stages;
 pub mod structured;
 mod tb;
@@ -58,6 +59,7 @@ use dycot_llm::{Backend, Client, Stage, Transcript};
 use dycot_ppo::{self, PpoConfig, RewardSource, TrainJob};
 pub use error::{Result, SearchError};
 pub use prompt::CodeJob;
+pub use signs::{best_flips, SIGN_MARGIN};
 use worker::{Ctx, Step};
 
 /// Runs (or resumes) a search; returns the final state.

@@ -11,10 +11,10 @@ use dycot_envs::EnvDescriptor;
 
 use super::answer::{failure_of, read_answer, Failure};
 use super::prompt::{CodeJob, RepairInput, StagePrompts};
-use super::{structured, Attempt, Author, Candidate, FailureKind, FuzzNote, Method, Mode, Origin};
+use super::{signs, structured, Attempt, Author, Candidate, FailureKind, FuzzNote, Method, Mode, Origin};
 use crate::fuzz;
 use crate::run::dir::RunDir;
-use crate::run::{HackingPolicy, SearchConfig};
+use crate::run::{HackingPolicy, Plan, SearchConfig, SignFlip};
 use dycot_llm::Stage;
 use dycot_ppo::smoke::{self, CheckOptions};
 
@@ -187,7 +187,7 @@ impl Ctx {
             }
             step = match step {
                 Step::Code => self.code(&mut c, &job).await,
-                Step::Check { .. } if self.check_last(&mut c).await => Step::Done,
+                Step::Check { .. } if self.check_last(&mut c, job.followed_plan()).await => Step::Done,
                 Step::Check { next_repair } => Step::Repair { n: next_repair },
                 Step::Repair { n } if n >= repairs => Step::Fallback,
                 Step::Repair { n } => self.repair(&mut c, &job, n).await,
@@ -330,7 +330,7 @@ impl Ctx {
                 Ok((source, lines)) => {
                     c.lines = lines;
                     c.attempts.push(Attempt::answered(by, r.text, source));
-                    self.check_last(c).await;
+                    self.check_last(c, None).await;
                 }
                 Err(f) => c.attempts.push(Attempt::failed(by, r.text, f.kind, f.message)),
             },
@@ -407,9 +407,16 @@ impl Ctx {
     /// Sandbox-checks the source of the candidate's last attempt and fuzzes it: accepts it, or
     /// records the failure (class, message, snippet line, the fuzzer's counterexample) on that
     /// attempt for the Repair prompt.
-    async fn check_last(self: &Arc<Self>, c: &mut Candidate) -> bool {
-        let source = c.attempts.last().map(|a| a.source.clone()).unwrap_or_default();
-        let checked = match self.sandbox_check(source.clone(), c.lang).await {
+    async fn check_last(self: &Arc<Self>, c: &mut Candidate, plan: Option<&Plan>) -> bool {
+        let mut source = c.attempts.last().map(|a| a.source.clone()).unwrap_or_default();
+        let mut checked = self.sandbox_check(source.clone(), c.lang).await;
+        c.signs = None;
+        if checked.is_ok() {
+            if let Some((signed, flip, module)) = self.sign_search(c, plan, &source).await {
+                (source, checked, c.signs) = (signed, Ok(module), Some(flip));
+            }
+        }
+        let checked = match checked {
             Ok(module) if self.search.fuzz_seconds > 0.0 => {
                 self.stage(c, "fuzzing");
                 let mut blocking = None;
@@ -462,6 +469,38 @@ impl Ctx {
                 false
             }
         }
+    }
+
+    /// The host's sign search on a structured candidate that passed the sandbox check
+    /// (`search.sign_search`): the re-signed snippet, what changed and its check, when the
+    /// search changed something and the result passes the check too.
+    async fn sign_search(
+        self: &Arc<Self>,
+        c: &Candidate,
+        plan: Option<&Plan>,
+        source: &str,
+    ) -> Option<(String, SignFlip, (String, Vec<String>))> {
+        if !self.search.sign_search || c.mode != Mode::Structured {
+            return None;
+        }
+        let (ctx, lang, lines, plan, src) = (self.clone(), c.lang, c.lines.clone()?, plan.cloned(), source.to_string());
+        let (signed, flip) = tokio::task::spawn_blocking(move || {
+            let candidate = signs::Structured { lang, lines: &lines, plan: plan.as_ref(), source: &src };
+            signs::search(&ctx.compiler, &ctx.sandbox, ctx.env, candidate, ctx.search.seed)
+        })
+        .await
+        .ok()
+        .flatten()?;
+        let module = self.sandbox_check(signed.clone(), lang).await.ok()?;
+        self.say(format!(
+            "    candidate {}: sign search reversed {} (tau {:.2} -> {:.2})",
+            c.index,
+            flip.flipped.join(", "),
+            flip.tau_before,
+            flip.tau_after
+        ));
+        self.dir.event("sign_search", serde_json::json!({"k": c.iteration, "candidate": c.index, "flipped": flip.flipped, "tau_before": flip.tau_before, "tau_after": flip.tau_after}));
+        Some((signed, flip, module))
     }
 
     /// Writes the candidate's files and reports it.

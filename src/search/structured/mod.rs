@@ -326,7 +326,7 @@ pub fn assemble(lines: &[Line], plan: Option<&Plan>, lang: Lang, d: &EnvDescript
     let mut body = String::new();
     let mut total = Vec::new();
     let mut names = BTreeSet::new();
-    for l in lines.iter().take(MAX_COMPONENTS) {
+    for (l, c) in lines.iter().zip(effective_plan(lines, plan)) {
         let name = sanitize_name(&l.name, &names);
         names.insert(name.clone());
         let code = parse_expr_in(&l.expr, d, lang).map_err(|detail| StructuredError::Expr {
@@ -334,11 +334,7 @@ pub fn assemble(lines: &[Line], plan: Option<&Plan>, lang: Lang, d: &EnvDescript
             expr: l.expr.clone(),
             detail: detail.to_string(),
         })?;
-        let c = plan.and_then(|p| p.components.iter().find(|c| c.name == l.name));
-        let (w, norm, intent) = c.map_or((1.0, Normalization::None, Intent::Encourage), |c| {
-            (c.weight.abs().min(10.0), c.normalization, c.intent)
-        });
-        let w = if w.is_finite() { w } else { 1.0 };
+        let (w, norm, intent) = (c.weight_used(), c.normalization, c.intent);
         let upper = name.to_ascii_uppercase();
         let value = norm.apply(&code, lang);
         // One line whatever the file said: the comment cannot end early.
@@ -374,6 +370,27 @@ pub fn assemble(lines: &[Line], plan: Option<&Plan>, lang: Lang, d: &EnvDescript
             "{head}\nfunction compute_reward(t: Transition, c: Components): f32 {{\n{body}  return {total};\n}}\n"
         ),
     })
+}
+
+/// The component each of the lines (at most [`MAX_COMPONENTS`]) is assembled with: the plan's
+/// component of that name, or, without one (free-names mode), weight +1 and no normalisation.
+pub fn effective_plan(lines: &[Line], plan: Option<&Plan>) -> Vec<ComponentPlan> {
+    lines
+        .iter()
+        .take(MAX_COMPONENTS)
+        .map(|l| {
+            plan.and_then(|p| p.components.iter().find(|c| c.name == l.name)).cloned().unwrap_or_else(|| {
+                ComponentPlan {
+                    name: l.name.clone(),
+                    observables: Vec::new(),
+                    intent: Intent::Encourage,
+                    normalization: Normalization::None,
+                    weight: 1.0,
+                    why: String::new(),
+                }
+            })
+        })
+        .collect()
 }
 
 /// The lines as the model-facing text they came from (`name = expression`).
