@@ -88,7 +88,9 @@ pub struct SearchConfig {
     /// (2^K, from the components' returns in the alignment's episodes, no model call) by
     /// Kendall τ-b against the env's fitness and reverses the intents of the best choice when
     /// it ranks the episodes at least [`crate::search::SIGN_MARGIN`] better than the model's
-    /// own (envs with a scripted policy only); off: the model's intents are kept.
+    /// own (envs with a scripted policy only); off (the default): the model's intents are
+    /// kept. On the default CartPole run (seeds 0–9) it trained 93 candidates instead of 73,
+    /// at a mean fitness of 290 instead of 249, but solved 4 seeds instead of 5.
     pub sign_search: bool,
     /// Train iteration k's candidates on a seed drawn from `seed` and k (the paper randomises
     /// training seeds per iteration); off: every training uses `seed`.

@@ -78,9 +78,8 @@ pub(super) fn search(
     seed: u64,
 ) -> Option<(String, SignFlip)> {
     let Structured { lang, lines, plan, source } = c;
-    if dycot_envs::policies::scripted(&d.id).is_none() {
-        return None;
-    }
+    // Without a scripted policy every episode may fail alike: their order is noise.
+    let _scripted = dycot_envs::policies::scripted(&d.id)?;
     if structured::assemble(lines, plan, lang, d).ok()? != source {
         return None;
     }
