@@ -4,7 +4,6 @@
 
 mod common;
 
-use std::time::Duration;
 
 use dycot::fuzz::{self, Budget, FindingKind, Guidance, Input, Options, Report};
 use dycot_engine::{CompiledReward, Compiler, Lang, Limits, Sandbox, Snippet};
@@ -129,9 +128,12 @@ fn sound_rewards_give_no_findings() {
         let code = std::fs::read_to_string(format!("{root}/{file}")).unwrap();
         let c = compile(&code, lang, d);
         let sandbox = Sandbox::new(Limits::default()).unwrap();
-        let opts = Options { budget: Budget::Time(Duration::from_secs(3)), ..Options::default() };
+        // A budget in executions, not seconds: on a loaded machine the probes that run first
+        // could take a whole time budget and leave the fuzzing loop nothing.
+        let opts = Options { budget: Budget::Executions(300_000), ..Options::default() };
         let report = fuzz::fuzz(&sandbox, &c, d, &opts).unwrap();
         assert!(report.ok && report.findings.is_empty(), "{file}: {:#?}", report.findings);
+        assert!(report.executions >= 300_000, "{file}: {} executions", report.executions);
         assert!(
             report.coverage.edges_hit > 0 && report.coverage.edges_hit <= report.coverage.edges_total,
             "{report:?}"
