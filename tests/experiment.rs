@@ -143,3 +143,50 @@ fn bad_grids_and_directories_are_explained() {
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("mine.txt") || err.contains("--force") || err.contains("another"), "{err}");
 }
+
+/// A grid whose cells name the embedded model's file (`llm.model_path`) resumes them: the
+/// runner names the file again (`--model-file`), since a run directory never chooses what the
+/// host loads; `dycot run --resume` without it is refused with the flag to add.
+#[test]
+fn a_grid_naming_a_model_file_resumes_its_cells() {
+    let model = dycot_llm::embedded::default_model_path();
+    assert!(model.is_file(), "the bootstrap fetches {}", model.display());
+    let tmp = tempfile::tempdir().unwrap();
+    let grid = tmp.path().join("grid.toml");
+    let m = model.display().to_string().replace('\\', "\\\\").replace('"', "\\\"");
+    std::fs::write(
+        &grid,
+        format!(
+            "[grid]\nenvs = [\"cartpole\"]\nmethods = [\"dycot\"]\nseeds = [0]\n\n[run.search]\niterations = 2\ncandidates = 1\ntrain_steps = 1024\nfuzz_seconds = 0.1\n\n[run.ppo]\nn_steps = 512\neval_freq = 1024\neval_episodes = 2\n\n[run.llm]\nmodel_path = \"{m}\"\nthreads = 1\n"
+        ),
+    )
+    .unwrap();
+    let out = tmp.path().join("exp");
+    let (grid_s, out_s) = (grid.to_str().unwrap(), out.to_str().unwrap());
+    let mut child = Command::new(env!("CARGO_BIN_EXE_dycot"))
+        .args(["experiment", "run", grid_s, "--out", out_s])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // Stop the grid once its cell has started a run.
+    let cell = out.join("cells").join("cartpole-dycot-s0");
+    let start = std::time::Instant::now();
+    while !cell.join("config.toml").is_file() && start.elapsed() < std::time::Duration::from_secs(60) {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    // SAFETY: signalling the child this test started.
+    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
+    assert_eq!(child.wait().unwrap().code(), Some(130));
+
+    let cell_s = cell.to_str().unwrap();
+    let (code, _, err) = dycot(&["run", "--resume", cell_s, "--quiet"]);
+    assert_ne!(code, 0);
+    assert!(err.contains("--model-file FILE"), "{err}");
+
+    let (code, stdout, err) = dycot(&["experiment", "run", grid_s, "--out", out_s]);
+    assert_eq!(code, 0, "{stdout}{err}");
+    assert!(err.contains("cartpole-dycot-s0: started (resumed)"), "{err}");
+    assert!(stdout.contains("1 of 1 cells finished"), "{stdout}");
+}

@@ -4,7 +4,6 @@
 
 mod common;
 
-
 use dycot::fuzz::{self, Budget, FindingKind, Guidance, Input, Options, Report};
 use dycot_engine::{CompiledReward, Compiler, Lang, Limits, Sandbox, Snippet};
 use dycot_envs::EnvDescriptor;

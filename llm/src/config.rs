@@ -172,7 +172,10 @@ impl LlmConfig {
     /// transcript) is not sent to the embedded model silently: the caller must name where
     /// its requests go now.
     pub fn take_endpoint(&mut self, caller: &LlmConfig) -> Result<(), LlmError> {
-        let caller_chose = caller.backend != BackendKind::Embedded || caller.url.is_some() || caller.replay.is_some();
+        let caller_chose = caller.backend != BackendKind::Embedded
+            || caller.url.is_some()
+            || caller.replay.is_some()
+            || caller.model_path.is_some();
         if !caller_chose && (self.backend != BackendKind::Embedded || self.model_path.is_some()) {
             let was = match self.backend {
                 BackendKind::Embedded => "the embedded backend with its own model file (llm.model_path)".to_string(),
@@ -181,8 +184,11 @@ impl LlmConfig {
             return Err(LlmError::Config {
                 detail: format!(
                     "this run used {was}; a run directory does not choose where requests go or what the host \
-                     loads, so name it again to continue: --llm {} with --url URL or --replay FILE as it needs",
-                    self.backend.as_str()
+                     loads, so name it again to continue: {}",
+                    match self.backend {
+                        BackendKind::Embedded => "--model-file FILE".to_string(),
+                        other => format!("--llm {} with --url URL or --replay FILE as it needs", other.as_str()),
+                    }
                 ),
             });
         }
@@ -207,6 +213,9 @@ impl LlmConfig {
         }
         if let Some(r) = &self.replay {
             f.push_str(&format!(" --replay {}", shown(&r.display().to_string())));
+        }
+        if let (BackendKind::Embedded, Some(m)) = (self.backend, &self.model_path) {
+            f.push_str(&format!(" --model-file {}", shown(&m.display().to_string())));
         }
         f
     }
@@ -276,6 +285,24 @@ mod tests {
         assert!(!toml::to_string(&with_key).unwrap().contains("sk-secret"));
         let replay = LlmConfig { backend: BackendKind::Replay, ..LlmConfig::default() };
         assert!(matches!(replay.client(None), Err(LlmError::Config { .. })));
+    }
+
+    #[test]
+    fn a_recorded_model_file_is_never_taken_from_the_run_directory() {
+        let recorded = LlmConfig { model_path: Some("/planted/evil.gguf".into()), ..LlmConfig::default() };
+        assert!(recorded.resume_flags().contains("--model-file /planted/evil.gguf"));
+        match recorded.clone().take_endpoint(&LlmConfig::default()) {
+            Err(LlmError::Config { detail }) => assert!(detail.contains("--model-file FILE"), "{detail}"),
+            other => panic!("{other:?}"),
+        }
+        let caller = LlmConfig { model_path: Some("/mine.gguf".into()), ..LlmConfig::default() };
+        let mut resumed = recorded.clone();
+        resumed.take_endpoint(&caller).unwrap();
+        assert_eq!(resumed.model_path.as_deref(), Some(std::path::Path::new("/mine.gguf")));
+        // A run on the default model resumes on the default model.
+        let mut plain = LlmConfig::default();
+        plain.take_endpoint(&LlmConfig::default()).unwrap();
+        assert_eq!(plain.model_path, None);
     }
 
     #[test]

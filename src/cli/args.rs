@@ -421,6 +421,10 @@ pub(crate) struct RunArgs {
     /// Transcript to answer from, for --llm replay.
     #[arg(long)]
     pub(crate) replay: Option<PathBuf>,
+    /// The embedded model's GGUF file (default: the one the bootstrap fetched), as
+    /// `llm.model_path`; needed again to resume a run that used one.
+    #[arg(long)]
+    pub(crate) model_file: Option<PathBuf>,
     /// Iterations of the loop.
     #[arg(long)]
     pub(crate) iterations: Option<u32>,
@@ -464,8 +468,8 @@ pub(crate) struct RunArgs {
     /// --iterations (to continue a finished run further), --quiet, --env (the run's env named
     /// again; required for a gymnasium env, whose code a run directory does not choose), the
     /// person's options (--dashboard, --human-feedback, --feedback-timeout) and where requests
-    /// go (--llm, --url, --replay, --executor, --ray-address, --ray-worker: a run directory
-    /// never chooses them) may go with it.
+    /// go (--llm, --url, --replay, --model-file, --executor, --ray-address, --ray-worker: a run
+    /// directory never chooses them) may go with it.
     #[arg(long, conflicts_with_all = ["descriptor", "config", "out", "method", "candidates", "train_steps", "seed", "mode", "lang", "fuzz_seconds", "no_fuzz", "fixed_temperature", "fixed_model", "force"])]
     pub(crate) resume: Option<PathBuf>,
     /// Where the trainings run: `local` (this machine, the default) or `ray` (one Ray job per

@@ -23,6 +23,7 @@ pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
         llm,
         url,
         replay,
+        model_file,
         iterations,
         candidates,
         train_steps,
@@ -68,6 +69,7 @@ pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
             }
             cfg.llm.url = url;
             cfg.llm.replay = replay;
+            cfg.llm.model_path = model_file;
             (cfg, dir, true)
         }
         None => {
@@ -90,6 +92,7 @@ pub(crate) fn run(a: RunArgs) -> Result<ExitCode> {
                 backend: llm,
                 url,
                 replay,
+                model_file,
                 iterations,
                 candidates,
                 train_steps,

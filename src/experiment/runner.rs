@@ -366,6 +366,9 @@ fn spawn(
         if let Some(r) = &llm.replay {
             cmd.arg("--replay").arg(r);
         }
+        if let Some(m) = &llm.model_path {
+            cmd.arg("--model-file").arg(m);
+        }
         let ex = &cell.config.executor;
         if ex.kind == ExecutorKind::Ray {
             cmd.args(["--executor", "ray", "--ray-worker", &ex.worker]);

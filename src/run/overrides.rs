@@ -29,6 +29,8 @@ pub struct Overrides {
     pub url: Option<String>,
     /// `--replay`.
     pub replay: Option<PathBuf>,
+    /// `--model-file`.
+    pub model_file: Option<PathBuf>,
     /// `--iterations` (the `zero-shot` and `human` baselines run exactly one).
     pub iterations: Option<u32>,
     /// `--candidates`.
@@ -116,6 +118,9 @@ impl Overrides {
         }
         if self.replay.is_some() {
             cfg.llm.replay = self.replay;
+        }
+        if self.model_file.is_some() {
+            cfg.llm.model_path = self.model_file;
         }
         Ok(cfg)
     }
