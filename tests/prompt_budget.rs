@@ -81,6 +81,8 @@ fn trained(d: &EnvDescriptor, k: u32, j: u32, plan: &Plan) -> Candidate {
         error: None,
         score: 0.3,
         failed_attempts: Vec::new(),
+        policy_steps: None,
+        test: None,
         seed: Some(0),
     });
     let _ = d;

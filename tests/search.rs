@@ -18,6 +18,9 @@ use fixtures::*;
 #[path = "search/harness.rs"]
 mod harness;
 use harness::*;
+#[path = "search/held_out.rs"]
+mod held_out;
+
 #[path = "search/signs.rs"]
 mod signs;
 

@@ -63,7 +63,7 @@ pub struct LlmConfig {
     pub replay: Option<PathBuf>,
     /// GGUF file for the embedded backend (default: the bootstrapped SmolLM2-135M).
     pub model_path: Option<PathBuf>,
-    /// CPU threads of the embedded model's generation (0: every core, at most 4; see
+    /// CPU threads of the embedded model's generation (0: half the cores, 1 to 4; see
     /// [`crate::embedded::auto_threads`] for when 1 is faster).
     pub threads: i32,
     /// Per-request timeout, seconds.
@@ -140,7 +140,7 @@ impl LlmConfig {
             return bad(format!("timeout_s must lie in (0, {MAX_TIMEOUT_S}] seconds"));
         }
         if !(0..=MAX_THREADS).contains(&self.threads) {
-            return bad(format!("threads must lie in [0, {MAX_THREADS}] (0: the cores, at most 4)"));
+            return bad(format!("threads must lie in [0, {MAX_THREADS}] (0: half the cores, 1 to 4)"));
         }
         if !(1..=MAX_IN_FLIGHT).contains(&self.max_in_flight) {
             return bad(format!("max_in_flight must lie in [1, {MAX_IN_FLIGHT}]"));

@@ -62,14 +62,14 @@ const MAX_BATCH: usize = 16;
 const GATHER: std::time::Duration = std::time::Duration::from_millis(30);
 
 /// The CPU threads a generation uses when the config leaves it to the machine (`threads = 0`):
-/// every core, at most 4 (a 135M-parameter model gains little beyond). ggml's threads wait for
-/// each other at every layer by spinning, so a thread that loses its core to the search's
-/// compiles, fuzzing and trainings stalls the rest: on a 2-core VM, `llm.threads = 1` ran the
-/// default search 2.7x faster than two threads. The thread count changes ggml's summation
-/// order, so answers sampled with different counts differ (set `llm.threads` to reproduce a
-/// run on another machine).
+/// half the cores, at least 1 and at most 4 (a 135M-parameter model gains little beyond).
+/// The search compiles, fuzzes and trains beside generation, and ggml's threads wait for each
+/// other at every layer by spinning, so a thread that loses its core to that work stalls the
+/// rest: on a 2-core VM one thread ran the default search 2.7x faster than two. The thread
+/// count changes ggml's summation order, so answers sampled with different counts differ (set
+/// `llm.threads` to reproduce a run on another machine).
 pub fn auto_threads() -> i32 {
-    std::thread::available_parallelism().map_or(2, |n| n.get()).min(4) as i32
+    (std::thread::available_parallelism().map_or(2, |n| n.get()) / 2).clamp(1, 4) as i32
 }
 
 fn err(model: &str, e: EmbeddedError) -> LlmError {

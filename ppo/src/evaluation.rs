@@ -157,9 +157,7 @@ impl<'a> Checkpoints<'a> {
             Some(v) => v,
             None => self.eval_env.insert(dycot_envs::vec_env(env, 1, seeds.first().copied().unwrap_or(0))?),
         };
-        let fit = episodes_in(venv, model, norm, &seeds)?;
-        let (mean, std) = crate::stats::mean_std(&fit).unwrap_or((f64::NAN, f64::NAN));
-        let success = fit.iter().filter(|f| **f >= env.success.fitness_threshold).count() as f64 / fit.len() as f64;
+        let judged = HeldOut::of(env, &episodes_in(venv, model, norm, &seeds)?);
         let since = &mut self.since;
         let finished = &since.finished_returns;
         let shaped = (!finished.is_empty()).then(|| finished.iter().sum::<f64>() / finished.len() as f64);
@@ -171,9 +169,9 @@ impl<'a> Checkpoints<'a> {
         since.component_steps = 0;
         let point = EvalPoint {
             steps,
-            fitness_mean: mean,
-            fitness_std: std,
-            success_rate: success,
+            fitness_mean: judged.fitness_mean,
+            fitness_std: judged.fitness_std,
+            success_rate: judged.success_rate,
             shaped_return: shaped,
             components,
             wall_seconds: self.start.elapsed().as_secs_f64(),
@@ -183,6 +181,39 @@ impl<'a> Checkpoints<'a> {
         }
         (self.progress)(&point, steps);
         Ok(point)
+    }
+}
+
+/// A policy's fitness on held-out test episodes ([`crate::PpoConfig::test_episodes`]).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HeldOut {
+    /// Episodes played.
+    pub episodes: usize,
+    /// Mean true fitness.
+    pub fitness_mean: f64,
+    /// Std of that fitness.
+    pub fitness_std: f64,
+    /// Share of the episodes meeting the descriptor's success criterion.
+    pub success_rate: f64,
+}
+
+/// `model` judged on one deterministic episode per seed of `seeds`.
+pub(super) fn held_out(
+    env: &'static EnvDescriptor,
+    model: &ActorCritic,
+    norm: &Normalizer,
+    seeds: &[u64],
+) -> Result<HeldOut, EnvError> {
+    Ok(HeldOut::of(env, &evaluate_seeds(env, model, norm, seeds)?))
+}
+
+impl HeldOut {
+    /// The statistics of the episodes' fitness values `fit`.
+    fn of(env: &EnvDescriptor, fit: &[f64]) -> HeldOut {
+        let (fitness_mean, fitness_std) = crate::stats::mean_std(fit).unwrap_or((f64::NAN, f64::NAN));
+        let met = fit.iter().filter(|f| **f >= env.success.fitness_threshold).count();
+        HeldOut { episodes: fit.len(), fitness_mean, fitness_std, success_rate: met as f64 / fit.len().max(1) as f64 }
     }
 }
 

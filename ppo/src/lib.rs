@@ -44,7 +44,7 @@ use serde::{Deserialize, Serialize};
 
 pub use crate::reward::RewardSource;
 use evaluation::Checkpoints;
-pub use evaluation::{evaluate, evaluate_random, evaluate_random_seeds, evaluate_seeds};
+pub use evaluation::{evaluate, evaluate_random, evaluate_random_seeds, evaluate_seeds, HeldOut};
 use nn::{flatten, unflatten, Adam};
 use policy::{ActionHead, ActorCritic, LossCoefs, LossStats};
 use rollout::RolloutBuffer;
@@ -104,6 +104,15 @@ pub struct PpoConfig {
     /// Return the policy of the best evaluation checkpoint instead of the last one, as SB3's
     /// `EvalCallback(best_model_save_path=…)` keeps it; `TrainReport::policy_steps` says which.
     pub keep_best: bool,
+    /// Episodes of one more evaluation of the returned policy after training, on seeds
+    /// `test_seed`, `test_seed + 1`, … that no checkpoint was judged on
+    /// ([`TrainReport::test`]): with `keep_best`, the kept checkpoint won its place on the
+    /// evaluation seeds, so only these episodes measure it without that selection's bias.
+    /// 0: none.
+    pub test_episodes: usize,
+    /// Seed of the first held-out test episode; the test seeds must not meet the evaluation
+    /// seeds.
+    pub test_seed: u64,
     /// Stop once this many evaluations in a row brought no new best mean fitness (the
     /// appendix's early stopping; SB3's `StopTrainingOnNoModelImprovement`, which stops one
     /// evaluation later). `None` trains the whole budget.
@@ -137,6 +146,8 @@ impl Default for PpoConfig {
             eval_seeds: Vec::new(),
             seed: 0,
             keep_best: false,
+            test_episodes: 0,
+            test_seed: 2_000_000,
             patience: None,
         }
     }
@@ -165,6 +176,11 @@ impl PpoConfig {
                 seeds => seeds[k % seeds.len()],
             })
             .collect()
+    }
+
+    /// The seeds of the held-out test episodes: `test_seed + k` for each of `test_episodes`.
+    pub fn test_seeds(&self) -> std::ops::Range<u64> {
+        self.test_seed..self.test_seed.saturating_add(self.test_episodes as u64)
     }
 
     /// Checks the settings make sense; returns what is wrong.
@@ -229,6 +245,15 @@ impl PpoConfig {
         }
         if self.eval_episodes > MAX_EVAL_EPISODES {
             bad.push(format!("eval_episodes must be at most {MAX_EVAL_EPISODES}, got {}", self.eval_episodes));
+        }
+        if self.test_episodes > MAX_EVAL_EPISODES {
+            bad.push(format!("test_episodes must be at most {MAX_EVAL_EPISODES}, got {}", self.test_episodes));
+        } else if let Some(s) = self.eval_seed_list().into_iter().find(|s| self.test_seeds().contains(s)) {
+            bad.push(format!(
+                "the held-out test seeds {}..{} include evaluation seed {s}; move test_seed",
+                self.test_seed,
+                self.test_seed.saturating_add(self.test_episodes as u64)
+            ));
         }
         dycot_interface::InvalidSettings::check(bad)
     }
@@ -377,6 +402,9 @@ pub struct TrainReport {
     /// Whether [`PpoConfig::patience`] ended training before its budget.
     #[serde(default)]
     pub early_stopped: bool,
+    /// The returned policy on the held-out test episodes ([`PpoConfig::test_episodes`]).
+    #[serde(default)]
+    pub test: Option<HeldOut>,
     /// Last loss statistics.
     #[serde(skip)]
     pub last_loss: LossStats,
@@ -386,8 +414,18 @@ impl TrainReport {
     /// The fitness of the saved policy: the checkpoint at [`TrainReport::policy_steps`] (the
     /// last one, evaluated after the final update, unless `keep_best` kept an earlier one).
     pub fn final_fitness(&self) -> Option<f64> {
-        self.curve.iter().rev().find(|p| p.steps == self.policy_steps).or(self.curve.last()).map(|p| p.fitness_mean)
+        self.kept_point().map(|p| p.fitness_mean)
     }
+
+    /// The checkpoint of the returned policy (at [`TrainReport::policy_steps`], else the last).
+    pub fn kept_point(&self) -> Option<&EvalPoint> {
+        kept_point(&self.curve, self.policy_steps)
+    }
+}
+
+/// The checkpoint of `curve` at `policy_steps` (the returned policy's), else the last one.
+pub fn kept_point(curve: &[EvalPoint], policy_steps: u64) -> Option<&EvalPoint> {
+    curve.iter().rev().find(|p| p.steps == policy_steps).or(curve.last())
 }
 
 /// A trained policy with its normalisation, ready to act or to save.
@@ -631,6 +669,10 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
 
     // The final checkpoint evaluates the policy after its last update, the one that is saved.
     let (curve, steps_to_threshold, kept) = checkpoints.finish(global_step, model, norm, early_stopped)?;
+    let test = match cfg.test_episodes {
+        0 => None,
+        _ => Some(evaluation::held_out(env, &kept.model, &kept.norm, &cfg.test_seeds().collect::<Vec<_>>())?),
+    };
     let wall_seconds = start.elapsed().as_secs_f64();
     let report = TrainReport {
         env: dycot_envs::name_of(env),
@@ -644,6 +686,7 @@ pub fn train_watched(env: &'static EnvDescriptor, reward: &RewardSource, cfg: &P
         policy_steps: kept.steps,
         interrupted,
         early_stopped,
+        test,
         last_loss,
     };
     let policy =

@@ -38,6 +38,8 @@ pub struct TrainSummary {
     pub interrupted: bool,
     /// Whether early stopping (`patience`) ended it before its budget.
     pub early_stopped: bool,
+    /// The saved policy on the held-out test episodes (`test_episodes`), if any.
+    pub test: Option<crate::HeldOut>,
 }
 
 impl TrainSummary {
@@ -59,6 +61,7 @@ impl TrainSummary {
             error: report.error.clone(),
             interrupted: report.interrupted,
             early_stopped: report.early_stopped,
+            test: report.test.clone(),
         }
     }
 }

@@ -230,10 +230,16 @@ fn keep_best_returns_the_best_checkpoints_policy() {
         eval_episodes: 3,
         normalize_obs: true,
         keep_best: true,
+        test_episodes: 4,
         seed: 3,
         ..PpoConfig::default()
     };
     let (report, policy) = train(env, &RewardSource::Builtin, &cfg, &mut |_, _| {}).unwrap();
+    // The held-out test plays the kept policy on its own seeds, none of the checkpoints'.
+    let test = report.test.clone().expect("a held-out test");
+    let fresh = evaluate(env, &policy.model, &policy.norm, 4, cfg.test_seed).unwrap();
+    assert_eq!((test.episodes, test.fitness_mean), (4, fresh.iter().sum::<f64>() / 4.0));
+    assert!(cfg.test_seeds().all(|s| !cfg.eval_seed_list().contains(&s)));
     let best = report.curve.iter().fold(&report.curve[0], |b, p| if p.fitness_mean > b.fitness_mean { p } else { b });
     eprintln!(
         "curve {:?}, kept {}",
@@ -249,8 +255,10 @@ fn keep_best_returns_the_best_checkpoints_policy() {
         best.fitness_mean
     );
 
-    let (last, _) = train(env, &RewardSource::Builtin, &PpoConfig { keep_best: false, ..cfg }, &mut |_, _| {}).unwrap();
-    assert_eq!(last.policy_steps, last.steps);
+    let (last, _) =
+        train(env, &RewardSource::Builtin, &PpoConfig { keep_best: false, test_episodes: 0, ..cfg }, &mut |_, _| {})
+            .unwrap();
+    assert_eq!((last.policy_steps, last.test), (last.steps, None));
 }
 
 #[test]
@@ -272,6 +280,8 @@ fn hyperparameters_that_would_panic_are_refused_with_the_key() {
         (PpoConfig { vf_coef: f32::INFINITY, ..tiny.clone() }, "vf_coef"),
         (PpoConfig { learning_rate: f32::INFINITY, ..tiny.clone() }, "learning_rate"),
         (PpoConfig { n_envs: usize::MAX / 2, ..tiny.clone() }, "n_envs × n_steps"),
+        (PpoConfig { test_episodes: 2, test_seed: tiny.eval_seed, ..tiny.clone() }, "include evaluation seed"),
+        (PpoConfig { test_episodes: usize::MAX, ..tiny.clone() }, "test_episodes"),
     ] {
         let r = std::panic::catch_unwind(|| train(env, &RewardSource::Builtin, &cfg, &mut |_, _| {}).map(|_| ()));
         match r {

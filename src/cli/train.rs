@@ -170,6 +170,16 @@ pub(crate) fn train(
             summary.train.policy_steps,
             summary.train.success_rate.map(|s| format!("{:.0}%", 100.0 * s)).unwrap_or("-".into()),
         );
+        if let Some(t) = &report.test {
+            println!(
+                "held-out test of the saved policy: fitness {:.1} ± {:.1} over {} episodes (seeds {}..), success {:.0}%",
+                t.fitness_mean,
+                t.fitness_std,
+                t.episodes,
+                cfg.test_seed,
+                100.0 * t.success_rate
+            );
+        }
         if let Some(f) = &report.error {
             println!("stopped at step {}: {}", f.step, dycot::check::show(&f.error));
         }

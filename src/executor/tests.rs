@@ -28,6 +28,8 @@ fn done(job: &str, steps: u64) -> Line {
         steps_to_threshold: None,
         error: None,
         updates: Vec::new(),
+        policy_steps: steps,
+        test: None,
     };
     Line::Done { job: job.into(), summary, policy: Some(wire::encode_policy(b"bytes")) }
 }

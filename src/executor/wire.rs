@@ -12,7 +12,7 @@ use crate::run::TrainError;
 use dycot_engine::transition::Transition;
 use dycot_engine::Lang;
 use dycot_envs::EnvDescriptor;
-use dycot_ppo::{EvalPoint, PpoConfig, TrainReport, UpdateLog};
+use dycot_ppo::{EvalPoint, HeldOut, PpoConfig, TrainReport, UpdateLog};
 
 /// The job description's name in the job's working dir.
 pub const JOB_FILE: &str = "job.json";
@@ -207,6 +207,12 @@ pub struct TrainSummary {
     /// leaves this empty).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub updates: Vec<UpdateLog>,
+    /// Training steps of the returned policy (an earlier checkpoint's with `keep_best`).
+    #[serde(default)]
+    pub policy_steps: u64,
+    /// The returned policy on the held-out test episodes (`ppo.test_episodes`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub test: Option<HeldOut>,
 }
 
 /// Most update records a result may carry (a million steps in 2048-step rollouts are 489).
@@ -222,6 +228,8 @@ impl TrainSummary {
             steps_to_threshold: report.steps_to_threshold,
             error: report.error.as_ref().map(TrainError::from),
             updates: Vec::new(),
+            policy_steps: report.policy_steps,
+            test: report.test.clone(),
         }
     }
 
@@ -240,6 +248,19 @@ impl TrainSummary {
         }
         if self.steps > total.saturating_mul(2) || !finite_nonneg(self.wall_seconds) {
             return Err(format!("impossible totals ({} steps of a budget of {total})", self.steps));
+        }
+        if self.policy_steps > self.steps {
+            return Err("the returned policy's step is past the last step".into());
+        }
+        if let Some(t) = &self.test {
+            let ok = t.episodes > 0
+                && t.episodes <= dycot_ppo::MAX_EVAL_EPISODES
+                && t.fitness_mean.is_finite()
+                && finite_nonneg(t.fitness_std)
+                && (0.0..=1.0).contains(&t.success_rate);
+            if !ok {
+                return Err("the held-out test holds impossible values".into());
+            }
         }
         if self.steps_to_threshold.is_some_and(|s| s > self.steps) {
             return Err("the threshold step is past the last step".into());

@@ -174,10 +174,15 @@ fn ours_note(cells: &[&Finished]) -> String {
             |p| p.display().to_string(),
         );
         backends.insert(format!("{} ({model})", llm.backend.as_str()));
-        let s = &c.cell.config.search;
+        let (s, ppo) = (&c.cell.config.search, &c.cell.config.ppo);
+        let judged = match (ppo.keep_best, ppo.test_episodes) {
+            (_, 0) => String::new(),
+            (true, n) => format!(", the best checkpoint judged on {n} held-out episodes"),
+            (false, n) => format!(", the last policy judged on {n} held-out episodes"),
+        };
         budgets.insert(format!(
-            "{} iterations × {} candidates, {} PPO steps each, evaluation every {} steps with {} episodes",
-            s.iterations, s.candidates, s.train_steps, c.cell.config.ppo.eval_freq, c.cell.config.ppo.eval_episodes
+            "{} iterations × {} candidates, {} PPO steps each, evaluation every {} steps with {} episodes{judged}",
+            s.iterations, s.candidates, s.train_steps, ppo.eval_freq, ppo.eval_episodes
         ));
     }
     let join = |s: std::collections::BTreeSet<String>| s.into_iter().collect::<Vec<_>>().join("; ");
@@ -269,7 +274,7 @@ fn table1(grid: &Grid, main: &[&Finished], paper: &PaperValues, paper_note: &str
         id: "table1",
         title: "Table 1: per env and method, the best reward of each seed's run".into(),
         ours_note: format!(
-            "{}. Final: the best reward's final fitness, mean ± std over seeds; solved: seeds whose best reaches the env's success threshold; sample efficiency: steps to the threshold in the best reward's training, over the seeds that reached it; success rate: the best reward's last evaluation; late gain: final minus mid-training fitness.",
+            "{}. Final: the best reward's final fitness (its saved policy's held-out test where the budget names one), mean ± std over seeds; solved: seeds whose best reaches the env's success threshold; sample efficiency: steps to the threshold in the best reward's training, over the seeds that reached it; success rate: the best reward's, on the same episodes; late gain: final minus mid-training fitness.",
             ours_note(main)
         ),
         columns: ["env", "method", "seeds", "final fitness", "solved", "sample efficiency (steps)", "success rate (%)", "late gain"]

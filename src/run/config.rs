@@ -170,6 +170,8 @@ pub struct RunConfig {
     /// The search.
     pub search: SearchConfig,
     /// PPO settings of every candidate's training (`total_timesteps` comes from `search.train_steps`).
+    /// A `[ppo]` table sets the keys it names over [`run_ppo_default`].
+    #[serde(deserialize_with = "ppo_over_run_default")]
     pub ppo: PpoConfig,
     /// LLM backend and pools.
     pub llm: LlmConfig,
@@ -184,12 +186,44 @@ impl Default for RunConfig {
         RunConfig {
             env: "cartpole".into(),
             search: SearchConfig::default(),
-            ppo: PpoConfig { eval_freq: 5_000, ..PpoConfig::default() },
+            ppo: run_ppo_default(),
             llm: LlmConfig::default(),
             executor: ExecutorConfig::default(),
             gym: crate::gym::GymSettings::default(),
         }
     }
+}
+
+/// The PPO settings of a run that sets none: the appendix's PPO with what its budget of 20k
+/// steps per candidate needs to judge a reward rather than PPO's luck (measured with
+/// `examples/ppo_settings`): observations and rewards normalised by running statistics (SB3's
+/// `VecNormalize`; a model-written reward's scale is arbitrary), 512-step rollouts (40 updates
+/// instead of 10), evaluation every 5000 steps, the best checkpoint's policy kept, and that
+/// policy judged on 10 held-out test episodes.
+pub fn run_ppo_default() -> PpoConfig {
+    PpoConfig {
+        n_steps: 512,
+        normalize_obs: true,
+        normalize_reward: true,
+        eval_freq: 5_000,
+        keep_best: true,
+        test_episodes: 10,
+        ..PpoConfig::default()
+    }
+}
+
+/// A `[ppo]` table as the keys it sets over [`run_ppo_default`], so a table naming one key
+/// keeps the run's other defaults rather than the PPO crate's.
+fn ppo_over_run_default<'de, D: serde::Deserializer<'de>>(d: D) -> Result<PpoConfig, D::Error> {
+    use serde::de::Error;
+    use serde_json::Value;
+    let set = serde_json::Map::<String, Value>::deserialize(d)?;
+    let mut merged = match serde_json::to_value(run_ppo_default()) {
+        Ok(Value::Object(m)) => m,
+        _ => return Err(D::Error::custom("the run's PPO defaults do not serialise as a table")),
+    };
+    merged.extend(set);
+    serde_json::from_value(Value::Object(merged)).map_err(D::Error::custom)
 }
 
 impl RunConfig {
@@ -339,5 +373,19 @@ mod tests {
         assert!(RunConfig::from_toml("[search]\ncandidates = 0\n").is_err());
         let round = RunConfig::from_toml(&toml::to_string(&RunConfig::default()).unwrap()).unwrap();
         assert_eq!(round, RunConfig::default());
+    }
+
+    #[test]
+    fn a_ppo_table_sets_its_keys_over_the_runs_ppo_defaults() {
+        let c = RunConfig::from_toml("[ppo]\nkeep_best = false\ntest_episodes = 0\n").unwrap();
+        assert_eq!(c.ppo, PpoConfig { keep_best: false, test_episodes: 0, ..run_ppo_default() });
+        assert_eq!((c.ppo.eval_freq, c.ppo.n_steps, c.ppo.normalize_reward), (5_000, 512, true));
+        let c = RunConfig::from_toml("[ppo]\neval_freq = 1000\npatience = 5\n").unwrap();
+        assert_eq!((c.ppo.eval_freq, c.ppo.patience), (1_000, Some(5)));
+        let e = RunConfig::from_toml("[ppo]\nkeep_bset = true\n").unwrap_err().to_string();
+        assert!(e.contains("keep_bset"), "{e}");
+        assert!(RunConfig::from_toml("[ppo]\neval_freq = \"often\"\n").is_err());
+        let e = RunConfig::from_toml("[ppo]\ntest_episodes = 2\ntest_seed = 1000000\n").unwrap_err().to_string();
+        assert!(e.contains("include evaluation seed 1000000"), "{e}");
     }
 }

@@ -16,7 +16,7 @@ pub use error::RunError;
 pub use overrides::Overrides;
 pub use plan::{ComponentPlan, Intent, Line, Normalization, Plan, SignFlip};
 
-pub use config::{HackingPolicy, ModeChoice, RunConfig, RunOptions, SearchConfig};
+pub use config::{run_ppo_default, HackingPolicy, ModeChoice, RunConfig, RunOptions, SearchConfig};
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -312,13 +312,15 @@ impl Attempt {
 /// Training results of one candidate.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TrainOutcome {
-    /// Final mean fitness (deterministic evaluation at the last checkpoint); NaN for a
-    /// training that could not run (written as `null`).
+    /// Mean fitness of the saved policy: on the held-out test episodes where
+    /// `ppo.test_episodes` asks for them ([`TrainOutcome::test`]), else at its checkpoint
+    /// (the last one, or the best with `ppo.keep_best`); NaN for a training that could not
+    /// run (written as `null`).
     #[serde(deserialize_with = "dycot_ppo::logger::null_is_nan")]
     pub fitness: f64,
     /// Its std.
     pub fitness_std: f64,
-    /// Success rate at the last checkpoint.
+    /// Success rate of the same episodes.
     pub success_rate: f64,
     /// Best checkpoint fitness (NaN, written as `null`, where there was none).
     #[serde(deserialize_with = "dycot_ppo::logger::null_is_nan")]
@@ -342,6 +344,12 @@ pub struct TrainOutcome {
     /// The PPO seed the training ran with (`None` in states written before it was recorded).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
+    /// Training steps of the saved policy, where `ppo.keep_best` kept an earlier checkpoint.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy_steps: Option<u64>,
+    /// The saved policy on the held-out test episodes (`ppo.test_episodes`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub test: Option<dycot_ppo::HeldOut>,
 }
 
 /// Why a candidate's training stopped early.

@@ -245,17 +245,24 @@ impl Search {
                         self.say(format!("    candidate {}: policy not saved: {e}", c.index));
                     }
                 }
-                let last = summary.curve.last();
-                let fitness = last.map_or(self.state.random_fitness, |p| p.fitness_mean);
+                let kept = dycot_ppo::kept_point(&summary.curve, summary.policy_steps);
+                let (fitness, fitness_std, success_rate) = match (&summary.test, kept) {
+                    (Some(t), _) => (t.fitness_mean, t.fitness_std, t.success_rate),
+                    (None, Some(p)) => (p.fitness_mean, p.fitness_std, p.success_rate),
+                    (None, None) => (self.state.random_fitness, 0.0, 0.0),
+                };
+                let earlier = kept.filter(|p| Some(p.steps) != summary.curve.last().map(|l| l.steps));
                 TrainOutcome {
                     fitness,
-                    fitness_std: last.map_or(0.0, |p| p.fitness_std),
-                    success_rate: last.map_or(0.0, |p| p.success_rate),
+                    fitness_std,
+                    success_rate,
                     best_fitness: summary.curve.iter().map(|p| p.fitness_mean).fold(f64::NEG_INFINITY, f64::max),
                     steps_to_threshold: summary.steps_to_threshold,
                     steps: summary.steps,
                     wall_seconds: summary.wall_seconds,
                     score: normalise(self.env, self.state.random_fitness, fitness),
+                    policy_steps: earlier.map(|p| p.steps),
+                    test: summary.test,
                     curve: summary.curve,
                     error: summary.error,
                     failed_attempts: failed,
@@ -275,6 +282,8 @@ impl Search {
                 score: 0.0,
                 failed_attempts: failed,
                 seed,
+                policy_steps: None,
+                test: None,
             },
         };
         for reason in &outcome.failed_attempts {
