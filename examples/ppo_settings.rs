@@ -83,7 +83,8 @@ fn main() {
     out.insert(
         "settings".into(),
         serde_json::json!(format!(
-            "CartPole, {steps} steps per training, seeds 0..{seeds}, 10 held-out test episodes (seeds 2000000..)"
+            "CartPole, {steps} steps per training, seeds 0 to {}, 10 held-out test episodes (seeds 2000000..)",
+            seeds.saturating_sub(1)
         )),
     );
     println!("{}", serde_json::Value::Object(out));

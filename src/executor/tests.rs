@@ -125,7 +125,12 @@ fn hostile_result_lines_are_refused() {
         (ok.replace("Ynl0ZXM=", "!!!"), "not base64"),
         (format!("{ok}\n{ok}"), "after the job's final one"),
         (ok.replace("{\"done\":{", "{\"done\":{\"extra\":1,"), "unknown field `extra`"),
+        (ok.replace("\"policy_steps\":2048", "\"policy_steps\":4096"), "returned policy's step"),
+        (ok.replace("\"policy_steps\":2048", &held_out("2.0")), "held-out test"),
+        (ok.replace("\"policy_steps\":2048", &held_out("0.5").replace("10,", "0,")), "held-out test"),
+        (ok.replace("\"policy_steps\":2048", &held_out("0.5").replace("10,", "99999,")), "held-out test"),
     ];
+    assert!(read_logs(&ok.replace("\"policy_steps\":2048", &held_out("0.5")), want("j", 2048), true).is_ok());
     for (logs, why) in cases {
         let err = read_logs(&logs, want("j", 2048), true).unwrap_err();
         assert!(err.contains(why), "{why}: {err}");
@@ -133,6 +138,13 @@ fn hostile_result_lines_are_refused() {
     let refused =
         format!("{}{}", wire::LINE_PREFIX, serde_json::json!({"refused": {"job": "j", "error": "bad\u{1b}[2J"}}));
     assert_eq!(read_logs(&refused, want("j", 2048), true).unwrap().refused.as_deref(), Some("bad\\x1b[2J"));
+}
+
+/// The `policy_steps` field of a result line followed by a held-out test with this success rate.
+fn held_out(success_rate: &str) -> String {
+    format!(
+        "\"policy_steps\":2048,\"test\":{{\"episodes\":10,\"fitness_mean\":1.0,\"fitness_std\":0.0,\"success_rate\":{success_rate}}}"
+    )
 }
 
 fn job_dir(name: &str, spec: &JobSpec, module: Option<&[u8]>) -> std::path::PathBuf {

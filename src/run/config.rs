@@ -216,14 +216,14 @@ pub fn run_ppo_default() -> PpoConfig {
 /// keeps the run's other defaults rather than the PPO crate's.
 fn ppo_over_run_default<'de, D: serde::Deserializer<'de>>(d: D) -> Result<PpoConfig, D::Error> {
     use serde::de::Error;
-    use serde_json::Value;
-    let set = serde_json::Map::<String, Value>::deserialize(d)?;
-    let mut merged = match serde_json::to_value(run_ppo_default()) {
-        Ok(Value::Object(m)) => m,
+    // TOML values, not JSON ones: they hold NaN and infinities, which validation must see.
+    let set = toml::Table::deserialize(d)?;
+    let mut merged = match toml::Value::try_from(run_ppo_default()) {
+        Ok(toml::Value::Table(t)) => t,
         _ => return Err(D::Error::custom("the run's PPO defaults do not serialise as a table")),
     };
     merged.extend(set);
-    serde_json::from_value(Value::Object(merged)).map_err(D::Error::custom)
+    PpoConfig::deserialize(toml::Value::Table(merged)).map_err(D::Error::custom)
 }
 
 impl RunConfig {
@@ -385,6 +385,11 @@ mod tests {
         let e = RunConfig::from_toml("[ppo]\nkeep_bset = true\n").unwrap_err().to_string();
         assert!(e.contains("keep_bset"), "{e}");
         assert!(RunConfig::from_toml("[ppo]\neval_freq = \"often\"\n").is_err());
+        for bad in ["clip_range_vf = nan", "clip_range_vf = -0.2", "ent_coef = inf", "patience = 0"] {
+            let key = bad.split(' ').next().unwrap();
+            let e = RunConfig::from_toml(&format!("[ppo]\n{bad}\n")).unwrap_err().to_string();
+            assert!(e.contains(key), "{bad}: {e}");
+        }
         let e = RunConfig::from_toml("[ppo]\ntest_episodes = 2\ntest_seed = 1000000\n").unwrap_err().to_string();
         assert!(e.contains("include evaluation seed 1000000"), "{e}");
     }
