@@ -397,12 +397,8 @@ fn a_free_form_search_against_a_fake_ollama_server() {
 #[test]
 fn a_replay_that_runs_dry_or_a_model_it_lacks_is_an_error_not_a_finished_run() {
     let dir = tmp("dry");
-    let transcript = dir.join("script.jsonl");
     let script = [entry("think", "think", 0, None, PLAN), entry("code", "code", 0, Some(0), GOOD)];
-    std::fs::write(&transcript, script.iter().map(|e| format!("{e}\n")).collect::<String>()).unwrap();
-    let mut cfg = small(1, 2);
-    cfg.llm.backend = BackendKind::Replay;
-    cfg.llm.replay = Some(transcript);
+    let cfg = replayed(&dir, &script, 1, 2);
     let err = try_run(cfg.clone(), &dir.join("run"), false, None).unwrap_err();
     let msg = format!("{err:#}");
     assert!(msg.contains("no recorded answer left") && msg.contains("Code stage"), "{msg}");

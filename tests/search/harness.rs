@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use dycot::run::{RunConfig, RunOptions, State};
 use dycot::search;
+use dycot_llm::config::BackendKind;
 use serde_json::{json, Value};
 
 pub fn tmp(name: &str) -> PathBuf {
@@ -28,6 +29,16 @@ pub fn small(iterations: u32, candidates: u32) -> RunConfig {
     c.ppo.n_steps = 512;
     c.ppo.eval_freq = 5_120;
     c.ppo.eval_episodes = 3;
+    c
+}
+
+/// A [`small`] config whose LLM answers are `script`, replayed from `dir/script.jsonl`.
+pub fn replayed(dir: &Path, script: &[Value], iterations: u32, candidates: u32) -> RunConfig {
+    let transcript = dir.join("script.jsonl");
+    std::fs::write(&transcript, script.iter().map(|e| format!("{e}\n")).collect::<String>()).unwrap();
+    let mut c = small(iterations, candidates);
+    c.llm.backend = BackendKind::Replay;
+    c.llm.replay = Some(transcript);
     c
 }
 

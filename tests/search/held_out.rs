@@ -9,12 +9,8 @@ use super::*;
 #[test]
 fn a_kept_checkpoint_is_judged_on_held_out_episodes() {
     let dir = tmp("held-out");
-    let transcript = dir.join("script.jsonl");
     let script = [entry("think", "think", 0, None, PLAN), entry("code", "code", 0, Some(0), GOOD)];
-    std::fs::write(&transcript, script.iter().map(|e| format!("{e}\n")).collect::<String>()).unwrap();
-    let mut cfg = small(1, 1);
-    cfg.llm.backend = BackendKind::Replay;
-    cfg.llm.replay = Some(transcript);
+    let mut cfg = replayed(&dir, &script, 1, 1);
     cfg.search.mode = ModeChoice::Structured;
     cfg.ppo.eval_freq = 2_048;
     cfg.ppo.keep_best = true;

@@ -12,12 +12,8 @@ fn a_component_planned_with_the_wrong_sign_is_reversed_before_training() {
     let wrong = PLAN.replacen(r#""intent":"encourage""#, r#""intent":"discourage""#, 1);
     for on in [true, false] {
         let dir = tmp(if on { "signs-on" } else { "signs-off" });
-        let transcript = dir.join("script.jsonl");
         let script = [entry("think", "think", 0, None, &wrong), entry("code", "code", 0, Some(0), GOOD)];
-        std::fs::write(&transcript, script.iter().map(|e| format!("{e}\n")).collect::<String>()).unwrap();
-        let mut cfg = small(1, 1);
-        cfg.llm.backend = BackendKind::Replay;
-        cfg.llm.replay = Some(transcript);
+        let mut cfg = replayed(&dir, &script, 1, 1);
         cfg.search.mode = ModeChoice::Structured;
         cfg.search.sign_search = on;
         let out = dir.join("run");
