@@ -20,7 +20,7 @@ pub enum FileError {
         error: ReadError,
     },
     /// It was read but does not parse.
-    #[error("{0}")]
+    #[error(transparent)]
     Parse(#[from] ParseError),
 }
 

@@ -248,6 +248,11 @@ impl PpoConfig {
         }
         if self.test_episodes > MAX_EVAL_EPISODES {
             bad.push(format!("test_episodes must be at most {MAX_EVAL_EPISODES}, got {}", self.test_episodes));
+        } else if self.test_seed.checked_add(self.test_episodes as u64).is_none() {
+            bad.push(format!(
+                "test_seed {} leaves no room for {} test episodes' seeds below 2^64",
+                self.test_seed, self.test_episodes
+            ));
         } else if let Some(s) = self.eval_seed_list().into_iter().find(|s| self.test_seeds().contains(s)) {
             bad.push(format!(
                 "the held-out test seeds {}..{} include evaluation seed {s}; move test_seed",

@@ -282,6 +282,7 @@ fn hyperparameters_that_would_panic_are_refused_with_the_key() {
         (PpoConfig { n_envs: usize::MAX / 2, ..tiny.clone() }, "n_envs × n_steps"),
         (PpoConfig { test_episodes: 2, test_seed: tiny.eval_seed, ..tiny.clone() }, "include evaluation seed"),
         (PpoConfig { test_episodes: usize::MAX, ..tiny.clone() }, "test_episodes"),
+        (PpoConfig { test_episodes: 3, test_seed: u64::MAX, ..tiny.clone() }, "test_seed"),
     ] {
         let r = std::panic::catch_unwind(|| train(env, &RewardSource::Builtin, &cfg, &mut |_, _| {}).map(|_| ()));
         match r {

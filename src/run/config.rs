@@ -384,6 +384,8 @@ mod tests {
         assert_eq!((c.ppo.eval_freq, c.ppo.patience), (1_000, Some(5)));
         let e = RunConfig::from_toml("[ppo]\nkeep_bset = true\n").unwrap_err().to_string();
         assert!(e.contains("keep_bset"), "{e}");
+        let e = RunConfig::from_toml("[ppo]\nn_steps = \"512\"\n").unwrap_err().to_string();
+        assert!(e.contains("n_steps"), "{e}");
         assert!(RunConfig::from_toml("[ppo]\neval_freq = \"often\"\n").is_err());
         for bad in ["clip_range_vf = nan", "clip_range_vf = -0.2", "ent_coef = inf", "patience = 0"] {
             let key = bad.split(' ').next().unwrap();
