@@ -215,6 +215,17 @@ impl HeldOut {
         let met = fit.iter().filter(|f| **f >= env.success.fitness_threshold).count();
         HeldOut { episodes: fit.len(), fitness_mean, fitness_std, success_rate: met as f64 / fit.len().max(1) as f64 }
     }
+
+    /// Whether these figures could come from a test ([`HeldOut::of`] at least one and at most
+    /// [`crate::MAX_EVAL_EPISODES`] episodes): a record read back from a worker or a run
+    /// directory is refused otherwise.
+    pub fn is_plausible(&self) -> bool {
+        (1..=crate::MAX_EVAL_EPISODES).contains(&self.episodes)
+            && self.fitness_mean.is_finite()
+            && self.fitness_std.is_finite()
+            && self.fitness_std >= 0.0
+            && (0.0..=1.0).contains(&self.success_rate)
+    }
 }
 
 /// True fitness of `episodes` deterministic episodes with seeds `seed`, `seed + 1`, ….

@@ -255,9 +255,8 @@ impl PpoConfig {
             ));
         } else if let Some(s) = self.eval_seed_list().into_iter().find(|s| self.test_seeds().contains(s)) {
             bad.push(format!(
-                "the held-out test seeds {}..{} include evaluation seed {s}; move test_seed",
-                self.test_seed,
-                self.test_seed.saturating_add(self.test_episodes as u64)
+                "the held-out test seeds {:?} include evaluation seed {s}; move test_seed",
+                self.test_seeds()
             ));
         }
         dycot_interface::InvalidSettings::check(bad)

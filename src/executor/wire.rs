@@ -252,15 +252,8 @@ impl TrainSummary {
         if self.policy_steps > self.steps {
             return Err("the returned policy's step is past the last step".into());
         }
-        if let Some(t) = &self.test {
-            let ok = t.episodes > 0
-                && t.episodes <= dycot_ppo::MAX_EVAL_EPISODES
-                && t.fitness_mean.is_finite()
-                && finite_nonneg(t.fitness_std)
-                && (0.0..=1.0).contains(&t.success_rate);
-            if !ok {
-                return Err("the held-out test holds impossible values".into());
-            }
+        if self.test.as_ref().is_some_and(|t| !t.is_plausible()) {
+            return Err("the held-out test holds impossible values".into());
         }
         if self.steps_to_threshold.is_some_and(|s| s > self.steps) {
             return Err("the threshold step is past the last step".into());

@@ -608,6 +608,17 @@ impl State {
                 return Err(RunError::State(format!("{}: iteration {p} says it is iteration {}", here(), it.k)));
             }
             validate_candidates(&it.candidates, it.k).map_err(|e| RunError::State(format!("{}: {e}", here())))?;
+            for c in &it.candidates {
+                let Some(t) = &c.train else { continue };
+                // The search ranks by these: a held-out mean no test could give would win.
+                if t.policy_steps.is_some_and(|s| s > t.steps) || t.test.as_ref().is_some_and(|h| !h.is_plausible()) {
+                    return Err(RunError::State(format!(
+                        "{}: iteration {p}, candidate {}: its training record holds impossible values (a kept policy past the last step, or held-out test figures no test gives)",
+                        here(),
+                        c.index
+                    )));
+                }
+            }
             if let Some(b) = it.best {
                 if b as usize >= it.candidates.len() {
                     return Err(RunError::State(format!(

@@ -153,9 +153,9 @@ fn the_page_follows_a_run_takes_a_typed_note_and_keeps_llm_markup_inert() {
         return;
     };
     let dir = tmp("browser");
-    let script = script(&dir, 2);
+    let script = script(&dir, 3);
     let config = dir.join("run.toml");
-    std::fs::write(&config, config_toml(2)).unwrap();
+    std::fs::write(&config, config_toml(3)).unwrap();
     // Markup in the run directory's name, too: the page shows the path.
     let out = dir.join("run-<img src=x onerror=alert(4)>");
     let mut run = Group::spawn(
@@ -228,15 +228,47 @@ fn the_page_follows_a_run_takes_a_typed_note_and_keeps_llm_markup_inert() {
         assert!(text.contains("run-<img src=x onerror=alert(4)>"), "the directory name as text");
         assert!(c.get_alert_text().await.is_err(), "no alert opened");
 
+        // From here on the page's fetches of an iteration's files are answered busy (503), as
+        // the server answers them when more requests read run files at once than it serves.
+        c.execute(
+            "const real = window.fetch; window.__busy = 0;
+             window.fetch = (u, o) => String(u).includes('/iterations/') && !window.__served
+               ? (window.__busy++, Promise.resolve(new Response('busy', { status: 503 }))) : real(u, o);",
+            vec![],
+        )
+        .await
+        .unwrap();
         // The note, typed into the page, reaches iteration 0's Analysis.
         let note = "the cart drifts to the right edge; keep it centred";
         c.find(Locator::Css("#note-0")).await.unwrap().send_keys(note).await.unwrap();
         c.find(Locator::Css("#send-0")).await.unwrap().click().await.unwrap();
         until_js(&c, 30, "the note sent", "return document.getElementById('note-status-0').textContent === 'sent';").await;
+        // Iteration 1 trained while every fetch of its files was refused; the run now waits for
+        // a note and sends no event that would make the page ask again: the page asks by itself.
+        until_js(&c, 300, "iteration 1 trained and the note form", &format!(
+            "const s = (() => {{ {SHOWN} }})(); return s && s.waiting && s.status.includes('iteration 1') ? s : null;"
+        )).await;
+        // Until the events stop coming (the last of them may follow the note form).
+        let mut seen = json!(null);
+        for _ in 0..60 {
+            let now = c.execute("return document.getElementById('run-0').dataset.events;", vec![]).await.unwrap();
+            if now == seen {
+                break;
+            }
+            seen = now;
+            tokio::time::sleep(Duration::from_secs(2)).await;
+        }
+        const ORIGIN: &str = "return document.querySelector('#cand-0-1-0 td:nth-child(2)').textContent";
+        let busy = c.execute("return window.__busy;", vec![]).await.unwrap();
+        assert!(busy.as_u64().unwrap() > 0, "no iteration was fetched while the server was busy");
+        assert_eq!(c.execute(ORIGIN, vec![]).await.unwrap(), "", "iteration 1's files were not served yet");
+        c.execute("window.__served = true;", vec![]).await.unwrap();
+        until_js(&c, 30, "iteration 1's files after the busy answers", &format!("{ORIGIN} !== '';")).await;
+        c.find(Locator::Css("#skip-0")).await.unwrap().click().await.unwrap();
         let done = until_js(&c, 300, "the run's end", &format!(
             "const s = (() => {{ {SHOWN} }})(); return s && s.status === 'finished' ? s : null;"
         )).await;
-        assert_eq!(done["iterations"], 2, "{done}");
+        assert_eq!(done["iterations"], 3, "{done}");
         let models = c.execute("return document.getElementById('iter-0-0').textContent;", vec![]).await.unwrap();
         assert!(models.as_str().unwrap().contains(ANALYSIS_MODEL), "the model's name as text");
         assert!(models.as_str().unwrap().contains(note), "the note is shown with its iteration");
@@ -248,7 +280,7 @@ fn the_page_follows_a_run_takes_a_typed_note_and_keeps_llm_markup_inert() {
     let status = run.0.wait().unwrap();
     assert!(status.success());
     let prompts = analysis_prompts(&out);
-    assert_eq!(prompts.len(), 1);
+    assert_eq!(prompts.len(), 2);
     assert!(prompts[0].contains("the cart drifts to the right edge; keep it centred"), "{}", prompts[0]);
 
     // The finished run from disk, with `dycot dashboard`: the screenshot for the README.

@@ -34,5 +34,21 @@ fn a_kept_checkpoint_is_judged_on_held_out_episodes() {
     // What the state says survives a reload.
     let reread: State = serde_json::from_str(&std::fs::read_to_string(out.join("state.json")).unwrap()).unwrap();
     assert_eq!(reread.iterations[0].candidates[0].train.as_ref().unwrap().test.as_ref(), Some(test));
+    // A state.json whose record no test could give (it would win the ranking) stops a resume.
+    let state = std::fs::read_to_string(out.join("state.json")).unwrap();
+    for (field, forged) in [("episodes", "0"), ("fitness_std", "-1.0"), ("success_rate", "2.0")] {
+        let mut v: serde_json::Value = serde_json::from_str(&state).unwrap();
+        let train = &mut v["iterations"][0]["candidates"][0]["train"];
+        train["test"][field] = serde_json::from_str(forged).unwrap();
+        std::fs::write(out.join("state.json"), v.to_string()).unwrap();
+        let err = try_run(cfg.clone(), &out, true, Some(2)).unwrap_err().to_string();
+        assert!(err.contains("candidate 0") && err.contains("impossible values"), "{field}: {err}");
+    }
+    let mut v: serde_json::Value = serde_json::from_str(&state).unwrap();
+    let steps = v["iterations"][0]["candidates"][0]["train"]["steps"].as_u64().unwrap();
+    v["iterations"][0]["candidates"][0]["train"]["policy_steps"] = (steps + 1).into();
+    std::fs::write(out.join("state.json"), v.to_string()).unwrap();
+    let err = try_run(cfg.clone(), &out, true, Some(2)).unwrap_err().to_string();
+    assert!(err.contains("impossible values"), "policy_steps: {err}");
     let _ = std::fs::remove_dir_all(&dir);
 }

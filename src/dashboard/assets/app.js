@@ -171,6 +171,15 @@
     if (timers.has(key)) return;
     timers.set(key, setTimeout(() => { timers.delete(key); f(); }, ms));
   }
+  // A fetch the server answered busy (503) or that failed on the way is asked again after a
+  // growing pause (0.5 s doubling up to 8 s): a run waiting for a note sends no event that
+  // would ask again, and the page must not stay stale until it does.
+  const retries = new Map();
+  function retryLater(key, f) {
+    const n = (retries.get(key) || 0) + 1;
+    retries.set(key, n);
+    later(key + ':retry', Math.min(8000, 250 * 2 ** n), f);
+  }
   // One fetch of an iteration in flight at once: events meanwhile ask for one more after it.
   const inFlight = new Map();
   function fetchIteration(r, k) {
@@ -180,6 +189,7 @@
     later(key, 250, async () => {
       if (inFlight.has(key)) { inFlight.set(key, true); return; }
       inFlight.set(key, false);
+      let failed = false;
       try {
         const resp = await fetch('/api/runs/' + r + '/iterations/' + k);
         if (resp.ok) {
@@ -187,23 +197,29 @@
           const R = run(r);
           R.details.set(k, d);
           R.detailVersion.set(k, (R.detailVersion.get(k) || 0) + 1);
+          retries.delete(key);
           dirty(r);
-        }
-      } catch (_) { /* the next event asks again */ }
+        } else failed = resp.status === 503;
+      } catch (_) { failed = true; }
       const again = inFlight.get(key);
       inFlight.delete(key);
       if (again) fetchIteration(r, k);
+      else if (failed) retryLater(key, () => fetchIteration(r, k));
     });
   }
   function refreshState() {
     later('state', 300, async () => {
+      let failed = false;
       try {
         const resp = await fetch('/state');
-        if (!resp.ok) return;
-        summary = await resp.json();
-        renderCompare();
-        summary.runs.forEach((_, r) => dirty(r));
-      } catch (_) { /* shown stale until the next event */ }
+        if (resp.ok) {
+          summary = await resp.json();
+          retries.delete('state');
+          renderCompare();
+          summary.runs.forEach((_, r) => dirty(r));
+        } else failed = resp.status === 503;
+      } catch (_) { failed = true; }
+      if (failed) retryLater('state', refreshState);
     });
   }
 
@@ -628,7 +644,8 @@
     try {
       const resp = await fetch('/state');
       if (resp.ok) summary = await resp.json();
-    } catch (_) { /* the events still come */ }
+      else refreshState();
+    } catch (_) { refreshState(); /* the events still come meanwhile */ }
     ((summary && summary.runs) || []).forEach((_, r) => dirty(r));
     renderCompare();
     connect();
