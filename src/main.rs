@@ -133,8 +133,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
             }
             Ok(if r.ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
         }
-        Command::Train { env, descriptor, step_timeout, reward, builtin: _, steps, seed, config, out, json, force } => {
-            let d = check::env_or_gym(&env, descriptor.as_deref(), step_timeout)?;
+        Command::Train { env, reward, builtin: _, steps, seed, config, out, json, force } => {
+            let d = env.descriptor()?;
             let mut cfg = match &config {
                 Some(p) => train::load_config(p)?,
                 None => dycot_ppo::PpoConfig::default(),

@@ -83,16 +83,8 @@ pub(crate) enum Command {
     },
     /// Train PPO on an env's built-in reward or a sandboxed reward snippet.
     Train {
-        /// Env id, or a gymnasium env `gym:<id>` (with --descriptor).
-        #[arg(long)]
-        env: String,
-        /// The descriptor file of a `gym:<id>` env.
-        #[arg(long)]
-        descriptor: Option<PathBuf>,
-        /// Seconds one batched step of a `gym:<id>` env may take before its worker counts as
-        /// hung (default 30).
-        #[arg(long)]
-        step_timeout: Option<f64>,
+        #[command(flatten)]
+        env: EnvArgs,
         /// A reward snippet (.rs or .ts) to train on.
         #[arg(long, conflicts_with = "builtin")]
         reward: Option<PathBuf>,
@@ -356,11 +348,10 @@ pub(crate) fn parse_positive(s: &str) -> Result<usize, String> {
     }
 }
 
-/// `dycot fuzz`'s arguments.
+/// The env a command works on: a built-in id, or a gymnasium env with its descriptor and its
+/// worker's step deadline.
 #[derive(clap::Args)]
-pub(crate) struct FuzzArgs {
-    /// The snippet file (`.rs`, `.ts`); with --replay, the snippet the finding is for.
-    pub(crate) file: PathBuf,
+pub(crate) struct EnvArgs {
     /// Built-in env id, or a gymnasium env `gym:<id>` (with --descriptor).
     #[arg(long)]
     pub(crate) env: String,
@@ -371,6 +362,22 @@ pub(crate) struct FuzzArgs {
     /// hung (default 30).
     #[arg(long)]
     pub(crate) step_timeout: Option<f64>,
+}
+
+impl EnvArgs {
+    /// The env's descriptor (a gymnasium env's read from its file).
+    pub(crate) fn descriptor(&self) -> Result<&'static dycot_envs::EnvDescriptor, dycot::check::InputError> {
+        dycot::check::env_or_gym(&self.env, self.descriptor.as_deref(), self.step_timeout)
+    }
+}
+
+/// `dycot fuzz`'s arguments.
+#[derive(clap::Args)]
+pub(crate) struct FuzzArgs {
+    /// The snippet file (`.rs`, `.ts`); with --replay, the snippet the finding is for.
+    pub(crate) file: PathBuf,
+    #[command(flatten)]
+    pub(crate) env: EnvArgs,
     /// Snippet language (default: from the file extension).
     #[arg(long, value_parser = ["rust", "as", "assemblyscript"])]
     pub(crate) lang: Option<String>,

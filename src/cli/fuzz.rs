@@ -21,7 +21,7 @@ pub(crate) fn fuzz_command(a: FuzzArgs) -> Result<ExitCode> {
         }
         Ok(ExitCode::from(2))
     };
-    let d = match check::env_or_gym(&a.env, a.descriptor.as_deref(), a.step_timeout) {
+    let d = match a.env.descriptor() {
         Ok(d) => d,
         Err(e) => return usage(e.kind, e.message),
     };
