@@ -223,7 +223,22 @@ fn ppo_over_run_default<'de, D: serde::Deserializer<'de>>(d: D) -> Result<PpoCon
         _ => return Err(D::Error::custom("the run's PPO defaults do not serialise as a table")),
     };
     merged.extend(set);
-    PpoConfig::deserialize(toml::Value::Table(merged)).map_err(D::Error::custom)
+    PpoConfig::deserialize(toml::Value::Table(merged)).map_err(|e| D::Error::custom(one_line(&e)))
+}
+
+/// toml's error about one value of the `[ppo]` table on one line, the key it is about after
+/// what was expected (`invalid type: string …, expected usize (in `n_steps`)`), where a file
+/// error's sanitiser keeps it; toml itself puts it on a line of its own.
+fn one_line(e: &toml::de::Error) -> String {
+    let key = e.to_string().strip_prefix(e.message()).map(|k| k.trim().to_string()).unwrap_or_default();
+    let named = key.strip_prefix("in `").and_then(|k| k.strip_suffix('`')).filter(|k| {
+        (1..=48).contains(&k.len())
+            && k.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'.')
+    });
+    match named {
+        Some(k) => format!("{} (in `{k}`)", e.message().trim_end()),
+        None => e.message().trim_end().to_string(),
+    }
 }
 
 impl RunConfig {
@@ -385,7 +400,7 @@ mod tests {
         let e = RunConfig::from_toml("[ppo]\nkeep_bset = true\n").unwrap_err().to_string();
         assert!(e.contains("keep_bset"), "{e}");
         let e = RunConfig::from_toml("[ppo]\nn_steps = \"512\"\n").unwrap_err().to_string();
-        assert!(e.contains("n_steps"), "{e}");
+        assert!(e.contains("expected usize (in `n_steps`)") && !e.contains("\\n") && !e.contains('\n'), "{e}");
         assert!(RunConfig::from_toml("[ppo]\neval_freq = \"often\"\n").is_err());
         for bad in ["clip_range_vf = nan", "clip_range_vf = -0.2", "ent_coef = inf", "patience = 0"] {
             let key = bad.split(' ').next().unwrap();
