@@ -190,3 +190,27 @@ fn a_grid_naming_a_model_file_resumes_its_cells() {
     assert!(err.contains("cartpole-dycot-s0: started (resumed)"), "{err}");
     assert!(stdout.contains("1 of 1 cells finished"), "{stdout}");
 }
+
+/// The shipped grids load, and `paper.toml` sets the appendix's protocol: 8 candidates, 1M steps,
+/// evaluation every 1000 steps with 10 episodes on the seeds [5, 10, 15, 20, 25], early stopping
+/// after 5, initial temperature 0.6, Think every iteration, a training seed per iteration.
+#[test]
+fn the_shipped_grids_load_and_the_paper_grid_sets_the_appendix_protocol() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments");
+    for name in ["smoke.toml", "laptop.toml", "paper.toml"] {
+        let g = dycot::experiment::Grid::load(&root.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert!(!g.cells().unwrap().is_empty(), "{name}");
+    }
+    let paper = dycot::experiment::Grid::load(&root.join("paper.toml")).unwrap();
+    let (s, p) = (&paper.run.search, &paper.run.ppo);
+    assert_eq!(
+        (s.candidates, s.train_steps, s.think_every_iteration, s.train_seed_per_iteration),
+        (8, 1_000_000, true, true)
+    );
+    assert_eq!(
+        (p.eval_freq, p.eval_episodes, p.eval_seeds.clone(), p.patience),
+        (1_000, 10, vec![5, 10, 15, 20, 25], Some(5))
+    );
+    assert_eq!(s.temperature.initial, 0.6);
+    assert_eq!(paper.run.llm.backend, dycot_llm::config::BackendKind::Ollama);
+}
