@@ -8,7 +8,11 @@
 //!
 //! `cargo run --release --example bench_sandbox`; `DYCOT_BENCH_SPIN=wasm` (or `native`,
 //! `instantiate`) runs only that loop for 10 s instead, for `perf record`; `DYCOT_BENCH_SPIN=as`
-//! times only the AssemblyScript reward against native std.
+//! times only the AssemblyScript reward against native std; `DYCOT_BENCH_SPIN=compile` compiles
+//! the Rust reward jailed and unjailed in turn, then the AssemblyScript one 15 times on one warm
+//! worker. For trying asc's settings: `DYCOT_BENCH_DUMP_AS_SOURCE=FILE` writes the assembled
+//! AssemblyScript program, and `DYCOT_BENCH_AS_AB=a.wasm,b.wasm,…` times modules built from it
+//! in turn (9 rounds).
 
 use std::time::{Duration, Instant};
 
@@ -200,6 +204,36 @@ fn main() {
         std::fs::write(path, compiled.wasm.as_slice()).unwrap();
         return;
     }
+    if let Some(path) = std::env::var_os("DYCOT_BENCH_DUMP_AS_SOURCE") {
+        let info = Compiler::scan(&Snippet::assemblyscript(SNIPPET_AS)).unwrap();
+        let a = dycot_engine::snippet::assemble_assemblyscript(env, &info, SNIPPET_AS);
+        std::fs::write(path, a.source).unwrap();
+        return;
+    }
+    if let Ok(list) = std::env::var("DYCOT_BENCH_AS_AB") {
+        // Modules built from the AS benchmark reward by other asc settings (see
+        // DYCOT_BENCH_DUMP_AS_SOURCE), timed in turn: ns per transition, median of 9 rounds.
+        let base = compiler.compile(&Snippet::assemblyscript(SNIPPET_AS), env).expect("AS benchmark snippet compiles");
+        let sb = Sandbox::new(Limits::default()).unwrap();
+        let modules: Vec<(String, RewardModule)> = list
+            .split(',')
+            .map(|p| {
+                let wasm = std::fs::read(p).expect("a wasm file");
+                let c = dycot_engine::CompiledReward { wasm: std::sync::Arc::new(wasm), ..base.clone() };
+                (p.to_string(), sb.load(&c, env).expect("the module loads"))
+            })
+            .collect();
+        let mut times = vec![Vec::new(); modules.len()];
+        for _ in 0..9 {
+            for (k, (_, m)) in modules.iter().enumerate() {
+                times[k].push(wasm_ns(m, 1024, total / 4));
+            }
+        }
+        for ((p, _), t) in modules.iter().zip(times) {
+            eprintln!("{p}: {:.1} ns per transition", median(t));
+        }
+        return;
+    }
     if std::env::var("DYCOT_BENCH_SPIN").as_deref() == Ok("as") {
         // The AssemblyScript reward against native std only (for trying asc's settings).
         let compiled_as =
@@ -224,6 +258,30 @@ fn main() {
             w / n,
             compiled_as.wasm.len()
         );
+        return;
+    }
+    if std::env::var("DYCOT_BENCH_SPIN").as_deref() == Ok("compile") {
+        // What the jail adds to a Rust compile: distinct snippets, jailed and unjailed in turn.
+        let unjailed = Compiler::new(None, CompileLimits::default()).with_jail(dycot_engine::JailMode::Unjailed);
+        let (mut jailed_s, mut unjailed_s) = (Vec::new(), Vec::new());
+        for i in 0..10 {
+            for (c, times) in [(&compiler, &mut jailed_s), (&unjailed, &mut unjailed_s)] {
+                let s = Snippet::rust(format!("// spin {i} {}\n{SNIPPET}", times.len()));
+                let t = Instant::now();
+                c.compile(&s, env).expect("benchmark snippet compiles");
+                times.push(t.elapsed().as_secs_f64());
+            }
+        }
+        eprintln!("compile: jailed median {:.3} s, unjailed median {:.3} s", median(jailed_s), median(unjailed_s));
+        let warm: Vec<String> = (0..15)
+            .map(|i| {
+                let s = Snippet::assemblyscript(format!("// spin {i}\n{SNIPPET_AS}"));
+                let t = Instant::now();
+                compiler.compile(&s, env).expect("AS benchmark snippet compiles");
+                format!("{:.3}", t.elapsed().as_secs_f64())
+            })
+            .collect();
+        eprintln!("AssemblyScript on one warm worker, in turn: {}", warm.join(" "));
         return;
     }
     if let Ok(what) = std::env::var("DYCOT_BENCH_SPIN") {
@@ -357,6 +415,9 @@ fn main() {
     }
     let as_cold_median = median(as_cold.clone());
     let as_warm_median = median(as_warm.clone());
+    // The same worker's next 10 compiles, back to back: node's JIT has finished optimizing
+    // asc and binaryen by then (its first jobs ran 0.6, 0.4, 0.4 s, then 0.2-0.3 s).
+    let as_steady_median = median((10..20).map(|i| timed(&warm, i)).collect());
 
     let instantiate_us = |pooling: bool| {
         let sb = Sandbox::with_pooling(Limits::default(), pooling).unwrap();
@@ -464,6 +525,7 @@ fn main() {
             "compile_seconds": as_compile_s,
             "compile_seconds_cold_median_of_9": as_cold_median,
             "compile_seconds_warm_median_of_9": as_warm_median,
+            "compile_seconds_warm_steady_median_of_10": as_steady_median,
             "compile_seconds_warm_first_with_worker_start": warm_first,
             "cold_to_warm_ratio": as_cold_median / as_warm_median,
             "warm_workers_started": warm.asc_workers_started(),

@@ -137,8 +137,9 @@ enum Read {
     Quantity(usize),
     /// The discrete action's index.
     ActionIndex,
-    /// Shorthand on the transition for the next observation's accessor of the same name.
-    Next,
+    /// Shorthand on the transition for the next observation's accessor of the same name
+    /// (observation word `i`).
+    Next(usize),
 }
 
 /// One accessor the preludes generate, independent of the guest language.
@@ -183,10 +184,10 @@ fn accessors(d: &EnvDescriptor) -> Vec<Accessor<'_>> {
         read: Read::Quantity(i),
         doc: doc(f),
     }));
-    v.extend(d.observation.iter().map(|f| Accessor {
+    v.extend(d.observation.iter().enumerate().map(|(i, f)| Accessor {
         owner: Owner::Transition,
         name: &f.name,
-        read: Read::Next,
+        read: Read::Next(i),
         doc: format!("After the step: {}", doc(f)),
     }));
     v
@@ -198,18 +199,20 @@ fn rust_accessor(a: &Accessor) -> String {
         Read::Value(i) => format!("f32 {{ self.v[{i}] }}"),
         Read::Quantity(i) => format!("f32 {{ self.rec[OFF_Q + {i}] }}"),
         Read::ActionIndex => "usize { self.v[0] as usize }".to_string(),
-        Read::Next => format!("f32 {{ self.next.{}() }}", a.name),
+        Read::Next(_) => format!("f32 {{ self.next.{}() }}", a.name),
     };
     format!("    /// {}\n    #[inline(always)] pub fn {}(&self) -> {body}", a.doc, a.name)
 }
 
-/// The AssemblyScript method for one accessor.
+/// The AssemblyScript method for one accessor. `this` is the address of the owner's first
+/// word (the classes are `@unmanaged` views of the input record), and every named word is
+/// read at a constant offset from it, so the load needs no address arithmetic.
 fn as_accessor(a: &Accessor) -> String {
     let body = match a.read {
-        Read::Value(i) => format!("f32 {{ return __word(this.base, {i}); }}"),
-        Read::Quantity(i) => format!("f32 {{ return __word(this.base, OFF_Q + {i}); }}"),
-        Read::ActionIndex => "i32 { return <i32>__word(this.base, 0); }".to_string(),
-        Read::Next => format!("f32 {{ return this.next.{}(); }}", a.name),
+        Read::Value(i) => format!("f32 {{ return load<f32>(changetype<usize>(this), {}); }}", i * 4),
+        Read::Quantity(i) => format!("f32 {{ return load<f32>(changetype<usize>(this), (<usize>OFF_Q + {i}) << 2); }}"),
+        Read::ActionIndex => "i32 { return <i32>load<f32>(changetype<usize>(this), 0); }".to_string(),
+        Read::Next(i) => format!("f32 {{ return load<f32>(changetype<usize>(this), (<usize>OFF_NEXT + {i}) << 2); }}"),
     };
     format!("  /** {} */\n  @inline {}(): {body}", a.doc, a.name)
 }
@@ -579,59 +582,59 @@ pub fn assemble_assemblyscript(d: &EnvDescriptor, info: &SnippetInfo, snippet: &
     w(&mut p, &format!("function __dycot_abort(message: string | null = null, fileName: string | null = null, line: u32 = 0, column: u32 = 0): void {{ const text = line.toString() + \"\\t\" + (message == null ? \"abort\" : message!); const buf = String.UTF8.encode(text); const len = buf.byteLength < {MESSAGE_CAPACITY} ? buf.byteLength : {MESSAGE_CAPACITY}; memory.copy(__MESSAGE, changetype<usize>(buf), <usize>len); __message_len = len; unreachable(); }}"));
     w(&mut p, "function __dycot_abort_at(line: u32, message: string | null = null): void { __dycot_abort(message, null, line, 0); }");
     p.push_str(GUEST_MATH_AS);
+    // The classes are views, not objects: a reference to one is the address of its words in
+    // the input record (or, for `Components`, of the output record), so a read is one load at
+    // a constant offset, with no field of an object to load first and to reload after every
+    // store. The glue makes them with `changetype`; a snippet cannot (the scanner refuses
+    // `changetype` and `new` of a view).
     w(&mut p, "@inline function __word(base: usize, i: i32): f32 { return load<f32>(base + (<usize>i << 2)); }");
     w(&mut p, "/** An observation of the environment. */");
-    w(&mut p, "@final class Obs {");
-    w(&mut p, "  base: usize = 0;");
+    w(&mut p, "@final @unmanaged class Obs {");
     w(&mut p, "  /** Observation value `i` (aborts when out of range). */");
-    w(&mut p, "  @inline get(i: i32): f32 { if (i < 0 || i >= OBS_DIM) abort(\"observation index out of range\"); return __word(this.base, i); }");
+    w(&mut p, "  @inline get(i: i32): f32 { if (<u32>i >= <u32>OBS_DIM) abort(\"observation index out of range\"); return __word(changetype<usize>(this), i); }");
     let list = accessors(d);
     emit_accessors(&list, Owner::Obs, as_accessor, &mut p);
     w(&mut p, "}");
     w(&mut p, "/** The action taken in the transition. */");
-    w(&mut p, "@final class Action {");
-    w(&mut p, "  base: usize = 0;");
+    w(&mut p, "@final @unmanaged class Action {");
     w(&mut p, "  /** Action value `i` (aborts when out of range). */");
-    w(&mut p, "  @inline get(i: i32): f32 { if (i < 0 || i >= ACTION_DIM) abort(\"action index out of range\"); return __word(this.base, i); }");
+    w(&mut p, "  @inline get(i: i32): f32 { if (<u32>i >= <u32>ACTION_DIM) abort(\"action index out of range\"); return __word(changetype<usize>(this), i); }");
     emit_accessors(&list, Owner::Action, as_accessor, &mut p);
     w(&mut p, "}");
     w(
         &mut p,
         "/** One environment step: observation before, action, observation after, per-step quantities, flags. */",
     );
-    w(&mut p, "@final class Transition {");
-    w(&mut p, "  base: usize = 0;");
-    w(&mut p, "  /** Observation before the step. */ obs: Obs = new Obs();");
-    w(&mut p, "  /** Observation after the step. */ next: Obs = new Obs();");
-    w(&mut p, "  /** The action. */ action: Action = new Action();");
-    w(&mut p, "  @inline __set(base: usize): void { this.base = base; this.obs.base = base + (<usize>OFF_OBS << 2); this.next.base = base + (<usize>OFF_NEXT << 2); this.action.base = base + (<usize>OFF_ACT << 2); }");
+    w(&mut p, "@final @unmanaged class Transition {");
+    w(&mut p, "  /** Observation before the step. */ @inline get obs(): Obs { return changetype<Obs>(changetype<usize>(this) + (<usize>OFF_OBS << 2)); }");
+    w(&mut p, "  /** Observation after the step. */ @inline get next(): Obs { return changetype<Obs>(changetype<usize>(this) + (<usize>OFF_NEXT << 2)); }");
+    w(&mut p, "  /** The action. */ @inline get action(): Action { return changetype<Action>(changetype<usize>(this) + (<usize>OFF_ACT << 2)); }");
     w(&mut p, "  /** Which of the vectorised envs produced this transition. */");
-    w(&mut p, "  @inline env_index(): i32 { return <i32>__word(this.base, 0); }");
+    w(&mut p, "  @inline env_index(): i32 { return <i32>load<f32>(changetype<usize>(this), 0); }");
     w(&mut p, "  /** This is the first transition of an episode. */");
-    w(&mut p, "  @inline episode_start(): bool { return __word(this.base, 1) != 0; }");
+    w(&mut p, "  @inline episode_start(): bool { return load<f32>(changetype<usize>(this), 4) != 0; }");
     w(&mut p, "  /** The episode ended with this transition by the task's own rule. */");
-    w(&mut p, "  @inline terminated(): bool { return __word(this.base, 2) != 0; }");
+    w(&mut p, "  @inline terminated(): bool { return load<f32>(changetype<usize>(this), 8) != 0; }");
     w(&mut p, "  /** The episode was cut by the step limit with this transition. */");
-    w(&mut p, "  @inline truncated(): bool { return __word(this.base, 3) != 0; }");
+    w(&mut p, "  @inline truncated(): bool { return load<f32>(changetype<usize>(this), 12) != 0; }");
     w(&mut p, "  /** The episode ended (terminated or truncated). */");
     w(&mut p, "  @inline done(): bool { return this.terminated() || this.truncated(); }");
     emit_accessors(&list, Owner::Transition, as_accessor, &mut p);
     w(&mut p, "}");
     w(&mut p, "/** Named reward components, reported by the host (the reward itself is the return value). */");
-    w(&mut p, "@final class Components {");
-    w(&mut p, "  base: usize = 0;");
+    w(&mut p, "@final @unmanaged class Components {");
     w(&mut p, "  /** Adds `value` to component `name` (a string literal). */");
-    w(&mut p, "  add(name: string, value: f32): void { const i = __component_index(name); if (i < 0) abort(\"unknown component \" + name); const a = this.base + (<usize>(i + 1) << 2); store<f32>(a, load<f32>(a) + value); }");
+    w(&mut p, "  add(name: string, value: f32): void { const i = __component_index(name); if (i < 0) abort(\"unknown component \" + name); const a = changetype<usize>(this) + (<usize>(i + 1) << 2); store<f32>(a, load<f32>(a) + value); }");
     w(&mut p, "  /** The current value of component `name` (0 if not added yet). */");
     w(
         &mut p,
-        "  get(name: string): f32 { const i = __component_index(name); return i < 0 ? 0 : load<f32>(this.base + (<usize>(i + 1) << 2)); }",
+        "  get(name: string): f32 { const i = __component_index(name); return i < 0 ? 0 : load<f32>(changetype<usize>(this) + (<usize>(i + 1) << 2)); }",
     );
     w(
         &mut p,
-        "  @inline add_at(i: i32, value: f32): void { const a = this.base + (<usize>(i + 1) << 2); store<f32>(a, load<f32>(a) + value); }",
+        "  @inline add_at(i: i32, value: f32): void { const a = changetype<usize>(this) + (<usize>(i + 1) << 2); store<f32>(a, load<f32>(a) + value); }",
     );
-    w(&mut p, "  @inline get_at(i: i32): f32 { return load<f32>(this.base + (<usize>(i + 1) << 2)); }");
+    w(&mut p, "  @inline get_at(i: i32): f32 { return load<f32>(changetype<usize>(this) + (<usize>(i + 1) << 2)); }");
     w(&mut p, "}");
     let mut idx = String::from("function __component_index(name: string): i32 {\n");
     for (i, c) in info.components.iter().enumerate() {
@@ -656,8 +659,6 @@ pub fn assemble_assemblyscript(d: &EnvDescriptor, info: &SnippetInfo, snippet: &
     let glue = format!(
         r#"// ---- generated glue (ABI v{ABI_VERSION}) ----
 {state_decl}
-const __t = new Transition();
-const __c = new Components();
 let __input: usize = 0;
 let __output: usize = 0;
 let __capacity: i32 = 0;
@@ -685,9 +686,9 @@ export function dycot_compute(n: i32): i32 {{
   // One fill for the batch: wasmtime runs `memory.fill` as a call into the host.
   memory.fill(__output, 0, <usize>n * <usize>OUT_STRIDE * 4);
   for (let i = 0; i < n; i++) {{
-    __t.__set(__input + <usize>i * <usize>STRIDE * 4);
+    const __t = changetype<Transition>(__input + <usize>i * <usize>STRIDE * 4);
     const out = __output + <usize>i * <usize>OUT_STRIDE * 4;
-    __c.base = out;
+    const __c = changetype<Components>(out);
     {env_prep}
     const r: f32 = {call};
     store<f32>(out, r);

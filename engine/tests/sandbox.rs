@@ -608,3 +608,96 @@ fn caller_mistakes_are_misuse_not_abi_violations() {
     // The instance still works after those refusals.
     assert!(inst.evaluate(&one_batch(&m)).is_ok());
 }
+
+/// Every accessor kind reads its own word of the record, in both languages: the prelude's
+/// views (AssemblyScript classes read at constant offsets from the record) and Rust's slices.
+#[test]
+fn every_accessor_reads_its_word_in_rust_and_assemblyscript() {
+    let rust = r#"fn compute_reward(t: &Transition, c: &mut Components) -> f32 {
+    c.add("o0", t.obs.cart_position());
+    c.add("o3", t.obs.pole_angular_velocity());
+    c.add("oi", t.obs.get(2));
+    c.add("n1", t.cart_velocity());
+    c.add("n2", t.next.pole_angle());
+    c.add("ni", t.next.get(3));
+    c.add("a", t.action.index() as f32);
+    c.add("q0", t.applied_force());
+    c.add("q1", t.step_index());
+    c.add("env", t.env_index() as f32);
+    c.add("flags", if t.episode_start() { 1.0 } else { 0.0 } + if t.terminated() { 2.0 } else { 0.0 } + if t.truncated() { 4.0 } else { 0.0 });
+    c.get("o0") + c.get("q1")
+}
+"#;
+    let asc = r#"function compute_reward(t: Transition, c: Components): f32 {
+  c.add("o0", t.obs.cart_position());
+  c.add("o3", t.obs.pole_angular_velocity());
+  c.add("oi", t.obs.get(2));
+  c.add("n1", t.cart_velocity());
+  c.add("n2", t.next.pole_angle());
+  c.add("ni", t.next.get(3));
+  c.add("a", <f32>t.action.index());
+  c.add("q0", t.applied_force());
+  c.add("q1", t.step_index());
+  c.add("env", <f32>t.env_index());
+  c.add("flags", (t.episode_start() ? 1.0 : 0.0) + (t.terminated() ? 2.0 : 0.0) + (t.truncated() ? 4.0 : 0.0));
+  return c.get("o0") + c.get("q1");
+}
+"#;
+    let mut outputs = Vec::new();
+    for snippet in [Snippet::rust(rust), Snippet::assemblyscript(asc)] {
+        let compiled = compiler().compile(&snippet, &cartpole::DESCRIPTOR).unwrap();
+        let m = sandbox().load(&compiled, &cartpole::DESCRIPTOR).unwrap();
+        let mut b = TransitionBatch::new(m.layout());
+        for k in 0..5usize {
+            let f = k as f32 * 100.0;
+            let fl = TransitionFlags { episode_start: k % 2 == 0, terminated: k == 1, truncated: k == 3 };
+            let (obs, next) = ([f + 1.0, f + 2.0, f + 3.0, f + 4.0], [f + 5.0, f + 6.0, f + 7.0, f + 8.0]);
+            b.push(k % 3, fl, &obs, &[(k % 2) as f32], &next, &[f + 9.0, f + 10.0]);
+        }
+        let mut inst = m.instantiate().unwrap();
+        let o = inst.evaluate(&b).unwrap();
+        outputs.push((0..o.len()).map(|i| [&[o.reward(i)][..], o.components(i)].concat()).collect::<Vec<_>>());
+    }
+    for (k, row) in outputs[0].iter().enumerate() {
+        let f = k as f32 * 100.0;
+        let flags = [1.0, 2.0, 1.0, 4.0, 1.0][k];
+        let want = [
+            2.0 * f + 11.0,
+            f + 1.0,
+            f + 4.0,
+            f + 3.0,
+            f + 6.0,
+            f + 7.0,
+            f + 8.0,
+            (k % 2) as f32,
+            f + 9.0,
+            f + 10.0,
+            (k % 3) as f32,
+            flags,
+        ];
+        assert_eq!(row, &want, "Rust, transition {k}");
+    }
+    assert_eq!(outputs[0], outputs[1], "Rust and AssemblyScript read different words");
+}
+
+/// A snippet cannot make a view of its own (the scanner refuses `new` of one), and an index
+/// out of range of a view (a negative one too) aborts.
+#[test]
+fn assemblyscript_views_refuse_construction_and_stray_indices() {
+    for view in ["Obs", "Action", "Transition", "Components"] {
+        let make = format!("function compute_reward(t: Transition, c: Components): f32 {{\n  const o = new {view}();\n  return 0;\n}}\n");
+        match run(Snippet::assemblyscript(make)) {
+            Err(RewardError::Rejected { construct, line, .. }) => {
+                assert_eq!((construct, line), (format!("new {view}"), 2))
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+    for index in ["-1", "4"] {
+        let src = format!(
+            "function compute_reward(t: Transition, c: Components): f32 {{\n  const i: i32 = {index};\n  return t.obs.get(i) + t.action.get(i);\n}}\n"
+        );
+        let (detail, _) = expect_trap(Snippet::assemblyscript(src), TrapKind::Panic);
+        assert!(detail.contains("observation index out of range"), "{detail}");
+    }
+}

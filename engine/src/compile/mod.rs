@@ -102,9 +102,12 @@ const RUST_FLAGS: &[&str] = &[
 /// `--runtime minimal`: the TLSF heap and a mark-and-sweep collector with no shadow stack (the
 /// incremental runtime's spills of every reference around every call: 98 -> 124 ns per
 /// transition of the benchmark reward); the glue collects at the end of every batch, when no
-/// guest frame holds a reference. `--converge` reruns binaryen's passes to a fixed point.
-const ASC_FLAGS: &[&str] =
-    &["-O3", "--converge", "--runtime", "minimal", "--use", "abort=reward/__dycot_abort", "--noColors"];
+/// guest frame holds a reference. `-O2` without `--converge`: since the prelude's classes are
+/// views read at constant offsets, neither `-O3` nor rerunning binaryen's passes to a fixed
+/// point speeds the benchmark reward up beyond the machine's noise (README, "The sandbox and
+/// the fuzzer"), and on a warm worker they cost 0.26 s (`-O3`) and 0.48 s (`--converge`)
+/// against 0.20 s.
+const ASC_FLAGS: &[&str] = &["-O2", "--runtime", "minimal", "--use", "abort=reward/__dycot_abort", "--noColors"];
 
 impl Default for Compiler {
     fn default() -> Self {

@@ -73,6 +73,10 @@ const AS_RESERVED_GLOBALS: &[&str] = &[
     "sqrt",
 ];
 
+/// The prelude's classes that are views of the input or output record (`@unmanaged`, made by
+/// the glue with `changetype`): `new` of one would be a view of nothing.
+const AS_VIEWS: &[&str] = &["Obs", "Action", "Transition", "Components"];
+
 /// Decorators an AssemblyScript snippet may use.
 const AS_ALLOWED_DECORATORS: &[&str] = &["inline", "final"];
 
@@ -157,6 +161,14 @@ pub fn scan_assemblyscript(source: &str) -> Result<SnippetInfo, RewardError> {
             if !AS_ALLOWED_DECORATORS.contains(&name) {
                 return Err(reject(format!("@{name}"), line, "only @inline and @final decorators are allowed"));
             }
+        }
+        if tok == "new" && next.is_some_and(|n| AS_VIEWS.contains(&n.text.as_str())) {
+            let view = next.map(|n| n.text.as_str()).unwrap_or("");
+            return Err(reject(
+                format!("new {view}"),
+                line,
+                "the prelude's views of the record are made by the host's glue; use the ones passed in (`t`, `t.obs`, `t.next`, `t.action`, `c`)",
+            ));
         }
         if tok == "class" && next.is_some_and(|n| n.is("State")) {
             info.has_state = true;

@@ -289,6 +289,8 @@ fn assemblyscript_typed_memory_builtins_are_refused() {
         ("heap.alloc(16)", "heap"),
         ("changetype<usize>(t)", "changetype"),
         ("__alloc(16)", "__alloc"),
+        ("new Obs()", "new Obs"),
+        ("new Components()", "new Components"),
     ];
     for (expr, construct) in cases {
         let src = format!(
