@@ -316,7 +316,9 @@ fn as_top_level(tokens: &[AsTok]) -> Result<(), RewardError> {
 /// and `.add("name"` / `.get("name"` of a declared component become `.add_at(INDEX` /
 /// `.get_at(INDEX`, so no string comparison runs per transition; `Mathf.exp(`, `Mathf.expm1(`
 /// and `Mathf.tanh(` become the prelude's inline `__guest_expf(` etc.
-/// (`guest-sdk/assemblyscript/math.ts`).
+/// (`guest-sdk/assemblyscript/math.ts`). A top-level `function compute_reward` gets `@inline`
+/// (unless it has it), so the glue's loop runs the reward without a call per transition:
+/// binaryen inlines a single-caller function only below a size most rewards exceed.
 pub(crate) fn as_rewrite_calls(source: &str, line_offset: u32, components: &[String]) -> String {
     let Ok(tokens) = lex_as(source) else { return source.to_string() };
     let chars: Vec<char> = source.chars().collect();
@@ -328,6 +330,14 @@ pub(crate) fn as_rewrite_calls(source: &str, line_offset: u32, components: &[Str
         }
         let called = tokens.get(i + 1).is_some_and(|n| n.is("("));
         let member = i > 0 && tokens[i - 1].is(".");
+        if t.text == "function" && t.depth == 0 && tokens.get(i + 1).is_some_and(|n| n.is("compute_reward")) {
+            let decorated = i >= 2 && tokens[i - 2].is("@") && tokens[i - 1].is("inline");
+            if !decorated {
+                out.extend(&chars[copied..t.start]);
+                out.push_str("@inline ");
+                copied = t.start;
+            }
+        }
         if t.text == "abort" && called && !member {
             let paren = tokens[i + 1].start;
             let empty = tokens.get(i + 2).is_some_and(|n| n.is(")"));

@@ -326,6 +326,14 @@ fn assemblyscript_template_substitutions_are_scanned_as_code() {
         as_rewrite_calls(src, 10, &["a".to_string()]),
         "function f(c: Components): void { const s = `${c.get_at(0)} ${__dycot_abort_at(11)}`; }"
     );
+    // The reward function is inlined into the glue's loop, once; other functions are not.
+    let src = "function helper(): f32 { return 1; }\nfunction compute_reward(t: Transition, c: Components): f32 { return helper(); }";
+    assert_eq!(
+        as_rewrite_calls(src, 0, &[]),
+        "function helper(): f32 { return 1; }\n@inline function compute_reward(t: Transition, c: Components): f32 { return helper(); }"
+    );
+    let src = "@inline function compute_reward(t: Transition, c: Components): f32 { return 0; }";
+    assert_eq!(as_rewrite_calls(src, 0, &[]), src);
     let deep = format!("const s = {}1{};", "`${".repeat(200), "}`".repeat(200));
     assert_eq!(as_rejected(&deep).0, "nesting");
 }
