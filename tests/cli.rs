@@ -221,11 +221,9 @@ fn reward_prelude_shows_the_generated_accessors() {
 
 #[test]
 fn render_writes_a_gif_and_png_frames_and_eval_renders_a_trained_policy() {
-    let dir = std::env::temp_dir().join(format!("dycot-cli-render-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = common::Scratch::new("cli-render");
     let gif = dir.join("random.gif");
     let frames = dir.join("frames");
-    std::fs::create_dir_all(&dir).unwrap();
     let (code, out, err) = dycot(&[
         "render",
         "--env",
@@ -271,7 +269,6 @@ fn render_writes_a_gif_and_png_frames_and_eval_renders_a_trained_policy() {
     ]);
     assert_eq!(code, 2);
     assert!(err.contains("trained on `cartpole`"), "{err}");
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]

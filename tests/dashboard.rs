@@ -20,6 +20,8 @@ use serde_json::{json, Value};
 mod http;
 #[path = "dashboard/limits.rs"]
 mod limits;
+#[path = "common/scratch.rs"]
+mod scratch;
 #[path = "dashboard/script.rs"]
 mod script;
 use http::*;

@@ -154,11 +154,9 @@ fn worker_script(root: &Path, name: &str, body: &str) -> PathBuf {
     path
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dycot-ray-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+/// This test's scratch directory `dycot-ray-NAME-PID`, removed when the test passes.
+fn tmp(name: &str) -> crate::common::Scratch {
+    crate::common::Scratch::new(&format!("ray-{name}"))
 }
 
 #[test]

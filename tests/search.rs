@@ -12,6 +12,7 @@ use dycot_llm::config::BackendKind;
 use dycot_llm::Stage;
 use serde_json::{json, Value};
 
+mod common;
 #[path = "search/fixtures.rs"]
 mod fixtures;
 use fixtures::*;
@@ -189,7 +190,6 @@ fn a_scripted_structured_search_repairs_records_and_resumes() {
     assert_eq!(rows[0].n, 5);
     assert_eq!(rows[0].final_fitness, rows[1].final_fitness);
     assert!(dycot::report::compare_table(&rows).contains("dycot"));
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
@@ -258,8 +258,6 @@ fn an_assemblyscript_search_repairs_a_compile_error_and_a_trap_in_training() {
     assert_eq!(*calls.lock().unwrap(), asked, "nothing was asked again");
     let fitness = |s: &State| s.iterations[0].candidates.iter().map(|c| c.fitness()).collect::<Vec<_>>();
     assert_eq!(fitness(&resumed), fitness(&s));
-
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
@@ -319,7 +317,6 @@ fn compile_and_train_shares_per_language_and_mode_are_counted_and_compared() {
     assert!(table.contains("structured") && table.contains("free_form") && table.contains("dycot/as"), "{table}");
     assert_eq!(table.matches(" 3/4 ").count(), 4, "{table}");
     assert_eq!(table.matches(" 2/4 ").count(), 4, "{table}");
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
@@ -391,7 +388,6 @@ fn a_free_form_search_against_a_fake_ollama_server() {
     let t1 = s.iterations[1].temperature;
     assert!(bodies.iter().any(|b| (b["options"]["temperature"].as_f64().unwrap() - t1).abs() < 1e-6
         && seed_slot(b["options"]["seed"].as_u64().unwrap()).is_some_and(|(_, k, _, _)| k == 1)));
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
@@ -408,7 +404,6 @@ fn a_replay_that_runs_dry_or_a_model_it_lacks_is_an_error_not_a_finished_run() {
     let err = try_run(fixed, &dir.join("fixed"), false, None).unwrap_err();
     let msg = format!("{err:#}");
     assert!(msg.contains("nosuchmodel") && msg.contains("qwen2.5-coder:7b"), "{msg}");
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
@@ -425,7 +420,6 @@ fn the_human_baseline_trains_the_builtin_reward_without_an_llm() {
         s.iterations[0].candidates[j].train.as_ref().unwrap().curve.iter().map(|p| p.fitness_mean).collect::<Vec<_>>()
     };
     assert_ne!(curve(0), curve(1), "the seeds differ per candidate");
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
@@ -470,7 +464,6 @@ fn eureka_reflects_on_the_best_reward_and_zero_shot_stops_after_one_iteration() 
     assert_eq!(s.iterations.len(), 1, "zero-shot does not iterate");
     assert_eq!(s.iterations[0].temperature, 0.3);
     assert!(s.iterations[0].analysis.is_none());
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
@@ -529,7 +522,6 @@ fn hand_edited_run_files_are_errors_naming_the_file_not_panics() {
     assert!(err.contains("state.json") && err.contains("min <= max"), "{err}");
     std::fs::write(out.join("state.json"), original).unwrap();
     assert!(resume().unwrap().finished);
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
@@ -694,7 +686,6 @@ fn fuzzer_findings_reach_repair_before_training_and_are_counted() {
         c.fuzz,
         c.attempts
     );
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 /// With `search.think_every_iteration` the Think stage runs on every iteration, and the Code
@@ -776,6 +767,5 @@ fn a_plan_that_trained_nothing_is_thought_again() {
             true => assert!(thinks == [0, 1] && plan == ["level"] && trained, "{thinks:?} {plan:?}"),
             false => assert!(thinks == [0] && plan == ["upright", "centered"] && trained, "{thinks:?} {plan:?}"),
         }
-        std::fs::remove_dir_all(dir).unwrap();
     }
 }

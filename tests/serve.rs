@@ -10,6 +10,8 @@ use dycot_serve::tenants::hash_token;
 use dycot_serve::{ServeConfig, ServeOptions};
 use serde_json::{json, Value};
 
+mod common;
+
 const GOOD: &str = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {
     c.add(\"upright\", 1.0 - t.pole_angle().abs());
     c.add(\"centered\", -t.cart_position().abs());
@@ -102,11 +104,9 @@ impl Server {
     }
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dycot-serve-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+/// This test's scratch directory `dycot-serve-NAME-PID`, removed when the test passes.
+fn tmp(name: &str) -> crate::common::Scratch {
+    crate::common::Scratch::new(&format!("serve-{name}"))
 }
 
 fn tenants_file(dir: &Path, extra_b: &str) -> PathBuf {
@@ -225,7 +225,6 @@ fn tenants_are_authenticated_and_isolated_and_results_match_the_library() {
     assert_eq!(st, 401, "tenants do not see the server's metrics");
     let _ = m;
     s.stop();
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
@@ -357,7 +356,6 @@ fn limits_answer_413_429_and_slow_clients_time_out() {
     assert!(head.starts_with("HTTP/1.1 408") || head.starts_with("HTTP/1.1 429"), "{head}");
     assert_eq!(s.call("GET", "/v1/health", None, None).0, 200, "still serving");
     s.stop();
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
@@ -398,7 +396,6 @@ fn stored_rewards_survive_a_restart_without_compiling_again() {
     assert_eq!(s.call("GET", "/v1/rewards/..%2F..%2Fetc%2Fpasswd", Some("local-token"), None).0, 404);
     replica.stop();
     s.stop();
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
@@ -490,12 +487,18 @@ struct Process {
 }
 
 fn spawn_serve(args: &[&str]) -> Process {
+    spawn_serve_with(args, &[])
+}
+
+/// [`spawn_serve`] with further environment variables.
+fn spawn_serve_with(args: &[&str], vars: &[(&str, &Path)]) -> Process {
     use std::io::BufRead;
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_dycot"))
         .arg("serve")
         .args(["--listen", "127.0.0.1:0"])
         .args(args)
         .env("DYCOT_SERVE_TOKEN", "local-token")
+        .envs(vars.iter().copied())
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::null())
         .spawn()
@@ -561,7 +564,21 @@ fn the_process_drains_a_request_in_flight_on_sigterm_and_a_kill_loses_no_stored_
     assert_eq!(st, 201, "the request in flight finished: {v}");
     let status = p.child.wait().unwrap();
     assert_eq!(status.code(), Some(0), "a clean exit after draining");
-    std::fs::remove_dir_all(dir).unwrap();
+
+    // Without a data directory the compile cache lives in a directory of the process's own,
+    // gone after a clean exit.
+    let own_tmp = dir.join("tmp");
+    std::fs::create_dir(&own_tmp).unwrap();
+    let mut p = spawn_serve_with(&[], &[("TMPDIR", &own_tmp)]);
+    let (st, v) = blocking(&p.url, "POST", "/v1/rewards", Some(json!({"env": "cartpole", "code": GOOD})));
+    assert_eq!(st, 201, "{v}");
+    let cache: Vec<_> = std::fs::read_dir(&own_tmp).unwrap().flatten().map(|e| e.file_name()).collect();
+    assert!(cache.iter().any(|n| n.to_string_lossy().starts_with("dycot-serve-")), "{cache:?}");
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(p.child.id() as i32, libc::SIGTERM) };
+    assert_eq!(p.child.wait().unwrap().code(), Some(0));
+    let left: Vec<_> = std::fs::read_dir(&own_tmp).unwrap().flatten().map(|e| e.file_name()).collect();
+    assert!(left.iter().all(|n| !n.to_string_lossy().starts_with("dycot-serve-")), "left behind: {left:?}");
 }
 
 #[test]
@@ -634,7 +651,6 @@ fn one_tenant_cannot_reach_anothers_stored_rewards_through_the_data_directory() 
     };
     let err = format!("{:#}", dycot_serve::build(&opts).err().expect("a linked rewards directory is refused"));
     assert!(err.contains("symbolic link") && err.contains("bob"), "{err}");
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
@@ -660,7 +676,6 @@ fn a_cache_directory_swapped_for_a_link_while_serving_is_not_written_through() {
     );
     let cached = std::fs::read_dir(tenant.join("cache.real")).unwrap().filter_map(|e| e.ok()).count();
     assert!(cached >= 1, "the module was cached in the directory the server opened");
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
@@ -747,5 +762,4 @@ fn a_described_env_is_compiled_evaluated_and_stored_with_its_descriptor() {
     let s = Server::start(None, ServeConfig::default(), Some(&data));
     assert_eq!(s.call("POST", &path, Some("local-token"), Some(body)).0, 404);
     s.stop();
-    std::fs::remove_dir_all(dir).unwrap();
 }

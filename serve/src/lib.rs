@@ -162,6 +162,8 @@ pub struct App {
     pub metrics_digest: Option<String>,
     /// Set once shutdown began: running jobs stop.
     pub shutting_down: std::sync::atomic::AtomicBool,
+    /// Where the compile caches live without a data directory: removed with the app.
+    _scratch: Option<tempfile::TempDir>,
 }
 
 impl App {
@@ -207,7 +209,17 @@ pub fn build(opts: &ServeOptions) -> Result<(Arc<App>, Option<String>)> {
             (Tenants::local(&token, &cfg.max), Some(token))
         }
     };
-    let scratch = std::env::temp_dir().join(format!("dycot-serve-{}", std::process::id()));
+    // Without a data directory, compiled modules are cached in a directory of this process's
+    // own, removed when the app is dropped.
+    let scratch = match opts.data_dir {
+        Some(_) => None,
+        None => Some(
+            tempfile::Builder::new()
+                .prefix("dycot-serve-")
+                .tempdir()
+                .map_err(|error| ServeError::Io { what: "creating the compile cache directory".into(), error })?,
+        ),
+    };
     let mut states = Vec::new();
     let mut sandboxes: HashMap<(u64, usize), Sandbox> = HashMap::new();
     for t in directory.into_inner() {
@@ -231,7 +243,10 @@ pub fn build(opts: &ServeOptions) -> Result<(Arc<App>, Option<String>)> {
             })?)),
             None => None,
         };
-        let cache = dir.as_ref().map_or_else(|| scratch.join(t.key()), |d| d.cache());
+        let cache = match (&dir, &scratch) {
+            (Some(d), _) => d.cache(),
+            (None, s) => s.as_ref().map(|s| s.path().join(t.key())).unwrap_or_default(),
+        };
         // Cold AssemblyScript compiles: a warm worker would outlive one tenant's snippet.
         let compiler = Compiler::new(Some(cache), CompileLimits::default()).cold_asc();
         let mut rewards = HashMap::new();
@@ -267,6 +282,7 @@ pub fn build(opts: &ServeOptions) -> Result<(Arc<App>, Option<String>)> {
         metrics: metrics::Metrics::default(),
         metrics_digest,
         shutting_down: std::sync::atomic::AtomicBool::new(false),
+        _scratch: scratch,
     };
     Ok((Arc::new(app), local_token))
 }

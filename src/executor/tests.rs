@@ -147,13 +147,12 @@ fn held_out(success_rate: &str) -> String {
     )
 }
 
-fn job_dir(name: &str, spec: &JobSpec, module: Option<&[u8]>) -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("dycot-worker-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    std::fs::write(d.join(JOB_FILE), serde_json::to_string(spec).unwrap()).unwrap();
+/// A job directory holding `spec` (and `module`), removed when dropped.
+fn job_dir(name: &str, spec: &JobSpec, module: Option<&[u8]>) -> tempfile::TempDir {
+    let d = tempfile::Builder::new().prefix(&format!("dycot-worker-{name}-")).tempdir().unwrap();
+    std::fs::write(d.path().join(JOB_FILE), serde_json::to_string(spec).unwrap()).unwrap();
     if let Some(m) = module {
-        std::fs::write(d.join(MODULE_FILE), m).unwrap();
+        std::fs::write(d.path().join(MODULE_FILE), m).unwrap();
     }
     d
 }
@@ -181,7 +180,7 @@ fn the_worker_trains_a_builtin_job_and_its_lines_read_back() {
     let s = spec(RewardSpec::Builtin);
     let dir = job_dir("builtin", &s, None);
     let mut out = Vec::new();
-    worker::run(&dir, &mut out).unwrap();
+    worker::run(dir.path(), &mut out).unwrap();
     let r = read_logs(std::str::from_utf8(&out).unwrap(), want(&s.job, 512), true).unwrap();
     let (summary, policy) = r.done.unwrap();
     assert_eq!(summary.steps, 512);
@@ -214,7 +213,7 @@ fn the_worker_refuses_modules_that_do_not_validate_without_running_them() {
     for (name, s, module, why) in cases {
         let dir = job_dir(name, &s, module);
         let mut out = Vec::new();
-        let err = worker::run(&dir, &mut out).unwrap_err();
+        let err = worker::run(dir.path(), &mut out).unwrap_err();
         assert!(err.to_string().contains(why), "{name}: {err}");
         let r = read_logs(std::str::from_utf8(&out).unwrap(), want(&s.job, 512), true).unwrap();
         assert!(r.refused.is_some() && r.done.is_none() && r.steps == 0, "{name}: {r:?}");
@@ -256,7 +255,7 @@ fn the_worker_fuzzes_a_module_and_its_findings_read_back_checked() {
     let s = JobSpec { task: Task::Fuzz(task), ..spec(reward) };
     let dir = job_dir("fuzz", &s, Some(&compiled.wasm));
     let mut out = Vec::new();
-    worker::run(&dir, &mut out).unwrap();
+    worker::run(dir.path(), &mut out).unwrap();
     let logs = String::from_utf8(out).unwrap();
     let lines = compiled.line_map.lines;
     let r = read_logs(&logs, Expected { job: &s.job, env, steps: 0, lines }, true).unwrap();

@@ -22,6 +22,8 @@ use std::time::{Duration, Instant};
 use fantoccini::{Client, ClientBuilder, Locator};
 use serde_json::{json, Value};
 
+#[path = "../common/scratch.rs"]
+mod scratch;
 #[path = "../dashboard/script.rs"]
 mod script;
 use script::*;

@@ -1,6 +1,10 @@
-//! What the CLI tests share: running the real `dycot` binary.
+//! What the integration tests share: running the real `dycot` binary, scratch directories.
 
 use std::process::Command;
+
+mod scratch;
+#[allow(unused_imports)]
+pub use scratch::Scratch;
 
 /// Runs `dycot args…` in the package root; returns the exit code (-1 for a signal), stdout and
 /// stderr.

@@ -30,11 +30,9 @@ pub fn upright(comment: &str, scale: &str) -> String {
 /// Does not compile (line 2: no such accessor); Repair fixes it.
 pub const TYPO: &str = "fn compute_reward(t: &Transition, c: &mut Components) -> f32 {\n    let upright = 1.0 - t.pole_angel().abs();\n    c.add(\"upright\", upright);\n    upright\n}\n";
 
-pub fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dycot-dashboard-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+/// This test's scratch directory `dycot-dashboard-NAME-PID`, removed when the test passes.
+pub fn tmp(name: &str) -> crate::scratch::Scratch {
+    crate::scratch::Scratch::new(&format!("dashboard-{name}"))
 }
 
 fn entry(role: &str, k: u32, j: Option<u32>, model: &str, text: &str) -> Value {

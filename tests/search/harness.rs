@@ -1,18 +1,16 @@
 //! The search tests' harness: scratch directories, a small run config, running a search, and
 //! recorded transcript entries.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use dycot::run::{RunConfig, RunOptions, State};
 use dycot::search;
 use dycot_llm::config::BackendKind;
 use serde_json::{json, Value};
 
-pub fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dycot-search-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+/// This test's scratch directory `dycot-search-NAME-PID`, removed when the test passes.
+pub fn tmp(name: &str) -> crate::common::Scratch {
+    crate::common::Scratch::new(&format!("search-{name}"))
 }
 
 /// A run config sized for tests: small PPO budgets, few evaluation episodes.

@@ -50,5 +50,4 @@ fn a_kept_checkpoint_is_judged_on_held_out_episodes() {
     std::fs::write(out.join("state.json"), v.to_string()).unwrap();
     let err = try_run(cfg.clone(), &out, true, Some(2)).unwrap_err().to_string();
     assert!(err.contains("impossible values"), "policy_steps: {err}");
-    let _ = std::fs::remove_dir_all(&dir);
 }
