@@ -35,12 +35,16 @@ impl Drop for Serve {
 
 fn serve(config: &str) -> (Serve, tempfile::TempDir) {
     let dir = tempfile::tempdir().unwrap();
+    // The server is killed at the end, so what it keeps in its temp dir goes here (open to the
+    // jail's user, whose compiles make their scratch directories beneath it).
+    std::fs::set_permissions(dir.path(), std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
     let cfg = dir.path().join("serve.toml");
     std::fs::write(&cfg, config).unwrap();
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_dycot"))
         .args(["serve", "--listen", "127.0.0.1:0", "--config", cfg.to_str().unwrap()])
         .env("DYCOT_SERVE_TOKEN", "local-token")
         .env("DYCOT_CACHE_DIR", dir.path())
+        .env("TMPDIR", dir.path())
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
