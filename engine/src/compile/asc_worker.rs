@@ -127,7 +127,7 @@ impl Worker {
         let dir = self.root.path().join(&name);
         std::fs::create_dir(&dir).map_err(|e| RewardError::io("creating the job directory", e))?;
         std::fs::write(dir.join("reward.ts"), source).map_err(|e| RewardError::io("writing the snippet", e))?;
-        if self.mode == JailMode::Required && jail::status().drops_to_nobody {
+        if jail::runs_as_jail_user(self.mode) {
             jail::hand_over(&dir)?;
         }
         let request = format!("{{\"dir\":\"{name}\"}}\n");

@@ -273,7 +273,7 @@ impl Compiler {
 
     fn run_rustc(&self, a: &Assembled) -> Result<Vec<u8>, RewardError> {
         let tc = self.rust_toolchain()?;
-        let tc = if self.jail == JailMode::Required && jail::status().drops_to_nobody {
+        let tc = if jail::runs_as_jail_user(self.jail) {
             tc.for_jail().map_err(|detail| RewardError::Jail { detail })?
         } else {
             tc
@@ -298,7 +298,7 @@ impl Compiler {
 
     fn run_asc(&self, a: &Assembled) -> Result<Vec<u8>, RewardError> {
         let tc = self.asc_toolchain()?;
-        let tc = if self.jail == JailMode::Required && jail::status().drops_to_nobody {
+        let tc = if jail::runs_as_jail_user(self.jail) {
             tc.for_jail().map_err(|detail| RewardError::Jail { detail })?
         } else {
             tc
@@ -352,7 +352,7 @@ impl Compiler {
 
     /// The uid a compiler of this compiler runs as: the jail's when it drops to it, else ours.
     fn compiler_uid(&self) -> u32 {
-        if self.jail == JailMode::Required && jail::status().drops_to_nobody {
+        if jail::runs_as_jail_user(self.jail) {
             jail::JAIL_ID
         } else {
             // SAFETY: no preconditions.

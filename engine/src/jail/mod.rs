@@ -61,6 +61,12 @@ pub enum JailMode {
 
 static UNJAILED_BY_DEFAULT: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
+/// Whether a compiler confined under `mode` runs as the jail's user [`JAIL_ID`]: jailed, with
+/// this process root (then its toolchain, scratch directory and output are the jail user's).
+pub fn runs_as_jail_user(mode: JailMode) -> bool {
+    mode == JailMode::Required && status().drops_to_nobody
+}
+
 /// Sets the mode that [`crate::Compiler::new`] starts with in this process (the CLI's
 /// `--unjailed` sets [`JailMode::Unjailed`] once, at start-up).
 pub fn set_process_default(mode: JailMode) {
