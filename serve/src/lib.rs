@@ -243,9 +243,10 @@ pub fn build(opts: &ServeOptions) -> Result<(Arc<App>, Option<String>)> {
             })?)),
             None => None,
         };
-        let cache = match (&dir, &scratch) {
-            (Some(d), _) => d.cache(),
-            (None, s) => s.as_ref().map(|s| s.path().join(t.key())).unwrap_or_default(),
+        let cache = match &dir {
+            Some(d) => d.cache(),
+            // `scratch` exists whenever there is no data directory.
+            None => scratch.as_ref().map(|s| s.path().join(t.key())).unwrap_or_default(),
         };
         // Cold AssemblyScript compiles: a warm worker would outlive one tenant's snippet.
         let compiler = Compiler::new(Some(cache), CompileLimits::default()).cold_asc();

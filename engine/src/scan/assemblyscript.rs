@@ -162,10 +162,9 @@ pub fn scan_assemblyscript(source: &str) -> Result<SnippetInfo, RewardError> {
                 return Err(reject(format!("@{name}"), line, "only @inline and @final decorators are allowed"));
             }
         }
-        if tok == "new" && next.is_some_and(|n| AS_VIEWS.contains(&n.text.as_str())) {
-            let view = next.map(|n| n.text.as_str()).unwrap_or("");
+        if let Some(view) = next.filter(|n| tok == "new" && AS_VIEWS.contains(&n.text.as_str())) {
             return Err(reject(
-                format!("new {view}"),
+                format!("new {}", view.text),
                 line,
                 "the prelude's views of the record are made by the host's glue; use the ones passed in (`t`, `t.obs`, `t.next`, `t.action`, `c`)",
             ));
