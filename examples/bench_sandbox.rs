@@ -1,13 +1,15 @@
 //! Sandbox speed: ns per transition of a typical shaping reward (24-float observation,
 //! exp/tanh/sqrt terms) natively and in wasm under each limit configuration, snippet compile
-//! time, and instance creation time. Prints one JSON object.
+//! time, and instance creation time (beside wasmtime's own floor: an instance of a module with
+//! nothing but a memory of the guest's size). Prints one JSON object.
 //!
 //! Two native baselines: with std's `exp`/`tanh` (glibc, what native Rust code gets) and with
 //! the guest prelude's inline versions (`guest-sdk/rust/math.rs`), which leaves only the
 //! sandbox's own cost in the ratio.
 //!
 //! `cargo run --release --example bench_sandbox`; `DYCOT_BENCH_SPIN=wasm` (or `native`,
-//! `instantiate`) runs only that loop for 10 s instead, for `perf record`; `DYCOT_BENCH_SPIN=as`
+//! `instantiate`) runs only that loop for 10 s (`DYCOT_BENCH_SPIN_SECONDS`) instead, for
+//! `perf record` or for timing two builds in turn; `DYCOT_BENCH_SPIN=as`
 //! times only the AssemblyScript reward against native std; `DYCOT_BENCH_SPIN=compile` compiles
 //! the Rust reward jailed and unjailed in turn, then the AssemblyScript one 15 times on one warm
 //! worker. For trying asc's settings: `DYCOT_BENCH_DUMP_AS_SOURCE=FILE` writes the assembled
@@ -170,6 +172,46 @@ fn batch(module: &RewardModule, n: usize, seed: u64) -> TransitionBatch {
     b
 }
 
+/// The floor under `instantiate_us.pooling`: µs per instantiate-and-drop of a module that holds
+/// nothing but a memory of `pages` pages (the guest's initial size), in a wasmtime engine set up
+/// as the sandbox's pooling engine (fuel, epochs, 1 MiB kept resident, PAGEMAP_SCAN where the
+/// kernel has it). Median of 7 runs of 20000.
+fn wasmtime_floor_us(pages: u64) -> f64 {
+    let mut pool = wasmtime::PoolingAllocationConfig::new();
+    pool.total_core_instances(256)
+        .max_memories_per_module(2)
+        .total_memories(512)
+        .total_tables(256)
+        .max_memory_size(Limits::default().memory_bytes)
+        .linear_memory_keep_resident(1 << 20)
+        .table_keep_resident(1 << 20)
+        .pagemap_scan(wasmtime::Enabled::Auto);
+    let mut config = wasmtime::Config::new();
+    config
+        .consume_fuel(true)
+        .epoch_interruption(true)
+        .allocation_strategy(wasmtime::InstanceAllocationStrategy::Pooling(pool));
+    let engine = wasmtime::Engine::new(&config).unwrap();
+    let wasm = wat::parse_str(format!("(module (memory (export \"memory\") {pages}))")).unwrap();
+    let module = wasmtime::Module::new(&engine, wasm).unwrap();
+    let pre = wasmtime::Linker::<()>::new(&engine).instantiate_pre(&module).unwrap();
+    let n = 20_000;
+    median(
+        (0..7)
+            .map(|_| {
+                let t = Instant::now();
+                for _ in 0..n {
+                    let mut store = wasmtime::Store::new(&engine, ());
+                    store.set_fuel(1 << 20).unwrap();
+                    store.set_epoch_deadline(1 << 20);
+                    std::hint::black_box(pre.instantiate(&mut store).unwrap());
+                }
+                t.elapsed().as_secs_f64() * 1e6 / n as f64
+            })
+            .collect(),
+    )
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
     v[v.len() / 2]
@@ -202,6 +244,11 @@ fn main() {
     let compiled = compiler.compile(&Snippet::rust(SNIPPET), env).expect("benchmark snippet compiles");
     if let Some(path) = std::env::var_os("DYCOT_BENCH_DUMP") {
         std::fs::write(path, compiled.wasm.as_slice()).unwrap();
+        return;
+    }
+    if let Some(path) = std::env::var_os("DYCOT_BENCH_DUMP_RUST_SOURCE") {
+        let info = Compiler::scan(&Snippet::rust(SNIPPET)).unwrap();
+        std::fs::write(path, dycot_engine::snippet::assemble_rust(env, &info, SNIPPET).source).unwrap();
         return;
     }
     if let Some(path) = std::env::var_os("DYCOT_BENCH_DUMP_AS_SOURCE") {
@@ -292,9 +339,10 @@ fn main() {
         let b = batch(&m, 1024, 1);
         let mut inst = m.instantiate().unwrap();
         let mut out = vec![0f32; 1024 * 7];
+        let seconds = std::env::var("DYCOT_BENCH_SPIN_SECONDS").ok().and_then(|s| s.parse().ok()).unwrap_or(10.0);
         let t = Instant::now();
         let mut calls = 0u64;
-        while t.elapsed() < Duration::from_secs(10) {
+        while t.elapsed() < Duration::from_secs_f64(seconds) {
             if what == "wasm" {
                 std::hint::black_box(inst.evaluate(&b).unwrap().reward(0));
             } else if what == "instantiate" {
@@ -448,6 +496,12 @@ fn main() {
     };
     let (pool_t, pooled) = instantiate_us(true);
     let (demand_t, _) = instantiate_us(false);
+    let guest_pages = wasmtime::Module::new(&wasmtime::Engine::default(), compiled.wasm.as_slice())
+        .unwrap()
+        .get_export("memory")
+        .and_then(|e| e.memory().map(|m| m.minimum()))
+        .unwrap();
+    let floor_us = wasmtime_floor_us(guest_pages);
     let us = |d: Duration| d.as_secs_f64() * 1e6;
 
     // Interleaved: native and each wasm configuration measured back to back in every round, the
@@ -532,7 +586,7 @@ fn main() {
         },
         "fuel_per_transition": inst.last_fuel().map(|f| f as f64 / 1024.0),
         "compile_seconds": { "median": median(compile_s.clone()), "min": compile_s.iter().cloned().fold(f64::MAX, f64::min), "max": compile_s.iter().cloned().fold(0.0, f64::max), "cache_hit": hit },
-        "instantiate_us": { "pooling": us(pool_t), "pooling_active": pooled, "on_demand": us(demand_t) },
+        "instantiate_us": { "pooling": us(pool_t), "pooling_active": pooled, "on_demand": us(demand_t), "wasmtime_floor_memory_only": floor_us, "guest_memory_pages": guest_pages },
         "instantiate_evaluate_256_drop_us": instantiate_and_evaluate_us,
         "wasm_module_bytes": compiled.wasm.len(),
     });

@@ -83,6 +83,12 @@ pub fn default_cache_dir() -> PathBuf {
     home.join(".cache/dycot/wasm")
 }
 
+/// rustc's flags for a Rust snippet. `-disable-lsr`: LLVM's loop strength reduction rewrites
+/// the glue's per-transition loads as `i32.add` of a running pointer and a constant, which
+/// wasm cannot fold into a load's `offset=` (the add may wrap), so Cranelift computes every
+/// address with an extra instruction; without it the loads read `offset=K` from the record's
+/// base (the benchmark reward: 39.0 -> 34.9 ns per transition, README "The sandbox and the
+/// fuzzer").
 const RUST_FLAGS: &[&str] = &[
     "--edition=2021",
     "--crate-type=cdylib",
@@ -93,6 +99,7 @@ const RUST_FLAGS: &[&str] = &[
     "-Cdebuginfo=0",
     "-Cstrip=debuginfo",
     "-Ccodegen-units=1",
+    "-Cllvm-args=-disable-lsr",
     "-Ctarget-feature=+bulk-memory,+nontrapping-fptoint,+sign-ext,+mutable-globals,+simd128",
     "-Clink-arg=-zstack-size=262144",
     "-Awarnings",

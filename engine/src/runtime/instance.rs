@@ -34,16 +34,21 @@ impl RewardInstance {
             Ok(i) => i,
             Err(e) => return Err(classify(e, None, &shared, limits, 0, "instantiating the module")),
         };
+        let exports = &shared.exports;
         let memory = instance
-            .get_memory(&mut store, "memory")
-            .ok_or_else(|| RewardError::Abi { detail: "no memory export".into() })?;
-        let typed = |store: &mut Store<GuestState>, name: &str| {
+            .get_module_export(&mut store, &exports.memory)
+            .and_then(|e| e.into_memory())
+            .ok_or_else(|| RewardError::Abi { detail: "`memory` is not a memory".into() })?;
+        let typed = |store: &mut Store<GuestState>, export: &ModuleExport, name: &str| {
             instance
-                .get_typed_func::<i32, i32>(store, name)
+                .get_module_export(&mut *store, export)
+                .and_then(|e| e.into_func())
+                .ok_or_else(|| RewardError::Abi { detail: format!("`{name}` is not a function") })?
+                .typed::<i32, i32>(&*store)
                 .map_err(|e| RewardError::Abi { detail: format!("`{name}`: {e}") })
         };
-        let compute = typed(&mut store, "dycot_compute")?;
-        let reserve = typed(&mut store, "dycot_reserve")?;
+        let compute = typed(&mut store, &exports.compute, "dycot_compute")?;
+        let reserve = typed(&mut store, &exports.reserve, "dycot_reserve")?;
         Ok(RewardInstance {
             shared,
             store,

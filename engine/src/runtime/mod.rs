@@ -18,7 +18,7 @@ use std::time::Duration;
 
 use dycot_interface::{EnvDescriptor, TransitionFlags};
 use wasmtime::{
-    Config, Engine, ExternType, InstanceAllocationStrategy, InstancePre, Linker, Memory, Module,
+    Config, Engine, ExternType, InstanceAllocationStrategy, InstancePre, Linker, Memory, Module, ModuleExport,
     PoolingAllocationConfig, ResourceLimiter, Store, Trap, TypedFunc, ValType, WasmBacktrace,
 };
 
@@ -124,7 +124,11 @@ impl Sandbox {
                 p.linear_memory_keep_resident(KEEP_RESIDENT).table_keep_resident(KEEP_RESIDENT);
                 // Where the kernel has PAGEMAP_SCAN (Linux 6.7+), only the pages an instance
                 // touched are reset, not the whole resident megabyte.
-                p.pagemap_scan(wasmtime::Enabled::Auto);
+                p.pagemap_scan(if std::env::var("XNOPM").is_ok() {
+                    wasmtime::Enabled::No
+                } else {
+                    wasmtime::Enabled::Auto
+                });
                 c.allocation_strategy(InstanceAllocationStrategy::Pooling(p));
             }
             Engine::new(&c)
@@ -210,8 +214,16 @@ impl Sandbox {
             .instantiate_pre(&module)
             .map_err(|e| RewardError::Abi { detail: format!("cannot pre-instantiate: {e}") })?;
         let layout = Layout::of(env);
-        let mut shared =
-            Shared { pre, layout, env: Arc::new(env.clone()), components: Vec::new(), line_map, limits: self.limits };
+        let exports = Exports::of(&module)?;
+        let mut shared = Shared {
+            pre,
+            exports,
+            layout,
+            env: Arc::new(env.clone()),
+            components: Vec::new(),
+            line_map,
+            limits: self.limits,
+        };
         // One probe instance reads the module's declarations.
         let mut probe = RewardInstance::new(Arc::new(shared.clone_without_components()))?;
         let version = probe.call_i32("dycot_abi_version", ())?;
@@ -371,6 +383,7 @@ impl ResourceLimiter for GuestState {
 
 struct Shared {
     pre: InstancePre<GuestState>,
+    exports: Exports,
     layout: Layout,
     env: Arc<EnvDescriptor>,
     components: Vec<String>,
@@ -382,12 +395,31 @@ impl Shared {
     fn clone_without_components(&self) -> Shared {
         Shared {
             pre: self.pre.clone(),
+            exports: self.exports.clone(),
             layout: self.layout,
             env: self.env.clone(),
             components: Vec::new(),
             line_map: self.line_map,
             limits: self.limits,
         }
+    }
+}
+
+/// The exports every instance uses, resolved once per module: an instance looks them up by
+/// index, not by name.
+#[derive(Clone)]
+struct Exports {
+    memory: ModuleExport,
+    compute: ModuleExport,
+    reserve: ModuleExport,
+}
+
+impl Exports {
+    fn of(module: &Module) -> Result<Exports, RewardError> {
+        let index = |name: &str| {
+            module.get_export_index(name).ok_or_else(|| RewardError::Abi { detail: format!("no `{name}` export") })
+        };
+        Ok(Exports { memory: index("memory")?, compute: index("dycot_compute")?, reserve: index("dycot_reserve")? })
     }
 }
 
