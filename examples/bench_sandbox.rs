@@ -480,6 +480,22 @@ fn main() {
         }
         (t.elapsed() / n, sb.pooling())
     };
+    // The two halves of `instantiate_us.pooling`, apart: 100 instances made (timed), then
+    // dropped (timed), 20 times; µs per instance, median over the 20.
+    let (create_us, drop_us) = {
+        let sb = Sandbox::new(Limits::default()).unwrap();
+        let m = sb.load(&compiled, env).unwrap();
+        let (mut create, mut dropped) = (Vec::new(), Vec::new());
+        for _ in 0..20 {
+            let t = Instant::now();
+            let live: Vec<_> = (0..100).map(|_| m.instantiate().unwrap()).collect();
+            create.push(t.elapsed().as_secs_f64() * 1e6 / 100.0);
+            let t = Instant::now();
+            drop(std::hint::black_box(live));
+            dropped.push(t.elapsed().as_secs_f64() * 1e6 / 100.0);
+        }
+        (median(create), median(dropped))
+    };
     // A fresh instance as the fuzzer uses one: instantiated, 256 transitions evaluated (the
     // guest's first buffers allocated, its pages touched), dropped.
     let instantiate_and_evaluate_us = {
@@ -586,7 +602,7 @@ fn main() {
         },
         "fuel_per_transition": inst.last_fuel().map(|f| f as f64 / 1024.0),
         "compile_seconds": { "median": median(compile_s.clone()), "min": compile_s.iter().cloned().fold(f64::MAX, f64::min), "max": compile_s.iter().cloned().fold(0.0, f64::max), "cache_hit": hit },
-        "instantiate_us": { "pooling": us(pool_t), "pooling_active": pooled, "on_demand": us(demand_t), "wasmtime_floor_memory_only": floor_us, "guest_memory_pages": guest_pages },
+        "instantiate_us": { "pooling": us(pool_t), "pooling_active": pooled, "on_demand": us(demand_t), "wasmtime_floor_memory_only": floor_us, "pooling_create_only": create_us, "pooling_drop_only": drop_us, "guest_memory_pages": guest_pages },
         "instantiate_evaluate_256_drop_us": instantiate_and_evaluate_us,
         "wasm_module_bytes": compiled.wasm.len(),
     });

@@ -388,12 +388,58 @@ fn compile_test_module(rustc: &Path) -> Result<(), String> {
     }
 }
 
+/// A fresh scratch directory, `$TMPDIR/dycot-<pid>-<nanos>-<n>`. The first call of a process
+/// also removes what processes that are gone left there ([`sweep_stale_scratch`]).
 pub(crate) fn tempfile_dir() -> std::io::Result<PathBuf> {
     static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    static SWEPT: std::sync::Once = std::sync::Once::new();
+    let tmp = std::env::temp_dir();
+    SWEPT.call_once(|| sweep_stale_scratch(&tmp, STALE_AFTER));
     let n = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    let dir = std::env::temp_dir().join(format!("dycot-{}-{}-{n}", std::process::id(), nanos()));
+    let dir = tmp.join(format!("dycot-{}-{}-{n}", std::process::id(), nanos()));
     std::fs::create_dir_all(&dir)?;
     Ok(dir)
+}
+
+/// How long a dead process's scratch directory is left alone before a sweep removes it.
+const STALE_AFTER: std::time::Duration = std::time::Duration::from_secs(3600);
+/// At most this many entries of the temp directory are looked at by one sweep.
+const SWEEP_MAX_ENTRIES: usize = 100_000;
+
+/// The pid in a scratch directory's name, `dycot-<pid>-<nanos>-<n>` (all three decimal).
+fn scratch_pid(name: &str) -> Option<u32> {
+    let mut parts = name.strip_prefix("dycot-")?.split('-');
+    let (pid, nanos, n) = (parts.next()?, parts.next()?, parts.next()?);
+    let decimal = |p: &str| !p.is_empty() && p.len() <= 40 && p.bytes().all(|b| b.is_ascii_digit());
+    if parts.next().is_some() || !decimal(nanos) || !decimal(n) || !decimal(pid) {
+        return None;
+    }
+    pid.parse().ok()
+}
+
+/// Removes from `tmp` the scratch directories of processes that no longer run (killed, or
+/// exited without dropping what owned them) and that nothing modified for `stale_after`. Only
+/// real directories named like [`tempfile_dir`]'s are touched, never a link; where `/proc`
+/// cannot tell which processes run, nothing is removed. Errors are ignored: a directory
+/// another user owns stays.
+fn sweep_stale_scratch(tmp: &Path, stale_after: std::time::Duration) {
+    if !Path::new("/proc/self").exists() {
+        return;
+    }
+    let Ok(entries) = std::fs::read_dir(tmp) else { return };
+    let now = std::time::SystemTime::now();
+    for entry in entries.take(SWEEP_MAX_ENTRIES).flatten() {
+        let Some(pid) = entry.file_name().to_str().and_then(scratch_pid) else { continue };
+        if Path::new("/proc").join(pid.to_string()).exists() {
+            continue;
+        }
+        let path = entry.path();
+        let Ok(meta) = std::fs::symlink_metadata(&path) else { continue };
+        let old = meta.modified().ok().and_then(|m| now.duration_since(m).ok()).is_some_and(|age| age >= stale_after);
+        if meta.is_dir() && old {
+            let _ = std::fs::remove_dir_all(&path);
+        }
+    }
 }
 
 fn nanos() -> u128 {
@@ -516,6 +562,46 @@ pub fn asc() -> Result<AscToolchain, String> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn scratch_names_parse_only_in_their_exact_form() {
+        assert_eq!(super::scratch_pid("dycot-123-456-7"), Some(123));
+        for name in
+            ["dycot-123-456", "dycot-123-456-7-8", "dycot-x-456-7", "dycot--456-7", "dycot-run-dir-ab", "other-1-2-3"]
+        {
+            assert_eq!(super::scratch_pid(name), None, "{name}");
+        }
+    }
+
+    #[test]
+    fn the_sweep_removes_only_old_directories_of_dead_processes() {
+        use std::time::{Duration, SystemTime};
+        let tmp = tempfile::tempdir().unwrap();
+        let pid_max: u64 = std::fs::read_to_string("/proc/sys/kernel/pid_max").unwrap().trim().parse().unwrap();
+        let dead = pid_max + 1;
+        let make = |name: &str, age: Duration| {
+            let dir = tmp.path().join(name);
+            std::fs::create_dir(&dir).unwrap();
+            std::fs::write(dir.join("f"), "x").unwrap();
+            std::fs::File::open(&dir).unwrap().set_modified(SystemTime::now() - age).unwrap();
+            dir
+        };
+        let hour = Duration::from_secs(3600);
+        let stale = make(&format!("dycot-{dead}-1-1"), 2 * hour);
+        let fresh = make(&format!("dycot-{dead}-1-2"), Duration::ZERO);
+        let ours = make(&format!("dycot-{}-1-3", std::process::id()), 2 * hour);
+        let other = make("dycot-run-dir-xyz", 2 * hour);
+        // A link named like a dead process's scratch, to a directory outside: neither it nor
+        // what it points at is removed.
+        let target = tempfile::tempdir().unwrap();
+        std::fs::write(target.path().join("keep"), "x").unwrap();
+        let link = tmp.path().join(format!("dycot-{dead}-1-4"));
+        std::os::unix::fs::symlink(target.path(), &link).unwrap();
+        super::sweep_stale_scratch(tmp.path(), hour);
+        assert!(!stale.exists());
+        assert!(fresh.exists() && ours.exists() && other.exists());
+        assert!(link.symlink_metadata().is_ok() && target.path().join("keep").exists());
+    }
+
     use super::*;
     use std::os::unix::fs::PermissionsExt;
 
