@@ -124,11 +124,7 @@ impl Sandbox {
                 p.linear_memory_keep_resident(KEEP_RESIDENT).table_keep_resident(KEEP_RESIDENT);
                 // Where the kernel has PAGEMAP_SCAN (Linux 6.7+), only the pages an instance
                 // touched are reset, not the whole resident megabyte.
-                p.pagemap_scan(if std::env::var("XNOPM").is_ok() {
-                    wasmtime::Enabled::No
-                } else {
-                    wasmtime::Enabled::Auto
-                });
+                p.pagemap_scan(wasmtime::Enabled::Auto);
                 c.allocation_strategy(InstanceAllocationStrategy::Pooling(p));
             }
             Engine::new(&c)
