@@ -701,3 +701,45 @@ fn assemblyscript_views_refuse_construction_and_stray_indices() {
         assert!(detail.contains("observation index out of range"), "{detail}");
     }
 }
+
+/// The glue's per-transition loads take their record offsets as constants
+/// (`f32.load offset=K p`): rustc's loop strength reduction would rewrite them as an `i32.add`
+/// of a running pointer per load, which wasm cannot fold (the compiler passes
+/// `-Cllvm-args=-disable-lsr`; README "The sandbox and the fuzzer").
+#[test]
+fn the_glue_loop_reads_record_words_at_constant_offsets() {
+    let src = rust_reward(
+        "t.cart_position() + t.cart_velocity() * t.pole_angle() - t.next.pole_angle() * t.next.cart_velocity() + t.applied_force()",
+    );
+    let compiled = compiler().compile(&src, &cartpole::DESCRIPTOR).unwrap();
+    let mut compute = None;
+    let mut bodies = Vec::new();
+    for payload in wasmparser::Parser::new(0).parse_all(&compiled.wasm) {
+        match payload.unwrap() {
+            wasmparser::Payload::ExportSection(exports) => {
+                for e in exports {
+                    let e = e.unwrap();
+                    if e.name == "dycot_compute" && e.kind == wasmparser::ExternalKind::Func {
+                        compute = Some(e.index as usize);
+                    }
+                }
+            }
+            wasmparser::Payload::CodeSectionEntry(body) => bodies.push(body),
+            _ => {}
+        }
+    }
+    // Reward modules import nothing, so function indices are code-section indices.
+    let body = &bodies[compute.expect("dycot_compute is exported")];
+    let (mut with_offset, mut without) = (0, 0);
+    for op in body.get_operators_reader().unwrap() {
+        if let wasmparser::Operator::F32Load { memarg } = op.unwrap() {
+            if memarg.offset > 0 {
+                with_offset += 1;
+            } else {
+                without += 1;
+            }
+        }
+    }
+    // Eight of its twelve `f32.load`s take an offset; with the pass on, four did.
+    assert!(with_offset >= 6, "{with_offset} loads with an offset, {without} without");
+}
